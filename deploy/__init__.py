@@ -1,0 +1,1 @@
+"""deploy: launching and supervising processes, configs, credentials, recordings."""

@@ -1,0 +1,84 @@
+"""The ``swarm`` command line: a thin dispatcher over ``swarm.commands.*``.
+
+Bad input anywhere below raises :class:`worldsim.errors.InputError`; it becomes one line on
+stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+# (command, module, one-line help). Modules are imported lazily.
+COMMANDS: list[tuple[str, str, str]] = [
+    ("sim", "swarm.commands.sim", "run one in-process episode and print its metrics"),
+    ("maps", "swarm.commands.maps", "list map generators and write PNG previews"),
+    ("bench", "swarm.commands.bench", "run benchmarks and write results to a file"),
+    ("launch", "swarm.commands.launch", "start a world node and N robot processes"),
+    ("world", "swarm.commands.world", "run the world node (simulator + radio medium)"),
+    ("robot", "swarm.commands.robot", "run one robot node"),
+    ("router", "swarm.commands.router", "run a standalone Zenoh router (multi-host)"),
+    ("status", "swarm.commands.status", "list every robot of a running run"),
+    ("policy", "swarm.commands.policy", "live policy operations (swap a robot's policy)"),
+    ("leader", "swarm.commands.leader", "send a human goal to the leader"),
+    ("train", "swarm.commands.train", "train a follower policy"),
+    ("eval", "swarm.commands.eval", "evaluate a policy on a map set"),
+    ("export", "swarm.commands.export", "export a torch checkpoint to ONNX"),
+    ("view", "swarm.commands.view", "open a saved .rrd recording"),
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits 2 with one line (argparse already uses 2; keep it one line)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+
+def _available() -> list[tuple[str, str, str]]:
+    out = []
+    for name, mod, help_ in COMMANDS:
+        spec = importlib.util.find_spec(mod)
+        if spec is not None:
+            out.append((name, mod, help_))
+    return out
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(prog="swarm", description="Connectivity-keeping multi-robot exploration.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, mod, help_ in _available():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if only is None or only == name:
+            module = importlib.import_module(mod)
+            module.add_arguments(p)
+            p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from worldsim.errors import InputError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    names = {n for n, _, _ in COMMANDS}
+    parser = build_parser(only=first if first in names else None)
+    args = parser.parse_args(argv)
+    if getattr(args, "_module", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._module.run(args) or 0)
+    except InputError as exc:
+        sys.stderr.write(f"swarm {args.command}: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"swarm {args.command}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,122 @@
+"""Frozen configuration dataclasses, one per component. Only entry points parse them.
+
+Units: cells for lengths, ticks for time. A robot moves one cell (8-connected) per tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
+
+from worldsim.errors import InputError
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    range: float = 10.0
+    """Lidar range in cells (a cell is seen if its ray reaches it within this distance)."""
+    n_rays: int = 360
+    """Number of evenly spaced rays over 360 degrees."""
+
+    def validate(self) -> None:
+        if not self.range > 0:
+            raise InputError(f"sensor range must be > 0, got {self.range}; pass e.g. --sensor-range 10")
+        if not 8 <= self.n_rays <= 100_000:
+            raise InputError(f"sensor rays must be in [8, 100000], got {self.n_rays}")
+
+    @property
+    def area(self) -> float:
+        """Sensor coverage area pi * r^2 in cells, the normaliser of explored-area features."""
+        import math
+
+        return math.pi * self.range * self.range
+
+
+@dataclass(frozen=True)
+class CommConfig:
+    rho: float = 25.0
+    """Communication range in cells: an edge exists iff two robots are within rho."""
+    model: Literal["disk", "los"] = "disk"
+    """'disk': distance only; 'los': also needs line of sight (walls block)."""
+
+    def validate(self) -> None:
+        if not self.rho > 0:
+            raise InputError(f"comm range rho must be > 0, got {self.rho}; pass e.g. --rho 25")
+        if self.model not in ("disk", "los"):
+            raise InputError(f"comm model must be 'disk' or 'los', got {self.model!r}")
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    k_max: int = 32
+    """Upper bound on the number of candidate goals (frontier + regular) per decision."""
+    n_regular: int = 12
+    """Regular goals sampled per decision (uniform over known-free cells)."""
+    regular_spacing: float = 4.0
+    """Minimum distance in cells between two regular goals."""
+    min_frontier_size: int = 3
+    """Frontier clusters with fewer cells are dropped."""
+
+    def validate(self) -> None:
+        if not 1 <= self.k_max <= 4096:
+            raise InputError(f"k_max must be in [1, 4096], got {self.k_max}")
+        if self.n_regular < 0 or self.n_regular > self.k_max:
+            raise InputError(f"n_regular must be in [0, k_max={self.k_max}], got {self.n_regular}")
+        if self.regular_spacing < 0:
+            raise InputError(f"regular_spacing must be >= 0, got {self.regular_spacing}")
+        if self.min_frontier_size < 1:
+            raise InputError(f"min_frontier_size must be >= 1, got {self.min_frontier_size}")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    n_robots: int = 5
+    """Team size; robot 0 is the leader."""
+    max_ticks: int = 3000
+    """Tick cap: the episode is truncated here."""
+    coverage_done: float = 0.99
+    """The episode ends once this share of the reachable free cells is explored."""
+    leader_pacing: bool = True
+    """The leader waits rather than step out of the team's comm graph."""
+    idle_wait: int = 3
+    """Ticks a robot with no candidate goal waits before deciding again."""
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    comm: CommConfig = field(default_factory=CommConfig)
+    goals: GoalConfig = field(default_factory=GoalConfig)
+
+    def validate(self) -> None:
+        if not 1 <= self.n_robots <= 64:
+            raise InputError(f"robot count must be in [1, 64], got {self.n_robots}; pass e.g. --robots 5")
+        if self.max_ticks < 1:
+            raise InputError(f"max_ticks must be >= 1, got {self.max_ticks}")
+        if not 0 < self.coverage_done <= 1:
+            raise InputError(f"coverage_done must be in (0, 1], got {self.coverage_done}")
+        if self.idle_wait < 1:
+            raise InputError(f"idle_wait must be >= 1, got {self.idle_wait}")
+        self.sensor.validate()
+        self.comm.validate()
+        self.goals.validate()
+
+
+def config_from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
+    """Build a (nested) config dataclass from a dict, rejecting unknown keys with one line."""
+    if not isinstance(data, dict):
+        raise InputError(f"{where} must be a table, got {type(data).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in known:
+            raise InputError(f"unknown key {where}.{key}; known keys: {', '.join(sorted(known))}")
+        default = getattr(cls(), key)
+        if hasattr(default, "__dataclass_fields__"):
+            kwargs[key] = config_from_dict(type(default), value, f"{where}.{key}")
+        else:
+            expect = type(default)
+            if expect is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, expect) or (expect is int and isinstance(value, bool)):
+                raise InputError(
+                    f"{where}.{key} must be {expect.__name__}, got {type(value).__name__} {value!r}"
+                )
+            kwargs[key] = value
+    return replace(cls(), **kwargs)
