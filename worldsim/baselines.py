@@ -1,0 +1,156 @@
+"""Non-learned follower Deciders, the connectivity shield, and the expert.
+
+Every Decider returns one score per candidate (higher is better, -inf never); the decision
+code takes the first best. Candidates come frontier goals first, nearest first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from worldsim.decision import Decider, DecisionContext
+from worldsim.errors import InputError
+
+REGULAR_PENALTY = 1e6
+"""Pushes regular goals below every frontier goal for frontier-only deciders."""
+
+
+def expert_logits(ctx: DecisionContext) -> np.ndarray:
+    """The paper's expert: 0 where the predicted graph keeps the robot connected to the leader,
+    else minus the least movement (cells) that would reconnect it."""
+    return -ctx.reconnect_distance
+
+
+def _nearest_frontier(ctx: DecisionContext) -> np.ndarray:
+    c = ctx.cands
+    return -c.dist.astype(np.float64) - np.where(c.is_frontier, 0.0, REGULAR_PENALTY)
+
+
+def _greedy_utility(ctx: DecisionContext) -> np.ndarray:
+    """Information gain per tick: predicted new cells at the goal / (ticks to get there + 1)."""
+    gain = ctx.gains[:, ctx.robot].astype(np.float64)
+    return gain / (ctx.cands.dist.astype(np.float64) + 1.0)
+
+
+@dataclass
+class NearestFrontier:
+    """Uncoordinated nearest frontier: ignores the radio and the team."""
+
+    name: str = "nearest"
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        return _nearest_frontier(ctx)
+
+
+@dataclass
+class HungarianFrontier:
+    """Greedy/Hungarian assignment of frontier goals to followers.
+
+    The deciding robot solves the assignment of living followers (itself with its geodesic
+    distances, the others with straight-line distances from their known cells) to frontier
+    goals by :func:`scipy.optimize.linear_sum_assignment`, and takes its own row's goal.
+    """
+
+    name: str = "hungarian"
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        c = ctx.cands
+        s = _nearest_frontier(ctx)
+        fr = np.nonzero(c.is_frontier)[0]
+        if len(fr) == 0:
+            return s
+        view = ctx.knowledge.view
+        followers = [j for j in range(view.n) if view.alive[j] and j != ctx.leader]
+        rows = []
+        for j in followers:
+            if j == ctx.robot:
+                rows.append(c.dist[fr].astype(np.float64))
+            else:
+                rows.append(np.linalg.norm(c.cells[fr] - view.paths[j][-1], axis=1))
+        cost = np.stack(rows)
+        r, col = linear_sum_assignment(cost)
+        mine = followers.index(ctx.robot)
+        hit = np.nonzero(r == mine)[0]
+        if len(hit):
+            s = s.copy()
+            s[fr[col[hit[0]]]] += 2 * REGULAR_PENALTY
+        return s
+
+
+@dataclass
+class Expert:
+    """The expert as a Decider: connected to the leader first, then least reconnection;
+    ties go to the earliest candidate (the nearest frontier)."""
+
+    name: str = "expert"
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        return expert_logits(ctx)
+
+
+@dataclass
+class Shield:
+    """Connectivity shield around any Decider: candidates whose forward prediction splits
+    the team are dropped; if none is left, the expert rule picks the candidate needing the
+    least movement to reconnect with the leader."""
+
+    inner: Decider
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            self.name = f"shield:{self.inner.name}"
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        ok = ctx.team_connected
+        if ok.any():
+            inner = np.asarray(self.inner.scores(ctx), np.float64)
+            return np.where(ok, inner, -np.inf)
+        return expert_logits(ctx)
+
+
+@dataclass
+class ConnectivityGreedy:
+    """Connectivity-filtered greedy: the best information gain per tick among candidates that
+    keep the team connected, else the expert's fallback (shield around the greedy utility)."""
+
+    name: str = "greedy-conn"
+
+    def __post_init__(self) -> None:
+        self._shield = Shield(_Utility(), name=self.name)
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        return self._shield.scores(ctx)
+
+
+@dataclass
+class _Utility:
+    name: str = "greedy"
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        return _greedy_utility(ctx)
+
+
+DECIDERS: dict[str, Callable[[], Decider]] = {
+    "nearest": NearestFrontier,
+    "hungarian": HungarianFrontier,
+    "greedy": _Utility,
+    "greedy-conn": ConnectivityGreedy,
+    "expert": Expert,
+}
+
+BEST_BASELINE = "greedy-conn"
+
+
+def make_decider(spec: str) -> Decider:
+    """A baseline by name; ``shield:<name>`` wraps it in the connectivity shield."""
+    if spec.startswith("shield:"):
+        return Shield(make_decider(spec[len("shield:") :]))
+    if spec not in DECIDERS:
+        names = ", ".join([*DECIDERS, "shield:<name>"])
+        raise InputError(f"unknown decider {spec!r}; choose one of: {names}, or a policy file (.pt/.onnx)")
+    return DECIDERS[spec]()

@@ -1,0 +1,138 @@
+"""The communication graph: disk model with range rho, optional line of sight.
+
+Works on one formation ``(n, 2)`` or a batch ``(..., n, 2)``. Dead robots are left out by
+masking their rows and columns (an ``alive`` mask): connectivity is judged among the living.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from worldsim.config import CommConfig
+
+
+def disk_adjacency(pos: np.ndarray, rho: float) -> np.ndarray:
+    """(…, n, n) bool: True where two robots are within ``rho`` (diagonal False)."""
+    p = np.asarray(pos, dtype=np.float64)
+    d2 = ((p[..., :, None, :] - p[..., None, :, :]) ** 2).sum(-1)
+    adj = d2 <= rho * rho
+    n = p.shape[-2]
+    adj[..., np.arange(n), np.arange(n)] = False
+    return adj
+
+
+@njit(cache=True, nogil=True)
+def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
+    n = pos.shape[0]
+    h, w = occupied.shape
+    out = np.ones((n, n), dtype=np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            r0 = pos[i, 0] + 0.5
+            c0 = pos[i, 1] + 0.5
+            dr = pos[j, 0] - pos[i, 0]
+            dc = pos[j, 1] - pos[i, 1]
+            length = np.sqrt(dr * dr + dc * dc)
+            steps = int(np.ceil(length / 0.25))
+            ok = True
+            for s in range(1, steps):
+                t = s / steps
+                r = int(np.floor(r0 + t * dr))
+                c = int(np.floor(c0 + t * dc))
+                if 0 <= r < h and 0 <= c < w and occupied[r, c]:
+                    ok = False
+                    break
+            out[i, j] = ok
+            out[j, i] = ok
+    return out
+
+
+def line_of_sight(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """(n, n) bool: True where the straight segment between two robots' cell centres crosses
+    no occupied cell (sampled every 1/4 of its length in cells)."""
+    p = np.ascontiguousarray(np.rint(np.asarray(pos, np.float64)).astype(np.int64).reshape(-1, 2))
+    return _los_pairs(np.ascontiguousarray(occupied, dtype=np.bool_), p)
+
+
+def adjacency(
+    pos: np.ndarray,
+    cfg: CommConfig,
+    occupied: np.ndarray | None = None,
+    alive: np.ndarray | None = None,
+) -> np.ndarray:
+    """Comm-graph adjacency for a formation (n, 2) or a batch (…, n, 2).
+
+    ``occupied`` is needed for the 'los' model (the true map in the engine, a belief's known
+    obstacles in a prediction). ``alive`` (n,) bool removes dead robots' edges.
+    """
+    adj = disk_adjacency(pos, cfg.rho)
+    if cfg.model == "los":
+        if occupied is None:
+            raise ValueError("the 'los' comm model needs an obstacle map")
+        p = np.asarray(pos)
+        if p.ndim == 2:
+            adj &= line_of_sight(occupied, p)
+        else:
+            flat = p.reshape(-1, *p.shape[-2:])
+            los = np.stack([line_of_sight(occupied, f) for f in flat]).reshape(adj.shape)
+            adj &= los
+    if alive is not None:
+        dead = ~np.asarray(alive, dtype=bool)
+        adj[..., dead, :] = False
+        adj[..., :, dead] = False
+    return adj
+
+
+def hops(adj: np.ndarray) -> np.ndarray:
+    """(n, n) int32 hop counts by BFS on one adjacency; -1 where unreachable, 0 on the diagonal."""
+    a = np.asarray(adj, dtype=bool)
+    n = a.shape[0]
+    out = np.full((n, n), -1, dtype=np.int32)
+    np.fill_diagonal(out, 0)
+    frontier = np.eye(n, dtype=bool)
+    seen = frontier.copy()
+    d = 0
+    while frontier.any():
+        d += 1
+        nxt = (frontier.astype(np.uint8) @ a.astype(np.uint8)) > 0
+        nxt &= ~seen
+        out[nxt] = d
+        seen |= nxt
+        frontier = nxt
+    return out
+
+
+def reachability(adj: np.ndarray) -> np.ndarray:
+    """(…, n, n) bool transitive closure (i reaches j, multi-hop), diagonal True."""
+    a = np.asarray(adj, dtype=bool)
+    n = a.shape[-1]
+    r = a | np.eye(n, dtype=bool)
+    steps = max(1, int(np.ceil(np.log2(max(n, 2)))))
+    ri = r.astype(np.int32)
+    for _ in range(steps):
+        ri = (np.matmul(ri, ri) > 0).astype(np.int32)
+    return ri > 0
+
+
+def components(adj: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray:
+    """(n,) int32 component label per robot (the smallest member id); -1 for dead robots."""
+    reach = reachability(adj)
+    n = reach.shape[0]
+    labels = np.argmax(reach, axis=1).astype(np.int32)
+    if alive is not None:
+        labels = np.where(np.asarray(alive, bool), labels, -1).astype(np.int32)
+    return labels[:n]
+
+
+def is_connected(adj: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray | bool:
+    """Whether the living robots form one component. Batched over leading axes."""
+    reach = reachability(adj)
+    n = reach.shape[-1]
+    live = np.ones(n, bool) if alive is None else np.asarray(alive, bool)
+    if live.sum() <= 1:
+        out = np.ones(reach.shape[:-2], dtype=bool)
+        return bool(out) if out.ndim == 0 else out
+    first = int(np.argmax(live))
+    out = reach[..., first, :][..., live].all(axis=-1)
+    return bool(out) if np.ndim(out) == 0 else out

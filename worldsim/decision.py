@@ -1,0 +1,185 @@
+"""The decision code every robot runs, in-process and in a robot process alike.
+
+A robot decides only when it arrives (or is blocked, or is idle). :func:`decide` takes what
+that robot knows (:class:`Knowledge`), plans on its own belief and returns a
+:class:`Decision` (goal, path, candidates, scores). The leader goes to its nearest frontier
+goal (or to a human's goal); a follower asks its :class:`Decider` to score the candidates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from worldsim.comm import adjacency, reachability
+from worldsim.config import EpisodeConfig
+from worldsim.goals import Candidates, Frontiers, candidates
+from worldsim.grid import FREE, OCCUPIED, distance_field, extract_path
+from worldsim.prediction import TeamView, gain_map, predict_positions, predicted_gains
+
+
+@dataclass(frozen=True)
+class Knowledge:
+    """Everything one robot knows when it decides."""
+
+    robot: int
+    leader: int
+    tick: int
+    belief: np.ndarray  # (H, W) uint8, the robot's own belief
+    view: TeamView  # the team as this robot knows it now
+    external_goal: tuple[int, int] | None = None  # a human's goal (leader only)
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self.view.pos[self.robot]
+
+
+@dataclass
+class DecisionContext:
+    """A follower's decision: its knowledge, distance field and candidates, with the forward
+    prediction computed lazily (and once) for deciders that need it."""
+
+    knowledge: Knowledge
+    cfg: EpisodeConfig
+    dist: np.ndarray  # (H, W) int32 ticks from the robot, -1 unreachable
+    cands: Candidates
+    frontiers: Frontiers
+    rng: np.random.Generator
+
+    @property
+    def robot(self) -> int:
+        return self.knowledge.robot
+
+    @property
+    def leader(self) -> int:
+        return self.knowledge.leader
+
+    @cached_property
+    def formations(self) -> np.ndarray:
+        """(K, n, 2) float64 predicted team cells when the robot reaches each candidate."""
+        kn = self.knowledge
+        return predict_positions(kn.view, kn.robot, self.cands.cells, self.cands.dist, kn.belief.shape)
+
+    @cached_property
+    def gain_map(self) -> np.ndarray:
+        return gain_map(self.knowledge.belief, self.cfg.sensor.range)
+
+    @cached_property
+    def gains(self) -> np.ndarray:
+        """(K, n) float32 newly explored cells each robot would add at its predicted cell."""
+        return predicted_gains(self.gain_map, self.formations)
+
+    @cached_property
+    def pred_adj(self) -> np.ndarray:
+        """(K, n, n) bool predicted comm graphs (known obstacles block in the 'los' model)."""
+        occ = self.knowledge.belief == OCCUPIED
+        return adjacency(self.formations, self.cfg.comm, occ, self.knowledge.view.alive)
+
+    @cached_property
+    def pred_reach(self) -> np.ndarray:
+        return reachability(self.pred_adj)
+
+    @cached_property
+    def team_connected(self) -> np.ndarray:
+        """(K,) bool: the predicted graph keeps every living robot in one component."""
+        alive = self.knowledge.view.alive
+        return self.pred_reach[:, self.robot, :][:, alive].all(axis=1)
+
+    @cached_property
+    def leader_connected(self) -> np.ndarray:
+        """(K,) bool: the deciding robot stays connected (multi-hop) to the leader."""
+        return self.pred_reach[:, self.robot, self.leader]
+
+    @cached_property
+    def reconnect_distance(self) -> np.ndarray:
+        """(K,) float64 least movement (cells) that would reconnect the robot with the
+        leader's predicted component: 0 where it is connected."""
+        f = self.formations
+        me = f[:, self.robot]
+        in_leader = self.pred_reach[:, self.leader, :].copy()
+        in_leader[:, self.robot] = False
+        d = np.linalg.norm(f - me[:, None, :], axis=-1) - self.cfg.comm.rho
+        d = np.where(in_leader, np.maximum(d, 0.0), np.inf)
+        out = d.min(axis=1)
+        return np.where(self.leader_connected, 0.0, out)
+
+
+@runtime_checkable
+class Decider(Protocol):
+    """Scores a follower's candidates; the highest score is chosen (first on ties)."""
+
+    name: str
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        """(K,) float64 scores, higher is better; -inf means never."""
+        ...
+
+
+@dataclass(frozen=True)
+class Decision:
+    robot: int
+    goal: np.ndarray  # (2,) int32
+    path: np.ndarray  # (L, 2) int32, path[0] = the robot's cell
+    cands: Candidates
+    scores: np.ndarray  # (K,) float64 (empty for the leader or when idle)
+    index: int  # chosen candidate, -1 when idle or following an external goal
+    idle: bool = False
+    reason: str = "arrived"
+    extras: dict = field(default_factory=dict)
+
+
+def _idle(kn: Knowledge, cfg: EpisodeConfig, cands: Candidates, reason: str) -> Decision:
+    pos = kn.pos.astype(np.int32)
+    path = np.repeat(pos[None], cfg.idle_wait + 1, axis=0)
+    return Decision(kn.robot, pos, path, cands, np.zeros(0), -1, idle=True, reason=reason)
+
+
+def plan_to(belief: np.ndarray, start: np.ndarray, goal: tuple[int, int], optimistic: bool) -> np.ndarray | None:
+    """Shortest path on a belief: through known-free cells, or also unknown ones (optimistic)."""
+    passable = belief != OCCUPIED if optimistic else belief == FREE
+    passable = passable.copy()
+    passable[start[0], start[1]] = True
+    dist = distance_field(passable, start[None], -1)
+    if dist[goal[0], goal[1]] < 0:
+        return None
+    return extract_path(dist, passable, goal)
+
+
+def decide(kn: Knowledge, cfg: EpisodeConfig, decider: Decider | None, rng: np.random.Generator) -> Decision:
+    """One robot's decision: candidates on its belief, a choice, and the path to it."""
+    pos = kn.pos.astype(np.int32)
+    h, w = kn.belief.shape
+    if kn.robot == kn.leader and kn.external_goal is not None:
+        g = (int(kn.external_goal[0]), int(kn.external_goal[1]))
+        empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
+        if 0 <= g[0] < h and 0 <= g[1] < w:
+            path = plan_to(kn.belief, pos, g, optimistic=True)
+            if path is not None and len(path) > 1:
+                return Decision(kn.robot, np.array(g, np.int32), path, empty, np.zeros(0), -1, reason="external")
+        return _idle(kn, cfg, empty, "external goal unreachable")
+    passable = kn.belief == FREE
+    passable[pos[0], pos[1]] = True
+    dist = distance_field(passable, pos[None])
+    is_leader = kn.robot == kn.leader
+    cands, fr = candidates(kn.belief, dist, cfg.goals, rng, with_regular=not is_leader)
+    if len(cands) == 0:
+        return _idle(kn, cfg, cands, "no candidate")
+    if is_leader:
+        index = 0  # nearest frontier goal (candidates are sorted nearest first)
+        scores = np.zeros(0)
+    else:
+        if decider is None:
+            raise ValueError("a follower needs a Decider")
+        ctx = DecisionContext(kn, cfg, dist, cands, fr, rng)
+        scores = np.asarray(decider.scores(ctx), dtype=np.float64).reshape(-1)
+        if scores.shape != (len(cands),):
+            raise ValueError(f"decider {decider.name!r} returned {scores.shape} scores for {len(cands)} candidates")
+        if not np.isfinite(scores).any():
+            return _idle(kn, cfg, cands, "no admissible candidate")
+        index = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
+    goal = cands.cells[index]
+    path = extract_path(dist, passable, goal)
+    return Decision(kn.robot, goal.copy(), path, cands, scores, index)

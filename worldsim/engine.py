@@ -1,0 +1,336 @@
+"""The episode engine: a pure, deterministic step over numpy state.
+
+One tick, in named phases (:func:`step`):
+
+1. ``_move``   each living robot advances one cell along its path; the leader may wait
+               (pacing); a robot whose next cell turns out to be a wall stays (blocked).
+2. ``_sense``  robots that moved scan; their beliefs and the team map are updated.
+3. ``_comm``   the comm graph of the new tick (disk or line of sight), its components.
+4. ``_share``  robots in one component merge beliefs and learn each other's pose and path.
+5. ``_events`` arrivals and blocked robots become due to decide; metrics are updated.
+
+Decisions happen between ticks: due robots decide in id order with :func:`decide` on their
+own :func:`knowledge`, each :func:`commit` telling its component, so a later robot sees an
+earlier robot's choice. The in-process runner and the distributed world node both drive
+these functions, so their trajectories are the same.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from worldsim.comm import adjacency, components, is_connected
+from worldsim.config import EpisodeConfig
+from worldsim.decision import Decision, Knowledge
+from worldsim.goals import frontier_mask
+from worldsim.grid import FREE, distance_field, step_lengths
+from worldsim.prediction import TeamView
+from worldsim.sensing import ray_table, scan_into
+
+PACING_MAX_WAIT = 60
+"""The paced leader moves on anyway after waiting this many ticks in a row."""
+
+
+@dataclass
+class WorldState:
+    """Everything that changes during an episode. ``copy()`` is independent of the original."""
+
+    tick: int
+    pos: np.ndarray  # (n, 2) int32 cells
+    paths: list[np.ndarray]  # n arrays (L_i, 2) int32, the committed paths
+    path_idx: np.ndarray  # (n,) int32 index of each robot's cell in its path
+    goals: np.ndarray  # (n, 2) int32 current goal cells
+    beliefs: np.ndarray  # (n, H, W) uint8 per-robot belief maps
+    team: np.ndarray  # (H, W) uint8 team map union M^t
+    heard_tick: np.ndarray  # (n, n) int32 when robot i last heard robot j
+    heard_path: list[list[np.ndarray]]  # [i][j] j's remaining path as i last heard it
+    alive: np.ndarray  # (n,) bool
+    due: np.ndarray  # (n,) bool robots that must decide before the next tick
+    blocked: np.ndarray  # (n,) bool robots whose path was blocked this tick
+    idle: np.ndarray  # (n,) bool robots whose last decision found nothing to do
+    comp: np.ndarray  # (n,) int32 component label on the current tick, -1 dead
+    connected: bool
+    pace_wait: int
+    travelled: np.ndarray  # (n,) float64 distance moved, cells
+    n_decisions: int
+    n_disconnections: int
+    connected_ticks: int
+    coverage: np.ndarray  # (max_ticks + 1,) float32 coverage after each tick
+    external_goal: tuple[int, int] | None = None
+    done: bool = False
+    done_reason: str = ""
+    new_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int32))
+    """(m, 4) rows (robot, row, col, code): cells new to each robot's own scan this tick."""
+
+    def copy(self) -> WorldState:
+        return replace(
+            self,
+            pos=self.pos.copy(),
+            paths=list(self.paths),
+            path_idx=self.path_idx.copy(),
+            goals=self.goals.copy(),
+            beliefs=self.beliefs.copy(),
+            team=self.team.copy(),
+            heard_tick=self.heard_tick.copy(),
+            heard_path=[list(r) for r in self.heard_path],
+            alive=self.alive.copy(),
+            due=self.due.copy(),
+            blocked=self.blocked.copy(),
+            idle=self.idle.copy(),
+            comp=self.comp.copy(),
+            travelled=self.travelled.copy(),
+            coverage=self.coverage.copy(),
+            new_cells=self.new_cells.copy(),
+        )
+
+
+@dataclass(frozen=True)
+class World:
+    """What does not change during an episode: the true map and the configuration."""
+
+    occupied: np.ndarray  # (H, W) bool ground truth
+    reachable: np.ndarray  # (H, W) bool explorable free cells (reachable from the start)
+    cfg: EpisodeConfig
+    leader: int = 0
+
+    @property
+    def n_reachable(self) -> int:
+        return int(self.reachable.sum())
+
+
+def make_world(grid, cfg: EpisodeConfig) -> World:
+    """A :class:`World` from a ``worldsim.maps.GridMap``-like object (``occupied``, ``reachable``)."""
+    cfg.validate()
+    occ = np.ascontiguousarray(grid.occupied, dtype=bool)
+    reach = grid.reachable() if callable(grid.reachable) else grid.reachable
+    return World(occ, np.asarray(reach, dtype=bool), cfg)
+
+
+def reset(world: World, start_cells: np.ndarray) -> WorldState:
+    """Tick 0: robots at ``start_cells`` ((n, 2)), first scan and share, everyone due."""
+    cfg = world.cfg
+    n = cfg.n_robots
+    h, w = world.occupied.shape
+    pos = np.asarray(start_cells, np.int32).reshape(n, 2).copy()
+    paths = [pos[i : i + 1].copy() for i in range(n)]
+    st = WorldState(
+        tick=0,
+        pos=pos,
+        paths=paths,
+        path_idx=np.zeros(n, np.int32),
+        goals=pos.copy(),
+        beliefs=np.zeros((n, h, w), np.uint8),
+        team=np.zeros((h, w), np.uint8),
+        heard_tick=np.zeros((n, n), np.int32),
+        heard_path=[[paths[j] for j in range(n)] for _ in range(n)],
+        alive=np.ones(n, bool),
+        due=np.ones(n, bool),
+        blocked=np.zeros(n, bool),
+        idle=np.zeros(n, bool),
+        comp=np.zeros(n, np.int32),
+        connected=True,
+        pace_wait=0,
+        travelled=np.zeros(n),
+        n_decisions=0,
+        n_disconnections=0,
+        connected_ticks=0,
+        coverage=np.zeros(cfg.max_ticks + 1, np.float32),
+    )
+    st.new_cells = scan_into(world.occupied, st.beliefs, st.team, st.pos, ray_table(cfg.sensor))
+    _comm(st, world)
+    _share(st)
+    st.coverage[0] = coverage(st, world)
+    return st
+
+
+# --- phases ---------------------------------------------------------------------------
+
+
+def _next_cells(st: WorldState) -> np.ndarray:
+    nxt = st.pos.copy()
+    for i in range(len(st.pos)):
+        k = st.path_idx[i]
+        if st.alive[i] and k + 1 < len(st.paths[i]):
+            nxt[i] = st.paths[i][k + 1]
+    return nxt
+
+
+def _move(st: WorldState, world: World) -> np.ndarray:
+    """Advance robots one cell; returns (n,) bool who moved."""
+    cfg = world.cfg
+    nxt = _next_cells(st)
+    wall = world.occupied[nxt[:, 0], nxt[:, 1]]
+    st.blocked = wall & st.alive
+    nxt[wall] = st.pos[wall]
+    lead = world.leader
+    if cfg.leader_pacing and (nxt[lead] != st.pos[lead]).any():
+        if _pacing_holds(st, world, nxt):
+            st.pace_wait += 1
+            nxt[lead] = st.pos[lead]
+        else:
+            st.pace_wait = 0
+    moved = (nxt != st.pos).any(axis=1)
+    for i in np.nonzero(moved)[0]:
+        st.travelled[i] += step_lengths(np.stack([st.pos[i], nxt[i]]))
+        st.path_idx[i] += 1
+    st.pos = nxt
+    return moved
+
+
+def _pacing_holds(st: WorldState, world: World, nxt: np.ndarray) -> bool:
+    """The leader waits if its step would break the graph (or while the team is split),
+    at most PACING_MAX_WAIT ticks in a row."""
+    if st.pace_wait >= PACING_MAX_WAIT:
+        return False
+    if not st.connected:
+        return True
+    cfg = world.cfg
+    adj = adjacency(nxt, cfg.comm, world.occupied, st.alive)
+    if is_connected(adj, st.alive):
+        return False
+    held = nxt.copy()
+    held[world.leader] = st.pos[world.leader]
+    return bool(is_connected(adjacency(held, cfg.comm, world.occupied, st.alive), st.alive))
+
+
+def _sense(st: WorldState, world: World, moved: np.ndarray) -> None:
+    who = np.nonzero(moved & st.alive)[0]
+    st.new_cells = scan_into(world.occupied, st.beliefs, st.team, st.pos, ray_table(world.cfg.sensor), who)
+
+
+def _comm(st: WorldState, world: World) -> None:
+    adj = adjacency(st.pos, world.cfg.comm, world.occupied, st.alive)
+    st.comp = components(adj, st.alive)
+    st.connected = bool(is_connected(adj, st.alive))
+
+
+def _share(st: WorldState) -> None:
+    """Robots of one component merge beliefs and hear each other's pose and path."""
+    for label in np.unique(st.comp[st.comp >= 0]):
+        members = np.nonzero(st.comp == label)[0]
+        if len(members) > 1:
+            merged = np.maximum.reduce(st.beliefs[members], axis=0)
+            st.beliefs[members] = merged
+        for i in members:
+            for j in members:
+                st.heard_tick[i, j] = st.tick
+                st.heard_path[i][j] = st.paths[j][st.path_idx[j] :]
+
+
+def _events(st: WorldState, world: World) -> None:
+    arrived = np.array([st.path_idx[i] >= len(st.paths[i]) - 1 for i in range(len(st.pos))])
+    if st.external_goal is not None and arrived[world.leader]:
+        st.external_goal = None
+    st.due = (arrived | st.blocked) & st.alive
+    if st.connected:
+        st.connected_ticks += 1
+    st.coverage[min(st.tick, len(st.coverage) - 1)] = coverage(st, world)
+
+
+def coverage(st: WorldState, world: World) -> float:
+    """Share of the reachable free cells that the team map knows."""
+    return float(np.count_nonzero((st.team == FREE) & world.reachable)) / max(1, world.n_reachable)
+
+
+def no_reachable_frontier(st: WorldState, world: World) -> bool:
+    """True when the team map has no frontier cell next to free space the team can reach."""
+    passable = st.team == FREE
+    dist = distance_field(passable, st.pos[st.alive])
+    fm = frontier_mask(st.team)
+    if not fm.any():
+        return True
+    reach = dist >= 0
+    near = np.zeros_like(reach)
+    near[1:] |= reach[:-1]
+    near[:-1] |= reach[1:]
+    near[:, 1:] |= reach[:, :-1]
+    near[:, :-1] |= reach[:, 1:]
+    return not (fm & near).any()
+
+
+def step(st: WorldState, world: World) -> WorldState:
+    """One tick. Returns a new state; ``st`` is left as it was."""
+    if st.done:
+        return st
+    s = st.copy()
+    was_connected = s.connected
+    moved = _move(s, world)
+    s.tick += 1
+    _sense(s, world, moved)
+    _comm(s, world)
+    _share(s)
+    if was_connected and not s.connected:
+        s.n_disconnections += 1
+    _events(s, world)
+    _check_done(s, world)
+    return s
+
+
+def _check_done(s: WorldState, world: World) -> None:
+    cfg = world.cfg
+    if s.coverage[min(s.tick, len(s.coverage) - 1)] >= cfg.coverage_done:
+        s.done, s.done_reason = True, "explored"
+    elif s.idle[world.leader] and s.due[world.leader] and no_reachable_frontier(s, world):
+        s.done, s.done_reason = True, "no reachable frontier"
+    elif s.tick >= cfg.max_ticks:
+        s.done, s.done_reason = True, "tick cap"
+
+
+# --- decisions between ticks -------------------------------------------------------------
+
+
+def knowledge(st: WorldState, world: World, robot: int) -> Knowledge:
+    """What ``robot`` knows now: its belief and its (dead-reckoned) view of the team."""
+    n = len(st.pos)
+    pos = np.empty((n, 2), np.int32)
+    paths = []
+    age = st.tick - st.heard_tick[robot]
+    for j in range(n):
+        hp = st.heard_path[robot][j]
+        k = min(int(age[j]), len(hp) - 1)
+        pos[j] = hp[k]
+        paths.append(hp[k:])
+    view = TeamView(pos, tuple(paths), age.astype(np.int32), st.alive.copy())
+    ext = st.external_goal if robot == world.leader else None
+    return Knowledge(robot, world.leader, st.tick, st.beliefs[robot], view, ext)
+
+
+def commit(st: WorldState, decision: Decision) -> WorldState:
+    """Apply one robot's decision between ticks; its component hears the new path at once."""
+    s = replace(st, paths=list(st.paths), path_idx=st.path_idx.copy(), goals=st.goals.copy(),
+                heard_tick=st.heard_tick.copy(), heard_path=[list(r) for r in st.heard_path],
+                due=st.due.copy(), idle=st.idle.copy())
+    i = decision.robot
+    path = np.asarray(decision.path, np.int32)
+    if not (path[0] == s.pos[i]).all():
+        raise ValueError(f"robot {i}'s path starts at {tuple(path[0])}, not at its cell {tuple(s.pos[i])}")
+    s.paths[i] = path
+    s.path_idx[i] = 0
+    s.goals[i] = decision.goal
+    s.due[i] = False
+    s.idle[i] = decision.idle
+    s.n_decisions += 1
+    if s.comp[i] >= 0:
+        for j in np.nonzero(s.comp == s.comp[i])[0]:
+            s.heard_tick[j, i] = s.tick
+            s.heard_path[j][i] = path
+    return s
+
+
+def kill(st: WorldState, world: World, robot: int) -> WorldState:
+    """A robot is lost: it leaves the comm graph and decides no more."""
+    s = st.copy()
+    s.alive[robot] = False
+    s.due[robot] = False
+    _comm(s, world)
+    return s
+
+
+def set_external_goal(st: WorldState, world: World, goal: tuple[int, int] | None) -> WorldState:
+    """A human's goal (row, col) for the leader; it re-decides at once."""
+    s = st.copy()
+    s.external_goal = None if goal is None else (int(goal[0]), int(goal[1]))
+    s.due[world.leader] = s.alive[world.leader]
+    return s

@@ -1,0 +1,162 @@
+"""Candidate goals: frontier goals plus regular goals, at most ``k_max`` per decision.
+
+* A **frontier cell** is an unknown cell with a known-free 4-neighbour. Frontier cells are
+  clustered 8-connected and clusters smaller than ``min_frontier_size`` are dropped. A
+  cluster's goal is the reachable known-free cell nearest its centroid (Euclidean), among
+  clusters that touch at least one reachable known-free cell.
+* **Regular goals** are reachable known-free cells sampled uniformly, keeping a minimum
+  spacing between them (the paper's "regular goals" that let a follower hold formation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit
+
+from worldsim.config import GoalConfig
+from worldsim.grid import FREE, UNKNOWN
+
+_CROSS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class Frontiers:
+    goals: np.ndarray  # (C, 2) int32 goal cell per kept cluster
+    sizes: np.ndarray  # (C,) int32 cluster size in cells
+    centroids: np.ndarray  # (C, 2) float64 (row, col)
+    cells: np.ndarray  # (H, W) bool frontier cells of kept clusters
+
+
+@dataclass(frozen=True)
+class Candidates:
+    cells: np.ndarray  # (K, 2) int32 goal cells
+    dist: np.ndarray  # (K,) int32 ticks from the deciding robot
+    is_frontier: np.ndarray  # (K,) bool
+    size: np.ndarray  # (K,) int32 frontier cluster size (0 for regular goals)
+
+    def __len__(self) -> int:
+        return len(self.cells)
+
+
+def frontier_mask(belief: np.ndarray) -> np.ndarray:
+    """(H, W) bool: unknown cells with a known-free 4-neighbour."""
+    free = (belief == FREE).astype(np.uint8)
+    near_free = cv2.dilate(free, _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return (belief == UNKNOWN) & (near_free > 0)
+
+
+@njit(cache=True, nogil=True)
+def _nearest_cells(cells: np.ndarray, points: np.ndarray) -> np.ndarray:  # pragma: no cover
+    out = np.empty(points.shape[0], dtype=np.int64)
+    for k in range(points.shape[0]):
+        best = -1
+        best_d = np.inf
+        for m in range(cells.shape[0]):
+            dr = cells[m, 0] - points[k, 0]
+            dc = cells[m, 1] - points[k, 1]
+            d = dr * dr + dc * dc
+            if d < best_d:
+                best_d = d
+                best = m
+        out[k] = best
+    return out
+
+
+def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontiers:
+    """Frontier clusters of ``belief`` and their goals, reachable in the distance field ``dist``."""
+    fmask = frontier_mask(belief)
+    empty = Frontiers(
+        np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros((0, 2)), fmask & False
+    )
+    if not fmask.any():
+        return empty
+    n_lab, labels, stats, cents = cv2.connectedComponentsWithStats(
+        fmask.astype(np.uint8), connectivity=8
+    )
+    sizes = stats[:, cv2.CC_STAT_AREA]
+    reach = dist >= 0
+    # a cluster is usable if a reachable free cell touches one of its cells (4-neighbour)
+    touch = (
+        cv2.dilate(reach.astype(np.uint8), _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        > 0
+    )
+    touched = np.zeros(n_lab, bool)
+    touched[np.unique(labels[fmask & touch])] = True
+    keep = np.nonzero((sizes >= cfg.min_frontier_size) & touched)[0]
+    keep = keep[keep != 0]
+    if len(keep) == 0:
+        return empty
+    centroids = cents[keep][:, ::-1].astype(np.float64)  # cv2 gives (x, y)
+    rc = np.argwhere(reach).astype(np.float64)
+    idx = _nearest_cells(rc, centroids)
+    goals = rc[idx].astype(np.int32)
+    cells = np.isin(labels, keep) & fmask
+    return Frontiers(goals, sizes[keep].astype(np.int32), centroids, cells)
+
+
+def regular_goals(
+    dist: np.ndarray,
+    cfg: GoalConfig,
+    rng: np.random.Generator,
+    n: int | None = None,
+    avoid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Up to ``n`` (default ``cfg.n_regular``) reachable cells (distance > 0), sampled uniformly,
+    each at least ``cfg.regular_spacing`` from the others. (k, 2) int32, in sampling order.
+    ``avoid`` cells ((m, 2)) are treated as already taken for the spacing rule."""
+    n = cfg.n_regular if n is None else n
+    if n <= 0:
+        return np.zeros((0, 2), np.int32)
+    pool = np.argwhere(dist > 0)
+    if len(pool) == 0:
+        return np.zeros((0, 2), np.int32)
+    take = min(len(pool), 4 * n)
+    order = rng.choice(len(pool), size=take, replace=False)
+    chosen: list[np.ndarray] = []
+    taken = [] if avoid is None else [a for a in np.asarray(avoid).reshape(-1, 2)]
+    s2 = cfg.regular_spacing**2
+    for k in order:
+        c = pool[k]
+        if all(((c - t) ** 2).sum() >= s2 for t in taken):
+            chosen.append(c)
+            taken.append(c)
+            if len(chosen) == n:
+                break
+    return np.array(chosen, dtype=np.int32).reshape(-1, 2)
+
+
+def candidates(
+    belief: np.ndarray,
+    dist: np.ndarray,
+    cfg: GoalConfig,
+    rng: np.random.Generator,
+    with_regular: bool = True,
+) -> tuple[Candidates, Frontiers]:
+    """The candidate set of one decision: frontier goals nearest first, then regular goals.
+
+    Frontier goals at the robot's own cell are left out (choosing them moves nothing).
+    At most ``cfg.k_max`` candidates; frontiers take ``k_max - n_regular`` slots at most.
+    """
+    fr = frontiers(belief, dist, cfg)
+    fd = dist[fr.goals[:, 0], fr.goals[:, 1]] if len(fr.goals) else np.zeros(0, np.int32)
+    order = np.lexsort((np.arange(len(fd)), fd))
+    order = order[fd[order] > 0]
+    # one goal cell per candidate: clusters can share a goal cell
+    _, first = np.unique(fr.goals[order, 0] * dist.shape[1] + fr.goals[order, 1], return_index=True)
+    order = order[np.sort(first)]
+    n_reg = cfg.n_regular if with_regular else 0
+    order = order[: max(0, cfg.k_max - n_reg)]
+    fcells = fr.goals[order]
+    reg = (
+        regular_goals(dist, cfg, rng, n=min(n_reg, cfg.k_max - len(order)), avoid=fcells)
+        if n_reg
+        else np.zeros((0, 2), np.int32)
+    )
+    cells = np.concatenate([fcells, reg]).astype(np.int32).reshape(-1, 2)
+    d = dist[cells[:, 0], cells[:, 1]].astype(np.int32) if len(cells) else np.zeros(0, np.int32)
+    is_f = np.concatenate([np.ones(len(fcells), bool), np.zeros(len(reg), bool)])
+    size = np.concatenate([fr.sizes[order], np.zeros(len(reg), np.int32)]).astype(np.int32)
+    return Candidates(cells, d, is_f, size), fr

@@ -1,0 +1,71 @@
+"""Per-episode metrics and the lower bounds on makespan, written out as JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from worldsim.grid import distance_field
+
+
+@dataclass
+class EpisodeMetrics:
+    map: str
+    seed: int
+    n_robots: int
+    decider: str
+    ticks: int
+    """Makespan in ticks (until done, or the tick cap)."""
+    done_reason: str
+    comm_ratio: float
+    """Share of ticks with the comm graph connected (ticks 1..T)."""
+    coverage: float
+    """Final share of reachable free cells explored."""
+    max_distance: float
+    """Largest distance travelled by one robot (cells): the other makespan."""
+    total_distance: float
+    decisions: int
+    disconnections: int
+    """Connected-to-disconnected transitions."""
+    sweep_bound: float
+    reach_bound: float
+    wall_s: float = 0.0
+    coverage_curve: list[float] = field(default_factory=list)
+    """Coverage after each tick 0..T."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> dict:
+        d = self.to_dict()
+        d.pop("coverage_curve")
+        return d
+
+
+def sweep_bound(n_free: int, n_seen0: int, n_robots: int, sensor_range: float, speed: float = 1.0) -> float:
+    """T >= (A_free - A_seen0) / (k * 2r * v): each robot sweeps at most a 2r-wide strip per tick."""
+    return max(0.0, (n_free - n_seen0) / (n_robots * 2.0 * sensor_range * speed))
+
+
+def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, speed: float = 1.0) -> float:
+    """max over cells of min over robots of ticks needed to come within sensor range of it.
+
+    A robot moves at most one king step per tick, and a cell seen from ``p`` lies at most
+    ``ceil(r)`` king steps from ``p`` along its (free) ray, so seeing cell ``c`` takes at least
+    ``d(start, c) - ceil(r)`` ticks, with ``d`` the geodesic king distance from the start cells.
+    """
+    dist = distance_field(reachable, starts)
+    d = dist[reachable & (dist >= 0)]
+    if d.size == 0:
+        return 0.0
+    return max(0.0, (float(d.max()) - math.ceil(sensor_range)) / speed)
+
+
+def write_json(path: str | Path, payload) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(payload, indent=2) + "\n")

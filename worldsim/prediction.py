@@ -1,0 +1,88 @@
+"""Forward prediction (the paper's Fig. 3) from one robot's view of the team.
+
+For a candidate goal of the deciding robot reached after ``T`` ticks, every other robot is
+placed where it will be after ``T`` ticks: along its remaining path, or, if that path ends
+sooner, at its end pushed on away from the team centroid by the remaining ticks (one cell
+per tick), clipped to the map. The deciding robot sits on the candidate.
+
+It also predicts the newly explored area each robot would add at its predicted cell: the
+number of cells unknown to the decider within sensor range (a disk, occlusion ignored).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TeamView:
+    """What one robot knows of the team, brought to the current tick.
+
+    ``pos[j]`` is robot j's (estimated) cell now, ``paths[j]`` its remaining path starting at
+    ``pos[j]`` (length >= 1), ``age[j]`` ticks since j was last heard (0 for itself and for
+    robots in its component), ``alive[j]`` whether j is believed alive.
+    """
+
+    pos: np.ndarray  # (n, 2) int32
+    paths: tuple[np.ndarray, ...]  # n arrays (L_j, 2) int32, paths[j][0] == pos[j]
+    age: np.ndarray  # (n,) int32
+    alive: np.ndarray  # (n,) bool
+
+    @property
+    def n(self) -> int:
+        return len(self.pos)
+
+
+def _disk_kernel(radius: float) -> np.ndarray:
+    r = int(np.floor(radius))
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    return ((yy * yy + xx * xx) <= radius * radius).astype(np.float32)
+
+
+def gain_map(belief: np.ndarray, sensor_range: float) -> np.ndarray:
+    """(H, W) float32: unknown cells of ``belief`` within ``sensor_range`` of each cell."""
+    unknown = (belief == 0).astype(np.float32)
+    return cv2.filter2D(unknown, -1, _disk_kernel(sensor_range), borderType=cv2.BORDER_CONSTANT)
+
+
+def predict_positions(
+    view: TeamView, robot: int, goals: np.ndarray, ticks: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """(K, n, 2) float64 predicted formations, one per candidate (``goals`` (K, 2), ``ticks`` (K,))."""
+    goals = np.asarray(goals, np.float64).reshape(-1, 2)
+    ticks = np.asarray(ticks, np.int64).reshape(-1)
+    k, n = len(goals), view.n
+    out = np.empty((k, n, 2), np.float64)
+    live = view.alive
+    centroid = view.pos[live].mean(axis=0) if live.any() else view.pos.mean(axis=0)
+    hi = np.array([shape[0] - 1, shape[1] - 1], np.float64)
+    for j in range(n):
+        if j == robot:
+            out[:, j] = goals
+            continue
+        path = view.paths[j]
+        last = len(path) - 1
+        idx = np.minimum(ticks, last)
+        out[:, j] = path[idx]
+        extra = ticks - last
+        if (extra > 0).any():
+            end = path[last].astype(np.float64)
+            away = end - centroid
+            norm = np.hypot(*away)
+            if norm > 1e-9:
+                u = away / norm
+                more = np.maximum(extra, 0)[:, None] * u[None]
+                out[:, j] = np.clip(end[None] + more, 0, hi)
+    return out
+
+
+def predicted_gains(gains: np.ndarray, formations: np.ndarray) -> np.ndarray:
+    """(K, n) float32 newly explored cells at each predicted cell (a :func:`gain_map` lookup)."""
+    h, w = gains.shape
+    cell = np.rint(formations).astype(np.int64)
+    r = np.clip(cell[..., 0], 0, h - 1)
+    c = np.clip(cell[..., 1], 0, w - 1)
+    return gains[r, c]

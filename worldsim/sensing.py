@@ -1,0 +1,122 @@
+"""A 360-degree range-limited lidar with occlusion, on the grid, vectorised over robots.
+
+A ray leaves the centre of the robot's cell at angle ``2 pi k / n_rays`` and is sampled every
+:data:`RAY_STEP` cells up to the sensor range; the cells it passes through, in order, are the
+ray's cells. A ray stops at the first occupied cell (which is seen) or at the map's edge.
+The robot's own cell is always seen. :func:`scan_into` walks all rays of the given robots in compiled code and writes
+the beliefs in place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numba import njit
+
+from worldsim.config import SensorConfig
+
+RAY_STEP = 0.25
+"""Sampling step along a ray, in cells."""
+
+
+@dataclass(frozen=True)
+class RayTable:
+    offsets: np.ndarray  # (n_rays, n_steps, 2) int32 cell offsets from the robot's cell
+    valid: np.ndarray  # (n_rays, n_steps) bool, False where a shorter ray is padded
+    lengths: np.ndarray  # (n_rays,) int64 number of cells of each ray
+    disk: np.ndarray  # (m, 2) int32 offsets of every cell any ray can reach (range disk)
+
+
+def ray_cells(angle: float, max_range: float) -> list[tuple[int, int]]:
+    """The distinct cells (row, col offsets) a ray at ``angle`` passes, in order, origin excluded."""
+    dr, dc = np.sin(angle), np.cos(angle)
+    cells: list[tuple[int, int]] = []
+    n = int(np.floor(max_range / RAY_STEP + 1e-9))
+    for s in range(1, n + 1):
+        t = s * RAY_STEP
+        cell = (int(np.floor(0.5 + t * dr)), int(np.floor(0.5 + t * dc)))
+        if cell != (0, 0) and (not cells or cells[-1] != cell):
+            cells.append(cell)
+    return cells
+
+
+@lru_cache(maxsize=32)
+def ray_table(sensor: SensorConfig) -> RayTable:
+    rays = [ray_cells(2.0 * np.pi * k / sensor.n_rays, sensor.range) for k in range(sensor.n_rays)]
+    n_steps = max(1, max(len(r) for r in rays))
+    offsets = np.zeros((sensor.n_rays, n_steps, 2), dtype=np.int32)
+    valid = np.zeros((sensor.n_rays, n_steps), dtype=bool)
+    for k, r in enumerate(rays):
+        if r:
+            offsets[k, : len(r)] = r
+            offsets[k, len(r) :] = r[-1]
+            valid[k, : len(r)] = True
+    disk = np.unique(np.concatenate([offsets[valid], np.zeros((1, 2), np.int32)]), axis=0)
+    lengths = valid.sum(axis=1).astype(np.int64)
+    for a in (offsets, valid, disk, lengths):
+        a.flags.writeable = False
+    return RayTable(offsets, valid, lengths, disk)
+
+
+@njit(cache=True, nogil=True)
+def _scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out):  # pragma: no cover
+    h, w = occupied.shape
+    m = 0
+    for k in range(who.shape[0]):
+        i = who[k]
+        r0 = pos[i, 0]
+        c0 = pos[i, 1]
+        for j in range(-1, offsets.shape[0]):
+            n_steps = 1 if j < 0 else lengths[j]
+            for s in range(n_steps):
+                if j < 0:
+                    r, c = r0, c0
+                else:
+                    r = r0 + offsets[j, s, 0]
+                    c = c0 + offsets[j, s, 1]
+                if r < 0 or r >= h or c < 0 or c >= w:
+                    break
+                code = 2 if occupied[r, c] else 1
+                if beliefs[i, r, c] == 0:
+                    beliefs[i, r, c] = code
+                    out[m, 0] = i
+                    out[m, 1] = r
+                    out[m, 2] = c
+                    out[m, 3] = code
+                    m += 1
+                    if team[r, c] == 0:
+                        team[r, c] = code
+                if code == 2:
+                    break
+    return m
+
+
+def scan_into(
+    occupied: np.ndarray,
+    beliefs: np.ndarray,
+    team: np.ndarray,
+    pos: np.ndarray,
+    table: RayTable,
+    who: np.ndarray | None = None,
+) -> np.ndarray:
+    """Scan from the robots ``who`` (default: all) and write what they see, in place.
+
+    ``occupied`` (H, W) bool is the true map, ``beliefs`` (n, H, W) uint8 the robots' beliefs,
+    ``team`` (H, W) uint8 the team map, ``pos`` (n, 2) int cells. Returns the cells that were
+    new to each robot's belief as (m, 4) int32 rows ``(robot, row, col, code)``, in scan order.
+    """
+    who_arr = np.arange(len(pos), dtype=np.int64) if who is None else np.asarray(who, np.int64)
+    out = np.empty((max(1, len(who_arr)) * (len(table.disk) + 1), 4), dtype=np.int32)
+    m = _scan_into(
+        np.ascontiguousarray(occupied, dtype=np.bool_),
+        beliefs,
+        team,
+        np.ascontiguousarray(pos, dtype=np.int64),
+        table.offsets,
+        table.lengths,
+        who_arr,
+        out,
+    )
+    return out[:m]
