@@ -95,8 +95,8 @@ class Expert:
 @dataclass
 class Shield:
     """Connectivity shield around any Decider: candidates whose forward prediction splits
-    the team are dropped; if none is left, the expert rule picks the candidate needing the
-    least movement to reconnect with the leader."""
+    the team, on arrival or on the way there, are dropped; if none is left, the expert rule
+    picks the candidate needing the least movement to reconnect with the leader."""
 
     inner: Decider
     name: str = ""
@@ -106,7 +106,7 @@ class Shield:
             self.name = f"shield:{self.inner.name}"
 
     def scores(self, ctx: DecisionContext) -> np.ndarray:
-        ok = ctx.team_connected
+        ok = ctx.team_connected_along
         if ok.any():
             inner = np.asarray(self.inner.scores(ctx), np.float64)
             return np.where(ok, inner, -np.inf)

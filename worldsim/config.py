@@ -20,7 +20,9 @@ class SensorConfig:
 
     def validate(self) -> None:
         if not self.range > 0:
-            raise InputError(f"sensor range must be > 0, got {self.range}; pass e.g. --sensor-range 10")
+            raise InputError(
+                f"sensor range must be > 0, got {self.range}; pass e.g. --sensor-range 10"
+            )
         if not 8 <= self.n_rays <= 100_000:
             raise InputError(f"sensor rays must be in [8, 100000], got {self.n_rays}")
 
@@ -76,8 +78,11 @@ class EpisodeConfig:
     """Tick cap: the episode is truncated here."""
     coverage_done: float = 0.99
     """The episode ends once this share of the reachable free cells is explored."""
-    leader_pacing: bool = True
-    """The leader waits rather than step out of the team's comm graph."""
+    pacing: Literal["off", "leader", "all"] = "all"
+    """Motion guard: 'leader' = the leader waits rather than break the comm graph (or while
+    the team is split); 'all' = any robot waits rather than break it; 'off' = nobody waits."""
+    held_replan: int = 6
+    """A follower held by the 'all' guard this many ticks in a row decides again."""
     idle_wait: int = 3
     """Ticks a robot with no candidate goal waits before deciding again."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -86,11 +91,17 @@ class EpisodeConfig:
 
     def validate(self) -> None:
         if not 1 <= self.n_robots <= 64:
-            raise InputError(f"robot count must be in [1, 64], got {self.n_robots}; pass e.g. --robots 5")
+            raise InputError(
+                f"robot count must be in [1, 64], got {self.n_robots}; pass e.g. --robots 5"
+            )
         if self.max_ticks < 1:
             raise InputError(f"max_ticks must be >= 1, got {self.max_ticks}")
         if not 0 < self.coverage_done <= 1:
             raise InputError(f"coverage_done must be in (0, 1], got {self.coverage_done}")
+        if self.pacing not in ("off", "leader", "all"):
+            raise InputError(f"pacing must be 'off', 'leader' or 'all', got {self.pacing!r}")
+        if self.held_replan < 1:
+            raise InputError(f"held_replan must be >= 1, got {self.held_replan}")
         if self.idle_wait < 1:
             raise InputError(f"idle_wait must be >= 1, got {self.idle_wait}")
         self.sensor.validate()

@@ -18,7 +18,16 @@ from worldsim.comm import adjacency, reachability
 from worldsim.config import EpisodeConfig
 from worldsim.goals import Candidates, Frontiers, candidates
 from worldsim.grid import FREE, OCCUPIED, distance_field, extract_path
-from worldsim.prediction import TeamView, gain_map, predict_positions, predicted_gains
+from worldsim.prediction import (
+    TeamView,
+    gain_map,
+    predict_positions,
+    predict_trajectories,
+    predicted_gains,
+)
+
+ALONG_HORIZON = 128
+"""Connectivity on the way is checked for at most this many ticks ahead."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +96,33 @@ class DecisionContext:
         """(K,) bool: the predicted graph keeps every living robot in one component."""
         alive = self.knowledge.view.alive
         return self.pred_reach[:, self.robot, :][:, alive].all(axis=1)
+
+    @cached_property
+    def self_paths(self) -> list[np.ndarray]:
+        """The robot's shortest path to each candidate (on its belief)."""
+        passable = self.knowledge.belief == FREE
+        pos = self.knowledge.pos
+        passable[pos[0], pos[1]] = True
+        return [extract_path(self.dist, passable, c) for c in self.cands.cells]
+
+    @cached_property
+    def team_connected_along(self) -> np.ndarray:
+        """(K,) bool: the predicted graph stays connected at every tick until arrival
+        (checked up to ALONG_HORIZON ticks ahead)."""
+        if len(self.cands) == 0:
+            return np.zeros(0, bool)
+        horizon = int(min(self.cands.dist.max(), ALONG_HORIZON))
+        traj = predict_trajectories(self.knowledge.view, self.robot, self.self_paths, horizon, self.knowledge.belief.shape)
+        occ = self.knowledge.belief == OCCUPIED
+        alive = self.knowledge.view.alive
+        if self.cfg.comm.model == "los":
+            adj = adjacency(traj, self.cfg.comm, occ, alive)
+        else:
+            adj = adjacency(traj, self.cfg.comm, None, alive)
+        reach = reachability(adj)  # (K, T+1, n, n)
+        ok_t = reach[:, :, self.robot, :][:, :, alive].all(axis=-1)  # (K, T+1)
+        valid = np.arange(horizon + 1)[None, :] <= np.minimum(self.cands.dist, horizon)[:, None]
+        return (ok_t | ~valid).all(axis=1)
 
     @cached_property
     def leader_connected(self) -> np.ndarray:

@@ -25,12 +25,13 @@ from worldsim.comm import adjacency, components, is_connected
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decision, Knowledge
 from worldsim.goals import frontier_mask
-from worldsim.grid import FREE, distance_field, step_lengths
+from worldsim.grid import FREE, distance_field
 from worldsim.prediction import TeamView
 from worldsim.sensing import ray_table, scan_into
 
 PACING_MAX_WAIT = 60
 """The paced leader moves on anyway after waiting this many ticks in a row."""
+SQRT2 = float(np.sqrt(2.0))
 
 
 @dataclass
@@ -52,7 +53,7 @@ class WorldState:
     idle: np.ndarray  # (n,) bool robots whose last decision found nothing to do
     comp: np.ndarray  # (n,) int32 component label on the current tick, -1 dead
     connected: bool
-    pace_wait: int
+    held: np.ndarray  # (n,) int32 ticks each robot has been held in a row by the guard
     travelled: np.ndarray  # (n,) float64 distance moved, cells
     n_decisions: int
     n_disconnections: int
@@ -80,6 +81,7 @@ class WorldState:
             blocked=self.blocked.copy(),
             idle=self.idle.copy(),
             comp=self.comp.copy(),
+            held=self.held.copy(),
             travelled=self.travelled.copy(),
             coverage=self.coverage.copy(),
             new_cells=self.new_cells.copy(),
@@ -131,7 +133,7 @@ def reset(world: World, start_cells: np.ndarray) -> WorldState:
         idle=np.zeros(n, bool),
         comp=np.zeros(n, np.int32),
         connected=True,
-        pace_wait=0,
+        held=np.zeros(n, np.int32),
         travelled=np.zeros(n),
         n_decisions=0,
         n_disconnections=0,
@@ -159,40 +161,62 @@ def _next_cells(st: WorldState) -> np.ndarray:
 
 def _move(st: WorldState, world: World) -> np.ndarray:
     """Advance robots one cell; returns (n,) bool who moved."""
-    cfg = world.cfg
     nxt = _next_cells(st)
     wall = world.occupied[nxt[:, 0], nxt[:, 1]]
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
-    lead = world.leader
-    if cfg.leader_pacing and (nxt[lead] != st.pos[lead]).any():
-        if _pacing_holds(st, world, nxt):
-            st.pace_wait += 1
-            nxt[lead] = st.pos[lead]
-        else:
-            st.pace_wait = 0
+    held = _guard(st, world, nxt)
+    nxt[held] = st.pos[held]
+    st.held = np.where(held, st.held + 1, 0).astype(np.int32)
     moved = (nxt != st.pos).any(axis=1)
     for i in np.nonzero(moved)[0]:
-        st.travelled[i] += step_lengths(np.stack([st.pos[i], nxt[i]]))
+        d = np.abs(nxt[i] - st.pos[i]).sum()
+        st.travelled[i] += 1.0 if d == 1 else SQRT2
         st.path_idx[i] += 1
     st.pos = nxt
     return moved
 
 
-def _pacing_holds(st: WorldState, world: World, nxt: np.ndarray) -> bool:
-    """The leader waits if its step would break the graph (or while the team is split),
-    at most PACING_MAX_WAIT ticks in a row."""
-    if st.pace_wait >= PACING_MAX_WAIT:
-        return False
+def _connected(world: World, pos: np.ndarray, alive: np.ndarray) -> bool:
+    return bool(is_connected(adjacency(pos, world.cfg.comm, world.occupied, alive), alive))
+
+
+def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
+    """(n,) bool robots that wait this tick rather than break the comm graph (pacing)."""
+    mode = world.cfg.pacing
+    n = len(nxt)
+    held = np.zeros(n, bool)
+    lead = world.leader
+    moving = (nxt != st.pos).any(axis=1)
+    if mode == "off" or not moving.any():
+        return held
+    lead_may_wait = bool(moving[lead]) and st.held[lead] < PACING_MAX_WAIT
     if not st.connected:
-        return True
-    cfg = world.cfg
-    adj = adjacency(nxt, cfg.comm, world.occupied, st.alive)
-    if is_connected(adj, st.alive):
-        return False
-    held = nxt.copy()
-    held[world.leader] = st.pos[world.leader]
-    return bool(is_connected(adjacency(held, cfg.comm, world.occupied, st.alive), st.alive))
+        # a split team: the leader waits for the others to come back (bounded)
+        held[lead] = lead_may_wait
+        return held
+    if _connected(world, nxt, st.alive):
+        return held
+    trial = nxt.copy()
+    if lead_may_wait:
+        trial[lead] = st.pos[lead]
+        held[lead] = True
+        if mode == "leader" or _connected(world, trial, st.alive):
+            return held
+    if mode == "leader":
+        return held
+    for i in np.nonzero(moving & ~held)[0]:
+        if i == lead:
+            continue
+        one = trial.copy()
+        one[i] = st.pos[i]
+        if _connected(world, one, st.alive):
+            held[i] = True
+            return held
+    held |= moving  # nobody moves: the graph stays as it is, connected
+    if moving[lead] and not lead_may_wait:
+        held[lead] = False  # ... except a leader that has waited long enough
+    return held
 
 
 def _sense(st: WorldState, world: World, moved: np.ndarray) -> None:
@@ -223,7 +247,9 @@ def _events(st: WorldState, world: World) -> None:
     arrived = np.array([st.path_idx[i] >= len(st.paths[i]) - 1 for i in range(len(st.pos))])
     if st.external_goal is not None and arrived[world.leader]:
         st.external_goal = None
-    st.due = (arrived | st.blocked) & st.alive
+    stuck = st.held >= world.cfg.held_replan
+    stuck[world.leader] = False
+    st.due = (arrived | st.blocked | stuck) & st.alive
     if st.connected:
         st.connected_ticks += 1
     st.coverage[min(st.tick, len(st.coverage) - 1)] = coverage(st, world)

@@ -49,9 +49,17 @@ def gain_map(belief: np.ndarray, sensor_range: float) -> np.ndarray:
 
 
 def predict_positions(
-    view: TeamView, robot: int, goals: np.ndarray, ticks: np.ndarray, shape: tuple[int, int]
+    view: TeamView,
+    robot: int,
+    goals: np.ndarray,
+    ticks: np.ndarray,
+    shape: tuple[int, int],
+    extrapolate: bool = True,
 ) -> np.ndarray:
-    """(K, n, 2) float64 predicted formations, one per candidate (``goals`` (K, 2), ``ticks`` (K,))."""
+    """(K, n, 2) float64 predicted formations, one per candidate (``goals`` (K, 2), ``ticks`` (K,)).
+
+    With ``extrapolate=False`` a robot whose path ends sooner waits at its end instead.
+    """
     goals = np.asarray(goals, np.float64).reshape(-1, 2)
     ticks = np.asarray(ticks, np.int64).reshape(-1)
     k, n = len(goals), view.n
@@ -68,7 +76,7 @@ def predict_positions(
         idx = np.minimum(ticks, last)
         out[:, j] = path[idx]
         extra = ticks - last
-        if (extra > 0).any():
+        if extrapolate and (extra > 0).any():
             end = path[last].astype(np.float64)
             away = end - centroid
             norm = np.hypot(*away)
@@ -76,6 +84,34 @@ def predict_positions(
                 u = away / norm
                 more = np.maximum(extra, 0)[:, None] * u[None]
                 out[:, j] = np.clip(end[None] + more, 0, hi)
+    return out
+
+
+def predict_trajectories(
+    view: TeamView,
+    robot: int,
+    self_paths: list[np.ndarray],
+    horizon: int,
+    shape: tuple[int, int],
+    extrapolate: bool = False,
+) -> np.ndarray:
+    """(K, horizon + 1, n, 2) float64 predicted team cells at every tick offset 0..horizon.
+
+    The deciding robot follows ``self_paths[k]`` (held at its end); the others move as in
+    :func:`predict_positions` (by default waiting at their paths' ends: the others also keep
+    the graph when they next decide). Used to check connectivity on the way, not only on
+    arrival.
+    """
+    k = len(self_paths)
+    ticks = np.arange(horizon + 1)
+    n = view.n
+    out = np.empty((k, horizon + 1, n, 2), np.float64)
+    # others do not depend on the candidate: predict once for every tick offset
+    others = predict_positions(view, robot, np.zeros((horizon + 1, 2)), ticks, shape, extrapolate)
+    out[:] = others[None]
+    for c, path in enumerate(self_paths):
+        idx = np.minimum(ticks, len(path) - 1)
+        out[c, :, robot] = path[idx]
     return out
 
 

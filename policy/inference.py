@@ -1,0 +1,255 @@
+"""One inference interface for torch checkpoints and ONNX policies.
+
+``load_policy(path)`` picks the backend from the file suffix: ``.onnx`` runs on
+onnxruntime (CPU, one intra-op thread by default — robots share two cores) and never imports
+torch, so a deployed robot needs no torch; ``.pt`` / ``.pth`` load a torch checkpoint.
+
+Both take numpy arrays and return numpy logits (B, K); shapes are documented in
+:mod:`policy.network` (and repeated in :data:`INPUT_NAMES`' order below).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from worldsim.errors import InputError
+
+INPUT_NAMES = ("x", "adj", "node_mask", "cand_mask")
+"""Input names, in call order; ranks 4, 4, 3, 2."""
+INPUT_RANKS = {"x": 4, "adj": 4, "node_mask": 3, "cand_mask": 2}
+OUTPUT_NAME = "logits"
+MASKED_LOGIT = -1e9
+"""Logit of padded candidates (same value as policy.network.MASKED_LOGIT)."""
+TORCH_SUFFIXES = (".pt", ".pth")
+ONNX_SUFFIXES = (".onnx",)
+
+
+class PolicyBackend(Protocol):
+    """A loaded follower policy. ``logits`` takes and returns numpy arrays."""
+
+    path: str
+    kind: Literal["torch", "onnx"]
+    feature_spec: dict[str, Any]
+
+    def logits(
+        self, x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray
+    ) -> np.ndarray:
+        """x (B,K,N,F), adj (B,K,N,N), node_mask (B,K,N), cand_mask (B,K) -> (B,K) float32."""
+        ...
+
+
+def probabilities(logits: np.ndarray) -> np.ndarray:
+    """Softmax over candidates (last axis), in float64 then cast to float32; padded -> 0."""
+    z = np.asarray(logits, dtype=np.float64)
+    z = z - z.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return (e / e.sum(axis=-1, keepdims=True)).astype(np.float32)
+
+
+def check_inputs(
+    x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray, in_dim: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cast to contiguous float32 and check shapes agree; one-line InputError if not."""
+    arrs = [np.ascontiguousarray(a, dtype=np.float32) for a in (x, adj, node_mask, cand_mask)]
+    x, adj, node_mask, cand_mask = arrs
+    for name, a in zip(INPUT_NAMES, arrs, strict=True):
+        if a.ndim != INPUT_RANKS[name]:
+            raise InputError(
+                f"policy input {name} has rank {a.ndim} (shape {a.shape}), expected "
+                f"{INPUT_RANKS[name]}; see policy.network for the shapes"
+            )
+    b, k, n, f = x.shape
+    want = {"adj": (b, k, n, n), "node_mask": (b, k, n), "cand_mask": (b, k)}
+    for name, a in zip(INPUT_NAMES[1:], arrs[1:], strict=True):
+        if a.shape != want[name]:
+            raise InputError(
+                f"policy input {name} has shape {a.shape}, expected {want[name]} to match "
+                f"x {x.shape}; build all four from one decision"
+            )
+    if f != in_dim:
+        raise InputError(
+            f"policy input x has {f} features per node, the policy expects {in_dim}; "
+            "rebuild the features with the policy's feature_spec"
+        )
+    return x, adj, node_mask, cand_mask
+
+
+def check_compatible(policy: PolicyBackend, feature_spec: dict[str, Any]) -> None:
+    """One-line InputError unless ``policy`` was trained on ``feature_spec``'s features."""
+    have = {k: policy.feature_spec.get(k) for k in ("version", "features", "future_poses")}
+    want = {k: feature_spec.get(k) for k in ("version", "features", "future_poses")}
+    if have != want:
+        diff = [k for k in have if have[k] != want[k]]
+        raise InputError(
+            f"policy '{policy.path}' was trained on features {have} but this build makes "
+            f"{want} (differs in {diff}); use a matching policy or retrain"
+        )
+
+
+class OnnxPolicy:
+    """onnxruntime backend; no torch needed."""
+
+    kind: Literal["torch", "onnx"] = "onnx"
+
+    def __init__(self, path: str | os.PathLike[str], *, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.path = str(path)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(
+                self.path, sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf types
+            first = (
+                str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+            )
+            raise InputError(
+                f"ONNX policy '{self.path}' is not a loadable ONNX model ({first}); "
+                "re-export it with `swarm export`"
+            ) from None
+        self._check_signature()
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.feature_spec: dict[str, Any] = self._json_meta(meta, "swarm.feature_spec")
+        self.net_config: dict[str, Any] = self._json_meta(meta, "swarm.net_config")
+        self.meta: dict[str, Any] = self._json_meta(meta, "swarm.meta", required=False)
+        self.in_dim = int(self.net_config.get("in_dim", 5))
+
+    def _check_signature(self) -> None:
+        inputs = self.session.get_inputs()
+        got = [(i.name, len(i.shape)) for i in inputs]
+        want = [(n, INPUT_RANKS[n]) for n in INPUT_NAMES]
+        outputs = [(o.name, len(o.shape)) for o in self.session.get_outputs()]
+        if got != want:
+            shown = ", ".join(f"{n} (rank {r})" for n, r in got)
+            raise InputError(
+                f"ONNX policy '{self.path}' has inputs [{shown}]; expected x, adj, node_mask, "
+                "cand_mask — export it with `swarm export`"
+            )
+        if outputs[:1] != [(OUTPUT_NAME, 2)]:
+            shown = ", ".join(f"{n} (rank {r})" for n, r in outputs)
+            raise InputError(
+                f"ONNX policy '{self.path}' has outputs [{shown}]; expected logits (rank 2) — "
+                "export it with `swarm export`"
+            )
+
+    def _json_meta(self, meta: dict[str, str], key: str, required: bool = True) -> dict[str, Any]:
+        if key not in meta:
+            if not required:
+                return {}
+            raise InputError(
+                f"ONNX policy '{self.path}' carries no '{key}' metadata; "
+                "export it with `swarm export`"
+            )
+        try:
+            value = json.loads(meta[key])
+        except json.JSONDecodeError:
+            value = None
+        if not isinstance(value, dict):
+            raise InputError(
+                f"ONNX policy '{self.path}' has unreadable '{key}' metadata; "
+                "re-export it with `swarm export`"
+            )
+        return value
+
+    def logits(
+        self, x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray
+    ) -> np.ndarray:
+        arrs = check_inputs(x, adj, node_mask, cand_mask, self.in_dim)
+        feeds = dict(zip(INPUT_NAMES, arrs, strict=True))
+        return self.session.run([OUTPUT_NAME], feeds)[0]
+
+
+class TorchPolicy:
+    """torch backend over a :mod:`policy.checkpoint` file (imports torch)."""
+
+    kind: Literal["torch", "onnx"] = "torch"
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        try:
+            import torch
+        except ImportError:
+            raise InputError(
+                f"policy '{path}' is a torch checkpoint but torch is not installed; "
+                "export it with `swarm export` and load the .onnx, or pip install torch"
+            ) from None
+        from policy.checkpoint import load_checkpoint
+
+        self._torch = torch
+        self.path = str(path)
+        self.net, self.net_cfg, self.feature_spec, self.meta = load_checkpoint(path)
+        self.in_dim = self.net_cfg.in_dim
+
+    def logits(
+        self, x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray
+    ) -> np.ndarray:
+        arrs = check_inputs(x, adj, node_mask, cand_mask, self.in_dim)
+        torch = self._torch
+        with torch.inference_mode():
+            out = self.net(*(torch.from_numpy(a) for a in arrs))
+        return out.numpy()
+
+
+def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBackend:
+    """Load a policy file; the suffix picks the backend (``.onnx`` or ``.pt``/``.pth``).
+
+    ``threads`` is onnxruntime's intra-op thread count; the torch backend leaves torch's
+    global thread setting alone (call ``torch.set_num_threads`` in the entry point).
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in ONNX_SUFFIXES + TORCH_SUFFIXES:
+        raise InputError(
+            f"policy '{path}' has suffix {suffix or '(none)'!r}; expected .onnx, .pt or .pth"
+        )
+    if not p.is_file():
+        raise InputError(f"policy '{path}' not found; check the path")
+    if suffix in ONNX_SUFFIXES:
+        return OnnxPolicy(p, threads=threads)
+    return TorchPolicy(p)
+
+
+def random_batch(
+    rng: np.random.Generator,
+    *,
+    batch: int,
+    candidates: int,
+    robots: int,
+    in_dim: int = 5,
+    min_team: int = 3,
+) -> dict[str, np.ndarray]:
+    """A random, well-formed input batch (for parity checks, tests and benchmarks).
+
+    Each (batch row, candidate) graph has a team of ``min_team..robots`` real robots padded
+    to ``robots``; each batch row has 1..``candidates`` real candidates. Node features follow
+    the contract (polar features in range, one-hot is_self / is_leader), adjacency is a
+    random symmetric 0/1 graph with zero diagonal.
+    """
+    b, k, n = batch, candidates, robots
+    lo = min(min_team, n)
+    team = rng.integers(lo, n + 1, size=(b, 1, 1))  # one team size per decision
+    node_mask = (np.arange(n)[None, None, :] < team).astype(np.float32)
+    node_mask = np.broadcast_to(node_mask, (b, k, n)).copy()
+    n_cand = rng.integers(1, k + 1, size=(b, 1))
+    cand_mask = (np.arange(k)[None, :] < n_cand).astype(np.float32)
+    x = np.zeros((b, k, n, in_dim), dtype=np.float32)
+    c = min(3, in_dim)
+    scale = np.array([1.0, 2 * np.pi, 1.0], dtype=np.float32)[:c]
+    x[..., :c] = rng.random((b, k, n, c), dtype=np.float32) * scale
+    if in_dim >= 5 and n >= 2:
+        selfs = rng.integers(1, np.maximum(team[..., 0], 2), size=(b, 1))  # the deciding follower
+        x[np.arange(b)[:, None], :, selfs, 3] = 1.0
+        x[:, :, 0, 4] = 1.0  # the leader
+    x *= node_mask[..., None]
+    upper = np.triu(rng.random((b, k, n, n)) < 0.5, 1)
+    adj = (upper | np.swapaxes(upper, -1, -2)).astype(np.float32)
+    adj *= node_mask[..., :, None] * node_mask[..., None, :]
+    return {"x": x, "adj": adj, "node_mask": node_mask, "cand_mask": cand_mask}

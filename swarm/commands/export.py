@@ -1,0 +1,63 @@
+"""``swarm export ckpt.pt -o ckpt.onnx``: torch checkpoint -> ONNX, with a parity check.
+
+After export it runs the checkpoint in torch and the ONNX file in onnxruntime on random
+batches of several (batch, candidates, robots) shapes and prints the largest logit
+difference; exit 1 if that exceeds ``--tolerance``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from worldsim.errors import InputError
+
+NAME = "export"
+HELP = "export a torch checkpoint to ONNX"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", type=Path, help="torch checkpoint (.pt) to export")
+    parser.add_argument(
+        "-o", "--output", type=Path, default=None, help="ONNX file to write (default: <ckpt>.onnx)"
+    )
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument(
+        "--tolerance",
+        type=float,
+        default=1e-4,
+        help="largest torch-vs-onnxruntime logit difference accepted (default 1e-4)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the parity batches")
+
+
+def run(args: argparse.Namespace) -> int:
+    ckpt: Path = args.checkpoint
+    out: Path = args.output if args.output is not None else ckpt.with_suffix(".onnx")
+    if out.suffix.lower() != ".onnx":
+        raise InputError(f"output '{out}' must end in .onnx; pass e.g. -o {ckpt.stem}.onnx")
+    if out.resolve() == ckpt.resolve():
+        raise InputError(f"output '{out}' would overwrite the checkpoint; pass another -o")
+    if not ckpt.is_file():
+        raise InputError(f"checkpoint '{ckpt}' not found; check the path")
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise InputError(
+            "swarm export needs torch; install it with pip install -e '.[train]'"
+        ) from None
+    from policy.onnx_export import export_onnx, parity
+
+    export_onnx(ckpt, out, opset=args.opset)
+    diff = parity(ckpt, out, seed=args.seed)
+    print(f"exported {ckpt} -> {out} (opset {args.opset})")
+    print(f"parity: max |torch - onnxruntime| logit difference = {diff:.3g}")
+    if not diff <= args.tolerance:
+        print(
+            f"swarm export: parity check failed: {diff:.3g} > tolerance {args.tolerance:g}; "
+            "the ONNX file does not reproduce the checkpoint, do not deploy it",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

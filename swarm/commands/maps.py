@@ -1,0 +1,86 @@
+"""``swarm maps``: list the map generators, describe a map, or write PNG previews.
+
+swarm maps                                   # generators and the other map specs
+swarm maps --map office --size 200           # one line about a map
+swarm maps --preview out/ [--size N] [--seed S]   # one PNG per generator
+swarm maps --preview out/ --map plan.yaml    # a PNG of one spec (a file path too)
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from worldsim.errors import InputError
+
+if TYPE_CHECKING:
+    from worldsim.maps import GridMap
+
+NAME = "maps"
+HELP = "list map generators and write PNG previews"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--preview",
+        metavar="DIR",
+        type=Path,
+        default=None,
+        help="write PNG previews into DIR (created if missing): one per generator, or --map's",
+    )
+    parser.add_argument(
+        "--map",
+        metavar="SPEC",
+        default=None,
+        help="a map spec: random, maze, office, std, floorplan, train:K, test:K or a file path",
+    )
+    parser.add_argument(
+        "--size", type=int, default=None, help="side in cells of generated maps (default 100)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+
+
+def _describe(grid: GridMap) -> str:
+    free = int((~grid.occupied).sum())
+    reach = int(grid.reachable().sum())
+    return (
+        f"{grid.name}: {grid.height}x{grid.width} cells, {grid.resolution:g} m/cell, "
+        f"{grid.occupied.mean():.1%} wall, start {grid.start}, "
+        f"{reach} of {free} free cells reachable"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from worldsim import maps
+
+    if args.map is None and args.preview is None:
+        print("map generators (use with --map NAME [--size N] [--seed S]):")
+        for name, desc in maps.describe_generators():
+            print(f"  {name:<10} {desc}")
+        print("other map specs:")
+        print("  std        the standard scenario: random obstacles, 100x100, the given seed")
+        print("  train:K    the K-th map of the 50-map training set (K = 0..49; seed K)")
+        print("  test:K     the K-th map of the disjoint 50-map test set (seed 10000 + K)")
+        print(f"  floorplan  the shipped ROS example ({maps.EXAMPLE_FLOORPLAN.name})")
+        print("  PATH       a .png/.pgm image, a ROS map_server .yaml or a .npy array")
+        return 0
+    specs = [args.map] if args.map is not None else list(maps.GENERATORS)
+    grids = [maps.make_map(spec, seed=args.seed, size=args.size) for spec in specs]
+    if args.preview is None:
+        for grid in grids:
+            print(_describe(grid))
+        return 0
+    out_dir: Path = args.preview
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(
+            f"cannot create preview folder {str(out_dir)!r} ({exc.strerror or exc}); pass a writable DIR"
+        ) from None
+    for grid in grids:
+        out = out_dir / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', grid.name)}.png"
+        maps.save_preview_png(grid, out)
+        print(f"{_describe(grid)} -> {out}")
+    return 0

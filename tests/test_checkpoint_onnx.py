@@ -1,0 +1,301 @@
+"""Checkpoints, ONNX export, the torch/ONNX inference interface and `swarm export`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper
+
+from policy.checkpoint import default_feature_spec, load_checkpoint, save_checkpoint
+from policy.inference import load_policy, probabilities, random_batch
+from policy.network import FollowerNet, NetConfig
+from policy.onnx_export import META_FEATURE_SPEC, META_NET_CONFIG, export_onnx, parity
+from worldsim.errors import InputError
+
+pytestmark = pytest.mark.timeout(60)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _net(cfg: NetConfig, seed: int = 0) -> FollowerNet:
+    """A net with non-trivial BatchNorm running stats."""
+    torch.manual_seed(seed)
+    net = FollowerNet(cfg).train()
+    rng = np.random.default_rng(seed)
+    with torch.no_grad():
+        for _ in range(3):
+            b = random_batch(rng, batch=4, candidates=8, robots=8)
+            net(*(torch.from_numpy(b[k]) for k in ("x", "adj", "node_mask", "cand_mask")))
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
+    save_checkpoint(
+        path, _net(NetConfig()), NetConfig(), default_feature_spec(), {"epochs": 3, "note": "t"}
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def onnx_path(ckpt: Path) -> Path:
+    return export_onnx(ckpt, ckpt.with_suffix(".onnx"))
+
+
+def _one_line_error(func: Callable[..., object], *args: object) -> str:
+    with pytest.raises(InputError) as err:
+        func(*args)
+    msg = str(err.value)
+    assert msg and "\n" not in msg, msg
+    return msg
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def test_checkpoint_round_trip(ckpt: Path) -> None:
+    net, cfg, spec, meta = load_checkpoint(ckpt)
+    assert cfg == NetConfig()
+    assert spec == default_feature_spec()
+    assert meta == {"epochs": 3, "note": "t"}
+    assert not net.training
+    ref = _net(NetConfig())
+    batch = random_batch(np.random.default_rng(1), batch=3, candidates=10, robots=6)
+    args = [torch.from_numpy(batch[k]) for k in ("x", "adj", "node_mask", "cand_mask")]
+    with torch.no_grad():
+        assert torch.equal(net(*args), ref(*args))
+
+
+def test_checkpoint_round_trip_no_transformer(tmp_path: Path) -> None:
+    cfg = NetConfig(use_transformer=False, hidden=16, heads=2)
+    save_checkpoint(tmp_path / "a.pt", _net(cfg), cfg, default_feature_spec(), {})
+    net, cfg2, _, _ = load_checkpoint(tmp_path / "a.pt")
+    assert cfg2 == cfg and len(net.encoder) == 0
+
+
+def test_truncated_checkpoint(ckpt: Path, tmp_path: Path) -> None:
+    data = ckpt.read_bytes()
+    for cut in (len(data) // 2, 100):
+        bad = tmp_path / f"cut{cut}.pt"
+        bad.write_bytes(data[:cut])
+        msg = _one_line_error(load_checkpoint, bad)
+        assert "is truncated or not a torch file; re-export or retrain it" in msg
+        assert str(bad) in msg
+
+
+def test_garbage_and_missing_checkpoint(tmp_path: Path) -> None:
+    bad = tmp_path / "garbage.pt"
+    bad.write_bytes(b"this is not a checkpoint at all\x00\x01\x02" * 10)
+    assert "truncated or not a torch file" in _one_line_error(load_checkpoint, bad)
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    assert "truncated or not a torch file" in _one_line_error(load_checkpoint, empty)
+    assert "not found" in _one_line_error(load_checkpoint, tmp_path / "nope.pt")
+
+
+def test_mismatched_config(ckpt: Path, tmp_path: Path) -> None:
+    payload = torch.load(ckpt, weights_only=True)
+    payload["net_config"]["hidden"] = 32
+    bad = tmp_path / "mismatch.pt"
+    torch.save(payload, bad)
+    msg = _one_line_error(load_checkpoint, bad)
+    assert f"checkpoint '{bad}' does not match its network config:" in msg
+    assert "shape" in msg
+
+
+def test_wrong_format_and_keys(ckpt: Path, tmp_path: Path) -> None:
+    payload = torch.load(ckpt, weights_only=True)
+    newer = dict(payload, format_version=99)
+    torch.save(newer, tmp_path / "v99.pt")
+    assert "format version 99" in _one_line_error(load_checkpoint, tmp_path / "v99.pt")
+    lacking = {k: v for k, v in payload.items() if k != "meta"}
+    torch.save(lacking, tmp_path / "lack.pt")
+    assert "lacks keys ['meta']" in _one_line_error(load_checkpoint, tmp_path / "lack.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    assert "not a swarm policy" in _one_line_error(load_checkpoint, tmp_path / "other.pt")
+    torch.save(torch.nn.Linear(2, 2), tmp_path / "module.pt")  # a pickled module, not tensors
+    assert "Python objects" in _one_line_error(load_checkpoint, tmp_path / "module.pt")
+
+
+def test_silently_changed_weights_are_caught(ckpt: Path, tmp_path: Path) -> None:
+    """torch's zip reader skips CRCs; the checkpoint's own digest catches a changed weight."""
+    payload = torch.load(ckpt, weights_only=True)
+    payload["state_dict"]["head.3.bias"] += 1e-3
+    torch.save(payload, tmp_path / "flipped.pt")
+    assert "is corrupt" in _one_line_error(load_checkpoint, tmp_path / "flipped.pt")
+    payload = torch.load(ckpt, weights_only=True)
+    payload["meta"]["epochs"] = 4
+    torch.save(payload, tmp_path / "meta.pt")
+    assert "is corrupt" in _one_line_error(load_checkpoint, tmp_path / "meta.pt")
+
+
+def test_save_rejects_non_plain_meta(tmp_path: Path) -> None:
+    msg = _one_line_error(
+        save_checkpoint,
+        tmp_path / "x.pt",
+        _net(NetConfig()),
+        NetConfig(),
+        default_feature_spec(),
+        {"path": Path("/tmp")},
+    )
+    assert "meta" in msg
+    assert not (tmp_path / "x.pt").exists()
+
+
+# ---------------------------------------------------------------- ONNX
+
+
+def test_onnx_export_checker_and_metadata(onnx_path: Path) -> None:
+    model = onnx.load(str(onnx_path))
+    onnx.checker.check_model(model)
+    assert [i.name for i in model.graph.input] == ["x", "adj", "node_mask", "cand_mask"]
+    assert [o.name for o in model.graph.output] == ["logits"]
+    dims = [d.dim_param for d in model.graph.input[1].type.tensor_type.shape.dim]
+    assert dims == ["batch", "candidates", "robots", "robots"]
+    props = {p.key: p.value for p in model.metadata_props}
+    assert json.loads(props[META_FEATURE_SPEC]) == default_feature_spec()
+    assert json.loads(props[META_NET_CONFIG])["hidden"] == 64
+
+
+@pytest.mark.parametrize(
+    ("b", "k", "n"), [(1, 1, 3), (1, 16, 5), (2, 40, 8), (5, 7, 4), (3, 64, 8), (1, 3, 12)]
+)
+def test_onnx_matches_torch(ckpt: Path, onnx_path: Path, b: int, k: int, n: int) -> None:
+    torch_policy, onnx_policy = load_policy(ckpt), load_policy(onnx_path)
+    assert (torch_policy.kind, onnx_policy.kind) == ("torch", "onnx")
+    assert onnx_policy.feature_spec == torch_policy.feature_spec == default_feature_spec()
+    batch = random_batch(
+        np.random.default_rng(b * 1000 + k * 10 + n), batch=b, candidates=k, robots=n
+    )
+    a, o = torch_policy.logits(**batch), onnx_policy.logits(**batch)
+    assert o.shape == a.shape == (b, k) and o.dtype == np.float32
+    np.testing.assert_allclose(o, a, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(probabilities(o), probabilities(a), atol=1e-5)
+    assert np.all(o[batch["cand_mask"] == 0] == np.float32(-1e9))
+
+
+def test_parity_helper_and_no_transformer_export(tmp_path: Path) -> None:
+    cfg = NetConfig(use_transformer=False)
+    save_checkpoint(tmp_path / "nt.pt", _net(cfg), cfg, default_feature_spec(), {})
+    export_onnx(tmp_path / "nt.pt", tmp_path / "nt.onnx")
+    assert parity(tmp_path / "nt.pt", tmp_path / "nt.onnx") < 1e-5
+
+
+def _wrong_inputs_model(path: Path) -> Path:
+    a = helper.make_tensor_value_info("features", TensorProto.FLOAT, ["b", "k", "n", 5])
+    m = helper.make_tensor_value_info("adj", TensorProto.FLOAT, ["b", "k", "n"])
+    y = helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["b", "k", "n", 5])
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["features"], ["logits"])], "g", [a, m], [y]
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_onnx_wrong_inputs(tmp_path: Path) -> None:
+    path = _wrong_inputs_model(tmp_path / "wrong.onnx")
+    msg = _one_line_error(load_policy, path)
+    assert msg == (
+        f"ONNX policy '{path}' has inputs [features (rank 4), adj (rank 3)]; expected x, adj, "
+        "node_mask, cand_mask — export it with `swarm export`"
+    )
+
+
+def test_onnx_corrupt_and_unknown_files(onnx_path: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07garbage" * 50)
+    assert "is not a loadable ONNX model" in _one_line_error(load_policy, bad)
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(onnx_path.read_bytes()[:5000])
+    assert "is not a loadable ONNX model" in _one_line_error(load_policy, cut)
+    assert "expected .onnx, .pt or .pth" in _one_line_error(load_policy, tmp_path / "p.tflite")
+    assert "not found" in _one_line_error(load_policy, tmp_path / "missing.onnx")
+
+
+def test_policy_input_shape_errors(onnx_path: Path) -> None:
+    policy = load_policy(onnx_path)
+    batch = random_batch(np.random.default_rng(0), batch=1, candidates=4, robots=5)
+    bad = dict(batch, adj=batch["adj"][..., :4])
+    assert "policy input adj has shape" in _one_line_error(lambda: policy.logits(**bad))
+    bad = dict(batch, x=batch["x"][..., :4])
+    assert "4 features per node" in _one_line_error(lambda: policy.logits(**bad))
+
+
+def test_onnx_runs_without_torch(onnx_path: Path) -> None:
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["torch"] = None  # any `import torch` now raises ImportError
+        import numpy as np
+        from policy.inference import load_policy, random_batch
+        p = load_policy({str(onnx_path)!r})
+        b = random_batch(np.random.default_rng(0), batch=2, candidates=9, robots=6)
+        out = p.logits(**b)
+        assert out.shape == (2, 9), out.shape
+        assert p.kind == "onnx" and p.feature_spec["version"] == 1
+        assert sys.modules["torch"] is None
+        print("ok", float(out[b["cand_mask"] > 0].max()))
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("ok ")
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def _swarm(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "swarm", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
+
+
+@pytest.mark.timeout(120)
+def test_cli_export(ckpt: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli.onnx"
+    proc = _swarm("export", str(ckpt), "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert out.is_file()
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("parity:"))
+    assert float(line.rsplit("=", 1)[1]) < 1e-5
+    assert load_policy(out).logits(
+        **random_batch(np.random.default_rng(0), batch=1, candidates=5, robots=4)
+    ).shape == (1, 5)
+
+
+@pytest.mark.timeout(120)
+def test_cli_export_missing_file(tmp_path: Path) -> None:
+    proc = _swarm("export", str(tmp_path / "missing.pt"), "-o", str(tmp_path / "m.onnx"))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not found" in lines[0], proc.stderr
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_check_compatible(onnx_path: Path) -> None:
+    from policy.inference import check_compatible
+
+    policy = load_policy(onnx_path)
+    check_compatible(policy, default_feature_spec())
+    other = dict(default_feature_spec(), future_poses=False)
+    msg = _one_line_error(check_compatible, policy, other)
+    assert "future_poses" in msg
