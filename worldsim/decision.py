@@ -184,38 +184,67 @@ def plan_to(belief: np.ndarray, start: np.ndarray, goal: tuple[int, int], optimi
     return extract_path(dist, passable, goal)
 
 
-def decide(kn: Knowledge, cfg: EpisodeConfig, decider: Decider | None, rng: np.random.Generator) -> Decision:
-    """One robot's decision: candidates on its belief, a choice, and the path to it."""
-    pos = kn.pos.astype(np.int32)
+def _external(kn: Knowledge, cfg: EpisodeConfig) -> Decision:
+    g = (int(kn.external_goal[0]), int(kn.external_goal[1]))
     h, w = kn.belief.shape
+    empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
+    if 0 <= g[0] < h and 0 <= g[1] < w:
+        path = plan_to(kn.belief, kn.pos.astype(np.int32), g, optimistic=True)
+        if path is not None and len(path) > 1:
+            return Decision(kn.robot, np.array(g, np.int32), path, empty, np.zeros(0), -1, reason="external")
+    return _idle(kn, cfg, empty, "external goal unreachable")
+
+
+def prepare(kn: Knowledge, cfg: EpisodeConfig, rng: np.random.Generator) -> DecisionContext | Decision:
+    """The first half of a decision: the distance field and candidates. Returns a finished
+    :class:`Decision` when there is nothing to choose (an external goal, no candidate)."""
     if kn.robot == kn.leader and kn.external_goal is not None:
-        g = (int(kn.external_goal[0]), int(kn.external_goal[1]))
-        empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
-        if 0 <= g[0] < h and 0 <= g[1] < w:
-            path = plan_to(kn.belief, pos, g, optimistic=True)
-            if path is not None and len(path) > 1:
-                return Decision(kn.robot, np.array(g, np.int32), path, empty, np.zeros(0), -1, reason="external")
-        return _idle(kn, cfg, empty, "external goal unreachable")
+        return _external(kn, cfg)
+    pos = kn.pos.astype(np.int32)
     passable = kn.belief == FREE
     passable[pos[0], pos[1]] = True
     dist = distance_field(passable, pos[None])
-    is_leader = kn.robot == kn.leader
-    cands, fr = candidates(kn.belief, dist, cfg.goals, rng, with_regular=not is_leader)
+    cands, fr = candidates(kn.belief, dist, cfg.goals, rng, with_regular=kn.robot != kn.leader)
     if len(cands) == 0:
         return _idle(kn, cfg, cands, "no candidate")
-    if is_leader:
-        index = 0  # nearest frontier goal (candidates are sorted nearest first)
-        scores = np.zeros(0)
-    else:
-        if decider is None:
-            raise ValueError("a follower needs a Decider")
-        ctx = DecisionContext(kn, cfg, dist, cands, fr, rng)
-        scores = np.asarray(decider.scores(ctx), dtype=np.float64).reshape(-1)
-        if scores.shape != (len(cands),):
-            raise ValueError(f"decider {decider.name!r} returned {scores.shape} scores for {len(cands)} candidates")
-        if not np.isfinite(scores).any():
-            return _idle(kn, cfg, cands, "no admissible candidate")
-        index = int(np.argmax(np.where(np.isnan(scores), -np.inf, scores)))
-    goal = cands.cells[index]
-    path = extract_path(dist, passable, goal)
-    return Decision(kn.robot, goal.copy(), path, cands, scores, index)
+    return DecisionContext(kn, cfg, dist, cands, fr, rng)
+
+
+def finish(ctx: DecisionContext, index: int, scores: np.ndarray | None = None) -> Decision:
+    """The second half: the path to candidate ``index``."""
+    kn = ctx.knowledge
+    passable = kn.belief == FREE
+    passable[kn.pos[0], kn.pos[1]] = True
+    goal = ctx.cands.cells[index]
+    path = extract_path(ctx.dist, passable, goal)
+    sc = np.zeros(0) if scores is None else scores
+    return Decision(kn.robot, goal.copy(), path, ctx.cands, sc, int(index))
+
+
+def choose(scores: np.ndarray) -> int:
+    """The first best score (NaN counts as -inf); -1 if none is finite."""
+    s = np.where(np.isnan(scores), -np.inf, scores)
+    if not np.isfinite(s).any():
+        return -1
+    return int(np.argmax(s))
+
+
+def decide(kn: Knowledge, cfg: EpisodeConfig, decider: Decider | None, rng: np.random.Generator) -> Decision:
+    """One robot's decision: candidates on its belief, a choice, and the path to it.
+
+    The leader takes its nearest frontier goal (candidates are sorted nearest first); a
+    follower takes its Decider's best-scored candidate."""
+    ctx = prepare(kn, cfg, rng)
+    if isinstance(ctx, Decision):
+        return ctx
+    if kn.robot == kn.leader:
+        return finish(ctx, 0)
+    if decider is None:
+        raise ValueError("a follower needs a Decider")
+    scores = np.asarray(decider.scores(ctx), dtype=np.float64).reshape(-1)
+    if scores.shape != (len(ctx.cands),):
+        raise ValueError(f"decider {decider.name!r} returned {scores.shape} scores for {len(ctx.cands)} candidates")
+    index = choose(scores)
+    if index < 0:
+        return _idle(kn, cfg, ctx.cands, "no admissible candidate")
+    return finish(ctx, index, scores)

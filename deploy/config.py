@@ -1,0 +1,123 @@
+"""Run configuration: one TOML file for every setting, overridden by CLI flags.
+
+```toml
+map = "std"          # generator name, "train:K" / "test:K", or a map file
+seed = 0
+decider = "greedy-conn"   # baseline name or a policy file (.pt / .onnx)
+
+[episode]            # worldsim.config.EpisodeConfig
+n_robots = 5
+pacing = "all"
+[episode.comm]
+rho = 25.0
+[episode.sensor]
+range = 10.0
+
+[robots.2]           # per-robot overrides
+policy = "a.onnx"
+```
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from worldsim.config import EpisodeConfig, config_from_dict
+from worldsim.errors import InputError
+
+_TOP_KEYS = {"map", "seed", "decider", "episode", "robots", "runtime"}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    map: str = "std"
+    """Map spec: a generator name, 'train:K' / 'test:K', or a map file."""
+    seed: int = 0
+    decider: str = ""
+    """Follower decider for every robot: a baseline name or a policy file; '' = the default."""
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    robot_policies: dict[int, str] = field(default_factory=dict)
+    """Per-robot decider overrides (robot id -> baseline name or policy file)."""
+    runtime: dict[str, Any] = field(default_factory=dict)
+    """Runtime options (see swarm's world node); validated there."""
+
+    def decider_for(self, robot: int) -> str:
+        return self.robot_policies.get(robot, self.decider)
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"config file '{p}' not found; pass an existing TOML file")
+    try:
+        return tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"config file '{p}' is not valid TOML ({msg}); fix the syntax") from None
+
+
+def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise InputError(f"unknown key {sorted(unknown)[0]!r} in {where}; known keys: {', '.join(sorted(_TOP_KEYS))}")
+    cfg = RunConfig()
+    kw: dict[str, Any] = {}
+    if "map" in data:
+        if not isinstance(data["map"], str) or not data["map"]:
+            raise InputError(f"{where}.map must be a non-empty string, e.g. \"std\"")
+        kw["map"] = data["map"]
+    if "seed" in data:
+        if not isinstance(data["seed"], int) or isinstance(data["seed"], bool) or data["seed"] < 0:
+            raise InputError(f"{where}.seed must be an integer >= 0, got {data['seed']!r}")
+        kw["seed"] = data["seed"]
+    if "decider" in data:
+        if not isinstance(data["decider"], str):
+            raise InputError(f"{where}.decider must be a string (a baseline name or a policy file)")
+        kw["decider"] = data["decider"]
+    if "episode" in data:
+        kw["episode"] = config_from_dict(EpisodeConfig, data["episode"], f"{where}.episode")
+    if "robots" in data:
+        robots = data["robots"]
+        if not isinstance(robots, dict):
+            raise InputError(f"{where}.robots must be a table of [robots.N] tables")
+        pol: dict[int, str] = {}
+        for key, table in robots.items():
+            if not str(key).isdigit():
+                raise InputError(f"{where}.robots.{key}: robot ids are integers, e.g. [robots.2]")
+            if not isinstance(table, dict) or set(table) - {"policy"}:
+                raise InputError(f"{where}.robots.{key} takes only 'policy = \"file.onnx\"'")
+            if "policy" in table:
+                if not isinstance(table["policy"], str):
+                    raise InputError(f"{where}.robots.{key}.policy must be a string")
+                pol[int(key)] = table["policy"]
+        kw["robot_policies"] = pol
+    if "runtime" in data:
+        if not isinstance(data["runtime"], dict):
+            raise InputError(f"{where}.runtime must be a table")
+        kw["runtime"] = dict(data["runtime"])
+    return replace(cfg, **kw)
+
+
+def parse_policy_overrides(items: list[str] | None) -> dict[int, str]:
+    """``--policy 2=a.onnx --policy 3=b.pt`` (or ``--policy all.onnx`` for every follower,
+    returned under key -1)."""
+    out: dict[int, str] = {}
+    for item in items or []:
+        if "=" in item:
+            rid, _, path = item.partition("=")
+            if not rid.strip().isdigit() or not path:
+                raise InputError(f"--policy {item!r}: use ROBOT=FILE, e.g. --policy 2=a.onnx")
+            out[int(rid)] = path
+        else:
+            out[-1] = item
+    return out
+
+
+def check_robot_ids(cfg: RunConfig) -> None:
+    n = cfg.episode.n_robots
+    for rid in cfg.robot_policies:
+        if not 0 <= rid < n:
+            raise InputError(f"policy override for robot {rid}, but the team has robots 0..{n - 1}")

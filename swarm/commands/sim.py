@@ -1,0 +1,71 @@
+"""``swarm sim``: one in-process episode, a metrics table, optional JSON."""
+
+from __future__ import annotations
+
+import argparse
+
+from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+
+NAME = "sim"
+HELP = "run one in-process episode and print its metrics"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p, with_policy_overrides=True)
+    p.add_argument("--json", metavar="OUT", help="write the metrics (with the coverage curve) as JSON")
+    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
+
+
+def metrics_table(rows: list[dict], title: str = "episode metrics"):
+    from rich.table import Table
+
+    t = Table(title=title)
+    cols = [("map", "map"), ("decider", "decider"), ("robots", "n_robots"), ("ticks", "ticks"),
+            ("comm ratio", "comm_ratio"), ("coverage", "coverage"), ("max dist", "max_distance"),
+            ("decisions", "decisions"), ("disconn.", "disconnections"), ("sweep LB", "sweep_bound"),
+            ("reach LB", "reach_bound"), ("end", "done_reason"), ("wall s", "wall_s")]
+    for head, _ in cols:
+        t.add_column(head, justify="left" if head in ("map", "decider", "end") else "right")
+    for r in rows:
+        cells = []
+        for _, key in cols:
+            v = r.get(key, "")
+            cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
+        t.add_row(*cells)
+    return t
+
+
+def metrics_card(m: dict, title: str = "episode metrics"):
+    """One episode as a two-column table (metric, value)."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for key, v in m.items():
+        if key == "coverage_curve":
+            continue
+        t.add_row(key, f"{v:.4g}" if isinstance(v, float) else str(v))
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    from rich.console import Console
+
+    from swarm.deciders import resolve_decider
+    from worldsim.metrics import write_json
+    from worldsim.runner import run_episode
+
+    cfg = run_config_from_args(args)
+    grid = load_grid(cfg, args.size)
+    n = cfg.episode.n_robots
+    deciders = {i: resolve_decider(cfg.decider_for(i)) for i in range(1, n)}
+    res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
+    m = res.metrics
+    Console().print(metrics_card(m.summary()))
+    if args.json:
+        write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict()})
+    if args.trajectory and res.trajectory is not None:
+        np.savez_compressed(args.trajectory, **res.trajectory.as_arrays())
+    return 0

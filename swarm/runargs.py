@@ -1,0 +1,72 @@
+"""CLI flags shared by ``swarm sim``, ``swarm launch`` and ``swarm world``: a TOML config
+(``--config``) with flags on top, resolved into one :class:`deploy.config.RunConfig`."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from deploy.config import RunConfig, check_robot_ids, load_toml, parse_policy_overrides, run_config_from_dict
+from worldsim.errors import InputError
+
+
+def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
+    p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
+    p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")
+    p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | test:K | a map file (PNG/PGM/YAML/NPY)")
+    p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
+    p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
+    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, expert, nearest, hungarian, shield:NAME) or a policy .pt/.onnx")
+    p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
+    p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
+    p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
+    p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
+    p.add_argument("--max-ticks", type=int, help="tick cap (default 3000)")
+    if with_policy_overrides:
+        p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx; a bare FILE sets every follower")
+
+
+def run_config_from_args(args: argparse.Namespace) -> RunConfig:
+    cfg = run_config_from_dict(load_toml(args.config), f"config '{args.config}'") if args.config else RunConfig()
+    ep = cfg.episode
+    if args.robots is not None:
+        ep = replace(ep, n_robots=args.robots)
+    if args.rho is not None:
+        ep = replace(ep, comm=replace(ep.comm, rho=args.rho))
+    if args.comm_model is not None:
+        ep = replace(ep, comm=replace(ep.comm, model=args.comm_model))
+    if args.sensor_range is not None:
+        ep = replace(ep, sensor=replace(ep.sensor, range=args.sensor_range))
+    if args.pacing is not None:
+        ep = replace(ep, pacing=args.pacing)
+    if args.max_ticks is not None:
+        ep = replace(ep, max_ticks=args.max_ticks)
+    ep.validate()
+    kw = {"episode": ep}
+    if args.map is not None:
+        kw["map"] = args.map
+    if args.seed is not None:
+        if args.seed < 0:
+            raise InputError(f"--seed must be >= 0, got {args.seed}")
+        kw["seed"] = args.seed
+    if args.decider is not None:
+        kw["decider"] = args.decider
+    cfg = replace(cfg, **kw)
+    overrides = parse_policy_overrides(getattr(args, "policy", None))
+    if overrides:
+        pol = dict(cfg.robot_policies)
+        if -1 in overrides:
+            cfg = replace(cfg, decider=overrides.pop(-1))
+        pol.update(overrides)
+        cfg = replace(cfg, robot_policies=pol)
+    check_robot_ids(cfg)
+    return cfg
+
+
+def load_grid(cfg: RunConfig, size: int | None = None):
+    """The run's map; checks that the team fits at the start."""
+    from worldsim.maps import make_map
+
+    grid = make_map(cfg.map, seed=cfg.seed, size=size)
+    grid.start_cells(cfg.episode.n_robots)  # raises InputError if the team does not fit
+    return grid

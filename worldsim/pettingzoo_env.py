@@ -1,0 +1,158 @@
+"""A PettingZoo ``ParallelEnv`` over the engine, for RL users.
+
+Agents are the followers ``robot_1 … robot_{n-1}``; the leader explores greedily inside
+the env. Decisions are asynchronous: at each ``step`` only the followers flagged ``due`` in
+their observation choose (their action is a candidate index, masked by ``action_mask``);
+the other agents' actions are ignored. The env then runs ticks until a follower is due
+again or the episode ends.
+
+Observation per agent (``Dict``):
+  * ``candidates`` (K_max, 8) float32 per candidate: goal row/H, goal col/W, ticks to it /
+    (H+W), is frontier, predicted new cells at the goal / sensor area, predicted graph
+    connected on the way, connected to the leader on arrival, reconnect distance / rho.
+  * ``action_mask`` (K_max,) int8, ``due`` (1,) int8.
+Reward per decision (the paper's): -0.1 per action, -0.5 if the action's predicted graph
+disconnects the team, + newly explored cells (until the robot's next decision) / (0.5 *
+sensor area), credited at the robot's next decision or at the end.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from worldsim import engine
+from worldsim.config import EpisodeConfig
+from worldsim.decision import Decision, DecisionContext, decide, finish, prepare
+from worldsim.runner import robot_rngs
+
+N_FEATURES = 8
+
+
+class ExplorationParallelEnv(ParallelEnv):
+    metadata = {"name": "swarm_exploration_v0", "render_modes": []}
+
+    def __init__(self, grid, cfg: EpisodeConfig | None = None, seed: int = 0):
+        self.grid = grid
+        self.cfg = cfg or EpisodeConfig()
+        self.cfg.validate()
+        self.world = engine.make_world(grid, self.cfg)
+        n = self.cfg.n_robots
+        self.possible_agents = [f"robot_{i}" for i in range(1, n)]
+        self.agents: list[str] = []
+        self._seed = seed
+        self._k = self.cfg.goals.k_max
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - PettingZoo wants the same object per agent
+    def observation_space(self, agent: str) -> spaces.Space:
+        return spaces.Dict(
+            {
+                "candidates": spaces.Box(-np.inf, np.inf, (self._k, N_FEATURES), np.float32),
+                "action_mask": spaces.Box(0, 1, (self._k,), np.int8),
+                "due": spaces.Box(0, 1, (1,), np.int8),
+            }
+        )
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return spaces.Discrete(self._k)
+
+    # --- episode ---------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._seed = seed
+        self.agents = list(self.possible_agents)
+        self._rngs = robot_rngs(self._seed, self.cfg.n_robots)
+        self.state = engine.reset(self.world, self.grid.start_cells(self.cfg.n_robots))
+        self._ctx: dict[int, DecisionContext] = {}
+        self._pending: dict[int, float] = {}  # reward owed to each follower
+        self._team_at_decision: dict[int, int] = {}
+        self._advance()
+        return self._observations(), {a: {} for a in self.agents}
+
+    def step(self, actions: dict):
+        rewards = {a: 0.0 for a in self.agents}
+        # credit the exploration since each due robot's previous decision
+        for i, ctx in list(self._ctx.items()):
+            a = f"robot_{i}"
+            act = actions.get(a, 0)
+            k = int(act) if act is not None else 0
+            if not 0 <= k < len(ctx.cands):
+                k = 0  # a masked action falls back to the first candidate
+            rewards[a] += self._settle(i) - 0.1 - (0.0 if ctx.team_connected[k] else 0.5)
+            self._team_at_decision[i] = self._known()
+            self.state = engine.commit(self.state, finish(ctx, k))
+        self._ctx = {}
+        self._advance()
+        done = self.state.done
+        trunc = done and self.state.done_reason == "tick cap"
+        if done:
+            for a in self.agents:
+                rewards[a] += self._settle(int(a.split("_")[1]))
+        terms = {a: done and not trunc for a in self.agents}
+        truncs = {a: trunc for a in self.agents}
+        obs = self._observations()
+        infos = {a: {"tick": self.state.tick} for a in self.agents}
+        if done:
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    # --- internals -------------------------------------------------------------------
+
+    def _known(self) -> int:
+        return int(np.count_nonzero(self.state.team))
+
+    def _settle(self, i: int) -> float:
+        if i not in self._team_at_decision:
+            return 0.0
+        gained = self._known() - self._team_at_decision.pop(i)
+        return gained / (0.5 * self.cfg.sensor.area)
+
+    def _advance(self) -> None:
+        """Run the leader and ticks until a follower is due (with candidates) or done."""
+        st, world = self.state, self.world
+        while not st.done:
+            for i in np.nonzero(st.due & st.alive)[0]:
+                i = int(i)
+                if i in self._ctx:
+                    continue
+                kn = engine.knowledge(st, world, i)
+                if i == world.leader:
+                    st = engine.commit(st, decide(kn, self.cfg, None, self._rngs[i]))
+                    continue
+                ctx = prepare(kn, self.cfg, self._rngs[i])
+                if isinstance(ctx, Decision):
+                    st = engine.commit(st, ctx)
+                else:
+                    self._ctx[i] = ctx
+            if self._ctx:
+                break
+            st = engine.step(st, world)
+        self.state = st
+
+    def _observations(self) -> dict:
+        h, w = self.world.occupied.shape
+        obs = {}
+        for a in self.agents:
+            i = int(a.split("_")[1])
+            feats = np.zeros((self._k, N_FEATURES), np.float32)
+            mask = np.zeros(self._k, np.int8)
+            ctx = self._ctx.get(i)
+            if ctx is not None:
+                c = ctx.cands
+                k = len(c)
+                feats[:k, 0] = c.cells[:, 0] / h
+                feats[:k, 1] = c.cells[:, 1] / w
+                feats[:k, 2] = c.dist / (h + w)
+                feats[:k, 3] = c.is_frontier
+                feats[:k, 4] = ctx.gains[:, i] / self.cfg.sensor.area
+                feats[:k, 5] = ctx.team_connected_along
+                feats[:k, 6] = ctx.leader_connected
+                feats[:k, 7] = np.minimum(ctx.reconnect_distance, 10 * self.cfg.comm.rho) / self.cfg.comm.rho
+                mask[:k] = 1
+            obs[a] = {"candidates": feats, "action_mask": mask, "due": np.array([ctx is not None], np.int8)}
+        return obs
