@@ -1,0 +1,130 @@
+"""World-simulator benchmark: microseconds per scan, frontier extraction and distance field,
+and the ``std`` episode's wall time and ticks/s for the connectivity-filtered greedy baseline.
+
+    python bench/bench_sim.py [--episodes 5] [--out reports/bench_sim]
+
+Medians over repeats, written to ``<out>.json`` and ``<out>.md``. Run on one core:
+``taskset -c 0 python bench/bench_sim.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from worldsim.baselines import make_decider
+from worldsim.config import EpisodeConfig
+from worldsim.goals import frontiers
+from worldsim.grid import FREE, distance_field
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+from worldsim.sensing import ray_table, scan_into
+
+
+def _time_us(fn, repeat: int) -> float:
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t) * 1e6)
+    return statistics.median(ts)
+
+
+def micro(repeat: int) -> dict:
+    grid = make_map("std", seed=0)
+    cfg = EpisodeConfig()
+    table = ray_table(cfg.sensor)
+    n = cfg.n_robots
+    starts = grid.start_cells(n)
+    # a mid-episode belief: run an episode partway and take robot 1's belief
+    res = run_episode(grid, EpisodeConfig(max_ticks=150), make_decider("greedy-conn"), seed=0)
+    belief = res.state.beliefs[1].copy()
+    pos = res.state.pos[1]
+    passable = belief == FREE
+    dist = distance_field(passable, pos[None])
+    out = {}
+    beliefs = np.zeros((n, *grid.shape), np.uint8)
+    team = np.zeros(grid.shape, np.uint8)
+
+    def one_scan():
+        beliefs[0] = 0
+        scan_into(grid.occupied, beliefs, team, starts, table, np.array([0]))
+
+    out["scan_us"] = _time_us(one_scan, repeat)
+    out["frontiers_us"] = _time_us(lambda: frontiers(belief, dist, cfg.goals), repeat)
+    out["distance_field_us"] = _time_us(lambda: distance_field(passable, pos[None]), repeat)
+    big = make_map("floorplan")
+    bp = big.reachable()
+    out["distance_field_floorplan_us"] = _time_us(lambda: distance_field(bp, np.array([big.start])), repeat)
+    out["floorplan_shape"] = list(big.shape)
+    return out
+
+
+def episodes(k: int) -> dict:
+    cfg = EpisodeConfig()
+    walls, tps, ticks = [], [], []
+    grid0 = make_map("std", seed=0)
+    run_episode(grid0, cfg, make_decider("greedy-conn"), seed=0)  # warm up the compiled kernels
+    for seed in range(k):
+        grid = make_map("std", seed=seed)
+        t = time.perf_counter()
+        r = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed)
+        w = time.perf_counter() - t
+        walls.append(w)
+        ticks.append(r.metrics.ticks)
+        tps.append(r.metrics.ticks / w)
+    return {
+        "episodes": k,
+        "wall_s_median": statistics.median(walls),
+        "wall_s_max": max(walls),
+        "ticks_per_s_median": statistics.median(tps),
+        "ticks_median": statistics.median(ticks),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=300)
+    ap.add_argument("--out", default="reports/bench_sim")
+    a = ap.parse_args()
+    res = {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": f"{platform.machine()} {platform.processor() or ''} cores={os.cpu_count()}",
+        "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "micro": micro(a.repeat),
+        "std_episode_greedy_conn": episodes(a.episodes),
+    }
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    m, e = res["micro"], res["std_episode_greedy_conn"]
+    md = [
+        f"# World-simulator benchmark ({res['date']}, {res['machine']}, cpus {res['affinity']})",
+        "",
+        "| measure | median |",
+        "|---|---:|",
+        f"| one lidar scan (360 rays, range 10) | {m['scan_us']:.1f} us |",
+        f"| frontier extraction (100x100 belief) | {m['frontiers_us']:.1f} us |",
+        f"| distance field (100x100 belief) | {m['distance_field_us']:.1f} us |",
+        f"| distance field (floor plan {m['floorplan_shape'][0]}x{m['floorplan_shape'][1]}) | {m['distance_field_floorplan_us']:.1f} us |",
+        f"| `std` episode, greedy-conn, wall time ({e['episodes']} seeds) | {e['wall_s_median']:.3f} s (max {e['wall_s_max']:.3f}) |",
+        f"| `std` episode ticks/s | {e['ticks_per_s_median']:.0f} |",
+        f"| `std` episode ticks | {e['ticks_median']:.0f} |",
+        "",
+        "Target: a `std` episode in <= 2 s on one core.",
+    ]
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
