@@ -307,20 +307,42 @@ def _check_done(s: WorldState, world: World) -> None:
 # --- decisions between ticks -------------------------------------------------------------
 
 
-def knowledge(st: WorldState, world: World, robot: int) -> Knowledge:
-    """What ``robot`` knows now: its belief and its (dead-reckoned) view of the team."""
-    n = len(st.pos)
+def team_view(tick: int, heard_tick: np.ndarray, heard_path: list[np.ndarray], alive: np.ndarray) -> TeamView:
+    """Dead reckoning from what a robot last heard: robot j, heard at ``heard_tick[j]`` with
+    remaining path ``heard_path[j]``, is taken to have moved on one cell per tick since."""
+    n = len(heard_path)
     pos = np.empty((n, 2), np.int32)
     paths = []
-    age = st.tick - st.heard_tick[robot]
+    age = (tick - np.asarray(heard_tick)).astype(np.int32)
     for j in range(n):
-        hp = st.heard_path[robot][j]
+        hp = heard_path[j]
         k = min(int(age[j]), len(hp) - 1)
         pos[j] = hp[k]
         paths.append(hp[k:])
-    view = TeamView(pos, tuple(paths), age.astype(np.int32), st.alive.copy())
+    return TeamView(pos, tuple(paths), age, np.asarray(alive, bool).copy())
+
+
+def knowledge(st: WorldState, world: World, robot: int) -> Knowledge:
+    """What ``robot`` knows now: its belief and its (dead-reckoned) view of the team."""
+    view = team_view(st.tick, st.heard_tick[robot], st.heard_path[robot], st.alive)
     ext = st.external_goal if robot == world.leader else None
     return Knowledge(robot, world.leader, st.tick, st.beliefs[robot], view, ext)
+
+
+def knowledge_digest(kn: Knowledge) -> str:
+    """A short hash of everything a decision depends on (to check that two processes agree)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=8)
+    h.update(np.int64(kn.tick).tobytes())
+    h.update(np.ascontiguousarray(kn.belief).tobytes())
+    h.update(kn.view.pos.astype(np.int32).tobytes())
+    h.update(kn.view.alive.astype(np.uint8).tobytes())
+    for p in kn.view.paths:
+        h.update(np.int32(len(p)).tobytes())
+        h.update(np.ascontiguousarray(p, np.int32).tobytes())
+    h.update(repr(kn.external_goal).encode())
+    return h.hexdigest()
 
 
 def commit(st: WorldState, decision: Decision) -> WorldState:

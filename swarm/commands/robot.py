@@ -1,0 +1,44 @@
+"""``swarm robot``: one robot node (its own process, its own asyncio loop and policy)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from swarm.commands.world import _run_cancellable, setup_logging
+from worldsim.errors import InputError
+
+NAME = "robot"
+HELP = "run one robot node"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", type=int, required=True, help="robot id (0 is the leader)")
+    p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name or a .pt/.onnx policy (default: the run's)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
+    p.add_argument("--run", default="demo", help="run id (default demo)")
+    p.add_argument("--join-timeout", type=float, default=30.0, help="seconds to wait for the world node")
+    p.add_argument("--log-level", default="WARNING")
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm.deciders import resolve_decider
+    from swarm.keys import validate_run
+    from swarm.robot_node import RobotNode, RobotOptions
+    from swarm.transport import validate_endpoint
+
+    setup_logging(args.log_level)
+    validate_run(args.run)
+    if args.id < 0:
+        raise InputError(f"--id must be >= 0, got {args.id}")
+    if args.policy:
+        resolve_decider(args.policy)  # fail fast, before joining
+    connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
+    node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy,
+                                  join_timeout=args.join_timeout))
+    try:
+        return asyncio.run(_run_cancellable(node.run()))
+    except asyncio.CancelledError:
+        sys.stderr.write(f"swarm robot {args.id}: interrupted\n")
+        return 130

@@ -1,0 +1,91 @@
+"""``swarm world``: the world node (simulator engine + clock + radio medium + router)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+
+from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+from worldsim.errors import InputError
+
+NAME = "world"
+HELP = "run the world node (simulator + radio medium)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p, with_policy_overrides=True)
+    p.add_argument("--run", default="demo", help="run id: every key lives under swarm/<run>/ (default demo)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="router listen endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an external router (swarm router) instead of running one")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="lockstep (deterministic) or realtime")
+    p.add_argument("--rate", type=float, default=10.0, help="ticks per second in realtime mode (default 10)")
+    p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
+    p.add_argument("--ready-timeout", type=float, default=30.0, help="seconds to wait for the robots (default 30)")
+    p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+
+
+def setup_logging(level: str) -> None:
+    lvl = getattr(logging, str(level).upper(), None)
+    if not isinstance(lvl, int):
+        raise InputError(f"--log-level {level!r}: use DEBUG, INFO, WARNING or ERROR")
+    logging.basicConfig(level=lvl, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+
+
+async def _run_cancellable(coro):
+    loop = asyncio.get_running_loop()
+    task = asyncio.ensure_future(coro)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, task.cancel)
+    return await task
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from swarm.commands.sim import metrics_card
+    from swarm.keys import validate_run
+    from swarm.world_node import RunFailed, WorldNode, WorldOptions
+    from worldsim.metrics import write_json
+
+    setup_logging(args.log_level)
+    cfg = run_config_from_args(args)
+    grid = load_grid(cfg, args.size)
+    validate_run(args.run)
+    if args.rate <= 0:
+        raise InputError(f"--rate must be > 0, got {args.rate}")
+    if args.ready_timeout <= 0:
+        raise InputError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
+    n = cfg.episode.n_robots
+    deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
+    opts = WorldOptions(
+        run=args.run, mode=args.mode, rate=args.rate,
+        listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
+        connect=tuple(args.connect or ()), ready_timeout=args.ready_timeout, deciders=deciders,
+    )
+    node = WorldNode(cfg, grid, opts)
+    status, partial = 0, False
+    try:
+        metrics = asyncio.run(_run_cancellable(node.run()))
+    except asyncio.CancelledError:
+        partial, status = True, 130
+        metrics = node.metrics() if node.st is not None else None
+    except RunFailed as exc:
+        sys.stderr.write(f"swarm world: failed: {exc}\n")
+        partial, status = True, 1
+        metrics = node.metrics() if node.st is not None else None
+    if metrics is not None:
+        payload = {
+            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": args.mode, "deciders": deciders},
+            "metrics": metrics.to_dict(),
+            "partial": partial,
+            "lost": [{"tick": t, "robot": r} for t, r in node.lost],
+            "counters": node.counters.as_dict(),
+            "events": node.events[-2000:],
+        }
+        if args.json:
+            write_json(args.json, payload)
+        Console(stderr=True).print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
+    return status

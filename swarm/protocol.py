@@ -1,0 +1,153 @@
+"""Runtime messages of the world node and the robot nodes (on top of :mod:`swarm.messages`).
+
+Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
+
+1. world → robot ``body/<id>/obs``: :class:`TickObs` — pose, path index, the cells the
+   robot's own lidar saw, reachable peers (range-limited discovery), who is alive.
+2. robot → medium ``radio/<id>/tx``: a :class:`Datagram` of kind ``state`` whose body is a
+   :class:`RadioState` — its remaining path, its new cells, and its whole belief when a
+   peer it could not reach on the previous tick has come into reach.
+3. medium → robot ``radio/<id>/rx``: one :class:`RxBatch` per robot and tick with the
+   datagrams of the robots in its component (hop counts filled in), routed on the comm
+   graph of the tick they were sent.
+4. only when robots must decide: world → robot :class:`DecideReq` (in id order); the robot
+   waits until it holds ``rx_seq`` batches, decides with the engine's own decision code,
+   broadcasts a ``plan`` datagram (:class:`RadioPlan`) and answers :class:`Plan` on
+   ``body/<id>/cmd``; the medium delivers the plan to its component before the next robot
+   is asked. Then the world steps the engine.
+
+In realtime mode the world ticks on the clock, asks due robots with ``TickObs.decide``, and
+applies a plan when it arrives; a late robot stands still.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, ClassVar, Final
+
+import numpy as np
+
+from swarm.messages import (
+    BODY,
+    BOOL,
+    CELL,
+    CELLS,
+    NAME,
+    PEERS,
+    ROBOT,
+    SEQ,
+    TEXT,
+    TICK,
+    Int,
+    Message,
+    MessageError,
+    Str,
+    register,
+)
+
+INDEX: Final = Int(-1, (1 << 31) - 1)
+OPT_COORD: Final = Int(-1, (1 << 31) - 1)
+JSON: Final = Str(max_len=65536)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class TickObs(Message):
+    TAG: ClassVar[str] = "tick_obs"
+    tick: Annotated[int, TICK]
+    robot: Annotated[int, ROBOT]
+    pose: Annotated[tuple[int, int], CELL]
+    path_idx: Annotated[int, INDEX]
+    cells: Annotated[np.ndarray, CELLS]  # (m, 2) newly seen by this robot's own lidar
+    codes: Annotated[bytes, BODY]  # (m,) uint8 FREE=1 / OCCUPIED=2
+    peers: Annotated[tuple[tuple[int, int], ...], PEERS]
+    alive: Annotated[bytes, BODY]  # (n,) uint8
+    arrived: Annotated[bool, BOOL]
+    blocked: Annotated[bool, BOOL]
+    decide: Annotated[bool, BOOL]  # realtime mode: decide now
+    rx_seq: Annotated[int, SEQ]  # rx batches sent to this robot so far
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class DecideReq(Message):
+    TAG: ClassVar[str] = "decide"
+    tick: Annotated[int, TICK]
+    robot: Annotated[int, ROBOT]
+    seq: Annotated[int, SEQ]
+    rx_seq: Annotated[int, SEQ]
+    goal_row: Annotated[int, OPT_COORD]  # a human's goal for the leader, -1 if none
+    goal_col: Annotated[int, OPT_COORD]
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Plan(Message):
+    TAG: ClassVar[str] = "plan"
+    tick: Annotated[int, TICK]
+    robot: Annotated[int, ROBOT]
+    seq: Annotated[int, SEQ]
+    path: Annotated[np.ndarray, CELLS]  # starts at the robot's cell
+    goal: Annotated[tuple[int, int], CELL]
+    index: Annotated[int, INDEX]
+    idle: Annotated[bool, BOOL]
+    digest: Annotated[str, TEXT]  # knowledge digest the decision was made on
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class RadioState(Message):
+    TAG: ClassVar[str] = "radio_state"
+    tick: Annotated[int, TICK]
+    robot: Annotated[int, ROBOT]
+    path: Annotated[np.ndarray, CELLS]  # remaining path, from the robot's cell
+    cells: Annotated[np.ndarray, CELLS]
+    codes: Annotated[bytes, BODY]
+    full: Annotated[bytes, BODY]  # zlib belief raster, or b"" (see worldsim.memory)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class RadioPlan(Message):
+    TAG: ClassVar[str] = "radio_plan"
+    tick: Annotated[int, TICK]
+    robot: Annotated[int, ROBOT]
+    path: Annotated[np.ndarray, CELLS]
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class WorldInfo(Message):
+    """Reply of ``world/info``: what a robot needs to join (never the true map)."""
+
+    TAG: ClassVar[str] = "world_info"
+    run: Annotated[str, TEXT]
+    mode: Annotated[str, NAME]
+    episode: Annotated[str, JSON]  # EpisodeConfig as JSON
+    seed: Annotated[int, SEQ]
+    height: Annotated[int, SEQ]
+    width: Annotated[int, SEQ]
+    starts: Annotated[np.ndarray, CELLS]
+    deciders: Annotated[str, JSON]  # JSON {robot id: spec}
+
+
+def codes_bytes(codes: np.ndarray) -> bytes:
+    return np.ascontiguousarray(codes, np.uint8).tobytes()
+
+
+def codes_array(raw: bytes, m: int, where: str) -> np.ndarray:
+    if len(raw) != m:
+        raise MessageError(f"{where}: {len(raw)} codes for {m} cells")
+    a = np.frombuffer(raw, np.uint8)
+    if m and (a.min() < 1 or a.max() > 2):
+        raise MessageError(f"{where}: cell codes must be 1 (free) or 2 (occupied)")
+    return a
+
+
+def alive_array(raw: bytes, n: int, where: str) -> np.ndarray:
+    if len(raw) != n:
+        raise MessageError(f"{where}: alive mask of {len(raw)} robots, expected {n}")
+    a = np.frombuffer(raw, np.uint8)
+    if (a > 1).any():
+        raise MessageError(f"{where}: alive mask must be 0/1")
+    return a.astype(bool)

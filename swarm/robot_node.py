@@ -1,0 +1,351 @@
+"""A robot node: one asyncio loop with a body, a radio, a decision and a telemetry task.
+
+Zenoh callbacks only hand raw samples to the loop (bounded queues, see
+:mod:`swarm.transport`); every message is decoded and validated on the loop, and a
+malformed one is dropped and counted. The robot keeps its own belief from its lidar plus
+its peers' map deltas, tracks its peers' poses and remaining paths from their radio
+datagrams, and decides with the engine's own decision code (:func:`worldsim.decision.decide`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm.deciders import resolve_decider
+from swarm.keys import Keys
+from swarm.messages import (
+    Ack,
+    Clock,
+    Counters,
+    Datagram,
+    MessageError,
+    PolicySwap,
+    RobotStatus,
+    RxBatch,
+    decode,
+    encode,
+)
+from swarm.protocol import (
+    DecideReq,
+    Plan,
+    RadioPlan,
+    RadioState,
+    TickObs,
+    WorldInfo,
+    alive_array,
+    codes_array,
+    codes_bytes,
+)
+from swarm.transport import (
+    AsyncQueryable,
+    client_config,
+    declare_publisher,
+    declare_token,
+    open_session,
+    query,
+    subscribe,
+    subscribe_liveliness,
+)
+from worldsim.config import EpisodeConfig, config_from_dict
+from worldsim.decision import decide
+from worldsim.engine import knowledge_digest
+from worldsim.errors import InputError
+from worldsim.memory import RobotMemory, pack_belief
+from worldsim.runner import robot_rngs
+
+log = logging.getLogger(__name__)
+
+EXIT_WORLD_LOST = 3
+
+
+class WorldLost(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class RobotOptions:
+    robot: int
+    run: str
+    connect: tuple[str, ...]
+    policy: str = ""
+    """Decider spec; '' = what the world's config says for this robot, else the default."""
+    join_timeout: float = 30.0
+    lease_ms: int = 1000
+
+
+class RobotNode:
+    def __init__(self, opts: RobotOptions):
+        self.opts = opts
+        self.id = opts.robot
+        self.keys = Keys(opts.run)
+        self.counters = Counters("received", "sent", "dropped_malformed", "dropped_unexpected", "decisions")
+        self.rx_count = 0
+        self.rx_event = asyncio.Event()
+        self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
+        self.done = asyncio.Event()
+        self.world_lost = False
+        self.tx_seq = 0
+        self.tick = -1
+        self.peers: tuple[tuple[int, int], ...] = ()
+        self.policy_spec = ""
+        self.decider = None
+        self.last_decision = None
+
+    # --- setup ------------------------------------------------------------------------
+
+    async def _join(self, session) -> WorldInfo:
+        key = f"{self.keys.prefix}/world/info"
+        deadline = time.monotonic() + self.opts.join_timeout
+        while True:
+            replies = await asyncio.to_thread(query, session, key, None, timeout_s=1.0)
+            for r in replies:
+                if not r.error:
+                    try:
+                        return decode(r.payload, WorldInfo)
+                    except MessageError as exc:
+                        self.counters.inc("dropped_malformed")
+                        log.warning("bad world info: %s", exc)
+            if time.monotonic() > deadline:
+                raise InputError(f"no world node answered on run {self.opts.run!r} within {self.opts.join_timeout:.0f} s; start `swarm world` or check --run/--connect")
+            await asyncio.sleep(0.1)
+
+    def _setup(self, info: WorldInfo) -> None:
+        self.cfg: EpisodeConfig = config_from_dict(EpisodeConfig, json.loads(info.episode), "world info episode")
+        self.n = self.cfg.n_robots
+        if not 0 <= self.id < self.n:
+            raise InputError(f"robot id {self.id} is not in this run's team 0..{self.n - 1}")
+        self.leader = 0
+        self.mem = RobotMemory(self.id, self.n, self.leader, (info.height, info.width), info.starts)
+        self.rng = robot_rngs(info.seed, self.n)[self.id]
+        specs = {int(k): v for k, v in json.loads(info.deciders).items()}
+        self.policy_spec = self.opts.policy or specs.get(self.id, "")
+        self.decider = None if self.id == self.leader else resolve_decider(self.policy_spec)
+        self.prev_peers: frozenset[int] = frozenset()
+
+    # --- tasks ------------------------------------------------------------------------
+
+    async def _body(self, sub, pub_tx) -> None:
+        while True:
+            s = await sub.get()
+            self.counters.inc("received")
+            try:
+                msg = decode(s.payload, (TickObs, DecideReq))
+                if msg.robot != self.id:
+                    raise MessageError(f"addressed to robot {msg.robot}")
+                if isinstance(msg, DecideReq):
+                    self.decide_q.put_nowait(msg)
+                    continue
+                cells = np.asarray(msg.cells, np.int32)
+                codes = codes_array(msg.codes, len(cells), "tick_obs.codes")
+                alive = alive_array(msg.alive, self.n, "tick_obs.alive")
+                h, w = self.mem.belief.shape
+                if len(cells) and (cells[:, 0].max() >= h or cells[:, 1].max() >= w):
+                    raise MessageError("tick_obs: cells outside the map")
+            except MessageError as exc:
+                self.counters.inc("dropped_malformed")
+                log.debug("dropped body message: %s", exc)
+                continue
+            except asyncio.QueueFull:
+                self.counters.inc("dropped_unexpected")
+                continue
+            self._observe(msg, cells, codes, alive, pub_tx)
+            if msg.decide:
+                pass  # realtime: the DecideReq that follows carries the request
+
+    def _observe(self, msg: TickObs, cells, codes, alive, pub_tx) -> None:
+        mem = self.mem
+        self.tick = msg.tick
+        mem.alive = alive
+        mem.observe(msg.tick, msg.pose, msg.path_idx, cells, codes)
+        self.peers = msg.peers
+        peers = frozenset(p for p, _ in msg.peers)
+        full = bool(peers - self.prev_peers) or msg.tick == 0
+        self.prev_peers = peers
+        body = RadioState(
+            tick=msg.tick, robot=self.id, path=mem.remaining().astype(np.int32), cells=cells,
+            codes=codes_bytes(codes), full=pack_belief(mem.belief) if full else b"",
+        )
+        self._send(pub_tx, "state", msg.tick, encode(body))
+
+    def _send(self, pub_tx, kind: str, tick: int, body: bytes) -> None:
+        self.tx_seq += 1
+        d = Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=tick, kind=kind, body=body)
+        pub_tx.put(encode(d))
+        self.counters.inc("sent")
+
+    async def _radio(self, sub) -> None:
+        while True:
+            s = await sub.get()
+            self.counters.inc("received")
+            try:
+                batch = decode(s.payload, RxBatch)
+                if batch.robot != self.id:
+                    raise MessageError(f"rx batch addressed to robot {batch.robot}")
+            except MessageError as exc:
+                self.counters.inc("dropped_malformed")
+                log.debug("dropped rx batch: %s", exc)
+                continue
+            for d in batch.datagrams:
+                self._hear(d)
+            self.rx_count += 1
+            self.rx_event.set()
+
+    def _hear(self, d: Datagram) -> None:
+        mem = self.mem
+        try:
+            if not 0 <= d.src < self.n or d.src == self.id:
+                raise MessageError(f"datagram from robot {d.src}")
+            if d.kind == "state":
+                b = decode(d.body, RadioState)
+                codes = codes_array(b.codes, len(b.cells), "radio_state.codes")
+                h, w = mem.belief.shape
+                for arr in (b.cells, b.path):
+                    if len(arr) and (arr[:, 0].max() >= h or arr[:, 1].max() >= w):
+                        raise MessageError("radio_state: cells outside the map")
+                if len(b.path) == 0:
+                    raise MessageError("radio_state: empty path")
+                if b.full:
+                    try:
+                        mem.merge_full(b.full)
+                    except ValueError as exc:
+                        raise MessageError(f"radio_state.full: {exc}") from None
+                mem.merge_cells(np.asarray(b.cells), codes)
+                mem.hear(b.robot, b.tick, np.asarray(b.path, np.int32))
+            elif d.kind == "plan":
+                b = decode(d.body, RadioPlan)
+                if len(b.path) == 0:
+                    raise MessageError("radio_plan: empty path")
+                mem.hear(b.robot, b.tick, np.asarray(b.path, np.int32))
+            else:
+                raise MessageError(f"unknown datagram kind {d.kind!r}")
+            if b.robot != d.src:
+                raise MessageError("datagram body names another robot")
+        except MessageError as exc:
+            self.counters.inc("dropped_malformed")
+            log.debug("dropped datagram: %s", exc)
+
+    async def _decisions(self, pub_tx, pub_cmd) -> None:
+        while True:
+            req = await self.decide_q.get()
+            while self.rx_count < req.rx_seq:
+                self.rx_event.clear()
+                try:
+                    await asyncio.wait_for(self.rx_event.wait(), 5.0)
+                except TimeoutError:
+                    log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
+            goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
+            kn = self.mem.knowledge(req.tick, goal)
+            digest = knowledge_digest(kn)
+            if self.decider is not None and getattr(self.decider, "slow", False):
+                d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)
+            else:
+                d = decide(kn, self.cfg, self.decider, self.rng)
+            self.last_decision = d
+            self.mem.set_path(req.tick, d.path)
+            self._send(pub_tx, "plan", req.tick, encode(RadioPlan(tick=req.tick, robot=self.id, path=d.path.astype(np.int32))))
+            plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=d.path.astype(np.int32),
+                        goal=(int(d.goal[0]), int(d.goal[1])), index=int(d.index), idle=bool(d.idle), digest=digest)
+            pub_cmd.put(encode(plan))
+            self.counters.inc("sent")
+            self.counters.inc("decisions")
+
+    async def _clock(self, sub) -> None:
+        while True:
+            s = await sub.get()
+            try:
+                c = decode(s.payload, Clock)
+            except MessageError:
+                self.counters.inc("dropped_malformed")
+                continue
+            if c.done:
+                self.done.set()
+                return
+
+    async def _watch_world(self, sub) -> None:
+        seen = False
+        while True:
+            s = await sub.get()
+            if s.kind == "put":
+                seen = True
+            elif seen:
+                self.world_lost = True
+                self.done.set()
+                return
+
+    def status(self) -> RobotStatus:
+        kind = getattr(self.decider, "kind", None) or ("leader" if self.decider is None else "baseline")
+        return RobotStatus(robot=self.id, policy_kind=str(kind), policy_path=self.policy_spec or "default",
+                           tick=self.tick, peers=self.peers, counters=self.counters.as_dict())
+
+    def swap_policy(self, payload: bytes) -> bytes:
+        try:
+            req = decode(payload, PolicySwap)
+        except MessageError as exc:
+            self.counters.inc("dropped_malformed")
+            return encode(Ack(ok=False, detail=f"malformed request: {exc}"[:1000]))
+        if self.id == self.leader:
+            return encode(Ack(ok=False, detail="robot 0 is the leader: it explores greedily and runs no policy"))
+        try:
+            new = resolve_decider(req.path)
+        except InputError as exc:
+            return encode(Ack(ok=False, detail=str(exc)[:1000]))
+        self.decider = new
+        self.policy_spec = req.path
+        log.info("robot %d now decides with %s", self.id, req.path)
+        return encode(Ack(ok=True, detail=f"robot {self.id} now decides with {req.path}"))
+
+    # --- main ---------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000))
+        with open_session(cfg) as session:
+            info = await self._join(session)
+            self._setup(info)
+            pub_tx = declare_publisher(session, self.keys.tx(self.id))
+            pub_cmd = declare_publisher(session, self.keys.cmd(self.id))
+            subs = {
+                "obs": subscribe(session, self.keys.obs(self.id), maxsize=4096),
+                "rx": subscribe(session, self.keys.rx(self.id), maxsize=4096),
+                "clock": subscribe(session, self.keys.clock, maxsize=64),
+                "world": subscribe_liveliness(session, f"{self.keys.prefix}/world/alive"),
+            }
+            status_q = AsyncQueryable(session, self.keys.status(self.id))
+            policy_q = AsyncQueryable(session, self.keys.policy(self.id))
+            await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
+            token = declare_token(session, self.keys.alive(self.id))
+            tasks = [
+                asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
+                asyncio.create_task(self._radio(subs["rx"]), name="radio"),
+                asyncio.create_task(self._decisions(pub_tx, pub_cmd), name="decision"),
+                asyncio.create_task(status_q.serve(lambda q: encode(self.status())), name="telemetry"),
+                asyncio.create_task(policy_q.serve(lambda q: self.swap_policy(q.payload)), name="policy"),
+                asyncio.create_task(self._clock(subs["clock"]), name="clock"),
+                asyncio.create_task(self._watch_world(subs["world"]), name="watch"),
+            ]
+            try:
+                waiter = asyncio.create_task(self.done.wait())
+                await asyncio.wait([waiter, *tasks], return_when=asyncio.FIRST_COMPLETED)
+                for t in tasks:
+                    if t.done() and not t.cancelled() and t.exception() is not None:
+                        raise t.exception()
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                with contextlib.suppress(Exception):
+                    token.undeclare()
+                for s in subs.values():
+                    s.close()
+                status_q.close()
+                policy_q.close()
+        if self.world_lost:
+            log.error("robot %d: the world node is gone; holding position and exiting", self.id)
+            return EXIT_WORLD_LOST
+        return 0

@@ -1,0 +1,454 @@
+"""The world node: drives the simulator engine, owns the clock, and is the radio medium.
+
+It runs a Zenoh router in-process (or joins one with ``connect``), waits for the team's
+liveliness tokens, then plays the episode with the protocol of :mod:`swarm.protocol`. A
+datagram goes only to the robots its sender can reach on the comm graph of the tick it
+was sent (multi-hop within the component, with a hop count), so no robot hears a robot it
+could not reach. A robot whose liveliness token goes away is removed from the comm graph.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from deploy.config import RunConfig
+from swarm.keys import Keys
+from swarm.messages import (
+    Clock,
+    Counters,
+    Datagram,
+    LeaderGoto,
+    MessageError,
+    Metrics,
+    RxBatch,
+    decode,
+    encode,
+)
+from swarm.protocol import DecideReq, Plan, TickObs, WorldInfo, codes_bytes
+from swarm.transport import (
+    AsyncQueryable,
+    client_config,
+    declare_publisher,
+    declare_token,
+    open_session,
+    router_config,
+    subscribe,
+    subscribe_liveliness,
+)
+from worldsim import engine
+from worldsim.comm import adjacency, hops
+from worldsim.decision import Candidates, Decision
+from worldsim.metrics import EpisodeMetrics
+from worldsim.runner import episode_metrics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    run: str
+    mode: str = "lockstep"
+    """'lockstep' (deterministic, the default) or 'realtime'."""
+    rate: float = 10.0
+    """Ticks per second in realtime mode."""
+    listen: tuple[str, ...] = ()
+    """Router listen endpoints (the world runs the router)."""
+    connect: tuple[str, ...] = ()
+    """Join an external router instead (multi-host)."""
+    ready_timeout: float = 30.0
+    """Seconds to wait for every robot's liveliness token."""
+    reply_timeout: float = 30.0
+    """Seconds to wait for a robot's answer in lockstep before giving up on it."""
+    lease_ms: int = 1000
+    deciders: dict[int, str] = field(default_factory=dict)
+
+
+class RunFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class _Inbox:
+    states: dict[tuple[int, int], Datagram] = field(default_factory=dict)  # (tick, src)
+    plans: dict[tuple[int, int], Plan] = field(default_factory=dict)  # (robot, seq)
+    radio_plans: dict[tuple[int, int], Datagram] = field(default_factory=dict)  # (tick, src)
+    realtime_tx: list[Datagram] = field(default_factory=list)
+
+
+class WorldNode:
+    def __init__(self, cfg: RunConfig, grid, opts: WorldOptions):
+        self.cfg = cfg
+        self.grid = grid
+        self.opts = opts
+        self.keys = Keys(opts.run)
+        self.world = engine.make_world(grid, cfg.episode)
+        self.n = cfg.episode.n_robots
+        self.starts = grid.start_cells(self.n)
+        self.counters = Counters("received", "dropped_malformed", "dropped_unexpected", "sent", "digest_mismatch")
+        self.inbox = _Inbox()
+        self.changed = asyncio.Event()
+        self.live: set[int] = set()
+        self.lost: list[tuple[int, int]] = []  # (tick, robot)
+        self.rx_seq = np.zeros(self.n, np.int64)
+        self.decide_seq = np.zeros(self.n, np.int64)
+        self.hops_at: dict[int, np.ndarray] = {}
+        self.pending_goto: tuple[int, int] | None = None
+        self.events: list[dict] = []
+        self.st: engine.WorldState | None = None
+
+    # --- plumbing -----------------------------------------------------------------------
+
+    def _config(self):
+        if self.opts.connect:
+            return client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms)
+        return router_config(list(self.opts.listen), lease_ms=self.opts.lease_ms)
+
+    def info(self) -> WorldInfo:
+        return WorldInfo(
+            run=self.opts.run,
+            mode=self.opts.mode,
+            episode=json.dumps(asdict(self.cfg.episode)),
+            seed=self.cfg.seed,
+            height=int(self.world.occupied.shape[0]),
+            width=int(self.world.occupied.shape[1]),
+            starts=self.starts.astype(np.int32),
+            deciders=json.dumps({str(k): v for k, v in self.opts.deciders.items()}),
+        )
+
+    async def _pump(self, sub, handler) -> None:
+        while True:
+            sample = await sub.get()
+            self.counters.inc("received")
+            try:
+                handler(sample)
+            except MessageError as exc:
+                self.counters.inc("dropped_malformed")
+                log.debug("dropped malformed message on %s: %s", sample.key, exc)
+            self.changed.set()
+
+    def _on_tx(self, sample) -> None:
+        _, rid = self.keys.parse(sample.key)
+        d = decode(sample.payload, Datagram)
+        if rid is None or d.src != rid or not 0 <= rid < self.n:
+            self.counters.inc("dropped_unexpected")
+            return
+        if self.opts.mode == "realtime":
+            self.inbox.realtime_tx.append(d)
+        elif d.kind == "state":
+            self.inbox.states[(d.tick, d.src)] = d
+        elif d.kind == "plan":
+            self.inbox.radio_plans[(d.tick, d.src)] = d
+        else:
+            self.counters.inc("dropped_unexpected")
+
+    def _on_cmd(self, sample) -> None:
+        _, rid = self.keys.parse(sample.key)
+        p = decode(sample.payload, Plan)
+        if rid is None or p.robot != rid or not 0 <= rid < self.n:
+            self.counters.inc("dropped_unexpected")
+            return
+        self.inbox.plans[(p.robot, p.seq)] = p
+
+    def _on_control(self, sample) -> None:
+        g = decode(sample.payload, LeaderGoto)
+        h, w = self.world.occupied.shape
+        if not (0 <= g.y < h and 0 <= g.x < w):
+            self.counters.inc("dropped_unexpected")
+            log.warning("leader goto (%d, %d) is outside the %dx%d map", g.x, g.y, w, h)
+            return
+        self.pending_goto = (g.y, g.x)
+
+    def _on_alive(self, sample) -> None:
+        parts = sample.key.split("/")
+        if len(parts) < 2 or not parts[-2].isdigit():
+            return
+        rid = int(parts[-2])
+        if not 0 <= rid < self.n:
+            return
+        if sample.kind == "put":
+            self.live.add(rid)
+        else:
+            self.live.discard(rid)
+
+    # --- the episode ----------------------------------------------------------------------
+
+    async def run(self) -> EpisodeMetrics:
+        t0 = time.perf_counter()
+        with open_session(self._config()) as session:
+            token = declare_token(session, f"{self.keys.prefix}/world/alive")
+            pubs = {
+                "obs": [declare_publisher(session, self.keys.obs(i)) for i in range(self.n)],
+                "rx": [declare_publisher(session, self.keys.rx(i)) for i in range(self.n)],
+            }
+            self.pub_metrics = declare_publisher(session, self.keys.metrics, congestion="drop")
+            self.pub_clock = declare_publisher(session, self.keys.clock)
+            self.pubs = pubs
+            info_q = AsyncQueryable(session, f"{self.keys.prefix}/world/info")
+            subs = [
+                (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536), self._on_tx),
+                (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096), self._on_cmd),
+                (subscribe(session, self.keys.control, maxsize=64), self._on_control),
+                (subscribe_liveliness(session, self.keys.robot_wildcard("alive")), self._on_alive),
+            ]
+            info_payload = encode(self.info())
+            tasks = [asyncio.create_task(self._pump(s, h)) for s, h in subs]
+            tasks.append(asyncio.create_task(info_q.serve(lambda q: info_payload)))
+            try:
+                await self._wait_ready()
+                if self.opts.mode == "realtime":
+                    await self._realtime()
+                else:
+                    await self._lockstep()
+            finally:
+                if self.st is not None:
+                    with contextlib.suppress(Exception):
+                        self.pub_clock.put(encode(Clock(tick=self.st.tick, phase="end", done=True)))
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                for s, _ in subs:
+                    s.close()
+                info_q.close()
+                token.undeclare()
+                await asyncio.sleep(0.05)  # let the final clock message leave
+        m = self.metrics()
+        m.wall_s = time.perf_counter() - t0
+        return m
+
+    async def _wait_ready(self) -> None:
+        deadline = time.monotonic() + self.opts.ready_timeout
+        while len(self.live) < self.n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = sorted(set(range(self.n)) - self.live)
+                raise RunFailed(f"robots {missing} did not come up within {self.opts.ready_timeout:.0f} s")
+            await self._wait(min(left, 0.5))
+        # subscribers of the robots are declared before their tokens: publishers match
+        await asyncio.sleep(0.05)
+
+    async def _wait(self, seconds: float) -> None:
+        self.changed.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.changed.wait(), seconds)
+
+    def metrics(self) -> EpisodeMetrics:
+        st = self.st
+        seen0 = self._seen0
+        name = getattr(self.grid, "name", "map")
+        return episode_metrics(st, self.world, self.starts, seen0, name, self.cfg.seed, self._decider_name())
+
+    def _decider_name(self) -> str:
+        specs = sorted({self.cfg.decider_for(i) or "default" for i in range(1, self.n)})
+        return "+".join(specs)
+
+    # --- per tick ---------------------------------------------------------------------
+
+    def _apply_liveliness(self) -> None:
+        st = self.st
+        for i in range(self.n):
+            if st.alive[i] and i not in self.live:
+                self.st = st = engine.kill(st, self.world, i)
+                self.lost.append((st.tick, i))
+                self.events.append({"tick": st.tick, "event": "robot lost", "robot": i})
+                log.warning("robot %d lost at tick %d", i, st.tick)
+        if self.pending_goto is not None and st.alive[self.world.leader]:
+            self.st = engine.set_external_goal(st, self.world, self.pending_goto)
+            self.events.append({"tick": st.tick, "event": "leader goto", "goal": list(self.pending_goto)})
+            self.pending_goto = None
+
+    def _send_tick(self, decide_mask: np.ndarray | None = None) -> None:
+        st = self.st
+        hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
+        self.hops_at[st.tick] = hm
+        self.hops_at.pop(st.tick - 64, None)
+        nc = st.new_cells
+        alive = st.alive.astype(np.uint8).tobytes()
+        for i in np.nonzero(st.alive)[0]:
+            rows = nc[nc[:, 0] == i]
+            peers = tuple((int(j), int(hm[i, j])) for j in range(self.n) if j != i and hm[i, j] > 0)
+            msg = TickObs(
+                tick=st.tick,
+                robot=int(i),
+                pose=(int(st.pos[i, 0]), int(st.pos[i, 1])),
+                path_idx=int(st.path_idx[i]),
+                cells=rows[:, 1:3].astype(np.int32),
+                codes=codes_bytes(rows[:, 3]),
+                peers=peers,
+                alive=alive,
+                arrived=bool(st.path_idx[i] >= len(st.paths[i]) - 1),
+                blocked=bool(st.blocked[i]),
+                decide=bool(decide_mask[i]) if decide_mask is not None else False,
+                rx_seq=int(self.rx_seq[i]),
+            )
+            self.pubs["obs"][i].put(encode(msg))
+            self.counters.inc("sent")
+
+    def _route(self, dgrams: list[Datagram], tick: int) -> None:
+        """Deliver datagrams sent at ``tick`` along that tick's comm graph, one batch per robot."""
+        hm = self.hops_at.get(tick)
+        if hm is None:
+            return
+        st = self.st
+        per: dict[int, list[Datagram]] = {int(i): [] for i in np.nonzero(st.alive)[0]}
+        for d in sorted(dgrams, key=lambda d: d.src):
+            for j in per:
+                if j == d.src or hm[d.src, j] <= 0:
+                    continue
+                if d.dst not in (-1, j):
+                    continue
+                per[j].append(
+                    Datagram(src=d.src, dst=d.dst, seq=d.seq, tick=d.tick, kind=d.kind, body=d.body,
+                             hops=int(hm[d.src, j]), rx_tick=st.tick)
+                )
+        for j, items in per.items():
+            self.pubs["rx"][j].put(encode(RxBatch(tick=st.tick, robot=j, datagrams=tuple(items))))
+            self.rx_seq[j] += 1
+            self.counters.inc("sent")
+
+    async def _await(self, ready, what: str, robots) -> bool:
+        """Wait until ``ready()``; False if every robot in ``robots()`` died meanwhile."""
+        deadline = time.monotonic() + self.opts.reply_timeout
+        while not ready():
+            if not robots():
+                return False
+            if time.monotonic() > deadline:
+                raise RunFailed(f"no answer from the team for {self.opts.reply_timeout:.0f} s while waiting for {what}")
+            await self._wait(0.05)
+        return True
+
+    def _publish_metrics(self) -> None:
+        st = self.st
+        alive = st.alive
+        hm = self.hops_at.get(st.tick)
+        peers = float(((hm > 0).sum(axis=1)[alive]).mean()) if hm is not None and alive.any() else 0.0
+        comps = len(set(st.comp[st.comp >= 0].tolist()))
+        m = Metrics(
+            tick=st.tick,
+            coverage=float(engine.coverage(st, self.world)),
+            connected=bool(st.connected),
+            n_components=comps,
+            extra={"peers_mean": peers, "decisions": float(st.n_decisions), "alive": float(alive.sum()),
+                   "done": float(st.done)},
+        )
+        self.pub_metrics.put(encode(m))
+
+    async def _lockstep(self) -> None:
+        self.st = engine.reset(self.world, self.starts)
+        self._seen0 = int(np.count_nonzero((self.st.team == 1) & self.world.reachable))
+        while True:
+            self._apply_liveliness()
+            st = self.st
+            tick = st.tick
+            self._send_tick()
+            self._publish_metrics()
+            ok = await self._await(
+                lambda t=tick: all((t, i) in self.inbox.states for i in self._alive_ids()),
+                f"tick {tick} states",
+                self._alive_ids,
+            )
+            self._route([self.inbox.states.pop((tick, int(i))) for i in np.nonzero(self.st.alive)[0]
+                         if (tick, int(i)) in self.inbox.states], tick)
+            if not ok:
+                raise RunFailed("every robot is lost")
+            if self.st.done:
+                break
+            await self._decisions(tick)
+            self.st = engine.step(self.st, self.world)
+
+    def _alive_ids(self) -> list[int]:
+        return [int(i) for i in np.nonzero(self.st.alive)[0] if int(i) in self.live]
+
+    async def _decisions(self, tick: int) -> None:
+        for i in [int(i) for i in np.nonzero(self.st.due & self.st.alive)[0]]:
+            if i not in self.live:
+                continue
+            self.decide_seq[i] += 1
+            seq = int(self.decide_seq[i])
+            goal = self.st.external_goal if i == self.world.leader else None
+            req = DecideReq(tick=tick, robot=i, seq=seq, rx_seq=int(self.rx_seq[i]),
+                            goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1])
+            self.pubs["obs"][i].put(encode(req))
+            alive = lambda i=i: [i] if i in self.live else []  # noqa: E731
+            got = await self._await(
+                lambda i=i, seq=seq: (i, seq) in self.inbox.plans and (tick, i) in self.inbox.radio_plans,
+                f"robot {i}'s decision", alive,
+            )
+            if not got:
+                continue
+            plan = self.inbox.plans.pop((i, seq))
+            rp = self.inbox.radio_plans.pop((tick, i))
+            self._commit(i, plan)
+            self._route([rp], tick)
+
+    def _commit(self, i: int, plan: Plan) -> None:
+        st = self.st
+        path = np.asarray(plan.path, np.int32)
+        if len(path) == 0 or not (path[0] == st.pos[i]).all():
+            log.warning("robot %d sent a path that does not start at its cell; ignored", i)
+            self.counters.inc("dropped_unexpected")
+            path = st.pos[i : i + 1].copy()
+        if self.opts.mode == "lockstep":
+            mine = engine.knowledge_digest(engine.knowledge(st, self.world, i))
+            if mine != plan.digest:
+                self.counters.inc("digest_mismatch")
+                log.warning("robot %d decided at tick %d on knowledge that differs from the engine's", i, st.tick)
+        empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
+        d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
+        self.st = engine.commit(st, d)
+        self.events.append({"tick": st.tick, "event": "decision", "robot": i, "goal": list(plan.goal)})
+
+    # --- realtime -----------------------------------------------------------------------
+
+    async def _realtime(self) -> None:
+        period = 1.0 / self.opts.rate
+        self.st = engine.reset(self.world, self.starts)
+        self._seen0 = int(np.count_nonzero((self.st.team == 1) & self.world.reachable))
+        asked: dict[int, int] = {}  # robot -> seq asked
+        next_t = time.monotonic()
+        while True:
+            self._apply_liveliness()
+            st = self.st
+            # plans that arrived: apply those answering the current request
+            for (i, seq), plan in list(self.inbox.plans.items()):
+                self.inbox.plans.pop((i, seq))
+                if asked.get(i) == seq and self.st.due[i] and self.st.alive[i]:
+                    self._commit(i, plan)
+                    asked.pop(i)
+            decide = np.zeros(self.n, bool)
+            for i in np.nonzero(self.st.due & self.st.alive)[0]:
+                if int(i) not in asked:
+                    self.decide_seq[i] += 1
+                    asked[int(i)] = int(self.decide_seq[i])
+                    decide[i] = True
+            self._send_tick(decide)
+            for i in np.nonzero(decide)[0]:
+                goal = self.st.external_goal if i == self.world.leader else None
+                req = DecideReq(tick=self.st.tick, robot=int(i), seq=asked[int(i)], rx_seq=0,
+                                goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1])
+                self.pubs["obs"][int(i)].put(encode(req))
+            self._publish_metrics()
+            if self.st.done:
+                break
+            # the radio works while the clock runs: route what arrives on the current graph
+            next_t += period
+            while True:
+                now = time.monotonic()
+                if now >= next_t:
+                    break
+                tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
+                if tx:
+                    self._route(tx, self.st.tick)
+                await self._wait(min(next_t - now, 0.01))
+            tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
+            if tx:
+                self._route(tx, self.st.tick)
+            # robots that are still deciding stand still (they are due: their path has ended)
+            self.st = engine.step(self.st, self.world)
+            _ = st
