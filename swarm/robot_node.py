@@ -308,8 +308,8 @@ class RobotNode:
         with open_session(cfg) as session:
             info = await self._join(session)
             self._setup(info)
-            pub_tx = declare_publisher(session, self.keys.tx(self.id))
-            pub_cmd = declare_publisher(session, self.keys.cmd(self.id))
+            pub_tx = declare_publisher(session, self.keys.tx(self.id), express=True)
+            pub_cmd = declare_publisher(session, self.keys.cmd(self.id), express=True)
             subs = {
                 "obs": subscribe(session, self.keys.obs(self.id), maxsize=4096),
                 "rx": subscribe(session, self.keys.rx(self.id), maxsize=4096),

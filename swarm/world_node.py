@@ -102,6 +102,7 @@ class WorldNode:
         self.pending_goto: tuple[int, int] | None = None
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
+        self.ready_s = 0.0
 
     # --- plumbing -----------------------------------------------------------------------
 
@@ -184,8 +185,8 @@ class WorldNode:
         with open_session(self._config()) as session:
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
             pubs = {
-                "obs": [declare_publisher(session, self.keys.obs(i)) for i in range(self.n)],
-                "rx": [declare_publisher(session, self.keys.rx(i)) for i in range(self.n)],
+                "obs": [declare_publisher(session, self.keys.obs(i), express=True) for i in range(self.n)],
+                "rx": [declare_publisher(session, self.keys.rx(i), express=True) for i in range(self.n)],
             }
             self.pub_metrics = declare_publisher(session, self.keys.metrics, congestion="drop")
             self.pub_clock = declare_publisher(session, self.keys.clock)
@@ -202,6 +203,8 @@ class WorldNode:
             tasks.append(asyncio.create_task(info_q.serve(lambda q: info_payload)))
             try:
                 await self._wait_ready()
+                self.ready_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
                 if self.opts.mode == "realtime":
                     await self._realtime()
                 else:
@@ -267,7 +270,8 @@ class WorldNode:
         st = self.st
         hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
         self.hops_at[st.tick] = hm
-        self.hops_at.pop(st.tick - 64, None)
+        for old in [k for k in self.hops_at if k < st.tick - 4096]:
+            self.hops_at.pop(old)
         nc = st.new_cells
         alive = st.alive.astype(np.uint8).tobytes()
         for i in np.nonzero(st.alive)[0]:
@@ -340,27 +344,38 @@ class WorldNode:
         self.pub_metrics.put(encode(m))
 
     async def _lockstep(self) -> None:
+        """Ticks without decisions do not wait for the robots: their radio states are routed
+        (in tick order, on the graph of the tick they were sent) as soon as all have come
+        in; before any decision, every earlier tick's datagrams have been delivered."""
         self.st = engine.reset(self.world, self.starts)
         self._seen0 = int(np.count_nonzero((self.st.team == 1) & self.world.reachable))
+        self._unrouted: list[tuple[int, list[int]]] = []  # (tick, robots expected)
         while True:
             self._apply_liveliness()
-            st = self.st
-            tick = st.tick
+            tick = self.st.tick
             self._send_tick()
             self._publish_metrics()
-            ok = await self._await(
-                lambda t=tick: all((t, i) in self.inbox.states for i in self._alive_ids()),
-                f"tick {tick} states",
-                self._alive_ids,
-            )
-            self._route([self.inbox.states.pop((tick, int(i))) for i in np.nonzero(self.st.alive)[0]
-                         if (tick, int(i)) in self.inbox.states], tick)
-            if not ok:
-                raise RunFailed("every robot is lost")
+            self._unrouted.append((tick, [int(i) for i in np.nonzero(self.st.alive)[0]]))
+            self._route_arrived()
+            if self.st.done or (self.st.due & self.st.alive).any():
+                ok = await self._await(lambda: not self._route_arrived(), f"tick {tick} states", self._alive_ids)
+                if not ok:
+                    raise RunFailed("every robot is lost")
             if self.st.done:
                 break
             await self._decisions(tick)
             self.st = engine.step(self.st, self.world)
+
+    def _route_arrived(self) -> bool:
+        """Route every complete tick in order; True while some tick is still incomplete."""
+        while self._unrouted:
+            t, expect = self._unrouted[0]
+            waiting = [i for i in expect if (t, i) not in self.inbox.states and i in self.live]
+            if waiting:
+                return True
+            self._unrouted.pop(0)
+            self._route([self.inbox.states.pop((t, i)) for i in expect if (t, i) in self.inbox.states], t)
+        return False
 
     def _alive_ids(self) -> list[int]:
         return [int(i) for i in np.nonzero(self.st.alive)[0] if int(i) in self.live]

@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
             "counters": node.counters.as_dict(),
+            "ready_s": node.ready_s,
             "events": node.events[-2000:],
         }
         if args.json:
