@@ -94,9 +94,13 @@ class Expert:
 
 @dataclass
 class Shield:
-    """Connectivity shield around any Decider: candidates whose forward prediction splits
-    the team, on arrival or on the way there, are dropped; if none is left, the expert rule
-    picks the candidate needing the least movement to reconnect with the leader."""
+    """Connectivity shield around any Decider.
+
+    Candidates whose forward prediction splits the team are dropped: on arrival (the
+    paper's prediction, others extrapolated away from the centroid) and on the way there
+    (every tick, others waiting at their paths' ends). If no candidate passes both, those
+    that pass the on-the-way check are kept; if none does, the expert rule picks the
+    candidate needing the least movement to reconnect with the leader."""
 
     inner: Decider
     name: str = ""
@@ -106,7 +110,9 @@ class Shield:
             self.name = f"shield:{self.inner.name}"
 
     def scores(self, ctx: DecisionContext) -> np.ndarray:
-        ok = ctx.team_connected_along
+        ok = ctx.team_connected_along & ctx.team_connected
+        if not ok.any():
+            ok = ctx.team_connected_along
         if ok.any():
             inner = np.asarray(self.inner.scores(ctx), np.float64)
             return np.where(ok, inner, -np.inf)

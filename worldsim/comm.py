@@ -95,7 +95,7 @@ def hops(adj: np.ndarray) -> np.ndarray:
     d = 0
     while frontier.any():
         d += 1
-        nxt = (frontier.astype(np.uint8) @ a.astype(np.uint8)) > 0
+        nxt = (frontier.astype(np.int32) @ a.astype(np.int32)) > 0
         nxt &= ~seen
         out[nxt] = d
         seen |= nxt
@@ -115,8 +115,21 @@ def reachability(adj: np.ndarray) -> np.ndarray:
     return ri > 0
 
 
+def _mask_dead(adj: np.ndarray, alive: np.ndarray | None) -> np.ndarray:
+    if alive is None:
+        return adj
+    dead = ~np.asarray(alive, bool)
+    if not dead.any():
+        return adj
+    a = np.array(adj, dtype=bool)
+    a[..., dead, :] = False
+    a[..., :, dead] = False
+    return a
+
+
 def components(adj: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray:
     """(n,) int32 component label per robot (the smallest member id); -1 for dead robots."""
+    adj = _mask_dead(adj, alive)
     reach = reachability(adj)
     n = reach.shape[0]
     labels = np.argmax(reach, axis=1).astype(np.int32)
@@ -127,6 +140,7 @@ def components(adj: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray:
 
 def is_connected(adj: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray | bool:
     """Whether the living robots form one component. Batched over leading axes."""
+    adj = _mask_dead(adj, alive)
     reach = reachability(adj)
     n = reach.shape[-1]
     live = np.ones(n, bool) if alive is None else np.asarray(alive, bool)

@@ -137,8 +137,12 @@ class DecisionContext:
         me = f[:, self.robot]
         in_leader = self.pred_reach[:, self.leader, :].copy()
         in_leader[:, self.robot] = False
-        d = np.linalg.norm(f - me[:, None, :], axis=-1) - self.cfg.comm.rho
-        d = np.where(in_leader, np.maximum(d, 0.0), np.inf)
+        d = np.maximum(np.linalg.norm(f - me[:, None, :], axis=-1) - self.cfg.comm.rho, 0.0)
+        if self.cfg.comm.model == "los":
+            # within range but behind a wall: at least one more cell of movement is needed
+            blocked = ~self.pred_adj[:, self.robot, :]
+            d = np.where(blocked, np.maximum(d, 1.0), d)
+        d = np.where(in_leader, d, np.inf)
         out = d.min(axis=1)
         return np.where(self.leader_connected, 0.0, out)
 

@@ -169,10 +169,13 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     nxt[held] = st.pos[held]
     st.held = np.where(held, st.held + 1, 0).astype(np.int32)
     moved = (nxt != st.pos).any(axis=1)
+    # a robot advances along its path unless held or blocked; a repeated cell is a wait
+    remaining = np.array([st.path_idx[i] + 1 < len(st.paths[i]) for i in range(len(nxt))])
+    advance = remaining & st.alive & ~held & ~wall
     for i in np.nonzero(moved)[0]:
         d = np.abs(nxt[i] - st.pos[i]).sum()
         st.travelled[i] += 1.0 if d == 1 else SQRT2
-        st.path_idx[i] += 1
+    st.path_idx[advance] += 1
     st.pos = nxt
     return moved
 
@@ -351,7 +354,8 @@ def commit(st: WorldState, decision: Decision) -> WorldState:
                 heard_tick=st.heard_tick.copy(), heard_path=[list(r) for r in st.heard_path],
                 due=st.due.copy(), idle=st.idle.copy())
     i = decision.robot
-    path = np.asarray(decision.path, np.int32)
+    path = np.array(decision.path, np.int32)
+    path.flags.writeable = False  # shared by copies of the state: never edited in place
     if not (path[0] == s.pos[i]).all():
         raise ValueError(f"robot {i}'s path starts at {tuple(path[0])}, not at its cell {tuple(s.pos[i])}")
     s.paths[i] = path

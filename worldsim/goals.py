@@ -85,8 +85,11 @@ def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontier
     )
     touched = np.zeros(n_lab, bool)
     touched[np.unique(labels[fmask & touch])] = True
+    touched[0] = False  # label 0 is the background
     keep = np.nonzero((sizes >= cfg.min_frontier_size) & touched)[0]
-    keep = keep[keep != 0]
+    if len(keep) == 0:
+        # only small clusters are left (a narrow doorway): keep them rather than stall
+        keep = np.nonzero(touched)[0]
     if len(keep) == 0:
         return empty
     centroids = cents[keep][:, ::-1].astype(np.float64)  # cv2 gives (x, y)

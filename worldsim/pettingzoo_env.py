@@ -18,7 +18,7 @@ sensor area), credited at the robot's next decision or at the end.
 
 from __future__ import annotations
 
-import functools
+from typing import ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -33,7 +33,7 @@ N_FEATURES = 8
 
 
 class ExplorationParallelEnv(ParallelEnv):
-    metadata = {"name": "swarm_exploration_v0", "render_modes": []}
+    metadata: ClassVar[dict] = {"name": "swarm_exploration_v0", "render_modes": []}
 
     def __init__(self, grid, cfg: EpisodeConfig | None = None, seed: int = 0):
         self.grid = grid
@@ -45,20 +45,25 @@ class ExplorationParallelEnv(ParallelEnv):
         self.agents: list[str] = []
         self._seed = seed
         self._k = self.cfg.goals.k_max
+        self._obs_spaces: dict[str, spaces.Space] = {}
+        self._act_spaces: dict[str, spaces.Space] = {}
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - PettingZoo wants the same object per agent
     def observation_space(self, agent: str) -> spaces.Space:
-        return spaces.Dict(
-            {
-                "candidates": spaces.Box(-np.inf, np.inf, (self._k, N_FEATURES), np.float32),
-                "action_mask": spaces.Box(0, 1, (self._k,), np.int8),
-                "due": spaces.Box(0, 1, (1,), np.int8),
-            }
-        )
+        """The same space object on every call (PettingZoo requires it)."""
+        if agent not in self._obs_spaces:
+            self._obs_spaces[agent] = spaces.Dict(
+                {
+                    "candidates": spaces.Box(-np.inf, np.inf, (self._k, N_FEATURES), np.float32),
+                    "action_mask": spaces.Box(0, 1, (self._k,), np.int8),
+                    "due": spaces.Box(0, 1, (1,), np.int8),
+                }
+            )
+        return self._obs_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        return spaces.Discrete(self._k)
+        if agent not in self._act_spaces:
+            self._act_spaces[agent] = spaces.Discrete(self._k)
+        return self._act_spaces[agent]
 
     # --- episode ---------------------------------------------------------------------
 

@@ -83,7 +83,8 @@ def predict_positions(
             if norm > 1e-9:
                 u = away / norm
                 more = np.maximum(extra, 0)[:, None] * u[None]
-                out[:, j] = np.clip(end[None] + more, 0, hi)
+                pushed = np.clip(end[None] + more, 0, hi)
+                out[:, j] = np.where((extra > 0)[:, None], pushed, out[:, j])
     return out
 
 

@@ -1,0 +1,346 @@
+"""worldsim.baselines through worldsim.decision.decide: a hand-made room where the nearest
+frontier splits the team, random scenes checking the shield and the expert against the
+forward prediction, and make_decider's names."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worldsim.baselines import (
+    DECIDERS,
+    REGULAR_PENALTY,
+    HungarianFrontier,
+    NearestFrontier,
+    Shield,
+    expert_logits,
+    make_decider,
+)
+from worldsim.config import CommConfig, EpisodeConfig, GoalConfig, SensorConfig
+from worldsim.decision import Decider, DecisionContext, Knowledge, choose, decide
+from worldsim.errors import InputError
+from worldsim.grid import FREE, OCCUPIED, UNKNOWN
+from worldsim.prediction import TeamView
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class Spy:
+    """Wraps a decider and keeps the context and scores of its last call."""
+
+    def __init__(self, inner: Decider) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.ctx: DecisionContext | None = None
+        self.scores_seen: np.ndarray | None = None
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        self.ctx = ctx
+        self.scores_seen = np.asarray(self.inner.scores(ctx), np.float64)
+        return self.scores_seen
+
+
+def room_belief() -> np.ndarray:
+    """A 21x41 known room with walls around and three 3-cell unknown gaps: left (rows 9-11
+    of col 0), right (rows 9-11 of col 40) and top (cols 19-21 of row 0)."""
+    b = np.full((21, 41), FREE, np.uint8)
+    b[0, :] = b[-1, :] = b[:, 0] = b[:, -1] = OCCUPIED
+    b[9:12, 0] = b[9:12, 40] = b[0, 19:22] = UNKNOWN
+    return b
+
+
+def room_knowledge(rho: float) -> tuple[Knowledge, EpisodeConfig]:
+    """Leader 0 waits at (10, 20), robot 2 waits at (10, 16), robot 1 decides at (10, 30).
+    Its frontier goals, nearest first: right (10, 39) in 9 ticks, top (1, 20) in 10 ticks,
+    left (10, 1) in 29 ticks."""
+    pos = np.array([[10, 20], [10, 30], [10, 16]], np.int32)
+    wait = lambda p: np.repeat(p[None], 40, axis=0)  # noqa: E731
+    view = TeamView(
+        pos, (wait(pos[0]), pos[1:2].copy(), wait(pos[2])), np.zeros(3, np.int32), np.ones(3, bool)
+    )
+    cfg = EpisodeConfig(
+        n_robots=3,
+        sensor=SensorConfig(range=4.0, n_rays=90),
+        comm=CommConfig(rho=rho),
+        goals=GoalConfig(n_regular=0),
+    )
+    return Knowledge(1, 0, 0, room_belief(), view), cfg
+
+
+RIGHT, TOP, LEFT = (10, 39), (1, 20), (10, 1)
+
+
+def test_room_candidates_and_prediction() -> None:
+    kn, cfg = room_knowledge(10.0)
+    spy = Spy(make_decider("nearest"))
+    d = decide(kn, cfg, spy, np.random.default_rng(0))
+    ctx = spy.ctx
+    assert [tuple(map(int, c)) for c in ctx.cands.cells] == [RIGHT, TOP, LEFT]
+    np.testing.assert_array_equal(ctx.cands.dist, [9, 10, 29])
+    np.testing.assert_array_equal(ctx.formations[:, 0], [[10, 20]] * 3)
+    np.testing.assert_array_equal(ctx.formations[:, 2], [[10, 16]] * 3)
+    np.testing.assert_array_equal(ctx.team_connected, [False, True, False])
+    np.testing.assert_array_equal(ctx.team_connected_along, [False, True, False])
+    np.testing.assert_array_equal(ctx.leader_connected, [False, True, False])
+    np.testing.assert_allclose(ctx.reconnect_distance, [9.0, 0.0, 5.0])
+    np.testing.assert_allclose(expert_logits(ctx), [-9.0, 0.0, -5.0])
+    # the uncoordinated baseline walks off to the nearest frontier
+    assert d.index == 0 and tuple(d.goal) == RIGHT
+    assert tuple(d.path[0]) == (10, 30) and tuple(d.path[-1]) == RIGHT and len(d.path) == 10
+
+
+@pytest.mark.parametrize(
+    ("rho", "spec", "goal"),
+    [
+        pytest.param(10.0, "nearest", RIGHT, id="nearest-splits"),
+        pytest.param(10.0, "greedy", RIGHT, id="greedy-splits"),
+        pytest.param(10.0, "hungarian", RIGHT, id="hungarian-splits"),
+        pytest.param(10.0, "shield:nearest", TOP, id="shielded-nearest-stays"),
+        pytest.param(10.0, "shield:hungarian", TOP, id="shielded-hungarian-stays"),
+        pytest.param(10.0, "greedy-conn", TOP, id="greedy-conn-stays"),
+        pytest.param(10.0, "expert", TOP, id="expert-stays"),
+        # rho 5: nothing keeps robot 1 connected; least reconnection is the top gap
+        # (right 19-5=14, top 9-5=4, left 15-5=10)
+        pytest.param(5.0, "shield:nearest", TOP, id="shield-falls-back-to-expert"),
+        pytest.param(5.0, "greedy-conn", TOP, id="greedy-conn-falls-back"),
+        pytest.param(5.0, "expert", TOP, id="expert-least-reconnect"),
+        pytest.param(5.0, "nearest", RIGHT, id="nearest-ignores-radio"),
+    ],
+)
+def test_room_choice(rho: float, spec: str, goal: tuple[int, int]) -> None:
+    kn, cfg = room_knowledge(rho)
+    spy = Spy(make_decider(spec))
+    d = decide(kn, cfg, spy, np.random.default_rng(0))
+    assert tuple(map(int, d.goal)) == goal
+    assert not d.idle and d.reason == "arrived"
+    assert np.isfinite(d.scores[d.index])
+    if rho == 5.0:
+        assert not spy.ctx.team_connected.any() and not spy.ctx.team_connected_along.any()
+        np.testing.assert_allclose(expert_logits(spy.ctx), [-14.0, -4.0, -10.0])
+
+
+def test_shield_masks_only_splitting_candidates() -> None:
+    kn, cfg = room_knowledge(10.0)
+    spy = Spy(make_decider("shield:nearest"))
+    decide(kn, cfg, spy, np.random.default_rng(0))
+    s = spy.scores_seen
+    assert s[0] == -np.inf and s[2] == -np.inf
+    assert s[1] == -10.0  # the inner score (minus the distance) passes through unchanged
+
+
+def test_regular_penalty_keeps_frontiers_first() -> None:
+    kn, cfg = room_knowledge(10.0)
+    cfg = EpisodeConfig(
+        n_robots=3,
+        sensor=cfg.sensor,
+        comm=cfg.comm,
+        goals=GoalConfig(n_regular=8, regular_spacing=2.0),
+    )
+    spy = Spy(NearestFrontier())
+    d = decide(kn, cfg, spy, np.random.default_rng(3))
+    c = spy.ctx.cands
+    assert (~c.is_frontier).sum() > 0 and c.dist[~c.is_frontier].min() < 9
+    assert c.is_frontier[d.index] and tuple(d.goal) == RIGHT
+    assert (spy.scores_seen[~c.is_frontier] < -REGULAR_PENALTY + 1).all()
+
+
+# --- random scenes --------------------------------------------------------------------
+
+
+def random_knowledge(seed: int) -> tuple[Knowledge, EpisodeConfig]:
+    rng = np.random.default_rng(seed)
+    h, w = 32, 32
+    truth = np.where(rng.random((h, w)) < 0.12, OCCUPIED, FREE).astype(np.uint8)
+    n = int(rng.integers(2, 6))
+    centre = rng.integers(10, 22, size=2)
+    yy, xx = np.mgrid[:h, :w]
+    known = (yy - centre[0]) ** 2 + (xx - centre[1]) ** 2 <= rng.uniform(6, 12) ** 2
+    belief = np.where(known, truth, UNKNOWN).astype(np.uint8)
+    free = np.argwhere(belief == FREE)
+    near = free[np.abs(free - centre).max(axis=1) <= 5]
+    pos = near[rng.choice(len(near), size=n, replace=False)].astype(np.int32)
+    paths = tuple(
+        np.repeat(p[None], int(rng.integers(1, 15)), axis=0).astype(np.int32) for p in pos
+    )
+    alive = np.ones(n, bool)
+    if n > 2 and rng.random() < 0.3:
+        alive[-1] = False
+    view = TeamView(pos, paths, np.zeros(n, np.int32), alive)
+    cfg = EpisodeConfig(
+        n_robots=n,
+        sensor=SensorConfig(range=float(rng.uniform(3, 8)), n_rays=90),
+        comm=CommConfig(rho=float(rng.uniform(4, 12)), model=["disk", "los"][seed % 2]),
+        goals=GoalConfig(
+            n_regular=int(rng.integers(0, 8)), regular_spacing=2.0, min_frontier_size=2
+        ),
+    )
+    return Knowledge(1, 0, 0, belief, view), cfg
+
+
+SHIELDED = ["shield:nearest", "shield:hungarian", "shield:greedy", "greedy-conn"]
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_shield_and_expert_on_random_scenes(seed: int) -> None:
+    kn, cfg = random_knowledge(seed)
+    for spec in [*SHIELDED, "expert"]:
+        spy = Spy(make_decider(spec))
+        d = decide(kn, cfg, spy, np.random.default_rng(seed))
+        if spy.ctx is None:  # no candidate at all
+            assert d.idle and d.reason == "no candidate"
+            continue
+        ctx = spy.ctx
+        assert not d.idle
+        logits = expert_logits(ctx)
+        if spec == "expert":
+            assert (logits <= 0).all()
+            assert (logits[ctx.leader_connected] == 0).all()
+            if cfg.comm.model == "disk":  # (for 'los' see test_expert_los_blocked_candidate)
+                np.testing.assert_array_equal(logits == 0, ctx.leader_connected)
+                if ctx.leader_connected.any():
+                    assert ctx.leader_connected[d.index]
+            assert d.index == int(np.argmax(logits)), "least reconnection, first on ties"
+        else:
+            ok = ctx.team_connected_along  # the shield's test: connected on the way and there
+            if ok.any():
+                assert ok[d.index], f"{spec} split the team"
+                assert np.isneginf(spy.scores_seen[~ok]).all()
+            else:
+                assert d.index == int(np.argmax(logits)), spec
+                np.testing.assert_array_equal(spy.scores_seen, logits)
+        assert tuple(d.path[0]) == tuple(kn.pos) and tuple(d.path[-1]) == tuple(d.goal)
+        assert len(d.path) - 1 == ctx.cands.dist[d.index]
+
+
+def test_random_scenes_exercise_both_shield_branches() -> None:
+    branches = set()
+    for seed in range(30):
+        kn, cfg = random_knowledge(seed)
+        spy = Spy(make_decider("greedy-conn"))
+        decide(kn, cfg, spy, np.random.default_rng(seed))
+        if spy.ctx is not None:
+            ok = spy.ctx.team_connected_along
+            branches.add("kept" if ok.any() else "fallback")
+            if ok.any() and not ok.all():
+                branches.add("masked")
+    assert branches == {"kept", "fallback", "masked"}
+
+
+def test_connected_along_includes_the_start_and_the_arrival() -> None:
+    # rho 10: robot 1 starts exactly at range; the right gap walks it out of range, the left
+    # one walks it past the team and out of range at the end (only the arrival splits)
+    kn, cfg = room_knowledge(10.0)
+    spy = Spy(make_decider("nearest"))
+    decide(kn, cfg, spy, np.random.default_rng(0))
+    np.testing.assert_array_equal(spy.ctx.team_connected_along, [False, True, False])
+    kn9, cfg9 = room_knowledge(9.9)  # out of range already now: nothing is connected
+    spy9 = Spy(make_decider("nearest"))
+    decide(kn9, cfg9, spy9, np.random.default_rng(0))
+    assert not spy9.ctx.team_connected_along.any()
+
+
+def test_shield_respects_the_arrival_prediction() -> None:
+    picked_split = []
+    for seed in range(30):
+        kn, cfg = random_knowledge(seed)
+        spy = Spy(make_decider("shield:nearest"))
+        d = decide(kn, cfg, spy, np.random.default_rng(seed))
+        ctx = spy.ctx
+        if ctx is None:
+            continue
+        both = ctx.team_connected & ctx.team_connected_along
+        if both.any() and not ctx.team_connected[d.index]:
+            picked_split.append(seed)
+    assert picked_split == []
+
+
+def los_knowledge() -> tuple[Knowledge, EpisodeConfig]:
+    """The room with a fourth gap at the bottom (cols 19-21 of row 20) and two wall cells
+    (5, 20), (6, 20) between the leader at (10, 20) and the top gap's goal (1, 20). Robot 1
+    decides at (9, 24): top goal in 8 ticks, 9 cells from the leader but out of its sight;
+    bottom goal (19, 20) in 10 ticks, 9 cells from the leader in plain sight."""
+    b = room_belief()
+    b[20, 19:22] = UNKNOWN
+    b[5:7, 20] = OCCUPIED
+    pos = np.array([[10, 20], [9, 24]], np.int32)
+    view = TeamView(
+        pos,
+        (np.repeat(pos[:1], 40, axis=0), pos[1:2].copy()),
+        np.zeros(2, np.int32),
+        np.ones(2, bool),
+    )
+    cfg = EpisodeConfig(
+        n_robots=2,
+        sensor=SensorConfig(range=4.0, n_rays=90),
+        comm=CommConfig(rho=10.0, model="los"),
+        goals=GoalConfig(n_regular=0),
+    )
+    return Knowledge(1, 0, 0, b, view), cfg
+
+
+def test_los_scene_prediction() -> None:
+    kn, cfg = los_knowledge()
+    spy = Spy(make_decider("shield:nearest"))
+    d = decide(kn, cfg, spy, np.random.default_rng(0))
+    ctx = spy.ctx
+    assert [tuple(map(int, c)) for c in ctx.cands.cells[:2]] == [TOP, (19, 20)]
+    np.testing.assert_array_equal(ctx.cands.dist[:2], [8, 10])
+    np.testing.assert_array_equal(ctx.leader_connected[:2], [False, True])
+    np.testing.assert_array_equal(ctx.team_connected_along[:2], [False, True])
+    assert tuple(d.goal) == (19, 20), "the shield drops the goal out of the leader's sight"
+
+
+def test_expert_los_blocked_candidate() -> None:
+    kn, cfg = los_knowledge()
+    spy = Spy(make_decider("expert"))
+    d = decide(kn, cfg, spy, np.random.default_rng(0))
+    assert expert_logits(spy.ctx)[0] < 0, "the top goal is not connected"
+    assert tuple(d.goal) == (19, 20)
+
+
+def test_choose_first_best_nan_and_none() -> None:
+    assert choose(np.array([1.0, 3.0, 3.0, -np.inf])) == 1
+    assert choose(np.array([np.nan, -1.0, np.nan])) == 1
+    assert choose(np.array([-np.inf, np.nan])) == -1
+    assert choose(np.array([np.inf, 5.0])) == 0
+
+
+# --- make_decider ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", sorted(DECIDERS))
+def test_every_named_decider_is_a_decider(name: str) -> None:
+    d = make_decider(name)
+    assert isinstance(d, Decider) and d.name == name
+
+
+def test_shield_spec_wraps_the_inner_decider() -> None:
+    d = make_decider("shield:nearest")
+    assert isinstance(d, Shield) and isinstance(d.inner, NearestFrontier)
+    assert d.name == "shield:nearest"
+    assert make_decider("shield:hungarian").inner.__class__ is HungarianFrontier
+    assert make_decider("shield:shield:nearest").name == "shield:shield:nearest"
+
+
+@pytest.mark.parametrize("spec", ["bogus", "shield:bogus", "", "Nearest"])
+def test_unknown_decider_is_an_input_error(spec: str) -> None:
+    with pytest.raises(InputError, match="unknown decider"):
+        make_decider(spec)
+
+
+def test_follower_without_decider_is_refused() -> None:
+    kn, cfg = room_knowledge(10.0)
+    with pytest.raises(ValueError, match="needs a Decider"):
+        decide(kn, cfg, None, np.random.default_rng(0))
+
+
+def test_wrong_number_of_scores_is_refused() -> None:
+    class Short:
+        name = "short"
+
+        def scores(self, ctx):
+            return np.zeros(len(ctx.cands) - 1)
+
+    kn, cfg = room_knowledge(10.0)
+    with pytest.raises(ValueError, match="scores for 3 candidates"):
+        decide(kn, cfg, Short(), np.random.default_rng(0))

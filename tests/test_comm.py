@@ -1,0 +1,269 @@
+"""worldsim.comm: the comm graph against pure-Python BFS twins, hand-drawn formations
+(a chain, a wall blocking line of sight) and properties of the disk graph."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from worldsim.comm import (
+    adjacency,
+    components,
+    disk_adjacency,
+    hops,
+    is_connected,
+    line_of_sight,
+    reachability,
+)
+from worldsim.config import CommConfig
+
+pytestmark = pytest.mark.timeout(60)
+
+PROPS = settings(max_examples=60, deadline=None, database=None)
+
+
+# --- slow twins -----------------------------------------------------------------------
+
+
+def adj_ref(pos, rho: float) -> list[list[bool]]:
+    n = len(pos)
+    return [
+        [i != j and math.dist(pos[i], pos[j]) <= rho + 1e-12 for j in range(n)] for i in range(n)
+    ]
+
+
+def bfs_hops_ref(adj) -> list[list[int]]:
+    n = len(adj)
+    out = []
+    for s in range(n):
+        d = [-1] * n
+        d[s] = 0
+        q = deque([s])
+        while q:
+            u = q.popleft()
+            for v in range(n):
+                if adj[u][v] and d[v] < 0:
+                    d[v] = d[u] + 1
+                    q.append(v)
+        out.append(d)
+    return out
+
+
+def components_ref(adj, alive=None) -> list[int]:
+    n = len(adj)
+    alive = [True] * n if alive is None else list(alive)
+    h = bfs_hops_ref(adj)
+    return [min(j for j in range(n) if h[i][j] >= 0) if alive[i] else -1 for i in range(n)]
+
+
+def connected_ref(adj, alive=None) -> bool:
+    n = len(adj)
+    live = [i for i in range(n) if alive is None or alive[i]]
+    if len(live) <= 1:
+        return True
+    h = bfs_hops_ref(adj)
+    return all(h[live[0]][j] >= 0 for j in live)
+
+
+def random_formation(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Robots clumped in a few groups so that both connected and split graphs occur."""
+    centres = rng.uniform(0, 60, size=(int(rng.integers(1, 4)), 2))
+    pick = rng.integers(0, len(centres), size=n)
+    return np.rint(centres[pick] + rng.normal(0, 6, size=(n, 2))).astype(np.int32)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_graph_functions_match_bfs_twin(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 13))
+    pos = random_formation(rng, n)
+    rho = float(rng.uniform(3, 25))
+    adj = adjacency(pos, CommConfig(rho=rho))
+    ref = adj_ref(pos.tolist(), rho)
+    np.testing.assert_array_equal(adj, np.array(ref, bool).reshape(n, n))
+    h = bfs_hops_ref(ref)
+    np.testing.assert_array_equal(hops(adj), np.array(h, np.int32).reshape(n, n))
+    np.testing.assert_array_equal(reachability(adj), np.array(h).reshape(n, n) >= 0)
+    np.testing.assert_array_equal(components(adj), components_ref(ref))
+    assert is_connected(adj) is connected_ref(ref)
+    alive = rng.random(n) < 0.7
+    masked = adjacency(pos, CommConfig(rho=rho), alive=alive)
+    ref_masked = [[ref[i][j] and alive[i] and alive[j] for j in range(n)] for i in range(n)]
+    np.testing.assert_array_equal(masked, np.array(ref_masked, bool).reshape(n, n))
+    np.testing.assert_array_equal(components(masked, alive), components_ref(ref_masked, alive))
+    assert is_connected(masked, alive) is connected_ref(ref_masked, alive)
+
+
+def test_random_formations_cover_both_outcomes() -> None:
+    # the twin test above is only worth something if it sees split and whole teams
+    outcomes = set()
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        n = int(rng.integers(1, 13))
+        pos = random_formation(rng, n)
+        rho = float(rng.uniform(3, 25))
+        outcomes.add(bool(is_connected(adjacency(pos, CommConfig(rho=rho)))))
+    assert outcomes == {True, False}
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_batched_is_connected_and_reachability(seed: int) -> None:
+    rng = np.random.default_rng(500 + seed)
+    k, n = int(rng.integers(1, 30)), int(rng.integers(2, 10))
+    forms = np.stack([random_formation(rng, n) for _ in range(k)])
+    rho = float(rng.uniform(5, 20))
+    adj = adjacency(forms, CommConfig(rho=rho))
+    assert adj.shape == (k, n, n)
+    alive = rng.random(n) < 0.8
+    got = is_connected(adj)
+    got_alive = is_connected(adjacency(forms, CommConfig(rho=rho), alive=alive), alive)
+    reach = reachability(adj)
+    assert np.shape(got) == (k,) and reach.shape == (k, n, n)
+    for b in range(k):
+        ref = adj_ref(forms[b].tolist(), rho)
+        np.testing.assert_array_equal(adj[b], np.array(ref, bool))
+        assert bool(got[b]) is connected_ref(ref)
+        ref_alive = [[ref[i][j] and alive[i] and alive[j] for j in range(n)] for i in range(n)]
+        assert bool(got_alive[b]) is connected_ref(ref_alive, alive)
+        np.testing.assert_array_equal(reach[b], np.array(bfs_hops_ref(ref)) >= 0)
+
+
+# --- hand-drawn formations ------------------------------------------------------------
+
+CHAIN = np.array([[5, 2], [5, 6], [5, 10]])  # A - B - C, 4 cells apart
+
+
+@pytest.mark.parametrize(
+    ("rho", "edges", "hop_ac", "connected"),
+    [
+        pytest.param(3.9, set(), -1, False, id="rho-below-spacing-no-edge"),
+        pytest.param(4.0, {(0, 1), (1, 2)}, 2, True, id="rho-equal-spacing-chain"),
+        pytest.param(7.9, {(0, 1), (1, 2)}, 2, True, id="chain-two-hops"),
+        pytest.param(8.0, {(0, 1), (1, 2), (0, 2)}, 1, True, id="triangle"),
+    ],
+)
+def test_chain_a_b_c(rho: float, edges: set, hop_ac: int, connected: bool) -> None:
+    adj = adjacency(CHAIN, CommConfig(rho=rho))
+    assert {(i, j) for i, j in np.argwhere(adj) if i < j} == edges
+    h = hops(adj)
+    assert h[0, 2] == h[2, 0] == hop_ac
+    assert (np.diag(h) == 0).all()
+    assert is_connected(adj) is connected
+
+
+def test_chain_losing_the_middle_robot_splits_it() -> None:
+    cfg = CommConfig(rho=5.0)
+    alive = np.array([True, False, True])
+    adj = adjacency(CHAIN, cfg, alive=alive)
+    assert not adj.any()
+    np.testing.assert_array_equal(components(adj, alive), [0, -1, 2])
+    assert is_connected(adj, alive) is False
+    # losing an end robot keeps the rest connected
+    alive_end = np.array([True, True, False])
+    adj_end = adjacency(CHAIN, cfg, alive=alive_end)
+    np.testing.assert_array_equal(components(adj_end, alive_end), [0, 0, -1])
+    assert is_connected(adj_end, alive_end) is True
+    assert is_connected(adj_end[:1, :1]) is True  # a lone robot is connected
+
+
+def test_dead_relay_does_not_connect_the_living() -> None:
+    adj = adjacency(CHAIN, CommConfig(rho=5.0))  # unmasked chain 0-1-2
+    alive = np.array([True, False, True])
+    assert is_connected(adj, alive) is False
+    np.testing.assert_array_equal(components(adj, alive), [0, -1, 2])
+
+
+def _cells(*cells: tuple[int, int]) -> np.ndarray:
+    occ = np.zeros((5, 5), bool)
+    for cell in cells:
+        occ[cell] = True
+    return occ
+
+
+WALL = np.zeros((5, 9), bool)
+WALL[:, 4] = True  # a wall column between the two robots
+
+
+@pytest.mark.parametrize(
+    ("occupied", "pos", "los"),
+    [
+        pytest.param(WALL, [[2, 1], [2, 7]], False, id="wall-between"),
+        pytest.param(np.zeros((5, 9), bool), [[2, 1], [2, 7]], True, id="open-room"),
+        pytest.param(WALL, [[0, 1], [4, 3]], True, id="same-side-of-wall"),
+        pytest.param(_cells((2, 2)), [[2, 1], [2, 3]], False, id="single-wall-cell-on-segment"),
+        pytest.param(_cells((1, 2)), [[2, 1], [2, 3]], True, id="wall-cell-next-to-segment"),
+        pytest.param(_cells((1, 1)), [[0, 0], [2, 2]], False, id="diagonal-through-wall-cell"),
+    ],
+)
+def test_line_of_sight_model(occupied: np.ndarray, pos, los: bool) -> None:
+    pos = np.array(pos)
+    disk = adjacency(pos, CommConfig(rho=10.0, model="disk"))
+    assert disk[0, 1], "the robots are in range"
+    adj = adjacency(pos, CommConfig(rho=10.0, model="los"), occupied)
+    assert bool(adj[0, 1]) is los and bool(adj[1, 0]) is los
+    np.testing.assert_array_equal(line_of_sight(occupied, pos)[0, 1], los)
+
+
+def test_los_model_needs_a_map_and_works_batched() -> None:
+    with pytest.raises(ValueError, match="obstacle map"):
+        adjacency(CHAIN, CommConfig(model="los"))
+    forms = np.array([[[2, 1], [2, 7]], [[0, 1], [4, 3]], [[2, 1], [2, 3]]])
+    adj = adjacency(forms, CommConfig(rho=5.0, model="los"), WALL)
+    # wall-between but too far anyway / same side in range / same side in range
+    np.testing.assert_array_equal(adj[:, 0, 1], [False, True, True])
+
+
+# --- properties -----------------------------------------------------------------------
+
+formations = st.integers(1, 10).flatmap(
+    lambda n: st.lists(st.tuples(st.integers(0, 40), st.integers(0, 40)), min_size=n, max_size=n)
+)
+
+
+@PROPS
+@given(pos=formations, rho=st.floats(0.5, 40.0), extra=st.floats(0.0, 20.0))
+def test_disk_graph_symmetric_zero_diagonal_monotone(pos, rho: float, extra: float) -> None:
+    p = np.array(pos)
+    a = disk_adjacency(p, rho)
+    b = disk_adjacency(p, rho + extra)
+    assert a.dtype == bool
+    np.testing.assert_array_equal(a, a.T)
+    assert not np.diag(a).any()
+    assert not (a & ~b).any(), "a larger rho never removes an edge"
+    if is_connected(a):
+        assert is_connected(b)
+    h = hops(a)
+    np.testing.assert_array_equal(h, h.T)
+    hb = hops(b)
+    assert ((hb <= h) | (h < 0)).all(), "more edges never lengthen a route"
+
+
+@PROPS
+@given(pos=formations, rho=st.floats(0.5, 40.0), perm_seed=st.integers(0, 10_000))
+def test_connectivity_invariant_under_permutation(pos, rho: float, perm_seed: int) -> None:
+    p = np.array(pos)
+    perm = np.random.default_rng(perm_seed).permutation(len(p))
+    a = adjacency(p, CommConfig(rho=rho))
+    b = adjacency(p[perm], CommConfig(rho=rho))
+    np.testing.assert_array_equal(b, a[np.ix_(perm, perm)])
+    assert is_connected(a) is is_connected(b)
+    np.testing.assert_array_equal(hops(b), hops(a)[np.ix_(perm, perm)])
+    # same partition into components, whatever the labels
+    la, lb = components(a), components(b)
+    same_a = la[:, None] == la[None, :]
+    same_b = lb[:, None] == lb[None, :]
+    np.testing.assert_array_equal(same_b, same_a[np.ix_(perm, perm)])
+
+
+def test_hops_on_a_wide_graph() -> None:
+    n = 258
+    adj = np.zeros((n, n), bool)
+    adj[0, 1:257] = True
+    adj[1:257, 257] = True
+    adj |= adj.T
+    assert hops(adj)[0, 257] == 2

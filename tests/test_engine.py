@@ -1,0 +1,445 @@
+"""worldsim.engine and worldsim.runner: determinism that proves it ran, purity of step and
+copy, commit/kill/external goals, blocked-path replanning, episode endings and metrics."""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from worldsim import engine
+from worldsim.baselines import make_decider
+from worldsim.config import CommConfig, EpisodeConfig, GoalConfig, SensorConfig
+from worldsim.decision import Decision, decide
+from worldsim.goals import Candidates
+from worldsim.grid import OCCUPIED, UNKNOWN, step_lengths
+from worldsim.maps import GridMap, make_map
+from worldsim.runner import decide_due, robot_rngs, run_episode
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def grid_map(text: str) -> tuple[GridMap, dict[str, tuple[int, int]]]:
+    """'#' wall, anything else free; 'S' is the start, other letters are named cells."""
+    rows = [line.strip() for line in text.strip().splitlines()]
+    occ = np.array([[ch == "#" for ch in row] for row in rows], dtype=bool)
+    marks = {ch: (r, c) for r, row in enumerate(rows) for c, ch in enumerate(row) if ch.isalpha()}
+    return GridMap(occ, marks.get("S", (1, 1)), name="drawn"), marks
+
+
+def open_room(h: int = 15, w: int = 15) -> GridMap:
+    occ = np.ones((h, w), bool)
+    occ[1:-1, 1:-1] = False
+    return GridMap(occ, (h // 2, w // 2), name="room")
+
+
+def assert_state_equal(a: engine.WorldState, b: engine.WorldState) -> None:
+    for f in fields(engine.WorldState):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb, err_msg=f.name)
+            assert va.dtype == vb.dtype, f.name
+        elif f.name == "paths":
+            assert len(va) == len(vb), f.name
+            for x, y in zip(va, vb, strict=True):
+                np.testing.assert_array_equal(x, y, err_msg=f.name)
+        elif f.name == "heard_path":
+            assert len(va) == len(vb), f.name
+            for ra, rb in zip(va, vb, strict=True):
+                assert len(ra) == len(rb), f.name
+                for x, y in zip(ra, rb, strict=True):
+                    np.testing.assert_array_equal(x, y, err_msg=f.name)
+        else:
+            assert va == vb, f.name
+
+
+def started(cfg: EpisodeConfig, grid: GridMap, starts=None, ticks: int = 3):
+    """A world and a state a few ticks into an episode (everyone has a path)."""
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, grid.start_cells(cfg.n_robots) if starts is None else starts)
+    deciders = {i: make_decider("greedy-conn") for i in range(1, cfg.n_robots)}
+    rngs = robot_rngs(0, cfg.n_robots)
+    for _ in range(ticks):
+        st = decide_due(st, world, deciders, rngs)
+        st = engine.step(st, world)
+    return world, st, deciders, rngs
+
+
+SMALL = EpisodeConfig(
+    n_robots=3, max_ticks=200, sensor=SensorConfig(range=4.0, n_rays=180), comm=CommConfig(rho=8.0)
+)
+
+
+# --- determinism ----------------------------------------------------------------------
+
+
+def _run(seed: int, decisions: list | None = None):
+    cfg = EpisodeConfig()
+    hook = None if decisions is None else (lambda s, d: decisions.append(d))
+    return run_episode(
+        make_map("std", seed=3),
+        cfg,
+        make_decider("greedy-conn"),
+        seed=seed,
+        record=True,
+        on_decision=hook,
+    )
+
+
+@pytest.fixture(scope="module")
+def std_run():
+    """One recorded greedy-conn episode on std seed 3 (run seed 0), with its commits."""
+    commits: list[Decision] = []
+    return _run(0, commits), commits
+
+
+def test_run_episode_is_deterministic_tick_by_tick(std_run) -> None:
+    a, b = std_run[0], _run(0)  # two independent runs, one with a decision hook
+    ta, tb = a.trajectory, b.trajectory
+    assert ta is not None and tb is not None
+    assert len(ta.pos) == len(tb.pos)
+    compared = 0
+    for k, (pa, pb) in enumerate(zip(ta.pos, tb.pos, strict=True)):
+        np.testing.assert_array_equal(pa, pb, err_msg=f"tick {k}")
+        compared += 1
+    assert compared > 50, "the episode must actually run"
+    assert compared == a.metrics.ticks + 1
+    assert ta.decisions == tb.decisions and len(ta.decisions) > 10
+    assert ta.connected == tb.connected
+    ma, mb = a.metrics.to_dict(), b.metrics.to_dict()
+    ma.pop("wall_s")
+    mb.pop("wall_s")
+    assert ma == mb
+    assert_state_equal(a.state, b.state)
+
+
+def test_a_different_seed_changes_the_episode(std_run) -> None:
+    a, b = std_run[0], _run(1)
+    da = a.trajectory.as_arrays()
+    db = b.trajectory.as_arrays()
+    same_pos = da["pos"].shape == db["pos"].shape and (da["pos"] == db["pos"]).all()
+    same_dec = (
+        da["decisions"].shape == db["decisions"].shape
+        and (da["decisions"] == db["decisions"]).all()
+    )
+    assert not (same_pos and same_dec)
+    # the first robots' streams differ, and each robot's stream is its own
+    r0, r1 = robot_rngs(0, 3), robot_rngs(1, 3)
+    assert r0[1].integers(1 << 30) != r1[1].integers(1 << 30)
+    again = robot_rngs(0, 3)
+    assert again[0].integers(1 << 30) != again[1].integers(1 << 30)
+
+
+# --- metrics --------------------------------------------------------------------------
+
+
+def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
+    res, commits = std_run
+    m, traj = res.metrics, res.trajectory.as_arrays()
+    assert m.done_reason == "explored"
+    assert 0.0 <= m.comm_ratio <= 1.0
+    assert m.comm_ratio == pytest.approx(traj["connected"][1:].mean())
+    flips = np.count_nonzero(traj["connected"][:-1] & ~traj["connected"][1:])
+    assert m.disconnections == flips
+    assert m.decisions == len(commits) == len(traj["decisions"])
+    pos = traj["pos"]
+    assert len(pos) == m.ticks + 1
+    moved = [sum(step_lengths(pos[t : t + 2, i]) for t in range(m.ticks)) for i in range(5)]
+    assert m.max_distance == pytest.approx(max(moved))
+    assert m.total_distance == pytest.approx(sum(moved))
+    assert m.max_distance <= m.ticks * math.sqrt(2) + 1e-9
+    assert (np.abs(np.diff(pos, axis=0)) <= 1).all(), "one king step per tick at most"
+    curve = np.array(m.coverage_curve)
+    assert len(curve) == m.ticks + 1
+    assert (np.diff(curve) >= 0).all(), "coverage never drops"
+    assert m.coverage == pytest.approx(curve[-1], abs=1e-5)
+    assert m.coverage >= EpisodeConfig().coverage_done
+    assert m.ticks < EpisodeConfig().max_ticks
+
+
+THREE_ROOMS = """
+#####################
+#S.....#......#.....#
+#......#......#.....#
+#.............#.....#
+#.............#.....#
+#.............#.....#
+#......#............#
+#......#............#
+#......#............#
+#####################
+"""
+
+# the second room is behind a one-cell doorway
+TWO_ROOMS = """
+###########
+#S...#....#
+#....#....#
+#.........#
+###########
+"""
+
+
+def _tiny_cfg(n: int) -> EpisodeConfig:
+    return EpisodeConfig(
+        n_robots=n,
+        max_ticks=300,
+        sensor=SensorConfig(range=3.0, n_rays=120),
+        comm=CommConfig(rho=6.0),
+    )
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("decider", ["greedy-conn", "nearest", "expert", "hungarian"])
+def test_tiny_closed_map_ends_explored(decider: str, n: int) -> None:
+    grid, _ = grid_map(THREE_ROOMS)
+    cfg = _tiny_cfg(n)
+    res = run_episode(grid, cfg, make_decider(decider), seed=0, record=True)
+    m = res.metrics
+    assert m.done_reason in ("explored", "no reachable frontier")
+    assert 10 < m.ticks < cfg.max_ticks, "the first scan cannot see round the walls"
+    curve = np.array(m.coverage_curve)
+    assert (np.diff(curve) >= 0).all()
+    if m.done_reason == "explored":
+        assert curve[-1] >= cfg.coverage_done
+    assert res.state.done
+    assert m.decider == ("none" if n == 1 else make_decider(decider).name)
+    if n == 1:
+        assert m.comm_ratio == 1.0
+    # a finished state does not move on
+    assert engine.step(res.state, engine.make_world(grid, cfg)) is res.state
+
+
+def test_one_cell_doorway_does_not_stall_the_episode() -> None:
+    grid, _ = grid_map(TWO_ROOMS)
+    res = run_episode(grid, _tiny_cfg(1), {}, seed=0)
+    assert res.metrics.done_reason in ("explored", "no reachable frontier")
+
+
+# --- purity of state handling ---------------------------------------------------------
+
+
+def test_copy_is_independent() -> None:
+    _, st, _, _ = started(SMALL, open_room())
+    snap = copy.deepcopy(st)
+    c = st.copy()
+    for f in fields(engine.WorldState):
+        v = getattr(c, f.name)
+        if isinstance(v, np.ndarray):
+            v[...] = ~v if v.dtype == bool else v + 1
+    c.paths[0] = np.zeros((1, 2), np.int32)
+    c.paths.append(np.zeros((1, 2), np.int32))
+    c.heard_path[0][1] = np.zeros((1, 2), np.int32)
+    c.heard_path[1].append(np.zeros((1, 2), np.int32))
+    c.heard_path.append([])
+    c.tick += 5
+    c.external_goal = (1, 1)
+    assert_state_equal(st, snap)
+
+
+def test_copy_does_not_share_path_arrays() -> None:
+    _, st, _, _ = started(SMALL, open_room())
+    snap = copy.deepcopy(st)
+    c = st.copy()
+    try:
+        c.paths[1][-1] = (0, 0)
+        c.heard_path[0][1][0] = (0, 0)
+    except ValueError:
+        return  # read-only path arrays are a fine fix too
+    assert_state_equal(st, snap)
+
+
+def test_step_commit_kill_and_goal_do_not_mutate_their_input() -> None:
+    world, st, deciders, rngs = started(SMALL, open_room())
+    snap = copy.deepcopy(st)
+    nxt = engine.step(st, world)
+    assert_state_equal(st, snap)
+    assert nxt.tick == st.tick + 1 and nxt is not st
+    kn = engine.knowledge(st, world, 1)
+    d = decide(kn, world.cfg, deciders[1], rngs[1])
+    committed = engine.commit(st, d)
+    assert_state_equal(st, snap)
+    assert committed.n_decisions == st.n_decisions + 1
+    np.testing.assert_array_equal(committed.paths[1], d.path)
+    engine.kill(st, world, 2)
+    engine.set_external_goal(st, world, (2, 2))
+    assert_state_equal(st, snap)
+
+
+def test_commit_rejects_a_path_not_starting_at_the_robot() -> None:
+    _, st, _, _ = started(SMALL, open_room(), ticks=0)
+    empty = Candidates(
+        np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32)
+    )
+    here = st.pos[1]
+    right = np.array([0, 1], np.int32)
+    bad = np.array([here + right, here + 2 * right], np.int32)
+    d = Decision(1, bad[-1], bad, empty, np.zeros(0), -1)
+    with pytest.raises(ValueError, match="starts at"):
+        engine.commit(st, d)
+    good = np.array([here, here + right], np.int32)
+    s = engine.commit(st, Decision(1, good[-1], good, empty, np.zeros(0), -1))
+    assert not s.due[1] and s.goals[1].tolist() == good[-1].tolist()
+    # the robot's component hears the new path at once
+    for j in np.nonzero(s.comp == s.comp[1])[0]:
+        np.testing.assert_array_equal(s.heard_path[j][1], good)
+        assert s.heard_tick[j, 1] == s.tick
+
+
+def test_knowledge_of_a_connected_team_is_exact() -> None:
+    world, st, _, _ = started(SMALL, open_room())
+    assert st.connected
+    kn = engine.knowledge(st, world, 2)
+    assert kn.robot == 2 and kn.leader == 0 and kn.tick == st.tick
+    np.testing.assert_array_equal(kn.view.pos, st.pos)
+    np.testing.assert_array_equal(kn.view.age, 0)
+    for j in range(3):
+        np.testing.assert_array_equal(kn.view.paths[j], st.paths[j][st.path_idx[j] :])
+    np.testing.assert_array_equal(kn.belief, st.beliefs[2])
+    # connected robots share one belief
+    assert (st.beliefs == st.beliefs[0]).all()
+
+
+def test_kill_removes_a_robot_from_the_graph() -> None:
+    cfg = EpisodeConfig(
+        n_robots=3,
+        max_ticks=50,
+        comm=CommConfig(rho=5.0),
+        sensor=SensorConfig(range=3.0, n_rays=90),
+    )
+    world = engine.make_world(open_room(15, 15), cfg)
+    st = engine.reset(world, np.array([[7, 2], [7, 6], [7, 10]]))  # chain A - B - C
+    assert st.connected and st.comp.tolist() == [0, 0, 0]
+    mid = engine.kill(st, world, 1)
+    assert not mid.alive[1] and not mid.due[1]
+    assert mid.comp.tolist() == [0, -1, 2]
+    assert mid.connected is False
+    end = engine.kill(st, world, 2)
+    assert end.comp.tolist() == [0, 0, -1] and end.connected is True
+    # a dead robot no longer moves, decides or is heard
+    s = mid
+    rngs = robot_rngs(0, 3)
+    deciders = {i: make_decider("greedy-conn") for i in (1, 2)}
+    seen: list[int] = []
+    for _ in range(5):
+        s = decide_due(s, world, deciders, rngs, lambda _s, d: seen.append(d.robot))
+        s = engine.step(s, world)
+    assert 1 not in seen
+    assert s.pos[1].tolist() == [7, 6]
+    assert s.heard_tick[0, 1] == st.tick < s.tick
+    assert not engine.knowledge(s, world, 0).view.alive[1]
+
+
+# --- external goals and blocked paths -------------------------------------------------
+
+HIDDEN_WALL = """
+############
+#....#.....#
+#....#.....#
+#....#.....#
+#.S..#....G#
+#....#.....#
+#....#.....#
+#....#.....#
+#....#.....#
+#..........#
+############
+"""
+
+
+def test_blocked_leader_replans_round_an_unseen_wall() -> None:
+    grid, marks = grid_map(HIDDEN_WALL)
+    goal = marks["G"]
+    cfg = EpisodeConfig(
+        n_robots=1, max_ticks=200, coverage_done=1.0, sensor=SensorConfig(range=2.0, n_rays=180)
+    )
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, np.array([marks["S"]]))
+    assert (st.beliefs[0][1:9, 5] == UNKNOWN).all(), "the wall starts unseen"
+    st = engine.set_external_goal(st, world, goal)
+    assert st.due[0] and st.external_goal == goal
+    rngs = robot_rngs(0, 1)
+    plans: list[Decision] = []
+    blocked_at: list[int] = []
+    while not st.done and tuple(st.pos[0]) != goal:
+        st = decide_due(st, world, {}, rngs, lambda _s, d: plans.append(d))
+        st = engine.step(st, world)
+        assert not grid.occupied[tuple(st.pos[0])]
+        if st.blocked[0]:
+            blocked_at.append(st.tick)
+            assert st.due[0], "a blocked robot must decide again"
+    assert tuple(st.pos[0]) == goal, f"the leader never arrived ({st.done_reason})"
+    assert st.external_goal is None, "arriving clears the human's goal"
+    assert blocked_at, "the optimistic plan ran into the wall"
+    first = plans[0]
+    assert first.reason == "external" and tuple(first.goal) == goal
+    assert grid.occupied[first.path[:, 0], first.path[:, 1]].any(), "planned through the wall"
+    assert len(first.path) - 1 == 8  # straight through unknown space
+    replans = [d for d in plans if d.reason == "external"]
+    assert len(replans) >= 2
+    last = replans[-1]
+    assert not grid.occupied[last.path[:, 0], last.path[:, 1]].any()
+    assert st.beliefs[0][last.path[:, 0], last.path[:, 1]].max() < OCCUPIED
+    assert [9, 5] in last.path.tolist(), "the replanned route goes through the gap"
+    assert st.travelled[0] > 8, "the detour is longer than the straight plan"
+
+
+def test_unreachable_external_goal_idles_the_leader() -> None:
+    grid, _ = grid_map(THREE_ROOMS)
+    cfg = EpisodeConfig(n_robots=1, sensor=SensorConfig(range=3.0, n_rays=120))
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, grid.start_cells(1))
+    st = engine.set_external_goal(st, world, (0, 0))  # a wall cell the leader has seen
+    assert st.beliefs[0][0, 0] == OCCUPIED
+    got: list[Decision] = []
+    st = decide_due(st, world, {}, robot_rngs(0, 1), lambda _s, d: got.append(d))
+    assert len(got) == 1 and got[0].idle and got[0].reason == "external goal unreachable"
+    assert (got[0].path == st.pos[0]).all() and len(got[0].path) == cfg.idle_wait + 1
+
+
+class _Never:
+    """A decider that admits no candidate, so the follower idles."""
+
+    name = "never"
+
+    def scores(self, ctx) -> np.ndarray:
+        return np.full(len(ctx.cands), -np.inf)
+
+
+def test_idle_robot_decides_again_after_idle_wait() -> None:
+    cfg = EpisodeConfig(
+        n_robots=2,
+        max_ticks=20,
+        sensor=SensorConfig(range=4.0, n_rays=120),
+        comm=CommConfig(rho=50.0),
+        idle_wait=3,
+    )
+    got: list[tuple[int, bool]] = []
+    run_episode(
+        open_room(30, 30),
+        cfg,
+        {1: _Never()},
+        seed=0,
+        on_decision=lambda s, d: got.append((s.tick, d.robot, d.idle)) if d.robot else None,
+    )
+    assert got[0] == (0, 1, True)
+    assert [t for t, _, _ in got][:3] == [0, 3, 6]
+
+
+def test_idle_decision_is_recorded() -> None:
+    # the part of the idle contract that holds today: the decision itself
+    cfg = EpisodeConfig(
+        n_robots=2,
+        max_ticks=5,
+        sensor=SensorConfig(range=4.0, n_rays=120),
+        comm=CommConfig(rho=50.0),
+        goals=GoalConfig(n_regular=4),
+    )
+    world = engine.make_world(open_room(30, 30), cfg)
+    st = engine.reset(world, open_room(30, 30).start_cells(2))
+    st = decide_due(st, world, {1: _Never()}, robot_rngs(0, 2))
+    assert st.idle.tolist() == [False, True] and not st.due.any()
+    assert (st.paths[1] == st.pos[1]).all() and len(st.paths[1]) == cfg.idle_wait + 1

@@ -1,0 +1,288 @@
+"""worldsim.grid: the compiled BFS distance field and path extraction against a slow twin,
+plus tiny hand-drawn maps with hand-computed distances.
+
+Move rule: 8 moves, one tick each; a diagonal step needs both orthogonal neighbours passable.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+
+from worldsim.grid import FREE, OCCUPIED, UNKNOWN, distance_field, extract_path, step_lengths
+
+pytestmark = pytest.mark.timeout(60)
+
+_STEPS8 = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
+
+
+def art(text: str) -> tuple[np.ndarray, dict[str, list[tuple[int, int]]]]:
+    """'#' wall, anything else passable; letters are named cells (row, col)."""
+    rows = [line.strip() for line in text.strip().splitlines()]
+    passable = np.array([[ch != "#" for ch in row] for row in rows], dtype=bool)
+    marks: dict[str, list[tuple[int, int]]] = {}
+    for r, row in enumerate(rows):
+        for c, ch in enumerate(row):
+            if ch.isalpha():
+                marks.setdefault(ch, []).append((r, c))
+    return passable, marks
+
+
+def bfs_ref(passable: np.ndarray, sources, max_dist: int = -1) -> np.ndarray:
+    """The obvious deque BFS with the same move rule (the slow twin of distance_field)."""
+    h, w = passable.shape
+    ok = passable.tolist()
+    dist = [[-1] * w for _ in range(h)]
+    q: deque[tuple[int, int]] = deque()
+    for r, c in sources:
+        r, c = int(r), int(c)
+        if 0 <= r < h and 0 <= c < w and ok[r][c] and dist[r][c] < 0:
+            dist[r][c] = 0
+            q.append((r, c))
+    while q:
+        r, c = q.popleft()
+        if 0 <= max_dist <= dist[r][c]:
+            continue
+        for dr, dc in _STEPS8:
+            nr, nc = r + dr, c + dc
+            if not (0 <= nr < h and 0 <= nc < w) or not ok[nr][nc] or dist[nr][nc] >= 0:
+                continue
+            if dr and dc and not (ok[r + dr][c] and ok[r][c + dc]):
+                continue
+            dist[nr][nc] = dist[r][c] + 1
+            q.append((nr, nc))
+    return np.array(dist, dtype=np.int32)
+
+
+def assert_valid_path(path: np.ndarray, dist: np.ndarray, passable: np.ndarray, goal) -> None:
+    goal = (int(goal[0]), int(goal[1]))
+    assert path.dtype == np.int32 and path.ndim == 2 and path.shape[1] == 2
+    assert len(path) == dist[goal] + 1
+    assert tuple(path[-1]) == goal
+    assert dist[tuple(path[0])] == 0, "a path starts at a source"
+    for k, (r, c) in enumerate(path):
+        assert passable[r, c]
+        assert dist[r, c] == k, "each step gets one tick further from the source"
+    for (r0, c0), (r1, c1) in itertools.pairwise(path):
+        dr, dc = int(r1 - r0), int(c1 - c0)
+        assert max(abs(dr), abs(dc)) == 1, f"illegal jump {(r0, c0)}->{(r1, c1)}"
+        if dr and dc:
+            assert passable[r0 + dr, c0] and passable[r0, c0 + dc], "corner cut"
+
+
+def random_grid(rng: np.random.Generator) -> np.ndarray:
+    h, w = rng.integers(20, 41, size=2)
+    density = rng.uniform(0.05, 0.45)
+    return rng.random((h, w)) >= density
+
+
+# --- slow twin on random maps ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_distance_field_matches_slow_bfs(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    passable = random_grid(rng)
+    h, w = passable.shape
+    k = int(rng.integers(1, 5))
+    sources = np.stack([rng.integers(0, h, k), rng.integers(0, w, k)], axis=1)
+    if seed % 4 == 0:  # out-of-map sources are ignored
+        sources = np.concatenate([sources, [[-1, 3], [h, 0], [2, w]]])
+    if seed % 5 == 0:  # make sure at least one source is passable
+        passable[tuple(sources[0])] = True
+    max_dist = [-1, -1, 0, 3, 10][seed % 5]
+    fast = distance_field(passable, sources, max_dist)
+    slow = bfs_ref(passable, sources, max_dist)
+    assert fast.dtype == np.int32 and fast.shape == passable.shape
+    np.testing.assert_array_equal(fast, slow)
+    if max_dist >= 0:
+        assert fast.max() <= max_dist
+    if seed % 5 == 0:
+        assert (fast >= 0).any()
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_extract_path_is_a_legal_shortest_path(seed: int) -> None:
+    rng = np.random.default_rng(1000 + seed)
+    passable = random_grid(rng)
+    free = np.argwhere(passable)
+    srcs = free[rng.choice(len(free), size=1 + seed % 3, replace=False)]
+    dist = distance_field(passable, srcs)
+    reach = np.argwhere(dist >= 0)
+    checked = 0
+    for goal in reach[rng.choice(len(reach), size=min(15, len(reach)), replace=False)]:
+        path = extract_path(dist, passable, goal)
+        assert_valid_path(path, dist, passable, goal)
+        checked += 1
+    assert checked >= 1
+    blocked = np.argwhere(dist < 0)
+    if len(blocked):
+        with pytest.raises(ValueError, match="unreachable"):
+            extract_path(dist, passable, blocked[0])
+
+
+# --- hand-drawn maps ------------------------------------------------------------------
+
+WALL_GAP = """
+S....
+.....
+##.##
+.....
+....G
+"""
+WALL_GAP_DIST = [
+    [0, 1, 2, 3, 4],
+    [1, 1, 2, 3, 4],
+    [-1, -1, 3, -1, -1],
+    [6, 5, 4, 5, 6],
+    [6, 5, 5, 5, 6],
+]
+
+# an anti-diagonal wall: crossing it needs a corner cut, which is not allowed
+DIAGONAL_GAP = """
+S...#
+...#.
+..#..
+.#...
+#...G
+"""
+DIAGONAL_GAP_DIST = [
+    [0, 1, 2, 3, -1],
+    [1, 1, 2, -1, -1],
+    [2, 2, -1, -1, -1],
+    [3, -1, -1, -1, -1],
+    [-1, -1, -1, -1, -1],
+]
+
+OPEN_TWO_SOURCES = """
+S....
+.....
+.....
+.....
+....S
+"""
+OPEN_TWO_SOURCES_DIST = [
+    [0, 1, 2, 3, 4],
+    [1, 1, 2, 3, 3],
+    [2, 2, 2, 2, 2],
+    [3, 3, 2, 1, 1],
+    [4, 3, 2, 1, 0],
+]
+
+
+@pytest.mark.parametrize(
+    ("drawing", "expected"),
+    [
+        pytest.param(WALL_GAP, WALL_GAP_DIST, id="wall-with-gap"),
+        pytest.param(DIAGONAL_GAP, DIAGONAL_GAP_DIST, id="diagonal-gap-not-passable"),
+        pytest.param(OPEN_TWO_SOURCES, OPEN_TWO_SOURCES_DIST, id="two-sources-min"),
+    ],
+)
+def test_hand_drawn_distances(drawing: str, expected: list[list[int]]) -> None:
+    passable, marks = art(drawing)
+    dist = distance_field(passable, np.array(marks["S"]))
+    np.testing.assert_array_equal(dist, np.array(expected, np.int32))
+
+
+def test_wall_gap_path_goes_through_the_gap_straight() -> None:
+    passable, marks = art(WALL_GAP)
+    dist = distance_field(passable, np.array(marks["S"]))
+    path = extract_path(dist, passable, marks["G"][0])
+    assert_valid_path(path, dist, passable, marks["G"][0])
+    assert len(path) == 7
+    cells = [tuple(map(int, p)) for p in path]
+    # the gap can only be entered from straight above and left straight below
+    i = cells.index((2, 2))
+    assert cells[i - 1] == (1, 2) and cells[i + 1] == (3, 2)
+
+
+def test_corridor_path_is_unique_and_exact() -> None:
+    # every bend of this corridor tempts a corner cut; the only legal route walks round it
+    passable, marks = art(
+        """
+        S.#...
+        #.#.#.
+        #...#G
+        """
+    )
+    dist = distance_field(passable, np.array(marks["S"]))
+    assert dist[2, 5] == 11
+    path = extract_path(dist, passable, marks["G"][0])
+    assert_valid_path(path, dist, passable, marks["G"][0])
+    assert [tuple(map(int, p)) for p in path] == [
+        (0, 0),
+        (0, 1),
+        (1, 1),
+        (2, 1),
+        (2, 2),
+        (2, 3),
+        (1, 3),
+        (0, 3),
+        (0, 4),
+        (0, 5),
+        (1, 5),
+        (2, 5),
+    ]
+
+
+def test_max_dist_stops_the_search() -> None:
+    passable = np.ones((5, 5), bool)
+    dist = distance_field(passable, np.array([[2, 2]]), max_dist=1)
+    expected = -np.ones((5, 5), np.int32)
+    expected[1:4, 1:4] = 1
+    expected[2, 2] = 0
+    np.testing.assert_array_equal(dist, expected)
+    np.testing.assert_array_equal(
+        distance_field(passable, [[2, 2]], max_dist=0) >= 0, expected == 0
+    )
+
+
+@pytest.mark.parametrize(
+    "sources",
+    [
+        pytest.param(np.array([[1, 1]]), id="source-on-wall"),
+        pytest.param(np.array([[-1, 0], [0, 5], [9, 9]]), id="sources-off-map"),
+        pytest.param(np.zeros((0, 2), np.int64), id="no-source"),
+    ],
+)
+def test_ignored_sources_reach_nothing(sources: np.ndarray) -> None:
+    passable = np.ones((3, 3), bool)
+    passable[1, 1] = False
+    dist = distance_field(passable, sources)
+    assert (dist == -1).all()
+
+
+def test_unreachable_goal_raises() -> None:
+    passable, marks = art(DIAGONAL_GAP)
+    dist = distance_field(passable, np.array(marks["S"]))
+    with pytest.raises(ValueError, match="unreachable"):
+        extract_path(dist, passable, marks["G"][0])
+
+
+def test_path_to_the_source_is_one_cell() -> None:
+    passable = np.ones((3, 3), bool)
+    dist = distance_field(passable, [[1, 1]])
+    np.testing.assert_array_equal(extract_path(dist, passable, (1, 1)), [[1, 1]])
+
+
+@pytest.mark.parametrize(
+    ("path", "length"),
+    [
+        pytest.param([[0, 0]], 0.0, id="one-cell"),
+        pytest.param([[0, 0], [0, 1], [0, 2]], 2.0, id="straight"),
+        pytest.param([[0, 0], [1, 1]], math.sqrt(2), id="diagonal"),
+        pytest.param([[0, 0], [0, 1], [1, 2], [2, 2], [1, 1]], 2 + 2 * math.sqrt(2), id="mixed"),
+        pytest.param(np.zeros((0, 2)), 0.0, id="empty"),
+    ],
+)
+def test_step_lengths(path, length: float) -> None:
+    assert step_lengths(np.asarray(path)) == pytest.approx(length)
+
+
+def test_cell_codes_grow_with_knowledge() -> None:
+    # the union of two beliefs is their element-wise maximum: the codes must be ordered
+    assert (int(UNKNOWN), int(FREE), int(OCCUPIED)) == (0, 1, 2)

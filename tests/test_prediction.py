@@ -1,0 +1,143 @@
+"""worldsim.prediction: forward prediction on hand-made team views (exact coordinates) and
+the gain map against a brute-force disk count."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from worldsim.grid import FREE, OCCUPIED, UNKNOWN
+from worldsim.prediction import TeamView, gain_map, predict_positions, predicted_gains
+
+pytestmark = pytest.mark.timeout(60)
+
+SHAPE = (20, 14)
+S = 1 / math.sqrt(2)
+
+
+def view(pos, paths=None, alive=None) -> TeamView:
+    pos = np.asarray(pos, np.int32)
+    if paths is None:
+        paths = [p[None] for p in pos]
+    paths = tuple(np.asarray(p, np.int32).reshape(-1, 2) for p in paths)
+    n = len(pos)
+    alive = np.ones(n, bool) if alive is None else np.asarray(alive, bool)
+    return TeamView(pos, paths, np.zeros(n, np.int32), alive)
+
+
+def line_view() -> TeamView:
+    """Robot 0 (deciding) at (5, 0); robot 1 walks (5, 2) -> (5, 8); robot 2 rests at (5, 4).
+    The team centroid is (5, 2)."""
+    return view(
+        [[5, 0], [5, 2], [5, 4]],
+        [[[5, 0]], [[5, c] for c in range(2, 9)], [[5, 4]]],
+    )
+
+
+@pytest.mark.parametrize(
+    ("ticks", "robot1", "robot2"),
+    [
+        pytest.param(0, (5, 2), (5, 4), id="T0-now"),
+        pytest.param(3, (5, 5), (5, 7), id="T3-on-path"),
+        pytest.param(6, (5, 8), (5, 10), id="T6-path-end"),
+        pytest.param(8, (5, 10), (5, 12), id="T8-extrapolated"),
+        pytest.param(10, (5, 12), (5, 13), id="T10-clipped-to-map"),
+    ],
+)
+def test_straight_path_and_extrapolation(ticks: int, robot1, robot2) -> None:
+    goal = np.array([[9, 1]])
+    out = predict_positions(line_view(), 0, goal, np.array([ticks]), SHAPE)
+    assert out.shape == (1, 3, 2) and out.dtype == np.float64
+    np.testing.assert_array_equal(out[0, 0], [9, 1])  # the decider sits on its candidate
+    np.testing.assert_allclose(out[0, 1], robot1, atol=1e-12)
+    np.testing.assert_allclose(out[0, 2], robot2, atol=1e-12)
+
+
+def test_extrapolation_is_away_from_the_centroid_diagonally() -> None:
+    # centroid of (4,4), (8,8), (0,0) is (4,4): robot 1 drifts along +(1,1)/sqrt2, robot 2
+    # along -(1,1)/sqrt2 and is clipped at the map's corner
+    v = view([[4, 4], [8, 8], [0, 0]])
+    out = predict_positions(v, 0, np.array([[4, 5]]), np.array([3]), SHAPE)
+    np.testing.assert_allclose(out[0, 1], [8 + 3 * S, 8 + 3 * S], atol=1e-12)
+    np.testing.assert_allclose(out[0, 2], [0, 0], atol=1e-12)
+
+
+def test_robot_at_the_centroid_stays_put() -> None:
+    v = view([[2, 2], [4, 4], [6, 6]])
+    out = predict_positions(v, 2, np.array([[6, 7]]), np.array([2]), SHAPE)
+    np.testing.assert_allclose(out[0, 1], [4, 4])
+    np.testing.assert_allclose(out[0, 0], [2 - 2 * S, 2 - 2 * S], atol=1e-12)
+    np.testing.assert_array_equal(out[0, 2], [6, 7])
+
+
+def test_dead_robots_do_not_pull_the_centroid() -> None:
+    # living: (5,0) and (5,4) -> centroid (5,2); the dead robot 2 at (19,13) is left out
+    v = view([[5, 0], [5, 4], [19, 13]], alive=[True, True, False])
+    out = predict_positions(v, 0, np.array([[5, 1]]), np.array([2]), SHAPE)
+    np.testing.assert_allclose(out[0, 1], [5, 6], atol=1e-12)
+
+
+def test_each_candidate_is_its_own_formation() -> None:
+    v = view([[5, 0], [5, 2], [5, 4]], [[[5, 0]], [[5, c] for c in range(2, 9)], [[5, 4]]])
+    goals = np.array([[1, 1], [2, 2], [3, 3]])
+    out = predict_positions(v, 0, goals, np.array([7, 8, 10]), SHAPE)  # all past the end
+    assert out.shape == (3, 3, 2)
+    np.testing.assert_array_equal(out[:, 0], goals)
+    np.testing.assert_allclose(out[:, 1], [[5, 9], [5, 10], [5, 12]], atol=1e-12)
+    np.testing.assert_allclose(out[:, 2], [[5, 11], [5, 12], [5, 13]], atol=1e-12)
+
+
+def test_mixed_ticks_keep_on_path_positions() -> None:
+    out = predict_positions(line_view(), 0, np.array([[9, 1], [9, 2]]), np.array([3, 10]), SHAPE)
+    np.testing.assert_allclose(out[0, 1], [5, 5])  # T=3 is still on robot 1's path
+    np.testing.assert_allclose(out[1, 1], [5, 12])
+
+
+# --- gains ----------------------------------------------------------------------------
+
+
+def gains_ref(belief: np.ndarray, radius: float) -> np.ndarray:
+    h, w = belief.shape
+    unknown = np.argwhere(belief == UNKNOWN)
+    out = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            d2 = ((unknown - [r, c]) ** 2).sum(axis=1)
+            out[r, c] = np.count_nonzero(d2 <= radius * radius)
+    return out
+
+
+def test_gain_map_hand_drawn() -> None:
+    belief = np.full((7, 7), FREE, np.uint8)
+    belief[0:3, 0:3] = UNKNOWN  # a 3x3 unknown block in the corner
+    belief[6, 6] = OCCUPIED
+    g1 = gain_map(belief, 1.0)  # a plus-shaped disk of 5 cells
+    assert g1[1, 1] == pytest.approx(5)
+    assert g1[0, 0] == pytest.approx(3)
+    assert g1[3, 1] == pytest.approx(1)
+    assert g1[3, 3] == pytest.approx(0)
+    assert g1[6, 6] == pytest.approx(0), "occupied cells are not unknown"
+    g15 = gain_map(belief, 1.5)  # the full 3x3 square
+    assert g15[1, 1] == pytest.approx(9)
+    assert g15[3, 3] == pytest.approx(1)
+    assert g15[3, 2] == pytest.approx(2)
+    assert gain_map(np.full((7, 7), FREE, np.uint8), 3.0).max() == pytest.approx(0)
+
+
+@pytest.mark.parametrize(("seed", "radius"), [(0, 2.0), (1, 3.5), (2, 10.0), (3, 6.0)])
+def test_gain_map_matches_disk_count(seed: int, radius: float) -> None:
+    rng = np.random.default_rng(seed)
+    belief = rng.integers(0, 3, size=(25, 30)).astype(np.uint8)
+    g = gain_map(belief, radius)
+    assert g.shape == belief.shape and g.dtype == np.float32
+    np.testing.assert_allclose(g, gains_ref(belief, radius), atol=1e-3)
+
+
+def test_predicted_gains_rounds_and_clips() -> None:
+    gains = np.arange(20, dtype=np.float32).reshape(4, 5)
+    forms = np.array([[[0.0, 0.0], [2.4, 3.6], [-3.0, 9.0], [3.0, 4.0]]])
+    out = predicted_gains(gains, forms)
+    assert out.shape == (1, 4)
+    np.testing.assert_array_equal(out[0], [0, gains[2, 4], gains[0, 4], gains[3, 4]])

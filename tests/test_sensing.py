@@ -1,0 +1,280 @@
+"""worldsim.sensing: the compiled lidar scan against a per-ray pure-Python walk, and tiny
+hand-drawn scenes with the expected hits and shadows."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from worldsim.config import SensorConfig
+from worldsim.grid import FREE, OCCUPIED, UNKNOWN
+from worldsim.sensing import RAY_STEP, ray_cells, ray_table, scan_into
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def walk_ref(occupied: np.ndarray, r0: int, c0: int, sensor: SensorConfig) -> dict:
+    """The slow twin: {cell: code} a robot at (r0, c0) sees. Each ray steps t = 0.25, 0.5, ...
+    up to the range; it stops at the map edge or after its first occupied cell."""
+    h, w = occupied.shape
+    seen = {(r0, c0): int(FREE)}
+    for k in range(sensor.n_rays):
+        a = 2.0 * math.pi * k / sensor.n_rays
+        s = 1
+        while s * 0.25 <= sensor.range + 1e-9:
+            t = s * 0.25
+            r = r0 + math.floor(0.5 + t * math.sin(a))
+            c = c0 + math.floor(0.5 + t * math.cos(a))
+            s += 1
+            if not (0 <= r < h and 0 <= c < w):
+                break
+            if occupied[r, c]:
+                seen[(r, c)] = int(OCCUPIED)
+                break
+            seen[(r, c)] = int(FREE)
+    return seen
+
+
+def scan(occupied: np.ndarray, pos, sensor: SensorConfig, beliefs=None, who=None):
+    pos = np.asarray(pos, np.int32).reshape(-1, 2)
+    h, w = occupied.shape
+    if beliefs is None:
+        beliefs = np.zeros((len(pos), h, w), np.uint8)
+    team = np.maximum.reduce(beliefs, axis=0) if len(beliefs) else np.zeros((h, w), np.uint8)
+    new = scan_into(occupied, beliefs, team, pos, ray_table(sensor), who)
+    return beliefs, team, new
+
+
+def art(text: str) -> tuple[np.ndarray, dict[str, tuple[int, int]]]:
+    rows = [line.strip() for line in text.strip().splitlines()]
+    occ = np.array([[ch == "#" for ch in row] for row in rows], dtype=bool)
+    marks = {ch: (r, c) for r, row in enumerate(rows) for c, ch in enumerate(row) if ch.isalpha()}
+    return occ, marks
+
+
+def codes(text: str) -> np.ndarray:
+    """Expected belief: '?' unknown, '.' free, '#' occupied."""
+    table = {"?": UNKNOWN, ".": FREE, "#": OCCUPIED}
+    rows = [line.strip() for line in text.strip().splitlines()]
+    return np.array([[table[ch] for ch in row] for row in rows], dtype=np.uint8)
+
+
+# --- slow twin on random maps ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("seed", "sensor"),
+    [
+        pytest.param(s, cfg, id=f"seed{s}-r{cfg.range}-n{cfg.n_rays}")
+        for s, cfg in enumerate(
+            [
+                SensorConfig(10.0, 360),
+                SensorConfig(10.0, 360),
+                SensorConfig(6.5, 90),
+                SensorConfig(4.0, 8),
+                SensorConfig(7.3, 100),
+                SensorConfig(12.0, 720),
+                SensorConfig(3.0, 33),
+                SensorConfig(15.0, 500),
+            ]
+        )
+    ],
+)
+def test_scan_into_matches_per_ray_walk(seed: int, sensor: SensorConfig) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = rng.integers(20, 41, size=2)
+    occ = rng.random((h, w)) < rng.uniform(0.05, 0.35)
+    n = int(rng.integers(1, 6))
+    free = np.argwhere(~occ)
+    pos = free[rng.choice(len(free), size=n, replace=False)]
+    pos[0] = [0, int(rng.integers(0, w))]  # one robot on the map's edge
+    occ[tuple(pos[0])] = False
+    truth = np.where(occ, OCCUPIED, FREE).astype(np.uint8)
+    # prior beliefs: each robot already knows a random, true part of the map
+    prior = np.where(rng.random((n, h, w)) < 0.3, truth[None], UNKNOWN).astype(np.uint8)
+    team_prior = np.maximum.reduce(prior, axis=0)
+
+    beliefs, team, new = scan(occ, pos, sensor, prior.copy())
+
+    expect = prior.copy()
+    for i in range(n):
+        for (r, c), code in walk_ref(occ, int(pos[i, 0]), int(pos[i, 1]), sensor).items():
+            if expect[i, r, c] == UNKNOWN:
+                expect[i, r, c] = code
+    np.testing.assert_array_equal(beliefs, expect)
+    np.testing.assert_array_equal(team, np.maximum(team_prior, np.maximum.reduce(expect, axis=0)))
+    # the returned rows are exactly the cells unknown to that robot before the scan
+    assert new.dtype == np.int32 and new.shape[1] == 4
+    got = sorted(map(tuple, new.tolist()))
+    assert len(got) == len(set(got)), "a cell is reported new to a robot only once"
+    want = sorted(
+        (i, int(r), int(c), int(expect[i, r, c]))
+        for i in range(n)
+        for r, c in np.argwhere((prior[i] == UNKNOWN) & (expect[i] != UNKNOWN))
+    )
+    assert got == want
+    assert len(want) > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_scan_only_the_robots_named_in_who(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    occ = rng.random((30, 30)) < 0.2
+    free = np.argwhere(~occ)
+    pos = free[rng.choice(len(free), size=4, replace=False)]
+    sensor = SensorConfig(8.0, 180)
+    who = np.array([1, 3])
+    beliefs, team, new = scan(occ, pos, sensor, who=who)
+    assert set(new[:, 0].tolist()) == {1, 3}
+    assert (beliefs[[0, 2]] == UNKNOWN).all()
+    for i in (1, 3):
+        seen = walk_ref(occ, int(pos[i, 0]), int(pos[i, 1]), sensor)
+        known = {tuple(map(int, rc)) for rc in np.argwhere(beliefs[i] != UNKNOWN)}
+        assert known == set(seen)
+    np.testing.assert_array_equal(team, np.maximum(beliefs[1], beliefs[3]))
+
+
+def test_rescan_reports_nothing_new() -> None:
+    occ = np.zeros((15, 15), bool)
+    occ[7, 3:12] = True
+    pos = np.array([[3, 7], [11, 7]])
+    beliefs, team, first = scan(occ, pos, SensorConfig(6.0, 360))
+    assert len(first) > 0
+    before = beliefs.copy(), team.copy()
+    again = scan_into(occ, beliefs, team, pos, ray_table(SensorConfig(6.0, 360)))
+    assert again.shape == (0, 4)
+    np.testing.assert_array_equal(beliefs, before[0])
+    np.testing.assert_array_equal(team, before[1])
+
+
+def test_ray_cells_are_distinct_consecutive_and_within_range() -> None:
+    for k in range(64):
+        a = 2 * math.pi * k / 64
+        cells = ray_cells(a, 7.0)
+        assert (0, 0) not in cells
+        assert len(cells) == len(set(cells))
+        prev = (0, 0)
+        for cell in cells:
+            assert max(abs(cell[0] - prev[0]), abs(cell[1] - prev[1])) == 1, "rays leave no hole"
+            assert math.hypot(*cell) <= 7.0 + 0.5 * math.sqrt(2)
+            prev = cell
+    assert ray_cells(0.0, 3.0) == [(0, 1), (0, 2), (0, 3)]
+    assert ray_cells(math.pi / 2, 2.0) == [(1, 0), (2, 0)]
+    assert RAY_STEP == 0.25
+
+
+def test_ray_table_is_read_only_and_cached() -> None:
+    t = ray_table(SensorConfig(5.0, 64))
+    assert t is ray_table(SensorConfig(5.0, 64))
+    assert t.offsets.shape[0] == 64 and t.lengths.shape == (64,)
+    with pytest.raises(ValueError):
+        t.offsets[0, 0, 0] = 99
+    assert [0, 0] in t.disk.tolist()
+
+
+# --- hand-drawn scenes ----------------------------------------------------------------
+
+OCCLUSION = """
+.........
+.........
+R...#....
+.........
+.........
+"""
+OCCLUSION_SEEN = """
+.........
+.........
+....#????
+.........
+.........
+"""
+
+PILLAR_IN_ROOM = """
+#######
+#.....#
+#..#..#
+#..R..#
+#.....#
+#######
+"""
+# the pillar right above the robot is hit; it shadows the three cells behind it (a ray only
+# leaves the robot's column through a diagonal, which then never bends back) and the wall
+PILLAR_SEEN = """
+##???##
+#.???.#
+#..#..#
+#.....#
+#.....#
+#######
+"""
+
+RANGE_TWO_OPEN = """
+.......
+.......
+.......
+...R...
+.......
+.......
+.......
+"""
+RANGE_TWO_SEEN = """
+???????
+??...??
+?.....?
+?.....?
+?.....?
+??...??
+???????
+"""
+EIGHT_RAYS_SEEN = """
+???.???
+?.?.?.?
+??...??
+.......
+??...??
+?.?.?.?
+???.???
+"""
+
+EDGE_ROBOT = """
+R..
+...
+"""
+EDGE_ROBOT_SEEN = """
+...
+...
+"""
+
+
+@pytest.mark.parametrize(
+    ("drawing", "sensor", "expected"),
+    [
+        pytest.param(OCCLUSION, SensorConfig(10.0, 360), OCCLUSION_SEEN, id="shadow-behind-wall"),
+        pytest.param(
+            RANGE_TWO_OPEN, SensorConfig(2.0, 360), RANGE_TWO_SEEN, id="range-2-disk-no-corners"
+        ),
+        pytest.param(RANGE_TWO_OPEN, SensorConfig(3.0, 8), EIGHT_RAYS_SEEN, id="eight-rays-star"),
+        pytest.param(PILLAR_IN_ROOM, SensorConfig(10.0, 360), PILLAR_SEEN, id="pillar-shadow"),
+        pytest.param(EDGE_ROBOT, SensorConfig(5.0, 360), EDGE_ROBOT_SEEN, id="robot-in-corner"),
+    ],
+)
+def test_hand_drawn_scans(drawing: str, sensor: SensorConfig, expected: str) -> None:
+    occ, marks = art(drawing)
+    beliefs, team, new = scan(occ, [marks["R"]], sensor)
+    np.testing.assert_array_equal(beliefs[0], codes(expected))
+    np.testing.assert_array_equal(team, codes(expected))
+    assert len(new) == np.count_nonzero(codes(expected))
+
+
+def test_two_robots_see_round_the_wall_together() -> None:
+    occ, _ = art(OCCLUSION)
+    beliefs, team, new = scan(occ, [(2, 0), (2, 8)], SensorConfig(10.0, 360))
+    assert beliefs[0][2, 5] == UNKNOWN and beliefs[1][2, 5] == FREE
+    assert beliefs[1][2, 3] == UNKNOWN and beliefs[0][2, 3] == FREE
+    assert (team == np.where(occ, OCCUPIED, FREE)).all()
+    # robot 1 reports (2, 5) as new; the team map got it from robot 1 even though robot 0
+    # scanned first and could not see it
+    assert [1, 2, 5, int(FREE)] in new.tolist()
+    assert [0, 2, 5, int(FREE)] not in new.tolist()
