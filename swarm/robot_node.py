@@ -78,6 +78,8 @@ class RobotOptions:
     """Decider spec; '' = what the world's config says for this robot, else the default."""
     join_timeout: float = 30.0
     lease_ms: int = 1000
+    recorder: object | None = None
+    """A robot recorder (deploy.recording) or None."""
 
 
 class RobotNode:
@@ -164,6 +166,8 @@ class RobotNode:
         self.tick = msg.tick
         mem.alive = alive
         mem.observe(msg.tick, msg.pose, msg.path_idx, cells, codes)
+        if self.opts.recorder is not None:
+            self.opts.recorder.observe(msg.tick, mem.belief, mem.remaining(), msg.pose)
         self.peers = msg.peers
         peers = frozenset(p for p, _ in msg.peers)
         full = bool(peers - self.prev_peers) or msg.tick == 0
@@ -249,6 +253,9 @@ class RobotNode:
                 d = decide(kn, self.cfg, self.decider, self.rng)
             self.last_decision = d
             self.mem.set_path(req.tick, d.path)
+            if self.opts.recorder is not None:
+                probs = getattr(self.decider, "last_probs", None)
+                self.opts.recorder.decision(req.tick, d, probs)
             self._send(pub_tx, "plan", req.tick, encode(RadioPlan(tick=req.tick, robot=self.id, path=d.path.astype(np.int32))))
             plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=d.path.astype(np.int32),
                         goal=(int(d.goal[0]), int(d.goal[1])), index=int(d.index), idle=bool(d.idle), digest=digest)

@@ -68,6 +68,8 @@ class WorldOptions:
     """Seconds to wait for a robot's answer in lockstep before giving up on it."""
     lease_ms: int = 1000
     deciders: dict[int, str] = field(default_factory=dict)
+    recorder: object | None = None
+    """A world recorder (deploy.recording) or None: logging is an adapter, off by default."""
 
 
 class RunFailed(RuntimeError):
@@ -259,11 +261,11 @@ class WorldNode:
             if st.alive[i] and i not in self.live:
                 self.st = st = engine.kill(st, self.world, i)
                 self.lost.append((st.tick, i))
-                self.events.append({"tick": st.tick, "event": "robot lost", "robot": i})
+                self._event(st.tick, f"robot {i} lost", "WARN")
                 log.warning("robot %d lost at tick %d", i, st.tick)
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)
-            self.events.append({"tick": st.tick, "event": "leader goto", "goal": list(self.pending_goto)})
+            self._event(st.tick, f"leader goto row {self.pending_goto[0]} col {self.pending_goto[1]}")
             self.pending_goto = None
 
     def _send_tick(self, decide_mask: np.ndarray | None = None) -> None:
@@ -327,8 +329,20 @@ class WorldNode:
             await self._wait(0.05)
         return True
 
+    def _record_tick(self) -> None:
+        rec = self.opts.recorder
+        if rec is not None:
+            rec.tick(self.st, self.world, self.hops_at.get(self.st.tick))
+
     def _publish_metrics(self) -> None:
         st = self.st
+        prev = getattr(self, "_prev_connected", True)
+        if prev and not st.connected:
+            self._event(st.tick, f"comm graph split into {len(set(st.comp[st.comp >= 0].tolist()))} components", "WARN")
+        elif not prev and st.connected:
+            self._event(st.tick, "comm graph connected again")
+        self._prev_connected = st.connected
+        self._record_tick()
         alive = st.alive
         hm = self.hops_at.get(st.tick)
         peers = float(((hm > 0).sum(axis=1)[alive]).mean()) if hm is not None and alive.any() else 0.0
@@ -377,6 +391,11 @@ class WorldNode:
             self._route([self.inbox.states.pop((t, i)) for i in expect if (t, i) in self.inbox.states], t)
         return False
 
+    def _event(self, tick: int, text: str, level: str = "INFO") -> None:
+        self.events.append({"tick": tick, "level": level, "text": text})
+        if self.opts.recorder is not None:
+            self.opts.recorder.event(tick, text, level)
+
     def _alive_ids(self) -> list[int]:
         return [int(i) for i in np.nonzero(self.st.alive)[0] if int(i) in self.live]
 
@@ -417,7 +436,7 @@ class WorldNode:
         empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
         d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)
-        self.events.append({"tick": st.tick, "event": "decision", "robot": i, "goal": list(plan.goal)})
+        self._event(st.tick, f"robot {i} decided: goal {tuple(plan.goal)}" + (" (idle)" if plan.idle else ""), "DEBUG")
 
     # --- realtime -----------------------------------------------------------------------
 
