@@ -282,8 +282,12 @@ class RobotNode:
             if s.kind == "put":
                 seen = True
             elif seen:
-                self.world_lost = True
-                self.done.set()
+                # the world says "done" on its clock just before it leaves: give it a moment
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.done.wait(), 0.5)
+                if not self.done.is_set():
+                    self.world_lost = True
+                    self.done.set()
                 return
 
     def status(self) -> RobotStatus:

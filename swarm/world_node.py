@@ -46,7 +46,7 @@ from worldsim import engine
 from worldsim.comm import adjacency, hops
 from worldsim.decision import Candidates, Decision
 from worldsim.metrics import EpisodeMetrics
-from worldsim.runner import episode_metrics
+from worldsim.runner import Trajectory, episode_metrics
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +105,7 @@ class WorldNode:
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
+        self.traj = Trajectory()
 
     # --- plumbing -----------------------------------------------------------------------
 
@@ -215,6 +216,7 @@ class WorldNode:
                 if self.st is not None:
                     with contextlib.suppress(Exception):
                         self.pub_clock.put(encode(Clock(tick=self.st.tick, phase="end", done=True)))
+                    await asyncio.sleep(0.1)  # the clock's "done" reaches the robots first
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
@@ -297,7 +299,10 @@ class WorldNode:
             self.counters.inc("sent")
 
     def _route(self, dgrams: list[Datagram], tick: int) -> None:
-        """Deliver datagrams sent at ``tick`` along that tick's comm graph, one batch per robot."""
+        """Deliver datagrams sent at ``tick`` along that tick's comm graph, one batch per robot.
+
+        In lockstep the delivery belongs to ``tick`` (it happens before any later decision),
+        so the batch and each datagram's ``rx_tick`` carry ``tick``."""
         hm = self.hops_at.get(tick)
         if hm is None:
             return
@@ -311,10 +316,10 @@ class WorldNode:
                     continue
                 per[j].append(
                     Datagram(src=d.src, dst=d.dst, seq=d.seq, tick=d.tick, kind=d.kind, body=d.body,
-                             hops=int(hm[d.src, j]), rx_tick=st.tick)
+                             hops=int(hm[d.src, j]), rx_tick=tick)
                 )
         for j, items in per.items():
-            self.pubs["rx"][j].put(encode(RxBatch(tick=st.tick, robot=j, datagrams=tuple(items))))
+            self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items))))
             self.rx_seq[j] += 1
             self.counters.inc("sent")
 
@@ -342,6 +347,9 @@ class WorldNode:
         elif not prev and st.connected:
             self._event(st.tick, "comm graph connected again")
         self._prev_connected = st.connected
+        if not self.traj.pos or len(self.traj.pos) <= st.tick:
+            self.traj.pos.append(st.pos.copy())
+            self.traj.connected.append(bool(st.connected))
         self._record_tick()
         alive = st.alive
         hm = self.hops_at.get(st.tick)
@@ -436,6 +444,7 @@ class WorldNode:
         empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
         d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)
+        self.traj.decisions.append((st.tick, i, int(plan.goal[0]), int(plan.goal[1]), int(plan.index)))
         self._event(st.tick, f"robot {i} decided: goal {tuple(plan.goal)}" + (" (idle)" if plan.idle else ""), "DEBUG")
 
     # --- realtime -----------------------------------------------------------------------

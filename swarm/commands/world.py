@@ -23,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="lockstep (deterministic) or realtime")
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second in realtime mode (default 10)")
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
+    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
     p.add_argument("--ready-timeout", type=float, default=30.0, help="seconds to wait for the robots (default 30)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
@@ -88,5 +89,9 @@ def run(args: argparse.Namespace) -> int:
         }
         if args.json:
             write_json(args.json, payload)
+        if args.trajectory and node.traj.pos:
+            import numpy as np
+
+            np.savez_compressed(args.trajectory, **node.traj.as_arrays())
         Console(stderr=True).print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status

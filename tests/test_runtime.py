@@ -1,0 +1,136 @@
+"""Multi-process runtime tests: a world node and robot processes over Zenoh on loopback.
+
+Every process is started by the test and ended by PID (see runtime_helpers.Procs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime_helpers import Procs, endpoint, read_json
+from worldsim.baselines import make_decider
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
+
+SMALL = ["--map", "random", "--size", "40", "--seed", "2", "--robots", "3", "--max-ticks", "400", "--decider", "greedy-conn"]
+
+
+def _team(procs: Procs, run: str, ep: str, n: int, world_args: list[str], robot_args: dict[int, list[str]] | None = None):
+    procs.start("world", "world", *world_args, "--run", run, "--listen", ep, "--ready-timeout", "60")
+    for i in range(n):
+        procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep, *(robot_args or {}).get(i, []))
+
+
+def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path):
+    out, traj = tmp_path / "m.json", tmp_path / "t.npz"
+    with Procs(tmp_path) as procs:
+        _team(procs, "lock1", endpoint(), 3, [*SMALL, "--json", str(out), "--trajectory", str(traj)])
+        assert procs.wait("world", 90) == 0, procs.log("world")
+        for i in range(3):
+            assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+    dist = read_json(out)
+    got = np.load(traj)
+    grid = make_map("random", seed=2, size=40)
+    cfg = EpisodeConfig(n_robots=3, max_ticks=400)
+    ref = run_episode(grid, cfg, make_decider("greedy-conn"), seed=2, record=True)
+    want = ref.trajectory.as_arrays()
+    ticks = len(want["pos"])
+    assert ticks > 30, "the episode must be long enough to compare"
+    assert got["pos"].shape == want["pos"].shape
+    for t in range(ticks):  # tick by tick, so a failure names the first differing tick
+        assert (got["pos"][t] == want["pos"][t]).all(), f"positions differ at tick {t}"
+    assert (got["decisions"] == want["decisions"]).all()
+    assert (got["connected"] == want["connected"]).all()
+    m, r = dist["metrics"], ref.metrics
+    for key in ("ticks", "decisions", "comm_ratio", "coverage", "max_distance", "disconnections", "done_reason"):
+        assert m[key] == getattr(r, key), key
+    assert dist["counters"]["digest_mismatch"] == 0
+    assert dist["counters"]["dropped_malformed"] == 0
+
+
+# --- the radio medium enforces the comm graph ----------------------------------------------
+
+FAKE = str(__import__("pathlib").Path(__file__).with_name("fake_robot.py"))
+
+
+def _open_map(tmp_path):
+    g = np.zeros((30, 70), bool)
+    g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = True
+    p = tmp_path / "open.npy"
+    np.save(p, g)
+    return p
+
+
+def _scripted_run(tmp_path, scripts: dict[int, list], ticks: int, rho: float = 10.0):
+    import json
+    import subprocess
+    import sys
+
+    from worldsim.comm import adjacency, hops
+    from worldsim.config import CommConfig
+
+    mp = _open_map(tmp_path)
+    ep = endpoint()
+    traj = tmp_path / "t.npz"
+    n = len(scripts)
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", str(mp), "--robots", str(n), "--rho", str(rho), "--pacing", "off",
+                    "--max-ticks", str(ticks), "--run", "medium", "--listen", ep, "--trajectory", str(traj))
+        fakes = []
+        for i, script in scripts.items():
+            fakes.append(subprocess.Popen([sys.executable, FAKE, "--id", str(i), "--run", "medium", "--connect", ep,
+                                           "--script", json.dumps(script), "--out", str(tmp_path / f"rx{i}.jsonl")],
+                                          stdin=subprocess.DEVNULL, start_new_session=True))
+        try:
+            assert procs.wait("world", 90) == 0, procs.log("world")
+            for f in fakes:
+                assert f.wait(timeout=15) == 0
+        finally:
+            for f in fakes:
+                if f.poll() is None:
+                    f.kill()
+                    f.wait(timeout=5)
+    pos = np.load(traj)["pos"]
+    heard = {i: [json.loads(x) for x in (tmp_path / f"rx{i}.jsonl").read_text().splitlines()] for i in scripts}
+    expect = [hops(adjacency(p, CommConfig(rho=rho))) for p in pos]
+    return pos, heard, expect
+
+
+def _check_medium(pos, heard, expect):
+    """Every state datagram sent at tick t reached exactly the robots in the sender's
+    component at t, with the graph distance as hop count (multi-hop counts)."""
+    n = len(heard)
+    for t in range(len(pos) - 1):
+        for j in range(n):
+            got = {(d["src"], d["hops"]) for d in heard[j] if d["kind"] == "state" and d["sent"] == t}
+            want = {(i, int(expect[t][i, j])) for i in range(n) if i != j and expect[t][i, j] > 0}
+            assert got == want, f"tick {t}: robot {j} heard {sorted(got)}, its component is {sorted(want)}"
+
+
+def test_chain_a_hears_c_through_b_and_not_once_b_leaves(tmp_path):
+    # A stays; B sits 8 cells east of A; C 16 cells east (in range of B only); then B leaves.
+    scripts = {0: [[14, 34, 300]], 1: [[14, 42, 40], [2, 42, 300]], 2: [[14, 50, 300]]}
+    pos, heard, expect = _scripted_run(tmp_path, scripts, ticks=90)
+    _check_medium(pos, heard, expect)
+    a_from_c = [d for d in heard[0] if d["src"] == 2 and d["kind"] == "state"]
+    two_hop = [d["sent"] for d in a_from_c if d["hops"] == 2]
+    assert len(two_hop) >= 10, "A must hear C through B (2 hops) while the chain stands"
+    last = max(d["sent"] for d in a_from_c)
+    b_gone = next(t for t in range(len(pos)) if t > 20 and expect[t][0, 1] < 0)
+    assert last < b_gone <= len(pos) - 10, "A stops hearing C once B has moved away"
+
+
+def test_out_of_range_probe_hears_nothing_then_hears_within_one_tick(tmp_path):
+    # robots 0 and 1 stay; the probe (2) walks far east, waits, then walks back
+    scripts = {0: [[14, 34, 300]], 1: [[14, 34, 300]], 2: [[14, 66, 25], [14, 36, 300]]}
+    pos, heard, expect = _scripted_run(tmp_path, scripts, ticks=110)
+    _check_medium(pos, heard, expect)
+    out = [t for t in range(len(pos)) if expect[t][2, 0] < 0]
+    assert len(out) >= 20, "the probe must spend a while out of range"
+    back = next(t for t in range(out[-1], len(pos)) if expect[t][2, 0] > 0)
+    from_team = [d for d in heard[2] if d["src"] in (0, 1) and d["kind"] == "state"]
+    assert not [d for d in from_team if out[0] <= d["sent"] <= out[-1]], "nothing heard while out of range"
+    assert any(d["sent"] == back and d["tick"] == back for d in from_team), "heard on the first tick in range"
