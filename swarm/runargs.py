@@ -6,7 +6,13 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from deploy.config import RunConfig, check_robot_ids, load_toml, parse_policy_overrides, run_config_from_dict
+from deploy.config import (
+    RunConfig,
+    check_robot_ids,
+    load_toml,
+    parse_policy_overrides,
+    run_config_from_dict,
+)
 from worldsim.errors import InputError
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from runtime_helpers import Procs, endpoint, read_json
+
 from worldsim.baselines import make_decider
 from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map

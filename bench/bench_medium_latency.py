@@ -1,0 +1,331 @@
+"""Radio-medium forwarding latency: robot tx → medium → peer rx, over Zenoh on loopback.
+
+Processes: a Zenoh router, a world-like forwarder (subscribes ``radio/*/tx``, decodes the
+:class:`~swarm.messages.Datagram`, routes it through :class:`~swarm.medium.Medium` with a
+2-robot hop matrix, publishes a one-datagram :class:`~swarm.messages.RxBatch` on
+``radio/<dst>/rx``) and two robot client processes: robot 0 sends ``--n`` datagrams paced
+``--interval-ms`` apart, robot 1 receives them through :class:`~swarm.transport.AsyncSubscriber`
+and computes ``rx time - tx time`` (``time.monotonic_ns``, one clock for all processes on
+one host). Setups:
+
+* ``world_router``: the forwarder runs on the router's own session (the world node in
+  router mode, the design's default).
+* ``separate_router``: ``swarm router`` in its own process, the forwarder as a client.
+* ``direct``: robot 0 publishes straight to robot 1's key through the router — one Zenoh
+  hop, the floor under the medium's two hops.
+
+    python bench/bench_medium_latency.py [--n 2000] [--interval-ms 2] [--out reports]
+
+Writes ``<out>/bench_medium_latency.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import platform
+import signal
+import struct
+import sys
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from swarm import messages as m  # noqa: E402
+from swarm.keys import Keys  # noqa: E402
+from swarm.medium import Medium, MediumConfig, bfs_hops  # noqa: E402
+from swarm.transport import (  # noqa: E402
+    Router,
+    client_config,
+    declare_publisher,
+    declare_token,
+    loopback_endpoint,
+    open_session,
+    subscribe,
+    subscribe_liveliness,
+    wait_matching,
+)
+
+RUN = "bench"
+KEYS = Keys(RUN)
+SETUPS = ("world_router", "separate_router", "direct")
+WARMUP = 50
+ME = str(Path(__file__).resolve())
+
+
+# ---------------------------------------------------------------------------------------
+# robot roles (child processes)
+# ---------------------------------------------------------------------------------------
+
+
+async def _receiver(ep: str, n: int, idle_s: float, key: str) -> None:
+    lat_ns: list[int] = []  # send → receiver's Zenoh callback
+    loop_ns: list[int] = []  # send → the receiver's event loop has it
+    seqs: set[int] = set()
+    with open_session(client_config([ep])) as s, subscribe(s, key, maxsize=8192) as sub:
+        token = declare_token(s, KEYS.alive(1))
+        counters = m.Counters()
+        while len(lat_ns) < n:
+            try:
+                raw = await asyncio.wait_for(sub.get(), idle_s)
+            except TimeoutError:
+                break
+            now = raw.received_ns
+            now_loop = time.monotonic_ns()
+            batch = m.try_decode(raw.payload, (m.RxBatch, m.Datagram), counters)
+            if batch is None:
+                continue
+            dgs = batch.datagrams if isinstance(batch, m.RxBatch) else (batch,)
+            for dg in dgs:
+                (sent,) = struct.unpack("<q", dg.body[:8])
+                lat_ns.append(now - sent)
+                loop_ns.append(now_loop - sent)
+                seqs.add(dg.seq)
+        token.undeclare()
+        missing = sorted(set(range(n)) - seqs)
+        result = {
+            "lat_ns": lat_ns,
+            "loop_ns": loop_ns,
+            "missing_seqs": missing,
+            "counters": counters.as_dict(),
+            "queue": sub.counters,
+        }
+    sys.stdout.write(json.dumps(result) + "\n")
+
+
+def _sender(ep: str, n: int, interval_ms: float, key: str, pad: int, cc: str) -> None:
+    with open_session(client_config([ep])) as s:
+        pub = declare_publisher(s, key, congestion=cc, express=True)  # type: ignore[arg-type]
+        if not asyncio.run(wait_matching(pub, 10.0)):
+            raise SystemExit("sender: nobody subscribed to " + key)
+        time.sleep(0.2)
+        next_t = time.monotonic()
+        for seq in range(n):
+            body = struct.pack("<q", time.monotonic_ns()) + b"\x00" * pad
+            dg = m.Datagram(src=0, dst=1, seq=seq, tick=seq, kind="state", body=body)
+            if "rx" in key:  # direct: the robot 1 format, without a medium
+                pub.put(m.encode(m.RxBatch(tick=seq, robot=1, datagrams=(dg,))))
+            else:
+                pub.put(m.encode(dg))
+            next_t += interval_ms / 1000.0
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        time.sleep(0.2)
+        pub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------
+# forwarder (the world's radio medium) and orchestration
+# ---------------------------------------------------------------------------------------
+
+
+async def _forward(session: zenoh.Session, proc_ns: list[int], cc: str) -> None:
+    medium = Medium(MediumConfig(), np.random.default_rng(0))
+    hops = bfs_hops(np.array([[False, True], [True, False]]))
+    pubs = {
+        r: declare_publisher(session, KEYS.rx(r), congestion=cc, express=True)  # type: ignore[arg-type]
+        for r in (0, 1)
+    }
+    counters = m.Counters()
+    tick = 0
+    with subscribe(session, KEYS.robot_wildcard("tx"), maxsize=8192) as sub:
+        try:
+            while True:
+                raw = await sub.get()
+                t0 = time.monotonic_ns()
+                dg = m.try_decode(raw.payload, m.Datagram, counters, key=raw.key)
+                if dg is None or KEYS.parse(raw.key) != ("tx", dg.src):
+                    counters.inc("dropped_spoofed")
+                    continue
+                medium.submit(tick, dg, hops)
+                for receiver, out in medium.due(tick):
+                    batch = m.RxBatch(tick=tick, robot=receiver, datagrams=(out,))
+                    pubs[receiver].put(m.encode(batch))
+                tick += 1
+                proc_ns.append(time.monotonic_ns() - t0)
+        finally:
+            for p in pubs.values():
+                p.undeclare()
+
+
+@contextlib.asynccontextmanager
+async def _child(*args: str) -> AsyncIterator[asyncio.subprocess.Process]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, *args, cwd=REPO, stdout=asyncio.subprocess.PIPE
+    )
+    try:
+        yield proc
+    finally:
+        if proc.returncode is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            await proc.wait()
+
+
+async def _run_setup(setup: str, n: int, interval_ms: float, pad: int, cc: str) -> dict:
+    ep = loopback_endpoint()
+    proc_ns: list[int] = []
+    async with contextlib.AsyncExitStack() as stack:
+        if setup == "separate_router":
+            router_proc = await stack.enter_async_context(
+                _child("-m", "swarm", "router", "--listen", ep)
+            )
+            assert router_proc.stdout is not None
+            await asyncio.wait_for(router_proc.stdout.readline(), 15)  # "listening on ..."
+            session = stack.enter_context(open_session(client_config([ep])))
+        else:
+            session = stack.enter_context(Router([ep])).session
+        forwarder = None
+        if setup != "direct":
+            forwarder = asyncio.create_task(_forward(session, proc_ns, cc))
+        alive = stack.enter_context(subscribe_liveliness(session, KEYS.alive(1)))
+        rx_key = KEYS.rx(1)
+        receiver = await stack.enter_async_context(
+            _child(ME, "--role", "receiver", "--connect", ep, "--n", str(n), "--key", rx_key)
+        )
+        await asyncio.wait_for(alive.get(), 15)
+        await asyncio.sleep(0.3)  # let robot 1's subscription reach the router
+        tx_key = rx_key if setup == "direct" else KEYS.tx(0)
+        sender = await stack.enter_async_context(
+            _child(
+                ME, "--role", "sender", "--connect", ep, "--n", str(n),
+                "--interval-ms", str(interval_ms), "--key", tx_key, "--pad", str(pad),
+                "--congestion", cc,
+            )
+        )  # fmt: skip
+        assert receiver.stdout is not None
+        line = await asyncio.wait_for(receiver.stdout.readline(), 60 + n * interval_ms / 1000)
+        await asyncio.wait_for(sender.wait(), 30)
+        await asyncio.wait_for(receiver.wait(), 30)
+        if forwarder is not None:
+            forwarder.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await forwarder
+        if setup == "separate_router":
+            session.close()
+            os.kill(router_proc.pid, signal.SIGTERM)
+            await asyncio.wait_for(router_proc.wait(), 10)
+    result = json.loads(line)
+    lat = np.array(result["lat_ns"][WARMUP:], dtype=np.float64) / 1e3
+    loop = np.array(result["loop_ns"][WARMUP:], dtype=np.float64) / 1e3
+    row = {
+        "setup": setup,
+        "congestion": cc,
+        "sent": n,
+        "received": len(result["lat_ns"]),
+        "measured": int(lat.size),
+        "p50_us": float(np.percentile(lat, 50)),
+        "p90_us": float(np.percentile(lat, 90)),
+        "p99_us": float(np.percentile(lat, 99)),
+        "max_us": float(lat.max()),
+        "mean_us": float(lat.mean()),
+        "loop_p50_us": float(np.percentile(loop, 50)),
+        "loop_p99_us": float(np.percentile(loop, 99)),
+        "missing_seqs_first": result["missing_seqs"][:20],
+        "receiver_counters": result["counters"],
+        "receiver_queue": result["queue"],
+    }
+    if proc_ns:
+        p = np.array(proc_ns[WARMUP:], dtype=np.float64) / 1e3
+        row["forwarder_p50_us"] = float(np.percentile(p, 50))
+        row["forwarder_p99_us"] = float(np.percentile(p, 99))
+    return row
+
+
+def _markdown(report: dict) -> str:
+    lines = [
+        "# Radio medium forwarding latency",
+        "",
+        f"robot 0 tx → medium → robot 1 rx, Zenoh {report['zenoh']} on loopback, "
+        f"{report['n']} datagrams ({report['body_bytes']} B body) every "
+        f"{report['interval_ms']} ms, first {WARMUP} dropped; {report['cpus']} CPUs, "
+        f"Python {report['python']}. Times from `time.monotonic_ns` at send and in the "
+        "receiver's Zenoh callback.",
+        "",
+        "| setup | congestion | received | p50 µs | p90 µs | p99 µs | max µs "
+        "| in loop p50/p99 µs | forwarder p50/p99 µs |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in report["rows"]:
+        fwd = (
+            f"{r['forwarder_p50_us']:.0f} / {r['forwarder_p99_us']:.0f}"
+            if "forwarder_p50_us" in r
+            else "—"
+        )
+        lines.append(
+            f"| {r['setup']} | {r['congestion']} | {r['received']}/{r['sent']} | {r['p50_us']:.0f} | "
+            f"{r['p90_us']:.0f} | {r['p99_us']:.0f} | {r['max_us']:.0f} | "
+            f"{r['loop_p50_us']:.0f} / {r['loop_p99_us']:.0f} | {fwd} |"
+        )
+    lines += [
+        "",
+        "`world_router`: forwarder on the router's own session (world node in router mode). "
+        "`separate_router`: `swarm router` process + forwarder client (one more hop). "
+        "`direct`: robot to robot through the router, no medium (the floor). "
+        "Latency columns stop at the receiver's Zenoh callback; *in loop* stops when the "
+        "receiver's asyncio task has the sample (after the `call_soon_threadsafe` hand-over). "
+        "Forwarder time: decode + route + encode + put of one datagram. "
+        "`block`/`drop`: the publishers' congestion control (Zenoh's `put` default is drop, "
+        "which discards after `wait_before_drop` = 1 ms of a full link queue).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=2000)
+    p.add_argument("--interval-ms", type=float, default=2.0)
+    p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")
+    p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
+    p.add_argument("--congestion", nargs="+", default=["block", "drop"], choices=("block", "drop"))
+    p.add_argument("--out", type=Path, default=REPO / "reports")
+    p.add_argument("--role", choices=("receiver", "sender"), help=argparse.SUPPRESS)
+    p.add_argument("--connect", help=argparse.SUPPRESS)
+    p.add_argument("--key", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.role == "receiver":
+        asyncio.run(_receiver(args.connect, args.n, 5.0, args.key))
+        return 0
+    if args.role == "sender":
+        _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])
+        return 0
+    rows = []
+    for cc in args.congestion:
+        for setup in args.setups:
+            row = asyncio.run(_run_setup(setup, args.n, args.interval_ms, args.pad, cc))
+            print(
+                f"{setup} ({cc}): {row['received']}/{row['sent']} received, "
+                f"p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us",
+                flush=True,
+            )
+            rows.append(row)
+    report = {
+        "zenoh": "1.10.2",
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "n": args.n,
+        "interval_ms": args.interval_ms,
+        "body_bytes": 8 + args.pad,
+        "warmup_dropped": WARMUP,
+        "rows": rows,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "bench_medium_latency.json").write_text(json.dumps(report, indent=2) + "\n")
+    (args.out / "bench_medium_latency.md").write_text(_markdown(report))
+    print(f"wrote {args.out / 'bench_medium_latency.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,97 @@
+"""``swarm router``: a standalone Zenoh router (for runs that span several hosts).
+
+Runs until SIGINT or SIGTERM, then closes the router and exits 0. Prints one
+``listening on <endpoint>`` line per endpoint on stdout once it accepts connections.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from worldsim.errors import InputError
+
+NAME = "router"
+HELP = "run a standalone Zenoh router (multi-host)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to connect to, repeatable",
+    )
+    parser.add_argument(
+        "--lease-ms",
+        type=int,
+        default=2000,
+        help="link lease: a hung client is declared dead after this long (default 2000)",
+    )
+    parser.add_argument(
+        "--auth-dictionary",
+        type=Path,
+        metavar="FILE",
+        help="usrpwd dictionary file (lines user:password); clients must authenticate",
+    )
+    parser.add_argument(
+        "--acl",
+        type=Path,
+        metavar="FILE",
+        help="JSON file with zenoh's access_control section",
+    )
+
+
+def _load_acl(path: Path) -> dict[str, Any]:
+    try:
+        acl = json.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(f"cannot read ACL file {path}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"ACL file {path} is not JSON (line {exc.lineno}): fix it") from None
+    if not isinstance(acl, dict):
+        raise InputError(f"ACL file {path} must hold a JSON object (the access_control section)")
+    return acl
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm.transport import Router
+
+    listen = args.listen or ["tcp/0.0.0.0:7447"]
+    acl = _load_acl(args.acl) if args.acl is not None else None
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with Router(
+            listen,
+            connect=args.connect,
+            lease_ms=args.lease_ms,
+            dictionary_file=args.auth_dictionary,
+            access_control=acl,
+        ):
+            for endpoint in listen:
+                print(f"listening on {endpoint}", flush=True)
+            while not stop.wait(0.2):
+                pass
+        sys.stderr.write("swarm router: stopped\n")
+        return 0
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

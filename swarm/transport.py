@@ -1,0 +1,742 @@
+"""Zenoh plumbing: configs, sessions, an in-process router, and the asyncio bridge.
+
+Facts this module is built on (eclipse-zenoh 1.10.2, see ``shared/research.md``):
+
+* Config keys go in with ``insert_json5``; unknown keys raise. Multicast scouting is always
+  off here: endpoints are explicit (``tcp/127.0.0.1:PORT`` in tests).
+* ``zenoh.open`` with ``mode="router"`` runs a full router inside Python (no zenohd).
+  Clients behind a router work; peers do not relay for other peers. A router or peer
+  ``open()`` waits ``scouting/delay`` (500 ms by default) even with multicast off; the
+  configs here set it to 0 (open in ~1 ms).
+* Zenoh callbacks run on Zenoh's threads and their exceptions are swallowed. A ``put``
+  issued from inside a subscriber callback never arrived in a ping-pong test. So the
+  callbacks here only copy the key and the payload bytes into a thread-safe bounded queue
+  and wake the event loop with ``loop.call_soon_threadsafe``; all decoding, replying and
+  publishing happens on the loop (or another thread), never in a callback.
+* A queryable must reply on its own concrete key, not on the query's (wildcard) key
+  expression, or reply consolidation keeps only one of several robots' replies.
+* Liveliness: a SIGKILLed process's token is seen as DELETE within milliseconds (the TCP
+  link closes); a hung one only after ``transport/link/tx/lease`` (2000 ms here).
+
+Queue policies of :class:`SampleQueue` (and so of :class:`AsyncSubscriber`):
+
+* ``"fifo"``: bounded FIFO. When full, ``overflow="drop_oldest"`` (default) discards the
+  oldest queued item to make room — the freshest data wins, as in Zenoh's ``RingChannel``;
+  ``overflow="drop_newest"`` discards the arriving item (tail drop). Either way the drop is
+  counted (``counters["dropped_overflow"]``); the callback never blocks Zenoh.
+* ``"latest"``: a one-slot queue with drop-oldest: only the most recent item is kept.
+
+The bound holds even while the loop is blocked: items wait in the queue (a ``deque``
+under a lock), and at most one wake-up callback is pending on the loop at any time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import inspect
+import json
+import logging
+import re
+import socket
+import threading
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Self
+
+import zenoh
+
+from worldsim.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LEASE_MS = 2000
+DEFAULT_MAX_PAYLOAD = 1 << 20
+Overflow = Literal["drop_oldest", "drop_newest"]
+Policy = Literal["fifo", "latest"]
+
+_ENDPOINT_RE = re.compile(
+    r"(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>\d{1,5})"
+    r"(?P<meta>[?#].*)?"
+    r"|(?P<other>unixsock-stream|unixpipe|serial|vsock)/.+"
+)
+_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+
+
+# ---------------------------------------------------------------------------------------
+# Ports, endpoints, configs
+# ---------------------------------------------------------------------------------------
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (bind ``host:0``, read it, close)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    """``tcp/127.0.0.1:<port>`` (a fresh :func:`free_port` when ``port`` is None)."""
+    return f"tcp/127.0.0.1:{free_port() if port is None else port}"
+
+
+def validate_endpoint(endpoint: str) -> str:
+    """Return ``endpoint`` if it looks like a Zenoh locator, else raise :class:`InputError`."""
+    m = _ENDPOINT_RE.fullmatch(endpoint) if isinstance(endpoint, str) else None
+    if m is None or (m.group("port") is not None and int(m.group("port")) > 65535):
+        raise InputError(
+            f"bad endpoint {endpoint!r}: use <proto>/<host>:<port>, e.g. tcp/127.0.0.1:7447"
+        )
+    return endpoint
+
+
+def _short(exc: BaseException) -> str:
+    """One line of a ZError without the Rust source locations."""
+    text = _RUST_LOCATION.sub("", str(exc)).replace("\n", " ").strip()
+    return text[:300]
+
+
+def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise InputError(f"bad zenoh config {key}={value!r}: {_short(exc)}") from None
+
+
+def _endpoints(name: str, endpoints: Sequence[str]) -> list[str]:
+    if isinstance(endpoints, str):
+        raise InputError(f"{name} must be a list of endpoints, got the str {endpoints!r}")
+    return [validate_endpoint(e) for e in endpoints]
+
+
+def _base_config(
+    mode: Literal["router", "peer", "client"],
+    *,
+    listen: Sequence[str] | None,
+    connect: Sequence[str],
+    lease_ms: int,
+    user: str | None,
+    password: str | None,
+    gossip: bool | None,
+    connect_timeout_ms: int | None,
+) -> zenoh.Config:
+    if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
+        raise InputError(f"lease_ms={lease_ms!r}: use an int >= 100 (milliseconds)")
+    if (user is None) != (password is None):
+        raise InputError("give both a user and a password for usrpwd auth, or neither")
+    cfg = zenoh.Config()
+    _insert(cfg, "mode", mode)
+    _insert(cfg, "scouting/multicast/enabled", False)
+    if gossip is not None:
+        _insert(cfg, "scouting/gossip/enabled", gossip)
+        _insert(cfg, "scouting/gossip/multihop", False)
+        # with multicast off there is nothing to wait for: without this a router or peer
+        # open() sleeps 500 ms (the default scouting delay)
+        _insert(cfg, "scouting/delay", 0)
+    if listen is not None:
+        _insert(cfg, "listen/endpoints", _endpoints("listen", listen))
+    _insert(cfg, "connect/endpoints", _endpoints("connect", connect))
+    if connect_timeout_ms is not None:
+        _insert(cfg, "connect/timeout_ms", connect_timeout_ms)
+        # retry every 100 ms .. 1 s (Zenoh's default starts at 1 s and doubles)
+        _insert(
+            cfg,
+            "connect/retry",
+            {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
+        )
+    _insert(cfg, "transport/link/tx/lease", lease_ms)
+    if user is not None:
+        _insert(cfg, "transport/auth/usrpwd/user", user)
+        _insert(cfg, "transport/auth/usrpwd/password", password)
+    return cfg
+
+
+def router_config(
+    listen: Sequence[str],
+    *,
+    connect: Sequence[str] = (),
+    lease_ms: int = DEFAULT_LEASE_MS,
+    dictionary_file: str | Path | None = None,
+    access_control: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """A router config: listens on ``listen``, gossip on (peers behind it need it).
+
+    ``dictionary_file`` (lines ``user:password``) turns on usrpwd authentication of
+    clients; ``access_control`` is inserted as-is (see :func:`insert_access_control`).
+    """
+    if not listen:
+        raise InputError("a router needs at least one listen endpoint, e.g. tcp/0.0.0.0:7447")
+    cfg = _base_config(
+        "router",
+        listen=listen,
+        connect=connect,
+        lease_ms=lease_ms,
+        user=None,
+        password=None,
+        gossip=True,
+        connect_timeout_ms=None,
+    )
+    if dictionary_file is not None:
+        path = Path(dictionary_file)
+        if not path.is_file():
+            raise InputError(f"auth dictionary {path} does not exist: write 'user:password' lines")
+        _insert(cfg, "transport/auth/usrpwd/dictionary_file", str(path))
+    if access_control is not None:
+        insert_access_control(cfg, access_control)
+    return cfg
+
+
+def client_config(
+    connect: Sequence[str],
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    user: str | None = None,
+    password: str | None = None,
+    connect_timeout_ms: int | None = None,
+) -> zenoh.Config:
+    """A client config that talks only through the router(s) at ``connect``.
+
+    ``connect_timeout_ms`` (-1 = forever) lets a client wait for a router that is still
+    starting; by default opening fails at once when no router answers.
+    """
+    if not connect:
+        raise InputError("a client needs a router to connect to, e.g. tcp/127.0.0.1:7447")
+    return _base_config(
+        "client",
+        listen=None,
+        connect=connect,
+        lease_ms=lease_ms,
+        user=user,
+        password=password,
+        gossip=None,
+        connect_timeout_ms=connect_timeout_ms,
+    )
+
+
+def peer_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    user: str | None = None,
+    password: str | None = None,
+) -> zenoh.Config:
+    """A peer config (gossip on, no multihop). Peers do not relay for other peers."""
+    return _base_config(
+        "peer",
+        listen=list(listen) if listen else ["tcp/127.0.0.1:0"],
+        connect=connect,
+        lease_ms=lease_ms,
+        user=user,
+        password=password,
+        gossip=True,
+        connect_timeout_ms=None,
+    )
+
+
+def insert_access_control(cfg: zenoh.Config, access_control: Mapping[str, Any]) -> zenoh.Config:
+    """Insert an ``access_control`` section (``enabled``, ``default_permission``, ``rules``,
+    ``subjects``, ``policies``) into ``cfg`` and return it; Zenoh validates the content."""
+    if not isinstance(access_control, Mapping):
+        raise InputError("access_control must be a mapping (the JSON of zenoh's access_control)")
+    _insert(cfg, "access_control", dict(access_control))
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------
+# Sessions and the router
+# ---------------------------------------------------------------------------------------
+
+
+def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        text = _short(exc)
+        if "Address already in use" in text:
+            raise InputError(
+                f"cannot open {what}: address already in use; pick another port "
+                "(--listen tcp/0.0.0.0:PORT) or stop the process that holds it"
+            ) from None
+        if "Unable to connect" in text:
+            raise InputError(
+                f"cannot open {what}: no router answered ({text}); start one with "
+                "`swarm router --listen ...` or fix the connect endpoint"
+            ) from None
+        raise InputError(f"cannot open {what}: {text}") from None
+
+
+def _describe(cfg: zenoh.Config) -> str:
+    mode = json.loads(cfg.get_json("mode")) or "peer"
+    eps = json.loads(cfg.get_json("listen/endpoints" if mode == "router" else "connect/endpoints"))
+    return f"a zenoh {mode} session ({', '.join(eps) if isinstance(eps, list) else eps})"
+
+
+@contextlib.contextmanager
+def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
+    """Open a session for the ``with`` block and close it after; InputError if it fails."""
+    session = _open(cfg, _describe(cfg))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+class Router:
+    """A Zenoh router running inside this process (``mode="router"``).
+
+    ``with Router(["tcp/127.0.0.1:7447"]) as r:`` — ``r.session`` is a full session (the
+    world node can publish and subscribe on it directly).
+    """
+
+    def __init__(
+        self,
+        listen: Sequence[str],
+        *,
+        connect: Sequence[str] = (),
+        lease_ms: int = DEFAULT_LEASE_MS,
+        dictionary_file: str | Path | None = None,
+        access_control: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.listen = _endpoints("listen", listen)
+        self.config = router_config(
+            self.listen,
+            connect=connect,
+            lease_ms=lease_ms,
+            dictionary_file=dictionary_file,
+            access_control=access_control,
+        )
+        self._session: zenoh.Session | None = None
+
+    def open(self) -> Self:
+        if self._session is None:
+            self._session = _open(self.config, f"the zenoh router on {', '.join(self.listen)}")
+            log.info("zenoh router listening on %s", ", ".join(self.listen))
+        return self
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("Router is not open; use `with Router(...) as r:`")
+        return self._session
+
+    def close(self) -> None:
+        if self._session is not None:
+            session, self._session = self._session, None
+            session.close()
+            log.info("zenoh router on %s closed", ", ".join(self.listen))
+
+    def __enter__(self) -> Self:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------
+# asyncio bridge
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RawSample:
+    """What a subscriber callback hands to the loop: key, payload bytes, kind."""
+
+    key: str
+    payload: bytes
+    kind: Literal["put", "delete"] = "put"
+    received_ns: int = field(default=0, compare=False)  # time.monotonic_ns() at arrival
+
+
+class SampleQueue:
+    """A bounded, thread-safe queue filled from any thread and read on one event loop.
+
+    See the module docstring for ``policy`` and ``overflow``. ``counters`` holds
+    ``received``, ``dropped_overflow`` and ``dropped_oversize``.
+    """
+
+    def __init__(
+        self,
+        maxsize: int = 1024,
+        *,
+        policy: Policy = "fifo",
+        overflow: Overflow = "drop_oldest",
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
+        if policy not in ("fifo", "latest"):
+            raise InputError(f"queue policy {policy!r}: use 'fifo' or 'latest'")
+        if overflow not in ("drop_oldest", "drop_newest"):
+            raise InputError(f"overflow {overflow!r}: use 'drop_oldest' or 'drop_newest'")
+        if policy == "latest":
+            maxsize, overflow = 1, "drop_oldest"
+        if isinstance(maxsize, bool) or not isinstance(maxsize, int) or maxsize < 1:
+            raise InputError(f"maxsize={maxsize!r}: use an int >= 1")
+        self.maxsize = maxsize
+        self.policy: Policy = policy
+        self.overflow: Overflow = overflow
+        self._loop = loop if loop is not None else asyncio.get_running_loop()
+        self._lock = threading.Lock()
+        self._items: collections.deque[Any] = collections.deque()
+        self._wakeup_pending = False
+        self._event = asyncio.Event()
+        self._counts = {"received": 0, "dropped_overflow": 0, "dropped_oversize": 0}
+
+    # -- producer side (any thread) -------------------------------------------------------
+    def put_threadsafe(self, item: Any) -> None:
+        """Enqueue ``item`` from any thread; never blocks, never raises."""
+        with self._lock:
+            self._counts["received"] += 1
+            if len(self._items) >= self.maxsize:
+                self._counts["dropped_overflow"] += 1
+                if self.overflow == "drop_newest":
+                    return
+                self._items.popleft()
+            self._items.append(item)
+            if self._wakeup_pending:
+                return
+            self._wakeup_pending = True
+        with contextlib.suppress(RuntimeError):  # loop closed: the consumer is gone
+            self._loop.call_soon_threadsafe(self._wake)
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add to a counter from any thread."""
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+
+    def _wake(self) -> None:
+        with self._lock:
+            self._wakeup_pending = False
+        self._event.set()
+
+    # -- consumer side (the loop) ---------------------------------------------------------
+    async def get(self) -> Any:
+        """The next item, waiting for one."""
+        while True:
+            with self._lock:
+                if self._items:
+                    return self._items.popleft()
+                self._event.clear()
+            await self._event.wait()
+
+    def get_nowait(self) -> Any | None:
+        """The next item, or None when empty."""
+        with self._lock:
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[Any]:
+        """Every queued item, oldest first."""
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def qsize(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+
+class AsyncSubscriber:
+    """A Zenoh subscriber (or liveliness subscriber) read with ``await sub.get()``.
+
+    Create it on the event loop's thread. The Zenoh callback only copies ``key`` and
+    payload bytes into a :class:`SampleQueue`; decode on the loop with
+    :func:`swarm.messages.decode`. Payloads above ``max_payload`` bytes are dropped in the
+    callback without copying (``counters["dropped_oversize"]``).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        *,
+        maxsize: int = 1024,
+        policy: Policy = "fifo",
+        overflow: Overflow = "drop_oldest",
+        liveliness: bool = False,
+        history: bool = False,
+        max_payload: int = DEFAULT_MAX_PAYLOAD,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
+        self.key_expr = key_expr
+        self.queue = SampleQueue(maxsize, policy=policy, overflow=overflow, loop=loop)
+        self._max_payload = max_payload
+        if liveliness:
+            self._sub = session.liveliness().declare_subscriber(
+                key_expr, self._on_sample, history=history
+            )
+        else:
+            if history:
+                raise InputError("history=True is for liveliness subscribers only")
+            self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        self._closed = False
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: copy, enqueue, return. No decoding, no Zenoh calls.
+        try:
+            payload = sample.payload
+            if len(payload) > self._max_payload:
+                self.queue.count("dropped_oversize")
+                return
+            kind = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+            item = RawSample(str(sample.key_expr), payload.to_bytes(), kind, time.monotonic_ns())
+            self.queue.put_threadsafe(item)
+        except Exception:  # Zenoh would swallow it; keep a trace instead
+            log.exception("subscriber callback on %s failed", self.key_expr)
+
+    async def get(self) -> RawSample:
+        return await self.queue.get()
+
+    def get_nowait(self) -> RawSample | None:
+        return self.queue.get_nowait()
+
+    def drain(self) -> list[RawSample]:
+        return self.queue.drain()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return self.queue.counters
+
+    def __aiter__(self) -> AsyncIterator[RawSample]:
+        return self._iter()
+
+    async def _iter(self) -> AsyncIterator[RawSample]:
+        while True:
+            yield await self.queue.get()
+
+    def close(self) -> None:
+        """Undeclare the subscriber (idempotent; a no-op once the session is closed)."""
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(zenoh.ZError):
+                self._sub.undeclare()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def subscribe(
+    session: zenoh.Session,
+    key_expr: str,
+    *,
+    maxsize: int = 1024,
+    policy: Policy = "fifo",
+    overflow: Overflow = "drop_oldest",
+) -> AsyncSubscriber:
+    """:class:`AsyncSubscriber` on ``key_expr`` (call on the loop's thread)."""
+    return AsyncSubscriber(session, key_expr, maxsize=maxsize, policy=policy, overflow=overflow)
+
+
+def subscribe_liveliness(
+    session: zenoh.Session, key_expr: str, *, history: bool = True, maxsize: int = 4096
+) -> AsyncSubscriber:
+    """Liveliness changes on ``key_expr`` as :class:`RawSample` (``kind`` put/delete).
+
+    ``history=True`` first reports the tokens alive now. The FIFO is large and
+    drop-newest: a liveliness change is never silently replaced by a later one.
+    """
+    return AsyncSubscriber(
+        session,
+        key_expr,
+        maxsize=maxsize,
+        overflow="drop_newest",
+        liveliness=True,
+        history=history,
+    )
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Declare a liveliness token on the concrete ``key`` (undeclare it, or close the session)."""
+    _require_concrete(key)
+    return session.liveliness().declare_token(key)
+
+
+def declare_publisher(
+    session: zenoh.Session,
+    key: str,
+    *,
+    congestion: Literal["block", "drop"] = "block",
+    express: bool = False,
+    priority: zenoh.Priority | None = None,
+) -> zenoh.Publisher:
+    """A publisher on the concrete ``key``; ``congestion="block"`` by default.
+
+    Zenoh's default for ``put`` is DROP, which discards a message when the link's queue
+    (2 batches per priority) stays full for ``wait_before_drop`` (1 ms): on two busy cores
+    the radio bench lost bursts of 6 datagrams that way. BLOCK waits instead (the link is
+    closed after 5 s). Use ``"drop"`` for telemetry that may be lost.
+    """
+    _require_concrete(key)
+    if congestion not in ("block", "drop"):
+        raise InputError(f"congestion {congestion!r}: use 'block' or 'drop'")
+    cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+    kwargs: dict[str, Any] = {"congestion_control": cc, "express": express}
+    if priority is not None:
+        kwargs["priority"] = priority
+    return session.declare_publisher(key, **kwargs)
+
+
+async def wait_matching(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
+    """Wait until ``publisher`` has a matching subscriber; False after ``timeout_s``.
+
+    Note: in zenoh 1.10.2 ``Publisher.matching_status`` returns a ``MatchingStatus``
+    object (always truthy), not the ``bool`` its stub promises; read ``.matching``.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not is_matching(publisher):
+        if time.monotonic() >= deadline:
+            return False
+        await asyncio.sleep(0.005)
+    return True
+
+
+def is_matching(publisher: zenoh.Publisher) -> bool:
+    """Whether ``publisher`` has a matching subscriber right now."""
+    status: Any = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+# ---------------------------------------------------------------------------------------
+# Queryables and queries
+# ---------------------------------------------------------------------------------------
+
+
+def _require_concrete(key: str) -> None:
+    if not isinstance(key, str) or not key or "*" in key or "$" in key:
+        raise InputError(f"key {key!r} must be concrete (no '*' or '$'): replies use it as is")
+
+
+class PendingQuery:
+    """A query handed to the loop. Reply with :meth:`reply` (on the queryable's own key)."""
+
+    __slots__ = ("_done", "_query", "key", "parameters", "payload", "selector")
+
+    def __init__(self, key: str, query: zenoh.Query) -> None:
+        self.key = key
+        self.selector = str(query.key_expr)
+        self.parameters = str(query.parameters)
+        self.payload = b"" if query.payload is None else query.payload.to_bytes()
+        self._query = query
+        self._done = False
+
+    def reply(self, payload: bytes, *, final: bool = True) -> None:
+        """Reply on the concrete key; ``final`` ends the query (no more replies)."""
+        self._query.reply(self.key, payload)
+        if final:
+            self.finish()
+
+    def reply_err(self, message: str) -> None:
+        """Reply with an error and end the query."""
+        self._query.reply_err(message.encode())
+        self.finish()
+
+    def finish(self) -> None:
+        """End the query (the querier stops waiting for this queryable)."""
+        if not self._done:
+            self._done = True
+            self._query.drop()
+
+
+Handler = Callable[[PendingQuery], bytes | Awaitable[bytes]]
+
+
+class AsyncQueryable:
+    """A queryable on a concrete key whose queries are answered on the event loop.
+
+    ``await q.serve(handler)`` answers each query with ``handler(query) -> bytes`` (sync or
+    async); a raising handler sends ``reply_err`` with one line and the loop goes on.
+    Or read :meth:`get` yourself and call :meth:`PendingQuery.reply`.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        maxsize: int = 64,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
+        _require_concrete(key)
+        self.key = key
+        self.queue = SampleQueue(maxsize, overflow="drop_newest", loop=loop)
+        self._q = session.declare_queryable(key, self._on_query)
+        self._closed = False
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            self.queue.put_threadsafe(PendingQuery(self.key, query))
+        except Exception:
+            log.exception("queryable callback on %s failed", self.key)
+
+    async def get(self) -> PendingQuery:
+        return await self.queue.get()
+
+    async def serve(self, handler: Handler) -> None:
+        """Answer queries forever (until cancelled)."""
+        while True:
+            query = await self.queue.get()
+            try:
+                result = handler(query)
+                if inspect.isawaitable(result):
+                    result = await result
+                query.reply(bytes(result))  # type: ignore[arg-type]
+            except Exception as exc:
+                log.warning("query on %s failed: %s", self.key, exc)
+                with contextlib.suppress(zenoh.ZError):
+                    query.reply_err(f"{type(exc).__name__}: {exc}".splitlines()[0][:300])
+            finally:
+                with contextlib.suppress(zenoh.ZError):
+                    query.finish()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(zenoh.ZError):
+                self._q.undeclare()
+            for pending in self.queue.drain():
+                with contextlib.suppress(zenoh.ZError):
+                    pending.finish()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True, slots=True)
+class RawReply:
+    """One reply of :func:`query`: ``key`` and ``payload``; ``error`` True for reply_err."""
+
+    key: str
+    payload: bytes
+    error: bool = False
+
+
+def query(
+    session: zenoh.Session,
+    selector: str,
+    payload: bytes | None = None,
+    *,
+    timeout_s: float = 2.0,
+) -> list[RawReply]:
+    """Send a query and collect every reply (blocking: use ``asyncio.to_thread`` on a loop)."""
+    replies = session.get(selector, payload=payload, timeout=timeout_s)
+    out: list[RawReply] = []
+    for reply in replies:
+        ok = reply.ok
+        if ok is not None:
+            out.append(RawReply(str(ok.key_expr), ok.payload.to_bytes()))
+        elif reply.err is not None:
+            out.append(RawReply("", reply.err.payload.to_bytes(), error=True))
+    return out

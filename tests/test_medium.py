@@ -1,0 +1,209 @@
+"""Radio medium: multi-hop reach, per-hop loss, latency queueing, bit-rate cap."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from swarm.medium import Medium, MediumConfig, bfs_hops
+from swarm.messages import BROADCAST, Datagram
+from worldsim.errors import InputError
+
+
+def _adj(n: int, edges: list[tuple[int, int]]) -> np.ndarray:
+    a = np.zeros((n, n), dtype=bool)
+    for u, v in edges:
+        a[u, v] = a[v, u] = True
+    return a
+
+
+A, B, C, D = 0, 1, 2, 3
+CHAIN = bfs_hops(_adj(3, [(A, B), (B, C)]))  # A - B - C
+CUT = bfs_hops(_adj(3, []))  # B gone: nobody hears anybody
+
+
+def _dg(src: int, dst: int = BROADCAST, size: int = 10, seq: int = 0, tick: int = 0) -> Datagram:
+    return Datagram(src=src, dst=dst, seq=seq, tick=tick, kind="state", body=b"x" * size)
+
+
+def _medium(seed: int = 0, **cfg: object) -> Medium:
+    return Medium(MediumConfig(**cfg), np.random.default_rng(seed))  # type: ignore[arg-type]
+
+
+def _floyd(adj: np.ndarray) -> np.ndarray:
+    """Slow twin of bfs_hops."""
+    n = adj.shape[0]
+    inf = 10**9
+    d = np.where(adj | adj.T, 1, inf).astype(np.int64)
+    np.fill_diagonal(d, 0)
+    for k in range(n):
+        d = np.minimum(d, d[:, [k]] + d[[k], :])
+    return np.where(d >= inf, -1, d)
+
+
+# -- topology ---------------------------------------------------------------------------
+
+
+def test_bfs_hops_chain_and_components() -> None:
+    np.testing.assert_array_equal(CHAIN, [[0, 1, 2], [1, 0, 1], [2, 1, 0]])
+    two = bfs_hops(_adj(4, [(A, B), (C, D)]))
+    assert two[A, B] == 1 and two[A, C] == -1 and two[C, D] == 1 and two[B, D] == -1
+
+
+def test_bfs_hops_matches_floyd_on_random_graphs() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        n = int(rng.integers(1, 12))
+        adj = rng.random((n, n)) < 0.25
+        np.testing.assert_array_equal(bfs_hops(adj), _floyd(adj))
+
+
+def test_chain_multi_hop_and_cut() -> None:
+    med = _medium()
+    assert med.route(0, A, C, 10, CHAIN) == [(C, 2)]
+    assert med.route(0, A, BROADCAST, 10, CHAIN) == [(B, 1), (C, 2)]
+    assert med.route(0, C, BROADCAST, 10, CHAIN) == [(B, 1), (A, 2)]
+    # remove B: A can no longer reach C
+    assert med.route(1, A, C, 10, CUT) == []
+    assert med.counters["dropped_unreachable"] == 1
+    assert med.route(1, A, BROADCAST, 10, CUT) == []
+    assert med.counters["no_receivers"] == 1
+
+
+def test_broadcast_stays_in_the_senders_component() -> None:
+    hm = bfs_hops(_adj(5, [(0, 1), (1, 2), (3, 4)]))
+    med = _medium()
+    assert med.route(0, 0, BROADCAST, 1, hm) == [(1, 1), (2, 2)]
+    assert med.route(0, 4, BROADCAST, 1, hm) == [(3, 1)]
+    assert med.route(0, 0, 4, 1, hm) == []
+
+
+def test_invalid_src_dst_counted_and_bad_matrix_refused() -> None:
+    med = _medium()
+    assert med.route(0, 5, BROADCAST, 1, CHAIN) == []
+    assert med.route(0, A, 7, 1, CHAIN) == []
+    assert med.route(0, A, A, 1, CHAIN) == []
+    assert med.counters["dropped_invalid"] == 3
+    with pytest.raises(InputError, match="square"):
+        med.route(0, A, B, 1, np.zeros((2, 3), dtype=int))
+    with pytest.raises(InputError, match="square"):
+        med.route(0, A, B, 1, CHAIN.astype(float))
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {"loss": 1.0},
+        {"loss": -0.1},
+        {"latency_ticks_per_hop": -1},
+        {"latency_ticks_per_hop": 1.5},
+        {"latency_s_per_hop": float("nan")},
+        {"bitrate_bytes_per_tick": -5},
+        {"bitrate_bytes_per_tick": True},
+    ],
+)
+def test_config_validation(cfg: dict[str, object]) -> None:
+    with pytest.raises(InputError):
+        MediumConfig(**cfg)  # type: ignore[arg-type]
+
+
+# -- loss -------------------------------------------------------------------------------
+
+
+def test_loss_statistics_one_hop() -> None:
+    hm = bfs_hops(_adj(2, [(A, B)]))
+    med = _medium(seed=42, loss=0.2)
+    delivered = sum(len(med.route(t, A, B, 10, hm)) for t in range(5000))
+    assert abs(delivered / 5000 - 0.8) <= 0.03
+    assert med.counters["dropped_loss"] + med.counters["delivered"] == 5000
+
+
+def test_loss_compounds_per_hop() -> None:
+    med = _medium(seed=7, loss=0.2)
+    delivered = sum(len(med.route(t, A, C, 10, CHAIN)) for t in range(5000))
+    assert abs(delivered / 5000 - 0.64) <= 0.03  # (1 - 0.2) ** 2
+
+
+def test_relay_loss_is_shared_by_its_subtree() -> None:
+    med = _medium(seed=3, loss=0.3)
+    for t in range(2000):
+        got = dict(med.route(t, A, BROADCAST, 10, CHAIN))
+        if C in got:
+            assert B in got  # C hears A only through B
+
+
+def test_loss_is_deterministic_given_the_rng() -> None:
+    runs = []
+    for _ in range(2):
+        med = _medium(seed=11, loss=0.4)
+        runs.append([tuple(med.route(t, A, BROADCAST, 10, CHAIN)) for t in range(300)])
+    assert runs[0] == runs[1]
+    assert len({r for r in runs[0]}) > 1  # the loss actually did something
+
+
+# -- latency ----------------------------------------------------------------------------
+
+
+def test_zero_latency_is_due_the_same_tick() -> None:
+    med = _medium()
+    assert med.submit(4, _dg(A, tick=4), CHAIN) == 2
+    out = med.due(4)
+    assert [(r, d.hops, d.rx_tick) for r, d in out] == [(B, 1, 4), (C, 2, 4)]
+    assert med.due(5) == [] and med.pending() == 0
+
+
+def test_latency_ticks_per_hop_queues() -> None:
+    med = _medium(latency_ticks_per_hop=2)
+    med.submit(0, _dg(A, seq=1), CHAIN)
+    med.submit(1, _dg(C, dst=A, seq=2, tick=1), CHAIN)
+    assert med.due(0) == [] and med.due(1) == []
+    first = med.due(2)
+    assert [(r, d.seq, d.hops, d.rx_tick) for r, d in first] == [(B, 1, 1, 2)]
+    assert med.due(4) == [(C, dataclasses.replace(_dg(A, seq=1), hops=2, rx_tick=4))]
+    assert [(r, d.seq, d.hops) for r, d in med.due(5)] == [(A, 2, 2)]
+    assert med.pending() == 0
+
+
+def test_late_poll_gets_everything_in_due_order() -> None:
+    med = _medium(latency_ticks_per_hop=1)
+    for t in range(3):
+        med.submit(t, _dg(A, seq=t, tick=t), CHAIN)
+    out = med.due(10)
+    # by due tick (tick + hops), then submission order
+    assert [(d.seq, r) for r, d in out] == [(0, B), (0, C), (1, B), (1, C), (2, B), (2, C)]
+    assert all(d.rx_tick == 10 for _, d in out)
+
+
+def test_latency_seconds_per_hop() -> None:
+    med = _medium(latency_s_per_hop=0.5)
+    med.submit(0, _dg(A), CHAIN, now_s=100.0)
+    assert med.next_due_s() == 100.5
+    assert med.due(0, now_s=100.2) == []
+    assert [r for r, _ in med.due(0, now_s=100.6)] == [B]
+    assert [r for r, _ in med.due(1, now_s=101.0)] == [C]
+
+
+# -- bit-rate cap -----------------------------------------------------------------------
+
+
+def test_bitrate_cap_per_sender_per_tick() -> None:
+    med = _medium(bitrate_bytes_per_tick=100)
+    hm = bfs_hops(_adj(3, [(A, B), (B, C), (A, C)]))
+    assert med.submit(0, _dg(A, size=40), hm) == 2  # a broadcast is charged once
+    assert med.submit(0, _dg(A, dst=B, size=40), hm) == 1
+    assert med.submit(0, _dg(A, size=40), hm) == 0  # 120 > 100
+    assert med.counters["dropped_bitrate"] == 1
+    assert med.submit(0, _dg(A, size=20), hm) == 2  # exactly 100 still fits
+    assert med.submit(0, _dg(B, size=100), hm) == 2  # another sender has its own budget
+    assert med.submit(1, _dg(A, size=100), hm) == 2  # the budget resets each tick
+    assert med.submit(1, _dg(C, size=101), hm) == 0  # bigger than a whole tick
+    assert med.counters["dropped_bitrate"] == 2
+
+
+def test_unlimited_bitrate() -> None:
+    med = _medium()
+    for _ in range(100):
+        assert med.submit(0, _dg(A, size=10_000), CHAIN) == 2
+    assert med.counters["dropped_bitrate"] == 0

@@ -1,0 +1,497 @@
+"""Zenoh transport on loopback: configs, router, async bridge, liveliness, queryables, CLI.
+
+Every test picks its own free port, keeps scouting off and closes every session; every
+subprocess is ended by its PID.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from swarm import messages as m
+from swarm.keys import Keys
+from swarm.transport import (
+    AsyncQueryable,
+    PendingQuery,
+    Router,
+    SampleQueue,
+    client_config,
+    declare_publisher,
+    declare_token,
+    free_port,
+    insert_access_control,
+    loopback_endpoint,
+    open_session,
+    peer_config,
+    query,
+    router_config,
+    subscribe,
+    subscribe_liveliness,
+    validate_endpoint,
+    wait_matching,
+)
+from worldsim.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+KEYS = Keys("t")
+
+
+def _json(cfg: zenoh.Config, key: str) -> object:
+    return json.loads(cfg.get_json(key))
+
+
+@pytest.fixture
+def router() -> Iterator[Router]:
+    with Router([loopback_endpoint()]) as r:
+        yield r
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    return env
+
+
+@contextlib.contextmanager
+def _process(args: list[str]) -> Iterator[subprocess.Popen[str]]:
+    proc = subprocess.Popen(
+        args, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=10)
+
+
+# ---------------------------------------------------------------------------------------
+# Configs (no network)
+# ---------------------------------------------------------------------------------------
+
+
+def test_free_port_is_bindable() -> None:
+    port = free_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_router_config() -> None:
+    cfg = router_config(["tcp/127.0.0.1:7000"])
+    assert _json(cfg, "mode") == "router"
+    assert _json(cfg, "scouting/multicast/enabled") is False
+    assert _json(cfg, "scouting/gossip/enabled") is True
+    assert _json(cfg, "scouting/delay") == 0
+    assert _json(cfg, "transport/link/tx/lease") == 2000
+    assert _json(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7000"]
+
+
+def test_client_and_peer_configs() -> None:
+    cfg = client_config(["tcp/127.0.0.1:7000"], lease_ms=500, user="r1", password="pw")
+    assert _json(cfg, "mode") == "client"
+    assert _json(cfg, "scouting/multicast/enabled") is False
+    assert _json(cfg, "transport/link/tx/lease") == 500
+    assert _json(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7000"]
+    assert _json(cfg, "transport/auth/usrpwd/user") == "r1"
+    peer = peer_config(connect=["tcp/127.0.0.1:7000"])
+    assert _json(peer, "mode") == "peer"
+    assert _json(peer, "listen/endpoints") == ["tcp/127.0.0.1:0"]  # not tcp/[::]:0
+    assert _json(peer, "scouting/gossip/enabled") is True
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: client_config(["tcp/127.0.0.1"]),
+        lambda: client_config(["udp/127.0.0.1:99999"]),
+        lambda: client_config("tcp/127.0.0.1:7000"),  # type: ignore[arg-type]
+        lambda: client_config([]),
+        lambda: client_config(["tcp/127.0.0.1:7000"], user="u"),
+        lambda: client_config(["tcp/127.0.0.1:7000"], lease_ms=0),
+        lambda: router_config([]),
+        lambda: router_config(["tcp/127.0.0.1:7000"], dictionary_file="/nonexistent/dict"),
+        lambda: router_config(["tcp/127.0.0.1:7000"], access_control={"enabled": True, "x": 1}),
+        lambda: insert_access_control(zenoh.Config(), [1, 2]),  # type: ignore[arg-type]
+    ],
+)
+def test_bad_config_input(call: object) -> None:
+    with pytest.raises(InputError):
+        call()  # type: ignore[operator]
+
+
+def test_access_control_is_inserted(tmp_path: Path) -> None:
+    acl = {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {
+                "id": "tx0",
+                "messages": ["put"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [KEYS.tx(0)],
+            }
+        ],
+        "subjects": [{"id": "r0", "usernames": ["r0"]}],
+        "policies": [{"rules": ["tx0"], "subjects": ["r0"]}],
+    }
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("r0:pw0\n")
+    cfg = router_config(["tcp/127.0.0.1:7000"], access_control=acl, dictionary_file=dictionary)
+    assert _json(cfg, "access_control/enabled") is True
+    assert _json(cfg, "access_control/default_permission") == "deny"
+    assert _json(cfg, "transport/auth/usrpwd/dictionary_file") == str(dictionary)
+
+
+def test_validate_endpoint() -> None:
+    for ok in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1", "udp/0.0.0.0:9"):
+        assert validate_endpoint(ok) == ok
+    for bad in ("127.0.0.1:7447", "tcp/", "tcp/x:", "http/x:1", ""):
+        with pytest.raises(InputError, match="bad endpoint"):
+            validate_endpoint(bad)
+
+
+# ---------------------------------------------------------------------------------------
+# SampleQueue (no network)
+# ---------------------------------------------------------------------------------------
+
+
+def test_fifo_drop_oldest_and_newest() -> None:
+    async def main() -> None:
+        old = SampleQueue(3, overflow="drop_oldest")
+        new = SampleQueue(3, overflow="drop_newest")
+        for i in range(5):
+            old.put_threadsafe(i)
+            new.put_threadsafe(i)
+        assert old.drain() == [2, 3, 4]
+        assert new.drain() == [0, 1, 2]
+        assert (
+            old.counters
+            == new.counters
+            == {
+                "received": 5,
+                "dropped_overflow": 2,
+                "dropped_oversize": 0,
+            }
+        )
+        latest = SampleQueue(100, policy="latest")
+        for i in range(5):
+            latest.put_threadsafe(i)
+        assert latest.maxsize == 1 and latest.get_nowait() == 4 and latest.get_nowait() is None
+
+    asyncio.run(main())
+
+
+def test_queue_stays_bounded_while_the_loop_is_blocked() -> None:
+    async def main() -> None:
+        q = SampleQueue(16)
+
+        def produce() -> None:
+            for i in range(10_000):
+                q.put_threadsafe(i)
+
+        t = threading.Thread(target=produce)
+        t.start()
+        t.join()  # blocks the loop on purpose: nothing is consumed meanwhile
+        assert q.qsize() == 16
+        assert q.counters["dropped_overflow"] == 10_000 - 16
+        assert [await q.get() for _ in range(16)] == list(range(10_000 - 16, 10_000))
+
+        # a consumer waiting on an empty queue is woken by another thread's put
+        waiter = asyncio.create_task(q.get())
+        await asyncio.sleep(0.01)
+        threading.Thread(target=q.put_threadsafe, args=("late",)).start()
+        assert await asyncio.wait_for(waiter, 2.0) == "late"
+
+    asyncio.run(main())
+
+
+def test_bad_queue_settings() -> None:
+    async def main() -> None:
+        for kwargs in ({"maxsize": 0}, {"policy": "lifo"}, {"overflow": "block"}):
+            with pytest.raises(InputError):
+                SampleQueue(**kwargs)  # type: ignore[arg-type]
+
+    asyncio.run(main())
+
+
+# ---------------------------------------------------------------------------------------
+# In-process router + client sessions
+# ---------------------------------------------------------------------------------------
+
+
+def test_two_clients_exchange_through_the_async_bridge(router: Router) -> None:
+    ep = router.listen[0]
+    dg = m.Datagram(src=0, dst=1, seq=5, tick=2, kind="state", body=b"hello")
+
+    async def main() -> None:
+        with (
+            open_session(client_config([ep])) as a,
+            open_session(client_config([ep])) as b,
+            subscribe(b, KEYS.robot_wildcard("tx")) as sub,
+        ):
+            pub = declare_publisher(a, KEYS.tx(0))  # congestion control BLOCK
+            assert await wait_matching(pub, 5.0)
+            pub.put(m.encode(dg))
+            pub.put(b"not msgpack")
+            first = await asyncio.wait_for(sub.get(), 5.0)
+            assert first.key == KEYS.tx(0) and first.kind == "put"
+            assert KEYS.parse(first.key) == ("tx", 0)
+            assert m.decode(first.payload, m.Datagram) == dg
+            counters = m.Counters()
+            second = await asyncio.wait_for(sub.get(), 5.0)
+            assert m.try_decode(second.payload, m.Datagram, counters, key=second.key) is None
+            assert counters["dropped_malformed"] == 1
+            pub.undeclare()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_latest_policy_over_zenoh(router: Router) -> None:
+    ep = router.listen[0]
+
+    async def main() -> None:
+        with (
+            open_session(client_config([ep])) as a,
+            open_session(client_config([ep])) as b,
+            subscribe(b, KEYS.clock, policy="latest") as sub,
+        ):
+            pub = a.declare_publisher(KEYS.clock)
+            assert await wait_matching(pub, 5.0)
+            for t in range(50):
+                pub.put(m.encode(m.Clock(tick=t, phase="move", done=False)))
+            for _ in range(500):  # up to 5 s for all 50 to arrive
+                if sub.counters["received"] >= 50:
+                    break
+                await asyncio.sleep(0.01)
+            got = sub.drain()
+            assert len(got) == 1 and m.decode(got[0].payload, m.Clock).tick == 49
+            pub.undeclare()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_oversize_payload_dropped_in_callback(router: Router) -> None:
+    async def main() -> None:
+        with open_session(client_config([router.listen[0]])) as a:
+            sub = subscribe(router.session, KEYS.rx(1))
+            sub._max_payload = 10  # tighten the limit for the test
+            pub = a.declare_publisher(KEYS.rx(1))
+            assert await wait_matching(pub, 5.0)
+            pub.put(b"x" * 11)
+            pub.put(b"ok")
+            assert (await asyncio.wait_for(sub.get(), 5.0)).payload == b"ok"
+            assert sub.counters["dropped_oversize"] == 1
+            sub.close()
+            sub.close()  # idempotent
+            pub.undeclare()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_status_queryables_reply_on_concrete_keys(router: Router) -> None:
+    ep = router.listen[0]
+
+    def status(robot: int) -> bytes:
+        msg = m.RobotStatus(
+            robot=robot, policy_kind="greedy", policy_path="", tick=3, peers=(), counters={}
+        )
+        return m.encode(msg)
+
+    def swap(q: PendingQuery) -> bytes:
+        path = m.decode(q.payload, m.PolicySwap).path
+        raise FileNotFoundError(f"no policy at {path}")
+
+    async def main() -> None:
+        with (
+            open_session(client_config([ep])) as r0,
+            open_session(client_config([ep])) as r1,
+            open_session(client_config([ep])) as cli,
+            AsyncQueryable(r0, KEYS.status(0)) as q0,
+            AsyncQueryable(r1, KEYS.status(1)) as q1,
+            AsyncQueryable(r1, KEYS.policy(1)) as p1,
+        ):
+            tasks = [
+                asyncio.create_task(q0.serve(lambda q: status(0))),
+                asyncio.create_task(q1.serve(lambda q: status(1))),
+                asyncio.create_task(p1.serve(swap)),
+            ]
+            try:
+                await asyncio.sleep(0.2)  # let the queryables propagate to the router
+                replies = await asyncio.to_thread(query, cli, KEYS.robot_wildcard("status"))
+                assert sorted(r.key for r in replies) == [KEYS.status(0), KEYS.status(1)]
+                robots = sorted(m.decode(r.payload, m.RobotStatus).robot for r in replies)
+                assert robots == [0, 1]
+                err = await asyncio.to_thread(
+                    query, cli, KEYS.policy(1), m.encode(m.PolicySwap(path="/x.onnx"))
+                )
+                assert len(err) == 1 and err[0].error
+                assert b"no policy at /x.onnx" in err[0].payload
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_liveliness_history_put_then_delete(router: Router) -> None:
+    async def main() -> None:
+        with open_session(client_config([router.listen[0]])) as robot:
+            token = declare_token(robot, KEYS.alive(3))
+            await asyncio.sleep(0.2)  # declared before anyone watches
+            with subscribe_liveliness(router.session, KEYS.robot_wildcard("alive")) as sub:
+                first = await asyncio.wait_for(sub.get(), 5.0)
+                assert (first.key, first.kind) == (KEYS.alive(3), "put")
+                token.undeclare()
+                gone = await asyncio.wait_for(sub.get(), 5.0)
+                assert (gone.key, gone.kind) == (KEYS.alive(3), "delete")
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_keys_must_be_concrete(router: Router) -> None:
+    async def main() -> None:
+        with pytest.raises(InputError, match="concrete"):
+            AsyncQueryable(router.session, KEYS.robot_wildcard("status"))
+        with pytest.raises(InputError, match="concrete"):
+            declare_token(router.session, "swarm/t/robot/*/alive")
+        with pytest.raises(InputError, match="concrete"):
+            declare_publisher(router.session, KEYS.everything)
+        with pytest.raises(InputError, match="congestion"):
+            declare_publisher(router.session, KEYS.clock, congestion="wait")  # type: ignore[arg-type]
+
+    asyncio.run(main())
+
+
+def test_client_without_router_and_port_in_use() -> None:
+    with (
+        pytest.raises(InputError, match="no router answered"),
+        open_session(client_config([loopback_endpoint()])),
+    ):
+        pass
+    ep = loopback_endpoint()
+    with Router([ep]), pytest.raises(InputError, match="address already in use"):
+        Router([ep]).open()
+
+
+def test_client_waits_for_a_late_router() -> None:
+    ep = loopback_endpoint()
+    holder: list[Router] = []
+    starter = threading.Timer(0.5, lambda: holder.append(Router([ep]).open()))
+    starter.start()
+    try:
+        t0 = time.monotonic()
+        with open_session(client_config([ep], connect_timeout_ms=10_000)) as s:
+            assert s.info.routers_zid()
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        starter.join()
+        for r in holder:
+            r.close()
+
+
+def test_usrpwd_auth(tmp_path: Path) -> None:
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("r0:pw0\n")
+    ep = loopback_endpoint()
+    with Router([ep], dictionary_file=dictionary):
+        with open_session(client_config([ep], user="r0", password="pw0")) as s:
+            assert s.info.routers_zid()
+        with (
+            pytest.raises(InputError),
+            open_session(client_config([ep], user="r0", password="wrong")),
+        ):
+            pass
+
+
+# ---------------------------------------------------------------------------------------
+# Processes
+# ---------------------------------------------------------------------------------------
+
+CHILD = """
+import sys, time, zenoh
+from swarm.transport import client_config, declare_token
+session = zenoh.open(client_config([sys.argv[1]]))
+token = declare_token(session, sys.argv[2])
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+@pytest.mark.timeout(30)
+def test_liveliness_delete_when_a_client_is_sigkilled(router: Router) -> None:
+    key = KEYS.alive(7)
+
+    async def main(proc: subprocess.Popen[str]) -> float:
+        with subscribe_liveliness(router.session, KEYS.robot_wildcard("alive")) as sub:
+            put = await asyncio.wait_for(sub.get(), 15.0)
+            assert (put.key, put.kind) == (key, "put")
+            t0 = time.monotonic()
+            os.kill(proc.pid, signal.SIGKILL)
+            gone = await asyncio.wait_for(sub.get(), 2.0)
+            assert (gone.key, gone.kind) == (key, "delete")
+            return time.monotonic() - t0
+
+    with _process([sys.executable, "-c", CHILD, router.listen[0], key]) as proc:
+        elapsed = asyncio.run(main(proc))
+        proc.wait(timeout=5)
+        assert proc.returncode == -signal.SIGKILL
+    assert elapsed < 2.0
+
+
+def _wait_connect(ep: str, proc: subprocess.Popen[str], timeout_s: float) -> zenoh.Session:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(client_config([ep]))
+        except zenoh.ZError:
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise
+            time.sleep(0.1)
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["TERM", "INT"])
+def test_swarm_router_cli_runs_until_signalled(sig: signal.Signals) -> None:
+    ep = loopback_endpoint()
+    with _process([sys.executable, "-m", "swarm", "router", "--listen", ep]) as proc:
+        session = _wait_connect(ep, proc, 15.0)
+        try:
+            assert session.info.routers_zid()  # connected to the CLI's router
+        finally:
+            session.close()
+        os.kill(proc.pid, sig)
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert f"listening on {ep}" in out
+
+
+@pytest.mark.timeout(30)
+def test_swarm_router_cli_port_in_use() -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with _process(
+            [sys.executable, "-m", "swarm", "router", "--listen", f"tcp/127.0.0.1:{port}"]
+        ) as proc:
+            _out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("swarm router: error: ") and "address already in use" in lines[0]
