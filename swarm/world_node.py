@@ -98,6 +98,7 @@ class WorldNode:
         self.changed = asyncio.Event()
         self.live: set[int] = set()
         self.lost: list[tuple[int, int]] = []  # (tick, robot)
+        self.lost_wall: list[float] = []  # time.time() when each loss was noticed
         self.rx_seq = np.zeros(self.n, np.int64)
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
@@ -178,8 +179,10 @@ class WorldNode:
             return
         if sample.kind == "put":
             self.live.add(rid)
-        else:
+        elif rid in self.live:
             self.live.discard(rid)
+            self.lost_wall.append(time.time())
+            log.warning("robot %d's liveliness token is gone", rid)
 
     # --- the episode ----------------------------------------------------------------------
 
@@ -207,7 +210,9 @@ class WorldNode:
             try:
                 await self._wait_ready()
                 self.ready_s = time.perf_counter() - t0
+                log.info("all %d robots are up after %.2f s; the episode starts", self.n, self.ready_s)
                 t0 = time.perf_counter()
+                self._t_episode = t0
                 if self.opts.mode == "realtime":
                     await self._realtime()
                 else:
@@ -249,7 +254,10 @@ class WorldNode:
         st = self.st
         seen0 = self._seen0
         name = getattr(self.grid, "name", "map")
-        return episode_metrics(st, self.world, self.starts, seen0, name, self.cfg.seed, self._decider_name())
+        m = episode_metrics(st, self.world, self.starts, seen0, name, self.cfg.seed, self._decider_name())
+        if hasattr(self, "_t_episode"):
+            m.wall_s = time.perf_counter() - self._t_episode
+        return m
 
     def _decider_name(self) -> str:
         specs = sorted({self.cfg.decider_for(i) or "default" for i in range(1, self.n)})

@@ -134,3 +134,52 @@ def test_out_of_range_probe_hears_nothing_then_hears_within_one_tick(tmp_path):
     from_team = [d for d in heard[2] if d["src"] in (0, 1) and d["kind"] == "state"]
     assert not [d for d in from_team if out[0] <= d["sent"] <= out[-1]], "nothing heard while out of range"
     assert any(d["sent"] == back and d["tick"] == back for d in from_team), "heard on the first tick in range"
+
+
+# --- liveliness and multi-host -------------------------------------------------------------
+
+
+def test_killed_follower_is_noticed_within_2s_and_the_episode_completes(tmp_path):
+    import json
+    import time
+
+    out = tmp_path / "m.json"
+    ep = endpoint()
+    with Procs(tmp_path) as procs:
+        _team(procs, "live1", ep, 4, ["--map", "std", "--seed", "1", "--robots", "4", "--decider", "greedy-conn",
+                                        "--json", str(out), "--log-level", "INFO"])
+        # wait until the episode runs (robot 3 has logged some ticks via the world's metrics)
+        deadline = time.monotonic() + 30
+        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        t_kill = time.time()
+        procs.kill("robot3")
+        assert procs.wait("world", 90) == 0, procs.log("world")
+    d = json.loads(out.read_text())
+    assert [x["robot"] for x in d["lost"]] == [3]
+    lost_line = next(x for x in d["events"] if x["text"] == "robot 3 lost")
+    assert lost_line["tick"] > 0
+    noticed = d["lost_wall"][0] - t_kill
+    assert 0 <= noticed <= 2.0, f"noticed after {noticed:.2f} s"
+    assert d["metrics"]["done_reason"] in ("explored", "no reachable frontier")
+    assert d["metrics"]["coverage"] >= 0.9
+
+
+def test_multi_host_layout_through_a_separate_router(tmp_path):
+    out = tmp_path / "m.json"
+    ep = endpoint()
+    with Procs(tmp_path) as procs:
+        procs.start("router", "router", "--listen", ep)
+        procs.start("world", "world", *SMALL, "--run", "mh1", "--connect", ep, "--json", str(out),
+                    "--ready-timeout", "60")
+        for i in range(3):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", "mh1", "--connect", ep)
+        assert procs.wait("world", 90) == 0, procs.log("world")
+        for i in range(3):
+            assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+    d = read_json(out)
+    grid = make_map("random", seed=2, size=40)
+    ref = run_episode(grid, EpisodeConfig(n_robots=3, max_ticks=400), make_decider("greedy-conn"), seed=2)
+    assert d["metrics"]["ticks"] == ref.metrics.ticks
+    assert d["metrics"]["decisions"] == ref.metrics.decisions

@@ -200,25 +200,22 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         return held
     if _connected(world, nxt, st.alive):
         return held
-    trial = nxt.copy()
-    if lead_may_wait:
-        trial[lead] = st.pos[lead]
-        held[lead] = True
-        if mode == "leader" or _connected(world, trial, st.alive):
-            return held
     if mode == "leader":
+        held[lead] = lead_may_wait
         return held
-    for i in np.nonzero(moving & ~held)[0]:
-        if i == lead:
+    # 'all': let moves through one by one while the graph holds, leader first, then
+    # robots by id; a leader that has waited PACING_MAX_WAIT ticks moves anyway
+    trial = st.pos.copy()
+    order = [lead] + [i for i in range(n) if i != lead]
+    for i in order:
+        if not moving[i]:
             continue
-        one = trial.copy()
-        one[i] = st.pos[i]
-        if _connected(world, one, st.alive):
+        t2 = trial.copy()
+        t2[i] = nxt[i]
+        if _connected(world, t2, st.alive) or (i == lead and not lead_may_wait):
+            trial = t2
+        else:
             held[i] = True
-            return held
-    held |= moving  # nobody moves: the graph stays as it is, connected
-    if moving[lead] and not lead_may_wait:
-        held[lead] = False  # ... except a leader that has waited long enough
     return held
 
 

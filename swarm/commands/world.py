@@ -78,11 +78,14 @@ def run(args: argparse.Namespace) -> int:
         partial, status = True, 1
         metrics = node.metrics() if node.st is not None else None
     if metrics is not None:
+        if partial and not metrics.done_reason:
+            metrics.done_reason = "interrupted" if status == 130 else "failed"
         payload = {
             "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": args.mode, "deciders": deciders},
             "metrics": metrics.to_dict(),
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
+            "lost_wall": node.lost_wall,
             "counters": node.counters.as_dict(),
             "ready_s": node.ready_s,
             "events": node.events[-2000:],

@@ -1,0 +1,566 @@
+"""Start and supervise one run: a world node and N robot processes.
+
+``with Launcher(plan) as launcher: launcher.start(); result = launcher.supervise()``
+
+* :meth:`Launcher.start` picks a free port, starts the world
+  (``python -m swarm world ... --listen tcp/127.0.0.1:PORT``), waits (bounded) until that
+  port accepts TCP connections — the world's in-process Zenoh router is up — and then starts
+  the robots (``python -m swarm robot --id K --connect tcp/127.0.0.1:PORT ...``). A world that
+  exits first raises :class:`LaunchError` with the last lines of its log.
+* Each child runs in its own session/process group (``start_new_session=True``) with
+  stdout + stderr in ``<run>/<name>.log``, so a Ctrl-C in the terminal reaches only the
+  launcher, which decides how children end.
+* :meth:`Launcher.supervise` polls the children. A robot that fails is noted and the run
+  goes on (the world copes), but the result's exit code is non-zero. When the world exits,
+  robots get ``robot_grace_s`` (5 s) to exit on their own, then SIGTERM, then after
+  ``term_s`` (2 s) SIGKILL — always by PID.
+* SIGINT or SIGTERM to the launcher: SIGINT goes to every child, the world first (it writes
+  its partial metrics), everyone gets ``interrupt_s`` (5 s) in all, stragglers get SIGKILL;
+  the exit code is 130.
+* On leaving the ``with`` block no child is left: every one is reaped (``waitpid``).
+
+Child commands are injectable (``world_cmd`` / ``robot_cmd``) so tests can stand fakes in.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, Literal, Self
+
+from deploy.runs import (
+    LatestRun,
+    RunDir,
+    mark_latest_ended,
+    new_run_id,
+    now_iso,
+    runs_root,
+    write_json_atomic,
+    write_latest,
+)
+from swarm.keys import validate_run
+from worldsim.errors import InputError
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+EXIT_INTERRUPTED = 130
+
+Mode = Literal["lockstep", "realtime"]
+
+
+class LaunchError(RuntimeError):
+    """The run could not be started (e.g. the world exited before listening); one line."""
+
+
+# ---------------------------------------------------------------------------------------
+# The plan: what to start
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """Everything the launcher needs to know about one run (no process started yet)."""
+
+    run: str
+    """Run id (the Zenoh key prefix ``swarm/<run>/`` and the run folder's name)."""
+    n_robots: int
+    """Team size; robots 0..n-1 are started, robot 0 leads."""
+    world_args: tuple[str, ...] = ()
+    """Run flags handed to ``swarm world`` verbatim (``--config``, ``--map``, ``--seed``...)."""
+    robot_policies: dict[int, str] = field(default_factory=dict)
+    """Robot id -> decider spec passed as ``--policy`` (robots absent here get none)."""
+    mode: Mode = "lockstep"
+    rate: float | None = None
+    """Tick rate (Hz) in realtime mode; None = the world's default."""
+    host: str = "127.0.0.1"
+    """Address the world listens on and robots connect to."""
+    ready_timeout_s: float = 60.0
+    """How long the world may take to accept TCP connections on its port."""
+
+    def __post_init__(self) -> None:
+        validate_run(self.run)
+        if isinstance(self.n_robots, bool) or not isinstance(self.n_robots, int) or self.n_robots < 1:
+            raise InputError(f"robot count must be >= 1, got {self.n_robots!r}; pass e.g. --robots 5")
+        if self.mode not in ("lockstep", "realtime"):
+            raise InputError(f"mode {self.mode!r}: use 'lockstep' or 'realtime'")
+        if self.rate is not None and not self.rate > 0:
+            raise InputError(f"--rate must be > 0 Hz, got {self.rate}")
+        if not self.ready_timeout_s > 0:
+            raise InputError(f"ready timeout must be > 0 s, got {self.ready_timeout_s}")
+        for rid in self.robot_policies:
+            if not 0 <= rid < self.n_robots:
+                raise InputError(f"policy for robot {rid}, but the team has robots 0..{self.n_robots - 1}")
+
+
+def robot_policy_specs(cfg: Any) -> dict[int, str]:
+    """Robot id -> decider spec for a :class:`deploy.config.RunConfig`.
+
+    Followers (1..n-1) get their ``[robots.N]`` / ``--policy N=`` override, else the run's
+    decider, else :func:`swarm.deciders.default_decider_spec`. The leader (0) gets a spec
+    only when one is given for it explicitly.
+    """
+    from swarm.deciders import default_decider_spec
+
+    n = cfg.episode.n_robots
+    default = cfg.decider or default_decider_spec()
+    specs = {i: cfg.robot_policies.get(i) or default for i in range(1, n)}
+    if cfg.robot_policies.get(0):
+        specs[0] = cfg.robot_policies[0]
+    return dict(sorted(specs.items()))
+
+
+def validate_policy_specs(specs: dict[int, str]) -> None:
+    """Resolve every distinct spec once (:class:`InputError` for a bad name or a missing,
+    unreadable policy file), so bad input is refused before any process starts."""
+    from swarm.deciders import POLICY_SUFFIXES, resolve_decider
+
+    seen: set[str] = set()
+    for rid, spec in specs.items():
+        if spec in seen:
+            continue
+        seen.add(spec)
+        bare = spec.removeprefix("shield:")
+        if bare.endswith(POLICY_SUFFIXES) and not Path(bare).is_file():
+            raise InputError(f"policy file '{bare}' for robot {rid} not found; check the path")
+        try:
+            resolve_decider(spec)
+        except InputError as exc:
+            raise InputError(f"robot {rid}: {exc}") from None
+
+
+def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]:
+    """``python -m swarm world <run flags> --run R --listen tcp/HOST:PORT --mode M --json OUT``."""
+    argv = [sys.executable, "-m", "swarm", "world", *plan.world_args,
+            "--run", plan.run, "--listen", f"tcp/{plan.host}:{port}",
+            "--mode", plan.mode, "--json", str(json_path)]
+    if plan.rate is not None:
+        argv += ["--rate", f"{plan.rate:g}"]
+    return argv
+
+
+def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
+    """``python -m swarm robot --id K --connect EP --run R [--policy SPEC]``."""
+    argv = [sys.executable, "-m", "swarm", "robot", "--id", str(robot),
+            "--connect", connect, "--run", plan.run]
+    spec = plan.robot_policies.get(robot)
+    if spec:
+        argv += ["--policy", spec]
+    return argv
+
+
+WorldCmd = Callable[[LaunchPlan, int, Path], Sequence[str]]
+RobotCmd = Callable[[LaunchPlan, int, str], Sequence[str]]
+
+
+# ---------------------------------------------------------------------------------------
+# Children
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class Child:
+    """One child process and how it ended."""
+
+    name: str
+    """``world`` or ``robot-K``; also the log file's stem."""
+    role: Literal["world", "robot"]
+    robot: int | None
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    returncode: int | None = None
+    signalled: str | None = None
+    """The last signal the launcher sent ('SIGINT', 'SIGTERM', 'SIGKILL'), if any."""
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+    def poll(self) -> int | None:
+        """The exit code once the child has ended (and is reaped), else None."""
+        if self.proc is not None and self.returncode is None:
+            self.returncode = self.proc.poll()
+        return self.returncode
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.poll() is None
+
+    def send(self, sig: signal.Signals) -> None:
+        """Send ``sig`` to this child's PID (only while it is not yet reaped)."""
+        if self.running:
+            assert self.proc is not None
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.proc.pid, sig)
+            self.signalled = sig.name
+
+    def describe_exit(self) -> str:
+        code = self.returncode
+        if code is None:
+            return "running"
+        if code < 0:
+            try:
+                return f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                return f"killed by signal {-code}"
+        return f"exit {code}"
+
+
+def tail(path: Path, lines: int = 5, max_bytes: int = 8192) -> list[str]:
+    """The last non-empty ``lines`` lines of a text file (empty when unreadable)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - max_bytes))
+            data = f.read().decode("utf-8", "replace")
+    except OSError:
+        return []
+    return [ln.strip() for ln in data.splitlines() if ln.strip()][-lines:]
+
+
+def port_accepts(host: str, port: int, timeout_s: float = 0.2) -> bool:
+    """Whether a TCP connection to ``host:port`` succeeds now."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+@dataclass
+class LaunchResult:
+    """How the run ended."""
+
+    run: str
+    run_dir: Path
+    connect: str
+    exit_code: int
+    """0 only if every process exited 0; 130 after SIGINT/SIGTERM; else 1."""
+    interrupted: bool
+    codes: dict[str, int | None]
+    """Child name -> exit code (negative: killed by that signal)."""
+    notes: list[str]
+    metrics_json: Path
+    logs: dict[str, Path]
+
+
+# ---------------------------------------------------------------------------------------
+# The launcher
+# ---------------------------------------------------------------------------------------
+
+
+class Launcher:
+    """Owns the child processes of one run (see the module docstring)."""
+
+    def __init__(
+        self,
+        plan: LaunchPlan,
+        *,
+        root: str | os.PathLike[str] | None = None,
+        world_cmd: WorldCmd | None = None,
+        robot_cmd: RobotCmd | None = None,
+        env: dict[str, str] | None = None,
+        handle_signals: bool = True,
+        robot_grace_s: float = 5.0,
+        term_s: float = 2.0,
+        interrupt_s: float = 5.0,
+        poll_s: float = 0.1,
+        on_note: Callable[[str], None] | None = None,
+    ) -> None:
+        self.plan = plan
+        self.root = runs_root(root)
+        self.run_dir = RunDir(self.root, plan.run)
+        # None = the real nodes (looked up now, so tests can stand fakes in)
+        self.world_cmd: WorldCmd = world_cmd if world_cmd is not None else world_cmd_default
+        self.robot_cmd: RobotCmd = robot_cmd if robot_cmd is not None else robot_cmd_default
+        self.env = env
+        self.handle_signals = handle_signals
+        self.robot_grace_s = robot_grace_s
+        self.term_s = term_s
+        self.interrupt_s = interrupt_s
+        self.poll_s = poll_s
+        self.on_note = on_note
+        self.port: int | None = None
+        self.world: Child | None = None
+        self.robots: list[Child] = []
+        self.notes: list[str] = []
+        self.started_at = ""
+        self.stop_signal: int | None = None
+        self._interrupted = False
+        self._previous_handlers: dict[int, Any] = {}
+        self._result: LaunchResult | None = None
+        self._failed_noted: set[str] = set()
+
+    # -- context manager and signals --------------------------------------------------------
+    def __enter__(self) -> Self:
+        if self.handle_signals:
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._previous_handlers[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.shutdown()
+        finally:
+            for s, handler in self._previous_handlers.items():
+                signal.signal(s, handler)
+            self._previous_handlers.clear()
+            if self.started_at:
+                code = self._result.exit_code if self._result else 1
+                with contextlib.suppress(OSError):
+                    mark_latest_ended(self.root, self.plan.run, code)
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        # Only record it: the supervision loop (main thread) acts on it.
+        if self.stop_signal is None:
+            self.stop_signal = signum
+
+    def request_stop(self, signum: int = signal.SIGINT) -> None:
+        """Ask the supervision loop to stop the run as after a Ctrl-C."""
+        self._on_signal(signum, None)
+
+    # -- properties ----------------------------------------------------------------------
+    @property
+    def connect(self) -> str:
+        if self.port is None:
+            raise RuntimeError("the launcher has not started the world yet")
+        return f"tcp/{self.plan.host}:{self.port}"
+
+    @property
+    def children(self) -> list[Child]:
+        return ([self.world] if self.world is not None else []) + self.robots
+
+    def pids(self) -> dict[str, int]:
+        out = {"launcher": os.getpid()}
+        out.update({c.name: c.pid for c in self.children if c.pid is not None})
+        return out
+
+    def note(self, text: str) -> None:
+        self.notes.append(text)
+        if self.on_note is None:
+            log.warning("%s", text)
+        else:
+            log.info("%s", text)
+            self.on_note(text)
+
+    # -- starting ------------------------------------------------------------------------
+    def _child_env(self) -> dict[str, str]:
+        env = dict(os.environ if self.env is None else self.env)
+        env["PYTHONUNBUFFERED"] = "1"
+        parts = [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(parts))
+        return env
+
+    def _spawn(self, child: Child) -> Child:
+        with open(child.log_path, "ab") as logf:
+            child.proc = subprocess.Popen(
+                child.argv,
+                stdin=subprocess.DEVNULL,
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                env=self._child_env(),
+            )
+        log.info("started %s (pid %d): %s", child.name, child.proc.pid, " ".join(child.argv))
+        return child
+
+    def _write_latest(self) -> None:
+        write_latest(self.root, LatestRun(self.plan.run, self.connect, self.started_at, self.pids()))
+
+    def start(self) -> None:
+        """Start the world, wait until it listens, then start every robot.
+
+        Raises :class:`LaunchError` when the world exits (or never listens) first. After a
+        stop signal it starts no further process (``supervise`` then ends the run).
+        """
+        from swarm.transport import free_port
+
+        if self.world is not None:
+            raise RuntimeError("Launcher.start() was called twice")
+        self.run_dir.create()
+        self.port = free_port(self.plan.host)
+        self.started_at = now_iso()
+        world = Child("world", "world", None,
+                      [str(a) for a in self.world_cmd(self.plan, self.port, self.run_dir.metrics_json)],
+                      self.run_dir.log("world"))
+        self.world = self._spawn(world)
+        self._write_latest()
+        self._wait_world_ready()
+        for rid in range(self.plan.n_robots):
+            if self.stop_signal is not None:
+                return
+            name = f"robot-{rid}"
+            argv = [str(a) for a in self.robot_cmd(self.plan, rid, self.connect)]
+            self.robots.append(self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name))))
+        self._write_latest()
+
+    def _wait_world_ready(self) -> None:
+        assert self.world is not None and self.port is not None
+        deadline = time.monotonic() + self.plan.ready_timeout_s
+        while True:
+            code = self.world.poll()
+            if code is not None:
+                lines = tail(self.world.log_path, 3)
+                last = " | ".join(lines) if lines else "(empty log)"
+                raise LaunchError(
+                    f"the world node {self.world.describe_exit()} before listening on "
+                    f"{self.connect}: {last} (log: {self.world.log_path})"
+                )
+            if self.stop_signal is not None:
+                return
+            if port_accepts(self.plan.host, self.port):
+                return
+            if time.monotonic() >= deadline:
+                raise LaunchError(
+                    f"the world node did not listen on {self.connect} within "
+                    f"{self.plan.ready_timeout_s:g} s (log: {self.world.log_path})"
+                )
+            time.sleep(0.05)
+
+    # -- supervision ---------------------------------------------------------------------
+    def poll(self) -> bool:
+        """One supervision step: note robots that failed; True while the world runs."""
+        world_running = self.world is not None and self.world.poll() is None
+        for r in self.robots:
+            code = r.poll()
+            if code is not None and code != 0 and r.name not in self._failed_noted and not self._interrupted:
+                self._failed_noted.add(r.name)
+                after = "; the run goes on without it" if world_running else " after the world ended"
+                self.note(f"{r.name} {r.describe_exit()}{after} (log: {r.log_path})")
+        return world_running
+
+    def supervise(self, on_poll: Callable[[], None] | None = None) -> LaunchResult:
+        """Run until the world exits or a stop signal arrives; end every child; the result."""
+        if self.world is None:
+            raise RuntimeError("call Launcher.start() before supervise()")
+        while self.stop_signal is None and self.poll():
+            if on_poll is not None:
+                on_poll()
+            time.sleep(self.poll_s)
+        if self.stop_signal is not None:
+            self.interrupt()
+        else:
+            self._after_world_exit()
+        self.poll()
+        return self.result()
+
+    def _wait_all(self, children: Sequence[Child], timeout_s: float) -> list[Child]:
+        """Wait up to ``timeout_s`` for ``children`` to exit; the ones still running."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = [c for c in children if c.running]
+            if not left or time.monotonic() >= deadline:
+                return left
+            time.sleep(0.02)
+
+    def _kill(self, children: Sequence[Child]) -> None:
+        for c in children:
+            c.send(signal.SIGKILL)
+        for c in children:
+            if c.proc is not None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.proc.wait(timeout=5.0)
+                c.poll()
+
+    def _after_world_exit(self) -> None:
+        assert self.world is not None
+        if self.world.returncode != 0:
+            self.note(f"the world node {self.world.describe_exit()} (log: {self.world.log_path})")
+        left = self._wait_all(self.robots, self.robot_grace_s)
+        if not left:
+            return
+        self.note(f"{', '.join(c.name for c in left)} still running {self.robot_grace_s:g} s "
+                  "after the world exited: SIGTERM")
+        for c in left:
+            c.send(signal.SIGTERM)
+        left = self._wait_all(left, self.term_s)
+        if left:
+            self.note(f"{', '.join(c.name for c in left)} ignored SIGTERM: SIGKILL")
+            self._kill(left)
+
+    def interrupt(self) -> None:
+        """SIGINT to every child (world first), ``interrupt_s`` in all, then SIGKILL."""
+        self._interrupted = True
+        name = signal.Signals(self.stop_signal or signal.SIGINT).name
+        self.note(f"launcher got {name}: stopping the run")
+        for c in self.children:
+            c.send(signal.SIGINT)
+        left = self._wait_all(self.children, self.interrupt_s)
+        if left:
+            self.note(f"{', '.join(c.name for c in left)} still running {self.interrupt_s:g} s "
+                      "after SIGINT: SIGKILL")
+            self._kill(left)
+
+    def shutdown(self) -> None:
+        """End whatever still runs (SIGTERM, ``term_s``, SIGKILL) and reap every child."""
+        left = [c for c in self.children if c.running]
+        if left:
+            for c in left:
+                c.send(signal.SIGTERM)
+            left = self._wait_all(left, self.term_s)
+            self._kill(left)
+        for c in self.children:  # reap: no zombie left behind
+            if c.proc is not None and c.returncode is None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.proc.wait(timeout=5.0)
+                c.poll()
+        if self.world is not None:
+            self._write_run_json()
+
+    # -- result --------------------------------------------------------------------------
+    def result(self) -> LaunchResult:
+        codes = {c.name: c.poll() for c in self.children}
+        if self._interrupted:
+            exit_code = EXIT_INTERRUPTED
+        elif self.world is not None and len(self.robots) == self.plan.n_robots and all(
+            v == 0 for v in codes.values()
+        ):
+            exit_code = 0
+        else:
+            exit_code = 1
+        self._result = LaunchResult(
+            run=self.plan.run,
+            run_dir=self.run_dir.path,
+            connect=self.connect,
+            exit_code=exit_code,
+            interrupted=self._interrupted,
+            codes=codes,
+            notes=list(self.notes),
+            metrics_json=self.run_dir.metrics_json,
+            logs={c.name: c.log_path for c in self.children},
+        )
+        return self._result
+
+    def _write_run_json(self) -> None:
+        with contextlib.suppress(OSError):
+            write_json_atomic(self.run_dir.run_json, {
+                "run": self.plan.run,
+                "connect": self.connect,
+                "started": self.started_at,
+                "ended": now_iso(),
+                "mode": self.plan.mode,
+                "exit_code": self._result.exit_code if self._result else None,
+                "processes": {
+                    c.name: {"pid": c.pid, "argv": c.argv, "exit": c.returncode,
+                             "signalled": c.signalled, "log": str(c.log_path)}
+                    for c in self.children
+                },
+                "notes": self.notes,
+            })
+
+
+def plan_run_id(run: str | None) -> str:
+    """``run`` validated, or a fresh :func:`deploy.runs.new_run_id`."""
+    return validate_run(run) if run is not None else new_run_id()

@@ -1,0 +1,224 @@
+"""Run ids, run folders and ``latest.json``: how client commands find the live run.
+
+Layout under the runs root (``runs/`` by default; ``$SWARM_RUNS_DIR`` or ``--out`` change it)::
+
+    runs/
+      latest.json            {"run", "connect", "started", "pids": {"launcher", "world", "robot-0", ...}}
+      <run>/
+        world.log            stdout + stderr of each process
+        robot-0.log ...
+        metrics.json         the world node's final metrics
+        run.json             what the launcher started and how each process ended
+
+A run id is ``YYYYmmdd-HHMMSS-<4 hex>`` (valid in a Zenoh key: see :mod:`swarm.keys`).
+Every JSON file here is written atomically (a temporary file in the same folder, then
+``os.replace``), so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import secrets
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm.keys import validate_run
+from worldsim.errors import InputError
+
+ENV_RUNS_DIR = "SWARM_RUNS_DIR"
+DEFAULT_RUNS_DIR = "runs"
+LATEST = "latest.json"
+
+NO_LIVE_RUN = "no live run found: start one with `swarm launch` or pass --connect/--run"
+
+
+def runs_root(path: str | os.PathLike[str] | None = None) -> Path:
+    """The runs root: ``path`` if given, else ``$SWARM_RUNS_DIR``, else ``./runs``."""
+    if path is not None:
+        return Path(path)
+    return Path(os.environ.get(ENV_RUNS_DIR) or DEFAULT_RUNS_DIR)
+
+
+def new_run_id(now: _dt.datetime | None = None, suffix: str | None = None) -> str:
+    """``YYYYmmdd-HHMMSS-<4 hex>`` (local time; ``suffix`` fixes the hex part in tests)."""
+    stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
+    return validate_run(f"{stamp}-{suffix if suffix is not None else secrets.token_hex(2)}")
+
+
+def now_iso() -> str:
+    """The current time, ISO 8601 with the UTC offset, to the second."""
+    return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> Path:
+    """Write ``payload`` as JSON to ``path`` atomically (tmp file + ``os.replace``)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return p
+
+
+def read_json(path: str | os.PathLike[str]) -> Any | None:
+    """The JSON in ``path``, or None if it is missing or not JSON."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class RunDir:
+    """The folder of one run: ``<root>/<run>/``."""
+
+    root: Path
+    run: str
+
+    def __post_init__(self) -> None:
+        validate_run(self.run)
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def path(self) -> Path:
+        return self.root / self.run
+
+    def log(self, name: str) -> Path:
+        """``<run>/<name>.log`` (``world``, ``robot-3``...)."""
+        return self.path / f"{name}.log"
+
+    @property
+    def metrics_json(self) -> Path:
+        return self.path / "metrics.json"
+
+    @property
+    def run_json(self) -> Path:
+        return self.path / "run.json"
+
+    @property
+    def rrd(self) -> Path:
+        return self.path / f"{self.run}.rrd"
+
+    def create(self) -> Path:
+        """Make the folder; :class:`InputError` if it already holds files (no clobbering)."""
+        p = self.path
+        if p.exists() and (not p.is_dir() or any(p.iterdir())):
+            raise InputError(f"run folder {p} already exists: pick another --run or remove it")
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create run folder {p}: {exc.strerror}; pass another --out") from None
+        return p
+
+
+@dataclass(frozen=True)
+class LatestRun:
+    """The content of ``latest.json``."""
+
+    run: str
+    connect: str
+    started: str
+    pids: dict[str, int] = field(default_factory=dict)
+    ended: str | None = None
+    exit_code: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"run": self.run, "connect": self.connect, "started": self.started,
+                             "pids": dict(self.pids)}
+        if self.ended is not None:
+            d["ended"] = self.ended
+            d["exit_code"] = self.exit_code
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> LatestRun | None:
+        if not isinstance(d, dict):
+            return None
+        run, connect, started = d.get("run"), d.get("connect"), d.get("started", "")
+        pids = d.get("pids", {})
+        if not isinstance(run, str) or not isinstance(connect, str) or not isinstance(pids, dict):
+            return None
+        clean = {str(k): v for k, v in pids.items() if isinstance(v, int) and not isinstance(v, bool)}
+        ended = d.get("ended")
+        code = d.get("exit_code")
+        return cls(run, connect, str(started), clean,
+                   ended if isinstance(ended, str) else None,
+                   code if isinstance(code, int) else None)
+
+    @property
+    def live(self) -> bool:
+        """Not marked ended, and its launcher (if recorded) is still running."""
+        if self.ended is not None:
+            return False
+        pid = self.pids.get("launcher")
+        return pid is None or pid_alive(pid)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with ``pid`` exists (a zombie counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def write_latest(root: Path, latest: LatestRun) -> Path:
+    return write_json_atomic(Path(root) / LATEST, latest.to_dict())
+
+
+def read_latest(root: Path) -> LatestRun | None:
+    return LatestRun.from_dict(read_json(Path(root) / LATEST))
+
+
+def mark_latest_ended(root: Path, run: str, exit_code: int) -> None:
+    """Mark ``latest.json`` ended, if it still describes ``run`` (a newer launch wins)."""
+    latest = read_latest(root)
+    if latest is None or latest.run != run:
+        return
+    write_latest(root, LatestRun(latest.run, latest.connect, latest.started, latest.pids,
+                                 now_iso(), exit_code))
+
+
+class NoLiveRun(Exception):
+    """No run to talk to: the message is one line for the user."""
+
+
+def resolve_target(run: str | None, connect: str | None, root: Path | None = None) -> tuple[str, str]:
+    """``(run, connect)`` for a client command: the flags, completed from ``latest.json``.
+
+    Raises :class:`NoLiveRun` when a value is missing and no live run is recorded, and
+    :class:`InputError` for a malformed ``--run`` or ``--connect``.
+    """
+    from swarm.transport import validate_endpoint
+
+    if run is not None:
+        validate_run(run)
+    if connect is not None:
+        validate_endpoint(connect)
+    if run is not None and connect is not None:
+        return run, connect
+    latest = read_latest(runs_root(root))
+    if latest is None or not latest.live:
+        raise NoLiveRun(NO_LIVE_RUN)
+    if run is not None and connect is None and run != latest.run:
+        raise NoLiveRun(f"run {run!r} is not the live run ({latest.run}): pass --connect for it")
+    return (run or latest.run), (connect or latest.connect)

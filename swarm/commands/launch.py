@@ -1,0 +1,222 @@
+"""``swarm launch``: start a world node and N robot processes, show live progress, print the
+metrics at the end.
+
+Bad input (a robot count out of range, a missing policy file, a bad config or map) is refused
+with one line and exit 2 before any process starts. Exit 0 only if every process exited 0;
+130 after Ctrl-C / SIGTERM (children get SIGINT, the world first); 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import time
+from typing import Any
+
+from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+from worldsim.errors import InputError
+
+NAME = "launch"
+HELP = "start a world node and N robot processes"
+
+# run flags forwarded to `swarm world` as given (dest, flag)
+_FORWARD = [("config", "--config"), ("size", "--size"), ("rho", "--rho"),
+            ("comm_model", "--comm-model"), ("sensor_range", "--sensor-range"),
+            ("pacing", "--pacing"), ("max_ticks", "--max-ticks")]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_run_arguments(p, with_policy_overrides=True)
+    p.add_argument("--run", metavar="ID", help="run id (default YYYYmmdd-HHMMSS-xxxx)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep (deterministic, default) or realtime ticks")
+    p.add_argument("--rate", type=float, metavar="HZ", help="tick rate in realtime mode")
+    p.add_argument("--out", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
+    p.add_argument("--no-progress", action="store_true", help="no live progress line")
+    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="how long the world may take to listen on its port (default 60)")
+
+
+def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
+    """The run flags for ``swarm world``: the resolved team, map, seed and decider, plus the
+    other flags as given (the world reads the same ``--config``)."""
+    out = ["--robots", str(cfg.episode.n_robots), "--map", cfg.map, "--seed", str(cfg.seed)]
+    if cfg.decider:
+        out += ["--decider", cfg.decider]
+    for dest, flag in _FORWARD:
+        value = getattr(args, dest, None)
+        if value is not None:
+            out += [flag, str(value)]
+    return out
+
+
+def build_plan(args: argparse.Namespace):
+    """Validate everything (config, map, every robot's decider) and return the LaunchPlan."""
+    from deploy.launcher import LaunchPlan, plan_run_id, robot_policy_specs, validate_policy_specs
+    from deploy.runs import RunDir, runs_root
+
+    if args.robots is not None and args.robots < 1:
+        raise InputError(f"--robots must be >= 1, got {args.robots}")
+    cfg = run_config_from_args(args)
+    load_grid(cfg, args.size)
+    specs = robot_policy_specs(cfg)
+    validate_policy_specs(specs)
+    if args.mode != "realtime" and args.rate is not None:
+        raise InputError("--rate is for --mode realtime only")
+    plan = LaunchPlan(
+        run=plan_run_id(args.run),
+        n_robots=cfg.episode.n_robots,
+        world_args=tuple(world_args(args, cfg)),
+        robot_policies=specs,
+        mode=args.mode,
+        rate=args.rate,
+        ready_timeout_s=args.start_timeout,
+    )
+    rd = RunDir(runs_root(args.out), plan.run)
+    if rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
+        raise InputError(f"run folder {rd.path} already exists: pick another --run or remove it")
+    return cfg, plan
+
+
+class Progress:
+    """Live metrics from ``world/metrics``: a ring channel of one sample read on the main
+    thread (no Python callback on Zenoh's threads at all)."""
+
+    def __init__(self, connect: str, run: str, n_robots: int, tty: bool) -> None:
+        import zenoh
+
+        from swarm.keys import Keys
+        from swarm.transport import client_config
+
+        self.n_robots = n_robots
+        self.tty = tty
+        self.last: Any = None
+        self.last_print = 0.0
+        self.started = time.monotonic()
+        self._shown = False
+        self._dirty = False
+        self._width = 0
+        self.session = zenoh.open(client_config([connect], connect_timeout_ms=2000))
+        self.sub = self.session.declare_subscriber(Keys(run).metrics, zenoh.handlers.RingChannel(1))
+
+    def line(self) -> str:
+        m = self.last
+        if m is None:
+            return f"waiting for the first tick ({time.monotonic() - self.started:.0f} s)"
+        peers = m.extra.get("peers_mean")
+        alive = m.extra.get("alive")
+        parts = [f"tick {m.tick}", f"coverage {100 * m.coverage:5.1f}%",
+                 f"connected {'yes' if m.connected else 'no '}", f"components {m.n_components}",
+                 f"peers {peers:.1f}" if peers is not None else "peers -",
+                 f"alive {int(alive)}/{self.n_robots}" if alive is not None else "alive -"]
+        return " | ".join(parts)
+
+    def update(self) -> None:
+        from swarm.messages import MessageError, Metrics, decode
+
+        sample = self.sub.try_recv()
+        fresh = False
+        if sample is not None:
+            try:
+                self.last = decode(sample.payload.to_bytes(), Metrics)
+                fresh = True
+            except MessageError:
+                pass
+        self._dirty = self._dirty or fresh
+        now = time.monotonic()
+        if self.tty:  # redraw the \r line on news, and each second (the wait counter)
+            if fresh or now - self.last_print >= 1.0:
+                self._draw(self.line())
+                self.last_print = now
+        elif self._dirty and now - self.last_print >= 1.0:  # plain lines, at most 1/s
+            print(self.line(), flush=True)
+            self.last_print, self._dirty = now, False
+        elif self.last is None and now - self.last_print >= 10.0:
+            print(self.line(), flush=True)
+            self.last_print = now
+
+    def _draw(self, text: str) -> None:
+        pad = max(0, self._width - len(text))
+        sys.stdout.write("\r" + text + " " * pad)
+        sys.stdout.flush()
+        self._width = len(text)
+        self._shown = True
+
+    def clear(self) -> None:
+        """End the \\r line (before other output)."""
+        if self.tty and self._shown:
+            sys.stdout.write("\r" + " " * self._width + "\r")
+            sys.stdout.flush()
+            self._shown = False
+            self._width = 0
+
+    def close(self) -> None:
+        from zenoh import ZError
+
+        if self.tty and self._shown:  # keep the last state on screen
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+            self._shown = False
+        with contextlib.suppress(ZError):
+            self.sub.undeclare()
+        with contextlib.suppress(ZError):
+            self.session.close()
+
+
+def _print_summary(result, console) -> None:
+    from deploy.runs import read_json
+    from swarm.commands.sim import metrics_card
+
+    data = read_json(result.metrics_json)
+    metrics = data.get("metrics") if isinstance(data, dict) else None
+    if isinstance(metrics, dict):
+        title = "partial metrics (interrupted)" if result.interrupted else "episode metrics"
+        console.print(metrics_card(metrics, title=title))
+        print(f"metrics: {result.metrics_json}")
+    else:
+        print(f"metrics: none (the world wrote no {result.metrics_json})")
+    print(f"logs:    {result.run_dir}/")
+    failed = {k: v for k, v in result.codes.items() if v != 0}
+    if failed:
+        print("exits:   " + ", ".join(f"{k}={v}" for k, v in result.codes.items()))
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from deploy.launcher import Launcher, LaunchError
+
+    _, plan = build_plan(args)  # InputError -> exit 2, nothing started
+    console = Console()
+    progress: Progress | None = None
+
+    def on_note(text: str) -> None:
+        if progress is not None:
+            progress.clear()
+        print(f"swarm launch: {text}", file=sys.stderr, flush=True)
+
+    launcher = Launcher(plan, root=args.out, on_note=on_note)
+    with launcher:
+        try:
+            launcher.start()
+        except LaunchError as exc:
+            print(f"swarm launch: error: {exc}", file=sys.stderr)
+            return 1
+        print(f"run {plan.run}: world on {launcher.connect}, {plan.n_robots} robots "
+              f"(logs in {launcher.run_dir.path}/)", flush=True)
+        if not args.no_progress and launcher.stop_signal is None:
+            try:
+                progress = Progress(launcher.connect, plan.run, plan.n_robots, sys.stdout.isatty())
+            except Exception as exc:  # zenoh.ZError and friends: run on without progress
+                on_note(f"no live progress ({str(exc).splitlines()[0][:120]})")
+                progress = None
+        try:
+            result = launcher.supervise(on_poll=progress.update if progress else None)
+        finally:
+            if progress is not None:
+                progress.close()
+    _print_summary(result, console)
+    if result.interrupted:
+        print("swarm launch: interrupted", file=sys.stderr)
+    return result.exit_code

@@ -1,0 +1,78 @@
+"""``swarm leader goto X Y``: send the leader to cell (row Y, column X).
+
+Puts a :class:`swarm.messages.LeaderGoto` on ``swarm/<run>/world/control`` once the world
+node's subscriber is matched (so the put is not dropped on a fresh session). Exit 0 when it
+was sent, 1 when no world listens, 2 for bad coordinates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from swarm.commands.status import (
+    ClientFailure,
+    add_target_arguments,
+    client_session,
+    fail,
+    target,
+    timeout_of,
+)
+from worldsim.errors import InputError
+
+NAME = "leader"
+HELP = "send a human goal to the leader"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    g = sub.add_parser("goto", help="send the leader to cell (x=column, y=row)",
+                       description="send the leader to cell (x=column, y=row)")
+    g.add_argument("x", metavar="X", help="column, an int >= 0")
+    g.add_argument("y", metavar="Y", help="row, an int >= 0")
+    add_target_arguments(g)
+
+
+def parse_coord(name: str, text: str) -> int:
+    from swarm.messages import INT31
+
+    try:
+        v = int(text, 10)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}={text!r} is not an integer; give cell indices, e.g. `leader goto 12 30`") from None
+    if not 0 <= v <= INT31:
+        raise InputError(f"{name}={v} must be an int >= 0 (a cell index)")
+    return v
+
+
+def wait_matched(publisher, timeout_s: float) -> bool:
+    """Whether ``publisher`` found a matching subscriber within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm.keys import Keys
+    from swarm.messages import LeaderGoto, encode
+    from swarm.transport import declare_publisher
+
+    x, y = parse_coord("X", args.x), parse_coord("Y", args.y)
+    timeout_s = timeout_of(args, 2.0)
+    payload = encode(LeaderGoto(x=x, y=y))
+    try:
+        run_id, connect = target(args)
+        key = Keys(run_id).control
+        with client_session(connect) as session:
+            pub = declare_publisher(session, key)
+            if not wait_matched(pub, timeout_s):
+                raise ClientFailure(f"no world node of run {run_id} listens on {key} at {connect}")
+            pub.put(payload)
+            pub.undeclare()
+    except ClientFailure as exc:
+        return fail(NAME, exc)
+    print(f"leader of run {run_id}: goto x={x} y={y} sent")
+    return 0

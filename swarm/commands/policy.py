@@ -1,0 +1,89 @@
+"""``swarm policy set --robot K PATH``: swap one robot's policy while the run goes on.
+
+Sends a :class:`swarm.messages.PolicySwap` query to ``swarm/<run>/robot/<K>/policy`` and
+prints the robot's :class:`swarm.messages.Ack`. Exit 0 if the robot accepted it, 1 if it
+refused or did not answer, 2 for bad input (a policy file that does not exist here, an
+unknown baseline name) — checked before anything is sent. A policy file is sent as an
+absolute path; the robot loads it from the same file system.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from swarm.commands.status import (
+    ClientFailure,
+    add_target_arguments,
+    client_session,
+    fail,
+    target,
+    timeout_of,
+)
+from worldsim.errors import InputError
+
+NAME = "policy"
+HELP = "live policy operations (swap a robot's policy)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    s = sub.add_parser("set", help="load a policy file (or a baseline) on one robot",
+                       description="load a policy file (or a baseline) on one robot")
+    s.add_argument("--robot", type=int, required=True, metavar="K", help="robot id")
+    s.add_argument("path", metavar="PATH", help="a policy .onnx/.pt file, or a baseline name")
+    add_target_arguments(s)
+
+
+def policy_spec(path: str) -> str:
+    """What to send for ``path``: a policy file's absolute path (it must exist here), or a
+    baseline name / ``shield:`` spec that :func:`swarm.deciders.resolve_decider` knows."""
+    from swarm.deciders import POLICY_SUFFIXES, resolve_decider
+
+    if not path:
+        raise InputError("PATH is empty: give a policy .onnx/.pt file or a baseline name")
+    prefix = "shield:" if path.startswith("shield:") else ""
+    bare = path[len(prefix):]
+    looks_like_file = bare.endswith(POLICY_SUFFIXES) or "/" in bare or Path(bare).suffix != ""
+    if looks_like_file:
+        p = Path(bare)
+        if not p.is_file():
+            raise InputError(f"policy file '{bare}' not found; check the path")
+        if not bare.endswith(POLICY_SUFFIXES):
+            raise InputError(f"policy file '{bare}' is not a .onnx, .pt or .pth file")
+        return prefix + str(p.resolve())
+    resolve_decider(path)  # InputError for an unknown baseline name
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm.keys import Keys, validate_robot_id
+    from swarm.messages import Ack, MessageError, PolicySwap, decode, encode
+    from swarm.transport import query
+
+    validate_robot_id(args.robot)
+    spec = policy_spec(args.path)
+    timeout_s = timeout_of(args, 10.0)
+    try:
+        run_id, connect = target(args)
+        key = Keys(run_id).policy(args.robot)
+        with client_session(connect) as session:
+            replies = query(session, key, encode(PolicySwap(path=spec)), timeout_s=timeout_s)
+        if not replies:
+            raise ClientFailure(f"robot {args.robot} of run {run_id} did not answer on {key} "
+                                f"within {timeout_s:g} s (is it running? see `swarm status`)")
+        reply = replies[0]
+        if reply.error:
+            raise ClientFailure(f"robot {args.robot} refused: {reply.payload.decode('utf-8', 'replace')[:300]}")
+        try:
+            ack = decode(reply.payload, Ack)
+        except MessageError as exc:
+            raise ClientFailure(f"robot {args.robot} sent a malformed reply: {exc}") from None
+    except ClientFailure as exc:
+        return fail(NAME, exc)
+    if ack.ok:
+        print(f"robot {args.robot}: {ack.detail or 'policy loaded'}")
+        return 0
+    sys.stderr.write(f"swarm policy: robot {args.robot} refused: {ack.detail or 'no detail'}\n")
+    return 1

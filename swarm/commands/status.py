@@ -1,0 +1,159 @@
+"""``swarm status``: every robot of a live run — policy, tick, peers, counters.
+
+Queries ``swarm/<run>/robot/*/status`` (each robot answers with a
+:class:`swarm.messages.RobotStatus`) and prints a table sorted by robot id, or JSON.
+The run and its endpoint come from ``runs/latest.json`` unless ``--run`` / ``--connect``
+are given. This module also holds the helpers the other client commands share.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+NAME = "status"
+HELP = "list every robot of a running run"
+
+#: counters shown in their own columns, with their headers (the rest: one name=value a line)
+MAIN_COUNTERS = {"received": "recv", "sent": "sent", "dropped_malformed": "malformed"}
+
+
+class ClientFailure(Exception):
+    """A run-time failure of a client command: one line for the user, exit 1."""
+
+
+# ---------------------------------------------------------------------------------------
+# Shared by the client commands (status, policy, leader)
+# ---------------------------------------------------------------------------------------
+
+
+def add_target_arguments(p: argparse.ArgumentParser) -> None:
+    """``--run``, ``--connect``, ``--runs-dir`` and ``--timeout``."""
+    p.add_argument("--run", metavar="ID", help="run id (default: the live run in runs/latest.json)")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="the run's router, e.g. tcp/127.0.0.1:7447 (default: from runs/latest.json)")
+    p.add_argument("--runs-dir", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="how long to wait for answers (seconds)")
+
+
+def target(args: argparse.Namespace) -> tuple[str, str]:
+    """``(run, connect)`` from the flags and ``latest.json``; ClientFailure if none is live."""
+    from deploy.runs import NoLiveRun, resolve_target
+
+    try:
+        return resolve_target(args.run, args.connect, args.runs_dir)
+    except NoLiveRun as exc:
+        raise ClientFailure(str(exc)) from None
+
+
+def timeout_of(args: argparse.Namespace, default: float) -> float:
+    from worldsim.errors import InputError
+
+    t = default if args.timeout is None else args.timeout
+    if not 0 < t <= 600:
+        raise InputError(f"--timeout must be in (0, 600] seconds, got {t:g}")
+    return t
+
+
+@contextlib.contextmanager
+def client_session(connect: str) -> Iterator[Any]:
+    """A Zenoh client session to ``connect``; ClientFailure when no router answers."""
+    from deploy.runs import NO_LIVE_RUN
+    from swarm.transport import client_config, open_session
+    from worldsim.errors import InputError
+
+    cfg = client_config([connect])
+    with contextlib.ExitStack() as stack:
+        try:
+            session = stack.enter_context(open_session(cfg))
+        except InputError:
+            raise ClientFailure(f"{NO_LIVE_RUN} (nothing answers at {connect})") from None
+        yield session
+
+
+def fail(command: str, exc: ClientFailure) -> int:
+    sys.stderr.write(f"swarm {command}: error: {exc}\n")
+    return 1
+
+
+# ---------------------------------------------------------------------------------------
+# swarm status
+# ---------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_target_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the statuses as JSON")
+
+
+def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any], list[str]]:
+    """Every robot's :class:`RobotStatus` (sorted by id) and one line per bad reply."""
+    from swarm.keys import Keys
+    from swarm.messages import MessageError, RobotStatus, decode
+    from swarm.transport import query
+
+    statuses: dict[int, Any] = {}
+    problems: list[str] = []
+    for reply in query(session, Keys(run).robot_wildcard("status"), timeout_s=timeout_s):
+        if reply.error:
+            problems.append(f"error reply: {reply.payload.decode('utf-8', 'replace')[:200]}")
+            continue
+        try:
+            st = decode(reply.payload, RobotStatus)
+        except MessageError as exc:
+            problems.append(f"malformed reply on {reply.key}: {exc}")
+            continue
+        statuses[st.robot] = st
+    return [statuses[k] for k in sorted(statuses)], problems
+
+
+def status_dict(st: Any) -> dict[str, Any]:
+    return {"robot": st.robot, "policy_kind": st.policy_kind, "policy_path": st.policy_path,
+            "tick": st.tick, "peers": [list(p) for p in st.peers], "counters": dict(st.counters)}
+
+
+def status_table(run: str, statuses: list[Any]):
+    from rich.table import Table
+
+    t = Table(title=f"run {run}: {len(statuses)} robot(s)")
+    t.add_column("id", justify="right")
+    t.add_column("policy", overflow="fold")
+    t.add_column("tick", justify="right")
+    t.add_column("peers", overflow="fold")  # ids, "(h)" after a peer h > 1 hops away
+    for head in MAIN_COUNTERS.values():
+        t.add_column(head, justify="right")
+    t.add_column("other counters", overflow="fold")
+    for st in statuses:
+        policy = st.policy_kind + (f" {st.policy_path}" if st.policy_path else "")
+        peers = " ".join(str(p) if h <= 1 else f"{p}({h})" for p, h in st.peers) or "-"
+        others = "\n".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if k not in MAIN_COUNTERS)
+        t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", peers,
+                  *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-")
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    timeout_s = timeout_of(args, 2.0)
+    try:
+        run_id, connect = target(args)
+        with client_session(connect) as session:
+            statuses, problems = fetch_statuses(session, run_id, timeout_s)
+        if not statuses:
+            raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s")
+    except ClientFailure as exc:
+        return fail(NAME, exc)
+    for p in problems:
+        sys.stderr.write(f"swarm status: {p}\n")
+    if args.json:
+        print(json.dumps({"run": run_id, "connect": connect,
+                          "robots": [status_dict(s) for s in statuses]}, indent=2))
+    else:
+        Console().print(status_table(run_id, statuses))
+    return 0

@@ -1,0 +1,331 @@
+"""``swarm status``, ``swarm policy set`` and ``swarm leader goto`` against an in-process
+fake run: a Zenoh router (the "world", with a subscriber on ``world/control``) and one client
+session serving every fake robot's ``status`` and ``policy`` queryables from a thread.
+
+Loopback only, scouting off, a free port per test; every session is closed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from deploy.runs import LatestRun, now_iso, write_latest
+from swarm import cli
+from swarm.keys import Keys
+from swarm.messages import (
+    Ack,
+    LeaderGoto,
+    MessageError,
+    Metrics,
+    PolicySwap,
+    RobotStatus,
+    decode,
+    encode,
+)
+from swarm.transport import Router, client_config, loopback_endpoint
+
+pytestmark = pytest.mark.timeout(60)
+
+RUN = "fake-run"
+
+
+class FakeRun:
+    """A router + robots answering queryables; records policy swaps and control puts."""
+
+    def __init__(self, robots: tuple[int, ...] = (2, 0, 1), world: bool = True) -> None:
+        self.endpoint = loopback_endpoint()
+        self.keys = Keys(RUN)
+        self.router = Router([self.endpoint]).open()
+        self.session = zenoh.open(client_config([self.endpoint]))
+        self.swaps: list[tuple[int, str]] = []
+        self.controls: list[bytes] = []
+        self.malformed: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._queryables: list[tuple[str, int, zenoh.Queryable]] = []
+        for rid in robots:
+            for kind in ("status", "policy"):
+                key = self.keys.robot_key(kind, rid)
+                self._queryables.append((kind, rid, self.session.declare_queryable(
+                    key, zenoh.handlers.FifoChannel(16))))
+        # the world side: a subscriber whose callback only copies the bytes
+        self._sub = (self.router.session.declare_subscriber(self.keys.control, self._on_control)
+                     if world else None)
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+        time.sleep(0.2)  # declarations reach the router
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.controls.append(sample.payload.to_bytes())
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            idle = True
+            for kind, rid, q in self._queryables:
+                query = q.try_recv()
+                if query is None:
+                    continue
+                idle = False
+                key = self.keys.robot_key(kind, rid)
+                with query:
+                    if kind == "status":
+                        if rid in self.malformed:
+                            query.reply(key, b"\x92\x01")
+                            continue
+                        st = RobotStatus(robot=rid, policy_kind="onnx", policy_path=f"/p/r{rid}.onnx",
+                                         tick=10 + rid, peers=((rid + 1, 1),),
+                                         counters={"received": 5 * rid, "sent": rid, "dropped_malformed": 0,
+                                                   "decisions": 7})
+                        query.reply(key, encode(st))
+                    else:
+                        try:
+                            swap = decode(query.payload.to_bytes(), PolicySwap)
+                        except (MessageError, AttributeError):
+                            query.reply(key, encode(Ack(ok=False, detail="bad request")))
+                            continue
+                        with self._lock:
+                            self.swaps.append((rid, swap.path))
+                        ok = not swap.path.endswith("bad.onnx")
+                        detail = f"loaded {swap.path}" if ok else f"cannot load {swap.path}: not a policy"
+                        query.reply(key, encode(Ack(ok=ok, detail=detail)))
+            if idle:
+                time.sleep(0.002)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        for _, _, q in self._queryables:
+            q.undeclare()
+        self.session.close()
+        self.router.close()
+
+
+@pytest.fixture
+def fake() -> Iterator[FakeRun]:
+    f = FakeRun()
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+def target(f: FakeRun) -> list[str]:
+    return ["--run", RUN, "--connect", f.endpoint]
+
+
+def main(capsys, *argv: str) -> tuple[int, str, str]:
+    rc = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# ---------------------------------------------------------------------------------------
+# swarm status
+# ---------------------------------------------------------------------------------------
+
+
+def test_status_json_lists_every_robot_sorted(fake: FakeRun, capsys) -> None:
+    rc, out, err = main(capsys, "status", *target(fake), "--json")
+    assert rc == 0, err
+    data = json.loads(out)
+    assert data["run"] == RUN and data["connect"] == fake.endpoint
+    assert [r["robot"] for r in data["robots"]] == [0, 1, 2]
+    r2 = data["robots"][2]
+    assert r2 == {"robot": 2, "policy_kind": "onnx", "policy_path": "/p/r2.onnx", "tick": 12,
+                  "peers": [[3, 1]], "counters": {"received": 10, "sent": 2, "dropped_malformed": 0,
+                                                   "decisions": 7}}
+
+
+def test_status_table(fake: FakeRun, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")
+    rc, out, err = main(capsys, "status", *target(fake))
+    assert rc == 0, err
+    assert f"run {RUN}: 3 robot(s)" in out
+    rows = [ln for ln in out.splitlines() if "/p/r" in ln]
+    assert [int(ln.split("│")[1]) for ln in rows] == [0, 1, 2]
+    cells = [c.strip() for c in rows[1].split("│")[1:-1]]
+    assert cells == ["1", "onnx /p/r1.onnx", "11", "2", "5", "1", "0", "decisions=7"]
+
+
+def test_status_finds_the_live_run_in_latest_json(fake: FakeRun, capsys, tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    write_latest(root, LatestRun(RUN, fake.endpoint, now_iso(), {"launcher": os.getpid()}))
+    rc, out, err = main(capsys, "status", "--runs-dir", str(root), "--json")
+    assert rc == 0, err
+    assert len(json.loads(out)["robots"]) == 3
+
+
+def test_status_reports_a_malformed_reply_and_shows_the_rest(fake: FakeRun, capsys) -> None:
+    fake.malformed.add(1)
+    rc, out, err = main(capsys, "status", *target(fake), "--json")
+    assert rc == 0
+    assert [r["robot"] for r in json.loads(out)["robots"]] == [0, 2]
+    assert "malformed reply" in err and "robot/1/status" in err
+
+
+def test_status_without_a_live_run(capsys, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("SWARM_RUNS_DIR", raising=False)
+    rc, _, err = main(capsys, "status")
+    assert rc == 1
+    assert err.strip() == ("swarm status: error: no live run found: start one with `swarm launch` "
+                           "or pass --connect/--run")
+    # a latest.json whose launcher is gone is stale
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait(timeout=10)
+    write_latest(tmp_path / "runs", LatestRun("old", "tcp/127.0.0.1:9", now_iso(), {"launcher": dead.pid}))
+    rc, _, err = main(capsys, "status")
+    assert rc == 1 and "no live run found" in err
+    # nothing listening at the endpoint
+    rc, _, err = main(capsys, "status", "--run", RUN, "--connect", loopback_endpoint())
+    assert rc == 1 and "no live run found" in err and len(err.strip().splitlines()) == 1
+
+
+def test_status_with_no_robot_answering(capsys) -> None:
+    f = FakeRun(robots=())
+    try:
+        rc, _, err = main(capsys, "status", *target(f), "--timeout", "0.5")
+    finally:
+        f.close()
+    assert rc == 1 and "no robot of run fake-run answered" in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--run", "bad/run", "--connect", "tcp/127.0.0.1:1"],
+     ["--run", "r", "--connect", "nonsense"],
+     ["--run", "r", "--connect", "tcp/127.0.0.1:1", "--timeout", "0"]],
+    ids=["bad-run", "bad-endpoint", "bad-timeout"],
+)
+def test_status_bad_input_exits_2(capsys, argv: list[str]) -> None:
+    rc, _, err = main(capsys, "status", *argv)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------------------
+# swarm policy set
+# ---------------------------------------------------------------------------------------
+
+
+def test_policy_set_sends_the_absolute_path_and_prints_the_ack(fake: FakeRun, capsys, tmp_path: Path,
+                                                               monkeypatch) -> None:
+    (tmp_path / "new.onnx").write_bytes(b"not really onnx")
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = main(capsys, "policy", "set", "--robot", "1", "new.onnx", *target(fake))
+    assert rc == 0, err
+    expected = str((tmp_path / "new.onnx").resolve())
+    assert fake.swaps == [(1, expected)]
+    assert out.strip() == f"robot 1: loaded {expected}"
+
+
+def test_policy_set_refused_exits_1(fake: FakeRun, capsys, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"x")
+    rc, _, err = main(capsys, "policy", "set", "--robot", "2", str(bad), *target(fake))
+    assert rc == 1
+    assert "robot 2 refused: cannot load" in err
+
+
+def test_policy_set_baseline_name(fake: FakeRun, capsys) -> None:
+    rc, _, err = main(capsys, "policy", "set", "--robot", "0", "shield:nearest", *target(fake))
+    assert rc == 0, err
+    assert fake.swaps == [(0, "shield:nearest")]
+
+
+def test_policy_set_missing_file_exits_2_and_sends_nothing(fake: FakeRun, capsys, tmp_path: Path) -> None:
+    for path in (str(tmp_path / "missing.onnx"), "bogus-baseline", str(tmp_path)):
+        rc, _, err = main(capsys, "policy", "set", "--robot", "1", path, *target(fake))
+        assert rc == 2, (path, err)
+        assert len(err.strip().splitlines()) == 1
+    (tmp_path / "weights.txt").write_text("x")
+    rc, _, err = main(capsys, "policy", "set", "--robot", "1", str(tmp_path / "weights.txt"), *target(fake))
+    assert rc == 2 and ".onnx, .pt or .pth" in err
+    rc, _, err = main(capsys, "policy", "set", "--robot", "-1", "nearest", *target(fake))
+    assert rc == 2
+    time.sleep(0.2)
+    assert fake.swaps == []
+
+
+def test_policy_set_to_an_absent_robot_exits_1(fake: FakeRun, capsys) -> None:
+    rc, _, err = main(capsys, "policy", "set", "--robot", "9", "nearest", *target(fake), "--timeout", "0.5")
+    assert rc == 1
+    assert "robot 9 of run fake-run did not answer" in err
+
+
+# ---------------------------------------------------------------------------------------
+# swarm leader goto
+# ---------------------------------------------------------------------------------------
+
+
+def test_leader_goto_puts_leader_goto_on_world_control(fake: FakeRun, capsys) -> None:
+    rc, out, err = main(capsys, "leader", "goto", "12", "30", *target(fake))
+    assert rc == 0, err
+    deadline = time.monotonic() + 3
+    while not fake.controls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(fake.controls) == 1
+    assert decode(fake.controls[0], LeaderGoto) == LeaderGoto(x=12, y=30)
+    assert "goto x=12 y=30" in out
+
+
+@pytest.mark.parametrize("xy", [("-1", "3"), ("3", "-4"), ("a", "3"), ("1.5", "2"), ("3", str(2**31))],
+                         ids=["neg-x", "neg-y", "not-int", "float", "too-big"])
+def test_leader_goto_bad_coordinates_exit_2(fake: FakeRun, capsys, xy: tuple[str, str]) -> None:
+    rc, _, err = main(capsys, "leader", "goto", *xy, *target(fake))
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    time.sleep(0.1)
+    assert fake.controls == []
+
+
+def test_leader_goto_without_a_world_exits_1(capsys) -> None:
+    f = FakeRun(robots=(), world=False)
+    try:
+        rc, _, err = main(capsys, "leader", "goto", "1", "2", *target(f), "--timeout", "0.5")
+    finally:
+        f.close()
+    assert rc == 1 and "no world node of run fake-run listens" in err
+
+
+# ---------------------------------------------------------------------------------------
+# the launch command's live progress (Zenoh subscriber, no callback)
+# ---------------------------------------------------------------------------------------
+
+
+def test_progress_reads_metrics(capsys) -> None:
+    from swarm.commands.launch import Progress
+
+    endpoint = loopback_endpoint()
+    with Router([endpoint]) as router:
+        progress = Progress(endpoint, RUN, 5, tty=False)
+        try:
+            assert progress.line().startswith("waiting for the first tick")
+            progress.update()  # nothing yet: one "waiting" line
+            time.sleep(0.2)
+            extra = {"peers_mean": 2.25, "decisions": 4.0, "alive": 4.0}
+            router.session.put(Keys(RUN).metrics, encode(Metrics(17, 0.421, False, 2, extra)))
+            deadline = time.monotonic() + 3
+            while progress.last is None and time.monotonic() < deadline:
+                progress.update()
+                time.sleep(0.01)
+            assert progress.last is not None
+            t_seen = time.monotonic()
+            while time.monotonic() - t_seen < 1.2:  # non-TTY: at most one line a second
+                progress.update()
+                time.sleep(0.01)
+        finally:
+            progress.close()
+    line = progress.line()
+    assert line == "tick 17 | coverage  42.1% | connected no  | components 2 | peers 2.2 | alive 4/5"
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["waiting for the first tick (0 s)", line]  # plain lines, no \r

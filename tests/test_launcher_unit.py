@@ -1,0 +1,502 @@
+"""The launcher with fake child processes (no world or robot node needed).
+
+Fakes: a "world" that listens on the port it is given (or dies at once, or never listens)
+and writes a metrics JSON when it ends; "robots" that connect to that port first (so they
+prove the world was listening before they started) and then exit 0 when the world goes
+away, exit 1 at once, or hang ignoring SIGINT and SIGTERM. Every test checks that no child
+is left, and every process a test starts itself is ended by its PID.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy import runs
+from deploy.launcher import (
+    Launcher,
+    LaunchError,
+    LaunchPlan,
+    robot_cmd_default,
+    robot_policy_specs,
+    validate_policy_specs,
+    world_cmd_default,
+)
+from deploy.runs import (
+    LatestRun,
+    NoLiveRun,
+    RunDir,
+    new_run_id,
+    read_latest,
+    resolve_target,
+    write_json_atomic,
+    write_latest,
+)
+from swarm.keys import validate_run
+from worldsim.errors import InputError
+
+pytestmark = pytest.mark.timeout(60)
+
+REPO = Path(__file__).resolve().parents[1]
+
+FAKE_WORLD = r'''
+import json, math, signal, socket, sys, time
+port, out, how = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+print("fake world starting", flush=True)
+if how == "die":
+    print("boom: the map file is broken", flush=True)
+    sys.exit(2)
+if how == "mute":
+    time.sleep(60)
+    sys.exit(0)
+stop = []
+signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+srv = socket.socket()
+srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+srv.bind(("127.0.0.1", port))
+srv.listen(64)
+srv.settimeout(0.05)
+conns = []
+end = time.monotonic() + float(how.split(":")[1]) if how.startswith("run:") else math.inf
+while not stop and time.monotonic() < end:
+    try:
+        conns.append(srv.accept()[0])
+    except socket.timeout:
+        pass
+with open(out, "w") as f:
+    json.dump({"config": {}, "metrics": {"ticks": 3, "coverage": 0.5, "partial": bool(stop)}}, f)
+print("fake world done", flush=True)
+sys.exit(130 if stop else 0)
+'''
+
+FAKE_ROBOT = r'''
+import signal, socket, sys, time
+port, how = int(sys.argv[1]), sys.argv[2]
+if how == "hang":
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+else:
+    signal.signal(signal.SIGINT, lambda *a: sys.exit(130))
+try:
+    s = socket.create_connection(("127.0.0.1", port), timeout=2)
+except OSError as exc:
+    print(f"robot: world not listening: {exc}", flush=True)
+    sys.exit(4)
+print("robot connected", flush=True)
+if how == "fail":
+    print("robot: policy exploded", flush=True)
+    sys.exit(1)
+if how == "brief":  # hang up at once (a raw TCP link would stall a Zenoh router's close)
+    s.close()
+    time.sleep(0.5)
+    sys.exit(0)
+if how == "hang":
+    while True:
+        time.sleep(1)
+s.settimeout(None)
+while s.recv(1):
+    pass
+sys.exit(0)
+'''
+
+
+@pytest.fixture
+def fakes(tmp_path: Path) -> tuple[Path, Path]:
+    world, robot = tmp_path / "fake_world.py", tmp_path / "fake_robot.py"
+    world.write_text(FAKE_WORLD)
+    robot.write_text(FAKE_ROBOT)
+    return world, robot
+
+
+def make_cmds(fakes: tuple[Path, Path], world_how: str, robot_how: dict[int, str] | None = None):
+    world, robot = fakes
+    robot_how = robot_how or {}
+
+    def world_cmd(plan: LaunchPlan, port: int, json_path: Path) -> list[str]:
+        return [sys.executable, str(world), str(port), str(json_path), world_how]
+
+    def robot_cmd(plan: LaunchPlan, rid: int, connect: str) -> list[str]:
+        return [sys.executable, str(robot), connect.rsplit(":", 1)[1], robot_how.get(rid, "ok")]
+
+    return world_cmd, robot_cmd
+
+
+def assert_gone(pid: int) -> None:
+    """``pid`` is neither running nor a zombie child of ours."""
+    try:
+        os.waitpid(pid, os.WNOHANG)
+        raise AssertionError(f"pid {pid} was not reaped")
+    except ChildProcessError:
+        pass
+    deadline = time.monotonic() + 2.0  # a child reparented to init needs a moment to be reaped
+    while True:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"pid {pid} is still alive")
+        time.sleep(0.02)
+
+
+def launch(tmp_path: Path, fakes, world_how: str, robot_how=None, n: int = 3, **kw):
+    world_cmd, robot_cmd = make_cmds(fakes, world_how, robot_how)
+    plan = LaunchPlan(run=kw.pop("run", "t1"), n_robots=n, ready_timeout_s=kw.pop("ready_timeout_s", 10.0))
+    launcher = Launcher(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd,
+                        handle_signals=False, **kw)
+    return launcher
+
+
+# ---------------------------------------------------------------------------------------
+# supervision
+# ---------------------------------------------------------------------------------------
+
+
+def test_all_exit_zero_gives_zero_and_leaves_no_child(tmp_path: Path, fakes) -> None:
+    launcher = launch(tmp_path, fakes, "run:0.8")
+    with launcher:
+        launcher.start()
+        latest = read_latest(tmp_path / "runs")
+        assert latest is not None and latest.run == "t1" and latest.connect == launcher.connect
+        assert set(latest.pids) == {"launcher", "world", "robot-0", "robot-1", "robot-2"}
+        result = launcher.supervise()
+    assert result.exit_code == 0, result
+    assert result.codes == {"world": 0, "robot-0": 0, "robot-1": 0, "robot-2": 0}
+    assert not result.notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+    # every robot connected, so the world listened before any robot started
+    for name in ("robot-0", "robot-1", "robot-2"):
+        assert "robot connected" in (tmp_path / "runs" / "t1" / f"{name}.log").read_text()
+    assert json.loads(result.metrics_json.read_text())["metrics"]["partial"] is False
+    ended = read_latest(tmp_path / "runs")
+    assert ended is not None and ended.ended is not None and ended.exit_code == 0 and not ended.live
+    run_json = json.loads((tmp_path / "runs" / "t1" / "run.json").read_text())
+    assert run_json["processes"]["robot-2"]["exit"] == 0
+
+
+def test_failed_robot_lets_the_run_go_on_but_fails_the_launch(tmp_path: Path, fakes) -> None:
+    notes: list[str] = []
+    launcher = launch(tmp_path, fakes, "run:1.0", {1: "fail"}, on_note=notes.append)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert result.exit_code == 1
+    assert result.codes["robot-1"] == 1
+    assert result.codes["world"] == 0 and result.codes["robot-0"] == 0 and result.codes["robot-2"] == 0
+    assert any("robot-1 exit 1" in n and "goes on" in n for n in notes), notes
+    assert result.notes == notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_robot_that_outlives_the_world_gets_sigterm_then_sigkill(tmp_path: Path, fakes) -> None:
+    launcher = launch(tmp_path, fakes, "run:0.5", {2: "hang"}, robot_grace_s=0.5, term_s=0.5)
+    t0 = time.monotonic()
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert time.monotonic() - t0 < 5.0
+    assert result.exit_code == 1
+    assert result.codes["robot-2"] == -signal.SIGKILL
+    assert any("SIGTERM" in n for n in result.notes) and any("SIGKILL" in n for n in result.notes)
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_world_that_dies_at_start_is_one_clear_line(tmp_path: Path, fakes) -> None:
+    launcher = launch(tmp_path, fakes, "die")
+    with launcher, pytest.raises(LaunchError) as err:
+        launcher.start()
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert "exit 2" in msg and "before listening" in msg
+    assert "boom: the map file is broken" in msg  # the last lines of its log
+    assert str(tmp_path / "runs" / "t1" / "world.log") in msg
+    assert launcher.robots == []  # no robot was started
+    assert_gone(launcher.world.pid)
+
+
+def test_world_that_never_listens_times_out_and_is_ended(tmp_path: Path, fakes) -> None:
+    launcher = launch(tmp_path, fakes, "mute", ready_timeout_s=1.0, term_s=0.5)
+    with launcher, pytest.raises(LaunchError, match=r"did not listen .* within 1 s"):
+        launcher.start()
+    assert launcher.robots == []
+    assert_gone(launcher.world.pid)
+
+
+DRIVER = r'''
+import sys
+sys.path.insert(0, sys.argv[1])
+from pathlib import Path
+from deploy.launcher import Launcher, LaunchPlan
+root, world, robot = Path(sys.argv[2]), sys.argv[3], sys.argv[4]
+how = {2: "hang"}  # robot 2 ignores SIGINT and SIGTERM
+
+def world_cmd(plan, port, json_path):
+    return [sys.executable, world, str(port), str(json_path), "forever"]
+
+def robot_cmd(plan, rid, connect):
+    return [sys.executable, robot, connect.rsplit(":", 1)[1], how.get(rid, "ok")]
+
+plan = LaunchPlan(run="sig", n_robots=3, ready_timeout_s=10.0)
+with Launcher(plan, root=root, world_cmd=world_cmd, robot_cmd=robot_cmd) as launcher:
+    launcher.start()
+    result = launcher.supervise()
+print("launcher exit", result.exit_code, flush=True)
+sys.exit(result.exit_code)
+'''
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: signal.Signals) -> None:
+    root = tmp_path / "runs"
+    driver = tmp_path / "driver.py"
+    driver.write_text(DRIVER)
+    proc = subprocess.Popen(
+        [sys.executable, str(driver), str(REPO), str(root), *map(str, fakes)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        pids: dict[str, int] = {}
+        while time.monotonic() < deadline:
+            latest = read_latest(root)
+            if latest is not None and "robot-2" in latest.pids:
+                pids = latest.pids
+                break
+            assert proc.poll() is None, proc.communicate()[0]
+            time.sleep(0.05)
+        assert {"launcher", "world", "robot-0", "robot-1", "robot-2"} <= set(pids)
+        assert pids["launcher"] == proc.pid
+        time.sleep(0.3)  # robots connect
+        t0 = time.monotonic()
+        os.kill(proc.pid, sig)
+        out, _ = proc.communicate(timeout=15)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+    assert proc.returncode == 130, out
+    # the cooperative children end at once, the one ignoring SIGINT is SIGKILLed after 5 s
+    assert elapsed < 5.0 + 1.5, elapsed
+    for name, pid in pids.items():
+        if name != "launcher":
+            assert_gone(pid)
+    # the world got SIGINT and wrote its partial metrics
+    metrics = json.loads((root / "sig" / "metrics.json").read_text())["metrics"]
+    assert metrics["partial"] is True
+    run_json = json.loads((root / "sig" / "run.json").read_text())
+    procs = run_json["processes"]
+    assert procs["world"]["exit"] == 130 and procs["robot-0"]["exit"] == 130
+    assert procs["robot-2"]["exit"] == -signal.SIGKILL
+    latest = read_latest(root)
+    assert latest is not None and latest.exit_code == 130 and not latest.live
+
+
+# ---------------------------------------------------------------------------------------
+# bad input: exit 2, no process started
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--robots", "0"], "--robots must be >= 1"),
+        (["--robots", "3", "--policy", "2=missing.onnx"], "missing.onnx"),
+        (["--robots", "3", "--policy", "7=a.onnx"], "robot 7"),
+        (["--robots", "3", "--decider", "bogus"], "bogus"),
+        (["--config", "nope.toml"], "nope.toml"),
+        (["--map", "no_such_map.png"], "no_such_map.png"),
+        (["--robots", "2", "--rate", "5"], "--rate"),
+        (["--robots", "2", "--run", "bad/run"], "bad run id"),
+    ],
+    ids=["zero-robots", "missing-policy", "robot-out-of-range", "bad-decider", "missing-config",
+         "missing-map", "rate-in-lockstep", "bad-run-id"],
+)
+def test_bad_input_exits_2_before_any_process(tmp_path: Path, monkeypatch, capsys, argv, needle) -> None:
+    from swarm import cli
+
+    def no_popen(*a, **k):
+        raise AssertionError("a process was started")
+
+    monkeypatch.setattr(subprocess, "Popen", no_popen)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "runs"
+    rc = cli.main(["launch", *argv, "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not out.exists()  # no run folder, no latest.json
+
+
+def test_bad_config_exits_2(tmp_path: Path, monkeypatch, capsys) -> None:
+    from swarm import cli
+
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[episode]\nn_robots = 'five'\n")
+    rc = cli.main(["launch", "--config", str(cfg), "--out", str(tmp_path / "runs")])
+    assert rc == 2
+    assert "n_robots" in capsys.readouterr().err
+
+
+def test_existing_run_folder_is_refused(tmp_path: Path, monkeypatch, capsys) -> None:
+    from swarm import cli
+
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
+    (tmp_path / "runs" / "demo").mkdir(parents=True)
+    (tmp_path / "runs" / "demo" / "world.log").write_text("old\n")
+    rc = cli.main(["launch", "--robots", "2", "--run", "demo", "--out", str(tmp_path / "runs")])
+    assert rc == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------
+# the launch command end to end with a fake Zenoh world (publishes Metrics)
+# ---------------------------------------------------------------------------------------
+
+FAKE_ZENOH_WORLD = r'''
+import json, sys, time
+from swarm.keys import Keys
+from swarm.messages import Metrics, encode
+from swarm.transport import Router
+port, out, run = sys.argv[1], sys.argv[2], sys.argv[3]
+with Router([f"tcp/127.0.0.1:{port}"]) as r:
+    for tick in range(40):
+        extra = {"peers_mean": 1.5, "decisions": float(tick), "alive": 2.0}
+        r.session.put(Keys(run).metrics, encode(Metrics(tick, tick / 40, True, 1, extra)))
+        time.sleep(0.05)
+with open(out, "w") as f:
+    json.dump({"config": {"map": "std"}, "metrics": {"ticks": 30, "comm_ratio": 1.0,
+               "coverage": 0.725, "coverage_curve": [0.1, 0.2]}}, f)
+'''
+
+
+def test_launch_command_with_fake_nodes(tmp_path: Path, fakes, monkeypatch, capsys) -> None:
+    import deploy.launcher as launcher_mod
+    from swarm import cli
+
+    zworld = tmp_path / "fake_zenoh_world.py"
+    zworld.write_text(FAKE_ZENOH_WORLD)
+    seen: dict[str, list[str]] = {}
+
+    def world_cmd(plan: LaunchPlan, port: int, json_path: Path) -> list[str]:
+        seen["world"] = world_cmd_default(plan, port, json_path)
+        return [sys.executable, str(zworld), str(port), str(json_path), plan.run]
+
+    def robot_cmd(plan: LaunchPlan, rid: int, connect: str) -> list[str]:
+        seen[f"robot-{rid}"] = robot_cmd_default(plan, rid, connect)
+        return [sys.executable, str(fakes[1]), connect.rsplit(":", 1)[1], "brief"]
+
+    monkeypatch.setattr(launcher_mod, "world_cmd_default", world_cmd)
+    monkeypatch.setattr(launcher_mod, "robot_cmd_default", robot_cmd)
+    rc = cli.main(["launch", "--robots", "2", "--run", "cli1", "--seed", "3", "--rho", "20",
+                   "--out", str(tmp_path / "runs")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "tick " in out and "connected yes" in out and "alive 2/2" in out  # progress lines
+    assert "comm_ratio" in out and "coverage_curve" not in out  # the metrics card
+    assert str(tmp_path / "runs" / "cli1" / "metrics.json") in out
+    w = seen["world"]
+    assert w[1:4] == ["-m", "swarm", "world"]
+    assert w[w.index("--run") + 1] == "cli1" and w[w.index("--seed") + 1] == "3"
+    assert w[w.index("--rho") + 1] == "20.0" and w[w.index("--mode") + 1] == "lockstep"
+    r1 = seen["robot-1"]
+    assert r1[3:] == ["robot", "--id", "1", "--connect", w[w.index("--listen") + 1], "--run", "cli1",
+                      "--policy", r1[-1]]
+    assert "--policy" not in seen["robot-0"]  # the leader has no follower policy
+
+
+# ---------------------------------------------------------------------------------------
+# plans, per-robot policies, run folders, latest.json
+# ---------------------------------------------------------------------------------------
+
+
+def test_per_robot_policies_from_config_and_flags(tmp_path: Path) -> None:
+    import argparse
+
+    from swarm.runargs import add_run_arguments, run_config_from_args
+
+    cfg_file = tmp_path / "run.toml"
+    cfg_file.write_text('decider = "nearest"\n[episode]\nn_robots = 4\n[robots.2]\npolicy = "a.onnx"\n')
+    p = argparse.ArgumentParser()
+    add_run_arguments(p, with_policy_overrides=True)
+    args = p.parse_args(["--config", str(cfg_file), "--policy", "3=b.pt"])
+    specs = robot_policy_specs(run_config_from_args(args))
+    assert specs == {1: "nearest", 2: "a.onnx", 3: "b.pt"}
+    plan = LaunchPlan(run="p", n_robots=4, robot_policies=specs)
+    assert robot_cmd_default(plan, 2, "tcp/127.0.0.1:1")[-2:] == ["--policy", "a.onnx"]
+    assert "--policy" not in robot_cmd_default(plan, 0, "tcp/127.0.0.1:1")
+    with pytest.raises(InputError, match=r"a\.onnx"):
+        validate_policy_specs(specs)
+    validate_policy_specs({1: "nearest", 2: "shield:greedy-conn"})
+
+
+def test_plan_rejects_bad_values() -> None:
+    with pytest.raises(InputError):
+        LaunchPlan(run="x", n_robots=0)
+    with pytest.raises(InputError):
+        LaunchPlan(run="x/y", n_robots=2)
+    with pytest.raises(InputError):
+        LaunchPlan(run="x", n_robots=2, mode="fast")  # type: ignore[arg-type]
+    with pytest.raises(InputError):
+        LaunchPlan(run="x", n_robots=2, robot_policies={2: "a.onnx"})
+    plan = LaunchPlan(run="x", n_robots=2, mode="realtime", rate=5)
+    argv = world_cmd_default(plan, 7447, Path("m.json"))
+    assert argv[argv.index("--listen") + 1] == "tcp/127.0.0.1:7447"
+    assert argv[argv.index("--rate") + 1] == "5"
+
+
+def test_run_ids_and_atomic_json(tmp_path: Path) -> None:
+    import datetime as dt
+
+    rid = new_run_id(dt.datetime(2024, 5, 6, 7, 8, 9), "ab12")
+    assert rid == "20240506-070809-ab12"
+    fresh = new_run_id()
+    assert validate_run(fresh) == fresh and len(fresh) == len(rid)
+    p = write_json_atomic(tmp_path / "a" / "x.json", {"k": [1, 2]})
+    assert json.loads(p.read_text()) == {"k": [1, 2]}
+    assert [f.name for f in p.parent.iterdir()] == ["x.json"]  # no temporary file left
+    rd = RunDir(tmp_path / "runs", rid)
+    rd.create()
+    (rd.path / "world.log").write_text("x")
+    with pytest.raises(InputError, match="already exists"):
+        rd.create()
+
+
+def test_resolve_target_from_latest(tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    with pytest.raises(NoLiveRun, match="no live run found"):
+        resolve_target(None, None, root)
+    # flags alone need no latest.json
+    assert resolve_target("r1", "tcp/127.0.0.1:9", root) == ("r1", "tcp/127.0.0.1:9")
+    write_latest(root, LatestRun("r2", "tcp/127.0.0.1:8", runs.now_iso(), {"launcher": os.getpid()}))
+    assert resolve_target(None, None, root) == ("r2", "tcp/127.0.0.1:8")
+    assert resolve_target(None, "tcp/127.0.0.1:5", root) == ("r2", "tcp/127.0.0.1:5")
+    with pytest.raises(NoLiveRun, match="not the live run"):
+        resolve_target("other", None, root)
+    # a launcher that is gone: stale
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait(timeout=10)
+    write_latest(root, LatestRun("r3", "tcp/127.0.0.1:8", runs.now_iso(), {"launcher": dead.pid}))
+    with pytest.raises(NoLiveRun):
+        resolve_target(None, None, root)
+    # marked ended
+    write_latest(root, LatestRun("r4", "tcp/127.0.0.1:8", runs.now_iso(), {"launcher": os.getpid()}))
+    runs.mark_latest_ended(root, "r4", 0)
+    with pytest.raises(NoLiveRun):
+        resolve_target(None, None, root)
+    with pytest.raises(InputError):
+        resolve_target("bad/run", "tcp/127.0.0.1:8", root)
+    with pytest.raises(InputError):
+        resolve_target("r", "nonsense", root)
