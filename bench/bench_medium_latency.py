@@ -248,9 +248,11 @@ def _markdown(report: dict) -> str:
         "",
         f"robot 0 tx → medium → robot 1 rx, Zenoh {report['zenoh']} on loopback, "
         f"{report['n']} datagrams ({report['body_bytes']} B body) every "
-        f"{report['interval_ms']} ms, first {WARMUP} dropped; {report['cpus']} CPUs, "
-        f"Python {report['python']}. Times from `time.monotonic_ns` at send and in the "
-        "receiver's Zenoh callback.",
+        f"{report['interval_ms']} ms, first {WARMUP} dropped; {report['cpus']} CPUs "
+        f"(1-min load average {report['loadavg_1min_before_after'][0]} before, "
+        f"{report['loadavg_1min_before_after'][1]} after: the host is shared, so tails "
+        f"are noisy), Python {report['python']}. Times from `time.monotonic_ns` at send "
+        "and in the receiver's Zenoh callback.",
         "",
         "| setup | congestion | received | p50 µs | p90 µs | p99 µs | max µs "
         "| in loop p50/p99 µs | forwarder p50/p99 µs |",
@@ -300,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "sender":
         _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])
         return 0
+    load_before = os.getloadavg()[0]
     rows = []
     for cc in args.congestion:
         for setup in args.setups:
@@ -318,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         "interval_ms": args.interval_ms,
         "body_bytes": 8 + args.pad,
         "warmup_dropped": WARMUP,
+        "loadavg_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "rows": rows,
     }
     args.out.mkdir(parents=True, exist_ok=True)

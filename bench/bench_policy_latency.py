@@ -1,8 +1,15 @@
 """Policy inference latency, torch vs ONNX (onnxruntime), one decision at a time (B = 1).
 
-Skeleton: inputs are random well-formed batches (policy.inference.random_batch); the time of
-building real features is not included yet. Times only ``PolicyBackend.logits`` — the same
-call a robot makes — with one thread for both backends (robots share two cores).
+Two parts, one thread for both backends (robots share two cores):
+
+1. ``PolicyBackend.logits`` alone on random well-formed batches
+   (policy.inference.random_batch), K in (16, 32, 64), N in (5, 8).
+2. The decision pipeline on REAL decisions: follower DecisionContexts captured from an
+   expert episode on the standard 100x100 map with exactly ``K = 32`` candidates, timed on a
+   fresh (uncached) copy each run, so the forward prediction, gain lookup and comm graphs
+   are included: ``features`` = :func:`policy.features.build_features`, ``logits`` = the
+   backend call on those features, ``decide`` = ``PolicyDecider.scores`` (features + logits
+   + softmax), ``decide+shield`` = the same with the connectivity shield (on-the-way check).
 
     python bench/bench_policy_latency.py [--ckpt policy.pt] [--runs 200] [--out reports]
 
@@ -23,6 +30,9 @@ import numpy as np
 
 CANDIDATES = (16, 32, 64)
 ROBOTS = (5, 8)
+PIPELINE_K = 32
+PIPELINE_ROBOTS = (5, 8)
+PIPELINE_CONTEXTS = 20
 
 
 def _time(fn: Callable[[], object], runs: int, warmup: int) -> np.ndarray:
@@ -34,6 +44,82 @@ def _time(fn: Callable[[], object], runs: int, warmup: int) -> np.ndarray:
         fn()
         out[i] = (time.perf_counter_ns() - t0) / 1e6
     return out
+
+
+def capture_contexts(n_robots: int, k: int, count: int, seed: int) -> list:
+    """Up to ``count`` follower DecisionContexts with exactly ``k`` candidates from an expert
+    episode on the standard map (regular goals fill the slots frontiers leave)."""
+    from dataclasses import replace
+
+    from worldsim.baselines import Expert
+    from worldsim.config import EpisodeConfig, GoalConfig
+    from worldsim.maps import make_map
+    from worldsim.runner import run_episode
+
+    got: list = []
+    expert = Expert()
+
+    class Grab:
+        name = "grab"
+
+        def scores(self, ctx):
+            if len(ctx.cands) == k and len(got) < count:
+                got.append(ctx)
+            return expert.scores(ctx)
+
+    cfg = EpisodeConfig(n_robots=n_robots, max_ticks=800)
+    cfg = replace(cfg, goals=GoalConfig(k_max=k, n_regular=k - 4, regular_spacing=3.0))
+    run_episode(make_map("std", seed=seed), cfg, Grab(), seed=seed)
+    return got
+
+
+def _fresh(ctx):
+    """The same decision without its cached forward prediction."""
+    from worldsim.decision import DecisionContext
+
+    return DecisionContext(ctx.knowledge, ctx.cfg, ctx.dist, ctx.cands, ctx.frontiers, ctx.rng)
+
+
+def _stage_fns(ctxs: list, feats: list, policy, plain, shielded) -> dict[str, Callable[[], object]]:
+    """One callable per stage, each cycling through the captured decisions."""
+    import itertools
+
+    from policy.features import build_features
+
+    keys = ("x", "adj", "node_mask", "cand_mask")
+    nxt = itertools.cycle(range(len(ctxs))).__next__
+    return {
+        "features": lambda: build_features(_fresh(ctxs[nxt()])),
+        "logits": lambda: policy.logits(*(feats[nxt()][k][None] for k in keys)),
+        "decide": lambda: plain.scores(_fresh(ctxs[nxt()])),
+        "decide+shield": lambda: shielded.scores(_fresh(ctxs[nxt()])),
+    }
+
+
+def pipeline_rows(backends: dict, paths: dict, runs: int, warmup: int, seed: int) -> list[dict]:
+    from policy.decider import PolicyDecider
+    from policy.features import build_features
+
+    rows = []
+    for n in PIPELINE_ROBOTS:
+        ctxs = capture_contexts(n, PIPELINE_K, PIPELINE_CONTEXTS, seed)
+        if not ctxs:
+            continue
+        feats = [build_features(c) for c in ctxs]
+        for name, policy in backends.items():
+            plain = PolicyDecider(policy)
+            shielded = PolicyDecider(paths[name], shield=True)
+            fns = _stage_fns(ctxs, feats, policy, plain, shielded)
+            for stage, fn in fns.items():
+                ms = _time(fn, runs, warmup)
+                rows.append({
+                    "backend": name, "stage": stage, "K": PIPELINE_K, "N": n,
+                    "contexts": len(ctxs), "runs": runs,
+                    "p50_ms": float(np.percentile(ms, 50)),
+                    "p95_ms": float(np.percentile(ms, 95)),
+                    "mean_ms": float(ms.mean()),
+                })
+    return rows
 
 
 def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
@@ -79,6 +165,7 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
                             "max_abs_diff_vs_torch": float(np.abs(out - ref).max()),
                         }
                     )
+        pipeline = pipeline_rows(backends, {"torch": ckpt, "onnx": onnx_path}, runs, warmup, seed)
     return {
         "bench": "policy_latency",
         "what": "PolicyBackend.logits only (no feature building), random inputs, B=1",
@@ -90,6 +177,8 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
         "rows": rows,
+        "pipeline_what": "real DecisionContexts (std map, expert episode), fresh copy per run, B=1",
+        "pipeline": pipeline,
     }
 
 
@@ -111,6 +200,26 @@ def to_markdown(result: dict) -> str:
                 f"| {k} | {n} | {t['p50_ms']:.3f} | {t['p95_ms']:.3f} | "
                 f"{o['p50_ms']:.3f} | {o['p95_ms']:.3f} | {o['max_abs_diff_vs_torch']:.1e} |"
             )
+    pipe = result.get("pipeline") or []
+    if pipe:
+        lines += [
+            "",
+            f"## Decision pipeline on real decisions ({result['pipeline_what']})",
+            "",
+            "| backend | N | K | features p50/p95 ms | logits p50/p95 ms | decide p50/p95 ms "
+            "| decide+shield p50/p95 ms |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        by = {(r["backend"], r["N"], r["stage"]): r for r in pipe}
+        for name in ("torch", "onnx"):
+            for n in PIPELINE_ROBOTS:
+                if (name, n, "features") not in by:
+                    continue
+                cells = [
+                    f"{by[(name, n, st)]['p50_ms']:.3f} / {by[(name, n, st)]['p95_ms']:.3f}"
+                    for st in ("features", "logits", "decide", "decide+shield")
+                ]
+                lines.append(f"| {name} | {n} | {PIPELINE_K} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -331,6 +331,7 @@ class RobotNode:
             policy_q = AsyncQueryable(session, self.keys.policy(self.id))
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
             token = declare_token(session, self.keys.alive(self.id))
+            log.info("robot %d ready at %.6f", self.id, time.time())
             tasks = [
                 asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
                 asyncio.create_task(self._radio(subs["rx"]), name="radio"),

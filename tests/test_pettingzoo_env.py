@@ -5,11 +5,11 @@ import pytest
 
 pytest.importorskip("pettingzoo")
 
-from pettingzoo.test import parallel_api_test  # noqa: E402
+from pettingzoo.test import parallel_api_test
 
-from worldsim.config import EpisodeConfig, GoalConfig  # noqa: E402
-from worldsim.maps import make_map  # noqa: E402
-from worldsim.pettingzoo_env import ExplorationParallelEnv  # noqa: E402
+from worldsim.config import EpisodeConfig, GoalConfig
+from worldsim.maps import make_map
+from worldsim.pettingzoo_env import ExplorationParallelEnv
 
 
 def _env(n=3, max_ticks=400):
@@ -41,6 +41,7 @@ def test_episode_runs_to_the_end_with_masked_actions():
         assert steps < 2000
     assert steps > 5 and due_seen >= steps
     assert env.state.done
+    assert all(term.values()) or all(trunc.values()), "the last step ends every agent"
     assert np.isfinite(total)
 
 

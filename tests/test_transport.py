@@ -34,6 +34,7 @@ from swarm.transport import (
     declare_token,
     free_port,
     insert_access_control,
+    is_matching,
     loopback_endpoint,
     open_session,
     peer_config,
@@ -261,6 +262,20 @@ def test_two_clients_exchange_through_the_async_bridge(router: Router) -> None:
     asyncio.run(asyncio.wait_for(main(), 20))
 
 
+def test_wait_matching_really_waits(router: Router) -> None:
+    # zenoh 1.10.2: Publisher.matching_status is an (always truthy) MatchingStatus object
+    async def main() -> None:
+        with open_session(client_config([router.listen[0]])) as a:
+            pub = declare_publisher(a, KEYS.rx(9))
+            assert not is_matching(pub)
+            assert not await wait_matching(pub, 0.2)
+            with subscribe(router.session, KEYS.rx(9)):
+                assert await wait_matching(pub, 5.0)
+            pub.undeclare()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
 def test_latest_policy_over_zenoh(router: Router) -> None:
     ep = router.listen[0]
 
@@ -331,8 +346,11 @@ def test_status_queryables_reply_on_concrete_keys(router: Router) -> None:
                 asyncio.create_task(p1.serve(swap)),
             ]
             try:
-                await asyncio.sleep(0.2)  # let the queryables propagate to the router
-                replies = await asyncio.to_thread(query, cli, KEYS.robot_wildcard("status"))
+                for _ in range(50):  # until both queryables have reached the router
+                    replies = await asyncio.to_thread(query, cli, KEYS.robot_wildcard("status"))
+                    if len(replies) == 2:
+                        break
+                    await asyncio.sleep(0.1)
                 assert sorted(r.key for r in replies) == [KEYS.status(0), KEYS.status(1)]
                 robots = sorted(m.decode(r.payload, m.RobotStatus).robot for r in replies)
                 assert robots == [0, 1]

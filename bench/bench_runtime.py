@@ -1,0 +1,132 @@
+"""Distributed runtime benchmark, measured side by side in one run.
+
+* the ``std`` episode, lockstep distributed (world + N robot processes) vs in-process, as a
+  wall-time ratio (episode time, and also including process start-up);
+* robot process RSS (peak VmHWM) and time to ready (process start -> liveliness token);
+* the same at ``--robots 8`` on this machine's cores.
+
+    python bench/bench_runtime.py [--seeds 3] [--policy SPEC] [--out reports/bench_runtime]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from swarm.deciders import resolve_decider
+from swarm.transport import free_port
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+
+
+def in_process(seed: int, n: int, spec: str) -> dict:
+    grid = make_map("std", seed=seed)
+    cfg = EpisodeConfig(n_robots=n)
+    deciders = {i: resolve_decider(spec) for i in range(1, n)}
+    t = time.perf_counter()
+    r = run_episode(grid, cfg, deciders, seed=seed)
+    return {"wall_s": time.perf_counter() - t, "ticks": r.metrics.ticks, "decisions": r.metrics.decisions}
+
+
+def _hwm_kb(pid: int) -> int:
+    try:
+        txt = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    m = re.search(r"VmHWM:\s+(\d+) kB", txt)
+    return int(m.group(1)) if m else 0
+
+
+def distributed(seed: int, n: int, spec: str, tmp: Path) -> dict:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp / f"m-{seed}-{n}.json"
+    t0 = time.perf_counter()
+    world = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
+         "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    robots, logs, starts = [], [], []
+    for i in range(n):
+        log = open(tmp / f"r{seed}-{n}-{i}.log", "w")  # noqa: SIM115
+        starts.append(time.time())
+        robots.append(subprocess.Popen(
+            [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
+             "--policy", spec, "--log-level", "INFO"],
+            stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
+        logs.append(log)
+    hwm = [0] * n
+    while world.poll() is None:
+        for i, r in enumerate(robots):
+            hwm[i] = max(hwm[i], _hwm_kb(r.pid))
+        time.sleep(0.05)
+    total = time.perf_counter() - t0
+    for r in robots:
+        r.wait(timeout=30)
+    ready = []
+    for i, log in enumerate(logs):
+        log.close()
+        m = re.search(r"ready at ([0-9.]+)", (tmp / f"r{seed}-{n}-{i}.log").read_text())
+        if m:
+            ready.append(float(m.group(1)) - starts[i])
+    d = json.loads(out.read_text())
+    return {
+        "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
+        "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
+        "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
+        "ready_s_max": max(ready) if ready else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
+    ap.add_argument("--out", default="reports/bench_runtime")
+    a = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        in_process(0, 5, a.policy)  # warm the compiled kernels' cache
+        for n in (5, 8):
+            for seed in range(a.seeds):
+                ip = in_process(seed, n, a.policy)
+                di = distributed(seed, n, a.policy, tmp)
+                assert ip["ticks"] == di["ticks"] and ip["decisions"] == di["decisions"], (ip, di)
+                rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], **di,
+                             "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"]})
+                print(rows[-1], flush=True)
+    summary = {}
+    for n in (5, 8):
+        rs = [r for r in rows if r["robots"] == n]
+        summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
+                      ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median")}
+        summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
+        summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
+    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
+           "rows": rows, "summary": summary}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    md = [f"# Runtime benchmark ({res['date']}, {res['cpus']} cpus, followers: {a.policy}, {a.seeds} seeds)", "",
+          "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready median / max s |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, s in summary.items():
+        md.append(f"| {n} | {s['in_process_s']:.2f} | {s['episode_s']:.2f} | {s['total_s']:.2f} | {s['ratio_episode']:.2f} | "
+                  f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} |")
+    md += ["", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
+           "Targets: ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

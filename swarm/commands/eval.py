@@ -1,0 +1,182 @@
+"""``swarm eval``: run a policy (or a baseline) over a map set and print a metrics table.
+
+swarm eval --policy runs/imitate/policy.pt [--envs test] [--robots 5] [--episodes 10]
+           [--shield] [--json out.json]
+
+``--policy`` is a .pt/.pth/.onnx policy or a baseline name (greedy-conn, expert, nearest,
+hungarian, shield:NAME). ``--envs`` is a map set (test / train: map K of the set, seed K) or
+any map spec (std, random, maze, office, a file; episode K then uses seed K). The table has one
+row per episode (map, ticks, comm ratio, coverage, max distance, decisions, return) plus mean
+and std rows; ``--json`` writes the same numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from worldsim.errors import InputError
+
+NAME = "eval"
+HELP = "evaluate a policy on a map set"
+
+COLUMNS = (
+    ("map", "map"),
+    ("ticks", "ticks"),
+    ("comm ratio", "comm_ratio"),
+    ("coverage", "coverage"),
+    ("max distance", "max_distance"),
+    ("decisions", "decisions"),
+    ("return", "return"),
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--policy",
+        required=True,
+        metavar="FILE|NAME",
+        help="a .pt/.pth/.onnx policy or a baseline name (greedy-conn, expert, nearest, hungarian, shield:NAME)",
+    )
+    parser.add_argument(
+        "--envs",
+        default="test",
+        metavar="SET|SPEC",
+        help="test or train (map sets), or a map spec such as std/random/maze/office/a file (default test)",
+    )
+    parser.add_argument("--robots", type=int, default=5, metavar="N", help="team size (default 5)")
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=10,
+        metavar="N",
+        help="episodes = maps 0..N-1 of the set (default 10)",
+    )
+    parser.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        metavar="CELLS",
+        help="side of generated maps (default 100)",
+    )
+    parser.add_argument(
+        "--max-ticks", type=int, default=None, help="tick cap per episode (default 3000)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="added to every episode's seed (default 0)"
+    )
+    parser.add_argument(
+        "--shield", action="store_true", help="wrap the policy in the connectivity shield"
+    )
+    parser.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="OUT",
+        help="write per-episode metrics and the summary as JSON",
+    )
+
+
+def _episodes(envs: str, n: int, size: int | None):
+    from worldsim import maps
+
+    if envs in ("test", "train"):
+        return [(maps.set_map(envs, k, 100 if size is None else size), k) for k in range(n)]
+    return [(maps.make_map(envs, seed=k, size=size), k) for k in range(n)]
+
+
+def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """Mean and (population) std of every numeric column."""
+    import numpy as np
+
+    out: dict[str, dict[str, float]] = {"mean": {}, "std": {}}
+    for _, key in COLUMNS[1:]:
+        v = np.array([float(r[key]) for r in rows])
+        out["mean"][key] = float(v.mean()) if len(v) else float("nan")
+        out["std"][key] = float(v.std()) if len(v) else float("nan")
+    return out
+
+
+def table(rows: list[dict], summary: dict[str, dict[str, float]], title: str):
+    from rich.table import Table
+
+    t = Table(title=title)
+    for head, _ in COLUMNS:
+        t.add_column(head, justify="left" if head == "map" else "right")
+
+    def cell(key: str, v: object) -> str:
+        if key in ("ticks", "decisions") and isinstance(v, int):
+            return str(v)
+        return f"{float(v):.3f}" if isinstance(v, int | float) else str(v)
+
+    for r in rows:
+        t.add_row(*(cell(k, r[k]) if k != "map" else str(r[k]) for _, k in COLUMNS))
+    for name in ("mean", "std"):
+        t.add_row(name, *(f"{summary[name][k]:.3f}" for _, k in COLUMNS[1:]), style="bold")
+    return t
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+
+    from rich.console import Console
+
+    from policy.decider import is_policy_path, make_any_decider
+    from policy.imitation import RewardTracker
+    from worldsim.config import EpisodeConfig
+    from worldsim.runner import run_episode
+
+    if args.episodes < 1:
+        raise InputError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    spec = args.policy
+    if args.shield and not spec.startswith("shield:"):
+        spec = f"shield:{spec}"
+    bare = spec[len("shield:") :] if spec.startswith("shield:") else spec
+    if is_policy_path(bare) and not Path(bare).is_file():
+        raise InputError(
+            f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"
+        )
+    decider = make_any_decider(spec)
+    cfg = EpisodeConfig(n_robots=args.robots)
+    if args.max_ticks is not None:
+        cfg = replace(cfg, max_ticks=args.max_ticks)
+    cfg.validate()
+    episodes = _episodes(args.envs, args.episodes, args.size)
+    rows = []
+    for grid, k in episodes:
+        grid.start_cells(cfg.n_robots)  # one-line InputError if the team does not fit
+        tracker = RewardTracker(cfg.n_robots, cfg.sensor.area)
+        res = run_episode(
+            grid,
+            cfg,
+            decider,
+            seed=args.seed + k,
+            on_tick=tracker.on_tick,
+            on_decision=tracker.on_decision,
+        )
+        m = res.metrics.summary()
+        m["return"] = tracker.episode_return()
+        rows.append(m)
+    summary = summarise(rows)
+    title = f"{decider.name} on {args.envs} ({len(rows)} episodes, {cfg.n_robots} robots)"
+    Console().print(table(rows, summary, title))
+    if args.json is not None:
+        payload = {
+            "policy": args.policy,
+            "decider": decider.name,
+            "envs": args.envs,
+            "robots": cfg.n_robots,
+            "episodes": rows,
+            "summary": summary,
+        }
+        try:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        except OSError as exc:
+            raise InputError(
+                f"cannot write '{args.json}' ({exc.strerror or exc}); pass a writable --json path"
+            ) from None
+    return 0

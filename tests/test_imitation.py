@@ -1,0 +1,305 @@
+"""Imitation learning: loss, agreement, the paper's reward, rollouts with recording, a short
+DAgger run (loss falls, held-out agreement above chance, torch + ONNX policies run), resume,
+and the ``swarm train`` / ``swarm eval`` command lines."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from contextlib import nullcontext
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import load_checkpoint
+from policy.decider import PolicyDecider
+from policy.features import FEATURE_SPEC
+from policy.imitation import (
+    LOG_COLUMNS,
+    Mixture,
+    Recorder,
+    RewardTracker,
+    TrainConfig,
+    agreement,
+    collect,
+    decision_rewards,
+    episode_return,
+    evaluate_samples,
+    imitation_loss,
+    load_dataset,
+    save_dataset,
+    train_imitation,
+)
+from policy.onnx_export import export_onnx
+from swarm.cli import main as cli_main
+from worldsim.baselines import Expert
+from worldsim.config import CommConfig, EpisodeConfig
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+
+pytestmark = pytest.mark.timeout(120)
+REPO = Path(__file__).resolve().parents[1]
+EP = EpisodeConfig(comm=CommConfig(rho=15.0))  # a short range: more candidates split the team
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """One torch thread: faster on a shared CI box, and what robots use."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# --- loss, agreement, reward --------------------------------------------------------------
+
+
+def test_loss_is_kl_to_the_tempered_expert_and_ignores_padding() -> None:
+    logits = torch.tensor([[1.0, 0.0, 0.0, -1e9]])
+    target = torch.tensor([[0.0, 0.0, -1.0, 0.0]])
+    mask = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    p = np.array([1.0, 1.0, math.exp(-1.0)])
+    p /= p.sum()
+    q = np.exp([1.0, 0.0, 0.0])
+    q /= q.sum()
+    want = float((p * np.log(p / q)).sum())
+    assert math.isclose(float(imitation_loss(logits, target, mask, 1.0)), want, rel_tol=1e-5)
+    unpadded = imitation_loss(logits[:, :3], target[:, :3], mask[:, :3], 1.0)
+    assert math.isclose(float(unpadded), want, rel_tol=1e-5)
+    # a policy equal to the expert's tempered logits has zero loss; T = 2 halves them
+    assert abs(float(imitation_loss(target / 2.0, target, mask, 2.0))) < 1e-6
+
+
+def test_agreement_and_chance() -> None:
+    logits = np.array([[3.0, 1.0, 2.0], [0.0, 5.0, 1.0]])
+    target = np.array([[0.0, 0.0, -2.0], [-1.0, -3.0, 0.0]])
+    hit, chance = agreement(logits, target, np.ones((2, 3)))
+    assert hit.tolist() == [True, False]
+    np.testing.assert_allclose(chance, [2 / 3, 1 / 3])
+    # padding is never picked and does not count in K
+    hit, chance = agreement(np.array([[0.0, 9.0]]), np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]]))
+    assert hit.tolist() == [True] and chance.tolist() == [1.0]
+
+
+def test_decision_rewards_by_hand() -> None:
+    connected = np.array([True, True, True, False, True, True])
+    new = np.zeros((6, 3))
+    new[1, 1], new[2, 1], new[3, 1], new[5, 2], new[1, 2] = 3, 1, 2, 4, 0.5
+    decisions = [(0, 0), (0, 1), (0, 2), (2, 1), (4, 2)]  # the leader's is skipped
+    r = decision_rewards(decisions, connected, new, sensor_area=10.0)  # scale 0.5 * 10
+    # (0,1): ticks 1-2, 4 cells, stays connected; (0,2): ticks 1-4, 0.5 cells, splits at 3;
+    # (2,1): ticks 3-5, 2 cells, splits at 3; (4,2): tick 5, 4 cells
+    np.testing.assert_allclose(r, [-0.1 + 0.8, -0.1 + 0.1 - 0.5, -0.1 + 0.4 - 0.5, -0.1 + 0.8])
+    assert math.isclose(episode_return(r), 0.7)
+
+
+def test_tracker_credits_every_new_team_cell_once() -> None:
+    grid = make_map("random", size=30, seed=4)
+    cfg = EpisodeConfig(n_robots=3, max_ticks=80)
+    tr = RewardTracker(3, cfg.sensor.area)
+    first: list[int] = []
+
+    def on_decision(st, d) -> None:
+        if not first:
+            first.append(int(np.count_nonzero(st.team)))
+        tr.on_decision(st, d)
+
+    res = run_episode(grid, cfg, Expert(), seed=0, on_tick=tr.on_tick, on_decision=on_decision)
+    conn, new = tr.arrays()
+    assert len(conn) == res.metrics.ticks + 1
+    assert math.isclose(new.sum(), np.count_nonzero(res.state.team) - first[0], rel_tol=1e-9)
+    r = tr.rewards()
+    assert len(r) == sum(1 for _, i in tr.decisions if i != 0) and np.isfinite(r).all()
+
+
+# --- rollouts and data ------------------------------------------------------------------
+
+
+def test_recording_does_not_change_the_rollout(tmp_path: Path) -> None:
+    grid = make_map("random", size=30, seed=5)
+    cfg = replace(EP, n_robots=4, max_ticks=100)
+    plain = run_episode(grid, cfg, Expert(), seed=3, record=True)
+    rec = Recorder(Expert())
+    recorded = run_episode(grid, cfg, rec, seed=3, record=True)
+    np.testing.assert_array_equal(plain.trajectory.as_arrays()["pos"], recorded.trajectory.as_arrays()["pos"])
+    assert plain.metrics.decisions == recorded.metrics.decisions
+    assert rec.contexts > 0 and 0 < len(rec.samples) <= rec.contexts
+    assert all(s.k >= 2 and s.x.shape[1] == 4 for s in rec.samples)
+    # mixed team sizes in one collection, and the dataset file round trip
+    got = collect([grid, grid], [replace(cfg, n_robots=3), cfg], Expert(), [1, 2], episode_ids=[10, 11])
+    assert {s.x.shape[1] for s in got.samples} == {3, 4} and {s.episode for s in got.samples} == {10, 11}
+    assert len(got.returns) == 2 and len(got.metrics) == 2
+    back = load_dataset(save_dataset(tmp_path / "d.npz", got.samples))
+    assert len(back) == len(got.samples)
+    for a, b in zip(got.samples, back, strict=True):
+        for key in ("x", "adj", "alive", "target"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+        assert (a.episode, a.round, a.held_out) == (b.episode, b.round, b.held_out)
+
+
+# --- a short training run ---------------------------------------------------------------
+
+
+SHORT = TrainConfig(
+    seed=0, n_robots=(3, 4), map_size=40, episodes=8, dagger_rounds=1, epochs=8, hidden=32,
+    max_ticks=200, val_every=0, eval_robots=3, eval_episodes=1, eval_max_ticks=200,
+    episode=EP, progress=False,
+)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("imitate")
+    return train_imitation(replace(SHORT, out=str(out)))
+
+
+def test_short_training_learns_the_expert(trained) -> None:
+    h = trained.history
+    assert trained.rounds == 2 and [row["round"] for row in h] == [0, 1]
+    assert h[-1]["loss"] < 0.5 * h[0]["loss_init"], h  # the loss falls
+    # agreement on HELD-OUT states: other maps, other seeds, never trained on
+    net, _, spec, meta = load_checkpoint(trained.checkpoint)
+    assert spec == FEATURE_SPEC and meta["round"] == 1 and meta["config"]["seed"] == 0
+    maps = [make_map("random", size=40, seed=100 + k) for k in range(3)]
+    cfgs = [replace(EP, n_robots=n, max_ticks=200) for n in (3, 4, 3)]
+    held = collect(maps, cfgs, Expert(), [7, 8, 9]).samples
+    score = evaluate_samples(net, held)
+    print(f"held-out: {score}; train history: {h}")
+    assert score["n"] >= 30
+    assert score["agreement"] > score["chance"] + 0.2, score
+    assert score["chance"] < 0.8, score  # the states are informative: the expert discriminates
+    # the log and the state
+    with (trained.out / "train_log.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == LOG_COLUMNS and len(rows) == 2
+    assert json.loads((trained.out / "state.json").read_text())["round"] == 1
+    assert (trained.out / "best.pt").is_file() and (trained.out / "dataset.npz").is_file()
+
+
+def test_trained_checkpoint_runs_in_torch_and_onnx(trained, tmp_path: Path) -> None:
+    onnx = export_onnx(trained.checkpoint, tmp_path / "trained.onnx")
+    grid = make_map("random", size=30, seed=9)
+    cfg = EpisodeConfig(n_robots=3, max_ticks=80)
+    res = {}
+    for path in (trained.checkpoint, onnx):
+        dec = PolicyDecider(path)
+        res[path.suffix] = run_episode(grid, cfg, dec, seed=1, record=True)
+        assert res[path.suffix].metrics.decisions > 3 and dec.last_probs.size > 0
+    # same policy, same decisions (logits agree to ~1e-6; a near tie could differ)
+    a, b = (res[s].trajectory.as_arrays()["decisions"] for s in (".pt", ".onnx"))
+    assert len(a) == len(b) and (a == b).mean() > 0.9
+
+
+# --- resume and the command lines -------------------------------------------------------
+
+
+TINY = ["--robots", "3", "--size", "30", "--episodes", "2", "--epochs", "2", "--hidden", "16",
+        "--eval-episodes", "1", "--eval-robots", "3", "--max-ticks", "80", "--seed", "3"]
+
+
+def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 0
+    # a second run into the same folder must say --resume
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    # other settings cannot resume
+    assert cli_main(["train", "imitate", *TINY, "--epochs", "3", "--rounds", "1", "--resume", "--out", str(a)]) == 2
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--resume", "--out", str(a)]) == 0
+    out = capsys.readouterr().out
+    assert "resuming" in out and "round 1:" in out and "round 0:" not in out
+    with (a / "train_log.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["round"] for r in rows] == ["0", "1"]
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--out", str(b)]) == 0
+    net_a, *_ = load_checkpoint(a / "policy.pt")
+    net_b, *_ = load_checkpoint(b / "policy.pt")
+    for (ka, va), (kb, vb) in zip(net_a.state_dict().items(), net_b.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb), ka
+    with (b / "train_log.csv").open() as fh:
+        rows_b = list(csv.DictReader(fh))
+    for ra, rb in zip(rows, rows_b, strict=True):
+        assert {k: v for k, v in ra.items() if k != "wall_s"} == {k: v for k, v in rb.items() if k != "wall_s"}
+
+
+def test_ablations_and_convergence_stop(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "abl"
+    args = ["train", "imitate", *TINY, "--rounds", "3", "--tolerance", "1e9", "--no-future-poses",
+            "--no-transformer", "--out", str(out)]
+    assert cli_main(args) == 0
+    assert "converged" in capsys.readouterr().out
+    with (out / "train_log.csv").open() as fh:
+        assert [r["round"] for r in csv.DictReader(fh)] == ["0", "1"]  # stopped before round 2
+    net, cfg, spec, _ = load_checkpoint(out / "policy.pt")
+    assert spec["future_poses"] is False and cfg.use_transformer is False and len(net.encoder) == 0
+    dec = PolicyDecider(out / "policy.pt")
+    assert dec.future_poses is False
+    res = run_episode(make_map("random", size=30, seed=1), EpisodeConfig(n_robots=3, max_ticks=40), dec)
+    assert res.metrics.decisions > 0
+
+
+def test_mixture_draws_its_own_stream() -> None:
+    class Const:
+        def __init__(self, v: float) -> None:
+            self.name, self.v = f"c{v}", v
+
+        def scores(self, ctx) -> np.ndarray:
+            return np.array([self.v])
+
+    rng = np.random.default_rng(0)
+    always = Mixture(Const(1.0), Const(2.0), 1.0, rng)
+    never = Mixture(Const(1.0), Const(2.0), 0.0, rng)
+    half = Mixture(Const(1.0), Const(2.0), 0.5, np.random.default_rng(1))
+    assert always.scores(None)[0] == 2.0 and never.scores(None)[0] == 1.0
+    picks = [half.scores(None)[0] for _ in range(400)]
+    assert 0.4 < np.mean(np.array(picks) == 2.0) < 0.6
+
+
+def test_eval_command(trained, tmp_path: Path, capsys) -> None:
+    js = tmp_path / "e.json"
+    args = ["eval", "--policy", str(trained.checkpoint), "--envs", "random", "--size", "30",
+            "--robots", "3", "--episodes", "2", "--max-ticks", "80", "--shield", "--json", str(js)]
+    assert cli_main(args) == 0
+    text = capsys.readouterr().out
+    assert "comm ratio" in text and "mean" in text and "std" in text
+    data = json.loads(js.read_text())
+    assert data["decider"].endswith(":shield") and len(data["episodes"]) == 2
+    assert set(data["summary"]["mean"]) >= {"ticks", "comm_ratio", "coverage", "max_distance", "decisions", "return"}
+    assert cli_main(["eval", "--policy", "greedy-conn", "--envs", "test", "--size", "30", "--robots", "3",
+                     "--episodes", "1", "--max-ticks", "60"]) == 0
+    capsys.readouterr()
+    for bad in (["eval", "--policy", "nosuch-baseline"], ["eval", "--policy", "expert", "--episodes", "0"],
+                ["train", "imitate", "--robots", "a,b"], ["train"]):
+        with pytest.raises(SystemExit) if bad[-1] == "a,b" else nullcontext():
+            assert cli_main(bad) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1, (bad, err)
+
+
+def _swarm(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "swarm", *args], cwd=REPO, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def test_cli_help_and_bad_input_subprocess(tmp_path: Path) -> None:
+    cases = {
+        ("train", "imitate", "--help"): 0,
+        ("eval", "--help"): 0,
+        ("train", "imitate", "--robots", "0", "--out", str(tmp_path / "x")): 2,
+        ("train", "mcts"): 2,
+        ("eval", "--policy", str(tmp_path / "missing.pt")): 2,
+    }
+    procs = {args: _swarm(*args) for args in cases}
+    for args, proc in procs.items():
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == cases[args], (args, out, err)
+        if cases[args] == 2:
+            assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+        else:
+            assert "usage:" in out, args
