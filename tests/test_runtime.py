@@ -183,3 +183,88 @@ def test_multi_host_layout_through_a_separate_router(tmp_path):
     ref = run_episode(grid, EpisodeConfig(n_robots=3, max_ticks=400), make_decider("greedy-conn"), seed=2)
     assert d["metrics"]["ticks"] == ref.metrics.ticks
     assert d["metrics"]["decisions"] == ref.metrics.decisions
+
+
+# --- per-robot policies, status, live swap -------------------------------------------------
+
+
+def _tiny_policies(tmp_path):
+    import torch
+
+    from policy.checkpoint import save_checkpoint
+    from policy.features import feature_spec
+    from policy.network import FollowerNet, NetConfig
+    from policy.onnx_export import export_onnx
+
+    torch.manual_seed(0)
+    cfg = NetConfig(hidden=16, heads=2, tf_layers=1)
+    pt = tmp_path / "a.pt"
+    save_checkpoint(pt, FollowerNet(cfg).eval(), cfg, feature_spec(True), {"note": "random init, for tests"})
+    torch.manual_seed(1)
+    pt2 = tmp_path / "b.pt"
+    save_checkpoint(pt2, FollowerNet(cfg).eval(), cfg, feature_spec(True), {"note": "random init, for tests"})
+    onnx = tmp_path / "b.onnx"
+    export_onnx(pt2, onnx)
+    return pt, onnx
+
+
+def _status(procs_tmp, run, ep):
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json", "--timeout", "3"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    return {s["robot"]: s for s in json.loads(r.stdout)["robots"]}
+
+
+@pytest.mark.timeout(180)
+def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    pt, onnx = _tiny_policies(tmp_path)
+    ep = endpoint()
+    run = "pol1"
+    out = tmp_path / "m.json"
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "std", "--seed", "0", "--robots", "3", "--mode", "realtime", "--rate", "40",
+                    "--max-ticks", "600", "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60")
+        procs.start("robot0", "robot", "--id", "0", "--run", run, "--connect", ep)
+        procs.start("robot1", "robot", "--id", "1", "--run", run, "--connect", ep, "--policy", str(pt))
+        procs.start("robot2", "robot", "--id", "2", "--run", run, "--connect", ep, "--policy", str(onnx))
+        deadline = time.monotonic() + 60
+        st = {}
+        while time.monotonic() < deadline:
+            try:
+                st = _status(tmp_path, run, ep)
+            except AssertionError:
+                st = {}
+            if len(st) == 3 and min(s["tick"] for s in st.values()) >= 5:
+                break
+            time.sleep(0.5)
+        assert sorted(st) == [0, 1, 2], st
+        assert st[1]["policy_kind"] == "torch" and st[1]["policy_path"] == str(pt)
+        assert st[2]["policy_kind"] == "onnx" and st[2]["policy_path"] == str(onnx)
+        assert st[1]["counters"]["decisions"] >= 1 and st[2]["counters"]["decisions"] >= 1
+        # swap robot 1 to the ONNX file without restarting it
+        r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "1", str(onnx), "--run", run,
+                            "--connect", ep], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stdout + r.stderr
+        pid_before = procs.procs["robot1"].pid
+        before = st[1]["counters"]["decisions"]
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            st = _status(tmp_path, run, ep)
+            if st[1]["policy_kind"] == "onnx" and st[1]["counters"]["decisions"] > before:
+                break
+            time.sleep(0.5)
+        assert st[1]["policy_kind"] == "onnx" and st[1]["policy_path"].endswith("b.onnx")
+        assert st[1]["counters"]["decisions"] > before, "the swapped robot keeps deciding"
+        assert procs.procs["robot1"].pid == pid_before and procs.procs["robot1"].poll() is None
+        procs.kill("world", 2)  # SIGINT: partial metrics are written
+        assert procs.wait("world", 20) == 130
+    d = read_json(out)
+    assert d["partial"] is True and d["metrics"]["ticks"] > 0
