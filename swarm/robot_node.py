@@ -63,6 +63,8 @@ from worldsim.runner import robot_rngs
 log = logging.getLogger(__name__)
 
 EXIT_WORLD_LOST = 3
+FULL_EVERY = 25
+"""Ticks between two broadcasts of a robot's whole (compressed) belief."""
 
 
 class WorldLost(RuntimeError):
@@ -170,7 +172,9 @@ class RobotNode:
             self.opts.recorder.observe(msg.tick, mem.belief, mem.remaining(), msg.pose)
         self.peers = msg.peers
         peers = frozenset(p for p, _ in msg.peers)
-        full = bool(peers - self.prev_peers) or msg.tick == 0
+        # the whole belief when a peer comes into reach (each side gets what it missed), and
+        # every FULL_EVERY ticks, so that deltas lost on a lossy radio are made good
+        full = bool(peers - self.prev_peers) or msg.tick % FULL_EVERY == 0
         self.prev_peers = peers
         body = RadioState(
             tick=msg.tick, robot=self.id, path=mem.remaining().astype(np.int32), cells=cells,

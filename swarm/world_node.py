@@ -20,6 +20,7 @@ import numpy as np
 
 from deploy.config import RunConfig
 from swarm.keys import Keys
+from swarm.medium import Medium, MediumConfig
 from swarm.messages import (
     Clock,
     Counters,
@@ -70,6 +71,8 @@ class WorldOptions:
     deciders: dict[int, str] = field(default_factory=dict)
     recorder: object | None = None
     """A world recorder (deploy.recording) or None: logging is an adapter, off by default."""
+    medium: MediumConfig | None = None
+    """Per-hop latency, loss and bit-rate cap of the radio; None = an ideal radio."""
 
 
 class RunFailed(RuntimeError):
@@ -107,6 +110,10 @@ class WorldNode:
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
         self.traj = Trajectory()
+        m = opts.medium
+        ideal = m is None or (m.loss == 0 and m.latency_ticks_per_hop == 0 and m.latency_s_per_hop == 0
+                              and m.bitrate_bytes_per_tick == 0)
+        self.medium = None if ideal else Medium(m, np.random.default_rng([cfg.seed, 0x5EED]))
 
     # --- plumbing -----------------------------------------------------------------------
 
@@ -316,6 +323,15 @@ class WorldNode:
             return
         st = self.st
         per: dict[int, list[Datagram]] = {int(i): [] for i in np.nonzero(st.alive)[0]}
+        if self.medium is not None:
+            now = time.monotonic()
+            for d in sorted(dgrams, key=lambda d: d.src):
+                self.medium.submit(tick, d, hm, now_s=now)
+            for j, d in self.medium.due(tick, now):
+                if j in per:
+                    per[j].append(d)
+            self._flush_batches(per, tick)
+            return
         for d in sorted(dgrams, key=lambda d: d.src):
             for j in per:
                 if j == d.src or hm[d.src, j] <= 0:
@@ -326,7 +342,13 @@ class WorldNode:
                     Datagram(src=d.src, dst=d.dst, seq=d.seq, tick=d.tick, kind=d.kind, body=d.body,
                              hops=int(hm[d.src, j]), rx_tick=tick)
                 )
+        self._flush_batches(per, tick)
+
+    def _flush_batches(self, per: dict[int, list[Datagram]], tick: int) -> None:
+        realtime = self.opts.mode == "realtime"
         for j, items in per.items():
+            if realtime and not items:
+                continue  # in realtime nobody counts batches: send only what carries data
             self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items))))
             self.rx_seq[j] += 1
             self.counters.inc("sent")
@@ -494,7 +516,7 @@ class WorldNode:
                 if now >= next_t:
                     break
                 tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
-                if tx:
+                if tx or (self.medium is not None and self.medium.pending()):
                     self._route(tx, self.st.tick)
                 await self._wait(min(next_t - now, 0.01))
             tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []

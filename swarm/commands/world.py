@@ -25,6 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
     p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
     p.add_argument("--ready-timeout", type=float, default=30.0, help="seconds to wait for the robots (default 30)")
+    p.add_argument("--loss", type=float, default=0.0, help="radio: per-hop datagram loss probability in [0, 1)")
+    p.add_argument("--latency-ticks", type=int, default=0, help="radio: ticks of delay per hop")
+    p.add_argument("--latency-ms", type=float, default=0.0, help="radio: milliseconds of delay per hop (realtime)")
+    p.add_argument("--bitrate", type=int, default=0, help="radio: body bytes one robot may send per tick (0 = no cap)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
 
@@ -66,6 +70,13 @@ def run(args: argparse.Namespace) -> int:
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
         connect=tuple(args.connect or ()), ready_timeout=args.ready_timeout, deciders=deciders,
     )
+    from dataclasses import replace
+
+    from swarm.medium import MediumConfig
+
+    medium = MediumConfig(latency_ticks_per_hop=args.latency_ticks, latency_s_per_hop=args.latency_ms / 1000.0,
+                          loss=args.loss, bitrate_bytes_per_tick=args.bitrate)
+    opts = replace(opts, medium=medium)
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
     try:
@@ -87,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
             "lost_wall": node.lost_wall,
             "counters": node.counters.as_dict(),
+            "medium": node.medium.counters.as_dict() if node.medium is not None else None,
             "ready_s": node.ready_s,
             "events": node.events[-2000:],
         }
