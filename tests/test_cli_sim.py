@@ -1,0 +1,70 @@
+"""`swarm sim` end to end, and its bad-input catalogue: one line on stderr, exit 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def swarm(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "swarm", *args], capture_output=True, text=True, timeout=60, cwd=cwd)
+
+
+def test_sim_runs_and_writes_json(tmp_path):
+    out = tmp_path / "m.json"
+    r = swarm("sim", "--robots", "3", "--map", "random", "--size", "40", "--seed", "1", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    m = json.loads(out.read_text())["metrics"]
+    assert m["n_robots"] == 3 and m["ticks"] > 0
+    assert len(m["coverage_curve"]) == m["ticks"] + 1
+    assert "comm_ratio" in r.stdout
+
+
+def _bad_files(tmp_path):
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    walls = tmp_path / "walls.npy"
+    np.save(walls, np.ones((20, 20), bool))
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("map = [unclosed\n")
+    unknown_key = tmp_path / "unknown.toml"
+    unknown_key.write_text("[episode]\nn_robotz = 3\n")
+    tiny = tmp_path / "tiny.npy"
+    g = np.ones((10, 10), bool)
+    g[4:6, 4:6] = False
+    np.save(tiny, g)
+    return corrupt, walls, bad_toml, unknown_key, tiny
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing map", "corrupt map", "no free start", "robots do not fit", "rho <= 0", "zero robots",
+     "bad toml", "unknown config key", "unknown decider", "missing policy file", "negative seed"],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, case):
+    corrupt, walls, bad_toml, unknown_key, tiny = _bad_files(tmp_path)
+    args = {
+        "missing map": ["--map", str(tmp_path / "nope.png")],
+        "corrupt map": ["--map", str(corrupt)],
+        "no free start": ["--map", str(walls)],
+        "robots do not fit": ["--map", str(tiny), "--robots", "8"],
+        "rho <= 0": ["--rho", "0"],
+        "zero robots": ["--robots", "0"],
+        "bad toml": ["--config", str(bad_toml)],
+        "unknown config key": ["--config", str(unknown_key)],
+        "unknown decider": ["--decider", "telepathy"],
+        "missing policy file": ["--decider", str(tmp_path / "none.onnx")],
+        "negative seed": ["--seed", "-1"],
+    }[case]
+    r = swarm("sim", *args)
+    assert r.returncode == 2, (case, r.stdout, r.stderr)
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1, (case, r.stderr)
+    assert "Traceback" not in r.stderr
+    assert lines[0].startswith("swarm"), lines[0]
