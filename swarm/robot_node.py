@@ -321,7 +321,11 @@ class RobotNode:
     async def run(self) -> int:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000))
         with open_session(cfg) as session:
+            from worldsim.grid import warm_up
+
+            warm = asyncio.create_task(asyncio.to_thread(warm_up))  # while we wait for the world
             info = await self._join(session)
+            await warm
             self._setup(info)
             pub_tx = declare_publisher(session, self.keys.tx(self.id), express=True)
             pub_cmd = declare_publisher(session, self.keys.cmd(self.id), express=True)

@@ -10,7 +10,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from worldsim.decision import Decider, DecisionContext
 from worldsim.errors import InputError
@@ -72,6 +71,8 @@ class HungarianFrontier:
             else:
                 rows.append(np.linalg.norm(c.cells[fr] - view.paths[j][-1], axis=1))
         cost = np.stack(rows)
+        from scipy.optimize import linear_sum_assignment  # lazy: a slow import few deciders need
+
         r, col = linear_sum_assignment(cost)
         mine = followers.index(ctx.robot)
         hit = np.nonzero(r == mine)[0]

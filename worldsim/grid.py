@@ -121,3 +121,20 @@ def step_lengths(path: np.ndarray) -> float:
         return 0.0
     d = np.abs(np.diff(path.astype(np.int64), axis=0)).sum(axis=1)
     return float(np.count_nonzero(d == 1) + np.sqrt(2.0) * np.count_nonzero(d == 2))
+
+
+def warm_up() -> None:
+    """Load every compiled kernel once (from numba's cache), so a robot's first decision
+    does not pay for it. Takes ~0.3 s in a fresh process."""
+    from worldsim.comm import line_of_sight
+    from worldsim.config import SensorConfig
+    from worldsim.goals import _nearest_cells
+    from worldsim.sensing import ray_table, scan_into
+
+    p = np.ones((6, 6), bool)
+    d = distance_field(p, np.array([[1, 1]]))
+    extract_path(d, p, (4, 4))
+    scan_into(np.zeros((6, 6), bool), np.zeros((1, 6, 6), np.uint8), np.zeros((6, 6), np.uint8),
+              np.array([[2, 2]]), ray_table(SensorConfig(range=2.0, n_rays=8)))
+    _nearest_cells(np.zeros((2, 2)), np.zeros((1, 2)))
+    line_of_sight(np.zeros((6, 6), bool), np.array([[1, 1], [4, 4]]))
