@@ -1,0 +1,100 @@
+"""Hostile input: 10,000 malformed, truncated, oversized and wrong-type payloads on every key
+the robots and the world node listen to cause no crash and no hang, and are counted."""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from runtime_helpers import Procs, endpoint, read_json
+
+from swarm.keys import Keys
+from swarm.messages import Ack, Clock, LeaderGoto, Metrics, encode
+from swarm.protocol import DecideReq, TickObs
+from swarm.transport import client_config, open_session
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+
+
+def payloads(rng: random.Random, n: int):
+    """Garbage of every kind: random bytes, truncated valid messages, oversized blobs,
+    wrong versions, wrong types, valid messages of the wrong type, hostile field values."""
+    valid = [
+        encode(Clock(tick=1, phase="x", done=False)),
+        encode(Metrics(tick=3, coverage=0.5, connected=True, n_components=1)),
+        encode(Ack(ok=True, detail="hi")),
+        encode(LeaderGoto(x=10**6, y=10**6)),  # well formed, off the map
+        encode(DecideReq(tick=1, robot=1, seq=1, rx_seq=10**9, goal_row=-1, goal_col=-1)),
+    ]
+    obs = TickObs(tick=1, robot=1, pose=(5, 5), path_idx=0, cells=np.zeros((2, 2), np.int32), codes=b"\x01\x01",
+                  peers=(), alive=b"\x01", arrived=True, blocked=False, decide=False, rx_seq=0)
+    for k in range(n):
+        kind = k % 8
+        if kind == 0:
+            yield rng.randbytes(rng.randint(0, 200))
+        elif kind == 1:
+            v = rng.choice(valid)
+            yield v[: rng.randint(0, len(v) - 1)]
+        elif kind == 2:
+            yield b"\x00" * (1 << 20) + b"x" if k % 64 == 2 else rng.randbytes(5000)
+        elif kind == 3:
+            yield msgpack.packb({"v": 99, "t": "clock", "tick": 1, "phase": "x", "done": False})
+        elif kind == 4:
+            yield msgpack.packb({"v": 1, "t": "tick_obs", "tick": "one", "robot": True})
+        elif kind == 5:
+            yield rng.choice(valid)  # a valid message of a type this key does not take
+        elif kind == 6:  # a tick_obs with inconsistent fields (codes for 2 cells, alive for 1 robot)
+            yield encode(obs)
+        else:
+            yield msgpack.packb([1, 2, {"deep": [[[[[]]]]]}] * rng.randint(1, 50))
+
+
+def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
+    ep = endpoint()
+    run = "fuzz1"
+    out = tmp_path / "m.json"
+    keys = Keys(run)
+    n_robots = 3
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "random", "--size", "50", "--seed", "3", "--robots", str(n_robots),
+                    "--mode", "realtime", "--rate", "40", "--max-ticks", "500", "--decider", "greedy-conn",
+                    "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60")
+        for i in range(n_robots):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        targets = [keys.control, keys.clock, keys.metrics]
+        for i in range(n_robots):
+            targets += [keys.obs(i), keys.rx(i), keys.tx(i), keys.cmd(i)]
+        rng = random.Random(7)
+        sent = 0
+        with open_session(client_config([ep], connect_timeout_ms=20000)) as s:
+            time.sleep(2.0)  # let the team come up
+            for p in payloads(rng, 10_000):
+                s.put(targets[sent % len(targets)], p)
+                sent += 1
+                if sent % 500 == 0:
+                    for name, proc in procs.procs.items():
+                        assert proc.poll() is None, f"{name} died: {procs.log(name)[-2000:]}"
+            # the team still answers its status queryable
+            r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json",
+                                "--timeout", "3"], capture_output=True, text=True, timeout=30)
+            assert r.returncode == 0, r.stderr
+            statuses = {x["robot"]: x for x in json.loads(r.stdout)["robots"]}
+        assert sent == 10_000
+        assert sorted(statuses) == list(range(n_robots))
+        dropped = sum(x["counters"].get("dropped_malformed", 0) for x in statuses.values())
+        assert dropped > 1000, statuses
+        assert procs.wait("world", 120) == 0, procs.log("world")[-3000:]
+        for i in range(n_robots):
+            assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]
+    d = read_json(out)
+    assert d["counters"]["dropped_malformed"] + d["counters"]["dropped_unexpected"] > 1000
+    assert d["metrics"]["ticks"] > 0
+    for i in range(n_robots):
+        assert "Traceback" not in procs.log(f"robot{i}")
+    assert "Traceback" not in procs.log("world")

@@ -1,0 +1,537 @@
+"""The Rerun adapter tells the truth: a real episode is recorded by a world recorder and one
+robot recorder per robot (each its own .rrd, as separate processes would), the files are
+merged, and the merged file is read back with the SDK's reader and checked against the
+episode. Processes interrupted mid-recording (SIGINT, SIGTERM, SIGKILL) are checked too."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+
+from deploy.recording import (  # noqa: E402
+    RecordingOptions,
+    RobotRecorder,
+    WorldRecorder,
+    display_probs,
+    merge_recordings,
+    rerun_cli,
+    verify_recording,
+)
+from worldsim import engine  # noqa: E402
+from worldsim.baselines import make_decider  # noqa: E402
+from worldsim.comm import adjacency, hops  # noqa: E402
+from worldsim.config import EpisodeConfig  # noqa: E402
+from worldsim.errors import InputError  # noqa: E402
+from worldsim.goals import frontier_mask  # noqa: E402
+from worldsim.maps import make_map  # noqa: E402
+from worldsim.runner import run_episode  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RUN = "rec-test"
+N = 3
+
+
+def read_rows(path: Path) -> dict[str, list[tuple[int | None, dict]]]:
+    """entity path -> [(tick or None for static, {column: value})] from the SDK's reader."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list[tuple[int | None, dict]]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        rb = chunk.to_record_batch()
+        d = {name: rb.column(name).to_pylist() for name in rb.schema.names if ":" in name or name == "tick"}
+        if "sim_time" in rb.schema.names:  # duration (ns), as integers
+            d["sim_time_ns"] = rb.column("sim_time").cast(pa.int64()).to_pylist()
+        n = chunk.num_rows
+        ticks = d.get("tick", [None] * n)
+        for k in range(n):
+            out[chunk.entity_path].append((ticks[k], {c: v[k] for c, v in d.items()}))
+    return out
+
+
+def timed(rows: list[tuple[int | None, dict]], component: str | None = None) -> list[tuple[int, dict]]:
+    """Temporal rows by tick (those that carry ``component``, when given)."""
+    out = [(t, r) for t, r in rows if t is not None and (component is None or r.get(component) is not None)]
+    return sorted(out, key=lambda x: x[0])
+
+
+def latest_at(rows: list[tuple[int | None, dict]], component: str, tick: int):
+    """The component's value the viewer shows at ``tick``: static wins, else the last
+    temporal row at or before ``tick`` (latest-at)."""
+    static = [r[component] for t, r in rows if t is None and r.get(component) is not None]
+    if static:
+        return static[-1]
+    before = [(t, r[component]) for t, r in timed(rows, component) if t <= tick]
+    return before[-1][1] if before else None
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    grid = make_map("random", size=40, seed=1)
+    cfg = EpisodeConfig(n_robots=N)
+    world = engine.make_world(grid, cfg)
+    wrec = WorldRecorder(RecordingOptions(run=RUN, save=d / "world.rrd", every=3))
+    robots = {i: RobotRecorder(RecordingOptions(run=RUN, save=d / f"robot{i}.rrd", every=3), i) for i in range(N)}
+    calls: dict[int, int] = defaultdict(int)
+
+    def on_tick(st):
+        wrec.tick(st, world, hops(adjacency(st.pos, cfg.comm, world.occupied, st.alive)))
+        for i in range(N):
+            robots[i].observe(st.tick, st.beliefs[i], st.paths[i][st.path_idx[i]:], tuple(st.pos[i]))
+        if st.tick == 5:
+            wrec.event(st.tick, "five ticks in", "INFO")
+
+    def on_decision(st, dec):
+        calls[dec.robot] += 1
+        robots[dec.robot].decision(st.tick, dec, None)
+
+    res = run_episode(grid, cfg, make_decider("greedy-conn"), seed=0, record=True,
+                      on_tick=on_tick, on_decision=on_decision)
+    for r in [wrec, *robots.values()]:
+        r.close()
+    parts = [d / "world.rrd", *(d / f"robot{i}.rrd" for i in range(N))]
+    merged = merge_recordings(parts, d / "run.rrd")
+    return {"res": res, "calls": dict(calls), "parts": parts, "merged": merged, "rows": read_rows(merged),
+            "world_rec": wrec, "robot_recs": robots}
+
+
+@pytest.mark.timeout(120)
+def test_episode_ran(recorded):
+    m = recorded["res"].metrics
+    assert m.ticks > 10 and m.decisions > 0
+    assert recorded["world_rec"].ticks_logged == m.ticks
+
+
+@pytest.mark.timeout(60)
+def test_entity_paths(recorded):
+    rows = recorded["rows"]
+    expected = ["/", "/map/truth", "/map/explored", "/map/robots", "/map/trails", "/map/paths", "/map/goals",
+                "/map/comm", "/graph/comm", "/metrics/coverage", "/metrics/connected", "/metrics/components",
+                "/metrics/decisions", "/metrics/travelled", "/events", "/summary"]
+    for i in range(N):
+        expected += [f"/robots/{i}/{e}" for e in ("belief", "pose", "path", "goal", "decision/candidates",
+                                                  "decision/chosen", "decision/count", "decision/log")]
+    missing = [e for e in expected if e not in rows]
+    assert not missing, missing
+    assert timed(rows["/map/explored"], "SegmentationImage:buffer")
+    assert timed(rows["/graph/comm"], "GraphEdges:edges")
+
+
+@pytest.mark.timeout(60)
+def test_one_recording_and_a_blueprint(recorded):
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(recorded["merged"])
+    recs = r.recordings()
+    assert [(s.application_id, s.recording_id) for s in recs] == [("swarm", RUN)]
+    assert len(r.blueprints()) == 1
+
+
+@pytest.mark.timeout(60)
+def test_follower_decisions_are_all_logged(recorded):
+    res, rows, calls = recorded["res"], recorded["rows"], recorded["calls"]
+    traj = res.trajectory.as_arrays()["decisions"]
+    leader = 0
+    follower_decisions = int((traj[:, 1] != leader).sum())
+    logged = 0
+    for i in range(1, N):
+        count = timed(rows[f"/robots/{i}/decision/count"])
+        assert len(count) == calls[i] == int((traj[:, 1] == i).sum())
+        assert count[-1][1]["Scalars:scalars"] == [float(calls[i])]
+        # the tick of each logged decision is the tick the episode decided at
+        assert [t for t, _ in count] == sorted(traj[traj[:, 1] == i, 0].tolist())
+        assert recorded["robot_recs"][i].decisions_logged == calls[i]
+        logged += len(count)
+    assert logged == follower_decisions > 0
+    # metrics.decisions counts the leader's too: the world's series ends on it
+    dec = timed(rows["/metrics/decisions"])
+    assert dec[-1][1]["Scalars:scalars"] == [float(res.metrics.decisions)]
+    assert res.metrics.decisions == follower_decisions + int((traj[:, 1] == leader).sum())
+
+
+@pytest.mark.timeout(60)
+def test_chosen_candidate_is_the_goal(recorded):
+    rows, traj = recorded["rows"], recorded["res"].trajectory.as_arrays()["decisions"]
+    i = 1
+    mine = traj[traj[:, 1] == i]
+    chosen = timed(rows[f"/robots/{i}/decision/chosen"])
+    for (t, r), (dt, _rob, grow, gcol, idx) in zip(chosen, mine, strict=True):
+        assert t == dt
+        pts = r["Points2D:positions"]
+        if idx >= 0:
+            assert pts == [[gcol + 0.5, grow + 0.5]]  # x = col, y = row, at the pixel centre
+        else:
+            assert not pts
+    cands = timed(rows[f"/robots/{i}/decision/candidates"])
+    assert all(len(r["Points2D:colors"]) == len(r["Points2D:positions"]) for _, r in cands)
+
+
+@pytest.mark.timeout(60)
+def test_final_coverage_and_ticks(recorded):
+    m, rows = recorded["res"].metrics, recorded["rows"]
+    cov = timed(rows["/metrics/coverage"])
+    last_tick, last = cov[-1]
+    assert last_tick == m.ticks
+    # the engine stores coverage as float32; the recorder logs engine.coverage (float64)
+    assert last["Scalars:scalars"][0] == pytest.approx(m.coverage, abs=1e-6)
+    assert [t for t, _ in cov] == list(range(1, m.ticks + 1))
+    assert [r["sim_time_ns"] for _, r in cov[:3]] == [100_000_000, 200_000_000, 300_000_000]  # tick / 10 s
+    summary = timed(rows["/summary"])
+    assert summary[-1][0] == m.ticks and f"{m.coverage:.4f}" in summary[-1][1]["TextDocument:text"][0]
+    conn = [r["Scalars:scalars"][0] for _, r in timed(rows["/metrics/connected"])]
+    assert set(conn) <= {0.0, 1.0}
+    assert sum(conn) == pytest.approx(m.comm_ratio * m.ticks)
+
+
+@pytest.mark.timeout(60)
+def test_poses_match_the_trajectory(recorded):
+    rows, pos = recorded["rows"], recorded["res"].trajectory.as_arrays()["pos"]
+    robots = timed(rows["/map/robots"])
+    assert len(robots) == len(pos) - 1
+    for t, r in robots[:: max(1, len(robots) // 10)]:
+        want = [[float(c) + 0.5, float(rw) + 0.5] for rw, c in pos[t]]
+        assert r["Points2D:positions"] == want
+    pose1 = dict(timed(rows["/robots/1/pose"]))
+    t = robots[-1][0]
+    assert pose1[t]["Points2D:positions"] == [[float(pos[t][1][1]) + 0.5, float(pos[t][1][0]) + 0.5]]
+
+
+@pytest.mark.timeout(60)
+def test_maps_every_k_ticks_and_at_the_end(recorded):
+    rows, m = recorded["rows"], recorded["res"].metrics
+    ticks = [t for t, _ in timed(rows["/map/explored"])]
+    assert ticks[:-1] == list(range(3, m.ticks + 1, 3))[: len(ticks) - 1]
+    assert ticks[-1] == m.ticks
+    last = np.array(timed(rows["/map/explored"])[-1][1]["SegmentationImage:buffer"][0], np.uint8)
+    team = recorded["res"].state.team
+    want = team.copy()
+    want[frontier_mask(team)] = 3
+    assert np.array_equal(last.reshape(team.shape), want)
+    belief_ticks = [t for t, _ in timed(rows["/robots/2/belief"])]
+    assert belief_ticks[-1] == m.ticks  # close() logs the last belief
+
+
+@pytest.mark.timeout(60)
+def test_split_graph_is_red_with_a_colour_per_component(tmp_path):
+    import dataclasses
+
+    from deploy.recording import CONNECTED, SPLIT
+
+    grid = make_map("random", size=40, seed=1)
+    cfg = EpisodeConfig(n_robots=N)
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, grid.start_cells(N))
+    path = tmp_path / "w.rrd"
+    with WorldRecorder(RecordingOptions(run="split", save=path)) as w:
+        w.tick(st, world)  # the start: connected
+        hm = np.array([[0, -1, -1], [-1, 0, 1], [-1, 1, 0]])
+        split = dataclasses.replace(st, tick=1, connected=False, comp=np.array([0, 1, 1], np.int32))
+        w.tick(split, world, hm)
+    rows = read_rows(path)
+    comm, nodes = rows["/map/comm"], rows["/graph/comm"]
+    assert latest_at(comm, "LineStrips2D:colors", 0)[0] >> 8 == int.from_bytes(bytes(CONNECTED), "big")
+    assert latest_at(comm, "LineStrips2D:colors", 1)[0] >> 8 == int.from_bytes(bytes(SPLIT), "big")
+    assert len(latest_at(comm, "LineStrips2D:strips", 1)) == 1  # the one 1-hop link, 1-2
+    c0, c1 = latest_at(nodes, "GraphNodes:colors", 0), latest_at(nodes, "GraphNodes:colors", 1)
+    assert len(set(c0)) == 1  # connected: one colour
+    assert c1[1] == c1[2] != c1[0]  # split: one colour per component
+    assert latest_at(nodes, "GraphNodes:node_ids", 1) == ["r0", "r1", "r2"]
+    edges = latest_at(nodes, "GraphEdges:edges", 1)
+    assert [tuple(e.values()) if isinstance(e, dict) else tuple(e) for e in edges] == [("r1", "r2")]
+    assert timed(rows["/metrics/connected"])[-1][1]["Scalars:scalars"] == [0.0]
+
+
+@pytest.mark.timeout(60)
+def test_events_logged(recorded):
+    ev = timed(recorded["rows"]["/events"])
+    assert [(t, r["TextLog:text"][0], r["TextLog:level"][0]) for t, r in ev] == [(5, "five ticks in", "INFO")]
+
+
+@pytest.mark.timeout(60)
+def test_every_file_verifies(recorded):
+    for p in [*recorded["parts"], recorded["merged"]]:
+        assert verify_recording(p), p
+    r = subprocess.run([rerun_cli(), "rrd", "verify", str(recorded["merged"])], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 0 and "1 file verified" in r.stdout + r.stderr
+
+
+@pytest.mark.timeout(30)
+def test_close_is_idempotent_and_hooks_after_close_do_nothing(tmp_path):
+    r = RobotRecorder(RecordingOptions(run="x", save=tmp_path / "r.rrd"), 1)
+    r.observe(0, np.zeros((5, 5), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+    r.close()
+    size = (tmp_path / "r.rrd").stat().st_size
+    t = time.perf_counter()
+    r.close()
+    r.observe(1, np.zeros((5, 5), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+    assert time.perf_counter() - t < 0.5
+    assert (tmp_path / "r.rrd").stat().st_size == size
+    assert verify_recording(tmp_path / "r.rrd")
+    with WorldRecorder(RecordingOptions(run="x", save=tmp_path / "w.rrd")) as w:
+        w.event(0, "hello")
+    assert w.closed and verify_recording(tmp_path / "w.rrd")
+
+
+@pytest.mark.timeout(30)
+def test_options_are_checked():
+    with pytest.raises(InputError):
+        RecordingOptions(run="x")
+    with pytest.raises(InputError):
+        RecordingOptions(run="", save=Path("a.rrd"))
+    with pytest.raises(InputError):
+        RecordingOptions(run="x", save=Path("a.rrd"), every=0)
+
+
+@pytest.mark.timeout(30)
+def test_unreachable_viewer_falls_back_to_the_file(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again below: nothing listens there
+    t = time.perf_counter()
+    r = RobotRecorder(RecordingOptions(run="x", save=tmp_path / "r.rrd", connect_url=f"rerun+http://127.0.0.1:{port}/proxy"), 1)
+    r.observe(0, np.zeros((5, 5), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+    r.close()
+    assert not r.live
+    assert time.perf_counter() - t < 3.0
+    assert verify_recording(tmp_path / "r.rrd")
+
+
+def test_display_probs():
+    p, src = display_probs(np.array([1.0, -np.inf, 3.0, 2.0]), None, 4)
+    assert src == "softmax" and p[1] == 0 and p.sum() == pytest.approx(1) and p.argmax() == 2
+    q, src = display_probs(np.array([1.0, 2.0]), np.array([0.7, 0.3]), 2)
+    assert src == "policy" and q.tolist() == [0.7, 0.3]
+    z, src = display_probs(np.zeros(0), None, 3)  # leader / idle: no scores
+    assert src == "none" and z.tolist() == [0, 0, 0]
+    u, _ = display_probs(np.array([5.0, 5.0]), None, 2)
+    assert u.tolist() == [0.5, 0.5]
+
+
+# --- files: merge, verify, interrupted processes ------------------------------------------
+
+CHILD = """
+import dataclasses, signal, sys, time
+from pathlib import Path
+from deploy.recording import RecordingOptions, WorldRecorder
+from worldsim import engine
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+
+signal.signal(signal.SIGINT, signal.default_int_handler)      # even when started with SIGINT ignored
+signal.signal(signal.SIGTERM, lambda *a: sys.exit(143))        # as the nodes' loops turn SIGTERM into cancel
+grid = make_map("random", size=40, seed=1)
+cfg = EpisodeConfig(n_robots=3)
+world = engine.make_world(grid, cfg)
+st = engine.reset(world, grid.start_cells(3))
+rec = WorldRecorder(RecordingOptions(run=sys.argv[2], save=Path(sys.argv[1]), every=2))
+try:
+    k = 0
+    while True:
+        rec.tick(dataclasses.replace(st, tick=k), world)
+        print(k, flush=True)
+        k += 1
+        time.sleep(0.002)
+except KeyboardInterrupt:
+    sys.exit(130)
+finally:
+    rec.close()
+"""
+
+
+def _record_then_signal(tmp_path: Path, sig: signal.Signals, after_s: float = 1.0) -> tuple[Path, int, int]:
+    """Start a recording child, signal it by PID ~after_s after its first tick; return
+    (its file, its exit code, the last tick it had logged)."""
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    out = tmp_path / f"child-{sig.name}.rrd"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    lines: list[str] = []
+    first = threading.Event()
+    proc = subprocess.Popen([sys.executable, str(script), str(out), RUN], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, cwd=tmp_path, env=env)
+
+    def reader():
+        for line in proc.stdout:
+            lines.append(line.strip())
+            first.set()
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    try:
+        assert first.wait(60), "the child never logged a tick"
+        time.sleep(after_s)
+        os.kill(proc.pid, sig)
+        rc = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    th.join(10)
+    proc.stdout.close()
+    return out, rc, int(lines[-1])
+
+
+def _last_tick(path: Path) -> int:
+    return timed(read_rows(path)["/metrics/coverage"])[-1][0]
+
+
+def _other_part(tmp_path: Path) -> Path:
+    p = tmp_path / "other.rrd"
+    with RobotRecorder(RecordingOptions(run=RUN, save=p), 1) as r:
+        r.observe(0, np.zeros((40, 40), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+    return p
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_interrupted_process_leaves_a_valid_file(tmp_path, sig):
+    out, rc, printed = _record_then_signal(tmp_path, sig)
+    assert rc in (130, 143)
+    assert verify_recording(out)  # close() in the finally wrote the footer
+    merged = merge_recordings([out, _other_part(tmp_path)], tmp_path / "run.rrd")
+    assert verify_recording(merged)
+    last = _last_tick(merged)
+    assert printed <= last <= printed + 1  # everything logged before the signal is there
+
+
+@pytest.mark.timeout(90)
+def test_sigkilled_process_file_has_no_footer_but_merges(tmp_path):
+    out, rc, printed = _record_then_signal(tmp_path, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    # what a SIGKILL leaves: no footer, so strict verification fails; the data decodes
+    assert not verify_recording(out)
+    assert verify_recording(out, check_footers=False)
+    merged = merge_recordings([out, _other_part(tmp_path)], tmp_path / "run.rrd")
+    assert verify_recording(merged)
+    last = _last_tick(merged)
+    # the batcher flushes every 200 ms: the last ticks before the kill may be lost
+    assert 0 < last <= printed + 1
+    print(f"SIGKILL: child logged tick {printed}, merged file ends at tick {last} ({printed - last} lost)")
+
+
+@pytest.mark.timeout(60)
+def test_merge_skips_missing_and_empty_parts(tmp_path):
+    good = _other_part(tmp_path)
+    (tmp_path / "empty.rrd").write_bytes(b"")
+    merged = merge_recordings([tmp_path / "missing.rrd", tmp_path / "empty.rrd", good], tmp_path / "run.rrd")
+    assert verify_recording(merged)
+    with pytest.raises(RuntimeError):
+        merge_recordings([tmp_path / "missing.rrd", tmp_path / "empty.rrd"], tmp_path / "none.rrd")
+
+
+@pytest.mark.timeout(60)
+def test_merge_of_garbage_fails_and_verify_says_no(tmp_path):
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a recording at all")
+    # `rerun rrd verify` itself exits 0 here ("0 files verified"): verify_recording counts
+    assert not verify_recording(bad)
+    assert not verify_recording(bad, check_footers=False)
+    with pytest.raises(RuntimeError):
+        merge_recordings([bad], tmp_path / "run.rrd")
+
+
+@pytest.mark.timeout(60)
+def test_a_run_without_rerun_does_not_import_it():
+    code = "import sys, swarm.world_node, swarm.robot_node; assert 'rerun' not in sys.modules, 'rerun imported'"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env, check=False)
+    assert r.returncode == 0, r.stderr
+
+
+# --- swarm view ---------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+def test_view_rejects_missing_and_invalid_files(tmp_path, capsys):
+    from swarm.cli import main
+
+    assert main(["view", str(tmp_path / "missing.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no such file" in err
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"garbage")
+    assert main(["view", str(bad)]) == 2
+    assert "not a Rerun recording" in capsys.readouterr().err
+    assert main(["view", str(tmp_path)]) == 2
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(("display", "web", "want_web"), [(None, False, True), (":0", False, False), (":0", True, True)],
+                         ids=["no-display", "display", "display-forced-web"])
+def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want_web):
+    import swarm.commands.view as view
+    from swarm.cli import main
+
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
+    argv = ["view", str(recorded["merged"]), "--port", "9191"] + (["--web"] if web else [])
+    assert main(argv) == 0
+    (cmd,) = calls
+    assert cmd[1] == str(recorded["merged"])
+    assert ("--serve-web" in cmd) == want_web
+    if want_web:
+        assert "http://127.0.0.1:9191/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy" in capsys.readouterr().out
+
+
+@pytest.mark.timeout(60)
+def test_tees_to_a_live_viewer_and_the_file(tmp_path):
+    """A real gRPC server (`rerun --serve-grpc --save`) on a free loopback port gets the data
+    while the recorder's own file gets it too."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    served = tmp_path / "served.rrd"
+    srv = subprocess.Popen([rerun_cli(), "--serve-grpc", "--port", str(port), "--bind", "127.0.0.1", "--save", str(served)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, RUST_LOG="warn"))
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the gRPC server did not come up"
+                time.sleep(0.1)
+        opts = RecordingOptions(run=RUN, save=tmp_path / "own.rrd", connect_url=f"rerun+http://127.0.0.1:{port}/proxy")
+        with RobotRecorder(opts, 2) as r:
+            assert r.live
+            for t in range(20):
+                r.observe(t, np.ones((8, 8), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+        assert verify_recording(tmp_path / "own.rrd")
+        deadline = time.monotonic() + 10
+        poses: list = []
+        while len(poses) < 20:
+            assert time.monotonic() < deadline, f"the viewer got {len(poses)} of 20 poses"
+            time.sleep(0.2)
+            if served.exists() and verify_recording(served, check_footers=False):
+                poses = timed(read_rows(merge_recordings([served], tmp_path / "s.rrd"))["/robots/2/pose"])
+        assert [t for t, _ in poses] == list(range(20))
+    finally:
+        srv.terminate()
+        try:
+            srv.wait(10)
+        except subprocess.TimeoutExpired:
+            srv.kill()
+            srv.wait()
