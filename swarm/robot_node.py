@@ -249,7 +249,8 @@ class RobotNode:
                 except TimeoutError:
                     log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
-            kn = self.mem.knowledge(req.tick, goal)
+            # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
+            kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal)
             digest = knowledge_digest(kn)
             if self.decider is not None and getattr(self.decider, "slow", False):
                 d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)

@@ -486,7 +486,10 @@ class WorldNode:
         asked: dict[int, int] = {}  # robot -> seq asked
         next_t = time.monotonic()
         while True:
+            goal_before = self.st.external_goal
             self._apply_liveliness()
+            if self.st.external_goal != goal_before:
+                asked.pop(self.world.leader, None)  # ask the leader again, with the new goal
             st = self.st
             # plans that arrived: apply those answering the current request
             for (i, seq), plan in list(self.inbox.plans.items()):

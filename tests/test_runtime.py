@@ -268,3 +268,42 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         assert procs.wait("world", 20) == 130
     d = read_json(out)
     assert d["partial"] is True and d["metrics"]["ticks"] > 0
+
+
+@pytest.mark.timeout(120)
+def test_leader_goto_steers_the_leader(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    ep, run = endpoint(), "goto1"
+    out, traj = tmp_path / "m.json", tmp_path / "t.npz"
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "random", "--size", "60", "--seed", "4", "--robots", "2",
+                    "--mode", "realtime", "--rate", "50", "--max-ticks", "2000", "--decider", "greedy-conn",
+                    "--run", run, "--listen", ep, "--json", str(out), "--trajectory", str(traj), "--log-level", "INFO")
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        deadline = time.monotonic() + 60
+        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        from worldsim.grid import distance_field
+
+        grid = make_map("random", seed=4, size=60)
+        dist = distance_field(grid.reachable(), np.array([grid.start]))
+        goal_y, goal_x = (int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))  # the farthest cell
+        r = subprocess.run([sys.executable, "-m", "swarm", "leader", "goto", str(goal_x), str(goal_y), "--run", run,
+                            "--connect", ep], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stdout + r.stderr
+        time.sleep(4.0)
+        procs.kill("world", 2)
+        assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
+    d = read_json(out)
+    ev = [e for e in d["events"] if e["text"].startswith("leader goto")]
+    assert ev and ev[0]["text"] == f"leader goto row {goal_y} col {goal_x}"
+    pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
+    t0 = ev[0]["tick"]
+    d0 = np.abs(pos[t0] - [goal_y, goal_x]).max()
+    d1 = np.abs(pos[-1] - [goal_y, goal_x]).max()
+    assert d1 < d0 - 10, f"the leader did not head for the goal ({d0} -> {d1} cells)"

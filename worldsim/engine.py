@@ -162,6 +162,9 @@ def _next_cells(st: WorldState) -> np.ndarray:
 def _move(st: WorldState, world: World) -> np.ndarray:
     """Advance robots one cell; returns (n,) bool who moved."""
     nxt = _next_cells(st)
+    # a robot still due to decide (realtime: its answer is late) stands still; in lockstep
+    # every due robot has decided before the tick, so this never holds anyone there
+    nxt[st.due] = st.pos[st.due]
     wall = world.occupied[nxt[:, 0], nxt[:, 1]]
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
@@ -171,7 +174,7 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     moved = (nxt != st.pos).any(axis=1)
     # a robot advances along its path unless held or blocked; a repeated cell is a wait
     remaining = np.array([st.path_idx[i] + 1 < len(st.paths[i]) for i in range(len(nxt))])
-    advance = remaining & st.alive & ~held & ~wall
+    advance = remaining & st.alive & ~held & ~wall & ~st.due
     for i in np.nonzero(moved)[0]:
         d = np.abs(nxt[i] - st.pos[i]).sum()
         st.travelled[i] += 1.0 if d == 1 else SQRT2
@@ -245,11 +248,14 @@ def _share(st: WorldState) -> None:
 
 def _events(st: WorldState, world: World) -> None:
     arrived = np.array([st.path_idx[i] >= len(st.paths[i]) - 1 for i in range(len(st.pos))])
-    if st.external_goal is not None and arrived[world.leader]:
-        st.external_goal = None
+    lead = world.leader
+    if st.external_goal is not None and arrived[lead]:
+        # done with the human's goal once there (or once it proved unreachable)
+        if tuple(int(v) for v in st.pos[lead]) == st.external_goal or st.idle[lead]:
+            st.external_goal = None
     stuck = st.held >= world.cfg.held_replan
     stuck[world.leader] = False
-    st.due = (arrived | st.blocked | stuck) & st.alive
+    st.due = (st.due | arrived | st.blocked | stuck) & st.alive  # due until it commits
     if st.connected:
         st.connected_ticks += 1
     st.coverage[min(st.tick, len(st.coverage) - 1)] = coverage(st, world)
@@ -313,7 +319,8 @@ def team_view(tick: int, heard_tick: np.ndarray, heard_path: list[np.ndarray], a
     n = len(heard_path)
     pos = np.empty((n, 2), np.int32)
     paths = []
-    age = (tick - np.asarray(heard_tick)).astype(np.int32)
+    # news from "later" than ``tick`` (a realtime robot deciding on an older request) is now
+    age = np.maximum(tick - np.asarray(heard_tick), 0).astype(np.int32)
     for j in range(n):
         hp = heard_path[j]
         k = min(int(age[j]), len(hp) - 1)
