@@ -1,0 +1,142 @@
+"""``swarm bench``: benchmarks that regenerate files under ``reports/``.
+
+    swarm bench paper [--quick] [--workers 2] [--out reports] [--manifest FILE]
+                      [--benchmarks BENCHMARKS.md] [--dry-run]
+
+``paper`` is the paper's evaluation on our environments (Tables I and II, generalisation,
+coverage and training plots, pass/fail targets; see ``bench/paper.py``). ``--quick`` runs a
+reduced protocol in a few minutes on two cores; the full one prints its estimate first.
+Relative paths are taken from the repository root. The implementation lives in the source
+checkout's ``bench/`` folder, so this command needs a checkout (an editable install).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+from worldsim.errors import InputError
+
+NAME = "bench"
+HELP = "run benchmarks and write results to a file"
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def load_paper() -> ModuleType:
+    """Import ``bench/paper.py`` of this checkout as ``bench.paper`` (the repository root goes
+    on ``sys.path``, which spawned pool workers inherit)."""
+    if not (REPO / "bench" / "paper.py").is_file():
+        raise InputError(
+            f"bench/paper.py not found under {REPO}; `swarm bench` needs a source checkout"
+        )
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    return importlib.import_module("bench.paper")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH")
+    p = sub.add_parser(
+        "paper",
+        help="the paper's evaluation: tables, plots and targets into reports/ and BENCHMARKS.md",
+        description="Run the paper's evaluation (Tables I/II, generalisation, plots, targets).",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="8 test maps x 1 seed, small generalisation set (a few minutes on 2 cores)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=2, metavar="N", help="episode processes (default 2)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("reports"), help="output folder (default reports)"
+    )
+    p.add_argument(
+        "--manifest",
+        type=Path,
+        default=Path("policy/checkpoints/manifest.toml"),
+        metavar="FILE",
+        help="checkpoint manifest (default policy/checkpoints/manifest.toml; optional)",
+    )
+    p.add_argument(
+        "--benchmarks",
+        type=Path,
+        default=Path("BENCHMARKS.md"),
+        metavar="FILE",
+        help="file whose generated section is rewritten (default BENCHMARKS.md)",
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the plan and time estimate, run nothing"
+    )
+
+
+def _abs(p: Path) -> Path:
+    return p if p.is_absolute() else REPO / p
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run (non-default options only)."""
+    parts = ["swarm", "bench", "paper"]
+    if args.quick:
+        parts.append("--quick")
+    if args.workers != 2:
+        parts += ["--workers", str(args.workers)]
+    for opt, default in (
+        ("out", "reports"),
+        ("manifest", "policy/checkpoints/manifest.toml"),
+        ("benchmarks", "BENCHMARKS.md"),
+    ):
+        value = getattr(args, opt)
+        if value != Path(default):
+            parts += [f"--{opt}", str(value)]
+    return " ".join(parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    if getattr(args, "bench", None) != "paper":
+        sys.stderr.write("swarm bench: choose a benchmark: paper (see swarm bench --help)\n")
+        return 2
+    if not 1 <= args.workers <= 64:
+        raise InputError(f"--workers must be in [1, 64], got {args.workers}")
+    paper = load_paper()
+    cfg = (paper.quick_config if args.quick else paper.full_config)(workers=args.workers)
+    manifest = _abs(args.manifest)
+    plan, n, est = paper.plan_summary(cfg, manifest)
+    present = [m.name for m in plan.methods if m.spec]
+    missing = [m.name for m in plan.methods if not m.spec]
+    print(f"swarm bench paper{' --quick' if args.quick else ''}: {n} episodes")
+    print(
+        f"  methods: {', '.join(present)}"
+        + (f"; not trained yet: {', '.join(missing)}" if missing else "")
+    )
+    print(
+        f"  estimate: ~{est / 60:.1f} min with {args.workers} worker(s) "
+        "(rough: per-episode costs measured on a 2-core box, scaled by the current load)"
+    )
+    if args.dry_run:
+        return 0
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+
+    res = paper.run_paper(
+        cfg,
+        out=_abs(args.out),
+        manifest_path=manifest,
+        benchmarks=_abs(args.benchmarks),
+        command=_command(args),
+        log=log,
+    )
+    for key, text in res.tables.items():
+        print(f"\n## {key}\n{text}")
+    for note in res.notes:
+        print(f"note: {note}")
+    print(f"\nwall time {res.provenance.wall_s:.0f} s; wrote:")
+    for path in res.files.values():
+        print(f"  {path}")
+    return 0

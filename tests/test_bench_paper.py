@@ -1,0 +1,263 @@
+"""`swarm bench paper` on a tiny configuration: tables match the raw JSON, missing
+checkpoints are reported, targets follow from the numbers, the pool does not change results."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import default_feature_spec, save_checkpoint
+from policy.network import FollowerNet, NetConfig
+from policy.onnx_export import export_onnx
+from swarm.commands.bench import load_paper
+from worldsim.errors import InputError
+
+pytestmark = pytest.mark.timeout(60)
+paper = load_paper()
+
+BEFORE = "# Benchmarks\n\nHand-written intro that must survive.\n"
+AFTER = "\n## Other section\n\nkept too\n"
+
+
+def tiny_config(workers: int):
+    ms = paper.MapSet("tiny test maps", "test", 40, 2, 1, 400)
+    gen = (paper.MapSet("tiny maze", "maze", 40, 1, 1, 400),)
+    return paper.PaperConfig(
+        table1=ms,
+        table2=ms,
+        generalisation=gen,
+        n_robots=3,
+        table2_robots=(2, 3),
+        baselines=("nearest", "greedy-conn"),
+        workers=workers,
+    )
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    tmp = tmp_path_factory.mktemp("paper")
+    cfg = NetConfig(hidden=8, heads=2, tf_layers=1)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(
+        tmp / "tiny.pt", FollowerNet(cfg).eval(), cfg, default_feature_spec(), {}
+    )
+    export_onnx(ckpt, tmp / "tiny.onnx")
+    (tmp / "il.csv").write_text(
+        "round,n_samples,loss,eval_return,val_loss\n0,10,1.0,0.2,1.1\n1,20,0.5,0.6,\n2,30,0.3,0.9,0.4\n"
+    )
+    manifest = tmp / "manifest.toml"
+    manifest.write_text(
+        '[methods.proposed]\npolicy = "tiny.onnx"\nlabel = "Tiny IL+MCTS"\n\n'
+        '[methods.imitation_only]\npolicy = "nowhere/imitation_only.onnx"\n\n'
+        '[training]\nimitation = "il.csv"\nmcts = "missing_mcts.csv"\n'
+    )
+    bench_md = tmp / "BENCHMARKS.md"
+    stale = f"{paper.SECTION_BEGIN}\nstale numbers\n{paper.SECTION_END}\n"
+    bench_md.write_text(BEFORE + stale + AFTER)
+    out = tmp / "reports"
+    res = paper.run_paper(
+        tiny_config(2), out, manifest, bench_md, "swarm bench paper --tiny", root=tmp
+    )
+    return {"tmp": tmp, "manifest": manifest, "out": out, "res": res, "bench_md": bench_md}
+
+
+def _rows(md: str) -> list[list[str]]:
+    lines = [ln for ln in md.splitlines() if ln.startswith("| ")]
+    return [[c.strip() for c in ln.strip().strip("|").split(" | ")] for ln in lines[1:]]
+
+
+def _pm(values: list[float], scale: float = 1.0) -> str:
+    v = np.asarray(values, float)
+    return f"{v.mean() * scale:.1f} ± {v.std() * scale:.1f}"
+
+
+def _expected_cells(eps: list[dict]) -> list[str]:
+    return [
+        _pm([e["comm_ratio"] for e in eps], 100),
+        _pm([e["ticks"] for e in eps]),
+        _pm([e["max_distance"] for e in eps]),
+        _pm([e["coverage"] for e in eps], 100),
+        f"{sum(e['capped'] for e in eps)}/{len(eps)}",
+    ]
+
+
+def _key(cell: str) -> str:
+    return re.search(r"`([^`]+)`\)$", cell).group(1)
+
+
+def _shield(cell: str) -> bool:
+    return cell == "on"
+
+
+def test_files_written(setup: dict) -> None:
+    out = setup["out"]
+    for name in (
+        "paper_raw.json",
+        "paper_table1.md",
+        "paper_table1_leader.md",
+        "paper_table2.md",
+        "paper_generalisation.md",
+        "paper_targets.md",
+    ):
+        text = (out / name).read_text()
+        assert text.strip()
+        if name.endswith(".md"):
+            header = text.splitlines()[2]
+            assert header.startswith("> `swarm bench paper --tiny`") and "commit" in header
+            assert "cores" in header and "wall time" in header
+    import cv2
+
+    for png in ("paper_coverage.png", "paper_training.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 300
+        assert (img < 250).any()  # something was drawn
+    md = setup["bench_md"].read_text()
+    assert md.startswith(BEFORE) and md.endswith(AFTER) and "stale numbers" not in md
+    assert md.count(paper.SECTION_BEGIN) == 1 and "swarm bench paper --tiny" in md
+    assert "missing_mcts.csv" in md  # the missing log is named, not silently skipped
+
+
+def test_tables_equal_raw_aggregates(setup: dict) -> None:
+    raw = json.loads((setup["out"] / "paper_raw.json").read_text())
+    eps = raw["episodes"]
+    assert eps and raw["meta"]["command"] == "swarm bench paper --tiny"
+    assert len(eps) == len(setup["res"].plan.jobs())
+    checked = 0
+
+    def pick(**kw: object) -> list[dict]:
+        return [e for e in eps if all(e[k] == v for k, v in kw.items())]
+
+    for fname, pacing in (("paper_table1.md", "all"), ("paper_table1_leader.md", "leader")):
+        for row in _rows((setup["out"] / fname).read_text()):
+            sel = pick(
+                method=_key(row[0]),
+                shield=_shield(row[1]),
+                pacing=pacing,
+                n_robots=3,
+                size=40,
+                envs="test",
+            )
+            if "not trained yet" in row[2]:
+                assert not sel
+                continue
+            assert len(sel) == 2 and row[2:] == _expected_cells(sel), row
+            checked += 1
+    for row in _rows((setup["out"] / "paper_table2.md").read_text()):
+        sel = pick(
+            method=_key(row[0]),
+            shield=_shield(row[1]),
+            pacing="all",
+            n_robots=int(row[2]),
+            envs="test",
+        )
+        assert len(sel) == 2 and row[3:] == _expected_cells(sel), row
+        checked += 1
+    for row in _rows((setup["out"] / "paper_generalisation.md").read_text()):
+        assert row[0] == "tiny maze"
+        sel = pick(method=_key(row[1]), shield=_shield(row[2]), envs="maze", max_ticks=int(row[3]))
+        assert len(sel) == 1 and row[4:] == _expected_cells(sel), row
+        checked += 1
+    # table I: 2 baselines + proposed on/off, twice; table II: 2 methods x 2 sizes; gen: 2
+    assert checked == 8 + 4 + 2
+    assert {e["seed"] for e in eps} == {0, 1000}  # seed = map index * 1000 + seed index
+
+
+def test_missing_checkpoint_reported(setup: dict) -> None:
+    t1 = (setup["out"] / "paper_table1.md").read_text()
+    missing = [r for r in _rows(t1) if _key(r[0]) == "imitation_only"]
+    assert len(missing) == 2 and all("not trained yet" in r[2] for r in missing)
+    assert "nowhere/imitation_only.onnx" in missing[0][2]
+    # no manifest at all: the four expected learned rows, all not trained, no crash
+    m = paper.load_manifest(setup["tmp"] / "none.toml", root=setup["tmp"])
+    assert [x.name for x in m.methods] == [
+        "proposed",
+        "no_transformer",
+        "no_future_poses",
+        "imitation_only",
+    ]
+    assert all(not x.spec and "not trained yet" in x.missing for x in m.methods)
+    bad = setup["tmp"] / "bad.toml"
+    bad.write_text('[methods.proposed]\npolicy = "a.onnx"\nlable = "typo"\n')
+    with pytest.raises(InputError, match="lable"):
+        paper.load_manifest(bad, root=setup["tmp"])
+
+
+def test_targets_from_numbers(setup: dict) -> None:
+    eps = json.loads((setup["out"] / "paper_raw.json").read_text())["episodes"]
+    t1 = [e for e in eps if e["envs"] == "test" and e["n_robots"] == 3]
+    rows = _rows((setup["out"] / "paper_targets.md").read_text())
+    assert len(rows) == 2 * 5
+    for name, pacing, shield, result, measured, _need, _src in rows:
+        mine = [e for e in t1 if e["pacing"] == pacing]
+        prop = [e for e in mine if e["method"] == "proposed" and e["shield"] == (shield == "on")]
+        if name.startswith("comm ratio"):
+            c = float(np.mean([e["comm_ratio"] for e in prop]))
+            assert measured == f"{100 * c:.2f} %"
+            assert result == ("PASS" if c >= 1.0 - 1e-12 else "FAIL")
+        elif "imitation-only" in name:
+            assert measured == "not measured" and result == "not measured"
+        else:
+            g = [e for e in mine if e["method"] == "greedy-conn"]
+            ratio = np.mean([e["ticks"] for e in prop]) / np.mean([e["ticks"] for e in g])
+            assert measured == f"{ratio:.3f}"
+            assert result == ("PASS" if ratio <= 0.9 + 1e-12 else "FAIL")
+
+
+def test_pool_matches_in_process_and_section_rewritten(setup: dict) -> None:
+    out = setup["tmp"] / "reports1"
+    res = paper.run_paper(
+        tiny_config(1),
+        out,
+        setup["manifest"],
+        setup["bench_md"],
+        "swarm bench paper --tiny1",
+        root=setup["tmp"],
+    )
+
+    def strip(recs: list[dict]) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in recs]
+
+    assert len(res.records) == len(setup["res"].records) > 10
+    assert strip(res.records) == strip(setup["res"].records)
+    md = setup["bench_md"].read_text()
+    assert md.count(paper.SECTION_BEGIN) == 1 and md.count(paper.SECTION_END) == 1
+    assert "--tiny1" in md and "swarm bench paper --tiny`" not in md
+    assert md.startswith(BEFORE) and md.endswith(AFTER)
+
+
+def test_rewrite_section_appends_or_creates(tmp_path: Path) -> None:
+    fresh = tmp_path / "new" / "BENCHMARKS.md"
+    paper.rewrite_section(fresh, "## A\n1")
+    paper.rewrite_section(fresh, "## A\n2")
+    text = fresh.read_text()
+    assert text.startswith("# Benchmarks") and text.count(paper.SECTION_BEGIN) == 1
+    assert "## A\n2" in text and "## A\n1" not in text
+    other = tmp_path / "other.md"
+    other.write_text("# Mine\n\nbody\n")
+    paper.rewrite_section(other, "## B")
+    assert other.read_text().startswith("# Mine\n\nbody\n") and "## B" in other.read_text()
+
+
+def test_cli_dry_run(capsys: pytest.CaptureFixture[str]) -> None:
+    from swarm.cli import main
+
+    assert main(["bench", "paper", "--quick", "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "episodes" in text and "estimate" in text
+    assert main(["bench", "paper", "--workers", "0", "--dry-run"]) == 2
+
+
+def test_nice_ticks_and_curve() -> None:
+    assert paper.nice_ticks(0, 100) == [0, 20, 40, 60, 80, 100]
+    recs = [
+        {"coverage_curve_step": 10, "coverage_curve": [0.1, 0.5, 0.9], "coverage": 0.99},
+        {"coverage_curve_step": 10, "coverage_curve": [0.2, 0.4], "coverage": 0.6},
+    ]
+    x, y = paper.mean_coverage_curve(recs)
+    assert list(x) == [0, 10, 20]
+    assert np.allclose(y, [0.15, 0.45, 0.75])  # the short episode held at its final value
