@@ -304,6 +304,6 @@ def test_leader_goto_steers_the_leader(tmp_path):
     assert ev and ev[0]["text"] == f"leader goto row {goal_y} col {goal_x}"
     pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
     t0 = ev[0]["tick"]
-    d0 = np.abs(pos[t0] - [goal_y, goal_x]).max()
-    d1 = np.abs(pos[-1] - [goal_y, goal_x]).max()
-    assert d1 < d0 - 10, f"the leader did not head for the goal ({d0} -> {d1} cells)"
+    gap = np.abs(pos[t0:] - [goal_y, goal_x]).max(axis=1)
+    assert gap[0] > 5, "the goal must be some way off when it is given"
+    assert gap.min() <= 1, f"the leader never reached the goal (closest {gap.min()} cells)"
