@@ -87,6 +87,10 @@ class LaunchPlan:
     """Address the world listens on and robots connect to."""
     ready_timeout_s: float = 60.0
     """How long the world may take to accept TCP connections on its port."""
+    parts_dir: str | None = None
+    """Folder for each process's own Rerun recording (``world.rrd``, ``robot-K.rrd``); None = off."""
+    rerun_url: str | None = None
+    """A live Rerun viewer every process also streams to."""
 
     def __post_init__(self) -> None:
         validate_run(self.run)
@@ -146,7 +150,16 @@ def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]
             "--mode", plan.mode, "--json", str(json_path)]
     if plan.rate is not None:
         argv += ["--rate", f"{plan.rate:g}"]
-    return argv
+    return argv + _record_args(plan, "world")
+
+
+def _record_args(plan: LaunchPlan, name: str) -> list[str]:
+    out = []
+    if plan.parts_dir is not None:
+        out += ["--save", str(Path(plan.parts_dir) / f"{name}.rrd")]
+    if plan.rerun_url:
+        out += ["--rerun-url", plan.rerun_url]
+    return out
 
 
 def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
@@ -156,7 +169,7 @@ def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
     spec = plan.robot_policies.get(robot)
     if spec:
         argv += ["--policy", spec]
-    return argv
+    return argv + _record_args(plan, f"robot-{robot}")
 
 
 WorldCmd = Callable[[LaunchPlan, int, Path], Sequence[str]]

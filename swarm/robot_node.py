@@ -245,7 +245,8 @@ class RobotNode:
             while self.rx_count < req.rx_seq:
                 self.rx_event.clear()
                 try:
-                    await asyncio.wait_for(self.rx_event.wait(), 5.0)
+                    async with asyncio.timeout(5.0):  # not wait_for: it can swallow a cancel
+                        await self.rx_event.wait()
                 except TimeoutError:
                     log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
@@ -289,7 +290,8 @@ class RobotNode:
             elif seen:
                 # the world says "done" on its clock just before it leaves: give it a moment
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self.done.wait(), 0.5)
+                    async with asyncio.timeout(0.5):
+                        await self.done.wait()
                 if not self.done.is_set():
                     self.world_lost = True
                     self.done.set()

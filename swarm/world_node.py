@@ -253,9 +253,12 @@ class WorldNode:
         await asyncio.sleep(0.05)
 
     async def _wait(self, seconds: float) -> None:
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a cancellation
+        # (Ctrl-C) that lands while the awaited event fires
         self.changed.clear()
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.changed.wait(), seconds)
+            async with asyncio.timeout(seconds):
+                await self.changed.wait()
 
     def metrics(self) -> EpisodeMetrics:
         st = self.st

@@ -117,14 +117,18 @@ def test_episode_ran(recorded):
 @pytest.mark.timeout(60)
 def test_entity_paths(recorded):
     rows = recorded["rows"]
-    expected = ["/", "/map/truth", "/map/explored", "/map/robots", "/map/trails", "/map/paths", "/map/goals",
+    expected = ["/map", "/map/truth", "/map/explored", "/map/robots", "/map/trails", "/map/paths", "/map/goals",
                 "/map/comm", "/graph/comm", "/metrics/coverage", "/metrics/connected", "/metrics/components",
                 "/metrics/decisions", "/metrics/travelled", "/events", "/summary"]
     for i in range(N):
+        expected.append(f"/robots/{i}")
         expected += [f"/robots/{i}/{e}" for e in ("belief", "pose", "path", "goal", "decision/candidates",
                                                   "decision/chosen", "decision/count", "decision/log")]
     missing = [e for e in expected if e not in rows]
     assert not missing, missing
+    # one annotation context per process, on its own subtree (see deploy.recording)
+    contexts = [e for e, rs in rows.items() if any(r.get("AnnotationContext:context") for _, r in rs)]
+    assert sorted(contexts) == sorted(["/map", *(f"/robots/{i}" for i in range(N))])
     assert timed(rows["/map/explored"], "SegmentationImage:buffer")
     assert timed(rows["/graph/comm"], "GraphEdges:edges")
 

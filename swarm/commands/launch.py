@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
@@ -34,6 +36,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, metavar="HZ", help="tick rate in realtime mode")
     p.add_argument("--out", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
+    p.add_argument("--save", metavar="FILE.rrd", help="the merged Rerun recording (default runs/<run>/<run>.rrd)")
+    p.add_argument("--no-record", action="store_true", help="no Rerun recording at all")
+    p.add_argument("--viewer", action="store_true", help="open the native Rerun viewer live (needs a display)")
+    p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer live (watch in a browser)")
+    p.add_argument("--rerun-url", metavar="URL", help="stream to a Rerun viewer that is already running")
     p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="how long the world may take to listen on its port (default 60)")
 
@@ -76,6 +83,14 @@ def build_plan(args: argparse.Namespace):
     rd = RunDir(runs_root(args.out), plan.run)
     if rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
         raise InputError(f"run folder {rd.path} already exists: pick another --run or remove it")
+    if args.save and not str(args.save).endswith(".rrd"):
+        raise InputError(f"--save {args.save!r}: the recording file must end in .rrd")
+    from dataclasses import replace
+
+    if not args.no_record:
+        plan = replace(plan, parts_dir=str(rd.path / "parts"))
+    if args.rerun_url:
+        plan = replace(plan, rerun_url=args.rerun_url)
     return cfg, plan
 
 
@@ -182,6 +197,52 @@ def _print_summary(result, console) -> None:
         print("exits:   " + ", ".join(f"{k}={v}" for k, v in result.codes.items()))
 
 
+def _start_viewer(native: bool):
+    """A Rerun viewer owned by this launch: the native one (a window) or a gRPC server with
+    the web viewer. Returns (process, gRPC url for the children, web url or None)."""
+    import subprocess
+
+    from deploy.recording import rerun_cli
+    from swarm.transport import free_port
+
+    grpc = free_port()
+    if native:
+        cmd = [rerun_cli(), "--port", str(grpc)]
+        web_url = None
+    else:
+        web = free_port()
+        cmd = [rerun_cli(), "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web)]
+        web_url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    time.sleep(1.0)  # let it bind before the processes connect
+    return proc, f"rerun+http://127.0.0.1:{grpc}/proxy", web_url
+
+
+def _stop(proc) -> None:
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=3)
+
+
+def _merge(plan, out: Path) -> None:
+    from deploy.recording import merge_recordings
+
+    parts = sorted(Path(plan.parts_dir).glob("*.rrd"))
+    try:
+        merge_recordings(parts, out)
+        print(f"recording: {out} ({len(parts)} parts merged, verified)", flush=True)
+    except RuntimeError as exc:
+        print(f"swarm launch: recording not saved: {str(exc).splitlines()[0]}", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
@@ -190,6 +251,16 @@ def run(args: argparse.Namespace) -> int:
     _, plan = build_plan(args)  # InputError -> exit 2, nothing started
     console = Console()
     progress: Progress | None = None
+    viewer, web_url = None, None
+    if args.viewer or args.serve_web:
+        viewer, url, web_url = _start_viewer(args.viewer and bool(os.environ.get("DISPLAY")))
+        if args.viewer and not os.environ.get("DISPLAY"):
+            print("swarm launch: no display for the native viewer; serving the web viewer instead", file=sys.stderr)
+        from dataclasses import replace
+
+        plan = replace(plan, rerun_url=url)
+        if web_url:
+            print(f"Rerun web viewer: {web_url}", flush=True)
 
     def on_note(text: str) -> None:
         if progress is not None:
@@ -217,6 +288,16 @@ def run(args: argparse.Namespace) -> int:
             if progress is not None:
                 progress.close()
     _print_summary(result, console)
+    if plan.parts_dir is not None:
+        _merge(plan, Path(args.save) if args.save else launcher.run_dir.rrd)
+    if viewer is not None and web_url:
+        print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C to stop it", flush=True)
+        try:
+            viewer.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            _stop(viewer)
     if result.interrupted:
         print("swarm launch: interrupted", file=sys.stderr)
     return result.exit_code

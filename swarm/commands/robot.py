@@ -19,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--join-timeout", type=float, default=30.0, help="seconds to wait for the world node")
+    p.add_argument("--save", metavar="FILE.rrd", help="record this robot's belief, path and decisions to a Rerun file")
+    p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer (robots on other hosts too)")
     p.add_argument("--log-level", default="WARNING")
 
 
@@ -35,10 +37,21 @@ def run(args: argparse.Namespace) -> int:
     if args.policy:
         resolve_decider(args.policy)  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
+    rec = None
+    if args.save or args.rerun_url:
+        from pathlib import Path
+
+        from deploy.recording import RecordingOptions, RobotRecorder
+
+        rec = RobotRecorder(RecordingOptions(run=args.run, save=Path(args.save) if args.save else None,
+                                             connect_url=args.rerun_url), args.id)
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy,
-                                  join_timeout=args.join_timeout))
+                                  join_timeout=args.join_timeout, recorder=rec))
     try:
         return asyncio.run(_run_cancellable(node.run()))
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")
         return 130
+    finally:
+        if rec is not None:
+            rec.close()

@@ -29,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency-ticks", type=int, default=0, help="radio: ticks of delay per hop")
     p.add_argument("--latency-ms", type=float, default=0.0, help="radio: milliseconds of delay per hop (realtime)")
     p.add_argument("--bitrate", type=int, default=0, help="radio: body bytes one robot may send per tick (0 = no cap)")
+    p.add_argument("--save", metavar="FILE.rrd", help="record this process's part of the run to a Rerun file")
+    p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
 
@@ -76,7 +78,15 @@ def run(args: argparse.Namespace) -> int:
 
     medium = MediumConfig(latency_ticks_per_hop=args.latency_ticks, latency_s_per_hop=args.latency_ms / 1000.0,
                           loss=args.loss, bitrate_bytes_per_tick=args.bitrate)
-    opts = replace(opts, medium=medium)
+    rec = None
+    if args.save or args.rerun_url:
+        from pathlib import Path
+
+        from deploy.recording import RecordingOptions, WorldRecorder
+
+        rec = WorldRecorder(RecordingOptions(run=args.run, save=Path(args.save) if args.save else None,
+                                             connect_url=args.rerun_url))
+    opts = replace(opts, medium=medium, recorder=rec)
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
     try:
@@ -88,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"swarm world: failed: {exc}\n")
         partial, status = True, 1
         metrics = node.metrics() if node.st is not None else None
+    if rec is not None:
+        if metrics is not None:
+            rec.summary(metrics.summary())
+        rec.close()
     if metrics is not None:
         if partial and not metrics.done_reason:
             metrics.done_reason = "interrupted" if status == 130 else "failed"

@@ -1,0 +1,101 @@
+"""``swarm view``: open a saved run (.rrd) in the Rerun viewer.
+
+swarm view run.rrd                  # the native viewer when a display exists, else the web viewer
+swarm view run.rrd --web            # always the web viewer; prints the URL to open
+swarm view run.rrd --web --port 9090 --grpc-port 9876 --bind 0.0.0.0
+
+The file must load (``rerun rrd verify``; a file without a footer, as a killed process
+leaves it, is accepted too). Runs until the viewer is closed or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from types import FrameType
+from urllib.parse import quote
+
+from worldsim.errors import InputError
+
+NAME = "view"
+HELP = "open a saved .rrd recording"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", type=Path, metavar="FILE.rrd", help="a recording saved by a run (e.g. the merged run.rrd)")
+    parser.add_argument("--web", action="store_true", help="serve the web viewer even when a display exists")
+    parser.add_argument("--port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
+    parser.add_argument("--grpc-port", type=int, default=9876, help="gRPC port the web viewer reads from (default 9876)")
+    parser.add_argument("--bind", default="127.0.0.1", help="address the web viewer listens on (default 127.0.0.1)")
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def web_url(port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
+    """The address that opens the web viewer on the served recording."""
+    return f"http://{host}:{port}/?url=" + quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+
+
+def viewer_command(rerun: str, path: Path, web: bool, port: int, grpc_port: int, bind: str) -> list[str]:
+    """The ``rerun`` command line that opens ``path``."""
+    if not web:
+        return [rerun, str(path)]
+    return [rerun, str(path), "--serve-web", "--web-viewer-port", str(port), "--port", str(grpc_port), "--bind", bind]
+
+
+def check_file(path: Path) -> None:
+    """InputError unless ``path`` is a recording the viewer can load."""
+    from deploy.recording import verify_recording
+
+    if not path.exists():
+        raise InputError(f"{path}: no such file; give the path of a saved .rrd recording")
+    if not path.is_file():
+        raise InputError(f"{path}: not a file; give a .rrd recording")
+    if not verify_recording(path, check_footers=False):
+        raise InputError(f"{path}: not a Rerun recording the viewer can load (rerun rrd verify fails)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from deploy.recording import rerun_cli
+
+    for name in ("port", "grpc_port"):
+        if not 1 <= getattr(args, name) <= 65535:
+            raise InputError(f"--{name.replace('_', '-')} must be in 1..65535, got {getattr(args, name)}")
+    path: Path = args.file
+    check_file(path)
+    web = args.web or not has_display()
+    cmd = viewer_command(rerun_cli(), path, web, args.port, args.grpc_port, args.bind)
+    if web:
+        host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
+        print(f"serving {path} in the web viewer: open {web_url(args.port, args.grpc_port, host)} (Ctrl-C to stop)",
+              flush=True)
+    return run_viewer(cmd)
+
+
+def run_viewer(cmd: list[str]) -> int:
+    """Run the viewer until it exits; Ctrl-C or SIGTERM stops it (exit 130)."""
+    proc = subprocess.Popen(cmd)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        sys.stderr.write("swarm view: stopped\n")
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt

@@ -1,0 +1,72 @@
+"""The .rrd of a real `swarm launch` run tells the truth about the run (read back with the
+SDK's reader), and a Ctrl-C'd run still leaves a valid merged file."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_recording import read_rows, timed
+
+from deploy.recording import verify_recording
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+
+ARGS = ["--robots", "3", "--map", "random", "--size", "40", "--seed", "2", "--decider", "greedy-conn", "--no-progress"]
+
+
+def _launch(tmp_path: Path, run: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "swarm", "launch", *ARGS, "--run", run, "--out", str(tmp_path), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def test_launch_recording_matches_the_run(tmp_path):
+    p = _launch(tmp_path, "rec1")
+    out, _ = p.communicate(timeout=150)
+    assert p.returncode == 0, out
+    rrd = tmp_path / "rec1" / "rec1.rrd"
+    assert verify_recording(rrd)
+    m = json.loads((tmp_path / "rec1" / "metrics.json").read_text())["metrics"]
+    rows = read_rows(rrd)
+    for entity in ("/map/truth", "/map/explored", "/map/robots", "/graph/comm", "/metrics/coverage", "/events",
+                   "/robots/1/belief", "/robots/2/decision/candidates"):
+        assert entity in rows, entity
+    cov = timed(rows["/metrics/coverage"])
+    assert cov[-1][0] == m["ticks"]
+    assert cov[-1][1]["Scalars:scalars"][0] == pytest.approx(m["coverage"], abs=1e-6)
+    dec = timed(rows["/metrics/decisions"])
+    assert dec[-1][1]["Scalars:scalars"] == [float(m["decisions"])]
+    # every robot process logged its own decisions: followers' counts + the leader's = metrics
+    followers = sum(len(timed(rows[f"/robots/{i}/decision/count"])) for i in (1, 2))
+    leader = len(timed(rows.get("/robots/0/decision/count", [])))
+    assert followers + leader == m["decisions"]
+
+
+def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "swarm", "launch", "--robots", "3", "--map", "std", "--seed", "1",
+                          "--decider", "greedy-conn", "--no-progress", "--run", "rec2", "--out", str(tmp_path),
+                          "--mode", "realtime", "--rate", "20"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60
+    parts = tmp_path / "rec2" / "parts"
+    want = [parts / n for n in ("world.rrd", "robot-0.rrd", "robot-1.rrd", "robot-2.rrd")]
+    while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
+        time.sleep(0.2)
+    time.sleep(3.0)  # the episode is under way
+    t0 = time.monotonic()
+    os.kill(p.pid, signal.SIGINT)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 130, out
+    assert time.monotonic() - t0 < 20
+    rrd = tmp_path / "rec2" / "rec2.rrd"
+    assert verify_recording(rrd), out
+    d = json.loads((tmp_path / "rec2" / "metrics.json").read_text())
+    assert d["partial"] is True
+    cov = timed(read_rows(rrd)["/metrics/coverage"])
+    assert cov and cov[-1][0] <= d["metrics"]["ticks"]
