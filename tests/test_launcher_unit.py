@@ -401,7 +401,7 @@ def test_launch_command_with_fake_nodes(tmp_path: Path, fakes, monkeypatch, caps
     monkeypatch.setattr(launcher_mod, "world_cmd_default", world_cmd)
     monkeypatch.setattr(launcher_mod, "robot_cmd_default", robot_cmd)
     rc = cli.main(["launch", "--robots", "2", "--run", "cli1", "--seed", "3", "--rho", "20",
-                   "--out", str(tmp_path / "runs")])
+                   "--out", str(tmp_path / "runs"), "--no-record"])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "tick " in out and "connected yes" in out and "alive 2/2" in out  # progress lines

@@ -66,7 +66,9 @@ SAMPLES: dict[str, m.Message] = {
 
 
 def test_samples_cover_every_registered_type() -> None:
-    assert set(SAMPLES) == set(m.message_types())
+    # the runtime protocol's own types (swarm.protocol) are sampled in tests/test_protocol.py
+    own = {tag for tag, cls in m.message_types().items() if cls.__module__ == m.__name__}
+    assert set(SAMPLES) == own
 
 
 @pytest.mark.parametrize("tag", sorted(SAMPLES))

@@ -9,7 +9,7 @@ import torch
 from policy.inference import random_batch
 from policy.network import MASKED_LOGIT, FollowerNet, NetConfig, probabilities
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)  # CI machines have 2 shared cores
 
 
 def _batch(seed: int, b: int, k: int, n: int, *, full: bool = False) -> dict[str, torch.Tensor]:

@@ -1,0 +1,73 @@
+"""The runtime protocol's messages round-trip, and malformed ones are refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarm.messages import MessageError, decode, encode, message_types
+from swarm.protocol import (
+    DecideReq,
+    Plan,
+    RadioPlan,
+    RadioState,
+    TickObs,
+    WorldInfo,
+    alive_array,
+    codes_array,
+)
+from worldsim.memory import pack_belief, unpack_belief
+
+CELLS = np.array([[1, 2], [3, 4]], np.int32)
+SAMPLES = {
+    "tick_obs": TickObs(tick=3, robot=1, pose=(5, 6), path_idx=2, cells=CELLS, codes=b"\x01\x02",
+                        peers=((0, 1), (2, 2)), alive=b"\x01\x01\x01", arrived=True, blocked=False, decide=False,
+                        rx_seq=7),
+    "decide": DecideReq(tick=3, robot=1, seq=4, rx_seq=8, goal_row=-1, goal_col=-1),
+    "plan": Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc"),
+    "radio_state": RadioState(tick=3, robot=1, path=CELLS, cells=CELLS, codes=b"\x01\x01", full=b""),
+    "radio_plan": RadioPlan(tick=3, robot=1, path=CELLS),
+    "world_info": WorldInfo(run="r1", mode="lockstep", episode="{}", seed=0, height=10, width=10,
+                            starts=CELLS, deciders="{}"),
+}
+
+
+def test_every_protocol_type_is_sampled():
+    own = {t for t, c in message_types().items() if c.__module__ == "swarm.protocol"}
+    assert set(SAMPLES) == own
+
+
+@pytest.mark.parametrize("tag", sorted(SAMPLES))
+def test_round_trip(tag):
+    msg = SAMPLES[tag]
+    back = decode(encode(msg), type(msg))
+    assert back == msg
+
+
+@pytest.mark.parametrize("tag", sorted(SAMPLES))
+def test_truncated_is_refused(tag):
+    payload = encode(SAMPLES[tag])
+    for cut in range(0, len(payload) - 1, max(1, len(payload) // 10)):
+        with pytest.raises(MessageError):
+            decode(payload[:cut], type(SAMPLES[tag]))
+
+
+def test_field_checks():
+    with pytest.raises(MessageError):
+        codes_array(b"\x01", 2, "x")
+    with pytest.raises(MessageError):
+        codes_array(b"\x03\x01", 2, "x")
+    with pytest.raises(MessageError):
+        alive_array(b"\x01\x02", 2, "x")
+    assert alive_array(b"\x01\x00", 2, "x").tolist() == [True, False]
+
+
+def test_belief_packing_round_trip_and_refusals():
+    b = np.random.default_rng(0).integers(0, 3, (7, 9)).astype(np.uint8)
+    assert (unpack_belief(pack_belief(b), (7, 9)) == b).all()
+    with pytest.raises(ValueError):
+        unpack_belief(b"not zlib", (7, 9))
+    with pytest.raises(ValueError):
+        unpack_belief(pack_belief(b), (7, 10))
+    with pytest.raises(ValueError):
+        unpack_belief(pack_belief(np.full((7, 9), 9, np.uint8)), (7, 9))
