@@ -2,11 +2,15 @@
 
 swarm train imitate [--robots 3,4,5,6,8] [--rounds R] [--episodes E] [--epochs N] [--out DIR]
                     [--seed S] [--resume] [--no-transformer] [--no-future-poses] [--quick]
-swarm train mcts    (not implemented yet)
+swarm train mcts    --init CKPT [--iterations N] [--episodes E] [--iters-per-search M]
+                    [--depth D] [--rollout R] [--workers W] [--robots 3,4,5,6,8] [--size S]
+                    [--out DIR] [--seed S] [--resume] [--quick]
 
 ``imitate`` runs behaviour cloning of the expert then DAgger rounds (policy.imitation): each
 round writes ``policy.pt``, ``best.pt``, ``dataset.npz``, ``train_log.csv`` and
 ``state.json`` into ``--out``; ``--resume`` continues a run from its last completed round.
+``mcts`` improves an imitation checkpoint with MCTS targets (policy.mcts), one row of
+``train_log.csv`` per iteration, the same files and ``--resume``.
 ``--quick`` is a small smoke-size run (small maps, few episodes); explicit flags override it.
 """
 
@@ -155,12 +159,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
     )
     p.set_defaults(_train=_run_imitate)
-    m = sub.add_parser(
-        "mcts",
-        help="MCTS-improved policy training (not implemented yet)",
-        description="MCTS-improved policy training (not implemented yet).",
-    )
-    m.set_defaults(_train=_run_mcts)
+    _add_mcts(sub)
 
 
 def _pick(args: argparse.Namespace, key: str, attr: str | None = None) -> Any:
@@ -228,8 +227,182 @@ def _run_imitate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- swarm train mcts -------------------------------------------------------------------
+
+# Values used when a flag is not given. Measured on 2 cores (see policy.mcts): one search
+# of 30 simulations x depth 2 x 30-tick rollouts takes ~5 s for 5 robots on a 100x100 map
+# (hidden 64); the quick settings take ~1 s per search on 50x50 maps with 3-4 robots.
+MCTS_FULL: dict[str, Any] = {
+    "robots": (3, 4, 5, 6, 8),
+    "iterations": 5,
+    "episodes": 8,
+    "searches": 12,
+    "search_every": 2,
+    "iters_per_search": 30,
+    "depth": 2,
+    "rollout": 30,
+    "size": 100,
+    "max_ticks": 300,
+    "epochs": 4,
+    "eval_episodes": 5,
+    "eval_max_ticks": 1500,
+}
+MCTS_QUICK: dict[str, Any] = {
+    "robots": (3, 4),
+    "iterations": 3,
+    "episodes": 6,
+    "searches": 10,
+    "search_every": 2,
+    "iters_per_search": 20,
+    "depth": 2,
+    "rollout": 20,
+    "size": 50,
+    "max_ticks": 200,
+    "epochs": 4,
+    "eval_episodes": 4,
+    "eval_max_ticks": 400,
+}
+
+
+def _add_mcts(sub: Any) -> None:
+    m = sub.add_parser(
+        "mcts",
+        help="MCTS-improved policy training from an imitation checkpoint",
+        description=(
+            "Improve a follower policy with MCTS lookahead (AlphaZero style): episodes with the "
+            "current policy, a search at chosen follower decisions (PUCT, expansion to --depth "
+            "decisions, policy rollouts of --rollout ticks, the paper's reward), training on the "
+            "searches' targets, evaluation on test maps each iteration."
+        ),
+    )
+    m.add_argument("--init", required=True, metavar="CKPT",
+                   help="initial policy checkpoint (.pt from `swarm train imitate`)")
+    m.add_argument("--iterations", type=int, default=None, metavar="N",
+                   help="MCTS iterations (default 5; quick 3)")
+    m.add_argument("--episodes", type=int, default=None, metavar="E",
+                   help="training episodes per iteration (default 8; quick 6)")
+    m.add_argument("--iters-per-search", type=int, default=None, metavar="M",
+                   help="simulations per search, the paper's mcts_iteration_num (default 30; quick 20)")
+    m.add_argument("--depth", type=int, default=None, metavar="D",
+                   help="tree depth in decisions, expand_max_depth (default 2)")
+    m.add_argument("--rollout", type=int, default=None, metavar="R",
+                   help="policy rollout length in ticks, rollout_limit (default 30; quick 20)")
+    m.add_argument("--searches", type=int, default=None, metavar="S",
+                   help="most searches per training episode (default 12; quick 10)")
+    m.add_argument("--search-every", type=int, default=None, metavar="K",
+                   help="search every K-th follower decision that has a choice (default 2)")
+    m.add_argument("--workers", type=int, default=2, metavar="W",
+                   help="worker processes for episodes and evaluation (default 2; 1 = in process)")
+    m.add_argument("--robots", type=_robots, default=None, metavar="N,N,...",
+                   help="team sizes of the training episodes (default 3,4,5,6,8; quick 3,4)")
+    m.add_argument("--size", type=int, default=None, metavar="CELLS",
+                   help="map side (default 100; quick 50)")
+    m.add_argument("--max-ticks", type=int, default=None,
+                   help="tick cap of training episodes (default 300; quick 200)")
+    m.add_argument("--epochs", type=int, default=None, help="epochs per iteration (default 4)")
+    m.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
+    m.add_argument("--c-puct", type=float, default=1.25, help="PUCT constant (default 1.25)")
+    m.add_argument("--gamma", type=float, default=0.95,
+                   help="discount per follower decision (default 0.95)")
+    m.add_argument("--temperature", type=float, default=0.2,
+                   help="target temperature in reward units (default 0.2)")
+    m.add_argument("--target", choices=("prior_q", "q_visited", "visits"), default="prior_q",
+                   help="supervised target (default prior_q: prior * exp(completed Q / T))")
+    m.add_argument("--eval-episodes", type=int, default=None,
+                   help="test-map episodes per iteration (default 5; quick 4)")
+    m.add_argument("--eval-robots", type=int, default=5,
+                   help="team size of evaluation episodes (default 5)")
+    m.add_argument("--out", default="runs/mcts", metavar="DIR",
+                   help="output folder (default runs/mcts)")
+    m.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    m.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last completed iteration")
+    m.add_argument("--quick", action="store_true",
+                   help="a small smoke-size run (~5 min on 2 cores); explicit flags override it")
+    m.set_defaults(_train=_run_mcts)
+
+
+def _mpick(args: argparse.Namespace, key: str, attr: str | None = None) -> Any:
+    v = getattr(args, attr or key)
+    return v if v is not None else (MCTS_QUICK if args.quick else MCTS_FULL)[key]
+
+
+def mcts_config_from_args(args: argparse.Namespace):
+    from policy.mcts import MCTSConfig
+    from worldsim.config import EpisodeConfig
+
+    if args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    flags = {
+        "iterations": ("--iterations", 0),
+        "episodes": ("--episodes", 1),
+        "iters_per_search": ("--iters-per-search", 1),
+        "depth": ("--depth", 1),
+        "rollout": ("--rollout", 1),
+        "searches": ("--searches", 1),
+        "search_every": ("--search-every", 1),
+        "size": ("--size", 16),
+        "max_ticks": ("--max-ticks", 1),
+        "epochs": ("--epochs", 1),
+        "eval_episodes": ("--eval-episodes", 0),
+    }
+    got = {}
+    for key, (flag, lo) in flags.items():
+        got[key] = int(_mpick(args, key))
+        if got[key] < lo:
+            raise InputError(f"{flag} must be >= {lo}, got {got[key]}")
+    if args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    cfg = MCTSConfig(
+        expand_max_depth=got["depth"],
+        rollout_limit=got["rollout"],
+        mcts_iteration_num=got["iters_per_search"],
+        c_puct=args.c_puct,
+        gamma=args.gamma,
+        temperature=args.temperature,
+        target=args.target,
+        seed=args.seed,
+        init=str(args.init),
+        n_robots=tuple(_mpick(args, "robots")),
+        map_size=got["size"],
+        iterations=got["iterations"],
+        episodes=got["episodes"],
+        max_ticks=got["max_ticks"],
+        searches_per_episode=got["searches"],
+        search_every=got["search_every"],
+        epochs=got["epochs"],
+        lr=args.lr,
+        eval_robots=args.eval_robots,
+        eval_episodes=got["eval_episodes"],
+        eval_max_ticks=(MCTS_QUICK if args.quick else MCTS_FULL)["eval_max_ticks"],
+        workers=args.workers,
+        out=str(args.out),
+        resume=args.resume,
+        episode=EpisodeConfig(),
+    )
+    cfg.validate()
+    return cfg
+
+
 def _run_mcts(args: argparse.Namespace) -> int:
-    raise InputError("swarm train mcts is not implemented yet; use `swarm train imitate`")
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise InputError(
+            "swarm train needs torch; install it with pip install -e '.[train]'"
+        ) from None
+    from policy.mcts import train_mcts
+
+    cfg = mcts_config_from_args(args)
+    res = train_mcts(cfg, log=print)
+    last = res.history[-1] if res.history else {}
+    print(
+        f"trained {res.iterations} MCTS iteration(s): {res.checkpoint} "
+        f"(best: {res.out / 'best.pt'}), log {res.out / 'train_log.csv'}"
+    )
+    if last:
+        print(f"last eval return {last.get('eval_return')}, loss {last.get('loss')}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
