@@ -46,13 +46,14 @@ def _hwm_kb(pid: int) -> int:
     return int(m.group(1)) if m else 0
 
 
-def distributed(seed: int, n: int, spec: str, tmp: Path) -> dict:
+def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False) -> dict:
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / f"m-{seed}-{n}.json"
     t0 = time.perf_counter()
     world = subprocess.Popen(
         [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
-         "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out)],
+         "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
+         *(["--save", str(tmp / f"w-{seed}-{n}.rrd")] if record else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     robots, logs, starts = [], [], []
     for i in range(n):
@@ -60,7 +61,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path) -> dict:
         starts.append(time.time())
         robots.append(subprocess.Popen(
             [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
-             "--policy", spec, "--log-level", "INFO"],
+             "--policy", spec, "--log-level", "INFO", *(["--save", str(tmp / f"r-{seed}-{n}-{i}.rrd")] if record else [])],
             stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
         logs.append(log)
     hwm = [0] * n
@@ -91,7 +92,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
     ap.add_argument("--out", default="reports/bench_runtime")
+    ap.add_argument("--recording", action="store_true",
+                    help="instead: the distributed std run with Rerun recording on vs off, side by side")
     a = ap.parse_args()
+    if a.recording:
+        return recording_ratio(a)
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
@@ -124,6 +129,27 @@ def main() -> None:
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} |")
     md += ["", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
            "Targets: ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+def recording_ratio(a) -> None:
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        for seed in range(a.seeds):
+            off = distributed(seed, 5, a.policy, tmp)
+            on = distributed(seed, 5, a.policy, tmp, record=True)
+            rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"]})
+            print(rows[-1], flush=True)
+    med = statistics.median(r["ratio"] for r in rows)
+    out = Path(a.out + "_recording")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med}, indent=2) + "\n")
+    md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
+          "| seed | recording off s | recording on s | ratio |", "|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} |" for r in rows]
+    md += ["", f"Median ratio: {med:.2f} (target <= 1.3x). Episode time from the world node's metrics (start-up excluded)."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
