@@ -247,9 +247,13 @@ class MCTSConfig:
         if not self.lr > 0 or self.weight_decay < 0:
             raise InputError(f"mcts config needs lr > 0 and weight_decay >= 0, got {self.lr}")
         if self.start_method not in ("spawn", "fork", "forkserver"):
-            raise InputError(f"start method must be spawn, fork or forkserver, got {self.start_method!r}")
+            raise InputError(
+                f"start method must be spawn, fork or forkserver, got {self.start_method!r}"
+            )
         if not self.init:
-            raise InputError("mcts training needs an initial checkpoint; pass --init CKPT (from `swarm train imitate`)")
+            raise InputError(
+                "mcts training needs an initial checkpoint; pass --init CKPT (from `swarm train imitate`)"
+            )
         replace(self.episode, n_robots=max(self.n_robots), max_ticks=self.max_ticks).validate()
 
     def as_dict(self) -> dict[str, Any]:
@@ -767,7 +771,10 @@ def _worker_init() -> None:
 
 class Runner:
     """Runs jobs on a pool of ``workers`` processes, or in this process when ``workers == 1``
-    (results in job order either way). Use as a context manager: the pool is closed on exit."""
+    (results in job order either way). Use as a context manager: the pool is closed on exit
+    (terminated on an exception). Workers run one torch thread each. With the default spawn
+    start method the program's main module must be import-safe (``if __name__ ==
+    "__main__":``), as the ``swarm`` command and pytest are."""
 
     def __init__(self, workers: int, start_method: str = "spawn") -> None:
         self.workers = int(workers)
@@ -782,7 +789,10 @@ class Runner:
 
     def __exit__(self, *exc: object) -> None:
         if self.pool is not None:
-            self.pool.terminate() if exc[0] is not None else self.pool.close()
+            if exc[0] is not None:
+                self.pool.terminate()
+            else:
+                self.pool.close()
             self.pool.join()
             self.pool = None
 
@@ -832,7 +842,9 @@ def _torch_seed(seed: int, it: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(it), 78]).generate_state(1)[0])
 
 
-def episode_jobs(cfg: MCTSConfig, it: int, net: FollowerNet, spec: dict[str, Any]) -> list[EpisodeJob]:
+def episode_jobs(
+    cfg: MCTSConfig, it: int, net: FollowerNet, spec: dict[str, Any]
+) -> list[EpisodeJob]:
     """Iteration ``it``'s training episodes (global episode id = (it - 1) * episodes + e)."""
     from dataclasses import asdict as _asdict
 
@@ -844,8 +856,19 @@ def episode_jobs(cfg: MCTSConfig, it: int, net: FollowerNet, spec: dict[str, Any
         ep = replace(cfg.episode, n_robots=n, max_ticks=cfg.max_ticks)
         seed = int(np.random.SeedSequence([cfg.seed, it, e, 79]).generate_state(1)[0])
         jobs.append(
-            EpisodeJob(g, it, cfg.maps, g % cfg.n_maps, cfg.map_size, ep, seed, cfg,
-                       _asdict(net.cfg), state, dict(spec))
+            EpisodeJob(
+                g,
+                it,
+                cfg.maps,
+                g % cfg.n_maps,
+                cfg.map_size,
+                ep,
+                seed,
+                cfg,
+                _asdict(net.cfg),
+                state,
+                dict(spec),
+            )
         )
     return jobs
 
@@ -856,12 +879,22 @@ def eval_jobs(cfg: MCTSConfig, net: FollowerNet, spec: dict[str, Any]) -> list[E
     state = _state_arrays(net)
     ep = replace(cfg.episode, n_robots=cfg.eval_robots, max_ticks=cfg.eval_max_ticks)
     return [
-        EvalJob(k, cfg.map_size, ep, cfg.seed * 1_000_003 + 500_000 + k, _asdict(net.cfg), state, dict(spec))
+        EvalJob(
+            k,
+            cfg.map_size,
+            ep,
+            cfg.seed * 1_000_003 + 500_000 + k,
+            _asdict(net.cfg),
+            state,
+            dict(spec),
+        )
         for k in range(cfg.eval_episodes)
     ]
 
 
-def _evaluate(runner: Runner, cfg: MCTSConfig, net: FollowerNet, spec: dict[str, Any]) -> dict[str, float]:
+def _evaluate(
+    runner: Runner, cfg: MCTSConfig, net: FollowerNet, spec: dict[str, Any]
+) -> dict[str, float]:
     if not cfg.eval_episodes:
         nan = float("nan")
         return {"return": nan, "comm_ratio": nan, "makespan": nan}
@@ -890,7 +923,9 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def _meta(cfg: MCTSConfig, it: int, init: dict[str, Any], history: list[dict[str, Any]]) -> dict[str, Any]:
+def _meta(
+    cfg: MCTSConfig, it: int, init: dict[str, Any], history: list[dict[str, Any]]
+) -> dict[str, Any]:
     import torch
 
     return {
@@ -910,13 +945,17 @@ def _meta(cfg: MCTSConfig, it: int, init: dict[str, Any], history: list[dict[str
 def _load_state(out: Path, cfg: MCTSConfig) -> dict[str, Any]:
     state_path = out / "state.json"
     if not state_path.is_file():
-        raise InputError(f"nothing to resume in '{out}' (no state.json); drop --resume to start a run")
+        raise InputError(
+            f"nothing to resume in '{out}' (no state.json); drop --resume to start a run"
+        )
     try:
         state = json.loads(state_path.read_text())
         saved = state["config"]
         int(state["iteration"])
     except (OSError, ValueError, KeyError, TypeError):
-        raise InputError(f"training state '{state_path}' is unreadable; start a new run in another --out") from None
+        raise InputError(
+            f"training state '{state_path}' is unreadable; start a new run in another --out"
+        ) from None
     now = cfg.as_dict()
     diff = sorted(k for k in now if k not in RESUME_FREE and saved.get(k) != now[k])
     if diff:
@@ -937,7 +976,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
     say = log or (lambda _msg: None)
     out = Path(cfg.out)
     if not cfg.resume and (out / "state.json").is_file():
-        raise InputError(f"'{out}' already holds a training run; pass --resume to continue it or another --out")
+        raise InputError(
+            f"'{out}' already holds a training run; pass --resume to continue it or another --out"
+        )
     state = _load_state(out, cfg) if cfg.resume else None
     init_path = Path(cfg.init)
     net, net_cfg, spec, init_meta = load_checkpoint(init_path)
@@ -951,7 +992,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise InputError(f"cannot create output folder '{out}' ({exc.strerror or exc}); pass a writable --out") from None
+        raise InputError(
+            f"cannot create output folder '{out}' ({exc.strerror or exc}); pass a writable --out"
+        ) from None
     ckpt_path, best_path = out / "policy.pt", out / "best.pt"
     data_path, log_path, state_path = out / "dataset.npz", out / "train_log.csv", out / "state.json"
     if state is not None:
@@ -962,7 +1005,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
             raise InputError(
                 f"checkpoint '{ckpt_path}' is from iteration {meta.get('iteration')}, the state says {start - 1}; start a new run"
             )
-        dataset = [s for s in load_dataset(data_path) if s.round < start] if data_path.is_file() else []
+        dataset = (
+            [s for s in load_dataset(data_path) if s.round < start] if data_path.is_file() else []
+        )
         b = state.get("best_return")
         best = -math.inf if b is None else float(b)
         say(f"resuming '{out}' after iteration {start - 1} ({len(dataset)} samples)")
@@ -981,17 +1026,31 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
             best = float(ret)
             save_checkpoint(best_path, net, net_cfg, spec, meta)
         _write_log(log_path, history)
-        _write_json(state_path, {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best})
+        _write_json(
+            state_path,
+            {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
+        )
 
     with Runner(cfg.workers, cfg.start_method) as runner, _progress(cfg.progress) as progress:
         if start == 0:
             t0 = time.perf_counter()
             ev = _evaluate(runner, cfg, net, spec)
-            commit(0, {"iteration": 0, "n_samples": 0, "loss": float("nan"), "eval_return": ev["return"],
-                       "eval_comm_ratio": ev["comm_ratio"], "eval_makespan": ev["makespan"],
-                       "wall_s": time.perf_counter() - t0})
-            say(f"iteration 0 (initial policy): eval return {ev['return']:.3f}, comm ratio "
-                f"{ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}")
+            commit(
+                0,
+                {
+                    "iteration": 0,
+                    "n_samples": 0,
+                    "loss": float("nan"),
+                    "eval_return": ev["return"],
+                    "eval_comm_ratio": ev["comm_ratio"],
+                    "eval_makespan": ev["makespan"],
+                    "wall_s": time.perf_counter() - t0,
+                },
+            )
+            say(
+                f"iteration 0 (initial policy): eval return {ev['return']:.3f}, comm ratio "
+                f"{ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
+            )
             start = 1
         for it in range(start, cfg.iterations + 1):
             t0 = time.perf_counter()
@@ -1023,7 +1082,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
                     on_epoch=lambda _e, _l, t=task: progress.advance(t),
                 )
             else:
-                say(f"iteration {it}: fewer than 2 samples, no training (raise --episodes or max ticks)")
+                say(
+                    f"iteration {it}: fewer than 2 samples, no training (raise --episodes or max ticks)"
+                )
             ev = _evaluate(runner, cfg, net, spec)
             n_search = sum(o.searches for o in outs)
             row = {

@@ -176,7 +176,9 @@ def test_targets_by_hand() -> None:
     q = np.array([0.2, 0.6, np.nan])
     np.testing.assert_allclose(mcts_targets(prior, visits, q, "visits", 0.2), [0.75, 0.25, 0.0])
     e = np.exp(np.array([0.2, 0.6]) / 0.2)
-    np.testing.assert_allclose(mcts_targets(prior, visits, q, "q_visited", 0.2), [*(e / e.sum()), 0.0])
+    np.testing.assert_allclose(
+        mcts_targets(prior, visits, q, "q_visited", 0.2), [*(e / e.sum()), 0.0]
+    )
     v = (3 * 0.2 + 0.6) / 4  # the unvisited child takes the root's value
     w = prior * np.exp(np.array([0.2, 0.6, v]) / 0.2)
     np.testing.assert_allclose(mcts_targets(prior, visits, q, "prior_q", 0.2), w / w.sum())
@@ -283,9 +285,14 @@ def test_episode_with_searches_is_the_policy_episode_and_deterministic() -> None
     from policy.imitation import RewardTracker
 
     tr = RewardTracker(job.ep.n_robots, job.ep.sensor.area)
-    plain = run_episode(set_map("train", job.map_index, job.map_size), job.ep,
-                        make_policy(net, job.spec), seed=job.seed,
-                        on_tick=tr.on_tick, on_decision=tr.on_decision)
+    plain = run_episode(
+        set_map("train", job.map_index, job.map_size),
+        job.ep,
+        make_policy(net, job.spec),
+        seed=job.seed,
+        on_tick=tr.on_tick,
+        on_decision=tr.on_decision,
+    )
     assert (a.ticks, a.ret) == (plain.metrics.ticks, tr.episode_return())
     assert a.ticks > 0
 
@@ -314,9 +321,19 @@ def _init_ckpt(path: Path) -> Path:
 
 def _train_cfg(tmp: Path, init: Path, **kw) -> MCTSConfig:
     return _job_cfg(
-        init=str(init), out=str(tmp), iterations=1, epochs=2, batch_size=4, eval_episodes=1,
-        eval_robots=3, eval_max_ticks=40, workers=1, progress=False,
-        searches_per_episode=3, search_every=1, **kw,
+        init=str(init),
+        out=str(tmp),
+        iterations=1,
+        epochs=2,
+        batch_size=4,
+        eval_episodes=1,
+        eval_robots=3,
+        eval_max_ticks=40,
+        workers=1,
+        progress=False,
+        searches_per_episode=3,
+        search_every=1,
+        **kw,
     )
 
 
@@ -331,10 +348,15 @@ def test_training_smoke_changes_weights_and_keeps_loss_finite(tmp_path: Path) ->
     assert math.isfinite(row["eval_return"]) and math.isfinite(res.history[0]["eval_return"])
     net0, *_ = load_checkpoint(init)
     net1, _, _, meta = load_checkpoint(res.checkpoint)
-    moved = sum(float((a - b).abs().sum()) for a, b in zip(net0.state_dict().values(), net1.state_dict().values(), strict=True))
+    moved = sum(
+        float((a - b).abs().sum())
+        for a, b in zip(net0.state_dict().values(), net1.state_dict().values(), strict=True)
+    )
     assert moved > 0
     assert meta["trainer"] == "mcts" and meta["iteration"] == 1
-    assert meta["mcts_config"]["mcts_iteration_num"] == 6 and meta["init_checkpoint"]["path"] == str(init)
+    assert meta["mcts_config"]["mcts_iteration_num"] == 6 and meta["init_checkpoint"][
+        "path"
+    ] == str(init)
     assert len(meta["init_checkpoint"]["sha256"]) == 64
     with (tmp_path / "run" / "train_log.csv").open() as fh:
         rows = list(csv.DictReader(fh))
@@ -373,8 +395,24 @@ def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
         cli_main(["train", "mcts", "--init", str(init), "--robots", "a,b"])
     assert e.value.code == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
-    ok = ["train", "mcts", "--init", str(init), "--out", str(tmp_path / "run"), "--iterations", "0",
-          "--size", "24", "--eval-episodes", "1", "--eval-robots", "3", "--workers", "1"]
+    ok = [
+        "train",
+        "mcts",
+        "--init",
+        str(init),
+        "--out",
+        str(tmp_path / "run"),
+        "--iterations",
+        "0",
+        "--size",
+        "24",
+        "--eval-episodes",
+        "1",
+        "--eval-robots",
+        "3",
+        "--workers",
+        "1",
+    ]
     assert cli_main(ok) == 0
     assert (tmp_path / "run" / "state.json").is_file()
     assert cli_main(ok) == 2  # the folder holds a run: --resume or another --out

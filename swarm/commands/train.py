@@ -229,9 +229,10 @@ def _run_imitate(args: argparse.Namespace) -> int:
 
 # --- swarm train mcts -------------------------------------------------------------------
 
-# Values used when a flag is not given. Measured on 2 cores (see policy.mcts): one search
-# of 30 simulations x depth 2 x 30-tick rollouts takes ~5 s for 5 robots on a 100x100 map
-# (hidden 64); the quick settings take ~1 s per search on 50x50 maps with 3-4 robots.
+# Values used when a flag is not given. Measured on this project's 2-core box (one core per
+# search): a search of 30 simulations x depth 2 x 30-tick rollouts on the std map takes
+# ~1.1 s with 5 robots and ~3.1 s with 8 (a hidden-32 imitation policy; more when other work
+# shares the cores); the quick settings take ~0.4-1 s per search, ~6 min in all.
 MCTS_FULL: dict[str, Any] = {
     "robots": (3, 4, 5, 6, 8),
     "iterations": 5,
@@ -249,13 +250,13 @@ MCTS_FULL: dict[str, Any] = {
 }
 MCTS_QUICK: dict[str, Any] = {
     "robots": (3, 4),
-    "iterations": 3,
-    "episodes": 6,
-    "searches": 10,
+    "iterations": 6,
+    "episodes": 10,
+    "searches": 12,
     "search_every": 2,
-    "iters_per_search": 20,
+    "iters_per_search": 30,
     "depth": 2,
-    "rollout": 20,
+    "rollout": 25,
     "size": 50,
     "max_ticks": 200,
     "epochs": 4,
@@ -275,50 +276,125 @@ def _add_mcts(sub: Any) -> None:
             "searches' targets, evaluation on test maps each iteration."
         ),
     )
-    m.add_argument("--init", required=True, metavar="CKPT",
-                   help="initial policy checkpoint (.pt from `swarm train imitate`)")
-    m.add_argument("--iterations", type=int, default=None, metavar="N",
-                   help="MCTS iterations (default 5; quick 3)")
-    m.add_argument("--episodes", type=int, default=None, metavar="E",
-                   help="training episodes per iteration (default 8; quick 6)")
-    m.add_argument("--iters-per-search", type=int, default=None, metavar="M",
-                   help="simulations per search, the paper's mcts_iteration_num (default 30; quick 20)")
-    m.add_argument("--depth", type=int, default=None, metavar="D",
-                   help="tree depth in decisions, expand_max_depth (default 2)")
-    m.add_argument("--rollout", type=int, default=None, metavar="R",
-                   help="policy rollout length in ticks, rollout_limit (default 30; quick 20)")
-    m.add_argument("--searches", type=int, default=None, metavar="S",
-                   help="most searches per training episode (default 12; quick 10)")
-    m.add_argument("--search-every", type=int, default=None, metavar="K",
-                   help="search every K-th follower decision that has a choice (default 2)")
-    m.add_argument("--workers", type=int, default=2, metavar="W",
-                   help="worker processes for episodes and evaluation (default 2; 1 = in process)")
-    m.add_argument("--robots", type=_robots, default=None, metavar="N,N,...",
-                   help="team sizes of the training episodes (default 3,4,5,6,8; quick 3,4)")
-    m.add_argument("--size", type=int, default=None, metavar="CELLS",
-                   help="map side (default 100; quick 50)")
-    m.add_argument("--max-ticks", type=int, default=None,
-                   help="tick cap of training episodes (default 300; quick 200)")
+    m.add_argument(
+        "--init",
+        required=True,
+        metavar="CKPT",
+        help="initial policy checkpoint (.pt from `swarm train imitate`)",
+    )
+    m.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="MCTS iterations (default 5; quick 6)",
+    )
+    m.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        metavar="E",
+        help="training episodes per iteration (default 8; quick 10)",
+    )
+    m.add_argument(
+        "--iters-per-search",
+        type=int,
+        default=None,
+        metavar="M",
+        help="simulations per search, the paper's mcts_iteration_num (default 30)",
+    )
+    m.add_argument(
+        "--depth",
+        type=int,
+        default=None,
+        metavar="D",
+        help="tree depth in decisions, expand_max_depth (default 2)",
+    )
+    m.add_argument(
+        "--rollout",
+        type=int,
+        default=None,
+        metavar="R",
+        help="policy rollout length in ticks, rollout_limit (default 30; quick 25)",
+    )
+    m.add_argument(
+        "--searches",
+        type=int,
+        default=None,
+        metavar="S",
+        help="most searches per training episode (default 12)",
+    )
+    m.add_argument(
+        "--search-every",
+        type=int,
+        default=None,
+        metavar="K",
+        help="search every K-th follower decision that has a choice (default 2)",
+    )
+    m.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        metavar="W",
+        help="worker processes for episodes and evaluation (default 2; 1 = in process)",
+    )
+    m.add_argument(
+        "--robots",
+        type=_robots,
+        default=None,
+        metavar="N,N,...",
+        help="team sizes of the training episodes (default 3,4,5,6,8; quick 3,4)",
+    )
+    m.add_argument(
+        "--size", type=int, default=None, metavar="CELLS", help="map side (default 100; quick 50)"
+    )
+    m.add_argument(
+        "--max-ticks",
+        type=int,
+        default=None,
+        help="tick cap of training episodes (default 300; quick 200)",
+    )
     m.add_argument("--epochs", type=int, default=None, help="epochs per iteration (default 4)")
     m.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
     m.add_argument("--c-puct", type=float, default=1.25, help="PUCT constant (default 1.25)")
-    m.add_argument("--gamma", type=float, default=0.95,
-                   help="discount per follower decision (default 0.95)")
-    m.add_argument("--temperature", type=float, default=0.2,
-                   help="target temperature in reward units (default 0.2)")
-    m.add_argument("--target", choices=("prior_q", "q_visited", "visits"), default="prior_q",
-                   help="supervised target (default prior_q: prior * exp(completed Q / T))")
-    m.add_argument("--eval-episodes", type=int, default=None,
-                   help="test-map episodes per iteration (default 5; quick 4)")
-    m.add_argument("--eval-robots", type=int, default=5,
-                   help="team size of evaluation episodes (default 5)")
-    m.add_argument("--out", default="runs/mcts", metavar="DIR",
-                   help="output folder (default runs/mcts)")
+    m.add_argument(
+        "--gamma", type=float, default=0.95, help="discount per follower decision (default 0.95)"
+    )
+    m.add_argument(
+        "--temperature",
+        type=float,
+        default=0.2,
+        help="target temperature in reward units (default 0.2)",
+    )
+    m.add_argument(
+        "--target",
+        choices=("prior_q", "q_visited", "visits"),
+        default="prior_q",
+        help="supervised target (default prior_q: prior * exp(completed Q / T))",
+    )
+    m.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="test-map episodes per iteration (default 5; quick 4)",
+    )
+    m.add_argument(
+        "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
+    )
+    m.add_argument(
+        "--out", default="runs/mcts", metavar="DIR", help="output folder (default runs/mcts)"
+    )
     m.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
-    m.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its last completed iteration")
-    m.add_argument("--quick", action="store_true",
-                   help="a small smoke-size run (~5 min on 2 cores); explicit flags override it")
+    m.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last completed iteration",
+    )
+    m.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small smoke-size run (~5 min on 2 cores); explicit flags override it",
+    )
     m.set_defaults(_train=_run_mcts)
 
 
