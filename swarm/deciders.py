@@ -12,12 +12,14 @@ POLICY_SUFFIXES = (".pt", ".pth", ".onnx")
 
 
 def default_decider_spec() -> str:
-    """The shipped default policy if there is one, else the best baseline."""
+    """The shipped default policy behind the connectivity shield if there is one
+    (``policy/checkpoints/default.onnx``: imitation, DAgger, then MCTS), else the best
+    baseline."""
     from pathlib import Path
 
     here = Path(__file__).resolve().parent.parent / "policy" / "checkpoints"
     onnx = here / "default.onnx"
-    return str(onnx) if onnx.is_file() else BEST_BASELINE
+    return f"shield:{onnx}" if onnx.is_file() else BEST_BASELINE
 
 
 def resolve_decider(spec: str) -> Decider:
