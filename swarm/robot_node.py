@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 
@@ -101,6 +102,7 @@ class RobotNode:
         self.policy_spec = ""
         self.decider = None
         self.last_decision = None
+        self.inject_delay = float(os.environ.get("SWARM_INJECT_DECISION_DELAY", "0") or 0)
 
     # --- setup ------------------------------------------------------------------------
 
@@ -257,6 +259,8 @@ class RobotNode:
                 d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)
             else:
                 d = decide(kn, self.cfg, self.decider, self.rng)
+            if self.inject_delay > 0:  # fault injection for tests: a robot slow to decide
+                await asyncio.sleep(self.inject_delay)
             self.last_decision = d
             self.mem.set_path(req.tick, d.path)
             if self.opts.recorder is not None:
