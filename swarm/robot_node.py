@@ -303,8 +303,11 @@ class RobotNode:
 
     def status(self) -> RobotStatus:
         kind = getattr(self.decider, "kind", None) or ("leader" if self.decider is None else "baseline")
+        counters = self.counters.as_dict()
+        if hasattr(self, "mem"):
+            counters["known_cells"] = int(np.count_nonzero(self.mem.belief))
         return RobotStatus(robot=self.id, policy_kind=str(kind), policy_path=self.policy_spec or "default",
-                           tick=self.tick, peers=self.peers, counters=self.counters.as_dict())
+                           tick=self.tick, peers=self.peers, counters=counters)
 
     def swap_policy(self, payload: bytes) -> bytes:
         try:

@@ -278,6 +278,11 @@ class WorldNode:
     def _apply_liveliness(self) -> None:
         st = self.st
         for i in range(self.n):
+            if not st.alive[i] and i in self.live:
+                self.st = st = engine.revive(st, self.world, i)
+                self.rx_seq[i] = 0  # a new process counts its radio batches from zero
+                self._event(st.tick, f"robot {i} rejoined")
+                log.warning("robot %d rejoined at tick %d", i, st.tick)
             if st.alive[i] and i not in self.live:
                 self.st = st = engine.kill(st, self.world, i)
                 self.lost.append((st.tick, i))

@@ -1,8 +1,13 @@
-"""Faults with real processes: the world node dies; a robot is slow to decide."""
+"""Faults with real processes: the world node dies; a robot is slow to decide; a killed robot
+restarts, rejoins and gets the map back."""
 
 from __future__ import annotations
 
+import json
+import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -61,3 +66,45 @@ def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
     slow = int((dec[:, 1] == 2).sum())
     assert fast >= 3 * max(1, slow), (fast, slow)
     assert slow >= 1
+
+
+def _status(run, ep):
+    r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json",
+                        "--timeout", "2"], capture_output=True, text=True, timeout=30)
+    return {s["robot"]: s for s in json.loads(r.stdout)["robots"]} if r.returncode == 0 else {}
+
+
+def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
+    ep, run = endpoint(), "rejoin1"
+    out = tmp_path / "m.json"
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "std", "--robots", "3", "--mode", "realtime", "--rate", "25",
+                    "--max-ticks", "2000", "--decider", "greedy-conn", "--run", run, "--listen", ep,
+                    "--json", str(out), "--log-level", "INFO")
+        for i in range(3):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        deadline = time.monotonic() + 60
+        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(3.0)  # the team explores a while
+        procs.kill("robot2", signal.SIGKILL)
+        procs.procs["robot2"].wait(timeout=5)
+        time.sleep(2.0)
+        procs.start("robot2b", "robot", "--id", "2", "--run", run, "--connect", ep)
+        got, st = False, {}
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            st = _status(run, ep)
+            if 1 in st and 2 in st and st[2]["tick"] > 0:
+                k1, k2 = st[1]["counters"]["known_cells"], st[2]["counters"]["known_cells"]
+                if k2 >= 0.9 * k1 > 0:
+                    got = True
+                    break
+            time.sleep(0.5)
+        assert got, f"the restarted robot did not get the map back: {st}"
+        assert st[2]["counters"]["decisions"] >= 1  # it decides again
+        os.kill(procs.procs["world"].pid, signal.SIGINT)
+        assert procs.wait("world", 20) in (0, 130)
+    d = read_json(out)
+    texts = [e["text"] for e in d["events"]]
+    assert "robot 2 lost" in texts and "robot 2 rejoined" in texts

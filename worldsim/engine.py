@@ -249,10 +249,11 @@ def _share(st: WorldState) -> None:
 def _events(st: WorldState, world: World) -> None:
     arrived = np.array([st.path_idx[i] >= len(st.paths[i]) - 1 for i in range(len(st.pos))])
     lead = world.leader
-    if st.external_goal is not None and arrived[lead]:
-        # done with the human's goal once there (or once it proved unreachable)
-        if tuple(int(v) for v in st.pos[lead]) == st.external_goal or st.idle[lead]:
-            st.external_goal = None
+    # done with the human's goal once there (or once it proved unreachable)
+    if st.external_goal is not None and arrived[lead] and (
+        tuple(int(v) for v in st.pos[lead]) == st.external_goal or st.idle[lead]
+    ):
+        st.external_goal = None
     stuck = st.held >= world.cfg.held_replan
     stuck[world.leader] = False
     st.due = (st.due | arrived | st.blocked | stuck) & st.alive  # due until it commits
@@ -381,6 +382,28 @@ def kill(st: WorldState, world: World, robot: int) -> WorldState:
     s.alive[robot] = False
     s.due[robot] = False
     _comm(s, world)
+    return s
+
+
+def revive(st: WorldState, world: World, robot: int) -> WorldState:
+    """A lost robot is back (its process restarted where its body stood): it rejoins the
+    comm graph with an empty memory and decides at once; it gets the map back from the
+    robots it can reach (the share phase), as its peers send it what it is missing."""
+    s = st.copy()
+    s.alive[robot] = True
+    s.beliefs[robot] = 0
+    here = s.pos[robot : robot + 1].copy()
+    here.flags.writeable = False
+    s.paths[robot] = here
+    s.path_idx[robot] = 0
+    s.goals[robot] = s.pos[robot]
+    s.heard_tick[robot] = s.tick
+    s.heard_path[robot] = [p for p in s.heard_path[robot]]
+    s.due[robot] = True
+    s.idle[robot] = False
+    s.held[robot] = 0
+    _comm(s, world)
+    _share(s)
     return s
 
 
