@@ -41,10 +41,10 @@ def run(args: argparse.Namespace) -> int:
     if args.save or args.rerun_url:
         from pathlib import Path
 
-        from deploy.recording import RecordingOptions, RobotRecorder
+        from deploy.recording import BackgroundRecorder, RecordingOptions, RobotRecorder
 
-        rec = RobotRecorder(RecordingOptions(run=args.run, save=Path(args.save) if args.save else None,
-                                             connect_url=args.rerun_url), args.id)
+        rec = BackgroundRecorder(RobotRecorder(RecordingOptions(
+            run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url), args.id))
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy,
                                   join_timeout=args.join_timeout, recorder=rec))
     try:

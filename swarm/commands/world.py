@@ -82,10 +82,10 @@ def run(args: argparse.Namespace) -> int:
     if args.save or args.rerun_url:
         from pathlib import Path
 
-        from deploy.recording import RecordingOptions, WorldRecorder
+        from deploy.recording import BackgroundRecorder, RecordingOptions, WorldRecorder
 
-        rec = WorldRecorder(RecordingOptions(run=args.run, save=Path(args.save) if args.save else None,
-                                             connect_url=args.rerun_url))
+        rec = BackgroundRecorder(WorldRecorder(RecordingOptions(
+            run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url)))
     opts = replace(opts, medium=medium, recorder=rec)
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
