@@ -267,6 +267,11 @@ def run(args: argparse.Namespace) -> int:
             progress.clear()
         print(f"swarm launch: {text}", file=sys.stderr, flush=True)
 
+    # compile the simulator's kernels once here (a no-op when numba's cache is warm), so
+    # that N robot processes do not all compile them at once on a fresh install
+    from worldsim.grid import warm_up
+
+    warm_up()
     launcher = Launcher(plan, root=args.out, on_note=on_note)
     with launcher:
         try:

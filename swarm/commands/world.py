@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second in realtime mode (default 10)")
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
     p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
-    p.add_argument("--ready-timeout", type=float, default=30.0, help="seconds to wait for the robots (default 30)")
+    p.add_argument("--ready-timeout", type=float, default=60.0, help="seconds to wait for the robots (default 60)")
     p.add_argument("--loss", type=float, default=0.0, help="radio: per-hop datagram loss probability in [0, 1)")
     p.add_argument("--latency-ticks", type=int, default=0, help="radio: ticks of delay per hop")
     p.add_argument("--latency-ms", type=float, default=0.0, help="radio: milliseconds of delay per hop (realtime)")
