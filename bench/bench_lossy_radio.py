@@ -1,0 +1,74 @@
+"""Lossy radio: 20 % datagram loss per hop and 50 ms delay per hop injected in the medium,
+realtime mode; does the episode complete, and what is the comm ratio (shielded deciders)?
+
+    python bench/bench_lossy_radio.py [--seeds 2] [--rate 20] [--out reports/bench_lossy_radio]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from swarm.transport import free_port
+
+
+def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int) -> dict:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp / f"m{seed}.json"
+    run = f"lossy{seed}"
+    world = subprocess.Popen([sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed),
+                              "--robots", str(n), "--mode", "realtime", "--rate", str(rate), "--decider", "greedy-conn",
+                              "--loss", str(loss), "--latency-ms", str(latency_ms), "--run", run, "--listen", ep,
+                              "--json", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    robots = [subprocess.Popen([sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", run, "--connect", ep],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(n)]
+    t0 = time.monotonic()
+    try:
+        world.wait(timeout=900)
+    finally:
+        for p in [world, *robots]:
+            if p.poll() is None:
+                p.terminate()
+            p.wait(timeout=10)
+    d = json.loads(out.read_text())
+    m = d["metrics"]
+    return {"seed": seed, "ticks": m["ticks"], "done_reason": m["done_reason"], "comm_ratio": m["comm_ratio"],
+            "coverage": m["coverage"], "wall_s": time.monotonic() - t0, "medium": d["medium"],
+            "exit_codes": [world.returncode] + [r.returncode for r in robots]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--rate", type=float, default=20.0)
+    ap.add_argument("--robots", type=int, default=5)
+    ap.add_argument("--loss", type=float, default=0.2)
+    ap.add_argument("--latency-ms", type=float, default=50.0)
+    ap.add_argument("--out", default="reports/bench_lossy_radio")
+    a = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        for seed in range(a.seeds):
+            rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots))
+            print(rows[-1], flush=True)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
+                                                   "rows": rows}, indent=2) + "\n")
+    md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
+          f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "",
+          "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
+           f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
+    md += ["", "Target: the episode completes and the comm ratio is >= 99 % with the shield."]
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
