@@ -812,26 +812,31 @@ def _progress(enabled: bool):
     )
 
 
-def _load_state(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
+def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_free) -> dict[str, Any] | None:
+    """The ``state.json`` of a run in ``out`` (None if there is none), checked against the
+    settings ``now`` (keys in ``resume_free`` may change on resume); shared with MCTS."""
     state_path = out / "state.json"
     if not state_path.is_file():
         return None
     try:
         state = json.loads(state_path.read_text())
         saved = state["config"]
-        int(state["round"])
+        int(state[counter])
     except (OSError, ValueError, KeyError, TypeError):
         raise InputError(
             f"training state '{state_path}' is unreadable; start a new run in another --out"
         ) from None
-    now = cfg.as_dict()
-    diff = sorted(k for k in now if k not in RESUME_FREE and saved.get(k) != now[k])
+    diff = sorted(k for k in now if k not in resume_free and saved.get(k) != now[k])
     if diff:
         raise InputError(
             f"cannot resume '{out}': the run was started with other settings ({', '.join(diff)}); "
             "pass the same options as the first run, or another --out"
         )
     return state
+
+
+def _load_state(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
+    return read_training_state(out, cfg.as_dict(), "round", RESUME_FREE)
 
 
 def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) -> TrainResult:

@@ -943,25 +943,12 @@ def _meta(
 
 
 def _load_state(out: Path, cfg: MCTSConfig) -> dict[str, Any]:
-    state_path = out / "state.json"
-    if not state_path.is_file():
+    from policy.imitation import read_training_state
+
+    state = read_training_state(out, cfg.as_dict(), "iteration", RESUME_FREE)
+    if state is None:
         raise InputError(
             f"nothing to resume in '{out}' (no state.json); drop --resume to start a run"
-        )
-    try:
-        state = json.loads(state_path.read_text())
-        saved = state["config"]
-        int(state["iteration"])
-    except (OSError, ValueError, KeyError, TypeError):
-        raise InputError(
-            f"training state '{state_path}' is unreadable; start a new run in another --out"
-        ) from None
-    now = cfg.as_dict()
-    diff = sorted(k for k in now if k not in RESUME_FREE and saved.get(k) != now[k])
-    if diff:
-        raise InputError(
-            f"cannot resume '{out}': the run was started with other settings ({', '.join(diff)}); "
-            "pass the same options as the first run, or another --out"
         )
     return state
 
