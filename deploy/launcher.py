@@ -7,6 +7,10 @@
   port accepts TCP connections — the world's in-process Zenoh router is up — and then starts
   the robots (``python -m swarm robot --id K --connect tcp/127.0.0.1:PORT ...``). A world that
   exits first raises :class:`LaunchError` with the last lines of its log.
+* With ``plan.secrets_dir`` set (``swarm launch`` does, unless ``--no-auth``), ``start``
+  first writes the run's credentials, router dictionary and ACL there
+  (:func:`deploy.security.make_credentials`); the world gets ``--auth-dictionary`` and
+  ``--acl``, each robot its own credentials file in ``$SWARM_CREDENTIALS``.
 * Each child runs in its own session/process group (``start_new_session=True``) with
   stdout + stderr in ``<run>/<name>.log``, so a Ctrl-C in the terminal reaches only the
   launcher, which decides how children end.
@@ -48,6 +52,7 @@ from deploy.runs import (
     write_json_atomic,
     write_latest,
 )
+from deploy.security import ENV_CREDENTIALS
 from swarm.keys import validate_run
 from worldsim.errors import InputError
 
@@ -91,6 +96,9 @@ class LaunchPlan:
     """Folder for each process's own Rerun recording (``world.rrd``, ``robot-K.rrd``); None = off."""
     rerun_url: str | None = None
     """A live Rerun viewer every process also streams to."""
+    secrets_dir: str | None = None
+    """Folder for the run's credentials, router dictionary and ACL (:mod:`deploy.security`),
+    written when the run starts; None = no auth (anyone on the network may join)."""
 
     def __post_init__(self) -> None:
         validate_run(self.run)
@@ -150,6 +158,11 @@ def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]
             "--mode", plan.mode, "--json", str(json_path)]
     if plan.rate is not None:
         argv += ["--rate", f"{plan.rate:g}"]
+    if plan.secrets_dir is not None:
+        from deploy.security import acl_path, dictionary_path
+
+        argv += ["--auth-dictionary", str(dictionary_path(plan.secrets_dir)),
+                 "--acl", str(acl_path(plan.secrets_dir))]
     return argv + _record_args(plan, "world")
 
 
@@ -163,13 +176,26 @@ def _record_args(plan: LaunchPlan, name: str) -> list[str]:
 
 
 def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
-    """``python -m swarm robot --id K --connect EP --run R [--policy SPEC]``."""
+    """``python -m swarm robot --id K --connect EP --run R [--policy SPEC]``.
+
+    With auth on, the launcher hands each robot its credentials file in
+    ``$SWARM_CREDENTIALS`` (what ``swarm robot --credentials`` defaults to), see
+    :func:`robot_env`."""
     argv = [sys.executable, "-m", "swarm", "robot", "--id", str(robot),
             "--connect", connect, "--run", plan.run]
     spec = plan.robot_policies.get(robot)
     if spec:
         argv += ["--policy", spec]
     return argv + _record_args(plan, f"robot-{robot}")
+
+
+def robot_env(plan: LaunchPlan, robot: int) -> dict[str, str]:
+    """Environment entries of robot ``robot``'s process: its credentials file, if auth is on."""
+    if plan.secrets_dir is None:
+        return {}
+    from deploy.security import credentials_path, robot_user
+
+    return {ENV_CREDENTIALS: str(credentials_path(plan.secrets_dir, robot_user(robot)))}
 
 
 WorldCmd = Callable[[LaunchPlan, int, Path], Sequence[str]]
@@ -306,6 +332,8 @@ class Launcher:
         self.poll_s = poll_s
         self.on_note = on_note
         self.port: int | None = None
+        self.credentials: Any = None
+        """The run's :class:`deploy.security.Credentials` once started with auth on."""
         self.world: Child | None = None
         self.robots: list[Child] = []
         self.notes: list[str] = []
@@ -369,14 +397,16 @@ class Launcher:
             self.on_note(text)
 
     # -- starting ------------------------------------------------------------------------
-    def _child_env(self) -> dict[str, str]:
+    def _child_env(self, extra: dict[str, str] | None = None) -> dict[str, str]:
         env = dict(os.environ if self.env is None else self.env)
+        env.pop(ENV_CREDENTIALS, None)  # a child gets its own, or none
+        env.update(extra or {})
         env["PYTHONUNBUFFERED"] = "1"
         parts = [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
         env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(parts))
         return env
 
-    def _spawn(self, child: Child) -> Child:
+    def _spawn(self, child: Child, extra_env: dict[str, str] | None = None) -> Child:
         with open(child.log_path, "ab") as logf:
             child.proc = subprocess.Popen(
                 child.argv,
@@ -384,7 +414,7 @@ class Launcher:
                 stdout=logf,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
-                env=self._child_env(),
+                env=self._child_env(extra_env),
             )
         log.info("started %s (pid %d): %s", child.name, child.proc.pid, " ".join(child.argv))
         return child
@@ -403,6 +433,14 @@ class Launcher:
         if self.world is not None:
             raise RuntimeError("Launcher.start() was called twice")
         self.run_dir.create()
+        if self.plan.secrets_dir is not None:
+            from deploy.security import make_credentials
+
+            try:
+                self.credentials = make_credentials(self.run_dir.path, self.plan.n_robots,
+                                                    run=self.plan.run, folder=self.plan.secrets_dir)
+            except InputError as exc:
+                raise LaunchError(str(exc)) from None
         self.port = free_port(self.plan.host)
         self.started_at = now_iso()
         world = Child("world", "world", None,
@@ -416,7 +454,8 @@ class Launcher:
                 return
             name = f"robot-{rid}"
             argv = [str(a) for a in self.robot_cmd(self.plan, rid, self.connect)]
-            self.robots.append(self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name))))
+            self.robots.append(self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name)),
+                                           robot_env(self.plan, rid)))
         self._write_latest()
 
     def _wait_world_ready(self) -> None:

@@ -83,6 +83,9 @@ class RobotOptions:
     lease_ms: int = 1000
     recorder: object | None = None
     """A robot recorder (deploy.recording) or None."""
+    user: str | None = None
+    """usrpwd login on the router (``robot-K``); None = anonymous (a router without auth)."""
+    password: str | None = None
 
 
 class RobotNode:
@@ -329,7 +332,7 @@ class RobotNode:
     # --- main ---------------------------------------------------------------------------
 
     async def run(self) -> int:
-        cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000))
+        cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
         with open_session(cfg) as session:
             from worldsim.grid import warm_up
 

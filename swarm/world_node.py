@@ -73,6 +73,13 @@ class WorldOptions:
     """A world recorder (deploy.recording) or None: logging is an adapter, off by default."""
     medium: MediumConfig | None = None
     """Per-hop latency, loss and bit-rate cap of the radio; None = an ideal radio."""
+    auth_dictionary: str | None = None
+    """As the router: usrpwd dictionary file (``user:password`` lines); None = no auth."""
+    access_control: dict | None = None
+    """As the router: zenoh's ``access_control`` section (:func:`deploy.security.acl_rules`)."""
+    user: str | None = None
+    """With ``connect``: the world's login on the external router (usually ``world``)."""
+    password: str | None = None
 
 
 class RunFailed(RuntimeError):
@@ -118,9 +125,14 @@ class WorldNode:
     # --- plumbing -----------------------------------------------------------------------
 
     def _config(self):
-        if self.opts.connect:
-            return client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms)
-        return router_config(list(self.opts.listen), lease_ms=self.opts.lease_ms)
+        o = self.opts
+        if o.connect:
+            # a client of an external router: that router holds the dictionary and the ACL
+            return client_config(list(o.connect), lease_ms=o.lease_ms, user=o.user, password=o.password)
+        # the router's own session (this node) is not subject to the ACL: it filters the
+        # router's transport faces (the robots' and the operator's sessions) only
+        return router_config(list(o.listen), lease_ms=o.lease_ms, dictionary_file=o.auth_dictionary,
+                             access_control=o.access_control)
 
     def info(self) -> WorldInfo:
         return WorldInfo(

@@ -4,6 +4,10 @@ metrics at the end.
 Bad input (a robot count out of range, a missing policy file, a bad config or map) is refused
 with one line and exit 2 before any process starts. Exit 0 only if every process exited 0;
 130 after Ctrl-C / SIGTERM (children get SIGINT, the world first); 1 otherwise.
+
+Auth is on unless ``--no-auth``: the run's credentials, router dictionary and ACL go to
+``runs/<run>/secrets/`` (:mod:`deploy.security`), each robot may touch only its own keys,
+and the progress line logs in as ``operator``.
 """
 
 from __future__ import annotations
@@ -43,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-url", metavar="URL", help="stream to a Rerun viewer that is already running")
     p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="how long the world may take to listen on its port (default 60)")
+    p.add_argument("--no-auth", action="store_true",
+                   help="no per-run credentials and ACL (by default every process logs in and a robot "
+                        "may touch only its own keys: see deploy/security.py)")
 
 
 def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
@@ -89,20 +96,42 @@ def build_plan(args: argparse.Namespace):
 
     if not args.no_record:
         plan = replace(plan, parts_dir=str(rd.path / "parts"))
+    if not args.no_auth:
+        from deploy.security import secrets_dir
+
+        plan = replace(plan, secrets_dir=str(secrets_dir(rd.path)))
     if args.rerun_url:
         plan = replace(plan, rerun_url=args.rerun_url)
     return cfg, plan
+
+
+def _open_progress_session(connect: str, login: tuple[str, str] | None):
+    """A client session for the progress line: with the operator's ``login`` if given. A
+    router without auth refuses a session that brings credentials, and one with auth
+    refuses an anonymous one, so each is tried once at once before the patient attempt."""
+    import zenoh
+
+    from swarm.transport import client_config
+
+    user, password = login if login is not None else (None, None)
+    if login is not None:
+        for u, pw in ((user, password), (None, None)):
+            try:
+                return zenoh.open(client_config([connect], user=u, password=pw))
+            except zenoh.ZError:
+                pass
+    return zenoh.open(client_config([connect], user=user, password=password, connect_timeout_ms=2000))
 
 
 class Progress:
     """Live metrics from ``world/metrics``: a ring channel of one sample read on the main
     thread (no Python callback on Zenoh's threads at all)."""
 
-    def __init__(self, connect: str, run: str, n_robots: int, tty: bool) -> None:
+    def __init__(self, connect: str, run: str, n_robots: int, tty: bool,
+                 login: tuple[str, str] | None = None) -> None:
         import zenoh
 
         from swarm.keys import Keys
-        from swarm.transport import client_config
 
         self.n_robots = n_robots
         self.tty = tty
@@ -112,7 +141,7 @@ class Progress:
         self._shown = False
         self._dirty = False
         self._width = 0
-        self.session = zenoh.open(client_config([connect], connect_timeout_ms=2000))
+        self.session = _open_progress_session(connect, login)
         self.sub = self.session.declare_subscriber(Keys(run).metrics, zenoh.handlers.RingChannel(1))
 
     def line(self) -> str:
@@ -247,6 +276,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from deploy.launcher import Launcher, LaunchError
+    from deploy.security import OPERATOR_USER
 
     _, plan = build_plan(args)  # InputError -> exit 2, nothing started
     console = Console()
@@ -283,7 +313,9 @@ def run(args: argparse.Namespace) -> int:
               f"(logs in {launcher.run_dir.path}/)", flush=True)
         if not args.no_progress and launcher.stop_signal is None:
             try:
-                progress = Progress(launcher.connect, plan.run, plan.n_robots, sys.stdout.isatty())
+                creds = launcher.credentials
+                login = creds.login(OPERATOR_USER) if creds is not None else None
+                progress = Progress(launcher.connect, plan.run, plan.n_robots, sys.stdout.isatty(), login)
             except Exception as exc:  # zenoh.ZError and friends: run on without progress
                 on_note(f"no live progress ({str(exc).splitlines()[0][:120]})")
                 progress = None

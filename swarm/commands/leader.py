@@ -15,6 +15,7 @@ from swarm.commands.status import (
     add_target_arguments,
     client_session,
     fail,
+    login_of,
     target,
     timeout_of,
 )
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         key = Keys(run_id).control
-        with client_session(connect) as session:
+        with client_session(connect, login_of(args, run_id)) as session:
             pub = declare_publisher(session, key)
             if not wait_matched(pub, timeout_s):
                 raise ClientFailure(f"no world node of run {run_id} listens on {key} at {connect}")

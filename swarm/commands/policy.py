@@ -18,6 +18,7 @@ from swarm.commands.status import (
     add_target_arguments,
     client_session,
     fail,
+    login_of,
     target,
     timeout_of,
 )
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         key = Keys(run_id).policy(args.robot)
-        with client_session(connect) as session:
+        with client_session(connect, login_of(args, run_id)) as session:
             replies = query(session, key, encode(PolicySwap(path=spec)), timeout_s=timeout_s)
         if not replies:
             raise ClientFailure(f"robot {args.robot} of run {run_id} did not answer on {key} "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import sys
 
 from swarm.commands.world import _run_cancellable, setup_logging
@@ -18,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name or a .pt/.onnx policy (default: the run's)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
+    p.add_argument("--credentials", metavar="FILE", default=None,
+                   help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
     p.add_argument("--join-timeout", type=float, default=30.0, help="seconds to wait for the world node")
     p.add_argument("--save", metavar="FILE.rrd", help="record this robot's belief, path and decisions to a Rerun file")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer (robots on other hosts too)")
@@ -25,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from deploy.security import ENV_CREDENTIALS, check_robot_login, load_credentials
     from swarm.deciders import resolve_decider
     from swarm.keys import validate_run
     from swarm.robot_node import RobotNode, RobotOptions
@@ -37,6 +41,11 @@ def run(args: argparse.Namespace) -> int:
     if args.policy:
         resolve_decider(args.policy)  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
+    user = password = None
+    cred_file = args.credentials or os.environ.get(ENV_CREDENTIALS) or None
+    if cred_file:
+        user, password = load_credentials(cred_file)
+        check_robot_login(user, args.id)
     rec = None
     if args.save or args.rerun_url:
         from pathlib import Path
@@ -46,9 +55,13 @@ def run(args: argparse.Namespace) -> int:
         rec = BackgroundRecorder(RobotRecorder(RecordingOptions(
             run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url), args.id))
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy,
-                                  join_timeout=args.join_timeout, recorder=rec))
+                                  join_timeout=args.join_timeout, recorder=rec, user=user, password=password))
     try:
         return asyncio.run(_run_cancellable(node.run()))
+    except InputError as exc:
+        if user is not None and "no router answered" in str(exc):
+            raise InputError(f"{exc} (or the router refused {user!r}'s credentials from {cred_file})") from None
+        raise
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")
         return 130

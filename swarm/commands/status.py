@@ -39,6 +39,9 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs-dir", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="how long to wait for answers (seconds)")
+    p.add_argument("--credentials", metavar="FILE",
+                   help='operator login, JSON {"user": ..., "password": ...} (default: the run folder\'s '
+                        "secrets/operator.json when it exists; none = anonymous)")
 
 
 def target(args: argparse.Namespace) -> tuple[str, str]:
@@ -51,6 +54,16 @@ def target(args: argparse.Namespace) -> tuple[str, str]:
         raise ClientFailure(str(exc)) from None
 
 
+def login_of(args: argparse.Namespace, run: str) -> tuple[str, str] | None:
+    """``(user, password)`` from ``--credentials``, else from ``<runs root>/<run>/secrets/
+    operator.json`` (written by ``swarm launch``), else None (an anonymous session)."""
+    from deploy.runs import runs_root
+    from deploy.security import load_credentials, operator_credentials_for
+
+    path = getattr(args, "credentials", None) or operator_credentials_for(runs_root(args.runs_dir), run)
+    return load_credentials(path) if path else None
+
+
 def timeout_of(args: argparse.Namespace, default: float) -> float:
     from worldsim.errors import InputError
 
@@ -61,18 +74,22 @@ def timeout_of(args: argparse.Namespace, default: float) -> float:
 
 
 @contextlib.contextmanager
-def client_session(connect: str) -> Iterator[Any]:
-    """A Zenoh client session to ``connect``; ClientFailure when no router answers."""
+def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterator[Any]:
+    """A Zenoh client session to ``connect`` (logged in as ``login`` if given); ClientFailure
+    when no router answers or it refuses the login."""
     from deploy.runs import NO_LIVE_RUN
     from swarm.transport import client_config, open_session
     from worldsim.errors import InputError
 
-    cfg = client_config([connect])
+    user, password = login if login is not None else (None, None)
+    cfg = client_config([connect], user=user, password=password)
     with contextlib.ExitStack() as stack:
         try:
             session = stack.enter_context(open_session(cfg))
         except InputError:
-            raise ClientFailure(f"{NO_LIVE_RUN} (nothing answers at {connect})") from None
+            why = (f"nothing answers at {connect}, or it refused {user!r}'s credentials" if login
+                   else f"nothing answers at {connect}, or it wants credentials: pass --credentials")
+            raise ClientFailure(f"{NO_LIVE_RUN} ({why})") from None
         yield session
 
 
@@ -143,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     timeout_s = timeout_of(args, 2.0)
     try:
         run_id, connect = target(args)
-        with client_session(connect) as session:
+        with client_session(connect, login_of(args, run_id)) as session:
             statuses, problems = fetch_statuses(session, run_id, timeout_s)
         if not statuses:
             raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s")

@@ -20,6 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="demo", help="run id: every key lives under swarm/<run>/ (default demo)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="router listen endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an external router (swarm router) instead of running one")
+    p.add_argument("--auth-dictionary", metavar="FILE", help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
+    p.add_argument("--acl", metavar="FILE", help="as the router: JSON of zenoh's access_control section (deploy.security)")
+    p.add_argument("--credentials", metavar="FILE", help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="lockstep (deterministic) or realtime")
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second in realtime mode (default 10)")
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
@@ -39,6 +42,36 @@ def setup_logging(level: str) -> None:
     if not isinstance(lvl, int):
         raise InputError(f"--log-level {level!r}: use DEBUG, INFO, WARNING or ERROR")
     logging.basicConfig(level=lvl, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+
+
+def _auth_options(args: argparse.Namespace) -> dict:
+    """WorldOptions fields for --auth-dictionary / --acl (as the router) or --credentials
+    (a client of an external router, which holds the dictionary and the ACL)."""
+    from pathlib import Path
+
+    from deploy.security import load_acl, load_credentials
+
+    if args.connect:
+        if args.auth_dictionary or args.acl:
+            raise InputError("--auth-dictionary and --acl are for the router; with --connect give them to "
+                             "`swarm router` and pass the world's --credentials here")
+        if not args.credentials:
+            return {}
+        user, password = load_credentials(args.credentials)
+        return {"user": user, "password": password}
+    if args.credentials:
+        raise InputError("--credentials is for --connect (an external router); as the router use "
+                         "--auth-dictionary and --acl")
+    out: dict = {}
+    if args.auth_dictionary:
+        if not Path(args.auth_dictionary).is_file():
+            raise InputError(f"--auth-dictionary {args.auth_dictionary}: no such file")
+        out["auth_dictionary"] = str(args.auth_dictionary)
+    if args.acl:
+        if not args.auth_dictionary:
+            raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames")
+        out["access_control"] = load_acl(args.acl)
+    return out
 
 
 async def _run_cancellable(coro):
@@ -67,10 +100,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
     n = cfg.episode.n_robots
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
+    auth = _auth_options(args)
     opts = WorldOptions(
         run=args.run, mode=args.mode, rate=args.rate,
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
         connect=tuple(args.connect or ()), ready_timeout=args.ready_timeout, deciders=deciders,
+        **auth,
     )
     from dataclasses import replace
 

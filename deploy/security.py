@@ -1,0 +1,350 @@
+"""Per-run credentials and the Zenoh access control that keeps every robot on the radio.
+
+A run with auth on has one principal per process role, each with its own random password:
+
+* ``world``: the world node. When it runs the router in-process its own session is not
+  subject to the ACL (measured: the ACL filters the router's transport faces, not its local
+  session); when it joins an external router it logs in as ``world`` and may do anything
+  under ``swarm/<run>/**``.
+* ``robot-K``: robot K may publish only its own ``body/K/cmd`` and ``radio/K/tx``, subscribe
+  to (and receive) only its own ``body/K/obs``, ``radio/K/rx``, ``radio/K/peers`` and the
+  world clock, hold its liveliness token, watch the world's, serve its own ``status`` and
+  ``policy`` queryables, and ask ``world/info``. It cannot reach another robot except
+  through the world node, which is the radio medium.
+* ``operator``: the CLI clients (``swarm status``, ``policy set``, ``leader goto``, the
+  launcher's progress line) may query every robot's ``status`` / ``policy``, put on
+  ``world/control`` and read ``world/metrics``.
+
+Everything else is denied (``default_permission: deny``), and the router's usrpwd
+dictionary refuses anonymous sessions and wrong passwords.
+
+Files (:func:`make_credentials`), in ``<run>/secrets/`` (mode 0700), each mode 0600::
+
+    router.dict       user:password lines, the router's usrpwd dictionary_file
+    acl.json          the access_control section (:func:`acl_rules`)
+    world.json        {"user": "world", "password": ...}
+    robot-0.json ...  one per robot
+    operator.json
+
+How zenoh 1.10.2 matches (measured, see ``tests/test_security.py``): a message passes a
+rule when one of the rule's ``key_exprs`` *includes* the message's key expression, so a
+robot's egress rules must name the wildcards the world and the operator use
+(``radio/*/tx``, ``robot/*/status``). Which flow each message needs, seen from the router:
+
+=====================================  =========  ==========================================
+what                                   flow       message (key)
+=====================================  =========  ==========================================
+robot publishes                        ingress    put (own cmd, tx)
+its publisher matches the world's sub  egress     declare_subscriber (``body/*/cmd``, ``radio/*/tx``)
+robot subscribes                       ingress    declare_subscriber (own obs, rx, peers; clock)
+the world's puts reach it              egress     put (the same keys)
+liveliness token                       ingress    liveliness_token (own alive)
+watch the world                        ingress    declare_liveliness_subscriber (world/alive)
+                                       egress     liveliness_token (world/alive)
+serve status / policy                  ingress    declare_queryable, reply (own keys)
+                                       egress     query (own keys and ``robot/*/...``)
+ask the world                          ingress    query (world/info)
+                                       egress     reply (world/info)
+=====================================  =========  ==========================================
+
+``python -m deploy.security --run RUN --robots N --out DIR`` writes the same files for a
+run started by hand (e.g. ``swarm router --auth-dictionary DIR/router.dict --acl
+DIR/acl.json`` on one host, robots with ``--credentials DIR/robot-K.json`` on others).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import secrets
+import stat
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm.keys import ROOT, validate_robot_id, validate_run
+from worldsim.errors import InputError
+
+log = logging.getLogger(__name__)
+
+WORLD_USER = "world"
+OPERATOR_USER = "operator"
+SECRETS_DIR = "secrets"
+DICTIONARY_NAME = "router.dict"
+ACL_NAME = "acl.json"
+ENV_CREDENTIALS = "SWARM_CREDENTIALS"
+"""A robot's credentials file when ``--credentials`` is not given (the launcher sets it)."""
+
+#: every message kind zenoh 1.10's access control knows
+ALL_MESSAGES = (
+    "put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+    "liveliness_token", "declare_liveliness_subscriber", "liveliness_query",
+)
+_ROBOT_USER_RE = re.compile(r"robot-(0|[1-9][0-9]{0,4})")
+
+
+def robot_user(robot: int) -> str:
+    """The username of robot ``robot`` (``robot-3``)."""
+    return f"robot-{validate_robot_id(robot)}"
+
+
+def users(n_robots: int) -> list[str]:
+    """Every principal of a run: ``world``, ``robot-0`` .. ``robot-{n-1}``, ``operator``."""
+    _check_n(n_robots)
+    return [WORLD_USER, *(robot_user(k) for k in range(n_robots)), OPERATOR_USER]
+
+
+def _check_n(n_robots: int) -> None:
+    if isinstance(n_robots, bool) or not isinstance(n_robots, int) or not 1 <= n_robots <= 65536:
+        raise InputError(f"robot count must be an int in [1, 65536], got {n_robots!r}")
+
+
+# ---------------------------------------------------------------------------------------
+# The access control section
+# ---------------------------------------------------------------------------------------
+
+
+def _rule(rid: str, messages: list[str], flow: str | list[str], keys: list[str]) -> dict[str, Any]:
+    flows = [flow] if isinstance(flow, str) else list(flow)
+    return {"id": rid, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
+
+
+def robot_rules(run: str, robot: int) -> list[dict[str, Any]]:
+    """The allow rules of robot ``robot`` (ids ``robot-K-...``); see the module docstring."""
+    p = f"{ROOT}/{validate_run(run)}"
+    k = validate_robot_id(robot)
+    u = robot_user(k)
+    own_out = [f"{p}/body/{k}/cmd", f"{p}/radio/{k}/tx"]
+    own_in = [f"{p}/body/{k}/obs", f"{p}/radio/{k}/rx", f"{p}/radio/{k}/peers", f"{p}/world/clock"]
+    served = [f"{p}/robot/{k}/status", f"{p}/robot/{k}/policy"]
+    return [
+        _rule(f"{u}-publish", ["put"], "ingress", own_out),
+        # the world's wildcard subscribers, declared to the robot so its publishers match
+        _rule(f"{u}-match", ["declare_subscriber"], "egress",
+              [*own_out, f"{p}/body/*/cmd", f"{p}/radio/*/tx"]),
+        _rule(f"{u}-subscribe", ["declare_subscriber"], "ingress", own_in),
+        _rule(f"{u}-receive", ["put"], "egress", own_in),
+        _rule(f"{u}-token", ["liveliness_token"], "ingress", [f"{p}/robot/{k}/alive"]),
+        _rule(f"{u}-watch-world", ["declare_liveliness_subscriber"], "ingress", [f"{p}/world/alive"]),
+        _rule(f"{u}-world-token", ["liveliness_token"], "egress", [f"{p}/world/alive"]),
+        _rule(f"{u}-serve", ["declare_queryable", "reply"], "ingress", served),
+        _rule(f"{u}-queried", ["query"], "egress",
+              [*served, f"{p}/robot/*/status", f"{p}/robot/*/policy"]),
+        _rule(f"{u}-ask-world", ["query"], "ingress", [f"{p}/world/info"]),
+        _rule(f"{u}-world-answer", ["reply"], "egress", [f"{p}/world/info"]),
+    ]
+
+
+def operator_rules(run: str) -> list[dict[str, Any]]:
+    """The allow rules of the CLI clients (ids ``operator-...``)."""
+    p = f"{ROOT}/{validate_run(run)}"
+    asked = [f"{p}/robot/*/status", f"{p}/robot/*/policy"]
+    return [
+        _rule("operator-ask", ["query"], "ingress", asked),
+        _rule("operator-answers", ["reply"], "egress", asked),
+        _rule("operator-control", ["put"], "ingress", [f"{p}/world/control"]),
+        _rule("operator-control-match", ["declare_subscriber"], "egress", [f"{p}/world/control"]),
+        _rule("operator-metrics", ["declare_subscriber"], "ingress", [f"{p}/world/metrics"]),
+        _rule("operator-metrics-receive", ["put"], "egress", [f"{p}/world/metrics"]),
+    ]
+
+
+def acl_rules(run: str, n_robots: int) -> dict[str, Any]:
+    """zenoh's ``access_control`` section for run ``run`` with robots ``0..n_robots-1``:
+    default deny, subjects by username (``world``, ``robot-K``, ``operator``)."""
+    validate_run(run)
+    _check_n(n_robots)
+    p = f"{ROOT}/{run}"
+    rules = [_rule("world-all", list(ALL_MESSAGES), ["ingress", "egress"], [f"{p}/**"])]
+    subjects = [{"id": WORLD_USER, "usernames": [WORLD_USER]}]
+    policies = [{"id": WORLD_USER, "rules": ["world-all"], "subjects": [WORLD_USER]}]
+    for k in range(n_robots):
+        u = robot_user(k)
+        rr = robot_rules(run, k)
+        rules += rr
+        subjects.append({"id": u, "usernames": [u]})
+        policies.append({"id": u, "rules": [r["id"] for r in rr], "subjects": [u]})
+    orr = operator_rules(run)
+    rules += orr
+    subjects.append({"id": OPERATOR_USER, "usernames": [OPERATOR_USER]})
+    policies.append({"id": OPERATOR_USER, "rules": [r["id"] for r in orr], "subjects": [OPERATOR_USER]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+# ---------------------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------------------
+
+
+def dictionary_path(folder: str | os.PathLike[str]) -> Path:
+    return Path(folder) / DICTIONARY_NAME
+
+
+def acl_path(folder: str | os.PathLike[str]) -> Path:
+    return Path(folder) / ACL_NAME
+
+
+def credentials_path(folder: str | os.PathLike[str], user: str) -> Path:
+    """``<folder>/<user>.json``."""
+    return Path(folder) / f"{user}.json"
+
+
+def secrets_dir(run_dir: str | os.PathLike[str]) -> Path:
+    """``<run_dir>/secrets``."""
+    return Path(run_dir) / SECRETS_DIR
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """What :func:`make_credentials` wrote (paths; the passwords stay out of ``repr``)."""
+
+    folder: Path
+    run: str
+    n_robots: int
+    passwords: dict[str, str] = field(repr=False, default_factory=dict)
+
+    @property
+    def dictionary(self) -> Path:
+        return dictionary_path(self.folder)
+
+    @property
+    def acl(self) -> Path:
+        return acl_path(self.folder)
+
+    def file(self, user: str) -> Path:
+        return credentials_path(self.folder, user)
+
+    @property
+    def world(self) -> Path:
+        return self.file(WORLD_USER)
+
+    def robot(self, robot: int) -> Path:
+        return self.file(robot_user(robot))
+
+    @property
+    def operator(self) -> Path:
+        return self.file(OPERATOR_USER)
+
+    def login(self, user: str) -> tuple[str, str]:
+        """``(user, password)`` for ``client_config``."""
+        return user, self.passwords[user]
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create ``path`` with mode 0600 (never overwrite, never follow a link) and write it."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    fd = os.open(path, flags, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # whatever the umask
+        with os.fdopen(fd, "w") as f:
+            fd = -1
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
+def make_credentials(
+    run_dir: str | os.PathLike[str],
+    n_robots: int,
+    *,
+    run: str | None = None,
+    folder: str | os.PathLike[str] | None = None,
+) -> Credentials:
+    """Write a run's dictionary, ACL and one credentials file per principal.
+
+    ``run`` defaults to the name of ``run_dir`` (runs live in ``<root>/<run>/``); ``folder``
+    to ``<run_dir>/secrets``. The folder is made mode 0700, every file mode 0600; files
+    that exist already are never overwritten (:class:`InputError`).
+    """
+    run = validate_run(run if run is not None else Path(run_dir).name)
+    names = users(n_robots)
+    out = Path(folder) if folder is not None else secrets_dir(run_dir)
+    try:
+        out.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(out, 0o700)
+        passwords = {u: secrets.token_urlsafe(24) for u in names}  # [A-Za-z0-9_-]: no ':'
+        _write_private(dictionary_path(out), "".join(f"{u}:{passwords[u]}\n" for u in names))
+        _write_private(acl_path(out), json.dumps(acl_rules(run, n_robots), indent=1) + "\n")
+        for u in names:
+            _write_private(credentials_path(out, u), json.dumps({"user": u, "password": passwords[u]}) + "\n")
+    except FileExistsError as exc:
+        raise InputError(f"credentials file {exc.filename} already exists: use a fresh run folder") from None
+    except OSError as exc:
+        raise InputError(f"cannot write credentials in {out}: {exc.strerror}") from None
+    return Credentials(out, run, n_robots, passwords)
+
+
+def load_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
+    """``(user, password)`` from a credentials file (``{"user": ..., "password": ...}``)."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"credentials file {p} not found") from None
+    except OSError as exc:
+        raise InputError(f"cannot read credentials file {p}: {exc.strerror}") from None
+    except ValueError:
+        raise InputError(f"credentials file {p} is not JSON: expected {{\"user\": ..., \"password\": ...}}") from None
+    if (not isinstance(data, dict) or not isinstance(data.get("user"), str) or not data["user"]
+            or not isinstance(data.get("password"), str) or not data["password"]):
+        raise InputError(f"credentials file {p} must hold {{\"user\": \"...\", \"password\": \"...\"}}")
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        log.warning("credentials file %s is readable by others (mode %o): chmod 600 it", p, mode & 0o777)
+    return data["user"], data["password"]
+
+
+def check_robot_login(user: str, robot: int) -> None:
+    """Refuse a robot credentials file that belongs to another robot or role."""
+    if user in (WORLD_USER, OPERATOR_USER) or (_ROBOT_USER_RE.fullmatch(user) and user != robot_user(robot)):
+        raise InputError(f"these credentials are {user!r}'s, not robot {robot}'s: "
+                         f"pass --credentials <run>/secrets/{robot_user(robot)}.json")
+
+
+def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ``access_control`` JSON object in ``path``."""
+    p = Path(path)
+    try:
+        acl = json.loads(p.read_text())
+    except OSError as exc:
+        raise InputError(f"cannot read ACL file {p}: {exc.strerror}") from None
+    except ValueError:
+        raise InputError(f"ACL file {p} is not JSON: fix it or regenerate it") from None
+    if not isinstance(acl, dict):
+        raise InputError(f"ACL file {p} must hold a JSON object (zenoh's access_control section)")
+    return acl
+
+
+def operator_credentials_for(root: str | os.PathLike[str], run: str) -> Path | None:
+    """``<root>/<run>/secrets/operator.json`` if that file exists, else None."""
+    p = credentials_path(secrets_dir(Path(root) / validate_run(run)), OPERATOR_USER)
+    return p if p.is_file() else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m deploy.security",
+                                 description="write a run's router dictionary, ACL and credentials files")
+    ap.add_argument("--run", required=True, help="run id (the key prefix swarm/<run>/)")
+    ap.add_argument("--robots", type=int, required=True, help="team size")
+    ap.add_argument("--out", required=True, help="folder to create (mode 0700)")
+    a = ap.parse_args(argv)
+    try:
+        creds = make_credentials(a.out, a.robots, run=a.run, folder=a.out)
+    except InputError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    sys.stdout.write(f"wrote {creds.dictionary}, {creds.acl} and {len(creds.passwords)} credentials files "
+                     f"in {creds.folder}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
