@@ -78,7 +78,8 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
     ep, run = endpoint(), "rejoin1"
     out = tmp_path / "m.json"
     with Procs(tmp_path) as procs:
-        procs.start("world", "world", "--map", "std", "--robots", "3", "--mode", "realtime", "--rate", "25",
+        # a slow clock, so that the team is still within radio range when the robot is back
+        procs.start("world", "world", "--map", "std", "--robots", "3", "--mode", "realtime", "--rate", "8",
                     "--max-ticks", "2000", "--decider", "greedy-conn", "--run", run, "--listen", ep,
                     "--json", str(out), "--log-level", "INFO")
         for i in range(3):
@@ -89,7 +90,7 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         time.sleep(3.0)  # the team explores a while
         procs.kill("robot2", signal.SIGKILL)
         procs.procs["robot2"].wait(timeout=5)
-        time.sleep(2.0)
+        time.sleep(0.5)
         procs.start("robot2b", "robot", "--id", "2", "--run", run, "--connect", ep)
         got, st = False, {}
         deadline = time.monotonic() + 30
@@ -97,12 +98,11 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
             st = _status(run, ep)
             if 1 in st and 2 in st and st[2]["tick"] > 0:
                 k1, k2 = st[1]["counters"]["known_cells"], st[2]["counters"]["known_cells"]
-                if k2 >= 0.9 * k1 > 0:
-                    got = True
+                if k2 >= 0.9 * k1 > 0 and st[2]["counters"].get("decisions", 0) >= 1:
+                    got = True  # the map is back and it decides again
                     break
             time.sleep(0.5)
-        assert got, f"the restarted robot did not get the map back: {st}"
-        assert st[2]["counters"]["decisions"] >= 1  # it decides again
+        assert got, f"the restarted robot did not get the map back and decide again: {st}"
         os.kill(procs.procs["world"].pid, signal.SIGINT)
         assert procs.wait("world", 20) in (0, 130)
     d = read_json(out)
