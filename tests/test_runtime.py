@@ -162,6 +162,7 @@ def test_killed_follower_is_noticed_within_2s_and_the_episode_completes(tmp_path
     lost_line = next(x for x in d["events"] if x["text"] == "robot 3 lost")
     assert lost_line["tick"] > 0
     noticed = d["lost_wall"][0] - t_kill
+    print(f"robot 3 SIGKILLed: the world noticed after {noticed:.3f} s")
     assert 0 <= noticed <= 2.0, f"noticed after {noticed:.2f} s"
     assert d["metrics"]["done_reason"] in ("explored", "no reachable frontier")
     assert d["metrics"]["coverage"] >= 0.9
