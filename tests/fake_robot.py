@@ -93,6 +93,7 @@ async def main(a) -> None:
         async def clk():
             while True:
                 if decode((await clock.get()).payload, Clock).done:
+                    await asyncio.sleep(0.5)  # let the radio task log what is still queued
                     done.set()
                     return
 

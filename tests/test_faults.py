@@ -78,8 +78,10 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
     ep, run = endpoint(), "rejoin1"
     out = tmp_path / "m.json"
     with Procs(tmp_path) as procs:
-        # a slow clock, so that the team is still within radio range when the robot is back
-        procs.start("world", "world", "--map", "std", "--robots", "3", "--mode", "realtime", "--rate", "8",
+        # a radio range larger than the map: the restarted robot is in reach of its peers
+        # wherever the team has gone, so the test is about the exchange, not the geometry
+        procs.start("world", "world", "--map", "random", "--size", "40", "--seed", "1", "--rho", "60",
+                    "--robots", "3", "--mode", "realtime", "--rate", "4",
                     "--max-ticks", "2000", "--decider", "greedy-conn", "--run", run, "--listen", ep,
                     "--json", str(out), "--log-level", "INFO")
         for i in range(3):
@@ -87,7 +89,7 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         deadline = time.monotonic() + 60
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(3.0)  # the team explores a while
+        time.sleep(2.0)  # the team explores a while
         procs.kill("robot2", signal.SIGKILL)
         procs.procs["robot2"].wait(timeout=5)
         time.sleep(0.5)
