@@ -35,6 +35,9 @@ def _bad_files(tmp_path):
     bad_toml.write_text("map = [unclosed\n")
     unknown_key = tmp_path / "unknown.toml"
     unknown_key.write_text("[episode]\nn_robotz = 3\n")
+    (tmp_path / "bad.yaml").write_text("image: [unclosed\n")
+    (tmp_path / "trunc.pt").write_bytes(b"PK\x03\x04" + b"\x00" * 40)  # a zip header, then nothing
+    (tmp_path / "wrong.onnx").write_bytes(b"not an onnx model")
     tiny = tmp_path / "tiny.npy"
     g = np.ones((10, 10), bool)
     g[4:6, 4:6] = False
@@ -45,7 +48,8 @@ def _bad_files(tmp_path):
 @pytest.mark.parametrize(
     "case",
     ["missing map", "corrupt map", "no free start", "robots do not fit", "rho <= 0", "zero robots",
-     "bad toml", "unknown config key", "unknown decider", "missing policy file", "negative seed"],
+     "bad toml", "unknown config key", "unknown decider", "missing policy file", "negative seed",
+     "invalid yaml map", "truncated checkpoint", "corrupt onnx", "negative sensor range", "max ticks 0"],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, case):
     corrupt, walls, bad_toml, unknown_key, tiny = _bad_files(tmp_path)
@@ -61,6 +65,11 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, case):
         "unknown decider": ["--decider", "telepathy"],
         "missing policy file": ["--decider", str(tmp_path / "none.onnx")],
         "negative seed": ["--seed", "-1"],
+        "invalid yaml map": ["--map", str(tmp_path / "bad.yaml")],
+        "truncated checkpoint": ["--decider", str(tmp_path / "trunc.pt")],
+        "corrupt onnx": ["--decider", str(tmp_path / "wrong.onnx")],
+        "negative sensor range": ["--sensor-range", "-3"],
+        "max ticks 0": ["--max-ticks", "0"],
     }[case]
     r = swarm("sim", *args)
     assert r.returncode == 2, (case, r.stdout, r.stderr)
