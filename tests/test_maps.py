@@ -248,14 +248,16 @@ def test_generators_are_deterministic_and_seed_dependent(name: str) -> None:
     assert not np.array_equal(a.occupied, c.occupied)
 
 
-@pytest.mark.parametrize("size", [100, (60, 90), 8, 200], ids=str)
-@pytest.mark.parametrize("name", GEN_NAMES)
+# an 8x8 maze has no room for 6-cell corridors: that case is the InputError test's, not this one
+_SIZES = [100, (60, 90), 8, 200]
+_GEN_CASES = [(n, z) for n in GEN_NAMES for z in _SIZES if not (n == "maze" and z == 8)]
+
+
+@pytest.mark.parametrize(("name", "size"), _GEN_CASES, ids=[f"{n}-{z}" for n, z in _GEN_CASES])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_generated_maps_are_closed_with_a_large_reachable_region(
     name: str, size, seed: int
 ) -> None:
-    if name == "maze" and size == 8:
-        pytest.skip("an 8x8 maze has no room for 6-cell corridors (see the InputError test)")
     g = maps.GENERATORS[name](size=size, seed=seed)
     h, w = (size, size) if isinstance(size, int) else size
     assert g.shape == (h, w) and g.occupied.dtype == np.bool_
@@ -731,3 +733,11 @@ def test_cli_bad_map_is_one_line_exit_2(tmp_path: Path) -> None:
     assert not (tmp_path / "p").exists()
     res = swarm("--map", "nosuchgen")
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_maze_too_small_for_its_corridors_is_refused_in_one_line() -> None:
+    with pytest.raises(InputError) as e:
+        maps.maze(size=8, seed=0)
+    msg = str(e.value)
+    assert "\n" not in msg and "8x8 maze" in msg and "larger size or a narrower corridor" in msg
+    maps.maze(size=8, seed=0, corridor=2, wall=1)  # the fix it names works
