@@ -3,21 +3,29 @@
 Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
 
 1. world → robot ``body/<id>/obs``: :class:`TickObs` — pose, path index, the cells the
-   robot's own lidar saw, reachable peers (range-limited discovery), who is alive.
+   robot's own lidar saw, reachable peers (range-limited discovery), who is alive, and
+   ``flush`` when this tick has a decision (or ends the episode).
 2. robot → medium ``radio/<id>/tx``: a :class:`Datagram` of kind ``state`` whose body is a
    :class:`RadioState` — its remaining path, its new cells, and its whole belief when a
-   peer it could not reach on the previous tick has come into reach.
-3. medium → robot ``radio/<id>/rx``: one :class:`RxBatch` per robot and tick with the
-   datagrams of the robots in its component (hop counts filled in), routed on the comm
-   graph of the tick they were sent.
-4. only when robots must decide: world → robot :class:`DecideReq` (in id order); the robot
-   waits until it holds ``rx_seq`` batches, decides with the engine's own decision code,
-   broadcasts a ``plan`` datagram (:class:`RadioPlan`) and answers :class:`Plan` on
-   ``body/<id>/cmd``; the medium delivers the plan to its component before the next robot
-   is asked. Then the world steps the engine.
+   peer it could not reach on the previous tick has come into reach. A robot sends its
+   states of several ticks as one :class:`TxBatch`: on a ``flush`` tick, or when it holds
+   :data:`TX_BATCH_MAX` of them. Nothing waits for them on the other ticks.
+3. the medium routes each datagram on the comm graph of the tick it was sent, to the robots
+   in the sender's component (hop counts filled in, ``rx_tick`` = that tick). It hands them
+   over in one :class:`RxBatch` per robot on ``radio/<id>/rx`` once the oldest is
+   :data:`RX_FLUSH_TICKS` ticks old, or inside the robot's next :class:`DecideReq`,
+   whichever comes first: in lockstep a datagram routed at tick ``t`` is always held by its
+   receivers before any decision at a tick ``>= t``, which is all that delivery at ``t``
+   can change.
+4. only when robots must decide: world → robot :class:`DecideReq` (in id order) with the
+   datagrams routed to it since its last batch; the robot waits until it holds ``rx_seq``
+   batches, decides with the engine's own decision code, broadcasts a ``plan`` datagram
+   (:class:`RadioPlan`) and answers :class:`Plan` on ``body/<id>/cmd``; the medium routes
+   the plan to its component before the next robot is asked. Then the world steps the engine.
 
 In realtime mode the world ticks on the clock, asks due robots with ``TickObs.decide``, and
-applies a plan when it arrives; a late robot stands still.
+applies a plan when it arrives; a late robot stands still. There every tick is a ``flush``
+tick and routed datagrams go out at once.
 """
 
 from __future__ import annotations
@@ -29,6 +37,8 @@ import numpy as np
 
 from swarm.messages import (
     BODY,
+    Datagram,
+    MessageList,
     BOOL,
     CELL,
     CELLS,
@@ -48,6 +58,10 @@ from swarm.messages import (
 INDEX: Final = Int(-1, (1 << 31) - 1)
 OPT_COORD: Final = Int(-1, (1 << 31) - 1)
 JSON: Final = Str(max_len=65536)
+TX_BATCH_MAX: Final = 16
+"""Most radio states a robot holds back before sending them as one :class:`TxBatch`."""
+RX_FLUSH_TICKS: Final = 8
+"""Lockstep: routed datagrams wait at most this many ticks for a robot's next decision."""
 
 
 @register
@@ -66,6 +80,7 @@ class TickObs(Message):
     blocked: Annotated[bool, BOOL]
     decide: Annotated[bool, BOOL]  # realtime mode: decide now
     rx_seq: Annotated[int, SEQ]  # rx batches sent to this robot so far
+    flush: Annotated[bool, BOOL] = True  # send the held radio states now (a decision follows)
 
 
 @register
@@ -78,6 +93,17 @@ class DecideReq(Message):
     rx_seq: Annotated[int, SEQ]
     goal_row: Annotated[int, OPT_COORD]  # a human's goal for the leader, -1 if none
     goal_col: Annotated[int, OPT_COORD]
+    rx: Annotated[tuple[Datagram, ...], MessageList(Datagram)] = ()  # routed since the last RxBatch
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class TxBatch(Message):
+    """Robot → medium on ``radio/<id>/tx``: several datagrams (radio states of held ticks)."""
+
+    TAG: ClassVar[str] = "tx_batch"
+    robot: Annotated[int, ROBOT]
+    datagrams: Annotated[tuple[Datagram, ...], MessageList(Datagram, max_len=TX_BATCH_MAX)]
 
 
 @register

@@ -36,9 +36,11 @@ from swarm.messages import (
 from swarm.protocol import (
     DecideReq,
     Plan,
+    TX_BATCH_MAX,
     RadioPlan,
     RadioState,
     TickObs,
+    TxBatch,
     WorldInfo,
     alive_array,
     codes_array,
@@ -100,6 +102,7 @@ class RobotNode:
         self.done = asyncio.Event()
         self.world_lost = False
         self.tx_seq = 0
+        self.tx_held: list[Datagram] = []  # radio states not sent yet (see swarm.protocol)
         self.tick = -1
         self.peers: tuple[tuple[int, int], ...] = ()
         self.policy_spec = ""
@@ -185,7 +188,12 @@ class RobotNode:
             tick=msg.tick, robot=self.id, path=mem.remaining().astype(np.int32), cells=cells,
             codes=codes_bytes(codes), full=pack_belief(mem.belief) if full else b"",
         )
-        self._send(pub_tx, "state", msg.tick, encode(body))
+        self.tx_seq += 1
+        self.tx_held.append(Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=msg.tick, kind="state", body=encode(body)))
+        if msg.flush or len(self.tx_held) >= TX_BATCH_MAX:
+            pub_tx.put(encode(TxBatch(robot=self.id, datagrams=tuple(self.tx_held))))
+            self.tx_held = []
+            self.counters.inc("sent")
 
     def _send(self, pub_tx, kind: str, tick: int, body: bytes) -> None:
         self.tx_seq += 1
@@ -254,6 +262,8 @@ class RobotNode:
                         await self.rx_event.wait()
                 except TimeoutError:
                     log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
+            for d in req.rx:  # what the medium routed to us since our last batch
+                self._hear(d)
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
             # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
             kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal)

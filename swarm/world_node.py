@@ -32,7 +32,7 @@ from swarm.messages import (
     decode,
     encode,
 )
-from swarm.protocol import DecideReq, Plan, TickObs, WorldInfo, codes_bytes
+from swarm.protocol import RX_FLUSH_TICKS, DecideReq, Plan, TickObs, TxBatch, WorldInfo, codes_bytes
 from swarm.transport import (
     AsyncQueryable,
     client_config,
@@ -112,6 +112,8 @@ class WorldNode:
         self.rx_seq = np.zeros(self.n, np.int64)
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
+        self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
+        """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.pending_goto: tuple[int, int] | None = None
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
@@ -159,7 +161,17 @@ class WorldNode:
 
     def _on_tx(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)
-        d = decode(sample.payload, Datagram)
+        msg = decode(sample.payload, (Datagram, TxBatch))
+        if isinstance(msg, TxBatch):
+            if msg.robot != rid:
+                self.counters.inc("dropped_unexpected")
+                return
+            for d in msg.datagrams:
+                self._on_datagram(rid, d)
+        else:
+            self._on_datagram(rid, msg)
+
+    def _on_datagram(self, rid: int | None, d: Datagram) -> None:
         if rid is None or d.src != rid or not 0 <= rid < self.n:
             self.counters.inc("dropped_unexpected")
             return
@@ -293,6 +305,7 @@ class WorldNode:
             if not st.alive[i] and i in self.live:
                 self.st = st = engine.revive(st, self.world, i)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
+                self.pending[i] = []
                 self._event(st.tick, f"robot {i} rejoined")
                 log.warning("robot %d rejoined at tick %d", i, st.tick)
             if st.alive[i] and i not in self.live:
@@ -305,7 +318,7 @@ class WorldNode:
             self._event(st.tick, f"leader goto row {self.pending_goto[0]} col {self.pending_goto[1]}")
             self.pending_goto = None
 
-    def _send_tick(self, decide_mask: np.ndarray | None = None) -> None:
+    def _send_tick(self, decide_mask: np.ndarray | None = None, flush: bool = True) -> None:
         st = self.st
         hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
         self.hops_at[st.tick] = hm
@@ -329,6 +342,7 @@ class WorldNode:
                 blocked=bool(st.blocked[i]),
                 decide=bool(decide_mask[i]) if decide_mask is not None else False,
                 rx_seq=int(self.rx_seq[i]),
+                flush=flush,
             )
             self.pubs["obs"][i].put(encode(msg))
             self.counters.inc("sent")
@@ -365,13 +379,28 @@ class WorldNode:
         self._flush_batches(per, tick)
 
     def _flush_batches(self, per: dict[int, list[Datagram]], tick: int) -> None:
-        realtime = self.opts.mode == "realtime"
+        if self.opts.mode == "lockstep":
+            # held until the robot's next DecideReq or RX_FLUSH_TICKS (see swarm.protocol)
+            for j, items in per.items():
+                self.pending[j].extend(items)
+            return
         for j, items in per.items():
-            if realtime and not items:
-                continue  # in realtime nobody counts batches: send only what carries data
-            self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items))))
-            self.rx_seq[j] += 1
-            self.counters.inc("sent")
+            if items:  # in realtime nobody counts batches: send only what carries data
+                self._send_rx(j, items, tick)
+
+    def _send_rx(self, j: int, items: list[Datagram], tick: int) -> None:
+        self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items))))
+        self.rx_seq[j] += 1
+        self.counters.inc("sent")
+
+    def _flush_pending(self, tick: int, every: bool = False) -> None:
+        """Lockstep: hand over held datagrams whose oldest was routed RX_FLUSH_TICKS ago
+        (``every``: all of them, at the end of the episode)."""
+        for j, items in self.pending.items():
+            if items and (every or items[0].rx_tick <= tick - RX_FLUSH_TICKS):
+                if self.st.alive[j]:
+                    self._send_rx(j, items, tick)
+                self.pending[j] = []
 
     async def _await(self, ready, what: str, robots) -> bool:
         """Wait until ``ready()``; False if every robot in ``robots()`` died meanwhile."""
@@ -425,17 +454,20 @@ class WorldNode:
         while True:
             self._apply_liveliness()
             tick = self.st.tick
-            self._send_tick()
+            deciding = bool(self.st.done or (self.st.due & self.st.alive).any())
+            self._send_tick(flush=deciding)
             self._publish_metrics()
             self._unrouted.append((tick, [int(i) for i in np.nonzero(self.st.alive)[0]]))
             self._route_arrived()
-            if self.st.done or (self.st.due & self.st.alive).any():
+            if deciding:
                 ok = await self._await(lambda: not self._route_arrived(), f"tick {tick} states", self._alive_ids)
                 if not ok:
                     raise RunFailed("every robot is lost")
             if self.st.done:
+                self._flush_pending(tick, every=True)
                 break
             await self._decisions(tick)
+            self._flush_pending(tick)
             self.st = engine.step(self.st, self.world)
 
     def _route_arrived(self) -> bool:
@@ -464,8 +496,9 @@ class WorldNode:
             self.decide_seq[i] += 1
             seq = int(self.decide_seq[i])
             goal = self.st.external_goal if i == self.world.leader else None
+            rx, self.pending[i] = tuple(self.pending[i]), []
             req = DecideReq(tick=tick, robot=i, seq=seq, rx_seq=int(self.rx_seq[i]),
-                            goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1])
+                            goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1], rx=rx)
             self.pubs["obs"][i].put(encode(req))
             alive = lambda i=i: [i] if i in self.live else []  # noqa: E731
             got = await self._await(

@@ -71,6 +71,7 @@ async def main(a) -> None:
                                     codes=b"", full=b"")
                     tx.put(encode(Datagram(src=a.id, dst=-1, seq=m.tick, tick=m.tick, kind="state", body=encode(st))))
                 else:
+                    log_rx(m.rx)
                     if step < len(script):
                         r, c, wait = script[step]
                         step += 1
@@ -83,12 +84,15 @@ async def main(a) -> None:
                     cmd.put(encode(Plan(tick=m.tick, robot=a.id, seq=m.seq, path=path, goal=tuple(cells[-1]),
                                         index=-1, idle=False, digest="")))
 
+        def log_rx(datagrams):
+            # "tick": when the medium delivered it (lockstep: routed, see swarm.protocol)
+            for d in datagrams:
+                out.write(json.dumps({"tick": d.rx_tick, "sent": d.tick, "src": d.src, "hops": d.hops, "kind": d.kind}) + "\n")
+            out.flush()
+
         async def radio():
             while True:
-                b = decode((await rx.get()).payload, RxBatch)
-                for d in b.datagrams:
-                    out.write(json.dumps({"tick": b.tick, "sent": d.tick, "src": d.src, "hops": d.hops, "kind": d.kind}) + "\n")
-                out.flush()
+                log_rx(decode((await rx.get()).payload, RxBatch).datagrams)
 
         async def clk():
             while True:

@@ -22,7 +22,7 @@ from worldsim.comm import (
 )
 from worldsim.config import CommConfig
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
 PROPS = settings(max_examples=60, deadline=None, database=None)
 

@@ -12,7 +12,7 @@ from worldsim.config import GoalConfig
 from worldsim.goals import candidates, frontier_mask, frontiers, regular_goals
 from worldsim.grid import FREE, OCCUPIED, UNKNOWN, distance_field
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
 PROPS = settings(max_examples=40, deadline=None, database=None)
 _N4 = [(-1, 0), (1, 0), (0, -1), (0, 1)]
@@ -357,7 +357,9 @@ def test_candidates_properties(seed: int, k_max: int, n_reg: int) -> None:
     assert (cands.dist > 0).all(), "no candidate at the robot's own cell"
     np.testing.assert_array_equal(cands.dist, dist[cands.cells[:, 0], cands.cells[:, 1]])
     assert len({tuple(c) for c in cands.cells[:nf]}) == nf, "one frontier candidate per cell"
-    assert (cands.size[:nf] >= 2).all() and (cands.size[nf:] == 0).all()
+    # clusters under min_frontier_size are kept only when no cluster reaches it (a doorway)
+    assert (cands.size[:nf] >= 2).all() or (fr.sizes < 2).all()
+    assert (cands.size[:nf] >= 1).all() and (cands.size[nf:] == 0).all()
     fgoals = {tuple(g) for g in fr.goals.tolist()}
     assert {tuple(c) for c in cands.cells[:nf].tolist()} <= fgoals
     assert (belief[cands.cells[:, 0], cands.cells[:, 1]] == FREE).all()

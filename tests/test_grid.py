@@ -15,7 +15,7 @@ import pytest
 
 from worldsim.grid import FREE, OCCUPIED, UNKNOWN, distance_field, extract_path, step_lengths
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
 _STEPS8 = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)]
 

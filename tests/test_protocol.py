@@ -5,13 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm.messages import MessageError, decode, encode, message_types
+from swarm.messages import Datagram, MessageError, decode, encode, message_types
 from swarm.protocol import (
+    TX_BATCH_MAX,
     DecideReq,
     Plan,
     RadioPlan,
     RadioState,
     TickObs,
+    TxBatch,
     WorldInfo,
     alive_array,
     codes_array,
@@ -19,11 +21,13 @@ from swarm.protocol import (
 from worldsim.memory import pack_belief, unpack_belief
 
 CELLS = np.array([[1, 2], [3, 4]], np.int32)
+DGRAM = Datagram(src=1, dst=-1, seq=5, tick=3, kind="state", body=b"x", hops=2, rx_tick=3)
 SAMPLES = {
     "tick_obs": TickObs(tick=3, robot=1, pose=(5, 6), path_idx=2, cells=CELLS, codes=b"\x01\x02",
                         peers=((0, 1), (2, 2)), alive=b"\x01\x01\x01", arrived=True, blocked=False, decide=False,
-                        rx_seq=7),
-    "decide": DecideReq(tick=3, robot=1, seq=4, rx_seq=8, goal_row=-1, goal_col=-1),
+                        rx_seq=7, flush=False),
+    "decide": DecideReq(tick=3, robot=1, seq=4, rx_seq=8, goal_row=-1, goal_col=-1, rx=(DGRAM, DGRAM)),
+    "tx_batch": TxBatch(robot=1, datagrams=(DGRAM,)),
     "plan": Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc"),
     "radio_state": RadioState(tick=3, robot=1, path=CELLS, cells=CELLS, codes=b"\x01\x01", full=b""),
     "radio_plan": RadioPlan(tick=3, robot=1, path=CELLS),
@@ -71,3 +75,10 @@ def test_belief_packing_round_trip_and_refusals():
         unpack_belief(pack_belief(b), (7, 10))
     with pytest.raises(ValueError):
         unpack_belief(pack_belief(np.full((7, 9), 9, np.uint8)), (7, 9))
+
+
+def test_a_tx_batch_holds_at_most_tx_batch_max_datagrams():
+    wire = encode(TxBatch(robot=1, datagrams=(DGRAM,) * TX_BATCH_MAX))
+    assert len(decode(wire, TxBatch).datagrams) == TX_BATCH_MAX
+    with pytest.raises(MessageError, match="more than"):
+        TxBatch(robot=1, datagrams=(DGRAM,) * (TX_BATCH_MAX + 1))

@@ -12,7 +12,7 @@ from worldsim.config import SensorConfig
 from worldsim.grid import FREE, OCCUPIED, UNKNOWN
 from worldsim.sensing import RAY_STEP, ray_cells, ray_table, scan_into
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
 
 def walk_ref(occupied: np.ndarray, r0: int, c0: int, sensor: SensorConfig) -> dict:

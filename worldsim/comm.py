@@ -7,8 +7,8 @@ masking their rows and columns (an ``alive`` mask): connectivity is judged among
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from worldsim import kernels
 from worldsim.config import CommConfig
 
 
@@ -22,37 +22,11 @@ def disk_adjacency(pos: np.ndarray, rho: float) -> np.ndarray:
     return adj
 
 
-@njit(cache=True, nogil=True)
-def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
-    n = pos.shape[0]
-    h, w = occupied.shape
-    out = np.ones((n, n), dtype=np.bool_)
-    for i in range(n):
-        for j in range(i + 1, n):
-            r0 = pos[i, 0] + 0.5
-            c0 = pos[i, 1] + 0.5
-            dr = pos[j, 0] - pos[i, 0]
-            dc = pos[j, 1] - pos[i, 1]
-            length = np.sqrt(dr * dr + dc * dc)
-            steps = int(np.ceil(length / 0.25))
-            ok = True
-            for s in range(1, steps):
-                t = s / steps
-                r = int(np.floor(r0 + t * dr))
-                c = int(np.floor(c0 + t * dc))
-                if 0 <= r < h and 0 <= c < w and occupied[r, c]:
-                    ok = False
-                    break
-            out[i, j] = ok
-            out[j, i] = ok
-    return out
-
-
 def line_of_sight(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """(n, n) bool: True where the straight segment between two robots' cell centres crosses
     no occupied cell (sampled every 1/4 of its length in cells)."""
     p = np.ascontiguousarray(np.rint(np.asarray(pos, np.float64)).astype(np.int64).reshape(-1, 2))
-    return _los_pairs(np.ascontiguousarray(occupied, dtype=np.bool_), p)
+    return kernels.los_pairs(np.ascontiguousarray(occupied, dtype=np.bool_), p)
 
 
 def adjacency(

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numba import njit
 
+from worldsim import kernels
 from worldsim.config import GoalConfig
 from worldsim.grid import FREE, UNKNOWN
 
@@ -48,23 +48,6 @@ def frontier_mask(belief: np.ndarray) -> np.ndarray:
     return (belief == UNKNOWN) & (near_free > 0)
 
 
-@njit(cache=True, nogil=True)
-def _nearest_cells(cells: np.ndarray, points: np.ndarray) -> np.ndarray:  # pragma: no cover
-    out = np.empty(points.shape[0], dtype=np.int64)
-    for k in range(points.shape[0]):
-        best = -1
-        best_d = np.inf
-        for m in range(cells.shape[0]):
-            dr = cells[m, 0] - points[k, 0]
-            dc = cells[m, 1] - points[k, 1]
-            d = dr * dr + dc * dc
-            if d < best_d:
-                best_d = d
-                best = m
-        out[k] = best
-    return out
-
-
 def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontiers:
     """Frontier clusters of ``belief`` and their goals, reachable in the distance field ``dist``."""
     fmask = frontier_mask(belief)
@@ -94,7 +77,7 @@ def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontier
         return empty
     centroids = cents[keep][:, ::-1].astype(np.float64)  # cv2 gives (x, y)
     rc = np.argwhere(reach).astype(np.float64)
-    idx = _nearest_cells(rc, centroids)
+    idx = kernels.nearest_cells(rc, centroids)
     goals = rc[idx].astype(np.int32)
     cells = np.isin(labels, keep) & fmask
     return Frontiers(goals, sizes[keep].astype(np.int32), centroids, cells)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from numba import njit
 
+from worldsim import kernels
 from worldsim.config import SensorConfig
 
 RAY_STEP = 0.25
@@ -60,39 +60,6 @@ def ray_table(sensor: SensorConfig) -> RayTable:
     return RayTable(offsets, valid, lengths, disk)
 
 
-@njit(cache=True, nogil=True)
-def _scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out):  # pragma: no cover
-    h, w = occupied.shape
-    m = 0
-    for k in range(who.shape[0]):
-        i = who[k]
-        r0 = pos[i, 0]
-        c0 = pos[i, 1]
-        for j in range(-1, offsets.shape[0]):
-            n_steps = 1 if j < 0 else lengths[j]
-            for s in range(n_steps):
-                if j < 0:
-                    r, c = r0, c0
-                else:
-                    r = r0 + offsets[j, s, 0]
-                    c = c0 + offsets[j, s, 1]
-                if r < 0 or r >= h or c < 0 or c >= w:
-                    break
-                code = 2 if occupied[r, c] else 1
-                if beliefs[i, r, c] == 0:
-                    beliefs[i, r, c] = code
-                    out[m, 0] = i
-                    out[m, 1] = r
-                    out[m, 2] = c
-                    out[m, 3] = code
-                    m += 1
-                    if team[r, c] == 0:
-                        team[r, c] = code
-                if code == 2:
-                    break
-    return m
-
-
 def scan_into(
     occupied: np.ndarray,
     beliefs: np.ndarray,
@@ -109,7 +76,7 @@ def scan_into(
     """
     who_arr = np.arange(len(pos), dtype=np.int64) if who is None else np.asarray(who, np.int64)
     out = np.empty((max(1, len(who_arr)) * (len(table.disk) + 1), 4), dtype=np.int32)
-    m = _scan_into(
+    m = kernels.scan_into(
         np.ascontiguousarray(occupied, dtype=np.bool_),
         beliefs,
         team,

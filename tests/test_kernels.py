@@ -1,0 +1,95 @@
+"""worldsim.kernels: the C and numba backends give identical results, and the choice of
+backend is checked (each backend is also held to the slow twins in test_grid, test_sensing,
+test_comm and test_goals, which run once per backend)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worldsim import kernels
+from worldsim.config import SensorConfig
+from worldsim.errors import InputError
+from worldsim.sensing import ray_table
+
+pytestmark = pytest.mark.timeout(60)
+
+both = pytest.mark.skipif(set(kernels.available()) != {"c", "numba"}, reason="needs both backends")
+
+
+def _map(rng, h=40, w=50, p=0.3):
+    return rng.random((h, w)) < p
+
+
+@both
+@pytest.mark.parametrize("seed", range(8))
+def test_bfs_and_paths_agree(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    passable = ~_map(rng)
+    sources = rng.integers(-2, 52, size=(int(rng.integers(0, 4)), 2)).astype(np.int32)
+    for max_dist in (-1, 0, 3, 17):
+        c = kernels.bfs(passable, sources, max_dist, which="c")
+        n = kernels.bfs(passable, sources, max_dist, which="numba")
+        np.testing.assert_array_equal(c, n)
+    reach = np.argwhere(c >= 0)
+    for g in reach[rng.permutation(len(reach))[:10]]:
+        np.testing.assert_array_equal(kernels.extract(c, passable, int(g[0]), int(g[1]), which="c"),
+                                      kernels.extract(c, passable, int(g[0]), int(g[1]), which="numba"))
+
+
+@both
+@pytest.mark.parametrize("seed", range(5))
+def test_los_nearest_and_scan_agree(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    occ = _map(rng, p=0.15)
+    pos = rng.integers(0, 40, size=(6, 2)).astype(np.int64)
+    np.testing.assert_array_equal(kernels.los_pairs(occ, pos, which="c"), kernels.los_pairs(occ, pos, which="numba"))
+    cells = rng.integers(0, 40, size=(30, 2)).astype(np.float64)
+    pts = rng.random((7, 2)) * 40
+    np.testing.assert_array_equal(kernels.nearest_cells(cells, pts, which="c"),
+                                  kernels.nearest_cells(cells, pts, which="numba"))
+    table = ray_table(SensorConfig(range=6.0, n_rays=64))
+    who = np.array([0, 2, 5], np.int64)
+    res = []
+    for which in ("c", "numba"):
+        beliefs = np.zeros((6, *occ.shape), np.uint8)
+        team = np.zeros(occ.shape, np.uint8)
+        out = np.zeros((len(who) * (len(table.disk) + 1), 4), np.int32)
+        m = kernels.scan_into(occ, beliefs, team, pos, table.offsets, table.lengths, who, out, which=which)
+        res.append((beliefs, team, out[:m]))
+    for a, b in zip(*res, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(res[0][2]) > 0
+
+
+def test_backend_choice(monkeypatch) -> None:
+    kernels.backend.cache_clear()
+    try:
+        monkeypatch.setenv("SWARM_KERNELS", "fortran")
+        with pytest.raises(InputError, match="SWARM_KERNELS='fortran': use auto, c or numba"):
+            kernels.backend()
+        kernels.backend.cache_clear()
+        monkeypatch.setenv("SWARM_KERNELS", "numba")
+        assert kernels.backend() == "numba"
+        kernels.backend.cache_clear()
+        monkeypatch.setitem(__import__("sys").modules, "worldsim._ckernels", None)  # as if never built
+        monkeypatch.setenv("SWARM_KERNELS", "auto")
+        assert kernels.backend() == "numba"
+        kernels.backend.cache_clear()
+        monkeypatch.setenv("SWARM_KERNELS", "c")
+        with pytest.raises(InputError, match="the C kernels are not built"):
+            kernels.backend()
+    finally:
+        kernels.backend.cache_clear()
+
+
+def test_the_c_kernels_refuse_short_buffers() -> None:
+    if "c" not in kernels.available():
+        pytest.skip("the C kernels are not built here")
+    from worldsim import _ckernels
+
+    with pytest.raises(ValueError, match="dist: buffer of"):
+        _ckernels.bfs(np.ones((4, 4), bool), 4, 4, np.zeros((1, 2), np.int32), 1, -1, np.empty(3, np.int32))
+    with pytest.raises(ValueError, match="unreachable"):
+        d = np.full((3, 3), -1, np.int32)
+        _ckernels.extract(d, np.ones((3, 3), bool), 3, 3, 1, 1, np.empty((1, 2), np.int32))

@@ -1,0 +1,159 @@
+"""The grid kernels compiled with numba: the fallback where the C extension
+(:mod:`worldsim._ckernels`) was not built, and its twin in the tests.
+
+The same algorithms as ``worldsim/_ckernels.c``, line for line; use them through
+:mod:`worldsim.kernels`, which picks the backend. Importing this module imports numba
+(about 90 MB and 0.2 s), so nothing imports it unless that backend is chosen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from worldsim.grid import MOVES
+
+
+@njit(cache=True, nogil=True)
+def _bfs(
+    passable: np.ndarray, sources: np.ndarray, max_dist: int
+) -> np.ndarray:  # pragma: no cover - compiled
+    h, w = passable.shape
+    dist = np.full((h, w), -1, dtype=np.int32)
+    queue = np.empty(h * w, dtype=np.int32)
+    head = 0
+    tail = 0
+    for k in range(sources.shape[0]):
+        r, c = sources[k, 0], sources[k, 1]
+        if 0 <= r < h and 0 <= c < w and passable[r, c] and dist[r, c] < 0:
+            dist[r, c] = 0
+            queue[tail] = r * w + c
+            tail += 1
+    while head < tail:
+        cell = queue[head]
+        head += 1
+        r = cell // w
+        c = cell - r * w
+        d = dist[r, c] + 1
+        if max_dist >= 0 and d > max_dist:
+            continue
+        for m in range(8):
+            dr = MOVES[m, 0]
+            dc = MOVES[m, 1]
+            nr = r + dr
+            nc = c + dc
+            if nr < 0 or nr >= h or nc < 0 or nc >= w:
+                continue
+            if dist[nr, nc] >= 0 or not passable[nr, nc]:
+                continue
+            if m >= 4 and not (passable[r + dr, c] and passable[r, c + dc]):
+                continue
+            dist[nr, nc] = d
+            queue[tail] = nr * w + nc
+            tail += 1
+    return dist
+
+
+@njit(cache=True, nogil=True)
+def _extract(
+    dist: np.ndarray, passable: np.ndarray, goal_r: int, goal_c: int
+) -> np.ndarray:  # pragma: no cover
+    h, w = dist.shape
+    n = dist[goal_r, goal_c]
+    path = np.empty((n + 1, 2), dtype=np.int32)
+    r, c = goal_r, goal_c
+    path[n, 0] = r
+    path[n, 1] = c
+    for k in range(n - 1, -1, -1):
+        for m in range(8):
+            dr = MOVES[m, 0]
+            dc = MOVES[m, 1]
+            pr = r - dr
+            pc = c - dc
+            if pr < 0 or pr >= h or pc < 0 or pc >= w or dist[pr, pc] != k:
+                continue
+            # the forward step (pr,pc) -> (r,c) must be legal
+            if m >= 4 and not (passable[pr + dr, pc] and passable[pr, pc + dc]):
+                continue
+            r, c = pr, pc
+            break
+        path[k, 0] = r
+        path[k, 1] = c
+    return path
+
+
+@njit(cache=True, nogil=True)
+def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
+    n = pos.shape[0]
+    h, w = occupied.shape
+    out = np.ones((n, n), dtype=np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            r0 = pos[i, 0] + 0.5
+            c0 = pos[i, 1] + 0.5
+            dr = pos[j, 0] - pos[i, 0]
+            dc = pos[j, 1] - pos[i, 1]
+            length = np.sqrt(dr * dr + dc * dc)
+            steps = int(np.ceil(length / 0.25))
+            ok = True
+            for s in range(1, steps):
+                t = s / steps
+                r = int(np.floor(r0 + t * dr))
+                c = int(np.floor(c0 + t * dc))
+                if 0 <= r < h and 0 <= c < w and occupied[r, c]:
+                    ok = False
+                    break
+            out[i, j] = ok
+            out[j, i] = ok
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _nearest_cells(cells: np.ndarray, points: np.ndarray) -> np.ndarray:  # pragma: no cover
+    out = np.empty(points.shape[0], dtype=np.int64)
+    for k in range(points.shape[0]):
+        best = -1
+        best_d = np.inf
+        for m in range(cells.shape[0]):
+            dr = cells[m, 0] - points[k, 0]
+            dc = cells[m, 1] - points[k, 1]
+            d = dr * dr + dc * dc
+            if d < best_d:
+                best_d = d
+                best = m
+        out[k] = best
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out):  # pragma: no cover
+    h, w = occupied.shape
+    m = 0
+    for k in range(who.shape[0]):
+        i = who[k]
+        r0 = pos[i, 0]
+        c0 = pos[i, 1]
+        for j in range(-1, offsets.shape[0]):
+            n_steps = 1 if j < 0 else lengths[j]
+            for s in range(n_steps):
+                if j < 0:
+                    r, c = r0, c0
+                else:
+                    r = r0 + offsets[j, s, 0]
+                    c = c0 + offsets[j, s, 1]
+                if r < 0 or r >= h or c < 0 or c >= w:
+                    break
+                code = 2 if occupied[r, c] else 1
+                if beliefs[i, r, c] == 0:
+                    beliefs[i, r, c] = code
+                    out[m, 0] = i
+                    out[m, 1] = r
+                    out[m, 2] = c
+                    out[m, 3] = code
+                    m += 1
+                    if team[r, c] == 0:
+                        team[r, c] = code
+                if code == 2:
+                    break
+    return m
+
