@@ -32,7 +32,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Annotated, Any, ClassVar, Final, TypeVar, get_type_hints
+from typing import Annotated, Any, ClassVar, Final, Self, TypeVar, get_type_hints
 
 import msgpack
 import numpy as np
@@ -397,11 +397,29 @@ class Message:
 
     TAG: ClassVar[str]
     _CODECS: ClassVar[tuple[tuple[str, Codec], ...]] = ()
+    _DEFAULTS: ClassVar[dict[str, Any]] = {}
+    _NAMES: ClassVar[frozenset[str]] = frozenset()
 
     def __post_init__(self) -> None:
         for name, codec in self._CODECS:
             value = codec.check(getattr(self, name), f"{self.TAG}.{name}")
             object.__setattr__(self, name, value)
+
+    @classmethod
+    def trusted(cls, **fields: Any) -> Self:
+        """Build a message without checking it: for the hot paths of a node that computed
+        every value itself, already in the normal types (``int``, ``bool``, ``bytes``,
+        tuples, ``(n, 2)`` int32 arrays). :func:`encode` still bounds its size and
+        :func:`decode` still checks everything that arrives; the tests hold this to the
+        checked constructor."""
+        obj = object.__new__(cls)
+        d = obj.__dict__
+        d.update(cls._DEFAULTS)
+        d.update(fields)
+        if d.keys() != cls._NAMES:
+            raise MessageError(f"{cls.TAG}: missing fields {sorted(cls._NAMES - d.keys())}, "
+                               f"unexpected fields {sorted(d.keys() - cls._NAMES)}")
+        return obj
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -423,6 +441,7 @@ def register(cls: type[M]) -> type[M]:
         raise TypeError(f"message tag {tag!r} is used twice")
     hints = get_type_hints(cls, include_extras=True)
     codecs = []
+    defaults: dict[str, Any] = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         meta = getattr(hints.get(f.name), "__metadata__", ())
         codec = next((c for c in meta if isinstance(c, Codec)), None)
@@ -431,7 +450,11 @@ def register(cls: type[M]) -> type[M]:
         if f.name in _RESERVED:
             raise TypeError(f"{cls.__name__}.{f.name}: field names 'v' and 't' are reserved")
         codecs.append((f.name, codec))
+        if f.default is not dataclasses.MISSING:
+            defaults[f.name] = f.default
     cls._CODECS = tuple(codecs)
+    cls._DEFAULTS = defaults
+    cls._NAMES = frozenset(n for n, _ in codecs)
     _REGISTRY[tag] = cls
     return cls
 

@@ -81,6 +81,8 @@ class RobotOptions:
     connect: tuple[str, ...]
     policy: str = ""
     """Decider spec; '' = what the world's config says for this robot, else the default."""
+    decider: object | None = None
+    """``policy`` already resolved (the CLI loads it to fail fast): used, not loaded again."""
     join_timeout: float = 30.0
     lease_ms: int = 1000
     recorder: object | None = None
@@ -138,7 +140,12 @@ class RobotNode:
         self.rng = robot_rngs(info.seed, self.n)[self.id]
         specs = {int(k): v for k, v in json.loads(info.deciders).items()}
         self.policy_spec = self.opts.policy or specs.get(self.id, "")
-        self.decider = None if self.id == self.leader else resolve_decider(self.policy_spec)
+        if self.id == self.leader:
+            self.decider = None
+        elif self.opts.policy and self.opts.decider is not None:
+            self.decider = self.opts.decider
+        else:
+            self.decider = resolve_decider(self.policy_spec)
         self.prev_peers: frozenset[int] = frozenset()
 
     # --- tasks ------------------------------------------------------------------------
@@ -350,8 +357,8 @@ class RobotNode:
             info = await self._join(session)
             await warm
             self._setup(info)
-            pub_tx = declare_publisher(session, self.keys.tx(self.id), express=True)
-            pub_cmd = declare_publisher(session, self.keys.cmd(self.id), express=True)
+            pub_tx = declare_publisher(session, self.keys.tx(self.id))
+            pub_cmd = declare_publisher(session, self.keys.cmd(self.id))
             subs = {
                 "obs": subscribe(session, self.keys.obs(self.id), maxsize=4096),
                 "rx": subscribe(session, self.keys.rx(self.id), maxsize=4096),

@@ -148,6 +148,9 @@ def _base_config(
             {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
         )
     _insert(cfg, "transport/link/tx/lease", lease_ms)
+    # no shared-memory transport: on one host it maps two 16 MB segments into every
+    # process (32 MB of a robot's 150 MB budget), and robots are meant for other hosts
+    _insert(cfg, "transport/shared_memory/enabled", False)
     if user is not None:
         _insert(cfg, "transport/auth/usrpwd/user", user)
         _insert(cfg, "transport/auth/usrpwd/password", password)

@@ -51,6 +51,9 @@ from worldsim.runner import Trajectory, episode_metrics
 
 log = logging.getLogger(__name__)
 
+METRICS_PERIOD_S = 0.05
+"""Live metrics go out at most every 50 ms, and on every change of connectivity and at the end."""
+
 
 @dataclass(frozen=True)
 class WorldOptions:
@@ -112,6 +115,7 @@ class WorldNode:
         self.rx_seq = np.zeros(self.n, np.int64)
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
+        self._metrics_at = -1e9
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.pending_goto: tuple[int, int] | None = None
@@ -222,8 +226,9 @@ class WorldNode:
         with open_session(self._config()) as session:
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
             pubs = {
-                "obs": [declare_publisher(session, self.keys.obs(i), express=True) for i in range(self.n)],
-                "rx": [declare_publisher(session, self.keys.rx(i), express=True) for i in range(self.n)],
+                # not express: a put only queues (2 us, against 15 us express), at the same latency
+                "obs": [declare_publisher(session, self.keys.obs(i)) for i in range(self.n)],
+                "rx": [declare_publisher(session, self.keys.rx(i)) for i in range(self.n)],
             }
             self.pub_metrics = declare_publisher(session, self.keys.metrics, congestion="drop")
             self.pub_clock = declare_publisher(session, self.keys.clock)
@@ -322,19 +327,18 @@ class WorldNode:
         st = self.st
         hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
         self.hops_at[st.tick] = hm
-        for old in [k for k in self.hops_at if k < st.tick - 4096]:
-            self.hops_at.pop(old)
+        self.hops_at.pop(st.tick - 4097, None)  # ticks only grow: keep the last 4096
         nc = st.new_cells
         alive = st.alive.astype(np.uint8).tobytes()
         for i in np.nonzero(st.alive)[0]:
             rows = nc[nc[:, 0] == i]
             peers = tuple((int(j), int(hm[i, j])) for j in range(self.n) if j != i and hm[i, j] > 0)
-            msg = TickObs(
-                tick=st.tick,
+            msg = TickObs.trusted(
+                tick=int(st.tick),
                 robot=int(i),
                 pose=(int(st.pos[i, 0]), int(st.pos[i, 1])),
                 path_idx=int(st.path_idx[i]),
-                cells=rows[:, 1:3].astype(np.int32),
+                cells=np.ascontiguousarray(rows[:, 1:3], np.int32),
                 codes=codes_bytes(rows[:, 3]),
                 peers=peers,
                 alive=alive,
@@ -373,8 +377,8 @@ class WorldNode:
                 if d.dst not in (-1, j):
                     continue
                 per[j].append(
-                    Datagram(src=d.src, dst=d.dst, seq=d.seq, tick=d.tick, kind=d.kind, body=d.body,
-                             hops=int(hm[d.src, j]), rx_tick=tick)
+                    Datagram.trusted(src=d.src, dst=d.dst, seq=d.seq, tick=d.tick, kind=d.kind, body=d.body,
+                                     hops=int(hm[d.src, j]), rx_tick=tick)
                 )
         self._flush_batches(per, tick)
 
@@ -430,6 +434,10 @@ class WorldNode:
             self.traj.pos.append(st.pos.copy())
             self.traj.connected.append(bool(st.connected))
         self._record_tick()
+        now = time.monotonic()
+        if not (st.done or st.connected != prev or now - self._metrics_at >= METRICS_PERIOD_S):
+            return  # the live view needs no more (the trajectory and the recorder get every tick)
+        self._metrics_at = now
         alive = st.alive
         hm = self.hops_at.get(st.tick)
         peers = float(((hm > 0).sum(axis=1)[alive]).mean()) if hm is not None and alive.any() else 0.0

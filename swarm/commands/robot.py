@@ -38,8 +38,7 @@ def run(args: argparse.Namespace) -> int:
     validate_run(args.run)
     if args.id < 0:
         raise InputError(f"--id must be >= 0, got {args.id}")
-    if args.policy:
-        resolve_decider(args.policy)  # fail fast, before joining
+    decider = resolve_decider(args.policy) if args.policy else None  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
     user = password = None
     cred_file = args.credentials or os.environ.get(ENV_CREDENTIALS) or None
@@ -54,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
         rec = BackgroundRecorder(RobotRecorder(RecordingOptions(
             run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url), args.id))
-    node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy,
+    node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password))
     try:
         return asyncio.run(_run_cancellable(node.run()))
