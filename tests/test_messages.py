@@ -558,3 +558,22 @@ def test_key_validation() -> None:
             validate_robot_id(bad)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="unknown robot key kind"):
         Keys("a").robot_key("nope", 1)
+
+
+@pytest.mark.parametrize("tag", sorted(SAMPLES))
+def test_trusted_construction_equals_the_checked_one(tag: str) -> None:
+    msg = SAMPLES[tag]
+    fields = {n: getattr(msg, n) for n, _ in type(msg)._CODECS}
+    fast = type(msg).trusted(**fields)
+    assert fast == msg and encode(fast) == encode(msg)
+    assert decode(encode(fast)) == msg
+
+
+def test_trusted_construction_fills_defaults_and_refuses_wrong_fields() -> None:
+    d = m.Datagram.trusted(src=1, dst=-1, seq=2, tick=3, kind="state", body=b"x")
+    assert (d.hops, d.rx_tick) == (0, -1)
+    assert d == m.Datagram(src=1, dst=-1, seq=2, tick=3, kind="state", body=b"x")
+    with pytest.raises(MessageError, match=r"missing fields \['body'\]"):
+        m.Datagram.trusted(src=1, dst=-1, seq=2, tick=3, kind="state")
+    with pytest.raises(MessageError, match=r"unexpected fields \['colour'\]"):
+        m.Datagram.trusted(src=1, dst=-1, seq=2, tick=3, kind="state", body=b"x", colour=1)
