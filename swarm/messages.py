@@ -262,7 +262,9 @@ class Cells(Codec):
         arr = np.frombuffer(raw, dtype="<i4").astype(np.int32, copy=False).reshape(n, 2)
         if arr.flags.writeable:  # big-endian host: astype copied
             arr.flags.writeable = False
-        return self.check(arr, where)
+        if arr.min() < 0:  # the count and the dtype are right by construction
+            raise _fail(where, "cell coordinates must be >= 0")
+        return arr
 
     def equal(self, a: Any, b: Any) -> bool:
         return bool(np.array_equal(a, b))
@@ -471,8 +473,8 @@ def _to_map(msg: Message) -> dict[str, Any]:
 def _from_map(cls: type[M], m: Any, where: str, skip: frozenset[str] = frozenset()) -> M:
     if type(m) is not dict:
         raise _fail(where, f"expected a map of {cls.__name__} fields")
-    names = {n for n, _ in cls._CODECS}
-    present = set(m) - skip
+    names = cls._NAMES
+    present = m.keys() - skip
     if present != names:
         missing = sorted(names - present)
         extra = sorted(map(str, present - names))

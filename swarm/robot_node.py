@@ -74,6 +74,14 @@ class WorldLost(RuntimeError):
     pass
 
 
+def _inside(cells: np.ndarray, shape: tuple[int, int]) -> bool:
+    """Every (row, col) of ``cells`` (non-negative, as decoded) lies inside ``shape``."""
+    if not len(cells):
+        return True
+    top = cells.max(axis=0)
+    return bool(top[0] < shape[0] and top[1] < shape[1])
+
+
 @dataclass(frozen=True)
 class RobotOptions:
     robot: int
@@ -164,8 +172,7 @@ class RobotNode:
                 cells = np.asarray(msg.cells, np.int32)
                 codes = codes_array(msg.codes, len(cells), "tick_obs.codes")
                 alive = alive_array(msg.alive, self.n, "tick_obs.alive")
-                h, w = self.mem.belief.shape
-                if len(cells) and (cells[:, 0].max() >= h or cells[:, 1].max() >= w):
+                if not _inside(cells, self.mem.belief.shape):
                     raise MessageError("tick_obs: cells outside the map")
             except MessageError as exc:
                 self.counters.inc("dropped_malformed")
@@ -191,14 +198,16 @@ class RobotNode:
         # every FULL_EVERY ticks, so that deltas lost on a lossy radio are made good
         full = bool(peers - self.prev_peers) or msg.tick % FULL_EVERY == 0
         self.prev_peers = peers
-        body = RadioState(
-            tick=msg.tick, robot=self.id, path=mem.remaining().astype(np.int32), cells=cells,
+        # our own messages, from values we hold in their normal types: no need to check them
+        body = RadioState.trusted(
+            tick=msg.tick, robot=self.id, path=mem.remaining(), cells=cells,
             codes=codes_bytes(codes), full=pack_belief(mem.belief) if full else b"",
         )
         self.tx_seq += 1
-        self.tx_held.append(Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=msg.tick, kind="state", body=encode(body)))
+        self.tx_held.append(Datagram.trusted(src=self.id, dst=-1, seq=self.tx_seq, tick=msg.tick, kind="state",
+                                             body=encode(body)))
         if msg.flush or len(self.tx_held) >= TX_BATCH_MAX:
-            pub_tx.put(encode(TxBatch(robot=self.id, datagrams=tuple(self.tx_held))))
+            pub_tx.put(encode(TxBatch.trusted(robot=self.id, datagrams=tuple(self.tx_held))))
             self.tx_held = []
             self.counters.inc("sent")
 
@@ -233,10 +242,8 @@ class RobotNode:
             if d.kind == "state":
                 b = decode(d.body, RadioState)
                 codes = codes_array(b.codes, len(b.cells), "radio_state.codes")
-                h, w = mem.belief.shape
-                for arr in (b.cells, b.path):
-                    if len(arr) and (arr[:, 0].max() >= h or arr[:, 1].max() >= w):
-                        raise MessageError("radio_state: cells outside the map")
+                if not (_inside(b.cells, mem.belief.shape) and _inside(b.path, mem.belief.shape)):
+                    raise MessageError("radio_state: cells outside the map")
                 if len(b.path) == 0:
                     raise MessageError("radio_state: empty path")
                 if b.full:

@@ -498,7 +498,14 @@ class WorldNode:
         return [int(i) for i in np.nonzero(self.st.alive)[0] if int(i) in self.live]
 
     async def _decisions(self, tick: int) -> None:
-        for i in [int(i) for i in np.nonzero(self.st.due & self.st.alive)[0]]:
+        due = [int(i) for i in np.nonzero(self.st.due & self.st.alive)[0] if int(i) in self.live]
+        # every robot that is to decide gets what it holds now at once, and digests it while
+        # the robots before it decide; its DecideReq then carries only their plans
+        for i in due:
+            if self.pending[i]:
+                self._send_rx(i, self.pending[i], tick)
+                self.pending[i] = []
+        for i in due:
             if i not in self.live:
                 continue
             self.decide_seq[i] += 1
