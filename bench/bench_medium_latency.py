@@ -38,6 +38,7 @@ import numpy as np
 import zenoh
 
 REPO = Path(__file__).resolve().parents[1]
+EXPRESS = os.environ.get("BENCH_EXPRESS", "0") == "1"  # the runtime's publishers are not express
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
@@ -105,7 +106,7 @@ async def _receiver(ep: str, n: int, idle_s: float, key: str) -> None:
 
 def _sender(ep: str, n: int, interval_ms: float, key: str, pad: int, cc: str) -> None:
     with open_session(client_config([ep])) as s:
-        pub = declare_publisher(s, key, congestion=cc, express=True)  # type: ignore[arg-type]
+        pub = declare_publisher(s, key, congestion=cc, express=EXPRESS)  # type: ignore[arg-type]
         if not asyncio.run(wait_matching(pub, 10.0)):
             raise SystemExit("sender: nobody subscribed to " + key)
         time.sleep(0.2)
@@ -134,7 +135,7 @@ async def _forward(session: zenoh.Session, proc_ns: list[int], cc: str) -> None:
     medium = Medium(MediumConfig(), np.random.default_rng(0))
     hops = bfs_hops(np.array([[False, True], [True, False]]))
     pubs = {
-        r: declare_publisher(session, KEYS.rx(r), congestion=cc, express=True)  # type: ignore[arg-type]
+        r: declare_publisher(session, KEYS.rx(r), congestion=cc, express=EXPRESS)  # type: ignore[arg-type]
         for r in (0, 1)
     }
     counters = m.Counters()

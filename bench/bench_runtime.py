@@ -46,8 +46,24 @@ def _hwm_kb(pid: int) -> int:
     return int(m.group(1)) if m else 0
 
 
-def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False) -> dict:
-    ep = f"tcp/127.0.0.1:{free_port()}"
+def _wait_listening(port: int, timeout: float = 60.0) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.01)
+    raise RuntimeError(f"nothing listens on port {port}")
+
+
+def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, world_first: bool = False) -> dict:
+    """One lockstep run. ``world_first``: start the robots only once the world's router
+    listens, so their time to ready is their own (imports, session, join, policy) rather
+    than the world's start-up (map generation) that they wait for when all start at once."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
     out = tmp / f"m-{seed}-{n}.json"
     t0 = time.perf_counter()
     world = subprocess.Popen(
@@ -55,6 +71,8 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False) -
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
          *(["--save", str(tmp / f"w-{seed}-{n}.rrd")] if record else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    if world_first:
+        _wait_listening(port)
     robots, logs, starts = [], [], []
     for i in range(n):
         log = open(tmp / f"r{seed}-{n}-{i}.log", "w")  # noqa: SIM115
@@ -105,16 +123,22 @@ def main() -> None:
             for seed in range(a.seeds):
                 ip = in_process(seed, n, a.policy)
                 di = distributed(seed, n, a.policy, tmp)
-                assert ip["ticks"] == di["ticks"] and ip["decisions"] == di["decisions"], (ip, di)
+                wf = distributed(seed, n, a.policy, tmp, world_first=True)
+                for d in (di, wf):
+                    assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], **di,
-                             "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"]})
+                             "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
+                             "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
+                             "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"])})
                 print(rows[-1], flush=True)
     summary = {}
     for n in (5, 8):
         rs = [r for r in rows if r["robots"] == n]
         summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
-                      ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median")}
+                      ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
+                       "ready_world_first_s_median")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
+        summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
            "rows": rows, "summary": summary}
@@ -122,12 +146,16 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     md = [f"# Runtime benchmark ({res['date']}, {res['cpus']} cpus, followers: {a.policy}, {a.seeds} seeds)", "",
-          "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready median / max s |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready, all start at once: median / max s | ready, world up first: median / max s |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['episode_s']:.2f} | {s['total_s']:.2f} | {s['ratio_episode']:.2f} | "
-                  f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} |")
+                  f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
+                  f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
     md += ["", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
+           "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
+           "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
+           "together once the world's router listens. Both on this machine's cores, N robots starting at the same time.",
            "Targets: ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

@@ -141,11 +141,12 @@ def _base_config(
     _insert(cfg, "connect/endpoints", _endpoints("connect", connect))
     if connect_timeout_ms is not None:
         _insert(cfg, "connect/timeout_ms", connect_timeout_ms)
-        # retry every 100 ms .. 1 s (Zenoh's default starts at 1 s and doubles)
+        # retry every 50 ms, backing off to 250 ms (Zenoh's default starts at 1 s and
+        # doubles): a robot started with its router joins at most ~250 ms after it is up
         _insert(
             cfg,
             "connect/retry",
-            {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
+            {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5},
         )
     _insert(cfg, "transport/link/tx/lease", lease_ms)
     # no shared-memory transport: on one host it maps two 16 MB segments into every
