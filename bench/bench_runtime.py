@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import re
 import statistics
 import subprocess
@@ -110,6 +111,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
     ap.add_argument("--out", default="reports/bench_runtime")
+    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     ap.add_argument("--recording", action="store_true",
                     help="instead: the distributed std run with Rerun recording on vs off, side by side")
     a = ap.parse_args()
@@ -158,6 +160,14 @@ def main() -> None:
            "together once the world's router listens. Both on this machine's cores, N robots starting at the same time.",
            "Targets: ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
+    section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
+               f"> {res['date']} · {platform.machine()} {platform.processor() or ''}, {res['cpus']} cores · "
+               f"file `{out.with_suffix('.md')}`", ""] + md[2:]
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import rewrite_section
+
+    rewrite_section(Path(a.benchmarks), "\n".join(section), name=f"bench_runtime {out.name}")
     print("\n".join(md))
 
 

@@ -1134,15 +1134,16 @@ def _doc(title: str, prov: Provenance, intro: str, table: str, notes: Sequence[s
     return "\n".join(parts).rstrip() + "\n"
 
 
-def rewrite_section(path: Path, section: str) -> None:
-    """Replace (or append) the generated section of ``path``; keep everything else."""
+def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -> None:
+    """Replace (or append) the section that ``name`` generates in ``path``; keep everything else."""
+    begin, end = f"<!-- BEGIN {name} (generated; edits here are overwritten) -->", f"<!-- END {name} -->"
     old = (
         path.read_text()
         if path.is_file()
         else "# Benchmarks\n\nGenerated sections are rewritten by the command named in them.\n"
     )
-    block = f"{SECTION_BEGIN}\n{section.rstrip()}\n{SECTION_END}"
-    pat = re.compile(re.escape(SECTION_BEGIN) + r".*?" + re.escape(SECTION_END), re.S)
+    block = f"{begin}\n{section.rstrip()}\n{end}"
+    pat = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
     new = (
         pat.sub(lambda _m: block, old, count=1)
         if pat.search(old)
