@@ -1,0 +1,101 @@
+"""The world node's radio bookkeeping without processes: what arrives on a robot's ``tx``
+key is checked against the key it came on, routed datagrams are held in lockstep and handed
+over on time, and a decision request carries what its robot has not had yet."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.config import RunConfig
+from swarm import world_node as wn
+from swarm.messages import Datagram, RxBatch, decode, encode
+from swarm.protocol import RX_FLUSH_TICKS, TxBatch
+from swarm.transport import RawSample
+from worldsim import engine
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(payload)
+
+
+def _node(n: int = 3) -> wn.WorldNode:
+    node = wn.WorldNode(RunConfig(episode=EpisodeConfig(n_robots=n)), make_map("std", seed=0), wn.WorldOptions(run="u"))
+    node.pubs = {"obs": [_Pub() for _ in range(n)], "rx": [_Pub() for _ in range(n)]}
+    node.st = engine.reset(node.world, node.starts)
+    return node
+
+
+def _dgram(src: int, tick: int, seq: int = 1) -> Datagram:
+    return Datagram(src=src, dst=-1, seq=seq, tick=tick, kind="state", body=b"s")
+
+
+def _sample(node: wn.WorldNode, robot: int, payload: bytes) -> RawSample:
+    return RawSample(node.keys.tx(robot), payload)
+
+
+def test_a_tx_batch_is_taken_per_datagram_and_only_from_its_own_key() -> None:
+    node = _node()
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0), _dgram(1, 1, 2))))))
+    assert set(node.inbox.states) == {(0, 1), (1, 1)}
+    # a batch that names another robot than its key, and a datagram from someone else inside one
+    node._on_tx(_sample(node, 2, encode(TxBatch(robot=1, datagrams=(_dgram(1, 2),)))))
+    node._on_tx(_sample(node, 2, encode(TxBatch(robot=2, datagrams=(_dgram(2, 2), _dgram(0, 2))))))
+    assert set(node.inbox.states) == {(0, 1), (1, 1), (2, 2)}
+    assert node.counters["dropped_unexpected"] == 2
+
+
+def test_lockstep_holds_routed_datagrams_until_they_are_rx_flush_ticks_old() -> None:
+    node = _node()
+    node._send_tick()  # tick 0: the comm graph of the start, everyone in range
+    node._route([_dgram(1, 0)], 0)
+    assert node.pending[0] and node.pending[2] and not node.pending[1]
+    assert all(not p.sent for p in node.pubs["rx"])
+    node._flush_pending(RX_FLUSH_TICKS - 1)
+    assert all(not p.sent for p in node.pubs["rx"])
+    node._flush_pending(RX_FLUSH_TICKS)
+    for j in (0, 2):
+        (payload,) = node.pubs["rx"][j].sent
+        batch = decode(payload, RxBatch)
+        assert [(d.src, d.hops, d.rx_tick) for d in batch.datagrams] == [(1, 1, 0)]
+    assert not node.pubs["rx"][1].sent
+    assert list(node.rx_seq) == [1, 0, 1]
+    assert not any(node.pending.values())
+
+
+def test_the_end_of_an_episode_hands_everything_over() -> None:
+    node = _node()
+    node._send_tick()
+    node._route([_dgram(2, 0)], 0)
+    node._flush_pending(0, every=True)
+    assert [len(p.sent) for p in node.pubs["rx"]] == [1, 1, 0]
+
+
+def test_realtime_delivers_at_once_and_only_what_carries_data() -> None:
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    node._send_tick()
+    node._route([_dgram(0, 0)], 0)
+    assert [len(p.sent) for p in node.pubs["rx"]] == [0, 1, 1]
+    assert not any(node.pending.values())
+    node._route([], 0)
+    assert [len(p.sent) for p in node.pubs["rx"]] == [0, 1, 1]
+
+
+def test_the_obs_flag_tells_robots_when_to_send_their_held_states() -> None:
+    from swarm.protocol import TickObs
+
+    node = _node()
+    node._send_tick(flush=False)
+    node._send_tick(flush=True)
+    flags = [[decode(b, TickObs).flush for b in p.sent] for p in node.pubs["obs"]]
+    assert flags == [[False, True]] * 3
+    assert np.all(node.hops_at[0] >= 0)
