@@ -163,7 +163,7 @@ def main() -> None:
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
                f"> {res['date']} · {platform.machine()} {platform.processor() or ''}, {res['cpus']} cores · "
-               f"file `{out.with_suffix('.md')}`", ""] + md[2:]
+               f"file `{out.with_suffix('.md')}`", "", *md[2:]]
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from paper import rewrite_section
 

@@ -37,8 +37,6 @@ import numpy as np
 
 from swarm.messages import (
     BODY,
-    Datagram,
-    MessageList,
     BOOL,
     CELL,
     CELLS,
@@ -48,9 +46,11 @@ from swarm.messages import (
     SEQ,
     TEXT,
     TICK,
+    Datagram,
     Int,
     Message,
     MessageError,
+    MessageList,
     Str,
     register,
 )

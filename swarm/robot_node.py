@@ -34,9 +34,9 @@ from swarm.messages import (
     encode,
 )
 from swarm.protocol import (
+    TX_BATCH_MAX,
     DecideReq,
     Plan,
-    TX_BATCH_MAX,
     RadioPlan,
     RadioState,
     TickObs,

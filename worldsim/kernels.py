@@ -130,7 +130,8 @@ def warm_up() -> None:
     from worldsim.comm import line_of_sight
     from worldsim.config import SensorConfig
     from worldsim.grid import distance_field, extract_path
-    from worldsim.sensing import ray_table, scan_into as scan
+    from worldsim.sensing import ray_table
+    from worldsim.sensing import scan_into as scan
 
     p = np.ones((6, 6), bool)
     d = distance_field(p, np.array([[1, 1]]))
