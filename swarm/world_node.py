@@ -48,6 +48,7 @@ from worldsim.comm import adjacency, hops
 from worldsim.decision import Candidates, Decision
 from worldsim.metrics import EpisodeMetrics
 from worldsim.runner import Trajectory, episode_metrics
+from worldsim.sensing import ray_table, scan_into
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +117,14 @@ class WorldNode:
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
         self._metrics_at = -1e9
+        h, w = self.world.occupied.shape
+        self.told = np.zeros((self.n, h, w), np.uint8)
+        """What each robot's own lidar has told it (its TickObs cells so far). A robot's TickObs
+        carries what its scan sees that is not in here: new to the robot itself, whatever the
+        engine's model of its belief has heard by radio. The two differ once a datagram is
+        lost for good (a robot dies before its last state goes out): the engine shared those
+        cells, the robots never got them, and a robot must still see a wall it walks into."""
+        self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.pending_goto: tuple[int, int] | None = None
@@ -311,6 +320,7 @@ class WorldNode:
                 self.st = st = engine.revive(st, self.world, i)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
                 self.pending[i] = []
+                self.told[i] = 0  # a new process knows nothing yet
                 self._event(st.tick, f"robot {i} rejoined")
                 log.warning("robot %d rejoined at tick %d", i, st.tick)
             if st.alive[i] and i not in self.live:
@@ -328,7 +338,8 @@ class WorldNode:
         hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
         self.hops_at[st.tick] = hm
         self.hops_at.pop(st.tick - 4097, None)  # ticks only grow: keep the last 4096
-        nc = st.new_cells
+        who = np.nonzero(st.alive)[0]
+        nc = scan_into(self.world.occupied, self.told, self._team_scratch, st.pos, ray_table(self.world.cfg.sensor), who)
         alive = st.alive.astype(np.uint8).tobytes()
         for i in np.nonzero(st.alive)[0]:
             rows = nc[nc[:, 0] == i]

@@ -99,3 +99,26 @@ def test_the_obs_flag_tells_robots_when_to_send_their_held_states() -> None:
     flags = [[decode(b, TickObs).flush for b in p.sent] for p in node.pubs["obs"]]
     assert flags == [[False, True]] * 3
     assert np.all(node.hops_at[0] >= 0)
+
+
+def test_a_robot_is_told_what_its_lidar_sees_even_if_the_engine_thinks_it_heard_it() -> None:
+    """A peer that dies before its last radio state goes out leaves cells the engine shared
+    and the robots never got. The engine's model of robot 0's belief then knows them; robot 0
+    itself must still be told what its own lidar sees, or it plans through walls it cannot
+    know about and is blocked again and again."""
+    from swarm.protocol import TickObs
+    from worldsim.grid import FREE, OCCUPIED
+
+    node = _node()
+    node.st.beliefs[0] = np.where(node.world.occupied, OCCUPIED, FREE)  # "heard" everything
+    node._send_tick()
+    obs = decode(node.pubs["obs"][0].sent[-1], TickObs)
+    assert len(obs.cells) > 0
+    seen = {tuple(c) for c in obs.cells.tolist()}
+    assert tuple(int(v) for v in node.st.pos[0]) in seen
+    codes = np.frombuffer(obs.codes, np.uint8)
+    truth = np.where(node.world.occupied[obs.cells[:, 0], obs.cells[:, 1]], OCCUPIED, FREE)
+    np.testing.assert_array_equal(codes, truth)
+    # what it was told is not told again
+    node._send_tick()
+    assert len(decode(node.pubs["obs"][0].sent[-1], TickObs).cells) == 0
