@@ -93,3 +93,22 @@ def test_the_c_kernels_refuse_short_buffers() -> None:
     with pytest.raises(ValueError, match="unreachable"):
         d = np.full((3, 3), -1, np.int32)
         _ckernels.extract(d, np.ones((3, 3), bool), 3, 3, 1, 1, np.empty((1, 2), np.int32))
+
+
+@both
+def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
+    from swarm.deciders import resolve_decider
+    from worldsim.config import EpisodeConfig
+    from worldsim.maps import make_map
+    from worldsim.runner import run_episode
+
+    runs = {}
+    for which in ("c", "numba"):
+        monkeypatch.setattr(kernels, "backend", lambda which=which: which)
+        g = make_map("random", size=40, seed=3)
+        r = run_episode(g, EpisodeConfig(n_robots=3, max_ticks=400), resolve_decider("greedy-conn"), seed=3, record=True)
+        runs[which] = (r.metrics.ticks, r.metrics.decisions, np.array(r.trajectory.pos), r.trajectory.decisions)
+    c, n = runs["c"], runs["numba"]
+    assert c[:2] == n[:2] and c[3] == n[3]
+    np.testing.assert_array_equal(c[2], n[2])
+    assert c[0] > 10 and c[1] > 3
