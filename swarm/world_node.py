@@ -111,6 +111,8 @@ class WorldNode:
         self.inbox = _Inbox()
         self.changed = asyncio.Event()
         self.live: set[int] = set()
+        self.incarnation = np.zeros(self.n, np.int64)  # liveliness tokens seen per robot
+        self._applied_incarnation = np.zeros(self.n, np.int64)
         self.lost: list[tuple[int, int]] = []  # (tick, robot)
         self.lost_wall: list[float] = []  # time.time() when each loss was noticed
         self.rx_seq = np.zeros(self.n, np.int64)
@@ -223,6 +225,7 @@ class WorldNode:
             return
         if sample.kind == "put":
             self.live.add(rid)
+            self.incarnation[rid] += 1  # a new process, even if the old one's loss was missed
         elif rid in self.live:
             self.live.discard(rid)
             self.lost_wall.append(time.time())
@@ -313,9 +316,22 @@ class WorldNode:
 
     # --- per tick ---------------------------------------------------------------------
 
-    def _apply_liveliness(self) -> None:
+    def _apply_liveliness(self) -> set[int]:
+        """Apply losses and rejoins to the engine; returns the robots whose process changed
+        (lost, rejoined, or replaced by a new process between two ticks)."""
         st = self.st
+        changed = set()
         for i in range(self.n):
+            if st.alive[i] and i in self.live and self._applied_incarnation[i] not in (0, self.incarnation[i]):
+                # its token went and came back before a tick noticed: a new process all the same
+                self.st = st = engine.kill(st, self.world, i)
+                self.lost.append((st.tick, i))
+                self._event(st.tick, f"robot {i} lost", "WARN")
+                log.warning("robot %d was replaced by a new process at tick %d", i, st.tick)
+            if i in self.live:
+                if self._applied_incarnation[i] not in (0, self.incarnation[i]):
+                    changed.add(i)
+                self._applied_incarnation[i] = self.incarnation[i]
             if not st.alive[i] and i in self.live:
                 self.st = st = engine.revive(st, self.world, i)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
@@ -328,10 +344,12 @@ class WorldNode:
                 self.lost.append((st.tick, i))
                 self._event(st.tick, f"robot {i} lost", "WARN")
                 log.warning("robot %d lost at tick %d", i, st.tick)
+                changed.add(i)
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)
             self._event(st.tick, f"leader goto row {self.pending_goto[0]} col {self.pending_goto[1]}")
             self.pending_goto = None
+        return changed
 
     def _send_tick(self, decide_mask: np.ndarray | None = None, flush: bool = True) -> None:
         st = self.st
@@ -566,7 +584,8 @@ class WorldNode:
         next_t = time.monotonic()
         while True:
             goal_before = self.st.external_goal
-            self._apply_liveliness()
+            for i in self._apply_liveliness():
+                asked.pop(i, None)  # a lost or new process holds no request of ours
             if self.st.external_goal != goal_before:
                 asked.pop(self.world.leader, None)  # ask the leader again, with the new goal
             st = self.st

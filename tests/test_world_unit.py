@@ -122,3 +122,28 @@ def test_a_robot_is_told_what_its_lidar_sees_even_if_the_engine_thinks_it_heard_
     # what it was told is not told again
     node._send_tick()
     assert len(decode(node.pubs["obs"][0].sent[-1], TickObs).cells) == 0
+
+
+def _token(node: wn.WorldNode, robot: int, kind: str) -> RawSample:
+    return RawSample(node.keys.alive(robot), b"", kind)
+
+
+def test_liveliness_reports_lost_rejoined_and_replaced_processes() -> None:
+    """The realtime loop forgets its pending request to a robot whose process changed; a
+    restarted process that never got that request would otherwise never be asked again."""
+    node = _node()
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    assert node._apply_liveliness() == set()  # the team coming up is no change
+    node._on_alive(_token(node, 2, "delete"))
+    assert node._apply_liveliness() == {2} and not node.st.alive[2]
+    node._on_alive(_token(node, 2, "put"))
+    assert node._apply_liveliness() == {2} and node.st.alive[2]
+    assert node._apply_liveliness() == set()
+    # gone and back between two ticks: still a new process (lost, then rejoined)
+    node._on_alive(_token(node, 1, "delete"))
+    node._on_alive(_token(node, 1, "put"))
+    assert node._apply_liveliness() == {1} and node.st.alive[1]
+    texts = [e["text"] for e in node.events]
+    assert texts.count("robot 1 lost") == 1 and texts.count("robot 1 rejoined") == 1
+    assert texts.count("robot 2 lost") == 1 and texts.count("robot 2 rejoined") == 1
