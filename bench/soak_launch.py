@@ -33,10 +33,15 @@ def alive(pid: int) -> bool:
 
 
 def port_free(endpoint: str) -> bool:
+    """Nothing listens on the port any more: a new server can listen there at once. With
+    SO_REUSEADDR, as Zenoh's listener binds: connections the router closed itself stay in
+    TIME_WAIT for a minute, which is TCP, not a leak; a listener left behind still fails."""
     host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, int(port)))
+            s.listen()
             return True
         except OSError:
             return False
