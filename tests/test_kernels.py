@@ -112,3 +112,18 @@ def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
     assert c[:2] == n[:2] and c[3] == n[3]
     np.testing.assert_array_equal(c[2], n[2])
     assert c[0] > 10 and c[1] > 3
+
+
+def test_the_c_wrappers_take_any_int_dtype_and_refuse_wrong_outputs() -> None:
+    if "c" not in kernels.available():
+        pytest.skip("the C kernels are not built here")
+    passable = np.ones((5, 6), bool)
+    d32 = kernels.bfs(passable, np.array([[1, 1]], np.int32), -1, which="c")
+    d64 = kernels.bfs(passable.astype(np.uint8), np.array([[1, 1]], np.int64), -1, which="c")
+    np.testing.assert_array_equal(d32, d64)
+    np.testing.assert_array_equal(kernels.los_pairs(np.zeros((5, 6), bool), np.array([[0, 0], [4, 5]], np.int32), which="c"),
+                                  np.ones((2, 2), bool))
+    table = ray_table(SensorConfig(range=2.0, n_rays=8))
+    with pytest.raises(ValueError, match="beliefs must be a C-ordered uint8"):
+        kernels.scan_into(np.zeros((6, 6), bool), np.zeros((1, 6, 6), np.int16), np.zeros((6, 6), np.uint8),
+                          np.array([[2, 2]]), table.offsets, table.lengths, np.array([0]), np.zeros((40, 4), np.int32), which="c")

@@ -58,6 +58,11 @@ def available() -> list[str]:
     return out
 
 
+def _as(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as a C-ordered array of ``dtype`` (no copy when it already is one)."""
+    return np.ascontiguousarray(a, dtype)
+
+
 def _c():
     from worldsim import _ckernels
 
@@ -76,7 +81,8 @@ def bfs(passable: np.ndarray, sources: np.ndarray, max_dist: int, which: str | N
         return _nb()._bfs(passable, sources, max_dist)
     h, w = passable.shape
     dist = np.empty((h, w), np.int32)
-    _c().bfs(passable, h, w, sources, len(sources), int(max_dist), dist)
+    src = _as(sources, np.int32).reshape(-1, 2)
+    _c().bfs(_as(passable, np.bool_), h, w, src, len(src), int(max_dist), dist)
     return dist
 
 
@@ -86,7 +92,7 @@ def extract(dist: np.ndarray, passable: np.ndarray, gr: int, gc: int, which: str
         return _nb()._extract(dist, passable, gr, gc)
     h, w = dist.shape
     path = np.empty((int(dist[gr, gc]) + 1, 2), np.int32)
-    _c().extract(np.ascontiguousarray(dist, np.int32), passable, h, w, gr, gc, path)
+    _c().extract(_as(dist, np.int32), _as(passable, np.bool_), h, w, gr, gc, path)
     return path
 
 
@@ -97,7 +103,7 @@ def los_pairs(occupied: np.ndarray, pos: np.ndarray, which: str | None = None) -
     h, w = occupied.shape
     n = len(pos)
     out = np.empty((n, n), np.bool_)
-    _c().los_pairs(occupied, h, w, pos, n, out)
+    _c().los_pairs(_as(occupied, np.bool_), h, w, _as(pos, np.int64).reshape(-1, 2), n, out)
     return out
 
 
@@ -118,11 +124,14 @@ def scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out, which: s
         return int(_nb()._scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out))
     h, w = occupied.shape
     n_rays, n_steps = offsets.shape[:2]
-    if not (beliefs.flags.c_contiguous and team.flags.c_contiguous and beliefs.dtype == np.uint8
-            and team.dtype == np.uint8 and beliefs.shape[1:] == (h, w) and team.shape == (h, w)):
-        raise ValueError("scan_into: beliefs (n, H, W) and team (H, W) must be C-ordered uint8 of the map's shape")
-    return _c().scan_into(occupied, h, w, beliefs, beliefs.shape[0], team, pos, offsets, n_rays, n_steps,
-                          lengths, who, len(who), out, len(out))
+    # beliefs, team and out are written in place: they must already be what C reads
+    for name, a, dt, shape in (("beliefs", beliefs, np.uint8, (beliefs.shape[0], h, w)), ("team", team, np.uint8, (h, w)),
+                               ("out", out, np.int32, (len(out), 4))):
+        if not (a.flags.c_contiguous and a.dtype == dt and a.shape == shape):
+            raise ValueError(f"scan_into: {name} must be a C-ordered {np.dtype(dt)} array of shape {shape}")
+    who = _as(who, np.int64)
+    return _c().scan_into(_as(occupied, np.bool_), h, w, beliefs, beliefs.shape[0], team, _as(pos, np.int64),
+                          _as(offsets, np.int32), n_rays, n_steps, _as(lengths, np.int64), who, len(who), out, len(out))
 
 
 def warm_up() -> None:
