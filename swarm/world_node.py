@@ -316,6 +316,13 @@ class WorldNode:
 
     # --- per tick ---------------------------------------------------------------------
 
+    def _lose(self, i: int, why: str) -> engine.WorldState:
+        self.st = engine.kill(self.st, self.world, i)
+        self.lost.append((self.st.tick, i))
+        self._event(self.st.tick, f"robot {i} lost", "WARN")
+        log.warning("robot %d %s at tick %d", i, why, self.st.tick)
+        return self.st
+
     def _apply_liveliness(self) -> set[int]:
         """Apply losses and rejoins to the engine; returns the robots whose process changed
         (lost, rejoined, or replaced by a new process between two ticks)."""
@@ -324,10 +331,7 @@ class WorldNode:
         for i in range(self.n):
             if st.alive[i] and i in self.live and self._applied_incarnation[i] not in (0, self.incarnation[i]):
                 # its token went and came back before a tick noticed: a new process all the same
-                self.st = st = engine.kill(st, self.world, i)
-                self.lost.append((st.tick, i))
-                self._event(st.tick, f"robot {i} lost", "WARN")
-                log.warning("robot %d was replaced by a new process at tick %d", i, st.tick)
+                st = self._lose(i, "was replaced by a new process")
             if i in self.live:
                 if self._applied_incarnation[i] not in (0, self.incarnation[i]):
                     changed.add(i)
@@ -340,10 +344,7 @@ class WorldNode:
                 self._event(st.tick, f"robot {i} rejoined")
                 log.warning("robot %d rejoined at tick %d", i, st.tick)
             if st.alive[i] and i not in self.live:
-                self.st = st = engine.kill(st, self.world, i)
-                self.lost.append((st.tick, i))
-                self._event(st.tick, f"robot {i} lost", "WARN")
-                log.warning("robot %d lost at tick %d", i, st.tick)
+                st = self._lose(i, "lost")
                 changed.add(i)
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)

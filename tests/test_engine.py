@@ -328,7 +328,6 @@ def test_kill_removes_a_robot_from_the_graph() -> None:
         s = decide_due(s, world, deciders, rngs, lambda _s, d: seen.append(d.robot))
         s = engine.step(s, world)
     assert seen and set(seen) <= {0, 2}, "the living robots decided, the dead one never did"
-    assert 1 not in seen
     assert s.pos[1].tolist() == [7, 6]
     assert s.heard_tick[0, 1] == st.tick < s.tick
     assert not engine.knowledge(s, world, 0).view.alive[1]
