@@ -94,6 +94,7 @@ class DecideReq(Message):
     goal_row: Annotated[int, OPT_COORD]  # a human's goal for the leader, -1 if none
     goal_col: Annotated[int, OPT_COORD]
     rx: Annotated[tuple[Datagram, ...], MessageList(Datagram)] = ()  # routed since the last RxBatch
+    held: Annotated[int, TICK] = 0  # ticks in a row the motion guard has held the robot
 
 
 @register

@@ -280,7 +280,7 @@ class RobotNode:
                 self._hear(d)
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
             # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
-            kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal)
+            kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal, req.held)
             digest = knowledge_digest(kn)
             if self.decider is not None and getattr(self.decider, "slow", False):
                 d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)

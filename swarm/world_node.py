@@ -543,7 +543,8 @@ class WorldNode:
             goal = self.st.external_goal if i == self.world.leader else None
             rx, self.pending[i] = tuple(self.pending[i]), []
             req = DecideReq(tick=tick, robot=i, seq=seq, rx_seq=int(self.rx_seq[i]),
-                            goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1], rx=rx)
+                            goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1], rx=rx,
+                            held=int(self.st.held[i]))
             self.pubs["obs"][i].put(encode(req))
             alive = lambda i=i: [i] if i in self.live else []  # noqa: E731
             got = await self._await(
@@ -606,7 +607,8 @@ class WorldNode:
             for i in np.nonzero(decide)[0]:
                 goal = self.st.external_goal if i == self.world.leader else None
                 req = DecideReq(tick=self.st.tick, robot=int(i), seq=asked[int(i)], rx_seq=0,
-                                goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1])
+                                goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1],
+                                held=int(self.st.held[i]))
                 self.pubs["obs"][int(i)].put(encode(req))
             self._publish_metrics()
             if self.st.done:

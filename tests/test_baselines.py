@@ -190,8 +190,14 @@ def test_shield_and_expert_on_random_scenes(seed: int) -> None:
             assert d.idle and d.reason == "no candidate"
             continue
         ctx = spy.ctx
-        assert not d.idle
         logits = expert_logits(ctx)
+        if spec != "expert" and not ctx.team_connected_along.any() and ctx.hold_connected_along:
+            # nothing keeps the team but staying does: the shield stays (an idle decision)
+            assert d.idle and d.reason == "no admissible candidate"
+            assert (d.path == kn.pos).all()
+            assert np.isneginf(spy.scores_seen).all()
+            continue
+        assert not d.idle
         if spec == "expert":
             assert (logits <= 0).all()
             assert (logits[ctx.leader_connected] == 0).all()
@@ -220,10 +226,11 @@ def test_random_scenes_exercise_both_shield_branches() -> None:
         decide(kn, cfg, spy, np.random.default_rng(seed))
         if spy.ctx is not None:
             ok = spy.ctx.team_connected_along
-            branches.add("kept" if ok.any() else "fallback")
+            hold = spy.ctx.hold_connected_along
+            branches.add("kept" if ok.any() else ("hold" if hold else "fallback"))
             if ok.any() and not ok.all():
                 branches.add("masked")
-    assert branches == {"kept", "fallback", "masked"}
+    assert branches == {"kept", "hold", "fallback", "masked"}
 
 
 def test_connected_along_includes_the_start_and_the_arrival() -> None:

@@ -46,7 +46,7 @@ def payloads(rng: random.Random, n: int):
         elif kind == 3:
             yield msgpack.packb({"v": 99, "t": "clock", "tick": 1, "phase": "x", "done": False})
         elif kind == 4:
-            yield msgpack.packb({"v": 2, "t": "tick_obs", "tick": "one", "robot": True})
+            yield msgpack.packb({"v": 3, "t": "tick_obs", "tick": "one", "robot": True})
         elif kind == 5:
             yield rng.choice(valid)  # a valid message of a type this key does not take
         elif kind == 6:  # a tick_obs with inconsistent fields (codes for 2 cells, alive for 1 robot)

@@ -252,7 +252,7 @@ def test_not_bytes() -> None:
     assert decode(memoryview(encode(SAMPLES["ack"]))) == SAMPLES["ack"]
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, "2", True, 2.0, None])
+@pytest.mark.parametrize("version", [0, 1, 2, 4, "3", True, 3.0, None])
 def test_wrong_version(version: Any) -> None:
     env = _envelope(SAMPLES["clock"])
     env["v"] = version

@@ -117,6 +117,8 @@ class Shield:
         if ok.any():
             inner = np.asarray(self.inner.scores(ctx), np.float64)
             return np.where(ok, inner, -np.inf)
+        if ctx.hold_connected_along:
+            return np.full(len(ctx.cands), -np.inf)  # no candidate: stay (an idle decision)
         return expert_logits(ctx)
 
 

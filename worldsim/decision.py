@@ -8,7 +8,7 @@ goal (or to a human's goal); a follower asks its :class:`Decider` to score the c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Protocol, runtime_checkable
 
@@ -29,6 +29,10 @@ from worldsim.prediction import (
 ALONG_HORIZON = 128
 """Connectivity on the way is checked for at most this many ticks ahead."""
 
+LEADER_REPLAN = 60
+"""A leader the motion guard has held this many ticks in a row (and every as many ticks
+after) re-decides, taking the nearest frontier goal the team can follow."""
+
 
 @dataclass(frozen=True)
 class Knowledge:
@@ -40,6 +44,7 @@ class Knowledge:
     belief: np.ndarray  # (H, W) uint8, the robot's own belief
     view: TeamView  # the team as this robot knows it now
     external_goal: tuple[int, int] | None = None  # a human's goal (leader only)
+    held: int = 0  # ticks in a row the motion guard has held the robot (pacing)
 
     @property
     def pos(self) -> np.ndarray:
@@ -106,23 +111,52 @@ class DecisionContext:
         return [extract_path(self.dist, passable, c) for c in self.cands.cells]
 
     @cached_property
-    def team_connected_along(self) -> np.ndarray:
-        """(K,) bool: the predicted graph stays connected at every tick until arrival
-        (checked up to ALONG_HORIZON ticks ahead)."""
-        if len(self.cands) == 0:
-            return np.zeros(0, bool)
-        horizon = int(min(self.cands.dist.max(), ALONG_HORIZON))
-        traj = predict_trajectories(self.knowledge.view, self.robot, self.self_paths, horizon, self.knowledge.belief.shape)
-        occ = self.knowledge.belief == OCCUPIED
-        alive = self.knowledge.view.alive
-        if self.cfg.comm.model == "los":
-            adj = adjacency(traj, self.cfg.comm, occ, alive)
-        else:
-            adj = adjacency(traj, self.cfg.comm, None, alive)
+    def guarded_view(self) -> TeamView:
+        """The team view the on-the-way check uses. Under ``pacing = "leader"`` the leader
+        moves only where the team stays connected with it parked there (the motion guard's
+        look-ahead), so a follower plans against the leader parked at its cell: a plan that
+        keeps the team connected so stays safe however far the leader is let go."""
+        view = self.knowledge.view
+        lead = self.leader
+        if self.cfg.pacing != "leader" or self.robot == lead:
+            return view
+        paths = list(view.paths)
+        paths[lead] = view.pos[lead : lead + 1]
+        return TeamView(view.pos, tuple(paths), view.age, view.alive)
+
+    def _along(self, self_paths: list[np.ndarray], arrive: np.ndarray) -> np.ndarray:
+        """(K,) bool: with the robot on each of ``self_paths`` (arriving after ``arrive``
+        ticks), the predicted graph stays connected at every tick until the robot and every
+        other robot have reached the ends of their plans (up to ALONG_HORIZON ticks ahead)."""
+        kn = self.knowledge
+        view = self.guarded_view
+        alive = view.alive
+        others = [len(p) - 1 for j, p in enumerate(view.paths) if alive[j] and j != self.robot]
+        rest = max(others, default=0)
+        window = np.minimum(np.maximum(arrive, rest), ALONG_HORIZON)
+        horizon = int(window.max())
+        traj = predict_trajectories(view, self.robot, self_paths, horizon, kn.belief.shape)
+        occ = kn.belief == OCCUPIED
+        adj = adjacency(traj, self.cfg.comm, occ if self.cfg.comm.model == "los" else None, alive)
         reach = reachability(adj)  # (K, T+1, n, n)
         ok_t = reach[:, :, self.robot, :][:, :, alive].all(axis=-1)  # (K, T+1)
-        valid = np.arange(horizon + 1)[None, :] <= np.minimum(self.cands.dist, horizon)[:, None]
+        valid = np.arange(horizon + 1)[None, :] <= window[:, None]
         return (ok_t | ~valid).all(axis=1)
+
+    @cached_property
+    def team_connected_along(self) -> np.ndarray:
+        """(K,) bool: the predicted graph stays connected at every tick on the way to each
+        candidate and until the others' plans end (see :meth:`_along`)."""
+        if len(self.cands) == 0:
+            return np.zeros(0, bool)
+        return self._along(self.self_paths, self.cands.dist.astype(np.int64))
+
+    @cached_property
+    def hold_connected_along(self) -> bool:
+        """Whether staying where the robot is keeps the predicted graph connected until the
+        others' plans end: the shield's safe move when no candidate keeps it."""
+        here = self.knowledge.pos.astype(np.int32)[None]
+        return bool(self._along([here], np.zeros(1, np.int64))[0])
 
     @cached_property
     def leader_connected(self) -> np.ndarray:
@@ -242,6 +276,12 @@ def decide(kn: Knowledge, cfg: EpisodeConfig, decider: Decider | None, rng: np.r
     if isinstance(ctx, Decision):
         return ctx
     if kn.robot == kn.leader:
+        if kn.held >= LEADER_REPLAN:
+            # the team cannot follow the leader's goal: the nearest goal it can follow, or wait
+            ok = np.nonzero(ctx.team_connected_along)[0]
+            if len(ok) == 0:
+                return _idle(kn, cfg, ctx.cands, "team cannot follow")
+            return replace(finish(ctx, int(ok[0])), reason="replan: team cannot follow")
         return finish(ctx, 0)
     if decider is None:
         raise ValueError("a follower needs a Decider")

@@ -23,14 +23,15 @@ import numpy as np
 
 from worldsim.comm import adjacency, components, is_connected
 from worldsim.config import EpisodeConfig
-from worldsim.decision import Decision, Knowledge
+from worldsim.decision import ALONG_HORIZON, LEADER_REPLAN, Decision, Knowledge
 from worldsim.goals import frontier_mask
 from worldsim.grid import FREE, distance_field
 from worldsim.prediction import TeamView
 from worldsim.sensing import ray_table, scan_into
 
 PACING_MAX_WAIT = 60
-"""The paced leader moves on anyway after waiting this many ticks in a row."""
+"""With the team already split, the paced leader waits at most this many ticks in a row for
+the others to come back, then moves on."""
 SQRT2 = float(np.sqrt(2.0))
 
 
@@ -188,7 +189,16 @@ def _connected(world: World, pos: np.ndarray, alive: np.ndarray) -> bool:
 
 
 def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
-    """(n,) bool robots that wait this tick rather than break the comm graph (pacing)."""
+    """(n,) bool robots that wait this tick rather than break the comm graph (pacing).
+
+    A connected team is never split by a paced robot: the leader waits as long as it has to
+    (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`). Under ``"leader"``
+    the leader steps only where the followers' committed plans keep the team connected with
+    it parked on its next cell (:func:`_parked_safe`), so followers that plan against a
+    parked leader (the shield) never split the team either. Under ``"all"`` moves are let
+    through one by one while the graph holds, leader first, then robots by id, in passes
+    until no more can go. A split team:
+    the leader waits up to PACING_MAX_WAIT ticks for the others to come back."""
     mode = world.cfg.pacing
     n = len(nxt)
     held = np.zeros(n, bool)
@@ -196,30 +206,56 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     moving = (nxt != st.pos).any(axis=1)
     if mode == "off" or not moving.any():
         return held
-    lead_may_wait = bool(moving[lead]) and st.held[lead] < PACING_MAX_WAIT
     if not st.connected:
-        # a split team: the leader waits for the others to come back (bounded)
-        held[lead] = lead_may_wait
+        held[lead] = bool(moving[lead]) and st.held[lead] < PACING_MAX_WAIT
+        return held
+    if mode == "leader":
+        held[lead] = bool(moving[lead]) and not _parked_safe(st, world, nxt)
         return held
     if _connected(world, nxt, st.alive):
         return held
-    if mode == "leader":
-        held[lead] = lead_may_wait
-        return held
-    # 'all': let moves through one by one while the graph holds, leader first, then
-    # robots by id; a leader that has waited PACING_MAX_WAIT ticks moves anyway
     trial = st.pos.copy()
-    order = [lead] + [i for i in range(n) if i != lead]
-    for i in order:
-        if not moving[i]:
-            continue
-        t2 = trial.copy()
-        t2[i] = nxt[i]
-        if _connected(world, t2, st.alive) or (i == lead and not lead_may_wait):
-            trial = t2
-        else:
-            held[i] = True
+    waiting = [lead] + [i for i in range(n) if i != lead and moving[i]]
+    if not moving[lead]:
+        waiting.remove(lead)
+    while waiting:  # passes until none more can go: a move let through may unblock another
+        left = []
+        for i in waiting:
+            t2 = trial.copy()
+            t2[i] = nxt[i]
+            if _connected(world, t2, st.alive):
+                trial = t2
+            else:
+                left.append(i)
+        if len(left) == len(waiting):
+            break
+        waiting = left
+    held[waiting] = True
     return held
+
+
+def _parked_safe(st: WorldState, world: World, nxt: np.ndarray) -> bool:
+    """Whether the team stays connected with the leader parked on ``nxt[leader]`` while the
+    followers go on along their committed plans and wait at their ends (up to ALONG_HORIZON
+    ticks ahead), starting with everyone on ``nxt``."""
+    n = len(nxt)
+    lead = world.leader
+    rest = [0]
+    for i in range(n):
+        if i != lead and st.alive[i]:
+            rest.append(len(st.paths[i]) - 1 - int(st.path_idx[i]))
+    horizon = min(max(rest), ALONG_HORIZON)
+    traj = np.repeat(nxt[None].astype(np.float64), horizon + 1, axis=0)
+    for i in range(n):
+        if i == lead or not st.alive[i]:
+            continue
+        stepped = int((nxt[i] != st.pos[i]).any())
+        path = st.paths[i]
+        idx = np.minimum(int(st.path_idx[i]) + stepped + np.arange(horizon + 1), len(path) - 1)
+        traj[1:, i] = path[idx[1:]]
+    occ = world.occupied if world.cfg.comm.model == "los" else None
+    adj = adjacency(traj, world.cfg.comm, occ, st.alive)
+    return bool(np.all(is_connected(adj, st.alive)))
 
 
 def _sense(st: WorldState, world: World, moved: np.ndarray) -> None:
@@ -255,7 +291,8 @@ def _events(st: WorldState, world: World) -> None:
     ):
         st.external_goal = None
     stuck = st.held >= world.cfg.held_replan
-    stuck[world.leader] = False
+    # the leader re-decides when held LEADER_REPLAN ticks in a row, and every as many after
+    stuck[lead] = st.held[lead] > 0 and st.held[lead] % LEADER_REPLAN == 0
     st.due = (st.due | arrived | st.blocked | stuck) & st.alive  # due until it commits
     if st.connected:
         st.connected_ticks += 1
@@ -334,7 +371,7 @@ def knowledge(st: WorldState, world: World, robot: int) -> Knowledge:
     """What ``robot`` knows now: its belief and its (dead-reckoned) view of the team."""
     view = team_view(st.tick, st.heard_tick[robot], st.heard_path[robot], st.alive)
     ext = st.external_goal if robot == world.leader else None
-    return Knowledge(robot, world.leader, st.tick, st.beliefs[robot], view, ext)
+    return Knowledge(robot, world.leader, st.tick, st.beliefs[robot], view, ext, int(st.held[robot]))
 
 
 def knowledge_digest(kn: Knowledge) -> str:
@@ -350,6 +387,7 @@ def knowledge_digest(kn: Knowledge) -> str:
         h.update(np.int32(len(p)).tobytes())
         h.update(np.ascontiguousarray(p, np.int32).tobytes())
     h.update(repr(kn.external_goal).encode())
+    h.update(np.int64(kn.held).tobytes())
     return h.hexdigest()
 
 

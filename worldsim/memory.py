@@ -69,10 +69,10 @@ class RobotMemory:
 
     # --- decisions --------------------------------------------------------------------
 
-    def knowledge(self, tick: int, external_goal: tuple[int, int] | None = None) -> Knowledge:
+    def knowledge(self, tick: int, external_goal: tuple[int, int] | None = None, held: int = 0) -> Knowledge:
         view = team_view(tick, self.heard_tick, self.heard_path, self.alive)
         ext = external_goal if self.robot == self.leader else None
-        return Knowledge(self.robot, self.leader, tick, self.belief, view, ext)
+        return Knowledge(self.robot, self.leader, tick, self.belief, view, ext, held)
 
 
 def pack_belief(belief: np.ndarray) -> bytes:

@@ -1,0 +1,144 @@
+"""The motion guard (``pacing``) and the shield together keep a connected team connected:
+the paced leader waits rather than split the team and re-decides when the team cannot
+follow; ``all`` lets moves through in passes; ``leader`` looks ahead along the followers'
+plans, and the shield plans against a parked leader or stays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worldsim import engine
+from worldsim.baselines import make_decider
+from worldsim.comm import adjacency, is_connected
+from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
+from worldsim.decision import LEADER_REPLAN, DecisionContext, decide
+from worldsim.maps import GridMap
+from worldsim.runner import run_episode
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class _Never:
+    """A follower that admits no candidate: it stays where it is (idle decisions)."""
+
+    name = "never"
+
+    def scores(self, ctx) -> np.ndarray:
+        return np.full(len(ctx.cands), -np.inf)
+
+
+def corridor(length: int = 60) -> GridMap:
+    occ = np.ones((3, length), bool)
+    occ[1, 1:-1] = False
+    return GridMap(occ, (1, 2), name="corridor")
+
+
+@pytest.mark.parametrize("pacing", ["leader", "all"])
+def test_leader_waits_for_a_follower_that_stays_and_replans(pacing: str) -> None:
+    # the only frontier is down the corridor, beyond rho of a follower that never moves: the
+    # leader goes as far as the link allows and waits there; every LEADER_REPLAN ticks it
+    # re-decides and finds no goal the team can follow
+    cfg = EpisodeConfig(
+        n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing=pacing,
+        sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0),
+    )
+    seen: list[tuple[int, str, int]] = []
+    res = run_episode(
+        corridor(), cfg, {1: _Never()}, seed=0, record=True,
+        on_decision=lambda s, d: seen.append((s.tick, d.reason, int(s.held[0]))) if d.robot == 0 else None,
+    )
+    assert res.metrics.comm_ratio == 1.0
+    gaps = [float(np.linalg.norm(p[0] - p[1])) for p in res.trajectory.pos]
+    assert max(gaps) <= 6.0
+    assert max(gaps) >= 5.0, "the leader went as far as the link allows"
+    # it waits LEADER_REPLAN ticks, finds nothing the team can follow and stays put (idle),
+    # then takes its nearest frontier again: two rounds of that fit in the episode
+    replans = [(r, h) for _, r, h in seen if h >= LEADER_REPLAN]
+    assert len(replans) >= 2
+    assert all(r == "team cannot follow" and h == LEADER_REPLAN for r, h in replans)
+    assert res.metrics.done_reason == "tick cap"
+
+
+def _state(cfg: EpisodeConfig, cells: list[tuple[int, int]], plans: list[list[tuple[int, int]]]):
+    occ = np.ones((30, 30), bool)
+    occ[1:-1, 1:-1] = False
+    world = engine.make_world(GridMap(occ, cells[0], name="room"), cfg)
+    st = engine.reset(world, np.array(cells, np.int32))
+    st.paths = [np.array(p, np.int32) for p in plans]
+    st.path_idx = np.zeros(len(cells), np.int32)
+    st.heard_path = [[st.paths[j] for j in range(len(cells))] for _ in cells]
+    st.due[:] = False
+    assert st.connected
+    return world, st
+
+
+def test_all_guard_lets_a_move_through_once_another_makes_room() -> None:
+    # rho 5, robots 0 (10,10), 1 (10,15), 2 (14,12), 3 (5,10). Robot 1's step to (10,16)
+    # splits it off until robot 2 steps to (14,13); robot 3's step to (4,10) splits it off
+    cfg = EpisodeConfig(n_robots=4, pacing="all", comm=CommConfig(rho=5.0))
+    cells = [(10, 10), (10, 15), (14, 12), (5, 10)]
+    plans = [[(10, 10)], [(10, 15), (10, 16)], [(14, 12), (14, 13)], [(5, 10), (4, 10)]]
+    world, st = _state(cfg, cells, plans)
+    nxt = engine._next_cells(st)
+    held = engine._guard(st, world, nxt)
+    assert held.tolist() == [False, False, False, True]
+    moved = nxt.copy()
+    moved[held] = st.pos[held]
+    assert is_connected(adjacency(moved, cfg.comm), np.ones(4, bool))
+
+
+def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:
+    # rho 5: the follower walks away, (10,13) (10,14) (10,15). The leader's step to (10,9)
+    # keeps the next tick connected (4 cells) but not the one after it (6): held. Its step to
+    # (10,11) keeps the whole plan in range: let go.
+    cfg = EpisodeConfig(n_robots=2, pacing="leader", comm=CommConfig(rho=5.0))
+    away = [(10, 12), (10, 13), (10, 14), (10, 15)]
+    for step, want_held in (((10, 9), True), ((10, 11), False)):
+        world, st = _state(cfg, [(10, 10), (10, 12)], [[(10, 10), step], away])
+        nxt = engine._next_cells(st)
+        assert is_connected(adjacency(nxt, cfg.comm), np.ones(2, bool))  # the next tick is fine
+        assert engine._guard(st, world, nxt).tolist() == [want_held, False]
+
+
+def _follower_context(pacing: str) -> DecisionContext:
+    cfg = EpisodeConfig(n_robots=2, pacing=pacing, sensor=SensorConfig(range=4.0, n_rays=120),
+                        comm=CommConfig(rho=6.0))
+    world, st = _state(cfg, [(10, 10), (10, 14)], [[(10, 10), (10, 9), (10, 8), (10, 7)], [(10, 14)]])
+    st.due[1] = True
+    kn = engine.knowledge(st, world, 1)
+    box: list[DecisionContext] = []
+
+    class Spy:
+        name = "spy"
+
+        def scores(self, ctx):
+            box.append(ctx)
+            return make_decider("greedy-conn").scores(ctx)
+
+    decide(kn, cfg, Spy(), np.random.default_rng(0))
+    return box[0]
+
+
+def test_shield_plans_against_a_parked_leader_under_leader_pacing() -> None:
+    lead = _follower_context("leader")
+    free = _follower_context("all")
+    assert len(lead.guarded_view.paths[0]) == 1 and (lead.guarded_view.paths[0][0] == (10, 10)).all()
+    assert len(free.guarded_view.paths[0]) == 4
+    # the leader's walk west makes the far-east candidates unsafe in the prediction of 'all'
+    # but not with the leader parked; staying is safe with the leader parked
+    assert lead.hold_connected_along
+    assert lead.team_connected_along.sum() >= free.team_connected_along.sum()
+    assert not free.hold_connected_along
+
+
+@pytest.mark.parametrize("pacing", ["leader", "all"])
+@pytest.mark.parametrize("spec", ["greedy-conn", "shield:nearest"])
+def test_shielded_team_never_splits_on_generated_maps(pacing: str, spec: str) -> None:
+    from swarm.commands.eval import _episodes
+
+    cfg = EpisodeConfig(n_robots=5, pacing=pacing, max_ticks=1500)
+    for k, (grid, _) in enumerate(_episodes("test", 3, 100)):
+        res = run_episode(grid, cfg, make_decider(spec), seed=k * 1000)
+        assert res.metrics.comm_ratio == 1.0, (k, res.metrics.comm_ratio)
+        assert res.metrics.done_reason == "explored", (k, res.metrics.done_reason)
