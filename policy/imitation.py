@@ -37,7 +37,7 @@ the same definition.
 dataset, held-out ones included), ``loss`` (mean training KL of the last epoch),
 ``agreement`` (top-1 agreement on the held-out states after training; on the training states
 when none are held out), ``eval_return`` / ``eval_comm_ratio`` / ``eval_makespan`` (means over
-the test-map episodes), ``wall_s``; then ``chance`` (of the agreement's states), ``val_loss``,
+the validation-map episodes), ``wall_s``; then ``chance`` (of the agreement's states), ``val_loss``,
 ``loss_init`` (round 0: the untrained net's loss) and ``beta``.
 
 Runs are seeded (numpy per round from ``SeedSequence([seed, round])``, torch likewise) and
@@ -567,7 +567,8 @@ class TrainConfig:
     n_robots: tuple[int, ...] = (3, 4, 5, 6, 8)
     """Team sizes of the training episodes, cycled over episodes."""
     maps: str = "train"
-    """Map split of the training episodes ('train'; evaluation always uses 'test')."""
+    """Map split of the training episodes ('train'; the evaluation that picks the best round
+    always uses 'val', never the benchmarks' 'test')."""
     n_maps: int = 50
     """Maps in the training split (map K has seed K)."""
     map_size: int = 100
@@ -737,7 +738,7 @@ def evaluate_decider(
 def _eval_set(cfg: TrainConfig) -> tuple[list[Any], EpisodeConfig, list[int]]:
     from worldsim.maps import set_map
 
-    maps = [set_map("test", k, cfg.map_size) for k in range(cfg.eval_episodes)]
+    maps = [set_map("val", k, cfg.map_size) for k in range(cfg.eval_episodes)]
     ep = replace(cfg.episode, n_robots=cfg.eval_robots, max_ticks=cfg.eval_max_ticks)
     seeds = [cfg.seed * 1_000_003 + 500_000 + k for k in range(cfg.eval_episodes)]
     return maps, ep, seeds

@@ -163,7 +163,8 @@ class MCTSConfig:
     n_robots: tuple[int, ...] = (3, 4, 5, 6, 8)
     """Team sizes of the training episodes, cycled over episodes."""
     maps: str = "train"
-    """Map split of the training episodes ('train'; evaluation always uses 'test')."""
+    """Map split of the training episodes ('train'; the evaluation that picks the best
+    iteration always uses 'val', never the benchmarks' 'test')."""
     n_maps: int = 50
     """Maps in the training split (map K has seed K)."""
     map_size: int = 100
@@ -755,12 +756,12 @@ class EvalJob:
 
 
 def eval_episode(job: EvalJob) -> dict[str, Any]:
-    """One test-map episode of the greedy policy: return, comm ratio, makespan."""
+    """One validation-map episode of the greedy policy: return, comm ratio, makespan."""
     from worldsim.maps import set_map
 
     net = _net_from(job.net_config, job.state_dict)
     pol = PolicyDecider(_EvalBackend(net, job.spec, path="eval"))
-    return evaluate_decider(pol, [set_map("test", job.map_index, job.map_size)], job.ep, [job.seed])
+    return evaluate_decider(pol, [set_map("val", job.map_index, job.map_size)], job.ep, [job.seed])
 
 
 def _worker_init() -> None:

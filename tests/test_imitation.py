@@ -303,3 +303,10 @@ def test_cli_help_and_bad_input_subprocess(tmp_path: Path) -> None:
             assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
         else:
             assert "usage:" in out, args
+
+
+def test_training_picks_its_best_round_on_validation_maps_never_test_maps() -> None:
+    from policy.imitation import TrainConfig, _eval_set
+
+    maps, _, _ = _eval_set(TrainConfig(eval_episodes=3, map_size=30))
+    assert [g.name for g in maps] == ["val-000", "val-001", "val-002"]

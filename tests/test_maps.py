@@ -322,13 +322,16 @@ def test_office_doors_are_wide_and_all_connected(seed: int, size) -> None:
 def test_map_sets_are_disjoint_and_complete() -> None:
     train = maps.map_set("train")
     test = maps.map_set("test")
-    assert len(train) == 50 and len(test) == 50
-    assert train[7].name == "train-007" and test[0].name == "test-000"
+    val = maps.map_set("val")
+    assert len(train) == 50 and len(test) == 50 and len(val) == 50
+    assert train[7].name == "train-007" and test[0].name == "test-000" and val[3].name == "val-003"
     train_keys = {g.occupied.tobytes() for g in train}
     test_keys = {g.occupied.tobytes() for g in test}
-    assert len(train_keys) == 50 and len(test_keys) == 50
-    assert not train_keys & test_keys
-    assert all(g.shape == (100, 100) for g in train + test)
+    val_keys = {g.occupied.tobytes() for g in val}
+    assert len(train_keys) == 50 and len(test_keys) == 50 and len(val_keys) == 50
+    assert not train_keys & test_keys and not val_keys & test_keys and not val_keys & train_keys
+    assert all(g.shape == (100, 100) for g in train + test + val)
+    np.testing.assert_array_equal(maps.make_map("val:3").occupied, val[3].occupied)
     np.testing.assert_array_equal(maps.make_map("train:7").occupied, train[7].occupied)
     np.testing.assert_array_equal(maps.make_map("test:49").occupied, test[49].occupied)
     assert len(maps.map_set("test", n=3, size=60)) == 3
@@ -369,7 +372,7 @@ def test_make_map_specs() -> None:
         ),
         pytest.param(lambda: maps.maze(16), "fewer than 2x2", id="maze-too-small"),
         pytest.param(lambda: maps.office(100, door=2), "door width", id="door-narrow"),
-        pytest.param(lambda: maps.map_set("val"), "'train' or 'test'", id="bad-split"),  # type: ignore[arg-type]
+        pytest.param(lambda: maps.map_set("dev"), "'train', 'val' or 'test'", id="bad-split"),  # type: ignore[arg-type]
         pytest.param(lambda: maps.map_set("train", n=0), "map set size", id="empty-set"),
     ],
 )

@@ -142,3 +142,28 @@ def test_shielded_team_never_splits_on_generated_maps(pacing: str, spec: str) ->
         res = run_episode(grid, cfg, make_decider(spec), seed=k * 1000)
         assert res.metrics.comm_ratio == 1.0, (k, res.metrics.comm_ratio)
         assert res.metrics.done_reason == "explored", (k, res.metrics.done_reason)
+
+
+def test_a_robot_process_decides_on_the_held_count_the_world_sends() -> None:
+    # the held count travels in DecideReq: a robot's Knowledge carries it, its digest covers
+    # it, and the leader's decision depends on it
+    from swarm.messages import decode, encode
+    from swarm.protocol import DecideReq
+    from worldsim.engine import knowledge_digest
+    from worldsim.memory import RobotMemory
+
+    req = decode(encode(DecideReq(tick=5, robot=0, seq=1, rx_seq=0, goal_row=-1, goal_col=-1, held=LEADER_REPLAN)))
+    assert req.held == LEADER_REPLAN
+    cfg = EpisodeConfig(n_robots=2, pacing="all", sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0))
+    grid = corridor()
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, np.array([(1, 8), (1, 3)], np.int32))  # the follower 5 cells behind
+    mem = RobotMemory(0, 2, 0, st.beliefs[0].shape, st.pos)
+    mem.belief[:] = st.beliefs[0]
+    mem.tick = 0
+    fresh, paced = mem.knowledge(0), mem.knowledge(0, None, req.held)
+    assert paced.held == LEADER_REPLAN and fresh.held == 0
+    assert knowledge_digest(fresh) != knowledge_digest(paced)
+    rng = np.random.default_rng(0)
+    assert decide(fresh, cfg, None, rng).reason == "arrived"  # the nearest frontier, ahead
+    assert decide(paced, cfg, None, rng).reason == "team cannot follow"

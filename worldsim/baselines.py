@@ -98,10 +98,12 @@ class Shield:
     """Connectivity shield around any Decider.
 
     Candidates whose forward prediction splits the team are dropped: on arrival (the
-    paper's prediction, others extrapolated away from the centroid) and on the way there
-    (every tick, others waiting at their paths' ends). If no candidate passes both, those
-    that pass the on-the-way check are kept; if none does, the expert rule picks the
-    candidate needing the least movement to reconnect with the leader."""
+    paper's prediction, others extrapolated away from the centroid) and on the way (every
+    tick until the robot and every other robot have reached the ends of their plans, others
+    waiting there; against a parked leader under leader pacing). If no candidate passes
+    both, those that pass the on-the-way check are kept; if none does, the robot stays where
+    it is when that keeps the team (an idle decision); only a robot that cannot keep it even
+    so gets the expert rule: the candidate needing the least movement to reconnect."""
 
     inner: Decider
     name: str = ""

@@ -42,8 +42,13 @@ MIN_SIDE = 8
 MAX_SIDE = 4096
 """Largest map side in cells."""
 SET_SIZE_MAX = 10_000
-"""Seeds per map set: train map K uses seed K, test map K uses seed TEST_SEED_OFFSET + K."""
+"""Seeds per map set: train map K uses seed K, test map K uses seed TEST_SEED_OFFSET + K,
+validation map K seed VAL_SEED_OFFSET + K."""
 TEST_SEED_OFFSET = 10_000
+VAL_SEED_OFFSET = 20_000
+SPLITS = ("train", "val", "test")
+"""Map sets: ``train`` for training episodes, ``val`` for choosing among training rounds
+and iterations, ``test`` only for the benchmarks."""
 ROS_FREE = 254
 ROS_OCCUPIED = 0
 ROS_UNKNOWN = 205
@@ -543,19 +548,20 @@ def _corridor_doors(
             occ[q : q + door, at] = False
 
 
-def map_set(split: Literal["train", "test"], n: int = 50, size: int = 100) -> list[GridMap]:
+def map_set(split: Literal["train", "val", "test"], n: int = 50, size: int = 100) -> list[GridMap]:
     """The paper's protocol: ``n`` random-obstacle maps per split; train map K has seed K,
-    test map K seed 10000 + K, so the two sets never share a seed. Names ``train-007``."""
+    test map K seed 10000 + K, validation map K seed 20000 + K, so no two sets share a
+    seed. Names ``train-007``."""
     n = _check_int(n, 1, SET_SIZE_MAX, "map set size")
     return [set_map(split, k, size) for k in range(n)]
 
 
-def set_map(split: Literal["train", "test"], k: int, size: int = 100) -> GridMap:
+def set_map(split: Literal["train", "val", "test"], k: int, size: int = 100) -> GridMap:
     """The ``k``-th map of a map set (see :func:`map_set`)."""
-    if split not in ("train", "test"):
-        raise InputError(f"map set must be 'train' or 'test', got {split!r}")
+    if split not in SPLITS:
+        raise InputError(f"map set must be 'train', 'val' or 'test', got {split!r}")
     k = _check_int(k, 0, SET_SIZE_MAX - 1, f"{split} map index")
-    seed = k if split == "train" else TEST_SEED_OFFSET + k
+    seed = {"train": 0, "val": VAL_SEED_OFFSET, "test": TEST_SEED_OFFSET}[split] + k
     return random_obstacles(size, seed, name=f"{split}-{k:03d}")
 
 
@@ -573,11 +579,11 @@ def describe_generators() -> list[tuple[str, str]]:
 
 
 def _spec_names() -> str:
-    return f"{', '.join(GENERATORS)}, std, floorplan, train:K, test:K (K in 0..{SET_SIZE_MAX - 1}) or a PNG/PGM/YAML/NPY file path"
+    return f"{', '.join(GENERATORS)}, std, floorplan, train:K, val:K, test:K (K in 0..{SET_SIZE_MAX - 1}) or a PNG/PGM/YAML/NPY file path"
 
 
 def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None) -> GridMap:
-    """A map from a spec: a generator name, ``std``, ``train:K``/``test:K``, ``floorplan``
+    """A map from a spec: a generator name, ``std``, ``train:K``/``val:K``/``test:K``, ``floorplan``
     or a file path. ``size`` (default 100) applies to generators and map sets only."""
     if not isinstance(spec, str | os.PathLike):
         raise InputError(
@@ -593,7 +599,7 @@ def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None
             )
         return random_obstacles(100, seed, name=f"std-s{_check_seed(seed)}")
     split, sep, index = text.partition(":")
-    if sep and split in ("train", "test"):
+    if sep and split in SPLITS:
         if not index.isdigit():
             raise InputError(
                 f"map spec {text!r} needs an index, e.g. {split}:7 (0..{SET_SIZE_MAX - 1})"

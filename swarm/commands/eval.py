@@ -4,7 +4,7 @@ swarm eval --policy runs/imitate/policy.pt [--envs test] [--robots 5] [--episode
            [--shield] [--json out.json]
 
 ``--policy`` is a .pt/.pth/.onnx policy or a baseline name (greedy-conn, expert, nearest,
-hungarian, shield:NAME). ``--envs`` is a map set (test / train: map K of the set, seed K) or
+hungarian, shield:NAME). ``--envs`` is a map set (test / val / train: map K of the set) or
 any map spec (std, random, maze, office, a file; episode K then uses seed K). The table has one
 row per episode (map, ticks, comm ratio, coverage, max distance, decisions, return) plus mean
 and std rows; ``--json`` writes the same numbers.
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--envs",
         default="test",
         metavar="SET|SPEC",
-        help="test or train (map sets), or a map spec such as std/random/maze/office/a file (default test)",
+        help="test, val or train (map sets), or a map spec such as std/random/maze/office/a file (default test)",
     )
     parser.add_argument("--robots", type=int, default=5, metavar="N", help="team size (default 5)")
     parser.add_argument(
@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _episodes(envs: str, n: int, size: int | None):
     from worldsim import maps
 
-    if envs in ("test", "train"):
+    if envs in ("test", "train", "val"):
         return [(maps.set_map(envs, k, 100 if size is None else size), k) for k in range(n)]
     return [(maps.make_map(envs, seed=k, size=size), k) for k in range(n)]
 

@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser(
         "imitate",
         help="imitation of the expert with DAgger",
-        description="Behaviour cloning of the expert, then DAgger rounds; evaluates on test maps each round.",
+        description="Behaviour cloning of the expert, then DAgger rounds; evaluates on validation (val) maps each round.",
     )
     p.add_argument(
         "--robots",
@@ -138,7 +138,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--eval-episodes",
         type=int,
         default=None,
-        help="test-map episodes per round (default 5; quick 2)",
+        help="validation-map episodes per round (default 5; quick 2)",
     )
     p.add_argument(
         "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
@@ -273,7 +273,7 @@ def _add_mcts(sub: Any) -> None:
             "Improve a follower policy with MCTS lookahead (AlphaZero style): episodes with the "
             "current policy, a search at chosen follower decisions (PUCT, expansion to --depth "
             "decisions, policy rollouts of --rollout ticks, the paper's reward), training on the "
-            "searches' targets, evaluation on test maps each iteration."
+            "searches' targets, evaluation on validation (val) maps each iteration."
         ),
     )
     m.add_argument(
@@ -376,7 +376,7 @@ def _add_mcts(sub: Any) -> None:
         "--eval-episodes",
         type=int,
         default=None,
-        help="test-map episodes per iteration (default 5; quick 4)",
+        help="validation-map episodes per iteration (default 5; quick 4)",
     )
     m.add_argument(
         "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
