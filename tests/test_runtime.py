@@ -24,18 +24,40 @@ def _team(procs: Procs, run: str, ep: str, n: int, world_args: list[str], robot_
         procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep, *(robot_args or {}).get(i, []))
 
 
-def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path):
+# the second case: a short comm range where the paced leader is held LEADER_REPLAN ticks
+# and re-decides (the held count travels in DecideReq)
+PACED = ["--map", "random", "--size", "40", "--seed", "1", "--robots", "3", "--max-ticks", "400", "--rho", "8",
+         "--sensor-range", "6", "--pacing", "all", "--decider", "greedy-conn"]
+
+
+@pytest.mark.parametrize(
+    ("args", "seed", "extra"),
+    [
+        pytest.param(SMALL, 2, {}, id="small"),
+        pytest.param(PACED, 1, {"rho": 8.0, "sensor": 6.0}, id="leader-replans"),
+    ],
+)
+def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extra):
+    from worldsim.config import CommConfig, SensorConfig
+
     out, traj = tmp_path / "m.json", tmp_path / "t.npz"
     with Procs(tmp_path) as procs:
-        _team(procs, "lock1", endpoint(), 3, [*SMALL, "--json", str(out), "--trajectory", str(traj)])
+        _team(procs, "lock1", endpoint(), 3, [*args, "--json", str(out), "--trajectory", str(traj)])
         assert procs.wait("world", 90) == 0, procs.log("world")
         for i in range(3):
             assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
     dist = read_json(out)
     got = np.load(traj)
-    grid = make_map("random", seed=2, size=40)
+    grid = make_map("random", seed=seed, size=40)
     cfg = EpisodeConfig(n_robots=3, max_ticks=400)
-    ref = run_episode(grid, cfg, make_decider("greedy-conn"), seed=2, record=True)
+    if extra:
+        cfg = EpisodeConfig(n_robots=3, max_ticks=400, pacing="all", comm=CommConfig(rho=extra["rho"]),
+                            sensor=SensorConfig(range=extra["sensor"]))
+    replans: list[str] = []
+    ref = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed, record=True,
+                      on_decision=lambda s, d: replans.append(d.reason) if d.robot == 0 and s.held[0] > 0 else None)
+    if extra:
+        assert replans == ["team cannot follow"], "the case must make the paced leader re-decide"
     want = ref.trajectory.as_arrays()
     ticks = len(want["pos"])
     assert ticks > 30, "the episode must be long enough to compare"
