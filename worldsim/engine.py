@@ -31,7 +31,8 @@ from worldsim.sensing import ray_table, scan_into
 
 PACING_MAX_WAIT = 60
 """With the team already split, the paced leader waits at most this many ticks in a row for
-the others to come back, then moves on."""
+the others to come back, then moves on; under ``"all"``, a team none of whose robots has
+moved for this many ticks is deadlocked, and the first in line moves anyway."""
 SQRT2 = float(np.sqrt(2.0))
 
 
@@ -191,13 +192,14 @@ def _connected(world: World, pos: np.ndarray, alive: np.ndarray) -> bool:
 def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     """(n,) bool robots that wait this tick rather than break the comm graph (pacing).
 
-    A connected team is never split by a paced robot: the leader waits as long as it has to
-    (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`). Under ``"leader"``
+    A paced robot splits a connected team only in a deadlock (below): the leader waits as
+    long as it has to (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`). Under ``"leader"``
     the leader steps only where the followers' committed plans keep the team connected with
     it parked on its next cell (:func:`_parked_safe`), so followers that plan against a
     parked leader (the shield) never split the team either. Under ``"all"`` moves are let
     through one by one while the graph holds, leader first, then robots by id, in passes
-    until no more can go. A split team:
+    until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) the first
+    in line goes anyway. A split team:
     the leader waits up to PACING_MAX_WAIT ticks for the others to come back."""
     mode = world.cfg.pacing
     n = len(nxt)
@@ -230,6 +232,11 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         if len(left) == len(waiting):
             break
         waiting = left
+    if waiting and len(waiting) == int(moving.sum()) and int(st.held[waiting].min()) >= PACING_MAX_WAIT:
+        # deadlock: no robot has moved for PACING_MAX_WAIT ticks (deciders that keep choosing
+        # goals the team cannot reach together; the shield does not). The first in line,
+        # the leader if it wants to move, goes anyway.
+        waiting = waiting[1:]
     held[waiting] = True
     return held
 
