@@ -13,6 +13,7 @@ from worldsim.baselines import make_decider
 from worldsim.comm import adjacency, is_connected
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
 from worldsim.decision import LEADER_REPLAN, DecisionContext, decide
+from worldsim.engine import PACING_MAX_WAIT
 from worldsim.maps import GridMap
 from worldsim.runner import run_episode
 
@@ -88,6 +89,18 @@ def test_all_guard_lets_a_move_through_once_another_makes_room() -> None:
     assert is_connected(adjacency(moved, cfg.comm), np.ones(4, bool))
 
 
+def test_all_guard_breaks_a_deadlock_after_pacing_max_wait_ticks() -> None:
+    # rho 5: the leader walks west, the follower east; either step splits the pair, so both
+    # wait; once neither has moved for PACING_MAX_WAIT ticks, the leader (first in line) goes
+    cfg = EpisodeConfig(n_robots=2, pacing="all", comm=CommConfig(rho=5.0))
+    world, st = _state(cfg, [(10, 10), (10, 15)], [[(10, 10), (10, 9)], [(10, 15), (10, 16)]])
+    nxt = engine._next_cells(st)
+    w = PACING_MAX_WAIT
+    for waited, want in (([0, 0], [True, True]), ([w - 1, w], [True, True]), ([w, w], [False, True])):
+        st.held = np.array(waited, np.int32)
+        assert engine._guard(st, world, nxt).tolist() == want, waited
+
+
 def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:
     # rho 5: the follower walks away, (10,13) (10,14) (10,15). The leader's step to (10,9)
     # keeps the next tick connected (4 cells) but not the one after it (6): held. Its step to
@@ -134,7 +147,9 @@ def test_shield_plans_against_a_parked_leader_under_leader_pacing() -> None:
 
 @pytest.mark.parametrize("pacing", ["leader", "all"])
 @pytest.mark.parametrize("spec", ["greedy-conn", "shield:nearest"])
-def test_shielded_team_never_splits_on_generated_maps(pacing: str, spec: str) -> None:
+def test_shielded_team_stays_connected_on_generated_maps(pacing: str, spec: str) -> None:
+    # under 'leader' this holds by construction; under 'all' only a deadlock would split the
+    # team, and none happens on these maps
     from swarm.commands.eval import _episodes
 
     cfg = EpisodeConfig(n_robots=5, pacing=pacing, max_ticks=1500)
