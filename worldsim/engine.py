@@ -193,14 +193,14 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     """(n,) bool robots that wait this tick rather than break the comm graph (pacing).
 
     A paced robot splits a connected team only in a deadlock (below): the leader waits as
-    long as it has to (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`). Under ``"leader"``
-    the leader steps only where the followers' committed plans keep the team connected with
+    long as it has to (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`).
+    Under ``"leader"`` the leader steps only where the followers' committed plans keep the team connected with
     it parked on its next cell (:func:`_parked_safe`), so followers that plan against a
     parked leader (the shield) never split the team either. Under ``"all"`` moves are let
     through one by one while the graph holds, leader first, then robots by id, in passes
     until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) the first
-    in line goes anyway. A split team:
-    the leader waits up to PACING_MAX_WAIT ticks for the others to come back."""
+    in line goes anyway. A split team: the leader waits up to PACING_MAX_WAIT ticks for the
+    others to come back."""
     mode = world.cfg.pacing
     n = len(nxt)
     held = np.zeros(n, bool)
@@ -217,9 +217,7 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     if _connected(world, nxt, st.alive):
         return held
     trial = st.pos.copy()
-    waiting = [lead] + [i for i in range(n) if i != lead and moving[i]]
-    if not moving[lead]:
-        waiting.remove(lead)
+    waiting = [i for i in [lead] + [j for j in range(n) if j != lead] if moving[i]]
     while waiting:  # passes until none more can go: a move let through may unblock another
         left = []
         for i in waiting:
