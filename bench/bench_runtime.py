@@ -26,16 +26,34 @@ from swarm.deciders import resolve_decider
 from swarm.transport import free_port
 from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map
+from worldsim import runner
 from worldsim.runner import run_episode
 
 
 def in_process(seed: int, n: int, spec: str) -> dict:
+    """One in-process episode; ``decide_s``: its time in the decision code (``runner.decide``,
+    wrapped here for the count: the robots time the same call)."""
     grid = make_map("std", seed=seed)
     cfg = EpisodeConfig(n_robots=n)
     deciders = {i: resolve_decider(spec) for i in range(1, n)}
-    t = time.perf_counter()
-    r = run_episode(grid, cfg, deciders, seed=seed)
-    return {"wall_s": time.perf_counter() - t, "ticks": r.metrics.ticks, "decisions": r.metrics.decisions}
+    spent = [0.0]
+    plain = runner.decide
+
+    def timed(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return plain(*a, **k)
+        finally:
+            spent[0] += time.perf_counter() - t0
+
+    runner.decide = timed
+    try:
+        t = time.perf_counter()
+        r = run_episode(grid, cfg, deciders, seed=seed)
+        wall = time.perf_counter() - t
+    finally:
+        runner.decide = plain
+    return {"wall_s": wall, "ticks": r.metrics.ticks, "decisions": r.metrics.decisions, "decide_s": spent[0]}
 
 
 def _hwm_kb(pid: int) -> int:
@@ -91,17 +109,21 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     total = time.perf_counter() - t0
     for r in robots:
         r.wait(timeout=30)
-    ready = []
+    ready, decide_s = [], 0.0
     for i, log in enumerate(logs):
         log.close()
-        m = re.search(r"ready at ([0-9.]+)", (tmp / f"r{seed}-{n}-{i}.log").read_text())
+        txt = (tmp / f"r{seed}-{n}-{i}.log").read_text()
+        m = re.search(r"ready at ([0-9.]+)", txt)
         if m:
             ready.append(float(m.group(1)) - starts[i])
+        m = re.search(r"decisions, ([0-9.]+) s in the decision code", txt)
+        decide_s += float(m.group(1)) if m else float("nan")
     d = json.loads(out.read_text())
     return {
         "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
         "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
-        "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
+        "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
+        "robots_decide_s": decide_s, "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
         "ready_s_max": max(ready) if ready else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
 
@@ -128,7 +150,7 @@ def main() -> None:
                 wf = distributed(seed, n, a.policy, tmp, world_first=True)
                 for d in (di, wf):
                     assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
-                rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], **di,
+                rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
                              "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"])})
@@ -138,7 +160,8 @@ def main() -> None:
         rs = [r for r in rows if r["robots"] == n]
         summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
-                       "ready_world_first_s_median")}
+                       "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
+                       "waited_decisions_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
@@ -154,7 +177,18 @@ def main() -> None:
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['episode_s']:.2f} | {s['total_s']:.2f} | {s['ratio_episode']:.2f} | "
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
-    md += ["", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
+    md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, s in summary.items():
+        own = s["episode_s"] - s["waited_states_s"] - s["waited_decisions_s"]
+        md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
+                  f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} |")
+    md += ["", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
+           "the same tick, so the world waits for each decision in turn, and before a decision tick it waits for every",
+           "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
+           "decision code + one round trip and the robot's message work per decision.",
+           "", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
            "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
            "together once the world's router listens. Both on this machine's cores, N robots starting at the same time.",

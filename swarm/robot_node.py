@@ -118,6 +118,8 @@ class RobotNode:
         self.policy_spec = ""
         self.decider = None
         self.last_decision = None
+        self.decide_s = 0.0
+        """Seconds spent in ``decide`` (candidates, policy, path) over all decisions."""
         self.inject_delay = float(os.environ.get("SWARM_INJECT_DECISION_DELAY", "0") or 0)
 
     # --- setup ------------------------------------------------------------------------
@@ -282,10 +284,12 @@ class RobotNode:
             # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
             kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal, req.held)
             digest = knowledge_digest(kn)
+            t0 = time.perf_counter()
             if self.decider is not None and getattr(self.decider, "slow", False):
                 d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)
             else:
                 d = decide(kn, self.cfg, self.decider, self.rng)
+            self.decide_s += time.perf_counter() - t0
             if self.inject_delay > 0:  # fault injection for tests: a robot slow to decide
                 await asyncio.sleep(self.inject_delay)
             self.last_decision = d
@@ -402,6 +406,8 @@ class RobotNode:
                     s.close()
                 status_q.close()
                 policy_q.close()
+        log.info("robot %d: %d decisions, %.3f s in the decision code", self.id, self.counters["decisions"],
+                 self.decide_s)
         if self.world_lost:
             log.error("robot %d: the world node is gone; holding position and exiting", self.id)
             return EXIT_WORLD_LOST

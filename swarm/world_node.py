@@ -133,6 +133,10 @@ class WorldNode:
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
+        self._t_done: float | None = None
+        self.waited = {"states": 0.0, "decisions": 0.0}
+        """Lockstep: seconds the world spent waiting on the robots, for their radio states
+        before a decision tick and for their decisions (the rest of the episode is its own work)."""
         self.traj = Trajectory()
         m = opts.medium
         ideal = m is None or (m.loss == 0 and m.latency_ticks_per_hop == 0 and m.latency_s_per_hop == 0
@@ -259,12 +263,12 @@ class WorldNode:
                 await self._wait_ready()
                 self.ready_s = time.perf_counter() - t0
                 log.info("all %d robots are up after %.2f s; the episode starts", self.n, self.ready_s)
-                t0 = time.perf_counter()
-                self._t_episode = t0
+                self._t_episode = time.perf_counter()
                 if self.opts.mode == "realtime":
                     await self._realtime()
                 else:
                     await self._lockstep()
+                self._t_done = time.perf_counter()  # the episode ends here, before the teardown
             finally:
                 if self.st is not None:
                     with contextlib.suppress(Exception):
@@ -278,9 +282,7 @@ class WorldNode:
                 info_q.close()
                 token.undeclare()
                 await asyncio.sleep(0.05)  # let the final clock message leave
-        m = self.metrics()
-        m.wall_s = time.perf_counter() - t0
-        return m
+        return self.metrics()
 
     async def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.opts.ready_timeout
@@ -307,7 +309,7 @@ class WorldNode:
         name = getattr(self.grid, "name", "map")
         m = episode_metrics(st, self.world, self.starts, seen0, name, self.cfg.seed, self._decider_name())
         if hasattr(self, "_t_episode"):
-            m.wall_s = time.perf_counter() - self._t_episode
+            m.wall_s = (self._t_done or time.perf_counter()) - self._t_episode
         return m
 
     def _decider_name(self) -> str:
@@ -436,16 +438,21 @@ class WorldNode:
                     self._send_rx(j, items, tick)
                 self.pending[j] = []
 
-    async def _await(self, ready, what: str, robots) -> bool:
-        """Wait until ``ready()``; False if every robot in ``robots()`` died meanwhile."""
+    async def _await(self, ready, what: str, robots, kind: str) -> bool:
+        """Wait until ``ready()``; False if every robot in ``robots()`` died meanwhile. The
+        time spent counts in ``self.waited[kind]``."""
+        t0 = time.perf_counter()
         deadline = time.monotonic() + self.opts.reply_timeout
-        while not ready():
-            if not robots():
-                return False
-            if time.monotonic() > deadline:
-                raise RunFailed(f"no answer from the team for {self.opts.reply_timeout:.0f} s while waiting for {what}")
-            await self._wait(0.05)
-        return True
+        try:
+            while not ready():
+                if not robots():
+                    return False
+                if time.monotonic() > deadline:
+                    raise RunFailed(f"no answer from the team for {self.opts.reply_timeout:.0f} s while waiting for {what}")
+                await self._wait(0.05)
+            return True
+        finally:
+            self.waited[kind] += time.perf_counter() - t0
 
     def _record_tick(self) -> None:
         rec = self.opts.recorder
@@ -498,7 +505,7 @@ class WorldNode:
             self._unrouted.append((tick, [int(i) for i in np.nonzero(self.st.alive)[0]]))
             self._route_arrived()
             if deciding:
-                ok = await self._await(lambda: not self._route_arrived(), f"tick {tick} states", self._alive_ids)
+                ok = await self._await(lambda: not self._route_arrived(), f"tick {tick} states", self._alive_ids, "states")
                 if not ok:
                     raise RunFailed("every robot is lost")
             if self.st.done:
@@ -549,7 +556,7 @@ class WorldNode:
             alive = lambda i=i: [i] if i in self.live else []  # noqa: E731
             got = await self._await(
                 lambda i=i, seq=seq: (i, seq) in self.inbox.plans and (tick, i) in self.inbox.radio_plans,
-                f"robot {i}'s decision", alive,
+                f"robot {i}'s decision", alive, "decisions",
             )
             if not got:
                 continue

@@ -71,6 +71,11 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
         assert m[key] == getattr(r, key), key
     assert dist["counters"]["digest_mismatch"] == 0
     assert dist["counters"]["dropped_malformed"] == 0
+    # the episode's time (teardown excluded) and what of it the world spent waiting on the team
+    waited = dist["waited_s"]
+    assert set(waited) == {"states", "decisions"}
+    assert 0 < waited["decisions"] and 0 <= waited["states"]
+    assert waited["states"] + waited["decisions"] < m["wall_s"]
 
 
 # --- the radio medium enforces the comm graph ----------------------------------------------

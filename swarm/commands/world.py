@@ -149,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
             "counters": node.counters.as_dict(),
             "medium": node.medium.counters.as_dict() if node.medium is not None else None,
             "ready_s": node.ready_s,
+            "waited_s": dict(node.waited),
             "events": node.events[-2000:],
         }
         if args.json:
