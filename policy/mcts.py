@@ -629,10 +629,15 @@ def make_sample(ctx: DecisionContext, target: np.ndarray, future_poses: bool = T
 class SearchingDecider:
     """The episode's follower Decider: returns the policy's scores (the episode follows the
     policy) and, at chosen decisions, runs :func:`search` on the current engine state and
-    keeps a sample. ``state`` must be kept current (see :func:`search_episode`)."""
+    keeps a sample. ``state`` must be kept current (see :func:`search_episode`).
 
-    def __init__(self, policy: PolicyDecider, world: engine.World, rngs, cfg: MCTSConfig) -> None:
+    With ``follow``, it is the search itself that decides: it searches at every decision
+    with two or more admissible candidates and the episode takes the search's best action
+    (the teacher whose values MCTS training distils), keeping no samples."""
+
+    def __init__(self, policy: PolicyDecider, world: engine.World, rngs, cfg: MCTSConfig, follow: bool = False) -> None:
         self.policy, self.world, self.rngs, self.cfg = policy, world, rngs, cfg
+        self.follow = follow
         self.name = policy.name
         self.state: engine.WorldState | None = None
         self.eligible = 0
@@ -641,6 +646,12 @@ class SearchingDecider:
 
     def scores(self, ctx: DecisionContext) -> np.ndarray:
         s = np.asarray(self.policy.scores(ctx), np.float64)
+        if self.follow and len(s) >= 2 and np.isfinite(s).sum() >= 2:
+            res = search(self.state, self.world, self.rngs, ctx, self.policy, self.cfg, s)
+            self.results.append(res)
+            s = s.copy()
+            s[res.best] = np.max(s[np.isfinite(s)]) + 1.0  # the search's choice wins choose()
+            return s
         if len(s) >= 2 and np.isfinite(s).sum() >= 2:
             e = self.eligible
             self.eligible += 1
@@ -702,9 +713,11 @@ def _state_arrays(net: FollowerNet) -> dict[str, np.ndarray]:
     return {k: v.detach().cpu().numpy().copy() for k, v in net.state_dict().items()}
 
 
-def search_episode(job: EpisodeJob, keep_results: bool = False) -> EpisodeOutcome:
+def search_episode(job: EpisodeJob, keep_results: bool = False, follow_search: bool = False) -> EpisodeOutcome:
     """Run one training episode with the job's policy, searching at chosen decisions; the
-    trajectory is the one :func:`worldsim.runner.run_episode` gives with the policy."""
+    trajectory is the one :func:`worldsim.runner.run_episode` gives with the policy.
+    ``follow_search``: the search decides instead, at every follower decision with a choice
+    (:class:`SearchingDecider`'s ``follow``), and no samples are kept."""
     from worldsim.maps import set_map
 
     net = _net_from(job.net_config, job.state_dict)
@@ -713,7 +726,7 @@ def search_episode(job: EpisodeJob, keep_results: bool = False) -> EpisodeOutcom
     world = engine.make_world(grid, job.ep)
     st = engine.reset(world, grid.start_cells(job.ep.n_robots))
     rngs = robot_rngs(job.seed, job.ep.n_robots)
-    searcher = SearchingDecider(policy, world, rngs, job.cfg)
+    searcher = SearchingDecider(policy, world, rngs, job.cfg, follow=follow_search)
     tracker = RewardTracker(job.ep.n_robots, job.ep.sensor.area, world.leader)
     deciders = {i: searcher for i in range(1, job.ep.n_robots)}
 

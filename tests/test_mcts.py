@@ -252,6 +252,39 @@ def test_search_leaves_state_and_streams_untouched_and_spans_followers() -> None
     np.testing.assert_array_equal(again.target, res.target)
 
 
+def test_following_decider_takes_the_search_choice_at_every_decision() -> None:
+    """The teacher mode (``follow``): each decision with a choice is searched, the episode
+    takes the search's best candidate, and no samples are kept."""
+    from policy.mcts import SearchingDecider
+    from worldsim.decision import choose
+
+    st, world, rngs, ctx, policy = _first_decisions()
+    cfg = MCTSConfig(expand_max_depth=2, rollout_limit=12, mcts_iteration_num=12, searches_per_episode=1)
+    teacher = SearchingDecider(policy, world, rngs, cfg, follow=True)
+    teacher.state = st
+    plain = np.asarray(policy.scores(ctx), np.float64)
+    for _ in range(2):  # past searches_per_episode: following searches every time
+        got = teacher.scores(ctx)
+        res = teacher.results[-1]
+        assert choose(got) == res.best
+        finite = np.isfinite(plain)
+        assert np.array_equal(np.isfinite(got), finite)  # admissibility unchanged
+        others = finite.copy()
+        others[res.best] = False
+        np.testing.assert_array_equal(got[others], plain[others])
+    assert len(teacher.results) == 2 and teacher.samples == []
+
+
+def test_episode_following_the_search_is_deterministic() -> None:
+    cfg = _job_cfg()
+    job = episode_jobs(cfg, 1, _net(), feature_spec(True))[0]
+    a = search_episode(job, follow_search=True, keep_results=True)
+    b = search_episode(job, follow_search=True, keep_results=True)
+    assert a.searches > cfg.searches_per_episode  # not capped like the training searches
+    assert a.samples == [] and (a.ticks, a.ret) == (b.ticks, b.ret)
+    assert [r.best for r in a.results] == [r.best for r in b.results]
+
+
 def _job_cfg(**kw) -> MCTSConfig:
     base = {
         "init": "unused.pt",
