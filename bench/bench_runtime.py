@@ -109,21 +109,22 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     total = time.perf_counter() - t0
     for r in robots:
         r.wait(timeout=30)
-    ready, decide_s = [], 0.0
+    ready, decide_s, cpu_s = [], 0.0, 0.0
     for i, log in enumerate(logs):
         log.close()
         txt = (tmp / f"r{seed}-{n}-{i}.log").read_text()
         m = re.search(r"ready at ([0-9.]+)", txt)
         if m:
             ready.append(float(m.group(1)) - starts[i])
-        m = re.search(r"decisions, ([0-9.]+) s in the decision code", txt)
+        m = re.search(r"decisions, ([0-9.]+) s in the decision code, ([0-9.na]+) s CPU", txt)
         decide_s += float(m.group(1)) if m else float("nan")
+        cpu_s += float(m.group(2)) if m else float("nan")
     d = json.loads(out.read_text())
     return {
         "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
         "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
         "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
-        "robots_decide_s": decide_s, "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
+        "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"], "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
         "ready_s_max": max(ready) if ready else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
 
@@ -161,7 +162,7 @@ def main() -> None:
         summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
-                       "waited_decisions_s")}
+                       "waited_decisions_s", "robots_cpu_s", "world_cpu_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
@@ -178,16 +179,19 @@ def main() -> None:
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
-           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | CPU / cores |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         own = s["episode_s"] - s["waited_states_s"] - s["waited_decisions_s"]
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
-                  f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} |")
+                  f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
+                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {(s['world_cpu_s'] + s['robots_cpu_s']) / res['cpus']:.2f} |")
     md += ["", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
            "the same tick, so the world waits for each decision in turn, and before a decision tick it waits for every",
            "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
-           "decision code + one round trip and the robot's message work per decision.",
+           "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",
+           "world used during the episode and the robots from ready to the end; divided by the cores, it is the",
+           "shortest the episode could take on this machine if nothing ever waited.",
            "", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
            "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",

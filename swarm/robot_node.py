@@ -119,6 +119,7 @@ class RobotNode:
         self.decider = None
         self.last_decision = None
         self.decide_s = 0.0
+        self.cpu_s = float("nan")
         """Seconds spent in ``decide`` (candidates, policy, path) over all decisions."""
         self.inject_delay = float(os.environ.get("SWARM_INJECT_DECISION_DELAY", "0") or 0)
 
@@ -381,6 +382,7 @@ class RobotNode:
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
             token = declare_token(session, self.keys.alive(self.id))
             log.info("robot %d ready at %.6f", self.id, time.time())
+            cpu0 = time.process_time()  # every thread of the process: ours and Zenoh's
             tasks = [
                 asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
                 asyncio.create_task(self._radio(subs["rx"]), name="radio"),
@@ -393,6 +395,7 @@ class RobotNode:
             try:
                 waiter = asyncio.create_task(self.done.wait())
                 await asyncio.wait([waiter, *tasks], return_when=asyncio.FIRST_COMPLETED)
+                self.cpu_s = time.process_time() - cpu0
                 for t in tasks:
                     if t.done() and not t.cancelled() and t.exception() is not None:
                         raise t.exception()
@@ -406,8 +409,8 @@ class RobotNode:
                     s.close()
                 status_q.close()
                 policy_q.close()
-        log.info("robot %d: %d decisions, %.3f s in the decision code", self.id, self.counters["decisions"],
-                 self.decide_s)
+        log.info("robot %d: %d decisions, %.3f s in the decision code, %.3f s CPU from ready to the end", self.id,
+                 self.counters["decisions"], self.decide_s, self.cpu_s)
         if self.world_lost:
             log.error("robot %d: the world node is gone; holding position and exiting", self.id)
             return EXIT_WORLD_LOST

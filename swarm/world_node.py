@@ -134,6 +134,8 @@ class WorldNode:
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
         self._t_done: float | None = None
+        self.cpu_s: float | None = None
+        """CPU seconds of this process (all its threads) during the episode."""
         self.waited = {"states": 0.0, "decisions": 0.0}
         """Lockstep: seconds the world spent waiting on the robots, for their radio states
         before a decision tick and for their decisions (the rest of the episode is its own work)."""
@@ -264,11 +266,13 @@ class WorldNode:
                 self.ready_s = time.perf_counter() - t0
                 log.info("all %d robots are up after %.2f s; the episode starts", self.n, self.ready_s)
                 self._t_episode = time.perf_counter()
+                cpu0 = time.process_time()
                 if self.opts.mode == "realtime":
                     await self._realtime()
                 else:
                     await self._lockstep()
                 self._t_done = time.perf_counter()  # the episode ends here, before the teardown
+                self.cpu_s = time.process_time() - cpu0
             finally:
                 if self.st is not None:
                     with contextlib.suppress(Exception):

@@ -150,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             "medium": node.medium.counters.as_dict() if node.medium is not None else None,
             "ready_s": node.ready_s,
             "waited_s": dict(node.waited),
+            "episode_cpu_s": node.cpu_s,
             "events": node.events[-2000:],
         }
         if args.json:
