@@ -24,9 +24,9 @@ from pathlib import Path
 
 from swarm.deciders import resolve_decider
 from swarm.transport import free_port
+from worldsim import runner
 from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map
-from worldsim import runner
 from worldsim.runner import run_episode
 
 

@@ -30,8 +30,6 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
@@ -146,12 +144,10 @@ def main() -> None:
     md += ["", "Makespan = ticks until 99 % explored (or the cap). Ratios are medians over maps of the per-map ratio.",
            "The search's return is the paper's reward summed over the episode (the quantity MCTS maximises);",
            "training pulls the network toward what the search does (its targets are the search's child values)."]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import rewrite_section
+    from paper import publish
 
-    section = ["## The MCTS teacher" + md[0][len("# The MCTS teacher"):], *md[1:], "", f"File `{out.with_suffix('.md')}`."]
-    rewrite_section(Path(a.benchmarks), "\n".join(section), name="bench mcts_teacher")
+    publish(md, out, Path(a.benchmarks), "bench mcts_teacher")
     print("\n".join(md))
 
 

@@ -1153,6 +1153,16 @@ def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -
     path.write_text(new if new.endswith("\n") else new + "\n")
 
 
+def publish(md: list[str], out: Path, benchmarks: Path, name: str) -> None:
+    """Write the report ``md`` (its first line a ``# `` title) to ``out``.md and the same,
+    one heading level down and naming the file, as ``name``'s section of ``benchmarks``."""
+    out = out.with_suffix(".md")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(md) + "\n")
+    section = ["#" + md[0], *md[1:], "", f"File `{out}`."]
+    rewrite_section(benchmarks, "\n".join(section), name=name)
+
+
 def _rel(p: Path, base: Path) -> str:
     try:
         return os.path.relpath(p, base)

@@ -74,7 +74,7 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     # the episode's time (teardown excluded) and what of it the world spent waiting on the team
     waited = dist["waited_s"]
     assert set(waited) == {"states", "decisions"}
-    assert 0 < waited["decisions"] and 0 <= waited["states"]
+    assert waited["decisions"] > 0 and waited["states"] >= 0
     assert waited["states"] + waited["decisions"] < m["wall_s"]
 
 

@@ -1,0 +1,119 @@
+"""MCTS training runs of different budgets, side by side, from their own logs.
+
+Each run is a ``swarm train mcts`` output's ``train_log.csv`` plus its ``state.json`` (the
+configuration). The table gives each run's budget (searches in all), its validation
+evaluation per iteration (the same 10 `val` episodes when the runs share seed and
+``--eval-episodes``), the best iteration by eval return (what training ships) and the mean
+of its last three iterations (less noisy than a best-of).
+
+    python bench/mcts_budget.py NAME=LOG.csv:STATE.json [NAME=...] [--evals NAME=EVAL.json ...]
+        [--baseline greedy-conn] [--out reports/mcts_budget]
+
+``--evals``: ``swarm eval --json`` outputs over the same maps and seeds (for example the 50
+`val` maps), compared map by map with the ``--baseline`` one (a name among the evals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def load(spec: str) -> dict:
+    name, _, files = spec.partition("=")
+    log, _, state = files.partition(":")
+    if not (name and log and state):
+        raise SystemExit(f"mcts_budget: bad run {spec!r}; write NAME=LOG.csv:STATE.json")
+    with Path(log).open() as f:
+        rows = list(csv.DictReader(f))
+    cfg = json.loads(Path(state).read_text())["config"]
+    its = [r for r in rows if int(r["iteration"]) > 0]
+    return {"name": name, "log": log, "cfg": cfg, "rows": rows, "its": its}
+
+
+def evals_table(specs: list[str], baseline: str) -> list[str]:
+    evs = {}
+    for spec in specs:
+        name, _, path = spec.partition("=")
+        d = json.loads(Path(path).read_text())
+        evs[name] = {(e["map"], e["seed"]): e for e in d["episodes"]}
+        shield = " --shield" if str(d.get("decider", "")).endswith(":shield") else ""
+        cmd = (f"swarm eval --policy {d.get('policy')}{shield} --envs {d.get('envs')} --episodes {len(d['episodes'])} "
+               f"--robots {d.get('robots')} --json {path}")
+        evs[name]["_meta"] = (d.get("decider"), d.get("envs"), d.get("robots"), path, cmd)
+    if baseline not in evs:
+        raise SystemExit(f"mcts_budget: --baseline {baseline!r} is not among the --evals names {sorted(evs)}")
+    keys = sorted(k for k in evs[baseline] if k != "_meta")
+    for name, ev in evs.items():
+        if sorted(k for k in ev if k != "_meta") != keys:
+            raise SystemExit(f"mcts_budget: eval {name!r} covers other maps or seeds than {baseline!r}")
+    md = ["", f"The same maps and seeds for every row ({len(keys)} episodes, {evs[baseline]['_meta'][2]} robots, "
+          f"`{evs[baseline]['_meta'][1]}` maps), from `swarm eval --json`:", "",
+          f"| eval | decider | makespan ticks (mean ± std) | median ratio to {baseline} (same map) | comm ratio % | return | file |",
+          "|---|---|---:|---:|---:|---:|---|"]
+    for name, ev in evs.items():
+        ms = [ev[k]["ticks"] for k in keys]
+        ratio = statistics.median(ev[k]["ticks"] / evs[baseline][k]["ticks"] for k in keys)
+        comm = statistics.mean(ev[k]["comm_ratio"] for k in keys)
+        ret = statistics.mean(ev[k].get("return", float("nan")) for k in keys)
+        md.append(f"| {name} | `{ev['_meta'][0]}` | {statistics.mean(ms):.1f} ± {statistics.pstdev(ms):.1f} | {ratio:.3f} | "
+                  f"{100 * comm:.2f} | {ret:.2f} | `{ev['_meta'][3]}` |")
+    md += ["", "Commands (as the files record them; pacing and tick cap are `swarm eval`'s defaults):", ""]
+    md += [f"* {name}: `{ev['_meta'][4]}`" for name, ev in evs.items()]
+    return md
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
+    ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
+    ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")
+    ap.add_argument("--out", default="reports/mcts_budget")
+    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
+    a = ap.parse_args()
+    runs = [load(s) for s in a.runs]
+    cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
+    md = [f"# MCTS training budget (`{cmd.strip()}`)", "",
+          f"> {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} · from the runs' own logs", "",
+          "| run | iterations × episodes × searches (search every K, tick cap) | searches in all | start: val makespan / return | "
+          "best iteration by return: makespan / return | last 3 iterations, mean: makespan / return |",
+          "|---|---|---:|---:|---:|---:|"]
+    for r in runs:
+        c, its = r["cfg"], r["its"]
+        start = r["rows"][0]
+        best = max(its, key=lambda x: float(x["eval_return"]))
+        last = its[-3:]
+        total = sum(int(float(x["searches"])) for x in its)
+        mk = statistics.mean(float(x["eval_makespan"]) for x in last)
+        rt = statistics.mean(float(x["eval_return"]) for x in last)
+        md.append(f"| {r['name']} | {c['iterations']} × {c['episodes']} × {c['searches_per_episode']} (K={c['search_every']}, "
+                  f"cap {c['max_ticks']}) | {total} | {float(start['eval_makespan']):.1f} / {float(start['eval_return']):.2f} | "
+                  f"it {best['iteration']}: {float(best['eval_makespan']):.1f} / {float(best['eval_return']):.2f} | "
+                  f"{mk:.1f} / {rt:.2f} |")
+    md += ["", "Validation: the eval episodes of each iteration (`--eval-episodes`, 5 robots, `val` maps). Per iteration:", "",
+           "| iteration | " + " | ".join(f"{r['name']}: makespan / return" for r in runs) + " |",
+           "|---:|" + "---:|" * len(runs)]
+    n = max(len(r["rows"]) for r in runs)
+    for i in range(n):
+        cells = []
+        for r in runs:
+            row = r["rows"][i] if i < len(r["rows"]) else None
+            cells.append(f"{float(row['eval_makespan']):.1f} / {float(row['eval_return']):.2f}" if row else "")
+        md.append(f"| {i} | " + " | ".join(cells) + " |")
+    if a.evals:
+        md += evals_table(a.evals, a.baseline)
+    out = Path(a.out)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import publish
+
+    publish(md, out, Path(a.benchmarks), "bench mcts_budget")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
