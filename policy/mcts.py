@@ -646,19 +646,20 @@ class SearchingDecider:
 
     def scores(self, ctx: DecisionContext) -> np.ndarray:
         s = np.asarray(self.policy.scores(ctx), np.float64)
-        if self.follow and len(s) >= 2 and np.isfinite(s).sum() >= 2:
+        if not (len(s) >= 2 and np.isfinite(s).sum() >= 2):
+            return s  # nothing to choose: no search
+        if self.follow:
             res = search(self.state, self.world, self.rngs, ctx, self.policy, self.cfg, s)
             self.results.append(res)
             s = s.copy()
             s[res.best] = np.max(s[np.isfinite(s)]) + 1.0  # the search's choice wins choose()
             return s
-        if len(s) >= 2 and np.isfinite(s).sum() >= 2:
-            e = self.eligible
-            self.eligible += 1
-            if e % self.cfg.search_every == 0 and len(self.results) < self.cfg.searches_per_episode:
-                res = search(self.state, self.world, self.rngs, ctx, self.policy, self.cfg, s)
-                self.results.append(res)
-                self.samples.append(make_sample(ctx, res.target, self.policy.future_poses))
+        e = self.eligible
+        self.eligible += 1
+        if e % self.cfg.search_every == 0 and len(self.results) < self.cfg.searches_per_episode:
+            res = search(self.state, self.world, self.rngs, ctx, self.policy, self.cfg, s)
+            self.results.append(res)
+            self.samples.append(make_sample(ctx, res.target, self.policy.future_poses))
         return s
 
 

@@ -119,8 +119,9 @@ class RobotNode:
         self.decider = None
         self.last_decision = None
         self.decide_s = 0.0
-        self.cpu_s = float("nan")
         """Seconds spent in ``decide`` (candidates, policy, path) over all decisions."""
+        self.cpu_s = float("nan")
+        """CPU seconds of this process (all its threads) from ready to the episode's end."""
         self.inject_delay = float(os.environ.get("SWARM_INJECT_DECISION_DELAY", "0") or 0)
 
     # --- setup ------------------------------------------------------------------------
