@@ -4,7 +4,11 @@ Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
 
 1. world → robot ``body/<id>/obs``: :class:`TickObs` — pose, path index, the cells the
    robot's own lidar saw, reachable peers (range-limited discovery), who is alive, and
-   ``flush`` when this tick has a decision (or ends the episode).
+   ``flush`` when this tick has a decision (or ends the episode). Nothing waits for the
+   robots on the other ticks, so the world holds their observations and sends them, in
+   tick order, as one :class:`ObsBatch` with the next ``flush`` tick's (or once it holds
+   :data:`TX_BATCH_MAX`): one message per robot per decision tick instead of one per
+   tick, which is most of the messages a lockstep run sends.
 2. robot → medium ``radio/<id>/tx``: a :class:`Datagram` of kind ``state`` whose body is a
    :class:`RadioState` — its remaining path, its new cells, and its whole belief when a
    peer it could not reach on the previous tick has come into reach. A robot sends its
@@ -19,9 +23,10 @@ Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
    can change.
 4. only when robots must decide: world → robot :class:`DecideReq` (in id order) with the
    datagrams routed to it since its last batch; the robot waits until it holds ``rx_seq``
-   batches, decides with the engine's own decision code, broadcasts a ``plan`` datagram
-   (:class:`RadioPlan`) and answers :class:`Plan` on ``body/<id>/cmd``; the medium routes
-   the plan to its component before the next robot is asked. Then the world steps the engine.
+   batches, decides with the engine's own decision code and answers :class:`Plan` on
+   ``body/<id>/cmd``; the plan carries the robot's ``plan`` datagram (:class:`RadioPlan`)
+   for the radio, which the medium routes to its component before the next robot is asked
+   (one message per decision, not two). Then the world steps the engine.
 
 In realtime mode the world ticks on the clock, asks due robots with ``TickObs.decide``, and
 applies a plan when it arrives; a late robot stands still. There every tick is a ``flush``
@@ -59,7 +64,8 @@ INDEX: Final = Int(-1, (1 << 31) - 1)
 OPT_COORD: Final = Int(-1, (1 << 31) - 1)
 JSON: Final = Str(max_len=65536)
 TX_BATCH_MAX: Final = 16
-"""Most radio states a robot holds back before sending them as one :class:`TxBatch`."""
+"""Most radio states a robot holds back before sending them as one :class:`TxBatch`, and
+most observations the world holds back before sending them as one :class:`ObsBatch`."""
 RX_FLUSH_TICKS: Final = 8
 """Lockstep: routed datagrams wait at most this many ticks for a robot's next decision."""
 
@@ -99,6 +105,17 @@ class DecideReq(Message):
 
 @register
 @dataclass(frozen=True, eq=False)
+class ObsBatch(Message):
+    """World → robot on ``body/<id>/obs`` in lockstep: the robot's observations of several
+    ticks, oldest first (see step 1 above)."""
+
+    TAG: ClassVar[str] = "obs_batch"
+    robot: Annotated[int, ROBOT]
+    obs: Annotated[tuple[TickObs, ...], MessageList(TickObs, max_len=TX_BATCH_MAX)]
+
+
+@register
+@dataclass(frozen=True, eq=False)
 class TxBatch(Message):
     """Robot → medium on ``radio/<id>/tx``: several datagrams (radio states of held ticks)."""
 
@@ -119,6 +136,9 @@ class Plan(Message):
     index: Annotated[int, INDEX]
     idle: Annotated[bool, BOOL]
     digest: Annotated[str, TEXT]  # knowledge digest the decision was made on
+    radio: Annotated[tuple[Datagram, ...], MessageList(Datagram, max_len=1)] = ()
+    """The robot's ``plan`` datagram for the radio (its :class:`RadioPlan`), or none: the
+    medium routes it as if it had come on the robot's ``tx`` key."""
 
 
 @register

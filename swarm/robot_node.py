@@ -36,6 +36,7 @@ from swarm.messages import (
 from swarm.protocol import (
     TX_BATCH_MAX,
     DecideReq,
+    ObsBatch,
     Plan,
     RadioPlan,
     RadioState,
@@ -167,17 +168,12 @@ class RobotNode:
             s = await sub.get()
             self.counters.inc("received")
             try:
-                msg = decode(s.payload, (TickObs, DecideReq))
+                msg = decode(s.payload, (TickObs, ObsBatch, DecideReq))
                 if msg.robot != self.id:
                     raise MessageError(f"addressed to robot {msg.robot}")
                 if isinstance(msg, DecideReq):
                     self.decide_q.put_nowait(msg)
                     continue
-                cells = np.asarray(msg.cells, np.int32)
-                codes = codes_array(msg.codes, len(cells), "tick_obs.codes")
-                alive = alive_array(msg.alive, self.n, "tick_obs.alive")
-                if not _inside(cells, self.mem.belief.shape):
-                    raise MessageError("tick_obs: cells outside the map")
             except MessageError as exc:
                 self.counters.inc("dropped_malformed")
                 log.debug("dropped body message: %s", exc)
@@ -185,9 +181,24 @@ class RobotNode:
             except asyncio.QueueFull:
                 self.counters.inc("dropped_unexpected")
                 continue
-            self._observe(msg, cells, codes, alive, pub_tx)
-            if msg.decide:
-                pass  # realtime: the DecideReq that follows carries the request
+            # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
+            for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
+                self._take_obs(obs, pub_tx)
+
+    def _take_obs(self, msg: TickObs, pub_tx) -> None:
+        try:
+            if msg.robot != self.id:
+                raise MessageError(f"tick_obs addressed to robot {msg.robot}")
+            cells = msg.cells
+            codes = codes_array(msg.codes, len(cells), "tick_obs.codes")
+            alive = alive_array(msg.alive, self.n, "tick_obs.alive")
+            if not _inside(cells, self.mem.belief.shape):
+                raise MessageError("tick_obs: cells outside the map")
+        except MessageError as exc:
+            self.counters.inc("dropped_malformed")
+            log.debug("dropped tick observation: %s", exc)
+            return
+        self._observe(msg, cells, codes, alive, pub_tx)
 
     def _observe(self, msg: TickObs, cells, codes, alive, pub_tx) -> None:
         mem = self.mem
@@ -214,12 +225,6 @@ class RobotNode:
             pub_tx.put(encode(TxBatch.trusted(robot=self.id, datagrams=tuple(self.tx_held))))
             self.tx_held = []
             self.counters.inc("sent")
-
-    def _send(self, pub_tx, kind: str, tick: int, body: bytes) -> None:
-        self.tx_seq += 1
-        d = Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=tick, kind=kind, body=body)
-        pub_tx.put(encode(d))
-        self.counters.inc("sent")
 
     async def _radio(self, sub) -> None:
         while True:
@@ -299,9 +304,12 @@ class RobotNode:
             if self.opts.recorder is not None:
                 probs = getattr(self.decider, "last_probs", None)
                 self.opts.recorder.decision(req.tick, d, probs)
-            self._send(pub_tx, "plan", req.tick, encode(RadioPlan(tick=req.tick, robot=self.id, path=d.path.astype(np.int32))))
-            plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=d.path.astype(np.int32),
-                        goal=(int(d.goal[0]), int(d.goal[1])), index=int(d.index), idle=bool(d.idle), digest=digest)
+            path = d.path.astype(np.int32)
+            self.tx_seq += 1
+            radio = Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=req.tick, kind="plan",
+                             body=encode(RadioPlan(tick=req.tick, robot=self.id, path=path)))
+            plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=path, goal=(int(d.goal[0]), int(d.goal[1])),
+                        index=int(d.index), idle=bool(d.idle), digest=digest, radio=(radio,))
             pub_cmd.put(encode(plan))
             self.counters.inc("sent")
             self.counters.inc("decisions")

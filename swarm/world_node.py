@@ -32,7 +32,17 @@ from swarm.messages import (
     decode,
     encode,
 )
-from swarm.protocol import RX_FLUSH_TICKS, DecideReq, Plan, TickObs, TxBatch, WorldInfo, codes_bytes
+from swarm.protocol import (
+    RX_FLUSH_TICKS,
+    TX_BATCH_MAX,
+    DecideReq,
+    ObsBatch,
+    Plan,
+    TickObs,
+    TxBatch,
+    WorldInfo,
+    codes_bytes,
+)
 from swarm.transport import (
     AsyncQueryable,
     client_config,
@@ -129,6 +139,8 @@ class WorldNode:
         self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
+        self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
+        """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
         self.pending_goto: tuple[int, int] | None = None
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
@@ -211,6 +223,8 @@ class WorldNode:
         if rid is None or p.robot != rid or not 0 <= rid < self.n:
             self.counters.inc("dropped_unexpected")
             return
+        for d in p.radio:  # the plan's datagram for the radio, as if it had come on tx
+            self._on_datagram(rid, d)
         self.inbox.plans[(p.robot, p.seq)] = p
 
     def _on_control(self, sample) -> None:
@@ -346,11 +360,13 @@ class WorldNode:
                 self.st = st = engine.revive(st, self.world, i)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
                 self.pending[i] = []
+                self.held_obs[i] = []
                 self.told[i] = 0  # a new process knows nothing yet
                 self._event(st.tick, f"robot {i} rejoined")
                 log.warning("robot %d rejoined at tick %d", i, st.tick)
             if st.alive[i] and i not in self.live:
                 st = self._lose(i, "lost")
+                self.held_obs[i] = []
                 changed.add(i)
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)
@@ -366,6 +382,7 @@ class WorldNode:
         who = np.nonzero(st.alive)[0]
         nc = scan_into(self.world.occupied, self.told, self._team_scratch, st.pos, ray_table(self.world.cfg.sensor), who)
         alive = st.alive.astype(np.uint8).tobytes()
+        out: list[tuple[int, bytes]] = []
         for i in np.nonzero(st.alive)[0]:
             rows = nc[nc[:, 0] == i]
             peers = tuple((int(j), int(hm[i, j])) for j in range(self.n) if j != i and hm[i, j] > 0)
@@ -384,7 +401,18 @@ class WorldNode:
                 rx_seq=int(self.rx_seq[i]),
                 flush=flush,
             )
-            self.pubs["obs"][i].put(encode(msg))
+            if self.opts.mode == "realtime":
+                out.append((i, encode(msg)))
+                continue
+            held = self.held_obs[i]
+            held.append(msg)
+            if flush or len(held) >= TX_BATCH_MAX:
+                out.append((i, encode(held[0] if len(held) == 1 else ObsBatch.trusted(robot=int(i), obs=tuple(held)))))
+                self.held_obs[i] = []
+        # every message first, then the puts back to back: each put wakes a robot, which on a
+        # busy host preempts this thread before it has built the next robot's message
+        for i, payload in out:
+            self.pubs["obs"][i].put(payload)
             self.counters.inc("sent")
 
     def _route(self, dgrams: list[Datagram], tick: int) -> None:

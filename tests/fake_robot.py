@@ -14,7 +14,7 @@ import numpy as np
 
 from swarm.keys import Keys
 from swarm.messages import Clock, Datagram, RxBatch, decode, encode
-from swarm.protocol import DecideReq, Plan, RadioPlan, RadioState, TickObs, WorldInfo
+from swarm.protocol import DecideReq, ObsBatch, Plan, RadioPlan, RadioState, TickObs, WorldInfo
 from swarm.transport import (
     AsyncQueryable,  # noqa: F401 - imported to check the module loads
     client_config,
@@ -63,13 +63,14 @@ async def main(a) -> None:
         async def body():
             nonlocal path, step, seq, pos
             while True:
-                m = decode((await obs.get()).payload, (TickObs, DecideReq))
-                if isinstance(m, TickObs):
-                    pos = m.pose
-                    rem = path[min(m.path_idx, len(path) - 1):]
-                    st = RadioState(tick=m.tick, robot=a.id, path=rem, cells=np.zeros((0, 2), np.int32),
-                                    codes=b"", full=b"")
-                    tx.put(encode(Datagram(src=a.id, dst=-1, seq=m.tick, tick=m.tick, kind="state", body=encode(st))))
+                m = decode((await obs.get()).payload, (TickObs, ObsBatch, DecideReq))
+                if not isinstance(m, DecideReq):
+                    for o in m.obs if isinstance(m, ObsBatch) else (m,):
+                        pos = o.pose
+                        rem = path[min(o.path_idx, len(path) - 1):]
+                        st = RadioState(tick=o.tick, robot=a.id, path=rem, cells=np.zeros((0, 2), np.int32),
+                                        codes=b"", full=b"")
+                        tx.put(encode(Datagram(src=a.id, dst=-1, seq=o.tick, tick=o.tick, kind="state", body=encode(st))))
                 else:
                     log_rx(m.rx)
                     if step < len(script):

@@ -15,8 +15,8 @@ import pytest
 from runtime_helpers import Procs, endpoint, read_json
 
 from swarm.keys import Keys
-from swarm.messages import Ack, Clock, LeaderGoto, Metrics, encode
-from swarm.protocol import DecideReq, TickObs
+from swarm.messages import PROTOCOL_VERSION, Ack, Clock, LeaderGoto, Metrics, encode
+from swarm.protocol import DecideReq, ObsBatch, TickObs
 from swarm.transport import client_config, open_session
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
@@ -46,11 +46,11 @@ def payloads(rng: random.Random, n: int):
         elif kind == 3:
             yield msgpack.packb({"v": 99, "t": "clock", "tick": 1, "phase": "x", "done": False})
         elif kind == 4:
-            yield msgpack.packb({"v": 3, "t": "tick_obs", "tick": "one", "robot": True})
+            yield msgpack.packb({"v": PROTOCOL_VERSION, "t": "tick_obs", "tick": "one", "robot": True})
         elif kind == 5:
             yield rng.choice(valid)  # a valid message of a type this key does not take
         elif kind == 6:  # a tick_obs with inconsistent fields (codes for 2 cells, alive for 1 robot)
-            yield encode(obs)
+            yield encode(obs) if k % 16 == 6 else encode(ObsBatch(robot=1, obs=(obs,) * 3))
         else:
             yield msgpack.packb([1, 2, {"deep": [[[[[]]]]]}] * rng.randint(1, 50))
 

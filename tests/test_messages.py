@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from swarm import messages as m
 from swarm.keys import Keys, parse_key, validate_robot_id, validate_run
-from swarm.messages import MessageError, decode, encode
+from swarm.messages import PROTOCOL_VERSION, MessageError, decode, encode
 from worldsim.errors import InputError
 
 SETTINGS = settings(
@@ -252,7 +252,7 @@ def test_not_bytes() -> None:
     assert decode(memoryview(encode(SAMPLES["ack"]))) == SAMPLES["ack"]
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 4, "3", True, 3.0, None])
+@pytest.mark.parametrize("version", [0, PROTOCOL_VERSION - 1, PROTOCOL_VERSION + 1, str(PROTOCOL_VERSION), True, float(PROTOCOL_VERSION), None])
 def test_wrong_version(version: Any) -> None:
     env = _envelope(SAMPLES["clock"])
     env["v"] = version

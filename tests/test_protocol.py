@@ -9,6 +9,7 @@ from swarm.messages import Datagram, MessageError, decode, encode, message_types
 from swarm.protocol import (
     TX_BATCH_MAX,
     DecideReq,
+    ObsBatch,
     Plan,
     RadioPlan,
     RadioState,
@@ -22,13 +23,15 @@ from worldsim.memory import pack_belief, unpack_belief
 
 CELLS = np.array([[1, 2], [3, 4]], np.int32)
 DGRAM = Datagram(src=1, dst=-1, seq=5, tick=3, kind="state", body=b"x", hops=2, rx_tick=3)
+OBS = TickObs(tick=3, robot=1, pose=(5, 6), path_idx=2, cells=CELLS, codes=b"\x01\x02", peers=((0, 1), (2, 2)),
+              alive=b"\x01\x01\x01", arrived=True, blocked=False, decide=False, rx_seq=7, flush=False)
 SAMPLES = {
-    "tick_obs": TickObs(tick=3, robot=1, pose=(5, 6), path_idx=2, cells=CELLS, codes=b"\x01\x02",
-                        peers=((0, 1), (2, 2)), alive=b"\x01\x01\x01", arrived=True, blocked=False, decide=False,
-                        rx_seq=7, flush=False),
+    "tick_obs": OBS,
+    "obs_batch": ObsBatch(robot=1, obs=(OBS, OBS)),
     "decide": DecideReq(tick=3, robot=1, seq=4, rx_seq=8, goal_row=-1, goal_col=-1, rx=(DGRAM, DGRAM)),
     "tx_batch": TxBatch(robot=1, datagrams=(DGRAM,)),
-    "plan": Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc"),
+    "plan": Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc",
+                 radio=(Datagram(src=1, dst=-1, seq=6, tick=3, kind="plan", body=b"p"),)),
     "radio_state": RadioState(tick=3, robot=1, path=CELLS, cells=CELLS, codes=b"\x01\x01", full=b""),
     "radio_plan": RadioPlan(tick=3, robot=1, path=CELLS),
     "world_info": WorldInfo(run="r1", mode="lockstep", episode="{}", seed=0, height=10, width=10,
@@ -82,3 +85,11 @@ def test_a_tx_batch_holds_at_most_tx_batch_max_datagrams():
     assert len(decode(wire, TxBatch).datagrams) == TX_BATCH_MAX
     with pytest.raises(MessageError, match="more than"):
         TxBatch(robot=1, datagrams=(DGRAM,) * (TX_BATCH_MAX + 1))
+
+
+def test_an_obs_batch_holds_at_most_tx_batch_max_observations_and_a_plan_one_datagram():
+    assert len(decode(encode(ObsBatch(robot=1, obs=(OBS,) * TX_BATCH_MAX)), ObsBatch).obs) == TX_BATCH_MAX
+    with pytest.raises(MessageError, match="more than"):
+        ObsBatch(robot=1, obs=(OBS,) * (TX_BATCH_MAX + 1))
+    with pytest.raises(MessageError, match="more than"):
+        Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc", radio=(DGRAM, DGRAM))

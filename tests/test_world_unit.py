@@ -90,15 +90,46 @@ def test_realtime_delivers_at_once_and_only_what_carries_data() -> None:
     assert [len(p.sent) for p in node.pubs["rx"]] == [0, 1, 1]
 
 
-def test_the_obs_flag_tells_robots_when_to_send_their_held_states() -> None:
-    from swarm.protocol import TickObs
+def test_lockstep_holds_observations_until_a_flush_tick_and_sends_them_as_one_batch() -> None:
+    """Nothing waits for the robots between decision ticks, so their observations go out
+    together with the next flush tick's, oldest first, and the flush flag tells the robot
+    to send its held radio states."""
+    from swarm.protocol import ObsBatch
 
     node = _node()
     node._send_tick(flush=False)
+    assert all(not p.sent for p in node.pubs["obs"])
+    node.st = engine.step(node.st, node.world)
     node._send_tick(flush=True)
-    flags = [[decode(b, TickObs).flush for b in p.sent] for p in node.pubs["obs"]]
-    assert flags == [[False, True]] * 3
+    for i, p in enumerate(node.pubs["obs"]):
+        (payload,) = p.sent
+        batch = decode(payload, ObsBatch)
+        assert batch.robot == i
+        assert [(o.tick, o.robot, o.flush) for o in batch.obs] == [(0, i, False), (1, i, True)]
     assert np.all(node.hops_at[0] >= 0)
+
+
+def test_lockstep_sends_a_batch_once_it_holds_tx_batch_max_observations() -> None:
+    from swarm.protocol import TX_BATCH_MAX, ObsBatch, TickObs
+
+    node = _node()
+    for _ in range(TX_BATCH_MAX):
+        node._send_tick(flush=False)
+        node.st = engine.step(node.st, node.world)
+    (payload,) = node.pubs["obs"][0].sent
+    assert [o.tick for o in decode(payload, ObsBatch).obs] == list(range(TX_BATCH_MAX))
+    node._send_tick(flush=True)  # a lone observation goes as it is
+    assert decode(node.pubs["obs"][0].sent[-1], TickObs).tick == TX_BATCH_MAX
+
+
+def test_realtime_sends_every_observation_at_once() -> None:
+    from swarm.protocol import TickObs
+
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    node._send_tick(flush=True)
+    node._send_tick(flush=True)
+    assert [[decode(b, TickObs).tick for b in p.sent] for p in node.pubs["obs"]] == [[0, 0]] * 3
 
 
 def test_a_robot_is_told_what_its_lidar_sees_even_if_the_engine_thinks_it_heard_it() -> None:
@@ -111,7 +142,7 @@ def test_a_robot_is_told_what_its_lidar_sees_even_if_the_engine_thinks_it_heard_
 
     node = _node()
     node.st.beliefs[0] = np.where(node.world.occupied, OCCUPIED, FREE)  # "heard" everything
-    node._send_tick()
+    node._send_tick()  # a flush tick: sent at once
     obs = decode(node.pubs["obs"][0].sent[-1], TickObs)
     assert len(obs.cells) > 0
     seen = {tuple(c) for c in obs.cells.tolist()}
