@@ -182,7 +182,9 @@ class Bytes(Codec):
     def from_wire(self, wire: Any, where: str) -> bytes:
         if type(wire) is not bytes:
             raise _fail(where, f"expected bytes, got {type(wire).__name__}")
-        return self.check(wire, where)
+        if len(wire) > self.max_len:
+            raise _fail(where, f"{len(wire)} bytes is longer than {self.max_len}")
+        return wire
 
 
 @dataclass(frozen=True)
@@ -206,6 +208,8 @@ class Cell(Codec):
 
 
 COORD: Final = Int(0, INT31)
+_WIRE_I4: Final = np.dtype("<i4")
+_MIN: Final = np.minimum.reduce  # arr.min() without numpy's Python-level wrapper
 _EMPTY_CELLS = np.zeros((0, 2), dtype=np.int32)
 _EMPTY_CELLS.flags.writeable = False
 
@@ -259,10 +263,10 @@ class Cells(Codec):
             raise _fail(where, f"expected {8 * n} bytes for {n} cells, got {got}")
         if n == 0:
             return _EMPTY_CELLS
-        arr = np.frombuffer(raw, dtype="<i4").astype(np.int32, copy=False).reshape(n, 2)
+        arr = np.frombuffer(raw, dtype=_WIRE_I4).astype(np.int32, copy=False).reshape(n, 2)
         if arr.flags.writeable:  # big-endian host: astype copied
             arr.flags.writeable = False
-        if arr.min() < 0:  # the count and the dtype are right by construction
+        if _MIN(arr, axis=None) < 0:  # the count and the dtype are right by construction
             raise _fail(where, "cell coordinates must be >= 0")
         return arr
 
@@ -401,6 +405,7 @@ class Message:
     _CODECS: ClassVar[tuple[tuple[str, Codec], ...]] = ()
     _DEFAULTS: ClassVar[dict[str, Any]] = {}
     _NAMES: ClassVar[frozenset[str]] = frozenset()
+    _WHERE: ClassVar[tuple[tuple[str, Codec, str], ...]] = ()  # (name, codec, "<tag>.<name>")
 
     def __post_init__(self) -> None:
         for name, codec in self._CODECS:
@@ -457,6 +462,7 @@ def register(cls: type[M]) -> type[M]:
     cls._CODECS = tuple(codecs)
     cls._DEFAULTS = defaults
     cls._NAMES = frozenset(n for n, _ in codecs)
+    cls._WHERE = tuple((n, c, f"{tag}.{n}") for n, c in codecs)
     _REGISTRY[tag] = cls
     return cls
 
@@ -481,8 +487,13 @@ def _from_map(cls: type[M], m: Any, where: str, skip: frozenset[str] = frozenset
         raise _fail(where, f"{cls.TAG}: missing fields {missing}, unexpected fields {extra}")
     # every value is validated by from_wire: set the fields without re-running __post_init__
     obj = object.__new__(cls)
-    for n, codec in cls._CODECS:
-        object.__setattr__(obj, n, codec.from_wire(m[n], f"{where}.{n}"))
+    d = obj.__dict__
+    if where == cls.TAG:  # a message of its own: the field names of errors are made once
+        for n, codec, w in cls._WHERE:
+            d[n] = codec.from_wire(m[n], w)
+    else:
+        for n, codec in cls._CODECS:
+            d[n] = codec.from_wire(m[n], f"{where}.{n}")
     return obj
 
 

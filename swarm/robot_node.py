@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,7 @@ from worldsim.config import EpisodeConfig, config_from_dict
 from worldsim.decision import decide
 from worldsim.engine import knowledge_digest
 from worldsim.errors import InputError
-from worldsim.memory import RobotMemory, pack_belief
+from worldsim.memory import RobotMemory, pack_belief, unpack_belief
 from worldsim.runner import robot_rngs
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,9 @@ FULL_EVERY = 25
 
 class WorldLost(RuntimeError):
     pass
+
+
+_NO_CELLS = np.zeros((0, 2), np.int32)
 
 
 def _inside(cells: np.ndarray, shape: tuple[int, int]) -> bool:
@@ -238,12 +242,12 @@ class RobotNode:
                 self.counters.inc("dropped_malformed")
                 log.debug("dropped rx batch: %s", exc)
                 continue
-            for d in batch.datagrams:
-                self._hear(d)
+            self._hear_all(batch.datagrams)
             self.rx_count += 1
             self.rx_event.set()
 
     def _hear(self, d: Datagram) -> None:
+        """Hear one datagram: decoded and checked whole before any of it is kept."""
         mem = self.mem
         try:
             if not 0 <= d.src < self.n or d.src == self.id:
@@ -253,27 +257,62 @@ class RobotNode:
                 codes = codes_array(b.codes, len(b.cells), "radio_state.codes")
                 if not (_inside(b.cells, mem.belief.shape) and _inside(b.path, mem.belief.shape)):
                     raise MessageError("radio_state: cells outside the map")
-                if len(b.path) == 0:
-                    raise MessageError("radio_state: empty path")
+            elif d.kind == "plan":
+                b = decode(d.body, RadioPlan)
+                if not _inside(b.path, mem.belief.shape):
+                    raise MessageError("radio_plan: cells outside the map")
+            else:
+                raise MessageError(f"unknown datagram kind {d.kind!r}")
+            if b.robot != d.src:
+                raise MessageError("datagram body names another robot")
+            if len(b.path) == 0:
+                raise MessageError(f"{b.TAG}: empty path")
+            if d.kind == "state":
                 if b.full:
                     try:
                         mem.merge_full(b.full)
                     except ValueError as exc:
                         raise MessageError(f"radio_state.full: {exc}") from None
-                mem.merge_cells(np.asarray(b.cells), codes)
-                mem.hear(b.robot, b.tick, np.asarray(b.path, np.int32))
-            elif d.kind == "plan":
-                b = decode(d.body, RadioPlan)
-                if len(b.path) == 0:
-                    raise MessageError("radio_plan: empty path")
-                mem.hear(b.robot, b.tick, np.asarray(b.path, np.int32))
-            else:
-                raise MessageError(f"unknown datagram kind {d.kind!r}")
-            if b.robot != d.src:
-                raise MessageError("datagram body names another robot")
+                mem.merge_cells(b.cells, codes)
+            mem.hear(b.robot, b.tick, b.path)
         except MessageError as exc:
             self.counters.inc("dropped_malformed")
             log.debug("dropped datagram: %s", exc)
+
+    def _hear_all(self, datagrams: Sequence[Datagram]) -> None:
+        """Hear a batch as :meth:`_hear` would one by one (the tests hold the two to the same
+        belief, paths and counters), in about half the time: the bodies are decoded one by
+        one, but their cells are checked and merged all at once. Anything wrong anywhere in
+        the batch and it is heard one by one instead, which drops and counts exactly the bad
+        datagrams."""
+        mem = self.mem
+        try:
+            bodies = []
+            for d in datagrams:
+                if not 0 <= d.src < self.n or d.src == self.id:
+                    raise MessageError("datagram from a robot it cannot come from")
+                b = decode(d.body, RadioState if d.kind == "state" else RadioPlan if d.kind == "plan" else ())
+                if b.robot != d.src or len(b.path) == 0:
+                    raise MessageError("bad body")
+                bodies.append(b)
+            states = [b for b in bodies if type(b) is RadioState]
+            cells = np.concatenate([b.cells for b in states] + [b.path for b in bodies]) if bodies else _NO_CELLS
+            if not _inside(cells, mem.belief.shape):
+                raise MessageError("cells outside the map")
+            n_cells = sum(len(b.cells) for b in states)
+            codes = codes_array(b"".join(b.codes for b in states), n_cells, "radio_state.codes")
+            if any(len(b.codes) != len(b.cells) for b in states):
+                raise MessageError("codes and cells differ in length")
+            fulls = [unpack_belief(b.full, mem.belief.shape) for b in states if b.full]
+        except (MessageError, ValueError):
+            for d in datagrams:
+                self._hear(d)
+            return
+        for other in fulls:
+            np.maximum(mem.belief, other, out=mem.belief)
+        mem.merge_cells(cells[:n_cells], codes)
+        for b in bodies:
+            mem.hear(b.robot, b.tick, b.path)
 
     async def _decisions(self, pub_tx, pub_cmd) -> None:
         while True:
@@ -285,8 +324,7 @@ class RobotNode:
                         await self.rx_event.wait()
                 except TimeoutError:
                     log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
-            for d in req.rx:  # what the medium routed to us since our last batch
-                self._hear(d)
+            self._hear_all(req.rx)  # what the medium routed to us since our last batch
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
             # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
             kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal, req.held)

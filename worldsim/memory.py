@@ -55,9 +55,9 @@ class RobotMemory:
     # --- radio ------------------------------------------------------------------------
 
     def merge_cells(self, cells: np.ndarray, codes: np.ndarray) -> None:
+        """Keep the larger code of each cell; a cell may come more than once (``maximum.at``)."""
         if len(cells):
-            r, c = cells[:, 0], cells[:, 1]
-            self.belief[r, c] = np.maximum(self.belief[r, c], codes.astype(np.uint8))
+            np.maximum.at(self.belief, (cells[:, 0], cells[:, 1]), codes.astype(np.uint8, copy=False))
 
     def merge_full(self, packed: bytes) -> None:
         other = unpack_belief(packed, self.belief.shape)

@@ -1,0 +1,144 @@
+"""A robot node's message handling without processes: a batch of radio datagrams is heard
+exactly as the obvious one-by-one code hears it (hostile datagrams included), and the
+observations of an ObsBatch are taken in order, a bad one dropped and counted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarm.messages import Datagram, encode
+from swarm.protocol import ObsBatch, RadioPlan, RadioState, TickObs, codes_bytes
+from swarm.robot_node import RobotNode, RobotOptions
+from worldsim.memory import RobotMemory, pack_belief
+
+pytestmark = pytest.mark.timeout(60)
+
+N, ME, SHAPE = 5, 1, (40, 30)
+
+
+def _node() -> RobotNode:
+    node = RobotNode(RobotOptions(robot=ME, run="u", connect=("tcp/127.0.0.1:1",)))
+    node.n = N
+    node.mem = RobotMemory(ME, N, 0, SHAPE, np.zeros((N, 2), np.int32))
+    node.prev_peers = frozenset()
+    return node
+
+
+def _state(rng, src: int, tick: int, *, robot: int | None = None, full: bool = False, n: int = 12) -> Datagram:
+    cells = np.stack([rng.integers(0, SHAPE[0], n), rng.integers(0, SHAPE[1], n)], axis=1).astype(np.int32)
+    codes = rng.integers(1, 3, n).astype(np.uint8)
+    path = np.stack([rng.integers(0, SHAPE[0], 6), rng.integers(0, SHAPE[1], 6)], axis=1).astype(np.int32)
+    other = rng.integers(0, 3, SHAPE).astype(np.uint8)
+    body = RadioState(tick=tick, robot=src if robot is None else robot, path=path, cells=cells,
+                      codes=codes_bytes(codes), full=pack_belief(other) if full else b"")
+    return Datagram(src=src, dst=-1, seq=tick, tick=tick, kind="state", body=encode(body), hops=1, rx_tick=tick)
+
+
+def _plan(rng, src: int, tick: int) -> Datagram:
+    path = np.stack([rng.integers(0, SHAPE[0], 9), rng.integers(0, SHAPE[1], 9)], axis=1).astype(np.int32)
+    return Datagram(src=src, dst=-1, seq=tick, tick=tick, kind="plan",
+                    body=encode(RadioPlan(tick=tick, robot=src, path=path)), hops=1, rx_tick=tick)
+
+
+def _hostile(rng, k: int) -> Datagram:
+    """One bad datagram of each kind a peer (or a broken medium) could send."""
+    good = _state(rng, 2, 7)
+    bad_cells = RadioState(tick=7, robot=2, path=np.array([[1, 1]], np.int32), cells=np.array([[SHAPE[0], 0]], np.int32),
+                           codes=b"\x01", full=b"")
+    kinds = [
+        Datagram(src=ME, dst=-1, seq=1, tick=7, kind="state", body=good.body),  # from myself
+        Datagram(src=N, dst=-1, seq=1, tick=7, kind="state", body=good.body),  # no such robot
+        _state(rng, 2, 7, robot=3),  # the body names another robot
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=encode(bad_cells)),  # off the map
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=encode(RadioState(
+            tick=7, robot=2, path=np.zeros((0, 2), np.int32), cells=np.zeros((0, 2), np.int32), codes=b"", full=b""))),
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=encode(RadioState(
+            tick=7, robot=2, path=np.array([[1, 1]], np.int32), cells=np.array([[2, 2]], np.int32), codes=b"\x03", full=b""))),
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=encode(RadioState(
+            tick=7, robot=2, path=np.array([[1, 1]], np.int32), cells=np.array([[2, 2]], np.int32), codes=b"\x01\x01", full=b""))),
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=encode(RadioState(
+            tick=7, robot=2, path=np.array([[1, 1]], np.int32), cells=np.zeros((0, 2), np.int32), codes=b"", full=b"junk"))),
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="gossip", body=good.body),  # unknown kind
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="plan", body=good.body),  # a state body as a plan
+        Datagram(src=2, dst=-1, seq=1, tick=7, kind="state", body=b"\x93\x01\x02"),  # not a message
+        Datagram(src=3, dst=-1, seq=1, tick=7, kind="plan", body=encode(RadioPlan(
+            tick=7, robot=3, path=np.array([[0, SHAPE[1]]], np.int32)))),  # a plan off the map
+    ]
+    return kinds[k % len(kinds)]
+
+
+def _batch(rng, size: int, hostile: int) -> list[Datagram]:
+    out = []
+    for t in range(size):
+        src = int(rng.choice([0, 2, 3, 4]))
+        out.append(_plan(rng, src, t) if rng.random() < 0.2 else _state(rng, src, t, full=rng.random() < 0.1))
+    for _ in range(hostile):
+        out.insert(int(rng.integers(0, len(out) + 1)), _hostile(rng, int(rng.integers(0, 100))))
+    return out
+
+
+def _same(a: RobotNode, b: RobotNode) -> None:
+    np.testing.assert_array_equal(a.mem.belief, b.mem.belief)
+    np.testing.assert_array_equal(a.mem.heard_tick, b.mem.heard_tick)
+    for pa, pb in zip(a.mem.heard_path, b.mem.heard_path, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+    assert a.counters["dropped_malformed"] == b.counters["dropped_malformed"]
+
+
+@pytest.mark.parametrize("hostile", [0, 1, 3])
+def test_a_batch_is_heard_as_one_by_one(hostile: int) -> None:
+    rng = np.random.default_rng(hostile)
+    fast, slow = _node(), _node()
+    for _ in range(30):
+        batch = _batch(rng, int(rng.integers(0, 40)), hostile)
+        fast._hear_all(batch)
+        for d in batch:
+            slow._hear(d)
+        _same(fast, slow)
+    assert fast.counters["dropped_malformed"] == 30 * hostile
+    assert (fast.mem.belief > 0).any()
+
+
+def test_every_hostile_datagram_is_dropped_whole() -> None:
+    rng = np.random.default_rng(5)
+    for k in range(12):
+        node = _node()
+        node._hear(_hostile(rng, k))
+        assert node.counters["dropped_malformed"] == 1, k
+        assert not node.mem.belief.any() and not node.mem.heard_tick.any(), k
+
+
+def test_merging_cells_that_come_twice_keeps_the_larger_code() -> None:
+    mem = RobotMemory(0, 1, 0, (4, 4), np.zeros((1, 2), np.int32))
+    cells = np.array([[1, 1], [1, 1], [2, 3], [2, 3], [0, 0]], np.int32)
+    mem.merge_cells(cells, np.array([2, 1, 1, 2, 1], np.uint8))
+    expect = np.zeros((4, 4), np.uint8)
+    expect[1, 1] = expect[2, 3] = 2
+    expect[0, 0] = 1
+    np.testing.assert_array_equal(mem.belief, expect)
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(payload)
+
+
+def _obs(tick: int, robot: int = ME, codes: bytes = b"\x01", flush: bool = False) -> TickObs:
+    return TickObs(tick=tick, robot=robot, pose=(0, 0), path_idx=0, cells=np.array([[tick, 0]], np.int32), codes=codes,
+                   peers=(), alive=b"\x01" * N, arrived=True, blocked=False, decide=False, rx_seq=0, flush=flush)
+
+
+def test_an_obs_batch_is_taken_in_order_and_a_bad_observation_is_dropped() -> None:
+    node, pub = _node(), _Pub()
+    batch = ObsBatch(robot=ME, obs=(_obs(0), _obs(1, robot=2), _obs(2, codes=b"\x07"), _obs(3, flush=True)))
+    for o in batch.obs:
+        node._take_obs(o, pub)
+    assert node.counters["dropped_malformed"] == 2
+    assert node.tick == 3
+    assert node.mem.belief[0, 0] == 1 and node.mem.belief[3, 0] == 1
+    assert not node.mem.belief[1:3].any()
+    assert len(pub.sent) == 1  # the flush tick sends the held states of ticks 0 and 3
