@@ -77,10 +77,15 @@ def _wait_listening(port: int, timeout: float = 60.0) -> None:
     raise RuntimeError(f"nothing listens on port {port}")
 
 
-def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, world_first: bool = False) -> dict:
+def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, world_first: bool = False,
+                one_core: bool = False) -> dict:
     """One lockstep run. ``world_first``: start the robots only once the world's router
     listens, so their time to ready is their own (imports, session, join, policy) rather
-    than the world's start-up (map generation) that they wait for when all start at once."""
+    than the world's start-up (map generation) that they wait for when all start at once.
+    ``one_core``: every process pinned to the same core (Linux), to tell how much of the
+    episode is spent in parallel: none of it, if it takes as long as on all the cores."""
+    cpu = min(os.sched_getaffinity(0)) if one_core else None
+    pin = (lambda: os.sched_setaffinity(0, {cpu})) if one_core else None
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     out = tmp / f"m-{seed}-{n}.json"
@@ -89,7 +94,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
          *(["--save", str(tmp / f"w-{seed}-{n}.rrd")] if record else [])],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=pin)
     if world_first:
         _wait_listening(port)
     robots, logs, starts = [], [], []
@@ -99,7 +104,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         robots.append(subprocess.Popen(
             [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
              "--policy", spec, "--log-level", "INFO", *(["--save", str(tmp / f"r-{seed}-{n}-{i}.rrd")] if record else [])],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
+            stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=pin))
         logs.append(log)
     hwm = [0] * n
     while world.poll() is None:
@@ -149,11 +154,13 @@ def main() -> None:
                 ip = in_process(seed, n, a.policy)
                 di = distributed(seed, n, a.policy, tmp)
                 wf = distributed(seed, n, a.policy, tmp, world_first=True)
-                for d in (di, wf):
+                oc = distributed(seed, n, a.policy, tmp, one_core=True)
+                for d in (di, wf, oc):
                     assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
+                             "one_core_episode_s": oc["episode_s"], "one_core_cpu_s": oc["world_cpu_s"] + oc["robots_cpu_s"],
                              "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"])})
                 print(rows[-1], flush=True)
     summary = {}
@@ -162,7 +169,7 @@ def main() -> None:
         summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
-                       "waited_decisions_s", "robots_cpu_s", "world_cpu_s")}
+                       "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
@@ -179,19 +186,21 @@ def main() -> None:
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
-           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | CPU / cores |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         own = s["episode_s"] - s["waited_states_s"] - s["waited_decisions_s"]
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
                   f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
-                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {(s['world_cpu_s'] + s['robots_cpu_s']) / res['cpus']:.2f} |")
+                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} |")
     md += ["", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
            "the same tick, so the world waits for each decision in turn, and before a decision tick it waits for every",
            "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
            "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",
-           "world used during the episode and the robots from ready to the end; divided by the cores, it is the",
-           "shortest the episode could take on this machine if nothing ever waited.",
+           "world used during the episode and the robots from ready to the end. *On one core*: the same run with every",
+           "process pinned to one core. When it takes about as long as on all the cores, the processes hardly ever work at",
+           "the same time: each waits for another's message, so the episode lasts as long as the CPU work along that one",
+           "chain of messages, and more cores would not shorten it; only less work per message, or fewer messages, does.",
            "", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
            "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
