@@ -241,13 +241,13 @@ def load_manifest(path: Path | None, root: Path = REPO) -> Manifest:
 def check_loadable(methods: Iterable[Method]) -> tuple[Method, ...]:
     """Open each present learned policy once here, so a broken file becomes a row note
     (``missing``) instead of a crash in a worker."""
-    from policy.decider import make_any_decider
+    from swarm.deciders import resolve_decider
 
     out = []
     for m in methods:
         if m.learned and m.spec:
             try:
-                make_any_decider(m.spec)
+                resolve_decider(m.spec)
             except InputError as exc:
                 m = replace(m, spec="", missing=f"cannot be loaded: {exc}")
         out.append(m)
@@ -273,7 +273,7 @@ class Job:
     method: str
     shield: bool
     spec: str = field(compare=False)
-    """Decider spec handed to make_any_decider (``shield:`` prefix included)."""
+    """Decider spec handed to resolve_decider (``shield:`` prefix included)."""
     n_maps: int = field(compare=False)
     learned: bool = field(default=False, compare=False)
 
@@ -300,7 +300,7 @@ _MAPS: dict[tuple[str, int, int], list] = {}
 
 
 def _init_worker() -> None:
-    """One thread per worker: onnxruntime is single-threaded via make_any_decider; torch
+    """One thread per worker: onnxruntime is single-threaded via resolve_decider; torch
     (``.pt`` rows) is set to one thread when first needed."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
@@ -308,13 +308,13 @@ def _init_worker() -> None:
 
 def _decider(spec: str):
     if spec not in _DECIDERS:
-        from policy.decider import make_any_decider
+        from swarm.deciders import resolve_decider
 
         if spec.lower().endswith((".pt", ".pth")):
             import torch
 
             torch.set_num_threads(1)
-        _DECIDERS[spec] = make_any_decider(spec, threads=1)
+        _DECIDERS[spec] = resolve_decider(spec, threads=1)
     return _DECIDERS[spec]
 
 

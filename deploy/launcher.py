@@ -135,7 +135,7 @@ def robot_policy_specs(cfg: Any) -> dict[int, str]:
 def validate_policy_specs(specs: dict[int, str]) -> None:
     """Resolve every distinct spec once (:class:`InputError` for a bad name or a missing,
     unreadable policy file), so bad input is refused before any process starts."""
-    from swarm.deciders import POLICY_SUFFIXES, resolve_decider
+    from swarm.deciders import is_policy_path, resolve_decider
 
     seen: set[str] = set()
     for rid, spec in specs.items():
@@ -143,7 +143,7 @@ def validate_policy_specs(specs: dict[int, str]) -> None:
             continue
         seen.add(spec)
         bare = spec.removeprefix("shield:")
-        if bare.endswith(POLICY_SUFFIXES) and not Path(bare).is_file():
+        if is_policy_path(bare) and not Path(bare).is_file():
             raise InputError(f"policy file '{bare}' for robot {rid} not found; check the path")
         try:
             resolve_decider(spec)

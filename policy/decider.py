@@ -3,8 +3,8 @@
 :class:`PolicyDecider` builds the features of a decision (:mod:`policy.features`), runs the
 policy (torch checkpoint or ONNX, :func:`policy.inference.load_policy`) and returns its
 logits as the candidates' scores; optionally the connectivity :class:`Shield` drops
-candidates whose forward prediction splits the team. :func:`make_any_decider` resolves a
-baseline name or a policy file.
+candidates whose forward prediction splits the team. :func:`swarm.deciders.resolve_decider`
+turns any decider spec (a baseline name or a policy file) into a decider.
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ import numpy as np
 
 from policy.features import build_features, check_spec, feature_spec
 from policy.inference import PolicyBackend, load_policy, probabilities
-from worldsim.baselines import Shield, make_decider
-from worldsim.decision import Decider, DecisionContext
+from worldsim.baselines import POLICY_SUFFIXES, Shield
+from worldsim.decision import DecisionContext
 from worldsim.errors import InputError
-
-POLICY_SUFFIXES = (".pt", ".pth", ".onnx")
 
 
 class NetBackend:
@@ -127,25 +125,3 @@ class PolicyDecider:
 
 
 _KEYS = ("x", "adj", "node_mask", "cand_mask")
-
-
-def is_policy_path(spec: str) -> bool:
-    """Whether ``spec`` names a policy file (by suffix), not a baseline."""
-    return Path(spec).suffix.lower() in POLICY_SUFFIXES
-
-
-def make_any_decider(spec: str, threads: int = 1) -> Decider:
-    """A baseline name (:func:`worldsim.baselines.make_decider`), a policy file (.pt/.pth/
-    .onnx) or ``shield:<either>``. Bad names and paths give a one-line InputError."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise InputError("decider spec is empty; pass a baseline name or a .pt/.onnx policy file")
-    spec = spec.strip()
-    shield = spec.startswith("shield:")
-    bare = spec[len("shield:") :] if shield else spec
-    if is_policy_path(bare):
-        return PolicyDecider(bare, shield=shield, threads=threads)
-    if "/" in bare or os.sep in bare or Path(bare).suffix:
-        raise InputError(
-            f"decider {spec!r} is neither a baseline name nor a .pt/.pth/.onnx policy file"
-        )
-    return make_decider(spec)

@@ -1,5 +1,5 @@
 """PolicyDecider (torch and ONNX, shield, probabilities, feature-spec checks) and
-make_any_decider."""
+swarm.deciders.resolve_decider."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ import pytest
 import torch
 
 from policy.checkpoint import default_feature_spec, save_checkpoint
-from policy.decider import PolicyDecider, make_any_decider
+from policy.decider import PolicyDecider
 from policy.features import FEATURE_SPEC, build_features, feature_spec
 from policy.inference import load_policy
 from policy.network import FollowerNet, NetConfig
 from policy.onnx_export import export_onnx
+from swarm.deciders import default_decider_spec, resolve_decider
 from worldsim.baselines import Expert, Shield
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
 from worldsim.decision import DecisionContext, Knowledge
@@ -112,17 +113,22 @@ def test_feature_spec_mismatch_is_one_line(files: dict[str, Path]) -> None:
     assert abl.future_poses is False and abl.scores(_ctx()).shape == (3,)
 
 
-def test_make_any_decider(files: dict[str, Path]) -> None:
-    assert isinstance(make_any_decider("expert"), Expert)
-    sh = make_any_decider("shield:nearest")
+def test_resolve_decider(files: dict[str, Path]) -> None:
+    assert isinstance(resolve_decider("expert"), Expert)
+    sh = resolve_decider("shield:nearest")
     assert isinstance(sh, Shield) and sh.name == "shield:nearest"
-    p = make_any_decider(str(files["pt"]))
+    p = resolve_decider(str(files["pt"]))
     assert isinstance(p, PolicyDecider) and not p.shielded
-    q = make_any_decider(f"shield:{files['onnx']}")
+    q = resolve_decider(f"shield:{files['onnx']}")
     assert isinstance(q, PolicyDecider) and q.shielded and q.backend.kind == "onnx"
-    for bad in ("missing.pt", "shield:missing.onnx", "nosuch", "dir/thing", "weights.bin", ""):
+    upper = files["dir"] / "UPPER.ONNX"
+    upper.write_bytes(files["onnx"].read_bytes())
+    assert resolve_decider(str(upper)).backend.kind == "onnx"  # the suffix's case does not matter
+    default = resolve_decider("")  # the shipped default (or the best baseline without one)
+    assert default.name == resolve_decider(default_decider_spec()).name
+    for bad in ("missing.pt", "MISSING.PT", "shield:missing.onnx", "nosuch", "dir/thing", "weights.bin", None):
         with pytest.raises(InputError) as err:
-            make_any_decider(bad)
+            resolve_decider(bad)
         assert str(err.value) and "\n" not in str(err.value), bad
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -155,6 +156,18 @@ DECIDERS: dict[str, Callable[[], Decider]] = {
 }
 
 BEST_BASELINE = "greedy-conn"
+POLICY_SUFFIXES = (".pt", ".pth", ".onnx")
+"""What names a learned policy file in a decider spec (case does not matter)."""
+
+
+def split_spec(spec: str) -> tuple[bool, str]:
+    """A decider spec ``[shield:]<baseline name or policy file>`` as (shielded, the rest)."""
+    return (True, spec[len("shield:") :]) if spec.startswith("shield:") else (False, spec)
+
+
+def is_policy_path(name: str) -> bool:
+    """Whether a spec (without ``shield:``) names a policy file, by its suffix."""
+    return Path(name).suffix.lower() in POLICY_SUFFIXES
 
 
 def make_decider(spec: str) -> Decider:

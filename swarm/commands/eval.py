@@ -122,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     from rich.console import Console
 
-    from policy.decider import is_policy_path, make_any_decider
     from policy.imitation import RewardTracker
+    from swarm.deciders import is_policy_path, resolve_decider
     from worldsim.config import EpisodeConfig
     from worldsim.runner import run_episode
 
@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"
         )
-    decider = make_any_decider(spec)
+    decider = resolve_decider(spec)
     cfg = EpisodeConfig(n_robots=args.robots)
     if args.max_ticks is not None:
         cfg = replace(cfg, max_ticks=args.max_ticks)

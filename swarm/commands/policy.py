@@ -40,18 +40,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def policy_spec(path: str) -> str:
     """What to send for ``path``: a policy file's absolute path (it must exist here), or a
     baseline name / ``shield:`` spec that :func:`swarm.deciders.resolve_decider` knows."""
-    from swarm.deciders import POLICY_SUFFIXES, resolve_decider
+    from swarm.deciders import is_policy_path, resolve_decider
 
     if not path:
         raise InputError("PATH is empty: give a policy .onnx/.pt file or a baseline name")
     prefix = "shield:" if path.startswith("shield:") else ""
     bare = path[len(prefix):]
-    looks_like_file = bare.endswith(POLICY_SUFFIXES) or "/" in bare or Path(bare).suffix != ""
+    looks_like_file = is_policy_path(bare) or "/" in bare or Path(bare).suffix != ""
     if looks_like_file:
         p = Path(bare)
         if not p.is_file():
             raise InputError(f"policy file '{bare}' not found; check the path")
-        if not bare.endswith(POLICY_SUFFIXES):
+        if not is_policy_path(bare):
             raise InputError(f"policy file '{bare}' is not a .onnx, .pt or .pth file")
         return prefix + str(p.resolve())
     resolve_decider(path)  # InputError for an unknown baseline name
