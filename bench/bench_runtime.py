@@ -161,6 +161,7 @@ def main() -> None:
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
                              "one_core_episode_s": oc["episode_s"], "one_core_cpu_s": oc["world_cpu_s"] + oc["robots_cpu_s"],
+                             "one_core_decide_s": oc["robots_decide_s"],
                              "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"])})
                 print(rows[-1], flush=True)
     summary = {}
@@ -169,7 +170,8 @@ def main() -> None:
         summary[n] = {k: statistics.median([r[k] for r in rs]) for k in
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
-                       "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s")}
+                       "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
+                       "one_core_decide_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
@@ -186,18 +188,19 @@ def main() -> None:
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
-           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         own = s["episode_s"] - s["waited_states_s"] - s["waited_decisions_s"]
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
                   f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
-                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} |")
+                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
     md += ["", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
            "the same tick, so the world waits for each decision in turn, and before a decision tick it waits for every",
            "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
            "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",
-           "world used during the episode and the robots from ready to the end. *On one core*: the same run with every",
+           "world used during the episode and the robots from ready to the end (a little longer than the episode, so the",
+           "CPU of a one-core run can come out a little above its wall time). *On one core*: the same run with every",
            "process pinned to one core. When it takes about as long as on all the cores, the processes hardly ever work at",
            "the same time: each waits for another's message, so the episode lasts as long as the CPU work along that one",
            "chain of messages, and more cores would not shorten it; only less work per message, or fewer messages, does.",

@@ -3,9 +3,9 @@
 =====================  ==================  ===============================================
 key (under prefix)     from → to           content
 =====================  ==================  ===============================================
-``body/<id>/obs``      world → robot       :class:`swarm.messages.Obs`
-``body/<id>/cmd``      robot → world       :class:`swarm.messages.Cmd`
-``radio/<id>/tx``      robot → medium      :class:`swarm.messages.Datagram`
+``body/<id>/obs``      world → robot       :mod:`swarm.protocol` ``TickObs``, ``ObsBatch``, ``DecideReq``
+``body/<id>/cmd``      robot → world       :class:`swarm.protocol.Plan` (with its radio datagram)
+``radio/<id>/tx``      robot → medium      :class:`swarm.messages.Datagram`, ``TxBatch``
 ``radio/<id>/rx``      medium → robot      :class:`swarm.messages.RxBatch`
 ``radio/<id>/peers``   medium → robot      :class:`swarm.messages.Peers`
 ``robot/<id>/alive``   liveliness token    (no payload)

@@ -646,7 +646,8 @@ class Cmd(Message):
 class Datagram(Message):
     """Robot ↔ medium radio datagram; ``body`` is the robot's own (nested msgpack) content.
 
-    On ``tx`` the sender leaves ``hops=0, rx_tick=-1``; the medium fills both on ``rx``.
+    The sender leaves ``hops=0, rx_tick=-1`` (on ``tx``, or inside its ``Plan``); the medium
+    fills both when it delivers.
     """
 
     TAG: ClassVar[str] = "dgram"
@@ -654,7 +655,7 @@ class Datagram(Message):
     dst: Annotated[int, DST]  # BROADCAST (-1) or one robot id
     seq: Annotated[int, SEQ]
     tick: Annotated[int, TICK]  # tick at which the sender sent it
-    kind: Annotated[str, NAME]  # "state" | "map" | "sync_req" | ...
+    kind: Annotated[str, NAME]  # "state" | "plan" (robots drop any other kind)
     body: Annotated[bytes, BODY]
     hops: Annotated[int, HOPS] = 0
     rx_tick: Annotated[int, OPT_TICK] = -1  # tick at which the medium delivered it

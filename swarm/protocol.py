@@ -11,7 +11,8 @@ Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
    tick, which is most of the messages a lockstep run sends.
 2. robot → medium ``radio/<id>/tx``: a :class:`Datagram` of kind ``state`` whose body is a
    :class:`RadioState` — its remaining path, its new cells, and its whole belief when a
-   peer it could not reach on the previous tick has come into reach. A robot sends its
+   peer it could not reach on the previous tick has come into reach (and every
+   ``FULL_EVERY`` ticks, which makes good what a lossy radio dropped). A robot sends its
    states of several ticks as one :class:`TxBatch`: on a ``flush`` tick, or when it holds
    :data:`TX_BATCH_MAX` of them. Nothing waits for them on the other ticks.
 3. the medium routes each datagram on the comm graph of the tick it was sent, to the robots
@@ -86,7 +87,7 @@ class TickObs(Message):
     blocked: Annotated[bool, BOOL]
     decide: Annotated[bool, BOOL]  # realtime mode: decide now
     rx_seq: Annotated[int, SEQ]  # rx batches sent to this robot so far
-    flush: Annotated[bool, BOOL] = True  # send the held radio states now (a decision follows)
+    flush: Annotated[bool, BOOL] = True  # send the held radio states now (a decision, or the end, follows)
 
 
 @register

@@ -303,18 +303,22 @@ class RobotNode:
             codes = codes_array(b"".join(b.codes for b in states), n_cells, "radio_state.codes")
             if any(len(b.codes) != len(b.cells) for b in states):
                 raise MessageError("codes and cells differ in length")
-            fulls = [unpack_belief(b.full, mem.belief.shape) for b in states if b.full]
+            full = None  # the fulls folded into one map: a batch may hold many
+            for b in states:
+                if b.full:
+                    other = unpack_belief(b.full, mem.belief.shape)
+                    full = other.copy() if full is None else np.maximum(full, other, out=full)
         except (MessageError, ValueError):
             for d in datagrams:
                 self._hear(d)
             return
-        for other in fulls:
-            np.maximum(mem.belief, other, out=mem.belief)
+        if full is not None:
+            np.maximum(mem.belief, full, out=mem.belief)
         mem.merge_cells(cells[:n_cells], codes)
         for b in bodies:
             mem.hear(b.robot, b.tick, b.path)
 
-    async def _decisions(self, pub_tx, pub_cmd) -> None:
+    async def _decisions(self, pub_cmd) -> None:
         while True:
             req = await self.decide_q.get()
             while self.rx_count < req.rx_seq:
@@ -433,7 +437,7 @@ class RobotNode:
             tasks = [
                 asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
                 asyncio.create_task(self._radio(subs["rx"]), name="radio"),
-                asyncio.create_task(self._decisions(pub_tx, pub_cmd), name="decision"),
+                asyncio.create_task(self._decisions(pub_cmd), name="decision"),
                 asyncio.create_task(status_q.serve(lambda q: encode(self.status())), name="telemetry"),
                 asyncio.create_task(policy_q.serve(lambda q: self.swap_policy(q.payload)), name="policy"),
                 asyncio.create_task(self._clock(subs["clock"]), name="clock"),

@@ -100,6 +100,13 @@ class RunFailed(RuntimeError):
     pass
 
 
+def _send_order(d: Datagram) -> tuple[int, int]:
+    """Route by sender, and each sender's datagrams in the order it sent them: a plan comes
+    on ``cmd`` and the states on ``tx``, so in realtime they may reach the world out of
+    order, and a receiver keeps the path of the last datagram it hears from a robot."""
+    return (d.src, d.seq)
+
+
 @dataclass
 class _Inbox:
     states: dict[tuple[int, int], Datagram] = field(default_factory=dict)  # (tick, src)
@@ -427,14 +434,14 @@ class WorldNode:
         per: dict[int, list[Datagram]] = {int(i): [] for i in np.nonzero(st.alive)[0]}
         if self.medium is not None:
             now = time.monotonic()
-            for d in sorted(dgrams, key=lambda d: d.src):
+            for d in sorted(dgrams, key=_send_order):
                 self.medium.submit(tick, d, hm, now_s=now)
             for j, d in self.medium.due(tick, now):
                 if j in per:
                     per[j].append(d)
             self._flush_batches(per, tick)
             return
-        for d in sorted(dgrams, key=lambda d: d.src):
+        for d in sorted(dgrams, key=_send_order):
             for j in per:
                 if j == d.src or hm[d.src, j] <= 0:
                     continue
@@ -463,7 +470,11 @@ class WorldNode:
 
     def _flush_pending(self, tick: int, every: bool = False) -> None:
         """Lockstep: hand over held datagrams whose oldest was routed RX_FLUSH_TICKS ago
-        (``every``: all of them, at the end of the episode)."""
+        (``every``: all of them, at the end of the episode).
+
+        This never overtakes a robot's held observations: a datagram is routed at tick t
+        only once every robot alive at t has sent its state of t, so each has been sent its
+        observations up to t (and a robot that rejoins later holds none of those ticks)."""
         for j, items in self.pending.items():
             if items and (every or items[0].rx_tick <= tick - RX_FLUSH_TICKS):
                 if self.st.alive[j]:

@@ -80,10 +80,10 @@ async def main(a) -> None:
                     else:
                         cells = [pos] * 5
                     path = np.array(cells, np.int32)
-                    tx.put(encode(Datagram(src=a.id, dst=-1, seq=10**6 + m.seq, tick=m.tick, kind="plan",
-                                           body=encode(RadioPlan(tick=m.tick, robot=a.id, path=path)))))
+                    radio = Datagram(src=a.id, dst=-1, seq=10**6 + m.seq, tick=m.tick, kind="plan",
+                                     body=encode(RadioPlan(tick=m.tick, robot=a.id, path=path)))
                     cmd.put(encode(Plan(tick=m.tick, robot=a.id, seq=m.seq, path=path, goal=tuple(cells[-1]),
-                                        index=-1, idle=False, digest="")))
+                                        index=-1, idle=False, digest="", radio=(radio,))))
 
         def log_rx(datagrams):
             # "tick": when the medium delivered it (lockstep: routed, see swarm.protocol)

@@ -142,3 +142,49 @@ def test_an_obs_batch_is_taken_in_order_and_a_bad_observation_is_dropped() -> No
     assert node.mem.belief[0, 0] == 1 and node.mem.belief[3, 0] == 1
     assert not node.mem.belief[1:3].any()
     assert len(pub.sent) == 1  # the flush tick sends the held states of ticks 0 and 3
+
+
+class _Done(Exception):
+    pass
+
+
+class _Sub:
+    """What the body task reads: the payloads given, then the end of the test."""
+
+    def __init__(self, payloads: list[bytes]) -> None:
+        self.items = list(payloads)
+
+    async def get(self):
+        from swarm.transport import RawSample
+
+        if not self.items:
+            raise _Done
+        return RawSample("k", self.items.pop(0))
+
+
+def test_the_body_task_takes_observations_batched_or_not_and_queues_decisions() -> None:
+    import asyncio
+
+    from swarm.protocol import DecideReq
+
+    node, pub = _node(), _Pub()
+    req = DecideReq(tick=4, robot=ME, seq=1, rx_seq=0, goal_row=-1, goal_col=-1)
+    sub = _Sub([
+        encode(ObsBatch(robot=2, obs=(_obs(0),))),  # a batch for another robot: dropped whole
+        encode(ObsBatch(robot=ME, obs=(_obs(1), _obs(2, robot=2)))),  # the second one is not ours
+        encode(_obs(3, flush=True)),
+        encode(req),
+        b"\x00garbage",
+    ])
+
+    async def main() -> None:
+        with pytest.raises(_Done):
+            await node._body(sub, pub)
+
+    asyncio.run(main())
+    assert node.counters["dropped_malformed"] == 3
+    assert node.counters["received"] == 5
+    assert node.mem.belief[1, 0] == 1 and node.mem.belief[3, 0] == 1
+    assert not node.mem.belief[0].any() and not node.mem.belief[2].any()
+    assert node.decide_q.qsize() == 1 and node.decide_q.get_nowait() == req
+    assert len(pub.sent) == 1  # the flush tick's TxBatch: the states of ticks 1 and 3

@@ -178,3 +178,63 @@ def test_liveliness_reports_lost_rejoined_and_replaced_processes() -> None:
     texts = [e["text"] for e in node.events]
     assert texts.count("robot 1 lost") == 1 and texts.count("robot 1 rejoined") == 1
     assert texts.count("robot 2 lost") == 1 and texts.count("robot 2 rejoined") == 1
+
+
+def _cmd(node: wn.WorldNode, robot: int, payload: bytes) -> RawSample:
+    return RawSample(node.keys.cmd(robot), payload)
+
+
+def test_a_plan_brings_its_radio_datagram_and_only_its_own() -> None:
+    from swarm.protocol import Plan
+
+    node = _node()
+    path = node.st.pos[1:2].copy()
+
+    def plan(seq: int, radio_src: int) -> bytes:
+        d = Datagram(src=radio_src, dst=-1, seq=seq, tick=0, kind="plan", body=b"p")
+        return encode(Plan(tick=0, robot=1, seq=seq, path=path, goal=(1, 1), index=0, idle=False, digest="", radio=(d,)))
+
+    node._on_cmd(_cmd(node, 1, plan(1, 1)))
+    assert (1, 1) in node.inbox.plans and (0, 1) in node.inbox.radio_plans
+    node.inbox.radio_plans.clear()
+    node._on_cmd(_cmd(node, 1, plan(2, 2)))  # a radio datagram in robot 2's name
+    assert (1, 2) in node.inbox.plans and not node.inbox.radio_plans
+    assert node.counters["dropped_unexpected"] == 1
+
+
+def test_held_observations_die_with_their_robot_and_are_not_given_to_its_successor() -> None:
+    node = _node()
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    node._apply_liveliness()
+    node._send_tick(flush=False)
+    assert all(len(h) == 1 for h in node.held_obs.values())
+    node._on_alive(_token(node, 2, "delete"))
+    node._apply_liveliness()
+    assert node.held_obs[2] == [] and len(node.held_obs[0]) == 1
+    node._send_tick(flush=False)  # robot 2 is dead: nothing is held for it
+    assert node.held_obs[2] == []
+    node._on_alive(_token(node, 2, "put"))
+    node._apply_liveliness()
+    node._send_tick(flush=True)
+    (payload,) = node.pubs["obs"][2].sent
+    from swarm.protocol import TickObs
+
+    assert decode(payload, TickObs).tick == node.st.tick  # only what the new process's own ticks saw
+
+
+def test_the_last_tick_sends_every_held_observation() -> None:
+    """``_lockstep`` flushes on the tick that ends the episode: nothing stays held."""
+    from swarm.protocol import ObsBatch
+
+    node = _node()
+    for _ in range(3):
+        node._send_tick(flush=False)
+        node.st = engine.step(node.st, node.world)
+    node.st.done = True
+    deciding = bool(node.st.done or (node.st.due & node.st.alive).any())
+    node._send_tick(flush=deciding)
+    for p in node.pubs["obs"]:
+        (payload,) = p.sent
+        assert [o.flush for o in decode(payload, ObsBatch).obs] == [False, False, False, True]
+    assert not any(node.held_obs.values())
