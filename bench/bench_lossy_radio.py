@@ -1,7 +1,7 @@
 """Lossy radio: 20 % datagram loss per hop and 50 ms delay per hop injected in the medium,
 realtime mode; does the episode complete, and what is the comm ratio (shielded deciders)?
 
-    python bench/bench_lossy_radio.py [--seeds 2] [--rate 20] [--out reports/bench_lossy_radio]
+    python bench/bench_lossy_radio.py [--seeds 2] [--rate 20] [--out reports/bench_lossy_radio] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -17,16 +17,21 @@ from pathlib import Path
 from swarm.transport import free_port
 
 
-def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int) -> dict:
+def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
+    """One realtime episode; ``keep``: write the processes' logs and the world's JSON there."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    out = tmp / f"m{seed}.json"
+    where = keep / f"seed{seed}" if keep is not None else tmp
+    where.mkdir(parents=True, exist_ok=True)
+    out = where / f"m{seed}.json"
+    logs = [open(where / f"{name}.log", "w") if keep is not None else subprocess.DEVNULL  # noqa: SIM115
+            for name in ["world", *(f"robot{i}" for i in range(n))]]
     run = f"lossy{seed}"
     world = subprocess.Popen([sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed),
                               "--robots", str(n), "--mode", "realtime", "--rate", str(rate), "--decider", "greedy-conn",
                               "--loss", str(loss), "--latency-ms", str(latency_ms), "--run", run, "--listen", ep,
-                              "--json", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    robots = [subprocess.Popen([sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", run, "--connect", ep],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(n)]
+                              "--json", str(out)], stdout=logs[0], stderr=subprocess.STDOUT)
+    robots = [subprocess.Popen([sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", run, "--connect", ep,
+                                "--log-level", "INFO"], stdout=logs[1 + i], stderr=subprocess.STDOUT) for i in range(n)]
     t0 = time.monotonic()
     try:
         world.wait(timeout=900)
@@ -35,6 +40,9 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
             if p.poll() is None:
                 p.terminate()
             p.wait(timeout=10)
+        for f in logs:
+            if f is not subprocess.DEVNULL:
+                f.close()
     d = json.loads(out.read_text())
     m = d["metrics"]
     return {"seed": seed, "ticks": m["ticks"], "done_reason": m["done_reason"], "comm_ratio": m["comm_ratio"],
@@ -50,11 +58,12 @@ def main() -> None:
     ap.add_argument("--loss", type=float, default=0.2)
     ap.add_argument("--latency-ms", type=float, default=50.0)
     ap.add_argument("--out", default="reports/bench_lossy_radio")
+    ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for seed in range(a.seeds):
-            rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots))
+            rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots, Path(a.keep) if a.keep else None))
             print(rows[-1], flush=True)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
