@@ -182,3 +182,35 @@ def test_a_robot_process_decides_on_the_held_count_the_world_sends() -> None:
     rng = np.random.default_rng(0)
     assert decide(fresh, cfg, None, rng).reason == "arrived"  # the nearest frontier, ahead
     assert decide(paced, cfg, None, rng).reason == "team cannot follow"
+
+
+def test_a_late_answer_keeps_the_held_count_so_a_realtime_deadlock_still_breaks() -> None:
+    """Realtime: a robot held held_replan ticks re-decides, and stands (due) until its late
+    answer comes. Both robots here keep re-deciding the goal the guard holds them from. The
+    count of ticks held must survive those waits, or it never reaches PACING_MAX_WAIT and
+    the deadlock rule never lets anyone go: the team would wait for ever."""
+    occ = np.ones((5, 80), bool)
+    occ[1:4, 1:79] = False
+    cfg = EpisodeConfig(n_robots=2, pacing="all", comm=CommConfig(rho=5.0), sensor=SensorConfig(range=2.0, n_rays=60),
+                        max_ticks=10_000)
+    cells = [(2, 38), (2, 43)]
+    world = engine.make_world(GridMap(occ, cells[0], name="hall"), cfg)
+    st = engine.reset(world, np.array(cells, np.int32))
+    start = st.pos.copy()
+    late = [0, 0]
+    for _ in range(PACING_MAX_WAIT + 4 * cfg.held_replan):
+        for i, step in ((0, -1), (1, 1)):  # the leader heads west, the follower east
+            if st.due[i]:
+                late[i] += 1
+                if late[i] > 1:  # answered a tick late: the same way again
+                    r, c = (int(v) for v in st.pos[i])
+                    st.paths[i] = np.array([(r, c + k * step) for k in range(4)], np.int32)
+                    st.path_idx[i] = 0
+                    st.due[i] = False
+                    late[i] = 0
+        st = engine.step(st, world)
+        assert not st.done
+        if (st.pos != start).any():
+            break
+    assert (st.pos != start).any(), "the deadlock never broke"
+    assert st.tick >= PACING_MAX_WAIT  # either first step splits the pair: only the rule lets one go

@@ -172,7 +172,11 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     nxt[wall] = st.pos[wall]
     held = _guard(st, world, nxt)
     nxt[held] = st.pos[held]
-    st.held = np.where(held, st.held + 1, 0).astype(np.int32)
+    # ticks in a row the guard has held a robot; a robot that stands because its answer is
+    # late (realtime) keeps its count: were it reset, a team whose robots keep re-deciding
+    # goals the guard holds (every held_replan ticks) would never reach PACING_MAX_WAIT and
+    # the deadlock rule would never fire. In lockstep no robot is due here: nothing changes
+    st.held = np.where(held, st.held + 1, np.where(st.due & st.alive, st.held, 0)).astype(np.int32)
     moved = (nxt != st.pos).any(axis=1)
     # a robot advances along its path unless held or blocked; a repeated cell is a wait
     remaining = np.array([st.path_idx[i] + 1 < len(st.paths[i]) for i in range(len(nxt))])
