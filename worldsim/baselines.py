@@ -172,8 +172,9 @@ def is_policy_path(name: str) -> bool:
 
 def make_decider(spec: str) -> Decider:
     """A baseline by name; ``shield:<name>`` wraps it in the connectivity shield."""
-    if spec.startswith("shield:"):
-        return Shield(make_decider(spec[len("shield:") :]))
+    shielded, name = split_spec(spec)
+    if shielded:
+        return Shield(make_decider(name))
     if spec not in DECIDERS:
         names = ", ".join([*DECIDERS, "shield:<name>"])
         raise InputError(f"unknown decider {spec!r}; choose one of: {names}, or a policy file (.pt/.onnx)")
