@@ -579,9 +579,10 @@ class WorldNode:
 
     async def _decisions(self, tick: int) -> None:
         due = [int(i) for i in np.nonzero(self.st.due & self.st.alive)[0] if int(i) in self.live]
-        # every robot that is to decide gets what it holds now at once, and digests it while
-        # the robots before it decide; its DecideReq then carries only their plans
-        for i in due:
+        # every robot that is to decide after another gets what it holds now at once, and
+        # digests it while the robots before it decide; its DecideReq then carries only their
+        # plans. The first needs it at once: it comes inside its DecideReq (a message fewer)
+        for i in due[1:]:
             if self.pending[i]:
                 self._send_rx(i, self.pending[i], tick)
                 self.pending[i] = []

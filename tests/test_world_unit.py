@@ -238,3 +238,39 @@ def test_the_last_tick_sends_every_held_observation() -> None:
         (payload,) = p.sent
         assert [o.flush for o in decode(payload, ObsBatch).obs] == [False, False, False, True]
     assert not any(node.held_obs.values())
+
+
+def test_the_first_robot_to_decide_gets_what_it_holds_inside_its_request() -> None:
+    """Robots decide in turn: each one after the first is sent what it holds at once (to
+    digest while the others decide) and its request carries only their plans; the first's
+    request carries what it holds, with no batch before it."""
+    import asyncio
+
+    from swarm.protocol import DecideReq, Plan
+
+    node = _node()
+    node.live = {0, 1, 2}
+    node._send_tick()
+    node._route([_dgram(0, 0)], 0)  # pending for robots 1 and 2
+    node.st = _with_due(node.st, [1, 2])
+    for i in (1, 2):  # their answers are in already
+        path = node.st.pos[i : i + 1].copy()
+        d = Datagram(src=i, dst=-1, seq=9, tick=0, kind="plan", body=b"p")
+        node._on_cmd(_cmd(node, i, encode(Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0,
+                                               idle=True, digest="", radio=(d,)))))
+    asyncio.run(node._decisions(0))
+    assert not node.pubs["rx"][1].sent  # robot 1 decides first: no batch before its request
+    (rx2,) = node.pubs["rx"][2].sent
+    assert [d.src for d in decode(rx2, RxBatch).datagrams] == [0]
+    req1 = decode(node.pubs["obs"][1].sent[-1], DecideReq)
+    req2 = decode(node.pubs["obs"][2].sent[-1], DecideReq)
+    assert [(d.src, d.kind) for d in req1.rx] == [(0, "state")] and req1.rx_seq == 0
+    assert [(d.src, d.kind) for d in req2.rx] == [(1, "plan")] and req2.rx_seq == 1
+
+
+def _with_due(st, robots):
+    from dataclasses import replace
+
+    due = np.zeros_like(st.due)
+    due[robots] = True
+    return replace(st, due=due)
