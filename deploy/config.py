@@ -32,6 +32,44 @@ _TOP_KEYS = {"map", "seed", "decider", "episode", "robots", "runtime"}
 
 
 @dataclass(frozen=True)
+class RuntimeConfig:
+    """The ``[runtime]`` table: how the world node runs the episode (``swarm world`` and
+    ``swarm launch`` flags of the same names override it)."""
+
+    mode: str = "lockstep"
+    """'lockstep' (deterministic) or 'realtime'."""
+    rate: float = 10.0
+    """Ticks per second in realtime mode."""
+    ready_timeout: float = 60.0
+    """Seconds the world waits for every robot's liveliness token."""
+    loss: float = 0.0
+    """Radio: per-hop datagram loss probability in [0, 1)."""
+    latency_ticks: int = 0
+    """Radio: ticks of delay per hop."""
+    latency_ms: float = 0.0
+    """Radio: milliseconds of delay per hop (realtime)."""
+    bitrate: int = 0
+    """Radio: body bytes one robot may send per tick (0 = no cap)."""
+
+    def validate(self, where: str = "runtime") -> None:
+        import math
+
+        if self.mode not in ("lockstep", "realtime"):
+            raise InputError(f"{where}.mode {self.mode!r}: use 'lockstep' or 'realtime'")
+        for name in ("rate", "ready_timeout"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"{where}.{name} must be > 0, got {v!r}")
+        if not 0.0 <= self.loss < 1.0:
+            raise InputError(f"{where}.loss must be a probability in [0, 1), got {self.loss!r}")
+        for name in ("latency_ticks", "bitrate"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{where}.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.latency_ms) and self.latency_ms >= 0):
+            raise InputError(f"{where}.latency_ms must be >= 0, got {self.latency_ms!r}")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     map: str = "std"
     """Map spec: a generator name, 'train:K' / 'test:K', or a map file."""
@@ -41,8 +79,8 @@ class RunConfig:
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     robot_policies: dict[int, str] = field(default_factory=dict)
     """Per-robot decider overrides (robot id -> baseline name or policy file)."""
-    runtime: dict[str, Any] = field(default_factory=dict)
-    """Runtime options (see swarm's world node); validated there."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """How the world node runs it (``[runtime]``)."""
 
     def decider_for(self, robot: int) -> str:
         return self.robot_policies.get(robot, self.decider)
@@ -95,9 +133,8 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConf
                 pol[int(key)] = table["policy"]
         kw["robot_policies"] = pol
     if "runtime" in data:
-        if not isinstance(data["runtime"], dict):
-            raise InputError(f"{where}.runtime must be a table")
-        kw["runtime"] = dict(data["runtime"])
+        kw["runtime"] = config_from_dict(RuntimeConfig, data["runtime"], f"{where}.runtime")
+        kw["runtime"].validate(f"{where}.runtime")
     return replace(cfg, **kw)
 
 

@@ -207,6 +207,13 @@ RobotCmd = Callable[[LaunchPlan, int, str], Sequence[str]]
 # ---------------------------------------------------------------------------------------
 
 
+def _signal_name(num: int) -> str:
+    try:
+        return signal.Signals(num).name
+    except ValueError:
+        return f"signal {num}"
+
+
 @dataclass
 class Child:
     """One child process and how it ended."""
@@ -606,6 +613,8 @@ class Launcher:
                 "exit_code": self._result.exit_code if self._result else None,
                 "processes": {
                     c.name: {"pid": c.pid, "argv": c.argv, "exit": c.returncode,
+                             # the signal that ended it (from anyone), and the last one we sent
+                             "killed_by": _signal_name(-c.returncode) if c.returncode is not None and c.returncode < 0 else None,
                              "signalled": c.signalled, "log": str(c.log_path)}
                     for c in self.children
                 },

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -297,7 +298,8 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
     run_json = json.loads((root / "sig" / "run.json").read_text())
     procs = run_json["processes"]
     assert procs["world"]["exit"] == 130 and procs["robot-0"]["exit"] == 130
-    assert procs["robot-2"]["exit"] == -signal.SIGKILL
+    assert procs["robot-2"]["exit"] == -signal.SIGKILL and procs["robot-2"]["killed_by"] == "SIGKILL"
+    assert procs["world"]["killed_by"] is None and procs["world"]["signalled"] == "SIGINT"
     latest = read_latest(root)
     assert latest is not None and latest.exit_code == 130 and not latest.live
 
@@ -500,3 +502,73 @@ def test_resolve_target_from_latest(tmp_path: Path) -> None:
         resolve_target("bad/run", "tcp/127.0.0.1:8", root)
     with pytest.raises(InputError):
         resolve_target("r", "nonsense", root)
+
+
+def _launch_args(argv: list[str]):
+    import argparse
+
+    from swarm.commands import launch
+
+    p = argparse.ArgumentParser()
+    launch.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it(tmp_path: Path) -> None:
+    from swarm.commands.launch import build_plan
+
+    cfg_file = tmp_path / "rt.toml"
+    cfg_file.write_text('[runtime]\nmode = "realtime"\nrate = 20\nloss = 0.25\nlatency_ticks = 2\n')
+    cfg, plan = build_plan(_launch_args(["--config", str(cfg_file), "--robots", "2", "--out", str(tmp_path / "r"), "--no-record"]))
+    assert (plan.mode, plan.rate) == ("realtime", 20.0)
+    assert (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate) == (0.25, 2, 0)
+    world = world_cmd_default(plan, 1, Path("m.json"))
+    assert world[world.index("--mode") + 1] == "realtime" and world[world.index("--rate") + 1] == "20"
+    assert world[world.index("--config") + 1] == str(cfg_file)  # the world reads the radio from it
+    cfg, plan = build_plan(_launch_args(["--config", str(cfg_file), "--robots", "2", "--mode", "lockstep", "--loss", "0.5",
+                                         "--out", str(tmp_path / "r"), "--no-record"]))
+    assert (plan.mode, plan.rate, cfg.runtime.loss) == ("lockstep", None, 0.5)
+    assert plan.world_args[plan.world_args.index("--loss") + 1] == "0.5"
+
+
+@pytest.mark.parametrize(
+    ("table", "needle"),
+    [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be > 0"), ("loss = 1.0", "runtime.loss"),
+     ("latency_ticks = -1", "runtime.latency_ticks"), ('rate = "x"', "runtime.rate must be float"),
+     ("foo = 1", "unknown key config 'c.toml'.runtime.foo")],
+    ids=["mode", "rate", "loss", "latency", "type", "unknown"],
+)
+def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, table: str, needle: str) -> None:
+    from deploy.config import load_toml, run_config_from_dict
+
+    monkeypatch.chdir(tmp_path)
+    Path("c.toml").write_text(f"[runtime]\n{table}\n")
+    with pytest.raises(InputError, match=re.escape(needle)):
+        run_config_from_dict(load_toml("c.toml"), "config 'c.toml'")
+
+
+def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
+    from swarm.commands.launch import build_plan
+
+    with pytest.raises(InputError, match=r"^--latency-ms must be >= 0"):
+        build_plan(_launch_args(["--robots", "2", "--latency-ms", "-1", "--out", str(tmp_path / "r")]))
+
+
+def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:
+    """The world records who runs what (its metrics' deciders): it must see the overrides."""
+    from swarm.commands.launch import build_plan
+
+    _, plan = build_plan(_launch_args(["--robots", "3", "--decider", "greedy-conn", "--policy", "2=nearest",
+                                         "--out", str(tmp_path / "r"), "--no-record"]))
+    wa = list(plan.world_args)
+    assert wa[wa.index("--policy") + 1] == "2=nearest"
+    import argparse
+
+    from swarm.commands import world
+
+    p = argparse.ArgumentParser()
+    world.add_arguments(p)
+    from swarm.runargs import run_config_from_args
+
+    wcfg = run_config_from_args(p.parse_args(wa))
+    assert {i: wcfg.decider_for(i) for i in (1, 2)} == {1: "greedy-conn", 2: "nearest"}

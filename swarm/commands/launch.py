@@ -20,7 +20,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+from swarm.runargs import (
+    add_run_arguments,
+    add_runtime_arguments,
+    load_grid,
+    run_config_from_args,
+    runtime_from_args,
+)
 from worldsim.errors import InputError
 
 NAME = "launch"
@@ -29,15 +35,15 @@ HELP = "start a world node and N robot processes"
 # run flags forwarded to `swarm world` as given (dest, flag)
 _FORWARD = [("config", "--config"), ("size", "--size"), ("rho", "--rho"),
             ("comm_model", "--comm-model"), ("sensor_range", "--sensor-range"),
-            ("pacing", "--pacing"), ("max_ticks", "--max-ticks")]
+            ("pacing", "--pacing"), ("max_ticks", "--max-ticks"), ("ready_timeout", "--ready-timeout"),
+            ("loss", "--loss"), ("latency_ticks", "--latency-ticks"), ("latency_ms", "--latency-ms"),
+            ("bitrate", "--bitrate")]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, with_policy_overrides=True)
     p.add_argument("--run", metavar="ID", help="run id (default YYYYmmdd-HHMMSS-xxxx)")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
-                   help="lockstep (deterministic, default) or realtime ticks")
-    p.add_argument("--rate", type=float, metavar="HZ", help="tick rate in realtime mode")
+    add_runtime_arguments(p)
     p.add_argument("--out", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
     p.add_argument("--save", metavar="FILE.rrd", help="the merged Rerun recording (default runs/<run>/<run>.rrd)")
@@ -62,6 +68,8 @@ def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
         value = getattr(args, dest, None)
         if value is not None:
             out += [flag, str(value)]
+    for item in getattr(args, "policy", None) or []:  # the world records who runs what
+        out += ["--policy", item]
     return out
 
 
@@ -72,19 +80,19 @@ def build_plan(args: argparse.Namespace):
 
     if args.robots is not None and args.robots < 1:
         raise InputError(f"--robots must be >= 1, got {args.robots}")
-    cfg = run_config_from_args(args)
+    cfg = runtime_from_args(args, run_config_from_args(args))
     load_grid(cfg, args.size)
     specs = robot_policy_specs(cfg)
     validate_policy_specs(specs)
-    if args.mode != "realtime" and args.rate is not None:
-        raise InputError("--rate is for --mode realtime only")
+    if cfg.runtime.mode != "realtime" and args.rate is not None:
+        raise InputError("--rate is for --mode realtime only (or mode = \"realtime\" in the config's [runtime])")
     plan = LaunchPlan(
         run=plan_run_id(args.run),
         n_robots=cfg.episode.n_robots,
         world_args=tuple(world_args(args, cfg)),
         robot_policies=specs,
-        mode=args.mode,
-        rate=args.rate,
+        mode=cfg.runtime.mode,
+        rate=cfg.runtime.rate if cfg.runtime.mode == "realtime" else None,
         ready_timeout_s=args.start_timeout,
     )
     rd = RunDir(runs_root(args.out), plan.run)

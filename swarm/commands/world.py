@@ -8,7 +8,13 @@ import logging
 import signal
 import sys
 
-from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+from swarm.runargs import (
+    add_run_arguments,
+    add_runtime_arguments,
+    load_grid,
+    run_config_from_args,
+    runtime_from_args,
+)
 from worldsim.errors import InputError
 
 NAME = "world"
@@ -23,15 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--auth-dictionary", metavar="FILE", help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
     p.add_argument("--acl", metavar="FILE", help="as the router: JSON of zenoh's access_control section (deploy.security)")
     p.add_argument("--credentials", metavar="FILE", help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
-    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep", help="lockstep (deterministic) or realtime")
-    p.add_argument("--rate", type=float, default=10.0, help="ticks per second in realtime mode (default 10)")
+    add_runtime_arguments(p)
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
     p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
-    p.add_argument("--ready-timeout", type=float, default=60.0, help="seconds to wait for the robots (default 60)")
-    p.add_argument("--loss", type=float, default=0.0, help="radio: per-hop datagram loss probability in [0, 1)")
-    p.add_argument("--latency-ticks", type=int, default=0, help="radio: ticks of delay per hop")
-    p.add_argument("--latency-ms", type=float, default=0.0, help="radio: milliseconds of delay per hop (realtime)")
-    p.add_argument("--bitrate", type=int, default=0, help="radio: body bytes one robot may send per tick (0 = no cap)")
     p.add_argument("--save", metavar="FILE.rrd", help="record this process's part of the run to a Rerun file")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
@@ -91,28 +91,25 @@ def run(args: argparse.Namespace) -> int:
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
-    cfg = run_config_from_args(args)
+    cfg = runtime_from_args(args, run_config_from_args(args))
+    rt = cfg.runtime
     grid = load_grid(cfg, args.size)
     validate_run(args.run)
-    if args.rate <= 0:
-        raise InputError(f"--rate must be > 0, got {args.rate}")
-    if args.ready_timeout <= 0:
-        raise InputError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
     n = cfg.episode.n_robots
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
     auth = _auth_options(args)
     opts = WorldOptions(
-        run=args.run, mode=args.mode, rate=args.rate,
+        run=args.run, mode=rt.mode, rate=rt.rate,
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
-        connect=tuple(args.connect or ()), ready_timeout=args.ready_timeout, deciders=deciders,
+        connect=tuple(args.connect or ()), ready_timeout=rt.ready_timeout, deciders=deciders,
         **auth,
     )
     from dataclasses import replace
 
     from swarm.medium import MediumConfig
 
-    medium = MediumConfig(latency_ticks_per_hop=args.latency_ticks, latency_s_per_hop=args.latency_ms / 1000.0,
-                          loss=args.loss, bitrate_bytes_per_tick=args.bitrate)
+    medium = MediumConfig(latency_ticks_per_hop=rt.latency_ticks, latency_s_per_hop=rt.latency_ms / 1000.0,
+                          loss=rt.loss, bitrate_bytes_per_tick=rt.bitrate)
     rec = None
     if args.save or args.rerun_url:
         from pathlib import Path
@@ -141,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         if partial and not metrics.done_reason:
             metrics.done_reason = "interrupted" if status == 130 else "failed"
         payload = {
-            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": args.mode, "deciders": deciders},
+            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode, "deciders": deciders},
             "metrics": metrics.to_dict(),
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
