@@ -142,7 +142,7 @@ def robot_rules(run: str, robot: int) -> list[dict[str, Any]]:
 def operator_rules(run: str) -> list[dict[str, Any]]:
     """The allow rules of the CLI clients (ids ``operator-...``)."""
     p = f"{ROOT}/{validate_run(run)}"
-    asked = [f"{p}/robot/*/status", f"{p}/robot/*/policy"]
+    asked = [f"{p}/robot/*/status", f"{p}/robot/*/policy", f"{p}/world/info"]
     return [
         _rule("operator-ask", ["query"], "ingress", asked),
         _rule("operator-answers", ["reply"], "egress", asked),

@@ -241,6 +241,9 @@ class WorldNode:
             self.counters.inc("dropped_unexpected")
             log.warning("leader goto (%d, %d) is outside the %dx%d map", g.x, g.y, w, h)
             return
+        if self.world.occupied[g.y, g.x]:  # the human cannot know: the leader goes as near as it can
+            log.warning("leader goto (%d, %d) is an obstacle cell; the leader will go as near as it can", g.x, g.y)
+            self._event(self.st.tick if self.st is not None else 0, f"leader goto x={g.x} y={g.y} is an obstacle cell", "WARN")
         self.pending_goto = (g.y, g.x)
 
     def _on_alive(self, sample) -> None:

@@ -58,12 +58,24 @@ class FakeRun:
                 key = self.keys.robot_key(kind, rid)
                 self._queryables.append((kind, rid, self.session.declare_queryable(
                     key, zenoh.handlers.FifoChannel(16))))
-        # the world side: a subscriber whose callback only copies the bytes
+        # the world side: a subscriber whose callback only copies the bytes, and world/info
+        # (a 3-robot team on a 40 x 30 map: 40 columns, 30 rows)
         self._sub = (self.router.session.declare_subscriber(self.keys.control, self._on_control)
                      if world else None)
+        self._info = (self.router.session.declare_queryable(f"{self.keys.prefix}/world/info", self._on_info)
+                      if world else None)
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
         time.sleep(0.2)  # declarations reach the router
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        import numpy as np
+
+        from swarm.protocol import WorldInfo
+
+        info = WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=30, width=40,
+                         starts=np.zeros((3, 2), np.int32), deciders="{}")
+        query.reply(query.key_expr, encode(info))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -96,7 +108,7 @@ class FakeRun:
                             continue
                         with self._lock:
                             self.swaps.append((rid, swap.path))
-                        ok = not swap.path.endswith("bad.onnx")
+                        ok = not swap.path.endswith("refuse.onnx")
                         detail = f"loaded {swap.path}" if ok else f"cannot load {swap.path}: not a policy"
                         query.reply(key, encode(Ack(ok=ok, detail=detail)))
             if idle:
@@ -107,6 +119,8 @@ class FakeRun:
         self._thread.join(timeout=5)
         for _, _, q in self._queryables:
             q.undeclare()
+        if self._info is not None:
+            self._info.undeclare()
         self.session.close()
         self.router.close()
 
@@ -218,33 +232,40 @@ def test_status_bad_input_exits_2(capsys, argv: list[str]) -> None:
 # ---------------------------------------------------------------------------------------
 
 
+POLICY = Path(__file__).resolve().parents[1] / "policy" / "checkpoints" / "default.onnx"
+
+
 def test_policy_set_sends_the_absolute_path_and_prints_the_ack(fake: FakeRun, capsys, tmp_path: Path,
                                                                monkeypatch) -> None:
-    (tmp_path / "new.onnx").write_bytes(b"not really onnx")
+    (tmp_path / "new.onnx").write_bytes(POLICY.read_bytes())
     monkeypatch.chdir(tmp_path)
     rc, out, err = main(capsys, "policy", "set", "--robot", "1", "new.onnx", *target(fake))
     assert rc == 0, err
     expected = str((tmp_path / "new.onnx").resolve())
     assert fake.swaps == [(1, expected)]
-    assert out.strip() == f"robot 1: loaded {expected}"
+    assert out.strip() == f"loaded {expected}"
 
 
 def test_policy_set_refused_exits_1(fake: FakeRun, capsys, tmp_path: Path) -> None:
-    bad = tmp_path / "bad.onnx"
-    bad.write_bytes(b"x")
-    rc, _, err = main(capsys, "policy", "set", "--robot", "2", str(bad), *target(fake))
+    """A policy that loads here but that the robot refuses (say its host lacks the file)."""
+    refused = tmp_path / "refuse.onnx"
+    refused.write_bytes(POLICY.read_bytes())
+    rc, _, err = main(capsys, "policy", "set", "--robot", "2", str(refused), *target(fake))
     assert rc == 1
     assert "robot 2 refused: cannot load" in err
 
 
 def test_policy_set_baseline_name(fake: FakeRun, capsys) -> None:
-    rc, _, err = main(capsys, "policy", "set", "--robot", "0", "shield:nearest", *target(fake))
+    rc, _, err = main(capsys, "policy", "set", "--robot", "1", "shield:nearest", *target(fake))
     assert rc == 0, err
-    assert fake.swaps == [(0, "shield:nearest")]
+    assert fake.swaps == [(1, "shield:nearest")]
 
 
-def test_policy_set_missing_file_exits_2_and_sends_nothing(fake: FakeRun, capsys, tmp_path: Path) -> None:
-    for path in (str(tmp_path / "missing.onnx"), "bogus-baseline", str(tmp_path)):
+def test_policy_set_bad_input_exits_2_and_sends_nothing(fake: FakeRun, capsys, tmp_path: Path) -> None:
+    (tmp_path / "garbage.onnx").write_bytes(b"not a model")
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    for path in (str(tmp_path / "missing.onnx"), "bogus-baseline", str(tmp_path), str(tmp_path / "garbage.onnx"),
+                 str(tmp_path / "garbage.pt")):
         rc, _, err = main(capsys, "policy", "set", "--robot", "1", path, *target(fake))
         assert rc == 2, (path, err)
         assert len(err.strip().splitlines()) == 1
@@ -253,14 +274,24 @@ def test_policy_set_missing_file_exits_2_and_sends_nothing(fake: FakeRun, capsys
     assert rc == 2 and ".onnx, .pt or .pth" in err
     rc, _, err = main(capsys, "policy", "set", "--robot", "-1", "nearest", *target(fake))
     assert rc == 2
+    t0 = time.monotonic()
+    rc, _, err = main(capsys, "policy", "set", "--robot", "9", "nearest", *target(fake))
+    assert rc == 2 and "robot 9 is not in run fake-run's team (robots 0..2)" in err
+    assert time.monotonic() - t0 < 5  # told by world/info, not by a robot that never answers
+    rc, _, err = main(capsys, "policy", "set", "--robot", "0", "nearest", *target(fake))
+    assert rc == 2 and "robot 0 is the leader" in err
     time.sleep(0.2)
     assert fake.swaps == []
 
 
-def test_policy_set_to_an_absent_robot_exits_1(fake: FakeRun, capsys) -> None:
-    rc, _, err = main(capsys, "policy", "set", "--robot", "9", "nearest", *target(fake), "--timeout", "0.5")
+def test_policy_set_to_a_robot_that_does_not_answer_exits_1(capsys) -> None:
+    f = FakeRun(robots=(0, 1))  # robot 2 of the 3 is not up
+    try:
+        rc, _, err = main(capsys, "policy", "set", "--robot", "2", "nearest", *target(f), "--timeout", "0.5")
+    finally:
+        f.close()
     assert rc == 1
-    assert "robot 9 of run fake-run did not answer" in err
+    assert "robot 2 of run fake-run did not answer" in err
 
 
 # ---------------------------------------------------------------------------------------
@@ -269,14 +300,14 @@ def test_policy_set_to_an_absent_robot_exits_1(fake: FakeRun, capsys) -> None:
 
 
 def test_leader_goto_puts_leader_goto_on_world_control(fake: FakeRun, capsys) -> None:
-    rc, out, err = main(capsys, "leader", "goto", "12", "30", *target(fake))
+    rc, out, err = main(capsys, "leader", "goto", "12", "25", *target(fake))
     assert rc == 0, err
     deadline = time.monotonic() + 3
     while not fake.controls and time.monotonic() < deadline:
         time.sleep(0.01)
     assert len(fake.controls) == 1
-    assert decode(fake.controls[0], LeaderGoto) == LeaderGoto(x=12, y=30)
-    assert "goto x=12 y=30" in out
+    assert decode(fake.controls[0], LeaderGoto) == LeaderGoto(x=12, y=25)
+    assert "goto x=12 y=25" in out
 
 
 @pytest.mark.parametrize("xy", [("-1", "3"), ("3", "-4"), ("a", "3"), ("1.5", "2"), ("3", str(2**31))],
@@ -294,7 +325,20 @@ def test_leader_goto_without_a_world_exits_1(capsys) -> None:
         rc, _, err = main(capsys, "leader", "goto", "1", "2", *target(f), "--timeout", "0.5")
     finally:
         f.close()
-    assert rc == 1 and "no world node of run fake-run listens" in err
+    assert rc == 1 and "no world node of run fake-run answered" in err
+
+
+def test_leader_goto_outside_the_map_exits_2_and_sends_nothing(fake: FakeRun, capsys) -> None:
+    for xy in (("40", "3"), ("3", "30"), ("1000", "1000")):
+        rc, _, err = main(capsys, "leader", "goto", *xy, *target(fake))
+        assert rc == 2 and len(err.strip().splitlines()) == 1, err
+        assert "outside run fake-run's map of 40 columns x 30 rows" in err
+    rc, _, err = main(capsys, "leader", "goto", "39", "29", *target(fake))
+    assert rc == 0, err
+    deadline = time.monotonic() + 3
+    while not fake.controls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [decode(c, LeaderGoto) for c in fake.controls] == [LeaderGoto(x=39, y=29)]
 
 
 # ---------------------------------------------------------------------------------------

@@ -380,7 +380,14 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     write_latest(root, LatestRun(RUN, sec.endpoint, now_iso(), {"launcher": os.getpid()}))
     assert cli.main(["status", "--runs-dir", str(root), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["run"] == RUN
-    # leader goto reaches the world's subscriber
+    # leader goto asks the world for the map's size, then reaches the world's subscriber
+    import numpy as np
+
+    from swarm.protocol import WorldInfo
+
+    info = encode(WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=10,
+                            width=10, starts=np.zeros((3, 2), np.int32), deciders="{}"))
+    info_q = sec.world.declare_queryable(f"{K.prefix}/world/info", lambda q: q.reply(q.key_expr, info))
     control = Collector()
     sub = sec.world.declare_subscriber(K.control, control)
     time.sleep(0.2)
@@ -388,6 +395,7 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     assert wait_for(lambda: len(control.payloads(K.control)) == 1)
     assert decode(control.payloads(K.control)[0], LeaderGoto) == LeaderGoto(x=4, y=5)
     sub.undeclare()
+    info_q.undeclare()
     q.undeclare()
 
 

@@ -1,8 +1,9 @@
 """``swarm leader goto X Y``: send the leader to cell (row Y, column X).
 
 Puts a :class:`swarm.messages.LeaderGoto` on ``swarm/<run>/world/control`` once the world
-node's subscriber is matched (so the put is not dropped on a fresh session). Exit 0 when it
-was sent, 1 when no world listens, 2 for bad coordinates.
+node's subscriber is matched (so the put is not dropped on a fresh session). The world's
+``world/info`` gives the map's size first, so a cell outside the map is refused here. Exit 0
+when it was sent, 1 when no world answers, 2 for bad coordinates.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from swarm.commands.status import (
     login_of,
     target,
     timeout_of,
+    world_info,
 )
 from worldsim.errors import InputError
 
@@ -68,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
         run_id, connect = target(args)
         key = Keys(run_id).control
         with client_session(connect, login_of(args, run_id)) as session:
+            info = world_info(session, run_id, timeout_s)
+            if not (x < info.width and y < info.height):
+                raise InputError(f"cell x={x} y={y} is outside run {run_id}'s map of {info.width} columns x "
+                                 f"{info.height} rows; give x < {info.width} and y < {info.height}")
             pub = declare_publisher(session, key)
             if not wait_matched(pub, timeout_s):
                 raise ClientFailure(f"no world node of run {run_id} listens on {key} at {connect}")

@@ -2,14 +2,16 @@
 
 Sends a :class:`swarm.messages.PolicySwap` query to ``swarm/<run>/robot/<K>/policy`` and
 prints the robot's :class:`swarm.messages.Ack`. Exit 0 if the robot accepted it, 1 if it
-refused or did not answer, 2 for bad input (a policy file that does not exist here, an
-unknown baseline name) — checked before anything is sent. A policy file is sent as an
-absolute path; the robot loads it from the same file system.
+refused or did not answer, 2 for bad input — checked before anything is sent: a policy file
+that does not exist or does not load here, an unknown baseline name, a robot that is not in
+the run's team (``world/info``), or the leader, which runs no policy. A policy file is sent as
+an absolute path; the robot loads it from the same file system.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -21,6 +23,7 @@ from swarm.commands.status import (
     login_of,
     target,
     timeout_of,
+    world_info,
 )
 from worldsim.errors import InputError
 
@@ -53,7 +56,9 @@ def policy_spec(path: str) -> str:
             raise InputError(f"policy file '{bare}' not found; check the path")
         if not is_policy_path(bare):
             raise InputError(f"policy file '{bare}' is not a .onnx, .pt or .pth file")
-        return prefix + str(p.resolve())
+        spec = prefix + str(p.resolve())
+        resolve_decider(spec)  # InputError for a file that does not load: the robot would refuse it
+        return spec
     resolve_decider(path)  # InputError for an unknown baseline name
     return path
 
@@ -70,6 +75,12 @@ def run(args: argparse.Namespace) -> int:
         run_id, connect = target(args)
         key = Keys(run_id).policy(args.robot)
         with client_session(connect, login_of(args, run_id)) as session:
+            n = json.loads(world_info(session, run_id, min(timeout_s, 5.0)).episode)["n_robots"]
+            if not 0 <= args.robot < n:
+                raise InputError(f"robot {args.robot} is not in run {run_id}'s team (robots 0..{n - 1})")
+            if args.robot == 0:
+                raise InputError("robot 0 is the leader: it explores greedily and runs no policy; pick a follower 1.."
+                                 f"{n - 1}")
             replies = query(session, key, encode(PolicySwap(path=spec)), timeout_s=timeout_s)
         if not replies:
             raise ClientFailure(f"robot {args.robot} of run {run_id} did not answer on {key} "
@@ -84,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     except ClientFailure as exc:
         return fail(NAME, exc)
     if ack.ok:
-        print(f"robot {args.robot}: {ack.detail or 'policy loaded'}")
+        print(ack.detail or f"robot {args.robot}: policy loaded")
         return 0
     sys.stderr.write(f"swarm policy: robot {args.robot} refused: {ack.detail or 'no detail'}\n")
     return 1

@@ -93,6 +93,23 @@ def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterat
         yield session
 
 
+def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
+    """The run's :class:`swarm.protocol.WorldInfo` (team size, map size) from its world node;
+    ClientFailure when none answers."""
+    from swarm.keys import Keys
+    from swarm.messages import MessageError, decode
+    from swarm.protocol import WorldInfo
+    from swarm.transport import query
+
+    key = f"{Keys(run_id).prefix}/world/info"
+    for r in query(session, key, None, timeout_s=timeout_s):
+        if not r.error:
+            with contextlib.suppress(MessageError):
+                return decode(r.payload, WorldInfo)
+    raise ClientFailure(f"no world node of run {run_id} answered on {key} within {timeout_s:g} s "
+                        "(is the run still going? see `swarm status`)")
+
+
 def fail(command: str, exc: ClientFailure) -> int:
     sys.stderr.write(f"swarm {command}: error: {exc}\n")
     return 1
