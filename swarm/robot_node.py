@@ -53,7 +53,7 @@ from swarm.transport import (
     client_config,
     declare_publisher,
     declare_token,
-    open_session,
+    open_session_async,
     query,
     subscribe,
     subscribe_liveliness,
@@ -413,7 +413,7 @@ class RobotNode:
 
     async def run(self) -> int:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
-        with open_session(cfg) as session:
+        async with open_session_async(cfg) as session:
             from worldsim.grid import warm_up
 
             warm = asyncio.create_task(asyncio.to_thread(warm_up))  # while we wait for the world

@@ -289,6 +289,44 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
         session.close()
 
 
+@contextlib.asynccontextmanager
+async def open_session_async(cfg: zenoh.Config) -> AsyncIterator[zenoh.Session]:
+    """:func:`open_session` for a coroutine: the (blocking) open runs on a daemon thread, so
+    the loop stays free and a signal (Ctrl-C, SIGTERM) cancels the wait at once instead of
+    after the connect timeout. A session that opens after its waiter is gone is closed."""
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[zenoh.Session] = loop.create_future()
+
+    def hand_over(session: zenoh.Session | None, exc: BaseException | None) -> None:
+        if fut.cancelled():
+            if session is not None:
+                session.close()
+        elif exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(session)
+
+    def work() -> None:
+        session, error = None, None
+        try:
+            session = _open(cfg, _describe(cfg))
+        except BaseException as exc:  # handed to the waiter, raised there
+            error = exc
+        try:
+            loop.call_soon_threadsafe(hand_over, session, error)
+        except RuntimeError:  # the loop is closed: nobody waits any more
+            if session is not None:
+                session.close()
+
+    log.debug("opening %s", _describe(cfg))
+    threading.Thread(target=work, name="zenoh-open", daemon=True).start()
+    session = await fut
+    try:
+        yield session
+    finally:
+        session.close()
+
+
 class Router:
     """A Zenoh router running inside this process (``mode="router"``).
 

@@ -48,7 +48,7 @@ from swarm.transport import (
     client_config,
     declare_publisher,
     declare_token,
-    open_session,
+    open_session_async,
     router_config,
     subscribe,
     subscribe_liveliness,
@@ -265,7 +265,7 @@ class WorldNode:
 
     async def run(self) -> EpisodeMetrics:
         t0 = time.perf_counter()
-        with open_session(self._config()) as session:
+        async with open_session_async(self._config()) as session:
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
             pubs = {
                 # not express: a put only queues (2 us, against 15 us express), at the same latency

@@ -110,3 +110,22 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
     d = read_json(out)
     texts = [e["text"] for e in d["events"]]
     assert "robot 2 lost" in texts and "robot 2 rejoined" in texts
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path, sig):
+    """A robot's session waits for its router up to the join timeout (30 s); a signal in the
+    meantime ends it at once, with 130. (A world given --connect fails at once instead.)"""
+    ep = endpoint()  # nothing listens there
+    with Procs(tmp_path) as procs:
+        procs.start("robot", "robot", "--id", "1", "--run", "nowhere", "--connect", ep, "--log-level", "DEBUG")
+        deadline = time.monotonic() + 30
+        while "opening a zenoh client session" not in procs.log("robot") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "opening a zenoh client session" in procs.log("robot"), procs.log("robot")
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        procs.kill("robot", sig)
+        assert procs.wait("robot", 10) == 130, procs.log("robot")
+        assert time.monotonic() - t0 < 3.0
+        assert "Traceback" not in procs.log("robot")
