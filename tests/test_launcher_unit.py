@@ -572,3 +572,15 @@ def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:
 
     wcfg = run_config_from_args(p.parse_args(wa))
     assert {i: wcfg.decider_for(i) for i in (1, 2)} == {1: "greedy-conn", 2: "nearest"}
+
+
+def test_the_readme_config_example_is_a_valid_config() -> None:
+    import tomllib
+
+    from deploy.config import run_config_from_dict
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
+    cfg = run_config_from_dict(tomllib.loads(block), "README.md")
+    assert cfg.robot_policies == {2: "policy/checkpoints/default.onnx"}
+    assert (cfg.runtime.mode, cfg.runtime.rate, cfg.runtime.loss) == ("realtime", 20.0, 0.05)
