@@ -37,9 +37,11 @@ def in_process(seed: int, n: int, spec: str) -> dict:
     cfg = EpisodeConfig(n_robots=n)
     deciders = {i: resolve_decider(spec) for i in range(1, n)}
     spent = [0.0]
+    ticks: set[int] = set()
     plain = runner.decide
 
     def timed(*a, **k):
+        ticks.add(int(a[0].tick))
         t0 = time.perf_counter()
         try:
             return plain(*a, **k)
@@ -53,7 +55,81 @@ def in_process(seed: int, n: int, spec: str) -> dict:
         wall = time.perf_counter() - t
     finally:
         runner.decide = plain
-    return {"wall_s": wall, "ticks": r.metrics.ticks, "decisions": r.metrics.decisions, "decide_s": spent[0]}
+    return {"wall_s": wall, "ticks": r.metrics.ticks, "decisions": r.metrics.decisions, "decide_s": spent[0],
+            "decision_ticks": len(ticks)}
+
+
+def _echo(endpoint: str) -> None:
+    """The robot side of :func:`round_trip`: a client session that answers every message."""
+    import asyncio
+
+    from swarm.transport import client_config, declare_publisher, open_session, subscribe
+
+    async def serve() -> None:
+        with open_session(client_config([endpoint])) as s:
+            sub, pub = subscribe(s, "rt/ping"), declare_publisher(s, "rt/pong")
+            cpu0, n = time.process_time(), 0
+            while (m := await sub.get()).payload != b"end":
+                pub.put(m.payload)
+                n += 1
+            print(json.dumps({"cpu_per_msg_s": (time.process_time() - cpu0) / max(n, 1)}), flush=True)
+
+    asyncio.run(serve())
+
+
+def _rt_server(n: int, size: int) -> None:
+    """The world side of :func:`round_trip` (prints its JSON result)."""
+    import asyncio
+
+    from swarm.transport import Router, declare_publisher, subscribe
+
+    async def run() -> dict:
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        with Router([ep]) as r:
+            sub, pub = subscribe(r.session, "rt/pong"), declare_publisher(r.session, "rt/ping")
+            child = subprocess.Popen([sys.executable, __file__, "--echo", ep], stdout=subprocess.PIPE)  # noqa: ASYNC220
+            try:
+                while True:  # until the child's subscription is up
+                    pub.put(b"hello")
+                    try:
+                        async with asyncio.timeout(0.2):
+                            await sub.get()
+                        break
+                    except TimeoutError:
+                        pass
+                await asyncio.sleep(0.2)
+                sub.drain()
+                payload, rtts = b"x" * size, []
+                cpu0 = time.process_time()
+                for _ in range(n):
+                    t0 = time.perf_counter()
+                    pub.put(payload)
+                    await sub.get()
+                    rtts.append(time.perf_counter() - t0)
+                cpu = (time.process_time() - cpu0) / n
+                pub.put(b"end")
+                out, _ = child.communicate(timeout=30)
+            finally:
+                if child.poll() is None:
+                    child.kill()
+                    child.wait()
+            return {"rtt_s": statistics.median(rtts), "cpu_per_msg_world_s": cpu,
+                    "cpu_per_msg_robot_s": json.loads(out.decode().strip().splitlines()[-1])["cpu_per_msg_s"]}
+
+    print(json.dumps(asyncio.run(run())), flush=True)
+
+
+def round_trip(n: int = 2000, size: int = 400, one_core: bool = False) -> dict:
+    """What one message costs on this host: a world-like router session and a robot-like
+    client, each in its own process, ``n`` back-to-back round trips of ``size`` bytes through
+    the runtime's own transport code (``Router``, ``AsyncSubscriber``, ``declare_publisher``).
+    The median round trip and the CPU per message on each side; ``one_core``: both processes
+    pinned to one core."""
+    cpu = min(os.sched_getaffinity(0)) if one_core else None
+    pin = (lambda: os.sched_setaffinity(0, {cpu})) if one_core else None
+    out = subprocess.run([sys.executable, __file__, "--rt-server", str(n), str(size)], capture_output=True,
+                         preexec_fn=pin, timeout=120, check=True)
+    return json.loads(out.stdout.decode().strip().splitlines()[-1])
 
 
 def _hwm_kb(pid: int) -> int:
@@ -114,13 +190,14 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     total = time.perf_counter() - t0
     for r in robots:
         r.wait(timeout=30)
-    ready, decide_s, cpu_s = [], 0.0, 0.0
+    ready, startup_cpu, decide_s, cpu_s = [], [], 0.0, 0.0
     for i, log in enumerate(logs):
         log.close()
         txt = (tmp / f"r{seed}-{n}-{i}.log").read_text()
-        m = re.search(r"ready at ([0-9.]+)", txt)
+        m = re.search(r"ready at ([0-9.]+) after ([0-9.]+) s of CPU", txt)
         if m:
             ready.append(float(m.group(1)) - starts[i])
+            startup_cpu.append(float(m.group(2)))
         m = re.search(r"decisions, ([0-9.]+) s in the decision code, ([0-9.na]+) s CPU", txt)
         decide_s += float(m.group(1)) if m else float("nan")
         cpu_s += float(m.group(2)) if m else float("nan")
@@ -129,8 +206,10 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
         "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
         "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
-        "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"], "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
-        "ready_s_max": max(ready) if ready else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
+        "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"],
+        "messages": d["counters"]["sent"] + d["counters"]["received"], "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
+        "ready_s_max": max(ready) if ready else None,
+        "startup_cpu_s_median": statistics.median(startup_cpu) if startup_cpu else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
 
 
@@ -142,7 +221,13 @@ def main() -> None:
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     ap.add_argument("--recording", action="store_true",
                     help="instead: the distributed std run with Rerun recording on vs off, side by side")
+    ap.add_argument("--echo", help=argparse.SUPPRESS)  # internal: the robot side of round_trip
+    ap.add_argument("--rt-server", nargs=2, type=int, help=argparse.SUPPRESS)  # internal: its world side
     a = ap.parse_args()
+    if a.echo:
+        return _echo(a.echo)
+    if a.rt_server:
+        return _rt_server(*a.rt_server)
     if a.recording:
         return recording_ratio(a)
     rows = []
@@ -157,12 +242,22 @@ def main() -> None:
                 oc = distributed(seed, n, a.policy, tmp, one_core=True)
                 for d in (di, wf, oc):
                     assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
+                rt, rt1 = round_trip(), round_trip(one_core=True)
+                chain = ip["decision_ticks"] + ip["decisions"]
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
                              "one_core_episode_s": oc["episode_s"], "one_core_cpu_s": oc["world_cpu_s"] + oc["robots_cpu_s"],
                              "one_core_decide_s": oc["robots_decide_s"],
-                             "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"])})
+                             "decision_ticks": ip["decision_ticks"], "chain_round_trips": chain,
+                             "rtt_s": rt["rtt_s"], "rtt_one_core_s": rt1["rtt_s"],
+                             "rt_cpu_s": rt["cpu_per_msg_world_s"] + rt["cpu_per_msg_robot_s"],
+                             "rt_cpu_one_core_s": rt1["cpu_per_msg_world_s"] + rt1["cpu_per_msg_robot_s"],
+                             "floor_s": ip["wall_s"] + chain * rt["rtt_s"],
+                             "floor_ratio": (ip["wall_s"] + chain * rt["rtt_s"]) / ip["wall_s"],
+                             "message_cpu_s": di["messages"] * (rt["cpu_per_msg_world_s"] + rt["cpu_per_msg_robot_s"]) / 2,
+                             "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"]),
+                             "startup_cpu_s_median": wf["startup_cpu_s_median"]})
                 print(rows[-1], flush=True)
     summary = {}
     for n in (5, 8):
@@ -171,7 +266,8 @@ def main() -> None:
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
-                       "one_core_decide_s")}
+                       "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
+                       "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
@@ -195,7 +291,26 @@ def main() -> None:
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
                   f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
                   f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
-    md += ["", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
+    md += ["", "Start-up: CPU seconds a robot process spends from its start to ready (imports, policy, session, join;",
+           "median, world up first), and that times N over this machine's cores: how long N robots starting together",
+           "must take at least, before the world's own start-up.", "",
+           "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s |", "|---:|---:|---:|---:|"]
+    for n, s in summary.items():
+        md.append(f"| {n} | {s['startup_cpu_s_median']:.2f} | {n * s['startup_cpu_s_median'] / res['cpus']:.2f} | {s['ready_s_max']:.2f} |")
+    md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
+           "| robots | decision ticks + decisions = round trips along the chain | round trip µs, 2 cores / 1 core | CPU per round trip (both sides) µs, 2 cores / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, s in summary.items():
+        md.append(f"| {n} | {s['decision_ticks']:.0f} + {s['chain_round_trips'] - s['decision_ticks']:.0f} = {s['chain_round_trips']:.0f} | "
+                  f"{s['rtt_s'] * 1e6:.0f} / {s['rtt_one_core_s'] * 1e6:.0f} | {s['rt_cpu_s'] * 1e6:.0f} / {s['rt_cpu_one_core_s'] * 1e6:.0f} | "
+                  f"{s['floor_s']:.2f} | {s['floor_ratio']:.2f} | {s['messages']:.0f} | {s['message_cpu_s']:.2f} |")
+    md += ["", "Round trip: a world-like router session and a robot-like client, each its own process, bouncing a 400-byte",
+           "message 2000 times back to back through the runtime's own transport code (`bench_runtime.round_trip`), once on",
+           "this machine's cores and once with both pinned to one core. A lockstep episode needs at least one round trip per",
+           "decision tick (observations out, radio states back) and one per decision (request out, plan back), one after",
+           "another, so even with free message handling it takes the in-process time plus that many round trips: the floor.",
+           "The last column prices every message the world sent or received at half a round trip's CPU.",
+           "", "Decisions are sequential in both: a follower decides on the plans of those that decided before it in",
            "the same tick, so the world waits for each decision in turn, and before a decision tick it waits for every",
            "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
            "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",

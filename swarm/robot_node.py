@@ -432,8 +432,8 @@ class RobotNode:
             policy_q = AsyncQueryable(session, self.keys.policy(self.id))
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
             token = declare_token(session, self.keys.alive(self.id))
-            log.info("robot %d ready at %.6f", self.id, time.time())
             cpu0 = time.process_time()  # every thread of the process: ours and Zenoh's
+            log.info("robot %d ready at %.6f after %.3f s of CPU", self.id, time.time(), cpu0)
             tasks = [
                 asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
                 asyncio.create_task(self._radio(subs["rx"]), name="radio"),
