@@ -56,6 +56,7 @@ from swarm.transport import (
 from worldsim import engine
 from worldsim.comm import adjacency, hops
 from worldsim.decision import Candidates, Decision
+from worldsim.errors import InputError
 from worldsim.metrics import EpisodeMetrics
 from worldsim.runner import Trajectory, episode_metrics
 from worldsim.sensing import ray_table, scan_into
@@ -190,14 +191,24 @@ class WorldNode:
 
     async def _pump(self, sub, handler) -> None:
         while True:
-            sample = await sub.get()
-            self.counters.inc("received")
-            try:
-                handler(sample)
-            except MessageError as exc:
-                self.counters.inc("dropped_malformed")
-                log.debug("dropped malformed message on %s: %s", sample.key, exc)
-            self.changed.set()
+            self._take(await sub.get(), handler)
+
+    def _take(self, sample, handler) -> None:
+        """One sample through its handler. Nothing a sample holds may end the pump: a dead
+        pump would stall the episode for good."""
+        self.counters.inc("received")
+        try:
+            handler(sample)
+        except MessageError as exc:
+            self.counters.inc("dropped_malformed")
+            log.debug("dropped malformed message on %s: %s", sample.key, exc)
+        except InputError as exc:  # a key under a wildcard that names no robot: radio/abc/tx
+            self.counters.inc("dropped_unexpected")
+            log.debug("dropped a message on an unknown key: %s", exc)
+        except Exception:  # a bug of ours, shown but survived
+            self.counters.inc("dropped_unexpected")
+            log.exception("handling a message on %s failed", sample.key)
+        self.changed.set()
 
     def _on_tx(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)

@@ -98,3 +98,34 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
     for i in range(n_robots):
         assert "Traceback" not in procs.log(f"robot{i}")
     assert "Traceback" not in procs.log("world")
+
+
+def test_garbage_on_keys_that_name_no_robot_does_not_stall_a_lockstep_run(tmp_path):
+    """The world's wildcards (``radio/*/tx``, ``body/*/cmd``) also match keys that name no
+    robot. Such a message once ended the world's pump for good, and a lockstep run then waited
+    for the team's states until it failed: here it must run to its end, with the drops counted."""
+    ep, run = endpoint(), "fuzz2"
+    out = tmp_path / "m.json"
+    keys = Keys(run)
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "random", "--size", "100", "--seed", "3", "--robots", "3",
+                    "--max-ticks", "1500", "--decider", "greedy-conn", "--run", run, "--listen", ep, "--json", str(out))
+        for i in range(3):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep, "--log-level", "INFO")
+        bad = [f"{keys.prefix}/{leaf}" for leaf in ("radio/abc/tx", "radio/01/tx", "body/-1/cmd", "body/x/cmd",
+                                                     "body/65535/cmd")]
+        rng = random.Random(3)
+        with open_session(client_config([ep], connect_timeout_ms=20000)) as s:
+            deadline = time.monotonic() + 60
+            while "ready at" not in procs.log("robot2") and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert "ready at" in procs.log("robot2")
+            for k, p in enumerate(payloads(rng, 500)):
+                s.put(bad[k % len(bad)], p)
+        assert procs.wait("world", 150) == 0, procs.log("world")[-3000:]
+        for i in range(3):
+            assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]
+    d = read_json(out)
+    assert d["counters"]["dropped_malformed"] + d["counters"]["dropped_unexpected"] >= 400, d["counters"]
+    assert d["metrics"]["done_reason"] in ("explored", "max_ticks"), d["metrics"]
+    assert "Traceback" not in procs.log("world")

@@ -274,3 +274,26 @@ def _with_due(st, robots):
     due = np.zeros_like(st.due)
     due[robots] = True
     return replace(st, due=due)
+
+
+@pytest.mark.parametrize("leaf", ["radio/abc/tx", "radio/01/tx", "body/-1/cmd", "body/65535/cmd", "body/x/cmd"])
+def test_a_message_on_a_key_that_names_no_robot_is_dropped_and_the_pump_goes_on(leaf: str) -> None:
+    """Keys under the world's wildcards need not name a robot; such a message is counted,
+    and the next good one is still taken (a pump that died stalled the episode for good)."""
+    node = _node()
+    good = _sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0),))))
+    handler = node._on_tx if leaf.startswith("radio") else node._on_cmd
+    node._take(RawSample(f"{node.keys.prefix}/{leaf}", good.payload), handler)
+    assert node.counters["dropped_unexpected"] + node.counters["dropped_malformed"] == 1
+    node._take(good, node._on_tx)
+    assert (0, 1) in node.inbox.states
+
+
+def test_a_failing_handler_is_counted_and_does_not_end_the_pump() -> None:
+    node = _node()
+
+    def broken(sample):
+        raise RuntimeError("a bug")
+
+    node._take(_sample(node, 1, b"x"), broken)
+    assert node.counters["dropped_unexpected"] == 1 and node.counters["received"] == 1
