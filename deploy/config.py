@@ -28,6 +28,9 @@ from typing import Any
 from worldsim.config import EpisodeConfig, config_from_dict
 from worldsim.errors import InputError
 
+MAX_SEED = 2**63 - 1
+"""Seeds travel in int64 message fields (``WorldInfo.seed``)."""
+
 _TOP_KEYS = {"map", "seed", "decider", "episode", "robots", "runtime"}
 
 
@@ -108,8 +111,8 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConf
             raise InputError(f"{where}.map must be a non-empty string, e.g. \"std\"")
         kw["map"] = data["map"]
     if "seed" in data:
-        if not isinstance(data["seed"], int) or isinstance(data["seed"], bool) or data["seed"] < 0:
-            raise InputError(f"{where}.seed must be an integer >= 0, got {data['seed']!r}")
+        if not isinstance(data["seed"], int) or isinstance(data["seed"], bool) or not 0 <= data["seed"] <= MAX_SEED:
+            raise InputError(f"{where}.seed must be an integer in 0..{MAX_SEED}, got {data['seed']!r}")
         kw["seed"] = data["seed"]
     if "decider" in data:
         if not isinstance(data["decider"], str):

@@ -7,6 +7,7 @@ import argparse
 from dataclasses import replace
 
 from deploy.config import (
+    MAX_SEED,
     RunConfig,
     check_robot_ids,
     load_toml,
@@ -52,8 +53,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     if args.map is not None:
         kw["map"] = args.map
     if args.seed is not None:
-        if args.seed < 0:
-            raise InputError(f"--seed must be >= 0, got {args.seed}")
+        if not 0 <= args.seed <= MAX_SEED:
+            raise InputError(f"--seed must be in 0..{MAX_SEED}, got {args.seed}")
         kw["seed"] = args.seed
     if args.decider is not None:
         kw["decider"] = args.decider
@@ -87,6 +88,9 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
              if getattr(args, k, None) is not None}
     names = {"ready_timeout": "--ready-timeout", "latency_ticks": "--latency-ticks", "latency_ms": "--latency-ms"}
     rt = replace(cfg.runtime, **given)
+    if rt.mode == "lockstep" and rt.latency_ms > 0:
+        raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
+                         "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")
     try:
         rt.validate()
     except InputError as exc:  # name the flag when a flag brought the bad value

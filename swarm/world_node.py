@@ -133,6 +133,7 @@ class WorldNode:
         self._applied_incarnation = np.zeros(self.n, np.int64)
         self.lost: list[tuple[int, int]] = []  # (tick, robot)
         self.lost_wall: list[float] = []  # time.time() when each loss was noticed
+        self._mismatch_seen: dict[int, int] = {}  # robot -> incarnation of its last digest mismatch
         self.rx_seq = np.zeros(self.n, np.int64)
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
@@ -269,6 +270,8 @@ class WorldNode:
             self.incarnation[rid] += 1  # a new process, even if the old one's loss was missed
         elif rid in self.live:
             self.live.discard(rid)
+            if self._t_done is not None:  # the episode is over: robots leave, nobody is lost
+                return
             self.lost_wall.append(time.time())
             log.warning("robot %d's liveliness token is gone", rid)
 
@@ -634,7 +637,16 @@ class WorldNode:
             mine = engine.knowledge_digest(engine.knowledge(st, self.world, i))
             if mine != plan.digest:
                 self.counters.inc("digest_mismatch")
-                log.warning("robot %d decided at tick %d on knowledge that differs from the engine's", i, st.tick)
+                # expected after a rejoin (the new process lacks what the old one alone saw) and
+                # with a lossy or capped radio (the engine's model shares everything): said once
+                # per robot and process, counted every time
+                first = self._mismatch_seen.get(i) != self.incarnation[i]
+                self._mismatch_seen[i] = int(self.incarnation[i])
+                why = ("it rejoined" if self.incarnation[i] > 1 else
+                       "the radio is lossy or capped" if self.medium is not None else "unknown: a bug?")
+                (log.warning if first else log.debug)(
+                    "robot %d decided at tick %d on knowledge that differs from the engine's (%s)%s", i, st.tick, why,
+                    "; further ones are counted in digest_mismatch" if first else "")
         empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
         d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)

@@ -584,3 +584,23 @@ def test_the_readme_config_example_is_a_valid_config() -> None:
     cfg = run_config_from_dict(tomllib.loads(block), "README.md")
     assert cfg.robot_policies == {2: "policy/checkpoints/default.onnx"}
     assert (cfg.runtime.mode, cfg.runtime.rate, cfg.runtime.loss) == ("realtime", 20.0, 0.05)
+
+
+def test_lockstep_refuses_a_wall_clock_latency_and_seeds_fit_the_messages(tmp_path: Path, monkeypatch) -> None:
+    from deploy.config import MAX_SEED, load_toml, run_config_from_dict
+    from swarm.commands.launch import build_plan
+
+    with pytest.raises(InputError, match=r"latency_ms \(--latency-ms\) is a wall-clock delay"):
+        build_plan(_launch_args(["--robots", "2", "--latency-ms", "30", "--out", str(tmp_path / "r")]))
+    monkeypatch.chdir(tmp_path)
+    Path("c.toml").write_text("[runtime]\nlatency_ms = 30.0\n")
+    with pytest.raises(InputError, match="wall-clock"):
+        build_plan(_launch_args(["--config", "c.toml", "--robots", "2", "--out", str(tmp_path / "r")]))
+    cfg, plan = build_plan(_launch_args(["--config", "c.toml", "--robots", "2", "--mode", "realtime",
+                                         "--out", str(tmp_path / "r"), "--no-record"]))
+    assert cfg.runtime.latency_ms == 30.0 and plan.mode == "realtime"
+    with pytest.raises(InputError, match=f"--seed must be in 0..{MAX_SEED}"):
+        build_plan(_launch_args(["--robots", "2", "--seed", str(MAX_SEED + 1), "--out", str(tmp_path / "r")]))
+    Path("s.toml").write_text(f"seed = {MAX_SEED + 1}\n")
+    with pytest.raises(InputError, match="seed must be an integer in"):
+        run_config_from_dict(load_toml("s.toml"))

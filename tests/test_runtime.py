@@ -71,6 +71,10 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
         assert m[key] == getattr(r, key), key
     assert dist["counters"]["digest_mismatch"] == 0
     assert dist["counters"]["dropped_malformed"] == 0
+    assert dist["config"]["runtime"]["mode"] == "lockstep" and dist["config"]["runtime"]["loss"] == 0.0
+    # robots leaving after the end are not losses
+    assert dist["lost"] == [] and dist["lost_wall"] == []
+    assert "liveliness token is gone" not in procs.log("world")
     # the episode's time (teardown excluded) and what of it the world spent waiting on the team
     waited = dist["waited_s"]
     assert set(waited) == {"states", "decisions"}

@@ -297,3 +297,25 @@ def test_a_failing_handler_is_counted_and_does_not_end_the_pump() -> None:
 
     node._take(_sample(node, 1, b"x"), broken)
     assert node.counters["dropped_unexpected"] == 1 and node.counters["received"] == 1
+
+
+def test_a_digest_mismatch_is_counted_every_time_and_said_once_per_robot_and_process(caplog) -> None:
+    import logging
+
+    from swarm.protocol import Plan
+
+    node = _node()
+    node.incarnation[:] = 1
+
+    def commit(i: int) -> None:
+        path = node.st.pos[i : i + 1].copy()
+        node._commit(i, Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0, idle=True, digest="x"))
+
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        commit(1)
+        commit(1)
+        node.incarnation[1] = 2  # robot 1's process was replaced
+        commit(1)
+    said = [r.getMessage() for r in caplog.records if "differs from the engine" in r.getMessage()]
+    assert node.counters["digest_mismatch"] == 3
+    assert len(said) == 2 and "unknown: a bug?" in said[0] and "it rejoined" in said[1]

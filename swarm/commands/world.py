@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import signal
 import sys
@@ -138,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
         if partial and not metrics.done_reason:
             metrics.done_reason = "interrupted" if status == 130 else "failed"
         payload = {
-            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode, "deciders": deciders},
+            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode, "deciders": deciders,
+                       "runtime": dataclasses.asdict(rt)},
             "metrics": metrics.to_dict(),
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
