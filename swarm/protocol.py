@@ -17,11 +17,11 @@ Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
    :data:`TX_BATCH_MAX` of them. Nothing waits for them on the other ticks.
 3. the medium routes each datagram on the comm graph of the tick it was sent, to the robots
    in the sender's component (hop counts filled in, ``rx_tick`` = that tick). It hands them
-   over in one :class:`RxBatch` per robot on ``radio/<id>/rx`` once the oldest is
-   :data:`RX_FLUSH_TICKS` ticks old, or inside the robot's next :class:`DecideReq`,
-   whichever comes first: in lockstep a datagram routed at tick ``t`` is always held by its
-   receivers before any decision at a tick ``>= t``, which is all that delivery at ``t``
-   can change.
+   over inside the robot's next :class:`ObsBatch` (step 1, after its observations) or
+   :class:`DecideReq`, or in one :class:`RxBatch` on ``radio/<id>/rx`` once the oldest is
+   :data:`RX_FLUSH_TICKS` ticks old, whichever comes first: in lockstep a datagram routed
+   at tick ``t`` is always held by its receivers before any decision at a tick ``>= t``,
+   which is all that delivery at ``t`` can change.
 4. only when robots must decide: world → robot :class:`DecideReq` (in id order) with the
    datagrams routed to it since its last batch; the robot waits until it holds ``rx_seq``
    batches, decides with the engine's own decision code and answers :class:`Plan` on
@@ -113,6 +113,7 @@ class ObsBatch(Message):
     TAG: ClassVar[str] = "obs_batch"
     robot: Annotated[int, ROBOT]
     obs: Annotated[tuple[TickObs, ...], MessageList(TickObs, max_len=TX_BATCH_MAX)]
+    rx: Annotated[tuple[Datagram, ...], MessageList(Datagram)] = ()  # routed to it since its last batch, heard after obs
 
 
 @register

@@ -188,6 +188,8 @@ class RobotNode:
             # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
             for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
                 self._take_obs(obs, pub_tx)
+            if isinstance(msg, ObsBatch) and msg.rx:
+                self._hear_all(msg.rx)  # routed to us before these ticks' decisions
 
     def _take_obs(self, msg: TickObs, pub_tx) -> None:
         try:

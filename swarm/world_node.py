@@ -431,7 +431,10 @@ class WorldNode:
             held = self.held_obs[i]
             held.append(msg)
             if flush or len(held) >= TX_BATCH_MAX:
-                out.append((i, encode(held[0] if len(held) == 1 else ObsBatch.trusted(robot=int(i), obs=tuple(held)))))
+                # what the medium holds for it rides along (a message fewer than an RxBatch)
+                rx, self.pending[int(i)] = tuple(self.pending[int(i)]), []
+                one = len(held) == 1 and not rx
+                out.append((i, encode(held[0] if one else ObsBatch.trusted(robot=int(i), obs=tuple(held), rx=rx))))
                 self.held_obs[i] = []
         # every message first, then the puts back to back: each put wakes a robot, which on a
         # busy host preempts this thread before it has built the next robot's message

@@ -188,3 +188,24 @@ def test_the_body_task_takes_observations_batched_or_not_and_queues_decisions() 
     assert not node.mem.belief[0].any() and not node.mem.belief[2].any()
     assert node.decide_q.qsize() == 1 and node.decide_q.get_nowait() == req
     assert len(pub.sent) == 1  # the flush tick's TxBatch: the states of ticks 1 and 3
+
+
+def test_datagrams_riding_on_an_obs_batch_are_heard_after_its_observations() -> None:
+    """The medium hands what it holds for a robot over inside its next ObsBatch: the same
+    belief and peers' paths as the observations and then an RxBatch of those datagrams."""
+    import asyncio
+
+    rng = np.random.default_rng(5)
+    rx = tuple(_batch(rng, 12, 1))  # one of them hostile: dropped and counted the same way
+    obs = (_obs(0), _obs(1, flush=True))
+    riding, separate = _node(), _node()
+    for node, payloads in ((riding, [encode(ObsBatch(robot=ME, obs=obs, rx=rx))]),
+                           (separate, [encode(ObsBatch(robot=ME, obs=obs))])):
+        async def main(node=node, payloads=payloads) -> None:
+            with pytest.raises(_Done):
+                await node._body(_Sub(payloads), _Pub())
+
+        asyncio.run(main())
+    separate._hear_all(rx)
+    _same(riding, separate)
+    assert riding.counters["dropped_malformed"] == 1 and (riding.mem.belief > 0).sum() > 2

@@ -319,3 +319,20 @@ def test_a_digest_mismatch_is_counted_every_time_and_said_once_per_robot_and_pro
     said = [r.getMessage() for r in caplog.records if "differs from the engine" in r.getMessage()]
     assert node.counters["digest_mismatch"] == 3
     assert len(said) == 2 and "unknown: a bug?" in said[0] and "it rejoined" in said[1]
+
+
+def test_what_the_medium_holds_rides_on_the_next_obs_batch_not_in_an_rx_batch() -> None:
+    from swarm.protocol import ObsBatch, TickObs
+
+    node = _node()
+    node._send_tick(flush=False)  # tick 0: held
+    node._route([_dgram(1, 0)], 0)  # pending for robots 0 and 2
+    node.st = engine.step(node.st, node.world)
+    node._send_tick(flush=True)  # tick 1, a decision tick
+    for j in range(3):
+        (payload,) = node.pubs["obs"][j].sent
+        batch = decode(payload, (ObsBatch, TickObs))
+        assert [o.tick for o in batch.obs] == [0, 1]
+        assert [(d.src, d.rx_tick) for d in batch.rx] == ([] if j == 1 else [(1, 0)])
+    assert all(not p.sent for p in node.pubs["rx"]) and not any(node.pending.values())
+    assert list(node.rx_seq) == [0, 0, 0]  # no RxBatch to wait for
