@@ -70,23 +70,21 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     return cfg
 
 
-def add_runtime_arguments(p: argparse.ArgumentParser, radio: bool = True) -> None:
+def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     """Flags over the config's ``[runtime]`` table (``None`` = as the config says)."""
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (deterministic, default) or realtime ticks")
     p.add_argument("--rate", type=float, metavar="HZ", help="ticks per second in realtime mode (default 10)")
-    if radio:
-        p.add_argument("--ready-timeout", type=float, help="seconds to wait for the robots (default 60)")
-        p.add_argument("--loss", type=float, help="radio: per-hop datagram loss probability in [0, 1)")
-        p.add_argument("--latency-ticks", type=int, help="radio: ticks of delay per hop")
-        p.add_argument("--latency-ms", type=float, help="radio: milliseconds of delay per hop (realtime)")
-        p.add_argument("--bitrate", type=int, help="radio: body bytes one robot may send per tick (0 = no cap)")
+    p.add_argument("--ready-timeout", type=float, help="seconds to wait for the robots (default 60)")
+    p.add_argument("--loss", type=float, help="radio: per-hop datagram loss probability in [0, 1)")
+    p.add_argument("--latency-ticks", type=int, help="radio: ticks of delay per hop")
+    p.add_argument("--latency-ms", type=float, help="radio: milliseconds of delay per hop (realtime)")
+    p.add_argument("--bitrate", type=int, help="radio: body bytes one robot may send per tick (0 = no cap)")
 
 
 def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     """``cfg`` with the runtime flags that were given on top of its ``[runtime]`` table."""
     given = {k: getattr(args, k) for k in ("mode", "rate", "ready_timeout", "loss", "latency_ticks", "latency_ms", "bitrate")
              if getattr(args, k, None) is not None}
-    names = {"ready_timeout": "--ready-timeout", "latency_ticks": "--latency-ticks", "latency_ms": "--latency-ms"}
     rt = replace(cfg.runtime, **given)
     if rt.mode == "lockstep" and rt.latency_ms > 0:
         raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
@@ -97,7 +95,7 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
         bad = next((k for k in given if f"runtime.{k} " in str(exc)), None)
         if bad is None:
             raise
-        raise InputError(str(exc).replace(f"runtime.{bad}", names.get(bad, f"--{bad}"))) from None
+        raise InputError(str(exc).replace(f"runtime.{bad}", "--" + bad.replace("_", "-"))) from None
     return replace(cfg, runtime=rt)
 
 
