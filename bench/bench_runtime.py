@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import os
 import platform
@@ -213,6 +214,16 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     }
 
 
+def compile_sources() -> None:
+    """Write the project's bytecode first, as an install does: a robot's time to ready is then
+    what it is after the first run, whatever PYTHONDONTWRITEBYTECODE says. (Without the cache
+    every process compiles the project's modules it imports: 8 robots starting at once took
+    1.45 s to ready that way against 1.33 s with it, medians of 3 runs of the same code.)"""
+    root = Path(__file__).resolve().parents[1]
+    for pkg in ("swarm", "worldsim", "policy", "deploy"):
+        compileall.compile_dir(str(root / pkg), quiet=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
@@ -231,6 +242,7 @@ def main() -> None:
     if a.recording:
         return recording_ratio(a)
     rows = []
+    compile_sources()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         in_process(0, 5, a.policy)  # warm the compiled kernels' cache

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 # (command, module, one-line help). Modules are imported lazily.
@@ -28,6 +29,24 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("export", "swarm.commands.export", "export a torch checkpoint to ONNX"),
     ("view", "swarm.commands.view", "open a saved .rrd recording"),
 ]
+
+
+NODE_COMMANDS = frozenset({"robot", "world", "launch"})
+"""Commands that run runtime nodes (``launch``: its children inherit the environment)."""
+ONE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Thread pools a node's numerical libraries would otherwise size to the host's cores."""
+
+
+def one_thread_per_node(command: str | None) -> None:
+    """Run a node's numerical libraries on one thread, unless the environment says otherwise.
+
+    A run puts a world and N robots on one host, and their work is one chain of messages:
+    OpenBLAS starts a thread per core at numpy's import (0.05 s of CPU per process here) and
+    OpenMP's idle threads spin, so N pools only take cores from the process whose turn it
+    is. Must run before numpy (or torch) is imported; a value already set is kept."""
+    if command in NODE_COMMANDS:
+        for name in ONE_THREAD_ENV:
+            os.environ.setdefault(name, "1")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -65,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     first = next((a for a in argv if not a.startswith("-")), None)
     names = {n for n, _, _ in COMMANDS}
+    one_thread_per_node(first)
     parser = build_parser(only=first if first in names else None)
     args = parser.parse_args(argv)
     if getattr(args, "_module", None) is None:

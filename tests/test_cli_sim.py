@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -77,3 +78,38 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, case):
     assert len(lines) == 1, (case, r.stderr)
     assert "Traceback" not in r.stderr
     assert lines[0].startswith("swarm"), lines[0]
+
+
+@pytest.mark.parametrize("command", ["robot", "world", "launch"])
+def test_nodes_run_numerical_libraries_on_one_thread_unless_told(monkeypatch, command):
+    from swarm import cli
+
+    for name in cli.ONE_THREAD_ENV:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice stands
+    cli.one_thread_per_node(command)
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "1" and os.environ["MKL_NUM_THREADS"] == "1"
+    assert os.environ["OMP_NUM_THREADS"] == "3"
+
+
+def test_other_commands_keep_the_libraries_thread_pools(monkeypatch):
+    from swarm import cli
+
+    for name in cli.ONE_THREAD_ENV:
+        monkeypatch.delenv(name, raising=False)
+    for command in ("sim", "train", "bench", None):
+        cli.one_thread_per_node(command)
+    assert not any(name in os.environ for name in cli.ONE_THREAD_ENV)
+
+
+def test_a_robot_process_starts_no_blas_threads(tmp_path):
+    """Set before numpy loads: an OpenBLAS pool would show as one more thread per core."""
+    code = ("import sys, os; from swarm import cli; cli.one_thread_per_node('robot'); import numpy; "
+            "print(len(os.listdir('/proc/self/task')))")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    one = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=True)
+    plain = subprocess.run([sys.executable, "-c", "import os, numpy; print(len(os.listdir('/proc/self/task')))"],
+                           env=env, capture_output=True, text=True, timeout=60, check=True)
+    assert int(one.stdout) == 1
+    if len(os.sched_getaffinity(0)) > 1:  # the premise: left alone, the pool has a thread per core
+        assert int(plain.stdout) > 1

@@ -26,6 +26,47 @@ def grid(rows: list[str]) -> np.ndarray:
     return np.array([[ch == "#" for ch in row] for row in rows], dtype=bool)
 
 
+
+def label_reference(free: np.ndarray) -> np.ndarray:
+    """Plain flood fill: 4-connected components numbered in raster order of their first cell."""
+    h, w = free.shape
+    labels = np.zeros((h, w), np.int64)
+    count = 0
+    for r in range(h):
+        for c in range(w):
+            if free[r, c] and not labels[r, c]:
+                count += 1
+                labels[r, c] = count
+                todo = [(r, c)]
+                while todo:
+                    y, x = todo.pop()
+                    for yy, xx in ((y - 1, x), (y + 1, x), (y, x - 1), (y, x + 1)):
+                        if 0 <= yy < h and 0 <= xx < w and free[yy, xx] and not labels[yy, xx]:
+                            labels[yy, xx] = count
+                            todo.append((yy, xx))
+    return labels
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_free_components_match_a_flood_fill_and_scipy(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        free = rng.random((h, w)) < rng.uniform(0.2, 0.9)
+        labels, count = maps.free_components(free)
+        ref = label_reference(free)
+        assert count == ref.max()
+        np.testing.assert_array_equal(labels, ref)
+        sp, sp_count = ndimage.label(free, structure=ndimage.generate_binary_structure(2, 1))
+        assert sp_count == count
+        np.testing.assert_array_equal(labels, sp)
+
+
+def test_free_components_of_a_map_with_no_free_cell():
+    labels, count = maps.free_components(np.zeros((5, 7), bool))
+    assert count == 0 and not labels.any()
+
+
 # ---------------------------------------------------------------- slow twins (reference BFS)
 
 

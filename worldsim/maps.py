@@ -14,7 +14,7 @@ row-major order). On generated maps that is a cell near the map centre.
 Motion is 8-connected without corner cutting (see :mod:`worldsim.grid`). A diagonal step
 needs both orthogonal neighbours free, so its two ends are also joined by two orthogonal
 steps: the cells reachable under that motion are exactly the 4-connected free component of
-the start, which :func:`scipy.ndimage.label` finds in one pass on any map size.
+the start, which :func:`free_components` finds in one pass on any map size.
 
 Map specs (:func:`make_map`): ``random``, ``maze``, ``office`` (generators), ``std`` (the
 standard 100x100 random-obstacle scenario), ``train:K`` / ``test:K`` (the K-th map of the two
@@ -33,7 +33,6 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from worldsim.errors import InputError
 
@@ -62,8 +61,16 @@ YAML_SUFFIXES = frozenset({".yaml", ".yml"})
 EXAMPLE_FLOORPLAN = Path(__file__).resolve().parent / "data" / "floorplan.yaml"
 """The shipped ROS map_server example (300x200 cells, 0.05 m/cell); spec ``floorplan``."""
 
-_FOUR = ndimage.generate_binary_structure(2, 1)
 _FILE_HINT = "pass an existing PNG/PGM/YAML/NPY path or a generator name such as std"
+
+
+def free_components(free: np.ndarray) -> tuple[np.ndarray, int]:
+    """Label the 4-connected components of ``free`` (H, W) bool: (labels int32, count), 0 where
+    not free and 1..count numbered in raster order of each component's first cell, as
+    ``scipy.ndimage.label`` numbers them (the tests hold the two equal). OpenCV's labelling,
+    because importing ``scipy.ndimage`` costs a world node 0.17 s of CPU at start-up."""
+    count, labels = cv2.connectedComponents(np.asarray(free, np.uint8), connectivity=4, ltype=cv2.CV_32S)
+    return labels, int(count) - 1
 
 
 # --------------------------------------------------------------------------------------
@@ -119,7 +126,7 @@ class GridMap:
         cutting, which equals the 4-connected component; see the module docstring)."""
         cached = self.__dict__.get("_reachable")
         if cached is None:
-            labels, _ = ndimage.label(~self.occupied, structure=_FOUR)
+            labels, _ = free_components(~self.occupied)
             cached = labels == labels[self.start]
             cached.flags.writeable = False
             object.__setattr__(self, "_reachable", cached)
@@ -191,7 +198,7 @@ def _bfs_first(occupied: np.ndarray, start: tuple[int, int], n: int) -> np.ndarr
 
 def default_start(occupied: np.ndarray, name: str = "map") -> tuple[int, int]:
     """The free cell of the largest free component nearest to its centroid (ties row-major)."""
-    labels, count = ndimage.label(~np.asarray(occupied, dtype=bool), structure=_FOUR)
+    labels, count = free_components(~np.asarray(occupied, dtype=bool))
     if count == 0:
         raise InputError(
             f"map {name!r} has no free cell; light pixels are free (check the image, 'negate' or 'free_thresh')"
@@ -338,7 +345,7 @@ def random_obstacles(
 
 
 def _reach_share(occ: np.ndarray, start: tuple[int, int]) -> float:
-    labels, _ = ndimage.label(~occ, structure=_FOUR)
+    labels, _ = free_components(~occ)
     return float(np.count_nonzero(labels == labels[start]) / np.count_nonzero(labels))
 
 
