@@ -17,7 +17,7 @@ from worldsim.baselines import (
 from worldsim.decision import Decider
 from worldsim.errors import InputError
 
-__all__ = ["POLICY_SUFFIXES", "default_decider_spec", "is_policy_path", "resolve_decider"]
+__all__ = ["POLICY_SUFFIXES", "decider_label", "default_decider_spec", "is_policy_path", "resolve_decider"]
 
 
 def default_decider_spec() -> str:
@@ -45,3 +45,14 @@ def resolve_decider(spec: str, threads: int = 1) -> Decider:
     if "/" in bare or "\\" in bare or Path(bare).suffix:
         raise InputError(f"decider {spec!r} is neither a baseline name nor a .pt/.pth/.onnx policy file")
     return make_decider(spec)
+
+
+def decider_label(spec: str) -> str:
+    """The ``name`` the decider ``spec`` resolves to, without loading a policy file: what a
+    world node, which never loads its robots' policies, puts in the metrics (the tests hold it
+    to :func:`resolve_decider`'s ``name``)."""
+    spec = spec.strip() or default_decider_spec()
+    shield, bare = split_spec(spec)
+    if is_policy_path(bare):
+        return f"policy:{Path(bare).stem}" + (":shield" if shield else "")
+    return make_decider(spec).name

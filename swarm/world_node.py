@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from deploy.config import RunConfig
+from swarm.deciders import decider_label
 from swarm.keys import Keys
 from swarm.medium import Medium, MediumConfig
 from swarm.messages import (
@@ -355,8 +356,16 @@ class WorldNode:
         return m
 
     def _decider_name(self) -> str:
-        specs = sorted({self.cfg.decider_for(i) or "default" for i in range(1, self.n)})
-        return "+".join(specs)
+        """As the in-process runner names the deciders (``policy:default:shield``…), from the
+        specs: the world never loads its robots' policies."""
+        names = set()
+        for i in range(1, self.n):
+            spec = self.cfg.decider_for(i)
+            try:
+                names.add(decider_label(spec))
+            except InputError:  # the robot refuses it at start; the metrics still name it
+                names.add(spec)
+        return "+".join(sorted(names)) if names else "none"
 
     # --- per tick ---------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from policy.features import FEATURE_SPEC, build_features, feature_spec
 from policy.inference import load_policy
 from policy.network import FollowerNet, NetConfig
 from policy.onnx_export import export_onnx
-from swarm.deciders import default_decider_spec, resolve_decider
+from swarm.deciders import decider_label, default_decider_spec, resolve_decider
 from worldsim.baselines import Expert, Shield
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
 from worldsim.decision import DecisionContext, Knowledge
@@ -130,6 +130,16 @@ def test_resolve_decider(files: dict[str, Path]) -> None:
         with pytest.raises(InputError) as err:
             resolve_decider(bad)
         assert str(err.value) and "\n" not in str(err.value), bad
+
+
+def test_decider_label_is_the_resolved_deciders_name(files: dict[str, Path]) -> None:
+    specs = ["", "  ", "greedy-conn", "nearest", "shield:nearest", "hungarian", "expert", "greedy",
+             str(files["pt"]), f"shield:{files['pt']}", str(files["onnx"]), f"shield:{files['onnx']}",
+             default_decider_spec()]
+    for spec in specs:
+        assert decider_label(spec) == resolve_decider(spec).name, spec
+    with pytest.raises(InputError):
+        decider_label("nosuch")
 
 
 def test_policy_decider_runs_an_episode(files: dict[str, Path]) -> None:
