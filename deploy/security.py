@@ -12,8 +12,8 @@ A run with auth on has one principal per process role, each with its own random 
   ``policy`` queryables, and ask ``world/info``. It cannot reach another robot except
   through the world node, which is the radio medium.
 * ``operator``: the CLI clients (``swarm status``, ``policy set``, ``leader goto``, the
-  launcher's progress line) may query every robot's ``status`` / ``policy``, put on
-  ``world/control`` and read ``world/metrics``.
+  launcher's progress line) may query every robot's ``status`` / ``policy``, put on or
+  query ``world/control`` (a leader goto, answered) and read ``world/metrics``.
 
 Everything else is denied (``default_permission: deny``), and the router's usrpwd
 dictionary refuses anonymous sessions and wrong passwords.
@@ -142,7 +142,7 @@ def robot_rules(run: str, robot: int) -> list[dict[str, Any]]:
 def operator_rules(run: str) -> list[dict[str, Any]]:
     """The allow rules of the CLI clients (ids ``operator-...``)."""
     p = f"{ROOT}/{validate_run(run)}"
-    asked = [f"{p}/robot/*/status", f"{p}/robot/*/policy", f"{p}/world/info"]
+    asked = [f"{p}/robot/*/status", f"{p}/robot/*/policy", f"{p}/world/info", f"{p}/world/control"]
     return [
         _rule("operator-ask", ["query"], "ingress", asked),
         _rule("operator-answers", ["reply"], "egress", asked),

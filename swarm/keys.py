@@ -13,7 +13,7 @@ key (under prefix)     from → to           content
 ``robot/<id>/policy``  queryable           :class:`swarm.messages.PolicySwap` → ``Ack``
 ``world/clock``        world → all         :class:`swarm.messages.Clock`
 ``world/metrics``      world → all         :class:`swarm.messages.Metrics`
-``world/control``      human → world       e.g. :class:`swarm.messages.LeaderGoto`
+``world/control``      human → world       :class:`swarm.messages.LeaderGoto` (a put, or a query the world answers with an ``Ack``)
 ``world/alive``        liveliness token    the world node is up
 ``world/info``         queryable           run description from the world node
 =====================  ==================  ===============================================

@@ -23,6 +23,7 @@ from swarm.deciders import decider_label
 from swarm.keys import Keys
 from swarm.medium import Medium, MediumConfig
 from swarm.messages import (
+    Ack,
     Clock,
     Counters,
     Datagram,
@@ -248,16 +249,39 @@ class WorldNode:
         self.inbox.plans[(p.robot, p.seq)] = p
 
     def _on_control(self, sample) -> None:
-        g = decode(sample.payload, LeaderGoto)
+        self._goto(decode(sample.payload, LeaderGoto))
+
+    def _goto_query(self, payload: bytes) -> bytes:
+        """``world/control`` as a query: the goto is taken as a put would be, and the answer
+        (an :class:`Ack`) tells the operator what becomes of it."""
+        try:
+            g = decode(payload, LeaderGoto)
+        except MessageError as exc:
+            self.counters.inc("dropped_malformed")
+            return encode(Ack(ok=False, detail=f"malformed leader goto: {exc}"[:1000]))
+        return encode(self._goto(g))
+
+    def _goto(self, g: LeaderGoto) -> Ack:
         h, w = self.world.occupied.shape
+        where = f"x={g.x} y={g.y}"
         if not (0 <= g.y < h and 0 <= g.x < w):
             self.counters.inc("dropped_unexpected")
             log.warning("leader goto (%d, %d) is outside the %dx%d map", g.x, g.y, w, h)
-            return
-        if self.world.occupied[g.y, g.x]:  # the human cannot know: the leader goes as near as it can
-            log.warning("leader goto (%d, %d) is an obstacle cell; the leader will go as near as it can", g.x, g.y)
-            self._event(self.st.tick if self.st is not None else 0, f"leader goto x={g.x} y={g.y} is an obstacle cell", "WARN")
+            return Ack(ok=False, detail=f"cell {where} is outside the map of {w} columns x {h} rows; nothing changed")
+        tick = self.st.tick if self.st is not None else 0
+        note = ""
+        # the human cannot know the true map: the leader goes as near as it can, and is told so
+        if self.world.occupied[g.y, g.x]:
+            note = "; it is an obstacle cell, so the leader will stop as near to it as it can"
+        elif not self.world.reachable[g.y, g.x]:
+            note = "; no free path leads there from the start, so the leader will stop as near to it as it can"
+        if note:
+            log.warning("leader goto (%d, %d)%s", g.x, g.y, note)
+            self._event(tick, f"leader goto {where}{note}", "WARN")
         self.pending_goto = (g.y, g.x)
+        if self.st is not None and self.st.done:
+            return Ack(ok=True, detail=f"goto {where} taken, but the episode is over{note}")
+        return Ack(ok=True, detail=f"goto {where} taken at tick {tick}{note}")
 
     def _on_alive(self, sample) -> None:
         parts = sample.key.split("/")
@@ -291,6 +315,7 @@ class WorldNode:
             self.pub_clock = declare_publisher(session, self.keys.clock)
             self.pubs = pubs
             info_q = AsyncQueryable(session, f"{self.keys.prefix}/world/info")
+            control_q = AsyncQueryable(session, self.keys.control)  # a goto that wants an answer
             subs = [
                 (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536), self._on_tx),
                 (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096), self._on_cmd),
@@ -300,6 +325,7 @@ class WorldNode:
             info_payload = encode(self.info())
             tasks = [asyncio.create_task(self._pump(s, h)) for s, h in subs]
             tasks.append(asyncio.create_task(info_q.serve(lambda q: info_payload)))
+            tasks.append(asyncio.create_task(control_q.serve(lambda q: self._goto_query(q.payload))))
             try:
                 await self._wait_ready()
                 self.ready_s = time.perf_counter() - t0
@@ -323,6 +349,7 @@ class WorldNode:
                 for s, _ in subs:
                     s.close()
                 info_q.close()
+                control_q.close()
                 token.undeclare()
                 await asyncio.sleep(0.05)  # let the final clock message leave
         return self.metrics()

@@ -62,6 +62,8 @@ class FakeRun:
         # (a 3-robot team on a 40 x 30 map: 40 columns, 30 rows)
         self._sub = (self.router.session.declare_subscriber(self.keys.control, self._on_control)
                      if world else None)
+        self._control_q = (self.router.session.declare_queryable(self.keys.control, self._on_control_query)
+                           if world else None)
         self._info = (self.router.session.declare_queryable(f"{self.keys.prefix}/world/info", self._on_info)
                       if world else None)
         self._thread = threading.Thread(target=self._serve, daemon=True)
@@ -80,6 +82,16 @@ class FakeRun:
     def _on_control(self, sample: zenoh.Sample) -> None:
         with self._lock:
             self.controls.append(sample.payload.to_bytes())
+
+    def _on_control_query(self, query: zenoh.Query) -> None:
+        """As the world node answers a goto: taken, or refused for the wall cell (7, 5)."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        with self._lock:
+            self.controls.append(payload)
+        g = decode(payload, LeaderGoto)
+        ok = (g.x, g.y) != (7, 5)
+        query.reply(query.key_expr, encode(Ack(ok=ok, detail=f"goto x={g.x} y={g.y} taken at tick 3" if ok
+                                               else "cell x=7 y=5 is outside the map")))
 
     def _serve(self) -> None:
         while not self._stop.is_set():
@@ -121,6 +133,7 @@ class FakeRun:
             q.undeclare()
         if self._info is not None:
             self._info.undeclare()
+            self._control_q.undeclare()
         self.session.close()
         self.router.close()
 
@@ -299,15 +312,18 @@ def test_policy_set_to_a_robot_that_does_not_answer_exits_1(capsys) -> None:
 # ---------------------------------------------------------------------------------------
 
 
-def test_leader_goto_puts_leader_goto_on_world_control(fake: FakeRun, capsys) -> None:
+def test_leader_goto_asks_world_control_and_prints_the_answer(fake: FakeRun, capsys) -> None:
     rc, out, err = main(capsys, "leader", "goto", "12", "25", *target(fake))
     assert rc == 0, err
-    deadline = time.monotonic() + 3
-    while not fake.controls and time.monotonic() < deadline:
-        time.sleep(0.01)
     assert len(fake.controls) == 1
     assert decode(fake.controls[0], LeaderGoto) == LeaderGoto(x=12, y=25)
-    assert "goto x=12 y=25" in out
+    assert out.strip() == "leader of run fake-run: goto x=12 y=25 taken at tick 3"
+
+
+def test_leader_goto_the_world_refuses_exits_1_with_its_reason(fake: FakeRun, capsys) -> None:
+    rc, out, err = main(capsys, "leader", "goto", "7", "5", *target(fake))
+    assert rc == 1 and not out
+    assert err.strip() == "swarm leader: the world refused the goto: cell x=7 y=5 is outside the map"
 
 
 @pytest.mark.parametrize("xy", [("-1", "3"), ("3", "-4"), ("a", "3"), ("1.5", "2"), ("3", str(2**31))],
@@ -335,9 +351,6 @@ def test_leader_goto_outside_the_map_exits_2_and_sends_nothing(fake: FakeRun, ca
         assert "outside run fake-run's map of 40 columns x 30 rows" in err
     rc, _, err = main(capsys, "leader", "goto", "39", "29", *target(fake))
     assert rc == 0, err
-    deadline = time.monotonic() + 3
-    while not fake.controls and time.monotonic() < deadline:
-        time.sleep(0.01)
     assert [decode(c, LeaderGoto) for c in fake.controls] == [LeaderGoto(x=39, y=29)]
 
 

@@ -326,15 +326,28 @@ def test_leader_goto_steers_the_leader(tmp_path):
         grid = make_map("random", seed=4, size=60)
         dist = distance_field(grid.reachable(), np.array([grid.start]))
         goal_y, goal_x = (int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))  # the farthest cell
-        r = subprocess.run([sys.executable, "-m", "swarm", "leader", "goto", str(goal_x), str(goal_y), "--run", run,
-                            "--connect", ep], capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0, r.stdout + r.stderr
+        wall_y, wall_x = (int(v) for v in np.argwhere(grid.occupied)[0])
+
+        def goto(x: int, y: int) -> str:
+            r = subprocess.run([sys.executable, "-m", "swarm", "leader", "goto", str(x), str(y), "--run", run,
+                                "--connect", ep], capture_output=True, text=True, timeout=30)
+            assert r.returncode == 0, r.stdout + r.stderr
+            return r.stdout
+
+        # the operator is told when the leader cannot get there; then the real goal
+        said = goto(wall_x, wall_y)
+        assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
+        said = goto(goal_x, goal_y)
+        assert said.startswith(f"leader of run {run}: goto x={goal_x} y={goal_y} taken at tick"), said
+        assert "obstacle" not in said and "no free path" not in said
         time.sleep(4.0)
         procs.kill("world", 2)
         assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
     d = read_json(out)
-    ev = [e for e in d["events"] if e["text"].startswith("leader goto")]
-    assert ev and ev[0]["text"] == f"leader goto row {goal_y} col {goal_x}"
+    warned = [e for e in d["events"] if e["level"] == "WARN" and e["text"].startswith(f"leader goto x={wall_x} y={wall_y}")]
+    assert len(warned) == 1
+    ev = [e for e in d["events"] if e["text"] == f"leader goto row {goal_y} col {goal_x}"]
+    assert ev
     pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
     t0 = ev[0]["tick"]
     gap = np.abs(pos[t0:] - [goal_y, goal_x]).max(axis=1)

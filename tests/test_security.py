@@ -40,7 +40,7 @@ from deploy.security import (
 )
 from swarm import cli
 from swarm.keys import Keys
-from swarm.messages import LeaderGoto, Metrics, RobotStatus, decode, encode
+from swarm.messages import Ack, LeaderGoto, Metrics, RobotStatus, decode, encode
 from swarm.transport import Router, client_config, loopback_endpoint, router_config
 from worldsim.errors import InputError
 
@@ -318,7 +318,7 @@ def test_operator_rights(sec: Secured) -> None:
     assert [r.ok.payload.to_bytes() for r in op.get(K.robot_wildcard("status"), timeout=1.0)
             if r.ok is not None] == [b"st1"]
     pub = op.declare_publisher(K.control)
-    assert wait_for(lambda: pub.matching_status.matching, 2.0)  # `leader goto` waits on this
+    assert wait_for(lambda: pub.matching_status.matching, 2.0)  # a script may still put a goto
     pub.put(b"goto")
     sec.world.put(K.metrics, b"m")
     op.put(K.tx(1), b"operator-tx")  # the operator is no robot
@@ -380,7 +380,7 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     write_latest(root, LatestRun(RUN, sec.endpoint, now_iso(), {"launcher": os.getpid()}))
     assert cli.main(["status", "--runs-dir", str(root), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["run"] == RUN
-    # leader goto asks the world for the map's size, then reaches the world's subscriber
+    # leader goto asks the world for the map's size, then asks world/control, which answers
     import numpy as np
 
     from swarm.protocol import WorldInfo
@@ -388,13 +388,19 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     info = encode(WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=10,
                             width=10, starts=np.zeros((3, 2), np.int32), deciders="{}"))
     info_q = sec.world.declare_queryable(f"{K.prefix}/world/info", lambda q: q.reply(q.key_expr, info))
-    control = Collector()
-    sub = sec.world.declare_subscriber(K.control, control)
+    asked: list[bytes] = []
+
+    def answer(query) -> None:
+        asked.append(query.payload.to_bytes())
+        query.reply(query.key_expr, encode(Ack(ok=True, detail="goto x=4 y=5 taken at tick 0")))
+
+    control_q = sec.world.declare_queryable(K.control, answer)
     time.sleep(0.2)
+    capsys.readouterr()
     assert cli.main(["leader", "goto", "4", "5", "--runs-dir", str(root)]) == 0
-    assert wait_for(lambda: len(control.payloads(K.control)) == 1)
-    assert decode(control.payloads(K.control)[0], LeaderGoto) == LeaderGoto(x=4, y=5)
-    sub.undeclare()
+    assert "goto x=4 y=5 taken at tick 0" in capsys.readouterr().out
+    assert [decode(a, LeaderGoto) for a in asked] == [LeaderGoto(x=4, y=5)]
+    control_q.undeclare()
     info_q.undeclare()
     q.undeclare()
 

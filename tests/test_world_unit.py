@@ -336,3 +336,37 @@ def test_what_the_medium_holds_rides_on_the_next_obs_batch_not_in_an_rx_batch() 
         assert [(d.src, d.rx_tick) for d in batch.rx] == ([] if j == 1 else [(1, 0)])
     assert all(not p.sent for p in node.pubs["rx"]) and not any(node.pending.values())
     assert list(node.rx_seq) == [0, 0, 0]  # no RxBatch to wait for
+
+
+def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
+    from swarm.messages import Ack, LeaderGoto
+
+    node = _node()
+    node.st = engine.reset(node.world, node.starts)
+    occ, reach = node.world.occupied, node.world.reachable
+    h, w = occ.shape
+
+    def ask(x: int, y: int) -> Ack:
+        return decode(node._goto_query(encode(LeaderGoto(x=x, y=y))), Ack)
+
+    free = np.argwhere(reach)[len(np.argwhere(reach)) // 2]
+    a = ask(int(free[1]), int(free[0]))
+    assert a.ok and a.detail == f"goto x={free[1]} y={free[0]} taken at tick 0"
+    assert node.pending_goto == (int(free[0]), int(free[1]))
+    wall = np.argwhere(occ)[0]
+    a = ask(int(wall[1]), int(wall[0]))
+    assert a.ok and "it is an obstacle cell, so the leader will stop as near to it as it can" in a.detail
+    assert node.events[-1]["level"] == "WARN" and node.pending_goto == (int(wall[0]), int(wall[1]))
+    import dataclasses
+
+    closed = reach.copy()
+    closed[tuple(free)] = False  # as if walls closed it off from the start
+    node.world = dataclasses.replace(node.world, reachable=closed)
+    a = ask(int(free[1]), int(free[0]))
+    assert a.ok and "no free path leads there from the start" in a.detail
+    before = node.pending_goto
+    a = ask(w, 0)
+    assert not a.ok and a.detail == f"cell x={w} y=0 is outside the map of {w} columns x {h} rows; nothing changed"
+    assert node.pending_goto == before
+    a = decode(node._goto_query(b"\x93garbage"), Ack)
+    assert not a.ok and a.detail.startswith("malformed leader goto") and node.counters["dropped_malformed"] == 1

@@ -1,15 +1,16 @@
 """``swarm leader goto X Y``: send the leader to cell (row Y, column X).
 
-Puts a :class:`swarm.messages.LeaderGoto` on ``swarm/<run>/world/control`` once the world
-node's subscriber is matched (so the put is not dropped on a fresh session). The world's
-``world/info`` gives the map's size first, so a cell outside the map is refused here. Exit 0
-when it was sent, 1 when no world answers, 2 for bad coordinates.
+Sends a :class:`swarm.messages.LeaderGoto` to ``swarm/<run>/world/control`` as a query, and
+prints the world's answer (an :class:`~swarm.messages.Ack`): when the goal is taken, and whether
+the leader can reach it (an obstacle cell or one no free path leads to: it stops as near as it
+can). The world's ``world/info`` gives the map's size first, so a cell outside the map is refused
+here. Exit 0 when the world took it, 1 when no world answers, 2 for bad coordinates.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import sys
 
 from swarm.commands.status import (
     ClientFailure,
@@ -48,20 +49,10 @@ def parse_coord(name: str, text: str) -> int:
     return v
 
 
-def wait_matched(publisher, timeout_s: float) -> bool:
-    """Whether ``publisher`` found a matching subscriber within ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not publisher.matching_status.matching:
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.005)
-    return True
-
-
 def run(args: argparse.Namespace) -> int:
     from swarm.keys import Keys
-    from swarm.messages import LeaderGoto, encode
-    from swarm.transport import declare_publisher
+    from swarm.messages import Ack, LeaderGoto, MessageError, decode, encode
+    from swarm.transport import query
 
     x, y = parse_coord("X", args.x), parse_coord("Y", args.y)
     timeout_s = timeout_of(args, 2.0)
@@ -74,12 +65,19 @@ def run(args: argparse.Namespace) -> int:
             if not (x < info.width and y < info.height):
                 raise InputError(f"cell x={x} y={y} is outside run {run_id}'s map of {info.width} columns x "
                                  f"{info.height} rows; give x < {info.width} and y < {info.height}")
-            pub = declare_publisher(session, key)
-            if not wait_matched(pub, timeout_s):
-                raise ClientFailure(f"no world node of run {run_id} listens on {key} at {connect}")
-            pub.put(payload)
-            pub.undeclare()
+            replies = query(session, key, payload, timeout_s=timeout_s)
+        if not replies:
+            raise ClientFailure(f"no world node of run {run_id} answered on {key} at {connect} within {timeout_s:g} s")
+        if replies[0].error:
+            raise ClientFailure(f"the world refused: {replies[0].payload.decode('utf-8', 'replace')[:300]}")
+        try:
+            ack = decode(replies[0].payload, Ack)
+        except MessageError as exc:
+            raise ClientFailure(f"the world sent a malformed reply: {exc}") from None
     except ClientFailure as exc:
         return fail(NAME, exc)
-    print(f"leader of run {run_id}: goto x={x} y={y} sent")
+    if not ack.ok:
+        sys.stderr.write(f"swarm leader: the world refused the goto: {ack.detail or 'no detail'}\n")
+        return 1
+    print(f"leader of run {run_id}: {ack.detail}")
     return 0
