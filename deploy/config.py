@@ -161,3 +161,6 @@ def check_robot_ids(cfg: RunConfig) -> None:
     for rid in cfg.robot_policies:
         if not 0 <= rid < n:
             raise InputError(f"policy override for robot {rid}, but the team has robots 0..{n - 1}")
+        if rid == 0:
+            raise InputError("a policy for robot 0, but robot 0 is the leader: it explores greedily and runs no "
+                             f"policy; give it to a follower 1..{n - 1}")

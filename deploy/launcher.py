@@ -132,21 +132,23 @@ def robot_policy_specs(cfg: Any) -> dict[int, str]:
     return dict(sorted(specs.items()))
 
 
-def validate_policy_specs(specs: dict[int, str]) -> None:
+def validate_policy_specs(specs: dict[int, str], load: bool = True) -> None:
     """Resolve every distinct spec once (:class:`InputError` for a bad name or a missing,
-    unreadable policy file), so bad input is refused before any process starts."""
-    from swarm.deciders import is_policy_path, resolve_decider
+    unreadable policy file), so bad input is refused before any process starts. ``load=False``
+    (the world node, which never runs a policy): check the names and that the files exist,
+    without loading them."""
+    from swarm.deciders import decider_label, is_policy_path, resolve_decider
 
     seen: set[str] = set()
     for rid, spec in specs.items():
         if spec in seen:
             continue
         seen.add(spec)
-        bare = spec.removeprefix("shield:")
+        bare = spec.strip().removeprefix("shield:")
         if is_policy_path(bare) and not Path(bare).is_file():
             raise InputError(f"policy file '{bare}' for robot {rid} not found; check the path")
         try:
-            resolve_decider(spec)
+            resolve_decider(spec) if load else decider_label(spec)
         except InputError as exc:
             raise InputError(f"robot {rid}: {exc}") from None
 

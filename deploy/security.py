@@ -39,6 +39,8 @@ its publisher matches the world's sub  egress     declare_subscriber (``body/*/c
 robot subscribes                       ingress    declare_subscriber (own obs, rx, peers; clock)
 the world's puts reach it              egress     put (the same keys)
 liveliness token                       ingress    liveliness_token (own alive)
+is a twin running? (before the token)  ingress    liveliness_query (own alive)
+                                       egress     liveliness_token (own alive)
 watch the world                        ingress    declare_liveliness_subscriber (world/alive)
                                        egress     liveliness_token (world/alive)
 serve status / policy                  ingress    declare_queryable, reply (own keys)
@@ -129,6 +131,9 @@ def robot_rules(run: str, robot: int) -> list[dict[str, Any]]:
         _rule(f"{u}-subscribe", ["declare_subscriber"], "ingress", own_in),
         _rule(f"{u}-receive", ["put"], "egress", own_in),
         _rule(f"{u}-token", ["liveliness_token"], "ingress", [f"{p}/robot/{k}/alive"]),
+        # is a twin already running? (a liveliness query on its own token, answered by a token)
+        _rule(f"{u}-ask-own-token", ["liveliness_query"], "ingress", [f"{p}/robot/{k}/alive"]),
+        _rule(f"{u}-own-token", ["liveliness_token"], "egress", [f"{p}/robot/{k}/alive"]),
         _rule(f"{u}-watch-world", ["declare_liveliness_subscriber"], "ingress", [f"{p}/world/alive"]),
         _rule(f"{u}-world-token", ["liveliness_token"], "egress", [f"{p}/world/alive"]),
         _rule(f"{u}-serve", ["declare_queryable", "reply"], "ingress", served),

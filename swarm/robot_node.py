@@ -50,6 +50,7 @@ from swarm.protocol import (
 )
 from swarm.transport import (
     AsyncQueryable,
+    alive_tokens,
     client_config,
     declare_publisher,
     declare_token,
@@ -146,6 +147,15 @@ class RobotNode:
             if time.monotonic() > deadline:
                 raise InputError(f"no world node answered on run {self.opts.run!r} within {self.opts.join_timeout:.0f} s; start `swarm world` or check --run/--connect")
             await asyncio.sleep(0.1)
+
+    async def _refuse_a_twin(self, session) -> None:
+        """Refuse to start while another process holds this robot's liveliness token: the
+        world hears one token per key, so a twin's decisions would go unnoticed into the run
+        (and the first process's death would go unseen)."""
+        key = self.keys.alive(self.id)
+        if await asyncio.to_thread(alive_tokens, session, key, timeout_s=1.0):
+            raise InputError(f"robot {self.id} is already running in run {self.opts.run!r} (its liveliness token "
+                             f"{key} is alive); stop that process first, or start another --id")
 
     def _setup(self, info: WorldInfo) -> None:
         self.cfg: EpisodeConfig = config_from_dict(EpisodeConfig, json.loads(info.episode), "world info episode")
@@ -422,6 +432,7 @@ class RobotNode:
             info = await self._join(session)
             await warm
             self._setup(info)
+            await self._refuse_a_twin(session)
             pub_tx = declare_publisher(session, self.keys.tx(self.id))
             pub_cmd = declare_publisher(session, self.keys.cmd(self.id))
             subs = {

@@ -16,6 +16,22 @@ from deploy.config import (
 )
 from worldsim.errors import InputError
 
+MAX_WAIT_S = 3600.0
+"""The longest a node waits for another (a join, a start-up) before it gives up."""
+
+
+def seconds(text: str) -> float:
+    """An argparse ``type``: a wait in seconds, finite and in (0, MAX_WAIT_S]."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(v) and 0 < v <= MAX_WAIT_S):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds in (0, {MAX_WAIT_S:g}], got {text}")
+    return v
+
 
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
     p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")

@@ -782,3 +782,8 @@ def query(
         elif reply.err is not None:
             out.append(RawReply("", reply.err.payload.to_bytes(), error=True))
     return out
+
+
+def alive_tokens(session: zenoh.Session, key_expr: str, *, timeout_s: float = 1.0) -> list[str]:
+    """The keys of the liveliness tokens alive now on ``key_expr`` (blocking)."""
+    return sorted({str(r.ok.key_expr) for r in session.liveliness().get(key_expr, timeout=timeout_s) if r.ok is not None})

@@ -113,3 +113,23 @@ def test_a_robot_process_starts_no_blas_threads(tmp_path):
     assert int(one.stdout) == 1
     if len(os.sched_getaffinity(0)) > 1:  # the premise: left alone, the pool has a thread per core
         assert int(plain.stdout) > 1
+
+
+def test_the_world_refuses_what_no_robot_could_run_and_another_principals_login(tmp_path):
+    from deploy.security import make_credentials
+
+    r = swarm("world", "--robots", "3", "--policy", f"2={tmp_path / 'missing.onnx'}")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"swarm world: error: policy file '{tmp_path / 'missing.onnx'}' for robot 2 not found; check the path"]
+    r = swarm("world", "--robots", "3", "--policy", "0=nearest")
+    assert r.returncode == 2 and "robot 0 is the leader" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    creds = make_credentials(tmp_path / "run", 3, run="w1")
+    r = swarm("world", "--robots", "3", "--run", "w1", "--connect", "tcp/127.0.0.1:9", "--credentials",
+              str(creds.robot(1)))
+    assert r.returncode == 2 and "are 'robot-1''s, not the world's ('world')" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "soon"])
+def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
+    r = swarm("robot", "--id", "1", "--join-timeout", value, "--connect", "tcp/127.0.0.1:9")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--join-timeout" in r.stderr, r.stderr

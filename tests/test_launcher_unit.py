@@ -320,9 +320,13 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
         (["--map", "no_such_map.png"], "no_such_map.png"),
         (["--robots", "2", "--rate", "5"], "--rate"),
         (["--robots", "2", "--run", "bad/run"], "bad run id"),
+        (["--robots", "3", "--policy", "0=nearest"], "robot 0 is the leader"),
+        (["--start-timeout", "inf"], "--start-timeout: must be a number of seconds in (0, 3600]"),
+        (["--start-timeout", "nan"], "--start-timeout: must be a number of seconds in (0, 3600]"),
     ],
     ids=["zero-robots", "missing-policy", "robot-out-of-range", "bad-decider", "missing-config",
-         "missing-map", "rate-in-lockstep", "bad-run-id"],
+         "missing-map", "rate-in-lockstep", "bad-run-id", "policy-for-the-leader", "start-timeout-inf",
+         "start-timeout-nan"],
 )
 def test_bad_input_exits_2_before_any_process(tmp_path: Path, monkeypatch, capsys, argv, needle) -> None:
     from swarm import cli
@@ -333,7 +337,10 @@ def test_bad_input_exits_2_before_any_process(tmp_path: Path, monkeypatch, capsy
     monkeypatch.setattr(subprocess, "Popen", no_popen)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "runs"
-    rc = cli.main(["launch", *argv, "--out", str(out), "--no-progress"])
+    try:
+        rc = cli.main(["launch", *argv, "--out", str(out), "--no-progress"])
+    except SystemExit as exc:  # argparse refuses a flag's value itself
+        rc = exc.code
     err = capsys.readouterr().err
     assert rc == 2, err
     assert needle in err

@@ -218,6 +218,34 @@ def test_multi_host_layout_through_a_separate_router(tmp_path):
     assert d["metrics"]["decisions"] == ref.metrics.decisions
 
 
+@pytest.mark.timeout(120)
+def test_a_second_process_for_a_live_robot_is_refused_and_the_run_is_unchanged(tmp_path):
+    import time
+
+    out = tmp_path / "m.json"
+    ep = endpoint()
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", *SMALL, "--run", "twin1", "--listen", ep, "--json", str(out),
+                    "--ready-timeout", "60", "--log-level", "INFO")
+        for i in (0, 1):  # robot 2 comes later: the world waits for it, the run is not started yet
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", "twin1", "--connect", ep, "--log-level", "INFO")
+        deadline = time.monotonic() + 60
+        while "ready at" not in procs.log("robot1") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        procs.start("twin", "robot", "--id", "1", "--run", "twin1", "--connect", ep, "--policy", "nearest")
+        assert procs.wait("twin", 30) == 2
+        err = procs.log("twin").strip().splitlines()
+        assert err == ["swarm robot: error: robot 1 is already running in run 'twin1' (its liveliness token "
+                       "swarm/twin1/robot/1/alive is alive); stop that process first, or start another --id"], err
+        procs.start("robot2", "robot", "--id", "2", "--run", "twin1", "--connect", ep)
+        assert procs.wait("world", 90) == 0, procs.log("world")
+    d = read_json(out)
+    grid = make_map("random", seed=2, size=40)
+    ref = run_episode(grid, EpisodeConfig(n_robots=3, max_ticks=400), make_decider("greedy-conn"), seed=2)
+    assert (d["metrics"]["ticks"], d["metrics"]["decisions"]) == (ref.metrics.ticks, ref.metrics.decisions)
+    assert d["counters"]["digest_mismatch"] == 0
+
+
 # --- per-robot policies, status, live swap -------------------------------------------------
 
 

@@ -283,6 +283,20 @@ def test_robot_cannot_impersonate_queryables_or_tokens_or_ask_others(sec: Secure
     live_sub.undeclare()
 
 
+def test_a_robot_sees_its_own_token_held_by_a_twin_and_no_other(sec: Secured) -> None:
+    """What ``swarm robot`` asks before it declares its token (a twin process is refused)."""
+    from swarm.transport import alive_tokens
+
+    first, second = sec.login("robot-1"), sec.login("robot-1")
+    assert alive_tokens(second, K.alive(1), timeout_s=0.5) == []
+    tokens = [first.liveliness().declare_token(K.alive(1)), sec.login("robot-2").liveliness().declare_token(K.alive(2))]
+    time.sleep(0.3)
+    assert alive_tokens(second, K.alive(1), timeout_s=0.5) == [K.alive(1)]
+    assert alive_tokens(second, K.alive(2), timeout_s=0.5) == []  # another robot's token: not its business
+    for t in tokens:
+        t.undeclare()
+
+
 def test_robot_can_do_its_part_of_the_protocol(sec: Secured) -> None:
     """The ACL lets a robot's own traffic through (each message its flow, see the module
     docstring of deploy.security); the full protocol runs in the launch test below."""

@@ -26,6 +26,7 @@ from swarm.runargs import (
     load_grid,
     run_config_from_args,
     runtime_from_args,
+    seconds,
 )
 from worldsim.errors import InputError
 
@@ -51,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viewer", action="store_true", help="open the native Rerun viewer live (needs a display)")
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer live (watch in a browser)")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a Rerun viewer that is already running")
-    p.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+    p.add_argument("--start-timeout", type=seconds, default=60.0, metavar="S",
                    help="how long the world may take to listen on its port (default 60)")
     p.add_argument("--no-auth", action="store_true",
                    help="no per-run credentials and ACL (by default every process logs in and a robot "

@@ -8,6 +8,7 @@ import os
 import sys
 
 from swarm.commands.world import _run_cancellable, setup_logging
+from swarm.runargs import seconds
 from worldsim.errors import InputError
 
 NAME = "robot"
@@ -21,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
-    p.add_argument("--join-timeout", type=float, default=30.0, help="seconds to wait for the world node")
+    p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S", help="seconds to wait for the world node")
     p.add_argument("--save", metavar="FILE.rrd", help="record this robot's belief, path and decisions to a Rerun file")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer (robots on other hosts too)")
     p.add_argument("--log-level", default="WARNING")

@@ -50,7 +50,7 @@ def _auth_options(args: argparse.Namespace) -> dict:
     (a client of an external router, which holds the dictionary and the ACL)."""
     from pathlib import Path
 
-    from deploy.security import load_acl, load_credentials
+    from deploy.security import WORLD_USER, load_acl, load_credentials
 
     if args.connect:
         if args.auth_dictionary or args.acl:
@@ -59,6 +59,9 @@ def _auth_options(args: argparse.Namespace) -> dict:
         if not args.credentials:
             return {}
         user, password = load_credentials(args.credentials)
+        if user != WORLD_USER:
+            raise InputError(f"--credentials {args.credentials} are {user!r}'s, not the world's ({WORLD_USER!r}): "
+                             f"give the world's file ({WORLD_USER}.json in the run's secrets)")
         return {"user": user, "password": password}
     if args.credentials:
         raise InputError("--credentials is for --connect (an external router); as the router use "
@@ -86,6 +89,7 @@ async def _run_cancellable(coro):
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    from deploy.launcher import validate_policy_specs
     from swarm.commands.sim import metrics_card
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
@@ -98,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
     validate_run(args.run)
     n = cfg.episode.n_robots
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
+    # as `swarm launch` does: a policy no robot could load is refused before anyone waits for it
+    validate_policy_specs({i: cfg.decider_for(i) for i in range(1, n)}, load=False)
     auth = _auth_options(args)
     opts = WorldOptions(
         run=args.run, mode=rt.mode, rate=rt.rate,
