@@ -13,7 +13,8 @@
   ``--acl``, each robot its own credentials file in ``$SWARM_CREDENTIALS``.
 * Each child runs in its own session/process group (``start_new_session=True``) with
   stdout + stderr in ``<run>/<name>.log``, so a Ctrl-C in the terminal reaches only the
-  launcher, which decides how children end.
+  launcher, which decides how children end. A world or robot child also gets SIGTERM if the
+  launcher dies without ending it, even by SIGKILL (``swarm.cli.die_with_parent``).
 * :meth:`Launcher.supervise` polls the children. A robot that fails is noted and the run
   goes on (the world copes), but the result's exit code is non-zero. When the world exits,
   robots get ``robot_grace_s`` (5 s) to exit on their own, then SIGTERM, then after
@@ -262,7 +263,7 @@ class Child:
                 return f"killed by {signal.Signals(-code).name}"
             except ValueError:
                 return f"killed by signal {-code}"
-        return f"exit {code}"
+        return f"exited with code {code}"
 
 
 def tail(path: Path, lines: int = 5, max_bytes: int = 8192) -> list[str]:
@@ -411,6 +412,7 @@ class Launcher:
         env.pop(ENV_CREDENTIALS, None)  # a child gets its own, or none
         env.update(extra or {})
         env["PYTHONUNBUFFERED"] = "1"
+        env["SWARM_PARENT_PID"] = str(os.getpid())  # swarm.cli.die_with_parent: no child outlives us
         parts = [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
         env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(parts))
         return env

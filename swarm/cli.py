@@ -7,6 +7,7 @@ stderr and exit code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import os
@@ -49,6 +50,25 @@ def one_thread_per_node(command: str | None) -> None:
             os.environ.setdefault(name, "1")
 
 
+PARENT_ENV = "SWARM_PARENT_PID"
+"""Set by ``swarm launch`` for its children: the pid whose death must end them."""
+
+
+def die_with_parent() -> None:
+    """A node started by ``swarm launch`` gets SIGTERM when the launcher dies, even by SIGKILL
+    (Linux ``PR_SET_PDEATHSIG``), so no world or robot outlives it. Nothing elsewhere."""
+    want = os.environ.pop(PARENT_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != int(want):  # the launcher died before the prctl took
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that exits 2 with one line (argparse already uses 2; keep it one line)."""
 
@@ -85,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     first = next((a for a in argv if not a.startswith("-")), None)
     names = {n for n, _, _ in COMMANDS}
     one_thread_per_node(first)
+    if first in ("robot", "world"):
+        die_with_parent()
     parser = build_parser(only=first if first in names else None)
     args = parser.parse_args(argv)
     if getattr(args, "_module", None) is None:

@@ -11,7 +11,7 @@ import sys
 import time
 
 import pytest
-from runtime_helpers import Procs, endpoint, read_json
+from runtime_helpers import Procs, children_of, endpoint, read_json, running
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -129,3 +129,36 @@ def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path
         assert procs.wait("robot", 10) == 130, procs.log("robot")
         assert time.monotonic() - t0 < 3.0
         assert "Traceback" not in procs.log("robot")
+
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path):
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "launch", "--robots", "2", "--map", "random", "--size", "40", "--mode",
+         "realtime", "--rate", "5", "--max-ticks", "4000", "--no-record", "--no-progress", "--out", str(tmp_path / "runs")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(kids) < 3 and time.monotonic() < deadline:
+            kids = children_of(launcher.pid)
+            time.sleep(0.1)
+        assert len(kids) == 3, kids  # the world and two robots
+        time.sleep(3.0)  # the run under way (5 ticks a second: it lasts far longer than this test)
+        assert all(running(k) for k in kids)
+        launcher.kill()  # SIGKILL: it cannot end its children itself
+        launcher.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while any(running(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(running(k) for k in kids), [k for k in kids if running(k)]
+        world_log = next((tmp_path / "runs").glob("*/world.log")).read_text()
+        assert "Traceback" not in world_log
+    finally:
+        for k in kids:  # by PID, whatever happened above
+            if running(k):
+                os.kill(k, signal.SIGKILL)
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)

@@ -192,7 +192,7 @@ def test_failed_robot_lets_the_run_go_on_but_fails_the_launch(tmp_path: Path, fa
     assert result.exit_code == 1
     assert result.codes["robot-1"] == 1
     assert result.codes["world"] == 0 and result.codes["robot-0"] == 0 and result.codes["robot-2"] == 0
-    assert any("robot-1 exit 1" in n and "goes on" in n for n in notes), notes
+    assert any("robot-1 exited with code 1" in n and "goes on" in n for n in notes), notes
     assert result.notes == notes
     for c in launcher.children:
         assert_gone(c.pid)
@@ -218,7 +218,7 @@ def test_world_that_dies_at_start_is_one_clear_line(tmp_path: Path, fakes) -> No
         launcher.start()
     msg = str(err.value)
     assert "\n" not in msg
-    assert "exit 2" in msg and "before listening" in msg
+    assert "the world node exited with code 2 before listening" in msg
     assert "boom: the map file is broken" in msg  # the last lines of its log
     assert str(tmp_path / "runs" / "t1" / "world.log") in msg
     assert launcher.robots == []  # no robot was started

@@ -70,3 +70,49 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
     assert d["partial"] is True
     cov = timed(read_rows(rrd)["/metrics/coverage"])
     assert cov and cov[-1][0] <= d["metrics"]["ticks"]
+
+
+@pytest.mark.parametrize("when", ["serving after the run", "during the run"])
+def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
+    """``--serve-web`` keeps serving the viewer after the run until Ctrl-C or SIGTERM, and
+    either ends the viewer with the launcher; a run stopped by SIGTERM does not serve on."""
+    from runtime_helpers import children_of, running
+
+    rate = ["--mode", "realtime", "--rate", "5", "--max-ticks", "4000"] if when == "during the run" else []
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "launch", "--robots", "2", "--map", "random", "--size", "40", "--seed", "1",
+         "--serve-web", "--no-progress", "--out", str(tmp_path / "runs"), *rate],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, text=True)
+    seen: set[int] = set()
+    lines: list[str] = []
+    try:
+        wait_for = "still serving the viewer" if when == "serving after the run" else "run "
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = launcher.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            seen.update(children_of(launcher.pid))
+            if wait_for in line:
+                break
+        if when == "during the run":
+            time.sleep(3.0)
+        seen.update(children_of(launcher.pid))
+        assert any(wait_for in line for line in lines), lines
+        assert any(running(k) for k in seen)  # at least the viewer
+        launcher.send_signal(signal.SIGTERM)
+        rest = launcher.communicate(timeout=30)[0]
+        assert launcher.returncode == (0 if when == "serving after the run" else 130), "".join(lines) + rest
+        assert "still serving" not in rest  # a stopped run does not keep the viewer up
+        deadline = time.monotonic() + 10
+        while any(running(k) for k in seen) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(running(k) for k in seen), [k for k in seen if running(k)]
+    finally:
+        for k in seen:  # by PID, whatever happened above
+            if running(k):
+                os.kill(k, signal.SIGKILL)
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)

@@ -110,6 +110,11 @@ def build_plan(args: argparse.Namespace):
 
         plan = replace(plan, secrets_dir=str(secrets_dir(rd.path)))
     if args.rerun_url:
+        from deploy.recording import viewer_reachable
+
+        if not viewer_reachable(args.rerun_url):  # InputError (exit 2) for what is no viewer url
+            print(f"swarm launch: no Rerun viewer answers at {args.rerun_url}; the run records to its files only "
+                  "(start `rerun` first to watch it live)", file=sys.stderr, flush=True)
         plan = replace(plan, rerun_url=args.rerun_url)
     return cfg, plan
 
@@ -252,9 +257,18 @@ def _start_viewer(native: bool):
         cmd = [rerun_cli(), "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web)]
         web_url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_end_with_us if sys.platform.startswith("linux") else None)
     time.sleep(1.0)  # let it bind before the processes connect
     return proc, f"rerun+http://127.0.0.1:{grpc}/proxy", web_url
+
+
+def _end_with_us() -> None:
+    """In the viewer's child before exec (no threads run yet in the launcher): SIGTERM when
+    the launcher dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``)."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, int(signal.SIGTERM))
 
 
 def _stop(proc) -> None:
@@ -268,6 +282,23 @@ def _stop(proc) -> None:
         except subprocess.TimeoutExpired:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=3)
+
+
+def _serve_until_stopped(viewer) -> None:
+    """Wait on the web viewer until it exits, Ctrl-C or SIGTERM; then end it."""
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        viewer.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, before)
+        _stop(viewer)
 
 
 def _merge(plan, out: Path) -> None:
@@ -317,6 +348,8 @@ def run(args: argparse.Namespace) -> int:
             launcher.start()
         except LaunchError as exc:
             print(f"swarm launch: error: {exc}", file=sys.stderr)
+            if viewer is not None:
+                _stop(viewer)
             return 1
         print(f"run {plan.run}: world on {launcher.connect}, {plan.n_robots} robots "
               f"(logs in {launcher.run_dir.path}/)", flush=True)
@@ -336,14 +369,12 @@ def run(args: argparse.Namespace) -> int:
     _print_summary(result, console)
     if plan.parts_dir is not None:
         _merge(plan, Path(args.save) if args.save else launcher.run_dir.rrd)
-    if viewer is not None and web_url:
-        print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C to stop it", flush=True)
-        try:
-            viewer.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
+    if viewer is not None and web_url:  # (a native viewer's window stays until its user closes it)
+        if result.interrupted:  # stopped by Ctrl-C or SIGTERM: the viewer goes too
             _stop(viewer)
+        else:
+            print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C (or SIGTERM) stops it", flush=True)
+            _serve_until_stopped(viewer)
     if result.interrupted:
         print("swarm launch: interrupted", file=sys.stderr)
     return result.exit_code
