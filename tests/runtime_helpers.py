@@ -94,3 +94,13 @@ def running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def end_by_pid(launcher: subprocess.Popen, pids) -> None:
+    """SIGKILL whatever still runs of ``pids`` and of ``launcher``, by PID, and reap the launcher."""
+    for k in pids:
+        if running(k):
+            os.kill(k, signal.SIGKILL)
+    if launcher.poll() is None:
+        launcher.kill()
+        launcher.wait(timeout=10)

@@ -11,7 +11,7 @@ import sys
 import time
 
 import pytest
-from runtime_helpers import Procs, children_of, endpoint, read_json, running
+from runtime_helpers import Procs, children_of, end_by_pid, endpoint, read_json, running
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -156,9 +156,4 @@ def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path):
         world_log = next((tmp_path / "runs").glob("*/world.log")).read_text()
         assert "Traceback" not in world_log
     finally:
-        for k in kids:  # by PID, whatever happened above
-            if running(k):
-                os.kill(k, signal.SIGKILL)
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait(timeout=10)
+        end_by_pid(launcher, kids)

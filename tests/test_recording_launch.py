@@ -76,7 +76,7 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
 def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
     """``--serve-web`` keeps serving the viewer after the run until Ctrl-C or SIGTERM, and
     either ends the viewer with the launcher; a run stopped by SIGTERM does not serve on."""
-    from runtime_helpers import children_of, running
+    from runtime_helpers import children_of, end_by_pid, running
 
     rate = ["--mode", "realtime", "--rate", "5", "--max-ticks", "4000"] if when == "during the run" else []
     launcher = subprocess.Popen(
@@ -110,9 +110,4 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
             time.sleep(0.05)
         assert not any(running(k) for k in seen), [k for k in seen if running(k)]
     finally:
-        for k in seen:  # by PID, whatever happened above
-            if running(k):
-                os.kill(k, signal.SIGKILL)
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait(timeout=10)
+        end_by_pid(launcher, seen)
