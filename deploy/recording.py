@@ -68,6 +68,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from deploy.background import BackgroundRecorder  # noqa: F401  (re-exported: it lived here)
 from worldsim.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -592,6 +593,36 @@ class RobotRecorder(_Recorder):
             self._log_belief(self._tick)
 
 
+def replay_tape(tape: Path | str, out: Path | str, *, close_timeout_s: float = 5.0) -> Path:
+    """Turn a robot's tape (:mod:`deploy.tape`) into its ``.rrd`` part: the same hooks, in
+    the same order, through a real :class:`RobotRecorder`. ValueError if ``tape`` is no tape."""
+    from types import SimpleNamespace
+
+    from deploy.tape import array_of, belief_of, read_tape
+
+    header, records = read_tape(tape)
+    rec = RobotRecorder(RecordingOptions(run=str(header["run"]), save=Path(out), every=int(header["every"]),
+                                         close_timeout_s=close_timeout_s), int(header["robot"]))
+    belief, path = np.zeros((1, 1), np.uint8), np.zeros((0, 2), np.int32)
+    try:
+        for r in records:
+            if r["k"] == "o":
+                if "belief" in r:
+                    belief, path = belief_of(r), array_of(r["path"], np.int32)
+                rec.observe(r["t"], belief, path, tuple(r["pose"]))
+            elif r["k"] == "d":
+                d = SimpleNamespace(cands=SimpleNamespace(cells=array_of(r["cells"], np.int32)),
+                                    scores=array_of(r["scores"], np.float64), index=r["index"],
+                                    goal=np.asarray(r["goal"], np.int32), path=array_of(r["path"], np.int32),
+                                    idle=r["idle"], reason=r["reason"])
+                rec.decision(r["t"], d, array_of(r["probs"], np.float64))
+            else:  # the belief at the robot's last tick, which close() logs if it was not yet
+                rec._belief = belief_of(r)
+    finally:
+        rec.close()
+    return Path(out)
+
+
 # --- files: merge and verify -------------------------------------------------------------
 
 _VERIFIED = re.compile(r"(\d+) files? verified without error")
@@ -671,65 +702,3 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     if not verify_recording(out, timeout=timeout):
         raise RuntimeError(f"rerun rrd verify failed on the merged recording {out}")
     return out
-
-
-class BackgroundRecorder:
-    """Runs a recorder's hooks on its own thread, in order, so that logging stays off the
-    node's critical path (a lockstep world spends much of each tick waiting on the network;
-    the logging thread uses those gaps). The node hands over snapshots it never mutates
-    again (engine states are copied on every step and commit). ``close()`` drains the
-    queue, then closes the inner recorder."""
-
-    _STOP = object()
-
-    def __init__(self, inner, max_queue: int = 4096):
-        import queue
-        import threading
-
-        self.inner = inner
-        self._q: queue.Queue = queue.Queue(maxsize=max_queue)
-        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
-        self._thread.start()
-        self._closed = False
-
-    def _run(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is self._STOP:
-                return
-            name, args = item
-            try:
-                getattr(self.inner, name)(*args)
-            except Exception:  # a logging failure must never take the node down
-                log.exception("recorder hook %s failed", name)
-
-    def _put(self, name: str, *args) -> None:
-        if not self._closed:
-            self._q.put((name, args))  # blocks when far behind: bounded memory
-
-    def tick(self, st, world, hops_matrix=None) -> None:
-        self._put("tick", st, world, None if hops_matrix is None else np.array(hops_matrix))
-
-    def event(self, tick: int, text: str, level: str = "INFO") -> None:
-        self._put("event", tick, text, level)
-
-    def summary(self, metrics) -> None:
-        self._put("summary", dict(metrics))
-
-    def observe(self, tick: int, belief: np.ndarray, remaining_path: np.ndarray, pose) -> None:
-        self._put("observe", tick, belief.copy(), np.array(remaining_path), tuple(pose))
-
-    def decision(self, tick: int, decision, probs=None) -> None:
-        self._put("decision", tick, decision, None if probs is None else np.array(probs))
-
-    @property
-    def decisions_logged(self) -> int:
-        return getattr(self.inner, "decisions_logged", 0)
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._q.put(self._STOP)
-        self._thread.join(timeout=60)
-        self.inner.close()

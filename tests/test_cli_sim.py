@@ -133,3 +133,10 @@ def test_the_world_refuses_what_no_robot_could_run_and_another_principals_login(
 def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
     r = swarm("robot", "--id", "1", "--join-timeout", value, "--connect", "tcp/127.0.0.1:9")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--join-timeout" in r.stderr, r.stderr
+
+
+def test_a_robot_takes_a_tape_or_rerun_not_both(tmp_path):
+    r = swarm("robot", "--id", "1", "--tape", str(tmp_path / "r.tape"), "--save", str(tmp_path / "r.rrd"),
+              "--connect", "tcp/127.0.0.1:9")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "swarm robot: error: --tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one"]

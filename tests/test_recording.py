@@ -539,3 +539,74 @@ def test_tees_to_a_live_viewer_and_the_file(tmp_path):
         except subprocess.TimeoutExpired:
             srv.kill()
             srv.wait()
+
+
+# --- a robot's tape, replayed later, is the same recording --------------------------------
+
+
+def _robot_hooks_both_ways(tmp_path: Path, robot: int, every: int = 3):
+    """One episode's hook calls for ``robot``, to a RobotRecorder and to a RobotTape at once."""
+    from deploy.recording import BackgroundRecorder
+    from deploy.tape import RobotTape
+
+    grid = make_map("random", size=40, seed=3)
+    cfg = EpisodeConfig(n_robots=N)
+    direct = BackgroundRecorder(RobotRecorder(RecordingOptions(run=RUN, save=tmp_path / "direct.rrd", every=every), robot))
+    tape = BackgroundRecorder(RobotTape(tmp_path / "r.tape", RUN, robot, every=every))
+
+    def on_tick(st):
+        for r in (direct, tape):
+            r.observe(st.tick, st.beliefs[robot], st.paths[robot][st.path_idx[robot]:], tuple(st.pos[robot]))
+
+    def on_decision(st, dec):
+        if dec.robot == robot:
+            probs = np.full(len(dec.cands.cells), 1.0 / max(1, len(dec.cands.cells))) if robot == 2 else None
+            for r in (direct, tape):
+                r.decision(st.tick, dec, probs)
+
+    run_episode(grid, cfg, make_decider("greedy-conn"), seed=1, record=True, on_tick=on_tick, on_decision=on_decision)
+    direct.close()
+    tape.close()
+    return direct, tape
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("robot", [0, 2], ids=["leader", "follower-with-probs"])
+def test_a_replayed_tape_is_the_recording_the_robot_would_have_made(tmp_path, robot):
+    from deploy.recording import replay_tape
+
+    direct, tape = _robot_hooks_both_ways(tmp_path, robot)
+    assert tape.decisions_logged == direct.decisions_logged > 0
+    replay_tape(tmp_path / "r.tape", tmp_path / "replayed.rrd")
+    a, b = read_rows(tmp_path / "direct.rrd"), read_rows(tmp_path / "replayed.rrd")
+    assert sorted(a) == sorted(b) and any(e.startswith(f"/robots/{robot}/") for e in a)
+    for entity in a:
+        if entity != "/__properties":  # the recording's start time: when each was made
+            assert sorted(a[entity], key=repr) == sorted(b[entity], key=repr), entity
+
+
+@pytest.mark.timeout(60)
+def test_a_tape_cut_short_replays_up_to_its_last_whole_record_and_junk_is_refused(tmp_path):
+    from deploy.recording import replay_tape
+
+    _robot_hooks_both_ways(tmp_path, 1)
+    whole = (tmp_path / "r.tape").read_bytes()
+    cut = tmp_path / "cut.tape"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])  # as a robot killed by SIGKILL leaves it
+    replay_tape(cut, tmp_path / "cut.rrd")
+    assert verify_recording(tmp_path / "cut.rrd")
+    rows = read_rows(tmp_path / "cut.rrd")
+    assert timed(rows["/robots/1/pose"], "Points2D:positions")
+    junk = tmp_path / "junk.tape"
+    junk.write_bytes(b"not a tape at all")
+    with pytest.raises(ValueError, match="is not a robot tape"):
+        replay_tape(junk, tmp_path / "junk.rrd")
+
+
+def test_the_tape_does_not_load_rerun():
+    code = ("import sys, numpy as np; from deploy.tape import RobotTape; import tempfile, os; "
+            "t = RobotTape(os.path.join(tempfile.mkdtemp(), 'x.tape'), 'r', 1); "
+            "t.observe(0, np.zeros((4, 4), np.uint8), np.zeros((1, 2), np.int32), (0, 0)); t.close(); "
+            "print('rerun' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert r.stdout.strip() == "False"

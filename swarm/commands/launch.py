@@ -302,8 +302,14 @@ def _serve_until_stopped(viewer) -> None:
 
 
 def _merge(plan, out: Path) -> None:
-    from deploy.recording import merge_recordings
+    from deploy.recording import merge_recordings, replay_tape
 
+    for tape in sorted(Path(plan.parts_dir).glob("*.tape")):  # robots that recorded without Rerun
+        try:
+            replay_tape(tape, tape.with_suffix(".rrd"))
+            tape.unlink()
+        except (ValueError, OSError) as exc:
+            print(f"swarm launch: {tape.name} left out of the recording: {exc}", file=sys.stderr)
     parts = sorted(Path(plan.parts_dir).glob("*.rrd"))
     try:
         merge_recordings(parts, out)
