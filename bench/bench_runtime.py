@@ -180,7 +180,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         starts.append(time.time())
         robots.append(subprocess.Popen(
             [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
-             "--policy", spec, "--log-level", "INFO", *(["--save", str(tmp / f"r-{seed}-{n}-{i}.rrd")] if record else [])],
+             "--policy", spec, "--log-level", "INFO", *(["--tape", str(tmp / f"r-{seed}-{n}-{i}.tape")] if record else [])],
             stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=pin))
         logs.append(log)
     hwm = [0] * n
@@ -355,16 +355,21 @@ def recording_ratio(a) -> None:
         for seed in range(a.seeds):
             off = distributed(seed, 5, a.policy, tmp)
             on = distributed(seed, 5, a.policy, tmp, record=True)
-            rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"]})
+            rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"],
+                         "rss_off_mb": off["rss_mb_max"], "rss_on_mb": on["rss_mb_max"]})
             print(rows[-1], flush=True)
     med = statistics.median(r["ratio"] for r in rows)
     out = Path(a.out + "_recording")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
-          "| seed | recording off s | recording on s | ratio |", "|---:|---:|---:|---:|"]
-    md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} |" for r in rows]
-    md += ["", f"Median ratio: {med:.2f} (target <= 1.3x). Episode time from the world node's metrics (start-up excluded)."]
+          f"Followers: {a.policy}.", "",
+          "| seed | recording off s | recording on s | ratio | robot RSS max off / on MB |", "|---:|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} | {r['rss_off_mb']:.0f} / {r['rss_on_mb']:.0f} |"
+           for r in rows]
+    md += ["", f"Median ratio: {med:.2f} (target <= 1.3x). Episode time from the world node's metrics (start-up excluded).",
+           "Recording as `swarm launch` does it: the world writes Rerun, each robot a tape (`--tape`, no Rerun in the",
+           "robot process) that the launcher replays into Rerun after the run. RSS: the robots' peak (VmHWM)."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
