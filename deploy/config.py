@@ -100,7 +100,21 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(f"config file '{p}' is not valid TOML ({msg}); fix the syntax") from None
 
 
-def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
+def _near(spec: str, base: Path | None) -> str:
+    """A config file's relative policy or map path: next to the file when it is there, else
+    as written (relative to the current folder). Names (``std``, ``greedy-conn``) stay."""
+    if base is None or not spec:
+        return spec
+    prefix, bare = ("shield:", spec[7:]) if spec.startswith("shield:") else ("", spec)
+    if Path(bare).is_absolute() or not Path(bare).suffix:
+        return spec
+    near = base / bare
+    return prefix + str(near) if near.is_file() else spec
+
+
+def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path | None = None) -> RunConfig:
+    """``base``: the config file's folder, against which relative policy and map paths are
+    looked up first (see :func:`_near`)."""
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise InputError(f"unknown key {sorted(unknown)[0]!r} in {where}; known keys: {', '.join(sorted(_TOP_KEYS))}")
@@ -109,7 +123,7 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConf
     if "map" in data:
         if not isinstance(data["map"], str) or not data["map"]:
             raise InputError(f"{where}.map must be a non-empty string, e.g. \"std\"")
-        kw["map"] = data["map"]
+        kw["map"] = _near(data["map"], base)
     if "seed" in data:
         if not isinstance(data["seed"], int) or isinstance(data["seed"], bool) or not 0 <= data["seed"] <= MAX_SEED:
             raise InputError(f"{where}.seed must be an integer in 0..{MAX_SEED}, got {data['seed']!r}")
@@ -117,7 +131,7 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConf
     if "decider" in data:
         if not isinstance(data["decider"], str):
             raise InputError(f"{where}.decider must be a string (a baseline name or a policy file)")
-        kw["decider"] = data["decider"]
+        kw["decider"] = _near(data["decider"], base)
     if "episode" in data:
         kw["episode"] = config_from_dict(EpisodeConfig, data["episode"], f"{where}.episode")
     if "robots" in data:
@@ -133,7 +147,7 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config") -> RunConf
             if "policy" in table:
                 if not isinstance(table["policy"], str):
                     raise InputError(f"{where}.robots.{key}.policy must be a string")
-                pol[int(key)] = table["policy"]
+                pol[int(key)] = _near(table["policy"], base)
         kw["robot_policies"] = pol
     if "runtime" in data:
         kw["runtime"] = config_from_dict(RuntimeConfig, data["runtime"], f"{where}.runtime")

@@ -89,8 +89,10 @@ def _available() -> list[tuple[str, str, str]]:
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = _Parser(prog="swarm", description="Connectivity-keeping multi-robot exploration.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    parser.commands = {}  # type: ignore[attr-defined]  # name -> its parser, for its own errors
     for name, mod, help_ in _available():
         p = sub.add_parser(name, help=help_, description=help_)
+        parser.commands[name] = p  # type: ignore[attr-defined]
         if only is None or only == name:
             module = importlib.import_module(mod)
             module.add_arguments(p)
@@ -108,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     if first in ("robot", "world"):
         die_with_parent()
     parser = build_parser(only=first if first in names else None)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # named by the command they were given to: "swarm launch: error: ..."
+        owner = parser.commands.get(getattr(args, "command", None) or "", parser)  # type: ignore[attr-defined]
+        owner.error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "_module", None) is None:
         parser.print_help()
         return 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from pathlib import Path
 
 from deploy.config import (
     MAX_SEED,
@@ -50,7 +51,8 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
 
 
 def run_config_from_args(args: argparse.Namespace) -> RunConfig:
-    cfg = run_config_from_dict(load_toml(args.config), f"config '{args.config}'") if args.config else RunConfig()
+    cfg = (run_config_from_dict(load_toml(args.config), f"config '{args.config}'", base=Path(args.config).parent)
+           if args.config else RunConfig())
     ep = cfg.episode
     if args.robots is not None:
         ep = replace(ep, n_robots=args.robots)

@@ -267,8 +267,9 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
             ) from None
         if "Unable to connect" in text:
             raise InputError(
-                f"cannot open {what}: no router answered ({text}); start one with "
-                "`swarm router --listen ...` or fix the connect endpoint"
+                f"cannot open {what}: no router answered ({text}), or it refused this login; start one "
+                "with `swarm router --listen ...`, fix the connect endpoint, or give the credentials "
+                "that router wants (--credentials)"
             ) from None
         raise InputError(f"cannot open {what}: {text}") from None
 

@@ -611,3 +611,24 @@ def test_lockstep_refuses_a_wall_clock_latency_and_seeds_fit_the_messages(tmp_pa
     Path("s.toml").write_text(f"seed = {MAX_SEED + 1}\n")
     with pytest.raises(InputError, match="seed must be an integer in"):
         run_config_from_dict(load_toml("s.toml"))
+
+
+def test_a_config_files_relative_policy_and_map_paths_are_found_next_to_it(tmp_path: Path, monkeypatch) -> None:
+    import numpy as np
+
+    from deploy.config import load_toml, run_config_from_dict
+
+    cfg_dir = tmp_path / "exp"
+    cfg_dir.mkdir()
+    (cfg_dir / "a.onnx").write_bytes(b"x")
+    free = np.zeros((20, 20), bool)
+    np.save(cfg_dir / "room.npy", free)
+    (cfg_dir / "run.toml").write_text('map = "room.npy"\ndecider = "shield:a.onnx"\n[robots.2]\npolicy = "a.onnx"\n'
+                                      '[robots.3]\npolicy = "elsewhere.onnx"\n[episode]\nn_robots = 4\n')
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    cfg = run_config_from_dict(load_toml(cfg_dir / "run.toml"), base=cfg_dir)
+    assert cfg.map == str(cfg_dir / "room.npy")
+    assert cfg.decider == f"shield:{cfg_dir / 'a.onnx'}"
+    assert cfg.robot_policies == {2: str(cfg_dir / "a.onnx"), 3: "elsewhere.onnx"}  # not next to it: as written
+    plain = run_config_from_dict({"map": "std", "decider": "greedy-conn"}, base=cfg_dir)
+    assert (plain.map, plain.decider) == ("std", "greedy-conn")

@@ -675,10 +675,11 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     np.save(tmp / "wide.npy", np.zeros((8, 4097), bool))
     cases.append(("too-large", tmp / "wide.npy", "8x4097 cells"))
     np.save(tmp / "walls.npy", np.ones((9, 9), bool))
-    cases.append(("no-free-cell", tmp / "walls.npy", "has no free cell"))
+    cases.append(("no-free-cell", tmp / "walls.npy", "has no free cell; a .npy map is free where it is 0"))
     cv2.imwrite(str(tmp / "dark.png"), np.full((20, 20), 205, np.uint8))
-    cases.append(("all-unknown", tmp / "dark.png", "has no free cell"))
-    cases.append(("folder", tmp, "not found"))
+    cases.append(("all-unknown", tmp / "dark.png", "has no free cell; light pixels are free"))
+    cases.append(("folder", tmp, "is a folder, not a map file"))
+    cases.append(("missing", tmp / "nope.png", "not found"))
     return cases
 
 

@@ -200,9 +200,9 @@ def default_start(occupied: np.ndarray, name: str = "map") -> tuple[int, int]:
     """The free cell of the largest free component nearest to its centroid (ties row-major)."""
     labels, count = free_components(~np.asarray(occupied, dtype=bool))
     if count == 0:
-        raise InputError(
-            f"map {name!r} has no free cell; light pixels are free (check the image, 'negate' or 'free_thresh')"
-        )
+        hint = ("a .npy map is free where it is 0" if str(name).lower().endswith(".npy")
+                else "light pixels are free (check the image, 'negate' or 'free_thresh')")
+        raise InputError(f"map {name!r} has no free cell; {hint}")
     sizes = np.bincount(labels.ravel())
     sizes[0] = 0
     rows, cols = np.nonzero(labels == int(np.argmax(sizes)))
@@ -634,6 +634,8 @@ def load_map(path: str | os.PathLike[str], start: tuple[int, int] | None = None)
     ROS OccupancyGrid's 0 / 100 / -1 become free / wall / wall). The border ring becomes
     wall. ``start`` defaults to :func:`default_start`."""
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"map {str(p)!r} is a folder, not a map file; {_FILE_HINT}")
     if not p.is_file():
         raise InputError(f"map file {str(p)!r} not found; {_FILE_HINT}")
     suffix = p.suffix.lower()

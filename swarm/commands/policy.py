@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from swarm.commands.status import (
@@ -81,10 +82,17 @@ def run(args: argparse.Namespace) -> int:
             if args.robot == 0:
                 raise InputError("robot 0 is the leader: it explores greedily and runs no policy; pick a follower 1.."
                                  f"{n - 1}")
+            t0 = time.monotonic()
             replies = query(session, key, encode(PolicySwap(path=spec)), timeout_s=timeout_s)
-        if not replies:
-            raise ClientFailure(f"robot {args.robot} of run {run_id} did not answer on {key} "
-                                f"within {timeout_s:g} s (is it running? see `swarm status`)")
+            waited = time.monotonic() - t0
+        timed_out = bool(replies) and all(r.error and r.payload == b"Timeout" for r in replies)  # zenoh's own
+        if timed_out or not replies:
+            # a query no robot serves ends at once; one that a robot took but did not answer, at the timeout
+            raise ClientFailure(
+                f"robot {args.robot} of run {run_id} is not running (nothing serves {key}: it died or has not "
+                "joined; see `swarm status`)" if not timed_out and waited < 0.5 * timeout_s else
+                f"robot {args.robot} of run {run_id} did not answer on {key} within {timeout_s:g} s "
+                "(is it stuck? see `swarm status`)")
         reply = replies[0]
         if reply.error:
             raise ClientFailure(f"robot {args.robot} refused: {reply.payload.decode('utf-8', 'replace')[:300]}")
@@ -96,6 +104,11 @@ def run(args: argparse.Namespace) -> int:
         return fail(NAME, exc)
     if ack.ok:
         print(ack.detail or f"robot {args.robot}: policy loaded")
+        from swarm.deciders import is_policy_path
+
+        if is_policy_path(spec.strip()) and not spec.strip().startswith("shield:"):
+            sys.stderr.write(f"swarm policy: note: robot {args.robot} now runs {spec} without the connectivity shield; "
+                             f"give shield:{spec} to keep it\n")
         return 0
     sys.stderr.write(f"swarm policy: robot {args.robot} refused: {ack.detail or 'no detail'}\n")
     return 1

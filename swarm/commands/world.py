@@ -164,5 +164,5 @@ def run(args: argparse.Namespace) -> int:
             import numpy as np
 
             np.savez_compressed(args.trajectory, **node.traj.as_arrays())
-        Console(stderr=True).print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
+        Console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status
