@@ -50,6 +50,7 @@ class FakeRun:
         self.swaps: list[tuple[int, str]] = []
         self.controls: list[bytes] = []
         self.malformed: set[int] = set()
+        self.stuck: set[int] = set()  # robots whose queries are never taken (a hung robot)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._queryables: list[tuple[str, int, zenoh.Queryable]] = []
@@ -97,6 +98,8 @@ class FakeRun:
         while not self._stop.is_set():
             idle = True
             for kind, rid, q in self._queryables:
+                if rid in self.stuck:
+                    continue
                 query = q.try_recv()
                 if query is None:
                     continue
@@ -219,6 +222,43 @@ def test_status_without_a_live_run(capsys, tmp_path: Path, monkeypatch) -> None:
     assert rc == 1 and "no live run found" in err and len(err.strip().splitlines()) == 1
 
 
+def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None:
+    f = FakeRun(robots=(0, 2))  # robot 1 of the 3 died
+    try:
+        rc, out, err = main(capsys, "status", *target(f), "--json")
+        assert rc == 0, err
+        data = json.loads(out)
+        assert data["team"] == 3 and data["missing"] == [1]
+        assert [r["robot"] for r in data["robots"]] == [0, 2]
+        monkeypatch.setenv("COLUMNS", "200")
+        rc, out, err = main(capsys, "status", *target(f))
+        assert rc == 0, err
+    finally:
+        f.close()
+    assert f"run {RUN}: 2 of 3 robot(s) answered" in out
+    row = next(ln for ln in out.splitlines() if "no answer" in ln)
+    assert [c.strip() for c in row.split("│")[1:3]] == ["1", "no answer (dead, or not joined yet)"]
+
+
+def test_status_lists_a_hung_robot_as_not_answering(fake: FakeRun, capsys) -> None:
+    fake.stuck.add(2)
+    rc, out, err = main(capsys, "status", *target(fake), "--json", "--timeout", "0.5")
+    assert rc == 0 and err == ""  # zenoh's timeout reply is not a "bad reply"
+    assert json.loads(out)["missing"] == [2]
+
+
+def test_status_without_the_world_node_says_what_it_cannot_list(capsys) -> None:
+    f = FakeRun(robots=(0, 2), world=False)
+    try:
+        rc, out, err = main(capsys, "status", *target(f), "--json", "--timeout", "0.5")
+    finally:
+        f.close()
+    assert rc == 0
+    data = json.loads(out)
+    assert data["team"] is None and data["missing"] == [] and len(data["robots"]) == 2
+    assert "the world node of run fake-run did not answer" in err
+
+
 def test_status_with_no_robot_answering(capsys) -> None:
     f = FakeRun(robots=())
     try:
@@ -257,6 +297,10 @@ def test_policy_set_sends_the_absolute_path_and_prints_the_ack(fake: FakeRun, ca
     expected = str((tmp_path / "new.onnx").resolve())
     assert fake.swaps == [(1, expected)]
     assert out.strip() == f"loaded {expected}"
+    assert err.strip() == (f"swarm policy: note: robot 1 now runs {expected} without the connectivity shield; "
+                           f"give shield:{expected} to keep it")
+    rc, out, err = main(capsys, "policy", "set", "--robot", "1", "shield:new.onnx", *target(fake))
+    assert rc == 0 and err == "" and fake.swaps[-1] == (1, f"shield:{expected}")
 
 
 def test_policy_set_refused_exits_1(fake: FakeRun, capsys, tmp_path: Path) -> None:
@@ -297,14 +341,24 @@ def test_policy_set_bad_input_exits_2_and_sends_nothing(fake: FakeRun, capsys, t
     assert fake.swaps == []
 
 
-def test_policy_set_to_a_robot_that_does_not_answer_exits_1(capsys) -> None:
+def test_policy_set_to_a_robot_that_is_not_running_exits_1_at_once(capsys) -> None:
     f = FakeRun(robots=(0, 1))  # robot 2 of the 3 is not up
     try:
-        rc, _, err = main(capsys, "policy", "set", "--robot", "2", "nearest", *target(f), "--timeout", "0.5")
+        t0 = time.monotonic()
+        rc, _, err = main(capsys, "policy", "set", "--robot", "2", "nearest", *target(f))
+        took = time.monotonic() - t0
     finally:
         f.close()
     assert rc == 1
-    assert "robot 2 of run fake-run did not answer" in err
+    assert "robot 2 of run fake-run is not running (nothing serves" in err and "within" not in err
+    assert took < 5  # not the 10 s timeout: no robot serves the key, so the query ends at once
+
+
+def test_policy_set_to_a_robot_that_hangs_waits_out_the_timeout(fake: FakeRun, capsys) -> None:
+    fake.stuck.add(2)
+    rc, _, err = main(capsys, "policy", "set", "--robot", "2", "nearest", *target(fake), "--timeout", "1")
+    assert rc == 1
+    assert "robot 2 of run fake-run did not answer on" in err and "within 1 s (is it stuck?" in err
 
 
 # ---------------------------------------------------------------------------------------

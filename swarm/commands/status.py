@@ -135,6 +135,8 @@ def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any],
     problems: list[str] = []
     for reply in query(session, Keys(run).robot_wildcard("status"), timeout_s=timeout_s):
         if reply.error:
+            if reply.payload == b"Timeout":  # zenoh's own: a robot took the query and did not answer in time
+                continue
             problems.append(f"error reply: {reply.payload.decode('utf-8', 'replace')[:200]}")
             continue
         try:
@@ -151,10 +153,21 @@ def status_dict(st: Any) -> dict[str, Any]:
             "tick": st.tick, "peers": [list(p) for p in st.peers], "counters": dict(st.counters)}
 
 
-def status_table(run: str, statuses: list[Any]):
+def team_size(session: Any, run_id: str, timeout_s: float) -> int | None:
+    """The run's team size from its world node, or None when the world does not answer."""
+    try:
+        return int(json.loads(world_info(session, run_id, timeout_s).episode)["n_robots"])
+    except (ClientFailure, KeyError, TypeError, ValueError):
+        return None
+
+
+def status_table(run: str, statuses: list[Any], missing: list[int] = ()):
+    """One row per robot that answered, and a "no answer" row for each of ``missing``."""
     from rich.table import Table
 
-    t = Table(title=f"run {run}: {len(statuses)} robot(s)")
+    title = (f"run {run}: {len(statuses)} robot(s)" if not missing
+             else f"run {run}: {len(statuses)} of {len(statuses) + len(missing)} robot(s) answered")
+    t = Table(title=title)
     t.add_column("id", justify="right")
     t.add_column("policy", overflow="fold")
     t.add_column("tick", justify="right")
@@ -168,6 +181,8 @@ def status_table(run: str, statuses: list[Any]):
         others = "\n".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if k not in MAIN_COUNTERS)
         t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", peers,
                   *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-")
+    for rid in missing:
+        t.add_row(str(rid), "no answer (dead, or not joined yet)", "-", "-", *("-" for _ in MAIN_COUNTERS), "-")
     return t
 
 
@@ -179,15 +194,21 @@ def run(args: argparse.Namespace) -> int:
         run_id, connect = target(args)
         with client_session(connect, login_of(args, run_id)) as session:
             statuses, problems = fetch_statuses(session, run_id, timeout_s)
+            n = team_size(session, run_id, min(timeout_s, 2.0)) if statuses else None
         if not statuses:
             raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s")
     except ClientFailure as exc:
         return fail(NAME, exc)
+    # a robot that died (or has not joined) answers nothing: the world's team size names it
+    missing = sorted(set(range(n)) - {s.robot for s in statuses}) if n is not None else []
     for p in problems:
         sys.stderr.write(f"swarm status: {p}\n")
+    if n is None:
+        sys.stderr.write(f"swarm status: note: the world node of run {run_id} did not answer, so robots that "
+                         "answer nothing are not listed\n")
     if args.json:
-        print(json.dumps({"run": run_id, "connect": connect,
-                          "robots": [status_dict(s) for s in statuses]}, indent=2))
+        print(json.dumps({"run": run_id, "connect": connect, "team": n,
+                          "robots": [status_dict(s) for s in statuses], "missing": missing}, indent=2))
     else:
-        Console().print(status_table(run_id, statuses))
+        Console().print(status_table(run_id, statuses, missing))
     return 0
