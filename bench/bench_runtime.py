@@ -170,7 +170,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     world = subprocess.Popen(
         [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
-         *(["--save", str(tmp / f"w-{seed}-{n}.rrd")] if record else [])],
+         *(["--tape", str(tmp / f"w-{seed}-{n}.tape")] if record else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=pin)
     if world_first:
         _wait_listening(port)
@@ -348,6 +348,17 @@ def main() -> None:
     print("\n".join(md))
 
 
+def replay_and_merge(tmp: Path, seed: int) -> float:
+    """What ``swarm launch`` does after a recorded run: each node's tape into its ``.rrd``
+    part, then the parts merged into one verified file. Its wall time, s."""
+    from deploy.recording import merge_recordings, replay_tape
+
+    t0 = time.perf_counter()
+    parts = [replay_tape(t, t.with_suffix(".rrd")) for t in sorted(tmp.glob(f"*-{seed}-5*.tape"))]
+    merge_recordings(parts, tmp / f"merged-{seed}.rrd")
+    return time.perf_counter() - t0
+
+
 def recording_ratio(a) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as td:
@@ -355,21 +366,27 @@ def recording_ratio(a) -> None:
         for seed in range(a.seeds):
             off = distributed(seed, 5, a.policy, tmp)
             on = distributed(seed, 5, a.policy, tmp, record=True)
+            post = replay_and_merge(tmp, seed)
             rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"],
-                         "rss_off_mb": off["rss_mb_max"], "rss_on_mb": on["rss_mb_max"]})
+                         "rss_off_mb": off["rss_mb_max"], "rss_on_mb": on["rss_mb_max"], "post_s": post,
+                         "end_to_end_ratio": (on["total_s"] + post) / off["total_s"]})
             print(rows[-1], flush=True)
     med = statistics.median(r["ratio"] for r in rows)
     out = Path(a.out + "_recording")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med}, indent=2) + "\n")
+    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
+                                                       "median_end_to_end_ratio": statistics.median(r["end_to_end_ratio"] for r in rows)}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
           f"Followers: {a.policy}.", "",
-          "| seed | recording off s | recording on s | ratio | robot RSS max off / on MB |", "|---:|---:|---:|---:|---:|"]
-    md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} | {r['rss_off_mb']:.0f} / {r['rss_on_mb']:.0f} |"
-           for r in rows]
+          "| seed | recording off s | recording on s | ratio | replay + merge after the run s | end to end ratio | robot RSS max off / on MB |",
+          "|---:|---:|---:|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} | {r['post_s']:.2f} | {r['end_to_end_ratio']:.2f} "
+           f"| {r['rss_off_mb']:.0f} / {r['rss_on_mb']:.0f} |" for r in rows]
+    e2e = statistics.median(r["end_to_end_ratio"] for r in rows)
     md += ["", f"Median ratio: {med:.2f} (target <= 1.3x). Episode time from the world node's metrics (start-up excluded).",
-           "Recording as `swarm launch` does it: the world writes Rerun, each robot a tape (`--tape`, no Rerun in the",
-           "robot process) that the launcher replays into Rerun after the run. RSS: the robots' peak (VmHWM)."]
+           f"End to end (processes started to one verified .rrd, the replay and merge included): median {e2e:.2f}x.",
+           "Recording as `swarm launch` does it without a live viewer: every node writes a tape (`--tape`, no Rerun in",
+           "its process) that the launcher replays into Rerun after the run and merges. RSS: the robots' peak (VmHWM)."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

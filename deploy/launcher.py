@@ -170,12 +170,12 @@ def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]
 
 
 def _record_args(plan: LaunchPlan, name: str) -> list[str]:
-    """A robot that only records to a file writes a tape (``--tape``, no Rerun in it: see
+    """A node that only records to a file writes a tape (``--tape``, no Rerun in it: see
     :mod:`deploy.tape`), which :func:`swarm.commands.launch` turns into its ``.rrd`` part at
-    the end; the world, and every process that streams to a live viewer, write Rerun."""
+    the end; with a live viewer to stream to, every node writes Rerun."""
     out = []
     if plan.parts_dir is not None:
-        if name.startswith("robot-") and not plan.rerun_url:
+        if not plan.rerun_url:
             return ["--tape", str(Path(plan.parts_dir) / f"{name}.tape")]
         out += ["--save", str(Path(plan.parts_dir) / f"{name}.rrd")]
     if plan.rerun_url:

@@ -594,13 +594,60 @@ class RobotRecorder(_Recorder):
 
 
 def replay_tape(tape: Path | str, out: Path | str, *, close_timeout_s: float = 5.0) -> Path:
-    """Turn a robot's tape (:mod:`deploy.tape`) into its ``.rrd`` part: the same hooks, in
-    the same order, through a real :class:`RobotRecorder`. ValueError if ``tape`` is no tape."""
-    from types import SimpleNamespace
-
-    from deploy.tape import array_of, belief_of, read_tape
+    """Turn a node's tape (:mod:`deploy.tape`) into its ``.rrd`` part: the same hooks, in
+    the same order, through a real :class:`RobotRecorder` or :class:`WorldRecorder`.
+    ValueError if ``tape`` is no tape."""
+    from deploy.tape import read_tape
 
     header, records = read_tape(tape)
+    if header["kind"] == "world":
+        return _replay_world(header, records, Path(out), close_timeout_s)
+    return _replay_robot(header, records, Path(out), close_timeout_s)
+
+
+def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> Path:
+    from types import SimpleNamespace
+
+    from deploy.tape import array_of, grid_of
+
+    rec = WorldRecorder(RecordingOptions(run=str(header["run"]), save=out, every=int(header["every"]),
+                                         tick_s=float(header["tick_s"]), close_timeout_s=close_timeout_s))
+    world, paths = None, []
+    try:
+        for r in records:
+            if r["k"] == "W":
+                occupied, reachable = (grid_of(r[k], r["shape"]).astype(bool) for k in ("occupied", "reachable"))
+                cfg = SimpleNamespace(comm=SimpleNamespace(rho=r["rho"], model=r["model"]),
+                                      sensor=SimpleNamespace(range=r["sensor_range"]))
+                world = SimpleNamespace(occupied=occupied, reachable=reachable, n_reachable=int(reachable.sum()),
+                                        cfg=cfg)
+            elif r["k"] == "t" and world is not None:
+                pos = array_of(r["pos"], np.int32)
+                paths = paths or [None] * len(pos)
+                paths = [array_of(r["paths"][str(i)], np.int32) if str(i) in r["paths"] else p
+                         for i, p in enumerate(paths)]  # the same object while a robot keeps its path
+                st = SimpleNamespace(
+                    tick=r["t"], pos=pos, goals=array_of(r["goals"], np.int32), paths=paths,
+                    alive=array_of(r["alive"], np.bool_), comp=array_of(r["comp"], np.int32),
+                    connected=r["connected"], team=grid_of(r["team"], world.occupied.shape),
+                    travelled=array_of(r["travelled"], np.float64), n_decisions=r["n_decisions"],
+                    n_disconnections=r["n_disconnections"], connected_ticks=r["connected_ticks"],
+                    done=r["done"], done_reason=r["done_reason"])
+                rec.tick(st, world, array_of(r["hops"], np.int16))
+            elif r["k"] == "e":
+                rec.event(r["t"], r["text"], r["level"])
+            elif r["k"] == "s":
+                rec.summary(r["metrics"])
+    finally:
+        rec.close()
+    return out
+
+
+def _replay_robot(header: dict, records, out: Path, close_timeout_s: float) -> Path:
+    from types import SimpleNamespace
+
+    from deploy.tape import array_of, belief_of
+
     rec = RobotRecorder(RecordingOptions(run=str(header["run"]), save=Path(out), every=int(header["every"]),
                                          close_timeout_s=close_timeout_s), int(header["robot"]))
     belief, path = np.zeros((1, 1), np.uint8), np.zeros((0, 2), np.int32)
@@ -620,7 +667,7 @@ def replay_tape(tape: Path | str, out: Path | str, *, close_timeout_s: float = 5
                 rec._belief = belief_of(r)
     finally:
         rec.close()
-    return Path(out)
+    return out
 
 
 # --- files: merge and verify -------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""A robot's recording written down as a tape, for Rerun data made later in another process.
+"""A node's recording written down as a tape, for Rerun data made later in another process.
 
 ``import rerun`` alone costs a process about 67 MB of memory, which would put a robot with
 an ONNX policy at about 200 MB (the target is 150). So under ``swarm launch`` a robot that
@@ -9,10 +9,18 @@ launcher replays each tape through a real ``RobotRecorder``
 recording comes out the same (a test compares the two entity by entity). This module does
 not import Rerun.
 
-Records, after :data:`MAGIC`: a header ``{"run", "robot", "every"}``, then
-``{"k": "o"}`` per observation (the pose; the belief, zlib, and the remaining path every
-``every`` ticks), ``{"k": "d"}`` per decision, and ``{"k": "f"}`` with the last belief on
-close. A tape cut short (a robot killed by SIGKILL) is read up to its last whole record.
+The world node does the same when no live viewer watches (:class:`WorldTape`): its Rerun
+logging cost a lockstep episode about 38% of its wall time, the tape about what the robots'
+tapes cost.
+
+Records, after :data:`MAGIC`: a header ``{"run", "kind", "every", ...}``. A robot's tape
+(``kind`` "robot", with ``"robot"``) has ``{"k": "o"}`` per observation (the pose; the
+belief, zlib, and the remaining path every ``every`` ticks), ``{"k": "d"}`` per decision,
+and ``{"k": "f"}`` with the last belief on close. The world's (``kind`` "world") has one
+``{"k": "W"}`` with the true map, then ``{"k": "t"}`` per tick (what
+:class:`deploy.recording.WorldRecorder` reads of the state; a path only when the robot
+committed a new one), ``{"k": "e"}`` per event and ``{"k": "s"}`` per summary. A tape cut
+short (a node killed by SIGKILL) is read up to its last whole record.
 """
 
 from __future__ import annotations
@@ -26,6 +34,8 @@ import msgpack
 import numpy as np
 
 MAGIC = b"SWARM-TAPE 1\n"
+KINDS = {"robot": ("o", "d", "f"), "world": ("W", "t", "e", "s")}
+"""The record kinds of each tape kind."""
 MAX_RECORD = 64 << 20
 """Largest record a reader accepts (a 4096 x 4096 belief compresses far below it)."""
 
@@ -39,26 +49,48 @@ def _unarr(d: dict[str, Any], dtype) -> np.ndarray:
     return np.frombuffer(d["data"], dtype).reshape(d["shape"])
 
 
-class RobotTape:
+def _plain(o: Any) -> Any:
+    """msgpack's fallback for numpy scalars and anything else in a summary."""
+    return o.item() if isinstance(o, np.generic) else str(o)
+
+
+class _Tape:
+    """A tape file: :data:`MAGIC`, the header, then one msgpack record per hook call."""
+
+    def __init__(self, path: str | Path, header: dict[str, Any]):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.every = int(header["every"])
+        self.run = str(header["run"])
+        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._f.write(MAGIC)
+        self._write(header)
+        self.closed = False
+
+    def _write(self, record: dict[str, Any]) -> None:
+        self._f.write(msgpack.packb(record, use_bin_type=True, default=_plain))
+
+    def _final(self) -> None:
+        """The last record(s) before the file closes."""
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._final()
+        self._f.close()
+
+
+class RobotTape(_Tape):
     """The recorder hooks of a robot node (``observe``, ``decision``, ``close``), written to
     ``path``. Wrap it in :class:`deploy.recording.BackgroundRecorder`, which copies the
     belief it is handed."""
 
     def __init__(self, path: str | Path, run: str, robot: int, every: int = 5):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.every = int(every)
         self.robot = int(robot)
-        self.run = run
         self.decisions_logged = 0
-        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._f.write(MAGIC)
-        self._write({"run": self.run, "robot": self.robot, "every": self.every})
         self._last: tuple[int, np.ndarray] | None = None
-        self.closed = False
-
-    def _write(self, record: dict[str, Any]) -> None:
-        self._f.write(msgpack.packb(record, use_bin_type=True))
+        super().__init__(path, {"run": run, "kind": "robot", "robot": self.robot, "every": int(every)})
 
     def observe(self, tick: int, belief: np.ndarray, remaining_path: np.ndarray, pose) -> None:
         if self.closed:
@@ -85,14 +117,59 @@ class RobotTape:
         })
         self.decisions_logged += 1
 
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
+    def _final(self) -> None:
         if self._last is not None:
             t, belief = self._last
             self._write({"k": "f", "t": t, "belief": _pack(belief), "shape": list(belief.shape)})
-        self._f.close()
+
+
+class WorldTape(_Tape):
+    """The recorder hooks of the world node (``tick``, ``event``, ``summary``, ``close``),
+    written to ``path``: what :class:`deploy.recording.WorldRecorder` reads of each state,
+    replayed through one by :func:`deploy.recording.replay_tape`. Wrap it in
+    :class:`deploy.recording.BackgroundRecorder` (the world hands over states it never
+    mutates again)."""
+
+    def __init__(self, path: str | Path, run: str, every: int = 5, tick_s: float = 0.1):
+        self.ticks_logged = 0
+        self._paths: list[Any] = []
+        self._started = False
+        super().__init__(path, {"run": run, "kind": "world", "every": int(every), "tick_s": float(tick_s)})
+
+    def tick(self, st, world, hops_matrix: np.ndarray | None = None) -> None:
+        if self.closed:
+            return
+        if not self._started:
+            occ = np.asarray(world.occupied, bool)
+            self._write({"k": "W", "shape": list(occ.shape), "occupied": _pack(occ), "reachable": _pack(world.reachable),
+                         "rho": float(world.cfg.comm.rho), "model": str(world.cfg.comm.model),
+                         "sensor_range": float(world.cfg.sensor.range)})
+            self._paths = [None] * len(st.pos)
+            self._started = True
+        if hops_matrix is None:
+            from worldsim.comm import adjacency, hops
+
+            hops_matrix = hops(adjacency(st.pos, world.cfg.comm, world.occupied, st.alive))
+        changed = {str(i): _arr(np.asarray(p).reshape(-1, 2), np.int32)
+                   for i, p in enumerate(st.paths) if p is not self._paths[i]}
+        self._paths = list(st.paths)
+        self._write({
+            "k": "t", "t": int(st.tick), "pos": _arr(st.pos, np.int32), "goals": _arr(st.goals, np.int32),
+            "alive": _arr(st.alive, np.bool_), "comp": _arr(st.comp, np.int32), "connected": bool(st.connected),
+            "hops": _arr(hops_matrix, np.int16), "paths": changed, "team": _pack(st.team),
+            "travelled": _arr(st.travelled, np.float64), "n_decisions": int(st.n_decisions),
+            "n_disconnections": int(st.n_disconnections), "connected_ticks": int(st.connected_ticks),
+            "done": bool(st.done), "done_reason": str(st.done_reason or ""),
+        })
+        self.ticks_logged += 1
+
+    def event(self, tick: int, text: str, level: str = "INFO") -> None:
+        if not self.closed:
+            self._write({"k": "e", "t": int(tick), "text": str(text), "level": str(level)})
+
+    def summary(self, metrics) -> None:
+        if not self.closed:
+            self._write({"k": "s", "metrics": dict(metrics)})
 
 
 def read_tape(path: str | Path) -> tuple[dict[str, Any], Iterator[dict[str, Any]]]:
@@ -101,21 +178,21 @@ def read_tape(path: str | Path) -> tuple[dict[str, Any], Iterator[dict[str, Any]
     f = open(path, "rb")  # noqa: SIM115 - closed by the generator
     if f.read(len(MAGIC)) != MAGIC:
         f.close()
-        raise ValueError(f"{path} is not a robot tape")
+        raise ValueError(f"{path} is not a recording tape")
     unpacker = msgpack.Unpacker(f, raw=False, max_buffer_size=MAX_RECORD)
     try:
         header = next(unpacker)
     except (StopIteration, ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
         f.close()
-        raise ValueError(f"{path} is an empty robot tape") from None
-    if not isinstance(header, dict) or not {"run", "robot", "every"} <= header.keys():
+        raise ValueError(f"{path} is an empty tape") from None
+    if not isinstance(header, dict) or not {"run", "kind", "every"} <= header.keys() or header["kind"] not in KINDS:
         f.close()
         raise ValueError(f"{path}: the tape's header is malformed")
 
     def records() -> Iterator[dict[str, Any]]:
         try:
             for rec in unpacker:
-                if isinstance(rec, dict) and rec.get("k") in ("o", "d", "f"):
+                if isinstance(rec, dict) and rec.get("k") in KINDS[header["kind"]]:
                     yield rec
         except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
             return  # cut short or damaged: what came before stands
@@ -129,8 +206,13 @@ def _pack(belief: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(belief, np.uint8).tobytes(), 1)
 
 
+def grid_of(raw: bytes, shape) -> np.ndarray:
+    """A (H, W) uint8 grid packed by :func:`_pack`."""
+    return np.frombuffer(zlib.decompress(raw), np.uint8).reshape(shape)
+
+
 def belief_of(rec: dict[str, Any]) -> np.ndarray:
-    return np.frombuffer(zlib.decompress(rec["belief"]), np.uint8).reshape(rec["shape"])
+    return grid_of(rec["belief"], rec["shape"])
 
 
 def array_of(d: dict[str, Any] | None, dtype) -> np.ndarray | None:

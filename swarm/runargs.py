@@ -124,3 +124,35 @@ def load_grid(cfg: RunConfig, size: int | None = None):
     grid = make_map(cfg.map, seed=cfg.seed, size=size)
     grid.start_cells(cfg.episode.n_robots)  # raises InputError if the team does not fit
     return grid
+
+
+def add_recording_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """``--save``, ``--tape`` and ``--rerun-url`` of a node; ``what`` it records."""
+    p.add_argument("--save", metavar="FILE.rrd", help=f"record {what} to a Rerun file")
+    p.add_argument("--tape", metavar="FILE", help="record the same to a tape that `swarm launch` turns into Rerun "
+                   "data at the end (this process then never loads Rerun: about 70 MB and its logging time less)")
+    p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
+
+
+def recorder_from_args(args: argparse.Namespace, robot: int | None = None):
+    """The node's recorder, on a thread of its own, from ``--tape`` / ``--save`` /
+    ``--rerun-url`` (None without them); ``robot`` None is the world node's."""
+    if args.tape and (args.save or args.rerun_url):
+        raise InputError("--tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one")
+    if args.tape:
+        from deploy.background import BackgroundRecorder
+        from deploy.tape import RobotTape, WorldTape
+
+        return BackgroundRecorder(WorldTape(args.tape, args.run) if robot is None
+                                  else RobotTape(args.tape, args.run, robot))
+    if args.save or args.rerun_url:
+        from deploy.recording import (
+            BackgroundRecorder,
+            RecordingOptions,
+            RobotRecorder,
+            WorldRecorder,
+        )
+
+        opts = RecordingOptions(run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url)
+        return BackgroundRecorder(WorldRecorder(opts) if robot is None else RobotRecorder(opts, robot))
+    return None

@@ -135,8 +135,11 @@ def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--join-timeout" in r.stderr, r.stderr
 
 
-def test_a_robot_takes_a_tape_or_rerun_not_both(tmp_path):
-    r = swarm("robot", "--id", "1", "--tape", str(tmp_path / "r.tape"), "--save", str(tmp_path / "r.rrd"),
+@pytest.mark.parametrize("node", ["robot", "world"])
+def test_a_node_takes_a_tape_or_rerun_not_both(tmp_path, node):
+    who = ["--id", "1"] if node == "robot" else []
+    r = swarm(node, *who, "--tape", str(tmp_path / "r.tape"), "--save", str(tmp_path / "r.rrd"),
               "--connect", "tcp/127.0.0.1:9")
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        "swarm robot: error: --tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one"]
+        f"swarm {node}: error: --tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one"]
+    assert not (tmp_path / "r.tape").exists() and not (tmp_path / "r.rrd").exists()

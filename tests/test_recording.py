@@ -5,6 +5,8 @@ episode. Processes interrupted mid-recording (SIGINT, SIGTERM, SIGKILL) are chec
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 import signal
 import subprocess
@@ -585,6 +587,57 @@ def test_a_replayed_tape_is_the_recording_the_robot_would_have_made(tmp_path, ro
             assert sorted(a[entity], key=repr) == sorted(b[entity], key=repr), entity
 
 
+def _world_hooks_both_ways(tmp_path: Path, every: int = 3):
+    """One episode's world hook calls, to a WorldRecorder and to a WorldTape at once, each
+    behind a BackgroundRecorder as the world node runs them (events and a summary too)."""
+    from deploy.recording import BackgroundRecorder
+    from deploy.tape import WorldTape
+
+    grid = make_map("random", size=40, seed=3)
+    cfg = EpisodeConfig(n_robots=N)
+    world = engine.make_world(grid, cfg)
+    direct = BackgroundRecorder(WorldRecorder(RecordingOptions(run=RUN, save=tmp_path / "direct.rrd", every=every)))
+    tape = BackgroundRecorder(WorldTape(tmp_path / "w.tape", RUN, every=every))
+
+    def on_tick(st):
+        hm = hops(adjacency(st.pos, cfg.comm, world.occupied, st.alive)) if st.tick % 2 else None  # both ways
+        for r in (direct, tape):
+            r.tick(st, world, hm)
+            if st.tick in (4, 9):
+                r.event(st.tick, f"tick {st.tick} event", "WARN" if st.tick == 9 else "INFO")
+
+    res = run_episode(grid, cfg, make_decider("greedy-conn"), seed=1, record=True, on_tick=on_tick)
+    for r in (direct, tape):
+        r.summary({"coverage": np.float64(res.metrics.coverage), "ticks": res.metrics.ticks, "note": "x"})
+        r.close()
+    return direct, tape
+
+
+@pytest.mark.timeout(120)
+def test_a_replayed_world_tape_is_the_recording_the_world_would_have_made(tmp_path):
+    from deploy.recording import replay_tape
+
+    direct, tape = _world_hooks_both_ways(tmp_path)
+    assert tape.inner.ticks_logged == direct.inner.ticks_logged > 10
+    replay_tape(tmp_path / "w.tape", tmp_path / "replayed.rrd")
+    a, b = read_rows(tmp_path / "direct.rrd"), read_rows(tmp_path / "replayed.rrd")
+    assert sorted(a) == sorted(b)
+    for must in ("/map/explored", "/map/robots", "/graph/comm", "/metrics/coverage", "/events", "/summary"):
+        assert must in a, must
+    for entity in a:
+        if entity != "/__properties":
+            assert sorted(a[entity], key=repr) == sorted(b[entity], key=repr), entity
+
+
+def test_the_tapes_defaults_are_the_recorders():
+    from deploy.tape import RobotTape, WorldTape
+
+    opts = {f.name: f.default for f in dataclasses.fields(RecordingOptions)}
+    for cls in (RobotTape, WorldTape):
+        assert inspect.signature(cls).parameters["every"].default == opts["every"]
+    assert inspect.signature(WorldTape).parameters["tick_s"].default == opts["tick_s"]
+
+
 @pytest.mark.timeout(60)
 def test_a_tape_cut_short_replays_up_to_its_last_whole_record_and_junk_is_refused(tmp_path):
     from deploy.recording import replay_tape
@@ -599,14 +652,18 @@ def test_a_tape_cut_short_replays_up_to_its_last_whole_record_and_junk_is_refuse
     assert timed(rows["/robots/1/pose"], "Points2D:positions")
     junk = tmp_path / "junk.tape"
     junk.write_bytes(b"not a tape at all")
-    with pytest.raises(ValueError, match="is not a robot tape"):
+    with pytest.raises(ValueError, match="is not a recording tape"):
         replay_tape(junk, tmp_path / "junk.rrd")
 
 
-def test_the_tape_does_not_load_rerun():
-    code = ("import sys, numpy as np; from deploy.tape import RobotTape; import tempfile, os; "
+def test_the_tapes_do_not_load_rerun():
+    code = ("import sys, numpy as np; from deploy.tape import RobotTape, WorldTape; import tempfile, os; "
+            "from worldsim import engine; from worldsim.config import EpisodeConfig; from worldsim.maps import make_map; "
             "t = RobotTape(os.path.join(tempfile.mkdtemp(), 'x.tape'), 'r', 1); "
             "t.observe(0, np.zeros((4, 4), np.uint8), np.zeros((1, 2), np.int32), (0, 0)); t.close(); "
-            "print('rerun' in sys.modules)")
+            "cfg = EpisodeConfig(n_robots=2); g = make_map('random', size=30, seed=0); w = engine.make_world(g, cfg); "
+            "st = engine.reset(w, np.array([g.start, g.start])); "
+            "wt = WorldTape(os.path.join(tempfile.mkdtemp(), 'w.tape'), 'r'); wt.tick(st, w); wt.event(0, 'e'); "
+            "wt.close(); print(wt.ticks_logged, 'rerun' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert r.stdout.strip() == "False"
+    assert r.stdout.strip() == "1 False"

@@ -55,7 +55,7 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     deadline = time.monotonic() + 60
     parts = tmp_path / "rec2" / "parts"
-    want = [parts / n for n in ("world.rrd", "robot-0.tape", "robot-1.tape", "robot-2.tape")]  # robots: tapes
+    want = [parts / n for n in ("world.tape", "robot-0.tape", "robot-1.tape", "robot-2.tape")]  # no Rerun in a node
     while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
         time.sleep(0.2)
     time.sleep(3.0)  # the episode is under way
@@ -71,6 +71,7 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
     rows = read_rows(rrd)
     cov = timed(rows["/metrics/coverage"])
     assert cov and cov[-1][0] <= d["metrics"]["ticks"]
+    assert timed(rows["/map/explored"], "SegmentationImage:buffer")  # the world's tape, replayed
     for i in range(3):  # the robots' tapes, replayed into the recording
         assert timed(rows[f"/robots/{i}/pose"], "Points2D:positions"), i
         assert timed(rows[f"/robots/{i}/belief"], "SegmentationImage:buffer"), i

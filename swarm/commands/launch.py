@@ -304,7 +304,7 @@ def _serve_until_stopped(viewer) -> None:
 def _merge(plan, out: Path) -> None:
     from deploy.recording import merge_recordings, replay_tape
 
-    for tape in sorted(Path(plan.parts_dir).glob("*.tape")):  # robots that recorded without Rerun
+    for tape in sorted(Path(plan.parts_dir).glob("*.tape")):  # nodes that recorded without Rerun
         try:
             replay_tape(tape, tape.with_suffix(".rrd"))
             tape.unlink()

@@ -8,7 +8,7 @@ import os
 import sys
 
 from swarm.commands.world import _run_cancellable, setup_logging
-from swarm.runargs import seconds
+from swarm.runargs import add_recording_arguments, recorder_from_args, seconds
 from worldsim.errors import InputError
 
 NAME = "robot"
@@ -23,10 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
     p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S", help="seconds to wait for the world node")
-    p.add_argument("--save", metavar="FILE.rrd", help="record this robot's belief, path and decisions to a Rerun file")
-    p.add_argument("--tape", metavar="FILE", help="record the same to a tape that `swarm launch` turns into Rerun "
-                   "data at the end (this process then never loads Rerun: 85 MB less)")
-    p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer (robots on other hosts too)")
+    add_recording_arguments(p, "this robot's belief, path and decisions")
     p.add_argument("--log-level", default="WARNING")
 
 
@@ -48,21 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if cred_file:
         user, password = load_credentials(cred_file)
         check_robot_login(user, args.id)
-    rec = None
-    if args.tape and (args.save or args.rerun_url):
-        raise InputError("--tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one")
-    if args.tape:
-        from deploy.background import BackgroundRecorder
-        from deploy.tape import RobotTape
-
-        rec = BackgroundRecorder(RobotTape(args.tape, args.run, args.id))
-    elif args.save or args.rerun_url:
-        from pathlib import Path
-
-        from deploy.recording import BackgroundRecorder, RecordingOptions, RobotRecorder
-
-        rec = BackgroundRecorder(RobotRecorder(RecordingOptions(
-            run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url), args.id))
+    rec = recorder_from_args(args, args.id)
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password))
     try:

@@ -10,9 +10,11 @@ import signal
 import sys
 
 from swarm.runargs import (
+    add_recording_arguments,
     add_run_arguments,
     add_runtime_arguments,
     load_grid,
+    recorder_from_args,
     run_config_from_args,
     runtime_from_args,
 )
@@ -33,8 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_runtime_arguments(p)
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
     p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
-    p.add_argument("--save", metavar="FILE.rrd", help="record this process's part of the run to a Rerun file")
-    p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
+    add_recording_arguments(p, "the world's part of the run (truth, team map, robots, comm graph, metrics)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
 
@@ -117,14 +118,7 @@ def run(args: argparse.Namespace) -> int:
 
     medium = MediumConfig(latency_ticks_per_hop=rt.latency_ticks, latency_s_per_hop=rt.latency_ms / 1000.0,
                           loss=rt.loss, bitrate_bytes_per_tick=rt.bitrate)
-    rec = None
-    if args.save or args.rerun_url:
-        from pathlib import Path
-
-        from deploy.recording import BackgroundRecorder, RecordingOptions, WorldRecorder
-
-        rec = BackgroundRecorder(WorldRecorder(RecordingOptions(
-            run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url)))
+    rec = recorder_from_args(args)
     opts = replace(opts, medium=medium, recorder=rec)
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
