@@ -446,25 +446,27 @@ class WorldRecorder(_Recorder):
             self._edges = edges
         self._connected = connected
 
-    def _add_scalars(self, st, world, t: int) -> None:
+    @staticmethod
+    def _coverage(st, world) -> float:
         from worldsim.engine import coverage
 
+        return coverage(st, world)
+
+    def _add_scalars(self, st, world, t: int) -> None:
         comp = np.asarray(st.comp)
         sc = self._scalars
-        sc.add("metrics/coverage", t, coverage(st, world))
+        sc.add("metrics/coverage", t, self._coverage(st, world))
         sc.add("metrics/connected", t, 1.0 if st.connected else 0.0)
         sc.add("metrics/components", t, float(len(set(comp[comp >= 0].tolist()))))
         sc.add("metrics/decisions", t, float(st.n_decisions))
         sc.add("metrics/travelled", t, np.asarray(st.travelled, np.float64))
 
     def _log_summary(self, st, world) -> None:
-        from worldsim.engine import coverage
-
         t = max(1, int(st.tick))
         rows = {
             "ticks": int(st.tick),
             "done": st.done_reason or "-",
-            "coverage": f"{coverage(st, world):.4f}",
+            "coverage": f"{self._coverage(st, world):.4f}",
             "decisions (leader included)": int(st.n_decisions),
             "disconnections": int(st.n_disconnections),
             "comm ratio": f"{st.connected_ticks / t:.4f}",
@@ -610,9 +612,9 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
 
     from deploy.tape import array_of, grid_of
 
-    rec = WorldRecorder(RecordingOptions(run=str(header["run"]), save=out, every=int(header["every"]),
-                                         tick_s=float(header["tick_s"]), close_timeout_s=close_timeout_s))
-    world, paths = None, []
+    rec = _ReplayedWorldRecorder(RecordingOptions(run=str(header["run"]), save=out, every=int(header["every"]),
+                                                  tick_s=float(header["tick_s"]), close_timeout_s=close_timeout_s))
+    world, paths, team, st = None, [], None, None
     try:
         for r in records:
             if r["k"] == "W":
@@ -626,10 +628,12 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
                 paths = paths or [None] * len(pos)
                 paths = [array_of(r["paths"][str(i)], np.int32) if str(i) in r["paths"] else p
                          for i, p in enumerate(paths)]  # the same object while a robot keeps its path
+                if r["team"] is not None:  # on the ticks the recorder logs the maps (it reads it then only)
+                    team = grid_of(r["team"], world.occupied.shape)
                 st = SimpleNamespace(
-                    tick=r["t"], pos=pos, goals=array_of(r["goals"], np.int32), paths=paths,
+                    tick=r["t"], pos=pos, goals=array_of(r["goals"], np.int32), paths=paths, coverage_now=r["coverage"],
                     alive=array_of(r["alive"], np.bool_), comp=array_of(r["comp"], np.int32),
-                    connected=r["connected"], team=grid_of(r["team"], world.occupied.shape),
+                    connected=r["connected"], team=team,
                     travelled=array_of(r["travelled"], np.float64), n_decisions=r["n_decisions"],
                     n_disconnections=r["n_disconnections"], connected_ticks=r["connected_ticks"],
                     done=r["done"], done_reason=r["done_reason"])
@@ -638,9 +642,20 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
                 rec.event(r["t"], r["text"], r["level"])
             elif r["k"] == "s":
                 rec.summary(r["metrics"])
+            elif r["k"] == "T" and st is not None and world is not None and st.tick == r["t"]:
+                st.team = grid_of(r["team"], world.occupied.shape)  # the last tick's, which close() logs
     finally:
         rec.close()
     return out
+
+
+class _ReplayedWorldRecorder(WorldRecorder):
+    """A WorldRecorder fed from a tape: the coverage of each tick comes with it (the team map
+    only on the ticks the maps are logged)."""
+
+    @staticmethod
+    def _coverage(st, world) -> float:
+        return float(st.coverage_now)
 
 
 def _replay_robot(header: dict, records, out: Path, close_timeout_s: float) -> Path:

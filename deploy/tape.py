@@ -34,7 +34,7 @@ import msgpack
 import numpy as np
 
 MAGIC = b"SWARM-TAPE 1\n"
-KINDS = {"robot": ("o", "d", "f"), "world": ("W", "t", "e", "s")}
+KINDS = {"robot": ("o", "d", "f"), "world": ("W", "t", "e", "s", "T")}
 """The record kinds of each tape kind."""
 MAX_RECORD = 64 << 20
 """Largest record a reader accepts (a 4096 x 4096 belief compresses far below it)."""
@@ -65,6 +65,7 @@ class _Tape:
         self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._f.write(MAGIC)
         self._write(header)
+        self._f.flush()  # a node killed at once still leaves a tape that says whose it is
         self.closed = False
 
     def _write(self, record: dict[str, Any]) -> None:
@@ -134,11 +135,16 @@ class WorldTape(_Tape):
         self.ticks_logged = 0
         self._paths: list[Any] = []
         self._started = False
+        self._last: tuple[int, np.ndarray] | None = None  # a tick whose team map is not on the tape yet
         super().__init__(path, {"run": run, "kind": "world", "every": int(every), "tick_s": float(tick_s)})
 
     def tick(self, st, world, hops_matrix: np.ndarray | None = None) -> None:
+        """One tick: the team map only when the recorder logs it (every ``every`` ticks and
+        the done tick; the last one on close), its coverage every tick."""
         if self.closed:
             return
+        from worldsim.engine import coverage
+
         if not self._started:
             occ = np.asarray(world.occupied, bool)
             self._write({"k": "W", "shape": list(occ.shape), "occupied": _pack(occ), "reachable": _pack(world.reachable),
@@ -153,39 +159,54 @@ class WorldTape(_Tape):
         changed = {str(i): _arr(np.asarray(p).reshape(-1, 2), np.int32)
                    for i, p in enumerate(st.paths) if p is not self._paths[i]}
         self._paths = list(st.paths)
+        t = int(st.tick)
+        due = t % self.every == 0 or bool(st.done)
         self._write({
-            "k": "t", "t": int(st.tick), "pos": _arr(st.pos, np.int32), "goals": _arr(st.goals, np.int32),
+            "k": "t", "t": t, "pos": _arr(st.pos, np.int32), "goals": _arr(st.goals, np.int32),
             "alive": _arr(st.alive, np.bool_), "comp": _arr(st.comp, np.int32), "connected": bool(st.connected),
-            "hops": _arr(hops_matrix, np.int16), "paths": changed, "team": _pack(st.team),
-            "travelled": _arr(st.travelled, np.float64), "n_decisions": int(st.n_decisions),
-            "n_disconnections": int(st.n_disconnections), "connected_ticks": int(st.connected_ticks),
-            "done": bool(st.done), "done_reason": str(st.done_reason or ""),
+            "hops": _arr(hops_matrix, np.int16), "paths": changed, "team": _pack(st.team) if due else None,
+            "coverage": coverage(st, world), "travelled": _arr(st.travelled, np.float64),
+            "n_decisions": int(st.n_decisions), "n_disconnections": int(st.n_disconnections),
+            "connected_ticks": int(st.connected_ticks), "done": bool(st.done), "done_reason": str(st.done_reason or ""),
         })
+        self._last = None if due else (t, st.team)
         self.ticks_logged += 1
+        if due:
+            self._f.flush()  # a node killed by SIGKILL loses at most ``every`` ticks
 
     def event(self, tick: int, text: str, level: str = "INFO") -> None:
         if not self.closed:
             self._write({"k": "e", "t": int(tick), "text": str(text), "level": str(level)})
 
     def summary(self, metrics) -> None:
+        """The rows the recorder shows, as the text it shows (lists and dicts it leaves out)."""
         if not self.closed:
-            self._write({"k": "s", "metrics": dict(metrics)})
+            rows = {str(k): f"{v}" for k, v in dict(metrics).items() if not isinstance(v, list | dict)}
+            self._write({"k": "s", "metrics": rows})
+
+    def _final(self) -> None:
+        if self._last is not None:  # the team map of the last tick
+            t, team = self._last
+            self._write({"k": "T", "t": t, "team": _pack(team)})
 
 
 def read_tape(path: str | Path) -> tuple[dict[str, Any], Iterator[dict[str, Any]]]:
     """(header, records) of a tape; ValueError if it is no tape. Records stop at the last
     whole one."""
     f = open(path, "rb")  # noqa: SIM115 - closed by the generator
-    if f.read(len(MAGIC)) != MAGIC:
+    head = f.read(len(MAGIC))
+    if head != MAGIC:
         f.close()
-        raise ValueError(f"{path} is not a recording tape")
-    unpacker = msgpack.Unpacker(f, raw=False, max_buffer_size=MAX_RECORD)
+        raise ValueError(f"{path} is empty (its node died before writing it)" if not head
+                         else f"{path} is not a recording tape")
+    unpacker = msgpack.Unpacker(f, raw=False, max_buffer_size=MAX_RECORD, strict_map_key=False)
     try:
         header = next(unpacker)
     except (StopIteration, ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
         f.close()
         raise ValueError(f"{path} is an empty tape") from None
-    if not isinstance(header, dict) or not {"run", "kind", "every"} <= header.keys() or header["kind"] not in KINDS:
+    need = {"run", "kind", "every"} | ({"tick_s"} if isinstance(header, dict) and header.get("kind") == "world" else set())
+    if not isinstance(header, dict) or not need <= header.keys() or header["kind"] not in KINDS:
         f.close()
         raise ValueError(f"{path}: the tape's header is malformed")
 

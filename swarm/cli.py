@@ -112,7 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(only=first if first in names else None)
     args, extra = parser.parse_known_args(argv)
     if extra:  # named by the command they were given to: "swarm launch: error: ..."
-        owner = parser.commands.get(getattr(args, "command", None) or "", parser)  # type: ignore[attr-defined]
+        cmd = getattr(args, "command", None) or ""
+        after = cmd in argv and extra[0] in argv[argv.index(cmd) + 1:]
+        owner = parser.commands.get(cmd, parser) if after else parser  # type: ignore[attr-defined]
         owner.error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "_module", None) is None:
         parser.print_help()

@@ -129,8 +129,9 @@ def load_grid(cfg: RunConfig, size: int | None = None):
 def add_recording_arguments(p: argparse.ArgumentParser, what: str) -> None:
     """``--save``, ``--tape`` and ``--rerun-url`` of a node; ``what`` it records."""
     p.add_argument("--save", metavar="FILE.rrd", help=f"record {what} to a Rerun file")
-    p.add_argument("--tape", metavar="FILE", help="record the same to a tape that `swarm launch` turns into Rerun "
-                   "data at the end (this process then never loads Rerun: about 70 MB and its logging time less)")
+    p.add_argument("--tape", metavar="FILE", help="record the same to a tape, which `swarm launch` gives the nodes it "
+                   "starts and turns into Rerun data at the end (the process then never loads Rerun: about 70 MB and "
+                   "its logging time less); a node started alone records with --save")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
 
 

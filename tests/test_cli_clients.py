@@ -200,7 +200,9 @@ def test_status_reports_a_malformed_reply_and_shows_the_rest(fake: FakeRun, caps
     fake.malformed.add(1)
     rc, out, err = main(capsys, "status", *target(fake), "--json")
     assert rc == 0
-    assert [r["robot"] for r in json.loads(out)["robots"]] == [0, 2]
+    data = json.loads(out)
+    assert [r["robot"] for r in data["robots"]] == [0, 2]
+    assert data["bad_reply"] == [1] and data["missing"] == []  # it answered: not "no answer"
     assert "malformed reply" in err and "robot/1/status" in err
 
 
@@ -237,7 +239,7 @@ def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None
         f.close()
     assert f"run {RUN}: 2 of 3 robot(s) answered" in out
     row = next(ln for ln in out.splitlines() if "no answer" in ln)
-    assert [c.strip() for c in row.split("│")[1:3]] == ["1", "no answer (dead, or not joined yet)"]
+    assert [c.strip() for c in row.split("│")[1:3]] == ["1", "no answer (dead, hung, or not joined yet)"]
 
 
 def test_status_lists_a_hung_robot_as_not_answering(fake: FakeRun, capsys) -> None:

@@ -143,3 +143,11 @@ def test_a_node_takes_a_tape_or_rerun_not_both(tmp_path, node):
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"swarm {node}: error: --tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one"]
     assert not (tmp_path / "r.tape").exists() and not (tmp_path / "r.rrd").exists()
+
+
+@pytest.mark.parametrize(("argv", "who"), [(["status", "--bogus"], "swarm status"), (["--bogus", "status"], "swarm"),
+                                           (["launch", "--robots", "3", "--bogus", "1"], "swarm launch")])
+def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who):
+    r = swarm(*argv)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"{who}: error: unrecognized arguments: {' '.join(a for a in argv if a in ('--bogus', '1'))} (see --help)"]

@@ -587,9 +587,10 @@ def test_a_replayed_tape_is_the_recording_the_robot_would_have_made(tmp_path, ro
             assert sorted(a[entity], key=repr) == sorted(b[entity], key=repr), entity
 
 
-def _world_hooks_both_ways(tmp_path: Path, every: int = 3):
+def _world_hooks_both_ways(tmp_path: Path, every: int = 3, stop: int | None = None):
     """One episode's world hook calls, to a WorldRecorder and to a WorldTape at once, each
-    behind a BackgroundRecorder as the world node runs them (events and a summary too)."""
+    behind a BackgroundRecorder as the world node runs them (events and a summary too).
+    ``stop``: the last tick handed over, as from a world interrupted there."""
     from deploy.recording import BackgroundRecorder
     from deploy.tape import WorldTape
 
@@ -600,24 +601,34 @@ def _world_hooks_both_ways(tmp_path: Path, every: int = 3):
     tape = BackgroundRecorder(WorldTape(tmp_path / "w.tape", RUN, every=every))
 
     def on_tick(st):
+        if stop is not None and st.tick > stop:
+            return
+        if 10 <= st.tick < 20:  # as the world shows a robot it lost, then one that came back
+            st = engine.kill(st, world, 2)
+        elif st.tick == 20:
+            st = engine.revive(engine.kill(st, world, 2), world, 2)
         hm = hops(adjacency(st.pos, cfg.comm, world.occupied, st.alive)) if st.tick % 2 else None  # both ways
         for r in (direct, tape):
             r.tick(st, world, hm)
-            if st.tick in (4, 9):
-                r.event(st.tick, f"tick {st.tick} event", "WARN" if st.tick == 9 else "INFO")
+            if st.tick in (4, 10):
+                r.event(st.tick, f"tick {st.tick} event", "WARN" if st.tick == 10 else "INFO")
 
     res = run_episode(grid, cfg, make_decider("greedy-conn"), seed=1, record=True, on_tick=on_tick)
+    summary = {"coverage": np.float64(res.metrics.coverage), "ticks": np.int64(res.metrics.ticks), "f32": np.float32(0.1),
+               "pair": (1, 2), "lost_at": {3: 1}, "curve": [0.1, 0.2], "note": "x"}
     for r in (direct, tape):
-        r.summary({"coverage": np.float64(res.metrics.coverage), "ticks": res.metrics.ticks, "note": "x"})
+        r.summary(summary)
+        r.event(res.metrics.ticks, "after the summary")
         r.close()
     return direct, tape
 
 
 @pytest.mark.timeout(120)
-def test_a_replayed_world_tape_is_the_recording_the_world_would_have_made(tmp_path):
+@pytest.mark.parametrize("stop", [None, 50], ids=["to-the-end", "interrupted-between-map-ticks"])
+def test_a_replayed_world_tape_is_the_recording_the_world_would_have_made(tmp_path, stop):
     from deploy.recording import replay_tape
 
-    direct, tape = _world_hooks_both_ways(tmp_path)
+    direct, tape = _world_hooks_both_ways(tmp_path, stop=stop)  # 50 % 3: the last map comes on close
     assert tape.inner.ticks_logged == direct.inner.ticks_logged > 10
     replay_tape(tmp_path / "w.tape", tmp_path / "replayed.rrd")
     a, b = read_rows(tmp_path / "direct.rrd"), read_rows(tmp_path / "replayed.rrd")
@@ -627,6 +638,37 @@ def test_a_replayed_world_tape_is_the_recording_the_world_would_have_made(tmp_pa
     for entity in a:
         if entity != "/__properties":
             assert sorted(a[entity], key=repr) == sorted(b[entity], key=repr), entity
+
+
+def test_a_world_killed_by_sigkill_leaves_a_tape_to_its_last_map_tick(tmp_path):
+    """The tape is flushed after its header and on every tick the maps are logged, so a
+    world node killed outright (no close) loses at most ``every`` ticks; an empty file says
+    its node died before writing."""
+    from dataclasses import replace
+
+    from deploy.tape import WorldTape, read_tape
+
+    grid = make_map("random", size=30, seed=0)
+    world = engine.make_world(grid, EpisodeConfig(n_robots=2))
+    st = engine.reset(world, np.array([grid.start, grid.start]))
+    tape = WorldTape(tmp_path / "w.tape", RUN, every=3)
+    header, records = read_tape(tmp_path / "w.tape")  # nothing closed: the header is on disk
+    assert header["kind"] == "world" and list(records) == []
+    for t in range(8):
+        tape.tick(replace(st, tick=t), world)
+    _, records = read_tape(tmp_path / "w.tape")
+    assert [r["t"] for r in records if r["k"] == "t"] == list(range(7))  # up to tick 6, the last map tick
+    tape.close()
+    (tmp_path / "empty.tape").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"is empty \(its node died before writing it\)"):
+        read_tape(tmp_path / "empty.tape")
+    import msgpack
+
+    from deploy.tape import MAGIC
+
+    (tmp_path / "old.tape").write_bytes(MAGIC + msgpack.packb({"run": RUN, "kind": "world", "every": 3}))
+    with pytest.raises(ValueError, match="the tape's header is malformed"):  # no tick_s: refused whole
+        read_tape(tmp_path / "old.tape")
 
 
 def test_the_tapes_defaults_are_the_recorders():

@@ -308,8 +308,9 @@ def _merge(plan, out: Path) -> None:
         try:
             replay_tape(tape, tape.with_suffix(".rrd"))
             tape.unlink()
-        except (ValueError, OSError) as exc:
-            print(f"swarm launch: {tape.name} left out of the recording: {exc}", file=sys.stderr)
+        except Exception as exc:  # a damaged tape costs its own part, never the others
+            print(f"swarm launch: {tape.name} left out of the recording: {exc!r:.300}" if not isinstance(exc, ValueError | OSError)
+                  else f"swarm launch: {tape.name} left out of the recording: {exc}", file=sys.stderr)
     parts = sorted(Path(plan.parts_dir).glob("*.rrd"))
     try:
         merge_recordings(parts, out)

@@ -125,14 +125,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the statuses as JSON")
 
 
-def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any], list[str]]:
-    """Every robot's :class:`RobotStatus` (sorted by id) and one line per bad reply."""
+def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any], list[str], list[int]]:
+    """Every robot's :class:`RobotStatus` (sorted by id), one line per bad reply, and the ids
+    of the robots whose reply was bad (from the key it came on)."""
+    import re
+
     from swarm.keys import Keys
     from swarm.messages import MessageError, RobotStatus, decode
     from swarm.transport import query
 
     statuses: dict[int, Any] = {}
     problems: list[str] = []
+    bad: set[int] = set()
     for reply in query(session, Keys(run).robot_wildcard("status"), timeout_s=timeout_s):
         if reply.error:
             if reply.payload == b"Timeout":  # zenoh's own: a robot took the query and did not answer in time
@@ -143,9 +147,12 @@ def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any],
             st = decode(reply.payload, RobotStatus)
         except MessageError as exc:
             problems.append(f"malformed reply on {reply.key}: {exc}")
+            m = re.search(r"/robot/(\d+)/status$", reply.key)
+            if m:
+                bad.add(int(m.group(1)))
             continue
         statuses[st.robot] = st
-    return [statuses[k] for k in sorted(statuses)], problems
+    return [statuses[k] for k in sorted(statuses)], problems, sorted(bad - set(statuses))
 
 
 def status_dict(st: Any) -> dict[str, Any]:
@@ -161,12 +168,18 @@ def team_size(session: Any, run_id: str, timeout_s: float) -> int | None:
         return None
 
 
-def status_table(run: str, statuses: list[Any], missing: list[int] = ()):
-    """One row per robot that answered, and a "no answer" row for each of ``missing``."""
+NO_ANSWER = "no answer (dead, hung, or not joined yet)"
+BAD_REPLY = "bad reply (see above)"
+
+
+def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: list[int] = ()):
+    """One row per robot that answered, a "no answer" row for each of ``missing`` and a "bad
+    reply" row for each of ``bad``."""
     from rich.table import Table
 
-    title = (f"run {run}: {len(statuses)} robot(s)" if not missing
-             else f"run {run}: {len(statuses)} of {len(statuses) + len(missing)} robot(s) answered")
+    others = len(missing) + len(bad)
+    title = (f"run {run}: {len(statuses)} robot(s)" if not others
+             else f"run {run}: {len(statuses)} of {len(statuses) + others} robot(s) answered")
     t = Table(title=title)
     t.add_column("id", justify="right")
     t.add_column("policy", overflow="fold")
@@ -181,8 +194,8 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = ()):
         others = "\n".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if k not in MAIN_COUNTERS)
         t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", peers,
                   *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-")
-    for rid in missing:
-        t.add_row(str(rid), "no answer (dead, or not joined yet)", "-", "-", *("-" for _ in MAIN_COUNTERS), "-")
+    for rid, what in sorted([(r, NO_ANSWER) for r in missing] + [(r, BAD_REPLY) for r in bad]):
+        t.add_row(str(rid), what, "-", "-", *("-" for _ in MAIN_COUNTERS), "-")
     return t
 
 
@@ -193,14 +206,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         with client_session(connect, login_of(args, run_id)) as session:
-            statuses, problems = fetch_statuses(session, run_id, timeout_s)
-            n = team_size(session, run_id, min(timeout_s, 2.0)) if statuses else None
-        if not statuses:
+            statuses, problems, bad = fetch_statuses(session, run_id, timeout_s)
+            n = team_size(session, run_id, min(timeout_s, 2.0)) if statuses or bad else None
+        if not statuses and not bad:
             raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s")
     except ClientFailure as exc:
         return fail(NAME, exc)
     # a robot that died (or has not joined) answers nothing: the world's team size names it
-    missing = sorted(set(range(n)) - {s.robot for s in statuses}) if n is not None else []
+    missing = sorted(set(range(n)) - {s.robot for s in statuses} - set(bad)) if n is not None else []
     for p in problems:
         sys.stderr.write(f"swarm status: {p}\n")
     if n is None:
@@ -208,7 +221,8 @@ def run(args: argparse.Namespace) -> int:
                          "answer nothing are not listed\n")
     if args.json:
         print(json.dumps({"run": run_id, "connect": connect, "team": n,
-                          "robots": [status_dict(s) for s in statuses], "missing": missing}, indent=2))
+                          "robots": [status_dict(s) for s in statuses], "missing": missing, "bad_reply": bad},
+                         indent=2))
     else:
-        Console().print(status_table(run_id, statuses, missing))
+        Console().print(status_table(run_id, statuses, missing, bad))
     return 0

@@ -131,6 +131,10 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"swarm world: failed: {exc}\n")
         partial, status = True, 1
         metrics = node.metrics() if node.st is not None else None
+    except BaseException:  # what was recorded up to here is kept (the file gets its footer)
+        if rec is not None:
+            rec.close()
+        raise
     if rec is not None:
         if metrics is not None:
             rec.summary(metrics.summary())
