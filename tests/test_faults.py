@@ -68,10 +68,14 @@ def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
     assert slow >= 1
 
 
-def _status(run, ep):
+def _status_json(run, ep) -> dict:
     r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json",
                         "--timeout", "2"], capture_output=True, text=True, timeout=30)
-    return {s["robot"]: s for s in json.loads(r.stdout)["robots"]} if r.returncode == 0 else {}
+    return json.loads(r.stdout) if r.returncode == 0 else {}
+
+
+def _status(run, ep):
+    return {s["robot"]: s for s in _status_json(run, ep).get("robots", [])}
 
 
 def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
@@ -93,6 +97,13 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         procs.kill("robot2", signal.SIGKILL)
         procs.procs["robot2"].wait(timeout=5)
         time.sleep(0.5)
+        snap = _status_json(run, ep)  # the dead robot is listed, as one that does not answer
+        assert snap["team"] == 3 and snap["missing"] == [2] and [r["robot"] for r in snap["robots"]] == [0, 1], snap
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "2", "nearest", "--run", run,
+                            "--connect", ep], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 1 and "robot 2 of run rejoin1 is not running" in r.stderr, r.stderr
+        assert time.monotonic() - t0 < 8  # told at once, not after the 10 s timeout
         procs.start("robot2b", "robot", "--id", "2", "--run", run, "--connect", ep)
         got, st = False, {}
         deadline = time.monotonic() + 30
