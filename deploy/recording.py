@@ -735,6 +735,24 @@ def verify_recording(path: Path | str, *, check_footers: bool = True, timeout: f
     return r.returncode == 0 and m is not None and int(m.group(1)) == 1
 
 
+def merge_parts(parts_dir: Path | str, out: Path | str, warn=None) -> tuple[Path, int]:
+    """A run's ``parts/`` folder into one verified recording ``out``: each node's tape
+    replayed into its ``.rrd`` part (and removed), then every part merged. A tape that fails
+    is left out with a line to ``warn`` (default: the log), never the others. Returns
+    ``(out, number of parts merged)``; RuntimeError as :func:`merge_recordings`."""
+    warn = warn or log.warning
+    parts_dir = Path(parts_dir)
+    for tape in sorted(parts_dir.glob("*.tape")):  # nodes that recorded without Rerun
+        try:
+            replay_tape(tape, tape.with_suffix(".rrd"))
+            tape.unlink()
+        except Exception as exc:  # a damaged tape costs its own part, never the others
+            why = str(exc) if isinstance(exc, ValueError | OSError) else f"{exc!r:.300}"
+            warn(f"{tape.name} left out of the recording: {why}")
+    parts = sorted(parts_dir.glob("*.rrd"))
+    return merge_recordings(parts, Path(out)), len(parts)
+
+
 def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) -> Path:
     """Merge the processes' ``.rrd`` files into ``out`` and verify it.
 

@@ -499,6 +499,39 @@ def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want
         assert "http://127.0.0.1:9191/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy" in capsys.readouterr().out
 
 
+@pytest.mark.timeout(120)
+def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, monkeypatch, capsys):
+    """A launcher killed by SIGKILL leaves runs/<run>/parts/ (the nodes' tapes) unmerged:
+    ``swarm view runs/<run>`` replays and merges them, then opens the result."""
+    import shutil
+
+    import swarm.commands.view as view
+    from swarm.cli import main
+
+    _world_hooks_both_ways(tmp_path / "w", stop=40)
+    _robot_hooks_both_ways(tmp_path / "r", 1)
+    run_dir = tmp_path / "runs" / "run-x"
+    parts = run_dir / "parts"
+    parts.mkdir(parents=True)
+    shutil.copy(tmp_path / "w" / "w.tape", parts / "world.tape")
+    shutil.copy(tmp_path / "r" / "r.tape", parts / "robot-1.tape")
+    (parts / "robot-2.tape").write_bytes(b"")  # a robot that died before writing
+    calls: list[list[str]] = []
+    monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
+    assert main(["view", str(run_dir), "--web"]) == 0
+    out, err = capsys.readouterr()
+    merged = run_dir / "run-x.rrd"
+    assert f"recording: {merged} (2 parts merged, verified)" in out
+    assert "robot-2.tape left out of the recording" in err and "died before writing" in err
+    assert calls and calls[0][1] == str(merged) and verify_recording(merged)
+    rows = read_rows(merged)
+    assert "/map/explored" in rows and "/robots/1/pose" in rows
+    assert sorted(p.name for p in parts.iterdir()) == ["robot-1.rrd", "robot-2.tape", "world.rrd"]
+    calls.clear()
+    assert main(["view", str(run_dir), "--web"]) == 0 and calls[0][1] == str(merged)  # merged once: opened as is
+    assert "parts merged" not in capsys.readouterr().out
+
+
 @pytest.mark.timeout(60)
 def test_tees_to_a_live_viewer_and_the_file(tmp_path):
     """A real gRPC server (`rerun --serve-grpc --save`) on a free loopback port gets the data

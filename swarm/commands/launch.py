@@ -302,19 +302,11 @@ def _serve_until_stopped(viewer) -> None:
 
 
 def _merge(plan, out: Path) -> None:
-    from deploy.recording import merge_recordings, replay_tape
+    from deploy.recording import merge_parts
 
-    for tape in sorted(Path(plan.parts_dir).glob("*.tape")):  # nodes that recorded without Rerun
-        try:
-            replay_tape(tape, tape.with_suffix(".rrd"))
-            tape.unlink()
-        except Exception as exc:  # a damaged tape costs its own part, never the others
-            print(f"swarm launch: {tape.name} left out of the recording: {exc!r:.300}" if not isinstance(exc, ValueError | OSError)
-                  else f"swarm launch: {tape.name} left out of the recording: {exc}", file=sys.stderr)
-    parts = sorted(Path(plan.parts_dir).glob("*.rrd"))
     try:
-        merge_recordings(parts, out)
-        print(f"recording: {out} ({len(parts)} parts merged, verified)", flush=True)
+        out, n = merge_parts(plan.parts_dir, out, warn=lambda text: print(f"swarm launch: {text}", file=sys.stderr))
+        print(f"recording: {out} ({n} parts merged, verified)", flush=True)
     except RuntimeError as exc:
         print(f"swarm launch: recording not saved: {str(exc).splitlines()[0]}", file=sys.stderr)
 

@@ -3,6 +3,7 @@
 swarm view run.rrd                  # the native viewer when a display exists, else the web viewer
 swarm view run.rrd --web            # always the web viewer; prints the URL to open
 swarm view run.rrd --web --port 9090 --grpc-port 9876 --bind 0.0.0.0
+swarm view runs/<run>               # a run folder: its merged recording (made from parts/ if need be)
 
 The file must load (``rerun rrd verify``; a file without a footer, as a killed process
 leaves it, is accepted too). Runs until the viewer is closed or Ctrl-C.
@@ -26,7 +27,9 @@ HELP = "open a saved .rrd recording"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", type=Path, metavar="FILE.rrd", help="a recording saved by a run (e.g. the merged run.rrd)")
+    parser.add_argument("file", type=Path, metavar="FILE.rrd|RUN_DIR",
+                        help="a recording saved by a run (e.g. the merged run.rrd), or a run folder (runs/<run>: its "
+                             "recording, merged from its parts first if the launcher was killed before it could)")
     parser.add_argument("--web", action="store_true", help="serve the web viewer even when a display exists")
     parser.add_argument("--port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
     parser.add_argument("--grpc-port", type=int, default=9876, help="gRPC port the web viewer reads from (default 9876)")
@@ -49,6 +52,27 @@ def viewer_command(rerun: str, path: Path, web: bool, port: int, grpc_port: int,
     return [rerun, str(path), "--serve-web", "--web-viewer-port", str(port), "--port", str(grpc_port), "--bind", bind]
 
 
+def resolve_recording(path: Path) -> Path:
+    """``path``, or for a run folder its merged ``<run>.rrd``, which is made from the folder's
+    ``parts/`` first when the run's launcher did not get to merge them (it was killed)."""
+    if not path.is_dir():
+        return path
+    merged = path / f"{path.name}.rrd"
+    parts = path / "parts"
+    if not merged.is_file() and parts.is_dir() and (any(parts.glob("*.tape")) or any(parts.glob("*.rrd"))):
+        from deploy.recording import merge_parts
+
+        try:
+            _, n = merge_parts(parts, merged, warn=lambda text: sys.stderr.write(f"swarm view: {text}\n"))
+        except RuntimeError as exc:
+            raise InputError(f"{path}: its parts do not merge into a recording ({str(exc).splitlines()[0]})") from None
+        print(f"recording: {merged} ({n} parts merged, verified)", flush=True)
+    if not merged.is_file():
+        raise InputError(f"{path}: a folder with no recording in it (no {merged.name}, no parts/); give a .rrd file "
+                         "or a run folder")
+    return merged
+
+
 def check_file(path: Path) -> None:
     """InputError unless ``path`` is a recording the viewer can load."""
     from deploy.recording import verify_recording
@@ -67,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     for name in ("port", "grpc_port"):
         if not 1 <= getattr(args, name) <= 65535:
             raise InputError(f"--{name.replace('_', '-')} must be in 1..65535, got {getattr(args, name)}")
-    path: Path = args.file
+    path = resolve_recording(args.file)
     check_file(path)
     web = args.web or not has_display()
     cmd = viewer_command(rerun_cli(), path, web, args.port, args.grpc_port, args.bind)
