@@ -94,7 +94,10 @@ class LaunchPlan:
     ready_timeout_s: float = 60.0
     """How long the world may take to accept TCP connections on its port."""
     parts_dir: str | None = None
-    """Folder for each process's own Rerun recording (``world.rrd``, ``robot-K.rrd``); None = off."""
+    """Folder for each process's own part of the recording (``world.tape``, ``robot-K.tape``, or
+    ``.rrd`` with a live viewer); None = off."""
+    recording: str | None = None
+    """The merged recording the parts become at the end (``run.json`` names it)."""
     rerun_url: str | None = None
     """A live Rerun viewer every process also streams to."""
     secrets_dir: str | None = None
@@ -619,6 +622,7 @@ class Launcher:
                 "started": self.started_at,
                 "ended": now_iso(),
                 "mode": self.plan.mode,
+                "recording": self.plan.recording,
                 "exit_code": self._result.exit_code if self._result else None,
                 "processes": {
                     c.name: {"pid": c.pid, "argv": c.argv, "exit": c.returncode,

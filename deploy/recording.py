@@ -614,7 +614,7 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
 
     rec = _ReplayedWorldRecorder(RecordingOptions(run=str(header["run"]), save=out, every=int(header["every"]),
                                                   tick_s=float(header["tick_s"]), close_timeout_s=close_timeout_s))
-    world, paths, team, st = None, [], None, None
+    world, paths, team, st, team_at = None, [], None, None, -1
     try:
         for r in records:
             if r["k"] == "W":
@@ -644,7 +644,13 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
                 rec.summary(r["metrics"])
             elif r["k"] == "T" and st is not None and world is not None and st.tick == r["t"]:
                 st.team = grid_of(r["team"], world.occupied.shape)  # the last tick's, which close() logs
+                team_at = st.tick
+                continue
+            if r["k"] == "t" and r["team"] is not None:
+                team_at = r["t"]
     finally:
+        if st is not None and team_at != st.tick:  # cut short after a map tick: no map newer than the
+            rec._maps_at = st.tick  # last one on the tape, rather than that one again at a later tick
         rec.close()
     return out
 
@@ -735,22 +741,35 @@ def verify_recording(path: Path | str, *, check_footers: bool = True, timeout: f
     return r.returncode == 0 and m is not None and int(m.group(1)) == 1
 
 
-def merge_parts(parts_dir: Path | str, out: Path | str, warn=None) -> tuple[Path, int]:
+def merge_parts(parts_dir: Path | str, out: Path | str, warn=None, *, keep_parts: bool = False) -> tuple[Path, int]:
     """A run's ``parts/`` folder into one verified recording ``out``: each node's tape
-    replayed into its ``.rrd`` part (and removed), then every part merged. A tape that fails
-    is left out with a line to ``warn`` (default: the log), never the others. Returns
-    ``(out, number of parts merged)``; RuntimeError as :func:`merge_recordings`."""
+    replayed into its ``.rrd`` part, then every part merged. A tape that fails is left out
+    with a line to ``warn`` (default: the log), never the others. ``keep_parts``: leave the
+    folder as it is (the tapes are replayed into a temporary folder), as for a reader who is
+    not the run's launcher. Returns ``(out, parts merged)``; RuntimeError as
+    :func:`merge_recordings`."""
+    import tempfile
+
     warn = warn or log.warning
     parts_dir = Path(parts_dir)
-    for tape in sorted(parts_dir.glob("*.tape")):  # nodes that recorded without Rerun
-        try:
-            replay_tape(tape, tape.with_suffix(".rrd"))
-            tape.unlink()
-        except Exception as exc:  # a damaged tape costs its own part, never the others
-            why = str(exc) if isinstance(exc, ValueError | OSError) else f"{exc!r:.300}"
-            warn(f"{tape.name} left out of the recording: {why}")
-    parts = sorted(parts_dir.glob("*.rrd"))
-    return merge_recordings(parts, Path(out)), len(parts)
+    tapes = sorted(parts_dir.glob("*.tape"))
+    with tempfile.TemporaryDirectory(prefix="swarm-parts-") as scratch:
+        # a node's .rrd part next to its tape is an earlier replay of it: the tape is the part
+        rrds = [r for r in sorted(parts_dir.glob("*.rrd")) if r.with_suffix(".tape") not in tapes]
+        for tape in tapes:  # nodes that recorded without Rerun
+            part = (Path(scratch) if keep_parts else parts_dir) / f"{tape.stem}.rrd"
+            try:
+                replay_tape(tape, part)
+            except Exception as exc:  # a damaged tape costs its own part, never the others
+                why = str(exc) if isinstance(exc, ValueError | OSError) else f"{exc!r:.300}"
+                warn(f"{tape.name} left out of the recording: {why}")
+                part.unlink(missing_ok=True)
+                continue
+            rrds.append(part)
+            if not keep_parts:
+                tape.unlink()
+        used = [r for r in rrds if r.is_file() and r.stat().st_size > 0]
+        return merge_recordings(sorted(rrds), Path(out)), len(used)
 
 
 def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) -> Path:
@@ -772,13 +791,19 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     if not usable:
         raise RuntimeError(f"rerun merge: none of the {len(parts)} recordings exists or has data")
     out.parent.mkdir(parents=True, exist_ok=True)
-    args = ["rrd", "merge", *map(str, usable), "-o", str(out)]
-    r = _rerun(args, timeout)
-    if r.returncode != 0:
-        log.warning("rerun merge failed (%s); retrying with --continue-on-error", r.stderr.strip()[-300:])
-        r = _rerun(["rrd", "merge", "--continue-on-error", *map(str, usable), "-o", str(out)], timeout)
+    # written beside it and moved into place once it verifies: a merge cut short (a killed
+    # launcher) or one that fails leaves no file that looks like the run's recording
+    tmp = out.with_name(f".{out.stem}.merging.rrd")
+    try:
+        r = _rerun(["rrd", "merge", *map(str, usable), "-o", str(tmp)], timeout)
         if r.returncode != 0:
-            raise RuntimeError(f"rerun rrd merge failed: {r.stderr.strip()[-500:]}")
-    if not verify_recording(out, timeout=timeout):
-        raise RuntimeError(f"rerun rrd verify failed on the merged recording {out}")
+            log.warning("rerun merge failed (%s); retrying with --continue-on-error", r.stderr.strip()[-300:])
+            r = _rerun(["rrd", "merge", "--continue-on-error", *map(str, usable), "-o", str(tmp)], timeout)
+            if r.returncode != 0:
+                raise RuntimeError(f"rerun rrd merge failed: {r.stderr.strip()[-500:]}")
+        if not verify_recording(tmp, timeout=timeout):
+            raise RuntimeError(f"rerun rrd verify failed on the merged recording {out}")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out

@@ -71,7 +71,7 @@ def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
 def _status_json(run, ep) -> dict:
     r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json",
                         "--timeout", "2"], capture_output=True, text=True, timeout=30)
-    return json.loads(r.stdout) if r.returncode == 0 else {}
+    return json.loads(r.stdout) if r.returncode == 0 else {"error": r.stderr}
 
 
 def _status(run, ep):
@@ -98,7 +98,7 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         procs.procs["robot2"].wait(timeout=5)
         time.sleep(0.5)
         snap = _status_json(run, ep)  # the dead robot is listed, as one that does not answer
-        assert snap["team"] == 3 and snap["missing"] == [2] and [r["robot"] for r in snap["robots"]] == [0, 1], snap
+        assert snap.get("team") == 3 and snap["missing"] == [2] and [r["robot"] for r in snap["robots"]] == [0, 1], snap
         t0 = time.monotonic()
         r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "2", "nearest", "--run", run,
                             "--connect", ep], capture_output=True, text=True, timeout=30)

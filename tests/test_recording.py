@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 import os
 import signal
 import subprocess
@@ -526,10 +527,43 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
     assert calls and calls[0][1] == str(merged) and verify_recording(merged)
     rows = read_rows(merged)
     assert "/map/explored" in rows and "/robots/1/pose" in rows
-    assert sorted(p.name for p in parts.iterdir()) == ["robot-1.rrd", "robot-2.tape", "world.rrd"]
+    assert sorted(p.name for p in parts.iterdir()) == ["robot-1.tape", "robot-2.tape", "world.tape"]  # only read
+    assert sorted(p.name for p in run_dir.iterdir()) == ["parts", "run-x.rrd"]  # no half-merged file beside it
     calls.clear()
     assert main(["view", str(run_dir), "--web"]) == 0 and calls[0][1] == str(merged)  # merged once: opened as is
     assert "parts merged" not in capsys.readouterr().out
+    # --save put the run's recording elsewhere: run.json names it
+    elsewhere = tmp_path / "mine.rrd"
+    merged.rename(elsewhere)
+    (run_dir / "run.json").write_text(json.dumps({"run": "run-x", "recording": str(elsewhere)}))
+    calls.clear()
+    assert main(["view", str(run_dir), "--web"]) == 0 and calls[0][1] == str(elsewhere)
+    assert not merged.exists()
+
+
+@pytest.mark.timeout(60)
+def test_view_of_a_run_still_going_is_refused_and_touches_nothing(tmp_path, capsys):
+    from deploy.runs import LatestRun, now_iso, write_latest
+    from swarm.cli import main
+
+    run_dir = tmp_path / "runs" / "live-x"
+    (run_dir / "parts").mkdir(parents=True)
+    (run_dir / "parts" / "world.tape").write_bytes(b"")
+    write_latest(tmp_path / "runs", LatestRun("live-x", "tcp/127.0.0.1:9", now_iso(), {"launcher": os.getpid()}))
+    assert main(["view", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "run live-x is still going" in err and err.count("\n") == 1
+    assert sorted(p.name for p in run_dir.rglob("*")) == ["parts", "world.tape"]
+
+
+@pytest.mark.timeout(60)
+def test_a_merge_that_fails_leaves_no_file_behind(tmp_path):
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(b"not a recording" * 100)
+    out = tmp_path / "run.rrd"
+    with pytest.raises(RuntimeError):
+        merge_recordings([junk], out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.rrd"]
 
 
 @pytest.mark.timeout(60)
@@ -691,6 +725,13 @@ def test_a_world_killed_by_sigkill_leaves_a_tape_to_its_last_map_tick(tmp_path):
         tape.tick(replace(st, tick=t), world)
     _, records = read_tape(tmp_path / "w.tape")
     assert [r["t"] for r in records if r["k"] == "t"] == list(range(7))  # up to tick 6, the last map tick
+    tape._f.flush()  # as when the buffer filled: tick 7 is on disk, its map is not (the node dies now)
+    from deploy.recording import replay_tape
+
+    replay_tape(tmp_path / "w.tape", tmp_path / "killed.rrd")
+    rows = read_rows(tmp_path / "killed.rrd")
+    assert [t for t, _ in timed(rows["/map/explored"], "SegmentationImage:buffer")] == [0, 3, 6]  # not tick 6's at 7
+    assert timed(rows["/map/robots"], "Points2D:positions")[-1][0] == 7
     tape.close()
     (tmp_path / "empty.tape").write_bytes(b"")
     with pytest.raises(ValueError, match=r"is empty \(its node died before writing it\)"):

@@ -32,6 +32,7 @@ def test_launch_recording_matches_the_run(tmp_path):
     assert p.returncode == 0, out
     rrd = tmp_path / "rec1" / "rec1.rrd"
     assert verify_recording(rrd)
+    assert json.loads((tmp_path / "rec1" / "run.json").read_text())["recording"] == str(rrd)  # swarm view finds it
     m = json.loads((tmp_path / "rec1" / "metrics.json").read_text())["metrics"]
     rows = read_rows(rrd)
     for entity in ("/map/truth", "/map/explored", "/map/robots", "/graph/comm", "/metrics/coverage", "/events",

@@ -104,7 +104,7 @@ def build_plan(args: argparse.Namespace):
     from dataclasses import replace
 
     if not args.no_record:
-        plan = replace(plan, parts_dir=str(rd.path / "parts"))
+        plan = replace(plan, parts_dir=str(rd.path / "parts"), recording=str(Path(args.save) if args.save else rd.rrd))
     if not args.no_auth:
         from deploy.security import secrets_dir
 
@@ -367,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
                 progress.close()
     _print_summary(result, console)
     if plan.parts_dir is not None:
-        _merge(plan, Path(args.save) if args.save else launcher.run_dir.rrd)
+        _merge(plan, Path(plan.recording))
     if viewer is not None and web_url:  # (a native viewer's window stays until its user closes it)
         if result.interrupted:  # stopped by Ctrl-C or SIGTERM: the viewer goes too
             _stop(viewer)

@@ -177,9 +177,10 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
     reply" row for each of ``bad``."""
     from rich.table import Table
 
-    others = len(missing) + len(bad)
-    title = (f"run {run}: {len(statuses)} robot(s)" if not others
-             else f"run {run}: {len(statuses)} of {len(statuses) + others} robot(s) answered")
+    total = len(statuses) + len(missing) + len(bad)
+    title = (f"run {run}: {total} robot(s)" if total == len(statuses)
+             else f"run {run}: {len(statuses) + len(bad)} of {total} robot(s) answered"
+             + (f", {len(bad)} with a bad reply" if bad else ""))
     t = Table(title=title)
     t.add_column("id", justify="right")
     t.add_column("policy", overflow="fold")

@@ -53,17 +53,31 @@ def viewer_command(rerun: str, path: Path, web: bool, port: int, grpc_port: int,
 
 
 def resolve_recording(path: Path) -> Path:
-    """``path``, or for a run folder its merged ``<run>.rrd``, which is made from the folder's
-    ``parts/`` first when the run's launcher did not get to merge them (it was killed)."""
+    """``path``, or for a run folder its recording: the one its ``run.json`` names (``--save``
+    may have put it elsewhere), else ``<run>.rrd``, which is made from the folder's ``parts/``
+    first when the launcher did not get to merge them (it was killed). The parts are only
+    read. A run whose launcher still runs is refused: its parts are still being written."""
     if not path.is_dir():
         return path
-    merged = path / f"{path.name}.rrd"
-    parts = path / "parts"
+    from deploy.runs import read_json, read_latest
+
+    folder = path.resolve()
+    info = read_json(folder / "run.json")
+    named = info.get("recording") if isinstance(info, dict) else None
+    if isinstance(named, str) and Path(named).is_file():
+        return Path(named)
+    latest = read_latest(folder.parent)
+    if latest is not None and latest.run == folder.name and "launcher" in latest.pids and latest.live and info is None:
+        raise InputError(f"{path}: run {folder.name} is still going (its launcher, pid {latest.pids['launcher']}, "
+                         "runs): its recording is made when it ends; to watch it live, launch with --serve-web")
+    merged = folder / f"{folder.name}.rrd"
+    parts = folder / "parts"
     if not merged.is_file() and parts.is_dir() and (any(parts.glob("*.tape")) or any(parts.glob("*.rrd"))):
         from deploy.recording import merge_parts
 
         try:
-            _, n = merge_parts(parts, merged, warn=lambda text: sys.stderr.write(f"swarm view: {text}\n"))
+            _, n = merge_parts(parts, merged, warn=lambda text: sys.stderr.write(f"swarm view: {text}\n"),
+                               keep_parts=True)
         except RuntimeError as exc:
             raise InputError(f"{path}: its parts do not merge into a recording ({str(exc).splitlines()[0]})") from None
         print(f"recording: {merged} ({n} parts merged, verified)", flush=True)
