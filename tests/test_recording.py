@@ -724,7 +724,9 @@ def test_a_world_killed_by_sigkill_leaves_a_tape_to_its_last_map_tick(tmp_path):
     for t in range(8):
         tape.tick(replace(st, tick=t), world)
     _, records = read_tape(tmp_path / "w.tape")
-    assert [r["t"] for r in records if r["k"] == "t"] == list(range(7))  # up to tick 6, the last map tick
+    ticks = [r for r in records if r["k"] == "t"]
+    assert [r["t"] for r in ticks] == list(range(7))  # up to tick 6, the last map tick
+    assert [r["t"] for r in ticks if r["team"] is not None] == [0, 3, 6]  # the map only when it is logged
     tape._f.flush()  # as when the buffer filled: tick 7 is on disk, its map is not (the node dies now)
     from deploy.recording import replay_tape
 
