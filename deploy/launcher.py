@@ -271,6 +271,9 @@ class Child:
                 return f"killed by {signal.Signals(-code).name}"
             except ValueError:
                 return f"killed by signal {-code}"
+        if code > 128:
+            with contextlib.suppress(ValueError):
+                return f"exited with code {code} (stopped by {signal.Signals(code - 128).name})"
         return f"exited with code {code}"
 
 

@@ -14,13 +14,14 @@ import contextlib
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.deciders import resolve_decider
+from swarm.deciders import default_decider_spec, resolve_decider
 from swarm.keys import Keys
 from swarm.messages import (
     Ack,
@@ -401,7 +402,9 @@ class RobotNode:
         counters = self.counters.as_dict()
         if hasattr(self, "mem"):
             counters["known_cells"] = int(np.count_nonzero(self.mem.belief))
-        return RobotStatus(robot=self.id, policy_kind=str(kind), policy_path=self.policy_spec or "default",
+        # the spec it runs, the default spelt out (shield or not shows): none for the leader
+        spec = "" if self.decider is None else (self.policy_spec or default_decider_spec())
+        return RobotStatus(robot=self.id, policy_kind=str(kind), policy_path=spec,
                            tick=self.tick, peers=self.peers, counters=counters)
 
     def swap_policy(self, payload: bytes) -> bytes:
@@ -425,7 +428,11 @@ class RobotNode:
 
     async def run(self) -> int:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
-        async with open_session_async(cfg) as session:
+        def slow() -> None:  # a robot may start before its router (another host, a later world)
+            sys.stderr.write(f"swarm robot {self.id}: no router answers at {', '.join(self.opts.connect)} yet; "
+                             f"waiting up to {self.opts.join_timeout:g} s (--join-timeout)\n")
+
+        async with open_session_async(cfg, on_slow=slow) as session:
             from worldsim.grid import warm_up
 
             warm = asyncio.create_task(asyncio.to_thread(warm_up))  # while we wait for the world

@@ -291,10 +291,12 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
 
 
 @contextlib.asynccontextmanager
-async def open_session_async(cfg: zenoh.Config) -> AsyncIterator[zenoh.Session]:
+async def open_session_async(cfg: zenoh.Config, on_slow: Callable[[], None] | None = None,
+                             slow_s: float = 2.0) -> AsyncIterator[zenoh.Session]:
     """:func:`open_session` for a coroutine: the (blocking) open runs on a daemon thread, so
     the loop stays free and a signal (Ctrl-C, SIGTERM) cancels the wait at once instead of
-    after the connect timeout. A session that opens after its waiter is gone is closed."""
+    after the connect timeout. A session that opens after its waiter is gone is closed.
+    ``on_slow`` is called once if the open takes longer than ``slow_s`` (to say so)."""
     loop = asyncio.get_running_loop()
     fut: asyncio.Future[zenoh.Session] = loop.create_future()
 
@@ -321,7 +323,15 @@ async def open_session_async(cfg: zenoh.Config) -> AsyncIterator[zenoh.Session]:
 
     log.debug("opening %s", _describe(cfg))
     threading.Thread(target=work, name="zenoh-open", daemon=True).start()
-    session = await fut
+    try:
+        if on_slow is not None:
+            done, _ = await asyncio.wait({fut}, timeout=slow_s)  # neither cancels nor raises
+            if not done:
+                on_slow()
+        session = await fut
+    except asyncio.CancelledError:
+        fut.cancel()  # the thread closes the session if it opens after all
+        raise
     try:
         yield session
     finally:

@@ -220,8 +220,10 @@ def test_status_without_a_live_run(capsys, tmp_path: Path, monkeypatch) -> None:
     rc, _, err = main(capsys, "status")
     assert rc == 1 and "no live run found" in err
     # nothing listening at the endpoint
-    rc, _, err = main(capsys, "status", "--run", RUN, "--connect", loopback_endpoint())
-    assert rc == 1 and "no live run found" in err and len(err.strip().splitlines()) == 1
+    ep = loopback_endpoint()
+    rc, _, err = main(capsys, "status", "--run", RUN, "--connect", ep)
+    assert rc == 1 and len(err.strip().splitlines()) == 1
+    assert f"no run answers at {ep}: nothing listens there, or its router wants a login: pass --credentials" in err
 
 
 def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None:

@@ -317,8 +317,16 @@ def test_kill_removes_a_robot_from_the_graph() -> None:
     assert not mid.alive[1] and not mid.due[1]
     assert mid.comp.tolist() == [0, -1, 2]
     assert mid.connected is False
+    assert (st.n_disconnections, mid.n_disconnections) == (0, 1)  # the loss split the team
     end = engine.kill(st, world, 2)
-    assert end.comp.tolist() == [0, 0, -1] and end.connected is True
+    assert end.comp.tolist() == [0, 0, -1] and end.connected is True and end.n_disconnections == 0
+    # back where its body stood, out of everyone's range: the rejoin splits the team
+    away = engine.kill(st, world, 2)
+    away.pos[2] = (12, 13)
+    back = engine.revive(away, world, 2)
+    assert back.alive[2] and not back.connected and back.n_disconnections == 1
+    near = engine.revive(engine.kill(st, world, 2), world, 2)
+    assert near.connected and near.n_disconnections == 0
     # a dead robot no longer moves, decides or is heard
     s = mid
     rngs = robot_rngs(0, 3)

@@ -126,7 +126,7 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path, sig):
     """A robot's session waits for its router up to the join timeout (30 s); a signal in the
-    meantime ends it at once, with 130. (A world given --connect fails at once instead.)"""
+    meantime ends it at once, with 128 + the signal. (A world given --connect fails at once instead.)"""
     ep = endpoint()  # nothing listens there
     with Procs(tmp_path) as procs:
         procs.start("robot", "robot", "--id", "1", "--run", "nowhere", "--connect", ep, "--log-level", "DEBUG")
@@ -134,10 +134,13 @@ def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path
         while "opening a zenoh client session" not in procs.log("robot") and time.monotonic() < deadline:
             time.sleep(0.05)
         assert "opening a zenoh client session" in procs.log("robot"), procs.log("robot")
-        time.sleep(0.5)
+        note = f"swarm robot 1: no router answers at {ep} yet; waiting up to 30 s (--join-timeout)"
+        while note not in procs.log("robot") and time.monotonic() < deadline:  # said after 2 s
+            time.sleep(0.05)
+        assert note in procs.log("robot"), procs.log("robot")
         t0 = time.monotonic()
         procs.kill("robot", sig)
-        assert procs.wait("robot", 10) == 130, procs.log("robot")
+        assert procs.wait("robot", 10) == 128 + sig, procs.log("robot")  # 130 after SIGINT, 143 after SIGTERM
         assert time.monotonic() - t0 < 3.0
         assert "Traceback" not in procs.log("robot")
 

@@ -632,3 +632,14 @@ def test_a_config_files_relative_policy_and_map_paths_are_found_next_to_it(tmp_p
     assert cfg.robot_policies == {2: str(cfg_dir / "a.onnx"), 3: "elsewhere.onnx"}  # not next to it: as written
     plain = run_config_from_dict({"map": "std", "decider": "greedy-conn"}, base=cfg_dir)
     assert (plain.map, plain.decider) == ("std", "greedy-conn")
+
+
+@pytest.mark.parametrize(("code", "text"), [(0, "exited with code 0"), (1, "exited with code 1"),
+                                            (130, "exited with code 130 (stopped by SIGINT)"),
+                                            (143, "exited with code 143 (stopped by SIGTERM)"),
+                                            (-9, "killed by SIGKILL"), (None, "running")])
+def test_a_childs_end_is_told_in_words(code, text, tmp_path: Path) -> None:
+    from deploy.launcher import Child
+
+    c = Child("robot-3", "robot", 3, ["x"], tmp_path / "robot-3.log", returncode=code)
+    assert c.describe_exit() == text

@@ -753,8 +753,11 @@ def swarm(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
 def test_cli_lists_generators() -> None:
     res = swarm()
     assert res.returncode == 0, res.stderr
-    for name in [*GEN_NAMES, "std", "train:K", "floorplan"]:
+    for name in [*GEN_NAMES, "std", "train:K", "val:K", "test:K", "floorplan"]:
         assert name in res.stdout
+    from worldsim.maps import SET_SIZE_MAX
+
+    assert f"K = 0..{SET_SIZE_MAX - 1}" in res.stdout  # what make_map takes, as its errors say
     assert res.stderr == ""
 
 

@@ -209,3 +209,24 @@ def test_datagrams_riding_on_an_obs_batch_are_heard_after_its_observations() -> 
     separate._hear_all(rx)
     _same(riding, separate)
     assert riding.counters["dropped_malformed"] == 1 and (riding.mem.belief > 0).sum() > 2
+
+
+def test_status_names_the_spec_each_robot_runs():
+    """``swarm status`` shows the spec, the default spelt out (so whether the shield is on
+    shows), a baseline by name, and nothing for the leader, which runs no policy."""
+    import json
+
+    from swarm.deciders import default_decider_spec
+    from swarm.protocol import WorldInfo
+
+    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
+    got = {}
+    for rid in range(3):
+        node = RobotNode(RobotOptions(robot=rid, run="r", connect=("tcp/127.0.0.1:9",)))
+        node._setup(info)
+        st = node.status()
+        got[rid] = (st.policy_kind, st.policy_path)
+    assert got[0] == ("leader", "")
+    assert got[1][1] == default_decider_spec() and got[1][1] != ""
+    assert got[2] == ("baseline", "nearest")

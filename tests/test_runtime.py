@@ -309,6 +309,7 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         assert sorted(st) == [0, 1, 2], st
         assert st[1]["policy_kind"] == "torch" and st[1]["policy_path"] == str(pt)
         assert st[2]["policy_kind"] == "onnx" and st[2]["policy_path"] == str(onnx)
+        assert st[0]["policy_kind"] == "leader" and st[0]["policy_path"] == ""  # the leader runs no policy
         assert st[1]["counters"]["decisions"] >= 1 and st[2]["counters"]["decisions"] >= 1
         # swap robot 1 to the ONNX file without restarting it
         r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "1", str(onnx), "--run", run,

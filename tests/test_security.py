@@ -389,7 +389,7 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     assert [r["robot"] for r in json.loads(capsys.readouterr().out)["robots"]] == [1]
     # a robot's credentials do not give the operator's rights
     assert cli.main([*base, "--credentials", str(sec.creds.robot(1)), "--timeout", "0.5"]) == 1
-    capsys.readouterr()
+    assert "logged in as 'robot-1', who may not ask the robots: give the operator's credentials" in capsys.readouterr().err
     # the run folder's operator.json, found through latest.json
     write_latest(root, LatestRun(RUN, sec.endpoint, now_iso(), {"launcher": os.getpid()}))
     assert cli.main(["status", "--runs-dir", str(root), "--json"]) == 0

@@ -424,19 +424,25 @@ def commit(st: WorldState, decision: Decision) -> WorldState:
 
 
 def kill(st: WorldState, world: World, robot: int) -> WorldState:
-    """A robot is lost: it leaves the comm graph and decides no more."""
+    """A robot is lost: it leaves the comm graph and decides no more. A loss that splits
+    the rest of the team counts as a disconnection, as one in a step does."""
     s = st.copy()
+    was_connected = s.connected
     s.alive[robot] = False
     s.due[robot] = False
     _comm(s, world)
+    if was_connected and not s.connected:
+        s.n_disconnections += 1
     return s
 
 
 def revive(st: WorldState, world: World, robot: int) -> WorldState:
     """A lost robot is back (its process restarted where its body stood): it rejoins the
     comm graph with an empty memory and decides at once; it gets the map back from the
-    robots it can reach (the share phase), as its peers send it what it is missing."""
+    robots it can reach (the share phase), as its peers send it what it is missing. Back
+    out of everyone's range (the team moved on), it splits the team: a disconnection."""
     s = st.copy()
+    was_connected = s.connected
     s.alive[robot] = True
     s.beliefs[robot] = 0
     here = s.pos[robot : robot + 1].copy()
@@ -451,6 +457,8 @@ def revive(st: WorldState, world: World, robot: int) -> WorldState:
     s.held[robot] = 0
     _comm(s, world)
     _share(s)
+    if was_connected and not s.connected:
+        s.n_disconnections += 1
     return s
 
 

@@ -61,8 +61,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {name:<10} {desc}")
         print("other map specs:")
         print("  std        the standard scenario: random obstacles, 100x100, the given seed")
-        print("  train:K    the K-th map of the 50-map training set (K = 0..49; seed K)")
-        print("  test:K     the K-th map of the disjoint 50-map test set (seed 10000 + K)")
+        last = maps.SET_SIZE_MAX - 1
+        print(f"  train:K    the K-th training map (K = 0..{last}; seed K; the benchmarks use K < 50)")
+        print(f"  val:K      the K-th validation map, for choosing among training rounds (seed {maps.VAL_SEED_OFFSET} + K)")
+        print(f"  test:K     the K-th test map, disjoint from both (seed {maps.TEST_SEED_OFFSET} + K)")
         print(f"  floorplan  the shipped ROS example ({maps.EXAMPLE_FLOORPLAN.name})")
         print("  PATH       a .png/.pgm image, a ROS map_server .yaml or a .npy array")
         return 0

@@ -7,7 +7,7 @@ import asyncio
 import os
 import sys
 
-from swarm.commands.world import _run_cancellable, setup_logging
+from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
 from swarm.runargs import add_recording_arguments, recorder_from_args, seconds
 from worldsim.errors import InputError
 
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")
-        return 130
+        return stopped_code()
     finally:
         if rec is not None:
             rec.close()

@@ -77,7 +77,6 @@ def timeout_of(args: argparse.Namespace, default: float) -> float:
 def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterator[Any]:
     """A Zenoh client session to ``connect`` (logged in as ``login`` if given); ClientFailure
     when no router answers or it refuses the login."""
-    from deploy.runs import NO_LIVE_RUN
     from swarm.transport import client_config, open_session
     from worldsim.errors import InputError
 
@@ -87,9 +86,10 @@ def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterat
         try:
             session = stack.enter_context(open_session(cfg))
         except InputError:
-            why = (f"nothing answers at {connect}, or it refused {user!r}'s credentials" if login
-                   else f"nothing answers at {connect}, or it wants credentials: pass --credentials")
-            raise ClientFailure(f"{NO_LIVE_RUN} ({why})") from None
+            why = (f"nothing listens there, or its router refused {user!r}'s credentials" if login
+                   else "nothing listens there, or its router wants a login: pass --credentials (swarm launch "
+                        "writes the operator's to runs/<run>/secrets/operator.json)")
+            raise ClientFailure(f"no run answers at {connect}: {why}") from None
         yield session
 
 
@@ -210,7 +210,12 @@ def run(args: argparse.Namespace) -> int:
             statuses, problems, bad = fetch_statuses(session, run_id, timeout_s)
             n = team_size(session, run_id, min(timeout_s, 2.0)) if statuses or bad else None
         if not statuses and not bad:
-            raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s")
+            from deploy.security import OPERATOR_USER
+
+            login = login_of(args, run_id)
+            hint = (f" (logged in as {login[0]!r}, who may not ask the robots: give the operator's credentials, "
+                    f"runs/{run_id}/secrets/operator.json)" if login and login[0] != OPERATOR_USER else "")
+            raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}")
     except ClientFailure as exc:
         return fail(NAME, exc)
     # a robot that died (or has not joined) answers nothing: the world's team size names it

@@ -79,12 +79,27 @@ def _auth_options(args: argparse.Namespace) -> dict:
     return out
 
 
+_STOPPED_BY: list[int] = []
+"""The signal that cancelled :func:`_run_cancellable`'s task, if one did."""
+
+
 async def _run_cancellable(coro):
     loop = asyncio.get_running_loop()
     task = asyncio.ensure_future(coro)
+
+    def stop(sig: int) -> None:
+        _STOPPED_BY[:] = [sig]
+        task.cancel()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, task.cancel)
+        loop.add_signal_handler(sig, stop, sig)
     return await task
+
+
+def stopped_code() -> int:
+    """The exit code of a node a signal stopped: 128 + the signal, as a shell reports it
+    (130 after SIGINT, 143 after SIGTERM)."""
+    return 128 + (_STOPPED_BY[0] if _STOPPED_BY else signal.SIGINT)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         metrics = asyncio.run(_run_cancellable(node.run()))
     except asyncio.CancelledError:
-        partial, status = True, 130
+        partial, status = True, stopped_code()
         metrics = node.metrics() if node.st is not None else None
     except RunFailed as exc:
         sys.stderr.write(f"swarm world: failed: {exc}\n")
@@ -141,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         rec.close()
     if metrics is not None:
         if partial and not metrics.done_reason:
-            metrics.done_reason = "interrupted" if status == 130 else "failed"
+            metrics.done_reason = "interrupted" if status > 128 else "failed"
         payload = {
             "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode, "deciders": deciders,
                        "runtime": dataclasses.asdict(rt)},
