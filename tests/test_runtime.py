@@ -342,19 +342,30 @@ def test_leader_goto_steers_the_leader(tmp_path):
     out, traj = tmp_path / "m.json", tmp_path / "t.npz"
     with Procs(tmp_path) as procs:
         procs.start("world", "world", "--map", "random", "--size", "60", "--seed", "4", "--robots", "2",
-                    "--mode", "realtime", "--rate", "50", "--max-ticks", "2000", "--decider", "greedy-conn",
+                    "--mode", "realtime", "--rate", "20", "--max-ticks", "2000", "--decider", "greedy-conn",
                     "--run", run, "--listen", ep, "--json", str(out), "--trajectory", str(traj), "--log-level", "INFO")
         for i in range(2):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        from worldsim.grid import distance_field
+
         deadline = time.monotonic() + 60
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(0.5)
-        from worldsim.grid import distance_field
-
         grid = make_map("random", seed=4, size=60)
-        dist = distance_field(grid.reachable(), np.array([grid.start]))
-        goal_y, goal_x = (int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))  # the farthest cell
+        reach = grid.reachable()
+
+        def farthest_from(cell) -> tuple[int, int]:
+            dist = distance_field(reach, np.array([cell]))
+            return tuple(int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))
+
+        # two goals: A, the cell farthest from the start by path, then B, the reachable cell
+        # farthest from A as the crow flies. The leader explores on its own before A reaches it
+        # (a process per command, on a loaded host a second or two), so it may happen to be near
+        # A already; once it has been to A, B is far away whatever it did before
+        a = farthest_from(grid.start)
+        cells = np.argwhere(reach)
+        b = tuple(int(v) for v in cells[np.argmax(np.abs(cells - a).max(axis=1))])
+        assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) > 30
         wall_y, wall_x = (int(v) for v in np.argwhere(grid.occupied)[0])
 
         def goto(x: int, y: int) -> str:
@@ -363,22 +374,29 @@ def test_leader_goto_steers_the_leader(tmp_path):
             assert r.returncode == 0, r.stdout + r.stderr
             return r.stdout
 
-        # the operator is told when the leader cannot get there; then the real goal
+        # the operator is told when the leader cannot get there; then the real goals
         said = goto(wall_x, wall_y)
         assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
-        said = goto(goal_x, goal_y)
-        assert said.startswith(f"leader of run {run}: goto x={goal_x} y={goal_y} taken at tick"), said
-        assert "obstacle" not in said and "no free path" not in said
-        time.sleep(4.0)
+        for (gy, gx), wait_s in ((a, 6.0), (b, 10.0)):
+            said = goto(gx, gy)
+            assert said.startswith(f"leader of run {run}: goto x={gx} y={gy} taken at tick"), said
+            assert "obstacle" not in said and "no free path" not in said
+            time.sleep(wait_s)
         procs.kill("world", 2)
         assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
     d = read_json(out)
     warned = [e for e in d["events"] if e["level"] == "WARN" and e["text"].startswith(f"leader goto x={wall_x} y={wall_y}")]
     assert len(warned) == 1
-    ev = [e for e in d["events"] if e["text"] == f"leader goto row {goal_y} col {goal_x}"]
-    assert ev
     pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
-    t0 = ev[0]["tick"]
-    gap = np.abs(pos[t0:] - [goal_y, goal_x]).max(axis=1)
-    assert gap[0] > 5, "the goal must be some way off when it is given"
-    assert gap.min() <= 1, f"the leader never reached the goal (closest {gap.min()} cells)"
+    given = []
+    for gy, gx in (a, b):
+        ev = [e for e in d["events"] if e["text"] == f"leader goto row {gy} col {gx}"]
+        assert ev, (gy, gx)
+        given.append(ev[0]["tick"])
+    for k, ((gy, gx), t0) in enumerate(zip((a, b), given, strict=True)):
+        t1 = given[k + 1] if k + 1 < len(given) else len(pos)
+        gap = np.abs(pos[t0:t1] - [gy, gx]).max(axis=1)
+        print(f"leader goto {'AB'[k]}: {gap[0]} cells off when given at tick {t0}, closest {gap.min()}")
+        assert gap.min() <= 1, f"the leader never reached goal {'AB'[k]} (closest {gap.min()} cells)"
+        if k == 1:
+            assert gap[0] > 5, "B is given once the leader has been to A: it is far off"
