@@ -768,8 +768,12 @@ def merge_parts(parts_dir: Path | str, out: Path | str, warn=None, *, keep_parts
             rrds.append(part)
             if not keep_parts:
                 tape.unlink()
-        used = [r for r in rrds if r.is_file() and r.stat().st_size > 0]
-        return merge_recordings(sorted(rrds), Path(out)), len(used)
+        return merge_recordings(sorted(rrds), Path(out)), len(_usable(rrds))
+
+
+def _usable(parts) -> list[Path]:
+    """The parts that exist and hold data (a process that died before writing leaves neither)."""
+    return [p for p in map(Path, parts) if p.is_file() and p.stat().st_size > 0]
 
 
 def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) -> Path:
@@ -782,12 +786,9 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     undecodable messages are skipped, with a warning). Raises RuntimeError when nothing
     verifiable comes out."""
     out = Path(out)
-    usable = []
-    for part in map(Path, parts):
-        if not part.is_file() or part.stat().st_size == 0:
-            log.warning("rerun merge: skipping %s (missing or empty)", part)
-            continue
-        usable.append(part)
+    usable = _usable(parts)
+    for part in sorted(set(map(Path, parts)) - set(usable)):
+        log.warning("rerun merge: skipping %s (missing or empty)", part)
     if not usable:
         raise RuntimeError(f"rerun merge: none of the {len(parts)} recordings exists or has data")
     out.parent.mkdir(parents=True, exist_ok=True)

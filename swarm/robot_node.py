@@ -14,7 +14,6 @@ import contextlib
 import json
 import logging
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -429,8 +428,8 @@ class RobotNode:
     async def run(self) -> int:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
         def slow() -> None:  # a robot may start before its router (another host, a later world)
-            sys.stderr.write(f"swarm robot {self.id}: no router answers at {', '.join(self.opts.connect)} yet; "
-                             f"waiting up to {self.opts.join_timeout:g} s (--join-timeout)\n")
+            log.warning("robot %d: no router answers at %s yet; waiting up to %g s (--join-timeout)",
+                        self.id, ", ".join(self.opts.connect), self.opts.join_timeout)
 
         async with open_session_async(cfg, on_slow=slow) as session:
             from worldsim.grid import warm_up
