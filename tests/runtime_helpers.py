@@ -104,3 +104,14 @@ def end_by_pid(launcher: subprocess.Popen, pids) -> None:
     if launcher.poll() is None:
         launcher.kill()
         launcher.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def owned(*procs: subprocess.Popen):
+    """End each of ``procs`` and, while it still runs, its children, by PID, however the
+    block ends (a failed assertion, a ``communicate`` timeout)."""
+    try:
+        yield procs[0] if len(procs) == 1 else procs
+    finally:
+        for p in procs:
+            end_by_pid(p, children_of(p.pid) if p.poll() is None else [])

@@ -70,6 +70,27 @@ def connected_ref(adj, alive=None) -> bool:
     return all(h[live[0]][j] >= 0 for j in live)
 
 
+def los_ref(occupied, pos) -> list[list[bool]]:
+    """The documented rule, pair by pair: the segment between the cell centres, sampled at
+    every quarter cell of its length (ends excluded), meets no occupied cell on the map."""
+    h, w = len(occupied), len(occupied[0])
+    n = len(pos)
+    out = [[True] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            (r0, c0), (r1, c1) = (pos[i][0] + 0.5, pos[i][1] + 0.5), (pos[j][0] + 0.5, pos[j][1] + 0.5)
+            steps = math.ceil(math.dist((r0, c0), (r1, c1)) / 0.25)
+            for s in range(1, steps):
+                t = s / steps
+                r, c = math.floor(r0 + t * (r1 - r0)), math.floor(c0 + t * (c1 - c0))
+                if 0 <= r < h and 0 <= c < w and occupied[r][c]:
+                    out[i][j] = False
+                    break
+    return out
+
+
 def random_formation(rng: np.random.Generator, n: int) -> np.ndarray:
     """Robots clumped in a few groups so that both connected and split graphs occur."""
     centres = rng.uniform(0, 60, size=(int(rng.integers(1, 4)), 2))
@@ -207,6 +228,20 @@ def test_line_of_sight_model(occupied: np.ndarray, pos, los: bool) -> None:
     adj = adjacency(pos, CommConfig(rho=10.0, model="los"), occupied)
     assert bool(adj[0, 1]) is los and bool(adj[1, 0]) is los
     np.testing.assert_array_equal(line_of_sight(occupied, pos)[0, 1], los)
+
+
+def test_line_of_sight_matches_twin() -> None:
+    """Random clutter from sparse to dense, robots anywhere (on walls and off the map's
+    edge included): the kernel equals the pair-by-pair rule, and both answers occur."""
+    rng = np.random.default_rng(8)
+    answers = set()
+    for _ in range(12):
+        occ = rng.random((int(rng.integers(8, 50)), int(rng.integers(8, 50)))) < rng.uniform(0.02, 0.3)
+        pos = np.stack([rng.integers(-2, occ.shape[0] + 2, 9), rng.integers(-2, occ.shape[1] + 2, 9)], axis=1)
+        ref = los_ref(occ.tolist(), pos.tolist())
+        assert line_of_sight(occ, pos).tolist() == ref
+        answers |= {v for i, row in enumerate(ref) for j, v in enumerate(row) if i != j}
+    assert answers == {True, False}
 
 
 def test_los_model_needs_a_map_and_works_batched() -> None:

@@ -241,14 +241,19 @@ def test_copy_is_independent() -> None:
 
 
 def test_copy_does_not_share_path_arrays() -> None:
+    """Each path array of a copy is read-only (writing to it raises) or its own: writing to
+    it leaves the original as it was. Every array is tried, not only the first."""
     _, st, _, _ = started(SMALL, open_room())
     snap = copy.deepcopy(st)
     c = st.copy()
-    try:
-        c.paths[1][-1] = (0, 0)
-        c.heard_path[0][1][0] = (0, 0)
-    except ValueError:
-        return  # read-only path arrays are a fine fix too
+    arrays = list(c.paths) + [p for row in c.heard_path for p in row if isinstance(p, np.ndarray)]
+    assert len(arrays) > len(c.paths)  # the heard paths are tried too
+    for a in arrays:
+        if a.flags.writeable:
+            a[...] = 0
+        else:
+            with pytest.raises(ValueError):
+                a[-1] = (0, 0)
     assert_state_equal(st, snap)
 
 

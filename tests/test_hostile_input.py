@@ -127,5 +127,5 @@ def test_garbage_on_keys_that_name_no_robot_does_not_stall_a_lockstep_run(tmp_pa
             assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]
     d = read_json(out)
     assert d["counters"]["dropped_malformed"] + d["counters"]["dropped_unexpected"] >= 400, d["counters"]
-    assert d["metrics"]["done_reason"] in ("explored", "max_ticks"), d["metrics"]
+    assert d["metrics"]["done_reason"] in ("explored", "no reachable frontier", "tick cap"), d["metrics"]  # it ran to its end
     assert "Traceback" not in procs.log("world")

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from runtime_helpers import owned
 
 from policy.checkpoint import load_checkpoint
 from policy.decider import PolicyDecider
@@ -296,13 +297,14 @@ def test_cli_help_and_bad_input_subprocess(tmp_path: Path) -> None:
         ("eval", "--policy", str(tmp_path / "missing.pt")): 2,
     }
     procs = {args: _swarm(*args) for args in cases}
-    for args, proc in procs.items():
-        out, err = proc.communicate(timeout=60)
-        assert proc.returncode == cases[args], (args, out, err)
-        if cases[args] == 2:
-            assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
-        else:
-            assert "usage:" in out, args
+    with owned(*procs.values()):
+        for args, proc in procs.items():
+            out, err = proc.communicate(timeout=60)
+            assert proc.returncode == cases[args], (args, out, err)
+            if cases[args] == 2:
+                assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+            else:
+                assert "usage:" in out, args
 
 
 def test_training_picks_its_best_round_on_validation_maps_never_test_maps() -> None:

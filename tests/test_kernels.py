@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import backend_missing
 
 from worldsim import kernels
 from worldsim.config import SensorConfig
@@ -14,14 +15,19 @@ from worldsim.sensing import ray_table
 
 pytestmark = pytest.mark.timeout(60)
 
-both = pytest.mark.skipif(set(kernels.available()) != {"c", "numba"}, reason="needs both backends")
+
+
+@pytest.fixture
+def both():
+    for name in ("c", "numba"):
+        backend_missing(name)
 
 
 def _map(rng, h=40, w=50, p=0.3):
     return rng.random((h, w)) < p
 
 
-@both
+@pytest.mark.usefixtures("both")
 @pytest.mark.parametrize("seed", range(8))
 def test_bfs_and_paths_agree(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -37,7 +43,7 @@ def test_bfs_and_paths_agree(seed: int) -> None:
                                       kernels.extract(c, passable, int(g[0]), int(g[1]), which="numba"))
 
 
-@both
+@pytest.mark.usefixtures("both")
 @pytest.mark.parametrize("seed", range(5))
 def test_los_nearest_and_scan_agree(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -84,8 +90,7 @@ def test_backend_choice(monkeypatch) -> None:
 
 
 def test_the_c_kernels_refuse_short_buffers() -> None:
-    if "c" not in kernels.available():
-        pytest.skip("the C kernels are not built here")
+    backend_missing("c")
     from worldsim import _ckernels
 
     with pytest.raises(ValueError, match="dist: buffer of"):
@@ -95,7 +100,7 @@ def test_the_c_kernels_refuse_short_buffers() -> None:
         _ckernels.extract(d, np.ones((3, 3), bool), 3, 3, 1, 1, np.empty((1, 2), np.int32))
 
 
-@both
+@pytest.mark.usefixtures("both")
 def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
     from swarm.deciders import resolve_decider
     from worldsim.config import EpisodeConfig
@@ -115,8 +120,7 @@ def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
 
 
 def test_the_c_wrappers_take_any_int_dtype_and_refuse_wrong_outputs() -> None:
-    if "c" not in kernels.available():
-        pytest.skip("the C kernels are not built here")
+    backend_missing("c")
     passable = np.ones((5, 6), bool)
     d32 = kernels.bfs(passable, np.array([[1, 1]], np.int32), -1, which="c")
     d64 = kernels.bfs(passable.astype(np.uint8), np.array([[1, 1]], np.int64), -1, which="c")

@@ -1,10 +1,6 @@
 """The PettingZoo adapter passes PettingZoo's own API test and plays a real episode."""
 
 import numpy as np
-import pytest
-
-pytest.importorskip("pettingzoo")
-
 from pettingzoo.test import parallel_api_test
 
 from worldsim.config import EpisodeConfig, GoalConfig

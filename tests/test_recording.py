@@ -20,9 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rr = pytest.importorskip("rerun")
-
-from deploy.recording import (  # noqa: E402
+from deploy.recording import (
     RecordingOptions,
     RobotRecorder,
     WorldRecorder,
@@ -31,14 +29,14 @@ from deploy.recording import (  # noqa: E402
     rerun_cli,
     verify_recording,
 )
-from worldsim import engine  # noqa: E402
-from worldsim.baselines import make_decider  # noqa: E402
-from worldsim.comm import adjacency, hops  # noqa: E402
-from worldsim.config import EpisodeConfig  # noqa: E402
-from worldsim.errors import InputError  # noqa: E402
-from worldsim.goals import frontier_mask  # noqa: E402
-from worldsim.maps import make_map  # noqa: E402
-from worldsim.runner import run_episode  # noqa: E402
+from worldsim import engine
+from worldsim.baselines import make_decider
+from worldsim.comm import adjacency, hops
+from worldsim.config import EpisodeConfig
+from worldsim.errors import InputError
+from worldsim.goals import frontier_mask
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
 
 REPO = Path(__file__).resolve().parents[1]
 RUN = "rec-test"

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from runtime_helpers import owned
 from test_recording import read_rows, timed
 
 from deploy.recording import verify_recording
@@ -27,8 +28,8 @@ def _launch(tmp_path: Path, run: str, *extra: str) -> subprocess.Popen:
 
 
 def test_launch_recording_matches_the_run(tmp_path):
-    p = _launch(tmp_path, "rec1")
-    out, _ = p.communicate(timeout=150)
+    with owned(_launch(tmp_path, "rec1")) as p:
+        out, _ = p.communicate(timeout=150)
     assert p.returncode == 0, out
     rrd = tmp_path / "rec1" / "rec1.rrd"
     assert verify_recording(rrd)
@@ -50,21 +51,21 @@ def test_launch_recording_matches_the_run(tmp_path):
 
 
 def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
-    p = subprocess.Popen([sys.executable, "-m", "swarm", "launch", "--robots", "3", "--map", "std", "--seed", "1",
-                          "--decider", "greedy-conn", "--no-progress", "--run", "rec2", "--out", str(tmp_path),
-                          "--mode", "realtime", "--rate", "20"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    deadline = time.monotonic() + 60
-    parts = tmp_path / "rec2" / "parts"
-    want = [parts / n for n in ("world.tape", "robot-0.tape", "robot-1.tape", "robot-2.tape")]  # no Rerun in a node
-    while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
-        time.sleep(0.2)
-    time.sleep(3.0)  # the episode is under way
-    t0 = time.monotonic()
-    os.kill(p.pid, signal.SIGINT)
-    out, _ = p.communicate(timeout=60)
-    assert p.returncode == 130, out
-    assert time.monotonic() - t0 < 20
+    cmd = [sys.executable, "-m", "swarm", "launch", "--robots", "3", "--map", "std", "--seed", "1", "--decider",
+           "greedy-conn", "--no-progress", "--run", "rec2", "--out", str(tmp_path), "--mode", "realtime", "--rate", "20"]
+    with owned(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)) as p:
+        deadline = time.monotonic() + 60
+        parts = tmp_path / "rec2" / "parts"
+        want = [parts / n for n in ("world.tape", "robot-0.tape", "robot-1.tape", "robot-2.tape")]  # no Rerun in a node
+        while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
+            time.sleep(0.2)
+        time.sleep(3.0)  # the episode is under way
+        t0 = time.monotonic()
+        os.kill(p.pid, signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 130, out
+        assert time.monotonic() - t0 < 20
     rrd = tmp_path / "rec2" / "rec2.rrd"
     assert verify_recording(rrd), out
     d = json.loads((tmp_path / "rec2" / "metrics.json").read_text())

@@ -88,15 +88,25 @@ def _same(a: RobotNode, b: RobotNode) -> None:
 
 @pytest.mark.parametrize("hostile", [0, 1, 3])
 def test_a_batch_is_heard_as_one_by_one(hostile: int) -> None:
+    """Clean batches take the vectorised path, a batch with a bad datagram in it falls back
+    to one by one: both are held to the one-by-one code, and both paths are taken."""
     rng = np.random.default_rng(hostile)
     fast, slow = _node(), _node()
-    for _ in range(30):
-        batch = _batch(rng, int(rng.integers(0, 40)), hostile)
+    fell_back = []
+    fast._hear = lambda d, hear=fast._hear: (fell_back.append(d), hear(d))[1]
+    paths, bad = {"fast": 0, "one by one": 0}, 0
+    for k in range(40):
+        h = hostile if k % 2 else 0  # every other batch is clean
+        batch = _batch(rng, int(rng.integers(1, 40)), h)
+        before = len(fell_back)
         fast._hear_all(batch)
         for d in batch:
             slow._hear(d)
         _same(fast, slow)
-    assert fast.counters["dropped_malformed"] == 30 * hostile
+        paths["one by one" if len(fell_back) > before else "fast"] += 1
+        bad += h
+    assert paths == ({"fast": 20, "one by one": 20} if hostile else {"fast": 40, "one by one": 0})
+    assert fast.counters["dropped_malformed"] == bad
     assert (fast.mem.belief > 0).any()
 
 

@@ -284,8 +284,9 @@ def _stop(proc) -> None:
             proc.wait(timeout=3)
 
 
-def _serve_until_stopped(viewer) -> None:
-    """Wait on the web viewer until it exits, Ctrl-C or SIGTERM; then end it."""
+def _serve_until_stopped(viewer, web_url: str) -> None:
+    """Say where the web viewer is, then wait on it until it exits, Ctrl-C or SIGTERM; then
+    end it. The handler is in place before the line that invites the signal is printed."""
     import signal
 
     def stop(signum, frame):
@@ -293,6 +294,7 @@ def _serve_until_stopped(viewer) -> None:
 
     before = signal.signal(signal.SIGTERM, stop)
     try:
+        print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C (or SIGTERM) stops it", flush=True)
         viewer.wait()
     except KeyboardInterrupt:
         pass
@@ -372,8 +374,7 @@ def run(args: argparse.Namespace) -> int:
         if result.interrupted:  # stopped by Ctrl-C or SIGTERM: the viewer goes too
             _stop(viewer)
         else:
-            print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C (or SIGTERM) stops it", flush=True)
-            _serve_until_stopped(viewer)
+            _serve_until_stopped(viewer, web_url)
     if result.interrupted:
         print("swarm launch: interrupted", file=sys.stderr)
     return result.exit_code
