@@ -3,6 +3,7 @@ collation, the expert's labels, and a slow loop-based twin on real decisions."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -206,30 +207,53 @@ def _reference(ctx: DecisionContext, future: bool) -> np.ndarray:
     return out
 
 
+def _with_a_dead_robot(ctx: DecisionContext) -> DecisionContext | None:
+    """The same decision with one teammate (neither the decider nor the leader) believed dead."""
+    kn = ctx.knowledge
+    others = [j for j in range(kn.view.n) if j not in (kn.robot, kn.leader)]
+    if not others:
+        return None
+    alive = kn.view.alive.copy()
+    alive[others[-1]] = False
+    kn = dataclasses.replace(kn, view=dataclasses.replace(kn.view, alive=alive))
+    return DecisionContext(kn, ctx.cfg, ctx.dist, ctx.cands, ctx.frontiers, ctx.rng)
+
+
 def test_features_match_loop_reference_on_real_decisions() -> None:
+    """Decisions of teams of 3, 4 and 6 at several ticks, each also with a teammate dead."""
     from worldsim.baselines import Expert
     from worldsim.maps import make_map
     from worldsim.runner import run_episode
 
-    grabbed: list[DecisionContext] = []
+    checked = {"alive": 0, "dead": 0}
+    for n, seed in ((3, 1), (4, 2), (6, 3)):
+        grabbed: list[DecisionContext] = []
 
-    class Grab:
-        name = "grab"
+        class Grab:
+            name = "grab"
 
-        def scores(self, ctx: DecisionContext) -> np.ndarray:
-            if len(grabbed) < 6 and ctx.knowledge.tick > 0:
-                grabbed.append(ctx)
-            return Expert().scores(ctx)
+            def scores(self, ctx: DecisionContext, grabbed=grabbed) -> np.ndarray:
+                if ctx.knowledge.tick > 0 and len(ctx.cands) > 1 and len(grabbed) < 4 and ctx.rng.random() < 0.5:
+                    grabbed.append(ctx)
+                return Expert().scores(ctx)
 
-    cfg = EpisodeConfig(n_robots=4, max_ticks=120, sensor=SensorConfig(range=6.0))
-    run_episode(make_map("random", size=40, seed=3), cfg, Grab(), seed=1)
-    assert len(grabbed) == 6
-    for ctx in grabbed:
-        for future in (True, False):
-            got = build_features(ctx, future_poses=future)["x"]
-            np.testing.assert_allclose(got, _reference(ctx, future), atol=1e-5)
-        assert build_features(ctx)["x"].shape[-1] == len(FEATURE_NAMES)
-        np.testing.assert_array_equal(build_features(ctx)["adj"], ctx.pred_adj.astype(np.float32))
+        cfg = EpisodeConfig(n_robots=n, max_ticks=150, sensor=SensorConfig(range=6.0))
+        run_episode(make_map("random", size=40, seed=seed), cfg, Grab(), seed=seed)
+        assert len(grabbed) == 4, n
+        assert len({c.knowledge.tick for c in grabbed}) > 1  # not all at one tick
+        for ctx in grabbed:
+            for which, c in (("alive", ctx), ("dead", _with_a_dead_robot(ctx))):
+                if c is None:
+                    continue
+                for future in (True, False):
+                    got = build_features(c, future_poses=future)["x"]
+                    np.testing.assert_allclose(got, _reference(c, future), atol=1e-5)
+                checked[which] += 1
+                if which == "dead":  # the dead teammate changes the features (its row at least)
+                    assert not np.allclose(build_features(c)["x"], build_features(ctx)["x"])
+                assert build_features(c)["x"].shape[-1] == len(FEATURE_NAMES)
+                np.testing.assert_array_equal(build_features(c)["adj"], c.pred_adj.astype(np.float32))
+    assert checked == {"alive": 12, "dead": 12}
 
 
 def test_feature_names_match_the_network_and_no_torch_import() -> None:

@@ -13,7 +13,6 @@ import torch
 from policy.checkpoint import default_feature_spec, save_checkpoint
 from policy.decider import PolicyDecider
 from policy.features import FEATURE_SPEC, build_features, feature_spec
-from policy.inference import load_policy
 from policy.network import FollowerNet, NetConfig
 from policy.onnx_export import export_onnx
 from swarm.deciders import decider_label, default_decider_spec, resolve_decider
@@ -70,8 +69,11 @@ def test_scores_are_policy_logits_and_probs(files: dict[str, Path]) -> None:
     assert dec.name == "policy:tiny" and dec.future_poses is True
     s = dec.scores(ctx)
     f = build_features(ctx)
-    want = load_policy(files["pt"]).logits(*(f[k][None] for k in ("x", "adj", "node_mask", "cand_mask")))[0]
-    np.testing.assert_allclose(s, want, rtol=1e-6)
+    torch.manual_seed(0)  # the network _save wrote, built again: not read back from the file
+    net = FollowerNet(CFG).eval()
+    with torch.no_grad():
+        want = net(*(torch.from_numpy(f[k][None]) for k in ("x", "adj", "node_mask", "cand_mask")))[0].numpy()
+    np.testing.assert_allclose(s, want, rtol=1e-5, atol=1e-6)
     assert s.dtype == np.float64 and s.shape == (3,)
     assert dec.last_probs.shape == (3,) and math.isclose(float(dec.last_probs.sum()), 1.0, rel_tol=1e-5)
     assert np.argmax(dec.last_probs) == np.argmax(s)
