@@ -1061,7 +1061,7 @@ def git_commit(root: Path = REPO) -> str:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=normal"],
             cwd=root,
             capture_output=True,
             text=True,
@@ -1187,11 +1187,15 @@ def run_paper(
     plan = make_plan(cfg, manifest)
     jobs = plan.jobs()
     say(f"{len(jobs)} episodes (de-duplicated), {cfg.workers} worker(s)")
+    commit = git_commit(root)  # the code that runs: taken before, checked after
     records = run_jobs(jobs, cfg.workers, say)
+    end = git_commit(root).split(" ")[0]
+    if end != commit.split(" ")[0]:
+        commit += f"; HEAD moved to {end} during the run"
     prov = Provenance(
         command,
         datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-        git_commit(root),
+        commit,
         machine(cfg.workers),
     )
     targets = evaluate_targets(plan, records)

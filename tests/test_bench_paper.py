@@ -230,6 +230,15 @@ def test_pool_matches_in_process_and_section_rewritten(setup: dict) -> None:
     assert md.startswith(BEFORE) and md.endswith(AFTER)
 
 
+def test_the_header_names_the_commit_that_ran_and_says_if_head_moved(setup: dict, monkeypatch) -> None:
+    shas = iter(["abc1234", "def5678"])  # at the start, at the end of the run
+    monkeypatch.setattr(paper, "git_commit", lambda root=None: next(shas))
+    out = setup["tmp"] / "reports2"
+    paper.run_paper(tiny_config(1), out, setup["manifest"], None, "swarm bench paper --tiny2", root=setup["tmp"])
+    header = (out / "paper_table1.md").read_text().splitlines()[2]
+    assert "commit abc1234; HEAD moved to def5678 during the run" in header, header
+
+
 def test_rewrite_section_appends_or_creates(tmp_path: Path) -> None:
     fresh = tmp_path / "new" / "BENCHMARKS.md"
     paper.rewrite_section(fresh, "## A\n1")
