@@ -74,7 +74,9 @@ def main() -> None:
           "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
     md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
            f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
-    md += ["", "Target: the episode completes and the comm ratio is >= 99 % with the shield."]
+    ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
+    md += ["", "Target: the episode completes and the comm ratio is >= 99 % with the shield: "
+           f"{'met' if ok else 'NOT MET'} in {'every' if ok else 'not every'} seed."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

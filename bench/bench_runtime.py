@@ -14,7 +14,6 @@ import argparse
 import compileall
 import json
 import os
-import platform
 import re
 import statistics
 import subprocess
@@ -154,7 +153,15 @@ def _wait_listening(port: int, timeout: float = 60.0) -> None:
     raise RuntimeError(f"nothing listens on port {port}")
 
 
-def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, world_first: bool = False,
+def _record_args(record: bool | str, tmp: Path, name: str) -> list[str]:
+    """``record``: False, True or "tape" (a tape, as swarm launch does without a viewer), or
+    "rrd" (the node writes Rerun itself, ``--save``)."""
+    if not record:
+        return []
+    return ["--save", str(tmp / f"{name}.rrd")] if record == "rrd" else ["--tape", str(tmp / f"{name}.tape")]
+
+
+def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = False, world_first: bool = False,
                 one_core: bool = False) -> dict:
     """One lockstep run. ``world_first``: start the robots only once the world's router
     listens, so their time to ready is their own (imports, session, join, policy) rather
@@ -170,7 +177,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
     world = subprocess.Popen(
         [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
-         *(["--tape", str(tmp / f"w-{seed}-{n}.tape")] if record else [])],
+         *_record_args(record, tmp, f"w-{seed}-{n}")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=pin)
     if world_first:
         _wait_listening(port)
@@ -180,7 +187,8 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         starts.append(time.time())
         robots.append(subprocess.Popen(
             [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
-             "--policy", spec, "--log-level", "INFO", *(["--tape", str(tmp / f"r-{seed}-{n}-{i}.tape")] if record else [])],
+             *(["--policy", spec] if i else []),  # as swarm launch: the leader runs no policy
+             "--log-level", "INFO", *_record_args(record, tmp, f"r-{seed}-{n}-{i}")],
             stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=pin))
         logs.append(log)
     hwm = [0] * n
@@ -208,7 +216,8 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool = False, w
         "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
         "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
         "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"],
-        "messages": d["counters"]["sent"] + d["counters"]["received"], "rss_mb_max": max(hwm) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
+        "messages": d["counters"]["sent"] + d["counters"]["received"], "rss_mb_max": max(hwm) / 1024,
+        "rss_mb": [h / 1024 for h in hwm], "ready_s_median": statistics.median(ready) if ready else None,
         "ready_s_max": max(ready) if ready else None,
         "startup_cpu_s_median": statistics.median(startup_cpu) if startup_cpu else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
@@ -222,6 +231,40 @@ def compile_sources() -> None:
     root = Path(__file__).resolve().parents[1]
     for pkg in ("swarm", "worldsim", "policy", "deploy"):
         compileall.compile_dir(str(root / pkg), quiet=1)
+
+
+def _commit() -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import git_commit
+
+    return git_commit()
+
+
+def _commit_after(start: str) -> str:
+    """``start``, and what HEAD is now if it moved during the run."""
+    end = _commit().split(" ")[0]
+    return start if end == start.split(" ")[0] else f"{start}; HEAD moved to {end} during the run"
+
+
+def _machine() -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import machine
+
+    return machine(1).rsplit(",", 1)[0]  # no worker pool here
+
+
+def targets(summary: dict, policy: str) -> list[dict]:
+    """The issue's targets, each judged on the measured medians (maxima for time to ready)."""
+    onnx = policy.endswith(".onnx")
+    out = []
+    for n, s in summary.items():
+        out.append({"target": "lockstep / in-process wall time (episode)", "robots": n, "measured": f"{s['ratio_episode']:.2f}x",
+                    "needed": "<= 1.5x", "result": "met" if s["ratio_episode"] <= 1.5 else "NOT MET"})
+        out.append({"target": "robot RSS, peak", "robots": n, "measured": f"{s['rss_mb_max']:.0f} MB", "needed": "<= 150 MB",
+                    "result": ("met" if s["rss_mb_max"] <= 150 else "NOT MET") + ("" if onnx else " (not an ONNX policy)")})
+        out.append({"target": "time to ready, all at once (max)", "robots": n, "measured": f"{s['ready_s_max']:.2f} s",
+                    "needed": "<= 1.5 s", "result": "met" if s["ready_s_max"] <= 1.5 else "NOT MET"})
+    return out
 
 
 def main() -> None:
@@ -242,6 +285,7 @@ def main() -> None:
     if a.recording:
         return recording_ratio(a)
     rows = []
+    commit = _commit()
     compile_sources()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
@@ -268,6 +312,7 @@ def main() -> None:
                              "floor_s": ip["wall_s"] + chain * rt["rtt_s"],
                              "floor_ratio": (ip["wall_s"] + chain * rt["rtt_s"]) / ip["wall_s"],
                              "message_cpu_s": di["messages"] * (rt["cpu_per_msg_world_s"] + rt["cpu_per_msg_robot_s"]) / 2,
+                             "own_s": di["episode_s"] - di["waited_states_s"] - di["waited_decisions_s"],
                              "rss_mb_max": max(di["rss_mb_max"], wf["rss_mb_max"]),
                              "startup_cpu_s_median": wf["startup_cpu_s_median"]})
                 print(rows[-1], flush=True)
@@ -279,16 +324,21 @@ def main() -> None:
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
                        "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
-                       "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median")}
+                       "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
+                       "own_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
-           "rows": rows, "summary": summary}
+           "commit": _commit_after(commit), "machine": _machine(), "rows": rows, "summary": summary}
+    res["targets"] = targets(summary, a.policy)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     md = [f"# Runtime benchmark ({res['date']}, {res['cpus']} cpus, followers: {a.policy}, {a.seeds} seeds)", "",
+          f"> commit {res['commit']} · {res['machine']}", "",
+          "| target | robots | measured | needed | result |", "|---|---:|---:|---:|---|",
+          *(f"| {t['target']} | {t['robots']} | {t['measured']} | {t['needed']} | {t['result']} |" for t in res["targets"]), "",
           "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready, all start at once: median / max s | ready, world up first: median / max s |",
           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
@@ -299,7 +349,7 @@ def main() -> None:
            "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
-        own = s["episode_s"] - s["waited_states_s"] - s["waited_decisions_s"]
+        own = s["own_s"]
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
                   f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
                   f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
@@ -309,8 +359,9 @@ def main() -> None:
            "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s |", "|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['startup_cpu_s_median']:.2f} | {n * s['startup_cpu_s_median'] / res['cpus']:.2f} | {s['ready_s_max']:.2f} |")
+    cores = f"{res['cpus']} cores"
     md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
-           "| robots | decision ticks + decisions = round trips along the chain | round trip µs, 2 cores / 1 core | CPU per round trip (both sides) µs, 2 cores / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
+           f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['decision_ticks']:.0f} + {s['chain_round_trips'] - s['decision_ticks']:.0f} = {s['chain_round_trips']:.0f} | "
@@ -331,16 +382,17 @@ def main() -> None:
            "process pinned to one core. When it takes about as long as on all the cores, the processes hardly ever work at",
            "the same time: each waits for another's message, so the episode lasts as long as the CPU work along that one",
            "chain of messages, and more cores would not shorten it; only less work per message, or fewer messages, does.",
-           "", "Medians over seeds; every distributed run had the same ticks and decisions as the in-process run.",
+           "", "Each figure is the median over seeds of that figure, a ratio the median of the per-seed ratios (so it",
+           "need not equal the ratio of the medians beside it); every distributed run had the same ticks and decisions",
+           "as the in-process run. *The world's own work*: per seed, the episode less the two waits.",
            "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
            "together once the world's router listens. Both on this machine's cores, N robots starting at the same time.",
-           "Targets: ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
+           "Targets (the table at the top): ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
-               f"> {res['date']} · {platform.machine()} {platform.processor() or ''}, {res['cpus']} cores · "
-               f"file `{out.with_suffix('.md')}`", "", *md[2:]]
+               f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_suffix('.md')}`", "", *md[4:]]
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from paper import rewrite_section
 
@@ -364,8 +416,12 @@ def recording_ratio(a) -> None:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for seed in range(a.seeds):
-            off = distributed(seed, 5, a.policy, tmp)
-            on = distributed(seed, 5, a.policy, tmp, record=True)
+            if seed % 2:  # the order alternates, so that neither always runs on a warmer host
+                on = distributed(seed, 5, a.policy, tmp, record=True)
+                off = distributed(seed, 5, a.policy, tmp)
+            else:
+                off = distributed(seed, 5, a.policy, tmp)
+                on = distributed(seed, 5, a.policy, tmp, record=True)
             post = replay_and_merge(tmp, seed)
             rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"],
                          "rss_off_mb": off["rss_mb_max"], "rss_on_mb": on["rss_mb_max"], "post_s": post,
@@ -383,7 +439,7 @@ def recording_ratio(a) -> None:
     md += [f"| {r['seed']} | {r['off_s']:.2f} | {r['on_s']:.2f} | {r['ratio']:.2f} | {r['post_s']:.2f} | {r['end_to_end_ratio']:.2f} "
            f"| {r['rss_off_mb']:.0f} / {r['rss_on_mb']:.0f} |" for r in rows]
     e2e = statistics.median(r["end_to_end_ratio"] for r in rows)
-    md += ["", f"Median ratio: {med:.2f} (target <= 1.3x). Episode time from the world node's metrics (start-up excluded).",
+    md += ["", f"Median ratio: {med:.2f} (target <= 1.3x: {'met' if med <= 1.3 else 'NOT MET'}). Episode time from the world node's metrics (start-up excluded).",
            f"End to end (processes started to one verified .rrd, the replay and merge included): median {e2e:.2f}x.",
            "Recording as `swarm launch` does it without a live viewer: every node writes a tape (`--tape`, no Rerun in",
            "its process) that the launcher replays into Rerun after the run and merges. RSS: the robots' peak (VmHWM)."]
