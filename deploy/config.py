@@ -91,6 +91,8 @@ class RunConfig:
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"config file '{p}' is a folder; pass a TOML file")
     if not p.is_file():
         raise InputError(f"config file '{p}' not found; pass an existing TOML file")
     try:
@@ -140,7 +142,7 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
             raise InputError(f"{where}.robots must be a table of [robots.N] tables")
         pol: dict[int, str] = {}
         for key, table in robots.items():
-            if not str(key).isdigit():
+            if not (str(key).isascii() and str(key).isdigit()):
                 raise InputError(f"{where}.robots.{key}: robot ids are integers, e.g. [robots.2]")
             if not isinstance(table, dict) or set(table) - {"policy"}:
                 raise InputError(f"{where}.robots.{key} takes only 'policy = \"file.onnx\"'")
@@ -162,7 +164,7 @@ def parse_policy_overrides(items: list[str] | None) -> dict[int, str]:
     for item in items or []:
         if "=" in item:
             rid, _, path = item.partition("=")
-            if not rid.strip().isdigit() or not path:
+            if not (rid.strip().isascii() and rid.strip().isdigit()) or not path:
                 raise InputError(f"--policy {item!r}: use ROBOT=FILE, e.g. --policy 2=a.onnx")
             out[int(rid)] = path
         else:

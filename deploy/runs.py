@@ -217,6 +217,9 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
     if run is not None and connect is not None:
         return run, connect
     latest = read_latest(runs_root(root))
+    if latest is None and (runs_root(root) / LATEST).exists():
+        raise NoLiveRun(f"{runs_root(root) / LATEST} is not a run record (corrupt?): pass --run and --connect, "
+                        "or start a run with swarm launch")
     if latest is None or not latest.live:
         raise NoLiveRun(NO_LIVE_RUN)
     if run is not None and connect is None and run != latest.run:

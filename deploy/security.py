@@ -314,6 +314,25 @@ def check_robot_login(user: str, robot: int) -> None:
                          f"pass --credentials <run>/secrets/{robot_user(robot)}.json")
 
 
+def check_dictionary(path: str | os.PathLike[str], flag: str = "--auth-dictionary") -> str:
+    """A usrpwd dictionary a router can use: readable, one ``user:password`` per line, at
+    least one. An empty one would start a router nobody can log in to."""
+    p = Path(path)
+    try:
+        lines = [ln for ln in p.read_text().splitlines() if ln.strip()]
+    except FileNotFoundError:
+        raise InputError(f"{flag} {p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {flag} {p} ({getattr(exc, 'strerror', None) or exc})") from None
+    if not lines:
+        raise InputError(f"{flag} {p} is empty: nobody could log in; write user:password lines")
+    for k, ln in enumerate(lines, 1):
+        user, sep, password = ln.partition(":")
+        if not sep or not user.strip() or not password:
+            raise InputError(f"{flag} {p} line {k}: expected user:password")
+    return str(p)
+
+
 def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The ``access_control`` JSON object in ``path``."""
     p = Path(path)

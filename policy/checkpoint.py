@@ -19,6 +19,7 @@ import json
 import math
 import os
 import pickle
+import warnings
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -184,7 +185,9 @@ def load_checkpoint(
             f"checkpoint '{name}' not found; check the path (train one with `swarm train`)"
         )
     try:
-        payload = torch.load(p, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a foreign pickle protocol: the error below says it
+            warnings.filterwarnings("ignore", message=r".*pickle protocol.*", category=UserWarning)
+            payload = torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "weights only" in str(exc).lower() or "weights_only" in str(exc):
             raise InputError(

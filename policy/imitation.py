@@ -640,8 +640,16 @@ class TrainConfig:
         ):
             if int(getattr(self, name)) < lo:
                 raise InputError(f"train config {name} must be >= {lo}, got {getattr(self, name)}")
-        if not self.lr > 0 or not self.temperature > 0 or self.tolerance < 0:
-            raise InputError("train config needs lr > 0, temperature > 0 and tolerance >= 0")
+        import math
+
+        for name, value, ok, need in (
+            ("lr (--lr)", self.lr, 0 < self.lr <= 10, "in (0, 10]"),
+            ("temperature", self.temperature, 0 < self.temperature < math.inf, "finite and > 0"),
+            ("tolerance (--tolerance)", self.tolerance, 0 <= self.tolerance < math.inf, "finite and >= 0"),
+            ("weight_decay", self.weight_decay, 0 <= self.weight_decay < math.inf, "finite and >= 0"),
+        ):
+            if not ok:
+                raise InputError(f"train config {name} must be {need}, got {value}")
         if not 0 <= self.beta <= 1:
             raise InputError(f"train config beta must be in [0, 1], got {self.beta}")
         self.net_config().validate()
@@ -853,6 +861,8 @@ def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) 
     spec = feature_spec(cfg.future_poses)
     net_cfg = cfg.net_config()
     state = _load_state(out, cfg) if cfg.resume else None
+    if cfg.resume and state is None:
+        say(f"--resume: '{out}' holds no training run yet, so a new one starts there")
     if not cfg.resume and (out / "state.json").is_file():
         raise InputError(
             f"'{out}' already holds a training run; pass --resume to continue it or another --out"

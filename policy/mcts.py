@@ -208,9 +208,10 @@ class MCTSConfig:
         for name, lo in (("expand_max_depth", 1), ("rollout_limit", 1), ("mcts_iteration_num", 1)):
             if int(getattr(self, name)) < lo:
                 raise InputError(f"mcts config {name} must be >= {lo}, got {getattr(self, name)}")
-        if not self.c_puct >= 0 or not 0 <= self.gamma <= 1 or not self.temperature > 0:
+        inf = float("inf")
+        if not 0 <= self.c_puct < inf or not 0 <= self.gamma <= 1 or not 0 < self.temperature < inf:
             raise InputError(
-                f"mcts config needs c_puct >= 0, gamma in [0, 1] and temperature > 0, got "
+                f"mcts config needs a finite c_puct >= 0, gamma in [0, 1] and a finite temperature > 0, got "
                 f"{self.c_puct}, {self.gamma}, {self.temperature}"
             )
         if self.target not in ("prior_q", "q_visited", "visits"):
@@ -245,8 +246,11 @@ class MCTSConfig:
         ):
             if int(getattr(self, name)) < lo:
                 raise InputError(f"mcts config {name} must be >= {lo}, got {getattr(self, name)}")
-        if not self.lr > 0 or self.weight_decay < 0:
-            raise InputError(f"mcts config needs lr > 0 and weight_decay >= 0, got {self.lr}")
+        if not 0 < self.lr <= 10 or not 0 <= self.weight_decay < float("inf"):
+            raise InputError(f"mcts config needs lr (--lr) in (0, 10] and a finite weight_decay >= 0, got "
+                             f"{self.lr}, {self.weight_decay}")
+        if self.workers > 64:
+            raise InputError(f"mcts config workers (--workers) must be in [1, 64], got {self.workers}")
         if self.start_method not in ("spawn", "fork", "forkserver"):
             raise InputError(
                 f"start method must be spawn, fork or forkserver, got {self.start_method!r}"
@@ -982,6 +986,8 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
             f"'{out}' already holds a training run; pass --resume to continue it or another --out"
         )
     state = _load_state(out, cfg) if cfg.resume else None
+    if cfg.resume and state is None:
+        say(f"--resume: '{out}' holds no training run yet, so a new one starts there")
     init_path = Path(cfg.init)
     net, net_cfg, spec, init_meta = load_checkpoint(init_path)
     PolicyDecider(NetBackend(net, spec, path=str(init_path)))  # feature spec check: one line

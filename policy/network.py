@@ -65,11 +65,14 @@ class NetConfig:
         """Raise :class:`worldsim.errors.InputError` on an impossible configuration."""
         from worldsim.errors import InputError
 
-        for name in ("in_dim", "hidden", "gin_layers", "heads"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"net config {name} must be >= 1, got {getattr(self, name)}")
-        if self.tf_layers < 0:
-            raise InputError(f"net config tf_layers must be >= 0, got {self.tf_layers}")
+        # the upper bounds keep a bad checkpoint or flag from asking for terabytes
+        for name, hi in (("in_dim", 256), ("hidden", 1024), ("gin_layers", 16), ("heads", 64)):
+            if not 1 <= int(getattr(self, name)) <= hi:
+                raise InputError(f"net config {name} must be in [1, {hi}], got {getattr(self, name)}")
+        if not 0 <= self.tf_layers <= 16:
+            raise InputError(f"net config tf_layers must be in [0, 16], got {self.tf_layers}")
+        if self.embed_dim > 4096:
+            raise InputError(f"net config gin_layers*hidden = {self.embed_dim} is more than 4096; use a smaller hidden")
         if self.use_transformer and self.embed_dim % self.heads:
             raise InputError(
                 f"net config heads={self.heads} must divide gin_layers*hidden={self.embed_dim}; "

@@ -58,7 +58,7 @@ def die_with_parent() -> None:
     """A node started by ``swarm launch`` gets SIGTERM when the launcher dies, even by SIGKILL
     (Linux ``PR_SET_PDEATHSIG``), so no world or robot outlives it. Nothing elsewhere."""
     want = os.environ.pop(PARENT_ENV, "")
-    if not want.isdigit() or not sys.platform.startswith("linux"):
+    if not (want.isascii() and want.isdigit()) or not sys.platform.startswith("linux"):
         return
     import ctypes
     import signal

@@ -135,11 +135,25 @@ def add_recording_arguments(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")
 
 
+def check_recording_paths(args: argparse.Namespace) -> None:
+    """``--save`` must name a writable ``.rrd`` file and ``--tape`` a writable file: both are
+    refused before the node starts, not when it first writes."""
+    from worldsim.errors import check_writable
+
+    if getattr(args, "save", None):
+        if not str(args.save).endswith(".rrd"):
+            raise InputError(f"--save {args.save!r}: the recording file must end in .rrd")
+        check_writable(args.save, "--save")
+    if getattr(args, "tape", None):
+        check_writable(args.tape, "--tape")
+
+
 def recorder_from_args(args: argparse.Namespace, robot: int | None = None):
     """The node's recorder, on a thread of its own, from ``--tape`` / ``--save`` /
     ``--rerun-url`` (None without them); ``robot`` None is the world node's."""
     if args.tape and (args.save or args.rerun_url):
         raise InputError("--tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one")
+    check_recording_paths(args)
     if args.tape:
         from deploy.background import BackgroundRecorder
         from deploy.tape import RobotTape, WorldTape

@@ -285,7 +285,7 @@ class WorldNode:
 
     def _on_alive(self, sample) -> None:
         parts = sample.key.split("/")
-        if len(parts) < 2 or not parts[-2].isdigit():
+        if len(parts) < 2 or not (parts[-2].isascii() and parts[-2].isdigit()):
             return
         rid = int(parts[-2])
         if not 0 <= rid < self.n:

@@ -358,13 +358,13 @@ def test_leader_goto_steers_the_leader(tmp_path):
             dist = distance_field(reach, np.array([cell]))
             return tuple(int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))
 
-        # two goals: A, the cell farthest from the start by path, then B, the reachable cell
-        # farthest from A as the crow flies. The leader explores on its own before A reaches it
-        # (a process per command, on a loaded host a second or two), so it may happen to be near
-        # A already; once it has been to A, B is far away whatever it did before
+        # two goals: A, the cell farthest from the start by path, then B, the start. The leader
+        # explores on its own before A reaches it (a process per command, on a loaded host a
+        # second or two), so it may happen to be near A already. Once it has been to A it
+        # explores on from there, and not back to the start, which the team saw at tick 0 (a
+        # far unexplored B drew it there by itself once); so B is far off when it is given
         a = farthest_from(grid.start)
-        cells = np.argwhere(reach)
-        b = tuple(int(v) for v in cells[np.argmax(np.abs(cells - a).max(axis=1))])
+        b = tuple(int(v) for v in grid.start)
         assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) > 30
         wall_y, wall_x = (int(v) for v in np.argwhere(grid.occupied)[0])
 

@@ -10,6 +10,11 @@ from typing import Any, Literal
 
 from worldsim.errors import InputError
 
+MAX_TICKS = 1_000_000
+"""The largest tick cap (and wait) a config may ask for: 17 minutes at 1000 ticks a second."""
+MAX_SENSOR_RANGE = 500.0
+"""The largest lidar range in cells (its ray table grows with the range)."""
+
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -19,9 +24,9 @@ class SensorConfig:
     """Number of evenly spaced rays over 360 degrees."""
 
     def validate(self) -> None:
-        if not self.range > 0:
+        if not 0 < self.range <= MAX_SENSOR_RANGE:
             raise InputError(
-                f"sensor range must be > 0, got {self.range}; pass e.g. --sensor-range 10"
+                f"sensor range must be in (0, {MAX_SENSOR_RANGE}] cells, got {self.range}; pass e.g. --sensor-range 10"
             )
         if not 8 <= self.n_rays <= 100_000:
             raise InputError(f"sensor rays must be in [8, 100000], got {self.n_rays}")
@@ -42,8 +47,8 @@ class CommConfig:
     """'disk': distance only; 'los': also needs line of sight (walls block)."""
 
     def validate(self) -> None:
-        if not self.rho > 0:
-            raise InputError(f"comm range rho must be > 0, got {self.rho}; pass e.g. --rho 25")
+        if not 0 < self.rho < float("inf"):
+            raise InputError(f"comm range rho must be finite and > 0, got {self.rho}; pass e.g. --rho 25")
         if self.model not in ("disk", "los"):
             raise InputError(f"comm model must be 'disk' or 'los', got {self.model!r}")
 
@@ -64,8 +69,8 @@ class GoalConfig:
             raise InputError(f"k_max must be in [1, 4096], got {self.k_max}")
         if self.n_regular < 0 or self.n_regular > self.k_max:
             raise InputError(f"n_regular must be in [0, k_max={self.k_max}], got {self.n_regular}")
-        if self.regular_spacing < 0:
-            raise InputError(f"regular_spacing must be >= 0, got {self.regular_spacing}")
+        if not 0 <= self.regular_spacing <= 10_000:
+            raise InputError(f"regular_spacing must be in [0, 10000] cells, got {self.regular_spacing}")
         if self.min_frontier_size < 1:
             raise InputError(f"min_frontier_size must be >= 1, got {self.min_frontier_size}")
 
@@ -94,16 +99,16 @@ class EpisodeConfig:
             raise InputError(
                 f"robot count must be in [1, 64], got {self.n_robots}; pass e.g. --robots 5"
             )
-        if self.max_ticks < 1:
-            raise InputError(f"max_ticks must be >= 1, got {self.max_ticks}")
+        if not 1 <= self.max_ticks <= MAX_TICKS:
+            raise InputError(f"max_ticks must be in [1, {MAX_TICKS}], got {self.max_ticks}; pass e.g. --max-ticks 3000")
         if not 0 < self.coverage_done <= 1:
             raise InputError(f"coverage_done must be in (0, 1], got {self.coverage_done}")
         if self.pacing not in ("off", "leader", "all"):
             raise InputError(f"pacing must be 'off', 'leader' or 'all', got {self.pacing!r}")
-        if self.held_replan < 1:
-            raise InputError(f"held_replan must be >= 1, got {self.held_replan}")
-        if self.idle_wait < 1:
-            raise InputError(f"idle_wait must be >= 1, got {self.idle_wait}")
+        if not 1 <= self.held_replan <= MAX_TICKS:
+            raise InputError(f"held_replan must be in [1, {MAX_TICKS}], got {self.held_replan}")
+        if not 1 <= self.idle_wait <= MAX_TICKS:
+            raise InputError(f"idle_wait must be in [1, {MAX_TICKS}], got {self.idle_wait}")
         self.sensor.validate()
         self.comm.validate()
         self.goals.validate()

@@ -15,3 +15,55 @@ def require(cond: bool, message: str) -> None:
     """Raise :class:`InputError` with ``message`` unless ``cond`` holds."""
     if not cond:
         raise InputError(message)
+
+
+def _nearest_existing(p):
+    q = p
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    return q
+
+
+def check_writable(path, flag: str, folder: bool = False):
+    """Refuse at once, before any work, an output that cannot be written: a folder where a
+    file goes (or a file where a folder goes), a path under a file, or a place where nothing
+    can be created. It probes by creating and removing a scratch entry next to the output,
+    so an existing output is left as it is. Returns the path as a :class:`pathlib.Path`."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    p = Path(path)
+    if str(path) == "":
+        raise InputError(f"{flag}: empty path; pass a {'folder' if folder else 'file'} to write")
+    if p.exists():
+        if folder and not p.is_dir():
+            raise InputError(f"{flag} {str(p)!r} is a file; pass a folder")
+        if not folder and p.is_dir():
+            raise InputError(f"{flag} {str(p)!r} is a folder; pass a file path")
+    where = p if folder and p.is_dir() else p.parent if p.parent.exists() else _nearest_existing(p.parent)
+    if not where.is_dir():
+        raise InputError(f"{flag} {str(p)!r}: {str(where)!r} is not a folder; pass a path in a folder")
+    try:
+        if not folder and p.exists():
+            with open(p, "ab"):  # appends nothing: an existing output is kept until it is written
+                pass
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".swarm-probe-", dir=where))
+    except OSError as exc:
+        raise InputError(f"cannot write {flag} {str(p)!r} ({exc.strerror or exc}); pass a writable path") from None
+    return p
+
+
+def written(path, flag: str):
+    """A context manager that turns an OSError while writing ``path`` into an InputError."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def guard():
+        try:
+            yield
+        except OSError as exc:
+            raise InputError(f"cannot write {flag} {str(path)!r} ({exc.strerror or exc}); pass a writable path") from None
+
+    return guard()

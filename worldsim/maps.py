@@ -607,14 +607,18 @@ def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None
         return random_obstacles(100, seed, name=f"std-s{_check_seed(seed)}")
     split, sep, index = text.partition(":")
     if sep and split in SPLITS:
-        if not index.isdigit():
+        if not (index.isascii() and index.isdigit()):
             raise InputError(
                 f"map spec {text!r} needs an index, e.g. {split}:7 (0..{SET_SIZE_MAX - 1})"
             )
         return set_map(split, int(index), 100 if size is None else size)  # type: ignore[arg-type]
     suffixes = IMAGE_SUFFIXES | YAML_SUFFIXES | {".npy"}
     is_file = text == "floorplan" or Path(text).suffix.lower() in suffixes
+    if text == "":
+        raise InputError(f"empty map spec; use one of {_spec_names()}")
     if is_file or os.sep in text or Path(text).exists():
+        if text != "floorplan" and not Path(text).exists():
+            raise InputError(f"map file {text!r} not found; {_FILE_HINT}")
         if size is not None:
             raise InputError(
                 f"a size applies to generated maps, not to map file {text!r}; drop the size"

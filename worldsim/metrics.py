@@ -65,7 +65,11 @@ def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, 
     return max(0.0, (float(d.max()) - math.ceil(sensor_range)) / speed)
 
 
-def write_json(path: str | Path, payload) -> None:
+def write_json(path: str | Path, payload, flag: str = "--json") -> None:
+    """Write ``payload`` as JSON; a failure (a full disk) is an InputError naming ``flag``."""
+    from worldsim.errors import written
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(payload, indent=2) + "\n")
+    with written(p, flag):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(payload, indent=2) + "\n")

@@ -103,9 +103,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not 1 <= args.workers <= 64:
         raise InputError(f"--workers must be in [1, 64], got {args.workers}")
+    from worldsim.errors import check_writable
+
+    manifest = _abs(args.manifest)
+    if args.manifest != Path("policy/checkpoints/manifest.toml") and not manifest.is_file():
+        raise InputError(f"--manifest {str(manifest)!r} not found; check the path (relative paths start at {REPO})")
+    if not args.dry_run:  # refused now, not after hours of episodes
+        check_writable(_abs(args.out), "--out", folder=True)
+        check_writable(_abs(args.benchmarks), "--benchmarks")
     paper = load_paper()
     cfg = (paper.quick_config if args.quick else paper.full_config)(workers=args.workers)
-    manifest = _abs(args.manifest)
     plan, n, est = paper.plan_summary(cfg, manifest)
     present = [m.name for m in plan.methods if m.spec]
     missing = [m.name for m in plan.methods if not m.spec]

@@ -129,6 +129,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {args.episodes}")
+    from worldsim.maps import SET_SIZE_MAX
+
+    if args.envs in ("test", "train", "val") and args.episodes > SET_SIZE_MAX:
+        raise InputError(f"--episodes {args.episodes}: the {args.envs} set has maps 0..{SET_SIZE_MAX - 1}; "
+                         f"pass at most {SET_SIZE_MAX}")
     if args.seed < 0:
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     spec = args.policy

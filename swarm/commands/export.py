@@ -33,14 +33,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+    import os
+
+    from worldsim.errors import check_writable
+
     ckpt: Path = args.checkpoint
     out: Path = args.output if args.output is not None else ckpt.with_suffix(".onnx")
+    if not ckpt.is_file():
+        raise InputError(f"checkpoint '{ckpt}' not found; check the path")
+    if ckpt.suffix.lower() == ".onnx":
+        raise InputError(f"'{ckpt}' is an ONNX file already; swarm export takes a torch checkpoint (.pt)")
     if out.suffix.lower() != ".onnx":
         raise InputError(f"output '{out}' must end in .onnx; pass e.g. -o {ckpt.stem}.onnx")
     if out.resolve() == ckpt.resolve():
         raise InputError(f"output '{out}' would overwrite the checkpoint; pass another -o")
-    if not ckpt.is_file():
-        raise InputError(f"checkpoint '{ckpt}' not found; check the path")
+    if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
+        raise InputError(f"--tolerance {args.tolerance}: must be a finite number >= 0, e.g. 1e-4")
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: must be >= 0")
+    check_writable(out, "-o")
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -49,15 +61,21 @@ def run(args: argparse.Namespace) -> int:
         ) from None
     from policy.onnx_export import export_onnx, parity
 
-    export_onnx(ckpt, out, opset=args.opset)
-    diff = parity(ckpt, out, seed=args.seed)
+    # exported and checked beside the output; it replaces the output only once it passes
+    tmp = out.with_name(f".{out.stem}.exporting.onnx")
+    try:
+        export_onnx(ckpt, tmp, opset=args.opset)
+        diff = parity(ckpt, tmp, seed=args.seed)
+        print(f"parity: max |torch - onnxruntime| logit difference = {diff:.3g}")
+        if not diff <= args.tolerance:
+            print(
+                f"swarm export: parity check failed: {diff:.3g} > tolerance {args.tolerance:g}; "
+                f"the ONNX export does not reproduce the checkpoint, so '{out}' was not written",
+                file=sys.stderr,
+            )
+            return 1
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     print(f"exported {ckpt} -> {out} (opset {args.opset})")
-    print(f"parity: max |torch - onnxruntime| logit difference = {diff:.3g}")
-    if not diff <= args.tolerance:
-        print(
-            f"swarm export: parity check failed: {diff:.3g} > tolerance {args.tolerance:g}; "
-            "the ONNX file does not reproduce the checkpoint, do not deploy it",
-            file=sys.stderr,
-        )
-        return 1
     return 0

@@ -99,8 +99,12 @@ def build_plan(args: argparse.Namespace):
     rd = RunDir(runs_root(args.out), plan.run)
     if rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
         raise InputError(f"run folder {rd.path} already exists: pick another --run or remove it")
-    if args.save and not str(args.save).endswith(".rrd"):
-        raise InputError(f"--save {args.save!r}: the recording file must end in .rrd")
+    if args.save and args.no_record:
+        raise InputError("--save names the recording and --no-record turns recording off; give one")
+    if args.save:
+        from swarm.runargs import check_recording_paths
+
+        check_recording_paths(argparse.Namespace(save=args.save))
     from dataclasses import replace
 
     if not args.no_record:

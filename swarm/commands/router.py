@@ -72,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
 
     listen = args.listen or ["tcp/0.0.0.0:7447"]
     acl = _load_acl(args.acl) if args.acl is not None else None
+    if args.auth_dictionary is not None:
+        from deploy.security import check_dictionary
+
+        check_dictionary(args.auth_dictionary)
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: FrameType | None) -> None:

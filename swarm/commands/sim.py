@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
 
@@ -54,9 +55,16 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from swarm.deciders import resolve_decider
+    from worldsim.errors import check_writable, written
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
 
+    if args.json:
+        check_writable(args.json, "--json")
+    npz = None
+    if args.trajectory:  # numpy adds .npz to a name without it
+        npz = Path(args.trajectory if str(args.trajectory).endswith(".npz") else f"{args.trajectory}.npz")
+        check_writable(npz, "--trajectory")
     cfg = run_config_from_args(args)
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
@@ -66,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     Console().print(metrics_card(m.summary()))
     if args.json:
         write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict()})
-    if args.trajectory and res.trajectory is not None:
-        np.savez_compressed(args.trajectory, **res.trajectory.as_arrays())
+    if npz is not None and res.trajectory is not None:
+        with written(npz, "--trajectory"):
+            npz.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(npz, **res.trajectory.as_arrays())
     return 0

@@ -17,6 +17,7 @@ round writes ``policy.pt``, ``best.pt``, ``dataset.npz``, ``train_log.csv`` and
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from worldsim.errors import InputError
@@ -54,8 +55,11 @@ QUICK: dict[str, Any] = {
 
 
 def _robots(text: str) -> tuple[int, ...]:
+    parts = [v.strip() for v in text.split(",")]
     try:
-        out = tuple(int(v) for v in text.split(",") if v.strip())
+        if not all(v.isascii() and v.isdigit() for v in parts):
+            raise ValueError
+        out = tuple(int(v) for v in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated team sizes such as 3,4,5, got {text!r}"
@@ -162,6 +166,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _add_mcts(sub)
 
 
+def _best(out: Path) -> str:
+    best = out / "best.pt"
+    return f"best: {best}" if best.is_file() else "no best.pt: no round was evaluated (--eval-episodes 0)"
+
+
 def _pick(args: argparse.Namespace, key: str, attr: str | None = None) -> Any:
     v = getattr(args, attr or key)
     return v if v is not None else (QUICK if args.quick else FULL)[key]
@@ -220,7 +229,7 @@ def _run_imitate(args: argparse.Namespace) -> int:
     last = res.history[-1] if res.history else {}
     print(
         f"trained {res.rounds} round(s){' (converged)' if res.converged else ''}: "
-        f"{res.checkpoint} (best: {res.out / 'best.pt'}), log {res.out / 'train_log.csv'}"
+        f"{res.checkpoint} ({_best(res.out)}), log {res.out / 'train_log.csv'}"
     )
     if last:
         print(f"last eval return {last.get('eval_return')}, agreement {last.get('agreement')}")
@@ -474,7 +483,7 @@ def _run_mcts(args: argparse.Namespace) -> int:
     last = res.history[-1] if res.history else {}
     print(
         f"trained {res.iterations} MCTS iteration(s): {res.checkpoint} "
-        f"(best: {res.out / 'best.pt'}), log {res.out / 'train_log.csv'}"
+        f"({_best(res.out)}), log {res.out / 'train_log.csv'}"
     )
     if last:
         print(f"last eval return {last.get('eval_return')}, loss {last.get('loss')}")

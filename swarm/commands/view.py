@@ -108,12 +108,38 @@ def run(args: argparse.Namespace) -> int:
     path = resolve_recording(args.file)
     check_file(path)
     web = args.web or not has_display()
+    if web:
+        check_bind(args.bind, args.port, args.grpc_port)
     cmd = viewer_command(rerun_cli(), path, web, args.port, args.grpc_port, args.bind)
     if web:
         host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
         print(f"serving {path} in the web viewer: open {web_url(args.port, args.grpc_port, host)} (Ctrl-C to stop)",
               flush=True)
     return run_viewer(cmd)
+
+
+def check_bind(bind: str, port: int, grpc_port: int) -> None:
+    """The web viewer's address and ports, checked before it starts: an IP address of this
+    machine, two different ports, both free (the viewer's own errors are several lines)."""
+    import errno
+    import ipaddress
+    import socket
+
+    try:
+        ip = ipaddress.ip_address(bind)
+    except ValueError:
+        raise InputError(f"--bind {bind!r} is not an IP address; pass e.g. --bind 127.0.0.1 or 0.0.0.0") from None
+    if port == grpc_port:
+        raise InputError(f"--port and --grpc-port are both {port}; pass two different ports")
+    for flag, p in (("--port", port), ("--grpc-port", grpc_port)):
+        with socket.socket(socket.AF_INET6 if ip.version == 6 else socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((bind, p))
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    raise InputError(f"{flag} {p} is in use on {bind}; pass another {flag}") from None
+                raise InputError(f"cannot listen on {bind}:{p} ({exc.strerror}); pass an address of this machine "
+                                 "with --bind, e.g. 127.0.0.1") from None
 
 
 def run_viewer(cmd: list[str]) -> int:

@@ -49,7 +49,6 @@ def setup_logging(level: str) -> None:
 def _auth_options(args: argparse.Namespace) -> dict:
     """WorldOptions fields for --auth-dictionary / --acl (as the router) or --credentials
     (a client of an external router, which holds the dictionary and the ACL)."""
-    from pathlib import Path
 
     from deploy.security import WORLD_USER, load_acl, load_credentials
 
@@ -69,9 +68,9 @@ def _auth_options(args: argparse.Namespace) -> dict:
                          "--auth-dictionary and --acl")
     out: dict = {}
     if args.auth_dictionary:
-        if not Path(args.auth_dictionary).is_file():
-            raise InputError(f"--auth-dictionary {args.auth_dictionary}: no such file")
-        out["auth_dictionary"] = str(args.auth_dictionary)
+        from deploy.security import check_dictionary
+
+        out["auth_dictionary"] = check_dictionary(args.auth_dictionary)
     if args.acl:
         if not args.auth_dictionary:
             raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames")
@@ -109,9 +108,12 @@ def run(args: argparse.Namespace) -> int:
     from swarm.commands.sim import metrics_card
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
+    from worldsim.errors import check_writable
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
+    if args.json:
+        check_writable(args.json, "--json")
     cfg = runtime_from_args(args, run_config_from_args(args))
     rt = cfg.runtime
     grid = load_grid(cfg, args.size)

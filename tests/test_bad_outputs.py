@@ -1,0 +1,263 @@
+"""Bad input found by an audit of every command: output paths that cannot be written are
+refused before any work (and an existing output is never lost), numbers without an upper
+bound, non-ASCII digits, and files that would leave a node nobody can use. Each is one line
+on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from swarm.cli import main as cli_main
+from worldsim.config import EpisodeConfig, GoalConfig, SensorConfig
+from worldsim.errors import InputError, check_writable, written
+
+pytestmark = pytest.mark.timeout(120)
+
+SMALL = ["--robots", "2", "--map", "random", "--size", "24", "--decider", "greedy-conn"]
+
+
+def _one_line_error(capsys, code: int, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, (n, err)
+    return err
+
+
+# --- check_writable -----------------------------------------------------------------
+
+
+def test_check_writable_refuses_what_cannot_be_written_and_leaves_nothing(tmp_path: Path) -> None:
+    f = tmp_path / "f.txt"
+    f.write_text("keep me")
+    cases = {
+        str(tmp_path): "is a folder",
+        str(f / "under.json"): "is not a folder",
+        "/proc/swarm-test/x.json": "cannot write",
+        "": "empty path",
+    }
+    for path, why in cases.items():
+        with pytest.raises(InputError, match=why):
+            check_writable(path, "--json")
+    with pytest.raises(InputError, match="is a file"):
+        check_writable(f, "--out", folder=True)
+    assert check_writable(f, "--json") == f and f.read_text() == "keep me"  # probed, not truncated
+    deep = tmp_path / "a" / "b" / "c.json"
+    assert check_writable(deep, "--json") == deep
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]  # no probe and no folder left behind
+
+
+def test_written_turns_a_failed_write_into_one_line() -> None:
+    match = r"cannot write --json '/dev/full' \(No space left on device\)"
+    with pytest.raises(InputError, match=match), written("/dev/full", "--json"), open("/dev/full", "w") as fh:
+        fh.write("x" * 100_000)
+
+
+# --- commands: outputs checked before the work ---------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "needle"),
+    [
+        ("--json", "/proc/swarm-test.json", "cannot write --json"),
+        ("--json", "{tmp}", "is a folder"),
+        ("--trajectory", "/proc/swarm-test", "cannot write --trajectory '/proc/swarm-test.npz'"),
+    ],
+)
+def test_sim_refuses_an_output_it_cannot_write_before_it_runs(tmp_path, capsys, monkeypatch, flag, value, needle):
+    import worldsim.runner
+
+    ran = []
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: ran.append(1))
+    code = cli_main(["sim", *SMALL, flag, value.format(tmp=tmp_path)])
+    _one_line_error(capsys, code, needle)
+    assert not ran  # refused before the episode
+
+
+def test_a_full_disk_at_the_end_is_one_line_too(capsys) -> None:
+    code = cli_main(["sim", *SMALL, "--json", "/dev/full"])
+    _one_line_error(capsys, code, "No space left on device")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--save", "/proc/x.rrd"],
+        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--save", "out"],
+        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--tape", "/proc/x"],
+        ["world", "--robots", "2", "--run", "r", "--tape", "/proc/x"],
+        ["world", "--robots", "2", "--run", "r", "--json", "/proc/x.json"],
+        ["launch", "--robots", "2", "--save", "/proc/x.rrd"],
+        ["launch", "--robots", "2", "--no-record", "--save", "x.rrd"],
+    ],
+)
+def test_nodes_refuse_recording_and_result_paths_before_they_start(tmp_path, capsys, monkeypatch, argv) -> None:
+    monkeypatch.chdir(tmp_path)
+    _one_line_error(capsys, cli_main(argv))
+    assert list(tmp_path.iterdir()) == []  # nothing made: no run folder, no part
+
+
+def test_bench_paper_checks_its_outputs_and_an_explicit_manifest_first(tmp_path, capsys) -> None:
+    _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--out", "/proc/x"]), "--out")
+    _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--benchmarks", str(tmp_path)]), "is a folder")
+    _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--manifest", str(tmp_path / "no.toml")]),
+                    "not found")
+
+
+# --- export never loses the file it would replace ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    import torch
+
+    from policy.checkpoint import default_feature_spec, save_checkpoint
+    from policy.network import FollowerNet, NetConfig
+
+    cfg = NetConfig(hidden=8, heads=2, tf_layers=1)
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny.pt", FollowerNet(cfg).eval(), cfg,
+                           default_feature_spec(), {})
+
+
+@pytest.mark.parametrize(
+    ("extra", "code", "needle"),
+    [
+        (["--seed", "-1"], 2, "--seed -1"),
+        (["--tolerance", "-1"], 2, "--tolerance"),
+        (["--tolerance", "nan"], 2, "--tolerance"),
+        (["--tolerance", "0"], 1, "was not written"),  # a real parity failure: torch and ORT differ a little
+    ],
+)
+def test_export_keeps_the_existing_output_when_it_fails(ckpt, tmp_path, capsys, extra, code, needle) -> None:
+    out = tmp_path / "p.onnx"
+    out.write_bytes(b"the old model")
+    got = cli_main(["export", str(ckpt), "-o", str(out), *extra])
+    err = capsys.readouterr().err
+    assert got == code and needle in err, err
+    assert out.read_bytes() == b"the old model"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.onnx"]  # no half-made export left beside it
+
+
+def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, capsys) -> None:
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"x")
+    _one_line_error(capsys, cli_main(["export", str(onnx)]), "takes a torch checkpoint")
+    _one_line_error(capsys, cli_main(["export", str(ckpt), "-o", "/proc/x.onnx"]), "cannot write -o")
+
+
+# --- numbers with upper bounds ------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        EpisodeConfig(sensor=SensorConfig(range=float("inf"))),
+        EpisodeConfig(sensor=SensorConfig(range=1e5)),
+        EpisodeConfig(max_ticks=2**63 - 1),
+        EpisodeConfig(idle_wait=2**63 - 1),
+        EpisodeConfig(held_replan=10**7),
+        EpisodeConfig(goals=GoalConfig(regular_spacing=1e308)),
+        EpisodeConfig(goals=GoalConfig(regular_spacing=float("nan"))),
+        dataclasses.replace(EpisodeConfig(), comm=dataclasses.replace(EpisodeConfig().comm, rho=float("inf"))),
+    ],
+)
+def test_episode_settings_without_a_sane_bound_are_refused(cfg) -> None:
+    with pytest.raises(InputError):
+        cfg.validate()
+
+
+def test_the_bounds_leave_real_settings_alone() -> None:
+    EpisodeConfig(max_ticks=1_000_000, sensor=SensorConfig(range=500.0), idle_wait=3).validate()
+
+
+def test_a_checkpoint_that_asks_for_a_huge_network_is_refused() -> None:
+    from policy.network import NetConfig
+
+    for bad in (NetConfig(hidden=10**9), NetConfig(gin_layers=10**4), NetConfig(hidden=1024, gin_layers=8, heads=4)):
+        with pytest.raises(InputError, match="net config"):
+            bad.validate()
+    NetConfig(hidden=1024, gin_layers=4, heads=4).validate()  # 4096 wide: still allowed
+
+
+def test_training_numbers_are_bounded(capsys) -> None:
+    for argv, needle in ((["--lr", "inf"], "--lr"), (["--lr", "1e300"], "--lr"), (["--tolerance", "nan"], "--tolerance"),
+                         (["--hidden", "100000"], "hidden")):
+        _one_line_error(capsys, cli_main(["train", "imitate", "--out", "/nonexistent-never-made", *argv]), needle)
+    with pytest.raises(SystemExit) as exc:  # argparse's own error for a malformed list
+        cli_main(["train", "imitate", "--robots", "3,,4"])
+    _one_line_error(capsys, exc.value.code, "team sizes")
+    assert not Path("/nonexistent-never-made").exists()
+
+
+def test_mcts_workers_are_bounded(capsys) -> None:
+    code = cli_main(["train", "mcts", "--init", "policy/checkpoints/imitation.pt", "--workers", "10000",
+                     "--out", "/nonexistent-never-made"])
+    _one_line_error(capsys, code, "--workers")
+
+
+# --- digits that are not ASCII ------------------------------------------------------
+
+
+def test_non_ascii_digits_are_not_robot_ids_or_map_indices(tmp_path, capsys) -> None:
+    for spec in ("²=expert", "٣=expert"):
+        _one_line_error(capsys, cli_main(["sim", *SMALL, "--policy", spec]), "ROBOT=FILE")
+    for rid in ("²", "٣"):
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(f'[robots."{rid}"]\npolicy = "greedy-conn"\n')
+        _one_line_error(capsys, cli_main(["sim", *SMALL, "--config", str(cfg)]), "robot ids are integers")
+    _one_line_error(capsys, cli_main(["sim", "--robots", "2", "--map", "train:²"]), "needs an index")
+
+
+# --- files that would make a node nobody can use -------------------------------------
+
+
+def test_an_empty_or_malformed_login_dictionary_is_refused(tmp_path) -> None:
+    from deploy.security import check_dictionary
+
+    empty, bad, good = tmp_path / "e", tmp_path / "b", tmp_path / "g"
+    empty.write_text("\n\n")
+    bad.write_text("alice:pw\nbob\n")
+    good.write_text("alice:pw\n\nbob:p:w\n")
+    with pytest.raises(InputError, match="is empty"):
+        check_dictionary(empty)
+    with pytest.raises(InputError, match="line 2"):
+        check_dictionary(bad)
+    with pytest.raises(InputError, match="no such file"):
+        check_dictionary(tmp_path / "none")
+    assert check_dictionary(good) == str(good)
+
+
+def test_a_corrupt_latest_run_record_is_named(tmp_path) -> None:
+    from deploy.runs import NoLiveRun, resolve_target
+
+    (tmp_path / "latest.json").write_text("garbage")  # tmp_path is the runs root
+    with pytest.raises(NoLiveRun, match="not a run record"):
+        resolve_target(None, None, tmp_path)
+    (tmp_path / "latest.json").write_text(json.dumps({"run": "r"}))  # JSON, but not a record
+    with pytest.raises(NoLiveRun, match="not a run record"):
+        resolve_target(None, None, tmp_path)
+
+
+def test_the_web_viewer_address_is_checked_before_it_starts() -> None:
+    import socket
+
+    from swarm.commands.view import check_bind
+
+    for bind, needle in (("999.1.1.1", "not an IP address"), ("", "not an IP address"), ("localhost", "not an IP"),
+                         ("8.8.8.8", "cannot listen")):
+        with pytest.raises(InputError, match=needle):
+            check_bind(bind, 0, 1)
+    with pytest.raises(InputError, match="two different ports"):
+        check_bind("127.0.0.1", 9999, 9999)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        with pytest.raises(InputError, match="in use"):
+            check_bind("127.0.0.1", busy, 0)
