@@ -1061,7 +1061,9 @@ def git_commit(root: Path = REPO) -> str:
             check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=normal"],
+            # what the benchmarks write (reports/, BENCHMARKS.md) is not the code that ran
+            ["git", "status", "--porcelain", "--untracked-files=normal", "--", ".", ":(exclude)reports",
+             ":(exclude)BENCHMARKS.md"],
             cwd=root,
             capture_output=True,
             text=True,
