@@ -9,9 +9,9 @@ launcher replays each tape through a real ``RobotRecorder``
 recording comes out the same (a test compares the two entity by entity). This module does
 not import Rerun.
 
-The world node does the same when no live viewer watches (:class:`WorldTape`): its Rerun
-logging cost a lockstep episode about 38% of its wall time, the tape about what the robots'
-tapes cost.
+The world node does the same when no live viewer watches (:class:`WorldTape`), so that no
+node loads Rerun during a run (``python bench/bench_runtime.py --recording`` measures what
+the tapes cost an episode; ``bench/bench_memory.py`` what Rerun costs a process).
 
 Records, after :data:`MAGIC`: a header ``{"run", "kind", "every", ...}``. A robot's tape
 (``kind`` "robot", with ``"robot"``) has ``{"k": "o"}`` per observation (the pose; the
