@@ -131,10 +131,16 @@ def ckpt(tmp_path_factory) -> Path:
         (["--seed", "-1"], 2, "--seed -1"),
         (["--tolerance", "-1"], 2, "--tolerance"),
         (["--tolerance", "nan"], 2, "--tolerance"),
-        (["--tolerance", "0"], 1, "was not written"),  # a real parity failure: torch and ORT differ a little
+        (["--parity-fails"], 1, "was not written"),  # the export runs; its parity check fails
     ],
 )
-def test_export_keeps_the_existing_output_when_it_fails(ckpt, tmp_path, capsys, extra, code, needle) -> None:
+def test_export_keeps_the_existing_output_when_it_fails(ckpt, tmp_path, capsys, monkeypatch, extra, code,
+                                                         needle) -> None:
+    if extra == ["--parity-fails"]:
+        import policy.onnx_export
+
+        monkeypatch.setattr(policy.onnx_export, "parity", lambda *a, **k: 1.0)
+        extra = []
     out = tmp_path / "p.onnx"
     out.write_bytes(b"the old model")
     got = cli_main(["export", str(ckpt), "-o", str(out), *extra])
