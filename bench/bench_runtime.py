@@ -413,6 +413,7 @@ def replay_and_merge(tmp: Path, seed: int) -> float:
 
 def recording_ratio(a) -> None:
     rows = []
+    commit = _commit()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for seed in range(a.seeds):
@@ -433,6 +434,7 @@ def recording_ratio(a) -> None:
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
                                                        "median_end_to_end_ratio": statistics.median(r["end_to_end_ratio"] for r in rows)}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
+          f"> commit {_commit_after(commit)} · {_machine()}", "",
           f"Followers: {a.policy}.", "",
           "| seed | recording off s | recording on s | ratio | replay + merge after the run s | end to end ratio | robot RSS max off / on MB |",
           "|---:|---:|---:|---:|---:|---:|---:|"]
