@@ -76,7 +76,7 @@ def main() -> None:
            f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
     ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
     md += ["", "Target: the episode completes and the comm ratio is >= 99 % with the shield: "
-           f"{'met' if ok else 'NOT MET'} in {'every' if ok else 'not every'} seed."]
+           ("met in every seed." if ok else "NOT MET in some seed (see the table).")]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -120,10 +120,10 @@ def main() -> None:
         f"| `std` episode ticks/s | {e['ticks_per_s_median']:.0f} |",
         f"| `std` episode ticks | {e['ticks_median']:.0f} |",
         "",
-        f"Target: a `std` episode in <= 2 s on one core: {'met' if e['wall_s_max'] <= 2.0 else 'NOT MET'} "
-        f"(the slowest of {e['episodes']} seeds took {e['wall_s_max']:.3f} s)"
-        + ("." if res["affinity"] is not None and len(res["affinity"]) == 1 else
-           "; this run was not pinned to one core (`taskset -c 0`), so it does not judge the target."),
+        "Target: a `std` episode in <= 2 s on one core: "
+        + (f"{'met' if e['wall_s_max'] <= 2.0 else 'NOT MET'} (the slowest of {e['episodes']} seeds took "
+           f"{e['wall_s_max']:.3f} s)." if res["affinity"] is not None and len(res["affinity"]) == 1 else
+           "not judged: this run was not pinned to one core (run it with `taskset -c 0`)."),
     ]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

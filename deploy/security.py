@@ -330,6 +330,8 @@ def check_dictionary(path: str | os.PathLike[str], flag: str = "--auth-dictionar
         user, sep, password = ln.partition(":")
         if not sep or not user.strip() or not password:
             raise InputError(f"{flag} {p} line {k}: expected user:password")
+        if user != user.strip():
+            raise InputError(f"{flag} {p} line {k}: the user name has spaces around it; remove them")
     return str(p)
 
 

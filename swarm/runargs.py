@@ -143,7 +143,7 @@ def check_recording_paths(args: argparse.Namespace) -> None:
     if getattr(args, "save", None):
         if not str(args.save).endswith(".rrd"):
             raise InputError(f"--save {args.save!r}: the recording file must end in .rrd")
-        check_writable(args.save, "--save")
+        check_writable(args.save, "--save", beside=True)  # merges are written beside it and moved in
     if getattr(args, "tape", None):
         check_writable(args.tape, "--tape")
 

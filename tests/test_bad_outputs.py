@@ -52,6 +52,50 @@ def test_check_writable_refuses_what_cannot_be_written_and_leaves_nothing(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]  # no probe and no folder left behind
 
 
+def test_a_pipe_is_not_opened_by_the_probe(tmp_path: Path) -> None:
+    import os
+    import threading
+
+    fifo = tmp_path / "ff"
+    os.mkfifo(fifo)
+    got = []
+
+    def read() -> None:
+        with open(fifo, "rb") as fh:
+            got.append(fh.read())
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert check_writable(fifo, "--json") == fifo  # a probe that opened it would end the reader's stream
+    reader.join(0.3)
+    assert reader.is_alive() and not got
+    with open(fifo, "wb") as fh:  # the real write reaches the reader
+        fh.write(b"{}")
+    reader.join(5)
+    assert got == [b"{}"]
+
+
+def test_beside_also_probes_the_folder_of_an_existing_output(tmp_path: Path, monkeypatch) -> None:
+    """An output renamed into place needs its folder to take a new file even when the output
+    exists and is writable (a folder that refuses new files, simulated: the tests run as root)."""
+    import tempfile
+
+    f = tmp_path / "m.onnx"
+    f.write_bytes(b"old")
+    real = tempfile.mkdtemp
+
+    def refuse(*a, dir=None, **k):
+        if Path(dir) == tmp_path:
+            raise PermissionError(13, "Permission denied")
+        return real(*a, dir=dir, **k)
+
+    monkeypatch.setattr(tempfile, "mkdtemp", refuse)
+    assert check_writable(f, "-o") == f  # written in place: the file is enough
+    with pytest.raises(InputError, match=r"cannot write -o .*Permission denied"):
+        check_writable(f, "-o", beside=True)
+    assert f.read_bytes() == b"old"
+
+
 def test_written_turns_a_failed_write_into_one_line() -> None:
     match = r"cannot write --json '/dev/full' \(No space left on device\)"
     with pytest.raises(InputError, match=match), written("/dev/full", "--json"), open("/dev/full", "w") as fh:
@@ -195,6 +239,9 @@ def test_training_numbers_are_bounded(capsys) -> None:
     for argv, needle in ((["--lr", "inf"], "--lr"), (["--lr", "1e300"], "--lr"), (["--tolerance", "nan"], "--tolerance"),
                          (["--hidden", "100000"], "hidden")):
         _one_line_error(capsys, cli_main(["train", "imitate", "--out", "/nonexistent-never-made", *argv]), needle)
+    from swarm.commands.train import _robots
+
+    assert _robots("3,4,") == (3, 4)  # a trailing comma is fine
     with pytest.raises(SystemExit) as exc:  # argparse's own error for a malformed list
         cli_main(["train", "imitate", "--robots", "3,,4"])
     _one_line_error(capsys, exc.value.code, "team sizes")
@@ -230,6 +277,10 @@ def test_an_empty_or_malformed_login_dictionary_is_refused(tmp_path) -> None:
     empty.write_text("\n\n")
     bad.write_text("alice:pw\nbob\n")
     good.write_text("alice:pw\n\nbob:p:w\n")
+    spaced = tmp_path / "s"
+    spaced.write_text(" alice :pw\n")
+    with pytest.raises(InputError, match="spaces around it"):
+        check_dictionary(spaced)
     with pytest.raises(InputError, match="is empty"):
         check_dictionary(empty)
     with pytest.raises(InputError, match="line 2"):

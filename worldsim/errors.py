@@ -24,11 +24,14 @@ def _nearest_existing(p):
     return q
 
 
-def check_writable(path, flag: str, folder: bool = False):
+def check_writable(path, flag: str, folder: bool = False, beside: bool = False):
     """Refuse at once, before any work, an output that cannot be written: a folder where a
     file goes (or a file where a folder goes), a path under a file, or a place where nothing
     can be created. It probes by creating and removing a scratch entry next to the output,
-    so an existing output is left as it is. Returns the path as a :class:`pathlib.Path`."""
+    so an existing output is left as it is (a pipe or device is not opened at all: opening
+    and closing a FIFO would end its reader's stream). ``beside``: the output is written to a
+    scratch file next to it and renamed over it, so its folder must take new files even
+    when the output exists. Returns the path as a :class:`pathlib.Path`."""
     import os
     import tempfile
     from pathlib import Path
@@ -46,8 +49,11 @@ def check_writable(path, flag: str, folder: bool = False):
         raise InputError(f"{flag} {str(p)!r}: {str(where)!r} is not a folder; pass a path in a folder")
     try:
         if not folder and p.exists():
-            with open(p, "ab"):  # appends nothing: an existing output is kept until it is written
-                pass
+            if p.is_file():
+                with open(p, "ab"):  # appends nothing: an existing output is kept until it is written
+                    pass
+            if beside:
+                os.rmdir(tempfile.mkdtemp(prefix=".swarm-probe-", dir=p.parent))
         else:
             os.rmdir(tempfile.mkdtemp(prefix=".swarm-probe-", dir=where))
     except OSError as exc:

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     import math
     import os
 
-    from worldsim.errors import check_writable
+    from worldsim.errors import check_writable, written
 
     ckpt: Path = args.checkpoint
     out: Path = args.output if args.output is not None else ckpt.with_suffix(".onnx")
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--tolerance {args.tolerance}: must be a finite number >= 0, e.g. 1e-4")
     if args.seed < 0:
         raise InputError(f"--seed {args.seed}: must be >= 0")
-    check_writable(out, "-o")
+    check_writable(out, "-o", beside=True)
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -64,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     # exported and checked beside the output; it replaces the output only once it passes
     tmp = out.with_name(f".{out.stem}.exporting.onnx")
     try:
-        export_onnx(ckpt, tmp, opset=args.opset)
+        with written(out, "-o"):
+            export_onnx(ckpt, tmp, opset=args.opset)
         diff = parity(ckpt, tmp, seed=args.seed)
         print(f"parity: max |torch - onnxruntime| logit difference = {diff:.3g}")
         if not diff <= args.tolerance:
@@ -74,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 1
-        os.replace(tmp, out)
+        with written(out, "-o"):
+            os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     print(f"exported {ckpt} -> {out} (opset {args.opset})")

@@ -56,6 +56,8 @@ QUICK: dict[str, Any] = {
 
 def _robots(text: str) -> tuple[int, ...]:
     parts = [v.strip() for v in text.split(",")]
+    if len(parts) > 1 and parts[-1] == "":  # a trailing comma, as in 3,4,
+        parts.pop()
     try:
         if not all(v.isascii() and v.isdigit() for v in parts):
             raise ValueError

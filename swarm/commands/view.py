@@ -133,6 +133,7 @@ def check_bind(bind: str, port: int, grpc_port: int) -> None:
         raise InputError(f"--port and --grpc-port are both {port}; pass two different ports")
     for flag, p in (("--port", port), ("--grpc-port", grpc_port)):
         with socket.socket(socket.AF_INET6 if ip.version == 6 else socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the viewer: TIME_WAIT is free
             try:
                 s.bind((bind, p))
             except OSError as exc:
