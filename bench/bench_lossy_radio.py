@@ -16,6 +16,9 @@ from pathlib import Path
 
 from swarm.transport import free_port
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import git_commit, header_line
+
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
     """One realtime episode; ``keep``: write the processes' logs and the world's JSON there."""
@@ -60,6 +63,7 @@ def main() -> None:
     ap.add_argument("--out", default="reports/bench_lossy_radio")
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
+    commit = git_commit()
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for seed in range(a.seeds):
@@ -70,7 +74,7 @@ def main() -> None:
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
                                                    "rows": rows}, indent=2) + "\n")
     md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
-          f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "",
+          f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header_line(commit), "",
           "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
     md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
            f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]

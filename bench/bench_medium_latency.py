@@ -245,7 +245,9 @@ async def _run_setup(setup: str, n: int, interval_ms: float, pad: int, cc: str) 
 
 def _markdown(report: dict) -> str:
     lines = [
-        "# Radio medium forwarding latency",
+        f"# Radio medium forwarding latency ({report.get('date', '')})",
+        "",
+        report.get("header", ""),
         "",
         f"robot 0 tx → medium → robot 1 rx, Zenoh {report['zenoh']} on loopback, "
         f"{report['n']} datagrams ({report['body_bytes']} B body) every "
@@ -303,6 +305,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "sender":
         _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])
         return 0
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import git_commit, header_line
+
+    commit = git_commit()
     load_before = os.getloadavg()[0]
     rows = []
     for cc in args.congestion:
@@ -324,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         "warmup_dropped": WARMUP,
         "loadavg_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "rows": rows,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "header": header_line(commit),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_medium_latency.json").write_text(json.dumps(report, indent=2) + "\n")

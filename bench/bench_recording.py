@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +33,9 @@ from worldsim.comm import adjacency, hops
 from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map
 from worldsim.runner import run_episode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import git_commit, header_line
 
 
 def episode(record_dir: Path | None, every: int) -> dict:
@@ -111,6 +115,7 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
     ap.add_argument("--out", default="reports/bench_recording")
     args = ap.parse_args()
+    commit = git_commit()
     episode(None, args.every)  # warm up the compiled kernels
     runs: dict[str, list[dict]] = {"off": [], "on": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -144,7 +149,9 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     md = [
-        "# Rerun recording overhead (in-process `std` episode, greedy-conn)",
+        f"# Rerun recording overhead (in-process `std` episode, greedy-conn; {time.strftime('%Y-%m-%d %H:%M:%S')})",
+        "",
+        header_line(commit),
         "",
         f"{result['episode']['n_robots']} robots, {result['episode']['ticks']} ticks, "
         f"{result['episode']['decisions']} decisions; recording on = 1 world recorder + "

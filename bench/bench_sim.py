@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +27,9 @@ from worldsim.grid import FREE, distance_field
 from worldsim.maps import make_map
 from worldsim.runner import run_episode
 from worldsim.sensing import ray_table, scan_into
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import git_commit, header_line
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -96,6 +100,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=300)
     ap.add_argument("--out", default="reports/bench_sim")
     a = ap.parse_args()
+    commit = git_commit()
     res = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": f"{platform.machine()} {platform.processor() or ''} cores={os.cpu_count()}",
@@ -109,6 +114,8 @@ def main() -> None:
     m, e = res["micro"], res["std_episode_greedy_conn"]
     md = [
         f"# World-simulator benchmark ({res['date']}, {res['machine']}, cpus {res['affinity']})",
+        "",
+        header_line(commit),
         "",
         "| measure | median |",
         "|---|---:|",

@@ -1074,6 +1074,14 @@ def git_commit(root: Path = REPO) -> str:
     return sha + (" (with uncommitted changes)" if dirty else "") if sha else "unknown"
 
 
+def header_line(start: str) -> str:
+    """``> commit X · machine`` for a report whose run started at commit ``start`` (what
+    :func:`git_commit` said then); it says so if HEAD moved during the run."""
+    end = git_commit().split(" ")[0]
+    commit = start if end == start.split(" ")[0] else f"{start}; HEAD moved to {end} during the run"
+    return f"> commit {commit} · {machine(1).rsplit(',', 1)[0]}"
+
+
 def machine(workers: int) -> str:
     model = ""
     try:
