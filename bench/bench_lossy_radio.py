@@ -53,6 +53,18 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
             "exit_codes": [world.returncode] + [r.returncode for r in robots]}
 
 
+def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
+    """The report's lines: the table of seeds and the target's verdict."""
+    md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
+          f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header, "",
+          "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
+           f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
+    ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
+    verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
+    return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2)
@@ -73,14 +85,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
                                                    "rows": rows}, indent=2) + "\n")
-    md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
-          f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header_line(commit), "",
-          "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
-    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
-           f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
-    ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
-    md += ["", "Target: the episode completes and the comm ratio is >= 99 % with the shield: "
-           ("met in every seed." if ok else "NOT MET in some seed (see the table).")]
+    md = render(rows, a, header_line(commit))
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

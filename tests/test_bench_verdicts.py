@@ -1,0 +1,37 @@
+"""The benchmark scripts judge their targets from the measured values, in the right direction,
+and their report code runs (a report is written only after minutes of measuring)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import bench_lossy_radio
+import bench_runtime
+
+
+def _row(seed: int, done: str = "explored", comm: float = 1.0) -> dict:
+    return {"seed": seed, "ticks": 500, "done_reason": done, "comm_ratio": comm, "coverage": 0.991,
+            "medium": {"dropped_loss": 10, "delivered": 90}}
+
+
+def test_lossy_radio_verdict() -> None:
+    a = argparse.Namespace(loss=0.2, latency_ms=50.0, rate=20.0, robots=5)
+    assert bench_lossy_radio.render([_row(0), _row(1, comm=0.99)], a, "> h")[-1].endswith("met in every seed.")
+    for bad in (_row(1, comm=0.989), _row(1, done="tick cap")):
+        assert "NOT MET" in bench_lossy_radio.render([_row(0), bad], a, "> h")[-1]
+
+
+def test_runtime_targets() -> None:
+    def summary(ratio: float, rss: float, ready: float) -> dict:
+        return {5: {"ratio_episode": ratio, "rss_mb_max": rss, "ready_s_max": ready}}
+
+    got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.5, 150, 1.5), "x.onnx")}
+    assert set(got.values()) == {"met"}  # the bounds are inclusive
+    got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.51, 151, 1.51), "x.onnx")}
+    assert set(got.values()) == {"NOT MET"}
+    rss = [t for t in bench_runtime.targets(summary(1.0, 80, 1.0), "greedy-conn") if "RSS" in t["target"]]
+    assert rss[0]["result"] == "met (not an ONNX policy)"
