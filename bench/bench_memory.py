@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_runtime as rt
-from paper import git_commit, machine, rewrite_section
+from paper import commit_after, git_commit, host, rewrite_section
 
 from swarm.deciders import default_decider_spec
 
@@ -83,7 +83,7 @@ def main() -> None:
     med = {arm: {k: statistics.median(r[k] for r in rs) for k in ("leader_mb", "followers_mb", "episode_s")}
            for arm, rs in runs.items()}
     pmed = {k: statistics.median(v) for k, v in procs.items()}
-    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": rt._commit_after(commit), "machine": machine(1).rsplit(",", 1)[0],
+    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_after(commit), "machine": host(),
            "followers": spec, "seeds": a.seeds, "robots": runs, "robots_median": med, "processes": procs,
            "processes_median": pmed}
     out = Path(a.out)

@@ -29,6 +29,9 @@ from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import commit_after, git_commit, header_line, host, rewrite_section
+
 
 def in_process(seed: int, n: int, spec: str) -> dict:
     """One in-process episode; ``decide_s``: its time in the decision code (``runner.decide``,
@@ -233,26 +236,6 @@ def compile_sources() -> None:
         compileall.compile_dir(str(root / pkg), quiet=1)
 
 
-def _commit() -> str:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import git_commit
-
-    return git_commit()
-
-
-def _commit_after(start: str) -> str:
-    """``start``, and what HEAD is now if it moved during the run."""
-    end = _commit().split(" ")[0]
-    return start if end == start.split(" ")[0] else f"{start}; HEAD moved to {end} during the run"
-
-
-def _machine() -> str:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import machine
-
-    return machine(1).rsplit(",", 1)[0]  # no worker pool here
-
-
 def targets(summary: dict, policy: str) -> list[dict]:
     """The issue's targets, each judged on the measured medians (maxima for time to ready)."""
     onnx = policy.endswith(".onnx")
@@ -285,7 +268,7 @@ def main() -> None:
     if a.recording:
         return recording_ratio(a)
     rows = []
-    commit = _commit()
+    commit = git_commit()
     compile_sources()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
@@ -330,7 +313,7 @@ def main() -> None:
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
-           "commit": _commit_after(commit), "machine": _machine(), "rows": rows, "summary": summary}
+           "commit": commit_after(commit), "machine": host(), "rows": rows, "summary": summary}
     res["targets"] = targets(summary, a.policy)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -393,9 +376,6 @@ def main() -> None:
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
                f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_suffix('.md')}`", "", *md[4:]]
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import rewrite_section
-
     rewrite_section(Path(a.benchmarks), "\n".join(section), name=f"bench_runtime {out.name}")
     print("\n".join(md))
 
@@ -413,7 +393,7 @@ def replay_and_merge(tmp: Path, seed: int) -> float:
 
 def recording_ratio(a) -> None:
     rows = []
-    commit = _commit()
+    commit = git_commit()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for seed in range(a.seeds):
@@ -434,7 +414,7 @@ def recording_ratio(a) -> None:
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
                                                        "median_end_to_end_ratio": statistics.median(r["end_to_end_ratio"] for r in rows)}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
-          f"> commit {_commit_after(commit)} · {_machine()}", "",
+          header_line(commit), "",
           f"Followers: {a.policy}.", "",
           "| seed | recording off s | recording on s | ratio | replay + merge after the run s | end to end ratio | robot RSS max off / on MB |",
           "|---:|---:|---:|---:|---:|---:|---:|"]

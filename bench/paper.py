@@ -1074,12 +1074,21 @@ def git_commit(root: Path = REPO) -> str:
     return sha + (" (with uncommitted changes)" if dirty else "") if sha else "unknown"
 
 
+def commit_after(start: str, root: Path = REPO) -> str:
+    """``start`` (what :func:`git_commit` said when the run began), and where HEAD is now
+    if it moved during the run."""
+    end = git_commit(root).split(" ")[0]
+    return start if end == start.split(" ")[0] else f"{start}; HEAD moved to {end} during the run"
+
+
+def host() -> str:
+    """The machine, without a worker count (for benchmarks that have no pool)."""
+    return machine(1).rsplit(",", 1)[0]
+
+
 def header_line(start: str) -> str:
-    """``> commit X · machine`` for a report whose run started at commit ``start`` (what
-    :func:`git_commit` said then); it says so if HEAD moved during the run."""
-    end = git_commit().split(" ")[0]
-    commit = start if end == start.split(" ")[0] else f"{start}; HEAD moved to {end} during the run"
-    return f"> commit {commit} · {machine(1).rsplit(',', 1)[0]}"
+    """``> commit X · machine`` for a report whose run started at commit ``start``."""
+    return f"> commit {commit_after(start)} · {host()}"
 
 
 def machine(workers: int) -> str:
@@ -1199,13 +1208,10 @@ def run_paper(
     say(f"{len(jobs)} episodes (de-duplicated), {cfg.workers} worker(s)")
     commit = git_commit(root)  # the code that runs: taken before, checked after
     records = run_jobs(jobs, cfg.workers, say)
-    end = git_commit(root).split(" ")[0]
-    if end != commit.split(" ")[0]:
-        commit += f"; HEAD moved to {end} during the run"
     prov = Provenance(
         command,
         datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-        commit,
+        commit_after(commit, root),
         machine(cfg.workers),
     )
     targets = evaluate_targets(plan, records)
