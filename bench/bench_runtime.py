@@ -22,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from deploy.zygote import Zygote
 from swarm.deciders import resolve_decider
 from swarm.transport import free_port
 from worldsim import runner
@@ -165,12 +166,14 @@ def _record_args(record: bool | str, tmp: Path, name: str) -> list[str]:
 
 
 def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = False, world_first: bool = False,
-                one_core: bool = False) -> dict:
+                one_core: bool = False, zygote: bool = False) -> dict:
     """One lockstep run. ``world_first``: start the robots only once the world's router
     listens, so their time to ready is their own (imports, session, join, policy) rather
     than the world's start-up (map generation) that they wait for when all start at once.
     ``one_core``: every process pinned to the same core (Linux), to tell how much of the
-    episode is spent in parallel: none of it, if it takes as long as on all the cores."""
+    episode is spent in parallel: none of it, if it takes as long as on all the cores.
+    ``zygote``: as ``swarm launch`` starts them: a zygote (:mod:`deploy.zygote`) preloads
+    while the world starts, and the robots are forked from it once the world listens."""
     cpu = min(os.sched_getaffinity(0)) if one_core else None
     pin = (lambda: os.sched_setaffinity(0, {cpu})) if one_core else None
     port = free_port()
@@ -182,18 +185,25 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
          *_record_args(record, tmp, f"w-{seed}-{n}")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=pin)
-    if world_first:
+    zyg = Zygote() if zygote else None
+    if world_first or zygote:
         _wait_listening(port)
     robots, logs, starts = [], [], []
     for i in range(n):
-        log = open(tmp / f"r{seed}-{n}-{i}.log", "w")  # noqa: SIM115
+        argv = ["robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
+                *(["--policy", spec] if i else []),  # as swarm launch: the leader runs no policy
+                "--log-level", "INFO", *_record_args(record, tmp, f"r-{seed}-{n}-{i}")]
+        path = tmp / f"r{seed}-{n}-{i}.log"
+        log = open(path, "w")  # noqa: SIM115
         starts.append(time.time())
-        robots.append(subprocess.Popen(
-            [sys.executable, "-m", "swarm", "robot", "--id", str(i), "--run", f"b{seed}", "--connect", ep,
-             *(["--policy", spec] if i else []),  # as swarm launch: the leader runs no policy
-             "--log-level", "INFO", *_record_args(record, tmp, f"r-{seed}-{n}-{i}")],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=pin))
+        if zyg is not None:
+            robots.append(zyg.spawn(argv, path, dict(os.environ)))
+        else:
+            robots.append(subprocess.Popen([sys.executable, "-m", "swarm", *argv], stdout=log, stderr=subprocess.STDOUT,
+                                           start_new_session=True, preexec_fn=pin))
         logs.append(log)
+    if zyg is not None:
+        zyg.close()
     hwm = [0] * n
     while world.poll() is None:
         for i, r in enumerate(robots):
@@ -247,6 +257,9 @@ def targets(summary: dict, policy: str) -> list[dict]:
                     "result": ("met" if s["rss_mb_max"] <= 150 else "NOT MET") + ("" if onnx else " (not an ONNX policy)")})
         out.append({"target": "time to ready, all at once (max)", "robots": n, "measured": f"{s['ready_s_max']:.2f} s",
                     "needed": "<= 1.5 s", "result": "met" if s["ready_s_max"] <= 1.5 else "NOT MET"})
+        out.append({"target": "time to ready, as swarm launch starts them (max)", "robots": n,
+                    "measured": f"{s['ready_launch_s_max']:.2f} s", "needed": "<= 1.5 s",
+                    "result": "met" if s["ready_launch_s_max"] <= 1.5 else "NOT MET"})
     return out
 
 
@@ -279,13 +292,16 @@ def main() -> None:
                 di = distributed(seed, n, a.policy, tmp)
                 wf = distributed(seed, n, a.policy, tmp, world_first=True)
                 oc = distributed(seed, n, a.policy, tmp, one_core=True)
-                for d in (di, wf, oc):
+                lz = distributed(seed, n, a.policy, tmp, zygote=True)  # as swarm launch starts them
+                for d in (di, wf, oc, lz):
                     assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
                 rt, rt1 = round_trip(), round_trip(one_core=True)
                 chain = ip["decision_ticks"] + ip["decisions"]
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
+                             "ready_launch_s_median": lz["ready_s_median"], "ready_launch_s_max": lz["ready_s_max"],
+                             "startup_cpu_launch_s_median": lz["startup_cpu_s_median"], "rss_mb_launch": lz["rss_mb_max"],
                              "one_core_episode_s": oc["episode_s"], "one_core_cpu_s": oc["world_cpu_s"] + oc["robots_cpu_s"],
                              "one_core_decide_s": oc["robots_decide_s"],
                              "decision_ticks": ip["decision_ticks"], "chain_round_trips": chain,
@@ -308,9 +324,10 @@ def main() -> None:
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
                        "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
                        "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
-                       "own_s")}
+                       "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
+        summary[n]["ready_launch_s_max"] = max(r["ready_launch_s_max"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
            "commit": commit_after(commit), "machine": host(), "rows": rows, "summary": summary}
@@ -322,12 +339,13 @@ def main() -> None:
           f"> commit {res['commit']} · {res['machine']}", "",
           "| target | robots | measured | needed | result |", "|---|---:|---:|---:|---|",
           *(f"| {t['target']} | {t['robots']} | {t['measured']} | {t['needed']} | {t['result']} |" for t in res["targets"]), "",
-          "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready, all start at once: median / max s | ready, world up first: median / max s |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| robots | in-process s | distributed episode s | incl. start-up s | ratio (episode) | ratio (total) | robot RSS max MB | ready, all start at once: median / max s | ready, world up first: median / max s | ready, as swarm launch starts them: median / max s |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['episode_s']:.2f} | {s['total_s']:.2f} | {s['ratio_episode']:.2f} | "
                   f"{s['ratio_total']:.2f} | {s['rss_mb_max']:.0f} | {s['ready_s_median']:.2f} / {s['ready_s_max']:.2f} | "
-                  f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} |")
+                  f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} | "
+                  f"{s['ready_launch_s_median']:.2f} / {s['ready_launch_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
            "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -338,10 +356,13 @@ def main() -> None:
                   f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
     md += ["", "Start-up: CPU seconds a robot process spends from its start to ready (imports, policy, session, join;",
            "median, world up first), and that times N over this machine's cores: how long N robots starting together",
-           "must take at least, before the world's own start-up.", "",
-           "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s |", "|---:|---:|---:|---:|"]
+           "must take at least, before the world's own start-up. *Forked*: the same for a robot forked from the",
+           "zygote that `swarm launch` starts (`deploy.zygote`): its imports are done before it exists.", "",
+           "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s | forked: one robot's start-up CPU s | forked: ready max s | forked: robot RSS max MB |",
+           "|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
-        md.append(f"| {n} | {s['startup_cpu_s_median']:.2f} | {n * s['startup_cpu_s_median'] / res['cpus']:.2f} | {s['ready_s_max']:.2f} |")
+        md.append(f"| {n} | {s['startup_cpu_s_median']:.2f} | {n * s['startup_cpu_s_median'] / res['cpus']:.2f} | {s['ready_s_max']:.2f} | "
+                  f"{s['startup_cpu_launch_s_median']:.3f} | {s['ready_launch_s_max']:.2f} | {s['rss_mb_launch']:.0f} |")
     cores = f"{res['cpus']} cores"
     md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
            f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
@@ -370,7 +391,10 @@ def main() -> None:
            "as the in-process run. *The world's own work*: per seed, the episode less the two waits.",
            "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
-           "together once the world's router listens. Both on this machine's cores, N robots starting at the same time.",
+           "together once the world's router listens. Both on this machine's cores, N robots starting at the same time,",
+           "each a fresh `python -m swarm robot`. *As swarm launch starts them*: a zygote starts with the world and",
+           "imports what a robot needs; once the world listens each robot is forked from it (ready = fork request ->",
+           "token). A robot on a host of its own starts as in *world up first*, alone.",
            "Targets (the table at the top): ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])

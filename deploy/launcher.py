@@ -11,6 +11,10 @@
   first writes the run's credentials, router dictionary and ACL there
   (:func:`deploy.security.make_credentials`); the world gets ``--auth-dictionary`` and
   ``--acl``, each robot its own credentials file in ``$SWARM_CREDENTIALS``.
+* Robots that run ``swarm robot`` are forked from a zygote that has imported what a robot
+  needs while the world started (:mod:`deploy.zygote`; Linux), so N robots are ready in a
+  fraction of the time N fresh interpreters take; ``$SWARM_NO_ZYGOTE`` turns this off.
+  A forked robot is still the launcher's own child process, waited for by PID.
 * Each child runs in its own session/process group (``start_new_session=True``) with
   stdout + stderr in ``<run>/<name>.log``, so a Ctrl-C in the terminal reaches only the
   launcher, which decides how children end. A world or robot child also gets SIGTERM if the
@@ -54,6 +58,8 @@ from deploy.runs import (
     write_latest,
 )
 from deploy.security import ENV_CREDENTIALS
+from deploy.zygote import ForkedProcess, Zygote, ZygoteError
+from deploy.zygote import available as zygote_available
 from swarm.keys import validate_run
 from worldsim.errors import InputError
 
@@ -61,6 +67,8 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 EXIT_INTERRUPTED = 130
+NO_ZYGOTE_ENV = "SWARM_NO_ZYGOTE"
+"""Set to a non-empty value to start every robot as its own command rather than fork it."""
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -218,6 +226,11 @@ RobotCmd = Callable[[LaunchPlan, int, str], Sequence[str]]
 # ---------------------------------------------------------------------------------------
 
 
+def _is_swarm(argv: Sequence[str], command: str) -> bool:
+    """Whether ``argv`` runs ``python -m swarm <command>`` with this interpreter."""
+    return list(argv[:4]) == [sys.executable, "-m", "swarm", command]
+
+
 def _signal_name(num: int) -> str:
     try:
         return signal.Signals(num).name
@@ -235,7 +248,7 @@ class Child:
     robot: int | None
     argv: list[str]
     log_path: Path
-    proc: subprocess.Popen[bytes] | None = None
+    proc: subprocess.Popen[bytes] | ForkedProcess | None = None
     returncode: int | None = None
     signalled: str | None = None
     """The last signal the launcher sent ('SIGINT', 'SIGTERM', 'SIGKILL'), if any."""
@@ -364,6 +377,7 @@ class Launcher:
         self._previous_handlers: dict[int, Any] = {}
         self._result: LaunchResult | None = None
         self._failed_noted: set[str] = set()
+        self._zygote: Zygote | None = None
 
     # -- context manager and signals --------------------------------------------------------
     def __enter__(self) -> Self:
@@ -429,6 +443,17 @@ class Launcher:
         return env
 
     def _spawn(self, child: Child, extra_env: dict[str, str] | None = None) -> Child:
+        if self._zygote is not None and _is_swarm(child.argv, "robot"):
+            try:
+                child.proc = self._zygote.spawn(child.argv[3:], child.log_path, self._child_env(extra_env))
+            except ZygoteError as exc:
+                self._close_zygote()
+                if self.stop_signal is not None:
+                    return child  # stopped meanwhile: start nothing more
+                log.info("forking %s failed (%s): starting it and the rest as commands", child.name, exc)
+            else:
+                log.info("forked %s (pid %d): %s", child.name, child.proc.pid, " ".join(child.argv))
+                return child
         with open(child.log_path, "ab") as logf:
             child.proc = subprocess.Popen(
                 child.argv,
@@ -470,15 +495,37 @@ class Launcher:
                       self.run_dir.log("world"))
         self.world = self._spawn(world)
         self._write_latest()
-        self._wait_world_ready()
-        for rid in range(self.plan.n_robots):
-            if self.stop_signal is not None:
-                return
-            name = f"robot-{rid}"
-            argv = [str(a) for a in self.robot_cmd(self.plan, rid, self.connect)]
-            self.robots.append(self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name)),
-                                           robot_env(self.plan, rid)))
+        argvs = [[str(a) for a in self.robot_cmd(self.plan, rid, self.connect)] for rid in range(self.plan.n_robots)]
+        if any(_is_swarm(argv, "robot") for argv in argvs):
+            self._start_zygote()  # its imports run while the world starts
+        try:
+            self._wait_world_ready()
+            for rid, argv in enumerate(argvs):
+                if self.stop_signal is not None:
+                    return
+                name = f"robot-{rid}"
+                child = self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name)), robot_env(self.plan, rid))
+                if child.proc is not None:
+                    self.robots.append(child)
+        finally:
+            self._close_zygote()  # every robot is forked: it has nothing left to do
         self._write_latest()
+
+    def _start_zygote(self) -> None:
+        """Robots that run ``swarm robot`` are forked from a preloaded zygote
+        (:mod:`deploy.zygote`) where that works, unless ``$SWARM_NO_ZYGOTE`` is set."""
+        env = self._child_env()
+        if env.get(NO_ZYGOTE_ENV) or not zygote_available():
+            return
+        try:
+            self._zygote = Zygote(env, self.run_dir.log("zygote"), should_stop=lambda: self.stop_signal is not None)
+        except ZygoteError as exc:
+            log.info("no zygote (%s): robots start as commands", exc)
+
+    def _close_zygote(self) -> None:
+        z, self._zygote = self._zygote, None
+        if z is not None:
+            z.close()
 
     def _wait_world_ready(self) -> None:
         assert self.world is not None and self.port is not None

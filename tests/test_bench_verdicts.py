@@ -27,11 +27,12 @@ def test_lossy_radio_verdict() -> None:
 
 def test_runtime_targets() -> None:
     def summary(ratio: float, rss: float, ready: float) -> dict:
-        return {5: {"ratio_episode": ratio, "rss_mb_max": rss, "ready_s_max": ready}}
+        return {5: {"ratio_episode": ratio, "rss_mb_max": rss, "ready_s_max": ready, "ready_launch_s_max": ready}}
 
     got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.5, 150, 1.5), "x.onnx")}
     assert set(got.values()) == {"met"}  # the bounds are inclusive
     got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.51, 151, 1.51), "x.onnx")}
     assert set(got.values()) == {"NOT MET"}
+    assert len(got) == 4  # ratio, RSS, ready all at once, ready as swarm launch starts them
     rss = [t for t in bench_runtime.targets(summary(1.0, 80, 1.0), "greedy-conn") if "RSS" in t["target"]]
     assert rss[0]["result"] == "met (not an ONNX policy)"

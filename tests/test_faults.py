@@ -9,9 +9,12 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from runtime_helpers import Procs, children_of, end_by_pid, endpoint, read_json, running
+
+from deploy.runs import read_latest
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -147,20 +150,34 @@ def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path):
+@pytest.mark.parametrize("forked", [True, False], ids=["robots-forked", "robots-as-commands"])
+def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path, forked):
+    env = {k: v for k, v in os.environ.items() if k != "SWARM_NO_ZYGOTE"}
+    if not forked:
+        env["SWARM_NO_ZYGOTE"] = "1"
     launcher = subprocess.Popen(
         [sys.executable, "-m", "swarm", "launch", "--robots", "2", "--map", "random", "--size", "40", "--mode",
          "realtime", "--rate", "5", "--max-ticks", "4000", "--no-record", "--no-progress", "--out", str(tmp_path / "runs")],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
     kids: list[int] = []
     try:
         deadline = time.monotonic() + 60
-        while len(kids) < 3 and time.monotonic() < deadline:
-            kids = children_of(launcher.pid)
+        names = ("world", "robot-0", "robot-1")
+        while len(kids) < 3 and time.monotonic() < deadline:  # every node, as the launcher reports them
+            latest = read_latest(tmp_path / "runs")
+            kids = [latest.pids[k] for k in names if k in latest.pids] if latest is not None else []
             time.sleep(0.1)
-        assert len(kids) == 3, kids  # the world and two robots
+        assert len(kids) == 3, kids
+        # its own children, robots forked from the zygote too (adopted), and no other is left
+        assert sorted(children_of(launcher.pid)) == sorted(kids)
         time.sleep(3.0)  # the run under way (5 ticks a second: it lasts far longer than this test)
         assert all(running(k) for k in kids)
+        # a forked robot bears its name (deploy.zygote); one started as a command, the interpreter's
+        comms = [Path(f"/proc/{k}/comm").read_text().strip() for k in kids[1:]]
+        if forked:
+            assert comms == ["swarm-robot-0", "swarm-robot-1"], comms
+        else:
+            assert not any(c.startswith("swarm-") for c in comms), comms
         launcher.kill()  # SIGKILL: it cannot end its children itself
         launcher.wait(timeout=10)
         deadline = time.monotonic() + 10

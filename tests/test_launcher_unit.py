@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy import runs
+from deploy import runs, zygote
 from deploy.launcher import (
     Launcher,
     LaunchError,
@@ -181,6 +181,67 @@ def test_all_exit_zero_gives_zero_and_leaves_no_child(tmp_path: Path, fakes) -> 
     assert ended is not None and ended.ended is not None and ended.exit_code == 0 and not ended.live
     run_json = json.loads((tmp_path / "runs" / "t1" / "run.json").read_text())
     assert run_json["processes"]["robot-2"]["exit"] == 0
+
+
+ZYGOTE_OK = zygote.available()
+
+
+def _bad_swarm_robot(fakes, fake_for: set[int] = frozenset()):
+    """Robots that run ``python -m swarm robot --id -1`` (a real robot command, refused at once
+    with exit 2), except those in ``fake_for``, which run the fake robot."""
+    _, fake_robot_cmd = make_cmds(fakes, "run:0.8")
+
+    def robot_cmd(plan: LaunchPlan, rid: int, connect: str) -> list[str]:
+        if rid in fake_for:
+            return fake_robot_cmd(plan, rid, connect)
+        return [sys.executable, "-m", "swarm", "robot", "--id", "-1"]
+
+    return robot_cmd
+
+
+def _run_with(tmp_path: Path, fakes, robot_cmd, env=None) -> tuple[Launcher, object]:
+    world_cmd, _ = make_cmds(fakes, "run:0.8")
+    plan = LaunchPlan(run="z1", n_robots=3, ready_timeout_s=10.0)
+    launcher = Launcher(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd, env=env,
+                        handle_signals=False)
+    with launcher:
+        launcher.start()
+        kinds = {c.name: type(c.proc).__name__ for c in launcher.robots}
+        result = launcher.supervise()
+    for c in launcher.children:
+        assert_gone(c.pid)
+    return kinds, result
+
+
+@pytest.mark.skipif(not ZYGOTE_OK, reason="forking robots needs Linux's PR_SET_CHILD_SUBREAPER")
+def test_swarm_robots_are_forked_from_the_zygote_and_other_commands_are_not(tmp_path: Path, fakes) -> None:
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes, {2}))
+    assert kinds == {"robot-0": "ForkedProcess", "robot-1": "ForkedProcess", "robot-2": "Popen"}
+    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 0}
+    log0 = (tmp_path / "runs" / "z1" / "robot-0.log").read_text()
+    assert log0.strip() == "swarm robot: error: --id must be >= 0, got -1"  # its own log, as a command's
+
+
+@pytest.mark.skipif(not ZYGOTE_OK, reason="forking robots needs Linux's PR_SET_CHILD_SUBREAPER")
+@pytest.mark.parametrize("how", ["turned off", "zygote fails to start", "a fork fails"])
+def test_robots_start_as_commands_when_the_zygote_is_off_or_fails(tmp_path: Path, fakes, monkeypatch, how) -> None:
+    import deploy.launcher as launcher_mod
+
+    env = None
+    if how == "turned off":
+        env = {**os.environ, "SWARM_NO_ZYGOTE": "1"}
+    elif how == "zygote fails to start":
+        def broken(*a, **k):
+            raise zygote.ZygoteError("no zygote today")
+        monkeypatch.setattr(launcher_mod, "Zygote", broken)
+    else:
+        def fail(self, *a, **k):
+            raise zygote.ZygoteError("fork refused")
+        monkeypatch.setattr(launcher_mod.Zygote, "spawn", fail)
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), env=env)
+    assert set(kinds.values()) == {"Popen"}
+    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 2}
+    assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be >= 0, got -1"
 
 
 def test_failed_robot_lets_the_run_go_on_but_fails_the_launch(tmp_path: Path, fakes) -> None:
