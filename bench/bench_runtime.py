@@ -136,6 +136,17 @@ def round_trip(n: int = 2000, size: int = 400, one_core: bool = False) -> dict:
     return json.loads(out.stdout.decode().strip().splitlines()[-1])
 
 
+def _pss_kb(pid: int) -> int:
+    """Proportional set size: pages shared with others (a forked robot's with its zygote and
+    siblings) count in shares, so it is what this process costs the host."""
+    try:
+        txt = Path(f"/proc/{pid}/smaps_rollup").read_text()
+    except OSError:
+        return 0
+    m = re.search(r"^Pss:\s+(\d+) kB", txt, re.M)
+    return int(m.group(1)) if m else 0
+
+
 def _hwm_kb(pid: int) -> int:
     try:
         txt = Path(f"/proc/{pid}/status").read_text()
@@ -204,10 +215,12 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         logs.append(log)
     if zyg is not None:
         zyg.close()
-    hwm = [0] * n
+    hwm, pss = [0] * n, [0] * n
     while world.poll() is None:
         for i, r in enumerate(robots):
             hwm[i] = max(hwm[i], _hwm_kb(r.pid))
+            if zygote:
+                pss[i] = max(pss[i], _pss_kb(r.pid))
         time.sleep(0.05)
     total = time.perf_counter() - t0
     for r in robots:
@@ -218,7 +231,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         txt = (tmp / f"r{seed}-{n}-{i}.log").read_text()
         m = re.search(r"ready at ([0-9.]+) after ([0-9.]+) s of CPU", txt)
         if m:
-            ready.append(float(m.group(1)) - starts[i])
+            ready.append(float(m.group(1)) - starts[0])  # since the first robot was started
             startup_cpu.append(float(m.group(2)))
         m = re.search(r"decisions, ([0-9.]+) s in the decision code, ([0-9.na]+) s CPU", txt)
         decide_s += float(m.group(1)) if m else float("nan")
@@ -230,7 +243,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
         "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"],
         "messages": d["counters"]["sent"] + d["counters"]["received"], "rss_mb_max": max(hwm) / 1024,
-        "rss_mb": [h / 1024 for h in hwm], "ready_s_median": statistics.median(ready) if ready else None,
+        "rss_mb": [h / 1024 for h in hwm], "pss_mb_max": max(pss) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
         "ready_s_max": max(ready) if ready else None,
         "startup_cpu_s_median": statistics.median(startup_cpu) if startup_cpu else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
@@ -302,6 +315,7 @@ def main() -> None:
                              "ready_world_first_s_median": wf["ready_s_median"], "ready_world_first_s_max": wf["ready_s_max"],
                              "ready_launch_s_median": lz["ready_s_median"], "ready_launch_s_max": lz["ready_s_max"],
                              "startup_cpu_launch_s_median": lz["startup_cpu_s_median"], "rss_mb_launch": lz["rss_mb_max"],
+                             "pss_mb_launch": lz["pss_mb_max"],
                              "one_core_episode_s": oc["episode_s"], "one_core_cpu_s": oc["world_cpu_s"] + oc["robots_cpu_s"],
                              "one_core_decide_s": oc["robots_decide_s"],
                              "decision_ticks": ip["decision_ticks"], "chain_round_trips": chain,
@@ -324,7 +338,8 @@ def main() -> None:
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
                        "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
                        "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
-                       "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch")}
+                       "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch",
+                       "pss_mb_launch")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["ready_launch_s_max"] = max(r["ready_launch_s_max"] for r in rs)
@@ -357,12 +372,14 @@ def main() -> None:
     md += ["", "Start-up: CPU seconds a robot process spends from its start to ready (imports, policy, session, join;",
            "median, world up first), and that times N over this machine's cores: how long N robots starting together",
            "must take at least, before the world's own start-up. *Forked*: the same for a robot forked from the",
-           "zygote that `swarm launch` starts (`deploy.zygote`): its imports are done before it exists.", "",
-           "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s | forked: one robot's start-up CPU s | forked: ready max s | forked: robot RSS max MB |",
+           "zygote that `swarm launch` starts (`deploy.zygote`): its imports are done before it exists. A forked",
+           "robot's RSS counts the pages it shares with the zygote and its siblings in full; its PSS counts them in",
+           "shares (what it costs the host).", "",
+           "| robots | one robot's start-up CPU s | N x that / cores s | ready, all at once: max s | forked: one robot's start-up CPU s | forked: ready max s | forked: robot RSS / PSS max MB |",
            "|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['startup_cpu_s_median']:.2f} | {n * s['startup_cpu_s_median'] / res['cpus']:.2f} | {s['ready_s_max']:.2f} | "
-                  f"{s['startup_cpu_launch_s_median']:.3f} | {s['ready_launch_s_max']:.2f} | {s['rss_mb_launch']:.0f} |")
+                  f"{s['startup_cpu_launch_s_median']:.3f} | {s['ready_launch_s_max']:.2f} | {s['rss_mb_launch']:.0f} / {s['pss_mb_launch']:.0f} |")
     cores = f"{res['cpus']} cores"
     md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
            f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
@@ -389,12 +406,12 @@ def main() -> None:
            "", "Each figure is the median over seeds of that figure, a ratio the median of the per-seed ratios (so it",
            "need not equal the ratio of the medians beside it); every distributed run had the same ticks and decisions",
            "as the in-process run. *The world's own work*: per seed, the episode less the two waits.",
-           "Ready = robot process start -> its liveliness token. *All at once*: world and robots start together, so the",
+           "Ready = the first robot's start -> this robot's liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
            "together once the world's router listens. Both on this machine's cores, N robots starting at the same time,",
            "each a fresh `python -m swarm robot`. *As swarm launch starts them*: a zygote starts with the world and",
-           "imports what a robot needs; once the world listens each robot is forked from it (ready = fork request ->",
-           "token). A robot on a host of its own starts as in *world up first*, alone.",
+           "imports what a robot needs; once the world listens each robot is forked from it (ready = the first fork",
+           "request -> this robot's token). A robot on a host of its own starts as in *world up first*, alone.",
            "Targets (the table at the top): ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
