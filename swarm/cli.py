@@ -127,6 +127,24 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"swarm {args.command}: interrupted\n")
         return 130
+    except Exception as exc:
+        if not _interrupt_inside(exc):
+            raise
+        sys.stderr.write(f"swarm {args.command}: interrupted\n")
+        return 130
+
+
+def _interrupt_inside(exc: BaseException) -> bool:
+    """Whether a Ctrl-C is what ``exc`` was raised from: a library that was importing or
+    loading when it came may turn it into its own error (onnxruntime: an ImportError)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 if __name__ == "__main__":

@@ -151,3 +151,27 @@ def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who):
     r = swarm(*argv)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"{who}: error: unrecognized arguments: {' '.join(a for a in argv if a in ('--bogus', '1'))} (see --help)"]
+
+
+def test_a_ctrl_c_a_library_turned_into_its_own_error_is_still_an_interrupt(monkeypatch, capsys):
+    """onnxruntime, interrupted while it loads, raises ImportError from the KeyboardInterrupt:
+    that is exit 130 and one line, like any Ctrl-C; an ImportError of its own is not."""
+    from swarm import cli
+    from swarm.commands import maps
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed")  # noqa: B904 - as the library does
+
+    monkeypatch.setattr(maps, "run", interrupted_import)
+    assert cli.main(["maps"]) == 130
+    assert capsys.readouterr().err == "swarm maps: interrupted\n"
+
+    def broken(args):
+        raise ImportError("a real one")
+
+    monkeypatch.setattr(maps, "run", broken)
+    with pytest.raises(ImportError, match="a real one"):
+        cli.main(["maps"])
