@@ -1,10 +1,10 @@
 """A preloaded process that forks robot nodes, so that N robots on one host start in a blink.
 
-A robot process spends about 0.3 s of CPU importing numpy, OpenCV, Zenoh and the decision
-code before it can join; N robots started together on a 2-core host take N x that / 2 before
-the last is ready. ``swarm launch`` instead starts one *zygote* (as Android does for its
-apps) while the world node starts: it imports all of that once, then forks each robot, which
-only has to open its session and join (about 0.05 s of CPU).
+A robot process spends 0.3-0.5 s of CPU (on a 2-core host) importing numpy, OpenCV, Zenoh
+and the decision code before it can join; N robots started together there take N x that / 2
+before the last is ready. ``swarm launch`` instead starts one *zygote* (as Android does for
+its apps) while the world node starts: it imports all of that once, then forks each robot,
+which only has to open its session and join (about 0.06 s of CPU; ``bench/bench_runtime.py``).
 
 A forked robot is a process like any other: its own PID, session, log, environment and
 policy, and it runs ``swarm robot`` exactly as the command line would (``swarm.cli.main``).
@@ -41,6 +41,8 @@ import time
 from collections.abc import Callable
 from typing import IO, Any
 
+from swarm.cli import ONE_THREAD_ENV
+
 log = logging.getLogger(__name__)
 
 PRELOAD = (
@@ -49,7 +51,6 @@ PRELOAD = (
 )
 """What a robot imports before it is ready, minus what starts threads when imported."""
 
-ONE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")  # as swarm.cli
 PR_SET_CHILD_SUBREAPER = 36
 PR_GET_CHILD_SUBREAPER = 37
 ADOPT_TIMEOUT_S = 5.0
