@@ -343,6 +343,8 @@ def main() -> None:
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["ready_launch_s_max"] = max(r["ready_launch_s_max"] for r in rs)
+        summary[n]["rss_mb_launch"] = max(r["rss_mb_launch"] for r in rs)
+        summary[n]["pss_mb_launch"] = max(r["pss_mb_launch"] for r in rs)
         summary[n]["rss_mb_max"] = max(r["rss_mb_max"] for r in rs)
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
            "commit": commit_after(commit), "machine": host(), "rows": rows, "summary": summary}

@@ -49,7 +49,9 @@ import multiprocessing
 import os
 import platform
 import re
+import signal
 import subprocess
+import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Sequence
@@ -301,9 +303,15 @@ _MAPS: dict[tuple[str, int, int], list] = {}
 
 def _init_worker() -> None:
     """One thread per worker: onnxruntime is single-threaded via resolve_decider; torch
-    (``.pt`` rows) is set to one thread when first needed."""
+    (``.pt`` rows) is set to one thread when first needed. A Ctrl-C in the terminal reaches
+    the workers too: they leave it to the parent, which ends the pool (SIGTERM, silent)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: the pool first, one line, 130
 
 
 def _decider(spec: str):
@@ -404,6 +412,8 @@ def run_jobs(
     else:
         ctx = multiprocessing.get_context("spawn")
         pool = ctx.Pool(processes=workers, initializer=_init_worker)
+        main = threading.current_thread() is threading.main_thread()
+        before = signal.signal(signal.SIGTERM, _interrupt) if main else None
         try:
             for i, rec in enumerate(pool.imap_unordered(run_job, order, chunksize=1), 1):
                 out.append(rec)
@@ -414,6 +424,8 @@ def run_jobs(
             raise
         finally:
             pool.join()
+            if main and before is not None:
+                signal.signal(signal.SIGTERM, before)
     out.sort(key=record_key)
     return out
 

@@ -1,13 +1,17 @@
 """A preloaded process that forks robot nodes, so that N robots on one host start in a blink.
 
-A robot process spends 0.3-0.5 s of CPU (on a 2-core host) importing numpy, OpenCV, Zenoh
-and the decision code before it can join; N robots started together there take N x that / 2
-before the last is ready. ``swarm launch`` instead starts one *zygote* (as Android does for
-its apps) while the world node starts: it imports all of that once, then forks each robot,
-which only has to open its session and join (about 0.06 s of CPU; ``bench/bench_runtime.py``).
+A robot started as a command spends 0.45-0.6 s of CPU (on a 2-core host) before it can join,
+most of it importing numpy, OpenCV, Zenoh and the decision code; N robots started together
+there take N x that / 2 before the last is ready. ``swarm launch`` instead starts one *zygote*
+(as Android does for its apps) while the world node starts: it imports all of that once, then
+forks each robot, which only has to open its session and join (0.06-0.07 s of CPU with a
+baseline decider; 0.15-0.19 s with an ONNX policy, which imports onnxruntime;
+``bench/bench_runtime.py``).
 
 A forked robot is a process like any other: its own PID, session, log, environment and
-policy, and it runs ``swarm robot`` exactly as the command line would (``swarm.cli.main``).
+policy, and it runs ``swarm robot`` as the command line would (``swarm.cli.main``); only what
+the interpreter read from its environment as it started (``PYTHONPATH``, ``PYTHONHASHSEED``)
+and what the preloaded modules read when imported are the zygote's.
 It is the launcher's own child: the launcher makes itself a *child subreaper* while it
 spawns (Linux ``PR_SET_CHILD_SUBREAPER``), and the zygote double-forks, so each robot is
 adopted by the launcher, which waits for it by PID (:class:`ForkedProcess`) and whose death
@@ -280,13 +284,18 @@ class Zygote:
         (they run the zygote's command line); the zygote itself is killed too."""
         with contextlib.suppress(OSError):
             self.proc.kill()
-        for pid in _children() - self.spawned - {self.proc.pid}:
-            if _is_zygote_command(_cmdline(pid)):
+        quiet = 0
+        deadline = time.monotonic() + 2.0
+        while quiet < 3 and time.monotonic() < deadline:  # a middle fork that dies hands us its child
+            strays = [p for p in _children() - self.spawned - {self.proc.pid} if _is_zygote_command(_cmdline(p))]
+            quiet = 0 if strays else quiet + 1
+            for pid in strays:
                 with contextlib.suppress(OSError):
                     os.kill(pid, signal.SIGKILL)
                 with contextlib.suppress(ChildProcessError):
                     os.waitpid(pid, 0)
                 log.info("ended process %d, forked by the zygote before it failed", pid)
+            time.sleep(0.05)
 
     def _close_log(self) -> None:
         if self._log is not subprocess.DEVNULL:

@@ -270,3 +270,49 @@ def test_nice_ticks_and_curve() -> None:
     x, y = paper.mean_coverage_curve(recs)
     assert list(x) == [0, 10, 20]
     assert np.allclose(y, [0.15, 0.45, 0.75])  # the short episode held at its final value
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> None:
+    """SIGTERM to the command, or Ctrl-C (SIGINT to the whole process group, workers too):
+    the pool is ended, no worker prints a traceback, exit 130, and no worker is left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from runtime_helpers import children_of, running
+
+    out = tmp_path / "out.txt"
+    with open(out, "wb") as f:
+        p = subprocess.Popen([sys.executable, "-m", "swarm", "bench", "paper", "--quick", "--out", str(tmp_path / "r"),
+                              "--benchmarks", str(tmp_path / "B.md")], stdout=f, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2 and time.monotonic() < deadline:  # the pool is up and working
+            workers = [c for c in children_of(p.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+            time.sleep(0.2)
+        assert len(workers) == 2, out.read_text()
+        time.sleep(2.0)
+        if how == "SIGTERM":
+            p.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(p.pid, signal.SIGINT)
+        assert p.wait(timeout=60) == 130
+        text = out.read_text()
+        assert "Traceback" not in text, text
+        assert text.rstrip().endswith("swarm bench: interrupted"), text[-500:]
+        deadline = time.monotonic() + 10
+        while any(running(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(running(w) for w in workers)
+    finally:
+        for pid in [*workers, p.pid]:
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        if p.poll() is None:
+            p.wait(timeout=10)

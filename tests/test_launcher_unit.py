@@ -199,7 +199,7 @@ def _bad_swarm_robot(fakes, fake_for: set[int] = frozenset()):
     return robot_cmd
 
 
-def _run_with(tmp_path: Path, fakes, robot_cmd, env=None) -> tuple[Launcher, object]:
+def _run_with(tmp_path: Path, fakes, robot_cmd, env=None) -> tuple[dict[str, str], object]:
     world_cmd, _ = make_cmds(fakes, "run:0.8")
     plan = LaunchPlan(run="z1", n_robots=3, ready_timeout_s=10.0)
     launcher = Launcher(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd, env=env,
