@@ -303,11 +303,17 @@ _MAPS: dict[tuple[str, int, int], list] = {}
 
 def _init_worker() -> None:
     """One thread per worker: onnxruntime is single-threaded via resolve_decider; torch
-    (``.pt`` rows) is set to one thread when first needed. A Ctrl-C in the terminal reaches
-    the workers too: they leave it to the parent, which ends the pool (SIGTERM, silent)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    (``.pt`` rows) is set to one thread when first needed."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
+
+
+def _init_pool_worker() -> None:
+    """A pool worker: as :func:`_init_worker`, and a Ctrl-C in the terminal, which reaches the
+    workers too, is left to the parent, which ends the pool (SIGTERM: silent). Never in the
+    parent itself (``--workers 1``): it must still hear Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker()
 
 
 def _interrupt(signum: int, frame: Any) -> None:
@@ -411,7 +417,7 @@ def run_jobs(
             tick(i)
     else:
         ctx = multiprocessing.get_context("spawn")
-        pool = ctx.Pool(processes=workers, initializer=_init_worker)
+        pool = ctx.Pool(processes=workers, initializer=_init_pool_worker)
         main = threading.current_thread() is threading.main_thread()
         before = signal.signal(signal.SIGTERM, _interrupt) if main else None
         try:

@@ -316,3 +316,13 @@ def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> No
                 os.kill(pid, signal.SIGKILL)
         if p.poll() is None:
             p.wait(timeout=10)
+
+
+def test_running_in_process_leaves_ctrl_c_to_the_command() -> None:
+    """``--workers 1`` runs the episodes in the command's own process: Ctrl-C must still stop it
+    (only pool workers ignore SIGINT, and leave it to their parent)."""
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    assert paper.run_jobs([], 1) == []
+    assert signal.getsignal(signal.SIGINT) is before
