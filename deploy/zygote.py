@@ -55,6 +55,7 @@ PRELOAD = (
 )
 """What a robot imports before it is ready, minus what starts threads when imported."""
 
+PR_SET_NAME = 15
 PR_SET_CHILD_SUBREAPER = 36
 PR_GET_CHILD_SUBREAPER = 37
 ADOPT_TIMEOUT_S = 5.0
@@ -333,11 +334,10 @@ def _name(argv: list[str]) -> None:
     words = ["swarm", *argv[:1]]
     if "--id" in argv[:-1]:
         words.append(argv[argv.index("--id") + 1])
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL(None).prctl(15, "-".join(words).encode()[:15], 0, 0, 0)  # 15 = PR_SET_NAME
+    libc = _libc()
+    if libc is not None:
+        with contextlib.suppress(AttributeError):
+            libc.prctl(PR_SET_NAME, "-".join(words).encode()[:15], 0, 0, 0)
 
 
 def _become(req: dict[str, Any]) -> None:
