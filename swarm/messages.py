@@ -39,7 +39,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION: Final = 5
+PROTOCOL_VERSION: Final = 6
 #: Largest encoded message (bytes); checked before unpacking and after packing.
 MAX_MESSAGE_BYTES: Final = 1 << 20
 #: Largest msgpack array / map anywhere in a message (msgpack's own unpack limits).

@@ -36,6 +36,7 @@ tick and routed datagrams go out at once.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Annotated, ClassVar, Final
 
@@ -64,6 +65,8 @@ from swarm.messages import (
 INDEX: Final = Int(-1, (1 << 31) - 1)
 OPT_COORD: Final = Int(-1, (1 << 31) - 1)
 JSON: Final = Str(max_len=65536)
+LABEL: Final = Str(max_len=1024, pattern=r"[^\x00-\x1f\x7f]*")
+"""A decider's name on the wire: printable (it lands in tables and logs)."""
 TX_BATCH_MAX: Final = 16
 """Most radio states a robot holds back before sending them as one :class:`TxBatch`, and
 most observations the world holds back before sending them as one :class:`ObsBatch`."""
@@ -141,6 +144,11 @@ class Plan(Message):
     radio: Annotated[tuple[Datagram, ...], MessageList(Datagram, max_len=1)] = ()
     """The robot's ``plan`` datagram for the radio (its :class:`RadioPlan`), or none: the
     medium routes it as if it had come on the robot's ``tx`` key."""
+    decider: Annotated[str, LABEL] = ""
+    """The ``name`` of the decider that made this plan (``policy:default:shield``,
+    ``greedy-conn``…), or "" (the leader, which runs none): the world's metrics name the
+    deciders the robots used, which a robot's ``--policy`` or a live swap can make differ
+    from the run's config."""
 
 
 @register
@@ -178,6 +186,12 @@ class WorldInfo(Message):
     width: Annotated[int, SEQ]
     starts: Annotated[np.ndarray, CELLS]
     deciders: Annotated[str, JSON]  # JSON {robot id: spec}
+
+
+def wire_label(name: str) -> str:
+    """``name`` as :data:`LABEL` accepts it: control characters become ``?``, and it is cut to
+    the length limit (a policy file's stem is the user's to choose)."""
+    return re.sub(r"[\x00-\x1f\x7f]", "?", name)[: LABEL.max_len]
 
 
 def codes_bytes(codes: np.ndarray) -> bytes:

@@ -47,6 +47,7 @@ from swarm.protocol import (
     alive_array,
     codes_array,
     codes_bytes,
+    wire_label,
 )
 from swarm.transport import (
     AsyncQueryable,
@@ -363,7 +364,8 @@ class RobotNode:
             radio = Datagram(src=self.id, dst=-1, seq=self.tx_seq, tick=req.tick, kind="plan",
                              body=encode(RadioPlan(tick=req.tick, robot=self.id, path=path)))
             plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=path, goal=(int(d.goal[0]), int(d.goal[1])),
-                        index=int(d.index), idle=bool(d.idle), digest=digest, radio=(radio,))
+                        index=int(d.index), idle=bool(d.idle), digest=digest, radio=(radio,),
+                        decider=wire_label(str(getattr(self.decider, "name", "") or "")))
             pub_cmd.put(encode(plan))
             self.counters.inc("sent")
             self.counters.inc("decisions")

@@ -136,6 +136,7 @@ class WorldNode:
         self.lost: list[tuple[int, int]] = []  # (tick, robot)
         self.lost_wall: list[float] = []  # time.time() when each loss was noticed
         self._mismatch_seen: dict[int, int] = {}  # robot -> incarnation of its last digest mismatch
+        self.used_deciders: dict[int, set[str]] = {}  # follower -> names its committed plans gave
         self.rx_seq = np.zeros(self.n, np.int64)
         self.decide_seq = np.zeros(self.n, np.int64)
         self.hops_at: dict[int, np.ndarray] = {}
@@ -383,10 +384,15 @@ class WorldNode:
         return m
 
     def _decider_name(self) -> str:
-        """As the in-process runner names the deciders (``policy:default:shield``…), from the
-        specs: the world never loads its robots' policies."""
+        """As the in-process runner names the deciders (``policy:default:shield``…): the
+        names the followers' plans gave (a robot's ``--policy`` and a live swap are its own
+        business), and for a follower that has made no plan, its spec in the config (the
+        world never loads its robots' policies)."""
         names = set()
         for i in range(1, self.n):
+            if self.used_deciders.get(i):
+                names |= self.used_deciders[i]
+                continue
             spec = self.cfg.decider_for(i)
             try:
                 names.add(decider_label(spec))
@@ -686,6 +692,8 @@ class WorldNode:
                 (log.warning if first else log.debug)(
                     "robot %d decided at tick %d on knowledge that differs from the engine's (%s)%s", i, st.tick, why,
                     "; further ones are counted in digest_mismatch" if first else "")
+        if plan.decider and i != self.world.leader:
+            self.used_deciders.setdefault(i, set()).add(plan.decider)
         empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
         d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)

@@ -18,6 +18,7 @@ from swarm.protocol import (
     WorldInfo,
     alive_array,
     codes_array,
+    wire_label,
 )
 from worldsim.memory import pack_belief, unpack_belief
 
@@ -31,7 +32,7 @@ SAMPLES = {
     "decide": DecideReq(tick=3, robot=1, seq=4, rx_seq=8, goal_row=-1, goal_col=-1, rx=(DGRAM, DGRAM)),
     "tx_batch": TxBatch(robot=1, datagrams=(DGRAM,)),
     "plan": Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc",
-                 radio=(Datagram(src=1, dst=-1, seq=6, tick=3, kind="plan", body=b"p"),)),
+                 radio=(Datagram(src=1, dst=-1, seq=6, tick=3, kind="plan", body=b"p"),), decider="policy:a:shield"),
     "radio_state": RadioState(tick=3, robot=1, path=CELLS, cells=CELLS, codes=b"\x01\x01", full=b""),
     "radio_plan": RadioPlan(tick=3, robot=1, path=CELLS),
     "world_info": WorldInfo(run="r1", mode="lockstep", episode="{}", seed=0, height=10, width=10,
@@ -67,6 +68,27 @@ def test_field_checks():
     with pytest.raises(MessageError):
         alive_array(b"\x01\x02", 2, "x")
     assert alive_array(b"\x01\x00", 2, "x").tolist() == [True, False]
+
+
+def test_a_plan_names_its_decider_in_printable_text_only():
+    import msgpack
+
+    wire = msgpack.unpackb(encode(SAMPLES["plan"]))
+    assert wire["decider"] == "policy:a:shield"
+    for bad in ("policy:a\n[fake line]", "x\x1b[31m", 7, "p" * 1025):
+        wire["decider"] = bad
+        with pytest.raises(MessageError, match=r"plan\.decider"):
+            decode(msgpack.packb(wire), Plan)
+    # what a robot puts there from any policy file's stem is accepted
+    for stem in ("a\nb", "\x7f" * 2000, "ok"):
+        label = wire_label(f"policy:{stem}")
+        assert decode(encode(replace_plan(decider=label)), Plan).decider == label
+
+
+def replace_plan(**kw):
+    p = SAMPLES["plan"]
+    fields = {n: getattr(p, n) for n, _ in p._CODECS}
+    return Plan(**{**fields, **kw})
 
 
 def test_belief_packing_round_trip_and_refusals():

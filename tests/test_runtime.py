@@ -330,6 +330,8 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         assert procs.wait("world", 20) == 130
     d = read_json(out)
     assert d["partial"] is True and d["metrics"]["ticks"] > 0
+    # the world's config names no policy: the metrics name what the robots decided with
+    assert d["metrics"]["decider"] == "policy:a+policy:b"
 
 
 @pytest.mark.timeout(120)

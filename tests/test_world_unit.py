@@ -321,6 +321,29 @@ def test_a_digest_mismatch_is_counted_every_time_and_said_once_per_robot_and_pro
     assert len(said) == 2 and "unknown: a bug?" in said[0] and "it rejoined" in said[1]
 
 
+def test_the_metrics_name_the_deciders_the_followers_plans_gave_else_the_configured_one() -> None:
+    """A robot's ``--policy`` and a live swap change what decides; the metrics say so (they
+    named the run config's decider whatever the robots ran)."""
+    from swarm.deciders import decider_label
+    from swarm.protocol import Plan
+
+    node = _node(4)
+    configured = decider_label(node.cfg.decider_for(3))
+    assert node._decider_name() == configured  # no plan yet
+
+    def commit(i: int, name: str) -> None:
+        path = node.st.pos[i : i + 1].copy()
+        node._commit(i, Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0, idle=True,
+                             digest="", decider=name))
+
+    commit(0, "nearest")  # the leader's own rule is not a follower's decider
+    commit(1, "policy:a")
+    commit(1, "policy:b")  # swapped live
+    commit(2, "greedy-conn")
+    commit(2, "")  # a plan that names none adds nothing
+    assert node._decider_name() == "+".join(sorted({"policy:a", "policy:b", "greedy-conn", configured}))
+
+
 def test_what_the_medium_holds_rides_on_the_next_obs_batch_not_in_an_rx_batch() -> None:
     from swarm.protocol import ObsBatch, TickObs
 
