@@ -141,6 +141,12 @@ def test_a_full_disk_at_the_end_is_one_line_too(capsys) -> None:
     ],
 )
 def test_nodes_refuse_recording_and_result_paths_before_they_start(tmp_path, capsys, monkeypatch, argv) -> None:
+    import subprocess
+
+    def no_popen(*a, **k):  # a refusal that broke would start a real run this test does not own
+        raise AssertionError("a process was started")
+
+    monkeypatch.setattr(subprocess, "Popen", no_popen)
     monkeypatch.chdir(tmp_path)
     _one_line_error(capsys, cli_main(argv))
     assert list(tmp_path.iterdir()) == []  # nothing made: no run folder, no part

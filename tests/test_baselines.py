@@ -247,7 +247,7 @@ def test_connected_along_includes_the_start_and_the_arrival() -> None:
 
 
 def test_shield_respects_the_arrival_prediction() -> None:
-    picked_split = []
+    picked_split, exercised = [], 0
     for seed in range(30):
         kn, cfg = random_knowledge(seed)
         spy = Spy(make_decider("shield:nearest"))
@@ -256,9 +256,12 @@ def test_shield_respects_the_arrival_prediction() -> None:
         if ctx is None:
             continue
         both = ctx.team_connected & ctx.team_connected_along
+        if both.any() and not ctx.team_connected.all():
+            exercised += 1  # a scene where the shield has a choice to get wrong
         if both.any() and not ctx.team_connected[d.index]:
             picked_split.append(seed)
     assert picked_split == []
+    assert exercised >= 3, f"only {exercised} of 30 scenes gave the shield a choice: the test checks nothing"
 
 
 def los_knowledge() -> tuple[Knowledge, EpisodeConfig]:

@@ -294,7 +294,7 @@ def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> No
     try:
         deadline = time.monotonic() + 60
         while len(workers) < 2 and time.monotonic() < deadline:  # the pool is up and working
-            workers = [c for c in children_of(p.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+            workers = [c for c in children_of(p.pid) if b"spawn_main" in _cmdline(c)]
             time.sleep(0.2)
         assert len(workers) == 2, out.read_text()
         time.sleep(2.0)
@@ -326,3 +326,11 @@ def test_running_in_process_leaves_ctrl_c_to_the_command() -> None:
     before = signal.getsignal(signal.SIGINT)
     assert paper.run_jobs([], 1) == []
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def _cmdline(pid: int) -> bytes:
+    """``pid``'s command line, or b"" once it has ended (between listing and reading it)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""

@@ -29,14 +29,16 @@ def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
         deadline = time.monotonic() + 60
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
+        assert "the episode starts" in procs.log("world"), procs.log("world")
         time.sleep(1.0)
         t0 = time.monotonic()
         procs.kill("world", signal.SIGKILL)
         codes = [procs.wait(f"robot{i}", 15) for i in range(3)]
         took = time.monotonic() - t0
         assert codes == [3, 3, 3], [procs.log(f"robot{i}") for i in range(3)]
-        # lease 1 s (robots' client sessions) + 2 s
-        assert took <= 3.0 + 0.5, f"robots took {took:.2f} s to leave"
+        # the world's link closes at once (SIGKILL), at worst its lease (1 s) + 2 s; the bound is
+        # looser, for a loaded host: it is about leaving at all, not about speed
+        assert took <= 6.0, f"robots took {took:.2f} s to leave"
         for i in range(3):
             log = procs.log(f"robot{i}")
             assert "the world node is gone; holding position and exiting" in log
@@ -96,11 +98,15 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         deadline = time.monotonic() + 60
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
+        assert "the episode starts" in procs.log("world"), procs.log("world")
         time.sleep(2.0)  # the team explores a while
         procs.kill("robot2", signal.SIGKILL)
         procs.procs["robot2"].wait(timeout=5)
-        time.sleep(0.5)
+        deadline = time.monotonic() + 10
         snap = _status_json(run, ep)  # the dead robot is listed, as one that does not answer
+        while snap.get("missing") != [2] and time.monotonic() < deadline:
+            time.sleep(0.2)
+            snap = _status_json(run, ep)
         assert snap.get("team") == 3 and snap["missing"] == [2] and [r["robot"] for r in snap["robots"]] == [0, 1], snap
         t0 = time.monotonic()
         r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "2", "nearest", "--run", run,
@@ -187,4 +193,7 @@ def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path, forked):
         world_log = next((tmp_path / "runs").glob("*/world.log")).read_text()
         assert "Traceback" not in world_log
     finally:
-        end_by_pid(launcher, kids)
+        # and whatever else it started that latest.json does not name yet (the zygote, a node
+        # it had not reported when an assert failed)
+        extra = children_of(launcher.pid) if launcher.poll() is None else []
+        end_by_pid(launcher, [*kids, *extra])

@@ -64,7 +64,7 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
     with Procs(tmp_path) as procs:
         procs.start("world", "world", "--map", "random", "--size", "50", "--seed", "3", "--robots", str(n_robots),
                     "--mode", "realtime", "--rate", "40", "--max-ticks", "500", "--decider", "greedy-conn",
-                    "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60")
+                    "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60", "--log-level", "INFO")
         for i in range(n_robots):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
         targets = [keys.control, keys.clock, keys.metrics]
@@ -73,7 +73,10 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
         rng = random.Random(7)
         sent = 0
         with open_session(client_config([ep], connect_timeout_ms=20000)) as s:
-            time.sleep(2.0)  # let the team come up
+            deadline = time.monotonic() + 60  # the team is up and the episode runs
+            while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert "the episode starts" in procs.log("world"), procs.log("world")
             for p in payloads(rng, 10_000):
                 s.put(targets[sent % len(targets)], p)
                 sent += 1

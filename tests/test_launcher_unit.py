@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
+from runtime_helpers import end_by_pid
 
 from deploy import runs, zygote
 from deploy.launcher import (
@@ -186,6 +187,13 @@ def test_all_exit_zero_gives_zero_and_leaves_no_child(tmp_path: Path, fakes) -> 
 ZYGOTE_OK = zygote.available()
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="robots are forked on Linux only")
+def test_robots_can_be_forked_on_linux() -> None:
+    """The zygote's tests skip where it is unavailable; on Linux that would be a broken build
+    (or a kernel without PR_SET_CHILD_SUBREAPER), which must fail here rather than pass as skips."""
+    assert ZYGOTE_OK, "deploy.zygote.available() is False on Linux: swarm launch would start robots as commands"
+
+
 def _bad_swarm_robot(fakes, fake_for: set[int] = frozenset()):
     """Robots that run ``python -m swarm robot --id -1`` (a real robot command, refused at once
     with exit 2), except those in ``fake_for``, which run the fake robot."""
@@ -326,9 +334,9 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
         [sys.executable, str(driver), str(REPO), str(root), *map(str, fakes)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
+    pids: dict[str, int] = {}
     try:
         deadline = time.monotonic() + 20
-        pids: dict[str, int] = {}
         while time.monotonic() < deadline:
             latest = read_latest(root)
             if latest is not None and "robot-2" in latest.pids:
@@ -338,18 +346,23 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
             time.sleep(0.05)
         assert {"launcher", "world", "robot-0", "robot-1", "robot-2"} <= set(pids)
         assert pids["launcher"] == proc.pid
-        time.sleep(0.3)  # robots connect
+        # every robot has set its signal handlers once it says it is connected
+        logs = [root / "sig" / f"robot-{i}.log" for i in range(3)]
+        while time.monotonic() < deadline and not all(
+                p.is_file() and "robot connected" in p.read_text() for p in logs):
+            time.sleep(0.05)
+        assert all("robot connected" in p.read_text() for p in logs)
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
         out, _ = proc.communicate(timeout=15)
         elapsed = time.monotonic() - t0
     finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=10)
+        # the fakes are not swarm nodes: nothing ends them when the driver dies (robot 2
+        # ignores SIGINT and SIGTERM, the world runs until it gets SIGINT)
+        end_by_pid(proc, [pid for name, pid in pids.items() if name != "launcher"])
     assert proc.returncode == 130, out
     # the cooperative children end at once, the one ignoring SIGINT is SIGKILLed after 5 s
-    assert elapsed < 5.0 + 1.5, elapsed
+    assert 5.0 <= elapsed < 5.0 + 4.0, elapsed
     for name, pid in pids.items():
         if name != "launcher":
             assert_gone(pid)

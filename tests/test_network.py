@@ -185,3 +185,43 @@ def test_overfits_random_targets(use_transformer: bool) -> None:
         final_eval = torch.mean((net(**batch)[real] - target[real]) ** 2).item()
     assert losses[-1] < 0.05 * first, (first, losses[-1])
     assert final_eval < 0.2 * first, (first, final_eval)
+
+
+@pytest.mark.parametrize("heads", [1, 2, 4])
+def test_the_candidate_encoder_layer_is_torchs_post_norm_encoder_layer(heads: int) -> None:
+    """``CandidateEncoderLayer`` writes out ``nn.TransformerEncoderLayer`` (post-norm, relu,
+    batch first) by hand: with the same weights, the two agree on every real candidate, and a
+    padded candidate changes nothing of a real one."""
+    from policy.network import _NEG, CandidateEncoderLayer
+
+    torch.manual_seed(heads)
+    d, k, b = 24, 7, 3
+    ours = CandidateEncoderLayer(d, heads, 2 * d, dropout=0.1).eval()
+    ref = torch.nn.TransformerEncoderLayer(d, heads, 2 * d, dropout=0.1, activation="relu", batch_first=True,
+                                           norm_first=False).eval()
+    with torch.no_grad():
+        ref.self_attn.in_proj_weight.copy_(ours.qkv.weight)
+        ref.self_attn.in_proj_bias.copy_(ours.qkv.bias)
+        ref.self_attn.out_proj.weight.copy_(ours.out.weight)
+        ref.self_attn.out_proj.bias.copy_(ours.out.bias)
+        for a, o in ((ref.linear1, ours.ff1), (ref.linear2, ours.ff2), (ref.norm1, ours.norm1), (ref.norm2, ours.norm2)):
+            a.weight.copy_(o.weight)
+            a.bias.copy_(o.bias)
+        for layer in (ours.norm1, ours.norm2):  # LayerNorm's affine parameters away from 1 and 0
+            layer.weight.uniform_(0.5, 1.5)
+            layer.bias.uniform_(-0.5, 0.5)
+        ref.norm1.load_state_dict(ours.norm1.state_dict())
+        ref.norm2.load_state_dict(ours.norm2.state_dict())
+    z = torch.randn(b, k, d)
+    cand = torch.ones(b, k)
+    cand[1, 5:] = 0  # padded candidates
+    cand[2, 1:] = 0
+    key_bias = ((1.0 - cand) * _NEG).unsqueeze(1).unsqueeze(1)
+    with torch.no_grad():
+        got = ours(z, key_bias)
+        want = ref(z, src_key_padding_mask=cand == 0)
+        real = cand.bool()
+        torch.testing.assert_close(got[real], want[real], rtol=1e-5, atol=1e-5)
+        noisy = z.clone()
+        noisy[~real] = 1e3 * torch.randn(int((~real).sum()), d)  # what padding holds does not matter
+        torch.testing.assert_close(ours(noisy, key_bias)[real], got[real], rtol=1e-5, atol=1e-5)

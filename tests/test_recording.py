@@ -217,8 +217,7 @@ def test_poses_match_the_trajectory(recorded):
 def test_maps_every_k_ticks_and_at_the_end(recorded):
     rows, m = recorded["rows"], recorded["res"].metrics
     ticks = [t for t, _ in timed(rows["/map/explored"])]
-    assert ticks[:-1] == list(range(3, m.ticks + 1, 3))[: len(ticks) - 1]
-    assert ticks[-1] == m.ticks
+    assert ticks == sorted({*range(3, m.ticks + 1, 3), m.ticks})  # every 3rd, and the last
     last = np.array(timed(rows["/map/explored"])[-1][1]["SegmentationImage:buffer"][0], np.uint8)
     team = recorded["res"].state.team
     want = team.copy()

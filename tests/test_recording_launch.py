@@ -60,6 +60,7 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
         want = [parts / n for n in ("world.tape", "robot-0.tape", "robot-1.tape", "robot-2.tape")]  # no Rerun in a node
         while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
             time.sleep(0.2)
+        assert all(w.exists() and w.stat().st_size > 0 for w in want), sorted(parts.glob("*"))
         time.sleep(3.0)  # the episode is under way
         t0 = time.monotonic()
         os.kill(p.pid, signal.SIGINT)

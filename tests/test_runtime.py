@@ -184,6 +184,7 @@ def test_killed_follower_is_noticed_within_2s_and_the_episode_completes(tmp_path
         deadline = time.monotonic() + 30
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
+        assert "the episode starts" in procs.log("world"), procs.log("world")
         time.sleep(0.5)
         t_kill = time.time()
         procs.kill("robot3")
@@ -232,6 +233,7 @@ def test_a_second_process_for_a_live_robot_is_refused_and_the_run_is_unchanged(t
         deadline = time.monotonic() + 60
         while "ready at" not in procs.log("robot1") and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert "ready at" in procs.log("robot1"), procs.log("robot1")
         procs.start("twin", "robot", "--id", "1", "--run", "twin1", "--connect", ep, "--policy", "nearest")
         assert procs.wait("twin", 30) == 2
         err = procs.log("twin").strip().splitlines()
@@ -353,6 +355,7 @@ def test_leader_goto_steers_the_leader(tmp_path):
         deadline = time.monotonic() + 60
         while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
             time.sleep(0.1)
+        assert "the episode starts" in procs.log("world"), procs.log("world")
         grid = make_map("random", seed=4, size=60)
         reach = grid.reachable()
 

@@ -204,8 +204,8 @@ def test_robot_cannot_publish_as_another_robot(sec: Secured) -> None:
     r1 = sec.login("robot-1")
     time.sleep(0.2)
     pubs = {key: r1.declare_publisher(key) for key in (K.tx(1), K.tx(2), K.cmd(2), K.cmd(1))}
-    time.sleep(0.2)
-    assert pubs[K.tx(1)].matching_status.matching  # it sees the world's subscriber
+    assert wait_for(lambda: pubs[K.tx(1)].matching_status.matching)  # it sees the world's subscriber
+    time.sleep(0.2)  # and the denied ones have had as long to (wrongly) match
     for key in (K.tx(2), K.cmd(2)):
         pubs[key].put(b"spoofed")
         r1.put(key, b"spoofed-put")
@@ -263,10 +263,15 @@ def test_robot_cannot_impersonate_queryables_or_tokens_or_ask_others(sec: Secure
     tokens = [r1.liveliness().declare_token(K.alive(1)), r1.liveliness().declare_token(K.alive(2))]
     r2 = sec.login("robot-2")
     q2 = r2.declare_queryable(K.status(2), lambda q: q.reply(K.status(2), b"from-robot-2"))
-    time.sleep(0.3)
-    replies = [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in
-               sec.world.get(K.robot_wildcard("status"), timeout=1.0) if r.ok is not None]
-    assert sorted(replies) == [(K.status(1), b"from-robot-1"), (K.status(2), b"from-robot-2")]
+    want = [(K.status(1), b"from-robot-1"), (K.status(2), b"from-robot-2")]
+    replies: list = []
+
+    def answered() -> bool:  # once both queryables' declarations have reached the router
+        replies[:] = sorted((str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in
+                            sec.world.get(K.robot_wildcard("status"), timeout=1.0) if r.ok is not None)
+        return replies == want
+
+    assert wait_for(answered), replies
     assert [r for r in sec.world.get(K.policy(2), timeout=0.5) if r.ok is not None] == []
     assert wait_for(lambda: K.alive(1) in alive.seen())
     # robot 1 cannot read another robot's status (only the world and the operator may); its
