@@ -62,7 +62,7 @@ class RuntimeConfig:
         for name in ("rate", "ready_timeout"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise InputError(f"{where}.{name} must be > 0, got {v!r}")
+                raise InputError(f"{where}.{name} must be a finite number > 0, got {v!r}")
         if not 0.0 <= self.loss < 1.0:
             raise InputError(f"{where}.loss must be a probability in [0, 1), got {self.loss!r}")
         for name in ("latency_ticks", "bitrate"):
@@ -96,8 +96,16 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise InputError(f"config file '{p}' not found; pass an existing TOML file")
     try:
-        return tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        text = p.read_text()
+    except UnicodeDecodeError as exc:
+        raise InputError(f"config file '{p}' is not valid TOML ({exc.reason} at byte {exc.start}); "
+                         "save it as UTF-8 text") from None
+    except OSError as exc:
+        raise InputError(f"config file '{p}' cannot be read ({exc.strerror or type(exc).__name__}); "
+                         "check its permissions, or pass another file") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"config file '{p}' is not valid TOML ({msg}); fix the syntax") from None
 
@@ -141,11 +149,16 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
         if not isinstance(robots, dict):
             raise InputError(f"{where}.robots must be a table of [robots.N] tables")
         pol: dict[int, str] = {}
+        seen: dict[int, str] = {}
         for key, table in robots.items():
             if not (str(key).isascii() and str(key).isdigit()):
                 raise InputError(f"{where}.robots.{key}: robot ids are integers, e.g. [robots.2]")
             if not isinstance(table, dict) or set(table) - {"policy"}:
                 raise InputError(f"{where}.robots.{key} takes only 'policy = \"file.onnx\"'")
+            if int(key) in seen:
+                raise InputError(f"{where}.robots: [robots.{seen[int(key)]}] and [robots.{key}] both name robot "
+                                 f"{int(key)}; keep one")
+            seen[int(key)] = str(key)
             if "policy" in table:
                 if not isinstance(table["policy"], str):
                     raise InputError(f"{where}.robots.{key}.policy must be a string")
@@ -166,9 +179,12 @@ def parse_policy_overrides(items: list[str] | None) -> dict[int, str]:
             rid, _, path = item.partition("=")
             if not (rid.strip().isascii() and rid.strip().isdigit()) or not path:
                 raise InputError(f"--policy {item!r}: use ROBOT=FILE, e.g. --policy 2=a.onnx")
-            out[int(rid)] = path
+            key, what = int(rid), f"robot {int(rid)}"
         else:
-            out[-1] = item
+            key, path, what = -1, item, "every follower"
+        if key in out:
+            raise InputError(f"--policy is given twice for {what} ({out[key]!r} and {path!r}); give one")
+        out[key] = path
     return out
 
 

@@ -34,6 +34,8 @@ ENV_RUNS_DIR = "SWARM_RUNS_DIR"
 DEFAULT_RUNS_DIR = "runs"
 LATEST = "latest.json"
 
+MAX_PID = (1 << 31) - 1
+"""Largest pid a record may hold (a pid_t; Linux's own limit is 2**22)."""
 NO_LIVE_RUN = "no live run found: start one with `swarm launch` or pass --connect/--run"
 
 
@@ -152,7 +154,10 @@ class LatestRun:
         pids = d.get("pids", {})
         if not isinstance(run, str) or not isinstance(connect, str) or not isinstance(pids, dict):
             return None
-        clean = {str(k): v for k, v in pids.items() if isinstance(v, int) and not isinstance(v, bool)}
+        clean = {str(k): v for k, v in pids.items()
+                 if isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_PID}
+        if "launcher" in pids and "launcher" not in clean:
+            clean["launcher"] = -1  # a launcher pid that is no pid: no launcher runs it
         ended = d.get("ended")
         code = d.get("exit_code")
         return cls(run, connect, str(started), clean,
@@ -170,11 +175,11 @@ class LatestRun:
 
 def pid_alive(pid: int) -> bool:
     """Whether a process with ``pid`` exists (a zombie counts as alive)."""
-    if pid <= 0:
+    if not 0 < pid <= MAX_PID:
         return False
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError):
         return False
     except PermissionError:
         return True

@@ -27,7 +27,7 @@ from typing import Any
 import torch
 
 from policy.network import FEATURE_NAMES, FollowerNet, NetConfig
-from worldsim.errors import InputError
+from worldsim.errors import InputError, check_readable
 
 FORMAT = "swarm-policy"
 """Value of the ``format`` key: tells a swarm checkpoint from any other torch file."""
@@ -180,10 +180,16 @@ def load_checkpoint(
     """Load a checkpoint: ``(net in eval mode on CPU, net_cfg, feature_spec, meta)``."""
     name = str(path)
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"checkpoint '{name}' is a folder; pass the .pt file in it")
     if not p.is_file():
         raise InputError(
             f"checkpoint '{name}' not found; check the path (train one with `swarm train`)"
         )
+    if p.suffix.lower() == ".onnx":
+        raise InputError(f"checkpoint '{name}' is an ONNX export, which holds no trainable weights; "
+                         "pass the .pt checkpoint it was exported from")
+    check_readable(p, "checkpoint")
     try:
         with warnings.catch_warnings():  # torch's note on a foreign pickle protocol: the error below says it
             warnings.filterwarnings("ignore", message=r".*pickle protocol.*", category=UserWarning)

@@ -530,14 +530,27 @@ def load_dataset(path: str | os.PathLike[str]) -> list[Sample]:
         raise InputError(
             f"dataset '{path}' is not readable ({type(exc).__name__}); start a new run"
         ) from None
+    try:
+        return _samples_of(d)
+    except (KeyError, ValueError, TypeError, IndexError) as exc:  # the right tag, a damaged body
+        raise InputError(
+            f"dataset '{path}' is damaged ({type(exc).__name__}: {str(exc)[:80]}); start a new run"
+        ) from None
+
+
+def _samples_of(d: dict[str, np.ndarray]) -> list[Sample]:
     out = []
     ox = oa = oal = ot = 0
     for i, (k, n) in enumerate(zip(d["k"], d["n"], strict=True)):
         k, n = int(k), int(n)
+        if k < 0 or n < 0:
+            raise ValueError(f"sample {i} has {k} candidates and {n} robots")
         x = d["x"][ox : ox + k * n * 5].reshape(k, n, 5)
         adj = d["adj"][oa : oa + k * n * n].reshape(k, n, n)
         alive = d["alive"][oal : oal + n]
         target = d["target"][ot : ot + k]
+        if len(alive) != n or len(target) != k:
+            raise ValueError(f"sample {i} is cut short")
         ox, oa, oal, ot = ox + k * n * 5, oa + k * n * n, oal + n, ot + k
         out.append(
             Sample(
@@ -653,6 +666,7 @@ class TrainConfig:
         if not 0 <= self.beta <= 1:
             raise InputError(f"train config beta must be in [0, 1], got {self.beta}")
         self.net_config().validate()
+        check_maps_and_eval_team(self)
         replace(self.episode, n_robots=max(self.n_robots), max_ticks=self.max_ticks).validate()
 
     def net_config(self) -> NetConfig:
@@ -821,6 +835,16 @@ def _progress(enabled: bool):
     )
 
 
+def check_maps_and_eval_team(cfg: Any) -> None:
+    """The upper bounds of a training run's ``map_size`` and ``eval_robots`` (shared with
+    MCTS), checked with the config, before anything is written to ``--out``."""
+    if not 16 <= int(cfg.map_size) <= 4096:
+        raise InputError(f"train config map_size (--size) must be in [16, 4096], got {cfg.map_size}; pass e.g. --size 100")
+    if not 2 <= int(cfg.eval_robots) <= 64:
+        raise InputError(f"train config eval_robots (--eval-robots) must be in [2, 64], got {cfg.eval_robots}; "
+                         "pass e.g. --eval-robots 5")
+
+
 def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_free) -> dict[str, Any] | None:
     """The ``state.json`` of a run in ``out`` (None if there is none), checked against the
     settings ``now`` (keys in ``resume_free`` may change on resume); shared with MCTS."""
@@ -829,12 +853,22 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
         return None
     try:
         state = json.loads(state_path.read_text())
-        saved = state["config"]
-        int(state[counter])
-    except (OSError, ValueError, KeyError, TypeError):
+        ok = (
+            type(state) is dict
+            and type(state.get("config")) is dict
+            and type(state.get(counter)) is int
+            and type(state.get("history")) is list
+            and all(type(row) is dict for row in state["history"])
+            and type(state.get("best_return", None)) in (type(None), int, float)
+            and type(state.get("converged", False)) is bool
+        )
+    except (OSError, ValueError):
+        ok = False
+    if not ok:
         raise InputError(
-            f"training state '{state_path}' is unreadable; start a new run in another --out"
-        ) from None
+            f"training state '{state_path}' is unreadable or damaged; start a new run in another --out"
+        )
+    saved = state["config"]
     diff = sorted(k for k in now if k not in resume_free and saved.get(k) != now[k])
     if diff:
         raise InputError(

@@ -17,7 +17,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from worldsim.errors import InputError
+from worldsim.errors import InputError, check_readable
 
 INPUT_NAMES = ("x", "adj", "node_mask", "cand_mask")
 """Input names, in call order; ranks 4, 4, 3, 2."""
@@ -100,6 +100,7 @@ class OnnxPolicy:
         import onnxruntime as ort
 
         self.path = str(path)
+        check_readable(path, "policy")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
@@ -210,6 +211,8 @@ def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBack
         raise InputError(
             f"policy '{path}' has suffix {suffix or '(none)'!r}; expected .onnx, .pt or .pth"
         )
+    if p.is_dir():
+        raise InputError(f"policy '{path}' is a folder; pass the .onnx or .pt file in it")
     if not p.is_file():
         raise InputError(f"policy '{path}' not found; check the path")
     if suffix in ONNX_SUFFIXES:

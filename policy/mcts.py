@@ -109,6 +109,7 @@ from policy.imitation import (
     _plain,
     _progress,
     _write_json,
+    check_maps_and_eval_team,
     evaluate_decider,
     evaluate_samples,
     fit,
@@ -259,6 +260,7 @@ class MCTSConfig:
             raise InputError(
                 "mcts training needs an initial checkpoint; pass --init CKPT (from `swarm train imitate`)"
             )
+        check_maps_and_eval_team(self)
         replace(self.episode, n_robots=max(self.n_robots), max_ticks=self.max_ticks).validate()
 
     def as_dict(self) -> dict[str, Any]:

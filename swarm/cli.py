@@ -127,11 +127,37 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"swarm {args.command}: interrupted\n")
         return 130
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise
+        return 141  # as a shell reports a command ended by SIGPIPE (`swarm maps | head -2`)
     except Exception as exc:
         if not _interrupt_inside(exc):
             raise
         sys.stderr.write(f"swarm {args.command}: interrupted\n")
         return 130
+
+
+def _stdout_gone() -> bool:
+    """Whether the reader of our stdout has gone (a ``BrokenPipeError`` may also come from a
+    child's pipe or a socket, which is not ours to hide): a pipe without a reader polls as
+    an error. If so, stdout is pointed at /dev/null, so that the interpreter's last flush
+    does not fail again on the way out."""
+    import os
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        gone = any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, OSError, ValueError):  # no poll here, or stdout is no file
+        return False
+    if gone:
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, fd)
+        os.close(null)
+    return gone
 
 
 def _interrupt_inside(exc: BaseException) -> bool:

@@ -246,7 +246,13 @@ def insert_access_control(cfg: zenoh.Config, access_control: Mapping[str, Any]) 
     ``subjects``, ``policies``) into ``cfg`` and return it; Zenoh validates the content."""
     if not isinstance(access_control, Mapping):
         raise InputError("access_control must be a mapping (the JSON of zenoh's access_control)")
-    _insert(cfg, "access_control", dict(access_control))
+    try:
+        cfg.insert_json5("access_control", json.dumps(dict(access_control)))
+    except zenoh.ZError as exc:
+        m = re.search(r'msg: "(.*?)"', str(exc))
+        why = m.group(1).replace("\\`", "`") if m else _short(exc)
+        raise InputError(f"bad access_control ({why}); fix the ACL file (zenoh's access_control: enabled, "
+                         "default_permission, rules, subjects, policies)") from None
     return cfg
 
 
@@ -270,6 +276,11 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
                 f"cannot open {what}: no router answered ({text}), or it refused this login; start one "
                 "with `swarm router --listen ...`, fix the connect endpoint, or give the credentials "
                 "that router wants (--credentials)"
+            ) from None
+        if "Cannot assign requested address" in text or "Can not create a new TCP listener" in text:
+            raise InputError(
+                f"cannot open {what}: {text}; listen on an address of this host (tcp/0.0.0.0:PORT for "
+                "every interface, tcp/127.0.0.1:PORT for this host only)"
             ) from None
         raise InputError(f"cannot open {what}: {text}") from None
 

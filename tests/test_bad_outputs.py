@@ -111,6 +111,9 @@ def test_written_turns_a_failed_write_into_one_line() -> None:
         ("--json", "/proc/swarm-test.json", "cannot write --json"),
         ("--json", "{tmp}", "is a folder"),
         ("--trajectory", "/proc/swarm-test", "cannot write --trajectory '/proc/swarm-test.npz'"),
+        ("--json", "", "--json: empty path"),
+        ("--trajectory", "", "--trajectory: empty path"),
+        ("--trajectory", "{tmp}", "is a folder"),
     ],
 )
 def test_sim_refuses_an_output_it_cannot_write_before_it_runs(tmp_path, capsys, monkeypatch, flag, value, needle):
@@ -121,6 +124,14 @@ def test_sim_refuses_an_output_it_cannot_write_before_it_runs(tmp_path, capsys, 
     code = cli_main(["sim", *SMALL, flag, value.format(tmp=tmp_path)])
     _one_line_error(capsys, code, needle)
     assert not ran  # refused before the episode
+
+
+def test_eval_refuses_a_json_it_cannot_write_before_the_episodes(tmp_path, capsys, monkeypatch) -> None:
+    import worldsim.runner
+
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    for bad, needle in ((str(tmp_path), "is a folder"), ("/proc/swarm-test.json", "cannot write --json")):
+        _one_line_error(capsys, cli_main(["eval", "--policy", "greedy-conn", "--episodes", "2", "--json", bad]), needle)
 
 
 def test_a_full_disk_at_the_end_is_one_line_too(capsys) -> None:
@@ -243,8 +254,12 @@ def test_a_checkpoint_that_asks_for_a_huge_network_is_refused() -> None:
 
 def test_training_numbers_are_bounded(capsys) -> None:
     for argv, needle in ((["--lr", "inf"], "--lr"), (["--lr", "1e300"], "--lr"), (["--tolerance", "nan"], "--tolerance"),
-                         (["--hidden", "100000"], "hidden")):
+                         (["--hidden", "100000"], "hidden"), (["--size", "100000"], "--size"),
+                         (["--eval-robots", "100"], "--eval-robots")):
         _one_line_error(capsys, cli_main(["train", "imitate", "--out", "/nonexistent-never-made", *argv]), needle)
+    for argv in (["--size", "5000"], ["--eval-robots", "65"]):
+        _one_line_error(capsys, cli_main(["train", "mcts", "--init", "policy/checkpoints/imitation.pt",
+                                          "--out", "/nonexistent-never-made", *argv]), argv[0])
     from swarm.commands.train import _robots
 
     assert _robots("3,4,") == (3, 4)  # a trailing comma is fine
@@ -324,3 +339,69 @@ def test_the_web_viewer_address_is_checked_before_it_starts() -> None:
         busy = s.getsockname()[1]
         with pytest.raises(InputError, match="in use"):
             check_bind("127.0.0.1", busy, 0)
+
+
+# --- a file that exists but cannot be read, a folder where a file goes ----------------
+
+
+def test_a_file_that_cannot_be_opened_is_said_so_not_called_malformed(ckpt, tmp_path, monkeypatch, capsys) -> None:
+    """Permissions (or a failing device) are reported as such by every loader, with the fix,
+    rather than as a truncated checkpoint or a bad .npy. (Root reads any file, so the open is
+    made to fail here as it would for another user.)"""
+    import numpy as np
+
+    import worldsim.errors
+    from policy.onnx_export import export_onnx
+
+    npy = tmp_path / "m.npy"
+    np.save(npy, np.zeros((20, 20), np.uint8))
+    yaml = tmp_path / "m.yaml"
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "m.png"), np.full((20, 20), 254, np.uint8))
+    yaml.write_text("image: m.png\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 0\noccupied_thresh: 0.65\n"
+                    "free_thresh: 0.196\n")
+    onnx = export_onnx(ckpt, tmp_path / "tiny.onnx")
+    locked = {str(npy), str(tmp_path / "m.png"), str(ckpt), str(onnx)}
+    real_open = open
+
+    def deny(path, *a, **k):
+        if str(path) in locked:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *a, **k)
+
+    monkeypatch.setattr(worldsim.errors, "open", deny, raising=False)
+    for argv, needle in ((["--map", str(npy)], f"map file '{npy}' cannot be read (Permission denied)"),
+                         (["--map", str(yaml)], "image '" + str(tmp_path / "m.png") + "' cannot be read"),
+                         (["--decider", str(ckpt)], f"checkpoint '{ckpt}' cannot be read (Permission denied)"),
+                         (["--decider", str(onnx)], f"policy '{onnx}' cannot be read (Permission denied)")):
+        _one_line_error(capsys, cli_main(["sim", "--robots", "2", "--max-ticks", "5", *argv]), needle)
+
+
+def test_a_folder_given_for_a_checkpoint_or_policy_is_called_a_folder(tmp_path, capsys) -> None:
+    from policy.checkpoint import load_checkpoint
+    from policy.inference import load_policy
+
+    with pytest.raises(InputError, match=r"is a folder; pass the \.pt file"):
+        load_checkpoint(tmp_path)
+    folder = tmp_path / "p.onnx"
+    folder.mkdir()
+    with pytest.raises(InputError, match=r"is a folder; pass the \.onnx or \.pt file"):
+        load_policy(folder)
+    _one_line_error(capsys, cli_main(["export", str(tmp_path)]), "is a folder; pass the .pt file")
+    _one_line_error(capsys, cli_main(["policy", "set", "--robot", "1", str(folder), "--run", "r", "--connect",
+                                      "tcp/127.0.0.1:9"]), "is a folder")
+
+
+def test_an_onnx_file_given_where_a_checkpoint_goes_is_named_so(ckpt, tmp_path) -> None:
+    from policy.checkpoint import load_checkpoint
+    from policy.onnx_export import export_onnx
+
+    with pytest.raises(InputError, match="is an ONNX export, which holds no trainable weights"):
+        load_checkpoint(export_onnx(ckpt, tmp_path / "x.onnx"))
+
+
+def test_a_robot_id_beyond_what_the_protocol_carries_is_refused_before_joining(capsys) -> None:
+    for bad in ("70000", "-1"):
+        _one_line_error(capsys, cli_main(["robot", "--id", bad, "--run", "r", "--connect", "tcp/127.0.0.1:9",
+                                          "--join-timeout", "1"]), f"--id must be a robot id in [0, 65535], got {bad}")

@@ -175,3 +175,32 @@ def test_a_ctrl_c_a_library_turned_into_its_own_error_is_still_an_interrupt(monk
     monkeypatch.setattr(maps, "run", broken)
     with pytest.raises(ImportError, match="a real one"):
         cli.main(["maps"])
+
+
+@pytest.mark.timeout(60)
+def test_a_reader_that_goes_away_ends_a_command_quietly() -> None:
+    """``swarm maps | head -1``: the pipe's reader is gone before the listing is written; the
+    command ends as one killed by SIGPIPE would (141), without a traceback."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "swarm", "maps"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        p.stdout.close()  # long before the interpreter has started
+        err = p.stderr.read().decode()
+        assert p.wait(timeout=30) == 141, err
+        assert err == ""
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+        p.stderr.close()
+
+
+def test_maps_refuses_size_and_seed_without_a_map(capsys) -> None:
+    from swarm.cli import main as cli_main
+
+    for argv, needle in ((["--size", "0"], "--size only apply"), (["--seed", "-1"], "--seed only apply")):
+        assert cli_main(["maps", *argv]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1, err

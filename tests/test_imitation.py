@@ -312,3 +312,33 @@ def test_training_picks_its_best_round_on_validation_maps_never_test_maps() -> N
 
     maps, _, _ = _eval_set(TrainConfig(eval_episodes=3, map_size=30))
     assert [g.name for g in maps] == ["val-000", "val-001", "val-002"]
+
+
+@pytest.mark.parametrize("state", [
+    [], {"config": [], "round": 0, "history": []}, {"config": {}, "round": 0},
+    {"config": {}, "round": 0, "history": 5}, {"config": {}, "round": "0", "history": []},
+    {"config": {}, "round": True, "history": []}, {"config": {}, "round": 0, "history": [1]},
+    {"config": {}, "round": 0, "history": [], "best_return": "high"},
+], ids=["list", "config-list", "no-history", "history-int", "round-str", "round-bool", "history-row-int",
+        "best-return-str"])
+def test_a_damaged_training_state_is_one_line_error(tmp_path: Path, state) -> None:
+    from policy.imitation import read_training_state
+    from worldsim.errors import InputError
+
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    with pytest.raises(InputError, match="unreadable or damaged; start a new run"):
+        read_training_state(tmp_path, {}, "round", frozenset())
+
+
+def test_a_dataset_with_its_tag_and_a_damaged_body_is_one_line_error(tmp_path: Path) -> None:
+    from worldsim.errors import InputError
+
+    grid = make_map("random", seed=1, size=30)
+    got = collect([grid], [EpisodeConfig(n_robots=3, max_ticks=60)], Expert(), [1], episode_ids=[0])
+    path = save_dataset(tmp_path / "d.npz", got.samples)
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    for key, bad in (("x", d["x"][:4]), ("k", d["k"] + 1000), ("alive", d["alive"][:1]), ("n", -d["n"])):
+        np.savez(tmp_path / "bad.npz", **{**d, key: bad})
+        with pytest.raises(InputError, match="is damaged"):
+            load_dataset(tmp_path / "bad.npz")

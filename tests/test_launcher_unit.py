@@ -227,7 +227,7 @@ def test_swarm_robots_are_forked_from_the_zygote_and_other_commands_are_not(tmp_
     assert kinds == {"robot-0": "ForkedProcess", "robot-1": "ForkedProcess", "robot-2": "Popen"}
     assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 0}
     log0 = (tmp_path / "runs" / "z1" / "robot-0.log").read_text()
-    assert log0.strip() == "swarm robot: error: --id must be >= 0, got -1"  # its own log, as a command's
+    assert log0.strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -1"  # its own log, as a command's
 
 
 @pytest.mark.skipif(not ZYGOTE_OK, reason="forking robots needs Linux's PR_SET_CHILD_SUBREAPER")
@@ -249,7 +249,7 @@ def test_robots_start_as_commands_when_the_zygote_is_off_or_fails(tmp_path: Path
     kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), env=env)
     assert set(kinds.values()) == {"Popen"}
     assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 2}
-    assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be >= 0, got -1"
+    assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -1"
 
 
 def test_failed_robot_lets_the_run_go_on_but_fails_the_launch(tmp_path: Path, fakes) -> None:
@@ -433,6 +433,18 @@ def test_bad_config_exits_2(tmp_path: Path, monkeypatch, capsys) -> None:
     assert "n_robots" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(not Path("/proc/self/mem").exists(), reason="needs Linux's /proc")
+def test_a_config_that_cannot_be_read_is_one_line_error(tmp_path: Path) -> None:
+    from deploy.config import load_toml
+
+    with pytest.raises(InputError, match=r"cannot be read .*; check its permissions"):
+        load_toml("/proc/self/mem")  # a file whose read fails (EIO): as an unreadable one would
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes("name = 'caf\xe9'\n".encode("latin-1"))
+    with pytest.raises(InputError, match="save it as UTF-8 text"):
+        load_toml(latin)
+
+
 def test_existing_run_folder_is_refused(tmp_path: Path, monkeypatch, capsys) -> None:
     from swarm import cli
 
@@ -525,6 +537,28 @@ def test_per_robot_policies_from_config_and_flags(tmp_path: Path) -> None:
     validate_policy_specs({1: "nearest", 2: "shield:greedy-conn"})
 
 
+def test_a_robot_given_two_policies_is_refused(tmp_path: Path) -> None:
+    """Neither the flags nor the config may name a robot twice: which one would run is a
+    guess (it was the last, silently)."""
+    import argparse
+
+    from swarm.runargs import add_run_arguments, run_config_from_args
+
+    p = argparse.ArgumentParser()
+    add_run_arguments(p, with_policy_overrides=True)
+    for flags, needle in ((["--policy", "1=nearest", "--policy", "1=greedy-conn"], "given twice for robot 1"),
+                          (["--policy", "a.onnx", "--policy", "b.onnx"], "given twice for every follower")):
+        with pytest.raises(InputError, match=needle):
+            run_config_from_args(p.parse_args(flags))
+    # every follower, then one of them: not a duplicate
+    args = p.parse_args(["--robots", "3", "--policy", "nearest", "--policy", "2=greedy-conn"])
+    assert robot_policy_specs(run_config_from_args(args)) == {1: "nearest", 2: "greedy-conn"}
+    cfg_file = tmp_path / "dup.toml"
+    cfg_file.write_text('[episode]\nn_robots = 3\n[robots.1]\npolicy = "nearest"\n[robots.01]\npolicy = "greedy-conn"\n')
+    with pytest.raises(InputError, match=r"\[robots.1\] and \[robots.01\] both name robot 1"):
+        run_config_from_args(p.parse_args(["--config", str(cfg_file)]))
+
+
 def test_plan_rejects_bad_values() -> None:
     with pytest.raises(InputError):
         LaunchPlan(run="x", n_robots=0)
@@ -568,6 +602,11 @@ def test_resolve_target_from_latest(tmp_path: Path) -> None:
     assert resolve_target(None, "tcp/127.0.0.1:5", root) == ("r2", "tcp/127.0.0.1:5")
     with pytest.raises(NoLiveRun, match="not the live run"):
         resolve_target("other", None, root)
+    # a launcher pid that is no pid (a hand-edited or damaged record): not live, no crash
+    for bad in (99999999999999999999, -5, 0, "12", True):
+        write_json_atomic(root / runs.LATEST, {"run": "r9", "connect": "tcp/127.0.0.1:8", "pids": {"launcher": bad}})
+        with pytest.raises(NoLiveRun):
+            resolve_target(None, None, root)
     # a launcher that is gone: stale
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait(timeout=10)
@@ -614,7 +653,7 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
 
 @pytest.mark.parametrize(
     ("table", "needle"),
-    [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be > 0"), ("loss = 1.0", "runtime.loss"),
+    [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be a finite number > 0"), ("loss = 1.0", "runtime.loss"),
      ("latency_ticks = -1", "runtime.latency_ticks"), ('rate = "x"', "runtime.rate must be float"),
      ("foo = 1", "unknown key config 'c.toml'.runtime.foo")],
     ids=["mode", "rate", "loss", "latency", "type", "unknown"],

@@ -134,6 +134,19 @@ def test_bad_config_input(call: object) -> None:
         call()  # type: ignore[operator]
 
 
+def test_a_wrongly_typed_access_control_says_what_is_wrong_in_one_line() -> None:
+    with pytest.raises(InputError) as exc:
+        router_config(["tcp/127.0.0.1:7000"], access_control={"enabled": True, "rules": 5})
+    text = str(exc.value)
+    assert "bad access_control (invalid type: integer `5`, expected a sequence); fix the ACL file" in text
+    assert "\n" not in text and "Json5Err" not in text
+
+
+def test_a_listen_address_not_of_this_host_names_the_fix() -> None:
+    with pytest.raises(InputError, match=r"listen on an address of this host \(tcp/0\.0\.0\.0:PORT"):
+        Router(["tcp/192.0.2.1:47111"]).open()  # TEST-NET-1: never an address of this host
+
+
 def test_access_control_is_inserted(tmp_path: Path) -> None:
     acl = {
         "enabled": True,

@@ -51,7 +51,7 @@ def test_a_forked_command_gets_its_log_environment_directory_and_exit_code(tmp_p
         assert bad.wait(30) == 2 and status.wait(30) == 1 and other.wait(30) == 1
     finally:
         z.close()
-    assert (tmp_path / "bad.log").read_text().strip() == "swarm robot: error: --id must be >= 0, got -3"
+    assert (tmp_path / "bad.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -3"
     assert "no live run found" in (tmp_path / "status.log").read_text()
     assert "runs/latest.json is not a run record" in (tmp_path / "other.log").read_text()
 

@@ -17,6 +17,20 @@ def require(cond: bool, message: str) -> None:
         raise InputError(message)
 
 
+def check_readable(path, what: str) -> None:
+    """Refuse a file that exists but cannot be opened (permissions, a device that fails) with
+    that reason, before a loader would misreport it as malformed."""
+    try:
+        open(path, "rb").close()
+    except FileNotFoundError:
+        return  # the loader's own "not found", which knows the fix
+    except IsADirectoryError:
+        raise InputError(f"{what} {str(path)!r} is a folder; pass a file") from None
+    except OSError as exc:
+        raise InputError(f"{what} {str(path)!r} cannot be read ({exc.strerror or type(exc).__name__}); "
+                         "check its permissions, or pass another file") from None
+
+
 def _nearest_existing(p):
     q = p
     while not q.exists() and q != q.parent:

@@ -34,7 +34,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from worldsim.errors import InputError
+from worldsim.errors import InputError, check_readable
 
 MIN_SIDE = 8
 """Smallest map side in cells."""
@@ -642,6 +642,7 @@ def load_map(path: str | os.PathLike[str], start: tuple[int, int] | None = None)
         raise InputError(f"map {str(p)!r} is a folder, not a map file; {_FILE_HINT}")
     if not p.is_file():
         raise InputError(f"map file {str(p)!r} not found; {_FILE_HINT}")
+    check_readable(p, "map file")
     suffix = p.suffix.lower()
     resolution, origin = 1.0, (0.0, 0.0, 0.0)
     if suffix in YAML_SUFFIXES:
@@ -772,10 +773,14 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
     img_path = Path(image)
     if not img_path.is_absolute():
         img_path = p.parent / img_path
+    if img_path.is_dir():
+        raise InputError(f"map yaml {label!r}: image {image!r} is a folder ({str(img_path)!r}); "
+                         "fix 'image' to name the map's picture")
     if not img_path.is_file():
         raise InputError(
             f"map yaml {label!r}: image {image!r} not found at {str(img_path)!r}; fix 'image' (relative to the yaml's folder)"
         )
+    check_readable(img_path, f"map yaml {label!r}: image")
     img = _read_image(img_path, img_path.name)
     return _classify(img, bool(negate), occ_t, free_t, mode), resolution, origin3
 

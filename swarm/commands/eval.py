@@ -129,6 +129,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.json is not None:  # before the episodes, not after them
+        from worldsim.errors import check_writable
+
+        check_writable(args.json, "--json")
     from worldsim.maps import SET_SIZE_MAX
 
     if args.envs in ("test", "train", "val") and args.episodes > SET_SIZE_MAX:

@@ -40,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     ckpt: Path = args.checkpoint
     out: Path = args.output if args.output is not None else ckpt.with_suffix(".onnx")
+    if ckpt.is_dir():
+        raise InputError(f"checkpoint '{ckpt}' is a folder; pass the .pt file in it")
     if not ckpt.is_file():
         raise InputError(f"checkpoint '{ckpt}' not found; check the path")
     if ckpt.suffix.lower() == ".onnx":

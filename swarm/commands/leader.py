@@ -45,7 +45,7 @@ def parse_coord(name: str, text: str) -> int:
     except (TypeError, ValueError):
         raise InputError(f"{name}={text!r} is not an integer; give cell indices, e.g. `leader goto 12 30`") from None
     if not 0 <= v <= INT31:
-        raise InputError(f"{name}={v} must be an int >= 0 (a cell index)")
+        raise InputError(f"{name}={v} is not a cell index: give an int in [0, {INT31}] inside the map")
     return v
 
 

@@ -53,6 +53,8 @@ def policy_spec(path: str) -> str:
     looks_like_file = is_policy_path(bare) or "/" in bare or Path(bare).suffix != ""
     if looks_like_file:
         p = Path(bare)
+        if p.is_dir():
+            raise InputError(f"policy file '{bare}' is a folder; pass the .onnx or .pt file in it")
         if not p.is_file():
             raise InputError(f"policy file '{bare}' not found; check the path")
         if not is_policy_path(bare):

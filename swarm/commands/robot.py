@@ -36,8 +36,10 @@ def run(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     validate_run(args.run)
-    if args.id < 0:
-        raise InputError(f"--id must be >= 0, got {args.id}")
+    from swarm.messages import MAX_ROBOT_ID
+
+    if not 0 <= args.id <= MAX_ROBOT_ID:
+        raise InputError(f"--id must be a robot id in [0, {MAX_ROBOT_ID}], got {args.id}")
     decider = resolve_decider(args.policy) if args.policy else None  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
     user = password = None

@@ -59,10 +59,12 @@ def run(args: argparse.Namespace) -> int:
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
 
-    if args.json:
+    if args.json is not None:
         check_writable(args.json, "--json")
     npz = None
-    if args.trajectory:  # numpy adds .npz to a name without it
+    if args.trajectory is not None:  # numpy adds .npz to a name without it
+        if str(args.trajectory) == "" or Path(args.trajectory).is_dir():  # refused as given, not with .npz added
+            check_writable(args.trajectory, "--trajectory")
         npz = Path(args.trajectory if str(args.trajectory).endswith(".npz") else f"{args.trajectory}.npz")
         check_writable(npz, "--trajectory")
     cfg = run_config_from_args(args)
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
     m = res.metrics
     Console().print(metrics_card(m.summary()))
-    if args.json:
+    if args.json is not None:
         write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict()})
     if npz is not None and res.trajectory is not None:
         with written(npz, "--trajectory"):
