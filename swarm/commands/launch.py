@@ -310,6 +310,10 @@ def _serve_until_stopped(viewer, web_url: str) -> None:
 def _merge(plan, out: Path) -> None:
     from deploy.recording import merge_parts
 
+    parts = Path(plan.parts_dir) if plan.parts_dir else None
+    n_parts = len([*parts.glob("*.tape"), *parts.glob("*.rrd")]) if parts is not None and parts.is_dir() else 0
+    if n_parts:  # replaying the tapes takes seconds: say what the wait is for
+        print(f"recording: replaying and merging {n_parts} parts ...", flush=True)
     try:
         out, n = merge_parts(plan.parts_dir, out, warn=lambda text: print(f"swarm launch: {text}", file=sys.stderr))
         print(f"recording: {out} ({n} parts merged, verified)", flush=True)
