@@ -211,7 +211,8 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
     """``(run, connect)`` for a client command: the flags, completed from ``latest.json``.
 
     Raises :class:`NoLiveRun` when a value is missing and no live run is recorded, and
-    :class:`InputError` for a malformed ``--run`` or ``--connect``.
+    :class:`InputError` for a malformed ``--run`` or ``--connect``, or a ``root`` given that
+    is no folder.
     """
     from swarm.transport import validate_endpoint
 
@@ -221,6 +222,11 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
         validate_endpoint(connect)
     if run is not None and connect is not None:
         return run, connect
+    if root is not None and Path(root).exists() and not Path(root).is_dir():
+        raise InputError(f"runs folder {str(root)!r} is a file; pass the folder `swarm launch --out` wrote to")
+    if root is not None and not Path(root).exists():
+        raise InputError(f"runs folder {str(root)!r} does not exist: nothing was launched there; pass the folder "
+                         "`swarm launch --out` wrote to, or --run and --connect")
     latest = read_latest(runs_root(root))
     if latest is None and (runs_root(root) / LATEST).exists():
         raise NoLiveRun(f"{runs_root(root) / LATEST} is not a run record (corrupt?): pass --run and --connect, "

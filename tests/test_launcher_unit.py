@@ -593,6 +593,12 @@ def test_run_ids_and_atomic_json(tmp_path: Path) -> None:
 
 def test_resolve_target_from_latest(tmp_path: Path) -> None:
     root = tmp_path / "runs"
+    with pytest.raises(InputError, match="does not exist: nothing was launched there"):
+        resolve_target(None, None, root)  # a --runs-dir that is no folder is the user's to fix
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(InputError, match="is a file"):
+        resolve_target(None, None, tmp_path / "afile")
+    root.mkdir()
     with pytest.raises(NoLiveRun, match="no live run found"):
         resolve_target(None, None, root)
     # flags alone need no latest.json
