@@ -2,7 +2,7 @@
 
 Regenerates, from episodes run here and nothing else:
 
-* ``reports/paper_raw.json`` — every episode's metrics (one JSON object per line inside
+* ``reports/paper_raw.json.gz`` — every episode's metrics (gzip) (one JSON object per line inside
   ``"episodes"``), with the command, date, commit, machine and wall time;
 * ``reports/paper_table1.md`` / ``paper_table1_leader.md`` — Table I: 5 robots on the
   ``test`` maps, communication ratio, makespan (ticks and largest distance travelled) as
@@ -1148,7 +1148,7 @@ class PaperResult:
 
 
 def write_raw(path: Path, prov: Provenance, plan: Plan, records: Sequence[dict[str, Any]]) -> None:
-    """One JSON document; each episode on its own line (readable diffs, modest size)."""
+    """One JSON document, each episode on its own line; gzip when ``path`` ends in ``.gz``."""
     meta = {
         **asdict(prov),
         "quick": plan.config.quick,
@@ -1161,8 +1161,22 @@ def write_raw(path: Path, prov: Provenance, plan: Plan, records: Sequence[dict[s
     text = '{"meta": ' + json.dumps(meta, sort_keys=True) + ',\n"episodes": [\n' + body + "\n]}\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    if path.suffix == ".gz":  # 6.5 MB of JSON for the full protocol, 1.2 MB compressed
+        import gzip
+
+        with open(tmp, "wb") as f, gzip.GzipFile(filename="", mode="wb", fileobj=f, mtime=0) as gz:
+            gz.write(text.encode())  # mtime 0: the same rows give the same bytes
+    else:
+        tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def read_raw(path: Path) -> dict[str, Any]:
+    """What :func:`write_raw` wrote (gzip or plain, by the suffix)."""
+    import gzip
+
+    data = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
+    return json.loads(data)
 
 
 def _doc(title: str, prov: Provenance, intro: str, table: str, notes: Sequence[str] = ()) -> str:
@@ -1238,7 +1252,7 @@ def run_paper(
     notes += [f"`{m.name}`: {m.missing}" for m in missing]
 
     out.mkdir(parents=True, exist_ok=True)
-    files = {"raw": out / "paper_raw.json", "coverage": out / "paper_coverage.png"}
+    files = {"raw": out / "paper_raw.json.gz", "coverage": out / "paper_coverage.png"}
     coverage_plot(plan, records, files["coverage"])
     train_png, train_notes = training_plot(manifest.training, out / "paper_training.png", root)
     notes += train_notes

@@ -3,7 +3,6 @@ checkpoints are reported, targets follow from the numbers, the pool does not cha
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -97,7 +96,7 @@ def _shield(cell: str) -> bool:
 def test_files_written(setup: dict) -> None:
     out = setup["out"]
     for name in (
-        "paper_raw.json",
+        "paper_raw.json.gz",
         "paper_table1.md",
         "paper_table1_leader.md",
         "paper_table2.md",
@@ -123,7 +122,7 @@ def test_files_written(setup: dict) -> None:
 
 
 def test_tables_equal_raw_aggregates(setup: dict) -> None:
-    raw = json.loads((setup["out"] / "paper_raw.json").read_text())
+    raw = paper.read_raw(setup["out"] / "paper_raw.json.gz")
     eps = raw["episodes"]
     assert eps and raw["meta"]["command"] == "swarm bench paper --tiny"
     assert len(eps) == len(setup["res"].plan.jobs())
@@ -188,7 +187,7 @@ def test_missing_checkpoint_reported(setup: dict) -> None:
 
 
 def test_targets_from_numbers(setup: dict) -> None:
-    eps = json.loads((setup["out"] / "paper_raw.json").read_text())["episodes"]
+    eps = paper.read_raw(setup["out"] / "paper_raw.json.gz")["episodes"]
     t1 = [e for e in eps if e["envs"] == "test" and e["n_robots"] == 3]
     rows = _rows((setup["out"] / "paper_targets.md").read_text())
     assert len(rows) == 2 * 5
