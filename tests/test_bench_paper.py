@@ -3,6 +3,7 @@ checkpoints are reported, targets follow from the numbers, the pool does not cha
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -103,7 +104,7 @@ def test_files_written(setup: dict) -> None:
         "paper_generalisation.md",
         "paper_targets.md",
     ):
-        text = (out / name).read_text()
+        text = json.dumps(paper.read_raw(out / name)) if name.endswith(".gz") else (out / name).read_text()
         assert text.strip()
         if name.endswith(".md"):
             header = text.splitlines()[2]
