@@ -39,7 +39,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION: Final = 6
+PROTOCOL_VERSION: Final = 7
 #: Largest encoded message (bytes); checked before unpacking and after packing.
 MAX_MESSAGE_BYTES: Final = 1 << 20
 #: Largest msgpack array / map anywhere in a message (msgpack's own unpack limits).
@@ -376,6 +376,7 @@ ROBOT: Final = Int(0, MAX_ROBOT_ID)
 DST: Final = Int(BROADCAST, MAX_ROBOT_ID)
 HOPS: Final = Int(0, MAX_ROBOT_ID)
 OPT_TICK: Final = Int(-1, INT63)
+OPT_COORD: Final = Int(-1, INT31)
 COUNT: Final = Int(0, MAX_ROBOT_ID)
 BOOL: Final = Bool()
 FLOAT: Final = Float()
@@ -723,6 +724,14 @@ class RobotStatus(Message):
     tick: Annotated[int, OPT_TICK]  # -1 before the first observation
     peers: Annotated[tuple[tuple[int, int], ...], PEERS]
     counters: Annotated[dict[str, int], INT_DICT] = dataclasses.field(default_factory=dict)
+    row: Annotated[int, OPT_COORD] = -1
+    """Its cell at ``tick`` (-1, -1 before the first observation)."""
+    col: Annotated[int, OPT_COORD] = -1
+    goal_row: Annotated[int, OPT_COORD] = -1
+    """The goal of its last decision (-1, -1 before it has decided)."""
+    goal_col: Annotated[int, OPT_COORD] = -1
+    path_left: Annotated[int, OPT_TICK] = -1
+    """Moves left on its path (0: it has arrived and waits to decide; -1: no path yet)."""
 
 
 @register

@@ -48,6 +48,7 @@ from swarm.messages import (
     CELL,
     CELLS,
     NAME,
+    OPT_COORD,
     PEERS,
     ROBOT,
     SEQ,
@@ -63,7 +64,6 @@ from swarm.messages import (
 )
 
 INDEX: Final = Int(-1, (1 << 31) - 1)
-OPT_COORD: Final = Int(-1, (1 << 31) - 1)
 JSON: Final = Str(max_len=65536)
 LABEL: Final = Str(max_len=1024, pattern=r"[^\x00-\x1f\x7f]*")
 """A decider's name on the wire: printable (it lands in tables and logs)."""

@@ -405,8 +405,14 @@ class RobotNode:
             counters["known_cells"] = int(np.count_nonzero(self.mem.belief))
         # the spec it runs, the default spelt out (shield or not shows): none for the leader
         spec = "" if self.decider is None else (self.policy_spec or default_decider_spec())
+        where = {}
+        if hasattr(self, "mem") and self.tick >= 0:
+            left = self.mem.remaining()
+            where = {"row": int(left[0, 0]), "col": int(left[0, 1]), "path_left": len(left) - 1}
+        if self.last_decision is not None:
+            where |= {"goal_row": int(self.last_decision.goal[0]), "goal_col": int(self.last_decision.goal[1])}
         return RobotStatus(robot=self.id, policy_kind=str(kind), policy_path=spec,
-                           tick=self.tick, peers=self.peers, counters=counters)
+                           tick=self.tick, peers=self.peers, counters=counters, **where)
 
     def swap_policy(self, payload: bytes) -> bytes:
         try:

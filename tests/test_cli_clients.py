@@ -110,10 +110,11 @@ class FakeRun:
                         if rid in self.malformed:
                             query.reply(key, b"\x92\x01")
                             continue
+                        goal = {} if rid == 1 else {"goal_row": 20 + rid, "goal_col": 30 + rid}  # 1 has not decided
                         st = RobotStatus(robot=rid, policy_kind="onnx", policy_path=f"/p/r{rid}.onnx",
                                          tick=10 + rid, peers=((rid + 1, 1),),
                                          counters={"received": 5 * rid, "sent": rid, "dropped_malformed": 0,
-                                                   "decisions": 7})
+                                                   "decisions": 7}, row=3 + rid, col=4, path_left=2 * rid, **goal)
                         query.reply(key, encode(st))
                     else:
                         try:
@@ -173,8 +174,10 @@ def test_status_json_lists_every_robot_sorted(fake: FakeRun, capsys) -> None:
     assert [r["robot"] for r in data["robots"]] == [0, 1, 2]
     r2 = data["robots"][2]
     assert r2 == {"robot": 2, "policy_kind": "onnx", "policy_path": "/p/r2.onnx", "tick": 12,
+                  "pose": [5, 4], "goal": [22, 32], "path_left": 4,
                   "peers": [[3, 1]], "counters": {"received": 10, "sent": 2, "dropped_malformed": 0,
                                                    "decisions": 7}}
+    assert data["robots"][1]["goal"] is None and data["robots"][1]["pose"] == [4, 4]
 
 
 def test_status_table(fake: FakeRun, capsys, monkeypatch) -> None:
@@ -185,7 +188,8 @@ def test_status_table(fake: FakeRun, capsys, monkeypatch) -> None:
     rows = [ln for ln in out.splitlines() if "/p/r" in ln]
     assert [int(ln.split("│")[1]) for ln in rows] == [0, 1, 2]
     cells = [c.strip() for c in rows[1].split("│")[1:-1]]
-    assert cells == ["1", "onnx /p/r1.onnx", "11", "2", "5", "1", "0", "decisions=7"]
+    assert cells == ["1", "onnx /p/r1.onnx", "11", "4,4", "-", "2", "2", "5", "1", "0", "decisions=7"]
+    assert [c.strip() for c in rows[2].split("│")[1:-1]][3:6] == ["5,4", "22,32", "4"]
 
 
 def test_status_finds_the_live_run_in_latest_json(fake: FakeRun, capsys, tmp_path: Path) -> None:

@@ -240,3 +240,42 @@ def test_status_names_the_spec_each_robot_runs():
     assert got[0] == ("leader", "")
     assert got[1][1] == default_decider_spec() and got[1][1] != ""
     assert got[2] == ("baseline", "nearest")
+
+
+def test_status_says_where_the_robot_is_and_where_it_goes():
+    """The status carries the robot's cell, the goal of its last decision and the moves left
+    on its path: none of them before it has observed or decided, then what it was told and
+    what it decided, as it moves along."""
+    import json
+
+    from swarm.protocol import WorldInfo
+    from worldsim.decision import decide
+
+    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
+    node, pub = RobotNode(RobotOptions(robot=2, run="r", connect=("tcp/127.0.0.1:9",))), _Pub()
+    node._setup(info)
+    st = node.status()
+    assert (st.row, st.col, st.goal_row, st.goal_col, st.path_left) == (-1, -1, -1, -1, -1)
+    # it sees a free room around it at tick 0
+    rows, cols = np.mgrid[2:9, 3:11]
+    cells = np.stack([rows.ravel(), cols.ravel()], axis=1).astype(np.int32)
+    obs = TickObs(tick=0, robot=2, pose=(5, 7), path_idx=0, cells=cells, codes=b"\x01" * len(cells),
+                  peers=((0, 1), (1, 1)), alive=b"\x01" * 3, arrived=True, blocked=False, decide=True, rx_seq=0,
+                  flush=True)
+    node._take_obs(obs, pub)
+    st = node.status()
+    assert (st.row, st.col, st.path_left) == (5, 7, 0) and (st.goal_row, st.goal_col) == (-1, -1)
+    d = decide(node.mem.knowledge(0), node.cfg, node.decider, node.rng)
+    assert len(d.path) >= 2, "it moves"
+    node.last_decision = d
+    node.mem.set_path(0, d.path)
+    st = node.status()
+    assert (st.goal_row, st.goal_col) == tuple(int(v) for v in d.goal)
+    assert (st.row, st.col, st.path_left) == (5, 7, len(d.path) - 1)
+    # one move along its path
+    step = tuple(int(v) for v in d.path[1])
+    node._take_obs(TickObs(tick=1, robot=2, pose=step, path_idx=1, cells=cells[:0], codes=b"", peers=obs.peers,
+                           alive=obs.alive, arrived=False, blocked=False, decide=False, rx_seq=0, flush=True), pub)
+    st = node.status()
+    assert (st.row, st.col, st.path_left, st.tick) == (*step, len(d.path) - 2, 1)

@@ -313,6 +313,11 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         assert st[2]["policy_kind"] == "onnx" and st[2]["policy_path"] == str(onnx)
         assert st[0]["policy_kind"] == "leader" and st[0]["policy_path"] == ""  # the leader runs no policy
         assert st[1]["counters"]["decisions"] >= 1 and st[2]["counters"]["decisions"] >= 1
+        # where each robot is (a free cell of the map) and where the deciders go
+        occupied = make_map("std", seed=0).occupied
+        for s in st.values():
+            assert s["pose"] is not None and not occupied[tuple(s["pose"])] and s["path_left"] >= 0, s
+        assert st[1]["goal"] is not None and st[2]["goal"] is not None
         # swap robot 1 to the ONNX file without restarting it
         r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "1", str(onnx), "--run", run,
                             "--connect", ep], capture_output=True, text=True, timeout=30)
@@ -379,14 +384,30 @@ def test_leader_goto_steers_the_leader(tmp_path):
             assert r.returncode == 0, r.stdout + r.stderr
             return r.stdout
 
+        from swarm.commands.status import client_session, fetch_statuses
+
+        def leader_cell(session) -> tuple[int, int] | None:
+            statuses, _, _ = fetch_statuses(session, run, 1.0)
+            st = next((s for s in statuses if s.robot == 0), None)
+            return (st.row, st.col) if st is not None and st.tick >= 0 else None
+
         # the operator is told when the leader cannot get there; then the real goals
         said = goto(wall_x, wall_y)
         assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
-        for (gy, gx), wait_s in ((a, 6.0), (b, 10.0)):
-            said = goto(gx, gy)
-            assert said.startswith(f"leader of run {run}: goto x={gx} y={gy} taken at tick"), said
-            assert "obstacle" not in said and "no free path" not in said
-            time.sleep(wait_s)
+        with client_session(ep) as session:
+            for gy, gx in (a, b):
+                said = goto(gx, gy)
+                assert said.startswith(f"leader of run {run}: goto x={gx} y={gy} taken at tick"), said
+                assert "obstacle" not in said and "no free path" not in said
+                # the leader's own status says where it is: wait until it is there (the
+                # world's trajectory, checked below, must agree)
+                deadline, cell = time.monotonic() + 45, None
+                while time.monotonic() < deadline:
+                    cell = leader_cell(session)
+                    if cell is not None and max(abs(cell[0] - gy), abs(cell[1] - gx)) <= 1:
+                        break
+                    time.sleep(0.2)
+                assert cell is not None and max(abs(cell[0] - gy), abs(cell[1] - gx)) <= 1, (cell, (gy, gx))
         procs.kill("world", 2)
         assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
     d = read_json(out)

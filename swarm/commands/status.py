@@ -1,4 +1,4 @@
-"""``swarm status``: every robot of a live run — policy, tick, peers, counters.
+"""``swarm status``: every robot of a live run — policy, tick, cell, goal, peers, counters.
 
 Queries ``swarm/<run>/robot/*/status`` (each robot answers with a
 :class:`swarm.messages.RobotStatus`) and prints a table sorted by robot id, or JSON.
@@ -155,9 +155,20 @@ def fetch_statuses(session: Any, run: str, timeout_s: float) -> tuple[list[Any],
     return [statuses[k] for k in sorted(statuses)], problems, sorted(bad - set(statuses))
 
 
+def _cell(row: int, col: int) -> list[int] | None:
+    return [row, col] if row >= 0 and col >= 0 else None
+
+
 def status_dict(st: Any) -> dict[str, Any]:
+    """``pose`` and ``goal`` are ``[row, col]``, or None before the first observation or
+    decision; ``path_left`` is -1 before the first observation."""
     return {"robot": st.robot, "policy_kind": st.policy_kind, "policy_path": st.policy_path,
-            "tick": st.tick, "peers": [list(p) for p in st.peers], "counters": dict(st.counters)}
+            "tick": st.tick, "pose": _cell(st.row, st.col), "goal": _cell(st.goal_row, st.goal_col),
+            "path_left": st.path_left, "peers": [list(p) for p in st.peers], "counters": dict(st.counters)}
+
+
+def _cell_text(row: int, col: int) -> str:
+    return f"{row},{col}" if row >= 0 and col >= 0 else "-"
 
 
 def team_size(session: Any, run_id: str, timeout_s: float) -> int | None:
@@ -185,6 +196,9 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
     t.add_column("id", justify="right")
     t.add_column("policy", overflow="fold")
     t.add_column("tick", justify="right")
+    t.add_column("cell", justify="right")
+    t.add_column("goal", justify="right")
+    t.add_column("moves left", justify="right")
     t.add_column("peers", overflow="fold")  # ids, "(h)" after a peer h > 1 hops away
     for head in MAIN_COUNTERS.values():
         t.add_column(head, justify="right")
@@ -193,10 +207,11 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
         policy = st.policy_kind + (f" {st.policy_path}" if st.policy_path else "")
         peers = " ".join(str(p) if h <= 1 else f"{p}({h})" for p, h in st.peers) or "-"
         others = "\n".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if k not in MAIN_COUNTERS)
-        t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", peers,
+        t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", _cell_text(st.row, st.col),
+                  _cell_text(st.goal_row, st.goal_col), str(st.path_left) if st.path_left >= 0 else "-", peers,
                   *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-")
     for rid, what in sorted([(r, NO_ANSWER) for r in missing] + [(r, BAD_REPLY) for r in bad]):
-        t.add_row(str(rid), what, "-", "-", *("-" for _ in MAIN_COUNTERS), "-")
+        t.add_row(str(rid), what, *("-" for _ in range(5)), *("-" for _ in MAIN_COUNTERS), "-")
     return t
 
 
