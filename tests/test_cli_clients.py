@@ -69,7 +69,30 @@ class FakeRun:
                       if world else None)
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
-        time.sleep(0.2)  # declarations reach the router
+        self._wait_declared(set(robots), world)
+
+    def _wait_declared(self, robots: set[int], world: bool) -> None:
+        """Until another client of the router gets an answer from every queryable: their
+        declarations have reached it (the subscriber and the world's queryables are the
+        router's own, so they are there at once)."""
+        from swarm.transport import query
+
+        probe = zenoh.open(client_config([self.endpoint]))
+        try:
+            deadline = time.monotonic() + 20
+            while True:
+                answered = {kind: {int(r.key.split("/")[-2]) for r in query(probe, self.keys.robot_wildcard(kind),
+                                                                             b"?" if kind == "policy" else None,
+                                                                             timeout_s=1.0) if not r.error}
+                            for kind in ("status", "policy")}
+                info = not world or any(not r.error for r in query(probe, f"{self.keys.prefix}/world/info",
+                                                                   timeout_s=1.0))
+                if answered["status"] == answered["policy"] == robots and info:
+                    return
+                assert time.monotonic() < deadline, f"the fake run's queryables did not all answer: {answered}"
+                time.sleep(0.01)
+        finally:
+            probe.close()
 
     def _on_info(self, query: zenoh.Query) -> None:
         import numpy as np
