@@ -115,3 +115,49 @@ def owned(*procs: subprocess.Popen):
     finally:
         for p in procs:
             end_by_pid(p, children_of(p.pid) if p.poll() is None else [])
+
+
+class LineReader:
+    """A child's stdout a line at a time, with a deadline: a thread reads it, so a child that
+    is alive but silent makes :meth:`next` return None after ``timeout_s`` instead of blocking
+    the test until pytest's own timeout."""
+
+    def __init__(self, stream) -> None:
+        import queue
+        import threading
+
+        self._q: queue.Queue[str | None] = queue.Queue()
+        self._stream = stream
+        self._t = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._t.start()
+
+    def _read(self, stream) -> None:
+        try:
+            for line in stream:
+                self._q.put(line)
+        except (OSError, ValueError):  # the stream was closed under us
+            pass
+        self._q.put(None)  # end of the stream
+
+    def next(self, timeout_s: float) -> str | None:
+        """The next line; None at the end of the stream or after ``timeout_s``."""
+        import queue
+
+        try:
+            return self._q.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None
+
+    def rest(self, timeout_s: float) -> str:
+        """Every line until the end of the stream (or ``timeout_s`` in all)."""
+        import time
+
+        out, deadline = [], time.monotonic() + timeout_s
+        while (line := self.next(deadline - time.monotonic())) is not None:
+            out.append(line)
+        return "".join(out)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Once the child has ended: let the reader reach the end of the stream, then close it."""
+        self._t.join(timeout_s)
+        self._stream.close()

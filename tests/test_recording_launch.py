@@ -85,7 +85,7 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
 def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
     """``--serve-web`` keeps serving the viewer after the run until Ctrl-C or SIGTERM, and
     either ends the viewer with the launcher; a run stopped by SIGTERM does not serve on."""
-    from runtime_helpers import children_of, end_by_pid, running
+    from runtime_helpers import LineReader, children_of, end_by_pid, running
 
     rate = ["--mode", "realtime", "--rate", "5", "--max-ticks", "4000"] if when == "during the run" else []
     launcher = subprocess.Popen(
@@ -94,12 +94,13 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, text=True)
     seen: set[int] = set()
     lines: list[str] = []
+    out = LineReader(launcher.stdout)
     try:
         wait_for = "still serving the viewer" if when == "serving after the run" else "run "
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
-            line = launcher.stdout.readline()
-            if not line:
+            line = out.next(deadline - time.monotonic())
+            if line is None:  # the launcher ended, or said nothing until the deadline
                 break
             lines.append(line)
             seen.update(children_of(launcher.pid))
@@ -111,7 +112,8 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
         assert any(wait_for in line for line in lines), lines
         assert any(running(k) for k in seen)  # at least the viewer
         launcher.send_signal(signal.SIGTERM)
-        rest = launcher.communicate(timeout=30)[0]
+        launcher.wait(timeout=30)
+        rest = out.rest(10)
         assert launcher.returncode == (0 if when == "serving after the run" else 130), "".join(lines) + rest
         assert "still serving" not in rest  # a stopped run does not keep the viewer up
         deadline = time.monotonic() + 10
@@ -120,3 +122,4 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
         assert not any(running(k) for k in seen), [k for k in seen if running(k)]
     finally:
         end_by_pid(launcher, seen)
+        out.close()
