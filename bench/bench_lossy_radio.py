@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from swarm.transport import free_port
+from worldsim.engine import PACING_MAX_WAIT
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper import git_commit, header_line
@@ -50,6 +51,7 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
     m = d["metrics"]
     return {"seed": seed, "ticks": m["ticks"], "done_reason": m["done_reason"], "comm_ratio": m["comm_ratio"],
             "coverage": m["coverage"], "wall_s": time.monotonic() - t0, "medium": d["medium"],
+            "splits": m["disconnections"], "deadlock_moves": d["deadlock_moves"],
             "exit_codes": [world.returncode] + [r.returncode for r in robots]}
 
 
@@ -57,9 +59,15 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
     """The report's lines: the table of seeds and the target's verdict."""
     md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
           f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header, "",
-          "| seed | ticks | end | comm ratio | coverage | datagrams lost | delivered |", "|---:|---:|---|---:|---:|---:|---:|"]
-    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['coverage']:.3f} | "
-           f"{r['medium']['dropped_loss']} | {r['medium']['delivered']} |" for r in rows]
+          "| seed | ticks | end | comm ratio | splits | of them, the deadlock rule's | coverage | datagrams lost | delivered |",
+          "|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['splits']} | "
+           f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} |"
+           for r in rows]
+    md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits the motion guard let "
+           f"happen because every robot that wanted to move had been held {PACING_MAX_WAIT} ticks in a row (followers "
+           "that keep choosing goals the guard holds them from, here on knowledge the lossy, late radio left stale); "
+           "the world's events name the robot it let go."]
     ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
     verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
     return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]

@@ -568,7 +568,10 @@ class WorldNode:
         st = self.st
         prev = getattr(self, "_prev_connected", True)
         if prev and not st.connected:
-            self._event(st.tick, f"comm graph split into {len(set(st.comp[st.comp >= 0].tolist()))} components", "WARN")
+            why = (f": robot {st.forced[0]} went on after every robot that wanted to move had been held "
+                   f"{engine.PACING_MAX_WAIT} ticks (the motion guard's deadlock rule)" if st.forced else "")
+            self._event(st.tick, f"comm graph split into {len(set(st.comp[st.comp >= 0].tolist()))} components{why}",
+                        "WARN")
         elif not prev and st.connected:
             self._event(st.tick, "comm graph connected again")
         self._prev_connected = st.connected

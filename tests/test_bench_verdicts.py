@@ -15,7 +15,7 @@ import bench_runtime
 
 def _row(seed: int, done: str = "explored", comm: float = 1.0) -> dict:
     return {"seed": seed, "ticks": 500, "done_reason": done, "comm_ratio": comm, "coverage": 0.991,
-            "medium": {"dropped_loss": 10, "delivered": 90}}
+            "medium": {"dropped_loss": 10, "delivered": 90}, "splits": int(comm < 1), "deadlock_moves": int(comm < 1)}
 
 
 def test_lossy_radio_verdict() -> None:

@@ -98,7 +98,9 @@ def test_all_guard_breaks_a_deadlock_after_pacing_max_wait_ticks() -> None:
     w = PACING_MAX_WAIT
     for waited, want in (([0, 0], [True, True]), ([w - 1, w], [True, True]), ([w, w], [False, True])):
         st.held = np.array(waited, np.int32)
+        st.forced = ()
         assert engine._guard(st, world, nxt).tolist() == want, waited
+        assert st.forced == ((0,) if waited == [w, w] else ()), waited  # the rule names whom it lets go
 
 
 def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:
@@ -156,6 +158,7 @@ def test_shielded_team_stays_connected_on_generated_maps(pacing: str, spec: str)
     for k, (grid, _) in enumerate(_episodes("test", 3, 100)):
         res = run_episode(grid, cfg, make_decider(spec), seed=k * 1000)
         assert res.metrics.comm_ratio == 1.0, (k, res.metrics.comm_ratio)
+        assert res.state.n_forced == 0, k
         assert res.metrics.done_reason == "explored", (k, res.metrics.done_reason)
 
 
@@ -214,3 +217,5 @@ def test_a_late_answer_keeps_the_held_count_so_a_realtime_deadlock_still_breaks(
             break
     assert (st.pos != start).any(), "the deadlock never broke"
     assert st.tick >= PACING_MAX_WAIT  # either first step splits the pair: only the rule lets one go
+    assert not st.connected and st.forced == (0,) and st.n_forced == 1  # the leader, first in line
+    assert engine.step(st, world).forced == ()  # it names the last tick's only

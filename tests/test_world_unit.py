@@ -393,3 +393,26 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
     assert node.pending_goto == before
     a = decode(node._goto_query(b"\x93garbage"), Ack)
     assert not a.ok and a.detail.startswith("malformed leader goto") and node.counters["dropped_malformed"] == 1
+
+
+def test_a_split_event_names_the_deadlock_rule_when_it_let_a_robot_go() -> None:
+    """The world says why the team split when the motion guard's deadlock rule let a robot
+    go, and says nothing more for any other split (a robot lost, or a bug)."""
+    node = _node()
+    node.pub_metrics = _Pub()
+    node._publish_metrics()  # tick 0: connected
+    split = node.st.copy()
+    split.connected, split.comp = False, np.array([0, 0, 1], np.int32)
+    split.forced = (0,)
+    node.st = split
+    node._publish_metrics()
+    node.st = node.st.copy()
+    node.st.connected, node.st.forced = True, ()
+    node._publish_metrics()
+    node.st = node.st.copy()
+    node.st.connected = False
+    node._publish_metrics()
+    texts = [e["text"] for e in node.events if "comm graph" in e["text"]]
+    assert texts == [f"comm graph split into 2 components: robot 0 went on after every robot that wanted to move had "
+                     f"been held {engine.PACING_MAX_WAIT} ticks (the motion guard's deadlock rule)",
+                     "comm graph connected again", "comm graph split into 2 components"]

@@ -66,6 +66,11 @@ class WorldState:
     done_reason: str = ""
     new_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int32))
     """(m, 4) rows (robot, row, col, code): cells new to each robot's own scan this tick."""
+    forced: tuple[int, ...] = ()
+    """Robots the guard's deadlock rule let move on the last tick although the move splits
+    the team (see :func:`_guard`)."""
+    n_forced: int = 0
+    """How many such moves in the episode: the splits pacing 'all' lets happen."""
 
     def copy(self) -> WorldState:
         return replace(
@@ -170,7 +175,9 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     wall = world.occupied[nxt[:, 0], nxt[:, 1]]
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
+    st.forced = ()
     held = _guard(st, world, nxt)
+    st.n_forced += len(st.forced)
     nxt[held] = st.pos[held]
     # ticks in a row the guard has held a robot; a robot that stands because its answer is
     # late (realtime) keeps its count: were it reset, a team whose robots keep re-deciding
@@ -195,6 +202,8 @@ def _connected(world: World, pos: np.ndarray, alive: np.ndarray) -> bool:
 
 def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     """(n,) bool robots that wait this tick rather than break the comm graph (pacing).
+
+    Sets ``st.forced`` to the robot the deadlock rule lets go, if any.
 
     A paced robot splits a connected team only in a deadlock (below): the leader waits as
     long as it has to (and re-decides every LEADER_REPLAN ticks held, see :func:`_events`).
@@ -238,6 +247,7 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         # deadlock: no robot has moved for PACING_MAX_WAIT ticks (deciders that keep choosing
         # goals the team cannot reach together; the shield does not). The first in line,
         # the leader if it wants to move, goes anyway.
+        st.forced = (int(waiting[0]),)
         waiting = waiting[1:]
     held[waiting] = True
     return held
