@@ -65,9 +65,9 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
            f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} |"
            for r in rows]
     md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits the motion guard let "
-           f"happen because every robot that wanted to move had been held {PACING_MAX_WAIT} ticks in a row (followers "
-           "that keep choosing goals the guard holds them from, here on knowledge the lossy, late radio left stale); "
-           "the world's events name the robot it let go."]
+           f"happen because every robot that wanted to move had been held {PACING_MAX_WAIT} ticks in a row (the world's "
+           "events name the robot it let go; `--keep` keeps them). A split that is not the rule's, with no robot lost, "
+           "would be a bug."]
     ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
     verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
     return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]
