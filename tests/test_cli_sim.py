@@ -25,6 +25,18 @@ def test_sim_runs_and_writes_json(tmp_path):
     assert m["n_robots"] == 3 and m["ticks"] > 0
     assert len(m["coverage_curve"]) == m["ticks"] + 1
     assert "comm_ratio" in r.stdout
+    assert json.loads(out.read_text())["deadlock_moves"] == 0 and "deadlock rule" not in r.stdout
+
+
+def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
+    # unshielded nearest on std seed 0 locks itself once; the guard's deadlock rule lets a
+    # robot go, which is the one disconnection of the episode
+    out = tmp_path / "m.json"
+    r = swarm("sim", "--robots", "5", "--map", "std", "--seed", "0", "--decider", "nearest", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
+    assert "note: 1 of the 1 disconnection(s) came from the motion guard's deadlock rule" in " ".join(r.stdout.split())
 
 
 def _bad_files(tmp_path):

@@ -14,7 +14,7 @@ from worldsim.comm import adjacency, is_connected
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
 from worldsim.decision import LEADER_REPLAN, DecisionContext, decide
 from worldsim.engine import PACING_MAX_WAIT
-from worldsim.maps import GridMap
+from worldsim.maps import GridMap, make_map
 from worldsim.runner import run_episode
 
 pytestmark = pytest.mark.timeout(120)
@@ -160,6 +160,15 @@ def test_shielded_team_stays_connected_on_generated_maps(pacing: str, spec: str)
         assert res.metrics.comm_ratio == 1.0, (k, res.metrics.comm_ratio)
         assert res.state.n_forced == 0, k
         assert res.metrics.done_reason == "explored", (k, res.metrics.done_reason)
+
+
+@pytest.mark.parametrize(("spec", "seed"), [("nearest", 0), ("hungarian", 1), ("nearest", 6)])
+def test_under_all_pacing_only_the_deadlock_rule_splits_a_team(spec: str, seed: int) -> None:
+    """Unshielded deciders lock themselves now and then; each split of these episodes is a
+    move the deadlock rule let through, none comes any other way."""
+    res = run_episode(make_map("std", seed=seed), EpisodeConfig(n_robots=5, pacing="all"), make_decider(spec), seed=seed)
+    assert res.state.n_forced >= 1
+    assert res.metrics.disconnections == res.state.n_forced
 
 
 def test_a_robot_process_decides_on_the_held_count_the_world_sends() -> None:

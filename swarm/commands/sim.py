@@ -73,9 +73,17 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: resolve_decider(cfg.decider_for(i)) for i in range(1, n)}
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
     m = res.metrics
-    Console().print(metrics_card(m.summary()))
+    console = Console()
+    console.print(metrics_card(m.summary()))
+    forced = int(res.state.n_forced)
+    if forced:
+        from worldsim.engine import PACING_MAX_WAIT
+
+        console.print(f"note: {forced} of the {m.disconnections} disconnection(s) came from the motion guard's deadlock "
+                      f"rule: every robot that wanted to move had been held {PACING_MAX_WAIT} ticks, so one went on")
     if args.json is not None:
-        write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict()})
+        write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict(),
+                               "deadlock_moves": forced})
     if npz is not None and res.trajectory is not None:
         with written(npz, "--trajectory"):
             npz.parent.mkdir(parents=True, exist_ok=True)
