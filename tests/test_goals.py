@@ -363,3 +363,97 @@ def test_candidates_properties(seed: int, k_max: int, n_reg: int) -> None:
     fgoals = {tuple(g) for g in fr.goals.tolist()}
     assert {tuple(c) for c in cands.cells[:nf].tolist()} <= fgoals
     assert (belief[cands.cells[:, 0], cands.cells[:, 1]] == FREE).all()
+
+
+def _disk_seen_from(center: tuple[int, int], radius: int, size: int = 41) -> np.ndarray:
+    """A belief where one lidar scan from ``center`` saw free space within ``radius``: a ring
+    of frontier around a disk, whose centroid is the centre, out of reach of every frontier
+    cell for a lidar of that range."""
+    rr, cc = np.mgrid[:size, :size]
+    belief = np.full((size, size), UNKNOWN, np.uint8)
+    belief[(rr - center[0]) ** 2 + (cc - center[1]) ** 2 <= radius * radius] = FREE
+    return belief
+
+
+def _in_view_twin(belief: np.ndarray, dist: np.ndarray, goal, centroid, cluster: set, view: float):
+    """The obvious rule: keep the goal if some cell of its cluster lies within ``view``;
+    else the reachable cell 4-touching the cluster nearest the centroid, first in row-major
+    order on a tie."""
+    if min((r - goal[0]) ** 2 + (c - goal[1]) ** 2 for r, c in cluster) <= view * view:
+        return tuple(int(v) for v in goal)
+    best, best_d = None, None
+    h, w = belief.shape
+    for r in range(h):
+        for c in range(w):
+            if dist[r, c] < 0 or (r, c) in cluster:
+                continue
+            if not any((r + dr, c + dc) in cluster for dr, dc in _N4):
+                continue
+            d = (r - centroid[0]) ** 2 + (c - centroid[1]) ** 2
+            if best_d is None or d < best_d:
+                best, best_d = (r, c), d
+    return best
+
+
+def test_a_ring_of_frontier_around_a_seen_disk_gets_a_goal_in_view_of_it() -> None:
+    """The centroid rule sends a robot to the centre of the disk it has seen, farther than
+    its lidar reaches from every frontier cell; ``in_view`` sends it to the ring."""
+    view = 10.0
+    belief = _disk_seen_from((20, 20), 11)
+    dist = distance_field(belief == FREE, np.array([(20, 20)]))
+    ring = cells_of(frontier_mask(belief))
+    centroid_rule = frontiers(belief, dist, GoalConfig(), view)
+    assert [tuple(g) for g in centroid_rule.goals.tolist()] == [(20, 20)]
+    assert min((r - 20) ** 2 + (c - 20) ** 2 for r, c in ring) > view * view  # nothing to see from there
+    fr = frontiers(belief, dist, GoalConfig(frontier_goal="in_view"), view)
+    (goal,) = [tuple(g) for g in fr.goals.tolist()]
+    assert goal == _in_view_twin(belief, dist, centroid_rule.goals[0], fr.centroids[0], ring, view)
+    assert any((goal[0] + dr, goal[1] + dc) in ring for dr, dc in _N4) and dist[goal] >= 0
+    # the rest is as before; without a view the rule has nothing to go by
+    assert (fr.sizes == centroid_rule.sizes).all() and (fr.cells == centroid_rule.cells).all()
+    assert (frontiers(belief, dist, GoalConfig(frontier_goal="in_view")).goals == centroid_rule.goals).all()
+
+
+@PROPS
+@given(st.integers(0, 2**31 - 1))
+def test_in_view_goals_match_the_twin_on_random_beliefs(seed: int) -> None:
+    """On random beliefs (scattered scans), every in_view goal is the twin's, and a goal the
+    rule leaves alone is the centroid rule's."""
+    rng = np.random.default_rng(seed)
+    size = 36
+    belief = np.full((size, size), UNKNOWN, np.uint8)
+    rr, cc = np.mgrid[:size, :size]
+    start = (size // 2, size // 2)
+    for _ in range(int(rng.integers(1, 4))):
+        r0, c0, rad = int(rng.integers(8, size - 8)), int(rng.integers(8, size - 8)), int(rng.integers(3, 8))
+        belief[(rr - r0) ** 2 + (cc - c0) ** 2 <= rad * rad] = FREE
+    belief[start[0], :] = FREE  # a corridor through the start joins some of them
+    belief[rng.random((size, size)) < 0.03] = OCCUPIED
+    belief[start] = FREE
+    view = float(rng.integers(2, 7))
+    dist = distance_field(belief == FREE, np.array([start]))
+    base = frontiers(belief, dist, GoalConfig(min_frontier_size=1), view)
+    fr = frontiers(belief, dist, GoalConfig(min_frontier_size=1, frontier_goal="in_view"), view)
+    assert (fr.centroids == base.centroids).all()
+    # the clusters by a plain flood fill (8-connected), each known by its centroid
+    todo, clusters = cells_of(frontier_mask(belief)), []
+    while todo:
+        stack, cluster = [todo.pop()], set()
+        while stack:
+            r, c = stack.pop()
+            cluster.add((r, c))
+            for dr, dc in _N8:
+                if (r + dr, c + dc) in todo:
+                    todo.discard((r + dr, c + dc))
+                    stack.append((r + dr, c + dc))
+        clusters.append(cluster)
+    for k in range(len(fr.goals)):
+        (cluster,) = [cl for cl in clusters if np.allclose(np.mean(sorted(cl), axis=0), fr.centroids[k])]
+        assert tuple(fr.goals[k]) == _in_view_twin(belief, dist, base.goals[k], fr.centroids[k], cluster, view)
+
+
+def test_frontier_goal_must_be_a_known_rule() -> None:
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match="frontier_goal must be 'centroid' or 'in_view'"):
+        GoalConfig(frontier_goal="middle").validate()

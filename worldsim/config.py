@@ -63,6 +63,15 @@ class GoalConfig:
     """Minimum distance in cells between two regular goals."""
     min_frontier_size: int = 3
     """Frontier clusters with fewer cells are dropped."""
+    frontier_goal: str = "centroid"
+    """Where a frontier cluster's goal goes. ``"centroid"``: the reachable cell nearest the
+    cluster's centroid (every table, benchmark and checkpoint in this repository used it).
+    It can stall: the centroid of a ring of frontier around a disk the lidar has seen is
+    the disk's centre, farther than the lidar reaches from every frontier cell, so a robot
+    that goes there sees nothing new (``swarm sim --map std --seed 3 --decider nearest``
+    explores 59.6 % and stops). ``"in_view"``: a goal farther than the lidar's range from
+    every cell of its cluster moves to the reachable cell touching the cluster that is
+    nearest the centroid (``bench/bench_frontier_goals.py`` compares the two)."""
 
     def validate(self) -> None:
         if not 1 <= self.k_max <= 4096:
@@ -73,6 +82,8 @@ class GoalConfig:
             raise InputError(f"regular_spacing must be in [0, 10000] cells, got {self.regular_spacing}")
         if self.min_frontier_size < 1:
             raise InputError(f"min_frontier_size must be >= 1, got {self.min_frontier_size}")
+        if self.frontier_goal not in ("centroid", "in_view"):
+            raise InputError(f"frontier_goal must be 'centroid' or 'in_view', got {self.frontier_goal!r}")
 
 
 @dataclass(frozen=True)

@@ -242,7 +242,7 @@ def prepare(kn: Knowledge, cfg: EpisodeConfig, rng: np.random.Generator) -> Deci
     passable = kn.belief == FREE
     passable[pos[0], pos[1]] = True
     dist = distance_field(passable, pos[None])
-    cands, fr = candidates(kn.belief, dist, cfg.goals, rng, with_regular=kn.robot != kn.leader)
+    cands, fr = candidates(kn.belief, dist, cfg.goals, rng, with_regular=kn.robot != kn.leader, view=cfg.sensor.range)
     if len(cands) == 0:
         return _idle(kn, cfg, cands, "no candidate")
     return DecisionContext(kn, cfg, dist, cands, fr, rng)

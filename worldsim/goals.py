@@ -3,7 +3,9 @@
 * A **frontier cell** is an unknown cell with a known-free 4-neighbour. Frontier cells are
   clustered 8-connected and clusters smaller than ``min_frontier_size`` are dropped. A
   cluster's goal is the reachable known-free cell nearest its centroid (Euclidean), among
-  clusters that touch at least one reachable known-free cell.
+  clusters that touch at least one reachable known-free cell; with ``frontier_goal =
+  "in_view"``, a goal farther than ``view`` from every cell of its cluster is moved to the
+  reachable cell touching the cluster nearest the centroid (see :class:`GoalConfig`).
 * **Regular goals** are reachable known-free cells sampled uniformly, keeping a minimum
   spacing between them (the paper's "regular goals" that let a follower hold formation).
 """
@@ -48,8 +50,9 @@ def frontier_mask(belief: np.ndarray) -> np.ndarray:
     return (belief == UNKNOWN) & (near_free > 0)
 
 
-def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontiers:
-    """Frontier clusters of ``belief`` and their goals, reachable in the distance field ``dist``."""
+def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig, view: float = np.inf) -> Frontiers:
+    """Frontier clusters of ``belief`` and their goals, reachable in the distance field ``dist``.
+    ``view``: the lidar's range, for ``cfg.frontier_goal == "in_view"``."""
     fmask = frontier_mask(belief)
     empty = Frontiers(
         np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros((0, 2)), fmask & False
@@ -79,8 +82,27 @@ def frontiers(belief: np.ndarray, dist: np.ndarray, cfg: GoalConfig) -> Frontier
     rc = np.argwhere(reach).astype(np.float64)
     idx = kernels.nearest_cells(rc, centroids)
     goals = rc[idx].astype(np.int32)
+    if cfg.frontier_goal == "in_view" and np.isfinite(view):
+        goals = _goals_in_view(goals, centroids, labels, keep, reach, view)
     cells = np.isin(labels, keep) & fmask
     return Frontiers(goals, sizes[keep].astype(np.int32), centroids, cells)
+
+
+def _goals_in_view(goals: np.ndarray, centroids: np.ndarray, labels: np.ndarray, keep: np.ndarray,
+                   reach: np.ndarray, view: float) -> np.ndarray:
+    """Each goal farther than ``view`` from every cell of its cluster (label ``keep[k]``)
+    moved to the reachable cell 4-touching that cluster nearest its centroid (the first in
+    row-major order on a tie). Every kept cluster touches a reachable cell."""
+    out = goals.copy()
+    for k, lab in enumerate(keep):
+        mine = labels == lab
+        cc = np.argwhere(mine)
+        if ((cc - goals[k]) ** 2).sum(axis=1).min() <= view * view:
+            continue
+        near = cv2.dilate(mine.astype(np.uint8), _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        cand = np.argwhere(near & reach & ~mine)
+        out[k] = cand[np.argmin(((cand - centroids[k]) ** 2).sum(axis=1))]
+    return out
 
 
 def regular_goals(
@@ -120,13 +142,14 @@ def candidates(
     cfg: GoalConfig,
     rng: np.random.Generator,
     with_regular: bool = True,
+    view: float = np.inf,
 ) -> tuple[Candidates, Frontiers]:
     """The candidate set of one decision: frontier goals nearest first, then regular goals.
 
     Frontier goals at the robot's own cell are left out (choosing them moves nothing).
     At most ``cfg.k_max`` candidates; frontiers take ``k_max - n_regular`` slots at most.
     """
-    fr = frontiers(belief, dist, cfg)
+    fr = frontiers(belief, dist, cfg, view)
     fd = dist[fr.goals[:, 0], fr.goals[:, 1]] if len(fr.goals) else np.zeros(0, np.int32)
     order = np.lexsort((np.arange(len(fd)), fd))
     order = order[fd[order] > 0]
