@@ -448,8 +448,11 @@ def test_in_view_goals_match_the_twin_on_random_beliefs(seed: int) -> None:
                     stack.append((r + dr, c + dc))
         clusters.append(cluster)
     for k in range(len(fr.goals)):
-        (cluster,) = [cl for cl in clusters if np.allclose(np.mean(sorted(cl), axis=0), fr.centroids[k])]
-        assert tuple(fr.goals[k]) == _in_view_twin(belief, dist, base.goals[k], fr.centroids[k], cluster, view)
+        mine = [cl for cl in clusters if np.allclose(np.mean(sorted(cl), axis=0), fr.centroids[k])]
+        assert mine, fr.centroids[k]
+        # two clusters with the same centroid (rare): the goal is the twin's for one of them
+        assert tuple(fr.goals[k]) in {_in_view_twin(belief, dist, base.goals[k], fr.centroids[k], cl, view)
+                                      for cl in mine}
 
 
 def test_frontier_goal_must_be_a_known_rule() -> None:
