@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from swarm.transport import free_port
-from worldsim.engine import PACING_MAX_WAIT
+from worldsim.engine import DEADLOCK_RULE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper import git_commit, header_line
@@ -64,10 +64,9 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
     md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['splits']} | "
            f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} |"
            for r in rows]
-    md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits the motion guard let "
-           f"happen because every robot that wanted to move had been held {PACING_MAX_WAIT} ticks in a row (the world's "
-           "events name the robot it let go; `--keep` keeps them). A split that is not the rule's, with no robot lost, "
-           "would be a bug."]
+    md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits where a robot went on "
+           f"after {DEADLOCK_RULE} (the world's events name the robot; `--keep` keeps them). A split that is not the "
+           "rule's, with no robot lost, would be a bug."]
     ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
     verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
     return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]

@@ -36,7 +36,8 @@ def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
     assert d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
-    assert "note: 1 of the 1 disconnection(s) came from the motion guard's deadlock rule" in " ".join(r.stdout.split())
+    assert "note: 1 of the 1 disconnection(s) were a robot going on after every robot that wanted to move had been " \
+           "held 60 ticks (the motion guard's deadlock rule)" in " ".join(r.stdout.split())
 
 
 def _bad_files(tmp_path):

@@ -63,7 +63,7 @@ class GoalConfig:
     """Minimum distance in cells between two regular goals."""
     min_frontier_size: int = 3
     """Frontier clusters with fewer cells are dropped."""
-    frontier_goal: str = "centroid"
+    frontier_goal: Literal["centroid", "in_view"] = "centroid"
     """Where a frontier cluster's goal goes. ``"centroid"``: the reachable cell nearest the
     cluster's centroid (every table, benchmark and checkpoint in this repository used it).
     It can stall: the centroid of a ring of frontier around a disk the lidar has seen is

@@ -30,6 +30,8 @@ from worldsim.prediction import TeamView
 from worldsim.sensing import ray_table, scan_into
 
 PACING_MAX_WAIT = 60
+DEADLOCK_RULE = f"every robot that wanted to move had been held {PACING_MAX_WAIT} ticks (the motion guard's deadlock rule)"
+"""Why the guard let a move split the team: said by the world's split event and `swarm sim`."""
 """With the team already split, the paced leader waits at most this many ticks in a row for
 the others to come back, then moves on; under ``"all"``, a team none of whose robots has
 moved for this many ticks is deadlocked, and the first in line moves anyway."""

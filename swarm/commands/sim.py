@@ -77,10 +77,10 @@ def run(args: argparse.Namespace) -> int:
     console.print(metrics_card(m.summary()))
     forced = int(res.state.n_forced)
     if forced:
-        from worldsim.engine import PACING_MAX_WAIT
+        from worldsim.engine import DEADLOCK_RULE
 
-        console.print(f"note: {forced} of the {m.disconnections} disconnection(s) came from the motion guard's deadlock "
-                      f"rule: every robot that wanted to move had been held {PACING_MAX_WAIT} ticks, so one went on")
+        console.print(f"note: {forced} of the {m.disconnections} disconnection(s) were a robot going on after "
+                      f"{DEADLOCK_RULE}")
     if args.json is not None:
         write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict(),
                                "deadlock_moves": forced})
