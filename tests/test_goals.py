@@ -402,10 +402,11 @@ def test_a_ring_of_frontier_around_a_seen_disk_gets_a_goal_in_view_of_it() -> No
     belief = _disk_seen_from((20, 20), 11)
     dist = distance_field(belief == FREE, np.array([(20, 20)]))
     ring = cells_of(frontier_mask(belief))
-    centroid_rule = frontiers(belief, dist, GoalConfig(), view)
+    centroid_rule = frontiers(belief, dist, GoalConfig(frontier_goal="centroid"), view)
     assert [tuple(g) for g in centroid_rule.goals.tolist()] == [(20, 20)]
     assert min((r - 20) ** 2 + (c - 20) ** 2 for r, c in ring) > view * view  # nothing to see from there
-    fr = frontiers(belief, dist, GoalConfig(frontier_goal="in_view"), view)
+    fr = frontiers(belief, dist, GoalConfig(), view)  # the default rule
+    assert GoalConfig().frontier_goal == "in_view"
     (goal,) = [tuple(g) for g in fr.goals.tolist()]
     assert goal == _in_view_twin(belief, dist, centroid_rule.goals[0], fr.centroids[0], ring, view)
     assert any((goal[0] + dr, goal[1] + dc) in ring for dr, dc in _N4) and dist[goal] >= 0
@@ -432,7 +433,7 @@ def test_in_view_goals_match_the_twin_on_random_beliefs(seed: int) -> None:
     belief[start] = FREE
     view = float(rng.integers(2, 7))
     dist = distance_field(belief == FREE, np.array([start]))
-    base = frontiers(belief, dist, GoalConfig(min_frontier_size=1), view)
+    base = frontiers(belief, dist, GoalConfig(min_frontier_size=1, frontier_goal="centroid"), view)
     fr = frontiers(belief, dist, GoalConfig(min_frontier_size=1, frontier_goal="in_view"), view)
     assert (fr.centroids == base.centroids).all()
     # the clusters by a plain flood fill (8-connected), each known by its centroid

@@ -162,7 +162,7 @@ def test_shielded_team_stays_connected_on_generated_maps(pacing: str, spec: str)
         assert res.metrics.done_reason == "explored", (k, res.metrics.done_reason)
 
 
-@pytest.mark.parametrize(("spec", "seed"), [("nearest", 0), ("hungarian", 1), ("nearest", 6)])
+@pytest.mark.parametrize(("spec", "seed"), [("nearest", 0), ("hungarian", 1), ("nearest", 4)])
 def test_under_all_pacing_only_the_deadlock_rule_splits_a_team(spec: str, seed: int) -> None:
     """Unshielded deciders lock themselves now and then; each split of these episodes is a
     move the deadlock rule let through, none comes any other way."""

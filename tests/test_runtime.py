@@ -349,8 +349,12 @@ def test_leader_goto_steers_the_leader(tmp_path):
 
     ep, run = endpoint(), "goto1"
     out, traj = tmp_path / "m.json", tmp_path / "t.npz"
+    # a short lidar: the team takes about 460 ticks (23 s) to explore the map, not 175, so the
+    # episode cannot end before the leader has been to both goals on a loaded host
+    (tmp_path / "short_lidar.toml").write_text("[episode.sensor]\nrange = 5.0\n")
     with Procs(tmp_path) as procs:
-        procs.start("world", "world", "--map", "random", "--size", "60", "--seed", "4", "--robots", "2",
+        procs.start("world", "world", "--config", str(tmp_path / "short_lidar.toml"),
+                    "--map", "random", "--size", "60", "--seed", "4", "--robots", "2",
                     "--mode", "realtime", "--rate", "20", "--max-ticks", "2000", "--decider", "greedy-conn",
                     "--run", run, "--listen", ep, "--json", str(out), "--trajectory", str(traj), "--log-level", "INFO")
         for i in range(2):

@@ -63,15 +63,16 @@ class GoalConfig:
     """Minimum distance in cells between two regular goals."""
     min_frontier_size: int = 3
     """Frontier clusters with fewer cells are dropped."""
-    frontier_goal: Literal["centroid", "in_view"] = "centroid"
+    frontier_goal: Literal["centroid", "in_view"] = "in_view"
     """Where a frontier cluster's goal goes. ``"centroid"``: the reachable cell nearest the
-    cluster's centroid (every table, benchmark and checkpoint in this repository used it).
-    It can stall: the centroid of a ring of frontier around a disk the lidar has seen is
-    the disk's centre, farther than the lidar reaches from every frontier cell, so a robot
-    that goes there sees nothing new (``swarm sim --map std --seed 3 --decider nearest``
-    explores 59.6 % and stops). ``"in_view"``: a goal farther than the lidar's range from
-    every cell of its cluster moves to the reachable cell touching the cluster that is
-    nearest the centroid (``bench/bench_frontier_goals.py`` compares the two)."""
+    cluster's centroid (the rule before 2026-12-18: the checkpoints here were trained on it,
+    and the reports older than that used it). It can stall: the centroid of a ring of
+    frontier around a disk the lidar has seen is the disk's centre, farther than the lidar
+    reaches from every frontier cell, so a robot that goes there sees nothing new
+    (``swarm sim --map std --seed 3 --decider nearest`` with it explores 59.6 % and stops).
+    ``"in_view"`` (the default): a goal farther than the lidar's range from every cell of its
+    cluster moves to the reachable cell touching the cluster that is nearest the centroid
+    (``bench/bench_frontier_goals.py`` compares the two)."""
 
     def validate(self) -> None:
         if not 1 <= self.k_max <= 4096:
