@@ -121,7 +121,11 @@ def _follower_context(pacing: str) -> DecisionContext:
                         comm=CommConfig(rho=6.0))
     world, st = _state(cfg, [(10, 10), (10, 14)], [[(10, 10), (10, 9), (10, 8), (10, 7)], [(10, 14)]])
     st.due[1] = True
-    kn = engine.knowledge(st, world, 1)
+    return _context_of(engine.knowledge(st, world, 1), cfg)
+
+
+def _context_of(kn, cfg: EpisodeConfig) -> DecisionContext:
+    """The context greedy-conn scores when it decides on ``kn``."""
     box: list[DecisionContext] = []
 
     class Spy:
@@ -145,6 +149,47 @@ def test_shield_plans_against_a_parked_leader_under_leader_pacing() -> None:
     assert lead.hold_connected_along
     assert lead.team_connected_along.sum() >= free.team_connected_along.sum()
     assert not free.hold_connected_along
+
+
+def _held_context(held: int, held_parked: int) -> DecisionContext:
+    """Follower 1 between the leader (walking west) and follower 2 (walking east), held
+    ``held`` ticks by the guard when it decides."""
+    cfg = EpisodeConfig(n_robots=3, pacing="all", sensor=SensorConfig(range=4.0, n_rays=120),
+                        comm=CommConfig(rho=6.0), held_parked=held_parked)
+    world, st = _state(cfg, [(10, 10), (10, 13), (10, 16)],
+                       [[(10, 10), (10, 9), (10, 8)], [(10, 13)], [(10, 16), (10, 17), (10, 18), (10, 19)]])
+    st.due[1] = True
+    st.held[1] = held
+    return _context_of(engine.knowledge(st, world, 1), cfg)
+
+
+@pytest.mark.parametrize(("held", "held_parked", "parked"), [(5, 6, False), (6, 6, True), (40, 6, True), (40, 0, False)])
+def test_a_follower_held_long_plans_against_every_other_robot_parked(held: int, held_parked: int, parked: bool) -> None:
+    ctx = _held_context(held, held_parked)
+    lengths = [len(p) for p in ctx.guarded_view.paths]
+    assert lengths == ([1, 1, 1] if parked else [3, 1, 4])
+    if parked:  # each where it stands
+        assert [tuple(p[0]) for p in ctx.guarded_view.paths] == [(10, 10), (10, 13), (10, 16)]
+        # the on-the-way check runs on that view: trusting the plans, the leader and robot 2
+        # walk apart and every candidate that takes robot 1 from between them splits the
+        # team; with both parked, the candidates near it keep it
+        free = _held_context(held, 0)
+        assert free.team_connected_along.sum() == 0 < ctx.team_connected_along.sum()
+
+
+def test_planning_against_parked_robots_ends_a_deadlock_that_split_the_team() -> None:
+    """Test map 12 with greedy-conn: the team stretched into a chain, each link's plan moving
+    away from the next, all held until the deadlock rule let robot 1 go and split the team.
+    Held followers that plan against the others parked find moves the guard lets through."""
+    from swarm.commands.eval import _episodes
+
+    grid = list(_episodes("test", 13, 100))[12][0]
+    trusting = run_episode(grid, EpisodeConfig(n_robots=5, held_parked=0), make_decider("greedy-conn"), seed=12000)
+    assert trusting.state.n_forced == 1 and trusting.metrics.disconnections == 1
+    assert trusting.metrics.comm_ratio < 1
+    parked = run_episode(grid, EpisodeConfig(n_robots=5), make_decider("greedy-conn"), seed=12000)
+    assert parked.state.n_forced == 0 and parked.metrics.comm_ratio == 1.0
+    assert parked.metrics.done_reason == "explored"
 
 
 @pytest.mark.parametrize("pacing", ["leader", "all"])

@@ -57,7 +57,7 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     ref = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed, record=True,
                       on_decision=lambda s, d: replans.append(d.reason) if d.robot == 0 and s.held[0] > 0 else None)
     if extra:
-        assert replans == ["team cannot follow"], "the case must make the paced leader re-decide"
+        assert "team cannot follow" in replans, "the case must make the paced leader re-decide"
     want = ref.trajectory.as_arrays()
     ticks = len(want["pos"])
     assert ticks > 30, "the episode must be long enough to compare"

@@ -102,6 +102,14 @@ class EpisodeConfig:
     """A follower held by the 'all' guard this many ticks in a row decides again."""
     idle_wait: int = 3
     """Ticks a robot with no candidate goal waits before deciding again."""
+    held_parked: int = 6
+    """A follower the motion guard has held this many ticks in a row (it re-decides then,
+    see ``held_replan``) checks each candidate's way against every other robot parked where
+    it is, not moving along its plan. The guard lets moves through one by one, so plans that
+    are safe only if their robots move together can hold each other until the deadlock rule
+    splits the team (a stretched chain whose links each want to move away from the next).
+    0 = never: the on-the-way check always trusts the others' plans (the rule before
+    2026-12-18)."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)
@@ -121,6 +129,8 @@ class EpisodeConfig:
             raise InputError(f"held_replan must be in [1, {MAX_TICKS}], got {self.held_replan}")
         if not 1 <= self.idle_wait <= MAX_TICKS:
             raise InputError(f"idle_wait must be in [1, {MAX_TICKS}], got {self.idle_wait}")
+        if not 0 <= self.held_parked <= MAX_TICKS:
+            raise InputError(f"held_parked must be in [0, {MAX_TICKS}] (0 = never), got {self.held_parked}")
         self.sensor.validate()
         self.comm.validate()
         self.goals.validate()

@@ -115,13 +115,20 @@ class DecisionContext:
         """The team view the on-the-way check uses. Under ``pacing = "leader"`` the leader
         moves only where the team stays connected with it parked there (the motion guard's
         look-ahead), so a follower plans against the leader parked at its cell: a plan that
-        keeps the team connected so stays safe however far the leader is let go."""
+        keeps the team connected so stays safe however far the leader is let go. A follower
+        the guard has held ``held_parked`` ticks or more plans against every other robot
+        parked (see :class:`~worldsim.config.EpisodeConfig`)."""
         view = self.knowledge.view
         lead = self.leader
-        if self.cfg.pacing != "leader" or self.robot == lead:
+        if self.robot == lead:
+            return view
+        parked = 0 < self.cfg.held_parked <= self.knowledge.held
+        if not parked and self.cfg.pacing != "leader":
             return view
         paths = list(view.paths)
-        paths[lead] = view.pos[lead : lead + 1]
+        for j in range(view.n) if parked else (lead,):
+            if j != self.robot:
+                paths[j] = view.pos[j : j + 1]
         return TeamView(view.pos, tuple(paths), view.age, view.alive)
 
     def _along(self, self_paths: list[np.ndarray], arrive: np.ndarray) -> np.ndarray:
