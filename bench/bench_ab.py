@@ -1,0 +1,165 @@
+"""One setting of ``EpisodeConfig`` at two or more values: the same in-process episodes under
+each, side by side.
+
+    python bench/bench_ab.py --option held_parked --values 0,6
+                             [--maps 50] [--deciders greedy-conn,nearest] [--workers 2]
+                             [--out reports/bench_ab_held_parked]
+
+``--option`` is a field of ``EpisodeConfig``, dotted for a nested one
+(``goals.frontier_goal``); each value is read as that field's type. Every episode is a
+`test` map (map ``k``, seed ``k * 1000``, as `swarm eval` runs them) with 5 robots and the
+default ``EpisodeConfig()`` but for the option, so the first value's rows are a baseline
+measured in the same run as the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import git_commit, header_line
+
+
+def option_config(option: str, value):
+    """``EpisodeConfig()`` with the dotted ``option`` set to ``value`` (checked like a TOML's)."""
+    from worldsim.config import EpisodeConfig, config_from_dict
+
+    *parents, leaf = option.split(".")
+    table: dict = {leaf: value}
+    for p in reversed(parents):
+        table = {p: table}
+    cfg = config_from_dict(EpisodeConfig, table, "--option")
+    cfg.validate()
+    return cfg
+
+
+def parse_values(option: str, raw: str) -> list:
+    """The comma-separated ``raw`` values as the type of ``option``'s default."""
+    from worldsim.config import EpisodeConfig
+    from worldsim.errors import InputError
+
+    node = EpisodeConfig()
+    for part in option.split("."):
+        names = [f.name for f in fields(node)] if is_dataclass(node) else []
+        if part not in names:
+            raise InputError(f"--option {option}: {part!r} is not a setting of the episode config; "
+                             f"pick one of {', '.join(names) or '(none: it is not a table)'}")
+        node = getattr(node, part)
+    kind = type(node)
+    if is_dataclass(node):
+        raise InputError(f"--option {option} is a table; name one of its settings (e.g. {option}.{fields(node)[0].name})")
+    out = []
+    for v in (s.strip() for s in raw.split(",") if s.strip()):
+        try:
+            out.append((v.lower() in ("1", "true", "yes")) if kind is bool else kind(v))
+        except ValueError:
+            raise InputError(f"--values: {v!r} is not of type {kind.__name__}, the type of {option}") from None
+    if len(out) < 2:
+        raise InputError("--values needs two or more values, e.g. --values 0,6")
+    return out
+
+
+def one(job: tuple[str, str, object, int]) -> dict:
+    """One test-map episode with ``option`` set to ``value``."""
+    from swarm.deciders import resolve_decider
+    from worldsim import maps
+    from worldsim.runner import run_episode
+
+    spec, option, value, k = job
+    grid = maps.set_map("test", k, 100)
+    t0 = time.perf_counter()
+    r = run_episode(grid, option_config(option, value), resolve_decider(spec), seed=k * 1000)
+    m = r.metrics
+    return {"decider": spec, "value": value, "map": k, "ticks": m.ticks, "done_reason": m.done_reason,
+            "comm_ratio": m.comm_ratio, "coverage": m.coverage, "max_distance": m.max_distance,
+            "disconnections": m.disconnections, "deadlock_moves": r.state.n_forced,
+            "wall_s": time.perf_counter() - t0}
+
+
+def render(rows: list[dict], header: str, n_maps: int, option: str, values: list, title: str, note: str = "") -> list[str]:
+    base = values[0]
+    md = [f"# {title} ({time.strftime('%Y-%m-%d %H:%M:%S')})", "", header, "",
+          f"In-process episodes, 5 robots on the first {n_maps} `test` maps (seed 1000 x map, as `swarm eval` runs "
+          f"them), the default `EpisodeConfig()` but for `{option}`.", "",
+          f"| decider | `{option}` | makespan ticks (mean) | median | hit tick cap | comm ratio % (mean) "
+          "| teams split | splits, the deadlock rule's | coverage % (mean) "
+          f"| episodes that differ from `{base}` |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    by = {(r["decider"], r["value"], r["map"]): r for r in rows}
+    for spec in dict.fromkeys(r["decider"] for r in rows):
+        for value in values:
+            mine = [r for r in rows if r["decider"] == spec and r["value"] == value]
+            if not mine:
+                continue
+            ticks = [r["ticks"] for r in mine]
+            differ = sum(1 for r in mine if (b := by.get((spec, base, r["map"]))) is not None
+                         and (b["ticks"], b["done_reason"], b["comm_ratio"]) != (r["ticks"], r["done_reason"],
+                                                                                 r["comm_ratio"]))
+            md.append(f"| `{spec}` | `{value}` | {statistics.mean(ticks):.1f} | {statistics.median(ticks):.0f} | "
+                      f"{sum(r['done_reason'] == 'tick cap' for r in mine)}/{len(mine)} | "
+                      f"{100 * statistics.mean(r['comm_ratio'] for r in mine):.2f} | "
+                      f"{sum(r['comm_ratio'] < 1 for r in mine)}/{len(mine)} | "
+                      f"{sum(r['disconnections'] for r in mine)}, {sum(r['deadlock_moves'] for r in mine)} | "
+                      f"{100 * statistics.mean(r['coverage'] for r in mine):.1f} | "
+                      f"{'-' if value == base else f'{differ}/{len(mine)}'} |")
+    md += ["", "Makespan: ticks until 99 % explored, or the cap (3000). *Teams split*: episodes whose comm graph was "
+           "ever split. *Splits*: how many times it split, and of them the moves the motion guard's deadlock rule "
+           "let through."]
+    if note:
+        md += ["", note]
+    return md
+
+
+def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, out: Path, title: str,
+        note: str = "", args: dict | None = None) -> list[str]:
+    """Run every (decider, value, map) episode and write ``out``.json and .md."""
+    from swarm.deciders import resolve_decider
+
+    for s in specs:
+        resolve_decider(s)  # a bad spec fails here, before any episode
+    for v in values:
+        option_config(option, v)  # and a bad value
+    commit = git_commit()
+    jobs = [(s, option, v, k) for s in specs for v in values for k in range(n_maps)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        rows = list(pool.map(one, jobs))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": args or {},
+                                                   "option": option, "values": values,
+                                                   "wall_s": time.perf_counter() - t0, "rows": rows}, indent=1) + "\n")
+    md = render(rows, header_line(commit), n_maps, option, values, title, note)
+    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    return md
+
+
+def main() -> None:
+    from worldsim.errors import InputError
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--option", required=True, help="an EpisodeConfig field, dotted for a nested one")
+    ap.add_argument("--values", required=True, help="two or more, comma-separated; the first is the baseline")
+    ap.add_argument("--maps", type=int, default=50)
+    ap.add_argument("--deciders", default="greedy-conn,nearest")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", help="default: reports/bench_ab_<option>")
+    a = ap.parse_args()
+    try:
+        values = parse_values(a.option, a.values)
+        out = Path(a.out or f"reports/bench_ab_{a.option.replace('.', '_')}")
+        md = run(a.option, values, [s for s in a.deciders.split(",") if s], a.maps, a.workers, out,
+                 f"`{a.option}` side by side", args=vars(a))
+    except InputError as exc:
+        print(f"bench_ab: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

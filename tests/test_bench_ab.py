@@ -1,0 +1,53 @@
+"""bench_ab: an EpisodeConfig option at several values, side by side."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import bench_ab
+
+from worldsim.config import EpisodeConfig
+from worldsim.errors import InputError
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def test_values_take_the_type_of_the_option() -> None:
+    assert bench_ab.parse_values("held_parked", "0, 6") == [0, 6]
+    assert bench_ab.parse_values("goals.frontier_goal", "centroid,in_view") == ["centroid", "in_view"]
+    assert bench_ab.parse_values("comm.rho", "20,25.5") == [20.0, 25.5]
+    cfg = bench_ab.option_config("goals.frontier_goal", "centroid")
+    assert cfg.goals.frontier_goal == "centroid" and cfg.goals.k_max == EpisodeConfig().goals.k_max
+    assert bench_ab.option_config("held_parked", 0).held_parked == 0
+
+
+@pytest.mark.parametrize(("option", "values", "says"), [
+    ("goals.nope", "1,2", "'nope' is not a setting of the episode config"),
+    ("goals", "1,2", "is a table"),
+    ("held_parked", "0,x", "'x' is not of type int"),
+    ("held_parked", "6", "two or more values"),
+])
+def test_a_bad_option_or_value_is_named(option: str, values: str, says: str) -> None:
+    with pytest.raises(InputError, match=says):
+        bench_ab.parse_values(option, values)
+
+
+def test_a_value_the_config_refuses_is_refused_before_any_episode() -> None:
+    with pytest.raises(InputError, match="held_parked must be in"):
+        bench_ab.option_config("held_parked", -3)
+
+
+def test_rows_side_by_side_count_what_differs_from_the_first_value(tmp_path) -> None:
+    rows = [{"decider": "d", "value": v, "map": k, "ticks": t, "done_reason": "explored", "comm_ratio": c,
+             "coverage": 0.99, "max_distance": 1.0, "disconnections": s, "deadlock_moves": s, "wall_s": 0.1}
+            for v, k, t, c, s in [(0, 0, 500, 0.9, 1), (0, 1, 400, 1.0, 0), (6, 0, 480, 1.0, 0), (6, 1, 400, 1.0, 0)]]
+    md = bench_ab.render(rows, "> header", 2, "held_parked", [0, 6], "t")
+    base = next(line for line in md if line.startswith("| `d` | `0`"))
+    new = next(line for line in md if line.startswith("| `d` | `6`"))
+    assert "| 450.0 |" in base and "| 95.00 | 1/2 | 1, 1 |" in base and base.endswith("| - |")
+    assert "| 440.0 |" in new and "| 100.00 | 0/2 | 0, 0 |" in new and new.endswith("| 1/2 |")
