@@ -166,10 +166,13 @@ def _held_context(held: int, held_parked: int) -> DecisionContext:
 @pytest.mark.parametrize(("held", "held_parked", "parked"), [(5, 6, False), (6, 6, True), (40, 6, True), (40, 0, False)])
 def test_a_follower_held_long_plans_against_every_other_robot_parked(held: int, held_parked: int, parked: bool) -> None:
     ctx = _held_context(held, held_parked)
-    lengths = [len(p) for p in ctx.guarded_view.paths]
-    assert lengths == ([1, 1, 1] if parked else [3, 1, 4])
+    assert ctx.parked == parked
+    view = ctx._view(parked=ctx.parked)
+    assert [len(p) for p in view.paths] == ([1, 1, 1] if parked else [3, 1, 4])
+    assert [len(p) for p in ctx.guarded_view.paths] == [3, 1, 4]  # the plans, for the fallback
     if parked:  # each where it stands
-        assert [tuple(p[0]) for p in ctx.guarded_view.paths] == [(10, 10), (10, 13), (10, 16)]
+        assert [tuple(p[0]) for p in view.paths] == [(10, 10), (10, 13), (10, 16)]
+        assert (ctx.team_connected_along == ctx.parked_along).all()
         # the on-the-way check runs on that view: trusting the plans, the leader and robot 2
         # walk apart and every candidate that takes robot 1 from between them splits the
         # team; with both parked, the candidates near it keep it
@@ -190,6 +193,18 @@ def test_planning_against_parked_robots_ends_a_deadlock_that_split_the_team() ->
     parked = run_episode(grid, EpisodeConfig(n_robots=5), make_decider("greedy-conn"), seed=12000)
     assert parked.state.n_forced == 0 and parked.metrics.comm_ratio == 1.0
     assert parked.metrics.done_reason == "explored"
+
+
+def test_a_held_follower_with_no_parked_move_keeps_its_plan_rather_than_stall() -> None:
+    """Test map 4, 3 robots: no candidate keeps the team with the others parked. Had the
+    held followers stayed put (idle), their held counts would reset, the deadlock rule would
+    never fire, and the team would go round that loop until the tick cap (52.9 % explored,
+    as the first version of held_parked did); they check the others' plans instead, as with 0."""
+    from swarm.commands.eval import _episodes
+
+    grid = list(_episodes("test", 5, 100))[4][0]
+    res = run_episode(grid, EpisodeConfig(n_robots=3), make_decider("greedy-conn"), seed=4001)
+    assert res.metrics.done_reason == "explored", (res.metrics.ticks, res.metrics.coverage)
 
 
 @pytest.mark.parametrize("pacing", ["leader", "all"])

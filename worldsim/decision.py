@@ -115,15 +115,20 @@ class DecisionContext:
         """The team view the on-the-way check uses. Under ``pacing = "leader"`` the leader
         moves only where the team stays connected with it parked there (the motion guard's
         look-ahead), so a follower plans against the leader parked at its cell: a plan that
-        keeps the team connected so stays safe however far the leader is let go. A follower
-        the guard has held ``held_parked`` ticks or more plans against every other robot
-        parked (see :class:`~worldsim.config.EpisodeConfig`)."""
+        keeps the team connected so stays safe however far the leader is let go."""
+        return self._view(parked=False)
+
+    @cached_property
+    def parked(self) -> bool:
+        """Whether this follower has been held ``held_parked`` ticks or more: its on-the-way
+        check then prefers candidates that keep the team with every other robot parked (see
+        :class:`~worldsim.config.EpisodeConfig`)."""
+        return self.robot != self.leader and 0 < self.cfg.held_parked <= self.knowledge.held
+
+    def _view(self, parked: bool) -> TeamView:
         view = self.knowledge.view
         lead = self.leader
-        if self.robot == lead:
-            return view
-        parked = 0 < self.cfg.held_parked <= self.knowledge.held
-        if not parked and self.cfg.pacing != "leader":
+        if self.robot == lead or not (parked or self.cfg.pacing == "leader"):
             return view
         paths = list(view.paths)
         for j in range(view.n) if parked else (lead,):
@@ -131,12 +136,12 @@ class DecisionContext:
                 paths[j] = view.pos[j : j + 1]
         return TeamView(view.pos, tuple(paths), view.age, view.alive)
 
-    def _along(self, self_paths: list[np.ndarray], arrive: np.ndarray) -> np.ndarray:
+    def _along(self, self_paths: list[np.ndarray], arrive: np.ndarray, view: TeamView | None = None) -> np.ndarray:
         """(K,) bool: with the robot on each of ``self_paths`` (arriving after ``arrive``
         ticks), the predicted graph stays connected at every tick until the robot and every
         other robot have reached the ends of their plans (up to ALONG_HORIZON ticks ahead)."""
         kn = self.knowledge
-        view = self.guarded_view
+        view = self.guarded_view if view is None else view
         alive = view.alive
         others = [len(p) - 1 for j, p in enumerate(view.paths) if alive[j] and j != self.robot]
         rest = max(others, default=0)
@@ -151,11 +156,24 @@ class DecisionContext:
         return (ok_t | ~valid).all(axis=1)
 
     @cached_property
-    def team_connected_along(self) -> np.ndarray:
-        """(K,) bool: the predicted graph stays connected at every tick on the way to each
-        candidate and until the others' plans end (see :meth:`_along`)."""
+    def parked_along(self) -> np.ndarray:
+        """(K,) bool: the on-the-way check with every other robot parked where it is."""
         if len(self.cands) == 0:
             return np.zeros(0, bool)
+        return self._along(self.self_paths, self.cands.dist.astype(np.int64), self._view(parked=True))
+
+    @cached_property
+    def team_connected_along(self) -> np.ndarray:
+        """(K,) bool: the predicted graph stays connected at every tick on the way to each
+        candidate and until the others' plans end (see :meth:`_along`). For a follower held
+        ``held_parked`` ticks: the candidates that keep it with the others parked, if any
+        does (the guard lets such a move through), else the check on their plans as before
+        (staying put there would reset its held count, and a team that keeps doing so never
+        reaches the deadlock rule: it stalls)."""
+        if len(self.cands) == 0:
+            return np.zeros(0, bool)
+        if self.parked and self.parked_along.any():
+            return self.parked_along
         return self._along(self.self_paths, self.cands.dist.astype(np.int64))
 
     @cached_property
