@@ -104,8 +104,10 @@ class EpisodeConfig:
     """Ticks a robot with no candidate goal waits before deciding again."""
     held_parked: int = 6
     """A follower the motion guard has held this many ticks in a row (it re-decides then,
-    see ``held_replan``) checks each candidate's way against every other robot parked where
-    it is, not moving along its plan. The guard lets moves through one by one, so plans that
+    see ``held_replan``) prefers the candidates whose way keeps the team with every other
+    robot parked where it is; if there is none, it checks the others' plans as with 0 (to
+    stay put would reset its held count, and the deadlock rule would never fire: a stall).
+    The guard lets moves through one by one, so plans that
     are safe only if their robots move together can hold each other until the deadlock rule
     splits the team (a stretched chain whose links each want to move away from the next).
     0 = never: the on-the-way check always trusts the others' plans (the rule before
