@@ -107,11 +107,10 @@ class EpisodeConfig:
     see ``held_replan``) prefers the candidates whose way keeps the team with every other
     robot parked where it is; if there is none, it checks the others' plans as with 0 (to
     stay put would reset its held count, and the deadlock rule would never fire: a stall).
-    The guard lets moves through one by one, so plans that
-    are safe only if their robots move together can hold each other until the deadlock rule
-    splits the team (a stretched chain whose links each want to move away from the next).
-    0 = never: the on-the-way check always trusts the others' plans (the rule before
-    2026-12-18)."""
+    The guard lets moves through one by one, so plans that are safe only if their robots
+    move together can hold each other until the deadlock rule splits the team (a stretched
+    chain whose links each want to move away from the next). 0 = never: the on-the-way
+    check always trusts the others' plans (the rule before 2026-12-18)."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)
