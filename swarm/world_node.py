@@ -127,7 +127,7 @@ class WorldNode:
         self.world = engine.make_world(grid, cfg.episode)
         self.n = cfg.episode.n_robots
         self.starts = grid.start_cells(self.n)
-        self.counters = Counters("received", "dropped_malformed", "dropped_unexpected", "sent", "digest_mismatch")
+        self.counters = Counters("received", "dropped_malformed", "dropped_unexpected", "sent", "digest_mismatch", "late_answers")
         self.inbox = _Inbox()
         self.changed = asyncio.Event()
         self.live: set[int] = set()
@@ -717,12 +717,7 @@ class WorldNode:
             if self.st.external_goal != goal_before:
                 asked.pop(self.world.leader, None)  # ask the leader again, with the new goal
             st = self.st
-            # plans that arrived: apply those answering the current request
-            for (i, seq), plan in list(self.inbox.plans.items()):
-                self.inbox.plans.pop((i, seq))
-                if asked.get(i) == seq and self.st.due[i] and self.st.alive[i]:
-                    self._commit(i, plan)
-                    asked.pop(i)
+            self._take_plans(asked)
             decide = np.zeros(self.n, bool)
             for i in np.nonzero(self.st.due & self.st.alive)[0]:
                 if int(i) not in asked:
@@ -739,19 +734,32 @@ class WorldNode:
             self._publish_metrics()
             if self.st.done:
                 break
-            # the radio works while the clock runs: route what arrives on the current graph
             next_t += period
-            while True:
-                now = time.monotonic()
-                if now >= next_t:
-                    break
-                tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
-                if tx or (self.medium is not None and self.medium.pending()):
-                    self._route(tx, self.st.tick)
-                await self._wait(min(next_t - now, 0.01))
-            tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
-            if tx:
-                self._route(tx, self.st.tick)
-            # robots that are still deciding stand still (they are due: their path has ended)
+            await self._tick_period(next_t, asked)
+            # robots whose answer is late stand still (they are due: their path has ended)
+            self.counters.inc("late_answers", int(np.count_nonzero(self.st.due & self.st.alive)))
             self.st = engine.step(self.st, self.world)
             _ = st
+
+    def _take_plans(self, asked: dict[int, int]) -> None:
+        """Realtime: commit the plans that answer the current requests; drop the rest."""
+        for (i, seq), plan in list(self.inbox.plans.items()):
+            self.inbox.plans.pop((i, seq))
+            if asked.get(i) == seq and self.st.due[i] and self.st.alive[i]:
+                self._commit(i, plan)
+                asked.pop(i)
+
+    async def _tick_period(self, until: float, asked: dict[int, int]) -> None:
+        """Realtime, until the clock's next tick: the radio routes what arrives on the current
+        graph, and a plan that comes in time is committed before the tick, so a robot that
+        answers within the period never stands still for it. (Robots do not move between
+        the request and the tick, so the plan still starts at its robot's cell.)"""
+        while True:
+            tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
+            if tx or (self.medium is not None and self.medium.pending()):
+                self._route(tx, self.st.tick)
+            self._take_plans(asked)
+            now = time.monotonic()
+            if now >= until:
+                break
+            await self._wait(min(until - now, 0.01))

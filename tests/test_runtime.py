@@ -390,10 +390,11 @@ def test_leader_goto_steers_the_leader(tmp_path):
 
         from swarm.commands.status import client_session, fetch_statuses
 
-        def leader_cell(session) -> tuple[int, int] | None:
+        def leader(session) -> tuple[tuple[int, int], tuple[int, int]] | None:
+            """The leader's cell and its last decision's goal, from its own status."""
             statuses, _, _ = fetch_statuses(session, run, 1.0)
             st = next((s for s in statuses if s.robot == 0), None)
-            return (st.row, st.col) if st is not None and st.tick >= 0 else None
+            return ((st.row, st.col), (st.goal_row, st.goal_col)) if st is not None and st.tick >= 0 else None
 
         # the operator is told when the leader cannot get there; then the real goals
         said = goto(wall_x, wall_y)
@@ -403,15 +404,21 @@ def test_leader_goto_steers_the_leader(tmp_path):
                 said = goto(gx, gy)
                 assert said.startswith(f"leader of run {run}: goto x={gx} y={gy} taken at tick"), said
                 assert "obstacle" not in said and "no free path" not in said
-                # the leader's own status says where it is: wait until it is there (the
-                # world's trajectory, checked below, must agree)
-                deadline, cell = time.monotonic() + 45, None
+                # the leader's own status says where it heads: wait until it has taken the
+                # goal, then until it is done with it and explores on (or is seen there; it
+                # may pass the goal between two polls). The world's trajectory, checked
+                # below, says whether it got there
+                deadline, seen, taken = time.monotonic() + 45, None, False
                 while time.monotonic() < deadline:
-                    cell = leader_cell(session)
-                    if cell is not None and max(abs(cell[0] - gy), abs(cell[1] - gx)) <= 1:
-                        break
+                    seen = leader(session)
+                    if seen is not None:
+                        (row, col), goal = seen
+                        if max(abs(row - gy), abs(col - gx)) <= 1 or (taken and goal != (gy, gx)):
+                            break
+                        taken = taken or goal == (gy, gx)
                     time.sleep(0.2)
-                assert cell is not None and max(abs(cell[0] - gy), abs(cell[1] - gx)) <= 1, (cell, (gy, gx))
+                else:
+                    raise AssertionError(f"the leader was not done with goal {(gy, gx)} in 45 s: {seen}, taken {taken}")
         procs.kill("world", 2)
         assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
     d = read_json(out)

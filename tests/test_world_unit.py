@@ -416,3 +416,38 @@ def test_a_split_event_names_the_deadlock_rule_when_it_let_a_robot_go() -> None:
     assert texts == [f"comm graph split into 2 components: robot 0 went on after every robot that wanted to move had "
                      f"been held {engine.PACING_MAX_WAIT} ticks (the motion guard's deadlock rule)",
                      "comm graph connected again", "comm graph split into 2 components"]
+
+
+def test_realtime_commits_a_plan_that_comes_within_the_tick_period_before_the_tick() -> None:
+    """A robot that answers in time must not stand still for it: its plan is committed while
+    the clock runs, before the tick; one that answers another request is dropped, and a
+    robot with no answer yet is still due (it is the one that stands, counted as late)."""
+    import asyncio
+    import time
+
+    from swarm.protocol import Plan
+
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    asked = {1: 4, 2: 7}  # robot 0 committed already; 1 and 2 were asked
+    node.st.due[:] = [False, True, True]
+
+    def plan(i: int, seq: int) -> Plan:
+        path = node.st.pos[i : i + 1].copy()
+        return Plan(tick=0, robot=i, seq=seq, path=path, goal=tuple(path[0]), index=0, idle=True, digest="")
+
+    async def answer_then_wait() -> None:
+        async def answer() -> None:
+            await asyncio.sleep(0.02)
+            node.inbox.plans[(1, 4)] = plan(1, 4)  # in time, the current request
+            node.inbox.plans[(2, 6)] = plan(2, 6)  # an older request's answer
+            node.changed.set()
+
+        task = asyncio.create_task(answer())
+        await node._tick_period(time.monotonic() + 0.2, asked)
+        await task
+
+    asyncio.run(answer_then_wait())
+    assert list(node.st.due) == [False, False, True]
+    assert asked == {2: 7} and not node.inbox.plans
+    assert node.st.n_decisions == 1
