@@ -52,6 +52,7 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
     return {"seed": seed, "ticks": m["ticks"], "done_reason": m["done_reason"], "comm_ratio": m["comm_ratio"],
             "coverage": m["coverage"], "wall_s": time.monotonic() - t0, "medium": d["medium"],
             "splits": m["disconnections"], "deadlock_moves": d["deadlock_moves"],
+            "decisions": m["decisions"], "late_answers": d["counters"].get("late_answers", 0),
             "exit_codes": [world.returncode] + [r.returncode for r in robots]}
 
 
@@ -59,14 +60,16 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
     """The report's lines: the table of seeds and the target's verdict."""
     md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
           f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header, "",
-          "| seed | ticks | end | comm ratio | splits | of them, the deadlock rule's | coverage | datagrams lost | delivered |",
-          "|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+          "| seed | ticks | end | comm ratio | splits | of them, the deadlock rule's | coverage | datagrams lost | delivered | decisions | robot-ticks stood waiting for a late answer |",
+          "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['splits']} | "
-           f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} |"
+           f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} | "
+           f"{r['decisions']} | {r['late_answers']} |"
            for r in rows]
     md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits where a robot went on "
            f"after {DEADLOCK_RULE} (the world's events name the robot; `--keep` keeps them). A split that is not the "
-           "rule's, with no robot lost, would be a bug."]
+           "rule's, with no robot lost, would be a bug. *Stood waiting*: robot-ticks in which a robot that had been "
+           "asked to decide stood still because its plan had not come by the tick."]
     ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
     verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
     return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]

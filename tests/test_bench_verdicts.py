@@ -15,7 +15,8 @@ import bench_runtime
 
 def _row(seed: int, done: str = "explored", comm: float = 1.0) -> dict:
     return {"seed": seed, "ticks": 500, "done_reason": done, "comm_ratio": comm, "coverage": 0.991,
-            "medium": {"dropped_loss": 10, "delivered": 90}, "splits": int(comm < 1), "deadlock_moves": int(comm < 1)}
+            "medium": {"dropped_loss": 10, "delivered": 90}, "splits": int(comm < 1), "deadlock_moves": int(comm < 1),
+            "decisions": 120, "late_answers": 3}
 
 
 def test_lossy_radio_verdict() -> None:
