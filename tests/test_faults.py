@@ -63,7 +63,10 @@ def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
         wall = time.monotonic() - t0
     d = read_json(out)
     assert d["metrics"]["ticks"] == 120
-    assert wall < 120 / 20 + 8, f"the world stalled: {wall:.1f} s for 120 ticks at 20 Hz"
+    assert wall < 60
+    # the episode's own wall time (the processes' start-up is not in it)
+    took = d["metrics"]["wall_s"]
+    assert took < 120 / 20 + 4, f"the world stalled: {took:.1f} s for 120 ticks at 20 Hz"
     import numpy as np
 
     dec = np.load(traj)["decisions"]
@@ -88,8 +91,10 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
     out = tmp_path / "m.json"
     with Procs(tmp_path) as procs:
         # a radio range larger than the map: the restarted robot is in reach of its peers
-        # wherever the team has gone, so the test is about the exchange, not the geometry
-        procs.start("world", "world", "--map", "random", "--size", "40", "--seed", "1", "--rho", "60",
+        # wherever the team has gone, so the test is about the exchange, not the geometry. The
+        # std map at 4 Hz: about 280 ticks (70 s) to explore, so the episode outlasts the test's
+        # commands on a loaded host (a 40x40 map was done in 20-35 s)
+        procs.start("world", "world", "--map", "std", "--seed", "1", "--rho", "150",
                     "--robots", "3", "--mode", "realtime", "--rate", "4",
                     "--max-ticks", "2000", "--decider", "greedy-conn", "--run", run, "--listen", ep,
                     "--json", str(out), "--log-level", "INFO")

@@ -62,8 +62,10 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
     keys = Keys(run)
     n_robots = 3
     with Procs(tmp_path) as procs:
+        # 10 Hz: the map takes about 190 ticks (19 s) to explore, so the team is still up for the
+        # status query after the flood on a loaded host (at 40 Hz it could be done first)
         procs.start("world", "world", "--map", "random", "--size", "50", "--seed", "3", "--robots", str(n_robots),
-                    "--mode", "realtime", "--rate", "40", "--max-ticks", "500", "--decider", "greedy-conn",
+                    "--mode", "realtime", "--rate", "10", "--max-ticks", "500", "--decider", "greedy-conn",
                     "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60", "--log-level", "INFO")
         for i in range(n_robots):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)

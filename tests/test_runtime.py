@@ -293,8 +293,10 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
     run = "pol1"
     out = tmp_path / "m.json"
     with Procs(tmp_path) as procs:
-        procs.start("world", "world", "--map", "std", "--seed", "0", "--robots", "3", "--mode", "realtime", "--rate", "40",
-                    "--max-ticks", "600", "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60")
+        # 20 Hz and no tick cap to speak of: the std map takes 3 robots about 560 ticks (28 s),
+        # longer than the commands below on a loaded host; the test interrupts the world itself
+        procs.start("world", "world", "--map", "std", "--seed", "0", "--robots", "3", "--mode", "realtime", "--rate", "20",
+                    "--max-ticks", "4000", "--run", run, "--listen", ep, "--json", str(out), "--ready-timeout", "60")
         procs.start("robot0", "robot", "--id", "0", "--run", run, "--connect", ep)
         procs.start("robot1", "robot", "--id", "1", "--run", run, "--connect", ep, "--policy", str(pt))
         procs.start("robot2", "robot", "--id", "2", "--run", run, "--connect", ep, "--policy", str(onnx))
@@ -372,14 +374,6 @@ def test_leader_goto_steers_the_leader(tmp_path):
             dist = distance_field(reach, np.array([cell]))
             return tuple(int(v) for v in np.unravel_index(np.argmax(dist), dist.shape))
 
-        # two goals: A, the cell farthest from the start by path, then B, the start. The leader
-        # explores on its own before A reaches it (a process per command, on a loaded host a
-        # second or two), so it may happen to be near A already. Once it has been to A it
-        # explores on from there, and not back to the start, which the team saw at tick 0 (a
-        # far unexplored B drew it there by itself once); so B is far off when it is given
-        a = farthest_from(grid.start)
-        b = tuple(int(v) for v in grid.start)
-        assert max(abs(a[0] - b[0]), abs(a[1] - b[1])) > 30
         wall_y, wall_x = (int(v) for v in np.argwhere(grid.occupied)[0])
 
         def goto(x: int, y: int) -> str:
@@ -399,8 +393,20 @@ def test_leader_goto_steers_the_leader(tmp_path):
         # the operator is told when the leader cannot get there; then the real goals
         said = goto(wall_x, wall_y)
         assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
+        # two goals, A then B, each the cell farthest by path from where the leader is when it
+        # is given: the trip takes seconds, however far the leader has explored on its own
+        # (a process per command, a second or two on a loaded host), so the status polls below
+        # see it take the goal, and each goal is far off when given (checked below)
+        goals = []
         with client_session(ep) as session:
-            for gy, gx in (a, b):
+            for _ in range(2):
+                deadline, seen = time.monotonic() + 10, None
+                while seen is None and time.monotonic() < deadline:
+                    seen = leader(session)
+                assert seen is not None, "the leader's status did not answer"
+                gy, gx = farthest_from(seen[0])
+                assert max(abs(gy - seen[0][0]), abs(gx - seen[0][1])) > 20, (seen, (gy, gx))
+                goals.append((gy, gx))
                 said = goto(gx, gy)
                 assert said.startswith(f"leader of run {run}: goto x={gx} y={gy} taken at tick"), said
                 assert "obstacle" not in said and "no free path" not in said
@@ -426,14 +432,13 @@ def test_leader_goto_steers_the_leader(tmp_path):
     assert len(warned) == 1
     pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
     given = []
-    for gy, gx in (a, b):
+    for gy, gx in goals:
         ev = [e for e in d["events"] if e["text"] == f"leader goto row {gy} col {gx}"]
         assert ev, (gy, gx)
         given.append(ev[0]["tick"])
-    for k, ((gy, gx), t0) in enumerate(zip((a, b), given, strict=True)):
+    for k, ((gy, gx), t0) in enumerate(zip(goals, given, strict=True)):
         t1 = given[k + 1] if k + 1 < len(given) else len(pos)
         gap = np.abs(pos[t0:t1] - [gy, gx]).max(axis=1)
         print(f"leader goto {'AB'[k]}: {gap[0]} cells off when given at tick {t0}, closest {gap.min()}")
         assert gap.min() <= 1, f"the leader never reached goal {'AB'[k]} (closest {gap.min()} cells)"
-        if k == 1:
-            assert gap[0] > 5, "B is given once the leader has been to A: it is far off"
+        assert gap[0] > 5, f"goal {'AB'[k]} is far off when given"
