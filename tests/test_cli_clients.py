@@ -453,11 +453,13 @@ def test_progress_reads_metrics(capsys) -> None:
         try:
             assert progress.line().startswith("waiting for the first tick")
             progress.update()  # nothing yet: one "waiting" line
-            time.sleep(0.2)
             extra = {"peers_mean": 2.25, "decisions": 4.0, "alive": 4.0}
-            router.session.put(Keys(RUN).metrics, encode(Metrics(17, 0.421, False, 2, extra)))
-            deadline = time.monotonic() + 3
+            payload = encode(Metrics(17, 0.421, False, 2, extra))
+            deadline, next_put = time.monotonic() + 3, 0.0
             while progress.last is None and time.monotonic() < deadline:
+                if time.monotonic() >= next_put:  # again until heard: a put before the
+                    router.session.put(Keys(RUN).metrics, payload)  # subscriber is known is lost
+                    next_put = time.monotonic() + 0.1
                 progress.update()
                 time.sleep(0.01)
             assert progress.last is not None

@@ -71,11 +71,17 @@ class Collector:
             return [p for k, p in self.items if k == key]
 
 
-def wait_for(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
+def wait_for(pred: Callable[[], bool], timeout_s: float = 5.0, put: Callable[[], None] | None = None) -> bool:
+    """Poll ``pred``; with ``put``, call it again every 0.1 s meanwhile: a put made before a
+    new subscriber's interest has reached the router is lost, however long one sleeps first."""
+    deadline, next_put = time.monotonic() + timeout_s, 0.0
     while not pred():
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if now > deadline:
             return False
+        if put is not None and now >= next_put:
+            put()
+            next_put = now + 0.1
         time.sleep(0.01)
     return True
 
@@ -314,9 +320,11 @@ def test_robot_can_do_its_part_of_the_protocol(sec: Secured) -> None:
     time.sleep(0.3)
     replies = [r.ok.payload.to_bytes() for r in r1.get(K.info, timeout=1.0) if r.ok is not None]
     assert replies == [b"info"]
-    for key in (K.obs(1), K.rx(1), K.peers(1), K.clock):
-        sec.world.put(key, b"x")
-    assert wait_for(lambda: got.seen() == {K.obs(1), K.rx(1), K.peers(1), K.clock})
+    def put() -> None:
+        for key in (K.obs(1), K.rx(1), K.peers(1), K.clock):
+            sec.world.put(key, b"x")
+
+    assert wait_for(lambda: got.seen() == {K.obs(1), K.rx(1), K.peers(1), K.clock}, put=put)
     assert wait_for(lambda: live.seen() == {f"{K.prefix}/world/alive"})
     for s in subs:
         s.undeclare()
@@ -429,9 +437,9 @@ def test_progress_logs_in_as_operator(sec: Secured) -> None:
 
     progress = Progress(sec.endpoint, RUN, 3, tty=False, login=load_credentials(sec.creds.operator))
     try:
-        time.sleep(0.2)
-        sec.world.put(K.metrics, encode(Metrics(5, 0.5, True, 1, {"alive": 3.0})))
-        assert wait_for(lambda: (progress.update(), progress.last is not None)[1])
+        payload = encode(Metrics(5, 0.5, True, 1, {"alive": 3.0}))
+        assert wait_for(lambda: (progress.update(), progress.last is not None)[1],
+                        put=lambda: sec.world.put(K.metrics, payload))
         assert progress.last.tick == 5
     finally:
         progress.close()
