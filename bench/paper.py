@@ -417,19 +417,8 @@ def run_jobs(
             tick(i)
     else:
         ctx = multiprocessing.get_context("spawn")
+        pool = ctx.Pool(processes=workers, initializer=_init_pool_worker)
         main = threading.current_thread() is threading.main_thread()
-        # the workers are spawned while this process ignores Ctrl-C, so they start with it
-        # ignored (an ignored signal stays ignored across exec; a blocked one does not stay
-        # blocked through multiprocessing's spawn, checked in /proc). The initializer alone
-        # left a window while a worker started up, in which Ctrl-C killed it silently (the
-        # likely cause, not reproduced, of a run that once hung on Ctrl-C in CI on a loaded
-        # host). A Ctrl-C in the few milliseconds the pool takes to start is lost
-        was = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-        try:
-            pool = ctx.Pool(processes=workers, initializer=_init_pool_worker)
-        finally:
-            if main:
-                signal.signal(signal.SIGINT, was)
         before = signal.signal(signal.SIGTERM, _interrupt) if main else None
         try:
             for i, rec in enumerate(pool.imap_unordered(run_job, order, chunksize=1), 1):
