@@ -286,10 +286,18 @@ def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> No
     from runtime_helpers import children_of, running
 
     out = tmp_path / "out.txt"
-    with open(out, "wb") as f:
-        p = subprocess.Popen([sys.executable, "-m", "swarm", "bench", "paper", "--quick", "--out", str(tmp_path / "r"),
-                              "--benchmarks", str(tmp_path / "B.md")], stdout=f, stderr=subprocess.STDOUT,
-                             start_new_session=True)
+    # the command must start as one in a terminal's foreground does, with Ctrl-C not ignored:
+    # a test run started in the background of a non-interactive shell ignores SIGINT, every
+    # child inherits that (Python then installs no KeyboardInterrupt), and Ctrl-C would do
+    # nothing. A handler of ours is not inherited: the child starts with the default
+    was = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with open(out, "wb") as f:
+            p = subprocess.Popen([sys.executable, "-m", "swarm", "bench", "paper", "--quick", "--out",
+                                  str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")], stdout=f,
+                                 stderr=subprocess.STDOUT, start_new_session=True)
+    finally:
+        signal.signal(signal.SIGINT, was)
     workers: list[int] = []
     try:
         deadline = time.monotonic() + 60
