@@ -568,7 +568,7 @@ class WorldNode:
         st = self.st
         prev = getattr(self, "_prev_connected", True)
         if prev and not st.connected:
-            why = f": robot {st.forced[0]} went on after {engine.DEADLOCK_RULE}" if st.forced else ""
+            why = f": robot {st.forced[0]} went on after {engine.forced_why(st, self.world)}" if st.forced else ""
             self._event(st.tick, f"comm graph split into {len(set(st.comp[st.comp >= 0].tolist()))} components{why}",
                         "WARN")
         elif not prev and st.connected:

@@ -103,6 +103,33 @@ def test_all_guard_breaks_a_deadlock_after_pacing_max_wait_ticks() -> None:
         assert st.forced == ((0,) if waited == [w, w] else ()), waited  # the rule names whom it lets go
 
 
+@pytest.mark.parametrize(("stall_wait", "held", "grown", "forced"), [
+    (PACING_MAX_WAIT, [PACING_MAX_WAIT, PACING_MAX_WAIT], False, (0,)),
+    (PACING_MAX_WAIT, [PACING_MAX_WAIT - 1, PACING_MAX_WAIT], False, ()),  # not held long enough
+    (PACING_MAX_WAIT, [PACING_MAX_WAIT, PACING_MAX_WAIT], True, ()),  # the team map grew
+    (0, [500, 500], False, ()),  # the rule is off
+])
+def test_all_guard_breaks_a_stall_the_deadlock_rule_does_not_see(stall_wait, held, grown, forced) -> None:
+    # rho 5: the leader (10,10) walks west, follower 1 (10,15) east, and either step splits
+    # the pair, so both wait; follower 2 (6,10) steps to (6,9), linked to the leader only,
+    # so someone moves every tick and the deadlock rule never fires. Once both have been held
+    # stall_wait ticks and the team map has not grown in as many, the leader goes
+    cfg = EpisodeConfig(n_robots=3, pacing="all", comm=CommConfig(rho=5.0), stall_wait=stall_wait)
+    plans = [[(10, 10), (10, 9)], [(10, 15), (10, 16)], [(6, 10), (6, 9)]]
+    world, st = _state(cfg, [(10, 10), (10, 15), (6, 10)], plans)
+    nxt = engine._next_cells(st)
+    st.tick = 2 * PACING_MAX_WAIT
+    st.coverage[: st.tick + 1] = 0.25
+    if grown:
+        st.coverage[st.tick] = 0.26
+    st.held = np.array([*held, 0], np.int32)
+    got = engine._guard(st, world, nxt)
+    assert st.forced == forced
+    assert got.tolist() == [not forced, True, False]
+    assert st.forced_rule == ("stall" if forced else "")
+    assert engine.forced_why(st, world) == (engine.stall_rule(stall_wait) if forced else "")
+
+
 def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:
     # rho 5: the follower walks away, (10,13) (10,14) (10,15). The leader's step to (10,9)
     # keeps the next tick connected (4 cells) but not the one after it (6): held. Its step to

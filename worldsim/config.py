@@ -111,6 +111,12 @@ class EpisodeConfig:
     move together can hold each other until the deadlock rule splits the team (a stretched
     chain whose links each want to move away from the next). 0 = never: the on-the-way
     check always trusts the others' plans (the rule before 2026-12-18)."""
+    stall_wait: int = 0
+    """Under ``pacing = "all"``: when the robots the guard holds have all been held this many
+    ticks in a row and the team map has not grown for as many ticks, the team is stalled
+    (a livelock: the held robots wait on each other while the others move about in known
+    space, so the deadlock rule, which needs every robot that wants to move to be held, never
+    fires), and the first of the held in line moves anyway, as in a deadlock. 0 = never."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)
@@ -132,6 +138,8 @@ class EpisodeConfig:
             raise InputError(f"idle_wait must be in [1, {MAX_TICKS}], got {self.idle_wait}")
         if not 0 <= self.held_parked <= MAX_TICKS:
             raise InputError(f"held_parked must be in [0, {MAX_TICKS}] (0 = never), got {self.held_parked}")
+        if not 0 <= self.stall_wait <= MAX_TICKS:
+            raise InputError(f"stall_wait must be in [0, {MAX_TICKS}] (0 = never), got {self.stall_wait}")
         self.sensor.validate()
         self.comm.validate()
         self.goals.validate()

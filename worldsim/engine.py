@@ -71,8 +71,12 @@ class WorldState:
     forced: tuple[int, ...] = ()
     """Robots the guard's deadlock rule let move on the last tick although the move splits
     the team (see :func:`_guard`)."""
+    forced_rule: str = ""
+    """Which rule let ``forced`` go: ``"deadlock"`` or ``"stall"`` (see :func:`forced_why`)."""
     n_forced: int = 0
     """How many such moves in the episode: the splits pacing 'all' lets happen."""
+    n_stall_forced: int = 0
+    """How many of them the stall rule let go (the others: the deadlock rule)."""
 
     def copy(self) -> WorldState:
         return replace(
@@ -177,9 +181,10 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     wall = world.occupied[nxt[:, 0], nxt[:, 1]]
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
-    st.forced = ()
+    st.forced, st.forced_rule = (), ""
     held = _guard(st, world, nxt)
     st.n_forced += len(st.forced)
+    st.n_stall_forced += len(st.forced) if st.forced_rule == "stall" else 0
     nxt[held] = st.pos[held]
     # ticks in a row the guard has held a robot; a robot that stands because its answer is
     # late (realtime) keeps its count: were it reset, a team whose robots keep re-deciding
@@ -245,14 +250,43 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         if len(left) == len(waiting):
             break
         waiting = left
-    if waiting and len(waiting) == int(moving.sum()) and int(st.held[waiting].min()) >= PACING_MAX_WAIT:
+    rule = "deadlock" if waiting and _deadlocked(st, waiting, moving) else "stall" if waiting and _stalled(st, world, waiting) else ""
+    if rule:
         # deadlock: no robot has moved for PACING_MAX_WAIT ticks (deciders that keep choosing
-        # goals the team cannot reach together; the shield does not). The first in line,
-        # the leader if it wants to move, goes anyway.
+        # goals the team cannot reach together; the shield does not), or a stall. The first
+        # in line, the leader if it wants to move, goes anyway.
         st.forced = (int(waiting[0]),)
+        st.forced_rule = rule
         waiting = waiting[1:]
     held[waiting] = True
     return held
+
+
+def _deadlocked(st: WorldState, waiting: list[int], moving: np.ndarray) -> bool:
+    """Every robot that wants to move is held and has been for PACING_MAX_WAIT ticks."""
+    return len(waiting) == int(moving.sum()) and int(st.held[waiting].min()) >= PACING_MAX_WAIT
+
+
+def _stalled(st: WorldState, world: World, waiting: list[int]) -> bool:
+    """The held robots have all been held ``stall_wait`` ticks and the team map has not grown
+    in as many ticks (see :class:`~worldsim.config.EpisodeConfig`)."""
+    wait = world.cfg.stall_wait
+    t = min(st.tick, len(st.coverage) - 1)
+    if wait <= 0 or t < wait or int(st.held[waiting].min()) < wait:
+        return False
+    return bool(st.coverage[t] <= st.coverage[t - wait])
+
+
+def forced_why(st: WorldState, world: World) -> str:
+    """Why the guard let ``st.forced`` go on the last tick (empty if it let none go)."""
+    if not st.forced:
+        return ""
+    return stall_rule(world.cfg.stall_wait) if st.forced_rule == "stall" else DEADLOCK_RULE
+
+
+def stall_rule(wait: int) -> str:
+    """Why the stall rule lets a robot go, as the world's split event and `swarm sim` say it."""
+    return f"the robots the guard held had waited {wait} ticks while the team map did not grow (the motion guard's stall rule)"
 
 
 def _parked_safe(st: WorldState, world: World, nxt: np.ndarray) -> bool:

@@ -76,11 +76,12 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     console.print(metrics_card(m.summary()))
     forced = int(res.state.n_forced)
-    if forced:
-        from worldsim.engine import DEADLOCK_RULE
+    stalls = int(res.state.n_stall_forced)
+    from worldsim.engine import DEADLOCK_RULE, stall_rule
 
-        console.print(f"note: {forced} of the {m.disconnections} disconnection(s) were a robot going on after "
-                      f"{DEADLOCK_RULE}")
+    for count, rule in ((forced - stalls, DEADLOCK_RULE), (stalls, stall_rule(cfg.episode.stall_wait))):
+        if count:
+            console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
         write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict(),
                                "deadlock_moves": forced})
