@@ -130,6 +130,27 @@ def test_all_guard_breaks_a_stall_the_deadlock_rule_does_not_see(stall_wait, hel
     assert engine.forced_why(st, world) == (engine.stall_rule(stall_wait) if forced else "")
 
 
+@pytest.mark.timeout(300)
+def test_the_stall_rule_ends_a_livelock_in_a_maze() -> None:
+    """Maze 6 of the paper's set (greedy-conn, seed 6000): from about tick 600 three followers
+    are held for good, re-deciding the same goal every tick, while the fourth moves about in
+    known space, so the deadlock rule never fires and the map stops growing. The stall rule
+    lets one of them go, and the team explores on."""
+    grid = make_map("maze", seed=6, size=100)
+    ticks = 1300
+
+    def run(stall_wait: int):
+        cfg = EpisodeConfig(n_robots=5, max_ticks=ticks, stall_wait=stall_wait)
+        return run_episode(grid, cfg, make_decider("greedy-conn"), seed=6000)
+
+    stuck, freed = run(0), run(PACING_MAX_WAIT)
+    assert stuck.state.n_forced == 0 and stuck.metrics.comm_ratio == 1.0
+    assert stuck.state.held.max() >= 600, stuck.state.held  # followers held for good
+    assert stuck.state.coverage[ticks] == stuck.state.coverage[ticks - 600] < 0.4
+    assert freed.state.n_stall_forced >= 1
+    assert freed.state.coverage[ticks] > stuck.state.coverage[ticks] + 0.2
+
+
 def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:
     # rho 5: the follower walks away, (10,13) (10,14) (10,15). The leader's step to (10,9)
     # keeps the next tick connected (4 cells) but not the one after it (6): held. Its step to
