@@ -91,6 +91,8 @@ import json
 import math
 import multiprocessing as mp
 import platform
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -785,9 +787,16 @@ def eval_episode(job: EvalJob) -> dict[str, Any]:
 
 
 def _worker_init() -> None:
+    """A pool worker: one torch thread, and a Ctrl-C in the terminal, which reaches the
+    workers too, is left to the parent, which ends the pool."""
     import torch
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: the pool first, one line, 130
 
 
 class Runner:
@@ -801,11 +810,14 @@ class Runner:
         self.workers = int(workers)
         self.start_method = start_method
         self.pool = None
+        self._sigterm: Any = None
 
     def __enter__(self) -> Runner:
         if self.workers > 1:
             ctx = mp.get_context(self.start_method)
             self.pool = ctx.Pool(self.workers, initializer=_worker_init)
+            if threading.current_thread() is threading.main_thread():
+                self._sigterm = signal.signal(signal.SIGTERM, _interrupt)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -816,6 +828,9 @@ class Runner:
                 self.pool.close()
             self.pool.join()
             self.pool = None
+        if self._sigterm is not None:
+            signal.signal(signal.SIGTERM, self._sigterm)
+            self._sigterm = None
 
     def imap(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[Any]:
         if self.pool is None:

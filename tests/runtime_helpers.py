@@ -161,3 +161,56 @@ class LineReader:
         """Once the child has ended: let the reader reach the end of the stream, then close it."""
         self._t.join(timeout_s)
         self._stream.close()
+
+
+def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2) -> str:
+    """Start ``swarm ARGS`` (a command that runs a pool of ``workers`` spawned processes),
+    wait until the pool is up and working, stop it with SIGTERM to the command or Ctrl-C
+    (SIGINT to its whole process group, workers too), and check what a user must see: exit
+    130, no worker's traceback, and no worker left. Returns the command's output."""
+    out = tmp / "out.txt"
+    # the command must start as one in a terminal's foreground does, with Ctrl-C not ignored:
+    # a test run started in the background of a non-interactive shell ignores SIGINT, every
+    # child inherits that (Python then installs no KeyboardInterrupt), and Ctrl-C would do
+    # nothing. A handler of ours is not inherited: the child starts with the default
+    was = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with open(out, "wb") as f:
+            p = subprocess.Popen([sys.executable, "-m", "swarm", *args], stdout=f, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, start_new_session=True)
+    finally:
+        signal.signal(signal.SIGINT, was)
+    pool: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(pool) < workers and time.monotonic() < deadline:  # the pool is up and working
+            pool = [c for c in children_of(p.pid) if b"spawn_main" in _cmdline(c)]
+            time.sleep(0.2)
+        assert len(pool) == workers, out.read_text()
+        time.sleep(2.0)
+        if how == "SIGTERM":
+            p.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(p.pid, signal.SIGINT)
+        assert p.wait(timeout=60) == 130, out.read_text()[-2000:]
+        text = out.read_text()
+        assert "Traceback" not in text, text
+        deadline = time.monotonic() + 10
+        while any(running(w) for w in pool) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(running(w) for w in pool)
+        return text
+    finally:
+        for pid in [*pool, p.pid]:
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        if p.poll() is None:
+            p.wait(timeout=10)
+
+
+def _cmdline(pid: int) -> bytes:
+    """``pid``'s command line, or b"" once it has ended (between listing and reading it)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""

@@ -277,53 +277,11 @@ def test_nice_ticks_and_curve() -> None:
 def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> None:
     """SIGTERM to the command, or Ctrl-C (SIGINT to the whole process group, workers too):
     the pool is ended, no worker prints a traceback, exit 130, and no worker is left."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
+    from runtime_helpers import stop_a_pool_command
 
-    from runtime_helpers import children_of, running
-
-    out = tmp_path / "out.txt"
-    # the command must start as one in a terminal's foreground does, with Ctrl-C not ignored:
-    # a test run started in the background of a non-interactive shell ignores SIGINT, every
-    # child inherits that (Python then installs no KeyboardInterrupt), and Ctrl-C would do
-    # nothing. A handler of ours is not inherited: the child starts with the default
-    was = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with open(out, "wb") as f:
-            p = subprocess.Popen([sys.executable, "-m", "swarm", "bench", "paper", "--quick", "--out",
-                                  str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")], stdout=f,
-                                 stderr=subprocess.STDOUT, start_new_session=True)
-    finally:
-        signal.signal(signal.SIGINT, was)
-    workers: list[int] = []
-    try:
-        deadline = time.monotonic() + 60
-        while len(workers) < 2 and time.monotonic() < deadline:  # the pool is up and working
-            workers = [c for c in children_of(p.pid) if b"spawn_main" in _cmdline(c)]
-            time.sleep(0.2)
-        assert len(workers) == 2, out.read_text()
-        time.sleep(2.0)
-        if how == "SIGTERM":
-            p.send_signal(signal.SIGTERM)
-        else:
-            os.killpg(p.pid, signal.SIGINT)
-        assert p.wait(timeout=60) == 130
-        text = out.read_text()
-        assert "Traceback" not in text, text
-        assert text.rstrip().endswith("swarm bench: interrupted"), text[-500:]
-        deadline = time.monotonic() + 10
-        while any(running(w) for w in workers) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(running(w) for w in workers)
-    finally:
-        for pid in [*workers, p.pid]:
-            if running(pid):
-                os.kill(pid, signal.SIGKILL)
-        if p.poll() is None:
-            p.wait(timeout=10)
+    text = stop_a_pool_command(["bench", "paper", "--quick", "--out", str(tmp_path / "r"), "--benchmarks",
+                                str(tmp_path / "B.md")], tmp_path, how)
+    assert text.rstrip().endswith("swarm bench: interrupted"), text[-500:]
 
 
 def test_running_in_process_leaves_ctrl_c_to_the_command() -> None:
@@ -335,10 +293,3 @@ def test_running_in_process_leaves_ctrl_c_to_the_command() -> None:
     assert paper.run_jobs([], 1) == []
     assert signal.getsignal(signal.SIGINT) is before
 
-
-def _cmdline(pid: int) -> bytes:
-    """``pid``'s command line, or b"" once it has ended (between listing and reading it)."""
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return b""

@@ -450,3 +450,16 @@ def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "run" / "state.json").is_file()
     assert cli_main(ok) == 2  # the folder holds a run: --resume or another --out
     assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> None:
+    """`swarm train mcts` on a pool: SIGTERM or Ctrl-C (which reaches the workers too) ends
+    the pool, no worker prints a traceback, exit 130, and no worker is left."""
+    from runtime_helpers import stop_a_pool_command
+
+    init = _init_ckpt(tmp_path / "init.pt")
+    text = stop_a_pool_command(["train", "mcts", "--init", str(init), "--workers", "2", "--iterations", "50",
+                                "--episodes", "8", "--size", "40", "--out", str(tmp_path / "o")], tmp_path, how)
+    assert text.rstrip().endswith("swarm train: interrupted"), text[-500:]
