@@ -51,6 +51,7 @@ REPO = Path(__file__).resolve().parents[1]
 FAKE_WORLD = r'''
 import json, math, signal, socket, sys, time
 port, out, how = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+expect = int(sys.argv[4]) if len(sys.argv) > 4 else 0  # robots that will connect
 print("fake world starting", flush=True)
 if how == "die":
     print("boom: the map file is broken", flush=True)
@@ -66,8 +67,13 @@ srv.bind(("127.0.0.1", port))
 srv.listen(64)
 srv.settimeout(0.05)
 conns = []
-end = time.monotonic() + float(how.split(":")[1]) if how.startswith("run:") else math.inf
-while not stop and time.monotonic() < end:
+# "run:X": X seconds once the robots that connect have (a fixed time from the start would
+# race a slow robot start on a loaded host); 30 s at most for them
+give_up = time.monotonic() + 30
+end = None if how.startswith("run:") else math.inf
+while not stop and (end is None or time.monotonic() < end):
+    if end is None and (len(conns) >= expect or time.monotonic() > give_up):
+        end = time.monotonic() + float(how.split(":")[1])
     try:
         conns.append(srv.accept()[0])
     except socket.timeout:
@@ -117,12 +123,16 @@ def fakes(tmp_path: Path) -> tuple[Path, Path]:
     return world, robot
 
 
-def make_cmds(fakes: tuple[Path, Path], world_how: str, robot_how: dict[int, str] | None = None):
+def make_cmds(fakes: tuple[Path, Path], world_how: str, robot_how: dict[int, str] | None = None,
+              connects: int | None = None):
+    """The fake world's and robot's commands; the world's ``run:X`` timer starts once
+    ``connects`` robots (default: every robot of the plan) have connected."""
     world, robot = fakes
     robot_how = robot_how or {}
 
     def world_cmd(plan: LaunchPlan, port: int, json_path: Path) -> list[str]:
-        return [sys.executable, str(world), str(port), str(json_path), world_how]
+        n = plan.n_robots if connects is None else connects
+        return [sys.executable, str(world), str(port), str(json_path), world_how, str(n)]
 
     def robot_cmd(plan: LaunchPlan, rid: int, connect: str) -> list[str]:
         return [sys.executable, str(robot), connect.rsplit(":", 1)[1], robot_how.get(rid, "ok")]
@@ -207,8 +217,8 @@ def _bad_swarm_robot(fakes, fake_for: set[int] = frozenset()):
     return robot_cmd
 
 
-def _run_with(tmp_path: Path, fakes, robot_cmd, env=None) -> tuple[dict[str, str], object]:
-    world_cmd, _ = make_cmds(fakes, "run:0.8")
+def _run_with(tmp_path: Path, fakes, robot_cmd, connects: int, env=None) -> tuple[dict[str, str], object]:
+    world_cmd, _ = make_cmds(fakes, "run:0.8", connects=connects)
     plan = LaunchPlan(run="z1", n_robots=3, ready_timeout_s=10.0)
     launcher = Launcher(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd, env=env,
                         handle_signals=False)
@@ -223,7 +233,7 @@ def _run_with(tmp_path: Path, fakes, robot_cmd, env=None) -> tuple[dict[str, str
 
 @pytest.mark.skipif(not ZYGOTE_OK, reason="forking robots needs Linux's PR_SET_CHILD_SUBREAPER")
 def test_swarm_robots_are_forked_from_the_zygote_and_other_commands_are_not(tmp_path: Path, fakes) -> None:
-    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes, {2}))
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes, {2}), connects=1)
     assert kinds == {"robot-0": "ForkedProcess", "robot-1": "ForkedProcess", "robot-2": "Popen"}
     assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 0}
     log0 = (tmp_path / "runs" / "z1" / "robot-0.log").read_text()
@@ -246,7 +256,7 @@ def test_robots_start_as_commands_when_the_zygote_is_off_or_fails(tmp_path: Path
         def fail(self, *a, **k):
             raise zygote.ZygoteError("fork refused")
         monkeypatch.setattr(launcher_mod.Zygote, "spawn", fail)
-    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), env=env)
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), connects=0, env=env)
     assert set(kinds.values()) == {"Popen"}
     assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 2}
     assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -1"

@@ -61,7 +61,11 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
         while time.monotonic() < deadline and not all(w.exists() and w.stat().st_size > 0 for w in want):
             time.sleep(0.2)
         assert all(w.exists() and w.stat().st_size > 0 for w in want), sorted(parts.glob("*"))
-        time.sleep(3.0)  # the episode is under way
+        first = [w.stat().st_size for w in want]
+        while time.monotonic() < deadline and not all(w.stat().st_size > n for w, n in zip(want, first, strict=True)):
+            time.sleep(0.2)  # every tape grows: the episode is under way (a fixed sleep may end before it starts)
+        assert all(w.stat().st_size > n for w, n in zip(want, first, strict=True)), "the episode never started"
+        time.sleep(1.0)
         t0 = time.monotonic()
         os.kill(p.pid, signal.SIGINT)
         out, _ = p.communicate(timeout=60)
