@@ -243,14 +243,17 @@ def test_robot_cannot_hear_another_robots_radio(sec: Secured) -> None:
         r1.declare_subscriber(K.rx(1), own1),
         r2.declare_subscriber(K.rx(2), own2),
     ]
-    time.sleep(0.3)
-    for key in (K.rx(2), K.obs(2), K.peers(2), K.metrics):
-        sec.world.put(key, b"for-robot-2")
-    r2.put(K.tx(2), b"robot-2-tx")
-    sec.world.put(K.rx(1), b"for-robot-1")
-    assert wait_for(lambda: own1.payloads(K.rx(1)) == [b"for-robot-1"])
-    assert wait_for(lambda: own2.payloads(K.rx(2)) == [b"for-robot-2"])
+
+    def send() -> None:  # again until both robots hear their own: a put made too early is lost
+        for key in (K.rx(2), K.obs(2), K.peers(2), K.metrics):
+            sec.world.put(key, b"for-robot-2")
+        r2.put(K.tx(2), b"robot-2-tx")
+        sec.world.put(K.rx(1), b"for-robot-1")
+
+    assert wait_for(lambda: bool(own1.payloads(K.rx(1))) and bool(own2.payloads(K.rx(2))), put=send)
+    send()  # once more, with every subscriber's interest in place
     time.sleep(QUIET_S)
+    assert set(own1.payloads(K.rx(1))) == {b"for-robot-1"} and set(own2.payloads(K.rx(2))) == {b"for-robot-2"}
     assert snoop_rx.items == []
     # a session hands what reaches it (its own rx) to every local subscriber that matches,
     # ** too; but nothing addressed to robot 2, nor robot 2's transmissions, reaches it
@@ -341,18 +344,24 @@ def test_operator_rights(sec: Secured) -> None:
     subs = [sec.world.declare_subscriber(K.control, control), op.declare_subscriber(K.metrics, metrics),
             sec.world.declare_subscriber(K.robot_wildcard("tx"), robot_side),
             op.declare_subscriber(K.rx(1), robot_side)]
-    time.sleep(0.3)
-    assert [r.ok.payload.to_bytes() for r in op.get(K.robot_wildcard("status"), timeout=1.0)
-            if r.ok is not None] == [b"st1"]
+
+    def status() -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in op.get(K.robot_wildcard("status"), timeout=1.0) if r.ok is not None]
+
+    assert wait_for(lambda: status() == [b"st1"])  # asked again until the queryable's interest is in place
     pub = op.declare_publisher(K.control)
     assert wait_for(lambda: pub.matching_status.matching, 2.0)  # a script may still put a goto
-    pub.put(b"goto")
-    sec.world.put(K.metrics, b"m")
-    op.put(K.tx(1), b"operator-tx")  # the operator is no robot
-    sec.world.put(K.rx(1), b"rx")  # and does not hear the radio
-    assert wait_for(lambda: control.payloads(K.control) == [b"goto"])
-    assert wait_for(lambda: metrics.payloads(K.metrics) == [b"m"])
+
+    def send() -> None:  # again until both arrive: a put made too early is lost
+        pub.put(b"goto")
+        sec.world.put(K.metrics, b"m")
+        op.put(K.tx(1), b"operator-tx")  # the operator is no robot
+        sec.world.put(K.rx(1), b"rx")  # and does not hear the radio
+
+    assert wait_for(lambda: bool(control.payloads(K.control)) and bool(metrics.payloads(K.metrics)), put=send)
+    send()
     time.sleep(QUIET_S)
+    assert set(control.payloads(K.control)) == {b"goto"} and set(metrics.payloads(K.metrics)) == {b"m"}
     assert robot_side.items == []
     for s in subs:
         s.undeclare()
@@ -370,11 +379,13 @@ def test_router_session_is_not_subject_to_the_acl(tmp_path: Path) -> None:
         ws = sec.world.declare_subscriber(K.robot_wildcard("tx"), at_world)
         r1 = sec.login("robot-1")
         rs = r1.declare_subscriber(K.rx(1), at_robot)
-        time.sleep(0.3)
-        r1.put(K.tx(1), b"up")
-        sec.world.put(K.rx(1), b"down")
-        assert wait_for(lambda: at_world.payloads(K.tx(1)) == [b"up"])
-        assert wait_for(lambda: at_robot.payloads(K.rx(1)) == [b"down"])
+
+        def send() -> None:  # again until both arrive: a put made too early is lost
+            r1.put(K.tx(1), b"up")
+            sec.world.put(K.rx(1), b"down")
+
+        assert wait_for(lambda: bool(at_world.payloads(K.tx(1))) and bool(at_robot.payloads(K.rx(1))), put=send)
+        assert set(at_world.payloads(K.tx(1))) == {b"up"} and set(at_robot.payloads(K.rx(1))) == {b"down"}
         ws.undeclare()
         rs.undeclare()
     finally:
