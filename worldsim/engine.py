@@ -69,8 +69,8 @@ class WorldState:
     new_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.int32))
     """(m, 4) rows (robot, row, col, code): cells new to each robot's own scan this tick."""
     forced: tuple[int, ...] = ()
-    """Robots the guard's deadlock rule let move on the last tick although the move splits
-    the team (see :func:`_guard`)."""
+    """Robots the guard's deadlock or stall rule let move on the last tick although the move
+    splits the team (see :func:`_guard`)."""
     forced_rule: str = ""
     """Which rule let ``forced`` go: ``"deadlock"`` or ``"stall"`` (see :func:`forced_why`)."""
     n_forced: int = 0
@@ -218,7 +218,8 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     it parked on its next cell (:func:`_parked_safe`), so followers that plan against a
     parked leader (the shield) never split the team either. Under ``"all"`` moves are let
     through one by one while the graph holds, leader first, then robots by id, in passes
-    until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) the first
+    until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) or a stall
+    (the held robots held ``stall_wait`` ticks while the team map did not grow) the first
     in line goes anyway. A split team: the leader waits up to PACING_MAX_WAIT ticks for the
     others to come back."""
     mode = world.cfg.pacing

@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
         write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict(),
-                               "deadlock_moves": forced})
+                               "deadlock_moves": forced, "stall_moves": stalls})
     if npz is not None and res.trajectory is not None:
         with written(npz, "--trajectory"):
             npz.parent.mkdir(parents=True, exist_ok=True)

@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
             "deadlock_moves": int(node.st.n_forced) if node.st is not None else 0,
+            "stall_moves": int(node.st.n_stall_forced) if node.st is not None else 0,
             "lost_wall": node.lost_wall,
             "counters": node.counters.as_dict(),
             "medium": node.medium.counters.as_dict() if node.medium is not None else None,
