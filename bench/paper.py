@@ -45,7 +45,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import platform
 import re
@@ -308,14 +307,6 @@ def _init_worker() -> None:
         os.environ[var] = "1"
 
 
-def _init_pool_worker() -> None:
-    """A pool worker: as :func:`_init_worker`, and a Ctrl-C in the terminal, which reaches the
-    workers too, is left to the parent, which ends the pool (SIGTERM: silent). Never in the
-    parent itself (``--workers 1``): it must still hear Ctrl-C."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _init_worker()
-
-
 def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: the pool first, one line, 130
 
@@ -416,8 +407,9 @@ def run_jobs(
             out.append(run_job(job))
             tick(i)
     else:
-        ctx = multiprocessing.get_context("spawn")
-        pool = ctx.Pool(processes=workers, initializer=_init_pool_worker)
+        from worldsim.pools import spawn_pool
+
+        pool = spawn_pool(workers, _init_worker)  # its workers leave Ctrl-C to this process
         main = threading.current_thread() is threading.main_thread()
         before = signal.signal(signal.SIGTERM, _interrupt) if main else None
         try:

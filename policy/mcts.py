@@ -89,7 +89,6 @@ import copy
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import platform
 import signal
 import threading
@@ -122,6 +121,7 @@ from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext, choose, decide, finish, prepare
 from worldsim.errors import InputError
+from worldsim.pools import spawn_pool
 from worldsim.runner import decide_due, robot_rngs
 
 if TYPE_CHECKING:
@@ -787,11 +787,9 @@ def eval_episode(job: EvalJob) -> dict[str, Any]:
 
 
 def _worker_init() -> None:
-    """A pool worker: one torch thread, and a Ctrl-C in the terminal, which reaches the
-    workers too, is left to the parent, which ends the pool."""
+    """A pool worker runs one torch thread (it ignores Ctrl-C: see :func:`spawn_pool`)."""
     import torch
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
 
 
@@ -814,8 +812,7 @@ class Runner:
 
     def __enter__(self) -> Runner:
         if self.workers > 1:
-            ctx = mp.get_context(self.start_method)
-            self.pool = ctx.Pool(self.workers, initializer=_worker_init)
+            self.pool = spawn_pool(self.workers, _worker_init, self.start_method)
             if threading.current_thread() is threading.main_thread():
                 self._sigterm = signal.signal(signal.SIGTERM, _interrupt)
         return self

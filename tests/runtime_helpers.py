@@ -163,9 +163,10 @@ class LineReader:
         self._stream.close()
 
 
-def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2) -> str:
+def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2, settle_s: float = 2.0) -> str:
     """Start ``swarm ARGS`` (a command that runs a pool of ``workers`` spawned processes),
-    wait until the pool is up and working, stop it with SIGTERM to the command or Ctrl-C
+    wait until the pool's processes exist and ``settle_s`` more (0: while they still start
+    up, importing), stop it with SIGTERM to the command or Ctrl-C
     (SIGINT to its whole process group, workers too), and check what a user must see: exit
     130, no worker's traceback, and no worker left. Returns the command's output."""
     out = tmp / "out.txt"
@@ -187,7 +188,7 @@ def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2) 
             pool = [c for c in children_of(p.pid) if b"spawn_main" in _cmdline(c)]
             time.sleep(0.2)
         assert len(pool) == workers, out.read_text()
-        time.sleep(2.0)
+        time.sleep(settle_s)
         if how == "SIGTERM":
             p.send_signal(signal.SIGTERM)
         else:

@@ -273,14 +273,15 @@ def test_nice_ticks_and_curve() -> None:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
-def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> None:
-    """SIGTERM to the command, or Ctrl-C (SIGINT to the whole process group, workers too):
-    the pool is ended, no worker prints a traceback, exit 130, and no worker is left."""
+@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
+def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str, settle_s: float) -> None:
+    """SIGTERM to the command, or Ctrl-C (SIGINT to the whole process group, workers too, also
+    while they start up): the pool is ended, no worker prints a traceback, exit 130, and no
+    worker is left."""
     from runtime_helpers import stop_a_pool_command
 
     text = stop_a_pool_command(["bench", "paper", "--quick", "--out", str(tmp_path / "r"), "--benchmarks",
-                                str(tmp_path / "B.md")], tmp_path, how)
+                                str(tmp_path / "B.md")], tmp_path, how, settle_s=settle_s)
     assert text.rstrip().endswith("swarm bench: interrupted"), text[-500:]
 
 

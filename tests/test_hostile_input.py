@@ -12,6 +12,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from runtime_helpers import Procs, endpoint, read_json
 
 from swarm.keys import Keys
@@ -125,8 +126,8 @@ def test_garbage_on_keys_that_name_no_robot_does_not_stall_a_lockstep_run(tmp_pa
             while "ready at" not in procs.log("robot2") and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert "ready at" in procs.log("robot2")
-            for k, p in enumerate(payloads(rng, 500)):
-                s.put(bad[k % len(bad)], p)
+            for k, p in enumerate(payloads(rng, 500)):  # BLOCK: a loaded host's link must not drop them (DROP did)
+                s.put(bad[k % len(bad)], p, congestion_control=zenoh.CongestionControl.BLOCK)
         assert procs.wait("world", 150) == 0, procs.log("world")[-3000:]
         for i in range(3):
             assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]

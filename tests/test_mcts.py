@@ -453,13 +453,15 @@ def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
-def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: str) -> None:
-    """`swarm train mcts` on a pool: SIGTERM or Ctrl-C (which reaches the workers too) ends
-    the pool, no worker prints a traceback, exit 130, and no worker is left."""
+@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
+def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: str, settle_s: float) -> None:
+    """`swarm train mcts` on a pool: SIGTERM or Ctrl-C (which reaches the workers too, also
+    while they still import) ends the pool, no worker prints a traceback, exit 130, and no
+    worker is left."""
     from runtime_helpers import stop_a_pool_command
 
     init = _init_ckpt(tmp_path / "init.pt")
     text = stop_a_pool_command(["train", "mcts", "--init", str(init), "--workers", "2", "--iterations", "50",
-                                "--episodes", "8", "--size", "40", "--out", str(tmp_path / "o")], tmp_path, how)
+                                "--episodes", "8", "--size", "40", "--out", str(tmp_path / "o")], tmp_path, how,
+                               settle_s=settle_s)
     assert text.rstrip().endswith("swarm train: interrupted"), text[-500:]

@@ -1,0 +1,68 @@
+"""A process pool whose workers leave Ctrl-C to their parent (``swarm bench paper``,
+``swarm train mcts``): a Ctrl-C in a terminal reaches the whole process group, workers too,
+and the parent, not each worker, must end the run, in one line."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import threading
+from collections.abc import Callable
+from multiprocessing.context import SpawnContext, SpawnProcess
+from typing import Any
+
+
+def spawn_pool(workers: int, initializer: Callable[[], None] | None = None, start_method: str = "spawn") -> Any:
+    """A ``multiprocessing`` pool of ``workers`` processes that ignore SIGINT from their start.
+
+    With spawn, each worker is launched while this process ignores SIGINT, so it inherits it
+    ignored (an ignored signal stays ignored across exec, and Python then installs no
+    KeyboardInterrupt). An initializer that ignores it leaves a window while a worker
+    imports, in which a Ctrl-C printed the worker's traceback (seen in `swarm train mcts`).
+    The parent ignores SIGINT only while it launches a worker (a few ms each); a Ctrl-C in
+    the rest of the pool's start (about 0.4 s on a loaded 2-core host) is held until the pool
+    is up, which is then ended before KeyboardInterrupt is raised (a pool left half-built
+    by one kept a worker that failed on its unlinked semaphores, with a traceback).
+    ``initializer`` runs in each worker, after ignoring SIGINT again."""
+    if start_method != "spawn" or threading.current_thread() is not threading.main_thread():
+        return mp.get_context(start_method).Pool(workers, initializer=_Ignoring(initializer))
+    held: list[int] = []
+    was = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        pool = _QuietSpawn().Pool(workers, initializer=_Ignoring(initializer))
+    finally:
+        signal.signal(signal.SIGINT, was)
+    if held:
+        pool.terminate()
+        pool.join()
+        raise KeyboardInterrupt
+    return pool
+
+
+class _QuietProcess(SpawnProcess):
+    @staticmethod
+    def _Popen(process_obj: Any) -> Any:
+        main = threading.current_thread() is threading.main_thread()  # a respawn comes from the pool's thread
+        was = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            return SpawnProcess._Popen(process_obj)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, was)
+
+
+class _QuietSpawn(SpawnContext):
+    Process = _QuietProcess
+
+
+class _Ignoring:
+    """The worker's initializer: SIGINT ignored (again: a worker the pool respawned from its
+    own thread started with it at its default), then ``inner``. A class, so spawn pickles it."""
+
+    def __init__(self, inner: Callable[[], None] | None) -> None:
+        self.inner = inner
+
+    def __call__(self) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if self.inner is not None:
+            self.inner()
