@@ -40,6 +40,21 @@ def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
            "held 60 ticks (the motion guard's deadlock rule)" in " ".join(r.stdout.split())
 
 
+def test_sim_says_when_the_stall_rule_split_the_team(tmp_path):
+    # greedy-conn on maze seed 5 stalls once (held followers, the map not growing); the stall
+    # rule lets one go, the episode's one disconnection, and the team explores the maze
+    out = tmp_path / "m.json"
+    r = swarm("sim", "--robots", "5", "--map", "maze", "--seed", "5", "--decider", "greedy-conn", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
+    assert d["metrics"]["done_reason"] == "explored"
+    text = " ".join(r.stdout.split())
+    assert "note: 1 of the 1 disconnection(s) were a robot going on after the robots the guard held had waited 60 " \
+           "ticks while the team map did not grow (the motion guard's stall rule)" in text
+    assert "deadlock rule" not in text
+
+
 def _bad_files(tmp_path):
     corrupt = tmp_path / "corrupt.png"
     corrupt.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
