@@ -48,9 +48,7 @@ import math
 import os
 import platform
 import re
-import signal
 import subprocess
-import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Sequence
@@ -307,10 +305,6 @@ def _init_worker() -> None:
         os.environ[var] = "1"
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: the pool first, one line, 130
-
-
 def _decider(spec: str):
     if spec not in _DECIDERS:
         from swarm.deciders import resolve_decider
@@ -407,11 +401,10 @@ def run_jobs(
             out.append(run_job(job))
             tick(i)
     else:
-        from worldsim.pools import spawn_pool
+        from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c, spawn_pool
 
         pool = spawn_pool(workers, _init_worker)  # its workers leave Ctrl-C to this process
-        main = threading.current_thread() is threading.main_thread()
-        before = signal.signal(signal.SIGTERM, _interrupt) if main else None
+        before = sigterm_as_ctrl_c()
         try:
             for i, rec in enumerate(pool.imap_unordered(run_job, order, chunksize=1), 1):
                 out.append(rec)
@@ -422,8 +415,7 @@ def run_jobs(
             raise
         finally:
             pool.join()
-            if main and before is not None:
-                signal.signal(signal.SIGTERM, before)
+            restore_sigterm(before)
     out.sort(key=record_key)
     return out
 

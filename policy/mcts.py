@@ -90,8 +90,6 @@ import hashlib
 import json
 import math
 import platform
-import signal
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -121,7 +119,7 @@ from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext, choose, decide, finish, prepare
 from worldsim.errors import InputError
-from worldsim.pools import spawn_pool
+from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c, spawn_pool
 from worldsim.runner import decide_due, robot_rngs
 
 if TYPE_CHECKING:
@@ -793,8 +791,6 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: the pool first, one line, 130
 
 
 class Runner:
@@ -813,8 +809,7 @@ class Runner:
     def __enter__(self) -> Runner:
         if self.workers > 1:
             self.pool = spawn_pool(self.workers, _worker_init, self.start_method)
-            if threading.current_thread() is threading.main_thread():
-                self._sigterm = signal.signal(signal.SIGTERM, _interrupt)
+            self._sigterm = sigterm_as_ctrl_c()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -825,9 +820,8 @@ class Runner:
                 self.pool.close()
             self.pool.join()
             self.pool = None
-        if self._sigterm is not None:
-            signal.signal(signal.SIGTERM, self._sigterm)
-            self._sigterm = None
+        restore_sigterm(self._sigterm)
+        self._sigterm = None
 
     def imap(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[Any]:
         if self.pool is None:

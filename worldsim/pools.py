@@ -66,3 +66,22 @@ class _Ignoring:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         if self.inner is not None:
             self.inner()
+
+
+def sigterm_as_ctrl_c() -> Any:
+    """From now on SIGTERM raises KeyboardInterrupt, so a run that has a pool ends as on
+    Ctrl-C: the pool first, one line, exit 130. Returns the handler it replaced, for
+    :func:`restore_sigterm` (None off the main thread, where nothing is changed)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+def restore_sigterm(previous: Any) -> None:
+    """Put back the SIGTERM handler :func:`sigterm_as_ctrl_c` replaced."""
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
