@@ -2,14 +2,15 @@
 each, side by side.
 
     python bench/bench_ab.py --option held_parked --values 0,6
-                             [--maps 50] [--deciders greedy-conn,nearest] [--workers 2]
-                             [--out reports/bench_ab_held_parked]
+                             [--envs test] [--maps 50] [--deciders greedy-conn,nearest]
+                             [--workers 2] [--out reports/bench_ab_held_parked]
 
 ``--option`` is a field of ``EpisodeConfig``, dotted for a nested one
-(``goals.frontier_goal``); each value is read as that field's type. Every episode is a
-`test` map (map ``k``, seed ``k * 1000``, as `swarm eval` runs them) with 5 robots and the
-default ``EpisodeConfig()`` but for the option, so the first value's rows are a baseline
-measured in the same run as the others.
+(``goals.frontier_goal``); each value is read as that field's type. Episode ``k`` is map
+``k`` of ``--envs`` as ``swarm eval --envs`` picks it (a ``test``/``val``/``train`` map, or a
+generator such as ``maze`` with seed ``k``), 100x100, with episode seed ``k * 1000`` (as
+``swarm bench paper`` seeds them), 5 robots and the default ``EpisodeConfig()`` but for the
+option, so the first value's rows are a baseline measured in the same run as the others.
 """
 
 from __future__ import annotations
@@ -66,30 +67,33 @@ def parse_values(option: str, raw: str) -> list:
     return out
 
 
-def one(job: tuple[str, str, object, int]) -> dict:
-    """One test-map episode with ``option`` set to ``value``."""
+def one(job: tuple[str, str, object, str, int]) -> dict:
+    """Episode ``k`` of ``envs`` with ``option`` set to ``value``."""
     from swarm.deciders import resolve_decider
     from worldsim import maps
     from worldsim.runner import run_episode
 
-    spec, option, value, k = job
-    grid = maps.set_map("test", k, 100)
+    spec, option, value, envs, k = job
+    grid = maps.episode_map(envs, k)
     t0 = time.perf_counter()
     r = run_episode(grid, option_config(option, value), resolve_decider(spec), seed=k * 1000)
     m = r.metrics
     return {"decider": spec, "value": value, "map": k, "ticks": m.ticks, "done_reason": m.done_reason,
             "comm_ratio": m.comm_ratio, "coverage": m.coverage, "max_distance": m.max_distance,
             "disconnections": m.disconnections, "deadlock_moves": r.state.n_forced,
+            "stall_moves": r.state.n_stall_forced,
             "wall_s": time.perf_counter() - t0}
 
 
-def render(rows: list[dict], header: str, n_maps: int, option: str, values: list, title: str, note: str = "") -> list[str]:
+def render(rows: list[dict], header: str, n_maps: int, option: str, values: list, title: str, note: str = "",
+           envs: str = "test") -> list[str]:
     base = values[0]
+    which = f"`{envs}` maps" if envs in ("test", "val", "train") else f"`{envs}` maps (generator seed = map)"
     md = [f"# {title} ({time.strftime('%Y-%m-%d %H:%M:%S')})", "", header, "",
-          f"In-process episodes, 5 robots on the first {n_maps} `test` maps (seed 1000 x map, as `swarm eval` runs "
-          f"them), the default `EpisodeConfig()` but for `{option}`.", "",
+          f"In-process episodes, 5 robots on the first {n_maps} {which}, episode seed 1000 x map, "
+          f"the default `EpisodeConfig()` but for `{option}`.", "",
           f"| decider | `{option}` | makespan ticks (mean) | median | hit tick cap | comm ratio % (mean) "
-          "| teams split | splits, the deadlock rule's | coverage % (mean) "
+          "| teams split | splits, moves of the deadlock rule (of them the stall rule's) | coverage % (mean) "
           f"| episodes that differ from `{base}` |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     by = {(r["decider"], r["value"], r["map"]): r for r in rows}
     for spec in dict.fromkeys(r["decider"] for r in rows):
@@ -105,36 +109,39 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
                       f"{sum(r['done_reason'] == 'tick cap' for r in mine)}/{len(mine)} | "
                       f"{100 * statistics.mean(r['comm_ratio'] for r in mine):.2f} | "
                       f"{sum(r['comm_ratio'] < 1 for r in mine)}/{len(mine)} | "
-                      f"{sum(r['disconnections'] for r in mine)}, {sum(r['deadlock_moves'] for r in mine)} | "
+                      f"{sum(r['disconnections'] for r in mine)}, {sum(r['deadlock_moves'] for r in mine)} "
+                      f"({sum(r.get('stall_moves', 0) for r in mine)}) | "
                       f"{100 * statistics.mean(r['coverage'] for r in mine):.1f} | "
                       f"{'-' if value == base else f'{differ}/{len(mine)}'} |")
     md += ["", "Makespan: ticks until 99 % explored, or the cap (3000). *Teams split*: episodes whose comm graph was "
-           "ever split. *Splits*: how many times it split, and of them the moves the motion guard's deadlock rule "
-           "let through."]
+           "ever split. *Splits*: how many times it split; *moves*: how many moves the motion guard's deadlock rule "
+           "let through (a move may split the team or not), of them the stall rule's."]
     if note:
         md += ["", note]
     return md
 
 
 def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, out: Path, title: str,
-        note: str = "", args: dict | None = None) -> list[str]:
+        note: str = "", args: dict | None = None, envs: str = "test") -> list[str]:
     """Run every (decider, value, map) episode and write ``out``.json and .md."""
     from swarm.deciders import resolve_decider
+    from worldsim import maps
 
     for s in specs:
         resolve_decider(s)  # a bad spec fails here, before any episode
     for v in values:
         option_config(option, v)  # and a bad value
+    maps.episode_map(envs, n_maps - 1)  # and a bad --envs or --maps
     commit = git_commit()
-    jobs = [(s, option, v, k) for s in specs for v in values for k in range(n_maps)]
+    jobs = [(s, option, v, envs, k) for s in specs for v in values for k in range(n_maps)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         rows = list(pool.map(one, jobs))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": args or {},
-                                                   "option": option, "values": values,
+                                                   "option": option, "values": values, "envs": envs,
                                                    "wall_s": time.perf_counter() - t0, "rows": rows}, indent=1) + "\n")
-    md = render(rows, header_line(commit), n_maps, option, values, title, note)
+    md = render(rows, header_line(commit), n_maps, option, values, title, note, envs)
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     return md
 
@@ -145,16 +152,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--option", required=True, help="an EpisodeConfig field, dotted for a nested one")
     ap.add_argument("--values", required=True, help="two or more, comma-separated; the first is the baseline")
-    ap.add_argument("--maps", type=int, default=50)
+    ap.add_argument("--envs", default="test", help="test/val/train, or a map generator (maze, office, random)")
+    ap.add_argument("--maps", type=int, default=50, help="how many maps: 0..MAPS-1")
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", help="default: reports/bench_ab_<option>")
     a = ap.parse_args()
     try:
         values = parse_values(a.option, a.values)
-        out = Path(a.out or f"reports/bench_ab_{a.option.replace('.', '_')}")
+        if a.maps < 1:
+            raise InputError(f"--maps must be >= 1, got {a.maps}")
+        suffix = "" if a.envs == "test" else f"_{a.envs}"
+        out = Path(a.out or f"reports/bench_ab_{a.option.replace('.', '_')}{suffix}")
         md = run(a.option, values, [s for s in a.deciders.split(",") if s], a.maps, a.workers, out,
-                 f"`{a.option}` side by side", args=vars(a))
+                 f"`{a.option}` side by side", args=vars(a), envs=a.envs)
     except InputError as exc:
         print(f"bench_ab: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

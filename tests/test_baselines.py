@@ -354,3 +354,91 @@ def test_wrong_number_of_scores_is_refused() -> None:
     kn, cfg = room_knowledge(10.0)
     with pytest.raises(ValueError, match="scores for 3 candidates"):
         decide(kn, cfg, Short(), np.random.default_rng(0))
+
+
+def walled_knowledge(reconnect: str) -> tuple[Knowledge, EpisodeConfig]:
+    """A 21x41 room split by a wall down col 20 with an opening at rows 18-19. Leader 0 at
+    (3, 10) and robot 2 at (3, 14) wait left of it; robot 1 decides at (3, 30), out of range
+    (rho 8). Its frontier goals: (1, 23), in a gap of the top wall just across the wall from
+    the team (1.2 cells too far in a straight line, 34 steps' walk round by the opening), and
+    (19, 23), in a gap of the bottom wall (10.4 cells in a straight line, 19 steps' walk)."""
+    b = np.full((21, 41), FREE, np.uint8)
+    b[0, :] = b[-1, :] = b[:, 0] = b[:, -1] = OCCUPIED
+    b[1:18, 20] = OCCUPIED
+    b[0, 22:25] = b[20, 22:25] = UNKNOWN
+    pos = np.array([[3, 10], [3, 30], [3, 14]], np.int32)
+    wait = lambda p: np.repeat(p[None], 40, axis=0)  # noqa: E731
+    view = TeamView(pos, (wait(pos[0]), pos[1:2].copy(), wait(pos[2])), np.zeros(3, np.int32), np.ones(3, bool))
+    cfg = EpisodeConfig(n_robots=3, sensor=SensorConfig(range=4.0, n_rays=90), comm=CommConfig(rho=8.0),
+                        goals=GoalConfig(n_regular=0), reconnect=reconnect)
+    return Knowledge(1, 0, 0, b, view), cfg
+
+
+@pytest.mark.parametrize(("reconnect", "goal"), [("straight", (1, 23)), ("walk", (19, 23))])
+def test_a_wall_between_fools_the_straight_reconnect_gap_not_the_walk(reconnect: str, goal) -> None:
+    kn, cfg = walled_knowledge(reconnect)
+    for spec in ("greedy-conn", "expert", "shield:nearest"):
+        spy = Spy(make_decider(spec))
+        d = decide(kn, cfg, spy, np.random.default_rng(0))
+        ctx = spy.ctx
+        assert [tuple(map(int, c)) for c in ctx.cands.cells] == [(1, 23), (19, 23)]
+        assert not ctx.leader_connected.any() and not ctx.hold_connected_along
+        np.testing.assert_allclose(ctx.reconnect_distance, [np.hypot(2, 9) - 8, np.hypot(16, 9) - 8])
+        # from robot 2's cell: 34 and 19 steps (a diagonal step is one tick), less rho
+        np.testing.assert_allclose(ctx.reconnect_walk, [26.0, 11.0])
+        np.testing.assert_allclose(expert_logits(ctx), -(ctx.reconnect_walk if reconnect == "walk"
+                                                         else ctx.reconnect_distance))
+        assert tuple(map(int, d.goal)) == goal, spec
+
+
+def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
+    """The slow twin: for each candidate the leader is not predicted to reach, the least over
+    the robots of the leader's predicted component of (a deque BFS's steps from that robot's
+    predicted cell to the candidate, on the belief's non-obstacle cells) less rho."""
+    from test_grid import bfs_ref
+
+    walks = unreachable = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        h, w = 24, 30
+        b = np.where(rng.random((h, w)) < 0.25, OCCUPIED, np.where(rng.random((h, w)) < 0.3, UNKNOWN, FREE))
+        b = b.astype(np.uint8)
+        free = np.argwhere(b == FREE)
+        pos = free[rng.choice(len(free), 4, replace=False)].astype(np.int32)
+        paths = tuple(np.repeat(p[None], int(rng.integers(1, 30)), axis=0) for p in pos)
+        view = TeamView(pos, paths, np.zeros(4, np.int32), np.ones(4, bool))
+        rho = float(rng.uniform(3, 9))
+        cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=rho), goals=GoalConfig(n_regular=6),
+                            reconnect="walk")
+        spy = Spy(make_decider("expert"))
+        decide(Knowledge(1, 0, 0, b, view), cfg, spy, np.random.default_rng(seed))
+        ctx = spy.ctx
+        if ctx is None:
+            continue
+        f, reach = ctx.formations, ctx.pred_reach
+        want = np.zeros(len(ctx.cands))
+        for k, cell in enumerate(ctx.cands.cells):
+            if reach[k, 1, 0]:
+                continue
+            best = np.inf
+            for j in range(4):
+                if j == 1 or not reach[k, 0, j]:
+                    continue
+                src = (min(max(round(f[k, j, 0]), 0), h - 1), min(max(round(f[k, j, 1]), 0), w - 1))
+                passable = b != OCCUPIED
+                passable[src] = True
+                steps = bfs_ref(passable, [src])[cell[0], cell[1]]
+                if steps >= 0:
+                    walks += 1
+                    best = min(best, max(steps - rho, 0.0))
+                else:
+                    unreachable += 1
+                    best = min(best, max(np.linalg.norm(f[k, j] - f[k, 1]) - rho, 0.0) + h * w)
+            want[k] = best
+        np.testing.assert_allclose(ctx.reconnect_walk, want, err_msg=f"seed {seed}")
+    assert walks > 50 and unreachable > 0
+
+
+def test_the_config_refuses_an_unknown_reconnect_rule() -> None:
+    with pytest.raises(InputError, match="reconnect must be 'straight' or 'walk'"):
+        EpisodeConfig(reconnect="geodesic").validate()  # type: ignore[arg-type]

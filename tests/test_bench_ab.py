@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -44,10 +45,27 @@ def test_a_value_the_config_refuses_is_refused_before_any_episode() -> None:
 
 def test_rows_side_by_side_count_what_differs_from_the_first_value(tmp_path) -> None:
     rows = [{"decider": "d", "value": v, "map": k, "ticks": t, "done_reason": "explored", "comm_ratio": c,
-             "coverage": 0.99, "max_distance": 1.0, "disconnections": s, "deadlock_moves": s, "wall_s": 0.1}
+             "coverage": 0.99, "max_distance": 1.0, "disconnections": s, "deadlock_moves": s, "stall_moves": s,
+             "wall_s": 0.1}
             for v, k, t, c, s in [(0, 0, 500, 0.9, 1), (0, 1, 400, 1.0, 0), (6, 0, 480, 1.0, 0), (6, 1, 400, 1.0, 0)]]
     md = bench_ab.render(rows, "> header", 2, "held_parked", [0, 6], "t")
     base = next(line for line in md if line.startswith("| `d` | `0`"))
     new = next(line for line in md if line.startswith("| `d` | `6`"))
-    assert "| 450.0 |" in base and "| 95.00 | 1/2 | 1, 1 |" in base and base.endswith("| - |")
-    assert "| 440.0 |" in new and "| 100.00 | 0/2 | 0, 0 |" in new and new.endswith("| 1/2 |")
+    assert "| 450.0 |" in base and "| 95.00 | 1/2 | 1, 1 (1) |" in base and base.endswith("| - |")
+    assert "| 440.0 |" in new and "| 100.00 | 0/2 | 0, 0 (0) |" in new and new.endswith("| 1/2 |")
+
+
+def test_episode_maps_are_swarm_evals_and_a_bad_envs_is_refused_before_any_episode(tmp_path, monkeypatch) -> None:
+    from swarm.commands.eval import _episodes
+    from worldsim import maps
+
+    assert np.array_equal(maps.episode_map("maze", 3).occupied, maps.make_map("maze", seed=3).occupied)
+    assert np.array_equal(maps.episode_map("test", 2).occupied, maps.set_map("test", 2).occupied)
+    assert [g.name for g, _ in _episodes("maze", 2, None)] == [maps.episode_map("maze", k).name for k in range(2)]
+    started = []
+    monkeypatch.setattr(bench_ab, "one", lambda job: started.append(job))
+    with pytest.raises(InputError, match="nonsense"):
+        bench_ab.run("stall_wait", [0, 60], ["greedy-conn"], 2, 1, tmp_path / "ab", "t", envs="nonsense")
+    with pytest.raises(InputError, match="test map index"):
+        bench_ab.run("stall_wait", [0, 60], ["greedy-conn"], 10001, 1, tmp_path / "ab", "t")
+    assert started == [] and not list(tmp_path.iterdir())

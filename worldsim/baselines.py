@@ -21,8 +21,9 @@ REGULAR_PENALTY = 1e6
 
 def expert_logits(ctx: DecisionContext) -> np.ndarray:
     """The paper's expert: 0 where the predicted graph keeps the robot connected to the leader,
-    else minus the least movement (cells) that would reconnect it."""
-    return -ctx.reconnect_distance
+    else minus the least movement (cells) that would reconnect it (as ``reconnect`` of the
+    episode config measures it: in a straight line, the paper's rule, or walking)."""
+    return -ctx.reconnect_cost
 
 
 def _nearest_frontier(ctx: DecisionContext) -> np.ndarray:

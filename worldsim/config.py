@@ -119,6 +119,14 @@ class EpisodeConfig:
     fires), and the first of the held in line moves anyway, as in a deadlock. 0 = never (the
     rule before 2026-12-18: on the paper's 10 mazes 7 greedy-conn teams and 8 of the default
     policy's hit the tick cap, against 3 and 1 with 60, which split 9 and 8 of them)."""
+    reconnect: Literal["straight", "walk"] = "straight"
+    """How the expert (the imitation teacher, and the shield's last resort for a robot that
+    cannot keep the team) measures the movement that would reconnect a candidate with the
+    leader's predicted component. ``"straight"``: the straight-line gap, distance less
+    ``comm.rho`` (the paper's rule), which walls make misleading: a candidate across a maze
+    wall from the team looks nearly connected. ``"walk"``: the same gap along a walk through
+    the robot's belief (free or unknown cells) from the candidate to each robot of that
+    component. The policies' input feature stays the straight-line gap either way."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)
@@ -142,6 +150,8 @@ class EpisodeConfig:
             raise InputError(f"held_parked must be in [0, {MAX_TICKS}] (0 = never), got {self.held_parked}")
         if not 0 <= self.stall_wait <= MAX_TICKS:
             raise InputError(f"stall_wait must be in [0, {MAX_TICKS}] (0 = never), got {self.stall_wait}")
+        if self.reconnect not in ("straight", "walk"):
+            raise InputError(f"reconnect must be 'straight' or 'walk', got {self.reconnect!r}")
         self.sensor.validate()
         self.comm.validate()
         self.goals.validate()

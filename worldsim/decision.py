@@ -205,6 +205,48 @@ class DecisionContext:
         out = d.min(axis=1)
         return np.where(self.leader_connected, 0.0, out)
 
+    @cached_property
+    def reconnect_walk(self) -> np.ndarray:
+        """(K,) float64: :attr:`reconnect_distance` measured along a walk: for each candidate
+        not connected to the leader on arrival, the fewest steps from it, through cells of the
+        robot's belief that are not known obstacles, to a robot of the leader's predicted
+        component there, less ``rho`` (at least 1 where the 'los' model blocks the pair, as
+        there). A pair with no such walk counts its straight-line gap plus the map's area, so
+        any walk ranks first. 0 where connected."""
+        out = np.zeros(len(self.cands))
+        rows = np.nonzero(~self.leader_connected)[0]
+        if len(rows) == 0:
+            return out
+        f = self.formations
+        in_leader = self.pred_reach[:, self.leader, :].copy()
+        in_leader[:, self.robot] = False
+        passable = self.knowledge.belief != OCCUPIED
+        h, w = passable.shape
+        fields: dict[tuple[int, int], np.ndarray] = {}  # one walk field per robot cell
+        rho = self.cfg.comm.rho
+        straight = np.maximum(np.linalg.norm(f - f[:, self.robot][:, None, :], axis=-1) - rho, 0.0)
+        cells = self.cands.cells
+        for k in rows:
+            best = np.inf
+            for j in np.nonzero(in_leader[k])[0]:
+                cell = (min(max(round(f[k, j, 0]), 0), h - 1), min(max(round(f[k, j, 1]), 0), w - 1))
+                if cell not in fields:
+                    free = passable.copy()
+                    free[cell] = True
+                    fields[cell] = distance_field(free, np.array([cell]))
+                steps = fields[cell][cells[k, 0], cells[k, 1]]
+                gap = max(float(steps) - rho, 0.0) if steps >= 0 else straight[k, j] + h * w
+                if self.cfg.comm.model == "los" and not self.pred_adj[k, self.robot, j]:
+                    gap = max(gap, 1.0)
+                best = min(best, gap)
+            out[k] = best
+        return out
+
+    @property
+    def reconnect_cost(self) -> np.ndarray:
+        """(K,) float64: the expert's reconnect movement, as ``cfg.reconnect`` measures it."""
+        return self.reconnect_walk if self.cfg.reconnect == "walk" else self.reconnect_distance
+
 
 @runtime_checkable
 class Decider(Protocol):

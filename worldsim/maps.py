@@ -572,6 +572,14 @@ def set_map(split: Literal["train", "val", "test"], k: int, size: int = 100) -> 
     return random_obstacles(size, seed, name=f"{split}-{k:03d}")
 
 
+def episode_map(envs: str, k: int, size: int | None = None) -> GridMap:
+    """The ``k``-th map of ``swarm eval --envs ENVS``: map ``k`` of a map set
+    (``train``/``val``/``test``), else generator ``envs`` with seed ``k``."""
+    if envs in SPLITS:
+        return set_map(envs, k, 100 if size is None else size)  # type: ignore[arg-type]
+    return make_map(envs, seed=k, size=size)
+
+
 GENERATORS: dict[str, Callable[..., GridMap]] = {
     "random": random_obstacles,
     "maze": maze,

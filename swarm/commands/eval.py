@@ -80,9 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _episodes(envs: str, n: int, size: int | None):
     from worldsim import maps
 
-    if envs in ("test", "train", "val"):
-        return [(maps.set_map(envs, k, 100 if size is None else size), k) for k in range(n)]
-    return [(maps.make_map(envs, seed=k, size=size), k) for k in range(n)]
+    return [(maps.episode_map(envs, k, size), k) for k in range(n)]
 
 
 def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
