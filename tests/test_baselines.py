@@ -361,7 +361,8 @@ def walled_knowledge(reconnect: str) -> tuple[Knowledge, EpisodeConfig]:
     (3, 10) and robot 2 at (3, 14) wait left of it; robot 1 decides at (3, 30), out of range
     (rho 8). Its frontier goals: (1, 23), in a gap of the top wall just across the wall from
     the team (1.2 cells too far in a straight line, 34 steps' walk round by the opening), and
-    (19, 23), in a gap of the bottom wall (10.4 cells in a straight line, 19 steps' walk)."""
+    (19, 23), in a gap of the bottom wall (10.4 cells in a straight line, 19 steps' walk).
+    Robot 1 reaches them in 7 and 16 ticks."""
     b = np.full((21, 41), FREE, np.uint8)
     b[0, :] = b[-1, :] = b[:, 0] = b[:, -1] = OCCUPIED
     b[1:18, 20] = OCCUPIED
@@ -386,8 +387,9 @@ def test_a_wall_between_fools_the_straight_reconnect_gap_not_the_walk(reconnect:
         np.testing.assert_allclose(ctx.reconnect_distance, [np.hypot(2, 9) - 8, np.hypot(16, 9) - 8])
         # from robot 2's cell: 34 and 19 steps (a diagonal step is one tick), less rho
         np.testing.assert_allclose(ctx.reconnect_walk, [26.0, 11.0])
-        np.testing.assert_allclose(expert_logits(ctx), -(ctx.reconnect_walk if reconnect == "walk"
-                                                         else ctx.reconnect_distance))
+        # walking, the way to each goal counts too: 7 + 26 and 16 + 11 ticks
+        np.testing.assert_allclose(expert_logits(ctx), [-33.0, -27.0] if reconnect == "walk"
+                                   else -ctx.reconnect_distance)
         assert tuple(map(int, d.goal)) == goal, spec
 
 
@@ -436,6 +438,8 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
                     best = min(best, max(np.linalg.norm(f[k, j] - f[k, 1]) - rho, 0.0) + h * w)
             want[k] = best
         np.testing.assert_allclose(ctx.reconnect_walk, want, err_msg=f"seed {seed}")
+        cost = np.where(reach[:, 1, 0], 0.0, ctx.cands.dist + want)
+        np.testing.assert_allclose(-expert_logits(ctx), cost, err_msg=f"seed {seed}")
     assert walks > 50 and unreachable > 0
 
 

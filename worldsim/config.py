@@ -122,11 +122,13 @@ class EpisodeConfig:
     reconnect: Literal["straight", "walk"] = "straight"
     """How the expert (the imitation teacher, and the shield's last resort for a robot that
     cannot keep the team) measures the movement that would reconnect a candidate with the
-    leader's predicted component. ``"straight"``: the straight-line gap, distance less
-    ``comm.rho`` (the paper's rule), which walls make misleading: a candidate across a maze
-    wall from the team looks nearly connected. ``"walk"``: the same gap along a walk through
-    the robot's belief (free or unknown cells) from the candidate to each robot of that
-    component. The policies' input feature stays the straight-line gap either way."""
+    leader's predicted component. ``"straight"``: the straight-line gap from the candidate,
+    distance less ``comm.rho`` (the paper's rule). It counts neither the way to the candidate
+    (a robot may take a goal 250 ticks' walk round a maze because it ends 4 cells too far
+    from the team) nor walls (a candidate across a maze wall from the team looks nearly
+    connected). ``"walk"``: the ticks to the candidate plus the gap from there along a walk
+    through the robot's belief (free or unknown cells) to each robot of that component. The
+    policies' input feature stays the straight-line gap either way."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)

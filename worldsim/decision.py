@@ -244,8 +244,13 @@ class DecisionContext:
 
     @property
     def reconnect_cost(self) -> np.ndarray:
-        """(K,) float64: the expert's reconnect movement, as ``cfg.reconnect`` measures it."""
-        return self.reconnect_walk if self.cfg.reconnect == "walk" else self.reconnect_distance
+        """(K,) float64: the expert's reconnect movement, as ``cfg.reconnect`` measures it:
+        ``"straight"``, :attr:`reconnect_distance`; ``"walk"``, the ticks to each candidate
+        not connected to the leader on arrival plus :attr:`reconnect_walk` from there (0 where
+        connected)."""
+        if self.cfg.reconnect != "walk":
+            return self.reconnect_distance
+        return np.where(self.leader_connected, 0.0, self.cands.dist + self.reconnect_walk)
 
 
 @runtime_checkable
