@@ -29,10 +29,14 @@ def test_sim_runs_and_writes_json(tmp_path):
 
 
 def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
-    # unshielded nearest on std seed 0 locks itself once; the guard's deadlock rule lets a
-    # robot go, which is the one disconnection of the episode
+    # unshielded nearest on std seed 0 locks itself once; with the stall rule off (it would
+    # let a robot go first) the guard's deadlock rule lets one go, which is the one
+    # disconnection of the episode
     out = tmp_path / "m.json"
-    r = swarm("sim", "--robots", "5", "--map", "std", "--seed", "0", "--decider", "nearest", "--json", str(out))
+    toml = tmp_path / "no_stall.toml"
+    toml.write_text("[episode]\nstall_wait = 0\n")
+    r = swarm("sim", "--config", str(toml), "--robots", "5", "--map", "std", "--seed", "0", "--decider", "nearest",
+              "--json", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
     assert d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
@@ -50,8 +54,8 @@ def test_sim_says_when_the_stall_rule_split_the_team(tmp_path):
     assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
     assert d["metrics"]["done_reason"] == "explored"
     text = " ".join(r.stdout.split())
-    assert "note: 1 of the 1 disconnection(s) were a robot going on after the robots the guard held had waited 60 " \
-           "ticks while the team map did not grow (the motion guard's stall rule)" in text
+    assert "note: 1 of the 1 disconnection(s) were a robot going on after it had been held 60 ticks while the " \
+           "team map did not grow (the motion guard's stall rule)" in text
     assert "deadlock rule" not in text
 
 

@@ -103,17 +103,24 @@ def test_all_guard_breaks_a_deadlock_after_pacing_max_wait_ticks() -> None:
         assert st.forced == ((0,) if waited == [w, w] else ()), waited  # the rule names whom it lets go
 
 
+W = PACING_MAX_WAIT
+
+
 @pytest.mark.parametrize(("stall_wait", "held", "grown", "forced"), [
-    (PACING_MAX_WAIT, [PACING_MAX_WAIT, PACING_MAX_WAIT], False, (0,)),
-    (PACING_MAX_WAIT, [PACING_MAX_WAIT - 1, PACING_MAX_WAIT], False, ()),  # not held long enough
-    (PACING_MAX_WAIT, [PACING_MAX_WAIT, PACING_MAX_WAIT], True, ()),  # the team map grew
+    (W, [W, W], False, (0,)),  # the first in line
+    (W, [W - 1, W], False, (1,)),  # the first in line of those held stall_wait ticks
+    (W, [W, W - 1], False, (0,)),
+    (W, [W - 1, W - 1], False, ()),  # none held long enough
+    (W, [W, W], True, ()),  # the team map grew
     (0, [500, 500], False, ()),  # the rule is off
 ])
 def test_all_guard_breaks_a_stall_the_deadlock_rule_does_not_see(stall_wait, held, grown, forced) -> None:
     # rho 5: the leader (10,10) walks west, follower 1 (10,15) east, and either step splits
     # the pair, so both wait; follower 2 (6,10) steps to (6,9), linked to the leader only,
-    # so someone moves every tick and the deadlock rule never fires. Once both have been held
-    # stall_wait ticks and the team map has not grown in as many, the leader goes
+    # so someone moves every tick and the deadlock rule never fires. Once the team map has not
+    # grown in stall_wait ticks, the first of the two held as long goes (a follower that
+    # keeps being held a few ticks, moving a step and held again must not keep the rule off:
+    # on maze 1 that stalled the default policy's team 1500 ticks)
     cfg = EpisodeConfig(n_robots=3, pacing="all", comm=CommConfig(rho=5.0), stall_wait=stall_wait)
     plans = [[(10, 10), (10, 9)], [(10, 15), (10, 16)], [(6, 10), (6, 9)]]
     world, st = _state(cfg, [(10, 10), (10, 15), (6, 10)], plans)
@@ -125,7 +132,7 @@ def test_all_guard_breaks_a_stall_the_deadlock_rule_does_not_see(stall_wait, hel
     st.held = np.array([*held, 0], np.int32)
     got = engine._guard(st, world, nxt)
     assert st.forced == forced
-    assert got.tolist() == [not forced, True, False]
+    assert got.tolist() == [0 not in forced, 1 not in forced, False]
     assert st.forced_rule == ("stall" if forced else "")
     assert engine.forced_why(st, world) == (engine.stall_rule(stall_wait) if forced else "")
 

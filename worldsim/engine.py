@@ -218,9 +218,9 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     it parked on its next cell (:func:`_parked_safe`), so followers that plan against a
     parked leader (the shield) never split the team either. Under ``"all"`` moves are let
     through one by one while the graph holds, leader first, then robots by id, in passes
-    until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) or a stall
-    (the held robots held ``stall_wait`` ticks while the team map did not grow) the first
-    in line goes anyway. A split team: the leader waits up to PACING_MAX_WAIT ticks for the
+    until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) the first
+    in line goes anyway, and in a stall (the team map has not grown in ``stall_wait`` ticks)
+    the first in line of those held as long. A split team: the leader waits up to PACING_MAX_WAIT ticks for the
     others to come back."""
     mode = world.cfg.pacing
     n = len(nxt)
@@ -251,14 +251,18 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         if len(left) == len(waiting):
             break
         waiting = left
-    rule = "deadlock" if waiting and _deadlocked(st, waiting, moving) else "stall" if waiting and _stalled(st, world, waiting) else ""
+    go, rule = -1, ""
+    if waiting and _deadlocked(st, waiting, moving):
+        # no robot has moved for PACING_MAX_WAIT ticks (deciders that keep choosing goals the
+        # team cannot reach together; the shield does not): the first in line, the leader if
+        # it wants to move, goes anyway
+        go, rule = int(waiting[0]), "deadlock"
+    elif waiting and (go := _stalled(st, world, waiting)) >= 0:
+        rule = "stall"
     if rule:
-        # deadlock: no robot has moved for PACING_MAX_WAIT ticks (deciders that keep choosing
-        # goals the team cannot reach together; the shield does not), or a stall. The first
-        # in line, the leader if it wants to move, goes anyway.
-        st.forced = (int(waiting[0]),)
+        st.forced = (go,)
         st.forced_rule = rule
-        waiting = waiting[1:]
+        waiting = [i for i in waiting if i != go]
     held[waiting] = True
     return held
 
@@ -268,14 +272,15 @@ def _deadlocked(st: WorldState, waiting: list[int], moving: np.ndarray) -> bool:
     return len(waiting) == int(moving.sum()) and int(st.held[waiting].min()) >= PACING_MAX_WAIT
 
 
-def _stalled(st: WorldState, world: World, waiting: list[int]) -> bool:
-    """The held robots have all been held ``stall_wait`` ticks and the team map has not grown
-    in as many ticks (see :class:`~worldsim.config.EpisodeConfig`)."""
+def _stalled(st: WorldState, world: World, waiting: list[int]) -> int:
+    """The robot the stall rule lets go, or -1: when the team map has not grown in
+    ``stall_wait`` ticks, the first in line of the held robots that have been held as long
+    (see :class:`~worldsim.config.EpisodeConfig`)."""
     wait = world.cfg.stall_wait
     t = min(st.tick, len(st.coverage) - 1)
-    if wait <= 0 or t < wait or int(st.held[waiting].min()) < wait:
-        return False
-    return bool(st.coverage[t] <= st.coverage[t - wait])
+    if wait <= 0 or t < wait or st.coverage[t] > st.coverage[t - wait]:
+        return -1
+    return next((int(i) for i in waiting if st.held[i] >= wait), -1)
 
 
 def forced_why(st: WorldState, world: World) -> str:
@@ -287,7 +292,7 @@ def forced_why(st: WorldState, world: World) -> str:
 
 def stall_rule(wait: int) -> str:
     """Why the stall rule lets a robot go, as the world's split event and `swarm sim` say it."""
-    return f"the robots the guard held had waited {wait} ticks while the team map did not grow (the motion guard's stall rule)"
+    return f"it had been held {wait} ticks while the team map did not grow (the motion guard's stall rule)"
 
 
 def _parked_safe(st: WorldState, world: World, nxt: np.ndarray) -> bool:
