@@ -396,7 +396,8 @@ def test_a_wall_between_fools_the_straight_reconnect_gap_not_the_walk(reconnect:
 def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
     """The slow twin: for each candidate the leader is not predicted to reach, the least over
     the robots of the leader's predicted component of (a deque BFS's steps from that robot's
-    predicted cell to the candidate, on the belief's non-obstacle cells) less rho."""
+    predicted cell to the candidate, on the belief's non-obstacle cells) less rho, and at
+    least 1 in the 'los' model."""
     from test_grid import bfs_ref
 
     walks = unreachable = 0
@@ -410,8 +411,9 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
         paths = tuple(np.repeat(p[None], int(rng.integers(1, 30)), axis=0) for p in pos)
         view = TeamView(pos, paths, np.zeros(4, np.int32), np.ones(4, bool))
         rho = float(rng.uniform(3, 9))
-        cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=rho), goals=GoalConfig(n_regular=6),
-                            reconnect="walk")
+        los = seed % 2 == 1
+        cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=rho, model="los" if los else "disk"),
+                            goals=GoalConfig(n_regular=6), reconnect="walk")
         spy = Spy(make_decider("expert"))
         decide(Knowledge(1, 0, 0, b, view), cfg, spy, np.random.default_rng(seed))
         ctx = spy.ctx
@@ -436,7 +438,7 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
                 else:
                     unreachable += 1
                     best = min(best, max(np.linalg.norm(f[k, j] - f[k, 1]) - rho, 0.0) + h * w)
-            want[k] = best
+            want[k] = max(best, 1.0) if los else best  # 'los': no robot of the component in sight
         np.testing.assert_allclose(ctx.reconnect_walk, want, err_msg=f"seed {seed}")
         cost = np.where(reach[:, 1, 0], 0.0, ctx.cands.dist + want)
         np.testing.assert_allclose(-expert_logits(ctx), cost, err_msg=f"seed {seed}")

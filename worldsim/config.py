@@ -112,13 +112,14 @@ class EpisodeConfig:
     chain whose links each want to move away from the next). 0 = never: the on-the-way
     check always trusts the others' plans (the rule before 2026-12-18)."""
     stall_wait: int = 60
-    """Under ``pacing = "all"``: when the robots the guard holds have all been held this many
-    ticks in a row and the team map has not grown for as many ticks, the team is stalled
-    (a livelock: the held robots wait on each other while the others move about in known
-    space, so the deadlock rule, which needs every robot that wants to move to be held, never
-    fires), and the first of the held in line moves anyway, as in a deadlock. 0 = never (the
-    rule before 2026-12-18: on the paper's 10 mazes 7 greedy-conn teams and 8 of the default
-    policy's hit the tick cap, against 3 and 1 with 60, which split 9 and 8 of them)."""
+    """Under ``pacing = "all"``: when the team map has not grown for this many ticks, the team
+    is stalled (a livelock: held robots wait on each other while the others move about in
+    known space, so the deadlock rule, which needs every robot that wants to move to be held,
+    never fires), and the first in line of the robots the guard has held this many ticks in
+    a row moves anyway, as in a deadlock. 0 = never (the rule before 2026-12-18: on the
+    paper's 10 mazes 7 greedy-conn teams and 8 of the default policy's hit the tick cap). Its
+    first version (6c10ecf..53e21b7) waited until every held robot had been held this long,
+    which a follower held a few ticks at a time kept off."""
     reconnect: Literal["straight", "walk"] = "straight"
     """How the expert (the imitation teacher, and the shield's last resort for a robot that
     cannot keep the team) measures the movement that would reconnect a candidate with the

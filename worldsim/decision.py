@@ -210,9 +210,9 @@ class DecisionContext:
         """(K,) float64: :attr:`reconnect_distance` measured along a walk: for each candidate
         not connected to the leader on arrival, the fewest steps from it, through cells of the
         robot's belief that are not known obstacles, to a robot of the leader's predicted
-        component there, less ``rho`` (at least 1 where the 'los' model blocks the pair, as
-        there). A pair with no such walk counts its straight-line gap plus the map's area, so
-        any walk ranks first. 0 where connected."""
+        component there, less ``rho`` (at least 1 in the 'los' model, as there: no robot of
+        that component is in sight). A candidate with no such walk counts its straight-line
+        gap plus the map's area, so any walk ranks first. 0 where connected."""
         out = np.zeros(len(self.cands))
         rows = np.nonzero(~self.leader_connected)[0]
         if len(rows) == 0:
@@ -222,24 +222,20 @@ class DecisionContext:
         in_leader[:, self.robot] = False
         passable = self.knowledge.belief != OCCUPIED
         h, w = passable.shape
-        fields: dict[tuple[int, int], np.ndarray] = {}  # one walk field per robot cell
+        cells = np.clip(np.rint(f), 0, [h - 1, w - 1]).astype(np.int32)  # (K, n, 2)
         rho = self.cfg.comm.rho
         straight = np.maximum(np.linalg.norm(f - f[:, self.robot][:, None, :], axis=-1) - rho, 0.0)
-        cells = self.cands.cells
+        fields: dict[bytes, np.ndarray] = {}  # one walk field per set of robot cells
         for k in rows:
-            best = np.inf
-            for j in np.nonzero(in_leader[k])[0]:
-                cell = (min(max(round(f[k, j, 0]), 0), h - 1), min(max(round(f[k, j, 1]), 0), w - 1))
-                if cell not in fields:
-                    free = passable.copy()
-                    free[cell] = True
-                    fields[cell] = distance_field(free, np.array([cell]))
-                steps = fields[cell][cells[k, 0], cells[k, 1]]
-                gap = max(float(steps) - rho, 0.0) if steps >= 0 else straight[k, j] + h * w
-                if self.cfg.comm.model == "los" and not self.pred_adj[k, self.robot, j]:
-                    gap = max(gap, 1.0)
-                best = min(best, gap)
-            out[k] = best
+            src = np.unique(cells[k, in_leader[k]], axis=0)
+            key = src.tobytes()
+            if key not in fields:
+                free = passable.copy()
+                free[src[:, 0], src[:, 1]] = True
+                fields[key] = distance_field(free, src)
+            steps = int(fields[key][self.cands.cells[k, 0], self.cands.cells[k, 1]])
+            gap = max(steps - rho, 0.0) if steps >= 0 else float(straight[k, in_leader[k]].min()) + h * w
+            out[k] = max(gap, 1.0) if self.cfg.comm.model == "los" else gap
         return out
 
     @property
