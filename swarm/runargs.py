@@ -45,6 +45,8 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
     p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
     p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
+    p.add_argument("--reconnect", choices=["straight", "walk"],
+                   help="how the expert measures the way back to the team (default straight; walk for mazes)")
     p.add_argument("--max-ticks", type=int, help="tick cap (default 3000)")
     if with_policy_overrides:
         p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx; a bare FILE sets every follower")
@@ -64,6 +66,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         ep = replace(ep, sensor=replace(ep.sensor, range=args.sensor_range))
     if args.pacing is not None:
         ep = replace(ep, pacing=args.pacing)
+    if args.reconnect is not None:
+        ep = replace(ep, reconnect=args.reconnect)
     if args.max_ticks is not None:
         ep = replace(ep, max_ticks=args.max_ticks)
     ep.validate()

@@ -236,3 +236,25 @@ def test_maps_refuses_size_and_seed_without_a_map(capsys) -> None:
         assert cli_main(["maps", *argv]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_reconnect_comes_from_the_flag_over_the_config(tmp_path):
+    import argparse
+
+    from swarm.runargs import add_run_arguments, run_config_from_args
+
+    p = argparse.ArgumentParser()
+    add_run_arguments(p)
+    toml = tmp_path / "walk.toml"
+    toml.write_text('[episode]\nreconnect = "walk"\n')
+    assert run_config_from_args(p.parse_args([])).episode.reconnect == "straight"
+    assert run_config_from_args(p.parse_args(["--reconnect", "walk"])).episode.reconnect == "walk"
+    assert run_config_from_args(p.parse_args(["--config", str(toml)])).episode.reconnect == "walk"
+    assert run_config_from_args(p.parse_args(["--config", str(toml), "--reconnect", "straight"])).episode.reconnect \
+        == "straight"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[episode]\nreconnect = "teleport"\n')
+    r = swarm("sim", "--config", str(bad))
+    assert r.returncode == 2 and "reconnect must be 'straight' or 'walk', got 'teleport'" in r.stderr
+    assert "Traceback" not in r.stderr
+
