@@ -409,7 +409,7 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
         free = np.argwhere(b == FREE)
         pos = free[rng.choice(len(free), 4, replace=False)].astype(np.int32)
         paths = tuple(np.repeat(p[None], int(rng.integers(1, 30)), axis=0) for p in pos)
-        view = TeamView(pos, paths, np.zeros(4, np.int32), np.ones(4, bool))
+        view = TeamView(pos, paths, np.zeros(4, np.int32), np.ones(4, bool), pos.copy())
         rho = float(rng.uniform(3, 9))
         los = seed % 2 == 1
         cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=rho, model="los" if los else "disk"),
@@ -419,7 +419,7 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
         ctx = spy.ctx
         if ctx is None:
             continue
-        f, reach = ctx.formations, ctx.pred_reach
+        f, reach = ctx.rendezvous
         want = np.zeros(len(ctx.cands))
         for k, cell in enumerate(ctx.cands.cells):
             if reach[k, 1, 0]:
@@ -448,3 +448,37 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
 def test_the_config_refuses_an_unknown_reconnect_rule() -> None:
     with pytest.raises(InputError, match="reconnect must be 'straight' or 'walk'"):
         EpisodeConfig(reconnect="geodesic").validate()  # type: ignore[arg-type]
+
+
+def test_the_rendezvous_waits_the_team_at_plan_ends_and_an_unheard_leader_where_it_was_heard() -> None:
+    """Twin of DecisionContext.rendezvous: robot j is at the candidate (the robot itself),
+    at the cell it was last heard on (a leader not heard this tick), or along its plan,
+    waiting at the end."""
+    from worldsim.comm import adjacency, reachability
+
+    rng = np.random.default_rng(3)
+    b = np.full((30, 30), FREE, np.uint8)
+    b[0, :] = b[-1, :] = b[:, 0] = b[:, -1] = OCCUPIED
+    b[1:4, 1:29] = UNKNOWN
+    seen = 0
+    for age in (0, 40):
+        pos = np.array([[20, 5], [15, 15], [25, 25], [10, 20]], np.int32)
+        heard = pos.copy()
+        heard[0] = (27, 2)  # where the leader was last heard: its plan since took it to (20, 5)
+        paths = [np.array([[20, c] for c in range(5, 12)], np.int32), pos[1:2].copy(),
+                 np.array([[25, 25], [24, 24], [23, 23]], np.int32), pos[3:4].copy()]
+        view = TeamView(pos, tuple(paths), np.array([age, 0, 0, 0], np.int32), np.ones(4, bool), heard)
+        cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=6.0), goals=GoalConfig(n_regular=8), reconnect="walk")
+        spy = Spy(make_decider("expert"))
+        decide(Knowledge(1, 0, 0, b, view), cfg, spy, rng)
+        ctx = spy.ctx
+        f, reach = ctx.rendezvous
+        for k, (cell, dist) in enumerate(zip(ctx.cands.cells, ctx.cands.dist, strict=True)):
+            for j in range(4):
+                want = (cell if j == 1 else heard[0] if j == 0 and age else paths[j][min(int(dist), len(paths[j]) - 1)])
+                np.testing.assert_array_equal(f[k, j], want, err_msg=f"age {age}, candidate {k}, robot {j}")
+        np.testing.assert_array_equal(reach, reachability(adjacency(f, cfg.comm, b == OCCUPIED, np.ones(4, bool))))
+        met = reach[:, 1, 0]
+        np.testing.assert_allclose(-expert_logits(ctx), np.where(met, 0.0, ctx.cands.dist + ctx.reconnect_walk))
+        seen += int((ctx.cands.dist > 7).sum())  # past the end of the leader's plan
+    assert seen > 0

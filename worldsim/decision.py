@@ -134,7 +134,7 @@ class DecisionContext:
         for j in range(view.n) if parked else (lead,):
             if j != self.robot:
                 paths[j] = view.pos[j : j + 1]
-        return TeamView(view.pos, tuple(paths), view.age, view.alive)
+        return TeamView(view.pos, tuple(paths), view.age, view.alive, view.heard)
 
     def _along(self, self_paths: list[np.ndarray], arrive: np.ndarray, view: TeamView | None = None) -> np.ndarray:
         """(K,) bool: with the robot on each of ``self_paths`` (arriving after ``arrive``
@@ -206,19 +206,40 @@ class DecisionContext:
         return np.where(self.leader_connected, 0.0, out)
 
     @cached_property
+    def rendezvous(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(formations (K, n, 2), reach (K, n, n))``: where the team is when the robot
+        reaches each candidate, as ``reconnect = "walk"`` takes it. The others wait at the
+        ends of their plans (the paper's prediction extrapolates them on, away from the
+        team's centroid, through walls), and a leader this robot has not heard this tick
+        waits where it was last heard: a split team's leader is held (pacing), so the plan
+        it was last heard with is not walked."""
+        kn = self.knowledge
+        view, lead = kn.view, self.leader
+        if view.age[lead] > 0 and view.heard is not None:
+            cell = view.heard[lead].astype(np.int32)
+            pos = view.pos.copy()
+            pos[lead] = cell
+            paths = list(view.paths)
+            paths[lead] = cell[None]
+            view = TeamView(pos, tuple(paths), view.age, view.alive, view.heard)
+        f = predict_positions(view, kn.robot, self.cands.cells, self.cands.dist, kn.belief.shape, extrapolate=False)
+        adj = adjacency(f, self.cfg.comm, kn.belief == OCCUPIED, view.alive)
+        return f, reachability(adj)
+
+    @cached_property
     def reconnect_walk(self) -> np.ndarray:
-        """(K,) float64: :attr:`reconnect_distance` measured along a walk: for each candidate
-        not connected to the leader on arrival, the fewest steps from it, through cells of the
-        robot's belief that are not known obstacles, to a robot of the leader's predicted
-        component there, less ``rho`` (at least 1 in the 'los' model, as there: no robot of
-        that component is in sight). A candidate with no such walk counts its straight-line
-        gap plus the map's area, so any walk ranks first. 0 where connected."""
+        """(K,) float64: the reconnect gap measured along a walk, on the :attr:`rendezvous`
+        formations: for each candidate not connected to the leader there, the fewest steps
+        from it, through cells of the robot's belief that are not known obstacles, to a
+        robot of the leader's component, less ``rho`` (at least 1 in the 'los' model: no
+        robot of that component is in sight). A candidate with no such walk counts its
+        straight-line gap plus the map's area, so any walk ranks first. 0 where connected."""
         out = np.zeros(len(self.cands))
-        rows = np.nonzero(~self.leader_connected)[0]
+        f, reach = self.rendezvous
+        rows = np.nonzero(~reach[:, self.robot, self.leader])[0]
         if len(rows) == 0:
             return out
-        f = self.formations
-        in_leader = self.pred_reach[:, self.leader, :].copy()
+        in_leader = reach[:, self.leader, :].copy()
         in_leader[:, self.robot] = False
         passable = self.knowledge.belief != OCCUPIED
         h, w = passable.shape
@@ -241,12 +262,13 @@ class DecisionContext:
     @property
     def reconnect_cost(self) -> np.ndarray:
         """(K,) float64: the expert's reconnect movement, as ``cfg.reconnect`` measures it:
-        ``"straight"``, :attr:`reconnect_distance`; ``"walk"``, the ticks to each candidate
-        not connected to the leader on arrival plus :attr:`reconnect_walk` from there (0 where
-        connected)."""
+        ``"straight"``, :attr:`reconnect_distance`; ``"walk"``, 0 where the :attr:`rendezvous`
+        connects the robot to the leader, else the ticks to the candidate plus
+        :attr:`reconnect_walk` from there."""
         if self.cfg.reconnect != "walk":
             return self.reconnect_distance
-        return np.where(self.leader_connected, 0.0, self.cands.dist + self.reconnect_walk)
+        met = self.rendezvous[1][:, self.robot, self.leader]
+        return np.where(met, 0.0, self.cands.dist + self.reconnect_walk)
 
 
 @runtime_checkable

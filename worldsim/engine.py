@@ -417,6 +417,7 @@ def team_view(tick: int, heard_tick: np.ndarray, heard_path: list[np.ndarray], a
     remaining path ``heard_path[j]``, is taken to have moved on one cell per tick since."""
     n = len(heard_path)
     pos = np.empty((n, 2), np.int32)
+    heard = np.empty((n, 2), np.int32)
     paths = []
     # news from "later" than ``tick`` (a realtime robot deciding on an older request) is now
     age = np.maximum(tick - np.asarray(heard_tick), 0).astype(np.int32)
@@ -424,8 +425,9 @@ def team_view(tick: int, heard_tick: np.ndarray, heard_path: list[np.ndarray], a
         hp = heard_path[j]
         k = min(int(age[j]), len(hp) - 1)
         pos[j] = hp[k]
+        heard[j] = hp[0]
         paths.append(hp[k:])
-    return TeamView(pos, tuple(paths), age, np.asarray(alive, bool).copy())
+    return TeamView(pos, tuple(paths), age, np.asarray(alive, bool).copy(), heard)
 
 
 def knowledge(st: WorldState, world: World, robot: int) -> Knowledge:
@@ -444,6 +446,8 @@ def knowledge_digest(kn: Knowledge) -> str:
     h.update(np.ascontiguousarray(kn.belief).tobytes())
     h.update(kn.view.pos.astype(np.int32).tobytes())
     h.update(kn.view.alive.astype(np.uint8).tobytes())
+    if kn.view.heard is not None:
+        h.update(np.ascontiguousarray(kn.view.heard, np.int32).tobytes())
     for p in kn.view.paths:
         h.update(np.int32(len(p)).tobytes())
         h.update(np.ascontiguousarray(p, np.int32).tobytes())

@@ -23,13 +23,15 @@ class TeamView:
 
     ``pos[j]`` is robot j's (estimated) cell now, ``paths[j]`` its remaining path starting at
     ``pos[j]`` (length >= 1), ``age[j]`` ticks since j was last heard (0 for itself and for
-    robots in its component), ``alive[j]`` whether j is believed alive.
+    robots in its component), ``alive[j]`` whether j is believed alive, ``heard[j]`` the cell
+    j was on when last heard (``pos`` where not given).
     """
 
     pos: np.ndarray  # (n, 2) int32
     paths: tuple[np.ndarray, ...]  # n arrays (L_j, 2) int32, paths[j][0] == pos[j]
     age: np.ndarray  # (n,) int32
     alive: np.ndarray  # (n,) bool
+    heard: np.ndarray | None = None  # (n, 2) int32
 
     @property
     def n(self) -> int:
