@@ -453,7 +453,7 @@ def test_the_config_refuses_an_unknown_reconnect_rule() -> None:
 def test_the_rendezvous_waits_the_team_at_plan_ends_and_an_unheard_leader_where_it_was_heard() -> None:
     """Twin of DecisionContext.rendezvous: robot j is at the candidate (the robot itself),
     at the cell it was last heard on (a leader not heard this tick), or along its plan,
-    waiting at the end."""
+    waiting at the end; a follower not heard this tick takes no part in the meeting."""
     from worldsim.comm import adjacency, reachability
 
     rng = np.random.default_rng(3)
@@ -467,7 +467,8 @@ def test_the_rendezvous_waits_the_team_at_plan_ends_and_an_unheard_leader_where_
         heard[0] = (27, 2)  # where the leader was last heard: its plan since took it to (20, 5)
         paths = [np.array([[20, c] for c in range(5, 12)], np.int32), pos[1:2].copy(),
                  np.array([[25, 25], [24, 24], [23, 23]], np.int32), pos[3:4].copy()]
-        view = TeamView(pos, tuple(paths), np.array([age, 0, 0, 0], np.int32), np.ones(4, bool), heard)
+        ages = np.array([age, 0, 0, 7], np.int32)  # robot 3 not heard this tick: not part of the meeting
+        view = TeamView(pos, tuple(paths), ages, np.ones(4, bool), heard)
         cfg = EpisodeConfig(n_robots=4, comm=CommConfig(rho=6.0), goals=GoalConfig(n_regular=8), reconnect="walk")
         spy = Spy(make_decider("expert"))
         decide(Knowledge(1, 0, 0, b, view), cfg, spy, rng)
@@ -477,7 +478,9 @@ def test_the_rendezvous_waits_the_team_at_plan_ends_and_an_unheard_leader_where_
             for j in range(4):
                 want = (cell if j == 1 else heard[0] if j == 0 and age else paths[j][min(int(dist), len(paths[j]) - 1)])
                 np.testing.assert_array_equal(f[k, j], want, err_msg=f"age {age}, candidate {k}, robot {j}")
-        np.testing.assert_array_equal(reach, reachability(adjacency(f, cfg.comm, b == OCCUPIED, np.ones(4, bool))))
+        present = np.array([True, True, True, False])
+        np.testing.assert_array_equal(reach, reachability(adjacency(f, cfg.comm, b == OCCUPIED, present)))
+        assert not reach[:, 0, 3].any()
         met = reach[:, 1, 0]
         np.testing.assert_allclose(-expert_logits(ctx), np.where(met, 0.0, ctx.cands.dist + ctx.reconnect_walk))
         seen += int((ctx.cands.dist > 7).sum())  # past the end of the leader's plan

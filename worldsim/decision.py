@@ -212,7 +212,10 @@ class DecisionContext:
         ends of their plans (the paper's prediction extrapolates them on, away from the
         team's centroid, through walls), and a leader this robot has not heard this tick
         waits where it was last heard: a split team's leader is held (pacing), so the plan
-        it was last heard with is not walked."""
+        it was last heard with is not walked. Only the leader and the robots heard this tick
+        take part: the others' old plans would make chains to the leader that are not there
+        (on maze 5 a follower beside the leader left for a goal 272 ticks away that such a
+        chain 'connected')."""
         kn = self.knowledge
         view, lead = kn.view, self.leader
         if view.age[lead] > 0 and view.heard is not None:
@@ -223,7 +226,9 @@ class DecisionContext:
             paths[lead] = cell[None]
             view = TeamView(pos, tuple(paths), view.age, view.alive, view.heard)
         f = predict_positions(view, kn.robot, self.cands.cells, self.cands.dist, kn.belief.shape, extrapolate=False)
-        adj = adjacency(f, self.cfg.comm, kn.belief == OCCUPIED, view.alive)
+        present = view.alive & (view.age == 0)
+        present[lead] = view.alive[lead]
+        adj = adjacency(f, self.cfg.comm, kn.belief == OCCUPIED, present)
         return f, reachability(adj)
 
     @cached_property
