@@ -30,11 +30,32 @@ PACED = ["--map", "random", "--size", "40", "--seed", "1", "--robots", "3", "--m
          "--sensor-range", "6", "--pacing", "all", "--decider", "greedy-conn"]
 
 
+# the third: reconnect = "walk" on a small maze where the team splits, so followers decide on
+# a rendezvous with a leader they have not heard (TeamView.heard travels as their memory)
+WALK = ["--map", "maze", "--size", "40", "--seed", "4", "--robots", "3", "--max-ticks", "400", "--rho", "8",
+        "--pacing", "all", "--reconnect", "walk", "--decider", "greedy-conn"]
+
+
+class _CountUnheardRendezvous:
+    """greedy-conn, counting the decisions that walked back to a leader not heard that tick."""
+
+    name = "greedy-conn"
+
+    def __init__(self) -> None:
+        self.inner, self.count = make_decider("greedy-conn"), 0
+
+    def scores(self, ctx):
+        s = self.inner.scores(ctx)
+        self.count += int(ctx.knowledge.view.age[ctx.leader] > 0 and "reconnect_walk" in ctx.__dict__)
+        return s
+
+
 @pytest.mark.parametrize(
     ("args", "seed", "extra"),
     [
         pytest.param(SMALL, 2, {}, id="small"),
         pytest.param(PACED, 1, {"rho": 8.0, "sensor": 6.0}, id="leader-replans"),
+        pytest.param(WALK, 4, {"rho": 8.0, "map": "maze", "reconnect": "walk"}, id="walk-rendezvous"),
     ],
 )
 def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extra):
@@ -48,16 +69,20 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
             assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
     dist = read_json(out)
     got = np.load(traj)
-    grid = make_map("random", seed=seed, size=40)
+    grid = make_map(extra.get("map", "random"), seed=seed, size=40)
     cfg = EpisodeConfig(n_robots=3, max_ticks=400)
     if extra:
         cfg = EpisodeConfig(n_robots=3, max_ticks=400, pacing="all", comm=CommConfig(rho=extra["rho"]),
-                            sensor=SensorConfig(range=extra["sensor"]))
+                            sensor=SensorConfig(range=extra.get("sensor", 10.0)),
+                            reconnect=extra.get("reconnect", "straight"))
     replans: list[str] = []
-    ref = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed, record=True,
+    decider = _CountUnheardRendezvous()
+    ref = run_episode(grid, cfg, decider, seed=seed, record=True,
                       on_decision=lambda s, d: replans.append(d.reason) if d.robot == 0 and s.held[0] > 0 else None)
-    if extra:
+    if "sensor" in extra:
         assert "team cannot follow" in replans, "the case must make the paced leader re-decide"
+    if extra.get("reconnect") == "walk":
+        assert decider.count > 0 and ref.metrics.comm_ratio < 1, "the case must walk back to an unheard leader"
     want = ref.trajectory.as_arrays()
     ticks = len(want["pos"])
     assert ticks > 30, "the episode must be long enough to compare"
