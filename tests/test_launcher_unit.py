@@ -772,3 +772,34 @@ def test_a_childs_end_is_told_in_words(code, text, tmp_path: Path) -> None:
 
     c = Child("robot-3", "robot", 3, ["x"], tmp_path / "robot-3.log", returncode=code)
     assert c.describe_exit() == text
+
+
+def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
+    """Each run flag of ``swarm launch`` reaches ``swarm world`` (``--reconnect`` once did not:
+    a launched run silently used the straight rule), so the world builds the run config the
+    launcher validated."""
+    import argparse
+
+    from swarm.commands import launch, world
+    from swarm.runargs import add_run_arguments, run_config_from_args, runtime_from_args
+
+    given = {"--robots": "4", "--map": "maze", "--size": "40", "--seed": "3", "--decider": "nearest",
+             "--rho": "9.5", "--comm-model": "los", "--sensor-range": "7", "--pacing": "leader",
+             "--reconnect": "walk", "--max-ticks": "500", "--ready-timeout": "30", "--loss": "0.1",
+             "--latency-ticks": "2", "--bitrate": "4000"}
+    probe = argparse.ArgumentParser()
+    add_run_arguments(probe)
+    run_flags = {a.option_strings[0] for a in probe._actions if a.option_strings and a.dest not in ("help", "config")}
+    assert run_flags <= set(given), f"give this test the new run flags too: {sorted(run_flags - set(given))}"
+    lp = argparse.ArgumentParser()
+    launch.add_arguments(lp)
+    a = lp.parse_args([x for kv in given.items() for x in kv])
+    cfg = runtime_from_args(a, run_config_from_args(a))
+    wp = argparse.ArgumentParser()
+    world.add_arguments(wp)
+    w = wp.parse_args([*launch.world_args(a, cfg), "--run", "r"])
+    got = runtime_from_args(w, run_config_from_args(w))
+    assert got.episode == cfg.episode and got.episode.reconnect == "walk"
+    assert (got.map, got.seed, got.decider) == (cfg.map, cfg.seed, cfg.decider)
+    assert (got.runtime.loss, got.runtime.latency_ticks, got.runtime.bitrate, got.runtime.ready_timeout) == \
+        (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate, cfg.runtime.ready_timeout)

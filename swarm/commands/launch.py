@@ -36,7 +36,8 @@ HELP = "start a world node and N robot processes"
 # run flags forwarded to `swarm world` as given (dest, flag)
 _FORWARD = [("config", "--config"), ("size", "--size"), ("rho", "--rho"),
             ("comm_model", "--comm-model"), ("sensor_range", "--sensor-range"),
-            ("pacing", "--pacing"), ("max_ticks", "--max-ticks"), ("ready_timeout", "--ready-timeout"),
+            ("pacing", "--pacing"), ("reconnect", "--reconnect"), ("max_ticks", "--max-ticks"),
+            ("ready_timeout", "--ready-timeout"),
             ("loss", "--loss"), ("latency_ticks", "--latency-ticks"), ("latency_ms", "--latency-ms"),
             ("bitrate", "--bitrate")]
 
