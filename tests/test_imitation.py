@@ -283,6 +283,20 @@ def test_eval_command(trained, tmp_path: Path, capsys) -> None:
         assert len(err.strip().splitlines()) == 1, (bad, err)
 
 
+def test_eval_takes_the_episode_rules_and_records_them(tmp_path: Path, capsys) -> None:
+    js = tmp_path / "e.json"
+    assert cli_main(["eval", "--policy", "greedy-conn", "--envs", "test", "--size", "30", "--robots", "3",
+                     "--episodes", "1", "--max-ticks", "60", "--pacing", "leader", "--reconnect", "walk",
+                     "--json", str(js)]) == 0
+    capsys.readouterr()
+    ep = json.loads(js.read_text())["episode"]
+    assert (ep["pacing"], ep["reconnect"], ep["n_robots"], ep["max_ticks"]) == ("leader", "walk", 3, 60)
+    assert cli_main(["eval", "--policy", "greedy-conn", "--episodes", "1", "--json", str(js)]) == 0
+    capsys.readouterr()
+    ep = json.loads(js.read_text())["episode"]
+    assert (ep["pacing"], ep["reconnect"]) == ("all", "straight")
+
+
 def _swarm(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "swarm", *args], cwd=REPO, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)

@@ -68,6 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--shield", action="store_true", help="wrap the policy in the connectivity shield"
     )
+    parser.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
+    parser.add_argument(
+        "--reconnect",
+        choices=["straight", "walk"],
+        help="how the expert measures the way back to the team (default straight; walk for mazes)",
+    )
     parser.add_argument(
         "--json",
         type=Path,
@@ -116,7 +122,7 @@ def table(rows: list[dict], summary: dict[str, dict[str, float]], title: str):
 
 def run(args: argparse.Namespace) -> int:
     import json
-    from dataclasses import replace
+    from dataclasses import asdict, replace
 
     from rich.console import Console
 
@@ -150,6 +156,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = EpisodeConfig(n_robots=args.robots)
     if args.max_ticks is not None:
         cfg = replace(cfg, max_ticks=args.max_ticks)
+    if args.pacing is not None:
+        cfg = replace(cfg, pacing=args.pacing)
+    if args.reconnect is not None:
+        cfg = replace(cfg, reconnect=args.reconnect)
     cfg.validate()
     episodes = _episodes(args.envs, args.episodes, args.size)
     rows = []
@@ -176,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
             "decider": decider.name,
             "envs": args.envs,
             "robots": cfg.n_robots,
+            "episode": asdict(cfg),
             "episodes": rows,
             "summary": summary,
         }
