@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from deploy.config import (
     MAX_SEED,
@@ -16,6 +17,9 @@ from deploy.config import (
     run_config_from_dict,
 )
 from worldsim.errors import InputError
+
+if TYPE_CHECKING:
+    from worldsim.config import EpisodeConfig
 
 MAX_WAIT_S = 3600.0
 """The longest a node waits for another (a join, a start-up) before it gives up."""
@@ -34,6 +38,22 @@ def seconds(text: str) -> float:
     return v
 
 
+def add_episode_rule_arguments(p: argparse.ArgumentParser) -> None:
+    """The motion guard and reconnect rule flags (``swarm eval`` takes them too)."""
+    p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
+    p.add_argument("--reconnect", choices=["straight", "walk"],
+                   help="how the expert measures the way back to the team (default straight; walk for mazes)")
+
+
+def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> EpisodeConfig:
+    """``ep`` with the flags of :func:`add_episode_rule_arguments` that were given."""
+    if args.pacing is not None:
+        ep = replace(ep, pacing=args.pacing)
+    if args.reconnect is not None:
+        ep = replace(ep, reconnect=args.reconnect)
+    return ep
+
+
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
     p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
     p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")
@@ -44,9 +64,7 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
     p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
-    p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
-    p.add_argument("--reconnect", choices=["straight", "walk"],
-                   help="how the expert measures the way back to the team (default straight; walk for mazes)")
+    add_episode_rule_arguments(p)
     p.add_argument("--max-ticks", type=int, help="tick cap (default 3000)")
     if with_policy_overrides:
         p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx; a bare FILE sets every follower")
@@ -64,10 +82,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         ep = replace(ep, comm=replace(ep.comm, model=args.comm_model))
     if args.sensor_range is not None:
         ep = replace(ep, sensor=replace(ep.sensor, range=args.sensor_range))
-    if args.pacing is not None:
-        ep = replace(ep, pacing=args.pacing)
-    if args.reconnect is not None:
-        ep = replace(ep, reconnect=args.reconnect)
+    ep = episode_rules_from_args(args, ep)
     if args.max_ticks is not None:
         ep = replace(ep, max_ticks=args.max_ticks)
     ep.validate()

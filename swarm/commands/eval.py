@@ -68,12 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--shield", action="store_true", help="wrap the policy in the connectivity shield"
     )
-    parser.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
-    parser.add_argument(
-        "--reconnect",
-        choices=["straight", "walk"],
-        help="how the expert measures the way back to the team (default straight; walk for mazes)",
-    )
+    from swarm.runargs import add_episode_rule_arguments
+
+    add_episode_rule_arguments(parser)
     parser.add_argument(
         "--json",
         type=Path,
@@ -156,10 +153,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = EpisodeConfig(n_robots=args.robots)
     if args.max_ticks is not None:
         cfg = replace(cfg, max_ticks=args.max_ticks)
-    if args.pacing is not None:
-        cfg = replace(cfg, pacing=args.pacing)
-    if args.reconnect is not None:
-        cfg = replace(cfg, reconnect=args.reconnect)
+    from swarm.runargs import episode_rules_from_args
+
+    cfg = episode_rules_from_args(args, cfg)
     cfg.validate()
     episodes = _episodes(args.envs, args.episodes, args.size)
     rows = []
