@@ -42,7 +42,7 @@ def add_episode_rule_arguments(p: argparse.ArgumentParser) -> None:
     """The motion guard and reconnect rule flags (``swarm eval`` takes them too)."""
     p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
     p.add_argument("--reconnect", choices=["straight", "walk"],
-                   help="how the expert measures the way back to the team (default straight; walk for mazes)")
+                   help="how the expert measures the way back to the team (default walk; straight is the paper's rule)")
 
 
 def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> EpisodeConfig:

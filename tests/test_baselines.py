@@ -4,6 +4,8 @@ forward prediction, and make_decider's names."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -83,7 +85,11 @@ def test_room_candidates_and_prediction() -> None:
     np.testing.assert_array_equal(ctx.team_connected_along, [False, True, False])
     np.testing.assert_array_equal(ctx.leader_connected, [False, True, False])
     np.testing.assert_allclose(ctx.reconnect_distance, [9.0, 0.0, 5.0])
-    np.testing.assert_allclose(expert_logits(ctx), [-9.0, 0.0, -5.0])
+    # the expert (reconnect = "walk"): the ticks to the candidate (9, 10, 29) plus the walk on
+    # from there to the nearest of the leader's component, less rho (right: 19 to the leader;
+    # left: 15 to robot 2); the paper's straight rule counts only the straight gap
+    np.testing.assert_allclose(expert_logits(ctx), [-(9 + 19 - 10.0), 0.0, -(29 + 15 - 10.0)])
+    np.testing.assert_allclose(expert_logits(_straight(ctx)), [-9.0, 0.0, -5.0])
     # the uncoordinated baseline walks off to the nearest frontier
     assert d.index == 0 and tuple(d.goal) == RIGHT
     assert tuple(d.path[0]) == (10, 30) and tuple(d.path[-1]) == RIGHT and len(d.path) == 10
@@ -99,8 +105,9 @@ def test_room_candidates_and_prediction() -> None:
         pytest.param(10.0, "shield:hungarian", TOP, id="shielded-hungarian-stays"),
         pytest.param(10.0, "greedy-conn", TOP, id="greedy-conn-stays"),
         pytest.param(10.0, "expert", TOP, id="expert-stays"),
-        # rho 5: nothing keeps robot 1 connected; least reconnection is the top gap
-        # (right 19-5=14, top 9-5=4, left 15-5=10)
+        # rho 5: nothing keeps robot 1 connected; least reconnection is the top gap, in a
+        # straight line (right 19-5=14, top 9-5=4, left 15-5=10) and walking there first
+        # (9+14, 10+4, 29+10)
         pytest.param(5.0, "shield:nearest", TOP, id="shield-falls-back-to-expert"),
         pytest.param(5.0, "greedy-conn", TOP, id="greedy-conn-falls-back"),
         pytest.param(5.0, "expert", TOP, id="expert-least-reconnect"),
@@ -116,7 +123,13 @@ def test_room_choice(rho: float, spec: str, goal: tuple[int, int]) -> None:
     assert np.isfinite(d.scores[d.index])
     if rho == 5.0:
         assert not spy.ctx.team_connected.any() and not spy.ctx.team_connected_along.any()
-        np.testing.assert_allclose(expert_logits(spy.ctx), [-14.0, -4.0, -10.0])
+        np.testing.assert_allclose(expert_logits(spy.ctx), [-23.0, -14.0, -39.0])
+        np.testing.assert_allclose(expert_logits(_straight(spy.ctx)), [-14.0, -4.0, -10.0])
+
+
+def _straight(ctx: DecisionContext) -> DecisionContext:
+    """The same decision under the paper's reconnect rule."""
+    return dataclasses.replace(ctx, cfg=dataclasses.replace(ctx.cfg, reconnect="straight"))
 
 
 def test_shield_masks_only_splitting_candidates() -> None:
@@ -147,7 +160,7 @@ def test_regular_penalty_keeps_frontiers_first() -> None:
 # --- random scenes --------------------------------------------------------------------
 
 
-def random_knowledge(seed: int) -> tuple[Knowledge, EpisodeConfig]:
+def random_knowledge(seed: int, reconnect: str = "walk") -> tuple[Knowledge, EpisodeConfig]:
     rng = np.random.default_rng(seed)
     h, w = 32, 32
     truth = np.where(rng.random((h, w)) < 0.12, OCCUPIED, FREE).astype(np.uint8)
@@ -168,6 +181,7 @@ def random_knowledge(seed: int) -> tuple[Knowledge, EpisodeConfig]:
     view = TeamView(pos, paths, np.zeros(n, np.int32), alive)
     cfg = EpisodeConfig(
         n_robots=n,
+        reconnect=reconnect,
         sensor=SensorConfig(range=float(rng.uniform(3, 8)), n_rays=90),
         comm=CommConfig(rho=float(rng.uniform(4, 12)), model=["disk", "los"][seed % 2]),
         goals=GoalConfig(
@@ -180,9 +194,10 @@ def random_knowledge(seed: int) -> tuple[Knowledge, EpisodeConfig]:
 SHIELDED = ["shield:nearest", "shield:hungarian", "shield:greedy", "greedy-conn"]
 
 
+@pytest.mark.parametrize("reconnect", ["walk", "straight"])
 @pytest.mark.parametrize("seed", range(30))
-def test_shield_and_expert_on_random_scenes(seed: int) -> None:
-    kn, cfg = random_knowledge(seed)
+def test_shield_and_expert_on_random_scenes(seed: int, reconnect: str) -> None:
+    kn, cfg = random_knowledge(seed, reconnect)
     for spec in [*SHIELDED, "expert"]:
         spy = Spy(make_decider(spec))
         d = decide(kn, cfg, spy, np.random.default_rng(seed))
@@ -199,12 +214,15 @@ def test_shield_and_expert_on_random_scenes(seed: int) -> None:
             continue
         assert not d.idle
         if spec == "expert":
+            # the candidates that cost nothing: connected to the leader on the paper's
+            # prediction (straight), or on the rendezvous (walk)
+            met = ctx.leader_connected if reconnect == "straight" else ctx.rendezvous[1][:, ctx.robot, ctx.leader]
             assert (logits <= 0).all()
-            assert (logits[ctx.leader_connected] == 0).all()
-            if cfg.comm.model == "disk":  # (for 'los' see test_expert_los_blocked_candidate)
-                np.testing.assert_array_equal(logits == 0, ctx.leader_connected)
-                if ctx.leader_connected.any():
-                    assert ctx.leader_connected[d.index]
+            assert (logits[met] == 0).all()
+            if cfg.comm.model == "disk" or reconnect == "walk":  # (los, straight: test_expert_los_blocked_candidate)
+                np.testing.assert_array_equal(logits == 0, met)
+                if met.any():
+                    assert met[d.index]
             assert d.index == int(np.argmax(logits)), "least reconnection, first on ties"
         else:
             ok = ctx.team_connected_along  # the shield's test: connected on the way and there

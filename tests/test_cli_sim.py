@@ -45,16 +45,17 @@ def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
 
 
 def test_sim_says_when_the_stall_rule_split_the_team(tmp_path):
-    # greedy-conn on maze seed 5 stalls once (held followers, the map not growing); the stall
-    # rule lets one go, the episode's one disconnection, and the team explores the maze
+    # greedy-conn on maze seed 5 stalls (held followers, the map not growing) 4 times; each
+    # time the stall rule lets one go, and those are the episode's disconnections; the team
+    # explores the maze
     out = tmp_path / "m.json"
     r = swarm("sim", "--robots", "5", "--map", "maze", "--seed", "5", "--decider", "greedy-conn", "--json", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
-    assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 1
+    assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 4
     assert d["metrics"]["done_reason"] == "explored"
     text = " ".join(r.stdout.split())
-    assert "note: 1 of the 1 disconnection(s) were a robot going on after it had been held 60 ticks while the " \
+    assert "note: 4 of the 4 disconnection(s) were a robot going on after it had been held 60 ticks while the " \
            "team map did not grow (the motion guard's stall rule)" in text
     assert "deadlock rule" not in text
 
@@ -245,13 +246,13 @@ def test_reconnect_comes_from_the_flag_over_the_config(tmp_path):
 
     p = argparse.ArgumentParser()
     add_run_arguments(p)
-    toml = tmp_path / "walk.toml"
-    toml.write_text('[episode]\nreconnect = "walk"\n')
-    assert run_config_from_args(p.parse_args([])).episode.reconnect == "straight"
-    assert run_config_from_args(p.parse_args(["--reconnect", "walk"])).episode.reconnect == "walk"
-    assert run_config_from_args(p.parse_args(["--config", str(toml)])).episode.reconnect == "walk"
-    assert run_config_from_args(p.parse_args(["--config", str(toml), "--reconnect", "straight"])).episode.reconnect \
-        == "straight"
+    toml = tmp_path / "straight.toml"
+    toml.write_text('[episode]\nreconnect = "straight"\n')
+    assert run_config_from_args(p.parse_args([])).episode.reconnect == "walk"
+    assert run_config_from_args(p.parse_args(["--reconnect", "straight"])).episode.reconnect == "straight"
+    assert run_config_from_args(p.parse_args(["--config", str(toml)])).episode.reconnect == "straight"
+    assert run_config_from_args(p.parse_args(["--config", str(toml), "--reconnect", "walk"])).episode.reconnect \
+        == "walk"
     bad = tmp_path / "bad.toml"
     bad.write_text('[episode]\nreconnect = "teleport"\n')
     r = swarm("sim", "--config", str(bad))

@@ -95,14 +95,26 @@ def test_hand_computed_features() -> None:
 
 def test_expert_labels_on_hand_formations() -> None:
     ctx = hand_ctx()
-    # connected -> 0; candidate 1 needs to come within rho of robot 2 (the nearest member
-    # of the leader's component): sqrt(250) - 12 cells
-    np.testing.assert_allclose(expert_logits(ctx), [0.0, -(math.sqrt(250) - RHO), 0.0], rtol=1e-12)
+    # reconnect = "walk" (the default): connected -> 0; candidate 1, (10, 30), is 18 steps
+    # from the robot (8-connected, unit steps) and 15 steps from robot 2 at (5, 15), the
+    # nearest member of the leader's component: 18 + (15 - 12)
+    assert ctx.cfg.reconnect == "walk"
+    np.testing.assert_allclose(expert_logits(ctx), [0.0, -(18 + 15 - RHO), 0.0], rtol=1e-12)
+    # the paper's straight rule: candidate 1 needs to come within rho of robot 2 in a
+    # straight line, sqrt(250) - 12 cells, whatever the way there
+    np.testing.assert_allclose(expert_logits(_straight(ctx)), [0.0, -(math.sqrt(250) - RHO), 0.0], rtol=1e-12)
     # robot 2 far in the corner (18, 38): on candidate 1 robot 1 reaches robot 2 (11.3 away)
-    # but robot 2 is not in the leader's component, so only the leader (20 away) counts
+    # but robot 2 is not in the leader's component, so only the leader (20 away, in a
+    # straight line and walking) counts
     ctx2 = hand_ctx(other_path=_stay((18, 38)))
     assert ctx2.pred_adj[1, 1, 2] and not ctx2.pred_reach[1, 0, 1]
-    np.testing.assert_allclose(expert_logits(ctx2), [0.0, -(20.0 - RHO), 0.0], rtol=1e-12)
+    np.testing.assert_allclose(expert_logits(ctx2), [0.0, -(18 + 20.0 - RHO), 0.0], rtol=1e-12)
+    np.testing.assert_allclose(expert_logits(_straight(ctx2)), [0.0, -(20.0 - RHO), 0.0], rtol=1e-12)
+
+
+def _straight(ctx: DecisionContext) -> DecisionContext:
+    """The same decision under the paper's reconnect rule."""
+    return dataclasses.replace(ctx, cfg=dataclasses.replace(ctx.cfg, reconnect="straight"))
 
 
 def test_no_future_poses_uses_goals() -> None:

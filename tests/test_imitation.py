@@ -286,15 +286,15 @@ def test_eval_command(trained, tmp_path: Path, capsys) -> None:
 def test_eval_takes_the_episode_rules_and_records_them(tmp_path: Path, capsys) -> None:
     js = tmp_path / "e.json"
     assert cli_main(["eval", "--policy", "greedy-conn", "--envs", "test", "--size", "30", "--robots", "3",
-                     "--episodes", "1", "--max-ticks", "60", "--pacing", "leader", "--reconnect", "walk",
+                     "--episodes", "1", "--max-ticks", "60", "--pacing", "leader", "--reconnect", "straight",
                      "--json", str(js)]) == 0
     capsys.readouterr()
     ep = json.loads(js.read_text())["episode"]
-    assert (ep["pacing"], ep["reconnect"], ep["n_robots"], ep["max_ticks"]) == ("leader", "walk", 3, 60)
+    assert (ep["pacing"], ep["reconnect"], ep["n_robots"], ep["max_ticks"]) == ("leader", "straight", 3, 60)
     assert cli_main(["eval", "--policy", "greedy-conn", "--episodes", "1", "--json", str(js)]) == 0
     capsys.readouterr()
     ep = json.loads(js.read_text())["episode"]
-    assert (ep["pacing"], ep["reconnect"]) == ("all", "straight")
+    assert (ep["pacing"], ep["reconnect"]) == ("all", "walk")
 
 
 def _swarm(*args: str) -> subprocess.Popen:

@@ -5,6 +5,8 @@ plans, and the shield plans against a parked leader or stays."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -142,12 +144,12 @@ def test_the_stall_rule_ends_a_livelock_in_a_maze() -> None:
     """Maze 6 of the paper's set (greedy-conn, seed 6000): from about tick 600 three followers
     are held for good, re-deciding the same goal every tick, while the fourth moves about in
     known space, so the deadlock rule never fires and the map stops growing. The stall rule
-    lets one of them go, and the team explores on."""
+    lets one of them go, and the team explores on. (Found under the paper's reconnect rule.)"""
     grid = make_map("maze", seed=6, size=100)
     ticks = 1300
 
     def run(stall_wait: int):
-        cfg = EpisodeConfig(n_robots=5, max_ticks=ticks, stall_wait=stall_wait)
+        cfg = EpisodeConfig(n_robots=5, max_ticks=ticks, stall_wait=stall_wait, reconnect="straight")
         return run_episode(grid, cfg, make_decider("greedy-conn"), seed=6000)
 
     stuck, freed = run(0), run(PACING_MAX_WAIT)
@@ -242,10 +244,11 @@ def test_planning_against_parked_robots_ends_a_deadlock_that_split_the_team() ->
     from swarm.commands.eval import _episodes
 
     grid = list(_episodes("test", 13, 100))[12][0]
-    trusting = run_episode(grid, EpisodeConfig(n_robots=5, held_parked=0), make_decider("greedy-conn"), seed=12000)
+    cfg = EpisodeConfig(n_robots=5, reconnect="straight")  # (the scene was found under the paper's rule)
+    trusting = run_episode(grid, replace(cfg, held_parked=0), make_decider("greedy-conn"), seed=12000)
     assert trusting.state.n_forced == 1 and trusting.metrics.disconnections == 1
     assert trusting.metrics.comm_ratio < 1
-    parked = run_episode(grid, EpisodeConfig(n_robots=5), make_decider("greedy-conn"), seed=12000)
+    parked = run_episode(grid, cfg, make_decider("greedy-conn"), seed=12000)
     assert parked.state.n_forced == 0 and parked.metrics.comm_ratio == 1.0
     assert parked.metrics.done_reason == "explored"
 

@@ -27,7 +27,7 @@ def _team(procs: Procs, run: str, ep: str, n: int, world_args: list[str], robot_
 # the second case: a short comm range where the paced leader is held LEADER_REPLAN ticks
 # and re-decides (the held count travels in DecideReq)
 PACED = ["--map", "random", "--size", "40", "--seed", "1", "--robots", "3", "--max-ticks", "400", "--rho", "8",
-         "--sensor-range", "6", "--pacing", "all", "--decider", "greedy-conn"]
+         "--sensor-range", "6", "--pacing", "all", "--reconnect", "straight", "--decider", "greedy-conn"]
 
 
 # the third: reconnect = "walk" on a small maze where the team splits, so followers decide on
@@ -54,7 +54,7 @@ class _CountUnheardRendezvous:
     ("args", "seed", "extra"),
     [
         pytest.param(SMALL, 2, {}, id="small"),
-        pytest.param(PACED, 1, {"rho": 8.0, "sensor": 6.0}, id="leader-replans"),
+        pytest.param(PACED, 1, {"rho": 8.0, "sensor": 6.0, "reconnect": "straight"}, id="leader-replans"),
         pytest.param(WALK, 4, {"rho": 8.0, "map": "maze", "reconnect": "walk"}, id="walk-rendezvous"),
     ],
 )
@@ -74,7 +74,7 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     if extra:
         cfg = EpisodeConfig(n_robots=3, max_ticks=400, pacing="all", comm=CommConfig(rho=extra["rho"]),
                             sensor=SensorConfig(range=extra.get("sensor", 10.0)),
-                            reconnect=extra.get("reconnect", "straight"))
+                            reconnect=extra["reconnect"])
     replans: list[str] = []
     decider = _CountUnheardRendezvous()
     ref = run_episode(grid, cfg, decider, seed=seed, record=True,

@@ -120,7 +120,7 @@ class EpisodeConfig:
     paper's 10 mazes 7 greedy-conn teams and 8 of the default policy's hit the tick cap). Its
     first version (6c10ecf..53e21b7) waited until every held robot had been held this long,
     which a follower held a few ticks at a time kept off."""
-    reconnect: Literal["straight", "walk"] = "straight"
+    reconnect: Literal["straight", "walk"] = "walk"
     """How the expert (the imitation teacher, and the shield's last resort for a robot that
     cannot keep the team) measures the movement that would reconnect a candidate with the
     leader's predicted component. ``"straight"``: the straight-line gap from the candidate,
@@ -128,8 +128,11 @@ class EpisodeConfig:
     (a robot may take a goal 250 ticks' walk round a maze because it ends 4 cells too far
     from the team) nor walls (a candidate across a maze wall from the team looks nearly
     connected). ``"walk"``: the ticks to the candidate plus the gap from there along a walk
-    through the robot's belief (free or unknown cells) to each robot of that component. The
-    policies' input feature stays the straight-line gap either way."""
+    through the robot's belief (free or unknown cells) to each robot of that component, on a
+    rendezvous (see ``DecisionContext.rendezvous``). The default since 2026-12-18 (before,
+    ``"straight"``): side by side it gave shorter episodes on the test maps, the mazes and
+    the offices (``reports/bench_ab_reconnect*.md``). The policies' input feature stays the
+    straight-line gap either way."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     comm: CommConfig = field(default_factory=CommConfig)
     goals: GoalConfig = field(default_factory=GoalConfig)
