@@ -67,6 +67,12 @@ def parse_values(option: str, raw: str) -> list:
     return out
 
 
+def _mean(rows: list[dict], key: str) -> str:
+    """The mean of ``key`` over ``rows``, or '?' where a row has none (a report from before it was kept)."""
+    vals = [r[key] for r in rows if key in r]
+    return f"{statistics.mean(vals):.1f}" if len(vals) == len(rows) else "?"
+
+
 def one(job: tuple[str, str, object, str, int]) -> dict:
     """Episode ``k`` of ``envs`` with ``option`` set to ``value``."""
     from swarm.deciders import resolve_decider
@@ -81,7 +87,7 @@ def one(job: tuple[str, str, object, str, int]) -> dict:
     return {"decider": spec, "value": value, "map": k, "ticks": m.ticks, "done_reason": m.done_reason,
             "comm_ratio": m.comm_ratio, "coverage": m.coverage, "max_distance": m.max_distance,
             "disconnections": m.disconnections, "deadlock_moves": r.state.n_forced,
-            "stall_moves": r.state.n_stall_forced,
+            "stall_moves": r.state.n_stall_forced, "decisions": m.decisions,
             "wall_s": time.perf_counter() - t0}
 
 
@@ -94,7 +100,8 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
           f"the default `EpisodeConfig()` but for `{option}`.", "",
           f"| decider | `{option}` | makespan ticks (mean) | median | hit tick cap | comm ratio % (mean) "
           "| teams split | splits, moves of the deadlock rule (of them the stall rule's) | coverage % (mean) "
-          f"| episodes that differ from `{base}` |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          f"| decisions (mean) | wall s per episode (median) | episodes that differ from `{base}` |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     by = {(r["decider"], r["value"], r["map"]): r for r in rows}
     for spec in dict.fromkeys(r["decider"] for r in rows):
         for value in values:
@@ -112,10 +119,13 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
                       f"{sum(r['disconnections'] for r in mine)}, {sum(r['deadlock_moves'] for r in mine)} "
                       f"({sum(r.get('stall_moves', 0) for r in mine)}) | "
                       f"{100 * statistics.mean(r['coverage'] for r in mine):.1f} | "
+                      f"{_mean(mine, 'decisions')} | {statistics.median(r['wall_s'] for r in mine):.2f} | "
                       f"{'-' if value == base else f'{differ}/{len(mine)}'} |")
     md += ["", "Makespan: ticks until 99 % explored, or the cap (3000). *Teams split*: episodes whose comm graph was "
            "ever split. *Splits*: how many times it split; *moves*: how many moves the motion guard's deadlock rule "
-           "let through (a move may split the team or not), of them the stall rule's."]
+           "let through (a move may split the team or not), of them the stall rule's. *Decisions*: the followers' "
+           "and the leader's decisions of an episode. *Wall s*: one episode's time on one worker, with the other "
+           "workers' episodes beside it (a rough cost: noisy on a shared host)."]
     if note:
         md += ["", note]
     return md

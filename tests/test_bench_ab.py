@@ -46,13 +46,15 @@ def test_a_value_the_config_refuses_is_refused_before_any_episode() -> None:
 def test_rows_side_by_side_count_what_differs_from_the_first_value(tmp_path) -> None:
     rows = [{"decider": "d", "value": v, "map": k, "ticks": t, "done_reason": "explored", "comm_ratio": c,
              "coverage": 0.99, "max_distance": 1.0, "disconnections": s, "deadlock_moves": s, "stall_moves": s,
-             "wall_s": 0.1}
+             "decisions": t // 10, "wall_s": t / 1000}
             for v, k, t, c, s in [(0, 0, 500, 0.9, 1), (0, 1, 400, 1.0, 0), (6, 0, 480, 1.0, 0), (6, 1, 400, 1.0, 0)]]
     md = bench_ab.render(rows, "> header", 2, "held_parked", [0, 6], "t")
     base = next(line for line in md if line.startswith("| `d` | `0`"))
     new = next(line for line in md if line.startswith("| `d` | `6`"))
-    assert "| 450.0 |" in base and "| 95.00 | 1/2 | 1, 1 (1) |" in base and base.endswith("| - |")
-    assert "| 440.0 |" in new and "| 100.00 | 0/2 | 0, 0 (0) |" in new and new.endswith("| 1/2 |")
+    assert "| 450.0 |" in base and "| 95.00 | 1/2 | 1, 1 (1) |" in base and base.endswith("| 45.0 | 0.45 | - |")
+    assert "| 440.0 |" in new and "| 100.00 | 0/2 | 0, 0 (0) |" in new and new.endswith("| 44.0 | 0.44 | 1/2 |")
+    del rows[0]["decisions"]  # a row from before decisions were kept
+    assert "| ? | 0.45 | - |" in "\n".join(bench_ab.render(rows, "> header", 2, "held_parked", [0, 6], "t"))
 
 
 def test_episode_maps_are_swarm_evals_and_a_bad_envs_is_refused_before_any_episode(tmp_path, monkeypatch) -> None:

@@ -346,3 +346,33 @@ def test_a_late_answer_keeps_the_held_count_so_a_realtime_deadlock_still_breaks(
     assert st.tick >= PACING_MAX_WAIT  # either first step splits the pair: only the rule lets one go
     assert not st.connected and st.forced == (0,) and st.n_forced == 1  # the leader, first in line
     assert engine.step(st, world).forced == ()  # it names the last tick's only
+
+
+@pytest.mark.parametrize(("every", "first_dues"), [(1, [6, 7, 8, 9, 10]), (3, [6, 9, 12, 15, 18]),
+                                                   (10, [6, 16, 26, 36, 46])])
+def test_a_held_follower_decides_again_every_held_replan_every_ticks(every: int, first_dues: list[int]) -> None:
+    """Two robots in a hall head apart and the guard holds both; each answers at once with
+    the same way again. The follower is due at held_replan ticks held, then every
+    ``held_replan_every`` ticks, and the deadlock rule still lets one go at PACING_MAX_WAIT."""
+    occ = np.ones((5, 80), bool)
+    occ[1:4, 1:79] = False
+    cfg = EpisodeConfig(n_robots=2, pacing="all", comm=CommConfig(rho=5.0), sensor=SensorConfig(range=2.0, n_rays=60),
+                        held_replan_every=every, stall_wait=0)
+    cells = [(2, 38), (2, 43)]
+    world = engine.make_world(GridMap(occ, cells[0], name="hall"), cfg)
+    st = engine.reset(world, np.array(cells, np.int32))
+    dues: list[int] = []
+    for _ in range(PACING_MAX_WAIT + 5):
+        for i, step in ((0, -1), (1, 1)):  # the leader heads west, the follower east
+            if st.due[i]:
+                if i == 1:
+                    dues.append(int(st.held[1]))
+                r, c = (int(v) for v in st.pos[i])
+                st.paths[i] = np.array([(r, c + k * step) for k in range(4)], np.int32)
+                st.path_idx[i] = 0
+                st.due[i] = False
+        st = engine.step(st, world)
+        if st.n_forced:
+            break
+    assert dues[0] == 0 and dues[1:6] == first_dues  # (0: its first decision, at the start)
+    assert st.n_forced == 1 and st.tick >= PACING_MAX_WAIT

@@ -100,6 +100,9 @@ class EpisodeConfig:
     the team is split); 'all' = any robot waits rather than break it; 'off' = nobody waits."""
     held_replan: int = 6
     """A follower held by the 'all' guard this many ticks in a row decides again."""
+    held_replan_every: int = 1
+    """... and again every this many ticks while it stays held (1 = every tick: on a maze a
+    held team makes most of an episode's decisions this way)."""
     idle_wait: int = 3
     """Ticks a robot with no candidate goal waits before deciding again."""
     held_parked: int = 6
@@ -150,6 +153,8 @@ class EpisodeConfig:
             raise InputError(f"pacing must be 'off', 'leader' or 'all', got {self.pacing!r}")
         if not 1 <= self.held_replan <= MAX_TICKS:
             raise InputError(f"held_replan must be in [1, {MAX_TICKS}], got {self.held_replan}")
+        if not 1 <= self.held_replan_every <= MAX_TICKS:
+            raise InputError(f"held_replan_every must be in [1, {MAX_TICKS}], got {self.held_replan_every}")
         if not 1 <= self.idle_wait <= MAX_TICKS:
             raise InputError(f"idle_wait must be in [1, {MAX_TICKS}], got {self.idle_wait}")
         if not 0 <= self.held_parked <= MAX_TICKS:

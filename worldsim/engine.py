@@ -351,7 +351,8 @@ def _events(st: WorldState, world: World) -> None:
         tuple(int(v) for v in st.pos[lead]) == st.external_goal or st.idle[lead]
     ):
         st.external_goal = None
-    stuck = st.held >= world.cfg.held_replan
+    first, every = world.cfg.held_replan, world.cfg.held_replan_every
+    stuck = (st.held >= first) & ((st.held - first) % every == 0)
     # the leader re-decides when held LEADER_REPLAN ticks in a row, and every as many after
     stuck[lead] = st.held[lead] > 0 and st.held[lead] % LEADER_REPLAN == 0
     st.due = (st.due | arrived | st.blocked | stuck) & st.alive  # due until it commits
