@@ -102,9 +102,9 @@ class EpisodeConfig:
     """A follower held by the 'all' guard this many ticks in a row decides again."""
     held_replan_every: int = 1
     """... and again every this many ticks while it stays held (1 = every tick: on a maze a
-    held team makes most of an episode's decisions this way). 6 was faster on the paper's 10
-    mazes with half the decisions, but split a test-map team that 1 did not
-    (``reports/bench_ab_held_replan_every{,_maze}.md``)."""
+    held team makes most of an episode's decisions this way). 6 halves the decisions on mazes
+    and made greedy-conn faster there, but split a test-map team that 1 did not and made the
+    default policy slower on offices (``reports/bench_ab_held_replan_every*.md``)."""
     idle_wait: int = 3
     """Ticks a robot with no candidate goal waits before deciding again."""
     held_parked: int = 6
