@@ -4,10 +4,9 @@ forward prediction, and make_decider's names."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
+from decision_helpers import under_rule
 
 from worldsim.baselines import (
     DECIDERS,
@@ -89,7 +88,7 @@ def test_room_candidates_and_prediction() -> None:
     # from there to the nearest of the leader's component, less rho (right: 19 to the leader;
     # left: 15 to robot 2); the paper's straight rule counts only the straight gap
     np.testing.assert_allclose(expert_logits(ctx), [-(9 + 19 - 10.0), 0.0, -(29 + 15 - 10.0)])
-    np.testing.assert_allclose(expert_logits(_straight(ctx)), [-9.0, 0.0, -5.0])
+    np.testing.assert_allclose(expert_logits(under_rule(ctx, "straight")), [-9.0, 0.0, -5.0])
     # the uncoordinated baseline walks off to the nearest frontier
     assert d.index == 0 and tuple(d.goal) == RIGHT
     assert tuple(d.path[0]) == (10, 30) and tuple(d.path[-1]) == RIGHT and len(d.path) == 10
@@ -124,12 +123,8 @@ def test_room_choice(rho: float, spec: str, goal: tuple[int, int]) -> None:
     if rho == 5.0:
         assert not spy.ctx.team_connected.any() and not spy.ctx.team_connected_along.any()
         np.testing.assert_allclose(expert_logits(spy.ctx), [-23.0, -14.0, -39.0])
-        np.testing.assert_allclose(expert_logits(_straight(spy.ctx)), [-14.0, -4.0, -10.0])
+        np.testing.assert_allclose(expert_logits(under_rule(spy.ctx, "straight")), [-14.0, -4.0, -10.0])
 
-
-def _straight(ctx: DecisionContext) -> DecisionContext:
-    """The same decision under the paper's reconnect rule."""
-    return dataclasses.replace(ctx, cfg=dataclasses.replace(ctx.cfg, reconnect="straight"))
 
 
 def test_shield_masks_only_splitting_candidates() -> None:

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from decision_helpers import under_rule
 
 from policy.features import (
     FEATURE_NAMES,
@@ -102,19 +103,15 @@ def test_expert_labels_on_hand_formations() -> None:
     np.testing.assert_allclose(expert_logits(ctx), [0.0, -(18 + 15 - RHO), 0.0], rtol=1e-12)
     # the paper's straight rule: candidate 1 needs to come within rho of robot 2 in a
     # straight line, sqrt(250) - 12 cells, whatever the way there
-    np.testing.assert_allclose(expert_logits(_straight(ctx)), [0.0, -(math.sqrt(250) - RHO), 0.0], rtol=1e-12)
+    np.testing.assert_allclose(expert_logits(under_rule(ctx, "straight")), [0.0, -(math.sqrt(250) - RHO), 0.0], rtol=1e-12)
     # robot 2 far in the corner (18, 38): on candidate 1 robot 1 reaches robot 2 (11.3 away)
     # but robot 2 is not in the leader's component, so only the leader (20 away, in a
     # straight line and walking) counts
     ctx2 = hand_ctx(other_path=_stay((18, 38)))
     assert ctx2.pred_adj[1, 1, 2] and not ctx2.pred_reach[1, 0, 1]
     np.testing.assert_allclose(expert_logits(ctx2), [0.0, -(18 + 20.0 - RHO), 0.0], rtol=1e-12)
-    np.testing.assert_allclose(expert_logits(_straight(ctx2)), [0.0, -(20.0 - RHO), 0.0], rtol=1e-12)
+    np.testing.assert_allclose(expert_logits(under_rule(ctx2, "straight")), [0.0, -(20.0 - RHO), 0.0], rtol=1e-12)
 
-
-def _straight(ctx: DecisionContext) -> DecisionContext:
-    """The same decision under the paper's reconnect rule."""
-    return dataclasses.replace(ctx, cfg=dataclasses.replace(ctx.cfg, reconnect="straight"))
 
 
 def test_no_future_poses_uses_goals() -> None:
