@@ -71,3 +71,28 @@ def test_episode_maps_are_swarm_evals_and_a_bad_envs_is_refused_before_any_episo
     with pytest.raises(InputError, match="test map index"):
         bench_ab.run("stall_wait", [0, 60], ["greedy-conn"], 10001, 1, tmp_path / "ab", "t")
     assert started == [] and not list(tmp_path.iterdir())
+
+
+def test_ab_runtime_reads_a_variant_and_names_a_bad_one(tmp_path: Path) -> None:
+    import ab_runtime
+
+    repo = Path(__file__).resolve().parents[1]
+    name, tree, env = ab_runtime.parse_variant(f"one={repo}|ZENOH_RUNTIME=(rx: (handover: app))|X=1")
+    assert (name, tree, env) == ("one", repo, {"ZENOH_RUNTIME": "(rx: (handover: app))", "X": "1"})
+    assert ab_runtime.parse_variant(f"two={repo}")[2] == {}
+    with pytest.raises(InputError, match="write NAME=TREE"):
+        ab_runtime.parse_variant(str(repo))
+    with pytest.raises(InputError, match="not a checkout of this project"):
+        ab_runtime.parse_variant(f"empty={tmp_path}")
+    with pytest.raises(InputError, match="'X' is not VAR=VALUE"):
+        ab_runtime.parse_variant(f"one={repo}|X")
+
+
+def test_ab_runtime_exits_2_with_one_line_on_a_bad_variant(tmp_path: Path) -> None:
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "ab_runtime.py"
+    out = subprocess.run([sys.executable, str(script), "--variant", f"a={tmp_path}"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "not a checkout of this project" in out.stderr
