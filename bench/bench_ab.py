@@ -3,14 +3,15 @@ each, side by side.
 
     python bench/bench_ab.py --option held_parked --values 0,6
                              [--envs test] [--maps 50] [--deciders greedy-conn,nearest]
-                             [--workers 2] [--out reports/bench_ab_held_parked]
+                             [--workers 2] [--set pacing=leader] [--out reports/bench_ab_held_parked]
 
 ``--option`` is a field of ``EpisodeConfig``, dotted for a nested one
 (``goals.frontier_goal``); each value is read as that field's type. Episode ``k`` is map
 ``k`` of ``--envs`` as ``swarm eval --envs`` picks it (a ``test``/``val``/``train`` map, or a
 generator such as ``maze`` with seed ``k``), 100x100, with episode seed ``k * 1000`` (as
 ``swarm bench paper`` seeds them), 5 robots and the default ``EpisodeConfig()`` but for the
-option, so the first value's rows are a baseline measured in the same run as the others.
+option (and the ``--set KEY=VALUE`` settings, the same for every value), so the first value's
+rows are a baseline measured in the same run as the others.
 """
 
 from __future__ import annotations
@@ -28,21 +29,53 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper import git_commit, header_line
 
 
-def option_config(option: str, value):
-    """``EpisodeConfig()`` with the dotted ``option`` set to ``value`` (checked like a TOML's)."""
+def _put(table: dict, option: str, value) -> None:
+    *parents, leaf = option.split(".")
+    for p in parents:
+        table = table.setdefault(p, {})
+    table[leaf] = value
+
+
+def option_config(option: str, value, fixed: tuple[tuple[str, object], ...] = ()):
+    """``EpisodeConfig()`` with the dotted ``option`` set to ``value`` and each ``--set`` of
+    ``fixed`` (checked like a TOML's)."""
     from worldsim.config import EpisodeConfig, config_from_dict
 
-    *parents, leaf = option.split(".")
-    table: dict = {leaf: value}
-    for p in reversed(parents):
-        table = {p: table}
+    table: dict = {}
+    for k, v in fixed:
+        _put(table, k, v)
+    _put(table, option, value)
     cfg = config_from_dict(EpisodeConfig, table, "--option")
     cfg.validate()
     return cfg
 
 
-def parse_values(option: str, raw: str) -> list:
-    """The comma-separated ``raw`` values as the type of ``option``'s default."""
+def parse_set(raw: list[str]) -> tuple[tuple[str, object], ...]:
+    """``--set KEY=VALUE`` settings (each VALUE as the type of KEY's default), kept the same
+    for every value of ``--option``."""
+    from worldsim.errors import InputError
+
+    out = []
+    for item in raw:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise InputError(f"--set {item!r}: write KEY=VALUE, e.g. --set pacing=leader")
+        out.append((key.strip(), _typed(key.strip(), value.strip(), "--set")))
+    return tuple(out)
+
+
+def _typed(option: str, v: str, flag: str):
+    kind = type(_default(option, flag))
+    try:
+        return (v.lower() in ("1", "true", "yes")) if kind is bool else kind(v)
+    except ValueError:
+        from worldsim.errors import InputError
+
+        raise InputError(f"{flag}: {v!r} is not of type {kind.__name__}, the type of {option}") from None
+
+
+def _default(option: str, flag: str = "--option"):
+    """The default of the dotted ``option``; InputError if it names no setting."""
     from worldsim.config import EpisodeConfig
     from worldsim.errors import InputError
 
@@ -50,18 +83,20 @@ def parse_values(option: str, raw: str) -> list:
     for part in option.split("."):
         names = [f.name for f in fields(node)] if is_dataclass(node) else []
         if part not in names:
-            raise InputError(f"--option {option}: {part!r} is not a setting of the episode config; "
+            raise InputError(f"{flag} {option}: {part!r} is not a setting of the episode config; "
                              f"pick one of {', '.join(names) or '(none: it is not a table)'}")
         node = getattr(node, part)
-    kind = type(node)
     if is_dataclass(node):
-        raise InputError(f"--option {option} is a table; name one of its settings (e.g. {option}.{fields(node)[0].name})")
-    out = []
-    for v in (s.strip() for s in raw.split(",") if s.strip()):
-        try:
-            out.append((v.lower() in ("1", "true", "yes")) if kind is bool else kind(v))
-        except ValueError:
-            raise InputError(f"--values: {v!r} is not of type {kind.__name__}, the type of {option}") from None
+        raise InputError(f"{flag} {option} is a table; name one of its settings (e.g. {option}.{fields(node)[0].name})")
+    return node
+
+
+def parse_values(option: str, raw: str) -> list:
+    """The comma-separated ``raw`` values as the type of ``option``'s default."""
+    from worldsim.errors import InputError
+
+    _default(option)
+    out = [_typed(option, v, "--values") for v in (s.strip() for s in raw.split(",") if s.strip())]
     if len(out) < 2:
         raise InputError("--values needs two or more values, e.g. --values 0,6")
     return out
@@ -73,16 +108,16 @@ def _mean(rows: list[dict], key: str) -> str:
     return f"{statistics.mean(vals):.1f}" if len(vals) == len(rows) else "?"
 
 
-def one(job: tuple[str, str, object, str, int]) -> dict:
+def one(job: tuple[str, str, object, str, int, tuple]) -> dict:
     """Episode ``k`` of ``envs`` with ``option`` set to ``value``."""
     from swarm.deciders import resolve_decider
     from worldsim import maps
     from worldsim.runner import run_episode
 
-    spec, option, value, envs, k = job
+    spec, option, value, envs, k, fixed = job
     grid = maps.episode_map(envs, k)
     t0 = time.perf_counter()
-    r = run_episode(grid, option_config(option, value), resolve_decider(spec), seed=k * 1000)
+    r = run_episode(grid, option_config(option, value, fixed), resolve_decider(spec), seed=k * 1000)
     m = r.metrics
     return {"decider": spec, "value": value, "map": k, "ticks": m.ticks, "done_reason": m.done_reason,
             "comm_ratio": m.comm_ratio, "coverage": m.coverage, "max_distance": m.max_distance,
@@ -92,12 +127,13 @@ def one(job: tuple[str, str, object, str, int]) -> dict:
 
 
 def render(rows: list[dict], header: str, n_maps: int, option: str, values: list, title: str, note: str = "",
-           envs: str = "test") -> list[str]:
+           envs: str = "test", fixed: tuple = ()) -> list[str]:
     base = values[0]
     which = f"`{envs}` maps" if envs in ("test", "val", "train") else f"`{envs}` maps (generator seed = map)"
     md = [f"# {title} ({time.strftime('%Y-%m-%d %H:%M:%S')})", "", header, "",
           f"In-process episodes, 5 robots on the first {n_maps} {which}, episode seed 1000 x map, "
-          f"the default `EpisodeConfig()` but for `{option}`.", "",
+          f"the default `EpisodeConfig()` but for `{option}`"
+          + "".join(f" and `{k} = {v!r}`" for k, v in fixed) + ".", "",
           f"| decider | `{option}` | makespan ticks (mean) | median | hit tick cap | comm ratio % (mean) "
           "| teams split | splits, moves of the deadlock rule (of them the stall rule's) | coverage % (mean) "
           f"| decisions (mean) | wall s per episode (median) | episodes that differ from `{base}` |",
@@ -132,7 +168,7 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
 
 
 def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, out: Path, title: str,
-        note: str = "", args: dict | None = None, envs: str = "test") -> list[str]:
+        note: str = "", args: dict | None = None, envs: str = "test", fixed: tuple = ()) -> list[str]:
     """Run every (decider, value, map) episode and write ``out``.json and .md."""
     from swarm.deciders import resolve_decider
     from worldsim import maps
@@ -140,10 +176,10 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
     for s in specs:
         resolve_decider(s)  # a bad spec fails here, before any episode
     for v in values:
-        option_config(option, v)  # and a bad value
+        option_config(option, v, fixed)  # and a bad value
     maps.episode_map(envs, n_maps - 1)  # and a bad --envs or --maps
     commit = git_commit()
-    jobs = [(s, option, v, envs, k) for s in specs for v in values for k in range(n_maps)]
+    jobs = [(s, option, v, envs, k, fixed) for s in specs for v in values for k in range(n_maps)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         rows = list(pool.map(one, jobs))
@@ -151,7 +187,7 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": args or {},
                                                    "option": option, "values": values, "envs": envs,
                                                    "wall_s": time.perf_counter() - t0, "rows": rows}, indent=1) + "\n")
-    md = render(rows, header_line(commit), n_maps, option, values, title, note, envs)
+    md = render(rows, header_line(commit), n_maps, option, values, title, note, envs, fixed)
     out.with_suffix(".md").write_text("\n".join(md) + "\n")
     return md
 
@@ -166,16 +202,19 @@ def main() -> None:
     ap.add_argument("--maps", type=int, default=50, help="how many maps: 0..MAPS-1")
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="another setting, the same for every value (repeatable), e.g. --set pacing=leader")
     ap.add_argument("--out", help="default: reports/bench_ab_<option>")
     a = ap.parse_args()
     try:
         values = parse_values(a.option, a.values)
+        fixed = parse_set(a.set)
         if a.maps < 1:
             raise InputError(f"--maps must be >= 1, got {a.maps}")
         suffix = "" if a.envs == "test" else f"_{a.envs}"
         out = Path(a.out or f"reports/bench_ab_{a.option.replace('.', '_')}{suffix}")
         md = run(a.option, values, [s for s in a.deciders.split(",") if s], a.maps, a.workers, out,
-                 f"`{a.option}` side by side", args=vars(a), envs=a.envs)
+                 f"`{a.option}` side by side", args=vars(a), envs=a.envs, fixed=fixed)
     except InputError as exc:
         print(f"bench_ab: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -231,6 +231,7 @@ def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, c
         EpisodeConfig(held_replan=10**7),
         EpisodeConfig(held_replan_every=0),
         EpisodeConfig(held_replan_every=10**7),
+        EpisodeConfig(leader_split_wait="forever"),
         EpisodeConfig(goals=GoalConfig(regular_spacing=1e308)),
         EpisodeConfig(goals=GoalConfig(regular_spacing=float("nan"))),
         dataclasses.replace(EpisodeConfig(), comm=dataclasses.replace(EpisodeConfig().comm, rho=float("inf"))),

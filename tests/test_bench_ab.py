@@ -96,3 +96,17 @@ def test_ab_runtime_exits_2_with_one_line_on_a_bad_variant(tmp_path: Path) -> No
                          timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "not a checkout of this project" in out.stderr
+
+
+def test_set_fixes_other_settings_for_every_value() -> None:
+    fixed = bench_ab.parse_set(["pacing=leader", "comm.rho = 20"])
+    assert fixed == (("pacing", "leader"), ("comm.rho", 20.0))
+    cfg = bench_ab.option_config("leader_split_wait", "split", fixed)
+    assert (cfg.pacing, cfg.comm.rho, cfg.leader_split_wait) == ("leader", 20.0, "split")
+    assert cfg.comm.model == EpisodeConfig().comm.model  # the rest of the table stays default
+    with pytest.raises(InputError, match="write KEY=VALUE"):
+        bench_ab.parse_set(["pacing"])
+    with pytest.raises(InputError, match="--set nope: 'nope' is not a setting"):
+        bench_ab.parse_set(["nope=1"])
+    with pytest.raises(InputError, match="pacing must be"):
+        bench_ab.option_config("held_parked", 6, bench_ab.parse_set(["pacing=sometimes"]))

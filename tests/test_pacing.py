@@ -376,3 +376,54 @@ def test_a_held_follower_decides_again_every_held_replan_every_ticks(every: int,
             break
     assert dues[0] == 0 and dues[1:6] == first_dues  # (0: its first decision, at the start)
     assert st.n_forced == 1 and st.tick >= PACING_MAX_WAIT
+
+
+@pytest.mark.parametrize("wait", ["held", "split"])
+def test_the_leader_of_a_split_team_waits_by_its_held_count_or_by_the_split(wait: str) -> None:
+    # rho 5 and the pair 15 cells apart: split from the start; the leader wants to step west
+    cfg = EpisodeConfig(n_robots=2, pacing="leader", comm=CommConfig(rho=5.0), leader_split_wait=wait)
+    occ = np.ones((30, 30), bool)
+    occ[1:-1, 1:-1] = False
+    world = engine.make_world(GridMap(occ, (10, 10), name="room"), cfg)
+    st = engine.reset(world, np.array([(10, 10), (10, 25)], np.int32))
+    assert not st.connected
+    st.paths = [np.array([(10, 10), (10, 9)], np.int32), np.array([(10, 25)], np.int32)]
+    st.path_idx = np.zeros(2, np.int32)
+    nxt = engine._next_cells(st)
+    for held, split, want_held in ((0, 0, True), (W - 1, W - 1, True), (W, 0, wait == "split"),
+                                   (0, W, wait == "held"), (W, W, False)):
+        st.held = np.array([held, 0], np.int32)
+        st.split_ticks = split
+        assert bool(engine._guard(st, world, nxt)[0]) == want_held, (held, split)
+
+
+@pytest.mark.parametrize("wait", ["held", "split"])
+def test_a_split_teams_leader_goes_on_after_the_wait_only_when_the_split_counts(wait: str) -> None:
+    """With the team split, a leader held LEADER_REPLAN ticks re-decides, finds no goal the team
+    can follow and stands idle, which ends its run of held ticks: by its held count it waits
+    for good; by the split's length it goes on once the split is PACING_MAX_WAIT ticks old."""
+    cfg = EpisodeConfig(n_robots=2, max_ticks=4 * LEADER_REPLAN, pacing="leader", leader_split_wait=wait,
+                        sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=5.0))
+    occ = np.ones((30, 30), bool)
+    occ[1:-1, 1:-1] = False
+    world = engine.make_world(GridMap(occ, (10, 10), name="room"), cfg)
+    st = engine.reset(world, np.array([(10, 10), (10, 25)], np.int32))  # 15 cells apart: split
+    rngs = [np.random.default_rng(k) for k in range(2)]
+    start, reasons, first_move = st.pos[0].copy(), [], None
+    from worldsim.runner import decide_due
+
+    while not st.done:
+        st = decide_due(st, world, {1: _Never()}, rngs,
+                        lambda s, d: reasons.append(d.reason) if d.robot == 0 else None)
+        st = engine.step(st, world)
+        if first_move is None and (st.pos[0] != start).any():
+            first_move = st.tick
+    assert "team cannot follow" in reasons  # the replan that stands it idle
+    if wait == "held":
+        assert first_move is None and st.travelled[0] == 0
+        assert st.split_ticks == st.tick and st.done_reason == "tick cap"  # the follower never moves
+    else:
+        # it waited out the split's first PACING_MAX_WAIT ticks, then explored on (and here
+        # came back within reach of the follower that never moves)
+        assert first_move is not None and first_move > PACING_MAX_WAIT
+        assert st.travelled[0] > 10

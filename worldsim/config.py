@@ -100,6 +100,14 @@ class EpisodeConfig:
     the team is split); 'all' = any robot waits rather than break it; 'off' = nobody waits."""
     held_replan: int = 6
     """A follower held by the 'all' guard this many ticks in a row decides again."""
+    leader_split_wait: Literal["held", "split"] = "split"
+    """How long the paced leader of a split team waits for the others to come back before it
+    moves on. ``"split"`` (the default since 2026-12-18): for the first 60 ticks of the split;
+    then it goes on until the team is whole again. ``"held"`` (the rule before): while the
+    guard has held it fewer than 60 ticks in a row. But a leader held that long re-decides,
+    finds no goal a split team can follow and stands idle, which ends the run of held ticks,
+    so it could wait at its cell for the rest of the episode while followers that meet at its
+    plan's end wait for it there (``reports/bench_ab_leader_split_wait*.md``)."""
     held_replan_every: int = 1
     """... and again every this many ticks while it stays held (1 = every tick: on a maze a
     held team makes most of an episode's decisions this way). 6 halves the decisions on mazes
@@ -153,6 +161,8 @@ class EpisodeConfig:
             raise InputError(f"coverage_done must be in (0, 1], got {self.coverage_done}")
         if self.pacing not in ("off", "leader", "all"):
             raise InputError(f"pacing must be 'off', 'leader' or 'all', got {self.pacing!r}")
+        if self.leader_split_wait not in ("held", "split"):
+            raise InputError(f"leader_split_wait must be 'held' or 'split', got {self.leader_split_wait!r}")
         if not 1 <= self.held_replan <= MAX_TICKS:
             raise InputError(f"held_replan must be in [1, {MAX_TICKS}], got {self.held_replan}")
         if not 1 <= self.held_replan_every <= MAX_TICKS:

@@ -77,6 +77,8 @@ class WorldState:
     """How many such moves in the episode: the splits pacing 'all' lets happen."""
     n_stall_forced: int = 0
     """How many of them the stall rule let go (the others: the deadlock rule)."""
+    split_ticks: int = 0
+    """Ticks in a row the comm graph has been split (0 while it is connected)."""
 
     def copy(self) -> WorldState:
         return replace(
@@ -230,7 +232,8 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     if mode == "off" or not moving.any():
         return held
     if not st.connected:
-        held[lead] = bool(moving[lead]) and st.held[lead] < PACING_MAX_WAIT
+        waited = st.held[lead] if world.cfg.leader_split_wait == "held" else st.split_ticks
+        held[lead] = bool(moving[lead]) and waited < PACING_MAX_WAIT
         return held
     if mode == "leader":
         held[lead] = bool(moving[lead]) and not _parked_safe(st, world, nxt)
@@ -395,6 +398,7 @@ def step(st: WorldState, world: World) -> WorldState:
     _share(s)
     if was_connected and not s.connected:
         s.n_disconnections += 1
+    s.split_ticks = 0 if s.connected else s.split_ticks + 1
     _events(s, world)
     _check_done(s, world)
     return s
