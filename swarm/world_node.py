@@ -448,23 +448,31 @@ class WorldNode:
         who = np.nonzero(st.alive)[0]
         nc = scan_into(self.world.occupied, self.told, self._team_scratch, st.pos, ray_table(self.world.cfg.sensor), who)
         alive = st.alive.astype(np.uint8).tobytes()
+        # each robot's rows of the scan lie together, in the order of ``who`` (the scan goes
+        # robot by robot): its slice of one contiguous copy (tests/test_world_unit.py checks
+        # the messages against one robot at a time)
+        start = np.searchsorted(nc[:, 0], who, "left").tolist()
+        end = np.searchsorted(nc[:, 0], who, "right").tolist()
+        cells, codes = np.ascontiguousarray(nc[:, 1:3]), codes_bytes(nc[:, 3])
+        hm_l, pos, idx, blocked = hm.tolist(), st.pos.tolist(), st.path_idx.tolist(), st.blocked.tolist()
+        decide = [False] * self.n if decide_mask is None else np.asarray(decide_mask, bool).tolist()
+        rx_seq, tick, n = self.rx_seq.tolist(), int(st.tick), self.n
         out: list[tuple[int, bytes]] = []
-        for i in np.nonzero(st.alive)[0]:
-            rows = nc[nc[:, 0] == i]
-            peers = tuple((int(j), int(hm[i, j])) for j in range(self.n) if j != i and hm[i, j] > 0)
+        for k, i in enumerate(who.tolist()):
+            row = hm_l[i]
             msg = TickObs.trusted(
-                tick=int(st.tick),
-                robot=int(i),
-                pose=(int(st.pos[i, 0]), int(st.pos[i, 1])),
-                path_idx=int(st.path_idx[i]),
-                cells=np.ascontiguousarray(rows[:, 1:3], np.int32),
-                codes=codes_bytes(rows[:, 3]),
-                peers=peers,
+                tick=tick,
+                robot=i,
+                pose=(pos[i][0], pos[i][1]),
+                path_idx=idx[i],
+                cells=cells[start[k]:end[k]],
+                codes=codes[start[k]:end[k]],
+                peers=tuple((j, row[j]) for j in range(n) if j != i and row[j] > 0),
                 alive=alive,
-                arrived=bool(st.path_idx[i] >= len(st.paths[i]) - 1),
-                blocked=bool(st.blocked[i]),
-                decide=bool(decide_mask[i]) if decide_mask is not None else False,
-                rx_seq=int(self.rx_seq[i]),
+                arrived=idx[i] >= len(st.paths[i]) - 1,
+                blocked=blocked[i],
+                decide=decide[i],
+                rx_seq=rx_seq[i],
                 flush=flush,
             )
             if self.opts.mode == "realtime":
@@ -474,9 +482,9 @@ class WorldNode:
             held.append(msg)
             if flush or len(held) >= TX_BATCH_MAX:
                 # what the medium holds for it rides along (a message fewer than an RxBatch)
-                rx, self.pending[int(i)] = tuple(self.pending[int(i)]), []
+                rx, self.pending[i] = tuple(self.pending[i]), []
                 one = len(held) == 1 and not rx
-                out.append((i, encode(held[0] if one else ObsBatch.trusted(robot=int(i), obs=tuple(held), rx=rx))))
+                out.append((i, encode(held[0] if one else ObsBatch.trusted(robot=i, obs=tuple(held), rx=rx))))
                 self.held_obs[i] = []
         # every message first, then the puts back to back: each put wakes a robot, which on a
         # busy host preempts this thread before it has built the next robot's message

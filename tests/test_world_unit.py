@@ -451,3 +451,61 @@ def test_realtime_commits_a_plan_that_comes_within_the_tick_period_before_the_ti
     assert list(node.st.due) == [False, False, True]
     assert asked == {2: 7} and not node.inbox.plans
     assert node.st.n_decisions == 1
+
+
+def _plain_obs(node: wn.WorldNode, st: engine.WorldState, told: np.ndarray, decide: np.ndarray) -> dict:
+    """Each alive robot's TickObs of ``st`` as the obvious code builds it: its own scan into
+    its own copy of what it was told, its peers read off the hop matrix one by one."""
+    from swarm.protocol import TickObs
+    from worldsim.comm import adjacency, hops
+    from worldsim.sensing import ray_table, scan_into
+
+    hm = hops(adjacency(st.pos, node.world.cfg.comm, node.world.occupied, st.alive))
+    out = {}
+    for i in range(node.n):
+        if not st.alive[i]:
+            continue
+        rows = scan_into(node.world.occupied, told, np.ones_like(node.world.occupied, np.uint8), st.pos,
+                         ray_table(node.world.cfg.sensor), np.array([i]))
+        out[i] = TickObs(
+            tick=int(st.tick), robot=i, pose=(int(st.pos[i, 0]), int(st.pos[i, 1])), path_idx=int(st.path_idx[i]),
+            cells=rows[:, 1:3], codes=bytes(rows[:, 3].astype(np.uint8)),
+            peers=tuple((j, int(hm[i, j])) for j in range(node.n) if j != i and hm[i, j] > 0),
+            alive=bytes(st.alive.astype(np.uint8)), arrived=bool(st.path_idx[i] >= len(st.paths[i]) - 1),
+            blocked=bool(st.blocked[i]), decide=bool(decide[i]), rx_seq=int(node.rx_seq[i]), flush=True)
+    return out
+
+
+def test_the_observations_sent_are_those_built_one_robot_at_a_time() -> None:
+    """``_send_tick`` slices one scan of the whole team per robot; the obvious twin scans each
+    robot alone. Over an in-process episode's states (robot 2 dead from tick 40 on, so one
+    robot in the middle of ``who`` is missing), every message is the same."""
+    from swarm.deciders import resolve_decider
+    from swarm.protocol import TickObs
+    from worldsim.runner import run_episode
+
+    node = _node(4)
+    states: list[engine.WorldState] = []
+    run_episode(make_map("std", seed=0), EpisodeConfig(n_robots=4, max_ticks=120), resolve_decider("greedy-conn"),
+                seed=0, on_tick=states.append)
+    told = np.zeros_like(node.told)
+    rng = np.random.default_rng(3)
+    cells, without_2 = 0, 0
+    for st in states:
+        if st.tick >= 40:
+            st = engine.kill(st, node.world, 2) if st.alive[2] else st
+        node.st = st
+        node.rx_seq[:] = rng.integers(0, 9, node.n)
+        decide = rng.random(node.n) < 0.3
+        want = _plain_obs(node, st, told, decide)
+        for p in node.pubs["obs"]:
+            p.sent.clear()
+        node._send_tick(decide_mask=decide, flush=True)
+        got = {i: decode(p.sent[0], TickObs) for i, p in enumerate(node.pubs["obs"]) if p.sent}
+        assert set(got) == set(want), st.tick
+        for i in want:
+            assert encode(got[i]) == encode(want[i]), (st.tick, i)
+        cells += sum(len(m.cells) for m in got.values())
+        without_2 += 2 not in got
+    assert cells > 1000 and without_2 == len(states) - 39
+    np.testing.assert_array_equal(node.told, told)  # and the world remembers the same
