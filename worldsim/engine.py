@@ -223,7 +223,8 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     until no more can go; in a deadlock (no robot moved for PACING_MAX_WAIT ticks) the first
     in line goes anyway, and in a stall (the team map has not grown in ``stall_wait`` ticks)
     the first in line of those held as long. A split team: the leader waits up to PACING_MAX_WAIT ticks for the
-    others to come back."""
+    others to come back, counted from the split (``leader_split_wait = "split"``, the default) or
+    by its own held ticks (``"held"``), then goes on."""
     mode = world.cfg.pacing
     n = len(nxt)
     held = np.zeros(n, bool)
