@@ -29,6 +29,7 @@ from deploy.recording import (
     rerun_cli,
     verify_recording,
 )
+from swarm.transport import free_port
 from worldsim import engine
 from worldsim.baselines import make_decider
 from worldsim.comm import adjacency, hops
@@ -474,6 +475,14 @@ def test_view_rejects_missing_and_invalid_files(tmp_path, capsys):
     assert main(["view", str(tmp_path)]) == 2
 
 
+def _two_free_ports() -> tuple[int, int]:
+    """Two different ports that were free a moment ago (the viewer's HTTP and gRPC ports)."""
+    a = free_port()
+    while (b := free_port()) == a:
+        pass
+    return a, b
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize(("display", "web", "want_web"), [(None, False, True), (":0", False, False), (":0", True, True)],
                          ids=["no-display", "display", "display-forced-web"])
@@ -488,13 +497,14 @@ def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want
         monkeypatch.setenv("DISPLAY", display)
     calls: list[list[str]] = []
     monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
-    argv = ["view", str(recorded["merged"]), "--port", "9191"] + (["--web"] if web else [])
+    port, grpc = _two_free_ports()  # the web viewer's ports are checked free: none fixed
+    argv = ["view", str(recorded["merged"]), "--port", str(port), "--grpc-port", str(grpc)] + (["--web"] if web else [])
     assert main(argv) == 0
     (cmd,) = calls
     assert cmd[1] == str(recorded["merged"])
     assert ("--serve-web" in cmd) == want_web
     if want_web:
-        assert "http://127.0.0.1:9191/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy" in capsys.readouterr().out
+        assert f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in capsys.readouterr().out
 
 
 @pytest.mark.timeout(120)
@@ -516,7 +526,9 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
     (parts / "robot-2.tape").write_bytes(b"")  # a robot that died before writing
     calls: list[list[str]] = []
     monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
-    assert main(["view", str(run_dir), "--web"]) == 0
+    http, grpc = _two_free_ports()
+    ports = ["--port", str(http), "--grpc-port", str(grpc)]
+    assert main(["view", str(run_dir), "--web", *ports]) == 0
     out, err = capsys.readouterr()
     merged = run_dir / "run-x.rrd"
     assert f"recording: {merged} (2 parts merged, verified)" in out
@@ -527,14 +539,14 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
     assert sorted(p.name for p in parts.iterdir()) == ["robot-1.tape", "robot-2.tape", "world.tape"]  # only read
     assert sorted(p.name for p in run_dir.iterdir()) == ["parts", "run-x.rrd"]  # no half-merged file beside it
     calls.clear()
-    assert main(["view", str(run_dir), "--web"]) == 0 and calls[0][1] == str(merged)  # merged once: opened as is
+    assert main(["view", str(run_dir), "--web", *ports]) == 0 and calls[0][1] == str(merged)  # merged once: opened as is
     assert "parts merged" not in capsys.readouterr().out
     # --save put the run's recording elsewhere: run.json names it
     elsewhere = tmp_path / "mine.rrd"
     merged.rename(elsewhere)
     (run_dir / "run.json").write_text(json.dumps({"run": "run-x", "recording": str(elsewhere)}))
     calls.clear()
-    assert main(["view", str(run_dir), "--web"]) == 0 and calls[0][1] == str(elsewhere)
+    assert main(["view", str(run_dir), "--web", *ports]) == 0 and calls[0][1] == str(elsewhere)
     assert not merged.exists()
 
 

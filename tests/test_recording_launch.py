@@ -85,6 +85,20 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
     assert not list(parts.glob("*.tape"))
 
 
+def _listeners(ports: set[int]) -> set[str]:
+    """The IPv4 addresses of this host's TCP sockets listening on any of ``ports``
+    (/proc/net/tcp: state 0A is LISTEN; addresses are little-endian hex)."""
+    import ipaddress
+
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, port = local.split(":")
+        if state == "0A" and int(port, 16) in ports:
+            found.add(str(ipaddress.IPv4Address(int(addr, 16).to_bytes(4, "little"))))
+    return found
+
+
 @pytest.mark.parametrize("when", ["serving after the run", "during the run"])
 def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
     """``--serve-web`` keeps serving the viewer after the run until Ctrl-C or SIGTERM, and
@@ -115,6 +129,10 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
         seen.update(children_of(launcher.pid))
         assert any(wait_for in line for line in lines), lines
         assert any(running(k) for k in seen)  # at least the viewer
+        if when == "serving after the run":  # the viewer listens on loopback only
+            (url,) = [w for line in lines if "still serving" in line for w in line.split() if w.startswith("http://")]
+            ports = {int(url.split(":")[2].split("/")[0]), int(url.split("%3A")[-1].split("%2F")[0])}
+            assert _listeners(ports) == {"127.0.0.1"}, url
         launcher.send_signal(signal.SIGTERM)
         launcher.wait(timeout=30)
         rest = out.rest(10)

@@ -254,12 +254,15 @@ def _start_viewer(native: bool):
     from swarm.transport import free_port
 
     grpc = free_port()
+    # on loopback, as `swarm view`'s default (the viewer's own default is every interface);
+    # to watch from another machine, stream there with --rerun-url or serve a saved run
+    # with `swarm view --bind`
     if native:
-        cmd = [rerun_cli(), "--port", str(grpc)]
+        cmd = [rerun_cli(), "--port", str(grpc), "--bind", "127.0.0.1"]
         web_url = None
     else:
         web = free_port()
-        cmd = [rerun_cli(), "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web)]
+        cmd = [rerun_cli(), "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web), "--bind", "127.0.0.1"]
         web_url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
                             start_new_session=True, preexec_fn=_end_with_us if sys.platform.startswith("linux") else None)
