@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli import main as cli_main
+from swarm.transport import loopback_endpoint
 from worldsim.config import EpisodeConfig, GoalConfig, SensorConfig
 from worldsim.errors import InputError, check_writable, written
 
@@ -142,9 +143,9 @@ def test_a_full_disk_at_the_end_is_one_line_too(capsys) -> None:
 @pytest.mark.parametrize(
     "argv",
     [
-        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--save", "/proc/x.rrd"],
-        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--save", "out"],
-        ["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--tape", "/proc/x"],
+        ["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--save", "/proc/x.rrd"],
+        ["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--save", "out"],
+        ["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--tape", "/proc/x"],
         ["world", "--robots", "2", "--run", "r", "--tape", "/proc/x"],
         ["world", "--robots", "2", "--run", "r", "--json", "/proc/x.json"],
         ["launch", "--robots", "2", "--save", "/proc/x.rrd"],
@@ -393,7 +394,7 @@ def test_a_folder_given_for_a_checkpoint_or_policy_is_called_a_folder(tmp_path, 
         load_policy(folder)
     _one_line_error(capsys, cli_main(["export", str(tmp_path)]), "is a folder; pass the .pt file")
     _one_line_error(capsys, cli_main(["policy", "set", "--robot", "1", str(folder), "--run", "r", "--connect",
-                                      "tcp/127.0.0.1:9"]), "is a folder")
+                                      loopback_endpoint()]), "is a folder")
 
 
 def test_an_onnx_file_given_where_a_checkpoint_goes_is_named_so(ckpt, tmp_path) -> None:
@@ -406,5 +407,5 @@ def test_an_onnx_file_given_where_a_checkpoint_goes_is_named_so(ckpt, tmp_path) 
 
 def test_a_robot_id_beyond_what_the_protocol_carries_is_refused_before_joining(capsys) -> None:
     for bad in ("70000", "-1"):
-        _one_line_error(capsys, cli_main(["robot", "--id", bad, "--run", "r", "--connect", "tcp/127.0.0.1:9",
+        _one_line_error(capsys, cli_main(["robot", "--id", bad, "--run", "r", "--connect", loopback_endpoint(),
                                           "--join-timeout", "1"]), f"--id must be a robot id in [0, 65535], got {bad}")

@@ -375,14 +375,12 @@ def test_policy_set_bad_input_exits_2_and_sends_nothing(fake: FakeRun, capsys, t
 def test_policy_set_to_a_robot_that_is_not_running_exits_1_at_once(capsys) -> None:
     f = FakeRun(robots=(0, 1))  # robot 2 of the 3 is not up
     try:
-        t0 = time.monotonic()
         rc, _, err = main(capsys, "policy", "set", "--robot", "2", "nearest", *target(f))
-        took = time.monotonic() - t0
     finally:
         f.close()
     assert rc == 1
+    # not the 10 s timeout (whose message says "within"): no robot serves the key, so the query ends at once
     assert "robot 2 of run fake-run is not running (nothing serves" in err and "within" not in err
-    assert took < 5  # not the 10 s timeout: no robot serves the key, so the query ends at once
 
 
 def test_policy_set_to_a_robot_that_hangs_waits_out_the_timeout(fake: FakeRun, capsys) -> None:

@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+from swarm.transport import loopback_endpoint
+
 pytestmark = pytest.mark.timeout(60)
 
 
@@ -157,14 +159,14 @@ def test_the_world_refuses_what_no_robot_could_run_and_another_principals_login(
     r = swarm("world", "--robots", "3", "--policy", "0=nearest")
     assert r.returncode == 2 and "robot 0 is the leader" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     creds = make_credentials(tmp_path / "run", 3, run="w1")
-    r = swarm("world", "--robots", "3", "--run", "w1", "--connect", "tcp/127.0.0.1:9", "--credentials",
+    r = swarm("world", "--robots", "3", "--run", "w1", "--connect", loopback_endpoint(), "--credentials",
               str(creds.robot(1)))
     assert r.returncode == 2 and "are 'robot-1''s, not the world's ('world')" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "soon"])
 def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
-    r = swarm("robot", "--id", "1", "--join-timeout", value, "--connect", "tcp/127.0.0.1:9")
+    r = swarm("robot", "--id", "1", "--join-timeout", value, "--connect", loopback_endpoint())
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--join-timeout" in r.stderr, r.stderr
 
 
@@ -172,7 +174,7 @@ def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
 def test_a_node_takes_a_tape_or_rerun_not_both(tmp_path, node):
     who = ["--id", "1"] if node == "robot" else []
     r = swarm(node, *who, "--tape", str(tmp_path / "r.tape"), "--save", str(tmp_path / "r.rrd"),
-              "--connect", "tcp/127.0.0.1:9")
+              "--connect", loopback_endpoint())
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"swarm {node}: error: --tape is instead of --save and --rerun-url (a tape becomes Rerun data later); give one"]
     assert not (tmp_path / "r.tape").exists() and not (tmp_path / "r.rrd").exists()

@@ -199,12 +199,11 @@ def test_tiny_closed_map_ends_explored(decider: str, n: int) -> None:
     cfg = _tiny_cfg(n)
     res = run_episode(grid, cfg, make_decider(decider), seed=0, record=True)
     m = res.metrics
-    assert m.done_reason in ("explored", "no reachable frontier")
+    assert m.done_reason == "explored"
     assert 10 < m.ticks < cfg.max_ticks, "the first scan cannot see round the walls"
     curve = np.array(m.coverage_curve)
     assert (np.diff(curve) >= 0).all()
-    if m.done_reason == "explored":
-        assert curve[-1] >= cfg.coverage_done
+    assert curve[-1] >= cfg.coverage_done
     assert res.state.done
     assert m.decider == ("none" if n == 1 else make_decider(decider).name)
     if n == 1:

@@ -58,12 +58,9 @@ def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
         procs.start("robot1", "robot", "--id", "1", "--run", run, "--connect", ep)
         procs.start("robot2", "robot", "--id", "2", "--run", run, "--connect", ep,
                     env={"SWARM_INJECT_DECISION_DELAY": "1.5"})
-        t0 = time.monotonic()
         assert procs.wait("world", 60) == 0, procs.log("world")
-        wall = time.monotonic() - t0
     d = read_json(out)
     assert d["metrics"]["ticks"] == 120
-    assert wall < 60
     # the episode's own wall time (the processes' start-up is not in it)
     took = d["metrics"]["wall_s"]
     assert took < 120 / 20 + 4, f"the world stalled: {took:.1f} s for 120 ticks at 20 Hz"
@@ -113,11 +110,11 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
             time.sleep(0.2)
             snap = _status_json(run, ep)
         assert snap.get("team") == 3 and snap["missing"] == [2] and [r["robot"] for r in snap["robots"]] == [0, 1], snap
-        t0 = time.monotonic()
         r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "2", "nearest", "--run", run,
                             "--connect", ep], capture_output=True, text=True, timeout=30)
+        # told at once that nothing serves it, not after the 10 s timeout (that message says "within")
         assert r.returncode == 1 and "robot 2 of run rejoin1 is not running" in r.stderr, r.stderr
-        assert time.monotonic() - t0 < 8  # told at once, not after the 10 s timeout
+        assert "within" not in r.stderr, r.stderr
         procs.start("robot2b", "robot", "--id", "2", "--run", run, "--connect", ep)
         got, st = False, {}
         deadline = time.monotonic() + 30

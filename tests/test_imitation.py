@@ -119,6 +119,45 @@ def test_tracker_credits_every_new_team_cell_once() -> None:
     assert len(r) == sum(1 for _, i in tr.decisions if i != 0) and np.isfinite(r).all()
 
 
+def test_tracker_splits_a_cell_between_the_robots_that_saw_it_as_a_loop_does() -> None:
+    """The tracker's credit per robot and tick against a plain loop over (robot, cell) rows:
+    each cell new to the team map is shared 1/m between the m robots that saw it that tick."""
+    from collections import defaultdict
+
+    grid = make_map("random", size=30, seed=4)
+    cfg = EpisodeConfig(n_robots=3, max_ticks=80)
+    tr = RewardTracker(3, cfg.sensor.area)
+    slow: dict[int, list[float]] = {}
+    prev: list[np.ndarray | None] = [None]
+    shared = [0]
+
+    def on_decision(st, d) -> None:
+        if prev[0] is None:
+            prev[0] = st.team.copy()
+        tr.on_decision(st, d)
+
+    def on_tick(st) -> None:
+        before = prev[0] if prev[0] is not None else np.zeros_like(st.team)
+        seers: dict[tuple[int, int], set[int]] = defaultdict(set)
+        for r, i, j, _code in st.new_cells.tolist():  # (robot, row, col, code)
+            if before[i, j] == 0 and st.team[i, j] != 0:
+                seers[(i, j)].add(r)
+        gain = [0.0] * 3
+        for robots in seers.values():
+            shared[0] += len(robots) > 1
+            for r in robots:
+                gain[r] += 1.0 / len(robots)
+        slow[st.tick] = gain
+        prev[0] = st.team.copy()
+        tr.on_tick(st)
+
+    run_episode(grid, cfg, Expert(), seed=0, on_tick=on_tick, on_decision=on_decision)
+    _, new = tr.arrays()
+    assert shared[0] > 0, "no cell was seen by two robots at once: the split is not exercised"
+    for t, gain in slow.items():
+        np.testing.assert_allclose(new[t], gain, rtol=1e-12, atol=1e-12, err_msg=f"tick {t}")
+
+
 # --- rollouts and data ------------------------------------------------------------------
 
 

@@ -68,6 +68,22 @@ def test_los_nearest_and_scan_agree(seed: int) -> None:
     assert len(res[0][2]) > 0
 
 
+@pytest.mark.parametrize("which", ["c", "numba"])
+@pytest.mark.parametrize("seed", range(4))
+def test_nearest_cells_is_numpys_argmin_ties_and_all(which: str, seed: int) -> None:
+    """Against the plain squared-distance argmin (the first on ties): points on a half-cell
+    lattice among repeated cells, so many are equally near two or more cells."""
+    backend_missing(which)
+    rng = np.random.default_rng(seed)
+    cells = rng.integers(0, 6, size=(25, 2)).astype(np.float64)  # repeats: exact ties
+    pts = rng.integers(0, 13, size=(40, 2)) / 2.0  # midpoints: ties between neighbours
+    want = np.argmin(((cells[None] - pts[:, None]) ** 2).sum(-1), axis=1)
+    d2 = ((cells[None] - pts[:, None]) ** 2).sum(-1)
+    assert ((d2 == d2.min(1, keepdims=True)).sum(1) > 1).any(), "no tie: the test would not test them"
+    np.testing.assert_array_equal(kernels.nearest_cells(cells, pts, which=which), want)
+    assert (kernels.nearest_cells(np.zeros((0, 2)), pts[:3], which=which) == -1).all()
+
+
 def test_backend_choice(monkeypatch) -> None:
     kernels.backend.cache_clear()
     try:

@@ -109,7 +109,9 @@ def test_search_prefers_the_linked_exploring_goal(depth, rollout, iters, visits)
     st, world, rngs, ctx = corridor()
     cfg = MCTSConfig(expand_max_depth=depth, rollout_limit=rollout, mcts_iteration_num=iters)
     res = search(st, world, rngs, ctx, Uniform(), cfg)
-    assert res.visits.tolist() == visits  # measured with this seed
+    # a regression snapshot (this search's visit counts, as recorded with this seed); the
+    # properties below are what the search must do whatever the counts
+    assert res.visits.tolist() == visits
     assert res.best == 1 and int(np.argmax(res.visits)) == 1
     assert res.q[1] > res.q[0] > res.q[2]
     assert res.q[2] < -0.5  # the split costs -0.5 on top of the action's -0.1

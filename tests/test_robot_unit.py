@@ -10,6 +10,7 @@ import pytest
 from swarm.messages import Datagram, encode
 from swarm.protocol import ObsBatch, RadioPlan, RadioState, TickObs, codes_bytes
 from swarm.robot_node import RobotNode, RobotOptions
+from swarm.transport import loopback_endpoint
 from worldsim.memory import RobotMemory, pack_belief
 
 pytestmark = pytest.mark.timeout(60)
@@ -18,7 +19,7 @@ N, ME, SHAPE = 5, 1, (40, 30)
 
 
 def _node() -> RobotNode:
-    node = RobotNode(RobotOptions(robot=ME, run="u", connect=("tcp/127.0.0.1:1",)))
+    node = RobotNode(RobotOptions(robot=ME, run="u", connect=(loopback_endpoint(),)))
     node.n = N
     node.mem = RobotMemory(ME, N, 0, SHAPE, np.zeros((N, 2), np.int32))
     node.prev_peers = frozenset()
@@ -233,7 +234,7 @@ def test_status_names_the_spec_each_robot_runs():
                      starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
     got = {}
     for rid in range(3):
-        node = RobotNode(RobotOptions(robot=rid, run="r", connect=("tcp/127.0.0.1:9",)))
+        node = RobotNode(RobotOptions(robot=rid, run="r", connect=(loopback_endpoint(),)))
         node._setup(info)
         st = node.status()
         got[rid] = (st.policy_kind, st.policy_path)
@@ -253,7 +254,7 @@ def test_status_says_where_the_robot_is_and_where_it_goes():
 
     info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
                      starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
-    node, pub = RobotNode(RobotOptions(robot=2, run="r", connect=("tcp/127.0.0.1:9",))), _Pub()
+    node, pub = RobotNode(RobotOptions(robot=2, run="r", connect=(loopback_endpoint(),))), _Pub()
     node._setup(info)
     st = node.status()
     assert (st.row, st.col, st.goal_row, st.goal_col, st.path_left) == (-1, -1, -1, -1, -1)

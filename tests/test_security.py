@@ -13,7 +13,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
 import stat
 import subprocess
 import sys
@@ -141,7 +140,7 @@ def test_credential_files_are_private_and_complete(tmp_path: Path) -> None:
     for u, pw in zip(names, passwords, strict=True):
         assert load_credentials(creds.file(u)) == (u, pw)
         assert json.loads(creds.file(u).read_text()) == {"user": u, "password": pw}
-    assert pw not in repr(creds)
+        assert pw not in repr(creds), u
     assert load_acl(creds.acl) == acl_rules(RUN, 3)
     with pytest.raises(InputError, match="already exists"):
         make_credentials(run_dir, 3)  # never overwritten
@@ -479,18 +478,12 @@ def test_launch_with_auth_completes(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "swarm", "launch", "--robots", "3", "--map", "random", "--size", "40",
            "--max-ticks", "300", "--decider", "greedy-conn", "--no-progress", "--no-record",
            "--out", str(out), "--run", "auth1"]
+    from runtime_helpers import owned
+
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)
-    try:
+    with owned(proc):  # the launcher and, if it is still running, its children: by PID
         text, _ = proc.communicate(timeout=100)
-    finally:
-        if proc.poll() is None:  # by PID: SIGTERM makes the launcher end its children first
-            os.kill(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=10)
     assert proc.returncode == 0, text.decode()[-3000:]
     run_dir = out / "auth1"
     secrets = run_dir / "secrets"
