@@ -220,6 +220,11 @@ class RobotNode:
     def _observe(self, msg: TickObs, cells, codes, alive, pub_tx) -> None:
         mem = self.mem
         self.tick = msg.tick
+        if not np.array_equal(mem.alive, alive):
+            for j in np.flatnonzero(mem.alive & ~alive):  # the world's word: its process is gone
+                log.info("robot %d: robot %d lost at tick %d (%.6f)", self.id, j, msg.tick, time.time())
+            for j in np.flatnonzero(~mem.alive & alive):
+                log.info("robot %d: robot %d back at tick %d", self.id, j, msg.tick)
         mem.alive = alive
         mem.observe(msg.tick, msg.pose, msg.path_idx, cells, codes)
         if self.opts.recorder is not None:

@@ -1,0 +1,42 @@
+"""bench_liveliness: how soon a dead or hung robot is noticed, by the world and its peers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "bench" / "bench_liveliness.py"
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["--how", "never"], "unknown --how 'never'; use killed and/or hung"),
+    (["--modes", "fast"], "unknown mode 'fast'; use lockstep and/or realtime"),
+    (["--robots", "1"], "--trials must be >= 1 and --robots >= 2"),
+])
+def test_bad_arguments_exit_2_with_one_line(tmp_path, args, says) -> None:
+    r = subprocess.run([sys.executable, str(BENCH), *args, "--out", str(tmp_path)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [f"bench_liveliness: {says}"], r.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_one_trial_measures_the_world_and_every_peer(tmp_path) -> None:
+    """A real trial: a killed robot, lockstep and realtime; every surviving robot's notice
+    time is read from its own log, and the report says which target it met."""
+    r = subprocess.run([sys.executable, str(BENCH), "--trials", "1", "--robots", "3", "--how", "killed",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=170)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads((tmp_path / "bench_liveliness.json").read_text())["trials"]
+    assert [(x["mode"], x["how"]) for x in rows] == [("lockstep", "killed"), ("realtime", "killed")]
+    for x in rows:
+        assert sorted(x["peers_s"]) == ["0", "1"]  # JSON keys: the two survivors of 3
+        assert 0 <= x["world_s"] <= min(x["peers_s"].values()), x  # the world tells the peers
+    md = (tmp_path / "bench_liveliness.md").read_text()
+    assert "| lockstep | killed |" in md and "| realtime | killed |" in md
