@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         if not _stdout_gone():
             raise
-        return 141  # as a shell reports a command ended by SIGPIPE (`swarm maps | head -2`)
+        return 141  # as a shell reports a command ended by SIGPIPE (`swarm maps | true`)
     except Exception as exc:
         if not _interrupt_inside(exc):
             raise

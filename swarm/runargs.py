@@ -104,6 +104,11 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         pol.update(overrides)
         cfg = replace(cfg, robot_policies=pol)
     check_robot_ids(cfg)
+    if cfg.episode.n_robots == 1 and cfg.decider:
+        # a team of one has no follower to run it, but a bad decider is bad input all the same
+        from swarm.deciders import resolve_decider
+
+        resolve_decider(cfg.decider)
     return cfg
 
 

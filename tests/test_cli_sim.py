@@ -261,3 +261,16 @@ def test_reconnect_comes_from_the_flag_over_the_config(tmp_path):
     assert r.returncode == 2 and "reconnect must be 'straight' or 'walk', got 'teleport'" in r.stderr
     assert "Traceback" not in r.stderr
 
+
+
+@pytest.mark.parametrize("command", ["sim", "world", "launch"])
+@pytest.mark.parametrize(("decider", "says"), [("nosuch", "unknown decider 'nosuch'"),
+                                               ("/nonexistent.onnx", "policy '/nonexistent.onnx' not found")])
+def test_a_bad_decider_is_refused_for_a_team_of_one_too(tmp_path, command, decider, says):
+    """A team of one robot has no follower to run the decider; it is still checked (it was
+    taken, and the run went on, exit 0)."""
+    extra = ["--no-record", "--out", str(tmp_path / "runs")] if command == "launch" else []
+    r = swarm(command, "--robots", "1", "--map", "random", "--size", "30", "--decider", decider, *extra)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and says in lines[0], r.stderr
+    assert not (tmp_path / "runs").exists()

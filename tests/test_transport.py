@@ -506,7 +506,9 @@ def test_swarm_router_cli_runs_until_signalled(sig: signal.Signals) -> None:
             session.close()
         os.kill(proc.pid, sig)
         out, err = proc.communicate(timeout=10)
-        assert proc.returncode == 0, err
+        # SIGTERM (a service manager's stop) is a clean end; Ctrl-C is 130, as for every command
+        want = (0, "swarm router: stopped") if sig == signal.SIGTERM else (130, "swarm router: interrupted")
+        assert (proc.returncode, err.strip().splitlines()[-1]) == want, err
         assert f"listening on {ep}" in out
 
 

@@ -77,8 +77,10 @@ def run(args: argparse.Namespace) -> int:
 
         check_dictionary(args.auth_dictionary)
     stop = threading.Event()
+    got: list[int] = []
 
     def _on_signal(signum: int, frame: FrameType | None) -> None:
+        got.append(signum)
         stop.set()
 
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -94,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"listening on {endpoint}", flush=True)
             while not stop.wait(0.2):
                 pass
+        # SIGTERM is how a service manager stops it: a clean end. Ctrl-C, as every command's
+        if got and got[0] == signal.SIGINT:
+            sys.stderr.write("swarm router: interrupted\n")
+            return 130
         sys.stderr.write("swarm router: stopped\n")
         return 0
     finally:
