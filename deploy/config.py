@@ -143,7 +143,11 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
             raise InputError(f"{where}.decider must be a string (a baseline name or a policy file)")
         kw["decider"] = _near(data["decider"], base)
     if "episode" in data:
-        kw["episode"] = config_from_dict(EpisodeConfig, data["episode"], f"{where}.episode")
+        kw["episode"] = ep = config_from_dict(EpisodeConfig, data["episode"], f"{where}.episode")
+        try:  # a bad value here is the file's to fix (its message may name the flag for it)
+            ep.validate()
+        except InputError as exc:
+            raise InputError(f"{where}.episode: {str(exc).split('; pass e.g.')[0]}") from None
     if "robots" in data:
         robots = data["robots"]
         if not isinstance(robots, dict):

@@ -441,7 +441,8 @@ class RobotNode:
     async def run(self) -> int:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
         def slow() -> None:  # a robot may start before its router (another host, a later world)
-            log.warning("robot %d: no router answers at %s yet; waiting up to %g s (--join-timeout)",
+            log.warning("robot %d: no router at %s has taken this robot's session yet (none listens there, or it "
+                        "refuses this login); waiting up to %g s (--join-timeout)",
                         self.id, ", ".join(self.opts.connect), self.opts.join_timeout)
 
         async with open_session_async(cfg, on_slow=slow) as session:

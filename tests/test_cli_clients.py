@@ -261,7 +261,7 @@ def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None
         data = json.loads(out)
         assert data["team"] == 3 and data["missing"] == [1]
         assert [r["robot"] for r in data["robots"]] == [0, 2]
-        monkeypatch.setenv("COLUMNS", "200")
+        monkeypatch.delenv("COLUMNS", raising=False)  # piped, as here: one line per row, not wrapped at 80
         rc, out, err = main(capsys, "status", *target(f))
         assert rc == 0, err
     finally:
@@ -269,6 +269,8 @@ def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None
     assert f"run {RUN}: 2 of 3 robot(s) answered" in out
     row = next(ln for ln in out.splitlines() if "no answer" in ln)
     assert [c.strip() for c in row.split("│")[1:3]] == ["1", "no answer (dead, hung, or not joined yet)"]
+    ids = [c.split("│")[1].strip() for c in out.splitlines() if c.startswith("│")]
+    assert ids == ["0", "1", "2"], out  # in id order, the one that did not answer among them
 
 
 def test_status_lists_a_hung_robot_as_not_answering(fake: FakeRun, capsys) -> None:

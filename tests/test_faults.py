@@ -145,7 +145,8 @@ def test_a_robot_still_looking_for_its_router_stops_at_once_on_a_signal(tmp_path
         while "opening a zenoh client session" not in procs.log("robot") and time.monotonic() < deadline:
             time.sleep(0.05)
         assert "opening a zenoh client session" in procs.log("robot"), procs.log("robot")
-        note = f"robot 1: no router answers at {ep} yet; waiting up to 30 s (--join-timeout)"
+        note = (f"robot 1: no router at {ep} has taken this robot's session yet (none listens there, or it refuses "
+                "this login); waiting up to 30 s (--join-timeout)")
         while note not in procs.log("robot") and time.monotonic() < deadline:  # said after 2 s
             time.sleep(0.05)
         assert note in procs.log("robot"), procs.log("robot")

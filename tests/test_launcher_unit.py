@@ -396,7 +396,7 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["--robots", "0"], "--robots must be >= 1"),
+        (["--robots", "0"], "robot count must be in [1, 64], got 0"),
         (["--robots", "3", "--policy", "2=missing.onnx"], "missing.onnx"),
         (["--robots", "3", "--policy", "7=a.onnx"], "robot 7"),
         (["--robots", "3", "--decider", "bogus"], "bogus"),
@@ -671,7 +671,7 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
     ("table", "needle"),
     [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be a finite number > 0"), ("loss = 1.0", "runtime.loss"),
      ("latency_ticks = -1", "runtime.latency_ticks"), ('rate = "x"', "runtime.rate must be float"),
-     ("foo = 1", "unknown key config 'c.toml'.runtime.foo")],
+     ("foo = 1", "unknown key 'foo' in config 'c.toml'.runtime")],
     ids=["mode", "rate", "loss", "latency", "type", "unknown"],
 )
 def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, table: str, needle: str) -> None:
@@ -681,6 +681,21 @@ def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypa
     Path("c.toml").write_text(f"[runtime]\n{table}\n")
     with pytest.raises(InputError, match=re.escape(needle)):
         run_config_from_dict(load_toml("c.toml"), "config 'c.toml'")
+
+
+@pytest.mark.parametrize(("table", "says"), [
+    ('[episode]\npacing = "x"', "config 'c.toml'.episode: pacing must be 'off', 'leader' or 'all', got 'x'"),
+    ("[episode.sensor]\nrange = -1", "config 'c.toml'.episode: sensor range must be in (0, 500.0] cells, got -1.0"),
+    ("[episode.comm]\nrho = 0", "config 'c.toml'.episode: comm range rho must be finite and > 0, got 0.0"),
+], ids=["pacing", "sensor", "rho"])
+def test_a_bad_episode_value_in_a_config_names_the_file_not_a_flag(tmp_path: Path, monkeypatch, table, says) -> None:
+    from deploy.config import load_toml, run_config_from_dict
+
+    monkeypatch.chdir(tmp_path)
+    Path("c.toml").write_text(table + "\n")
+    with pytest.raises(InputError) as exc:
+        run_config_from_dict(load_toml("c.toml"), "config 'c.toml'")
+    assert str(exc.value) == says
 
 
 def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
@@ -803,3 +818,9 @@ def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
     assert (got.map, got.seed, got.decider) == (cfg.map, cfg.seed, cfg.decider)
     assert (got.runtime.loss, got.runtime.latency_ticks, got.runtime.bitrate, got.runtime.ready_timeout) == \
         (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate, cfg.runtime.ready_timeout)
+
+
+def test_the_exits_line_shows_a_signal_as_a_shell_does() -> None:
+    from swarm.commands.launch import _exit_text
+
+    assert [_exit_text(c) for c in (0, 1, 130, -9, -15)] == ["0", "1", "130", "137 (SIGKILL)", "143 (SIGTERM)"]

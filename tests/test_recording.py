@@ -794,3 +794,29 @@ def test_the_tapes_do_not_load_rerun():
             "wt.close(); print(wt.ticks_logged, 'rerun' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert r.stdout.strip() == "1 False"
+
+
+def test_a_second_ctrl_c_during_the_merge_says_how_to_merge_later(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while the launcher merges the parts: it says the recording was not merged and
+    how to merge it (the parts stay), and the interrupt goes on up (exit 130)."""
+    import types
+
+    import deploy.recording as recording
+    from swarm.commands import launch
+
+    parts = tmp_path / "runs" / "r1" / "parts"
+    parts.mkdir(parents=True)
+    (parts / "world.tape").write_bytes(b"x")
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(recording, "merge_parts", interrupted)
+    plan = types.SimpleNamespace(parts_dir=str(parts))
+    with pytest.raises(KeyboardInterrupt):
+        launch._merge(plan, tmp_path / "runs" / "r1" / "r1.rrd")
+    out, err = capsys.readouterr()
+    assert "replaying and merging 1 part ..." in out
+    assert err.strip().splitlines() == [
+        f"swarm launch: recording not merged (interrupted); `swarm view {parts.parent}` merges its parts"]
+    assert (parts / "world.tape").exists()

@@ -369,6 +369,9 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         assert procs.procs["robot1"].pid == pid_before and procs.procs["robot1"].poll() is None
         procs.kill("world", 2)  # SIGINT: partial metrics are written
         assert procs.wait("world", 20) == 130
+        log = procs.log("world")
+        assert f"swarm world: run {run}, 3 robots, realtime: listening on {ep}; waiting for the robots" in log, log
+        assert "swarm world: interrupted" in log and "Traceback" not in log, log
     d = read_json(out)
     assert d["partial"] is True and d["metrics"]["ticks"] > 0
     # the world's config names no policy: the metrics name what the robots decided with

@@ -188,7 +188,7 @@ def config_from_dict(cls: type, data: dict[str, Any], where: str = "config") -> 
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in known:
-            raise InputError(f"unknown key {where}.{key}; known keys: {', '.join(sorted(known))}")
+            raise InputError(f"unknown key {key!r} in {where}; known keys: {', '.join(sorted(known))}")
         default = getattr(cls(), key)
         if hasattr(default, "__dataclass_fields__"):
             kwargs[key] = config_from_dict(type(default), value, f"{where}.{key}")

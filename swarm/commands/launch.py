@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -80,8 +81,6 @@ def build_plan(args: argparse.Namespace):
     from deploy.launcher import LaunchPlan, plan_run_id, robot_policy_specs, validate_policy_specs
     from deploy.runs import RunDir, runs_root
 
-    if args.robots is not None and args.robots < 1:
-        raise InputError(f"--robots must be >= 1, got {args.robots}")
     cfg = runtime_from_args(args, run_config_from_args(args))
     load_grid(cfg, args.size)
     specs = robot_policy_specs(cfg)
@@ -242,7 +241,17 @@ def _print_summary(result, console) -> None:
     print(f"logs:    {result.run_dir}/")
     failed = {k: v for k, v in result.codes.items() if v != 0}
     if failed:
-        print("exits:   " + ", ".join(f"{k}={v}" for k, v in result.codes.items()))
+        print("exits:   " + ", ".join(f"{k}={_exit_text(v)}" for k, v in result.codes.items()))
+
+
+def _exit_text(code: int) -> str:
+    """A process's exit code as a shell shows it: 137 (SIGKILL) for one a signal ended."""
+    if code >= 0:
+        return str(code)
+    try:
+        return f"{128 - code} ({signal.Signals(-code).name})"
+    except ValueError:
+        return str(128 - code)
 
 
 def _start_viewer(native: bool):
@@ -274,13 +283,11 @@ def _end_with_us() -> None:
     """In the viewer's child before exec (no threads run yet in the launcher): SIGTERM when
     the launcher dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``)."""
     import ctypes
-    import signal
 
     ctypes.CDLL(None).prctl(1, int(signal.SIGTERM))
 
 
 def _stop(proc) -> None:
-    import signal
     import subprocess
 
     if proc.poll() is None:
@@ -295,7 +302,6 @@ def _stop(proc) -> None:
 def _serve_until_stopped(viewer, web_url: str) -> None:
     """Say where the web viewer is, then wait on it until it exits, Ctrl-C or SIGTERM; then
     end it. The handler is in place before the line that invites the signal is printed."""
-    import signal
 
     def stop(signum, frame):
         raise KeyboardInterrupt
@@ -317,12 +323,17 @@ def _merge(plan, out: Path) -> None:
     parts = Path(plan.parts_dir) if plan.parts_dir else None
     n_parts = len([*parts.glob("*.tape"), *parts.glob("*.rrd")]) if parts is not None and parts.is_dir() else 0
     if n_parts:  # replaying the tapes takes seconds: say what the wait is for
-        print(f"recording: replaying and merging {n_parts} parts ...", flush=True)
+        print(f"recording: replaying and merging {n_parts} part{'s' if n_parts != 1 else ''} ...", flush=True)
     try:
         out, n = merge_parts(plan.parts_dir, out, warn=lambda text: print(f"swarm launch: {text}", file=sys.stderr))
         print(f"recording: {out} ({n} parts merged, verified)", flush=True)
     except RuntimeError as exc:
         print(f"swarm launch: recording not saved: {str(exc).splitlines()[0]}", file=sys.stderr)
+    except KeyboardInterrupt:  # a second Ctrl-C: the parts stay, and `swarm view` merges them
+        run_dir = parts.parent if parts is not None else Path(".")
+        print(f"swarm launch: recording not merged (interrupted); `swarm view {run_dir}` merges its parts",
+              file=sys.stderr)
+        raise
 
 
 def run(args: argparse.Namespace) -> int:
@@ -364,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
             if viewer is not None:
                 _stop(viewer)
             return 1
-        print(f"run {plan.run}: world on {launcher.connect}, {plan.n_robots} robots "
+        print(f"run {plan.run}: world on {launcher.connect}, {plan.n_robots} robot{'s' if plan.n_robots != 1 else ''} "
               f"(logs in {launcher.run_dir.path}/)", flush=True)
         if not args.no_progress and launcher.stop_signal is None:
             try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 from collections.abc import Iterator
 from typing import Any
@@ -203,15 +204,18 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
     for head in MAIN_COUNTERS.values():
         t.add_column(head, justify="right")
     t.add_column("other counters", overflow="fold")
+    rows = []
     for st in statuses:
         policy = st.policy_kind + (f" {st.policy_path}" if st.policy_path else "")
         peers = " ".join(str(p) if h <= 1 else f"{p}({h})" for p, h in st.peers) or "-"
         others = "\n".join(f"{k}={v}" for k, v in sorted(st.counters.items()) if k not in MAIN_COUNTERS)
-        t.add_row(str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", _cell_text(st.row, st.col),
-                  _cell_text(st.goal_row, st.goal_col), str(st.path_left) if st.path_left >= 0 else "-", peers,
-                  *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-")
-    for rid, what in sorted([(r, NO_ANSWER) for r in missing] + [(r, BAD_REPLY) for r in bad]):
-        t.add_row(str(rid), what, *("-" for _ in range(5)), *("-" for _ in MAIN_COUNTERS), "-")
+        rows.append((st.robot, [str(st.robot), policy, str(st.tick) if st.tick >= 0 else "-", _cell_text(st.row, st.col),
+                                _cell_text(st.goal_row, st.goal_col), str(st.path_left) if st.path_left >= 0 else "-",
+                                peers, *(str(st.counters.get(n, 0)) for n in MAIN_COUNTERS), others or "-"]))
+    for rid, what in [(r, NO_ANSWER) for r in missing] + [(r, BAD_REPLY) for r in bad]:
+        rows.append((rid, [str(rid), what, *("-" for _ in range(5)), *("-" for _ in MAIN_COUNTERS), "-"]))
+    for _, cells in sorted(rows, key=lambda r: r[0]):  # in id order, those that did not answer among them
+        t.add_row(*cells)
     return t
 
 
@@ -245,5 +249,8 @@ def run(args: argparse.Namespace) -> int:
                           "robots": [status_dict(s) for s in statuses], "missing": missing, "bad_reply": bad},
                          indent=2))
     else:
-        Console().print(status_table(run_id, statuses, missing, bad))
+        # piped (no terminal, no COLUMNS): rich would wrap the table at 80 columns, a few
+        # characters per cell; as wide as it needs instead
+        wide = not sys.stdout.isatty() and "COLUMNS" not in os.environ
+        Console(width=250 if wide else None).print(status_table(run_id, statuses, missing, bad))
     return 0

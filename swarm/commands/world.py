@@ -139,10 +139,14 @@ def run(args: argparse.Namespace) -> int:
     opts = replace(opts, medium=medium, recorder=rec)
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
+    where = f"listening on {', '.join(opts.listen)}" if opts.listen else f"connecting to {', '.join(opts.connect)}"
+    sys.stderr.write(f"swarm world: run {args.run}, {n} robot{'s' if n != 1 else ''}, {rt.mode}: {where}; "
+                     "waiting for the robots (Ctrl-C stops)\n")
     try:
         metrics = asyncio.run(_run_cancellable(node.run()))
     except asyncio.CancelledError:
         partial, status = True, stopped_code()
+        sys.stderr.write("swarm world: interrupted\n")
         metrics = node.metrics() if node.st is not None else None
     except RunFailed as exc:
         sys.stderr.write(f"swarm world: failed: {exc}\n")
