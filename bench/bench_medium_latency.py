@@ -44,7 +44,7 @@ if str(REPO) not in sys.path:
 
 from swarm import messages as m  # noqa: E402
 from swarm.keys import Keys  # noqa: E402
-from swarm.medium import Medium, MediumConfig, bfs_hops  # noqa: E402
+from swarm.medium import Medium, MediumConfig  # noqa: E402
 from swarm.transport import (  # noqa: E402
     Router,
     client_config,
@@ -56,6 +56,7 @@ from swarm.transport import (  # noqa: E402
     subscribe_liveliness,
     wait_matching,
 )
+from worldsim.comm import hops  # noqa: E402
 
 RUN = "bench"
 KEYS = Keys(RUN)
@@ -133,7 +134,7 @@ def _sender(ep: str, n: int, interval_ms: float, key: str, pad: int, cc: str) ->
 
 async def _forward(session: zenoh.Session, proc_ns: list[int], cc: str) -> None:
     medium = Medium(MediumConfig(), np.random.default_rng(0))
-    hops = bfs_hops(np.array([[False, True], [True, False]]))
+    hops_matrix = hops(np.array([[False, True], [True, False]]))
     pubs = {
         r: declare_publisher(session, KEYS.rx(r), congestion=cc, express=EXPRESS)  # type: ignore[arg-type]
         for r in (0, 1)
@@ -149,7 +150,7 @@ async def _forward(session: zenoh.Session, proc_ns: list[int], cc: str) -> None:
                 if dg is None or KEYS.parse(raw.key) != ("tx", dg.src):
                     counters.inc("dropped_spoofed")
                     continue
-                medium.submit(tick, dg, hops)
+                medium.submit(tick, dg, hops_matrix)
                 for receiver, out in medium.due(tick):
                     batch = m.RxBatch(tick=tick, robot=receiver, datagrams=(out,))
                     pubs[receiver].put(m.encode(batch))

@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,30 +79,6 @@ class MediumConfig:
                 f"bitrate_bytes_per_tick={self.bitrate_bytes_per_tick!r}: "
                 "use an int >= 0 (0 = unlimited)"
             )
-
-
-def bfs_hops(adjacency: np.ndarray) -> np.ndarray:
-    """All-pairs hop counts of an undirected graph: ``(n, n)`` int, -1 = unreachable.
-
-    ``adjacency`` is an ``(n, n)`` bool array (the diagonal is ignored). Plain BFS per
-    source; fine for robot teams (n of tens).
-    """
-    adj = np.asarray(adjacency, dtype=bool)
-    if adj.ndim != 2 or adj.shape[0] != adj.shape[1]:
-        raise InputError(f"adjacency must be a square (n, n) array, got shape {adj.shape}")
-    n = adj.shape[0]
-    neighbours = [np.flatnonzero(adj[i] | adj[:, i]) for i in range(n)]
-    hops = np.full((n, n), -1, dtype=np.int64)
-    for s in range(n):
-        hops[s, s] = 0
-        frontier = deque([s])
-        while frontier:
-            u = frontier.popleft()
-            for v in neighbours[u]:
-                if hops[s, v] < 0:
-                    hops[s, v] = hops[s, u] + 1
-                    frontier.append(v)
-    return hops
 
 
 @dataclass(order=True)

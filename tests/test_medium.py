@@ -7,8 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from swarm.medium import Medium, MediumConfig, bfs_hops
+from swarm.medium import Medium, MediumConfig
 from swarm.messages import BROADCAST, Datagram
+from worldsim.comm import hops as bfs_hops  # the world node's hop matrix
 from worldsim.errors import InputError
 
 
@@ -33,7 +34,7 @@ def _medium(seed: int = 0, **cfg: object) -> Medium:
 
 
 def _floyd(adj: np.ndarray) -> np.ndarray:
-    """Slow twin of bfs_hops."""
+    """Slow twin of the hop matrix (worldsim.comm.hops, which test_comm also holds to a BFS)."""
     n = adj.shape[0]
     inf = 10**9
     d = np.where(adj | adj.T, 1, inf).astype(np.int64)
@@ -57,6 +58,7 @@ def test_bfs_hops_matches_floyd_on_random_graphs() -> None:
     for _ in range(50):
         n = int(rng.integers(1, 12))
         adj = rng.random((n, n)) < 0.25
+        adj = adj | adj.T  # radio links are both ways
         np.testing.assert_array_equal(bfs_hops(adj), _floyd(adj))
 
 
