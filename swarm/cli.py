@@ -121,8 +121,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._module.run(args) or 0)
-    except InputError as exc:
-        sys.stderr.write(f"swarm {args.command}: error: {exc}\n")
+    except InputError as exc:  # named as argparse names it: "swarm leader goto: error: ..."
+        name = f"{args.command} {args.action}" if getattr(args, "action", None) else args.command
+        sys.stderr.write(f"swarm {name}: error: {exc}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"swarm {args.command}: interrupted\n")

@@ -330,7 +330,7 @@ def test_policy_set_sends_the_absolute_path_and_prints_the_ack(fake: FakeRun, ca
     expected = str((tmp_path / "new.onnx").resolve())
     assert fake.swaps == [(1, expected)]
     assert out.strip() == f"loaded {expected}"
-    assert err.strip() == (f"swarm policy: note: robot 1 now runs {expected} without the connectivity shield; "
+    assert err.strip() == (f"swarm policy set: note: robot 1 now runs {expected} without the connectivity shield; "
                            f"give shield:{expected} to keep it")
     rc, out, err = main(capsys, "policy", "set", "--robot", "1", "shield:new.onnx", *target(fake))
     assert rc == 0 and err == "" and fake.swaps[-1] == (1, f"shield:{expected}")
@@ -408,7 +408,7 @@ def test_leader_goto_asks_world_control_and_prints_the_answer(fake: FakeRun, cap
 def test_leader_goto_the_world_refuses_exits_1_with_its_reason(fake: FakeRun, capsys) -> None:
     rc, out, err = main(capsys, "leader", "goto", "7", "5", *target(fake))
     assert rc == 1 and not out
-    assert err.strip() == "swarm leader: the world refused the goto: cell x=7 y=5 is outside the map"
+    assert err.strip() == "swarm leader goto: the world refused the goto: cell x=7 y=5 is outside the map"
 
 
 @pytest.mark.parametrize("xy", [("-1", "3"), ("3", "-4"), ("a", "3"), ("1.5", "2"), ("3", str(2**31))],

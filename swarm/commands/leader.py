@@ -75,9 +75,9 @@ def run(args: argparse.Namespace) -> int:
         except MessageError as exc:
             raise ClientFailure(f"the world sent a malformed reply: {exc}") from None
     except ClientFailure as exc:
-        return fail(NAME, exc)
+        return fail(f"{NAME} {args.action}", exc)
     if not ack.ok:
-        sys.stderr.write(f"swarm leader: the world refused the goto: {ack.detail or 'no detail'}\n")
+        sys.stderr.write(f"swarm leader goto: the world refused the goto: {ack.detail or 'no detail'}\n")
         return 1
     print(f"leader of run {run_id}: {ack.detail}")
     return 0

@@ -103,14 +103,14 @@ def run(args: argparse.Namespace) -> int:
         except MessageError as exc:
             raise ClientFailure(f"robot {args.robot} sent a malformed reply: {exc}") from None
     except ClientFailure as exc:
-        return fail(NAME, exc)
+        return fail(f"{NAME} {args.action}", exc)
     if ack.ok:
         print(ack.detail or f"robot {args.robot}: policy loaded")
         from swarm.deciders import is_policy_path
 
         if is_policy_path(spec.strip()) and not spec.strip().startswith("shield:"):
-            sys.stderr.write(f"swarm policy: note: robot {args.robot} now runs {spec} without the connectivity shield; "
+            sys.stderr.write(f"swarm policy set: note: robot {args.robot} now runs {spec} without the connectivity shield; "
                              f"give shield:{spec} to keep it\n")
         return 0
-    sys.stderr.write(f"swarm policy: robot {args.robot} refused: {ack.detail or 'no detail'}\n")
+    sys.stderr.write(f"swarm policy set: robot {args.robot} refused: {ack.detail or 'no detail'}\n")
     return 1
