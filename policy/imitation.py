@@ -823,7 +823,7 @@ def _progress(enabled: bool):
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, emoji=False, markup=False)
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(),

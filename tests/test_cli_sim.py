@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -274,3 +275,14 @@ def test_a_bad_decider_is_refused_for_a_team_of_one_too(tmp_path, command, decid
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and says in lines[0], r.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_names_are_printed_as_they_are_not_as_emoji_or_markup(tmp_path):
+    """A policy file x.onnx is 'policy:x:shield' behind the shield: rich would print ':x:' as
+    an emoji (and '[...]' as markup); the tables print names literally."""
+    import shutil
+
+    shutil.copy(Path(__file__).resolve().parents[1] / "policy" / "checkpoints" / "imitation.onnx", tmp_path / "x.onnx")
+    r = swarm("sim", "--robots", "2", "--map", "random", "--size", "30", "--decider", f"shield:{tmp_path / 'x.onnx'}")
+    assert r.returncode == 0, r.stderr
+    assert "policy:x:shield" in r.stdout and "\u274c" not in r.stdout, r.stdout

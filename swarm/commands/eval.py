@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append(m)
     summary = summarise(rows)
     title = f"{decider.name} on {args.envs} ({len(rows)} episodes, {cfg.n_robots} robots)"
-    Console().print(table(rows, summary, title))
+    Console(emoji=False, markup=False).print(table(rows, summary, title))
     if args.json is not None:
         payload = {
             "policy": args.policy,

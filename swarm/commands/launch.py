@@ -343,7 +343,7 @@ def run(args: argparse.Namespace) -> int:
     from deploy.security import OPERATOR_USER
 
     _, plan = build_plan(args)  # InputError -> exit 2, nothing started
-    console = Console()
+    console = Console(emoji=False, markup=False)
     progress: Progress | None = None
     viewer, web_url = None, None
     if args.viewer or args.serve_web:

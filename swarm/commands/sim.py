@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: resolve_decider(cfg.decider_for(i)) for i in range(1, n)}
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
     m = res.metrics
-    console = Console()
+    console = Console(emoji=False, markup=False)
     console.print(metrics_card(m.summary()))
     forced = int(res.state.n_forced)
     stalls = int(res.state.n_stall_forced)

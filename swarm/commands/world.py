@@ -185,5 +185,5 @@ def run(args: argparse.Namespace) -> int:
             import numpy as np
 
             np.savez_compressed(args.trajectory, **node.traj.as_arrays())
-        Console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
+        Console(emoji=False, markup=False).print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status
