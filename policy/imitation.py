@@ -863,7 +863,9 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
             and type(state.get("converged", False)) is bool
         )
     except (OSError, ValueError):
-        ok = False
+        ok, state = False, None
+    if not ok and (cmd := _other_trainer(state, counter)):
+        raise InputError(f"'{out}' holds a `{cmd}` run; resume it with `{cmd} --resume`, or pass another --out")
     if not ok:
         raise InputError(
             f"training state '{state_path}' is unreadable or damaged; start a new run in another --out"
@@ -876,6 +878,34 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
             "pass the same options as the first run, or another --out"
         )
     return state
+
+
+RUN_FILES = ("policy.pt", "best.pt", "dataset.npz", "train_log.csv")
+"""What a training run writes in its --out besides ``state.json`` (both trainers)."""
+
+
+def check_out(out: Path, resume: bool) -> None:
+    """Refuse an ``--out`` whose files a run would overwrite: a run there (unless resumed),
+    or files of those names that no run there wrote (a copy kept by hand, say)."""
+    if (out / "state.json").is_file():
+        if not resume:
+            raise InputError(f"'{out}' already holds a training run; pass --resume to continue it or another --out")
+        return
+    found = [n for n in RUN_FILES if (out / n).exists()]
+    if found:
+        raise InputError(f"'{out}' holds {', '.join(found)} but no training run (no state.json), and a run there "
+                         "would overwrite them; pass an empty or new --out")
+
+
+def _other_trainer(state: Any, counter: str) -> str:
+    """The command of the trainer that wrote ``state`` when it is not the one counting
+    ``counter`` ("round": imitation, "iteration": MCTS); '' if neither."""
+    if type(state) is not dict or type(state.get("config")) is not dict:
+        return ""
+    other = {"round": "iteration", "iteration": "round"}[counter]
+    if type(state.get(other)) is int and type(state.get(counter)) is not int:
+        return "swarm train mcts" if other == "iteration" else "swarm train imitate"
+    return ""
 
 
 def _load_state(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
@@ -894,13 +924,10 @@ def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) 
     out = Path(cfg.out)
     spec = feature_spec(cfg.future_poses)
     net_cfg = cfg.net_config()
+    check_out(out, cfg.resume)
     state = _load_state(out, cfg) if cfg.resume else None
     if cfg.resume and state is None:
         say(f"--resume: '{out}' holds no training run yet, so a new one starts there")
-    if not cfg.resume and (out / "state.json").is_file():
-        raise InputError(
-            f"'{out}' already holds a training run; pass --resume to continue it or another --out"
-        )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

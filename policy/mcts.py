@@ -109,6 +109,7 @@ from policy.imitation import (
     _progress,
     _write_json,
     check_maps_and_eval_team,
+    check_out,
     evaluate_decider,
     evaluate_samples,
     fit,
@@ -969,15 +970,10 @@ def _meta(
     }
 
 
-def _load_state(out: Path, cfg: MCTSConfig) -> dict[str, Any]:
+def _load_state(out: Path, cfg: MCTSConfig) -> dict[str, Any] | None:
     from policy.imitation import read_training_state
 
-    state = read_training_state(out, cfg.as_dict(), "iteration", RESUME_FREE)
-    if state is None:
-        raise InputError(
-            f"nothing to resume in '{out}' (no state.json); drop --resume to start a run"
-        )
-    return state
+    return read_training_state(out, cfg.as_dict(), "iteration", RESUME_FREE)
 
 
 def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCTSResult:
@@ -989,10 +985,7 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
     cfg.validate()
     say = log or (lambda _msg: None)
     out = Path(cfg.out)
-    if not cfg.resume and (out / "state.json").is_file():
-        raise InputError(
-            f"'{out}' already holds a training run; pass --resume to continue it or another --out"
-        )
+    check_out(out, cfg.resume)
     state = _load_state(out, cfg) if cfg.resume else None
     if cfg.resume and state is None:
         say(f"--resume: '{out}' holds no training run yet, so a new one starts there")

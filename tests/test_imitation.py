@@ -243,6 +243,34 @@ TINY = ["--robots", "3", "--size", "30", "--episodes", "2", "--epochs", "2", "--
         "--eval-episodes", "1", "--eval-robots", "3", "--max-ticks", "80", "--seed", "3"]
 
 
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_folder_with_files_no_run_wrote_is_refused_and_kept(tmp_path: Path, capsys, resume: bool) -> None:
+    """best.pt or train_log.csv kept in a folder by hand: a run there would overwrite them."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "best.pt").write_bytes(b"my own checkpoint")
+    (out / "train_log.csv").write_text("keep\n")
+    (out / "notes.txt").write_text("keep too\n")
+    rc = cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(out), *(["--resume"] if resume else [])])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err == [f"swarm train: error: '{out}' holds best.pt, train_log.csv but no training run (no "
+                               "state.json), and a run there would overwrite them; pass an empty or new --out"]
+    assert (out / "best.pt").read_bytes() == b"my own checkpoint" and (out / "train_log.csv").read_text() == "keep\n"
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "notes.txt", "train_log.csv"]
+
+
+def test_resuming_the_other_trainers_run_names_that_trainer(tmp_path: Path) -> None:
+    from policy.imitation import read_training_state
+    from worldsim.errors import InputError
+
+    (tmp_path / "state.json").write_text(json.dumps({"config": {}, "iteration": 2, "history": []}))
+    with pytest.raises(InputError, match=r"holds a `swarm train mcts` run; resume it with `swarm train mcts --resume`"):
+        read_training_state(tmp_path, {}, "round", frozenset())
+    (tmp_path / "state.json").write_text(json.dumps({"config": {}, "round": 2, "history": []}))
+    with pytest.raises(InputError, match=r"holds a `swarm train imitate` run; resume it with"):
+        read_training_state(tmp_path, {}, "iteration", frozenset())
+
+
 def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 0
