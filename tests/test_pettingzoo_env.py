@@ -8,10 +8,10 @@ from worldsim.maps import make_map
 from worldsim.pettingzoo_env import ExplorationParallelEnv
 
 
-def _env(n=3, max_ticks=400):
+def _env(n=3, max_ticks=400, **kw):
     grid = make_map("random", seed=1, size=40)
     cfg = EpisodeConfig(n_robots=n, max_ticks=max_ticks, goals=GoalConfig(k_max=16, n_regular=6))
-    return ExplorationParallelEnv(grid, cfg, seed=0)
+    return ExplorationParallelEnv(grid, cfg, seed=0, **kw)
 
 
 def test_parallel_api_test_passes():
@@ -36,7 +36,7 @@ def test_episode_runs_to_the_end_with_masked_actions():
         steps += 1
         assert steps < 2000
     assert steps > 5 and due_seen >= steps
-    assert env.state.done
+    assert env.world_state.done
     assert all(term.values()) or all(trunc.values()), "the last step ends every agent"
     assert np.isfinite(total)
 
@@ -49,9 +49,38 @@ def test_same_seed_same_rollout():
         while env.agents:
             acts = {a: int(np.argmax(obs[a]["action_mask"])) for a in env.agents}
             obs, rew, *_ = env.step(acts)
-            out.append((env.state.tick, tuple(sorted(rew.items()))))
+            out.append((env.world_state.tick, tuple(sorted(rew.items()))))
         return out
 
     a, b = roll(), roll()
     assert len(a) > 5
     assert a == b
+
+
+def test_state_is_the_team_map_and_render_mode_is_set():
+    env = _env()
+    env.reset(seed=1)
+    st = env.state()
+    assert env.render_mode is None
+    assert st.shape == env.state_space.shape and env.state_space.contains(st)
+    assert (st == env.world_state.team).all() and st is not env.world_state.team
+    assert (st > 0).any()  # the first scan
+
+
+def test_invalid_actions_raise_when_asked_and_unknown_agents_always():
+    import pytest
+
+    env = _env(invalid_action="raise")
+    obs, _ = env.reset(seed=2)
+    due = [a for a in env.agents if obs[a]["due"][0]]
+    assert due
+    masked = [int(k) for k in np.nonzero(obs[due[0]]["action_mask"] == 0)[0]]
+    assert masked, "the test needs a masked action"
+    with pytest.raises(ValueError, match="is not one of its"):
+        env.step({due[0]: masked[0]})
+    with pytest.raises(ValueError, match="is not one of its"):
+        env.step({})  # a due agent without an action
+    with pytest.raises(ValueError, match="not agents of this env"):
+        _env().step({"robot_7": 0})
+    with pytest.raises(ValueError, match="invalid_action"):
+        _env(invalid_action="ignore")

@@ -11,6 +11,12 @@ Observation per agent (``Dict``):
     (H+W), is frontier, predicted new cells at the goal / sensor area, predicted graph
     connected on the way, connected to the leader on arrival, reconnect distance / rho.
   * ``action_mask`` (K_max,) int8, ``due`` (1,) int8.
+An action outside a due agent's mask (or none given) takes its first candidate, as
+PettingZoo's API test, which samples the whole action space, needs; ``invalid_action="raise"``
+makes it a ``ValueError`` instead, to catch an agent that ignores the mask. An action for
+an agent that is not one of ``possible_agents`` is always a ``ValueError``.
+``state()`` is the team's map (``state_space``: (H, W) uint8, 0 unknown, 1 free, 2 wall);
+the engine's whole state is ``world_state``.
 Reward per decision (the paper's): -0.1 per action, -0.5 if the action's predicted graph
 disconnects the team, + newly explored cells (until the robot's next decision) / (0.5 *
 sensor area), credited at the robot's next decision or at the end.
@@ -35,7 +41,11 @@ N_FEATURES = 8
 class ExplorationParallelEnv(ParallelEnv):
     metadata: ClassVar[dict] = {"name": "swarm_exploration_v0", "render_modes": []}
 
-    def __init__(self, grid, cfg: EpisodeConfig | None = None, seed: int = 0):
+    def __init__(self, grid, cfg: EpisodeConfig | None = None, seed: int = 0, invalid_action: str = "first"):
+        if invalid_action not in ("first", "raise"):
+            raise ValueError(f"invalid_action must be 'first' or 'raise', got {invalid_action!r}")
+        self.invalid_action = invalid_action
+        self.render_mode = None
         self.grid = grid
         self.cfg = cfg or EpisodeConfig()
         self.cfg.validate()
@@ -60,6 +70,14 @@ class ExplorationParallelEnv(ParallelEnv):
             )
         return self._obs_spaces[agent]
 
+    @property
+    def state_space(self) -> spaces.Space:
+        return spaces.Box(0, 2, self.world.occupied.shape, np.uint8)
+
+    def state(self) -> np.ndarray:
+        """The global state: a copy of the team's map (what the robots know together)."""
+        return self.world_state.team.copy()
+
     def action_space(self, agent: str) -> spaces.Space:
         if agent not in self._act_spaces:
             self._act_spaces[agent] = spaces.Discrete(self._k)
@@ -72,7 +90,7 @@ class ExplorationParallelEnv(ParallelEnv):
             self._seed = seed
         self.agents = list(self.possible_agents)
         self._rngs = robot_rngs(self._seed, self.cfg.n_robots)
-        self.state = engine.reset(self.world, self.grid.start_cells(self.cfg.n_robots))
+        self.world_state = engine.reset(self.world, self.grid.start_cells(self.cfg.n_robots))
         self._ctx: dict[int, DecisionContext] = {}
         self._pending: dict[int, float] = {}  # reward owed to each follower
         self._team_at_decision: dict[int, int] = {}
@@ -80,28 +98,33 @@ class ExplorationParallelEnv(ParallelEnv):
         return self._observations(), {a: {} for a in self.agents}
 
     def step(self, actions: dict):
+        if unknown := sorted(set(actions) - set(self.possible_agents)):
+            raise ValueError(f"actions for {unknown}, which are not agents of this env: {self.possible_agents}")
         rewards = {a: 0.0 for a in self.agents}
         # credit the exploration since each due robot's previous decision
         for i, ctx in list(self._ctx.items()):
             a = f"robot_{i}"
-            act = actions.get(a, 0)
-            k = int(act) if act is not None else 0
+            act = actions.get(a)
+            k = int(act) if act is not None else -1
             if not 0 <= k < len(ctx.cands):
+                if self.invalid_action == "raise":
+                    raise ValueError(f"{a} is due and its action {act!r} is not one of its {len(ctx.cands)} "
+                                     "unmasked candidates (see its action_mask)")
                 k = 0  # a masked action falls back to the first candidate
             rewards[a] += self._settle(i) - 0.1 - (0.0 if ctx.team_connected[k] else 0.5)
             self._team_at_decision[i] = self._known()
-            self.state = engine.commit(self.state, finish(ctx, k))
+            self.world_state = engine.commit(self.world_state, finish(ctx, k))
         self._ctx = {}
         self._advance()
-        done = self.state.done
-        trunc = done and self.state.done_reason == "tick cap"
+        done = self.world_state.done
+        trunc = done and self.world_state.done_reason == "tick cap"
         if done:
             for a in self.agents:
                 rewards[a] += self._settle(int(a.split("_")[1]))
         terms = {a: done and not trunc for a in self.agents}
         truncs = {a: trunc for a in self.agents}
         obs = self._observations()
-        infos = {a: {"tick": self.state.tick} for a in self.agents}
+        infos = {a: {"tick": self.world_state.tick} for a in self.agents}
         if done:
             self.agents = []
         return obs, rewards, terms, truncs, infos
@@ -109,7 +132,7 @@ class ExplorationParallelEnv(ParallelEnv):
     # --- internals -------------------------------------------------------------------
 
     def _known(self) -> int:
-        return int(np.count_nonzero(self.state.team))
+        return int(np.count_nonzero(self.world_state.team))
 
     def _settle(self, i: int) -> float:
         if i not in self._team_at_decision:
@@ -119,7 +142,7 @@ class ExplorationParallelEnv(ParallelEnv):
 
     def _advance(self) -> None:
         """Run the leader and ticks until a follower is due (with candidates) or done."""
-        st, world = self.state, self.world
+        st, world = self.world_state, self.world
         while not st.done:
             for i in np.nonzero(st.due & st.alive)[0]:
                 i = int(i)
@@ -137,7 +160,7 @@ class ExplorationParallelEnv(ParallelEnv):
             if self._ctx:
                 break
             st = engine.step(st, world)
-        self.state = st
+        self.world_state = st
 
     def _observations(self) -> dict:
         h, w = self.world.occupied.shape
