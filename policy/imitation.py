@@ -652,7 +652,7 @@ class TrainConfig:
             ("eval_max_ticks", 1),
         ):
             if int(getattr(self, name)) < lo:
-                raise InputError(f"train config {name} must be >= {lo}, got {getattr(self, name)}")
+                raise InputError(f"train config {flagged(name, IMITATE_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
         import math
 
         for name, value, ok, need in (
@@ -664,7 +664,7 @@ class TrainConfig:
             if not ok:
                 raise InputError(f"train config {name} must be {need}, got {value}")
         if not 0 <= self.beta <= 1:
-            raise InputError(f"train config beta must be in [0, 1], got {self.beta}")
+            raise InputError(f"train config beta (--beta) must be in [0, 1], got {self.beta}")
         self.net_config().validate()
         check_maps_and_eval_team(self)
         replace(self.episode, n_robots=max(self.n_robots), max_ticks=self.max_ticks).validate()
@@ -845,7 +845,8 @@ def check_maps_and_eval_team(cfg: Any) -> None:
                          "pass e.g. --eval-robots 5")
 
 
-def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_free) -> dict[str, Any] | None:
+def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_free,
+                        flags: dict[str, str] | None = None) -> dict[str, Any] | None:
     """The ``state.json`` of a run in ``out`` (None if there is none), checked against the
     settings ``now`` (keys in ``resume_free`` may change on resume); shared with MCTS."""
     state_path = out / "state.json"
@@ -874,7 +875,8 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
     diff = sorted(k for k in now if k not in resume_free and saved.get(k) != now[k])
     if diff:
         raise InputError(
-            f"cannot resume '{out}': the run was started with other settings ({', '.join(diff)}); "
+            f"cannot resume '{out}': the run was started with other settings "
+            f"({', '.join(flagged(k, flags or {}) for k in diff)}); "
             "pass the same options as the first run, or another --out"
         )
     return state
@@ -882,6 +884,19 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
 
 RUN_FILES = ("policy.pt", "best.pt", "dataset.npz", "train_log.csv")
 """What a training run writes in its --out besides ``state.json`` (both trainers)."""
+
+
+IMITATE_FLAGS = {"map_size": "--size", "episodes": "--episodes", "dagger_rounds": "--rounds", "epochs": "--epochs",
+                 "batch_size": "--batch-size", "hidden": "--hidden", "max_ticks": "--max-ticks",
+                 "eval_robots": "--eval-robots", "eval_episodes": "--eval-episodes", "beta": "--beta", "lr": "--lr",
+                 "tolerance": "--tolerance", "seed": "--seed", "n_robots": "--robots",
+                 "use_transformer": "--no-transformer", "future_poses": "--no-future-poses"}
+"""The `swarm train imitate` flag of each TrainConfig field that has one (for messages)."""
+
+
+def flagged(name: str, flags: dict[str, str]) -> str:
+    """``name (--flag)`` when the field has a flag, else ``name``."""
+    return f"{name} ({flags[name]})" if name in flags else name
 
 
 def check_out(out: Path, resume: bool) -> None:
@@ -909,7 +924,7 @@ def _other_trainer(state: Any, counter: str) -> str:
 
 
 def _load_state(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
-    return read_training_state(out, cfg.as_dict(), "round", RESUME_FREE)
+    return read_training_state(out, cfg.as_dict(), "round", RESUME_FREE, IMITATE_FLAGS)
 
 
 def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) -> TrainResult:

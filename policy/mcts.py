@@ -113,6 +113,7 @@ from policy.imitation import (
     evaluate_decider,
     evaluate_samples,
     fit,
+    flagged,
     load_dataset,
     save_dataset,
 )
@@ -133,6 +134,15 @@ LOG_FLOOR = -30.0
 # --------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------
+
+
+MCTS_FLAGS = {"expand_max_depth": "--depth", "rollout_limit": "--rollout", "mcts_iteration_num": "--iters-per-search",
+              "c_puct": "--c-puct", "gamma": "--gamma", "temperature": "--temperature", "target": "--target",
+              "seed": "--seed", "init": "--init", "n_robots": "--robots", "map_size": "--size",
+              "iterations": "--iterations", "episodes": "--episodes", "max_ticks": "--max-ticks",
+              "searches_per_episode": "--searches", "search_every": "--search-every", "epochs": "--epochs",
+              "lr": "--lr", "eval_robots": "--eval-robots", "eval_episodes": "--eval-episodes", "workers": "--workers"}
+"""The `swarm train mcts` flag of each MCTSConfig field that has one (for messages)."""
 
 
 @dataclass(frozen=True)
@@ -209,13 +219,13 @@ class MCTSConfig:
     def validate_search(self) -> None:
         for name, lo in (("expand_max_depth", 1), ("rollout_limit", 1), ("mcts_iteration_num", 1)):
             if int(getattr(self, name)) < lo:
-                raise InputError(f"mcts config {name} must be >= {lo}, got {getattr(self, name)}")
+                raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
         inf = float("inf")
-        if not 0 <= self.c_puct < inf or not 0 <= self.gamma <= 1 or not 0 < self.temperature < inf:
-            raise InputError(
-                f"mcts config needs a finite c_puct >= 0, gamma in [0, 1] and a finite temperature > 0, got "
-                f"{self.c_puct}, {self.gamma}, {self.temperature}"
-            )
+        for name, ok, need in (("c_puct", 0 <= self.c_puct < inf, "finite and >= 0"),
+                               ("gamma", 0 <= self.gamma <= 1, "in [0, 1]"),
+                               ("temperature", 0 < self.temperature < inf, "finite and > 0")):
+            if not ok:
+                raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be {need}, got {getattr(self, name)}")
         if self.target not in ("prior_q", "q_visited", "visits"):
             raise InputError(
                 f"mcts target must be 'prior_q', 'q_visited' or 'visits', got {self.target!r}"
@@ -247,7 +257,7 @@ class MCTSConfig:
             ("seed", 0),
         ):
             if int(getattr(self, name)) < lo:
-                raise InputError(f"mcts config {name} must be >= {lo}, got {getattr(self, name)}")
+                raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
         if not 0 < self.lr <= 10 or not 0 <= self.weight_decay < float("inf"):
             raise InputError(f"mcts config needs lr (--lr) in (0, 10] and a finite weight_decay >= 0, got "
                              f"{self.lr}, {self.weight_decay}")
@@ -973,7 +983,7 @@ def _meta(
 def _load_state(out: Path, cfg: MCTSConfig) -> dict[str, Any] | None:
     from policy.imitation import read_training_state
 
-    return read_training_state(out, cfg.as_dict(), "iteration", RESUME_FREE)
+    return read_training_state(out, cfg.as_dict(), "iteration", RESUME_FREE, MCTS_FLAGS)
 
 
 def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCTSResult:

@@ -119,14 +119,16 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_module", None) is None:
         parser.print_help()
         return 2
+    # named as argparse names it: "swarm leader goto: error: ...", "swarm train mcts: interrupted"
+    sub = next((getattr(args, k) for k in ("action", "train_command", "bench") if getattr(args, k, None)), None)
+    name = f"{args.command} {sub}" if sub else args.command
     try:
         return int(args._module.run(args) or 0)
-    except InputError as exc:  # named as argparse names it: "swarm leader goto: error: ..."
-        name = f"{args.command} {args.action}" if getattr(args, "action", None) else args.command
+    except InputError as exc:
         sys.stderr.write(f"swarm {name}: error: {exc}\n")
         return 2
     except KeyboardInterrupt:
-        sys.stderr.write(f"swarm {args.command}: interrupted\n")
+        sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
     except BrokenPipeError:
         if not _stdout_gone():
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if not _interrupt_inside(exc):
             raise
-        sys.stderr.write(f"swarm {args.command}: interrupted\n")
+        sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
 
 

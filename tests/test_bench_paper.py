@@ -282,7 +282,7 @@ def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str, settl
 
     text = stop_a_pool_command(["bench", "paper", "--quick", "--out", str(tmp_path / "r"), "--benchmarks",
                                 str(tmp_path / "B.md")], tmp_path, how, settle_s=settle_s)
-    assert text.rstrip().endswith("swarm bench: interrupted"), text[-500:]
+    assert text.rstrip().endswith("swarm bench paper: interrupted"), text[-500:]
 
 
 def test_running_in_process_leaves_ctrl_c_to_the_command() -> None:

@@ -253,7 +253,7 @@ def test_a_folder_with_files_no_run_wrote_is_refused_and_kept(tmp_path: Path, ca
     (out / "notes.txt").write_text("keep too\n")
     rc = cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(out), *(["--resume"] if resume else [])])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and err == [f"swarm train: error: '{out}' holds best.pt, train_log.csv but no training run (no "
+    assert rc == 2 and err == [f"swarm train imitate: error: '{out}' holds best.pt, train_log.csv but no training run (no "
                                "state.json), and a run there would overwrite them; pass an empty or new --out"]
     assert (out / "best.pt").read_bytes() == b"my own checkpoint" and (out / "train_log.csv").read_text() == "keep\n"
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "notes.txt", "train_log.csv"]
@@ -423,3 +423,18 @@ def test_a_dataset_with_its_tag_and_a_damaged_body_is_one_line_error(tmp_path: P
         np.savez(tmp_path / "bad.npz", **{**d, key: bad})
         with pytest.raises(InputError, match="is damaged"):
             load_dataset(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["imitate", "--size", "5"], "swarm train imitate: error: train config map_size (--size) must be >= 16, got 5"),
+    (["imitate", "--episodes", "0"], "swarm train imitate: error: train config episodes (--episodes) must be >= 1, got 0"),
+    (["mcts", "--init", "policy/checkpoints/imitation.pt", "--c-puct", "-1"],
+     "swarm train mcts: error: mcts config c_puct (--c-puct) must be finite and >= 0, got -1.0"),
+    (["mcts", "--init", "policy/checkpoints/imitation.pt", "--gamma", "2"],
+     "swarm train mcts: error: mcts config gamma (--gamma) must be in [0, 1], got 2.0"),
+])
+def test_a_bad_training_setting_names_its_flag(tmp_path: Path, capsys, monkeypatch, argv, says) -> None:
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    assert cli_main(["train", *argv, "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [says]
+    assert not (tmp_path / "o").exists()

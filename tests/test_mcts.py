@@ -466,4 +466,4 @@ def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: s
     text = stop_a_pool_command(["train", "mcts", "--init", str(init), "--workers", "2", "--iterations", "50",
                                 "--episodes", "8", "--size", "40", "--out", str(tmp_path / "o")], tmp_path, how,
                                settle_s=settle_s)
-    assert text.rstrip().endswith("swarm train: interrupted"), text[-500:]
+    assert text.rstrip().endswith("swarm train mcts: interrupted"), text[-500:]

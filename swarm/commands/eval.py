@@ -174,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
         m["return"] = tracker.episode_return()
         rows.append(m)
     summary = summarise(rows)
-    title = f"{decider.name} on {args.envs} ({len(rows)} episodes, {cfg.n_robots} robots)"
+    title = (f"{decider.name} on {args.envs} ({len(rows)} episode{'s' if len(rows) != 1 else ''}, "
+             f"{cfg.n_robots} robot{'s' if cfg.n_robots != 1 else ''})")
     Console(emoji=False, markup=False).print(table(rows, summary, title))
     if args.json is not None:
         payload = {

@@ -168,6 +168,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _add_mcts(sub)
 
 
+def _num(x: Any) -> str:
+    """A logged figure for the last line: 4 significant digits, '-' where there is none
+    (no evaluation, no training step)."""
+    import math
+
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
+
+
 def _best(out: Path) -> str:
     best = out / "best.pt"
     return f"best: {best}" if best.is_file() else "no best.pt: no round was evaluated (--eval-episodes 0)"
@@ -234,7 +242,7 @@ def _run_imitate(args: argparse.Namespace) -> int:
         f"{res.checkpoint} ({_best(res.out)}), log {res.out / 'train_log.csv'}"
     )
     if last:
-        print(f"last eval return {last.get('eval_return')}, agreement {last.get('agreement')}")
+        print(f"last eval return {_num(last.get('eval_return'))}, agreement {_num(last.get('agreement'))}")
     return 0
 
 
@@ -488,7 +496,7 @@ def _run_mcts(args: argparse.Namespace) -> int:
         f"({_best(res.out)}), log {res.out / 'train_log.csv'}"
     )
     if last:
-        print(f"last eval return {last.get('eval_return')}, loss {last.get('loss')}")
+        print(f"last eval return {_num(last.get('eval_return'))}, loss {_num(last.get('loss'))}")
     return 0
 
 
