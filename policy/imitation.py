@@ -902,6 +902,8 @@ def flagged(name: str, flags: dict[str, str]) -> str:
 def check_out(out: Path, resume: bool) -> None:
     """Refuse an ``--out`` whose files a run would overwrite: a run there (unless resumed),
     or files of those names that no run there wrote (a copy kept by hand, say)."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out '{out}' is a file, not a folder; pass a folder for the run")
     if (out / "state.json").is_file():
         if not resume:
             raise InputError(f"'{out}' already holds a training run; pass --resume to continue it or another --out")

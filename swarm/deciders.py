@@ -42,9 +42,27 @@ def resolve_decider(spec: str, threads: int = 1) -> Decider:
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise InputError(f"cannot load policy {bare!r}: {exc}; install the project with its extras") from None
         return PolicyDecider(bare, shield=shield, threads=threads)
+    if Path(bare).is_dir() and "/" in bare.rstrip("/"):  # runs/il/: a training run's folder
+        raise _a_folder(bare)
     if "/" in bare or "\\" in bare or Path(bare).suffix:
         raise InputError(f"decider {spec!r} is neither a baseline name nor a .pt/.pth/.onnx policy file")
-    return make_decider(spec)
+    return _baseline(spec, bare)
+
+
+def _a_folder(bare: str) -> InputError:
+    return InputError(f"'{bare}' is a folder; pass the .pt or .onnx policy file in it, e.g. "
+                      f"{Path(bare) / 'best.pt'}")
+
+
+def _baseline(spec: str, bare: str) -> Decider:
+    """A baseline by name; a bare name that is no baseline but a folder here (``il``) is
+    named as a folder."""
+    try:
+        return make_decider(spec)
+    except InputError:
+        if Path(bare).is_dir():
+            raise _a_folder(bare) from None
+        raise
 
 
 def decider_label(spec: str) -> str:
@@ -55,4 +73,6 @@ def decider_label(spec: str) -> str:
     shield, bare = split_spec(spec)
     if is_policy_path(bare):
         return f"policy:{Path(bare).stem}" + (":shield" if shield else "")
-    return make_decider(spec).name
+    if Path(bare).is_dir() and "/" in bare.rstrip("/"):
+        raise _a_folder(bare)
+    return _baseline(spec, bare).name

@@ -438,3 +438,20 @@ def test_a_bad_training_setting_names_its_flag(tmp_path: Path, capsys, monkeypat
     assert cli_main(["train", *argv, "--out", str(tmp_path / "o")]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [says]
     assert not (tmp_path / "o").exists()
+
+
+def test_an_out_that_is_a_file_or_a_folder_given_as_a_policy_is_named_so(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    Path("notes.txt").write_text("mine\n")
+    assert cli_main(["train", "imitate", *TINY, "--out", "notes.txt"]) == 2
+    assert capsys.readouterr().err.strip() == ("swarm train imitate: error: --out 'notes.txt' is a file, not a folder; "
+                                               "pass a folder for the run")
+    assert Path("notes.txt").read_text() == "mine\n"
+    Path("il").mkdir()
+    Path("nearest").mkdir()  # a folder named as a baseline does not hide the baseline
+    assert cli_main(["sim", "--robots", "2", "--map", "random", "--size", "30", "--decider", "nearest"]) == 0
+    capsys.readouterr()
+    for spec in ("il", "./il", str(tmp_path / "il")):
+        assert cli_main(["eval", "--policy", spec, "--envs", "test", "--robots", "3", "--episodes", "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"'{spec}' is a folder; pass the .pt or .onnx policy file in it" in err[0], err
