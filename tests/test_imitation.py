@@ -455,3 +455,27 @@ def test_an_out_that_is_a_file_or_a_folder_given_as_a_policy_is_named_so(tmp_pat
         assert cli_main(["eval", "--policy", spec, "--envs", "test", "--robots", "3", "--episodes", "1"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"'{spec}' is a folder; pass the .pt or .onnx policy file in it" in err[0], err
+
+
+def test_eval_interrupted_keeps_the_episodes_it_finished(tmp_path: Path, capsys, monkeypatch) -> None:
+    """Ctrl-C during the third episode: the table and --json hold the two done (partial),
+    and the command ends with 130."""
+    import worldsim.runner as runner
+
+    real, calls = runner.run_episode, [0]
+
+    def third_interrupted(*a, **k):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(runner, "run_episode", third_interrupted)
+    out = tmp_path / "e.json"
+    rc = cli_main(["eval", "--policy", "greedy-conn", "--envs", "test", "--size", "30", "--robots", "3",
+                   "--episodes", "4", "--max-ticks", "150", "--json", str(out)])
+    std = capsys.readouterr()
+    assert rc == 130 and std.err.strip().splitlines()[-1] == "swarm eval: interrupted"
+    assert "interrupted after 2 of 4" in std.out
+    d = json.loads(out.read_text())
+    assert d["partial"] is True and len(d["episodes"]) == 2

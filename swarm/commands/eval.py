@@ -157,25 +157,38 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = episode_rules_from_args(args, cfg)
     cfg.validate()
+    from policy.imitation import _progress
+
     episodes = _episodes(args.envs, args.episodes, args.size)
+    for grid, _ in episodes:
+        grid.start_cells(cfg.n_robots)  # one-line InputError if the team does not fit, before any episode
     rows = []
-    for grid, k in episodes:
-        grid.start_cells(cfg.n_robots)  # one-line InputError if the team does not fit
-        tracker = RewardTracker(cfg.n_robots, cfg.sensor.area)
-        res = run_episode(
-            grid,
-            cfg,
-            decider,
-            seed=args.seed + k,
-            on_tick=tracker.on_tick,
-            on_decision=tracker.on_decision,
-        )
-        m = res.metrics.summary()
-        m["return"] = tracker.episode_return()
-        rows.append(m)
+    interrupted = False
+    try:
+        with _progress(not getattr(args, "no_progress", False)) as bar:  # shown on a terminal only
+            task = bar.add_task(f"{args.envs} episodes", total=len(episodes))
+            for grid, k in episodes:
+                tracker = RewardTracker(cfg.n_robots, cfg.sensor.area)
+                res = run_episode(
+                    grid,
+                    cfg,
+                    decider,
+                    seed=args.seed + k,
+                    on_tick=tracker.on_tick,
+                    on_decision=tracker.on_decision,
+                )
+                m = res.metrics.summary()
+                m["return"] = tracker.episode_return()
+                rows.append(m)
+                bar.advance(task)
+    except KeyboardInterrupt:  # the episodes done so far are kept (table and --json), then 130
+        interrupted = True
+        if not rows:
+            raise
     summary = summarise(rows)
     title = (f"{decider.name} on {args.envs} ({len(rows)} episode{'s' if len(rows) != 1 else ''}, "
-             f"{cfg.n_robots} robot{'s' if cfg.n_robots != 1 else ''})")
+             f"{cfg.n_robots} robot{'s' if cfg.n_robots != 1 else ''})"
+             + (f": interrupted after {len(rows)} of {len(episodes)}" if interrupted else ""))
     Console(emoji=False, markup=False).print(table(rows, summary, title))
     if args.json is not None:
         payload = {
@@ -186,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
             "episode": asdict(cfg),
             "episodes": rows,
             "summary": summary,
+            "partial": interrupted,
         }
         try:
             args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -194,4 +208,6 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(
                 f"cannot write '{args.json}' ({exc.strerror or exc}); pass a writable --json path"
             ) from None
+    if interrupted:
+        raise KeyboardInterrupt
     return 0
