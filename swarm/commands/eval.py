@@ -121,9 +121,8 @@ def run(args: argparse.Namespace) -> int:
     import json
     from dataclasses import asdict, replace
 
-    from rich.console import Console
-
     from policy.imitation import RewardTracker
+    from swarm.commands import console
     from swarm.deciders import is_policy_path, resolve_decider
     from worldsim.config import EpisodeConfig
     from worldsim.runner import run_episode
@@ -189,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     title = (f"{decider.name} on {args.envs} ({len(rows)} episode{'s' if len(rows) != 1 else ''}, "
              f"{cfg.n_robots} robot{'s' if cfg.n_robots != 1 else ''})"
              + (f": interrupted after {len(rows)} of {len(episodes)}" if interrupted else ""))
-    Console(emoji=False, markup=False).print(table(rows, summary, title))
+    console().print(table(rows, summary, title))
     if args.json is not None:
         payload = {
             "policy": args.policy,

@@ -337,13 +337,12 @@ def _merge(plan, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from deploy.launcher import Launcher, LaunchError
     from deploy.security import OPERATOR_USER
+    from swarm.commands import console
 
     _, plan = build_plan(args)  # InputError -> exit 2, nothing started
-    console = Console(emoji=False, markup=False)
+    console = console()
     progress: Progress | None = None
     viewer, web_url = None, None
     if args.viewer or args.serve_web:

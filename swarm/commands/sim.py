@@ -52,8 +52,8 @@ def metrics_card(m: dict, title: str = "episode metrics"):
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
-    from rich.console import Console
 
+    from swarm.commands import console
     from swarm.deciders import resolve_decider
     from worldsim.errors import check_writable, written
     from worldsim.metrics import write_json
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: resolve_decider(cfg.decider_for(i)) for i in range(1, n)}
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
     m = res.metrics
-    console = Console(emoji=False, markup=False)
+    console = console()
     console.print(metrics_card(m.summary()))
     forced = int(res.state.n_forced)
     stalls = int(res.state.n_stall_forced)

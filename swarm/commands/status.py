@@ -220,7 +220,7 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
+    from swarm.commands import console
 
     timeout_s = timeout_of(args, 2.0)
     try:
@@ -252,5 +252,5 @@ def run(args: argparse.Namespace) -> int:
         # piped (no terminal, no COLUMNS): rich would wrap the table at 80 columns, a few
         # characters per cell; as wide as it needs instead
         wide = not sys.stdout.isatty() and "COLUMNS" not in os.environ
-        Console(width=250 if wide else None, emoji=False, markup=False).print(status_table(run_id, statuses, missing, bad))
+        console(width=250 if wide else None).print(status_table(run_id, statuses, missing, bad))
     return 0

@@ -102,9 +102,8 @@ def stopped_code() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from deploy.launcher import validate_policy_specs
+    from swarm.commands import console
     from swarm.commands.sim import metrics_card
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
@@ -185,5 +184,5 @@ def run(args: argparse.Namespace) -> int:
             import numpy as np
 
             np.savez_compressed(args.trajectory, **node.traj.as_arrays())
-        Console(emoji=False, markup=False).print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
+        console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status
