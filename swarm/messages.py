@@ -498,14 +498,148 @@ def _from_map(cls: type[M], m: Any, where: str, skip: frozenset[str] = frozenset
     return obj
 
 
+# ---------------------------------------------------------------------------------------
+# Compiled codecs: the hot path
+# ---------------------------------------------------------------------------------------
+#
+# _to_map and _from_map walk the codecs field by field, a method call or two per field. For
+# each message type the two functions below write that walk out once, as Python source with
+# the checks of the simple codecs inline (Int, Bool, Float, Str, Bytes, Cell, int Pairs and
+# nested lists); the others are called as they are. The compiled decoder never raises: on
+# anything it does not accept it returns None, and decode() runs _from_map, which raises the
+# precise MessageError (or, were the two ever to disagree, decides). It accepts a map only
+# if _from_map would, and builds the same message: the tests hold the two to each other on
+# valid, mutated and random maps, and the compiled encoder to _to_map's bytes.
+
+_FAST_DECODERS: dict[type, Any] = {}
+_FAST_ENCODERS: dict[type, Any] = {}
+
+
+def _identity_codec(codec: Codec) -> bool:
+    return type(codec).to_wire is Codec.to_wire
+
+
+def _int_test(var: str, c: Int) -> str:
+    return f"type({var}) is int and {c.lo} <= {var} <= {c.hi}"
+
+
+def _decode_field(codec: Codec, var: str, k: int, ns: dict[str, Any], where: str) -> tuple[list[str], str]:
+    """Source lines that check ``var`` (``return None`` when it fails) and the expression
+    of its value."""
+    t = type(codec)
+    if t is Int:
+        return [f"if not ({_int_test(var, codec)}): return None"], var
+    if t is Bool:
+        return [f"if type({var}) is not bool: return None"], var
+    if t is Float:
+        ns["_isfinite"] = math.isfinite
+        return [f"if type({var}) is not float or not _isfinite({var}): return None"], var
+    if t is Bytes:
+        return [f"if type({var}) is not bytes or len({var}) > {codec.max_len}: return None"], var
+    if t is Str:
+        lines = [f"if type({var}) is not str or len({var}) > {codec.max_len}: return None"]
+        if codec.pattern is not None:
+            ns[f"_re{k}"] = re.compile(codec.pattern)
+            lines.append(f"if _re{k}.fullmatch({var}) is None: return None")
+        return lines, var
+    if t is Cell:
+        a, b = f"{var}[0]", f"{var}[1]"
+        return [f"if type({var}) is not list or len({var}) != 2: return None",
+                f"if not ({_int_test(a, COORD)} and {_int_test(b, COORD)}): return None"], f"({a}, {b})"
+    if t is Pairs and type(codec.first) is Int and type(codec.second) is Int:
+        out = f"y{k}"
+        return [f"if type({var}) is not list or len({var}) > {codec.max_len}: return None",
+                f"{out} = []",
+                f"for it in {var}:",
+                "    if type(it) is not list or len(it) != 2: return None",
+                "    a, b = it",
+                f"    if not ({_int_test('a', codec.first)} and {_int_test('b', codec.second)}): return None",
+                f"    {out}.append((a, b))"], f"tuple({out})"
+    if t is Cells and np.dtype(np.int32) == _WIRE_I4:  # a little-endian host: the bytes are the array
+        ns.update(_frombuffer=np.frombuffer, _I4=_WIRE_I4, _MIN=_MIN, _EMPTY_CELLS=_EMPTY_CELLS)
+        out = f"y{k}"
+        return [f"if type({var}) is not list or len({var}) != 2: return None",
+                f"n, raw = {var}",
+                f"if type(n) is not int or not 0 <= n <= {codec.max_cells} or type(raw) is not bytes or len(raw) != 8 * n:",
+                "    return None",
+                "if n:",
+                f"    {out} = _frombuffer(raw, _I4).reshape(n, 2)  # read-only: the bytes are",
+                f"    if _MIN({out}, axis=None) < 0: return None",
+                "else:",
+                f"    {out} = _EMPTY_CELLS"], out
+    if t is MessageList:
+        out, sub = f"y{k}", f"_sub{k}"
+        ns[sub] = _fast_decoder(codec.cls)
+        return [f"if type({var}) is not list or len({var}) > {codec.max_len}: return None",
+                f"{out} = []",
+                f"for it in {var}:",
+                f"    o = {sub}(it)",
+                "    if o is None: return None",
+                f"    {out}.append(o)"], f"tuple({out})"
+    # any other codec as it is (it raises MessageError, which the caller turns into None)
+    ns[f"_c{k}"] = codec.from_wire
+    return [], f"_c{k}({var}, {where!r})"
+
+
+def _fast_decoder(cls: type[Message], envelope: bool = False) -> Any:
+    """``f(map) -> message | None`` for ``cls``: the map of its fields (``envelope``: a
+    message's own map, which also holds ``v`` and ``t``; decode() has checked them)."""
+    fn = _FAST_DECODERS.get((cls, envelope))
+    if fn is not None:
+        return fn
+    ns: dict[str, Any] = {"_new": object.__new__, "_cls": cls}
+    keys = len(cls._CODECS) + (2 if envelope else 0)
+    body = [f"if type(m) is not dict or len(m) != {keys}: return None", "try:"]
+    body += [f"    x{k} = m[{name!r}]" for k, (name, _) in enumerate(cls._CODECS)]
+    body += ["except KeyError:", "    return None"]
+    values = []
+    for k, (name, codec) in enumerate(cls._CODECS):
+        lines, expr = _decode_field(codec, f"x{k}", k, ns, f"{cls.TAG}.{name}")
+        body += lines
+        values.append((name, expr))
+    body += ["obj = _new(_cls)", "d = obj.__dict__"]
+    body += [f"d[{name!r}] = {expr}" for name, expr in values]
+    body.append("return obj")
+    src = "def fast(m):\n" + "".join(f"    {line}\n" for line in body)
+    exec(compile(src, f"<decoder of {cls.TAG}>", "exec"), ns)
+    fn = ns["fast"]
+    fn.__doc__ = src  # the source, for a reader and a debugger
+    _FAST_DECODERS[(cls, envelope)] = fn
+    return fn
+
+
+def _fast_encoder(cls: type[Message], envelope: bool) -> Any:
+    """``f(message) -> map`` for ``cls``, as _to_map (``envelope``: with ``v`` and ``t``
+    first, as encode() writes them)."""
+    fn = _FAST_ENCODERS.get((cls, envelope))
+    if fn is not None:
+        return fn
+    ns: dict[str, Any] = {}
+    items = [f"'v': {PROTOCOL_VERSION}", f"'t': {cls.TAG!r}"] if envelope else []
+    for k, (name, codec) in enumerate(cls._CODECS):
+        value = f"d[{name!r}]"
+        if _identity_codec(codec):
+            items.append(f"{name!r}: {value}")
+        elif type(codec) is MessageList:
+            ns[f"_sub{k}"] = _fast_encoder(codec.cls, False)
+            items.append(f"{name!r}: [_sub{k}(x) for x in {value}]")
+        else:
+            ns[f"_c{k}"] = codec.to_wire
+            items.append(f"{name!r}: _c{k}({value})")
+    src = "def fast(msg):\n    d = msg.__dict__\n    return {" + ", ".join(items) + "}\n"
+    exec(compile(src, f"<encoder of {cls.TAG}>", "exec"), ns)
+    fn = ns["fast"]
+    fn.__doc__ = src
+    _FAST_ENCODERS[(cls, envelope)] = fn
+    return fn
+
+
 def encode(msg: Message, *, max_bytes: int = MAX_MESSAGE_BYTES) -> bytes:
     """The msgpack envelope of ``msg``; :class:`MessageError` when it exceeds ``max_bytes``."""
     cls = type(msg)
     if not isinstance(msg, Message) or _REGISTRY.get(getattr(cls, "TAG", "")) is not cls:
         raise MessageError(f"cannot encode {cls.__name__}: not a registered message type")
-    envelope: dict[str, Any] = {"v": PROTOCOL_VERSION, "t": msg.TAG}
-    envelope.update(_to_map(msg))
-    payload = msgpack.packb(envelope, use_bin_type=True)
+    payload = msgpack.packb(_fast_encoder(cls, True)(msg), use_bin_type=True)
     if len(payload) > max_bytes:
         raise MessageError(f"{msg.TAG}: encoded size {len(payload)} > limit {max_bytes} bytes")
     return payload
@@ -559,6 +693,12 @@ def decode(
         if cls not in allowed:
             names = ", ".join(c.TAG for c in allowed)
             raise MessageError(f"expected {names}, got {tag}")
+    try:
+        msg = _fast_decoder(cls, True)(obj)
+    except (MessageError, TypeError, ValueError, OverflowError):
+        msg = None  # _from_map says what is wrong
+    if msg is not None:
+        return msg
     try:
         return _from_map(cls, obj, tag, skip=_RESERVED)
     except MessageError:
