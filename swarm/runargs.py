@@ -60,7 +60,7 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | test:K | a map file (PNG/PGM/YAML/NPY)")
     p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
     p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
-    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, expert, nearest, hungarian, shield:NAME) or a policy .pt/.onnx")
+    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME) or a policy .pt/.onnx")
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
     p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")

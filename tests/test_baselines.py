@@ -342,7 +342,16 @@ def test_shield_spec_wraps_the_inner_decider() -> None:
     assert isinstance(d, Shield) and isinstance(d.inner, NearestFrontier)
     assert d.name == "shield:nearest"
     assert make_decider("shield:hungarian").inner.__class__ is HungarianFrontier
-    assert make_decider("shield:shield:nearest").name == "shield:shield:nearest"
+
+
+@pytest.mark.parametrize("spec", ["shield:shield:nearest", "shield:shield:shield:greedy", "shield:shield:p.onnx"])
+def test_a_doubled_shield_is_refused(spec: str) -> None:
+    """A shield around a shield changes nothing; the spec is refused with the one it meant."""
+    from swarm.deciders import decider_label, resolve_decider
+
+    for parse in (make_decider, resolve_decider, decider_label):
+        with pytest.raises(InputError, match=r"says 'shield:' twice; once is enough: shield:"):
+            parse(spec)
 
 
 @pytest.mark.parametrize("spec", ["bogus", "shield:bogus", "", "Nearest"])

@@ -162,8 +162,14 @@ POLICY_SUFFIXES = (".pt", ".pth", ".onnx")
 
 
 def split_spec(spec: str) -> tuple[bool, str]:
-    """A decider spec ``[shield:]<baseline name or policy file>`` as (shielded, the rest)."""
-    return (True, spec[len("shield:") :]) if spec.startswith("shield:") else (False, spec)
+    """A decider spec ``[shield:]<baseline name or policy file>`` as (shielded, the rest);
+    InputError for ``shield:`` twice (a shield around a shield changes nothing)."""
+    if not spec.startswith("shield:"):
+        return False, spec
+    rest = spec[len("shield:") :]
+    if rest.startswith("shield:"):
+        raise InputError(f"decider {spec!r} says 'shield:' twice; once is enough: {rest}")
+    return True, rest
 
 
 def is_policy_path(name: str) -> bool:

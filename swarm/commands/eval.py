@@ -3,7 +3,7 @@
 swarm eval --policy runs/imitate/policy.pt [--envs test] [--robots 5] [--episodes 10]
            [--shield] [--json out.json]
 
-``--policy`` is a .pt/.pth/.onnx policy or a baseline name (greedy-conn, expert, nearest,
+``--policy`` is a .pt/.pth/.onnx policy or a baseline name (greedy-conn, greedy, expert, nearest,
 hungarian, shield:NAME). ``--envs`` is a map set (test / val / train: map K of the set) or
 any map spec (std, random, maze, office, a file; episode K then uses seed K). The table has one
 row per episode (map, ticks, comm ratio, coverage, max distance, decisions, return) plus mean
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy",
         required=True,
         metavar="FILE|NAME",
-        help="a .pt/.pth/.onnx policy or a baseline name (greedy-conn, expert, nearest, hungarian, shield:NAME)",
+        help="a .pt/.pth/.onnx policy or a baseline name (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME)",
     )
     parser.add_argument(
         "--envs",
