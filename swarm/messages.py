@@ -523,10 +523,19 @@ def _int_test(var: str, c: Int) -> str:
     return f"type({var}) is int and {c.lo} <= {var} <= {c.hi}"
 
 
+def _int_limits(codec: Codec) -> bool:
+    """Whether every limit a codec holds is an int (only ints are written into the source;
+    a codec with any other limit is called as it is)."""
+    if type(codec) is Pairs:
+        return _int_limits(codec.first) and _int_limits(codec.second) and type(codec.max_len) is int
+    names = ("lo", "hi", "max_len", "max_cells")
+    return all(type(getattr(codec, n)) is int for n in names if hasattr(codec, n))
+
+
 def _decode_field(codec: Codec, var: str, k: int, ns: dict[str, Any], where: str) -> tuple[list[str], str]:
     """Source lines that check ``var`` (``return None`` when it fails) and the expression
     of its value."""
-    t = type(codec)
+    t = type(codec) if _int_limits(codec) else Codec
     if t is Int:
         return [f"if not ({_int_test(var, codec)}): return None"], var
     if t is Bool:
@@ -620,9 +629,9 @@ def _fast_encoder(cls: type[Message], envelope: bool) -> Any:
         value = f"d[{name!r}]"
         if _identity_codec(codec):
             items.append(f"{name!r}: {value}")
-        elif type(codec) is MessageList:
-            ns[f"_sub{k}"] = _fast_encoder(codec.cls, False)
-            items.append(f"{name!r}: [_sub{k}(x) for x in {value}]")
+        elif type(codec) is MessageList:  # an item of another type (built with .trusted) as the walk writes it
+            ns.update({f"_sub{k}": _fast_encoder(codec.cls, False), f"_cls{k}": codec.cls, "_walk": _to_map})
+            items.append(f"{name!r}: [_sub{k}(x) if type(x) is _cls{k} else _walk(x) for x in {value}]")
         else:
             ns[f"_c{k}"] = codec.to_wire
             items.append(f"{name!r}: _c{k}({value})")
@@ -639,7 +648,11 @@ def encode(msg: Message, *, max_bytes: int = MAX_MESSAGE_BYTES) -> bytes:
     cls = type(msg)
     if not isinstance(msg, Message) or _REGISTRY.get(getattr(cls, "TAG", "")) is not cls:
         raise MessageError(f"cannot encode {cls.__name__}: not a registered message type")
-    payload = msgpack.packb(_fast_encoder(cls, True)(msg), use_bin_type=True)
+    try:
+        envelope = _fast_encoder(cls, True)(msg)
+    except KeyError:  # a field not in the instance's __dict__ (a class default): the walk's getattr
+        envelope = {"v": PROTOCOL_VERSION, "t": msg.TAG, **_to_map(msg)}
+    payload = msgpack.packb(envelope, use_bin_type=True)
     if len(payload) > max_bytes:
         raise MessageError(f"{msg.TAG}: encoded size {len(payload)} > limit {max_bytes} bytes")
     return payload

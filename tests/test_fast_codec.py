@@ -4,7 +4,8 @@ the same messages in, and never a map accepted that the walk refuses."""
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from typing import Annotated, Any
 
 import msgpack
 import numpy as np
@@ -111,7 +112,8 @@ def _check_mutation(cls: type[m.Message], env: dict[str, Any]) -> None:
     if isinstance(slow, MessageError):
         with pytest.raises(MessageError) as err:
             decode(payload, cls)
-        assert str(err.value) == str(slow)
+        if not str(err.value).startswith("not msgpack"):  # msgpack's own limits come first
+            assert str(err.value) == str(slow)
     else:
         _same(decode(payload, cls), slow)
 
@@ -131,6 +133,8 @@ EDGE_LIST = [
     0.0, 1.5, float("nan"), float("inf"), "", "a", "state", "plan", "A", "x" * 5000, b"", b"\x01" * 8,
     b"\xff" * 8, [], [0], [1, 2], [1, b"\x00" * 8], [1, b"\xff" * 8], [2, b"\x00" * 8], [[0, 1]], [[0, 1, 2]],
     [[True, 1]], [[-1, 1]], {}, {"a": 1.0}, {"a": 1}, None,
+    -2, float("-inf"), -0.0, "a!", "a\n", "ok\n", "state\n", "\x7f", "\u2028", [1, 2, 3], [1, b"\x00" * 8, 0],
+    [0, b""], [0, b"", 0], [True, b"\x00" * 8], [1.0, b"\x00" * 8], "\x00" * 8,
 ]
 EDGE_VALUES = st.sampled_from(EDGE_LIST)
 
@@ -153,6 +157,115 @@ def test_every_field_at_every_edge_agrees_with_the_walk(tag: str) -> None:
             _check_mutation(cls, env)
             refused += isinstance(_slow(cls, env), MessageError)
     assert refused > 0
+
+
+def _fields(cls: type[m.Message], env: dict[str, Any]) -> list[tuple[dict[str, Any], str, m.Codec]]:
+    """(map, key, codec) of every field, nested messages' fields included."""
+    out = []
+    for name, codec in cls._CODECS:
+        out.append((env, name, codec))
+        if type(codec) is m.MessageList and isinstance(env.get(name), list):
+            out += [f for item in env[name] if isinstance(item, dict) for f in _fields(codec.cls, item)]
+    return out
+
+
+def _limit_values(codec: m.Codec, value: Any) -> list[Any]:
+    """Values at and just past a field's own limits: strings of max_len and max_len + 1
+    characters, a valid string with a character its pattern refuses at the end, nested
+    lists of max_len and max_len + 1 items."""
+    if type(codec) is m.Str:
+        fill = value[:1] if isinstance(value, str) and value else "a"
+        return [fill * codec.max_len, fill * (codec.max_len + 1), f"{value}\n", f"{value}!"]
+    if type(codec) is m.MessageList and isinstance(value, list) and value:
+        return [value[:1] * codec.max_len, value[:1] * (codec.max_len + 1)]
+    return []
+
+
+@pytest.mark.parametrize("tag", sorted(SAMPLES))
+def test_every_field_at_its_own_limits_agrees_with_the_walk(tag: str) -> None:
+    cls = type(SAMPLES[tag])
+    n_fields = len(_fields(cls, msgpack.unpackb(encode(SAMPLES[tag]), raw=False)))
+    for f in range(n_fields):
+        env = msgpack.unpackb(encode(SAMPLES[tag]), raw=False)
+        _, name, codec = _fields(cls, env)[f]
+        for value in _limit_values(codec, _fields(cls, env)[f][0][name]):
+            env = msgpack.unpackb(encode(SAMPLES[tag]), raw=False)
+            d, k, _ = _fields(cls, env)[f]
+            d[k] = value
+            _check_mutation(cls, env)
+
+
+def test_limits_above_the_message_size_limit_are_kept_by_both() -> None:
+    """With a larger max_bytes the codecs' own limits (cells per array, bytes per field)
+    can be reached; both paths refuse one past them, with the walk's words."""
+    from swarm.protocol import RadioPlan
+
+    n = m.CELLS.max_cells + 1
+    env = {"v": PROTOCOL_VERSION, "t": "radio_plan", "tick": 1, "robot": 1, "path": [n, b"\x00" * (8 * n)]}
+    assert m._fast_decoder(RadioPlan, True)(env) is None
+    with pytest.raises(MessageError, match=f"cell count must be an int in \\[0, {n - 1}\\]"):
+        decode(msgpack.packb(env, use_bin_type=True), RadioPlan, max_bytes=4 << 20)
+    big = b"x" * (m.MAX_MESSAGE_BYTES + 1)
+    env = {"v": PROTOCOL_VERSION, "t": "dgram", "src": 1, "dst": -1, "seq": 1, "tick": 1, "kind": "state", "body": big,
+           "hops": 0, "rx_tick": -1}
+    assert m._fast_decoder(m.Datagram, True)(env) is None
+    with pytest.raises(MessageError, match="bytes is longer than"):
+        decode(msgpack.packb(env, use_bin_type=True), m.Datagram, max_bytes=4 << 20)
+
+
+def test_a_codec_with_limits_that_are_not_ints_is_called_not_compiled() -> None:
+    """Only int limits are written into the compiled source: Int(0, inf) would have made a
+    decoder that raises NameError."""
+    import math
+
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class Odd(m.Message):
+        TAG = "odd_test_only"  # a class attribute, not a field
+        x: Annotated[int, m.Int(0, math.inf)]  # type: ignore[arg-type]
+
+    Odd._CODECS = (("x", m.Int(0, math.inf)),)  # as register() would, without registering it  # type: ignore[arg-type]
+    Odd._NAMES = frozenset({"x"})
+    fast = m._fast_decoder(Odd)
+    assert fast({"x": 5}).x == 5
+    for bad in (-1, True):  # the codec called as it is: its MessageError, which decode() turns into the walk
+        with pytest.raises(MessageError, match=r"odd_test_only\.x"):
+            fast({"x": bad})
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Tagged(m.Datagram):
+    """A datagram with a field more: registered only inside the test that uses it."""
+
+    TAG = "dgram_tagged_test_only"  # a class attribute, not a field
+    note: Annotated[str, m.TEXT] = ""
+
+
+def test_the_encoder_writes_the_walks_bytes_for_odd_trusted_messages() -> None:
+    """Messages built with .trusted may hold what the checked constructor refuses: a nested
+    item of another type, a subclass with a field more, an instance without a defaulted
+    field in its __dict__. encode() writes what the walk writes for each."""
+    def walk_bytes(msg: m.Message) -> bytes:
+        return msgpack.packb(_slow_envelope(msg), use_bin_type=True)
+
+    clock = m.Clock(tick=1, phase="move", done=False)
+    odd = m.RxBatch.trusted(tick=0, robot=0, datagrams=(clock,))
+    assert encode(odd) == walk_bytes(odd)
+
+    m.register(Tagged)
+    try:
+        item = Tagged.trusted(src=1, dst=-1, seq=1, tick=1, kind="state", body=b"x", note="more")
+        batch = m.RxBatch.trusted(tick=0, robot=0, datagrams=(item,))
+        assert encode(batch) == walk_bytes(batch)
+        with pytest.raises(MessageError, match="unexpected fields"):
+            decode(encode(batch))
+    finally:
+        m._REGISTRY.pop(Tagged.TAG)
+
+    dg = m.Datagram.trusted(src=1, dst=-1, seq=1, tick=1, kind="state", body=b"x")
+    del dg.__dict__["hops"]  # getattr finds the class default
+    assert encode(dg) == walk_bytes(dg)
+    rx = m.RxBatch.trusted(tick=0, robot=0, datagrams=(dg,))
+    assert encode(rx) == walk_bytes(rx)
 
 
 @SETTINGS
