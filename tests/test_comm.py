@@ -98,6 +98,24 @@ def random_formation(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.rint(centres[pick] + rng.normal(0, 6, size=(n, 2))).astype(np.int32)
 
 
+@pytest.mark.parametrize("seed", range(30))
+def test_both_hop_searches_match_the_bfs_twin(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """hops() searches lists up to HOPS_LISTS_MAX robots and matrices above: each, at any
+    team size, gives the twin's hop counts."""
+    from worldsim import comm
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 31))
+    a = rng.random((n, n)) < rng.uniform(0.05, 0.4)
+    a = a | a.T
+    np.fill_diagonal(a, False)
+    ref = np.array(bfs_hops_ref(a.tolist()), np.int32).reshape(n, n)
+    np.testing.assert_array_equal(hops(a), ref)
+    np.testing.assert_array_equal(comm._hops_matrix(a), ref)
+    monkeypatch.setattr(comm, "HOPS_LISTS_MAX", 10_000)
+    np.testing.assert_array_equal(hops(a), ref)
+
+
 @pytest.mark.parametrize("seed", range(40))
 def test_graph_functions_match_bfs_twin(seed: int) -> None:
     rng = np.random.default_rng(seed)

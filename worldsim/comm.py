@@ -58,9 +58,37 @@ def adjacency(
     return adj
 
 
+HOPS_LISTS_MAX = 12
+"""Up to this many robots :func:`hops` searches Python lists, above it numpy matrices."""
+
+
 def hops(adj: np.ndarray) -> np.ndarray:
-    """(n, n) int32 hop counts by BFS on one adjacency; -1 where unreachable, 0 on the diagonal."""
+    """(n, n) int32 hop counts by BFS on one adjacency; -1 where unreachable, 0 on the diagonal.
+
+    For a team of up to HOPS_LISTS_MAX robots a BFS from each over Python lists (the world
+    node runs this every tick, and for 5 robots it takes a quarter of numpy's time, which is
+    per-call overhead); for more, a frontier matrix product per hop."""
     a = np.asarray(adj, dtype=bool)
+    n = a.shape[0]
+    if n > HOPS_LISTS_MAX:
+        return _hops_matrix(a)
+    nbrs = [[j for j, edge in enumerate(row) if edge] for row in a.tolist()]
+    out = []
+    for s in range(n):
+        d = [-1] * n
+        d[s] = 0
+        queue = [s]
+        for u in queue:  # the queue grows as it is read: breadth first
+            du = d[u] + 1
+            for v in nbrs[u]:
+                if d[v] < 0:
+                    d[v] = du
+                    queue.append(v)
+        out.append(d)
+    return np.array(out, dtype=np.int32).reshape(n, n)
+
+
+def _hops_matrix(a: np.ndarray) -> np.ndarray:
     n = a.shape[0]
     out = np.full((n, n), -1, dtype=np.int32)
     np.fill_diagonal(out, 0)
