@@ -548,6 +548,21 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
     calls.clear()
     assert main(["view", str(run_dir), "--web", *ports]) == 0 and calls[0][1] == str(elsewhere)
     assert not merged.exists()
+    # a run folder copied (or moved) keeps the run.json it was written with, which names the
+    # recording where the launcher put it: the copy opens its own (it opened the original's)
+    elsewhere.rename(merged)
+    for named in (str(merged), "runs/run-x/run-x.rrd"):  # as written: absolute, or relative to the launcher's folder
+        (run_dir / "run.json").write_text(json.dumps({"run": "run-x", "recording": named}))
+        copy = tmp_path / "copies" / "run-x-copy"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(run_dir, copy)
+        calls.clear()
+        assert main(["view", str(copy), "--web", *ports]) == 0 and calls[0][1] == str(copy / "run-x.rrd")
+        (copy / "run-x.rrd").unlink()  # only its parts: they are merged, in the copy
+        calls.clear()
+        assert main(["view", str(copy), "--web", *ports]) == 0 and calls[0][1] == str(copy / "run-x-copy.rrd")
+        assert verify_recording(copy / "run-x-copy.rrd")
+    assert merged.is_file()
 
 
 @pytest.mark.timeout(60)

@@ -108,7 +108,7 @@ def build_plan(args: argparse.Namespace):
     from dataclasses import replace
 
     if not args.no_record:
-        plan = replace(plan, parts_dir=str(rd.path / "parts"), recording=str(Path(args.save) if args.save else rd.rrd))
+        plan = replace(plan, parts_dir=str(rd.path / "parts"), recording=str(Path(args.save).resolve() if args.save else rd.rrd))
     if not args.no_auth:
         from deploy.security import secrets_dir
 

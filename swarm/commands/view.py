@@ -63,9 +63,18 @@ def resolve_recording(path: Path) -> Path:
 
     folder = path.resolve()
     info = read_json(folder / "run.json")
+    run = info.get("run") if isinstance(info, dict) and isinstance(info.get("run"), str) else folder.name
     named = info.get("recording") if isinstance(info, dict) else None
-    if isinstance(named, str) and Path(named).is_file():
-        return Path(named)
+    if isinstance(named, str):
+        p = Path(named)
+        # the launcher's own place for it is the run's folder: this folder, wherever it is now
+        # (a run folder copied or moved keeps the path it was written with)
+        in_run_folder = p.name == f"{run}.rrd" and p.parent.name == run
+        if not in_run_folder and p.is_file():  # --save put it elsewhere
+            return p
+    for own in (folder / f"{run}.rrd", folder / f"{folder.name}.rrd"):
+        if own.is_file():
+            return own
     latest = read_latest(folder.parent)
     if latest is not None and latest.run == folder.name and "launcher" in latest.pids and latest.live and info is None:
         raise InputError(f"{path}: run {folder.name} is still going (its launcher, pid {latest.pids['launcher']}, "
