@@ -202,7 +202,7 @@ def test_export_keeps_the_existing_output_when_it_fails(ckpt, tmp_path, capsys, 
         import policy.onnx_export
 
         monkeypatch.setattr(policy.onnx_export, "parity", lambda *a, **k: 1.0)
-        extra = []
+        extra = ["--force"]
     out = tmp_path / "p.onnx"
     out.write_bytes(b"the old model")
     got = cli_main(["export", str(ckpt), "-o", str(out), *extra])
@@ -210,6 +210,21 @@ def test_export_keeps_the_existing_output_when_it_fails(ckpt, tmp_path, capsys, 
     assert got == code and needle in err, err
     assert out.read_bytes() == b"the old model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.onnx"]  # no half-made export left beside it
+
+
+def test_export_replaces_an_existing_output_only_with_force(ckpt, tmp_path, capsys) -> None:
+    """Without -o the output is <ckpt>.onnx: beside policy/checkpoints/default.pt that is the
+    shipped default policy, which it replaced without a word."""
+    import shutil
+
+    mine = tmp_path / "default.pt"
+    shutil.copy(ckpt, mine)
+    out = tmp_path / "default.onnx"
+    out.write_bytes(b"the shipped model")
+    _one_line_error(capsys, cli_main(["export", str(mine)]), "exists; pass --force to replace it, or another -o")
+    assert out.read_bytes() == b"the shipped model"
+    assert cli_main(["export", str(mine), "--force"]) == 0
+    assert out.read_bytes() != b"the shipped model" and out.stat().st_size > 1000
 
 
 def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, capsys) -> None:
@@ -409,3 +424,10 @@ def test_a_robot_id_beyond_what_the_protocol_carries_is_refused_before_joining(c
     for bad in ("70000", "-1"):
         _one_line_error(capsys, cli_main(["robot", "--id", bad, "--run", "r", "--connect", loopback_endpoint(),
                                           "--join-timeout", "1"]), f"--id must be a robot id in [0, 65535], got {bad}")
+
+
+def test_a_policy_for_the_leader_is_refused_by_swarm_robot_too(capsys) -> None:
+    """swarm launch ([robots.0]) and swarm policy set --robot 0 refused it; swarm robot took it."""
+    _one_line_error(capsys, cli_main(["robot", "--id", "0", "--policy", "greedy-conn", "--run", "r", "--connect",
+                                      loopback_endpoint(), "--join-timeout", "1"]),
+                    "robot 0 is the leader: it explores greedily and runs no policy")

@@ -344,6 +344,16 @@ def test_shield_spec_wraps_the_inner_decider() -> None:
     assert make_decider("shield:hungarian").inner.__class__ is HungarianFrontier
 
 
+@pytest.mark.parametrize("spec", ["shield:", "shield: "])
+def test_a_shield_around_nothing_is_refused(spec: str) -> None:
+    """It was named a folder ('' is a folder; pass the .pt or .onnx policy file in it)."""
+    from swarm.deciders import decider_label, resolve_decider
+
+    for parse in (make_decider, resolve_decider, decider_label):
+        with pytest.raises(InputError, match=r"names nothing after 'shield:'; e.g. shield:greedy-conn"):
+            parse(spec)
+
+
 @pytest.mark.parametrize("spec", ["shield:shield:nearest", "shield:shield:shield:greedy", "shield:shield:p.onnx"])
 def test_a_doubled_shield_is_refused(spec: str) -> None:
     """A shield around a shield changes nothing; the spec is refused with the one it meant."""

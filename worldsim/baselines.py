@@ -167,6 +167,8 @@ def split_spec(spec: str) -> tuple[bool, str]:
     if not spec.startswith("shield:"):
         return False, spec
     rest = spec[len("shield:") :]
+    if not rest.strip():
+        raise InputError(f"decider {spec!r} names nothing after 'shield:'; e.g. shield:greedy-conn or shield:policy.onnx")
     if rest.startswith("shield:"):
         raise InputError(f"decider {spec!r} says 'shield:' twice; once is enough: {rest}")
     return True, rest

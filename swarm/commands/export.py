@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="largest torch-vs-onnxruntime logit difference accepted (default 1e-4)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the parity batches")
+    parser.add_argument("--force", action="store_true",
+                        help="replace the output if it exists (it is replaced only once the export passes its parity check)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--tolerance {args.tolerance}: must be a finite number >= 0, e.g. 1e-4")
     if args.seed < 0:
         raise InputError(f"--seed {args.seed}: must be >= 0")
+    if out.exists() and not args.force:
+        # <ckpt>.onnx beside policy/checkpoints/default.pt is the default policy every robot loads
+        raise InputError(f"output '{out}' exists; pass --force to replace it, or another -o")
     check_writable(out, "-o", beside=True)
     try:
         import torch  # noqa: F401

@@ -22,9 +22,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
-    p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S", help="seconds to wait for the world node")
+    p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S",
+                   help="seconds to wait for the router and the world node (default 30)")
     add_recording_arguments(p, "this robot's belief, path and decisions")
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", default="WARNING", metavar="LEVEL",
+                   help="DEBUG, INFO, WARNING or ERROR (default WARNING); INFO logs joins, losses and each decision count")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 <= args.id <= MAX_ROBOT_ID:
         raise InputError(f"--id must be a robot id in [0, {MAX_ROBOT_ID}], got {args.id}")
+    if args.id == 0 and args.policy:  # as swarm launch and swarm policy set refuse it
+        raise InputError("--policy for robot 0, but robot 0 is the leader: it explores greedily and runs no policy; "
+                         "give it to a follower (--id 1 or more)")
     decider = resolve_decider(args.policy) if args.policy else None  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
     user = password = None
