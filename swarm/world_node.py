@@ -14,6 +14,7 @@ import contextlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -97,6 +98,8 @@ class WorldOptions:
     user: str | None = None
     """With ``connect``: the world's login on the external router (usually ``world``)."""
     password: str | None = None
+    on_open: Callable[[], None] | None = None
+    """Called once the session is open (the router listens, or the external router took us)."""
 
 
 class RunFailed(RuntimeError):
@@ -306,6 +309,8 @@ class WorldNode:
     async def run(self) -> EpisodeMetrics:
         t0 = time.perf_counter()
         async with open_session_async(self._config()) as session:
+            if self.opts.on_open is not None:
+                self.opts.on_open()
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
             pubs = {
                 # not express: a put only queues (2 us, against 15 us express), at the same latency

@@ -287,3 +287,24 @@ def test_names_are_printed_as_they_are_not_as_emoji_or_markup(tmp_path):
     r = swarm("sim", "--robots", "2", "--map", "random", "--size", "30", "--decider", f"shield:{tmp_path / 'x.onnx'}")
     assert r.returncode == 0, r.stderr
     assert "policy:x:shield" in r.stdout and "\u274c" not in r.stdout, r.stdout
+
+
+def test_swarm_world_says_it_listens_only_once_it_does(tmp_path):
+    """With the port taken it said "listening on ..." and then failed: now the one line is the error."""
+    import socket
+
+    ep = loopback_endpoint()
+    port = int(ep.rsplit(":", 1)[1])
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", port))
+        held.listen()
+        r = swarm("world", "--robots", "2", "--map", "random", "--size", "30", "--listen", ep)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "in use" in lines[0], r.stderr
+    assert "listening on" not in r.stderr
+
+
+def test_swarm_world_refuses_listen_and_connect_together():
+    r = swarm("world", "--robots", "2", "--listen", loopback_endpoint(), "--connect", loopback_endpoint())
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "--listen and --connect: give one" in lines[0], r.stderr

@@ -121,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
     # as `swarm launch` does: a policy no robot could load is refused before anyone waits for it
     validate_policy_specs({i: cfg.decider_for(i) for i in range(1, n)}, load=False)
+    if args.listen and args.connect:
+        raise InputError("--listen and --connect: give one; the world runs the router and listens (--listen), or "
+                         "joins an external router as a client (--connect, e.g. a swarm router)")
     auth = _auth_options(args)
     opts = WorldOptions(
         run=args.run, mode=rt.mode, rate=rt.rate,
@@ -135,12 +138,13 @@ def run(args: argparse.Namespace) -> int:
     medium = MediumConfig(latency_ticks_per_hop=rt.latency_ticks, latency_s_per_hop=rt.latency_ms / 1000.0,
                           loss=rt.loss, bitrate_bytes_per_tick=rt.bitrate)
     rec = recorder_from_args(args)
-    opts = replace(opts, medium=medium, recorder=rec)
+    where = f"listening on {', '.join(opts.listen)}" if opts.listen else f"joined the router at {', '.join(opts.connect)}"
+    banner = (f"swarm world: run {args.run}, {n} robot{'s' if n != 1 else ''}, {rt.mode}: {where}; "
+              "waiting for the robots (Ctrl-C stops)\n")
+    # said once it is true: a port in use or a router that is not there ends the run first
+    opts = replace(opts, medium=medium, recorder=rec, on_open=lambda: sys.stderr.write(banner))
     node = WorldNode(cfg, grid, opts)
     status, partial = 0, False
-    where = f"listening on {', '.join(opts.listen)}" if opts.listen else f"connecting to {', '.join(opts.connect)}"
-    sys.stderr.write(f"swarm world: run {args.run}, {n} robot{'s' if n != 1 else ''}, {rt.mode}: {where}; "
-                     "waiting for the robots (Ctrl-C stops)\n")
     try:
         metrics = asyncio.run(_run_cancellable(node.run()))
     except asyncio.CancelledError:
