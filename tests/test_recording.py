@@ -835,3 +835,14 @@ def test_a_second_ctrl_c_during_the_merge_says_how_to_merge_later(tmp_path, monk
     assert err.strip().splitlines() == [
         f"swarm launch: recording not merged (interrupted); `swarm view {parts.parent}` merges its parts"]
     assert (parts / "world.tape").exists()
+
+
+@pytest.mark.timeout(60)
+def test_the_viewer_stopped_by_a_signal_is_interrupted_and_130(capsys):
+    """As every command says it on Ctrl-C: "interrupted" and 130 (it said "stopped"); the viewer goes too."""
+    import swarm.commands.view as view
+
+    cmd = [sys.executable, "-c", "import time; time.sleep(600)"]  # the pytest timeout fails it if it waits that out
+    threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGTERM)).start()
+    assert view.run_viewer(cmd) == 130
+    assert capsys.readouterr().err == "swarm view: interrupted\n"

@@ -138,6 +138,7 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
         rest = out.rest(10)
         assert launcher.returncode == (0 if when == "serving after the run" else 130), "".join(lines) + rest
         assert "still serving" not in rest  # a stopped run does not keep the viewer up
+        assert ("swarm launch: viewer stopped" in rest) == (when == "serving after the run"), rest
         deadline = time.monotonic() + 10
         while any(running(k) for k in seen) and time.monotonic() < deadline:
             time.sleep(0.05)

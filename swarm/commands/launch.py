@@ -310,8 +310,8 @@ def _serve_until_stopped(viewer, web_url: str) -> None:
     try:
         print(f"swarm launch: still serving the viewer at {web_url}; Ctrl-C (or SIGTERM) stops it", flush=True)
         viewer.wait()
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt:  # the run had ended: its exit code stands
+        print("swarm launch: viewer stopped", file=sys.stderr, flush=True)
     finally:
         signal.signal(signal.SIGTERM, before)
         _stop(viewer)

@@ -165,7 +165,7 @@ def run_viewer(cmd: list[str]) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        sys.stderr.write("swarm view: stopped\n")
+        sys.stderr.write("swarm view: interrupted\n")
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
