@@ -310,7 +310,7 @@ def load_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
 def check_robot_login(user: str, robot: int) -> None:
     """Refuse a robot credentials file that belongs to another robot or role."""
     if user in (WORLD_USER, OPERATOR_USER) or (_ROBOT_USER_RE.fullmatch(user) and user != robot_user(robot)):
-        raise InputError(f"these credentials are {user!r}'s, not robot {robot}'s: "
+        raise InputError(f"these credentials are the login {user!r}, not robot {robot}'s ({robot_user(robot)!r}): "
                          f"pass --credentials <run>/secrets/{robot_user(robot)}.json")
 
 

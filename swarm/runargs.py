@@ -57,7 +57,7 @@ def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> Epis
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
     p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
     p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")
-    p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | test:K | a map file (PNG/PGM/YAML/NPY)")
+    p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
     p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
     p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
     p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME) or a policy .pt/.onnx")

@@ -162,7 +162,7 @@ def test_the_world_refuses_what_no_robot_could_run_and_another_principals_login(
     creds = make_credentials(tmp_path / "run", 3, run="w1")
     r = swarm("world", "--robots", "3", "--run", "w1", "--connect", loopback_endpoint(), "--credentials",
               str(creds.robot(1)))
-    assert r.returncode == 2 and "are 'robot-1''s, not the world's ('world')" in r.stderr, r.stderr
+    assert r.returncode == 2 and "are the login 'robot-1', not the world's ('world')" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "soon"])

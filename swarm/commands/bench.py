@@ -99,7 +99,7 @@ def _command(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "bench", None) != "paper":
-        sys.stderr.write("swarm bench: choose a benchmark: paper (see swarm bench --help)\n")
+        sys.stderr.write("swarm bench: error: choose a benchmark: paper (see swarm bench --help)\n")
         return 2
     if not 1 <= args.workers <= 64:
         raise InputError(f"--workers must be in [1, 64], got {args.workers}")

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         return asyncio.run(_run_cancellable(node.run()))
     except InputError as exc:
         if user is not None and "no router answered" in str(exc):
-            raise InputError(f"{exc} (or the router refused {user!r}'s credentials from {cred_file})") from None
+            raise InputError(f"{exc} (or the router refused the login {user!r} from {cred_file})") from None
         raise
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")

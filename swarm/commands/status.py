@@ -87,7 +87,7 @@ def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterat
         try:
             session = stack.enter_context(open_session(cfg))
         except InputError:
-            why = (f"nothing listens there, or its router refused {user!r}'s credentials" if login
+            why = (f"nothing listens there, or its router refused the login {user!r}" if login
                    else "nothing listens there, or its router wants a login: pass --credentials (swarm launch "
                         "writes the operator's to runs/<run>/secrets/operator.json)")
             raise ClientFailure(f"no run answers at {connect}: {why}") from None

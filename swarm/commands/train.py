@@ -504,6 +504,7 @@ def run(args: argparse.Namespace) -> int:
     fn = getattr(args, "_train", None)
     if fn is None:
         raise InputError(
-            "choose a training method: `swarm train imitate` (or see swarm train --help)"
+            "choose a training method: `swarm train imitate` (imitation + DAgger) or `swarm train mcts` "
+            "(MCTS improvement of a trained policy); see swarm train --help"
         )
     return int(fn(args) or 0)

@@ -60,7 +60,7 @@ def _auth_options(args: argparse.Namespace) -> dict:
             return {}
         user, password = load_credentials(args.credentials)
         if user != WORLD_USER:
-            raise InputError(f"--credentials {args.credentials} are {user!r}'s, not the world's ({WORLD_USER!r}): "
+            raise InputError(f"--credentials {args.credentials} are the login {user!r}, not the world's ({WORLD_USER!r}): "
                              f"give the world's file ({WORLD_USER}.json in the run's secrets)")
         return {"user": user, "password": password}
     if args.credentials:
