@@ -81,7 +81,7 @@ def run_once(tree: Path, env: dict[str, str], spec: str, seed: int, robots: int)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--variant", action="append", required=True, help="NAME=TREE[|VAR=VALUE...] (two or more)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--decider", default="greedy-conn")

@@ -195,7 +195,7 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
 def main() -> None:
     from worldsim.errors import InputError
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--option", required=True, help="an EpisodeConfig field, dotted for a nested one")
     ap.add_argument("--values", required=True, help="two or more, comma-separated; the first is the baseline")
     ap.add_argument("--envs", default="test", help="test/val/train, or a map generator (maze, office, random)")

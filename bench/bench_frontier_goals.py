@@ -24,7 +24,7 @@ RULES = ("centroid", "in_view")
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--maps", type=int, default=50)
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=int, default=2)

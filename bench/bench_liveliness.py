@@ -130,7 +130,7 @@ def report(rows: list[dict], args, path: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--robots", type=int, default=4)
     ap.add_argument("--modes", default="lockstep,realtime")

@@ -76,7 +76,7 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--robots", type=int, default=5)

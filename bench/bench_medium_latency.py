@@ -289,7 +289,7 @@ def _markdown(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--interval-ms", type=float, default=2.0)
     p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")

@@ -110,7 +110,7 @@ def hook_costs(every: int, record_dir: Path) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
     ap.add_argument("--out", default="reports/bench_recording")

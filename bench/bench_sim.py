@@ -95,7 +95,7 @@ def episodes(k: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=300)
     ap.add_argument("--out", default="reports/bench_sim")

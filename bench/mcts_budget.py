@@ -69,7 +69,7 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
     ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
     ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")

@@ -65,7 +65,7 @@ def run_job(job: tuple) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
     ap.add_argument("--state", default=None, help="MCTS state.json with the search configuration "
                     "(default: <checkpoint stem>_mcts_state.json next to it)")

@@ -48,7 +48,7 @@ def port_free(endpoint: str) -> bool:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--out", default="reports/soak_launch")
     a = ap.parse_args()
