@@ -111,6 +111,8 @@ class LaunchPlan:
     secrets_dir: str | None = None
     """Folder for the run's credentials, router dictionary and ACL (:mod:`deploy.security`),
     written when the run starts; None = no auth (anyone on the network may join)."""
+    log_level: str | None = None
+    """``--log-level`` of every node (their logs are ``<run>/<name>.log``); None = their default."""
 
     def __post_init__(self) -> None:
         validate_run(self.run)
@@ -177,7 +179,11 @@ def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]
 
         argv += ["--auth-dictionary", str(dictionary_path(plan.secrets_dir)),
                  "--acl", str(acl_path(plan.secrets_dir))]
-    return argv + _record_args(plan, "world")
+    return argv + _log_args(plan) + _record_args(plan, "world")
+
+
+def _log_args(plan: LaunchPlan) -> list[str]:
+    return ["--log-level", plan.log_level] if plan.log_level else []
 
 
 def _record_args(plan: LaunchPlan, name: str) -> list[str]:
@@ -205,7 +211,7 @@ def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
     spec = plan.robot_policies.get(robot)
     if spec:
         argv += ["--policy", spec]
-    return argv + _record_args(plan, f"robot-{robot}")
+    return argv + _log_args(plan) + _record_args(plan, f"robot-{robot}")
 
 
 def robot_env(plan: LaunchPlan, robot: int) -> dict[str, str]:

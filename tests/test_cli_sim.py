@@ -308,3 +308,19 @@ def test_swarm_world_refuses_listen_and_connect_together():
     r = swarm("world", "--robots", "2", "--listen", loopback_endpoint(), "--connect", loopback_endpoint())
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "--listen and --connect: give one" in lines[0], r.stderr
+
+
+@pytest.mark.timeout(120)
+def test_launch_hands_its_log_level_to_every_node(tmp_path):
+    """swarm launch --log-level INFO: the world's and each robot's INFO lines are in the run's logs."""
+    r = swarm("launch", "--robots", "2", "--map", "random", "--size", "30", "--no-record", "--no-progress",
+              "--log-level", "info", "--run", "logs-x", "--out", str(tmp_path / "runs"))
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "runs" / "logs-x"
+    assert "all 2 robots are up" in (run / "world.log").read_text()
+    for k in (0, 1):
+        assert f"robot {k}: " in (run / f"robot-{k}.log").read_text() and " decisions, " in (run / f"robot-{k}.log").read_text()
+    bad = swarm("launch", "--robots", "2", "--log-level", "loud", "--out", str(tmp_path / "runs2"))
+    lines = bad.stderr.strip().splitlines()
+    assert bad.returncode == 2 and len(lines) == 1 and "--log-level 'loud': use DEBUG, INFO, WARNING or ERROR" in lines[0]
+    assert not (tmp_path / "runs2").exists()

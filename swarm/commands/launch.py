@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-url", metavar="URL", help="stream to a Rerun viewer that is already running")
     p.add_argument("--start-timeout", type=seconds, default=60.0, metavar="S",
                    help="how long the world may take to listen on its port (default 60)")
+    p.add_argument("--log-level", metavar="LEVEL", default=None,
+                   help="every node's log level, DEBUG, INFO, WARNING or ERROR (default WARNING): "
+                        "their logs are runs/<run>/world.log and robot-K.log")
     p.add_argument("--no-auth", action="store_true",
                    help="no per-run credentials and ACL (by default every process logs in and a robot "
                         "may touch only its own keys: see deploy/security.py)")
@@ -74,6 +77,14 @@ def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
     for item in getattr(args, "policy", None) or []:  # the world records who runs what
         out += ["--policy", item]
     return out
+
+
+def _log_level(level: str | None) -> str | None:
+    if level is None:
+        return None
+    if level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+        raise InputError(f"--log-level {level!r}: use DEBUG, INFO, WARNING or ERROR")
+    return level.upper()
 
 
 def build_plan(args: argparse.Namespace):
@@ -95,6 +106,7 @@ def build_plan(args: argparse.Namespace):
         mode=cfg.runtime.mode,
         rate=cfg.runtime.rate if cfg.runtime.mode == "realtime" else None,
         ready_timeout_s=args.start_timeout,
+        log_level=_log_level(args.log_level),
     )
     rd = RunDir(runs_root(args.out), plan.run)
     if rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
