@@ -293,12 +293,23 @@ def test_status_without_the_world_node_says_what_it_cannot_list(capsys) -> None:
 
 
 def test_status_with_no_robot_answering(capsys) -> None:
-    f = FakeRun(robots=())
+    """No robot and no world: nothing answers (1). A world that answers with no robot yet (a
+    run starting up, or one whose robots are all gone): every robot is a "no answer" row (0)."""
+    f = FakeRun(robots=(), world=False)
     try:
         rc, _, err = main(capsys, "status", *target(f), "--timeout", "0.5")
     finally:
         f.close()
     assert rc == 1 and "no robot of run fake-run answered" in err
+    f = FakeRun(robots=())
+    try:
+        rc, out, err = main(capsys, "status", *target(f), "--timeout", "0.5")
+        rc_json, out_json, _ = main(capsys, "status", *target(f), "--timeout", "0.5", "--json")
+    finally:
+        f.close()
+    assert rc == 0 and err == "", err
+    assert "0 of 3 robot(s) answered" in out and out.count("no answer (dead, hung, or not joined yet)") == 3, out
+    assert rc_json == 0 and json.loads(out_json)["missing"] == [0, 1, 2] and json.loads(out_json)["robots"] == []
 
 
 @pytest.mark.parametrize(

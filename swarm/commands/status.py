@@ -227,8 +227,10 @@ def run(args: argparse.Namespace) -> int:
         run_id, connect = target(args)
         with client_session(connect, login_of(args, run_id)) as session:
             statuses, problems, bad = fetch_statuses(session, run_id, timeout_s)
-            n = team_size(session, run_id, min(timeout_s, 2.0)) if statuses or bad else None
-        if not statuses and not bad:
+            # the world's team size names the robots that answer nothing; with none answering,
+            # a world that answers still makes a table (a run starting up, or all its robots gone)
+            n = team_size(session, run_id, min(timeout_s, 2.0))
+        if not statuses and not bad and n is None:
             from deploy.security import OPERATOR_USER
 
             login = login_of(args, run_id)
