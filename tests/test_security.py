@@ -410,9 +410,19 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     # explicit --credentials
     assert cli.main([*base, "--credentials", str(sec.creds.operator)]) == 0
     assert [r["robot"] for r in json.loads(capsys.readouterr().out)["robots"]] == [1]
-    # a robot's credentials do not give the operator's rights
+    # a robot's credentials do not give the operator's rights; it may read the world's info,
+    # and is still told so (its robots are not "no answer" rows, as if they were dead)
+    import numpy as np
+
+    from swarm.protocol import WorldInfo
+
+    info = encode(WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=10,
+                            width=10, starts=np.zeros((3, 2), np.int32), deciders="{}"))
+    w = sec.login("world").declare_queryable(f"{K.prefix}/world/info", lambda q: q.reply(f"{K.prefix}/world/info", info))
+    time.sleep(0.3)
     assert cli.main([*base, "--credentials", str(sec.creds.robot(1)), "--timeout", "0.5"]) == 1
     assert "logged in as 'robot-1', who may not ask the robots: give the operator's credentials" in capsys.readouterr().err
+    w.undeclare()
     # the run folder's operator.json, found through latest.json
     write_latest(root, LatestRun(RUN, sec.endpoint, now_iso(), {"launcher": os.getpid()}))
     assert cli.main(["status", "--runs-dir", str(root), "--json"]) == 0

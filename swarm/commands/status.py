@@ -230,13 +230,16 @@ def run(args: argparse.Namespace) -> int:
             # the world's team size names the robots that answer nothing; with none answering,
             # a world that answers still makes a table (a run starting up, or all its robots gone)
             n = team_size(session, run_id, min(timeout_s, 2.0))
-        if not statuses and not bad and n is None:
+        if not statuses and not bad:
             from deploy.security import OPERATOR_USER
 
             login = login_of(args, run_id)
-            hint = (f" (logged in as {login[0]!r}, who may not ask the robots: give the operator's credentials, "
-                    f"runs/{run_id}/secrets/operator.json)" if login and login[0] != OPERATOR_USER else "")
-            raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}")
+            not_operator = bool(login) and login[0] != OPERATOR_USER
+            # a login that may not ask the robots hears from the world only: its robots are not dead
+            if n is None or not_operator:
+                hint = (f" (logged in as {login[0]!r}, who may not ask the robots: give the operator's credentials, "
+                        f"runs/{run_id}/secrets/operator.json)" if not_operator else "")
+                raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}")
     except ClientFailure as exc:
         return fail(NAME, exc)
     # a robot that died (or has not joined) answers nothing: the world's team size names it
