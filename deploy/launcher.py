@@ -151,14 +151,14 @@ def validate_policy_specs(specs: dict[int, str], load: bool = True) -> None:
     unreadable policy file), so bad input is refused before any process starts. ``load=False``
     (the world node, which never runs a policy): check the names and that the files exist,
     without loading them."""
-    from swarm.deciders import decider_label, is_policy_path, resolve_decider
+    from swarm.deciders import decider_label, is_policy_path, resolve_decider, split_spec
 
     seen: set[str] = set()
     for rid, spec in specs.items():
         if spec in seen:
             continue
         seen.add(spec)
-        bare = spec.strip().removeprefix("shield:")
+        _, bare = split_spec(spec.strip())  # InputError for 'shield:' twice or around nothing
         if is_policy_path(bare) and not Path(bare).is_file():
             raise InputError(f"policy file '{bare}' for robot {rid} not found; check the path")
         try:
@@ -679,6 +679,9 @@ class Launcher:
                 "ended": now_iso(),
                 "mode": self.plan.mode,
                 "recording": self.plan.recording,
+                # --save put it outside the run folder (else it is <run>.rrd in it, wherever the folder goes)
+                "saved": self.plan.recording is not None
+                and Path(self.plan.recording).absolute() != Path(self.run_dir.rrd).absolute(),
                 "exit_code": self._result.exit_code if self._result else None,
                 "processes": {
                     c.name: {"pid": c.pid, "argv": c.argv, "exit": c.returncode,

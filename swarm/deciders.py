@@ -17,7 +17,7 @@ from worldsim.baselines import (
 from worldsim.decision import Decider
 from worldsim.errors import InputError
 
-__all__ = ["POLICY_SUFFIXES", "decider_label", "default_decider_spec", "is_policy_path", "resolve_decider"]
+__all__ = ["POLICY_SUFFIXES", "decider_label", "default_decider_spec", "is_policy_path", "resolve_decider", "split_spec"]
 
 
 def default_decider_spec() -> str:

@@ -225,6 +225,10 @@ def test_export_replaces_an_existing_output_only_with_force(ckpt, tmp_path, caps
     assert out.read_bytes() == b"the shipped model"
     assert cli_main(["export", str(mine), "--force"]) == 0
     assert out.read_bytes() != b"the shipped model" and out.stat().st_size > 1000
+    folder = tmp_path / "x.onnx"
+    folder.mkdir()
+    for extra in ([], ["--force"]):  # a folder is named as one, with or without --force
+        _one_line_error(capsys, cli_main(["export", str(mine), "-o", str(folder), *extra]), "is a folder")
 
 
 def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, capsys) -> None:

@@ -344,7 +344,11 @@ def test_shield_spec_wraps_the_inner_decider() -> None:
     assert make_decider("shield:hungarian").inner.__class__ is HungarianFrontier
 
 
-@pytest.mark.parametrize("spec", ["shield:", "shield: "])
+def test_a_shield_spec_may_have_spaces_after_the_colon() -> None:
+    assert make_decider("shield: nearest").name == "shield:nearest"
+
+
+@pytest.mark.parametrize("spec", ["shield:", "shield: ", "shield:shield:", "shield: shield: "])
 def test_a_shield_around_nothing_is_refused(spec: str) -> None:
     """It was named a folder ('' is a folder; pass the .pt or .onnx policy file in it)."""
     from swarm.deciders import decider_label, resolve_decider
@@ -354,7 +358,8 @@ def test_a_shield_around_nothing_is_refused(spec: str) -> None:
             parse(spec)
 
 
-@pytest.mark.parametrize("spec", ["shield:shield:nearest", "shield:shield:shield:greedy", "shield:shield:p.onnx"])
+@pytest.mark.parametrize("spec", ["shield:shield:nearest", "shield:shield:shield:greedy", "shield:shield:p.onnx",
+                                  "shield: shield:nearest"])
 def test_a_doubled_shield_is_refused(spec: str) -> None:
     """A shield around a shield changes nothing; the spec is refused with the one it meant."""
     from swarm.deciders import decider_label, resolve_decider

@@ -324,3 +324,42 @@ def test_launch_hands_its_log_level_to_every_node(tmp_path):
     lines = bad.stderr.strip().splitlines()
     assert bad.returncode == 2 and len(lines) == 1 and "--log-level 'loud': use DEBUG, INFO, WARNING or ERROR" in lines[0]
     assert not (tmp_path / "runs2").exists()
+
+
+@pytest.mark.timeout(120)
+def test_a_recording_saved_into_a_folder_named_like_the_run_is_the_one_view_opens(tmp_path):
+    """run.json says --save put it elsewhere ("saved"); swarm view of the run folder opens it
+    (it was taken for the run folder's own copy, which is not there)."""
+    from swarm.commands.view import resolve_recording
+
+    save = tmp_path / "rec" / "demo-x" / "demo-x.rrd"
+    r = swarm("launch", "--robots", "2", "--map", "random", "--size", "30", "--no-progress", "--run", "demo-x",
+              "--out", str(tmp_path / "runs"), "--save", str(save))
+    assert r.returncode == 0, r.stderr
+    run_json = json.loads((tmp_path / "runs" / "demo-x" / "run.json").read_text())
+    assert run_json["saved"] is True and run_json["recording"] == str(save)
+    assert resolve_recording(tmp_path / "runs" / "demo-x") == save
+
+
+def test_every_command_that_takes_a_policy_refuses_a_doubled_shield_on_a_file_that_exists(tmp_path):
+    """eval, launch/world and policy set took one 'shield:' off by hand and then said
+    "policy 'shield:p.onnx' not found" of a file that is there."""
+    import shutil
+
+    p = tmp_path / "p.onnx"
+    shutil.copy(Path(__file__).resolve().parents[1] / "policy" / "checkpoints" / "imitation.onnx", p)
+    spec = f"shield:shield:{p}"
+    for argv in (["eval", "--policy", spec, "--episodes", "1"],
+                 ["world", "--robots", "3", "--policy", f"2={spec}"],
+                 ["launch", "--robots", "3", "--policy", f"2={spec}", "--out", str(tmp_path / "runs")],
+                 ["policy", "set", "--robot", "1", spec, "--run", "nosuch", "--connect", loopback_endpoint()]):
+        r = swarm(*argv)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "says 'shield:' twice" in lines[0], (argv, r.stderr)
+
+
+def test_train_and_bench_without_a_subcommand_name_their_choices():
+    r = swarm("train")
+    assert r.returncode == 2 and "`swarm train imitate`" in r.stderr and "`swarm train mcts`" in r.stderr, r.stderr
+    r = swarm("bench")
+    assert r.returncode == 2 and r.stderr == "swarm bench: error: choose a benchmark: paper (see swarm bench --help)\n"

@@ -192,6 +192,7 @@ def test_all_exit_zero_gives_zero_and_leaves_no_child(tmp_path: Path, fakes) -> 
     assert ended is not None and ended.ended is not None and ended.exit_code == 0 and not ended.live
     run_json = json.loads((tmp_path / "runs" / "t1" / "run.json").read_text())
     assert run_json["processes"]["robot-2"]["exit"] == 0
+    assert run_json["recording"] is None and run_json["saved"] is False
 
 
 ZYGOTE_OK = zygote.available()

@@ -563,6 +563,15 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
         assert main(["view", str(copy), "--web", *ports]) == 0 and calls[0][1] == str(copy / "run-x-copy.rrd")
         assert verify_recording(copy / "run-x-copy.rrd")
     assert merged.is_file()
+    # --save into a folder named like the run: run.json says it was saved elsewhere
+    saved = tmp_path / "rec" / "run-x" / "run-x.rrd"
+    saved.parent.mkdir(parents=True)
+    merged.rename(saved)
+    for p in parts.iterdir():
+        p.unlink()
+    (run_dir / "run.json").write_text(json.dumps({"run": "run-x", "recording": str(saved), "saved": True}))
+    calls.clear()
+    assert main(["view", str(run_dir), "--web", *ports]) == 0 and calls[0][1] == str(saved)
 
 
 @pytest.mark.timeout(60)

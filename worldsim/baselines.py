@@ -166,11 +166,12 @@ def split_spec(spec: str) -> tuple[bool, str]:
     InputError for ``shield:`` twice (a shield around a shield changes nothing)."""
     if not spec.startswith("shield:"):
         return False, spec
-    rest = spec[len("shield:") :]
-    if not rest.strip():
+    rest = spec[len("shield:") :].strip()
+    inner = rest.removeprefix("shield:").strip()
+    if not inner:
         raise InputError(f"decider {spec!r} names nothing after 'shield:'; e.g. shield:greedy-conn or shield:policy.onnx")
     if rest.startswith("shield:"):
-        raise InputError(f"decider {spec!r} says 'shield:' twice; once is enough: {rest}")
+        raise InputError(f"decider {spec!r} says 'shield:' twice; once is enough: shield:{inner}")
     return True, rest
 
 

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
 
     from policy.imitation import RewardTracker
     from swarm.commands import console
-    from swarm.deciders import is_policy_path, resolve_decider
+    from swarm.deciders import is_policy_path, resolve_decider, split_spec
     from worldsim.config import EpisodeConfig
     from worldsim.runner import run_episode
 
@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     spec = args.policy
     if args.shield and not spec.startswith("shield:"):
         spec = f"shield:{spec}"
-    bare = spec[len("shield:") :] if spec.startswith("shield:") else spec
+    _, bare = split_spec(spec)  # InputError for 'shield:' twice or around nothing
     if is_policy_path(bare) and not Path(bare).is_file():
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"

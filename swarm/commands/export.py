@@ -56,10 +56,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--tolerance {args.tolerance}: must be a finite number >= 0, e.g. 1e-4")
     if args.seed < 0:
         raise InputError(f"--seed {args.seed}: must be >= 0")
+    check_writable(out, "-o", beside=True)
     if out.exists() and not args.force:
         # <ckpt>.onnx beside policy/checkpoints/default.pt is the default policy every robot loads
         raise InputError(f"output '{out}' exists; pass --force to replace it, or another -o")
-    check_writable(out, "-o", beside=True)
     try:
         import torch  # noqa: F401
     except ImportError:

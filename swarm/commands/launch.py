@@ -80,10 +80,12 @@ def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
 
 
 def _log_level(level: str | None) -> str | None:
+    """As the nodes take it (any name logging knows), checked before any of them starts."""
     if level is None:
         return None
-    if level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
-        raise InputError(f"--log-level {level!r}: use DEBUG, INFO, WARNING or ERROR")
+    from swarm.commands.world import check_log_level
+
+    check_log_level(level)
     return level.upper()
 
 
@@ -120,7 +122,7 @@ def build_plan(args: argparse.Namespace):
     from dataclasses import replace
 
     if not args.no_record:
-        plan = replace(plan, parts_dir=str(rd.path / "parts"), recording=str(Path(args.save).resolve() if args.save else rd.rrd))
+        plan = replace(plan, parts_dir=str(rd.path / "parts"), recording=str(Path(args.save).absolute() if args.save else rd.rrd))
     if not args.no_auth:
         from deploy.security import secrets_dir
 

@@ -44,12 +44,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def policy_spec(path: str) -> str:
     """What to send for ``path``: a policy file's absolute path (it must exist here), or a
     baseline name / ``shield:`` spec that :func:`swarm.deciders.resolve_decider` knows."""
-    from swarm.deciders import is_policy_path, resolve_decider
+    from swarm.deciders import is_policy_path, resolve_decider, split_spec
 
     if not path:
         raise InputError("PATH is empty: give a policy .onnx/.pt file or a baseline name")
-    prefix = "shield:" if path.startswith("shield:") else ""
-    bare = path[len(prefix):]
+    shielded, bare = split_spec(path)  # InputError for 'shield:' twice or around nothing
+    prefix = "shield:" if shielded else ""
     looks_like_file = is_policy_path(bare) or "/" in bare or Path(bare).suffix != ""
     if looks_like_file:
         p = Path(bare)

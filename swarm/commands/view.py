@@ -65,12 +65,14 @@ def resolve_recording(path: Path) -> Path:
     info = read_json(folder / "run.json")
     run = info.get("run") if isinstance(info, dict) and isinstance(info.get("run"), str) else folder.name
     named = info.get("recording") if isinstance(info, dict) else None
+    saved = info.get("saved") if isinstance(info, dict) else None
     if isinstance(named, str):
         p = Path(named)
         # the launcher's own place for it is the run's folder: this folder, wherever it is now
-        # (a run folder copied or moved keeps the path it was written with)
-        in_run_folder = p.name == f"{run}.rrd" and p.parent.name == run
-        if not in_run_folder and p.is_file():  # --save put it elsewhere
+        # (a run folder copied or moved keeps the path it was written with); "saved": --save
+        # put it elsewhere. A run.json from before "saved" is judged by the path's names
+        elsewhere = saved if isinstance(saved, bool) else not (p.name == f"{run}.rrd" and p.parent.name == run)
+        if elsewhere and p.is_file():
             return p
     for own in (folder / f"{run}.rrd", folder / f"{folder.name}.rrd"):
         if own.is_file():

@@ -39,11 +39,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
 
-def setup_logging(level: str) -> None:
+def check_log_level(level: str) -> int:
+    """A ``--log-level`` as logging's number; InputError for a name logging does not know."""
     lvl = getattr(logging, str(level).upper(), None)
     if not isinstance(lvl, int):
         raise InputError(f"--log-level {level!r}: use DEBUG, INFO, WARNING or ERROR")
-    logging.basicConfig(level=lvl, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    return lvl
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=check_log_level(level), format="%(asctime)s %(name)s %(levelname)s %(message)s",
+                        stream=sys.stderr)
 
 
 def _auth_options(args: argparse.Namespace) -> dict:
