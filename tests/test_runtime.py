@@ -244,6 +244,7 @@ def test_multi_host_layout_through_a_separate_router(tmp_path):
         assert procs.wait("world", 90) == 0, procs.log("world")
         for i in range(3):
             assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+        assert f"swarm world: run mh1, 3 robots, lockstep: joined the router at {ep}; waiting" in procs.log("world")
     d = read_json(out)
     grid = make_map("random", seed=2, size=40)
     ref = run_episode(grid, EpisodeConfig(n_robots=3, max_ticks=400), make_decider("greedy-conn"), seed=2)
