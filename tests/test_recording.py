@@ -852,6 +852,10 @@ def test_the_viewer_stopped_by_a_signal_is_interrupted_and_130(capsys):
     import swarm.commands.view as view
 
     cmd = [sys.executable, "-c", "import time; time.sleep(600)"]  # the pytest timeout fails it if it waits that out
-    threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGTERM)).start()
-    assert view.run_viewer(cmd) == 130
+    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        assert view.run_viewer(cmd) == 130
+    finally:
+        timer.cancel()  # had run_viewer come back first, the signal would end the test run
     assert capsys.readouterr().err == "swarm view: interrupted\n"
