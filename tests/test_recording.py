@@ -859,3 +859,14 @@ def test_the_viewer_stopped_by_a_signal_is_interrupted_and_130(capsys):
     finally:
         timer.cancel()  # had run_viewer come back first, the signal would end the test run
     assert capsys.readouterr().err == "swarm view: interrupted\n"
+
+
+@pytest.mark.timeout(60)
+def test_the_viewer_runs_with_its_info_lines_off_unless_rust_log_says_otherwise(capfd, monkeypatch):
+    import swarm.commands.view as view
+
+    cmd = [sys.executable, "-c", "import os; print('RUST_LOG=' + os.environ['RUST_LOG'])"]
+    monkeypatch.delenv("RUST_LOG", raising=False)
+    assert view.run_viewer(cmd) == 0 and "RUST_LOG=warn" in capfd.readouterr().out
+    monkeypatch.setenv("RUST_LOG", "debug")
+    assert view.run_viewer(cmd) == 0 and "RUST_LOG=debug" in capfd.readouterr().out

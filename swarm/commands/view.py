@@ -156,7 +156,9 @@ def check_bind(bind: str, port: int, grpc_port: int) -> None:
 
 def run_viewer(cmd: list[str]) -> int:
     """Run the viewer until it exits; Ctrl-C or SIGTERM stops it (exit 130)."""
-    proc = subprocess.Popen(cmd)
+    # the viewer's own INFO lines (ANSI-coloured, naming "localhost") say nothing ours did not;
+    # a RUST_LOG the user set is kept
+    proc = subprocess.Popen(cmd, env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")})
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         return proc.wait()
