@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 # run inside the variant's tree (its own bench_runtime and code)
 ONE_RUN = r'''
@@ -87,7 +87,7 @@ def main() -> None:
     ap.add_argument("--decider", default="greedy-conn")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--robots", type=int, default=5)
-    ap.add_argument("--out", default="reports/ab_runtime")
+    ap.add_argument("--out", default="reports/ab_runtime", help=OUT_HELP)
     a = ap.parse_args()
     from worldsim.errors import InputError
 
@@ -128,8 +128,7 @@ def main() -> None:
               "the robots' from ready to the end (all threads); waits: the world's, for the robots' radio states "
               "and for their decisions. *Same episode*: every distributed run had the in-process run's ticks and "
               "decisions and no digest mismatch."]
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "ab_runtime")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
     print("\n".join(lines))

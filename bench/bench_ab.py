@@ -26,7 +26,7 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 
 def _put(table: dict, option: str, value) -> None:
@@ -204,7 +204,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="another setting, the same for every value (repeatable), e.g. --set pacing=leader")
-    ap.add_argument("--out", help="default: reports/bench_ab_<option>")
+    ap.add_argument("--out", help=OUT_HELP + " (default: reports/bench_ab_<option>)")
     a = ap.parse_args()
     try:
         values = parse_values(a.option, a.values)
@@ -212,7 +212,8 @@ def main() -> None:
         if a.maps < 1:
             raise InputError(f"--maps must be >= 1, got {a.maps}")
         suffix = "" if a.envs == "test" else f"_{a.envs}"
-        out = Path(a.out or f"reports/bench_ab_{a.option.replace('.', '_')}{suffix}")
+        name = f"bench_ab_{a.option.replace('.', '_')}{suffix}"
+        out = out_stem(a.out or f"reports/{name}", name)
         md = run(a.option, values, [s for s in a.deciders.split(",") if s], a.maps, a.workers, out,
                  f"`{a.option}` side by side", args=vars(a), envs=a.envs, fixed=fixed)
     except InputError as exc:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ab import run
+from paper import OUT_HELP, out_stem
 
 RULES = ("centroid", "in_view")
 
@@ -28,10 +29,10 @@ def main() -> None:
     ap.add_argument("--maps", type=int, default=50)
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default="reports/bench_frontier_goals")
+    ap.add_argument("--out", default="reports/bench_frontier_goals", help=OUT_HELP)
     a = ap.parse_args()
     md = run("goals.frontier_goal", list(RULES), [s for s in a.deciders.split(",") if s], a.maps, a.workers,
-             Path(a.out), "Frontier goals: centroid or in view", args=vars(a),
+             out_stem(a.out, "bench_frontier_goals"), "Frontier goals: centroid or in view", args=vars(a),
              note="The learned policies were trained on centroid candidates; `--deciders` can add one "
                   "(`shield:policy/checkpoints/default.onnx`) to see how it fares on the other rule as it is.")
     print("\n".join(md))

@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -135,7 +135,7 @@ def main() -> None:
     ap.add_argument("--robots", type=int, default=4)
     ap.add_argument("--modes", default="lockstep,realtime")
     ap.add_argument("--how", default="killed,hung", help="killed (SIGKILL) and/or hung (SIGSTOP)")
-    ap.add_argument("--out", type=Path, default=REPO / "reports")
+    ap.add_argument("--out", default=str(REPO / "reports" / "bench_liveliness"), help=OUT_HELP)
     args = ap.parse_args()
     args.modes = [m for m in args.modes.split(",") if m]
     if bad := [m for m in args.modes if m not in ("lockstep", "realtime")]:
@@ -156,9 +156,9 @@ def main() -> None:
                 print(f"{mode} {how} trial {k}: world {r['world_s']:.3f} s, peers "
                       + ", ".join(f"{i}: {s:.3f}" for i, s in r["peers_s"].items()), flush=True)
                 rows.append(r)
-    args.out.mkdir(parents=True, exist_ok=True)
-    report(rows, args, args.out / "bench_liveliness")
-    print((args.out / "bench_liveliness.md").read_text())
+    out = out_stem(args.out, "bench_liveliness")
+    report(rows, args, out)
+    print(out.with_suffix(".md").read_text())
 
 
 if __name__ == "__main__":

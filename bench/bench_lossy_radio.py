@@ -18,7 +18,7 @@ from swarm.transport import free_port
 from worldsim.engine import DEADLOCK_RULE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("--robots", type=int, default=5)
     ap.add_argument("--loss", type=float, default=0.2)
     ap.add_argument("--latency-ms", type=float, default=50.0)
-    ap.add_argument("--out", default="reports/bench_lossy_radio")
+    ap.add_argument("--out", default="reports/bench_lossy_radio", help=OUT_HELP)
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
     commit = git_commit()
@@ -91,8 +91,7 @@ def main() -> None:
         for seed in range(a.seeds):
             rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots, Path(a.keep) if a.keep else None))
             print(rows[-1], flush=True)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "bench_lossy_radio")
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
                                                    "rows": rows}, indent=2) + "\n")
     md = render(rows, a, header_line(commit))

@@ -30,6 +30,7 @@ import platform
 import signal
 import struct
 import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -162,16 +163,22 @@ async def _forward(session: zenoh.Session, proc_ns: list[int], cc: str) -> None:
 
 
 @contextlib.asynccontextmanager
-async def _child(*args: str) -> AsyncIterator[asyncio.subprocess.Process]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, *args, cwd=REPO, stdout=asyncio.subprocess.PIPE
-    )
-    try:
-        yield proc
-    finally:
-        if proc.returncode is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            await proc.wait()
+async def _child(*args: str, quiet: bool = False) -> AsyncIterator[asyncio.subprocess.Process]:
+    """A child process, ended by PID. ``quiet``: its stderr (a router's "listening" and
+    "stopped" lines, once per setup) is kept in a file and shown only if it failed."""
+    with tempfile.TemporaryFile("w+") as err:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, *args, cwd=REPO, stdout=asyncio.subprocess.PIPE, stderr=err if quiet else None
+        )
+        try:
+            yield proc
+        finally:
+            if proc.returncode is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                await proc.wait()
+            elif quiet and proc.returncode != 0:
+                err.seek(0)
+                sys.stderr.write(err.read())
 
 
 async def _run_setup(setup: str, n: int, interval_ms: float, pad: int, cc: str) -> dict:
@@ -180,7 +187,7 @@ async def _run_setup(setup: str, n: int, interval_ms: float, pad: int, cc: str) 
     async with contextlib.AsyncExitStack() as stack:
         if setup == "separate_router":
             router_proc = await stack.enter_async_context(
-                _child("-m", "swarm", "router", "--listen", ep)
+                _child("-m", "swarm", "router", "--listen", ep, quiet=True)
             )
             assert router_proc.stdout is not None
             await asyncio.wait_for(router_proc.stdout.readline(), 15)  # "listening on ..."
@@ -295,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")
     p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
     p.add_argument("--congestion", nargs="+", default=["block", "drop"], choices=("block", "drop"))
-    p.add_argument("--out", type=Path, default=REPO / "reports")
+    p.add_argument("--out", default=str(REPO / "reports" / "bench_medium_latency"),
+                   help="where the report goes: a file stem (NAME.md and NAME.json are written) or a folder")
     p.add_argument("--role", choices=("receiver", "sender"), help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
     p.add_argument("--key", help=argparse.SUPPRESS)
@@ -307,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])
         return 0
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import git_commit, header_line
+    from paper import git_commit, header_line, out_stem
 
     commit = git_commit()
     load_before = os.getloadavg()[0]
@@ -334,10 +342,10 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "header": header_line(commit),
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_medium_latency.json").write_text(json.dumps(report, indent=2) + "\n")
-    (args.out / "bench_medium_latency.md").write_text(_markdown(report))
-    print(f"wrote {args.out / 'bench_medium_latency.md'}")
+    out = out_stem(args.out, "bench_medium_latency")
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+    out.with_suffix(".md").write_text(_markdown(report))
+    print(f"wrote {out.with_suffix('.md')}")
     return 0
 
 

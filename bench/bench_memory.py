@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_runtime as rt
-from paper import commit_after, git_commit, host, rewrite_section
+from paper import OUT_HELP, commit_after, git_commit, host, out_stem, rewrite_section
 
 from swarm.deciders import default_decider_spec
 
@@ -57,7 +57,7 @@ def peak_mb(code: str, env: dict[str, str]) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--out", default="reports/bench_memory")
+    ap.add_argument("--out", default="reports/bench_memory", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
     commit = git_commit()
@@ -86,8 +86,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_after(commit), "machine": host(),
            "followers": spec, "seeds": a.seeds, "robots": runs, "robots_median": med, "processes": procs,
            "processes_median": pmed}
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "bench_memory")
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     base = pmed["python + numpy"]
     md = [f"# Memory benchmark ({res['date']}, {a.seeds} seeds)", "", f"> commit {res['commit']} · {res['machine']}", "",

@@ -21,12 +21,16 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import OUT_HELP, out_stem
 
 CANDIDATES = (16, 32, 64)
 ROBOTS = (5, 8)
@@ -229,13 +233,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("reports"))
+    parser.add_argument("--out", default="reports/bench_policy_latency", help=OUT_HELP)
     args = parser.parse_args(argv)
     result = run(args.ckpt, args.runs, args.warmup, args.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_policy_latency.json").write_text(json.dumps(result, indent=2) + "\n")
+    out = out_stem(args.out, "bench_policy_latency")
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     md = to_markdown(result)
-    (args.out / "bench_policy_latency.md").write_text(md)
+    out.with_suffix(".md").write_text(md)
     print(md)
     return 0
 

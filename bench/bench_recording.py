@@ -35,7 +35,7 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 
 def episode(record_dir: Path | None, every: int) -> dict:
@@ -113,7 +113,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
-    ap.add_argument("--out", default="reports/bench_recording")
+    ap.add_argument("--out", default="reports/bench_recording", help=OUT_HELP)
     args = ap.parse_args()
     commit = git_commit()
     episode(None, args.every)  # warm up the compiled kernels
@@ -145,8 +145,7 @@ def main() -> None:
         "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
                     "cores": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]},
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(args.out, "bench_recording")
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     md = [
         f"# Rerun recording overhead (in-process `std` episode, greedy-conn; {time.strftime('%Y-%m-%d %H:%M:%S')})",

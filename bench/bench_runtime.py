@@ -31,7 +31,7 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import commit_after, git_commit, header_line, host, rewrite_section
+from paper import OUT_HELP, commit_after, git_commit, header_line, host, out_stem, rewrite_section
 
 
 def in_process(seed: int, n: int, spec: str) -> dict:
@@ -280,7 +280,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
-    ap.add_argument("--out", default="reports/bench_runtime")
+    ap.add_argument("--out", default="reports/bench_runtime", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     ap.add_argument("--recording", action="store_true",
                     help="instead: the distributed std run with Rerun recording on vs off, side by side")
@@ -349,8 +349,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
            "commit": commit_after(commit), "machine": host(), "rows": rows, "summary": summary}
     res["targets"] = targets(summary, a.policy)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "bench_runtime")
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     md = [f"# Runtime benchmark ({res['date']}, {res['cpus']} cpus, followers: {a.policy}, {a.seeds} seeds)", "",
           f"> commit {res['commit']} · {res['machine']}", "",
@@ -452,8 +451,8 @@ def recording_ratio(a) -> None:
                          "end_to_end_ratio": (on["total_s"] + post) / off["total_s"]})
             print(rows[-1], flush=True)
     med = statistics.median(r["ratio"] for r in rows)
-    out = Path(a.out + "_recording")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "bench_runtime")
+    out = out.with_name(out.name + "_recording")
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
                                                        "median_end_to_end_ratio": statistics.median(r["end_to_end_ratio"] for r in rows)}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",

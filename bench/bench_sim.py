@@ -29,7 +29,7 @@ from worldsim.runner import run_episode
 from worldsim.sensing import ray_table, scan_into
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import git_commit, header_line
+from paper import OUT_HELP, git_commit, header_line, out_stem
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -98,7 +98,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=300)
-    ap.add_argument("--out", default="reports/bench_sim")
+    ap.add_argument("--out", default="reports/bench_sim", help=OUT_HELP)
     a = ap.parse_args()
     commit = git_commit()
     res = {
@@ -108,8 +108,7 @@ def main() -> None:
         "micro": micro(a.repeat),
         "std_episode_greedy_conn": episodes(a.episodes),
     }
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "bench_sim")
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     m, e = res["micro"], res["std_episode_greedy_conn"]
     md = [

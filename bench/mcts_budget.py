@@ -69,11 +69,14 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 
 def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import OUT_HELP, out_stem, publish
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
     ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
     ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")
-    ap.add_argument("--out", default="reports/mcts_budget")
+    ap.add_argument("--out", default="reports/mcts_budget", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
     runs = [load(s) for s in a.runs]
@@ -107,10 +110,7 @@ def main() -> None:
         md.append(f"| {i} | " + " | ".join(cells) + " |")
     if a.evals:
         md += evals_table(a.evals, a.baseline)
-    out = Path(a.out)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import publish
-
+    out = out_stem(a.out, "mcts_budget")
     publish(md, out, Path(a.benchmarks), "bench mcts_budget")
     print("\n".join(md))
 

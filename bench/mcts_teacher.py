@@ -65,6 +65,9 @@ def run_job(job: tuple) -> dict:
 
 
 def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import OUT_HELP, out_stem, publish
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
     ap.add_argument("--state", default=None, help="MCTS state.json with the search configuration "
@@ -74,7 +77,7 @@ def main() -> None:
     ap.add_argument("--configs", nargs="+", default=["30x30"], metavar="RxM",
                     help="search settings to try: rollout_limit x mcts_iteration_num (simulations per search)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default="reports/mcts_teacher")
+    ap.add_argument("--out", default="reports/mcts_teacher", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
 
@@ -124,8 +127,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "checkpoint": str(ckpt),
            "search_config": {k: getattr(base, k) for k in keys}, "maps": a.maps, "robots": a.robots,
            "wall_s": wall, "cpus": os.cpu_count(), "rows": rows, "summary": summary}
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "mcts_teacher")
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     cmd = "python bench/mcts_teacher.py " + " ".join(sys.argv[1:])
     md = [f"# The MCTS teacher against the policy it trains (`{cmd.strip()}`)", "",
@@ -144,9 +146,6 @@ def main() -> None:
     md += ["", "Makespan = ticks until 99 % explored (or the cap). Ratios are medians over maps of the per-map ratio.",
            "The search's return is the paper's reward summed over the episode (the quantity MCTS maximises);",
            "training pulls the network toward what the search does (its targets are the search's child values)."]
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import publish
-
     publish(md, out, Path(a.benchmarks), "bench mcts_teacher")
     print("\n".join(md))
 

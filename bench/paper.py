@@ -1076,6 +1076,21 @@ def git_commit(root: Path = REPO) -> str:
     return sha + (" (with uncommitted changes)" if dirty else "") if sha else "unknown"
 
 
+OUT_HELP = "where the report goes: a file stem (NAME.md and NAME.json are written) or a folder"
+
+
+def out_stem(out: str | Path, name: str) -> Path:
+    """The report's file stem for a bench script's ``--out``: a stem as given (a ``.md`` or
+    ``.json`` ending dropped), or ``out/name`` when ``out`` is a folder. Its folder is made."""
+    p = Path(out)
+    if p.is_dir():
+        p = p / name
+    elif p.suffix in (".md", ".json"):
+        p = p.with_suffix("")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
+
+
 def commit_after(start: str, root: Path = REPO) -> str:
     """``start`` (what :func:`git_commit` said when the run began), and where HEAD is now
     if it moved during the run."""

@@ -17,6 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper import OUT_HELP, out_stem
+
 
 def alive(pid: int) -> bool:
     try:
@@ -50,7 +53,7 @@ def port_free(endpoint: str) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--runs", type=int, default=10)
-    ap.add_argument("--out", default="reports/soak_launch")
+    ap.add_argument("--out", default="reports/soak_launch", help=OUT_HELP)
     a = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as td:
@@ -81,8 +84,7 @@ def main() -> None:
                          "port_free": port_free(info["connect"]),
                          "rrd": (Path(td) / run / f"{run}.rrd").is_file()})
             print(rows[-1], flush=True)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = out_stem(a.out, "soak_launch")
     out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}, indent=2) + "\n")
     stops = [r["stop_s"] for r in rows if r["stop_s"] is not None]
     md = [f"# Launch soak ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.runs} runs of `swarm launch --robots 3`, odd runs ended by Ctrl-C", "",

@@ -37,3 +37,20 @@ def test_runtime_targets() -> None:
     assert len(got) == 4  # ratio, RSS, ready all at once, ready as swarm launch starts them
     rss = [t for t in bench_runtime.targets(summary(1.0, 80, 1.0), "greedy-conn") if "RSS" in t["target"]]
     assert rss[0]["result"] == "met (not an ONNX policy)"
+
+
+def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> None:
+    """``--out`` is one thing in every bench script: a file stem, or a folder to write the
+    script's own NAME.md/.json into (three of them took only a folder, the rest only a stem)."""
+    from paper import out_stem
+
+    assert out_stem(tmp_path, "bench_x") == tmp_path / "bench_x"
+    assert out_stem(tmp_path / "a" / "b", "bench_x") == tmp_path / "a" / "b"
+    assert (tmp_path / "a").is_dir()  # its folder is made
+    assert out_stem(tmp_path / "r.md", "bench_x") == tmp_path / "r"
+    assert out_stem(str(tmp_path / "r.json"), "bench_x") == tmp_path / "r"
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    for script in sorted(bench.glob("*.py")):
+        text = script.read_text()
+        if '"--out"' in text and script.name != "paper.py":
+            assert "out_stem(" in text, f"{script.name}: its --out does not go through out_stem"
