@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
 
 # run inside the variant's tree (its own bench_runtime and code)
 ONE_RUN = r'''
@@ -83,12 +83,13 @@ def run_once(tree: Path, env: dict[str, str], spec: str, seed: int, robots: int)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--variant", action="append", required=True, help="NAME=TREE[|VAR=VALUE...] (two or more)")
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--rounds", type=at_least(1), default=5)
     ap.add_argument("--decider", default="greedy-conn")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--robots", type=int, default=5)
+    ap.add_argument("--robots", type=at_least(2, 64), default=5)
     ap.add_argument("--out", default="reports/ab_runtime", help=OUT_HELP)
     a = ap.parse_args()
+    out = out_stem(a.out, "ab_runtime")
     from worldsim.errors import InputError
 
     try:
@@ -128,11 +129,13 @@ def main() -> None:
               "the robots' from ready to the end (all threads); waits: the world's, for the robots' radio states "
               "and for their decisions. *Same episode*: every distributed run had the in-process run's ticks and "
               "decisions and no digest mismatch."]
-    out = out_stem(a.out, "ab_runtime")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(lines) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(summary, indent=1) + "\n")
     print("\n".join(lines))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "ab_runtime")

@@ -26,7 +26,7 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
 
 
 def _put(table: dict, option: str, value) -> None:
@@ -184,11 +184,11 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
     with ProcessPoolExecutor(max_workers=workers) as pool:
         rows = list(pool.map(one, jobs))
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": args or {},
+    out.with_name(out.name + ".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": args or {},
                                                    "option": option, "values": values, "envs": envs,
                                                    "wall_s": time.perf_counter() - t0, "rows": rows}, indent=1) + "\n")
     md = render(rows, header_line(commit), n_maps, option, values, title, note, envs, fixed)
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     return md
 
 
@@ -199,9 +199,9 @@ def main() -> None:
     ap.add_argument("--option", required=True, help="an EpisodeConfig field, dotted for a nested one")
     ap.add_argument("--values", required=True, help="two or more, comma-separated; the first is the baseline")
     ap.add_argument("--envs", default="test", help="test/val/train, or a map generator (maze, office, random)")
-    ap.add_argument("--maps", type=int, default=50, help="how many maps: 0..MAPS-1")
+    ap.add_argument("--maps", type=at_least(1), default=50, help="how many maps: 0..MAPS-1")
     ap.add_argument("--deciders", default="greedy-conn,nearest")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=at_least(1, 64), default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="another setting, the same for every value (repeatable), e.g. --set pacing=leader")
     ap.add_argument("--out", help=OUT_HELP + " (default: reports/bench_ab_<option>)")
@@ -223,4 +223,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_ab")

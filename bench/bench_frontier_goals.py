@@ -19,16 +19,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ab import run
-from paper import OUT_HELP, out_stem
+from paper import OUT_HELP, at_least, out_stem
 
 RULES = ("centroid", "in_view")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--maps", type=int, default=50)
+    ap.add_argument("--maps", type=at_least(1), default=50)
     ap.add_argument("--deciders", default="greedy-conn,nearest")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=at_least(1, 64), default=2)
     ap.add_argument("--out", default="reports/bench_frontier_goals", help=OUT_HELP)
     a = ap.parse_args()
     md = run("goals.frontier_goal", list(RULES), [s for s in a.deciders.split(",") if s], a.maps, a.workers,
@@ -39,4 +39,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_frontier_goals")

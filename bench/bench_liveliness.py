@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -125,18 +125,19 @@ def report(rows: list[dict], args, path: Path) -> None:
               "1000 ms, `RobotOptions.lease_ms`). *Peers*: the robot's "
               "log line when an observation from the world first marks the robot dead (lockstep batches "
               "observations up to the next decision tick, so peers hear of it up to a few ticks later).", ""]
-    path.with_suffix(".md").write_text("\n".join(lines))
-    path.with_suffix(".json").write_text(json.dumps({"commit": git_commit(), "trials": rows}, indent=1))
+    path.with_name(path.name + ".md").write_text("\n".join(lines))
+    path.with_name(path.name + ".json").write_text(json.dumps({"commit": git_commit(), "trials": rows}, indent=1))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--trials", type=int, default=5)
-    ap.add_argument("--robots", type=int, default=4)
+    ap.add_argument("--trials", type=at_least(1), default=5)
+    ap.add_argument("--robots", type=at_least(2, 64), default=4)
     ap.add_argument("--modes", default="lockstep,realtime")
     ap.add_argument("--how", default="killed,hung", help="killed (SIGKILL) and/or hung (SIGSTOP)")
     ap.add_argument("--out", default=str(REPO / "reports" / "bench_liveliness"), help=OUT_HELP)
     args = ap.parse_args()
+    out = out_stem(args.out, "bench_liveliness")
     args.modes = [m for m in args.modes.split(",") if m]
     if bad := [m for m in args.modes if m not in ("lockstep", "realtime")]:
         print(f"bench_liveliness: unknown mode {bad[0]!r}; use lockstep and/or realtime", file=sys.stderr)
@@ -156,10 +157,12 @@ def main() -> None:
                 print(f"{mode} {how} trial {k}: world {r['world_s']:.3f} s, peers "
                       + ", ".join(f"{i}: {s:.3f}" for i, s in r["peers_s"].items()), flush=True)
                 rows.append(r)
-    out = out_stem(args.out, "bench_liveliness")
     report(rows, args, out)
-    print(out.with_suffix(".md").read_text())
+    print(out.with_name(out.name + ".md").read_text())
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_liveliness")

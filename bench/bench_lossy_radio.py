@@ -18,7 +18,7 @@ from swarm.transport import free_port
 from worldsim.engine import DEADLOCK_RULE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, fraction, git_commit, header_line, out_stem
 
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
@@ -77,27 +77,30 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=at_least(1), default=2)
     ap.add_argument("--rate", type=float, default=20.0)
-    ap.add_argument("--robots", type=int, default=5)
-    ap.add_argument("--loss", type=float, default=0.2)
+    ap.add_argument("--robots", type=at_least(2, 64), default=5)
+    ap.add_argument("--loss", type=fraction, default=0.2)
     ap.add_argument("--latency-ms", type=float, default=50.0)
     ap.add_argument("--out", default="reports/bench_lossy_radio", help=OUT_HELP)
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
+    out = out_stem(a.out, "bench_lossy_radio")
     commit = git_commit()
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for seed in range(a.seeds):
             rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots, Path(a.keep) if a.keep else None))
             print(rows[-1], flush=True)
-    out = out_stem(a.out, "bench_lossy_radio")
-    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
+    out.with_name(out.name + ".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
                                                    "rows": rows}, indent=2) + "\n")
     md = render(rows, a, header_line(commit))
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_lossy_radio")

@@ -296,8 +296,11 @@ def _markdown(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import at_least, git_commit, header_line, out_stem
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    p.add_argument("--n", type=int, default=2000)
+    p.add_argument("--n", type=at_least(WARMUP + 1), default=2000)
     p.add_argument("--interval-ms", type=float, default=2.0)
     p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")
     p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
@@ -314,9 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "sender":
         _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])
         return 0
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import git_commit, header_line, out_stem
-
+    out = out_stem(args.out, "bench_medium_latency")
     commit = git_commit()
     load_before = os.getloadavg()[0]
     rows = []
@@ -342,12 +343,14 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "header": header_line(commit),
     }
-    out = out_stem(args.out, "bench_medium_latency")
-    out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    out.with_suffix(".md").write_text(_markdown(report))
-    print(f"wrote {out.with_suffix('.md')}")
+    out.with_name(out.name + ".json").write_text(json.dumps(report, indent=2) + "\n")
+    out.with_name(out.name + ".md").write_text(_markdown(report))
+    print(f"wrote {out.with_name(out.name + '.md')}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_medium_latency")

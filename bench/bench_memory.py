@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_runtime as rt
-from paper import OUT_HELP, commit_after, git_commit, host, out_stem, rewrite_section
+from paper import OUT_HELP, at_least, commit_after, git_commit, host, out_stem, rewrite_section
 
 from swarm.deciders import default_decider_spec
 
@@ -56,10 +56,11 @@ def peak_mb(code: str, env: dict[str, str]) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--out", default="reports/bench_memory", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
+    out = out_stem(a.out, "bench_memory")
     commit = git_commit()
     spec = default_decider_spec()
     peak_mb(EPISODE, {"SWARM_KERNELS": "numba"})  # fill numba's compile cache: the warm case is measured
@@ -86,8 +87,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_after(commit), "machine": host(),
            "followers": spec, "seeds": a.seeds, "robots": runs, "robots_median": med, "processes": procs,
            "processes_median": pmed}
-    out = out_stem(a.out, "bench_memory")
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     base = pmed["python + numpy"]
     md = [f"# Memory benchmark ({res['date']}, {a.seeds} seeds)", "", f"> commit {res['commit']} · {res['machine']}", "",
           f"Robot processes, lockstep `std` run, 5 robots, followers `{Path(spec).name}` (medians, peak RSS MB):", "",
@@ -104,13 +104,16 @@ def main() -> None:
            f"({med['Rerun (--save)']['followers_mb']:.0f} MB).",
            "Peak RSS = VmHWM (polled every 50 ms for the robots; read at exit for the single processes). The numba",
            "episode runs with numba's compile cache filled first, as every run after the first does."]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_memory.py " + " ".join(sys.argv[1:])
     rewrite_section(Path(a.benchmarks), "\n".join([f"## Memory (`{cmd.strip()}`)", "",
-                    f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_suffix('.md')}`",
+                    f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_name(out.name + '.md')}`",
                     "", *md[4:]]), name="bench_memory")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_memory")

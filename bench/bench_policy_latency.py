@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, out_stem
+from paper import OUT_HELP, at_least, out_stem
 
 CANDIDATES = (16, 32, 64)
 ROBOTS = (5, 8)
@@ -230,19 +230,22 @@ def to_markdown(result: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: random)")
-    parser.add_argument("--runs", type=int, default=200)
-    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--runs", type=at_least(1), default=200)
+    parser.add_argument("--warmup", type=at_least(0), default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="reports/bench_policy_latency", help=OUT_HELP)
     args = parser.parse_args(argv)
-    result = run(args.ckpt, args.runs, args.warmup, args.seed)
     out = out_stem(args.out, "bench_policy_latency")
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    result = run(args.ckpt, args.runs, args.warmup, args.seed)
+    out.with_name(out.name + ".json").write_text(json.dumps(result, indent=2) + "\n")
     md = to_markdown(result)
-    out.with_suffix(".md").write_text(md)
+    out.with_name(out.name + ".md").write_text(md)
     print(md)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_policy_latency")

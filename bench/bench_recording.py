@@ -35,7 +35,7 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
 
 
 def episode(record_dir: Path | None, every: int) -> dict:
@@ -111,10 +111,11 @@ def hook_costs(every: int, record_dir: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=at_least(1), default=3)
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
     ap.add_argument("--out", default="reports/bench_recording", help=OUT_HELP)
     args = ap.parse_args()
+    out = out_stem(args.out, "bench_recording")
     commit = git_commit()
     episode(None, args.every)  # warm up the compiled kernels
     runs: dict[str, list[dict]] = {"off": [], "on": []}
@@ -145,8 +146,7 @@ def main() -> None:
         "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
                     "cores": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]},
     }
-    out = out_stem(args.out, "bench_recording")
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(result, indent=2) + "\n")
     md = [
         f"# Rerun recording overhead (in-process `std` episode, greedy-conn; {time.strftime('%Y-%m-%d %H:%M:%S')})",
         "",
@@ -182,9 +182,12 @@ def main() -> None:
         "costs are steadier).",
         "",
     ]
-    out.with_suffix(".md").write_text("\n".join(md))
+    out.with_name(out.name + ".md").write_text("\n".join(md))
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_recording")

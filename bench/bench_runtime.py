@@ -31,7 +31,16 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, commit_after, git_commit, header_line, host, out_stem, rewrite_section
+from paper import (
+    OUT_HELP,
+    at_least,
+    commit_after,
+    git_commit,
+    header_line,
+    host,
+    out_stem,
+    rewrite_section,
+)
 
 
 def in_process(seed: int, n: int, spec: str) -> dict:
@@ -278,7 +287,7 @@ def targets(summary: dict, policy: str) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
     ap.add_argument("--out", default="reports/bench_runtime", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
@@ -293,6 +302,7 @@ def main() -> None:
         return _rt_server(*a.rt_server)
     if a.recording:
         return recording_ratio(a)
+    out = out_stem(a.out, "bench_runtime")
     rows = []
     commit = git_commit()
     compile_sources()
@@ -349,8 +359,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(), "policy": a.policy,
            "commit": commit_after(commit), "machine": host(), "rows": rows, "summary": summary}
     res["targets"] = targets(summary, a.policy)
-    out = out_stem(a.out, "bench_runtime")
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     md = [f"# Runtime benchmark ({res['date']}, {res['cpus']} cpus, followers: {a.policy}, {a.seeds} seeds)", "",
           f"> commit {res['commit']} · {res['machine']}", "",
           "| target | robots | measured | needed | result |", "|---|---:|---:|---:|---|",
@@ -414,10 +423,10 @@ def main() -> None:
            "imports what a robot needs; once the world listens each robot is forked from it (ready = the first fork",
            "request -> this robot's token). A robot on a host of its own starts as in *world up first*, alone.",
            "Targets (the table at the top): ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
-               f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_suffix('.md')}`", "", *md[4:]]
+               f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_name(out.name + '.md')}`", "", *md[4:]]
     rewrite_section(Path(a.benchmarks), "\n".join(section), name=f"bench_runtime {out.name}")
     print("\n".join(md))
 
@@ -434,6 +443,8 @@ def replay_and_merge(tmp: Path, seed: int) -> float:
 
 
 def recording_ratio(a) -> None:
+    out = out_stem(a.out, "bench_runtime")
+    out = out.with_name(out.name + "_recording")
     rows = []
     commit = git_commit()
     with tempfile.TemporaryDirectory() as td:
@@ -451,9 +462,7 @@ def recording_ratio(a) -> None:
                          "end_to_end_ratio": (on["total_s"] + post) / off["total_s"]})
             print(rows[-1], flush=True)
     med = statistics.median(r["ratio"] for r in rows)
-    out = out_stem(a.out, "bench_runtime")
-    out = out.with_name(out.name + "_recording")
-    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
+    out.with_name(out.name + ".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows, "median_ratio": med,
                                                        "median_end_to_end_ratio": statistics.median(r["end_to_end_ratio"] for r in rows)}, indent=2) + "\n")
     md = [f"# Recording overhead, distributed lockstep std run, 5 robots ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
           header_line(commit), "",
@@ -467,9 +476,12 @@ def recording_ratio(a) -> None:
            f"End to end (processes started to one verified .rrd, the replay and merge included): median {e2e:.2f}x.",
            "Recording as `swarm launch` does it without a live viewer: every node writes a tape (`--tape`, no Rerun in",
            "its process) that the launcher replays into Rerun after the run and merges. RSS: the robots' peak (VmHWM)."]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_runtime")

@@ -29,7 +29,7 @@ from worldsim.runner import run_episode
 from worldsim.sensing import ray_table, scan_into
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, git_commit, header_line, out_stem
+from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -96,10 +96,11 @@ def episodes(k: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--episodes", type=int, default=5)
-    ap.add_argument("--repeat", type=int, default=300)
+    ap.add_argument("--episodes", type=at_least(1), default=5)
+    ap.add_argument("--repeat", type=at_least(1), default=300)
     ap.add_argument("--out", default="reports/bench_sim", help=OUT_HELP)
     a = ap.parse_args()
+    out = out_stem(a.out, "bench_sim")
     commit = git_commit()
     res = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -108,8 +109,7 @@ def main() -> None:
         "micro": micro(a.repeat),
         "std_episode_greedy_conn": episodes(a.episodes),
     }
-    out = out_stem(a.out, "bench_sim")
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     m, e = res["micro"], res["std_episode_greedy_conn"]
     md = [
         f"# World-simulator benchmark ({res['date']}, {res['machine']}, cpus {res['affinity']})",
@@ -131,9 +131,12 @@ def main() -> None:
            f"{e['wall_s_max']:.3f} s)." if res["affinity"] is not None and len(res["affinity"]) == 1 else
            "not judged: this run was not pinned to one core (run it with `taskset -c 0`)."),
     ]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "bench_sim")

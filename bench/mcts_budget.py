@@ -23,12 +23,17 @@ import sys
 import time
 from pathlib import Path
 
+from worldsim.errors import InputError
+
 
 def load(spec: str) -> dict:
     name, _, files = spec.partition("=")
     log, _, state = files.partition(":")
     if not (name and log and state):
-        raise SystemExit(f"mcts_budget: bad run {spec!r}; write NAME=LOG.csv:STATE.json")
+        raise InputError(f"bad run {spec!r}; write NAME=LOG.csv:STATE.json")
+    for f in (log, state):
+        if not Path(f).is_file():
+            raise InputError(f"run {name!r}: {f!r} not found; pass a training run's train_log.csv and state.json")
     with Path(log).open() as f:
         rows = list(csv.DictReader(f))
     cfg = json.loads(Path(state).read_text())["config"]
@@ -70,15 +75,16 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import OUT_HELP, out_stem, publish
+    from paper import out_stem, publish
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
     ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
     ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")
-    ap.add_argument("--out", default="reports/mcts_budget", help=OUT_HELP)
+    ap.add_argument("--out", default="reports/mcts_budget", help="where the report goes: a file stem (STEM.md is written) or a folder")
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
+    out = out_stem(a.out, "mcts_budget", exts=(".md",))
     runs = [load(s) for s in a.runs]
     cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
     md = [f"# MCTS training budget (`{cmd.strip()}`)", "",
@@ -110,10 +116,12 @@ def main() -> None:
         md.append(f"| {i} | " + " | ".join(cells) + " |")
     if a.evals:
         md += evals_table(a.evals, a.baseline)
-    out = out_stem(a.out, "mcts_budget")
     publish(md, out, Path(a.benchmarks), "bench mcts_budget")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "mcts_budget")

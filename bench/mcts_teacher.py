@@ -66,20 +66,21 @@ def run_job(job: tuple) -> dict:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import OUT_HELP, out_stem, publish
+    from paper import OUT_HELP, at_least, out_stem, publish
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
     ap.add_argument("--state", default=None, help="MCTS state.json with the search configuration "
                     "(default: <checkpoint stem>_mcts_state.json next to it)")
-    ap.add_argument("--maps", type=int, default=6, help="val maps 0..N-1")
-    ap.add_argument("--robots", type=int, default=5)
+    ap.add_argument("--maps", type=at_least(1), default=6, help="val maps 0..N-1")
+    ap.add_argument("--robots", type=at_least(2, 64), default=5)
     ap.add_argument("--configs", nargs="+", default=["30x30"], metavar="RxM",
                     help="search settings to try: rollout_limit x mcts_iteration_num (simulations per search)")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=at_least(1, 64), default=2)
     ap.add_argument("--out", default="reports/mcts_teacher", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
     a = ap.parse_args()
+    out = out_stem(a.out, "mcts_teacher")
 
     from policy.checkpoint import load_checkpoint
 
@@ -127,8 +128,7 @@ def main() -> None:
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "checkpoint": str(ckpt),
            "search_config": {k: getattr(base, k) for k in keys}, "maps": a.maps, "robots": a.robots,
            "wall_s": wall, "cpus": os.cpu_count(), "rows": rows, "summary": summary}
-    out = out_stem(a.out, "mcts_teacher")
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     cmd = "python bench/mcts_teacher.py " + " ".join(sys.argv[1:])
     md = [f"# The MCTS teacher against the policy it trains (`{cmd.strip()}`)", "",
           f"> {res['date']} · {platform.machine()}, {res['cpus']} cores, {a.workers} workers · wall time {wall:.0f} s · "
@@ -151,4 +151,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "mcts_teacher")

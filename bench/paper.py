@@ -42,6 +42,7 @@ Mean ± std is the population std (``swarm eval``'s :func:`summarise`).
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import json
 import math
@@ -49,6 +50,7 @@ import os
 import platform
 import re
 import subprocess
+import sys
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Sequence
@@ -59,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from worldsim.errors import InputError
+from worldsim.errors import InputError, check_writable
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MANIFEST = Path("policy/checkpoints/manifest.toml")
@@ -171,6 +173,8 @@ class Manifest:
     training: dict[str, Path] = field(default_factory=dict)
     """name -> train_log.csv path (listed in ``[training]``; may not exist)."""
     path: Path | None = None
+    named: frozenset[str] = frozenset()
+    """The methods the manifest file itself names (the rest are the built-in defaults)."""
 
 
 def _resolve(raw: str, manifest_dir: Path | None, root: Path) -> Path:
@@ -234,7 +238,8 @@ def load_manifest(path: Path | None, root: Path = REPO) -> Manifest:
                     f"not trained yet (`{e['policy']}` missing)",
                 )
             )
-    return Manifest(tuple(methods), training, path if mdir is not None else None)
+    named = frozenset((doc.get("methods") or {}) if mdir is not None else ())
+    return Manifest(tuple(methods), training, path if mdir is not None else None, named)
 
 
 def check_loadable(methods: Iterable[Method]) -> tuple[Method, ...]:
@@ -545,8 +550,9 @@ def make_plan(cfg: PaperConfig, manifest: Manifest) -> Plan:
     if proposed is not None:
         heads.append((proposed, True))
     else:
+        why = next((m.missing for m in learned if m.name == "proposed"), "") or "not trained yet"
         notes.append(
-            "The default checkpoint (`proposed`) is not trained yet: Tables II and the "
+            f"The default checkpoint (`proposed`) cannot be used ({why}): Tables II and the "
             f"generalisation table show the best baseline ({BEST_BASELINE}) only."
         )
     heads.append((best, None))
@@ -1076,18 +1082,70 @@ def git_commit(root: Path = REPO) -> str:
     return sha + (" (with uncommitted changes)" if dirty else "") if sha else "unknown"
 
 
-OUT_HELP = "where the report goes: a file stem (NAME.md and NAME.json are written) or a folder"
+def at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type`` for a count: an int in [low, high], else argparse's one-line
+    usage error and exit code 2 (a count of 0 gave a traceback after the run, or a vacuous
+    report)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if v < low or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"{v} is out of range: use {low}" + (f"..{high}" if high is not None else " or more"))
+        return v
+
+    return parse
 
 
-def out_stem(out: str | Path, name: str) -> Path:
+def fraction(text: str) -> float:
+    """An argparse ``type`` for a probability in [0, 1)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"{v} is out of range: use 0 <= p < 1")
+    return v
+
+
+def script_main(main: Callable[[], int | None], name: str) -> None:
+    """Run a bench script's ``main``: bad input it finds (an InputError: a checkpoint that
+    does not load, a missing file) ends it with one line and exit code 2, no traceback."""
+    try:
+        rc = main()
+    except InputError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    raise SystemExit(rc or 0)
+
+
+OUT_HELP = "where the report goes: a file stem (STEM.md and STEM.json are written) or a folder"
+
+
+def out_stem(out: str | Path, name: str, exts: Sequence[str] = (".md", ".json")) -> Path:
     """The report's file stem for a bench script's ``--out``: a stem as given (a ``.md`` or
-    ``.json`` ending dropped), or ``out/name`` when ``out`` is a folder. Its folder is made."""
+    ``.json`` ending dropped; other dots kept: the reports are STEM.md and STEM.json), or
+    ``out/name`` when ``out`` is a folder or ends in a slash. Call it before measuring: an
+    output that cannot be written ends the script at once with one line and exit code 2
+    (not with a traceback after the run). The folder is made."""
+    text = str(out)
     p = Path(out)
-    if p.is_dir():
+    if p.is_dir() or text.endswith(("/", os.sep)):
         p = p / name
     elif p.suffix in (".md", ".json"):
         p = p.with_suffix("")
-    p.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        for ext in exts:
+            check_writable(p.with_name(p.name + ext), "--out")
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except InputError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except OSError as exc:
+        print(f"{name}: error: --out {text!r}: {exc.strerror or exc}; pass a folder or file stem you can write", file=sys.stderr)
+        raise SystemExit(2) from None
     return p
 
 
@@ -1206,7 +1264,7 @@ def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -
 def publish(md: list[str], out: Path, benchmarks: Path, name: str) -> None:
     """Write the report ``md`` (its first line a ``# `` title) to ``out``.md and the same,
     one heading level down and naming the file, as ``name``'s section of ``benchmarks``."""
-    out = out.with_suffix(".md")
+    out = out.with_name(out.name + ".md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(md) + "\n")
     section = ["#" + md[0], *md[1:], "", f"File `{out}`."]
@@ -1336,11 +1394,14 @@ def run_paper(
 
 def plan_summary(
     cfg: PaperConfig, manifest_path: Path | None, root: Path = REPO
-) -> tuple[Plan, int, float]:
-    """(plan, episodes, estimated wall seconds) without running anything."""
-    plan = make_plan(cfg, load_manifest(manifest_path, root))
+) -> tuple[Plan, int, float, Manifest]:
+    """(plan, episodes, estimated wall seconds, manifest) without running anything; each
+    learned policy is opened once (:func:`check_loadable`), so the plan names one that cannot be."""
+    manifest = load_manifest(manifest_path, root)
+    manifest = replace(manifest, methods=check_loadable(manifest.methods))
+    plan = make_plan(cfg, manifest)
     jobs = plan.jobs()
-    return plan, len(jobs), estimate_wall(jobs, cfg.workers)
+    return plan, len(jobs), estimate_wall(jobs, cfg.workers), manifest
 
 
 def estimate_wall(jobs: Sequence[Job], workers: int) -> float:

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, out_stem
+from paper import OUT_HELP, at_least, out_stem
 
 
 def alive(pid: int) -> bool:
@@ -52,9 +52,10 @@ def port_free(endpoint: str) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--runs", type=at_least(1), default=10)
     ap.add_argument("--out", default="reports/soak_launch", help=OUT_HELP)
     a = ap.parse_args()
+    out = out_stem(a.out, "soak_launch")
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for k in range(a.runs):
@@ -84,8 +85,7 @@ def main() -> None:
                          "port_free": port_free(info["connect"]),
                          "rrd": (Path(td) / run / f"{run}.rrd").is_file()})
             print(rows[-1], flush=True)
-    out = out_stem(a.out, "soak_launch")
-    out.with_suffix(".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}, indent=2) + "\n")
+    out.with_name(out.name + ".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}, indent=2) + "\n")
     stops = [r["stop_s"] for r in rows if r["stop_s"] is not None]
     md = [f"# Launch soak ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.runs} runs of `swarm launch --robots 3`, odd runs ended by Ctrl-C", "",
           "| run | Ctrl-C | exit | wall s | stop s | processes | left alive | port free | .rrd |", "|---:|---|---:|---:|---:|---:|---:|---|---|"]
@@ -94,9 +94,12 @@ def main() -> None:
            f"{r['port_free']} | {r['rrd']} |" for r in rows]
     md += ["", f"Processes left behind: {sum(len(r['left_alive']) for r in rows)}; ports still bound: "
                f"{sum(not r['port_free'] for r in rows)}; Ctrl-C to exit: max {max(stops):.2f} s." if stops else ""]
-    out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
 
 if __name__ == "__main__":
-    main()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from paper import script_main
+
+    script_main(main, "soak_launch")

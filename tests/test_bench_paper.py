@@ -261,6 +261,29 @@ def test_cli_dry_run(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "paper", "--workers", "0", "--dry-run"]) == 2
 
 
+def test_cli_paths_are_the_current_folders_and_a_broken_manifest_entry_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A relative --manifest is read from the current folder, as every other command reads
+    paths (it was read from the checkout); an entry that the manifest names but that cannot
+    be loaded or is not there is refused before the run (it ran minutes and then wrote
+    "not trained yet" rows); the built-in entries it leaves out may be missing."""
+    from swarm.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "empty.toml").write_text("")
+    assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "empty.toml"]) == 0
+    assert "left out: imitation_only" in capsys.readouterr().out
+    (tmp_path / "garbage.onnx").write_bytes(b"\x00junk" * 40)
+    for target, needle in (("garbage.onnx", "cannot be loaded"), ("nosuch.onnx", "missing")):
+        (tmp_path / "m.toml").write_text(f'[methods.proposed]\npolicy = "{target}"\n')
+        assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "m.toml"]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "[methods.proposed]" in err and str(tmp_path / "m.toml") in err
+    assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "nosuch.toml"]) == 2
+    assert str(tmp_path / "nosuch.toml") in capsys.readouterr().err
+
+
 def test_nice_ticks_and_curve() -> None:
     assert paper.nice_ticks(0, 100) == [0, 20, 40, 60, 80, 100]
     recs = [

@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import bench_lossy_radio
@@ -49,8 +51,46 @@ def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> 
     assert (tmp_path / "a").is_dir()  # its folder is made
     assert out_stem(tmp_path / "r.md", "bench_x") == tmp_path / "r"
     assert out_stem(str(tmp_path / "r.json"), "bench_x") == tmp_path / "r"
+    assert out_stem(f"{tmp_path}/new/", "bench_x") == tmp_path / "new" / "bench_x"  # a slash: a folder
+    assert out_stem(tmp_path / "lat_v1.5", "bench_x").name == "lat_v1.5"  # other dots are the stem's
+    for bad in (tmp_path / "r.md" / "x", "/proc/nope/x"):  # under a file; where nothing can be made
+        (tmp_path / "r.md").write_text("")
+        with pytest.raises(SystemExit) as e:
+            out_stem(bad, "bench_x")
+        assert e.value.code == 2
     bench = Path(__file__).resolve().parents[1] / "bench"
     for script in sorted(bench.glob("*.py")):
         text = script.read_text()
         if '"--out"' in text and script.name != "paper.py":
             assert "out_stem(" in text, f"{script.name}: its --out does not go through out_stem"
+
+
+def test_counts_are_checked_when_parsed() -> None:
+    import argparse as ap
+
+    from paper import at_least, fraction
+
+    assert at_least(1)("3") == 3 and at_least(0)("0") == 0 and fraction("0.2") == 0.2
+    for parse, text in ((at_least(1), "0"), (at_least(1), "-5"), (at_least(2, 64), "65"), (at_least(1), "x"),
+                        (fraction, "1"), (fraction, "-0.1"), (fraction, "nan")):
+        with pytest.raises(ap.ArgumentTypeError):
+            parse(text)
+
+
+@pytest.mark.timeout(120)
+def test_a_bench_script_refuses_bad_input_before_measuring(tmp_path: Path) -> None:
+    """An --out that cannot be written, a count of 0, a checkpoint that is not one: one line,
+    exit code 2, no traceback, and nothing measured first (bench_sim took its --out only after
+    the episodes, and died there with a PermissionError)."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    for argv in (["bench_sim.py", "--out", "/proc/nope/x"], ["bench_sim.py", "--episodes", "0"],
+                 ["bench_policy_latency.py", "--runs", "2", "--ckpt", str(junk), "--out", str(tmp_path / "p")]):
+        r = subprocess.run([sys.executable, str(bench / argv[0]), *argv[1:]], capture_output=True, text=True,
+                           timeout=100, cwd=tmp_path)
+        assert r.returncode == 2, (argv, r.stderr)
+        assert "Traceback" not in r.stderr and "error:" in r.stderr.strip().splitlines()[-1], r.stderr
+        assert r.stdout.strip() == "", (argv, r.stdout)  # refused before any measuring

@@ -54,29 +54,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=2, metavar="N", help="episode processes (default 2)"
     )
     p.add_argument(
-        "--out", type=Path, default=Path("reports"), help="output folder (default reports)"
+        "--out", type=Path, default=None, help="output folder (default: this checkout's reports/)"
     )
     p.add_argument(
         "--manifest",
         type=Path,
-        default=Path("policy/checkpoints/manifest.toml"),
+        default=None,
         metavar="FILE",
-        help="checkpoint manifest (default policy/checkpoints/manifest.toml; optional)",
+        help="checkpoint manifest (default: this checkout's policy/checkpoints/manifest.toml; optional)",
     )
     p.add_argument(
         "--benchmarks",
         type=Path,
-        default=Path("BENCHMARKS.md"),
+        default=None,
         metavar="FILE",
-        help="file whose generated section is rewritten (default BENCHMARKS.md)",
+        help="file whose generated section is rewritten (default: this checkout's BENCHMARKS.md)",
     )
     p.add_argument(
         "--dry-run", action="store_true", help="print the plan and time estimate, run nothing"
     )
 
 
-def _abs(p: Path) -> Path:
-    return p if p.is_absolute() else REPO / p
+DEFAULTS = {"out": "reports", "manifest": "policy/checkpoints/manifest.toml", "benchmarks": "BENCHMARKS.md"}
+"""Where the paper's outputs go unless told: this checkout's files, from any folder."""
+
+
+def _path(args: argparse.Namespace, opt: str) -> Path:
+    """A path option: a given one as any command takes it (relative to the current folder),
+    else the checkout's own file."""
+    given = getattr(args, opt)
+    return Path(given).absolute() if given is not None else REPO / DEFAULTS[opt]
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -86,13 +93,9 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--quick")
     if args.workers != 2:
         parts += ["--workers", str(args.workers)]
-    for opt, default in (
-        ("out", "reports"),
-        ("manifest", "policy/checkpoints/manifest.toml"),
-        ("benchmarks", "BENCHMARKS.md"),
-    ):
+    for opt in DEFAULTS:
         value = getattr(args, opt)
-        if value != Path(default):
+        if value is not None:
             parts += [f"--{opt}", str(value)]
     return " ".join(parts)
 
@@ -105,22 +108,26 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers must be in [1, 64], got {args.workers}")
     from worldsim.errors import check_writable
 
-    manifest = _abs(args.manifest)
-    if args.manifest != Path("policy/checkpoints/manifest.toml") and not manifest.is_file():
-        raise InputError(f"--manifest {str(manifest)!r} not found; check the path (relative paths start at {REPO})")
+    manifest = _path(args, "manifest")
+    if args.manifest is not None and not manifest.is_file():
+        raise InputError(f"--manifest {str(manifest)!r} not found; check the path")
     if not args.dry_run:  # refused now, not after hours of episodes
-        check_writable(_abs(args.out), "--out", folder=True)
-        check_writable(_abs(args.benchmarks), "--benchmarks")
+        check_writable(_path(args, "out"), "--out", folder=True)
+        check_writable(_path(args, "benchmarks"), "--benchmarks")
     paper = load_paper()
     cfg = (paper.quick_config if args.quick else paper.full_config)(workers=args.workers)
-    plan, n, est = paper.plan_summary(cfg, manifest)
+    plan, n, est, entries = paper.plan_summary(cfg, manifest)
     present = [m.name for m in plan.methods if m.spec]
-    missing = [m.name for m in plan.methods if not m.spec]
+    missing = [m for m in plan.methods if not m.spec]
+    if broken := [m for m in missing if m.name in entries.named and args.manifest is not None]:
+        m = broken[0]  # a manifest of your own: each entry it names must open
+        raise InputError(
+            f"--manifest {str(manifest)!r}: [methods.{m.name}] {m.missing}; fix the path, or leave the entry out"
+        )
     print(f"swarm bench paper{' --quick' if args.quick else ''}: {n} episodes")
-    print(
-        f"  methods: {', '.join(present)}"
-        + (f"; not trained yet: {', '.join(missing)}" if missing else "")
-    )
+    print(f"  methods: {', '.join(present)}")
+    for m in missing:
+        print(f"  left out: {m.name}: {m.missing}")
     print(
         f"  estimate: ~{est / 60:.1f} min with {args.workers} worker(s) "
         "(rough: per-episode costs measured on a 2-core box, scaled by the current load)"
@@ -133,9 +140,9 @@ def run(args: argparse.Namespace) -> int:
 
     res = paper.run_paper(
         cfg,
-        out=_abs(args.out),
+        out=_path(args, "out"),
         manifest_path=manifest,
-        benchmarks=_abs(args.benchmarks),
+        benchmarks=_path(args, "benchmarks"),
         command=_command(args),
         log=log,
     )
