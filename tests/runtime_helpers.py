@@ -166,8 +166,8 @@ class LineReader:
 def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2, settle_s: float = 2.0) -> str:
     """Start ``swarm ARGS`` (a command that runs a pool of ``workers`` spawned processes),
     wait until the pool's processes exist and ``settle_s`` more (0: while they still start
-    up, importing), stop it with SIGTERM to the command or Ctrl-C
-    (SIGINT to its whole process group, workers too), and check what a user must see: exit
+    up, importing), stop it with SIGTERM to the command, SIGTERM to its whole process group
+    (``timeout``), or Ctrl-C (SIGINT to its whole process group, workers too), and check what a user must see: exit
     130, no worker's traceback, and no worker left. Returns the command's output."""
     out = tmp / "out.txt"
     # the command must start as one in a terminal's foreground does, with Ctrl-C not ignored:
@@ -191,6 +191,8 @@ def stop_a_pool_command(args: list[str], tmp: Path, how: str, workers: int = 2, 
         time.sleep(settle_s)
         if how == "SIGTERM":
             p.send_signal(signal.SIGTERM)
+        elif how == "SIGTERM to the group":  # as `timeout` and a CI runner's cancel stop a command
+            os.killpg(p.pid, signal.SIGTERM)
         else:
             os.killpg(p.pid, signal.SIGINT)
         rc = p.wait(timeout=60)

@@ -296,7 +296,7 @@ def test_nice_ticks_and_curve() -> None:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
+@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("SIGTERM to the group", 2.0), ("SIGTERM to the group", 0.5), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
 def test_a_stopped_run_ends_its_pool_in_one_line(tmp_path: Path, how: str, settle_s: float) -> None:
     """SIGTERM to the command, or Ctrl-C (SIGINT to the whole process group, workers too, also
     while they start up): the pool is ended, no worker prints a traceback, exit 130, and no

@@ -455,7 +455,7 @@ def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
+@pytest.mark.parametrize(("how", "settle_s"), [("SIGTERM", 2.0), ("SIGTERM to the group", 2.0), ("SIGTERM to the group", 0.5), ("Ctrl-C", 2.0), ("Ctrl-C", 0.0)])
 def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: str, settle_s: float) -> None:
     """`swarm train mcts` on a pool: SIGTERM or Ctrl-C (which reaches the workers too, also
     while they still import) ends the pool, no worker prints a traceback, exit 130, and no

@@ -4,7 +4,9 @@ and the parent, not each worker, must end the run, in one line."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -57,15 +59,43 @@ class _QuietSpawn(SpawnContext):
 
 class _Ignoring:
     """The worker's initializer: SIGINT ignored (again: a worker the pool respawned from its
-    own thread started with it at its default), then ``inner``. A class, so spawn pickles it."""
+    own thread started with it at its default), the worker in a process group of its own and
+    killed when its parent dies (Linux), then ``inner``. A class, so spawn pickles it.
+
+    Its own group: a signal sent to the command's whole group (``timeout``, a CI runner's
+    cancel: SIGTERM to the group) does not reach the workers; only the parent ends them
+    (``Pool.terminate``, after it holds the task queue's lock). A worker killed by the group's
+    SIGTERM while it held that lock, reading its next task, left the parent's
+    ``terminate`` waiting for it for good (seen in about 1 in 5 such stops of `swarm bench
+    paper` and `swarm train mcts`). Out of the group, a worker would outlive a parent killed
+    outright (SIGKILL to the group): so it gets SIGKILL when its parent dies (a worker holds
+    both ends of its task pipe, so it would never read an end of it)."""
 
     def __init__(self, inner: Callable[[], None] | None) -> None:
         self.inner = inner
+        self.parent = os.getpid()
 
     def __call__(self) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if _dies_with(self.parent):  # else it stays in the group, which ends it with the parent
+            with contextlib.suppress(OSError):
+                os.setpgid(0, 0)
         if self.inner is not None:
             self.inner()
+
+
+def _dies_with(parent: int) -> bool:
+    """SIGKILL to this process when ``parent`` dies (Linux ``PR_SET_PDEATHSIG``); if it has
+    died already, exit now. False where that cannot be set."""
+    import ctypes
+
+    try:
+        ok = ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL)) == 0  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        ok = False
+    if ok and os.getppid() != parent:
+        os._exit(1)
+    return ok
 
 
 def sigterm_as_ctrl_c() -> Any:
