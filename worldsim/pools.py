@@ -64,10 +64,10 @@ class _Ignoring:
 
     Its own group: a signal sent to the command's whole group (``timeout``, a CI runner's
     cancel: SIGTERM to the group) does not reach the workers; only the parent ends them
-    (``Pool.terminate``, after it holds the task queue's lock). A worker killed by the group's
-    SIGTERM while it held that lock, reading its next task, left the parent's
-    ``terminate`` waiting for it for good (seen in about 1 in 5 such stops of `swarm bench
-    paper` and `swarm train mcts`). Out of the group, a worker would outlive a parent killed
+    (``Pool.terminate``, after it holds the task queue's lock). With the group's SIGTERM
+    reaching the workers, the parent's ``terminate`` sometimes waited for good (about 1 in 5
+    such stops of `swarm bench paper` and `swarm train mcts`; most likely a worker killed
+    while it held that lock, reading its next task). Out of the group, a worker would outlive a parent killed
     outright (SIGKILL to the group): so it gets SIGKILL when its parent dies (a worker holds
     both ends of its task pipe, so it would never read an end of it)."""
 
