@@ -343,6 +343,7 @@ def test_eval_command(trained, tmp_path: Path, capsys) -> None:
                      "--episodes", "1", "--max-ticks", "60"]) == 0
     capsys.readouterr()
     for bad in (["eval", "--policy", "nosuch-baseline"], ["eval", "--policy", "expert", "--episodes", "0"],
+                ["eval", "--policy", "expert", "--robots", "1"],  # no follower: the policy never decides
                 ["train", "imitate", "--robots", "a,b"], ["train"]):
         with pytest.raises(SystemExit) if bad[-1] == "a,b" else nullcontext():
             assert cli_main(bad) == 2

@@ -148,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"
         )
+    if args.robots < 2:  # the leader alone: no follower ever asks the decider
+        raise InputError(f"--robots {args.robots}: a team needs a follower for --policy to decide; pass --robots 2 or more")
     decider = resolve_decider(spec)
     cfg = EpisodeConfig(n_robots=args.robots)
     if args.max_ticks is not None:
