@@ -16,7 +16,6 @@ of each figure.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -26,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
 
 # run inside the variant's tree (its own bench_runtime and code)
 ONE_RUN = r'''
@@ -81,7 +80,7 @@ def run_once(tree: Path, env: dict[str, str], spec: str, seed: int, robots: int)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--variant", action="append", required=True, help="NAME=TREE[|VAR=VALUE...] (two or more)")
     ap.add_argument("--rounds", type=at_least(1), default=5)
     ap.add_argument("--decider", default="greedy-conn")

@@ -16,7 +16,6 @@ rows are a baseline measured in the same run as the others.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -26,7 +25,7 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
 
 
 def _put(table: dict, option: str, value) -> None:
@@ -195,7 +194,7 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
 def main() -> None:
     from worldsim.errors import InputError
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--option", required=True, help="an EpisodeConfig field, dotted for a nested one")
     ap.add_argument("--values", required=True, help="two or more, comma-separated; the first is the baseline")
     ap.add_argument("--envs", default="test", help="test/val/train, or a map generator (maze, office, random)")

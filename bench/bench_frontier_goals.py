@@ -13,19 +13,18 @@ forth between two such goals for ever. ``in_view`` (the default) moves such a go
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ab import run
-from paper import OUT_HELP, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, out_stem
 
 RULES = ("centroid", "in_view")
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--maps", type=at_least(1), default=50)
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=at_least(1, 64), default=2)

@@ -21,7 +21,6 @@ Writes ``<out>/bench_liveliness.json`` and ``.md``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -34,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -130,14 +129,13 @@ def report(rows: list[dict], args, path: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--trials", type=at_least(1), default=5)
     ap.add_argument("--robots", type=at_least(2, 64), default=4)
     ap.add_argument("--modes", default="lockstep,realtime")
     ap.add_argument("--how", default="killed,hung", help="killed (SIGKILL) and/or hung (SIGSTOP)")
     ap.add_argument("--out", default=str(REPO / "reports" / "bench_liveliness"), help=OUT_HELP)
     args = ap.parse_args()
-    out = out_stem(args.out, "bench_liveliness")
     args.modes = [m for m in args.modes.split(",") if m]
     if bad := [m for m in args.modes if m not in ("lockstep", "realtime")]:
         print(f"bench_liveliness: unknown mode {bad[0]!r}; use lockstep and/or realtime", file=sys.stderr)
@@ -146,9 +144,7 @@ def main() -> None:
     if bad := [h for h in args.how if h not in ("killed", "hung")]:
         print(f"bench_liveliness: unknown --how {bad[0]!r}; use killed and/or hung", file=sys.stderr)
         sys.exit(2)
-    if args.trials < 1 or args.robots < 2:
-        print("bench_liveliness: --trials must be >= 1 and --robots >= 2", file=sys.stderr)
-        sys.exit(2)
+    out = out_stem(args.out, "bench_liveliness")
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for k in range(args.trials):

@@ -18,7 +18,7 @@ from swarm.transport import free_port
 from worldsim.engine import DEADLOCK_RULE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, fraction, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, fraction, git_commit, header_line, out_stem
 
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
@@ -76,7 +76,7 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=2)
     ap.add_argument("--rate", type=float, default=20.0)
     ap.add_argument("--robots", type=at_least(2, 64), default=5)

@@ -297,9 +297,9 @@ def _markdown(report: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import at_least, git_commit, header_line, out_stem
+    from paper import ArgumentParser, at_least, git_commit, header_line, out_stem
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    p = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     p.add_argument("--n", type=at_least(WARMUP + 1), default=2000)
     p.add_argument("--interval-ms", type=float, default=2.0)
     p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")

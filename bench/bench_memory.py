@@ -16,7 +16,6 @@ and to BENCHMARKS.md's generated section.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -28,7 +27,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_runtime as rt
-from paper import OUT_HELP, at_least, commit_after, git_commit, host, out_stem, rewrite_section
+from paper import (
+    OUT_HELP,
+    ArgumentParser,
+    at_least,
+    commit_after,
+    git_commit,
+    host,
+    out_stem,
+    rewrite_section,
+)
 
 from swarm.deciders import default_decider_spec
 
@@ -55,7 +63,7 @@ def peak_mb(code: str, env: dict[str, str]) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--out", default="reports/bench_memory", help=OUT_HELP)
     ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")

@@ -18,7 +18,6 @@ Writes ``<out>/bench_policy_latency.json`` and ``.md``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys
@@ -30,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, out_stem
 
 CANDIDATES = (16, 32, 64)
 ROBOTS = (5, 8)
@@ -228,7 +227,7 @@ def to_markdown(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: random)")
     parser.add_argument("--runs", type=at_least(1), default=200)
     parser.add_argument("--warmup", type=at_least(0), default=20)

@@ -10,7 +10,6 @@ file sizes and the merge time. Written to ``<out>.json`` and ``<out>.md``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -35,7 +34,7 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
 
 
 def episode(record_dir: Path | None, every: int) -> dict:
@@ -110,7 +109,7 @@ def hook_costs(every: int, record_dir: Path) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--repeats", type=at_least(1), default=3)
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
     ap.add_argument("--out", default="reports/bench_recording", help=OUT_HELP)

@@ -33,6 +33,7 @@ from worldsim.runner import run_episode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper import (
     OUT_HELP,
+    ArgumentParser,
     at_least,
     commit_after,
     git_commit,
@@ -286,7 +287,7 @@ def targets(summary: dict, policy: str) -> list[dict]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
     ap.add_argument("--out", default="reports/bench_runtime", help=OUT_HELP)

@@ -9,7 +9,6 @@ Medians over repeats, written to ``<out>.json`` and ``<out>.md``. Run on one cor
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -29,7 +28,7 @@ from worldsim.runner import run_episode
 from worldsim.sensing import ray_table, scan_into
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -95,7 +94,7 @@ def episodes(k: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--episodes", type=at_least(1), default=5)
     ap.add_argument("--repeat", type=at_least(1), default=300)
     ap.add_argument("--out", default="reports/bench_sim", help=OUT_HELP)

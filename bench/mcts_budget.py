@@ -15,7 +15,6 @@ of its last three iterations (less noisy than a best-of).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import statistics
@@ -75,9 +74,9 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import out_stem, publish
+    from paper import ArgumentParser, out_stem, publish
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
     ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
     ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")

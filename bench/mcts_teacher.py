@@ -20,7 +20,6 @@ Writes ``<out>.json`` and ``<out>.md``. Unshielded, like the training episodes.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -66,9 +65,9 @@ def run_job(job: tuple) -> dict:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import OUT_HELP, at_least, out_stem, publish
+    from paper import OUT_HELP, ArgumentParser, at_least, out_stem, publish
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
     ap.add_argument("--state", default=None, help="MCTS state.json with the search configuration "
                     "(default: <checkpoint stem>_mcts_state.json next to it)")

@@ -57,7 +57,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -1080,6 +1080,15 @@ def git_commit(root: Path = REPO) -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return sha + (" (with uncommitted changes)" if dirty else "") if sha else "unknown"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """The bench scripts' argparse: an error is one line (the script, the error, ``--help``)
+    and exit code 2, as the ``swarm`` commands say it."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
 
 
 def at_least(low: int, high: int | None = None) -> Callable[[str], int]:

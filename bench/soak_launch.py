@@ -6,7 +6,6 @@ no process of the run is left and its port is free again. Results to reports/soa
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -18,7 +17,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, out_stem
 
 
 def alive(pid: int) -> bool:
@@ -51,7 +50,7 @@ def port_free(endpoint: str) -> bool:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--runs", type=at_least(1), default=10)
     ap.add_argument("--out", default="reports/soak_launch", help=OUT_HELP)
     a = ap.parse_args()

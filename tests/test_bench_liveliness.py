@@ -18,12 +18,14 @@ pytestmark = pytest.mark.timeout(180)
 @pytest.mark.parametrize(("args", "says"), [
     (["--how", "never"], "unknown --how 'never'; use killed and/or hung"),
     (["--modes", "fast"], "unknown mode 'fast'; use lockstep and/or realtime"),
-    (["--robots", "1"], "--trials must be >= 1 and --robots >= 2"),
+    (["--robots", "1"], "bench_liveliness.py: error: argument --robots: 1 is out of range: use 2..64 (see --help)"),
+    (["--trials", "0"], "bench_liveliness.py: error: argument --trials: 0 is out of range: use 1 or more (see --help)"),
 ])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, args, says) -> None:
     r = subprocess.run([sys.executable, str(BENCH), *args, "--out", str(tmp_path)], capture_output=True, text=True,
                        timeout=60)
-    assert r.returncode == 2 and r.stderr.strip().splitlines() == [f"bench_liveliness: {says}"], r.stderr
+    want = says if says.startswith("bench_liveliness.py") else f"bench_liveliness: {says}"
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [want], r.stderr
     assert not list(tmp_path.iterdir())
 
 
