@@ -1137,24 +1137,20 @@ def out_stem(out: str | Path, name: str, exts: Sequence[str] = (".md", ".json"))
     """The report's file stem for a bench script's ``--out``: a stem as given (a ``.md`` or
     ``.json`` ending dropped; other dots kept: the reports are STEM.md and STEM.json), or
     ``out/name`` when ``out`` is a folder or ends in a slash. Call it before measuring: an
-    output that cannot be written ends the script at once with one line and exit code 2
-    (not with a traceback after the run). The folder is made."""
+    output that cannot be written is an InputError at once (:func:`script_main` makes it one
+    line and exit code 2), not a traceback after the run. The folder is made."""
     text = str(out)
     p = Path(out)
     if p.is_dir() or text.endswith(("/", os.sep)):
         p = p / name
     elif p.suffix in (".md", ".json"):
         p = p.with_suffix("")
+    for ext in exts:
+        check_writable(p.with_name(p.name + ext), "--out")
     try:
-        for ext in exts:
-            check_writable(p.with_name(p.name + ext), "--out")
         p.parent.mkdir(parents=True, exist_ok=True)
-    except InputError as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
     except OSError as exc:
-        print(f"{name}: error: --out {text!r}: {exc.strerror or exc}; pass a folder or file stem you can write", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise InputError(f"--out {text!r}: {exc.strerror or exc}; pass a folder or file stem you can write") from None
     return p
 
 

@@ -46,6 +46,8 @@ def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> 
     script's own NAME.md/.json into (three of them took only a folder, the rest only a stem)."""
     from paper import out_stem
 
+    from worldsim.errors import InputError
+
     assert out_stem(tmp_path, "bench_x") == tmp_path / "bench_x"
     assert out_stem(tmp_path / "a" / "b", "bench_x") == tmp_path / "a" / "b"
     assert (tmp_path / "a").is_dir()  # its folder is made
@@ -55,9 +57,8 @@ def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> 
     assert out_stem(tmp_path / "lat_v1.5", "bench_x").name == "lat_v1.5"  # other dots are the stem's
     for bad in (tmp_path / "r.md" / "x", "/proc/nope/x"):  # under a file; where nothing can be made
         (tmp_path / "r.md").write_text("")
-        with pytest.raises(SystemExit) as e:
+        with pytest.raises(InputError, match="--out"):
             out_stem(bad, "bench_x")
-        assert e.value.code == 2
     bench = Path(__file__).resolve().parents[1] / "bench"
     for script in sorted(bench.glob("*.py")):
         text = script.read_text()
