@@ -190,6 +190,15 @@ def load_checkpoint(
         raise InputError(f"checkpoint '{name}' is an ONNX export, which holds no trainable weights; "
                          "pass the .pt checkpoint it was exported from")
     check_readable(p, "checkpoint")
+    with open(p, "rb") as f:
+        head = f.read(4)
+    # torch saves a zip archive (or, before 1.6, a pickle stream); anything else is not one,
+    # and the weights-only unpickler's own complaint about it would suggest re-saving
+    if not (head.startswith(b"PK\x03\x04") or head.startswith(b"\x80")):
+        raise InputError(
+            f"checkpoint '{name}' is not a torch file (it is {'empty' if not head else 'neither a zip nor a pickle'}); "
+            "pass a .pt checkpoint from `swarm train`"
+        )
     try:
         with warnings.catch_warnings():  # torch's note on a foreign pickle protocol: the error below says it
             warnings.filterwarnings("ignore", message=r".*pickle protocol.*", category=UserWarning)

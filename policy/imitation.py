@@ -974,6 +974,10 @@ def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) 
     eval_maps, eval_cfg, eval_seeds = _eval_set(cfg)
     last_round = cfg.dagger_rounds
     expert = Expert()
+    if state is not None and (converged or start > last_round):
+        say(f"nothing to train: '{out}' converged at round {start - 1}" if converged else
+            f"nothing to train: '{out}' holds rounds 0..{start - 1} and --rounds {last_round} asks for no more; "
+            "raise --rounds to go on")
 
     with _progress(cfg.progress) as progress:
         for r in range(start, last_round + 1):

@@ -1030,6 +1030,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
         b = state.get("best_return")
         best = -math.inf if b is None else float(b)
         say(f"resuming '{out}' after iteration {start - 1} ({len(dataset)} samples)")
+        if start > cfg.iterations:
+            say(f"nothing to train: '{out}' holds iterations 0..{start - 1} and --iterations {cfg.iterations} "
+                "asks for no more; raise --iterations to go on")
     else:
         start, history, dataset, best = 0, [], [], -math.inf
 
@@ -1125,9 +1128,11 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
                 "losses": losses,
             }
             commit(it, row)
+            trained = ("not trained" if len(dataset) < 2 else f"loss {losses[-1]:.4f}"
+                       + (f" (before {row['loss_before']:.4f})" if before else ""))
             say(
                 f"iteration {it}: {len(new)} new samples ({n_search} searches, "
-                f"{row['search_s']:.2f} s each), loss {losses[-1]:.4f} (before {row['loss_before']:.4f}), "
+                f"{row['search_s']:.2f} s each), {trained}, "
                 f"eval return {ev['return']:.3f}, comm ratio {ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
             )
     if not best_path.is_file() and ckpt_path.is_file():

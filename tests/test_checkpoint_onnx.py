@@ -95,10 +95,14 @@ def test_truncated_checkpoint(ckpt: Path, tmp_path: Path) -> None:
 def test_garbage_and_missing_checkpoint(tmp_path: Path) -> None:
     bad = tmp_path / "garbage.pt"
     bad.write_bytes(b"this is not a checkpoint at all\x00\x01\x02" * 10)
-    assert "truncated or not a torch file" in _one_line_error(load_checkpoint, bad)
+    assert "is not a torch file (it is neither a zip nor a pickle)" in _one_line_error(load_checkpoint, bad)
+    noise = tmp_path / "noise.pt"  # random bytes: never "re-save it" (the weights-only unpickler's complaint)
+    noise.write_bytes(bytes([0x4B]) + np.random.default_rng(0).integers(0, 256, 4000, dtype=np.uint8).tobytes())
+    msg = _one_line_error(load_checkpoint, noise)
+    assert "is not a torch file" in msg and "re-save" not in msg
     empty = tmp_path / "empty.pt"
     empty.write_bytes(b"")
-    assert "truncated or not a torch file" in _one_line_error(load_checkpoint, empty)
+    assert "is not a torch file (it is empty)" in _one_line_error(load_checkpoint, empty)
     assert "not found" in _one_line_error(load_checkpoint, tmp_path / "nope.pt")
 
 

@@ -285,6 +285,12 @@ def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> 
     with (a / "train_log.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [r["round"] for r in rows] == ["0", "1"]
+    # resuming a finished run trains nothing, and says so
+    before = (a / "policy.pt").read_bytes()
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--resume", "--out", str(a)]) == 0
+    assert (f"nothing to train: '{a}' holds rounds 0..1 and --rounds 0 asks for no more; raise --rounds to go on"
+            in capsys.readouterr().out)
+    assert (a / "policy.pt").read_bytes() == before
     assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--out", str(b)]) == 0
     net_a, *_ = load_checkpoint(a / "policy.pt")
     net_b, *_ = load_checkpoint(b / "policy.pt")

@@ -406,6 +406,12 @@ def test_training_smoke_changes_weights_and_keeps_loss_finite(tmp_path: Path) ->
     keep = ("iteration", "n_samples", "loss", "eval_return", "loss_before")
     assert [[r[k] for k in keep] for r in resumed] == [[r[k] for k in keep] for r in direct]
     assert len(straight.history) == 3
+    # resuming a finished run trains nothing, and says so
+    said: list[str] = []
+    again = train_mcts(replace(cfg, iterations=1, resume=True), log=said.append)
+    assert len(again.history) == 3 and said[-1] == (
+        f"nothing to train: '{tmp_path / 'run'}' holds iterations 0..2 and --iterations 1 asks for no more; "
+        "raise --iterations to go on")
 
 
 def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
@@ -467,3 +473,16 @@ def test_a_stopped_training_run_ends_its_pool_in_one_line(tmp_path: Path, how: s
                                 "--episodes", "8", "--size", "40", "--out", str(tmp_path / "o")], tmp_path, how,
                                settle_s=settle_s)
     assert text.rstrip().endswith("swarm train mcts: interrupted"), text[-500:]
+
+
+def test_an_iteration_without_samples_says_not_trained(tmp_path: Path) -> None:
+    """One search, one sample, too few to train on: the iteration line says so rather than
+    'loss nan (before nan)'."""
+    said: list[str] = []
+    cfg = replace(_train_cfg(tmp_path / "run", _init_ckpt(tmp_path / "init.pt")), episodes=1,
+                  searches_per_episode=1)
+    res = train_mcts(cfg, log=said.append)
+    assert res.history[1]["new_samples"] == 1 and res.history[1]["loss"] is None  # NaN, as the JSON state holds it
+    line = [s for s in said if s.startswith("iteration 1: 1 new samples")]
+    assert len(line) == 1 and "1 new samples" in line[0] and ", not trained, eval return" in line[0]
+    assert "nan" not in line[0].split("eval return")[0]
