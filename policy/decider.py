@@ -80,8 +80,8 @@ class PolicyDecider:
             path = Path(policy)
             if path.suffix.lower() not in POLICY_SUFFIXES:
                 raise InputError(
-                    f"policy '{policy}' has suffix {path.suffix or '(none)'!r}; "
-                    "expected .pt, .pth or .onnx"
+                    f"policy '{policy}' has {f'suffix {path.suffix!r}' if path.suffix else 'no suffix'}; "
+                    "name it .onnx, .pt or .pth"
                 )
             backend: PolicyBackend = load_policy(path, threads=threads)
             stem = path.stem

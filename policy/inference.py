@@ -209,7 +209,7 @@ def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBack
     suffix = p.suffix.lower()
     if suffix not in ONNX_SUFFIXES + TORCH_SUFFIXES:
         raise InputError(
-            f"policy '{path}' has suffix {suffix or '(none)'!r}; expected .onnx, .pt or .pth"
+            f"policy '{path}' has {f'suffix {p.suffix!r}' if suffix else 'no suffix'}; name it .onnx, .pt or .pth"
         )
     if p.is_dir():
         raise InputError(f"policy '{path}' is a folder; pass the .onnx or .pt file in it")

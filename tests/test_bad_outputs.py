@@ -236,6 +236,11 @@ def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, c
     onnx.write_bytes(b"x")
     _one_line_error(capsys, cli_main(["export", str(onnx)]), "takes a torch checkpoint")
     _one_line_error(capsys, cli_main(["export", str(ckpt), "-o", "/proc/x.onnx"]), "cannot write -o")
+    bare = tmp_path / "ckpt"  # a checkpoint without its suffix: refused before anything is written
+    bare.write_bytes(ckpt.read_bytes())
+    _one_line_error(capsys, cli_main(["export", str(bare)]),
+                    f"checkpoint '{bare}' has no suffix; swarm export takes a torch checkpoint named .pt or .pth")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt", "m.onnx"]
 
 
 # --- numbers with upper bounds ------------------------------------------------------

@@ -224,7 +224,8 @@ def test_onnx_corrupt_and_unknown_files(onnx_path: Path, tmp_path: Path) -> None
     cut = tmp_path / "cut.onnx"
     cut.write_bytes(onnx_path.read_bytes()[:5000])
     assert "is not a loadable ONNX model" in _one_line_error(load_policy, cut)
-    assert "expected .onnx, .pt or .pth" in _one_line_error(load_policy, tmp_path / "p.tflite")
+    assert "has suffix '.tflite'; name it .onnx, .pt or .pth" in _one_line_error(load_policy, tmp_path / "p.tflite")
+    assert "has no suffix; name it .onnx, .pt or .pth" in _one_line_error(load_policy, tmp_path / "policy")
     assert "not found" in _one_line_error(load_policy, tmp_path / "missing.onnx")
 
 

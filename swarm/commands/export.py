@@ -48,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"checkpoint '{ckpt}' not found; check the path")
     if ckpt.suffix.lower() == ".onnx":
         raise InputError(f"'{ckpt}' is an ONNX file already; swarm export takes a torch checkpoint (.pt)")
+    if ckpt.suffix.lower() not in (".pt", ".pth"):  # the parity check loads it by its suffix
+        has = f"suffix {ckpt.suffix!r}" if ckpt.suffix else "no suffix"
+        raise InputError(f"checkpoint '{ckpt}' has {has}; swarm export takes a torch checkpoint named .pt or .pth, "
+                         "so rename it")
     if out.suffix.lower() != ".onnx":
         raise InputError(f"output '{out}' must end in .onnx; pass e.g. -o {ckpt.stem}.onnx")
     if out.resolve() == ckpt.resolve():
