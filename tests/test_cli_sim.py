@@ -363,3 +363,36 @@ def test_train_and_bench_without_a_subcommand_name_their_choices():
     assert r.returncode == 2 and "`swarm train imitate`" in r.stderr and "`swarm train mcts`" in r.stderr, r.stderr
     r = swarm("bench")
     assert r.returncode == 2 and r.stderr == "swarm bench: error: choose a benchmark: paper (see swarm bench --help)\n"
+
+
+def test_tables_fold_long_names_rather_than_cut_them(monkeypatch) -> None:
+    """Piped output is 80 columns wide: a map's or decider's name must stay whole (folded onto a
+    second line), not end in '…' (``office-4…`` was all two different maps showed)."""
+    import io
+
+    from swarm.commands import console
+    from swarm.commands.eval import COLUMNS
+    from swarm.commands.eval import table as eval_table
+    from swarm.commands.sim import metrics_table
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    row = {k: 123.456 for _, k in COLUMNS} | {"map": "office-100x100-s12345", "ticks": 1234, "decisions": 321}
+    summary = {name: {k: 1.0 for _, k in COLUMNS[1:]} for name in ("mean", "std")}
+    sim_row = {"map": "office-100x100-s12345", "decider": "shield:policy/checkpoints/default.onnx",
+               "n_robots": 5, "ticks": 1234, "comm_ratio": 1.0, "coverage": 0.999, "max_distance": 432.1,
+               "decisions": 321, "disconnections": 0, "sweep_bound": 100.5, "reach_bound": 88.0,
+               "done_reason": "explored", "wall_s": 1.234}
+    def column(text: str, k: int) -> str:  # column k's cells of the body, line after line, joined
+        return "".join(line.split("│")[k + 1].strip() for line in text.splitlines() if line.startswith("│"))
+
+    # a terminal of 80 columns: the eval table's map folds
+    buf = io.StringIO()
+    console(file=buf, width=80).print(eval_table([row], summary, "t"))
+    assert "…" not in buf.getvalue() and sim_row["map"] in column(buf.getvalue(), 0), buf.getvalue()
+    # piped (a file, no COLUMNS): each table as wide as it needs, every cell whole on one line
+    for t, cells in ((eval_table([row], summary, "t"), (sim_row["map"], "123.456")),
+                     (metrics_table([sim_row]), (sim_row["map"], sim_row["decider"], "432.100", "explored"))):
+        buf = io.StringIO()
+        console(file=buf).print(t)
+        text = buf.getvalue()
+        assert "…" not in text and all(c in text for c in cells), text

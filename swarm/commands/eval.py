@@ -103,7 +103,8 @@ def table(rows: list[dict], summary: dict[str, dict[str, float]], title: str):
 
     t = Table(title=title)
     for head, _ in COLUMNS:
-        t.add_column(head, justify="left" if head == "map" else "right")
+        # a narrow terminal (or 80 columns when piped) folds a map's name rather than cutting it
+        t.add_column(head, justify="left", overflow="fold") if head == "map" else t.add_column(head, justify="right")
 
     def cell(key: str, v: object) -> str:
         if key in ("ticks", "decisions") and isinstance(v, int):

@@ -26,7 +26,10 @@ def metrics_table(rows: list[dict], title: str = "episode metrics"):
             ("decisions", "decisions"), ("disconn.", "disconnections"), ("sweep LB", "sweep_bound"),
             ("reach LB", "reach_bound"), ("end", "done_reason"), ("wall s", "wall_s")]
     for head, _ in cols:
-        t.add_column(head, justify="left" if head in ("map", "decider", "end") else "right")
+        if head in ("map", "decider", "end"):  # folded, not cut, where the table is narrow
+            t.add_column(head, justify="left", overflow="fold")
+        else:
+            t.add_column(head, justify="right")
     for r in rows:
         cells = []
         for _, key in cols:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import sys
 from collections.abc import Iterator
 from typing import Any
@@ -254,8 +253,5 @@ def run(args: argparse.Namespace) -> int:
                           "robots": [status_dict(s) for s in statuses], "missing": missing, "bad_reply": bad},
                          indent=2))
     else:
-        # piped (no terminal, no COLUMNS): rich would wrap the table at 80 columns, a few
-        # characters per cell; as wide as it needs instead
-        wide = not sys.stdout.isatty() and "COLUMNS" not in os.environ
-        console(width=250 if wide else None).print(status_table(run_id, statuses, missing, bad))
+        console().print(status_table(run_id, statuses, missing, bad))  # piped: as wide as it needs
     return 0
