@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, git_commit, header_line, out_stem
 
 # run inside the variant's tree (its own bench_runtime and code)
 ONE_RUN = r'''
@@ -86,7 +86,7 @@ def main() -> None:
     ap.add_argument("--decider", default="greedy-conn")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--robots", type=at_least(2, 64), default=5)
-    ap.add_argument("--out", default="reports/ab_runtime", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/ab_runtime"), help=OUT_HELP)
     a = ap.parse_args()
     out = out_stem(a.out, "ab_runtime")
     from worldsim.errors import InputError

@@ -25,7 +25,7 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, git_commit, header_line, out_stem
 
 
 def _put(table: dict, option: str, value) -> None:
@@ -212,7 +212,7 @@ def main() -> None:
             raise InputError(f"--maps must be >= 1, got {a.maps}")
         suffix = "" if a.envs == "test" else f"_{a.envs}"
         name = f"bench_ab_{a.option.replace('.', '_')}{suffix}"
-        out = out_stem(a.out or f"reports/{name}", name)
+        out = out_stem(a.out or checkout(f"reports/{name}"), name)
         md = run(a.option, values, [s for s in a.deciders.split(",") if s], a.maps, a.workers, out,
                  f"`{a.option}` side by side", args=vars(a), envs=a.envs, fixed=fixed)
     except InputError as exc:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_ab import run
-from paper import OUT_HELP, ArgumentParser, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, out_stem
 
 RULES = ("centroid", "in_view")
 
@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--maps", type=at_least(1), default=50)
     ap.add_argument("--deciders", default="greedy-conn,nearest")
     ap.add_argument("--workers", type=at_least(1, 64), default=2)
-    ap.add_argument("--out", default="reports/bench_frontier_goals", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/bench_frontier_goals"), help=OUT_HELP)
     a = ap.parse_args()
     md = run("goals.frontier_goal", list(RULES), [s for s in a.deciders.split(",") if s], a.maps, a.workers,
              out_stem(a.out, "bench_frontier_goals"), "Frontier goals: centroid or in view", args=vars(a),

@@ -18,7 +18,16 @@ from swarm.transport import free_port
 from worldsim.engine import DEADLOCK_RULE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, fraction, git_commit, header_line, out_stem
+from paper import (
+    OUT_HELP,
+    ArgumentParser,
+    at_least,
+    checkout,
+    fraction,
+    git_commit,
+    header_line,
+    out_stem,
+)
 
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
@@ -82,7 +91,7 @@ def main() -> None:
     ap.add_argument("--robots", type=at_least(2, 64), default=5)
     ap.add_argument("--loss", type=fraction, default=0.2)
     ap.add_argument("--latency-ms", type=float, default=50.0)
-    ap.add_argument("--out", default="reports/bench_lossy_radio", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/bench_lossy_radio"), help=OUT_HELP)
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
     out = out_stem(a.out, "bench_lossy_radio")

@@ -31,6 +31,7 @@ from paper import (
     OUT_HELP,
     ArgumentParser,
     at_least,
+    checkout,
     commit_after,
     git_commit,
     host,
@@ -65,8 +66,8 @@ def peak_mb(code: str, env: dict[str, str]) -> float:
 def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
-    ap.add_argument("--out", default="reports/bench_memory", help=OUT_HELP)
-    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
+    ap.add_argument("--out", default=checkout("reports/bench_memory"), help=OUT_HELP)
+    ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "bench_memory")
     commit = git_commit()

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, out_stem
 
 CANDIDATES = (16, 32, 64)
 ROBOTS = (5, 8)
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=at_least(1), default=200)
     parser.add_argument("--warmup", type=at_least(0), default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="reports/bench_policy_latency", help=OUT_HELP)
+    parser.add_argument("--out", default=checkout("reports/bench_policy_latency"), help=OUT_HELP)
     args = parser.parse_args(argv)
     out = out_stem(args.out, "bench_policy_latency")
     result = run(args.ckpt, args.runs, args.warmup, args.seed)

@@ -34,7 +34,7 @@ from worldsim.maps import make_map
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, git_commit, header_line, out_stem
 
 
 def episode(record_dir: Path | None, every: int) -> dict:
@@ -112,7 +112,7 @@ def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--repeats", type=at_least(1), default=3)
     ap.add_argument("--every", type=int, default=5, help="log maps every k ticks (default 5)")
-    ap.add_argument("--out", default="reports/bench_recording", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/bench_recording"), help=OUT_HELP)
     args = ap.parse_args()
     out = out_stem(args.out, "bench_recording")
     commit = git_commit()

@@ -35,6 +35,7 @@ from paper import (
     OUT_HELP,
     ArgumentParser,
     at_least,
+    checkout,
     commit_after,
     git_commit,
     header_line,
@@ -290,8 +291,8 @@ def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
-    ap.add_argument("--out", default="reports/bench_runtime", help=OUT_HELP)
-    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
+    ap.add_argument("--out", default=checkout("reports/bench_runtime"), help=OUT_HELP)
+    ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     ap.add_argument("--recording", action="store_true",
                     help="instead: the distributed std run with Rerun recording on vs off, side by side")
     ap.add_argument("--echo", help=argparse.SUPPRESS)  # internal: the robot side of round_trip

@@ -28,7 +28,7 @@ from worldsim.runner import run_episode
 from worldsim.sensing import ray_table, scan_into
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, git_commit, header_line, out_stem
 
 
 def _time_us(fn, repeat: int) -> float:
@@ -97,7 +97,7 @@ def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--episodes", type=at_least(1), default=5)
     ap.add_argument("--repeat", type=at_least(1), default=300)
-    ap.add_argument("--out", default="reports/bench_sim", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/bench_sim"), help=OUT_HELP)
     a = ap.parse_args()
     out = out_stem(a.out, "bench_sim")
     commit = git_commit()

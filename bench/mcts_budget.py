@@ -74,14 +74,14 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import ArgumentParser, out_stem, publish
+    from paper import ArgumentParser, checkout, out_stem, publish
 
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
     ap.add_argument("--evals", nargs="*", default=[], metavar="NAME=EVAL.json")
     ap.add_argument("--baseline", default="greedy-conn", help="the --evals name the others are compared with")
-    ap.add_argument("--out", default="reports/mcts_budget", help="where the report goes: a file stem (STEM.md is written) or a folder")
-    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
+    ap.add_argument("--out", default=checkout("reports/mcts_budget"), help="where the report goes: a file stem (STEM.md is written) or a folder")
+    ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_budget", exts=(".md",))
     runs = [load(s) for s in a.runs]

@@ -65,7 +65,7 @@ def run_job(job: tuple) -> dict:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import OUT_HELP, ArgumentParser, at_least, out_stem, publish
+    from paper import OUT_HELP, ArgumentParser, at_least, checkout, out_stem, publish
 
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
@@ -76,8 +76,8 @@ def main() -> None:
     ap.add_argument("--configs", nargs="+", default=["30x30"], metavar="RxM",
                     help="search settings to try: rollout_limit x mcts_iteration_num (simulations per search)")
     ap.add_argument("--workers", type=at_least(1, 64), default=2)
-    ap.add_argument("--out", default="reports/mcts_teacher", help=OUT_HELP)
-    ap.add_argument("--benchmarks", default="BENCHMARKS.md", help="file whose generated section is rewritten")
+    ap.add_argument("--out", default=checkout("reports/mcts_teacher"), help=OUT_HELP)
+    ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_teacher")
 

@@ -1133,6 +1133,13 @@ def script_main(main: Callable[[], int | None], name: str) -> None:
 OUT_HELP = "where the report goes: a file stem (STEM.md and STEM.json are written) or a folder"
 
 
+def checkout(rel: str) -> str:
+    """A bench script's default output, ``rel`` in this checkout wherever the script runs (as
+    ``swarm bench paper``'s defaults); paths given on the command line are read from the
+    current folder."""
+    return str(REPO / rel)
+
+
 def out_stem(out: str | Path, name: str, exts: Sequence[str] = (".md", ".json")) -> Path:
     """The report's file stem for a bench script's ``--out``: a stem as given (a ``.md`` or
     ``.json`` ending dropped; other dots kept: the reports are STEM.md and STEM.json), or
@@ -1420,3 +1427,9 @@ def estimate_wall(jobs: Sequence[Job], workers: int) -> float:
     w = max(1, min(workers, len(jobs) or 1))
     share = min(1.0, cores / (load + w))
     return sum(estimate_cost(j) for j in jobs) / (w * share)
+
+
+if __name__ == "__main__":  # the library behind `swarm bench paper` (and the scripts' helpers), not a script
+    print("bench/paper.py: error: it is the code behind `swarm bench paper`; run that (`swarm bench paper --help`)",
+          file=sys.stderr)
+    sys.exit(2)

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, checkout, out_stem
 
 
 def alive(pid: int) -> bool:
@@ -52,7 +52,7 @@ def port_free(endpoint: str) -> bool:
 def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--runs", type=at_least(1), default=10)
-    ap.add_argument("--out", default="reports/soak_launch", help=OUT_HELP)
+    ap.add_argument("--out", default=checkout("reports/soak_launch"), help=OUT_HELP)
     a = ap.parse_args()
     out = out_stem(a.out, "soak_launch")
     rows = []

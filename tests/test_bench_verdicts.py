@@ -4,6 +4,7 @@ and their report code runs (a report is written only after minutes of measuring)
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -64,6 +65,15 @@ def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> 
         text = script.read_text()
         if '"--out"' in text and script.name != "paper.py":
             assert "out_stem(" in text, f"{script.name}: its --out does not go through out_stem"
+            # defaults are the checkout's files wherever the script runs (paper.checkout)
+            assert not re.search(r'default="(reports/|BENCHMARKS)|or f"reports/', text), (
+                f"{script.name}: a default output relative to the current folder")
+
+
+def test_checkout_names_a_file_of_this_checkout() -> None:
+    from paper import checkout
+
+    assert checkout("reports/x") == str(Path(__file__).resolve().parents[1] / "reports" / "x")
 
 
 def test_counts_are_checked_when_parsed() -> None:
