@@ -251,7 +251,8 @@ def _run_imitate(args: argparse.Namespace) -> int:
 # Values used when a flag is not given. Measured on this project's 2-core box (one core per
 # search): a search of 30 simulations x depth 2 x 30-tick rollouts on the std map takes
 # ~1.1 s with 5 robots and ~3.1 s with 8 (a hidden-32 imitation policy; more when other work
-# shares the cores); the quick settings take ~0.4-1 s per search, ~6 min in all.
+# shares the cores); the quick settings take ~0.4-1 s per search, ~6 min in all (7.5 min in a QA run,
+# 2026-12-24, beside other work).
 MCTS_FULL: dict[str, Any] = {
     "robots": (3, 4, 5, 6, 8),
     "iterations": 5,
@@ -412,7 +413,7 @@ def _add_mcts(sub: Any) -> None:
     m.add_argument(
         "--quick",
         action="store_true",
-        help="a small smoke-size run (~5 min on 2 cores); explicit flags override it",
+        help="a small smoke-size run (5-8 min on 2 cores); explicit flags override it",
     )
     m.set_defaults(_train=_run_mcts)
 
