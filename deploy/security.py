@@ -52,6 +52,9 @@ ask the world                          ingress    query (world/info)
 ``python -m deploy.security --run RUN --robots N --out DIR`` writes the same files for a
 run started by hand (e.g. ``swarm router --auth-dictionary DIR/router.dict --acl
 DIR/acl.json`` on one host, robots with ``--credentials DIR/robot-K.json`` on others).
+With ``--tls HOST[,HOST...]`` it also writes, in ``DIR/tls/``, what ``tls/`` links need
+(:func:`make_tls`, made with the ``openssl`` command): a CA, the router's certificate for
+those hosts, and one client certificate per principal, for mutual TLS.
 """
 
 from __future__ import annotations
@@ -62,8 +65,11 @@ import logging
 import os
 import re
 import secrets
+import shutil
 import stat
+import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -287,6 +293,79 @@ def make_credentials(
     return Credentials(out, run, n_robots, passwords)
 
 
+TLS_DIR = "tls"
+TLS_DAYS = 825
+"""Validity of the certificates :func:`make_tls` writes (the most some clients accept)."""
+_HOST_RE = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+def _san(host: str) -> str:
+    """``host`` as a subjectAltName entry: ``IP:`` for an address, ``DNS:`` for a name."""
+    import ipaddress
+
+    try:
+        return f"IP:{ipaddress.ip_address(host.strip('[]'))}"
+    except ValueError:
+        if not _HOST_RE.fullmatch(host) or len(host) > 253:
+            raise InputError(f"--tls {host!r} is not a host name or an IP address; give the names and addresses "
+                             "the clients dial, e.g. --tls field-router.local,10.0.0.5") from None
+        return f"DNS:{host}"
+
+
+def make_tls(folder: str | os.PathLike[str], hosts: list[str], principals: list[str],
+             days: int = TLS_DAYS) -> dict[str, Path]:
+    """Write a CA, the router's certificate for ``hosts`` and one client certificate per
+    principal into ``folder`` (made mode 0700; keys mode 0600, never overwritten), with the
+    ``openssl`` command. Returns the paths by name: ``ca``, ``router``, ``router.key``, and
+    ``<principal>`` / ``<principal>.key`` (the subject's common name is the principal, which
+    an ACL subject's ``cert_common_names`` can match). The CA's key stays in the folder: keep
+    it off the robots' hosts."""
+    if shutil.which("openssl") is None:
+        raise InputError("--tls needs the openssl command to make the certificates; install openssl")
+    if not hosts:
+        raise InputError("--tls needs the hosts the clients dial, e.g. --tls field-router.local,10.0.0.5")
+    sans = ",".join(_san(h) for h in hosts)
+    out = Path(folder)
+    names = ["ca", "router", *principals]
+    try:
+        out.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(out, 0o700)
+        taken = [str(out / f"{n}{ext}") for n in names for ext in (".pem", ".key") if (out / f"{n}{ext}").exists()]
+        if taken:
+            raise InputError(f"TLS file {taken[0]} already exists: use a fresh --out folder")
+        with tempfile.TemporaryDirectory(dir=out) as tmp:
+            work = Path(tmp)
+
+            def openssl(*args: str) -> None:
+                r = subprocess.run(["openssl", *args], cwd=work, capture_output=True, text=True, timeout=120)
+                if r.returncode != 0:
+                    last = (r.stderr.strip().splitlines() or ["?"])[-1]
+                    raise InputError(f"openssl {args[0]} failed ({last}); check the openssl install")
+
+            openssl("req", "-x509", "-newkey", "rsa:3072", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+                    "-days", str(days), "-subj", "/CN=swarm-ca", "-addext", "basicConstraints=critical,CA:TRUE",
+                    "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+            leaf = {"router": f"subjectAltName={sans}\nextendedKeyUsage=serverAuth\n"}
+            leaf.update({p: f"subjectAltName=DNS:{p}\nextendedKeyUsage=clientAuth\n" for p in principals})
+            for name, ext in leaf.items():
+                (work / f"{name}.ext").write_text(ext + "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature,"
+                                                  "keyEncipherment\n")
+                openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+                        "-subj", f"/CN={name}")
+                openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                        "-out", f"{name}.pem", "-days", str(days), "-extfile", f"{name}.ext")
+            paths: dict[str, Path] = {}
+            for name in names:
+                for ext, key in ((".pem", name), (".key", f"{name}.key")):
+                    _write_private(out / f"{name}{ext}", (work / f"{name}{ext}").read_text())
+                    paths[key] = out / f"{name}{ext}"
+    except FileExistsError as exc:
+        raise InputError(f"TLS file {exc.filename} already exists: use a fresh --out folder") from None
+    except OSError as exc:
+        raise InputError(f"cannot write the TLS files in {out}: {exc.strerror}") from None
+    return paths
+
+
 def load_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
     """``(user, password)`` from a credentials file (``{"user": ..., "password": ...}``)."""
     p = Path(path)
@@ -361,14 +440,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", required=True, help="run id (the key prefix swarm/<run>/)")
     ap.add_argument("--robots", type=int, required=True, help="team size")
     ap.add_argument("--out", required=True, help="folder to create (mode 0700)")
+    ap.add_argument("--tls", metavar="HOST[,HOST...]",
+                    help="also write OUT/tls/: a CA, the router's certificate for these hosts (the names and "
+                         "addresses clients dial) and a client certificate per principal (needs openssl)")
     a = ap.parse_args(argv)
     try:
+        hosts = [h.strip() for h in a.tls.split(",") if h.strip()] if a.tls is not None else None
+        if hosts is not None:
+            for h in hosts:
+                _san(h)  # a bad host is said before anything is written
+            if shutil.which("openssl") is None:
+                raise InputError("--tls needs the openssl command to make the certificates; install openssl")
         creds = make_credentials(a.out, a.robots, run=a.run, folder=a.out)
+        tls = make_tls(Path(a.out) / TLS_DIR, hosts, users(a.robots)) if hosts is not None else None
     except InputError as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
     sys.stdout.write(f"wrote {creds.dictionary}, {creds.acl} and {len(creds.passwords)} credentials files "
                      f"in {creds.folder}\n")
+    if tls is not None:
+        sys.stdout.write(f"wrote a CA, the router's certificate for {', '.join(hosts)} and {len(tls) // 2 - 2} "
+                         f"client certificates in {Path(a.out) / TLS_DIR} (keep ca.key off the robots' hosts)\n")
     return 0
 
 

@@ -105,6 +105,8 @@ class RobotOptions:
     user: str | None = None
     """usrpwd login on the router (``robot-K``); None = anonymous (a router without auth)."""
     password: str | None = None
+    tls: object | None = None
+    """A :class:`swarm.transport.Tls` for a tls/ router (its CA; a certificate for mutual TLS)."""
 
 
 class RobotNode:
@@ -439,7 +441,8 @@ class RobotNode:
     # --- main ---------------------------------------------------------------------------
 
     async def run(self) -> int:
-        cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password)
+        cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password,
+                            tls=self.opts.tls)
         def slow() -> None:  # a robot may start before its router (another host, a later world)
             log.warning("robot %d: no router at %s has taken this robot's session yet (none listens there, or it "
                         "refuses this login); waiting up to %g s (--join-timeout)",

@@ -141,6 +141,39 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     return replace(cfg, runtime=rt)
 
 
+TLS_HELP = {
+    "router": ("this router's certificate (PEM; it must name the host clients dial) for its tls/ endpoints",
+               "the certificate's private key (PEM)",
+               "a CA (PEM): turns on mutual TLS, every client must show a certificate it signed"),
+    "client": ("with a router that wants mutual TLS: this node's certificate (PEM)",
+               "the certificate's private key (PEM)",
+               "the CA (PEM) that signed the router's certificate (default: the host's trusted roots)"),
+}
+TLS_HELP["world"] = tuple(f"{a} (as the router); {b} (with --connect)" for a, b in zip(
+    ("its certificate for tls/ --listen endpoints", "the certificate's private key",
+     "a CA: mutual TLS for the robots"),
+    ("this node's, for a router that wants mutual TLS", "its key",
+     "the CA that signed the router's certificate"), strict=True))
+
+
+def add_tls_arguments(p: argparse.ArgumentParser, role: str) -> None:
+    """``--tls-cert``, ``--tls-key``, ``--tls-ca`` for ``tls/`` endpoints
+    (:class:`swarm.transport.Tls`); ``role``: "router", "client" or "world" (either)."""
+    cert, key, ca = TLS_HELP[role]
+    p.add_argument("--tls-cert", metavar="PEM", help=cert)
+    p.add_argument("--tls-key", metavar="PEM", help=key)
+    p.add_argument("--tls-ca", metavar="PEM", help=ca)
+
+
+def tls_from_args(args: argparse.Namespace):
+    """The :class:`swarm.transport.Tls` of the flags, or None when none is given."""
+    from swarm.transport import Tls
+
+    tls = Tls(ca=getattr(args, "tls_ca", None), cert=getattr(args, "tls_cert", None),
+              key=getattr(args, "tls_key", None))
+    return tls or None
+
+
 def load_grid(cfg: RunConfig, size: int | None = None):
     """The run's map; checks that the team fits at the start."""
     from worldsim.maps import make_map

@@ -112,6 +112,78 @@ def _endpoints(name: str, endpoints: Sequence[str]) -> list[str]:
     return [validate_endpoint(e) for e in endpoints]
 
 
+@dataclass(frozen=True)
+class Tls:
+    """PEM files for ``tls/`` endpoints (zenoh's ``transport/link/tls``).
+
+    * A router (what listens): ``cert`` and ``key``, its certificate and private key, which
+      must name the host the clients dial (``subjectAltName``). ``ca`` turns on mutual TLS:
+      every client must then show a certificate that CA signed.
+    * A client: ``ca``, the CA that signed the router's certificate (without it, the host's
+      own trusted roots); ``cert`` and ``key`` when the router wants mutual TLS.
+
+    Certificates must be X.509 v3 (rustls refuses v1)."""
+
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+
+    def __bool__(self) -> bool:
+        return any((self.ca, self.cert, self.key))
+
+
+def _pem(path: str, flag: str, what: str) -> str:
+    p = Path(path)
+    try:
+        text = p.read_bytes()[:1 << 20]
+    except FileNotFoundError:
+        raise InputError(f"{flag} {path}: no such file; pass the PEM file of the {what}") from None
+    except IsADirectoryError:
+        raise InputError(f"{flag} {path} is a folder; pass the PEM file of the {what}") from None
+    except OSError as exc:
+        raise InputError(f"{flag} {path}: cannot read it ({exc.strerror or exc}); pass a readable PEM file") from None
+    marker = b"PRIVATE KEY-----" if flag == "--tls-key" else b"-----BEGIN CERTIFICATE-----"
+    if marker not in text:
+        kind = "private key" if flag == "--tls-key" else "certificate"
+        raise InputError(f"{flag} {path} holds no PEM {kind} (no '{marker.decode().strip('-')}' block); "
+                         f"pass the PEM file of the {what}")
+    return str(p.resolve())
+
+
+def _insert_tls(cfg: zenoh.Config, tls: Tls | None, *, listen: Sequence[str], connect: Sequence[str]) -> None:
+    """Check ``tls`` against the endpoints and insert it: a ``tls/`` listen endpoint needs a
+    certificate and its key; files given with no ``tls/`` endpoint are a mistake (the link
+    would be plain TCP), and so is a certificate without its key."""
+    tls = tls or Tls()
+    serves = [e for e in listen if e.startswith("tls/")]
+    dials = [e for e in connect if e.startswith("tls/")]
+    if tls and not (serves or dials):
+        raise InputError("--tls-ca/--tls-cert/--tls-key are for tls/ endpoints, and none is given; "
+                         "use tls/HOST:PORT (or drop them for a plain tcp/ link)")
+    if bool(tls.cert) != bool(tls.key):
+        raise InputError("--tls-cert and --tls-key go together (a certificate and its private key); give both")
+    if serves and not tls.cert:
+        raise InputError(f"listening on {serves[0]} needs this host's certificate and key: pass --tls-cert "
+                         "and --tls-key (PEM files)")
+    if not tls:
+        return
+    ca = _pem(tls.ca, "--tls-ca", "CA that signed the certificates") if tls.ca else None
+    cert = _pem(tls.cert, "--tls-cert", "certificate") if tls.cert else None
+    key = _pem(tls.key, "--tls-key", "certificate's private key") if tls.key else None
+    base = "transport/link/tls/"
+    if ca is not None:
+        _insert(cfg, base + "root_ca_certificate", ca)
+    if serves:
+        _insert(cfg, base + "listen_certificate", cert)
+        _insert(cfg, base + "listen_private_key", key)
+        if ca is not None:  # every client must show a certificate the CA signed
+            _insert(cfg, base + "enable_mtls", True)
+    if dials and cert is not None:  # show ours, to a router that wants mutual TLS
+        _insert(cfg, base + "connect_certificate", cert)
+        _insert(cfg, base + "connect_private_key", key)
+        _insert(cfg, base + "enable_mtls", True)
+
+
 def _base_config(
     mode: Literal["router", "peer", "client"],
     *,
@@ -122,6 +194,7 @@ def _base_config(
     password: str | None,
     gossip: bool | None,
     connect_timeout_ms: int | None,
+    tls: Tls | None = None,
 ) -> zenoh.Config:
     if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
         raise InputError(f"lease_ms={lease_ms!r}: use an int >= 100 (milliseconds)")
@@ -139,6 +212,7 @@ def _base_config(
     if listen is not None:
         _insert(cfg, "listen/endpoints", _endpoints("listen", listen))
     _insert(cfg, "connect/endpoints", _endpoints("connect", connect))
+    _insert_tls(cfg, tls, listen=list(listen or ()), connect=list(connect))
     if connect_timeout_ms is not None:
         _insert(cfg, "connect/timeout_ms", connect_timeout_ms)
         # retry every 50 ms, backing off to 250 ms (Zenoh's default starts at 1 s and
@@ -165,11 +239,13 @@ def router_config(
     lease_ms: int = DEFAULT_LEASE_MS,
     dictionary_file: str | Path | None = None,
     access_control: Mapping[str, Any] | None = None,
+    tls: Tls | None = None,
 ) -> zenoh.Config:
     """A router config: listens on ``listen``, gossip on (peers behind it need it).
 
     ``dictionary_file`` (lines ``user:password``) turns on usrpwd authentication of
-    clients; ``access_control`` is inserted as-is (see :func:`insert_access_control`).
+    clients; ``access_control`` is inserted as-is (see :func:`insert_access_control`);
+    ``tls`` serves the ``tls/`` endpoints (see :class:`Tls`).
     """
     if not listen:
         raise InputError("a router needs at least one listen endpoint, e.g. tcp/0.0.0.0:7447")
@@ -182,6 +258,7 @@ def router_config(
         password=None,
         gossip=True,
         connect_timeout_ms=None,
+        tls=tls,
     )
     if dictionary_file is not None:
         path = Path(dictionary_file)
@@ -200,11 +277,13 @@ def client_config(
     user: str | None = None,
     password: str | None = None,
     connect_timeout_ms: int | None = None,
+    tls: Tls | None = None,
 ) -> zenoh.Config:
     """A client config that talks only through the router(s) at ``connect``.
 
     ``connect_timeout_ms`` (-1 = forever) lets a client wait for a router that is still
-    starting; by default opening fails at once when no router answers.
+    starting; by default opening fails at once when no router answers. ``tls``: the files
+    for ``tls/`` routers (see :class:`Tls`).
     """
     if not connect:
         raise InputError("a client needs a router to connect to, e.g. tcp/127.0.0.1:7447")
@@ -217,6 +296,7 @@ def client_config(
         password=password,
         gossip=None,
         connect_timeout_ms=connect_timeout_ms,
+        tls=tls,
     )
 
 
@@ -272,10 +352,14 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
                 "(--listen tcp/0.0.0.0:PORT) or stop the process that holds it"
             ) from None
         if "Unable to connect" in text:
+            tls = "tls/" in text
             raise InputError(
-                f"cannot open {what}: no router answered ({text}), or it refused this login; start one "
+                f"cannot open {what}: no router answered ({text}), or it refused this login"
+                + (" or this TLS handshake" if tls else "") + "; start one "
                 "with `swarm router --listen ...`, fix the connect endpoint, or give the credentials "
-                "that router wants (--credentials)"
+                "that router wants (--credentials"
+                + (", --tls-ca: the CA that signed its certificate, which must name the host dialled; "
+                   "--tls-cert/--tls-key if it wants mutual TLS)" if tls else ")")
             ) from None
         if "Cannot assign requested address" in text or "Can not create a new TCP listener" in text:
             raise InputError(
@@ -364,6 +448,7 @@ class Router:
         lease_ms: int = DEFAULT_LEASE_MS,
         dictionary_file: str | Path | None = None,
         access_control: Mapping[str, Any] | None = None,
+        tls: Tls | None = None,
     ) -> None:
         self.listen = _endpoints("listen", listen)
         self.config = router_config(
@@ -372,6 +457,7 @@ class Router:
             lease_ms=lease_ms,
             dictionary_file=dictionary_file,
             access_control=access_control,
+            tls=tls,
         )
         self._session: zenoh.Session | None = None
 

@@ -98,6 +98,9 @@ class WorldOptions:
     user: str | None = None
     """With ``connect``: the world's login on the external router (usually ``world``)."""
     password: str | None = None
+    tls: object | None = None
+    """A :class:`swarm.transport.Tls` for tls/ endpoints: as the router (``listen``), or as a
+    client of the external router (``connect``)."""
     on_open: Callable[[], None] | None = None
     """Called once the session is open (the router listens, or the external router took us)."""
 
@@ -178,11 +181,11 @@ class WorldNode:
         o = self.opts
         if o.connect:
             # a client of an external router: that router holds the dictionary and the ACL
-            return client_config(list(o.connect), lease_ms=o.lease_ms, user=o.user, password=o.password)
+            return client_config(list(o.connect), lease_ms=o.lease_ms, user=o.user, password=o.password, tls=o.tls)
         # the router's own session (this node) is not subject to the ACL: it filters the
         # router's transport faces (the robots' and the operator's sessions) only
         return router_config(list(o.listen), lease_ms=o.lease_ms, dictionary_file=o.auth_dictionary,
-                             access_control=o.access_control)
+                             access_control=o.access_control, tls=o.tls)
 
     def info(self) -> WorldInfo:
         return WorldInfo(

@@ -24,6 +24,7 @@ from swarm.commands.status import (
     login_of,
     target,
     timeout_of,
+    tls_of,
     world_info,
 )
 from worldsim.errors import InputError
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         key = Keys(run_id).policy(args.robot)
-        with client_session(connect, login_of(args, run_id)) as session:
+        with client_session(connect, login_of(args, run_id), tls_of(args)) as session:
             n = json.loads(world_info(session, run_id, min(timeout_s, 5.0)).episode)["n_robots"]
             if not 0 <= args.robot < n:
                 raise InputError(f"robot {args.robot} is not in run {run_id}'s team (robots 0..{n - 1})")

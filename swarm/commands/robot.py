@@ -8,7 +8,13 @@ import os
 import sys
 
 from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
-from swarm.runargs import add_recording_arguments, recorder_from_args, seconds
+from swarm.runargs import (
+    add_recording_arguments,
+    add_tls_arguments,
+    recorder_from_args,
+    seconds,
+    tls_from_args,
+)
 from worldsim.errors import InputError
 
 NAME = "robot"
@@ -22,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
+    add_tls_arguments(p, "client")
     p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S",
                    help="seconds to wait for the router and the world node (default 30)")
     add_recording_arguments(p, "this robot's belief, path and decisions")
@@ -53,8 +60,13 @@ def run(args: argparse.Namespace) -> int:
         user, password = load_credentials(cred_file)
         check_robot_login(user, args.id)
     rec = recorder_from_args(args, args.id)
+    tls = tls_from_args(args)
+    if tls is not None:  # checked against the endpoints before the policy loads and the recorder starts
+        from swarm.transport import client_config
+
+        client_config(list(connect), tls=tls)
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
-                                  join_timeout=args.join_timeout, recorder=rec, user=user, password=password))
+                                  join_timeout=args.join_timeout, recorder=rec, user=user, password=password, tls=tls))
     try:
         return asyncio.run(_run_cancellable(node.run()))
     except InputError as exc:

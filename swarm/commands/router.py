@@ -53,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="JSON file with zenoh's access_control section",
     )
+    from swarm.runargs import add_tls_arguments
+
+    add_tls_arguments(parser, "router")
 
 
 def _load_acl(path: Path) -> dict[str, Any]:
@@ -68,6 +71,7 @@ def _load_acl(path: Path) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from swarm.runargs import tls_from_args
     from swarm.transport import Router
 
     listen = args.listen or ["tcp/0.0.0.0:7447"]
@@ -91,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             lease_ms=args.lease_ms,
             dictionary_file=args.auth_dictionary,
             access_control=acl,
+            tls=tls_from_args(args),
         ):
             for endpoint in listen:
                 print(f"listening on {endpoint}", flush=True)

@@ -42,6 +42,9 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--credentials", metavar="FILE",
                    help='operator login, JSON {"user": ..., "password": ...} (default: the run folder\'s '
                         "secrets/operator.json when it exists; none = anonymous)")
+    from swarm.runargs import add_tls_arguments
+
+    add_tls_arguments(p, "client")
 
 
 def target(args: argparse.Namespace) -> tuple[str, str]:
@@ -64,6 +67,13 @@ def login_of(args: argparse.Namespace, run: str) -> tuple[str, str] | None:
     return load_credentials(path) if path else None
 
 
+def tls_of(args: argparse.Namespace) -> Any:
+    """The :class:`swarm.transport.Tls` of ``--tls-*``, or None."""
+    from swarm.runargs import tls_from_args
+
+    return tls_from_args(args)
+
+
 def timeout_of(args: argparse.Namespace, default: float) -> float:
     from worldsim.errors import InputError
 
@@ -74,14 +84,14 @@ def timeout_of(args: argparse.Namespace, default: float) -> float:
 
 
 @contextlib.contextmanager
-def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterator[Any]:
-    """A Zenoh client session to ``connect`` (logged in as ``login`` if given); ClientFailure
-    when no router answers or it refuses the login."""
+def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any = None) -> Iterator[Any]:
+    """A Zenoh client session to ``connect`` (logged in as ``login`` if given, with ``tls``
+    for a tls/ router); ClientFailure when no router answers or it refuses the login."""
     from swarm.transport import client_config, open_session
     from worldsim.errors import InputError
 
     user, password = login if login is not None else (None, None)
-    cfg = client_config([connect], user=user, password=password)
+    cfg = client_config([connect], user=user, password=password, tls=tls)
     with contextlib.ExitStack() as stack:
         try:
             session = stack.enter_context(open_session(cfg))
@@ -89,6 +99,10 @@ def client_session(connect: str, login: tuple[str, str] | None = None) -> Iterat
             why = (f"nothing listens there, or its router refused the login {user!r}" if login
                    else "nothing listens there, or its router wants a login: pass --credentials (swarm launch "
                         "writes the operator's to runs/<run>/secrets/operator.json)")
+            if connect.startswith("tls/"):
+                why += ("; or the TLS handshake failed: --tls-ca must be the CA that signed its certificate, "
+                        "which must name the host dialled, and a router that wants mutual TLS needs "
+                        "--tls-cert and --tls-key")
             raise ClientFailure(f"no run answers at {connect}: {why}") from None
         yield session
 
@@ -224,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
     timeout_s = timeout_of(args, 2.0)
     try:
         run_id, connect = target(args)
-        with client_session(connect, login_of(args, run_id)) as session:
+        with client_session(connect, login_of(args, run_id), tls_of(args)) as session:
             statuses, problems, bad = fetch_statuses(session, run_id, timeout_s)
             # the world's team size names the robots that answer nothing; with none answering,
             # a world that answers still makes a table (a run starting up, or all its robots gone)

@@ -13,10 +13,12 @@ from swarm.runargs import (
     add_recording_arguments,
     add_run_arguments,
     add_runtime_arguments,
+    add_tls_arguments,
     load_grid,
     recorder_from_args,
     run_config_from_args,
     runtime_from_args,
+    tls_from_args,
 )
 from worldsim.errors import InputError
 
@@ -32,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--auth-dictionary", metavar="FILE", help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
     p.add_argument("--acl", metavar="FILE", help="as the router: JSON of zenoh's access_control section (deploy.security)")
     p.add_argument("--credentials", metavar="FILE", help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
+    add_tls_arguments(p, "world")
     add_runtime_arguments(p)
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
     p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
@@ -82,6 +85,17 @@ def _auth_options(args: argparse.Namespace) -> dict:
             raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames")
         out["access_control"] = load_acl(args.acl)
     return out
+
+
+def node_config_check(opts) -> None:
+    """Build the world's Zenoh config once before anything starts, so that what it refuses
+    (a tls/ endpoint without its certificate, an endpoint that is not one) is said at once."""
+    from swarm.transport import client_config, router_config
+
+    if opts.connect:
+        client_config(list(opts.connect), tls=opts.tls)
+    else:
+        router_config(list(opts.listen), tls=opts.tls)
 
 
 _STOPPED_BY: list[int] = []
@@ -135,8 +149,9 @@ def run(args: argparse.Namespace) -> int:
         run=args.run, mode=rt.mode, rate=rt.rate,
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
         connect=tuple(args.connect or ()), ready_timeout=rt.ready_timeout, deciders=deciders,
-        **auth,
+        tls=tls_from_args(args), **auth,
     )
+    node_config_check(opts)
     from dataclasses import replace
 
     from swarm.medium import MediumConfig
