@@ -231,3 +231,22 @@ def _swarm(module: str = "swarm") -> list[str]:
     import sys
 
     return [sys.executable, "-m", module]
+
+
+def test_the_world_as_a_tls_router(pki: Path, tmp_path: Path) -> None:
+    """``swarm world --listen tls/...`` runs the router itself over TLS (mutual here)."""
+    port = free_port()
+    mine = ["--tls-ca", str(pki / "ca.pem"), "--tls-cert", str(pki / "client.pem"), "--tls-key", str(pki / "client.key")]
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--run", "tls2", "--robots", "2", "--map", "random", "--size", "30",
+                    "--max-ticks", "200", "--decider", "nearest", "--listen", f"tls/127.0.0.1:{port}",
+                    "--tls-cert", str(pki / "server.pem"), "--tls-key", str(pki / "server.key"),
+                    "--tls-ca", str(pki / "ca.pem"), "--json", str(tmp_path / "m.json"), "--ready-timeout", "60")
+        for k in range(2):
+            procs.start(f"robot-{k}", "robot", "--id", str(k), "--run", "tls2", "--connect",
+                        f"tls/localhost:{port}", *mine)
+        assert procs.wait("world", 90) == 0, procs.log("world")[-2000:]
+        for k in range(2):
+            assert procs.wait(f"robot-{k}", 15) == 0, procs.log(f"robot-{k}")[-2000:]
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["partial"] is False and m["metrics"]["ticks"] > 0 and m["counters"]["dropped_malformed"] == 0
