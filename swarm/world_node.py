@@ -48,6 +48,7 @@ from swarm.protocol import (
 )
 from swarm.transport import (
     AsyncQueryable,
+    alive_tokens,
     client_config,
     declare_publisher,
     declare_token,
@@ -312,6 +313,8 @@ class WorldNode:
     async def run(self) -> EpisodeMetrics:
         t0 = time.perf_counter()
         async with open_session_async(self._config()) as session:
+            if self.opts.connect:  # on a router of its own no other world can be
+                await self._refuse_a_twin(session)
             if self.opts.on_open is not None:
                 self.opts.on_open()
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
@@ -362,6 +365,15 @@ class WorldNode:
                 token.undeclare()
                 await asyncio.sleep(0.05)  # let the final clock message leave
         return self.metrics()
+
+    async def _refuse_a_twin(self, session) -> None:
+        """Refuse to join a router where this run's world node is alive already: two worlds
+        would both drive the same robots (the robots would take the second one's
+        observations and plans, and the first would lose them all)."""
+        key = f"{self.keys.prefix}/world/alive"
+        if await asyncio.to_thread(alive_tokens, session, key, timeout_s=1.0):
+            raise InputError(f"a world node of run {self.opts.run!r} is already running at {', '.join(self.opts.connect)} "
+                             f"(its liveliness token {key} is alive); stop it first, or start this one with another --run")
 
     async def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.opts.ready_timeout

@@ -5,6 +5,7 @@ Every process is started by the test and ended by PID (see runtime_helpers.Procs
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -239,6 +240,16 @@ def test_multi_host_layout_through_a_separate_router(tmp_path):
         procs.start("router", "router", "--listen", ep)
         procs.start("world", "world", *SMALL, "--run", "mh1", "--connect", ep, "--json", str(out),
                     "--ready-timeout", "60")
+        deadline = time.monotonic() + 60
+        while "joined the router" not in procs.log("world") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # a second world node for the run is refused: it would take the robots over (and the first
+        # would lose them all)
+        procs.start("world2", "world", *SMALL, "--run", "mh1", "--connect", ep, "--ready-timeout", "60")
+        assert procs.wait("world2", 30) == 2
+        assert procs.log("world2").strip().splitlines() == [
+            f"swarm world: error: a world node of run 'mh1' is already running at {ep} (its liveliness token "
+            "swarm/mh1/world/alive is alive); stop it first, or start this one with another --run"]
         for i in range(3):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", "mh1", "--connect", ep)
         assert procs.wait("world", 90) == 0, procs.log("world")
