@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from deploy.config import (
     MAX_SEED,
     RunConfig,
+    RuntimeConfig,
     check_robot_ids,
     load_toml,
     parse_policy_overrides,
@@ -128,6 +129,12 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     given = {k: getattr(args, k) for k in ("mode", "rate", "ready_timeout", "loss", "latency_ticks", "latency_ms", "bitrate")
              if getattr(args, k, None) is not None}
     rt = replace(cfg.runtime, **given)
+    own = cfg.runtime  # a realtime config's rate is moot once --mode lockstep overrides its mode
+    if rt.mode == "lockstep" and ("rate" in given or (own.mode == "lockstep" and own.rate != RuntimeConfig.rate)):
+        # a lockstep run ticks as fast as its robots answer: a rate there would be ignored
+        src = "--rate" if "rate" in given else f"rate = {rt.rate:g} in the config's [runtime]"
+        raise InputError(f"{src} is for realtime mode only (a lockstep run ticks as fast as the robots answer); "
+                         "add --mode realtime (or mode = \"realtime\" in [runtime]), or drop the rate")
     if rt.mode == "lockstep" and rt.latency_ms > 0:
         raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
                          "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")

@@ -751,6 +751,15 @@ def test_lockstep_refuses_a_wall_clock_latency_and_seeds_fit_the_messages(tmp_pa
     cfg, plan = build_plan(_launch_args(["--config", "c.toml", "--robots", "2", "--mode", "realtime",
                                          "--out", str(tmp_path / "r"), "--no-record"]))
     assert cfg.runtime.latency_ms == 30.0 and plan.mode == "realtime"
+    # a rate is a realtime setting: in lockstep it would be ignored, from a flag or from the config
+    with pytest.raises(InputError, match=r"^--rate is for realtime mode only"):
+        build_plan(_launch_args(["--robots", "2", "--rate", "5", "--out", str(tmp_path / "r")]))
+    Path("r.toml").write_text("[runtime]\nrate = 20\n")
+    with pytest.raises(InputError, match=r"^rate = 20 in the config's \[runtime\] is for realtime mode only"):
+        build_plan(_launch_args(["--config", "r.toml", "--robots", "2", "--out", str(tmp_path / "r")]))
+    cfg, plan = build_plan(_launch_args(["--config", "r.toml", "--robots", "2", "--mode", "realtime",
+                                         "--out", str(tmp_path / "r"), "--no-record"]))
+    assert (cfg.runtime.rate, plan.mode, plan.rate) == (20.0, "realtime", 20.0)
     with pytest.raises(InputError, match=f"--seed must be in 0..{MAX_SEED}"):
         build_plan(_launch_args(["--robots", "2", "--seed", str(MAX_SEED + 1), "--out", str(tmp_path / "r")]))
     Path("s.toml").write_text(f"seed = {MAX_SEED + 1}\n")

@@ -98,8 +98,6 @@ def build_plan(args: argparse.Namespace):
     load_grid(cfg, args.size)
     specs = robot_policy_specs(cfg)
     validate_policy_specs(specs)
-    if cfg.runtime.mode != "realtime" and args.rate is not None:
-        raise InputError("--rate is for --mode realtime only (or mode = \"realtime\" in the config's [runtime])")
     plan = LaunchPlan(
         run=plan_run_id(args.run),
         n_robots=cfg.episode.n_robots,
