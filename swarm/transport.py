@@ -321,6 +321,12 @@ def peer_config(
     )
 
 
+def set_open_timeout(cfg: zenoh.Config, seconds: float) -> zenoh.Config:
+    """Give up a link's handshake after ``seconds`` (at least 0.1 s; zenoh's default is 10 s)."""
+    _insert(cfg, "transport/unicast/open_timeout", max(100, int(seconds * 1000)))
+    return cfg
+
+
 def insert_access_control(cfg: zenoh.Config, access_control: Mapping[str, Any]) -> zenoh.Config:
     """Insert an ``access_control`` section (``enabled``, ``default_permission``, ``rules``,
     ``subjects``, ``policies``) into ``cfg`` and return it; Zenoh validates the content."""

@@ -250,7 +250,26 @@ def test_status_without_a_live_run(capsys, tmp_path: Path, monkeypatch) -> None:
     ep = loopback_endpoint()
     rc, _, err = main(capsys, "status", "--run", RUN, "--connect", ep)
     assert rc == 1 and len(err.strip().splitlines()) == 1
-    assert f"no run answers at {ep}: nothing listens there, or its router wants a login: pass --credentials" in err
+    assert f"no run answers at {ep}: no zenoh router there (nothing listens, or what does is not one), or its router " \
+           "wants a login: pass --credentials" in err
+
+
+def test_the_client_commands_give_up_on_a_listener_that_is_not_a_router_within_their_timeout(capsys) -> None:
+    """A port where something else listens (it accepts and never answers zenoh's handshake):
+    zenoh alone would wait 10 s for the handshake whatever --timeout says."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        for argv in (["status"], ["leader", "goto", "1", "1"], ["policy", "set", "--robot", "1", "nearest"]):
+            t0 = time.monotonic()
+            rc, _, err = main(capsys, *argv, "--run", RUN, "--connect", ep, "--timeout", "1")
+            waited = time.monotonic() - t0
+            assert rc == 1 and f"no run answers at {ep}: no zenoh router there" in err, (argv, err)
+            assert waited < 6, (argv, waited)  # 1 s handshake (+ start-up), not zenoh's 10 s
 
 
 def test_status_lists_the_robots_that_do_not_answer(capsys, monkeypatch) -> None:

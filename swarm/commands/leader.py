@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         key = Keys(run_id).control
-        with client_session(connect, login_of(args, run_id), tls_of(args)) as session:
+        with client_session(connect, login_of(args, run_id), tls_of(args), timeout_s) as session:
             info = world_info(session, run_id, timeout_s)
             if not (x < info.width and y < info.height):
                 raise InputError(f"cell x={x} y={y} is outside run {run_id}'s map of {info.width} columns x "

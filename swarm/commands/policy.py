@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         run_id, connect = target(args)
         key = Keys(run_id).policy(args.robot)
-        with client_session(connect, login_of(args, run_id), tls_of(args)) as session:
+        with client_session(connect, login_of(args, run_id), tls_of(args), timeout_s) as session:
             n = json.loads(world_info(session, run_id, min(timeout_s, 5.0)).episode)["n_robots"]
             if not 0 <= args.robot < n:
                 raise InputError(f"robot {args.robot} is not in run {run_id}'s team (robots 0..{n - 1})")

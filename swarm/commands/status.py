@@ -84,20 +84,26 @@ def timeout_of(args: argparse.Namespace, default: float) -> float:
 
 
 @contextlib.contextmanager
-def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any = None) -> Iterator[Any]:
+def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any = None,
+                   timeout_s: float | None = None) -> Iterator[Any]:
     """A Zenoh client session to ``connect`` (logged in as ``login`` if given, with ``tls``
-    for a tls/ router); ClientFailure when no router answers or it refuses the login."""
-    from swarm.transport import client_config, open_session
+    for a tls/ router); ClientFailure when no router answers or it refuses the login.
+    ``timeout_s`` bounds the handshake too (zenoh waits 10 s for a listener that never
+    answers it, such as a port that is not a router's)."""
+    from swarm.transport import client_config, open_session, set_open_timeout
     from worldsim.errors import InputError
 
     user, password = login if login is not None else (None, None)
     cfg = client_config([connect], user=user, password=password, tls=tls)
+    if timeout_s is not None:
+        set_open_timeout(cfg, timeout_s)
     with contextlib.ExitStack() as stack:
         try:
             session = stack.enter_context(open_session(cfg))
         except InputError:
-            why = (f"nothing listens there, or its router refused the login {user!r}" if login
-                   else "nothing listens there, or its router wants a login: pass --credentials (swarm launch "
+            why = (f"no zenoh router there, or it refused the login {user!r}" if login
+                   else "no zenoh router there (nothing listens, or what does is not one), or its router wants a "
+                        "login: pass --credentials (swarm launch "
                         "writes the operator's to runs/<run>/secrets/operator.json)")
             if connect.startswith("tls/"):
                 why += ("; or the TLS handshake failed: --tls-ca must be the CA that signed its certificate, "
@@ -238,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
     timeout_s = timeout_of(args, 2.0)
     try:
         run_id, connect = target(args)
-        with client_session(connect, login_of(args, run_id), tls_of(args)) as session:
+        with client_session(connect, login_of(args, run_id), tls_of(args), timeout_s) as session:
             statuses, problems, bad = fetch_statuses(session, run_id, timeout_s)
             # the world's team size names the robots that answer nothing; with none answering,
             # a world that answers still makes a table (a run starting up, or all its robots gone)
