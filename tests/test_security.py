@@ -422,6 +422,16 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     time.sleep(0.3)
     assert cli.main([*base, "--credentials", str(sec.creds.robot(1)), "--timeout", "0.5"]) == 1
     assert "logged in as 'robot-1', who may not ask the robots: give the operator's credentials" in capsys.readouterr().err
+    # so are policy set and leader goto (robot 1 serves its status only, as if it were alive: the
+    # answer must not say it is not running, nor that the world is gone)
+    target = ["--run", RUN, "--connect", sec.endpoint, "--runs-dir", str(tmp_path / "none"),
+              "--credentials", str(sec.creds.robot(1)), "--timeout", "0.5"]
+    for argv, who in ((["policy", "set", "--robot", "1", "nearest"], "swap policies"),
+                      (["leader", "goto", "1", "1"], "command the leader")):
+        assert cli.main([*argv, *target]) == 1
+        err = capsys.readouterr().err
+        assert f"logged in as 'robot-1', who may not {who}: give the operator's credentials" in err, err
+        assert "is not running" not in err
     w.undeclare()
     # the run folder's operator.json, found through latest.json
     write_latest(root, LatestRun(RUN, sec.endpoint, now_iso(), {"launcher": os.getpid()}))

@@ -18,6 +18,7 @@ from swarm.commands.status import (
     client_session,
     fail,
     login_of,
+    not_operator_hint,
     target,
     timeout_of,
     tls_of,
@@ -68,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
                                  f"{info.height} rows; give x < {info.width} and y < {info.height}")
             replies = query(session, key, payload, timeout_s=timeout_s)
         if not replies:
-            raise ClientFailure(f"no world node of run {run_id} answered on {key} at {connect} within {timeout_s:g} s")
+            raise ClientFailure(f"no world node of run {run_id} answered on {key} at {connect} within {timeout_s:g} s"
+                                + not_operator_hint(args, run_id, "command the leader"))
         if replies[0].error:
             raise ClientFailure(f"the world refused: {replies[0].payload.decode('utf-8', 'replace')[:300]}")
         try:

@@ -22,6 +22,7 @@ from swarm.commands.status import (
     client_session,
     fail,
     login_of,
+    not_operator_hint,
     target,
     timeout_of,
     tls_of,
@@ -90,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
             waited = time.monotonic() - t0
         timed_out = bool(replies) and all(r.error and r.payload == b"Timeout" for r in replies)  # zenoh's own
         if timed_out or not replies:
+            hint = not_operator_hint(args, run_id, "swap policies")
+            if hint:  # the ACL drops its query: the robot looks dead, but need not be
+                raise ClientFailure(f"robot {args.robot} of run {run_id} did not answer on {key}{hint}")
             # a query no robot serves ends at once; one that a robot took but did not answer, at the timeout
             raise ClientFailure(
                 f"robot {args.robot} of run {run_id} is not running (nothing serves {key}: it died or has not "

@@ -67,6 +67,18 @@ def login_of(args: argparse.Namespace, run: str) -> tuple[str, str] | None:
     return load_credentials(path) if path else None
 
 
+def not_operator_hint(args: argparse.Namespace, run: str, what: str = "ask the robots") -> str:
+    """`` (logged in as 'robot-1', who may not ...)`` when the login is not the operator's (its
+    queries go unanswered, which looks like a dead robot or world), else ``""``."""
+    from deploy.security import OPERATOR_USER
+
+    login = login_of(args, run)
+    if not login or login[0] == OPERATOR_USER:
+        return ""
+    return (f" (logged in as {login[0]!r}, who may not {what}: give the operator's credentials, "
+            f"runs/{run}/secrets/operator.json)")
+
+
 def tls_of(args: argparse.Namespace) -> Any:
     """The :class:`swarm.transport.Tls` of ``--tls-*``, or None."""
     from swarm.runargs import tls_from_args
@@ -250,14 +262,9 @@ def run(args: argparse.Namespace) -> int:
             # a world that answers still makes a table (a run starting up, or all its robots gone)
             n = team_size(session, run_id, min(timeout_s, 2.0))
         if not statuses and not bad:
-            from deploy.security import OPERATOR_USER
-
-            login = login_of(args, run_id)
-            not_operator = bool(login) and login[0] != OPERATOR_USER
             # a login that may not ask the robots hears from the world only: its robots are not dead
-            if n is None or not_operator:
-                hint = (f" (logged in as {login[0]!r}, who may not ask the robots: give the operator's credentials, "
-                        f"runs/{run_id}/secrets/operator.json)" if not_operator else "")
+            hint = not_operator_hint(args, run_id)
+            if n is None or hint:
                 raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}")
     except ClientFailure as exc:
         return fail(NAME, exc)
