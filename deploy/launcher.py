@@ -670,6 +670,17 @@ class Launcher:
         )
         return self._result
 
+    def amend_exit(self, code: int, note: str) -> None:
+        """After the run: the command ends with ``code`` after all (a Ctrl-C while the
+        recording merges), so ``run.json`` and ``latest.json`` say what the command returned."""
+        self.notes.append(note)
+        if self._result is not None:
+            self._result.exit_code = code
+            self._result.notes.append(note)
+        self._write_run_json()
+        with contextlib.suppress(OSError):
+            mark_latest_ended(self.root, self.plan.run, code)
+
     def _write_run_json(self) -> None:
         with contextlib.suppress(OSError):
             write_json_atomic(self.run_dir.run_json, {

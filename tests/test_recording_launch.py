@@ -146,3 +146,23 @@ def test_sigterm_ends_the_launcher_and_its_web_viewer(tmp_path, when):
     finally:
         end_by_pid(launcher, seen)
         out.close()
+
+
+def test_ctrl_c_during_the_merge_is_the_exit_code_run_json_and_latest_json_give(tmp_path, monkeypatch, capsys):
+    """The run ends well, then a Ctrl-C comes while the launcher merges the recording: the
+    command exits 130, and run.json and latest.json say 130 too (they said 0)."""
+    import deploy.recording as recording
+    from swarm import cli
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(recording, "merge_parts", interrupted)
+    monkeypatch.delenv("SWARM_RUNS_DIR", raising=False)
+    rc = cli.main(["launch", *ARGS, "--run", "mg1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    run = json.loads((tmp_path / "mg1" / "run.json").read_text())
+    assert run["exit_code"] == 130 and "recording not merged (interrupted)" in run["notes"]
+    assert all(p["exit"] == 0 for p in run["processes"].values())  # the run itself ended well
+    assert json.loads((tmp_path / "latest.json").read_text())["exit_code"] == 130

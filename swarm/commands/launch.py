@@ -403,7 +403,13 @@ def run(args: argparse.Namespace) -> int:
                 progress.close()
     _print_summary(result, console)
     if plan.parts_dir is not None:
-        _merge(plan, Path(plan.recording))
+        try:
+            _merge(plan, Path(plan.recording))
+        except KeyboardInterrupt:  # the command ends 130: run.json and latest.json say so too
+            from deploy.launcher import EXIT_INTERRUPTED
+
+            launcher.amend_exit(EXIT_INTERRUPTED, "recording not merged (interrupted)")
+            raise
     if viewer is not None and web_url:  # (a native viewer's window stays until its user closes it)
         if result.interrupted:  # stopped by Ctrl-C or SIGTERM: the viewer goes too
             _stop(viewer)
