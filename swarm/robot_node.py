@@ -120,6 +120,8 @@ class RobotNode:
         self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
         self.done = asyncio.Event()
         self.world_lost = False
+        self.away: tuple[float, float] | None = None
+        """(when, seconds): the longest this process's loop stood still lately (stopped, or starved)."""
         self.tx_seq = 0
         self.tx_held: list[Datagram] = []  # radio states not sent yet (see swarm.protocol)
         self.tick = -1
@@ -389,6 +391,18 @@ class RobotNode:
                 self.done.set()
                 return
 
+    async def _heartbeat(self, period_s: float = 0.25) -> None:
+        """Note when the loop stood still longer than the link's lease (the process was
+        stopped, SIGSTOP, or starved): the router then dropped this robot, and the world's
+        token vanishes for it although the world is alive. The message at the end says which."""
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(period_s)
+            now = time.monotonic()
+            if now - last - period_s > self.opts.lease_ms / 1000.0:
+                self.away = (now, now - last - period_s)
+            last = now
+
     async def _watch_world(self, sub) -> None:
         seen = False
         while True:
@@ -478,6 +492,7 @@ class RobotNode:
                 asyncio.create_task(policy_q.serve(lambda q: self.swap_policy(q.payload)), name="policy"),
                 asyncio.create_task(self._clock(subs["clock"]), name="clock"),
                 asyncio.create_task(self._watch_world(subs["world"]), name="watch"),
+                asyncio.create_task(self._heartbeat(), name="heartbeat"),
             ]
             try:
                 waiter = asyncio.create_task(self.done.wait())
@@ -499,6 +514,11 @@ class RobotNode:
         log.info("robot %d: %d decisions, %.3f s in the decision code, %.3f s CPU from ready to the end", self.id,
                  self.counters["decisions"], self.decide_s, self.cpu_s)
         if self.world_lost:
-            log.error("robot %d: the world node is gone; holding position and exiting", self.id)
+            if self.away is not None and time.monotonic() - self.away[0] < 10.0:
+                log.error("robot %d: this process stood still for %.1f s (stopped, or starved of CPU), longer than its "
+                          "link's lease of %.1f s, so the router dropped it and the run goes on without it; exiting "
+                          "(start it again to rejoin)", self.id, self.away[1], self.opts.lease_ms / 1000.0)
+            else:
+                log.error("robot %d: the world node is gone; holding position and exiting", self.id)
             return EXIT_WORLD_LOST
         return 0

@@ -45,6 +45,29 @@ def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
             assert "Traceback" not in log
 
 
+def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_gone(tmp_path):
+    """SIGSTOP a robot for longer than its link's lease, then SIGCONT: the router has dropped
+    it and it leaves (exit 3), saying that it stood still, while the world goes on."""
+    ep, run = endpoint(), "away"
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "random", "--size", "40", "--robots", "3", "--mode", "realtime",
+                    "--rate", "20", "--decider", "greedy-conn", "--run", run, "--listen", ep, "--log-level", "INFO")
+        for i in range(3):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        deadline = time.monotonic() + 60
+        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert "the episode starts" in procs.log("world"), procs.log("world")
+        procs.kill("robot2", signal.SIGSTOP)
+        time.sleep(2.5)  # the lease is 1 s
+        procs.kill("robot2", signal.SIGCONT)
+        assert procs.wait("robot2", 15) == 3, procs.log("robot2")
+        log = procs.log("robot2")
+        assert "robot 2: this process stood still for" in log and "the router dropped it" in log, log
+        assert "the world node is gone" not in log
+        assert procs.procs["world"].poll() is None or procs.wait("world", 1) == 0  # the world was alive all along
+
+
 def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):
     """Robot 2 takes 1.5 s per decision (injected); the world keeps ticking at its rate,
     robot 1 keeps deciding, and robot 2 stands still while it thinks."""
