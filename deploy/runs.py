@@ -231,8 +231,31 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
     if latest is None and (runs_root(root) / LATEST).exists():
         raise NoLiveRun(f"{runs_root(root) / LATEST} is not a run record (corrupt?): pass --run and --connect, "
                         "or start a run with swarm launch")
-    if latest is None or not latest.live:
+    live = latest is not None and latest.live
+    if run is not None and not (live and run == latest.run):
+        raise _not_live(run, runs_root(root), latest.run if live else None)
+    if not live:
         raise NoLiveRun(NO_LIVE_RUN)
-    if run is not None and connect is None and run != latest.run:
-        raise NoLiveRun(f"run {run!r} is not the live run ({latest.run}): pass --connect for it")
     return (run or latest.run), (connect or latest.connect)
+
+
+def _not_live(run: str, root: Path, live: str | None) -> Exception:
+    """Why ``--run run`` (without ``--connect``) names no run to talk to: a run this root never
+    had is the user's to fix (InputError, exit 2); one that ended, or another run being the
+    live one, is a :class:`NoLiveRun`."""
+    folder = root / run
+    info: dict = {}
+    with contextlib.suppress(OSError, ValueError):
+        info = json.loads((folder / "run.json").read_text())
+    if not folder.is_dir():
+        known = sorted(p.name for p in root.iterdir() if (p / "run.json").is_file())[-5:] if root.is_dir() else []
+        there = f" (the live run is {live})" if live else f" (runs there: {', '.join(known)})" if known else ""
+        return InputError(f"no run {run!r} in {root}{there}: check --run, or pass --connect for a run launched "
+                          "from another folder")
+    if isinstance(info, dict) and info.get("ended"):
+        code = info.get("exit_code")
+        return NoLiveRun(f"run {run!r} has ended ({info['ended']}, exit code {code}): nothing to ask; "
+                         f"`swarm view {folder}` opens its recording")
+    if live:
+        return NoLiveRun(f"run {run!r} is not the live run ({live}): pass --connect for it")
+    return NoLiveRun(f"run {run!r} is not live (its launcher is gone): pass --connect if it runs elsewhere")

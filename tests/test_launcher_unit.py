@@ -617,8 +617,17 @@ def test_resolve_target_from_latest(tmp_path: Path) -> None:
     write_latest(root, LatestRun("r2", "tcp/127.0.0.1:8", runs.now_iso(), {"launcher": os.getpid()}))
     assert resolve_target(None, None, root) == ("r2", "tcp/127.0.0.1:8")
     assert resolve_target(None, "tcp/127.0.0.1:5", root) == ("r2", "tcp/127.0.0.1:5")
+    # --run alone: a run this root never had is the user's to fix; one that ended, or is not the
+    # live one, is said as such
+    with pytest.raises(InputError, match=r"^no run 'other' in .*runs \(the live run is r2\): check --run, or pass "
+                                         "--connect"):
+        resolve_target("other", None, root)
+    write_json_atomic(root / "other" / "run.json", {"run": "other", "ended": None})
     with pytest.raises(NoLiveRun, match="not the live run"):
         resolve_target("other", None, root)
+    write_json_atomic(root / "old" / "run.json", {"run": "old", "ended": "2026-12-24T06:00:00", "exit_code": 0})
+    with pytest.raises(NoLiveRun, match=r"run 'old' has ended \(2026-12-24T06:00:00, exit code 0\): nothing to ask"):
+        resolve_target("old", None, root)
     # a launcher pid that is no pid (a hand-edited or damaged record): not live, no crash
     for bad in (99999999999999999999, -5, 0, "12", True):
         write_json_atomic(root / runs.LATEST, {"run": "r9", "connect": "tcp/127.0.0.1:8", "pids": {"launcher": bad}})
