@@ -372,6 +372,11 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
                 f"cannot open {what}: {text}; listen on an address of this host (tcp/0.0.0.0:PORT for "
                 "every interface, tcp/127.0.0.1:PORT for this host only)"
             ) from None
+        if "lookup address" in text:
+            raise InputError(
+                f"cannot open {what}: {text}: its host is not a name this host can resolve, nor an IP address; "
+                "fix the endpoint's host (e.g. tcp/0.0.0.0:PORT to listen on every interface)"
+            ) from None
         raise InputError(f"cannot open {what}: {text}") from None
 
 

@@ -147,6 +147,19 @@ def test_a_listen_address_not_of_this_host_names_the_fix() -> None:
         Router(["tcp/192.0.2.1:47111"]).open()  # TEST-NET-1: never an address of this host
 
 
+def test_a_host_that_does_not_resolve_names_the_fix(monkeypatch) -> None:
+    """What zenoh says for an endpoint host no resolver knows (``tcp/256.0.0.1:7000``), faked
+    here: a real lookup would ask the network's DNS."""
+    import zenoh
+
+    def unresolved(cfg):
+        raise zenoh.ZError("failed to lookup address information: Name or service not known")
+
+    monkeypatch.setattr(zenoh, "open", unresolved)
+    with pytest.raises(InputError, match=r"is not a name this host can resolve, nor an IP address; fix the endpoint's host"):
+        Router(["tcp/256.0.0.1:7000"]).open()
+
+
 def test_access_control_is_inserted(tmp_path: Path) -> None:
     acl = {
         "enabled": True,
