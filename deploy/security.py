@@ -287,7 +287,8 @@ def make_credentials(
         for u in names:
             _write_private(credentials_path(out, u), json.dumps({"user": u, "password": passwords[u]}) + "\n")
     except FileExistsError as exc:
-        raise InputError(f"credentials file {exc.filename} already exists: use a fresh run folder") from None
+        raise InputError(f"credentials file {exc.filename} already exists: use a fresh folder (a new run, or "
+                         "another --out)") from None
     except OSError as exc:
         raise InputError(f"cannot write credentials in {out}: {exc.strerror}") from None
     return Credentials(out, run, n_robots, passwords)
@@ -446,15 +447,17 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         hosts = [h.strip() for h in a.tls.split(",") if h.strip()] if a.tls is not None else None
-        if hosts is not None:
+        if hosts is not None:  # what --tls cannot do is said before anything is written
+            if not hosts:
+                raise InputError("--tls needs the hosts the clients dial, e.g. --tls field-router.local,10.0.0.5")
             for h in hosts:
-                _san(h)  # a bad host is said before anything is written
+                _san(h)
             if shutil.which("openssl") is None:
                 raise InputError("--tls needs the openssl command to make the certificates; install openssl")
         creds = make_credentials(a.out, a.robots, run=a.run, folder=a.out)
         tls = make_tls(Path(a.out) / TLS_DIR, hosts, users(a.robots)) if hosts is not None else None
     except InputError as exc:
-        sys.stderr.write(f"error: {exc}\n")
+        sys.stderr.write(f"python -m deploy.security: error: {exc}\n")
         return 2
     sys.stdout.write(f"wrote {creds.dictionary}, {creds.acl} and {len(creds.passwords)} credentials files "
                      f"in {creds.folder}\n")

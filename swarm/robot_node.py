@@ -458,9 +458,11 @@ class RobotNode:
         cfg = client_config(list(self.opts.connect), lease_ms=self.opts.lease_ms, connect_timeout_ms=int(self.opts.join_timeout * 1000), user=self.opts.user, password=self.opts.password,
                             tls=self.opts.tls)
         def slow() -> None:  # a robot may start before its router (another host, a later world)
+            tls = any(e.startswith("tls/") for e in self.opts.connect)
             log.warning("robot %d: no router at %s has taken this robot's session yet (none listens there, or it "
-                        "refuses this login); waiting up to %g s (--join-timeout)",
-                        self.id, ", ".join(self.opts.connect), self.opts.join_timeout)
+                        "refuses this login%s); waiting up to %g s (--join-timeout)",
+                        self.id, ", ".join(self.opts.connect), " or this TLS handshake" if tls else "",
+                        self.opts.join_timeout)
 
         async with open_session_async(cfg, on_slow=slow) as session:
             from worldsim.grid import warm_up

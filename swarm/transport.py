@@ -150,6 +150,75 @@ def _pem(path: str, flag: str, what: str) -> str:
     return str(p.resolve())
 
 
+def _check_pair(cert: str, key: str) -> None:
+    """The certificate and the key must be one pair (rustls would say only ``KeyMismatch``)."""
+    import ssl
+
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT).load_cert_chain(cert, key)
+    except ssl.SSLError as exc:
+        why = "the key is not the certificate's" if "mismatch" in str(exc).lower() else (exc.reason or str(exc))
+        raise InputError(f"--tls-cert {cert} and --tls-key {key} do not go together ({why}); pass the "
+                         "certificate's own private key") from None
+
+
+TLS_UNREACHABLE = "unreachable"
+"""What :func:`probe_tls` returns when nothing answers on the endpoint's port (yet)."""
+
+
+def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | None:
+    """Try the TLS handshake a ``tls/`` client of ``endpoint`` would make with ``tls``, with
+    Python's own TLS, so that a failed one is named (zenoh only says it could not connect,
+    and a robot would retry it until its join timeout). None: the handshake works (or the
+    endpoint is not ``tls/``); :data:`TLS_UNREACHABLE`: no listener; InputError: why the
+    router refused this client or this client the router."""
+    import socket
+    import ssl
+
+    m = _ENDPOINT_RE.fullmatch(endpoint)
+    if m is None or m.group("proto") != "tls":
+        return None
+    host, port = m.group("host").strip("[]"), int(m.group("port"))
+    tls = tls or Tls()
+    ctx = ssl.create_default_context(cafile=tls.ca) if tls.ca else ssl.create_default_context()
+    if tls.cert:
+        ctx.load_cert_chain(tls.cert, tls.key)
+    try:
+        raw = socket.create_connection((host, port), timeout=timeout_s)
+    except OSError:
+        return TLS_UNREACHABLE
+    try:
+        with ctx.wrap_socket(raw, server_hostname=host) as s:
+            # TLS 1.3: the router judges the client's certificate after the client's handshake
+            # ends, and says so in an alert on the first read
+            s.settimeout(min(timeout_s, 0.3))  # (over a slow link it may come later: then zenoh's open fails)
+            with contextlib.suppress(TimeoutError, socket.timeout):
+                s.recv(1)
+        return None
+    except ssl.SSLCertVerificationError as exc:
+        text = exc.verify_message or str(exc)
+        if "hostname" in text.lower() or "ip address mismatch" in text.lower():
+            why = (f"the router's certificate does not name {host!r}, the host dialled; dial a host it names, or "
+                   "make its certificate for this one (python -m deploy.security --tls HOSTS)")
+        else:
+            ca = f"--tls-ca {tls.ca}" if tls.ca else "this host's trusted roots (no --tls-ca given)"
+            why = f"the router's certificate is not signed by {ca} ({text}); pass the CA that signed it"
+        raise InputError(f"TLS handshake with {endpoint} failed: {why}") from None
+    except ssl.SSLError as exc:
+        text = (exc.reason or str(exc)).lower()
+        if "certificate_required" in text or "certificate required" in text:
+            why = "the router wants mutual TLS and this client shows no certificate; pass --tls-cert and --tls-key"
+        elif "unknown_ca" in text or "unknown ca" in text or "bad_certificate" in text or "bad certificate" in text:
+            why = ("the router does not trust this client's certificate (--tls-cert): it wants one signed by its "
+                   "own --tls-ca")
+        else:
+            why = f"{exc.reason or exc}; check the endpoint is a tls/ router's and the --tls-* files"
+        raise InputError(f"TLS handshake with {endpoint} failed: {why}") from None
+    except OSError as exc:  # it closed the link in the handshake: what a tcp/ router does
+        raise InputError(f"TLS handshake with {endpoint} failed ({exc.strerror or exc}): is it a tls/ endpoint? "
+                         "A tcp/ router's endpoint is tcp/HOST:PORT") from None
+
+
 def _insert_tls(cfg: zenoh.Config, tls: Tls | None, *, listen: Sequence[str], connect: Sequence[str]) -> None:
     """Check ``tls`` against the endpoints and insert it: a ``tls/`` listen endpoint needs a
     certificate and its key; files given with no ``tls/`` endpoint are a mistake (the link
@@ -170,6 +239,8 @@ def _insert_tls(cfg: zenoh.Config, tls: Tls | None, *, listen: Sequence[str], co
     ca = _pem(tls.ca, "--tls-ca", "CA that signed the certificates") if tls.ca else None
     cert = _pem(tls.cert, "--tls-cert", "certificate") if tls.cert else None
     key = _pem(tls.key, "--tls-key", "certificate's private key") if tls.key else None
+    if cert is not None:
+        _check_pair(cert, key)
     base = "transport/link/tls/"
     if ca is not None:
         _insert(cfg, base + "root_ca_certificate", ca)

@@ -7,6 +7,7 @@ certificate for ``localhost`` and 127.0.0.1, a client certificate), as a user wo
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import time
@@ -45,11 +46,15 @@ def pki(tmp_path_factory) -> Path:
     _signed(d, "server", "/CN=localhost",
             "subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth\nbasicConstraints=CA:FALSE\n")
     _signed(d, "client", "/CN=robot", "subjectAltName=DNS:robot\nextendedKeyUsage=clientAuth\nbasicConstraints=CA:FALSE\n")
-    # a CA of nobody's: what a client trusts by mistake
+    _signed(d, "elsewhere", "/CN=elsewhere",  # a router certificate for another host
+            "subjectAltName=DNS:elsewhere.invalid\nextendedKeyUsage=serverAuth\nbasicConstraints=CA:FALSE\n")
+    # a CA of nobody's: what a client trusts by mistake, and a client certificate it signed
     other = d / "other"
     other.mkdir()
     _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
              "-subj", "/CN=another-ca", "-addext", "basicConstraints=critical,CA:TRUE", cwd=other)
+    _signed(other, "client", "/CN=stranger",
+            "subjectAltName=DNS:stranger\nextendedKeyUsage=clientAuth\nbasicConstraints=CA:FALSE\n")
     return d
 
 
@@ -101,6 +106,10 @@ def test_tls_flags_that_cannot_work_are_refused_with_one_line(pki: Path, tmp_pat
          "--tls-key"),
         (lambda: client_config([tls_ep], tls=Tls(ca=str(tmp_path / "text.pem"))), "holds no PEM certificate"),
         (lambda: client_config([tls_ep], tls=Tls(ca=str(tmp_path))), "is a folder"),
+        (lambda: client_config([tls_ep], tls=Tls(cert=str(pki / "client.pem"), key=str(pki / "server.key"))),
+         "do not go together (the key is not the certificate's); pass the certificate's own private key"),
+        (lambda: router_config([tls_ep], tls=Tls(cert=str(pki / "server.pem"), key=str(pki / "client.key"))),
+         "do not go together"),
     ]
     for make, needle in cases:
         with pytest.raises(InputError) as e:
@@ -157,6 +166,35 @@ def test_a_client_talks_to_a_tls_router_only_with_the_right_files(pki: Path, mut
         for tls in refused:
             with pytest.raises(InputError, match="TLS handshake"):
                 _exchange(router, tls, ep)
+
+
+def test_a_failed_handshake_is_named_before_zenoh_tries(pki: Path) -> None:
+    """``probe_tls``: what each client does first, so a refusal says why (zenoh says only that
+    it could not connect, and a robot would retry until its join timeout)."""
+    from swarm.transport import TLS_UNREACHABLE, probe_tls
+
+    port, tcp_port = free_port(), free_port()
+    ep = f"tls/localhost:{port}"
+    other = pki / "other"
+    with Router([f"tls/127.0.0.1:{port}"], tls=_server(pki)), Router([f"tcp/127.0.0.1:{tcp_port}"]):
+        assert probe_tls(ep, _client(pki)) is None
+        assert probe_tls(f"tcp/127.0.0.1:{tcp_port}", None) is None  # not tls/: nothing to try
+        assert probe_tls(f"tls/localhost:{free_port()}", _client(pki)) == TLS_UNREACHABLE  # no router yet
+        cases = [
+            (ep, _client(pki, ca=other / "ca.pem"), "the router's certificate is not signed by --tls-ca"),
+            (ep, _client(pki, cert=False), "the router wants mutual TLS and this client shows no certificate"),
+            (ep, Tls(ca=str(pki / "ca.pem"), cert=str(other / "client.pem"), key=str(other / "client.key")),
+             "the router does not trust this client's certificate"),
+            (f"tls/localhost:{tcp_port}", _client(pki), "is it a tls/ endpoint?"),
+        ]
+        for endpoint, tls, needle in cases:
+            with pytest.raises(InputError, match=re.escape(needle)):
+                probe_tls(endpoint, tls, timeout_s=2.0)
+    named = free_port()
+    elsewhere = Tls(cert=str(pki / "elsewhere.pem"), key=str(pki / "elsewhere.key"))
+    with (Router([f"tls/127.0.0.1:{named}"], tls=elsewhere),
+          pytest.raises(InputError, match="the router's certificate does not name 'localhost', the host dialled")):
+        probe_tls(f"tls/localhost:{named}", _client(pki, cert=False))
 
 
 def test_a_secured_run_over_mutual_tls_through_a_separate_router(tmp_path: Path) -> None:
@@ -217,6 +255,10 @@ def test_deploy_security_tls_refuses_a_bad_host_and_keeps_what_exists(tmp_path: 
                           "--tls", "not a host"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "is not a host name or an IP address" in bad.stderr
     assert not (tmp_path / "a").exists()  # nothing written
+    empty = subprocess.run([*_swarm("deploy.security"), "--run", "r", "--robots", "2", "--out", str(tmp_path / "a"),
+                            "--tls", ""], capture_output=True, text=True, timeout=60)
+    assert empty.returncode == 2 and empty.stderr.startswith("python -m deploy.security: error: --tls needs the hosts")
+    assert not (tmp_path / "a").exists()  # nothing written: the right command can use the folder next
     from deploy.security import make_tls
 
     (tmp_path / "b").mkdir()

@@ -62,16 +62,19 @@ def run(args: argparse.Namespace) -> int:
     rec = recorder_from_args(args, args.id)
     tls = tls_from_args(args)
     if tls is not None:  # checked against the endpoints before the policy loads and the recorder starts
-        from swarm.transport import client_config
+        from swarm.transport import client_config, probe_tls
 
         client_config(list(connect), tls=tls)
+        for ep in connect:  # a handshake the router refuses is said at once, not after --join-timeout
+            probe_tls(ep, tls)
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password, tls=tls))
     try:
         return asyncio.run(_run_cancellable(node.run()))
     except InputError as exc:
         if user is not None and "no router answered" in str(exc):
-            raise InputError(f"{exc} (or the router refused the login {user!r} from {cred_file})") from None
+            raise InputError(str(exc).replace("or it refused this login", f"or it refused the login {user!r} from "
+                                              f"{cred_file}", 1)) from None
         raise
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")

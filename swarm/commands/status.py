@@ -102,13 +102,14 @@ def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any 
     for a tls/ router); ClientFailure when no router answers or it refuses the login.
     ``timeout_s`` bounds the handshake too (zenoh waits 10 s for a listener that never
     answers it, such as a port that is not a router's)."""
-    from swarm.transport import client_config, open_session, set_open_timeout
+    from swarm.transport import client_config, open_session, probe_tls, set_open_timeout
     from worldsim.errors import InputError
 
     user, password = login if login is not None else (None, None)
     cfg = client_config([connect], user=user, password=password, tls=tls)
     if timeout_s is not None:
         set_open_timeout(cfg, timeout_s)
+    probe_tls(connect, tls, timeout_s or 5.0)  # a handshake that fails is named (InputError)
     with contextlib.ExitStack() as stack:
         try:
             session = stack.enter_context(open_session(cfg))

@@ -93,7 +93,11 @@ def node_config_check(opts) -> None:
     from swarm.transport import client_config, router_config
 
     if opts.connect:
+        from swarm.transport import probe_tls
+
         client_config(list(opts.connect), tls=opts.tls)
+        for ep in opts.connect:  # a handshake the router refuses is named
+            probe_tls(ep, opts.tls)
     else:
         router_config(list(opts.listen), tls=opts.tls)
 
