@@ -421,7 +421,8 @@ def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         acl = json.loads(p.read_text())
     except OSError as exc:
-        raise InputError(f"cannot read ACL file {p}: {exc.strerror}") from None
+        raise InputError(f"cannot read ACL file {p} ({exc.strerror}); pass the acl.json that "
+                         "python -m deploy.security (or swarm launch, in runs/<run>/secrets/) wrote") from None
     except ValueError:
         raise InputError(f"ACL file {p} is not JSON: fix it or regenerate it") from None
     if not isinstance(acl, dict):

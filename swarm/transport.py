@@ -426,7 +426,7 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
         if "Address already in use" in text:
             raise InputError(
                 f"cannot open {what}: address already in use; pick another port "
-                "(--listen tcp/0.0.0.0:PORT) or stop the process that holds it"
+                f"(--listen {'tls' if 'tls/' in what else 'tcp'}/0.0.0.0:PORT) or stop the process that holds it"
             ) from None
         if "Unable to connect" in text:
             tls = "tls/" in text

@@ -161,7 +161,13 @@ def run(args: argparse.Namespace) -> int:
     cfg.validate()
     from policy.imitation import _progress
 
-    episodes = _episodes(args.envs, args.episodes, args.size)
+    try:
+        episodes = _episodes(args.envs, args.episodes, args.size)
+    except InputError as exc:  # name what --envs takes first: a set, then a map spec
+        if not str(exc).startswith(f"unknown map {args.envs!r}"):
+            raise
+        raise InputError(f"--envs {args.envs!r}: give a map set (test, val or train) or a map spec ("
+                         f"{str(exc).split('; use one of ', 1)[-1]})") from None
     for grid, _ in episodes:
         grid.start_cells(cfg.n_robots)  # one-line InputError if the team does not fit, before any episode
     rows = []

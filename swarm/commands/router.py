@@ -7,15 +7,11 @@ Runs until SIGINT or SIGTERM, then closes the router and exits 0. Prints one
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Any
-
-from worldsim.errors import InputError
 
 NAME = "router"
 HELP = "run a standalone Zenoh router (multi-host)"
@@ -58,24 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_tls_arguments(parser, "router")
 
 
-def _load_acl(path: Path) -> dict[str, Any]:
-    try:
-        acl = json.loads(path.read_text())
-    except OSError as exc:
-        raise InputError(f"cannot read ACL file {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"ACL file {path} is not JSON (line {exc.lineno}): fix it") from None
-    if not isinstance(acl, dict):
-        raise InputError(f"ACL file {path} must hold a JSON object (the access_control section)")
-    return acl
-
-
 def run(args: argparse.Namespace) -> int:
     from swarm.runargs import tls_from_args
     from swarm.transport import Router
 
     listen = args.listen or ["tcp/0.0.0.0:7447"]
-    acl = _load_acl(args.acl) if args.acl is not None else None
+    from deploy.security import load_acl
+
+    acl = load_acl(args.acl) if args.acl is not None else None
     if args.auth_dictionary is not None:
         from deploy.security import check_dictionary
 
