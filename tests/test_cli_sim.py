@@ -29,6 +29,10 @@ def test_sim_runs_and_writes_json(tmp_path):
     assert len(m["coverage_curve"]) == m["ticks"] + 1
     assert "comm_ratio" in r.stdout
     assert json.loads(out.read_text())["deadlock_moves"] == 0 and "deadlock rule" not in r.stdout
+    # the settings it ran with, so that the file alone says how to rerun it
+    c = json.loads(out.read_text())["config"]
+    assert (c["map"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 1, 3, {"1": "", "2": ""})
+    assert c["episode"]["n_robots"] == 3 and c["episode"]["pacing"] == "all" and c["episode"]["comm"]["rho"] > 0
 
 
 def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):

@@ -86,7 +86,12 @@ def run(args: argparse.Namespace) -> int:
         if count:
             console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
-        write_json(args.json, {"config": {"map": cfg.map, "seed": cfg.seed}, "metrics": m.to_dict(),
+        import dataclasses
+
+        config = {"map": cfg.map, "seed": cfg.seed, "n_robots": n,
+                  "deciders": {i: cfg.decider_for(i) or "" for i in range(1, n)},  # "": the shipped default
+                  "episode": dataclasses.asdict(cfg.episode)}
+        write_json(args.json, {"config": config, "metrics": m.to_dict(),
                                "deadlock_moves": forced, "stall_moves": stalls})
     if npz is not None and res.trajectory is not None:
         with written(npz, "--trajectory"):
