@@ -395,13 +395,16 @@ class RobotNode:
         """Note when the loop stood still longer than the link's lease (the process was
         stopped, SIGSTOP, or starved): the router then dropped this robot, and the world's
         token vanishes for it although the world is alive. The message at the end says which."""
-        last = time.monotonic()
+        last, cpu_last = time.monotonic(), time.process_time()
         while True:
             await asyncio.sleep(period_s)
-            now = time.monotonic()
-            if now - last - period_s > self.opts.lease_ms / 1000.0:
-                self.away = (now, now - last - period_s)
-            last = now
+            now, cpu = time.monotonic(), time.process_time()
+            gap = now - last - period_s
+            # a long decision also holds the loop, but the process works meanwhile, and Zenoh's
+            # own threads keep the link: only a process that got no CPU was away
+            if gap > self.opts.lease_ms / 1000.0 and cpu - cpu_last < gap / 4:
+                self.away = (now, gap)
+            last, cpu_last = now, cpu
 
     async def _watch_world(self, sub) -> None:
         seen = False

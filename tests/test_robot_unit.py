@@ -280,3 +280,31 @@ def test_status_says_where_the_robot_is_and_where_it_goes():
                            alive=obs.alive, arrived=False, blocked=False, decide=False, rx_seq=0, flush=True), pub)
     st = node.status()
     assert (st.row, st.col, st.path_left, st.tick) == (*step, len(d.path) - 2, 1)
+
+
+@pytest.mark.parametrize("busy", [True, False])
+def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy: bool) -> None:
+    """The loop held past the lease: by work (a long decision; Zenoh's threads keep the link,
+    so the robot was not away) or with no CPU (SIGSTOP, starvation: the router drops it)."""
+    import asyncio
+    import time
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
+
+    async def main() -> None:
+        beat = asyncio.create_task(node._heartbeat(period_s=0.05))
+        await asyncio.sleep(0.12)
+        t0 = time.monotonic()
+        if busy:
+            while time.monotonic() - t0 < 0.6:  # CPU work that holds the loop
+                sum(range(1000))
+        else:
+            time.sleep(0.6)  # noqa: ASYNC251 - on purpose: the loop held, the process given no CPU
+        await asyncio.sleep(0.12)
+        beat.cancel()
+
+    asyncio.run(main())
+    if busy:
+        assert node.away is None
+    else:
+        assert node.away is not None and 0.4 < node.away[1] < 2.0
