@@ -219,6 +219,15 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
                          "A tcp/ router's endpoint is tcp/HOST:PORT") from None
 
 
+def check_tls_client(connect: Sequence[str], tls: Tls | None) -> None:
+    """Before a client starts: its ``--tls-*`` files fit its endpoints (:func:`client_config`'s
+    checks), and each ``tls/`` router that answers takes its handshake (:func:`probe_tls`);
+    InputError naming what is wrong."""
+    client_config(list(connect), tls=tls)
+    for ep in connect:
+        probe_tls(ep, tls)
+
+
 def _insert_tls(cfg: zenoh.Config, tls: Tls | None, *, listen: Sequence[str], connect: Sequence[str]) -> None:
     """Check ``tls`` against the endpoints and insert it: a ``tls/`` listen endpoint needs a
     certificate and its key; files given with no ``tls/`` endpoint are a mistake (the link

@@ -19,17 +19,23 @@ from deploy.runs import read_latest
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
 
+def _team_started(procs: Procs, run: str, ep: str, *world_args: str) -> None:
+    """A realtime world (``world_args`` on top: map, rate...) with greedy-conn followers and its
+    3 robots; returns once the episode runs."""
+    procs.start("world", "world", *world_args, "--robots", "3", "--mode", "realtime", "--decider", "greedy-conn",
+                "--run", run, "--listen", ep, "--log-level", "INFO")
+    for i in range(3):
+        procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+    deadline = time.monotonic() + 60
+    while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "the episode starts" in procs.log("world"), procs.log("world")
+
+
 def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
     ep, run = endpoint(), "wkill"
     with Procs(tmp_path) as procs:
-        procs.start("world", "world", "--map", "std", "--robots", "3", "--mode", "realtime", "--rate", "20",
-                    "--decider", "greedy-conn", "--run", run, "--listen", ep, "--log-level", "INFO")
-        for i in range(3):
-            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-        deadline = time.monotonic() + 60
-        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "the episode starts" in procs.log("world"), procs.log("world")
+        _team_started(procs, run, ep, "--map", "std", "--rate", "20")
         time.sleep(1.0)
         t0 = time.monotonic()
         procs.kill("world", signal.SIGKILL)
@@ -50,14 +56,7 @@ def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_g
     it and it leaves (exit 3), saying that it stood still, while the world goes on."""
     ep, run = endpoint(), "away"
     with Procs(tmp_path) as procs:
-        procs.start("world", "world", "--map", "random", "--size", "40", "--robots", "3", "--mode", "realtime",
-                    "--rate", "20", "--decider", "greedy-conn", "--run", run, "--listen", ep, "--log-level", "INFO")
-        for i in range(3):
-            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-        deadline = time.monotonic() + 60
-        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "the episode starts" in procs.log("world"), procs.log("world")
+        _team_started(procs, run, ep, "--map", "random", "--size", "40", "--rate", "20")
         procs.kill("robot2", signal.SIGSTOP)
         time.sleep(2.5)  # the lease is 1 s
         procs.kill("robot2", signal.SIGCONT)
@@ -114,16 +113,8 @@ def test_killed_robot_restarts_rejoins_and_gets_the_map_back(tmp_path):
         # wherever the team has gone, so the test is about the exchange, not the geometry. The
         # std map at 4 Hz: about 280 ticks (70 s) to explore, so the episode outlasts the test's
         # commands on a loaded host (a 40x40 map was done in 20-35 s)
-        procs.start("world", "world", "--map", "std", "--seed", "1", "--rho", "150",
-                    "--robots", "3", "--mode", "realtime", "--rate", "4",
-                    "--max-ticks", "2000", "--decider", "greedy-conn", "--run", run, "--listen", ep,
-                    "--json", str(out), "--log-level", "INFO")
-        for i in range(3):
-            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-        deadline = time.monotonic() + 60
-        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "the episode starts" in procs.log("world"), procs.log("world")
+        _team_started(procs, run, ep, "--map", "std", "--seed", "1", "--rho", "150", "--rate", "4",
+                      "--max-ticks", "2000", "--json", str(out))
         time.sleep(2.0)  # the team explores a while
         procs.kill("robot2", signal.SIGKILL)
         procs.procs["robot2"].wait(timeout=5)

@@ -62,11 +62,9 @@ def run(args: argparse.Namespace) -> int:
     rec = recorder_from_args(args, args.id)
     tls = tls_from_args(args)
     if tls is not None:  # checked against the endpoints before the policy loads and the recorder starts
-        from swarm.transport import client_config, probe_tls
+        from swarm.transport import check_tls_client
 
-        client_config(list(connect), tls=tls)
-        for ep in connect:  # a handshake the router refuses is said at once, not after --join-timeout
-            probe_tls(ep, tls)
+        check_tls_client(connect, tls)  # a refused handshake is said at once, not after --join-timeout
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password, tls=tls))
     try:

@@ -90,14 +90,12 @@ def _auth_options(args: argparse.Namespace) -> dict:
 def node_config_check(opts) -> None:
     """Build the world's Zenoh config once before anything starts, so that what it refuses
     (a tls/ endpoint without its certificate, an endpoint that is not one) is said at once."""
-    from swarm.transport import client_config, router_config
+    from swarm.transport import router_config
 
     if opts.connect:
-        from swarm.transport import probe_tls
+        from swarm.transport import check_tls_client
 
-        client_config(list(opts.connect), tls=opts.tls)
-        for ep in opts.connect:  # a handshake the router refuses is named
-            probe_tls(ep, opts.tls)
+        check_tls_client(opts.connect, opts.tls)  # a handshake the router refuses is named
     else:
         router_config(list(opts.listen), tls=opts.tls)
 
