@@ -1,5 +1,6 @@
-"""Resolve a decider spec: a baseline name (``greedy-conn``, ``shield:nearest``…) or a policy
-file (``.pt`` / ``.pth`` / ``.onnx``, optionally ``shield:`` in front). This is the one place
+"""Resolve a decider spec: a baseline name (``greedy-conn``, ``shield:nearest``…), a policy
+file (``.pt`` / ``.pth`` / ``.onnx``, optionally ``shield:`` in front), or ``default`` (the
+shipped policy, wherever the command runs: :func:`expand_spec`). This is the one place
 that turns a spec into a decider; policy loading is lazy, so baselines never import torch,
 onnxruntime or the policy package."""
 
@@ -17,7 +18,11 @@ from worldsim.baselines import (
 from worldsim.decision import Decider
 from worldsim.errors import InputError
 
-__all__ = ["POLICY_SUFFIXES", "decider_label", "default_decider_spec", "is_policy_path", "resolve_decider", "split_spec"]
+__all__ = ["DEFAULT_NAME", "POLICY_SUFFIXES", "decider_label", "default_decider_spec", "expand_spec", "is_policy_path",
+           "resolve_decider", "split_spec"]
+
+DEFAULT_NAME = "default"
+"""The spec that names :func:`default_decider_spec` (``shield:default`` too: it is shielded)."""
 
 
 def default_decider_spec() -> str:
@@ -29,12 +34,22 @@ def default_decider_spec() -> str:
     return f"shield:{onnx}" if onnx.is_file() else BEST_BASELINE
 
 
+def expand_spec(spec: str) -> str:
+    """``spec`` stripped, with ``default`` (or ``shield:default``; or nothing) spelt out as
+    :func:`default_decider_spec`: the shipped policy's absolute path, so it names the same file
+    from any folder. Every other spec comes back as it is."""
+    spec = spec.strip()
+    if spec in ("", DEFAULT_NAME, f"shield:{DEFAULT_NAME}"):
+        return default_decider_spec()
+    return spec
+
+
 def resolve_decider(spec: str, threads: int = 1) -> Decider:
-    """The decider ``spec`` names (empty: :func:`default_decider_spec`); ``threads`` is a
-    policy's inference threads. Bad names and paths give a one-line InputError."""
+    """The decider ``spec`` names (empty or ``default``: :func:`default_decider_spec`);
+    ``threads`` is a policy's inference threads. Bad names and paths give a one-line InputError."""
     if not isinstance(spec, str):
         raise InputError(f"decider spec must be a str, got {type(spec).__name__}")
-    spec = spec.strip() or default_decider_spec()
+    spec = expand_spec(spec)
     shield, bare = split_spec(spec)
     if is_policy_path(bare):
         try:
@@ -59,9 +74,12 @@ def _baseline(spec: str, bare: str) -> Decider:
     named as a folder."""
     try:
         return make_decider(spec)
-    except InputError:
+    except InputError as exc:
         if Path(bare).is_dir():
             raise _a_folder(bare) from None
+        if str(exc).startswith("unknown decider"):  # the name make_decider does not know of
+            raise InputError(str(exc).replace(", shield:<name>", f", {DEFAULT_NAME} (the shipped policy), shield:<name>",
+                                              1)) from None
         raise
 
 
@@ -69,7 +87,7 @@ def decider_label(spec: str) -> str:
     """The ``name`` the decider ``spec`` resolves to, without loading a policy file: what a
     world node, which never loads its robots' policies, puts in the metrics (the tests hold it
     to :func:`resolve_decider`'s ``name``)."""
-    spec = spec.strip() or default_decider_spec()
+    spec = expand_spec(spec)
     shield, bare = split_spec(spec)
     if is_policy_path(bare):
         return f"policy:{Path(bare).stem}" + (":shield" if shield else "")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.deciders import default_decider_spec, resolve_decider
+from swarm.deciders import expand_spec, resolve_decider
 from swarm.keys import Keys
 from swarm.messages import (
     Ack,
@@ -428,7 +428,7 @@ class RobotNode:
         if hasattr(self, "mem"):
             counters["known_cells"] = int(np.count_nonzero(self.mem.belief))
         # the spec it runs, the default spelt out (shield or not shows): none for the leader
-        spec = "" if self.decider is None else (self.policy_spec or default_decider_spec())
+        spec = "" if self.decider is None else expand_spec(self.policy_spec)
         where = {}
         if hasattr(self, "mem") and self.tick >= 0:
             left = self.mem.remaining()

@@ -61,14 +61,15 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
     p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
     p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
-    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME) or a policy .pt/.onnx")
+    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
+                        "or default (the shipped policy; what it is when left out)")
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
     p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
     add_episode_rule_arguments(p)
     p.add_argument("--max-ticks", type=int, help="tick cap (default 3000)")
     if with_policy_overrides:
-        p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx; a bare FILE sets every follower")
+        p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx, 3=default (the shipped one); a bare FILE sets every follower")
 
 
 def run_config_from_args(args: argparse.Namespace) -> RunConfig:

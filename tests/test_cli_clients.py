@@ -381,6 +381,14 @@ def test_policy_set_baseline_name(fake: FakeRun, capsys) -> None:
     assert fake.swaps == [(1, "shield:nearest")]
 
 
+def test_policy_set_default_sends_the_name(fake: FakeRun, capsys) -> None:
+    """``default`` goes as the name, for the robot to load its own host's shipped policy; no
+    note about the shield (the default has it)."""
+    rc, _, err = main(capsys, "policy", "set", "--robot", "1", "default", *target(fake))
+    assert rc == 0 and err == "", err
+    assert fake.swaps == [(1, "default")]
+
+
 def test_policy_set_bad_input_exits_2_and_sends_nothing(fake: FakeRun, capsys, tmp_path: Path) -> None:
     (tmp_path / "garbage.onnx").write_bytes(b"not a model")
     (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")

@@ -128,6 +128,8 @@ def test_resolve_decider(files: dict[str, Path]) -> None:
     assert resolve_decider(str(upper)).backend.kind == "onnx"  # the suffix's case does not matter
     default = resolve_decider("")  # the shipped default (or the best baseline without one)
     assert default.name == resolve_decider(default_decider_spec()).name
+    for named in ("default", " default ", "shield:default"):  # by its name: the same, from any folder
+        assert resolve_decider(named).name == default.name, named
     for bad in ("missing.pt", "MISSING.PT", "shield:missing.onnx", "nosuch", "dir/thing", "weights.bin", None):
         with pytest.raises(InputError) as err:
             resolve_decider(bad)
@@ -137,11 +139,28 @@ def test_resolve_decider(files: dict[str, Path]) -> None:
 def test_decider_label_is_the_resolved_deciders_name(files: dict[str, Path]) -> None:
     specs = ["", "  ", "greedy-conn", "nearest", "shield:nearest", "hungarian", "expert", "greedy",
              str(files["pt"]), f"shield:{files['pt']}", str(files["onnx"]), f"shield:{files['onnx']}",
-             default_decider_spec()]
+             default_decider_spec(), "default", "shield:default"]
     for spec in specs:
         assert decider_label(spec) == resolve_decider(spec).name, spec
     with pytest.raises(InputError):
         decider_label("nosuch")
+
+
+def test_default_is_the_shipped_policy_by_name_from_any_folder(tmp_path, monkeypatch) -> None:
+    """``default`` spells out as the shipped policy's absolute path (so a robot or an eval
+    run in another folder loads the same file); a near miss is refused with ``default`` among
+    the names it lists."""
+    from swarm.deciders import expand_spec
+
+    monkeypatch.chdir(tmp_path)
+    spec = expand_spec("default")
+    assert spec == default_decider_spec() == expand_spec("shield:default") == expand_spec("")
+    _, bare = spec.split(":", 1) if spec.startswith("shield:") else ("", spec)
+    assert Path(bare).is_absolute() or "/" not in bare
+    assert expand_spec(" greedy ") == "greedy" and expand_spec("shield:nearest") == "shield:nearest"
+    for near_miss in ("defaults", "shield:Default"):
+        with pytest.raises(InputError, match="default \\(the shipped policy\\)"):
+            resolve_decider(near_miss)
 
 
 def test_policy_decider_runs_an_episode(files: dict[str, Path]) -> None:

@@ -230,10 +230,11 @@ def test_status_names_the_spec_each_robot_runs():
     from swarm.deciders import default_decider_spec
     from swarm.protocol import WorldInfo
 
-    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
-                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
+    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 4}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7], [5, 8]], np.int32),
+                     deciders=json.dumps({"2": "nearest", "3": "default"}))
     got = {}
-    for rid in range(3):
+    for rid in range(4):
         node = RobotNode(RobotOptions(robot=rid, run="r", connect=(loopback_endpoint(),)))
         node._setup(info)
         st = node.status()
@@ -241,6 +242,7 @@ def test_status_names_the_spec_each_robot_runs():
     assert got[0] == ("leader", "")
     assert got[1][1] == default_decider_spec() and got[1][1] != ""
     assert got[2] == ("baseline", "nearest")
+    assert got[3][1] == default_decider_spec()  # 'default' spelt out too
 
 
 def test_status_says_where_the_robot_is_and_where_it_goes():

@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy",
         required=True,
         metavar="FILE|NAME",
-        help="a .pt/.pth/.onnx policy or a baseline name (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME)",
+        help="a .pt/.pth/.onnx policy, default (the shipped policy), or a baseline name (greedy-conn, greedy, expert, "
+        "nearest, hungarian, shield:NAME)",
     )
     parser.add_argument(
         "--envs",

@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s = sub.add_parser("set", help="load a policy file (or a baseline) on one robot",
                        description="load a policy file (or a baseline) on one robot")
     s.add_argument("--robot", type=int, required=True, metavar="K", help="robot id")
-    s.add_argument("path", metavar="PATH", help="a policy .onnx/.pt file, or a baseline name")
+    s.add_argument("path", metavar="PATH", help="a policy .onnx/.pt file, a baseline name, or default (the shipped policy, "
+                   "as the robot's host has it)")
     add_target_arguments(s)
 
 

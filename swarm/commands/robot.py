@@ -23,7 +23,7 @@ HELP = "run one robot node"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=int, required=True, help="robot id (0 is the leader)")
-    p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name or a .pt/.onnx policy (default: the run's)")
+    p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None,
