@@ -467,7 +467,10 @@ class RobotNode:
                         self.id, ", ".join(self.opts.connect), " or this TLS handshake" if tls else "",
                         self.opts.join_timeout)
 
-        async with open_session_async(cfg, on_slow=slow) as session:
+        # said only where the wait goes on for a while: a short --join-timeout ends in its error soon anyway
+        slow_s = 2.0
+        async with open_session_async(cfg, on_slow=slow if self.opts.join_timeout > 2 * slow_s else None,
+                                      slow_s=slow_s) as session:
             from worldsim.grid import warm_up
 
             warm = asyncio.create_task(asyncio.to_thread(warm_up))  # while we wait for the world

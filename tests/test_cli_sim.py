@@ -175,6 +175,15 @@ def test_a_robot_refuses_a_join_timeout_that_is_no_wait(value):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--join-timeout" in r.stderr, r.stderr
 
 
+def test_a_robot_with_a_short_join_timeout_and_no_router_says_one_line():
+    """No "still waiting" warning ahead of the error when the wait is short: the error alone
+    (with the default 30 s the warning comes after 2 s: tests/test_faults.py)."""
+    r = swarm("robot", "--id", "1", "--join-timeout", "3", "--connect", loopback_endpoint())
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot open a zenoh client session" in lines[0] and "swarm router" in lines[0], lines
+
+
 @pytest.mark.parametrize("node", ["robot", "world"])
 def test_a_node_takes_a_tape_or_rerun_not_both(tmp_path, node):
     who = ["--id", "1"] if node == "robot" else []
