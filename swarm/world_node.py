@@ -110,6 +110,23 @@ class RunFailed(RuntimeError):
     pass
 
 
+def path_problem(path: np.ndarray, start: np.ndarray, shape: tuple[int, int]) -> str | None:
+    """What is wrong with a plan's path ((k, 2) cells) for a robot at ``start`` on a map of
+    ``shape``, or None: it must start at the robot's cell, stay on the map and move at most
+    one cell (8-neighbour) a step, a repeated cell being a wait. The engine moves a robot one
+    path cell a tick, so a path that skips cells would carry it through walls."""
+    if len(path) == 0:
+        return "is empty"
+    if not (path[0] == start).all():
+        return "does not start at its cell"
+    h, w = shape
+    if not ((path[:, 0] >= 0) & (path[:, 0] < h) & (path[:, 1] >= 0) & (path[:, 1] < w)).all():
+        return f"leaves the {h}x{w} map"
+    if len(path) > 1 and int(np.abs(np.diff(path, axis=0)).max()) > 1:
+        return "jumps over cells (each step must go to a neighbouring cell)"
+    return None
+
+
 def _send_order(d: Datagram) -> tuple[int, int]:
     """Route by sender, and each sender's datagrams in the order it sent them: a plan comes
     on ``cmd`` and the states on ``tx``, so in realtime they may reach the world out of
@@ -703,9 +720,10 @@ class WorldNode:
 
     def _commit(self, i: int, plan: Plan) -> None:
         st = self.st
-        path = np.asarray(plan.path, np.int32)
-        if len(path) == 0 or not (path[0] == st.pos[i]).all():
-            log.warning("robot %d sent a path that does not start at its cell; ignored", i)
+        path = np.asarray(plan.path, np.int32).reshape(-1, 2)
+        bad = path_problem(path, st.pos[i], self.world.occupied.shape)
+        if bad is not None:
+            log.warning("robot %d sent a path that %s; ignored (it stays where it is)", i, bad)
             self.counters.inc("dropped_unexpected")
             path = st.pos[i : i + 1].copy()
         if self.opts.mode == "lockstep":

@@ -4,6 +4,8 @@ over on time, and a decision request carries what its robot has not had yet."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -509,3 +511,58 @@ def test_the_observations_sent_are_those_built_one_robot_at_a_time() -> None:
         without_2 += 2 not in got
     assert cells > 1000 and without_2 == len(states) - 39
     np.testing.assert_array_equal(node.told, told)  # and the world remembers the same
+
+
+def _slow_path_problem(path, start, shape):
+    """The obvious twin of world_node.path_problem: cell by cell."""
+    cells = [tuple(int(v) for v in c) for c in path]
+    if not cells:
+        return "empty"
+    if cells[0] != tuple(int(v) for v in start):
+        return "start"
+    for r, c in cells:
+        if not (0 <= r < shape[0] and 0 <= c < shape[1]):
+            return "off"
+    for (r0, c0), (r1, c1) in itertools.pairwise(cells):
+        if max(abs(r1 - r0), abs(c1 - c0)) > 1:
+            return "jump"
+    return None
+
+
+def test_path_problem_agrees_with_its_slow_twin() -> None:
+    rng = np.random.default_rng(3)
+    shape = (12, 9)
+    for _ in range(3000):
+        k = int(rng.integers(0, 6))
+        start = rng.integers(-1, 13, 2).astype(np.int32)
+        steps = rng.integers(-1, 2, (k, 2)) if rng.random() < 0.7 else rng.integers(-3, 4, (k, 2))
+        path = (start + np.cumsum(steps, axis=0)).astype(np.int32).reshape(-1, 2)
+        if k and rng.random() < 0.8:
+            path[0] = start
+        got, want = wn.path_problem(path, start, shape), _slow_path_problem(path, start, shape)
+        assert (got is None) == (want is None), (path.tolist(), start.tolist(), got, want)
+
+
+def test_a_plan_off_the_map_or_jumping_over_cells_is_dropped_and_the_robot_stays(caplog) -> None:
+    """A well-formed Plan whose path leaves the map crashed the world's engine (IndexError);
+    one that skipped cells carried the robot through walls. Both are dropped and counted, and
+    the robot stands where it is."""
+    import logging
+
+    from swarm.protocol import Plan
+
+    node = _node()
+    pos = node.st.pos[1].copy()
+    h, w = node.world.occupied.shape
+    bad = {"leaves the 100x100 map": [pos.tolist(), [9999, 9999]],
+           "jumps over cells": [pos.tolist(), [2, 2], [2, 3]]}
+    assert (h, w) == (100, 100)
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        for k, (why, path) in enumerate(bad.items(), start=1):
+            path = np.asarray(path, np.int32)
+            node._commit(1, Plan(tick=0, robot=1, seq=k, path=path, goal=tuple(path[-1]), index=0, idle=False,
+                                 digest="x"))
+            assert node.counters["dropped_unexpected"] == k
+            assert any(why in r.getMessage() for r in caplog.records), why
+            node.st = engine.step(node.st, node.world)  # the engine takes it without an IndexError
+            assert (node.st.pos[1] == pos).all()
