@@ -188,6 +188,38 @@ class WorldInfo(Message):
     deciders: Annotated[str, JSON]  # JSON {robot id: spec}
 
 
+def world_info_problem(info: WorldInfo) -> str | None:
+    """What makes a well-formed :class:`WorldInfo` unusable, or None: its episode must be a
+    valid EpisodeConfig, the map's sides within the map limits, ``starts`` one cell on the map
+    per robot and ``deciders`` a table of robot id -> spec. (A robot that joined on a bad one
+    died allocating the map or parsing the JSON; this is its check first.)"""
+    import json
+
+    from worldsim.config import EpisodeConfig, config_from_dict
+    from worldsim.errors import InputError
+    from worldsim.maps import MAX_SIDE, MIN_SIDE
+
+    if info.mode not in ("lockstep", "realtime"):
+        return f"mode {info.mode!r} is neither lockstep nor realtime"
+    if not (MIN_SIDE <= info.height <= MAX_SIDE and MIN_SIDE <= info.width <= MAX_SIDE):
+        return f"a {info.height}x{info.width} map: each side must be {MIN_SIDE}..{MAX_SIDE}"
+    try:
+        cfg = config_from_dict(EpisodeConfig, json.loads(info.episode), "its episode")
+        cfg.validate()
+        deciders = json.loads(info.deciders)
+    except (ValueError, InputError) as exc:  # json's errors are ValueErrors
+        return f"its episode or deciders do not parse ({str(exc).splitlines()[0][:200]})"
+    if not isinstance(deciders, dict) or not all(
+            isinstance(k, str) and k.isascii() and k.isdigit() and isinstance(v, str) for k, v in deciders.items()):
+        return "its deciders are not a table of robot id -> spec"
+    starts = np.asarray(info.starts)
+    if starts.shape != (cfg.n_robots, 2):
+        return f"{len(starts)} start cells for a team of {cfg.n_robots}"
+    if not ((starts[:, 0] < info.height) & (starts[:, 1] < info.width)).all():
+        return f"a start cell off the {info.height}x{info.width} map"
+    return None
+
+
 def wire_label(name: str) -> str:
     """``name`` as :data:`LABEL` accepts it: control characters become ``?``, and it is cut to
     the length limit (a policy file's stem is the user's to choose)."""

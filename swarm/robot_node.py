@@ -48,6 +48,7 @@ from swarm.protocol import (
     codes_array,
     codes_bytes,
     wire_label,
+    world_info_problem,
 )
 from swarm.transport import (
     AsyncQueryable,
@@ -140,16 +141,27 @@ class RobotNode:
     async def _join(self, session) -> WorldInfo:
         key = f"{self.keys.prefix}/world/info"
         deadline = time.monotonic() + self.opts.join_timeout
+        bad = ""
         while True:
             replies = await asyncio.to_thread(query, session, key, None, timeout_s=1.0)
             for r in replies:
                 if not r.error:
                     try:
-                        return decode(r.payload, WorldInfo)
+                        info = decode(r.payload, WorldInfo)
                     except MessageError as exc:
-                        self.counters.inc("dropped_malformed")
-                        log.warning("bad world info: %s", exc)
+                        problem = str(exc)
+                    else:
+                        problem = world_info_problem(info)
+                        if problem is None:
+                            return info
+                    self.counters.inc("dropped_malformed")
+                    if problem != bad:
+                        log.warning("bad world info on %s: %s; dropped, still waiting for a world node", key, problem)
+                    bad = problem
             if time.monotonic() > deadline:
+                if bad:
+                    raise InputError(f"run {self.opts.run!r}'s world info was unusable for {self.opts.join_timeout:.0f} s "
+                                     f"({bad}); is that world node of another swarm version?")
                 raise InputError(f"no world node answered on run {self.opts.run!r} within {self.opts.join_timeout:.0f} s; start `swarm world` or check --run/--connect")
             await asyncio.sleep(0.1)
 

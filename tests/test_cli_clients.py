@@ -51,6 +51,7 @@ class FakeRun:
         self.controls: list[bytes] = []
         self.malformed: set[int] = set()
         self.stuck: set[int] = set()  # robots whose queries are never taken (a hung robot)
+        self.info_override = None  # a WorldInfo to answer world/info with instead
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._queryables: list[tuple[str, int, zenoh.Queryable]] = []
@@ -101,7 +102,7 @@ class FakeRun:
 
         info = WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=30, width=40,
                          starts=np.zeros((3, 2), np.int32), deciders="{}")
-        query.reply(query.key_expr, encode(info))
+        query.reply(query.key_expr, encode(self.info_override or info))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -373,6 +374,27 @@ def test_policy_set_refused_exits_1(fake: FakeRun, capsys, tmp_path: Path) -> No
     rc, _, err = main(capsys, "policy", "set", "--robot", "2", str(refused), *target(fake))
     assert rc == 1
     assert "robot 2 refused: cannot load" in err
+
+
+def test_a_world_info_that_cannot_be_used_is_refused_by_the_clients_and_a_joining_robot(fake: FakeRun, capsys) -> None:
+    """A world/info reply that decodes but does not parse (its episode not JSON): policy set
+    died with a JSONDecodeError, a robot joining on it too. Now one line each: the client's
+    exit 1, the robot's 2 after its join timeout, both naming the problem."""
+    import numpy as np
+
+    from swarm.protocol import WorldInfo
+
+    fake.info_override = WorldInfo(run=RUN, mode="lockstep", episode="{not json", seed=0, height=30, width=40,
+                                   starts=np.zeros((3, 2), np.int32), deciders="{}")
+    rc, _, err = main(capsys, "policy", "set", "--robot", "1", "greedy", *target(fake))
+    assert rc == 1 and fake.swaps == [], err
+    assert len(err.strip().splitlines()) == 1 and "unusable info (its episode or deciders do not parse" in err, err
+    r = subprocess.run([sys.executable, "-m", "swarm", "robot", "--id", "1", *target(fake), "--join-timeout", "3"],
+                       capture_output=True, text=True, timeout=40)
+    assert r.returncode == 2, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("swarm robot: error: run 'fake-run''s world info was unusable for 3 s (its episode"), last
+    assert "Traceback" not in r.stderr
 
 
 def test_policy_set_baseline_name(fake: FakeRun, capsys) -> None:

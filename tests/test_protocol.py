@@ -115,3 +115,33 @@ def test_an_obs_batch_holds_at_most_tx_batch_max_observations_and_a_plan_one_dat
         ObsBatch(robot=1, obs=(OBS,) * (TX_BATCH_MAX + 1))
     with pytest.raises(MessageError, match="more than"):
         Plan(tick=3, robot=1, seq=4, path=CELLS, goal=(3, 4), index=2, idle=False, digest="abc", radio=(DGRAM, DGRAM))
+
+
+def test_a_world_info_that_decodes_but_cannot_be_used_is_named():
+    """Each of these once killed a joining robot (a 10^6-cell side: the map's allocation; the
+    JSON: a JSONDecodeError; too few starts: a reshape) or the policy set client."""
+    import json
+
+    from swarm.protocol import WorldInfo, world_info_problem
+
+    def info(**kw):
+        base = dict(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=30, width=40,
+                    starts=np.array([[1, 1], [1, 2], [29, 39]], np.int32), deciders=json.dumps({"2": "nearest"}))
+        return WorldInfo(**(base | kw))
+
+    assert world_info_problem(info()) is None
+    bad = {
+        "each side must be": info(height=10**6, width=10**6),
+        "each side must be ": info(height=4),
+        "do not parse": info(episode="{not json"),
+        "do not parse ": info(episode=json.dumps({"n_robots": 3, "no_such_rule": 1})),
+        "do not parse  ": info(episode=json.dumps({"n_robots": 0})),
+        "deciders are not a table": info(deciders=json.dumps([1, 2])),
+        "deciders are not a table ": info(deciders=json.dumps({"x": "nearest"})),
+        "2 start cells for a team of 3": info(starts=np.array([[1, 1], [1, 2]], np.int32)),
+        "a start cell off the 30x40 map": info(starts=np.array([[1, 1], [1, 2], [30, 1]], np.int32)),
+        "neither lockstep nor realtime": info(mode="other"),
+    }
+    for why, i in bad.items():
+        got = world_info_problem(i)
+        assert got is not None and why.strip() in got, (why, got)

@@ -131,14 +131,23 @@ def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
     ClientFailure when none answers."""
     from swarm.keys import Keys
     from swarm.messages import MessageError, decode
-    from swarm.protocol import WorldInfo
+    from swarm.protocol import WorldInfo, world_info_problem
     from swarm.transport import query
 
     key = f"{Keys(run_id).prefix}/world/info"
+    bad = ""
     for r in query(session, key, None, timeout_s=timeout_s):
         if not r.error:
-            with contextlib.suppress(MessageError):
-                return decode(r.payload, WorldInfo)
+            try:
+                info = decode(r.payload, WorldInfo)
+            except MessageError as exc:
+                bad = str(exc)
+                continue
+            bad = world_info_problem(info) or ""
+            if not bad:
+                return info
+    if bad:
+        raise ClientFailure(f"the world node of run {run_id} answered on {key} with unusable info ({bad})")
     raise ClientFailure(f"no world node of run {run_id} answered on {key} within {timeout_s:g} s "
                         "(is the run still going? see `swarm status`)")
 
