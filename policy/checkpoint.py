@@ -240,6 +240,13 @@ def load_checkpoint(
     if not isinstance(state, dict):
         raise InputError(f"checkpoint '{name}' has no valid state_dict; re-export or retrain it")
     _check_state_dict(name, state, cfg)
+    # a NaN or inf weight loads and runs, but every score comes out NaN: each follower idles
+    nonfinite = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if nonfinite:
+        raise InputError(
+            f"checkpoint '{name}' has NaN or infinite weights ({len(nonfinite)} tensors, e.g. {nonfinite[0]}); "
+            "its training diverged: retrain it (a lower --lr) or take an earlier checkpoint"
+        )
     if payload["digest"] != _digest(payload):
         raise InputError(
             f"checkpoint '{name}' is corrupt (its content does not match its checksum); "

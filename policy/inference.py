@@ -23,6 +23,9 @@ INPUT_NAMES = ("x", "adj", "node_mask", "cand_mask")
 """Input names, in call order; ranks 4, 4, 3, 2."""
 INPUT_RANKS = {"x": 4, "adj": 4, "node_mask": 3, "cand_mask": 2}
 OUTPUT_NAME = "logits"
+META_FORMAT = "swarm.format"
+"""The ONNX metadata key that names the export's format, :data:`ONNX_FORMAT`."""
+ONNX_FORMAT = "swarm-policy-onnx/1"
 MASKED_LOGIT = -1e9
 """Logit of padded candidates (same value as policy.network.MASKED_LOGIT)."""
 TORCH_SUFFIXES = (".pt", ".pth")
@@ -35,6 +38,7 @@ class PolicyBackend(Protocol):
     path: str
     kind: Literal["torch", "onnx"]
     feature_spec: dict[str, Any]
+    in_dim: int
 
     def logits(
         self, x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray
@@ -119,10 +123,24 @@ class OnnxPolicy:
             ) from None
         self._check_signature()
         meta = self.session.get_modelmeta().custom_metadata_map
+        fmt = meta.get(META_FORMAT)
+        if fmt != ONNX_FORMAT:
+            raise InputError(
+                f"ONNX policy '{self.path}' is "
+                + (f"in format {fmt[:80]!r}, this swarm reads {ONNX_FORMAT!r}" if fmt is not None
+                   else f"not a swarm export (no '{META_FORMAT}' metadata)")
+                + "; export it with this swarm's `swarm export`"
+            )
         self.feature_spec: dict[str, Any] = self._json_meta(meta, "swarm.feature_spec")
         self.net_config: dict[str, Any] = self._json_meta(meta, "swarm.net_config")
         self.meta: dict[str, Any] = self._json_meta(meta, "swarm.meta", required=False)
-        self.in_dim = int(self.net_config.get("in_dim", 5))
+        in_dim = self.net_config.get("in_dim", 5)
+        if not isinstance(in_dim, int) or isinstance(in_dim, bool) or not 1 <= in_dim <= 256:
+            raise InputError(
+                f"ONNX policy '{self.path}' has net config in_dim {in_dim!r}, not an integer in [1, 256]; "
+                "re-export it with `swarm export`"
+            )
+        self.in_dim = in_dim
 
     def _check_signature(self) -> None:
         inputs = self.session.get_inputs()
@@ -215,9 +233,33 @@ def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBack
         raise InputError(f"policy '{path}' is a folder; pass the .onnx or .pt file in it")
     if not p.is_file():
         raise InputError(f"policy '{path}' not found; check the path")
-    if suffix in ONNX_SUFFIXES:
-        return OnnxPolicy(p, threads=threads)
-    return TorchPolicy(p)
+    backend: PolicyBackend = OnnxPolicy(p, threads=threads) if suffix in ONNX_SUFFIXES else TorchPolicy(p)
+    probe(backend)
+    return backend
+
+
+def probe(backend: PolicyBackend) -> None:
+    """Refuse a policy that loads but cannot decide: run it once on a small random batch
+    (2 decisions of 3 candidates, teams of up to 4) and check it gives one finite logit per
+    real candidate. A wrong output shape used to fail at the first decision (a robot died
+    there), NaN weights to make every follower idle in silence."""
+    rng = np.random.default_rng(0)
+    batch = random_batch(rng, batch=2, candidates=3, robots=4, in_dim=backend.in_dim)
+    try:
+        out = np.asarray(backend.logits(**batch))
+    except InputError:
+        raise
+    except Exception as exc:  # onnxruntime's and torch's own errors: the model does not run
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"policy '{backend.path}' does not run on a well-formed input ({first}); "
+                         "re-export it with `swarm export`") from None
+    if out.shape != (2, 3):
+        raise InputError(f"policy '{backend.path}' answers 2 decisions of 3 candidates with logits of shape "
+                         f"{list(out.shape)}, not [2, 3]; re-export it with `swarm export`")
+    real = batch["cand_mask"] > 0.5
+    if not np.isfinite(out[real]).all():
+        raise InputError(f"policy '{backend.path}' gives NaN or infinite logits (its weights are NaN or inf?); "
+                         "retrain it or take an earlier checkpoint")
 
 
 def random_batch(

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor, nn
@@ -65,6 +65,11 @@ class NetConfig:
         """Raise :class:`worldsim.errors.InputError` on an impossible configuration."""
         from worldsim.errors import InputError
 
+        for f in fields(self):  # a checkpoint's JSON-like config may hold any type
+            v = getattr(self, f.name)
+            want = {"int": (int,), "bool": (bool,), "float": (int, float)}[str(f.type)]
+            if not isinstance(v, want) or (isinstance(v, bool) and f.type != "bool"):
+                raise InputError(f"net config {f.name} must be {'a' if f.type != 'int' else 'an'} {f.type}, got {v!r}")
         # the upper bounds keep a bad checkpoint or flag from asking for terabytes
         for name, hi in (("in_dim", 256), ("hidden", 1024), ("gin_layers", 16), ("heads", 64)):
             if not 1 <= int(getattr(self, name)) <= hi:

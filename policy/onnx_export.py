@@ -24,15 +24,13 @@ import numpy as np
 import torch
 
 from policy.checkpoint import load_checkpoint
-from policy.inference import INPUT_NAMES, OUTPUT_NAME, random_batch
+from policy.inference import INPUT_NAMES, META_FORMAT, ONNX_FORMAT, OUTPUT_NAME, random_batch
 from policy.network import FollowerNet
 from worldsim.errors import InputError
 
-META_FORMAT = "swarm.format"
 META_NET_CONFIG = "swarm.net_config"
 META_FEATURE_SPEC = "swarm.feature_spec"
 META_META = "swarm.meta"
-ONNX_FORMAT = "swarm-policy-onnx/1"
 
 _DYNAMIC_AXES = {
     "x": {0: "batch", 1: "candidates", 2: "robots"},
@@ -131,5 +129,8 @@ def parity(
         a = ref.logits(**batch)[real]
         o = onx.logits(**batch)[real]
         if a.size:
-            worst = max(worst, float(np.max(np.abs(a - o))))
+            d = float(np.max(np.abs(a - o)))
+            if not np.isfinite(d):  # max() would drop a NaN, and the parity check would pass
+                return float("inf")
+            worst = max(worst, d)
     return worst

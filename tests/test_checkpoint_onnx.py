@@ -304,3 +304,94 @@ def test_check_compatible(onnx_path: Path) -> None:
     other = dict(default_feature_spec(), future_poses=False)
     msg = _one_line_error(check_compatible, policy, other)
     assert "future_poses" in msg
+
+
+# ---------------------------------------------------------------- policies that load but cannot decide
+
+
+def _nan_net() -> FollowerNet:
+    net = _net(NetConfig())
+    with torch.no_grad():
+        net.head[-1].bias.fill_(float("nan"))
+    return net
+
+
+def _retyped(model: onnx.ModelProto, path: Path, **meta: str | None) -> Path:
+    """``model`` saved to ``path`` with metadata entries replaced (None: removed)."""
+    props = {p.key: p.value for p in model.metadata_props} | meta
+    del model.metadata_props[:]
+    for k, v in props.items():
+        if v is not None:
+            model.metadata_props.add(key=k, value=v)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_nan_weights_are_refused_when_the_policy_loads(tmp_path: Path) -> None:
+    """They loaded and ran, every score NaN, so every follower idled and the run said nothing;
+    `swarm export` even reported a parity difference of 0 (max() dropped the NaN)."""
+    from policy.onnx_export import export_net
+
+    save_checkpoint(tmp_path / "nan.pt", _nan_net(), NetConfig(), default_feature_spec(), {})
+    assert "NaN or infinite weights" in _one_line_error(load_checkpoint, tmp_path / "nan.pt")
+    assert "NaN or infinite weights" in _one_line_error(load_policy, tmp_path / "nan.pt")
+    export_net(_nan_net(), tmp_path / "nan.onnx", feature_spec=default_feature_spec())
+    assert "gives NaN or infinite logits" in _one_line_error(load_policy, tmp_path / "nan.onnx")
+
+
+def test_parity_is_infinite_where_either_side_gives_nan(ckpt: Path, onnx_path: Path, monkeypatch) -> None:
+    import policy.inference as inference
+
+    monkeypatch.setattr(inference, "probe", lambda backend: None)  # past the load-time check
+    real = inference.OnnxPolicy.logits
+    monkeypatch.setattr(inference.OnnxPolicy, "logits", lambda self, *a, **k: real(self, *a, **k) * np.nan)
+    assert parity(ckpt, onnx_path) == float("inf")
+
+
+def test_an_onnx_policy_with_the_wrong_output_shape_is_refused_when_it_loads(onnx_path: Path, tmp_path: Path) -> None:
+    """Right inputs, a rank-2 ``logits`` of shape [B, 1]: it loaded, and the robot died at its
+    first decision ("returned (1,) scores for 13 candidates")."""
+    good = onnx.load(str(onnx_path))
+    ins = [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["b", "k", "n", 5]),
+           helper.make_tensor_value_info("adj", TensorProto.FLOAT, ["b", "k", "n", "n"]),
+           helper.make_tensor_value_info("node_mask", TensorProto.FLOAT, ["b", "k", "n"]),
+           helper.make_tensor_value_info("cand_mask", TensorProto.FLOAT, ["b", "k"])]
+    out = helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["b", 1])
+    graph = helper.make_graph([helper.make_node("ReduceMax", ["cand_mask"], ["logits"], axes=[1], keepdims=1)],
+                              "g", ins, [out])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    path = _retyped(model, tmp_path / "badout.onnx", **{p.key: p.value for p in good.metadata_props})
+    msg = _one_line_error(load_policy, path)
+    assert msg == (f"policy '{path}' answers 2 decisions of 3 candidates with logits of shape [2, 1], not [2, 3]; "
+                   "re-export it with `swarm export`")
+
+
+def test_an_onnx_policy_of_another_format_or_config_type_is_refused(onnx_path: Path, tmp_path: Path) -> None:
+    from policy.inference import META_FORMAT
+
+    good = onnx.load(str(onnx_path))
+    p = _retyped(good, tmp_path / "v9.onnx", **{META_FORMAT: "swarm-policy-onnx/9"})
+    assert "is in format 'swarm-policy-onnx/9', this swarm reads 'swarm-policy-onnx/1'" in _one_line_error(load_policy, p)
+    p = _retyped(onnx.load(str(onnx_path)), tmp_path / "none.onnx", **{META_FORMAT: None})
+    assert "is not a swarm export (no 'swarm.format' metadata)" in _one_line_error(load_policy, p)
+    p = _retyped(onnx.load(str(onnx_path)), tmp_path / "cfg.onnx", **{META_NET_CONFIG: json.dumps({"in_dim": "x"})})
+    assert "has net config in_dim 'x', not an integer in [1, 256]" in _one_line_error(load_policy, p)
+
+
+def test_a_checkpoint_whose_net_config_has_the_wrong_types_is_refused(ckpt: Path, tmp_path: Path) -> None:
+    for key, value in (("hidden", "big"), ("use_transformer", 1), ("dropout", "none"), ("heads", 4.0)):
+        payload = torch.load(ckpt, weights_only=True)
+        payload["net_config"][key] = value
+        torch.save(payload, tmp_path / f"{key}.pt")
+        msg = _one_line_error(load_checkpoint, tmp_path / f"{key}.pt")
+        assert f"does not match its network config: net config {key} must be" in msg, msg
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").exists(), reason="needs Linux's /proc")
+def test_a_policy_file_whose_read_fails_says_so(tmp_path: Path) -> None:
+    """A file that opens but whose read fails (EIO) gave an OSError traceback for a .pt and
+    "Protobuf parsing failed" for an .onnx."""
+    for name in ("p.pt", "p.onnx"):
+        (tmp_path / name).symlink_to("/proc/self/mem")
+        assert "cannot be read" in _one_line_error(load_policy, tmp_path / name)

@@ -21,7 +21,8 @@ def check_readable(path, what: str) -> None:
     """Refuse a file that exists but cannot be opened (permissions, a device that fails) with
     that reason, before a loader would misreport it as malformed."""
     try:
-        open(path, "rb").close()
+        with open(path, "rb") as f:
+            f.read(1)  # a file can open and still fail to read (EIO)
     except FileNotFoundError:
         return  # the loader's own "not found", which knows the fix
     except IsADirectoryError:
