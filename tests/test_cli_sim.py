@@ -323,6 +323,14 @@ def test_swarm_world_refuses_listen_and_connect_together():
     assert r.returncode == 2 and len(lines) == 1 and "--listen and --connect: give one" in lines[0], r.stderr
 
 
+def test_swarm_world_checks_its_trajectory_path_before_the_run(tmp_path):
+    """It ran the whole episode, then died with a FileNotFoundError from numpy (sim checked it)."""
+    for bad, why in (("/proc/x.npz", "--trajectory"), (tmp_path, "--trajectory")):
+        r = swarm("world", "--robots", "2", "--trajectory", str(bad), "--listen", loopback_endpoint())
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and why in lines[0], r.stderr
+
+
 @pytest.mark.timeout(120)
 def test_launch_hands_its_log_level_to_every_node(tmp_path):
     """swarm launch --log-level INFO: the world's and each robot's INFO lines are in the run's logs."""

@@ -676,7 +676,31 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     cases.append(("all-unknown", tmp / "dark.png", "has no free cell; light pixels are free"))
     cases.append(("folder", tmp, "is a folder, not a map file"))
     cases.append(("missing", tmp / "nope.png", "not found"))
+    # a small file that declares a huge image: refused from its header (decoding it took 16 GB)
+    cv2.imwrite(str(tmp / "bomb.png"), np.full((9, 9), 255, np.uint8))
+    png = bytearray((tmp / "bomb.png").read_bytes())
+    png[16:24] = (30000).to_bytes(4, "big") + (20000).to_bytes(4, "big")
+    (tmp / "bomb.png").write_bytes(bytes(png))
+    cases.append(("png-declares-huge", tmp / "bomb.png", "'bomb.png' is 20000x30000 cells; each side must be 8..4096"))
+    (tmp / "bomb.pgm").write_bytes(b"P5\n# made by hand\n30000 9\n255\n" + bytes(90))
+    cases.append(("pgm-declares-huge", tmp / "bomb.pgm", "'bomb.pgm' is 9x30000 cells"))
     return cases
+
+
+def test_the_declared_image_size_is_the_decoded_one(tmp_path: Path) -> None:
+    """maps._declared_size reads the header only; cv2 decodes the whole file. They agree."""
+    rng = np.random.default_rng(0)
+    for k, (h, w) in enumerate([(8, 8), (9, 31), (300, 17), (64, 1000)]):
+        img = rng.integers(0, 256, (h, w), dtype=np.uint8)
+        for suffix in (".png", ".pgm"):
+            path = tmp_path / f"i{k}{suffix}"
+            cv2.imwrite(str(path), img)
+            data = path.read_bytes()
+            decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+            assert maps._declared_size(data) == decoded.shape == (h, w), (suffix, h, w)
+    (tmp_path / "c.pgm").write_bytes(b"P2\n# a comment\n# another 1 2\n12 10\n255\n" + b"0 " * 120)
+    assert maps._declared_size((tmp_path / "c.pgm").read_bytes()) == (10, 12)
+    assert maps._declared_size(b"GIF89a....") is None and maps._declared_size(b"") is None
 
 
 def test_bad_files_raise_one_line_input_errors(tmp_path: Path) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -672,6 +673,19 @@ def load_map(path: str | os.PathLike[str], start: tuple[int, int] | None = None)
     return GridMap(occ, start, name=name, resolution=resolution, origin=origin)
 
 
+def _declared_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) as a PNG's IHDR or a PGM/PPM header declares them, None for another
+    format or a header that does not parse (the decoder then says what is wrong)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    if data[:1] == b"P" and data[1:2] in b"2356":
+        head = re.sub(rb"#[^\n]*", b" ", data[:1024])  # comments can sit between the fields
+        fields = head[2:].split()
+        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit():
+            return int(fields[1]), int(fields[0])
+    return None
+
+
 def _read_image(p: Path, label: str) -> np.ndarray:
     try:
         data = p.read_bytes()
@@ -679,6 +693,9 @@ def _read_image(p: Path, label: str) -> np.ndarray:
         raise InputError(
             f"cannot read map image {label!r} ({exc.strerror or exc}); check the path and permissions"
         ) from None
+    declared = _declared_size(data)
+    if declared is not None:  # before decoding: a small file can declare gigapixels
+        _check_side(*declared, label)
     log = cv2.utils.logging
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)  # OpenCV would log a broken file to stderr

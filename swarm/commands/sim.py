@@ -53,6 +53,20 @@ def metrics_card(m: dict, title: str = "episode metrics"):
     return t
 
 
+def trajectory_path(arg: str | None) -> Path | None:
+    """Where ``--trajectory ARG`` writes (numpy adds .npz to a name without it), checked
+    writable before any work (:func:`worldsim.errors.check_writable`); None without one."""
+    from worldsim.errors import check_writable
+
+    if arg is None:
+        return None
+    if str(arg) == "" or Path(arg).is_dir():  # refused as given, not with .npz added
+        check_writable(arg, "--trajectory")
+    npz = Path(arg if str(arg).endswith(".npz") else f"{arg}.npz")
+    check_writable(npz, "--trajectory")
+    return npz
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -64,12 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.json is not None:
         check_writable(args.json, "--json")
-    npz = None
-    if args.trajectory is not None:  # numpy adds .npz to a name without it
-        if str(args.trajectory) == "" or Path(args.trajectory).is_dir():  # refused as given, not with .npz added
-            check_writable(args.trajectory, "--trajectory")
-        npz = Path(args.trajectory if str(args.trajectory).endswith(".npz") else f"{args.trajectory}.npz")
-        check_writable(npz, "--trajectory")
+    npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots

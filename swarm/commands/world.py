@@ -126,15 +126,16 @@ def stopped_code() -> int:
 def run(args: argparse.Namespace) -> int:
     from deploy.launcher import validate_policy_specs
     from swarm.commands import console
-    from swarm.commands.sim import metrics_card
+    from swarm.commands.sim import metrics_card, trajectory_path
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
-    from worldsim.errors import check_writable
+    from worldsim.errors import check_writable, written
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
     if args.json:
         check_writable(args.json, "--json")
+    npz = trajectory_path(args.trajectory)  # checked now, not after the whole run
     cfg = runtime_from_args(args, run_config_from_args(args))
     rt = cfg.runtime
     grid = load_grid(cfg, args.size)
@@ -207,9 +208,10 @@ def run(args: argparse.Namespace) -> int:
         }
         if args.json:
             write_json(args.json, payload)
-        if args.trajectory and node.traj.pos:
+        if npz is not None and node.traj.pos:
             import numpy as np
 
-            np.savez_compressed(args.trajectory, **node.traj.as_arrays())
+            with written(npz, "--trajectory"):
+                np.savez_compressed(npz, **node.traj.as_arrays())
         console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status
