@@ -229,7 +229,7 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
                          "`swarm launch --out` wrote to, or --run and --connect")
     latest = read_latest(runs_root(root))
     if latest is None and (runs_root(root) / LATEST).exists():
-        raise NoLiveRun(f"{runs_root(root) / LATEST} is not a run record (corrupt?): pass --run and --connect, "
+        raise InputError(f"{runs_root(root) / LATEST} is not a run record (corrupt?): pass --run and --connect, "
                         "or start a run with swarm launch")
     live = latest is not None and latest.live
     if run is not None and not (live and run == latest.run):

@@ -249,7 +249,7 @@ def test_a_reader_that_goes_away_ends_a_command_quietly() -> None:
 def test_maps_refuses_size_and_seed_without_a_map(capsys) -> None:
     from swarm.cli import main as cli_main
 
-    for argv, needle in ((["--size", "0"], "--size only apply"), (["--seed", "-1"], "--seed only apply")):
+    for argv, needle in ((["--size", "0"], "--size only applies"), (["--seed", "-1"], "--seed only applies")):
         assert cli_main(["maps", *argv]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1, err

@@ -48,7 +48,7 @@ def test_a_forked_command_gets_its_log_environment_directory_and_exit_code(tmp_p
         bad = z.spawn(["robot", "--id", "-3"], tmp_path / "bad.log", env)
         status = z.spawn(["status"], tmp_path / "status.log", {**env, "SWARM_RUNS_DIR": str(runs)}, cwd=work)
         other = z.spawn(["status"], tmp_path / "other.log", env, cwd=work)  # ./runs in its own folder
-        assert bad.wait(30) == 2 and status.wait(30) == 1 and other.wait(30) == 1
+        assert bad.wait(30) == 2 and status.wait(30) == 1 and other.wait(30) == 2  # a corrupt record is bad input
     finally:
         z.close()
     assert (tmp_path / "bad.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -3"

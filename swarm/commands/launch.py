@@ -129,7 +129,8 @@ def build_plan(args: argparse.Namespace):
         from deploy.recording import viewer_reachable
 
         if not viewer_reachable(args.rerun_url):  # InputError (exit 2) for what is no viewer url
-            print(f"swarm launch: no Rerun viewer answers at {args.rerun_url}; the run records to its files only "
+            then = "nothing is recorded (--no-record)" if args.no_record else "the run records to its files only"
+            print(f"swarm launch: no Rerun viewer answers at {args.rerun_url}; {then} "
                   "(start `rerun` first to watch it live)", file=sys.stderr, flush=True)
         plan = replace(plan, rerun_url=args.rerun_url)
     return cfg, plan

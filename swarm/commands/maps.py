@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     if args.map is None and args.preview is None:
         given = [f for f, set_ in (("--size", args.size is not None), ("--seed", args.seed != 0)) if set_]
         if given:  # the listing has no map to give them to
-            raise InputError(f"{' and '.join(given)} only apply to a map: pass --map NAME or --preview DIR as well")
+            raise InputError(f"{' and '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} to a map: pass --map NAME or --preview DIR as well")
         print("map generators (use with --map NAME [--size N] [--seed S]):")
         for name, desc in maps.describe_generators():
             print(f"  {name:<10} {desc}")
