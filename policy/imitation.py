@@ -845,6 +845,16 @@ def check_maps_and_eval_team(cfg: Any) -> None:
                          "pass e.g. --eval-robots 5")
 
 
+PATH_SETTINGS = ("init",)
+"""Settings that name a file: a resume compares the files they name, not their spelling."""
+
+
+def _same_setting(key: str, saved: Any, now: Any) -> bool:
+    if key in PATH_SETTINGS and isinstance(saved, str) and isinstance(now, str) and saved and now:
+        return Path(saved).absolute().resolve() == Path(now).absolute().resolve()  # a relative one: from here
+    return saved == now
+
+
 def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_free,
                         flags: dict[str, str] | None = None) -> dict[str, Any] | None:
     """The ``state.json`` of a run in ``out`` (None if there is none), checked against the
@@ -872,11 +882,12 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
             f"training state '{state_path}' is unreadable or damaged; start a new run in another --out"
         )
     saved = state["config"]
-    diff = sorted(k for k in now if k not in resume_free and saved.get(k) != now[k])
+    diff = sorted(k for k in now if k not in resume_free and not _same_setting(k, saved.get(k), now[k]))
     if diff:
+        named = [flagged(k, flags or {}) + (f": it had {saved.get(k)!r}" if k in PATH_SETTINGS else "") for k in diff]
         raise InputError(
             f"cannot resume '{out}': the run was started with other settings "
-            f"({', '.join(flagged(k, flags or {}) for k in diff)}); "
+            f"({', '.join(named)}); "
             "pass the same options as the first run, or another --out"
         )
     return state

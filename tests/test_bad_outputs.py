@@ -339,15 +339,18 @@ def test_an_empty_or_malformed_login_dictionary_is_refused(tmp_path) -> None:
     assert check_dictionary(good) == str(good)
 
 
-def test_a_corrupt_latest_run_record_is_named(tmp_path) -> None:
-    from deploy.runs import NoLiveRun, resolve_target
+def test_a_corrupt_latest_run_record_is_named(tmp_path, capsys) -> None:
+    """Bad input (exit 2), not "no live run" (exit 1)."""
+    from deploy.runs import resolve_target
 
     (tmp_path / "latest.json").write_text("garbage")  # tmp_path is the runs root
-    with pytest.raises(NoLiveRun, match="not a run record"):
+    with pytest.raises(InputError, match="not a run record"):
         resolve_target(None, None, tmp_path)
-    (tmp_path / "latest.json").write_text(json.dumps({"run": "r"}))  # JSON, but not a record
-    with pytest.raises(NoLiveRun, match="not a run record"):
-        resolve_target(None, None, tmp_path)
+    for bad in (json.dumps({"run": "r"}), "[1, 2]", '{"run": 5, "connect": "x"}'):  # JSON, but not a record
+        (tmp_path / "latest.json").write_text(bad)
+        with pytest.raises(InputError, match="not a run record"):
+            resolve_target(None, None, tmp_path)
+        _one_line_error(capsys, cli_main(["status", "--runs-dir", str(tmp_path)]), "not a run record")
 
 
 def test_the_web_viewer_address_is_checked_before_it_starts() -> None:

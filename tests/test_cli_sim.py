@@ -31,7 +31,10 @@ def test_sim_runs_and_writes_json(tmp_path):
     assert json.loads(out.read_text())["deadlock_moves"] == 0 and "deadlock rule" not in r.stdout
     # the settings it ran with, so that the file alone says how to rerun it
     c = json.loads(out.read_text())["config"]
-    assert (c["map"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 1, 3, {"1": "", "2": ""})
+    from swarm.deciders import default_decider_spec
+
+    shipped = default_decider_spec()  # the default spelt out: the file alone says what ran
+    assert (c["map"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 1, 3, {"1": shipped, "2": shipped})
     assert c["episode"]["n_robots"] == 3 and c["episode"]["pacing"] == "all" and c["episode"]["comm"]["rho"] > 0
 
 
@@ -377,6 +380,13 @@ def test_every_command_that_takes_a_policy_refuses_a_doubled_shield_on_a_file_th
         r = swarm(*argv)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and "says 'shield:' twice" in lines[0], (argv, r.stderr)
+
+
+def test_eval_refuses_a_second_policy_rather_than_evaluate_only_the_last():
+    r = swarm("eval", "--policy", "greedy-conn", "--policy", "nearest", "--episodes", "1")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and lines == ["swarm eval: error: --policy is given 2 times ('greedy-conn', 'nearest'); "
+                                           "swarm eval evaluates one: run it once per policy"], r.stderr
 
 
 def test_train_and_bench_without_a_subcommand_name_their_choices():

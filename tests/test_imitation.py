@@ -271,6 +271,27 @@ def test_resuming_the_other_trainers_run_names_that_trainer(tmp_path: Path) -> N
         read_training_state(tmp_path, {}, "iteration", frozenset())
 
 
+def test_a_resume_compares_the_init_file_not_its_spelling(tmp_path: Path, monkeypatch) -> None:
+    """`train mcts --resume` refused ./runs/il/best.pt for a run started with runs/il/best.pt
+    (or from another folder with its absolute path): the same file."""
+    from policy.imitation import read_training_state
+    from worldsim.errors import InputError
+
+    (tmp_path / "runs" / "il").mkdir(parents=True)
+    ckpt = tmp_path / "runs" / "il" / "best.pt"
+    ckpt.write_bytes(b"x")
+    out = tmp_path / "out"
+    out.mkdir()
+    monkeypatch.chdir(tmp_path)
+    for recorded in ("runs/il/best.pt", str(ckpt)):  # a relative record (older runs) or an absolute one
+        (out / "state.json").write_text(json.dumps({"config": {"init": recorded, "seed": 0}, "iteration": 1,
+                                                    "history": []}))
+        for given in ("./runs/il/best.pt", str(ckpt), "runs/il/../il/best.pt"):
+            assert read_training_state(out, {"init": given, "seed": 0}, "iteration", frozenset()) is not None
+        with pytest.raises(InputError, match=r"other settings \(init: it had '.*best.pt'\)"):
+            read_training_state(out, {"init": "runs/il/policy.pt", "seed": 0}, "iteration", frozenset())
+
+
 def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 0
@@ -486,3 +507,15 @@ def test_eval_interrupted_keeps_the_episodes_it_finished(tmp_path: Path, capsys,
     assert "interrupted after 2 of 4" in std.out
     d = json.loads(out.read_text())
     assert d["partial"] is True and len(d["episodes"]) == 2
+
+
+def test_the_last_line_says_when_best_pt_is_the_last_round_for_want_of_an_evaluation(tmp_path: Path) -> None:
+    """--eval-episodes 0: the trainers make best.pt the last round's policy; the summary said
+    "best: .../best.pt" as if one had been picked."""
+    from swarm.commands.train import _best
+
+    assert _best(tmp_path) == "no best.pt: no round was evaluated (--eval-episodes 0)"
+    (tmp_path / "best.pt").write_bytes(b"x")
+    assert _best(tmp_path) == f"best: {tmp_path / 'best.pt'}"
+    assert _best(tmp_path, evaluated=False) == (f"best: {tmp_path / 'best.pt'}, the last one: nothing was evaluated "
+                                                "(--eval-episodes 0)")

@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policy",
         required=True,
+        action="append",  # so that a second one is refused, not silently taken instead of the first
         metavar="FILE|NAME",
         help="a .pt/.pth/.onnx policy, default (the shipped policy), or a baseline name (greedy-conn, greedy, expert, "
         "nearest, hungarian, shield:NAME)",
@@ -142,7 +143,10 @@ def run(args: argparse.Namespace) -> int:
                          f"pass at most {SET_SIZE_MAX}")
     if args.seed < 0:
         raise InputError(f"--seed must be >= 0, got {args.seed}")
-    spec = args.policy
+    if len(args.policy) > 1:
+        raise InputError(f"--policy is given {len(args.policy)} times ({', '.join(map(repr, args.policy))}); "
+                         "swarm eval evaluates one: run it once per policy")
+    spec = args.policy[0]
     if args.shield and not spec.startswith("shield:"):
         spec = f"shield:{spec}"
     _, bare = split_spec(spec)  # InputError for 'shield:' twice or around nothing
@@ -201,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     console().print(table(rows, summary, title))
     if args.json is not None:
         payload = {
-            "policy": args.policy,
+            "policy": args.policy[0],
             "decider": decider.name,
             "envs": args.envs,
             "robots": cfg.n_robots,

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from swarm.commands import console
-    from swarm.deciders import resolve_decider
+    from swarm.deciders import expand_spec, resolve_decider
     from worldsim.errors import check_writable, written
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         import dataclasses
 
         config = {"map": cfg.map, "seed": cfg.seed, "n_robots": n,
-                  "deciders": {i: cfg.decider_for(i) or "" for i in range(1, n)},  # "": the shipped default
+                  "deciders": {i: expand_spec(cfg.decider_for(i) or "") for i in range(1, n)},  # the default spelt out
                   "episode": dataclasses.asdict(cfg.episode)}
         write_json(args.json, {"config": config, "metrics": m.to_dict(),
                                "deadlock_moves": forced, "stall_moves": stalls})

@@ -144,7 +144,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--eval-episodes",
         type=int,
         default=None,
-        help="validation-map episodes per round (default 5; quick 2)",
+        help="validation-map episodes per round (default 5; quick 2; 0: none, and best.pt is the last round's)",
     )
     p.add_argument(
         "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
@@ -176,9 +176,13 @@ def _num(x: Any) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
 
 
-def _best(out: Path) -> str:
+def _best(out: Path, evaluated: bool = True) -> str:
+    """Where the best policy is; without an evaluation (--eval-episodes 0) the trainers make
+    best.pt the last one, and this says so."""
     best = out / "best.pt"
-    return f"best: {best}" if best.is_file() else "no best.pt: no round was evaluated (--eval-episodes 0)"
+    if not best.is_file():
+        return "no best.pt: no round was evaluated (--eval-episodes 0)"
+    return f"best: {best}" if evaluated else f"best: {best}, the last one: nothing was evaluated (--eval-episodes 0)"
 
 
 def _pick(args: argparse.Namespace, key: str, attr: str | None = None) -> Any:
@@ -239,7 +243,7 @@ def _run_imitate(args: argparse.Namespace) -> int:
     last = res.history[-1] if res.history else {}
     print(
         f"trained {res.rounds} round(s){' (converged)' if res.converged else ''}: "
-        f"{res.checkpoint} ({_best(res.out)}), log {res.out / 'train_log.csv'}"
+        f"{res.checkpoint} ({_best(res.out, cfg.eval_episodes > 0)}), log {res.out / 'train_log.csv'}"
     )
     if last:
         print(f"last eval return {_num(last.get('eval_return'))}, agreement {_num(last.get('agreement'))}")
@@ -396,7 +400,7 @@ def _add_mcts(sub: Any) -> None:
         "--eval-episodes",
         type=int,
         default=None,
-        help="validation-map episodes per iteration (default 5; quick 4)",
+        help="validation-map episodes per iteration (default 5; quick 4; 0: none, and best.pt is the last one)",
     )
     m.add_argument(
         "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
@@ -458,7 +462,7 @@ def mcts_config_from_args(args: argparse.Namespace):
         temperature=args.temperature,
         target=args.target,
         seed=args.seed,
-        init=str(args.init),
+        init=str(Path(args.init).absolute()),  # the same file from any folder (a resume compares it)
         n_robots=tuple(_mpick(args, "robots")),
         map_size=got["size"],
         iterations=got["iterations"],
@@ -494,7 +498,7 @@ def _run_mcts(args: argparse.Namespace) -> int:
     last = res.history[-1] if res.history else {}
     print(
         f"trained {res.iterations} MCTS iteration(s): {res.checkpoint} "
-        f"({_best(res.out)}), log {res.out / 'train_log.csv'}"
+        f"({_best(res.out, cfg.eval_episodes > 0)}), log {res.out / 'train_log.csv'}"
     )
     if last:
         print(f"last eval return {_num(last.get('eval_return'))}, loss {_num(last.get('loss'))}")
