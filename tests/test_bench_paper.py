@@ -258,6 +258,11 @@ def test_cli_dry_run(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "paper", "--quick", "--dry-run"]) == 0
     text = capsys.readouterr().out
     assert "episodes" in text and "estimate" in text
+    # a quick run writes beside the full run's tables, not over them
+    repo = Path(__file__).resolve().parents[1]
+    assert f"writes: {repo / 'reports' / 'quick'}/ and {repo / 'reports' / 'quick' / 'BENCHMARKS.md'}" in text
+    assert main(["bench", "paper", "--dry-run"]) == 0
+    assert f"writes: {repo / 'reports'}/ and {repo / 'BENCHMARKS.md'}" in capsys.readouterr().out
     assert main(["bench", "paper", "--workers", "0", "--dry-run"]) == 2
 
 

@@ -48,13 +48,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="8 test maps x 1 seed, small generalisation set (a few minutes on 2 cores)",
+        help="8 test maps x 1 seed, small generalisation set (a few minutes on 2 cores); its outputs go to "
+        "reports/quick/ unless --out/--benchmarks say otherwise, so the full run's stay",
     )
     p.add_argument(
         "--workers", type=int, default=2, metavar="N", help="episode processes (default 2)"
     )
     p.add_argument(
-        "--out", type=Path, default=None, help="output folder (default: this checkout's reports/)"
+        "--out", type=Path, default=None,
+        help="output folder (default: this checkout's reports/; reports/quick/ with --quick)"
     )
     p.add_argument(
         "--manifest",
@@ -68,7 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="FILE",
-        help="file whose generated section is rewritten (default: this checkout's BENCHMARKS.md)",
+        help="file whose generated section is rewritten (default: this checkout's BENCHMARKS.md; "
+        "reports/quick/BENCHMARKS.md with --quick)",
     )
     p.add_argument(
         "--dry-run", action="store_true", help="print the plan and time estimate, run nothing"
@@ -77,13 +80,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 DEFAULTS = {"out": "reports", "manifest": "policy/checkpoints/manifest.toml", "benchmarks": "BENCHMARKS.md"}
 """Where the paper's outputs go unless told: this checkout's files, from any folder."""
+QUICK_DEFAULTS = {"out": "reports/quick", "benchmarks": "reports/quick/BENCHMARKS.md"}
+"""The same for ``--quick``: a smoke run of a few minutes must not replace the full run's
+tables (hours of episodes, quoted by the README) in reports/ and BENCHMARKS.md."""
 
 
 def _path(args: argparse.Namespace, opt: str) -> Path:
     """A path option: a given one as any command takes it (relative to the current folder),
     else the checkout's own file."""
     given = getattr(args, opt)
-    return Path(given).absolute() if given is not None else REPO / DEFAULTS[opt]
+    if given is not None:
+        return Path(given).absolute()
+    quick = QUICK_DEFAULTS if getattr(args, "quick", False) else {}
+    return REPO / quick.get(opt, DEFAULTS[opt])
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -128,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  methods: {', '.join(present)}")
     for m in missing:
         print(f"  left out: {m.name}: {m.missing}")
+    print(f"  writes: {_path(args, 'out')}/ and {_path(args, 'benchmarks')}")
     print(
         f"  estimate: ~{est / 60:.1f} min with {args.workers} worker(s) "
         "(rough: per-episode costs measured on a 2-core box, scaled by the current load)"
