@@ -65,8 +65,18 @@ def resolve_decider(spec: str, threads: int = 1) -> Decider:
 
 
 def _a_folder(bare: str) -> InputError:
-    return InputError(f"'{bare}' is a folder; pass the .pt or .onnx policy file in it, e.g. "
-                      f"{Path(bare) / 'best.pt'}")
+    """The error for a folder given as a policy, naming a policy file that is in it (a
+    training run's best.pt first), else how to make one."""
+    folder = Path(bare)
+    try:
+        inside = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in POLICY_SUFFIXES and p.is_file())
+    except OSError:  # a folder it may not list
+        inside = []
+    pick = "best.pt" if "best.pt" in inside else (inside[0] if inside else None)
+    if pick is None:
+        return InputError(f"'{bare}' is a folder with no .pt or .onnx policy file in it; pass a policy file "
+                          "(train one with `swarm train imitate`)")
+    return InputError(f"'{bare}' is a folder; pass the .pt or .onnx policy file in it, e.g. {folder / pick}")
 
 
 def _baseline(spec: str, bare: str) -> Decider:

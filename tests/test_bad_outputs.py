@@ -229,6 +229,15 @@ def test_export_replaces_an_existing_output_only_with_force(ckpt, tmp_path, caps
     folder.mkdir()
     for extra in ([], ["--force"]):  # a folder is named as one, with or without --force
         _one_line_error(capsys, cli_main(["export", str(mine), "-o", str(folder), *extra]), "is a folder")
+    # a folder not named .onnx too (it was "must end in .onnx"), with the file to pass instead
+    _one_line_error(capsys, cli_main(["export", str(mine), "-o", str(tmp_path)]),
+                    f"output '{tmp_path}' is a folder; pass a file in it, e.g. -o {tmp_path / (mine.stem + '.onnx')}")
+
+
+def test_maps_preview_into_a_file_is_named_so(tmp_path, capsys) -> None:
+    (tmp_path / "keep.json").write_text("{}")
+    _one_line_error(capsys, cli_main(["maps", "--preview", str(tmp_path / "keep.json")]), "is a file, not a folder")
+    assert (tmp_path / "keep.json").read_text() == "{}"
 
 
 def test_export_refuses_an_onnx_input_and_an_unwritable_output(ckpt, tmp_path, capsys) -> None:

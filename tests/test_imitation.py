@@ -479,10 +479,18 @@ def test_an_out_that_is_a_file_or_a_folder_given_as_a_policy_is_named_so(tmp_pat
     Path("nearest").mkdir()  # a folder named as a baseline does not hide the baseline
     assert cli_main(["sim", "--robots", "2", "--map", "random", "--size", "30", "--decider", "nearest"]) == 0
     capsys.readouterr()
-    for spec in ("il", "./il", str(tmp_path / "il")):
+    for spec in ("il", "./il", str(tmp_path / "il")):  # an empty folder: no file to name
         assert cli_main(["eval", "--policy", spec, "--envs", "test", "--robots", "3", "--episodes", "1"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and f"'{spec}' is a folder; pass the .pt or .onnx policy file in it" in err[0], err
+        assert len(err) == 1 and f"'{spec}' is a folder with no .pt or .onnx policy file in it" in err[0], err
+    (tmp_path / "il" / "policy.pt").write_bytes(b"x")
+    (tmp_path / "il" / "notes.txt").write_bytes(b"x")
+    for names, pick in ((("policy.pt",), "policy.pt"), (("policy.pt", "best.pt"), "best.pt")):  # best.pt first
+        for name in names:
+            (tmp_path / "il" / name).write_bytes(b"x")
+        assert cli_main(["eval", "--policy", "./il", "--envs", "test", "--robots", "3", "--episodes", "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"swarm eval: error: './il' is a folder; pass the .pt or .onnx policy file in it, e.g. il/{pick}"]
 
 
 def test_eval_interrupted_keeps_the_episodes_it_finished(tmp_path: Path, capsys, monkeypatch) -> None:

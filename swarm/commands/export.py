@@ -52,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
         has = f"suffix {ckpt.suffix!r}" if ckpt.suffix else "no suffix"
         raise InputError(f"checkpoint '{ckpt}' has {has}; swarm export takes a torch checkpoint named .pt or .pth, "
                          "so rename it")
+    if out.is_dir():
+        raise InputError(f"output '{out}' is a folder; pass a file in it, e.g. -o {out / (ckpt.stem + '.onnx')}")
     if out.suffix.lower() != ".onnx":
         raise InputError(f"output '{out}' must end in .onnx; pass e.g. -o {ckpt.stem}.onnx")
     if out.resolve() == ckpt.resolve():

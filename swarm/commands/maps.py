@@ -78,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
             print(_describe(grid))
         return 0
     out_dir: Path = args.preview
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--preview {str(out_dir)!r} is a file, not a folder; pass a folder for the PNGs")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

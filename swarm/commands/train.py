@@ -417,7 +417,7 @@ def _add_mcts(sub: Any) -> None:
     m.add_argument(
         "--quick",
         action="store_true",
-        help="a small smoke-size run (5-8 min on 2 cores): 50x50 maps, 200-tick episodes and teams of 3-4, so more iterations and episodes than the defaults fit; explicit flags override it",
+        help="a small smoke-size run (5-10 min on 2 cores): 50x50 maps, 200-tick episodes and teams of 3-4, so more iterations and episodes than the defaults fit; explicit flags override it",
     )
     m.set_defaults(_train=_run_mcts)
 
