@@ -101,6 +101,9 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     overrides = parse_policy_overrides(getattr(args, "policy", None))
     if overrides:
         pol = dict(cfg.robot_policies)
+        if -1 in overrides and args.decider is not None:  # both set every follower: which one was meant?
+            raise InputError(f"--decider {args.decider} and --policy {overrides[-1]} both set every follower's decider; "
+                             "give one (--policy N=FILE sets one robot's)")
         if -1 in overrides:
             cfg = replace(cfg, decider=overrides.pop(-1))
         pol.update(overrides)

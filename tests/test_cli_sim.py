@@ -382,6 +382,15 @@ def test_every_command_that_takes_a_policy_refuses_a_doubled_shield_on_a_file_th
         assert r.returncode == 2 and len(lines) == 1 and "says 'shield:' twice" in lines[0], (argv, r.stderr)
 
 
+def test_decider_and_a_bare_policy_together_are_refused():
+    """Both set every follower; --policy silently won."""
+    for extra in ([], ["world", "--listen", loopback_endpoint()]):
+        argv = ["--decider", "greedy", "--policy", "nearest"]
+        r = swarm(*(extra[:1] or ["sim"]), *argv, *extra[1:])
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "both set every follower's decider; give one" in lines[0], r.stderr
+
+
 def test_eval_refuses_a_second_policy_rather_than_evaluate_only_the_last():
     r = swarm("eval", "--policy", "greedy-conn", "--policy", "nearest", "--episodes", "1")
     lines = r.stderr.strip().splitlines()
