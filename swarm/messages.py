@@ -723,10 +723,22 @@ def decode(
 class Counters:
     """Named int counters (``received``, ``dropped_malformed`` ...); unknown names read 0."""
 
-    __slots__ = ("_c",)
+    __slots__ = ("_c", "_said")
 
     def __init__(self, *names: str) -> None:
         self._c: dict[str, int] = dict.fromkeys(names, 0)
+        self._said: set[str] = set()
+
+    def drop(self, name: str, logger: logging.Logger, text: str, *args: Any) -> None:
+        """Count a dropped message under ``name`` and log ``text % args``: the first of each
+        ``text`` at WARNING (so it shows at the default level), every later one at DEBUG (a
+        flood of them must not flood the log; the counter has them all)."""
+        self.inc(name)
+        if text in self._said:
+            logger.debug(text, *args)
+            return
+        self._said.add(text)
+        logger.warning(text + f"; further ones are counted in {name} and logged at DEBUG", *args)
 
     def inc(self, name: str, n: int = 1) -> int:
         """Add ``n`` to ``name`` and return the new value."""

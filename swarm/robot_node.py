@@ -206,8 +206,7 @@ class RobotNode:
                     self.decide_q.put_nowait(msg)
                     continue
             except MessageError as exc:
-                self.counters.inc("dropped_malformed")
-                log.debug("dropped body message: %s", exc)
+                self.counters.drop("dropped_malformed", log, "dropped a malformed body message: %s", exc)
                 continue
             except asyncio.QueueFull:
                 self.counters.inc("dropped_unexpected")
@@ -228,8 +227,7 @@ class RobotNode:
             if not _inside(cells, self.mem.belief.shape):
                 raise MessageError("tick_obs: cells outside the map")
         except MessageError as exc:
-            self.counters.inc("dropped_malformed")
-            log.debug("dropped tick observation: %s", exc)
+            self.counters.drop("dropped_malformed", log, "dropped a malformed tick observation: %s", exc)
             return
         self._observe(msg, cells, codes, alive, pub_tx)
 
@@ -273,8 +271,7 @@ class RobotNode:
                 if batch.robot != self.id:
                     raise MessageError(f"rx batch addressed to robot {batch.robot}")
             except MessageError as exc:
-                self.counters.inc("dropped_malformed")
-                log.debug("dropped rx batch: %s", exc)
+                self.counters.drop("dropped_malformed", log, "dropped a malformed rx batch: %s", exc)
                 continue
             self._hear_all(batch.datagrams)
             self.rx_count += 1
@@ -310,8 +307,7 @@ class RobotNode:
                 mem.merge_cells(b.cells, codes)
             mem.hear(b.robot, b.tick, b.path)
         except MessageError as exc:
-            self.counters.inc("dropped_malformed")
-            log.debug("dropped datagram: %s", exc)
+            self.counters.drop("dropped_malformed", log, "dropped a malformed datagram: %s", exc)
 
     def _hear_all(self, datagrams: Sequence[Datagram]) -> None:
         """Hear a batch as :meth:`_hear` would one by one (the tests hold the two to the same
@@ -396,8 +392,8 @@ class RobotNode:
             s = await sub.get()
             try:
                 c = decode(s.payload, Clock)
-            except MessageError:
-                self.counters.inc("dropped_malformed")
+            except MessageError as exc:
+                self.counters.drop("dropped_malformed", log, "dropped a malformed clock message: %s", exc)
                 continue
             if c.done:
                 self.done.set()

@@ -228,11 +228,9 @@ class WorldNode:
         try:
             handler(sample)
         except MessageError as exc:
-            self.counters.inc("dropped_malformed")
-            log.debug("dropped malformed message on %s: %s", sample.key, exc)
+            self.counters.drop("dropped_malformed", log, "dropped a malformed message on %s: %s", sample.key, exc)
         except InputError as exc:  # a key under a wildcard that names no robot: radio/abc/tx
-            self.counters.inc("dropped_unexpected")
-            log.debug("dropped a message on an unknown key: %s", exc)
+            self.counters.drop("dropped_unexpected", log, "dropped a message on a key that names no robot: %s", exc)
         except Exception:  # a bug of ours, shown but survived
             self.counters.inc("dropped_unexpected")
             log.exception("handling a message on %s failed", sample.key)

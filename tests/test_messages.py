@@ -577,3 +577,23 @@ def test_trusted_construction_fills_defaults_and_refuses_wrong_fields() -> None:
         m.Datagram.trusted(src=1, dst=-1, seq=2, tick=3, kind="state")
     with pytest.raises(MessageError, match=r"unexpected fields \['colour'\]"):
         m.Datagram.trusted(src=1, dst=-1, seq=2, tick=3, kind="state", body=b"x", colour=1)
+
+
+def test_a_dropped_message_is_said_once_at_warning_then_at_debug_and_always_counted(caplog):
+    """At the default level a node said nothing of what it dropped (DEBUG only); a flood must
+    not flood the log either."""
+    import logging
+
+    from swarm.messages import Counters
+
+    c = Counters("dropped_malformed")
+    logger = logging.getLogger("swarm.test_drops")
+    with caplog.at_level(logging.DEBUG, logger="swarm.test_drops"):
+        for k in range(5):
+            c.drop("dropped_malformed", logger, "dropped a malformed datagram: %s", f"bad {k}")
+        c.drop("dropped_malformed", logger, "dropped a malformed clock message: %s", "worse")
+    assert c["dropped_malformed"] == 6
+    levels = [(r.levelname, r.getMessage()) for r in caplog.records]
+    assert levels[0] == ("WARNING", "dropped a malformed datagram: bad 0; further ones are counted in "
+                                    "dropped_malformed and logged at DEBUG")
+    assert [lv for lv, _ in levels[1:5]] == ["DEBUG"] * 4 and levels[5][0] == "WARNING"
