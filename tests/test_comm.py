@@ -172,6 +172,25 @@ def test_batched_is_connected_and_reachability(seed: int) -> None:
         np.testing.assert_array_equal(reach[b], np.array(bfs_hops_ref(ref)) >= 0)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_reachability_of_large_teams_in_either_dtype_matches_the_bfs_twin(seed: int, monkeypatch) -> None:
+    """From 8 robots the matrix products run in float32 (BLAS); both dtypes, batched, give
+    the twin's closure."""
+    from worldsim import comm
+
+    rng = np.random.default_rng(900 + seed)
+    n, k = int(rng.integers(2, 65)), int(rng.integers(1, 6))
+    a = rng.random((k, n, n)) < rng.uniform(0.01, 0.2)
+    a = a | np.swapaxes(a, -1, -2)
+    ref = np.stack([np.array(bfs_hops_ref(a[b].tolist())).reshape(n, n) >= 0 for b in range(k)])
+    np.testing.assert_array_equal(reachability(a), ref)
+    np.testing.assert_array_equal(comm._hops_matrix(a[0]) >= 0, ref[0])
+    other = np.int32 if comm._matmul_dtype(n) is np.float32 else np.float32
+    monkeypatch.setattr(comm, "_matmul_dtype", lambda _n: other)
+    np.testing.assert_array_equal(reachability(a), ref)
+    np.testing.assert_array_equal(comm._hops_matrix(a[0]), np.array(bfs_hops_ref(a[0].tolist()), np.int32).reshape(n, n))
+
+
 # --- hand-drawn formations ------------------------------------------------------------
 
 CHAIN = np.array([[5, 2], [5, 6], [5, 10]])  # A - B - C, 4 cells apart
