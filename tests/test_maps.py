@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 import subprocess
 import sys
@@ -674,6 +675,11 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     cases.append(("no-free-cell", tmp / "walls.npy", "has no free cell; a .npy map is free where it is 0"))
     cv2.imwrite(str(tmp / "dark.png"), np.full((20, 20), 205, np.uint8))
     cases.append(("all-unknown", tmp / "dark.png", "has no free cell; light pixels are free"))
+    np.save(tmp / "obj.npy", np.array([[None, 1], [2, 3]], dtype=object), allow_pickle=True)
+    cases.append(("npy-objects", tmp / "obj.npy", "holds Python objects, not numbers"))
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(tmp / "fifo.png")  # there, but no file to read (it was "not found")
+        cases.append(("fifo", tmp / "fifo.png", "is not a regular file"))
     cases.append(("folder", tmp, "is a folder, not a map file"))
     cases.append(("missing", tmp / "nope.png", "not found"))
     # a small file that declares a huge image: refused from its header (decoding it took 16 GB)

@@ -649,6 +649,8 @@ def load_map(path: str | os.PathLike[str], start: tuple[int, int] | None = None)
     p = Path(path)
     if p.is_dir():
         raise InputError(f"map {str(p)!r} is a folder, not a map file; {_FILE_HINT}")
+    if p.exists() and not p.is_file():  # a FIFO, a device: there, but nothing to read a map from
+        raise InputError(f"map file {str(p)!r} is not a regular file; {_FILE_HINT}")
     if not p.is_file():
         raise InputError(f"map file {str(p)!r} not found; {_FILE_HINT}")
     check_readable(p, "map file")
@@ -813,7 +815,14 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
 def _load_npy(p: Path) -> np.ndarray:
     try:
         arr = np.load(p, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
+    except ValueError as exc:
+        if str(exc).startswith("Object arrays"):  # numpy refuses to unpickle one, rightly
+            raise InputError(f"map file {p.name!r} holds Python objects, not numbers; save a bool or integer "
+                             "array with numpy.save") from None
+        raise InputError(
+            f"map file {p.name!r} is not a readable .npy array (ValueError); save it with numpy.save"
+        ) from None
+    except (OSError, EOFError) as exc:
         raise InputError(
             f"map file {p.name!r} is not a readable .npy array ({type(exc).__name__}); save it with numpy.save"
         ) from None
