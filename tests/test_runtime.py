@@ -100,6 +100,7 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     assert dist["counters"]["digest_mismatch"] == 0
     assert dist["counters"]["dropped_malformed"] == 0
     assert dist["config"]["runtime"]["mode"] == "lockstep" and dist["config"]["runtime"]["loss"] == 0.0
+    assert dist["config"]["deciders"] == {"1": "greedy-conn", "2": "greedy-conn"}  # every follower's
     # robots leaving after the end are not losses
     assert dist["lost"] == [] and dist["lost_wall"] == []
     assert "liveliness token is gone" not in procs.log("world")

@@ -127,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from deploy.launcher import validate_policy_specs
     from swarm.commands import console
     from swarm.commands.sim import metrics_card, trajectory_path
+    from swarm.deciders import DEFAULT_NAME
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
     from worldsim.errors import check_writable, written
@@ -191,7 +192,9 @@ def run(args: argparse.Namespace) -> int:
         if partial and not metrics.done_reason:
             metrics.done_reason = "interrupted" if status > 128 else "failed"
         payload = {
-            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode, "deciders": deciders,
+            # every follower's, 'default' where none was given (its host's shipped policy, or its own --policy)
+            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode,
+                       "deciders": {i: deciders.get(i, DEFAULT_NAME) for i in range(1, n)},
                        "runtime": dataclasses.asdict(rt)},
             "metrics": metrics.to_dict(),
             "partial": partial,
