@@ -648,6 +648,9 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
         "negate must be 0 or 1",
     )
     add("yaml-mode", "mode.yaml", base + th + "mode: fancy\n", "mode must be trinary")
+    cv2.imwrite(str(tmp / "lit.pgm"), np.full((20, 20), 255, np.uint8))  # all light: no 0 pixel, no free cell in raw
+    add("yaml-raw-no-free", "raw.yaml", base.replace("ok.pgm", "lit.pgm") + th + "mode: raw\n",
+        "has no free cell; its image is free where light, or where 0 in mode raw")
     add("yaml-origin", "org.yaml", base.replace("[0, 0, 0]", "nowhere") + th, "origin must be")
     add(
         "yaml-image-missing",
@@ -674,7 +677,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     np.save(tmp / "walls.npy", np.ones((9, 9), bool))
     cases.append(("no-free-cell", tmp / "walls.npy", "has no free cell; a .npy map is free where it is 0"))
     cv2.imwrite(str(tmp / "dark.png"), np.full((20, 20), 205, np.uint8))
-    cases.append(("all-unknown", tmp / "dark.png", "has no free cell; light pixels are free"))
+    cases.append(("all-unknown", tmp / "dark.png", "has no free cell; light pixels are free (check the image)"))
     np.save(tmp / "obj.npy", np.array([[None, 1], [2, 3]], dtype=object), allow_pickle=True)
     cases.append(("npy-objects", tmp / "obj.npy", "holds Python objects, not numbers"))
     if hasattr(os, "mkfifo"):

@@ -201,8 +201,11 @@ def default_start(occupied: np.ndarray, name: str = "map") -> tuple[int, int]:
     """The free cell of the largest free component nearest to its centroid (ties row-major)."""
     labels, count = free_components(~np.asarray(occupied, dtype=bool))
     if count == 0:
-        hint = ("a .npy map is free where it is 0" if str(name).lower().endswith(".npy")
-                else "light pixels are free (check the image, 'negate' or 'free_thresh')")
+        low = str(name).lower()
+        hint = ("a .npy map is free where it is 0" if low.endswith(".npy")
+                else "its image is free where light, or where 0 in mode raw (check the image, 'negate', "
+                     "'free_thresh' or 'mode')" if low.endswith((".yaml", ".yml"))
+                else "light pixels are free (check the image)")
         raise InputError(f"map {name!r} has no free cell; {hint}")
     sizes = np.bincount(labels.ravel())
     sizes[0] = 0
