@@ -837,6 +837,13 @@ def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
     assert (got.map, got.seed, got.decider) == (cfg.map, cfg.seed, cfg.decider)
     assert (got.runtime.loss, got.runtime.latency_ticks, got.runtime.bitrate, got.runtime.ready_timeout) == \
         (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate, cfg.runtime.ready_timeout)
+    # a bare --policy (every follower) and a robot's: the world gets the team's as --decider, once
+    given.pop("--decider")
+    a = lp.parse_args([x for kv in given.items() for x in kv] + ["--policy", "greedy", "--policy", "2=nearest"])
+    cfg = runtime_from_args(a, run_config_from_args(a))
+    w = wp.parse_args([*launch.world_args(a, cfg), "--run", "r"])
+    got = runtime_from_args(w, run_config_from_args(w))  # it was refused: --decider and a bare --policy
+    assert (got.decider, got.robot_policies) == (cfg.decider, cfg.robot_policies) == ("greedy", {2: "nearest"})
 
 
 def test_the_exits_line_shows_a_signal_as_a_shell_does() -> None:

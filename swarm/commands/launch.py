@@ -74,8 +74,11 @@ def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
         value = getattr(args, dest, None)
         if value is not None:
             out += [flag, str(value)]
+    from deploy.config import parse_policy_overrides
+
     for item in getattr(args, "policy", None) or []:  # the world records who runs what
-        out += ["--policy", item]
+        if -1 not in parse_policy_overrides([item]):  # a bare FILE is cfg.decider, given above
+            out += ["--policy", item]
     return out
 
 
