@@ -209,7 +209,8 @@ class RobotNode:
                 self.counters.drop("dropped_malformed", log, "dropped a malformed body message: %s", exc)
                 continue
             except asyncio.QueueFull:
-                self.counters.inc("dropped_unexpected")
+                self.counters.inc("dropped_unexpected")  # realtime: the world asked again before the answer
+                log.debug("dropped a decision request: one is still waiting")
                 continue
             # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
             for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):

@@ -241,7 +241,8 @@ class WorldNode:
         msg = decode(sample.payload, (Datagram, TxBatch))
         if isinstance(msg, TxBatch):
             if msg.robot != rid:
-                self.counters.inc("dropped_unexpected")
+                self.counters.drop("dropped_unexpected", log, "dropped a radio batch of robot %s sent on robot %s's key",
+                                   msg.robot, rid)
                 return
             for d in msg.datagrams:
                 self._on_datagram(rid, d)
@@ -250,7 +251,8 @@ class WorldNode:
 
     def _on_datagram(self, rid: int | None, d: Datagram) -> None:
         if rid is None or d.src != rid or not 0 <= rid < self.n:
-            self.counters.inc("dropped_unexpected")
+            self.counters.drop("dropped_unexpected", log, "dropped a datagram from robot %s sent on robot %s's key",
+                               d.src, rid)
             return
         if self.opts.mode == "realtime":
             self.inbox.realtime_tx.append(d)
@@ -259,13 +261,14 @@ class WorldNode:
         elif d.kind == "plan":
             self.inbox.radio_plans[(d.tick, d.src)] = d
         else:
-            self.counters.inc("dropped_unexpected")
+            self.counters.drop("dropped_unexpected", log, "dropped a datagram of kind %r in lockstep (only state and "
+                               "plan are sent)", d.kind)
 
     def _on_cmd(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)
         p = decode(sample.payload, Plan)
         if rid is None or p.robot != rid or not 0 <= rid < self.n:
-            self.counters.inc("dropped_unexpected")
+            self.counters.drop("dropped_unexpected", log, "dropped a plan of robot %s sent on robot %s's key", p.robot, rid)
             return
         for d in p.radio:  # the plan's datagram for the radio, as if it had come on tx
             self._on_datagram(rid, d)
@@ -713,17 +716,25 @@ class WorldNode:
                 continue
             plan = self.inbox.plans.pop((i, seq))
             rp = self.inbox.radio_plans.pop((tick, i))
-            self._commit(i, plan)
-            self._route([rp], tick)
+            if self._commit(i, plan):  # a dropped plan's radio copy is not for the peers either
+                self._route([rp], tick)
 
-    def _commit(self, i: int, plan: Plan) -> None:
+    def _commit(self, i: int, plan: Plan) -> bool:
+        """Commit robot ``i``'s plan; False when its path is unusable (:func:`path_problem`):
+        then the plan is dropped, counted and said (once per robot, at WARNING), and the robot
+        stays where it is, idle, until it decides again."""
         st = self.st
         path = np.asarray(plan.path, np.int32).reshape(-1, 2)
         bad = path_problem(path, st.pos[i], self.world.occupied.shape)
         if bad is not None:
-            log.warning("robot %d sent a path that %s; ignored (it stays where it is)", i, bad)
-            self.counters.inc("dropped_unexpected")
-            path = st.pos[i : i + 1].copy()
+            self.counters.drop("dropped_unexpected", log, f"robot {i} sent a path that %s; dropped (it stays where "
+                               "it is)", bad)
+            stay = st.pos[i : i + 1].copy()
+            empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool),
+                               np.zeros(0, np.int32))
+            self.st = engine.commit(st, Decision(i, stay[0].copy(), stay, empty, np.zeros(0), -1, idle=True))
+            self._event(st.tick, f"robot {i}'s plan dropped: its path {bad}", "WARN")
+            return False
         if self.opts.mode == "lockstep":
             mine = engine.knowledge_digest(engine.knowledge(st, self.world, i))
             if mine != plan.digest:
@@ -745,6 +756,7 @@ class WorldNode:
         self.st = engine.commit(st, d)
         self.traj.decisions.append((st.tick, i, int(plan.goal[0]), int(plan.goal[1]), int(plan.index)))
         self._event(st.tick, f"robot {i} decided: goal {tuple(plan.goal)}" + (" (idle)" if plan.idle else ""), "DEBUG")
+        return True
 
     # --- realtime -----------------------------------------------------------------------
 

@@ -557,12 +557,16 @@ def test_a_plan_off_the_map_or_jumping_over_cells_is_dropped_and_the_robot_stays
     bad = {"leaves the 100x100 map": [pos.tolist(), [9999, 9999]],
            "jumps over cells": [pos.tolist(), [2, 2], [2, 3]]}
     assert (h, w) == (100, 100)
-    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+    with caplog.at_level(logging.DEBUG, logger="swarm.world_node"):
         for k, (why, path) in enumerate(bad.items(), start=1):
             path = np.asarray(path, np.int32)
-            node._commit(1, Plan(tick=0, robot=1, seq=k, path=path, goal=tuple(path[-1]), index=0, idle=False,
-                                 digest="x"))
-            assert node.counters["dropped_unexpected"] == k
-            assert any(why in r.getMessage() for r in caplog.records), why
+            accepted = node._commit(1, Plan(tick=0, robot=1, seq=k, path=path, goal=tuple(path[-1]), index=3,
+                                            idle=False, digest="x"))
+            assert not accepted and node.counters["dropped_unexpected"] == k
+            said = [r for r in caplog.records if why in r.getMessage()]
+            assert [r.levelname for r in said] == ["WARNING" if k == 1 else "DEBUG"], why  # said once per robot
+            assert any(why in e["text"] for e in node.events)
+            # nothing of it is taken: not its goal, nor a decision in the trajectory
+            assert (node.st.goals[1] == pos).all() and node.st.idle[1] and node.traj.decisions == []
             node.st = engine.step(node.st, node.world)  # the engine takes it without an IndexError
             assert (node.st.pos[1] == pos).all()
