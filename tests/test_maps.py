@@ -693,6 +693,8 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     cases.append(("png-declares-huge", tmp / "bomb.png", "'bomb.png' is 20000x30000 cells; each side must be 8..4096"))
     (tmp / "bomb.pgm").write_bytes(b"P5\n# made by hand\n30000 9\n255\n" + bytes(90))
     cases.append(("pgm-declares-huge", tmp / "bomb.pgm", "'bomb.pgm' is 9x30000 cells"))
+    (tmp / "cut.png").write_bytes(png[:22])
+    cases.append(("png-cut-in-its-header", tmp / "cut.png", "'cut.png' is not a readable image"))
     return cases
 
 
@@ -710,6 +712,16 @@ def test_the_declared_image_size_is_the_decoded_one(tmp_path: Path) -> None:
     (tmp_path / "c.pgm").write_bytes(b"P2\n# a comment\n# another 1 2\n12 10\n255\n" + b"0 " * 120)
     assert maps._declared_size((tmp_path / "c.pgm").read_bytes()) == (10, 12)
     assert maps._declared_size(b"GIF89a....") is None and maps._declared_size(b"") is None
+    # a long comment (a first cut read 1024 bytes and took 640 480 for 640 4), CR line ends
+    for head in (b"P5\n#" + b"x" * 1014 + b"\n640 480\n255\n", b"P5\r# a comment\r640 480\r255\r",
+                 b"P5 640\t#c\n480 255 "):
+        data = head + bytes(640 * 480)
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        assert maps._declared_size(data) == decoded.shape == (480, 640), head[:20]
+    # a header the file cuts short declares nothing (the decoder then calls it unreadable)
+    png = (tmp_path / "i0.png").read_bytes()
+    for cut in (b"P5\n640", b"P5 640 4", png[:16], png[:22]):
+        assert maps._declared_size(cut) is None, cut
 
 
 def test_bad_files_raise_one_line_input_errors(tmp_path: Path) -> None:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -681,14 +680,36 @@ def load_map(path: str | os.PathLike[str], start: tuple[int, int] | None = None)
 def _declared_size(data: bytes) -> tuple[int, int] | None:
     """(height, width) as a PNG's IHDR or a PGM/PPM header declares them, None for another
     format or a header that does not parse (the decoder then says what is wrong)."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
         return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
-    if data[:1] == b"P" and data[1:2] in b"2356":
-        head = re.sub(rb"#[^\n]*", b" ", data[:1024])  # comments can sit between the fields
-        fields = head[2:].split()
-        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit():
-            return int(fields[1]), int(fields[0])
+    if data[:1] == b"P" and data[1:2] in (b"2", b"3", b"5", b"6"):
+        fields = _netpbm_fields(data, 2)
+        if fields is not None:
+            return fields[1], fields[0]
     return None
+
+
+def _netpbm_fields(data: bytes, count: int) -> list[int] | None:
+    """The first ``count`` numbers of a PGM/PPM header after its magic: whitespace between
+    them, a ``#`` comment running to the end of its line (``\n`` or ``\r``); None if the
+    header ends or holds anything else first (the decoder then says what is wrong)."""
+    out: list[int] = []
+    i, n = 2, len(data)
+    while len(out) < count:
+        while i < n and data[i] in b" \t\n\r\v\f":
+            i += 1
+        if i < n and data[i] == ord("#"):
+            while i < n and data[i] not in b"\n\r":
+                i += 1
+            continue
+        j = i
+        while j < n and 48 <= data[j] <= 57:
+            j += 1
+        if j in (i, n) or data[j] not in b" \t\n\r\v\f#":  # no digits, or a number the file cuts
+            return None
+        out.append(int(data[i:j]))
+        i = j
+    return out
 
 
 def _read_image(p: Path, label: str) -> np.ndarray:
