@@ -245,17 +245,18 @@ def probe(backend: PolicyBackend) -> None:
     there), NaN weights to make every follower idle in silence."""
     rng = np.random.default_rng(0)
     batch = random_batch(rng, batch=2, candidates=3, robots=4, in_dim=backend.in_dim)
+    fix = ("re-export it with `swarm export`" if backend.kind == "onnx"
+           else "retrain it, or re-save it with policy.checkpoint.save_checkpoint")
     try:
         out = np.asarray(backend.logits(**batch))
     except InputError:
         raise
     except Exception as exc:  # onnxruntime's and torch's own errors: the model does not run
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"policy '{backend.path}' does not run on a well-formed input ({first}); "
-                         "re-export it with `swarm export`") from None
+        raise InputError(f"policy '{backend.path}' does not run on a well-formed input ({first}); {fix}") from None
     if out.shape != (2, 3):
         raise InputError(f"policy '{backend.path}' answers 2 decisions of 3 candidates with logits of shape "
-                         f"{list(out.shape)}, not [2, 3]; re-export it with `swarm export`")
+                         f"{list(out.shape)}, not [2, 3]; {fix}")
     real = batch["cand_mask"] > 0.5
     if not np.isfinite(out[real]).all():
         raise InputError(f"policy '{backend.path}' gives NaN or infinite logits (its weights are NaN or inf?); "

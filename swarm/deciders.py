@@ -39,8 +39,11 @@ def expand_spec(spec: str) -> str:
     :func:`default_decider_spec`: the shipped policy's absolute path, so it names the same file
     from any folder. Every other spec comes back as it is."""
     spec = spec.strip()
-    if spec in ("", DEFAULT_NAME, f"shield:{DEFAULT_NAME}"):
+    if spec in ("", DEFAULT_NAME):
         return default_decider_spec()
+    if spec == f"shield:{DEFAULT_NAME}":  # the shipped policy is shielded; the fallback baseline is not
+        default = default_decider_spec()
+        return default if default.startswith("shield:") else f"shield:{default}"
     return spec
 
 

@@ -395,3 +395,20 @@ def test_a_policy_file_whose_read_fails_says_so(tmp_path: Path) -> None:
     for name in ("p.pt", "p.onnx"):
         (tmp_path / name).symlink_to("/proc/self/mem")
         assert "cannot be read" in _one_line_error(load_policy, tmp_path / name)
+
+
+def test_the_probe_advises_by_the_kind_of_file() -> None:
+    """`swarm export` mends an ONNX file, not a torch checkpoint."""
+    from policy.inference import probe
+
+    class Wrong:
+        path, in_dim, feature_spec = "p.x", 5, {}
+
+        def __init__(self, kind: str) -> None:
+            self.kind = kind
+
+        def logits(self, x, adj, node_mask, cand_mask):
+            return np.zeros((2, 1), np.float32)
+
+    assert _one_line_error(probe, Wrong("onnx")).endswith("re-export it with `swarm export`")
+    assert _one_line_error(probe, Wrong("torch")).endswith("retrain it, or re-save it with policy.checkpoint.save_checkpoint")

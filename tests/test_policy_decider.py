@@ -158,6 +158,11 @@ def test_default_is_the_shipped_policy_by_name_from_any_folder(tmp_path, monkeyp
     _, bare = spec.split(":", 1) if spec.startswith("shield:") else ("", spec)
     assert Path(bare).is_absolute() or "/" not in bare
     assert expand_spec(" greedy ") == "greedy" and expand_spec("shield:nearest") == "shield:nearest"
+    import swarm.deciders as deciders
+
+    monkeypatch.setattr(deciders, "default_decider_spec", lambda: "greedy-conn")  # a checkout without default.onnx
+    assert expand_spec("shield:default") == "shield:greedy-conn" and expand_spec("default") == "greedy-conn"
+    monkeypatch.undo()
     for near_miss in ("defaults", "shield:Default"):
         with pytest.raises(InputError, match="default \\(the shipped policy\\)"):
             resolve_decider(near_miss)

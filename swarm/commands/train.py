@@ -462,7 +462,7 @@ def mcts_config_from_args(args: argparse.Namespace):
         temperature=args.temperature,
         target=args.target,
         seed=args.seed,
-        init=str(Path(args.init).absolute()),  # the same file from any folder (a resume compares it)
+        init=str(Path(args.init).absolute()) if args.init else "",  # the same file from any folder (a resume compares it)
         n_robots=tuple(_mpick(args, "robots")),
         map_size=got["size"],
         iterations=got["iterations"],
