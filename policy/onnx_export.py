@@ -56,7 +56,7 @@ def export_net(
     out.parent.mkdir(parents=True, exist_ok=True)
     net.eval()
     # A dummy batch with padding on every axis, so no masked branch is traced away.
-    dummy = random_batch(np.random.default_rng(0), batch=2, candidates=3, robots=4, min_team=3)
+    dummy = random_batch(np.random.default_rng(0), batch=2, candidates=3, robots=4, min_team=3, in_dim=net.cfg.in_dim)
     dummy["cand_mask"][1, -1] = 0.0
     args = tuple(torch.from_numpy(dummy[k]) for k in INPUT_NAMES)
     buf = io.BytesIO()
@@ -124,7 +124,7 @@ def parity(
     rng = np.random.default_rng(seed)
     worst = 0.0
     for b, k, n in shapes:
-        batch = random_batch(rng, batch=b, candidates=k, robots=n)
+        batch = random_batch(rng, batch=b, candidates=k, robots=n, in_dim=ref.in_dim)
         real = batch["cand_mask"] > 0.5
         a = ref.logits(**batch)[real]
         o = onx.logits(**batch)[real]

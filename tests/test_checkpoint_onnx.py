@@ -412,3 +412,13 @@ def test_the_probe_advises_by_the_kind_of_file() -> None:
 
     assert _one_line_error(probe, Wrong("onnx")).endswith("re-export it with `swarm export`")
     assert _one_line_error(probe, Wrong("torch")).endswith("retrain it, or re-save it with policy.checkpoint.save_checkpoint")
+
+
+def test_a_net_of_another_input_width_exports_with_parity(tmp_path: Path) -> None:
+    """The export's dummy batch and the parity check had 5 node features whatever the net's."""
+    cfg = NetConfig(in_dim=7)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "w7.pt", FollowerNet(cfg).eval(), cfg, default_feature_spec(), {})
+    export_onnx(tmp_path / "w7.pt", tmp_path / "w7.onnx")
+    assert parity(tmp_path / "w7.pt", tmp_path / "w7.onnx") < 1e-5
+    assert load_policy(tmp_path / "w7.onnx").in_dim == 7
