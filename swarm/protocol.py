@@ -188,6 +188,19 @@ class WorldInfo(Message):
     deciders: Annotated[str, JSON]  # JSON {robot id: spec}
 
 
+def read_world_info(payload: bytes) -> tuple[WorldInfo | None, str]:
+    """A ``world/info`` reply as ``(info, "")``, or ``(None, what is wrong)``: it must decode
+    and pass :func:`world_info_problem` (the robot joining and the client commands read it so)."""
+    from swarm.messages import MessageError, decode
+
+    try:
+        info = decode(payload, WorldInfo)
+    except MessageError as exc:
+        return None, str(exc)
+    problem = world_info_problem(info)
+    return (None, problem) if problem else (info, "")
+
+
 def world_info_problem(info: WorldInfo) -> str | None:
     """What makes a well-formed :class:`WorldInfo` unusable, or None: its episode must be a
     valid EpisodeConfig, the map's sides within the map limits, ``starts`` one cell on the map

@@ -47,8 +47,8 @@ from swarm.protocol import (
     alive_array,
     codes_array,
     codes_bytes,
+    read_world_info,
     wire_label,
-    world_info_problem,
 )
 from swarm.transport import (
     AsyncQueryable,
@@ -146,14 +146,9 @@ class RobotNode:
             replies = await asyncio.to_thread(query, session, key, None, timeout_s=1.0)
             for r in replies:
                 if not r.error:
-                    try:
-                        info = decode(r.payload, WorldInfo)
-                    except MessageError as exc:
-                        problem = str(exc)
-                    else:
-                        problem = world_info_problem(info)
-                        if problem is None:
-                            return info
+                    info, problem = read_world_info(r.payload)
+                    if info is not None:
+                        return info
                     self.counters.inc("dropped_malformed")
                     if problem != bad:
                         log.warning("bad world info on %s: %s; dropped, still waiting for a world node", key, problem)

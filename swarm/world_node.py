@@ -127,6 +127,11 @@ def path_problem(path: np.ndarray, start: np.ndarray, shape: tuple[int, int]) ->
     return None
 
 
+def _no_candidates() -> Candidates:
+    """A committed plan's candidates: the robot scored them, the world never sees them."""
+    return Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
+
+
 def _send_order(d: Datagram) -> tuple[int, int]:
     """Route by sender, and each sender's datagrams in the order it sent them: a plan comes
     on ``cmd`` and the states on ``tx``, so in realtime they may reach the world out of
@@ -730,9 +735,7 @@ class WorldNode:
             self.counters.drop("dropped_unexpected", log, f"robot {i} sent a path that %s; dropped (it stays where "
                                "it is)", bad)
             stay = st.pos[i : i + 1].copy()
-            empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool),
-                               np.zeros(0, np.int32))
-            self.st = engine.commit(st, Decision(i, stay[0].copy(), stay, empty, np.zeros(0), -1, idle=True))
+            self.st = engine.commit(st, Decision(i, stay[0].copy(), stay, _no_candidates(), np.zeros(0), -1, idle=True))
             self._event(st.tick, f"robot {i}'s plan dropped: its path {bad}", "WARN")
             return False
         if self.opts.mode == "lockstep":
@@ -751,8 +754,7 @@ class WorldNode:
                     "; further ones are counted in digest_mismatch" if first else "")
         if plan.decider and i != self.world.leader:
             self.used_deciders.setdefault(i, set()).add(plan.decider)
-        empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
-        d = Decision(i, np.asarray(plan.goal, np.int32), path, empty, np.zeros(0), plan.index, idle=plan.idle)
+        d = Decision(i, np.asarray(plan.goal, np.int32), path, _no_candidates(), np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)
         self.traj.decisions.append((st.tick, i, int(plan.goal[0]), int(plan.goal[1]), int(plan.index)))
         self._event(st.tick, f"robot {i} decided: goal {tuple(plan.goal)}" + (" (idle)" if plan.idle else ""), "DEBUG")

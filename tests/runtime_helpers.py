@@ -37,6 +37,14 @@ class Procs:
     def wait(self, name: str, timeout: float) -> int:
         return self.procs[name].wait(timeout=timeout)
 
+    def wait_for_log(self, name: str, text: str, timeout: float = 60.0) -> None:
+        """Until ``name``'s log holds ``text`` (e.g. the world's "the episode starts");
+        fails the test with that log after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while text not in self.log(name) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert text in self.log(name), self.log(name)
+
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         p = self.procs[name]
         if p.poll() is None:

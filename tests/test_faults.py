@@ -26,10 +26,7 @@ def _team_started(procs: Procs, run: str, ep: str, *world_args: str) -> None:
                 "--run", run, "--listen", ep, "--log-level", "INFO")
     for i in range(3):
         procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-    deadline = time.monotonic() + 60
-    while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert "the episode starts" in procs.log("world"), procs.log("world")
+    procs.wait_for_log("world", "the episode starts", 60)
 
 
 def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):

@@ -76,10 +76,7 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
         rng = random.Random(7)
         sent = 0
         with open_session(client_config([ep], connect_timeout_ms=20000)) as s:
-            deadline = time.monotonic() + 60  # the team is up and the episode runs
-            while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert "the episode starts" in procs.log("world"), procs.log("world")
+            procs.wait_for_log("world", "the episode starts", 60)  # the team is up and the episode runs
             for p in payloads(rng, 10_000):
                 s.put(targets[sent % len(targets)], p)
                 sent += 1

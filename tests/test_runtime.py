@@ -213,10 +213,7 @@ def test_killed_follower_is_noticed_by_liveliness_and_the_episode_completes(tmp_
                                         "--json", str(out), "--log-level", "INFO"],
               {i: ["--log-level", "INFO"] for i in range(3)})
         # wait until the episode runs (robot 3 has logged some ticks via the world's metrics)
-        deadline = time.monotonic() + 30
-        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "the episode starts" in procs.log("world"), procs.log("world")
+        procs.wait_for_log("world", "the episode starts", 30)
         time.sleep(0.5)
         t_kill = time.time()
         procs.kill("robot3")
@@ -411,10 +408,7 @@ def test_leader_goto_steers_the_leader(tmp_path):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
         from worldsim.grid import distance_field
 
-        deadline = time.monotonic() + 60
-        while "the episode starts" not in procs.log("world") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert "the episode starts" in procs.log("world"), procs.log("world")
+        procs.wait_for_log("world", "the episode starts", 60)
         grid = make_map("random", seed=4, size=60)
         reach = grid.reachable()
 

@@ -130,21 +130,15 @@ def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
     """The run's :class:`swarm.protocol.WorldInfo` (team size, map size) from its world node;
     ClientFailure when none answers."""
     from swarm.keys import Keys
-    from swarm.messages import MessageError, decode
-    from swarm.protocol import WorldInfo, world_info_problem
+    from swarm.protocol import read_world_info
     from swarm.transport import query
 
     key = f"{Keys(run_id).prefix}/world/info"
     bad = ""
     for r in query(session, key, None, timeout_s=timeout_s):
         if not r.error:
-            try:
-                info = decode(r.payload, WorldInfo)
-            except MessageError as exc:
-                bad = str(exc)
-                continue
-            bad = world_info_problem(info) or ""
-            if not bad:
+            info, bad = read_world_info(r.payload)
+            if info is not None:
                 return info
     if bad:
         raise ClientFailure(f"the world node of run {run_id} answered on {key} with unusable info ({bad})")
