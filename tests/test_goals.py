@@ -338,6 +338,37 @@ def test_regular_goals_spaced_reachable_known_free(seed, n, spacing, n_avoid) ->
     assert (d[off] >= spacing - 1e-9).all()
 
 
+def regular_goals_ref(dist, cfg, rng, n=None, avoid=None) -> np.ndarray:
+    """The sampling rule written out on numpy rows, pair by pair."""
+    n = cfg.n_regular if n is None else n
+    pool = np.argwhere(dist > 0)
+    if n <= 0 or len(pool) == 0:
+        return np.zeros((0, 2), np.int32)
+    order = rng.choice(len(pool), size=min(len(pool), 4 * n), replace=False)
+    chosen, taken = [], [] if avoid is None else list(np.asarray(avoid).reshape(-1, 2))
+    for k in order:
+        if all(((pool[k] - t) ** 2).sum() >= cfg.regular_spacing**2 for t in taken):
+            chosen.append(pool[k])
+            taken.append(pool[k])
+            if len(chosen) == n:
+                break
+    return np.array(chosen, dtype=np.int32).reshape(-1, 2)
+
+
+@PROPS
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 40), spacing=st.sampled_from([0.0, 1.0, 2.5, 3.0, 5.0, 7.9]),
+       n_avoid=st.integers(0, 6))
+def test_regular_goals_match_the_twin(seed, n, spacing, n_avoid) -> None:
+    rng = np.random.default_rng(seed)
+    belief, dist, _ = random_belief(rng)
+    cfg = GoalConfig(k_max=64, n_regular=n, regular_spacing=spacing)
+    free = np.argwhere(belief == FREE).astype(np.int32)  # as the frontier goals come: int32
+    avoid = free[rng.choice(len(free), size=min(n_avoid, len(free)), replace=False)] if n_avoid else None
+    got = regular_goals(dist, cfg, np.random.default_rng(seed + 1), avoid=avoid)
+    np.testing.assert_array_equal(got, regular_goals_ref(dist, cfg, np.random.default_rng(seed + 1), avoid=avoid))
+    assert got.dtype == np.int32
+
+
 @PROPS
 @given(seed=st.integers(0, 2**32 - 1), k_max=st.integers(1, 12), n_reg=st.integers(0, 6))
 def test_candidates_properties(seed: int, k_max: int, n_reg: int) -> None:

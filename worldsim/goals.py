@@ -123,14 +123,14 @@ def regular_goals(
         return np.zeros((0, 2), np.int32)
     take = min(len(pool), 4 * n)
     order = rng.choice(len(pool), size=take, replace=False)
-    chosen: list[np.ndarray] = []
-    taken = [] if avoid is None else [a for a in np.asarray(avoid).reshape(-1, 2)]
+    # on Python numbers rather than a numpy expression per pair: the same sums, a little faster
+    chosen: list[list[int]] = []
+    taken = [] if avoid is None else np.asarray(avoid).reshape(-1, 2).tolist()
     s2 = cfg.regular_spacing**2
-    for k in order:
-        c = pool[k]
-        if all(((c - t) ** 2).sum() >= s2 for t in taken):
-            chosen.append(c)
-            taken.append(c)
+    for r, c in pool[order].tolist():
+        if all((r - tr) * (r - tr) + (c - tc) * (c - tc) >= s2 for tr, tc in taken):
+            chosen.append([r, c])
+            taken.append([r, c])
             if len(chosen) == n:
                 break
     return np.array(chosen, dtype=np.int32).reshape(-1, 2)
