@@ -522,3 +522,37 @@ def test_the_rendezvous_waits_the_team_at_plan_ends_and_an_unheard_leader_where_
         np.testing.assert_allclose(-expert_logits(ctx), np.where(met, 0.0, ctx.cands.dist + ctx.reconnect_walk))
         seen += int((ctx.cands.dist > 7).sum())  # past the end of the leader's plan
     assert seen > 0
+
+
+@pytest.mark.parametrize(("n", "seed", "pacing"), [(5, 0, "all"), (12, 3, "leader"), (24, 1, "all")])
+def test_the_on_the_way_check_short_cut_gives_the_whole_graph_episodes(n: int, seed: int, pacing: str,
+                                                                     monkeypatch) -> None:
+    """team_connected_along and hold_connected_along in the disk model take
+    :func:`worldsim.comm.reaches_all`; with every formation's whole graph instead (what they
+    did before), the same episodes, tick by tick and decision by decision."""
+    from worldsim import decision
+    from worldsim.comm import adjacency, reachability
+    from worldsim.maps import make_map
+    from worldsim.prediction import trajectories
+    from worldsim.runner import run_episode
+
+    def whole_graph(others, mover, robot, rho, alive):
+        reach = reachability(adjacency(trajectories(others, mover, robot), CommConfig(rho=rho), alive=alive))
+        return reach[:, :, robot][:, :, alive].all(axis=-1)
+
+    cfg = EpisodeConfig(n_robots=n, max_ticks=90, pacing=pacing)
+    grid = make_map("random", seed=seed, size=60)
+    calls = []
+    counted = decision.reaches_all
+
+    def spy(*a):
+        calls.append(1)
+        return counted(*a)
+
+    monkeypatch.setattr(decision, "reaches_all", spy)
+    fast = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed, record=True)
+    monkeypatch.setattr(decision, "reaches_all", whole_graph)
+    slow = run_episode(grid, cfg, make_decider("greedy-conn"), seed=seed, record=True)
+    assert calls, "the short cut was not taken"
+    assert fast.trajectory.decisions == slow.trajectory.decisions and fast.trajectory.decisions
+    np.testing.assert_array_equal(np.stack(fast.trajectory.pos), np.stack(slow.trajectory.pos))

@@ -19,8 +19,10 @@ from worldsim.comm import (
     is_connected,
     line_of_sight,
     reachability,
+    reaches_all,
 )
 from worldsim.config import CommConfig
+from worldsim.prediction import trajectories
 
 pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
@@ -189,6 +191,68 @@ def test_reachability_of_large_teams_in_either_dtype_matches_the_bfs_twin(seed: 
     monkeypatch.setattr(comm, "_matmul_dtype", lambda _n: other)
     np.testing.assert_array_equal(reachability(a), ref)
     np.testing.assert_array_equal(comm._hops_matrix(a[0]), np.array(bfs_hops_ref(a[0].tolist()), np.int32).reshape(n, n))
+
+
+def reaches_all_ref(others: np.ndarray, mover: np.ndarray, robot: int, rho: float, alive: np.ndarray) -> np.ndarray:
+    """The robot reaches every living robot, formation by formation, by BFS on the pairwise graph."""
+    k, t = mover.shape[:2]
+    out = np.zeros((k, t), bool)
+    for a in range(k):
+        for b in range(t):
+            pos = others[b].copy()
+            pos[robot] = mover[a, b]
+            ref = adj_ref(pos.tolist(), rho)
+            ref = [[ref[i][j] and alive[i] and alive[j] for j in range(len(pos))] for i in range(len(pos))]
+            h = bfs_hops_ref(ref)
+            out[a, b] = all(h[robot][j] >= 0 for j in range(len(pos)) if alive[j])
+    return out
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_reaches_all_matches_the_whole_graph_and_the_bfs_twin(seed: int) -> None:
+    """The on-the-way check's short cut (the others' components once per tick, then the
+    mover's links to them) gives what the whole graph of every formation gives."""
+    rng = np.random.default_rng(1300 + seed)
+    n = int(rng.choice([2, 3, 5, 8, 13, 32, 64]))
+    k, t = int(rng.integers(1, 7)), int(rng.integers(1, 6))
+    others = np.stack([random_formation(rng, n) for _ in range(t)]).astype(np.float64)
+    mover = np.stack([random_formation(rng, t) for _ in range(k)]).astype(np.float64)  # (K, T, 2)
+    robot = int(rng.integers(0, n))
+    alive = rng.random(n) < 0.8
+    alive[robot] = True
+    rho = float(rng.choice([5.0, 10.0, rng.uniform(3, 25)]))  # integer cells: ties at exactly rho occur
+    got = reaches_all(others, mover, robot, rho, alive)
+    whole = reachability(adjacency(trajectories(others, mover, robot), CommConfig(rho=rho), alive=alive))[:, :, robot][:, :, alive].all(axis=-1)
+    np.testing.assert_array_equal(got, whole)
+    if n <= 13:
+        np.testing.assert_array_equal(got, reaches_all_ref(others, mover, robot, rho, alive))
+
+
+def test_reaches_all_cases_cover_both_outcomes_and_edges() -> None:
+    seen = set()
+    for seed in range(10):
+        rng = np.random.default_rng(1300 + seed)
+        n = int(rng.choice([2, 3, 5, 8, 13, 32, 64]))
+        k, t = int(rng.integers(1, 7)), int(rng.integers(1, 6))
+        others = np.stack([random_formation(rng, n) for _ in range(t)]).astype(np.float64)
+        mover = np.stack([random_formation(rng, t) for _ in range(k)]).astype(np.float64)
+        robot = int(rng.integers(0, n))
+        alive = rng.random(n) < 0.8
+        alive[robot] = True
+        rho = float(rng.choice([5.0, 10.0, rng.uniform(3, 25)]))
+        seen |= set(reaches_all(others, mover, robot, rho, alive).ravel().tolist())
+    assert seen == {True, False}
+    # alone, or every other robot dead: it reaches everyone; a dead mover is refused
+    alive = np.array([True, False, False])
+    team, mover = np.zeros((3, 3, 2)), np.zeros((2, 3, 2))  # T = 3 ticks, K = 2 candidates
+    assert reaches_all(team, mover, 0, 4.0, alive).shape == (2, 3)
+    assert reaches_all(team, mover, 0, 4.0, alive).all()
+    with pytest.raises(ValueError, match="alive"):
+        reaches_all(team, mover, 1, 4.0, alive)
+    # in range of one member of each component joins them: 0 - [1] - 2 with 1 moving
+    others = np.array([[[0.0, 0.0], [50.0, 50.0], [0.0, 8.0]]])
+    assert reaches_all(others, np.array([[[0.0, 4.0]]]), 1, 4.0, np.ones(3, bool))[0, 0]
+    assert not reaches_all(others, np.array([[[0.0, 3.0]]]), 1, 4.0, np.ones(3, bool))[0, 0]
 
 
 # --- hand-drawn formations ------------------------------------------------------------

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from worldsim.grid import FREE, OCCUPIED, UNKNOWN
-from worldsim.prediction import TeamView, gain_map, predict_positions, predicted_gains
+from worldsim.prediction import (
+    TeamView,
+    gain_map,
+    predict_along,
+    predict_positions,
+    predicted_gains,
+    trajectories,
+)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -96,6 +103,21 @@ def test_mixed_ticks_keep_on_path_positions() -> None:
 
 
 # --- gains ----------------------------------------------------------------------------
+
+
+def test_along_the_way_the_mover_walks_its_path_and_the_others_wait_at_their_ends() -> None:
+    # robot 0 decides: candidate paths of 1 and 3 cells; robot 1 walks (5,2)->(5,8), robot 2 rests
+    paths = [np.array([[5, 0]], np.int32), np.array([[5, 0], [6, 0], [7, 0]], np.int32)]
+    others, mover = predict_along(line_view(), 0, paths, 7, SHAPE)
+    assert others.shape == (8, 3, 2) and mover.shape == (2, 8, 2)
+    np.testing.assert_array_equal(mover[0], [[5, 0]] * 8)
+    np.testing.assert_array_equal(mover[1], [[5, 0], [6, 0]] + [[7, 0]] * 6)
+    np.testing.assert_array_equal(others[:, 1], [[5, c] for c in range(2, 9)] + [[5, 8]])  # waits, no push
+    np.testing.assert_array_equal(others[:, 2], [[5, 4]] * 8)
+    traj = trajectories(others, mover, 0)
+    assert traj.shape == (2, 8, 3, 2)
+    np.testing.assert_array_equal(traj[:, :, 0], mover)
+    np.testing.assert_array_equal(traj[1, :, 1:], others[:, 1:])
 
 
 def gains_ref(belief: np.ndarray, radius: float) -> np.ndarray:

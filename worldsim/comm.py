@@ -121,6 +121,34 @@ def reachability(adj: np.ndarray) -> np.ndarray:
     return ri > 0
 
 
+def reaches_all(others: np.ndarray, mover: np.ndarray, robot: int, rho: float, alive: np.ndarray) -> np.ndarray:
+    """(K, T) bool, disk model: whether ``robot`` reaches every living robot (multi-hop) with
+    the team at ``others[t]`` (T, n, 2) and itself at ``mover[k, t]`` (K, T, 2) instead of
+    its column there. The same as ``reachability(adjacency(traj))[:, :, robot][:, :,
+    alive].all(-1)`` on the formations ``traj[k, t]`` (tests/test_comm.py holds the two to
+    each other), in K*T*n work rather than K*T*n^3: the other living robots' components are
+    found once per t, and the robot reaches everyone exactly when it is in range of some
+    member of each. ``alive[robot]`` must be True."""
+    others = np.asarray(others, np.float64)
+    mover = np.asarray(mover, np.float64)
+    k, t = mover.shape[:2]
+    live = np.asarray(alive, bool).copy()
+    if not live[robot]:
+        raise ValueError("reaches_all: the moving robot must be alive")
+    live[robot] = False
+    idx = np.flatnonzero(live)
+    if idx.size == 0:
+        return np.ones((k, t), bool)
+    o = others[:, idx]  # (T, m, 2): the living others only
+    comp = reachability(disk_adjacency(o, rho))  # (T, m, m): i and j in one component
+    dx = mover[:, :, None, 0] - o[None, :, :, 0]
+    dy = mover[:, :, None, 1] - o[None, :, :, 1]
+    near = dx * dx + dy * dy <= rho * rho  # (K, T, m), the sum disk_adjacency makes
+    dt = np.float32  # counts of at most m: exact
+    covered = np.matmul(near.transpose(1, 0, 2).astype(dt), comp.astype(dt)) > 0  # (T, K, m)
+    return covered.all(axis=-1).T
+
+
 def _matmul_dtype(n: int) -> type:
     """The dtype in which to multiply 0/1 matrices of side ``n``: float32 from 8 robots on,
     which numpy hands to BLAS (13-17x faster than int32 for 32 robots, where the team's

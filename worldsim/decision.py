@@ -14,16 +14,17 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from worldsim.comm import adjacency, reachability
+from worldsim.comm import adjacency, reachability, reaches_all
 from worldsim.config import EpisodeConfig
 from worldsim.goals import Candidates, Frontiers, candidates
 from worldsim.grid import FREE, OCCUPIED, distance_field, extract_path
 from worldsim.prediction import (
     TeamView,
     gain_map,
+    predict_along,
     predict_positions,
-    predict_trajectories,
     predicted_gains,
+    trajectories,
 )
 
 ALONG_HORIZON = 128
@@ -147,11 +148,15 @@ class DecisionContext:
         rest = max(others, default=0)
         window = np.minimum(np.maximum(arrive, rest), ALONG_HORIZON)
         horizon = int(window.max())
-        traj = predict_trajectories(view, self.robot, self_paths, horizon, kn.belief.shape)
-        occ = kn.belief == OCCUPIED
-        adj = adjacency(traj, self.cfg.comm, occ if self.cfg.comm.model == "los" else None, alive)
-        reach = reachability(adj)  # (K, T+1, n, n)
-        ok_t = reach[:, :, self.robot, :][:, :, alive].all(axis=-1)  # (K, T+1)
+        others, mover = predict_along(view, self.robot, self_paths, horizon, kn.belief.shape)
+        if self.cfg.comm.model == "disk" and alive[self.robot]:
+            ok_t = reaches_all(others, mover, self.robot, self.cfg.comm.rho, alive)  # (K, T+1)
+        else:
+            traj = trajectories(others, mover, self.robot)
+            occ = kn.belief == OCCUPIED
+            adj = adjacency(traj, self.cfg.comm, occ if self.cfg.comm.model == "los" else None, alive)
+            reach = reachability(adj)  # (K, T+1, n, n)
+            ok_t = reach[:, :, self.robot, :][:, :, alive].all(axis=-1)  # (K, T+1)
         valid = np.arange(horizon + 1)[None, :] <= window[:, None]
         return (ok_t | ~valid).all(axis=1)
 

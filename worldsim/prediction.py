@@ -90,31 +90,34 @@ def predict_positions(
     return out
 
 
-def predict_trajectories(
+def predict_along(
     view: TeamView,
     robot: int,
     self_paths: list[np.ndarray],
     horizon: int,
     shape: tuple[int, int],
     extrapolate: bool = False,
-) -> np.ndarray:
-    """(K, horizon + 1, n, 2) float64 predicted team cells at every tick offset 0..horizon.
-
-    The deciding robot follows ``self_paths[k]`` (held at its end); the others move as in
-    :func:`predict_positions` (by default waiting at their paths' ends: the others also keep
-    the graph when they next decide). Used to check connectivity on the way, not only on
-    arrival.
+) -> tuple[np.ndarray, np.ndarray]:
+    """The team at every tick offset 0..horizon, in two parts: ``others (horizon + 1, n, 2)``,
+    the same for every candidate (the deciding robot's column unused), and ``mover (K,
+    horizon + 1, 2)``, the deciding robot on each of ``self_paths`` (held at its end).
+    float64. The others move as in :func:`predict_positions` (by default waiting at their
+    paths' ends: the others also keep the graph when they next decide). Used to check
+    connectivity on the way, not only on arrival; :func:`trajectories` puts the two together.
     """
-    k = len(self_paths)
     ticks = np.arange(horizon + 1)
-    n = view.n
-    out = np.empty((k, horizon + 1, n, 2), np.float64)
     # others do not depend on the candidate: predict once for every tick offset
     others = predict_positions(view, robot, np.zeros((horizon + 1, 2)), ticks, shape, extrapolate)
-    out[:] = others[None]
+    mover = np.empty((len(self_paths), horizon + 1, 2), np.float64)
     for c, path in enumerate(self_paths):
-        idx = np.minimum(ticks, len(path) - 1)
-        out[c, :, robot] = path[idx]
+        mover[c] = path[np.minimum(ticks, len(path) - 1)]
+    return others, mover
+
+
+def trajectories(others: np.ndarray, mover: np.ndarray, robot: int) -> np.ndarray:
+    """(K, T, n, 2): the formations of :func:`predict_along`'s two parts, ``robot`` on ``mover``."""
+    out = np.repeat(np.asarray(others, np.float64)[None], len(mover), axis=0)
+    out[:, :, robot] = mover
     return out
 
 
