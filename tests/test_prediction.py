@@ -120,6 +120,63 @@ def test_along_the_way_the_mover_walks_its_path_and_the_others_wait_at_their_end
     np.testing.assert_array_equal(traj[1, :, 1:], others[:, 1:])
 
 
+def predict_positions_ref(
+    view: TeamView,
+    robot: int,
+    goals: np.ndarray,
+    ticks: np.ndarray,
+    shape: tuple[int, int],
+    extrapolate: bool = True,
+) -> np.ndarray:
+    """predict_positions written robot by robot, as it first was."""
+    goals = np.asarray(goals, np.float64).reshape(-1, 2)
+    ticks = np.asarray(ticks, np.int64).reshape(-1)
+    k, n = len(goals), view.n
+    out = np.empty((k, n, 2), np.float64)
+    live = view.alive
+    centroid = view.pos[live].mean(axis=0) if live.any() else view.pos.mean(axis=0)
+    hi = np.array([shape[0] - 1, shape[1] - 1], np.float64)
+    for j in range(n):
+        if j == robot:
+            out[:, j] = goals
+            continue
+        path = view.paths[j]
+        last = len(path) - 1
+        idx = np.minimum(ticks, last)
+        out[:, j] = path[idx]
+        extra = ticks - last
+        if extrapolate and (extra > 0).any():
+            end = path[last].astype(np.float64)
+            away = end - centroid
+            norm = np.hypot(*away)
+            if norm > 1e-9:
+                u = away / norm
+                more = np.maximum(extra, 0)[:, None] * u[None]
+                pushed = np.clip(end[None] + more, 0, hi)
+                out[:, j] = np.where((extra > 0)[:, None], pushed, out[:, j])
+    return out
+
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_predict_positions_matches_the_robot_by_robot_twin(seed: int) -> None:
+    rng = np.random.default_rng(4000 + seed)
+    for _ in range(150):
+        n, h, w = int(rng.integers(1, 40)), int(rng.integers(5, 80)), int(rng.integers(5, 80))
+        pos = np.stack([rng.integers(0, h, n), rng.integers(0, w, n)], 1).astype(np.int32)
+        if rng.random() < 0.2:  # the whole team on one cell: nobody is pushed anywhere
+            pos[:] = pos[0]
+        paths = [np.concatenate([pos[j : j + 1], np.stack([rng.integers(0, h, m), rng.integers(0, w, m)], 1)])
+                 .astype(np.int32) for j, m in enumerate(rng.integers(0, 12, n))]
+        v = TeamView(pos, tuple(paths), np.zeros(n, np.int32), rng.random(n) < 0.8)
+        k = int(rng.integers(0, 20))
+        goals, ticks = rng.integers(0, h, (k, 2)), rng.integers(0, 30, k)
+        robot, ex = int(rng.integers(0, n)), bool(rng.random() < 0.7)
+        got = predict_positions(v, robot, goals, ticks, (h, w), ex)
+        np.testing.assert_array_equal(got, predict_positions_ref(v, robot, goals, ticks, (h, w), ex))
+        assert got.dtype == np.float64 and got.shape == (k, n, 2)
+
+
 def gains_ref(belief: np.ndarray, radius: float) -> np.ndarray:
     h, w = belief.shape
     unknown = np.argwhere(belief == UNKNOWN)

@@ -64,29 +64,26 @@ def predict_positions(
     """
     goals = np.asarray(goals, np.float64).reshape(-1, 2)
     ticks = np.asarray(ticks, np.int64).reshape(-1)
-    k, n = len(goals), view.n
-    out = np.empty((k, n, 2), np.float64)
     live = view.alive
     centroid = view.pos[live].mean(axis=0) if live.any() else view.pos.mean(axis=0)
     hi = np.array([shape[0] - 1, shape[1] - 1], np.float64)
-    for j in range(n):
-        if j == robot:
-            out[:, j] = goals
-            continue
-        path = view.paths[j]
-        last = len(path) - 1
-        idx = np.minimum(ticks, last)
-        out[:, j] = path[idx]
-        extra = ticks - last
-        if extrapolate and (extra > 0).any():
-            end = path[last].astype(np.float64)
-            away = end - centroid
-            norm = np.hypot(*away)
-            if norm > 1e-9:
-                u = away / norm
-                more = np.maximum(extra, 0)[:, None] * u[None]
-                pushed = np.clip(end[None] + more, 0, hi)
-                out[:, j] = np.where((extra > 0)[:, None], pushed, out[:, j])
+    # every robot at once: its cell after each tick count, from all the paths laid end to end
+    lens = np.array([len(p) for p in view.paths], np.int64)
+    last = lens - 1
+    flat = np.concatenate(view.paths).astype(np.float64)
+    first = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    out = flat[first[None, :] + np.minimum(ticks[:, None], last[None, :])]  # (K, n, 2)
+    extra = ticks[:, None] - last[None, :]  # (K, n)
+    if extrapolate and (extra > 0).any():
+        end = flat[first + last]  # (n, 2)
+        away = end - centroid
+        norm = np.hypot(away[:, 0], away[:, 1])
+        far = norm > 1e-9
+        u = np.divide(away, norm[:, None], out=np.zeros_like(away), where=far[:, None])
+        more = np.maximum(extra, 0)[:, :, None] * u[None]
+        pushed = np.clip(end[None] + more, 0, hi)
+        out = np.where(((extra > 0) & far[None])[:, :, None], pushed, out)
+    out[:, robot] = goals
     return out
 
 
