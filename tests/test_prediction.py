@@ -120,14 +120,7 @@ def test_along_the_way_the_mover_walks_its_path_and_the_others_wait_at_their_end
     np.testing.assert_array_equal(traj[1, :, 1:], others[:, 1:])
 
 
-def predict_positions_ref(
-    view: TeamView,
-    robot: int,
-    goals: np.ndarray,
-    ticks: np.ndarray,
-    shape: tuple[int, int],
-    extrapolate: bool = True,
-) -> np.ndarray:
+def predict_positions_ref(view: TeamView, robot: int, goals, ticks, shape: tuple[int, int], extrapolate=True) -> np.ndarray:
     """predict_positions written robot by robot, as it first was."""
     goals = np.asarray(goals, np.float64).reshape(-1, 2)
     ticks = np.asarray(ticks, np.int64).reshape(-1)
