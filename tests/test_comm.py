@@ -214,8 +214,10 @@ def test_reaches_all_matches_the_whole_graph_and_the_bfs_twin(seed: int) -> None
     mover's links to them) gives what the whole graph of every formation gives."""
     rng = np.random.default_rng(1300 + seed)
     n = int(rng.choice([2, 3, 5, 8, 13, 32, 64]))
-    k, t = int(rng.integers(1, 7)), int(rng.integers(1, 6))
+    k, t = int(rng.integers(1, 7)), int(rng.integers(1, 9))
     others = np.stack([random_formation(rng, n) for _ in range(t)]).astype(np.float64)
+    if seed % 2:  # runs of ticks on which the others stand still, as at the ends of their plans
+        others = others[np.sort(rng.integers(0, t, t))]
     mover = np.stack([random_formation(rng, t) for _ in range(k)]).astype(np.float64)  # (K, T, 2)
     robot = int(rng.integers(0, n))
     alive = rng.random(n) < 0.8

@@ -140,7 +140,11 @@ def reaches_all(others: np.ndarray, mover: np.ndarray, robot: int, rho: float, a
     if idx.size == 0:
         return np.ones((k, t), bool)
     o = others[:, idx]  # (T, m, 2): the living others only
-    comp = reachability(disk_adjacency(o, rho))  # (T, m, m): i and j in one component
+    # i and j in one component, (T, m, m): once per run of ticks on which nobody else moves
+    # (the others wait at the ends of their plans, so the later ticks are mostly one run)
+    new = np.ones(t, bool)
+    new[1:] = (o[1:] != o[:-1]).any(axis=(1, 2))
+    comp = reachability(disk_adjacency(o[new], rho))[np.cumsum(new) - 1]
     dx = mover[:, :, None, 0] - o[None, :, :, 0]
     dy = mover[:, :, None, 1] - o[None, :, :, 1]
     near = dx * dx + dy * dy <= rho * rho  # (K, T, m), the sum disk_adjacency makes
