@@ -1,7 +1,8 @@
 """World-simulator benchmark: microseconds per scan, frontier extraction and distance field,
-and the ``std`` episode's wall time and ticks/s for the connectivity-filtered greedy baseline.
+the ``std`` episode's wall time and ticks/s for the connectivity-filtered greedy baseline,
+and how an episode's time grows with the team (``--teams``).
 
-    python bench/bench_sim.py [--episodes 5] [--out reports/bench_sim]
+    python bench/bench_sim.py [--episodes 5] [--teams 5,8,16,32,64] [--out reports/bench_sim]
 
 Medians over repeats, written to ``<out>.json`` and ``<out>.md``. Run on one core:
 ``taskset -c 0 python bench/bench_sim.py``.
@@ -93,12 +94,46 @@ def episodes(k: int) -> dict:
     }
 
 
+def teams(sizes: list[int], ticks: int, seeds: int) -> list[dict]:
+    """The ``std`` map's first ``ticks`` ticks (or fewer, where it is explored sooner) for each
+    team size, greedy-conn followers: seconds per tick and per decision, medians over seeds."""
+    out = []
+    for n in sizes:
+        cfg = EpisodeConfig(n_robots=n, max_ticks=ticks)
+        per_tick, per_decision, ran = [], [], []
+        for seed in range(seeds):
+            r = run_episode(make_map("std", seed=seed), cfg, make_decider("greedy-conn"), seed=seed)
+            per_tick.append(r.metrics.wall_s / max(r.metrics.ticks, 1))
+            per_decision.append(r.metrics.wall_s / max(r.metrics.decisions, 1))
+            ran.append(r.metrics.ticks)
+        out.append({"robots": n, "ticks": ran, "ms_per_tick": 1e3 * statistics.median(per_tick),
+                    "ms_per_decision": 1e3 * statistics.median(per_decision)})
+    return out
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise ValueError(f"--teams takes team sizes separated by commas, such as 5,8,16; got {text!r}")
+    return sizes
+
+
 def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--episodes", type=at_least(1), default=5)
     ap.add_argument("--repeat", type=at_least(1), default=300)
+    ap.add_argument("--teams", default="5,8,16,32,64", help="team sizes for the scaling table ('' for none)")
+    ap.add_argument("--team-ticks", type=at_least(1), default=150, help="ticks an episode of the scaling table runs")
+    ap.add_argument("--team-seeds", type=at_least(1), default=2)
     ap.add_argument("--out", default=checkout("reports/bench_sim"), help=OUT_HELP)
     a = ap.parse_args()
+    try:
+        sizes = _sizes(a.teams) if a.teams.strip() else []
+    except ValueError as exc:
+        ap.error(str(exc))
     out = out_stem(a.out, "bench_sim")
     commit = git_commit()
     res = {
@@ -107,6 +142,7 @@ def main() -> None:
         "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "micro": micro(a.repeat),
         "std_episode_greedy_conn": episodes(a.episodes),
+        "teams": teams(sizes, a.team_ticks, a.team_seeds),
     }
     out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     m, e = res["micro"], res["std_episode_greedy_conn"]
@@ -130,6 +166,12 @@ def main() -> None:
            f"{e['wall_s_max']:.3f} s)." if res["affinity"] is not None and len(res["affinity"]) == 1 else
            "not judged: this run was not pinned to one core (run it with `taskset -c 0`)."),
     ]
+    if res["teams"]:
+        md += ["", f"Team size: the `std` map's first {a.team_ticks} ticks with greedy-conn followers (medians of "
+               f"{a.team_seeds} seeds; a run ends sooner where the map is explored).", "",
+               "| robots | ticks run | ms per tick | ms per decision |", "|---:|---|---:|---:|"]
+        md += [f"| {t['robots']} | {', '.join(map(str, t['ticks']))} | {t['ms_per_tick']:.1f} | {t['ms_per_decision']:.2f} |"
+               for t in res["teams"]]
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

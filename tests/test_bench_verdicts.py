@@ -99,9 +99,25 @@ def test_a_bench_script_refuses_bad_input_before_measuring(tmp_path: Path) -> No
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     for argv in (["bench_sim.py", "--out", "/proc/nope/x"], ["bench_sim.py", "--episodes", "0"],
+                 ["bench_sim.py", "--teams", "5,x"], ["bench_sim.py", "--teams", "0,5"],
                  ["bench_policy_latency.py", "--runs", "2", "--ckpt", str(junk), "--out", str(tmp_path / "p")]):
         r = subprocess.run([sys.executable, str(bench / argv[0]), *argv[1:]], capture_output=True, text=True,
                            timeout=100, cwd=tmp_path)
         assert r.returncode == 2, (argv, r.stderr)
         assert "Traceback" not in r.stderr and "error:" in r.stderr.strip().splitlines()[-1], r.stderr
         assert r.stdout.strip() == "", (argv, r.stdout)  # refused before any measuring
+
+
+@pytest.mark.timeout(120)
+def test_the_team_size_table_runs_each_size_for_at_most_its_ticks() -> None:
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    sys.path.insert(0, str(bench))
+    try:
+        import bench_sim
+    finally:
+        sys.path.remove(str(bench))
+    rows = bench_sim.teams([2, 3], ticks=15, seeds=2)
+    assert [r["robots"] for r in rows] == [2, 3]
+    for r in rows:
+        assert len(r["ticks"]) == 2 and all(0 < t <= 15 for t in r["ticks"])
+        assert r["ms_per_tick"] > 0 and r["ms_per_decision"] > 0
