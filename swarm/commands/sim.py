@@ -82,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = run_config_from_args(args)
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
-    deciders = {i: resolve_decider(cfg.decider_for(i)) for i in range(1, n)}
+    made: dict[str, object] = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
+    for spec in {cfg.decider_for(i) for i in range(1, n)}:
+        made[spec] = resolve_decider(spec)
+    deciders = {i: made[cfg.decider_for(i)] for i in range(1, n)}
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
     m = res.metrics
     console = console()
