@@ -134,6 +134,14 @@ def main(argv: list[str] | None = None) -> int:
         if not _stdout_gone():
             raise
         return 141  # as a shell reports a command ended by SIGPIPE (`swarm maps | true`)
+    except OSError as exc:  # a path argument the file system refuses as a name (too long)
+        from worldsim.errors import name_refused
+
+        why = name_refused(exc)
+        if why is None:
+            raise
+        sys.stderr.write(f"swarm {name}: error: {why}\n")
+        return 2
     except Exception as exc:
         if not _interrupt_inside(exc):
             raise

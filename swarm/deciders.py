@@ -16,7 +16,7 @@ from worldsim.baselines import (
     split_spec,
 )
 from worldsim.decision import Decider
-from worldsim.errors import InputError
+from worldsim.errors import InputError, name_refused
 
 __all__ = ["DEFAULT_NAME", "POLICY_SUFFIXES", "decider_label", "default_decider_spec", "expand_spec", "is_policy_path",
            "resolve_decider", "split_spec"]
@@ -52,6 +52,16 @@ def resolve_decider(spec: str, threads: int = 1) -> Decider:
     ``threads`` is a policy's inference threads. Bad names and paths give a one-line InputError."""
     if not isinstance(spec, str):
         raise InputError(f"decider spec must be a str, got {type(spec).__name__}")
+    try:
+        return _resolve(spec, threads)
+    except OSError as exc:  # a name the file system refuses (too long): a live robot's swap answers it too
+        why = name_refused(exc)
+        if why is None:
+            raise
+        raise InputError(why) from None
+
+
+def _resolve(spec: str, threads: int) -> Decider:
     spec = expand_spec(spec)
     shield, bare = split_spec(spec)
     if is_policy_path(bare):

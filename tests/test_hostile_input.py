@@ -132,3 +132,18 @@ def test_garbage_on_keys_that_name_no_robot_does_not_stall_a_lockstep_run(tmp_pa
     assert d["counters"]["dropped_malformed"] + d["counters"]["dropped_unexpected"] >= 400, d["counters"]
     assert d["metrics"]["done_reason"] in ("explored", "no reachable frontier", "tick cap"), d["metrics"]  # it ran to its end
     assert "Traceback" not in procs.log("world")
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("argv", [
+    ["sim", "--map", "{L}.png"], ["sim", "--policy", "2={L}.onnx"], ["sim", "--decider", "shield:{L}.onnx"],
+    ["world", "--json", "{tmp}/{L}.json"], ["status", "--runs-dir", "{tmp}/{L}"], ["launch", "--save", "{tmp}/{L}.rrd"],
+], ids=["map", "policy", "decider", "world-json", "runs-dir", "save"])
+def test_a_path_too_long_for_the_file_system_is_one_line_and_exit_2(argv, tmp_path) -> None:
+    long = "y" * 300  # over NAME_MAX (255): stat() raises ENAMETOOLONG
+    args = [a.format(L=long, tmp=tmp_path) for a in argv]
+    r = subprocess.run([sys.executable, "-m", "swarm", *args], capture_output=True, text=True, timeout=100, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused by the file system" in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert long not in lines[0]  # named by its start, not in full

@@ -310,3 +310,13 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
         assert node.away is None
     else:
         assert node.away is not None and 0.4 < node.away[1] < 2.0
+
+
+def test_a_swap_to_a_name_too_long_for_the_file_system_is_refused_in_the_ack() -> None:
+    from swarm.messages import Ack, PolicySwap, decode
+
+    node = RobotNode(RobotOptions(robot=2, run="r", connect=(loopback_endpoint(),)))
+    node.leader = 0
+    ack = decode(node.swap_policy(encode(PolicySwap(path="y" * 4000 + ".onnx"))), Ack)
+    assert not ack.ok and "refused by the file system" in ack.detail and "shorter path" in ack.detail
+    assert len(ack.detail) < 300 and node.decider is None

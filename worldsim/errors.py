@@ -17,6 +17,18 @@ def require(cond: bool, message: str) -> None:
         raise InputError(message)
 
 
+def name_refused(exc: OSError) -> str | None:
+    """The one-line reason for an OSError the file system raises on a name itself (too long,
+    a loop of links), naming the start of the path; None for any other OSError."""
+    import errno
+
+    if exc.errno not in (errno.ENAMETOOLONG, errno.ELOOP):
+        return None
+    name = str(exc.filename or "")
+    shown = name if len(name) <= 60 else f"{name[:40]}...{name[-12:]} ({len(name)} characters)"
+    return f"the path '{shown}' is refused by the file system: {exc.strerror}; pass a shorter path"
+
+
 def check_readable(path, what: str) -> None:
     """Refuse a file that exists but cannot be opened (permissions, a device that fails) with
     that reason, before a loader would misreport it as malformed."""
