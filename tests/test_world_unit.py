@@ -321,6 +321,16 @@ def test_a_digest_mismatch_is_counted_every_time_and_said_once_per_robot_and_pro
     said = [r.getMessage() for r in caplog.records if "differs from the engine" in r.getMessage()]
     assert node.counters["digest_mismatch"] == 3
     assert len(said) == 2 and "unknown: a bug?" in said[0] and "it rejoined" in said[1]
+    # after a loss the survivors' knowledge of the lost robot differs: that loss is named
+    caplog.clear()
+    node.live = {0, 1, 2}
+    node._apply_liveliness()
+    node.live.discard(2)
+    node._apply_liveliness()
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        commit(0)
+    said = [r.getMessage() for r in caplog.records if "differs from the engine" in r.getMessage()]
+    assert len(said) == 1 and "robot 2 was lost at tick 0" in said[0] and "a bug" not in said[0], said
 
 
 def test_the_metrics_name_the_deciders_the_followers_plans_gave_else_the_configured_one() -> None:
