@@ -192,6 +192,8 @@ class RobotNode:
     async def _body(self, sub, pub_tx) -> None:
         while True:
             s = await sub.get()
+            if self._was_away():
+                return
             self.counters.inc("received")
             try:
                 msg = decode(s.payload, (TickObs, ObsBatch, DecideReq))
@@ -261,6 +263,8 @@ class RobotNode:
     async def _radio(self, sub) -> None:
         while True:
             s = await sub.get()
+            if self._was_away():
+                return
             self.counters.inc("received")
             try:
                 batch = decode(s.payload, RxBatch)
@@ -347,6 +351,8 @@ class RobotNode:
     async def _decisions(self, pub_cmd) -> None:
         while True:
             req = await self.decide_q.get()
+            if self._was_away():
+                return
             while self.rx_count < req.rx_seq:
                 self.rx_event.clear()
                 try:
@@ -396,19 +402,40 @@ class RobotNode:
                 return
 
     async def _heartbeat(self, period_s: float = 0.25) -> None:
-        """Note when the loop stood still longer than the link's lease (the process was
-        stopped, SIGSTOP, or starved): the router then dropped this robot, and the world's
-        token vanishes for it although the world is alive. The message at the end says which."""
-        last, cpu_last = time.monotonic(), time.process_time()
+        """End the run when the loop stood still longer than the link's lease (the process
+        was stopped, SIGSTOP, or starved): the router has dropped this robot and the world
+        has taken it for lost, so it leaves at once (exit 3, saying so) rather than take part
+        again with what it knew before. Every message handler asks :meth:`_was_away` first, so
+        none acts on the old run when it resumes before this task does."""
+        self._beat = (time.monotonic(), time.process_time(), period_s)
         while True:
             await asyncio.sleep(period_s)
-            now, cpu = time.monotonic(), time.process_time()
-            gap = now - last - period_s
-            # a long decision also holds the loop, but the process works meanwhile, and Zenoh's
-            # own threads keep the link: only a process that got no CPU was away
-            if gap > self.opts.lease_ms / 1000.0 and cpu - cpu_last < gap / 4:
-                self.away = (now, gap)
-            last, cpu_last = now, cpu
+            if self._was_away():
+                return
+            self._beat = (time.monotonic(), time.process_time(), period_s)
+
+    def _was_away(self) -> bool:
+        """Whether the loop stood still past the lease since the last beat, with the process
+        given no CPU (a long decision also holds the loop, but the process works meanwhile,
+        and Zenoh's own threads keep the link); if so the run ends here (``world_lost``)."""
+        if self.away is not None:
+            return True
+        beat = getattr(self, "_beat", None)
+        if beat is None:
+            return False
+        last, cpu_last, period_s = beat
+        now = time.monotonic()
+        gap = now - last - period_s
+        if gap <= self.opts.lease_ms / 1000.0 or time.process_time() - cpu_last >= gap / 4:
+            return False
+        self.away = (now, gap)
+        self.world_lost = True
+        self.done.set()
+        token = getattr(self, "_token", None)
+        if token is not None:  # before Zenoh's reconnection declares it again to the world
+            with contextlib.suppress(Exception):
+                token.undeclare()
+        return True
 
     async def _watch_world(self, sub) -> None:
         seen = False
@@ -493,7 +520,7 @@ class RobotNode:
             status_q = AsyncQueryable(session, self.keys.status(self.id))
             policy_q = AsyncQueryable(session, self.keys.policy(self.id))
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
-            token = declare_token(session, self.keys.alive(self.id))
+            token = self._token = declare_token(session, self.keys.alive(self.id))
             cpu0 = time.process_time()  # every thread of the process: ours and Zenoh's
             log.info("robot %d ready at %.6f after %.3f s of CPU", self.id, time.time(), cpu0)
             tasks = [

@@ -50,7 +50,7 @@ def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
 
 def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_gone(tmp_path):
     """SIGSTOP a robot for longer than its link's lease, then SIGCONT: the router has dropped
-    it and it leaves (exit 3), saying that it stood still, while the world goes on."""
+    it and it leaves (exit 3) at once, saying that it stood still, while the world goes on."""
     ep, run = endpoint(), "away"
     with Procs(tmp_path) as procs:
         _team_started(procs, run, ep, "--map", "random", "--size", "40", "--rate", "20")
@@ -62,6 +62,8 @@ def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_g
         assert "robot 2: this process stood still for" in log and "the router dropped it" in log, log
         assert "the world node is gone" not in log
         assert procs.procs["world"].poll() is None or procs.wait("world", 1) == 0  # the world was alive all along
+        # it left at once on waking: it did not take part again (rejoined, then lost again)
+        assert "robot 2 rejoined" not in procs.log("world"), procs.log("world")
 
 
 def test_a_slow_robot_does_not_stall_the_others_in_realtime(tmp_path):

@@ -307,9 +307,26 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
 
     asyncio.run(main())
     if busy:
-        assert node.away is None
-    else:
+        assert node.away is None and not node.done.is_set()
+    else:  # it ends the run: the router has dropped it, and the world has taken it for lost
         assert node.away is not None and 0.4 < node.away[1] < 2.0
+        assert node.world_lost and node.done.is_set()
+
+
+def test_a_message_that_comes_after_a_stand_still_is_not_acted_on() -> None:
+    """Resumed after a stop past the lease, the loop may run a handler before the heartbeat:
+    the handler asks first, and the run ends without the message being taken."""
+    import asyncio
+    import time
+
+    class _Sub:
+        async def get(self):
+            return object()  # would fail to decode, and be counted, if it were taken
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
+    node._beat = (time.monotonic() - 1.0, time.process_time(), 0.05)  # the last beat, 1 s ago, no CPU since
+    asyncio.run(asyncio.wait_for(node._body(_Sub(), None), 5))
+    assert node.world_lost and node.done.is_set() and node.counters["received"] == 0
 
 
 def test_a_swap_to_a_name_too_long_for_the_file_system_is_refused_in_the_ack() -> None:
