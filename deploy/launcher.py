@@ -356,6 +356,7 @@ class Launcher:
         term_s: float = 2.0,
         interrupt_s: float = 5.0,
         poll_s: float = 0.1,
+        robots_gone_s: float = 3.0,
         on_note: Callable[[str], None] | None = None,
     ) -> None:
         self.plan = plan
@@ -370,6 +371,9 @@ class Launcher:
         self.term_s = term_s
         self.interrupt_s = interrupt_s
         self.poll_s = poll_s
+        self.robots_gone_s = robots_gone_s
+        """How long the world runs on once every robot process has failed, before it is stopped."""
+        self._robots_gone_at: float | None = None
         self.on_note = on_note
         self.port: int | None = None
         self.credentials: Any = None
@@ -575,6 +579,9 @@ class Launcher:
         while self.stop_signal is None and self.poll():
             if on_poll is not None:
                 on_poll()
+            if self._every_robot_gone():
+                self._end_world("every robot process has exited, so nothing is left to explore: stopping the world")
+                break
             time.sleep(self.poll_s)
         if self.stop_signal is not None:
             self.interrupt()
@@ -582,6 +589,26 @@ class Launcher:
             self._after_world_exit()
         self.poll()
         return self.result()
+
+    def _every_robot_gone(self) -> bool:
+        """Every robot process this launcher started has failed (exited non-zero) and the
+        world has run on for ``robots_gone_s`` since: it would wait for robots to rejoin, and
+        this launcher starts none again. (Robots that exit 0 saw the run end: the world is
+        finishing, its recording perhaps, and is left to it.)"""
+        if not self.robots or any(r.running or r.returncode == 0 for r in self.robots):
+            self._robots_gone_at = None
+            return False
+        if self._robots_gone_at is None:
+            self._robots_gone_at = time.monotonic()
+        return time.monotonic() - self._robots_gone_at >= self.robots_gone_s
+
+    def _end_world(self, why: str) -> None:
+        """SIGINT to the world (it writes its partial metrics), ``interrupt_s``, then SIGKILL."""
+        assert self.world is not None
+        self.note(why)
+        self.world.send(signal.SIGINT)
+        if self._wait_all([self.world], self.interrupt_s):
+            self._kill([self.world])
 
     def _wait_all(self, children: Sequence[Child], timeout_s: float) -> list[Child]:
         """Wait up to ``timeout_s`` for ``children`` to exit; the ones still running."""

@@ -533,3 +533,6 @@ def test_progress_reads_metrics(capsys) -> None:
     assert line == "tick 17 | coverage  42.1% | connected no  | components 2 | peers 2.2 | alive 4/5"
     out = capsys.readouterr().out.splitlines()
     assert out == ["waiting for the first tick (0 s)", line]  # plain lines, no \r
+    # no robot alive: no graph, so neither connected nor split (the engine calls it connected)
+    progress.last = Metrics(250, 0.53, True, 0, {"peers_mean": 0.0, "alive": 0.0})
+    assert progress.line() == "tick 250 | coverage  53.0% | connected -   | components 0 | peers 0.0 | alive 0/5"

@@ -278,6 +278,31 @@ def test_failed_robot_lets_the_run_go_on_but_fails_the_launch(tmp_path: Path, fa
         assert_gone(c.pid)
 
 
+def test_a_world_left_with_no_robot_process_is_stopped(tmp_path: Path, fakes) -> None:
+    """Every robot process failed: the world would wait for rejoins for the rest of its tick
+    budget; the launcher, which starts none again, stops it after ``robots_gone_s``."""
+    notes: list[str] = []
+    launcher = launch(tmp_path, fakes, "run:60", {0: "fail", 1: "fail", 2: "fail"}, robots_gone_s=0.5,
+                      on_note=notes.append)
+    t0 = time.monotonic()
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert time.monotonic() - t0 < 20.0
+    assert result.exit_code == 1 and result.codes["world"] == 130  # the fake world's answer to SIGINT
+    assert any("every robot process has exited" in n for n in notes), notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_robots_that_saw_the_run_end_leave_the_world_to_finish(tmp_path: Path, fakes) -> None:
+    launcher = launch(tmp_path, fakes, "run:2.0", {0: "brief", 1: "brief", 2: "brief"}, robots_gone_s=0.2)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert result.codes["world"] == 0 and not any("every robot" in n for n in result.notes), result.notes
+
+
 def test_robot_that_outlives_the_world_gets_sigterm_then_sigkill(tmp_path: Path, fakes) -> None:
     launcher = launch(tmp_path, fakes, "run:0.5", {2: "hang"}, robot_grace_s=0.5, term_s=0.5)
     t0 = time.monotonic()

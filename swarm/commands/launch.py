@@ -184,8 +184,10 @@ class Progress:
             return f"waiting for the first tick ({time.monotonic() - self.started:.0f} s)"
         peers = m.extra.get("peers_mean")
         alive = m.extra.get("alive")
+        nobody = alive is not None and int(alive) == 0  # no graph to be connected or split
         parts = [f"tick {m.tick}", f"coverage {100 * m.coverage:5.1f}%",
-                 f"connected {'yes' if m.connected else 'no '}", f"components {m.n_components}",
+                 "connected -  " if nobody else f"connected {'yes' if m.connected else 'no '}",
+                 f"components {m.n_components}",
                  f"peers {peers:.1f}" if peers is not None else "peers -",
                  f"alive {int(alive)}/{self.n_robots}" if alive is not None else "alive -"]
         return " | ".join(parts)
