@@ -654,13 +654,23 @@ class SampleQueue:
 
     # -- consumer side (the loop) ---------------------------------------------------------
     async def get(self) -> Any:
-        """The next item, waiting for one."""
+        """The next item, waiting for one. With more behind it, the loop's other tasks run
+        first: a consumer that never finds its queue empty would otherwise never give the
+        loop back (a realtime robot behind the clock took observations and never decided)."""
         while True:
             with self._lock:
                 if self._items:
-                    return self._items.popleft()
-                self._event.clear()
-            await self._event.wait()
+                    item = self._items.popleft()
+                    backlog = bool(self._items)
+                else:
+                    self._event.clear()
+                    backlog = None
+            if backlog is None:
+                await self._event.wait()
+                continue
+            if backlog:
+                await asyncio.sleep(0)
+            return item
 
     def get_nowait(self) -> Any | None:
         """The next item, or None when empty."""

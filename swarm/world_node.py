@@ -225,6 +225,8 @@ class WorldNode:
     async def _pump(self, sub, handler) -> None:
         while True:
             self._take(await sub.get(), handler)
+            for sample in sub.drain():  # what came in meanwhile, in order, before the loop moves on
+                self._take(sample, handler)
 
     def _take(self, sample, handler) -> None:
         """One sample through its handler. Nothing a sample holds may end the pump: a dead
@@ -816,6 +818,7 @@ class WorldNode:
         graph, and a plan that comes in time is committed before the tick, so a robot that
         answers within the period never stands still for it. (Robots do not move between
         the request and the tick, so the plan still starts at its robot's cell.)"""
+        gave = False  # whether the pumps have had the loop in this period
         while True:
             tx, self.inbox.realtime_tx = self.inbox.realtime_tx, []
             if tx or (self.medium is not None and self.medium.pending()):
@@ -823,5 +826,23 @@ class WorldNode:
             self._take_plans(asked)
             now = time.monotonic()
             if now >= until:
-                break
+                if gave:
+                    break
+                # behind the clock: the pumps still take what came in (they never ran when the
+                # world fell behind, so no plan was committed and no datagram routed), and it is said
+                self._behind(now - until)
+                await asyncio.sleep(0)
+                gave = True
+                continue
             await self._wait(min(until - now, 0.01))
+            gave = True
+
+    def _behind(self, late_s: float) -> None:
+        """Say once when the clock runs ahead of the world by more than a second: ticks then
+        come as fast as this host runs them, not at ``--rate``."""
+        if late_s > 1.0 and not getattr(self, "_said_behind", False):
+            self._said_behind = True
+            log.warning("the world is %.1f s behind its clock at %g ticks/s (tick %d): this host cannot run the "
+                        "episode that fast, so ticks come as fast as it can; a lower --rate keeps to the clock",
+                        late_s, self.opts.rate, self.st.tick)
+            self._event(self.st.tick, f"the world fell behind its clock at {self.opts.rate:g} ticks/s", "WARN")

@@ -213,3 +213,19 @@ def test_no_node_outlives_a_launcher_killed_with_sigkill(tmp_path, forked):
         # it had not reported when an assert failed)
         extra = children_of(launcher.pid) if launcher.poll() is None else []
         end_by_pid(launcher, [*kids, *extra])
+
+
+def test_a_world_behind_its_clock_still_commits_plans_and_says_it_is_behind(tmp_path):
+    """--rate far above what the host runs: ticks come as fast as the world can, and the
+    robots' plans still land (the world's loop never gave its message pumps a turn once it
+    fell behind: 3000 ticks, 0 decisions), and the world says it is behind its clock."""
+    ep, run = endpoint(), "behind"
+    out = tmp_path / "m.json"
+    with Procs(tmp_path) as procs:
+        _team_started(procs, run, ep, "--map", "std", "--rate", "100000", "--max-ticks", "1500", "--json", str(out))
+        assert procs.wait("world", 90) == 0, procs.log("world")
+        for i in range(3):
+            procs.wait(f"robot{i}", 15)
+        m = read_json(out)
+        assert m["metrics"]["decisions"] >= 10, m["metrics"]
+        assert "behind its clock" in procs.log("world")

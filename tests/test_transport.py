@@ -223,6 +223,32 @@ def test_fifo_drop_oldest_and_newest() -> None:
     asyncio.run(main())
 
 
+def test_a_consumer_with_a_backlog_lets_the_loops_other_tasks_run() -> None:
+    """get() with items behind the one it returns gives the loop a turn: a consumer whose
+    queue never empties (a robot behind the clock) no longer starves the loop's other tasks."""
+    async def main() -> list[str]:
+        q = SampleQueue(100)
+        for i in range(5):
+            q.put_threadsafe(i)
+        seen: list[str] = []
+
+        async def consumer() -> None:
+            for _ in range(5):
+                seen.append(f"item {await q.get()}")
+
+        async def other() -> None:
+            for _ in range(3):
+                seen.append("other")
+                await asyncio.sleep(0)
+
+        await asyncio.gather(consumer(), other())
+        return seen
+
+    seen = asyncio.run(main())
+    assert [x for x in seen if x.startswith("item")] == [f"item {i}" for i in range(5)]  # in order, none lost
+    assert seen.index("other", 1) < seen.index("item 4")  # the other task ran between items
+
+
 def test_queue_stays_bounded_while_the_loop_is_blocked() -> None:
     async def main() -> None:
         q = SampleQueue(16)
