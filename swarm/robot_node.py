@@ -121,6 +121,8 @@ class RobotNode:
         self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
         self.done = asyncio.Event()
         self.world_lost = False
+        self.router_lost = False
+        """Whether no router was reachable either when the world's token went."""
         self.away: tuple[float, float] | None = None
         """(when, seconds): the longest this process's loop stood still lately (stopped, or starved)."""
         self.tx_seq = 0
@@ -450,6 +452,10 @@ class RobotNode:
                         await self.done.wait()
                 if not self.done.is_set():
                     self.world_lost = True
+                    # with no router left either, it may be the router that went (a separate
+                    # `swarm router`, or the network to it) rather than the world behind it
+                    with contextlib.suppress(Exception):
+                        self.router_lost = not list(self._session.info.routers_zid())
                     self.done.set()
                 return
 
@@ -502,6 +508,7 @@ class RobotNode:
         slow_s = 2.0
         async with open_session_async(cfg, on_slow=slow if self.opts.join_timeout > 2 * slow_s else None,
                                       slow_s=slow_s) as session:
+            self._session = session
             from worldsim.grid import warm_up
 
             warm = asyncio.create_task(asyncio.to_thread(warm_up))  # while we wait for the world
@@ -558,6 +565,8 @@ class RobotNode:
                           "link's lease of %.1f s, so the router dropped it and the run goes on without it; exiting "
                           "(start it again to rejoin)", self.id, self.away[1], self.opts.lease_ms / 1000.0)
             else:
-                log.error("robot %d: the world node is gone; holding position and exiting", self.id)
+                why = (f", or the link to it: no router answers at {', '.join(self.opts.connect)} now (the world's "
+                       "own, or a `swarm router` that is gone or out of reach)" if self.router_lost else "")
+                log.error("robot %d: the world node is gone%s; holding position and exiting", self.id, why)
             return EXIT_WORLD_LOST
         return 0

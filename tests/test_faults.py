@@ -44,7 +44,7 @@ def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
         assert took <= 6.0, f"robots took {took:.2f} s to leave"
         for i in range(3):
             log = procs.log(f"robot{i}")
-            assert "the world node is gone; holding position and exiting" in log
+            assert "the world node is gone" in log and "holding position and exiting" in log
             assert "Traceback" not in log
 
 
@@ -229,3 +229,22 @@ def test_a_world_behind_its_clock_still_commits_plans_and_says_it_is_behind(tmp_
         m = read_json(out)
         assert m["metrics"]["decisions"] >= 10, m["metrics"]
         assert "behind its clock" in procs.log("world")
+
+
+def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
+    """Multi-host: the router goes (the world lives on): the robots leave (exit 3) and say
+    that no router answers either, not only that the world is gone."""
+    ep, run = endpoint(), "rlost"
+    with Procs(tmp_path) as procs:
+        procs.start("router", "router", "--listen", ep)
+        procs.start("world", "world", "--map", "std", "--robots", "2", "--mode", "realtime", "--rate", "20",
+                    "--decider", "greedy-conn", "--run", run, "--connect", ep, "--log-level", "INFO")
+        procs.wait_for_log("world", "joined the router", 60)
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        procs.wait_for_log("world", "the episode starts", 60)
+        procs.kill("router", signal.SIGKILL)
+        for i in range(2):
+            assert procs.wait(f"robot{i}", 20) == 3, procs.log(f"robot{i}")
+            log = procs.log(f"robot{i}")
+            assert f"no router answers at {ep} now" in log and "Traceback" not in log, log
