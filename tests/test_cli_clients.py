@@ -422,6 +422,8 @@ def test_policy_set_bad_input_exits_2_and_sends_nothing(fake: FakeRun, capsys, t
     (tmp_path / "weights.txt").write_text("x")
     rc, _, err = main(capsys, "policy", "set", "--robot", "1", str(tmp_path / "weights.txt"), *target(fake))
     assert rc == 2 and ".onnx, .pt or .pth" in err
+    rc, _, err = main(capsys, "policy", "set", "--robot", "1", "/dev/null", *target(fake))
+    assert rc == 2 and "is not a regular file" in err  # it is there: not "not found"
     rc, _, err = main(capsys, "policy", "set", "--robot", "-1", "nearest", *target(fake))
     assert rc == 2
     t0 = time.monotonic()

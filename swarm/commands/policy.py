@@ -58,6 +58,8 @@ def policy_spec(path: str) -> str:
         p = Path(bare)
         if p.is_dir():
             raise InputError(f"policy file '{bare}' is a folder; pass the .onnx or .pt file in it")
+        if p.exists() and not p.is_file():
+            raise InputError(f"policy file '{bare}' is not a regular file (a device or a pipe); pass a .onnx or .pt file")
         if not p.is_file():
             raise InputError(f"policy file '{bare}' not found; check the path")
         if not is_policy_path(bare):
