@@ -22,6 +22,7 @@ import numpy as np
 
 from worldsim.baselines import make_decider
 from worldsim.config import EpisodeConfig
+from worldsim.errors import InputError
 from worldsim.goals import frontiers
 from worldsim.grid import FREE, distance_field
 from worldsim.maps import make_map
@@ -132,8 +133,10 @@ def main() -> None:
     a = ap.parse_args()
     try:
         sizes = _sizes(a.teams) if a.teams.strip() else []
-    except ValueError as exc:
-        ap.error(str(exc))
+        for n in sizes:  # what an episode would refuse, refused before anything is measured
+            EpisodeConfig(n_robots=n, max_ticks=a.team_ticks).validate()
+    except (ValueError, InputError) as exc:
+        ap.error(f"--teams/--team-ticks: {exc}" if isinstance(exc, InputError) else str(exc))
     out = out_stem(a.out, "bench_sim")
     commit = git_commit()
     res = {

@@ -138,10 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         from worldsim.errors import name_refused
 
         why = name_refused(exc)
-        if why is None:
+        if why is not None:
+            sys.stderr.write(f"swarm {name}: error: {why}\n")
+            return 2
+        if not _interrupt_inside(exc):  # as the clause below: an OSError raised while Ctrl-C was handled
             raise
-        sys.stderr.write(f"swarm {name}: error: {why}\n")
-        return 2
+        sys.stderr.write(f"swarm {name}: interrupted\n")
+        return 130
     except Exception as exc:
         if not _interrupt_inside(exc):
             raise

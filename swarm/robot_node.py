@@ -124,7 +124,8 @@ class RobotNode:
         self.router_lost = False
         """Whether no router was reachable either when the world's token went."""
         self.away: tuple[float, float] | None = None
-        """(when, seconds): the longest this process's loop stood still lately (stopped, or starved)."""
+        """(when, seconds): the last time this process's loop stood still past the lease with no CPU
+        (stopped, or starved), and for how long."""
         self.tx_seq = 0
         self.tx_held: list[Datagram] = []  # radio states not sent yet (see swarm.protocol)
         self.tick = -1
@@ -194,8 +195,6 @@ class RobotNode:
     async def _body(self, sub, pub_tx) -> None:
         while True:
             s = await sub.get()
-            if self._was_away():
-                return
             self.counters.inc("received")
             try:
                 msg = decode(s.payload, (TickObs, ObsBatch, DecideReq))
@@ -265,8 +264,6 @@ class RobotNode:
     async def _radio(self, sub) -> None:
         while True:
             s = await sub.get()
-            if self._was_away():
-                return
             self.counters.inc("received")
             try:
                 batch = decode(s.payload, RxBatch)
@@ -353,8 +350,6 @@ class RobotNode:
     async def _decisions(self, pub_cmd) -> None:
         while True:
             req = await self.decide_q.get()
-            if self._was_away():
-                return
             while self.rx_count < req.rx_seq:
                 self.rx_event.clear()
                 try:
@@ -404,40 +399,31 @@ class RobotNode:
                 return
 
     async def _heartbeat(self, period_s: float = 0.25) -> None:
-        """End the run when the loop stood still longer than the link's lease (the process
-        was stopped, SIGSTOP, or starved): the router has dropped this robot and the world
-        has taken it for lost, so it leaves at once (exit 3, saying so) rather than take part
-        again with what it knew before. Every message handler asks :meth:`_was_away` first, so
-        none acts on the old run when it resumes before this task does."""
+        """Note when the loop stood still longer than the link's lease with the process given
+        no CPU (SIGSTOP, starvation): the router has then dropped this robot, and the world's
+        token vanishes for it although the world is alive (:meth:`_watch_world` then leaves at
+        once, and the message at the end says why)."""
         self._beat = (time.monotonic(), time.process_time(), period_s)
         while True:
             await asyncio.sleep(period_s)
-            if self._was_away():
-                return
+            self._stood_still()
             self._beat = (time.monotonic(), time.process_time(), period_s)
 
-    def _was_away(self) -> bool:
-        """Whether the loop stood still past the lease since the last beat, with the process
+    def _stood_still(self) -> bool:
+        """Whether the loop stood still past the lease since the last beat with the process
         given no CPU (a long decision also holds the loop, but the process works meanwhile,
-        and Zenoh's own threads keep the link); if so the run ends here (``world_lost``)."""
-        if self.away is not None:
-            return True
+        and Zenoh's own threads keep the link); noted in ``away``. Alone it proves nothing (a
+        put blocked on a congested link also holds the loop without CPU): only with the
+        world's token gone is it taken for a dropped link."""
         beat = getattr(self, "_beat", None)
         if beat is None:
-            return False
+            return self.away is not None
         last, cpu_last, period_s = beat
         now = time.monotonic()
         gap = now - last - period_s
-        if gap <= self.opts.lease_ms / 1000.0 or time.process_time() - cpu_last >= gap / 4:
-            return False
-        self.away = (now, gap)
-        self.world_lost = True
-        self.done.set()
-        token = getattr(self, "_token", None)
-        if token is not None:  # before Zenoh's reconnection declares it again to the world
-            with contextlib.suppress(Exception):
-                token.undeclare()
-        return True
+        if gap > self.opts.lease_ms / 1000.0 and time.process_time() - cpu_last < gap / 4:
+            self.away = (now, gap)
+        return self.away is not None and now - self.away[0] < 10.0
 
     async def _watch_world(self, sub) -> None:
         seen = False
@@ -445,6 +431,15 @@ class RobotNode:
             s = await sub.get()
             if s.kind == "put":
                 seen = True
+            elif seen and self._stood_still():
+                # the router dropped us while we stood still: leave at once, and take our token
+                # back before Zenoh's reconnection declares it again (the world would take this
+                # process, and what it knew before, into the run again for a while)
+                with contextlib.suppress(Exception):
+                    self._token.undeclare()
+                self.world_lost = True
+                self.done.set()
+                return
             elif seen:
                 # the world says "done" on its clock just before it leaves: give it a moment
                 with contextlib.suppress(TimeoutError):

@@ -669,7 +669,12 @@ class SampleQueue:
                 await self._event.wait()
                 continue
             if backlog:
-                await asyncio.sleep(0)
+                try:
+                    await asyncio.sleep(0)
+                except asyncio.CancelledError:
+                    with self._lock:  # not lost to a cancel: the next get() has it
+                        self._items.appendleft(item)
+                    raise
             return item
 
     def get_nowait(self) -> Any | None:

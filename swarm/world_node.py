@@ -752,7 +752,7 @@ class WorldNode:
                 first = self._mismatch_seen.get(i) != self.incarnation[i]
                 self._mismatch_seen[i] = int(self.incarnation[i])
                 why = ("it rejoined" if self.incarnation[i] > 1 else
-                       f"robot {self.lost[0][1]} was lost at tick {self.lost[0][0]}: the engine's model heard it until "
+                       f"robot {self.lost[-1][1]} was lost at tick {self.lost[-1][0]}: the engine's model heard it until "
                        "then, its peers only until its last message" if self.lost else
                        "the radio is lossy or capped" if self.medium is not None else "unknown: a bug?")
                 (log.warning if first else log.debug)(

@@ -99,7 +99,8 @@ def test_a_bench_script_refuses_bad_input_before_measuring(tmp_path: Path) -> No
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     for argv in (["bench_sim.py", "--out", "/proc/nope/x"], ["bench_sim.py", "--episodes", "0"],
-                 ["bench_sim.py", "--teams", "5,x"], ["bench_sim.py", "--teams", "0,5"],
+                 ["bench_sim.py", "--teams", "5,x"], ["bench_sim.py", "--teams", "0,5"], ["bench_sim.py", "--teams", "65"],
+                 ["bench_sim.py", "--team-ticks", "99999999"],
                  ["bench_policy_latency.py", "--runs", "2", "--ckpt", str(junk), "--out", str(tmp_path / "p")]):
         r = subprocess.run([sys.executable, str(bench / argv[0]), *argv[1:]], capture_output=True, text=True,
                            timeout=100, cwd=tmp_path)

@@ -147,3 +147,31 @@ def test_a_path_too_long_for_the_file_system_is_one_line_and_exit_2(argv, tmp_pa
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "refused by the file system" in lines[0] and "Traceback" not in r.stderr, r.stderr
     assert long not in lines[0]  # named by its start, not in full
+
+
+def test_a_loop_of_links_and_an_os_error_under_ctrl_c_are_told_apart(tmp_path, monkeypatch, capsys) -> None:
+    """ELOOP is named with its own advice; any other OSError raised while a Ctrl-C was being
+    handled is still 'interrupted' (130), not a traceback."""
+    import errno
+
+    from swarm import cli
+    from swarm.commands import maps
+    from worldsim.errors import name_refused
+
+    (tmp_path / "a.png").symlink_to(tmp_path / "b.png")
+    (tmp_path / "b.png").symlink_to(tmp_path / "a.png")
+    try:
+        (tmp_path / "a.png").stat()
+    except OSError as exc:
+        assert exc.errno == errno.ELOOP and "check the symbolic links" in name_refused(exc)
+    assert name_refused(OSError(errno.EIO, "I/O error", "x")) is None
+
+    def interrupted(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise OSError(errno.EIO, "I/O error while stopping") from None
+
+    monkeypatch.setattr(maps, "run", interrupted)
+    assert cli.main(["maps"]) == 130
+    assert capsys.readouterr().err.strip() == "swarm maps: interrupted"

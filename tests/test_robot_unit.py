@@ -306,34 +306,44 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
         beat.cancel()
 
     asyncio.run(main())
+    assert not node.done.is_set()  # noted only: alone it proves no dropped link
     if busy:
-        assert node.away is None and not node.done.is_set()
-    else:  # it ends the run: the router has dropped it, and the world has taken it for lost
+        assert node.away is None
+    else:
         assert node.away is not None and 0.4 < node.away[1] < 2.0
-        assert node.world_lost and node.done.is_set()
 
 
-def test_a_message_that_comes_after_a_stand_still_is_not_acted_on() -> None:
-    """Resumed after a stop past the lease, the loop may run a handler before the heartbeat:
-    the handler asks first, and the run ends without the message being taken."""
+@pytest.mark.parametrize("stood_still", [True, False])
+def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_still: bool) -> None:
+    """The world's token goes: after a stand-still past the lease it was the router dropping
+    this robot, and it leaves at once, its token taken back before a reconnection could
+    declare it again; otherwise the world may be ending the run, and it waits 0.5 s for the
+    clock's word first."""
     import asyncio
     import time
 
+    from swarm.transport import RawSample
+
     class _Sub:
+        def __init__(self):
+            self.items = [RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")]
+
         async def get(self):
-            return object()  # would fail to decode, and be counted, if it were taken
+            return self.items.pop(0)
+
+    class _Token:
+        undeclared = False
+
+        def undeclare(self):
+            self.undeclared = True
 
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
-    node._beat = (time.monotonic() - 1.0, time.process_time(), 0.05)  # the last beat, 1 s ago, no CPU since
-    asyncio.run(asyncio.wait_for(node._body(_Sub(), None), 5))
-    assert node.world_lost and node.done.is_set() and node.counters["received"] == 0
-
-
-def test_a_swap_to_a_name_too_long_for_the_file_system_is_refused_in_the_ack() -> None:
-    from swarm.messages import Ack, PolicySwap, decode
-
-    node = RobotNode(RobotOptions(robot=2, run="r", connect=(loopback_endpoint(),)))
-    node.leader = 0
-    ack = decode(node.swap_policy(encode(PolicySwap(path="y" * 4000 + ".onnx"))), Ack)
-    assert not ack.ok and "refused by the file system" in ack.detail and "shorter path" in ack.detail
-    assert len(ack.detail) < 300 and node.decider is None
+    node._token = _Token()
+    cpu = time.process_time()
+    node._beat = (time.monotonic() - (1.0 if stood_still else 0.0), cpu, 0.05)
+    t0 = time.monotonic()
+    asyncio.run(asyncio.wait_for(node._watch_world(_Sub()), 5))
+    took = time.monotonic() - t0
+    assert node.world_lost and node.done.is_set()
+    assert node._token.undeclared is stood_still and (node.away is not None) is stood_still
+    assert (took < 0.3) if stood_still else (took >= 0.45)

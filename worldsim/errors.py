@@ -26,7 +26,8 @@ def name_refused(exc: OSError) -> str | None:
         return None
     name = str(exc.filename or "")
     shown = name if len(name) <= 60 else f"{name[:40]}...{name[-12:]} ({len(name)} characters)"
-    return f"the path '{shown}' is refused by the file system: {exc.strerror}; pass a shorter path"
+    fix = "check the symbolic links on it" if exc.errno == errno.ELOOP else "pass a shorter path"
+    return f"the path '{shown}' is refused by the file system: {exc.strerror}; {fix}"
 
 
 def check_readable(path, what: str) -> None:

@@ -63,7 +63,7 @@ def predict_positions(
     With ``extrapolate=False`` a robot whose path ends sooner waits at its end instead.
     """
     goals = np.asarray(goals, np.float64).reshape(-1, 2)
-    ticks = np.asarray(ticks, np.int64).reshape(-1)
+    ticks = np.broadcast_to(np.asarray(ticks, np.int64).reshape(-1), (len(goals),))  # one row per goal
     live = view.alive
     centroid = view.pos[live].mean(axis=0) if live.any() else view.pos.mean(axis=0)
     hi = np.array([shape[0] - 1, shape[1] - 1], np.float64)

@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = run_config_from_args(args)
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
-    made: dict[str, object] = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
-    for spec in {cfg.decider_for(i) for i in range(1, n)}:
+    made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
+    for spec in dict.fromkeys(cfg.decider_for(i) for i in range(1, n)):  # robot 1's first: a bad one is named so
         made[spec] = resolve_decider(spec)
     deciders = {i: made[cfg.decider_for(i)] for i in range(1, n)}
     res = run_episode(grid, cfg.episode, deciders, seed=cfg.seed, record=bool(args.trajectory))
