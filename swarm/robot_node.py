@@ -530,7 +530,9 @@ class RobotNode:
                 asyncio.create_task(self._radio(subs["rx"]), name="radio"),
                 asyncio.create_task(self._decisions(pub_cmd), name="decision"),
                 asyncio.create_task(status_q.serve(lambda q: encode(self.status())), name="telemetry"),
-                asyncio.create_task(policy_q.serve(lambda q: self.swap_policy(q.payload)), name="policy"),
+                # a policy loads off the loop (an ONNX session, a checkpoint from a slow disk)
+                asyncio.create_task(policy_q.serve(lambda q: asyncio.to_thread(self.swap_policy, q.payload)),
+                                    name="policy"),
                 asyncio.create_task(self._clock(subs["clock"]), name="clock"),
                 asyncio.create_task(self._watch_world(subs["world"]), name="watch"),
                 asyncio.create_task(self._heartbeat(), name="heartbeat"),
