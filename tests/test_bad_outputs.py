@@ -452,3 +452,76 @@ def test_a_policy_for_the_leader_is_refused_by_swarm_robot_too(capsys) -> None:
     _one_line_error(capsys, cli_main(["robot", "--id", "0", "--policy", "greedy-conn", "--run", "r", "--connect",
                                       loopback_endpoint(), "--join-timeout", "1"]),
                     "robot 0 is the leader: it explores greedily and runs no policy")
+
+
+# --- outputs written whole or not at all, and never over an input ----------------------
+
+
+def test_a_failed_write_leaves_the_old_file_whole_and_no_part_of_the_new(tmp_path: Path) -> None:
+    import errno
+
+    from worldsim.errors import write_atomically
+
+    out = tmp_path / "out.json"
+    out.write_text('{"old": "precious"}')
+
+    def full_disk(f):
+        f.write(b"{" * 4096)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(InputError, match=r"cannot write --json .*No space left on device"):
+        write_atomically(out, "--json", full_disk)
+    assert out.read_text() == '{"old": "precious"}'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]  # no temporary file left
+    write_atomically(out, "--json", lambda f: f.write(b"{}"))
+    assert out.read_text() == "{}" and (out.stat().st_mode & 0o777) != 0o600  # as open() makes it
+
+
+def test_a_pipe_output_is_written_to_not_replaced(tmp_path: Path) -> None:
+    import os
+    import stat
+    import threading
+
+    from worldsim.errors import write_atomically
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    write_atomically(fifo, "--json", lambda f: f.write(b"through the pipe"))
+    reader.join(10)
+    assert got == [b"through the pipe"] and stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+def test_an_output_on_an_input_or_on_another_output_is_refused_before_the_work(tmp_path, capsys, monkeypatch):
+    import worldsim.runner
+
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[episode]\nn_robots = 3\n")
+    _one_line_error(capsys, cli_main(["sim", *SMALL, "--config", str(cfg), "--json", str(cfg)]), "is also --config")
+    assert cfg.read_text() == "[episode]\nn_robots = 3\n"
+    monkeypatch.chdir(tmp_path)
+    code = cli_main(["world", "--robots", "2", "--run", "r", "--json", "same.rrd", "--save", "same.rrd"])
+    _one_line_error(capsys, code, "is also --json")
+    assert not (tmp_path / "same.rrd").exists()
+
+
+def test_a_preview_never_replaces_the_map_it_shows(tmp_path, capsys) -> None:
+    import numpy as np
+
+    from worldsim.maps import make_map, save_preview_png
+
+    src = tmp_path / "src.png"
+    save_preview_png(make_map("random", seed=1, size=30), src, scale=1)
+    before = src.read_bytes()
+    _one_line_error(capsys, cli_main(["maps", "--map", str(src), "--preview", str(tmp_path)]), "would replace the map")
+    (tmp_path / "room.yaml").write_text("image: src.png\nresolution: 0.05\noccupied_thresh: 0.65\nfree_thresh: 0.2\n"
+                                        "negate: 0\norigin: [0, 0, 0]\n")
+    (tmp_path / "room.png").write_bytes(before)
+    (tmp_path / "room.yaml").write_text((tmp_path / "room.yaml").read_text().replace("src.png", "room.png"))
+    _one_line_error(capsys, cli_main(["maps", "--map", str(tmp_path / "room.yaml"), "--preview", str(tmp_path)]),
+                    "would replace the map")
+    assert src.read_bytes() == before and (tmp_path / "room.png").read_bytes() == before
+    assert np.asarray(make_map(str(src)).occupied).shape == (30, 30)

@@ -830,3 +830,24 @@ def test_a_maze_too_small_for_its_corridors_is_refused_in_one_line() -> None:
     msg = str(e.value)
     assert "\n" not in msg and "8x8 maze" in msg and "larger size or a narrower corridor" in msg
     maps.maze(size=8, seed=0, corridor=2, wall=1)  # the fix it names works
+
+
+def test_a_npy_declaring_a_huge_array_is_refused_from_its_header(tmp_path: Path) -> None:
+    """A sparse file whose header declares 60000x60000 cells: refused before numpy reads
+    3.6 GB (it read the whole array first, then refused its size)."""
+    from numpy.lib import format as npformat
+
+    p = tmp_path / "big.npy"
+    with open(p, "wb") as f:
+        npformat.write_array_header_1_0(f, {"descr": "|b1", "fortran_order": False, "shape": (60000, 60000)})
+        f.truncate(60000 * 60000 + 128)
+    with pytest.raises(InputError, match="60000x60000 cells"):
+        maps.make_map(str(p))
+
+
+def test_a_yaml_image_that_is_no_regular_file_says_so(tmp_path: Path) -> None:
+    y = tmp_path / "z.yaml"
+    y.write_text("image: /dev/zero\nresolution: 0.05\noccupied_thresh: 0.65\nfree_thresh: 0.2\nnegate: 0\n"
+                 "origin: [0, 0, 0]\n")
+    with pytest.raises(InputError, match="is not a regular file"):
+        maps.make_map(str(y))

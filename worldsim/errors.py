@@ -101,3 +101,52 @@ def written(path, flag: str):
             raise InputError(f"cannot write {flag} {str(path)!r} ({exc.strerror or exc}); pass a writable path") from None
 
     return guard()
+
+
+def write_atomically(path, flag: str, write) -> None:
+    """Write ``path`` through ``write(file)`` (a binary file) into a temporary file beside it,
+    then move it into place: a failure (a full disk) leaves an old file whole and no part of
+    a new one. The failure is an InputError naming ``flag``."""
+    import contextlib
+    import os
+    import tempfile
+    from pathlib import Path
+
+    p = Path(path)
+    with written(p, flag):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if p.exists() and not p.is_file():  # a device or a pipe (/dev/stdout): written to, never replaced
+            with open(p, "wb") as f:
+                write(f)
+            return
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                write(f)
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)  # as an open() would have made it, not mkstemp's 0600
+            os.replace(tmp, p)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+
+def distinct_paths(outputs: dict, inputs: dict | None = None) -> None:
+    """InputError when two of ``outputs`` (flag -> path or None) name one file, or one names a
+    file of ``inputs`` (flag -> path): the later write would replace the other, or the input."""
+    from pathlib import Path
+
+    seen: dict = {}
+    for flag, path in list((inputs or {}).items()) + list(outputs.items()):
+        if path is None or str(path) == "":
+            continue
+        key = Path(path).expanduser().resolve()
+        if key in seen and (flag in outputs):
+            other = seen[key]
+            what = "an input" if other in (inputs or {}) else "another output"
+            raise InputError(f"{flag} {str(path)!r} is also {other} ({what}): one would overwrite the other; "
+                             "pass a different path")
+        seen.setdefault(key, flag)
+

@@ -827,6 +827,9 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
     if img_path.is_dir():
         raise InputError(f"map yaml {label!r}: image {image!r} is a folder ({str(img_path)!r}); "
                          "fix 'image' to name the map's picture")
+    if img_path.exists() and not img_path.is_file():
+        raise InputError(f"map yaml {label!r}: image {image!r} is not a regular file ({str(img_path)!r}: a device or "
+                         "a pipe); fix 'image' to name the map's picture")
     if not img_path.is_file():
         raise InputError(
             f"map yaml {label!r}: image {image!r} not found at {str(img_path)!r}; fix 'image' (relative to the yaml's folder)"
@@ -836,7 +839,24 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
     return _classify(img, bool(negate), occ_t, free_t, mode), resolution, origin3
 
 
+def _npy_declared_shape(p: Path) -> tuple | None:
+    """The shape a .npy file's header declares, None where it does not parse (np.load then says
+    what is wrong)."""
+    from numpy.lib import format as npformat
+
+    try:
+        with open(p, "rb") as f:
+            version = npformat.read_magic(f)
+            read = {(1, 0): npformat.read_array_header_1_0, (2, 0): npformat.read_array_header_2_0}.get(version)
+            return None if read is None else tuple(read(f, max_header_size=100_000)[0])
+    except (OSError, ValueError, EOFError, SyntaxError):
+        return None
+
+
 def _load_npy(p: Path) -> np.ndarray:
+    shape = _npy_declared_shape(p)
+    if shape is not None and len(shape) == 2 and max(shape) > MAX_SIDE:  # before reading: a sparse file can
+        _check_side(int(shape[0]), int(shape[1]), p.name)  # declare gigabytes (the rest is said after reading)
     try:
         arr = np.load(p, allow_pickle=False)
     except ValueError as exc:

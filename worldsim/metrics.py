@@ -66,10 +66,8 @@ def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, 
 
 
 def write_json(path: str | Path, payload, flag: str = "--json") -> None:
-    """Write ``payload`` as JSON; a failure (a full disk) is an InputError naming ``flag``."""
-    from worldsim.errors import written
+    """Write ``payload`` as JSON, atomically; a failure (a full disk) is an InputError naming ``flag``."""
+    from worldsim.errors import write_atomically
 
-    p = Path(path)
-    with written(p, flag):
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(payload, indent=2) + "\n")
+    text = (json.dumps(payload, indent=2) + "\n").encode()
+    write_atomically(Path(path), flag, lambda f: f.write(text))  # an old file stays whole if this fails

@@ -121,7 +121,6 @@ def table(rows: list[dict], summary: dict[str, dict[str, float]], title: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
     from dataclasses import asdict, replace
 
     from policy.imitation import RewardTracker
@@ -214,13 +213,9 @@ def run(args: argparse.Namespace) -> int:
             "summary": summary,
             "partial": interrupted,
         }
-        try:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps(payload, indent=2) + "\n")
-        except OSError as exc:
-            raise InputError(
-                f"cannot write '{args.json}' ({exc.strerror or exc}); pass a writable --json path"
-            ) from None
+        from worldsim.metrics import write_json
+
+        write_json(args.json, payload)  # atomically: an old file stays whole if this fails
     if interrupted:
         raise KeyboardInterrupt
     return 0

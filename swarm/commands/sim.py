@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     from swarm.commands import console
     from swarm.deciders import expand_spec, resolve_decider
-    from worldsim.errors import check_writable, written
+    from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
 
@@ -80,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
+    distinct_paths({"--json": args.json, "--trajectory": npz},
+                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None})
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
     made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
@@ -106,7 +108,6 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, {"config": config, "metrics": m.to_dict(),
                                "deadlock_moves": forced, "stall_moves": stalls})
     if npz is not None and res.trajectory is not None:
-        with written(npz, "--trajectory"):
-            npz.parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(npz, **res.trajectory.as_arrays())
+        arrays = res.trajectory.as_arrays()
+        write_atomically(npz, "--trajectory", lambda f: np.savez_compressed(f, **arrays))
     return 0

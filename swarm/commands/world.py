@@ -8,6 +8,7 @@ import dataclasses
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from swarm.runargs import (
     add_recording_arguments,
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.deciders import DEFAULT_NAME
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
-    from worldsim.errors import check_writable, written
+    from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
@@ -138,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     npz = trajectory_path(args.trajectory)  # checked now, not after the whole run
     cfg = runtime_from_args(args, run_config_from_args(args))
+    distinct_paths({"--json": args.json or None, "--trajectory": npz, "--save": getattr(args, "save", None),
+                    "--tape": getattr(args, "tape", None)},
+                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None})
     rt = cfg.runtime
     grid = load_grid(cfg, args.size)
     validate_run(args.run)
@@ -214,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         if npz is not None and node.traj.pos:
             import numpy as np
 
-            with written(npz, "--trajectory"):
-                np.savez_compressed(npz, **node.traj.as_arrays())
+            arrays = node.traj.as_arrays()
+            write_atomically(npz, "--trajectory", lambda f: np.savez_compressed(f, **arrays))
         console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
     return status
