@@ -84,3 +84,23 @@ def test_invalid_actions_raise_when_asked_and_unknown_agents_always():
         _env().step({"robot_7": 0})
     with pytest.raises(ValueError, match="invalid_action"):
         _env(invalid_action="ignore")
+
+
+def test_an_action_that_is_no_integer_is_a_type_error_not_some_candidate():
+    import pytest
+
+    for how in ("first", "raise"):
+        env = _env(invalid_action=how)
+        obs, _ = env.reset(seed=2)
+        due = next(a for a in env.agents if obs[a]["due"][0])
+        others = {a: 0 for a in env.agents if obs[a]["due"][0] and a != due}  # good ones beside the bad
+        start = (env.world_state.tick, env.world_state.n_decisions)
+        for bad in (1.5, True, "x", [0], np.array([0])):
+            with pytest.raises(TypeError, match="must be an integer candidate index"):
+                env.step({**others, due: bad})
+        assert (env.world_state.tick, env.world_state.n_decisions) == start  # a refused step changed nothing
+        before = env.world_state.tick
+        env.step({a: np.int64(0) if a == due else np.array(0) for a in env.agents if obs[a]["due"][0]})
+        assert env.world_state.tick > before  # numpy integers and 0-d arrays are integers
+    with pytest.raises(RuntimeError, match="before reset"):
+        _env().step({})

@@ -100,17 +100,23 @@ class ExplorationParallelEnv(ParallelEnv):
     def step(self, actions: dict):
         if unknown := sorted(set(actions) - set(self.possible_agents)):
             raise ValueError(f"actions for {unknown}, which are not agents of this env: {self.possible_agents}")
+        if not hasattr(self, "_ctx"):
+            raise RuntimeError("step() before reset(): call env.reset(seed=...) first")
         rewards = {a: 0.0 for a in self.agents}
         # credit the exploration since each due robot's previous decision
-        for i, ctx in list(self._ctx.items()):
+        chosen = {}  # every action checked before any is applied: a refused step changes nothing
+        for i, ctx in self._ctx.items():
             a = f"robot_{i}"
             act = actions.get(a)
-            k = int(act) if act is not None else -1
+            k = _candidate_index(a, act)
             if not 0 <= k < len(ctx.cands):
                 if self.invalid_action == "raise":
                     raise ValueError(f"{a} is due and its action {act!r} is not one of its {len(ctx.cands)} "
                                      "unmasked candidates (see its action_mask)")
                 k = 0  # a masked action falls back to the first candidate
+            chosen[i] = k
+        for i, ctx in list(self._ctx.items()):
+            a, k = f"robot_{i}", chosen[i]
             rewards[a] += self._settle(i) - 0.1 - (0.0 if ctx.team_connected[k] else 0.5)
             self._team_at_decision[i] = self._known()
             self.world_state = engine.commit(self.world_state, finish(ctx, k))
@@ -184,3 +190,18 @@ class ExplorationParallelEnv(ParallelEnv):
                 mask[:k] = 1
             obs[a] = {"candidates": feats, "action_mask": mask, "due": np.array([ctx is not None], np.int8)}
         return obs
+
+
+def _candidate_index(agent: str, act) -> int:
+    """An action as a candidate index: an integer (a Python or numpy integer, or a 0-d array
+    of one); None = no action (-1). Anything else (1.5, True, "x", [0]) is a TypeError: no
+    rounding or truncating into some candidate."""
+    if act is None:
+        return -1
+    if isinstance(act, np.ndarray) and act.ndim == 0:
+        act = act.item()
+    if isinstance(act, bool | np.bool_) or not isinstance(act, int | np.integer):
+        raise TypeError(f"{agent}'s action must be an integer candidate index (see its action_mask), "
+                        f"got {act!r} ({type(act).__name__})")
+    return int(act)
+
