@@ -806,5 +806,6 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
             raise RuntimeError(f"rerun rrd verify failed on the merged recording {out}")
         os.replace(tmp, out)
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # a read-only folder: nothing was written there either
+            tmp.unlink(missing_ok=True)
     return out

@@ -508,6 +508,35 @@ def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want
 
 
 @pytest.mark.timeout(120)
+def test_view_of_a_read_only_run_folder_merges_its_parts_elsewhere(tmp_path, monkeypatch, capsys):
+    """A killed run's folder on a read-only place: the merge goes to the temporary folder
+    and is served from there, and the run's folder is left as it is (a traceback before)."""
+    import os
+    import shutil
+    import tempfile
+
+    import swarm.commands.view as view
+    from swarm.cli import main
+
+    _world_hooks_both_ways(tmp_path / "w", stop=20)
+    run_dir = tmp_path / "runs" / "run-ro"
+    (run_dir / "parts").mkdir(parents=True)
+    shutil.copy(tmp_path / "w" / "w.tape", run_dir / "parts" / "world.tape")
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == run_dir.resolve() else real_access(p, mode))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    calls: list[list[str]] = []
+    monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
+    http, grpc = _two_free_ports()
+    assert main(["view", str(run_dir), "--web", "--port", str(http), "--grpc-port", str(grpc)]) == 0
+    merged = tmp_path / "tmp" / "swarm-view-run-ro.rrd"
+    assert f"recording: {merged} (1 parts merged, verified)" in capsys.readouterr().out
+    assert calls and calls[0][1] == str(merged) and verify_recording(merged)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["parts"]
+
+
+@pytest.mark.timeout(120)
 def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, monkeypatch, capsys):
     """A launcher killed by SIGKILL leaves runs/<run>/parts/ (the nodes' tapes) unmerged:
     ``swarm view runs/<run>`` replays and merges them, then opens the result."""

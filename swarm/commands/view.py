@@ -84,12 +84,17 @@ def resolve_recording(path: Path) -> Path:
     merged = folder / f"{folder.name}.rrd"
     parts = folder / "parts"
     if not merged.is_file() and parts.is_dir() and (any(parts.glob("*.tape")) or any(parts.glob("*.rrd"))):
+        import os
+        import tempfile
+
         from deploy.recording import merge_parts
 
+        if not os.access(folder, os.W_OK):  # a read-only copy of a run: merged elsewhere, the folder left as it is
+            merged = Path(tempfile.gettempdir()) / f"swarm-view-{folder.name}.rrd"
         try:
             _, n = merge_parts(parts, merged, warn=lambda text: sys.stderr.write(f"swarm view: {text}\n"),
                                keep_parts=True)
-        except RuntimeError as exc:
+        except (RuntimeError, OSError) as exc:
             raise InputError(f"{path}: its parts do not merge into a recording ({str(exc).splitlines()[0]})") from None
         print(f"recording: {merged} ({n} parts merged, verified)", flush=True)
     if not merged.is_file():
