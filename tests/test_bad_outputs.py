@@ -525,3 +525,27 @@ def test_a_preview_never_replaces_the_map_it_shows(tmp_path, capsys) -> None:
                     "would replace the map")
     assert src.read_bytes() == before and (tmp_path / "room.png").read_bytes() == before
     assert np.asarray(make_map(str(src)).occupied).shape == (30, 30)
+
+
+def test_empty_paths_and_names_are_refused_as_such(tmp_path, capsys, monkeypatch) -> None:
+    """'' is not the default: eval --policy '' ran the shipped policy, eval --json '' said
+    "'.' is a folder", launch --save '' recorded to the default place."""
+    import subprocess
+
+    import worldsim.runner
+
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: pytest.fail("a process was started"))
+    monkeypatch.chdir(tmp_path)
+    _one_line_error(capsys, cli_main(["eval", "--policy", "", "--episodes", "1"]), "--policy is empty")
+    _one_line_error(capsys, cli_main(["eval", "--policy", "greedy-conn", "--episodes", "1", "--json", ""]),
+                    "--json: empty path")
+    _one_line_error(capsys, cli_main(["launch", "--robots", "2", "--save", ""]), "--save: empty path")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_web_viewer_address_brackets_an_ipv6_host() -> None:
+    from swarm.commands.view import web_url
+
+    assert web_url(9090, 9876, "::1").startswith("http://[::1]:9090/?url=rerun%2Bhttp%3A%2F%2F%5B%3A%3A1%5D%3A9876")
+    assert web_url(9090, 9876).startswith("http://127.0.0.1:9090/")

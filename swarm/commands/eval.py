@@ -75,7 +75,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_episode_rule_arguments(parser)
     parser.add_argument(
         "--json",
-        type=Path,
         default=None,
         metavar="OUT",
         help="write per-episode metrics and the summary as JSON",
@@ -134,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:  # before the episodes, not after them
         from worldsim.errors import check_writable
 
-        check_writable(args.json, "--json")
+        args.json = check_writable(args.json, "--json")  # '' is refused (a Path type made it '.', "a folder")
     from worldsim.maps import SET_SIZE_MAX
 
     if args.envs in ("test", "train", "val") and args.episodes > SET_SIZE_MAX:
@@ -146,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--policy is given {len(args.policy)} times ({', '.join(map(repr, args.policy))}); "
                          "swarm eval evaluates one: run it once per policy")
     spec = args.policy[0]
+    if not spec.strip():  # '' would quietly mean the shipped policy
+        raise InputError("--policy is empty; pass a .pt/.onnx policy file, default (the shipped policy) or a baseline "
+                         "name such as greedy-conn")
     if args.shield and not spec.startswith("shield:"):
         spec = f"shield:{spec}"
     _, bare = split_spec(spec)  # InputError for 'shield:' twice or around nothing

@@ -114,6 +114,8 @@ def build_plan(args: argparse.Namespace):
     rd = RunDir(runs_root(args.out), plan.run)
     if rd.path.exists() and (not rd.path.is_dir() or any(rd.path.iterdir())):
         raise InputError(f"run folder {rd.path} already exists: pick another --run or remove it")
+    if args.save is not None and not args.save.strip():
+        raise InputError("--save: empty path; pass FILE.rrd, or leave --save out for runs/<run>/<run>.rrd")
     if args.save and args.no_record:
         raise InputError("--save names the recording and --no-record turns recording off; give one")
     if args.save:

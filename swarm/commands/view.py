@@ -41,7 +41,9 @@ def has_display() -> bool:
 
 
 def web_url(port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
-    """The address that opens the web viewer on the served recording."""
+    """The address that opens the web viewer on the served recording (an IPv6 host in brackets)."""
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
     return f"http://{host}:{port}/?url=" + quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
 
 
