@@ -851,3 +851,26 @@ def test_a_yaml_image_that_is_no_regular_file_says_so(tmp_path: Path) -> None:
                  "origin: [0, 0, 0]\n")
     with pytest.raises(InputError, match="is not a regular file"):
         maps.make_map(str(y))
+
+
+def test_a_damaged_image_is_refused_in_one_line_with_the_decoders_own_words(tmp_path: Path, capfd) -> None:
+    """libpng and libjpeg print their complaints to stderr themselves: that was a second
+    line, and a JPEG with bytes zeroed decoded all the same and was taken as the map."""
+    rng = np.random.default_rng(0)
+    img = (rng.random((64, 64)) < 0.3).astype(np.uint8) * 255
+    cv2.imwrite(str(tmp_path / "n.jpg"), img)
+    jpg = bytearray((tmp_path / "n.jpg").read_bytes())
+    jpg[200:250] = b"\0" * 50  # still decodes, with a warning
+    (tmp_path / "hole.jpg").write_bytes(bytes(jpg))
+    cv2.imwrite(str(tmp_path / "ok.png"), img)
+    png = bytearray((tmp_path / "ok.png").read_bytes())
+    at = png.find(b"IDAT") + 8
+    png[at : at + 12] = b"\x13" * 12  # the compressed data broken
+    (tmp_path / "idat.png").write_bytes(bytes(png))
+    capfd.readouterr()
+    with pytest.raises(InputError, match=r"'hole.jpg' is damaged \(Corrupt JPEG data"):
+        maps.make_map(str(tmp_path / "hole.jpg"))
+    with pytest.raises(InputError, match=r"'idat.png' is not a readable image \(libpng error"):
+        maps.make_map(str(tmp_path / "idat.png"))
+    assert capfd.readouterr().err == ""  # nothing of theirs on the terminal
+    assert maps.make_map(str(tmp_path / "ok.png")).shape == (64, 64)

@@ -725,21 +725,56 @@ def _read_image(p: Path, label: str) -> np.ndarray:
     log = cv2.utils.logging
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)  # OpenCV would log a broken file to stderr
+    said: list[str] = []
     try:
-        img = (
-            cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
-            if data
-            else None
-        )
+        with _decoder_stderr(said):  # libpng and libjpeg write their complaints there themselves
+            img = (
+                cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+                if data
+                else None
+            )
     except cv2.error:
         img = None
     finally:
         log.setLogLevel(level)
+    why = " ".join(" ".join(said).split())[:160]
     if img is None or img.ndim != 2 or img.size == 0:
         raise InputError(
-            f"map image {label!r} is not a readable image; save it as an 8-bit grayscale PNG or PGM"
+            f"map image {label!r} is not a readable image{f' ({why})' if why else ''}; save it as an 8-bit "
+            "grayscale PNG or PGM"
         )
+    if why:  # decoded all the same, from damaged data (a JPEG with bytes missing): not the map it was
+        raise InputError(f"map image {label!r} is damaged ({why}); save it again as an 8-bit grayscale PNG or PGM")
     return img
+
+
+def _decoder_stderr(said: list[str]):
+    """A context manager that takes what is written to file descriptor 2 meanwhile (the image
+    libraries' own messages) into ``said`` instead of the terminal."""
+    import contextlib
+    import sys
+    import tempfile
+
+    @contextlib.contextmanager
+    def cm():
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all: nothing to take
+            yield
+            return
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                said.append(tmp.read(4096).decode("utf-8", "replace"))
+
+    return cm()
 
 
 def _classify(
