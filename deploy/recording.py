@@ -771,9 +771,34 @@ def merge_parts(parts_dir: Path | str, out: Path | str, warn=None, *, keep_parts
         return merge_recordings(sorted(rrds), Path(out)), len(_usable(rrds))
 
 
+RRD_MAGIC = b"RRF"
+"""How a Rerun recording file begins (``RRF2`` and its version)."""
+
+
+def _why_unusable(p: Path) -> str | None:
+    """Why a part cannot go into the merge (None: it can): a process that died before writing
+    leaves no file or an empty one; a file that is no Rerun recording would be dropped by
+    the merge and still counted as merged."""
+    if not p.is_file() or p.stat().st_size == 0:
+        return "missing or empty"
+    try:
+        with open(p, "rb") as f:
+            head = f.read(len(RRD_MAGIC))
+    except OSError as exc:
+        return f"unreadable: {exc.strerror or exc}"
+    return None if head == RRD_MAGIC else "not a Rerun recording"
+
+
 def _usable(parts) -> list[Path]:
-    """The parts that exist and hold data (a process that died before writing leaves neither)."""
-    return [p for p in map(Path, parts) if p.is_file() and p.stat().st_size > 0]
+    """The parts that can be merged (see :func:`_why_unusable`)."""
+    return [p for p in map(Path, parts) if _why_unusable(p) is None]
+
+
+def _plain(text: str) -> str:
+    """Rerun's log text on one line, without its terminal colours."""
+    import re
+
+    return " ".join(re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", text).split())
 
 
 def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) -> Path:
@@ -788,7 +813,7 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     out = Path(out)
     usable = _usable(parts)
     for part in sorted(set(map(Path, parts)) - set(usable)):
-        log.warning("rerun merge: skipping %s (missing or empty)", part)
+        log.warning("rerun merge: skipping %s (%s)", part, _why_unusable(part))
     if not usable:
         raise RuntimeError(f"rerun merge: none of the {len(parts)} recordings exists or has data")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -798,10 +823,10 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     try:
         r = _rerun(["rrd", "merge", *map(str, usable), "-o", str(tmp)], timeout)
         if r.returncode != 0:
-            log.warning("rerun merge failed (%s); retrying with --continue-on-error", r.stderr.strip()[-300:])
+            log.warning("rerun merge failed (%s); retrying with --continue-on-error", _plain(r.stderr)[-300:])
             r = _rerun(["rrd", "merge", "--continue-on-error", *map(str, usable), "-o", str(tmp)], timeout)
             if r.returncode != 0:
-                raise RuntimeError(f"rerun rrd merge failed: {r.stderr.strip()[-500:]}")
+                raise RuntimeError(f"rerun rrd merge failed: {_plain(r.stderr)[-500:]}")
         if not verify_recording(tmp, timeout=timeout):
             raise RuntimeError(f"rerun rrd verify failed on the merged recording {out}")
         os.replace(tmp, out)

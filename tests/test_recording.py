@@ -430,11 +430,21 @@ def test_sigkilled_process_file_has_no_footer_but_merges(tmp_path):
 
 
 @pytest.mark.timeout(60)
-def test_merge_skips_missing_and_empty_parts(tmp_path):
+def test_merge_skips_missing_and_empty_parts(tmp_path, caplog):
+    import logging
+
+    from deploy.recording import _usable
+
     good = _other_part(tmp_path)
     (tmp_path / "empty.rrd").write_bytes(b"")
-    merged = merge_recordings([tmp_path / "missing.rrd", tmp_path / "empty.rrd", good], tmp_path / "run.rrd")
-    assert verify_recording(merged)
+    (tmp_path / "garbage.rrd").write_bytes(os.urandom(4096))  # no recording: it was dropped, and counted as merged
+    parts = [tmp_path / "missing.rrd", tmp_path / "empty.rrd", tmp_path / "garbage.rrd", good]
+    with caplog.at_level(logging.WARNING, logger="deploy.recording"):
+        merged = merge_recordings(parts, tmp_path / "run.rrd")
+    assert verify_recording(merged) and _usable(parts) == [good]
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "garbage.rrd (not a Rerun recording)" in said and "empty.rrd (missing or empty)" in said
+    assert "retrying" not in said  # left out before the merge, which then has nothing to fail on
     with pytest.raises(RuntimeError):
         merge_recordings([tmp_path / "missing.rrd", tmp_path / "empty.rrd"], tmp_path / "none.rrd")
 
