@@ -548,6 +548,34 @@ def test_launch_command_with_fake_nodes(tmp_path: Path, fakes, monkeypatch, caps
     assert "--policy" not in seen["robot-0"]  # the leader has no follower policy
 
 
+def test_a_recording_that_cannot_be_saved_fails_the_launch_and_keeps_the_parts(tmp_path: Path, fakes, monkeypatch,
+                                                                              capsys) -> None:
+    """The run went well but its recording could not be merged (a full disk): exit 1, one
+    line that says where the parts are and how to merge them (it was exit 0)."""
+    import deploy.launcher as launcher_mod
+    import deploy.recording as recording
+    from swarm import cli
+
+    zworld = tmp_path / "fake_zenoh_world.py"
+    zworld.write_text(FAKE_ZENOH_WORLD)
+    monkeypatch.setattr(launcher_mod, "world_cmd_default",
+                        lambda plan, port, json_path: [sys.executable, str(zworld), str(port), str(json_path), plan.run])
+    monkeypatch.setattr(launcher_mod, "robot_cmd_default",
+                        lambda plan, rid, connect: [sys.executable, str(fakes[1]), connect.rsplit(":", 1)[1], "brief"])
+
+    def full_disk(parts_dir, out, warn=None, **kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(recording, "merge_parts", full_disk)
+    rc = cli.main(["launch", "--robots", "2", "--run", "rec1", "--out", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    said = [line for line in err.splitlines() if "recording not saved" in line]
+    assert len(said) == 1 and "No space left on device" in said[0], err
+    assert f"swarm view {tmp_path / 'runs' / 'rec1'}" in said[0]
+    assert json.loads((tmp_path / "runs" / "rec1" / "run.json").read_text())["exit_code"] == 1
+
+
 # ---------------------------------------------------------------------------------------
 # plans, per-robot policies, run folders, latest.json
 # ---------------------------------------------------------------------------------------

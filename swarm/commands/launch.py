@@ -337,7 +337,8 @@ def _serve_until_stopped(viewer, web_url: str) -> None:
         _stop(viewer)
 
 
-def _merge(plan, out: Path) -> None:
+def _merge(plan, out: Path) -> bool:
+    """Merge the run's parts into ``out``; False (said in one line) when it could not be saved."""
     from deploy.recording import merge_parts
 
     parts = Path(plan.parts_dir) if plan.parts_dir else None
@@ -347,8 +348,12 @@ def _merge(plan, out: Path) -> None:
     try:
         out, n = merge_parts(plan.parts_dir, out, warn=lambda text: print(f"swarm launch: {text}", file=sys.stderr))
         print(f"recording: {out} ({n} parts merged, verified)", flush=True)
-    except RuntimeError as exc:
-        print(f"swarm launch: recording not saved: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return True
+    except (RuntimeError, OSError) as exc:  # a full disk, a folder gone: the parts stay where they are
+        run_dir = parts.parent if parts is not None else Path(".")
+        print(f"swarm launch: recording not saved ({str(exc).splitlines()[0][:300]}); its parts are kept: "
+              f"`swarm view {run_dir}` merges them", file=sys.stderr)
+        return False
     except KeyboardInterrupt:  # a second Ctrl-C: the parts stay, and `swarm view` merges them
         run_dir = parts.parent if parts is not None else Path(".")
         print(f"swarm launch: recording not merged (interrupted); `swarm view {run_dir}` merges its parts",
@@ -412,7 +417,8 @@ def run(args: argparse.Namespace) -> int:
     _print_summary(result, console)
     if plan.parts_dir is not None:
         try:
-            _merge(plan, Path(plan.recording))
+            if not _merge(plan, Path(plan.recording)) and result.exit_code == 0:
+                launcher.amend_exit(1, "recording not saved")  # an output asked for and not made
         except KeyboardInterrupt:  # the command ends 130: run.json and latest.json say so too
             from deploy.launcher import EXIT_INTERRUPTED
 
