@@ -191,10 +191,16 @@ class _Recorder:
         self.closed = False
         self.rec = rr.RecordingStream(opts.application_id, recording_id=opts.run)
         sinks: list[Any] = []
+        self._target = self._write_to = None
+        self._logged = False
         if opts.save is not None:
             path = Path(opts.save)
             path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))
+            # an existing file is replaced only by a run that records something, at its end: a
+            # node that never gets going (no router, no robots) left a stub in its place
+            self._target = path
+            self._write_to = path.with_name(f".{path.name}.partial") if path.exists() else path
+            sinks.append(rr.FileSink(str(self._write_to)))
         self.live = False
         if opts.connect_url is not None:
             # set_sinks and disconnect each block ~5 s on a viewer that is not there: with a
@@ -209,6 +215,7 @@ class _Recorder:
 
     def _at(self, tick: int) -> None:
         # time is per thread: set it before every group of logs
+        self._logged = True
         self.rec.set_time("tick", sequence=int(tick))
         self.rec.set_time("sim_time", duration=float(tick) * self.opts.tick_s)
 
@@ -241,6 +248,20 @@ class _Recorder:
             self.rec.disconnect()
         except Exception as exc:
             log.warning("rerun disconnect: %s", exc)
+        self._settle_file()
+
+    def _settle_file(self) -> None:
+        """The file written into place: a run that recorded no tick leaves none (and an older
+        file at the path as it was); one that did replaces an older file only now."""
+        if self._write_to is None:
+            return
+        try:
+            if not self._logged:
+                self._write_to.unlink(missing_ok=True)
+            elif self._write_to != self._target:
+                os.replace(self._write_to, self._target)
+        except OSError as exc:
+            log.warning("rerun: the recording stays at %s (%s)", self._write_to, exc.strerror or exc)
 
     def __enter__(self):
         return self

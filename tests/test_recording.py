@@ -909,3 +909,23 @@ def test_the_viewer_runs_with_its_info_lines_off_unless_rust_log_says_otherwise(
     assert view.run_viewer(cmd) == 0 and "RUST_LOG=warn" in capfd.readouterr().out
     monkeypatch.setenv("RUST_LOG", "debug")
     assert view.run_viewer(cmd) == 0 and "RUST_LOG=debug" in capfd.readouterr().out
+
+
+@pytest.mark.timeout(120)
+def test_a_node_that_records_no_tick_leaves_an_older_recording_whole_and_no_stub(tmp_path):
+    """--save over an existing file: a node that never gets going (no router, robots that do
+    not come) wrote a stub over it; now the old file stays, and a new path gets no stub. A
+    node that records replaces the old file at its end."""
+    keep = tmp_path / "keep.rrd"
+    keep.write_bytes(b"RRF2 an older run's recording")
+    RobotRecorder(RecordingOptions(run=RUN, save=keep), 1).close()
+    assert keep.read_bytes() == b"RRF2 an older run's recording"
+    fresh = tmp_path / "fresh.rrd"
+    RobotRecorder(RecordingOptions(run=RUN, save=fresh), 1).close()
+    assert not fresh.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
+    rec = RobotRecorder(RecordingOptions(run=RUN, save=keep, every=1), 1)
+    belief = np.zeros((20, 20), np.uint8)
+    rec.observe(0, belief, np.array([[3, 3]], np.int32), (3, 3))
+    assert keep.read_bytes() == b"RRF2 an older run's recording"  # replaced at the end only
+    rec.close()
+    assert verify_recording(keep) and sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
