@@ -567,9 +567,13 @@ def test_a_recording_that_cannot_be_saved_fails_the_launch_and_keeps_the_parts(t
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(recording, "merge_parts", full_disk)
-    rc = cli.main(["launch", "--robots", "2", "--run", "rec1", "--out", str(tmp_path / "runs")])
+    old = tmp_path / "old.rrd"
+    old.write_bytes(b"RRF2 another run's recording")
+    rc = cli.main(["launch", "--robots", "2", "--run", "rec1", "--out", str(tmp_path / "runs"), "--save", str(old)])
     err = capsys.readouterr().err
     assert rc == 1, err
+    assert f"--save {old} exists; this run's recording will replace it" in err  # said before the run
+    assert old.read_bytes() == b"RRF2 another run's recording"  # and not lost to a merge that failed
     said = [line for line in err.splitlines() if "recording not saved" in line]
     assert len(said) == 1 and "No space left on device" in said[0], err
     assert f"swarm view {tmp_path / 'runs' / 'rec1'}" in said[0]

@@ -122,6 +122,9 @@ def build_plan(args: argparse.Namespace):
         from swarm.runargs import check_recording_paths
 
         check_recording_paths(argparse.Namespace(save=args.save))
+        if Path(args.save).exists():  # another run's recording, perhaps: said, not silently lost
+            print(f"swarm launch: --save {args.save} exists; this run's recording will replace it when the run ends",
+                  file=sys.stderr, flush=True)
     from dataclasses import replace
 
     if not args.no_record:
