@@ -549,3 +549,12 @@ def test_the_web_viewer_address_brackets_an_ipv6_host() -> None:
 
     assert web_url(9090, 9876, "::1").startswith("http://[::1]:9090/?url=rerun%2Bhttp%3A%2F%2F%5B%3A%3A1%5D%3A9876")
     assert web_url(9090, 9876).startswith("http://127.0.0.1:9090/")
+
+
+def test_view_of_a_parts_folder_or_a_tape_points_to_the_run_folder(tmp_path, capsys) -> None:
+    parts = tmp_path / "runs" / "k1" / "parts"
+    parts.mkdir(parents=True)
+    (parts / "world.tape").write_bytes(b"x")
+    _one_line_error(capsys, cli_main(["view", str(parts)]), "is a run's parts folder", f"swarm view {parts.parent}")
+    _one_line_error(capsys, cli_main(["view", str(parts / "world.tape")]), "is a node's tape",
+                    f"swarm view {parts.parent}")

@@ -100,6 +100,9 @@ def resolve_recording(path: Path) -> Path:
             raise InputError(f"{path}: its parts do not merge into a recording ({str(exc).splitlines()[0]})") from None
         print(f"recording: {merged} ({n} parts merged, verified)", flush=True)
     if not merged.is_file():
+        if folder.name == "parts" and (any(folder.glob("*.tape")) or any(folder.glob("*.rrd"))):
+            raise InputError(f"{path} is a run's parts folder; give the run folder, `swarm view {folder.parent}`, "
+                             "which merges them")
         raise InputError(f"{path}: a folder with no recording in it (no {merged.name}, no parts/); give a .rrd file "
                          "or a run folder")
     return merged
@@ -124,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
         if not 1 <= getattr(args, name) <= 65535:
             raise InputError(f"--{name.replace('_', '-')} must be in 1..65535, got {getattr(args, name)}")
     path = resolve_recording(args.file)
+    if path.suffix == ".tape" and path.is_file():  # a node's raw record: the run folder's merge replays it
+        run_dir = path.parent.parent if path.parent.name == "parts" else path.parent
+        raise InputError(f"{path} is a node's tape, not a Rerun recording; give its run folder, `swarm view {run_dir}`, "
+                         "which replays and merges the tapes")
     check_file(path)
     web = args.web or not has_display()
     if web:
