@@ -200,6 +200,9 @@ class _Recorder:
             # node that never gets going (no router, no robots) left a stub in its place
             self._target = path
             self._write_to = path.with_name(f".{path.name}.partial") if path.exists() else path
+            if self._write_to != path:
+                log.info("recording into %s: it replaces %s when this process ends (if it is killed first, "
+                         "the older file stays and this one is there)", self._write_to, path)
             sinks.append(rr.FileSink(str(self._write_to)))
         self.live = False
         if opts.connect_url is not None:

@@ -502,6 +502,13 @@ def test_an_output_on_an_input_or_on_another_output_is_refused_before_the_work(t
     cfg.write_text("[episode]\nn_robots = 3\n")
     _one_line_error(capsys, cli_main(["sim", *SMALL, "--config", str(cfg), "--json", str(cfg)]), "is also --config")
     assert cfg.read_text() == "[episode]\nn_robots = 3\n"
+    pol = tmp_path / "p.onnx"
+    pol.write_bytes(b"a policy")  # never read: the refusal comes first
+    _one_line_error(capsys, cli_main(["eval", "--policy", str(pol), "--episodes", "1", "--json", str(pol)]),
+                    "is also --policy")
+    _one_line_error(capsys, cli_main(["sim", *SMALL, "--policy", f"1={pol}", "--json", str(pol)]),
+                    "is also the policy of robot 1")
+    assert pol.read_bytes() == b"a policy"
     monkeypatch.chdir(tmp_path)
     code = cli_main(["world", "--robots", "2", "--run", "r", "--json", "same.rrd", "--save", "same.rrd"])
     _one_line_error(capsys, code, "is also --json")
@@ -558,3 +565,49 @@ def test_view_of_a_parts_folder_or_a_tape_points_to_the_run_folder(tmp_path, cap
     _one_line_error(capsys, cli_main(["view", str(parts)]), "is a run's parts folder", f"swarm view {parts.parent}")
     _one_line_error(capsys, cli_main(["view", str(parts / "world.tape")]), "is a node's tape",
                     f"swarm view {parts.parent}")
+
+
+def test_an_atomic_write_keeps_links_modes_and_the_streams_whole(tmp_path: Path) -> None:
+    """Through a symbolic link the target is replaced and the link stays; an existing file
+    keeps its mode; a path that goes through /dev or /proc (/dev/stdout -> /proc/self/fd/1
+    -> a file stdout is redirected to) is written in place, never renamed over."""
+    import os
+    import stat
+
+    from worldsim.errors import write_atomically
+
+    (tmp_path / "real").mkdir()
+    target = tmp_path / "real" / "target.json"
+    target.write_text("old")
+    os.chmod(target, 0o640)
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_atomically(link, "--json", lambda f: f.write(b"new"))
+    assert link.is_symlink() and target.read_text() == "new" and stat.S_IMODE(target.stat().st_mode) == 0o640
+    redirected = tmp_path / "redirected.txt"
+    redirected.write_text("")
+    fake_stdout = tmp_path / "stdout"
+    with open(redirected, "r+b") as fh:
+        fake_stdout.symlink_to(f"/proc/self/fd/{fh.fileno()}")
+        write_atomically(fake_stdout, "--json", lambda f: f.write(b"through the stream"))
+    assert fake_stdout.is_symlink() and redirected.read_text() == "through the stream"
+
+
+def test_an_atomic_write_into_a_folder_that_takes_no_new_files_writes_in_place(tmp_path: Path, monkeypatch) -> None:
+    """A writable file in a folder that refuses new files (the early check passes it): it was
+    a "Permission denied" after the whole run."""
+    import tempfile
+
+    from worldsim.errors import write_atomically
+
+    out = tmp_path / "out.json"
+    out.write_text("old")
+
+    def refused(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refused)
+    write_atomically(out, "--json", lambda f: f.write(b"new"))
+    assert out.read_text() == "new"
+    with pytest.raises(InputError, match="Permission denied"):  # no file there to write in place
+        write_atomically(tmp_path / "fresh.json", "--json", lambda f: f.write(b"x"))

@@ -841,8 +841,13 @@ def test_a_npy_declaring_a_huge_array_is_refused_from_its_header(tmp_path: Path)
     with open(p, "wb") as f:
         npformat.write_array_header_1_0(f, {"descr": "|b1", "fortran_order": False, "shape": (60000, 60000)})
         f.truncate(60000 * 60000 + 128)
-    with pytest.raises(InputError, match="60000x60000 cells"):
-        maps.make_map(str(p))
+    real_load = np.load
+    np.load = lambda *a, **k: pytest.fail("the array was read")  # the header alone must refuse it
+    try:
+        with pytest.raises(InputError, match="60000x60000 cells"):
+            maps.make_map(str(p))
+    finally:
+        np.load = real_load
 
 
 def test_a_yaml_image_that_is_no_regular_file_says_so(tmp_path: Path) -> None:
@@ -874,3 +879,20 @@ def test_a_damaged_image_is_refused_in_one_line_with_the_decoders_own_words(tmp_
         maps.make_map(str(tmp_path / "idat.png"))
     assert capfd.readouterr().err == ""  # nothing of theirs on the terminal
     assert maps.make_map(str(tmp_path / "ok.png")).shape == (64, 64)
+
+
+def test_a_decoder_warning_is_passed_on_and_the_map_loads(tmp_path: Path, capfd) -> None:
+    """libpng warns (a tEXt chunk's CRC, an sRGB profile it dislikes) on images that decode
+    whole: those load, and the warning reaches stderr as it would have."""
+    import struct
+
+    img = np.full((64, 64), 255, np.uint8)
+    img[10:20, 10:50] = 0
+    png = bytes(cv2.imencode(".png", img)[1])
+    end = 8 + 8 + 13 + 4  # after the signature and IHDR
+    text = b"Comment\x00hello"
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", 12345)  # a wrong CRC
+    (tmp_path / "warn.png").write_bytes(png[:end] + chunk + png[end:])
+    capfd.readouterr()
+    assert maps.make_map(str(tmp_path / "warn.png")).shape == (64, 64)
+    assert "tEXt: CRC error" in capfd.readouterr().err

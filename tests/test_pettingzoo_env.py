@@ -95,12 +95,15 @@ def test_an_action_that_is_no_integer_is_a_type_error_not_some_candidate():
         due = next(a for a in env.agents if obs[a]["due"][0])
         others = {a: 0 for a in env.agents if obs[a]["due"][0] and a != due}  # good ones beside the bad
         start = (env.world_state.tick, env.world_state.n_decisions)
-        for bad in (1.5, True, "x", [0], np.array([0])):
+        for bad in (1.5, True, "x", [0], np.array([0, 1]), np.array(1.0), np.bool_(True)):
             with pytest.raises(TypeError, match="must be an integer candidate index"):
                 env.step({**others, due: bad})
         assert (env.world_state.tick, env.world_state.n_decisions) == start  # a refused step changed nothing
         before = env.world_state.tick
-        env.step({a: np.int64(0) if a == due else np.array(0) for a in env.agents if obs[a]["due"][0]})
-        assert env.world_state.tick > before  # numpy integers and 0-d arrays are integers
+        import torch
+
+        kinds = [np.int64(0), np.array(0), np.array([0]), torch.tensor(0)]  # integers, as a policy gives them
+        env.step({a: kinds[k % len(kinds)] for k, a in enumerate(a for a in env.agents if obs[a]["due"][0])})
+        assert env.world_state.tick > before
     with pytest.raises(RuntimeError, match="before reset"):
         _env().step({})

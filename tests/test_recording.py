@@ -540,7 +540,7 @@ def test_view_of_a_read_only_run_folder_merges_its_parts_elsewhere(tmp_path, mon
     monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
     http, grpc = _two_free_ports()
     assert main(["view", str(run_dir), "--web", "--port", str(http), "--grpc-port", str(grpc)]) == 0
-    merged = tmp_path / "tmp" / "swarm-view-run-ro.rrd"
+    (merged,) = (tmp_path / "tmp").glob(f"swarm-view-{os.getuid()}-*-run-ro.rrd")
     assert f"recording: {merged} (1 parts merged, verified)" in capsys.readouterr().out
     assert calls and calls[0][1] == str(merged) and verify_recording(merged)
     assert sorted(p.name for p in run_dir.iterdir()) == ["parts"]

@@ -106,31 +106,61 @@ def written(path, flag: str):
 def write_atomically(path, flag: str, write) -> None:
     """Write ``path`` through ``write(file)`` (a binary file) into a temporary file beside it,
     then move it into place: a failure (a full disk) leaves an old file whole and no part of
-    a new one. The failure is an InputError naming ``flag``."""
+    a new one. The failure is an InputError naming ``flag``.
+
+    Through a symbolic link the file it points to is the one replaced (the link stays). What
+    is no regular file (a pipe, a device, /dev/stdout however it resolves) and a file in a
+    folder that takes no new files are written in place; an existing file keeps its mode."""
     import contextlib
     import os
+    import shutil
     import tempfile
     from pathlib import Path
 
     p = Path(path)
     with written(p, flag):
         p.parent.mkdir(parents=True, exist_ok=True)
-        if p.exists() and not p.is_file():  # a device or a pipe (/dev/stdout): written to, never replaced
-            with open(p, "wb") as f:
+        real = Path(os.path.realpath(p))
+        special = any(str(hop).startswith(("/dev/", "/proc/", "/sys/")) for hop in _link_hops(p))
+        if special or (real.exists() and not real.is_file()):
+            with open(p, "wb") as f:  # never renamed over: /dev/stdout may resolve to a file
                 write(f)
             return
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
+        except PermissionError:
+            if not (real.is_file() and os.access(real, os.W_OK)):
+                raise
+            with open(real, "wb") as f:  # a writable file in a folder that takes no new ones
+                write(f)
+            return
         try:
             with os.fdopen(fd, "wb") as f:
                 write(f)
-            mask = os.umask(0)
-            os.umask(mask)
-            os.chmod(tmp, 0o666 & ~mask)  # as an open() would have made it, not mkstemp's 0600
-            os.replace(tmp, p)
+            if real.is_file():
+                shutil.copymode(real, tmp)
+            else:
+                mask = os.umask(0)
+                os.umask(mask)
+                os.chmod(tmp, 0o666 & ~mask)  # as an open() would have made it, not mkstemp's 0600
+            os.replace(tmp, real)
         except BaseException:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             raise
+
+
+def _link_hops(p) -> list:
+    """``p`` made absolute and every path its chain of symbolic links passes through (at most
+    40 hops): /dev/stdout -> /proc/self/fd/1 -> the file stdout is redirected to."""
+    import os
+    from pathlib import Path
+
+    hops = [Path(os.path.abspath(p))]
+    while len(hops) < 40 and hops[-1].is_symlink():
+        target = Path(os.readlink(hops[-1]))
+        hops.append(target if target.is_absolute() else Path(os.path.abspath(hops[-1].parent / target)))
+    return hops
 
 
 def distinct_paths(outputs: dict, inputs: dict | None = None) -> None:

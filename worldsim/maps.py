@@ -737,7 +737,14 @@ def _read_image(p: Path, label: str) -> np.ndarray:
         img = None
     finally:
         log.setLogLevel(level)
-    why = " ".join(" ".join(said).split())[:160]
+    text = "".join(said)
+    damage = [ln.strip() for ln in text.splitlines() if ln.strip().startswith(DECODER_DAMAGE)]
+    rest = "".join(ln for ln in text.splitlines(keepends=True) if not ln.strip().startswith(DECODER_DAMAGE))
+    if rest.strip():  # warnings (an sRGB profile libpng dislikes), or another thread's lines: not ours to keep
+        import sys
+
+        sys.stderr.write(rest if rest.endswith("\n") else rest + "\n")
+    why = " ".join(" ".join(damage).split())[:160]
     if img is None or img.ndim != 2 or img.size == 0:
         raise InputError(
             f"map image {label!r} is not a readable image{f' ({why})' if why else ''}; save it as an 8-bit "
@@ -748,9 +755,15 @@ def _read_image(p: Path, label: str) -> np.ndarray:
     return img
 
 
+DECODER_DAMAGE = ("libpng error", "Corrupt JPEG data", "Premature end of JPEG", "Invalid JPEG", "Not a JPEG")
+"""How the image libraries' own stderr lines begin when the data is damaged (a warning, such
+as libpng's about an sRGB profile, is passed on to stderr and the map loads)."""
+
+
 def _decoder_stderr(said: list[str]):
     """A context manager that takes what is written to file descriptor 2 meanwhile (the image
-    libraries' own messages) into ``said`` instead of the terminal."""
+    libraries' own messages) into ``said`` instead of the terminal. The redirection is the
+    whole process's: the caller writes back what is not the decoder's complaint."""
     import contextlib
     import sys
     import tempfile

@@ -193,15 +193,23 @@ class ExplorationParallelEnv(ParallelEnv):
 
 
 def _candidate_index(agent: str, act) -> int:
-    """An action as a candidate index: an integer (a Python or numpy integer, or a 0-d array
-    of one); None = no action (-1). Anything else (1.5, True, "x", [0]) is a TypeError: no
-    rounding or truncating into some candidate."""
+    """An action as a candidate index: an integer (Python, numpy or torch, or an array or
+    tensor holding one integer); None = no action (-1). Anything else (1.5, True, "x", two
+    numbers) is a TypeError: no rounding or truncating into some candidate."""
+    import operator
+
     if act is None:
         return -1
-    if isinstance(act, np.ndarray) and act.ndim == 0:
-        act = act.item()
-    if isinstance(act, bool | np.bool_) or not isinstance(act, int | np.integer):
-        raise TypeError(f"{agent}'s action must be an integer candidate index (see its action_mask), "
-                        f"got {act!r} ({type(act).__name__})")
-    return int(act)
-
+    bad = TypeError(f"{agent}'s action must be an integer candidate index (see its action_mask), "
+                    f"got {act!r} ({type(act).__name__})")
+    if getattr(act, "ndim", 0):  # an array or a tensor: one number in it
+        size = act.numel() if hasattr(act, "numel") else getattr(act, "size", 0)
+        if size != 1:
+            raise bad
+        act = act.reshape(())
+    if isinstance(act, bool | np.bool_) or "bool" in str(getattr(act, "dtype", "")):
+        raise bad
+    try:
+        return operator.index(act)
+    except TypeError:
+        raise bad from None

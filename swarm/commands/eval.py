@@ -151,6 +151,10 @@ def run(args: argparse.Namespace) -> int:
     if args.shield and not spec.startswith("shield:"):
         spec = f"shield:{spec}"
     _, bare = split_spec(spec)  # InputError for 'shield:' twice or around nothing
+    if args.json is not None:
+        from worldsim.errors import distinct_paths
+
+        distinct_paths({"--json": args.json}, {"--policy": bare if is_policy_path(bare) else None})
     if is_policy_path(bare) and not Path(bare).is_file():
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"

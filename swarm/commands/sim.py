@@ -80,8 +80,12 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
+    from swarm.deciders import is_policy_path, split_spec
+
+    policies = {f"the policy of robot {i}": split_spec(cfg.decider_for(i) or "")[1] for i in range(1, cfg.episode.n_robots)}
     distinct_paths({"--json": args.json, "--trajectory": npz},
-                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None})
+                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None,
+                    **{k: v for k, v in policies.items() if is_policy_path(v)}})
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
     made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)

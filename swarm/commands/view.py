@@ -92,7 +92,10 @@ def resolve_recording(path: Path) -> Path:
         from deploy.recording import merge_parts
 
         if not os.access(folder, os.W_OK):  # a read-only copy of a run: merged elsewhere, the folder left as it is
-            merged = Path(tempfile.gettempdir()) / f"swarm-view-{folder.name}.rrd"
+            import hashlib
+
+            tag = hashlib.blake2b(str(folder).encode(), digest_size=4).hexdigest()  # one per user and folder
+            merged = Path(tempfile.gettempdir()) / f"swarm-view-{os.getuid()}-{tag}-{folder.name}.rrd"
         try:
             _, n = merge_parts(parts, merged, warn=lambda text: sys.stderr.write(f"swarm view: {text}\n"),
                                keep_parts=True)
