@@ -22,7 +22,6 @@ import datetime as _dt
 import json
 import os
 import secrets
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,21 +57,13 @@ def now_iso() -> str:
 
 
 def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> Path:
-    """Write ``payload`` as JSON to ``path`` atomically (tmp file + ``os.replace``)."""
+    """Write ``payload`` as JSON to ``path`` atomically (tmp file + ``os.replace``), readable by
+    its owner only, as the run's files have always been."""
+    from worldsim.errors import replace_atomically
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    text = (json.dumps(payload, indent=2) + "\n").encode()
+    replace_atomically(p, lambda f: f.write(text), mode=0o600)
     return p
 
 

@@ -652,6 +652,7 @@ def test_run_ids_and_atomic_json(tmp_path: Path) -> None:
     p = write_json_atomic(tmp_path / "a" / "x.json", {"k": [1, 2]})
     assert json.loads(p.read_text()) == {"k": [1, 2]}
     assert [f.name for f in p.parent.iterdir()] == ["x.json"]  # no temporary file left
+    assert p.stat().st_mode & 0o777 == 0o600  # the run's files: its owner's only
     rd = RunDir(tmp_path / "runs", rid)
     rd.create()
     (rd.path / "world.log").write_text("x")

@@ -104,13 +104,20 @@ def written(path, flag: str):
 
 
 def write_atomically(path, flag: str, write) -> None:
+    """:func:`replace_atomically`, a failure (a full disk) an InputError naming ``flag``."""
+    with written(path, flag):
+        replace_atomically(path, write)
+
+
+def replace_atomically(path, write, mode: int | None = None) -> None:
     """Write ``path`` through ``write(file)`` (a binary file) into a temporary file beside it,
-    then move it into place: a failure (a full disk) leaves an old file whole and no part of
-    a new one. The failure is an InputError naming ``flag``.
+    synced, then moved into place: a failure leaves an old file whole and no part of a new
+    one (OSError as it came).
 
     Through a symbolic link the file it points to is the one replaced (the link stays). What
     is no regular file (a pipe, a device, /dev/stdout however it resolves) and a file in a
-    folder that takes no new files are written in place; an existing file keeps its mode."""
+    folder that takes no new files are written in place. The file gets ``mode``, else an
+    existing file's mode, else what an ``open()`` would give it."""
     import contextlib
     import os
     import shutil
@@ -118,36 +125,39 @@ def write_atomically(path, flag: str, write) -> None:
     from pathlib import Path
 
     p = Path(path)
-    with written(p, flag):
-        p.parent.mkdir(parents=True, exist_ok=True)
-        real = Path(os.path.realpath(p))
-        special = any(str(hop).startswith(("/dev/", "/proc/", "/sys/")) for hop in _link_hops(p))
-        if special or (real.exists() and not real.is_file()):
-            with open(p, "wb") as f:  # never renamed over: /dev/stdout may resolve to a file
-                write(f)
-            return
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
-        except PermissionError:
-            if not (real.is_file() and os.access(real, os.W_OK)):
-                raise
-            with open(real, "wb") as f:  # a writable file in a folder that takes no new ones
-                write(f)
-            return
-        try:
-            with os.fdopen(fd, "wb") as f:
-                write(f)
-            if real.is_file():
-                shutil.copymode(real, tmp)
-            else:
-                mask = os.umask(0)
-                os.umask(mask)
-                os.chmod(tmp, 0o666 & ~mask)  # as an open() would have made it, not mkstemp's 0600
-            os.replace(tmp, real)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    real = Path(os.path.realpath(p))
+    special = any(str(hop).startswith(("/dev/", "/proc/", "/sys/")) for hop in _link_hops(p))
+    if special or (real.exists() and not real.is_file()):
+        with open(p, "wb") as f:  # never renamed over: /dev/stdout may resolve to a file
+            write(f)
+        return
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
+    except PermissionError:
+        if not (real.is_file() and os.access(real, os.W_OK)):
             raise
+        with open(real, "wb") as f:  # a writable file in a folder that takes no new ones
+            write(f)
+        return
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        if mode is not None:
+            os.chmod(tmp, mode)
+        elif real.is_file():
+            shutil.copymode(real, tmp)
+        else:
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)  # as an open() would have made it, not mkstemp's 0600
+        os.replace(tmp, real)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def _link_hops(p) -> list:
