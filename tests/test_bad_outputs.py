@@ -611,3 +611,54 @@ def test_an_atomic_write_into_a_folder_that_takes_no_new_files_writes_in_place(t
     assert out.read_text() == "new"
     with pytest.raises(InputError, match="Permission denied"):  # no file there to write in place
         write_atomically(tmp_path / "fresh.json", "--json", lambda f: f.write(b"x"))
+
+
+def test_an_atomic_write_keeps_a_hard_link_to_the_file(tmp_path: Path) -> None:
+    """A rename over a hard-linked file left the other name on the old content; it is written
+    in place, and a failure while making the new content leaves the file as it was."""
+    import errno
+    import os
+
+    from worldsim.errors import write_atomically
+
+    out, twin = tmp_path / "out.json", tmp_path / "twin.json"
+    out.write_text('{"old": "precious and long"}')
+    os.link(out, twin)
+
+    def full_disk(f):
+        f.write(b"{" * 4096)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(InputError, match="No space left on device"):
+        write_atomically(out, "--json", full_disk)
+    assert twin.read_text() == '{"old": "precious and long"}'
+    write_atomically(out, "--json", lambda f: f.write(b"{}"))
+    assert out.read_text() == twin.read_text() == "{}"  # shorter than before: truncated
+    assert out.stat().st_ino == twin.stat().st_ino
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json", "twin.json"]
+
+
+def test_a_ros_maps_image_is_an_input_and_a_file_named_like_a_generator_is_not(tmp_path, capsys, monkeypatch):
+    """``sim --map room.yaml --json room.png`` replaced the yaml's image; ``--map random
+    --json random`` (a generator's name, a file of that name beside it) was refused."""
+    import worldsim.runner
+    from worldsim.maps import make_map, map_files, save_preview_png
+
+    monkeypatch.chdir(tmp_path)
+    save_preview_png(make_map("random", seed=1, size=24), tmp_path / "room.png", scale=1)
+    image = (tmp_path / "room.png").read_bytes()
+    (tmp_path / "room.yaml").write_text("image: room.png\nresolution: 0.05\noccupied_thresh: 0.65\nfree_thresh: 0.2\n"
+                                        "negate: 0\norigin: [0, 0, 0]\n")
+    assert map_files("room.yaml") == [(tmp_path / "room.yaml").resolve(), (tmp_path / "room.png").resolve()]
+    ran = []
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: ran.append(1) or pytest.fail("an episode ran"))
+    args = ["--robots", "2", "--decider", "greedy-conn"]
+    _one_line_error(capsys, cli_main(["sim", *args, "--map", "room.yaml", "--json", "room.png"]), "is also --map's image")
+    _one_line_error(capsys, cli_main(["world", "--robots", "2", "--run", "r", "--map", "room.yaml", "--json",
+                                      str(tmp_path / "room.png")]), "is also --map's image")
+    assert (tmp_path / "room.png").read_bytes() == image and not ran
+    (tmp_path / "random").write_text("not a map: never read")
+    assert map_files("random") == [] and map_files("std") == [] and map_files("test:3") == []
+    assert map_files("floorplan") and map_files(str(tmp_path / "room.png")) == [(tmp_path / "room.png").resolve()]
+    (tmp_path / "broken.yaml").write_text("{{ not yaml")
+    assert map_files("broken.yaml") == [(tmp_path / "broken.yaml").resolve()]  # loading it says what is wrong

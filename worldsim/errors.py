@@ -116,9 +116,12 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
 
     Through a symbolic link the file it points to is the one replaced (the link stays). What
     is no regular file (a pipe, a device, /dev/stdout however it resolves) and a file in a
-    folder that takes no new files are written in place. The file gets ``mode``, else an
-    existing file's mode, else what an ``open()`` would give it."""
+    folder that takes no new files are written in place. So is a file with other hard links
+    (a rename would leave them on the old content), its new content made whole in memory
+    first, so that a failure to make it leaves the file as it was. The file gets ``mode``,
+    else an existing file's mode, else what an ``open()`` would give it."""
     import contextlib
+    import io
     import os
     import shutil
     import tempfile
@@ -131,6 +134,17 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
     if special or (real.exists() and not real.is_file()):
         with open(p, "wb") as f:  # never renamed over: /dev/stdout may resolve to a file
             write(f)
+        return
+    if real.is_file() and real.stat().st_nlink > 1:
+        buf = io.BytesIO()
+        write(buf)
+        with open(real, "r+b") as f:
+            f.write(buf.getbuffer())
+            f.truncate()
+            f.flush()
+            os.fsync(f.fileno())
+        if mode is not None:
+            os.chmod(real, mode)
         return
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
@@ -190,3 +204,10 @@ def distinct_paths(outputs: dict, inputs: dict | None = None) -> None:
                              "pass a different path")
         seen.setdefault(key, flag)
 
+
+
+def map_inputs(spec: str) -> dict:
+    """The files map ``spec`` reads, as :func:`distinct_paths` takes its inputs."""
+    from worldsim.maps import map_files
+
+    return dict(zip(("--map", "--map's image"), map_files(spec), strict=False))

@@ -600,6 +600,27 @@ def _spec_names() -> str:
     return f"{', '.join(GENERATORS)}, std, floorplan, train:K, val:K, test:K (K in 0..{SET_SIZE_MAX - 1}) or a PNG/PGM/YAML/NPY file path"
 
 
+def map_files(spec: str) -> list[Path]:
+    """The files map ``spec`` reads, resolved: none for a generator, ``std`` or a map set (a
+    file of that name is not read), else the file and a ROS yaml's image (if it names one)."""
+    text = os.fspath(spec).strip()
+    if text in GENERATORS or text == "std" or (":" in text and text.partition(":")[0] in SPLITS):
+        return []
+    p = EXAMPLE_FLOORPLAN if text == "floorplan" else Path(text)
+    if not p.is_file():
+        return []
+    out = [p.resolve()]
+    if p.suffix.lower() in YAML_SUFFIXES:
+        import yaml
+
+        try:
+            image = Path(str(yaml.safe_load(p.read_text(encoding="utf-8")).get("image", "")))
+        except Exception:  # not a map yaml: loading it says what is wrong
+            return out
+        out.append((image if image.is_absolute() else p.parent / image).resolve())
+    return out
+
+
 def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None) -> GridMap:
     """A map from a spec: a generator name, ``std``, ``train:K``/``val:K``/``test:K``, ``floorplan``
     or a file path. ``size`` (default 100) applies to generators and map sets only."""

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"cannot create preview folder {str(out_dir)!r} ({exc.strerror or exc}); pass a writable DIR"
         ) from None
-    inputs = _map_files(args.map) if args.map is not None else set()
+    inputs = set(maps.map_files(args.map)) if args.map is not None else set()
     for grid in grids:
         out = out_dir / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', grid.name)}.png"
         if out.resolve() in inputs:  # the map's own picture: it would be replaced by its preview
@@ -94,19 +94,3 @@ def run(args: argparse.Namespace) -> int:
         maps.save_preview_png(grid, out)
         print(f"{_describe(grid)} -> {out}")
     return 0
-
-
-def _map_files(spec: str) -> set[Path]:
-    """The files a map spec reads (resolved): the file itself, and a ROS yaml's image."""
-    p = Path(spec)
-    if not p.is_file():
-        return set()
-    out = {p.resolve()}
-    if p.suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
-        doc = yaml.safe_load(p.read_text(encoding="utf-8"))  # it has just loaded as a map: well formed
-        image = Path(str(doc.get("image", "")))
-        out.add((image if image.is_absolute() else p.parent / image).resolve())
-    return out
-

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     from swarm.commands import console
     from swarm.deciders import expand_spec, resolve_decider
-    from worldsim.errors import check_writable, distinct_paths, write_atomically
+    from worldsim.errors import check_writable, distinct_paths, map_inputs, write_atomically
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
 
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
 
     policies = {f"the policy of robot {i}": split_spec(cfg.decider_for(i) or "")[1] for i in range(1, cfg.episode.n_robots)}
     distinct_paths({"--json": args.json, "--trajectory": npz},
-                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None,
+                   {"--config": args.config, **map_inputs(cfg.map),
                     **{k: v for k, v in policies.items() if is_policy_path(v)}})
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots

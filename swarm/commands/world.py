@@ -8,7 +8,6 @@ import dataclasses
 import logging
 import signal
 import sys
-from pathlib import Path
 
 from swarm.runargs import (
     add_recording_arguments,
@@ -131,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.deciders import DEFAULT_NAME
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
-    from worldsim.errors import check_writable, distinct_paths, write_atomically
+    from worldsim.errors import check_writable, distinct_paths, map_inputs, write_atomically
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
@@ -141,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = runtime_from_args(args, run_config_from_args(args))
     distinct_paths({"--json": args.json or None, "--trajectory": npz, "--save": getattr(args, "save", None),
                     "--tape": getattr(args, "tape", None)},
-                   {"--config": args.config, "--map": cfg.map if Path(cfg.map).is_file() else None})
+                   {"--config": args.config, **map_inputs(cfg.map)})
     rt = cfg.runtime
     grid = load_grid(cfg, args.size)
     validate_run(args.run)
