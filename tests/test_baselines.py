@@ -434,7 +434,10 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
     """The slow twin: for each candidate the leader is not predicted to reach, the least over
     the robots of the leader's predicted component of (a deque BFS's steps from that robot's
     predicted cell to the candidate, on the belief's non-obstacle cells) less rho, and at
-    least 1 in the 'los' model."""
+    least 1 in the 'los' model. The formations and the component are the twin's own: every
+    teammate stands still at its cell (its plan is that cell repeated), robot 1 on the
+    candidate, and the component is a BFS over pairs within rho (and in sight, 'los')."""
+    from test_comm import adj_ref, bfs_hops_ref, los_ref
     from test_grid import bfs_ref
 
     walks = unreachable = 0
@@ -456,7 +459,16 @@ def test_the_reconnect_walk_matches_an_obvious_bfs_on_random_scenes() -> None:
         ctx = spy.ctx
         if ctx is None:
             continue
-        f, reach = ctx.rendezvous
+        f = np.repeat(pos[None].astype(np.float64), len(ctx.cands), axis=0)
+        f[:, 1] = ctx.cands.cells
+        reach = np.zeros((len(ctx.cands), 4, 4), bool)
+        for k in range(len(ctx.cands)):
+            adj = adj_ref(f[k].tolist(), rho)
+            if los:
+                sight = los_ref((b == OCCUPIED).tolist(), f[k].astype(int).tolist())
+                adj = [[adj[i][j] and sight[i][j] for j in range(4)] for i in range(4)]
+            reach[k] = np.asarray(bfs_hops_ref(adj)) >= 0
+        np.testing.assert_array_equal(ctx.rendezvous[1], reach, err_msg=f"seed {seed}")
         want = np.zeros(len(ctx.cands))
         for k, cell in enumerate(ctx.cands.cells):
             if reach[k, 1, 0]:

@@ -30,16 +30,27 @@ def test_lossy_radio_verdict() -> None:
 
 
 def test_runtime_targets() -> None:
-    def summary(ratio: float, rss: float, ready: float) -> dict:
-        return {5: {"ratio_episode": ratio, "rss_mb_max": rss, "ready_s_max": ready, "ready_launch_s_max": ready}}
+    def summary(ratio: float, rss: float, ready: float, launch: float) -> dict:
+        return {5: {"ratio_episode": ratio, "rss_mb_max": rss, "ready_s_max": ready, "ready_launch_s_max": launch}}
 
-    got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.5, 150, 1.5), "x.onnx")}
-    assert set(got.values()) == {"met"}  # the bounds are inclusive
-    got = {t["target"]: t["result"] for t in bench_runtime.targets(summary(1.51, 151, 1.51), "x.onnx")}
-    assert set(got.values()) == {"NOT MET"}
+    def verdicts(s: dict, policy: str = "x.onnx") -> dict:
+        return {t["target"]: (t["measured"], t["result"]) for t in bench_runtime.targets(s, policy)}
+
+    got = verdicts(summary(1.5, 150, 1.5, 1.5))
+    assert {r for _, r in got.values()} == {"met"}  # the bounds are inclusive
+    got = verdicts(summary(1.51, 151, 1.51, 1.51))
+    assert {r for _, r in got.values()} == {"NOT MET"}
     assert len(got) == 4  # ratio, RSS, ready all at once, ready as swarm launch starts them
-    rss = [t for t in bench_runtime.targets(summary(1.0, 80, 1.0), "greedy-conn") if "RSS" in t["target"]]
-    assert rss[0]["result"] == "met (not an ONNX policy)"
+    # each row judges its own value: one failing at a time, each shown as measured
+    rows = {"lockstep / in-process wall time (episode)": (summary(2.55, 79, 1.0, 0.4), "2.55x"),
+            "robot RSS, peak": (summary(1.2, 151, 1.0, 0.4), "151 MB"),
+            "time to ready, all at once (max)": (summary(1.2, 79, 1.57, 0.4), "1.57 s"),
+            "time to ready, as swarm launch starts them (max)": (summary(1.2, 79, 0.4, 1.57), "1.57 s")}
+    for failing, (s, shown) in rows.items():
+        got = verdicts(s)
+        assert [k for k, (_, r) in got.items() if r == "NOT MET"] == [failing]
+        assert got[failing][0] == shown
+    assert verdicts(summary(1.0, 80, 1.0, 1.0), "greedy-conn")["robot RSS, peak"][1] == "met (not an ONNX policy)"
 
 
 def test_every_bench_script_takes_a_stem_or_a_folder_for_out(tmp_path: Path) -> None:

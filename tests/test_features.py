@@ -216,6 +216,25 @@ def _reference(ctx: DecisionContext, future: bool) -> np.ndarray:
     return out
 
 
+def _reference_adj(ctx: DecisionContext, future: bool) -> np.ndarray:
+    """The comm graph of every candidate's formation with plain loops (disk model): an edge
+    between two living robots within rho (the twin of ``adj``, which is ``pred_adj``)."""
+    view = ctx.knowledge.view
+    n, k = view.n, len(ctx.cands)
+    out = np.zeros((k, n, n), np.float32)
+    for c in range(k):
+        if future:
+            cells = [tuple(map(float, ctx.formations[c, j])) for j in range(n)]
+        else:
+            cells = [tuple(map(float, view.paths[j][-1])) for j in range(n)]
+            cells[ctx.robot] = tuple(map(float, ctx.cands.cells[c]))
+        for i in range(n):
+            for j in range(n):
+                near = math.hypot(cells[i][0] - cells[j][0], cells[i][1] - cells[j][1]) <= ctx.cfg.comm.rho
+                out[c, i, j] = float(i != j and view.alive[i] and view.alive[j] and near)
+    return out
+
+
 def _with_a_dead_robot(ctx: DecisionContext) -> DecisionContext | None:
     """The same decision with one teammate (neither the decider nor the leader) believed dead."""
     kn = ctx.knowledge
@@ -255,13 +274,13 @@ def test_features_match_loop_reference_on_real_decisions() -> None:
                 if c is None:
                     continue
                 for future in (True, False):
-                    got = build_features(c, future_poses=future)["x"]
-                    np.testing.assert_allclose(got, _reference(c, future), atol=1e-5)
+                    got = build_features(c, future_poses=future)
+                    np.testing.assert_allclose(got["x"], _reference(c, future), atol=1e-5)
+                    np.testing.assert_array_equal(got["adj"], _reference_adj(c, future))
                 checked[which] += 1
                 if which == "dead":  # the dead teammate changes the features (its row at least)
                     assert not np.allclose(build_features(c)["x"], build_features(ctx)["x"])
                 assert build_features(c)["x"].shape[-1] == len(FEATURE_NAMES)
-                np.testing.assert_array_equal(build_features(c)["adj"], c.pred_adj.astype(np.float32))
     assert checked == {"alive": 12, "dead": 12}
 
 

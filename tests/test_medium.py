@@ -130,10 +130,15 @@ def test_loss_compounds_per_hop() -> None:
 
 def test_relay_loss_is_shared_by_its_subtree() -> None:
     med = _medium(seed=3, loss=0.3)
+    heard = {"B": 0, "C": 0}
     for t in range(2000):
         got = dict(med.route(t, A, BROADCAST, 10, CHAIN))
+        heard["B"] += B in got
+        heard["C"] += C in got
         if C in got:
             assert B in got  # C hears A only through B
+    # B hears 70 %, C 49 % (0.7 * 0.7: the relay's loss and its own), not 70 % (each hop apart)
+    assert abs(heard["B"] / 2000 - 0.7) <= 0.04 and abs(heard["C"] / 2000 - 0.49) <= 0.04, heard
 
 
 def test_loss_is_deterministic_given_the_rng() -> None:

@@ -57,6 +57,28 @@ def test_same_seed_same_rollout():
     assert a == b
 
 
+def test_the_seed_varies_the_robots_random_streams():
+    """reset(seed=s) reseeds the regular goals sampled among the candidates (README): another
+    seed shows other candidates on the same map, and a seed given to reset counts as one given
+    to the constructor."""
+
+    def observed(env, seed=None, steps=6):
+        obs, _ = env.reset(seed=seed)
+        seen = []
+        for _ in range(steps):
+            if not env.agents:
+                break
+            seen.append(tuple(np.asarray(obs[a]["candidates"]).tobytes() for a in sorted(obs)))
+            obs, *_ = env.step({a: int(np.argmax(obs[a]["action_mask"])) for a in env.agents})
+        return seen
+
+    base = observed(_env(), seed=0)
+    assert len(base) == 6 and observed(_env(), seed=0) == base
+    assert all(observed(_env(), seed=s) != base for s in (1, 2, 3))
+    made = ExplorationParallelEnv(make_map("random", seed=1, size=40), _env().cfg, seed=2)
+    assert observed(made) == observed(_env(), seed=2)
+
+
 def test_state_is_the_team_map_and_render_mode_is_set():
     env = _env()
     env.reset(seed=1)

@@ -298,7 +298,8 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
         await asyncio.sleep(0.12)
         t0 = time.monotonic()
         if busy:
-            while time.monotonic() - t0 < 0.6:  # CPU work that holds the loop
+            c0 = time.process_time()
+            while time.process_time() - c0 < 0.6 or time.monotonic() - t0 < 0.6:  # CPU work that holds the loop
                 sum(range(1000))
         else:
             time.sleep(0.6)  # noqa: ASYNC251 - on purpose: the loop held, the process given no CPU
@@ -314,7 +315,7 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
 
 
 @pytest.mark.parametrize("stood_still", [True, False])
-def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_still: bool) -> None:
+def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_still: bool, monkeypatch) -> None:
     """The world's token goes: after a stand-still past the lease it was the router dropping
     this robot, and it leaves at once, its token taken back before a reconnection could
     declare it again; otherwise the world may be ending the run, and it waits 0.5 s for the
@@ -341,9 +342,14 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     node._token = _Token()
     cpu = time.process_time()
     node._beat = (time.monotonic() - (1.0 if stood_still else 0.0), cpu, 0.05)
-    t0 = time.monotonic()
+    waits, real = [], asyncio.timeout
+
+    def timeout(delay):  # which waits it went through, not how long they took
+        waits.append(delay)
+        return real(delay)
+
+    monkeypatch.setattr(asyncio, "timeout", timeout)
     asyncio.run(asyncio.wait_for(node._watch_world(_Sub()), 5))
-    took = time.monotonic() - t0
     assert node.world_lost and node.done.is_set()
     assert node._token.undeclared is stood_still and (node.away is not None) is stood_still
-    assert (took < 0.3) if stood_still else (took >= 0.45)
+    assert waits == ([] if stood_still else [0.5])

@@ -541,6 +541,7 @@ def _slow_path_problem(path, start, shape):
 
 def test_path_problem_agrees_with_its_slow_twin() -> None:
     rng = np.random.default_rng(3)
+    seen = set()
     shape = (12, 9)
     for _ in range(3000):
         k = int(rng.integers(0, 6))
@@ -550,7 +551,11 @@ def test_path_problem_agrees_with_its_slow_twin() -> None:
         if k and rng.random() < 0.8:
             path[0] = start
         got, want = wn.path_problem(path, start, shape), _slow_path_problem(path, start, shape)
-        assert (got is None) == (want is None), (path.tolist(), start.tolist(), got, want)
+        said = {"empty": "is empty", "start": "does not start at its cell", "off": "leaves the 12x9 map",
+                "jump": "jumps over cells (each step must go to a neighbouring cell)", None: None}
+        assert got == said[want], (path.tolist(), start.tolist(), got, want)  # the same problem, first first
+        seen.add(want)
+    assert seen == {"empty", "start", "off", "jump", None}
 
 
 def test_a_plan_off_the_map_or_jumping_over_cells_is_dropped_and_the_robot_stays(caplog) -> None:
