@@ -40,6 +40,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from swarm.transport import loopback_endpoint  # noqa: E402
+from worldsim.pools import dying_with_me  # noqa: E402
 
 TARGET_S = 2.0
 LOST = re.compile(r"robot (\d+): robot (\d+) lost at tick (\d+) \(([0-9.]+)\)")
@@ -48,7 +49,7 @@ LOST = re.compile(r"robot (\d+): robot (\d+) lost at tick (\d+) \(([0-9.]+)\)")
 def _start(argv: list[str], log: Path) -> subprocess.Popen:
     with open(log, "w") as fh:
         return subprocess.Popen([sys.executable, "-m", "swarm", *argv], stdout=fh, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True, cwd=REPO)
+                                stdin=subprocess.DEVNULL, start_new_session=True, cwd=REPO, preexec_fn=dying_with_me())
 
 
 def _end(procs: list[subprocess.Popen]) -> None:
@@ -82,7 +83,7 @@ def trial(tmp: Path, k: int, n: int, mode: str, how: str, seed: int) -> dict:
         victim = n - 1
         t_kill = time.time()
         os.kill(procs[1 + victim].pid, signal.SIGKILL if how == "killed" else signal.SIGSTOP)
-        if procs[0].wait(timeout=180) != 0:
+        if procs[0].wait(timeout=120) != 0:  # well inside its test's 170 s: the finally ends them
             raise RuntimeError(f"trial {k}: the world failed:\n{(tmp / f'w{k}.log').read_text()[-3000:]}")
     finally:
         if procs[-1].poll() is None and how == "hung":

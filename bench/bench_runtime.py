@@ -28,6 +28,7 @@ from swarm.transport import free_port
 from worldsim import runner
 from worldsim.config import EpisodeConfig
 from worldsim.maps import make_map
+from worldsim.pools import dying_with_me
 from worldsim.runner import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -206,7 +207,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         [sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed), "--robots", str(n),
          "--decider", spec, "--run", f"b{seed}", "--listen", ep, "--json", str(out),
          *_record_args(record, tmp, f"w-{seed}-{n}")],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=pin)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=dying_with_me(pin))
     zyg = Zygote() if zygote else None
     if world_first or zygote:
         _wait_listening(port)
@@ -222,7 +223,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
             robots.append(zyg.spawn(argv, path, dict(os.environ)))
         else:
             robots.append(subprocess.Popen([sys.executable, "-m", "swarm", *argv], stdout=log, stderr=subprocess.STDOUT,
-                                           start_new_session=True, preexec_fn=pin))
+                                           start_new_session=True, preexec_fn=dying_with_me(pin)))
         logs.append(log)
     if zyg is not None:
         zyg.close()

@@ -42,3 +42,38 @@ def test_one_trial_measures_the_world_and_every_peer(tmp_path) -> None:
         assert 0 <= x["world_s"] <= min(x["peers_s"].values()), x  # the world tells the peers
     md = (tmp_path / "bench_liveliness.md").read_text()
     assert "| lockstep | killed |" in md and "| realtime | killed |" in md
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_benchs_nodes_die_with_it() -> None:
+    """The bench starts its world and robots in sessions of their own; a bench killed (its
+    test's timeout) left them running. ``dying_with_me`` ties each to the bench's life."""
+    import os
+    import signal
+    import time
+
+    from runtime_helpers import running
+
+    code = ("import subprocess, sys, time\n"
+            "from worldsim.pools import dying_with_me\n"
+            "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], start_new_session=True,"
+            " preexec_fn=dying_with_me())\n"
+            "print(c.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    bench = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    child = int(bench.stdout.readline())
+    try:
+        assert running(child)
+        bench.kill()
+        bench.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while running(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not running(child)
+    finally:
+        if running(child):
+            os.kill(child, signal.SIGKILL)
+        if bench.poll() is None:
+            bench.kill()
+            bench.wait(timeout=10)
+        bench.stdout.close()

@@ -98,6 +98,20 @@ def _dies_with(parent: int) -> bool:
     return ok
 
 
+def dying_with_me(then: Callable[[], None] | None = None) -> Callable[[], None]:
+    """A ``preexec_fn`` for a child of this process (a bench's world and robots, started in
+    sessions of their own): SIGKILL to it when this process dies, even by SIGKILL (Linux; a
+    timeout that kills a bench left them running), then ``then``."""
+    parent = os.getpid()
+
+    def child() -> None:
+        _dies_with(parent)
+        if then is not None:
+            then()
+
+    return child
+
+
 def sigterm_as_ctrl_c() -> Any:
     """From now on SIGTERM raises KeyboardInterrupt, so a run that has a pool ends as on
     Ctrl-C: the pool first, one line, exit 130. Returns the handler it replaced, for
