@@ -237,7 +237,7 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
     total = time.perf_counter() - t0
     for r in robots:
         r.wait(timeout=30)
-    ready, startup_cpu, decide_s, cpu_s = [], [], 0.0, 0.0
+    ready, startup_cpu, decide_s, cpu_s, loop_s = [], [], 0.0, 0.0, 0.0
     for i, log in enumerate(logs):
         log.close()
         txt = (tmp / f"r{seed}-{n}-{i}.log").read_text()
@@ -248,12 +248,15 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         m = re.search(r"decisions, ([0-9.]+) s in the decision code, ([0-9.na]+) s CPU", txt)
         decide_s += float(m.group(1)) if m else float("nan")
         cpu_s += float(m.group(2)) if m else float("nan")
+        m = re.search(r"s CPU from ready to the end \(([0-9.na]+) s in its event loop's thread\)", txt)
+        loop_s += float(m.group(1)) if m else float("nan")
     d = json.loads(out.read_text())
     return {
         "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
         "decisions": d["metrics"]["decisions"], "digest_mismatch": d["counters"]["digest_mismatch"],
         "waited_states_s": d["waited_s"]["states"], "waited_decisions_s": d["waited_s"]["decisions"],
         "robots_decide_s": decide_s, "robots_cpu_s": cpu_s, "world_cpu_s": d["episode_cpu_s"],
+        "robots_other_threads_cpu_s": cpu_s - loop_s, "world_other_threads_cpu_s": d["episode_cpu_s"] - d["episode_loop_cpu_s"],
         "messages": d["counters"]["sent"] + d["counters"]["received"], "rss_mb_max": max(hwm) / 1024,
         "rss_mb": [h / 1024 for h in hwm], "pss_mb_max": max(pss) / 1024, "ready_s_median": statistics.median(ready) if ready else None,
         "ready_s_max": max(ready) if ready else None,
@@ -352,7 +355,7 @@ def main() -> None:
                        "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
                        "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
                        "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch",
-                       "pss_mb_launch")}
+                       "pss_mb_launch", "robots_other_threads_cpu_s", "world_other_threads_cpu_s")}
         summary[n]["ready_s_max"] = max(r["ready_s_max"] for r in rs)
         summary[n]["ready_world_first_s_max"] = max(r["ready_world_first_s_max"] for r in rs)
         summary[n]["ready_launch_s_max"] = max(r["ready_launch_s_max"] for r in rs)
@@ -375,13 +378,14 @@ def main() -> None:
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} | "
                   f"{s['ready_launch_s_median']:.2f} / {s['ready_launch_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
-           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | of it, threads other than the event loops' (Zenoh's): world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         own = s["own_s"]
         md.append(f"| {n} | {s['in_process_s']:.2f} | {s['in_process_decide_s']:.2f} | {s['episode_s']:.2f} | "
                   f"{s['waited_states_s']:.2f} | {s['waited_decisions_s']:.2f} | {s['robots_decide_s']:.2f} | {own:.2f} | "
-                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
+                  f"{s['world_cpu_s']:.2f} + {s['robots_cpu_s']:.2f} | "
+                  f"{s['world_other_threads_cpu_s']:.3f} + {s['robots_other_threads_cpu_s']:.3f} | {s['one_core_episode_s']:.2f} | {s['one_core_cpu_s']:.2f} | {s['one_core_decide_s']:.2f} |")
     md += ["", "Start-up: CPU seconds a robot process spends from its start to ready (imports, policy, session, join;",
            "median, world up first), and that times N over this machine's cores: how long N robots starting together",
            "must take at least, before the world's own start-up. *Forked*: the same for a robot forked from the",
@@ -412,7 +416,9 @@ def main() -> None:
            "robot's radio state of that tick (the decider must have heard them). Waiting for decisions = the robots'",
            "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",
            "world used during the episode and the robots from ready to the end (a little longer than the episode, so the",
-           "CPU of a one-core run can come out a little above its wall time). *On one core*: the same run with every",
+           "CPU of a one-core run can come out a little above its wall time); *of it, threads other than the event",
+           "loops'*: that less each process's event-loop thread's own CPU (`time.thread_time`), so Zenoh's threads and",
+           "any other. *On one core*: the same run with every",
            "process pinned to one core. When it takes about as long as on all the cores, the processes hardly ever work at",
            "the same time: each waits for another's message, so the episode lasts as long as the CPU work along that one",
            "chain of messages, and more cores would not shorten it; only less work per message, or fewer messages, does.",

@@ -137,6 +137,8 @@ class RobotNode:
         """Seconds spent in ``decide`` (candidates, policy, path) over all decisions."""
         self.cpu_s = float("nan")
         """CPU seconds of this process (all its threads) from ready to the episode's end."""
+        self.loop_cpu_s = float("nan")
+        """Of ``cpu_s``, the event loop's thread (the rest: Zenoh's threads, a policy's)."""
         self.inject_delay = float(os.environ.get("SWARM_INJECT_DECISION_DELAY", "0") or 0)
 
     # --- setup ------------------------------------------------------------------------
@@ -524,6 +526,7 @@ class RobotNode:
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
             token = self._token = declare_token(session, self.keys.alive(self.id))
             cpu0 = time.process_time()  # every thread of the process: ours and Zenoh's
+            loop0 = time.thread_time()  # this one, the event loop's
             log.info("robot %d ready at %.6f after %.3f s of CPU", self.id, time.time(), cpu0)
             tasks = [
                 asyncio.create_task(self._body(subs["obs"], pub_tx), name="body"),
@@ -541,6 +544,7 @@ class RobotNode:
                 waiter = asyncio.create_task(self.done.wait())
                 await asyncio.wait([waiter, *tasks], return_when=asyncio.FIRST_COMPLETED)
                 self.cpu_s = time.process_time() - cpu0
+                self.loop_cpu_s = time.thread_time() - loop0
                 for t in tasks:
                     if t.done() and not t.cancelled() and t.exception() is not None:
                         raise t.exception()
@@ -554,8 +558,9 @@ class RobotNode:
                     s.close()
                 status_q.close()
                 policy_q.close()
-        log.info("robot %d: %d decisions, %.3f s in the decision code, %.3f s CPU from ready to the end", self.id,
-                 self.counters["decisions"], self.decide_s, self.cpu_s)
+        log.info("robot %d: %d decisions, %.3f s in the decision code, %.3f s CPU from ready to the end (%.3f s in "
+                 "its event loop's thread)", self.id, self.counters["decisions"], self.decide_s, self.cpu_s,
+                 self.loop_cpu_s)
         if self.world_lost:
             if self.away is not None and time.monotonic() - self.away[0] < 10.0:
                 log.error("robot %d: this process stood still for %.1f s (stopped, or starved of CPU), longer than its "

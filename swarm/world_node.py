@@ -188,6 +188,8 @@ class WorldNode:
         self.ready_s = 0.0
         self._t_done: float | None = None
         self.cpu_s: float | None = None
+        self.loop_cpu_s: float | None = None
+        """Of ``cpu_s``, the event loop's thread (the rest: Zenoh's threads, any others)."""
         """CPU seconds of this process (all its threads) during the episode."""
         self.waited = {"states": 0.0, "decisions": 0.0}
         """Lockstep: seconds the world spent waiting on the robots, for their radio states
@@ -368,13 +370,14 @@ class WorldNode:
                 self.ready_s = time.perf_counter() - t0
                 log.info("all %d robots are up after %.2f s; the episode starts", self.n, self.ready_s)
                 self._t_episode = time.perf_counter()
-                cpu0 = time.process_time()
+                cpu0, loop0 = time.process_time(), time.thread_time()
                 if self.opts.mode == "realtime":
                     await self._realtime()
                 else:
                     await self._lockstep()
                 self._t_done = time.perf_counter()  # the episode ends here, before the teardown
                 self.cpu_s = time.process_time() - cpu0
+                self.loop_cpu_s = time.thread_time() - loop0
             finally:
                 if self.st is not None:
                     with contextlib.suppress(Exception):

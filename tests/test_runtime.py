@@ -71,6 +71,7 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
         for i in range(3):
             assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
     dist = read_json(out)
+    assert 0 < dist["episode_loop_cpu_s"] <= dist["episode_cpu_s"]
     got = np.load(traj)
     grid = make_map(extra.get("map", "random"), seed=seed, size=40)
     cfg = EpisodeConfig(n_robots=3, max_ticks=400)
@@ -220,6 +221,11 @@ def test_killed_follower_is_noticed_by_liveliness_and_the_episode_completes(tmp_
         assert procs.wait("world", 90) == 0, procs.log("world")
         for i in range(3):  # the peers heard it from the world, in their next observation
             assert re.search(rf"robot {i}: robot 3 lost at tick \d+ ", procs.log(f"robot{i}")), procs.log(f"robot{i}")
+        for i in range(3):  # what the runtime bench reads: the CPU of the process and of its loop's thread
+            assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+            m = re.search(r"([0-9.]+) s CPU from ready to the end \(([0-9.]+) s in its event loop's thread\)",
+                          procs.log(f"robot{i}"))
+            assert m and 0 < float(m.group(2)) <= float(m.group(1)), procs.log(f"robot{i}")
     d = json.loads(out.read_text())
     assert [x["robot"] for x in d["lost"]] == [3]
     lost_line = next(x for x in d["events"] if x["text"] == "robot 3 lost")

@@ -210,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
             "ready_s": node.ready_s,
             "waited_s": dict(node.waited),
             "episode_cpu_s": node.cpu_s,
+            "episode_loop_cpu_s": node.loop_cpu_s,
             "events": node.events[-2000:],
         }
         if args.json:
