@@ -278,6 +278,12 @@ def make_credentials(
     run = validate_run(run if run is not None else Path(run_dir).name)
     names = users(n_robots)
     out = Path(folder) if folder is not None else secrets_dir(run_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} is a file, not a folder: pass a folder for the credentials (a fresh one)")
+    files = [dictionary_path(out), acl_path(out), *(credentials_path(out, u) for u in names)]
+    taken = [f for f in files if f.exists() or f.is_symlink()]
+    if taken:  # said before any is written: a half-written folder would refuse the next try too
+        raise InputError(f"credentials file {taken[0]} already exists: use a fresh folder (a new run, or another --out)")
     try:
         out.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(out, 0o700)
@@ -313,6 +319,17 @@ def _san(host: str) -> str:
         return f"DNS:{host}"
 
 
+def check_tls_free(folder: str | os.PathLike[str], principals: list[str]) -> None:
+    """InputError if any file :func:`make_tls` would write into ``folder`` exists already."""
+    out = Path(folder)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} is a file, not a folder: use a fresh --out folder")
+    for n in ["ca", "router", *principals]:
+        for ext in (".pem", ".key"):
+            if (out / f"{n}{ext}").exists() or (out / f"{n}{ext}").is_symlink():
+                raise InputError(f"TLS file {out / f'{n}{ext}'} already exists: use a fresh --out folder")
+
+
 def make_tls(folder: str | os.PathLike[str], hosts: list[str], principals: list[str],
              days: int = TLS_DAYS) -> dict[str, Path]:
     """Write a CA, the router's certificate for ``hosts`` and one client certificate per
@@ -328,12 +345,10 @@ def make_tls(folder: str | os.PathLike[str], hosts: list[str], principals: list[
     sans = ",".join(_san(h) for h in hosts)
     out = Path(folder)
     names = ["ca", "router", *principals]
+    check_tls_free(out, principals)
     try:
         out.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(out, 0o700)
-        taken = [str(out / f"{n}{ext}") for n in names for ext in (".pem", ".key") if (out / f"{n}{ext}").exists()]
-        if taken:
-            raise InputError(f"TLS file {taken[0]} already exists: use a fresh --out folder")
         with tempfile.TemporaryDirectory(dir=out) as tmp:
             work = Path(tmp)
 
@@ -430,6 +445,36 @@ def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
     return acl
 
 
+def check_fits_run(run: str, n_robots: int, acl: dict[str, Any] | None = None, acl_file: str = "",
+                   dictionary: str | None = None) -> None:
+    """InputError when an ACL or a dictionary made by :func:`make_credentials` is another
+    run's, or lacks a robot of the team: the router would then refuse robots (or the world)
+    that the run needs, and each would blame another (no world answered, the robots did not
+    come). An ACL written by hand, naming no run of its own, is taken as it is."""
+    made = f"python -m deploy.security --run {run} --robots {n_robots} --out DIR"
+    if acl is not None:
+        keys = [k for r in acl.get("rules", []) if isinstance(r, dict) for k in r.get("key_exprs", []) or []
+                if isinstance(k, str)]
+        runs = {k.split("/")[1] for k in keys if k.startswith(f"{ROOT}/") and k.count("/") >= 2}
+        if runs and run not in runs:
+            raise InputError(f"--acl {acl_file} is for run {', '.join(sorted(runs))!r}, not --run {run!r}: the router "
+                             f"would refuse this run's every key; pass that run's acl.json, or make one ({made})")
+        names = {u for sub in acl.get("subjects", []) if isinstance(sub, dict)
+                 for u in sub.get("usernames", []) or [] if isinstance(u, str)}
+        robots = {u for u in names if _ROBOT_USER_RE.fullmatch(u)}
+        missing = [robot_user(k) for k in range(n_robots) if robot_user(k) not in robots]
+        if robots and missing:
+            raise InputError(f"--acl {acl_file} has no rules for {missing[0]} (it was made for {len(robots)} robots, the "
+                             f"team has {n_robots}): make one for this team ({made})")
+    if dictionary is not None:
+        users_in = {ln.partition(":")[0] for ln in Path(dictionary).read_text().splitlines() if ln.strip()}
+        robots = {u for u in users_in if _ROBOT_USER_RE.fullmatch(u)}
+        missing = [robot_user(k) for k in range(n_robots) if robot_user(k) not in robots]
+        if robots and missing:
+            raise InputError(f"--auth-dictionary {dictionary} has no login {missing[0]} (it holds {len(robots)} robots', "
+                             f"the team has {n_robots}): make one for this team ({made})")
+
+
 def operator_credentials_for(root: str | os.PathLike[str], run: str) -> Path | None:
     """``<root>/<run>/secrets/operator.json`` if that file exists, else None."""
     p = credentials_path(secrets_dir(Path(root) / validate_run(run)), OPERATOR_USER)
@@ -455,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
                 _san(h)
             if shutil.which("openssl") is None:
                 raise InputError("--tls needs the openssl command to make the certificates; install openssl")
+            check_tls_free(Path(a.out) / TLS_DIR, users(a.robots))
         creds = make_credentials(a.out, a.robots, run=a.run, folder=a.out)
         tls = make_tls(Path(a.out) / TLS_DIR, hosts, users(a.robots)) if hosts is not None else None
     except InputError as exc:

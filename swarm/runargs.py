@@ -185,6 +185,25 @@ def tls_from_args(args: argparse.Namespace):
     return tls or None
 
 
+def read_files(args: argparse.Namespace, cfg: RunConfig | None = None) -> dict:
+    """Every file a command reads, flag -> path (for :func:`worldsim.errors.distinct_paths`,
+    so that no output replaces one): --config, the map (and a ROS yaml's image), each
+    robot's policy file, the logins, the router's dictionary and ACL, the TLS files."""
+    from swarm.deciders import is_policy_path, split_spec
+    from worldsim.errors import map_inputs
+
+    out: dict = {"--config": getattr(args, "config", None)}
+    if cfg is not None:
+        out |= map_inputs(cfg.map)
+        for i in range(1, cfg.episode.n_robots):
+            path = split_spec(cfg.decider_for(i) or "")[1]
+            if is_policy_path(path):
+                out[f"the policy of robot {i}"] = path
+    for flag in ("credentials", "auth_dictionary", "acl", "tls_ca", "tls_cert", "tls_key"):
+        out[f"--{flag.replace('_', '-')}"] = getattr(args, flag, None)
+    return out
+
+
 def load_grid(cfg: RunConfig, size: int | None = None):
     """The run's map; checks that the team fits at the start."""
     from worldsim.maps import make_map

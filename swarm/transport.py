@@ -162,6 +162,32 @@ def _check_pair(cert: str, key: str) -> None:
                          "certificate's own private key") from None
 
 
+def _check_cert(cert: str, flag: str = "--tls-cert", now: float | None = None) -> None:
+    """The certificate is X.509 v3 and valid now (a peer would refuse it in the handshake with
+    an alert name only, and a router would listen with it regardless). Python's own decoder
+    reads it; where that is missing, the handshake says what is wrong."""
+    import ssl
+
+    decode = getattr(getattr(ssl, "_ssl", None), "_test_decode_cert", None)
+    if decode is None:
+        return
+    try:
+        info = decode(cert)
+        start, end = ssl.cert_time_to_seconds(info["notBefore"]), ssl.cert_time_to_seconds(info["notAfter"])
+    except (ssl.SSLError, KeyError, ValueError, OSError):
+        return  # what it is not is said where it is used
+    now = time.time() if now is None else now
+    made = "make a new one (python -m deploy.security --tls HOSTS writes a CA and certificates)"
+    if info.get("version", 3) < 3:
+        raise InputError(f"{flag} {cert} is an X.509 v{info['version']} certificate; TLS here takes v3 only (with "
+                         f"subjectAltName): {made}")
+    if now > end:
+        raise InputError(f"{flag} {cert} expired on {info['notAfter']}: {made}")
+    if now < start:
+        raise InputError(f"{flag} {cert} is not valid before {info['notBefore']} (check this host's clock, or "
+                         f"{made})")
+
+
 TLS_UNREACHABLE = "unreachable"
 """What :func:`probe_tls` returns when nothing answers on the endpoint's port (yet)."""
 
@@ -197,6 +223,10 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
         return None
     except ssl.SSLCertVerificationError as exc:
         text = exc.verify_message or str(exc)
+        if exc.verify_code in (9, 10):  # X509_V_ERR_CERT_NOT_YET_VALID, X509_V_ERR_CERT_HAS_EXPIRED
+            raise InputError(f"TLS handshake with {endpoint} failed: the router's certificate {text} (its --tls-cert); "
+                             "give the router a new one (python -m deploy.security --tls HOSTS), or check the "
+                             "clocks") from None
         if "hostname" in text.lower() or "ip address mismatch" in text.lower():
             why = (f"the router's certificate does not name {host!r}, the host dialled; dial a host it names, or "
                    "make its certificate for this one (python -m deploy.security --tls HOSTS)")
@@ -208,9 +238,18 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
         text = (exc.reason or str(exc)).lower()
         if "certificate_required" in text or "certificate required" in text:
             why = "the router wants mutual TLS and this client shows no certificate; pass --tls-cert and --tls-key"
-        elif "unknown_ca" in text or "unknown ca" in text or "bad_certificate" in text or "bad certificate" in text:
-            why = ("the router does not trust this client's certificate (--tls-cert): it wants one signed by its "
-                   "own --tls-ca")
+        elif any(a in text for a in ("unknown_ca", "unknown ca", "bad_certificate", "bad certificate",
+                                        "decrypt_error", "decrypt error")):
+            why = (f"the router does not trust this client's certificate (--tls-cert {tls.cert}): it wants one signed "
+                   "by its own --tls-ca")
+        elif "certificate_expired" in text or "certificate expired" in text:
+            why = (f"the router refused this client's certificate (--tls-cert {tls.cert}) as expired or not valid yet; "
+                   "make a new one (python -m deploy.security --tls HOSTS), or check the clocks")
+        elif any(a in text for a in ("certificate_unknown", "certificate unknown", "unsupported_certificate",
+                                    "unsupported certificate")):
+            why = (f"the router refused this client's certificate (--tls-cert {tls.cert}): {exc.reason}; it takes an "
+                   "X.509 v3 client certificate (extendedKeyUsage clientAuth) signed by its --tls-ca, as "
+                   "python -m deploy.security --tls writes")
         else:
             why = f"{exc.reason or exc}; check the endpoint is a tls/ router's and the --tls-* files"
         raise InputError(f"TLS handshake with {endpoint} failed: {why}") from None
@@ -250,6 +289,7 @@ def _insert_tls(cfg: zenoh.Config, tls: Tls | None, *, listen: Sequence[str], co
     key = _pem(tls.key, "--tls-key", "certificate's private key") if tls.key else None
     if cert is not None:
         _check_pair(cert, key)
+        _check_cert(cert)
     base = "transport/link/tls/"
     if ca is not None:
         _insert(cfg, base + "root_ca_certificate", ca)

@@ -538,3 +538,19 @@ def test_progress_reads_metrics(capsys) -> None:
     # no robot alive: no graph, so neither connected nor split (the engine calls it connected)
     progress.last = Metrics(250, 0.53, True, 0, {"peers_mean": 0.0, "alive": 0.0})
     assert progress.line() == "tick 250 | coverage  53.0% | connected -   | components 0 | peers 0.0 | alive 0/5"
+
+
+@pytest.mark.parametrize(("argv", "env", "says"), [
+    (["router", "--listen", "tcp/127.0.0.1:9", "--listen", "tcp/127.0.0.1:9"], {},
+     "--listen tcp/127.0.0.1:9 is given twice"),  # it said "address already in use"
+    (["world", "--robots", "2", "--run", "r", "--listen", "tcp/127.0.0.1:9", "--listen", "tcp/127.0.0.1:9"], {},
+     "--listen tcp/127.0.0.1:9 is given twice"),
+    (["router", "--listen", "tcp/127.0.0.1:9", "--lease-ms", "0"], {}, "--lease-ms 0: use 100 or more"),
+    (["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9"], {"SWARM_CREDENTIALS": "nothere.json"},
+     "$SWARM_CREDENTIALS: credentials file nothere.json not found"),
+])
+def test_a_node_names_the_flag_or_variable_at_fault(argv, env, says, capsys, monkeypatch) -> None:
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    code, _, err = main(capsys, *argv)
+    assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err

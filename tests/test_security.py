@@ -146,6 +146,86 @@ def test_credential_files_are_private_and_complete(tmp_path: Path) -> None:
         make_credentials(run_dir, 3)  # never overwritten
 
 
+def test_a_refused_secrets_folder_is_left_as_it_was(tmp_path: Path, capsys) -> None:
+    """A file already there (a robot's credentials, a TLS file) was found only after the
+    dictionary and the other logins were written: the next try refused those as well."""
+    from deploy import security
+
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / "robot-1.json").write_text("kept")
+    with pytest.raises(InputError, match=r"robot-1\.json already exists"):
+        make_credentials(tmp_path, 2, run="r", folder=folder)
+    assert sorted(q.name for q in folder.iterdir()) == ["robot-1.json"]
+    (folder / "robot-1.json").unlink()
+    (folder / "tls").mkdir()
+    (folder / "tls" / "ca.pem").write_text("kept")
+    assert security.main(["--run", "r", "--robots", "2", "--out", str(folder), "--tls", "127.0.0.1"]) == 2
+    assert "tls/ca.pem already exists" in capsys.readouterr().err
+    assert sorted(q.name for q in folder.iterdir()) == ["tls"]  # no login written
+    (tmp_path / "keep.json").write_text("{}")
+    assert security.main(["--run", "r", "--robots", "2", "--out", str(tmp_path / "keep.json")]) == 2
+    assert "keep.json is a file, not a folder" in capsys.readouterr().err
+    assert (tmp_path / "keep.json").read_text() == "{}"
+
+
+def test_no_output_replaces_a_secret_or_a_policy_file(tmp_path: Path, capsys, monkeypatch) -> None:
+    """``swarm world --json s/router.dict`` replaced the router's dictionary with the metrics
+    (and a world's login file, a policy file the same way); a robot's --tape the same."""
+    creds = make_credentials(tmp_path, 2, run="r", folder=tmp_path / "s")
+    pol = tmp_path / "p.onnx"
+    pol.write_bytes(b"a policy")
+    before = {f: f.read_bytes() for f in [creds.dictionary, creds.acl, creds.file(WORLD_USER), pol]}
+    # were a refusal missed, the world would give up at once, on a port of its own
+    world = ["world", "--robots", "2", "--run", "r", "--decider", "greedy-conn", "--ready-timeout", "1"]
+    here = ["--listen", loopback_endpoint()]
+    cases = [
+        ([*world, *here, "--auth-dictionary", str(creds.dictionary), "--acl", str(creds.acl), "--json",
+          str(creds.dictionary)], "is also --auth-dictionary"),
+        ([*world, *here, "--auth-dictionary", str(creds.dictionary), "--acl", str(creds.acl), "--json", str(creds.acl)],
+         "is also --acl"),
+        ([*world, "--connect", loopback_endpoint(), "--credentials", str(creds.file(WORLD_USER)), "--json",
+          str(creds.file(WORLD_USER))], "is also --credentials"),
+        ([*world, *here, "--policy", f"1={pol}", "--json", str(pol)], "is also the policy of robot 1"),
+        (["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--credentials",
+          str(creds.file("robot-1")), "--tape", str(creds.file("robot-1"))], "is also --credentials"),
+        (["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--policy", str(pol), "--tape", str(pol)],
+         "is also --policy"),
+    ]
+    for argv, says in cases:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1, (argv, err)
+    monkeypatch.setenv("SWARM_CREDENTIALS", str(creds.file("robot-1")))
+    assert cli.main(["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--tape",
+                     str(creds.file("robot-1"))]) == 2
+    assert "is also $SWARM_CREDENTIALS" in capsys.readouterr().err
+    assert {f: f.read_bytes() for f in before} == before
+
+
+def test_another_runs_acl_or_a_smaller_teams_logins_are_refused(tmp_path: Path, capsys) -> None:
+    """The router took them and refused the run's sessions: the robots said no world answered,
+    the world that the robots did not come. Now the world says which file does not fit."""
+    creds = make_credentials(tmp_path, 3, run="f1", folder=tmp_path / "s")
+    base = ["world", "--decider", "greedy-conn", "--ready-timeout", "1", "--listen", loopback_endpoint(),
+            "--auth-dictionary", str(creds.dictionary), "--acl", str(creds.acl)]
+    for argv, says in (([*base, "--run", "field9", "--robots", "3"], "is for run 'f1', not --run 'field9'"),
+                       ([*base, "--run", "f1", "--robots", "4"], "has no rules for robot-3"),
+                       ([*base[:-2], "--run", "f1", "--robots", "4"], "has no login robot-3")):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1, err
+    hand = tmp_path / "hand.json"  # an ACL written by hand, with no run of ours in it: taken as it is
+    hand.write_text(json.dumps({"enabled": True, "default_permission": "allow", "rules": [], "subjects": [],
+                                "policies": []}))
+    from deploy.security import check_fits_run
+
+    check_fits_run("field9", 4, load_acl(hand), str(hand))
+    check_fits_run("f1", 2, load_acl(creds.acl), str(creds.acl), str(creds.dictionary))  # fewer robots: fine
+    assert cli.main(["router", "--listen", loopback_endpoint(), "--acl", str(creds.acl)]) == 2
+    assert "--acl needs --auth-dictionary" in capsys.readouterr().err
+
+
 def test_acl_is_valid_zenoh_config_with_default_deny() -> None:
     acl = acl_rules(RUN, 4)
     router_config([loopback_endpoint()], access_control=acl)  # zenoh validates it
@@ -422,6 +502,11 @@ def test_client_commands_use_operator_credentials(sec: Secured, tmp_path: Path, 
     time.sleep(0.3)
     assert cli.main([*base, "--credentials", str(sec.creds.robot(1)), "--timeout", "0.5"]) == 1
     assert "logged in as 'robot-1', who may not ask the robots: give the operator's credentials" in capsys.readouterr().err
+    # the world's login may ask everything (world-all): no such hint when it hears nothing
+    base_none = ["status", "--run", "not-live", "--connect", sec.endpoint, "--runs-dir", str(tmp_path / "none")]
+    assert cli.main([*base_none, "--credentials", str(sec.creds.file(WORLD_USER)), "--timeout", "0.5"]) == 1
+    err = capsys.readouterr().err
+    assert "no robot of run not-live answered" in err and "logged in as" not in err, err
     # so are policy set and leader goto (robot 1 serves its status only, as if it were alive: the
     # answer must not say it is not running, nor that the world is gone)
     target = ["--run", RUN, "--connect", sec.endpoint, "--runs-dir", str(tmp_path / "none"),

@@ -197,6 +197,27 @@ def test_a_failed_handshake_is_named_before_zenoh_tries(pki: Path) -> None:
         probe_tls(f"tls/localhost:{named}", _client(pki, cert=False))
 
 
+def test_an_expired_a_future_or_a_v1_certificate_is_named_before_anything_starts(pki: Path, tmp_path: Path) -> None:
+    """A router listened with an expired certificate, and its clients were told their CA was
+    wrong; a client's own expired certificate came back as the router's alert name only."""
+    import time
+
+    from swarm.transport import _check_cert, router_config
+
+    cert = str(pki / "server.pem")  # valid for 2 days from the test session's start
+    _check_cert(cert)
+    with pytest.raises(InputError, match=r"--tls-cert .*server.pem expired on .*: make a new one"):
+        _check_cert(cert, now=time.time() + 30 * 86400)
+    with pytest.raises(InputError, match=r"is not valid before .*check this host's clock"):
+        _check_cert(cert, now=time.time() - 30 * 86400)
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "v1.key", "-out", "v1.csr", "-subj", "/CN=localhost",
+             cwd=pki)
+    _openssl("x509", "-req", "-in", "v1.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "v1.pem",
+             "-days", "2", cwd=pki)  # no extensions: an X.509 v1 certificate
+    with pytest.raises(InputError, match=r"is an X\.509 v1 certificate; TLS here takes v3 only"):
+        router_config([f"tls/127.0.0.1:{free_port()}"], tls=Tls(cert=str(pki / "v1.pem"), key=str(pki / "v1.key")))
+
+
 def test_a_secured_run_over_mutual_tls_through_a_separate_router(tmp_path: Path) -> None:
     """The README's multi-host layout with everything on: ``python -m deploy.security --tls``
     writes the logins, the ACL and the certificates; ``swarm router`` checks all three; the

@@ -11,6 +11,7 @@ from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
 from swarm.runargs import (
     add_recording_arguments,
     add_tls_arguments,
+    read_files,
     recorder_from_args,
     seconds,
     tls_from_args,
@@ -38,10 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from deploy.security import ENV_CREDENTIALS, check_robot_login, load_credentials
-    from swarm.deciders import resolve_decider
+    from swarm.deciders import is_policy_path, resolve_decider, split_spec
     from swarm.keys import validate_run
     from swarm.robot_node import RobotNode, RobotOptions
     from swarm.transport import validate_endpoint
+    from worldsim.errors import distinct_paths
 
     setup_logging(args.log_level)
     validate_run(args.run)
@@ -52,12 +54,19 @@ def run(args: argparse.Namespace) -> int:
     if args.id == 0 and args.policy:  # as swarm launch and swarm policy set refuse it
         raise InputError("--policy for robot 0, but robot 0 is the leader: it explores greedily and runs no policy; "
                          "give it to a follower (--id 1 or more)")
+    cred_file = args.credentials or os.environ.get(ENV_CREDENTIALS) or None
+    policy = split_spec(args.policy or "")[1]
+    distinct_paths({"--save": getattr(args, "save", None), "--tape": getattr(args, "tape", None)},
+                   {**read_files(args), f"${ENV_CREDENTIALS}": cred_file,
+                    "--policy": policy if is_policy_path(policy) else None})
     decider = resolve_decider(args.policy) if args.policy else None  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
     user = password = None
-    cred_file = args.credentials or os.environ.get(ENV_CREDENTIALS) or None
     if cred_file:
-        user, password = load_credentials(cred_file)
+        try:
+            user, password = load_credentials(cred_file)
+        except InputError as exc:  # say where the name came from when it was not a flag
+            raise (exc if args.credentials else InputError(f"${ENV_CREDENTIALS}: {exc}")) from None
         check_robot_login(user, args.id)
     rec = recorder_from_args(args, args.id)
     tls = tls_from_args(args)

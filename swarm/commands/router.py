@@ -54,14 +54,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_tls_arguments(parser, "router")
 
 
+def _no_twice(endpoints, flag: str) -> None:
+    """An endpoint given twice: the second listen would say the address is in use."""
+    from worldsim.errors import InputError
+
+    seen = set()
+    for e in endpoints:
+        if e in seen:
+            raise InputError(f"{flag} {e} is given twice; give each endpoint once")
+        seen.add(e)
+
+
 def run(args: argparse.Namespace) -> int:
     from swarm.runargs import tls_from_args
     from swarm.transport import Router
 
     listen = args.listen or ["tcp/0.0.0.0:7447"]
     from deploy.security import load_acl
+    from worldsim.errors import InputError
 
+    if args.lease_ms < 100:
+        raise InputError(f"--lease-ms {args.lease_ms}: use 100 or more (milliseconds)")
+    _no_twice(listen, "--listen")
+    _no_twice(args.connect, "--connect")
     acl = load_acl(args.acl) if args.acl is not None else None
+    if acl is not None and args.auth_dictionary is None:
+        raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames, so without logins every "
+                         "session would be refused")
     if args.auth_dictionary is not None:
         from deploy.security import check_dictionary
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from swarm.runargs import add_run_arguments, load_grid, run_config_from_args
+from swarm.runargs import add_run_arguments, load_grid, read_files, run_config_from_args
 
 NAME = "sim"
 HELP = "run one in-process episode and print its metrics"
@@ -14,7 +14,7 @@ HELP = "run one in-process episode and print its metrics"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, with_policy_overrides=True)
     p.add_argument("--json", metavar="OUT", help="write the metrics (with the coverage curve) as JSON")
-    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
+    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions (.npz is added to a name without it)")
 
 
 def metrics_table(rows: list[dict], title: str = "episode metrics"):
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     from swarm.commands import console
     from swarm.deciders import expand_spec, resolve_decider
-    from worldsim.errors import check_writable, distinct_paths, map_inputs, write_atomically
+    from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import write_json
     from worldsim.runner import run_episode
 
@@ -80,12 +80,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")
     npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
-    from swarm.deciders import is_policy_path, split_spec
-
-    policies = {f"the policy of robot {i}": split_spec(cfg.decider_for(i) or "")[1] for i in range(1, cfg.episode.n_robots)}
-    distinct_paths({"--json": args.json, "--trajectory": npz},
-                   {"--config": args.config, **map_inputs(cfg.map),
-                    **{k: v for k, v in policies.items() if is_policy_path(v)}})
+    distinct_paths({"--json": args.json, "--trajectory": npz}, read_files(args, cfg))
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
     made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)

@@ -68,12 +68,13 @@ def login_of(args: argparse.Namespace, run: str) -> tuple[str, str] | None:
 
 
 def not_operator_hint(args: argparse.Namespace, run: str, what: str = "ask the robots") -> str:
-    """`` (logged in as 'robot-1', who may not ...)`` when the login is not the operator's (its
-    queries go unanswered, which looks like a dead robot or world), else ``""``."""
-    from deploy.security import OPERATOR_USER
+    """`` (logged in as 'robot-1', who may not ...)`` when the login is neither the operator's
+    nor the world's (the ACL lets both do all of it; a robot's queries go unanswered, which
+    looks like a dead robot or world), else ``""``."""
+    from deploy.security import OPERATOR_USER, WORLD_USER
 
     login = login_of(args, run)
-    if not login or login[0] == OPERATOR_USER:
+    if not login or login[0] in (OPERATOR_USER, WORLD_USER):
         return ""
     return (f" (logged in as {login[0]!r}, who may not {what}: give the operator's credentials, "
             f"runs/{run}/secrets/operator.json)")

@@ -15,6 +15,7 @@ from swarm.runargs import (
     add_runtime_arguments,
     add_tls_arguments,
     load_grid,
+    read_files,
     recorder_from_args,
     run_config_from_args,
     runtime_from_args,
@@ -37,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_tls_arguments(p, "world")
     add_runtime_arguments(p)
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
-    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions")
+    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions (.npz is added to a name without it)")
     add_recording_arguments(p, "the world's part of the run (truth, team map, robots, comm graph, metrics)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
@@ -55,11 +56,12 @@ def setup_logging(level: str) -> None:
                         stream=sys.stderr)
 
 
-def _auth_options(args: argparse.Namespace) -> dict:
-    """WorldOptions fields for --auth-dictionary / --acl (as the router) or --credentials
-    (a client of an external router, which holds the dictionary and the ACL)."""
+def _auth_options(args: argparse.Namespace, n_robots: int) -> dict:
+    """WorldOptions fields for --auth-dictionary / --acl (as the router: checked against
+    --run and the team) or --credentials (a client of an external router, which holds the
+    dictionary and the ACL)."""
 
-    from deploy.security import WORLD_USER, load_acl, load_credentials
+    from deploy.security import WORLD_USER, check_fits_run, load_acl, load_credentials
 
     if args.connect:
         if args.auth_dictionary or args.acl:
@@ -84,6 +86,7 @@ def _auth_options(args: argparse.Namespace) -> dict:
         if not args.auth_dictionary:
             raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames")
         out["access_control"] = load_acl(args.acl)
+    check_fits_run(args.run, n_robots, out.get("access_control"), args.acl or "", out.get("auth_dictionary"))
     return out
 
 
@@ -130,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.deciders import DEFAULT_NAME
     from swarm.keys import validate_run
     from swarm.world_node import RunFailed, WorldNode, WorldOptions
-    from worldsim.errors import check_writable, distinct_paths, map_inputs, write_atomically
+    from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import write_json
 
     setup_logging(args.log_level)
@@ -140,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = runtime_from_args(args, run_config_from_args(args))
     distinct_paths({"--json": args.json or None, "--trajectory": npz, "--save": getattr(args, "save", None),
                     "--tape": getattr(args, "tape", None)},
-                   {"--config": args.config, **map_inputs(cfg.map)})
+                   read_files(args, cfg))
     rt = cfg.runtime
     grid = load_grid(cfg, args.size)
     validate_run(args.run)
@@ -148,10 +151,14 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
     # as `swarm launch` does: a policy no robot could load is refused before anyone waits for it
     validate_policy_specs({i: cfg.decider_for(i) for i in range(1, n)}, load=False)
+    from swarm.commands.router import _no_twice
+
+    _no_twice(args.listen or [], "--listen")
+    _no_twice(args.connect or [], "--connect")
     if args.listen and args.connect:
         raise InputError("--listen and --connect: give one; the world runs the router and listens (--listen), or "
                          "joins an external router as a client (--connect, e.g. a swarm router)")
-    auth = _auth_options(args)
+    auth = _auth_options(args, n)
     opts = WorldOptions(
         run=args.run, mode=rt.mode, rate=rt.rate,
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
