@@ -479,13 +479,21 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
             ) from None
         if "Unable to connect" in text:
             tls = "tls/" in text
+            listening = _listening(_connect_endpoints(cfg))
+            if listening:  # a port that takes TCP but no session: the router refuses this one
+                user = _config_value(cfg, "transport/auth/usrpwd/user")
+                login = (f"this login {user!r}: check its password, or drop the credentials if that router runs "
+                         "without --auth-dictionary" if user else
+                         "an anonymous session: it wants a login (give --credentials, the run's secrets/NAME.json)")
+                raise InputError(
+                    f"cannot open {what}: a router listens at {listening[0]} but did not take this session ({text}); "
+                    f"it refuses {login}"
+                    + ("; or it refuses this TLS handshake (--tls-ca, --tls-cert/--tls-key)" if tls else
+                       "; or it serves tls/ (dial tls/HOST:PORT)") + ", or it is no zenoh router of this version"
+                ) from None
             raise InputError(
-                f"cannot open {what}: no router answered ({text}), or it refused this login"
-                + (" or this TLS handshake" if tls else "") + "; start one "
-                "with `swarm router --listen ...`, fix the connect endpoint, or give the credentials "
-                "that router wants (--credentials"
-                + (", --tls-ca: the CA that signed its certificate, which must name the host dialled; "
-                   "--tls-cert/--tls-key if it wants mutual TLS)" if tls else ")")
+                f"cannot open {what}: nothing listens there ({text}); start a router (`swarm router --listen ...`, "
+                "or the world node), or fix the connect endpoint"
             ) from None
         if "Cannot assign requested address" in text or "Can not create a new TCP listener" in text:
             raise InputError(
@@ -498,6 +506,33 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
                 "fix the endpoint's host (e.g. tcp/0.0.0.0:PORT to listen on every interface)"
             ) from None
         raise InputError(f"cannot open {what}: {text}") from None
+
+
+def _config_value(cfg: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(cfg.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def _connect_endpoints(cfg: zenoh.Config) -> list[str]:
+    eps = _config_value(cfg, "connect/endpoints")
+    return [e for e in eps if isinstance(e, str)] if isinstance(eps, list) else []
+
+
+def _listening(endpoints: Sequence[str], timeout_s: float = 1.0) -> list[str]:
+    """Those of ``endpoints`` (tcp/, tls/) whose port takes a TCP connection now."""
+    out = []
+    for ep in endpoints:
+        m = _ENDPOINT_RE.fullmatch(ep)
+        if m is None or m.group("proto") not in ("tcp", "tls"):
+            continue
+        try:
+            socket.create_connection((m.group("host").strip("[]"), int(m.group("port"))), timeout=timeout_s).close()
+        except OSError:
+            continue
+        out.append(ep)
+    return out
 
 
 def _describe(cfg: zenoh.Config) -> str:
@@ -514,6 +549,10 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+
+
+LISTENING_OPEN_MS = 10_000
+"""How long a client waits for a router that already listens to take its session."""
 
 
 @contextlib.asynccontextmanager
@@ -538,6 +577,11 @@ async def open_session_async(cfg: zenoh.Config, on_slow: Callable[[], None] | No
     def work() -> None:
         session, error = None, None
         try:
+            wait = _config_value(cfg, "connect/timeout_ms")
+            if isinstance(wait, int) and wait > LISTENING_OPEN_MS and _listening(_connect_endpoints(cfg)):
+                # a router listens already: a session it takes opens in milliseconds, so one it
+                # refuses (a login, a handshake) is said in seconds, not after the whole wait
+                _insert(cfg, "connect/timeout_ms", LISTENING_OPEN_MS)
             session = _open(cfg, _describe(cfg))
         except BaseException as exc:  # handed to the waiter, raised there
             error = exc

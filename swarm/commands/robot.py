@@ -79,9 +79,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         return asyncio.run(_run_cancellable(node.run()))
     except InputError as exc:
-        if user is not None and "no router answered" in str(exc):
-            raise InputError(str(exc).replace("or it refused this login", f"or it refused the login {user!r} from "
-                                              f"{cred_file}", 1)) from None
+        if user is not None and f"this login {user!r}" in str(exc):
+            raise InputError(str(exc).replace(f"this login {user!r}", f"the login {user!r} of {cred_file}", 1)) from None
         raise
     except asyncio.CancelledError:
         sys.stderr.write(f"swarm robot {args.id}: interrupted\n")
