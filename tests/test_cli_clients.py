@@ -554,3 +554,25 @@ def test_a_node_names_the_flag_or_variable_at_fault(argv, env, says, capsys, mon
         monkeypatch.setenv(k, v)
     code, _, err = main(capsys, *argv)
     assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_router_says_when_its_connect_is_out_of_reach_reached_and_lost(capsys) -> None:
+    """Zenoh retries a router's --connect without a word: a mesh that never formed (nothing
+    there, or a router with logins) looked like one that had."""
+    from types import SimpleNamespace
+
+    from swarm.commands.router import MESH_QUIET_S, _say_mesh
+
+    peers: list[str] = []
+    router = SimpleNamespace(session=SimpleNamespace(info=SimpleNamespace(routers_zid=lambda: list(peers))))
+    ep = ["tcp/10.0.0.5:7447"]
+    assert _say_mesh(router, ep, None, MESH_QUIET_S / 2) is None and capsys.readouterr().err == ""  # not yet
+    assert _say_mesh(router, ep, None, MESH_QUIET_S + 1) is False
+    assert "no router answers at tcp/10.0.0.5:7447 (--connect); still trying" in capsys.readouterr().err
+    assert _say_mesh(router, ep, False, MESH_QUIET_S + 2) is False and capsys.readouterr().err == ""  # said once
+    peers.append("zid")
+    assert _say_mesh(router, ep, False, 9.0) is True
+    assert capsys.readouterr().err == "swarm router: meshed with the router at tcp/10.0.0.5:7447\n"
+    assert _say_mesh(router, ep, True, 9.0) is True and capsys.readouterr().err == ""
+    peers.clear()
+    assert _say_mesh(router, ep, True, 9.0) is False and "no router answers" in capsys.readouterr().err  # lost

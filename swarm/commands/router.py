@@ -10,6 +10,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from types import FrameType
 
@@ -52,6 +53,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.runargs import add_tls_arguments
 
     add_tls_arguments(parser, "router")
+
+
+MESH_QUIET_S = 5.0
+"""How long a router's --connect may go unanswered before it says so."""
+
+
+def _say_mesh(router, connect: list[str], meshed: bool | None, waited_s: float) -> bool | None:
+    """Say on stderr when the routers of ``--connect`` are first out of reach (after
+    MESH_QUIET_S: zenoh keeps retrying without a word), reached, or lost again."""
+    try:
+        now = bool(list(router.session.info.routers_zid()))
+    except Exception:  # a session closing under us: nothing to say
+        return meshed
+    if now and meshed is not True:
+        sys.stderr.write(f"swarm router: meshed with the router at {', '.join(connect)}\n")
+        return True
+    if not now and (meshed is True or (meshed is None and waited_s > MESH_QUIET_S)):
+        sys.stderr.write(f"swarm router: no router answers at {', '.join(connect)} (--connect); still trying. A router "
+                         "with --auth-dictionary takes no other router (swarm router has no login of its own)\n")
+        return False
+    return meshed
 
 
 def _no_twice(endpoints, flag: str) -> None:
@@ -101,11 +123,13 @@ def run(args: argparse.Namespace) -> int:
             dictionary_file=args.auth_dictionary,
             access_control=acl,
             tls=tls_from_args(args),
-        ):
+        ) as router:
             for endpoint in listen:
                 print(f"listening on {endpoint}", flush=True)
+            meshed, since = None, time.monotonic()
             while not stop.wait(0.2):
-                pass
+                if args.connect:
+                    meshed = _say_mesh(router, args.connect, meshed, time.monotonic() - since)
         # SIGTERM is how a service manager stops it: a clean end. Ctrl-C, as every command's
         if got and got[0] == signal.SIGINT:
             sys.stderr.write("swarm router: interrupted\n")
