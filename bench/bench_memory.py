@@ -37,6 +37,7 @@ from paper import (
     host,
     out_stem,
     rewrite_section,
+    shown,
 )
 
 from swarm.deciders import default_decider_spec
@@ -116,7 +117,7 @@ def main() -> None:
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_memory.py " + " ".join(sys.argv[1:])
     rewrite_section(Path(a.benchmarks), "\n".join([f"## Memory (`{cmd.strip()}`)", "",
-                    f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_name(out.name + '.md')}`",
+                    f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{shown(out.with_name(out.name + '.md'))}`",
                     "", *md[4:]]), name="bench_memory")
     print("\n".join(md))
 

@@ -43,6 +43,7 @@ from paper import (
     host,
     out_stem,
     rewrite_section,
+    shown,
 )
 
 
@@ -435,7 +436,7 @@ def main() -> None:
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
-               f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{out.with_name(out.name + '.md')}`", "", *md[4:]]
+               f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{shown(out.with_name(out.name + '.md'))}`", "", *md[4:]]
     rewrite_section(Path(a.benchmarks), "\n".join(section), name=f"bench_runtime {out.name}")
     print("\n".join(md))
 

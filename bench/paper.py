@@ -1140,6 +1140,16 @@ def checkout(rel: str) -> str:
     return str(REPO / rel)
 
 
+def shown(path: str | Path) -> str:
+    """``path`` as a report names it: from the checkout's root when it lies in this checkout (a
+    default output is an absolute path, which would name this host's folders), else as given."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def out_stem(out: str | Path, name: str, exts: Sequence[str] = (".md", ".json")) -> Path:
     """The report's file stem for a bench script's ``--out``: a stem as given (a ``.md`` or
     ``.json`` ending dropped; other dots kept: the reports are STEM.md and STEM.json), or

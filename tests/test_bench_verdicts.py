@@ -133,3 +133,12 @@ def test_the_team_size_table_runs_each_size_for_at_most_its_ticks() -> None:
     for r in rows:
         assert len(r["ticks"]) == 2 and all(0 < t <= 15 for t in r["ticks"])
         assert r["ms_per_tick"] > 0 and r["ms_per_decision"] > 0
+
+
+def test_a_report_names_a_file_of_the_checkout_from_its_root(tmp_path: Path) -> None:
+    """BENCHMARKS.md named the default report by this host's absolute path."""
+    from paper import REPO, checkout, shown
+
+    assert shown(checkout("reports/bench_runtime.md")) == "reports/bench_runtime.md"
+    assert shown(REPO / "reports" / "x.md") == "reports/x.md"
+    assert shown(tmp_path / "r.md") == str(tmp_path / "r.md")  # elsewhere: as given
