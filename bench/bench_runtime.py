@@ -379,7 +379,7 @@ def main() -> None:
                   f"{s['ready_world_first_s_median']:.2f} / {s['ready_world_first_s_max']:.2f} | "
                   f"{s['ready_launch_s_median']:.2f} / {s['ready_launch_s_max']:.2f} |")
     md += ["", "Where the distributed episode's time goes (medians, seconds):", "",
-           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | of it, threads other than the event loops' (Zenoh's): world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
+           "| robots | in-process episode | of it, the decision code | distributed episode | world waiting for radio states | world waiting for decisions | robots' decision code (sum) | the world's own work | CPU: world + robots | of it, threads other than the event loops' (Zenoh's, a policy's): world + robots | distributed, every process on one core | CPU, on one core | of it, the robots' decision code |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         own = s["own_s"]
@@ -418,8 +418,8 @@ def main() -> None:
            "decision code + one round trip and the robot's message work per decision. CPU: seconds of CPU (all threads) the",
            "world used during the episode and the robots from ready to the end (a little longer than the episode, so the",
            "CPU of a one-core run can come out a little above its wall time); *of it, threads other than the event",
-           "loops'*: that less each process's event-loop thread's own CPU (`time.thread_time`), so Zenoh's threads and",
-           "any other. *On one core*: the same run with every",
+           "loops'*: that less each process's event-loop thread's own CPU (`time.thread_time`), so Zenoh's threads, an",
+           "ONNX session's and any other. *On one core*: the same run with every",
            "process pinned to one core. When it takes about as long as on all the cores, the processes hardly ever work at",
            "the same time: each waits for another's message, so the episode lasts as long as the CPU work along that one",
            "chain of messages, and more cores would not shorten it; only less work per message, or fewer messages, does.",

@@ -445,6 +445,22 @@ def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
     return acl
 
 
+def acl_needs_logins(acl: Any) -> bool:
+    """Whether an ``access_control`` section names its subjects by usernames (as
+    :func:`acl_rules` does): then a router needs a dictionary, or every session is refused.
+    Subjects by certificate common names or by interfaces, or a default of allow, need none."""
+    subjects = acl.get("subjects") if isinstance(acl, dict) else None
+    return isinstance(subjects, list) and any(isinstance(sub, dict) and sub.get("usernames") for sub in subjects)
+
+
+def _strings(value: Any) -> list[str]:
+    return [v for v in value if isinstance(v, str)] if isinstance(value, list) else []
+
+
+def _dicts(value: Any) -> list[dict]:
+    return [v for v in value if isinstance(v, dict)] if isinstance(value, list) else []
+
+
 def check_fits_run(run: str, n_robots: int, acl: dict[str, Any] | None = None, acl_file: str = "",
                    dictionary: str | None = None) -> None:
     """InputError when an ACL or a dictionary made by :func:`make_credentials` is another
@@ -452,15 +468,17 @@ def check_fits_run(run: str, n_robots: int, acl: dict[str, Any] | None = None, a
     that the run needs, and each would blame another (no world answered, the robots did not
     come). An ACL written by hand, naming no run of its own, is taken as it is."""
     made = f"python -m deploy.security --run {run} --robots {n_robots} --out DIR"
-    if acl is not None:
-        keys = [k for r in acl.get("rules", []) if isinstance(r, dict) for k in r.get("key_exprs", []) or []
-                if isinstance(k, str)]
-        runs = {k.split("/")[1] for k in keys if k.startswith(f"{ROOT}/") and k.count("/") >= 2}
-        if runs and run not in runs:
+    if isinstance(acl, dict):  # malformed parts are left to zenoh's own check of the section
+        keys = [k for r in _dicts(acl.get("rules")) for k in _strings(r.get("key_exprs"))]
+        # only literal run names: a chunk with a wildcard (*, $*) may match this run
+        runs = {c for k in keys if k.startswith(f"{ROOT}/") and k.count("/") >= 2
+                for c in [k.split("/")[1]] if "*" not in c and "$" not in c}
+        wild = any("*" in k.split("/")[1] or "$" in k.split("/")[1] for k in keys
+                   if k.startswith(f"{ROOT}/") and k.count("/") >= 2) or any(k in ("**", f"{ROOT}/**") for k in keys)
+        if runs and run not in runs and not wild:
             raise InputError(f"--acl {acl_file} is for run {', '.join(sorted(runs))!r}, not --run {run!r}: the router "
                              f"would refuse this run's every key; pass that run's acl.json, or make one ({made})")
-        names = {u for sub in acl.get("subjects", []) if isinstance(sub, dict)
-                 for u in sub.get("usernames", []) or [] if isinstance(u, str)}
+        names = {u for sub in _dicts(acl.get("subjects")) for u in _strings(sub.get("usernames"))}
         robots = {u for u in names if _ROBOT_USER_RE.fullmatch(u)}
         missing = [robot_user(k) for k in range(n_robots) if robot_user(k) not in robots]
         if robots and missing:

@@ -162,6 +162,10 @@ def _check_pair(cert: str, key: str) -> None:
                          "certificate's own private key") from None
 
 
+CLOCK_SKEW_S = 300.0
+"""How far this host's clock may lag a certificate's start before it is refused as not valid yet."""
+
+
 def _check_cert(cert: str, flag: str = "--tls-cert", now: float | None = None) -> None:
     """The certificate is X.509 v3 and valid now (a peer would refuse it in the handshake with
     an alert name only, and a router would listen with it regardless). Python's own decoder
@@ -183,13 +187,17 @@ def _check_cert(cert: str, flag: str = "--tls-cert", now: float | None = None) -
                          f"subjectAltName): {made}")
     if now > end:
         raise InputError(f"{flag} {cert} expired on {info['notAfter']}: {made}")
-    if now < start:
+    if now < start - CLOCK_SKEW_S:  # a host whose clock lags a little (no real-time clock) still takes a new one
         raise InputError(f"{flag} {cert} is not valid before {info['notBefore']} (check this host's clock, or "
                          f"{made})")
 
 
 TLS_UNREACHABLE = "unreachable"
 """What :func:`probe_tls` returns when nothing answers on the endpoint's port (yet)."""
+
+
+def _shown_cert(tls: Tls) -> str:
+    return f"--tls-cert {tls.cert}" if tls.cert else "it shows none: pass --tls-cert and --tls-key"
 
 
 def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | None:
@@ -224,9 +232,9 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
     except ssl.SSLCertVerificationError as exc:
         text = exc.verify_message or str(exc)
         if exc.verify_code in (9, 10):  # X509_V_ERR_CERT_NOT_YET_VALID, X509_V_ERR_CERT_HAS_EXPIRED
-            raise InputError(f"TLS handshake with {endpoint} failed: the router's certificate {text} (its --tls-cert); "
-                             "give the router a new one (python -m deploy.security --tls HOSTS), or check the "
-                             "clocks") from None
+            raise InputError(f"TLS handshake with {endpoint} failed: a certificate of the router's chain (its "
+                             f"--tls-cert, or the CA that signed it) {text}; make new ones (python -m deploy.security "
+                             "--tls HOSTS), or check the clocks") from None
         if "hostname" in text.lower() or "ip address mismatch" in text.lower():
             why = (f"the router's certificate does not name {host!r}, the host dialled; dial a host it names, or "
                    "make its certificate for this one (python -m deploy.security --tls HOSTS)")
@@ -240,14 +248,14 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
             why = "the router wants mutual TLS and this client shows no certificate; pass --tls-cert and --tls-key"
         elif any(a in text for a in ("unknown_ca", "unknown ca", "bad_certificate", "bad certificate",
                                         "decrypt_error", "decrypt error")):
-            why = (f"the router does not trust this client's certificate (--tls-cert {tls.cert}): it wants one signed "
+            why = (f"the router does not trust this client's certificate ({_shown_cert(tls)}): it wants one signed "
                    "by its own --tls-ca")
         elif "certificate_expired" in text or "certificate expired" in text:
-            why = (f"the router refused this client's certificate (--tls-cert {tls.cert}) as expired or not valid yet; "
+            why = (f"the router refused this client's certificate ({_shown_cert(tls)}) as expired or not valid yet; "
                    "make a new one (python -m deploy.security --tls HOSTS), or check the clocks")
         elif any(a in text for a in ("certificate_unknown", "certificate unknown", "unsupported_certificate",
                                     "unsupported certificate")):
-            why = (f"the router refused this client's certificate (--tls-cert {tls.cert}): {exc.reason}; it takes an "
+            why = (f"the router refused this client's certificate ({_shown_cert(tls)}): {exc.reason}; it takes an "
                    "X.509 v3 client certificate (extendedKeyUsage clientAuth) signed by its --tls-ca, as "
                    "python -m deploy.security --tls writes")
         else:
@@ -480,16 +488,17 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
         if "Unable to connect" in text:
             tls = "tls/" in text
             listening = _listening(_connect_endpoints(cfg))
-            if listening:  # a port that takes TCP but no session: the router refuses this one
+            if listening:  # a port that takes TCP now but took no session: most likely a refusal
                 user = _config_value(cfg, "transport/auth/usrpwd/user")
                 login = (f"this login {user!r}: check its password, or drop the credentials if that router runs "
                          "without --auth-dictionary" if user else
                          "an anonymous session: it wants a login (give --credentials, the run's secrets/NAME.json)")
                 raise InputError(
-                    f"cannot open {what}: a router listens at {listening[0]} but did not take this session ({text}); "
-                    f"it refuses {login}"
+                    f"cannot open {what}: something listens at {listening[0]} but took no session in the time given "
+                    f"({text}); if it is a router, it most likely refuses {login}"
                     + ("; or it refuses this TLS handshake (--tls-ca, --tls-cert/--tls-key)" if tls else
-                       "; or it serves tls/ (dial tls/HOST:PORT)") + ", or it is no zenoh router of this version"
+                       "; or it serves tls/ (dial tls/HOST:PORT)")
+                    + "; or it is no zenoh router of this version, or a forwarder whose router is not up yet"
                 ) from None
             raise InputError(
                 f"cannot open {what}: nothing listens there ({text}); start a router (`swarm router --listen ...`, "
@@ -551,10 +560,6 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
         session.close()
 
 
-LISTENING_OPEN_MS = 10_000
-"""How long a client waits for a router that already listens to take its session."""
-
-
 @contextlib.asynccontextmanager
 async def open_session_async(cfg: zenoh.Config, on_slow: Callable[[], None] | None = None,
                              slow_s: float = 2.0) -> AsyncIterator[zenoh.Session]:
@@ -577,11 +582,6 @@ async def open_session_async(cfg: zenoh.Config, on_slow: Callable[[], None] | No
     def work() -> None:
         session, error = None, None
         try:
-            wait = _config_value(cfg, "connect/timeout_ms")
-            if isinstance(wait, int) and wait > LISTENING_OPEN_MS and _listening(_connect_endpoints(cfg)):
-                # a router listens already: a session it takes opens in milliseconds, so one it
-                # refuses (a login, a handshake) is said in seconds, not after the whole wait
-                _insert(cfg, "connect/timeout_ms", LISTENING_OPEN_MS)
             session = _open(cfg, _describe(cfg))
         except BaseException as exc:  # handed to the waiter, raised there
             error = exc

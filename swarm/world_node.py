@@ -188,9 +188,9 @@ class WorldNode:
         self.ready_s = 0.0
         self._t_done: float | None = None
         self.cpu_s: float | None = None
+        """CPU seconds of this process (all its threads) during the episode."""
         self.loop_cpu_s: float | None = None
         """Of ``cpu_s``, the event loop's thread (the rest: Zenoh's threads, any others)."""
-        """CPU seconds of this process (all its threads) during the episode."""
         self.waited = {"states": 0.0, "decisions": 0.0}
         """Lockstep: seconds the world spent waiting on the robots, for their radio states
         before a decision tick and for their decisions (the rest of the episode is its own work)."""

@@ -662,3 +662,21 @@ def test_a_ros_maps_image_is_an_input_and_a_file_named_like_a_generator_is_not(t
     assert map_files("floorplan") and map_files(str(tmp_path / "room.png")) == [(tmp_path / "room.png").resolve()]
     (tmp_path / "broken.yaml").write_text("{{ not yaml")
     assert map_files("broken.yaml") == [(tmp_path / "broken.yaml").resolve()]  # loading it says what is wrong
+
+
+def test_an_output_that_is_a_hard_link_to_an_input_is_refused(tmp_path, capsys, monkeypatch) -> None:
+    """``ln map.png out.json; sim --map map.png --json out.json``: the in-place write that keeps
+    hard links wrote the metrics into the map (paths alone do not tell them apart)."""
+    import os
+
+    import worldsim.runner
+    from worldsim.maps import make_map, save_preview_png
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    save_preview_png(make_map("random", seed=1, size=24), tmp_path / "m.png", scale=1)
+    before = (tmp_path / "m.png").read_bytes()
+    os.link(tmp_path / "m.png", tmp_path / "out.json")
+    _one_line_error(capsys, cli_main(["sim", "--robots", "2", "--decider", "greedy-conn", "--map", "m.png",
+                                      "--json", "out.json"]), "is also --map (a hard link to it)")
+    assert (tmp_path / "m.png").read_bytes() == before

@@ -576,3 +576,21 @@ def test_a_router_says_when_its_connect_is_out_of_reach_reached_and_lost(capsys)
     assert _say_mesh(router, ep, True, 9.0) is True and capsys.readouterr().err == ""
     peers.clear()
     assert _say_mesh(router, ep, True, 9.0) is False and "no router answers" in capsys.readouterr().err  # lost
+
+
+@pytest.mark.timeout(90)
+def test_two_router_processes_say_when_their_mesh_is_out_of_reach_formed_and_lost(tmp_path) -> None:
+    """The same, end to end: `swarm router --connect` to a router that starts later, then
+    goes (each ended by PID; the log is stdout and stderr together)."""
+    import signal
+
+    from runtime_helpers import Procs
+
+    a, b = loopback_endpoint(), loopback_endpoint()
+    with Procs(tmp_path) as procs:
+        procs.start("a", "router", "--listen", a, "--connect", b)
+        procs.wait_for_log("a", "no router answers at " + b, 30)
+        procs.start("b", "router", "--listen", b)
+        procs.wait_for_log("a", "meshed with the router at " + b, 30)
+        procs.kill("b", signal.SIGKILL)
+        procs.wait_for_log("a", "meshed with the router at " + b + "\nswarm router: no router answers", 30)

@@ -223,7 +223,27 @@ def test_another_runs_acl_or_a_smaller_teams_logins_are_refused(tmp_path: Path, 
     check_fits_run("field9", 4, load_acl(hand), str(hand))
     check_fits_run("f1", 2, load_acl(creds.acl), str(creds.acl), str(creds.dictionary))  # fewer robots: fine
     assert cli.main(["router", "--listen", loopback_endpoint(), "--acl", str(creds.acl)]) == 2
-    assert "--acl needs --auth-dictionary" in capsys.readouterr().err
+    assert "--acl names its subjects by usernames, and there is no --auth-dictionary" in capsys.readouterr().err
+    # hand-written ACLs a router takes as they are: wildcard runs, subjects by certificate or
+    # interface (no logins needed), and malformed ones left to zenoh's own one-line refusal
+    from deploy.security import acl_needs_logins
+
+    wild = {"enabled": True, "default_permission": "deny", "subjects": [{"id": "u", "usernames": ["robot-0"]}],
+            "rules": [{"id": "r", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                       "key_exprs": ["swarm/*/**"]}], "policies": []}
+    check_fits_run("field9", 1, wild, "wild.json")
+    check_fits_run("field9", 1, {**wild, "rules": [{**wild["rules"][0], "key_exprs": ["swarm/field$*/**"]}]})
+    by_cert = {"enabled": True, "default_permission": "deny", "rules": [], "policies": [],
+               "subjects": [{"id": "c", "cert_common_names": ["robot-1"]}]}
+    assert acl_needs_logins(wild) and not acl_needs_logins(by_cert) and not acl_needs_logins({"rules": None})
+    for broken in ({"rules": None, "subjects": None}, {"rules": [{"key_exprs": "swarm/f1/**"}], "subjects": [None]}):
+        check_fits_run("f1", 3, broken, "broken.json")  # no TypeError: zenoh says what is wrong
+    null = tmp_path / "null.json"
+    null.write_text(json.dumps({"enabled": True, "default_permission": "deny", "rules": None, "subjects": [],
+                                "policies": []}))
+    assert cli.main([*base[:-2], "--acl", str(null), "--run", "f1", "--robots", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "All ACL rules/subjects/policies config lists must be provided" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_acl_is_valid_zenoh_config_with_default_deny() -> None:

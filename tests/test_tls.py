@@ -210,6 +210,7 @@ def test_an_expired_a_future_or_a_v1_certificate_is_named_before_anything_starts
         _check_cert(cert, now=time.time() + 30 * 86400)
     with pytest.raises(InputError, match=r"is not valid before .*check this host's clock"):
         _check_cert(cert, now=time.time() - 30 * 86400)
+    _check_cert(cert, now=time.time() - 120)  # a clock a little behind the CA's takes a fresh one
     _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "v1.key", "-out", "v1.csr", "-subj", "/CN=localhost",
              cwd=pki)
     _openssl("x509", "-req", "-in", "v1.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "v1.pem",

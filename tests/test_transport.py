@@ -38,6 +38,7 @@ from swarm.transport import (
     is_matching,
     loopback_endpoint,
     open_session,
+    open_session_async,
     peer_config,
     query,
     router_config,
@@ -571,36 +572,25 @@ def test_swarm_router_cli_port_in_use() -> None:
 @pytest.mark.timeout(60)
 def test_a_router_that_refuses_the_login_is_told_from_one_that_is_not_there(tmp_path) -> None:
     """A login the router does not take (credentials for a router without auth, none or a wrong
-    password for one with auth) waited the whole connect timeout and then read like a missing
-    router. A router that listens and takes no session now gives up after LISTENING_OPEN_MS and
-    names the login; one that is not there is waited for as long as asked."""
-    import time
-
-    from swarm import transport
-
+    password for one with auth) read like a missing router after the connect timeout. Now a
+    port that takes TCP but took no session is said to refuse this login (which one, and the
+    fix), and one where nothing listens is said to have nothing there."""
     dictionary = tmp_path / "d.txt"
     dictionary.write_text("robot-1:right\n")
     ep, plain = loopback_endpoint(), loopback_endpoint()
 
-    async def opening(cfg) -> float:
-        t0 = time.monotonic()
-        async with transport.open_session_async(cfg):
+    async def opening(cfg) -> None:
+        async with open_session_async(cfg):
             pass
-        return time.monotonic() - t0
 
-    old = transport.LISTENING_OPEN_MS
-    transport.LISTENING_OPEN_MS = 1500  # the test's own: the shipped wait is longer
-    try:
-        with Router([ep], dictionary_file=dictionary), Router([plain]):
-            assert asyncio.run(opening(client_config([ep], user="robot-1", password="right"))) < 5
-            for cfg, says in ((client_config([ep], user="robot-1", password="wrong", connect_timeout_ms=30_000),
-                               "it refuses this login 'robot-1': check its password"),
-                              (client_config([ep], connect_timeout_ms=30_000), "it refuses an anonymous session"),
-                              (client_config([plain], user="robot-1", password="right", connect_timeout_ms=30_000),
-                               "or drop the credentials if that router runs without --auth-dictionary")):
-                t0 = time.monotonic()
-                with pytest.raises(InputError, match=re.escape(says)):
-                    asyncio.run(opening(cfg))
-                assert time.monotonic() - t0 < 20, says  # not the 30 s asked for: the router is there
-    finally:
-        transport.LISTENING_OPEN_MS = old
+    with Router([ep], dictionary_file=dictionary), Router([plain]):
+        asyncio.run(opening(client_config([ep], user="robot-1", password="right")))
+        for cfg, says in ((client_config([ep], user="robot-1", password="wrong", connect_timeout_ms=3000),
+                           "it most likely refuses this login 'robot-1': check its password"),
+                          (client_config([ep], connect_timeout_ms=3000), "refuses an anonymous session: it wants a login"),
+                          (client_config([plain], user="robot-1", password="right", connect_timeout_ms=3000),
+                           "or drop the credentials if that router runs without --auth-dictionary")):
+            with pytest.raises(InputError, match=re.escape(says)):
+                asyncio.run(opening(cfg))
+    with pytest.raises(InputError, match="nothing listens there"):
+        asyncio.run(opening(client_config([loopback_endpoint()], connect_timeout_ms=1000)))

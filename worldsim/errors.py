@@ -118,7 +118,8 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
     is no regular file (a pipe, a device, /dev/stdout however it resolves) and a file in a
     folder that takes no new files are written in place. So is a file with other hard links
     (a rename would leave them on the old content), its new content made whole in memory
-    first, so that a failure to make it leaves the file as it was. The file gets ``mode``,
+    first, so that a failure to make it leaves the file as it was (a full disk while it is
+    written in place is not undone: the price of keeping the link). The file gets ``mode``,
     else an existing file's mode, else what an ``open()`` would give it."""
     import contextlib
     import io
@@ -138,13 +139,13 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
     if real.is_file() and real.stat().st_nlink > 1:
         buf = io.BytesIO()
         write(buf)
+        if mode is not None:  # before the content goes in: a private file is never readable with it
+            os.chmod(real, mode)
         with open(real, "r+b") as f:
             f.write(buf.getbuffer())
             f.truncate()
             f.flush()
             os.fsync(f.fileno())
-        if mode is not None:
-            os.chmod(real, mode)
         return
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
@@ -190,19 +191,29 @@ def _link_hops(p) -> list:
 def distinct_paths(outputs: dict, inputs: dict | None = None) -> None:
     """InputError when two of ``outputs`` (flag -> path or None) name one file, or one names a
     file of ``inputs`` (flag -> path): the later write would replace the other, or the input."""
+    import os
     from pathlib import Path
 
     seen: dict = {}
     for flag, path in list((inputs or {}).items()) + list(outputs.items()):
         if path is None or str(path) == "":
             continue
-        key = Path(path).expanduser().resolve()
-        if key in seen and (flag in outputs):
-            other = seen[key]
+        p = Path(path).expanduser().resolve()
+        keys = [p]
+        try:  # a hard link is another name of the same file: an output through it writes the input
+            st = os.stat(p)
+            keys.append(("inode", st.st_dev, st.st_ino))
+        except OSError:
+            pass
+        hit = next((k for k in keys if k in seen), None)
+        if hit is not None and (flag in outputs):
+            other = seen[hit]
             what = "an input" if other in (inputs or {}) else "another output"
-            raise InputError(f"{flag} {str(path)!r} is also {other} ({what}): one would overwrite the other; "
+            link = "" if hit == p else " (a hard link to it)"
+            raise InputError(f"{flag} {str(path)!r} is also {other}{link} ({what}): one would overwrite the other; "
                              "pass a different path")
-        seen.setdefault(key, flag)
+        for k in keys:
+            seen.setdefault(k, flag)
 
 
 

@@ -61,7 +61,13 @@ def _auth_options(args: argparse.Namespace, n_robots: int) -> dict:
     --run and the team) or --credentials (a client of an external router, which holds the
     dictionary and the ACL)."""
 
-    from deploy.security import WORLD_USER, check_fits_run, load_acl, load_credentials
+    from deploy.security import (
+        WORLD_USER,
+        acl_needs_logins,
+        check_fits_run,
+        load_acl,
+        load_credentials,
+    )
 
     if args.connect:
         if args.auth_dictionary or args.acl:
@@ -83,9 +89,10 @@ def _auth_options(args: argparse.Namespace, n_robots: int) -> dict:
 
         out["auth_dictionary"] = check_dictionary(args.auth_dictionary)
     if args.acl:
-        if not args.auth_dictionary:
-            raise InputError("--acl needs --auth-dictionary: the ACL's subjects are usernames")
         out["access_control"] = load_acl(args.acl)
+        if not args.auth_dictionary and acl_needs_logins(out["access_control"]):
+            raise InputError("--acl names its subjects by usernames, and there is no --auth-dictionary: every "
+                             "session would be refused; give the dictionary (router.dict beside acl.json)")
     check_fits_run(args.run, n_robots, out.get("access_control"), args.acl or "", out.get("auth_dictionary"))
     return out
 
