@@ -36,6 +36,7 @@ from paper import (
     OUT_HELP,
     ArgumentParser,
     at_least,
+    benchmarks_file,
     checkout,
     commit_after,
     git_commit,
@@ -310,6 +311,7 @@ def main() -> None:
     if a.recording:
         return recording_ratio(a)
     out = out_stem(a.out, "bench_runtime")
+    benchmarks_file(a.benchmarks)  # said now, not after the measuring
     rows = []
     commit = git_commit()
     compile_sources()

@@ -74,7 +74,7 @@ def evals_table(specs: list[str], baseline: str) -> list[str]:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import ArgumentParser, checkout, out_stem, publish
+    from paper import ArgumentParser, benchmarks_file, checkout, out_stem, publish
 
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("runs", nargs="+", metavar="NAME=LOG.csv:STATE.json")
@@ -84,6 +84,7 @@ def main() -> None:
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_budget", exts=(".md",))
+    benchmarks_file(a.benchmarks)  # not one of the logs it reads
     runs = [load(s) for s in a.runs]
     cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
     md = [f"# MCTS training budget (`{cmd.strip()}`)", "",

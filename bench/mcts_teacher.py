@@ -65,7 +65,15 @@ def run_job(job: tuple) -> dict:
 
 def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from paper import OUT_HELP, ArgumentParser, at_least, checkout, out_stem, publish
+    from paper import (
+        OUT_HELP,
+        ArgumentParser,
+        at_least,
+        benchmarks_file,
+        checkout,
+        out_stem,
+        publish,
+    )
 
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
@@ -80,6 +88,7 @@ def main() -> None:
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_teacher")
+    benchmarks_file(a.benchmarks)  # not the state it reads
 
     from policy.checkpoint import load_checkpoint
 

@@ -28,9 +28,10 @@ Learned rows come from ``policy/checkpoints/manifest.toml``::
     mcts = "runs/train-mcts/train_log.csv"
 
 Relative paths are resolved against the manifest's folder first, then the repository root.
-Without a manifest the four expected rows (``proposed`` = ``policy/checkpoints/default.onnx``,
-``no_transformer``, ``no_future_poses``, ``imitation_only``) are looked up at
-``policy/checkpoints/<name>.onnx``. A row whose file is missing is listed as "not trained
+Without a manifest (or for a row a manifest leaves out) the four expected rows are looked up
+at the shipped files: ``proposed`` = ``policy/checkpoints/default.onnx``, ``no_transformer``
+and ``no_future_poses`` at ``policy/checkpoints/<name>.onnx``, ``imitation_only`` =
+``policy/checkpoints/imitation.onnx``. A row whose file is missing is listed as "not trained
 yet"; no number is ever filled in for it. Every learned row is run with the connectivity
 shield on and off.
 
@@ -80,7 +81,7 @@ LEARNED: tuple[tuple[str, str, str], ...] = (
     ("proposed", "IL + MCTS, proposed", "policy/checkpoints/default.onnx"),
     ("no_transformer", "No Transformer", "policy/checkpoints/no_transformer.onnx"),
     ("no_future_poses", "No future poses", "policy/checkpoints/no_future_poses.onnx"),
-    ("imitation_only", "Imitation only", "policy/checkpoints/imitation_only.onnx"),
+    ("imitation_only", "Imitation only", "policy/checkpoints/imitation.onnx"),  # as the shipped manifest names it
 )
 BEST_BASELINE = "greedy-conn"
 
@@ -1264,8 +1265,28 @@ def _doc(title: str, prov: Provenance, intro: str, table: str, notes: Sequence[s
     return "\n".join(parts).rstrip() + "\n"
 
 
+def benchmarks_file(path: str | Path, flag: str = "--benchmarks") -> Path:
+    """``path`` if a generated section may be written into it: a Markdown file (``.md``) that
+    is a regular file or not there yet, and writable. Said before any work: a CSV log, a state
+    JSON or a manifest given here had the section appended to it after the run."""
+    from worldsim.errors import InputError, check_writable
+
+    p = Path(path)
+    check_writable(p, flag)  # a folder, a place nothing can be written: said in its words
+    if p.suffix.lower() != ".md":
+        raise InputError(f"{flag} {str(p)!r} is not a Markdown file: it gets a generated section rewritten in it; "
+                         "pass BENCHMARKS.md or another .md file")
+    if p.exists() and not p.is_file():
+        raise InputError(f"{flag} {str(p)!r} is not a regular file; pass a .md file")
+    return p
+
+
 def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -> None:
-    """Replace (or append) the section that ``name`` generates in ``path``; keep everything else."""
+    """Replace (or append) the section that ``name`` generates in ``path`` (a .md file,
+    :func:`benchmarks_file`); keep everything else."""
+    from worldsim.errors import replace_atomically
+
+    benchmarks_file(path)
     begin, end = f"<!-- BEGIN {name} (generated; edits here are overwritten) -->", f"<!-- END {name} -->"
     old = (
         path.read_text()
@@ -1279,8 +1300,8 @@ def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -
         if pat.search(old)
         else old.rstrip() + "\n\n" + block + "\n"
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(new if new.endswith("\n") else new + "\n")
+    text = new if new.endswith("\n") else new + "\n"
+    replace_atomically(path, lambda f: f.write(text.encode()))
 
 
 def publish(md: list[str], out: Path, benchmarks: Path, name: str) -> None:

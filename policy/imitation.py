@@ -70,6 +70,7 @@ from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
 from worldsim.errors import InputError
+from worldsim.pools import interrupts_held
 from worldsim.runner import run_episode
 
 if TYPE_CHECKING:  # torch is imported where it is used: rewards and rollouts need none
@@ -1076,23 +1077,24 @@ def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) 
                 prev, now = history[-2]["eval_return"], history[-1]["eval_return"]
                 if prev is not None and now is not None:
                     converged = abs(now - prev) <= cfg.tolerance * max(1.0, abs(prev))
-            save_dataset(data_path, dataset)
-            meta = _meta(cfg, r, len(dataset), history)
-            save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
-            if ev["return"] is not None and math.isfinite(ev["return"]) and ev["return"] > best:
-                best = float(ev["return"])
-                save_checkpoint(best_path, net, net_cfg, spec, meta)
-            _write_log(log_path, history)
-            _write_json(
-                state_path,
-                {
-                    "config": cfg.as_dict(),
-                    "round": r,
-                    "history": history,
-                    "converged": converged,
-                    "best_return": best,
-                },
-            )
+            with interrupts_held():  # the round's files go together: a Ctrl-C waits for the last
+                save_dataset(data_path, dataset)
+                meta = _meta(cfg, r, len(dataset), history)
+                save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
+                if ev["return"] is not None and math.isfinite(ev["return"]) and ev["return"] > best:
+                    best = float(ev["return"])
+                    save_checkpoint(best_path, net, net_cfg, spec, meta)
+                _write_log(log_path, history)
+                _write_json(
+                    state_path,
+                    {
+                        "config": cfg.as_dict(),
+                        "round": r,
+                        "history": history,
+                        "converged": converged,
+                        "best_return": best,
+                    },
+                )
             say(
                 f"round {r}: {len(dataset)} states, loss {losses[-1]:.4f}, agreement "
                 f"{score['agreement']:.3f} (chance {score['chance']:.3f}), eval return "

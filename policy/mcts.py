@@ -121,7 +121,7 @@ from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext, choose, decide, finish, prepare
 from worldsim.errors import InputError
-from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c, spawn_pool
+from worldsim.pools import interrupts_held, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
 from worldsim.runner import decide_due, robot_rngs
 
 if TYPE_CHECKING:
@@ -1038,20 +1038,21 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
 
     def commit(it: int, row: dict[str, Any]) -> None:
         nonlocal best
-        history.append(_plain(row))
-        if dataset:
-            save_dataset(data_path, dataset)
-        meta = _meta(cfg, it, init, history)
-        save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
-        ret = row["eval_return"]
-        if ret is not None and math.isfinite(ret) and ret > best:
-            best = float(ret)
-            save_checkpoint(best_path, net, net_cfg, spec, meta)
-        _write_log(log_path, history)
-        _write_json(
-            state_path,
-            {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
-        )
+        with interrupts_held():  # the iteration's files go together: a Ctrl-C waits for the last
+            history.append(_plain(row))
+            if dataset:
+                save_dataset(data_path, dataset)
+            meta = _meta(cfg, it, init, history)
+            save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
+            ret = row["eval_return"]
+            if ret is not None and math.isfinite(ret) and ret > best:
+                best = float(ret)
+                save_checkpoint(best_path, net, net_cfg, spec, meta)
+            _write_log(log_path, history)
+            _write_json(
+                state_path,
+                {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
+            )
 
     with Runner(cfg.workers, cfg.start_method) as runner, _progress(cfg.progress) as progress:
         if start == 0:

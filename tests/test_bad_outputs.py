@@ -169,6 +169,27 @@ def test_bench_paper_checks_its_outputs_and_an_explicit_manifest_first(tmp_path,
     _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--benchmarks", str(tmp_path)]), "is a folder")
     _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--manifest", str(tmp_path / "no.toml")]),
                     "not found")
+    manifest = tmp_path / "m.toml"
+    manifest.write_text("[methods.proposed]\nlabel = 'mine'\n")
+    _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--manifest", str(manifest), "--benchmarks",
+                                      str(manifest)]), "is not a Markdown file")  # the section went into the input
+    assert manifest.read_text() == "[methods.proposed]\nlabel = 'mine'\n"
+
+
+def test_a_bench_scripts_benchmarks_file_is_never_one_of_its_inputs(tmp_path) -> None:
+    """``mcts_budget.py mine=log.csv:state.json --benchmarks log.csv`` appended its section to
+    the training log it had just read."""
+    import subprocess
+    import sys
+
+    log, state = tmp_path / "train_log.csv", tmp_path / "state.json"
+    log.write_text("iteration,eval_return\n0,1.0\n")
+    state.write_text("{}")
+    script = Path(__file__).resolve().parents[1] / "bench" / "mcts_budget.py"
+    r = subprocess.run([sys.executable, str(script), f"mine={log}:{state}", "--benchmarks", str(log), "--out",
+                        str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "is not a Markdown file" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert log.read_text() == "iteration,eval_return\n0,1.0\n" and not (tmp_path / "r.md").exists()
 
 
 # --- export never loses the file it would replace ------------------------------------

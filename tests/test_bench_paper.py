@@ -252,6 +252,18 @@ def test_rewrite_section_appends_or_creates(tmp_path: Path) -> None:
     assert other.read_text().startswith("# Mine\n\nbody\n") and "## B" in other.read_text()
 
 
+def test_a_manifest_of_ones_own_keeps_the_shipped_rows_it_leaves_out(tmp_path: Path) -> None:
+    """A manifest naming only ``proposed`` listed imitation-only as "not trained yet": its
+    default looked for policy/checkpoints/imitation_only.onnx, the shipped file is imitation.onnx."""
+    own = tmp_path / "b.toml"
+    own.write_text('[methods.proposed]\npolicy = "mine.onnx"\nlabel = "mine"\n')
+    shipped = {m.name: m for m in paper.load_manifest(paper.REPO / "policy" / "checkpoints" / "manifest.toml").methods}
+    got = {m.name: m for m in paper.load_manifest(own).methods}
+    for name in ("imitation_only", "no_transformer", "no_future_poses"):
+        assert got[name].spec == shipped[name].spec and got[name].spec, name
+    assert not got["proposed"].spec  # mine.onnx is not there: not trained yet
+
+
 def test_cli_dry_run(capsys: pytest.CaptureFixture[str]) -> None:
     from swarm.cli import main
 
@@ -278,7 +290,8 @@ def test_cli_paths_are_the_current_folders_and_a_broken_manifest_entry_is_refuse
     monkeypatch.chdir(tmp_path)
     (tmp_path / "empty.toml").write_text("")
     assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "empty.toml"]) == 0
-    assert "left out: imitation_only" in capsys.readouterr().out
+    out = capsys.readouterr().out  # the rows it leaves out are the shipped ones, all there
+    assert "left out" not in out and "imitation_only" in out, out
     (tmp_path / "garbage.onnx").write_bytes(b"\x00junk" * 40)
     for target, needle in (("garbage.onnx", "cannot be loaded"), ("nosuch.onnx", "missing")):
         (tmp_path / "m.toml").write_text(f'[methods.proposed]\npolicy = "{target}"\n')

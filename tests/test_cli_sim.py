@@ -164,6 +164,11 @@ def test_the_world_refuses_what_no_robot_could_run_and_another_principals_login(
     r = swarm("world", "--robots", "3", "--policy", f"2={tmp_path / 'missing.onnx'}")
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"swarm world: error: policy file '{tmp_path / 'missing.onnx'}' for robot 2 not found; check the path"]
+    (tmp_path / "dir.onnx").mkdir()
+    r = swarm("world", "--robots", "3", "--policy", f"2={tmp_path / 'dir.onnx'}")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"swarm world: error: policy file '{tmp_path / 'dir.onnx'}' for robot 2 is a folder, not a policy file; "
+        "check the path"]
     r = swarm("world", "--robots", "3", "--policy", "0=nearest")
     assert r.returncode == 2 and "robot 0 is the leader" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     creds = make_credentials(tmp_path / "run", 3, run="w1")

@@ -527,3 +527,54 @@ def test_the_last_line_says_when_best_pt_is_the_last_round_for_want_of_an_evalua
     assert _best(tmp_path) == f"best: {tmp_path / 'best.pt'}"
     assert _best(tmp_path, evaluated=False) == (f"best: {tmp_path / 'best.pt'}, the last one: nothing was evaluated "
                                                 "(--eval-episodes 0)")
+
+
+def test_a_ctrl_c_during_a_rounds_commit_waits_for_it_and_the_run_resumes(tmp_path: Path, capsys, monkeypatch) -> None:
+    """A Ctrl-C that landed after policy.pt and before state.json left a folder --resume
+    refused for good ("policy.pt is from round 1, the state says 0"). Now the commit holds it."""
+    import os
+    import signal
+
+    import policy.imitation as im
+
+    write_log = im._write_log
+
+    def interrupted(path, history):  # the signal comes in the middle of round 1's files
+        if len(history) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        return write_log(path, history)
+
+    monkeypatch.setattr(im, "_write_log", interrupted)
+    out = tmp_path / "run"
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--out", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    state = json.loads((out / "state.json").read_text())
+    assert state["round"] == 1 and load_checkpoint(out / "policy.pt")[3]["round"] == 1  # round 1 whole
+    monkeypatch.setattr(im, "_write_log", write_log)
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 0
+    assert "round 2:" in capsys.readouterr().out
+
+
+def test_interrupts_held_acts_on_the_signal_after_the_block() -> None:
+    import os
+    import signal
+
+    from worldsim.pools import interrupts_held
+
+    done = []
+    with pytest.raises(KeyboardInterrupt), interrupts_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        done.append("the rest of the block ran")
+    assert done == ["the rest of the block ran"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    with interrupts_held():
+        pass  # no signal: nothing raised
+
+
+def test_threads_beyond_the_host_are_refused(tmp_path: Path, capsys) -> None:
+    """``--threads 100000`` crashed (OpenCV could not start its threads: a segfault, 139)."""
+    for n in ("0", "100000"):
+        assert cli_main(["train", "imitate", *TINY, "--threads", n, "--out", str(tmp_path / "t")]) == 2
+        err = capsys.readouterr().err
+        assert "--threads must be in [1, " in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "t").exists()

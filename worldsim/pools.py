@@ -9,7 +9,7 @@ import multiprocessing as mp
 import os
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from multiprocessing.context import SpawnContext, SpawnProcess
 from typing import Any
 
@@ -110,6 +110,30 @@ def dying_with_me(then: Callable[[], None] | None = None) -> Callable[[], None]:
             then()
 
     return child
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM for the block (a training round's commit: its checkpoint, log
+    and state written together), then act on one that came: KeyboardInterrupt once the block
+    is done. A stop that landed between the files left a folder ``--resume`` refused. Off the
+    main thread, where handlers cannot be set, the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if got:  # now as the handler held back would have acted: Ctrl-C's raises KeyboardInterrupt
+        handler = previous[got[0]]
+        if callable(handler):
+            handler(got[0], None)
+        elif handler == signal.SIG_DFL:
+            signal.raise_signal(got[0])
 
 
 def sigterm_as_ctrl_c() -> Any:

@@ -122,8 +122,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--manifest {str(manifest)!r} not found; check the path")
     if not args.dry_run:  # refused now, not after hours of episodes
         check_writable(_path(args, "out"), "--out", folder=True)
-        check_writable(_path(args, "benchmarks"), "--benchmarks")
     paper = load_paper()
+    if not args.dry_run:
+        paper.benchmarks_file(_path(args, "benchmarks"))  # a .md file: not the manifest, not a policy
     cfg = (paper.quick_config if args.quick else paper.full_config)(workers=args.workers)
     plan, n, est, entries = paper.plan_summary(cfg, manifest)
     present = [m.name for m in plan.methods if m.spec]

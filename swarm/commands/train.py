@@ -17,6 +17,7 @@ round writes ``policy.pt``, ``best.pt``, ``dataset.npz``, ``train_log.csv`` and
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -235,8 +236,9 @@ def _run_imitate(args: argparse.Namespace) -> int:
     from policy.imitation import train_imitation
 
     if args.threads is not None:
-        if args.threads < 1:
-            raise InputError(f"--threads must be >= 1, got {args.threads}")
+        most = max(1, os.cpu_count() or 1) * 4  # more than that only slows it (and far more crashed OpenCV)
+        if not 1 <= args.threads <= most:
+            raise InputError(f"--threads must be in [1, {most}] (4 per CPU of this host), got {args.threads}")
         torch.set_num_threads(args.threads)
     cfg = config_from_args(args)
     res = train_imitation(cfg, log=print)
