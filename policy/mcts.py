@@ -1000,14 +1000,26 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
     if cfg.resume and state is None:
         say(f"--resume: '{out}' holds no training run yet, so a new one starts there")
     init_path = Path(cfg.init)
-    net, net_cfg, spec, init_meta = load_checkpoint(init_path)
-    PolicyDecider(NetBackend(net, spec, path=str(init_path)))  # feature spec check: one line
-    init = {
-        "path": str(init_path),
-        "sha256": _file_digest(init_path),
-        "trainer": init_meta.get("trainer"),
-        "round": init_meta.get("round"),
-    }
+    if state is not None and not init_path.exists() and (out / "policy.pt").is_file():
+        # a resume goes on from policy.pt: the file it started from may have moved meanwhile
+        net, net_cfg, spec, resumed = load_checkpoint(out / "policy.pt")
+        init = dict(resumed.get("init_checkpoint") or {"path": str(init_path)})
+        say(f"--init '{init_path}' is not there any more; resuming from '{out / 'policy.pt'}' (the run started "
+            f"from it, sha256 {str(init.get('sha256', '?'))[:12]})")
+    else:
+        net, net_cfg, spec, init_meta = load_checkpoint(init_path)
+        PolicyDecider(NetBackend(net, spec, path=str(init_path)))  # feature spec check: one line
+        init = {
+            "path": str(init_path),
+            "sha256": _file_digest(init_path),
+            "trainer": init_meta.get("trainer"),
+            "round": init_meta.get("round"),
+        }
+        if state is not None and (out / "policy.pt").is_file():
+            was = (load_checkpoint(out / "policy.pt")[3].get("init_checkpoint") or {}).get("sha256")
+            if was and was != init["sha256"]:
+                raise InputError(f"--init '{init_path}' is not the file this run started from (its sha256 was "
+                                 f"{was[:12]}, now {init['sha256'][:12]}): give that file, or start a new run")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -412,6 +412,20 @@ def test_training_smoke_changes_weights_and_keeps_loss_finite(tmp_path: Path) ->
     assert len(again.history) == 3 and said[-1] == (
         f"nothing to train: '{tmp_path / 'run'}' holds iterations 0..2 and --iterations 1 asks for no more; "
         "raise --iterations to go on")
+    # the --init file moved away: a resume goes on from policy.pt, keeping the recorded init;
+    # another file in its place is refused
+    sha = meta["init_checkpoint"]["sha256"]
+    Path(init).rename(tmp_path / "moved.pt")
+    said.clear()
+    third = train_mcts(replace(cfg, iterations=3, resume=True), log=said.append)
+    assert len(third.history) == 4 and any("is not there any more; resuming from" in m for m in said), said
+    assert load_checkpoint(third.checkpoint)[3]["init_checkpoint"]["sha256"] == sha
+    other = _net(hidden=16, seed=2)
+    save_checkpoint(Path(init), other, other.cfg, feature_spec(True), {"trainer": "test", "round": 0})
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match="is not the file this run started from"):
+        train_mcts(replace(cfg, iterations=4, resume=True))
 
 
 def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
