@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "bench_memory")
-    benchmarks_file(a.benchmarks)  # said now, not after the measuring
+    benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # said now, not after the measuring
     commit = git_commit()
     spec = default_decider_spec()
     peak_mb(EPISODE, {"SWARM_KERNELS": "numba"})  # fill numba's compile cache: the warm case is measured

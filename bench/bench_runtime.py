@@ -311,7 +311,7 @@ def main() -> None:
     if a.recording:
         return recording_ratio(a)
     out = out_stem(a.out, "bench_runtime")
-    benchmarks_file(a.benchmarks)  # said now, not after the measuring
+    benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # said now, not after the measuring
     rows = []
     commit = git_commit()
     compile_sources()

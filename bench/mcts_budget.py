@@ -35,7 +35,13 @@ def load(spec: str) -> dict:
             raise InputError(f"run {name!r}: {f!r} not found; pass a training run's train_log.csv and state.json")
     with Path(log).open() as f:
         rows = list(csv.DictReader(f))
-    cfg = json.loads(Path(state).read_text())["config"]
+    try:
+        cfg = json.loads(Path(state).read_text())["config"]
+        if not isinstance(cfg, dict):
+            raise TypeError
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise InputError(f"run {name!r}: {state!r} is not a training run's state.json (no \"config\" in it); pass "
+                         "the state.json that swarm train mcts wrote beside its train_log.csv") from None
     its = [r for r in rows if int(r["iteration"]) > 0]
     return {"name": name, "log": log, "cfg": cfg, "rows": rows, "its": its}
 
@@ -84,7 +90,7 @@ def main() -> None:
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_budget", exts=(".md",))
-    benchmarks_file(a.benchmarks)  # not one of the logs it reads
+    benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # not one of the logs it reads
     runs = [load(s) for s in a.runs]
     cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
     md = [f"# MCTS training budget (`{cmd.strip()}`)", "",

@@ -88,7 +88,7 @@ def main() -> None:
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
     a = ap.parse_args()
     out = out_stem(a.out, "mcts_teacher")
-    benchmarks_file(a.benchmarks)  # not the state it reads
+    benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # not the state it reads
 
     from policy.checkpoint import load_checkpoint
 

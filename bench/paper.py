@@ -1265,13 +1265,16 @@ def _doc(title: str, prov: Provenance, intro: str, table: str, notes: Sequence[s
     return "\n".join(parts).rstrip() + "\n"
 
 
-def benchmarks_file(path: str | Path, flag: str = "--benchmarks") -> Path:
+def benchmarks_file(path: str | Path, flag: str = "--benchmarks", report: Path | None = None) -> Path:
     """``path`` if a generated section may be written into it: a Markdown file (``.md``) that
-    is a regular file or not there yet, and writable. Said before any work: a CSV log, a state
-    JSON or a manifest given here had the section appended to it after the run."""
-    from worldsim.errors import InputError, check_writable
+    is a regular file or not there yet, writable, and not ``report`` (the script's own STEM.md,
+    which would then hold the report twice). Said before any work: a CSV log, a state JSON or
+    a manifest given here had the section appended to it after the run."""
+    from worldsim.errors import InputError, check_writable, distinct_paths
 
     p = Path(path)
+    if report is not None:
+        distinct_paths({flag: p}, {"--out": report})
     check_writable(p, flag)  # a folder, a place nothing can be written: said in its words
     if p.suffix.lower() != ".md":
         raise InputError(f"{flag} {str(p)!r} is not a Markdown file: it gets a generated section rewritten in it; "

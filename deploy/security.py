@@ -449,8 +449,17 @@ def acl_needs_logins(acl: Any) -> bool:
     """Whether an ``access_control`` section names its subjects by usernames (as
     :func:`acl_rules` does): then a router needs a dictionary, or every session is refused.
     Subjects by certificate common names or by interfaces, or a default of allow, need none."""
-    subjects = acl.get("subjects") if isinstance(acl, dict) else None
-    return isinstance(subjects, list) and any(isinstance(sub, dict) and sub.get("usernames") for sub in subjects)
+    if not isinstance(acl, dict) or acl.get("enabled") is False or acl.get("default_permission") == "allow":
+        return False
+    return any(sub.get("usernames") for sub in _dicts(acl.get("subjects")))
+
+
+def acl_needs_mtls(acl: Any) -> bool:
+    """Whether an enforcing ACL names subjects by certificate common names: only a router
+    with mutual TLS (its --tls-ca) learns them, so without it every such session is refused."""
+    if not isinstance(acl, dict) or acl.get("enabled") is False or acl.get("default_permission") == "allow":
+        return False
+    return any(sub.get("cert_common_names") for sub in _dicts(acl.get("subjects")))
 
 
 def _strings(value: Any) -> list[str]:
@@ -459,6 +468,17 @@ def _strings(value: Any) -> list[str]:
 
 def _dicts(value: Any) -> list[dict]:
     return [v for v in value if isinstance(v, dict)] if isinstance(value, list) else []
+
+
+def check_acl_usable(acl: Any, dictionary: Any, tls_ca: Any) -> None:
+    """InputError when the router given ``acl`` could admit none of its subjects: usernames
+    without a ``--auth-dictionary``, certificate names without mutual TLS (``--tls-ca``)."""
+    if acl_needs_logins(acl) and not dictionary:
+        raise InputError("--acl names its subjects by usernames, and there is no --auth-dictionary: every session "
+                         "would be refused; give the dictionary (router.dict beside acl.json)")
+    if acl_needs_mtls(acl) and not tls_ca:
+        raise InputError("--acl names its subjects by certificate common names, which only mutual TLS shows: "
+                         "listen on tls/ with --tls-ca (the CA that signed the clients' certificates)")
 
 
 def check_fits_run(run: str, n_robots: int, acl: dict[str, Any] | None = None, acl_file: str = "",
@@ -473,8 +493,8 @@ def check_fits_run(run: str, n_robots: int, acl: dict[str, Any] | None = None, a
         # only literal run names: a chunk with a wildcard (*, $*) may match this run
         runs = {c for k in keys if k.startswith(f"{ROOT}/") and k.count("/") >= 2
                 for c in [k.split("/")[1]] if "*" not in c and "$" not in c}
-        wild = any("*" in k.split("/")[1] or "$" in k.split("/")[1] for k in keys
-                   if k.startswith(f"{ROOT}/") and k.count("/") >= 2) or any(k in ("**", f"{ROOT}/**") for k in keys)
+        # a key with a wildcard in its root or run chunk may match this run's keys
+        wild = any("*" in c or "$" in c for k in keys for c in k.split("/")[:2])
         if runs and run not in runs and not wild:
             raise InputError(f"--acl {acl_file} is for run {', '.join(sorted(runs))!r}, not --run {run!r}: the router "
                              f"would refuse this run's every key; pass that run's acl.json, or make one ({made})")

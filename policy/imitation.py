@@ -1095,12 +1095,12 @@ def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) 
                         "best_return": best,
                     },
                 )
-            say(
-                f"round {r}: {len(dataset)} states, loss {losses[-1]:.4f}, agreement "
-                f"{score['agreement']:.3f} (chance {score['chance']:.3f}), eval return "
-                f"{ev['return']:.3f}, comm ratio {ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
-                + (" — converged" if converged else "")
-            )
+                say(  # inside the hold: a Ctrl-C held meanwhile ends the run after this line
+                    f"round {r}: {len(dataset)} states, loss {losses[-1]:.4f}, agreement "
+                    f"{score['agreement']:.3f} (chance {score['chance']:.3f}), eval return "
+                    f"{ev['return']:.3f}, comm ratio {ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
+                    + (" — converged" if converged else "")
+                )
     rounds = int(history[-1]["round"]) + 1 if history else 0
     if not best_path.is_file() and ckpt_path.is_file():
         best_path.write_bytes(ckpt_path.read_bytes())

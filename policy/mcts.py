@@ -1048,7 +1048,9 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
     else:
         start, history, dataset, best = 0, [], [], -math.inf
 
-    def commit(it: int, row: dict[str, Any]) -> None:
+    def commit(it: int, row: dict[str, Any], said: str) -> None:
+        """The iteration's files, then ``said`` (so a Ctrl-C held meanwhile ends the run after
+        the line that names the iteration it kept)."""
         nonlocal best
         with interrupts_held():  # the iteration's files go together: a Ctrl-C waits for the last
             history.append(_plain(row))
@@ -1065,6 +1067,7 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
                 state_path,
                 {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
             )
+            say(said)
 
     with Runner(cfg.workers, cfg.start_method) as runner, _progress(cfg.progress) as progress:
         if start == 0:
@@ -1081,10 +1084,8 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
                     "eval_makespan": ev["makespan"],
                     "wall_s": time.perf_counter() - t0,
                 },
-            )
-            say(
                 f"iteration 0 (initial policy): eval return {ev['return']:.3f}, comm ratio "
-                f"{ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
+                f"{ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}",
             )
             start = 1
         for it in range(start, cfg.iterations + 1):
@@ -1140,14 +1141,12 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
                 "rollout_return": float(np.mean([o.ret for o in outs])),
                 "losses": losses,
             }
-            commit(it, row)
             trained = ("not trained" if len(dataset) < 2 else f"loss {losses[-1]:.4f}"
                        + (f" (before {row['loss_before']:.4f})" if before else ""))
-            say(
-                f"iteration {it}: {len(new)} new samples ({n_search} searches, "
-                f"{row['search_s']:.2f} s each), {trained}, "
-                f"eval return {ev['return']:.3f}, comm ratio {ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}"
-            )
+            commit(it, row,
+                   f"iteration {it}: {len(new)} new samples ({n_search} searches, "
+                   f"{row['search_s']:.2f} s each), {trained}, "
+                   f"eval return {ev['return']:.3f}, comm ratio {ev['comm_ratio']:.3f}, makespan {ev['makespan']:.1f}")
     if not best_path.is_file() and ckpt_path.is_file():
         best_path.write_bytes(ckpt_path.read_bytes())
     done = int(history[-1]["iteration"]) if history else 0

@@ -190,6 +190,15 @@ def test_a_bench_scripts_benchmarks_file_is_never_one_of_its_inputs(tmp_path) ->
                         str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "is not a Markdown file" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert log.read_text() == "iteration,eval_return\n0,1.0\n" and not (tmp_path / "r.md").exists()
+    state.write_text('{"config": {}}')
+    r = subprocess.run([sys.executable, str(script), f"mine={log}:{state}", "--benchmarks", str(tmp_path / "r.md"),
+                        "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "is also --out" in r.stderr, r.stderr  # the report itself, twice over
+    state.write_text("{}")
+    r = subprocess.run([sys.executable, str(script), f"mine={log}:{state}", "--benchmarks", str(tmp_path / "b.md"),
+                        "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "is not a training run's state.json" in r.stderr, r.stderr  # was a KeyError
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "b.md").exists()
 
 
 # --- export never loses the file it would replace ------------------------------------
@@ -699,5 +708,5 @@ def test_an_output_that_is_a_hard_link_to_an_input_is_refused(tmp_path, capsys, 
     before = (tmp_path / "m.png").read_bytes()
     os.link(tmp_path / "m.png", tmp_path / "out.json")
     _one_line_error(capsys, cli_main(["sim", "--robots", "2", "--decider", "greedy-conn", "--map", "m.png",
-                                      "--json", "out.json"]), "is also --map (a hard link to it)")
+                                      "--json", "out.json"]), "is also --map (an input, the same file under another name)")
     assert (tmp_path / "m.png").read_bytes() == before

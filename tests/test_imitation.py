@@ -547,7 +547,8 @@ def test_a_ctrl_c_during_a_rounds_commit_waits_for_it_and_the_run_resumes(tmp_pa
     monkeypatch.setattr(im, "_write_log", interrupted)
     out = tmp_path / "run"
     assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--out", str(out)]) == 130
-    assert "interrupted" in capsys.readouterr().err
+    said = capsys.readouterr()
+    assert "interrupted" in said.err and "round 1:" in said.out  # the round it kept is named
     state = json.loads((out / "state.json").read_text())
     assert state["round"] == 1 and load_checkpoint(out / "policy.pt")[3]["round"] == 1  # round 1 whole
     monkeypatch.setattr(im, "_write_log", write_log)
@@ -569,6 +570,22 @@ def test_interrupts_held_acts_on_the_signal_after_the_block() -> None:
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
     with interrupts_held():
         pass  # no signal: nothing raised
+    # the block fails after a Ctrl-C (a full disk): the stop asked for wins, from the error
+    with pytest.raises(KeyboardInterrupt) as got, interrupts_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        raise OSError(28, "No space left on device")
+    assert isinstance(got.value.__cause__, OSError)
+    # SIGTERM with its own handler (sigterm_as_ctrl_c, as train mcts sets it) is acted on by it
+    from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c
+
+    before = sigterm_as_ctrl_c()
+    try:
+        with pytest.raises(KeyboardInterrupt), interrupts_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert signal.getsignal(signal.SIGTERM) is not None and signal.getsignal(signal.SIGTERM).__name__ == "_raise_interrupt"
+    finally:
+        restore_sigterm(before)
 
 
 def test_threads_beyond_the_host_are_refused(tmp_path: Path, capsys) -> None:

@@ -236,6 +236,14 @@ def test_another_runs_acl_or_a_smaller_teams_logins_are_refused(tmp_path: Path, 
     by_cert = {"enabled": True, "default_permission": "deny", "rules": [], "policies": [],
                "subjects": [{"id": "c", "cert_common_names": ["robot-1"]}]}
     assert acl_needs_logins(wild) and not acl_needs_logins(by_cert) and not acl_needs_logins({"rules": None})
+    assert not acl_needs_logins({**wild, "default_permission": "allow"}) and not acl_needs_logins({**wild, "enabled": False})
+    from deploy.security import check_acl_usable
+
+    check_acl_usable(by_cert, None, "ca.pem")  # mutual TLS shows the names
+    with pytest.raises(InputError, match="certificate common names, which only mutual TLS shows"):
+        check_acl_usable(by_cert, None, None)
+    for keys in (["swarm/f1/**", "**/state"], ["*/field9/**"], ["sw*/field9/**"]):  # may match field9's keys
+        check_fits_run("field9", 1, {**wild, "rules": [{**wild["rules"][0], "key_exprs": keys}]})
     for broken in ({"rules": None, "subjects": None}, {"rules": [{"key_exprs": "swarm/f1/**"}], "subjects": [None]}):
         check_fits_run("f1", 3, broken, "broken.json")  # no TypeError: zenoh says what is wrong
     null = tmp_path / "null.json"

@@ -209,8 +209,9 @@ def distinct_paths(outputs: dict, inputs: dict | None = None) -> None:
         if hit is not None and (flag in outputs):
             other = seen[hit]
             what = "an input" if other in (inputs or {}) else "another output"
-            link = "" if hit == p else " (a hard link to it)"
-            raise InputError(f"{flag} {str(path)!r} is also {other}{link} ({what}): one would overwrite the other; "
+            if hit != p:
+                what += ", the same file under another name"
+            raise InputError(f"{flag} {str(path)!r} is also {other} ({what}): one would overwrite the other; "
                              "pass a different path")
         for k in keys:
             seen.setdefault(k, flag)

@@ -115,25 +115,53 @@ def dying_with_me(then: Callable[[], None] | None = None) -> Callable[[], None]:
 @contextlib.contextmanager
 def interrupts_held() -> Iterator[None]:
     """Hold Ctrl-C and SIGTERM for the block (a training round's commit: its checkpoint, log
-    and state written together), then act on one that came: KeyboardInterrupt once the block
-    is done. A stop that landed between the files left a folder ``--resume`` refused. Off the
-    main thread, where handlers cannot be set, the block runs as it is."""
+    and state written together), then act on one that came as the handler held back would
+    (Ctrl-C's raises KeyboardInterrupt) once the block is done; if the block fails meanwhile,
+    KeyboardInterrupt from its error. A stop that landed between the files left a folder
+    ``--resume`` refused. One handler forwards for both signals, so a signal during the swap
+    of handlers, or a second one while they are put back, reaches the handler it was meant
+    for. Off the main thread, where handlers cannot be set, the block runs as it is."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     got: list[int] = []
-    previous = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    holding = True
+    previous: dict[int, Any] = {}
+
+    def forward(signum: int, frame: Any) -> None:
+        if holding:
+            got.append(signum)
+        else:
+            _act_as(previous.get(signum, signal.SIG_DFL), signum, frame)
+
+    def put_back() -> None:
+        nonlocal holding
+        holding = False  # from here ``forward`` acts at once: a handler left to it is no worse
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+
     try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.getsignal(sig)
+            signal.signal(sig, forward)
         yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if got:  # now as the handler held back would have acted: Ctrl-C's raises KeyboardInterrupt
-        handler = previous[got[0]]
-        if callable(handler):
-            handler(got[0], None)
-        elif handler == signal.SIG_DFL:
-            signal.raise_signal(got[0])
+    except BaseException as exc:
+        put_back()
+        if got and not isinstance(exc, KeyboardInterrupt):
+            raise KeyboardInterrupt from exc  # the stop asked for, not the error it interrupted
+        raise
+    put_back()
+    if got:
+        _act_as(previous[got[0]], got[0], None)
+
+
+def _act_as(handler: Any, signum: int, frame: Any) -> None:
+    """What ``handler`` (a previous signal disposition) does with ``signum``."""
+    if callable(handler):
+        handler(signum, frame)
+    elif handler in (signal.SIG_DFL, None):
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
 
 
 def sigterm_as_ctrl_c() -> Any:

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.transport import Router
 
     listen = args.listen or ["tcp/0.0.0.0:7447"]
-    from deploy.security import acl_needs_logins, load_acl
+    from deploy.security import check_acl_usable, load_acl
     from worldsim.errors import InputError
 
     if args.lease_ms < 100:
@@ -100,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
     _no_twice(listen, "--listen")
     _no_twice(args.connect, "--connect")
     acl = load_acl(args.acl) if args.acl is not None else None
-    if acl_needs_logins(acl) and args.auth_dictionary is None:
-        raise InputError("--acl names its subjects by usernames, and there is no --auth-dictionary: every session "
-                         "would be refused; give the dictionary (router.dict beside acl.json)")
+    check_acl_usable(acl, args.auth_dictionary, args.tls_ca)
     if args.auth_dictionary is not None:
         from deploy.security import check_dictionary
 

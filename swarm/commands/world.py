@@ -63,7 +63,7 @@ def _auth_options(args: argparse.Namespace, n_robots: int) -> dict:
 
     from deploy.security import (
         WORLD_USER,
-        acl_needs_logins,
+        check_acl_usable,
         check_fits_run,
         load_acl,
         load_credentials,
@@ -90,9 +90,7 @@ def _auth_options(args: argparse.Namespace, n_robots: int) -> dict:
         out["auth_dictionary"] = check_dictionary(args.auth_dictionary)
     if args.acl:
         out["access_control"] = load_acl(args.acl)
-        if not args.auth_dictionary and acl_needs_logins(out["access_control"]):
-            raise InputError("--acl names its subjects by usernames, and there is no --auth-dictionary: every "
-                             "session would be refused; give the dictionary (router.dict beside acl.json)")
+        check_acl_usable(out["access_control"], args.auth_dictionary, getattr(args, "tls_ca", None))
     check_fits_run(args.run, n_robots, out.get("access_control"), args.acl or "", out.get("auth_dictionary"))
     return out
 
