@@ -840,6 +840,10 @@ class RxBatch(Message):
     tick: Annotated[int, TICK]
     robot: Annotated[int, ROBOT]
     datagrams: Annotated[tuple[Datagram, ...], MessageList(Datagram)]
+    through: Annotated[int, OPT_TICK] = -1
+    """Lockstep: every datagram routed to ``robot`` on ticks up to this one is in this batch or
+    an earlier one (the answer to a :class:`~swarm.protocol.TxBatch`'s ``want_through``);
+    -1: not said."""
 
 
 @register

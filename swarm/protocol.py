@@ -14,14 +14,22 @@ Lockstep protocol, one tick ``t`` (the world node is also the radio medium):
    peer it could not reach on the previous tick has come into reach (and every
    ``FULL_EVERY`` ticks, which makes good what a lossy radio dropped). A robot sends its
    states of several ticks as one :class:`TxBatch`: on a ``flush`` tick, or when it holds
-   :data:`TX_BATCH_MAX` of them. Nothing waits for them on the other ticks.
+   :data:`TX_BATCH_MAX` of them. Nothing waits for them on the other ticks, but for one:
+   a whole belief sent at tick ``t`` must hold what the medium routed to the robot up to
+   ``t - 1`` (in process the team's beliefs merge every tick, so a robot passes on at once
+   what it heard: robot 2 hears robot 0 at tick 86 and robot 1 at 88, and robot 1 learns
+   robot 0's cells at 88). In lockstep those datagrams may not have reached it yet (they
+   come after the observations of the ticks it is taking in), so before a tick whose state
+   carries its belief because a peer came into reach, a robot sends the states it holds
+   with ``want_through = t - 1`` and waits for the medium's :class:`RxBatch` with ``through``
+   covering it.
 3. the medium routes each datagram on the comm graph of the tick it was sent, to the robots
    in the sender's component (hop counts filled in, ``rx_tick`` = that tick). It hands them
-   over inside the robot's next :class:`ObsBatch` (step 1, after its observations) or
+   over inside the robot's next :class:`ObsBatch` (step 1, heard before its observations) or
    :class:`DecideReq`, or in one :class:`RxBatch` on ``radio/<id>/rx`` once the oldest is
    :data:`RX_FLUSH_TICKS` ticks old, whichever comes first: in lockstep a datagram routed
    at tick ``t`` is always held by its receivers before any decision at a tick ``>= t``,
-   which is all that delivery at ``t`` can change.
+   and before any whole belief they send after ``t`` (step 2).
 4. only when robots must decide: world → robot :class:`DecideReq` (in id order) with the
    datagrams routed to it since its last batch; the robot waits until it holds ``rx_seq``
    batches, decides with the engine's own decision code and answers :class:`Plan` on
@@ -49,6 +57,7 @@ from swarm.messages import (
     CELLS,
     NAME,
     OPT_COORD,
+    OPT_TICK,
     PEERS,
     ROBOT,
     SEQ,
@@ -116,7 +125,7 @@ class ObsBatch(Message):
     TAG: ClassVar[str] = "obs_batch"
     robot: Annotated[int, ROBOT]
     obs: Annotated[tuple[TickObs, ...], MessageList(TickObs, max_len=TX_BATCH_MAX)]
-    rx: Annotated[tuple[Datagram, ...], MessageList(Datagram)] = ()  # routed to it since its last batch, heard after obs
+    rx: Annotated[tuple[Datagram, ...], MessageList(Datagram)] = ()  # routed to it since its last batch, heard before obs
 
 
 @register
@@ -127,6 +136,10 @@ class TxBatch(Message):
     TAG: ClassVar[str] = "tx_batch"
     robot: Annotated[int, ROBOT]
     datagrams: Annotated[tuple[Datagram, ...], MessageList(Datagram, max_len=TX_BATCH_MAX)]
+    want_through: Annotated[int, OPT_TICK] = -1
+    """Lockstep: the robot waits for every datagram routed to it up to this tick before it
+    goes on (its whole belief, sent when a peer comes into reach, must hold them: step 2
+    above); the medium answers with an :class:`RxBatch` whose ``through`` covers it. -1: no wait."""
 
 
 @register

@@ -128,6 +128,9 @@ class RobotNode:
         (stopped, or starved), and for how long."""
         self.tx_seq = 0
         self.tx_held: list[Datagram] = []  # radio states not sent yet (see swarm.protocol)
+        self.lockstep = False  # set from the world's info
+        self.heard_through = -1
+        self.through_event = asyncio.Event()
         self.tick = -1
         self.peers: tuple[tuple[int, int], ...] = ()
         self.policy_spec = ""
@@ -191,6 +194,10 @@ class RobotNode:
         else:
             self.decider = resolve_decider(self.policy_spec)
         self.prev_peers: frozenset[int] = frozenset()
+        self.lockstep = info.mode == "lockstep"
+        self.heard_through = -1
+        """Lockstep: every datagram the medium routed to this robot up to this tick has been
+        heard (an RxBatch's ``through``)."""
 
     # --- tasks ------------------------------------------------------------------------
 
@@ -212,11 +219,36 @@ class RobotNode:
                 self.counters.inc("dropped_unexpected")  # realtime: the world asked again before the answer
                 log.debug("dropped a decision request: one is still waiting")
                 continue
+            if isinstance(msg, ObsBatch) and msg.rx:
+                self._hear_all(msg.rx)  # routed to us before these ticks: a whole belief among them holds it
             # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
             for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
+                if self.lockstep and self._brings_a_peer(obs):
+                    await self._hear_through(obs.tick - 1, pub_tx)
                 self._take_obs(obs, pub_tx)
-            if isinstance(msg, ObsBatch) and msg.rx:
-                self._hear_all(msg.rx)  # routed to us before these ticks' decisions
+
+    def _brings_a_peer(self, obs: TickObs) -> bool:
+        """Whether ``obs`` brings a peer into reach that was not on the previous tick: then this
+        tick's radio state carries the robot's whole belief (:meth:`_observe`)."""
+        return obs.robot == self.id and bool(frozenset(p for p, _ in obs.peers) - self.prev_peers)
+
+    async def _hear_through(self, tick: int, pub_tx) -> None:
+        """Lockstep: before a whole belief goes out, hear every datagram the medium routed to
+        this robot up to ``tick`` (swarm.protocol, step 2): send the states held so far with
+        ``want_through``, and wait for the medium's answer."""
+        if self.heard_through >= tick:
+            return
+        pub_tx.put(encode(TxBatch.trusted(robot=self.id, datagrams=tuple(self.tx_held), want_through=tick)))
+        self.tx_held = []
+        self.counters.inc("sent")
+        while self.heard_through < tick:
+            self.through_event.clear()
+            try:
+                async with asyncio.timeout(5.0):  # not wait_for: it can swallow a cancel
+                    await self.through_event.wait()
+            except TimeoutError:
+                log.warning("tick %d: still waiting for what the medium routed through tick %d (heard through %d)",
+                            tick + 1, tick, self.heard_through)
 
     def _take_obs(self, msg: TickObs, pub_tx) -> None:
         try:
@@ -277,6 +309,9 @@ class RobotNode:
             self._hear_all(batch.datagrams)
             self.rx_count += 1
             self.rx_event.set()
+            if batch.through > self.heard_through:
+                self.heard_through = batch.through
+                self.through_event.set()
 
     def _hear(self, d: Datagram) -> None:
         """Hear one datagram: decoded and checked whole before any of it is kept."""

@@ -179,6 +179,11 @@ class WorldNode:
         cells, the robots never got them, and a robot must still see a wall it walks into."""
         self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
+        self.rx_wanted: dict[int, int] = {}
+        """Lockstep: robot -> the tick through which it waits for what was routed to it
+        (``TxBatch.want_through``, see swarm.protocol step 2)."""
+        self.routed_through = -1
+        """Lockstep: every robot's radio state of every tick up to this one has been routed."""
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
@@ -255,6 +260,9 @@ class WorldNode:
                 return
             for d in msg.datagrams:
                 self._on_datagram(rid, d)
+            if msg.want_through >= 0 and self.opts.mode == "lockstep":
+                self.rx_wanted[rid] = max(self.rx_wanted.get(rid, -1), msg.want_through)
+                self._answer_wanted()  # what it waits for may be routed already
         else:
             self._on_datagram(rid, msg)
 
@@ -581,8 +589,8 @@ class WorldNode:
             if items:  # in realtime nobody counts batches: send only what carries data
                 self._send_rx(j, items, tick)
 
-    def _send_rx(self, j: int, items: list[Datagram], tick: int) -> None:
-        self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items))))
+    def _send_rx(self, j: int, items: list[Datagram], tick: int, through: int = -1) -> None:
+        self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items), through=through)))
         self.rx_seq[j] += 1
         self.counters.inc("sent")
 
@@ -680,14 +688,28 @@ class WorldNode:
 
     def _route_arrived(self) -> bool:
         """Route every complete tick in order; True while some tick is still incomplete."""
-        while self._unrouted:
-            t, expect = self._unrouted[0]
-            waiting = [i for i in expect if (t, i) not in self.inbox.states and i in self.live]
-            if waiting:
-                return True
-            self._unrouted.pop(0)
-            self._route([self.inbox.states.pop((t, i)) for i in expect if (t, i) in self.inbox.states], t)
-        return False
+        try:
+            while self._unrouted:
+                t, expect = self._unrouted[0]
+                waiting = [i for i in expect if (t, i) not in self.inbox.states and i in self.live]
+                if waiting:
+                    return True
+                self._unrouted.pop(0)
+                self._route([self.inbox.states.pop((t, i)) for i in expect if (t, i) in self.inbox.states], t)
+                self.routed_through = t
+            return False
+        finally:
+            self._answer_wanted()
+
+    def _answer_wanted(self) -> None:
+        """Hand each robot that waits for what was routed to it through a tick now routed
+        everything it has (an empty batch says so too): see swarm.protocol, step 2."""
+        for j, want in list(self.rx_wanted.items()):
+            if want <= self.routed_through:
+                del self.rx_wanted[j]
+                items, self.pending[j] = self.pending[j], []
+                if self.st is not None and self.st.alive[j]:
+                    self._send_rx(j, items, int(self.st.tick), through=self.routed_through)
 
     def _event(self, tick: int, text: str, level: str = "INFO") -> None:
         self.events.append({"tick": tick, "level": level, "text": text})

@@ -201,6 +201,32 @@ def test_out_of_range_probe_hears_nothing_then_hears_within_one_tick(tmp_path):
 # --- liveliness and multi-host -------------------------------------------------------------
 
 
+def test_a_whole_belief_holds_what_the_robot_heard_in_the_ticks_before_it(tmp_path, capsys):
+    """Line of sight, no pacing: the team splits and joins often. Robot 2 heard robot 0 at one
+    tick and came into robot 1's reach two ticks later; in process robot 1 then knows robot
+    0's cells, and in lockstep robot 2's whole belief went out before robot 0's datagram had
+    reached it (both within one batch of observations): 254 ticks and 115 decisions in
+    process, 226 and 78 distributed, and the engine's digest differed. Now the robot waits
+    for what was routed to it before a whole belief goes out (swarm.protocol, step 2)."""
+    from swarm.cli import main as cli_main
+
+    args = ["--map", "office", "--size", "40", "--robots", "5", "--seed", "5", "--rho", "11", "--sensor-range", "8",
+            "--max-ticks", "500", "--decider", "greedy-conn", "--pacing", "off", "--comm-model", "los"]
+    ref, out = tmp_path / "sim.json", tmp_path / "m.json"
+    assert cli_main(["sim", *args, "--json", str(ref)]) == 0
+    capsys.readouterr()
+    with Procs(tmp_path) as procs:
+        _team(procs, "joins", endpoint(), 5, [*args, "--json", str(out)])
+        assert procs.wait("world", 120) == 0, procs.log("world")
+        for i in range(5):
+            assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+    want, got = read_json(ref)["metrics"], read_json(out)
+    assert want["comm_ratio"] < 1 and want["disconnections"] > 3, "the case must split and join the team"
+    for key in ("ticks", "decisions", "comm_ratio", "coverage", "disconnections", "done_reason"):
+        assert got["metrics"][key] == want[key], key
+    assert got["counters"]["digest_mismatch"] == 0
+
+
 def test_killed_follower_is_noticed_by_liveliness_and_the_episode_completes(tmp_path):
     """The world notices by the robot's liveliness token, not by its reply timeout (30 s),
     and goes on without it. How soon (the target is 2 s) is bench/bench_liveliness.py's."""
