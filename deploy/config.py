@@ -90,9 +90,13 @@ class RunConfig:
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
+    if str(path) == "":
+        raise InputError("--config '' is an empty path; pass a TOML file, or leave --config out")
     p = Path(path)
     if p.is_dir():
         raise InputError(f"config file '{p}' is a folder; pass a TOML file")
+    if p.exists() and not p.is_file():
+        raise InputError(f"config file '{p}' is not a regular file; pass a TOML file")
     if not p.is_file():
         raise InputError(f"config file '{p}' not found; pass an existing TOML file")
     try:
@@ -166,6 +170,9 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
             if "policy" in table:
                 if not isinstance(table["policy"], str):
                     raise InputError(f"{where}.robots.{key}.policy must be a string")
+                if not table["policy"].strip():  # as --policy N= is: sim ran the default, launch greedy-conn
+                    raise InputError(f"{where}.robots.{key}.policy is empty; name a policy file or a decider, or drop "
+                                     f"the [robots.{key}] table (the robot then runs 'decider')")
                 pol[int(key)] = _near(table["policy"], base)
         kw["robot_policies"] = pol
     if "runtime" in data:

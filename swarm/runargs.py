@@ -74,7 +74,7 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
 
 def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     cfg = (run_config_from_dict(load_toml(args.config), f"config '{args.config}'", base=Path(args.config).parent)
-           if args.config else RunConfig())
+           if args.config is not None else RunConfig())
     ep = cfg.episode
     if args.robots is not None:
         ep = replace(ep, n_robots=args.robots)
@@ -104,8 +104,9 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         if -1 in overrides and args.decider is not None:  # both set every follower: which one was meant?
             raise InputError(f"--decider {args.decider} and --policy {overrides[-1]} both set every follower's decider; "
                              "give one (--policy N=FILE sets one robot's)")
-        if -1 in overrides:
+        if -1 in overrides:  # every follower's: the config's [robots.N] tables too (--policy N= still wins)
             cfg = replace(cfg, decider=overrides.pop(-1))
+            pol = {}
         pol.update(overrides)
         cfg = replace(cfg, robot_policies=pol)
     check_robot_ids(cfg)

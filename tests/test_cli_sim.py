@@ -441,3 +441,18 @@ def test_tables_fold_long_names_rather_than_cut_them(monkeypatch) -> None:
         console(file=buf).print(t)
         text = buf.getvalue()
         assert "…" not in text and all(c in text for c in cells), text
+
+
+def test_sim_says_when_the_configs_runtime_is_not_its_own(tmp_path, capsys):
+    """``[runtime] loss = 0.5`` was silently an ideal radio in ``swarm sim``."""
+    from swarm.cli import main
+
+    conf = tmp_path / "r.toml"
+    conf.write_text("[runtime]\nloss = 0.5\nlatency_ticks = 5\n")
+    small = ["--map", "random", "--size", "20", "--robots", "2", "--decider", "greedy-conn"]
+    assert main(["sim", "--config", str(conf), *small]) == 0
+    err = capsys.readouterr().err
+    assert "note: the config's [runtime] (loss = 0.5, latency_ticks = 5) is for swarm launch and swarm world" in err
+    conf.write_text("[runtime]\nready_timeout = 30\n")  # nothing an episode would miss
+    assert main(["sim", "--config", str(conf), *small]) == 0
+    assert "[runtime]" not in capsys.readouterr().err

@@ -728,7 +728,7 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
     assert (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate) == (0.25, 2, 0)
     world = world_cmd_default(plan, 1, Path("m.json"))
     assert world[world.index("--mode") + 1] == "realtime" and world[world.index("--rate") + 1] == "20"
-    assert world[world.index("--config") + 1] == str(cfg_file)  # the world reads the radio from it
+    assert f"--config={cfg_file}" in world  # the world reads the radio from it
     cfg, plan = build_plan(_launch_args(["--config", str(cfg_file), "--robots", "2", "--mode", "lockstep", "--loss", "0.5",
                                          "--out", str(tmp_path / "r"), "--no-record"]))
     assert (plan.mode, plan.rate, cfg.runtime.loss) == ("lockstep", None, 0.5)
@@ -780,7 +780,7 @@ def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:
     _, plan = build_plan(_launch_args(["--robots", "3", "--decider", "greedy-conn", "--policy", "2=nearest",
                                          "--out", str(tmp_path / "r"), "--no-record"]))
     wa = list(plan.world_args)
-    assert wa[wa.index("--policy") + 1] == "2=nearest"
+    assert "--policy=2=nearest" in wa
     import argparse
 
     from swarm.commands import world
@@ -902,6 +902,46 @@ def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
     w = wp.parse_args([*launch.world_args(a, cfg), "--run", "r"])
     got = runtime_from_args(w, run_config_from_args(w))  # it was refused: --decider and a bare --policy
     assert (got.decider, got.robot_policies) == (cfg.decider, cfg.robot_policies) == ("greedy", {2: "nearest"})
+
+
+def test_the_world_gets_a_map_that_starts_with_a_dash_and_a_bare_policy_over_the_configs_tables(tmp_path) -> None:
+    """``launch --map=-x.npy``: the world was given ``--map -x.npy`` and took the file for a
+    flag (exit 2 before listening, a half-made run folder). A bare ``--policy`` is every
+    follower's: the config's [robots.N] tables too, in sim, launch and the world alike."""
+    import argparse
+
+    from swarm.commands import launch, world
+    from swarm.runargs import run_config_from_args, runtime_from_args
+
+    conf = tmp_path / "p.toml"
+    conf.write_text('decider = "greedy-conn"\n[episode]\nn_robots = 4\n[robots.2]\npolicy = "nearest"\n')
+    lp, wp = argparse.ArgumentParser(), argparse.ArgumentParser()
+    launch.add_arguments(lp)
+    world.add_arguments(wp)
+    a = lp.parse_args(["--map=-x.npy", "--config", str(conf), "--policy", "hungarian", "--policy", "3=greedy"])
+    cfg = runtime_from_args(a, run_config_from_args(a))
+    assert {i: cfg.decider_for(i) for i in (1, 2, 3)} == {1: "hungarian", 2: "hungarian", 3: "greedy"}
+    w = wp.parse_args([*launch.world_args(a, cfg), "--run", "r"])
+    got = run_config_from_args(w)
+    assert got.map == "-x.npy" and {i: got.decider_for(i) for i in (1, 2, 3)} == {i: cfg.decider_for(i) for i in (1, 2, 3)}
+    a = lp.parse_args(["--config", str(conf)])  # no bare --policy: the table stands
+    assert run_config_from_args(a).decider_for(2) == "nearest"
+
+
+@pytest.mark.parametrize(("text", "path", "says"), [
+    ('[robots.2]\npolicy = ""\n', None, "robots.2.policy is empty"),  # sim ran the default, launch greedy-conn
+    (None, "", "--config '' is an empty path"),  # ran the defaults
+    (None, "/dev/null", "is not a regular file"),  # said "not found"
+])
+def test_an_empty_policy_table_and_a_config_that_is_no_file_are_refused(tmp_path, text, path, says) -> None:
+    from swarm.runargs import run_config_from_args
+    from worldsim.errors import InputError
+
+    if text is not None:
+        path = str(tmp_path / "c.toml")
+        Path(path).write_text(text)
+    with pytest.raises(InputError, match=re.escape(says)):
+        run_config_from_args(_launch_args(["--config", path]))
 
 
 def test_the_exits_line_shows_a_signal_as_a_shell_does() -> None:

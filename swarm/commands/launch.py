@@ -67,18 +67,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def world_args(args: argparse.Namespace, cfg: Any) -> list[str]:
     """The run flags for ``swarm world``: the resolved team, map, seed and decider, plus the
     other flags as given (the world reads the same ``--config``)."""
-    out = ["--robots", str(cfg.episode.n_robots), "--map", cfg.map, "--seed", str(cfg.seed)]
-    if cfg.decider:
-        out += ["--decider", cfg.decider]
-    for dest, flag in _FORWARD:
-        value = getattr(args, dest, None)
-        if value is not None:
-            out += [flag, str(value)]
     from deploy.config import parse_policy_overrides
 
-    for item in getattr(args, "policy", None) or []:  # the world records who runs what
-        if -1 not in parse_policy_overrides([item]):  # a bare FILE is cfg.decider, given above
-            out += ["--policy", item]
+    # FLAG=VALUE: a value that starts with '-' (a map file -x.npy) is not taken for a flag
+    out = ["--robots", str(cfg.episode.n_robots), f"--map={cfg.map}", "--seed", str(cfg.seed)]
+    policies = getattr(args, "policy", None) or []
+    bare = any(-1 in parse_policy_overrides([item]) for item in policies)
+    if cfg.decider and not bare:  # a bare FILE goes as given: it also overrides the config's [robots.N]
+        out += [f"--decider={cfg.decider}"]
+    for dest, flag in _FORWARD:
+        value = getattr(args, dest, None)
+        if value is not None:  # numbers, choices; a path as FLAG=PATH
+            out += [f"{flag}={value}"] if dest == "config" else [flag, str(value)]
+    for item in policies:  # the world records who runs what
+        out += [f"--policy={item}"]
     return out
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from swarm.runargs import add_run_arguments, load_grid, read_files, run_config_from_args
@@ -67,6 +68,21 @@ def trajectory_path(arg: str | None) -> Path | None:
     return npz
 
 
+def _say_runtime_unused(cfg) -> None:
+    """One line on stderr when the config's [runtime] sets what an in-process episode has no
+    use for (it has an ideal radio and no clock): those settings are the world node's."""
+    from dataclasses import fields
+
+    from deploy.config import RuntimeConfig
+
+    base = RuntimeConfig()
+    set_ = [f"{f.name} = {getattr(cfg.runtime, f.name)!r}" for f in fields(RuntimeConfig)
+            if f.name != "ready_timeout" and getattr(cfg.runtime, f.name) != getattr(base, f.name)]
+    if set_:
+        sys.stderr.write(f"swarm sim: note: the config's [runtime] ({', '.join(set_)}) is for swarm launch and swarm "
+                         "world; an in-process episode has an ideal radio and runs as fast as it can\n")
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -81,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
     distinct_paths({"--json": args.json, "--trajectory": npz}, read_files(args, cfg))
+    _say_runtime_unused(cfg)
     grid = load_grid(cfg, args.size)
     n = cfg.episode.n_robots
     made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
