@@ -260,7 +260,7 @@ class WorldNode:
                 return
             for d in msg.datagrams:
                 self._on_datagram(rid, d)
-            if msg.want_through >= 0 and self.opts.mode == "lockstep":
+            if msg.want_through >= 0 and self.opts.mode == "lockstep" and rid is not None and 0 <= rid < self.n:
                 self.rx_wanted[rid] = max(self.rx_wanted.get(rid, -1), msg.want_through)
                 self._answer_wanted()  # what it waits for may be routed already
         else:
@@ -707,6 +707,8 @@ class WorldNode:
         for j, want in list(self.rx_wanted.items()):
             if want <= self.routed_through:
                 del self.rx_wanted[j]
+                if j not in self.pending:  # no robot of this team: nothing to answer
+                    continue
                 items, self.pending[j] = self.pending[j], []
                 if self.st is not None and self.st.alive[j]:
                     self._send_rx(j, items, int(self.st.tick), through=self.routed_through)

@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarm.messages import Datagram, encode
+from swarm.messages import Datagram, decode, encode
 from swarm.protocol import ObsBatch, RadioPlan, RadioState, TickObs, codes_bytes
 from swarm.robot_node import RobotNode, RobotOptions
 from swarm.transport import loopback_endpoint
-from worldsim.memory import RobotMemory, pack_belief
+from worldsim.memory import RobotMemory, pack_belief, unpack_belief
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -353,3 +353,71 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert node.world_lost and node.done.is_set()
     assert node._token.undeclared is stood_still and (node.away is not None) is stood_still
     assert waits == ([] if stood_still else [0.5])
+
+
+def test_a_whole_belief_waits_for_what_the_medium_routed_before_it() -> None:
+    """swarm.protocol step 2, the robot's side: before an observation that brings a peer into
+    reach, the robot sends the states it holds with want_through = tick - 1 and takes that
+    tick in only once an RxBatch whose ``through`` covers it has been heard, so the whole
+    belief it sends holds what that batch carried."""
+    import asyncio
+
+    from swarm.messages import RxBatch
+    from swarm.protocol import TxBatch
+    from swarm.transport import RawSample
+
+    rng = np.random.default_rng(5)
+    node = _node()
+    node.lockstep = True
+    later = _state(rng, 3, 4)  # robot 3's state of tick 4, routed to us later than our obs of tick 5
+
+    class _Pub:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, payload):
+            self.sent.append(payload)
+
+    class _Sub:
+        def __init__(self, items):
+            self.q: asyncio.Queue | None = None
+            self.first = list(items)
+
+        async def get(self):
+            if self.q is None:
+                self.q = asyncio.Queue()
+                for it in self.first:
+                    self.q.put_nowait(it)
+            return await self.q.get()
+
+    def obs(tick, peers):
+        return TickObs(tick=tick, robot=ME, pose=(0, 0), path_idx=0, cells=np.zeros((0, 2), np.int32), codes=b"",
+                       peers=peers, alive=bytes([1] * N), arrived=True, blocked=False, decide=False, rx_seq=0,
+                       flush=tick == 5)
+
+    pub = _Pub()
+    body_sub = _Sub([RawSample("o", encode(ObsBatch(robot=ME, obs=(obs(4, ()), obs(5, ((3, 1),))))))])
+    radio_sub = _Sub([])
+
+    async def main():
+        body = asyncio.create_task(node._body(body_sub, pub))
+        radio = asyncio.create_task(node._radio(radio_sub))
+        for _ in range(50):
+            await asyncio.sleep(0)
+        sent = [decode(p, TxBatch) for p in pub.sent]
+        assert [(b.want_through, [d.tick for d in b.datagrams]) for b in sent] == [(4, [4])]  # tick 4's, then wait
+        assert node.tick == 4  # tick 5 not taken in yet
+        radio_sub.q.put_nowait(RawSample("r", encode(RxBatch(tick=5, robot=ME, datagrams=(later,), through=4))))
+        for _ in range(50):
+            await asyncio.sleep(0)
+        body.cancel()
+        radio.cancel()
+        await asyncio.gather(body, radio, return_exceptions=True)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    assert node.tick == 5 and node.heard_through == 4
+    last = decode(pub.sent[-1], TxBatch)
+    assert last.want_through == -1 and [d.tick for d in last.datagrams] == [5]
+    full = decode(last.datagrams[0].body, RadioState).full
+    assert full and np.array_equal(unpack_belief(full, SHAPE), node.mem.belief)  # robot 3's cells are in it
+    assert np.count_nonzero(node.mem.belief) > 0

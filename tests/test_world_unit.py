@@ -44,6 +44,32 @@ def _sample(node: wn.WorldNode, robot: int, payload: bytes) -> RawSample:
     return RawSample(node.keys.tx(robot), payload)
 
 
+def test_a_robots_want_is_answered_once_its_tick_is_routed_and_a_strangers_is_not_kept() -> None:
+    """swarm.protocol step 2: a robot that must send its whole belief at tick t asks for what
+    was routed to it through t - 1 (TxBatch.want_through) and is answered, once that tick is
+    routed, with everything the medium holds for it and ``through``; a want on a key of no
+    robot of the team was kept and crashed the loop once its tick was routed (KeyError)."""
+    from swarm.messages import RxBatch
+
+    node = _node()
+    node.live = {0, 1, 2}
+    node._unrouted = [(t, [0, 1, 2]) for t in range(3)]
+    node.hops_at = {t: np.array([[0, 1, 1], [1, 0, 1], [1, 1, 0]]) for t in range(3)}  # one component
+    node._on_tx(_sample(node, 7, encode(TxBatch(robot=7, datagrams=(), want_through=0))))
+    assert node.rx_wanted == {}
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0), _dgram(1, 1, 2)), want_through=1))))
+    assert node.rx_wanted == {1: 1} and not node.pubs["rx"][1].sent  # tick 1 not routed: robots 0 and 2 owe it
+    for r in (0, 2):
+        node._on_tx(_sample(node, r, encode(TxBatch(robot=r, datagrams=(_dgram(r, 0), _dgram(r, 1, 2))))))
+    assert node._route_arrived() is True  # tick 2 is still owed
+    assert node.routed_through == 1 and node.rx_wanted == {}
+    (got,) = [decode(p, RxBatch) for p in node.pubs["rx"][1].sent]
+    assert got.through == 1 and sorted((d.src, d.tick) for d in got.datagrams) == [(0, 0), (0, 1), (2, 0), (2, 1)]
+    assert node.pending[1] == [] and int(node.rx_seq[1]) == 1  # counted: a DecideReq's rx_seq includes it
+    node._on_tx(_sample(node, 2, encode(TxBatch(robot=2, datagrams=(), want_through=0))))  # routed already
+    assert decode(node.pubs["rx"][2].sent[-1], RxBatch).through == 1 and node.rx_wanted == {}
+
+
 def test_a_tx_batch_is_taken_per_datagram_and_only_from_its_own_key() -> None:
     node = _node()
     node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0), _dgram(1, 1, 2))))))
