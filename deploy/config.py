@@ -1,7 +1,8 @@
 """Run configuration: one TOML file for every setting, overridden by CLI flags.
 
 ```toml
-map = "std"          # generator name, "train:K" / "test:K", or a map file
+map = "maze"         # generator name, "std", "train:K" / "test:K", or a map file
+size = 60            # side of a generated map in cells (not for std or map files)
 seed = 0
 decider = "greedy-conn"   # baseline name or a policy file (.pt / .onnx)
 
@@ -31,7 +32,7 @@ from worldsim.errors import InputError
 MAX_SEED = 2**63 - 1
 """Seeds travel in int64 message fields (``WorldInfo.seed``)."""
 
-_TOP_KEYS = {"map", "seed", "decider", "episode", "robots", "runtime"}
+_TOP_KEYS = {"map", "size", "seed", "decider", "episode", "robots", "runtime"}
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class RuntimeConfig:
 class RunConfig:
     map: str = "std"
     """Map spec: a generator name, 'train:K' / 'test:K', or a map file."""
+    size: int | None = None
+    """Side of a generated map in cells; None = the generator's default (100)."""
     seed: int = 0
     decider: str = ""
     """Follower decider for every robot: a baseline name or a policy file; '' = the default."""
@@ -138,6 +141,13 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
         if not isinstance(data["map"], str) or not data["map"]:
             raise InputError(f"{where}.map must be a non-empty string, e.g. \"std\"")
         kw["map"] = _near(data["map"], base)
+    if "size" in data:
+        from worldsim.maps import MAX_SIDE, MIN_SIDE
+
+        if not isinstance(data["size"], int) or isinstance(data["size"], bool) or not MIN_SIDE <= data["size"] <= MAX_SIDE:
+            raise InputError(f"{where}.size must be an integer in {MIN_SIDE}..{MAX_SIDE} (a generated map's side in "
+                             f"cells), got {data['size']!r}")
+        kw["size"] = data["size"]
     if "seed" in data:
         if not isinstance(data["seed"], int) or isinstance(data["seed"], bool) or not 0 <= data["seed"] <= MAX_SEED:
             raise InputError(f"{where}.seed must be an integer in 0..{MAX_SEED}, got {data['seed']!r}")

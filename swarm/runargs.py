@@ -91,6 +91,12 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     kw = {"episode": ep}
     if args.map is not None:
         kw["map"] = args.map
+        from worldsim.maps import takes_size
+
+        if args.size is None and cfg.size is not None and not takes_size(args.map):
+            kw["size"] = None  # the config's size is for generated maps: std and map files take none
+    if args.size is not None:
+        kw["size"] = args.size
     if args.seed is not None:
         if not 0 <= args.seed <= MAX_SEED:
             raise InputError(f"--seed must be in 0..{MAX_SEED}, got {args.seed}")
@@ -205,11 +211,19 @@ def read_files(args: argparse.Namespace, cfg: RunConfig | None = None) -> dict:
     return out
 
 
-def load_grid(cfg: RunConfig, size: int | None = None):
-    """The run's map; checks that the team fits at the start."""
+def settings_record(cfg: RunConfig, deciders: dict[int, str]) -> dict:
+    """A run's settings as its JSON output holds them (``config``): what a rerun needs."""
+    import dataclasses
+
+    return {"map": cfg.map, "size": cfg.size, "seed": cfg.seed, "n_robots": cfg.episode.n_robots,
+            "deciders": deciders, "episode": dataclasses.asdict(cfg.episode)}
+
+
+def load_grid(cfg: RunConfig):
+    """The run's map (``cfg.map`` at ``cfg.size``); checks that the team fits at the start."""
     from worldsim.maps import make_map
 
-    grid = make_map(cfg.map, seed=cfg.seed, size=size)
+    grid = make_map(cfg.map, seed=cfg.seed, size=cfg.size)
     grid.start_cells(cfg.episode.n_robots)  # raises InputError if the team does not fit
     return grid
 

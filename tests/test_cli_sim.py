@@ -34,8 +34,35 @@ def test_sim_runs_and_writes_json(tmp_path):
     from swarm.deciders import default_decider_spec
 
     shipped = default_decider_spec()  # the default spelt out: the file alone says what ran
-    assert (c["map"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 1, 3, {"1": shipped, "2": shipped})
+    assert (c["map"], c["size"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 40, 1, 3,
+                                                                          {"1": shipped, "2": shipped})
     assert c["episode"]["n_robots"] == 3 and c["episode"]["pacing"] == "all" and c["episode"]["comm"]["rho"] > 0
+
+
+def test_a_config_sets_the_map_size_and_flags_override_it(tmp_path):
+    """``size`` in the TOML is ``--size``: the same map, the same episode; a flag overrides
+    it, and a flagged map that takes no size (std, a file) drops the config's."""
+    (tmp_path / "run.toml").write_text('map = "maze"\nsize = 30\nseed = 2\n[episode]\nn_robots = 2\nmax_ticks = 40\n')
+    runs = {"config": ["--config", "run.toml"], "flags": ["--map", "maze", "--size", "30", "--seed", "2", "--robots",
+                                                          "2", "--max-ticks", "40"],
+            "override": ["--config", "run.toml", "--size", "24"], "std": ["--config", "run.toml", "--map", "std"]}
+    got = {}
+    for name, args in runs.items():
+        r = swarm("sim", *args, "--decider", "greedy-conn", "--json", f"{name}.json", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    assert got["config"]["config"]["size"] == got["flags"]["config"]["size"] == 30
+    assert got["config"]["metrics"]["coverage_curve"] == got["flags"]["metrics"]["coverage_curve"]
+    assert got["override"]["config"]["size"] == 24
+    assert got["override"]["metrics"]["coverage_curve"] != got["config"]["metrics"]["coverage_curve"]
+    assert (got["std"]["config"]["map"], got["std"]["config"]["size"]) == ("std", None)
+    for bad, why in (("size = 4", "size must be an integer in 8..4096"), ('size = "30"', "size must be an integer")):
+        (tmp_path / "bad.toml").write_text(f'map = "maze"\n{bad}\n')
+        r = swarm("sim", "--config", "bad.toml", cwd=tmp_path)
+        assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr, r.stderr
+    (tmp_path / "std.toml").write_text('map = "std"\nsize = 40\n')
+    r = swarm("sim", "--config", "std.toml", cwd=tmp_path)
+    assert r.returncode == 2 and "drop the size" in r.stderr, r.stderr
 
 
 def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):

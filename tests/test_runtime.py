@@ -4,6 +4,7 @@ Every process is started by the test and ended by PID (see runtime_helpers.Procs
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
 
@@ -102,6 +103,10 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     assert dist["counters"]["dropped_malformed"] == 0
     assert dist["config"]["runtime"]["mode"] == "lockstep" and dist["config"]["runtime"]["loss"] == 0.0
     assert dist["config"]["deciders"] == {"1": "greedy-conn", "2": "greedy-conn"}  # every follower's
+    # the settings a rerun needs, as swarm sim's JSON holds them
+    assert (dist["config"]["map"], dist["config"]["size"], dist["config"]["seed"]) == (extra.get("map", "random"), 40,
+                                                                                       seed)
+    assert dist["config"]["episode"] == dataclasses.asdict(cfg)
     # robots leaving after the end are not losses
     assert dist["lost"] == [] and dist["lost_wall"] == []
     assert "liveliness token is gone" not in procs.log("world")

@@ -621,6 +621,13 @@ def map_files(spec: str) -> list[Path]:
     return out
 
 
+def takes_size(spec: str) -> bool:
+    """True for the specs that a size applies to: generators and map sets (not ``std``, files)."""
+    text = os.fspath(spec).strip() if isinstance(spec, str | os.PathLike) else ""
+    split, sep, _ = text.partition(":")
+    return text in GENERATORS or bool(sep and split in SPLITS)
+
+
 def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None) -> GridMap:
     """A map from a spec: a generator name, ``std``, ``train:K``/``val:K``/``test:K``, ``floorplan``
     or a file path. ``size`` (default 100) applies to generators and map sets only."""

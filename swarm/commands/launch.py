@@ -100,7 +100,7 @@ def build_plan(args: argparse.Namespace):
     from deploy.runs import RunDir, runs_root
 
     cfg = runtime_from_args(args, run_config_from_args(args))
-    load_grid(cfg, args.size)
+    load_grid(cfg)
     specs = robot_policy_specs(cfg)
     validate_policy_specs(specs)
     plan = LaunchPlan(

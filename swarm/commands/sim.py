@@ -6,7 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from swarm.runargs import add_run_arguments, load_grid, read_files, run_config_from_args
+from swarm.runargs import (
+    add_run_arguments,
+    load_grid,
+    read_files,
+    run_config_from_args,
+    settings_record,
+)
 
 NAME = "sim"
 HELP = "run one in-process episode and print its metrics"
@@ -98,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = run_config_from_args(args)
     distinct_paths({"--json": args.json, "--trajectory": npz}, read_files(args, cfg))
     _say_runtime_unused(cfg)
-    grid = load_grid(cfg, args.size)
+    grid = load_grid(cfg)
     n = cfg.episode.n_robots
     made = {}  # one decider per spec, shared as run_episode shares one (a policy loads once)
     for spec in dict.fromkeys(cfg.decider_for(i) for i in range(1, n)):  # robot 1's first: a bad one is named so
@@ -116,11 +122,8 @@ def run(args: argparse.Namespace) -> int:
         if count:
             console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
-        import dataclasses
-
-        config = {"map": cfg.map, "seed": cfg.seed, "n_robots": n,
-                  "deciders": {i: expand_spec(cfg.decider_for(i) or "") for i in range(1, n)},  # the default spelt out
-                  "episode": dataclasses.asdict(cfg.episode)}
+        # the default spelt out
+        config = settings_record(cfg, {i: expand_spec(cfg.decider_for(i) or "") for i in range(1, n)})
         write_json(args.json, {"config": config, "metrics": m.to_dict(),
                                "deadlock_moves": forced, "stall_moves": stalls})
     if npz is not None and res.trajectory is not None:

@@ -19,6 +19,7 @@ from swarm.runargs import (
     recorder_from_args,
     run_config_from_args,
     runtime_from_args,
+    settings_record,
     tls_from_args,
 )
 from worldsim.errors import InputError
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
                     "--tape": getattr(args, "tape", None)},
                    read_files(args, cfg))
     rt = cfg.runtime
-    grid = load_grid(cfg, args.size)
+    grid = load_grid(cfg)
     validate_run(args.run)
     n = cfg.episode.n_robots
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
@@ -208,9 +209,8 @@ def run(args: argparse.Namespace) -> int:
             metrics.done_reason = "interrupted" if status > 128 else "failed"
         payload = {
             # every follower's, 'default' where none was given (its host's shipped policy, or its own --policy)
-            "config": {"map": cfg.map, "seed": cfg.seed, "run": args.run, "mode": rt.mode,
-                       "deciders": {i: deciders.get(i, DEFAULT_NAME) for i in range(1, n)},
-                       "runtime": dataclasses.asdict(rt)},
+            "config": {**settings_record(cfg, {i: deciders.get(i, DEFAULT_NAME) for i in range(1, n)}),
+                       "run": args.run, "mode": rt.mode, "runtime": dataclasses.asdict(rt)},
             "metrics": metrics.to_dict(),
             "partial": partial,
             "lost": [{"tick": t, "robot": r} for t, r in node.lost],
