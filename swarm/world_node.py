@@ -179,12 +179,12 @@ class WorldNode:
         cells, the robots never got them, and a robot must still see a wall it walks into."""
         self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
+        """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.rx_wanted: dict[int, int] = {}
         """Lockstep: robot -> the tick through which it waits for what was routed to it
         (``TxBatch.want_through``, see swarm.protocol step 2)."""
         self.routed_through = -1
         """Lockstep: every robot's radio state of every tick up to this one has been routed."""
-        """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
         self.pending_goto: tuple[int, int] | None = None

@@ -211,8 +211,10 @@ def test_a_whole_belief_holds_what_the_robot_heard_in_the_ticks_before_it(tmp_pa
     tick and came into robot 1's reach two ticks later; in process robot 1 then knows robot
     0's cells, and in lockstep robot 2's whole belief went out before robot 0's datagram had
     reached it (both within one batch of observations): 254 ticks and 115 decisions in
-    process, 226 and 78 distributed, and the engine's digest differed. Now the robot waits
-    for what was routed to it before a whole belief goes out (swarm.protocol, step 2)."""
+    process, 226 and 78 distributed, and the engine's digest differed. Now the robot hears
+    what the batch carries before its observations, which keeps this case right, and waits
+    for what was routed to it before a whole belief goes out (swarm.protocol, step 2), which
+    this case does not need: tests/test_runtime_timing.py has one that does."""
     from swarm.cli import main as cli_main
 
     args = ["--map", "office", "--size", "40", "--robots", "5", "--seed", "5", "--rho", "11", "--sensor-range", "8",
