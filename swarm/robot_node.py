@@ -73,6 +73,8 @@ log = logging.getLogger(__name__)
 EXIT_WORLD_LOST = 3
 FULL_EVERY = 25
 """Ticks between two broadcasts of a robot's whole (compressed) belief."""
+WANT_AGAIN_S = 5.0
+"""Lockstep: seconds a robot waits for the medium's answer to its want before it asks again."""
 
 
 class WorldLost(RuntimeError):
@@ -244,11 +246,15 @@ class RobotNode:
         while self.heard_through < tick:
             self.through_event.clear()
             try:
-                async with asyncio.timeout(5.0):  # not wait_for: it can swallow a cancel
+                async with asyncio.timeout(WANT_AGAIN_S):  # not wait_for: it can swallow a cancel
                     await self.through_event.wait()
             except TimeoutError:
-                log.warning("tick %d: still waiting for what the medium routed through tick %d (heard through %d)",
-                            tick + 1, tick, self.heard_through)
+                # asked again: a world that took this robot for lost meanwhile dropped the want,
+                # and answers it once the robot is back in its team
+                log.warning("tick %d: still waiting for what the medium routed through tick %d (heard through %d); "
+                            "asking again", tick + 1, tick, self.heard_through)
+                pub_tx.put(encode(TxBatch.trusted(robot=self.id, datagrams=(), want_through=tick)))
+                self.counters.inc("sent")
 
     def _take_obs(self, msg: TickObs, pub_tx) -> None:
         try:

@@ -355,6 +355,39 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert waits == ([] if stood_still else [0.5])
 
 
+def test_a_robot_asks_again_when_the_medium_does_not_answer_its_want(monkeypatch) -> None:
+    """A world that took the robot for lost drops its want (swarm.world_node._answer_wanted):
+    every WANT_AGAIN_S the robot asks again, with nothing more to send, until answered."""
+    import asyncio
+
+    import swarm.robot_node as rn
+    from swarm.protocol import TxBatch
+
+    monkeypatch.setattr(rn, "WANT_AGAIN_S", 0.02)
+    node = _node()
+    node.lockstep = True
+    sent = []
+    thrice = asyncio.Event()
+
+    class _Pub:
+        def put(self, payload):
+            sent.append(decode(payload, TxBatch))
+            if len(sent) == 3:
+                thrice.set()
+
+    async def main():
+        wait = asyncio.create_task(node._hear_through(4, _Pub()))
+        await thrice.wait()
+        assert not wait.done()
+        node.heard_through = 4  # as _radio does on hearing an RxBatch whose through covers it
+        node.through_event.set()
+        await asyncio.wait_for(wait, 5)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    assert all(b.want_through == 4 and b.datagrams == () for b in sent[1:])
+    assert node.heard_through == 4
+
+
 def test_a_whole_belief_waits_for_what_the_medium_routed_before_it() -> None:
     """swarm.protocol step 2, the robot's side: before an observation that brings a peer into
     reach, the robot sends the states it holds with want_through = tick - 1 and takes that
@@ -417,6 +450,7 @@ def test_a_whole_belief_waits_for_what_the_medium_routed_before_it() -> None:
     asyncio.run(asyncio.wait_for(main(), 10))
     assert node.tick == 5 and node.heard_through == 4
     last = decode(pub.sent[-1], TxBatch)
+    assert len(pub.sent) == 2  # the want, then tick 5's state: the answer came before WANT_AGAIN_S
     assert last.want_through == -1 and [d.tick for d in last.datagrams] == [5]
     full = decode(last.datagrams[0].body, RadioState).full
     assert full and np.array_equal(unpack_belief(full, SHAPE), node.mem.belief)  # robot 3's cells are in it
