@@ -407,7 +407,7 @@ def run_jobs(
             out.append(run_job(job))
             tick(i)
     else:
-        from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c, spawn_pool
+        from worldsim.pools import end_pool, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
 
         pool = spawn_pool(workers, _init_worker)  # its workers leave Ctrl-C to this process
         before = sigterm_as_ctrl_c()
@@ -415,12 +415,12 @@ def run_jobs(
             for i, rec in enumerate(pool.imap_unordered(run_job, order, chunksize=1), 1):
                 out.append(rec)
                 tick(i)
-            pool.close()
         except BaseException:
-            pool.terminate()
+            end_pool(pool, stopped=True)
             raise
+        else:
+            end_pool(pool, stopped=False)
         finally:
-            pool.join()
             restore_sigterm(before)
     out.sort(key=record_key)
     return out

@@ -121,7 +121,7 @@ from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext, choose, decide, finish, prepare
 from worldsim.errors import InputError
-from worldsim.pools import interrupts_held, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
+from worldsim.pools import end_pool, interrupts_held, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
 from worldsim.runner import decide_due, robot_rngs
 
 if TYPE_CHECKING:
@@ -825,11 +825,7 @@ class Runner:
 
     def __exit__(self, *exc: object) -> None:
         if self.pool is not None:
-            if exc[0] is not None:
-                self.pool.terminate()
-            else:
-                self.pool.close()
-            self.pool.join()
+            end_pool(self.pool, stopped=exc[0] is not None)
             self.pool = None
         restore_sigterm(self._sigterm)
         self._sigterm = None

@@ -556,6 +556,38 @@ def test_a_ctrl_c_during_a_rounds_commit_waits_for_it_and_the_run_resumes(tmp_pa
     assert "round 2:" in capsys.readouterr().out
 
 
+def test_a_second_stop_while_a_pool_is_ended_does_not_stop_its_end() -> None:
+    """timeout(1) sends SIGTERM to the command and to its group: the second came inside
+    Pool.terminate, which it left with the task queue's lock taken, and the join then
+    waited for good (swarm bench paper). end_pool holds it until the pool is ended."""
+    import os
+    import signal
+
+    from worldsim.pools import end_pool, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
+
+    pool = spawn_pool(2)
+    before = sigterm_as_ctrl_c()
+    real = pool.terminate
+
+    def terminate():
+        os.kill(os.getpid(), signal.SIGTERM)  # the second stop, as the pool is being ended
+        real()
+
+    pool.terminate = terminate
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            try:  # many small tasks: the pool's task thread waits on a full pipe, as in the bench
+                for k, _ in enumerate(pool.imap_unordered(abs, range(200_000), chunksize=1)):
+                    if k == 100:
+                        os.kill(os.getpid(), signal.SIGTERM)  # the first
+            except BaseException:
+                end_pool(pool, stopped=True)
+                raise
+        assert pool._pool and all(p.exitcode is not None for p in pool._pool)  # every worker ended
+    finally:
+        restore_sigterm(before)
+
+
 def test_interrupts_held_acts_on_the_signal_after_the_block() -> None:
     import os
     import signal

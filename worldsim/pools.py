@@ -155,6 +155,21 @@ def interrupts_held() -> Iterator[None]:
         _act_as(previous[got[0]], got[0], None)
 
 
+def end_pool(pool: Any, stopped: bool) -> None:
+    """Close ``pool`` and wait for its workers, or (``stopped``: after a Ctrl-C, SIGTERM or an
+    error) terminate them, with Ctrl-C and SIGTERM held meanwhile (:func:`interrupts_held`;
+    one that came is acted on after). A second stop inside ``Pool.terminate`` left it with the
+    task queue's lock taken, so its workers could take no task, its task thread waited to put
+    one and the join waited for good: ``timeout`` sends SIGTERM twice, to the command and to
+    its group (`swarm bench paper`, 1 stop in 3 or so)."""
+    with interrupts_held():
+        if stopped:
+            pool.terminate()
+        else:
+            pool.close()
+        pool.join()
+
+
 def _act_as(handler: Any, signum: int, frame: Any) -> None:
     """What ``handler`` (a previous signal disposition) does with ``signum``."""
     if callable(handler):
