@@ -687,6 +687,11 @@ def test_a_ros_maps_image_is_an_input_and_a_file_named_like_a_generator_is_not(t
     _one_line_error(capsys, cli_main(["world", "--robots", "2", "--run", "r", "--map", "room.yaml", "--json",
                                       str(tmp_path / "room.png")]), "is also --map's image")
     assert (tmp_path / "room.png").read_bytes() == image and not ran
+    # eval's map files too (its --json replaced an --envs map file)
+    for envs, out, what in (("room.yaml", "room.png", "is also --envs's image"), ("room.png", "room.png", "is also --envs")):
+        _one_line_error(capsys, cli_main(["eval", "--policy", "greedy", "--envs", envs, "--episodes", "1", "--json",
+                                          out]), what)
+    assert (tmp_path / "room.png").read_bytes() == image
     (tmp_path / "random").write_text("not a map: never read")
     assert map_files("random") == [] and map_files("std") == [] and map_files("test:3") == []
     assert map_files("floorplan") and map_files(str(tmp_path / "room.png")) == [(tmp_path / "room.png").resolve()]

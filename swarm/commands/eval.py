@@ -152,9 +152,10 @@ def run(args: argparse.Namespace) -> int:
         spec = f"shield:{spec}"
     _, bare = split_spec(spec)  # InputError for 'shield:' twice or around nothing
     if args.json is not None:
-        from worldsim.errors import distinct_paths
+        from worldsim.errors import distinct_paths, map_inputs
 
-        distinct_paths({"--json": args.json}, {"--policy": bare if is_policy_path(bare) else None})
+        envs = {k.replace("--map", "--envs"): v for k, v in map_inputs(args.envs).items()}  # a map file, its image
+        distinct_paths({"--json": args.json}, {"--policy": bare if is_policy_path(bare) else None, **envs})
     if is_policy_path(bare) and not Path(bare).is_file():
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"
