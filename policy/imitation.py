@@ -522,12 +522,16 @@ def save_dataset(path: str | os.PathLike[str], samples: Sequence[Sample]) -> Pat
 
 def load_dataset(path: str | os.PathLike[str]) -> list[Sample]:
     """Read a dataset written by :func:`save_dataset`; one-line InputError if unreadable."""
+    import zipfile
+    import zlib
+
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # the file opened here: np.load leaves it open when it is no zip (a cut one: BadZipFile)
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
             if str(z["format"]) != "swarm-imitation-dataset/1":
                 raise KeyError("format")
             d = {k: z[k] for k in z.files}
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # TypeError: an .npy
         raise InputError(
             f"dataset '{path}' is not readable ({type(exc).__name__}); start a new run"
         ) from None

@@ -451,6 +451,15 @@ def test_a_dataset_with_its_tag_and_a_damaged_body_is_one_line_error(tmp_path: P
         np.savez(tmp_path / "bad.npz", **{**d, key: bad})
         with pytest.raises(InputError, match="is damaged"):
             load_dataset(tmp_path / "bad.npz")
+    whole = path.read_bytes()
+    for cut in (1000, len(whole) // 2, len(whole) - 10):  # a cut file (a full disk, a copy cut short)
+        (tmp_path / "cut.npz").write_bytes(whole[:cut])
+        with pytest.raises(InputError, match=r"is not readable|is damaged"):
+            load_dataset(tmp_path / "cut.npz")
+    with open(tmp_path / "array.npz", "wb") as f:  # one array, no archive (np.save's .npy under that name)
+        np.save(f, d["x"])
+    with pytest.raises(InputError, match="is not readable"):
+        load_dataset(tmp_path / "array.npz")
 
 
 @pytest.mark.parametrize(("argv", "says"), [
