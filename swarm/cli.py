@@ -134,10 +134,10 @@ def main(argv: list[str] | None = None) -> int:
         if not _stdout_gone():
             raise
         return 141  # as a shell reports a command ended by SIGPIPE (`swarm maps | true`)
-    except OSError as exc:  # a path argument the file system refuses as a name (too long)
-        from worldsim.errors import name_refused
+    except OSError as exc:  # a path argument the file system refuses as a name (too long), a full disk
+        from worldsim.errors import disk_full, name_refused
 
-        why = name_refused(exc)
+        why = name_refused(exc) or disk_full(exc)
         if why is not None:
             sys.stderr.write(f"swarm {name}: error: {why}\n")
             return 2
@@ -146,6 +146,12 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
     except Exception as exc:
+        from worldsim.errors import disk_full
+
+        why = disk_full(exc)  # raised while a full disk's OSError was handled
+        if why is not None:
+            sys.stderr.write(f"swarm {name}: error: {why}\n")
+            return 2
         if not _interrupt_inside(exc):
             raise
         sys.stderr.write(f"swarm {name}: interrupted\n")

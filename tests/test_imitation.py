@@ -243,6 +243,30 @@ TINY = ["--robots", "3", "--size", "30", "--episodes", "2", "--epochs", "2", "--
         "--eval-episodes", "1", "--eval-robots", "3", "--max-ticks", "80", "--seed", "3"]
 
 
+def test_a_full_disk_while_training_is_one_line_and_keeps_the_rounds_written(tmp_path: Path, capsys, monkeypatch):
+    """np.savez failing on a full disk gave three chained tracebacks; now one line, exit 2,
+    and the run resumes from the rounds it wrote."""
+    import errno
+
+    out = tmp_path / "r"
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    plain = np.savez
+
+    def full(file, *a, **k):
+        plain(file, *a, **k)  # the bytes go out, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("swarm train imitate: error: the disk is full"), err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # round 1 as it was, nothing half-written
+    monkeypatch.setattr(np, "savez", plain)
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 0
+
+
 @pytest.mark.parametrize("resume", [False, True])
 def test_a_folder_with_files_no_run_wrote_is_refused_and_kept(tmp_path: Path, capsys, resume: bool) -> None:
     """best.pt or train_log.csv kept in a folder by hand: a run there would overwrite them."""

@@ -30,6 +30,24 @@ def name_refused(exc: OSError) -> str | None:
     return f"the path '{shown}' is refused by the file system: {exc.strerror}; {fix}"
 
 
+def disk_full(exc: BaseException) -> str | None:
+    """The one-line reason when ``exc`` is (or was raised while handling) a write that found
+    the disk full or the quota spent; None otherwise. Every output is written beside its
+    place and moved in, so what was there before is left as it was."""
+    import errno
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            where = f" writing '{e.filename}'" if e.filename else ""
+            return (f"the disk is full{where} ({e.strerror or 'no space left on device'}); free some space and run it "
+                    "again (a training run: with --resume, from its last round written); earlier files are as they were")
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def check_readable(path, what: str) -> None:
     """Refuse a file that exists but cannot be opened (permissions, a device that fails) with
     that reason, before a loader would misreport it as malformed."""
