@@ -55,6 +55,14 @@ def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> Epis
     return ep
 
 
+def nonempty_path(text: str) -> Path:
+    """argparse type of a path option: ``''`` is refused (``Path('')`` is the current folder,
+    where an output would land unasked)."""
+    if text == "":
+        raise argparse.ArgumentTypeError("empty path; pass a file or folder (. for the current folder)")
+    return Path(text)
+
+
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
     p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
     p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")

@@ -715,3 +715,23 @@ def test_an_output_that_is_a_hard_link_to_an_input_is_refused(tmp_path, capsys, 
     _one_line_error(capsys, cli_main(["sim", "--robots", "2", "--decider", "greedy-conn", "--map", "m.png",
                                       "--json", "out.json"]), "is also --map (an input, the same file under another name)")
     assert (tmp_path / "m.png").read_bytes() == before
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "imitate", "--quick", "--out", ""],
+    ["train", "mcts", "--init", "policy/checkpoints/imitation.pt", "--quick", "--out", ""],
+    ["maps", "--preview", ""],
+    ["bench", "paper", "--quick", "--out", ""],
+    ["launch", "--robots", "2", "--out", ""],
+    ["export", ""],
+    ["view", ""],
+])
+def test_an_empty_path_is_refused_not_taken_for_the_current_folder(tmp_path, capsys, monkeypatch, argv):
+    """``Path('')`` is the current folder: `train imitate --out ''` wrote its run there."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as got:  # argparse's own error: one line, exit 2
+        cli_main(argv)
+    assert got.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "empty path" in err, err
+    assert list(tmp_path.iterdir()) == []

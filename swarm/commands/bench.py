@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
 NAME = "bench"
@@ -55,19 +56,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=2, metavar="N", help="episode processes (default 2)"
     )
     p.add_argument(
-        "--out", type=Path, default=None,
+        "--out", type=nonempty_path, default=None,
         help="output folder (default: this checkout's reports/; reports/quick/ with --quick)"
     )
     p.add_argument(
         "--manifest",
-        type=Path,
+        type=nonempty_path,
         default=None,
         metavar="FILE",
         help="checkpoint manifest (default: this checkout's policy/checkpoints/manifest.toml; optional)",
     )
     p.add_argument(
         "--benchmarks",
-        type=Path,
+        type=nonempty_path,
         default=None,
         metavar="FILE",
         help="file whose generated section is rewritten (default: this checkout's BENCHMARKS.md; "

@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
 NAME = "export"
@@ -18,9 +19,9 @@ HELP = "export a torch checkpoint to ONNX"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", type=Path, help="torch checkpoint (.pt) to export")
+    parser.add_argument("checkpoint", type=nonempty_path, help="torch checkpoint (.pt) to export")
     parser.add_argument(
-        "-o", "--output", type=Path, default=None, help="ONNX file to write (default: <ckpt>.onnx)"
+        "-o", "--output", type=nonempty_path, default=None, help="ONNX file to write (default: <ckpt>.onnx)"
     )
     parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     parser.add_argument(

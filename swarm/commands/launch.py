@@ -25,6 +25,7 @@ from swarm.runargs import (
     add_run_arguments,
     add_runtime_arguments,
     load_grid,
+    nonempty_path,
     run_config_from_args,
     runtime_from_args,
     seconds,
@@ -47,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, with_policy_overrides=True)
     p.add_argument("--run", metavar="ID", help="run id (default YYYYmmdd-HHMMSS-xxxx)")
     add_runtime_arguments(p)
-    p.add_argument("--out", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
+    p.add_argument("--out", type=nonempty_path, metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
     p.add_argument("--save", metavar="FILE.rrd", help="the merged Rerun recording (default runs/<run>/<run>.rrd)")
     p.add_argument("--no-record", action="store_true", help="no Rerun recording at all")

@@ -13,6 +13,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
 if TYPE_CHECKING:
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preview",
         metavar="DIR",
-        type=Path,
+        type=nonempty_path,
         default=None,
         help="write PNG previews into DIR (created if missing): one per generator, or --map's",
     )

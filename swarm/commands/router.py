@@ -11,8 +11,9 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from types import FrameType
+
+from swarm.runargs import nonempty_path
 
 NAME = "router"
 HELP = "run a standalone Zenoh router (multi-host)"
@@ -40,13 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--auth-dictionary",
-        type=Path,
+        type=nonempty_path,
         metavar="FILE",
         help="usrpwd dictionary file (lines user:password); clients must authenticate",
     )
     parser.add_argument(
         "--acl",
-        type=Path,
+        type=nonempty_path,
         metavar="FILE",
         help="JSON file with zenoh's access_control section",
     )

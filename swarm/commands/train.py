@@ -21,6 +21,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
 NAME = "train"
@@ -108,7 +109,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="epochs per round (default 10; quick 4)",
     )
     p.add_argument(
-        "--out", default="runs/imitate", metavar="DIR", help="output folder (default runs/imitate)"
+        "--out", default="runs/imitate", type=nonempty_path, metavar="DIR", help="output folder (default runs/imitate)"
     )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     p.add_argument(
@@ -408,7 +409,7 @@ def _add_mcts(sub: Any) -> None:
         "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
     )
     m.add_argument(
-        "--out", default="runs/mcts", metavar="DIR", help="output folder (default runs/mcts)"
+        "--out", default="runs/mcts", type=nonempty_path, metavar="DIR", help="output folder (default runs/mcts)"
     )
     m.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     m.add_argument(

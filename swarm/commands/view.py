@@ -20,6 +20,7 @@ from pathlib import Path
 from types import FrameType
 from urllib.parse import quote
 
+from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
 NAME = "view"
@@ -27,7 +28,7 @@ HELP = "open a saved .rrd recording"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", type=Path, metavar="FILE.rrd|RUN_DIR",
+    parser.add_argument("file", type=nonempty_path, metavar="FILE.rrd|RUN_DIR",
                         help="a recording saved by a run (e.g. the merged run.rrd), or a run folder (runs/<run>: its "
                              "recording, merged from its parts first if the launcher was killed before it could)")
     parser.add_argument("--web", action="store_true", help="serve the web viewer even when a display exists")
