@@ -32,6 +32,16 @@ from worldsim.errors import InputError
 MAX_SEED = 2**63 - 1
 """Seeds travel in int64 message fields (``WorldInfo.seed``)."""
 
+def check_seed_arg(seed: int, flag: str = "--seed", last: int = 0) -> None:
+    """``seed`` in 0..MAX_SEED, as every command takes it (``last``: the largest offset the
+    command adds, eval's episode k running seed + k), so that any run can be replayed with
+    ``swarm sim`` or ``swarm launch``, whose seeds travel in int64 message fields."""
+    top = MAX_SEED - last
+    if not 0 <= seed <= top:
+        more = f" (its episodes run seeds up to {flag} + {last})" if last else ""
+        raise InputError(f"{flag} must be in 0..{top}{more}, got {seed}")
+
+
 _TOP_KEYS = {"map", "size", "seed", "decider", "episode", "robots", "runtime"}
 
 

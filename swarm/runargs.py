@@ -9,10 +9,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from deploy.config import (
-    MAX_SEED,
     RunConfig,
     RuntimeConfig,
     check_robot_ids,
+    check_seed_arg,
     load_toml,
     parse_policy_overrides,
     run_config_from_dict,
@@ -106,8 +106,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     if args.size is not None:
         kw["size"] = args.size
     if args.seed is not None:
-        if not 0 <= args.seed <= MAX_SEED:
-            raise InputError(f"--seed must be in 0..{MAX_SEED}, got {args.seed}")
+        check_seed_arg(args.seed)
         kw["seed"] = args.seed
     if args.decider is not None:
         kw["decider"] = args.decider

@@ -220,7 +220,7 @@ def ckpt(tmp_path_factory) -> Path:
 @pytest.mark.parametrize(
     ("extra", "code", "needle"),
     [
-        (["--seed", "-1"], 2, "--seed -1"),
+        (["--seed", "-1"], 2, "--seed must be in 0.."),
         (["--tolerance", "-1"], 2, "--tolerance"),
         (["--tolerance", "nan"], 2, "--tolerance"),
         (["--parity-fails"], 1, "was not written"),  # the export runs; its parity check fails
@@ -735,3 +735,20 @@ def test_an_empty_path_is_refused_not_taken_for_the_current_folder(tmp_path, cap
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "empty path" in err, err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "--policy", "greedy", "--episodes", "1"],
+    ["train", "imitate", "--quick"],
+    ["train", "mcts", "--init", "policy/checkpoints/imitation.pt", "--quick"],
+    ["maps", "--map", "random"],
+    ["export", "policy/checkpoints/default.pt"],
+    ["sim"],
+])
+def test_every_command_takes_the_seeds_a_run_can_replay(tmp_path, capsys, monkeypatch, argv):
+    """eval, train, maps and export took 2**64 (sim and launch refuse it: their seeds travel
+    in int64 fields), so eval's episode could not be replayed with swarm sim."""
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    _one_line_error(capsys, cli_main([*argv, "--seed", str(2**64)]), "--seed must be in 0..")
+    if argv[0] == "eval":  # its episode k runs --seed + k
+        _one_line_error(capsys, cli_main([*argv[:-1], "3", "--seed", str(2**63 - 2)]), "--seed + 2")

@@ -139,8 +139,9 @@ def run(args: argparse.Namespace) -> int:
     if args.envs in ("test", "train", "val") and args.episodes > SET_SIZE_MAX:
         raise InputError(f"--episodes {args.episodes}: the {args.envs} set has maps 0..{SET_SIZE_MAX - 1}; "
                          f"pass at most {SET_SIZE_MAX}")
-    if args.seed < 0:
-        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    from deploy.config import check_seed_arg
+
+    check_seed_arg(args.seed, last=max(0, args.episodes - 1))
     if len(args.policy) > 1:
         raise InputError(f"--policy is given {len(args.policy)} times ({', '.join(map(repr, args.policy))}); "
                          "swarm eval evaluates one: run it once per policy")

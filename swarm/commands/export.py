@@ -61,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"output '{out}' would overwrite the checkpoint; pass another -o")
     if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
         raise InputError(f"--tolerance {args.tolerance}: must be a finite number >= 0, e.g. 1e-4")
-    if args.seed < 0:
-        raise InputError(f"--seed {args.seed}: must be >= 0")
+    from deploy.config import check_seed_arg
+
+    check_seed_arg(args.seed)
     check_writable(out, "-o", beside=True)
     if out.exists() and not args.force:
         # <ckpt>.onnx beside policy/checkpoints/default.pt is the default policy every robot loads

@@ -54,6 +54,7 @@ def _describe(grid: GridMap) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from deploy.config import check_seed_arg
     from worldsim import maps
 
     if args.map is None and args.preview is None:
@@ -72,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  floorplan  the shipped ROS example ({maps.EXAMPLE_FLOORPLAN.name})")
         print("  PATH       a .png/.pgm image, a ROS map_server .yaml or a .npy array")
         return 0
+    check_seed_arg(args.seed)
     specs = [args.map] if args.map is not None else list(maps.GENERATORS)
     grids = [maps.make_map(spec, seed=args.seed, size=args.size) for spec in specs]
     if args.preview is None:

@@ -21,6 +21,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from deploy.config import check_seed_arg
 from swarm.runargs import nonempty_path
 from worldsim.errors import InputError
 
@@ -221,8 +222,7 @@ def config_from_args(args: argparse.Namespace):
         resume=args.resume,
         episode=EpisodeConfig(),
     )
-    if args.seed < 0:
-        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    check_seed_arg(args.seed)
     cfg.validate()
     return cfg
 
@@ -434,8 +434,7 @@ def mcts_config_from_args(args: argparse.Namespace):
     from policy.mcts import MCTSConfig
     from worldsim.config import EpisodeConfig
 
-    if args.seed < 0:
-        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    check_seed_arg(args.seed)
     flags = {
         "iterations": ("--iterations", 0),
         "episodes": ("--episodes", 1),
