@@ -26,6 +26,36 @@ OUTPUT_NAME = "logits"
 META_FORMAT = "swarm.format"
 """The ONNX metadata key that names the export's format, :data:`ONNX_FORMAT`."""
 ONNX_FORMAT = "swarm-policy-onnx/1"
+META_SHA256 = "swarm.sha256"
+"""The ONNX metadata key of the export's checksum: the SHA-256 of the model's bytes without
+that entry, which goes in as the last metadata entry (:func:`digest_entry`), so a reader
+finds it in the file's bytes and checks the rest without an ONNX library."""
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
+        n >>= 7
+        if not n:
+            return bytes(out)
+
+
+def digest_entry(digest: str) -> bytes:
+    """The checksum's metadata entry as protobuf writes it: ModelProto field 14
+    (``metadata_props``), a StringStringEntryProto of key :data:`META_SHA256`."""
+    key, value = META_SHA256.encode(), digest.encode()
+    body = b"\x0a" + _varint(len(key)) + key + b"\x12" + _varint(len(value)) + value
+    return b"\x72" + _varint(len(body)) + body
+
+
+def digest_holds(data: bytes, digest: str) -> bool:
+    """Whether ``data`` (an export's bytes) holds the entry of ``digest`` and the rest hashes to it."""
+    import hashlib
+
+    entry = digest_entry(digest)
+    i = data.rfind(entry)
+    return i >= 0 and hashlib.sha256(data[:i] + data[i + len(entry):]).hexdigest() == digest
 MASKED_LOGIT = -1e9
 """Logit of padded candidates (same value as policy.network.MASKED_LOGIT)."""
 TORCH_SUFFIXES = (".pt", ".pth")
@@ -110,9 +140,8 @@ class OnnxPolicy:
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(
-                self.path, sess_options=opts, providers=["CPUExecutionProvider"]
-            )
+            data = Path(self.path).read_bytes()  # the bytes checked are the bytes loaded
+            self.session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf types
             first = (
                 str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
@@ -131,6 +160,13 @@ class OnnxPolicy:
                    else f"not a swarm export (no '{META_FORMAT}' metadata)")
                 + "; export it with this swarm's `swarm export`"
             )
+        digest = meta.get(META_SHA256)
+        if digest is None:
+            raise InputError(f"ONNX policy '{self.path}' carries no checksum ('{META_SHA256}' metadata: an export "
+                             "older than this swarm's); re-export it with `swarm export`")
+        if not digest_holds(data, digest):
+            raise InputError(f"ONNX policy '{self.path}' is corrupt (its content does not match its checksum); "
+                             "re-export it with `swarm export`")
         self.feature_spec: dict[str, Any] = self._json_meta(meta, "swarm.feature_spec")
         self.net_config: dict[str, Any] = self._json_meta(meta, "swarm.net_config")
         self.meta: dict[str, Any] = self._json_meta(meta, "swarm.meta", required=False)

@@ -24,7 +24,15 @@ import numpy as np
 import torch
 
 from policy.checkpoint import load_checkpoint
-from policy.inference import INPUT_NAMES, META_FORMAT, ONNX_FORMAT, OUTPUT_NAME, random_batch
+from policy.inference import (
+    INPUT_NAMES,
+    META_FORMAT,
+    META_SHA256,
+    ONNX_FORMAT,
+    OUTPUT_NAME,
+    digest_holds,
+    random_batch,
+)
 from policy.network import FollowerNet
 from worldsim.errors import InputError
 
@@ -89,10 +97,31 @@ def export_net(
     onnx.checker.check_model(model)
     tmp = out.with_name(out.name + ".tmp")
     try:
-        tmp.write_bytes(model.SerializeToString())
+        tmp.write_bytes(sealed_bytes(model))
         os.replace(tmp, out)  # never leave half a file under the final name
     finally:
         tmp.unlink(missing_ok=True)
+    return out
+
+
+def sealed_bytes(model: Any) -> bytes:
+    """``model`` (an ``onnx.ModelProto``, changed in place) serialised with its checksum as
+    the last metadata entry: the SHA-256 of its bytes without that entry (an earlier one is
+    replaced). Loading checks it (:class:`policy.inference.OnnxPolicy`), as a checkpoint's
+    digest is checked: a damaged file is refused rather than run as another policy."""
+    import hashlib
+
+    keep = [(p.key, p.value) for p in model.metadata_props if p.key != META_SHA256]
+    del model.metadata_props[:]
+    for key, value in keep:
+        model.metadata_props.add(key=key, value=value)
+    plain = model.SerializeToString()
+    digest = hashlib.sha256(plain).hexdigest()
+    model.metadata_props.add(key=META_SHA256, value=digest)
+    out = model.SerializeToString()
+    if not digest_holds(out, digest):  # the entry must go in as one piece, after the rest
+        raise RuntimeError("the ONNX checksum entry was not serialised as expected; this onnx version writes "
+                           "metadata_props elsewhere")
     return out
 
 

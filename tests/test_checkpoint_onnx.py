@@ -317,14 +317,45 @@ def _nan_net() -> FollowerNet:
 
 
 def _retyped(model: onnx.ModelProto, path: Path, **meta: str | None) -> Path:
-    """``model`` saved to ``path`` with metadata entries replaced (None: removed)."""
+    """``model`` saved to ``path`` with metadata entries replaced (None: removed), sealed with
+    its new checksum (as `swarm export` writes it), so that what is tested is the entry."""
+    from policy.onnx_export import sealed_bytes
+
     props = {p.key: p.value for p in model.metadata_props} | meta
     del model.metadata_props[:]
     for k, v in props.items():
         if v is not None:
             model.metadata_props.add(key=k, value=v)
-    onnx.save(model, str(path))
+    path.write_bytes(sealed_bytes(model))
     return path
+
+
+def test_a_damaged_onnx_policy_is_refused_by_its_checksum(onnx_path: Path, tmp_path: Path) -> None:
+    """400 bytes flipped in the middle of an export: it loaded and ran as another policy (854
+    ticks against 573 on test:0); a checkpoint's digest caught the same damage."""
+    from policy.inference import META_SHA256
+
+    data = bytearray(onnx_path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 400] = bytes(b ^ 0x5A for b in data[mid:mid + 400])
+    (tmp_path / "flip.onnx").write_bytes(bytes(data))
+    msg = _one_line_error(load_policy, tmp_path / "flip.onnx")
+    assert "is corrupt (its content does not match its checksum)" in msg or "is not a loadable ONNX model" in msg, msg
+    one = bytearray(onnx_path.read_bytes())  # one weight's byte: still a valid model, another policy
+    model = onnx.load(str(onnx_path))
+    big = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+    at = bytes(one).find(big.raw_data) + len(big.raw_data) // 2
+    one[at] ^= 0x01
+    (tmp_path / "one.onnx").write_bytes(bytes(one))
+    assert "is corrupt" in _one_line_error(load_policy, tmp_path / "one.onnx")
+    # an export without the checksum (an older swarm's) is refused with what to do
+    plain = _retyped(onnx.load(str(onnx_path)), tmp_path / "plain.onnx")
+    model = onnx.load(str(plain))
+    del model.metadata_props[len(model.metadata_props) - 1]  # the checksum goes in last
+    assert all(p.key != META_SHA256 for p in model.metadata_props)
+    onnx.save(model, str(tmp_path / "old.onnx"))
+    assert "carries no checksum" in _one_line_error(load_policy, tmp_path / "old.onnx")
+    load_policy(onnx_path)  # the intact one loads
 
 
 def test_nan_weights_are_refused_when_the_policy_loads(tmp_path: Path) -> None:
