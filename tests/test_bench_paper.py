@@ -300,6 +300,17 @@ def test_cli_paths_are_the_current_folders_and_a_broken_manifest_entry_is_refuse
         assert needle in err and "[methods.proposed]" in err and str(tmp_path / "m.toml") in err
     assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "nosuch.toml"]) == 2
     assert str(tmp_path / "nosuch.toml") in capsys.readouterr().err
+    (tmp_path / "runs").mkdir()
+    assert main(["bench", "paper", "--quick", "--dry-run", "--manifest", "runs"]) == 2
+    assert "is a folder; pass the manifest's TOML file" in capsys.readouterr().err
+    # a dry run says what the run would refuse (it said rc 0, and the run then rc 2)
+    (tmp_path / "keep.json").write_text("{}")
+    for flags, needle in ((["--out", "keep.json"], "is a file; pass a folder"),
+                          (["--benchmarks", "runs"], "is a folder"), (["--benchmarks", "m.toml"], "not a Markdown file")):
+        assert main(["bench", "paper", "--quick", "--dry-run", *flags]) == 2
+        assert needle in capsys.readouterr().err
+    assert (tmp_path / "keep.json").read_text() == "{}" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "empty.toml", "garbage.onnx", "keep.json", "m.toml", "runs"]
 
 
 def test_nice_ticks_and_curve() -> None:

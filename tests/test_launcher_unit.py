@@ -948,3 +948,19 @@ def test_the_exits_line_shows_a_signal_as_a_shell_does() -> None:
     from swarm.commands.launch import _exit_text
 
     assert [_exit_text(c) for c in (0, 1, 130, -9, -15)] == ["0", "1", "130", "137 (SIGKILL)", "143 (SIGTERM)"]
+
+
+@pytest.mark.parametrize(("flags", "needle"), [
+    (["--viewer", "--serve-web"], "--viewer opens the native Rerun viewer and --serve-web serves the web one"),
+    (["--serve-web", "--rerun-url", "rerun+http://127.0.0.1:9876/proxy"], "--rerun-url streams to a viewer"),
+    (["--viewer", "--rerun-url", "rerun+http://127.0.0.1:9876/proxy"], "and --viewer starts one"),
+])
+def test_two_viewer_flags_that_ask_for_different_viewers_are_refused(tmp_path: Path, flags, needle) -> None:
+    """--viewer --serve-web served the web viewer and said so; --serve-web --rerun-url dropped the url."""
+    from swarm.commands.launch import build_plan
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match="give one") as got:
+        build_plan(_launch_args(["--robots", "2", "--out", str(tmp_path / "r"), *flags]))
+    assert needle in str(got.value)
+    assert not (tmp_path / "r").exists()

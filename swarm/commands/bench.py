@@ -119,13 +119,14 @@ def run(args: argparse.Namespace) -> int:
     from worldsim.errors import check_writable
 
     manifest = _path(args, "manifest")
+    if args.manifest is not None and manifest.is_dir():
+        raise InputError(f"--manifest {str(manifest)!r} is a folder; pass the manifest's TOML file")
     if args.manifest is not None and not manifest.is_file():
         raise InputError(f"--manifest {str(manifest)!r} not found; check the path")
-    if not args.dry_run:  # refused now, not after hours of episodes
-        check_writable(_path(args, "out"), "--out", folder=True)
+    # refused now, not after hours of episodes; a dry run too, which says what the run would do
+    check_writable(_path(args, "out"), "--out", folder=True)  # a probe: nothing is left behind
     paper = load_paper()
-    if not args.dry_run:
-        paper.benchmarks_file(_path(args, "benchmarks"))  # a .md file: not the manifest, not a policy
+    paper.benchmarks_file(_path(args, "benchmarks"))  # a .md file: not the manifest, not a policy
     cfg = (paper.quick_config if args.quick else paper.full_config)(workers=args.workers)
     plan, n, est, entries = paper.plan_summary(cfg, manifest)
     present = [m.name for m in plan.methods if m.spec]

@@ -121,6 +121,11 @@ def build_plan(args: argparse.Namespace):
         raise InputError("--save: empty path; pass FILE.rrd, or leave --save out for runs/<run>/<run>.rrd")
     if args.save and args.no_record:
         raise InputError("--save names the recording and --no-record turns recording off; give one")
+    if args.viewer and args.serve_web:  # it served the web viewer and said so, the native one asked for
+        raise InputError("--viewer opens the native Rerun viewer and --serve-web serves the web one; give one")
+    if args.rerun_url and (args.viewer or args.serve_web):
+        raise InputError(f"--rerun-url streams to a viewer that runs already and --{'viewer' if args.viewer else 'serve-web'} "
+                         "starts one of this launch's; give one")
     if args.save:
         from swarm.runargs import check_recording_paths
 
