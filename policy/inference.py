@@ -49,6 +49,17 @@ def digest_entry(digest: str) -> bytes:
     return b"\x72" + _varint(len(body)) + body
 
 
+def sealed_digest(data: bytes) -> str | None:
+    """The checksum an export's bytes carry (the 64 hex digits of its :func:`digest_entry`),
+    found in the bytes themselves before anything parses them; None when there is none."""
+    prefix = digest_entry("0" * 64)[:-64]
+    i = data.rfind(prefix)
+    if i < 0:
+        return None
+    digest = data[i + len(prefix):i + len(prefix) + 64].decode("ascii", "replace")
+    return digest if len(digest) == 64 else None
+
+
 def digest_holds(data: bytes, digest: str) -> bool:
     """Whether ``data`` (an export's bytes) holds the entry of ``digest`` and the rest hashes to it."""
     import hashlib
@@ -141,6 +152,14 @@ class OnnxPolicy:
         opts.log_severity_level = 3
         try:
             data = Path(self.path).read_bytes()  # the bytes checked are the bytes loaded
+        except OSError as exc:
+            raise InputError(f"ONNX policy '{self.path}' cannot be read ({exc.strerror or type(exc).__name__}); "
+                             "check its permissions, or pass another file") from None
+        sealed = sealed_digest(data)  # checked first: damage anywhere else is said as damage
+        if sealed is not None and not digest_holds(data, sealed):
+            raise InputError(f"ONNX policy '{self.path}' is corrupt (its content does not match its checksum); "
+                             "re-export it with `swarm export`")
+        try:
             self.session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf types
             first = (
@@ -160,13 +179,9 @@ class OnnxPolicy:
                    else f"not a swarm export (no '{META_FORMAT}' metadata)")
                 + "; export it with this swarm's `swarm export`"
             )
-        digest = meta.get(META_SHA256)
-        if digest is None:
+        if sealed is None or meta.get(META_SHA256) != sealed:
             raise InputError(f"ONNX policy '{self.path}' carries no checksum ('{META_SHA256}' metadata: an export "
-                             "older than this swarm's); re-export it with `swarm export`")
-        if not digest_holds(data, digest):
-            raise InputError(f"ONNX policy '{self.path}' is corrupt (its content does not match its checksum); "
-                             "re-export it with `swarm export`")
+                             "older than this swarm's, or a damaged one); re-export it with `swarm export`")
         self.feature_spec: dict[str, Any] = self._json_meta(meta, "swarm.feature_spec")
         self.net_config: dict[str, Any] = self._json_meta(meta, "swarm.net_config")
         self.meta: dict[str, Any] = self._json_meta(meta, "swarm.meta", required=False)

@@ -340,7 +340,13 @@ def test_a_damaged_onnx_policy_is_refused_by_its_checksum(onnx_path: Path, tmp_p
     data[mid:mid + 400] = bytes(b ^ 0x5A for b in data[mid:mid + 400])
     (tmp_path / "flip.onnx").write_bytes(bytes(data))
     msg = _one_line_error(load_policy, tmp_path / "flip.onnx")
-    assert "is corrupt (its content does not match its checksum)" in msg or "is not a loadable ONNX model" in msg, msg
+    assert "is corrupt (its content does not match its checksum)" in msg, msg  # checked before it is parsed
+    for what in (b"swarm-policy-onnx/1", b"cand_mask"):  # damage that the later checks would misname
+        bad = bytearray(onnx_path.read_bytes())
+        at = bytes(bad).find(what) + len(what) - 1
+        bad[at] ^= 0x01
+        (tmp_path / "bad.onnx").write_bytes(bytes(bad))
+        assert "is corrupt" in _one_line_error(load_policy, tmp_path / "bad.onnx"), what
     one = bytearray(onnx_path.read_bytes())  # one weight's byte: still a valid model, another policy
     model = onnx.load(str(onnx_path))
     big = max(model.graph.initializer, key=lambda t: len(t.raw_data))
