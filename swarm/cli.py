@@ -137,8 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # a path argument the file system refuses as a name (too long), a full disk
         from worldsim.errors import disk_full, name_refused
 
-        why = name_refused(exc) or disk_full(exc)
-        if why is not None:
+        why = name_refused(exc) or disk_full(exc, _resume_hint(args))
+        if why is not None and not _interrupt_inside(exc):
             sys.stderr.write(f"swarm {name}: error: {why}\n")
             return 2
         if not _interrupt_inside(exc):  # as the clause below: an OSError raised while Ctrl-C was handled
@@ -148,14 +148,19 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         from worldsim.errors import disk_full
 
-        why = disk_full(exc)  # raised while a full disk's OSError was handled
-        if why is not None:
+        why = disk_full(exc, _resume_hint(args))  # raised from a full disk's OSError
+        if why is not None and not _interrupt_inside(exc):
             sys.stderr.write(f"swarm {name}: error: {why}\n")
             return 2
         if not _interrupt_inside(exc):
             raise
         sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
+
+
+def _resume_hint(args) -> str:
+    """What 'run it again' means for a training run: its rounds written so far are kept."""
+    return " with --resume (the rounds written so far are kept)" if getattr(args, "command", None) == "train" else ""
 
 
 def _stdout_gone() -> bool:

@@ -752,3 +752,31 @@ def test_every_command_takes_the_seeds_a_run_can_replay(tmp_path, capsys, monkey
     _one_line_error(capsys, cli_main([*argv, "--seed", str(2**64)]), "--seed must be in 0..")
     if argv[0] == "eval":  # its episode k runs --seed + k
         _one_line_error(capsys, cli_main([*argv[:-1], "3", "--seed", str(2**63 - 2)]), "--seed + 2")
+
+
+def test_a_full_disk_is_said_only_where_the_full_disk_is_the_error() -> None:
+    """disk_full follows what an error was raised from, not an error raised while one was
+    handled (a bug in a handler is not a full disk)."""
+    import errno
+
+    from worldsim.errors import InputError, disk_full, written
+
+    full = OSError(errno.ENOSPC, "No space left on device", "/tmp/x.bin")
+    assert "no space left on the device writing '/tmp/x.bin'" in disk_full(full)
+    try:
+        try:
+            raise full
+        except OSError as exc:
+            raise RuntimeError("the write failed") from exc
+    except RuntimeError as exc:
+        assert disk_full(exc) is not None  # raised from it
+    try:
+        try:
+            raise full
+        except OSError:
+            raise NameError("a bug in the handler")  # noqa: B904
+    except NameError as exc:
+        assert disk_full(exc) is None
+    assert disk_full(OSError(errno.EACCES, "Permission denied")) is None
+    with pytest.raises(InputError, match=r"cannot write --json 'o\.json': no space left on the device"), written("o.json", "--json"):
+        raise OSError(errno.ENOSPC, "No space left on device")

@@ -261,7 +261,8 @@ def test_a_full_disk_while_training_is_one_line_and_keeps_the_rounds_written(tmp
     monkeypatch.setattr(np, "savez", full)
     assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("swarm train imitate: error: the disk is full"), err
+    assert len(err) == 1 and err[0].startswith("swarm train imitate: error: no space left on the device"), err
+    assert err[0].endswith("run it again with --resume (the rounds written so far are kept)"), err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # round 1 as it was, nothing half-written
     monkeypatch.setattr(np, "savez", plain)
     assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 0

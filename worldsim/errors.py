@@ -30,10 +30,10 @@ def name_refused(exc: OSError) -> str | None:
     return f"the path '{shown}' is refused by the file system: {exc.strerror}; {fix}"
 
 
-def disk_full(exc: BaseException) -> str | None:
-    """The one-line reason when ``exc`` is (or was raised while handling) a write that found
-    the disk full or the quota spent; None otherwise. Every output is written beside its
-    place and moved in, so what was there before is left as it was."""
+def disk_full(exc: BaseException, hint: str = "") -> str | None:
+    """The one-line reason when ``exc`` is a write that found the disk full or the quota
+    spent (itself, or what it was raised ``from``: not an error raised while handling one,
+    which is an error of its own); None otherwise. ``hint``: what to add to 'run it again'."""
     import errno
 
     seen: set[int] = set()
@@ -41,10 +41,10 @@ def disk_full(exc: BaseException) -> str | None:
     while e is not None and id(e) not in seen:
         if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
             where = f" writing '{e.filename}'" if e.filename else ""
-            return (f"the disk is full{where} ({e.strerror or 'no space left on device'}); free some space and run it "
-                    "again (a training run: with --resume, from its last round written); earlier files are as they were")
+            return (f"no space left on the device{where} ({e.strerror or 'disk full or quota spent'}); free some "
+                    f"space and run it again{hint}")
         seen.add(id(e))
-        e = e.__cause__ or e.__context__
+        e = e.__cause__
     return None
 
 
@@ -116,6 +116,9 @@ def written(path, flag: str):
         try:
             yield
         except OSError as exc:
+            full = disk_full(exc)
+            if full is not None:
+                raise InputError(f"cannot write {flag} {str(path)!r}: {full}") from None
             raise InputError(f"cannot write {flag} {str(path)!r} ({exc.strerror or exc}); pass a writable path") from None
 
     return guard()
