@@ -58,9 +58,14 @@ def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> Epis
 def nonempty_path(text: str) -> Path:
     """argparse type of a path option: ``''`` is refused (``Path('')`` is the current folder,
     where an output would land unasked)."""
+    return Path(nonempty_text(text))
+
+
+def nonempty_text(text: str) -> str:
+    """:func:`nonempty_path` for an option kept as a string (``''`` was taken for 'not given')."""
     if text == "":
         raise argparse.ArgumentTypeError("empty path; pass a file or folder (. for the current folder)")
-    return Path(text)
+    return text
 
 
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
@@ -237,8 +242,8 @@ def load_grid(cfg: RunConfig):
 
 def add_recording_arguments(p: argparse.ArgumentParser, what: str) -> None:
     """``--save``, ``--tape`` and ``--rerun-url`` of a node; ``what`` it records."""
-    p.add_argument("--save", metavar="FILE.rrd", help=f"record {what} to a Rerun file")
-    p.add_argument("--tape", metavar="FILE", help="record the same to a tape, which `swarm launch` gives the nodes it "
+    p.add_argument("--save", metavar="FILE.rrd", type=nonempty_text, help=f"record {what} to a Rerun file")
+    p.add_argument("--tape", metavar="FILE", type=nonempty_text, help="record the same to a tape, which `swarm launch` gives the nodes it "
                    "starts and turns into Rerun data at the end (the process then never loads Rerun: about 70 MB and "
                    "its logging time less); a node started alone records with --save")
     p.add_argument("--rerun-url", metavar="URL", help="stream to a live Rerun viewer, e.g. rerun+http://HOST:9876/proxy")

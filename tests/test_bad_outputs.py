@@ -725,6 +725,12 @@ def test_an_output_that_is_a_hard_link_to_an_input_is_refused(tmp_path, capsys, 
     ["launch", "--robots", "2", "--out", ""],
     ["export", ""],
     ["view", ""],
+    ["status", "--runs-dir", ""],
+    ["policy", "set", "--robot", "1", "greedy", "--runs-dir", ""],
+    ["robot", "--id", "1", "--credentials", ""],
+    ["world", "--credentials", "", "--connect", "tcp/127.0.0.1:9"],
+    ["world", "--save", ""],
+    ["robot", "--id", "1", "--tape", ""],
 ])
 def test_an_empty_path_is_refused_not_taken_for_the_current_folder(tmp_path, capsys, monkeypatch, argv):
     """``Path('')`` is the current folder: `train imitate --out ''` wrote its run there."""

@@ -11,6 +11,7 @@ from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
 from swarm.runargs import (
     add_recording_arguments,
     add_tls_arguments,
+    nonempty_text,
     read_files,
     recorder_from_args,
     seconds,
@@ -27,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
-    p.add_argument("--credentials", metavar="FILE", default=None,
+    p.add_argument("--credentials", metavar="FILE", default=None, type=nonempty_text,
                    help='login on the router, JSON {"user": "robot-K", "password": ...} (default $SWARM_CREDENTIALS; none = anonymous)')
     add_tls_arguments(p, "client")
     p.add_argument("--join-timeout", type=seconds, default=30.0, metavar="S",

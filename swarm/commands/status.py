@@ -15,6 +15,8 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
+from swarm.runargs import nonempty_text
+
 NAME = "status"
 HELP = "list every robot of a running run"
 
@@ -36,10 +38,10 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", metavar="ID", help="run id (default: the live run in runs/latest.json)")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help="the run's router, e.g. tcp/127.0.0.1:7447 (default: from runs/latest.json)")
-    p.add_argument("--runs-dir", metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
+    p.add_argument("--runs-dir", metavar="DIR", type=nonempty_text, help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="how long to wait for answers (seconds)")
-    p.add_argument("--credentials", metavar="FILE",
+    p.add_argument("--credentials", metavar="FILE", type=nonempty_text,
                    help='operator login, JSON {"user": ..., "password": ...} (default: the run folder\'s '
                         "secrets/operator.json when it exists; none = anonymous)")
     from swarm.runargs import add_tls_arguments

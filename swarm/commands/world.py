@@ -15,6 +15,7 @@ from swarm.runargs import (
     add_runtime_arguments,
     add_tls_arguments,
     load_grid,
+    nonempty_text,
     read_files,
     recorder_from_args,
     run_config_from_args,
@@ -35,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an external router (swarm router) instead of running one")
     p.add_argument("--auth-dictionary", metavar="FILE", help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
     p.add_argument("--acl", metavar="FILE", help="as the router: JSON of zenoh's access_control section (deploy.security)")
-    p.add_argument("--credentials", metavar="FILE", help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
+    p.add_argument("--credentials", metavar="FILE", type=nonempty_text, help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
     add_tls_arguments(p, "world")
     add_runtime_arguments(p)
     p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
