@@ -34,8 +34,9 @@ MAX_SEED = 2**63 - 1
 
 def check_seed_arg(seed: int, flag: str = "--seed", last: int = 0) -> None:
     """``seed`` in 0..MAX_SEED, as every command takes it (``last``: the largest offset the
-    command adds, eval's episode k running seed + k), so that any run can be replayed with
-    ``swarm sim`` or ``swarm launch``, whose seeds travel in int64 message fields."""
+    command adds, eval's episode k running seed + k): the range of ``swarm sim`` and
+    ``swarm launch``, whose seeds travel in int64 message fields. (A trainer derives its
+    episodes' seeds from it, and those may be larger: they never travel.)"""
     top = MAX_SEED - last
     if not 0 <= seed <= top:
         more = f" (its episodes run seeds up to {flag} + {last})" if last else ""

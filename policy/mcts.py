@@ -824,11 +824,13 @@ class Runner:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.pool is not None:
-            end_pool(self.pool, stopped=exc[0] is not None)
+        try:
+            if self.pool is not None:
+                end_pool(self.pool, stopped=exc[0] is not None)  # may raise the stop it held
+        finally:
             self.pool = None
-        restore_sigterm(self._sigterm)
-        self._sigterm = None
+            restore_sigterm(self._sigterm)
+            self._sigterm = None
 
     def imap(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[Any]:
         if self.pool is None:

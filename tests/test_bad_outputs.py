@@ -743,18 +743,21 @@ def test_an_empty_path_is_refused_not_taken_for_the_current_folder(tmp_path, cap
     assert list(tmp_path.iterdir()) == []
 
 
+_CKPT = Path(__file__).resolve().parents[1] / "policy" / "checkpoints"
+
+
 @pytest.mark.parametrize("argv", [
     ["eval", "--policy", "greedy", "--episodes", "1"],
     ["train", "imitate", "--quick"],
-    ["train", "mcts", "--init", "policy/checkpoints/imitation.pt", "--quick"],
+    ["train", "mcts", "--init", str(_CKPT / "imitation.pt"), "--quick"],
     ["maps", "--map", "random"],
-    ["export", "policy/checkpoints/default.pt"],
+    ["export", str(_CKPT / "default.pt")],
     ["sim"],
 ])
 def test_every_command_takes_the_seeds_a_run_can_replay(tmp_path, capsys, monkeypatch, argv):
     """eval, train, maps and export took 2**64 (sim and launch refuse it: their seeds travel
     in int64 fields), so eval's episode could not be replayed with swarm sim."""
-    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    monkeypatch.chdir(tmp_path)  # were the check gone, a run would write here
     _one_line_error(capsys, cli_main([*argv, "--seed", str(2**64)]), "--seed must be in 0..")
     if argv[0] == "eval":  # its episode k runs --seed + k
         _one_line_error(capsys, cli_main([*argv[:-1], "3", "--seed", str(2**63 - 2)]), "--seed + 2")

@@ -35,8 +35,7 @@ def spawn_pool(workers: int, initializer: Callable[[], None] | None = None, star
     finally:
         signal.signal(signal.SIGINT, was)
     if held:
-        pool.terminate()
-        pool.join()
+        end_pool(pool, stopped=True)
         raise KeyboardInterrupt
     return pool
 
