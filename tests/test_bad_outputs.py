@@ -98,7 +98,7 @@ def test_beside_also_probes_the_folder_of_an_existing_output(tmp_path: Path, mon
 
 
 def test_written_turns_a_failed_write_into_one_line() -> None:
-    match = r"cannot write --json '/dev/full' \(No space left on device\)"
+    match = r"cannot write --json '/dev/full': no space left on the device \(No space left on device\); free some space"
     with pytest.raises(InputError, match=match), written("/dev/full", "--json"), open("/dev/full", "w") as fh:
         fh.write("x" * 100_000)
 
