@@ -513,6 +513,31 @@ def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want
         assert f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in capsys.readouterr().out
 
 
+@pytest.mark.timeout(60)
+def test_view_warns_of_a_recording_cut_short(recorded, tmp_path, monkeypatch, capsys):
+    """A whole recording is served quietly; a copy cut in half (no footer, as a killed process
+    or a broken copy leaves it) is served too, with one line saying its end may be missing."""
+    import swarm.commands.view as view
+    from swarm.cli import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(view, "run_viewer", lambda cmd: calls.append(cmd) or 0)
+    whole = recorded["merged"]
+    cut = tmp_path / "cut.rrd"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert not verify_recording(cut) and verify_recording(cut, check_footers=False)
+    for path, warned in ((whole, False), (cut, True)):
+        port, grpc = _two_free_ports()
+        assert main(["view", str(path), "--port", str(port), "--grpc-port", str(grpc)]) == 0
+        err = capsys.readouterr().err
+        assert ("has no footer" in err) == warned, err
+        assert err.count("\n") == int(warned)
+    assert [c[1] for c in calls] == [str(whole), str(cut)]
+
+
 @pytest.mark.timeout(120)
 def test_view_of_a_read_only_run_folder_merges_its_parts_elsewhere(tmp_path, monkeypatch, capsys):
     """A killed run's folder on a read-only place: the merge goes to the temporary folder

@@ -5,8 +5,8 @@ swarm view run.rrd --web            # always the web viewer; prints the URL to o
 swarm view run.rrd --web --port 9090 --grpc-port 9876 --bind 0.0.0.0
 swarm view runs/<run>               # a run folder: its merged recording (made from parts/ if need be)
 
-The file must load (``rerun rrd verify``; a file without a footer, as a killed process
-leaves it, is accepted too). Runs until the viewer is closed or Ctrl-C.
+The file must load (``rerun rrd verify``). A file without a footer, as a killed process
+or a cut copy leaves it, is shown too, with a warning that its end may be missing. Runs until the viewer is closed or Ctrl-C.
 """
 
 from __future__ import annotations
@@ -113,15 +113,21 @@ def resolve_recording(path: Path) -> Path:
 
 
 def check_file(path: Path) -> None:
-    """InputError unless ``path`` is a recording the viewer can load."""
+    """InputError unless ``path`` is a recording the viewer can load; a warning on stderr
+    when it loads only as a file cut short."""
     from deploy.recording import verify_recording
 
     if not path.exists():
         raise InputError(f"{path}: no such file; give the path of a saved .rrd recording")
     if not path.is_file():
         raise InputError(f"{path}: not a file; give a .rrd recording")
+    if verify_recording(path):
+        return
     if not verify_recording(path, check_footers=False):
         raise InputError(f"{path}: not a Rerun recording the viewer can load (rerun rrd verify fails)")
+    # what a killed process leaves, or a copy cut short: it loads, but its end may be missing
+    sys.stderr.write(f"swarm view: warning: {path} has no footer (the process writing it was stopped, or the file "
+                     "was cut short); the viewer shows what it holds, and its last part may be missing\n")
 
 
 def run(args: argparse.Namespace) -> int:
