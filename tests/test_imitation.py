@@ -417,6 +417,28 @@ def test_eval_takes_the_episode_rules_and_records_them(tmp_path: Path, capsys) -
     assert (ep["pacing"], ep["reconnect"]) == ("all", "walk")
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("envs", "sim_map"), [("random", "random"), ("test", "test:{k}")], ids=["generator", "set"])
+def test_every_eval_episode_is_the_sim_run_its_seed_names(tmp_path: Path, capsys, envs, sim_map) -> None:
+    """Episode K of `swarm eval --seed S` is `swarm sim --seed S+K` on the same map (map K of a
+    set, the generator's map of seed S+K): a reader can replay any row."""
+    js = tmp_path / "e.json"
+    common = ["--size", "30", "--robots", "3", "--max-ticks", "120"]
+    assert cli_main(["eval", "--policy", "greedy-conn", "--envs", envs, "--episodes", "2", "--seed", "7",
+                     *common, "--json", str(js)]) == 0
+    rows = json.loads(js.read_text())["episodes"]
+    for k, row in enumerate(rows):
+        out = tmp_path / f"sim{k}.json"
+        assert cli_main(["sim", "--map", sim_map.format(k=k), "--seed", str(row["seed"]), "--decider", "greedy-conn",
+                         *common, "--json", str(out)]) == 0
+        sim = json.loads(out.read_text())["metrics"]
+        assert row["seed"] == 7 + k and sim["map"] == row["map"]
+        assert (sim["ticks"], sim["decisions"], sim["max_distance"]) == (row["ticks"], row["decisions"], row["max_distance"])
+    if envs == "random":
+        assert [r["map"] for r in rows] == ["random-30x30-s7", "random-30x30-s8"]
+    capsys.readouterr()
+
+
 def _swarm(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "swarm", *args], cwd=REPO, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)

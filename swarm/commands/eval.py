@@ -5,7 +5,8 @@ swarm eval --policy runs/imitate/policy.pt [--envs test] [--robots 5] [--episode
 
 ``--policy`` is a .pt/.pth/.onnx policy or a baseline name (greedy-conn, greedy, expert, nearest,
 hungarian, shield:NAME). ``--envs`` is a map set (test / val / train: map K of the set) or
-any map spec (std, random, maze, office, a file; episode K then uses seed K). The table has one
+any map spec (std, random, maze, office, a file). Episode K runs with seed ``--seed`` + K, and a
+generated map is made with that seed too, so ``swarm sim`` replays any episode. The table has one
 row per episode (map, ticks, comm ratio, coverage, max distance, decisions, return) plus mean
 and std rows; ``--json`` writes the same numbers.
 """
@@ -65,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-ticks", type=int, default=None, help="tick cap per episode (default 3000)"
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="added to every episode's seed (default 0)"
+        "--seed", type=int, default=0, help="episode K runs with seed SEED+K, a generated map's too, as `swarm sim "
+        "--map ENVS --seed SEED+K` (--map test:K for a set) replays it (default 0)"
     )
     parser.add_argument(
         "--shield", action="store_true", help="wrap the policy in the connectivity shield"
@@ -81,10 +83,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _episodes(envs: str, n: int, size: int | None):
+def _episodes(envs: str, n: int, size: int | None, seed: int = 0):
+    """(map, episode seed) of each episode: episode K runs with seed ``seed + K``; its map is map
+    K of a map set, or the generator's map of that same seed, so that ``swarm sim --map ENVS
+    --seed SEED+K`` (``--map test:K`` for a set) replays it."""
     from worldsim import maps
 
-    return [(maps.episode_map(envs, k, size), k) for k in range(n)]
+    return [(maps.episode_map(envs, k if envs in maps.SPLITS else seed + k, size), seed + k) for k in range(n)]
 
 
 def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
@@ -174,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.imitation import _progress
 
     try:
-        episodes = _episodes(args.envs, args.episodes, args.size)
+        episodes = _episodes(args.envs, args.episodes, args.size, args.seed)
     except InputError as exc:  # name what --envs takes first: a set, then a map spec
         if not str(exc).startswith(f"unknown map {args.envs!r}"):
             raise
@@ -187,13 +192,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         with _progress(not getattr(args, "no_progress", False)) as bar:  # shown on a terminal only
             task = bar.add_task(f"{args.envs} episodes", total=len(episodes))
-            for grid, k in episodes:
+            for grid, seed in episodes:
                 tracker = RewardTracker(cfg.n_robots, cfg.sensor.area)
                 res = run_episode(
                     grid,
                     cfg,
                     decider,
-                    seed=args.seed + k,
+                    seed=seed,
                     on_tick=tracker.on_tick,
                     on_decision=tracker.on_decision,
                 )
