@@ -191,6 +191,18 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
     return md
 
 
+def joined_values(argv: list[str]) -> list[str]:
+    """``argv`` with ``--values -1,60`` as ``--values=-1,60``: argparse takes a word after a flag
+    that starts with "-" (and is not a plain negative number) for another flag."""
+    out: list[str] = []
+    for x in argv:
+        if out and out[-1] == "--values" and x.startswith("-") and not x.startswith("--"):
+            out[-1] = f"--values={x}"
+        else:
+            out.append(x)
+    return out
+
+
 def main() -> None:
     from worldsim.errors import InputError
 
@@ -204,7 +216,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="another setting, the same for every value (repeatable), e.g. --set pacing=leader")
     ap.add_argument("--out", help=OUT_HELP + " (default: reports/bench_ab_<option>)")
-    a = ap.parse_args()
+    a = ap.parse_args(joined_values(sys.argv[1:]))
     try:
         values = parse_values(a.option, a.values)
         fixed = parse_set(a.set)

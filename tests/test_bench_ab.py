@@ -110,3 +110,18 @@ def test_set_fixes_other_settings_for_every_value() -> None:
         bench_ab.parse_set(["nope=1"])
     with pytest.raises(InputError, match="pacing must be"):
         bench_ab.option_config("held_parked", 6, bench_ab.parse_set(["pacing=sometimes"]))
+
+
+@pytest.mark.timeout(60)
+def test_a_negative_first_value_reaches_the_config_check_not_argparse(tmp_path: Path) -> None:
+    """`--values -1,60` was argparse's "expected one argument"; now the value itself is named."""
+    import subprocess
+
+    assert bench_ab.joined_values(["--values", "-1,60", "--maps", "1"]) == ["--values=-1,60", "--maps", "1"]
+    assert bench_ab.joined_values(["--values", "0,6", "--values", "--maps"]) == ["--values", "0,6", "--values", "--maps"]
+    script = Path(__file__).resolve().parents[1] / "bench" / "bench_ab.py"
+    out = subprocess.run([sys.executable, str(script), "--option", "stall_wait", "--values", "-1,60", "--maps", "1",
+                          "--out", str(tmp_path / "ab")], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+    assert "stall_wait must be in" in out.stderr and "got -1" in out.stderr
+    assert not list(tmp_path.iterdir())
