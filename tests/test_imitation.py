@@ -671,7 +671,35 @@ def test_interrupts_held_acts_on_the_signal_after_the_block() -> None:
         with pytest.raises(KeyboardInterrupt), interrupts_held():
             os.kill(os.getpid(), signal.SIGTERM)
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        assert signal.getsignal(signal.SIGTERM) is not None and signal.getsignal(signal.SIGTERM).__name__ == "_raise_interrupt"
+        # the stop is under way: a second SIGTERM is let go, not raised again
+        assert signal.getsignal(signal.SIGTERM) is not None and signal.getsignal(signal.SIGTERM).__name__ == "_stop_under_way"
+        os.kill(os.getpid(), signal.SIGTERM)
+    finally:
+        restore_sigterm(before)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_second_sigterm_before_the_pool_is_ended_is_let_go() -> None:
+    """The window end_pool cannot close: a second SIGTERM after the first KeyboardInterrupt and
+    before end_pool holds signals. It used to raise again there, and the pool was left."""
+    import os
+    import signal
+
+    from worldsim.pools import end_pool, restore_sigterm, sigterm_as_ctrl_c, spawn_pool
+
+    pool = spawn_pool(2)
+    before = sigterm_as_ctrl_c()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            try:
+                for k, _ in enumerate(pool.imap_unordered(abs, range(200_000), chunksize=1)):
+                    if k == 100:
+                        os.kill(os.getpid(), signal.SIGTERM)
+            except BaseException:
+                os.kill(os.getpid(), signal.SIGTERM)  # the second, before end_pool
+                end_pool(pool, stopped=True)
+                raise
+        assert pool._pool and all(p.exitcode is not None for p in pool._pool)
     finally:
         restore_sigterm(before)
 

@@ -179,8 +179,8 @@ def _act_as(handler: Any, signum: int, frame: Any) -> None:
 
 
 def sigterm_as_ctrl_c() -> Any:
-    """From now on SIGTERM raises KeyboardInterrupt, so a run that has a pool ends as on
-    Ctrl-C: the pool first, one line, exit 130. Returns the handler it replaced, for
+    """From now on SIGTERM raises KeyboardInterrupt (the first; later ones are let go), so a
+    run that has a pool ends as on Ctrl-C: the pool first, one line, exit 130. Returns the handler it replaced, for
     :func:`restore_sigterm` (None off the main thread, where nothing is changed)."""
     if threading.current_thread() is not threading.main_thread():
         return None
@@ -194,4 +194,13 @@ def restore_sigterm(previous: Any) -> None:
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM as Ctrl-C, once: a second SIGTERM (``timeout`` sends one to the command and one
+    to its group) finds the stop under way and is let go, rather than raised again before
+    :func:`end_pool` holds it, inside the handler that is ending the pool."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _stop_under_way)
     raise KeyboardInterrupt
+
+
+def _stop_under_way(signum: int, frame: Any) -> None:
+    """SIGTERM after the one :func:`_raise_interrupt` acted on: the process is stopping already."""
