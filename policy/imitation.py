@@ -70,6 +70,7 @@ from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
 from worldsim.errors import InputError
+from worldsim.maps import SET_SIZE_MAX
 from worldsim.pools import interrupts_held
 from worldsim.runner import run_episode
 
@@ -641,23 +642,21 @@ class TrainConfig:
             )
         if self.maps != "train":
             raise InputError(f"training maps must be the 'train' split, got {self.maps!r}")
-        for name, lo in (
-            ("n_maps", 1),
-            ("map_size", 16),
-            ("episodes", 1),
-            ("dagger_rounds", 0),
-            ("epochs", 1),
-            ("batch_size", 2),
-            ("hidden", 1),
-            ("max_ticks", 1),
-            ("max_samples_per_episode", 1),
-            ("val_every", 0),
-            ("eval_robots", 2),
-            ("eval_episodes", 0),
-            ("eval_max_ticks", 1),
-        ):
-            if int(getattr(self, name)) < lo:
-                raise InputError(f"train config {flagged(name, IMITATE_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
+        check_counts(self, "train config", IMITATE_FLAGS, (
+            ("n_maps", 1, SET_MAPS),
+            ("map_size", 16, None),  # its upper bound: check_maps_and_eval_team
+            ("episodes", 1, COUNT_MAX),
+            ("dagger_rounds", 0, ROUNDS_MAX),
+            ("epochs", 1, ROUNDS_MAX),
+            ("batch_size", 2, COUNT_MAX),
+            ("hidden", 1, None),  # NetConfig's
+            ("max_ticks", 1, None),  # the episode config's
+            ("max_samples_per_episode", 1, COUNT_MAX),
+            ("val_every", 0, COUNT_MAX),
+            ("eval_robots", 2, None),
+            ("eval_episodes", 0, SET_MAPS),
+            ("eval_max_ticks", 1, TICKS_MAX),
+        ))
         import math
 
         for name, value, ok, need in (
@@ -838,6 +837,27 @@ def _progress(enabled: bool):
         disable=not (enabled and sys.stderr.isatty()),
         transient=False,
     )
+
+
+COUNT_MAX = 100_000
+"""The most episodes per round, samples per episode, batch size (and the like) a training run
+takes: a list of that many is made at once, and a larger count is a typo, not a plan."""
+ROUNDS_MAX = 10_000
+"""The most rounds, iterations or epochs."""
+TICKS_MAX = 1_000_000
+"""The most ticks of an episode (as EpisodeConfig's max_ticks)."""
+SET_MAPS = SET_SIZE_MAX
+"""Maps in a map set: no more can be drawn from one."""
+
+
+def check_counts(cfg: Any, what: str, flags: dict[str, str], bounds: Sequence[tuple[str, int, int | None]]) -> None:
+    """Each ``(name, lo, hi)`` of ``bounds``: ``cfg.name`` in [lo, hi] (hi None: no bound here),
+    else one InputError that names the setting and its flag."""
+    for name, lo, hi in bounds:
+        v = int(getattr(cfg, name))
+        if v < lo or (hi is not None and v > hi):
+            need = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise InputError(f"{what} {flagged(name, flags)} must be {need}, got {getattr(cfg, name)}")
 
 
 def check_maps_and_eval_team(cfg: Any) -> None:

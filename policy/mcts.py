@@ -101,6 +101,10 @@ import numpy as np
 from policy.decider import NetBackend, PolicyDecider
 from policy.features import build_features
 from policy.imitation import (
+    COUNT_MAX,
+    ROUNDS_MAX,
+    SET_MAPS,
+    TICKS_MAX,
     RewardConfig,
     RewardTracker,
     Sample,
@@ -108,6 +112,7 @@ from policy.imitation import (
     _plain,
     _progress,
     _write_json,
+    check_counts,
     check_maps_and_eval_team,
     check_out,
     evaluate_decider,
@@ -239,25 +244,23 @@ class MCTSConfig:
             )
         if self.maps != "train":
             raise InputError(f"training maps must be the 'train' split, got {self.maps!r}")
-        for name, lo in (
-            ("n_maps", 1),
-            ("map_size", 16),
-            ("iterations", 0),
-            ("episodes", 1),
-            ("max_ticks", 1),
-            ("searches_per_episode", 1),
-            ("search_every", 1),
-            ("epochs", 1),
-            ("batch_size", 2),
-            ("replay", 1),
-            ("eval_robots", 2),
-            ("eval_episodes", 0),
-            ("eval_max_ticks", 1),
-            ("workers", 1),
-            ("seed", 0),
-        ):
-            if int(getattr(self, name)) < lo:
-                raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
+        check_counts(self, "mcts config", MCTS_FLAGS, (
+            ("n_maps", 1, SET_MAPS),
+            ("map_size", 16, None),  # its upper bound: check_maps_and_eval_team
+            ("iterations", 0, ROUNDS_MAX),
+            ("episodes", 1, COUNT_MAX),
+            ("max_ticks", 1, None),  # the episode config's
+            ("searches_per_episode", 1, COUNT_MAX),
+            ("search_every", 1, TICKS_MAX),
+            ("epochs", 1, ROUNDS_MAX),
+            ("batch_size", 2, COUNT_MAX),
+            ("replay", 1, 10 * COUNT_MAX),
+            ("eval_robots", 2, None),
+            ("eval_episodes", 0, SET_MAPS),
+            ("eval_max_ticks", 1, TICKS_MAX),
+            ("workers", 1, None),  # below
+            ("seed", 0, None),
+        ))
         if not 0 < self.lr <= 10 or not 0 <= self.weight_decay < float("inf"):
             raise InputError(f"mcts config needs lr (--lr) in (0, 10] and a finite weight_decay >= 0, got "
                              f"{self.lr}, {self.weight_decay}")

@@ -511,7 +511,14 @@ def test_a_dataset_with_its_tag_and_a_damaged_body_is_one_line_error(tmp_path: P
 
 @pytest.mark.parametrize(("argv", "says"), [
     (["imitate", "--size", "5"], "swarm train imitate: error: train config map_size (--size) must be >= 16, got 5"),
-    (["imitate", "--episodes", "0"], "swarm train imitate: error: train config episodes (--episodes) must be >= 1, got 0"),
+    (["imitate", "--episodes", "0"], "swarm train imitate: error: train config episodes (--episodes) must be in [1, 100000], got 0"),
+    # a list of that many episodes was made at once: 350 MB in 30 s and growing, for a typo
+    (["imitate", "--episodes", "100000000000"],
+     "swarm train imitate: error: train config episodes (--episodes) must be in [1, 100000], got 100000000000"),
+    (["imitate", "--eval-episodes", "20000"],
+     "swarm train imitate: error: train config eval_episodes (--eval-episodes) must be in [0, 10000], got 20000"),
+    (["mcts", "--init", "policy/checkpoints/imitation.pt", "--iterations", "1000000"],
+     "swarm train mcts: error: mcts config iterations (--iterations) must be in [0, 10000], got 1000000"),
     (["mcts", "--init", "policy/checkpoints/imitation.pt", "--c-puct", "-1"],
      "swarm train mcts: error: mcts config c_puct (--c-puct) must be finite and >= 0, got -1.0"),
     (["mcts", "--init", "policy/checkpoints/imitation.pt", "--gamma", "2"],
