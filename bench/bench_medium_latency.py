@@ -300,8 +300,10 @@ def main(argv: list[str] | None = None) -> int:
     from paper import ArgumentParser, at_least, git_commit, header_line, out_stem
 
     p = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    p.add_argument("--n", type=at_least(WARMUP + 1), default=2000)
-    p.add_argument("--interval-ms", type=float, default=2.0)
+    p.add_argument("--n", type=at_least(WARMUP + 1), default=2000,
+                   help=f"datagrams per setup, the first {WARMUP} of them a warm-up that is not counted "
+                        f"({WARMUP + 1} or more; default 2000)")
+    p.add_argument("--interval-ms", type=float, default=2.0, help="milliseconds between two datagrams (default 2)")
     p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")
     p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
     p.add_argument("--congestion", nargs="+", default=["block", "drop"], choices=("block", "drop"))

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--map",
         metavar="SPEC",
         default=None,
-        help="a map spec: random, maze, office, std, floorplan, train:K, test:K or a file path",
+        help="a map spec: random, maze, office, std, floorplan, train:K, val:K, test:K or a file path",
     )
     parser.add_argument(
         "--size", type=int, default=None, help="side in cells of generated maps (default 100)"
