@@ -324,6 +324,11 @@ class WorldNode:
         self.pending_goto = (g.y, g.x)
         if self.st is not None and self.st.done:
             return Ack(ok=True, detail=f"goto {where} taken, but the episode is over{note}")
+        lead = self.world.leader
+        if self.st is not None and not (self.st.alive[lead] and lead in self.live):
+            # held until a leader process is in the run again (_apply_liveliness)
+            return Ack(ok=True, detail=f"goto {where} queued at tick {tick}: the leader (robot {lead}) is not running; "
+                                       f"it goes there once robot {lead} is started again and rejoins{note}")
         return Ack(ok=True, detail=f"goto {where} taken at tick {tick}{note}")
 
     def _on_alive(self, sample) -> None:

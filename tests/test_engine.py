@@ -412,6 +412,73 @@ def test_unreachable_external_goal_idles_the_leader() -> None:
     assert (got[0].path == st.pos[0]).all() and len(got[0].path) == cfg.idle_wait + 1
 
 
+def _goto(st, world, goal, rngs, got):
+    """Give the leader ``goal`` and run until the goal ends (reached, or as near as it can)."""
+    st = engine.set_external_goal(st, world, goal)
+    while st.external_goal is not None:
+        assert not st.done, f"the episode ended first ({st.done_reason})"
+        st = decide_due(st, world, {}, rngs, lambda _s, d: got.append(d))
+        st = engine.step(st, world)
+    return st
+
+
+def test_a_wall_goal_unseen_at_first_takes_the_leader_up_to_the_wall() -> None:
+    grid, _ = grid_map(THREE_ROOMS)
+    cfg = EpisodeConfig(n_robots=1, max_ticks=200, coverage_done=1.0, sensor=SensorConfig(range=3.0, n_rays=120))
+    world = engine.make_world(grid, cfg)
+    got: list[Decision] = []
+    st = _goto(engine.reset(world, grid.start_cells(1)), world, (0, 10), robot_rngs(0, 1), got)
+    assert tuple(int(v) for v in st.pos[0]) == (1, 10)  # the free cell next to it
+    assert got[-1].idle and got[-1].reason == "external goal unreachable"
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_goal_it_cannot_reach_takes_the_leader_as_near_to_it_as_it_can(seed: int) -> None:
+    """`swarm leader goto` on a wall says the leader stops as near to it as it can: it used to
+    idle where it stood once its map showed the goal out of reach, then explore away from it.
+    A wall it has seen, far from it: it ends on the cell of its map nearest to the goal."""
+    from worldsim.decision import nearest_reachable
+    from worldsim.grid import distance_field
+
+    grid = make_map("office", size=60, seed=seed)
+    cfg = EpisodeConfig(n_robots=1, max_ticks=2000, coverage_done=1.0, sensor=SensorConfig(range=5.0, n_rays=180))
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, grid.start_cells(1))
+    rngs = robot_rngs(seed, 1)
+    for _ in range(25):  # explore a little first
+        st = engine.step(decide_due(st, world, {}, rngs), world)
+    seen = np.argwhere(st.beliefs[0] == OCCUPIED)
+    inner = seen[(seen > 0).all(axis=1) & (seen < 59).all(axis=1)]  # not the map's border
+    far = inner[np.argmax(np.abs(inner - st.pos[0]).sum(axis=1))]
+    goal = (int(far[0]), int(far[1]))
+    got: list[Decision] = []
+    st = _goto(st, world, goal, rngs, got)
+    assert got[0].reason == "external: as near as it can", got[0].reason
+    assert got[-1].idle and got[-1].reason == "external goal unreachable"
+    pos = tuple(int(v) for v in st.pos[0])
+    passable = st.beliefs[0] != OCCUPIED
+    passable[pos] = True
+    assert pos == nearest_reachable(distance_field(passable, np.array([pos], np.int32), -1), goal)
+    assert (pos[0] - goal[0]) ** 2 + (pos[1] - goal[1]) ** 2 <= 2, (pos, goal)  # next to the wall cell
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_nearest_reachable_is_the_plain_search(seed: int) -> None:
+    from worldsim.decision import nearest_reachable
+
+    rng = np.random.default_rng(seed)
+    dist = np.where(rng.random((9, 11)) < 0.5, rng.integers(0, 30, (9, 11)), -1)
+    dist[rng.integers(9), rng.integers(11)] = 0
+    goal = (int(rng.integers(-2, 11)), int(rng.integers(-2, 13)))  # off the map too
+    best = None
+    for r in range(9):
+        for c in range(11):
+            if dist[r, c] >= 0:
+                key = ((r - goal[0]) ** 2 + (c - goal[1]) ** 2, dist[r, c], r, c)
+                best = key if best is None or key < best else best
+    assert nearest_reachable(dist, goal) == best[2:]
+
+
 class _Never:
     """A decider that admits no candidate, so the follower idles."""
 

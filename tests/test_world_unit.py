@@ -404,6 +404,7 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
 
     node = _node()
     node.st = engine.reset(node.world, node.starts)
+    node.live = {0, 1, 2}
     occ, reach = node.world.occupied, node.world.reachable
     h, w = occ.shape
 
@@ -431,6 +432,12 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
     assert node.pending_goto == before
     a = decode(node._goto_query(b"\x93garbage"), Ack)
     assert not a.ok and a.detail.startswith("malformed leader goto") and node.counters["dropped_malformed"] == 1
+    # the leader's process is gone: the goal waits for the next one, and the answer says so
+    node.live.discard(0)
+    a = ask(int(free[1]), int(free[0]))
+    assert a.ok and a.detail.startswith(f"goto x={free[1]} y={free[0]} queued at tick 0: the leader (robot 0) is not "
+                                        "running; it goes there once robot 0 is started again and rejoins")
+    assert node.pending_goto == (int(free[0]), int(free[1]))
 
 
 def test_a_split_event_names_the_deadlock_rule_when_it_let_a_robot_go() -> None:

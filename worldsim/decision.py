@@ -322,15 +322,34 @@ def plan_to(belief: np.ndarray, start: np.ndarray, goal: tuple[int, int], optimi
     return extract_path(dist, passable, goal)
 
 
+def nearest_reachable(dist: np.ndarray, goal: tuple[int, int]) -> tuple[int, int]:
+    """The cell with a distance (``dist >= 0``) nearest to ``goal`` in a straight line; of
+    those, the nearest by the path, then the first in row-major order."""
+    cells = np.argwhere(dist >= 0)
+    d2 = (cells[:, 0] - goal[0]) ** 2 + (cells[:, 1] - goal[1]) ** 2
+    best = np.lexsort((dist[cells[:, 0], cells[:, 1]], d2))[0]  # d2 first, then the path; argwhere is row-major
+    return int(cells[best, 0]), int(cells[best, 1])
+
+
 def _external(kn: Knowledge, cfg: EpisodeConfig) -> Decision:
+    """The leader's way to the human's goal, through unknown cells too (optimistic). A goal it
+    cannot reach on its belief (a wall it has seen, a room closed off, a cell off the map) is
+    taken to the reachable cell nearest to it, so the leader stops as near to it as it can; as
+    near as it can already, it idles, which ends the goal."""
     g = (int(kn.external_goal[0]), int(kn.external_goal[1]))
-    h, w = kn.belief.shape
     empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
-    if 0 <= g[0] < h and 0 <= g[1] < w:
-        path = plan_to(kn.belief, kn.pos.astype(np.int32), g, optimistic=True)
-        if path is not None and len(path) > 1:
-            return Decision(kn.robot, np.array(g, np.int32), path, empty, np.zeros(0), -1, reason="external")
-    return _idle(kn, cfg, empty, "external goal unreachable")
+    pos = kn.pos.astype(np.int32)
+    passable = kn.belief != OCCUPIED
+    passable[pos[0], pos[1]] = True
+    dist = distance_field(passable, pos[None], -1)
+    h, w = kn.belief.shape
+    there = 0 <= g[0] < h and 0 <= g[1] < w and dist[g[0], g[1]] >= 0
+    target = g if there else nearest_reachable(dist, g)
+    if target != (int(pos[0]), int(pos[1])):
+        path = extract_path(dist, passable, np.array(target, np.int32))
+        return Decision(kn.robot, np.array(target, np.int32), path, empty, np.zeros(0), -1,
+                        reason="external" if there else "external: as near as it can")
+    return _idle(kn, cfg, empty, "external goal reached" if there else "external goal unreachable")
 
 
 def prepare(kn: Knowledge, cfg: EpisodeConfig, rng: np.random.Generator) -> DecisionContext | Decision:
