@@ -245,8 +245,11 @@ def _not_live(run: str, root: Path, live: str | None) -> Exception:
                           "from another folder")
     if isinstance(info, dict) and info.get("ended"):
         code = info.get("exit_code")
-        return NoLiveRun(f"run {run!r} has ended ({info['ended']}, exit code {code}): nothing to ask; "
-                         f"`swarm view {folder}` opens its recording")
+        parts = folder / "parts"
+        recorded = (folder / f"{folder.name}.rrd").is_file() or (
+            parts.is_dir() and any(p.stat().st_size for p in [*parts.glob("*.rrd"), *parts.glob("*.tape")]))
+        return NoLiveRun(f"run {run!r} has ended ({info['ended']}, exit code {code}): nothing to ask"
+                         + (f"; `swarm view {folder}` opens its recording" if recorded else " (it kept no recording)"))
     if live:
         return NoLiveRun(f"run {run!r} is not the live run ({live}): pass --connect for it")
     return NoLiveRun(f"run {run!r} is not live (its launcher is gone): pass --connect if it runs elsewhere")

@@ -50,6 +50,11 @@ def one_thread_per_node(command: str | None) -> None:
             os.environ.setdefault(name, "1")
 
 
+OWN_SIGTERM = NODE_COMMANDS | {"router", "view"}
+"""Commands that act on SIGTERM in their own way (a node's exit 143, the router's "stopped");
+every other one takes it as Ctrl-C: "interrupted", what it had done kept, 130."""
+
+
 PARENT_ENV = "SWARM_PARENT_PID"
 """Set by ``swarm launch`` for its children: the pid whose death must end them."""
 
@@ -101,16 +106,20 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from worldsim.errors import InputError
-
     argv = list(sys.argv[1:] if argv is None else argv)
     first = next((a for a in argv if not a.startswith("-")), None)
     names = {n for n, _, _ in COMMANDS}
     one_thread_per_node(first)
     if first in ("robot", "world"):
         die_with_parent()
-    parser = build_parser(only=first if first in names else None)
-    args, extra = parser.parse_known_args(argv)
+    try:  # importing the command's module takes a while (numpy, zenoh): a Ctrl-C may come meanwhile
+        parser = build_parser(only=first if first in names else None)
+        args, extra = parser.parse_known_args(argv)
+    except BaseException as exc:
+        if not isinstance(exc, KeyboardInterrupt) and not (isinstance(exc, Exception) and _interrupt_inside(exc)):
+            raise
+        sys.stderr.write(f"swarm{' ' + first if first in names else ''}: interrupted\n")
+        return 130
     if extra:  # named by the command they were given to: "swarm launch: error: ..."
         cmd = getattr(args, "command", None) or ""
         after = cmd in argv and extra[0] in argv[argv.index(cmd) + 1:]
@@ -122,6 +131,21 @@ def main(argv: list[str] | None = None) -> int:
     # named as argparse names it: "swarm leader goto: error: ...", "swarm train mcts: interrupted"
     sub = next((getattr(args, k) for k in ("action", "train_command", "bench") if getattr(args, k, None)), None)
     name = f"{args.command} {sub}" if sub else args.command
+    if args.command in OWN_SIGTERM:
+        return _run_command(args, name)
+    from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c
+
+    previous = sigterm_as_ctrl_c()  # a scheduler's or timeout's stop keeps what Ctrl-C keeps (eval's rows, a round)
+    try:
+        return _run_command(args, name)
+    finally:
+        restore_sigterm(previous)
+
+
+def _run_command(args, name: str) -> int:
+    """The command's ``run``, its errors and interrupts turned into one line and an exit code."""
+    from worldsim.errors import InputError
+
     try:
         return int(args._module.run(args) or 0)
     except InputError as exc:

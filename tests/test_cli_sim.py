@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -235,6 +236,49 @@ def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who):
     r = swarm(*argv)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"{who}: error: unrecognized arguments: {' '.join(a for a in argv if a in ('--bogus', '1'))} (see --help)"]
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_is_taken_as_ctrl_c_and_eval_keeps_its_finished_episodes(tmp_path):
+    """SIGTERM (a scheduler's stop) killed `swarm eval` at once: no line, exit 143, and the
+    episodes it had finished were lost; now it is Ctrl-C's "interrupted", 130 and --json."""
+    import signal
+
+    out = tmp_path / "e.json"
+    proc = subprocess.Popen([sys.executable, "-m", "swarm", "eval", "--policy", "greedy-conn", "--envs", "random",
+                             "--size", "30", "--robots", "3", "--episodes", "2000", "--json", str(out)],
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(6)  # imports, then episodes of about 0.1-0.3 s each
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130 and err == "swarm eval: interrupted\n", (proc.returncode, err)
+    data = json.loads(out.read_text())
+    assert data["partial"] is True and 0 < len(data["episodes"]) < 2000
+
+
+def test_a_ctrl_c_while_the_command_is_imported_is_one_line_and_130(monkeypatch, capsys):
+    """Ctrl-C in the first moments of `swarm launch` (its modules importing) printed a
+    28-line traceback: it is an interrupt like any other."""
+    from swarm import cli
+
+    def import_module(name):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli.importlib, "import_module", import_module)
+    assert cli.main(["launch", "--robots", "3"]) == 130
+    assert capsys.readouterr().err == "swarm launch: interrupted\n"
+
+    def broken(name):  # an ImportError of its own is not hidden
+        raise ImportError("a real one")
+
+    monkeypatch.setattr(cli.importlib, "import_module", broken)
+    with pytest.raises(ImportError, match="a real one"):
+        cli.main(["launch"])
 
 
 def test_a_ctrl_c_a_library_turned_into_its_own_error_is_still_an_interrupt(monkeypatch, capsys):

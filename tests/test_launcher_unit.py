@@ -567,6 +567,15 @@ def test_a_recording_that_cannot_be_saved_fails_the_launch_and_keeps_the_parts(t
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(recording, "merge_parts", full_disk)
+    real_supervise = launcher_mod.Launcher.supervise
+
+    def supervise(self, **kw):  # the fake nodes record nothing: a part as a real world's tape
+        parts = Path(self.plan.parts_dir)
+        parts.mkdir(parents=True, exist_ok=True)
+        (parts / "world.tape").write_bytes(b"tape")
+        return real_supervise(self, **kw)
+
+    monkeypatch.setattr(launcher_mod.Launcher, "supervise", supervise)
     old = tmp_path / "old.rrd"
     old.write_bytes(b"RRF2 another run's recording")
     rc = cli.main(["launch", "--robots", "2", "--run", "rec1", "--out", str(tmp_path / "runs"), "--save", str(old)])
@@ -684,7 +693,11 @@ def test_resolve_target_from_latest(tmp_path: Path) -> None:
     with pytest.raises(NoLiveRun, match="not the live run"):
         resolve_target("other", None, root)
     write_json_atomic(root / "old" / "run.json", {"run": "old", "ended": "2026-12-24T06:00:00", "exit_code": 0})
-    with pytest.raises(NoLiveRun, match=r"run 'old' has ended \(2026-12-24T06:00:00, exit code 0\): nothing to ask"):
+    with pytest.raises(NoLiveRun, match=r"run 'old' has ended \(2026-12-24T06:00:00, exit code 0\): nothing to ask "
+                                        r"\(it kept no recording\)$"):  # --no-record: no `swarm view` to point at
+        resolve_target("old", None, root)
+    (root / "old" / "old.rrd").write_bytes(b"rrd")
+    with pytest.raises(NoLiveRun, match=r"nothing to ask; `swarm view .*old` opens its recording$"):
         resolve_target("old", None, root)
     # a launcher pid that is no pid (a hand-edited or damaged record): not live, no crash
     for bad in (99999999999999999999, -5, 0, "12", True):

@@ -906,6 +906,52 @@ def test_a_second_ctrl_c_during_the_merge_says_how_to_merge_later(tmp_path, monk
     assert (parts / "world.tape").exists()
 
 
+@pytest.mark.parametrize("what", ["no parts folder", "empty parts"])
+def test_a_run_stopped_before_anything_was_recorded_says_so_and_points_at_nothing(tmp_path, capsys, what):
+    """Ctrl-C a second into `swarm launch`: it said "recording not saved ...; its parts are
+    kept: `swarm view runs/r1` merges them", and there were none to merge."""
+    import types
+
+    from swarm.commands import launch
+
+    parts = tmp_path / "runs" / "r1" / "parts"
+    if what == "empty parts":
+        parts.mkdir(parents=True)
+        (parts / "world.rrd").write_bytes(b"")
+    plan = types.SimpleNamespace(parts_dir=str(parts))
+    assert launch._merge(plan, tmp_path / "runs" / "r1" / "r1.rrd") is False
+    out, err = capsys.readouterr()
+    assert out == "" and err.strip().splitlines() == [
+        "swarm launch: no recording: the run stopped before any process recorded"]
+    assert not (tmp_path / "runs" / "r1" / "r1.rrd").exists()
+
+
+def test_a_ctrl_c_before_the_merge_starts_is_said_too(tmp_path, monkeypatch, capsys):
+    """A third Ctrl-C at shutdown landed in _merge before its try (importing the recorder):
+    no line said the recording was not merged."""
+    import builtins
+    import types
+
+    from swarm.commands import launch
+
+    parts = tmp_path / "runs" / "r1" / "parts"
+    parts.mkdir(parents=True)
+    (parts / "world.tape").write_bytes(b"x")
+    real = builtins.__import__
+
+    def importing(name, *a, **k):
+        if name == "deploy.recording":
+            raise KeyboardInterrupt
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", importing)
+    with pytest.raises(KeyboardInterrupt):
+        launch._merge(types.SimpleNamespace(parts_dir=str(parts)), tmp_path / "runs" / "r1" / "r1.rrd")
+    monkeypatch.undo()
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"swarm launch: recording not merged (interrupted); `swarm view {parts.parent}` merges its parts"]
+
+
 @pytest.mark.timeout(60)
 def test_the_viewer_stopped_by_a_signal_is_interrupted_and_130(capsys):
     """As every command says it on Ctrl-C: "interrupted" and 130 (it said "stopped"); the viewer goes too."""

@@ -350,23 +350,25 @@ def _serve_until_stopped(viewer, web_url: str) -> None:
 
 def _merge(plan, out: Path) -> bool:
     """Merge the run's parts into ``out``; False (said in one line) when it could not be saved."""
-    from deploy.recording import merge_parts
-
     parts = Path(plan.parts_dir) if plan.parts_dir else None
-    n_parts = len([*parts.glob("*.tape"), *parts.glob("*.rrd")]) if parts is not None and parts.is_dir() else 0
-    if n_parts:  # replaying the tapes takes seconds: say what the wait is for
-        print(f"recording: replaying and merging {n_parts} part{'s' if n_parts != 1 else ''} ...", flush=True)
-    try:
+    run_dir = parts.parent if parts is not None else Path(".")
+    try:  # a Ctrl-C anywhere in here (importing rerun's side too) leaves the parts for `swarm view`
+        from deploy.recording import merge_parts
+
+        found = [*parts.glob("*.tape"), *parts.glob("*.rrd")] if parts is not None and parts.is_dir() else []
+        if not any(p.stat().st_size for p in found):  # stopped before any node recorded a thing
+            print("swarm launch: no recording: the run stopped before any process recorded", file=sys.stderr)
+            return False
+        # replaying the tapes takes seconds: say what the wait is for
+        print(f"recording: replaying and merging {len(found)} part{'s' if len(found) != 1 else ''} ...", flush=True)
         out, n = merge_parts(plan.parts_dir, out, warn=lambda text: print(f"swarm launch: {text}", file=sys.stderr))
         print(f"recording: {out} ({n} parts merged, verified)", flush=True)
         return True
     except (RuntimeError, OSError) as exc:  # a full disk, a folder gone: the parts stay where they are
-        run_dir = parts.parent if parts is not None else Path(".")
         print(f"swarm launch: recording not saved ({str(exc).splitlines()[0][:300]}); its parts are kept: "
               f"`swarm view {run_dir}` merges them", file=sys.stderr)
         return False
     except KeyboardInterrupt:  # a second Ctrl-C: the parts stay, and `swarm view` merges them
-        run_dir = parts.parent if parts is not None else Path(".")
         print(f"swarm launch: recording not merged (interrupted); `swarm view {run_dir}` merges its parts",
               file=sys.stderr)
         raise
