@@ -58,6 +58,7 @@ import re
 import shutil
 import socket
 import subprocess
+import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -193,6 +194,9 @@ class _Recorder:
         sinks: list[Any] = []
         self._target = self._write_to = None
         self._logged = False
+        self.wall: float | None = None
+        """The wall clock of what is logged next, when it comes from a tape (:meth:`use_tape_clock`)."""
+        self._tape_clock = False
         if opts.save is not None:
             path = Path(opts.save)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -216,11 +220,23 @@ class _Recorder:
         self.rec.set_sinks(*sinks)
         atexit.register(self.close)
 
+    def use_tape_clock(self) -> None:
+        """Stamp ``log_time`` with :attr:`wall` (the time a tape's record was written) instead
+        of the time of logging: a replayed tape's log_time is then the run's, not the replay's
+        (none where a tape holds no clock)."""
+        self.rec.set_log_time_enabled(False)
+        self._tape_clock = True
+
+    def _now(self) -> float | None:
+        return self.wall if self._tape_clock else time.time()
+
     def _at(self, tick: int) -> None:
         # time is per thread: set it before every group of logs
         self._logged = True
         self.rec.set_time("tick", sequence=int(tick))
         self.rec.set_time("sim_time", duration=float(tick) * self.opts.tick_s)
+        if self._tape_clock and self.wall is not None:
+            self.rec.set_time("log_time", timestamp=float(self.wall))
 
     def _final(self) -> None:
         """Log what is still unlogged (the last maps) before closing."""
@@ -318,25 +334,28 @@ class _Scalars:
 
     def __init__(self, rec: rr.RecordingStream, tick_s: float):
         self.rec, self.tick_s = rec, tick_s
-        self.rows: dict[str, tuple[list[int], list]] = {}
+        self.rows: dict[str, tuple[list[int], list, list]] = {}
 
-    def add(self, entity: str, tick: int, value) -> None:
-        ticks, values = self.rows.setdefault(entity, ([], []))
+    def add(self, entity: str, tick: int, value, wall: float | None = None) -> None:
+        """One row; ``wall`` its log_time (the rows of a send have one only if every row has)."""
+        ticks, values, walls = self.rows.setdefault(entity, ([], [], []))
         ticks.append(tick)
         values.append(value)
+        walls.append(wall)
 
     def send(self) -> None:
-        for entity, (ticks, values) in self.rows.items():
+        for entity, (ticks, values, walls) in self.rows.items():
             if not ticks:
                 continue
             t = np.asarray(ticks, np.int64)
-            self.rec.send_columns(
-                entity,
-                indexes=[rr.TimeColumn("tick", sequence=t), rr.TimeColumn("sim_time", duration=t * self.tick_s)],
-                columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)),
-            )
+            indexes = [rr.TimeColumn("tick", sequence=t), rr.TimeColumn("sim_time", duration=t * self.tick_s)]
+            if all(w is not None for w in walls):  # columns get no log_time of their own: on that timeline too
+                indexes.append(rr.TimeColumn("log_time", timestamp=np.asarray(walls, np.float64)))
+            self.rec.send_columns(entity, indexes=indexes,
+                                  columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
             ticks.clear()
             values.clear()
+            walls.clear()
 
 
 class WorldRecorder(_Recorder):
@@ -478,12 +497,12 @@ class WorldRecorder(_Recorder):
 
     def _add_scalars(self, st, world, t: int) -> None:
         comp = np.asarray(st.comp)
-        sc = self._scalars
-        sc.add("metrics/coverage", t, self._coverage(st, world))
-        sc.add("metrics/connected", t, 1.0 if st.connected else 0.0)
-        sc.add("metrics/components", t, float(len(set(comp[comp >= 0].tolist()))))
-        sc.add("metrics/decisions", t, float(st.n_decisions))
-        sc.add("metrics/travelled", t, np.asarray(st.travelled, np.float64))
+        sc, w = self._scalars, self._now()
+        sc.add("metrics/coverage", t, self._coverage(st, world), w)
+        sc.add("metrics/connected", t, 1.0 if st.connected else 0.0, w)
+        sc.add("metrics/components", t, float(len(set(comp[comp >= 0].tolist()))), w)
+        sc.add("metrics/decisions", t, float(st.n_decisions), w)
+        sc.add("metrics/travelled", t, np.asarray(st.travelled, np.float64), w)
 
     def _log_summary(self, st, world) -> None:
         t = max(1, int(st.tick))
@@ -506,7 +525,7 @@ class WorldRecorder(_Recorder):
             return
         if self._last is not None:
             self._at(self._last[2])
-        body = "\n".join(f"| {k} | {v} |" for k, v in metrics.items() if not isinstance(v, list | dict))
+        body = "\n".join(f"| {k} | {_cell(v)} |" for k, v in metrics.items() if not isinstance(v, list | dict))
         md = f"# run {self.opts.run}\n\n| metric | value |\n|---|---|\n{body}\n"
         self.rec.log("summary", rr.TextDocument(md, media_type=rr.MediaType.MARKDOWN))
         self._summarised = True
@@ -525,6 +544,19 @@ class WorldRecorder(_Recorder):
             if self._maps_at != t:
                 self._at(t)
                 self._log_maps(st, t)
+
+
+def _cell(v: Any) -> str:
+    """A summary value as the table shows it: a float to 6 significant digits (0.991736, not
+    0.9917355179786682); a string already formatted (a replayed tape's) likewise."""
+    if isinstance(v, str):  # a tape keeps each value as the text repr() gave it
+        whole, dot, frac = v.partition(".")
+        if not (dot and len(frac) > 6 and whole.lstrip("-").isdigit() and frac.isdigit()):
+            return v
+        return f"{float(v):.6g}"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
 
 
 class RobotRecorder(_Recorder):
@@ -590,7 +622,8 @@ class RobotRecorder(_Recorder):
             lo, hi = np.array([40, 70, 200], np.float64), np.array([255, 230, 0], np.float64)
             colors = (lo[None] + rel[:, None] * (hi - lo)[None]).astype(np.uint8)
             colors[p <= 0] = (120, 120, 120)
-            labels = [f"p={q:.2f}" for q in p]
+            # no probability to show (the leader's greedy choice, a baseline without scores): no p=
+            labels = [f"p={q:.2f}" for q in p] if source != "none" else [f"candidate {i}" for i in range(k)]
             self.rec.log(f"{root}/candidates", rr.Points2D(xy(cells), radii=0.5 + 1.0 * rel, colors=colors,
                                                            labels=labels, show_labels=False, draw_order=30.0))
         else:
@@ -598,7 +631,8 @@ class RobotRecorder(_Recorder):
         idx = int(decision.index)
         if 0 <= idx < k:
             self.rec.log(f"{root}/chosen", rr.Points2D(xy(cells[idx]), radii=2.2, colors=CHOSEN,
-                                                       labels=f"r{self.robot}: p={p[idx]:.2f}", show_labels=True,
+                                                       labels=f"r{self.robot}: p={p[idx]:.2f}" if source != "none"
+                                                       else f"r{self.robot}: {decision.reason}", show_labels=True,
                                                        draw_order=31.0))
         else:
             self.rec.log(f"{root}/chosen", rr.Points2D(np.zeros((0, 2), np.float32)))
@@ -609,7 +643,7 @@ class RobotRecorder(_Recorder):
         self.decisions_logged += 1
         self.rec.log(f"{root}/count", rr.Scalars(float(self.decisions_logged)))
         what = "idle" if decision.idle else f"goal ({int(g[0])}, {int(g[1])})"
-        ptxt = f" p={p[idx]:.2f} ({source})" if 0 <= idx < k else ""
+        ptxt = f" p={p[idx]:.2f} ({source})" if 0 <= idx < k and source != "none" else ""
         self.rec.log(f"{root}/log", rr.TextLog(
             f"r{self.robot} t={t}: {what}, candidate {idx} of {k}{ptxt}, {decision.reason}", level="DEBUG"))
 
@@ -639,8 +673,10 @@ def _replay_world(header: dict, records, out: Path, close_timeout_s: float) -> P
     rec = _ReplayedWorldRecorder(RecordingOptions(run=str(header["run"]), save=out, every=int(header["every"]),
                                                   tick_s=float(header["tick_s"]), close_timeout_s=close_timeout_s))
     world, paths, team, st, team_at = None, [], None, None, -1
+    rec.use_tape_clock()
     try:
         for r in records:
+            rec.wall = r.get("w")  # None on a tape from before tapes kept the clock
             if r["k"] == "W":
                 occupied, reachable = (grid_of(r[k], r["shape"]).astype(bool) for k in ("occupied", "reachable"))
                 cfg = SimpleNamespace(comm=SimpleNamespace(rho=r["rho"], model=r["model"]),
@@ -696,8 +732,10 @@ def _replay_robot(header: dict, records, out: Path, close_timeout_s: float) -> P
     rec = RobotRecorder(RecordingOptions(run=str(header["run"]), save=Path(out), every=int(header["every"]),
                                          close_timeout_s=close_timeout_s), int(header["robot"]))
     belief, path = np.zeros((1, 1), np.uint8), np.zeros((0, 2), np.int32)
+    rec.use_tape_clock()
     try:
         for r in records:
+            rec.wall = r.get("w")  # None on a tape from before tapes kept the clock
             if r["k"] == "o":
                 if "belief" in r:
                     belief, path = belief_of(r), array_of(r["path"], np.int32)

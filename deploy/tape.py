@@ -25,6 +25,7 @@ short (a node killed by SIGKILL) is read up to its last whole record.
 
 from __future__ import annotations
 
+import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,6 +50,11 @@ def _unarr(d: dict[str, Any], dtype) -> np.ndarray:
     return np.frombuffer(d["data"], dtype).reshape(d["shape"])
 
 
+def _wall() -> float:
+    """The wall clock a record is stamped with."""
+    return time.time()
+
+
 def _plain(o: Any) -> Any:
     """msgpack's fallback for numpy scalars and anything else in a summary."""
     return o.item() if isinstance(o, np.generic) else str(o)
@@ -69,6 +75,7 @@ class _Tape:
         self.closed = False
 
     def _write(self, record: dict[str, Any]) -> None:
+        record["w"] = _wall()  # the wall clock: the replay's log_time (the replay's own would be its time)
         self._f.write(msgpack.packb(record, use_bin_type=True, default=_plain))
 
     def _final(self) -> None:
@@ -103,6 +110,8 @@ class RobotTape(_Tape):
             rec["path"] = _arr(np.asarray(remaining_path).reshape(-1, 2), np.int32)
         self._write(rec)
         self._last = (t, belief)
+        if "belief" in rec:
+            self._f.flush()  # a node killed by SIGKILL loses at most ``every`` ticks, as the world's tape
 
     def decision(self, tick: int, decision, probs: np.ndarray | None = None) -> None:
         if self.closed:

@@ -703,6 +703,94 @@ def test_tees_to_a_live_viewer_and_the_file(tmp_path):
             srv.wait()
 
 
+def _log_times(path: Path) -> dict[str, list[float]]:
+    """entity path -> the log_time (seconds) of each of its temporal rows."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list[float]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        rb = chunk.to_record_batch()
+        if "log_time" in rb.schema.names:
+            out[chunk.entity_path] += [t.timestamp() for t in rb.column("log_time").to_pylist() if t is not None]
+    return out
+
+
+def test_a_replayed_tape_keeps_the_runs_log_time(tmp_path, monkeypatch):
+    """log_time of a replayed tape was the replay's (every row stamped about when the run
+    ended, the robots' before the world's), and the metrics had none: now each row carries
+    the time its record was written in the run."""
+    import itertools
+
+    import deploy.tape as tape_mod
+    from deploy.recording import replay_tape
+    from deploy.tape import RobotTape, WorldTape
+
+    base = 1_000_000_000.0  # 2001: far from the replay's own clock
+    clock = itertools.count()
+    monkeypatch.setattr(tape_mod, "_wall", lambda: base + next(clock))
+    grid = make_map("random", size=40, seed=3)
+    cfg = EpisodeConfig(n_robots=N)
+    world = engine.make_world(grid, cfg)
+    wt, rt = WorldTape(tmp_path / "world.tape", RUN, every=3), RobotTape(tmp_path / "robot-1.tape", RUN, 1, every=3)
+
+    def on_tick(st):
+        wt.tick(st, world)
+        rt.observe(st.tick, st.beliefs[1], st.paths[1][st.path_idx[1]:], tuple(st.pos[1]))
+
+    run_episode(grid, dataclasses.replace(cfg, max_ticks=30), make_decider("greedy-conn"), seed=0, on_tick=on_tick,
+                on_decision=lambda st, dec: rt.decision(st.tick, dec) if dec.robot == 1 else None)
+    wt.close()
+    rt.close()
+    written = next(clock)
+    for tape in ("world", "robot-1"):
+        times = _log_times(replay_tape(tmp_path / f"{tape}.tape", tmp_path / f"{tape}.rrd"))
+        assert times, tape
+        for entity, ts in times.items():
+            assert all(base <= t < base + written for t in ts), (tape, entity, ts[:3])
+        if tape == "world":
+            assert "/metrics/coverage" in times and "/map/robots" in times
+            robots = times["/map/robots"]
+            assert robots == sorted(robots) and robots[-1] > robots[0]  # one stamp per tick, in order
+
+
+def test_a_choice_without_probabilities_shows_none_and_the_summary_rounds(tmp_path):
+    """The leader's greedy choices were labelled p=0.00 (they have no probability), and the
+    world's last summary showed floats to 16 digits (0.9917355179786682)."""
+    from types import SimpleNamespace
+
+    cells = np.array([[3, 4], [5, 6]], np.int32)
+    d = SimpleNamespace(cands=SimpleNamespace(cells=cells), scores=np.zeros(0), index=1, goal=cells[1],
+                        path=np.array([[1, 1], [5, 6]], np.int32), idle=False, reason="nearest frontier")
+    with RobotRecorder(RecordingOptions(run=RUN, save=tmp_path / "r0.rrd"), 0) as r:
+        r.decision(3, d, None)
+    with WorldRecorder(RecordingOptions(run=RUN, save=tmp_path / "w.rrd")) as w:
+        w.event(0, "the episode starts")
+        w.summary({"coverage": 0.9917355179786682, "ticks": 124, "done": "explored"})
+    rows = read_rows(tmp_path / "r0.rrd")
+    labels = [r["Points2D:labels"] for _, r in timed(rows["/robots/0/decision/candidates"], "Points2D:labels")]
+    chosen = [r["Points2D:labels"] for _, r in timed(rows["/robots/0/decision/chosen"], "Points2D:labels")]
+    log = [r["TextLog:text"] for _, r in timed(rows["/robots/0/decision/log"], "TextLog:text")]
+    assert labels == [["candidate 0", "candidate 1"]] and chosen == [["r0: nearest frontier"]], (labels, chosen)
+    assert "p=" not in str(log) and "candidate 1 of 2" in str(log), log
+    doc = [r for _, r in read_rows(tmp_path / "w.rrd")["/summary"]]
+    assert "| coverage | 0.991736 |" in str(doc) and "| ticks | 124 |" in str(doc), doc
+
+
+def test_a_robots_tape_is_flushed_as_the_worlds_is(tmp_path):
+    """A SIGKILLed robot lost the end of its part: its tape was never flushed (the world's is,
+    every ``every`` ticks). Read while still open, it holds every tick up to the last map."""
+    from deploy.tape import RobotTape, read_tape
+
+    rt = RobotTape(tmp_path / "r.tape", RUN, 1, every=5)
+    belief = np.zeros((40, 40), np.uint8)
+    for t in range(12):
+        rt.observe(t, belief, np.zeros((0, 2), np.int32), (1, 1))
+    _, records = read_tape(tmp_path / "r.tape")  # another reader, as after a SIGKILL
+    ticks = [r["t"] for r in records if r["k"] == "o"]
+    assert ticks[:11] == list(range(11))  # through tick 10, the last one with a belief
+    rt.close()
+
+
 # --- a robot's tape, replayed later, is the same recording --------------------------------
 
 
