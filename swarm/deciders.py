@@ -70,11 +70,17 @@ def _resolve(spec: str, threads: int) -> Decider:
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise InputError(f"cannot load policy {bare!r}: {exc}; install the project with its extras") from None
         return PolicyDecider(bare, shield=shield, threads=threads)
-    if Path(bare).is_dir() and "/" in bare.rstrip("/"):  # runs/il/: a training run's folder
+    if Path(bare).is_dir() and _path_like(bare):  # runs/il/, il/: a training run's folder
         raise _a_folder(bare)
     if "/" in bare or "\\" in bare or Path(bare).suffix:
         raise InputError(f"decider {spec!r} is neither a baseline name nor a .pt/.pth/.onnx policy file")
     return _baseline(spec, bare)
+
+
+def _path_like(bare: str) -> bool:
+    """Whether ``bare`` is written as a path (``runs/il``, ``il/``), not a bare name that a
+    folder here may happen to share with a baseline."""
+    return "/" in bare or "\\" in bare
 
 
 def _a_folder(bare: str) -> InputError:
@@ -114,6 +120,6 @@ def decider_label(spec: str) -> str:
     shield, bare = split_spec(spec)
     if is_policy_path(bare):
         return f"policy:{Path(bare).stem}" + (":shield" if shield else "")
-    if Path(bare).is_dir() and "/" in bare.rstrip("/"):
+    if Path(bare).is_dir() and _path_like(bare):
         raise _a_folder(bare)
     return _baseline(spec, bare).name

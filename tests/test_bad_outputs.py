@@ -461,6 +461,14 @@ def test_a_folder_given_for_a_checkpoint_or_policy_is_called_a_folder(tmp_path, 
     _one_line_error(capsys, cli_main(["export", str(tmp_path)]), "is a folder; pass the .pt file")
     _one_line_error(capsys, cli_main(["policy", "set", "--robot", "1", str(folder), "--run", "r", "--connect",
                                       loopback_endpoint()]), "is a folder")
+    # eval called it "not found"; sim's --policy called a folder written with a slash "neither a
+    # baseline name nor a policy file" where --decider and 2=folder said it was a folder
+    _one_line_error(capsys, cli_main(["eval", "--policy", str(folder), "--episodes", "1"]), "is a folder")
+    empty = tmp_path / "adir"
+    empty.mkdir()
+    for argv in (["eval", "--policy", f"{empty}/", "--episodes", "1"], ["sim", "--policy", f"{empty}/"],
+                 ["sim", "--decider", f"{empty}/"], ["sim", "--policy", f"2={empty}/"]):
+        _one_line_error(capsys, cli_main([*argv, "--robots", "3"]), "is a folder with no .pt or .onnx policy file in it")
 
 
 def test_an_onnx_file_given_where_a_checkpoint_goes_is_named_so(ckpt, tmp_path) -> None:
