@@ -7,8 +7,8 @@ each, side by side.
 
 ``--option`` is a field of ``EpisodeConfig``, dotted for a nested one
 (``goals.frontier_goal``); each value is read as that field's type. Episode ``k`` is map
-``k`` of ``--envs`` as ``swarm eval --envs`` picks it (a ``test``/``val``/``train`` map, or a
-generator such as ``maze`` with seed ``k``), 100x100, with episode seed ``k * 1000`` (as
+``k`` of ``--envs`` as ``swarm eval --envs`` picks it at ``--seed 0`` (a ``test``/``val``/``train``
+map, or a generator such as ``maze`` with seed ``k``), 100x100, with episode seed ``k * 1000`` (as
 ``swarm bench paper`` seeds them), 5 robots and the default ``EpisodeConfig()`` but for the
 option (and the ``--set KEY=VALUE`` settings, the same for every value), so the first value's
 rows are a baseline measured in the same run as the others.

@@ -66,7 +66,7 @@ import numpy as np
 from policy.decider import NetBackend, PolicyDecider
 from policy.features import build_features, feature_spec
 from worldsim.baselines import Expert, expert_logits
-from worldsim.config import EpisodeConfig
+from worldsim.config import MAX_TICKS, EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
 from worldsim.errors import InputError
@@ -844,8 +844,8 @@ COUNT_MAX = 100_000
 takes: a list of that many is made at once, and a larger count is a typo, not a plan."""
 ROUNDS_MAX = 10_000
 """The most rounds, iterations or epochs."""
-TICKS_MAX = 1_000_000
-"""The most ticks of an episode (as EpisodeConfig's max_ticks)."""
+TICKS_MAX = MAX_TICKS
+"""The most ticks of an episode (EpisodeConfig's max_ticks)."""
 SET_MAPS = SET_SIZE_MAX
 """Maps in a map set: no more can be drawn from one."""
 

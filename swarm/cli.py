@@ -50,9 +50,11 @@ def one_thread_per_node(command: str | None) -> None:
             os.environ.setdefault(name, "1")
 
 
-OWN_SIGTERM = NODE_COMMANDS | {"router", "view"}
-"""Commands that act on SIGTERM in their own way (a node's exit 143, the router's "stopped");
-every other one takes it as Ctrl-C: "interrupted", what it had done kept, 130."""
+OWN_SIGTERM = NODE_COMMANDS | {"router", "view", "status", "policy", "leader"}
+"""Commands that act on SIGTERM in their own way (a node's exit 143, the router's "stopped"),
+or that it ends at once as before (the clients of a live run wait in a blocking Zenoh call,
+which a handler would wait out, up to their --timeout); every other one takes it as Ctrl-C:
+"interrupted", what it had done kept, 130."""
 
 
 PARENT_ENV = "SWARM_PARENT_PID"

@@ -246,10 +246,14 @@ def test_sigterm_is_taken_as_ctrl_c_and_eval_keeps_its_finished_episodes(tmp_pat
 
     out = tmp_path / "e.json"
     proc = subprocess.Popen([sys.executable, "-m", "swarm", "eval", "--policy", "greedy-conn", "--envs", "random",
-                             "--size", "30", "--robots", "3", "--episodes", "2000", "--json", str(out)],
+                             "--size", "30", "--robots", "3", "--episodes", "300", "--json", str(out)],
                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(6)  # imports, then episodes of about 0.1-0.3 s each
+        deadline = time.monotonic() + 60
+        while not _catches(proc.pid, signal.SIGTERM):  # its imports done: the handler is in
+            assert proc.poll() is None and time.monotonic() < deadline, "eval never took SIGTERM over"
+            time.sleep(0.05)
+        time.sleep(4)  # 300 maps made (0.3 s), then episodes of about 0.1-0.3 s each
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -258,7 +262,15 @@ def test_sigterm_is_taken_as_ctrl_c_and_eval_keeps_its_finished_episodes(tmp_pat
             proc.wait()
     assert proc.returncode == 130 and err == "swarm eval: interrupted\n", (proc.returncode, err)
     data = json.loads(out.read_text())
-    assert data["partial"] is True and 0 < len(data["episodes"]) < 2000
+    assert data["partial"] is True and 0 < len(data["episodes"]) < 300
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (SigCgt in /proc/PID/status)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    return False
 
 
 def test_a_ctrl_c_while_the_command_is_imported_is_one_line_and_130(monkeypatch, capsys):

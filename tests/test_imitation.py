@@ -711,6 +711,65 @@ def test_a_second_sigterm_before_the_pool_is_ended_is_let_go() -> None:
         restore_sigterm(before)
 
 
+def test_a_commands_own_pool_handler_does_not_undo_a_stop_under_way() -> None:
+    """cli.main takes SIGTERM as Ctrl-C, and bench paper and train mcts ask for it again around
+    their pools: their restore put back the raising handler after the first SIGTERM had been
+    acted on, so a second one raised again while the stop unwound."""
+    import os
+    import signal
+
+    from worldsim.pools import interrupts_held, restore_sigterm, sigterm_as_ctrl_c
+
+    outer = sigterm_as_ctrl_c()
+    try:
+        inner = sigterm_as_ctrl_c()
+        assert inner is None  # nothing replaced: nothing to put back
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+        restore_sigterm(inner)
+        assert signal.getsignal(signal.SIGTERM).__name__ == "_stop_under_way"
+        os.kill(os.getpid(), signal.SIGTERM)  # let go
+    finally:
+        restore_sigterm(outer)
+    # a block that fails with a SIGTERM held: the stop is under way after it too
+    outer = sigterm_as_ctrl_c()
+    try:
+        with pytest.raises(KeyboardInterrupt), interrupts_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            raise OSError(28, "No space left on device")
+        assert signal.getsignal(signal.SIGTERM).__name__ == "_stop_under_way"
+    finally:
+        restore_sigterm(outer)
+
+
+def test_a_sigterm_while_a_pool_starts_is_held_until_it_is_up_then_ends_it(monkeypatch) -> None:
+    """SIGTERM taken as Ctrl-C, raised inside Pool() as it started its workers, left a
+    half-built pool (a worker printed "EOFError: Ran out of input"); SIGINT was held already."""
+    import os
+    import signal
+
+    import worldsim.pools as pools
+
+    made = []
+    real = pools._QuietSpawn.Pool
+
+    def pool(self, *a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)  # while the workers start
+        made.append(real(self, *a, **k))
+        return made[-1]
+
+    monkeypatch.setattr(pools._QuietSpawn, "Pool", pool)
+    outer = pools.sigterm_as_ctrl_c()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pools.spawn_pool(2)
+        (p,) = made
+        assert p._pool and all(w.exitcode is not None for w in p._pool)  # built whole, then ended
+        assert signal.getsignal(signal.SIGTERM).__name__ == "_stop_under_way"
+    finally:
+        pools.restore_sigterm(outer)
+
+
 def test_threads_beyond_the_host_are_refused(tmp_path: Path, capsys) -> None:
     """``--threads 100000`` crashed (OpenCV could not start its threads: a segfault, 139)."""
     for n in ("0", "100000"):

@@ -576,8 +576,9 @@ def set_map(split: Literal["train", "val", "test"], k: int, size: int = 100) -> 
 
 
 def episode_map(envs: str, k: int, size: int | None = None) -> GridMap:
-    """The ``k``-th map of ``swarm eval --envs ENVS``: map ``k`` of a map set
-    (``train``/``val``/``test``), else generator ``envs`` with seed ``k``."""
+    """Map ``k`` of a map set (``train``/``val``/``test``), else generator ``envs``'s map of
+    seed ``k``: episode K of ``swarm eval --envs ENVS --seed S`` is ``episode_map(ENVS, K)`` for
+    a set and ``episode_map(ENVS, S + K)`` for a generator."""
     if envs in SPLITS:
         return set_map(envs, k, 100 if size is None else size)  # type: ignore[arg-type]
     return make_map(envs, seed=k, size=size)

@@ -29,13 +29,18 @@ def spawn_pool(workers: int, initializer: Callable[[], None] | None = None, star
     if start_method != "spawn" or threading.current_thread() is not threading.main_thread():
         return mp.get_context(start_method).Pool(workers, initializer=_Ignoring(initializer))
     held: list[int] = []
-    was = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    # SIGTERM too where it is taken as Ctrl-C (the CLI's commands): raised inside Pool() it left a
+    # half-built pool whose worker printed "EOFError: Ran out of input"
+    sigs = [signal.SIGINT] + ([signal.SIGTERM] if signal.getsignal(signal.SIGTERM) is _raise_interrupt else [])
+    was = {sig: signal.signal(sig, lambda signum, frame: held.append(signum)) for sig in sigs}
     try:
         pool = _QuietSpawn().Pool(workers, initializer=_Ignoring(initializer))
     finally:
-        signal.signal(signal.SIGINT, was)
+        for sig, handler in was.items():
+            signal.signal(sig, handler)
     if held:
         end_pool(pool, stopped=True)
+        _act_as(was[held[0]], held[0], None)  # KeyboardInterrupt, as the handler held back raises it
         raise KeyboardInterrupt
     return pool
 
@@ -146,6 +151,8 @@ def interrupts_held() -> Iterator[None]:
         yield
     except BaseException as exc:
         put_back()
+        if got and signal.getsignal(signal.SIGTERM) is _raise_interrupt:
+            signal.signal(signal.SIGTERM, _stop_under_way)  # the stop is under way, as _raise_interrupt would say
         if got and not isinstance(exc, KeyboardInterrupt):
             raise KeyboardInterrupt from exc  # the stop asked for, not the error it interrupted
         raise
@@ -184,6 +191,8 @@ def sigterm_as_ctrl_c() -> Any:
     :func:`restore_sigterm` (None off the main thread, where nothing is changed)."""
     if threading.current_thread() is not threading.main_thread():
         return None
+    if signal.getsignal(signal.SIGTERM) in (_raise_interrupt, _stop_under_way):
+        return None  # so already (the CLI set it before a command's own pool): restoring must not undo a stop
     return signal.signal(signal.SIGTERM, _raise_interrupt)
 
 
