@@ -703,16 +703,19 @@ def test_tees_to_a_live_viewer_and_the_file(tmp_path):
             srv.wait()
 
 
-def _log_times(path: Path) -> dict[str, list[float]]:
-    """entity path -> the log_time (seconds) of each of its temporal rows."""
+def _log_times(path: Path) -> dict[str, list[tuple[int, float]]]:
+    """entity path -> (tick, log_time in seconds) of each of its temporal rows, by tick (the
+    reader's chunks come in no particular order)."""
     from rerun.chunk import RrdReader
 
-    out: dict[str, list[float]] = defaultdict(list)
+    out: dict[str, list[tuple[int, float]]] = defaultdict(list)
     for chunk in RrdReader(path).stream():
         rb = chunk.to_record_batch()
         if "log_time" in rb.schema.names:
-            out[chunk.entity_path] += [t.timestamp() for t in rb.column("log_time").to_pylist() if t is not None]
-    return out
+            out[chunk.entity_path] += [(k, t.timestamp()) for k, t in zip(rb.column("tick").to_pylist(),
+                                                                          rb.column("log_time").to_pylist(), strict=True)
+                                       if t is not None]
+    return {e: sorted(v) for e, v in out.items()}
 
 
 def test_a_replayed_tape_keeps_the_runs_log_time(tmp_path, monkeypatch):
@@ -745,12 +748,12 @@ def test_a_replayed_tape_keeps_the_runs_log_time(tmp_path, monkeypatch):
     for tape in ("world", "robot-1"):
         times = _log_times(replay_tape(tmp_path / f"{tape}.tape", tmp_path / f"{tape}.rrd"))
         assert times, tape
-        for entity, ts in times.items():
-            assert all(base <= t < base + written for t in ts), (tape, entity, ts[:3])
+        for entity, rows in times.items():
+            assert all(base <= t < base + written for _, t in rows), (tape, entity, rows[:3])
         if tape == "world":
             assert "/metrics/coverage" in times and "/map/robots" in times
-            robots = times["/map/robots"]
-            assert robots == sorted(robots) and robots[-1] > robots[0]  # one stamp per tick, in order
+            stamps = [t for _, t in times["/map/robots"]]
+            assert stamps == sorted(stamps) and stamps[-1] > stamps[0]  # later ticks, later stamps
 
 
 def test_a_choice_without_probabilities_shows_none_and_the_summary_rounds(tmp_path):
