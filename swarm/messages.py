@@ -370,12 +370,16 @@ class MessageList(Codec):
 
 
 # Shared field codecs.
-TICK: Final = Int(0, INT63)
+MAX_TICK: Final = (1 << 30) - 1
+"""The largest tick a message may carry: far above any episode's (at most 10^6 ticks), and
+below int32's range with room to add to it (beliefs and paths keep ticks in int32 arrays: a
+tick of 2^31 in a peer's radio state overflowed them and ended every robot that heard it)."""
+TICK: Final = Int(0, MAX_TICK)
 SEQ: Final = Int(0, INT63)
 ROBOT: Final = Int(0, MAX_ROBOT_ID)
 DST: Final = Int(BROADCAST, MAX_ROBOT_ID)
 HOPS: Final = Int(0, MAX_ROBOT_ID)
-OPT_TICK: Final = Int(-1, INT63)
+OPT_TICK: Final = Int(-1, MAX_TICK)
 OPT_COORD: Final = Int(-1, INT31)
 COUNT: Final = Int(0, MAX_ROBOT_ID)
 BOOL: Final = Bool()

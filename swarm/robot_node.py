@@ -58,6 +58,7 @@ from swarm.transport import (
     declare_token,
     open_session_async,
     query,
+    queue_drops,
     subscribe,
     subscribe_liveliness,
 )
@@ -71,6 +72,10 @@ from worldsim.runner import robot_rngs
 log = logging.getLogger(__name__)
 
 EXIT_WORLD_LOST = 3
+RX_AHEAD_MAX = 1 << 20
+"""Radio batches a decision request may be ahead of what the robot heard: more is no world's."""
+RX_WAIT_MAX_S = 30.0
+"""How long a decision waits for the radio batches sent before it (the world's reply timeout)."""
 FULL_EVERY = 25
 """Ticks between two broadcasts of a robot's whole (compressed) belief."""
 WANT_AGAIN_S = 5.0
@@ -118,6 +123,7 @@ class RobotNode:
         self.id = opts.robot
         self.keys = Keys(opts.run)
         self.counters = Counters("received", "sent", "dropped_malformed", "dropped_unexpected", "decisions")
+        self._failures: set[str] = set()
         self.rx_count = 0
         self.rx_event = asyncio.Event()
         self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
@@ -212,6 +218,8 @@ class RobotNode:
                 if msg.robot != self.id:
                     raise MessageError(f"addressed to robot {msg.robot}")
                 if isinstance(msg, DecideReq):
+                    if msg.rx_seq > self.rx_count + RX_AHEAD_MAX:  # no world sends that many ahead of one
+                        raise MessageError(f"decide: radio batch {msg.rx_seq} asked for, {self.rx_count} heard")
                     self.decide_q.put_nowait(msg)
                     continue
             except MessageError as exc:
@@ -221,13 +229,28 @@ class RobotNode:
                 self.counters.inc("dropped_unexpected")  # realtime: the world asked again before the answer
                 log.debug("dropped a decision request: one is still waiting")
                 continue
-            if isinstance(msg, ObsBatch) and msg.rx:
-                self._hear_all(msg.rx)  # routed to us before these ticks: a whole belief among them holds it
-            # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
-            for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
-                if self.lockstep and self._brings_a_peer(obs):
-                    await self._hear_through(obs.tick - 1, pub_tx)
-                self._take_obs(obs, pub_tx)
+            try:
+                if isinstance(msg, ObsBatch) and msg.rx:
+                    self._hear_all(msg.rx)  # routed to us before these ticks: a whole belief among them holds it
+                # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
+                for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
+                    if self.lockstep and self._brings_a_peer(obs):
+                        await self._hear_through(obs.tick - 1, pub_tx)
+                    self._take_obs(obs, pub_tx)
+            except Exception:  # a message that passed its checks and still failed: survived, and said
+                self._failed("an observation")
+
+    def _failed(self, what: str) -> None:
+        """A message that passed every check and still could not be handled (a check this
+        node lacks, or a bug of ours): counted in ``dropped_failing``, said with its traceback
+        the first time for each ``what`` (then at DEBUG), and the node goes on: a message
+        must never end it."""
+        self.counters.inc("dropped_failing")
+        first = what not in self._failures
+        self._failures.add(what)
+        (log.error if first else log.debug)("robot %d: handling %s failed; dropped%s", self.id, what,
+                                            "; further ones are counted in dropped_failing" if first else "",
+                                            exc_info=True)
 
     def _brings_a_peer(self, obs: TickObs) -> bool:
         """Whether ``obs`` brings a peer into reach that was not on the previous tick: then this
@@ -265,6 +288,8 @@ class RobotNode:
             alive = alive_array(msg.alive, self.n, "tick_obs.alive")
             if not _inside(cells, self.mem.belief.shape):
                 raise MessageError("tick_obs: cells outside the map")
+            if not _inside(np.asarray([msg.pose], np.int64), self.mem.belief.shape):
+                raise MessageError(f"tick_obs: pose {tuple(msg.pose)} outside the map")
         except MessageError as exc:
             self.counters.drop("dropped_malformed", log, "dropped a malformed tick observation: %s", exc)
             return
@@ -312,7 +337,10 @@ class RobotNode:
             except MessageError as exc:
                 self.counters.drop("dropped_malformed", log, "dropped a malformed rx batch: %s", exc)
                 continue
-            self._hear_all(batch.datagrams)
+            try:
+                self._hear_all(batch.datagrams)
+            except Exception:
+                self._failed("a radio batch")
             self.rx_count += 1
             self.rx_event.set()
             if batch.through > self.heard_through:
@@ -390,16 +418,31 @@ class RobotNode:
         for b in bodies:
             mem.hear(b.robot, b.tick, b.path)
 
+    async def _wait_rx(self, req: DecideReq) -> None:
+        """Until the radio batches sent before ``req`` are heard: said every 5 s, given up
+        after RX_WAIT_MAX_S in all (counted from the start: batches that keep coming do not
+        restart it), and then decided on what is heard."""
+        start = time.monotonic()
+        said = start
+        while self.rx_count < req.rx_seq:
+            now = time.monotonic()
+            if now - start > RX_WAIT_MAX_S:
+                self.counters.drop("dropped_unexpected", log, "decision %d: radio batch %d never came (heard %d) in "
+                                   f"{RX_WAIT_MAX_S:.0f} s; deciding on what was heard", req.seq, req.rx_seq,
+                                   self.rx_count)
+                return
+            if now - said > 5.0:
+                log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
+                said = now
+            self.rx_event.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0):  # not wait_for: it can swallow a cancel
+                    await self.rx_event.wait()
+
     async def _decisions(self, pub_cmd) -> None:
         while True:
             req = await self.decide_q.get()
-            while self.rx_count < req.rx_seq:
-                self.rx_event.clear()
-                try:
-                    async with asyncio.timeout(5.0):  # not wait_for: it can swallow a cancel
-                        await self.rx_event.wait()
-                except TimeoutError:
-                    log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
+            await self._wait_rx(req)
             self._hear_all(req.rx)  # what the medium routed to us since our last batch
             goal = None if req.goal_row < 0 else (req.goal_row, req.goal_col)
             # in lockstep req.tick is the robot's tick; in realtime the robot may be ahead
@@ -432,6 +475,7 @@ class RobotNode:
     async def _clock(self, sub) -> None:
         while True:
             s = await sub.get()
+            self.counters.inc("received")
             try:
                 c = decode(s.payload, Clock)
             except MessageError as exc:
@@ -500,6 +544,9 @@ class RobotNode:
     def status(self) -> RobotStatus:
         kind = getattr(self.decider, "kind", None) or ("leader" if self.decider is None else "baseline")
         counters = self.counters.as_dict()
+        for name, n in queue_drops(getattr(self, "_subs", {}).values()).items():  # dropped before the node saw it
+            if n:
+                counters[name] = counters.get(name, 0) + n
         if hasattr(self, "mem"):
             counters["known_cells"] = int(np.count_nonzero(self.mem.belief))
         # the spec it runs, the default spelt out (shield or not shows): none for the leader
@@ -562,6 +609,7 @@ class RobotNode:
                 "clock": subscribe(session, self.keys.clock, maxsize=64),
                 "world": subscribe_liveliness(session, f"{self.keys.prefix}/world/alive"),
             }
+            self._subs = subs
             status_q = AsyncQueryable(session, self.keys.status(self.id))
             policy_q = AsyncQueryable(session, self.keys.policy(self.id))
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up

@@ -865,6 +865,17 @@ class AsyncSubscriber:
         self.close()
 
 
+def queue_drops(subs) -> dict[str, int]:
+    """What the subscribers ``subs`` dropped before their node saw it (too big a payload, a
+    full queue), summed: a node adds it to its own counters."""
+    out = {"dropped_oversize": 0, "dropped_overflow": 0}
+    for sub in subs:
+        c = sub.counters
+        for name in out:
+            out[name] += int(c.get(name, 0))
+    return out
+
+
 def subscribe(
     session: zenoh.Session,
     key_expr: str,

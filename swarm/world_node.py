@@ -24,6 +24,7 @@ from swarm.deciders import decider_label
 from swarm.keys import Keys
 from swarm.medium import Medium, MediumConfig
 from swarm.messages import (
+    MAX_MESSAGE_BYTES,
     Ack,
     Clock,
     Counters,
@@ -53,6 +54,7 @@ from swarm.transport import (
     declare_publisher,
     declare_token,
     open_session_async,
+    queue_drops,
     router_config,
     subscribe,
     subscribe_liveliness,
@@ -68,6 +70,13 @@ from worldsim.sensing import ray_table, scan_into
 log = logging.getLogger(__name__)
 
 METRICS_PERIOD_S = 0.05
+RT_DATAGRAMS_PER_TICK = 64
+"""Realtime: datagrams one robot may put on the air in one tick (it sends one state a tick
+and a plan a decision); the rest are dropped (``dropped_flood``)."""
+RIDE_MAX_BYTES = MAX_MESSAGE_BYTES // 2
+RIDE_MAX_ITEMS = 1024
+"""What the medium holds for a robot rides on its next observation batch or decision request
+up to these sizes; beyond them it goes ahead in radio batches of its own."""
 """Live metrics go out at most every 50 ms, and on every change of connectivity and at the end."""
 
 
@@ -184,6 +193,8 @@ class WorldNode:
         """Lockstep: robot -> the tick through which it waits for what was routed to it
         (``TxBatch.want_through``, see swarm.protocol step 2)."""
         self.routed_through = -1
+        self._rt_count: dict[int, tuple[int, int]] = {}  # realtime: robot -> (tick, datagrams taken in it)
+        self._goto_noted: tuple[int, int] | None = None  # the last goto's cell
         """Lockstep: every robot's radio state of every tick up to this one has been routed."""
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
@@ -261,6 +272,11 @@ class WorldNode:
             for d in msg.datagrams:
                 self._on_datagram(rid, d)
             if msg.want_through >= 0 and self.opts.mode == "lockstep" and rid is not None and 0 <= rid < self.n:
+                if msg.want_through >= self._sent_through():  # a robot wants ticks before the one it is at
+                    self.counters.drop("dropped_unexpected", log, "dropped robot %s's want of what was routed through "
+                                       "tick %s: observations went out through tick %s", rid, msg.want_through,
+                                       self._sent_through())
+                    return
                 self.rx_wanted[rid] = max(self.rx_wanted.get(rid, -1), msg.want_through)
                 self._answer_wanted()  # what it waits for may be routed already
         else:
@@ -271,8 +287,26 @@ class WorldNode:
             self.counters.drop("dropped_unexpected", log, "dropped a datagram from robot %s sent on robot %s's key",
                                d.src, rid)
             return
+        if self.st is None:  # nothing is on the air before the episode (lockstep would route it as the team's)
+            self.counters.drop("dropped_unexpected", log, "dropped a datagram of robot %s sent before the episode began",
+                               rid)
+            return
         if self.opts.mode == "realtime":
+            if self._rt_count.get(rid, (-1, 0))[0] != self.st.tick:
+                self._rt_count[rid] = (self.st.tick, 0)
+            sent = self._rt_count[rid][1] + 1
+            self._rt_count[rid] = (self.st.tick, sent)
+            if sent > RT_DATAGRAMS_PER_TICK:  # a flood: every copy would go to every robot in reach
+                self.counters.drop("dropped_flood", log, "dropped a datagram of robot %s: more than %s in tick %s",
+                                   rid, RT_DATAGRAMS_PER_TICK, self.st.tick)
+                return
             self.inbox.realtime_tx.append(d)
+        elif (d.kind == "state" and not self.routed_through < d.tick <= self._sent_through()) or (
+                d.kind == "plan" and d.tick != self.st.tick):
+            # a state of a tick routed already or to come, a plan not of the tick being decided:
+            # kept, it would be routed as the robot's, or wait for good
+            self.counters.drop("dropped_unexpected", log, "dropped a %s datagram of robot %s for tick %s at tick %s "
+                               "(routed through %s)", d.kind, rid, d.tick, self.st.tick, self.routed_through)
         elif d.kind == "state":
             self.inbox.states[(d.tick, d.src)] = d
         elif d.kind == "plan":
@@ -281,11 +315,31 @@ class WorldNode:
             self.counters.drop("dropped_unexpected", log, "dropped a datagram of kind %r in lockstep (only state and "
                                "plan are sent)", d.kind)
 
+    def all_counters(self) -> dict[str, int]:
+        """The node's counters, with what its subscribers dropped before it saw it (a payload
+        over the size limit, a full queue) added to ``dropped_oversize`` and ``dropped_overflow``."""
+        out = self.counters.as_dict()
+        for name, n in queue_drops(getattr(self, "_subs", ())).items():
+            out[name] = out.get(name, 0) + n
+        return out
+
+    def _sent_through(self) -> int:
+        """Lockstep: the last tick whose observations went out (-1 before the first): no robot
+        has a state of a later one."""
+        unrouted = getattr(self, "_unrouted", None)
+        return unrouted[-1][0] if unrouted else self.routed_through
+
     def _on_cmd(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)
         p = decode(sample.payload, Plan)
         if rid is None or p.robot != rid or not 0 <= rid < self.n:
             self.counters.drop("dropped_unexpected", log, "dropped a plan of robot %s sent on robot %s's key", p.robot, rid)
+            return
+        if p.seq > self.decide_seq[rid]:  # never asked for: kept, it would wait (or be taken) for good
+            self.counters.drop("dropped_unexpected", log, "dropped a plan of robot %s for request %s, which was "
+                               "never sent", rid, p.seq)
+            return
+        if p.seq < self.decide_seq[rid]:  # the answer to an earlier request: too late, as _take_plans says
             return
         for d in p.radio:  # the plan's datagram for the radio, as if it had come on tx
             self._on_datagram(rid, d)
@@ -308,8 +362,7 @@ class WorldNode:
         h, w = self.world.occupied.shape
         where = f"x={g.x} y={g.y}"
         if not (0 <= g.y < h and 0 <= g.x < w):
-            self.counters.inc("dropped_unexpected")
-            log.warning("leader goto (%d, %d) is outside the %dx%d map", g.x, g.y, w, h)
+            self.counters.drop("dropped_unexpected", log, "leader goto (%d, %d) is outside the %dx%d map", g.x, g.y, w, h)
             return Ack(ok=False, detail=f"cell {where} is outside the map of {w} columns x {h} rows; nothing changed")
         tick = self.st.tick if self.st is not None else 0
         note = ""
@@ -318,9 +371,10 @@ class WorldNode:
             note = "; it is an obstacle cell, so the leader will stop as near to it as it can"
         elif not self.world.reachable[g.y, g.x]:
             note = "; no free path leads there from the start, so the leader will stop as near to it as it can"
-        if note:
+        if note and self._goto_noted != (g.y, g.x):  # said once for a goal sent again and again, not each time
             log.warning("leader goto (%d, %d)%s", g.x, g.y, note)
             self._event(tick, f"leader goto {where}{note}", "WARN")
+        self._goto_noted = (g.y, g.x)
         self.pending_goto = (g.y, g.x)
         if self.st is not None and self.st.done:
             return Ack(ok=True, detail=f"goto {where} taken, but the episode is over{note}")
@@ -333,7 +387,8 @@ class WorldNode:
 
     def _on_alive(self, sample) -> None:
         parts = sample.key.split("/")
-        if len(parts) < 2 or not (parts[-2].isascii() and parts[-2].isdigit()):
+        # the id as Keys writes it: "00" or "+1" is no robot's (it took robot 0 out of the run)
+        if len(parts) < 2 or not (parts[-2].isascii() and parts[-2].isdigit()) or parts[-2] != str(int(parts[-2])):
             return
         rid = int(parts[-2])
         if not 0 <= rid < self.n:
@@ -375,6 +430,7 @@ class WorldNode:
                 (subscribe_liveliness(session, self.keys.robot_wildcard("alive")), self._on_alive),
             ]
             info_payload = encode(self.info())
+            self._subs = [s for s, _ in subs]
             tasks = [asyncio.create_task(self._pump(s, h)) for s, h in subs]
             tasks.append(asyncio.create_task(info_q.serve(lambda q: info_payload)))
             tasks.append(asyncio.create_task(control_q.serve(lambda q: self._goto_query(q.payload))))
@@ -543,7 +599,7 @@ class WorldNode:
             held.append(msg)
             if flush or len(held) >= TX_BATCH_MAX:
                 # what the medium holds for it rides along (a message fewer than an RxBatch)
-                rx, self.pending[i] = tuple(self.pending[i]), []
+                rx, self.pending[i] = self._riding(i, tuple(self.pending[i]), held[-1].tick), []
                 one = len(held) == 1 and not rx
                 out.append((i, encode(held[0] if one else ObsBatch.trusted(robot=i, obs=tuple(held), rx=rx))))
                 self.held_obs[i] = []
@@ -595,9 +651,35 @@ class WorldNode:
                 self._send_rx(j, items, tick)
 
     def _send_rx(self, j: int, items: list[Datagram], tick: int, through: int = -1) -> None:
-        self.pubs["rx"][j].put(encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items), through=through)))
+        """``items`` to robot ``j`` in one RxBatch, or in as many as it takes to keep each
+        within the message limits (``through`` on the last); a datagram too big to go alone
+        is dropped and counted. Robots' own datagrams never come near the limits: a flood's
+        would have ended the world (its batch refused by the encoder)."""
+        try:
+            payload = encode(RxBatch(tick=tick, robot=j, datagrams=tuple(items), through=through))
+        except MessageError:
+            if len(items) <= 1:
+                self.counters.drop("dropped_oversize", log, "dropped a datagram of robot %s too big for any radio batch",
+                                   items[0].src if items else None)
+                if through < 0:
+                    return
+                payload = encode(RxBatch(tick=tick, robot=j, datagrams=(), through=through))
+            else:
+                half = len(items) // 2
+                self._send_rx(j, items[:half], tick)
+                self._send_rx(j, items[half:], tick, through)
+                return
+        self.pubs["rx"][j].put(payload)
         self.rx_seq[j] += 1
         self.counters.inc("sent")
+
+    def _riding(self, j: int, rx: tuple[Datagram, ...], tick: int) -> tuple[Datagram, ...]:
+        """What may ride on robot ``j``'s next observation batch or decision request: ``rx``,
+        or nothing when it is too big for one message (then it goes ahead in radio batches)."""
+        if sum(len(d.body) for d in rx) + 256 * len(rx) <= RIDE_MAX_BYTES and len(rx) <= RIDE_MAX_ITEMS:
+            return rx
+        self._send_rx(j, list(rx), tick)
+        return ()
 
     def _flush_pending(self, tick: int, every: bool = False) -> None:
         """Lockstep: hand over held datagrams whose oldest was routed RX_FLUSH_TICKS ago
@@ -688,6 +770,7 @@ class WorldNode:
                 self._flush_pending(tick, every=True)
                 break
             await self._decisions(tick)
+            self.inbox.radio_plans.clear()  # the tick's plans are committed; any other is of nobody asked
             self._flush_pending(tick)
             self.st = engine.step(self.st, self.world)
 
@@ -702,6 +785,8 @@ class WorldNode:
                 self._unrouted.pop(0)
                 self._route([self.inbox.states.pop((t, i)) for i in expect if (t, i) in self.inbox.states], t)
                 self.routed_through = t
+                for key in [k for k in self.inbox.states if k[0] <= t]:  # of a robot not expected at t: never routed
+                    del self.inbox.states[key]
             return False
         finally:
             self._answer_wanted()
@@ -741,7 +826,7 @@ class WorldNode:
             self.decide_seq[i] += 1
             seq = int(self.decide_seq[i])
             goal = self.st.external_goal if i == self.world.leader else None
-            rx, self.pending[i] = tuple(self.pending[i]), []
+            rx, self.pending[i] = self._riding(i, tuple(self.pending[i]), tick), []
             req = DecideReq(tick=tick, robot=i, seq=seq, rx_seq=int(self.rx_seq[i]),
                             goal_row=-1 if goal is None else goal[0], goal_col=-1 if goal is None else goal[1], rx=rx,
                             held=int(self.st.held[i]))

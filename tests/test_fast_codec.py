@@ -293,7 +293,7 @@ def test_random_mutations_agree_with_the_walk(tag: str, data: st.DataObject) -> 
     cells=st.lists(st.tuples(st.integers(0, 2**31 - 1), st.integers(0, 2**31 - 1)), max_size=30),
     peers=st.lists(st.tuples(st.integers(0, 65535), st.integers(0, 65535)), max_size=6),
     body=st.binary(max_size=64),
-    ints=st.tuples(st.integers(0, 2**63 - 1), st.integers(0, 65535), st.integers(-1, 2**31 - 1)),
+    ints=st.tuples(st.integers(0, m.MAX_TICK), st.integers(0, 65535), st.integers(-1, 2**31 - 1)),
     flags=st.tuples(st.booleans(), st.booleans(), st.booleans(), st.booleans()),
 )
 def test_random_valid_messages_agree_with_the_walk(cells, peers, body, ints, flags) -> None:

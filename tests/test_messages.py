@@ -466,7 +466,7 @@ def test_random_field_values(tag: str, data: st.DataObject) -> None:
 
 @SETTINGS
 @given(
-    tick=st.integers(0, 2**63 - 1),
+    tick=st.integers(0, m.MAX_TICK),  # ticks stop at MAX_TICK (int32 arrays hold them)
     robot=st.integers(0, m.MAX_ROBOT_ID),
     cells=st.lists(st.tuples(st.integers(0, 2**31 - 1), st.integers(0, 2**31 - 1)), max_size=20),
     flags=st.tuples(st.booleans(), st.booleans(), st.booleans()),

@@ -455,3 +455,99 @@ def test_a_whole_belief_waits_for_what_the_medium_routed_before_it() -> None:
     full = decode(last.datagrams[0].body, RadioState).full
     assert full and np.array_equal(unpack_belief(full, SHAPE), node.mem.belief)  # robot 3's cells are in it
     assert np.count_nonzero(node.mem.belief) > 0
+
+
+# --- messages that decode and still must not end the robot (from a fuzz of live nodes) ------
+
+
+def test_a_tick_beyond_int32_is_refused_by_the_decoder() -> None:
+    """A peer's radio state of tick 2**31 decoded, was routed, and overflowed the int32 ticks
+    of every robot that heard it (OverflowError: each one ended)."""
+    from swarm.messages import MAX_TICK, MessageError
+
+    big = RadioState.trusted(tick=2**31, robot=2, path=np.array([[1, 1]], np.int32), cells=np.zeros((0, 2), np.int32),
+                             codes=b"", full=b"")
+    with pytest.raises(MessageError, match=f"outside \\[0, {MAX_TICK}\\]"):
+        decode(encode(big), RadioState)
+    node = _node()
+    node._hear_all([Datagram(src=2, dst=-1, seq=1, tick=5, kind="state", body=encode(big))])
+    assert node.counters["dropped_malformed"] == 1 and not node.mem.belief.any()
+    node._hear_all([_state(np.random.default_rng(0), 2, MAX_TICK)])  # the largest tick there is: heard
+    assert node.counters["dropped_malformed"] == 1 and node.mem.belief.any()
+
+
+def test_an_observation_with_its_pose_off_the_map_is_dropped() -> None:
+    """The pose was never checked against the map (the cells were): the next decision died
+    on an IndexError and took the robot with it."""
+    node = _node()
+    off = TickObs(tick=3, robot=ME, pose=(10**6, 10**6), path_idx=0, cells=np.zeros((0, 2), np.int32), codes=b"",
+                  peers=(), alive=b"\x01" * N, arrived=True, blocked=False, decide=False, rx_seq=0)
+    node._take_obs(off, _Pub())
+    assert node.counters["dropped_malformed"] == 1 and node.tick == -1
+
+
+def test_a_decision_request_far_ahead_of_the_radio_is_dropped_and_one_just_ahead_is_given_up_on(monkeypatch) -> None:
+    """rx_seq = 2**62 wedged the decision task for good (realtime's radio batches kept waking
+    it, so even the 5 s warning never came): refused as no world's; one a little ahead is
+    waited for up to RX_WAIT_MAX_S in all, then decided on what was heard."""
+    import asyncio
+
+    import swarm.robot_node as rn
+    from swarm.protocol import DecideReq
+
+    node = _node()
+    far = DecideReq(tick=1, robot=ME, seq=9, rx_seq=2**62, goal_row=-1, goal_col=-1)
+    near = DecideReq(tick=1, robot=ME, seq=10, rx_seq=3, goal_row=-1, goal_col=-1)
+
+    async def main() -> float:
+        with pytest.raises(_Done):
+            await node._body(_Sub([encode(far), encode(near)]), _Pub())
+        assert node.decide_q.qsize() == 1 and node.decide_q.get_nowait() == near
+
+        async def wake() -> None:  # radio batches keep coming, none of them the one asked for
+            while True:
+                node.rx_event.set()
+                await asyncio.sleep(0.01)
+
+        waker = asyncio.create_task(wake())
+        t0 = asyncio.get_running_loop().time()
+        await node._wait_rx(near)
+        waker.cancel()
+        return asyncio.get_running_loop().time() - t0
+
+    monkeypatch.setattr(rn, "RX_WAIT_MAX_S", 0.3)
+    took = asyncio.run(main())
+    assert 0.3 <= took < 3.0
+    assert node.counters["dropped_malformed"] == 1 and node.counters["dropped_unexpected"] == 1
+
+
+def test_a_message_that_fails_past_its_checks_is_counted_and_the_task_goes_on(monkeypatch, caplog) -> None:
+    """A safety net under the checks: whatever a message that passed them raises is counted in
+    dropped_failing and said once with its traceback; the radio task hears the next batch."""
+    import asyncio
+
+    from swarm.messages import RxBatch
+
+    node = _node()
+    rng = np.random.default_rng(1)
+    calls = []
+    real = node._hear_all
+
+    def hear_all(datagrams):
+        calls.append(len(datagrams))
+        if len(calls) == 1:
+            raise OverflowError("a check this node lacks")
+        real(datagrams)
+
+    monkeypatch.setattr(node, "_hear_all", hear_all)
+    batches = [encode(RxBatch(tick=t, robot=ME, datagrams=(_state(rng, 2, t),))) for t in range(3)]
+
+    async def main() -> None:
+        with pytest.raises(_Done):
+            await node._radio(_Sub(batches))
+
+    with caplog.at_level("DEBUG", logger="swarm.robot_node"):
+        asyncio.run(main())
+    assert calls == [1, 1, 1] and node.rx_count == 3 and node.counters["dropped_failing"] == 1
+    errors = [r for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and errors[0].exc_info is not None

@@ -29,10 +29,13 @@ class _Pub:
         self.sent.append(payload)
 
 
-def _node(n: int = 3) -> wn.WorldNode:
+def _node(n: int = 3, sent: int = 0) -> wn.WorldNode:
+    """A world node at tick 0 whose observations of ticks 0 .. ``sent`` - 1 went out (as the
+    lockstep loop notes them: robots' states of those ticks are taken, of no other)."""
     node = wn.WorldNode(RunConfig(episode=EpisodeConfig(n_robots=n)), make_map("std", seed=0), wn.WorldOptions(run="u"))
     node.pubs = {"obs": [_Pub() for _ in range(n)], "rx": [_Pub() for _ in range(n)]}
     node.st = engine.reset(node.world, node.starts)
+    node._unrouted = [(t, list(range(n))) for t in range(sent)]
     return node
 
 
@@ -71,7 +74,7 @@ def test_a_robots_want_is_answered_once_its_tick_is_routed_and_a_strangers_is_no
 
 
 def test_a_tx_batch_is_taken_per_datagram_and_only_from_its_own_key() -> None:
-    node = _node()
+    node = _node(sent=3)
     node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0), _dgram(1, 1, 2))))))
     assert set(node.inbox.states) == {(0, 1), (1, 1)}
     # a batch that names another robot than its key, and a datagram from someone else inside one
@@ -222,9 +225,11 @@ def test_a_plan_brings_its_radio_datagram_and_only_its_own() -> None:
         d = Datagram(src=radio_src, dst=-1, seq=seq, tick=0, kind="plan", body=b"p")
         return encode(Plan(tick=0, robot=1, seq=seq, path=path, goal=(1, 1), index=0, idle=False, digest="", radio=(d,)))
 
+    node.decide_seq[1] = 1  # asked
     node._on_cmd(_cmd(node, 1, plan(1, 1)))
     assert (1, 1) in node.inbox.plans and (0, 1) in node.inbox.radio_plans
     node.inbox.radio_plans.clear()
+    node.decide_seq[1] = 2
     node._on_cmd(_cmd(node, 1, plan(2, 2)))  # a radio datagram in robot 2's name
     assert (1, 2) in node.inbox.plans and not node.inbox.radio_plans
     assert node.counters["dropped_unexpected"] == 1
@@ -281,11 +286,13 @@ def test_the_first_robot_to_decide_gets_what_it_holds_inside_its_request() -> No
     node._send_tick()
     node._route([_dgram(0, 0)], 0)  # pending for robots 1 and 2
     node.st = _with_due(node.st, [1, 2])
-    for i in (1, 2):  # their answers are in already
+    for i in (1, 2):  # their answers are in already (taken as the world takes an answer: by hand,
+        # since the world takes none to a request it has not sent)
         path = node.st.pos[i : i + 1].copy()
         d = Datagram(src=i, dst=-1, seq=9, tick=0, kind="plan", body=b"p")
-        node._on_cmd(_cmd(node, i, encode(Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0,
-                                               idle=True, digest="", radio=(d,)))))
+        node.inbox.plans[(i, 1)] = Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0, idle=True,
+                                        digest="", radio=(d,))
+        node.inbox.radio_plans[(0, i)] = d
     asyncio.run(node._decisions(0))
     assert not node.pubs["rx"][1].sent  # robot 1 decides first: no batch before its request
     (rx2,) = node.pubs["rx"][2].sent
@@ -308,7 +315,7 @@ def _with_due(st, robots):
 def test_a_message_on_a_key_that_names_no_robot_is_dropped_and_the_pump_goes_on(leaf: str) -> None:
     """Keys under the world's wildcards need not name a robot; such a message is counted,
     and the next good one is still taken (a pump that died stalled the episode for good)."""
-    node = _node()
+    node = _node(sent=1)
     good = _sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0),))))
     handler = node._on_tx if leaf.startswith("radio") else node._on_cmd
     node._take(RawSample(f"{node.keys.prefix}/{leaf}", good.payload), handler)
@@ -618,3 +625,147 @@ def test_a_plan_off_the_map_or_jumping_over_cells_is_dropped_and_the_robot_stays
             assert (node.st.goals[1] == pos).all() and node.st.idle[1] and node.traj.decisions == []
             node.st = engine.step(node.st, node.world)  # the engine takes it without an IndexError
             assert (node.st.pos[1] == pos).all()
+
+
+# --- messages that decode and still must not end or wedge the world (from a fuzz of live nodes) ---
+
+
+def _big(src: int, seq: int, tick: int, size: int) -> Datagram:
+    return Datagram(src=src, dst=-1, seq=seq, tick=tick, kind="state", body=b"w" * size)
+
+
+def test_a_realtime_flood_is_capped_per_robot_and_tick_and_its_rx_batches_fit() -> None:
+    """313 batches of 16 datagrams from one robot in one tick ended the world: the RxBatch it
+    built held 4768 items (more than 4096), and two robots' 1 MB batches made one of 2 MB."""
+    from swarm.messages import MAX_MESSAGE_BYTES
+
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    node._send_tick()
+    batch = encode(TxBatch(robot=2, datagrams=tuple(Datagram(src=2, dst=-1, seq=k, tick=0, kind="state", body=b"")
+                                                    for k in range(16))))
+    for _ in range(313):
+        node._on_tx(RawSample(node.keys.tx(2), batch))
+    assert len(node.inbox.realtime_tx) == wn.RT_DATAGRAMS_PER_TICK
+    assert node.counters["dropped_flood"] == 313 * 16 - wn.RT_DATAGRAMS_PER_TICK
+    for r in (0, 1):  # and two 1 MB batches at once
+        node._on_tx(RawSample(node.keys.tx(r), encode(TxBatch(robot=r, datagrams=tuple(
+            _big(r, k, 0, 64_000) for k in range(16))))))
+    node._route(node.inbox.realtime_tx, 0)
+    got = {j: [decode(p, RxBatch) for p in node.pubs["rx"][j].sent] for j in range(3)}
+    assert all(len(p) <= MAX_MESSAGE_BYTES for j in range(3) for p in node.pubs["rx"][j].sent)
+    assert sum(len(b.datagrams) for b in got[0]) == 16 + wn.RT_DATAGRAMS_PER_TICK  # robot 1's and robot 2's
+    assert sum(len(b.datagrams) for b in got[2]) == 32 and len(got[2]) > 1  # split to fit
+    assert int(node.rx_seq[2]) == len(got[2])
+
+
+def test_lockstep_takes_states_only_of_ticks_whose_observations_went_out() -> None:
+    """States sent before the episode (or of ticks to come) were kept, routed as the team's
+    once the tick came, and a DecideReq carrying them was too big to encode (the world
+    ended); states of ticks routed already were kept for good."""
+    node = _node(sent=2)
+    st, node.st = node.st, None
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0),)))))  # before the episode
+    node.st = st
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 1), _dgram(1, 2), _dgram(1, 50))))))
+    assert set(node.inbox.states) == {(1, 1)} and node.counters["dropped_unexpected"] == 3
+    node.routed_through = 1
+    node._on_tx(_sample(node, 2, encode(TxBatch(robot=2, datagrams=(_dgram(2, 1),)))))  # routed already
+    assert node.counters["dropped_unexpected"] == 4
+
+
+def test_what_is_too_big_to_ride_on_a_request_goes_ahead_in_rx_batches() -> None:
+    import asyncio
+
+    from swarm.messages import MAX_MESSAGE_BYTES
+    from swarm.protocol import DecideReq, Plan
+
+    node = _node()
+    node.live = {0, 1, 2}
+    node._send_tick()
+    node.pending[1] = [_big(j, 1, 0, 400_000) for j in (0, 2, 0, 2)]  # 1.6 MB held for robot 1
+    node.st = _with_due(node.st, [1])
+    path = node.st.pos[1:2].copy()
+    node.inbox.plans[(1, 1)] = Plan(tick=0, robot=1, seq=1, path=path, goal=tuple(path[0]), index=0, idle=True,
+                                    digest="", radio=())
+    node.inbox.radio_plans[(0, 1)] = Datagram(src=1, dst=-1, seq=9, tick=0, kind="plan", body=b"p")
+    asyncio.run(node._decisions(0))
+    req = decode(node.pubs["obs"][1].sent[-1], DecideReq)
+    batches = [decode(p, RxBatch) for p in node.pubs["rx"][1].sent]
+    assert req.rx == () and req.rx_seq == len(batches) >= 2  # the robot waits for them, then decides
+    assert sum(len(b.datagrams) for b in batches) == 4
+    assert all(len(p) <= MAX_MESSAGE_BYTES for p in node.pubs["rx"][1].sent)
+
+
+def test_a_want_beyond_the_observations_sent_is_dropped() -> None:
+    """want_through = 2**62 was kept as the robot's want (the largest seen), so its real want
+    was never answered and the lockstep run failed on the reply timeout."""
+    node = _node(sent=3)
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=2**29))))
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=2))))  # tick 2 is its own
+    assert node.rx_wanted == {} and node.counters["dropped_unexpected"] == 2
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=1))))
+    assert node.rx_wanted == {1: 1}
+
+
+def test_a_plan_to_no_request_is_dropped_and_a_late_one_let_go() -> None:
+    from swarm.protocol import Plan
+
+    node = _node()
+    path = node.st.pos[1:2].copy()
+
+    def plan(seq: int) -> RawSample:
+        return _cmd(node, 1, encode(Plan(tick=0, robot=1, seq=seq, path=path, goal=tuple(path[0]), index=0, idle=True,
+                                         digest="", radio=())))
+
+    node.decide_seq[1] = 3
+    for seq in (4, 399):  # never asked: kept, they would have been taken (a hijack) or kept for good
+        node._on_cmd(plan(seq))
+    node._on_cmd(plan(2))  # an earlier request's answer: late, as realtime's _take_plans says
+    assert node.inbox.plans == {} and node.counters["dropped_unexpected"] == 2
+    node._on_cmd(plan(3))
+    assert set(node.inbox.plans) == {(1, 3)}
+
+
+def test_a_liveliness_key_that_is_not_as_keys_writes_it_names_no_robot() -> None:
+    """A token on robot/00/alive was taken for robot 0's: declared and undeclared, it took the
+    real leader out of the run for good."""
+    node = _node()
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    for odd in ("00", "01", "+1", "0x1", "٣"):
+        node._on_alive(RawSample(f"{node.keys.prefix}/robot/{odd}/alive", b"", "put"))
+        node._on_alive(RawSample(f"{node.keys.prefix}/robot/{odd}/alive", b"", "delete"))
+    assert node.live == {0, 1, 2} and list(node.incarnation) == [1, 1, 1]
+
+
+def test_the_same_goto_sent_again_and_again_is_said_once(caplog) -> None:
+    """A flood of one goto on a wall wrote a WARNING and an event per message (17,300 lines in 5 s)."""
+    import logging
+
+    from swarm.messages import LeaderGoto
+
+    node = _node()
+    node.live = {0, 1, 2}
+    wall = np.argwhere(node.world.occupied)[0]
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        for _ in range(200):
+            node._goto_query(encode(LeaderGoto(x=int(wall[1]), y=int(wall[0]))))
+        for _ in range(200):
+            node._goto_query(encode(LeaderGoto(x=10**6, y=0)))  # outside the map
+    warned = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warned) == 2, warned
+    assert sum("leader goto" in e["text"] for e in node.events) == 1
+
+
+def test_what_the_subscribers_dropped_is_in_the_counters() -> None:
+    """Payloads over the size limit were dropped in the Zenoh callback and counted only in the
+    queue's own counters, which nothing reported."""
+    from types import SimpleNamespace
+
+    node = _node()
+    node._subs = [SimpleNamespace(counters={"received": 9, "dropped_oversize": 2}),
+                  SimpleNamespace(counters={"dropped_overflow": 5, "dropped_oversize": 1})]
+    node.counters.inc("dropped_malformed")
+    c = node.all_counters()
+    assert (c["dropped_oversize"], c["dropped_overflow"], c["dropped_malformed"]) == (3, 5, 1)

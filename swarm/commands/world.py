@@ -218,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
             "deadlock_moves": int(node.st.n_forced) if node.st is not None else 0,
             "stall_moves": int(node.st.n_stall_forced) if node.st is not None else 0,
             "lost_wall": node.lost_wall,
-            "counters": node.counters.as_dict(),
+            "counters": node.all_counters(),
             "medium": node.medium.counters.as_dict() if node.medium is not None else None,
             "ready_s": node.ready_s,
             "waited_s": dict(node.waited),
