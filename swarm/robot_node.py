@@ -72,10 +72,12 @@ from worldsim.runner import robot_rngs
 log = logging.getLogger(__name__)
 
 EXIT_WORLD_LOST = 3
-RX_AHEAD_MAX = 1 << 20
+RX_AHEAD_MAX = 4096
 """Radio batches a decision request may be ahead of what the robot heard: more is no world's."""
-RX_WAIT_MAX_S = 30.0
-"""How long a decision waits for the radio batches sent before it (the world's reply timeout)."""
+RX_WAIT_MAX_S = 5.0
+"""How long a decision waits for the radio batches sent before it (they come within
+milliseconds; well below the world's 30 s reply timeout, so a request that asks for batches
+that never come costs the run a decision, not the run)."""
 FULL_EVERY = 25
 """Ticks between two broadcasts of a robot's whole (compressed) belief."""
 WANT_AGAIN_S = 5.0
@@ -234,6 +236,8 @@ class RobotNode:
                     self._hear_all(msg.rx)  # routed to us before these ticks: a whole belief among them holds it
                 # realtime: a TickObs with ``decide`` is followed by the DecideReq that asks
                 for obs in msg.obs if isinstance(msg, ObsBatch) else (msg,):
+                    if self._out_of_turn(obs):
+                        continue
                     if self.lockstep and self._brings_a_peer(obs):
                         await self._hear_through(obs.tick - 1, pub_tx)
                     self._take_obs(obs, pub_tx)
@@ -251,6 +255,21 @@ class RobotNode:
         (log.error if first else log.debug)("robot %d: handling %s failed; dropped%s", self.id, what,
                                             "; further ones are counted in dropped_failing" if first else "",
                                             exc_info=True)
+
+    def _out_of_turn(self, obs: TickObs) -> bool:
+        """Drop (and count) an observation that no world sends: in lockstep one not of the tick
+        after the last (the world sends every tick's, in order), or one naming a peer outside
+        the team. One of a tick to come, bringing a peer, made the robot wait for good for what
+        the medium routed before it."""
+        if self.lockstep and self.tick >= 0 and obs.tick != self.tick + 1:
+            self.counters.drop("dropped_unexpected", log, "dropped the observation of tick %d after tick %d", obs.tick,
+                               self.tick)
+            return True
+        if any(not 0 <= p < self.n or p == self.id for p, _ in obs.peers):
+            self.counters.drop("dropped_malformed", log, "dropped an observation naming a peer outside the team: %s",
+                               obs.peers)
+            return True
+        return False
 
     def _brings_a_peer(self, obs: TickObs) -> bool:
         """Whether ``obs`` brings a peer into reach that was not on the previous tick: then this
@@ -419,21 +438,16 @@ class RobotNode:
             mem.hear(b.robot, b.tick, b.path)
 
     async def _wait_rx(self, req: DecideReq) -> None:
-        """Until the radio batches sent before ``req`` are heard: said every 5 s, given up
-        after RX_WAIT_MAX_S in all (counted from the start: batches that keep coming do not
-        restart it), and then decided on what is heard."""
+        """Until the radio batches sent before ``req`` are heard, or RX_WAIT_MAX_S in all
+        (counted from the start: batches that keep coming do not restart it); then it is
+        decided on what is heard, and said."""
         start = time.monotonic()
-        said = start
         while self.rx_count < req.rx_seq:
-            now = time.monotonic()
-            if now - start > RX_WAIT_MAX_S:
+            if time.monotonic() - start > RX_WAIT_MAX_S:
                 self.counters.drop("dropped_unexpected", log, "decision %d: radio batch %d never came (heard %d) in "
                                    f"{RX_WAIT_MAX_S:.0f} s; deciding on what was heard", req.seq, req.rx_seq,
                                    self.rx_count)
                 return
-            if now - said > 5.0:
-                log.warning("decision %d: still waiting for radio batch %d (have %d)", req.seq, req.rx_seq, self.rx_count)
-                said = now
             self.rx_event.clear()
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(1.0):  # not wait_for: it can swallow a cancel
@@ -604,8 +618,8 @@ class RobotNode:
             pub_tx = declare_publisher(session, self.keys.tx(self.id))
             pub_cmd = declare_publisher(session, self.keys.cmd(self.id))
             subs = {
-                "obs": subscribe(session, self.keys.obs(self.id), maxsize=4096),
-                "rx": subscribe(session, self.keys.rx(self.id), maxsize=4096),
+                "obs": subscribe(session, self.keys.obs(self.id), maxsize=4096, max_bytes=64 << 20),
+                "rx": subscribe(session, self.keys.rx(self.id), maxsize=4096, max_bytes=64 << 20),
                 "clock": subscribe(session, self.keys.clock, maxsize=64),
                 "world": subscribe_liveliness(session, f"{self.keys.prefix}/world/alive"),
             }

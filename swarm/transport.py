@@ -690,6 +690,7 @@ class SampleQueue:
         policy: Policy = "fifo",
         overflow: Overflow = "drop_oldest",
         loop: asyncio.AbstractEventLoop | None = None,
+        max_bytes: int | None = None,
     ) -> None:
         if policy not in ("fifo", "latest"):
             raise InputError(f"queue policy {policy!r}: use 'fifo' or 'latest'")
@@ -708,18 +709,28 @@ class SampleQueue:
         self._wakeup_pending = False
         self._event = asyncio.Event()
         self._counts = {"received": 0, "dropped_overflow": 0, "dropped_oversize": 0}
+        self.max_bytes = max_bytes
+        """At most this many payload bytes queued (None: no bound but ``maxsize``): a flood of
+        1 MB samples into a queue of 65536 took a world to 2.5 GB."""
+        self._bytes = 0
 
     # -- producer side (any thread) -------------------------------------------------------
     def put_threadsafe(self, item: Any) -> None:
         """Enqueue ``item`` from any thread; never blocks, never raises."""
+        size = _size(item)
         with self._lock:
             self._counts["received"] += 1
-            if len(self._items) >= self.maxsize:
-                self._counts["dropped_overflow"] += 1
-                if self.overflow == "drop_newest":
+            over_bytes = self.max_bytes is not None and self._bytes + size > self.max_bytes
+            if len(self._items) >= self.maxsize or over_bytes:
+                if self.overflow == "drop_newest" or (over_bytes and size > self.max_bytes):
+                    self._counts["dropped_overflow"] += 1
                     return
-                self._items.popleft()
+                while self._items and (len(self._items) >= self.maxsize or (
+                        self.max_bytes is not None and self._bytes + size > self.max_bytes)):
+                    self._bytes -= _size(self._items.popleft())
+                    self._counts["dropped_overflow"] += 1
             self._items.append(item)
+            self._bytes += size
             if self._wakeup_pending:
                 return
             self._wakeup_pending = True
@@ -745,6 +756,7 @@ class SampleQueue:
             with self._lock:
                 if self._items:
                     item = self._items.popleft()
+                    self._bytes -= _size(item)
                     backlog = bool(self._items)
                 else:
                     self._event.clear()
@@ -758,19 +770,25 @@ class SampleQueue:
                 except asyncio.CancelledError:
                     with self._lock:  # not lost to a cancel: the next get() has it
                         self._items.appendleft(item)
+                        self._bytes += _size(item)
                     raise
             return item
 
     def get_nowait(self) -> Any | None:
         """The next item, or None when empty."""
         with self._lock:
-            return self._items.popleft() if self._items else None
+            if not self._items:
+                return None
+            item = self._items.popleft()
+            self._bytes -= _size(item)
+            return item
 
     def drain(self) -> list[Any]:
         """Every queued item, oldest first."""
         with self._lock:
             items = list(self._items)
             self._items.clear()
+            self._bytes = 0
             return items
 
     def qsize(self) -> int:
@@ -781,6 +799,12 @@ class SampleQueue:
     def counters(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counts)
+
+
+def _size(item: Any) -> int:
+    """Payload bytes of a queued item (a :class:`RawSample`'s; 0 for anything else)."""
+    payload = getattr(item, "payload", None)
+    return len(payload) if isinstance(payload, bytes | bytearray | memoryview) else 0
 
 
 class AsyncSubscriber:
@@ -804,9 +828,10 @@ class AsyncSubscriber:
         history: bool = False,
         max_payload: int = DEFAULT_MAX_PAYLOAD,
         loop: asyncio.AbstractEventLoop | None = None,
+        max_bytes: int | None = None,
     ) -> None:
         self.key_expr = key_expr
-        self.queue = SampleQueue(maxsize, policy=policy, overflow=overflow, loop=loop)
+        self.queue = SampleQueue(maxsize, policy=policy, overflow=overflow, loop=loop, max_bytes=max_bytes)
         self._max_payload = max_payload
         if liveliness:
             self._sub = session.liveliness().declare_subscriber(
@@ -883,9 +908,10 @@ def subscribe(
     maxsize: int = 1024,
     policy: Policy = "fifo",
     overflow: Overflow = "drop_oldest",
+    max_bytes: int | None = None,
 ) -> AsyncSubscriber:
     """:class:`AsyncSubscriber` on ``key_expr`` (call on the loop's thread)."""
-    return AsyncSubscriber(session, key_expr, maxsize=maxsize, policy=policy, overflow=overflow)
+    return AsyncSubscriber(session, key_expr, maxsize=maxsize, policy=policy, overflow=overflow, max_bytes=max_bytes)
 
 
 def subscribe_liveliness(

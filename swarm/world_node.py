@@ -70,6 +70,10 @@ from worldsim.sensing import ray_table, scan_into
 log = logging.getLogger(__name__)
 
 METRICS_PERIOD_S = 0.05
+QUEUE_BYTES = 256 << 20
+"""Payload bytes the world's tx and cmd queues hold at most (a team's traffic is far below)."""
+EVENTS_KEPT = 2000
+"""Events the world's JSON keeps (the last ones); the node holds at most twice as many."""
 RT_DATAGRAMS_PER_TICK = 64
 """Realtime: datagrams one robot may put on the air in one tick (it sends one state a tick
 and a plan a decision); the rest are dropped (``dropped_flood``)."""
@@ -189,12 +193,16 @@ class WorldNode:
         self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
-        self.rx_wanted: dict[int, int] = {}
+        self.rx_wanted: dict[int, set[int]] = {}
+        """Lockstep: robot -> the ticks it wants what was routed to it through (each answered
+        once routed; a want is kept on its own, so a higher one never hides a lower one)."""
         """Lockstep: robot -> the tick through which it waits for what was routed to it
         (``TxBatch.want_through``, see swarm.protocol step 2)."""
         self.routed_through = -1
         self._rt_count: dict[int, tuple[int, int]] = {}  # realtime: robot -> (tick, datagrams taken in it)
-        self._goto_noted: tuple[int, int] | None = None  # the last goto's cell
+        self._goto_noted: tuple[int, int] | None = None  # the cell of the last goto said, and when
+        self._goto_noted_at = -1e9
+        self._failures: set[tuple[str, str]] = set()  # (handler, error) said with a traceback
         """Lockstep: every robot's radio state of every tick up to this one has been routed."""
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
@@ -256,9 +264,14 @@ class WorldNode:
             self.counters.drop("dropped_malformed", log, "dropped a malformed message on %s: %s", sample.key, exc)
         except InputError as exc:  # a key under a wildcard that names no robot: radio/abc/tx
             self.counters.drop("dropped_unexpected", log, "dropped a message on a key that names no robot: %s", exc)
-        except Exception:  # a bug of ours, shown but survived
+        except Exception as exc:  # a bug of ours, shown but survived: with its traceback once per kind
             self.counters.inc("dropped_unexpected")
-            log.exception("handling a message on %s failed", sample.key)
+            kind = (getattr(handler, "__name__", "?"), type(exc).__name__)
+            first = kind not in self._failures
+            self._failures.add(kind)
+            (log.error if first else log.debug)("handling a message on %.200s failed%s", sample.key,
+                                                "; further ones like it are counted in dropped_unexpected and logged at "
+                                                "DEBUG" if first else "", exc_info=True)
         self.changed.set()
 
     def _on_tx(self, sample) -> None:
@@ -277,7 +290,7 @@ class WorldNode:
                                        "tick %s: observations went out through tick %s", rid, msg.want_through,
                                        self._sent_through())
                     return
-                self.rx_wanted[rid] = max(self.rx_wanted.get(rid, -1), msg.want_through)
+                self.rx_wanted.setdefault(rid, set()).add(msg.want_through)
                 self._answer_wanted()  # what it waits for may be routed already
         else:
             self._on_datagram(rid, msg)
@@ -371,10 +384,12 @@ class WorldNode:
             note = "; it is an obstacle cell, so the leader will stop as near to it as it can"
         elif not self.world.reachable[g.y, g.x]:
             note = "; no free path leads there from the start, so the leader will stop as near to it as it can"
-        if note and self._goto_noted != (g.y, g.x):  # said once for a goal sent again and again, not each time
+        now = time.monotonic()
+        if note and self._goto_noted != (g.y, g.x) and now - self._goto_noted_at >= 1.0:
+            # said once for a goal sent again and again, and at most once a second: not per message
             log.warning("leader goto (%d, %d)%s", g.x, g.y, note)
             self._event(tick, f"leader goto {where}{note}", "WARN")
-        self._goto_noted = (g.y, g.x)
+            self._goto_noted, self._goto_noted_at = (g.y, g.x), now
         self.pending_goto = (g.y, g.x)
         if self.st is not None and self.st.done:
             return Ack(ok=True, detail=f"goto {where} taken, but the episode is over{note}")
@@ -388,7 +403,8 @@ class WorldNode:
     def _on_alive(self, sample) -> None:
         parts = sample.key.split("/")
         # the id as Keys writes it: "00" or "+1" is no robot's (it took robot 0 out of the run)
-        if len(parts) < 2 or not (parts[-2].isascii() and parts[-2].isdigit()) or parts[-2] != str(int(parts[-2])):
+        if (len(parts) < 2 or not (parts[-2].isascii() and parts[-2].isdigit()) or len(parts[-2]) > 6
+                or parts[-2] != str(int(parts[-2]))):
             return
         rid = int(parts[-2])
         if not 0 <= rid < self.n:
@@ -424,8 +440,8 @@ class WorldNode:
             info_q = AsyncQueryable(session, f"{self.keys.prefix}/world/info")
             control_q = AsyncQueryable(session, self.keys.control)  # a goto that wants an answer
             subs = [
-                (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536), self._on_tx),
-                (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096), self._on_cmd),
+                (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536, max_bytes=QUEUE_BYTES), self._on_tx),
+                (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096, max_bytes=QUEUE_BYTES), self._on_cmd),
                 (subscribe(session, self.keys.control, maxsize=64), self._on_control),
                 (subscribe_liveliness(session, self.keys.robot_wildcard("alive")), self._on_alive),
             ]
@@ -794,9 +810,11 @@ class WorldNode:
     def _answer_wanted(self) -> None:
         """Hand each robot that waits for what was routed to it through a tick now routed
         everything it has (an empty batch says so too): see swarm.protocol, step 2."""
-        for j, want in list(self.rx_wanted.items()):
-            if want <= self.routed_through:
-                del self.rx_wanted[j]
+        for j, wants in list(self.rx_wanted.items()):
+            if min(wants) <= self.routed_through:
+                wants -= {w for w in wants if w <= self.routed_through}
+                if not wants:
+                    del self.rx_wanted[j]
                 if j not in self.pending:  # no robot of this team: nothing to answer
                     continue
                 items, self.pending[j] = self.pending[j], []
@@ -805,6 +823,8 @@ class WorldNode:
 
     def _event(self, tick: int, text: str, level: str = "INFO") -> None:
         self.events.append({"tick": tick, "level": level, "text": text})
+        if len(self.events) > 2 * EVENTS_KEPT:  # the JSON keeps the last EVENTS_KEPT; memory twice that
+            del self.events[:EVENTS_KEPT]
         if self.opts.recorder is not None:
             self.opts.recorder.event(tick, text, level)
 
@@ -850,6 +870,9 @@ class WorldNode:
         st = self.st
         path = np.asarray(plan.path, np.int32).reshape(-1, 2)
         bad = path_problem(path, st.pos[i], self.world.occupied.shape)
+        h, w = self.world.occupied.shape
+        if bad is None and not (0 <= plan.goal[0] < h and 0 <= plan.goal[1] < w):
+            bad = f"goes with a goal {tuple(plan.goal)} off the {h}x{w} map"
         if bad is not None:
             self.counters.drop("dropped_unexpected", log, f"robot {i} sent a path that %s; dropped (it stays where "
                                "it is)", bad)

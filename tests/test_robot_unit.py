@@ -551,3 +551,27 @@ def test_a_message_that_fails_past_its_checks_is_counted_and_the_task_goes_on(mo
     assert calls == [1, 1, 1] and node.rx_count == 3 and node.counters["dropped_failing"] == 1
     errors = [r for r in caplog.records if r.levelname == "ERROR"]
     assert len(errors) == 1 and errors[0].exc_info is not None
+
+
+def test_lockstep_takes_observations_in_turn_and_only_of_peers_in_the_team() -> None:
+    """A TickObs of a tick to come that brought a peer made the robot wait for good for what
+    the medium had routed before it (the world, rightly, never answered that want); a peer id
+    outside the team was taken as a peer."""
+    import asyncio
+
+    node, pub = _node(), _Pub()
+    node.lockstep = True
+
+    def obs(tick: int, peers=()) -> bytes:
+        return encode(TickObs(tick=tick, robot=ME, pose=(0, 0), path_idx=0, cells=np.zeros((0, 2), np.int32),
+                              codes=b"", peers=tuple(peers), alive=b"\x01" * N, arrived=True, blocked=False,
+                              decide=False, rx_seq=0))
+
+    async def main() -> None:
+        with pytest.raises(_Done):
+            await node._body(_Sub([obs(4), obs(5), obs(40, peers=[(2, 1)]), obs(6, peers=[(999, 1)]),
+                                   obs(6, peers=[(ME, 1)]), obs(6)]), pub)
+
+    asyncio.run(asyncio.wait_for(main(), 10))  # it waited for good before
+    assert node.tick == 6
+    assert node.counters["dropped_unexpected"] == 1 and node.counters["dropped_malformed"] == 2

@@ -594,3 +594,29 @@ def test_a_router_that_refuses_the_login_is_told_from_one_that_is_not_there(tmp_
                 asyncio.run(opening(cfg))
     with pytest.raises(InputError, match="nothing listens there"):
         asyncio.run(opening(client_config([loopback_endpoint()], connect_timeout_ms=1000)))
+
+
+def test_a_queue_with_a_byte_budget_drops_what_does_not_fit() -> None:
+    """A flood of 1 MB samples into the world's 65536-sample tx queue took it to 2.5 GB: the
+    queue holds at most max_bytes of payload (oldest dropped first, or the new one)."""
+    import asyncio
+
+    from swarm.transport import RawSample, SampleQueue
+
+    async def main() -> None:
+        q = SampleQueue(100, max_bytes=3000)
+        for k in range(10):
+            q.put_threadsafe(RawSample("k", bytes([k]) * 1000))
+        assert q.qsize() == 3 and q.counters["dropped_overflow"] == 7
+        assert [s.payload[0] for s in q.drain()] == [7, 8, 9]  # the newest kept
+        q.put_threadsafe(RawSample("k", b"x" * 5000))  # bigger than the whole budget: dropped
+        assert q.qsize() == 0 and q.counters["dropped_overflow"] == 8
+        newest = SampleQueue(100, max_bytes=3000, overflow="drop_newest")
+        for k in range(5):
+            newest.put_threadsafe(RawSample("k", bytes([k]) * 1000))
+        assert [(await newest.get()).payload[0] for _ in range(3)] == [0, 1, 2]
+        for k in range(3):  # room again once read
+            newest.put_threadsafe(RawSample("k", bytes([k]) * 1000))
+        assert newest.qsize() == 3 and newest.counters["dropped_overflow"] == 2
+
+    asyncio.run(main())

@@ -61,7 +61,7 @@ def test_a_robots_want_is_answered_once_its_tick_is_routed_and_a_strangers_is_no
     node._on_tx(_sample(node, 7, encode(TxBatch(robot=7, datagrams=(), want_through=0))))
     assert node.rx_wanted == {}
     node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0), _dgram(1, 1, 2)), want_through=1))))
-    assert node.rx_wanted == {1: 1} and not node.pubs["rx"][1].sent  # tick 1 not routed: robots 0 and 2 owe it
+    assert node.rx_wanted == {1: {1}} and not node.pubs["rx"][1].sent  # tick 1 not routed: robots 0 and 2 owe it
     for r in (0, 2):
         node._on_tx(_sample(node, r, encode(TxBatch(robot=r, datagrams=(_dgram(r, 0), _dgram(r, 1, 2))))))
     assert node._route_arrived() is True  # tick 2 is still owed
@@ -705,7 +705,24 @@ def test_a_want_beyond_the_observations_sent_is_dropped() -> None:
     node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=2))))  # tick 2 is its own
     assert node.rx_wanted == {} and node.counters["dropped_unexpected"] == 2
     node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=1))))
-    assert node.rx_wanted == {1: 1}
+    assert node.rx_wanted == {1: {1}}
+
+
+def test_a_higher_want_does_not_hide_a_lower_one() -> None:
+    """Only the highest want was kept: a want for a later tick (forged, or sent ahead) hid the
+    robot's own, which could then be answered only after states the robot held back while it
+    waited, and the lockstep run failed on the reply timeout."""
+    node = _node(sent=4)
+    node.live = {0, 1, 2}
+    node.hops_at = {t: np.array([[0, 1, 1], [1, 0, 1], [1, 1, 0]]) for t in range(4)}
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=0))))  # its own
+    node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(), want_through=2))))  # one ahead
+    assert node.rx_wanted == {1: {0, 2}}
+    for r in (0, 1, 2):
+        node._on_tx(_sample(node, r, encode(TxBatch(robot=r, datagrams=(_dgram(r, 0),)))))
+    node._route_arrived()
+    (got,) = [decode(p, RxBatch) for p in node.pubs["rx"][1].sent]
+    assert got.through == 0 and node.rx_wanted == {1: {2}}  # its own answered; the later one waits
 
 
 def test_a_plan_to_no_request_is_dropped_and_a_late_one_let_go() -> None:
@@ -769,3 +786,49 @@ def test_what_the_subscribers_dropped_is_in_the_counters() -> None:
     node.counters.inc("dropped_malformed")
     c = node.all_counters()
     assert (c["dropped_oversize"], c["dropped_overflow"], c["dropped_malformed"]) == (3, 5, 1)
+
+
+def test_a_failing_handler_is_said_with_its_traceback_once_per_kind(caplog) -> None:
+    """A token on robot/<5000 digits>/alive raised in int() and each one logged a traceback
+    (400 in 0.6 s); now such a key names no robot, and any handler's failure is said once."""
+    import logging
+
+    node = _node()
+    huge = "7" * 5000
+    node._take(RawSample(f"{node.keys.prefix}/robot/{huge}/alive", b"", "put"), node._on_alive)
+    assert node.live == set() and node.counters["dropped_unexpected"] == 0
+
+    def broken(sample):
+        raise RuntimeError("a bug")
+
+    with caplog.at_level(logging.DEBUG, logger="swarm.world_node"):
+        for _ in range(50):
+            node._take(_sample(node, 1, b"x"), broken)
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and errors[0].exc_info is not None and node.counters["dropped_unexpected"] == 50
+
+
+def test_gotos_to_two_walls_in_turn_are_said_at_most_once_a_second(caplog) -> None:
+    import logging
+
+    from swarm.messages import LeaderGoto
+
+    node = _node()
+    node.live = {0, 1, 2}
+    walls = np.argwhere(node.world.occupied)[:2]
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        for k in range(400):
+            w = walls[k % 2]
+            node._goto_query(encode(LeaderGoto(x=int(w[1]), y=int(w[0]))))
+    assert sum("leader goto" in r.getMessage() for r in caplog.records) <= 2
+    assert sum("leader goto" in e["text"] for e in node.events) <= 2
+
+
+def test_a_plan_whose_goal_is_off_the_map_is_dropped() -> None:
+    from swarm.protocol import Plan
+
+    node = _node()
+    path = node.st.pos[1:2].copy()
+    assert not node._commit(1, Plan(tick=0, robot=1, seq=1, path=path, goal=(10**6, 10**6), index=0, idle=True,
+                                    digest="", radio=()))
+    assert node.counters["dropped_unexpected"] == 1

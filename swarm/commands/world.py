@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.commands.sim import metrics_card, trajectory_path
     from swarm.deciders import DEFAULT_NAME
     from swarm.keys import validate_run
-    from swarm.world_node import RunFailed, WorldNode, WorldOptions
+    from swarm.world_node import EVENTS_KEPT, RunFailed, WorldNode, WorldOptions
     from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import write_json
 
@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
             "waited_s": dict(node.waited),
             "episode_cpu_s": node.cpu_s,
             "episode_loop_cpu_s": node.loop_cpu_s,
-            "events": node.events[-2000:],
+            "events": node.events[-EVENTS_KEPT:],
         }
         if args.json:
             write_json(args.json, payload)
