@@ -744,6 +744,18 @@ class Counters:
         self._said.add(text)
         logger.warning(text + f"; further ones are counted in {name} and logged at DEBUG", *args)
 
+    def failed(self, name: str, logger: logging.Logger, kind: object, text: str, *args: Any) -> None:
+        """Count, under ``name``, a message whose handling raised (call it in the ``except``):
+        the first of each ``kind`` is logged at ERROR with its traceback, every later one at
+        DEBUG, as :meth:`drop` does for dropped messages."""
+        self.inc(name)
+        key = f"failed:{kind!r}"
+        if key in self._said:
+            logger.debug(text, *args, exc_info=True)
+            return
+        self._said.add(key)
+        logger.error(text + f"; further ones are counted in {name} and logged at DEBUG", *args, exc_info=True)
+
     def inc(self, name: str, n: int = 1) -> int:
         """Add ``n`` to ``name`` and return the new value."""
         value = self._c.get(name, 0) + n

@@ -125,7 +125,6 @@ class RobotNode:
         self.id = opts.robot
         self.keys = Keys(opts.run)
         self.counters = Counters("received", "sent", "dropped_malformed", "dropped_unexpected", "decisions")
-        self._failures: set[str] = set()
         self.rx_count = 0
         self.rx_event = asyncio.Event()
         self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
@@ -247,14 +246,8 @@ class RobotNode:
     def _failed(self, what: str) -> None:
         """A message that passed every check and still could not be handled (a check this
         node lacks, or a bug of ours): counted in ``dropped_failing``, said with its traceback
-        the first time for each ``what`` (then at DEBUG), and the node goes on: a message
-        must never end it."""
-        self.counters.inc("dropped_failing")
-        first = what not in self._failures
-        self._failures.add(what)
-        (log.error if first else log.debug)("robot %d: handling %s failed; dropped%s", self.id, what,
-                                            "; further ones are counted in dropped_failing" if first else "",
-                                            exc_info=True)
+        the first time for each ``what``, and the node goes on: a message must never end it."""
+        self.counters.failed("dropped_failing", log, what, "robot %d: handling %s failed; dropped", self.id, what)
 
     def _out_of_turn(self, obs: TickObs) -> bool:
         """Drop (and count) an observation that no world sends: in lockstep one not of the tick

@@ -202,7 +202,6 @@ class WorldNode:
         self._rt_count: dict[int, tuple[int, int]] = {}  # realtime: robot -> (tick, datagrams taken in it)
         self._goto_noted: tuple[int, int] | None = None  # the cell of the last goto said, and when
         self._goto_noted_at = -1e9
-        self._failures: set[tuple[str, str]] = set()  # (handler, error) said with a traceback
         """Lockstep: every robot's radio state of every tick up to this one has been routed."""
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
@@ -265,13 +264,8 @@ class WorldNode:
         except InputError as exc:  # a key under a wildcard that names no robot: radio/abc/tx
             self.counters.drop("dropped_unexpected", log, "dropped a message on a key that names no robot: %s", exc)
         except Exception as exc:  # a bug of ours, shown but survived: with its traceback once per kind
-            self.counters.inc("dropped_unexpected")
-            kind = (getattr(handler, "__name__", "?"), type(exc).__name__)
-            first = kind not in self._failures
-            self._failures.add(kind)
-            (log.error if first else log.debug)("handling a message on %.200s failed%s", sample.key,
-                                                "; further ones like it are counted in dropped_unexpected and logged at "
-                                                "DEBUG" if first else "", exc_info=True)
+            self.counters.failed("dropped_unexpected", log, (getattr(handler, "__name__", "?"), type(exc).__name__),
+                                 "handling a message on %.200s failed", sample.key)
         self.changed.set()
 
     def _on_tx(self, sample) -> None:
