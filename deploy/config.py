@@ -81,7 +81,7 @@ class RuntimeConfig:
             if getattr(self, name) < 0:
                 raise InputError(f"{where}.{name} must be >= 0, got {getattr(self, name)!r}")
         if not (math.isfinite(self.latency_ms) and self.latency_ms >= 0):
-            raise InputError(f"{where}.latency_ms must be >= 0, got {self.latency_ms!r}")
+            raise InputError(f"{where}.latency_ms must be a finite number >= 0, got {self.latency_ms!r}")
 
 
 @dataclass(frozen=True)

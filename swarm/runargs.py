@@ -152,6 +152,13 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     given = {k: getattr(args, k) for k in ("mode", "rate", "ready_timeout", "loss", "latency_ticks", "latency_ms", "bitrate")
              if getattr(args, k, None) is not None}
     rt = replace(cfg.runtime, **given)
+    try:  # a bad value first: the mode rules below take the values as valid
+        rt.validate()
+    except InputError as exc:  # name the flag when a flag brought the bad value
+        bad = next((k for k in given if f"runtime.{k} " in str(exc)), None)
+        if bad is None:
+            raise
+        raise InputError(str(exc).replace(f"runtime.{bad}", "--" + bad.replace("_", "-"))) from None
     own = cfg.runtime  # a realtime config's rate is moot once --mode lockstep overrides its mode
     if rt.mode == "lockstep" and ("rate" in given or (own.mode == "lockstep" and own.rate != RuntimeConfig.rate)):
         # a lockstep run ticks as fast as its robots answer: a rate there would be ignored
@@ -161,13 +168,6 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     if rt.mode == "lockstep" and rt.latency_ms > 0:
         raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
                          "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")
-    try:
-        rt.validate()
-    except InputError as exc:  # name the flag when a flag brought the bad value
-        bad = next((k for k in given if f"runtime.{k} " in str(exc)), None)
-        if bad is None:
-            raise
-        raise InputError(str(exc).replace(f"runtime.{bad}", "--" + bad.replace("_", "-"))) from None
     return replace(cfg, runtime=rt)
 
 

@@ -66,18 +66,25 @@ srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 srv.bind(("127.0.0.1", port))
 srv.listen(64)
 srv.settimeout(0.05)
-conns = []
+conns, robots = [], 0
 # "run:X": X seconds once the robots that connect have (a fixed time from the start would
-# race a slow robot start on a loaded host); 30 s at most for them
+# race a slow robot start on a loaded host); 30 s at most for them. A robot says "r" on
+# connecting: the launcher's probe of the port connects too, and hangs up at once.
 give_up = time.monotonic() + 30
 end = None if how.startswith("run:") else math.inf
 while not stop and (end is None or time.monotonic() < end):
-    if end is None and (len(conns) >= expect or time.monotonic() > give_up):
+    if end is None and (robots >= expect or time.monotonic() > give_up):
         end = time.monotonic() + float(how.split(":")[1])
     try:
-        conns.append(srv.accept()[0])
+        c = srv.accept()[0]
     except socket.timeout:
+        continue
+    c.settimeout(2.0)
+    try:
+        robots += c.recv(1) == b"r"
+    except OSError:
         pass
+    conns.append(c)
 with open(out, "w") as f:
     json.dump({"config": {}, "metrics": {"ticks": 3, "coverage": 0.5, "partial": bool(stop)}}, f)
 print("fake world done", flush=True)
@@ -97,6 +104,7 @@ try:
 except OSError as exc:
     print(f"robot: world not listening: {exc}", flush=True)
     sys.exit(4)
+s.sendall(b"r")
 print("robot connected", flush=True)
 if how == "fail":
     print("robot: policy exploded", flush=True)
@@ -782,8 +790,12 @@ def test_a_bad_episode_value_in_a_config_names_the_file_not_a_flag(tmp_path: Pat
 def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
     from swarm.commands.launch import build_plan
 
-    with pytest.raises(InputError, match=r"^--latency-ms must be >= 0"):
+    with pytest.raises(InputError, match=r"^--latency-ms must be a finite number >= 0"):
         build_plan(_launch_args(["--robots", "2", "--latency-ms", "-1", "--out", str(tmp_path / "r")]))
+    # a bad value is named as such in lockstep too (not taken for a delay that lockstep refuses)
+    for bad in ("inf", "nan"):
+        with pytest.raises(InputError, match=rf"^--latency-ms must be a finite number >= 0, got {bad}"):
+            build_plan(_launch_args(["--robots", "2", "--latency-ms", bad, "--out", str(tmp_path / "r")]))
 
 
 def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:
