@@ -41,10 +41,12 @@ def corridor(length: int = 60) -> GridMap:
 def test_leader_waits_for_a_follower_that_stays_and_replans(pacing: str) -> None:
     # the only frontier is down the corridor, beyond rho of a follower that never moves: the
     # leader goes as far as the link allows and waits there; every LEADER_REPLAN ticks it
-    # re-decides and finds no goal the team can follow
+    # re-decides and finds no goal the team can follow (under 'leader' with the stall rule
+    # off: with it on, the next test)
     cfg = EpisodeConfig(
         n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing=pacing,
         sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0),
+        stall_wait=0 if pacing == "leader" else PACING_MAX_WAIT,
     )
     seen: list[tuple[int, str, int]] = []
     res = run_episode(
@@ -61,6 +63,42 @@ def test_leader_waits_for_a_follower_that_stays_and_replans(pacing: str) -> None
     assert len(replans) >= 2
     assert all(r == "team cannot follow" and h == LEADER_REPLAN for r, h in replans)
     assert res.metrics.done_reason == "tick cap"
+
+
+def test_under_leader_pacing_the_stall_rule_lets_a_leader_go_that_its_team_never_follows() -> None:
+    """The corridor above under 'leader' with the stall rule on: nothing ever holds the
+    follower, so nothing makes it come along; once the team map has stood still stall_wait
+    ticks and the leader as long, the leader goes on at the end of a round held, rather than
+    re-decide, stay and be held again until the tick cap (a maze's team of the default policy
+    did that for 1000 ticks at 71 % coverage)."""
+    cfg = EpisodeConfig(
+        n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing="leader",
+        sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0),
+    )
+    forced: list[tuple[int, int, int, bool]] = []
+    real = engine._guard
+
+    def spy(st, world, nxt):
+        held_before, still = int(st.held[0]), st.leader_still
+        got = real(st, world, nxt)
+        if st.forced:
+            t = min(st.tick, len(st.coverage) - 1)
+            flat = bool(st.coverage[t] == st.coverage[t - cfg.stall_wait])
+            forced.append((held_before, still, st.tick, flat))
+            assert engine.forced_why(st, world) == engine.stall_rule(cfg.stall_wait, "leader")
+            assert "stood 60 ticks" in engine.forced_why(st, world)
+        return got
+
+    import unittest.mock
+
+    with unittest.mock.patch.object(engine, "_guard", spy):
+        res = run_episode(corridor(), cfg, {1: _Never()}, seed=0, record=True)
+    assert res.state.n_stall_forced == res.state.n_forced == len(forced) >= 1
+    held_before, still, tick, flat = forced[0]
+    assert held_before == LEADER_REPLAN - 1 and still >= cfg.stall_wait and flat
+    assert res.metrics.disconnections >= 1 and res.metrics.comm_ratio < 1.0
+    gaps = [float(np.linalg.norm(p[0] - p[1])) for p in res.trajectory.pos]
+    assert max(gaps[: tick]) <= 6.0 < max(gaps[tick:]), "the leader went on past the link"
 
 
 def _state(cfg: EpisodeConfig, cells: list[tuple[int, int]], plans: list[list[tuple[int, int]]]):

@@ -79,6 +79,8 @@ class WorldState:
     """How many of them the stall rule let go (the others: the deadlock rule)."""
     split_ticks: int = 0
     """Ticks in a row the comm graph has been split (0 while it is connected)."""
+    leader_still: int = 0
+    """Ticks in a row the leader has not moved (the stall rule under ``pacing = "leader"``)."""
 
     def copy(self) -> WorldState:
         return replace(
@@ -202,6 +204,7 @@ def _move(st: WorldState, world: World) -> np.ndarray:
         st.travelled[i] += 1.0 if d == 1 else SQRT2
     st.path_idx[advance] += 1
     st.pos = nxt
+    st.leader_still = 0 if moved[world.leader] else st.leader_still + 1
     return moved
 
 
@@ -238,6 +241,11 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
         return held
     if mode == "leader":
         held[lead] = bool(moving[lead]) and not _parked_safe(st, world, nxt)
+        if held[lead] and _leader_stalled(st, world):
+            # nothing makes the followers come along under 'leader' (they are never held): a
+            # leader that keeps re-deciding the same goal would wait until the tick cap
+            st.forced, st.forced_rule = (lead,), "stall"
+            held[lead] = False
         return held
     if _connected(world, nxt, st.alive):
         return held
@@ -276,27 +284,44 @@ def _deadlocked(st: WorldState, waiting: list[int], moving: np.ndarray) -> bool:
     return len(waiting) == int(moving.sum()) and int(st.held[waiting].min()) >= PACING_MAX_WAIT
 
 
+def _map_still(st: WorldState, wait: int) -> bool:
+    """The stall rule is on (``wait`` > 0) and the team map has not grown in ``wait`` ticks."""
+    t = min(st.tick, len(st.coverage) - 1)
+    return 0 < wait <= t and st.coverage[t] <= st.coverage[t - wait]
+
+
 def _stalled(st: WorldState, world: World, waiting: list[int]) -> int:
     """The robot the stall rule lets go, or -1: when the team map has not grown in
     ``stall_wait`` ticks, the first in line of the held robots that have been held as long
     (see :class:`~worldsim.config.EpisodeConfig`)."""
     wait = world.cfg.stall_wait
-    t = min(st.tick, len(st.coverage) - 1)
-    if wait <= 0 or t < wait or st.coverage[t] > st.coverage[t - wait]:
+    if not _map_still(st, wait):
         return -1
     return next((int(i) for i in waiting if st.held[i] >= wait), -1)
+
+
+def _leader_stalled(st: WorldState, world: World) -> bool:
+    """Under ``pacing = "leader"``: the team map has not grown in ``stall_wait`` ticks, the
+    leader has stood as long, and the guard has held it a whole round, so that it would
+    re-decide now (LEADER_REPLAN ticks). Its held count alone would not do: a held leader
+    re-decides, finds no goal the team can follow, stays a few ticks (which ends the count),
+    takes the same goal again and is held again, until the tick cap."""
+    wait = world.cfg.stall_wait
+    lead = world.leader
+    return _map_still(st, wait) and st.leader_still >= wait and st.held[lead] + 1 >= LEADER_REPLAN
 
 
 def forced_why(st: WorldState, world: World) -> str:
     """Why the guard let ``st.forced`` go on the last tick (empty if it let none go)."""
     if not st.forced:
         return ""
-    return stall_rule(world.cfg.stall_wait) if st.forced_rule == "stall" else DEADLOCK_RULE
+    return stall_rule(world.cfg.stall_wait, world.cfg.pacing) if st.forced_rule == "stall" else DEADLOCK_RULE
 
 
-def stall_rule(wait: int) -> str:
+def stall_rule(wait: int, pacing: str = "all") -> str:
     """Why the stall rule lets a robot go, as the world's split event and `swarm sim` say it."""
-    return f"it had been held {wait} ticks while the team map did not grow (the motion guard's stall rule)"
+    how = "stood" if pacing == "leader" else "been held"
+    return f"it had {how} {wait} ticks while the team map did not grow (the motion guard's stall rule)"
 
 
 def _parked_safe(st: WorldState, world: World, nxt: np.ndarray) -> bool:
