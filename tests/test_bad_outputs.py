@@ -572,6 +572,38 @@ def test_a_preview_never_replaces_the_map_it_shows(tmp_path, capsys) -> None:
     assert np.asarray(make_map(str(src)).occupied).shape == (30, 30)
 
 
+def test_a_preview_replaces_an_earlier_preview_and_no_other_file(tmp_path, capsys) -> None:
+    """``swarm maps --map DIR/ok.npy --preview DIR`` replaced DIR/ok.png, another map's image,
+    with its preview: a preview now replaces only a file that swarm maps wrote as one."""
+    import cv2
+    import numpy as np
+
+    from worldsim.maps import is_preview_png, make_map
+
+    occ = np.zeros((20, 20), bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    np.save(tmp_path / "ok.npy", occ)
+    cv2.imwrite(str(tmp_path / "ok.png"), np.where(occ, 0, 255).astype(np.uint8))  # another map, same stem
+    before = (tmp_path / "ok.png").read_bytes()
+    _one_line_error(capsys, cli_main(["maps", "--map", str(tmp_path / "ok.npy"), "--preview", str(tmp_path)]),
+                    "would replace a file that is not a preview of swarm maps")
+    assert (tmp_path / "ok.png").read_bytes() == before and not is_preview_png(tmp_path / "ok.png")
+    # none of a set is written when one of them would replace such a file
+    (tmp_path / "maze-40x40-s0.png").write_bytes(before)
+    _one_line_error(capsys, cli_main(["maps", "--size", "40", "--preview", str(tmp_path)]), "not a preview")
+    assert not (tmp_path / "random-40x40-s0.png").exists()
+    (tmp_path / "maze-40x40-s0.png").unlink()
+    # its own previews, it replaces (a second run of the same command), and they are maps still
+    assert cli_main(["maps", "--size", "40", "--preview", str(tmp_path)]) == 0
+    first = (tmp_path / "random-40x40-s0.png").read_bytes()
+    assert is_preview_png(tmp_path / "random-40x40-s0.png")
+    assert cli_main(["maps", "--size", "40", "--seed", "0", "--preview", str(tmp_path)]) == 0
+    assert (tmp_path / "random-40x40-s0.png").read_bytes() == first
+    assert cv2.imread(str(tmp_path / "random-40x40-s0.png")).shape[:2] == (600, 600)
+    assert make_map(str(tmp_path / "ok.npy")).occupied.shape == (20, 20)
+    capsys.readouterr()
+
+
 def test_empty_paths_and_names_are_refused_as_such(tmp_path, capsys, monkeypatch) -> None:
     """'' is not the default: eval --policy '' ran the shipped policy, eval --json '' said
     "'.' is a folder", launch --save '' recorded to the default place."""

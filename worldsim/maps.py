@@ -1012,6 +1012,31 @@ def _imwrite(path: Path, img: np.ndarray) -> None:
         )
 
 
+PREVIEW_TEXT = b"Software\0swarm maps --preview"
+"""The PNG text chunk (keyword, NUL, text) a preview carries, so that ``swarm maps
+--preview`` replaces its own earlier previews and no other file."""
+
+
+def _with_text_chunk(png: bytes, text: bytes) -> bytes:
+    """``png`` with a ``tEXt`` chunk of ``text`` right after its IHDR chunk."""
+    import struct
+    import zlib
+
+    ihdr_end = 8 + 4 + 4 + 13 + 4  # the signature, then IHDR's length, type, 13 bytes and CRC
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    return png[:ihdr_end] + chunk + png[ihdr_end:]
+
+
+def is_preview_png(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a PNG that :func:`save_preview_png` wrote."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(128)
+    except OSError:
+        return False
+    return head.startswith(b"\x89PNG\r\n\x1a\n") and b"tEXt" + PREVIEW_TEXT in head
+
+
 def save_preview_png(
     grid: GridMap,
     path: str | os.PathLike[str],
@@ -1045,7 +1070,14 @@ def save_preview_png(
     r, c = grid.start
     radius = max(2, round(1.5 * s))
     cv2.circle(img, (int(c * s + s // 2), int(r * s + s // 2)), radius, (0, 0, 255), thickness=-1)
-    _imwrite(p, img)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise InputError(f"cannot encode the preview {str(p)!r} as PNG ({img.shape[1]}x{img.shape[0]} pixels)")
+    try:
+        p.write_bytes(_with_text_chunk(buf.tobytes(), PREVIEW_TEXT))
+    except OSError as exc:
+        raise InputError(f"cannot write image {str(p)!r} ({exc.strerror or exc}); check the folder exists "
+                         "and is writable") from None
     return p
 
 

@@ -90,10 +90,14 @@ def run(args: argparse.Namespace) -> int:
             f"cannot create preview folder {str(out_dir)!r} ({exc.strerror or exc}); pass a writable DIR"
         ) from None
     inputs = set(maps.map_files(args.map)) if args.map is not None else set()
-    for grid in grids:
-        out = out_dir / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', grid.name)}.png"
+    outs = [out_dir / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', grid.name)}.png" for grid in grids]
+    for out in outs:  # every one before any is written
         if out.resolve() in inputs:  # the map's own picture: it would be replaced by its preview
             raise InputError(f"the preview {str(out)!r} would replace the map file it shows; pass another --preview DIR")
+        if out.exists() and not maps.is_preview_png(out):  # an earlier preview is replaced, nothing else
+            raise InputError(f"the preview {str(out)!r} would replace a file that is not a preview of swarm maps; "
+                             "pass another --preview DIR, or move that file")
+    for grid, out in zip(grids, outs, strict=True):
         maps.save_preview_png(grid, out)
         print(f"{_describe(grid)} -> {out}")
     return 0
