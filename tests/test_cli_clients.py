@@ -546,6 +546,15 @@ def test_progress_reads_metrics(capsys) -> None:
     (["world", "--robots", "2", "--run", "r", "--listen", "tcp/127.0.0.1:9", "--listen", "tcp/127.0.0.1:9"], {},
      "--listen tcp/127.0.0.1:9 is given twice"),
     (["router", "--listen", "tcp/127.0.0.1:9", "--lease-ms", "0"], {}, "--lease-ms 0: use 100 or more"),
+    # port 0: the router said "listening on tcp/127.0.0.1:0" and listened on a port it never named
+    (["router", "--listen", "tcp/127.0.0.1:0"], {},
+     "--listen tcp/127.0.0.1:0: port 0 would listen on a port the system picks and no robot is told; give the "
+     "port, e.g. tcp/127.0.0.1:7447"),
+    (["world", "--robots", "2", "--run", "r", "--listen", "tcp/0.0.0.0:00"], {}, "--listen tcp/0.0.0.0:00: port 0"),
+    (["world", "--robots", "2", "--run", "r", "--connect", "tcp/127.0.0.1:0"], {},
+     "--connect tcp/127.0.0.1:0: port 0 names no port anything listens on"),
+    (["router", "--connect", "tcp/127.0.0.1:0"], {}, "--connect tcp/127.0.0.1:0: port 0 names no port"),
+    (["robot", "--id", "1", "--run", "r", "--connect", "tls/host-a:0"], {}, "--connect tls/host-a:0: port 0"),
     (["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9"], {"SWARM_CREDENTIALS": "nothere.json"},
      "$SWARM_CREDENTIALS: credentials file nothere.json not found"),
 ])

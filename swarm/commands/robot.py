@@ -62,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
                     "--policy": policy if is_policy_path(policy) else None})
     decider = resolve_decider(args.policy) if args.policy else None  # fail fast, before joining
     connect = tuple(validate_endpoint(e) for e in (args.connect or ["tcp/127.0.0.1:7447"]))
+    from swarm.commands.router import check_endpoint_flags
+
+    check_endpoint_flags(connect, "--connect")
     user = password = None
     if cred_file:
         try:

@@ -7,6 +7,7 @@ Runs until SIGINT or SIGTERM, then closes the router and exits 0. Prints one
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
@@ -77,14 +78,20 @@ def _say_mesh(router, connect: list[str], meshed: bool | None, waited_s: float) 
     return meshed
 
 
-def _no_twice(endpoints, flag: str) -> None:
-    """An endpoint given twice: the second listen would say the address is in use."""
+def check_endpoint_flags(endpoints, flag: str) -> None:
+    """Refuse an endpoint given twice (the second listen would say the address is in use) and
+    port 0: to listen there picks a port that no robot is told (the router cannot say which),
+    and nothing listens there to connect to."""
     from worldsim.errors import InputError
 
     seen = set()
     for e in endpoints:
         if e in seen:
             raise InputError(f"{flag} {e} is given twice; give each endpoint once")
+        if re.fullmatch(r"(tcp|udp|tls|quic|ws)/.+:0+([?#].*)?", e):
+            what = ("would listen on a port the system picks and no robot is told" if flag == "--listen"
+                    else "names no port anything listens on")
+            raise InputError(f"{flag} {e}: port 0 {what}; give the port, e.g. {e.rsplit(':', 1)[0]}:7447")
         seen.add(e)
 
 
@@ -98,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.lease_ms < 100:
         raise InputError(f"--lease-ms {args.lease_ms}: use 100 or more (milliseconds)")
-    _no_twice(listen, "--listen")
-    _no_twice(args.connect, "--connect")
+    check_endpoint_flags(listen, "--listen")
+    check_endpoint_flags(args.connect, "--connect")
     acl = load_acl(args.acl) if args.acl is not None else None
     check_acl_usable(acl, args.auth_dictionary, args.tls_ca)
     if args.auth_dictionary is not None:

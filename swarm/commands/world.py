@@ -158,10 +158,10 @@ def run(args: argparse.Namespace) -> int:
     deciders = {i: cfg.decider_for(i) for i in range(1, n) if cfg.decider_for(i)}
     # as `swarm launch` does: a policy no robot could load is refused before anyone waits for it
     validate_policy_specs({i: cfg.decider_for(i) for i in range(1, n)}, load=False)
-    from swarm.commands.router import _no_twice
+    from swarm.commands.router import check_endpoint_flags
 
-    _no_twice(args.listen or [], "--listen")
-    _no_twice(args.connect or [], "--connect")
+    check_endpoint_flags(args.listen or [], "--listen")
+    check_endpoint_flags(args.connect or [], "--connect")
     if args.listen and args.connect:
         raise InputError("--listen and --connect: give one; the world runs the router and listens (--listen), or "
                          "joins an external router as a client (--connect, e.g. a swarm router)")
