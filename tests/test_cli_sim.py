@@ -414,6 +414,19 @@ def test_swarm_world_refuses_listen_and_connect_together():
     assert r.returncode == 2 and len(lines) == 1 and "--listen and --connect: give one" in lines[0], r.stderr
 
 
+def test_trajectory_adds_npz_to_a_name_and_not_to_a_device_or_a_pipe(tmp_path):
+    """``--trajectory /dev/null`` wrote a regular file /dev/null.npz."""
+    from swarm.commands.sim import trajectory_path
+
+    assert trajectory_path(str(tmp_path / "t")) == tmp_path / "t.npz"
+    assert trajectory_path(str(tmp_path / "t.npz")) == tmp_path / "t.npz"
+    (tmp_path / "plain").write_bytes(b"")  # a regular file without .npz is still a name
+    assert trajectory_path(str(tmp_path / "plain")) == tmp_path / "plain.npz"
+    os.mkfifo(tmp_path / "fifo")
+    assert trajectory_path(str(tmp_path / "fifo")) == tmp_path / "fifo"
+    assert trajectory_path("/dev/null") == Path("/dev/null")
+
+
 def test_swarm_world_checks_its_trajectory_path_before_the_run(tmp_path):
     """It ran the whole episode, then died with a FileNotFoundError from numpy (sim checked it)."""
     for bad, why in (("/proc/x.npz", "--trajectory"), (tmp_path, "--trajectory")):

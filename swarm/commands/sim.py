@@ -61,15 +61,17 @@ def metrics_card(m: dict, title: str = "episode metrics"):
 
 
 def trajectory_path(arg: str | None) -> Path | None:
-    """Where ``--trajectory ARG`` writes (numpy adds .npz to a name without it), checked
-    writable before any work (:func:`worldsim.errors.check_writable`); None without one."""
+    """Where ``--trajectory ARG`` writes (numpy adds .npz to a name without it; not to what
+    exists and is no regular file, such as /dev/null or a pipe), checked writable before any
+    work (:func:`worldsim.errors.check_writable`); None without one."""
     from worldsim.errors import check_writable
 
     if arg is None:
         return None
     if str(arg) == "" or Path(arg).is_dir():  # refused as given, not with .npz added
         check_writable(arg, "--trajectory")
-    npz = Path(arg if str(arg).endswith(".npz") else f"{arg}.npz")
+    special = Path(arg).exists() and not Path(arg).is_file()  # --trajectory /dev/null wrote /dev/null.npz
+    npz = Path(arg if str(arg).endswith(".npz") or special else f"{arg}.npz")
     check_writable(npz, "--trajectory")
     return npz
 
