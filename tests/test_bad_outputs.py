@@ -572,6 +572,46 @@ def test_a_preview_never_replaces_the_map_it_shows(tmp_path, capsys) -> None:
     assert np.asarray(make_map(str(src)).occupied).shape == (30, 30)
 
 
+def test_json_replaces_an_earlier_result_and_no_other_file(tmp_path, capsys, monkeypatch) -> None:
+    """``swarm eval --json run/best.pt`` replaced a checkpoint with its JSON, and ``--json
+    run/state.json`` a training run's state (it could not be resumed); ``swarm sim --json
+    x.onnx`` the same. A results file replaces only an earlier one, an empty file or a device."""
+    import worldsim.runner
+
+    monkeypatch.chdir(tmp_path)
+    ran = []
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: ran.append(1) or pytest.fail("an episode ran"))
+    kept = {
+        "best.pt": b"PK\x03\x04 a torch zip",
+        "state.json": json.dumps({"config": {"seed": 0}, "round": 3, "history": []}).encode(),
+        "notes.json": b"[1, 2, 3]",
+        "x.onnx": b"\x08\x07\x12\x07pytorch",
+        "broken.json": b"{ not json",
+    }
+    for name, data in kept.items():
+        (tmp_path / name).write_bytes(data)
+    sim = ["sim", "--robots", "2", "--decider", "greedy-conn", "--map", "random", "--size", "20"]
+    for name in kept:
+        for argv in ([*sim, "--json", name],
+                     ["eval", "--policy", "greedy", "--envs", "random", "--size", "20", "--episodes", "1", "--json", name],
+                     ["world", "--robots", "2", "--run", "r", "--listen", loopback_endpoint(), "--json", name]):
+            _one_line_error(capsys, cli_main(argv), f"--json '{name}' exists and is not a results file of swarm",
+                            "so it is kept")
+    assert {n: (tmp_path / n).read_bytes() for n in kept} == kept and not ran
+    # an earlier result (either kind), an empty file and /dev/null are written
+    from worldsim.metrics import check_json_output
+
+    (tmp_path / "old.json").write_text(json.dumps({"config": {}, "metrics": {"ticks": 3}}))
+    (tmp_path / "eval.json").write_text(json.dumps({"policy": "greedy", "summary": {}}))
+    (tmp_path / "empty.json").write_bytes(b"")
+    for name in ("old.json", "eval.json", "empty.json", "new.json", "/dev/null"):
+        check_json_output(name)  # no refusal
+    monkeypatch.setattr(worldsim.runner, "run_episode", lambda *a, **k: ran.append(1) or exit(7))
+    with pytest.raises(SystemExit):
+        cli_main([*sim, "--json", "old.json"])
+    assert ran == [1]  # past every check, into the episode
+
+
 def test_a_preview_replaces_an_earlier_preview_and_no_other_file(tmp_path, capsys) -> None:
     """``swarm maps --map DIR/ok.npy --preview DIR`` replaced DIR/ok.png, another map's image,
     with its preview: a preview now replaces only a file that swarm maps wrote as one."""

@@ -65,6 +65,34 @@ def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, 
     return max(0.0, (float(d.max()) - math.ceil(sensor_range)) / speed)
 
 
+RESULT_KEYS = ("metrics", "summary")
+"""A results file of swarm is a JSON object with one of these: an episode's (``swarm sim``,
+the world node) or an evaluation's (``swarm eval``)."""
+
+
+def check_json_output(path, flag: str = "--json") -> None:
+    """Refuse a results file's path that holds something else (after
+    :func:`~worldsim.errors.check_writable` and the check that it is no input): it may replace
+    only what is missing or empty, no regular file (a pipe, /dev/null), or an earlier results
+    file. ``swarm eval --json run/best.pt`` replaced a checkpoint, and ``--json run/state.json``
+    a training run's state, so that it could not be resumed."""
+    from worldsim.errors import InputError
+
+    p = Path(path)
+    if not p.is_file() or p.stat().st_size == 0:
+        return
+    try:
+        with open(p, "rb") as f:
+            head = f.read(64).lstrip()
+            data = json.loads(head + f.read()) if head.startswith(b"{") else None  # a checkpoint is not read
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and any(k in data for k in RESULT_KEYS)):
+        raise InputError(f"{flag} {str(p)!r} exists and is not a results file of swarm (a JSON object with "
+                         f"{' or '.join(repr(k) for k in RESULT_KEYS)}), so it is kept; pass another path, or "
+                         "move that file first")
+
+
 def write_json(path: str | Path, payload, flag: str = "--json") -> None:
     """Write ``payload`` as JSON, atomically; a failure (a full disk) is an InputError naming ``flag``."""
     from worldsim.errors import write_atomically

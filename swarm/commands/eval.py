@@ -162,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
 
         envs = {k.replace("--map", "--envs"): v for k, v in map_inputs(args.envs).items()}  # a map file, its image
         distinct_paths({"--json": args.json}, {"--policy": bare if is_policy_path(bare) else None, **envs})
+        from worldsim.metrics import check_json_output
+
+        check_json_output(args.json)
     if is_policy_path(bare) and not Path(bare).exists():  # a folder of that name: resolve_decider says so
         raise InputError(
             f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"

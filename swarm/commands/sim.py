@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.commands import console
     from swarm.deciders import expand_spec, resolve_decider
     from worldsim.errors import check_writable, distinct_paths, write_atomically
-    from worldsim.metrics import write_json
+    from worldsim.metrics import check_json_output, write_json
     from worldsim.runner import run_episode
 
     if args.json is not None:
@@ -105,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     npz = trajectory_path(args.trajectory)
     cfg = run_config_from_args(args)
     distinct_paths({"--json": args.json, "--trajectory": npz}, read_files(args, cfg))
+    if args.json is not None:
+        check_json_output(args.json)
     _say_runtime_unused(cfg)
     grid = load_grid(cfg)
     n = cfg.episode.n_robots

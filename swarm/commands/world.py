@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.keys import validate_run
     from swarm.world_node import EVENTS_KEPT, RunFailed, WorldNode, WorldOptions
     from worldsim.errors import check_writable, distinct_paths, write_atomically
-    from worldsim.metrics import write_json
+    from worldsim.metrics import check_json_output, write_json
 
     setup_logging(args.log_level)
     if args.json:
@@ -151,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
     distinct_paths({"--json": args.json or None, "--trajectory": npz, "--save": getattr(args, "save", None),
                     "--tape": getattr(args, "tape", None)},
                    read_files(args, cfg))
+    if args.json:
+        check_json_output(args.json)
     rt = cfg.runtime
     grid = load_grid(cfg)
     validate_run(args.run)
