@@ -214,7 +214,7 @@ def test_shield_and_expert_on_random_scenes(seed: int, reconnect: str) -> None:
             met = ctx.leader_connected if reconnect == "straight" else ctx.rendezvous[1][:, ctx.robot, ctx.leader]
             assert (logits <= 0).all()
             assert (logits[met] == 0).all()
-            if cfg.comm.model == "disk" or reconnect == "walk":  # (los, straight: test_expert_los_blocked_candidate)
+            if cfg.comm.model == "disk" or reconnect == "walk":  # (los, straight: test_los_straight_reconnect_of_a_blocked_candidate)
                 np.testing.assert_array_equal(logits == 0, met)
                 if met.any():
                     assert met[d.index]
@@ -319,6 +319,33 @@ def test_expert_los_blocked_candidate() -> None:
     d = decide(kn, cfg, spy, np.random.default_rng(0))
     assert expert_logits(spy.ctx)[0] < 0, "the top goal is not connected"
     assert tuple(d.goal) == (19, 20)
+
+
+def test_los_straight_reconnect_of_a_blocked_candidate() -> None:
+    """'los', reconnect = "straight": the top goal is 9 cells from the leader, within rho 10,
+    but behind the wall: at least one more cell of movement reconnects it, so its distance
+    is 1 (not 0, which would make it free to the expert); the bottom goal, in sight, is 0."""
+    kn, cfg = los_knowledge()
+    cfg = EpisodeConfig(n_robots=2, sensor=cfg.sensor, comm=cfg.comm, goals=cfg.goals, reconnect="straight")
+    spy = Spy(make_decider("expert"))
+    d = decide(kn, cfg, spy, np.random.default_rng(0))
+    ctx = spy.ctx
+    np.testing.assert_array_equal(ctx.leader_connected[:2], [False, True])
+    assert ctx.reconnect_distance[0] == 1.0 and ctx.reconnect_distance[1] == 0.0
+    np.testing.assert_array_equal(expert_logits(ctx)[:2], [-1.0, 0.0])
+    assert tuple(d.goal) == (19, 20)
+
+
+def test_greedy_utility_is_the_gain_per_tick_there_and_one() -> None:
+    """The greedy baseline's score: the predicted new cells at the goal over the ticks to
+    get there plus one."""
+    kn, cfg = room_knowledge(10.0)
+    spy = Spy(make_decider("greedy"))
+    decide(kn, cfg, spy, np.random.default_rng(0))
+    ctx = spy.ctx
+    gain = ctx.gains[:, ctx.robot].astype(np.float64)
+    assert (gain > 0).all()
+    np.testing.assert_array_equal(spy.scores_seen, gain / np.array([10.0, 11.0, 30.0]))  # dist 9, 10, 29
 
 
 def test_choose_first_best_nan_and_none() -> None:

@@ -257,6 +257,22 @@ def test_reaches_all_cases_cover_both_outcomes_and_edges() -> None:
     assert not reaches_all(others, np.array([[[0.0, 3.0]]]), 1, 4.0, np.ones(3, bool))[0, 0]
 
 
+def test_reaches_all_sees_a_move_of_any_other_robot_not_only_the_first() -> None:
+    """The others' components are found once per run of ticks on which nobody else moves:
+    a move of robot 2 alone (robot 1, the first other, stands still) starts a new run. The
+    chain mover - 1 - 2 - 3 holds at t0; at t1 robot 2 steps out and 3 is cut off."""
+    t0 = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 4.0], [0.0, 8.0]])
+    t1 = t0.copy()
+    t1[2] = [50.0, 50.0]
+    others = np.stack([t0, t1])  # (T=2, n=4, 2); robot 0 is the mover
+    mover = np.array([[[0.0, -3.0], [0.0, -3.0]]])  # (K=1, T=2, 2): in range of robot 1 only
+    alive = np.ones(4, bool)
+    got = reaches_all(others, mover, 0, 4.0, alive)
+    whole = reachability(adjacency(trajectories(others, mover, 0), CommConfig(rho=4.0), alive=alive))[:, :, 0].all(axis=-1)
+    np.testing.assert_array_equal(whole, [[True, False]])
+    np.testing.assert_array_equal(got, whole)
+
+
 # --- hand-drawn formations ------------------------------------------------------------
 
 CHAIN = np.array([[5, 2], [5, 6], [5, 10]])  # A - B - C, 4 cells apart

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -15,7 +15,7 @@ from worldsim.baselines import make_decider
 from worldsim.config import CommConfig, EpisodeConfig, GoalConfig, SensorConfig
 from worldsim.decision import Decision, decide
 from worldsim.goals import Candidates
-from worldsim.grid import OCCUPIED, UNKNOWN, step_lengths
+from worldsim.grid import FREE, OCCUPIED, UNKNOWN, step_lengths
 from worldsim.maps import GridMap, make_map
 from worldsim.runner import decide_due, robot_rngs, run_episode
 
@@ -136,8 +136,8 @@ def test_a_different_seed_changes_the_episode(std_run) -> None:
 # --- metrics --------------------------------------------------------------------------
 
 
-def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
-    res, commits = std_run
+def _assert_metrics_match(res, commits: list, cfg: EpisodeConfig) -> None:
+    """The metrics of a recorded episode against its trajectory and its commits."""
     m, traj = res.metrics, res.trajectory.as_arrays()
     assert m.done_reason == "explored"
     assert 0.0 <= m.comm_ratio <= 1.0
@@ -147,7 +147,7 @@ def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
     assert m.decisions == len(commits) == len(traj["decisions"])
     pos = traj["pos"]
     assert len(pos) == m.ticks + 1
-    moved = [sum(step_lengths(pos[t : t + 2, i]) for t in range(m.ticks)) for i in range(5)]
+    moved = [sum(step_lengths(pos[t : t + 2, i]) for t in range(m.ticks)) for i in range(cfg.n_robots)]
     assert m.max_distance == pytest.approx(max(moved))
     assert m.total_distance == pytest.approx(sum(moved))
     assert m.max_distance <= m.ticks * math.sqrt(2) + 1e-9
@@ -156,8 +156,29 @@ def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
     assert len(curve) == m.ticks + 1
     assert (np.diff(curve) >= 0).all(), "coverage never drops"
     assert m.coverage == pytest.approx(curve[-1], abs=1e-5)
-    assert m.coverage >= EpisodeConfig().coverage_done
-    assert m.ticks < EpisodeConfig().max_ticks
+    assert m.coverage >= cfg.coverage_done
+    assert m.ticks < cfg.max_ticks
+
+
+def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
+    res, commits = std_run
+    _assert_metrics_match(res, commits, EpisodeConfig())
+
+
+def test_metrics_are_consistent_with_the_trajectory_of_a_team_that_splits() -> None:
+    """The std episode never splits (its comm_ratio and disconnections checks hold of any
+    count): an unshielded nearest-frontier team without pacing on a short radio splits and
+    meets again, and the same checks must hold there."""
+    cfg = EpisodeConfig(
+        n_robots=3, max_ticks=300, pacing="off", comm=CommConfig(rho=8.0), sensor=SensorConfig(range=4.0, n_rays=90)
+    )
+    commits: list[Decision] = []
+    res = run_episode(make_map("random", size=30, seed=0), cfg, make_decider("nearest"), seed=0, record=True,
+                      on_decision=lambda s, d: commits.append(d))
+    conn = res.trajectory.as_arrays()["connected"]
+    assert res.metrics.disconnections >= 2 and 0.0 < res.metrics.comm_ratio < 1.0, "the team must split"
+    assert (conn[:-1] & ~conn[1:]).any() and (~conn[:-1] & conn[1:]).any(), "split and met again"
+    _assert_metrics_match(res, commits, cfg)
 
 
 THREE_ROOMS = """
@@ -212,10 +233,50 @@ def test_tiny_closed_map_ends_explored(decider: str, n: int) -> None:
     assert engine.step(res.state, engine.make_world(grid, cfg)) is res.state
 
 
+def test_full_coverage_asked_for_ends_explored_when_reached() -> None:
+    """coverage_done = 1.0 is a coverage the episode can reach (every reachable cell known):
+    reaching it is 'explored', not left to the no-frontier rule or the tick cap."""
+    grid, _ = grid_map(THREE_ROOMS)
+    cfg = replace(_tiny_cfg(2), coverage_done=1.0)
+    res = run_episode(grid, cfg, make_decider("nearest"), seed=0, record=True)
+    assert res.metrics.coverage_curve[-1] == 1.0
+    assert res.metrics.done_reason == "explored" and res.metrics.ticks < cfg.max_ticks
+
+
 def test_one_cell_doorway_does_not_stall_the_episode() -> None:
     grid, _ = grid_map(TWO_ROOMS)
     res = run_episode(grid, _tiny_cfg(1), {}, seed=0)
     assert res.metrics.done_reason in ("explored", "no reachable frontier")
+
+
+def test_team_view_takes_news_from_a_later_tick_as_now() -> None:
+    """A realtime robot may decide on a request older than what it heard: robot 0 heard at
+    tick 7, seen from tick 5, is where it was heard (age 0), not dead-reckoned backwards
+    (a negative age would index its path from the end)."""
+    path = np.array([[1, 1], [1, 2], [1, 3]], np.int32)
+    view = engine.team_view(5, np.array([7], np.int32), [path], np.ones(1, bool))
+    np.testing.assert_array_equal(view.pos, [[1, 1]])
+    np.testing.assert_array_equal(view.age, [0])
+    np.testing.assert_array_equal(view.paths[0], path)
+    later = engine.team_view(8, np.array([7], np.int32), [path], np.ones(1, bool))  # one tick on: one cell on
+    np.testing.assert_array_equal(later.pos, [[1, 2]])
+    np.testing.assert_array_equal(later.age, [1])
+
+
+@pytest.mark.parametrize(("dr", "dc"), [(0, -1), (0, 1), (-1, 0), (1, 0)], ids=["west", "east", "north", "south"])
+def test_a_frontier_on_any_side_of_the_reachable_space_is_reachable(dr: int, dc: int) -> None:
+    """A known free corridor walled in but for one unknown cell on one side of it: that
+    frontier is next to space the robot reaches, whichever side it is on; walled in whole,
+    nothing is left to reach."""
+    grid = open_room()
+    world = engine.make_world(grid, replace(SMALL, n_robots=1))
+    st = engine.reset(world, np.array([[7, 7]]))
+    st.team[:] = OCCUPIED
+    st.team[7, 5:10] = FREE  # the corridor, the robot in the middle of it
+    st.team[7 + dr, (5 if dc < 0 else 9 if dc > 0 else 7) + dc] = UNKNOWN
+    assert not engine.no_reachable_frontier(st, world)
+    st.team[st.team == UNKNOWN] = OCCUPIED
+    assert engine.no_reachable_frontier(st, world)
 
 
 # --- purity of state handling ---------------------------------------------------------

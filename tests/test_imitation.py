@@ -100,6 +100,32 @@ def test_decision_rewards_by_hand() -> None:
     assert math.isclose(episode_return(r), 0.7)
 
 
+def test_a_decision_taken_already_split_is_not_charged_the_split() -> None:
+    """The -0.5 is for a decision that loses the link: one taken while the team is split
+    already (tick 1 of connected = T, F, F, F) pays only its action cost."""
+    r = decision_rewards([(1, 1)], np.array([True, False, False, False]), np.zeros((4, 2)), sensor_area=10.0)
+    np.testing.assert_array_equal(r, [-0.1])
+    r = decision_rewards([(0, 1)], np.array([True, False, False, False]), np.zeros((4, 2)), sensor_area=10.0)
+    np.testing.assert_allclose(r, [-0.1 - 0.5])  # taken connected, then split: charged
+
+
+def test_tracker_credits_nothing_for_cells_the_team_knew_already() -> None:
+    """Robot 0 scans a patch at tick 1; robot 1, out of range, scans the same patch at tick
+    2: new to robot 1, not to the team map, so robot 1 is credited nothing."""
+    from types import SimpleNamespace
+
+    team = np.zeros((6, 6), np.uint8)
+    team[1:3, 1:3] = 1
+    patch = np.array([(i, j, 1) for i in range(1, 3) for j in range(1, 3)])
+    tr = RewardTracker(2, 10.0)
+    for tick, robot in ((1, 0), (2, 1)):
+        seen = np.column_stack([np.full(len(patch), robot), patch])  # (robot, row, col, code)
+        tr.on_tick(SimpleNamespace(tick=tick, connected=False, team=team.copy(), new_cells=seen))
+    _, new = tr.arrays()
+    np.testing.assert_array_equal(new[1], [4.0, 0.0])
+    np.testing.assert_array_equal(new[2], [0.0, 0.0])
+
+
 def test_tracker_credits_every_new_team_cell_once() -> None:
     grid = make_map("random", size=30, seed=4)
     cfg = EpisodeConfig(n_robots=3, max_ticks=80)

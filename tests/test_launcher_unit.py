@@ -644,6 +644,35 @@ def test_a_robot_given_two_policies_is_refused(tmp_path: Path) -> None:
         run_config_from_args(p.parse_args(["--config", str(cfg_file)]))
 
 
+def test_a_policy_override_must_name_a_follower_of_the_team() -> None:
+    """Robot ids run 0..n-1: an override for robot n names no robot (it would never run)."""
+    from deploy.config import RunConfig, check_robot_ids
+    from worldsim.config import EpisodeConfig
+
+    def cfg(rid: int) -> RunConfig:
+        return RunConfig(episode=EpisodeConfig(n_robots=3), robot_policies={rid: "nearest"})
+
+    check_robot_ids(cfg(2))
+    for rid in (3, 4):
+        with pytest.raises(InputError, match=rf"override for robot {rid}, but the team has robots 0\.\.2"):
+            check_robot_ids(cfg(rid))
+    with pytest.raises(InputError, match="robot 0 is the leader"):
+        check_robot_ids(cfg(0))
+
+
+def test_seed_arguments_reach_max_seed_less_what_the_command_adds() -> None:
+    from deploy.config import MAX_SEED, check_seed_arg
+
+    check_seed_arg(0)
+    check_seed_arg(MAX_SEED)  # the top itself fits an int64 field
+    check_seed_arg(MAX_SEED - 5, last=5)  # eval's episode 5 runs MAX_SEED
+    with pytest.raises(InputError, match=rf"--seed must be in 0\.\.{MAX_SEED - 5} \(its episodes run seeds up to --seed \+ 5\)"):
+        check_seed_arg(MAX_SEED - 4, last=5)
+    for bad in (-1, MAX_SEED + 1):
+        with pytest.raises(InputError, match=rf"--seed must be in 0\.\.{MAX_SEED}, got {bad}"):
+            check_seed_arg(bad)
+
+
 def test_plan_rejects_bad_values() -> None:
     with pytest.raises(InputError):
         LaunchPlan(run="x", n_robots=0)

@@ -122,6 +122,34 @@ def test_search_prefers_the_linked_exploring_goal(depth, rollout, iters, visits)
         assert res.q[1] > 0  # the new corridor pays for the action
 
 
+class Favours:
+    """A prior that favours one candidate (its rollouts take that one)."""
+
+    name = "favours"
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def scores(self, ctx: DecisionContext) -> np.ndarray:
+        s = np.zeros(len(ctx.cands))
+        s[self.k] = 2.0
+        return s
+
+
+def test_search_breaks_a_tie_in_q_by_visits(monkeypatch) -> None:
+    """Every return the same (rollouts stubbed to a zero reward): the children's Q tie
+    exactly, and the best is the most visited one (the prior's favourite, candidate 1), not
+    the first or the least visited."""
+    import policy.mcts as mcts
+
+    monkeypatch.setattr(mcts, "_rollout", lambda node, world, policy, cfg: np.zeros(1))
+    st, world, rngs, ctx = corridor()
+    res = search(st, world, rngs, ctx, Favours(1), MCTSConfig(expand_max_depth=1, rollout_limit=2, mcts_iteration_num=12))
+    assert (res.visits > 0).all() and res.visits[1] > max(res.visits[0], res.visits[2])
+    np.testing.assert_array_equal(res.q, [0.0, 0.0, 0.0])
+    assert res.best == 1
+
+
 # --- backup, PUCT and targets by hand ------------------------------------------------------
 
 

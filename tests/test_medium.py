@@ -141,6 +141,27 @@ def test_relay_loss_is_shared_by_its_subtree() -> None:
     assert abs(heard["B"] / 2000 - 0.7) <= 0.04 and abs(heard["C"] / 2000 - 0.49) <= 0.04, heard
 
 
+class _Draws:
+    """An rng stub: ``random()`` gives the values it was made with, in turn."""
+
+    def __init__(self, *values: float) -> None:
+        self.values = list(values)
+
+    def random(self) -> float:
+        return self.values.pop(0)
+
+
+def test_a_relay_is_a_neighbour_one_hop_closer_not_any_robot_one_hop_closer() -> None:
+    """B and C are one hop from A, D hangs off C alone: D's relay is C (B is one hop closer
+    to A too, but not D's neighbour). The edge A-C lost and A-B kept, D does not hear A."""
+    hm = bfs_hops(_adj(4, [(A, B), (A, C), (C, D)]))
+    med = Medium(MediumConfig(loss=0.5), _Draws(0.9, 0.1, 0.9))  # type: ignore[arg-type]
+    # draws in target order B, C, D: edge A-B kept, A-C lost, C-D kept
+    assert med.route(0, A, BROADCAST, 10, hm) == [(B, 1)]
+    assert med.counters["dropped_loss"] == 2
+    assert med._parent(hm, A, D) == C and med._parent(hm, A, B) == A
+
+
 def test_loss_is_deterministic_given_the_rng() -> None:
     runs = []
     for _ in range(2):

@@ -144,6 +144,8 @@ def test_expected_type_mismatch() -> None:
         ({"free": [[1.5, 2.0]]}, r"\(n, 2\) int"),
         ({"free": [[1, 2, 3]]}, r"\(n, 2\) int"),
         ({"free": [[-1, 2]]}, r"\[0, 2\*\*31"),
+        ({"free": [[2**32 + 5, 0]]}, r"\[0, 2\*\*31"),  # int32 would wrap it to cell (5, 0)
+        ({"occupied": np.array([[0, 2**31]], np.int64)}, r"\[0, 2\*\*31"),
         ({"free": [[True, False]]}, r"\(n, 2\) int"),
         ({"arrived": 1}, "expected a bool"),
     ],
@@ -161,6 +163,31 @@ def test_constructor_validates(kwargs: dict[str, Any], match: str) -> None:
     }
     with pytest.raises(MessageError, match=match):
         m.Obs(**{**base, **kwargs})
+
+
+def test_cells_beyond_int32_are_refused_not_wrapped() -> None:
+    """A coordinate past int32 is refused, not cast: 2**32 + 5 would come out as cell 5,
+    inside the map, and 2**31 as a negative one."""
+    for bad in (2**32 + 5, 2**31, 2**40):
+        with pytest.raises(MessageError, match=r"\[0, 2\*\*31 - 1\]"):
+            m.Cells().check(np.array([[bad, 0]]), "x")
+        with pytest.raises(MessageError, match=r"\[0, 2\*\*31 - 1\]"):
+            m.Cells().check(np.array([[0, bad]], np.uint64), "x")
+    np.testing.assert_array_equal(m.Cells().check(np.array([[2**31 - 1, 0]]), "x"), [[2**31 - 1, 0]])
+
+
+def test_the_largest_tick_leaves_int32_room_to_add_to() -> None:
+    """MAX_TICK's promise: ticks are kept in int32 arrays and added to (a robot's tick + 1,
+    an episode's ticks on top of it), so the largest tick a message may carry lies below
+    int32's range by more than any episode's length (at most MAX_TICKS)."""
+    from worldsim.config import MAX_TICKS
+
+    assert MAX_TICKS < m.MAX_TICK
+    assert m.MAX_TICK + MAX_TICKS <= m.INT31
+    heard = np.full(3, m.MAX_TICK, np.int32)
+    assert int((heard + np.int32(MAX_TICKS)).min()) == m.MAX_TICK + MAX_TICKS  # no wrap
+    with pytest.raises(MessageError, match="outside"):
+        m.Datagram(src=0, dst=-1, seq=0, tick=m.MAX_TICK + 1, kind="state", body=b"")
 
 
 def test_constructor_validates_floats_and_names() -> None:

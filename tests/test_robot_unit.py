@@ -120,6 +120,19 @@ def test_every_hostile_datagram_is_dropped_whole() -> None:
         assert not node.mem.belief.any() and not node.mem.heard_tick.any(), k
 
 
+def test_a_datagram_in_its_own_name_is_dropped_one_by_one_too() -> None:
+    """The one-by-one path (what a batch with anything wrong in it falls back to) drops a
+    datagram from the robot itself: its own old state would overwrite its own path."""
+    node = _node()
+    mine = _state(np.random.default_rng(2), ME, 7, full=True)
+    before = [p.copy() for p in node.mem.heard_path]
+    node._hear(mine)
+    assert node.counters["dropped_malformed"] == 1
+    assert not node.mem.belief.any() and not node.mem.heard_tick.any()
+    for a, b in zip(node.mem.heard_path, before, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_merging_cells_that_come_twice_keeps_the_larger_code() -> None:
     mem = RobotMemory(0, 1, 0, (4, 4), np.zeros((1, 2), np.int32))
     cells = np.array([[1, 1], [1, 1], [2, 3], [2, 3], [0, 0]], np.int32)
@@ -153,6 +166,24 @@ def test_an_obs_batch_is_taken_in_order_and_a_bad_observation_is_dropped() -> No
     assert node.mem.belief[0, 0] == 1 and node.mem.belief[3, 0] == 1
     assert not node.mem.belief[1:3].any()
     assert len(pub.sent) == 1  # the flush tick sends the held states of ticks 0 and 3
+
+
+def test_the_whole_belief_goes_out_every_full_every_ticks_with_the_same_peers() -> None:
+    """With no peer coming into reach, a robot's radio state carries its whole belief every
+    FULL_EVERY ticks only (which makes good the deltas a lossy radio dropped)."""
+    from swarm.protocol import TxBatch
+    from swarm.robot_node import FULL_EVERY
+
+    node, pub = _node(), _Pub()
+    node.prev_peers = frozenset({2})
+    for t in range(1, FULL_EVERY + 1):
+        node._take_obs(TickObs(tick=t, robot=ME, pose=(0, 0), path_idx=0, cells=np.array([[t, 0]], np.int32),
+                               codes=b"\x01", peers=((2, 1),), alive=b"\x01" * N, arrived=True, blocked=False,
+                               decide=False, rx_seq=0, flush=True), pub)
+    states = [decode(d.body, RadioState) for p in pub.sent for d in decode(p, TxBatch).datagrams]
+    assert [s.tick for s in states] == list(range(1, FULL_EVERY + 1))
+    assert [s.tick for s in states if s.full] == [FULL_EVERY]
+    np.testing.assert_array_equal(unpack_belief(states[-1].full, SHAPE), node.mem.belief)
 
 
 class _Done(Exception):

@@ -235,6 +235,38 @@ def test_a_plan_brings_its_radio_datagram_and_only_its_own() -> None:
     assert node.counters["dropped_unexpected"] == 1
 
 
+def test_a_plan_in_another_robots_name_is_dropped() -> None:
+    """A plan naming robot 2 that came on robot 1's cmd key is not taken (it would commit
+    robot 2's move on robot 1's word), even with robot 2 asked for that very request."""
+    from swarm.protocol import Plan
+
+    node = _node()
+    node.decide_seq[1] = node.decide_seq[2] = 1
+    path = node.st.pos[2:3].copy()
+    d = Datagram(src=1, dst=-1, seq=1, tick=0, kind="plan", body=b"p")
+    node._on_cmd(_cmd(node, 1, encode(Plan(tick=0, robot=2, seq=1, path=path, goal=tuple(path[0]), index=0,
+                                           idle=True, digest="", radio=(d,)))))
+    assert node.inbox.plans == {} and not node.inbox.radio_plans
+    assert node.counters["dropped_unexpected"] == 1
+
+
+def test_lockstep_takes_a_plan_datagram_only_of_the_tick_being_decided() -> None:
+    """A plan datagram of an earlier tick than the one being decided is dropped as one of a
+    tick to come is: kept, it would be routed as the robot's at the wrong tick."""
+    node = _node()
+    node.st.tick = 3
+
+    def tx(tick: int) -> None:
+        d = Datagram(src=1, dst=-1, seq=tick, tick=tick, kind="plan", body=b"p")
+        node._on_tx(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(d,)))))
+
+    tx(2)
+    tx(4)
+    assert not node.inbox.radio_plans and node.counters["dropped_unexpected"] == 2
+    tx(3)
+    assert set(node.inbox.radio_plans) == {(3, 1)}
+
+
 def test_held_observations_die_with_their_robot_and_are_not_given_to_its_successor() -> None:
     node = _node()
     for i in range(3):
@@ -437,6 +469,11 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
     a = ask(w, 0)
     assert not a.ok and a.detail == f"cell x={w} y=0 is outside the map of {w} columns x {h} rows; nothing changed"
     assert node.pending_goto == before
+    a = ask(0, h)  # one row past the last, as x = w is one column past
+    assert not a.ok and a.detail == f"cell x=0 y={h} is outside the map of {w} columns x {h} rows; nothing changed"
+    assert node.pending_goto == before
+    assert ask(w - 1, h - 1).ok and node.pending_goto == (h - 1, w - 1)  # the last cell is on the map
+    node.pending_goto = before
     a = decode(node._goto_query(b"\x93garbage"), Ack)
     assert not a.ok and a.detail.startswith("malformed leader goto") and node.counters["dropped_malformed"] == 1
     # the leader's process is gone: the goal waits for the next one, and the answer says so
