@@ -631,11 +631,23 @@ class TrainConfig:
     """Continue the run saved in ``out`` from its last completed round."""
     progress: bool = True
     """Show a rich progress bar (only when stderr is a terminal)."""
+    threads: int = 1
+    """Torch threads of the training process. The network is small, so more rarely help, and
+    on a busy host they spin: ``swarm train imitate --quick`` took 19.9 s with 1 and 20.3 s
+    (33 s of CPU) with 2 on this idle 2-core host, and a QA run beside other work 4 min with
+    torch's choice (2) against 21 s with 1. The same seed gives the same run only at the same
+    count (sums in another order), so a resume keeps it."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     """Everything else about the episodes (sensor, comm, goals, pacing); n_robots and
     max_ticks are set per episode from the fields above."""
 
     def validate(self) -> None:
+        import os
+
+        most = max(1, os.cpu_count() or 1) * 4  # more than that only slows it (and far more crashed OpenCV)
+        if not 1 <= int(self.threads) <= most:
+            raise InputError(f"train config threads (--threads) must be in [1, {most}] (4 per CPU of this host), "
+                             f"got {self.threads}")
         if not self.n_robots or any(not 2 <= n <= 64 for n in self.n_robots):
             raise InputError(
                 f"training robot counts must be in [2, 64], got {list(self.n_robots)}; pass e.g. --robots 3,4,5"
@@ -669,7 +681,13 @@ class TrainConfig:
                 raise InputError(f"train config {name} must be {need}, got {value}")
         if not 0 <= self.beta <= 1:
             raise InputError(f"train config beta (--beta) must be in [0, 1], got {self.beta}")
-        self.net_config().validate()
+        net = self.net_config()
+        if net.use_transformer and net.embed_dim % net.heads:  # heads is no flag: say what --hidden needs
+            step = net.heads // math.gcd(net.heads, net.gin_layers)
+            raise InputError(f"train config hidden (--hidden) must be a multiple of {step} with the Transformer "
+                             f"({net.heads} heads over {net.gin_layers} x hidden entries), got {self.hidden}; "
+                             f"pass e.g. --hidden {max(step, self.hidden // step * step)}, or --no-transformer")
+        net.validate()
         check_maps_and_eval_team(self)
         replace(self.episode, n_robots=max(self.n_robots), max_ticks=self.max_ticks).validate()
 
@@ -874,6 +892,11 @@ PATH_SETTINGS = ("init",)
 """Settings that name a file: a resume compares the files they name, not their spelling."""
 
 
+RECORDED_SINCE = {"threads": "torch's choice"}
+"""Settings that runs began to record later, and what a run that does not record one had:
+a resume compares them only where the run recorded them."""
+
+
 def _same_setting(key: str, saved: Any, now: Any) -> bool:
     if key in PATH_SETTINGS and isinstance(saved, str) and isinstance(now, str) and saved and now:
         return Path(saved).absolute().resolve() == Path(now).absolute().resolve()  # a relative one: from here
@@ -907,7 +930,8 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
             f"training state '{state_path}' is unreadable or damaged; start a new run in another --out"
         )
     saved = state["config"]
-    diff = sorted(k for k in now if k not in resume_free and not _same_setting(k, saved.get(k), now[k]))
+    diff = sorted(k for k in now if k not in resume_free and not (k in RECORDED_SINCE and k not in saved)
+                  and not _same_setting(k, saved.get(k), now[k]))
     if diff:
         named = [flagged(k, flags or {}) + (f": it had {saved.get(k)!r}" if k in PATH_SETTINGS else "") for k in diff]
         raise InputError(
@@ -925,7 +949,7 @@ RUN_FILES = ("policy.pt", "best.pt", "dataset.npz", "train_log.csv")
 IMITATE_FLAGS = {"map_size": "--size", "episodes": "--episodes", "dagger_rounds": "--rounds", "epochs": "--epochs",
                  "batch_size": "--batch-size", "hidden": "--hidden", "max_ticks": "--max-ticks",
                  "eval_robots": "--eval-robots", "eval_episodes": "--eval-episodes", "beta": "--beta", "lr": "--lr",
-                 "tolerance": "--tolerance", "seed": "--seed", "n_robots": "--robots",
+                 "tolerance": "--tolerance", "seed": "--seed", "n_robots": "--robots", "threads": "--threads",
                  "use_transformer": "--no-transformer", "future_poses": "--no-future-poses"}
 """The `swarm train imitate` flag of each TrainConfig field that has one (for messages)."""
 
@@ -966,13 +990,25 @@ def _load_state(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
 
 
 def train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None = None) -> TrainResult:
-    """Behaviour cloning then DAgger rounds (module doc); returns where the results are."""
+    """Behaviour cloning then DAgger rounds (module doc), on ``cfg.threads`` torch threads (the
+    process's count is restored after); returns where the results are."""
+    import torch
+
+    cfg.validate()
+    before = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _train_imitation(cfg, log)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> TrainResult:
     import torch
 
     from policy.checkpoint import load_checkpoint, save_checkpoint
     from policy.network import FollowerNet
 
-    cfg.validate()
     say = log or (lambda _msg: None)
     out = Path(cfg.out)
     spec = feature_spec(cfg.future_poses)

@@ -141,6 +141,10 @@ LOG_FLOOR = -30.0
 # --------------------------------------------------------------------------------------
 
 
+DEPTH_MAX = 1000
+"""The deepest search tree (``expand_max_depth``, decisions): each level is a decision of
+every due robot, so far past what a search's iterations could fill."""
+
 MCTS_FLAGS = {"expand_max_depth": "--depth", "rollout_limit": "--rollout", "mcts_iteration_num": "--iters-per-search",
               "c_puct": "--c-puct", "gamma": "--gamma", "temperature": "--temperature", "target": "--target",
               "seed": "--seed", "init": "--init", "n_robots": "--robots", "map_size": "--size",
@@ -222,9 +226,9 @@ class MCTSConfig:
     """Everything else about the episodes; n_robots and max_ticks are set per episode."""
 
     def validate_search(self) -> None:
-        for name, lo in (("expand_max_depth", 1), ("rollout_limit", 1), ("mcts_iteration_num", 1)):
-            if int(getattr(self, name)) < lo:
-                raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be >= {lo}, got {getattr(self, name)}")
+        # bounded as the other counts are: --iters-per-search 10**20 searched until it was killed
+        check_counts(self, "mcts config", MCTS_FLAGS, (
+            ("expand_max_depth", 1, DEPTH_MAX), ("rollout_limit", 1, TICKS_MAX), ("mcts_iteration_num", 1, COUNT_MAX)))
         inf = float("inf")
         for name, ok, need in (("c_puct", 0 <= self.c_puct < inf, "finite and >= 0"),
                                ("gamma", 0 <= self.gamma <= 1, "in [0, 1]"),

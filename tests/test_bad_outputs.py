@@ -322,7 +322,10 @@ def test_a_checkpoint_that_asks_for_a_huge_network_is_refused() -> None:
 def test_training_numbers_are_bounded(capsys) -> None:
     for argv, needle in ((["--lr", "inf"], "--lr"), (["--lr", "1e300"], "--lr"), (["--tolerance", "nan"], "--tolerance"),
                          (["--hidden", "100000"], "hidden"), (["--size", "100000"], "--size"),
-                         (["--eval-robots", "100"], "--eval-robots")):
+                         (["--eval-robots", "100"], "--eval-robots"),
+                         # named heads=4, which no flag sets
+                         (["--hidden", "6"], "--hidden) must be a multiple of 4 with the Transformer"),
+                         (["--hidden", "10"], "pass e.g. --hidden 8, or --no-transformer")):
         _one_line_error(capsys, cli_main(["train", "imitate", "--out", "/nonexistent-never-made", *argv]), needle)
     for argv in (["--size", "5000"], ["--eval-robots", "65"]):
         _one_line_error(capsys, cli_main(["train", "mcts", "--init", "policy/checkpoints/imitation.pt",

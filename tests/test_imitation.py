@@ -349,8 +349,11 @@ def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> 
     # a second run into the same folder must say --resume
     assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 2
     assert "--resume" in capsys.readouterr().err
-    # other settings cannot resume
+    # other settings cannot resume, the thread count among them (it changes the sums' order)
     assert cli_main(["train", "imitate", *TINY, "--epochs", "3", "--rounds", "1", "--resume", "--out", str(a)]) == 2
+    assert cli_main(["train", "imitate", *TINY, "--threads", "2", "--rounds", "1", "--resume", "--out", str(a)]) == 2
+    assert "threads (--threads)" in capsys.readouterr().err
+    assert json.loads((a / "state.json").read_text())["config"]["threads"] == 1  # the default, recorded
     assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--resume", "--out", str(a)]) == 0
     out = capsys.readouterr().out
     assert "resuming" in out and "round 1:" in out and "round 0:" not in out
@@ -372,6 +375,26 @@ def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> 
         rows_b = list(csv.DictReader(fh))
     for ra, rb in zip(rows, rows_b, strict=True):
         assert {k: v for k, v in ra.items() if k != "wall_s"} == {k: v for k, v in rb.items() if k != "wall_s"}
+
+
+def test_a_run_that_recorded_no_thread_count_resumes() -> None:
+    """Runs before --threads was recorded resume as they are (at whatever count is given);
+    one that recorded it, only at that count."""
+    import tempfile
+
+    from policy.imitation import RESUME_FREE, TrainConfig, read_training_state
+    from worldsim.errors import InputError
+
+    now = TrainConfig().as_dict()
+    old = {k: v for k, v in now.items() if k != "threads"}
+
+    with tempfile.TemporaryDirectory() as d:
+        state = {"config": old, "round": 0, "history": [], "best_return": None, "converged": False}
+        (Path(d) / "state.json").write_text(json.dumps(state))
+        assert read_training_state(Path(d), now, "round", RESUME_FREE) is not None
+        (Path(d) / "state.json").write_text(json.dumps({**state, "config": {**old, "threads": 2}}))
+        with pytest.raises(InputError, match="threads"):
+            read_training_state(Path(d), now, "round", RESUME_FREE)
 
 
 def test_ablations_and_convergence_stop(tmp_path: Path, capsys) -> None:
@@ -801,5 +824,5 @@ def test_threads_beyond_the_host_are_refused(tmp_path: Path, capsys) -> None:
     for n in ("0", "100000"):
         assert cli_main(["train", "imitate", *TINY, "--threads", n, "--out", str(tmp_path / "t")]) == 2
         err = capsys.readouterr().err
-        assert "--threads must be in [1, " in err and len(err.strip().splitlines()) == 1, err
+        assert "(--threads) must be in [1, " in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "t").exists()

@@ -468,11 +468,16 @@ def test_cli_mcts_help_and_bad_input(tmp_path: Path, capsys) -> None:
         ["--init", str(init), "--workers", "0"],
         ["--init", str(init), "--robots", "1,3"],
         ["--init", str(init), "--rollout", "-3"],
+        # no upper bound: --iters-per-search 10**20 searched until it was killed
+        ["--init", str(init), "--iters-per-search", "100000000000000000000"],
+        ["--init", str(init), "--rollout", "1000001"],
+        ["--init", str(init), "--depth", "1001"],
     ]
     for args in bad:
         assert cli_main(["train", "mcts", *args, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "error" in err, err
+        assert args[-2] in err or args[-2] == "--init", err  # the flag at fault is named
     assert not (tmp_path / "o").exists()
     with pytest.raises(SystemExit) as e:  # argparse: a malformed list
         cli_main(["train", "mcts", "--init", str(init), "--robots", "a,b"])

@@ -17,7 +17,6 @@ round writes ``policy.pt``, ``best.pt``, ``dataset.npz``, ``train_log.csv`` and
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 from typing import Any
 
@@ -165,7 +164,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DAgger mixing: expert with probability beta**round (default 0)",
     )
     p.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
+        "--threads", type=int, default=1,
+        help="torch threads (default 1: more rarely help a network this small, and spin on a busy host; "
+             "a seed reproduces a run at the same count)"
     )
     p.set_defaults(_train=_run_imitate)
     _add_mcts(sub)
@@ -220,6 +221,7 @@ def config_from_args(args: argparse.Namespace):
         tolerance=args.tolerance,
         out=str(args.out),
         resume=args.resume,
+        threads=args.threads,
         episode=EpisodeConfig(),
     )
     check_seed_arg(args.seed)
@@ -229,19 +231,14 @@ def config_from_args(args: argparse.Namespace):
 
 def _run_imitate(args: argparse.Namespace) -> int:
     try:
-        import torch
+        import torch  # noqa: F401
     except ImportError:
         raise InputError(
             "swarm train needs torch; install it with pip install -e '.[train]'"
         ) from None
     from policy.imitation import train_imitation
 
-    if args.threads is not None:
-        most = max(1, os.cpu_count() or 1) * 4  # more than that only slows it (and far more crashed OpenCV)
-        if not 1 <= args.threads <= most:
-            raise InputError(f"--threads must be in [1, {most}] (4 per CPU of this host), got {args.threads}")
-        torch.set_num_threads(args.threads)
-    cfg = config_from_args(args)
+    cfg = config_from_args(args)  # its threads: set by train_imitation
     res = train_imitation(cfg, log=print)
     last = res.history[-1] if res.history else {}
     print(
