@@ -125,6 +125,10 @@ def one(job: tuple[str, str, object, str, int, tuple]) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
+def _half(x: float) -> str:
+    """A median of whole ticks: whole, or halfway between two (486.5 was shown as 486)."""
+    return f"{x:.1f}".removesuffix(".0")
+
 def render(rows: list[dict], header: str, n_maps: int, option: str, values: list, title: str, note: str = "",
            envs: str = "test", fixed: tuple = ()) -> list[str]:
     base = values[0]
@@ -147,7 +151,7 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
             differ = sum(1 for r in mine if (b := by.get((spec, base, r["map"]))) is not None
                          and (b["ticks"], b["done_reason"], b["comm_ratio"]) != (r["ticks"], r["done_reason"],
                                                                                  r["comm_ratio"]))
-            md.append(f"| `{spec}` | `{value}` | {statistics.mean(ticks):.1f} | {statistics.median(ticks):.0f} | "
+            md.append(f"| `{spec}` | `{value}` | {statistics.mean(ticks):.1f} | {_half(statistics.median(ticks))} | "
                       f"{sum(r['done_reason'] == 'tick cap' for r in mine)}/{len(mine)} | "
                       f"{100 * statistics.mean(r['comm_ratio'] for r in mine):.2f} | "
                       f"{sum(r['comm_ratio'] < 1 for r in mine)}/{len(mine)} | "
