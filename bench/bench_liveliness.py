@@ -105,7 +105,8 @@ def trial(tmp: Path, k: int, n: int, mode: str, how: str, seed: int) -> dict:
 
 
 def report(rows: list[dict], args, path: Path) -> None:
-    lines = [f"# Liveliness: a SIGKILLed robot noticed ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
+    what = " or ".join({"killed": "a SIGKILLed", "hung": "a SIGSTOPped"}.get(h, h) for h in args.how)
+    lines = [f"# Liveliness: {what} robot noticed ({time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cpus)", "",
              header_line(git_commit()), "",
              f"{args.trials} trial(s) per mode, {args.robots} robots on `std` (greedy-conn followers), the last robot "
              "SIGKILLed (*killed*) or SIGSTOPped (*hung*) 0.5 s after the episode starts; seconds from the signal. "
