@@ -450,6 +450,8 @@ def test_eval_command(trained, tmp_path: Path, capsys) -> None:
             assert cli_main(bad) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1, (bad, err)
+    assert cli_main(["eval", "--policy", "expert", "--robots", "65"]) == 2  # it said [1, 64], and 1 is refused
+    assert "--robots 65: must be in [2, 64]" in capsys.readouterr().err
 
 
 def test_eval_takes_the_episode_rules_and_records_them(tmp_path: Path, capsys) -> None:

@@ -171,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.robots < 2:  # the leader alone: no follower ever asks the decider
         raise InputError(f"--robots {args.robots}: a team needs a follower for --policy to decide; pass --robots 2 or more")
+    if args.robots > 64:  # the episode config's bound, said with eval's lower one (it said [1, 64])
+        raise InputError(f"--robots {args.robots}: must be in [2, 64]; pass e.g. --robots 5")
     decider = resolve_decider(spec)
     cfg = EpisodeConfig(n_robots=args.robots)
     if args.max_ticks is not None:
