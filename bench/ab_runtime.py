@@ -69,13 +69,33 @@ def parse_variant(text: str) -> tuple[str, Path, dict[str, str]]:
     return name, path, env
 
 
+def check_decider(spec: str) -> str:
+    """``spec`` resolved here, once, before any run (an unknown name, a missing or broken
+    policy file: a one-line InputError), a policy file's path made absolute: each run starts
+    in its variant's tree, where a relative path would name another file or none. (``default``
+    stays as it is: each tree's own shipped policy.)"""
+    from swarm.deciders import is_policy_path, resolve_decider, split_spec
+
+    resolve_decider(spec)
+    spec = spec.strip()
+    shield, bare = split_spec(spec)
+    if not is_policy_path(bare):
+        return spec
+    return ("shield:" if shield else "") + str(Path(bare).resolve())
+
+
 def run_once(tree: Path, env: dict[str, str], spec: str, seed: int, robots: int) -> dict:
+    """One round of one variant; a run that fails is a :class:`~deploy.launcher.LaunchError`
+    naming its exit code and the last lines of its output."""
+    from deploy.launcher import LaunchError
+
     full = dict(os.environ, PYTHONPATH=str(tree), **env)
     out = subprocess.run([sys.executable, "-c", ONE_RUN, str(tree), spec, str(seed), str(robots)], capture_output=True,
                          text=True, env=full, cwd=tree, timeout=600)
     if out.returncode:
-        print(out.stderr[-3000:], file=sys.stderr)
-        raise RuntimeError(f"a run in {tree} failed (exit {out.returncode}); its last output is above")
+        lines = [ln.strip() for ln in (out.stderr + out.stdout).splitlines() if ln.strip()][-3:]
+        raise LaunchError(f"a run in {tree} exited with code {out.returncode}: "
+                          + (" | ".join(lines) if lines else "(no output)"))
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -88,24 +108,34 @@ def main() -> None:
     ap.add_argument("--robots", type=at_least(2, 64), default=5)
     ap.add_argument("--out", default=checkout("reports/ab_runtime"), help=OUT_HELP)
     a = ap.parse_args()
-    out = out_stem(a.out, "ab_runtime")
+    from deploy.config import check_seed_arg
+    from deploy.launcher import LaunchError
     from worldsim.errors import InputError
 
     try:
         variants = [parse_variant(v) for v in a.variant]
+        if len(variants) < 2:
+            raise InputError("--variant given once: give two or more (NAME=TREE each) to compare side by side")
         if len({name for name, _, _ in variants}) != len(variants):
             raise InputError("two variants have the same name: give each its own")
         if a.rounds < 1:
             raise InputError(f"--rounds must be >= 1, got {a.rounds}")
+        check_seed_arg(a.seed)
+        spec = check_decider(a.decider)
+        out = out_stem(a.out, "ab_runtime")
     except InputError as exc:
-        print(f"ab_runtime: {exc}", file=sys.stderr)
+        print(f"ab_runtime: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     commit = git_commit()
     start = time.strftime("%Y-%m-%d %H:%M:%S")
     rows: dict[str, list[dict]] = {name: [] for name, _, _ in variants}
     for r in range(a.rounds):
         for name, tree, env in variants:
-            res = run_once(tree, env, a.decider, a.seed, a.robots)
+            try:
+                res = run_once(tree, env, spec, a.seed, a.robots)
+            except LaunchError as exc:  # a run that failed: one line and exit code 1, as swarm launch
+                print(f"ab_runtime: error: round {r + 1} {name}: {exc}", file=sys.stderr)
+                raise SystemExit(1) from None
             rows[name].append(res)
             print(f"round {r + 1}/{a.rounds} {name}: ratio {res['lockstep_s'] / res['in_process_s']:.2f} "
                   f"({res['lockstep_s']:.3f} / {res['in_process_s']:.3f} s)" + ("" if res["same"] else " DIFFERENT EPISODE"),

@@ -31,12 +31,16 @@ from paper import (
 
 
 def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: int, keep: Path | None = None) -> dict:
-    """One realtime episode; ``keep``: write the processes' logs and the world's JSON there."""
+    """One realtime episode; ``keep``: write the processes' logs and the world's JSON there
+    (else in ``tmp``). A world that fails is a :class:`~deploy.launcher.LaunchError` naming
+    its exit code and the last lines of its log."""
+    from deploy.launcher import LaunchError, tail
+
     ep = f"tcp/127.0.0.1:{free_port()}"
     where = keep / f"seed{seed}" if keep is not None else tmp
     where.mkdir(parents=True, exist_ok=True)
     out = where / f"m{seed}.json"
-    logs = [open(where / f"{name}.log", "w") if keep is not None else subprocess.DEVNULL  # noqa: SIM115
+    logs = [open(where / f"{name}.log", "w")  # noqa: SIM115
             for name in ["world", *(f"robot{i}" for i in range(n))]]
     run = f"lossy{seed}"
     world = subprocess.Popen([sys.executable, "-m", "swarm", "world", "--map", "std", "--seed", str(seed),
@@ -54,8 +58,13 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
                 p.terminate()
             p.wait(timeout=10)
         for f in logs:
-            if f is not subprocess.DEVNULL:
-                f.close()
+            f.close()
+    if world.returncode != 0 or not out.is_file():
+        lines = tail(where / "world.log", 3)
+        kept = f"log: {where / 'world.log'}" if keep is not None else "pass --keep DIR to keep its log"
+        raise LaunchError(f"seed {seed}: the world node exited with code {world.returncode}"
+                          f"{'' if out.is_file() else ' and wrote no ' + out.name}: "
+                          f"{' | '.join(lines) if lines else '(empty log)'} ({kept})")
     d = json.loads(out.read_text())
     m = d["metrics"]
     return {"seed": seed, "ticks": m["ticks"], "done_reason": m["done_reason"], "comm_ratio": m["comm_ratio"],
@@ -84,7 +93,7 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
     return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]
 
 
-def main() -> None:
+def main() -> int:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=2)
     ap.add_argument("--rate", type=float, default=20.0)
@@ -94,18 +103,34 @@ def main() -> None:
     ap.add_argument("--out", default=checkout("reports/bench_lossy_radio"), help=OUT_HELP)
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()
+    from deploy.config import RunConfig
+    from deploy.launcher import LaunchError
+    from swarm.runargs import runtime_from_args
+    from worldsim.errors import check_writable
+
+    # the world's own checks of --rate and --latency-ms (the flag named), before any work
+    runtime_from_args(argparse.Namespace(mode="realtime", rate=a.rate, loss=a.loss, latency_ms=a.latency_ms),
+                      RunConfig())
+    if a.keep is not None:
+        check_writable(a.keep, "--keep", folder=True)
     out = out_stem(a.out, "bench_lossy_radio")
     commit = git_commit()
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for seed in range(a.seeds):
-            rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots, Path(a.keep) if a.keep else None))
+            try:
+                rows.append(one(seed, a.rate, Path(td), a.loss, a.latency_ms, a.robots,
+                                Path(a.keep) if a.keep is not None else None))
+            except LaunchError as exc:  # a run that failed: one line and exit code 1, as swarm launch
+                print(f"bench_lossy_radio: error: {exc}", file=sys.stderr)
+                return 1
             print(rows[-1], flush=True)
     out.with_name(out.name + ".json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M:%S"), "args": vars(a),
                                                    "rows": rows}, indent=2) + "\n")
     md = render(rows, a, header_line(commit))
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
+    return 0
 
 
 if __name__ == "__main__":

@@ -64,6 +64,9 @@ KEYS = Keys(RUN)
 SETUPS = ("world_router", "separate_router", "direct")
 WARMUP = 50
 ME = str(Path(__file__).resolve())
+IDLE_S = 5.0  # the receiver gives up after this long without a datagram
+MAX_INTERVAL_MS = 1000.0
+MAX_PAD = 65536  # a datagram's body is far below the messages' 1 MiB cap
 
 
 # ---------------------------------------------------------------------------------------
@@ -295,16 +298,33 @@ def _markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _interval_ms(text: str) -> float:
+    """An argparse ``type`` for ``--interval-ms``: a finite number in (0, MAX_INTERVAL_MS]
+    (NaN paced nothing and timed out; a negative one was reported as such)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0 < v <= MAX_INTERVAL_MS):
+        raise argparse.ArgumentTypeError(f"{v} is out of range: use 0 < ms <= {MAX_INTERVAL_MS:g} (the receiver "
+                                         f"gives up after {IDLE_S:g} s without a datagram)")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from paper import ArgumentParser, at_least, git_commit, header_line, out_stem
 
     p = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    p.add_argument("--n", type=at_least(WARMUP + 1), default=2000,
+    p.add_argument("--n", type=at_least(WARMUP + 1, 10**6), default=2000,
                    help=f"datagrams per setup, the first {WARMUP} of them a warm-up that is not counted "
-                        f"({WARMUP + 1} or more; default 2000)")
-    p.add_argument("--interval-ms", type=float, default=2.0, help="milliseconds between two datagrams (default 2)")
-    p.add_argument("--pad", type=int, default=100, help="extra body bytes after the timestamp")
+                        f"({WARMUP + 1}..{10**6}; default 2000)")
+    p.add_argument("--interval-ms", type=_interval_ms, default=2.0,
+                   help=f"milliseconds between two datagrams (0 < ms <= {MAX_INTERVAL_MS:g}; default 2)")
+    p.add_argument("--pad", type=at_least(0, MAX_PAD), default=100,
+                   help=f"extra body bytes after the timestamp (0..{MAX_PAD}; default 100)")
     p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
     p.add_argument("--congestion", nargs="+", default=["block", "drop"], choices=("block", "drop"))
     p.add_argument("--out", default=str(REPO / "reports" / "bench_medium_latency"),
@@ -314,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--key", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.role == "receiver":
-        asyncio.run(_receiver(args.connect, args.n, 5.0, args.key))
+        asyncio.run(_receiver(args.connect, args.n, IDLE_S, args.key))
         return 0
     if args.role == "sender":
         _sender(args.connect, args.n, args.interval_ms, args.key, args.pad, args.congestion[0])

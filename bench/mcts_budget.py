@@ -46,22 +46,59 @@ def load(spec: str) -> dict:
     return {"name": name, "log": log, "cfg": cfg, "rows": rows, "its": its}
 
 
-def evals_table(specs: list[str], baseline: str) -> list[str]:
-    evs = {}
-    for spec in specs:
-        name, _, path = spec.partition("=")
+def load_eval(spec: str) -> tuple[str, str, dict]:
+    """``NAME=EVAL.json`` as (name, path, its ``swarm eval --json`` content); InputError for a
+    file that is not there, cannot be read or is not such an output."""
+    from worldsim.errors import check_readable
+
+    name, _, path = spec.partition("=")
+    if not (name and path):
+        raise InputError(f"--evals {spec!r}: write NAME=EVAL.json")
+    check_readable(path, f"--evals {name}")  # a folder, a file it may not read
+    if not Path(path).is_file():
+        raise InputError(f"--evals {name}: {path!r} not found; pass a file that swarm eval --json wrote")
+    try:
         d = json.loads(Path(path).read_text())
+        eps = d["episodes"]
+        if not (isinstance(eps, list) and eps and all(isinstance(e, dict) for e in eps)):
+            raise TypeError
+        for e in eps:
+            hash((e["map"], e["seed"], e["ticks"], e["comm_ratio"]))  # what the table reads, as dict keys
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise InputError(f"--evals {name}: {path!r} is not a swarm eval --json output (JSON with its \"episodes\"); "
+                         "pass the file that swarm eval --json wrote") from None
+    return name, path, d
+
+
+def load_evals(specs: list[str], baseline: str) -> dict[str, tuple[str, dict]]:
+    """Every ``--evals`` file read and checked (:func:`load_eval`), and ``baseline`` among them,
+    each covering the baseline's maps and seeds: said before any report is written."""
+    evs: dict[str, tuple[str, dict]] = {}
+    for spec in specs:
+        name, path, d = load_eval(spec)
+        if name in evs:
+            raise InputError(f"--evals: two evals are named {name!r}; give each its own name")
+        evs[name] = (path, d)
+    if evs and baseline not in evs:
+        raise InputError(f"--baseline {baseline!r} is not among the --evals names {sorted(evs)}; pass one of them")
+    if evs:
+        keys = {(e["map"], e["seed"]) for e in evs[baseline][1]["episodes"]}
+        for name, (_, d) in evs.items():
+            if {(e["map"], e["seed"]) for e in d["episodes"]} != keys:
+                raise InputError(f"--evals {name}: it covers other maps or seeds than {baseline!r}; pass evals of the "
+                                 "same maps and seeds")
+    return evs
+
+
+def evals_table(loaded: dict[str, tuple[str, dict]], baseline: str) -> list[str]:
+    evs = {}
+    for name, (path, d) in loaded.items():
         evs[name] = {(e["map"], e["seed"]): e for e in d["episodes"]}
         shield = " --shield" if str(d.get("decider", "")).endswith(":shield") else ""
         cmd = (f"swarm eval --policy {d.get('policy')}{shield} --envs {d.get('envs')} --episodes {len(d['episodes'])} "
                f"--robots {d.get('robots')} --json {path}")
         evs[name]["_meta"] = (d.get("decider"), d.get("envs"), d.get("robots"), path, cmd)
-    if baseline not in evs:
-        raise SystemExit(f"mcts_budget: --baseline {baseline!r} is not among the --evals names {sorted(evs)}")
     keys = sorted(k for k in evs[baseline] if k != "_meta")
-    for name, ev in evs.items():
-        if sorted(k for k in ev if k != "_meta") != keys:
-            raise SystemExit(f"mcts_budget: eval {name!r} covers other maps or seeds than {baseline!r}")
     md = ["", f"The same maps and seeds for every row ({len(keys)} episodes, {evs[baseline]['_meta'][2]} robots, "
           f"`{evs[baseline]['_meta'][1]}` maps), from `swarm eval --json`:", "",
           f"| eval | decider | makespan ticks (mean ± std) | median ratio to {baseline} (same map) | comm ratio % | return | file |",
@@ -92,6 +129,7 @@ def main() -> None:
     out = out_stem(a.out, "mcts_budget", exts=(".md",))
     benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # not one of the logs it reads
     runs = [load(s) for s in a.runs]
+    evals = load_evals(a.evals, a.baseline)  # every input read and checked before the report
     cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
     md = [f"# MCTS training budget (`{cmd.strip()}`)", "",
           f"> {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} · from the runs' own logs", "",
@@ -120,8 +158,8 @@ def main() -> None:
             row = r["rows"][i] if i < len(r["rows"]) else None
             cells.append(f"{float(row['eval_makespan']):.1f} / {float(row['eval_return']):.2f}" if row else "")
         md.append(f"| {i} | " + " | ".join(cells) + " |")
-    if a.evals:
-        md += evals_table(a.evals, a.baseline)
+    if evals:
+        md += evals_table(evals, a.baseline)
     publish(md, out, Path(a.benchmarks), "bench mcts_budget")
     print("\n".join(md))
 

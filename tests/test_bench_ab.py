@@ -125,3 +125,40 @@ def test_a_negative_first_value_reaches_the_config_check_not_argparse(tmp_path: 
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
     assert "stall_wait must be in" in out.stderr and "got -1" in out.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(("argv", "says"), [(["--decider", "bogus"], "unknown decider 'bogus'"),
+                                            (["--seed", "-1"], "--seed must be in 0.."),
+                                            (["--one"], "--variant given once: give two or more")])
+def test_ab_runtime_refuses_a_bad_decider_seed_or_one_variant_before_any_run(tmp_path: Path, monkeypatch, capsys,
+                                                                             argv, says) -> None:
+    """A bad --decider or --seed was the child's traceback and then a RuntimeError; one
+    variant wrote a one-row "side by side" report."""
+    import ab_runtime
+
+    repo = Path(__file__).resolve().parents[1]
+    variants = ["--variant", f"a={repo}"] + ([] if argv == ["--one"] else ["--variant", f"b={repo}"])
+    monkeypatch.setattr(ab_runtime, "run_once", lambda *a: pytest.fail("ran a variant"))
+    monkeypatch.setattr(sys, "argv", ["ab_runtime.py", *variants, *[a for a in argv if a != "--one"], "--rounds", "1",
+                                      "--out", str(tmp_path / "r")])
+    with pytest.raises(SystemExit) as e:
+        ab_runtime.main()
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err.count("\n") == 0 and "Traceback" not in err and says in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_ab_runtime_a_failed_run_is_one_line_and_exit_1(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A run that fails: its exit code and last output in one line, exit code 1, no report."""
+    import ab_runtime
+
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.setattr(ab_runtime, "ONE_RUN", "raise SystemExit('RuntimeError: the episode broke')")
+    monkeypatch.setattr(sys, "argv", ["ab_runtime.py", "--variant", f"a={repo}", "--variant", f"b={repo}",
+                                      "--rounds", "1", "--out", str(tmp_path / "r")])
+    with pytest.raises(SystemExit) as e:
+        ab_runtime.main()
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 1 and err.count("\n") == 0 and "Traceback" not in err, err
+    assert "round 1 a: a run in" in err and "exited with code 1: RuntimeError: the episode broke" in err, err
+    assert not list(tmp_path.iterdir())

@@ -4,6 +4,7 @@ and their report code runs (a report is written only after minutes of measuring)
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -142,3 +143,92 @@ def test_a_report_names_a_file_of_the_checkout_from_its_root(tmp_path: Path) -> 
     assert shown(checkout("reports/bench_runtime.md")) == "reports/bench_runtime.md"
     assert shown(REPO / "reports" / "x.md") == "reports/x.md"
     assert shown(tmp_path / "r.md") == str(tmp_path / "r.md")  # elsewhere: as given
+
+
+def _refused(run, capsys, code: int = 2) -> str:
+    """``run()`` ends the script with ``code``, one line on stderr and no traceback; the line."""
+    with pytest.raises(SystemExit) as e:
+        run()
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == code, err
+    assert err.count("\n") == 0 and "Traceback" not in err and "error:" in err, err
+    return err
+
+
+@pytest.mark.parametrize(("argv", "says"), [(["--rate", "0"], "--rate must be a finite number > 0"),
+                                            (["--rate", "nan"], "--rate must be a finite number > 0"),
+                                            (["--latency-ms", "-3"], "--latency-ms must be a finite number >= 0"),
+                                            (["--keep", "FILE/logs"], "is not a folder")])
+def test_lossy_radio_refuses_bad_options_before_any_run(tmp_path: Path, monkeypatch, capsys, argv, says) -> None:
+    """--rate 0 or --latency-ms -3 gave a FileNotFoundError about m0.json after the world had
+    died unseen; a --keep it cannot make, a traceback from mkdir."""
+    from paper import script_main
+
+    (tmp_path / "FILE").write_text("")
+    argv = [a.replace("FILE", str(tmp_path / "FILE")) for a in argv]
+    monkeypatch.setattr(bench_lossy_radio, "one", lambda *a, **k: pytest.fail("ran an episode"))
+    monkeypatch.setattr(sys, "argv", ["bench_lossy_radio.py", *argv, "--seeds", "1", "--out", str(tmp_path / "r")])
+    assert says in _refused(lambda: script_main(bench_lossy_radio.main, "bench_lossy_radio"), capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]  # no report, no folder made
+
+
+def test_lossy_radio_names_a_world_that_failed(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A world that exits with an error is named with its exit code and its last output (its
+    output went to DEVNULL, and the JSON it never wrote was read anyway)."""
+    import subprocess
+
+    real = subprocess.Popen
+
+    def fake(argv, **kw):  # the world fails at once, the robots end at once
+        world = argv[3] == "world"  # python -m swarm world ...
+        code = "print('world: error: the radio is broken'); raise SystemExit(2)" if world else "pass"
+        return real([sys.executable, "-c", code], **kw)
+
+    monkeypatch.setattr(bench_lossy_radio.subprocess, "Popen", fake)
+    monkeypatch.setattr(sys, "argv", ["bench_lossy_radio.py", "--seeds", "1", "--robots", "2",
+                                      "--out", str(tmp_path / "r")])
+    from paper import script_main
+
+    err = _refused(lambda: script_main(bench_lossy_radio.main, "bench_lossy_radio"), capsys, code=1)
+    assert "seed 0: the world node exited with code 2" in err and "the radio is broken" in err, err
+    assert not list(tmp_path.glob("r.*"))  # no report of no rows
+
+
+@pytest.mark.parametrize("argv", [["--interval-ms", "nan"], ["--interval-ms", "-1"], ["--interval-ms", "0"],
+                                  ["--interval-ms", "inf"], ["--pad", "-5"], ["--n", "10"]])
+def test_medium_latency_refuses_bad_numbers_before_measuring(tmp_path: Path, monkeypatch, capsys, argv) -> None:
+    """--interval-ms nan timed out in a traceback; -1 and --pad -5 were taken ("every -1.0 ms")."""
+    import bench_medium_latency
+
+    monkeypatch.setattr(bench_medium_latency, "_run_setup", lambda *a: pytest.fail("measured"))
+    err = _refused(lambda: bench_medium_latency.main([*argv, "--n", "60", "--out", str(tmp_path / "r")])
+                   if argv[0] != "--n" else bench_medium_latency.main([*argv, "--out", str(tmp_path / "r")]), capsys)
+    assert f"argument {argv[0]}" in err and "out of range" in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_mcts_budget_checks_its_evals_before_writing(tmp_path: Path, monkeypatch, capsys) -> None:
+    """--evals g=/nope.json was a FileNotFoundError traceback (and a file not JSON, a
+    JSONDecodeError); --baseline zz one line but exit code 1."""
+    import mcts_budget
+    from paper import script_main
+
+    log, state = tmp_path / "train_log.csv", tmp_path / "state.json"
+    log.write_text("iteration,eval_makespan,eval_return,searches\n0,300,1.0,0\n1,280,1.5,10\n")
+    state.write_text(json.dumps({"config": {"iterations": 1, "episodes": 1, "searches_per_episode": 10,
+                                            "search_every": 4, "max_ticks": 900}}))
+    good = tmp_path / "g.json"
+    good.write_text(json.dumps({"decider": "greedy-conn", "envs": "val", "robots": 5, "policy": "greedy-conn",
+                                "episodes": [{"map": 0, "seed": 0, "ticks": 300, "comm_ratio": 1.0, "return": 1.0}]}))
+    (tmp_path / "text.json").write_text("not json")
+    (tmp_path / "other.json").write_text(json.dumps({"episodes": [{"map": 1, "seed": 0, "ticks": 3, "comm_ratio": 1}]}))
+    before = sorted(tmp_path.iterdir())
+    for evals, says in ((["g=/nope.json"], "'/nope.json' not found"),
+                        ([f"g={tmp_path / 'text.json'}"], "is not a swarm eval --json output"),
+                        ([f"g={tmp_path}"], "is a folder"),
+                        ([f"g={good}", "--baseline", "zz"], "--baseline 'zz' is not among the --evals names ['g']"),
+                        ([f"g={good}", f"o={tmp_path / 'other.json'}", "--baseline", "g"], "other maps or seeds")):
+        monkeypatch.setattr(sys, "argv", ["mcts_budget.py", f"a={log}:{state}", "--evals", *evals,
+                                          "--out", str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")])
+        assert says in _refused(lambda: script_main(mcts_budget.main, "mcts_budget"), capsys)
+        assert sorted(tmp_path.iterdir()) == before  # no report, no section written
