@@ -83,6 +83,15 @@ def loopback_endpoint(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{free_port() if port is None else port}"
 
 
+def endpoint_port(endpoint: str) -> tuple[int, int, int] | None:
+    """The port of a ``proto/host:port[?meta]`` endpoint and the span of its digits in the
+    text, or None for an endpoint of another form (a unix socket, a serial line)."""
+    m = _ENDPOINT_RE.fullmatch(endpoint) if isinstance(endpoint, str) else None
+    if m is None or m.group("port") is None:
+        return None
+    return int(m.group("port")), m.start("port"), m.end("port")
+
+
 def validate_endpoint(endpoint: str) -> str:
     """Return ``endpoint`` if it looks like a Zenoh locator, else raise :class:`InputError`."""
     m = _ENDPOINT_RE.fullmatch(endpoint) if isinstance(endpoint, str) else None

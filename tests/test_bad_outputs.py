@@ -590,6 +590,7 @@ def test_json_replaces_an_earlier_result_and_no_other_file(tmp_path, capsys, mon
         "notes.json": b"[1, 2, 3]",
         "x.onnx": b"\x08\x07\x12\x07pytorch",
         "broken.json": b"{ not json",
+        "report.json": json.dumps({"summary": {"5": {"ratio": 2.5}}, "rows": []}).encode(),  # a benchmark's
     }
     for name, data in kept.items():
         (tmp_path / name).write_bytes(data)
@@ -605,7 +606,7 @@ def test_json_replaces_an_earlier_result_and_no_other_file(tmp_path, capsys, mon
     from worldsim.metrics import check_json_output
 
     (tmp_path / "old.json").write_text(json.dumps({"config": {}, "metrics": {"ticks": 3}}))
-    (tmp_path / "eval.json").write_text(json.dumps({"policy": "greedy", "summary": {}}))
+    (tmp_path / "eval.json").write_text(json.dumps({"decider": "greedy", "episodes": [], "summary": {}}))
     (tmp_path / "empty.json").write_bytes(b"")
     for name in ("old.json", "eval.json", "empty.json", "new.json", "/dev/null"):
         check_json_output(name)  # no refusal

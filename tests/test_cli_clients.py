@@ -555,6 +555,7 @@ def test_progress_reads_metrics(capsys) -> None:
      "--connect tcp/127.0.0.1:0: port 0 names no port anything listens on"),
     (["router", "--connect", "tcp/127.0.0.1:0"], {}, "--connect tcp/127.0.0.1:0: port 0 names no port"),
     (["robot", "--id", "1", "--run", "r", "--connect", "tls/host-a:0"], {}, "--connect tls/host-a:0: port 0"),
+    (["router", "--listen", "tcp/127.0.0.1:0?iface=lo"], {}, "give the port, e.g. tcp/127.0.0.1:7447?iface=lo"),
     (["robot", "--id", "1", "--run", "r", "--connect", "tcp/127.0.0.1:9"], {"SWARM_CREDENTIALS": "nothere.json"},
      "$SWARM_CREDENTIALS: credentials file nothere.json not found"),
 ])
@@ -563,6 +564,19 @@ def test_a_node_names_the_flag_or_variable_at_fault(argv, env, says, capsys, mon
         monkeypatch.setenv(k, v)
     code, _, err = main(capsys, *argv)
     assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_port_0_is_read_as_the_endpoint_parser_reads_it() -> None:
+    """A ':0' in a locator's metadata is no port 0 (the first check's pattern took it for one)."""
+    from swarm.commands.router import check_endpoint_flags
+    from worldsim.errors import InputError
+
+    for ok in ("tcp/127.0.0.1:7447#a=b:0", "tcp/127.0.0.1:7447?x=1:0", "tcp/[::]:7447", "tcp/127.0.0.1:10",
+               "tcp/127.0.0.1:7000", "unixsock-stream/tmp/x:0"):
+        check_endpoint_flags([ok], "--listen")
+    for bad in ("tcp/[::1]:0", "udp/127.0.0.1:000", "tls/host-a:0#x=1"):
+        with pytest.raises(InputError, match="port 0"):
+            check_endpoint_flags([bad], "--connect")
 
 
 def test_a_router_says_when_its_connect_is_out_of_reach_reached_and_lost(capsys) -> None:

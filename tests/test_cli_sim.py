@@ -425,6 +425,7 @@ def test_trajectory_adds_npz_to_a_name_and_not_to_a_device_or_a_pipe(tmp_path):
     os.mkfifo(tmp_path / "fifo")
     assert trajectory_path(str(tmp_path / "fifo")) == tmp_path / "fifo"
     assert trajectory_path("/dev/null") == Path("/dev/null")
+    assert trajectory_path("/dev/stdout") == Path("/dev/stdout")  # even when it resolves to a file
 
 
 def test_swarm_world_checks_its_trajectory_path_before_the_run(tmp_path):

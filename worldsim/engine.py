@@ -81,6 +81,9 @@ class WorldState:
     """Ticks in a row the comm graph has been split (0 while it is connected)."""
     leader_still: int = 0
     """Ticks in a row the leader has not moved (the stall rule under ``pacing = "leader"``)."""
+    released: int = -1
+    """The leader once the stall rule under ``pacing = "leader"`` has let it go: unpaced along
+    its plan until it commits another or the team splits (-1: none)."""
 
     def copy(self) -> WorldState:
         return replace(
@@ -236,16 +239,25 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     if mode == "off" or not moving.any():
         return held
     if not st.connected:
+        st.released = -1
         waited = st.held[lead] if world.cfg.leader_split_wait == "held" else st.split_ticks
         held[lead] = bool(moving[lead]) and waited < PACING_MAX_WAIT
         return held
     if mode == "leader":
-        held[lead] = bool(moving[lead]) and not _parked_safe(st, world, nxt)
-        if held[lead] and _leader_stalled(st, world):
+        if not moving[lead] or _parked_safe(st, world, nxt):
+            return held
+        if st.released == lead or _leader_stalled(st, world):
             # nothing makes the followers come along under 'leader' (they are never held): a
-            # leader that keeps re-deciding the same goal would wait until the tick cap
-            st.forced, st.forced_rule = (lead,), "stall"
-            held[lead] = False
+            # leader that keeps re-deciding the same goal would wait until the tick cap. Let go,
+            # it walks its plan unpaced (stopped at its next step, it would wait a round again);
+            # a step of it that splits the team is the rule's move
+            st.released = lead
+            stay = nxt.copy()
+            stay[lead] = st.pos[lead]
+            if not _connected(world, nxt, st.alive) and _connected(world, stay, st.alive):
+                st.forced, st.forced_rule = (lead,), "stall"
+            return held
+        held[lead] = True
         return held
     if _connected(world, nxt, st.alive):
         return held
@@ -499,6 +511,7 @@ def commit(st: WorldState, decision: Decision) -> WorldState:
         raise ValueError(f"robot {i}'s path starts at {tuple(path[0])}, not at its cell {tuple(s.pos[i])}")
     s.paths[i] = path
     s.path_idx[i] = 0
+    s.released = -1 if s.released == i else s.released  # a new plan is paced again
     s.goals[i] = decision.goal
     s.due[i] = False
     s.idle[i] = decision.idle

@@ -152,8 +152,7 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     real = Path(os.path.realpath(p))
-    special = any(str(hop).startswith(("/dev/", "/proc/", "/sys/")) for hop in _link_hops(p))
-    if special or (real.exists() and not real.is_file()):
+    if is_special_path(p):
         with open(p, "wb") as f:  # never renamed over: /dev/stdout may resolve to a file
             write(f)
         return
@@ -194,6 +193,19 @@ def replace_atomically(path, write, mode: int | None = None) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def is_special_path(p) -> bool:
+    """Whether ``p`` is written in place, never through a file beside it (see
+    :func:`replace_atomically`): it, or a link on its way, is under /dev, /proc or /sys, or it
+    exists and is no regular file (a pipe, a device)."""
+    import os
+    from pathlib import Path
+
+    if any(str(hop).startswith(("/dev/", "/proc/", "/sys/")) for hop in _link_hops(p)):
+        return True
+    real = Path(os.path.realpath(p))
+    return real.exists() and not real.is_file()
 
 
 def _link_hops(p) -> list:

@@ -65,9 +65,10 @@ def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, 
     return max(0.0, (float(d.max()) - math.ceil(sensor_range)) / speed)
 
 
-RESULT_KEYS = ("metrics", "summary")
-"""A results file of swarm is a JSON object with one of these: an episode's (``swarm sim``,
-the world node) or an evaluation's (``swarm eval``)."""
+RESULT_KEYS = (("config", "metrics"), ("decider", "episodes", "summary"))
+"""A results file of swarm is a JSON object with all the keys of one of these: an episode's
+(``swarm sim``, the world node) or an evaluation's (``swarm eval``). A benchmark's report
+has a ``summary`` too, and is no such file."""
 
 
 def check_json_output(path, flag: str = "--json") -> None:
@@ -87,10 +88,10 @@ def check_json_output(path, flag: str = "--json") -> None:
             data = json.loads(head + f.read()) if head.startswith(b"{") else None  # a checkpoint is not read
     except (OSError, ValueError):
         data = None
-    if not (isinstance(data, dict) and any(k in data for k in RESULT_KEYS)):
-        raise InputError(f"{flag} {str(p)!r} exists and is not a results file of swarm (a JSON object with "
-                         f"{' or '.join(repr(k) for k in RESULT_KEYS)}), so it is kept; pass another path, or "
-                         "move that file first")
+    if not (isinstance(data, dict) and any(all(k in data for k in keys) for keys in RESULT_KEYS)):
+        what = " or ".join("/".join(keys) for keys in RESULT_KEYS)
+        raise InputError(f"{flag} {str(p)!r} exists and is not a results file of swarm (a JSON object of {what}), "
+                         "so it is kept; pass another path, or move that file first")
 
 
 def write_json(path: str | Path, payload, flag: str = "--json") -> None:

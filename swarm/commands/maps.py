@@ -95,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
         if out.resolve() in inputs:  # the map's own picture: it would be replaced by its preview
             raise InputError(f"the preview {str(out)!r} would replace the map file it shows; pass another --preview DIR")
         if out.exists() and not maps.is_preview_png(out):  # an earlier preview is replaced, nothing else
-            raise InputError(f"the preview {str(out)!r} would replace a file that is not a preview of swarm maps; "
-                             "pass another --preview DIR, or move that file")
+            raise InputError(f"the preview {str(out)!r} would replace a file that is not a preview of swarm maps "
+                             "(or one from before 2026-12-24, which carries no mark); pass another --preview DIR, or "
+                             "move that file")
     for grid, out in zip(grids, outs, strict=True):
         maps.save_preview_png(grid, out)
         print(f"{_describe(grid)} -> {out}")

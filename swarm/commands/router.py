@@ -7,7 +7,6 @@ Runs until SIGINT or SIGTERM, then closes the router and exits 0. Prints one
 from __future__ import annotations
 
 import argparse
-import re
 import signal
 import sys
 import threading
@@ -82,16 +81,17 @@ def check_endpoint_flags(endpoints, flag: str) -> None:
     """Refuse an endpoint given twice (the second listen would say the address is in use) and
     port 0: to listen there picks a port that no robot is told (the router cannot say which),
     and nothing listens there to connect to."""
+    from swarm.transport import endpoint_port
     from worldsim.errors import InputError
 
     seen = set()
     for e in endpoints:
         if e in seen:
             raise InputError(f"{flag} {e} is given twice; give each endpoint once")
-        if re.fullmatch(r"(tcp|udp|tls|quic|ws)/.+:0+([?#].*)?", e):
+        if (port := endpoint_port(e)) is not None and port[0] == 0:
             what = ("would listen on a port the system picks and no robot is told" if flag == "--listen"
                     else "names no port anything listens on")
-            raise InputError(f"{flag} {e}: port 0 {what}; give the port, e.g. {e.rsplit(':', 1)[0]}:7447")
+            raise InputError(f"{flag} {e}: port 0 {what}; give the port, e.g. {e[:port[1]]}7447{e[port[2]:]}")
         seen.add(e)
 
 

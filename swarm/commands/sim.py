@@ -64,13 +64,14 @@ def trajectory_path(arg: str | None) -> Path | None:
     """Where ``--trajectory ARG`` writes (numpy adds .npz to a name without it; not to what
     exists and is no regular file, such as /dev/null or a pipe), checked writable before any
     work (:func:`worldsim.errors.check_writable`); None without one."""
-    from worldsim.errors import check_writable
+    from worldsim.errors import check_writable, is_special_path
 
     if arg is None:
         return None
     if str(arg) == "" or Path(arg).is_dir():  # refused as given, not with .npz added
         check_writable(arg, "--trajectory")
-    special = Path(arg).exists() and not Path(arg).is_file()  # --trajectory /dev/null wrote /dev/null.npz
+    # --trajectory /dev/null wrote /dev/null.npz, and /dev/stdout redirected to a file /dev/stdout.npz
+    special = Path(arg).exists() and is_special_path(arg)
     npz = Path(arg if str(arg).endswith(".npz") or special else f"{arg}.npz")
     check_writable(npz, "--trajectory")
     return npz
