@@ -134,7 +134,8 @@ class EpisodeConfig:
     first version (6c10ecf..53e21b7) waited until every held robot had been held this long,
     which a follower held a few ticks at a time kept off. Under ``pacing = "leader"`` (since
     2026-12-24): when the team map and the leader have both stood still this many ticks, a
-    leader the guard has held a whole round (LEADER_REPLAN ticks) goes on."""
+    leader the guard has held a whole round (LEADER_REPLAN ticks) goes on along its plan,
+    unpaced until it commits another or the team splits."""
     reconnect: Literal["straight", "walk"] = "walk"
     """How the expert (the imitation teacher, and the shield's last resort for a robot that
     cannot keep the team) measures the movement that would reconnect a candidate with the
