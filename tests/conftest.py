@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
 from worldsim import kernels
+
+# A suite started in the background by a shell without job control (`cmd &` in a script)
+# inherits SIGINT ignored, and Python then installs no Ctrl-C handler: the tests of Ctrl-C
+# (a signal this process sends itself) would fail for the way they were started. They need
+# what a terminal gives.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def backend_missing(name: str) -> None:
