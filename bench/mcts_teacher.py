@@ -73,10 +73,11 @@ def main() -> None:
         checkout,
         out_stem,
         publish,
+        shown,
     )
 
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
-    ap.add_argument("--checkpoint", default="policy/checkpoints/default.pt")
+    ap.add_argument("--checkpoint", default=checkout("policy/checkpoints/default.pt"))
     ap.add_argument("--state", default=None, help="MCTS state.json with the search configuration "
                     "(default: <checkpoint stem>_mcts_state.json next to it)")
     ap.add_argument("--maps", type=at_least(1), default=6, help="val maps 0..N-1")
@@ -133,14 +134,14 @@ def main() -> None:
             "vs_policy": statistics.median(by[m][k]["makespan"] / by["policy"][k]["makespan"] for k in by[m]),
             "s_per_search": statistics.mean(by[m][k]["s_per_search"] for k in by[m]) if m.startswith("search") else None,
         }
-    res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "checkpoint": str(ckpt),
+    res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "checkpoint": shown(ckpt),
            "search_config": {k: getattr(base, k) for k in keys}, "maps": a.maps, "robots": a.robots,
            "wall_s": wall, "cpus": os.cpu_count(), "rows": rows, "summary": summary}
     out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     cmd = "python bench/mcts_teacher.py " + " ".join(sys.argv[1:])
     md = [f"# The MCTS teacher against the policy it trains (`{cmd.strip()}`)", "",
           f"> {res['date']} · {platform.machine()}, {res['cpus']} cores, {a.workers} workers · wall time {wall:.0f} s · "
-          f"checkpoint `{ckpt}` · {a.robots} robots on `val` maps 0-{a.maps - 1}, one seed each, unshielded, pacing "
+          f"checkpoint `{shown(ckpt)}` · {a.robots} robots on `val` maps 0-{a.maps - 1}, one seed each, unshielded, pacing "
           f"`{ep.pacing}`, tick cap {ep.max_ticks}", "",
           "Search configuration (from the checkpoint's training state; rollout limit and simulations as the rows say): "
           + ", ".join(f"`{k}`={getattr(base, k)}" for k in keys if k not in ("rollout_limit", "mcts_iteration_num")), "",

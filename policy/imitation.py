@@ -18,7 +18,7 @@ keeps the expert's ties (the expert's argmax is a set, often every connected can
 decision (behaviour cloning). Round ``r >= 1`` rolls out the current policy (with probability
 ``beta ** r`` per decision the expert instead; ``beta = 0`` = pure policy), labels the visited
 states with the expert, aggregates them into the dataset and retrains (warm start). After
-each round the policy's episode return is measured on TEST maps; training stops when it
+each round the policy's episode return is measured on VALIDATION (``val``) maps, never the test maps; training stops when it
 changes by at most ``tolerance * max(1, |previous|)`` or after ``dagger_rounds`` rounds.
 Every ``val_every``-th training episode (default: every 5th) is held out: its states are never trained on and
 give the agreement column of ``train_log.csv``.

@@ -136,6 +136,22 @@ def test_the_team_size_table_runs_each_size_for_at_most_its_ticks() -> None:
         assert r["ms_per_tick"] > 0 and r["ms_per_decision"] > 0
 
 
+@pytest.mark.timeout(120)
+def test_mcts_teacher_finds_its_default_checkpoint_from_any_folder(tmp_path: Path) -> None:
+    """Its --checkpoint default was relative to the current folder: run from anywhere but the
+    checkout's root, it stopped at once with "checkpoint 'policy/checkpoints/default.pt' not
+    found". A bad --configs is checked only after the checkpoint has loaded: what it says
+    tells how far the script got."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    r = subprocess.run([sys.executable, str(bench / "mcts_teacher.py"), "--configs", "x", "--out", str(tmp_path / "t"),
+                        "--benchmarks", str(tmp_path / "B.md")], capture_output=True, text=True, timeout=100, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "not found" not in r.stderr and "--configs 'x'" in r.stderr, r.stderr
+    assert not list(tmp_path.iterdir())  # refused before measuring: nothing written
+
+
 def test_a_report_names_a_file_of_the_checkout_from_its_root(tmp_path: Path) -> None:
     """BENCHMARKS.md named the default report by this host's absolute path."""
     from paper import REPO, checkout, shown

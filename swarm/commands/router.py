@@ -1,6 +1,7 @@
 """``swarm router``: a standalone Zenoh router (for runs that span several hosts).
 
-Runs until SIGINT or SIGTERM, then closes the router and exits 0. Prints one
+Runs until SIGTERM (says "stopped", exits 0: a service manager's stop) or Ctrl-C ("interrupted",
+130), then closes the router. Prints one
 ``listening on <endpoint>`` line per endpoint on stdout once it accepts connections.
 """
 
