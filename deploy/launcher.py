@@ -275,11 +275,16 @@ class Child:
         return self.proc is not None and self.poll() is None
 
     def send(self, sig: signal.Signals) -> None:
-        """Send ``sig`` to this child's PID (only while it is not yet reaped)."""
+        """Send ``sig`` to this child's PID (only while it is not yet reaped). SIGINT and
+        SIGTERM are followed by SIGCONT, as a service manager does: a child stopped by
+        SIGSTOP (or Ctrl-Z) would act on neither until continued, and was killed instead of
+        ending as asked (with its recording's tape left unclosed)."""
         if self.running:
             assert self.proc is not None
             with contextlib.suppress(ProcessLookupError):
                 os.kill(self.proc.pid, sig)
+                if sig in (signal.SIGINT, signal.SIGTERM):
+                    os.kill(self.proc.pid, signal.SIGCONT)
             self.signalled = sig.name
 
     def describe_exit(self) -> str:
@@ -389,6 +394,7 @@ class Launcher:
         self._result: LaunchResult | None = None
         self._failed_noted: set[str] = set()
         self._zygote: Zygote | None = None
+        self._merged = False
 
     # -- context manager and signals --------------------------------------------------------
     def __enter__(self) -> Self:
@@ -709,6 +715,13 @@ class Launcher:
         with contextlib.suppress(OSError):
             mark_latest_ended(self.root, self.plan.run, code)
 
+    def recording_merged(self) -> None:
+        """After the run: its recording was merged and verified, so ``run.json`` says so
+        (until then ``swarm view`` of the run folder merges the parts: a file --save names
+        may be another run's, left as it was by a merge that failed or was interrupted)."""
+        self._merged = True
+        self._write_run_json()
+
     def _write_run_json(self) -> None:
         with contextlib.suppress(OSError):
             write_json_atomic(self.run_dir.run_json, {
@@ -721,6 +734,7 @@ class Launcher:
                 # --save put it outside the run folder (else it is <run>.rrd in it, wherever the folder goes)
                 "saved": self.plan.recording is not None
                 and Path(self.plan.recording).absolute() != Path(self.run_dir.rrd).absolute(),
+                "merged": self._merged if self.plan.recording is not None else None,
                 "exit_code": self._result.exit_code if self._result else None,
                 "processes": {
                     c.name: {"pid": c.pid, "argv": c.argv, "exit": c.returncode,

@@ -232,6 +232,20 @@ def read_tape(path: str | Path) -> tuple[dict[str, Any], Iterator[dict[str, Any]
     return header, records()
 
 
+def is_blank(path: str | Path) -> bool:
+    """Whether a tape holds nothing to replay: an empty file, or its header alone (a node
+    stopped before it recorded a thing, as in a run stopped while it starts). A file that is
+    no tape is not blank: the merge says what is wrong with it."""
+    try:
+        _, records = read_tape(path)
+    except ValueError:
+        return Path(path).stat().st_size == 0
+    try:
+        return next(records, None) is None
+    finally:
+        records.close()
+
+
 def _pack(belief: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(belief, np.uint8).tobytes(), 1)
 

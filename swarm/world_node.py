@@ -385,7 +385,10 @@ class WorldNode:
             self._event(tick, f"leader goto {where}{note}", "WARN")
             self._goto_noted, self._goto_noted_at = (g.y, g.x), now
         self.pending_goto = (g.y, g.x)
-        if self.st is not None and self.st.done:
+        if self.st is None:  # taken up when the episode starts (reset)
+            return Ack(ok=True, detail=f"goto {where} queued: the episode has not started (the world waits for its "
+                                       f"robots to join); the leader goes there from the first tick{note}")
+        if self.st.done:
             return Ack(ok=True, detail=f"goto {where} taken, but the episode is over{note}")
         lead = self.world.leader
         if self.st is not None and not (self.st.alive[lead] and lead in self.live):

@@ -463,7 +463,7 @@ def test_a_recording_saved_into_a_folder_named_like_the_run_is_the_one_view_open
               "--out", str(tmp_path / "runs"), "--save", str(save))
     assert r.returncode == 0, r.stderr
     run_json = json.loads((tmp_path / "runs" / "demo-x" / "run.json").read_text())
-    assert run_json["saved"] is True and run_json["recording"] == str(save)
+    assert run_json["saved"] is True and run_json["recording"] == str(save) and run_json["merged"] is True
     assert resolve_recording(tmp_path / "runs" / "demo-x") == save
 
 

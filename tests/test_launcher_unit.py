@@ -303,6 +303,25 @@ def test_a_world_left_with_no_robot_process_is_stopped(tmp_path: Path, fakes) ->
         assert_gone(c.pid)
 
 
+@pytest.mark.parametrize("partial", [False, True])
+def test_the_summary_of_a_run_the_world_wrote_partial_metrics_for_says_so(tmp_path: Path, capsys, partial) -> None:
+    """Every robot process killed: the launcher stops the world, whose metrics say "partial"
+    and done_reason "interrupted"; the card above them said "episode metrics"."""
+    from rich.console import Console
+
+    from deploy.launcher import LaunchResult
+    from swarm.commands.launch import _print_summary
+
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps({"metrics": {"ticks": 130, "done_reason": "interrupted" if partial else "explored"},
+                                   "partial": partial}))
+    result = LaunchResult(run="r", run_dir=tmp_path, connect="tcp/127.0.0.1:1", exit_code=1, interrupted=False,
+                          codes={"world": 130 if partial else 0, "robot-0": -9}, notes=[], metrics_json=metrics, logs={})
+    _print_summary(result, Console(width=100))
+    out = capsys.readouterr().out
+    assert ("partial metrics (stopped)" in out) is partial and ("episode metrics" in out) is not partial
+
+
 def test_robots_that_saw_the_run_end_leave_the_world_to_finish(tmp_path: Path, fakes) -> None:
     launcher = launch(tmp_path, fakes, "run:2.0", {0: "brief", 1: "brief", 2: "brief"}, robots_gone_s=0.2)
     with launcher:
@@ -323,6 +342,31 @@ def test_robot_that_outlives_the_world_gets_sigterm_then_sigkill(tmp_path: Path,
     assert any("SIGTERM" in n for n in result.notes) and any("SIGKILL" in n for n in result.notes)
     for c in launcher.children:
         assert_gone(c.pid)
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stopped_child_is_continued_so_that_it_acts_on_the_signal(tmp_path: Path, sig) -> None:
+    """A robot paused with SIGSTOP when the run ended was "ignored SIGTERM: SIGKILL": a stopped
+    process acts on no signal but SIGKILL and SIGCONT, so it never had the chance to end."""
+    from deploy.launcher import Child
+
+    # as a robot node: it handles both (a signal left at its default would kill it stopped or not)
+    script = ("import signal, sys, time\n"
+              "for s in (signal.SIGINT, signal.SIGTERM):\n"
+              "    signal.signal(s, lambda n, f: sys.exit(128 + n))\n"
+              "print('ready', flush=True)\n"
+              "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE)
+    try:
+        child = Child(name="robot-0", role="robot", robot=0, argv=[], log_path=tmp_path / "r.log", proc=proc)
+        assert proc.stdout is not None and proc.stdout.readline() == b"ready\n"
+        os.kill(proc.pid, signal.SIGSTOP)
+        child.send(sig)
+        assert proc.wait(timeout=10) == 128 + sig and child.signalled == sig.name
+    finally:
+        end_by_pid(proc, [])
+        proc.stdout.close()
 
 
 def test_world_that_dies_at_start_is_one_clear_line(tmp_path: Path, fakes) -> None:
@@ -594,7 +638,8 @@ def test_a_recording_that_cannot_be_saved_fails_the_launch_and_keeps_the_parts(t
     said = [line for line in err.splitlines() if "recording not saved" in line]
     assert len(said) == 1 and "No space left on device" in said[0], err
     assert f"swarm view {tmp_path / 'runs' / 'rec1'}" in said[0]
-    assert json.loads((tmp_path / "runs" / "rec1" / "run.json").read_text())["exit_code"] == 1
+    run_json = json.loads((tmp_path / "runs" / "rec1" / "run.json").read_text())
+    assert run_json["exit_code"] == 1 and run_json["merged"] is False  # so `swarm view` merges the parts, not old.rrd
 
 
 # ---------------------------------------------------------------------------------------

@@ -634,6 +634,31 @@ def test_view_of_a_run_folder_merges_the_parts_a_killed_launcher_left(tmp_path, 
     assert main(["view", str(run_dir), "--web", *ports]) == 0 and calls[0][1] == str(saved)
 
 
+@pytest.mark.timeout(120)
+def test_view_of_a_run_whose_merge_was_cut_short_merges_its_parts_not_the_file_save_named(tmp_path):
+    """`swarm launch --save old.rrd`, where old.rrd is another run's recording, and Ctrl-C while
+    the recording merges: the launcher says "`swarm view runs/<run>` merges its parts", and
+    view opened old.rrd, the other run's, as this run's (run.json named it)."""
+    from deploy.recording import verify_recording
+    from deploy.tape import WorldTape
+    from swarm.commands.view import resolve_recording
+
+    old = tmp_path / "old.rrd"
+    old.write_bytes(b"RRF2 another run's recording")
+    run_dir = tmp_path / "runs" / "r1"
+    tape = WorldTape(run_dir / "parts" / "world.tape", "r1")
+    tape.event(0, "the episode starts")
+    tape.close()
+    info = {"run": "r1", "recording": str(old), "saved": True}
+    (run_dir / "run.json").write_text(json.dumps({**info, "merged": False}))
+    got = resolve_recording(run_dir)
+    assert got == run_dir / "r1.rrd" and verify_recording(got)
+    assert old.read_bytes() == b"RRF2 another run's recording"
+    got.unlink()
+    (run_dir / "run.json").write_text(json.dumps({**info, "merged": True}))  # as the launcher writes it once merged
+    assert resolve_recording(run_dir) == old
+
+
 @pytest.mark.timeout(60)
 def test_view_of_a_run_still_going_is_refused_and_touches_nothing(tmp_path, capsys):
     from deploy.runs import LatestRun, now_iso, write_latest
@@ -997,18 +1022,25 @@ def test_a_second_ctrl_c_during_the_merge_says_how_to_merge_later(tmp_path, monk
     assert (parts / "world.tape").exists()
 
 
-@pytest.mark.parametrize("what", ["no parts folder", "empty parts"])
+@pytest.mark.parametrize("what", ["no parts folder", "empty parts", "tapes with their header alone"])
 def test_a_run_stopped_before_anything_was_recorded_says_so_and_points_at_nothing(tmp_path, capsys, what):
     """Ctrl-C a second into `swarm launch`: it said "recording not saved ...; its parts are
-    kept: `swarm view runs/r1` merges them", and there were none to merge."""
+    kept: `swarm view runs/r1` merges them", and there were none to merge. Stopped once the
+    world listened and before the first tick, the nodes' tapes hold their headers alone: it
+    said so too, having replayed them into nothing and removed them."""
     import types
 
+    from deploy.tape import RobotTape, WorldTape
     from swarm.commands import launch
 
     parts = tmp_path / "runs" / "r1" / "parts"
     if what == "empty parts":
         parts.mkdir(parents=True)
         (parts / "world.rrd").write_bytes(b"")
+    elif what == "tapes with their header alone":
+        WorldTape(parts / "world.tape", "r1").close()
+        RobotTape(parts / "robot-0.tape", "r1", 0).close()
+        (parts / "robot-1.tape").write_bytes(b"")
     plan = types.SimpleNamespace(parts_dir=str(parts))
     assert launch._merge(plan, tmp_path / "runs" / "r1" / "r1.rrd") is False
     out, err = capsys.readouterr()
@@ -1087,3 +1119,21 @@ def test_a_node_that_records_no_tick_leaves_an_older_recording_whole_and_no_stub
     assert keep.read_bytes() == b"RRF2 an older run's recording"  # replaced at the end only
     rec.close()
     assert verify_recording(keep) and sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
+
+
+def test_a_tape_is_blank_only_when_it_holds_no_record(tmp_path):
+    """What the launcher takes for "nothing recorded": a tape with one event replays into a
+    recording (the world's event log), and a file that is no tape is for the merge to name."""
+    from deploy.tape import WorldTape, is_blank
+
+    t = WorldTape(tmp_path / "world.tape", "r1")
+    t.close()
+    assert is_blank(tmp_path / "world.tape")
+    t = WorldTape(tmp_path / "events.tape", "r1")
+    t.event(0, "leader goto x=1 y=1")
+    t.close()
+    assert not is_blank(tmp_path / "events.tape")
+    (tmp_path / "other.tape").write_bytes(b"not a tape")
+    assert not is_blank(tmp_path / "other.tape")
+    (tmp_path / "empty.tape").write_bytes(b"")
+    assert is_blank(tmp_path / "empty.tape")

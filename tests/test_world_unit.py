@@ -442,8 +442,6 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
     from swarm.messages import Ack, LeaderGoto
 
     node = _node()
-    node.st = engine.reset(node.world, node.starts)
-    node.live = {0, 1, 2}
     occ, reach = node.world.occupied, node.world.reachable
     h, w = occ.shape
 
@@ -451,6 +449,15 @@ def test_a_leader_goto_is_answered_with_what_becomes_of_it() -> None:
         return decode(node._goto_query(encode(LeaderGoto(x=x, y=y))), Ack)
 
     free = np.argwhere(reach)[len(np.argwhere(reach)) // 2]
+    # before the episode starts (no robot has joined): it said "taken at tick 0", as of a
+    # leader on its way; the goal waits for the first tick, and the answer says so
+    node.st, node.live = None, set()
+    a = ask(int(free[1]), int(free[0]))
+    assert a.ok and a.detail == (f"goto x={free[1]} y={free[0]} queued: the episode has not started (the world waits "
+                                 "for its robots to join); the leader goes there from the first tick")
+    assert node.pending_goto == (int(free[0]), int(free[1]))
+    node.st = engine.reset(node.world, node.starts)
+    node.live = {0, 1, 2}
     a = ask(int(free[1]), int(free[0]))
     assert a.ok and a.detail == f"goto x={free[1]} y={free[0]} taken at tick 0"
     assert node.pending_goto == (int(free[0]), int(free[1]))

@@ -264,7 +264,9 @@ def _print_summary(result, console) -> None:
     data = read_json(result.metrics_json)
     metrics = data.get("metrics") if isinstance(data, dict) else None
     if isinstance(metrics, dict):
-        title = "partial metrics (interrupted)" if result.interrupted else "episode metrics"
+        # the world's own word too: stopped once every robot process had gone, it wrote partial metrics
+        title = ("partial metrics (interrupted)" if result.interrupted
+                 else "partial metrics (stopped)" if data.get("partial") is True else "episode metrics")
         console.print(metrics_card(metrics, title=title))
         print(f"metrics: {result.metrics_json}")
     else:
@@ -354,9 +356,11 @@ def _merge(plan, out: Path) -> bool:
     run_dir = parts.parent if parts is not None else Path(".")
     try:  # a Ctrl-C anywhere in here (importing rerun's side too) leaves the parts for `swarm view`
         from deploy.recording import merge_parts
+        from deploy.tape import is_blank
 
         found = [*parts.glob("*.tape"), *parts.glob("*.rrd")] if parts is not None and parts.is_dir() else []
-        if not any(p.stat().st_size for p in found):  # stopped before any node recorded a thing
+        # stopped before any node recorded a thing (a tape then holds its header alone)
+        if all(is_blank(p) if p.suffix == ".tape" else not p.stat().st_size for p in found):
             print("swarm launch: no recording: the run stopped before any process recorded", file=sys.stderr)
             return False
         # replaying the tapes takes seconds: say what the wait is for
@@ -430,7 +434,9 @@ def run(args: argparse.Namespace) -> int:
     _print_summary(result, console)
     if plan.parts_dir is not None:
         try:
-            if not _merge(plan, Path(plan.recording)) and result.exit_code == 0:
+            if _merge(plan, Path(plan.recording)):
+                launcher.recording_merged()
+            elif result.exit_code == 0:
                 launcher.amend_exit(1, "recording not saved")  # an output asked for and not made
         except KeyboardInterrupt:  # the command ends 130: run.json and latest.json say so too
             from deploy.launcher import EXIT_INTERRUPTED

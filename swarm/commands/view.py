@@ -75,7 +75,9 @@ def resolve_recording(path: Path) -> Path:
         # (a run folder copied or moved keeps the path it was written with); "saved": --save
         # put it elsewhere. A run.json from before "saved" is judged by the path's names
         elsewhere = saved if isinstance(saved, bool) else not (p.name == f"{run}.rrd" and p.parent.name == run)
-        if elsewhere and p.is_file():
+        # "merged": false: the launcher's merge failed or was cut short, so a file there is
+        # not this run's (another run's, that --save was to replace): the parts are
+        if elsewhere and p.is_file() and info.get("merged") is not False:
             return p
     for own in (folder / f"{run}.rrd", folder / f"{folder.name}.rrd"):
         if own.is_file():
