@@ -23,10 +23,11 @@ Model (per datagram, decided at submit time with the graph of the submit tick):
 * **Latency.** Delivery at ``tick + latency_ticks_per_hop * hops`` and, for the realtime
   mode, not before ``now_s + latency_s_per_hop * hops``.
 
-Counters (:attr:`Medium.counters`): ``submitted``, ``delivered`` (receiver copies that
-survived, counted when scheduled), ``dropped_unreachable``, ``dropped_loss`` (receiver
-copies lost), ``dropped_bitrate``, ``dropped_invalid`` (bad src/dst), ``no_receivers``
-(a broadcast with nobody in reach).
+Counters (:attr:`Medium.counters`): ``submitted``, ``delivered`` (receiver copies handed
+over by :meth:`Medium.due`; a copy that survived and is still queued is not delivered yet:
+:meth:`Medium.pending` has those, e.g. the ones a latency holds past the episode's end),
+``dropped_unreachable``, ``dropped_loss`` (receiver copies lost), ``dropped_bitrate``,
+``dropped_invalid`` (bad src/dst), ``no_receivers`` (a broadcast with nobody in reach).
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ class Medium:
         """Receivers ``[(receiver, hops), ...]`` (by hops, then id) that get this datagram.
 
         Applies the bit-rate budget of ``src`` at ``tick``, reachability and per-hop loss
-        (drawing from the medium's rng); updates :attr:`counters`. ``dst`` is a robot id or
+        (drawing from the medium's rng); updates :attr:`counters` (all but ``delivered``,
+        which :meth:`due` counts). ``dst`` is a robot id or
         :data:`~swarm.messages.BROADCAST`.
         """
         hm = self._check_matrix(hops_matrix)
@@ -169,7 +171,6 @@ class Medium:
         targets.sort(key=lambda v: (int(row[v]), v))
         got = self._sample_loss(hm, src, targets)
         out = [(v, int(row[v])) for v in targets if got[v]]
-        self.counters.inc("delivered", len(out))
         self.counters.inc("dropped_loss", len(targets) - len(out))
         return out
 
@@ -233,6 +234,7 @@ class Medium:
             out.append((item.receiver, dataclasses.replace(item.datagram, rx_tick=tick)))
         for item in held:
             heapq.heappush(self._queue, item)
+        self.counters.inc("delivered", len(out))
         return out
 
     def pending(self) -> int:

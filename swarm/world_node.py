@@ -884,14 +884,14 @@ class WorldNode:
                 # expected after a rejoin (the new process lacks what the old one alone saw),
                 # after a loss (the engine heard the lost robot, and shared its scans, up to the
                 # tick its loss was noticed; its peers only up to its last message) and with a
-                # lossy or capped radio (the engine's model shares everything): said once per
+                # lossy, delayed or capped radio (the engine's model shares everything at once): said once per
                 # robot and process, counted every time
                 first = self._mismatch_seen.get(i) != self.incarnation[i]
                 self._mismatch_seen[i] = int(self.incarnation[i])
                 why = ("it rejoined" if self.incarnation[i] > 1 else
                        f"robot {self.lost[-1][1]} was lost at tick {self.lost[-1][0]}: the engine's model heard it until "
                        "then, its peers only until its last message" if self.lost else
-                       "the radio is lossy or capped" if self.medium is not None else "unknown: a bug?")
+                       "the radio is lossy, delayed or capped" if self.medium is not None else "unknown: a bug?")
                 (log.warning if first else log.debug)(
                     "robot %d decided at tick %d on knowledge that differs from the engine's (%s)%s", i, st.tick, why,
                     "; further ones are counted in digest_mismatch" if first else "")

@@ -64,6 +64,8 @@ async def main(a) -> None:
             nonlocal path, step, seq, pos
             while True:
                 m = decode((await obs.get()).payload, (TickObs, ObsBatch, DecideReq))
+                if isinstance(m, ObsBatch):
+                    log_rx(m.rx)  # what the medium routed rides on the next batch of a deciding tick
                 if not isinstance(m, DecideReq):
                     for o in m.obs if isinstance(m, ObsBatch) else (m,):
                         pos = o.pose

@@ -119,7 +119,7 @@ def test_loss_statistics_one_hop() -> None:
     med = _medium(seed=42, loss=0.2)
     delivered = sum(len(med.route(t, A, B, 10, hm)) for t in range(5000))
     assert abs(delivered / 5000 - 0.8) <= 0.03
-    assert med.counters["dropped_loss"] + med.counters["delivered"] == 5000
+    assert med.counters["dropped_loss"] + delivered == 5000
 
 
 def test_loss_compounds_per_hop() -> None:
@@ -192,6 +192,22 @@ def test_latency_ticks_per_hop_queues() -> None:
     assert med.due(4) == [(C, dataclasses.replace(_dg(A, seq=1), hops=2, rx_tick=4))]
     assert [(r, d.seq, d.hops) for r, d in med.due(5)] == [(A, 2, 2)]
     assert med.pending() == 0
+
+
+def test_delivered_counts_only_what_was_handed_over() -> None:
+    """A copy a latency still holds is not delivered: an episode that ends before it is due
+    never hands it over (the world's JSON once counted 252 delivered where its 3 robots had
+    heard 192, the rest queued past the last tick)."""
+    med = _medium(latency_ticks_per_hop=3)
+    assert med.submit(0, _dg(A), CHAIN) == 2
+    assert med.counters["delivered"] == 0 and med.pending() == 2
+    assert [r for r, _ in med.due(3)] == [B]
+    assert med.counters["delivered"] == 1 and med.pending() == 1
+    assert [r for r, _ in med.due(6)] == [C]
+    assert med.counters["delivered"] == 2 and med.pending() == 0
+    held = _medium(latency_s_per_hop=1.0)
+    held.submit(0, _dg(A), CHAIN, now_s=0.0)
+    assert held.due(5, now_s=0.5) == [] and held.counters["delivered"] == 0  # its time has not come
 
 
 def test_late_poll_gets_everything_in_due_order() -> None:

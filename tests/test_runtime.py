@@ -117,20 +117,46 @@ def test_lockstep_run_matches_in_process_tick_by_tick(tmp_path, args, seed, extr
     assert waited["states"] + waited["decisions"] < m["wall_s"]
 
 
+def test_a_lossy_lockstep_run_is_the_same_every_time(tmp_path):
+    """README: a lockstep run with a lossy, delayed and capped radio is deterministic for its
+    seed (the medium draws its losses from it): two runs give the same trajectory, metrics
+    and medium counts, and the radio did lose, cap and delay."""
+    radio = ["--loss", "0.3", "--latency-ticks", "2", "--bitrate", "400"]
+    runs = []
+    for k in range(2):
+        out, traj = tmp_path / f"m{k}.json", tmp_path / f"t{k}.npz"
+        with Procs(tmp_path) as procs:
+            _team(procs, f"lossy{k}", endpoint(), 3, [*SMALL, "--size", "30", *radio, "--json", str(out),
+                                                      "--trajectory", str(traj)])
+            assert procs.wait("world", 90) == 0, procs.log("world")
+            for i in range(3):
+                assert procs.wait(f"robot{i}", 10) == 0, procs.log(f"robot{i}")
+        d = read_json(out)
+        d["metrics"].pop("wall_s")
+        runs.append((d["metrics"], d["medium"], d["deadlock_moves"], d["counters"]["digest_mismatch"],
+                     {k: v.tolist() for k, v in np.load(traj).items()}))
+    assert runs[0] == runs[1]
+    medium = runs[0][1]
+    assert medium["dropped_loss"] > 0 and medium["dropped_bitrate"] > 0 and medium["in_flight"] > 0, medium
+
+
 # --- the radio medium enforces the comm graph ----------------------------------------------
 
 FAKE = str(__import__("pathlib").Path(__file__).with_name("fake_robot.py"))
 
 
-def _open_map(tmp_path):
+def _open_map(tmp_path, wall: tuple[slice, slice] | None = None):
     g = np.zeros((30, 70), bool)
     g[0, :] = g[-1, :] = g[:, 0] = g[:, -1] = True
+    if wall is not None:
+        g[wall] = True
     p = tmp_path / "open.npy"
     np.save(p, g)
     return p
 
 
-def _scripted_run(tmp_path, scripts: dict[int, list], ticks: int, rho: float = 10.0):
+def _scripted_run(tmp_path, scripts: dict[int, list], ticks: int, rho: float = 10.0,
+                  wall: tuple[slice, slice] | None = None, world_args: tuple[str, ...] = ()):
     import json
     import subprocess
     import sys
@@ -138,13 +164,14 @@ def _scripted_run(tmp_path, scripts: dict[int, list], ticks: int, rho: float = 1
     from worldsim.comm import adjacency, hops
     from worldsim.config import CommConfig
 
-    mp = _open_map(tmp_path)
+    mp = _open_map(tmp_path, wall)
     ep = endpoint()
     traj = tmp_path / "t.npz"
     n = len(scripts)
     with Procs(tmp_path) as procs:
         procs.start("world", "world", "--map", str(mp), "--robots", str(n), "--rho", str(rho), "--pacing", "off",
-                    "--max-ticks", str(ticks), "--run", "medium", "--listen", ep, "--trajectory", str(traj))
+                    "--max-ticks", str(ticks), "--run", "medium", "--listen", ep, "--trajectory", str(traj),
+                    *world_args)
         fakes = []
         for i, script in scripts.items():
             fakes.append(subprocess.Popen([sys.executable, FAKE, "--id", str(i), "--run", "medium", "--connect", ep,
@@ -161,20 +188,25 @@ def _scripted_run(tmp_path, scripts: dict[int, list], ticks: int, rho: float = 1
                     f.wait(timeout=5)
     pos = np.load(traj)["pos"]
     heard = {i: [json.loads(x) for x in (tmp_path / f"rx{i}.jsonl").read_text().splitlines()] for i in scripts}
-    expect = [hops(adjacency(p, CommConfig(rho=rho))) for p in pos]
+    comm = CommConfig(rho=rho, model="los" if "los" in world_args else "disk")
+    occupied = np.load(_open_map(tmp_path, wall))
+    expect = [hops(adjacency(p, comm, occupied)) for p in pos]
     return pos, heard, expect
 
 
-def _check_medium(pos, heard, expect):
+def _check_medium(pos, heard, expect, latency_ticks: int = 0):
     """Every state datagram sent at tick t reached exactly the robots in the sender's
-    component at t, with the graph distance as hop count (multi-hop counts)."""
+    component at t, with the graph distance as hop count (multi-hop counts), routed
+    ``latency_ticks`` per hop later."""
     n = len(heard)
     # the last ticks are left out: a scripted robot may exit on "done" before it logs them
-    for t in range(len(pos) - 3):
+    for t in range(len(pos) - 3 - 2 * latency_ticks):
         for j in range(n):
             got = {(d["src"], d["hops"]) for d in heard[j] if d["kind"] == "state" and d["sent"] == t}
             want = {(i, int(expect[t][i, j])) for i in range(n) if i != j and expect[t][i, j] > 0}
             assert got == want, f"tick {t}: robot {j} heard {sorted(got)}, its component is {sorted(want)}"
+    late = [d for h in heard.values() for d in h if d["kind"] == "state" and d["tick"] != d["sent"] + latency_ticks * d["hops"]]
+    assert not late, f"not routed {latency_ticks} ticks per hop after it was sent: {late[:3]}"
 
 
 def test_chain_a_hears_c_through_b_and_not_once_b_leaves(tmp_path):
@@ -188,6 +220,20 @@ def test_chain_a_hears_c_through_b_and_not_once_b_leaves(tmp_path):
     last = max(d["sent"] for d in a_from_c)
     b_gone = next(t for t in range(len(pos)) if t > 20 and expect[t][0, 1] < 0)
     assert last < b_gone <= len(pos) - 10, "A stops hearing C once B has moved away"
+
+
+def test_a_wall_cuts_the_line_of_sight_and_a_robot_above_it_relays(tmp_path):
+    """Line of sight with a 2-tick-per-hop radio: robots 0 and 1 stand within range on either
+    side of a wall, robot 2 above it sees both, so 0 hears 1 through 2 (2 hops, 4 ticks later).
+    Robots 1 and 2 decide every 5 ticks once there (a scripted robot's last plan), so what the
+    medium routed to robot 0 rides on its observation batches of those ticks."""
+    scripts = {0: [[14, 34, 300]], 1: [[2, 36, 0], [2, 48, 0], [14, 50, 0]], 2: [[2, 36, 0], [2, 42, 0]]}
+    pos, heard, expect = _scripted_run(tmp_path, scripts, ticks=120, rho=20.0, wall=(slice(5, 28), slice(41, 44)),
+                                       world_args=("--comm-model", "los", "--latency-ticks", "2"))
+    _check_medium(pos, heard, expect, latency_ticks=2)
+    assert np.abs(pos[-1][0] - pos[-1][1]).max() < 20, "0 and 1 end within range of each other"
+    assert expect[-1][0, 1] == 2, "the wall cuts 0 from 1: they hear each other through 2"
+    assert len([d for d in heard[0] if d["src"] == 1 and d["hops"] == 2]) >= 10
 
 
 def test_out_of_range_probe_hears_nothing_then_hears_within_one_tick(tmp_path):

@@ -138,6 +138,21 @@ def test_the_commands_refuse_bad_tls_flags_with_exit_2_and_start_nothing(pki: Pa
             assert "--tls" in err, (args, err)
 
 
+def test_a_robot_without_tls_flags_names_the_handshake_at_once(pki: Path, tmp_path: Path) -> None:
+    """A robot dialling a tls/ router with no --tls-* flags (its certificate is then checked
+    against this host's trusted roots, which lack the test CA) once skipped the handshake
+    check: it waited its whole --join-timeout and then blamed the login. It must say what
+    `swarm world` and `swarm status` say, at once."""
+    port = free_port()
+    with Router([f"tls/127.0.0.1:{port}"], tls=_server(pki, mutual=False)), Procs(tmp_path) as procs:
+        procs.start("robot", "robot", "--id", "1", "--run", "x", "--connect", f"tls/127.0.0.1:{port}",
+                    "--join-timeout", "60")
+        code = procs.wait("robot", 30)  # well before the join timeout
+        err = procs.log("robot").strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (code, err)
+    assert "TLS handshake with" in err and "no --tls-ca given" in err, err
+
+
 # --- links -------------------------------------------------------------------------------------
 
 

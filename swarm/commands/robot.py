@@ -74,10 +74,12 @@ def run(args: argparse.Namespace) -> int:
         check_robot_login(user, args.id)
     rec = recorder_from_args(args, args.id)
     tls = tls_from_args(args)
-    if tls is not None:  # checked against the endpoints before the policy loads and the recorder starts
-        from swarm.transport import check_tls_client
+    # checked against the endpoints before the policy loads and the recorder starts, flags or
+    # none (a tls/ router whose certificate this host's roots do not trust, a router that wants
+    # mutual TLS): a refused handshake is said at once, not blamed on the login after --join-timeout
+    from swarm.transport import check_tls_client
 
-        check_tls_client(connect, tls)  # a refused handshake is said at once, not after --join-timeout
+    check_tls_client(connect, tls)
     node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password, tls=tls))
     try:

@@ -221,7 +221,9 @@ def run(args: argparse.Namespace) -> int:
             "stall_moves": int(node.st.n_stall_forced) if node.st is not None else 0,
             "lost_wall": node.lost_wall,
             "counters": node.all_counters(),
-            "medium": node.medium.counters.as_dict() if node.medium is not None else None,
+            # in_flight: copies that survived and were still queued (a latency) when the episode ended
+            "medium": ({**node.medium.counters.as_dict(), "in_flight": node.medium.pending()}
+                       if node.medium is not None else None),
             "ready_s": node.ready_s,
             "waited_s": dict(node.waited),
             "episode_cpu_s": node.cpu_s,
