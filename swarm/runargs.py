@@ -165,6 +165,12 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
         src = "--rate" if "rate" in given else f"rate = {rt.rate:g} in the config's [runtime]"
         raise InputError(f"{src} is for realtime mode only (a lockstep run ticks as fast as the robots answer); "
                          "add --mode realtime (or mode = \"realtime\" in [runtime]), or drop the rate")
+    cap = cfg.episode.max_ticks
+    if rt.latency_ticks >= cap:  # even one hop would come due after the last tick
+        src = (f"--latency-ticks {rt.latency_ticks}" if "latency_ticks" in given
+               else f"latency_ticks = {rt.latency_ticks} in the config's [runtime]")
+        raise InputError(f"{src} is not below the episode's tick cap ({cap}): no datagram would "
+                         "ever arrive; give fewer ticks per hop (or raise --max-ticks)")
     if rt.mode == "lockstep" and rt.latency_ms > 0:
         raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
                          "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")

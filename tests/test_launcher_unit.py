@@ -870,6 +870,14 @@ def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
     for bad in ("inf", "nan"):
         with pytest.raises(InputError, match=rf"^--latency-ms must be a finite number >= 0, got {bad}"):
             build_plan(_launch_args(["--robots", "2", "--latency-ms", bad, "--out", str(tmp_path / "r")]))
+    # a per-hop delay past the tick cap: the run went on and no robot heard another (accepted, said nothing)
+    for argv, says in ((["--latency-ticks", "2000000000"], r"--latency-ticks 2000000000 .* cap \(3000\)"),
+                       (["--latency-ticks", "300", "--max-ticks", "300"], r"--latency-ticks 300 .* cap \(300\)")):
+        with pytest.raises(InputError, match=rf"^{says}: no datagram would ever arrive"):
+            build_plan(_launch_args(["--robots", "2", *argv, "--out", str(tmp_path / "r")]))
+    cfg, _ = build_plan(_launch_args(["--robots", "2", "--latency-ticks", "299", "--max-ticks", "300",
+                                      "--out", str(tmp_path / "r"), "--no-record"]))
+    assert cfg.runtime.latency_ticks == 299
 
 
 def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:
