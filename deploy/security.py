@@ -7,7 +7,7 @@ A run with auth on has one principal per process role, each with its own random 
   session); when it joins an external router it logs in as ``world`` and may do anything
   under ``swarm/<run>/**``.
 * ``robot-K``: robot K may publish only its own ``body/K/cmd`` and ``radio/K/tx``, subscribe
-  to (and receive) only its own ``body/K/obs``, ``radio/K/rx``, ``radio/K/peers`` and the
+  to (and receive) only its own ``body/K/obs`` (which carries its reachable peers), ``radio/K/rx`` and the
   world clock, hold its liveliness token, watch the world's, serve its own ``status`` and
   ``policy`` queryables, and ask ``world/info``. It cannot reach another robot except
   through the world node, which is the radio medium.
@@ -127,7 +127,7 @@ def robot_rules(run: str, robot: int) -> list[dict[str, Any]]:
     k = validate_robot_id(robot)
     u = robot_user(k)
     own_out = [f"{p}/body/{k}/cmd", f"{p}/radio/{k}/tx"]
-    own_in = [f"{p}/body/{k}/obs", f"{p}/radio/{k}/rx", f"{p}/radio/{k}/peers", f"{p}/world/clock"]
+    own_in = [f"{p}/body/{k}/obs", f"{p}/radio/{k}/rx", f"{p}/world/clock"]
     served = [f"{p}/robot/{k}/status", f"{p}/robot/{k}/policy"]
     return [
         _rule(f"{u}-publish", ["put"], "ingress", own_out),

@@ -7,7 +7,6 @@ key (under prefix)     from → to           content
 ``body/<id>/cmd``      robot → world       :class:`swarm.protocol.Plan` (with its radio datagram)
 ``radio/<id>/tx``      robot → medium      :class:`swarm.messages.Datagram`, ``TxBatch``
 ``radio/<id>/rx``      medium → robot      :class:`swarm.messages.RxBatch`
-``radio/<id>/peers``   medium → robot      :class:`swarm.messages.Peers`
 ``robot/<id>/alive``   liveliness token    (no payload)
 ``robot/<id>/status``  queryable           :class:`swarm.messages.RobotStatus`
 ``robot/<id>/policy``  queryable           :class:`swarm.messages.PolicySwap` → ``Ack``
@@ -42,7 +41,6 @@ ROBOT_KINDS: Final[dict[str, tuple[str, str]]] = {
     "cmd": ("body", "cmd"),
     "tx": ("radio", "tx"),
     "rx": ("radio", "rx"),
-    "peers": ("radio", "peers"),
     "alive": ("robot", "alive"),
     "status": ("robot", "status"),
     "policy": ("robot", "policy"),
@@ -120,9 +118,6 @@ class Keys:
 
     def rx(self, robot: int) -> str:
         return self.robot_key("rx", robot)
-
-    def peers(self, robot: int) -> str:
-        return self.robot_key("peers", robot)
 
     def alive(self, robot: int) -> str:
         return self.robot_key("alive", robot)

@@ -864,17 +864,6 @@ class RxBatch(Message):
 
 @register
 @dataclass(frozen=True, eq=False)
-class Peers(Message):
-    """Medium → robot: who ``robot`` can reach at ``tick`` and in how many hops."""
-
-    TAG: ClassVar[str] = "peers"
-    tick: Annotated[int, TICK]
-    robot: Annotated[int, ROBOT]
-    peers: Annotated[tuple[tuple[int, int], ...], PEERS]  # ((peer_id, hops), ...)
-
-
-@register
-@dataclass(frozen=True, eq=False)
 class Clock(Message):
     """World → all: the current tick and phase; ``done`` ends the run."""
 

@@ -352,7 +352,7 @@ def test_robot_cannot_hear_another_robots_radio(sec: Secured) -> None:
     ]
 
     def send() -> None:  # again until both robots hear their own: a put made too early is lost
-        for key in (K.rx(2), K.obs(2), K.peers(2), K.metrics):
+        for key in (K.rx(2), K.obs(2), K.metrics):
             sec.world.put(key, b"for-robot-2")
         r2.put(K.tx(2), b"robot-2-tx")
         sec.world.put(K.rx(1), b"for-robot-1")
@@ -425,16 +425,16 @@ def test_robot_can_do_its_part_of_the_protocol(sec: Secured) -> None:
     info_q = sec.world.declare_queryable(K.info, lambda q: q.reply(K.info, b"info"))
     r1 = sec.login("robot-1")
     got, live = Collector(), Collector()
-    subs = [r1.declare_subscriber(key, got) for key in (K.obs(1), K.rx(1), K.peers(1), K.clock)]
+    subs = [r1.declare_subscriber(key, got) for key in (K.obs(1), K.rx(1), K.clock)]
     live_sub = r1.liveliness().declare_subscriber(f"{K.prefix}/world/alive", live, history=True)
     time.sleep(0.3)
     replies = [r.ok.payload.to_bytes() for r in r1.get(K.info, timeout=1.0) if r.ok is not None]
     assert replies == [b"info"]
     def put() -> None:
-        for key in (K.obs(1), K.rx(1), K.peers(1), K.clock):
+        for key in (K.obs(1), K.rx(1), K.clock):
             sec.world.put(key, b"x")
 
-    assert wait_for(lambda: got.seen() == {K.obs(1), K.rx(1), K.peers(1), K.clock}, put=put)
+    assert wait_for(lambda: got.seen() == {K.obs(1), K.rx(1), K.clock}, put=put)
     assert wait_for(lambda: live.seen() == {f"{K.prefix}/world/alive"})
     for s in subs:
         s.undeclare()
