@@ -43,8 +43,10 @@ centre of its pixel in the map images):
 Timelines: ``tick`` (sequence) and ``sim_time`` (duration, ``tick * tick_s`` seconds).
 
 Probabilities shown for a decision are the policy's own when the decider exposes them
-(``probs``). Baselines only have scores, on scales that differ between baselines (cells,
-utilities), so for them the adapter shows a *display softmax*: ``softmax((s - max s) / std s)``
+(``probs``; a shielded policy's are taken before the shield). A candidate its decider scored
+``-inf`` (never to be chosen: the ones the shield drops) is grey and smallest, labelled
+``dropped``, whatever its probability. Baselines only have scores, on scales that differ
+between baselines (cells, utilities), so for them the adapter shows a *display softmax*: ``softmax((s - max s) / std s)``
 over the finite scores (``-inf`` → 0). It ranks candidates visually; it is not a policy.
 """
 
@@ -70,6 +72,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from deploy.background import BackgroundRecorder  # noqa: F401  (re-exported: it lived here)
+from deploy.tape import (
+    RRD_MAGIC,  # in deploy.tape so that swarm.runargs checks --save without importing rerun
+)
 from worldsim.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -617,13 +622,19 @@ class RobotRecorder(_Recorder):
         k = len(cells)
         p, source = display_probs(decision.scores, probs, k)
         root = f"{self.root}/decision"
+        s = np.asarray(decision.scores, np.float64).reshape(-1)
+        # scored -inf (or NaN): never to be chosen, as the shield scores what it drops; the
+        # policy's own probabilities (taken before the shield) still rate them
+        never = ~(s > -np.inf) if len(s) == k else np.zeros(k, bool)
         if k:
-            rel = p / p.max() if p.max() > 0 else np.zeros(k)
+            shown = np.where(never, 0.0, p)
+            rel = shown / shown.max() if shown.max() > 0 else np.zeros(k)
             lo, hi = np.array([40, 70, 200], np.float64), np.array([255, 230, 0], np.float64)
             colors = (lo[None] + rel[:, None] * (hi - lo)[None]).astype(np.uint8)
-            colors[p <= 0] = (120, 120, 120)
+            colors[shown <= 0] = (120, 120, 120)
             # no probability to show (the leader's greedy choice, a baseline without scores): no p=
-            labels = [f"p={q:.2f}" for q in p] if source != "none" else [f"candidate {i}" for i in range(k)]
+            labels = ([f"p={q:.2f}" + (", dropped" if out else "") for q, out in zip(p, never, strict=True)]
+                      if source != "none" else [f"candidate {i}" for i in range(k)])
             self.rec.log(f"{root}/candidates", rr.Points2D(xy(cells), radii=0.5 + 1.0 * rel, colors=colors,
                                                            labels=labels, show_labels=False, draw_order=30.0))
         else:
@@ -644,6 +655,8 @@ class RobotRecorder(_Recorder):
         self.rec.log(f"{root}/count", rr.Scalars(float(self.decisions_logged)))
         what = "idle" if decision.idle else f"goal ({int(g[0])}, {int(g[1])})"
         ptxt = f" p={p[idx]:.2f} ({source})" if 0 <= idx < k and source != "none" else ""
+        if never.any() and source != "none":
+            ptxt += f", {int(never.sum())} dropped"
         self.rec.log(f"{root}/log", rr.TextLog(
             f"r{self.robot} t={t}: {what}, candidate {idx} of {k}{ptxt}, {decision.reason}", level="DEBUG"))
 
@@ -832,9 +845,6 @@ def merge_parts(parts_dir: Path | str, out: Path | str, warn=None, *, keep_parts
                 tape.unlink()
         return merge_recordings(sorted(rrds), Path(out)), len(_usable(rrds))
 
-
-RRD_MAGIC = b"RRF"
-"""How a Rerun recording file begins (``RRF2`` and its version)."""
 
 
 def _why_unusable(p: Path) -> str | None:

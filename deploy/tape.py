@@ -35,6 +35,8 @@ import msgpack
 import numpy as np
 
 MAGIC = b"SWARM-TAPE 1\n"
+RRD_MAGIC = b"RRF"
+"""How a Rerun recording file begins (``RRF2`` and its version): what a tape replays into."""
 KINDS = {"robot": ("o", "d", "f"), "world": ("W", "t", "e", "s", "T")}
 """The record kinds of each tape kind."""
 MAX_RECORD = 64 << 20

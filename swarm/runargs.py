@@ -256,16 +256,36 @@ def add_recording_arguments(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def check_recording_paths(args: argparse.Namespace) -> None:
-    """``--save`` must name a writable ``.rrd`` file and ``--tape`` a writable file: both are
-    refused before the node starts, not when it first writes."""
+    """``--save`` must name a writable ``.rrd`` file and ``--tape`` a writable file, neither a
+    file of another kind: both are refused before the node starts, not when it first writes."""
+    from deploy.tape import MAGIC as TAPE_MAGIC
+    from deploy.tape import RRD_MAGIC
     from worldsim.errors import check_writable
 
     if getattr(args, "save", None):
         if not str(args.save).endswith(".rrd"):
             raise InputError(f"--save {args.save!r}: the recording file must end in .rrd")
         check_writable(args.save, "--save", beside=True)  # merges are written beside it and moved in
+        _check_replaces_its_kind(args.save, "--save", RRD_MAGIC, "a Rerun recording")
     if getattr(args, "tape", None):
         check_writable(args.tape, "--tape")
+        _check_replaces_its_kind(args.tape, "--tape", TAPE_MAGIC, "a swarm tape")
+
+
+def _check_replaces_its_kind(path, flag: str, magic: bytes, what: str) -> None:
+    """An output replaces only what is missing or empty, no regular file, or a file of its own
+    kind: ``--save notes.rrd`` replaced a text file with the run's recording."""
+    p = Path(path)
+    if not p.is_file() or p.stat().st_size == 0:
+        return
+    try:
+        with open(p, "rb") as f:
+            head = f.read(len(magic))
+    except OSError:  # unreadable: writing it is refused or fails as check_writable says
+        return
+    if head != magic:
+        raise InputError(f"{flag} {str(p)!r} exists and is not {what}, so it is kept; pass another path, or move "
+                         "that file first")
 
 
 def recorder_from_args(args: argparse.Namespace, robot: int | None = None):

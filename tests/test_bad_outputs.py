@@ -164,6 +164,46 @@ def test_nodes_refuse_recording_and_result_paths_before_they_start(tmp_path, cap
     assert list(tmp_path.iterdir()) == []  # nothing made: no run folder, no part
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["launch", "--robots", "2", "--save", "notes.rrd"],
+        ["world", "--robots", "2", "--run", "r", "--save", "notes.rrd"],
+        ["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--save", "notes.rrd"],
+        ["world", "--robots", "2", "--run", "r", "--tape", "notes.rrd"],
+        ["robot", "--id", "1", "--run", "r", "--connect", loopback_endpoint(), "--tape", "notes.rrd"],
+    ],
+)
+def test_a_recording_never_replaces_a_file_of_another_kind(tmp_path, capsys, monkeypatch, argv) -> None:
+    """``swarm launch --save notes.rrd`` said the file "exists" and replaced a text file with the
+    run's recording (``--tape`` truncated it as the node started); a recording or a tape replaces
+    only one of its own kind."""
+    import subprocess
+
+    def no_popen(*a, **k):
+        raise AssertionError("a process was started")
+
+    monkeypatch.setattr(subprocess, "Popen", no_popen)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notes.rrd").write_text("my notes\n")
+    _one_line_error(capsys, cli_main(argv), "'notes.rrd' exists and is not a")
+    assert (tmp_path / "notes.rrd").read_text() == "my notes\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.rrd"]
+
+
+def test_a_recording_replaces_an_earlier_recording_or_tape(tmp_path) -> None:
+    import argparse
+
+    from deploy.tape import MAGIC
+    from swarm.runargs import check_recording_paths
+
+    (tmp_path / "old.rrd").write_bytes(b"RRF2\0\0an earlier run's recording")
+    (tmp_path / "old.tape").write_bytes(MAGIC + b"an earlier tape")
+    (tmp_path / "empty.rrd").write_bytes(b"")
+    for save, tape in (("old.rrd", "old.tape"), ("empty.rrd", None), ("new.rrd", "new.tape")):
+        check_recording_paths(argparse.Namespace(save=str(tmp_path / save), tape=tape and str(tmp_path / tape)))
+
+
 def test_bench_paper_checks_its_outputs_and_an_explicit_manifest_first(tmp_path, capsys) -> None:
     _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--out", "/proc/x"]), "--out")
     _one_line_error(capsys, cli_main(["bench", "paper", "--quick", "--benchmarks", str(tmp_path)]), "is a folder")

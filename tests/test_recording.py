@@ -323,6 +323,32 @@ def test_display_probs():
     assert u.tolist() == [0.5, 0.5]
 
 
+@pytest.mark.timeout(60)
+def test_candidates_the_shield_dropped_are_shown_dropped(tmp_path):
+    """A shielded policy's probabilities are the policy's, before the shield: the candidates the
+    shield dropped (scored -inf) were drawn in colour and size by them, as eligible as the
+    rest, so the chosen one looked like a pick of a less likely goal (``swarm launch`` with the
+    default policy: 6-10 of 16 candidates dropped per decision, none shown so)."""
+    from types import SimpleNamespace
+
+    cells = np.array([[2, 2], [2, 5], [5, 2], [5, 5]], np.int32)
+    d = SimpleNamespace(cands=SimpleNamespace(cells=cells), scores=np.array([0.1, -np.inf, 0.4, -np.inf]), index=2,
+                        goal=cells[2], path=np.array([[2, 2], [3, 2], [4, 2], [5, 2]], np.int32), idle=False,
+                        reason="arrived")
+    r = RobotRecorder(RecordingOptions(run="x", save=tmp_path / "r.rrd"), 1)
+    r.decision(0, d, np.array([0.2, 0.5, 0.25, 0.05]))  # the most likely one (0.5) was dropped
+    r.close()
+    rows = read_rows(tmp_path / "r.rrd")
+    (_, c), = timed(rows["/robots/1/decision/candidates"], "Points2D:labels")
+    assert c["Points2D:labels"] == ["p=0.20", "p=0.50, dropped", "p=0.25", "p=0.05, dropped"]
+    grey = 0x787878FF
+    assert [col == grey for col in c["Points2D:colors"]] == [False, True, False, True]
+    radii = c["Points2D:radii"]
+    assert radii[1] == radii[3] == min(radii) < radii[0] < radii[2] == max(radii)  # the chosen one is the largest
+    (_, log), = timed(rows["/robots/1/decision/log"], "TextLog:text")
+    assert "p=0.25 (policy), 2 dropped" in log["TextLog:text"][0]
+
+
 # --- files: merge, verify, interrupted processes ------------------------------------------
 
 CHILD = """

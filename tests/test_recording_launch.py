@@ -79,6 +79,10 @@ def test_ctrl_c_run_leaves_a_valid_recording(tmp_path):
     cov = timed(rows["/metrics/coverage"])
     assert cov and cov[-1][0] <= d["metrics"]["ticks"]
     assert timed(rows["/map/explored"], "SegmentationImage:buffer")  # the world's tape, replayed
+    # the summary says why it ended, as metrics.json does (its done_reason was blank)
+    assert d["metrics"]["done_reason"] == "interrupted"
+    summary = timed(rows["/summary"], "TextDocument:text")[-1][1]["TextDocument:text"]
+    assert "| done_reason | interrupted |" in "".join(summary), summary
     for i in range(3):  # the robots' tapes, replayed into the recording
         assert timed(rows[f"/robots/{i}/pose"], "Points2D:positions"), i
         assert timed(rows[f"/robots/{i}/belief"], "SegmentationImage:buffer"), i

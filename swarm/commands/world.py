@@ -203,13 +203,14 @@ def run(args: argparse.Namespace) -> int:
         if rec is not None:
             rec.close()
         raise
+    if metrics is not None and partial and not metrics.done_reason:
+        # before the recording's summary too: it said "done_reason" blank where the JSON said why
+        metrics.done_reason = "interrupted" if status > 128 else "failed"
     if rec is not None:
         if metrics is not None:
             rec.summary(metrics.summary())
         rec.close()
     if metrics is not None:
-        if partial and not metrics.done_reason:
-            metrics.done_reason = "interrupted" if status > 128 else "failed"
         payload = {
             # every follower's, 'default' where none was given (its host's shipped policy, or its own --policy)
             "config": {**settings_record(cfg, {i: deciders.get(i, DEFAULT_NAME) for i in range(1, n)}),
