@@ -540,6 +540,33 @@ def test_view_picks_the_viewer(recorded, monkeypatch, capsys, display, web, want
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize(("env", "native"), [({}, False), ({"DISPLAY": ":0"}, True), ({"WAYLAND_DISPLAY": "wayland-0"}, True)],
+                         ids=["none", "x11", "wayland"])
+def test_launch_viewer_judges_the_display_as_view_does(tmp_path, monkeypatch, capsys, env, native):
+    """`swarm launch --viewer` looked at $DISPLAY alone: on a Wayland session it served the web
+    viewer and said there was no display, where `swarm view` opens the native one."""
+    import swarm.commands.launch as launch
+    from swarm.cli import main
+
+    class Started(Exception):
+        pass
+
+    def start(want_native):
+        calls.append(want_native)
+        raise Started
+
+    for k in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    calls: list[bool] = []
+    monkeypatch.setattr(launch, "_start_viewer", start)
+    with pytest.raises(Started):
+        main(["launch", "--robots", "2", "--viewer", "--out", str(tmp_path / "runs")])
+    assert calls == [native]
+
+
+@pytest.mark.timeout(60)
 def test_view_warns_of_a_recording_cut_short(recorded, tmp_path, monkeypatch, capsys):
     """A whole recording is served quietly; a copy cut in half (no footer, as a killed process
     or a broken copy leaves it) is served too, with one line saying its end may be missing."""

@@ -388,8 +388,10 @@ def run(args: argparse.Namespace) -> int:
     progress: Progress | None = None
     viewer, web_url = None, None
     if args.viewer or args.serve_web:
-        viewer, url, web_url = _start_viewer(args.viewer and bool(os.environ.get("DISPLAY")))
-        if args.viewer and not os.environ.get("DISPLAY"):
+        from swarm.commands.view import has_display  # X11 or Wayland, as `swarm view` judges it
+
+        viewer, url, web_url = _start_viewer(args.viewer and has_display())
+        if args.viewer and not has_display():
             print("swarm launch: no display for the native viewer; serving the web viewer instead", file=sys.stderr)
         from dataclasses import replace
 
