@@ -114,6 +114,31 @@ def test_mismatched_config(ckpt: Path, tmp_path: Path) -> None:
     msg = _one_line_error(load_checkpoint, bad)
     assert f"checkpoint '{bad}' does not match its network config:" in msg
     assert "shape" in msg
+    payload = torch.load(ckpt, weights_only=True)
+    del payload["state_dict"]["head.3.bias"]
+    payload["state_dict"]["head.9.weight"] = torch.zeros(1)
+    torch.save(payload, bad)
+    msg = _one_line_error(load_checkpoint, bad)
+    assert "missing 1 tensors (e.g. head.3.bias); 1 unexpected tensors (e.g. head.9.weight)" in msg, msg
+    payload = torch.load(ckpt, weights_only=True)
+    payload["net_config"]["experts"] = 4  # a field of a newer swarm: no TypeError from NetConfig(**raw)
+    torch.save(payload, bad)
+    assert "unknown config fields ['experts']" in _one_line_error(load_checkpoint, bad)
+
+
+def test_a_checkpoint_with_parts_of_the_wrong_type_is_refused(ckpt: Path, tmp_path: Path) -> None:
+    """Each with a digest that matches, as a tool writing checkpoints its own way would leave it."""
+    from policy.checkpoint import _digest
+
+    for key, value, match in (("feature_spec", [["version", 1]], "has a feature_spec that is not a dict"),
+                              ("meta", "epochs=3", "has a meta that is not a dict"),
+                              ("state_dict", [], "has no valid state_dict")):
+        payload = torch.load(ckpt, weights_only=True)
+        payload[key] = value
+        if key != "state_dict":
+            payload["digest"] = _digest(payload)
+        torch.save(payload, tmp_path / f"{key}.pt")
+        assert match in _one_line_error(load_checkpoint, tmp_path / f"{key}.pt")
 
 
 def test_wrong_format_and_keys(ckpt: Path, tmp_path: Path) -> None:
@@ -153,6 +178,29 @@ def test_save_rejects_non_plain_meta(tmp_path: Path) -> None:
     )
     assert "meta" in msg
     assert not (tmp_path / "x.pt").exists()
+    for spec, meta, match in ((default_feature_spec(), {"loss": float("nan")}, "meta['loss'] holds a non-finite"),
+                              (default_feature_spec(), {1: "a"}, "meta has a non-string key 1"),
+                              ({"version": float("inf")}, {}, "feature_spec['version'] holds a non-finite"),
+                              (list(default_feature_spec()), {}, "feature_spec and meta must be dicts")):
+        msg = _one_line_error(save_checkpoint, tmp_path / "x.pt", _net(NetConfig()), NetConfig(), spec, meta)
+        assert match in msg, msg
+        assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_failed_save_leaves_the_old_checkpoint_and_no_temporary_file(ckpt: Path, tmp_path: Path,
+                                                                        monkeypatch) -> None:
+    path = tmp_path / "p.pt"
+    path.write_bytes(ckpt.read_bytes())
+
+    def full_disk(obj, f) -> None:
+        Path(f).write_bytes(b"PK\x03\x04 half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError):
+        save_checkpoint(path, _net(NetConfig()), NetConfig(), default_feature_spec(), {})
+    assert path.read_bytes() == ckpt.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.pt"]
 
 
 # ---------------------------------------------------------------- ONNX

@@ -230,6 +230,15 @@ def test_a_node_takes_a_tape_or_rerun_not_both(tmp_path, node):
     assert not (tmp_path / "r.tape").exists() and not (tmp_path / "r.rrd").exists()
 
 
+@pytest.mark.parametrize("node", ["robot", "world"])
+def test_a_node_refuses_a_recording_file_that_is_not_rrd(tmp_path, node):
+    who = ["--id", "1"] if node == "robot" else []
+    r = swarm(node, *who, "--save", str(tmp_path / "r.txt"), "--connect", loopback_endpoint())
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "the recording file must end in .rrd" in lines[0], r.stderr
+    assert not (tmp_path / "r.txt").exists()
+
+
 @pytest.mark.parametrize(("argv", "who"), [(["status", "--bogus"], "swarm status"), (["--bogus", "status"], "swarm"),
                                            (["launch", "--robots", "3", "--bogus", "1"], "swarm launch")])
 def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who):
@@ -344,6 +353,21 @@ def test_maps_refuses_size_and_seed_without_a_map(capsys) -> None:
         assert cli_main(["maps", *argv]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_flagged_map_that_takes_a_size_keeps_the_configs_size(tmp_path):
+    """Only a map that takes no size (std, a file) drops the config's ``size``: ``--map random``
+    over ``size = 30`` is a 30-cell random map, not the generator's default 100."""
+    import argparse
+
+    from swarm.runargs import add_run_arguments, run_config_from_args
+
+    p = argparse.ArgumentParser()
+    add_run_arguments(p)
+    toml = tmp_path / "run.toml"
+    toml.write_text('map = "maze"\nsize = 30\n')
+    assert run_config_from_args(p.parse_args(["--config", str(toml), "--map", "random"])).size == 30
+    assert run_config_from_args(p.parse_args(["--config", str(toml), "--map", "std"])).size is None
 
 
 def test_reconnect_comes_from_the_flag_over_the_config(tmp_path):

@@ -17,6 +17,7 @@ from worldsim.decision import Decision, decide
 from worldsim.goals import Candidates
 from worldsim.grid import FREE, OCCUPIED, UNKNOWN, step_lengths
 from worldsim.maps import GridMap, make_map
+from worldsim.metrics import reach_bound, sweep_bound
 from worldsim.runner import decide_due, robot_rngs, run_episode
 
 pytestmark = pytest.mark.timeout(60)
@@ -158,6 +159,7 @@ def _assert_metrics_match(res, commits: list, cfg: EpisodeConfig) -> None:
     assert m.coverage == pytest.approx(curve[-1], abs=1e-5)
     assert m.coverage >= cfg.coverage_done
     assert m.ticks < cfg.max_ticks
+    assert 0.0 < m.sweep_bound <= m.ticks and 0.0 <= m.reach_bound <= m.ticks, "lower bounds of the makespan"
 
 
 def test_metrics_are_consistent_with_the_trajectory(std_run) -> None:
@@ -179,6 +181,18 @@ def test_metrics_are_consistent_with_the_trajectory_of_a_team_that_splits() -> N
     assert res.metrics.disconnections >= 2 and 0.0 < res.metrics.comm_ratio < 1.0, "the team must split"
     assert (conn[:-1] & ~conn[1:]).any() and (~conn[:-1] & conn[1:]).any(), "split and met again"
     _assert_metrics_match(res, commits, cfg)
+
+
+def test_lower_bounds_by_hand() -> None:
+    # 900 unseen cells, 3 robots each sweeping a 2 * 10 wide strip per tick
+    assert sweep_bound(1000, 100, 3, 10.0) == pytest.approx(15.0)
+    assert sweep_bound(100, 120, 3, 10.0) == 0.0
+    # a corridor of 30 cells: the far end is 29 steps off, seen from ceil(2.5) = 3 steps away
+    corridor = np.ones((1, 30), bool)
+    assert reach_bound(corridor, np.array([[0, 0]]), 2.5) == pytest.approx(26.0)
+    # from both ends the middle is 14 steps from the nearer robot
+    assert reach_bound(corridor, np.array([[0, 0], [0, 29]]), 2.5) == pytest.approx(11.0)
+    assert reach_bound(corridor, np.array([[0, 0]]), 40.0) == 0.0
 
 
 THREE_ROOMS = """

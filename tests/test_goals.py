@@ -69,18 +69,19 @@ def clusters_ref(cells: set[tuple[int, int]]) -> list[list[tuple[int, int]]]:
 
 
 def frontiers_ref(belief: np.ndarray, dist: np.ndarray, min_size: int):
-    """Kept clusters: big enough and touching (4-neighbour) a reachable cell."""
+    """Kept clusters: big enough and touching (4-neighbour) a reachable cell; when none is
+    big enough, every touching cluster."""
     h, w = belief.shape
-    kept = []
+    touching = []
     for comp in clusters_ref(frontier_ref(belief)):
         touches = any(
             0 <= r + dr < h and 0 <= c + dc < w and dist[r + dr, c + dc] >= 0
             for r, c in comp
             for dr, dc in _N4
         )
-        if len(comp) >= min_size and touches:
-            kept.append(comp)
-    return kept
+        if touches:
+            touching.append(comp)
+    return [comp for comp in touching if len(comp) >= min_size] or touching
 
 
 def random_belief(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -186,6 +187,15 @@ DIAGONAL_ONLY = """
             [1],
             {(1, 4)},
             id="frontier-in-pocket-reachable",
+        ),
+        pytest.param(
+            UNREACHABLE_POCKET,
+            (2, 4),
+            2,
+            {(1, 5)},
+            [1],
+            {(1, 4)},
+            id="only-small-clusters-kept-rather-than-none",
         ),
         pytest.param(
             DIAGONAL_ONLY,

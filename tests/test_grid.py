@@ -229,6 +229,23 @@ def test_corridor_path_is_unique_and_exact() -> None:
     ]
 
 
+def test_of_two_shortest_ways_round_a_pillar_the_path_ends_on_the_first_move_in_order() -> None:
+    # both ways round are 4 ticks; walking back from G the first move of MOVES that fits
+    # (north before east) picks the way: the path enters G from below, along the right side
+    passable, marks = art(
+        """
+        ..G
+        .#.
+        S..
+        .##
+        """
+    )
+    dist = distance_field(passable, np.array(marks["S"]))
+    path = extract_path(dist, passable, marks["G"][0])
+    assert_valid_path(path, dist, passable, marks["G"][0])
+    assert [tuple(map(int, p)) for p in path] == [(2, 0), (2, 1), (2, 2), (1, 2), (0, 2)]
+
+
 def test_max_dist_stops_the_search() -> None:
     passable = np.ones((5, 5), bool)
     dist = distance_field(passable, np.array([[2, 2]]), max_dist=1)

@@ -846,6 +846,35 @@ def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypa
         run_config_from_dict(load_toml("c.toml"), "config 'c.toml'")
 
 
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [('map = ""', "config 'c.toml'.map must be a non-empty string"),
+     ("seed = -1", "config 'c.toml'.seed must be an integer in 0.."),
+     ('mapp = "std"', "unknown key 'mapp' in config 'c.toml'"),
+     ('[robots.2]\npolicy = "nearest"\nweight = 2', "config 'c.toml'.robots.2 takes only 'policy"),
+     ('[robots.2]\npolicy = 3', "config 'c.toml'.robots.2.policy must be a string")],
+    ids=["empty-map", "negative-seed", "unknown-key", "robot-table-key", "robot-policy-type"],
+)
+def test_a_bad_config_value_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, text: str, needle: str) -> None:
+    from deploy.config import load_toml, run_config_from_dict
+
+    monkeypatch.chdir(tmp_path)
+    Path("c.toml").write_text(text + "\n")
+    with pytest.raises(InputError, match=re.escape(needle)) as exc:
+        run_config_from_dict(load_toml("c.toml"), "config 'c.toml'")
+    assert "\n" not in str(exc.value)
+
+
+def test_a_policy_flag_without_a_file_is_refused() -> None:
+    """``--policy 2=`` named no policy: robot 2 ran the default (as an empty [robots.2] policy did)."""
+    from deploy.config import parse_policy_overrides
+
+    for item in ("2=", "=a.onnx", "x=a.onnx"):
+        with pytest.raises(InputError, match=re.escape(f"--policy {item!r}: use ROBOT=FILE")):
+            parse_policy_overrides([item])
+    assert parse_policy_overrides(["2=a.onnx", "b.onnx"]) == {2: "a.onnx", -1: "b.onnx"}
+
+
 @pytest.mark.parametrize(("table", "says"), [
     ('[episode]\npacing = "x"', "config 'c.toml'.episode: pacing must be 'off', 'leader' or 'all', got 'x'"),
     ("[episode.sensor]\nrange = -1", "config 'c.toml'.episode: sensor range must be in (0, 500.0] cells, got -1.0"),
@@ -958,6 +987,10 @@ def test_a_config_files_relative_policy_and_map_paths_are_found_next_to_it(tmp_p
     assert cfg.map == str(cfg_dir / "room.npy")
     assert cfg.decider == f"shield:{cfg_dir / 'a.onnx'}"
     assert cfg.robot_policies == {2: str(cfg_dir / "a.onnx"), 3: "elsewhere.onnx"}  # not next to it: as written
+    plain = run_config_from_dict({"map": "std", "decider": "greedy-conn"}, base=cfg_dir)
+    assert (plain.map, plain.decider) == ("std", "greedy-conn")
+    (cfg_dir / "greedy-conn").write_text("x")  # a file of a decider's name: the name is still the decider
+    (cfg_dir / "std").write_text("x")
     plain = run_config_from_dict({"map": "std", "decider": "greedy-conn"}, base=cfg_dir)
     assert (plain.map, plain.decider) == ("std", "greedy-conn")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
 import subprocess
@@ -247,6 +248,7 @@ def test_start_cells_too_many_robots() -> None:
     [
         pytest.param(grid(DIAGONAL_GAP), (0, 0), "not a free cell", id="start-on-wall"),
         pytest.param(grid(DIAGONAL_GAP), (9, 1), "outside map", id="start-outside"),
+        pytest.param(grid(DIAGONAL_GAP), (5, 1), "outside map", id="start-one-past-the-last-row"),
         pytest.param(grid(DIAGONAL_GAP), (1.5, 1), "pair of integers", id="start-float"),
         pytest.param(grid(DIAGONAL_GAP), "ab", "pair of integers", id="start-string"),
         pytest.param(np.zeros((3, 3, 3), bool), (1, 1), "2-D", id="3d-grid"),
@@ -488,7 +490,7 @@ def test_ros_yaml_round_trip(tmp_path: Path, negate: int) -> None:
     assert (back.resolution, back.origin, back.start) == (g.resolution, g.origin, g.start)
 
 
-LEVELS = np.array([0, 50, 100, 150, 178, 179, 200, 205, 206, 230, 254, 255], dtype=np.uint8)
+LEVELS = np.array([0, 1, 50, 100, 150, 178, 179, 200, 205, 206, 230, 254, 255], dtype=np.uint8)
 
 
 @pytest.mark.parametrize(
@@ -496,8 +498,10 @@ LEVELS = np.array([0, 50, 100, 150, 178, 179, 200, 205, 206, 230, 254, 255], dty
     [
         pytest.param(0, 0.196, 0.65, "trinary", {206, 230, 254, 255}, id="ros-defaults"),
         pytest.param(0, 0.3, 0.65, "trinary", {179, 200, 205, 206, 230, 254, 255}, id="free-0.3"),
-        pytest.param(1, 0.3, 0.65, "trinary", {0, 50}, id="negate-free-0.3"),
-        pytest.param(1, 0.196, 0.65, "scale", {0}, id="negate-scale"),
+        # 205 is exactly at free_thresh (p = 50/255): not below it, so not free
+        pytest.param(0, 50 / 255, 0.65, "trinary", {206, 230, 254, 255}, id="free-thresh-exact"),
+        pytest.param(1, 0.3, 0.65, "trinary", {0, 1, 50}, id="negate-free-0.3"),
+        pytest.param(1, 0.196, 0.65, "scale", {0, 1}, id="negate-scale"),
         pytest.param(0, 0.196, 0.65, "raw", {0}, id="raw"),
     ],
 )
@@ -599,6 +603,21 @@ def test_shipped_floorplan() -> None:
     np.testing.assert_array_equal(g.occupied, maps._example_floorplan().occupied)
 
 
+def _npy_header(shape: tuple[int, int]) -> bytes:
+    """The .npy header of a bool array of ``shape``, with no data after it."""
+    from numpy.lib import format as npformat
+
+    buf = io.BytesIO()
+    npformat.write_array_header_1_0(buf, {"descr": "|b1", "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("shape", [(8, 8), (8, 4096), (4096, 8)])
+def test_maps_with_sides_at_the_limits_load(tmp_path: Path, shape: tuple[int, int]) -> None:
+    np.save(tmp_path / "edge.npy", np.zeros(shape, bool))
+    assert maps.load_map(tmp_path / "edge.npy").shape == shape
+
+
 def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     """(id, path, expected message part) for every bad-file case."""
     cases: list[tuple[str, Path, str]] = []
@@ -641,6 +660,14 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
         "occupied_thresh must be a number",
     )
     add("yaml-resolution", "res.yaml", base.replace("0.05", "-1") + th, "resolution must be > 0")
+    add("yaml-resolution-zero", "res0.yaml", base.replace("0.05", "0") + th, "resolution must be > 0")
+    add(
+        "yaml-thresh-equal",
+        "eq.yaml",
+        base + "occupied_thresh: 0.5\nfree_thresh: 0.5\n",
+        "free_thresh < occupied_thresh",
+    )
+    add("yaml-negate-float", "negf.yaml", base.replace("negate: 0", "negate: 1.0") + th, "negate must be 0 or 1")
     add(
         "yaml-negate",
         "neg.yaml",
@@ -674,6 +701,9 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     cases.append(("too-small", tmp / "small.npy", "5x5 cells; each side must be 8..4096"))
     np.save(tmp / "wide.npy", np.zeros((8, 4097), bool))
     cases.append(("too-large", tmp / "wide.npy", "8x4097 cells"))
+    # a header that declares more than the file holds: refused for its size, before reading
+    (tmp / "huge.npy").write_bytes(_npy_header((5000, 9)))
+    cases.append(("npy-declares-huge", tmp / "huge.npy", "'huge.npy' is 5000x9 cells"))
     np.save(tmp / "walls.npy", np.ones((9, 9), bool))
     cases.append(("no-free-cell", tmp / "walls.npy", "has no free cell; a .npy map is free where it is 0"))
     cv2.imwrite(str(tmp / "dark.png"), np.full((20, 20), 205, np.uint8))

@@ -562,6 +562,10 @@ def test_keys_build_and_parse() -> None:
         "swarm/demo/radio/3/cmd",
         "swarm/demo/world/nope",
         "swarm/demo/radio/99999999/tx",
+        "swarm/demo/radio/65536/tx",
+        "swarm/demo/radio/3/tx/more",
+        "swarm",
+        "",
         "other/demo/world/clock",
         "swarm/demo",
         "swarm/de*mo/world/clock",
@@ -583,6 +587,10 @@ def test_key_validation() -> None:
             validate_robot_id(bad)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="unknown robot key kind"):
         Keys("a").robot_key("nope", 1)
+    with pytest.raises(InputError, match="unknown robot key kind"):
+        Keys("a").robot_wildcard("nope")
+    assert validate_robot_id(65535) == 65535
+    assert Keys("a").parse("swarm/a/radio/65535/tx") == ("tx", 65535)
 
 
 @pytest.mark.parametrize("tag", sorted(SAMPLES))

@@ -162,6 +162,38 @@ def test_bad_config_is_one_line_input_error() -> None:
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize(
+    ("over", "field"),
+    [
+        pytest.param({"in_dim": 0}, "in_dim", id="in_dim-0"),
+        pytest.param({"in_dim": 257}, "in_dim", id="in_dim-257"),
+        pytest.param({"hidden": 0}, "hidden", id="hidden-0"),
+        pytest.param({"hidden": 1025, "gin_layers": 1, "heads": 1}, "hidden", id="hidden-1025"),
+        pytest.param({"gin_layers": 0}, "gin_layers", id="gin_layers-0"),
+        pytest.param({"gin_layers": 17, "hidden": 8}, "gin_layers", id="gin_layers-17"),
+        pytest.param({"heads": 0}, "heads", id="heads-0"),  # not a ZeroDivisionError
+        pytest.param({"heads": 65, "hidden": 65, "gin_layers": 1}, "heads", id="heads-65"),
+        pytest.param({"tf_layers": -1}, "tf_layers", id="tf_layers-negative"),
+        pytest.param({"tf_layers": 17}, "tf_layers", id="tf_layers-17"),
+        pytest.param({"dropout": 1.0}, "dropout", id="dropout-1"),
+        pytest.param({"dropout": -0.1}, "dropout", id="dropout-negative"),
+        pytest.param({"hidden": True}, "hidden", id="bool-for-int"),
+    ],
+)
+def test_each_bound_of_the_config_is_one_line_input_error(over: dict, field: str) -> None:
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match=f"net config {field} must be") as err:
+        NetConfig(**over).validate()
+    assert "\n" not in str(err.value)
+
+
+def test_configs_at_the_bounds_are_valid() -> None:
+    NetConfig(in_dim=1, hidden=1, gin_layers=1, heads=1, tf_layers=0).validate()
+    NetConfig(in_dim=256, hidden=1024, gin_layers=1, heads=64, tf_layers=16, dropout=0.99).validate()
+    NetConfig(hidden=4, gin_layers=16, heads=1).validate()
+
+
 @pytest.mark.parametrize("use_transformer", [True, False])
 def test_overfits_random_targets(use_transformer: bool) -> None:
     """The net can fit random per-candidate targets on a fixed small batch (~100 Adam steps)."""
@@ -225,3 +257,50 @@ def test_the_candidate_encoder_layer_is_torchs_post_norm_encoder_layer(heads: in
         noisy = z.clone()
         noisy[~real] = 1e3 * torch.randn(int((~real).sum()), d)  # what padding holds does not matter
         torch.testing.assert_close(ours(noisy, key_bias)[real], got[real], rtol=1e-5, atol=1e-5)
+
+
+def test_masked_batchnorm_on_real_nodes_only_is_torchs_batchnorm() -> None:
+    """With every entry real, MaskedBatchNorm is ``nn.BatchNorm1d``: the same normalised
+    batch in training, the same running mean and (unbiased) running variance after it, and
+    the same output in eval."""
+    from policy.network import MaskedBatchNorm
+
+    torch.manual_seed(0)
+    h = torch.randn(2, 3, 5, 6) * 2.0 + 1.0
+    ours, ref = MaskedBatchNorm(6).train(), torch.nn.BatchNorm1d(6).train()
+    for _ in range(3):
+        torch.testing.assert_close(ours(h, torch.ones(2, 3, 5)), ref(h.reshape(-1, 6)).reshape(h.shape))
+    torch.testing.assert_close(ours.running_mean, ref.running_mean)
+    torch.testing.assert_close(ours.running_var, ref.running_var)
+    ours.eval(), ref.eval()
+    torch.testing.assert_close(ours(h, torch.ones(2, 3, 5)), ref(h.reshape(-1, 6)).reshape(h.shape))
+    one = torch.zeros(2, 3, 5)
+    one[0, 0, 0] = 1.0  # a batch of one real node: zero variance, and still no NaN
+    assert torch.isfinite(ours.train()(h, one)).all()
+
+
+def test_gin_layer_is_its_formula() -> None:
+    """GINConv: MLP((1 + eps) * h_i + sum of h_j over the neighbours j of i), in eval mode."""
+    from policy.network import GINConv
+
+    torch.manual_seed(0)
+    layer = GINConv(5, 8).eval()
+    with torch.no_grad():
+        layer.eps.fill_(0.3)
+        for bn in (layer.bn1, layer.bn2):
+            bn.running_mean.uniform_(-0.5, 0.5)
+            bn.running_var.uniform_(0.5, 2.0)
+    h = torch.randn(1, 1, 4, 5)
+    adj = torch.tensor([[0, 1, 1, 0], [1, 0, 0, 0], [1, 0, 0, 1], [0, 0, 1, 0]], dtype=torch.float32)[None, None]
+    mask = torch.ones(1, 1, 4)
+
+    def bn(m, z):
+        return (z - m.running_mean) / torch.sqrt(m.running_var + m.eps) * m.weight + m.bias
+
+    want = []
+    for i in range(4):
+        z = 1.3 * h[0, 0, i] + sum(h[0, 0, j] for j in range(4) if adj[0, 0, i, j])
+        z = torch.relu(bn(layer.bn1, layer.lin1(z)))
+        want.append(torch.relu(bn(layer.bn2, layer.lin2(z))))
+    with torch.no_grad():
+        torch.testing.assert_close(layer(h, adj, mask)[0, 0], torch.stack(want).detach())

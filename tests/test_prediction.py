@@ -209,7 +209,7 @@ def test_gain_map_matches_disk_count(seed: int, radius: float) -> None:
 
 def test_predicted_gains_rounds_and_clips() -> None:
     gains = np.arange(20, dtype=np.float32).reshape(4, 5)
-    forms = np.array([[[0.0, 0.0], [2.4, 3.6], [-3.0, 9.0], [3.0, 4.0]]])
+    forms = np.array([[[0.0, 0.0], [2.4, 3.6], [-3.0, 9.0], [3.0, 4.0], [7.0, -2.0]]])
     out = predicted_gains(gains, forms)
-    assert out.shape == (1, 4)
-    np.testing.assert_array_equal(out[0], [0, gains[2, 4], gains[0, 4], gains[3, 4]])
+    assert out.shape == (1, 5)
+    np.testing.assert_array_equal(out[0], [0, gains[2, 4], gains[0, 4], gains[3, 4], gains[3, 0]])

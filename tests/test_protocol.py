@@ -98,8 +98,12 @@ def test_belief_packing_round_trip_and_refusals():
         unpack_belief(b"not zlib", (7, 9))
     with pytest.raises(ValueError):
         unpack_belief(pack_belief(b), (7, 10))
+    with pytest.raises(ValueError, match="expected 56"):  # too many cells: not cut to fit
+        unpack_belief(pack_belief(b), (7, 8))
     with pytest.raises(ValueError):
         unpack_belief(pack_belief(np.full((7, 9), 9, np.uint8)), (7, 9))
+    with pytest.raises(ValueError, match="codes"):  # 3: the first code past OCCUPIED
+        unpack_belief(pack_belief(np.full((7, 9), 3, np.uint8)), (7, 9))
 
 
 def test_a_tx_batch_holds_at_most_tx_batch_max_datagrams():

@@ -143,6 +143,17 @@ def test_merging_cells_that_come_twice_keeps_the_larger_code() -> None:
     np.testing.assert_array_equal(mem.belief, expect)
 
 
+def test_an_index_past_the_end_of_a_new_path_holds_the_robot_at_its_end() -> None:
+    """In realtime the world may still count along the old, longer path when it reports a
+    tick: the robot then stands at the end of its new path, which stays its remaining path."""
+    mem = RobotMemory(0, 2, 0, (6, 6), np.array([[1, 1], [4, 4]], np.int32))
+    mem.set_path(3, np.array([[2, 2], [2, 3]], np.int32))
+    mem.observe(4, (2, 3), 5, np.zeros((0, 2), np.int32), np.zeros(0, np.uint8))
+    np.testing.assert_array_equal(mem.remaining(), [[2, 3]])
+    np.testing.assert_array_equal(mem.heard_path[0], [[2, 3]])
+    assert mem.knowledge(4).view.pos[0].tolist() == [2, 3]
+
+
 class _Pub:
     def __init__(self) -> None:
         self.sent: list[bytes] = []

@@ -125,6 +125,7 @@ def test_client_and_peer_configs() -> None:
         lambda: client_config([]),
         lambda: client_config(["tcp/127.0.0.1:7000"], user="u"),
         lambda: client_config(["tcp/127.0.0.1:7000"], lease_ms=0),
+        lambda: client_config(["tcp/127.0.0.1:7000"], lease_ms=99),
         lambda: router_config([]),
         lambda: router_config(["tcp/127.0.0.1:7000"], dictionary_file="/nonexistent/dict"),
         lambda: router_config(["tcp/127.0.0.1:7000"], access_control={"enabled": True, "x": 1}),
@@ -187,9 +188,9 @@ def test_access_control_is_inserted(tmp_path: Path) -> None:
 
 
 def test_validate_endpoint() -> None:
-    for ok in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1", "udp/0.0.0.0:9"):
+    for ok in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1", "udp/0.0.0.0:9", "tcp/127.0.0.1:65535"):
         assert validate_endpoint(ok) == ok
-    for bad in ("127.0.0.1:7447", "tcp/", "tcp/x:", "http/x:1", ""):
+    for bad in ("127.0.0.1:7447", "tcp/", "tcp/x:", "http/x:1", "", "tcp/127.0.0.1:65536"):
         with pytest.raises(InputError, match="bad endpoint"):
             validate_endpoint(bad)
 
@@ -362,8 +363,8 @@ def test_oversize_payload_dropped_in_callback(router: Router) -> None:
             pub = a.declare_publisher(KEYS.rx(1))
             assert await wait_matching(pub, 5.0)
             pub.put(b"x" * 11)
-            pub.put(b"ok")
-            assert (await asyncio.wait_for(sub.get(), 5.0)).payload == b"ok"
+            pub.put(b"y" * 10)  # exactly the limit: kept
+            assert (await asyncio.wait_for(sub.get(), 5.0)).payload == b"y" * 10
             assert sub.counters["dropped_oversize"] == 1
             sub.close()
             sub.close()  # idempotent
@@ -618,5 +619,31 @@ def test_a_queue_with_a_byte_budget_drops_what_does_not_fit() -> None:
         for k in range(3):  # room again once read
             newest.put_threadsafe(RawSample("k", bytes([k]) * 1000))
         assert newest.qsize() == 3 and newest.counters["dropped_overflow"] == 2
+        # what get_nowait() and drain() take out frees its bytes too
+        q = SampleQueue(100, max_bytes=3000)
+        for k in range(3):
+            q.put_threadsafe(RawSample("k", bytes([k]) * 1000))
+        assert q.get_nowait().payload[0] == 0
+        q.put_threadsafe(RawSample("k", bytes([3]) * 1000))
+        assert q.qsize() == 3 and q.counters["dropped_overflow"] == 0
+        assert len(q.drain()) == 3
+        for k in range(3):
+            q.put_threadsafe(RawSample("k", bytes([k]) * 1000))
+        assert q.qsize() == 3 and q.counters["dropped_overflow"] == 0
+
+    asyncio.run(main())
+
+
+def test_a_get_cancelled_while_it_yields_to_the_loop_loses_no_item() -> None:
+    async def main() -> None:
+        q = SampleQueue(10)
+        for i in range(3):
+            q.put_threadsafe(i)
+        task = asyncio.create_task(q.get())
+        await asyncio.sleep(0)  # it takes item 0 and, with more behind it, gives the loop a turn
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert q.drain() == [0, 1, 2]
 
     asyncio.run(main())
