@@ -71,6 +71,7 @@ from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
 from worldsim.errors import InputError
 from worldsim.maps import SET_SIZE_MAX
+from worldsim.metrics import team_gain
 from worldsim.pools import interrupts_held
 from worldsim.runner import run_episode
 
@@ -163,18 +164,7 @@ class RewardTracker:
     def on_tick(self, st: WorldState) -> None:
         self._conn[st.tick] = bool(st.connected)
         prev = self._team if self._team is not None else np.zeros_like(st.team)
-        gain = np.zeros(self.n)
-        nc = st.new_cells
-        if len(nc):
-            fresh = (prev[nc[:, 1], nc[:, 2]] == 0) & (st.team[nc[:, 1], nc[:, 2]] != 0)
-            rows = nc[fresh]
-            if len(rows):
-                flat = rows[:, 1].astype(np.int64) * st.team.shape[1] + rows[:, 2]
-                # one row per (robot, cell); a cell seen by m robots gives each 1/m
-                pairs = np.unique(np.stack([rows[:, 0].astype(np.int64), flat], 1), axis=0)
-                _, inv, cnt = np.unique(pairs[:, 1], return_inverse=True, return_counts=True)
-                np.add.at(gain, pairs[:, 0], 1.0 / cnt[inv])
-        self._new[st.tick] = gain
+        self._new[st.tick] = team_gain(prev, st.team, st.new_cells, self.n)
         self._team = st.team.copy()
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:

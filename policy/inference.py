@@ -91,6 +91,8 @@ class PolicyBackend(Protocol):
 def probabilities(logits: np.ndarray) -> np.ndarray:
     """Softmax over candidates (last axis), in float64 then cast to float32; padded -> 0."""
     z = np.asarray(logits, dtype=np.float64)
+    if z.shape[-1:] == (0,):  # no candidate: nothing to share out
+        return z.astype(np.float32)
     z = z - z.max(axis=-1, keepdims=True)
     e = np.exp(z)
     return (e / e.sum(axis=-1, keepdims=True)).astype(np.float32)
@@ -234,6 +236,8 @@ class OnnxPolicy:
         self, x: np.ndarray, adj: np.ndarray, node_mask: np.ndarray, cand_mask: np.ndarray
     ) -> np.ndarray:
         arrs = check_inputs(x, adj, node_mask, cand_mask, self.in_dim)
+        if 0 in arrs[3].shape:  # no decision or no candidate: onnxruntime fails on it, torch does not
+            return np.zeros(arrs[3].shape, np.float32)
         feeds = dict(zip(INPUT_NAMES, arrs, strict=True))
         return self.session.run([OUTPUT_NAME], feeds)[0]
 

@@ -235,6 +235,19 @@ def test_onnx_matches_torch(ckpt: Path, onnx_path: Path, b: int, k: int, n: int)
     assert np.all(o[batch["cand_mask"] == 0] == np.float32(-1e9))
 
 
+@pytest.mark.parametrize(("b", "k"), [(0, 3), (2, 0), (0, 0)])
+def test_an_empty_batch_gives_empty_logits_in_both_backends(ckpt: Path, onnx_path: Path, b: int, k: int) -> None:
+    """No decision, or decisions without candidates: (B, K) logits of zero size from torch and
+    ONNX alike (onnxruntime failed in its Reshape node, and logged in red on stderr)."""
+    n = 4
+    batch = {"x": np.zeros((b, k, n, 5), np.float32), "adj": np.zeros((b, k, n, n), np.float32),
+             "node_mask": np.zeros((b, k, n), np.float32), "cand_mask": np.zeros((b, k), np.float32)}
+    for policy in (load_policy(ckpt), load_policy(onnx_path)):
+        out = policy.logits(**batch)
+        assert out.shape == (b, k) and out.dtype == np.float32, policy.kind
+        assert probabilities(out).shape == (b, k)
+
+
 def test_parity_helper_and_no_transformer_export(tmp_path: Path) -> None:
     cfg = NetConfig(use_transformer=False)
     save_checkpoint(tmp_path / "nt.pt", _net(cfg), cfg, default_feature_spec(), {})

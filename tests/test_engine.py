@@ -597,3 +597,42 @@ def test_idle_decision_is_recorded() -> None:
     st = decide_due(st, world, {1: _Never()}, robot_rngs(0, 2))
     assert st.idle.tolist() == [False, True] and not st.due.any()
     assert (st.paths[1] == st.pos[1]).all() and len(st.paths[1]) == cfg.idle_wait + 1
+
+
+def test_start_cells_off_the_map_on_a_wall_or_miscounted_are_one_line_errors() -> None:
+    """engine.reset took (99, 99) on a 15x15 map, (-1, -1) (numpy's far corner, a wall) and a
+    wall cell without a word, and a wrong count as numpy's 'cannot reshape'."""
+    from worldsim.errors import InputError
+
+    world = engine.make_world(open_room(), EpisodeConfig(n_robots=2))
+    for starts, says in (
+        ([(7, 7), (99, 99)], r"robot 1's start cell \(99, 99\) is off the 15x15 map"),
+        ([(-1, -1), (7, 7)], r"robot 0's start cell \(-1, -1\) is off the 15x15 map"),
+        ([(7, 7), (0, 3)], r"robot 1's start cell \(0, 3\) is a wall"),
+        ([(7, 7)], r"start_cells must be 2 integer \(row, col\) cells, shape \(2, 2\)"),
+        ([(7.0, 7.0), (7.0, 8.0)], r"start_cells must be 2 integer"),
+    ):
+        with pytest.raises(InputError, match=says):
+            engine.reset(world, np.array(starts))
+    assert engine.reset(world, np.array([(7, 7), (7, 8)])).pos.tolist() == [[7, 7], [7, 8]]
+
+
+def test_what_is_no_decider_is_named_before_the_episode_runs() -> None:
+    """A decider with no name ran its whole episode, then failed on the name; a spec string
+    failed at the first decision with "'str' object has no attribute 'scores'"; a follower left
+    out of the mapping was "a follower needs a Decider", naming none."""
+    grid, cfg = open_room(), EpisodeConfig(n_robots=3, max_ticks=50)
+    calls = []
+
+    class Nameless:
+        def scores(self, ctx):
+            calls.append(ctx.robot)
+            return np.zeros(len(ctx.cands))
+
+    with pytest.raises(TypeError, match=r"robot 1's decider .* is not a Decider"):
+        run_episode(grid, cfg, Nameless(), seed=0)
+    assert calls == []  # refused before any decision
+    with pytest.raises(TypeError, match="resolve_decider"):
+        run_episode(grid, cfg, "greedy-conn", seed=0)
+    with pytest.raises(ValueError, match="robot 2 is a follower and needs a Decider"):
+        run_episode(grid, cfg, {1: make_decider("nearest")}, seed=0)

@@ -403,7 +403,7 @@ def decide(kn: Knowledge, cfg: EpisodeConfig, decider: Decider | None, rng: np.r
             return replace(finish(ctx, int(ok[0])), reason="replan: team cannot follow")
         return finish(ctx, 0)
     if decider is None:
-        raise ValueError("a follower needs a Decider")
+        raise ValueError(f"robot {kn.robot} is a follower and needs a Decider; none was given for it")
     scores = np.asarray(decider.scores(ctx), dtype=np.float64).reshape(-1)
     if scores.shape != (len(ctx.cands),):
         raise ValueError(f"decider {decider.name!r} returned {scores.shape} scores for {len(ctx.cands)} candidates")

@@ -24,6 +24,7 @@ import numpy as np
 from worldsim.comm import adjacency, components, is_connected
 from worldsim.config import EpisodeConfig
 from worldsim.decision import ALONG_HORIZON, LEADER_REPLAN, Decision, Knowledge
+from worldsim.errors import InputError
 from worldsim.goals import frontier_mask
 from worldsim.grid import FREE, distance_field
 from worldsim.prediction import TeamView
@@ -131,11 +132,24 @@ def make_world(grid, cfg: EpisodeConfig) -> World:
 
 
 def reset(world: World, start_cells: np.ndarray) -> WorldState:
-    """Tick 0: robots at ``start_cells`` ((n, 2)), first scan and share, everyone due."""
+    """Tick 0: robots at ``start_cells`` ((n, 2) (row, col) free cells), first scan and share,
+    everyone due. Other cells are a one-line InputError (a cell off the map, or -1 numpy
+    reads from the far edge, put a robot inside no map; one on a wall stood in it)."""
     cfg = world.cfg
     n = cfg.n_robots
     h, w = world.occupied.shape
-    pos = np.asarray(start_cells, np.int32).reshape(n, 2).copy()
+    cells = np.asarray(start_cells)
+    if cells.shape != (n, 2) or not np.issubdtype(cells.dtype, np.integer):
+        raise InputError(f"start_cells must be {n} integer (row, col) cells, shape ({n}, 2), one per robot; "
+                         f"got {cells.dtype} of shape {cells.shape}")
+    off = ~((cells >= 0) & (cells < (h, w))).all(axis=1)
+    wall = np.zeros(n, bool)
+    wall[~off] = world.occupied[cells[~off, 0], cells[~off, 1]]
+    if off.any() or wall.any():
+        i = int(np.argmax(off | wall))
+        raise InputError(f"robot {i}'s start cell {tuple(int(v) for v in cells[i])} is "
+                         + (f"off the {h}x{w} map" if off[i] else "a wall") + "; start every robot on a free cell")
+    pos = cells.astype(np.int32).copy()
     paths = [pos[i : i + 1].copy() for i in range(n)]
     st = WorldState(
         tick=0,

@@ -65,6 +65,25 @@ def reach_bound(reachable: np.ndarray, starts: np.ndarray, sensor_range: float, 
     return max(0.0, (float(d.max()) - math.ceil(sensor_range)) / speed)
 
 
+def team_gain(prev_team: np.ndarray, team: np.ndarray, new_cells: np.ndarray, n: int) -> np.ndarray:
+    """(n,) float64 the area each robot newly added to the team map on one tick: each cell
+    unknown in ``prev_team`` and known in ``team`` is credited to the robots whose own scans
+    saw it first that tick (``new_cells``, a :class:`~worldsim.engine.WorldState`'s rows
+    ``(robot, row, col, code)``), split equally between them (the paper's reward's ``new``)."""
+    gain = np.zeros(n)
+    nc = np.asarray(new_cells)
+    if len(nc):
+        fresh = (prev_team[nc[:, 1], nc[:, 2]] == 0) & (team[nc[:, 1], nc[:, 2]] != 0)
+        rows = nc[fresh]
+        if len(rows):
+            flat = rows[:, 1].astype(np.int64) * team.shape[1] + rows[:, 2]
+            # one row per (robot, cell); a cell seen by m robots gives each 1/m
+            pairs = np.unique(np.stack([rows[:, 0].astype(np.int64), flat], 1), axis=0)
+            _, inv, cnt = np.unique(pairs[:, 1], return_inverse=True, return_counts=True)
+            np.add.at(gain, pairs[:, 0], 1.0 / cnt[inv])
+    return gain
+
+
 RESULT_KEYS = (("config", "metrics"), ("decider", "episodes", "summary"))
 """A results file of swarm is a JSON object with all the keys of one of these: an episode's
 (``swarm sim``, the world node) or an evaluation's (``swarm eval``). A benchmark's report

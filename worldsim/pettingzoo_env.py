@@ -4,7 +4,9 @@ Agents are the followers ``robot_1 … robot_{n-1}``; the leader explores greedi
 the env. Decisions are asynchronous: at each ``step`` only the followers flagged ``due`` in
 their observation choose (their action is a candidate index, masked by ``action_mask``);
 the other agents' actions are ignored. The env then runs ticks until a follower is due
-again or the episode ends.
+again or the episode ends. Followers due on one tick choose one per step, in id order, each
+seeing the earlier ones' choices, as :func:`worldsim.runner.run_episode`'s robots do: an
+agent that takes the candidate a decider scores best plays that decider's episode.
 
 Observation per agent (``Dict``):
   * ``candidates`` (K_max, 8) float32 per candidate: goal row/H, goal col/W, ticks to it /
@@ -17,9 +19,14 @@ makes it a ``ValueError`` instead, to catch an agent that ignores the mask. An a
 an agent that is not one of ``possible_agents`` is always a ``ValueError``.
 ``state()`` is the team's map (``state_space``: (H, W) uint8, 0 unknown, 1 free, 2 wall);
 the engine's whole state is ``world_state``.
-Reward per decision (the paper's): -0.1 per action, -0.5 if the action's predicted graph
-disconnects the team, + newly explored cells (until the robot's next decision) / (0.5 *
-sensor area), credited at the robot's next decision or at the end.
+Reward per decision: the paper's (:func:`policy.imitation.decision_rewards`, what ``swarm
+eval`` sums as the return). A follower's decision at tick ``t`` owns the ticks up to its next
+decision (or the end): -0.1 (credited with the action), then, at its next decision or the
+end, + the area the robot itself newly added to the team map in those ticks / (0.5 * sensor
+area) (a cell several robots saw first on one tick is split between them), -0.5 if the comm
+graph was connected at ``t`` and split at some tick of them. A decision the env takes for a
+follower with nothing to choose (no candidate: it idles) is one too, credited to that agent.
+So an agent's rewards over an episode sum to its decisions' rewards in ``swarm eval``'s sense.
 """
 
 from __future__ import annotations
@@ -33,7 +40,8 @@ from pettingzoo import ParallelEnv
 from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decision, DecisionContext, decide, finish, prepare
-from worldsim.runner import robot_rngs
+from worldsim.metrics import team_gain
+from worldsim.runner import check_seed, robot_rngs
 
 N_FEATURES = 8
 
@@ -53,7 +61,7 @@ class ExplorationParallelEnv(ParallelEnv):
         n = self.cfg.n_robots
         self.possible_agents = [f"robot_{i}" for i in range(1, n)]
         self.agents: list[str] = []
-        self._seed = seed
+        self._seed = check_seed(seed)
         self._k = self.cfg.goals.k_max
         self._obs_spaces: dict[str, spaces.Space] = {}
         self._act_spaces: dict[str, spaces.Space] = {}
@@ -76,6 +84,8 @@ class ExplorationParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The global state: a copy of the team's map (what the robots know together)."""
+        if not hasattr(self, "world_state"):
+            raise RuntimeError("state() before reset(): call env.reset(seed=...) first")
         return self.world_state.team.copy()
 
     def action_space(self, agent: str) -> spaces.Space:
@@ -87,13 +97,13 @@ class ExplorationParallelEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._seed = seed
+            self._seed = check_seed(seed)
         self.agents = list(self.possible_agents)
         self._rngs = robot_rngs(self._seed, self.cfg.n_robots)
         self.world_state = engine.reset(self.world, self.grid.start_cells(self.cfg.n_robots))
         self._ctx: dict[int, DecisionContext] = {}
-        self._pending: dict[int, float] = {}  # reward owed to each follower
-        self._team_at_decision: dict[int, int] = {}
+        self._owed: dict[int, float] = {}  # reward earned by each follower since the last step
+        self._segment: dict[int, list] = {}  # follower -> [new area, connected at its decision, split since]
         self._advance()
         return self._observations(), {a: {} for a in self.agents}
 
@@ -102,8 +112,6 @@ class ExplorationParallelEnv(ParallelEnv):
             raise ValueError(f"actions for {unknown}, which are not agents of this env: {self.possible_agents}")
         if not hasattr(self, "_ctx"):
             raise RuntimeError("step() before reset(): call env.reset(seed=...) first")
-        rewards = {a: 0.0 for a in self.agents}
-        # credit the exploration since each due robot's previous decision
         chosen = {}  # every action checked before any is applied: a refused step changes nothing
         for i, ctx in self._ctx.items():
             a = f"robot_{i}"
@@ -116,17 +124,16 @@ class ExplorationParallelEnv(ParallelEnv):
                 k = 0  # a masked action falls back to the first candidate
             chosen[i] = k
         for i, ctx in list(self._ctx.items()):
-            a, k = f"robot_{i}", chosen[i]
-            rewards[a] += self._settle(i) - 0.1 - (0.0 if ctx.team_connected[k] else 0.5)
-            self._team_at_decision[i] = self._known()
-            self.world_state = engine.commit(self.world_state, finish(ctx, k))
+            self._decided(i)
+            self.world_state = engine.commit(self.world_state, finish(ctx, chosen[i]))
         self._ctx = {}
         self._advance()
         done = self.world_state.done
         trunc = done and self.world_state.done_reason == "tick cap"
         if done:
-            for a in self.agents:
-                rewards[a] += self._settle(int(a.split("_")[1]))
+            for i in list(self._segment):
+                self._close(i)
+        rewards = {a: self._owed.pop(int(a.split("_")[1]), 0.0) for a in self.agents}
         terms = {a: done and not trunc for a in self.agents}
         truncs = {a: trunc for a in self.agents}
         obs = self._observations()
@@ -137,17 +144,28 @@ class ExplorationParallelEnv(ParallelEnv):
 
     # --- internals -------------------------------------------------------------------
 
-    def _known(self) -> int:
-        return int(np.count_nonzero(self.world_state.team))
+    def _decided(self, i: int) -> None:
+        """Follower ``i`` decides now: its previous decision's segment ends, a new one begins."""
+        self._close(i)
+        self._owed[i] = self._owed.get(i, 0.0) - 0.1
+        self._segment[i] = [0.0, bool(self.world_state.connected), False]
 
-    def _settle(self, i: int) -> float:
-        if i not in self._team_at_decision:
-            return 0.0
-        gained = self._known() - self._team_at_decision.pop(i)
-        return gained / (0.5 * self.cfg.sensor.area)
+    def _close(self, i: int) -> None:
+        if i not in self._segment:
+            return
+        area, connected, split = self._segment.pop(i)
+        reward = area / (0.5 * self.cfg.sensor.area) - (0.5 if connected and split else 0.0)
+        self._owed[i] = self._owed.get(i, 0.0) + float(reward)
+
+    def _ticked(self, before: engine.WorldState, st: engine.WorldState) -> None:
+        gain = team_gain(before.team, st.team, st.new_cells, self.cfg.n_robots)
+        for i, seg in self._segment.items():
+            seg[0] += gain[i]
+            seg[2] = seg[2] or not st.connected
 
     def _advance(self) -> None:
-        """Run the leader and ticks until a follower is due (with candidates) or done."""
+        """Run the leader and ticks until a follower is due (with candidates) or done: the
+        first due in id order; a later one due on the same tick is prepared once it has chosen."""
         st, world = self.world_state, self.world
         while not st.done:
             for i in np.nonzero(st.due & st.alive)[0]:
@@ -159,13 +177,17 @@ class ExplorationParallelEnv(ParallelEnv):
                     st = engine.commit(st, decide(kn, self.cfg, None, self._rngs[i]))
                     continue
                 ctx = prepare(kn, self.cfg, self._rngs[i])
-                if isinstance(ctx, Decision):
+                if isinstance(ctx, Decision):  # nothing to choose: a decision all the same
+                    self.world_state = st
+                    self._decided(i)
                     st = engine.commit(st, ctx)
-                else:
+                else:  # the others due decide after it, seeing its choice (run_episode's order)
                     self._ctx[i] = ctx
+                    break
             if self._ctx:
                 break
-            st = engine.step(st, world)
+            before, st = st, engine.step(st, world)
+            self._ticked(before, st)
         self.world_state = st
 
     def _observations(self) -> dict:

@@ -15,12 +15,21 @@ import numpy as np
 from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, decide
+from worldsim.errors import InputError
 from worldsim.metrics import EpisodeMetrics, reach_bound, sweep_bound
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` as an int; a one-line InputError unless it is a non-negative integer (numpy's
+    own error for -1 or 1.5 came from deep inside SeedSequence, and True passed as 1)."""
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r} ({type(seed).__name__})")
+    return int(seed)
 
 
 def robot_rngs(seed: int, n: int) -> list[np.random.Generator]:
     """One independent stream per robot, the same in-process and in robot processes."""
-    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(check_seed(seed)).spawn(n)]
 
 
 @dataclass
@@ -81,6 +90,10 @@ def run_episode(
     starts = grid.start_cells(cfg.n_robots)
     st = engine.reset(world, starts)
     deciders = dict(decider) if isinstance(decider, Mapping) else {i: decider for i in range(1, cfg.n_robots)}
+    for i, d in deciders.items():  # checked now: a nameless one failed when the episode had run
+        if d is not None and not (callable(getattr(d, "scores", None)) and isinstance(getattr(d, "name", None), str)):
+            raise TypeError(f"robot {i}'s decider {d!r} is not a Decider (a str name and scores(ctx)); for a spec "
+                            "such as 'greedy-conn' pass swarm.deciders.resolve_decider(spec)")
     rngs = robot_rngs(seed, cfg.n_robots)
     traj = Trajectory() if record else None
     seen0 = int(np.count_nonzero((st.team == 1) & world.reachable))
