@@ -174,6 +174,12 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     if rt.mode == "lockstep" and rt.latency_ms > 0:
         raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
                          "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")
+    if rt.mode == "realtime" and rt.latency_ms / 1000.0 * rt.rate >= cap:  # the same, on the clock
+        src = (f"--latency-ms {rt.latency_ms:g}" if "latency_ms" in given
+               else f"latency_ms = {rt.latency_ms:g} in the config's [runtime]")
+        raise InputError(f"{src} is not below the episode's length ({cap} ticks at {rt.rate:g} ticks/s = "
+                         f"{cap / rt.rate:g} s): no datagram would ever arrive; give fewer milliseconds per hop "
+                         "(or raise --max-ticks)")
     return replace(cfg, runtime=rt)
 
 

@@ -769,6 +769,10 @@ class WorldNode:
         self._unrouted: list[tuple[int, list[int]]] = []  # (tick, robots expected)
         while True:
             self._apply_liveliness()
+            if not self.st.done and not self.st.alive.any():
+                # as the wait for a decision tick's states says: with nobody left, no tick waits
+                # for a robot, and the episode ran on empty to its tick cap as if it had been whole
+                raise RunFailed("every robot is lost")
             tick = self.st.tick
             deciding = bool(self.st.done or (self.st.due & self.st.alive).any())
             self._send_tick(flush=deciding)

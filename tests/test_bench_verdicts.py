@@ -152,6 +152,29 @@ def test_mcts_teacher_finds_its_default_checkpoint_from_any_folder(tmp_path: Pat
     assert not list(tmp_path.iterdir())  # refused before measuring: nothing written
 
 
+def test_every_report_the_docs_cite_by_git_show_is_at_that_commit() -> None:
+    """The docs point at reports of past commits as `git show C:PATH`; docs/rules.md cited
+    `git show 6660372:reports/paper_*.md`, which prints nothing (no path has that name), and
+    exits 0. Each C:PATH must name a file of C (skipped where the history is not here)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    if subprocess.run(["git", "-C", str(root), "rev-parse", "--git-dir"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    docs = [root / "README.md", root / "BENCHMARKS.md", *sorted((root / "docs").glob("*.md"))]
+    cited = {m.group(1) for d in docs if d.is_file()
+             for m in re.finditer(r"git show\s+([0-9a-f]{7,40}:[^`\s)]+)", d.read_text())}
+    assert cited
+    missing = []
+    for ref in sorted(cited):
+        if subprocess.run(["git", "-C", str(root), "cat-file", "-e", ref.split(":")[0] + "^{commit}"],
+                          capture_output=True).returncode != 0:
+            continue  # a shallow clone: that commit is not here
+        if subprocess.run(["git", "-C", str(root), "cat-file", "-e", ref], capture_output=True).returncode != 0:
+            missing.append(ref)
+    assert not missing, f"cited as `git show C:PATH`, and C has no such file: {missing}"
+
+
 def test_a_report_names_a_file_of_the_checkout_from_its_root(tmp_path: Path) -> None:
     """BENCHMARKS.md named the default report by this host's absolute path."""
     from paper import REPO, checkout, shown

@@ -303,23 +303,28 @@ def test_a_world_left_with_no_robot_process_is_stopped(tmp_path: Path, fakes) ->
         assert_gone(c.pid)
 
 
-@pytest.mark.parametrize("partial", [False, True])
-def test_the_summary_of_a_run_the_world_wrote_partial_metrics_for_says_so(tmp_path: Path, capsys, partial) -> None:
-    """Every robot process killed: the launcher stops the world, whose metrics say "partial"
-    and done_reason "interrupted"; the card above them said "episode metrics"."""
+@pytest.mark.parametrize(("reason", "says"), [("explored", "episode metrics"), ("interrupted", "partial metrics (stopped)"),
+                                             ("failed", "partial metrics (failed)")])
+def test_the_summary_of_a_run_the_world_wrote_partial_metrics_for_says_so(tmp_path: Path, capsys, reason, says) -> None:
+    """Every robot process killed: in realtime the launcher stops the world, whose metrics say
+    "partial" and done_reason "interrupted"; the card above them said "episode metrics". In
+    lockstep the world fails at once ("every robot is lost", done_reason "failed"): the card
+    says so, not "stopped"."""
     from rich.console import Console
 
     from deploy.launcher import LaunchResult
     from swarm.commands.launch import _print_summary
 
+    partial = reason != "explored"
     metrics = tmp_path / "metrics.json"
-    metrics.write_text(json.dumps({"metrics": {"ticks": 130, "done_reason": "interrupted" if partial else "explored"},
-                                   "partial": partial}))
+    metrics.write_text(json.dumps({"metrics": {"ticks": 130, "done_reason": reason}, "partial": partial}))
+    world = {"explored": 0, "interrupted": 130, "failed": 1}[reason]
     result = LaunchResult(run="r", run_dir=tmp_path, connect="tcp/127.0.0.1:1", exit_code=1, interrupted=False,
-                          codes={"world": 130 if partial else 0, "robot-0": -9}, notes=[], metrics_json=metrics, logs={})
+                          codes={"world": world, "robot-0": -9}, notes=[], metrics_json=metrics, logs={})
     _print_summary(result, Console(width=100))
     out = capsys.readouterr().out
-    assert ("partial metrics (stopped)" in out) is partial and ("episode metrics" in out) is not partial
+    titles = {"episode metrics", "partial metrics (stopped)", "partial metrics (failed)"}
+    assert [t for t in titles if t in out] == [says], out
 
 
 def test_robots_that_saw_the_run_end_leave_the_world_to_finish(tmp_path: Path, fakes) -> None:
@@ -907,6 +912,15 @@ def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
     cfg, _ = build_plan(_launch_args(["--robots", "2", "--latency-ticks", "299", "--max-ticks", "300",
                                       "--out", str(tmp_path / "r"), "--no-record"]))
     assert cfg.runtime.latency_ticks == 299
+    # the same on the clock: a 2 s realtime episode with 100 s per hop ran to its end with
+    # 0 delivered and every copy in flight, and said nothing
+    realtime = ["--robots", "2", "--mode", "realtime", "--rate", "50", "--max-ticks", "100"]
+    for ms in ("100000", "2000"):
+        with pytest.raises(InputError, match=rf"^--latency-ms {ms} is not below the episode's length \(100 ticks at 50 "
+                                             r"ticks/s = 2 s\): no datagram would ever arrive"):
+            build_plan(_launch_args([*realtime, "--latency-ms", ms, "--out", str(tmp_path / "r")]))
+    cfg, _ = build_plan(_launch_args([*realtime, "--latency-ms", "1999", "--out", str(tmp_path / "r"), "--no-record"]))
+    assert cfg.runtime.latency_ms == 1999
 
 
 def test_the_world_is_told_the_per_robot_policy_flags(tmp_path: Path) -> None:

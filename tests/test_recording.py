@@ -713,6 +713,26 @@ def test_view_of_a_run_whose_merge_was_cut_short_merges_its_parts_not_the_file_s
 
 
 @pytest.mark.timeout(60)
+def test_view_of_a_run_stopped_before_it_recorded_is_one_line(tmp_path, capsys):
+    """A run Ctrl-C'd as it started leaves tapes with their headers alone: the launcher says "no
+    recording", and `swarm view` of the run said two "skipping" lines and that its parts do not
+    merge."""
+    from deploy.tape import RobotTape, WorldTape
+    from swarm.cli import main
+
+    run_dir = tmp_path / "runs" / "r1"
+    WorldTape(run_dir / "parts" / "world.tape", "r1").close()
+    RobotTape(run_dir / "parts" / "robot-0.tape", "r1", 0).close()
+    (run_dir / "run.json").write_text(json.dumps({"run": "r1", "recording": str(run_dir / "r1.rrd"), "saved": False,
+                                                  "merged": False}))
+    assert main(["view", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [f"swarm view: error: {run_dir}: run r1 stopped before any process recorded: there is no "
+                                "recording"], err
+    assert sorted(p.name for p in (run_dir / "parts").iterdir()) == ["robot-0.tape", "world.tape"]
+
+
+@pytest.mark.timeout(60)
 def test_view_of_a_run_still_going_is_refused_and_touches_nothing(tmp_path, capsys):
     from deploy.runs import LatestRun, now_iso, write_latest
     from swarm.cli import main

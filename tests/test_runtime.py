@@ -200,7 +200,7 @@ def _check_medium(pos, heard, expect, latency_ticks: int = 0):
     ``latency_ticks`` per hop later."""
     n = len(heard)
     # the last ticks are left out: a scripted robot may exit on "done" before it logs them
-    for t in range(len(pos) - 3 - 2 * latency_ticks):
+    for t in range(len(pos) - 3 - (n - 1) * latency_ticks):  # n - 1: the most hops a copy can take
         for j in range(n):
             got = {(d["src"], d["hops"]) for d in heard[j] if d["kind"] == "state" and d["sent"] == t}
             want = {(i, int(expect[t][i, j])) for i in range(n) if i != j and expect[t][i, j] > 0}

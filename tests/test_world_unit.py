@@ -288,6 +288,21 @@ def test_held_observations_die_with_their_robot_and_are_not_given_to_its_success
     assert decode(payload, TickObs).tick == node.st.tick  # only what the new process's own ticks saw
 
 
+def test_lockstep_fails_once_every_robot_is_lost() -> None:
+    """Every robot's token gone: a lockstep world failed "every robot is lost" only if it was
+    waiting for a decision tick's states then; otherwise no tick waited for anyone, and it
+    ran the rest of the episode on empty to its tick cap, a whole episode by its metrics
+    (`swarm launch`: "episode metrics", done_reason "tick cap", the world's exit 0)."""
+    import asyncio
+
+    node = _node()
+    node.pub_metrics = _Pub()
+    node.live = set()  # all three processes gone before the next tick
+    with pytest.raises(wn.RunFailed, match=r"^every robot is lost$"):
+        asyncio.run(node._lockstep())
+    assert node.st.tick == 0 and not node.st.done and sorted(r for _, r in node.lost) == [0, 1, 2]
+
+
 def test_the_last_tick_sends_every_held_observation() -> None:
     """``_lockstep`` flushes on the tick that ends the episode: nothing stays held."""
     from swarm.protocol import ObsBatch

@@ -264,9 +264,11 @@ def _print_summary(result, console) -> None:
     data = read_json(result.metrics_json)
     metrics = data.get("metrics") if isinstance(data, dict) else None
     if isinstance(metrics, dict):
-        # the world's own word too: stopped once every robot process had gone, it wrote partial metrics
+        # the world's own word too: stopped once every robot process had gone (realtime), or
+        # failed (lockstep: every robot lost), it wrote partial metrics and its done_reason
+        why = "failed" if metrics.get("done_reason") == "failed" else "stopped"
         title = ("partial metrics (interrupted)" if result.interrupted
-                 else "partial metrics (stopped)" if data.get("partial") is True else "episode metrics")
+                 else f"partial metrics ({why})" if data.get("partial") is True else "episode metrics")
         console.print(metrics_card(metrics, title=title))
         print(f"metrics: {result.metrics_json}")
     else:

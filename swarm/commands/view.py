@@ -88,11 +88,17 @@ def resolve_recording(path: Path) -> Path:
                          "runs): its recording is made when it ends; to watch it live, launch with --serve-web")
     merged = folder / f"{folder.name}.rrd"
     parts = folder / "parts"
-    if not merged.is_file() and parts.is_dir() and (any(parts.glob("*.tape")) or any(parts.glob("*.rrd"))):
+    found = [*parts.glob("*.tape"), *parts.glob("*.rrd")] if parts.is_dir() else []
+    if not merged.is_file() and found:
         import os
         import tempfile
 
         from deploy.recording import merge_parts
+        from deploy.tape import is_blank
+
+        # as the launcher judges it: a run stopped as it started leaves tapes with their headers alone
+        if all(is_blank(f) if f.suffix == ".tape" else not f.stat().st_size for f in found):
+            raise InputError(f"{path}: run {run} stopped before any process recorded: there is no recording")
 
         if not os.access(folder, os.W_OK):  # a read-only copy of a run: merged elsewhere, the folder left as it is
             import hashlib
