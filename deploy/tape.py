@@ -248,6 +248,13 @@ def is_blank(path: str | Path) -> bool:
         records.close()
 
 
+def nothing_recorded(parts) -> bool:
+    """Whether a run's parts (its ``.tape`` and ``.rrd`` files) hold nothing to merge: every
+    tape blank (:func:`is_blank`) and every ``.rrd`` empty, as a run stopped while it started
+    leaves them. The launcher and ``swarm view`` judge a run by it alike."""
+    return all(is_blank(p) if Path(p).suffix == ".tape" else not Path(p).stat().st_size for p in parts)
+
+
 def _pack(belief: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(belief, np.uint8).tobytes(), 1)
 

@@ -358,11 +358,11 @@ def _merge(plan, out: Path) -> bool:
     run_dir = parts.parent if parts is not None else Path(".")
     try:  # a Ctrl-C anywhere in here (importing rerun's side too) leaves the parts for `swarm view`
         from deploy.recording import merge_parts
-        from deploy.tape import is_blank
+        from deploy.tape import nothing_recorded
 
         found = [*parts.glob("*.tape"), *parts.glob("*.rrd")] if parts is not None and parts.is_dir() else []
         # stopped before any node recorded a thing (a tape then holds its header alone)
-        if all(is_blank(p) if p.suffix == ".tape" else not p.stat().st_size for p in found):
+        if nothing_recorded(found):
             print("swarm launch: no recording: the run stopped before any process recorded", file=sys.stderr)
             return False
         # replaying the tapes takes seconds: say what the wait is for

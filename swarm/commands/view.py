@@ -94,10 +94,10 @@ def resolve_recording(path: Path) -> Path:
         import tempfile
 
         from deploy.recording import merge_parts
-        from deploy.tape import is_blank
+        from deploy.tape import nothing_recorded
 
         # as the launcher judges it: a run stopped as it started leaves tapes with their headers alone
-        if all(is_blank(f) if f.suffix == ".tape" else not f.stat().st_size for f in found):
+        if nothing_recorded(found):
             raise InputError(f"{path}: run {run} stopped before any process recorded: there is no recording")
 
         if not os.access(folder, os.W_OK):  # a read-only copy of a run: merged elsewhere, the folder left as it is
