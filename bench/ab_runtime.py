@@ -127,6 +127,7 @@ def main() -> None:
         print(f"ab_runtime: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     commit = git_commit()
+    trees = {name: git_commit(tree) for name, tree, _ in variants}  # what each variant ran, said in the report
     start = time.strftime("%Y-%m-%d %H:%M:%S")
     rows: dict[str, list[dict]] = {name: [] for name, _, _ in variants}
     for r in range(a.rounds):
@@ -142,7 +143,7 @@ def main() -> None:
                   flush=True)
     lines = [f"# Lockstep / in-process, side by side ({start}, {a.rounds} rounds, {a.robots} robots, "
              f"followers: {a.decider}, std seed {a.seed})", "", header_line(commit), "",
-             "| variant | tree | environment | ratio | " + " | ".join(f.replace("_", " ") for f in FIGURES) + " | same episode |",
+             "| variant | tree (its commit) | environment | ratio | " + " | ".join(f.replace("_", " ") for f in FIGURES) + " | same episode |",
              "|---|---|---|---:|" + "---:|" * len(FIGURES) + "---|"]
     summary = {}
     for name, tree, env in variants:
@@ -150,9 +151,10 @@ def main() -> None:
         ratio = statistics.median(x["lockstep_s"] / x["in_process_s"] for x in rs)
         med = {f: statistics.median(x[f] for x in rs) for f in FIGURES}
         same = all(x["same"] for x in rs)
-        summary[name] = {"ratio": ratio, **med, "same": same, "tree": str(tree), "env": env, "runs": rs}
+        summary[name] = {"ratio": ratio, **med, "same": same, "tree": str(tree), "commit": trees[name], "env": env,
+                         "runs": rs}
         envs = ", ".join(f"`{k}={v}`" for k, v in env.items()) or "-"
-        lines.append(f"| {name} | `{tree}` | {envs} | {ratio:.2f} | " + " | ".join(f"{med[f]:.3f}" for f in FIGURES)
+        lines.append(f"| {name} | `{tree}` ({trees[name]}) | {envs} | {ratio:.2f} | " + " | ".join(f"{med[f]:.3f}" for f in FIGURES)
                      + f" | {'yes' if same else 'NO'} |")
     lines += ["", "Ratio: the median of the per-round ratios. Seconds: medians. CPU: the world's during the episode, "
               "the robots' from ready to the end (all threads); waits: the world's, for the robots' radio states "

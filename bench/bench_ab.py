@@ -125,6 +125,14 @@ def one(job: tuple[str, str, object, str, int, tuple]) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
+def _by_value(values: list, got: list) -> str:
+    """``got`` (one setting of each value's config) as the report says it: the one number they
+    share, or each value's (an ``--option`` or ``--set`` of ``n_robots`` or ``max_ticks``)."""
+    if len(set(got)) == 1:
+        return str(got[0])
+    return ", ".join(f"{g} (`{v}`)" for v, g in zip(values, got, strict=True))
+
+
 def _half(x: float) -> str:
     """A median of whole ticks: whole, or halfway between two (486.5 was shown as 486)."""
     return f"{x:.1f}".removesuffix(".0")
@@ -133,8 +141,11 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
            envs: str = "test", fixed: tuple = ()) -> list[str]:
     base = values[0]
     which = f"`{envs}` maps" if envs in ("test", "val", "train") else f"`{envs}` maps (generator seed = map)"
+    cfgs = [option_config(option, v, fixed) for v in values]  # what the episodes ran with, not the defaults
+    robots, cap = _by_value(values, [c.n_robots for c in cfgs]), _by_value(values, [c.max_ticks for c in cfgs])
+    done = _by_value(values, [f"{100 * c.coverage_done:g} %" for c in cfgs])
     md = [f"# {title} ({time.strftime('%Y-%m-%d %H:%M:%S')})", "", header, "",
-          f"In-process episodes, 5 robots on the first {n_maps} {which}, episode seed 1000 x map, "
+          f"In-process episodes, {robots} robots on the first {n_maps} {which}, episode seed 1000 x map, "
           f"the default `EpisodeConfig()` but for `{option}`"
           + "".join(f" and `{k} = {v!r}`" for k, v in fixed) + ".", "",
           f"| decider | `{option}` | makespan ticks (mean) | median | hit tick cap | comm ratio % (mean) "
@@ -160,7 +171,7 @@ def render(rows: list[dict], header: str, n_maps: int, option: str, values: list
                       f"{100 * statistics.mean(r['coverage'] for r in mine):.1f} | "
                       f"{_mean(mine, 'decisions')} | {statistics.median(r['wall_s'] for r in mine):.2f} | "
                       f"{'-' if value == base else f'{differ}/{len(mine)}'} |")
-    md += ["", "Makespan: ticks until 99 % explored, or the cap (3000). *Teams split*: episodes whose comm graph was "
+    md += ["", f"Makespan: ticks until {done} explored, or the cap ({cap}). *Teams split*: episodes whose comm graph was "
            "ever split. *Splits*: how many times it split; *moves*: how many moves the motion guard's deadlock rule "
            "let through (a move may split the team or not), of them the stall rule's. *Decisions*: the followers' "
            "and the leader's decisions of an episode. *Wall s*: one episode's time on one worker, with the other "
@@ -175,7 +186,10 @@ def run(option: str, values: list, specs: list[str], n_maps: int, workers: int, 
     """Run every (decider, value, map) episode and write ``out``.json and .md."""
     from swarm.deciders import resolve_decider
     from worldsim import maps
+    from worldsim.errors import InputError
 
+    if not specs:  # an empty report, exit code 0, had looked like a run
+        raise InputError("--deciders names no decider; pass one or more, comma-separated, e.g. greedy-conn,nearest")
     for s in specs:
         resolve_decider(s)  # a bad spec fails here, before any episode
     for v in values:

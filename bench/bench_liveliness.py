@@ -139,10 +139,16 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "reports" / "bench_liveliness"), help=OUT_HELP)
     args = ap.parse_args()
     args.modes = [m for m in args.modes.split(",") if m]
+    if not args.modes:  # an empty report, exit code 0, had looked like a run
+        print("bench_liveliness: --modes names no mode; use lockstep and/or realtime", file=sys.stderr)
+        sys.exit(2)
     if bad := [m for m in args.modes if m not in ("lockstep", "realtime")]:
         print(f"bench_liveliness: unknown mode {bad[0]!r}; use lockstep and/or realtime", file=sys.stderr)
         sys.exit(2)
     args.how = [h for h in args.how.split(",") if h]
+    if not args.how:
+        print("bench_liveliness: --how names no case; use killed and/or hung", file=sys.stderr)
+        sys.exit(2)
     if bad := [h for h in args.how if h not in ("killed", "hung")]:
         print(f"bench_liveliness: unknown --how {bad[0]!r}; use killed and/or hung", file=sys.stderr)
         sys.exit(2)

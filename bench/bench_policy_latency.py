@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: random)")
     parser.add_argument("--runs", type=at_least(1), default=200)
     parser.add_argument("--warmup", type=at_least(0), default=20)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=at_least(0, 2**32 - 1), default=0)  # numpy's and torch's seed range
     parser.add_argument("--out", default=checkout("reports/bench_policy_latency"), help=OUT_HELP)
     args = parser.parse_args(argv)
     out = out_stem(args.out, "bench_policy_latency")

@@ -252,6 +252,10 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         cpu_s += float(m.group(2)) if m else float("nan")
         m = re.search(r"s CPU from ready to the end \(([0-9.na]+) s in its event loop's thread\)", txt)
         loop_s += float(m.group(1)) if m else float("nan")
+    if not out.is_file():
+        from deploy.launcher import LaunchError
+
+        raise LaunchError(f"the world exited with code {world.returncode} and wrote no {out.name}")
     d = json.loads(out.read_text())
     return {
         "episode_s": d["metrics"]["wall_s"], "total_s": total, "ticks": d["metrics"]["ticks"],
@@ -264,6 +268,24 @@ def distributed(seed: int, n: int, spec: str, tmp: Path, record: bool | str = Fa
         "ready_s_max": max(ready) if ready else None,
         "startup_cpu_s_median": statistics.median(startup_cpu) if startup_cpu else None, "exit_codes": [world.returncode] + [r.returncode for r in robots],
     }
+
+
+def same_episode(ref: dict, runs: dict[str, dict]) -> None:
+    """Each run of ``runs`` (name -> :func:`distributed`'s result) ended well, every process
+    with exit code 0, and played ``ref``'s episode: its ticks and decisions, no digest
+    mismatch. Else a :class:`~deploy.launcher.LaunchError` naming the run: a figure of a run
+    that failed or played another episode is not the figure the report says it is."""
+    from deploy.launcher import LaunchError
+
+    for name, d in runs.items():
+        if any(d["exit_codes"]):
+            raise LaunchError(f"the {name} run's processes exited with codes {d['exit_codes']} (world first)")
+        if (d["ticks"], d["decisions"]) != (ref["ticks"], ref["decisions"]):
+            raise LaunchError(f"the {name} run played another episode: {d['ticks']} ticks and {d['decisions']} "
+                              f"decisions against {ref['ticks']} and {ref['decisions']}")
+        if d["digest_mismatch"]:
+            raise LaunchError(f"the {name} run had {d['digest_mismatch']} digest mismatch(es): a robot's belief "
+                              "was not the world's")
 
 
 def compile_sources() -> None:
@@ -293,7 +315,9 @@ def targets(summary: dict, policy: str) -> list[dict]:
     return out
 
 
-def main() -> None:
+def main() -> int | None:
+    from deploy.launcher import LaunchError
+
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
     ap.add_argument("--policy", default="greedy-conn", help="followers' decider (a baseline or a .onnx/.pt file)")
@@ -321,12 +345,15 @@ def main() -> None:
         for n in (5, 8):
             for seed in range(a.seeds):
                 ip = in_process(seed, n, a.policy)
-                di = distributed(seed, n, a.policy, tmp)
-                wf = distributed(seed, n, a.policy, tmp, world_first=True)
-                oc = distributed(seed, n, a.policy, tmp, one_core=True)
-                lz = distributed(seed, n, a.policy, tmp, zygote=True)  # as swarm launch starts them
-                for d in (di, wf, oc, lz):
-                    assert ip["ticks"] == d["ticks"] and ip["decisions"] == d["decisions"], (ip, d)
+                try:
+                    di = distributed(seed, n, a.policy, tmp)
+                    wf = distributed(seed, n, a.policy, tmp, world_first=True)
+                    oc = distributed(seed, n, a.policy, tmp, one_core=True)
+                    lz = distributed(seed, n, a.policy, tmp, zygote=True)  # as swarm launch starts them
+                    same_episode(ip, {"all at once": di, "world up first": wf, "one core": oc, "as swarm launch": lz})
+                except LaunchError as exc:  # one line and exit code 1, as swarm launch; no report
+                    print(f"bench_runtime: error: {n} robots, seed {seed}: {exc}", file=sys.stderr)
+                    return 1
                 rt, rt1 = round_trip(), round_trip(one_core=True)
                 chain = ip["decision_ticks"] + ip["decisions"]
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
@@ -428,7 +455,7 @@ def main() -> None:
            "", "Each figure is the median over seeds of that figure, a ratio the median of the per-seed ratios (so it",
            "need not equal the ratio of the medians beside it), but for the peaks and worst cases, which are the largest",
            "over seeds: every RSS and PSS figure and every *max* of the times to ready. Every distributed run had the same ticks and decisions",
-           "as the in-process run. *The world's own work*: per seed, the episode less the two waits.",
+           "as the in-process run, no digest mismatch, and every process exited with code 0. *The world's own work*: per seed, the episode less the two waits.",
            "Ready = the first robot's start -> this robot's liveliness token. *All at once*: world and robots start together, so the",
            "robots also wait for the world's start-up (map generation, router); *world up first*: the robots start",
            "together once the world's router listens. Both on this machine's cores, N robots starting at the same time,",
@@ -455,7 +482,9 @@ def replay_and_merge(tmp: Path, seed: int) -> float:
     return time.perf_counter() - t0
 
 
-def recording_ratio(a) -> None:
+def recording_ratio(a) -> int | None:
+    from deploy.launcher import LaunchError
+
     out = out_stem(a.out, "bench_runtime")
     out = out.with_name(out.name + "_recording")
     rows = []
@@ -463,12 +492,17 @@ def recording_ratio(a) -> None:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for seed in range(a.seeds):
-            if seed % 2:  # the order alternates, so that neither always runs on a warmer host
-                on = distributed(seed, 5, a.policy, tmp, record=True)
-                off = distributed(seed, 5, a.policy, tmp)
-            else:
-                off = distributed(seed, 5, a.policy, tmp)
-                on = distributed(seed, 5, a.policy, tmp, record=True)
+            try:
+                if seed % 2:  # the order alternates, so that neither always runs on a warmer host
+                    on = distributed(seed, 5, a.policy, tmp, record=True)
+                    off = distributed(seed, 5, a.policy, tmp)
+                else:
+                    off = distributed(seed, 5, a.policy, tmp)
+                    on = distributed(seed, 5, a.policy, tmp, record=True)
+                same_episode(off, {"recording off": off, "recording on": on})
+            except LaunchError as exc:  # one line and exit code 1; no report
+                print(f"bench_runtime: error: seed {seed}: {exc}", file=sys.stderr)
+                return 1
             post = replay_and_merge(tmp, seed)
             rows.append({"seed": seed, "off_s": off["episode_s"], "on_s": on["episode_s"], "ratio": on["episode_s"] / off["episode_s"],
                          "rss_off_mb": off["rss_mb_max"], "rss_on_mb": on["rss_mb_max"], "post_s": post,
@@ -487,6 +521,8 @@ def recording_ratio(a) -> None:
     e2e = statistics.median(r["end_to_end_ratio"] for r in rows)
     md += ["", f"Median ratio: {med:.2f} (target <= 1.3x: {'met' if med <= 1.3 else 'NOT MET'}). Episode time from the world node's metrics (start-up excluded).",
            f"End to end (processes started to one verified .rrd, the replay and merge included): median {e2e:.2f}x.",
+           "Each seed's two runs played the same episode (ticks, decisions), with no digest mismatch and every process "
+           "ending with exit code 0.",
            "Recording as `swarm launch` does it without a live viewer: every node writes a tape (`--tape`, no Rerun in",
            "its process) that the launcher replays into Rerun after the run and merges. RSS: the robots' peak (VmHWM)."]
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")

@@ -171,8 +171,9 @@ def main() -> None:
     ]
     if res["teams"]:
         md += ["", f"Team size: the `std` map's first {a.team_ticks} ticks with greedy-conn followers (medians of "
-               f"{a.team_seeds} seeds; a run ends sooner where the map is explored).", "",
-               "| robots | ticks run | ms per tick | ms per decision |", "|---:|---|---:|---:|"]
+               f"{a.team_seeds} seeds; a run ends sooner where the map is explored). *Per tick* and *per decision*: the "
+               "episode's whole wall time over its ticks or over its decisions (not the cost of one decision alone).", "",
+               "| robots | ticks run | episode ms per tick | episode ms per decision |", "|---:|---|---:|---:|"]
         md += [f"| {t['robots']} | {', '.join(map(str, t['ticks']))} | {t['ms_per_tick']:.1f} | {t['ms_per_decision']:.2f} |"
                for t in res["teams"]]
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")

@@ -24,6 +24,9 @@ from pathlib import Path
 
 from worldsim.errors import InputError
 
+CONFIG_KEYS = ("iterations", "episodes", "searches_per_episode", "search_every", "max_ticks")
+"""What the table reads of a run's ``state.json`` configuration."""
+
 
 def load(spec: str) -> dict:
     name, _, files = spec.partition("=")
@@ -33,16 +36,30 @@ def load(spec: str) -> dict:
     for f in (log, state):
         if not Path(f).is_file():
             raise InputError(f"run {name!r}: {f!r} not found; pass a training run's train_log.csv and state.json")
-    with Path(log).open() as f:
-        rows = list(csv.DictReader(f))
     try:
         cfg = json.loads(Path(state).read_text())["config"]
         if not isinstance(cfg, dict):
             raise TypeError
+        for k in CONFIG_KEYS:
+            cfg[k]
     except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-        raise InputError(f"run {name!r}: {state!r} is not a training run's state.json (no \"config\" in it); pass "
-                         "the state.json that swarm train mcts wrote beside its train_log.csv") from None
-    its = [r for r in rows if int(r["iteration"]) > 0]
+        raise InputError(f"run {name!r}: {state!r} is not a training run's state.json (no \"config\" with "
+                         f"{', '.join(CONFIG_KEYS)} in it); pass the state.json that swarm train mcts wrote beside "
+                         "its train_log.csv") from None
+    try:
+        with Path(log).open() as f:
+            rows = list(csv.DictReader(f))
+        for r in rows:  # what the tables read, as they read it
+            int(r["iteration"]), float(r["eval_makespan"]), float(r["eval_return"])
+        its = [r for r in rows if int(r["iteration"]) > 0]
+        for r in its:
+            int(float(r["searches"]))
+        if not its:
+            raise ValueError
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):  # a KeyError, or a max() of nothing, after it
+        raise InputError(f"run {name!r}: {log!r} is not a swarm train mcts train_log.csv with an iteration after 0 "
+                         "(iteration, eval_makespan, eval_return and searches in each row); pass the log of a run "
+                         "that trained") from None
     return {"name": name, "log": log, "cfg": cfg, "rows": rows, "its": its}
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -162,3 +163,53 @@ def test_ab_runtime_a_failed_run_is_one_line_and_exit_1(tmp_path: Path, monkeypa
     assert e.value.code == 1 and err.count("\n") == 0 and "Traceback" not in err, err
     assert "round 1 a: a run in" in err and "exited with code 1: RuntimeError: the episode broke" in err, err
     assert not list(tmp_path.iterdir())
+
+
+def test_the_report_says_the_team_size_cap_and_coverage_the_episodes_ran_with() -> None:
+    """It said "5 robots" and "the cap (3000)" whatever --option or --set gave them."""
+    rows = [{"decider": "d", "value": v, "map": 0, "ticks": 60, "done_reason": "tick cap", "comm_ratio": 1.0,
+             "coverage": 0.3, "max_distance": 1.0, "disconnections": 0, "deadlock_moves": 0, "stall_moves": 0,
+             "decisions": 9, "wall_s": 0.1} for v in (3, 4)]
+    text = "\n".join(bench_ab.render(rows, "> h", 1, "n_robots", [3, 4], "t", fixed=(("max_ticks", 60),)))
+    assert "episodes, 3 (`3`), 4 (`4`) robots on the first 1" in text and "or the cap (60)." in text, text
+    assert "5 robots" not in text and "3000" not in text
+    text = "\n".join(bench_ab.render(rows, "> h", 1, "n_robots", [3, 4], "t", fixed=(("coverage_done", 0.9),)))
+    assert "ticks until 90 % explored" in text
+    rows = [dict(r, value=v) for r, v in zip(rows, (0, 6), strict=True)]
+    text = "\n".join(bench_ab.render(rows, "> h", 1, "held_parked", [0, 6], "t"))
+    assert "episodes, 5 robots on" in text and "ticks until 99 % explored, or the cap (3000)." in text
+
+
+def test_no_decider_is_refused_not_an_empty_report(tmp_path: Path, monkeypatch) -> None:
+    """`--deciders ,` wrote a report with no row and exited 0."""
+    import subprocess
+
+    monkeypatch.setattr(bench_ab, "one", lambda job: pytest.fail("ran an episode"))
+    with pytest.raises(InputError, match="--deciders names no decider"):
+        bench_ab.run("held_parked", [0, 6], [], 1, 1, tmp_path / "ab", "t")
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    for argv in (["bench_ab.py", "--option", "held_parked", "--values", "0,6"], ["bench_frontier_goals.py"]):
+        out = subprocess.run([sys.executable, str(bench / argv[0]), *argv[1:], "--deciders", ",", "--maps", "1",
+                              "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+        assert "--deciders names no decider" in out.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_ab_runtime_names_the_commit_of_each_variants_tree(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The report named each tree by its folder only (a /tmp clone), so which code a variant
+    ran was the reader's guess; the header's commit is the tree the script ran from."""
+    import ab_runtime
+    from paper import git_commit
+
+    repo = Path(__file__).resolve().parents[1]
+    res = {"same": True, "in_process_s": 1.0, "lockstep_s": 3.0, "world_cpu_s": 1.0, "robots_cpu_s": 2.0,
+           "robots_decide_s": 0.5, "wait_states_s": 0.5, "wait_decisions_s": 0.5, "exit_codes": [0] * 6}
+    monkeypatch.setattr(ab_runtime, "run_once", lambda *a: dict(res))
+    monkeypatch.setattr(sys, "argv", ["ab_runtime.py", "--variant", f"a={repo}", "--variant", f"b={repo}",
+                                      "--rounds", "1", "--out", str(tmp_path / "r")])
+    ab_runtime.main()
+    commit = git_commit(repo)
+    md = (tmp_path / "r.md").read_text()
+    assert f"| a | `{repo}` ({commit}) | - | 3.00 |" in md, md
+    assert {v["commit"] for v in json.loads((tmp_path / "r.json").read_text()).values()} == {commit}

@@ -18,6 +18,8 @@ pytestmark = pytest.mark.timeout(180)
 @pytest.mark.parametrize(("args", "says"), [
     (["--how", "never"], "unknown --how 'never'; use killed and/or hung"),
     (["--modes", "fast"], "unknown mode 'fast'; use lockstep and/or realtime"),
+    (["--modes", ","], "--modes names no mode; use lockstep and/or realtime"),  # was an empty report, exit 0
+    (["--how", ""], "--how names no case; use killed and/or hung"),
     (["--robots", "1"], "bench_liveliness.py: error: argument --robots: 1 is out of range: use 2..64 (see --help)"),
     (["--trials", "0"], "bench_liveliness.py: error: argument --trials: 0 is out of range: use 1 or more (see --help)"),
 ])

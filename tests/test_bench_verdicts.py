@@ -113,7 +113,8 @@ def test_a_bench_script_refuses_bad_input_before_measuring(tmp_path: Path) -> No
     for argv in (["bench_sim.py", "--out", "/proc/nope/x"], ["bench_sim.py", "--episodes", "0"],
                  ["bench_sim.py", "--teams", "5,x"], ["bench_sim.py", "--teams", "0,5"], ["bench_sim.py", "--teams", "65"],
                  ["bench_sim.py", "--team-ticks", "99999999"],
-                 ["bench_policy_latency.py", "--runs", "2", "--ckpt", str(junk), "--out", str(tmp_path / "p")]):
+                 ["bench_policy_latency.py", "--runs", "2", "--ckpt", str(junk), "--out", str(tmp_path / "p")],
+                 ["bench_policy_latency.py", "--runs", "2", "--seed", "-1", "--out", str(tmp_path / "p")]):  # numpy's traceback
         r = subprocess.run([sys.executable, str(bench / argv[0]), *argv[1:]], capture_output=True, text=True,
                            timeout=100, cwd=tmp_path)
         assert r.returncode == 2, (argv, r.stderr)
@@ -271,3 +272,72 @@ def test_mcts_budget_checks_its_evals_before_writing(tmp_path: Path, monkeypatch
                                           "--out", str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")])
         assert says in _refused(lambda: script_main(mcts_budget.main, "mcts_budget"), capsys)
         assert sorted(tmp_path.iterdir()) == before  # no report, no section written
+
+
+@pytest.mark.parametrize(("log", "config", "says"), [
+    ("a,b\n1,2\n", None, "is not a swarm train mcts train_log.csv"),  # a KeyError traceback
+    ("iteration,eval_makespan,eval_return,searches\n0,300,1.0,\n", None, "with an iteration after 0"),  # max() of nothing
+    ("iteration,eval_makespan,eval_return,searches\n0,300,1.0,\n1,x,1.5,10\n", None, "train_log.csv"),
+    ("iteration,eval_makespan,eval_return,searches\n0,300,1.0,\n1,280,1.5,10\n", {"iterations": 1},
+     "no \"config\" with iterations, episodes, searches_per_episode"),  # a KeyError traceback after the checks
+])
+def test_mcts_budget_names_a_log_or_state_it_cannot_read(tmp_path: Path, monkeypatch, capsys, log, config,
+                                                         says) -> None:
+    import mcts_budget
+    from paper import script_main
+
+    good = {"iterations": 1, "episodes": 1, "searches_per_episode": 10, "search_every": 4, "max_ticks": 900}
+    (tmp_path / "log.csv").write_text(log)
+    (tmp_path / "state.json").write_text(json.dumps({"config": good if config is None else config}))
+    monkeypatch.setattr(sys, "argv", ["mcts_budget.py", f"a={tmp_path / 'log.csv'}:{tmp_path / 'state.json'}",
+                                      "--out", str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")])
+    assert says in _refused(lambda: script_main(mcts_budget.main, "mcts_budget"), capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "state.json"]  # no report, no section
+
+
+def _distributed_result(**over) -> dict:
+    """What bench_runtime.distributed returns, for a run that went well (or as ``over`` says)."""
+    d = {k: 1.0 for k in ("episode_s", "total_s", "waited_states_s", "waited_decisions_s", "robots_decide_s",
+                          "robots_cpu_s", "world_cpu_s", "robots_other_threads_cpu_s", "world_other_threads_cpu_s",
+                          "rss_mb_max", "pss_mb_max", "ready_s_median", "ready_s_max", "startup_cpu_s_median")}
+    return d | {"ticks": 400, "decisions": 150, "digest_mismatch": 0, "messages": 1000, "rss_mb": [80.0] * 5,
+                "exit_codes": [0] * 6} | over
+
+
+@pytest.mark.parametrize(("bad", "says"), [
+    ({}, None),
+    ({"digest_mismatch": 2}, "the world up first run had 2 digest mismatch(es)"),
+    ({"exit_codes": [0, 0, 1, 0, 0, 0]}, "the world up first run's processes exited with codes [0, 0, 1, 0, 0, 0]"),
+    ({"ticks": 401}, "the world up first run played another episode: 401 ticks"),
+])
+def test_runtime_reports_only_runs_that_ended_well_and_played_the_same_episode(tmp_path: Path, monkeypatch, capsys,
+                                                                               bad, says) -> None:
+    """A distributed run with a digest mismatch, or a process that exited with an error, was
+    measured and reported as any other (only its ticks and decisions were compared)."""
+    from paper import script_main
+
+    ip = {"wall_s": 1.0, "ticks": 400, "decisions": 150, "decide_s": 0.5, "decision_ticks": 100}
+    monkeypatch.setattr(bench_runtime, "compile_sources", lambda: None)
+    monkeypatch.setattr(bench_runtime, "in_process", lambda *a: dict(ip))
+    monkeypatch.setattr(bench_runtime, "distributed",
+                        lambda *a, world_first=False, **k: _distributed_result(**(bad if world_first else {})))
+    monkeypatch.setattr(bench_runtime, "round_trip",
+                        lambda **k: {"rtt_s": 1e-4, "cpu_per_msg_world_s": 1e-5, "cpu_per_msg_robot_s": 1e-5})
+    for recording in ((), ("--recording",)):
+        monkeypatch.setattr(sys, "argv", ["bench_runtime.py", "--seeds", "1", *recording, "--out", str(tmp_path / "r"),
+                                          "--benchmarks", str(tmp_path / "B.md")])
+        if recording:  # the runs with and without recording: the one with, as the bad one
+            monkeypatch.setattr(bench_runtime, "distributed",
+                                lambda *a, record=False, **k: _distributed_result(**(bad if record else {})))
+            monkeypatch.setattr(bench_runtime, "replay_and_merge", lambda *a: 1.0)
+        if says is None:
+            with pytest.raises(SystemExit) as e:
+                script_main(bench_runtime.main, "bench_runtime")
+            assert e.value.code == 0
+            continue
+        err = _refused(lambda: script_main(bench_runtime.main, "bench_runtime"), capsys, code=1)
+        want = says.replace("world up first", "recording on") if recording else says
+        assert want in err, err
+        assert not list(tmp_path.glob("r*")) and not (tmp_path / "B.md").exists()  # no report of it
+    if says is None:
+        assert (tmp_path / "r.md").is_file() and (tmp_path / "r_recording.md").is_file()
