@@ -38,7 +38,8 @@ with tempfile.TemporaryDirectory() as td:
     br.in_process(seed, robots, spec)
     ip = br.in_process(seed, robots, spec)
     d = br.distributed(seed, robots, spec, Path(td), zygote=True)
-same = d["ticks"] == ip["ticks"] and d["decisions"] == ip["decisions"] and d["digest_mismatch"] == 0
+same = (d["ticks"] == ip["ticks"] and d["decisions"] == ip["decisions"] and d["digest_mismatch"] == 0
+        and not any(d["exit_codes"]))  # a run with a failed process is not the same episode run
 print(json.dumps({"same": same, "in_process_s": ip["wall_s"], "lockstep_s": d["episode_s"],
                   "world_cpu_s": d["world_cpu_s"], "robots_cpu_s": d["robots_cpu_s"],
                   "robots_decide_s": d["robots_decide_s"], "wait_states_s": d["waited_states_s"],

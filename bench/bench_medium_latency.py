@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -230,6 +231,9 @@ async def _run_setup(setup: str, n: int, interval_ms: float, pad: int, cc: str) 
     result = json.loads(line)
     lat = np.array(result["lat_ns"][WARMUP:], dtype=np.float64) / 1e3
     loop = np.array(result["loop_ns"][WARMUP:], dtype=np.float64) / 1e3
+    if lat.size == 0:  # no percentile of nothing: the setup failed, and says so rather than a traceback
+        raise RuntimeError(f"{setup} ({cc}): {len(result['lat_ns'])} of {n} datagrams arrived, none after the "
+                           f"{WARMUP} warm-up ones; no latency to report")
     row = {
         "setup": setup,
         "congestion": cc,
@@ -345,7 +349,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for cc in args.congestion:
         for setup in args.setups:
-            row = asyncio.run(_run_setup(setup, args.n, args.interval_ms, args.pad, cc))
+            try:
+                row = asyncio.run(_run_setup(setup, args.n, args.interval_ms, args.pad, cc))
+            except RuntimeError as exc:  # a setup that measured nothing: one line, exit 1, no report
+                print(f"bench_medium_latency: error: {exc}", file=sys.stderr)
+                return 1
             print(
                 f"{setup} ({cc}): {row['received']}/{row['sent']} received, "
                 f"p50 {row['p50_us']:.0f} us, p99 {row['p99_us']:.0f} us",
@@ -353,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             rows.append(row)
     report = {
-        "zenoh": "1.10.2",
+        "zenoh": importlib.metadata.version("eclipse-zenoh"),  # the one installed, not the pin's
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
         "n": args.n,

@@ -125,6 +125,11 @@ def main() -> None:
             d.mkdir()
             runs["on"].append(episode(d, args.every))
         hooks = hook_costs(args.every, Path(tmp))
+    played = {(r["ticks"], r["decisions"]) for rs in runs.values() for r in rs}
+    if len(played) != 1:  # recording must not change the episode; its times would compare two episodes
+        print(f"bench_recording: error: the runs played different episodes (ticks, decisions): {sorted(played)}",
+              file=sys.stderr)
+        sys.exit(1)
     med = {m: statistics.median(r["wall_s"] for r in rs) for m, rs in runs.items()}
     on = runs["on"]
     result = {
@@ -154,7 +159,7 @@ def main() -> None:
         f"{result['episode']['n_robots']} robots, {result['episode']['ticks']} ticks, "
         f"{result['episode']['decisions']} decisions; recording on = 1 world recorder + "
         f"{result['episode']['n_robots']} robot recorders, each its own .rrd (FileSink), "
-        f"maps every {args.every} ticks. Median of {args.repeats}, interleaved.",
+        f"maps every {args.every} ticks. Median of {args.repeats}, interleaved; every run played the same episode.",
         "",
         "| recording | wall (s) |",
         "|---|---|",

@@ -35,6 +35,7 @@ if str(REPO) not in sys.path:
 
 from policy.mcts import EpisodeJob, MCTSConfig, Runner, _state_arrays, search_episode  # noqa: E402
 from worldsim.config import EpisodeConfig  # noqa: E402
+from worldsim.errors import InputError  # noqa: E402
 
 SEED_BASE = 31_000
 
@@ -44,7 +45,7 @@ def _seed(k: int) -> int:
 
 
 def run_job(job: tuple) -> dict:
-    """One episode: ("search", EpisodeJob) or (decider spec, val map index, robots, seed)."""
+    """One episode: ("search", EpisodeJob) or (method, decider spec, val map index, robots, seed)."""
     kind = job[0]
     t = time.perf_counter()
     if kind == "search":
@@ -53,13 +54,13 @@ def run_job(job: tuple) -> dict:
         return {"method": f"search (rollout {ej.cfg.rollout_limit}, {ej.cfg.mcts_iteration_num} sims)", "map": ej.map_index, "makespan": o.ticks,
                 "comm_ratio": o.comm_ratio, "return": o.ret, "searches": o.searches,
                 "s_per_search": o.search_s / max(1, o.searches), "wall_s": time.perf_counter() - t}
-    spec, k, n, seed = job
+    method, spec, k, n, seed = job
     from policy.imitation import evaluate_decider
     from swarm.deciders import resolve_decider
     from worldsim.maps import set_map
 
     r = evaluate_decider(resolve_decider(spec), [set_map("val", k, 100)], EpisodeConfig(n_robots=n), [seed])
-    return {"method": "policy" if spec.endswith(".pt") else spec, "map": k, "makespan": r["makespan"],
+    return {"method": method, "map": k, "makespan": r["makespan"],
             "comm_ratio": r["comm_ratio"], "return": r["return"], "wall_s": time.perf_counter() - t}
 
 
@@ -95,7 +96,13 @@ def main() -> None:
 
     ckpt = Path(a.checkpoint)
     state_path = Path(a.state) if a.state else ckpt.with_name(f"{ckpt.stem}_mcts_state.json")
-    train = json.loads(state_path.read_text())["config"] if state_path.is_file() else {}
+    try:
+        train = json.loads(state_path.read_text())["config"] if state_path.is_file() else {}
+        if not isinstance(train, dict):
+            raise TypeError
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise InputError(f"--state {str(state_path)!r} is not an MCTS training state.json (no \"config\" in it); pass "
+                         "the state.json that swarm train mcts wrote, or leave --state out") from None
     keys = ("expand_max_depth", "rollout_limit", "mcts_iteration_num", "c_puct", "gamma", "temperature", "target")
     base = MCTSConfig(**{k: train[k] for k in keys if k in train})
     net, net_cfg, spec, _ = load_checkpoint(ckpt)
@@ -112,8 +119,8 @@ def main() -> None:
         for k in range(a.maps):
             jobs.append(("search", EpisodeJob(k, 0, "val", k, 100, ep, _seed(k), cfg, asdict(net_cfg), state, dict(spec))))
     for k in range(a.maps):
-        jobs.append((str(ckpt), k, a.robots, _seed(k)))
-        jobs.append(("greedy-conn", k, a.robots, _seed(k)))
+        jobs.append(("policy", str(ckpt), k, a.robots, _seed(k)))  # named so whatever the file's suffix
+        jobs.append(("greedy-conn", "greedy-conn", k, a.robots, _seed(k)))
     t0 = time.perf_counter()
     rows = []
     with Runner(a.workers) as runner:

@@ -49,7 +49,7 @@ def port_free(endpoint: str) -> bool:
             return False
 
 
-def main() -> None:
+def main() -> int | None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--runs", type=at_least(1), default=10)
     ap.add_argument("--out", default=checkout("reports/soak_launch"), help=OUT_HELP)
@@ -75,6 +75,9 @@ def main() -> None:
                 stop_s = time.monotonic() - t1
             else:
                 p.wait(timeout=300)
+            if not (Path(td) / run / "run.json").is_file():  # it failed before it wrote one: no row to measure
+                print(f"soak_launch: error: run {k} (exit code {p.returncode}) wrote no run.json", file=sys.stderr)
+                return 1
             info = json.loads((Path(td) / run / "run.json").read_text())
             pids = [v["pid"] for v in info["processes"].values()]
             time.sleep(0.2)

@@ -153,6 +153,33 @@ def test_mcts_teacher_finds_its_default_checkpoint_from_any_folder(tmp_path: Pat
     assert not list(tmp_path.iterdir())  # refused before measuring: nothing written
 
 
+@pytest.mark.timeout(120)
+def test_mcts_teacher_refuses_a_malformed_state_in_one_line(tmp_path: Path) -> None:
+    """A --state that is not a training state.json was a JSONDecodeError or KeyError traceback."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    for text in ("{not json", '{"iteration": 3}', '{"config": [1, 2]}'):
+        state = tmp_path / "state.json"
+        state.write_text(text)
+        r = subprocess.run([sys.executable, str(bench / "mcts_teacher.py"), "--state", str(state), "--out",
+                            str(tmp_path / "t"), "--benchmarks", str(tmp_path / "B.md")],
+                           capture_output=True, text=True, timeout=100, cwd=tmp_path)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "not an MCTS training state.json" in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]  # nothing written
+
+
+def test_mcts_teacher_names_the_checkpoint_policy_whatever_its_suffix() -> None:
+    """The policy's rows were named "policy" only for a file ending in .pt: a .pth checkpoint's
+    rows were named by its path, and the summary's by["policy"] was a KeyError."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import mcts_teacher
+
+    row = mcts_teacher.run_job(("policy", "greedy-conn", 0, 2, 1))  # the label is the job's, not the spec's
+    assert row["method"] == "policy" and row["makespan"] > 0
+
+
 def test_every_report_the_docs_cite_by_git_show_is_at_that_commit() -> None:
     """The docs point at reports of past commits as `git show C:PATH`; docs/rules.md cited
     `git show 6660372:reports/paper_*.md`, which prints nothing (no path has that name), and
