@@ -214,6 +214,9 @@ def parse_policy_overrides(items: list[str] | None) -> dict[int, str]:
             key, what = int(rid), f"robot {int(rid)}"
         else:
             key, path, what = -1, item, "every follower"
+        if not path.strip():  # '' or '2= ' (an unset shell variable) ran the default policy unasked
+            raise InputError(f"--policy {item!r} names no policy; give a policy file or a decider, e.g. --policy "
+                             "2=a.onnx (or default, the shipped policy)")
         if key in out:
             raise InputError(f"--policy is given twice for {what} ({out[key]!r} and {path!r}); give one")
         out[key] = path

@@ -68,13 +68,21 @@ def nonempty_text(text: str) -> str:
     return text
 
 
+def decider_text(text: str) -> str:
+    """``--decider``'s value: blank (an unset shell variable, quoted) ran the default policy unasked."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("names no decider; give a baseline (greedy-conn, nearest, ...), a policy "
+                                         "file, or default (the shipped policy), or leave --decider out")
+    return text
+
+
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
     p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
     p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")
     p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
     p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
     p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
-    p.add_argument("--decider", metavar="NAME|FILE", help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
+    p.add_argument("--decider", metavar="NAME|FILE", type=decider_text, help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
                         "or default (the shipped policy; what it is when left out)")
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")

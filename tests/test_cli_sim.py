@@ -395,7 +395,9 @@ def test_reconnect_comes_from_the_flag_over_the_config(tmp_path):
 @pytest.mark.parametrize("command", ["sim", "world", "launch"])
 @pytest.mark.parametrize(("decider", "says"), [("nosuch", "unknown decider 'nosuch'"),
                                                ("/nonexistent.onnx", "policy '/nonexistent.onnx' not found"),
-                                               ("shield:shield:greedy", "says 'shield:' twice")])
+                                               ("shield:shield:greedy", "says 'shield:' twice"),
+                                               ("", "--decider: names no decider"),  # ran the default, unasked
+                                               (" ", "--decider: names no decider")])
 def test_a_bad_decider_is_refused_for_a_team_of_one_too(tmp_path, command, decider, says):
     """A team of one robot has no follower to run the decider; it is still checked (it was
     taken, and the run went on, exit 0)."""

@@ -878,6 +878,10 @@ def test_a_policy_flag_without_a_file_is_refused() -> None:
         with pytest.raises(InputError, match=re.escape(f"--policy {item!r}: use ROBOT=FILE")):
             parse_policy_overrides([item])
     assert parse_policy_overrides(["2=a.onnx", "b.onnx"]) == {2: "a.onnx", -1: "b.onnx"}
+    # a blank file, bare or for one robot, ran the default policy in sim and launch alike
+    for item in ("", " ", "2= "):
+        with pytest.raises(InputError, match=re.escape(f"--policy {item!r} names no policy")):
+            parse_policy_overrides([item])
 
 
 @pytest.mark.parametrize(("table", "says"), [

@@ -490,6 +490,24 @@ def test_ros_yaml_round_trip(tmp_path: Path, negate: int) -> None:
     assert (back.resolution, back.origin, back.start) == (g.resolution, g.origin, g.start)
 
 
+def test_ros_yaml_numbers_with_an_exponent_are_numbers(tmp_path: Path) -> None:
+    """``resolution: 5e-2`` is a number to ROS map_server (yaml-cpp) and YAML 1.2; PyYAML's YAML
+    1.1 read it as the string '5e-2' and refused the map, and save_ros_map wrote such values
+    (Python's repr of 1e-05) that load_map then refused."""
+    cv2.imwrite(str(tmp_path / "m.pgm"), ros_image(KNOWN))
+    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 5e-2\norigin: [-1e1, 2.5E+1, 1e-05]\n"
+                                     "occupied_thresh: 6.5e-1\nfree_thresh: .196\n")
+    g = maps.load_map(tmp_path / "m.yaml")
+    assert (g.resolution, g.origin) == (0.05, (-10.0, 25.0, 1e-05))
+    np.testing.assert_array_equal(g.occupied, KNOWN)
+    odd = maps.GridMap(g.occupied, g.start, name="odd", resolution=5e-05, origin=(1e16, -2e-07, 1e-05))
+    back = maps.load_map(maps.save_ros_map(odd, tmp_path / "odd.yaml"))
+    assert (back.resolution, back.origin) == (odd.resolution, odd.origin)
+    (tmp_path / "s.yaml").write_text("image: m.pgm\nresolution: '5e-2'\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    with pytest.raises(InputError, match="resolution must be a number, got '5e-2'"):  # quoted: a string still
+        maps.load_map(tmp_path / "s.yaml")
+
+
 LEVELS = np.array([0, 1, 50, 100, 150, 178, 179, 200, 205, 206, 230, 254, 255], dtype=np.uint8)
 
 
@@ -723,6 +741,14 @@ def _bad_inputs(tmp: Path) -> list[tuple[str, Path, str]]:
     cases.append(("png-declares-huge", tmp / "bomb.png", "'bomb.png' is 20000x30000 cells; each side must be 8..4096"))
     (tmp / "bomb.pgm").write_bytes(b"P5\n# made by hand\n30000 9\n255\n" + bytes(90))
     cases.append(("pgm-declares-huge", tmp / "bomb.pgm", "'bomb.pgm' is 9x30000 cells"))
+    # a JPEG's frame header too (a 335-byte file declaring 30000x30000 took 1.8 GB and was called damaged)
+    _ok, jpg = cv2.imencode(".jpg", np.full((16, 16), 255, np.uint8))
+    jpg = bytearray(jpg.tobytes())
+    sof = jpg.index(b"\xff\xc0")
+    jpg[sof + 5 : sof + 9] = (9).to_bytes(2, "big") + (20000).to_bytes(2, "big")
+    (tmp / "bomb.jpg").write_bytes(bytes(jpg))
+    cases.append(("jpeg-declares-huge", tmp / "bomb.jpg", "'bomb.jpg' is 9x20000 cells"))
+    add("yaml-origin-nan", "orgnan.yaml", base.replace("[0, 0, 0]", "[.nan, 0, 0]") + th, "origin must be")
     (tmp / "cut.png").write_bytes(png[:22])
     cases.append(("png-cut-in-its-header", tmp / "cut.png", "'cut.png' is not a readable image"))
     return cases
@@ -739,6 +765,11 @@ def test_the_declared_image_size_is_the_decoded_one(tmp_path: Path) -> None:
             data = path.read_bytes()
             decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
             assert maps._declared_size(data) == decoded.shape == (h, w), (suffix, h, w)
+        for params in ([], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]):  # a JPEG's SOF2 as its SOF0
+            for im in (img, np.dstack([img] * 3)):
+                _ok, buf = cv2.imencode(".jpg", im, params)
+                decoded = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+                assert maps._declared_size(buf.tobytes()) == decoded.shape == (h, w), (params, h, w)
     (tmp_path / "c.pgm").write_bytes(b"P2\n# a comment\n# another 1 2\n12 10\n255\n" + b"0 " * 120)
     assert maps._declared_size((tmp_path / "c.pgm").read_bytes()) == (10, 12)
     assert maps._declared_size(b"GIF89a....") is None and maps._declared_size(b"") is None

@@ -715,6 +715,33 @@ def _declared_size(data: bytes) -> tuple[int, int] | None:
         fields = _netpbm_fields(data, 2)
         if fields is not None:
             return fields[1], fields[0]
+    if data[:2] == b"\xff\xd8":
+        return _jpeg_size(data)
+    return None
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) as a JPEG's frame header (its first SOF segment) declares them, None
+    where the segments before it do not parse or it declares no height (the decoder then says
+    what is wrong)."""
+    i, n = 2, len(data)
+    while i + 4 <= n and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker == 0xFF:  # a fill byte before the marker
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # no length field
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOF0..SOF15, not DHT/JPG/DAC
+            if i + 9 > n:
+                return None
+            h, w = int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+            return (h, w) if h else None  # height 0: given later (DNL)
+        if marker == 0xDA or length < 2:  # a scan before any frame header, or a broken length
+            return None
+        i += 2 + length
     return None
 
 
@@ -835,6 +862,23 @@ def _classify(
     return ~(p < free_thresh)
 
 
+def _yaml_loader():
+    """PyYAML's safe loader, reading as floats also the numbers with an exponent that YAML 1.1
+    takes for strings (``5e-2``, ``1e-05``, ``1.0e5``): YAML 1.2 and ROS map_server (yaml-cpp)
+    read them as numbers, and :func:`save_ros_map` writes such values as Python does."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                 re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
+                                 list("-+0123456789."))
+    return Loader
+
+
 def _yaml_error(exc: Exception) -> str:
     problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
     mark = getattr(exc, "problem_mark", None)
@@ -853,7 +897,7 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
 
     label = p.name
     try:
-        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+        doc = yaml.load(p.read_text(encoding="utf-8"), Loader=_yaml_loader())  # a SafeLoader
     except yaml.YAMLError as exc:
         raise InputError(
             f"map yaml {label!r} is not valid YAML ({_yaml_error(exc)}); fix its syntax"
@@ -894,9 +938,9 @@ def _load_ros_yaml(p: Path) -> tuple[np.ndarray, float, tuple[float, float, floa
     if (
         not isinstance(origin, list | tuple)
         or len(origin) not in (2, 3)
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in origin)
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in origin)
     ):
-        raise InputError(f"map yaml {label!r}: origin must be [x, y, yaw] numbers, got {origin!r}")
+        raise InputError(f"map yaml {label!r}: origin must be [x, y, yaw] finite numbers, got {origin!r}")
     origin3 = (float(origin[0]), float(origin[1]), float(origin[2]) if len(origin) == 3 else 0.0)
     img_path = Path(image)
     if not img_path.is_absolute():
