@@ -98,6 +98,8 @@ class RunConfig:
     """Per-robot decider overrides (robot id -> baseline name or policy file)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     """How the world node runs it (``[runtime]``)."""
+    runtime_keys: frozenset[str] = frozenset()
+    """The keys the config's ``[runtime]`` table set (a value equal to the default included)."""
 
     def decider_for(self, robot: int) -> str:
         return self.robot_policies.get(robot, self.decider)
@@ -199,6 +201,7 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
     if "runtime" in data:
         kw["runtime"] = config_from_dict(RuntimeConfig, data["runtime"], f"{where}.runtime")
         kw["runtime"].validate(f"{where}.runtime")
+        kw["runtime_keys"] = frozenset(data["runtime"])
     return replace(cfg, **kw)
 
 

@@ -10,7 +10,6 @@ from typing import TYPE_CHECKING
 
 from deploy.config import (
     RunConfig,
-    RuntimeConfig,
     check_robot_ids,
     check_seed_arg,
     load_toml,
@@ -168,7 +167,7 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
             raise
         raise InputError(str(exc).replace(f"runtime.{bad}", "--" + bad.replace("_", "-"))) from None
     own = cfg.runtime  # a realtime config's rate is moot once --mode lockstep overrides its mode
-    if rt.mode == "lockstep" and ("rate" in given or (own.mode == "lockstep" and own.rate != RuntimeConfig.rate)):
+    if rt.mode == "lockstep" and ("rate" in given or (own.mode == "lockstep" and "rate" in cfg.runtime_keys)):
         # a lockstep run ticks as fast as its robots answer: a rate there would be ignored
         src = "--rate" if "rate" in given else f"rate = {rt.rate:g} in the config's [runtime]"
         raise InputError(f"{src} is for realtime mode only (a lockstep run ticks as fast as the robots answer); "

@@ -981,6 +981,12 @@ def test_lockstep_refuses_a_wall_clock_latency_and_seeds_fit_the_messages(tmp_pa
     cfg, plan = build_plan(_launch_args(["--config", "r.toml", "--robots", "2", "--mode", "realtime",
                                          "--out", str(tmp_path / "r"), "--no-record"]))
     assert (cfg.runtime.rate, plan.mode, plan.rate) == (20.0, "realtime", 20.0)
+    Path("r10.toml").write_text("[runtime]\nrate = 10\n")  # the default's value, written: was taken silently
+    with pytest.raises(InputError, match=r"^rate = 10 in the config's \[runtime\] is for realtime mode only"):
+        build_plan(_launch_args(["--config", "r10.toml", "--robots", "2", "--out", str(tmp_path / "r")]))
+    Path("m.toml").write_text('[runtime]\nmode = "lockstep"\nloss = 0.1\n')  # no rate: lockstep as it says
+    assert build_plan(_launch_args(["--config", "m.toml", "--robots", "2", "--out", str(tmp_path / "r"),
+                                    "--no-record"]))[1].mode == "lockstep"
     with pytest.raises(InputError, match=f"--seed must be in 0..{MAX_SEED}"):
         build_plan(_launch_args(["--robots", "2", "--seed", str(MAX_SEED + 1), "--out", str(tmp_path / "r")]))
     Path("s.toml").write_text(f"seed = {MAX_SEED + 1}\n")
