@@ -750,13 +750,18 @@ class WorldNode:
         hm = self.hops_at.get(st.tick)
         peers = float(((hm > 0).sum(axis=1)[alive]).mean()) if hm is not None and alive.any() else 0.0
         comps = len(set(st.comp[st.comp >= 0].tolist()))
+        extra = {"peers_mean": peers, "decisions": float(st.n_decisions), "alive": float(alive.sum()),
+                 "done": float(st.done)}
+        if self.medium is not None:  # an imperfect radio: what it has done so far (ideal: all delivered at once)
+            c = self.medium.counters
+            extra |= {"radio_delivered": float(c["delivered"]), "radio_lost": float(c["dropped_loss"]),
+                      "radio_over_cap": float(c["dropped_bitrate"])}
         m = Metrics(
             tick=st.tick,
             coverage=float(engine.coverage(st, self.world)),
             connected=bool(st.connected),
             n_components=comps,
-            extra={"peers_mean": peers, "decisions": float(st.n_decisions), "alive": float(alive.sum()),
-                   "done": float(st.done)},
+            extra=extra,
         )
         self.pub_metrics.put(encode(m))
 

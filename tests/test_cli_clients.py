@@ -538,6 +538,10 @@ def test_progress_reads_metrics(capsys) -> None:
     # no robot alive: no graph, so neither connected nor split (the engine calls it connected)
     progress.last = Metrics(250, 0.53, True, 0, {"peers_mean": 0.0, "alive": 0.0})
     assert progress.line() == "tick 250 | coverage  53.0% | connected -   | components 0 | peers 0.0 | alive 0/5"
+    # an imperfect radio's counters, as the world publishes them (none with the ideal radio)
+    progress.last = Metrics(9, 0.1, True, 1, {"peers_mean": 1.0, "alive": 2.0, "radio_delivered": 40.0,
+                                             "radio_lost": 7.0, "radio_over_cap": 2.0})
+    assert progress.line().endswith("| alive 2/5 | radio 40 delivered, 7 lost, 2 over cap")
 
 
 @pytest.mark.parametrize(("argv", "env", "says"), [

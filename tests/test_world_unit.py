@@ -891,3 +891,27 @@ def test_a_plan_whose_goal_is_off_the_map_is_dropped() -> None:
     assert not node._commit(1, Plan(tick=0, robot=1, seq=1, path=path, goal=(10**6, 10**6), index=0, idle=True,
                                     digest="", radio=()))
     assert node.counters["dropped_unexpected"] == 1
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.5])
+def test_the_live_metrics_carry_an_imperfect_radios_counters(loss: float) -> None:
+    """The live metrics (and so `swarm launch`'s progress line) said nothing of a lossy or
+    capped radio until the run's JSON at the end; with the ideal radio there is nothing to say."""
+    from swarm.medium import MediumConfig
+    from swarm.messages import Metrics
+
+    cfg = RunConfig(episode=EpisodeConfig(n_robots=3))
+    node = wn.WorldNode(cfg, make_map("std", seed=0), wn.WorldOptions(run="u", medium=MediumConfig(loss=loss)))
+    node.pubs = {"obs": [_Pub() for _ in range(3)], "rx": [_Pub() for _ in range(3)]}
+    node.pub_metrics = _Pub()
+    node.st = engine.reset(node.world, node.starts)
+    node._send_tick(flush=False)
+    node._route([_dgram(1, 0, seq=k) for k in range(1, 21)], 0)  # 20 broadcasts, 2 receivers each
+    node._publish_metrics()
+    extra = decode(node.pub_metrics.sent[-1], Metrics).extra
+    if loss == 0.0:
+        assert node.medium is None and not any(k.startswith("radio_") for k in extra)
+        return
+    c = node.medium.counters
+    assert extra["radio_delivered"] == c["delivered"] and extra["radio_lost"] == c["dropped_loss"] > 0
+    assert extra["radio_over_cap"] == 0 and c["delivered"] + c["dropped_loss"] == 40

@@ -203,6 +203,9 @@ class Progress:
                  f"components {m.n_components}",
                  f"peers {peers:.1f}" if peers is not None else "peers -",
                  f"alive {int(alive)}/{self.n_robots}" if alive is not None else "alive -"]
+        if "radio_delivered" in m.extra:  # a lossy, delayed or capped radio (--loss, --latency-*, --bitrate)
+            lost, cap = int(m.extra.get("radio_lost", 0)), int(m.extra.get("radio_over_cap", 0))
+            parts.append(f"radio {int(m.extra['radio_delivered'])} delivered, {lost} lost, {cap} over cap")
         return " | ".join(parts)
 
     def update(self) -> None:
