@@ -236,3 +236,23 @@ def test_agents_that_choose_as_a_decider_play_that_deciders_episode():
         assert (got.tick, got.n_decisions, got.done_reason) == (want.tick, want.n_decisions, want.done_reason), spec
         assert np.array_equal(got.pos, want.pos) and np.array_equal(got.team, want.team)
         np.testing.assert_array_equal(got.travelled, want.travelled)
+
+
+def test_reset_without_a_seed_replays_the_last_seed_given():
+    """As the module says: the env's map and starts are fixed, and reset() replays the last
+    seed (a new episode needs reset(seed=...))."""
+
+    def play(env, **reset_kw) -> list:
+        obs, _ = env.reset(**reset_kw)
+        rng, seen = np.random.default_rng(0), []
+        while env.agents:
+            acts = {a: int(rng.choice(np.nonzero(o["action_mask"])[0])) if o["action_mask"].any() else 0
+                    for a, o in obs.items()}
+            obs, *_ = env.step(acts)
+            seen.append(env.world_state.pos.tolist())
+        return seen
+
+    env = _env(n=3, max_ticks=150)
+    first = play(env, seed=3)
+    assert play(env) == first and play(env) == first
+    assert play(_env(n=3, max_ticks=150), seed=3) == first  # a fresh env given that seed: the same episode

@@ -19,6 +19,11 @@ makes it a ``ValueError`` instead, to catch an agent that ignores the mask. An a
 an agent that is not one of ``possible_agents`` is always a ``ValueError``.
 ``state()`` is the team's map (``state_space``: (H, W) uint8, 0 unknown, 1 free, 2 wall);
 the engine's whole state is ``world_state``.
+Episodes: the env holds one map and its start cells, so the robots' random streams are all an
+episode's seed changes. ``reset(seed=s)`` plays seed ``s`` (the episode ``run_episode`` plays
+for that seed), and ``reset()`` without one replays the last seed given (the constructor's
+``seed`` at first) rather than drawing a new one: pass a seed, or make an env per map, for
+other episodes.
 Reward per decision: the paper's (:func:`policy.imitation.decision_rewards`, what ``swarm
 eval`` sums as the return). A follower's decision at tick ``t`` owns the ticks up to its next
 decision (or the end): -0.1 (credited with the action), then, at its next decision or the
