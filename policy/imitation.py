@@ -20,7 +20,8 @@ decision (behaviour cloning). Round ``r >= 1`` rolls out the current policy (wit
 states with the expert, aggregates them into the dataset and retrains (warm start). After
 each round the policy's episode return is measured on VALIDATION (``val``) maps, never the test maps; training stops when it
 changes by at most ``tolerance * max(1, |previous|)`` or after ``dagger_rounds`` rounds.
-Every ``val_every``-th training episode (default: every 5th) is held out: its states are never trained on and
+Every ``val_every``-th training episode (default: every 5th; of each team size where the two counts
+share a factor, :func:`held_out`) is held out: its states are never trained on and
 give the agreement column of ``train_log.csv``.
 
 **Reward** (the paper's, per follower decision; :func:`decision_rewards`). A follower's
@@ -57,6 +58,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -610,7 +612,7 @@ class TrainConfig:
     eval_robots: int = 5
     """Team size of the evaluation episodes."""
     eval_episodes: int = 5
-    """Evaluation episodes per round, on TEST maps 0..eval_episodes-1."""
+    """Evaluation episodes per round, on VALIDATION (val) maps 0..eval_episodes-1, never the test maps."""
     eval_max_ticks: int = 1500
     """Tick cap of evaluation episodes."""
     tolerance: float = 0.02
@@ -737,9 +739,22 @@ def _train_episodes(cfg: TrainConfig, r: int) -> list[tuple[int, Any, EpisodeCon
         grid = set_map("train", g % cfg.n_maps, cfg.map_size)
         n = cfg.n_robots[g % len(cfg.n_robots)]
         ep = replace(cfg.episode, n_robots=int(n), max_ticks=cfg.max_ticks)
-        held = cfg.val_every > 0 and g % cfg.val_every == cfg.val_every - 1
-        out.append((g, grid, ep, cfg.seed * 1_000_003 + g, held))
+        out.append((g, grid, ep, cfg.seed * 1_000_003 + g, held_out(g, len(cfg.n_robots), cfg.val_every)))
     return out
+
+
+def held_out(g: int, n_sizes: int, val_every: int) -> bool:
+    """Whether training episode ``g`` (of team size ``n_robots[g % n_sizes]``) is held out:
+    every ``val_every``-th episode, where that spreads over every team size (the two counts
+    coprime); else every ``val_every``-th episode of each size. With 5 sizes and every 5th
+    episode held out, every team of 8 of ``--robots 3,4,5,6,8`` was held out, so imitation
+    never trained on one."""
+    if val_every <= 0:
+        return False
+    if math.gcd(val_every, n_sizes) == 1:
+        return g % val_every == val_every - 1
+    q, s = divmod(g, n_sizes)  # the q-th episode of size s
+    return (q + s) % val_every == val_every - 1
 
 
 def evaluate_decider(
@@ -807,6 +822,29 @@ def _plain(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     return value
+
+
+@contextmanager
+def staged() -> Iterator[Callable[[Path], Path]]:
+    """Files a round writes together: ``stage(path)`` is where to write ``path``'s new
+    content, and at the end of the block each replaces its path, in the order staged (the
+    last, ``state.json``, is the commit point). When one fails to be written (a full disk),
+    none replaces its path: a round that wrote policy.pt and then stopped short of state.json
+    left a run that ``--resume`` refused ("checkpoint is from round 1, the state says 0")."""
+    pending: list[tuple[Path, Path]] = []
+
+    def stage(path: Path) -> Path:
+        nxt = path.with_name(path.name + ".next")
+        pending.append((nxt, path))
+        return nxt
+
+    try:
+        yield stage
+        for nxt, path in pending:
+            os.replace(nxt, path)
+    finally:
+        for nxt, _ in pending:
+            nxt.unlink(missing_ok=True)
 
 
 def _write_json(path: Path, payload: Any) -> None:
@@ -1128,23 +1166,24 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
                 if prev is not None and now is not None:
                     converged = abs(now - prev) <= cfg.tolerance * max(1.0, abs(prev))
             with interrupts_held():  # the round's files go together: a Ctrl-C waits for the last
-                save_dataset(data_path, dataset)
-                meta = _meta(cfg, r, len(dataset), history)
-                save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
-                if ev["return"] is not None and math.isfinite(ev["return"]) and ev["return"] > best:
-                    best = float(ev["return"])
-                    save_checkpoint(best_path, net, net_cfg, spec, meta)
-                _write_log(log_path, history)
-                _write_json(
-                    state_path,
-                    {
-                        "config": cfg.as_dict(),
-                        "round": r,
-                        "history": history,
-                        "converged": converged,
-                        "best_return": best,
-                    },
-                )
+                with staged() as stage:  # a full disk: none of them, so --resume finds the last round
+                    save_dataset(stage(data_path), dataset)
+                    meta = _meta(cfg, r, len(dataset), history)
+                    save_checkpoint(stage(ckpt_path), net, net_cfg, spec, meta)
+                    if ev["return"] is not None and math.isfinite(ev["return"]) and ev["return"] > best:
+                        best = float(ev["return"])
+                        save_checkpoint(stage(best_path), net, net_cfg, spec, meta)
+                    _write_log(stage(log_path), history)
+                    _write_json(
+                        stage(state_path),
+                        {
+                            "config": cfg.as_dict(),
+                            "round": r,
+                            "history": history,
+                            "converged": converged,
+                            "best_return": best,
+                        },
+                    )
                 say(  # inside the hold: a Ctrl-C held meanwhile ends the run after this line
                     f"round {r}: {len(dataset)} states, loss {losses[-1]:.4f}, agreement "
                     f"{score['agreement']:.3f} (chance {score['chance']:.3f}), eval return "

@@ -64,14 +64,14 @@ the policy's own); at every ``search_every``-th follower decision with a choice 
 is trained on the samples of the last ``replay`` iterations with
 :func:`policy.imitation.fit` (the listwise KL of :func:`policy.imitation.imitation_loss`,
 temperature 1 on the stored ``log p*`` targets, i.e. cross-entropy to ``p*``), then evaluated
-on TEST maps (:func:`policy.imitation.evaluate_decider`). Episodes (one job each) and
+on VALIDATION (val) maps, never the test maps (:func:`policy.imitation.evaluate_decider`). Episodes (one job each) and
 evaluation episodes run on a ``multiprocessing`` pool of ``workers`` processes (spawn
 context, one torch thread each); every job is seeded from ``(seed, iteration, episode)``, so
 the result does not depend on the number of workers.
 
 ``train_log.csv`` has one row per iteration: ``iteration``, ``n_samples`` (training samples
 in the replay window), ``loss`` (mean KL of the last epoch), ``eval_return``,
-``eval_comm_ratio``, ``eval_makespan`` (means over the test episodes; the paper's Fig. 6
+``eval_comm_ratio``, ``eval_makespan`` (means over the val-map episodes; the paper's Fig. 6
 plots the return per iteration), ``wall_s``; then ``new_samples``, ``searches``,
 ``search_s`` (mean seconds per search), ``loss_before`` (KL of the policy to this iteration's
 targets before training), ``agreement_before`` (policy argmax = target argmax, same
@@ -121,6 +121,7 @@ from policy.imitation import (
     flagged,
     load_dataset,
     save_dataset,
+    staged,
 )
 from worldsim import engine
 from worldsim.config import EpisodeConfig
@@ -211,7 +212,7 @@ class MCTSConfig:
     # --- evaluation
     eval_robots: int = 5
     eval_episodes: int = 5
-    """Evaluation episodes per iteration, on TEST maps 0..eval_episodes-1."""
+    """Evaluation episodes per iteration, on VALIDATION (val) maps 0..eval_episodes-1, never the test maps."""
     eval_max_ticks: int = 1500
     # --- running
     workers: int = 2
@@ -1059,19 +1060,20 @@ def train_mcts(cfg: MCTSConfig, log: Callable[[str], None] | None = None) -> MCT
         nonlocal best
         with interrupts_held():  # the iteration's files go together: a Ctrl-C waits for the last
             history.append(_plain(row))
-            if dataset:
-                save_dataset(data_path, dataset)
-            meta = _meta(cfg, it, init, history)
-            save_checkpoint(ckpt_path, net, net_cfg, spec, meta)
-            ret = row["eval_return"]
-            if ret is not None and math.isfinite(ret) and ret > best:
-                best = float(ret)
-                save_checkpoint(best_path, net, net_cfg, spec, meta)
-            _write_log(log_path, history)
-            _write_json(
-                state_path,
-                {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
-            )
+            with staged() as stage:  # a full disk: none of them, so --resume finds the last iteration
+                if dataset:
+                    save_dataset(stage(data_path), dataset)
+                meta = _meta(cfg, it, init, history)
+                save_checkpoint(stage(ckpt_path), net, net_cfg, spec, meta)
+                ret = row["eval_return"]
+                if ret is not None and math.isfinite(ret) and ret > best:
+                    best = float(ret)
+                    save_checkpoint(stage(best_path), net, net_cfg, spec, meta)
+                _write_log(stage(log_path), history)
+                _write_json(
+                    stage(state_path),
+                    {"config": cfg.as_dict(), "iteration": it, "history": history, "best_return": best},
+                )
             say(said)
 
     with Runner(cfg.workers, cfg.start_method) as runner, _progress(cfg.progress) as progress:

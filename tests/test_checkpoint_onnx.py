@@ -520,3 +520,13 @@ def test_a_net_of_another_input_width_exports_with_parity(tmp_path: Path) -> Non
     export_onnx(tmp_path / "w7.pt", tmp_path / "w7.onnx")
     assert parity(tmp_path / "w7.pt", tmp_path / "w7.onnx") < 1e-5
     assert load_policy(tmp_path / "w7.onnx").in_dim == 7
+
+
+@pytest.mark.parametrize("name", ["default", "imitation", "no_transformer", "no_future_poses"])
+def test_each_shipped_onnx_policy_is_the_export_of_the_checkpoint_beside_it(name: str) -> None:
+    """The robots run the shipped .onnx files; the benchmarks' and the checkpoint README's
+    figures come from the runs that wrote the .pt files: each pair must be one policy."""
+    pt, onx = (REPO / "policy" / "checkpoints" / f"{name}{s}" for s in (".pt", ".onnx"))
+    a, b = load_policy(pt), load_policy(onx)
+    assert a.feature_spec == b.feature_spec and a.meta == b.meta  # type: ignore[attr-defined]
+    assert parity(pt, onx) < 1e-4

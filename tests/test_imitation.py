@@ -294,6 +294,34 @@ def test_a_full_disk_while_training_is_one_line_and_keeps_the_rounds_written(tmp
     assert cli_main(["train", "imitate", *TINY, "--rounds", "2", "--resume", "--out", str(out)]) == 0
 
 
+@pytest.mark.parametrize("where", ["_write_log", "_write_json"])
+def test_a_full_disk_after_the_checkpoint_was_written_keeps_the_run_resumable(tmp_path: Path, capsys, monkeypatch,
+                                                                            where: str) -> None:
+    """The disk filling after policy.pt was replaced but before state.json left a run whose
+    --resume the error line promised, and that refused it: 'checkpoint ... is from round 1,
+    the state says 0; start a new run'."""
+    import errno
+
+    import policy.imitation as imitation
+
+    out, straight = tmp_path / "r", tmp_path / "s"
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(imitation, where, full)
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--resume", "--out", str(out)]) == 2
+    assert "run it again with --resume" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # round 0 as it was, no staged file left
+    monkeypatch.undo()
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--resume", "--out", str(out)]) == 0
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--out", str(straight)]) == 0
+    a, b = load_checkpoint(out / "policy.pt")[0], load_checkpoint(straight / "policy.pt")[0]
+    assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
+
+
 @pytest.mark.parametrize("resume", [False, True])
 def test_a_folder_with_files_no_run_wrote_is_refused_and_kept(tmp_path: Path, capsys, resume: bool) -> None:
     """best.pt or train_log.csv kept in a folder by hand: a run there would overwrite them."""
@@ -375,6 +403,35 @@ def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> 
         rows_b = list(csv.DictReader(fh))
     for ra, rb in zip(rows, rows_b, strict=True):
         assert {k: v for k, v in ra.items() if k != "wall_s"} == {k: v for k, v in rb.items() if k != "wall_s"}
+
+
+def test_a_dagger_round_labels_the_states_the_last_rounds_policy_visits(tmp_path: Path) -> None:
+    """Round 1's states are those of round 0's policy rolled out on round 1's episodes, each
+    labelled by the expert (not the expert's own states)."""
+    from policy.imitation import _round_rng, _train_episodes
+
+    out = tmp_path / "d"
+    argv = ["train", "imitate", *TINY, "--episodes", "3", "--out", str(out)]
+    assert cli_main([*argv, "--rounds", "0"]) == 0
+    (tmp_path / "round0.pt").write_bytes((out / "policy.pt").read_bytes())
+    assert cli_main([*argv, "--rounds", "1", "--resume"]) == 0
+    got = [s for s in load_dataset(out / "dataset.npz") if s.round == 1]
+    saved = json.loads((out / "state.json").read_text())["config"]
+    cfg = TrainConfig(**{**saved, "n_robots": tuple(saved["n_robots"]), "episode": EpisodeConfig()})
+    eps = _train_episodes(cfg, 1)
+
+    def rollout(decider):
+        return collect([e[1] for e in eps], [e[2] for e in eps], decider, [e[3] for e in eps],
+                       max_samples_per_episode=cfg.max_samples_per_episode, episode_ids=[e[0] for e in eps],
+                       rng=_round_rng(cfg.seed, 1, 0)).samples
+
+    want = rollout(PolicyDecider(tmp_path / "round0.pt"))
+    assert len(got) == len(want) > 0
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.target, b.target)  # the expert's logits of the policy's state
+    expert = rollout(Expert())
+    assert len(expert) != len(got) or any(not np.array_equal(a.x, b.x) for a, b in zip(got, expert, strict=True))
 
 
 def test_a_run_that_recorded_no_thread_count_resumes() -> None:
@@ -519,6 +576,25 @@ def test_training_picks_its_best_round_on_validation_maps_never_test_maps() -> N
 
     maps, _, _ = _eval_set(TrainConfig(eval_episodes=3, map_size=30))
     assert [g.name for g in maps] == ["val-000", "val-001", "val-002"]
+
+
+@pytest.mark.parametrize("robots", [(3, 4, 5, 6, 8), (3, 4), (3,), (3, 4, 5, 6, 8, 10), tuple(range(2, 12))])
+def test_every_team_size_is_both_trained_on_and_held_out(robots) -> None:
+    """Team sizes cycle over episodes and every 5th episode is held out: with the default
+    --robots 3,4,5,6,8 every team of 8 was held out, so imitation never trained on one."""
+    from collections import Counter
+
+    from policy.imitation import _train_episodes
+
+    cfg = TrainConfig(n_robots=robots, map_size=16, episodes=len(robots) * 5)
+    eps = [e for r in range(2) for e in _train_episodes(cfg, r)]
+    trained = Counter(ep.n_robots for _, _, ep, _, held in eps if not held)
+    held = Counter(ep.n_robots for _, _, ep, _, held in eps if held)
+    assert set(trained) == set(held) == set(robots), (trained, held)
+    assert sum(held.values()) * cfg.val_every == len(eps)  # still every 5th episode
+    assert set(held.values()) == {2} and set(trained.values()) == {8}  # of each size alike
+    if len(robots) % cfg.val_every:  # the rule as it was where it spread over the sizes already
+        assert [e[4] for e in eps] == [g % 5 == 4 for g in range(len(eps))]
 
 
 @pytest.mark.parametrize("state", [

@@ -18,6 +18,7 @@ from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.features import feature_spec
 from policy.mcts import (
     LOG_COLUMNS,
+    LOG_FLOOR,
     MCTSConfig,
     MinMax,
     Node,
@@ -344,6 +345,10 @@ def test_episode_with_searches_is_the_policy_episode_and_deterministic() -> None
     for sa, sb in zip(a.samples, b.samples, strict=True):
         np.testing.assert_array_equal(sa.target, sb.target)
         np.testing.assert_array_equal(sa.x, sb.x)
+    # the samples are labelled with the searches' targets, which the searches moved off the prior
+    for smp, r in zip(a.samples, a.results, strict=True):
+        np.testing.assert_allclose(smp.target, np.maximum(np.log(r.target), LOG_FLOOR), rtol=1e-6)
+    assert any(np.abs(r.target - r.prior).max() > 1e-3 for r in a.results)
     # searching changes nothing in the episode: the same as run_episode with the policy
     from policy.imitation import RewardTracker
 
@@ -533,3 +538,26 @@ def test_an_iteration_without_samples_says_not_trained(tmp_path: Path) -> None:
     line = [s for s in said if s.startswith("iteration 1: 1 new samples")]
     assert len(line) == 1 and "1 new samples" in line[0] and ", not trained, eval return" in line[0]
     assert "nan" not in line[0].split("eval return")[0]
+
+
+def test_a_full_disk_after_the_checkpoint_was_written_keeps_the_run_resumable(tmp_path: Path, monkeypatch) -> None:
+    """The disk filling after policy.pt was replaced but before state.json: --resume refused
+    the run ('checkpoint ... is from iteration 1, the state says 0; start a new run')."""
+    import errno
+
+    import policy.mcts as mcts
+
+    cfg = replace(_train_cfg(tmp_path / "run", _init_ckpt(tmp_path / "init.pt")), iterations=0)
+    train_mcts(cfg)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()}
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(mcts, "_write_log", full)
+    with pytest.raises(OSError):
+        train_mcts(replace(cfg, iterations=1, resume=True))
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()} == before  # no staged file left
+    monkeypatch.undo()
+    res = train_mcts(replace(cfg, iterations=1, resume=True))
+    assert [h["iteration"] for h in res.history] == [0, 1]
