@@ -169,10 +169,22 @@ def _fields(cls: type[m.Message], env: dict[str, Any]) -> list[tuple[dict[str, A
     return out
 
 
+def _int_limits(c: m.Int) -> list[int]:
+    return [c.lo, c.hi, c.lo - 1, c.hi + 1]
+
+
 def _limit_values(codec: m.Codec, value: Any) -> list[Any]:
-    """Values at and just past a field's own limits: strings of max_len and max_len + 1
-    characters, a valid string with a character its pattern refuses at the end, nested
-    lists of max_len and max_len + 1 items."""
+    """Values at and just past a field's own limits: ints at lo and hi and one past each
+    (those of a cell's coordinates and of each side of a pair too), strings of max_len and
+    max_len + 1 characters, a valid string with a character its pattern refuses at the end,
+    nested lists of max_len and max_len + 1 items."""
+    if type(codec) is m.Int:
+        return _int_limits(codec)
+    if type(codec) is m.Cell:
+        return [[x, 0] for x in _int_limits(m.COORD)] + [[0, x] for x in _int_limits(m.COORD)]
+    if type(codec) is m.Pairs:
+        return ([[[x, codec.second.lo]] for x in _int_limits(codec.first)]
+                + [[[codec.first.lo, x]] for x in _int_limits(codec.second)])
     if type(codec) is m.Str:
         fill = value[:1] if isinstance(value, str) and value else "a"
         return [fill * codec.max_len, fill * (codec.max_len + 1), f"{value}\n", f"{value}!"]

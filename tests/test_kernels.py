@@ -116,6 +116,52 @@ def test_the_c_kernels_refuse_short_buffers() -> None:
         _ckernels.extract(d, np.ones((3, 3), bool), 3, 3, 1, 1, np.empty((1, 2), np.int32))
 
 
+def test_the_c_bfs_ignores_sources_off_the_map_whatever_lies_beyond_it() -> None:
+    """A source a row above or below the map names memory next to the map's buffers: the
+    kernel must not read it. The buffers here are rows in the middle of larger ones (all
+    passable, all unreached), so a source let in there would be reached and spread into the
+    map; with fresh arrays the memory beyond held nothing passable and such a source passed
+    by chance. Nothing outside the given rows is written either."""
+    backend_missing("c")
+    from worldsim import _ckernels
+
+    h, w = 5, 6
+    big_pass = np.ones((h + 2, w), bool)
+    big_pass[3, 3] = False  # a wall in the map: a source let in would not overrun the kernel's queue
+    big_dist = np.full((h + 2, w), -7, np.int32)
+    passable, dist = big_pass[1:-1], big_dist[1:-1]  # C-ordered views: the kernel sees their buffers
+    for src in ([[-1, 2]], [[h, 3]], [[-1, 0], [h, w - 1], [2, -1], [2, w]], [[h, 0], [1, 1]]):
+        big_dist[:] = -7
+        s = np.array(src, np.int32)
+        _ckernels.bfs(passable, h, w, s, len(s), -1, dist)
+        want = kernels.bfs(passable.copy(), s, -1, which="numba")
+        np.testing.assert_array_equal(dist, want, err_msg=str(src))
+        assert (big_dist[[0, -1]] == -7).all(), f"{src}: wrote outside the distance field"
+
+
+@pytest.mark.parametrize("which", ["c", "numba"])
+def test_both_scan_kernels_refuse_a_robot_off_the_team_and_a_short_output(which: str) -> None:
+    """The C kernel refused a robot index outside the team and an output too small for the
+    cells seen; numba checks no index, so its twin took robot -1 for the last robot and read
+    and wrote past the arrays for one past the team. Both refuse them alike."""
+    backend_missing(which)
+    table = ray_table(SensorConfig(range=2.0, n_rays=8))
+    pos = np.array([[2, 2], [3, 3]], np.int64)
+
+    def scan(who, rows=40):
+        beliefs = np.zeros((2, 6, 6), np.uint8)
+        out = np.zeros((rows, 4), np.int32)
+        return kernels.scan_into(np.zeros((6, 6), bool), beliefs, np.zeros((6, 6), np.uint8), pos, table.offsets,
+                                 table.lengths, np.array(who, np.int64), out, which=which)
+
+    for who in ([-1], [2], [0, 7]):
+        with pytest.raises(ValueError, match="who: robot index out of range"):
+            scan(who)
+    with pytest.raises(ValueError, match="out: too small for the scanned cells"):
+        scan([0, 1], rows=3)
+    assert scan([0, 1]) > 3 and scan([]) == 0
+
+
 @pytest.mark.usefixtures("both")
 def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
     from swarm.deciders import resolve_decider

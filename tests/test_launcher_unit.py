@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from runtime_helpers import end_by_pid
+from runtime_helpers import children_of, end_by_pid
 
 from deploy import runs, zygote
 from deploy.launcher import (
@@ -451,8 +451,13 @@ def test_signal_to_the_launcher_ends_every_child(tmp_path: Path, fakes, sig: sig
         elapsed = time.monotonic() - t0
     finally:
         # the fakes are not swarm nodes: nothing ends them when the driver dies (robot 2
-        # ignores SIGINT and SIGTERM, the world runs until it gets SIGINT)
-        end_by_pid(proc, [pid for name, pid in pids.items() if name != "launcher"])
+        # ignores SIGINT and SIGTERM, the world runs until it gets SIGINT). A failure before
+        # robot 2 was listed left pids empty, and the world and robots 0-1 ran on: take the
+        # driver's children and what it recorded too
+        latest = read_latest(root)
+        recorded = [] if latest is None else [pid for name, pid in latest.pids.items() if name != "launcher"]
+        children = children_of(proc.pid) if proc.poll() is None else []
+        end_by_pid(proc, {*children, *recorded, *(pid for name, pid in pids.items() if name != "launcher")})
     assert proc.returncode == 130, out
     # the cooperative children end at once, the one ignoring SIGINT is SIGKILLed after 5 s
     assert 5.0 <= elapsed < 5.0 + 4.0, elapsed

@@ -145,6 +145,8 @@ def _scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out):  # pra
                     break
                 code = 2 if occupied[r, c] else 1
                 if beliefs[i, r, c] == 0:
+                    if m >= out.shape[0]:
+                        return -1  # the wrapper raises, as the C kernel does
                     beliefs[i, r, c] = code
                     out[m, 0] = i
                     out[m, 1] = r

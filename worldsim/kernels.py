@@ -121,7 +121,15 @@ def nearest_cells(cells: np.ndarray, points: np.ndarray, which: str | None = Non
 def scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out, which: str | None = None) -> int:
     """Walk the rays of robots ``who``; write new cells into ``beliefs``/``team`` and ``out``."""
     if (which or backend()) == "numba":
-        return int(_nb()._scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out))
+        # what the C kernel refuses, refused here too: numba checks no index (a robot -1 was
+        # robot n - 1, one past the team read and wrote beyond the arrays)
+        who = np.asarray(who, np.int64)
+        if who.size and not (who.min() >= 0 and who.max() < min(len(beliefs), len(pos))):
+            raise ValueError("who: robot index out of range")
+        m = int(_nb()._scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out))
+        if m < 0:
+            raise ValueError("out: too small for the scanned cells")
+        return m
     h, w = occupied.shape
     n_rays, n_steps = offsets.shape[:2]
     # beliefs, team and out are written in place: they must already be what C reads
