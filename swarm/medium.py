@@ -241,6 +241,7 @@ class Medium:
         """Copies queued and not yet due."""
         return len(self._queue)
 
-    def next_due_s(self) -> float | None:
-        """Earliest ``due_s`` among queued copies (for a realtime loop's sleep), or None."""
-        return min((p.due_s for p in self._queue), default=None)
+    def next_due_s(self, tick: int | None = None) -> float | None:
+        """Earliest ``due_s`` among queued copies (for a realtime loop's sleep), or None; with
+        ``tick``, among those :meth:`due` would hand over at ``tick`` only."""
+        return min((p.due_s for p in self._queue if tick is None or p.due_tick <= tick), default=None)

@@ -218,6 +218,9 @@ class WorldNode:
         """Lockstep: seconds the world spent waiting on the robots, for their radio states
         before a decision tick and for their decisions (the rest of the episode is its own work)."""
         self.traj = Trajectory()
+        self.behind_s = 0.0
+        """Realtime: seconds the world fell behind its clock (a stall, a --rate the host cannot
+        run), which it did not make up: the episode took that much longer than ticks / rate."""
         m = opts.medium
         ideal = m is None or (m.loss == 0 and m.latency_ticks_per_hop == 0 and m.latency_s_per_hop == 0
                               and m.bitrate_bytes_per_tick == 0)
@@ -946,6 +949,14 @@ class WorldNode:
                 break
             next_t += period
             await self._tick_period(next_t, asked)
+            late = time.monotonic() - next_t
+            if late > period:
+                # more than a tick behind (the host stalled the world, or cannot run --rate): the
+                # clock goes on from now. Made up in a burst, the missed ticks would come too fast
+                # for any robot to answer (each counted late for the world's stall) and move the
+                # team as many cells at once
+                self._behind(late)
+                next_t += late
             # robots whose answer is late stand still (they are due: their path has ended)
             self.counters.inc("late_answers", int(np.count_nonzero(self.st.due & self.st.alive)))
             self.st = engine.step(self.st, self.world)
@@ -975,20 +986,26 @@ class WorldNode:
                 if gave:
                     break
                 # behind the clock: the pumps still take what came in (they never ran when the
-                # world fell behind, so no plan was committed and no datagram routed), and it is said
-                self._behind(now - until)
+                # world fell behind, so no plan was committed and no datagram routed)
                 await asyncio.sleep(0)
                 gave = True
                 continue
-            await self._wait(min(until - now, 0.01))
+            wake = min(until, now + 0.01)
+            due_s = None if self.medium is None else self.medium.next_due_s(self.st.tick)
+            if due_s is not None:  # a datagram whose latency is up goes then, not at the next poll
+                wake = min(wake, max(due_s, now + 1e-4))
+            await self._wait(wake - now)
             gave = True
 
     def _behind(self, late_s: float) -> None:
-        """Say once when the clock runs ahead of the world by more than a second: ticks then
-        come as fast as this host runs them, not at ``--rate``."""
-        if late_s > 1.0 and not getattr(self, "_said_behind", False):
+        """Count the ``late_s`` seconds the world fell behind its clock and did not make up
+        (``behind_s``), and say once when they come to more than a second: ticks then come
+        as fast as this host runs them, not at ``--rate``."""
+        self.behind_s += late_s
+        if self.behind_s > 1.0 and not getattr(self, "_said_behind", False):
             self._said_behind = True
-            log.warning("the world is %.1f s behind its clock at %g ticks/s (tick %d): this host cannot run the "
-                        "episode that fast, so ticks come as fast as it can; a lower --rate keeps to the clock",
-                        late_s, self.opts.rate, self.st.tick)
+            log.warning("the world has fallen %.1f s behind its clock at %g ticks/s (by tick %d): this host cannot "
+                        "run the episode that fast, or it stalled the world; the ticks it missed are not made up, so "
+                        "the episode runs behind the clock (behind_s in --json); a lower --rate keeps to it",
+                        self.behind_s, self.opts.rate, self.st.tick)
             self._event(self.st.tick, f"the world fell behind its clock at {self.opts.rate:g} ticks/s", "WARN")

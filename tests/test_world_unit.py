@@ -915,3 +915,80 @@ def test_the_live_metrics_carry_an_imperfect_radios_counters(loss: float) -> Non
     c = node.medium.counters
     assert extra["radio_delivered"] == c["delivered"] and extra["radio_lost"] == c["dropped_loss"] > 0
     assert extra["radio_over_cap"] == 0 and c["delivered"] + c["dropped_loss"] == 40
+
+
+def test_realtime_goes_on_from_a_stall_at_its_rate_rather_than_in_a_burst_of_ticks(monkeypatch) -> None:
+    """A world that stalls (a loaded host, a pause) for five tick periods must not make them
+    up in a burst of ticks: no robot can answer in one (each would stand, counted late), and
+    the team would move five cells at once. The clock goes on from the stall at its rate, and
+    the time it fell behind is counted and said once it reaches a second. (It made the five
+    ticks up back to back: 0 s apart, robots counted late for the world's stall.)"""
+    import asyncio
+    import types
+
+    clock = [100.0]
+    monkeypatch.setattr(wn, "time", types.SimpleNamespace(monotonic=lambda: clock[0], time=wn.time.time,
+                                                          perf_counter=wn.time.perf_counter))
+    node = wn.WorldNode(RunConfig(episode=EpisodeConfig(n_robots=3, max_ticks=12)), make_map("std", seed=0),
+                        wn.WorldOptions(run="u", mode="realtime", rate=10.0))
+    node.pubs = {"obs": [_Pub() for _ in range(3)], "rx": [_Pub() for _ in range(3)]}
+    node.pub_metrics = _Pub()
+    node.live, node.incarnation[:] = {0, 1, 2}, 1
+    sent_at: list[float] = []
+    send_tick = node._send_tick
+    monkeypatch.setattr(node, "_send_tick", lambda *a, **k: (sent_at.append(clock[0]), send_tick(*a, **k)))
+
+    async def tick_period(until: float, asked: dict) -> None:  # the clock runs to the tick; no robot answers
+        clock[0] = max(clock[0], until)
+        if len(sent_at) == 4:
+            clock[0] += 0.5  # the world stalls after its fourth tick's period
+
+    monkeypatch.setattr(node, "_tick_period", tick_period)
+    asyncio.run(node._realtime())
+    gaps = np.diff(sent_at)
+    assert len(sent_at) == 13 and gaps[3] == pytest.approx(0.6)
+    assert np.all(gaps >= 0.1 - 1e-9), gaps  # at its rate after the stall, no tick early
+    assert node.behind_s == pytest.approx(0.5)
+    node._behind(0.6)  # a second in all: said once, in the log and the events
+    node._behind(2.0)
+    assert [e["text"] for e in node.events if e["level"] == "WARN"] == ["the world fell behind its clock at 10 ticks/s"]
+
+
+def test_realtime_hands_a_delayed_datagram_over_when_its_latency_is_up(monkeypatch) -> None:
+    """--latency-ms: a datagram goes to its receivers once its latency is up, not at the next
+    10 ms poll of the world's loop (3 ms per hop came 10 ms late, more than three times the
+    delay asked for). A copy a tick latency still holds does not make the loop spin."""
+    import asyncio
+    import types
+
+    from swarm.medium import Medium, MediumConfig
+
+    clock = [100.0]
+    monkeypatch.setattr(wn, "time", types.SimpleNamespace(monotonic=lambda: clock[0], time=wn.time.time,
+                                                          perf_counter=wn.time.perf_counter))
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    node.medium = Medium(MediumConfig(latency_s_per_hop=0.003), np.random.default_rng(0))
+    node.hops_at = {0: np.array([[0, 1, 2], [1, 0, 1], [2, 1, 0]])}  # a chain 0 - 1 - 2
+    waits: list[float] = []
+    got: dict[int, float] = {}
+
+    async def wait(seconds: float) -> None:  # nothing comes in: the clock runs to the wait's end
+        for j in (1, 2):  # what the loop sent before it waits again
+            if node.pubs["rx"][j].sent:
+                got.setdefault(j, clock[0])
+        waits.append(seconds)
+        clock[0] += seconds
+
+    monkeypatch.setattr(node, "_wait", wait)
+    node.inbox.realtime_tx.append(_dgram(0, 0))
+    asyncio.run(node._tick_period(100.05, {}))
+    assert got[1] - 100.0 == pytest.approx(0.003, abs=1e-6), got  # one hop
+    assert got[2] - 100.0 == pytest.approx(0.006, abs=1e-6), got  # two
+    assert min(waits) > 0
+    # a copy due by its seconds but not by its tick (--latency-ticks too) waits for its tick
+    node.medium = Medium(MediumConfig(latency_ticks_per_hop=1, latency_s_per_hop=0.001), np.random.default_rng(0))
+    node.inbox.realtime_tx.append(_dgram(0, 0, seq=2))
+    waits.clear()
+    asyncio.run(node._tick_period(clock[0] + 0.05, {}))
+    assert node.medium.pending() == 2 and len(waits) <= 10 and min(waits) > 0, waits

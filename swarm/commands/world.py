@@ -227,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
                        if node.medium is not None else None),
             "ready_s": node.ready_s,
             "waited_s": dict(node.waited),
+            "behind_s": node.behind_s,
             "episode_cpu_s": node.cpu_s,
             "episode_loop_cpu_s": node.loop_cpu_s,
             "events": node.events[-EVENTS_KEPT:],
