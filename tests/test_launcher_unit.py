@@ -327,6 +327,27 @@ def test_the_summary_of_a_run_the_world_wrote_partial_metrics_for_says_so(tmp_pa
     assert [t for t in titles if t in out] == [says], out
 
 
+
+@pytest.mark.parametrize(("partial", "says"), [(True, "partial metrics (interrupted)"),
+                                               (False, "episode metrics (whole; stopped after its end)")])
+def test_a_run_interrupted_after_its_episode_ended_says_its_metrics_are_whole(tmp_path: Path, capsys, partial,
+                                                                              says) -> None:
+    """A Ctrl-C that lands after the world wrote a whole episode's metrics: the card said
+    "partial metrics (interrupted)" above complete metrics."""
+    from rich.console import Console
+
+    from deploy.launcher import LaunchResult
+    from swarm.commands.launch import _print_summary
+
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps({"metrics": {"ticks": 130, "done_reason": "explored"}, "partial": partial}))
+    result = LaunchResult(run="r", run_dir=tmp_path, connect="tcp/127.0.0.1:1", exit_code=130, interrupted=True,
+                          codes={"world": 0, "robot-0": 130}, notes=[], metrics_json=metrics, logs={})
+    _print_summary(result, Console(width=120))
+    out = " ".join(capsys.readouterr().out.split())  # the card wraps its title
+    assert says in out and ("partial" in out) == partial, out
+
+
 def test_robots_that_saw_the_run_end_leave_the_world_to_finish(tmp_path: Path, fakes) -> None:
     launcher = launch(tmp_path, fakes, "run:2.0", {0: "brief", 1: "brief", 2: "brief"}, robots_gone_s=0.2)
     with launcher:

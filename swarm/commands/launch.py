@@ -270,7 +270,9 @@ def _print_summary(result, console) -> None:
         # the world's own word too: stopped once every robot process had gone (realtime), or
         # failed (lockstep: every robot lost), it wrote partial metrics and its done_reason
         why = "failed" if metrics.get("done_reason") == "failed" else "stopped"
-        title = ("partial metrics (interrupted)" if result.interrupted
+        whole = data.get("partial") is False  # a Ctrl-C after the world wrote a whole episode's metrics
+        title = ("episode metrics (whole; stopped after its end)" if result.interrupted and whole
+                 else "partial metrics (interrupted)" if result.interrupted
                  else f"partial metrics ({why})" if data.get("partial") is True else "episode metrics")
         console.print(metrics_card(metrics, title=title))
         print(f"metrics: {result.metrics_json}")
