@@ -168,6 +168,9 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
     if "decider" in data:
         if not isinstance(data["decider"], str):
             raise InputError(f"{where}.decider must be a string (a baseline name or a policy file)")
+        if not data["decider"].strip():  # as [robots.N] policy: sim ran the default, launch's world refused it
+            raise InputError(f"{where}.decider is empty; name a baseline, a policy file or default (the shipped "
+                             "policy), or drop the line")
         kw["decider"] = _near(data["decider"], base)
     if "episode" in data:
         kw["episode"] = ep = config_from_dict(EpisodeConfig, data["episode"], f"{where}.episode")

@@ -535,6 +535,20 @@ def test_a_policy_for_the_leader_is_refused_by_swarm_robot_too(capsys) -> None:
                     "robot 0 is the leader: it explores greedily and runs no policy")
 
 
+@pytest.mark.parametrize("blank", ["", " "])
+def test_a_blank_policy_is_refused_by_swarm_robot_and_swarm_policy_set(capsys, blank) -> None:
+    """As a blank --decider is: swarm robot ran the run's decider for '' and the shipped policy
+    for ' ', and swarm policy set sent ' ', which the robot took for the shipped policy."""
+    with pytest.raises(SystemExit) as got:  # argparse's own error: one line, exit 2
+        cli_main(["robot", "--id", "1", "--policy", blank, "--run", "r", "--connect", loopback_endpoint(),
+                  "--join-timeout", "1"])
+    _one_line_error(capsys, got.value.code, "argument --policy: names no decider")
+    from swarm.commands.policy import policy_spec
+
+    with pytest.raises(InputError, match="PATH is empty"):
+        policy_spec(blank)
+
+
 # --- outputs written whole or not at all, and never over an input ----------------------
 
 

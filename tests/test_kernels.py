@@ -162,6 +162,21 @@ def test_both_scan_kernels_refuse_a_robot_off_the_team_and_a_short_output(which:
     assert scan([0, 1]) > 3 and scan([]) == 0
 
 
+@pytest.mark.parametrize("which", ["c", "numba"])
+def test_both_scan_kernels_refuse_beliefs_team_or_output_of_another_shape(which: str) -> None:
+    """The C wrapper refused a beliefs, team or output that is not the map's shape; numba's
+    twin took them and wrote past a smaller one's end."""
+    backend_missing(which)
+    table = ray_table(SensorConfig(range=2.0, n_rays=8))
+    occ, pos, who = np.zeros((6, 6), bool), np.array([[4, 4]], np.int64), np.array([0], np.int64)
+    ok = {"beliefs": np.zeros((1, 6, 6), np.uint8), "team": np.zeros((6, 6), np.uint8), "out": np.zeros((40, 4), np.int32)}
+    for name, bad in (("beliefs", np.zeros((1, 3, 3), np.uint8)), ("team", np.zeros((3, 3), np.uint8)),
+                      ("out", np.zeros((40, 3), np.int32)), ("beliefs", np.zeros((1, 6, 6), np.int32))):
+        a = {**ok, name: bad}
+        with pytest.raises(ValueError, match=f"scan_into: {name} must be"):
+            kernels.scan_into(occ, a["beliefs"], a["team"], pos, table.offsets, table.lengths, who, a["out"], which=which)
+
+
 @pytest.mark.usefixtures("both")
 def test_a_whole_episode_is_the_same_on_both_backends(monkeypatch) -> None:
     from swarm.deciders import resolve_decider

@@ -1120,6 +1120,8 @@ def test_the_world_gets_a_map_that_starts_with_a_dash_and_a_bare_policy_over_the
 
 @pytest.mark.parametrize(("text", "path", "says"), [
     ('[robots.2]\npolicy = ""\n', None, "robots.2.policy is empty"),  # sim ran the default, launch greedy-conn
+    ('decider = ""\n', None, "decider is empty"),  # sim ran the default unasked
+    ('decider = " "\n', None, "decider is empty"),  # and launch's world refused the --decider it was given
     (None, "", "--config '' is an empty path"),  # ran the defaults
     (None, "/dev/null", "is not a regular file"),  # said "not found"
 ])

@@ -785,6 +785,24 @@ def test_the_declared_image_size_is_the_decoded_one(tmp_path: Path) -> None:
         assert maps._declared_size(cut) is None, cut
 
 
+@pytest.mark.parametrize("kind", [".webp", ".hdr", ".pam", ".ras", ".avif"])
+def test_image_data_of_another_type_is_refused_before_it_is_decoded(tmp_path: Path, monkeypatch, kind: str) -> None:
+    """OpenCV decodes by content, not by the file's suffix: a WebP (HDR, PAM, ...) named .png
+    got past the declared-size check (PNG, PGM, JPEG headers only) and was decoded, so a
+    38-byte WebP declaring 16384x16384 took 4.7 GB before its size was refused."""
+    ok, buf = cv2.imencode(kind, np.full((16, 16), 255, np.uint8))
+    if not ok:
+        pytest.skip(f"this OpenCV writes no {kind}")
+    (tmp_path / "m.png").write_bytes(buf.tobytes())
+
+    def no_decoding(*_a, **_k):
+        raise AssertionError("decoded")
+
+    monkeypatch.setattr(maps.cv2, "imdecode", no_decoding)
+    with pytest.raises(InputError, match=r"'m.png' is not a readable image \(not PNG, PGM/PPM/PBM, BMP, JPEG or TIFF"):
+        maps.load_map(tmp_path / "m.png")
+
+
 def test_bad_files_raise_one_line_input_errors(tmp_path: Path) -> None:
     cases = _bad_inputs(tmp_path)
     assert len(cases) >= 25

@@ -120,6 +120,14 @@ def nearest_cells(cells: np.ndarray, points: np.ndarray, which: str | None = Non
 
 def scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out, which: str | None = None) -> int:
     """Walk the rays of robots ``who``; write new cells into ``beliefs``/``team`` and ``out``."""
+    h, w = occupied.shape
+    n_rays, n_steps = offsets.shape[:2]
+    # beliefs, team and out are written in place: they must already be what C reads (numba's
+    # twin too: it checks no bound, and a smaller beliefs or team was written past its end)
+    for name, a, dt, shape in (("beliefs", beliefs, np.uint8, (beliefs.shape[0], h, w)), ("team", team, np.uint8, (h, w)),
+                               ("out", out, np.int32, (len(out), 4))):
+        if not (a.flags.c_contiguous and a.dtype == dt and a.shape == shape):
+            raise ValueError(f"scan_into: {name} must be a C-ordered {np.dtype(dt)} array of shape {shape}")
     if (which or backend()) == "numba":
         # what the C kernel refuses, refused here too: numba checks no index (a robot -1 was
         # robot n - 1, one past the team read and wrote beyond the arrays)
@@ -130,13 +138,6 @@ def scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out, which: s
         if m < 0:
             raise ValueError("out: too small for the scanned cells")
         return m
-    h, w = occupied.shape
-    n_rays, n_steps = offsets.shape[:2]
-    # beliefs, team and out are written in place: they must already be what C reads
-    for name, a, dt, shape in (("beliefs", beliefs, np.uint8, (beliefs.shape[0], h, w)), ("team", team, np.uint8, (h, w)),
-                               ("out", out, np.int32, (len(out), 4))):
-        if not (a.flags.c_contiguous and a.dtype == dt and a.shape == shape):
-            raise ValueError(f"scan_into: {name} must be a C-ordered {np.dtype(dt)} array of shape {shape}")
     who = _as(who, np.int64)
     return _c().scan_into(_as(occupied, np.bool_), h, w, beliefs, beliefs.shape[0], team, _as(pos, np.int64),
                           _as(offsets, np.int32), n_rays, n_steps, _as(lengths, np.int64), who, len(who), out, len(out))

@@ -58,6 +58,10 @@ IMAGE_SUFFIXES = frozenset(
     {".png", ".pgm", ".ppm", ".pbm", ".bmp", ".jpg", ".jpeg", ".tif", ".tiff"}
 )
 YAML_SUFFIXES = frozenset({".yaml", ".yml"})
+IMAGE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"P1", b"P2", b"P3", b"P4", b"P5", b"P6", b"BM", b"II*\x00", b"MM\x00*",
+               b"\xff\xd8")
+"""How the data of the image types of IMAGE_SUFFIXES begins; other data (WebP, JPEG 2000, HDR,
+which OpenCV would decode whatever the file's suffix) is refused before it is decoded."""
 EXAMPLE_FLOORPLAN = Path(__file__).resolve().parent / "data" / "floorplan.yaml"
 """The shipped ROS map_server example (300x200 cells, 0.05 m/cell); spec ``floorplan``."""
 
@@ -778,6 +782,9 @@ def _read_image(p: Path, label: str) -> np.ndarray:
     declared = _declared_size(data)
     if declared is not None:  # before decoding: a small file can declare gigapixels
         _check_side(*declared, label)
+    elif not data.startswith(IMAGE_MAGIC):  # OpenCV decodes by content: a 38-byte WebP took 4.7 GB
+        raise InputError(f"map image {label!r} is not a readable image (not PNG, PGM/PPM/PBM, BMP, JPEG or TIFF "
+                         "data); save it as an 8-bit grayscale PNG or PGM")
     log = cv2.utils.logging
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)  # OpenCV would log a broken file to stderr

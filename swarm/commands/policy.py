@@ -49,7 +49,7 @@ def policy_spec(path: str) -> str:
     baseline name / ``shield:`` spec that :func:`swarm.deciders.resolve_decider` knows."""
     from swarm.deciders import is_policy_path, resolve_decider, split_spec
 
-    if not path:
+    if not path.strip():  # spaces too: the robot took them for the shipped policy
         raise InputError("PATH is empty: give a policy .onnx/.pt file or a baseline name")
     shielded, bare = split_spec(path)  # InputError for 'shield:' twice or around nothing
     prefix = "shield:" if shielded else ""

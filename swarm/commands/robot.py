@@ -23,9 +23,18 @@ NAME = "robot"
 HELP = "run one robot node"
 
 
+def _policy_text(text: str) -> str:
+    """``--policy``'s value: blank (an unset shell variable, quoted) ran the run's decider, or
+    the shipped policy for spaces, unasked (as ``--decider`` refuses it)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("names no decider; give a baseline name, a policy file or default (the "
+                                         "shipped policy), or leave --policy out (the run's decider)")
+    return text
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=int, required=True, help="robot id (0 is the leader)")
-    p.add_argument("--policy", default="", metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
+    p.add_argument("--policy", type=_policy_text, metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None, type=nonempty_text,
@@ -80,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from swarm.transport import check_tls_client
 
     check_tls_client(connect, tls)
-    node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy, decider=decider,
+    node = RobotNode(RobotOptions(robot=args.id, run=args.run, connect=connect, policy=args.policy or "", decider=decider,
                                   join_timeout=args.join_timeout, recorder=rec, user=user, password=password, tls=tls))
     try:
         return asyncio.run(_run_cancellable(node.run()))
