@@ -5,6 +5,7 @@ plans, and the shield plans against a parked leader or stays."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -14,7 +15,7 @@ from worldsim import engine
 from worldsim.baselines import make_decider
 from worldsim.comm import adjacency, is_connected
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
-from worldsim.decision import LEADER_REPLAN, DecisionContext, decide
+from worldsim.decision import ALONG_HORIZON, LEADER_REPLAN, DecisionContext, decide
 from worldsim.engine import PACING_MAX_WAIT
 from worldsim.maps import GridMap, make_map
 from worldsim.runner import run_episode
@@ -41,12 +42,11 @@ def corridor(length: int = 60) -> GridMap:
 def test_leader_waits_for_a_follower_that_stays_and_replans(pacing: str) -> None:
     # the only frontier is down the corridor, beyond rho of a follower that never moves: the
     # leader goes as far as the link allows and waits there; every LEADER_REPLAN ticks it
-    # re-decides and finds no goal the team can follow (under 'leader' with the stall rule
-    # off: with it on, the next test)
+    # re-decides and finds no goal the team can follow (with the stall rule off: with it on,
+    # the next test)
     cfg = EpisodeConfig(
         n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing=pacing,
-        sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0),
-        stall_wait=0 if pacing == "leader" else PACING_MAX_WAIT,
+        sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0), stall_wait=0,
     )
     seen: list[tuple[int, str, int]] = []
     res = run_episode(
@@ -65,14 +65,18 @@ def test_leader_waits_for_a_follower_that_stays_and_replans(pacing: str) -> None
     assert res.metrics.done_reason == "tick cap"
 
 
-def test_under_leader_pacing_the_stall_rule_lets_a_leader_go_that_its_team_never_follows() -> None:
-    """The corridor above under 'leader' with the stall rule on: nothing ever holds the
-    follower, so nothing makes it come along; once the team map has stood still stall_wait
+@pytest.mark.parametrize("pacing", ["leader", "all"])
+def test_the_stall_rule_lets_a_leader_go_that_its_team_never_follows(pacing: str) -> None:
+    """The corridor above with the stall rule on: the follower never comes along (under
+    'leader' nothing holds it; under 'all' it stays, as a shielded follower with no candidate
+    does, so the guard never holds it either); once the team map has stood still stall_wait
     ticks and the leader as long, the leader goes on at the end of a round held, rather than
     re-decide, stay and be held again until the tick cap (a maze's team of the default policy
-    did that for 1000 ticks at 71 % coverage)."""
+    did that for 1000 ticks at 71 % coverage under 'leader'; under 'all' the leader's held
+    count, which that stay ends, never reached stall_wait: `swarm sim --robots 3 --map std
+    --seed 93 --decider shield:nearest --comm-model los` stood at 28 % from tick 800 to the cap)."""
     cfg = EpisodeConfig(
-        n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing="leader",
+        n_robots=2, max_ticks=3 * LEADER_REPLAN + 20, pacing=pacing,
         sensor=SensorConfig(range=3.0, n_rays=120), comm=CommConfig(rho=6.0),
     )
     forced: list[tuple[int, int, int, bool]] = []
@@ -85,8 +89,8 @@ def test_under_leader_pacing_the_stall_rule_lets_a_leader_go_that_its_team_never
             t = min(st.tick, len(st.coverage) - 1)
             flat = bool(st.coverage[t] == st.coverage[t - cfg.stall_wait])
             forced.append((held_before, still, st.tick, flat))
-            assert engine.forced_why(st, world) == engine.stall_rule(cfg.stall_wait, "leader")
-            assert "stood 60 ticks" in engine.forced_why(st, world)
+            assert engine.forced_why(st, world) == engine.stall_rule(cfg.stall_wait, pacing)
+            assert f"{'stood' if pacing == 'leader' else 'been held'} 60 ticks" in engine.forced_why(st, world)
         return got
 
     import unittest.mock
@@ -465,3 +469,81 @@ def test_a_split_teams_leader_goes_on_after_the_wait_only_when_the_split_counts(
         # came back within reach of the follower that never moves)
         assert first_move is not None and first_move > PACING_MAX_WAIT
         assert st.travelled[0] > 10
+
+
+def _connected_ref(cells, rho: float) -> bool:
+    """Slow twin: breadth-first search over pairs within rho (disk model)."""
+    seen, queue = {0}, [0]
+    for u in queue:
+        for v in range(len(cells)):
+            if v not in seen and math.dist(cells[u], cells[v]) <= rho:
+                seen.add(v)
+                queue.append(v)
+    return len(seen) == len(cells)
+
+
+def _guard_ref(pos, nxt, paths, idx, rho: float, pacing: str) -> list[bool]:
+    """Slow twin of the guard on a connected team, no robot held before (so neither the
+    deadlock nor the stall rule fires), as the README says it: under 'all' a move is let
+    through if the team stays connected with it, leader first, then by id, in passes until none
+    more can go; under 'leader' only the leader waits, unless the team stays connected at every
+    tick with it parked on its next cell and the followers walking their plans (at most
+    ALONG_HORIZON ticks ahead, waiting at their ends)."""
+    n = len(pos)
+    moving = [i for i in range(n) if nxt[i] != pos[i]]
+    if pacing == "leader":
+        if 0 not in moving:
+            return [False] * n
+        rest = max([len(paths[i]) - 1 - idx[i] for i in range(1, n)] + [0])
+        for t in range(min(rest, ALONG_HORIZON) + 1):
+            cells = [nxt[0]]
+            for i in range(1, n):
+                step = 1 if nxt[i] != pos[i] else 0
+                cells.append(paths[i][min(idx[i] + step + t, len(paths[i]) - 1)] if t else nxt[i])
+            if not _connected_ref(cells, rho):
+                return [True] + [False] * (n - 1)
+        return [False] * n
+    cur, waiting = list(pos), moving
+    while True:
+        left = []
+        for i in waiting:
+            trial = [*cur[:i], nxt[i], *cur[i + 1:]]
+            if _connected_ref(trial, rho):
+                cur = trial
+            else:
+                left.append(i)
+        if len(left) == len(waiting):
+            break
+        waiting = left
+    return [i in waiting for i in range(n)]
+
+
+@pytest.mark.parametrize("pacing", ["all", "leader"])
+def test_the_guard_matches_its_slow_twin_on_random_teams(pacing: str) -> None:
+    """engine._guard (numpy closures, batched look-ahead) against the rule read slowly."""
+    rng = np.random.default_rng(7)
+    outcomes: set[bool] = set()
+    done = 0
+    while done < 150:
+        n = int(rng.integers(2, 7))
+        rho = float(rng.uniform(4.0, 9.0))
+        cfg = EpisodeConfig(n_robots=n, pacing=pacing, comm=CommConfig(rho=rho))
+        cells = [tuple(int(v) for v in rng.integers(1, 29, 2)) for _ in range(n)]
+        if len(set(cells)) < n or not _connected_ref(cells, rho):
+            continue
+        plans = []
+        for c in cells:
+            plan = [c]
+            for _ in range(int(rng.integers(0, 12))):
+                r, col = plan[-1]
+                plan.append((int(np.clip(r + rng.integers(-1, 2), 1, 28)), int(np.clip(col + rng.integers(-1, 2), 1, 28))))
+            plans.append(plan)
+        world, st = _state(cfg, cells, plans)
+        nxt = engine._next_cells(st)
+        got = engine._guard(st, world, nxt).tolist()
+        want = _guard_ref(cells, [tuple(int(v) for v in c) for c in nxt], plans, [0] * n, rho, pacing)
+        assert got == want, (cells, plans, rho)
+        assert st.forced == ()
+        outcomes.add(any(want))
+        done += 1
+    assert outcomes == {False, True}  # teams with a robot held and with none

@@ -129,7 +129,10 @@ class EpisodeConfig:
     is stalled (a livelock: held robots wait on each other while the others move about in
     known space, so the deadlock rule, which needs every robot that wants to move to be held,
     never fires), and the first in line of the robots the guard has held this many ticks in
-    a row moves anyway, as in a deadlock. 0 = never (the rule before 2026-12-18: on the
+    a row moves anyway, as in a deadlock; the leader, whose held count ends each time it
+    re-decides and stays (its team cannot follow it), goes once it has stood still this many
+    ticks and the guard has held it a whole round (LEADER_REPLAN ticks), as under "leader"
+    below. 0 = never (the rule before 2026-12-18: on the
     paper's 10 mazes 7 greedy-conn teams and 8 of the default policy's hit the tick cap). Its
     first version (6c10ecf..53e21b7) waited until every held robot had been held this long,
     which a follower held a few ticks at a time kept off. Under ``pacing = "leader"`` (since

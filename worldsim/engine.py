@@ -318,18 +318,22 @@ def _map_still(st: WorldState, wait: int) -> bool:
 
 def _stalled(st: WorldState, world: World, waiting: list[int]) -> int:
     """The robot the stall rule lets go, or -1: when the team map has not grown in
-    ``stall_wait`` ticks, the first in line of the held robots that have been held as long
-    (see :class:`~worldsim.config.EpisodeConfig`)."""
+    ``stall_wait`` ticks, the first in line of the held robots that have been held as long,
+    or the leader once :func:`_leader_stalled` (see :class:`~worldsim.config.EpisodeConfig`)."""
     wait = world.cfg.stall_wait
     if not _map_still(st, wait):
         return -1
-    return next((int(i) for i in waiting if st.held[i] >= wait), -1)
+    lead = world.leader
+    # the leader's held count never reaches wait while its team cannot follow it: held a round,
+    # it re-decides, finds no goal the team can follow and stays (which ends the count), so it
+    # is let go as under 'leader', once it has stood still as long as the map (_leader_stalled)
+    return next((int(i) for i in waiting if st.held[i] >= wait or (i == lead and _leader_stalled(st, world))), -1)
 
 
 def _leader_stalled(st: WorldState, world: World) -> bool:
-    """Under ``pacing = "leader"``: the team map has not grown in ``stall_wait`` ticks, the
-    leader has stood as long, and the guard has held it a whole round, so that it would
-    re-decide now (LEADER_REPLAN ticks). Its held count alone would not do: a held leader
+    """The stall rule's test for the leader (either pacing): the team map has not grown in
+    ``stall_wait`` ticks, the leader has stood as long, and the guard has held it a whole
+    round, so that it would re-decide now (LEADER_REPLAN ticks). Its held count alone would not do: a held leader
     re-decides, finds no goal the team can follow, stays a few ticks (which ends the count),
     takes the same goal again and is held again, until the tick cap."""
     wait = world.cfg.stall_wait
