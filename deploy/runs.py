@@ -226,8 +226,16 @@ def resolve_target(run: str | None, connect: str | None, root: Path | None = Non
     if run is not None and not (live and run == latest.run):
         raise _not_live(run, runs_root(root), latest.run if live else None)
     if not live:
-        raise NoLiveRun(NO_LIVE_RUN)
+        raise NoLiveRun(NO_LIVE_RUN if latest is not None else no_record_here(runs_root(root)))
     return (run or latest.run), (connect or latest.connect)
+
+
+def no_record_here(root: Path) -> str:
+    """Why no run is live when ``root`` has no ``latest.json`` at all: most often a client
+    command run from another folder (a new terminal) than the launch, whose ``./runs`` it reads."""
+    record = (Path(root) / LATEST).absolute()
+    return (f"no live run found: there is no {record}; start one with `swarm launch`, or run this "
+            "from the folder it was started in (or pass --runs-dir), or pass --connect/--run")
 
 
 def _not_live(run: str, root: Path, live: str | None) -> Exception:

@@ -238,9 +238,10 @@ def test_status_without_a_live_run(capsys, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("SWARM_RUNS_DIR", raising=False)
     rc, _, err = main(capsys, "status")
-    assert rc == 1
-    assert err.strip() == ("swarm status: error: no live run found: start one with `swarm launch` "
-                           "or pass --connect/--run")
+    assert rc == 1  # no ./runs here (a new terminal in another folder): it says where it looked
+    assert err.strip() == (f"swarm status: error: no live run found: there is no {tmp_path / 'runs' / 'latest.json'}; "
+                           "start one with `swarm launch`, or run this from the folder it was started in "
+                           "(or pass --runs-dir), or pass --connect/--run")
     # a latest.json whose launcher is gone is stale
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait(timeout=10)
