@@ -548,14 +548,18 @@ class WorldNode:
         st = self.st
         changed = set()
         for i in range(self.n):
+            replaced = False
             if st.alive[i] and i in self.live and self._applied_incarnation[i] not in (0, self.incarnation[i]):
-                # its token went and came back before a tick noticed: a new process all the same
+                # its token went and came back before a tick noticed: a new process all the same,
+                # lost for this tick and back on the next, as any rejoin (its peers, which would
+                # have seen it in reach all along, then send it their whole beliefs: swarm.robot_node)
                 st = self._lose(i, "was replaced by a new process")
+                replaced = True
             if i in self.live:
                 if self._applied_incarnation[i] not in (0, self.incarnation[i]):
                     changed.add(i)
                 self._applied_incarnation[i] = self.incarnation[i]
-            if not st.alive[i] and i in self.live:
+            if not st.alive[i] and i in self.live and not replaced:
                 self.st = st = engine.revive(st, self.world, i)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
                 self.pending[i] = []
@@ -897,13 +901,17 @@ class WorldNode:
                 # after a loss (the engine heard the lost robot, and shared its scans, up to the
                 # tick its loss was noticed; its peers only up to its last message) and with a
                 # lossy, delayed or capped radio (the engine's model shares everything at once): said once per
-                # robot and process, counted every time
+                # robot and process, counted every time, with every one of those causes that applies
                 first = self._mismatch_seen.get(i) != self.incarnation[i]
                 self._mismatch_seen[i] = int(self.incarnation[i])
-                why = ("it rejoined" if self.incarnation[i] > 1 else
-                       f"robot {self.lost[-1][1]} was lost at tick {self.lost[-1][0]}: the engine's model heard it until "
-                       "then, its peers only until its last message" if self.lost else
-                       "the radio is lossy, delayed or capped" if self.medium is not None else "unknown: a bug?")
+                back = [str(j) for j in range(self.n) if j != i and self.incarnation[j] > 1]
+                why = "; ".join(
+                    (["it rejoined"] if self.incarnation[i] > 1 else [])
+                    + ([f"robot{'s' * (len(back) > 1)} {', '.join(back)} rejoined"] if back else [])
+                    + ([f"robot {self.lost[-1][1]} was lost at tick {self.lost[-1][0]}: the engine's model heard it "
+                        "until then, its peers only until its last message"] if self.lost else [])
+                    + (["the radio is lossy, delayed or capped"] if self.medium is not None else [])
+                ) or "unknown: a bug?"
                 (log.warning if first else log.debug)(
                     "robot %d decided at tick %d on knowledge that differs from the engine's (%s)%s", i, st.tick, why,
                     "; further ones are counted in digest_mismatch" if first else "")

@@ -202,10 +202,11 @@ def test_liveliness_reports_lost_rejoined_and_replaced_processes() -> None:
     node._on_alive(_token(node, 2, "put"))
     assert node._apply_liveliness() == {2} and node.st.alive[2]
     assert node._apply_liveliness() == set()
-    # gone and back between two ticks: still a new process (lost, then rejoined)
+    # gone and back between two ticks: still a new process (lost, then rejoined on the next tick)
     node._on_alive(_token(node, 1, "delete"))
     node._on_alive(_token(node, 1, "put"))
-    assert node._apply_liveliness() == {1} and node.st.alive[1]
+    assert node._apply_liveliness() == {1} and not node.st.alive[1]
+    assert node._apply_liveliness() == set() and node.st.alive[1]
     texts = [e["text"] for e in node.events]
     assert texts.count("robot 1 lost") == 1 and texts.count("robot 1 rejoined") == 1
     assert texts.count("robot 2 lost") == 1 and texts.count("robot 2 rejoined") == 1
@@ -992,3 +993,76 @@ def test_realtime_hands_a_delayed_datagram_over_when_its_latency_is_up(monkeypat
     waits.clear()
     asyncio.run(node._tick_period(clock[0] + 0.05, {}))
     assert node.medium.pending() == 2 and len(waits) <= 10 and min(waits) > 0, waits
+
+
+def test_a_process_replaced_between_two_ticks_gets_its_peers_whole_beliefs() -> None:
+    """A robot whose process went and came back before a tick noticed is lost for that tick
+    and back on the next, as any rejoin: its peers, which would otherwise have seen it in
+    reach all along, then send the new process their whole beliefs (it knows nothing yet)."""
+    from swarm.protocol import ObsBatch, RadioState, TickObs
+    from swarm.robot_node import FULL_EVERY, RobotNode, RobotOptions
+    from swarm.transport import loopback_endpoint
+    from worldsim.memory import RobotMemory
+
+    node = _node()
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    peer = RobotNode(RobotOptions(robot=0, run="u", connect=(loopback_endpoint(),)))
+    peer.n, peer.prev_peers = 3, frozenset()
+    peer.mem = RobotMemory(0, 3, 0, node.world.occupied.shape, node.starts)
+    tx = _Pub()
+
+    def tick() -> None:  # the world's tick as the lockstep loop runs it, robot 0 taking its observation
+        node._apply_liveliness()
+        node._send_tick()
+        msg = decode(node.pubs["obs"][0].sent[-1], (TickObs, ObsBatch))
+        for o in msg.obs if isinstance(msg, ObsBatch) else (msg,):
+            peer._take_obs(o, tx)
+        node.st = engine.step(node.st, node.world)
+
+    tick()
+    assert {p for p, _ in peer.peers} == {1, 2}
+    tx.sent.clear()
+    node._on_alive(_token(node, 2, "delete"))
+    node._on_alive(_token(node, 2, "put"))
+    for _ in range(3):
+        tick()
+    assert node.st.alive[2] and node.st.tick < FULL_EVERY
+    fulls = [s.tick for p in tx.sent for d in decode(p, TxBatch).datagrams if (s := decode(d.body, RadioState)).full]
+    assert fulls, "robot 0 never sent robot 2's new process its whole belief"
+
+
+def test_a_digest_mismatch_names_every_cause_that_applies(caplog) -> None:
+    """With a robot lost and an imperfect radio, a mismatch may come of either: both are named
+    (the loss alone was, however lossy the radio); a peer's rejoin is named too."""
+    import logging
+
+    from swarm.medium import Medium, MediumConfig
+    from swarm.protocol import Plan
+
+    node = _node()
+    node.medium = Medium(MediumConfig(loss=0.3), np.random.default_rng(0))
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    node._apply_liveliness()
+    node._on_alive(_token(node, 2, "delete"))
+    node._apply_liveliness()
+
+    def commit(i: int) -> str:
+        caplog.clear()
+        path = node.st.pos[i : i + 1].copy()
+        with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+            node._commit(i, Plan(tick=0, robot=i, seq=1, path=path, goal=tuple(path[0]), index=0, idle=True,
+                                 digest="x"))
+        said = [r.getMessage() for r in caplog.records if "differs from the engine" in r.getMessage()]
+        assert len(said) == 1, said
+        return said[0]
+
+    said = commit(0)
+    assert "robot 2 was lost at tick 0" in said and "the radio is lossy" in said, said
+    node._on_alive(_token(node, 2, "put"))
+    node._apply_liveliness()
+    said = commit(1)
+    assert "robot 2 rejoined" in said and "the radio is lossy" in said and "it rejoined" not in said, said
+    said = commit(2)
+    assert "it rejoined" in said and "robot 2 rejoined" not in said, said
