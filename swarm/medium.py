@@ -19,7 +19,13 @@ Model (per datagram, decided at submit time with the graph of the submit tick):
 * **Bit-rate cap.** Each sender may put ``bitrate_bytes_per_tick`` bytes of datagram body
   on the air per tick (a broadcast is sent once); a datagram that does not fit the rest of
   the sender's budget for the tick is dropped (``dropped_bitrate``) — a full transmit
-  queue, not a deferral, so the medium holds no per-sender backlog.
+  queue, not a deferral, so the medium holds no per-sender backlog. A datagram larger than
+  what is left goes all the same when the sender's radio is idle (a whole tick's budget
+  untouched): it is on the air that long, and what it takes beyond this tick's budget comes
+  out of the sender's next ticks'. So a datagram bigger than one tick's budget (a whole
+  belief on reconnection) is sent, not dropped for good, and the sender stays within
+  ``bitrate_bytes_per_tick`` on average (over ``k`` ticks, at most ``k`` budgets plus one
+  datagram).
 * **Latency.** Delivery at ``tick + latency_ticks_per_hop * hops`` and, for the realtime
   mode, not before ``now_s + latency_s_per_hop * hops``.
 
@@ -108,8 +114,8 @@ class Medium:
         )
         self._queue: list[_Pending] = []
         self._order = 0
-        self._budget_tick = -1
-        self._sent_bytes: dict[int, int] = {}
+        self._air: dict[int, tuple[int, int]] = {}
+        """Per sender: (tick, bytes of that tick's budget left; below 0, owed by the next ticks)."""
 
     # -- routing ----------------------------------------------------------------------------
     def _check_matrix(self, hops_matrix: np.ndarray) -> np.ndarray:
@@ -124,13 +130,12 @@ class Medium:
         cap = self.cfg.bitrate_bytes_per_tick
         if cap == 0:
             return True
-        if tick != self._budget_tick:
-            self._budget_tick = tick
-            self._sent_bytes.clear()
-        used = self._sent_bytes.get(src, 0)
-        if used + size > cap:
+        last, left = self._air.get(src, (tick, cap))
+        left = min(cap, left + max(0, tick - last) * cap)  # each tick brings one budget; none is saved up
+        if size > max(left, 0) and left < cap:  # too big for what is left, and the radio is not idle
+            self._air[src] = (tick, left)
             return False
-        self._sent_bytes[src] = used + size
+        self._air[src] = (tick, left - size)  # below 0: on the air into the next ticks
         return True
 
     def _parent(self, hm: np.ndarray, src: int, v: int) -> int:

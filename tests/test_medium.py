@@ -242,8 +242,57 @@ def test_bitrate_cap_per_sender_per_tick() -> None:
     assert med.submit(0, _dg(A, size=20), hm) == 2  # exactly 100 still fits
     assert med.submit(0, _dg(B, size=100), hm) == 2  # another sender has its own budget
     assert med.submit(1, _dg(A, size=100), hm) == 2  # the budget resets each tick
-    assert med.submit(1, _dg(C, size=101), hm) == 0  # bigger than a whole tick
+    assert med.submit(1, _dg(A, size=1), hm) == 0  # and is used up again
     assert med.counters["dropped_bitrate"] == 2
+
+
+def test_a_datagram_bigger_than_a_ticks_budget_goes_when_the_radio_is_idle_and_owes_the_next_ticks() -> None:
+    """A whole belief (a reconnection's exchange) can be bigger than a tick's budget: it was
+    dropped every time, so under such a cap the map exchange never happened. It goes once the
+    sender's radio is idle, and its airtime comes out of the next ticks' budgets."""
+    med = _medium(bitrate_bytes_per_tick=100)
+    hm = bfs_hops(_adj(3, [(A, B), (B, C), (A, C)]))
+    assert med.submit(0, _dg(A, size=10), hm) == 2
+    assert med.submit(0, _dg(A, size=250), hm) == 0  # the radio is busy: a full queue, as before
+    assert med.submit(1, _dg(A, size=250), hm) == 2  # idle: sent whole, 150 bytes owed
+    assert med.submit(1, _dg(A, size=1), hm) == 0
+    assert med.submit(2, _dg(A, size=1), hm) == 0  # tick 2's budget goes to the debt (50 still owed)
+    assert med.submit(3, _dg(A, size=60), hm) == 0  # 50 left at tick 3: not idle, and 60 does not fit
+    assert med.submit(3, _dg(A, size=50), hm) == 2
+    assert med.submit(5, _dg(A, size=100), hm) == 2  # no budget saved up beyond one tick's
+    assert med.submit(5, _dg(A, size=1), hm) == 0
+    assert med.submit(1, _dg(B, size=1000), hm) == 2  # each sender its own radio
+    assert med.counters["dropped_bitrate"] == 5
+
+
+def test_the_bitrate_cap_agrees_with_a_slow_airtime_ledger() -> None:
+    """Random datagram sizes and ticks against the obvious model: a ledger of the bytes on the
+    air in each tick. A datagram goes if it fits what is left of its tick, or if nothing is on
+    the air then (idle); it fills its tick and spills into the following ones. Over any span of
+    ticks a sender then puts at most its budgets plus one datagram on the air."""
+    from collections import defaultdict
+
+    rng = np.random.default_rng(7)
+    cap = 120
+    med = _medium(bitrate_bytes_per_tick=cap)
+    hm = bfs_hops(_adj(2, [(A, B)]))
+    air: dict[int, int] = defaultdict(int)  # tick -> bytes on the air in it
+    sent = []
+    for tick in range(400):
+        for _ in range(int(rng.integers(0, 4))):
+            size = int(rng.choice([0, 5, 40, 90, 130, 300]))
+            ok = size <= cap - air[tick] or air[tick] == 0
+            if ok:
+                t, rest = tick, size
+                while rest > 0:
+                    put = min(rest, cap - air[t])
+                    air[t], rest, t = air[t] + put, rest - put, t + 1
+                sent.append((tick, size))
+            assert (med.submit(tick, _dg(A, size=size), hm) > 0) == ok, (tick, size)
+    assert len(sent) > 200 and len(sent) < 600
+    for t0 in range(0, 400, 37):
+        for t1 in range(t0, 400, 53):
+            assert sum(size for t, size in sent if t0 <= t <= t1) <= (t1 - t0 + 1) * cap + 300
 
 
 def test_unlimited_bitrate() -> None:
