@@ -21,8 +21,8 @@ Model (per datagram, decided at submit time with the graph of the submit tick):
   the sender's budget for the tick is dropped (``dropped_bitrate``) — a full transmit
   queue, not a deferral, so the medium holds no per-sender backlog. A datagram larger than
   what is left goes all the same when the sender's radio is idle (a whole tick's budget
-  untouched): it is on the air that long, and what it takes beyond this tick's budget comes
-  out of the sender's next ticks'. So a datagram bigger than one tick's budget (a whole
+  untouched), and what it takes beyond this tick's budget comes out of the sender's next
+  ticks' (its airtime: it is delivered as any other datagram, the latency model's delay only). So a datagram bigger than one tick's budget (a whole
   belief on reconnection) is sent, not dropped for good, and the sender stays within
   ``bitrate_bytes_per_tick`` on average (over ``k`` ticks, at most ``k`` budgets plus one
   datagram).

@@ -93,7 +93,8 @@ def test_sim_says_when_the_stall_rule_split_the_team(tmp_path):
     assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 4
     assert d["metrics"]["done_reason"] == "explored"
     text = " ".join(r.stdout.split())
-    assert "note: 4 of the 4 disconnection(s) were a robot going on after it had been held 60 ticks while the " \
+    assert "note: 4 of the 4 disconnection(s) were a robot going on after it had been held (the leader: stood) 60 " \
+           "ticks while the " \
            "team map did not grow (the motion guard's stall rule)" in text
     assert "deadlock rule" not in text
 

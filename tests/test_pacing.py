@@ -89,8 +89,10 @@ def test_the_stall_rule_lets_a_leader_go_that_its_team_never_follows(pacing: str
             t = min(st.tick, len(st.coverage) - 1)
             flat = bool(st.coverage[t] == st.coverage[t - cfg.stall_wait])
             forced.append((held_before, still, st.tick, flat))
-            assert engine.forced_why(st, world) == engine.stall_rule(cfg.stall_wait, pacing)
-            assert f"{'stood' if pacing == 'leader' else 'been held'} 60 ticks" in engine.forced_why(st, world)
+            # the leader stood (its held count ends each time it re-decides), under either pacing
+            assert st.forced == (world.leader,) and (st.forced_stood or pacing == "leader")
+            assert engine.forced_why(st, world) == engine.stall_rule(cfg.stall_wait, pacing, "leader")
+            assert "stood 60 ticks" in engine.forced_why(st, world)
         return got
 
     import unittest.mock

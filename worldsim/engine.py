@@ -74,6 +74,9 @@ class WorldState:
     splits the team (see :func:`_guard`)."""
     forced_rule: str = ""
     """Which rule let ``forced`` go: ``"deadlock"`` or ``"stall"`` (see :func:`forced_why`)."""
+    forced_stood: bool = False
+    """The stall rule let the leader go for having stood ``stall_wait`` ticks, not for its held
+    count (which its re-decisions end): so :func:`forced_why` says "stood"."""
     n_forced: int = 0
     """How many such moves in the episode: the splits pacing 'all' lets happen."""
     n_stall_forced: int = 0
@@ -202,7 +205,7 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     wall = world.occupied[nxt[:, 0], nxt[:, 1]]
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
-    st.forced, st.forced_rule = (), ""
+    st.forced, st.forced_rule, st.forced_stood = (), "", False
     held = _guard(st, world, nxt)
     st.n_forced += len(st.forced)
     st.n_stall_forced += len(st.forced) if st.forced_rule == "stall" else 0
@@ -300,6 +303,7 @@ def _guard(st: WorldState, world: World, nxt: np.ndarray) -> np.ndarray:
     if rule:
         st.forced = (go,)
         st.forced_rule = rule
+        st.forced_stood = rule == "stall" and go == lead and st.held[lead] < world.cfg.stall_wait
         waiting = [i for i in waiting if i != go]
     held[waiting] = True
     return held
@@ -345,12 +349,17 @@ def forced_why(st: WorldState, world: World) -> str:
     """Why the guard let ``st.forced`` go on the last tick (empty if it let none go)."""
     if not st.forced:
         return ""
-    return stall_rule(world.cfg.stall_wait, world.cfg.pacing) if st.forced_rule == "stall" else DEADLOCK_RULE
+    if st.forced_rule != "stall":
+        return DEADLOCK_RULE
+    return stall_rule(world.cfg.stall_wait, world.cfg.pacing, "leader" if st.forced_stood else "follower")
 
 
-def stall_rule(wait: int, pacing: str = "all") -> str:
-    """Why the stall rule lets a robot go, as the world's split event and `swarm sim` say it."""
-    how = "stood" if pacing == "leader" else "been held"
+def stall_rule(wait: int, pacing: str = "all", who: str = "follower") -> str:
+    """Why the stall rule lets a robot go, as the world's split event and `swarm sim` say it:
+    a held follower had been held ``wait`` ticks; the leader (under ``"all"`` too: its held count
+    ends each time it re-decides) had stood that long; ``who="any"`` for a count of either."""
+    how = ("stood" if pacing == "leader" or who == "leader" else
+           "been held" if who == "follower" else "been held (the leader: stood)")
     return f"it had {how} {wait} ticks while the team map did not grow (the motion guard's stall rule)"
 
 

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     stalls = int(res.state.n_stall_forced)
     from worldsim.engine import DEADLOCK_RULE, stall_rule
 
-    for count, rule in ((forced - stalls, DEADLOCK_RULE), (stalls, stall_rule(cfg.episode.stall_wait, cfg.episode.pacing))):
+    for count, rule in ((forced - stalls, DEADLOCK_RULE), (stalls, stall_rule(cfg.episode.stall_wait, cfg.episode.pacing, "any"))):
         if count:
             console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
