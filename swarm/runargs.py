@@ -19,6 +19,9 @@ from deploy.config import (
 from worldsim.errors import InputError
 
 if TYPE_CHECKING:
+    from collections.abc import Collection
+
+    from deploy.config import RuntimeConfig
     from worldsim.config import EpisodeConfig
 
 MAX_WAIT_S = 3600.0
@@ -172,22 +175,28 @@ def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
         src = "--rate" if "rate" in given else f"rate = {rt.rate:g} in the config's [runtime]"
         raise InputError(f"{src} is for realtime mode only (a lockstep run ticks as fast as the robots answer); "
                          "add --mode realtime (or mode = \"realtime\" in [runtime]), or drop the rate")
-    cap = cfg.episode.max_ticks
+    check_latency_in_reach(rt, cfg.episode.max_ticks, given)
+    if rt.mode == "lockstep" and rt.latency_ms > 0:
+        raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
+                         "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")
+    return replace(cfg, runtime=rt)
+
+
+def check_latency_in_reach(rt: RuntimeConfig, cap: int, given: Collection[str] = ()) -> None:
+    """InputError when one hop's latency (``rt.latency_ticks``, or a realtime ``latency_ms`` at
+    ``rt.rate``) is not below the episode's ``cap`` ticks: no datagram would ever arrive. ``given``:
+    the settings a flag brought (named as flags), the rest named as the config's."""
     if rt.latency_ticks >= cap:  # even one hop would come due after the last tick
         src = (f"--latency-ticks {rt.latency_ticks}" if "latency_ticks" in given
                else f"latency_ticks = {rt.latency_ticks} in the config's [runtime]")
         raise InputError(f"{src} is not below the episode's tick cap ({cap}): no datagram would "
                          "ever arrive; give fewer ticks per hop (or raise --max-ticks)")
-    if rt.mode == "lockstep" and rt.latency_ms > 0:
-        raise InputError("latency_ms (--latency-ms) is a wall-clock delay and would make a lockstep run "
-                         "non-deterministic; in lockstep use latency_ticks (--latency-ticks), or run --mode realtime")
     if rt.mode == "realtime" and rt.latency_ms / 1000.0 * rt.rate >= cap:  # the same, on the clock
         src = (f"--latency-ms {rt.latency_ms:g}" if "latency_ms" in given
                else f"latency_ms = {rt.latency_ms:g} in the config's [runtime]")
         raise InputError(f"{src} is not below the episode's length ({cap} ticks at {rt.rate:g} ticks/s = "
                          f"{cap / rt.rate:g} s): no datagram would ever arrive; give fewer milliseconds per hop "
                          "(or raise --max-ticks)")
-    return replace(cfg, runtime=rt)
 
 
 TLS_HELP = {

@@ -580,3 +580,21 @@ def test_sim_says_when_the_configs_runtime_is_not_its_own(tmp_path, capsys):
     conf.write_text("[runtime]\nready_timeout = 30\n")  # nothing an episode would miss
     assert main(["sim", "--config", str(conf), *small]) == 0
     assert "[runtime]" not in capsys.readouterr().err
+
+
+
+@pytest.mark.parametrize(("runtime", "says"), [
+    ("latency_ticks = 500", "latency_ticks = 500 in the config's [runtime] is not below the episode's tick cap (300)"),
+    ('mode = "realtime"\nrate = 10\nlatency_ms = 30000', "latency_ms = 30000 in the config's [runtime] is not below"),
+])
+def test_sim_refuses_a_runtime_that_launch_refuses_under_any_flags(tmp_path, runtime, says):
+    """A latency no datagram could outlast: swarm launch refuses it whatever its flags, and swarm
+    sim noted that [runtime] was not its own and ran (one config, two answers)."""
+    conf = tmp_path / "r.toml"
+    conf.write_text(f"[episode]\nmax_ticks = 300\n[runtime]\n{runtime}\n")
+    for command in ("sim", "launch"):
+        extra = ["--no-record", "--out", str(tmp_path / "runs")] if command == "launch" else []
+        r = swarm(command, "--config", str(conf), "--map", "random", "--size", "20", "--robots", "2", *extra)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and says in lines[0], (command, r.stderr)
+    assert not (tmp_path / "runs").exists()

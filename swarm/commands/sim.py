@@ -8,6 +8,7 @@ from pathlib import Path
 
 from swarm.runargs import (
     add_run_arguments,
+    check_latency_in_reach,
     load_grid,
     read_files,
     run_config_from_args,
@@ -108,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
     distinct_paths({"--json": args.json, "--trajectory": npz}, read_files(args, cfg))
     if args.json is not None:
         check_json_output(args.json)
+    # a [runtime] that swarm launch would refuse under any flags is a broken config here too
+    check_latency_in_reach(cfg.runtime, cfg.episode.max_ticks)
     _say_runtime_unused(cfg)
     grid = load_grid(cfg)
     n = cfg.episode.n_robots
