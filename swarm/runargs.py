@@ -70,12 +70,18 @@ def nonempty_text(text: str) -> str:
     return text
 
 
-def decider_text(text: str) -> str:
-    """``--decider``'s value: blank (an unset shell variable, quoted) ran the default policy unasked."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("names no decider; give a baseline (greedy-conn, nearest, ...), a policy "
-                                         "file, or default (the shipped policy), or leave --decider out")
-    return text
+def decider_text(flag: str = "--decider", left_out: str = ""):
+    """An argparse type for a decider flag's value: blank (an unset shell variable, quoted) ran
+    a default policy unasked. ``left_out``: what leaving ``flag`` out runs, said in the error."""
+
+    def check(text: str) -> str:
+        if not text.strip():
+            raise argparse.ArgumentTypeError(f"names no decider; give a baseline (greedy-conn, nearest, ...), a "
+                                             f"policy file, or default (the shipped policy), or leave {flag} out"
+                                             + (f" ({left_out})" if left_out else ""))
+        return text
+
+    return check
 
 
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
@@ -84,7 +90,7 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
     p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
     p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
-    p.add_argument("--decider", metavar="NAME|FILE", type=decider_text, help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
+    p.add_argument("--decider", metavar="NAME|FILE", type=decider_text(), help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
                         "or default (the shipped policy; what it is when left out)")
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")

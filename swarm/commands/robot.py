@@ -11,6 +11,7 @@ from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
 from swarm.runargs import (
     add_recording_arguments,
     add_tls_arguments,
+    decider_text,
     nonempty_text,
     read_files,
     recorder_from_args,
@@ -23,18 +24,9 @@ NAME = "robot"
 HELP = "run one robot node"
 
 
-def _policy_text(text: str) -> str:
-    """``--policy``'s value: blank (an unset shell variable, quoted) ran the run's decider, or
-    the shipped policy for spaces, unasked (as ``--decider`` refuses it)."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("names no decider; give a baseline name, a policy file or default (the "
-                                         "shipped policy), or leave --policy out (the run's decider)")
-    return text
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=int, required=True, help="robot id (0 is the leader)")
-    p.add_argument("--policy", type=_policy_text, metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
+    p.add_argument("--policy", type=decider_text("--policy", "the run's decider"), metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")
     p.add_argument("--credentials", metavar="FILE", default=None, type=nonempty_text,
