@@ -33,7 +33,8 @@ Counters (:attr:`Medium.counters`): ``submitted``, ``delivered`` (receiver copie
 over by :meth:`Medium.due`; a copy that survived and is still queued is not delivered yet:
 :meth:`Medium.pending` has those, e.g. the ones a latency holds past the episode's end),
 ``dropped_unreachable``, ``dropped_loss`` (receiver copies lost), ``dropped_bitrate``,
-``dropped_invalid`` (bad src/dst), ``no_receivers`` (a broadcast with nobody in reach).
+``dropped_invalid`` (bad src/dst), ``no_receivers`` (a broadcast with nobody in reach),
+``dropped_dead`` (copies that came due for a receiver :meth:`Medium.due` was told is dead).
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ class Medium:
             "dropped_bitrate",
             "dropped_invalid",
             "no_receivers",
+            "dropped_dead",
         )
         self._queue: list[_Pending] = []
         self._order = 0
@@ -223,11 +225,13 @@ class Medium:
             heapq.heappush(self._queue, item)
         return len(deliveries)
 
-    def due(self, tick: int, now_s: float = math.inf) -> list[tuple[int, Datagram]]:
+    def due(self, tick: int, now_s: float = math.inf, alive: np.ndarray | None = None) -> list[tuple[int, Datagram]]:
         """Pop every copy due at or before ``tick`` (and ``now_s``), in due order.
 
         Each datagram comes back with ``hops`` and ``rx_tick=tick`` filled in. With a
-        seconds latency, a copy whose tick is due but whose time is not stays queued.
+        seconds latency, a copy whose tick is due but whose time is not stays queued. With
+        ``alive`` (one flag per robot), a due copy for a dead receiver is dropped and counted
+        ``dropped_dead``, not ``delivered``.
         """
         out: list[tuple[int, Datagram]] = []
         held: list[_Pending] = []
@@ -235,6 +239,9 @@ class Medium:
             item = heapq.heappop(self._queue)
             if item.due_s > now_s:
                 held.append(item)
+                continue
+            if alive is not None and not alive[item.receiver]:
+                self.counters.inc("dropped_dead")
                 continue
             out.append((item.receiver, dataclasses.replace(item.datagram, rx_tick=tick)))
         for item in held:

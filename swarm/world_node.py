@@ -643,9 +643,8 @@ class WorldNode:
             now = time.monotonic()
             for d in sorted(dgrams, key=_send_order):
                 self.medium.submit(tick, d, hm, now_s=now)
-            for j, d in self.medium.due(tick, now):
-                if j in per:
-                    per[j].append(d)
+            for j, d in self.medium.due(tick, now, alive=st.alive):
+                per[j].append(d)
             self._flush_batches(per, tick)
             return
         for d in sorted(dgrams, key=_send_order):

@@ -210,6 +210,16 @@ def test_delivered_counts_only_what_was_handed_over() -> None:
     assert held.due(5, now_s=0.5) == [] and held.counters["delivered"] == 0  # its time has not come
 
 
+def test_a_copy_for_a_dead_receiver_is_not_delivered() -> None:
+    """A robot that died while a copy was on its way never hears it: the world's
+    ``radio_delivered`` once counted such copies."""
+    med = _medium(latency_ticks_per_hop=2)
+    assert med.submit(0, _dg(A), CHAIN) == 2  # B at tick 2, C at tick 4
+    alive = np.array([True, True, False])  # C dies in between
+    assert [r for r, _ in med.due(4, alive=alive)] == [B]
+    assert med.counters["delivered"] == 1 and med.counters["dropped_dead"] == 1 and med.pending() == 0
+
+
 def test_late_poll_gets_everything_in_due_order() -> None:
     med = _medium(latency_ticks_per_hop=1)
     for t in range(3):
