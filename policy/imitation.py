@@ -51,6 +51,7 @@ uninterrupted run.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -71,7 +72,7 @@ from worldsim.baselines import Expert, expert_logits
 from worldsim.config import MAX_TICKS, EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
-from worldsim.errors import InputError
+from worldsim.errors import InputError, replace_atomically
 from worldsim.maps import SET_SIZE_MAX
 from worldsim.metrics import team_gain
 from worldsim.pools import interrupts_held
@@ -848,19 +849,18 @@ def staged() -> Iterator[Callable[[Path], Path]]:
 
 
 def _write_json(path: Path, payload: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_plain(payload), indent=2) + "\n")
-    os.replace(tmp, path)
+    text = json.dumps(_plain(payload), indent=2) + "\n"
+    replace_atomically(path, lambda f: f.write(text.encode()))  # a full disk leaves no temporary file
 
 
-def _write_log(path: Path, history: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(LOG_COLUMNS), extrasaction="ignore")
-        w.writeheader()
-        for row in history:
-            w.writerow({k: ("" if row.get(k) is None else _fmt(row.get(k))) for k in LOG_COLUMNS})
-    os.replace(tmp, path)
+def _write_log(path: Path, history: list[dict[str, Any]], columns: Sequence[str] = LOG_COLUMNS) -> None:
+    """The per-round (or per-iteration) CSV log, one ``columns`` row per entry of ``history``."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
+    w.writeheader()
+    for row in history:
+        w.writerow({k: ("" if row.get(k) is None else _fmt(row.get(k))) for k in columns})
+    replace_atomically(path, lambda f: f.write(buf.getvalue().encode()))
 
 
 def _fmt(v: Any) -> Any:

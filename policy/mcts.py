@@ -108,7 +108,6 @@ from policy.imitation import (
     RewardConfig,
     RewardTracker,
     Sample,
-    _fmt,
     _plain,
     _progress,
     _write_json,
@@ -123,6 +122,7 @@ from policy.imitation import (
     save_dataset,
     staged,
 )
+from policy.imitation import _write_log as _write_imitation_log
 from worldsim import engine
 from worldsim.config import EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext, choose, decide, finish, prepare
@@ -947,16 +947,7 @@ def _evaluate(
 
 
 def _write_log(path: Path, history: list[dict[str, Any]]) -> None:
-    import csv
-    import os
-
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(LOG_COLUMNS), extrasaction="ignore")
-        w.writeheader()
-        for row in history:
-            w.writerow({k: ("" if row.get(k) is None else _fmt(row.get(k))) for k in LOG_COLUMNS})
-    os.replace(tmp, path)
+    _write_imitation_log(path, history, LOG_COLUMNS)
 
 
 def _file_digest(path: Path) -> str:

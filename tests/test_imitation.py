@@ -322,6 +322,28 @@ def test_a_full_disk_after_the_checkpoint_was_written_keeps_the_run_resumable(tm
     assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
 
 
+@pytest.mark.parametrize("name", ["train_log.csv", "state.json"])
+def test_a_write_that_fails_leaves_no_temporary_file(tmp_path: Path, capsys, monkeypatch, name: str) -> None:
+    """A staged log or state whose write failed left its ``.next.tmp`` file in the run folder."""
+    import errno
+    import os
+
+    out = tmp_path / "r"
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = os.replace
+
+    def full(src, dst, *a, **k):
+        if str(dst).endswith(name + ".next"):  # the staged file cannot be put in place
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(src, dst, *a, **k)
+
+    monkeypatch.setattr(os, "replace", full)
+    assert cli_main(["train", "imitate", *TINY, "--rounds", "1", "--resume", "--out", str(out)]) == 2
+    assert "run it again with --resume" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 @pytest.mark.parametrize("resume", [False, True])
 def test_a_folder_with_files_no_run_wrote_is_refused_and_kept(tmp_path: Path, capsys, resume: bool) -> None:
     """best.pt or train_log.csv kept in a folder by hand: a run there would overwrite them."""
