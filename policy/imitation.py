@@ -22,7 +22,8 @@ each round the policy's episode return is measured on VALIDATION (``val``) maps,
 changes by at most ``tolerance * max(1, |previous|)`` or after ``dagger_rounds`` rounds.
 Every ``val_every``-th training episode (default: every 5th; of each team size where the two counts
 share a factor, :func:`held_out`) is held out: its states are never trained on and
-give the agreement column of ``train_log.csv``.
+give the agreement column of ``train_log.csv``. A run begun before that rule (its ``state.json``
+names no ``held_out_rule``) keeps the one it began with when resumed, and says so.
 
 **Reward** (the paper's, per follower decision; :func:`decision_rewards`). A follower's
 decision at tick ``t`` owns the ticks ``(t, t']`` up to its own next decision (or the end).
@@ -730,8 +731,9 @@ def _torch_seed(seed: int, r: int, what: int = 7) -> int:
     return int(np.random.SeedSequence([int(seed), int(r), what]).generate_state(1)[0])
 
 
-def _train_episodes(cfg: TrainConfig, r: int) -> list[tuple[int, Any, EpisodeConfig, int, bool]]:
-    """(episode id, map, config, seed, held_out) of round r's training episodes."""
+def _train_episodes(cfg: TrainConfig, r: int, rule: str = "per-size") -> list[tuple[int, Any, EpisodeConfig, int, bool]]:
+    """(episode id, map, config, seed, held_out) of round r's training episodes; ``rule`` is
+    :func:`held_out`'s (the one the run began with: ``HELD_OUT_RULES``)."""
     from worldsim.maps import set_map
 
     out = []
@@ -740,19 +742,24 @@ def _train_episodes(cfg: TrainConfig, r: int) -> list[tuple[int, Any, EpisodeCon
         grid = set_map("train", g % cfg.n_maps, cfg.map_size)
         n = cfg.n_robots[g % len(cfg.n_robots)]
         ep = replace(cfg.episode, n_robots=int(n), max_ticks=cfg.max_ticks)
-        out.append((g, grid, ep, cfg.seed * 1_000_003 + g, held_out(g, len(cfg.n_robots), cfg.val_every)))
+        out.append((g, grid, ep, cfg.seed * 1_000_003 + g, held_out(g, len(cfg.n_robots), cfg.val_every, rule)))
     return out
 
 
-def held_out(g: int, n_sizes: int, val_every: int) -> bool:
+HELD_OUT_RULES = ("per-size", "every-nth")
+""":func:`held_out`'s rules: today's, and the one of runs begun before it (their ``state.json``
+names none), which a resumed run keeps, so that it goes on as it began."""
+
+
+def held_out(g: int, n_sizes: int, val_every: int, rule: str = "per-size") -> bool:
     """Whether training episode ``g`` (of team size ``n_robots[g % n_sizes]``) is held out:
     every ``val_every``-th episode, where that spreads over every team size (the two counts
     coprime); else every ``val_every``-th episode of each size. With 5 sizes and every 5th
     episode held out, every team of 8 of ``--robots 3,4,5,6,8`` was held out, so imitation
-    never trained on one."""
+    never trained on one: that is rule ``"every-nth"``, which runs begun before this one kept."""
     if val_every <= 0:
         return False
-    if math.gcd(val_every, n_sizes) == 1:
+    if rule == "every-nth" or math.gcd(val_every, n_sizes) == 1:
         return g % val_every == val_every - 1
     q, s = divmod(g, n_sizes)  # the q-th episode of size s
     return (q + s) % val_every == val_every - 1
@@ -1064,6 +1071,16 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
                 f"checkpoint '{ckpt_path}' is from round {meta.get('round')}, the state says {start - 1}; start a new run"
             )
         dataset = [s for s in load_dataset(data_path) if s.round < start]
+        rule = state.get("held_out_rule", "every-nth")
+        if rule not in HELD_OUT_RULES:
+            raise InputError(f"training state '{state_path}' names an unknown held_out_rule {rule!r}; "
+                             "start a new run in another --out")
+        if rule != "per-size" and math.gcd(cfg.val_every, len(cfg.n_robots)) != 1:
+            held = sorted({cfg.n_robots[g % len(cfg.n_robots)] for g in range(len(cfg.n_robots) * cfg.val_every)
+                           if held_out(g, len(cfg.n_robots), cfg.val_every, rule)})
+            say(f"--resume: '{out}' was begun before each team size was held out in turn: it goes on holding out "
+                f"every {cfg.val_every}th episode, which is every team of {', '.join(map(str, held))}, as it began "
+                "(a new run holds out each size in turn)")
         b = state.get("best_return")
         best = -math.inf if b is None else float(b)
         say(f"resuming '{out}' after round {start - 1} ({len(dataset)} states)")
@@ -1071,6 +1088,7 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
         torch.manual_seed(_torch_seed(cfg.seed, 0, what=8))
         net = FollowerNet(net_cfg)
         start, history, converged, dataset, best = 0, [], False, [], -math.inf
+        rule = HELD_OUT_RULES[0]
     eval_maps, eval_cfg, eval_seeds = _eval_set(cfg)
     last_round = cfg.dagger_rounds
     expert = Expert()
@@ -1091,7 +1109,7 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
             else:
                 pol = PolicyDecider(NetBackend(net, spec, path=f"round{r - 1}"))
                 roller = Mixture(pol, expert, beta, _round_rng(cfg.seed, r, 1)) if beta > 0 else pol
-            eps = _train_episodes(cfg, r)
+            eps = _train_episodes(cfg, r, rule)
             task = progress.add_task(f"round {r}: rollouts", total=len(eps))
             got = collect(
                 [e[1] for e in eps],
@@ -1182,6 +1200,7 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
                             "history": history,
                             "converged": converged,
                             "best_return": best,
+                            "held_out_rule": rule,
                         },
                     )
                 say(  # inside the hold: a Ctrl-C held meanwhile ends the run after this line

@@ -619,6 +619,36 @@ def test_every_team_size_is_both_trained_on_and_held_out(robots) -> None:
         assert [e[4] for e in eps] == [g % 5 == 4 for g in range(len(eps))]
 
 
+def test_a_run_begun_before_the_held_out_fix_goes_on_with_its_own_rule(tmp_path: Path, capsys) -> None:
+    """A run whose state.json names no held_out_rule was begun holding out every 5th episode
+    (every team of 8 here): resumed, it switched silently to today's rule, so its agreement
+    column mixed two splits. It keeps its rule and says so; a new run records today's."""
+    import json
+
+    from policy.imitation import load_dataset
+
+    five = [*TINY, "--robots", "3,4,5,6,8", "--episodes", "5"]  # the later flag wins
+    old, new = tmp_path / "old", tmp_path / "new"
+    for out in (old, new):
+        assert cli_main(["train", "imitate", *five, "--rounds", "0", "--out", str(out)]) == 0
+    state = json.loads((old / "state.json").read_text())
+    assert state.pop("held_out_rule") == "per-size"
+    (old / "state.json").write_text(json.dumps(state))
+    capsys.readouterr()
+    assert cli_main(["train", "imitate", *five, "--rounds", "1", "--resume", "--out", str(old)]) == 0
+    said = "".join(capsys.readouterr())
+    assert "goes on holding out every 5th episode, which is every team of 8, as it began" in said, said
+    assert cli_main(["train", "imitate", *five, "--rounds", "1", "--resume", "--out", str(new)]) == 0
+    assert "as it began" not in "".join(capsys.readouterr())
+
+    def held(out: Path) -> set[int]:
+        return {s.episode for s in load_dataset(out / "dataset.npz") if s.held_out and s.round == 1}
+
+    assert held(old) == {9} and held(new) == {8}  # team of 8 (9 % 5 == 4), and of 6 in turn
+    assert json.loads((old / "state.json").read_text())["held_out_rule"] == "every-nth"
+    assert json.loads((new / "state.json").read_text())["held_out_rule"] == "per-size"
+
+
 @pytest.mark.parametrize("state", [
     [], {"config": [], "round": 0, "history": []}, {"config": {}, "round": 0},
     {"config": {}, "round": 0, "history": 5}, {"config": {}, "round": "0", "history": []},
