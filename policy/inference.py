@@ -253,7 +253,7 @@ class TorchPolicy:
         except ImportError:
             raise InputError(
                 f"policy '{path}' is a torch checkpoint but torch is not installed; "
-                "export it with `swarm export` and load the .onnx, or pip install torch"
+                "export it with `swarm export` on a host with torch and load the .onnx here, or pip install torch==2.13.0"
             ) from None
         from policy.checkpoint import load_checkpoint
 

@@ -27,6 +27,10 @@ if TYPE_CHECKING:
 MAX_WAIT_S = 3600.0
 """The longest a node waits for another (a join, a start-up) before it gives up."""
 
+TRAIN_EXTRA = "install the train extra: pip install torch==2.13.0 'onnx>=1.15' (from a checkout: pip install -e '.[train]')"
+"""The fix for a missing torch or onnx, true of a wheel's install as of a checkout's (``.[train]``
+names a project only where the command runs in one)."""
+
 
 def seconds(text: str) -> float:
     """An argparse ``type``: a wait in seconds, finite and in (0, MAX_WAIT_S]."""

@@ -357,6 +357,28 @@ def test_cli_export_missing_file(tmp_path: Path) -> None:
     assert not (tmp_path / "m.onnx").exists()
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("command", "missing"), [("export", "torch"), ("export", "onnx"),
+                                                  ("train imitate", "torch"), ("train mcts", "torch")])
+def test_cli_export_and_train_without_the_train_extra(ckpt: Path, tmp_path: Path, command: str,
+                                                      missing: str) -> None:
+    """A deployment install (no torch), or torch alone (onnx writes the model): one line naming
+    the missing module and an install that works outside a checkout too, exit 2, nothing written."""
+    out = tmp_path / "m.onnx"
+    argv = {"export": ["export", str(ckpt), "-o", str(out)],
+            "train imitate": ["train", "imitate", "--out", str(out)],
+            "train mcts": ["train", "mcts", "--init", str(ckpt), "--out", str(out)]}[command]
+    code = (f"import sys; sys.modules[{missing!r}] = None; from swarm.cli import main; "
+            f"sys.exit(main({argv!r}))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                          timeout=90)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"swarm {command.split()[0]} needs {missing};" in lines[0], proc.stderr
+    assert "pip install torch==2.13.0 'onnx>=1.15'" in lines[0]
+    assert not out.exists() and not list(tmp_path.glob(".*onnx"))
+
+
 def test_check_compatible(onnx_path: Path) -> None:
     from policy.inference import check_compatible
 

@@ -208,3 +208,30 @@ def test_the_c_wrappers_take_any_int_dtype_and_refuse_wrong_outputs() -> None:
     with pytest.raises(ValueError, match="beliefs must be a C-ordered uint8"):
         kernels.scan_into(np.zeros((6, 6), bool), np.zeros((1, 6, 6), np.int16), np.zeros((6, 6), np.uint8),
                           np.array([[2, 2]]), table.offsets, table.lengths, np.array([0]), np.zeros((40, 4), np.int32), which="c")
+
+
+def test_numba_caches_its_kernels_outside_the_package_folder(tmp_path) -> None:
+    """numba's default cache is a __pycache__ beside the source: in an installed package, the
+    install folder, which pip uninstall leaves behind as an importable, empty worldsim. The
+    kernels cache in the user's cache (XDG_CACHE_HOME here), or where NUMBA_CACHE_DIR says."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    backend_missing("numba")
+    pkg = Path(kernels.__file__).resolve().parent
+    script = ("import numpy as np; from numba import config; from worldsim import kernels, _numba_kernels as k; "
+              "kernels.bfs(np.ones((4, 4), bool), np.zeros((1, 2), np.int32), -1, which='numba'); "
+              "print(k._bfs._cache.cache_path); print(repr(config.CACHE_DIR))")
+    for var in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR"):
+        where = tmp_path / var
+        env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+        env[var] = str(where)
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                             timeout=60, check=True).stdout.splitlines()
+        path = Path(out[0]).resolve()
+        assert path.is_relative_to(where) and not path.is_relative_to(pkg), (var, path)
+        assert any(path.glob("_numba_kernels._bfs-*.nbi")), (var, sorted(path.iterdir()))
+        # numba's setting is put back: the process's own jitted functions cache where they did
+        assert out[1] == (repr(str(where)) if var == "NUMBA_CACHE_DIR" else "''"), out

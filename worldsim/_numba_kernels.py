@@ -8,13 +8,39 @@ The same algorithms as ``worldsim/_ckernels.c``, line for line; use them through
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
-from numba import njit
+from numba import config, njit
 
 from worldsim.grid import MOVES
 
 
-@njit(cache=True, nogil=True)
+def user_cache_dir() -> str | None:
+    """Where the compiled kernels are cached: ``NUMBA_CACHE_DIR`` if set, else numba's own
+    user-wide cache (``$XDG_CACHE_HOME/numba``, by default ``~/.cache/numba``); None where no
+    home folder is known. Not numba's default, a ``__pycache__`` beside this file: in an
+    installed package that is the install folder, where ``pip uninstall`` would leave it
+    behind as an importable, empty ``worldsim``."""
+    if config.CACHE_DIR:
+        return config.CACHE_DIR
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    return os.path.join(root, "numba") if os.path.isabs(root) else None
+
+
+def _cached(func):
+    """``njit(cache=True, nogil=True)``, caching in :func:`user_cache_dir` (numba picks a
+    function's cache folder when it is compiled with ``cache=True``, from ``config.CACHE_DIR``;
+    it is set for these kernels only and put back)."""
+    saved = config.CACHE_DIR
+    config.CACHE_DIR = user_cache_dir() or saved
+    try:
+        return njit(cache=True, nogil=True)(func)
+    finally:
+        config.CACHE_DIR = saved
+
+
+@_cached
 def _bfs(
     passable: np.ndarray, sources: np.ndarray, max_dist: int
 ) -> np.ndarray:  # pragma: no cover - compiled
@@ -54,7 +80,7 @@ def _bfs(
     return dist
 
 
-@njit(cache=True, nogil=True)
+@_cached
 def _extract(
     dist: np.ndarray, passable: np.ndarray, goal_r: int, goal_c: int
 ) -> np.ndarray:  # pragma: no cover
@@ -82,7 +108,7 @@ def _extract(
     return path
 
 
-@njit(cache=True, nogil=True)
+@_cached
 def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
     n = pos.shape[0]
     h, w = occupied.shape
@@ -108,7 +134,7 @@ def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: 
     return out
 
 
-@njit(cache=True, nogil=True)
+@_cached
 def _nearest_cells(cells: np.ndarray, points: np.ndarray) -> np.ndarray:  # pragma: no cover
     out = np.empty(points.shape[0], dtype=np.int64)
     for k in range(points.shape[0]):
@@ -125,7 +151,7 @@ def _nearest_cells(cells: np.ndarray, points: np.ndarray) -> np.ndarray:  # prag
     return out
 
 
-@njit(cache=True, nogil=True)
+@_cached
 def _scan_into(occupied, beliefs, team, pos, offsets, lengths, who, out):  # pragma: no cover
     h, w = occupied.shape
     m = 0

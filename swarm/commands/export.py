@@ -8,10 +8,11 @@ difference; exit 1 if that exceeds ``--tolerance``.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
-from swarm.runargs import nonempty_path
+from swarm.runargs import TRAIN_EXTRA, nonempty_path
 from worldsim.errors import InputError
 
 NAME = "export"
@@ -68,12 +69,11 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         # <ckpt>.onnx beside policy/checkpoints/default.pt is the default policy every robot loads
         raise InputError(f"output '{out}' exists; pass --force to replace it, or another -o")
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        raise InputError(
-            "swarm export needs torch; install it with pip install -e '.[train]'"
-        ) from None
+    for module in ("torch", "onnx"):  # the train extra: the export writes the model with onnx
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            raise InputError(f"swarm export needs {module}; {TRAIN_EXTRA}") from None
     from policy.onnx_export import export_onnx, parity
 
     # exported and checked beside the output; it replaces the output only once it passes

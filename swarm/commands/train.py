@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.config import check_seed_arg
-from swarm.runargs import nonempty_path
+from swarm.runargs import TRAIN_EXTRA, nonempty_path
 from worldsim.errors import InputError
 
 NAME = "train"
@@ -233,9 +233,7 @@ def _run_imitate(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
-        raise InputError(
-            "swarm train needs torch; install it with pip install -e '.[train]'"
-        ) from None
+        raise InputError(f"swarm train needs torch; {TRAIN_EXTRA}") from None
     from policy.imitation import train_imitation
 
     cfg = config_from_args(args)  # its threads: set by train_imitation
@@ -487,9 +485,7 @@ def _run_mcts(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
-        raise InputError(
-            "swarm train needs torch; install it with pip install -e '.[train]'"
-        ) from None
+        raise InputError(f"swarm train needs torch; {TRAIN_EXTRA}") from None
     from policy.mcts import train_mcts
 
     cfg = mcts_config_from_args(args)
