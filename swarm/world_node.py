@@ -560,7 +560,7 @@ class WorldNode:
                     changed.add(i)
                 self._applied_incarnation[i] = self.incarnation[i]
             if not st.alive[i] and i in self.live and not replaced:
-                self.st = st = engine.revive(st, self.world, i)
+                self.st = st = engine.revive(st, self.world, i, self.starts)
                 self.rx_seq[i] = 0  # a new process counts its radio batches from zero
                 self.pending[i] = []
                 self.held_obs[i] = []

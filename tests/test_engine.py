@@ -402,9 +402,10 @@ def test_kill_removes_a_robot_from_the_graph() -> None:
     # back where its body stood, out of everyone's range: the rejoin splits the team
     away = engine.kill(st, world, 2)
     away.pos[2] = (12, 13)
-    back = engine.revive(away, world, 2)
+    starts = np.array([[7, 2], [7, 6], [7, 10]])
+    back = engine.revive(away, world, 2, starts)
     assert back.alive[2] and not back.connected and back.n_disconnections == 1
-    near = engine.revive(engine.kill(st, world, 2), world, 2)
+    near = engine.revive(engine.kill(st, world, 2), world, 2, starts)
     assert near.connected and near.n_disconnections == 0
     # a dead robot no longer moves, decides or is heard
     s = mid
@@ -418,6 +419,32 @@ def test_kill_removes_a_robot_from_the_graph() -> None:
     assert s.pos[1].tolist() == [7, 6]
     assert s.heard_tick[0, 1] == st.tick < s.tick
     assert not engine.knowledge(s, world, 0).view.alive[1]
+
+
+def test_a_revived_robot_knows_of_the_robots_out_of_its_reach_what_a_new_process_does() -> None:
+    """revive kept the old process's view of the robots it cannot reach (where it had last
+    heard them, and as if it had just heard them), which a new process never had: the
+    engine's model of its knowledge, and so the digest check, differed from the process's."""
+    from worldsim.memory import RobotMemory
+
+    cfg = EpisodeConfig(n_robots=3, max_ticks=80, comm=CommConfig(rho=5.0), sensor=SensorConfig(range=3.0, n_rays=90))
+    world = engine.make_world(open_room(15, 15), cfg)
+    starts = np.array([[7, 2], [7, 6], [7, 10]])
+    st = engine.reset(world, starts)
+    rngs = robot_rngs(0, 3)
+    deciders = {i: make_decider("greedy-conn") for i in (1, 2)}
+    for _ in range(12):  # the team moves on, robot 2 hearing the others all along
+        st = engine.step(decide_due(st, world, deciders, rngs), world)
+    st = engine.kill(st, world, 2)
+    st.pos[2] = (13, 13)  # back far from everyone
+    back = engine.revive(st, world, 2, starts)
+    assert back.comp[2] not in (back.comp[0], back.comp[1])
+    fresh = RobotMemory(2, 3, 0, world.occupied.shape, starts)
+    fresh.hear(2, back.tick, back.paths[2][back.path_idx[2]:])  # its own pose, from its first observation
+    mine, its = engine.knowledge(back, world, 2).view, fresh.knowledge(back.tick).view
+    np.testing.assert_array_equal(mine.pos, its.pos)
+    np.testing.assert_array_equal(mine.age, its.age)
+    assert all((a == b).all() for a, b in zip(mine.paths, its.paths, strict=True))
 
 
 # --- external goals and blocked paths -------------------------------------------------

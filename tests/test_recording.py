@@ -955,7 +955,7 @@ def _world_hooks_both_ways(tmp_path: Path, every: int = 3, stop: int | None = No
         if 10 <= st.tick < 20:  # as the world shows a robot it lost, then one that came back
             st = engine.kill(st, world, 2)
         elif st.tick == 20:
-            st = engine.revive(engine.kill(st, world, 2), world, 2)
+            st = engine.revive(engine.kill(st, world, 2), world, 2, grid.start_cells(N))
         hm = hops(adjacency(st.pos, cfg.comm, world.occupied, st.alive)) if st.tick % 2 else None  # both ways
         for r in (direct, tape):
             r.tick(st, world, hm)

@@ -563,11 +563,15 @@ def kill(st: WorldState, world: World, robot: int) -> WorldState:
     return s
 
 
-def revive(st: WorldState, world: World, robot: int) -> WorldState:
+def revive(st: WorldState, world: World, robot: int, starts: np.ndarray) -> WorldState:
     """A lost robot is back (its process restarted where its body stood): it rejoins the
     comm graph with an empty memory and decides at once; it gets the map back from the
     robots it can reach (the share phase), as its peers send it what it is missing. Back
-    out of everyone's range (the team moved on), it splits the team: a disconnection."""
+    out of everyone's range (the team moved on), it splits the team: a disconnection.
+
+    An empty memory is what a new robot process starts with (:class:`worldsim.memory.RobotMemory`):
+    every robot at its start cell ``starts[j]`` ((n, 2), the episode's), heard at tick 0. The
+    share phase then fills in the robots it can reach; of the others it knows no more."""
     s = st.copy()
     was_connected = s.connected
     s.alive[robot] = True
@@ -577,8 +581,9 @@ def revive(st: WorldState, world: World, robot: int) -> WorldState:
     s.paths[robot] = here
     s.path_idx[robot] = 0
     s.goals[robot] = s.pos[robot]
-    s.heard_tick[robot] = s.tick
-    s.heard_path[robot] = [p for p in s.heard_path[robot]]
+    cells = np.asarray(starts, np.int32).reshape(len(s.pos), 2)
+    s.heard_tick[robot] = 0
+    s.heard_path[robot] = [cells[j : j + 1].copy() for j in range(len(s.pos))]
     s.due[robot] = True
     s.idle[robot] = False
     s.held[robot] = 0
