@@ -59,6 +59,9 @@ class BackgroundRecorder:
     def decision(self, tick: int, decision, probs=None) -> None:
         self._put("decision", tick, decision, None if probs is None else np.array(probs))
 
+    def final_belief(self, belief: np.ndarray) -> None:
+        self._put("final_belief", belief.copy())
+
     @property
     def decisions_logged(self) -> int:
         return getattr(self.inner, "decisions_logged", 0)

@@ -43,6 +43,9 @@ def check_seed_arg(seed: int, flag: str = "--seed", last: int = 0) -> None:
         raise InputError(f"{flag} must be in 0..{top}{more}, got {seed}")
 
 
+MAX_WAIT_S = 3600.0
+"""The longest a node waits for another (a join, a start-up) before it gives up."""
+
 _TOP_KEYS = {"map", "size", "seed", "decider", "episode", "robots", "runtime"}
 
 
@@ -56,7 +59,7 @@ class RuntimeConfig:
     rate: float = 10.0
     """Ticks per second in realtime mode."""
     ready_timeout: float = 60.0
-    """Seconds the world waits for every robot's liveliness token."""
+    """Seconds the world waits for every robot's liveliness token, in (0, MAX_WAIT_S]."""
     loss: float = 0.0
     """Radio: per-hop datagram loss probability in [0, 1)."""
     latency_ticks: int = 0
@@ -75,6 +78,9 @@ class RuntimeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"{where}.{name} must be a finite number > 0, got {v!r}")
+        if self.ready_timeout > MAX_WAIT_S:  # as --start-timeout and --join-timeout: a typo waited for days
+            raise InputError(f"{where}.ready_timeout must be a number of seconds in (0, {MAX_WAIT_S:g}], "
+                             f"got {self.ready_timeout!r}")
         if not 0.0 <= self.loss < 1.0:
             raise InputError(f"{where}.loss must be a probability in [0, 1), got {self.loss!r}")
         for name in ("latency_ticks", "bitrate"):

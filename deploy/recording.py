@@ -28,7 +28,9 @@ centre of its pixel in the map images):
                                GraphEdges (1-hop links)
 ``metrics/coverage``           Scalars: coverage; ``metrics/connected`` 1/0;
 ``metrics/components``         number of components; ``metrics/decisions`` cumulative
-                               decision count (leader included); ``metrics/travelled``
+                               decision count (leader included) of the state at that tick:
+                               the decisions taken at tick t count from t + 1 (a robot's
+                               ``decision/count`` is at t); ``metrics/travelled``
                                one series per robot (cells)
 ``events``                     TextLog of the world's events
 ``summary``                    TextDocument with the final metrics (at the last tick)
@@ -660,6 +662,12 @@ class RobotRecorder(_Recorder):
         self.rec.log(f"{root}/log", rr.TextLog(
             f"r{self.robot} t={t}: {what}, candidate {idx} of {k}{ptxt}, {decision.reason}", level="DEBUG"))
 
+    def final_belief(self, belief: np.ndarray) -> None:
+        """The belief the robot ends with, logged at its last tick on close when it differs
+        from the one logged (radio deliveries after the last tick's observation are in it)."""
+        if self._belief is not None and not np.array_equal(belief, self._belief):
+            self._belief, self._belief_at = belief, None
+
     def _final(self) -> None:
         if self._belief is not None and self._belief_at != self._tick:
             self._at(self._tick)
@@ -759,8 +767,8 @@ def _replay_robot(header: dict, records, out: Path, close_timeout_s: float) -> P
                                     goal=np.asarray(r["goal"], np.int32), path=array_of(r["path"], np.int32),
                                     idle=r["idle"], reason=r["reason"])
                 rec.decision(r["t"], d, array_of(r["probs"], np.float64))
-            else:  # the belief at the robot's last tick, which close() logs if it was not yet
-                rec._belief = belief_of(r)
+            else:  # the belief the robot ended with, which close() logs if it was not yet
+                rec.final_belief(belief_of(r))
     finally:
         rec.close()
     return out

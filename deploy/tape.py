@@ -129,6 +129,12 @@ class RobotTape(_Tape):
         })
         self.decisions_logged += 1
 
+    def final_belief(self, belief: np.ndarray) -> None:
+        """The belief the robot ends with: radio deliveries after its last tick's observation
+        are in it (the close's final record carries it)."""
+        if self._last is not None:
+            self._last = (self._last[0], belief)
+
     def _final(self) -> None:
         if self._last is not None:
             t, belief = self._last

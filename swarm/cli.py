@@ -122,11 +122,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         sys.stderr.write(f"swarm{' ' + first if first in names else ''}: interrupted\n")
         return 130
-    if extra:  # named by the command they were given to: "swarm launch: error: ..."
-        cmd = getattr(args, "command", None) or ""
-        after = cmd in argv and extra[0] in argv[argv.index(cmd) + 1:]
-        owner = parser.commands.get(cmd, parser) if after else parser  # type: ignore[attr-defined]
-        owner.error(f"unrecognized arguments: {' '.join(extra)}")
+    if extra:  # named by the command they were given to: "swarm launch: error: ...", "swarm leader goto: ..."
+        _owner_of(parser, argv, args, extra[0]).error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "_module", None) is None:
         parser.print_help()
         return 2
@@ -142,6 +139,19 @@ def main(argv: list[str] | None = None) -> int:
         return _run_command(args, name)
     finally:
         restore_sigterm(previous)
+
+
+def _owner_of(parser: argparse.ArgumentParser, argv: list[str], args: argparse.Namespace,
+              first: str) -> argparse.ArgumentParser:
+    """The innermost (sub)command parser whose name comes before ``first`` (an argument no
+    parser took) in ``argv``: ``swarm leader goto 1 2 3`` is leader goto's error, not leader's."""
+    owner, rest = parser, argv
+    while True:
+        sub = next((a for a in owner._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = getattr(args, sub.dest, None) if sub is not None else None
+        if name not in rest or first not in rest[rest.index(name) + 1:]:
+            return owner
+        owner, rest = sub.choices[name], rest[rest.index(name) + 1:]
 
 
 def _run_command(args, name: str) -> int:

@@ -130,6 +130,8 @@ class RobotNode:
         self.decide_q: asyncio.Queue[DecideReq] = asyncio.Queue(maxsize=64)
         self.done = asyncio.Event()
         self.world_lost = False
+        self.ended = False
+        """Whether the world's clock said the episode ended."""
         self.router_lost = False
         """Whether no router was reachable either when the world's token went."""
         self.away: tuple[float, float] | None = None
@@ -489,8 +491,18 @@ class RobotNode:
                 self.counters.drop("dropped_malformed", log, "dropped a malformed clock message: %s", exc)
                 continue
             if c.done:
+                self.ended = True
                 self.done.set()
                 return
+
+    def _told_done(self) -> bool:
+        """Whether the clock said the episode ended, its queue read too: woken from a stand-still,
+        its word may wait there behind the world's token's (the world ends, then leaves)."""
+        sub = getattr(self, "_subs", {}).get("clock")
+        while not self.ended and sub is not None and (s := sub.get_nowait()) is not None:
+            with contextlib.suppress(MessageError):
+                self.ended = decode(s.payload, Clock).done
+        return self.ended
 
     async def _heartbeat(self, period_s: float = 0.25) -> None:
         """Note when the loop stood still longer than the link's lease with the process given
@@ -525,6 +537,9 @@ class RobotNode:
             s = await sub.get()
             if s.kind == "put":
                 seen = True
+            elif seen and self._told_done():  # the run ended: the world left after saying so
+                self.done.set()
+                return
             elif seen and self._stood_still():
                 # the router dropped us while we stood still: leave at once, and take our token
                 # back before Zenoh's reconnection declares it again (the world would take this
@@ -657,11 +672,15 @@ class RobotNode:
         log.info("robot %d: %d decisions, %.3f s in the decision code, %.3f s CPU from ready to the end (%.3f s in "
                  "its event loop's thread)", self.id, self.counters["decisions"], self.decide_s, self.cpu_s,
                  self.loop_cpu_s)
+        if self.opts.recorder is not None and hasattr(self, "mem"):
+            # the map it ends with: its last tick's radio deliveries came after that tick's observation
+            self.opts.recorder.final_belief(self.mem.belief)
         if self.world_lost:
             if self.away is not None and time.monotonic() - self.away[0] < 10.0:
                 log.error("robot %d: this process stood still for %.1f s (stopped, or starved of CPU), longer than its "
-                          "link's lease of %.1f s, so the router dropped it and the run goes on without it; exiting "
-                          "(start it again to rejoin)", self.id, self.away[1], self.opts.lease_ms / 1000.0)
+                          "link's lease of %.1f s, so the router dropped it; exiting (the run, unless it ended "
+                          "meanwhile, goes on without it: start it again to rejoin)", self.id, self.away[1],
+                          self.opts.lease_ms / 1000.0)
             else:
                 why = (f", or the link to it: no router answers at {', '.join(self.opts.connect)} now (the world's "
                        "own, or a `swarm router` that is gone or out of reach)" if self.router_lost else "")

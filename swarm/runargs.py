@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from deploy.config import (
+    MAX_WAIT_S,
     RunConfig,
     check_robot_ids,
     check_seed_arg,
@@ -23,9 +24,6 @@ if TYPE_CHECKING:
 
     from deploy.config import RuntimeConfig
     from worldsim.config import EpisodeConfig
-
-MAX_WAIT_S = 3600.0
-"""The longest a node waits for another (a join, a start-up) before it gives up."""
 
 TRAIN_EXTRA = "install the train extra: pip install torch==2.13.0 'onnx>=1.15' (from a checkout: pip install -e '.[train]')"
 """The fix for a missing torch or onnx, true of a wheel's install as of a checkout's (``.[train]``
@@ -160,7 +158,7 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     """Flags over the config's ``[runtime]`` table (``None`` = as the config says)."""
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (deterministic, default) or realtime ticks")
     p.add_argument("--rate", type=float, metavar="HZ", help="ticks per second in realtime mode (default 10)")
-    p.add_argument("--ready-timeout", type=float, help="seconds to wait for the robots (default 60)")
+    p.add_argument("--ready-timeout", type=float, help=f"seconds to wait for the robots, at most {MAX_WAIT_S:g} (default 60)")
     p.add_argument("--loss", type=float, help="radio: per-hop datagram loss probability in [0, 1)")
     p.add_argument("--latency-ticks", type=int, help="radio: ticks of delay per hop")
     p.add_argument("--latency-ms", type=float, help="radio: milliseconds of delay per hop (realtime)")

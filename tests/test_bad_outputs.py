@@ -611,12 +611,13 @@ def test_an_output_on_an_input_or_on_another_output_is_refused_before_the_work(t
 
 
 def test_a_preview_never_replaces_the_map_it_shows(tmp_path, capsys) -> None:
+    import cv2
     import numpy as np
 
-    from worldsim.maps import make_map, save_preview_png
+    from worldsim.maps import make_map
 
-    src = tmp_path / "src.png"
-    save_preview_png(make_map("random", seed=1, size=30), src, scale=1)
+    src = tmp_path / "src.png"  # a map image (a preview is none: its start disc is drawn as a wall)
+    cv2.imwrite(str(src), np.where(make_map("random", seed=1, size=30).occupied, 0, 255).astype(np.uint8))
     before = src.read_bytes()
     _one_line_error(capsys, cli_main(["maps", "--map", str(src), "--preview", str(tmp_path)]), "would replace the map")
     (tmp_path / "room.yaml").write_text("image: src.png\nresolution: 0.05\noccupied_thresh: 0.65\nfree_thresh: 0.2\n"
@@ -700,6 +701,29 @@ def test_a_preview_replaces_an_earlier_preview_and_no_other_file(tmp_path, capsy
     assert cv2.imread(str(tmp_path / "random-40x40-s0.png")).shape[:2] == (600, 600)
     assert make_map(str(tmp_path / "ok.npy")).occupied.shape == (20, 20)
     capsys.readouterr()
+
+
+def test_a_preview_is_refused_as_a_map(tmp_path, capsys) -> None:
+    """``swarm maps --preview`` draws 15 pixels a cell: passed back as --map, the 40x40 map
+    loaded as a 600x600-cell one (the start disc a wall), silently. Its mark says what it is."""
+    import cv2
+    import numpy as np
+
+    from worldsim.maps import make_map
+
+    assert cli_main(["maps", "--map", "random", "--size", "40", "--preview", str(tmp_path)]) == 0
+    capsys.readouterr()
+    png = tmp_path / "random-40x40-s0.png"
+    for argv in (["maps", "--map", str(png)], ["sim", "--map", str(png), "--robots", "2", "--max-ticks", "5"]):
+        _one_line_error(capsys, cli_main(argv), "is a preview that `swarm maps --preview` drew",
+                        "--map random --size 40 --seed 0")
+    with pytest.raises(InputError, match="is a preview"):
+        make_map(str(png))
+    # the same picture without the mark (saved again by an image editor) is an image like any other
+    cv2.imwrite(str(tmp_path / "edited.png"), cv2.imread(str(png), cv2.IMREAD_GRAYSCALE))
+    assert make_map(str(tmp_path / "edited.png")).occupied.shape == (600, 600)
+    np.save(tmp_path / "k.npy", make_map("random", size=40).occupied)
+    assert make_map(str(tmp_path / "k.npy")).occupied.shape == (40, 40)
 
 
 def test_empty_paths_and_names_are_refused_as_such(tmp_path, capsys, monkeypatch) -> None:

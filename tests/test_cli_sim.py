@@ -32,11 +32,19 @@ def test_sim_runs_and_writes_json(tmp_path):
     assert json.loads(out.read_text())["deadlock_moves"] == 0 and "deadlock rule" not in r.stdout
     # the settings it ran with, so that the file alone says how to rerun it
     c = json.loads(out.read_text())["config"]
-    from swarm.deciders import default_decider_spec
-
-    shipped = default_decider_spec()  # the default spelt out: the file alone says what ran
+    # the default as the world's metrics.json names it, not by this checkout's absolute path (a file
+    # another checkout or host lacks); the metrics name what it was
     assert (c["map"], c["size"], c["seed"], c["n_robots"], c["deciders"]) == ("random", 40, 1, 3,
-                                                                          {"1": shipped, "2": shipped})
+                                                                          {"1": "default", "2": "default"})
+    assert json.loads(out.read_text())["metrics"]["decider"] == "policy:default:shield"
+    # rerun from the saved settings, in another folder: the same episode
+    again = tmp_path / "again"
+    again.mkdir()
+    r = swarm("sim", "--robots", str(c["n_robots"]), "--map", c["map"], "--size", str(c["size"]), "--seed",
+              str(c["seed"]), "--decider", c["deciders"]["1"], "--json", "m.json", cwd=again)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((again / "m.json").read_text())["metrics"] == json.loads(out.read_text())["metrics"] | {
+        "wall_s": json.loads((again / "m.json").read_text())["metrics"]["wall_s"]}
     assert c["episode"]["n_robots"] == 3 and c["episode"]["pacing"] == "all" and c["episode"]["comm"]["rho"] > 0
 
 
@@ -240,12 +248,18 @@ def test_a_node_refuses_a_recording_file_that_is_not_rrd(tmp_path, node):
     assert not (tmp_path / "r.txt").exists()
 
 
-@pytest.mark.parametrize(("argv", "who"), [(["status", "--bogus"], "swarm status"), (["--bogus", "status"], "swarm"),
-                                           (["launch", "--robots", "3", "--bogus", "1"], "swarm launch")])
-def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who):
+@pytest.mark.parametrize(("argv", "who", "extra"), [
+    (["status", "--bogus"], "swarm status", "--bogus"), (["--bogus", "status"], "swarm", "--bogus"),
+    (["launch", "--robots", "3", "--bogus", "1"], "swarm launch", "--bogus 1"),
+    # named by the subcommand it was given to ("swarm leader: ... 3" named the parent)
+    (["leader", "goto", "1", "2", "3"], "swarm leader goto", "3"),
+    (["leader", "--bogus", "goto", "1", "2"], "swarm leader", "--bogus"),
+    (["policy", "set", "--robot", "1", "greedy", "3"], "swarm policy set", "3"),
+    (["bench", "paper", "--bogus"], "swarm bench paper", "--bogus")])
+def test_an_unknown_flag_is_named_by_the_command_it_was_given_to(argv, who, extra):
     r = swarm(*argv)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        f"{who}: error: unrecognized arguments: {' '.join(a for a in argv if a in ('--bogus', '1'))} (see --help)"]
+        f"{who}: error: unrecognized arguments: {extra} (see --help)"]
 
 
 @pytest.mark.timeout(120)

@@ -865,8 +865,9 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
     ("table", "needle"),
     [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be a finite number > 0"), ("loss = 1.0", "runtime.loss"),
      ("latency_ticks = -1", "runtime.latency_ticks"), ('rate = "x"', "runtime.rate must be float"),
-     ("foo = 1", "unknown key 'foo' in config 'c.toml'.runtime")],
-    ids=["mode", "rate", "loss", "latency", "type", "unknown"],
+     ("foo = 1", "unknown key 'foo' in config 'c.toml'.runtime"),
+     ("ready_timeout = 1e9", "runtime.ready_timeout must be a number of seconds in (0, 3600], got 1000000000.0")],
+    ids=["mode", "rate", "loss", "latency", "type", "unknown", "ready-timeout"],
 )
 def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, table: str, needle: str) -> None:
     from deploy.config import load_toml, run_config_from_dict
@@ -927,6 +928,15 @@ def test_a_bad_episode_value_in_a_config_names_the_file_not_a_flag(tmp_path: Pat
 
 def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
     from swarm.commands.launch import build_plan
+
+    # a wait past the cap of --start-timeout and --join-timeout: 1e300 waited for the robots for good
+    for bad, says in (("1e300", "got 1e+300"), ("3601", "got 3601.0"), ("nan", "finite number > 0, got nan"),
+                      ("inf", "finite number > 0, got inf"), ("-1", "finite number > 0, got -1.0")):
+        with pytest.raises(InputError, match=rf"^--ready-timeout must be a .*{re.escape(says)}$"):
+            build_plan(_launch_args(["--robots", "2", "--ready-timeout", bad, "--out", str(tmp_path / "r")]))
+    cfg, _ = build_plan(_launch_args(["--robots", "2", "--ready-timeout", "3600", "--out", str(tmp_path / "r"),
+                                      "--no-record"]))
+    assert cfg.runtime.ready_timeout == 3600.0
 
     with pytest.raises(InputError, match=r"^--latency-ms must be a finite number >= 0"):
         build_plan(_launch_args(["--robots", "2", "--latency-ms", "-1", "--out", str(tmp_path / "r")]))

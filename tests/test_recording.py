@@ -1210,3 +1210,32 @@ def test_a_tape_is_blank_only_when_it_holds_no_record(tmp_path):
     assert not is_blank(tmp_path / "other.tape")
     (tmp_path / "empty.tape").write_bytes(b"")
     assert is_blank(tmp_path / "empty.tape")
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("how", ["direct", "tape"])
+def test_the_recorded_final_map_is_the_one_the_robot_ends_with(tmp_path, how):
+    """The last tick's radio deliveries come after its observation: the recording ended on a
+    map without them (a lockstep team of three, 30x30, rho 200: 5 cells fewer than the team's), both
+    when the robot's last tick was a map tick and when it was not."""
+    from deploy.recording import BackgroundRecorder, map_classes, replay_tape
+    from deploy.tape import RobotTape
+
+    seen, final = np.zeros((20, 20), np.uint8), np.zeros((20, 20), np.uint8)
+    seen[5:8, 5:8] = 1
+    final[5:8, 5:12] = 1  # what the peers' last states brought
+    for last in (6, 7):  # every=3: 6 logs the map when observed, 7 on close
+        out = tmp_path / f"{last}.rrd"
+        inner = (RobotRecorder(RecordingOptions(run=RUN, save=out, every=3), 1) if how == "direct"
+                 else RobotTape(tmp_path / f"{last}.tape", RUN, 1, every=3))
+        rec = BackgroundRecorder(inner)
+        for t in range(last + 1):
+            rec.observe(t, seen, np.zeros((0, 2), np.int32), (6, 6))
+        rec.final_belief(final)
+        rec.close()
+        if how == "tape":
+            replay_tape(tmp_path / f"{last}.tape", out)
+        rows = timed(read_rows(out)["/robots/1/belief"], "SegmentationImage:buffer")
+        assert rows[-1][0] == last
+        got = np.asarray(rows[-1][1]["SegmentationImage:buffer"], np.uint8).reshape(-1)
+        assert np.array_equal(got, map_classes(final).reshape(-1)), (how, last)

@@ -170,3 +170,23 @@ def test_ctrl_c_during_the_merge_is_the_exit_code_run_json_and_latest_json_give(
     assert run["exit_code"] == 130 and "recording not merged (interrupted)" in run["notes"]
     assert all(p["exit"] == 0 for p in run["processes"].values())  # the run itself ended well
     assert json.loads((tmp_path / "latest.json").read_text())["exit_code"] == 130
+
+
+def test_each_robots_recorded_final_map_is_the_one_it_ends_with(tmp_path):
+    """One component all along (rho 200): every robot ends with the team's map, the last tick's
+    radio deliveries in it. The recording ended on the map of the last observation, before
+    them (robots 0 and 2 five cells short of the world's on this episode)."""
+    import numpy as np
+
+    run = "rec3"
+    args = ["--robots", "3", "--map", "random", "--size", "30", "--rho", "200", "--decider", "greedy-conn",
+            "--no-progress", "--run", run, "--out", str(tmp_path)]
+    with owned(subprocess.Popen([sys.executable, "-m", "swarm", "launch", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)) as p:
+        out, _ = p.communicate(timeout=150)
+    assert p.returncode == 0, out
+    rows = read_rows(tmp_path / run / f"{run}.rrd")
+    team = timed(rows["/map/explored"], "SegmentationImage:buffer")[-1][1]["SegmentationImage:buffer"]
+    for i in range(3):
+        last = timed(rows[f"/robots/{i}/belief"], "SegmentationImage:buffer")[-1][1]["SegmentationImage:buffer"]
+        assert np.array_equal(np.asarray(last), np.asarray(team)), i

@@ -397,6 +397,36 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert waits == ([] if stood_still else [0.5])
 
 
+@pytest.mark.parametrize("stood_still", [True, False])
+def test_a_robot_the_clock_told_the_run_ended_is_not_lost_when_the_worlds_token_goes(stood_still: bool) -> None:
+    """Woken from a stand-still past the lease after the world had said "done" and left, the
+    clock's word waits in its queue behind the token's: the robot said the router had dropped
+    it and "the run goes on without it", and exited 3, from a run that had ended."""
+    import asyncio
+    import time
+
+    from swarm.messages import Clock
+    from swarm.transport import RawSample
+
+    class _Sub:
+        def __init__(self, items):
+            self.items = items
+
+        async def get(self):
+            return self.items.pop(0)
+
+        def get_nowait(self):
+            return self.items.pop(0) if self.items else None
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
+    node._subs = {"clock": _Sub([RawSample("c", encode(Clock(tick=72, phase="observe", done=False))),
+                                 RawSample("c", encode(Clock(tick=73, phase="observe", done=True)))])}
+    node._beat = (time.monotonic() - (1.0 if stood_still else 0.0), time.process_time(), 0.05)
+    world = _Sub([RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")])
+    asyncio.run(asyncio.wait_for(node._watch_world(world), 5))
+    assert node.done.is_set() and node.ended and not node.world_lost
+
+
 def test_a_robot_asks_again_when_the_medium_does_not_answer_its_want(monkeypatch) -> None:
     """A world that took the robot for lost drops its want (swarm.world_node._answer_wanted):
     every WANT_AGAIN_S the robot asks again, with nothing more to send, until answered."""

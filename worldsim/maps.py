@@ -779,6 +779,10 @@ def _read_image(p: Path, label: str) -> np.ndarray:
         raise InputError(
             f"cannot read map image {label!r} ({exc.strerror or exc}); check the path and permissions"
         ) from None
+    if _is_preview(data[:128]):  # scaled and with the start drawn on: 40x40 cells loaded as 600x600
+        raise InputError(f"map image {label!r} is a preview that `swarm maps --preview` drew (several pixels a cell, "
+                         "the start a red disc), not a map; pass the map it shows (its name says which, e.g. "
+                         "random-40x40-s0.png is --map random --size 40 --seed 0)")
     declared = _declared_size(data)
     if declared is not None:  # before decoding: a small file can declare gigapixels
         _check_side(*declared, label)
@@ -1085,6 +1089,11 @@ def is_preview_png(path: str | os.PathLike[str]) -> bool:
             head = f.read(128)
     except OSError:
         return False
+    return _is_preview(head)
+
+
+def _is_preview(head: bytes) -> bool:
+    """Whether a file's first 128 bytes are those of a :func:`save_preview_png` PNG."""
     return head.startswith(b"\x89PNG\r\n\x1a\n") and b"tEXt" + PREVIEW_TEXT in head
 
 

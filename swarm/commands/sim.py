@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from swarm.commands import console
-    from swarm.deciders import expand_spec, resolve_decider
+    from swarm.deciders import DEFAULT_NAME, resolve_decider
     from worldsim.errors import check_writable, distinct_paths, write_atomically
     from worldsim.metrics import check_json_output, write_json
     from worldsim.runner import run_episode
@@ -130,8 +130,9 @@ def run(args: argparse.Namespace) -> int:
         if count:
             console.print(f"note: {count} of the {m.disconnections} disconnection(s) were a robot going on after {rule}")
     if args.json is not None:
-        # the default spelt out
-        config = settings_record(cfg, {i: expand_spec(cfg.decider_for(i) or "") for i in range(1, n)})
+        # as the world's metrics.json names them: 'default' is the shipped policy of whichever checkout reruns
+        # it (its absolute path here named a file of this checkout); metrics.decider says what it was
+        config = settings_record(cfg, {i: cfg.decider_for(i).strip() or DEFAULT_NAME for i in range(1, n)})
         write_json(args.json, {"config": config, "metrics": m.to_dict(),
                                "deadlock_moves": forced, "stall_moves": stalls})
     if npz is not None and res.trajectory is not None:
