@@ -29,8 +29,11 @@ Vertex features, in LEADER-centred polar coordinates of that formation:
   ``[0, 2 pi)`` (counter-clockwise from the +col axis as the map is drawn, row 0 on top),
   ``theta_min`` the smallest such angle among the living non-leader robots that are not on
   the leader's cell, in that formation; ``theta - theta_min`` is wrapped to ``[0, 2 pi)``.
-  This makes the graph invariant to rotations about the leader. The leader itself, and any
-  robot on the leader's cell (r = 0, angle undefined), get 0.
+  The angles are measured from the robot of least angle, so a rotation about the leader
+  leaves them unchanged as long as that robot stays the one of least angle; a rotation that
+  carries another robot across the +col axis (theta = 0) makes that one the reference, and
+  the angles change (not invariant to every rotation: ``tests/test_features.py`` has one).
+  The leader itself, and any robot on the leader's cell (r = 0, angle undefined), get 0.
 * ``E = gains / sensor.area``: cells unknown to the deciding robot within sensor range of the
   robot's cell in that formation (:attr:`DecisionContext.gains` for future poses, the same
   :func:`worldsim.prediction.predicted_gains` lookup at the goal formation otherwise),

@@ -17,6 +17,7 @@ from policy.features import (
     collate,
     feature_spec,
     goal_formations,
+    polar,
 )
 from worldsim.baselines import expert_logits
 from worldsim.config import CommConfig, EpisodeConfig, SensorConfig
@@ -112,6 +113,36 @@ def test_expert_labels_on_hand_formations() -> None:
     np.testing.assert_allclose(expert_logits(ctx2), [0.0, -(18 + 20.0 - RHO), 0.0], rtol=1e-12)
     np.testing.assert_allclose(expert_logits(under_rule(ctx2, "straight")), [0.0, -(20.0 - RHO), 0.0], rtol=1e-12)
 
+
+
+def _rotated(form: np.ndarray, angle: float) -> np.ndarray:
+    """``form`` (K, N, 2) (row, col) turned by ``angle`` counter-clockwise (as the map is
+    drawn, row 0 on top) about robot 0's cell."""
+    rel = form - form[:, :1]
+    x, y = rel[..., 1], -rel[..., 0]
+    c, s = math.cos(angle), math.sin(angle)
+    return np.stack([-(s * x + c * y), c * x - s * y], axis=-1) + form[:, :1]
+
+
+def test_angles_are_invariant_only_to_rotations_that_keep_the_reference_robot() -> None:
+    """(theta - theta_min) is measured from the robot of least angle: turning the formation
+    about the leader keeps the features while that robot stays the one of least angle, and
+    changes them once the turn carries another robot across theta = 0 (the module doc says
+    so; it once claimed invariance to every rotation)."""
+    alive = np.ones(3, bool)
+    # the leader at (20, 20); robot 1 at angle 0.1, robot 2 at angle 3.0, both 10 cells away
+    form = np.array([[[20.0, 20.0],
+                      [20 - 10 * math.sin(0.1), 20 + 10 * math.cos(0.1)],
+                      [20 - 10 * math.sin(3.0), 20 + 10 * math.cos(3.0)]]])
+    r0, t0 = polar(form, 0, alive)
+    np.testing.assert_allclose(t0[0] * 2 * math.pi, [0.0, 0.0, 2.9], atol=1e-9)
+    for angle in (0.5, 2.0, 3.15):  # robot 2 stays below 2 pi: robot 1 stays the reference
+        r, t = polar(_rotated(form, angle), 0, alive)
+        np.testing.assert_allclose(r, r0, atol=1e-9)
+        np.testing.assert_allclose(t, t0, atol=1e-9)
+    r, t = polar(_rotated(form, 3.3), 0, alive)  # robot 2 crosses theta = 0 and becomes it
+    np.testing.assert_allclose(r, r0, atol=1e-9)
+    np.testing.assert_allclose(t[0] * 2 * math.pi, [0.0, 2 * math.pi - 2.9, 0.0], atol=1e-9)
 
 
 def test_no_future_poses_uses_goals() -> None:

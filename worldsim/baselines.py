@@ -21,8 +21,11 @@ REGULAR_PENALTY = 1e6
 
 def expert_logits(ctx: DecisionContext) -> np.ndarray:
     """The paper's expert: 0 where the predicted graph keeps the robot connected to the leader,
-    else minus the least movement (cells) that would reconnect it (as ``reconnect`` of the
-    episode config measures it: in a straight line, the paper's rule, or walking)."""
+    else minus the least movement (cells) that would reconnect it, both as ``reconnect`` of the
+    episode config takes them: ``"straight"`` is the paper's rule (the forward prediction's
+    graph, a straight-line gap); ``"walk"`` (the default) takes the graph of the
+    :attr:`~worldsim.decision.DecisionContext.rendezvous` (others waiting at their plans' ends),
+    so its 0-set differs from the paper's too, and the gap is the ticks there plus a walk."""
     return -ctx.reconnect_cost
 
 
