@@ -1,6 +1,6 @@
 """How good is the MCTS teacher? The search itself as the followers' decider, on `val` maps.
 
-MCTS training distils the search's child values into the network, so the trained policy can
+MCTS training distils the search (by default the prior reweighted by its child values) into the network, so the trained policy can
 at best approach what the search achieves when it decides. This runs, side by side on the
 same `val` maps and seeds (never the `test` maps of the paper tables), with 5 robots and
 the default episode settings:
@@ -161,7 +161,7 @@ def main() -> None:
                   f"{100 * s['comm_ratio_mean']:.1f} | {s['return_mean']:.2f} | {sps} |")
     md += ["", "Makespan = ticks until 99 % explored (or the cap). Ratios are medians over maps of the per-map ratio.",
            "The search's return is the paper's reward summed over the episode (the quantity MCTS maximises);",
-           "training pulls the network toward what the search does (its targets are the search's child values)."]
+           "training pulls the network toward what the search does (its targets, by default, are the network's prior reweighted by the search's child values)."]
     publish(md, out, Path(a.benchmarks), "bench mcts_teacher")
     print("\n".join(md))
 
