@@ -45,6 +45,9 @@ def check_seed_arg(seed: int, flag: str = "--seed", last: int = 0) -> None:
 
 MAX_WAIT_S = 3600.0
 """The longest a node waits for another (a join, a start-up) before it gives up."""
+MAX_RATE_HZ = 1e6
+"""The fastest realtime clock, a microsecond's tick (a world falls behind one far slower: then it
+ticks as fast as it can, and says so); the slowest is one tick per MAX_WAIT_S."""
 
 _TOP_KEYS = {"map", "size", "seed", "decider", "episode", "robots", "runtime"}
 
@@ -57,7 +60,7 @@ class RuntimeConfig:
     mode: str = "lockstep"
     """'lockstep' (deterministic) or 'realtime'."""
     rate: float = 10.0
-    """Ticks per second in realtime mode."""
+    """Ticks per second in realtime mode, in [1 / MAX_WAIT_S, MAX_RATE_HZ]."""
     ready_timeout: float = 60.0
     """Seconds the world waits for every robot's liveliness token, in (0, MAX_WAIT_S]."""
     loss: float = 0.0
@@ -78,6 +81,9 @@ class RuntimeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"{where}.{name} must be a finite number > 0, got {v!r}")
+        if not 1.0 / MAX_WAIT_S <= self.rate <= MAX_RATE_HZ:  # 1e-300 Hz was a clock that never ticked
+            raise InputError(f"{where}.rate must be in [{1.0 / MAX_WAIT_S:.6g}, {MAX_RATE_HZ:g}] ticks per second "
+                             f"(one an hour to one a microsecond), got {self.rate!r}")
         if self.ready_timeout > MAX_WAIT_S:  # as --start-timeout and --join-timeout: a typo waited for days
             raise InputError(f"{where}.ready_timeout must be a number of seconds in (0, {MAX_WAIT_S:g}], "
                              f"got {self.ready_timeout!r}")

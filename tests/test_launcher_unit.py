@@ -866,8 +866,10 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
     [('mode = "fast"', "runtime.mode"), ("rate = 0", "runtime.rate must be a finite number > 0"), ("loss = 1.0", "runtime.loss"),
      ("latency_ticks = -1", "runtime.latency_ticks"), ('rate = "x"', "runtime.rate must be float"),
      ("foo = 1", "unknown key 'foo' in config 'c.toml'.runtime"),
-     ("ready_timeout = 1e9", "runtime.ready_timeout must be a number of seconds in (0, 3600], got 1000000000.0")],
-    ids=["mode", "rate", "loss", "latency", "type", "unknown", "ready-timeout"],
+     ("ready_timeout = 1e9", "runtime.ready_timeout must be a number of seconds in (0, 3600], got 1000000000.0"),
+     ("rate = 1e-300", "runtime.rate must be in [0.000277778, 1e+06] ticks per second"),
+     ("rate = 2e6", "runtime.rate must be in [0.000277778, 1e+06] ticks per second")],
+    ids=["mode", "rate", "loss", "latency", "type", "unknown", "ready-timeout", "rate-tiny", "rate-huge"],
 )
 def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, table: str, needle: str) -> None:
     from deploy.config import load_toml, run_config_from_dict
