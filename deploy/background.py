@@ -28,6 +28,8 @@ class BackgroundRecorder:
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
         self._closed = False
+        self.failed = 0
+        """Hook calls that raised (a full disk fails every one of them: said once, not each time)."""
 
     def _run(self) -> None:
         while True:
@@ -37,8 +39,12 @@ class BackgroundRecorder:
             name, args = item
             try:
                 getattr(self.inner, name)(*args)
-            except Exception:  # a logging failure must never take the node down
-                log.exception("recorder hook %s failed", name)
+            except Exception as exc:  # a logging failure must never take the node down
+                self.failed += 1
+                if self.failed == 1:  # one line, not a traceback a tick (a full disk fails them all)
+                    log.error("recording: the %s hook failed (%s: %s); the run goes on, its recording may miss "
+                              "what follows (later failures at DEBUG)", name, type(exc).__name__, exc)
+                log.debug("recorder hook %s failed", name, exc_info=True)
 
     def _put(self, name: str, *args) -> None:
         if not self._closed:

@@ -341,3 +341,13 @@ def recorder_from_args(args: argparse.Namespace, robot: int | None = None):
         opts = RecordingOptions(run=args.run, save=Path(args.save) if args.save else None, connect_url=args.rerun_url)
         return BackgroundRecorder(WorldRecorder(opts) if robot is None else RobotRecorder(opts, robot))
     return None
+
+
+def close_recorder(rec, args: argparse.Namespace) -> None:
+    """Close what :func:`recorder_from_args` gave: a write that fails there (a full disk) is an
+    InputError naming its flag and file, not a bare OSError."""
+    from worldsim.errors import written
+
+    flag = next((f for f in ("tape", "save", "rerun_url") if getattr(args, f, None)), "save")
+    with written(getattr(args, flag, None), "--" + flag.replace("_", "-")):
+        rec.close()

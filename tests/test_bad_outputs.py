@@ -951,3 +951,45 @@ def test_a_full_disk_is_said_only_where_the_full_disk_is_the_error() -> None:
     assert disk_full(OSError(errno.EACCES, "Permission denied")) is None
     with pytest.raises(InputError, match=r"cannot write --json 'o\.json': no space left on the device"), written("o.json", "--json"):
         raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_recorder_that_fails_every_hook_says_so_once_without_a_traceback(caplog) -> None:
+    """A full disk under a node's recording failed every hook: a traceback a tick in its log."""
+    import errno
+    import logging
+
+    from deploy.background import BackgroundRecorder
+
+    class Full:
+        def tick(self, *a) -> None:
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self) -> None:
+            pass
+
+    rec = BackgroundRecorder(Full())
+    with caplog.at_level(logging.WARNING, logger="deploy.background"):
+        for _ in range(20):
+            rec.tick(None, None)
+        rec.close()
+    assert rec.failed == 20
+    errors = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(errors) == 1 and errors[0].exc_info is None, [r.getMessage() for r in errors]
+    assert "the tick hook failed" in errors[0].getMessage() and "No space left" in errors[0].getMessage()
+
+
+@pytest.mark.parametrize("flag", ["tape", "save"])
+def test_a_recording_that_cannot_be_closed_names_its_flag_and_file(flag) -> None:
+    import argparse
+    import errno
+
+    from swarm.runargs import close_recorder
+
+    class Full:
+        def close(self) -> None:
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    args = argparse.Namespace(tape=None, save=None, rerun_url=None)
+    setattr(args, flag, "part.x")
+    with pytest.raises(InputError, match=f"cannot write --{flag} 'part.x': no space left on the device"):
+        close_recorder(Full(), args)

@@ -248,3 +248,51 @@ def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
             assert procs.wait(f"robot{i}", 20) == 3, procs.log(f"robot{i}")
             log = procs.log(f"robot{i}")
             assert f"no router answers at {ep} now" in log and "Traceback" not in log, log
+
+
+def _lockstep_world(procs: Procs, tmp_path: Path, run: str, *world_args: str, preexec=None) -> int:
+    """A lockstep world (``world_args`` on top) and its 2 robots on a small map; the world's exit code."""
+    ep = endpoint()
+    log = open(tmp_path / "world.log", "w")  # noqa: SIM115 - closed below
+    world = subprocess.Popen([sys.executable, "-m", "swarm", "world", "--map", "std", "--robots", "2", "--decider",
+                              "greedy-conn", "--max-ticks", "300", "--run", run, "--listen", ep, *world_args],
+                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                             preexec_fn=preexec)
+    try:
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        return world.wait(timeout=60)
+    finally:
+        if world.poll() is None:
+            world.kill()
+            world.wait(timeout=10)
+        log.close()
+
+
+def test_a_world_whose_json_cannot_be_written_still_shows_its_metrics_and_writes_its_trajectory(tmp_path):
+    """A full disk at the end (``/dev/full``): the run's metrics were lost, the table not shown
+    and the --trajectory not written, for the JSON that failed."""
+    traj = tmp_path / "t.npz"
+    with Procs(tmp_path) as procs:
+        code = _lockstep_world(procs, tmp_path, "jfull", "--json", "/dev/full", "--trajectory", str(traj))
+    log = (tmp_path / "world.log").read_text()
+    assert code == 2 and "cannot write --json '/dev/full': no space left" in log and "Traceback" not in log, log
+    assert "done_reason" in log and "coverage" in log, log  # the metrics table
+    assert traj.is_file()
+
+
+def test_a_recording_that_fails_midway_is_said_once_and_loses_no_metrics(tmp_path):
+    """The world's tape meets a file size limit (as a full disk) mid-run: every tick logged
+    a traceback, and the error at its close ended the world before it wrote --json."""
+    import resource
+
+    def limit():  # Python ignores SIGXFSZ: a write past the limit fails (EFBIG)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (32 << 10, 32 << 10))
+
+    out, tape = tmp_path / "m.json", tmp_path / "w.tape"
+    with Procs(tmp_path) as procs:
+        code = _lockstep_world(procs, tmp_path, "tfull", "--tape", str(tape), "--json", str(out), preexec=limit)
+    log = (tmp_path / "world.log").read_text()
+    assert code == 2 and f"cannot write --tape '{tape}'" in log, log
+    assert "Traceback" not in log and log.count("recording: the") == 1, log
+    assert read_json(out)["metrics"]["ticks"] > 0

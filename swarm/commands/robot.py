@@ -11,6 +11,7 @@ from swarm.commands.world import _run_cancellable, setup_logging, stopped_code
 from swarm.runargs import (
     add_recording_arguments,
     add_tls_arguments,
+    close_recorder,
     decider_text,
     nonempty_text,
     read_files,
@@ -94,4 +95,4 @@ def run(args: argparse.Namespace) -> int:
         return stopped_code()
     finally:
         if rec is not None:
-            rec.close()
+            close_recorder(rec, args)

@@ -14,6 +14,7 @@ from swarm.runargs import (
     add_run_arguments,
     add_runtime_arguments,
     add_tls_arguments,
+    close_recorder,
     load_grid,
     nonempty_text,
     read_files,
@@ -206,10 +207,14 @@ def run(args: argparse.Namespace) -> int:
     if metrics is not None and partial and not metrics.done_reason:
         # before the recording's summary too: it said "done_reason" blank where the JSON said why
         metrics.done_reason = "interrupted" if status > 128 else "failed"
+    rec_error: Exception | None = None
     if rec is not None:
         if metrics is not None:
             rec.summary(metrics.summary())
-        rec.close()
+        try:
+            close_recorder(rec, args)
+        except Exception as exc:  # a full disk: the metrics are still written and shown, then it is said
+            rec_error = exc
     if metrics is not None:
         payload = {
             # every follower's, 'default' where none was given (its host's shipped policy, or its own --policy)
@@ -232,12 +237,17 @@ def run(args: argparse.Namespace) -> int:
             "episode_loop_cpu_s": node.loop_cpu_s,
             "events": node.events[-EVENTS_KEPT:],
         }
-        if args.json:
-            write_json(args.json, payload)
-        if npz is not None and node.traj.pos:
-            import numpy as np
-
-            arrays = node.traj.as_arrays()
-            write_atomically(npz, "--trajectory", lambda f: np.savez_compressed(f, **arrays))
+        # shown first: a file that cannot be written (a full disk) loses nothing the run computed
         console().print(metrics_card(metrics.summary(), title=f"run {args.run}" + (" (partial)" if partial else "")))
+        try:
+            if args.json:
+                write_json(args.json, payload)
+        finally:  # the trajectory is written even where the JSON was not
+            if npz is not None and node.traj.pos:
+                import numpy as np
+
+                arrays = node.traj.as_arrays()
+                write_atomically(npz, "--trajectory", lambda f: np.savez_compressed(f, **arrays))
+    if rec_error is not None:
+        raise rec_error
     return status
