@@ -512,8 +512,26 @@ class RobotNode:
         self._beat = (time.monotonic(), time.process_time(), period_s)
         while True:
             await asyncio.sleep(period_s)
-            self._stood_still()
+            if self._stood_still() and self._router_gone():
+                # woken after the router dropped us (its link closed, nothing reconnected yet): take
+                # our token back now, before Zenoh's reconnection (50 ms on) declares it again and the
+                # world takes this process into the run for a while; :meth:`_watch_world` then leaves
+                # once the world's token goes. A link that only stalled still has its router.
+                self._take_token_back()
             self._beat = (time.monotonic(), time.process_time(), period_s)
+
+    def _router_gone(self) -> bool:
+        session = getattr(self, "_session", None)
+        try:
+            return session is not None and not list(session.info.routers_zid())
+        except Exception:  # a closed session: nothing to take back either
+            return False
+
+    def _take_token_back(self) -> None:
+        token = getattr(self, "_token", None)
+        if token is not None:
+            with contextlib.suppress(Exception):  # already taken back: Zenoh says so
+                token.undeclare()
 
     def _stood_still(self) -> bool:
         """Whether the loop stood still past the lease since the last beat with the process
@@ -544,8 +562,7 @@ class RobotNode:
                 # the router dropped us while we stood still: leave at once, and take our token
                 # back before Zenoh's reconnection declares it again (the world would take this
                 # process, and what it knew before, into the run again for a while)
-                with contextlib.suppress(Exception):
-                    self._token.undeclare()
+                self._take_token_back()
                 self.world_lost = True
                 self.done.set()
                 return

@@ -397,6 +397,36 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert waits == ([] if stood_still else [0.5])
 
 
+@pytest.mark.parametrize("routers", [[], ["r1"]])
+def test_a_robot_woken_after_its_router_dropped_it_takes_its_token_back_at_once(routers) -> None:
+    """Woken from a stand-still past the lease, a robot waited for the world's token to go
+    before it took its own back: Zenoh's reconnection (50 ms on) could declare it again first,
+    and the world took the old process into the run for a while (tests/test_faults.py's
+    stopped robot, 1 run in 13). With no router on its link it takes it back on waking; with
+    its router still there (a link that only stalled) it keeps it."""
+    import asyncio
+
+    class _Token:
+        undeclared = False
+
+        def undeclare(self) -> None:
+            self.undeclared = True
+
+    class _Info:
+        def routers_zid(self):
+            return list(routers)
+
+    class _Session:
+        info = _Info()
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
+    node._token, node._session = _Token(), _Session()
+    node._stood_still = lambda: True
+    with pytest.raises(TimeoutError):
+        asyncio.run(asyncio.wait_for(node._heartbeat(period_s=0.01), 0.1))
+    assert node._token.undeclared is (not routers)
+
+
 @pytest.mark.parametrize("stood_still", [True, False])
 def test_a_robot_the_clock_told_the_run_ended_is_not_lost_when_the_worlds_token_goes(stood_still: bool) -> None:
     """Woken from a stand-still past the lease after the world had said "done" and left, the
