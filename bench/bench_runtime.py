@@ -77,11 +77,32 @@ def in_process(seed: int, n: int, spec: str) -> dict:
             "decision_ticks": len(ticks)}
 
 
-def _echo(endpoint: str) -> None:
+def _thread_queue(session, key: str):
+    """A subscriber on ``key`` whose Zenoh callback hands each payload to a blocking
+    ``queue.SimpleQueue`` (read by a plain thread), not to an asyncio loop: :func:`round_trip`'s
+    ``raw`` variant, what the same message costs without the event loop's hand-off."""
+    import queue
+
+    q = queue.SimpleQueue()
+    sub = session.declare_subscriber(key, lambda sample: q.put(sample.payload.to_bytes()))
+    return q, sub
+
+
+def _echo(endpoint: str, raw: bool = False) -> None:
     """The robot side of :func:`round_trip`: a client session that answers every message."""
     import asyncio
 
     from swarm.transport import client_config, declare_publisher, open_session, subscribe
+
+    if raw:
+        with open_session(client_config([endpoint])) as s:
+            (q, _sub), pub = _thread_queue(s, "rt/ping"), declare_publisher(s, "rt/pong")
+            cpu0, n = time.process_time(), 0
+            while (m := q.get()) != b"end":
+                pub.put(m)
+                n += 1
+            print(json.dumps({"cpu_per_msg_s": (time.process_time() - cpu0) / max(n, 1)}), flush=True)
+        return
 
     async def serve() -> None:
         with open_session(client_config([endpoint])) as s:
@@ -95,11 +116,48 @@ def _echo(endpoint: str) -> None:
     asyncio.run(serve())
 
 
-def _rt_server(n: int, size: int) -> None:
+def _rt_server(n: int, size: int, raw: bool = False) -> None:
     """The world side of :func:`round_trip` (prints its JSON result)."""
     import asyncio
 
     from swarm.transport import Router, declare_publisher, subscribe
+
+    if raw:
+        import queue
+
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        with Router([ep]) as r:
+            (q, _sub), pub = _thread_queue(r.session, "rt/pong"), declare_publisher(r.session, "rt/ping")
+            child = subprocess.Popen([sys.executable, __file__, "--echo", ep, "--raw"], stdout=subprocess.PIPE)
+            try:
+                while True:  # until the child's subscription is up
+                    pub.put(b"hello")
+                    try:
+                        q.get(timeout=0.2)
+                        break
+                    except queue.Empty:
+                        pass
+                time.sleep(0.2)
+                while not q.empty():
+                    q.get()
+                payload, rtts = b"x" * size, []
+                cpu0 = time.process_time()
+                for _ in range(n):
+                    t0 = time.perf_counter()
+                    pub.put(payload)
+                    q.get()
+                    rtts.append(time.perf_counter() - t0)
+                cpu = (time.process_time() - cpu0) / n
+                pub.put(b"end")
+                out, _ = child.communicate(timeout=30)
+            finally:
+                if child.poll() is None:
+                    child.kill()
+                    child.wait()
+        print(json.dumps({"rtt_s": statistics.median(rtts), "cpu_per_msg_world_s": cpu,
+                          "cpu_per_msg_robot_s": json.loads(out.decode().strip().splitlines()[-1])["cpu_per_msg_s"]}),
+              flush=True)
+        return
 
     async def run() -> dict:
         ep = f"tcp/127.0.0.1:{free_port()}"
@@ -137,16 +195,17 @@ def _rt_server(n: int, size: int) -> None:
     print(json.dumps(asyncio.run(run())), flush=True)
 
 
-def round_trip(n: int = 2000, size: int = 400, one_core: bool = False) -> dict:
+def round_trip(n: int = 2000, size: int = 400, one_core: bool = False, raw: bool = False) -> dict:
     """What one message costs on this host: a world-like router session and a robot-like
     client, each in its own process, ``n`` back-to-back round trips of ``size`` bytes through
     the runtime's own transport code (``Router``, ``AsyncSubscriber``, ``declare_publisher``).
     The median round trip and the CPU per message on each side; ``one_core``: both processes
-    pinned to one core."""
+    pinned to one core; ``raw``: the same sessions, but each side reads its messages off a
+    thread queue instead of an asyncio loop (what the loop's hand-off adds)."""
     cpu = min(os.sched_getaffinity(0)) if one_core else None
     pin = (lambda: os.sched_setaffinity(0, {cpu})) if one_core else None
-    out = subprocess.run([sys.executable, __file__, "--rt-server", str(n), str(size)], capture_output=True,
-                         preexec_fn=pin, timeout=120, check=True)
+    out = subprocess.run([sys.executable, __file__, "--rt-server", str(n), str(size), *(["--raw"] if raw else [])],
+                         capture_output=True, preexec_fn=pin, timeout=120, check=True)
     return json.loads(out.stdout.decode().strip().splitlines()[-1])
 
 
@@ -327,11 +386,12 @@ def main() -> int | None:
                     help="instead: the distributed std run with Rerun recording on vs off, side by side")
     ap.add_argument("--echo", help=argparse.SUPPRESS)  # internal: the robot side of round_trip
     ap.add_argument("--rt-server", nargs=2, type=int, help=argparse.SUPPRESS)  # internal: its world side
+    ap.add_argument("--raw", action="store_true", help=argparse.SUPPRESS)  # internal: round_trip's raw variant
     a = ap.parse_args()
     if a.echo:
-        return _echo(a.echo)
+        return _echo(a.echo, raw=a.raw)
     if a.rt_server:
-        return _rt_server(*a.rt_server)
+        return _rt_server(*a.rt_server, raw=a.raw)
     if a.recording:
         return recording_ratio(a)
     out = out_stem(a.out, "bench_runtime")
@@ -354,7 +414,7 @@ def main() -> int | None:
                 except LaunchError as exc:  # one line and exit code 1, as swarm launch; no report
                     print(f"bench_runtime: error: {n} robots, seed {seed}: {exc}", file=sys.stderr)
                     return 1
-                rt, rt1 = round_trip(), round_trip(one_core=True)
+                rt, rt1, rtr = round_trip(), round_trip(one_core=True), round_trip(raw=True)
                 chain = ip["decision_ticks"] + ip["decisions"]
                 rows.append({"robots": n, "seed": seed, "in_process_s": ip["wall_s"], "in_process_decide_s": ip["decide_s"], **di,
                              "ratio_episode": di["episode_s"] / ip["wall_s"], "ratio_total": di["total_s"] / ip["wall_s"],
@@ -368,6 +428,7 @@ def main() -> int | None:
                              "rtt_s": rt["rtt_s"], "rtt_one_core_s": rt1["rtt_s"],
                              "rt_cpu_s": rt["cpu_per_msg_world_s"] + rt["cpu_per_msg_robot_s"],
                              "rt_cpu_one_core_s": rt1["cpu_per_msg_world_s"] + rt1["cpu_per_msg_robot_s"],
+                             "rtt_raw_s": rtr["rtt_s"], "rt_cpu_raw_s": rtr["cpu_per_msg_world_s"] + rtr["cpu_per_msg_robot_s"],
                              "floor_s": ip["wall_s"] + chain * rt["rtt_s"],
                              "floor_ratio": (ip["wall_s"] + chain * rt["rtt_s"]) / ip["wall_s"],
                              "message_cpu_s": di["messages"] * (rt["cpu_per_msg_world_s"] + rt["cpu_per_msg_robot_s"]) / 2,
@@ -383,6 +444,7 @@ def main() -> int | None:
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
                        "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
+                       "rtt_raw_s", "rt_cpu_raw_s",
                        "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
                        "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch",
                        "pss_mb_launch", "robots_other_threads_cpu_s", "world_other_threads_cpu_s")}
@@ -429,15 +491,18 @@ def main() -> int | None:
                   f"{s['startup_cpu_launch_s_median']:.3f} | {s['ready_launch_s_max']:.2f} | {s['rss_mb_launch']:.0f} / {s['pss_mb_launch']:.0f} |")
     cores = f"{res['cpus']} cores"
     md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
-           f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
-           "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | without the event loop: round trip / CPU µs | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
+           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
         md.append(f"| {n} | {s['decision_ticks']:.0f} + {s['chain_round_trips'] - s['decision_ticks']:.0f} = {s['chain_round_trips']:.0f} | "
                   f"{s['rtt_s'] * 1e6:.0f} / {s['rtt_one_core_s'] * 1e6:.0f} | {s['rt_cpu_s'] * 1e6:.0f} / {s['rt_cpu_one_core_s'] * 1e6:.0f} | "
+                  f"{s['rtt_raw_s'] * 1e6:.0f} / {s['rt_cpu_raw_s'] * 1e6:.0f} | "
                   f"{s['floor_s']:.2f} | {s['floor_ratio']:.2f} | {s['messages']:.0f} | {s['message_cpu_s']:.2f} |")
     md += ["", "Round trip: a world-like router session and a robot-like client, each its own process, bouncing a 400-byte",
            "message 2000 times back to back through the runtime's own transport code (`bench_runtime.round_trip`), once on",
-           "this machine's cores and once with both pinned to one core. A lockstep episode needs at least one round trip per",
+           "this machine's cores and once with both pinned to one core. *Without the event loop*: the same two sessions, each",
+           "side reading its messages off a thread queue that the Zenoh callback fills, instead of an asyncio loop's (the",
+           "runtime's nodes must run one: what that hand-off costs per message). A lockstep episode needs at least one round trip per",
            "decision tick (observations out, radio states back) and one per decision (request out, plan back), one after",
            "another, so even with free message handling it takes the in-process time plus that many round trips: the floor.",
            "The last column prices every message the world sent or received at half a round trip's CPU.",
