@@ -10,6 +10,7 @@ turns any decider spec (a baseline name or a policy file) into a decider.
 from __future__ import annotations
 
 import os
+import weakref
 from pathlib import Path
 from typing import Any, Literal
 
@@ -55,10 +56,13 @@ class NetBackend:
 
 
 class _Raw:
-    """The unshielded policy scores (the Shield's inner Decider)."""
+    """The unshielded policy scores (the Shield's inner Decider). It holds its owner weakly:
+    a cycle (owner -> shield -> this -> owner) kept every policy a robot swapped away from,
+    with its inference session, until the cyclic garbage collector came by (a robot grew by
+    about 6 MB per `swarm policy set`)."""
 
     def __init__(self, owner: PolicyDecider) -> None:
-        self.owner = owner
+        self.owner = weakref.proxy(owner)
         self.name = owner.name
 
     def scores(self, ctx: DecisionContext) -> np.ndarray:

@@ -117,6 +117,10 @@ class WorldOptions:
     client of the external router (``connect``)."""
     on_open: Callable[[], None] | None = None
     """Called once the session is open (the router listens, or the external router took us)."""
+    trajectory: bool = False
+    """Keep every tick's positions and every decision (``WorldNode.traj``, for ``--trajectory``):
+    off, the node keeps none (they took 0.15 MB per 1000 ticks for 4 robots, 0.65 MB for 64,
+    and 90 bytes a decision, whole: a tick cap may be 1,000,000)."""
 
 
 class RunFailed(RuntimeError):
@@ -581,7 +585,11 @@ class WorldNode:
         st = self.st
         hm = hops(adjacency(st.pos, self.world.cfg.comm, self.world.occupied, st.alive))
         self.hops_at[st.tick] = hm
-        self.hops_at.pop(st.tick - 4097, None)  # ticks only grow: keep the last 4096
+        # kept while a tick may still be routed on it (lockstep: those after routed_through)
+        # and for the current tick: the last 4096 ticks' were 67 MB for a team of 64
+        keep = st.tick if self.opts.mode == "realtime" else min(self.routed_through + 1, st.tick)
+        while (first := next(iter(self.hops_at))) < keep:  # in tick order: ticks only grow
+            del self.hops_at[first]
         who = np.nonzero(st.alive)[0]
         nc = scan_into(self.world.occupied, self.told, self._team_scratch, st.pos, ray_table(self.world.cfg.sensor), who)
         alive = st.alive.astype(np.uint8).tobytes()
@@ -744,7 +752,7 @@ class WorldNode:
         elif not prev and st.connected:
             self._event(st.tick, "comm graph connected again")
         self._prev_connected = st.connected
-        if not self.traj.pos or len(self.traj.pos) <= st.tick:
+        if self.opts.trajectory and (not self.traj.pos or len(self.traj.pos) <= st.tick):
             self.traj.pos.append(st.pos.copy())
             self.traj.connected.append(bool(st.connected))
         self._record_tick()
@@ -918,7 +926,8 @@ class WorldNode:
             self.used_deciders.setdefault(i, set()).add(plan.decider)
         d = Decision(i, np.asarray(plan.goal, np.int32), path, _no_candidates(), np.zeros(0), plan.index, idle=plan.idle)
         self.st = engine.commit(st, d)
-        self.traj.decisions.append((st.tick, i, int(plan.goal[0]), int(plan.goal[1]), int(plan.index)))
+        if self.opts.trajectory:
+            self.traj.decisions.append((st.tick, i, int(plan.goal[0]), int(plan.goal[1]), int(plan.index)))
         self._event(st.tick, f"robot {i} decided: goal {tuple(plan.goal)}" + (" (idle)" if plan.idle else ""), "DEBUG")
         return True
 

@@ -175,3 +175,23 @@ def test_policy_decider_runs_an_episode(files: dict[str, Path]) -> None:
     cfg = EpisodeConfig(n_robots=3, max_ticks=60)
     res = run_episode(make_map("random", size=30, seed=2), cfg, PolicyDecider(files["onnx"], shield=True), seed=0)
     assert res.metrics.decisions > 3 and res.metrics.decider == "policy:tiny:shield"
+
+
+@pytest.mark.parametrize("kind", ["onnx", "pt"])
+def test_a_dropped_shielded_policy_is_freed_at_once(files: dict[str, Path], kind: str) -> None:
+    """A shielded policy is freed as soon as the last reference to it goes, with its
+    inference session: its shield's inner decider held it in a cycle, so every policy a
+    robot swapped away from lived on until the cyclic collector ran (6 MB a `swarm policy
+    set` of the shipped ONNX policy, 64 MB after ten)."""
+    import gc
+    import weakref
+
+    dec = PolicyDecider(files[kind], shield=True)
+    assert np.isfinite(dec.scores(_ctx())).any()  # the shield runs the policy through its inner decider
+    gone = weakref.ref(dec)
+    gc.disable()
+    try:
+        del dec
+        assert gone() is None
+    finally:
+        gc.enable()

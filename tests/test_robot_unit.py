@@ -677,3 +677,30 @@ def test_lockstep_takes_observations_in_turn_and_only_of_peers_in_the_team() -> 
     asyncio.run(asyncio.wait_for(main(), 10))  # it waited for good before
     assert node.tick == 6
     assert node.counters["dropped_unexpected"] == 1 and node.counters["dropped_malformed"] == 2
+
+
+def test_a_policy_swapped_away_from_is_freed_at_once() -> None:
+    """``swarm policy set``: the policy a robot swaps away from goes at once (with its
+    inference session), not when the cyclic garbage collector comes by: fifty swaps grew a
+    robot by 64 MB."""
+    import gc
+    import json
+    import weakref
+
+    from swarm.messages import Ack, PolicySwap
+    from swarm.protocol import WorldInfo
+
+    pytest.importorskip("onnxruntime")
+    info = WorldInfo(run="r", mode="realtime", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({}))
+    node = RobotNode(RobotOptions(robot=1, run="r", connect=(loopback_endpoint(),)))
+    node._setup(info)
+    swapped = []
+    gc.disable()
+    try:
+        for spec in ("default", "greedy", "default", "nearest"):
+            swapped.append(weakref.ref(node.decider))
+            assert decode(node.swap_policy(encode(PolicySwap(path=spec))), Ack).ok
+        assert [r() is None for r in swapped] == [True] * len(swapped)
+    finally:
+        gc.enable()

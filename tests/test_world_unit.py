@@ -1066,3 +1066,54 @@ def test_a_digest_mismatch_names_every_cause_that_applies(caplog) -> None:
     assert "robot 2 rejoined" in said and "the radio is lossy" in said and "it rejoined" not in said, said
     said = commit(2)
     assert "it rejoined" in said and "robot 2 rejoined" not in said, said
+
+
+class _Metrics:
+    def put(self, payload: bytes) -> None:
+        pass
+
+
+def _ticking(mode: str, **opts) -> wn.WorldNode:
+    node = wn.WorldNode(RunConfig(episode=EpisodeConfig(n_robots=3)), make_map("std", seed=0),
+                        wn.WorldOptions(run="u", mode=mode, **opts))
+    node.pubs = {"obs": [_Pub() for _ in range(3)], "rx": [_Pub() for _ in range(3)]}
+    node.pub_metrics = _Metrics()
+    node.st = engine.reset(node.world, node.starts)
+    node._unrouted = []
+    return node
+
+
+def test_the_worlds_per_tick_state_holds_what_is_still_needed_only() -> None:
+    """A long run: the comm graphs kept per tick are those a datagram may still be routed on
+    (realtime: the current tick's; lockstep: every tick after the last one routed, however far
+    behind), not the last 4096 ticks' (67 MB for a team of 64); the trajectory (positions per
+    tick, decisions) is kept only for --trajectory."""
+    node = _ticking("realtime")
+    for _ in range(60):
+        node._send_tick()
+        node._publish_metrics()
+        node.st = engine.step(node.st, node.world)
+    assert list(node.hops_at) == [59]
+    assert node.traj.pos == [] and node.traj.connected == [] and node.traj.decisions == []
+
+    node = _ticking("lockstep")
+    for t in range(60):
+        node._send_tick(flush=False)
+        node._unrouted.append((t, [0, 1, 2]))  # no robot's state has come: nothing is routed
+        node.st = engine.step(node.st, node.world)
+    assert list(node.hops_at) == list(range(60))  # every one may still be routed
+    node.routed_through = 49
+    node._send_tick(flush=False)
+    assert list(node.hops_at) == list(range(50, 61))
+
+
+def test_the_trajectory_is_kept_for_the_trajectory_file() -> None:
+    node = _ticking("realtime", trajectory=True)
+    seen = []
+    for _ in range(5):
+        node._send_tick()
+        node._publish_metrics()
+        seen.append(node.st.pos.copy())
+        node.st = engine.step(node.st, node.world)
+    assert len(node.traj.connected) == 5
+    np.testing.assert_array_equal(np.stack(node.traj.pos), np.stack(seen))
