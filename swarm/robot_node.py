@@ -56,6 +56,7 @@ from swarm.transport import (
     client_config,
     declare_publisher,
     declare_token,
+    on_link_closed,
     open_session_async,
     query,
     queue_drops,
@@ -512,20 +513,18 @@ class RobotNode:
         self._beat = (time.monotonic(), time.process_time(), period_s)
         while True:
             await asyncio.sleep(period_s)
-            if self._stood_still() and self._router_gone():
-                # woken after the router dropped us (its link closed, nothing reconnected yet): take
-                # our token back now, before Zenoh's reconnection (50 ms on) declares it again and the
-                # world takes this process into the run for a while; :meth:`_watch_world` then leaves
-                # once the world's token goes. A link that only stalled still has its router.
-                self._take_token_back()
+            self._stood_still()
             self._beat = (time.monotonic(), time.process_time(), period_s)
 
-    def _router_gone(self) -> bool:
-        session = getattr(self, "_session", None)
-        try:
-            return session is not None and not list(session.info.routers_zid())
-        except Exception:  # a closed session: nothing to take back either
-            return False
+    def _link_closed(self) -> None:
+        """(On Zenoh's thread.) The link to the router closed (it dropped us after a stand-still,
+        or it went): take our token back now. Zenoh reconnects within a few milliseconds and
+        declares it again, before this process's loop has run (woken from a stand-still, the
+        router is still listed when the loop first looks, and listed again 3 ms on), and the
+        world took the stopped process back into the run for a while. Whatever closed the link,
+        the world's token goes with it, and :meth:`_watch_world` then leaves; a link that only
+        stalled stays open and keeps the token."""
+        self._take_token_back()
 
     def _take_token_back(self) -> None:
         token = getattr(self, "_token", None)
@@ -653,6 +652,7 @@ class RobotNode:
             policy_q = AsyncQueryable(session, self.keys.policy(self.id))
             await asyncio.sleep(0.05)  # subscriptions reach the router before we say we are up
             token = self._token = declare_token(session, self.keys.alive(self.id))
+            links = on_link_closed(session, self._link_closed)
             cpu0 = time.process_time()  # every thread of the process: ours and Zenoh's
             loop0 = time.thread_time()  # this one, the event loop's
             log.info("robot %d ready at %.6f after %.3f s of CPU", self.id, time.time(), cpu0)
@@ -680,6 +680,8 @@ class RobotNode:
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
+                with contextlib.suppress(Exception):
+                    links.undeclare()
                 with contextlib.suppress(Exception):
                     token.undeclare()
                 for s in subs.values():

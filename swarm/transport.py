@@ -947,6 +947,18 @@ def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
+def on_link_closed(session: zenoh.Session, callback: Callable[[], None]) -> zenoh.TransportEventsListener:
+    """Call ``callback()`` when a transport of ``session`` (a client's: the one to its router)
+    closes, on Zenoh's thread and before it reconnects (which declares the session's tokens
+    again, a few milliseconds on); undeclare what it returns to stop."""
+
+    def closed(event: zenoh.TransportEvent) -> None:
+        if event.kind == zenoh.SampleKind.DELETE:
+            callback()
+
+    return session.info.declare_transport_events_listener(closed, history=False)
+
+
 def declare_publisher(
     session: zenoh.Session,
     key: str,

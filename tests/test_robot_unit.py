@@ -397,34 +397,48 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert waits == ([] if stood_still else [0.5])
 
 
-@pytest.mark.parametrize("routers", [[], ["r1"]])
-def test_a_robot_woken_after_its_router_dropped_it_takes_its_token_back_at_once(routers) -> None:
-    """Woken from a stand-still past the lease, a robot waited for the world's token to go
-    before it took its own back: Zenoh's reconnection (50 ms on) could declare it again first,
-    and the world took the old process into the run for a while (tests/test_faults.py's
-    stopped robot, 1 run in 13). With no router on its link it takes it back on waking; with
-    its router still there (a link that only stalled) it keeps it."""
-    import asyncio
+def test_a_robot_whose_router_link_closed_is_not_declared_again_on_reconnection() -> None:
+    """The router dropped a robot that stood still (SIGSTOP past its lease): Zenoh reconnects a
+    few milliseconds after the robot wakes and declares its token again, before the robot's loop
+    has seen the world's token go, and the world took the stopped process back into the run for a
+    while (tests/test_faults.py's stopped robot, 1 run in 13). The token is taken back when the
+    link closes, on Zenoh's thread. (70ad571 took it back in the heartbeat where no router was
+    listed: on waking the router is still listed, then again 3 ms on, so it never did.) A router
+    restart closes the link as a drop does; a token with no hook shows that Zenoh redeclares."""
+    import time
 
-    class _Token:
-        undeclared = False
+    from swarm.transport import (
+        Router,
+        alive_tokens,
+        client_config,
+        declare_token,
+        on_link_closed,
+        open_session,
+    )
 
-        def undeclare(self) -> None:
-            self.undeclared = True
+    ep = loopback_endpoint()
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(ep,), lease_ms=1000))
 
-    class _Info:
-        def routers_zid(self):
-            return list(routers)
+    def tokens(r: Router, want: list[str]) -> list[str]:
+        deadline = time.monotonic() + 10
+        while (got := alive_tokens(r.session, "hb/**")) != want and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return got
 
-    class _Session:
-        info = _Info()
-
-    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
-    node._token, node._session = _Token(), _Session()
-    node._stood_still = lambda: True
-    with pytest.raises(TimeoutError):
-        asyncio.run(asyncio.wait_for(node._heartbeat(period_s=0.01), 0.1))
-    assert node._token.undeclared is (not routers)
+    router = Router([ep]).open()
+    try:
+        with open_session(client_config([ep], lease_ms=1000, connect_timeout_ms=5000)) as session:
+            node._token = declare_token(session, "hb/robot/1/alive")
+            control = declare_token(session, "hb/control/alive")  # no hook: Zenoh declares it again
+            links = on_link_closed(session, node._link_closed)
+            assert tokens(router, ["hb/control/alive", "hb/robot/1/alive"]) == ["hb/control/alive", "hb/robot/1/alive"]
+            router.close()
+            router = Router([ep]).open()  # the session reconnects to it
+            assert tokens(router, ["hb/control/alive"]) == ["hb/control/alive"]
+            links.undeclare()
+            control.undeclare()
+    finally:
+        router.close()
 
 
 @pytest.mark.parametrize("stood_still", [True, False])
