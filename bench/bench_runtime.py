@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import compileall
 import json
 import os
@@ -77,36 +78,53 @@ def in_process(seed: int, n: int, spec: str) -> dict:
             "decision_ticks": len(ticks)}
 
 
-def _thread_queue(session, key: str):
-    """A subscriber on ``key`` whose Zenoh callback hands each payload to a blocking
-    ``queue.SimpleQueue`` (read by a plain thread), not to an asyncio loop: :func:`round_trip`'s
-    ``raw`` variant, what the same message costs without the event loop's hand-off."""
-    import queue
+class _ThreadQueueSub:
+    """:func:`round_trip`'s ``raw`` subscriber: its Zenoh callback hands each payload to a
+    ``queue.SimpleQueue``, and ``get`` blocks the caller's thread on it (a coroutine only in
+    name: it never gives the loop a turn), so no message goes through an event loop's hand-off
+    (``call_soon_threadsafe``, the loop's wake-up) as the runtime's :class:`AsyncSubscriber` do."""
 
-    q = queue.SimpleQueue()
-    sub = session.declare_subscriber(key, lambda sample: q.put(sample.payload.to_bytes()))
-    return q, sub
+    def __init__(self, session, key: str) -> None:
+        import queue
+
+        self._q = queue.SimpleQueue()
+        self._sub = session.declare_subscriber(key, lambda sample: self._q.put(sample.payload.to_bytes()))
+
+    async def get(self, wait_s: float | None = None):
+        import queue
+        from types import SimpleNamespace
+
+        try:
+            return SimpleNamespace(payload=self._q.get(timeout=wait_s))
+        except queue.Empty:
+            raise TimeoutError from None
+
+    def drain(self) -> None:
+        while not self._q.empty():
+            self._q.get()
+
+
+async def _next(sub, wait_s: float):
+    """The next message of either kind of subscriber, or TimeoutError after ``wait_s``."""
+    if isinstance(sub, _ThreadQueueSub):
+        return await sub.get(wait_s)
+    async with asyncio.timeout(wait_s):
+        return await sub.get()
+
+
+def _subscriber(session, key: str, raw: bool):
+    from swarm.transport import subscribe
+
+    return _ThreadQueueSub(session, key) if raw else subscribe(session, key)
 
 
 def _echo(endpoint: str, raw: bool = False) -> None:
     """The robot side of :func:`round_trip`: a client session that answers every message."""
-    import asyncio
-
-    from swarm.transport import client_config, declare_publisher, open_session, subscribe
-
-    if raw:
-        with open_session(client_config([endpoint])) as s:
-            (q, _sub), pub = _thread_queue(s, "rt/ping"), declare_publisher(s, "rt/pong")
-            cpu0, n = time.process_time(), 0
-            while (m := q.get()) != b"end":
-                pub.put(m)
-                n += 1
-            print(json.dumps({"cpu_per_msg_s": (time.process_time() - cpu0) / max(n, 1)}), flush=True)
-        return
+    from swarm.transport import client_config, declare_publisher, open_session
 
     async def serve() -> None:
         with open_session(client_config([endpoint])) as s:
-            sub, pub = subscribe(s, "rt/ping"), declare_publisher(s, "rt/pong")
+            sub, pub = _subscriber(s, "rt/ping", raw), declare_publisher(s, "rt/pong")
             cpu0, n = time.process_time(), 0
             while (m := await sub.get()).payload != b"end":
                 pub.put(m.payload)
@@ -118,58 +136,19 @@ def _echo(endpoint: str, raw: bool = False) -> None:
 
 def _rt_server(n: int, size: int, raw: bool = False) -> None:
     """The world side of :func:`round_trip` (prints its JSON result)."""
-    import asyncio
-
-    from swarm.transport import Router, declare_publisher, subscribe
-
-    if raw:
-        import queue
-
-        ep = f"tcp/127.0.0.1:{free_port()}"
-        with Router([ep]) as r:
-            (q, _sub), pub = _thread_queue(r.session, "rt/pong"), declare_publisher(r.session, "rt/ping")
-            child = subprocess.Popen([sys.executable, __file__, "--echo", ep, "--raw"], stdout=subprocess.PIPE)
-            try:
-                while True:  # until the child's subscription is up
-                    pub.put(b"hello")
-                    try:
-                        q.get(timeout=0.2)
-                        break
-                    except queue.Empty:
-                        pass
-                time.sleep(0.2)
-                while not q.empty():
-                    q.get()
-                payload, rtts = b"x" * size, []
-                cpu0 = time.process_time()
-                for _ in range(n):
-                    t0 = time.perf_counter()
-                    pub.put(payload)
-                    q.get()
-                    rtts.append(time.perf_counter() - t0)
-                cpu = (time.process_time() - cpu0) / n
-                pub.put(b"end")
-                out, _ = child.communicate(timeout=30)
-            finally:
-                if child.poll() is None:
-                    child.kill()
-                    child.wait()
-        print(json.dumps({"rtt_s": statistics.median(rtts), "cpu_per_msg_world_s": cpu,
-                          "cpu_per_msg_robot_s": json.loads(out.decode().strip().splitlines()[-1])["cpu_per_msg_s"]}),
-              flush=True)
-        return
+    from swarm.transport import Router, declare_publisher
 
     async def run() -> dict:
         ep = f"tcp/127.0.0.1:{free_port()}"
         with Router([ep]) as r:
-            sub, pub = subscribe(r.session, "rt/pong"), declare_publisher(r.session, "rt/ping")
-            child = subprocess.Popen([sys.executable, __file__, "--echo", ep], stdout=subprocess.PIPE)  # noqa: ASYNC220
+            sub, pub = _subscriber(r.session, "rt/pong", raw), declare_publisher(r.session, "rt/ping")
+            child = subprocess.Popen([sys.executable, __file__, "--echo", ep, *(["--raw"] if raw else [])],  # noqa: ASYNC220
+                                     stdout=subprocess.PIPE)
             try:
                 while True:  # until the child's subscription is up
                     pub.put(b"hello")
                     try:
-                        async with asyncio.timeout(0.2):
-                            await sub.get()
+                        await _next(sub, 0.2)
                         break
                     except TimeoutError:
                         pass

@@ -855,6 +855,12 @@ def staged() -> Iterator[Callable[[Path], Path]]:
             nxt.unlink(missing_ok=True)
 
 
+def _ordinal(k: int) -> str:
+    """``1st``, ``2nd``, ``3rd``, ``4th``, ..., ``11th``, ``12th``, ``13th``, ``21st``."""
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
 def _write_json(path: Path, payload: Any) -> None:
     text = json.dumps(_plain(payload), indent=2) + "\n"
     replace_atomically(path, lambda f: f.write(text.encode()))  # a full disk leaves no temporary file
@@ -1079,7 +1085,7 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
             held = sorted({cfg.n_robots[g % len(cfg.n_robots)] for g in range(len(cfg.n_robots) * cfg.val_every)
                            if held_out(g, len(cfg.n_robots), cfg.val_every, rule)})
             say(f"--resume: '{out}' was begun before each team size was held out in turn: it goes on holding out "
-                f"every {cfg.val_every}th episode, which is every team of {', '.join(map(str, held))}, as it began "
+                f"every {_ordinal(cfg.val_every)} episode, which is every team of {', '.join(map(str, held))}, as it began "
                 "(a new run holds out each size in turn)")
         b = state.get("best_return")
         best = -math.inf if b is None else float(b)
