@@ -53,6 +53,7 @@ from swarm.transport import (
     client_config,
     declare_publisher,
     declare_token,
+    on_link_closed,
     open_session_async,
     queue_drops,
     router_config,
@@ -433,6 +434,9 @@ class WorldNode:
             if self.opts.on_open is not None:
                 self.opts.on_open()
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
+            # on an external router: say when the link to it closes (every robot is then out of reach,
+            # each lost after its lease; the run ends at its tick cap), which the robots' losses alone do not
+            links = on_link_closed(session, self._router_link_closed) if self.opts.connect else None
             pubs = {
                 # not express: a put only queues (2 us, against 15 us express), at the same latency
                 "obs": [declare_publisher(session, self.keys.obs(i)) for i in range(self.n)],
@@ -479,9 +483,19 @@ class WorldNode:
                     s.close()
                 info_q.close()
                 control_q.close()
+                if links is not None:
+                    with contextlib.suppress(Exception):
+                        links.undeclare()
                 token.undeclare()
                 await asyncio.sleep(0.05)  # let the final clock message leave
         return self.metrics()
+
+    def _router_link_closed(self) -> None:
+        """(On Zenoh's thread.) The link to the external router closed."""
+        if self._t_done is None:  # not the teardown's
+            log.warning("the link to the router at %s closed (it stopped, or the network to it went): no robot "
+                        "can reach this world until it is back; Zenoh reconnects when it can",
+                        ", ".join(self.opts.connect))
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to join a router where this run's world node is alive already: two worlds

@@ -248,6 +248,8 @@ def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
             assert procs.wait(f"robot{i}", 20) == 3, procs.log(f"robot{i}")
             log = procs.log(f"robot{i}")
             assert f"no router answers at {ep} now" in log and "Traceback" not in log, log
+        # and the world, which runs on to its tick cap with every robot lost, says why
+        procs.wait_for_log("world", f"the link to the router at {ep} closed", 10)
 
 
 def _lockstep_world(procs: Procs, tmp_path: Path, run: str, *world_args: str, preexec=None) -> int:
