@@ -170,16 +170,17 @@ def validate_policy_specs(specs: dict[int, str], load: bool = True) -> None:
 
 def world_cmd_default(plan: LaunchPlan, port: int, json_path: Path) -> list[str]:
     """``python -m swarm world <run flags> --run R --listen tcp/HOST:PORT --mode M --json OUT``."""
+    # FLAG=VALUE for a run id or path: one that starts with '-' (--run=-x, --out=-runs) is no flag
     argv = [sys.executable, "-m", "swarm", "world", *plan.world_args,
-            "--run", plan.run, "--listen", f"tcp/{plan.host}:{port}",
-            "--mode", plan.mode, "--json", str(json_path)]
+            f"--run={plan.run}", "--listen", f"tcp/{plan.host}:{port}",
+            "--mode", plan.mode, f"--json={json_path}"]
     if plan.rate is not None:
         argv += ["--rate", f"{plan.rate:g}"]
     if plan.secrets_dir is not None:
         from deploy.security import acl_path, dictionary_path
 
-        argv += ["--auth-dictionary", str(dictionary_path(plan.secrets_dir)),
-                 "--acl", str(acl_path(plan.secrets_dir))]
+        argv += [f"--auth-dictionary={dictionary_path(plan.secrets_dir)}",
+                 f"--acl={acl_path(plan.secrets_dir)}"]
     return argv + _log_args(plan) + _record_args(plan, "world")
 
 
@@ -194,8 +195,8 @@ def _record_args(plan: LaunchPlan, name: str) -> list[str]:
     out = []
     if plan.parts_dir is not None:
         if not plan.rerun_url:
-            return ["--tape", str(Path(plan.parts_dir) / f"{name}.tape")]
-        out += ["--save", str(Path(plan.parts_dir) / f"{name}.rrd")]
+            return [f"--tape={Path(plan.parts_dir) / f'{name}.tape'}"]
+        out += [f"--save={Path(plan.parts_dir) / f'{name}.rrd'}"]
     if plan.rerun_url:
         out += ["--rerun-url", plan.rerun_url]
     return out
@@ -208,10 +209,10 @@ def robot_cmd_default(plan: LaunchPlan, robot: int, connect: str) -> list[str]:
     ``$SWARM_CREDENTIALS`` (what ``swarm robot --credentials`` defaults to), see
     :func:`robot_env`."""
     argv = [sys.executable, "-m", "swarm", "robot", "--id", str(robot),
-            "--connect", connect, "--run", plan.run]
+            "--connect", connect, f"--run={plan.run}"]
     spec = plan.robot_policies.get(robot)
     if spec:
-        argv += ["--policy", spec]
+        argv += [f"--policy={spec}"]
     return argv + _log_args(plan) + _record_args(plan, f"robot-{robot}")
 
 

@@ -819,7 +819,7 @@ def verify_recording(path: Path | str, *, check_footers: bool = True, timeout: f
     p = Path(path)
     if not p.is_file() or p.stat().st_size == 0:
         return False
-    r = _rerun(["rrd", "verify", f"--check-footers={str(check_footers).lower()}", str(p)], timeout)
+    r = _rerun(["rrd", "verify", f"--check-footers={str(check_footers).lower()}", str(p.absolute())], timeout)
     m = _VERIFIED.search(r.stdout + r.stderr)
     return r.returncode == 0 and m is not None and int(m.group(1)) == 1
 
@@ -900,11 +900,12 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     # written beside it and moved into place once it verifies: a merge cut short (a killed
     # launcher) or one that fails leaves no file that looks like the run's recording
     tmp = out.with_name(f".{out.stem}.merging.rrd")
+    names = [str(p.absolute()) for p in usable]  # absolute: a path that starts with '-' is no flag to rerun
     try:
-        r = _rerun(["rrd", "merge", *map(str, usable), "-o", str(tmp)], timeout)
+        r = _rerun(["rrd", "merge", *names, "-o", str(tmp.absolute())], timeout)
         if r.returncode != 0:
             log.warning("rerun merge failed (%s); retrying with --continue-on-error", _plain(r.stderr)[-300:])
-            r = _rerun(["rrd", "merge", "--continue-on-error", *map(str, usable), "-o", str(tmp)], timeout)
+            r = _rerun(["rrd", "merge", "--continue-on-error", *names, "-o", str(tmp.absolute())], timeout)
             if r.returncode != 0:
                 raise RuntimeError(f"rerun rrd merge failed: {_plain(r.stderr)[-500:]}")
         if not verify_recording(tmp, timeout=timeout):

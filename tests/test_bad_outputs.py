@@ -103,6 +103,45 @@ def test_written_turns_a_failed_write_into_one_line() -> None:
         fh.write("x" * 100_000)
 
 
+def test_check_writable_follows_a_dangling_link_and_refuses_a_name_too_long_on_the_way(tmp_path: Path) -> None:
+    """A link to nothing in no folder, a loop of links, a folder on the way that is a link to
+    nothing, and a folder to be made whose name the file system refuses all passed the probe (it made a scratch entry beside the link, or in
+    the nearest folder that exists): ``swarm sim --json`` failed after the episode, ``swarm
+    world --tape`` with a traceback, ``swarm launch --save`` lost the merged recording."""
+    (tmp_path / "real").mkdir()
+    dangling = tmp_path / "nowhere.json"
+    dangling.symlink_to(tmp_path / "gone" / "x.json")
+    into = tmp_path / "into.json"  # to nothing yet, in a folder that exists: made there, and fine
+    into.symlink_to(tmp_path / "real" / "x.json")
+    (tmp_path / "loop1").symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(tmp_path / "loop1")
+    long = tmp_path / "new" / ("y" * 300) / "m.json"
+    (tmp_path / "gone-dir").symlink_to(tmp_path / "gone")
+    cases = [(dangling, {}, "is a symbolic link to .*gone/x.json', which does not exist \\(nor its folder\\)"),
+             (into, {"folder": True}, "is a symbolic link to .*real/x.json', which does not exist; fix the link"),
+             (tmp_path / "loop1", {}, "Too many levels of symbolic links"),
+             (long, {}, "is refused by the file system: File name too long; pass a shorter path"),
+             (long.parent, {"folder": True}, "File name too long"),
+             (tmp_path / "gone-dir" / "m.json", {}, "gone-dir' is a symbolic link to .*gone', which does not exist")]
+    for path, kw, why in cases:
+        with pytest.raises(InputError, match=why):
+            check_writable(path, "--json", **kw)
+    assert check_writable(into, "--json") == into
+    assert check_writable(tmp_path / "new" / ("y" * 200) / "m.json", "--json")  # long, not too long
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gone-dir", "into.json", "loop1", "loop2", "nowhere.json", "real"]
+    assert list((tmp_path / "real").iterdir()) == []  # the probe left nothing where the link points
+
+
+def test_a_node_refuses_a_tape_through_a_dangling_link_in_one_line(tmp_path, capsys, monkeypatch) -> None:
+    """``swarm world --tape t.tape``, t.tape a link into a folder that is gone: a traceback
+    (FileNotFoundError) as the node opened its tape."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "t.tape").symlink_to(tmp_path / "gone" / "t.tape")
+    _one_line_error(capsys, cli_main(["world", "--robots", "2", "--run", "r", "--listen", loopback_endpoint(),
+                                      "--tape", "t.tape"]), "--tape 't.tape' is a symbolic link")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.tape"]
+
+
 # --- commands: outputs checked before the work ---------------------------------------
 
 

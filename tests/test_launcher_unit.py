@@ -623,12 +623,12 @@ def test_launch_command_with_fake_nodes(tmp_path: Path, fakes, monkeypatch, caps
     assert str(tmp_path / "runs" / "cli1" / "metrics.json") in out
     w = seen["world"]
     assert w[1:4] == ["-m", "swarm", "world"]
-    assert w[w.index("--run") + 1] == "cli1" and w[w.index("--seed") + 1] == "3"
+    assert "--run=cli1" in w and w[w.index("--seed") + 1] == "3"
     assert w[w.index("--rho") + 1] == "20.0" and w[w.index("--mode") + 1] == "lockstep"
     r1 = seen["robot-1"]
-    assert r1[3:] == ["robot", "--id", "1", "--connect", w[w.index("--listen") + 1], "--run", "cli1",
-                      "--policy", r1[-1]]
-    assert "--policy" not in seen["robot-0"]  # the leader has no follower policy
+    assert r1[3:-1] == ["robot", "--id", "1", "--connect", w[w.index("--listen") + 1], "--run=cli1"]
+    assert r1[-1].startswith("--policy=")
+    assert not any(a.startswith("--policy") for a in seen["robot-0"])  # the leader has no follower policy
 
 
 def test_a_recording_that_cannot_be_saved_fails_the_launch_and_keeps_the_parts(tmp_path: Path, fakes, monkeypatch,
@@ -691,8 +691,8 @@ def test_per_robot_policies_from_config_and_flags(tmp_path: Path) -> None:
     specs = robot_policy_specs(run_config_from_args(args))
     assert specs == {1: "nearest", 2: "a.onnx", 3: "b.pt"}
     plan = LaunchPlan(run="p", n_robots=4, robot_policies=specs)
-    assert robot_cmd_default(plan, 2, "tcp/127.0.0.1:1")[-2:] == ["--policy", "a.onnx"]
-    assert "--policy" not in robot_cmd_default(plan, 0, "tcp/127.0.0.1:1")
+    assert robot_cmd_default(plan, 2, "tcp/127.0.0.1:1")[-1] == "--policy=a.onnx"
+    assert not any(a.startswith("--policy") for a in robot_cmd_default(plan, 0, "tcp/127.0.0.1:1"))
     with pytest.raises(InputError, match=r"a\.onnx"):
         validate_policy_specs(specs)
     validate_policy_specs({1: "nearest", 2: "shield:greedy-conn"})
@@ -1128,6 +1128,28 @@ def test_the_world_gets_a_map_that_starts_with_a_dash_and_a_bare_policy_over_the
     assert got.map == "-x.npy" and {i: got.decider_for(i) for i in (1, 2, 3)} == {i: cfg.decider_for(i) for i in (1, 2, 3)}
     a = lp.parse_args(["--config", str(conf)])  # no bare --policy: the table stands
     assert run_config_from_args(a).decider_for(2) == "nearest"
+
+
+def test_the_nodes_get_a_run_id_and_paths_that_start_with_a_dash() -> None:
+    """``launch --run=-x`` and ``launch --out=-runs``: the world was given ``--run -x`` and
+    ``--json -runs/...`` and took them for flags (exit 2 before listening, a half-made run
+    folder); a robot's policy file ``-a.onnx`` likewise. Every value goes as FLAG=VALUE."""
+    import argparse
+
+    from swarm.commands import robot, world
+
+    plan = LaunchPlan(run="-x", n_robots=2, robot_policies={1: "-a.onnx"}, parts_dir="-runs/-x/parts",
+                      secrets_dir="-runs/-x/secrets")
+    wp, rp = argparse.ArgumentParser(), argparse.ArgumentParser()
+    world.add_arguments(wp)
+    robot.add_arguments(rp)
+    w = wp.parse_args(world_cmd_default(plan, 7447, Path("-runs/-x/metrics.json"))[4:])
+    assert (w.run, w.json, w.tape) == ("-x", "-runs/-x/metrics.json", "-runs/-x/parts/world.tape")
+    assert (w.auth_dictionary, w.acl) == ("-runs/-x/secrets/router.dict", "-runs/-x/secrets/acl.json")
+    r = rp.parse_args(robot_cmd_default(plan, 1, "tcp/127.0.0.1:7447")[4:])
+    assert (r.id, r.run, r.policy, r.tape) == (1, "-x", "-a.onnx", "-runs/-x/parts/robot-1.tape")
+    live = LaunchPlan(run="-x", n_robots=1, parts_dir="-p", rerun_url="rerun+http://127.0.0.1:9876/proxy")
+    assert rp.parse_args(robot_cmd_default(live, 0, "tcp/127.0.0.1:7447")[4:]).save == "-p/robot-0.rrd"
 
 
 @pytest.mark.parametrize(("text", "path", "says"), [

@@ -425,6 +425,22 @@ def _other_part(tmp_path: Path) -> Path:
 
 
 @pytest.mark.timeout(90)
+def test_parts_whose_paths_start_with_a_dash_merge(tmp_path, monkeypatch):
+    """``swarm launch --out=-runs`` (or ``--run=-x``): ``rerun rrd merge -runs/-x/parts/...``
+    took each part for a flag, and the run's recording was not saved."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "-p").mkdir()
+    parts = []
+    for i in (1, 2):
+        with RobotRecorder(RecordingOptions(run=RUN, save=tmp_path / "-p" / f"-r{i}.rrd"), i) as r:
+            r.observe(0, np.zeros((40, 40), np.uint8), np.zeros((0, 2), np.int32), (1, 1))
+        parts.append(Path("-p") / f"-r{i}.rrd")
+    merged = merge_recordings(parts, Path("-p") / "-run.rrd")
+    assert merged == Path("-p/-run.rrd") and verify_recording(merged)
+    assert sorted(p.name for p in (tmp_path / "-p").iterdir()) == ["-r1.rrd", "-r2.rrd", "-run.rrd"]
+
+
+@pytest.mark.timeout(90)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 def test_interrupted_process_leaves_a_valid_file(tmp_path, sig):
     out, rc, printed = _record_then_signal(tmp_path, sig)

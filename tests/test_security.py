@@ -624,8 +624,8 @@ def test_launch_with_auth_completes(tmp_path: Path) -> None:
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in secrets.iterdir())
     run = json.loads((run_dir / "run.json").read_text())
     argv = run["processes"]["world"]["argv"]
-    assert argv[argv.index("--auth-dictionary") + 1] == str(secrets / "router.dict")
-    assert argv[argv.index("--acl") + 1] == str(secrets / "acl.json")
+    assert f"--auth-dictionary={secrets / 'router.dict'}" in argv
+    assert f"--acl={secrets / 'acl.json'}" in argv
     assert all(v["exit"] == 0 for v in run["processes"].values())
     m = json.loads((run_dir / "metrics.json").read_text())
     assert m["partial"] is False and m["metrics"]["done_reason"] == "explored"

@@ -72,8 +72,9 @@ def _nearest_existing(p):
 
 def check_writable(path, flag: str, folder: bool = False, beside: bool = False):
     """Refuse at once, before any work, an output that cannot be written: a folder where a
-    file goes (or a file where a folder goes), a path under a file, or a place where nothing
-    can be created. It probes by creating and removing a scratch entry next to the output,
+    file goes (or a file where a folder goes), a path under a file, a place where nothing
+    can be created, a symbolic link to nothing in no folder (the output goes where a link
+    points), or a folder on the way, still to be made, with a name too long. It probes by creating and removing a scratch entry next to the output,
     so an existing output is left as it is (a pipe or device is not opened at all: opening
     and closing a FIFO would end its reader's stream). ``beside``: the output is written to a
     scratch file next to it and renamed over it, so its folder must take new files even
@@ -90,9 +91,36 @@ def check_writable(path, flag: str, folder: bool = False, beside: bool = False):
             raise InputError(f"{flag} {str(p)!r} is a file; pass a folder")
         if not folder and p.is_dir():
             raise InputError(f"{flag} {str(p)!r} is a folder; pass a file path")
-    where = p if folder and p.is_dir() else p.parent if p.parent.exists() else _nearest_existing(p.parent)
+    real = p
+    if p.is_symlink() and not p.exists():  # a dangling link (or a loop): the output is made where it points
+        try:
+            os.stat(p)
+        except OSError as exc:
+            why = name_refused(exc)
+            if why is not None:
+                raise InputError(f"{flag}: {why}") from None
+        real = Path(os.path.realpath(p))
+        if folder or not real.parent.is_dir():  # nothing makes the folder a link points into
+            raise InputError(f"{flag} {str(p)!r} is a symbolic link to {str(real)!r}, which does not exist"
+                             f"{'' if folder else ' (nor its folder)'}; fix the link, or pass another path")
+    where = p if folder and p.is_dir() else real.parent if real.parent.exists() else _nearest_existing(real.parent)
     if not where.is_dir():
         raise InputError(f"{flag} {str(p)!r}: {str(where)!r} is not a folder; pass a path in a folder")
+    try:  # a missing folder on the way with a name too long: refused only when made, after the work
+        longest = os.pathconf(where, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        longest = 255
+    q = where
+    for part in real.parts[len(where.parts):]:
+        q = q / part
+        if len(os.fsencode(part)) > longest:
+            import errno
+
+            why = name_refused(OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG), str(p)))
+            raise InputError(f"{flag}: {why}")
+        if q.is_symlink() and not q.exists():  # a folder on the way that is a link to nothing: never made
+            raise InputError(f"{flag} {str(p)!r}: {str(q)!r} is a symbolic link to {os.path.realpath(q)!r}, which "
+                             "does not exist; fix the link, or pass another path")
     try:
         if not folder and p.exists():
             if p.is_file():
