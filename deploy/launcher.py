@@ -60,7 +60,7 @@ from deploy.runs import (
 from deploy.security import ENV_CREDENTIALS
 from deploy.zygote import ForkedProcess, Zygote, ZygoteError
 from deploy.zygote import available as zygote_available
-from swarm.keys import validate_run
+from swarm.keys import id_ranges, validate_run
 from worldsim.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -316,6 +316,24 @@ def tail(path: Path, lines: int = 5, max_bytes: int = 8192) -> list[str]:
     return [ln.strip() for ln in data.splitlines() if ln.strip()][-lines:]
 
 
+def world_failure(path: Path) -> str | None:
+    """Why the world node failed, as it said last in its log (``swarm world: failed: ...``,
+    ``swarm world: error: ...``); None when it said neither (its metrics card, which it prints
+    after the line, is no reason)."""
+    for line in reversed(tail(path, 64, 32768)):
+        for head in ("swarm world: failed: ", "swarm world: error: "):
+            if line.startswith(head):
+                return line[len(head):][:500]
+    return None
+
+
+def _names(children: Sequence[Child]) -> str:
+    """``robot-3`` for one, ``robots 0-29, 31`` for many (a team of 64 made a line 900 wide)."""
+    if len(children) == 1:
+        return children[0].name
+    return "robots " + id_ranges(c.robot for c in children if c.robot is not None)
+
+
 def port_accepts(host: str, port: int, timeout_s: float = 0.2) -> bool:
     """Whether a TCP connection to ``host:port`` succeeds now."""
     try:
@@ -394,6 +412,8 @@ class Launcher:
         self._previous_handlers: dict[int, Any] = {}
         self._result: LaunchResult | None = None
         self._failed_noted: set[str] = set()
+        self._world_noted = False
+        """Whether the world's end was noted: robots that failed after it are noted after it."""
         self._zygote: Zygote | None = None
         self._merged = False
 
@@ -570,14 +590,27 @@ class Launcher:
 
     # -- supervision ---------------------------------------------------------------------
     def poll(self) -> bool:
-        """One supervision step: note robots that failed; True while the world runs."""
+        """One supervision step: note robots that failed; True while the world runs.
+
+        Robots that fail after the world ended are noted once the world's own end is (which
+        says why), in one line per way of ending: with a large team they were a line each,
+        dozens of them above the one that named the cause."""
         world_running = self.world is not None and self.world.poll() is None
-        for r in self.robots:
-            code = r.poll()
-            if code is not None and code != 0 and r.name not in self._failed_noted and not self._interrupted:
+        failed = [r for r in self.robots if r.poll() not in (None, 0) and r.name not in self._failed_noted]
+        if self._interrupted or (not world_running and not self._world_noted):
+            return world_running
+        if world_running:
+            for r in failed:
                 self._failed_noted.add(r.name)
-                after = "; the run goes on without it" if world_running else " after the world ended"
-                self.note(f"{r.name} {r.describe_exit()}{after} (log: {r.log_path})")
+                self.note(f"{r.name} {r.describe_exit()}; the run goes on without it (log: {r.log_path})")
+            return world_running
+        by_exit: dict[str, list[Child]] = {}
+        for r in failed:
+            self._failed_noted.add(r.name)
+            by_exit.setdefault(r.describe_exit(), []).append(r)
+        for how, group in by_exit.items():
+            logs = f"log: {group[0].log_path}" if len(group) == 1 else f"logs: {self.run_dir.path / 'robot-K.log'}"
+            self.note(f"{_names(group)} {how} after the world ended ({logs})")
         return world_running
 
     def supervise(self, on_poll: Callable[[], None] | None = None) -> LaunchResult:
@@ -639,17 +672,20 @@ class Launcher:
     def _after_world_exit(self) -> None:
         assert self.world is not None
         if self.world.returncode != 0:
-            self.note(f"the world node {self.world.describe_exit()} (log: {self.world.log_path})")
+            why = world_failure(self.world.log_path)
+            self.note(f"the world node {self.world.describe_exit()}{': ' + why if why else ''} "
+                      f"(log: {self.world.log_path})")
+        self._world_noted = True
         left = self._wait_all(self.robots, self.robot_grace_s)
+        self.poll()  # those that failed meanwhile, before what is done to the rest
         if not left:
             return
-        self.note(f"{', '.join(c.name for c in left)} still running {self.robot_grace_s:g} s "
-                  "after the world exited: SIGTERM")
+        self.note(f"{_names(left)} still running {self.robot_grace_s:g} s after the world exited: SIGTERM")
         for c in left:
             c.send(signal.SIGTERM)
         left = self._wait_all(left, self.term_s)
         if left:
-            self.note(f"{', '.join(c.name for c in left)} ignored SIGTERM: SIGKILL")
+            self.note(f"{_names(left)} ignored SIGTERM: SIGKILL")
             self._kill(left)
 
     def interrupt(self) -> None:

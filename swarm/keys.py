@@ -73,6 +73,17 @@ def validate_robot_id(robot: int) -> int:
     return robot
 
 
+def id_ranges(ids) -> str:
+    """Robot ids as runs: ``0-29, 31, 40-63`` (the ids of a team of 64 made a line of 250)."""
+    runs: list[list[int]] = []
+    for i in sorted(set(ids)):
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expression builders for one run (``Keys("demo").tx(3)`` → ``swarm/demo/radio/3/tx``)."""

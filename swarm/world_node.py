@@ -21,7 +21,7 @@ import numpy as np
 
 from deploy.config import RunConfig
 from swarm.deciders import decider_label
-from swarm.keys import Keys
+from swarm.keys import Keys, id_ranges
 from swarm.medium import Medium, MediumConfig
 from swarm.messages import (
     MAX_MESSAGE_BYTES,
@@ -511,8 +511,11 @@ class WorldNode:
         while len(self.live) < self.n:
             left = deadline - time.monotonic()
             if left <= 0:
-                missing = sorted(set(range(self.n)) - self.live)
-                raise RunFailed(f"robots {missing} did not come up within {self.opts.ready_timeout:.0f} s")
+                missing = set(range(self.n)) - self.live
+                which = (f"robot {min(missing)} did" if len(missing) == 1
+                         else f"robots {id_ranges(missing)} ({len(missing)} of {self.n}) did")
+                raise RunFailed(f"{which} not come up within {self.opts.ready_timeout:g} s; see the robot logs, "
+                                "and give a host that starts them slowly a longer --ready-timeout")
             await self._wait(min(left, 0.5))
         # subscribers of the robots are declared before their tokens: publishers match
         await asyncio.sleep(0.05)

@@ -71,7 +71,7 @@ conns, robots = [], 0
 # race a slow robot start on a loaded host); 30 s at most for them. A robot says "r" on
 # connecting: the launcher's probe of the port connects too, and hangs up at once.
 give_up = time.monotonic() + 30
-end = None if how.startswith("run:") else math.inf
+end = None if how.startswith(("run:", "fail:")) else math.inf
 while not stop and (end is None or time.monotonic() < end):
     if end is None and (robots >= expect or time.monotonic() > give_up):
         end = time.monotonic() + float(how.split(":")[1])
@@ -88,6 +88,10 @@ while not stop and (end is None or time.monotonic() < end):
 with open(out, "w") as f:
     json.dump({"config": {}, "metrics": {"ticks": 3, "coverage": 0.5, "partial": bool(stop)}}, f)
 print("fake world done", flush=True)
+if how.startswith("fail:") and not stop:  # as `swarm world` fails: its reason, then its metrics card
+    print("swarm world: failed: robots 5-9 (5 of 10) did not come up within 1 s", flush=True)
+    print("+--------+", flush=True)
+    sys.exit(1)
 sys.exit(130 if stop else 0)
 '''
 
@@ -119,6 +123,9 @@ if how == "hang":
 s.settimeout(None)
 while s.recv(1):
     pass
+if how == "lost":  # as a robot node whose world went without a word: it waits 0.5 s for one, then exits 3
+    time.sleep(0.5)
+    sys.exit(3)
 sys.exit(0)
 '''
 
@@ -393,6 +400,45 @@ def test_a_stopped_child_is_continued_so_that_it_acts_on_the_signal(tmp_path: Pa
     finally:
         end_by_pid(proc, [])
         proc.stdout.close()
+
+
+def test_a_failed_world_is_said_with_its_reason_before_its_robots_in_one_line_per_way_they_ended(
+        tmp_path: Path, fakes) -> None:
+    """The world failed after it listened (a robot that did not come up in time): the note said
+    only "the world node exited with code 1" (its reason was in its log alone), after one line
+    per robot that then left ("robot-K exited with code 3 after the world ended"): with a team
+    of 64 the cause was a line among 65."""
+    notes: list[str] = []
+    how = {0: "lost", 1: "lost", 2: "lost", 4: "lost", 3: "hang"}
+    launcher = launch(tmp_path, fakes, "fail:0.3", how, n=5, robot_grace_s=1.5, term_s=0.5, on_note=notes.append)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert result.exit_code == 1 and result.codes["world"] == 1
+    assert notes[0] == ("the world node exited with code 1: robots 5-9 (5 of 10) did not come up within 1 s "
+                        f"(log: {tmp_path / 'runs' / 't1' / 'world.log'})"), notes
+    run_dir = tmp_path / "runs" / "t1"
+    assert notes[1] == f"robots 0-2, 4 exited with code 3 after the world ended (logs: {run_dir / 'robot-K.log'})", notes
+    assert notes[2] == "robot-3 still running 1.5 s after the world exited: SIGTERM", notes
+    assert len(notes) == 5 and "robot-3 ignored SIGTERM: SIGKILL" in notes, notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_a_worlds_failure_is_the_line_it_said_it_with_and_robot_ids_read_as_runs(tmp_path: Path) -> None:
+    from deploy.launcher import world_failure
+    from swarm.keys import id_ranges
+
+    log = tmp_path / "world.log"
+    log.write_text("swarm world: run r, 64 robots, lockstep: listening on tcp/127.0.0.1:1; waiting for the robots\n"
+                   "2026-12-25 04:41:18,853 swarm.world_node WARNING robot 3 lost at tick 7\n"
+                   "swarm world: failed: no answer from the team for 30 s while waiting for robot 3's decision\n"
+                   + "| metric | value |\n" * 40)
+    assert world_failure(log) == "no answer from the team for 30 s while waiting for robot 3's decision"
+    log.write_text("swarm world: run r, 64 robots, lockstep: listening on tcp/127.0.0.1:1; waiting for the robots\n"
+                   "Traceback (most recent call last):\n")
+    assert world_failure(log) is None and world_failure(tmp_path / "none.log") is None
+    assert id_ranges([63, 0, 1, 2, 5, 7, 8, 62]) == "0-2, 5, 7-8, 62-63" and id_ranges([4]) == "4"
 
 
 def test_world_that_dies_at_start_is_one_clear_line(tmp_path: Path, fakes) -> None:

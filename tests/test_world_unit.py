@@ -1117,3 +1117,21 @@ def test_the_trajectory_is_kept_for_the_trajectory_file() -> None:
         node.st = engine.step(node.st, node.world)
     assert len(node.traj.connected) == 5
     np.testing.assert_array_equal(np.stack(node.traj.pos), np.stack(seen))
+
+
+@pytest.mark.parametrize(("live", "says"), [(set(range(28)), "robots 28-63 (36 of 64) did not come up within 0.2 s"),
+                                            (set(range(64)) - {5}, "robot 5 did not come up within 0.2 s")])
+def test_robots_that_do_not_come_up_are_named_as_runs_with_the_flag_that_waits_longer(live, says) -> None:
+    """A team of 64 whose robots 28..63 were slow to start: the world said "robots [28, 29,
+    ..., 63] did not come up within 0 s" (a list 150 wide, a 0.2 s timeout rounded to 0 s)
+    and not what to do about it."""
+    import asyncio
+    from dataclasses import replace
+
+    node = _node(64)
+    node.opts = replace(node.opts, ready_timeout=0.2)
+    node.live = set(live)
+    with pytest.raises(wn.RunFailed) as err:
+        asyncio.run(node._wait_ready())
+    msg = str(err.value)
+    assert msg.startswith(says) and "--ready-timeout" in msg and "\n" not in msg, msg
