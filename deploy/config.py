@@ -21,6 +21,7 @@ policy = "a.onnx"
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -144,10 +145,14 @@ def load_toml(path: str | Path) -> dict[str, Any]:
 
 def _near(spec: str, base: Path | None) -> str:
     """A config file's relative policy or map path: next to the file when it is there, else
-    as written (relative to the current folder). Names (``std``, ``greedy-conn``) stay."""
+    as written (relative to the current folder). Names (``std``, ``greedy-conn``) stay. A
+    leading ``~`` is the home folder, as a shell would read it (no shell reads a config)."""
     if base is None or not spec:
         return spec
     prefix, bare = ("shield:", spec[7:]) if spec.startswith("shield:") else ("", spec)
+    if bare.startswith("~"):
+        home = os.path.expanduser(bare)
+        return spec if home == bare else prefix + home  # ~nobody: as written (not found, and said)
     if Path(bare).is_absolute() or not Path(bare).suffix:
         return spec
     near = base / bare

@@ -1101,6 +1101,12 @@ def test_a_config_files_relative_policy_and_map_paths_are_found_next_to_it(tmp_p
     (cfg_dir / "std").write_text("x")
     plain = run_config_from_dict({"map": "std", "decider": "greedy-conn"}, base=cfg_dir)
     assert (plain.map, plain.decider) == ("std", "greedy-conn")
+    # ~ is the home folder (no shell reads a config): "~/m.npy" said "not found"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    home = run_config_from_dict({"map": "~/m.npy", "decider": "shield:~/p.onnx", "robots": {"2": {"policy": "~/q.pt"}},
+                                 "episode": {"n_robots": 3}}, base=cfg_dir)
+    assert (home.map, home.decider) == (str(tmp_path / "home" / "m.npy"), f"shield:{tmp_path / 'home' / 'p.onnx'}")
+    assert home.robot_policies == {2: str(tmp_path / "home" / "q.pt")}
 
 
 @pytest.mark.parametrize(("code", "text"), [(0, "exited with code 0"), (1, "exited with code 1"),
