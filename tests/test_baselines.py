@@ -595,3 +595,70 @@ def test_the_on_the_way_check_short_cut_gives_the_whole_graph_episodes(n: int, s
     assert calls, "the short cut was not taken"
     assert fast.trajectory.decisions == slow.trajectory.decisions and fast.trajectory.decisions
     np.testing.assert_array_equal(np.stack(fast.trajectory.pos), np.stack(slow.trajectory.pos))
+
+
+def test_the_rendezvous_meets_a_leader_unheard_for_one_tick_where_it_was_heard() -> None:
+    """A leader not heard this tick (age 1 is enough) takes part in the rendezvous at the
+    cell it was last heard on, not along the plan it was heard with: the candidates within
+    rho of that cell meet it (cost 0), the others do not."""
+    b = np.full((30, 30), FREE, np.uint8)
+    b[0, :] = b[-1, :] = b[:, 0] = b[:, -1] = OCCUPIED
+    b[1:4, 1:29] = UNKNOWN
+    pos = np.array([[25, 3], [15, 15]], np.int32)
+    heard = np.array([[15, 17], [15, 15]], np.int32)  # the leader's estimate has walked on since
+    paths = (np.array([[25, c] for c in range(3, 12)], np.int32), pos[1:2].copy())
+    view = TeamView(pos, paths, np.array([1, 0], np.int32), np.ones(2, bool), heard)
+    rho = 8.0
+    cfg = EpisodeConfig(n_robots=2, comm=CommConfig(rho=rho), goals=GoalConfig(n_regular=12), reconnect="walk")
+    spy = Spy(make_decider("expert"))
+    decide(Knowledge(1, 0, 0, b, view), cfg, spy, np.random.default_rng(3))
+    ctx = spy.ctx
+    f, reach = ctx.rendezvous
+    np.testing.assert_array_equal(f[:, 0], np.repeat(heard[:1], len(ctx.cands), axis=0))
+    np.testing.assert_array_equal(f[:, 1], ctx.cands.cells)
+    met = np.linalg.norm(ctx.cands.cells - heard[0], axis=1) <= rho
+    assert met.any() and not met.all(), "the scene must hold both outcomes"
+    np.testing.assert_array_equal(reach[:, 1, 0], met)
+    assert (expert_logits(ctx)[met] == 0).all() and (expert_logits(ctx)[~met] < 0).all()
+
+
+def test_a_held_leader_replans_to_the_nearest_goal_the_team_can_follow() -> None:
+    """Held LEADER_REPLAN ticks, the leader re-decides: of the goals the team can follow
+    (with rho = 100 all of them), the nearest, not any other."""
+    from worldsim.decision import LEADER_REPLAN
+
+    kn, cfg = room_knowledge(100.0)
+    lead = Knowledge(0, 0, 0, kn.belief, kn.view, held=LEADER_REPLAN)
+    d = decide(lead, cfg, None, np.random.default_rng(0))
+    assert d.reason == "replan: team cannot follow"
+    assert len(d.cands) == 3 and d.index == 0 and tuple(d.goal) == TOP
+
+
+@pytest.mark.parametrize("decider", [NearestFrontier(), HungarianFrontier()], ids=["nearest", "hungarian"])
+def test_frontier_only_deciders_rank_every_frontier_above_every_regular_goal(decider: Decider) -> None:
+    """REGULAR_PENALTY's promise, on every candidate and not only the chosen one: the left
+    gap, 29 ticks away, still outranks a regular goal a few ticks away."""
+    kn, cfg = room_knowledge(10.0)
+    cfg = EpisodeConfig(n_robots=3, sensor=cfg.sensor, comm=cfg.comm, goals=GoalConfig(n_regular=8, regular_spacing=2.0))
+    spy = Spy(decider)
+    decide(kn, cfg, spy, np.random.default_rng(3))
+    c, s = spy.ctx.cands, spy.scores_seen
+    assert c.is_frontier.sum() == 3 and (~c.is_frontier).sum() > 0
+    assert c.dist[c.is_frontier].max() == 29 and c.dist[~c.is_frontier].min() < 9
+    assert s[c.is_frontier].min() > s[~c.is_frontier].max()
+
+
+def test_hungarian_assigns_the_living_followers_from_the_ends_of_their_plans() -> None:
+    """Robot 1 decides at (10, 30): right 9 ticks, top 10, left 29. Follower 2 stands at
+    (10, 16) but its plan ends at (10, 37), 2 cells from the right gap; robot 3, dead, lies
+    at (2, 20) beside the top gap. By hand, over followers 1 and 2 only: 1-top + 2-right
+    costs 10 + 2 = 12, 1-right + 2-top 9 + 19.2, so robot 1 takes the top gap. (From 2's
+    current cell robot 1 would take the right gap; with the dead robot assigned, the left.)"""
+    kn, cfg = room_knowledge(10.0)
+    pos = np.array([[10, 20], [10, 30], [10, 16], [2, 20]], np.int32)
+    paths = (kn.view.paths[0], pos[1:2].copy(), np.array([[10, c] for c in range(16, 38)], np.int32), pos[3:4].copy())
+    view = TeamView(pos, paths, np.zeros(4, np.int32), np.array([True, True, True, False]))
+    cfg = EpisodeConfig(n_robots=4, sensor=cfg.sensor, comm=cfg.comm, goals=GoalConfig(n_regular=0))
+    d = decide(Knowledge(1, 0, 0, kn.belief, view), cfg, HungarianFrontier(), np.random.default_rng(0))
+    np.testing.assert_array_equal(d.cands.dist, [9, 10, 29])
+    assert tuple(d.goal) == TOP

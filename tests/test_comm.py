@@ -421,3 +421,14 @@ def test_hops_on_a_wide_graph() -> None:
     adj[1:257, 257] = True
     adj |= adj.T
     assert hops(adj)[0, 257] == 2
+
+
+def test_line_of_sight_takes_a_fractional_position_at_its_nearest_cell() -> None:
+    """A prediction puts robots between cells (pushed along a unit vector): line of sight
+    is judged from the nearest cell, as predicted_gains takes it. At row 0.6 both robots are
+    on row 1, whose (1, 2) is a wall; at row 0.4 they are on row 0, which is clear."""
+    occ = _cells((1, 2))
+    assert not line_of_sight(occ, np.array([[0.6, 0.0], [0.6, 4.0]]))[0, 1]
+    assert line_of_sight(occ, np.array([[0.4, 0.0], [0.4, 4.0]]))[0, 1]
+    adj = adjacency(np.array([[[0.6, 0.0], [0.6, 4.0]], [[0.4, 0.0], [0.4, 4.4]]]), CommConfig(rho=5.0, model="los"), occ)
+    np.testing.assert_array_equal(adj[:, 0, 1], [False, True])

@@ -514,6 +514,20 @@ def test_unreachable_external_goal_idles_the_leader() -> None:
     assert (got[0].path == st.pos[0]).all() and len(got[0].path) == cfg.idle_wait + 1
 
 
+def test_an_external_goal_on_the_leaders_own_cell_is_reached() -> None:
+    """A human's goal on the cell the leader stands on is reached (an idle decision that
+    says so), not unreachable: the leader's own cell is on its distance field (0)."""
+    from worldsim.decision import Knowledge
+    from worldsim.prediction import TeamView
+
+    belief = np.full((5, 5), FREE, np.uint8)
+    pos = np.array([[2, 2]], np.int32)
+    view = TeamView(pos, (pos.copy(),), np.zeros(1, np.int32), np.ones(1, bool))
+    d = decide(Knowledge(0, 0, 0, belief, view, external_goal=(2, 2)), EpisodeConfig(n_robots=1), None,
+               np.random.default_rng(0))
+    assert d.idle and d.reason == "external goal reached", d.reason
+
+
 def _goto(st, world, goal, rngs, got):
     """Give the leader ``goal`` and run until the goal ends (reached, or as near as it can)."""
     st = engine.set_external_goal(st, world, goal)

@@ -148,6 +148,12 @@ DIAGONAL_ONLY = """
 .....
 """
 
+DIAGONAL_TOUCH = """
+.#?.
+..#.
+####
+"""
+
 
 @pytest.mark.parametrize(
     ("drawing", "start", "min_size", "mask", "sizes", "goals"),
@@ -205,6 +211,17 @@ DIAGONAL_ONLY = """
             [],
             set(),
             id="diagonal-free-neighbour-is-no-frontier",
+        ),
+        pytest.param(
+            # (0, 2)'s free 4-neighbour is an unreachable pocket; the reachable (1, 1) only
+            # touches it diagonally, which does not make it usable
+            DIAGONAL_TOUCH,
+            (1, 0),
+            1,
+            {(0, 2)},
+            [],
+            set(),
+            id="frontier-touching-the-reachable-area-only-diagonally-is-dropped",
         ),
     ],
 )
@@ -502,3 +519,22 @@ def test_frontier_goal_must_be_a_known_rule() -> None:
 
     with pytest.raises(InputError, match="frontier_goal must be 'centroid' or 'in_view'"):
         GoalConfig(frontier_goal="middle").validate()
+
+
+def test_two_clusters_sharing_a_goal_cell_give_one_candidate() -> None:
+    """Two frontier clusters (one cell each, above and below the corridor's end, not
+    8-connected) both have (1, 3) as the reachable cell nearest their centroid: the
+    candidates hold that cell once, not twice (a duplicate would take a k_max slot)."""
+    belief = codes(
+        """
+        ###?#
+        #...#
+        ###?#
+        """
+    )
+    dist = distance_field(belief == FREE, np.array([(1, 1)]))
+    cands, fr = candidates(belief, dist, GoalConfig(n_regular=0), np.random.default_rng(0))
+    assert sorted(map(tuple, fr.goals.tolist())) == [(1, 3), (1, 3)]
+    assert cands.cells.tolist() == [[1, 3]]
+    np.testing.assert_array_equal(cands.dist, [2])
+    np.testing.assert_array_equal(cands.size, [1])
