@@ -493,9 +493,9 @@ class WorldNode:
     def _router_link_closed(self) -> None:
         """(On Zenoh's thread.) The link to the external router closed."""
         if self._t_done is None:  # not the teardown's
-            log.warning("the link to the router at %s closed (it stopped, or the network to it went): no robot "
-                        "can reach this world until it is back; Zenoh reconnects when it can",
-                        ", ".join(self.opts.connect))
+            log.warning("the link to the router at %s closed (it stopped, or the network to it went): the robots "
+                        "lose this world and leave; it goes on to its tick cap, and robots started again once the "
+                        "router is back rejoin (Zenoh reconnects when it can)", ", ".join(self.opts.connect))
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to join a router where this run's world node is alive already: two worlds

@@ -1242,3 +1242,13 @@ def test_two_viewer_flags_that_ask_for_different_viewers_are_refused(tmp_path: P
         build_plan(_launch_args(["--robots", "2", "--out", str(tmp_path / "r"), *flags]))
     assert needle in str(got.value)
     assert not (tmp_path / "r").exists()
+
+
+def test_the_exits_line_groups_robots_that_ended_alike() -> None:
+    """A failed run of 64 robots listed all 65 processes' exits on one line."""
+    from swarm.commands.launch import exits_text
+
+    big = {"world": 1, **{f"robot-{i}": 3 if i < 30 else 0 for i in range(64)}}
+    assert exits_text(big) == "world=1; robots 0-29=3; robots 30-63=0"
+    assert exits_text({"world": 0, "robot-0": 0, "robot-1": -9, "robot-2": 0}) == \
+        "world=0; robots 0, 2=0; robot-1=137 (SIGKILL)"

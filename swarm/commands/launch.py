@@ -281,7 +281,22 @@ def _print_summary(result, console) -> None:
     print(f"logs:    {result.run_dir}/")
     failed = {k: v for k, v in result.codes.items() if v != 0}
     if failed:
-        print("exits:   " + ", ".join(f"{k}={_exit_text(v)}" for k, v in result.codes.items()))
+        print("exits:   " + exits_text(result.codes))
+
+
+def exits_text(codes: dict[str, int]) -> str:
+    """``world=1; robots 0-29=3; robots 30-63=0``: each process's exit, robots that ended alike
+    as id ranges (a team of 64 named all 65 processes on one line)."""
+    from swarm.keys import id_ranges
+
+    out = [f"{k}={_exit_text(v)}" for k, v in codes.items() if not k.startswith("robot-")]
+    alike: dict[str, list[int]] = {}
+    for k, v in codes.items():
+        if k.startswith("robot-") and k[6:].isdigit():
+            alike.setdefault(_exit_text(v), []).append(int(k[6:]))
+    for text, ids in sorted(alike.items(), key=lambda kv: min(kv[1])):
+        out.append(f"robot-{ids[0]}={text}" if len(ids) == 1 else f"robots {id_ranges(ids)}={text}")
+    return "; ".join(out)
 
 
 def _exit_text(code: int) -> str:
