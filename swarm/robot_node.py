@@ -343,24 +343,34 @@ class RobotNode:
 
     async def _radio(self, sub) -> None:
         while True:
-            s = await sub.get()
-            self.counters.inc("received")
-            try:
-                batch = decode(s.payload, RxBatch)
-                if batch.robot != self.id:
-                    raise MessageError(f"rx batch addressed to robot {batch.robot}")
-            except MessageError as exc:
-                self.counters.drop("dropped_malformed", log, "dropped a malformed rx batch: %s", exc)
-                continue
-            try:
-                self._hear_all(batch.datagrams)
-            except Exception:
-                self._failed("a radio batch")
-            self.rx_count += 1
-            self.rx_event.set()
-            if batch.through > self.heard_through:
-                self.heard_through = batch.through
-                self.through_event.set()
+            self._take_rx(await sub.get())
+
+    def _take_rx(self, s) -> None:
+        self.counters.inc("received")
+        try:
+            batch = decode(s.payload, RxBatch)
+            if batch.robot != self.id:
+                raise MessageError(f"rx batch addressed to robot {batch.robot}")
+        except MessageError as exc:
+            self.counters.drop("dropped_malformed", log, "dropped a malformed rx batch: %s", exc)
+            return
+        try:
+            self._hear_all(batch.datagrams)
+        except Exception:
+            self._failed("a radio batch")
+        self.rx_count += 1
+        self.rx_event.set()
+        if batch.through > self.heard_through:
+            self.heard_through = batch.through
+            self.through_event.set()
+
+    def _hear_what_is_left(self) -> None:
+        """The run is over: hear the radio batches still queued. The world routes the last
+        tick's states before its clock says "done", but the clock's task may run first, and the
+        map the robot ends with (and records) lacked them (a peer's last few cells, now and then)."""
+        sub = getattr(self, "_subs", {}).get("rx")
+        while sub is not None and (s := sub.get_nowait()) is not None:
+            self._take_rx(s)
 
     def _hear(self, d: Datagram) -> None:
         """Hear one datagram: decoded and checked whole before any of it is kept."""
@@ -680,6 +690,7 @@ class RobotNode:
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
+                self._hear_what_is_left()
                 with contextlib.suppress(Exception):
                     links.undeclare()
                 with contextlib.suppress(Exception):

@@ -718,3 +718,30 @@ def test_a_policy_swapped_away_from_is_freed_at_once() -> None:
         assert [r() is None for r in swapped] == [True] * len(swapped)
     finally:
         gc.enable()
+
+
+def test_radio_batches_queued_behind_the_clocks_done_are_heard_before_the_robot_ends() -> None:
+    """The world routes the last tick's states before its clock says "done"; when the clock's
+    task ran first, the robot ended (and recorded) a map without them. What is still queued is
+    heard, malformed batches dropped and counted as the radio task would."""
+    from swarm.messages import RxBatch
+    from swarm.transport import RawSample
+
+    class _Queued:
+        def __init__(self, payloads):
+            self.items = [RawSample("r", p) for p in payloads]
+
+        def get_nowait(self):
+            return self.items.pop(0) if self.items else None
+
+    rng = np.random.default_rng(7)
+    last = [_state(rng, 2, 9), _state(rng, 3, 9, full=True)]
+    node, twin = _node(), _node()
+    node._subs = {"rx": _Queued([encode(RxBatch(tick=9, robot=ME, datagrams=tuple(last), through=9)), b"\x00junk"])}
+    node._hear_what_is_left()
+    twin._hear_all(last)
+    twin.counters.inc("dropped_malformed")  # the junk batch
+    _same(node, twin)
+    assert node.rx_count == 1 and node.heard_through == 9 and node.counters["dropped_malformed"] == 1
+    assert node._subs["rx"].items == [] and np.count_nonzero(node.mem.belief) > 0
+    _node()._hear_what_is_left()  # no subscriptions yet (it ended before it joined): nothing to hear
