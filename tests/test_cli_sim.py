@@ -91,17 +91,17 @@ def test_sim_says_when_the_deadlock_rule_split_the_team(tmp_path):
 
 
 def test_sim_says_when_the_stall_rule_split_the_team(tmp_path):
-    # greedy-conn on maze seed 5 stalls (held followers, the map not growing) 4 times; each
+    # greedy-conn on maze seed 5 stalls (held followers, the map not growing) 6 times; each
     # time the stall rule lets one go, and those are the episode's disconnections; the team
     # explores the maze
     out = tmp_path / "m.json"
     r = swarm("sim", "--robots", "5", "--map", "maze", "--seed", "5", "--decider", "greedy-conn", "--json", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
-    assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 4
+    assert d["stall_moves"] == d["deadlock_moves"] == d["metrics"]["disconnections"] == 6
     assert d["metrics"]["done_reason"] == "explored"
     text = " ".join(r.stdout.split())
-    assert "note: 4 of the 4 disconnection(s) were a robot going on after it had been held (the leader: stood) 60 " \
+    assert "note: 6 of the 6 disconnection(s) were a robot going on after it had been held (the leader: stood) 60 " \
            "ticks while the " \
            "team map did not grow (the motion guard's stall rule)" in text
     assert "deadlock rule" not in text

@@ -185,23 +185,24 @@ def test_all_guard_breaks_a_stall_the_deadlock_rule_does_not_see(stall_wait, hel
 
 @pytest.mark.timeout(300)
 def test_the_stall_rule_ends_a_livelock_in_a_maze() -> None:
-    """Maze 6 of the paper's set (greedy-conn, seed 6000): from about tick 600 three followers
-    are held for good, re-deciding the same goal every tick, while the fourth moves about in
-    known space, so the deadlock rule never fires and the map stops growing. The stall rule
-    lets one of them go, and the team explores on. (Found under the paper's reconnect rule.)"""
-    grid = make_map("maze", seed=6, size=100)
+    """Maze 1 of the paper's set (greedy-conn, seed 1000): from about tick 580 the map stops
+    growing for good, the team whole and no move forced: followers are held, re-decide, and
+    are held again, so the deadlock rule never fires. The stall rule lets one of them go, and
+    the team explores on. (Found under the paper's reconnect rule. Maze 6, seed 6000 was the
+    scene until the gains were made exact: its livelock came from OpenCV's rounding noise.)"""
+    grid = make_map("maze", seed=1, size=100)
     ticks = 1300
 
     def run(stall_wait: int):
         cfg = EpisodeConfig(n_robots=5, max_ticks=ticks, stall_wait=stall_wait, reconnect="straight")
-        return run_episode(grid, cfg, make_decider("greedy-conn"), seed=6000)
+        return run_episode(grid, cfg, make_decider("greedy-conn"), seed=1000)
 
     stuck, freed = run(0), run(PACING_MAX_WAIT)
     assert stuck.state.n_forced == 0 and stuck.metrics.comm_ratio == 1.0
-    assert stuck.state.held.max() >= 600, stuck.state.held  # followers held for good
-    assert stuck.state.coverage[ticks] == stuck.state.coverage[ticks - 600] < 0.4
+    assert stuck.state.held.max() > 0, stuck.state.held  # followers held at the end
+    assert stuck.state.coverage[ticks] == stuck.state.coverage[ticks - 600] < 0.6
     assert freed.state.n_stall_forced >= 1
-    assert freed.state.coverage[ticks] > stuck.state.coverage[ticks] + 0.2
+    assert freed.metrics.coverage > stuck.state.coverage[ticks] + 0.2  # (it ends explored, before the cap)
 
 
 def test_leader_guard_looks_ahead_along_the_followers_plans() -> None:

@@ -198,13 +198,22 @@ def test_gain_map_hand_drawn() -> None:
     assert gain_map(np.full((7, 7), FREE, np.uint8), 3.0).max() == pytest.approx(0)
 
 
-@pytest.mark.parametrize(("seed", "radius"), [(0, 2.0), (1, 3.5), (2, 10.0), (3, 6.0)])
-def test_gain_map_matches_disk_count(seed: int, radius: float) -> None:
+@pytest.mark.parametrize(("seed", "radius", "shape", "known"), [
+    (0, 2.0, (25, 30), None), (1, 3.5, (25, 30), None), (2, 10.0, (25, 30), None), (3, 6.0, (25, 30), None),
+    # the lidar's range on a map of the paper's size, an explored block in the unknown: OpenCV
+    # filters through a DFT there, and its sums came off whole numbers by up to 1.5e-13, by a
+    # different amount in each OpenCV release (random beliefs come out exact)
+    (4, 10.0, (100, 100), (20, 60, 10, 70)), (5, 10.0, (100, 100), (0, 50, 0, 100)), (6, 15.0, (60, 80), (5, 40, 30, 75))])
+def test_gain_map_matches_disk_count_exactly(seed: int, radius: float, shape, known) -> None:
     rng = np.random.default_rng(seed)
-    belief = rng.integers(0, 3, size=(25, 30)).astype(np.uint8)
+    belief = rng.integers(0, 3, size=shape).astype(np.uint8)
+    if known is not None:
+        r0, r1, c0, c1 = known
+        belief[:] = UNKNOWN
+        belief[r0:r1, c0:c1] = rng.choice([FREE, OCCUPIED], (r1 - r0, c1 - c0), p=[0.8, 0.2])
     g = gain_map(belief, radius)
     assert g.shape == belief.shape and g.dtype == np.float32
-    np.testing.assert_allclose(g, gains_ref(belief, radius), atol=1e-3)
+    np.testing.assert_array_equal(g, gains_ref(belief, radius))
 
 
 def test_predicted_gains_rounds_and_clips() -> None:

@@ -30,8 +30,8 @@ def _team(procs: Procs, run: str, ep: str, n: int, world_args: list[str], robot_
 
 # the second case: a short comm range where the paced leader is held LEADER_REPLAN ticks
 # and re-decides (the held count travels in DecideReq)
-PACED = ["--map", "random", "--size", "40", "--seed", "1", "--robots", "3", "--max-ticks", "400", "--rho", "8",
-         "--sensor-range", "6", "--pacing", "all", "--reconnect", "straight", "--decider", "greedy-conn"]
+PACED = ["--map", "random", "--size", "40", "--seed", "5", "--robots", "3", "--max-ticks", "400", "--rho", "8",
+         "--sensor-range", "4", "--pacing", "all", "--reconnect", "straight", "--decider", "greedy-conn"]
 
 
 # the third: reconnect = "walk" on a small maze where the team splits, so followers decide on
@@ -58,7 +58,7 @@ class _CountUnheardRendezvous:
     ("args", "seed", "extra"),
     [
         pytest.param(SMALL, 2, {}, id="small"),
-        pytest.param(PACED, 1, {"rho": 8.0, "sensor": 6.0, "reconnect": "straight"}, id="leader-replans"),
+        pytest.param(PACED, 5, {"rho": 8.0, "sensor": 4.0, "reconnect": "straight"}, id="leader-replans"),
         pytest.param(WALK, 4, {"rho": 8.0, "map": "maze", "reconnect": "walk"}, id="walk-rendezvous"),
     ],
 )

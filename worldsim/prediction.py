@@ -45,9 +45,14 @@ def _disk_kernel(radius: float) -> np.ndarray:
 
 
 def gain_map(belief: np.ndarray, sensor_range: float) -> np.ndarray:
-    """(H, W) float32: unknown cells of ``belief`` within ``sensor_range`` of each cell."""
+    """(H, W) float32: unknown cells of ``belief`` within ``sensor_range`` of each cell, as
+    whole numbers. For a kernel of 11 x 11 or more OpenCV filters through a DFT, whose sums
+    are off by up to 1e-13 and by a different amount in each OpenCV release (4.12 and 4.13
+    differ): candidates of equal gain were ordered by that noise, and the same seed gave
+    another episode where another OpenCV was installed. Rounded, the counts are exact."""
     unknown = (belief == 0).astype(np.float32)
-    return cv2.filter2D(unknown, -1, _disk_kernel(sensor_range), borderType=cv2.BORDER_CONSTANT)
+    out = cv2.filter2D(unknown, -1, _disk_kernel(sensor_range), borderType=cv2.BORDER_CONSTANT)
+    return np.rint(out, out=out)
 
 
 def predict_positions(
