@@ -83,6 +83,12 @@ FULL_EVERY = 25
 """Ticks between two broadcasts of a robot's whole (compressed) belief."""
 WANT_AGAIN_S = 5.0
 """Lockstep: seconds a robot waits for the medium's answer to its want before it asks again."""
+END_RX_WAIT_S = 2.0
+"""Lockstep, once the clock said the run ended: how long a robot that took the last tick in
+waits for the world's last radio batch (``through`` the last tick). It comes within
+milliseconds, but on a thread of its own: zenoh-python runs each subscription's callbacks on a
+thread of its own, so the clock's word can be queued before the batch the world sent ahead of
+it. Well below the launcher's 5 s grace for robots once the world has exited."""
 
 
 class WorldLost(RuntimeError):
@@ -133,6 +139,8 @@ class RobotNode:
         self.world_lost = False
         self.ended = False
         """Whether the world's clock said the episode ended."""
+        self.end_tick = -1
+        """The tick the clock said the episode ended at."""
         self.router_lost = False
         """Whether no router was reachable either when the world's token went."""
         self.away: tuple[float, float] | None = None
@@ -400,7 +408,7 @@ class RobotNode:
                     except ValueError as exc:
                         raise MessageError(f"radio_state.full: {exc}") from None
                 mem.merge_cells(b.cells, codes)
-            mem.hear(b.robot, b.tick, b.path)
+            self._heard(b)
         except MessageError as exc:
             self.counters.drop("dropped_malformed", log, "dropped a malformed datagram: %s", exc)
 
@@ -441,7 +449,17 @@ class RobotNode:
             np.maximum(mem.belief, full, out=mem.belief)
         mem.merge_cells(cells[:n_cells], codes)
         for b in bodies:
-            mem.hear(b.robot, b.tick, b.path)
+            self._heard(b)
+
+    def _heard(self, b: RadioState | RadioPlan) -> None:
+        """A peer's path as it said it at ``b.tick``, unless the robot has heard it say a later
+        one: what the medium hands over comes on three subscriptions (an ObsBatch's, a
+        DecideReq's, an RxBatch's), each read by its own task and fed by its own callback
+        thread, so an RxBatch sent before an ObsBatch could be heard after it, and the peer
+        was taken to be where it was ticks before (a decision on knowledge the engine's
+        differs from)."""
+        if b.tick >= self.mem.heard_tick[b.robot]:
+            self.mem.hear(b.robot, b.tick, b.path)
 
     async def _wait_rx(self, req: DecideReq) -> None:
         """Until the radio batches sent before ``req`` are heard, or RX_WAIT_MAX_S in all
@@ -502,7 +520,7 @@ class RobotNode:
                 self.counters.drop("dropped_malformed", log, "dropped a malformed clock message: %s", exc)
                 continue
             if c.done:
-                self.ended = True
+                self.ended, self.end_tick = True, c.tick
                 self.done.set()
                 return
 
@@ -512,8 +530,29 @@ class RobotNode:
         sub = getattr(self, "_subs", {}).get("clock")
         while not self.ended and sub is not None and (s := sub.get_nowait()) is not None:
             with contextlib.suppress(MessageError):
-                self.ended = decode(s.payload, Clock).done
+                c = decode(s.payload, Clock)
+                self.ended, self.end_tick = c.done, c.tick
         return self.ended
+
+    async def _hear_the_end(self) -> None:
+        """Lockstep, the clock said the run ended: hear the world's last radio batch (``through``
+        the last tick: the last tick's states, routed before the clock said "done") before the
+        robot ends, for at most END_RX_WAIT_S. Each subscription's callbacks run on a thread of
+        their own, so the clock's word was taken in first now and then, and the robot ended (and
+        recorded) a map a peer's last cells short. A robot that did not take the last tick in
+        (the world took it for lost) is sent nothing, and does not wait."""
+        end = self.end_tick
+        if not (self.lockstep and self.ended and not self.world_lost and 0 <= end <= self.tick):
+            return
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(END_RX_WAIT_S):  # not wait_for: it can swallow a cancel
+                while self.heard_through < end:
+                    self.through_event.clear()
+                    await self.through_event.wait()
+        if self.heard_through < end:
+            log.warning("robot %d: the world's last radio batch (through tick %d) did not come within %g s of the "
+                        "end; heard through tick %d, so the map it ends with may lack a peer's last cells", self.id,
+                        end, END_RX_WAIT_S, self.heard_through)
 
     async def _heartbeat(self, period_s: float = 0.25) -> None:
         """Note when the loop stood still longer than the link's lease with the process given
@@ -686,6 +725,7 @@ class RobotNode:
                 for t in tasks:
                     if t.done() and not t.cancelled() and t.exception() is not None:
                         raise t.exception()
+                await self._hear_the_end()
             finally:
                 for t in tasks:
                     t.cancel()

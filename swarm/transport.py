@@ -8,7 +8,12 @@ Facts this module is built on (eclipse-zenoh 1.10.2, see ``shared/research.md``)
   Clients behind a router work; peers do not relay for other peers. A router or peer
   ``open()`` waits ``scouting/delay`` (500 ms by default) even with multicast off; the
   configs here set it to 0 (open in ~1 ms).
-* Zenoh callbacks run on Zenoh's threads and their exceptions are swallowed. A ``put``
+* zenoh-python runs each subscriber's callback on a Python thread of that subscriber's own
+  (``handlers.Callback(indirect=True)``, the default), so nothing orders two subscriptions'
+  samples: one published after another on a different key may be queued first (a quarter of
+  the pairs on a loaded host). Order holds within one subscription only; what must follow
+  something else says so in the message (``RxBatch.through``, ``DecideReq.rx_seq``).
+* Zenoh callbacks run on those threads and their exceptions are swallowed. A ``put``
   issued from inside a subscriber callback never arrived in a ping-pong test. So the
   callbacks here only copy the key and the payload bytes into a thread-safe bounded queue
   and wake the event loop with ``loop.call_soon_threadsafe``; all decoding, replying and

@@ -198,6 +198,8 @@ class WorldNode:
         self._team_scratch = np.ones((h, w), np.uint8)  # scan_into's team map: never written
         self.pending: dict[int, list[Datagram]] = {i: [] for i in range(self.n)}
         """Lockstep: datagrams routed to each robot and not yet handed over (see protocol)."""
+        self._handed_over_the_end = False
+        """Lockstep: whether the last radio batches (``through`` the last tick) went out."""
         self.rx_wanted: dict[int, set[int]] = {}
         """Lockstep: robot -> the ticks it wants what was routed to it through (each answered
         once routed; a want is kept on its own, so a higher one never hides a lower one)."""
@@ -473,6 +475,9 @@ class WorldNode:
                 self.loop_cpu_s = time.thread_time() - loop0
             finally:
                 if self.st is not None:
+                    if self.opts.mode == "lockstep" and not self._handed_over_the_end:
+                        with contextlib.suppress(Exception):  # stopped early: what was routed, and the end
+                            self._flush_pending(int(self.st.tick), every=True)
                     with contextlib.suppress(Exception):
                         self.pub_clock.put(encode(Clock(tick=self.st.tick, phase="end", done=True)))
                     await asyncio.sleep(0.1)  # the clock's "done" reaches the robots first
@@ -727,13 +732,20 @@ class WorldNode:
 
     def _flush_pending(self, tick: int, every: bool = False) -> None:
         """Lockstep: hand over held datagrams whose oldest was routed RX_FLUSH_TICKS ago
-        (``every``: all of them, at the end of the episode).
+        (``every``: all of them, at the end of the episode, to every robot alive with
+        ``through`` = ``tick``, an empty batch too: a robot told "done" by the clock waits for
+        it, as the clock's word may reach it first; see RobotNode._hear_the_end).
 
         This never overtakes a robot's held observations: a datagram is routed at tick t
         only once every robot alive at t has sent its state of t, so each has been sent its
         observations up to t (and a robot that rejoins later holds none of those ticks)."""
+        if every:
+            self._handed_over_the_end = True
         for j, items in self.pending.items():
-            if items and (every or items[0].rx_tick <= tick - RX_FLUSH_TICKS):
+            if every and self.st.alive[j]:
+                self._send_rx(j, items, tick, through=tick)
+                self.pending[j] = []
+            elif items and (every or items[0].rx_tick <= tick - RX_FLUSH_TICKS):
                 if self.st.alive[j]:
                     self._send_rx(j, items, tick)
                 self.pending[j] = []

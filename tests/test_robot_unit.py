@@ -335,25 +335,49 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
 
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
 
+    share = []
+
     async def main() -> None:
         beat = asyncio.create_task(node._heartbeat(period_s=0.05))
         await asyncio.sleep(0.12)
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.process_time()
         if busy:
-            c0 = time.process_time()
             while time.process_time() - c0 < 0.6 or time.monotonic() - t0 < 0.6:  # CPU work that holds the loop
                 sum(range(1000))
         else:
             time.sleep(0.6)  # noqa: ASYNC251 - on purpose: the loop held, the process given no CPU
+        share.append((time.process_time() - c0) / (time.monotonic() - t0))
         await asyncio.sleep(0.12)
         beat.cancel()
 
     asyncio.run(main())
     assert not node.done.is_set()  # noted only: alone it proves no dropped link
     if busy:
+        if share[0] < 0.5:  # a loaded host gave the busy loop 0.6 s of CPU in 4.1 s: starved, as the rule says
+            pytest.skip(f"the host gave this process {share[0]:.0%} of a core while it held the loop: no longer "
+                        "a process given CPU (the rule itself: test_a_loop_held_past_the_lease_is_away_only_with_under_a_quarter_of_its_time_on_the_cpu)")
         assert node.away is None
     else:
         assert node.away is not None and 0.4 < node.away[1] < 2.0
+
+
+@pytest.mark.parametrize("cpu_s, away", [(0.6, False), (0.16, False), (0.14, True), (0.0, True)])
+def test_a_loop_held_past_the_lease_is_away_only_with_under_a_quarter_of_its_time_on_the_cpu(cpu_s, away,
+                                                                                           monkeypatch) -> None:
+    """The heartbeat's rule, on clocks the test holds: the loop held 0.6 s past its beat (the
+    lease is 0.2 s) counts as away only when the process had under a quarter of that on the
+    CPU. (The real-time test above, busy, failed on a loaded host: its busy loop got 0.6 s of
+    CPU in 4.1 s, which this rule rightly calls starved.)"""
+    import types
+
+    from swarm import robot_node
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
+    node._beat = (100.0, 10.0, 0.05)
+    fake = types.SimpleNamespace(monotonic=lambda: 100.0 + 0.05 + 0.6, process_time=lambda: 10.0 + cpu_s)
+    monkeypatch.setattr(robot_node, "time", fake)
+    assert node._stood_still() is away
+    assert (node.away is not None) is away and (not away or abs(node.away[1] - 0.6) < 1e-9)
 
 
 @pytest.mark.parametrize("stood_still", [True, False])
@@ -745,3 +769,97 @@ def test_radio_batches_queued_behind_the_clocks_done_are_heard_before_the_robot_
     assert node.rx_count == 1 and node.heard_through == 9 and node.counters["dropped_malformed"] == 1
     assert node._subs["rx"].items == [] and np.count_nonzero(node.mem.belief) > 0
     _node()._hear_what_is_left()  # no subscriptions yet (it ended before it joined): nothing to hear
+
+
+def _told_done_at(node: RobotNode, tick: int, took_in: int) -> RobotNode:
+    """``node`` in lockstep, its last observation of tick ``took_in``, and the clock's "done" at ``tick``."""
+    node.lockstep, node.tick, node.ended, node.end_tick = True, took_in, True, tick
+    return node
+
+
+def test_a_robot_told_done_waits_for_the_worlds_last_radio_batch_that_comes_after_the_clocks_word(caplog) -> None:
+    """zenoh-python runs each subscription's callbacks on a thread of its own, so the batch of
+    the last tick's states, sent before the clock's "done", reached the rx queue after it now
+    and then (hearing what was queued at the end did not help: it was not queued yet), and the
+    robot ended (and recorded) a map a peer's last cells short: CI failed
+    test_each_robots_recorded_final_map_is_the_one_it_ends_with on robot 2 again after
+    016041e. The robot waits, the radio task running, until it has heard the world's batch
+    ``through`` the last tick, here 0.2 s late from another thread."""
+    import asyncio
+    import threading
+    import time
+
+    from swarm.messages import RxBatch
+    from swarm.transport import RawSample, SampleQueue
+
+    rng = np.random.default_rng(9)
+    last = (_state(rng, 2, 9), _state(rng, 3, 9))
+    node, twin = _told_done_at(_node(), 9, 9), _node()
+    twin._hear_all(last)
+
+    async def main() -> float:
+        q = SampleQueue(64)
+        radio = asyncio.create_task(node._radio(q))
+        late = threading.Timer(0.2, q.put_threadsafe,
+                               (RawSample("r", encode(RxBatch(tick=9, robot=ME, datagrams=last, through=9))),))
+        late.start()
+        t0 = time.monotonic()
+        try:
+            await node._hear_the_end()
+            return time.monotonic() - t0
+        finally:
+            late.join()
+            radio.cancel()
+            await asyncio.gather(radio, return_exceptions=True)
+
+    waited = asyncio.run(asyncio.wait_for(main(), 20))
+    _same(node, twin)
+    assert node.heard_through == 9 and np.count_nonzero(node.mem.belief) > 0
+    assert 0.15 < waited < 1.9, waited  # it came: no wait for the rest of END_RX_WAIT_S
+    assert "did not come" not in caplog.text
+
+
+@pytest.mark.parametrize("case", ["never comes", "took the last tick in", "lost before the end", "realtime"])
+def test_the_wait_for_the_worlds_last_radio_batch_is_bounded_and_only_where_one_comes(case, monkeypatch,
+                                                                                     caplog) -> None:
+    """A batch that never comes costs END_RX_WAIT_S and is said; a robot the world took for lost
+    (it did not take the last tick in) is sent none and does not wait, nor does one in realtime."""
+    import asyncio
+    import time
+
+    from swarm import robot_node
+
+    monkeypatch.setattr(robot_node, "END_RX_WAIT_S", 0.3)
+    node = _told_done_at(_node(), 9, 8 if case == "lost before the end" else 9)
+    node.lockstep = case != "realtime"
+    if case == "took the last tick in":
+        node.heard_through = 9  # heard already
+    t0 = time.monotonic()
+    asyncio.run(asyncio.wait_for(node._hear_the_end(), 10))
+    waited = time.monotonic() - t0
+    if case == "never comes":
+        assert 0.25 < waited < 5 and "did not come within 0.3 s" in caplog.text
+    else:
+        assert waited < 0.25 and "did not come" not in caplog.text
+
+
+def test_a_peers_earlier_word_heard_after_a_later_one_does_not_take_the_peer_back() -> None:
+    """What the medium hands over comes in an ObsBatch, a DecideReq and RxBatches: three
+    subscriptions, three tasks, three callback threads. An RxBatch sent before an ObsBatch
+    can be heard after it; the robot then took robot 2 to be where it said it was at tick 3,
+    not at tick 5, and decided on knowledge the engine's differs from. Both ways of hearing
+    keep the later word; a later one still replaces an earlier one, a plan of the same tick
+    its state."""
+    rng = np.random.default_rng(11)
+    five, three, plan5, six = _state(rng, 2, 5), _state(rng, 2, 3), _plan(rng, 2, 5), _state(rng, 2, 6)
+    fast, slow = _node(), _node()
+    for batch, newest in (([five], five), ([three], five), ([plan5], plan5), ([six, three], six)):
+        fast._hear_all(batch)
+        for d in batch:
+            slow._hear(d)
+        _same(fast, slow)
+        body = decode(newest.body, RadioPlan if newest.kind == "plan" else RadioState)
+        assert fast.mem.heard_tick[2] == body.tick
+        np.testing.assert_array_equal(fast.mem.heard_path[2], body.path)
+    cells = decode(three.body, RadioState).cells
+    assert (fast.mem.belief[cells[:, 0], cells[:, 1]] > 0).all()  # the late state's cells are kept all the same

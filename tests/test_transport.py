@@ -647,3 +647,43 @@ def test_a_get_cancelled_while_it_yields_to_the_loop_loses_no_item() -> None:
         assert q.drain() == [0, 1, 2]
 
     asyncio.run(main())
+
+
+def test_each_subscriptions_callbacks_run_on_a_thread_of_their_own(router: Router) -> None:
+    """What the runtime may not assume: zenoh-python runs a subscriber's callback on a Python
+    thread of that subscriber's own (``Callback(indirect=True)``, its default), so two
+    subscriptions of one session fill their queues from two threads, and a sample published
+    after another on a different key may be queued first (on a loaded host a quarter of the
+    pairs, rx then clock, came clock first). A robot told "done" by the clock thus waits for
+    the world's last radio batch (RobotNode._hear_the_end), and hears a peer's word in the
+    order of its ticks, not of its arrival (RobotNode._heard)."""
+    ep = router.listen[0]
+    threads: dict[str, set[int]] = {"rx": set(), "clock": set()}
+
+    async def main() -> None:
+        with (
+            open_session(client_config([ep])) as world,
+            open_session(client_config([ep])) as robot,
+        ):
+            subs = {name: subscribe(robot, key) for name, key in (("rx", KEYS.rx(1)), ("clock", KEYS.clock))}
+            for name, sub in subs.items():
+                put = sub.queue.put_threadsafe
+                sub.queue.put_threadsafe = lambda item, name=name, put=put: (
+                    threads[name].add(threading.get_ident()), put(item))[1]
+            pubs = {name: declare_publisher(world, key) for name, key in (("rx", KEYS.rx(1)), ("clock", KEYS.clock))}
+            for pub in pubs.values():
+                assert await wait_matching(pub, 5.0)
+            for _ in range(3):
+                pubs["rx"].put(b"r")
+                pubs["clock"].put(b"c")
+            for sub in subs.values():
+                for _ in range(3):
+                    await asyncio.wait_for(sub.get(), 5.0)
+            for pub in pubs.values():
+                pub.undeclare()
+            for sub in subs.values():
+                sub.close()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+    assert len(threads["rx"]) == 1 and len(threads["clock"]) == 1
+    assert threads["rx"] != threads["clock"] and threading.get_ident() not in threads["rx"] | threads["clock"]

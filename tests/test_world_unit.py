@@ -102,12 +102,19 @@ def test_lockstep_holds_routed_datagrams_until_they_are_rx_flush_ticks_old() -> 
     assert not any(node.pending.values())
 
 
-def test_the_end_of_an_episode_hands_everything_over() -> None:
-    node = _node()
+def test_the_end_of_an_episode_hands_everything_over_to_every_robot_alive_through_its_last_tick() -> None:
+    """Robot 3, the sender, has nothing pending and is sent an empty batch all the same: a robot told "done"
+    by the clock waits for the batch ``through`` the last tick (the clock's word may reach it
+    first, on another subscription's thread), and a robot lost is sent none."""
+    node = _node(4)
     node._send_tick()
-    node._route([_dgram(2, 0)], 0)
+    node._route([_dgram(3, 0)], 0)
+    node.st = engine.kill(node.st, node.world, 1)
     node._flush_pending(0, every=True)
-    assert [len(p.sent) for p in node.pubs["rx"]] == [1, 1, 0]
+    assert [len(p.sent) for p in node.pubs["rx"]] == [1, 0, 1, 1]
+    got = [decode(node.pubs["rx"][j].sent[0], RxBatch) for j in (0, 2, 3)]
+    assert [(len(b.datagrams), b.through) for b in got] == [(1, 0), (1, 0), (0, 0)]
+    assert node._handed_over_the_end and not any(node.pending.values())
 
 
 def test_realtime_delivers_at_once_and_only_what_carries_data() -> None:
