@@ -21,11 +21,17 @@ those K candidates. One search repeats ``mcts_iteration_num`` simulations:
    node, and that follower chooses in the tree with the same shared policy as prior. Nodes are
    keyed by their ``(deciding robot, candidate index)`` path from the root. The tree grows to
    ``expand_max_depth`` decisions: nodes at depth ``< expand_max_depth`` select by PUCT (the
-   root is depth 0), deeper ones are leaves. An edge that finds no decision point within
-   ``rollout_limit`` ticks, or ends the episode, leads to a terminal leaf.
+   root is depth 0), deeper ones are leaves. An edge that finds no decision point before the
+   search's horizon (``rollout_limit`` ticks after the ROOT), or ends the episode, leads to a
+   terminal leaf.
 3. **Rollout** from a new node (or a leaf): every follower decides with the current policy
    (greedy, :func:`worldsim.decision.decide`, exactly the deployed decision code), the leader
-   greedily, for ``rollout_limit`` TICKS after the node (or until the episode ends).
+   greedily, up to the horizon, ``rollout_limit`` TICKS after the root (or until the episode
+   ends). Every simulation of a search ends at that one tick, so the returns compared and
+   averaged at a node all span the same ticks. (Counted from the node instead, a child whose
+   next decision came later was simulated for longer: on the corridor of ``tests/test_mcts.py``
+   with ``rollout_limit`` 8 the three root children spanned 9, 13 and 8 ticks, and at depth 2
+   with 10 the simulations 11 to 23; on training searches, 30 to 57 ticks.)
 4. **Backup.** The simulation's trajectory from the root is recorded with
    :class:`policy.imitation.RewardTracker` and scored with the paper's reward
    (:func:`policy.imitation.decision_rewards`, the one definition: ``-0.1`` per follower
@@ -163,8 +169,8 @@ class MCTSConfig:
     expand_max_depth: int = 2
     """Tree depth in decisions: nodes at depth < this choose by PUCT (the root is depth 0)."""
     rollout_limit: int = 30
-    """Ticks of the policy rollout after a new node (and the most ticks a tree edge may take
-    to reach the next decision)."""
+    """The search's horizon in ticks after its root: tree edges and policy rollouts end there,
+    so every simulation of one search spans the same ticks."""
     mcts_iteration_num: int = 30
     """Simulations per search."""
     c_puct: float = 1.25
@@ -528,20 +534,20 @@ def _expand(parent: Node, a: int, world: engine.World, policy: Decider, cfg: MCT
     d = finish(parent.ctx, a, parent.scores)
     st = engine.commit(parent.state, d)
     tr.on_decision(st, d)
-    st, ticks, point = _advance(st, world, rngs, tr, policy, cfg.rollout_limit, stop=True)
+    st, ticks, point = _advance(st, world, rngs, tr, policy, cfg.rollout_limit - parent.ticks, stop=True)
     return _node(parent, a, st, rngs, tr, parent.ticks + ticks, point)
 
 
 def _rollout(node: Node, world: engine.World, policy: Decider, cfg: MCTSConfig) -> np.ndarray:
     """Rewards of the follower decisions from the root through ``node`` and a policy rollout
-    of ``rollout_limit`` ticks after it."""
+    from it to the search's horizon, ``rollout_limit`` ticks after the root."""
     tr = copy.deepcopy(node.tracker)
     if not node.terminal:
         rngs = copy.deepcopy(node.rngs)
         d = finish(node.ctx, choose(node.scores), node.scores)
         st = engine.commit(node.state, d)
         tr.on_decision(st, d)
-        _advance(st, world, rngs, tr, policy, cfg.rollout_limit, stop=False)
+        _advance(st, world, rngs, tr, policy, cfg.rollout_limit - node.ticks, stop=False)
     return tr.rewards(cfg.reward)
 
 

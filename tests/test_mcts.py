@@ -103,10 +103,18 @@ def corridor():
 
 @pytest.mark.parametrize(
     ("depth", "rollout", "iters", "visits"),
-    [(1, 8, 10, [1, 8, 1]), (2, 10, 20, [6, 12, 2])],
-    ids=["depth1", "depth2"],
+    [(1, 14, 10, [3, 6, 1]), (2, 10, 20, [7, 12, 1]), (1, 20, 10, [4, 5, 1]), (2, 20, 20, [8, 10, 2])],
+    ids=["depth1", "depth2", "depth1-long-rollout", "depth2-long-rollout"],
 )
 def test_search_prefers_the_linked_exploring_goal(depth, rollout, iters, visits) -> None:
+    """Every simulation spans ``rollout`` ticks from the root. The greedy rollouts after
+    candidates 0 and 1 both walk right out of the leader's range, at ticks 9 and 7: the
+    horizons here see both splits (at 8 ticks only candidate 1's is seen, and candidate 0
+    is rightly the better of the two over those 8 ticks). The long rollouts failed while
+    rollouts ran ``rollout`` ticks after the node: candidate 2's child, whose first decision
+    comes at tick 9, was simulated for 29 ticks against 26 and 21, and its split's -0.5 was
+    paid back by the extra ticks of exploring (Q -0.12 at depth 1; at depth 2 the search
+    chose candidate 0)."""
     st, world, rngs, ctx = corridor()
     cfg = MCTSConfig(expand_max_depth=depth, rollout_limit=rollout, mcts_iteration_num=iters)
     res = search(st, world, rngs, ctx, Uniform(), cfg)
@@ -149,6 +157,42 @@ def test_search_breaks_a_tie_in_q_by_visits(monkeypatch) -> None:
     assert (res.visits > 0).all() and res.visits[1] > max(res.visits[0], res.visits[2])
     np.testing.assert_array_equal(res.q, [0.0, 0.0, 0.0])
     assert res.best == 1
+
+
+@pytest.mark.parametrize(
+    ("where", "depth", "rollout", "iters"),
+    [("corridor", 1, 8, 10), ("corridor", 2, 10, 20), ("random map, 4 robots", 2, 12, 12)],
+    ids=["corridor-depth1", "corridor-depth2", "random-depth2"],
+)
+def test_every_simulation_of_a_search_ends_at_one_horizon_whatever_tick_its_nodes_were_reached(
+    monkeypatch, where, depth, rollout, iters
+) -> None:
+    """The returns averaged and compared at a node must span the same ticks. Rollouts ran
+    ``rollout_limit`` ticks after the node they started from, and a tree edge took as many
+    ticks as the next decision was away, so a child whose next decision came later was
+    simulated for longer: on this corridor the root's three children spanned 9, 13 and 8
+    ticks at depth 1 (the linked goal's child had 4 more ticks to explore in), and the
+    simulations 11 to 23 ticks at depth 2. Now every simulation ends ``rollout_limit`` ticks
+    after the root (these episodes do not end sooner)."""
+    from policy.imitation import RewardTracker
+
+    ends: list[int] = []
+    scored = RewardTracker.rewards
+
+    def rewards(self, rc=None):
+        ends.append(len(self.arrays()[0]) - 1)  # the last tick this trajectory saw
+        return scored(self) if rc is None else scored(self, rc)
+
+    monkeypatch.setattr(RewardTracker, "rewards", rewards)
+    if where == "corridor":
+        st, world, rngs, ctx = corridor()
+        policy = Uniform()
+    else:
+        st, world, rngs, ctx, policy = _first_decisions()
+    cfg = MCTSConfig(expand_max_depth=depth, rollout_limit=rollout, mcts_iteration_num=iters)
+    res = search(st, world, rngs, ctx, policy, cfg)
+    assert res.simulations == len(ends) >= 3 and (res.visits > 0).sum() >= 2
+    assert set(ends) == {st.tick + rollout}
 
 
 # --- backup, PUCT and targets by hand ------------------------------------------------------

@@ -294,7 +294,7 @@ def _add_mcts(sub: Any) -> None:
         description=(
             "Improve a follower policy with MCTS lookahead (AlphaZero style): episodes with the "
             "current policy, a search at chosen follower decisions (PUCT, expansion to --depth "
-            "decisions, policy rollouts of --rollout ticks, the paper's reward), training on the "
+            "decisions, policy rollouts to --rollout ticks after the searched decision, the paper's reward), training on the "
             "searches' targets, evaluation on validation (val) maps each iteration."
         ),
     )
@@ -337,7 +337,7 @@ def _add_mcts(sub: Any) -> None:
         type=int,
         default=None,
         metavar="R",
-        help="policy rollout length in ticks, rollout_limit (default 30; quick 25)",
+        help="search horizon in ticks after the searched decision, rollout_limit: tree and policy rollouts end there (default 30; quick 25)",
     )
     m.add_argument(
         "--searches",
