@@ -25,6 +25,7 @@ from __future__ import annotations
 import gzip
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -199,7 +200,7 @@ def main() -> int:
     parts = [f"# Same episodes in {', '.join(names)}\n",
              f"swarm bench paper's episodes: pacing={a.pacing}, {a.envs} maps {a.first_map}..{a.maps - 1} ({a.size}x{a.size}) "
              f"x seeds 0..{a.seeds - 1}, {a.robots} robots, its tick cap; methods {a.methods}, learned rows with shield {a.shield}.\n",
-             f"Command: `python bench/ab_trees.py {' '.join(sys.argv[1:])}`\n"]
+             f"Command: `{shlex.join(['python', 'bench/ab_trees.py', *sys.argv[1:]])}`\n"]
     for g in got:
         if g["missing"]:
             parts.append(f"Not run (no policy file): {', '.join(g['missing'])}\n")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -117,7 +118,7 @@ def main() -> None:
            "Peak RSS = VmHWM (polled every 50 ms for the robots; read at exit for the single processes). The numba",
            "episode runs with numba's compile cache filled first, as every run after the first does."]
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
-    cmd = "python bench/bench_memory.py " + " ".join(sys.argv[1:])
+    cmd = shlex.join(["python", "bench/bench_memory.py", *sys.argv[1:]])
     rewrite_section(Path(a.benchmarks), "\n".join([f"## Memory (`{cmd.strip()}`)", "",
                     f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{shown(out.with_name(out.name + '.md'))}`",
                     "", *md[4:]]), name="bench_memory")

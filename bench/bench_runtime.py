@@ -16,6 +16,7 @@ import compileall
 import json
 import os
 import re
+import shlex
 import statistics
 import subprocess
 import sys
@@ -508,7 +509,7 @@ def main() -> int | None:
            "request -> this robot's token). A robot on a host of its own starts as in *world up first*, alone.",
            "Targets (the table at the top): ratio <= 1.5x; robot RSS <= 150 MB with an ONNX policy; ready <= 1.5 s."]
     out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
-    cmd = "python bench/bench_runtime.py " + " ".join(sys.argv[1:])
+    cmd = shlex.join(["python", "bench/bench_runtime.py", *sys.argv[1:]])
     section = [f"## Distributed runtime, followers `{a.policy}` (`{cmd.strip()}`)", "",
                f"> {res['date']} · commit {res['commit']} · {res['machine']} · file `{shown(out.with_name(out.name + '.md'))}`", "", *md[4:]]
     rewrite_section(Path(a.benchmarks), "\n".join(section), name=f"bench_runtime {out.name}")

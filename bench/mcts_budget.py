@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 import statistics
 import sys
 import time
@@ -112,8 +113,8 @@ def evals_table(loaded: dict[str, tuple[str, dict]], baseline: str) -> list[str]
     for name, (path, d) in loaded.items():
         evs[name] = {(e["map"], e["seed"]): e for e in d["episodes"]}
         shield = " --shield" if str(d.get("decider", "")).endswith(":shield") else ""
-        cmd = (f"swarm eval --policy {d.get('policy')}{shield} --envs {d.get('envs')} --episodes {len(d['episodes'])} "
-               f"--robots {d.get('robots')} --json {path}")
+        cmd = (f"swarm eval --policy {shlex.quote(str(d.get('policy')))}{shield} --envs {shlex.quote(str(d.get('envs')))} "
+               f"--episodes {len(d['episodes'])} --robots {d.get('robots')} --json {shlex.quote(str(path))}")
         evs[name]["_meta"] = (d.get("decider"), d.get("envs"), d.get("robots"), path, cmd)
     keys = sorted(k for k in evs[baseline] if k != "_meta")
     md = ["", f"The same maps and seeds for every row ({len(keys)} episodes, {evs[baseline]['_meta'][2]} robots, "
@@ -147,7 +148,7 @@ def main() -> None:
     benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # not one of the logs it reads
     runs = [load(s) for s in a.runs]
     evals = load_evals(a.evals, a.baseline)  # every input read and checked before the report
-    cmd = "python bench/mcts_budget.py " + " ".join(sys.argv[1:])
+    cmd = shlex.join(["python", "bench/mcts_budget.py", *sys.argv[1:]])
     md = [f"# MCTS training budget (`{cmd.strip()}`)", "",
           f"> {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} · from the runs' own logs", "",
           "| run | iterations × episodes × searches (search every K, tick cap) | searches in all | start: val makespan / return | "

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import statistics
 import sys
 import time
@@ -145,7 +146,7 @@ def main() -> None:
            "search_config": {k: getattr(base, k) for k in keys}, "maps": a.maps, "robots": a.robots,
            "wall_s": wall, "cpus": os.cpu_count(), "rows": rows, "summary": summary}
     out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
-    cmd = "python bench/mcts_teacher.py " + " ".join(sys.argv[1:])
+    cmd = shlex.join(["python", "bench/mcts_teacher.py", *sys.argv[1:]])
     md = [f"# The MCTS teacher against the policy it trains (`{cmd.strip()}`)", "",
           f"> {res['date']} · {platform.machine()}, {res['cpus']} cores, {a.workers} workers · wall time {wall:.0f} s · "
           f"checkpoint `{shown(ckpt)}` · {a.robots} robots on `val` maps 0-{a.maps - 1}, one seed each, unshielded, pacing "

@@ -62,7 +62,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from worldsim.errors import InputError, check_writable
+from worldsim.errors import InputError, check_writable, plain_int, plain_int_error
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MANIFEST = Path("policy/checkpoints/manifest.toml")
@@ -1098,10 +1098,9 @@ def at_least(low: int, high: int | None = None) -> Callable[[str], int]:
     report)."""
 
     def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        v = plain_int(text)  # int() took '1_0' as 10
+        if v is None:
+            raise argparse.ArgumentTypeError(plain_int_error(text))
         if v < low or (high is not None and v > high):
             raise argparse.ArgumentTypeError(f"{v} is out of range: use {low}" + (f"..{high}" if high is not None else " or more"))
         return v

@@ -143,16 +143,32 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(f"config file '{p}' is not valid TOML ({msg}); fix the syntax") from None
 
 
+def split_bare(spec: str) -> str:
+    """A decider or map spec without its ``shield:`` prefix."""
+    return spec[7:] if spec.startswith("shield:") else spec
+
+
+def home(spec: str) -> str:
+    """``spec`` (a path, or a decider spec ``[shield:]PATH``) with a leading ``~`` or ``~user``
+    as the home folder, as a shell reads it where it expands one. No shell reads a config, nor
+    expands ``~`` after ``=`` in ``--out=~/runs`` or ``--policy 2=~/p.onnx``: every path flag
+    takes it here. ``~nobody`` (no such user) stays as written (not found, and said)."""
+    bare = split_bare(spec)
+    if not bare.startswith("~"):
+        return spec
+    full = os.path.expanduser(bare)
+    return spec if full == bare else spec[: len(spec) - len(bare)] + full
+
+
 def _near(spec: str, base: Path | None) -> str:
     """A config file's relative policy or map path: next to the file when it is there, else
     as written (relative to the current folder). Names (``std``, ``greedy-conn``) stay. A
-    leading ``~`` is the home folder, as a shell would read it (no shell reads a config)."""
+    leading ``~`` is the home folder, as a shell would read it (:func:`home`)."""
     if base is None or not spec:
         return spec
     prefix, bare = ("shield:", spec[7:]) if spec.startswith("shield:") else ("", spec)
     if bare.startswith("~"):
-        home = os.path.expanduser(bare)
-        return spec if home == bare else prefix + home  # ~nobody: as written (not found, and said)
+        return home(spec)
     if Path(bare).is_absolute() or not Path(bare).suffix:
         return spec
     near = base / bare
@@ -225,19 +241,30 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
     return replace(cfg, **kw)
 
 
-def parse_policy_overrides(items: list[str] | None) -> dict[int, str]:
+def parse_policy_overrides(items: list[str] | None, n_robots: int | None = None) -> dict[int, str]:
     """``--policy 2=a.onnx --policy 3=b.pt`` (or ``--policy all.onnx`` for every follower,
-    returned under key -1)."""
+    returned under key -1). ``K=PATH`` needs K in digits 0-9; text before an ``=`` that is no
+    robot id is a bare PATH only when that file exists (``runs/lr=1e-3/best.onnx``: a folder
+    name may hold ``=``), else refused, naming the form (``my=p.onnx`` is a typo far more often
+    than a file). ``n_robots``: the team, for the ids the error names. A ``~`` after the
+    ``=`` is the home folder (see :func:`home`)."""
     out: dict[int, str] = {}
+    ids = f"1..{n_robots - 1}" if n_robots is not None and n_robots > 1 else "1..N-1"
+    form = f"give K=PATH with K a follower's id, {ids} (robot 0 is the leader), e.g. --policy 2=a.onnx"
     for item in items or []:
-        if "=" in item:
-            rid, _, path = item.partition("=")
-            if not (rid.strip().isascii() and rid.strip().isdigit()) or not path:
-                raise InputError(f"--policy {item!r}: use ROBOT=FILE, e.g. --policy 2=a.onnx")
-            key, what = int(rid), f"robot {int(rid)}"
+        rid, sep, path = item.partition("=")
+        if sep and rid.strip().isascii() and rid.strip().isdigit():
+            key, path, what = int(rid), home(path), f"robot {int(rid)}"
+            if not path.strip():  # '2=' or '2= ' (an unset shell variable) ran the default policy unasked
+                raise InputError(f"--policy {item!r} names no policy for robot {key}; {form.replace('2=', f'{key}=')} "
+                                 f"(or {key}=default, the shipped policy)")
+        elif sep and not Path(split_bare(home(item))).is_file():
+            before = f"{rid!r} before '=' is no robot id" if rid.strip() else "nothing before '='"
+            raise InputError(f"--policy {item!r}: {before}; {form}, or a bare PATH for every follower (no file "
+                             f"{item!r} exists)")
         else:
-            key, path, what = -1, item, "every follower"
-        if not path.strip():  # '' or '2= ' (an unset shell variable) ran the default policy unasked
+            key, path, what = -1, home(item), "every follower"
+        if not path.strip():  # '' or ' ' (an unset shell variable) ran the default policy unasked
             raise InputError(f"--policy {item!r} names no policy; give a policy file or a decider, e.g. --policy "
                              "2=a.onnx (or default, the shipped policy)")
         if key in out:

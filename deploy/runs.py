@@ -22,6 +22,7 @@ import datetime as _dt
 import json
 import os
 import secrets
+import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -257,7 +258,7 @@ def _not_live(run: str, root: Path, live: str | None) -> Exception:
         recorded = (folder / f"{folder.name}.rrd").is_file() or (
             parts.is_dir() and any(p.stat().st_size for p in [*parts.glob("*.rrd"), *parts.glob("*.tape")]))
         return NoLiveRun(f"run {run!r} has ended ({info['ended']}, exit code {code}): nothing to ask"
-                         + (f"; `swarm view {folder}` opens its recording" if recorded else " (it kept no recording)"))
+                         + (f"; `swarm view {shlex.quote(str(folder))}` opens its recording" if recorded else " (it kept no recording)"))
     if live:
         return NoLiveRun(f"run {run!r} is not the live run ({live}): pass --connect for it")
     return NoLiveRun(f"run {run!r} is not live (its launcher is gone): pass --connect if it runs elsewhere")

@@ -519,12 +519,22 @@ def operator_credentials_for(root: str | os.PathLike[str], run: str) -> Path | N
     return p if p.is_file() else None
 
 
+def _team_size(text: str) -> int:
+    """``--robots``: plain decimal (``int`` took ``1_0`` as 10)."""
+    from worldsim.errors import plain_int, plain_int_error
+
+    v = plain_int(text)
+    if v is None:
+        raise argparse.ArgumentTypeError(plain_int_error(text))
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.security",
                                  description="write a run's router dictionary, ACL and credentials files")
     ap.add_argument("--run", required=True, help="run id (the key prefix swarm/<run>/)")
-    ap.add_argument("--robots", type=int, required=True, help="team size")
-    ap.add_argument("--out", required=True, help="folder to create (mode 0700)")
+    ap.add_argument("--robots", type=_team_size, required=True, help="team size")
+    ap.add_argument("--out", required=True, type=os.path.expanduser, help="folder to create (mode 0700; ~ is the home folder)")
     ap.add_argument("--tls", metavar="HOST[,HOST...]",
                     help="also write OUT/tls/: a CA, the router's certificate for these hosts (the names and "
                          "addresses clients dial) and a client certificate per principal (needs openssl)")

@@ -40,6 +40,9 @@ Vertex features, in LEADER-centred polar coordinates of that formation:
   divided by the sensor's coverage area ``pi * range**2``.
 * ``is_self`` (the deciding robot) and ``is_leader``, 0/1.
 
+The paper's vertices carry the first three, the angle in radians; the two flags and the scaling
+by 1/(2 pi) are this project's (README, "Deciders and policies", says what each does).
+
 :data:`FEATURE_SPEC` (and :func:`feature_spec` for the ablation) is stored in every
 checkpoint and checked against the policy on load (:func:`check_spec`).
 """

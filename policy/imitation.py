@@ -57,6 +57,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -965,7 +966,7 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
     except (OSError, ValueError):
         ok, state = False, None
     if not ok and (cmd := _other_trainer(state, counter)):
-        raise InputError(f"'{out}' holds a `{cmd}` run; resume it with `{cmd} --resume`, or pass another --out")
+        raise InputError(f"'{out}' holds a `{cmd}` run; resume it with `{cmd} --out {shlex.quote(str(out))} --resume`, or pass another --out")
     if not ok:
         raise InputError(
             f"training state '{state_path}' is unreadable or damaged; start a new run in another --out"

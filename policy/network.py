@@ -6,7 +6,7 @@ candidate (K) and robot (N) axes.
 Inputs (the feature builder's contract)::
 
     x          (B, K, N, F) float32  node features, F = 5:
-                                      [r/r_max, theta - theta_min, E, is_self, is_leader]
+                                      [r/r_max, (theta - theta_min)/(2 pi), E, is_self, is_leader]
     adj        (B, K, N, N) float32  symmetric 0/1 comm-graph adjacency, zero diagonal
     node_mask  (B, K, N)    float32  1 = real robot, 0 = padding (teams of 3-8 share a batch)
     cand_mask  (B, K)       float32  1 = real candidate goal, 0 = padding
@@ -17,6 +17,14 @@ Padding never changes real outputs: padded nodes are zeroed after every layer, t
 BatchNorm statistics are taken over real nodes only, padded candidates are masked out of
 attention keys. The net is invariant to the vertex order of each graph (sum aggregation,
 sum pooling) and equivariant to candidate order (attention without positional encoding).
+
+Where it differs from the paper's network (README, "Deciders and policies"): five vertex features,
+not three (``is_self`` and ``is_leader`` mark the deciding robot and the leader, which sum pooling
+cannot tell apart otherwise; policy/features.py scales the angle by 1/(2 pi)); a ReLU between the
+head's two Linear layers (two linear layers with nothing between them are one linear map); and a
+Transformer of a fixed shape, :class:`NetConfig`'s defaults: ``tf_layers`` = 2 post-norm layers,
+``heads`` = 4, feed-forward width 2 x ``embed_dim``, dropout 0 (training sets only ``hidden`` and
+``use_transformer``).
 """
 
 from __future__ import annotations

@@ -13,11 +13,12 @@ from deploy.config import (
     RunConfig,
     check_robot_ids,
     check_seed_arg,
+    home,
     load_toml,
     parse_policy_overrides,
     run_config_from_dict,
 )
-from worldsim.errors import InputError
+from worldsim.errors import InputError, plain_int, plain_int_error
 
 if TYPE_CHECKING:
     from collections.abc import Collection
@@ -28,6 +29,15 @@ if TYPE_CHECKING:
 TRAIN_EXTRA = "install the train extra: pip install torch==2.13.0 'onnx>=1.15' (from a checkout: pip install -e '.[train]')"
 """The fix for a missing torch or onnx, true of a wheel's install as of a checkout's (``.[train]``
 names a project only where the command runs in one)."""
+
+
+def integer(text: str) -> int:
+    """An argparse ``type`` for every integer flag: plain decimal only (``int`` took ``1_0`` as
+    10, so ``--robots 1_0`` ran ten robots), else argparse's one-line error naming the flag."""
+    v = plain_int(text)
+    if v is None:
+        raise argparse.ArgumentTypeError(plain_int_error(text))
+    return v
 
 
 def seconds(text: str) -> float:
@@ -59,9 +69,16 @@ def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> Epis
     return ep
 
 
+def path_text(text: str) -> str:
+    """argparse type of every path flag (and of a spec that may name a file: ``--map``,
+    ``--decider``) kept as a string: a leading ``~`` is the home folder (:func:`deploy.config.home`),
+    since no shell expands it after ``=`` (``--out=~/runs`` made a folder named ``~``)."""
+    return home(text)
+
+
 def nonempty_path(text: str) -> Path:
     """argparse type of a path option: ``''`` is refused (``Path('')`` is the current folder,
-    where an output would land unasked)."""
+    where an output would land unasked); ``~`` as :func:`path_text`."""
     return Path(nonempty_text(text))
 
 
@@ -69,7 +86,7 @@ def nonempty_text(text: str) -> str:
     """:func:`nonempty_path` for an option kept as a string (``''`` was taken for 'not given')."""
     if text == "":
         raise argparse.ArgumentTypeError("empty path; pass a file or folder (. for the current folder)")
-    return text
+    return path_text(text)
 
 
 def decider_text(flag: str = "--decider", left_out: str = ""):
@@ -81,24 +98,24 @@ def decider_text(flag: str = "--decider", left_out: str = ""):
             raise argparse.ArgumentTypeError(f"names no decider; give a baseline (greedy-conn, nearest, ...), a "
                                              f"policy file, or default (the shipped policy), or leave {flag} out"
                                              + (f" ({left_out})" if left_out else ""))
-        return text
+        return path_text(text)
 
     return check
 
 
 def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = False) -> None:
-    p.add_argument("--config", metavar="TOML", help="a TOML file with every setting (flags override it)")
-    p.add_argument("--robots", type=int, metavar="N", help="team size, robot 0 leads (default 5)")
-    p.add_argument("--map", metavar="SPEC", help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
-    p.add_argument("--size", type=int, metavar="CELLS", help="side of a generated map (not for std or files)")
-    p.add_argument("--seed", type=int, help="episode seed (map generator and robots' random streams)")
+    p.add_argument("--config", metavar="TOML", type=path_text, help="a TOML file with every setting (flags override it)")
+    p.add_argument("--robots", type=integer, metavar="N", help="team size, robot 0 leads (default 5)")
+    p.add_argument("--map", metavar="SPEC", type=path_text, help="std | random | maze | office | floorplan | train:K | val:K | test:K | a map file (PNG/PGM/YAML/NPY)")
+    p.add_argument("--size", type=integer, metavar="CELLS", help="side of a generated map (not for std or files)")
+    p.add_argument("--seed", type=integer, help="episode seed (map generator and robots' random streams)")
     p.add_argument("--decider", metavar="NAME|FILE", type=decider_text(), help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
                         "or default (the shipped policy; what it is when left out)")
     p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
     p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
     add_episode_rule_arguments(p)
-    p.add_argument("--max-ticks", type=int, help="tick cap (default 3000)")
+    p.add_argument("--max-ticks", type=integer, help="tick cap (default 3000)")
     if with_policy_overrides:
         p.add_argument("--policy", action="append", metavar="[ROBOT=]FILE", help="policy per robot (repeatable): 2=a.onnx, 3=default (the shipped one); a bare FILE sets every follower")
 
@@ -134,7 +151,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     if args.decider is not None:
         kw["decider"] = args.decider
     cfg = replace(cfg, **kw)
-    overrides = parse_policy_overrides(getattr(args, "policy", None))
+    overrides = parse_policy_overrides(getattr(args, "policy", None), cfg.episode.n_robots)
     if overrides:
         pol = dict(cfg.robot_policies)
         if -1 in overrides and args.decider is not None:  # both set every follower: which one was meant?
@@ -160,9 +177,9 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, metavar="HZ", help="ticks per second in realtime mode (default 10)")
     p.add_argument("--ready-timeout", type=float, help=f"seconds to wait for the robots, at most {MAX_WAIT_S:g} (default 60)")
     p.add_argument("--loss", type=float, help="radio: per-hop datagram loss probability in [0, 1)")
-    p.add_argument("--latency-ticks", type=int, help="radio: ticks of delay per hop")
+    p.add_argument("--latency-ticks", type=integer, help="radio: ticks of delay per hop")
     p.add_argument("--latency-ms", type=float, help="radio: milliseconds of delay per hop (realtime)")
-    p.add_argument("--bitrate", type=int, help="radio: body bytes one robot may send per tick (0 = no cap)")
+    p.add_argument("--bitrate", type=integer, help="radio: body bytes one robot may send per tick (0 = no cap)")
 
 
 def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
@@ -226,9 +243,9 @@ def add_tls_arguments(p: argparse.ArgumentParser, role: str) -> None:
     """``--tls-cert``, ``--tls-key``, ``--tls-ca`` for ``tls/`` endpoints
     (:class:`swarm.transport.Tls`); ``role``: "router", "client" or "world" (either)."""
     cert, key, ca = TLS_HELP[role]
-    p.add_argument("--tls-cert", metavar="PEM", help=cert)
-    p.add_argument("--tls-key", metavar="PEM", help=key)
-    p.add_argument("--tls-ca", metavar="PEM", help=ca)
+    p.add_argument("--tls-cert", metavar="PEM", type=path_text, help=cert)
+    p.add_argument("--tls-key", metavar="PEM", type=path_text, help=key)
+    p.add_argument("--tls-ca", metavar="PEM", type=path_text, help=ca)
 
 
 def tls_from_args(args: argparse.Namespace):

@@ -429,7 +429,7 @@ def test_mcts_workers_are_bounded(capsys) -> None:
 
 def test_non_ascii_digits_are_not_robot_ids_or_map_indices(tmp_path, capsys) -> None:
     for spec in ("²=expert", "٣=expert"):
-        _one_line_error(capsys, cli_main(["sim", *SMALL, "--policy", spec]), "ROBOT=FILE")
+        _one_line_error(capsys, cli_main(["sim", *SMALL, "--policy", spec]), "is no robot id", "K=PATH")
     for rid in ("²", "٣"):
         cfg = tmp_path / "c.toml"
         cfg.write_text(f'[robots."{rid}"]\npolicy = "greedy-conn"\n')

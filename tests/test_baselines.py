@@ -662,3 +662,42 @@ def test_hungarian_assigns_the_living_followers_from_the_ends_of_their_plans() -
     d = decide(Knowledge(1, 0, 0, kn.belief, view), cfg, HungarianFrontier(), np.random.default_rng(0))
     np.testing.assert_array_equal(d.cands.dist, [9, 10, 29])
     assert tuple(d.goal) == TOP
+
+
+def test_hungarian_costs_the_deciding_robot_by_its_walk_not_the_straight_line() -> None:
+    """The deciding robot's own cost row is its geodesic distance to each frontier goal
+    (``cands.dist``, the ticks of its planned walk), the others' the straight line from their
+    plans' ends. A serpentine wall (col 35 open only at row 19, col 37 open only at row 1) puts
+    the right gap 9 cells from robot 1 at (10, 30) in a straight line but 40 ticks away on foot;
+    robot 2 stands on the top goal (1, 20). By hand over followers 1 and 2: 1-left + 2-top
+    costs 29 + 0 = 29, 1-top + 2-left 10 + 21.02, 1-top + 2-right 10 + 21.02, 1-right + 2-top
+    40 + 0, so robot 1 takes the left gap (neither its nearest goal, the top, nor the right
+    gap that a straight-line own row, 9 + 0, would hand it). The cost matrix is checked as
+    linear_sum_assignment receives it; regular goals among the candidates make an own row
+    over every candidate, not the frontier goals only, a different shape."""
+    import scipy.optimize
+
+    kn, cfg = room_knowledge(10.0)
+    belief = room_belief()
+    belief[1:19, 35] = OCCUPIED
+    belief[2:20, 37] = OCCUPIED
+    pos = np.array([[10, 20], [10, 30], [1, 20]], np.int32)
+    view = TeamView(pos, (kn.view.paths[0], pos[1:2].copy(), pos[2:3].copy()), np.zeros(3, np.int32), np.ones(3, bool))
+    cfg = EpisodeConfig(n_robots=3, sensor=cfg.sensor, comm=cfg.comm, goals=GoalConfig(n_regular=4, regular_spacing=2.0))
+    solve, costs = scipy.optimize.linear_sum_assignment, []
+
+    def spy(cost):
+        costs.append(np.array(cost, copy=True))
+        return solve(cost)
+
+    scipy.optimize.linear_sum_assignment = spy
+    try:
+        d = decide(Knowledge(1, 0, 0, belief, view), cfg, HungarianFrontier(), np.random.default_rng(0))
+    finally:
+        scipy.optimize.linear_sum_assignment = solve
+    fr = d.cands.is_frontier
+    assert [tuple(map(int, c)) for c in d.cands.cells[fr]] == [TOP, LEFT, RIGHT] and (~fr).sum() > 0
+    assert len(costs) == 1
+    np.testing.assert_array_equal(costs[0][0], [10.0, 29.0, 40.0])  # robot 1's row: its walks
+    np.testing.assert_allclose(costs[0][1], [0.0, np.hypot(9, 19), np.hypot(9, 19)])  # robot 2's: straight lines
+    assert tuple(map(int, d.goal)) == LEFT and d.path is not None and len(d.path) == 30

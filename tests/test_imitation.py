@@ -365,7 +365,7 @@ def test_resuming_the_other_trainers_run_names_that_trainer(tmp_path: Path) -> N
     from worldsim.errors import InputError
 
     (tmp_path / "state.json").write_text(json.dumps({"config": {}, "iteration": 2, "history": []}))
-    with pytest.raises(InputError, match=r"holds a `swarm train mcts` run; resume it with `swarm train mcts --resume`"):
+    with pytest.raises(InputError, match=r"holds a `swarm train mcts` run; resume it with `swarm train mcts --out \S+ --resume`"):
         read_training_state(tmp_path, {}, "round", frozenset())
     (tmp_path / "state.json").write_text(json.dumps({"config": {}, "round": 2, "history": []}))
     with pytest.raises(InputError, match=r"holds a `swarm train imitate` run; resume it with"):

@@ -949,14 +949,40 @@ def test_a_policy_flag_without_a_file_is_refused() -> None:
     """``--policy 2=`` named no policy: robot 2 ran the default (as an empty [robots.2] policy did)."""
     from deploy.config import parse_policy_overrides
 
-    for item in ("2=", "=a.onnx", "x=a.onnx"):
-        with pytest.raises(InputError, match=re.escape(f"--policy {item!r}: use ROBOT=FILE")):
+    for item in ("=a.onnx", "x=a.onnx"):
+        with pytest.raises(InputError, match=re.escape(f"--policy {item!r}: ") + ".*give K=PATH with K a follower's id"):
             parse_policy_overrides([item])
     assert parse_policy_overrides(["2=a.onnx", "b.onnx"]) == {2: "a.onnx", -1: "b.onnx"}
     # a blank file, bare or for one robot, ran the default policy in sim and launch alike
-    for item in ("", " ", "2= "):
+    for item in ("", " ", "2=", "2= "):
         with pytest.raises(InputError, match=re.escape(f"--policy {item!r} names no policy")):
             parse_policy_overrides([item])
+
+
+def test_a_policy_flag_whose_robot_id_is_no_id_names_the_form_unless_it_is_a_file(tmp_path, monkeypatch) -> None:
+    """``--policy my=p.onnx`` said "use ROBOT=FILE"; it names the form, the team's follower ids
+    and that robot 0 leads. A bare policy file whose path holds '=' (``runs/lr=1e-3/best.onnx``,
+    as sweeps name folders) was refused the same way: an existing file is taken as a bare PATH
+    for every follower. ``./3=a.onnx`` names a file called ``3=a.onnx``."""
+    from deploy.config import parse_policy_overrides
+
+    monkeypatch.chdir(tmp_path)
+    for item, before in (("my=p.onnx", "'my' before '=' is no robot id"), ("=x", "nothing before '='"),
+                         ("1_0=p.onnx", "'1_0' before '=' is no robot id"), ("-1=p.onnx", "'-1' before")):
+        with pytest.raises(InputError) as exc:
+            parse_policy_overrides([item], n_robots=5)
+        assert str(exc.value).startswith(f"--policy {item!r}: {before}")
+        assert ("give K=PATH with K a follower's id, 1..4 (robot 0 is the leader), e.g. --policy 2=a.onnx, or a bare "
+                f"PATH for every follower (no file {item!r} exists)") in str(exc.value)
+    with pytest.raises(InputError, match=re.escape("--policy '3=' names no policy for robot 3; give K=PATH with K a "
+                                                   "follower's id, 1..4 (robot 0 is the leader), e.g. --policy 3=a.onnx")):
+        parse_policy_overrides(["3="], n_robots=5)
+    (tmp_path / "lr=1e-3").mkdir()
+    (tmp_path / "lr=1e-3" / "best.onnx").write_bytes(b"x")
+    (tmp_path / "3=a.onnx").write_bytes(b"x")
+    assert parse_policy_overrides(["lr=1e-3/best.onnx"]) == {-1: "lr=1e-3/best.onnx"}
+    assert parse_policy_overrides(["shield:lr=1e-3/best.onnx"]) == {-1: "shield:lr=1e-3/best.onnx"}
+    assert parse_policy_overrides(["./3=a.onnx", "3=a.onnx"]) == {-1: "./3=a.onnx", 3: "a.onnx"}
 
 
 @pytest.mark.parametrize(("table", "says"), [

@@ -11,6 +11,24 @@ class InputError(ValueError):
     """Bad user input (file, config, argument, message). One line, names problem and fix."""
 
 
+def plain_int(text: str) -> int | None:
+    """``text`` as an int if it is a plain decimal integer (an optional sign, then ASCII digits
+    only), else None. ``int()`` takes more: ``'1_0'`` is 10 to it (Python's digit separator),
+    ``' 7 '`` is 7 and ``'\u0663'`` (an Arabic-Indic three) is 3, so ``--robots 1_0`` ran a team
+    of 10. A flag's number is what it reads as, or refused."""
+    body = text[1:] if text[:1] in ("+", "-") else text
+    if not (body.isascii() and body.isdigit()):
+        return None
+    return int(text)
+
+
+def plain_int_error(text: str) -> str:
+    """What :func:`plain_int` refused, and the fix (``'1_0'``: write 10)."""
+    meant = plain_int(text.replace("_", "").strip())
+    return (f"{text!r} is not a plain decimal integer; write digits 0-9 only (no '_' or spaces), "
+            f"e.g. {meant if meant is not None else 5}")
+
+
 def require(cond: bool, message: str) -> None:
     """Raise :class:`InputError` with ``message`` unless ``cond`` holds."""
     if not cond:

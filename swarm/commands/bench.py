@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 from pathlib import Path
 from types import ModuleType
 
-from swarm.runargs import nonempty_path
+from swarm.runargs import integer, nonempty_path
 from worldsim.errors import InputError
 
 NAME = "bench"
@@ -53,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "reports/quick/ unless --out/--benchmarks say otherwise, so the full run's stay",
     )
     p.add_argument(
-        "--workers", type=int, default=2, metavar="N", help="episode processes (default 2)"
+        "--workers", type=integer, default=2, metavar="N", help="episode processes (default 2)"
     )
     p.add_argument(
         "--out", type=nonempty_path, default=None,
@@ -97,7 +98,8 @@ def _path(args: argparse.Namespace, opt: str) -> Path:
 
 
 def _command(args: argparse.Namespace) -> str:
-    """The command line that reproduces this run (non-default options only)."""
+    """The command line that reproduces this run (non-default options only), its paths
+    shell-quoted (a folder with a space in it broke the line)."""
     parts = ["swarm", "bench", "paper"]
     if args.quick:
         parts.append("--quick")
@@ -107,7 +109,7 @@ def _command(args: argparse.Namespace) -> str:
         value = getattr(args, opt)
         if value is not None:
             parts += [f"--{opt}", str(value)]
-    return " ".join(parts)
+    return shlex.join(parts)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -33,10 +33,13 @@ COLUMNS = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from swarm.runargs import integer, path_text
+
     parser.add_argument(
         "--policy",
         required=True,
         action="append",  # so that a second one is refused, not silently taken instead of the first
+        type=path_text,
         metavar="FILE|NAME",
         help="a .pt/.pth/.onnx policy, default (the shipped policy), or a baseline name (greedy-conn, greedy, expert, "
         "nearest, hungarian, shield:NAME)",
@@ -44,29 +47,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--envs",
         default="test",
+        type=path_text,
         metavar="SET|SPEC",
         help="test, val or train (map sets), or a map spec such as std/random/maze/office/a file (default test)",
     )
-    parser.add_argument("--robots", type=int, default=5, metavar="N", help="team size (default 5)")
+    parser.add_argument("--robots", type=integer, default=5, metavar="N", help="team size (default 5)")
     parser.add_argument(
         "--episodes",
-        type=int,
+        type=integer,
         default=10,
         metavar="N",
         help="episodes = maps 0..N-1 of the set (default 10)",
     )
     parser.add_argument(
         "--size",
-        type=int,
+        type=integer,
         default=None,
         metavar="CELLS",
         help="side of generated maps (default 100)",
     )
     parser.add_argument(
-        "--max-ticks", type=int, default=None, help="tick cap per episode (default 3000)"
+        "--max-ticks", type=integer, default=None, help="tick cap per episode (default 3000)"
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="episode K runs with seed SEED+K, a generated map's too, as `swarm sim "
+        "--seed", type=integer, default=0, help="episode K runs with seed SEED+K, a generated map's too, as `swarm sim "
         "--map ENVS --seed SEED+K` (--map test:K for a set) replays it (default 0)"
     )
     parser.add_argument(
@@ -78,6 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json",
         default=None,
+        type=path_text,
         metavar="OUT",
         help="write per-episode metrics and the summary as JSON",
     )

@@ -12,7 +12,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from swarm.runargs import TRAIN_EXTRA, nonempty_path
+from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path
 from worldsim.errors import InputError
 
 NAME = "export"
@@ -24,14 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "-o", "--output", type=nonempty_path, default=None, help="ONNX file to write (default: <ckpt>.onnx)"
     )
-    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--opset", type=integer, default=17, help="ONNX opset (default 17)")
     parser.add_argument(
         "--tolerance",
         type=float,
         default=1e-4,
         help="largest torch-vs-onnxruntime logit difference accepted (default 1e-4)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the parity batches")
+    parser.add_argument("--seed", type=integer, default=0, help="seed of the parity batches")
     parser.add_argument("--force", action="store_true",
                         help="replace the output if it exists (it is replaced only once the export passes its parity check)")
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shlex
 import signal
 import sys
 import time
@@ -26,6 +27,7 @@ from swarm.runargs import (
     add_runtime_arguments,
     load_grid,
     nonempty_path,
+    path_text,
     run_config_from_args,
     runtime_from_args,
     seconds,
@@ -50,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_runtime_arguments(p)
     p.add_argument("--out", type=nonempty_path, metavar="DIR", help="runs root (default $SWARM_RUNS_DIR or ./runs)")
     p.add_argument("--no-progress", action="store_true", help="no live progress line")
-    p.add_argument("--save", metavar="FILE.rrd", help="the merged Rerun recording (default runs/<run>/<run>.rrd)")
+    p.add_argument("--save", metavar="FILE.rrd", type=path_text, help="the merged Rerun recording (default runs/<run>/<run>.rrd)")
     p.add_argument("--no-record", action="store_true", help="no Rerun recording at all")
     p.add_argument("--viewer", action="store_true", help="open the native Rerun viewer live (needs a display)")
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer live (watch in a browser)")
@@ -392,10 +394,10 @@ def _merge(plan, out: Path) -> bool:
         return True
     except (RuntimeError, OSError) as exc:  # a full disk, a folder gone: the parts stay where they are
         print(f"swarm launch: recording not saved ({str(exc).splitlines()[0][:300]}); its parts are kept: "
-              f"`swarm view {run_dir}` merges them", file=sys.stderr)
+              f"`swarm view {shlex.quote(str(run_dir))}` merges them", file=sys.stderr)
         return False
     except KeyboardInterrupt:  # a second Ctrl-C: the parts stay, and `swarm view` merges them
-        print(f"swarm launch: recording not merged (interrupted); `swarm view {run_dir}` merges its parts",
+        print(f"swarm launch: recording not merged (interrupted); `swarm view {shlex.quote(str(run_dir))}` merges its parts",
               file=sys.stderr)
         raise
 

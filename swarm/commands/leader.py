@@ -41,11 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def parse_coord(name: str, text: str) -> int:
     from swarm.messages import INT31
+    from worldsim.errors import plain_int
 
-    try:
-        v = int(text, 10)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}={text!r} is not an integer; give cell indices, e.g. `leader goto 12 30`") from None
+    v = plain_int(text)  # int(text, 10) took '1_2' as 12
+    if v is None:
+        raise InputError(f"{name}={text!r} is not a plain decimal integer; give cell indices in digits 0-9, "
+                         "e.g. `leader goto 12 30`")
     if not 0 <= v <= INT31:
         raise InputError(f"{name}={v} is not a cell index: give an int in [0, {INT31}] inside the map")
     return v

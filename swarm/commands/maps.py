@@ -13,7 +13,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from swarm.runargs import nonempty_path
+from swarm.runargs import integer, nonempty_path, path_text
 from worldsim.errors import InputError
 
 if TYPE_CHECKING:
@@ -34,13 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--map",
         metavar="SPEC",
+        type=path_text,
         default=None,
         help="a map spec: random, maze, office, std, floorplan, train:K, val:K, test:K or a file path",
     )
     parser.add_argument(
-        "--size", type=int, default=None, help="side in cells of generated maps (default 100)"
+        "--size", type=integer, default=None, help="side in cells of generated maps (default 100)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    parser.add_argument("--seed", type=integer, default=0, help="generator seed (default 0)")
 
 
 def _describe(grid: GridMap) -> str:

@@ -28,6 +28,7 @@ from swarm.commands.status import (
     tls_of,
     world_info,
 )
+from swarm.runargs import integer, path_text
 from worldsim.errors import InputError
 
 NAME = "policy"
@@ -38,8 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     s = sub.add_parser("set", help="load a policy file (or a baseline) on one robot",
                        description="load a policy file (or a baseline) on one robot")
-    s.add_argument("--robot", type=int, required=True, metavar="K", help="robot id")
-    s.add_argument("path", metavar="PATH", help="a policy .onnx/.pt file, a baseline name, or default (the shipped policy, "
+    s.add_argument("--robot", type=integer, required=True, metavar="K", help="robot id")
+    s.add_argument("path", metavar="PATH", type=path_text, help="a policy .onnx/.pt file, a baseline name, or default (the shipped policy, "
                    "as the robot's host has it)")
     add_target_arguments(s)
 

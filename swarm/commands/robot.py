@@ -13,6 +13,7 @@ from swarm.runargs import (
     add_tls_arguments,
     close_recorder,
     decider_text,
+    integer,
     nonempty_text,
     read_files,
     recorder_from_args,
@@ -26,7 +27,7 @@ HELP = "run one robot node"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--id", type=int, required=True, help="robot id (0 is the leader)")
+    p.add_argument("--id", type=integer, required=True, help="robot id (0 is the leader)")
     p.add_argument("--policy", type=decider_text("--policy", "the run's decider"), metavar="NAME|FILE", help="decider: a baseline name, a .pt/.onnx policy or default (the shipped policy); left out: the run's")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default tcp/127.0.0.1:7447)")
     p.add_argument("--run", default="demo", help="run id (default demo)")

@@ -14,7 +14,7 @@ import threading
 import time
 from types import FrameType
 
-from swarm.runargs import nonempty_path
+from swarm.runargs import integer, nonempty_path
 
 NAME = "router"
 HELP = "run a standalone Zenoh router (multi-host)"
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--lease-ms",
-        type=int,
+        type=integer,
         default=2000,
         help="link lease: a hung client is declared dead after this long (default 2000)",
     )

@@ -10,6 +10,7 @@ from swarm.runargs import (
     add_run_arguments,
     check_latency_in_reach,
     load_grid,
+    path_text,
     read_files,
     run_config_from_args,
     settings_record,
@@ -21,8 +22,8 @@ HELP = "run one in-process episode and print its metrics"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, with_policy_overrides=True)
-    p.add_argument("--json", metavar="OUT", help="write the metrics (with the coverage curve) as JSON")
-    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions (.npz is added to a name without it)")
+    p.add_argument("--json", metavar="OUT", type=path_text, help="write the metrics (with the coverage curve) as JSON")
+    p.add_argument("--trajectory", metavar="OUT.npz", type=path_text, help="write positions per tick and decisions (.npz is added to a name without it)")
 
 
 def metrics_table(rows: list[dict], title: str = "episode metrics"):

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.config import check_seed_arg
-from swarm.runargs import TRAIN_EXTRA, nonempty_path
+from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path, path_text
 from worldsim.errors import InputError
 
 NAME = "train"
@@ -89,21 +89,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--rounds",
-        type=int,
+        type=integer,
         default=None,
         metavar="R",
         help="DAgger rounds after behaviour cloning (default 5; quick 2)",
     )
     p.add_argument(
         "--episodes",
-        type=int,
+        type=integer,
         default=None,
         metavar="E",
         help="training episodes per round (default 20; quick 6)",
     )
     p.add_argument(
         "--epochs",
-        type=int,
+        type=integer,
         default=None,
         metavar="N",
         help="epochs per round (default 10; quick 4)",
@@ -111,7 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", default="runs/imitate", type=nonempty_path, metavar="DIR", help="output folder (default runs/imitate)"
     )
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    p.add_argument("--seed", type=integer, default=0, metavar="S", help="seed (default 0)")
     p.add_argument(
         "--resume",
         action="store_true",
@@ -129,27 +129,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--quick", action="store_true", help="a small smoke-size run (small maps, few episodes)"
     )
     p.add_argument(
-        "--size", type=int, default=None, metavar="CELLS", help="map side (default 100; quick 50)"
+        "--size", type=integer, default=None, metavar="CELLS", help="map side (default 100; quick 50)"
     )
     p.add_argument(
         "--max-ticks",
-        type=int,
+        type=integer,
         default=None,
         help="tick cap of training episodes (default 400; quick 200)",
     )
     p.add_argument(
-        "--hidden", type=int, default=None, help="GIN hidden size (default 64; quick 32)"
+        "--hidden", type=integer, default=None, help="GIN hidden size (default 64; quick 32)"
     )
-    p.add_argument("--batch-size", type=int, default=None, help="batch size (default 32)")
+    p.add_argument("--batch-size", type=integer, default=None, help="batch size (default 32)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument(
         "--eval-episodes",
-        type=int,
+        type=integer,
         default=None,
         help="validation-map episodes per round (default 5; quick 2; 0: none, and best.pt is the last round's)",
     )
     p.add_argument(
-        "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
+        "--eval-robots", type=integer, default=5, help="team size of evaluation episodes (default 5)"
     )
     p.add_argument(
         "--tolerance",
@@ -164,7 +164,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DAgger mixing: expert with probability beta**round (default 0)",
     )
     p.add_argument(
-        "--threads", type=int, default=1,
+        "--threads", type=integer, default=1,
         help="torch threads (default 1: more rarely help a network this small, and spin on a busy host; "
              "a seed reproduces a run at the same count)"
     )
@@ -301,61 +301,62 @@ def _add_mcts(sub: Any) -> None:
     m.add_argument(
         "--init",
         required=True,
+        type=path_text,
         metavar="CKPT",
         help="initial policy checkpoint (.pt from `swarm train imitate`)",
     )
     m.add_argument(
         "--iterations",
-        type=int,
+        type=integer,
         default=None,
         metavar="N",
         help="MCTS iterations (default 5; quick 6)",
     )
     m.add_argument(
         "--episodes",
-        type=int,
+        type=integer,
         default=None,
         metavar="E",
         help="training episodes per iteration (default 8; quick 10)",
     )
     m.add_argument(
         "--iters-per-search",
-        type=int,
+        type=integer,
         default=None,
         metavar="M",
         help="simulations per search, the paper's mcts_iteration_num (default 30)",
     )
     m.add_argument(
         "--depth",
-        type=int,
+        type=integer,
         default=None,
         metavar="D",
         help="tree depth in decisions, expand_max_depth (default 2)",
     )
     m.add_argument(
         "--rollout",
-        type=int,
+        type=integer,
         default=None,
         metavar="R",
         help="search horizon in ticks after the searched decision, rollout_limit: tree and policy rollouts end there (default 30; quick 25)",
     )
     m.add_argument(
         "--searches",
-        type=int,
+        type=integer,
         default=None,
         metavar="S",
         help="most searches per training episode (default 12)",
     )
     m.add_argument(
         "--search-every",
-        type=int,
+        type=integer,
         default=None,
         metavar="K",
         help="search every K-th follower decision that has a choice (default 2)",
     )
     m.add_argument(
         "--workers",
-        type=int,
+        type=integer,
         default=2,
         metavar="W",
         help="worker processes for episodes and evaluation (default 2; 1 = in process)",
@@ -368,15 +369,15 @@ def _add_mcts(sub: Any) -> None:
         help="team sizes of the training episodes (default 3,4,5,6,8; quick 3,4)",
     )
     m.add_argument(
-        "--size", type=int, default=None, metavar="CELLS", help="map side (default 100; quick 50)"
+        "--size", type=integer, default=None, metavar="CELLS", help="map side (default 100; quick 50)"
     )
     m.add_argument(
         "--max-ticks",
-        type=int,
+        type=integer,
         default=None,
         help="tick cap of training episodes (default 300; quick 200)",
     )
-    m.add_argument("--epochs", type=int, default=None, help="epochs per iteration (default 4)")
+    m.add_argument("--epochs", type=integer, default=None, help="epochs per iteration (default 4)")
     m.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
     m.add_argument("--c-puct", type=float, default=1.25, help="PUCT constant (default 1.25)")
     m.add_argument(
@@ -396,17 +397,17 @@ def _add_mcts(sub: Any) -> None:
     )
     m.add_argument(
         "--eval-episodes",
-        type=int,
+        type=integer,
         default=None,
         help="validation-map episodes per iteration (default 5; quick 4; 0: none, and best.pt is the last one)",
     )
     m.add_argument(
-        "--eval-robots", type=int, default=5, help="team size of evaluation episodes (default 5)"
+        "--eval-robots", type=integer, default=5, help="team size of evaluation episodes (default 5)"
     )
     m.add_argument(
         "--out", default="runs/mcts", type=nonempty_path, metavar="DIR", help="output folder (default runs/mcts)"
     )
-    m.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    m.add_argument("--seed", type=integer, default=0, metavar="S", help="seed (default 0)")
     m.add_argument(
         "--resume",
         action="store_true",

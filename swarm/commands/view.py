@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 from types import FrameType
 from urllib.parse import quote
 
-from swarm.runargs import nonempty_path
+from swarm.runargs import integer, nonempty_path
 from worldsim.errors import InputError
 
 NAME = "view"
@@ -32,8 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a recording saved by a run (e.g. the merged run.rrd), or a run folder (runs/<run>: its "
                              "recording, merged from its parts first if the launcher was killed before it could)")
     parser.add_argument("--web", action="store_true", help="serve the web viewer even when a display exists")
-    parser.add_argument("--port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
-    parser.add_argument("--grpc-port", type=int, default=9876, help="gRPC port the web viewer reads from (default 9876)")
+    parser.add_argument("--port", type=integer, default=9090, help="web viewer HTTP port (default 9090)")
+    parser.add_argument("--grpc-port", type=integer, default=9876, help="gRPC port the web viewer reads from (default 9876)")
     parser.add_argument("--bind", default="127.0.0.1", help="address the web viewer listens on (default 127.0.0.1)")
 
 
@@ -113,7 +114,7 @@ def resolve_recording(path: Path) -> Path:
         print(f"recording: {merged} ({n} parts merged, verified)", flush=True)
     if not merged.is_file():
         if folder.name == "parts" and (any(folder.glob("*.tape")) or any(folder.glob("*.rrd"))):
-            raise InputError(f"{path} is a run's parts folder; give the run folder, `swarm view {folder.parent}`, "
+            raise InputError(f"{path} is a run's parts folder; give the run folder, `swarm view {shlex.quote(str(folder.parent))}`, "
                              "which merges them")
         raise InputError(f"{path}: a folder with no recording in it (no {merged.name}, no parts/); give a .rrd file "
                          "or a run folder")
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     path = resolve_recording(args.file)
     if path.suffix == ".tape" and path.is_file():  # a node's raw record: the run folder's merge replays it
         run_dir = path.parent.parent if path.parent.name == "parts" else path.parent
-        raise InputError(f"{path} is a node's tape, not a Rerun recording; give its run folder, `swarm view {run_dir}`, "
+        raise InputError(f"{path} is a node's tape, not a Rerun recording; give its run folder, `swarm view {shlex.quote(str(run_dir))}`, "
                          "which replays and merges the tapes")
     check_file(path)
     web = args.web or not has_display()

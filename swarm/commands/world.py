@@ -17,6 +17,7 @@ from swarm.runargs import (
     close_recorder,
     load_grid,
     nonempty_text,
+    path_text,
     read_files,
     recorder_from_args,
     run_config_from_args,
@@ -35,13 +36,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="demo", help="run id: every key lives under swarm/<run>/ (default demo)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="router listen endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an external router (swarm router) instead of running one")
-    p.add_argument("--auth-dictionary", metavar="FILE", help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
-    p.add_argument("--acl", metavar="FILE", help="as the router: JSON of zenoh's access_control section (deploy.security)")
+    p.add_argument("--auth-dictionary", metavar="FILE", type=path_text, help="as the router: usrpwd dictionary (user:password lines); sessions must log in")
+    p.add_argument("--acl", metavar="FILE", type=path_text, help="as the router: JSON of zenoh's access_control section (deploy.security)")
     p.add_argument("--credentials", metavar="FILE", type=nonempty_text, help='with --connect: the world\'s login, JSON {"user": ..., "password": ...}')
     add_tls_arguments(p, "world")
     add_runtime_arguments(p)
-    p.add_argument("--json", metavar="OUT", help="write the final metrics as JSON")
-    p.add_argument("--trajectory", metavar="OUT.npz", help="write positions per tick and decisions (.npz is added to a name without it)")
+    p.add_argument("--json", metavar="OUT", type=path_text, help="write the final metrics as JSON")
+    p.add_argument("--trajectory", metavar="OUT.npz", type=path_text, help="write positions per tick and decisions (.npz is added to a name without it)")
     add_recording_arguments(p, "the world's part of the run (truth, team map, robots, comm graph, metrics)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
