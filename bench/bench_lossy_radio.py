@@ -14,6 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from swarm.runargs import real
 from swarm.transport import free_port
 from worldsim.engine import DEADLOCK_RULE
 
@@ -96,10 +97,10 @@ def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
 def main() -> int:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=2)
-    ap.add_argument("--rate", type=float, default=20.0)
+    ap.add_argument("--rate", type=real, default=20.0)
     ap.add_argument("--robots", type=at_least(2, 64), default=5)
     ap.add_argument("--loss", type=fraction, default=0.2)
-    ap.add_argument("--latency-ms", type=float, default=50.0)
+    ap.add_argument("--latency-ms", type=real, default=50.0)
     ap.add_argument("--out", default=checkout("reports/bench_lossy_radio"), help=OUT_HELP)
     ap.add_argument("--keep", default=None, help="keep every process's log and the world's JSON here")
     a = ap.parse_args()

@@ -307,10 +307,11 @@ def _interval_ms(text: str) -> float:
     (NaN paced nothing and timed out; a negative one was reported as such)."""
     import math
 
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    from worldsim.errors import plain_float, plain_float_error
+
+    v = plain_float(text)  # float() took '1_0' as 10
+    if v is None:
+        raise argparse.ArgumentTypeError(plain_float_error(text))
     if not (math.isfinite(v) and 0 < v <= MAX_INTERVAL_MS):
         raise argparse.ArgumentTypeError(f"{v} is out of range: use 0 < ms <= {MAX_INTERVAL_MS:g} (the receiver "
                                          f"gives up after {IDLE_S:g} s without a datagram)")

@@ -62,7 +62,14 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from worldsim.errors import InputError, check_writable, plain_int, plain_int_error
+from worldsim.errors import (
+    InputError,
+    check_writable,
+    plain_float,
+    plain_float_error,
+    plain_int,
+    plain_int_error,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MANIFEST = Path("policy/checkpoints/manifest.toml")
@@ -1110,10 +1117,9 @@ def at_least(low: int, high: int | None = None) -> Callable[[str], int]:
 
 def fraction(text: str) -> float:
     """An argparse ``type`` for a probability in [0, 1)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    v = plain_float(text)  # float() took '0_5' as 5.0
+    if v is None:
+        raise argparse.ArgumentTypeError(plain_float_error(text))
     if not 0.0 <= v < 1.0:
         raise argparse.ArgumentTypeError(f"{v} is out of range: use 0 <= p < 1")
     return v

@@ -18,7 +18,7 @@ from deploy.config import (
     parse_policy_overrides,
     run_config_from_dict,
 )
-from worldsim.errors import InputError, plain_int, plain_int_error
+from worldsim.errors import InputError, plain_float, plain_float_error, plain_int, plain_int_error
 
 if TYPE_CHECKING:
     from collections.abc import Collection
@@ -40,14 +40,22 @@ def integer(text: str) -> int:
     return v
 
 
+def real(text: str) -> float:
+    """An argparse ``type`` for every float flag: plain decimal only (``float`` took ``2_5`` as
+    25, so ``--rho 2_5`` ran with a range of 25 cells), else argparse's one-line error."""
+    v = plain_float(text)
+    if v is None:
+        raise argparse.ArgumentTypeError(plain_float_error(text))
+    return v
+
+
 def seconds(text: str) -> float:
     """An argparse ``type``: a wait in seconds, finite and in (0, MAX_WAIT_S]."""
     import math
 
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    v = plain_float(text)
+    if v is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds; {plain_float_error(text).split('; ', 1)[1]}")
     if not (math.isfinite(v) and 0 < v <= MAX_WAIT_S):
         raise argparse.ArgumentTypeError(f"must be a number of seconds in (0, {MAX_WAIT_S:g}], got {text}")
     return v
@@ -111,9 +119,9 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
     p.add_argument("--seed", type=integer, help="episode seed (map generator and robots' random streams)")
     p.add_argument("--decider", metavar="NAME|FILE", type=decider_text(), help="followers' decider: a baseline (greedy-conn, greedy, expert, nearest, hungarian, shield:NAME), a policy .pt/.onnx, "
                         "or default (the shipped policy; what it is when left out)")
-    p.add_argument("--rho", type=float, help="comm range in cells (default 25)")
+    p.add_argument("--rho", type=real, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
-    p.add_argument("--sensor-range", type=float, help="lidar range in cells (default 10)")
+    p.add_argument("--sensor-range", type=real, help="lidar range in cells (default 10)")
     add_episode_rule_arguments(p)
     p.add_argument("--max-ticks", type=integer, help="tick cap (default 3000)")
     if with_policy_overrides:
@@ -174,11 +182,11 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
 def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     """Flags over the config's ``[runtime]`` table (``None`` = as the config says)."""
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (deterministic, default) or realtime ticks")
-    p.add_argument("--rate", type=float, metavar="HZ", help="ticks per second in realtime mode (default 10)")
-    p.add_argument("--ready-timeout", type=float, help=f"seconds to wait for the robots, at most {MAX_WAIT_S:g} (default 60)")
-    p.add_argument("--loss", type=float, help="radio: per-hop datagram loss probability in [0, 1)")
+    p.add_argument("--rate", type=real, metavar="HZ", help="ticks per second in realtime mode (default 10)")
+    p.add_argument("--ready-timeout", type=real, help=f"seconds to wait for the robots, at most {MAX_WAIT_S:g} (default 60)")
+    p.add_argument("--loss", type=real, help="radio: per-hop datagram loss probability in [0, 1)")
     p.add_argument("--latency-ticks", type=integer, help="radio: ticks of delay per hop")
-    p.add_argument("--latency-ms", type=float, help="radio: milliseconds of delay per hop (realtime)")
+    p.add_argument("--latency-ms", type=real, help="radio: milliseconds of delay per hop (realtime)")
     p.add_argument("--bitrate", type=integer, help="radio: body bytes one robot may send per tick (0 = no cap)")
 
 

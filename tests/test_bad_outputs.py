@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+import policy.imitation  # noqa: F401  (binds worldsim.runner.run_episode when first imported: not under a test's patch)
 from swarm.cli import main as cli_main
 from swarm.transport import loopback_endpoint
 from worldsim.config import EpisodeConfig, GoalConfig, SensorConfig

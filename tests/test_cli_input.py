@@ -67,6 +67,31 @@ def test_no_option_of_the_cli_is_parsed_by_pythons_int() -> None:
                 a.type(bad)
 
 
+def test_no_option_of_the_cli_is_parsed_by_pythons_float() -> None:
+    """``type=float`` takes '2_5' (25), ' 8' and Arabic-Indic digits as ``int`` does: every float
+    flag goes through swarm.runargs.real (or seconds), which refuses them and takes what a
+    user writes for a number."""
+    from swarm.runargs import real, seconds
+
+    acts = _actions()
+    assert not [(w, a.dest) for w, a in acts if a.type is float]
+    reals = [(w, a) for w, a in acts if a.type in (real, seconds)]
+    assert len(reals) >= 15  # ranges, rates, losses, timeouts, learning rates
+    for _, a in reals:
+        assert (a.type("2.5"), a.type("1e-3"), a.type(".5"), a.type("+3")) == (2.5, 1e-3, 0.5, 3.0)
+        for bad in ("2_5", " 8", "8 ", "\u0663", "0x10", "", "-", "1e", "1.2.3"):
+            with pytest.raises(argparse.ArgumentTypeError, match="not a (plain decimal number|number of seconds)"):
+                a.type(bad)
+
+
+def test_a_float_flag_with_an_underscore_is_one_line_naming_the_flag(capsys) -> None:
+    """``--rho 2_5`` ran with a comm range of 25 cells."""
+    err = _one_line(capsys, lambda: cli_main(["sim", "--rho", "2_5", "--map", f"{NOWHERE}/m.npy"]))
+    assert "--rho" in err and "'2_5' is not a plain decimal number" in err and "e.g. 25" in err, err
+    err = _one_line(capsys, lambda: cli_main(["launch", "--ready-timeout", "6_0"]))
+    assert "--ready-timeout" in err and "not a plain decimal number" in err and "e.g. 60" in err, err
+
+
 NOWHERE = "/nonexistent-never-made"
 """A path that makes each command below fail at once if it parsed '1_0' after all (no node, no run)."""
 

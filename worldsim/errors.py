@@ -6,6 +6,8 @@ The message names the problem and, where there is one, the fix.
 
 from __future__ import annotations
 
+import re
+
 
 class InputError(ValueError):
     """Bad user input (file, config, argument, message). One line, names problem and fix."""
@@ -27,6 +29,23 @@ def plain_int_error(text: str) -> str:
     meant = plain_int(text.replace("_", "").strip())
     return (f"{text!r} is not a plain decimal integer; write digits 0-9 only (no '_' or spaces), "
             f"e.g. {meant if meant is not None else 5}")
+
+
+_PLAIN_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?:inf|infinity|nan)", re.I)
+
+
+def plain_float(text: str) -> float | None:
+    """``text`` as a float if it is a plain decimal number (``2.5``, ``-1e-3``, ``.5``; ``inf``
+    and ``nan`` as words, for the checks after it to name), else None. ``float()`` takes
+    ``'2_5'`` as 25, ``' 8 '`` as 8 and Arabic-Indic digits, as ``int()`` does (:func:`plain_int`)."""
+    return float(text) if _PLAIN_FLOAT.fullmatch(text) else None
+
+
+def plain_float_error(text: str) -> str:
+    """What :func:`plain_float` refused, and the fix (``'2_5'``: write 25)."""
+    meant = plain_float(text.replace("_", "").strip())
+    return (f"{text!r} is not a plain decimal number; write digits 0-9 with an optional '.' and exponent "
+            f"(no '_' or spaces), e.g. {meant if meant is not None else 2.5:g}")
 
 
 def require(cond: bool, message: str) -> None:

@@ -12,7 +12,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path
+from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path, real
 from worldsim.errors import InputError
 
 NAME = "export"
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--opset", type=integer, default=17, help="ONNX opset (default 17)")
     parser.add_argument(
         "--tolerance",
-        type=float,
+        type=real,
         default=1e-4,
         help="largest torch-vs-onnxruntime logit difference accepted (default 1e-4)",
     )

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-from swarm.runargs import nonempty_text
+from swarm.runargs import nonempty_text, real
 
 NAME = "status"
 HELP = "list every robot of a running run"
@@ -39,7 +39,7 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", metavar="ENDPOINT",
                    help="the run's router, e.g. tcp/127.0.0.1:7447 (default: from runs/latest.json)")
     p.add_argument("--runs-dir", metavar="DIR", type=nonempty_text, help="runs root (default $SWARM_RUNS_DIR or ./runs)")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
+    p.add_argument("--timeout", type=real, default=None, metavar="S",
                    help="how long to wait for answers (seconds)")
     p.add_argument("--credentials", metavar="FILE", type=nonempty_text,
                    help='operator login, JSON {"user": ..., "password": ...} (default: the run folder\'s '

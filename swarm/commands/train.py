@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.config import check_seed_arg
-from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path, path_text
+from swarm.runargs import TRAIN_EXTRA, integer, nonempty_path, path_text, real
 from worldsim.errors import InputError
 
 NAME = "train"
@@ -141,7 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--hidden", type=integer, default=None, help="GIN hidden size (default 64; quick 32)"
     )
     p.add_argument("--batch-size", type=integer, default=None, help="batch size (default 32)")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--lr", type=real, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument(
         "--eval-episodes",
         type=integer,
@@ -153,13 +153,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--tolerance",
-        type=float,
+        type=real,
         default=0.02,
         help="relative eval-return change that stops DAgger (default 0.02)",
     )
     p.add_argument(
         "--beta",
-        type=float,
+        type=real,
         default=0.0,
         help="DAgger mixing: expert with probability beta**round (default 0)",
     )
@@ -378,14 +378,14 @@ def _add_mcts(sub: Any) -> None:
         help="tick cap of training episodes (default 300; quick 200)",
     )
     m.add_argument("--epochs", type=integer, default=None, help="epochs per iteration (default 4)")
-    m.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
-    m.add_argument("--c-puct", type=float, default=1.25, help="PUCT constant (default 1.25)")
+    m.add_argument("--lr", type=real, default=3e-4, help="Adam learning rate (default 3e-4)")
+    m.add_argument("--c-puct", type=real, default=1.25, help="PUCT constant (default 1.25)")
     m.add_argument(
-        "--gamma", type=float, default=0.95, help="discount per follower decision (default 0.95)"
+        "--gamma", type=real, default=0.95, help="discount per follower decision (default 0.95)"
     )
     m.add_argument(
         "--temperature",
-        type=float,
+        type=real,
         default=0.2,
         help="target temperature in reward units (default 0.2)",
     )
