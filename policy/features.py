@@ -128,11 +128,23 @@ def goal_formations(ctx: DecisionContext) -> np.ndarray:
     return out
 
 
+def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``np.arctan2(y, x)`` by the C library's ``atan2`` (``math.atan2``), element by element.
+    numpy 2.x computes a float64 arctan2 with SIMD code of its own (SVML) where the CPU has
+    AVX-512 (numpy's X86_V4) and by the C library elsewhere, and the two differ by an ulp here
+    and there: on an AVX-512 host 15 of 26240 formations with two robots on one ray from the
+    leader gave them angles 4e-16 apart (libm: none), so a decision's features differed with the
+    CPU (and with NPY_DISABLE_CPU_FEATURES). 20 us for 24 candidates x 5 robots."""
+    y, x = np.broadcast_arrays(np.asarray(y, np.float64), np.asarray(x, np.float64))
+    out = np.fromiter(map(math.atan2, y.ravel().tolist(), x.ravel().tolist()), np.float64, count=y.size)
+    return out.reshape(y.shape)
+
+
 def polar(formations: np.ndarray, leader: int, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Leader-centred ``r`` (K, N) and ``(theta - theta_min) / 2pi`` (K, N) (module doc)."""
     rel = formations - formations[:, leader : leader + 1]
     r = np.hypot(rel[..., 0], rel[..., 1])
-    theta = np.mod(np.arctan2(-rel[..., 0], rel[..., 1]), TWO_PI)
+    theta = np.mod(_atan2(-rel[..., 0], rel[..., 1]), TWO_PI)
     n = formations.shape[1]
     has_angle = (r > R_EPS) & alive[None, :] & (np.arange(n) != leader)[None, :]
     tmin = np.where(has_angle, theta, np.inf).min(axis=1, keepdims=True)

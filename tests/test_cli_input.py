@@ -80,7 +80,7 @@ def test_no_option_of_the_cli_is_parsed_by_pythons_float() -> None:
     for _, a in reals:
         assert (a.type("2.5"), a.type("1e-3"), a.type(".5"), a.type("+3")) == (2.5, 1e-3, 0.5, 3.0)
         for bad in ("2_5", " 8", "8 ", "\u0663", "0x10", "", "-", "1e", "1.2.3"):
-            with pytest.raises(argparse.ArgumentTypeError, match="not a (plain decimal number|number of seconds)"):
+            with pytest.raises(argparse.ArgumentTypeError, match=r"not a (plain decimal number|number of seconds)"):
                 a.type(bad)
 
 

@@ -145,6 +145,27 @@ def test_angles_are_invariant_only_to_rotations_that_keep_the_reference_robot() 
     np.testing.assert_allclose(t[0] * 2 * math.pi, [0.0, 2 * math.pi - 2.9, 0.0], atol=1e-9)
 
 
+def test_robots_on_one_ray_from_the_leader_get_the_same_angle_bit_for_bit_on_any_cpu() -> None:
+    """Two robots on one ray from the leader (cells (dy, dx) and k (dy, dx) from it) have
+    one angle: both relative angles are exactly 0. numpy's arctan2 on an AVX-512 CPU (its own
+    SIMD code) gave 15 of these 26240 formations angles an ulp apart, so the angle feature
+    was 0 on one host and 7e-17 on another for the same decision (one of the 2070 policy calls
+    of 20 test-map episodes changed under NPY_DISABLE_CPU_FEATURES=X86_V4); the C library's
+    atan2 gives none.
+    (A host without AVX-512 passes this with either.)"""
+    v = np.array([(dy, dx) for dy in range(-40, 41) for dx in range(-40, 41) if (dy, dx) != (0, 0)], np.float64)
+    lead = np.full((len(v), 1, 2), 100.0)
+    checked = 0
+    for k in (2, 3, 4, 5):
+        form = np.concatenate([lead, lead + v[:, None], lead + k * v[:, None]], axis=1)
+        r, t = polar(form, 0, np.ones(3, bool))
+        assert (r[:, 2] > r[:, 1]).all()
+        apart = np.nonzero((t[:, 1:] != 0).any(axis=1))[0]
+        assert len(apart) == 0, f"k={k}: {len(apart)} collinear formations got two angles, e.g. {v[apart[:3]].tolist()}"
+        checked += len(form)
+    assert checked == 4 * 6560
+
+
 def test_no_future_poses_uses_goals() -> None:
     # robot 2 walks right from (5, 15) to its goal (5, 25) in 10 ticks
     walk = np.array([(5, 15 + t) for t in range(11)], np.int32)

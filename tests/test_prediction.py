@@ -214,6 +214,9 @@ def test_gain_map_matches_disk_count_exactly(seed: int, radius: float, shape, kn
     g = gain_map(belief, radius)
     assert g.shape == belief.shape and g.dtype == np.float32
     np.testing.assert_array_equal(g, gains_ref(belief, radius))
+    # equal is not enough: a sum of -1e-13 rounded to -0.0, on other cells in each OpenCV
+    # release, and the policy's gain feature was -0.0 on one host and 0.0 on another
+    assert not np.signbit(g).any(), f"{np.count_nonzero(np.signbit(g))} gains are -0.0"
 
 
 def test_predicted_gains_rounds_and_clips() -> None:

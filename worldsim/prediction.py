@@ -49,10 +49,14 @@ def gain_map(belief: np.ndarray, sensor_range: float) -> np.ndarray:
     whole numbers. For a kernel of 11 x 11 or more OpenCV filters through a DFT, whose sums
     are off by up to 1e-13 and by a different amount in each OpenCV release (4.12 and 4.13
     differ): candidates of equal gain were ordered by that noise, and the same seed gave
-    another episode where another OpenCV was installed. Rounded, the counts are exact."""
+    another episode where another OpenCV was installed. Rounded, the counts are exact; a count
+    of -1e-13 rounds to -0.0, which is made +0.0, so the policy's features are the same bits with
+    every OpenCV too (4.12 and 5.1 put their -0.0 on other cells)."""
     unknown = (belief == 0).astype(np.float32)
     out = cv2.filter2D(unknown, -1, _disk_kernel(sensor_range), borderType=cv2.BORDER_CONSTANT)
-    return np.rint(out, out=out)
+    np.rint(out, out=out)
+    out += 0.0  # -0.0 + 0.0 is +0.0
+    return out
 
 
 def predict_positions(
