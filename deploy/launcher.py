@@ -20,7 +20,10 @@
   launcher, which decides how children end. A world or robot child also gets SIGTERM if the
   launcher dies without ending it, even by SIGKILL (``swarm.cli.die_with_parent``).
 * :meth:`Launcher.supervise` polls the children. A robot that fails is noted and the run
-  goes on (the world copes), but the result's exit code is non-zero. When the world exits,
+  goes on (the world copes), but the result's exit code is non-zero; one that fails while the
+  world is ending (its port closed) is noted after the world's end, which says why, and no
+  robot is started once the world has ended or is ending (it gave up waiting for the team,
+  ``--ready-timeout``). When the world exits,
   robots get ``robot_grace_s`` (5 s) to exit on their own, then SIGTERM, then after
   ``term_s`` (2 s) SIGKILL — always by PID.
 * SIGINT or SIGTERM to the launcher: SIGINT goes to every child, the world first (it writes
@@ -416,6 +419,8 @@ class Launcher:
         """Whether the world's end was noted: robots that failed after it are noted after it."""
         self._zygote: Zygote | None = None
         self._merged = False
+        self._not_started: list[int] = []
+        """Robots not started because the world had exited first (said after the world's end)."""
 
     # -- context manager and signals --------------------------------------------------------
     def __enter__(self) -> Self:
@@ -541,6 +546,9 @@ class Launcher:
             for rid, argv in enumerate(argvs):
                 if self.stop_signal is not None:
                     return
+                if self._world_ending():  # it gave up meanwhile (its ready timeout): supervise says why
+                    self._not_started = list(range(rid, self.plan.n_robots))
+                    break
                 name = f"robot-{rid}"
                 child = self._spawn(Child(name, "robot", rid, argv, self.run_dir.log(name)), robot_env(self.plan, rid))
                 if child.proc is not None:
@@ -588,6 +596,12 @@ class Launcher:
                 )
             time.sleep(0.05)
 
+    def _world_ending(self) -> bool:
+        """The world has exited, or is ending: its router no longer takes connections (it
+        closes them before its process exits, and robots that lose it exit meanwhile)."""
+        assert self.world is not None and self.port is not None
+        return self.world.poll() is not None or not port_accepts(self.plan.host, self.port)
+
     # -- supervision ---------------------------------------------------------------------
     def poll(self) -> bool:
         """One supervision step: note robots that failed; True while the world runs.
@@ -600,6 +614,8 @@ class Launcher:
         if self._interrupted or (not world_running and not self._world_noted):
             return world_running
         if world_running:
+            if failed and self._world_ending():  # they lost it: said after its end, which says why
+                return world_running
             for r in failed:
                 self._failed_noted.add(r.name)
                 self.note(f"{r.name} {r.describe_exit()}; the run goes on without it (log: {r.log_path})")
@@ -675,6 +691,10 @@ class Launcher:
             why = world_failure(self.world.log_path)
             self.note(f"the world node {self.world.describe_exit()}{': ' + why if why else ''} "
                       f"(log: {self.world.log_path})")
+        if self._not_started:
+            ids = self._not_started
+            self.note(f"{'robot ' + str(ids[0]) if len(ids) == 1 else 'robots ' + id_ranges(ids)} not started: "
+                      "the world had exited first")
         self._world_noted = True
         left = self._wait_all(self.robots, self.robot_grace_s)
         self.poll()  # those that failed meanwhile, before what is done to the rest

@@ -71,7 +71,7 @@ conns, robots = [], 0
 # race a slow robot start on a loaded host); 30 s at most for them. A robot says "r" on
 # connecting: the launcher's probe of the port connects too, and hangs up at once.
 give_up = time.monotonic() + 30
-end = None if how.startswith(("run:", "fail:")) else math.inf
+end = None if how.startswith(("run:", "fail:", "fail-late:")) else math.inf
 while not stop and (end is None or time.monotonic() < end):
     if end is None and (robots >= expect or time.monotonic() > give_up):
         end = time.monotonic() + float(how.split(":")[1])
@@ -85,10 +85,14 @@ while not stop and (end is None or time.monotonic() < end):
     except OSError:
         pass
     conns.append(c)
+if how.startswith("fail-late:"):  # as `swarm world` fails: its router closes, then the process takes a while to end
+    for c in [srv, *conns]:
+        c.close()
+    time.sleep(1.5)
 with open(out, "w") as f:
     json.dump({"config": {}, "metrics": {"ticks": 3, "coverage": 0.5, "partial": bool(stop)}}, f)
 print("fake world done", flush=True)
-if how.startswith("fail:") and not stop:  # as `swarm world` fails: its reason, then its metrics card
+if how.startswith(("fail:", "fail-late:")) and not stop:  # as `swarm world` fails: its reason, then its metrics card
     print("swarm world: failed: robots 5-9 (5 of 10) did not come up within 1 s", flush=True)
     print("+--------+", flush=True)
     sys.exit(1)
@@ -421,6 +425,61 @@ def test_a_failed_world_is_said_with_its_reason_before_its_robots_in_one_line_pe
     assert notes[1] == f"robots 0-2, 4 exited with code 3 after the world ended (logs: {run_dir / 'robot-K.log'})", notes
     assert notes[2] == "robot-3 still running 1.5 s after the world exited: SIGTERM", notes
     assert len(notes) == 5 and "robot-3 ignored SIGTERM: SIGKILL" in notes, notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+class _SlowStarts(Launcher):
+    """As a big team on a slow host: the world gives up on its robots (its ready timeout)
+    while this launcher is still starting them. Here the wait after robot 0 is made sure of."""
+
+    def _spawn(self, child, extra_env=None):
+        out = super()._spawn(child, extra_env)
+        if child.name == "robot-0":
+            assert self.world is not None
+            deadline = time.monotonic() + 20.0
+            while self.world.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+        return out
+
+
+def test_robots_are_not_started_into_a_world_that_has_already_failed(tmp_path: Path, fakes) -> None:
+    """A world that gave up while the launcher was still starting the team (its ready timeout
+    ran out first: `swarm launch --robots 16 --ready-timeout 0.001` on a 2-core host) still had
+    the rest of the team started into it: each waited for a router that was gone, and all 16
+    were SIGTERMed 5 s later ("robots 0-15 still running 5 s after the world exited: SIGTERM",
+    exits "robots 0-15=143"), where 2 or 3 had been started when it gave up."""
+    world_cmd, robot_cmd = make_cmds(fakes, "fail:1", {0: "lost"}, connects=0)
+    notes: list[str] = []
+    plan = LaunchPlan(run="t1", n_robots=4, ready_timeout_s=10.0)
+    launcher = _SlowStarts(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd,
+                           handle_signals=False, robot_grace_s=5.0, term_s=0.5, on_note=notes.append)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert [r.name for r in launcher.robots] == ["robot-0"], notes
+    assert result.exit_code == 1 and result.codes["world"] == 1, result
+    assert notes[0].startswith("the world node exited with code 1: robots 5-9 (5 of 10) did not come up"), notes
+    assert notes[1] == "robots 1-3 not started: the world had exited first", notes
+    assert not any("SIGTERM" in n for n in notes), notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_robots_that_lose_a_world_still_ending_are_said_after_its_reason(tmp_path: Path, fakes) -> None:
+    """A world that gives up (its ready timeout ran out) closes its router before its process
+    ends; the robots that had joined lose it and exit 3 meanwhile, and each was noted first, as
+    "robot-0 exited with code 3; the run goes on without it" (seen with 3 of 16 robots in a real
+    `swarm launch --robots 16 --ready-timeout 1`), above the line that said why and what to do."""
+    notes: list[str] = []
+    launcher = launch(tmp_path, fakes, "fail-late:0.3", {0: "lost", 1: "lost"}, n=2, on_note=notes.append)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert result.exit_code == 1 and result.codes == {"world": 1, "robot-0": 3, "robot-1": 3}, result
+    assert notes[0].startswith("the world node exited with code 1: robots 5-9 (5 of 10) did not come up"), notes
+    run_dir = tmp_path / "runs" / "t1"
+    assert notes[1:] == [f"robots 0-1 exited with code 3 after the world ended (logs: {run_dir / 'robot-K.log'})"], notes
     for c in launcher.children:
         assert_gone(c.pid)
 
