@@ -12,6 +12,15 @@
 
 Medians over seeds (part 1) and repeats (part 2), written to ``<out>.json`` and ``<out>.md``
 and to BENCHMARKS.md's generated section.
+
+    python bench/bench_memory.py --slow-recorder [--ticks 1000 2000] [--out reports/bench_memory_slow_recorder]
+
+3. (instead of 1 and 2) A world recorder that falls behind: a 300x300 `random` map, 5 robots
+   (greedy-conn, in process), each tick handed to the world's tape behind a slow disk (every
+   record takes ``--delay-ms``) through :class:`deploy.background.BackgroundRecorder`,
+   bounded by items alone (4096, as before the byte bound) and by its default byte bound.
+   Peak RSS of each process, the most the queue held, and how long the episode waited.
+   Written to ``<out>.json`` and ``<out>.md`` only.
 """
 
 from __future__ import annotations
@@ -66,13 +75,83 @@ def peak_mb(code: str, env: dict[str, str]) -> float:
     return int(out.rsplit("PEAK", 1)[1]) / 1024
 
 
+SLOW = """
+import json, time
+from deploy.background import BackgroundRecorder
+from deploy.tape import WorldTape
+from worldsim import engine
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+from swarm.deciders import resolve_decider
+
+ticks, delay, bound, tape = {ticks}, {delay_ms} / 1000, {bound!r}, {tape!r}
+
+class SlowDisk(WorldTape):  # every record of the tape takes `delay` to write
+    def tick(self, *a):
+        time.sleep(delay)
+        super().tick(*a)
+
+grid = make_map("random", seed=0, size=300)
+cfg = EpisodeConfig(n_robots=5, max_ticks=ticks)
+world = engine.make_world(grid, cfg)
+rec = BackgroundRecorder(SlowDisk(tape, "bench"), **({{}} if bound == "default" else {{"max_bytes": None}}))
+t0 = time.perf_counter()
+res = run_episode(grid, cfg, resolve_decider("greedy-conn"), seed=0, on_tick=lambda st: rec.tick(st, world))
+episode_s = time.perf_counter() - t0
+rec.close()
+print("RESULT", json.dumps({{"ticks": res.metrics.ticks, "episode_s": episode_s, "total_s": time.perf_counter() - t0,
+                            "queue_peak_mb": getattr(rec, "peak_bytes", 0) / 2**20, "waits": getattr(rec, "waits", None),
+                            "waited_s": getattr(rec, "waited_s", None)}}))
+"""
+
+
+def slow_recorder(a, out: Path) -> None:
+    """Part 3 (see the module doc): each length with both bounds, in fresh processes."""
+    commit = git_commit()
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        for ticks in a.ticks:
+            for bound in ("items", "default"):
+                code = SLOW.format(ticks=ticks, delay_ms=a.delay_ms, bound=bound, tape=str(Path(td) / f"{bound}.tape"))
+                e = {**os.environ, "OMP_NUM_THREADS": "1", "SWARM_KERNELS": "c"}
+                r = subprocess.run([sys.executable, "-c", f"{code}\n{PEAK}"], capture_output=True, text=True, env=e,
+                                   cwd=REPO, timeout=600, check=True).stdout
+                row = {"ticks_asked": ticks, "bound": bound, **json.loads(r.split("RESULT", 1)[1].split("\n", 1)[0]),
+                       "peak_mb": int(r.rsplit("PEAK", 1)[1]) / 1024}
+                rows.append(row)
+                print(row, flush=True)
+    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_after(commit), "machine": host(),
+           "delay_ms": a.delay_ms, "rows": rows}
+    out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
+    md = [f"# A world recorder behind a slow disk ({res['date']})", "", f"> commit {res['commit']} · {res['machine']}", "",
+          f"300x300 `random` map, 5 robots (greedy-conn, in process); each tick's tape record takes {a.delay_ms:g} ms to "
+          "write, so the queue of the world's BackgroundRecorder grows while the episode runs.", "",
+          "| ticks | queue bound | peak RSS MB | queue peak MB | episode s | waits (s) | episode + drain s |",
+          "|---:|---|---:|---:|---:|---:|---:|"]
+    md += [f"| {r['ticks']} | {'4096 items (before)' if r['bound'] == 'items' else '4096 items, 32 MB (default)'} | "
+           f"{r['peak_mb']:.0f} | {r['queue_peak_mb']:.0f} | {r['episode_s']:.1f} | "
+           f"{r['waits'] or 0} ({r['waited_s'] or 0:.1f}) | {r['total_s']:.1f} |" for r in rows]
+    md += ["", "Peak RSS = VmHWM of each process at its exit; queue peak = the bytes of array data the queued ticks "
+           "held at most (each pins its engine state: every robot's belief, the team map, the coverage series)."]
+    out.with_name(out.name + ".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
 def main() -> None:
     ap = ArgumentParser(description=__doc__.split("\n\n")[0])  # the first paragraph: a whole sentence
     ap.add_argument("--seeds", type=at_least(1), default=3)
-    ap.add_argument("--out", default=checkout("reports/bench_memory"), help=OUT_HELP)
+    ap.add_argument("--out", default=None, help=OUT_HELP + " (default reports/bench_memory, "
+                    "reports/bench_memory_slow_recorder with --slow-recorder)")
     ap.add_argument("--benchmarks", default=checkout("BENCHMARKS.md"), help="file whose generated section is rewritten")
+    ap.add_argument("--slow-recorder", action="store_true", help="part 3 alone: a world recorder behind a slow disk")
+    ap.add_argument("--ticks", type=at_least(1), nargs="+", default=[1000, 2000], help="episode lengths for part 3")
+    ap.add_argument("--delay-ms", type=float, default=10.0, help="part 3: ms each tape record takes to write")
     a = ap.parse_args()
-    out = out_stem(a.out, "bench_memory")
+    if a.slow_recorder:
+        return slow_recorder(a, out_stem(a.out or checkout("reports/bench_memory_slow_recorder"),
+                                         "bench_memory_slow_recorder"))
+    out = out_stem(a.out or checkout("reports/bench_memory"), "bench_memory")
     benchmarks_file(a.benchmarks, report=out.with_name(out.name + ".md"))  # said now, not after the measuring
     commit = git_commit()
     spec = default_decider_spec()

@@ -1,0 +1,133 @@
+"""The recorder's queue (deploy.background.BackgroundRecorder) bounds the bytes it holds.
+
+It was bounded by items alone (4096): a world tick pins its engine state (every robot's belief,
+the team map: 552 KB on a 300x300 map with 5 robots) and a robot's observation a copy of its
+belief, so a recorder that fell behind (a slow disk) let a node's memory grow by up to 2.2 GB
+before it held the node back (``python bench/bench_memory.py --slow-recorder``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from deploy.background import BackgroundRecorder, held_bytes
+from swarm.deciders import resolve_decider
+from worldsim import engine
+from worldsim.config import EpisodeConfig
+from worldsim.maps import make_map
+from worldsim.runner import run_episode
+
+pytestmark = pytest.mark.timeout(60)
+
+MB = 1 << 20
+
+
+class Gated:
+    """A recorder whose hooks wait for ``gate``: one that has fallen behind."""
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+        self.seen: list[int] = []
+        self.closed = False
+
+    def observe(self, tick, belief, path, pose) -> None:
+        self.gate.wait(30)
+        self.seen.append(int(tick))
+
+    def tick(self, st, world, hm=None) -> None:
+        self.gate.wait(30)
+        self.seen.append(int(st.tick))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _feed(rec: BackgroundRecorder, n: int, belief: np.ndarray, done: list[int]) -> threading.Thread:
+    def run() -> None:
+        for t in range(n):
+            rec.observe(t, belief, np.zeros((0, 2), np.int32), (0, 0))
+            done.append(t)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def _settled(done: list[int], th: threading.Thread, quiet_s: float = 0.3, limit_s: float = 20.0) -> None:
+    """Until the producer has finished or stopped handing over calls for ``quiet_s``."""
+    deadline, last, since = time.monotonic() + limit_s, -1, time.monotonic()
+    while th.is_alive() and time.monotonic() < deadline:
+        if len(done) != last:
+            last, since = len(done), time.monotonic()
+        elif time.monotonic() - since > quiet_s:
+            return
+        time.sleep(0.02)
+
+
+def test_a_recorder_that_falls_behind_holds_the_node_back_at_its_byte_bound_not_after_4096_beliefs(caplog) -> None:
+    """Behind a stuck recorder, 1 MB beliefs queued on up to 4096 items (4 GB); with the default
+    32 MB bound the node waits once 32 of them are queued (one line at WARNING says so), and
+    every call reaches the recorder, in order, once it catches up: nothing is dropped."""
+    inner = Gated()
+    rec = BackgroundRecorder(inner)
+    belief, done = np.zeros((1024, 1024), np.uint8), []
+    with caplog.at_level(logging.WARNING, logger="deploy.background"):
+        th = _feed(rec, 100, belief, done)
+        _settled(done, th)
+        held = len(done)
+        assert th.is_alive(), f"the node handed over all {held} MB without waiting for its recorder"
+        assert 30 <= held <= 33, held  # 32 MB queued (the one in the hook's hands counted), the next one waits
+        inner.gate.set()
+        th.join(20)
+        assert not th.is_alive()
+        rec.close()
+    assert inner.seen == list(range(100)) and inner.closed
+    assert rec.waits >= 1 and rec.waited_s > 0 and rec.peak_bytes <= 32 * MB
+    lines = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(lines) == 1 and "waits for it" in lines[0], lines
+
+
+def test_a_hook_call_larger_than_the_byte_bound_goes_in_alone_rather_than_waiting_forever() -> None:
+    """An item over ``max_bytes`` (a huge map) is let in once the queue is empty: the bound must
+    never deadlock a node."""
+    inner = Gated()
+    inner.gate.set()
+    rec = BackgroundRecorder(inner, max_bytes=1 * MB)
+    big = np.zeros((2048, 2048), np.uint8)  # 4 MB
+    t0 = time.monotonic()
+    for t in range(5):
+        rec.observe(t, big, np.zeros((0, 2), np.int32), (0, 0))
+    rec.close()
+    assert inner.seen == list(range(5)) and time.monotonic() - t0 < 10
+
+
+def test_a_world_tick_counts_the_bytes_its_state_pins_and_not_the_world_every_tick_shares() -> None:
+    """A queued tick keeps its engine state alive (beliefs, team map, coverage series, ...): those
+    bytes count against the bound; the world (true map, reachability) is one object for all
+    ticks and does not."""
+    cfg = EpisodeConfig(n_robots=3, max_ticks=50)
+    grid = make_map("std", seed=0)
+    world = engine.make_world(grid, cfg)
+    states: list = []
+    run_episode(grid, cfg, resolve_decider("greedy-conn"), seed=0, on_tick=states.append)
+    fields = [f.name for f in dataclasses.fields(engine.WorldState)]
+
+    def pinned(s) -> int:  # the slow twin: every array field of the state, by name
+        return sum(getattr(s, f).nbytes for f in fields if isinstance(getattr(s, f), np.ndarray))
+
+    assert pinned(states[0]) > states[0].beliefs.nbytes + states[0].team.nbytes
+    inner = Gated()
+    rec = BackgroundRecorder(inner)
+    hm = np.zeros((3, 3), np.int16)
+    for s in states[:10]:
+        rec.tick(s, world, hm)
+    assert rec.peak_bytes == sum(pinned(s) + hm.nbytes for s in states[:10])
+    assert all(held_bytes((s, hm)) == pinned(s) + hm.nbytes for s in states[:10])
+    inner.gate.set()
+    rec.close()
+    assert inner.seen == [s.tick for s in states[:10]]
