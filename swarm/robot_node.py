@@ -143,6 +143,9 @@ class RobotNode:
         """The tick the clock said the episode ended at."""
         self.router_lost = False
         """Whether no router was reachable either when the world's token went."""
+        self.link_closed = False
+        """Whether this robot's link to its router closed while it ran (the router stalled past
+        the lease, restarted, or went): the world's token goes with the link, whatever the world does."""
         self.away: tuple[float, float] | None = None
         """(when, seconds): the last time this process's loop stood still past the lease with no CPU
         (stopped, or starved), and for how long."""
@@ -573,6 +576,7 @@ class RobotNode:
         world took the stopped process back into the run for a while. Whatever closed the link,
         the world's token goes with it, and :meth:`_watch_world` then leaves; a link that only
         stalled stays open and keeps the token."""
+        self.link_closed = True
         self._take_token_back()
 
     def _take_token_back(self) -> None:
@@ -746,14 +750,25 @@ class RobotNode:
             # the map it ends with: its last tick's radio deliveries came after that tick's observation
             self.opts.recorder.final_belief(self.mem.belief)
         if self.world_lost:
-            if self.away is not None and time.monotonic() - self.away[0] < 10.0:
-                log.error("robot %d: this process stood still for %.1f s (stopped, or starved of CPU), longer than its "
-                          "link's lease of %.1f s, so the router dropped it; exiting (the run, unless it ended "
-                          "meanwhile, goes on without it: start it again to rejoin)", self.id, self.away[1],
-                          self.opts.lease_ms / 1000.0)
-            else:
-                why = (f", or the link to it: no router answers at {', '.join(self.opts.connect)} now (the world's "
-                       "own, or a `swarm router` that is gone or out of reach)" if self.router_lost else "")
-                log.error("robot %d: the world node is gone%s; holding position and exiting", self.id, why)
+            log.error("%s", self._lost_line())
             return EXIT_WORLD_LOST
         return 0
+
+    def _lost_line(self) -> str:
+        """Why this robot lost its world, in one line (it then exits with EXIT_WORLD_LOST)."""
+        at = ", ".join(self.opts.connect)
+        if self.away is not None and time.monotonic() - self.away[0] < 10.0:
+            return (f"robot {self.id}: this process stood still for {self.away[1]:.1f} s (stopped, or starved of CPU), "
+                    f"longer than its link's lease of {self.opts.lease_ms / 1000.0:.1f} s, so the router dropped it; "
+                    "exiting (the run, unless it ended meanwhile, goes on without it: start it again to rejoin)")
+        if self.router_lost:
+            return (f"robot {self.id}: the world node is gone, or the link to it: no router answers at {at} now (the "
+                    "world's own, or a `swarm router` that is gone or out of reach); holding position and exiting")
+        if self.link_closed:
+            # a router answers again: it dropped this robot (it stood still past the robot's lease, a
+            # blip of a second is enough) or restarted, and the world's token went with the link
+            return (f"robot {self.id}: the link to the router at {at} closed (the router stalled past this robot's "
+                    "lease, restarted, or the network to it dropped) and took the world's token with it; a router "
+                    "answers there again, and the world may run on without this robot: holding position and "
+                    "exiting (start it again to rejoin)")
+        return f"robot {self.id}: the world node is gone; holding position and exiting"

@@ -619,7 +619,40 @@ async def open_session_async(cfg: zenoh.Config, on_slow: Callable[[], None] | No
     try:
         yield session
     finally:
-        session.close()
+        await _close_bounded(session, CLOSE_WAIT_S)
+
+
+CLOSE_WAIT_S = 2.0
+"""How long :func:`open_session_async` waits for a session to close. Over a live link it takes
+milliseconds; with its router hung (stopped, or cut off without a reset) zenoh's close waits for
+the reconnection's pending handshake, up to ``transport/unicast/open_timeout`` (10 s), and a
+robot that had already lost its world said so and exited 12 s after the router hung."""
+
+
+async def _close_bounded(session: zenoh.Session, wait_s: float) -> None:
+    """Close ``session`` on a daemon thread and wait for it at most ``wait_s`` seconds: past
+    that (a hung router) the process goes on without it, and exiting ends the thread."""
+    loop = asyncio.get_running_loop()
+    closed: asyncio.Future[None] = loop.create_future()
+
+    def settle() -> None:
+        if not closed.done():
+            closed.set_result(None)
+
+    def work() -> None:
+        try:
+            session.close()
+        except Exception as exc:  # a close that fails leaves nothing to wait for
+            log.debug("closing the zenoh session failed: %s", _short(exc))
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody waits any more
+            loop.call_soon_threadsafe(settle)
+
+    threading.Thread(target=work, name="zenoh-close", daemon=True).start()
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(wait_s):  # not wait_for: it can swallow a cancel
+            await asyncio.shield(closed)
+    if not closed.done():
+        log.debug("the zenoh session did not close within %g s (its router does not answer); leaving it", wait_s)
 
 
 class Router:

@@ -252,6 +252,37 @@ def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
         procs.wait_for_log("world", f"the link to the router at {ep} closed", 10)
 
 
+def test_robots_leave_within_seconds_when_a_separate_router_hangs(tmp_path):
+    """Multi-host: the router hangs (SIGSTOP: no reset, as a host that froze or a cable cut off
+    without one). The robots' link to it expires after its lease (2 s) and they leave (exit 3),
+    saying that no router answers, within seconds. They said so only 12 s after the router hung:
+    zenoh's session close waited for the reconnection's pending handshake (its 10 s open
+    timeout), and the robot's line came after the close."""
+    ep, run = endpoint(), "rhung"
+    with Procs(tmp_path) as procs:
+        procs.start("router", "router", "--listen", ep)
+        procs.start("world", "world", "--map", "std", "--robots", "2", "--mode", "realtime", "--rate", "20",
+                    "--decider", "greedy-conn", "--run", run, "--connect", ep, "--log-level", "INFO")
+        procs.wait_for_log("world", "joined the router", 60)
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        procs.wait_for_log("world", "the episode starts", 60)
+        t0 = time.monotonic()
+        procs.kill("router", signal.SIGSTOP)
+        try:
+            codes = [procs.wait(f"robot{i}", 30) for i in range(2)]
+            took = time.monotonic() - t0
+        finally:
+            procs.kill("router", signal.SIGCONT)
+        assert codes == [3, 3], [procs.log(f"robot{i}") for i in range(2)]
+        for i in range(2):
+            log = procs.log(f"robot{i}")
+            assert f"no router answers at {ep} now" in log and "Traceback" not in log, log
+        # the router's lease (2 s) + the robot's 0.5 s for the clock's word + at most 2 s to close;
+        # 12 s before. The bound is looser, for a loaded host
+        assert took <= 7.0, f"robots took {took:.1f} s to leave a hung router"
+
+
 def _lockstep_world(procs: Procs, tmp_path: Path, run: str, *world_args: str, preexec=None) -> int:
     """A lockstep world (``world_args`` on top) and its 2 robots on a small map; the world's exit code."""
     ep = endpoint()

@@ -465,6 +465,68 @@ def test_a_robot_whose_router_link_closed_is_not_declared_again_on_reconnection(
         router.close()
 
 
+def test_a_robot_whose_router_restarted_says_its_link_closed_not_that_the_world_is_gone() -> None:
+    """A separate router restarts (or stalls a second, past the robots' lease, and drops them on
+    waking): the robot's link closes, the world's token goes with it, and the robot leaves. The
+    world lives on (it reconnects), and by the time the robot looks a router answers again: it
+    said "the world node is gone", which sent the user after a world that was running."""
+    import asyncio
+
+    from swarm.transport import (
+        Router,
+        client_config,
+        declare_token,
+        on_link_closed,
+        open_session,
+        subscribe_liveliness,
+    )
+
+    ep = loopback_endpoint()
+    node = RobotNode(RobotOptions(robot=1, run="rr", connect=(ep,), lease_ms=1000))
+    cfg = lambda: client_config([ep], lease_ms=1000, connect_timeout_ms=5000)  # noqa: E731
+    router = Router([ep]).open()
+    try:
+        with open_session(cfg()) as world, open_session(cfg()) as session:
+            world_token = declare_token(world, "rr/world/alive")  # Zenoh declares it again on reconnection
+            node._session = session
+            node._token = declare_token(session, "rr/robot/1/alive")
+            links = on_link_closed(session, node._link_closed)
+
+            class _Counted:  # the subscription, counting what the robot took from it
+                def __init__(self, sub):
+                    self.sub, self.took, self.first = sub, 0, asyncio.Event()
+
+                async def get(self):
+                    item = await self.sub.get()
+                    self.took += 1
+                    self.first.set()
+                    return item
+
+            async def watch() -> None:
+                sub = subscribe_liveliness(session, "rr/world/alive")
+                try:
+                    counted = _Counted(sub)
+                    task = asyncio.create_task(node._watch_world(counted))
+                    await asyncio.wait_for(counted.first.wait(), 5)  # it saw the world's token
+                    assert counted.took == 1
+                    nonlocal router
+                    router.close()
+                    router = Router([ep]).open()  # both sessions reconnect to it
+                    await asyncio.wait_for(task, 10)
+                finally:
+                    sub.close()
+
+            asyncio.run(watch())
+            links.undeclare()
+            world_token.undeclare()
+    finally:
+        router.close()
+    assert node.world_lost and node.link_closed and not node.router_lost
+    line = node._lost_line()
+    assert f"the link to the router at {ep} closed" in line and "a router answers there again" in line, line
+    assert "the world node is gone" not in line, line
+
+
 @pytest.mark.parametrize("stood_still", [True, False])
 def test_a_robot_the_clock_told_the_run_ended_is_not_lost_when_the_worlds_token_goes(stood_still: bool) -> None:
     """Woken from a stand-still past the lease after the world had said "done" and left, the
