@@ -52,6 +52,7 @@ from swarm.protocol import (
 )
 from swarm.transport import (
     AsyncQueryable,
+    StandStill,
     alive_tokens,
     client_config,
     declare_publisher,
@@ -146,9 +147,10 @@ class RobotNode:
         self.link_closed = False
         """Whether this robot's link to its router closed while it ran (the router stalled past
         the lease, restarted, or went): the world's token goes with the link, whatever the world does."""
-        self.away: tuple[float, float] | None = None
-        """(when, seconds): the last time this process's loop stood still past the lease with no CPU
-        (stopped, or starved), and for how long."""
+        self.still = StandStill(opts.lease_ms)
+        """Whether this process stood still past the lease with no CPU (stopped, or starved): the
+        router has then dropped this robot, and the world's token vanishes for it although the
+        world is alive (:meth:`_watch_world` then leaves at once, and the line at the end says why)."""
         self.tx_seq = 0
         self.tx_held: list[Datagram] = []  # radio states not sent yet (see swarm.protocol)
         self.lockstep = False  # set from the world's info
@@ -557,17 +559,6 @@ class RobotNode:
                         "end; heard through tick %d, so the map it ends with may lack a peer's last cells", self.id,
                         end, END_RX_WAIT_S, self.heard_through)
 
-    async def _heartbeat(self, period_s: float = 0.25) -> None:
-        """Note when the loop stood still longer than the link's lease with the process given
-        no CPU (SIGSTOP, starvation): the router has then dropped this robot, and the world's
-        token vanishes for it although the world is alive (:meth:`_watch_world` then leaves at
-        once, and the message at the end says why)."""
-        self._beat = (time.monotonic(), time.process_time(), period_s)
-        while True:
-            await asyncio.sleep(period_s)
-            self._stood_still()
-            self._beat = (time.monotonic(), time.process_time(), period_s)
-
     def _link_closed(self) -> None:
         """(On Zenoh's thread.) The link to the router closed (it dropped us after a stand-still,
         or it went): take our token back now. Zenoh reconnects within a few milliseconds and
@@ -585,22 +576,6 @@ class RobotNode:
             with contextlib.suppress(Exception):  # already taken back: Zenoh says so
                 token.undeclare()
 
-    def _stood_still(self) -> bool:
-        """Whether the loop stood still past the lease since the last beat with the process
-        given no CPU (a long decision also holds the loop, but the process works meanwhile,
-        and Zenoh's own threads keep the link); noted in ``away``. Alone it proves nothing (a
-        put blocked on a congested link also holds the loop without CPU): only with the
-        world's token gone is it taken for a dropped link."""
-        beat = getattr(self, "_beat", None)
-        if beat is None:
-            return self.away is not None
-        last, cpu_last, period_s = beat
-        now = time.monotonic()
-        gap = now - last - period_s
-        if gap > self.opts.lease_ms / 1000.0 and time.process_time() - cpu_last < gap / 4:
-            self.away = (now, gap)
-        return self.away is not None and now - self.away[0] < 10.0
-
     async def _watch_world(self, sub) -> None:
         seen = False
         while True:
@@ -610,7 +585,7 @@ class RobotNode:
             elif seen and self._told_done():  # the run ended: the world left after saying so
                 self.done.set()
                 return
-            elif seen and self._stood_still():
+            elif seen and self.still.stood_still():
                 # the router dropped us while we stood still: leave at once, and take our token
                 # back before Zenoh's reconnection declares it again (the world would take this
                 # process, and what it knew before, into the run again for a while)
@@ -719,7 +694,7 @@ class RobotNode:
                                     name="policy"),
                 asyncio.create_task(self._clock(subs["clock"]), name="clock"),
                 asyncio.create_task(self._watch_world(subs["world"]), name="watch"),
-                asyncio.create_task(self._heartbeat(), name="heartbeat"),
+                asyncio.create_task(self.still.run(), name="heartbeat"),
             ]
             try:
                 waiter = asyncio.create_task(self.done.wait())
@@ -757,10 +732,9 @@ class RobotNode:
     def _lost_line(self) -> str:
         """Why this robot lost its world, in one line (it then exits with EXIT_WORLD_LOST)."""
         at = ", ".join(self.opts.connect)
-        if self.away is not None and time.monotonic() - self.away[0] < 10.0:
-            return (f"robot {self.id}: this process stood still for {self.away[1]:.1f} s (stopped, or starved of CPU), "
-                    f"longer than its link's lease of {self.opts.lease_ms / 1000.0:.1f} s, so the router dropped it; "
-                    "exiting (the run, unless it ended meanwhile, goes on without it: start it again to rejoin)")
+        if self.still.recent_s() is not None:
+            return (f"robot {self.id}: {self.still.line()}; exiting (the run, unless it ended meanwhile, goes on "
+                    "without it: start it again to rejoin)")
         if self.router_lost:
             return (f"robot {self.id}: the world node is gone, or the link to it: no router answers at {at} now (the "
                     "world's own, or a `swarm router` that is gone or out of reach); holding position and exiting")

@@ -997,6 +997,64 @@ def on_link_closed(session: zenoh.Session, callback: Callable[[], None]) -> zeno
     return session.info.declare_transport_events_listener(closed, history=False)
 
 
+class StandStill:
+    """Whether this process stood still longer than its link's lease with no CPU (SIGSTOP, a
+    host that gave it none): its router then drops it, though the router is fine. ``run``
+    beats on the event loop every ``period_s``; a beat late by more than the lease, with the
+    process given under a quarter of that time on the CPU, is noted in ``away`` (a long
+    computation also holds the loop, but the process works meanwhile and Zenoh's own threads
+    keep the link). Alone it proves nothing (a put blocked on a congested link also holds the
+    loop without CPU): it is taken for the cause only of a link lost meanwhile. The clocks are
+    arguments so that a test can hold them."""
+
+    NOTED_S = 10.0
+    """How long after it a stand-still is taken for the cause of a lost link."""
+
+    def __init__(self, lease_ms: int, monotonic: Callable[[], float] = time.monotonic,
+                 process_time: Callable[[], float] = time.process_time):
+        self.lease_s = lease_ms / 1000.0
+        self._monotonic, self._process_time = monotonic, process_time
+        self.away: tuple[float, float] | None = None
+        """(when, seconds): the last stand-still past the lease, and how long it was."""
+        self._beat: tuple[float, float, float] | None = None  # (monotonic, process_time, period_s)
+
+    def beat(self, period_s: float) -> None:
+        self._beat = (self._monotonic(), self._process_time(), period_s)
+
+    async def run(self, period_s: float = 0.25) -> None:
+        self.beat(period_s)
+        while True:
+            await asyncio.sleep(period_s)
+            self.stood_still()
+            self.beat(period_s)
+
+    def stood_still(self) -> bool:
+        """Whether the process stood still past the lease since the last beat (noted in
+        ``away``), or did within ``NOTED_S``. Zenoh's thread may ask too: woken from a SIGSTOP,
+        it can see the link closed before the loop has beaten again, and the gap since the
+        last beat tells it as well."""
+        beat = self._beat
+        if beat is None:
+            return self.away is not None
+        last, cpu_last, period_s = beat
+        now = self._monotonic()
+        gap = now - last - period_s
+        if gap > self.lease_s and self._process_time() - cpu_last < gap / 4:
+            self.away = (now, gap)
+        return self.away is not None and now - self.away[0] < self.NOTED_S
+
+    def recent_s(self) -> float | None:
+        """How long the process stood still, where it did within ``NOTED_S``; else None."""
+        if self.away is not None and self._monotonic() - self.away[0] < self.NOTED_S:
+            return self.away[1]
+        return None
+
+    def line(self) -> str:
+        """What the stand-still in ``recent_s`` did, in words (where there was one)."""
+        return (f"this process stood still for {self.recent_s():.1f} s (stopped, or starved of CPU), longer than "
+                f"its link's lease of {self.lease_s:.1f} s, so the router dropped it")
+
+
 def declare_publisher(
     session: zenoh.Session,
     key: str,

@@ -49,6 +49,7 @@ from swarm.protocol import (
 )
 from swarm.transport import (
     AsyncQueryable,
+    StandStill,
     alive_tokens,
     client_config,
     declare_publisher,
@@ -225,6 +226,9 @@ class WorldNode:
         """Lockstep: seconds the world spent waiting on the robots, for their radio states
         before a decision tick and for their decisions (the rest of the episode is its own work)."""
         self.traj = Trajectory()
+        self.still = StandStill(opts.lease_ms)
+        """Whether this process stood still past its lease with no CPU: the router then drops it
+        (:meth:`_router_link_closed` says so, rather than blame the router)."""
         self.behind_s = 0.0
         """Realtime: seconds the world fell behind its clock (a stall, a --rate the host cannot
         run), which it did not make up: the episode took that much longer than ticks / rate."""
@@ -460,6 +464,7 @@ class WorldNode:
             tasks = [asyncio.create_task(self._pump(s, h)) for s, h in subs]
             tasks.append(asyncio.create_task(info_q.serve(lambda q: info_payload)))
             tasks.append(asyncio.create_task(control_q.serve(lambda q: self._goto_query(q.payload))))
+            tasks.append(asyncio.create_task(self.still.run(), name="heartbeat"))
             try:
                 await self._wait_ready()
                 self.ready_s = time.perf_counter() - t0
@@ -496,11 +501,22 @@ class WorldNode:
         return self.metrics()
 
     def _router_link_closed(self) -> None:
-        """(On Zenoh's thread.) The link to the external router closed."""
-        if self._t_done is None:  # not the teardown's
+        """(On Zenoh's thread.) The link to the external router closed: the router, or the
+        network to it, went; or this world stood still past its lease and the router dropped
+        it (woken from a SIGSTOP, it had blamed the router, which never stopped)."""
+        if self._t_done is not None:  # the teardown's
+            return
+        at = ", ".join(self.opts.connect)
+        realtime = self.opts.mode == "realtime"  # lockstep cannot step without them: "every robot is lost"
+        if self.still.stood_still():
+            log.warning("the link to the router at %s closed: %s; the robots lose this world and leave; %s", at,
+                        self.still.line(), "it goes on to its tick cap, and robots started again rejoin" if realtime
+                        else "this lockstep run ends with them (start it again)")
+        else:
             log.warning("the link to the router at %s closed (it stopped, or the network to it went): the robots "
-                        "lose this world and leave; it goes on to its tick cap, and robots started again once the "
-                        "router is back rejoin (Zenoh reconnects when it can)", ", ".join(self.opts.connect))
+                        "lose this world and leave; %s (Zenoh reconnects when it can)", at,
+                        "it goes on to its tick cap, and robots started again once the router is back rejoin"
+                        if realtime else "this lockstep run ends with them (start it again once the router is back)")
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to join a router where this run's world node is alive already: two worlds

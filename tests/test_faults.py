@@ -231,18 +231,24 @@ def test_a_world_behind_its_clock_still_commits_plans_and_says_it_is_behind(tmp_
         assert "behind its clock" in procs.log("world")
 
 
+def _separate_router_team(procs: Procs, run: str, ep: str) -> None:
+    """Multi-host on loopback: ``swarm router`` at ``ep``, a realtime world and 2 robots joined to
+    it; returns once the episode runs."""
+    procs.start("router", "router", "--listen", ep)
+    procs.start("world", "world", "--map", "std", "--robots", "2", "--mode", "realtime", "--rate", "20",
+                "--decider", "greedy-conn", "--run", run, "--connect", ep, "--log-level", "INFO")
+    procs.wait_for_log("world", "joined the router", 60)
+    for i in range(2):
+        procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+    procs.wait_for_log("world", "the episode starts", 60)
+
+
 def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
     """Multi-host: the router goes (the world lives on): the robots leave (exit 3) and say
     that no router answers either, not only that the world is gone."""
     ep, run = endpoint(), "rlost"
     with Procs(tmp_path) as procs:
-        procs.start("router", "router", "--listen", ep)
-        procs.start("world", "world", "--map", "std", "--robots", "2", "--mode", "realtime", "--rate", "20",
-                    "--decider", "greedy-conn", "--run", run, "--connect", ep, "--log-level", "INFO")
-        procs.wait_for_log("world", "joined the router", 60)
-        for i in range(2):
-            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-        procs.wait_for_log("world", "the episode starts", 60)
+        _separate_router_team(procs, run, ep)
         procs.kill("router", signal.SIGKILL)
         for i in range(2):
             assert procs.wait(f"robot{i}", 20) == 3, procs.log(f"robot{i}")
@@ -260,13 +266,7 @@ def test_robots_leave_within_seconds_when_a_separate_router_hangs(tmp_path):
     timeout), and the robot's line came after the close."""
     ep, run = endpoint(), "rhung"
     with Procs(tmp_path) as procs:
-        procs.start("router", "router", "--listen", ep)
-        procs.start("world", "world", "--map", "std", "--robots", "2", "--mode", "realtime", "--rate", "20",
-                    "--decider", "greedy-conn", "--run", run, "--connect", ep, "--log-level", "INFO")
-        procs.wait_for_log("world", "joined the router", 60)
-        for i in range(2):
-            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
-        procs.wait_for_log("world", "the episode starts", 60)
+        _separate_router_team(procs, run, ep)
         t0 = time.monotonic()
         procs.kill("router", signal.SIGSTOP)
         try:
@@ -281,6 +281,25 @@ def test_robots_leave_within_seconds_when_a_separate_router_hangs(tmp_path):
         # the router's lease (2 s) + the robot's 0.5 s for the clock's word + at most 2 s to close;
         # 12 s before. The bound is looser, for a loaded host
         assert took <= 7.0, f"robots took {took:.1f} s to leave a hung router"
+
+
+def test_a_world_stopped_past_its_lease_on_a_separate_router_says_it_stood_still_not_that_the_router_stopped(tmp_path):
+    """Multi-host: the world SIGSTOPped past its lease (1 s), then woken. The router, which never
+    stopped, had dropped it, and the world said "the link to the router ... closed (it stopped, or
+    the network to it went)": it blamed the router for its own stand-still."""
+    ep, run = endpoint(), "wstill"
+    with Procs(tmp_path) as procs:
+        _separate_router_team(procs, run, ep)
+        procs.kill("world", signal.SIGSTOP)
+        try:
+            time.sleep(2.5)
+        finally:
+            procs.kill("world", signal.SIGCONT)
+        procs.wait_for_log("world", f"the link to the router at {ep} closed", 15)
+        log = procs.log("world")
+        assert "this process stood still for" in log and "so the router dropped it" in log, log
+        assert "(it stopped, or the network to it went)" not in log and "Traceback" not in log, log
+        assert procs.procs["router"].poll() is None  # the router was alive all along
 
 
 def _lockstep_world(procs: Procs, tmp_path: Path, run: str, *world_args: str, preexec=None) -> int:

@@ -338,7 +338,7 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
     share = []
 
     async def main() -> None:
-        beat = asyncio.create_task(node._heartbeat(period_s=0.05))
+        beat = asyncio.create_task(node.still.run(period_s=0.05))
         await asyncio.sleep(0.12)
         t0, c0 = time.monotonic(), time.process_time()
         if busy:
@@ -356,28 +356,26 @@ def test_the_heartbeat_tells_a_process_that_got_no_cpu_from_a_long_decision(busy
         if share[0] < 0.5:  # a loaded host gave the busy loop 0.6 s of CPU in 4.1 s: starved, as the rule says
             pytest.skip(f"the host gave this process {share[0]:.0%} of a core while it held the loop: no longer "
                         "a process given CPU (the rule itself: test_a_loop_held_past_the_lease_is_away_only_with_under_a_quarter_of_its_time_on_the_cpu)")
-        assert node.away is None
+        assert node.still.away is None
     else:
-        assert node.away is not None and 0.4 < node.away[1] < 2.0
+        assert node.still.away is not None and 0.4 < node.still.away[1] < 2.0
 
 
 @pytest.mark.parametrize("cpu_s, away", [(0.6, False), (0.16, False), (0.14, True), (0.0, True)])
-def test_a_loop_held_past_the_lease_is_away_only_with_under_a_quarter_of_its_time_on_the_cpu(cpu_s, away,
-                                                                                           monkeypatch) -> None:
+def test_a_loop_held_past_the_lease_is_away_only_with_under_a_quarter_of_its_time_on_the_cpu(cpu_s, away) -> None:
     """The heartbeat's rule, on clocks the test holds: the loop held 0.6 s past its beat (the
     lease is 0.2 s) counts as away only when the process had under a quarter of that on the
     CPU. (The real-time test above, busy, failed on a loaded host: its busy loop got 0.6 s of
     CPU in 4.1 s, which this rule rightly calls starved.)"""
-    import types
-
-    from swarm import robot_node
+    from swarm.transport import StandStill
 
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
-    node._beat = (100.0, 10.0, 0.05)
-    fake = types.SimpleNamespace(monotonic=lambda: 100.0 + 0.05 + 0.6, process_time=lambda: 10.0 + cpu_s)
-    monkeypatch.setattr(robot_node, "time", fake)
-    assert node._stood_still() is away
-    assert (node.away is not None) is away and (not away or abs(node.away[1] - 0.6) < 1e-9)
+    now, cpu = [100.0], [10.0]
+    node.still = StandStill(200, monotonic=lambda: now[0], process_time=lambda: cpu[0])
+    node.still.beat(0.05)
+    now[0], cpu[0] = 100.0 + 0.05 + 0.6, 10.0 + cpu_s
+    assert node.still.stood_still() is away
+    assert (node.still.away is not None) is away and (not away or abs(node.still.away[1] - 0.6) < 1e-9)
 
 
 @pytest.mark.parametrize("stood_still", [True, False])
@@ -407,7 +405,7 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
     node._token = _Token()
     cpu = time.process_time()
-    node._beat = (time.monotonic() - (1.0 if stood_still else 0.0), cpu, 0.05)
+    node.still._beat = (time.monotonic() - (1.0 if stood_still else 0.0), cpu, 0.05)
     waits, real = [], asyncio.timeout
 
     def timeout(delay):  # which waits it went through, not how long they took
@@ -417,7 +415,7 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     monkeypatch.setattr(asyncio, "timeout", timeout)
     asyncio.run(asyncio.wait_for(node._watch_world(_Sub()), 5))
     assert node.world_lost and node.done.is_set()
-    assert node._token.undeclared is stood_still and (node.away is not None) is stood_still
+    assert node._token.undeclared is stood_still and (node.still.away is not None) is stood_still
     assert waits == ([] if stood_still else [0.5])
 
 
@@ -551,7 +549,7 @@ def test_a_robot_the_clock_told_the_run_ended_is_not_lost_when_the_worlds_token_
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
     node._subs = {"clock": _Sub([RawSample("c", encode(Clock(tick=72, phase="observe", done=False))),
                                  RawSample("c", encode(Clock(tick=73, phase="observe", done=True)))])}
-    node._beat = (time.monotonic() - (1.0 if stood_still else 0.0), time.process_time(), 0.05)
+    node.still._beat = (time.monotonic() - (1.0 if stood_still else 0.0), time.process_time(), 0.05)
     world = _Sub([RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")])
     asyncio.run(asyncio.wait_for(node._watch_world(world), 5))
     assert node.done.is_set() and node.ended and not node.world_lost

@@ -1142,3 +1142,84 @@ def test_robots_that_do_not_come_up_are_named_as_runs_with_the_flag_that_waits_l
         asyncio.run(node._wait_ready())
     msg = str(err.value)
     assert msg.startswith(says) and "--ready-timeout" in msg and "\n" not in msg, msg
+
+
+@pytest.mark.parametrize(("held_s", "cpu_s", "woke_loop_first", "stood_still"),
+                         [(3.0, 0.01, False, True),   # SIGSTOP 3 s: Zenoh's thread sees the link closed first
+                          (3.0, 0.01, True, True),    # ... or the loop beat first and noted it
+                          (0.1, 0.0, False, False),   # the loop beating: the router (or the network) went
+                          (3.0, 2.9, False, False)])  # the loop held 3 s by work: Zenoh's threads kept the link
+def test_a_world_the_router_dropped_while_it_stood_still_says_so_rather_than_blame_the_router(
+        held_s, cpu_s, woke_loop_first, stood_still, caplog) -> None:
+    """Multi-host (``swarm world --connect``): the world SIGSTOPped 3 s, past its lease (1 s),
+    then woken. The router, which never stopped, had dropped it, and the world said "the link
+    to the router ... closed (it stopped, or the network to it went)", blaming the router. The
+    link's close comes on Zenoh's thread, before or after the loop's heartbeat has beaten again;
+    the router is blamed still where it went while the world's loop beat, or worked."""
+    import logging
+    from dataclasses import replace
+
+    from swarm.transport import StandStill
+
+    node = _node()
+    node.opts = replace(node.opts, connect=("tcp/127.0.0.1:7447",))
+    now, cpu = [100.0], [10.0]
+    node.still = StandStill(node.opts.lease_ms, monotonic=lambda: now[0], process_time=lambda: cpu[0])
+    node.still.beat(0.25)
+    now[0], cpu[0] = 100.0 + 0.25 + held_s, 10.0 + cpu_s
+    if woke_loop_first:  # the heartbeat's turn: it notes the stand-still and beats again
+        node.still.stood_still()
+        node.still.beat(0.25)
+        now[0] += 0.01
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        node._router_link_closed()
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == 1 and "the link to the router at tcp/127.0.0.1:7447 closed" in said[0], said
+    if stood_still:
+        assert f"this process stood still for {held_s:.1f} s (stopped, or starved of CPU)" in said[0], said
+        assert "lease of 1.0 s, so the router dropped it" in said[0] and "it stopped" not in said[0], said
+    else:
+        assert "(it stopped, or the network to it went)" in said[0] and "stood still" not in said[0], said
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("stood_still", [True, False])
+def test_a_world_whose_router_link_closed_says_what_its_mode_does_next(mode, stood_still, caplog) -> None:
+    """Both lines ended "it goes on to its tick cap", but a lockstep world cannot step without
+    its robots, which all leave with the link: it fails at once ("every robot is lost")."""
+    import logging
+    from dataclasses import replace
+
+    from swarm.transport import StandStill
+
+    node = _node()
+    node.opts = replace(node.opts, connect=("tcp/127.0.0.1:7447",), mode=mode)
+    now, cpu = [100.0], [10.0]
+    node.still = StandStill(node.opts.lease_ms, monotonic=lambda: now[0], process_time=lambda: cpu[0])
+    node.still.beat(0.25)
+    now[0] += 0.25 + (3.0 if stood_still else 0.1)
+    with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+        node._router_link_closed()
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == 1, said
+    if mode == "realtime":
+        assert "it goes on to its tick cap" in said[0] and "lockstep" not in said[0], said
+    else:
+        assert "this lockstep run ends with them" in said[0] and "tick cap" not in said[0], said
+
+
+def test_the_world_runs_its_heartbeat_with_the_episode(monkeypatch) -> None:
+    """The stand-still above is noted only by a heartbeat that runs: the world's run starts it
+    beside its other tasks (on a router of its own here; the session is real, on loopback)."""
+    import asyncio
+    from dataclasses import replace
+
+    from swarm.transport import loopback_endpoint
+
+    node = _node()
+    node.opts = replace(node.opts, listen=(loopback_endpoint(),), ready_timeout=0.6)
+    beats = []
+    monkeypatch.setattr(node.still, "beat", lambda period_s: beats.append(period_s))
+    with pytest.raises(wn.RunFailed):  # no robot comes up
+        asyncio.run(node.run())
+    assert beats and all(p == 0.25 for p in beats), beats
