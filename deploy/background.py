@@ -42,7 +42,9 @@ class BackgroundRecorder:
     caught up (one item alone is always let in). Nothing is dropped, so the recording stays
     whole; a node whose recorder falls that far behind is slowed to its pace instead, said
     once at WARNING, with ``waits`` and ``waited_s`` counting it. The items alone bounded
-    nothing that matters: 4096 world ticks of a 300x300 map are 2.2 GB."""
+    nothing that matters: 4096 world ticks of a 300x300 map are 2.2 GB. A call that waits for
+    room when the recorder is closed (from another thread), or whose thread died (a hook raised
+    past ``Exception``), is let go and dropped, as is any call after: nothing would record it."""
 
     _STOP = object()
 
@@ -64,13 +66,23 @@ class BackgroundRecorder:
         self.waited_s = 0.0
         """Seconds the node spent in those waits."""
         self._cv = threading.Condition()
+        self._gone = False
+        """The recorder thread has ended (after the stop, or a hook raised past ``Exception``)."""
+        self._closed = False
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
-        self._closed = False
         self.failed = 0
         """Hook calls that raised (a full disk fails every one of them: said once, not each time)."""
 
     def _run(self) -> None:
+        try:
+            self._drain()
+        finally:  # stopped, or died (a hook raised past Exception): a node waiting for room is let go
+            with self._cv:
+                self._gone = True
+                self._cv.notify_all()
+
+    def _drain(self) -> None:
         while True:
             with self._cv:
                 while not self._q:
@@ -100,15 +112,17 @@ class BackgroundRecorder:
 
     def _enqueue(self, item, size: int) -> None:
         with self._cv:
-            if self._full(size):  # far behind: wait for the recorder, so that memory stays bounded
+            if self._full(size) and not self._gone:  # far behind: wait for the recorder, so that memory stays bounded
                 self.waits += 1
                 if self.waits == 1:
                     log.warning("recording: the recorder is %d items and %.0f MB behind; this node waits for it "
                                 "(the run slows down, the recording stays whole)", len(self._q), self._bytes / 2**20)
                 t0 = time.perf_counter()
-                while self._full(size):
+                while self._full(size) and not self._gone:
                     self._cv.wait()
                 self.waited_s += time.perf_counter() - t0
+            if self._gone or self._closed:  # nothing would record it (closed meanwhile, or the thread died)
+                return
             self._q.append((item, size))
             self._bytes += size
             self.peak_bytes = max(self.peak_bytes, self._bytes)
@@ -144,8 +158,8 @@ class BackgroundRecorder:
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
         with self._cv:  # the stop goes in whatever the queue holds: close() drains, never waits to enqueue
+            self._closed = True
             self._q.append((self._STOP, 0))
             self._cv.notify_all()
         self._thread.join(timeout=60)

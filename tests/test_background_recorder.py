@@ -131,3 +131,64 @@ def test_a_world_tick_counts_the_bytes_its_state_pins_and_not_the_world_every_ti
     inner.gate.set()
     rec.close()
     assert inner.seen == [s.tick for s in states[:10]]
+
+
+def _handing_over(rec: BackgroundRecorder, n: int, size: int, done: list[int]) -> threading.Thread:
+    """A node (a thread of its own here) handing ``n`` observations of ``size`` bytes over."""
+    return _feed(rec, n, np.zeros(size, np.uint8), done)
+
+
+def _wait_until(cond, limit_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + limit_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
+@pytest.mark.parametrize("bound", ["items", "bytes"])
+def test_a_node_waiting_for_room_when_the_recorder_is_closed_is_let_go_not_left_waiting_forever(bound: str) -> None:
+    """close() from another thread while a hook call waits for room: the stop took a place in
+    the queue and was never taken out of it (the thread ends on it), so the waiting call, bounded
+    to one item (``max_queue=1``) or bigger than ``max_bytes`` alone, saw a queue never empty and
+    waited forever; with a larger bound it went in behind the stop, where nothing records it."""
+    inner = Gated()
+    rec = BackgroundRecorder(inner, **({"max_queue": 1} if bound == "items" else {"max_bytes": 100}))
+    done: list[int] = []
+    th = _handing_over(rec, 3, 1000, done)
+    assert _wait_until(lambda: rec.waits == 1), "the second call did not wait for room"
+    closer = threading.Thread(target=rec.close, daemon=True)
+    closer.start()
+    assert _wait_until(lambda: rec._closed)
+    inner.gate.set()
+    closer.join(20)
+    th.join(20)
+    assert not closer.is_alive() and inner.closed
+    assert not th.is_alive(), f"the node still waits for room in a closed recorder (handed over: {done})"
+    assert inner.seen == [0] and done == [0, 1, 2]
+
+
+class _Dies(Gated):
+    """A hook that raises past ``Exception``: the recorder thread ends."""
+
+    def observe(self, tick, belief, path, pose) -> None:
+        self.gate.wait(30)
+        raise SystemExit(f"hook {tick}")
+
+
+def test_a_node_is_not_left_waiting_forever_behind_a_recorder_thread_that_died(monkeypatch) -> None:
+    """A hook that raised past ``Exception`` ended the recorder thread: the queue drained no
+    more, and the node waited forever once it was full (4096 items before the byte bound; 32 MB
+    now, so sooner). It goes on now; what it hands over is dropped (nothing would record it)."""
+    died: list[str] = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: died.append(str(a.exc_value)))
+    inner = _Dies()
+    rec = BackgroundRecorder(inner, max_queue=2)
+    done: list[int] = []
+    th = _handing_over(rec, 10, 1000, done)
+    assert _wait_until(lambda: rec.waits == 1), "the third call did not wait for room"
+    inner.gate.set()
+    th.join(20)
+    assert not th.is_alive(), f"the node still waits behind a dead recorder (handed over: {done})"
+    assert done == list(range(10)) and died == ["hook 0"]
+    rec.close()
+    assert inner.closed
