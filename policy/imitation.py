@@ -100,6 +100,14 @@ class RewardConfig:
     """Added for every follower decision."""
     area_scale: float = 0.5
     """New area is divided by ``area_scale * sensor.area``."""
+    split_penalty: str = "each"
+    """Which follower decisions pay ``disconnect`` for a split. ``"each"``: every one made while
+    the graph was connected whose segment holds a tick where it was not (so one split costs
+    ``disconnect`` once per follower whose segment spans it: about -1.4 in a searched return
+    with 3 followers, -3.0 with 7). ``"latest"``: each split (a tick at which the connected graph
+    came apart) is charged once, to the follower decision made last before it whose segment holds
+    it, the action that split the team, as the paper's "-0.5 if the action disconnects the
+    graph" reads for one action."""
 
 
 def decision_rewards(
@@ -127,16 +135,28 @@ def decision_rewards(
     for i, ticks in by_robot.items():
         for a, b in zip(ticks, [*ticks[1:], t_end], strict=True):
             nxt[(a, i)] = b  # the segment (a, b]: up to the robot's next decision
+    if rc.split_penalty not in SPLIT_PENALTIES:
+        raise InputError(f"reward split_penalty {rc.split_penalty!r}: give one of {', '.join(SPLIT_PENALTIES)}")
     out = np.empty(len(rows))
     scale = rc.area_scale * sensor_area
+    each = rc.split_penalty == "each"
     for d, (t, i) in enumerate(rows):
         t2 = nxt[(t, i)]
         seg = slice(t + 1, t2 + 1)
         r = rc.action + float(new[seg, i].sum()) / scale
-        if t <= t_end and conn[t] and not conn[seg].all():
+        if each and t <= t_end and conn[t] and not conn[seg].all():
             r += rc.disconnect
         out[d] = r
+    if not each:  # "latest": each split once, to the last decision before it whose segment holds it
+        for s in np.nonzero(conn[:-1] & ~conn[1:])[0] + 1:
+            holding = [d for d, (t, i) in enumerate(rows) if t < s <= nxt[(t, i)]]
+            if holding:  # the latest tick; of one tick, the last to decide
+                out[max(holding, key=lambda d: (rows[d][0], d))] += rc.disconnect
     return out
+
+
+SPLIT_PENALTIES = ("each", "latest")
+"""The values of :attr:`RewardConfig.split_penalty`."""
 
 
 def episode_return(rewards: np.ndarray) -> float:
@@ -939,7 +959,14 @@ RECORDED_SINCE = {"threads": "torch's choice"}
 a resume compares them only where the run recorded them."""
 
 
+NESTED_SINCE = {"reward": {"split_penalty": "each"}}
+"""Fields of a table setting that runs began to record later, and what a run that does not
+record one had (a resume fills them in before it compares)."""
+
+
 def _same_setting(key: str, saved: Any, now: Any) -> bool:
+    if key in NESTED_SINCE and isinstance(saved, dict):
+        saved = {**NESTED_SINCE[key], **saved}
     if key in PATH_SETTINGS and isinstance(saved, str) and isinstance(now, str) and saved and now:
         return Path(saved).absolute().resolve() == Path(now).absolute().resolve()  # a relative one: from here
     return saved == now

@@ -36,7 +36,8 @@ those K candidates. One search repeats ``mcts_iteration_num`` simulations:
    :class:`policy.imitation.RewardTracker` and scored with the paper's reward
    (:func:`policy.imitation.decision_rewards`, the one definition: ``-0.1`` per follower
    action, ``+ new area / (0.5 * sensor area)``, ``-0.5`` if its segment disconnects the
-   graph). A follower decision's segment lasts until that robot's next decision or the end of
+   graph; ``reward.split_penalty = "latest"``, ``--split-penalty latest``, charges a split
+   once, to the last decision before it, rather than to every segment that spans it). A follower decision's segment lasts until that robot's next decision or the end of
    the simulation (truncated there). The follower decisions of the trajectory, in decision
    order ``r_0 (the root's), r_1, ...``, give every tree node ``v`` on the path the
    discounted return ``G_v = sum_{j >= i_v} gamma^(j - i_v) r_j`` (``i_v`` = the index of
@@ -157,7 +158,8 @@ MCTS_FLAGS = {"expand_max_depth": "--depth", "rollout_limit": "--rollout", "mcts
               "seed": "--seed", "init": "--init", "n_robots": "--robots", "map_size": "--size",
               "iterations": "--iterations", "episodes": "--episodes", "max_ticks": "--max-ticks",
               "searches_per_episode": "--searches", "search_every": "--search-every", "epochs": "--epochs",
-              "lr": "--lr", "eval_robots": "--eval-robots", "eval_episodes": "--eval-episodes", "workers": "--workers"}
+              "lr": "--lr", "eval_robots": "--eval-robots", "eval_episodes": "--eval-episodes", "workers": "--workers",
+              "reward": "--split-penalty"}
 """The `swarm train mcts` flag of each MCTSConfig field that has one (for messages)."""
 
 

@@ -109,6 +109,52 @@ def test_a_decision_taken_already_split_is_not_charged_the_split() -> None:
     np.testing.assert_allclose(r, [-0.1 - 0.5])  # taken connected, then split: charged
 
 
+def test_latest_split_penalty_charges_one_split_once_to_the_last_decision_before_it() -> None:
+    """The by-hand case above, where the split at tick 3 cost both (0,2) and (2,1): under
+    "latest" it is charged once, to (2,1), decided last before it (tick 2 < 3 <= its segment's
+    end); a second split, at tick 6, to (4,2), the only decision whose segment holds it."""
+    from policy.imitation import RewardConfig
+
+    connected = np.array([True, True, True, False, True, True, False, True])
+    new = np.zeros((8, 3))
+    decisions = [(0, 0), (0, 1), (0, 2), (2, 1), (4, 2)]
+    each = decision_rewards(decisions, connected, new, sensor_area=10.0)
+    latest = decision_rewards(decisions, connected, new, sensor_area=10.0, rc=RewardConfig(split_penalty="latest"))
+    np.testing.assert_allclose(each, [-0.1, -0.6, -0.6, -0.6])  # (0,1) ends at 2; (2,1) spans 6 too: once
+    np.testing.assert_allclose(latest, [-0.1, -0.1, -0.6, -0.6])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_latest_split_penalty_costs_each_split_once_on_random_episodes(seed: int) -> None:
+    """Twin of the vectorised rule: count the splits by walking the ticks, and the decisions
+    that hold one: "latest" charges exactly that many -0.5 in all ("each" charges a decision
+    once however many splits its segment holds, and only one made connected)."""
+    from policy.imitation import RewardConfig
+
+    rng = np.random.default_rng(seed)
+    t_end, n = 60, 4
+    connected = rng.random(t_end + 1) < 0.8
+    decisions = sorted({(int(t), int(i)) for t, i in zip(rng.integers(0, t_end, 25), rng.integers(0, n, 25), strict=True)})
+    rows = [(t, i) for t, i in decisions if i != 0]
+    ends = {}
+    for t, i in rows:
+        later = [u for u, j in rows if j == i and u > t]
+        ends[(t, i)] = min(later) if later else t_end
+    splits = [s for s in range(1, t_end + 1) if connected[s - 1] and not connected[s]]
+    held = sum(any(t < s <= ends[(t, i)] for t, i in rows) for s in splits)
+    new = np.zeros((t_end + 1, n))
+    latest = decision_rewards(decisions, connected, new, 10.0, rc=RewardConfig(split_penalty="latest"))
+    assert held > 0 and round((latest.sum() + 0.1 * len(rows)) / -0.5) == held
+
+
+def test_an_unknown_split_penalty_is_named() -> None:
+    from policy.imitation import RewardConfig
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match="split_penalty 'all': give one of each, latest"):
+        decision_rewards([(0, 1)], np.ones(3, bool), np.zeros((3, 2)), 10.0, rc=RewardConfig(split_penalty="all"))
+
+
 def test_tracker_credits_nothing_for_cells_the_team_knew_already() -> None:
     """Robot 0 scans a patch at tick 1; robot 1, out of range, scans the same patch at tick
     2: new to robot 1, not to the team map, so robot 1 is credited nothing."""
@@ -391,6 +437,21 @@ def test_a_resume_compares_the_init_file_not_its_spelling(tmp_path: Path, monkey
             assert read_training_state(out, {"init": given, "seed": 0}, "iteration", frozenset()) is not None
         with pytest.raises(InputError, match=r"other settings \(init: it had '.*best.pt'\)"):
             read_training_state(out, {"init": "runs/il/policy.pt", "seed": 0}, "iteration", frozenset())
+
+
+def test_a_run_that_recorded_no_split_penalty_resumes_as_each_and_no_other(tmp_path: Path) -> None:
+    """MCTS runs before `--split-penalty` recorded a reward table without it: they had "each",
+    so they resume with it, and refuse "latest" naming the flag."""
+    from policy.imitation import read_training_state
+    from policy.mcts import MCTS_FLAGS
+    from worldsim.errors import InputError
+
+    old = {"disconnect": -0.5, "action": -0.1, "area_scale": 0.5}
+    (tmp_path / "state.json").write_text(json.dumps({"config": {"reward": old}, "iteration": 1, "history": []}))
+    now = {"reward": {**old, "split_penalty": "each"}}
+    assert read_training_state(tmp_path, now, "iteration", frozenset(), MCTS_FLAGS) is not None
+    with pytest.raises(InputError, match=r"other settings \(reward \(--split-penalty\)\)"):
+        read_training_state(tmp_path, {"reward": {**old, "split_penalty": "latest"}}, "iteration", frozenset(), MCTS_FLAGS)
 
 
 def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> None:

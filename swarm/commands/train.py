@@ -4,7 +4,7 @@ swarm train imitate [--robots 3,4,5,6,8] [--rounds R] [--episodes E] [--epochs N
                     [--seed S] [--resume] [--no-transformer] [--no-future-poses] [--quick]
 swarm train mcts    --init CKPT [--iterations N] [--episodes E] [--iters-per-search M]
                     [--depth D] [--rollout R] [--workers W] [--robots 3,4,5,6,8] [--size S]
-                    [--out DIR] [--seed S] [--resume] [--quick]
+                    [--split-penalty each|latest] [--out DIR] [--seed S] [--resume] [--quick]
 
 ``imitate`` runs behaviour cloning of the expert then DAgger rounds (policy.imitation): each
 round writes ``policy.pt``, ``best.pt``, ``dataset.npz``, ``train_log.csv`` and
@@ -396,6 +396,13 @@ def _add_mcts(sub: Any) -> None:
         help="supervised target (default prior_q: prior * exp(completed Q / T))",
     )
     m.add_argument(
+        "--split-penalty",
+        choices=("each", "latest"),
+        default="each",
+        help="who pays the -0.5 of a split: each follower decision whose segment spans it (default), or "
+        "only the last decision made before it (the paper's one action)",
+    )
+    m.add_argument(
         "--eval-episodes",
         type=integer,
         default=None,
@@ -427,6 +434,7 @@ def _mpick(args: argparse.Namespace, key: str, attr: str | None = None) -> Any:
 
 
 def mcts_config_from_args(args: argparse.Namespace):
+    from policy.imitation import RewardConfig
     from policy.mcts import MCTSConfig
     from worldsim.config import EpisodeConfig
 
@@ -459,6 +467,7 @@ def mcts_config_from_args(args: argparse.Namespace):
         gamma=args.gamma,
         temperature=args.temperature,
         target=args.target,
+        reward=RewardConfig(split_penalty=args.split_penalty),
         seed=args.seed,
         init=str(Path(args.init).absolute()) if args.init else "",  # the same file from any folder (a resume compares it)
         n_robots=tuple(_mpick(args, "robots")),
