@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper import OUT_HELP, ArgumentParser, at_least, git_commit, header_line, out_stem
+from paper import OUT_HELP, ArgumentParser, at_least, end_by_pid, git_commit, header_line, out_stem
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -50,19 +50,6 @@ def _start(argv: list[str], log: Path) -> subprocess.Popen:
     with open(log, "w") as fh:
         return subprocess.Popen([sys.executable, "-m", "swarm", *argv], stdout=fh, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True, cwd=REPO, preexec_fn=dying_with_me())
-
-
-def _end(procs: list[subprocess.Popen]) -> None:
-    """End every process this trial started, by PID."""
-    for p in procs:
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait(timeout=10)
 
 
 def trial(tmp: Path, k: int, n: int, mode: str, how: str, seed: int) -> dict:
@@ -88,7 +75,7 @@ def trial(tmp: Path, k: int, n: int, mode: str, how: str, seed: int) -> dict:
     finally:
         if procs[-1].poll() is None and how == "hung":
             os.kill(procs[-1].pid, signal.SIGKILL)  # stopped: it would not act on SIGTERM
-        _end(procs)
+        end_by_pid(procs)
     d = json.loads(out.read_text())
     if [x["robot"] for x in d["lost"]] != [victim]:
         raise RuntimeError(f"trial {k}: the world lost {d['lost']}, not robot {victim}")

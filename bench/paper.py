@@ -1136,6 +1136,21 @@ def script_main(main: Callable[[], int | None], name: str) -> None:
     raise SystemExit(rc or 0)
 
 
+def end_by_pid(procs: Sequence[subprocess.Popen], wait_s: float = 10.0) -> None:
+    """End every process a bench trial started, by PID: SIGTERM, then SIGKILL after ``wait_s``."""
+    import signal
+
+    for p in procs:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout=wait_s)
+
+
 OUT_HELP = "where the report goes: a file stem (STEM.md and STEM.json are written) or a folder"
 
 

@@ -801,13 +801,10 @@ class SampleQueue:
         loop back (a realtime robot behind the clock took observations and never decided)."""
         while True:
             with self._lock:
-                if self._items:
-                    item = self._items.popleft()
-                    self._bytes -= _size(item)
-                    backlog = bool(self._items)
-                else:
+                item = self._take()
+                backlog = None if item is None else self._n_left() > 0
+                if item is None:
                     self._event.clear()
-                    backlog = None
             if backlog is None:
                 await self._event.wait()
                 continue
@@ -815,11 +812,27 @@ class SampleQueue:
                 try:
                     await asyncio.sleep(0)
                 except asyncio.CancelledError:
-                    with self._lock:  # not lost to a cancel: the next get() has it
-                        self._items.appendleft(item)
-                        self._bytes += _size(item)
+                    with self._lock:  # not lost to a cancel: the next get() has it first
+                        self._put_back(item)
                     raise
             return item
+
+    def _take(self) -> Any | None:
+        """The next item, or None (lock held)."""
+        if not self._items:
+            return None
+        item = self._items.popleft()
+        self._bytes -= _size(item)
+        return item
+
+    def _n_left(self) -> int:
+        """Items still queued (lock held)."""
+        return len(self._items)
+
+    def _put_back(self, item: Any) -> None:
+        """``item`` back in front, as it was before :meth:`_take` (lock held)."""
+        self._items.appendleft(item)
+        self._bytes += _size(item)
 
     def get_nowait(self) -> Any | None:
         """The next item, or None when empty."""
@@ -846,6 +859,137 @@ class SampleQueue:
     def counters(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counts)
+
+
+class FairSampleQueue(SampleQueue):
+    """A :class:`SampleQueue` that keeps one FIFO per key and drops a flooder's items, not
+    its neighbours': one sender's samples (its key: ``radio/<id>/tx``) can no longer push
+    the others' out, nor queue ahead of them.
+
+    * Each key holds at most ``key_maxsize`` items and ``key_max_bytes`` payload bytes; past
+      that, that key's oldest item goes (``drop_oldest``) or the arriving one
+      (``drop_newest``).
+    * The whole queue still holds at most ``maxsize`` items and ``max_bytes`` bytes; past
+      that, the oldest item of the key holding the most bytes (then items) goes: a longest
+      queue drop, so a key that stays within its share of the bound loses nothing.
+    * :meth:`get` and :meth:`drain` take the keys in turn (round robin, one item each),
+      each key's items in the order they came.
+
+    Measured (bench/bench_flood.py): one robot's batches of valid datagrams, as fast as it
+    could send them, pushed 1.5 million samples out of the world's shared FIFO of 65536, the
+    team's among them; a lockstep run then waited for a state that had been dropped and failed.
+    """
+
+    def __init__(self, maxsize: int = 65536, *, key_maxsize: int = 1024, key_max_bytes: int | None = None,
+                 bucket: Callable[[str], Any] | None = None, overflow: Overflow = "drop_oldest",
+                 loop: asyncio.AbstractEventLoop | None = None, max_bytes: int | None = None) -> None:
+        super().__init__(maxsize, overflow=overflow, loop=loop, max_bytes=max_bytes)
+        self._bucket = bucket if bucket is not None else (lambda key: key)
+        """Key -> the FIFO it goes in (the key itself by default). Under a wildcard anyone may
+        publish on keys without end (``radio/123456/tx``): the world maps every key that names
+        no robot of its team to one FIFO, so there are at most team + 1 (the longest-queue
+        drop looks at each)."""
+        if isinstance(key_maxsize, bool) or not isinstance(key_maxsize, int) or key_maxsize < 1:
+            raise InputError(f"key_maxsize={key_maxsize!r}: use an int >= 1")
+        self.key_maxsize = key_maxsize
+        self.key_max_bytes = key_max_bytes
+        self._keys: dict[Any, collections.deque[Any]] = {}  # bucket -> its items; the buckets in turn order
+        self._key_bytes: dict[Any, int] = {}
+        self._n = 0
+
+    def _pop_key(self, key: Any, left: bool = True) -> Any:
+        q = self._keys[key]
+        item = q.popleft() if left else q.pop()
+        size = _size(item)
+        self._key_bytes[key] -= size
+        self._bytes -= size
+        self._n -= 1
+        if not q:
+            del self._keys[key], self._key_bytes[key]
+        return item
+
+    def _key_full(self, key: Any, size: int) -> bool:
+        q = self._keys.get(key)
+        if not q:
+            return False
+        return len(q) >= self.key_maxsize or (self.key_max_bytes is not None
+                                               and self._key_bytes[key] + size > self.key_max_bytes)
+
+    def put_threadsafe(self, item: Any) -> None:
+        size, key = _size(item), self._bucket(getattr(item, "key", ""))
+        with self._lock:
+            self._counts["received"] += 1
+            if self._key_full(key, size):
+                if self.overflow == "drop_newest" or (self.key_max_bytes is not None and size > self.key_max_bytes):
+                    self._counts["dropped_overflow"] += 1
+                    return
+                while self._key_full(key, size):  # this key's own oldest make room
+                    self._pop_key(key)
+                    self._counts["dropped_overflow"] += 1
+            if self.max_bytes is not None and size > self.max_bytes:
+                self._counts["dropped_overflow"] += 1
+                return
+            while self._n and (self._n >= self.maxsize
+                               or (self.max_bytes is not None and self._bytes + size > self.max_bytes)):
+                fat = max(self._keys, key=lambda k: (self._key_bytes[k], len(self._keys[k])))
+                if fat == key and self.overflow == "drop_newest":
+                    self._counts["dropped_overflow"] += 1
+                    return
+                self._pop_key(fat)
+                self._counts["dropped_overflow"] += 1
+            if key not in self._keys:
+                self._keys[key] = collections.deque()
+                self._key_bytes[key] = 0
+            self._keys[key].append(item)
+            self._key_bytes[key] += size
+            self._bytes += size
+            self._n += 1
+            if self._wakeup_pending:
+                return
+            self._wakeup_pending = True
+        with contextlib.suppress(RuntimeError):  # loop closed: the consumer is gone
+            self._loop.call_soon_threadsafe(self._wake)
+
+    def _next(self) -> Any | None:
+        """The next key's oldest item, that key then going to the back of the turn (lock held)."""
+        if not self._keys:
+            return None
+        key = next(iter(self._keys))
+        item = self._pop_key(key)
+        if key in self._keys:  # its turn is over: to the back
+            self._keys[key] = self._keys.pop(key)
+            self._key_bytes[key] = self._key_bytes.pop(key)
+        return item
+
+    _take = _next  # SampleQueue.get takes the keys in turn through it
+
+    def _n_left(self) -> int:
+        return self._n
+
+    def _put_back(self, item: Any) -> None:
+        """``item`` back at the front of its key's FIFO, its key first in turn (lock held)."""
+        key = self._bucket(getattr(item, "key", ""))
+        old = self._keys.pop(key, collections.deque())
+        self._keys = {key: collections.deque([item, *old]), **self._keys}
+        self._key_bytes = {key: self._key_bytes.pop(key, 0) + _size(item), **self._key_bytes}
+        self._bytes += _size(item)
+        self._n += 1
+
+    def get_nowait(self) -> Any | None:
+        with self._lock:
+            return self._next()
+
+    def drain(self) -> list[Any]:
+        """Every queued item, the keys in turn (round robin), each key's oldest first."""
+        with self._lock:
+            out = []
+            while self._keys:
+                out.append(self._next())
+            return out
+
+    def qsize(self) -> int:
+        with self._lock:
+            return self._n
 
 
 def _size(item: Any) -> int:
@@ -876,9 +1020,16 @@ class AsyncSubscriber:
         max_payload: int = DEFAULT_MAX_PAYLOAD,
         loop: asyncio.AbstractEventLoop | None = None,
         max_bytes: int | None = None,
+        fair: dict[str, Any] | None = None,
     ) -> None:
         self.key_expr = key_expr
-        self.queue = SampleQueue(maxsize, policy=policy, overflow=overflow, loop=loop, max_bytes=max_bytes)
+        if fair is not None:  # one FIFO per key (per sender under a wildcard): FairSampleQueue's arguments
+            if policy != "fifo":
+                raise InputError("a fair queue is a FIFO per key: use policy='fifo'")
+            self.queue: SampleQueue = FairSampleQueue(maxsize, overflow=overflow, loop=loop, max_bytes=max_bytes,
+                                                      **fair)
+        else:
+            self.queue = SampleQueue(maxsize, policy=policy, overflow=overflow, loop=loop, max_bytes=max_bytes)
         self._max_payload = max_payload
         if liveliness:
             self._sub = session.liveliness().declare_subscriber(
@@ -956,9 +1107,12 @@ def subscribe(
     policy: Policy = "fifo",
     overflow: Overflow = "drop_oldest",
     max_bytes: int | None = None,
+    fair: dict[str, Any] | None = None,
 ) -> AsyncSubscriber:
-    """:class:`AsyncSubscriber` on ``key_expr`` (call on the loop's thread)."""
-    return AsyncSubscriber(session, key_expr, maxsize=maxsize, policy=policy, overflow=overflow, max_bytes=max_bytes)
+    """:class:`AsyncSubscriber` on ``key_expr`` (call on the loop's thread); with ``fair``
+    (``{"key_maxsize": ..., "key_max_bytes": ...}``), one FIFO per key (:class:`FairSampleQueue`)."""
+    return AsyncSubscriber(session, key_expr, maxsize=maxsize, policy=policy, overflow=overflow, max_bytes=max_bytes,
+                           fair=fair)
 
 
 def subscribe_liveliness(

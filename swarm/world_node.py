@@ -79,6 +79,26 @@ EVENTS_KEPT = 2000
 RT_DATAGRAMS_PER_TICK = 64
 """Realtime: datagrams one robot may put on the air in one tick (it sends one state a tick
 and a plan a decision); the rest are dropped (``dropped_flood``)."""
+INGRESS_MESSAGES_PER_TICK = 16
+INGRESS_BYTES_PER_TICK = 2 * MAX_MESSAGE_BYTES
+"""Realtime: what the world takes from one robot on one of its keys (``radio/<id>/tx``,
+``body/<id>/cmd``) in one tick, before it decodes any of it: at most this many messages and
+bytes (the first message of a tick always goes: none is over the size limit). A robot sends
+one radio batch a tick and one plan a decision; the rest is a flood, dropped undecoded
+(``dropped_undecoded``): decoding it, and sending 64 datagrams of 0.5 MB a tick on to every
+robot in reach, was what made a flood cost the world its clock (bench/bench_flood.py).
+Lockstep has no such budget: its ticks last as long as the robots take, so a count per tick
+is no rate, and a flood on a robot's key that filled it would drop the very message the
+world waits for (the fair queues still keep one robot's flood from the others)."""
+TEAM_QUEUE_BYTES = 16 << 20
+"""Payload bytes one robot's FIFO of the world's tx or cmd queue holds at most (16 of the
+largest messages; its items: as many as the whole queue); every key that names no robot of
+the team shares one FIFO (see :class:`swarm.transport.FairSampleQueue`: a flood pushes out
+its sender's own messages only, and holds 16 MB, not the whole queue's 256 MB: a realtime
+world flooded with 0.5 MB datagrams peaked at 128 MB with 16 MB, 286 MB with 64 MB, 808 MB
+with the shared queue). Not fewer items: a lockstep robot whose key a flood of malformed
+messages shared lost its own states from a FIFO of 1024 and the run failed; with the whole
+queue's 65536 it ran to its end, as before (bench/bench_flood.py)."""
 RIDE_MAX_BYTES = MAX_MESSAGE_BYTES // 2
 RIDE_MAX_ITEMS = 1024
 """What the medium holds for a robot rides on its next observation batch or decision request
@@ -208,6 +228,8 @@ class WorldNode:
         (``TxBatch.want_through``, see swarm.protocol step 2)."""
         self.routed_through = -1
         self._rt_count: dict[int, tuple[int, int]] = {}  # realtime: robot -> (tick, datagrams taken in it)
+        self._ingress: dict[tuple[int, str], tuple[int, int, int]] = {}  # (robot, key kind) -> (tick, messages, bytes)
+        self._senders: dict[str, int] = {}  # a team robot's tx or cmd key -> its id (see _sender)
         self._goto_noted: tuple[int, int] | None = None  # the cell of the last goto said, and when
         self._goto_noted_at = -1e9
         """Lockstep: every robot's radio state of every tick up to this one has been routed."""
@@ -282,8 +304,47 @@ class WorldNode:
                                  "handling a message on %.200s failed", sample.key)
         self.changed.set()
 
+    def _sender(self, key: str) -> int:
+        """(On Zenoh's thread.) The FIFO of the tx and cmd queues a key's samples go in: the robot
+        id the key names, as :class:`Keys` writes it, or -1 for every key that names no robot of
+        this team (``radio/abc/tx``, ``radio/01/tx``, ``radio/99/tx`` in a team of 5)."""
+        known = self._senders.get(key)
+        if known is not None:
+            return known
+        parts = key.split("/")
+        rid = parts[-2] if len(parts) >= 2 else ""
+        if rid.isascii() and rid.isdigit() and len(rid) <= 5 and rid == str(int(rid)) and int(rid) < self.n:
+            self._senders[key] = int(rid)  # the team's keys only: a flood of others' must not grow it
+            return int(rid)
+        return -1
+
+    def _admit(self, rid: int | None, kind: str, size: int) -> bool:
+        """Whether a message of ``size`` bytes on robot ``rid``'s ``kind`` key may be decoded:
+        a robot of the team and, in realtime, within its ingress budget for the tick
+        (INGRESS_MESSAGES_PER_TICK, INGRESS_BYTES_PER_TICK). The rest is dropped undecoded and
+        counted (``dropped_unexpected``, ``dropped_undecoded``), said once at WARNING."""
+        if rid is None or not 0 <= rid < self.n:
+            self.counters.drop("dropped_unexpected", log, "dropped a message on a key of robot %s, who is not in this "
+                               "team of %s", rid, self.n)
+            return False
+        if self.opts.mode != "realtime":
+            return True
+        tick = int(self.st.tick) if self.st is not None else -1
+        at, msgs, nbytes = self._ingress.get((rid, kind), (tick, 0, 0))
+        if at != tick:
+            msgs, nbytes = 0, 0
+        if msgs >= INGRESS_MESSAGES_PER_TICK or (msgs and nbytes + size > INGRESS_BYTES_PER_TICK):
+            self.counters.drop("dropped_undecoded", log, "dropped a message of robot %s on its %s key undecoded: more than "
+                               "%s messages or %s bytes in tick %s", rid, kind, INGRESS_MESSAGES_PER_TICK,
+                               INGRESS_BYTES_PER_TICK, tick)
+            return False
+        self._ingress[(rid, kind)] = (tick, msgs + 1, nbytes + size)
+        return True
+
     def _on_tx(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)
+        if not self._admit(rid, "tx", len(sample.payload)):
+            return
         msg = decode(sample.payload, (Datagram, TxBatch))
         if isinstance(msg, TxBatch):
             if msg.robot != rid:
@@ -352,6 +413,8 @@ class WorldNode:
 
     def _on_cmd(self, sample) -> None:
         _, rid = self.keys.parse(sample.key)
+        if not self._admit(rid, "cmd", len(sample.payload)):
+            return
         p = decode(sample.payload, Plan)
         if rid is None or p.robot != rid or not 0 <= rid < self.n:
             self.counters.drop("dropped_unexpected", log, "dropped a plan of robot %s sent on robot %s's key", p.robot, rid)
@@ -452,10 +515,14 @@ class WorldNode:
             self.pub_clock = declare_publisher(session, self.keys.clock)
             self.pubs = pubs
             info_q = AsyncQueryable(session, f"{self.keys.prefix}/world/info")
+            # one FIFO per robot: a robot's flood pushes out its own messages, not the team's
+            fair = {"key_max_bytes": TEAM_QUEUE_BYTES, "bucket": self._sender}
             control_q = AsyncQueryable(session, self.keys.control)  # a goto that wants an answer
             subs = [
-                (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536, max_bytes=QUEUE_BYTES), self._on_tx),
-                (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096, max_bytes=QUEUE_BYTES), self._on_cmd),
+                (subscribe(session, self.keys.robot_wildcard("tx"), maxsize=65536, max_bytes=QUEUE_BYTES,
+                           fair=fair | {"key_maxsize": 65536}), self._on_tx),
+                (subscribe(session, self.keys.robot_wildcard("cmd"), maxsize=4096, max_bytes=QUEUE_BYTES,
+                           fair=fair | {"key_maxsize": 4096}), self._on_cmd),
                 (subscribe(session, self.keys.control, maxsize=64), self._on_control),
                 (subscribe_liveliness(session, self.keys.robot_wildcard("alive")), self._on_alive),
             ]

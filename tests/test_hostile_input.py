@@ -175,3 +175,70 @@ def test_a_loop_of_links_and_an_os_error_under_ctrl_c_are_told_apart(tmp_path, m
     monkeypatch.setattr(maps, "run", interrupted)
     assert cli.main(["maps"]) == 130
     assert capsys.readouterr().err.strip() == "swarm maps: interrupted"
+
+
+def _vm_kb(pid: int, field: str) -> int:
+    import re
+    from pathlib import Path
+
+    try:
+        m = re.search(rf"{field}:\s+(\d+)", Path(f"/proc/{pid}/status").read_text())
+    except OSError:
+        return 0
+    return int(m.group(1)) if m else 0
+
+
+@pytest.mark.timeout(180)
+def test_a_robot_flooding_big_valid_datagrams_does_not_cost_a_realtime_world_its_clock_or_memory(tmp_path):
+    """A process that joined as robot 2 and sent valid datagrams of 0.5 MB as fast as it could
+    took a realtime world (std, 3 robots, 10 Hz) to 1.2 ticks/s, 109 s behind its clock and
+    846 MB peak (bench/bench_flood.py): each was decoded and 64 a tick went on to every robot,
+    from a shared queue of 256 MB. Now robot 2's messages past its ingress budget are dropped
+    undecoded, and its FIFO holds 16 MB at most: the world keeps its clock and its memory."""
+    import threading
+
+    from swarm.messages import Datagram
+    from swarm.protocol import RadioState
+
+    ep, run = endpoint(), "flood1"
+    out = tmp_path / "m.json"
+    keys = Keys(run)
+    rng = np.random.default_rng(5)
+    cells = np.stack([rng.integers(0, 100, 60_000), rng.integers(0, 100, 60_000)], axis=1).astype(np.int32)
+    body = encode(RadioState(tick=1, robot=2, path=cells[:1].copy(), cells=cells, codes=b"\x01" * 60_000, full=b""))
+    payload = encode(Datagram(src=2, dst=-1, seq=1, tick=1, kind="state", body=body))
+    stop = threading.Event()
+    with Procs(tmp_path) as procs:
+        world = procs.start("world", "world", "--map", "std", "--seed", "0", "--robots", "3", "--mode", "realtime",
+                            "--rate", "10", "--max-ticks", "80", "--decider", "greedy-conn", "--run", run, "--listen", ep,
+                            "--json", str(out), "--ready-timeout", "60", "--log-level", "INFO")
+        for i in range(3):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        with open_session(client_config([ep], connect_timeout_ms=20000)) as s:
+            procs.wait_for_log("world", "the episode starts", 60)
+            pub = s.declare_publisher(keys.tx(2), congestion_control=zenoh.CongestionControl.BLOCK)
+
+            def flood() -> None:
+                while not stop.is_set():
+                    pub.put(payload)
+
+            t = threading.Thread(target=flood, daemon=True)
+            t.start()
+            try:
+                peak = 0
+                deadline = time.monotonic() + 150
+                while world.poll() is None and time.monotonic() < deadline:
+                    peak = max(peak, _vm_kb(world.pid, "VmHWM"))
+                    time.sleep(0.25)
+            finally:
+                stop.set()
+                t.join(10)
+        assert procs.wait("world", 30) == 0, procs.log("world")[-3000:]
+        for i in range(3):
+            assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]
+    d = read_json(out)
+    assert d["metrics"]["ticks"] == 80
+    assert d["behind_s"] < 5.0, (d["behind_s"], d["counters"])
+    assert 0 < peak < 400 * 1024, peak  # kB
+    assert d["counters"]["dropped_undecoded"] > 100, d["counters"]
+    assert "Traceback" not in procs.log("world")

@@ -27,7 +27,9 @@ from swarm import messages as m
 from swarm.keys import Keys
 from swarm.transport import (
     AsyncQueryable,
+    FairSampleQueue,
     PendingQuery,
+    RawSample,
     Router,
     SampleQueue,
     client_config,
@@ -222,6 +224,68 @@ def test_fifo_drop_oldest_and_newest() -> None:
         for i in range(5):
             latest.put_threadsafe(i)
         assert latest.maxsize == 1 and latest.get_nowait() == 4 and latest.get_nowait() is None
+
+    asyncio.run(main())
+
+
+def test_a_fair_queue_drops_a_flooders_items_not_another_keys_and_takes_the_keys_in_turn() -> None:
+    """One robot that published as fast as it could pushed the team's samples out of the
+    world's shared FIFO (drop-oldest: 1.5 million of them in 15 s, bench/bench_flood.py), and
+    a lockstep run then waited for a state that was gone. One FIFO per key: the flooder's key
+    loses its own oldest, the others lose nothing and wait behind one item per key at most."""
+    def flood(q) -> list:
+        q.put_threadsafe(RawSample("r/1", b"a1"))
+        for k in range(10_000):
+            q.put_threadsafe(RawSample("r/2", b"f%d" % k))
+        q.put_threadsafe(RawSample("r/1", b"a2"))
+        return [(x.key, x.payload) for x in q.drain()]
+
+    async def main() -> None:
+        shared = flood(SampleQueue(64))
+        assert ("r/1", b"a1") not in shared  # the shared FIFO, as before: the flood pushed it out
+        fair_q = FairSampleQueue(64, key_maxsize=16)
+        fair = flood(fair_q)
+        assert fair[:3] == [("r/1", b"a1"), ("r/2", b"f9984"), ("r/1", b"a2")]  # in turn, then the rest
+        assert fair[3:] == [("r/2", b"f%d" % k) for k in range(9985, 10_000)]  # its newest 16 in all, in order
+        assert fair_q.counters["dropped_overflow"] == 10_000 - 16 and fair_q.qsize() == 0
+
+        # bytes: a key holds key_max_bytes at most (an item bigger than that is dropped), the
+        # queue max_bytes; past the whole bound the key with the most bytes loses its oldest
+        q = FairSampleQueue(100, key_maxsize=100, key_max_bytes=1000, max_bytes=1500)
+        q.put_threadsafe(RawSample("big", b"x" * 1001))
+        for _ in range(30):
+            q.put_threadsafe(RawSample("a", b"x" * 100))
+        assert q.qsize() == 10 and q._bytes == 1000
+        for _ in range(5):
+            q.put_threadsafe(RawSample("b", b"y" * 100))
+        assert q._bytes == 1500 and q._key_bytes == {"a": 1000, "b": 500}
+        q.put_threadsafe(RawSample("b", b"y" * 100))  # over the whole bound: "a" (the longest) makes room
+        assert q._key_bytes == {"a": 900, "b": 600} and q.counters["dropped_overflow"] == 1 + 20 + 1
+        got = [q.get_nowait().key for _ in range(4)]
+        assert got == ["a", "b", "a", "b"] and q.qsize() == 9 + 6 - 4
+
+        # every key that names no robot may share one FIFO (the world maps them to -1)
+        q = FairSampleQueue(8, key_maxsize=2, bucket=lambda key: key if key in ("r/0", "r/1") else -1)
+        for key in ("r/x", "r/7", "r/0", "r/9", "r/1"):
+            q.put_threadsafe(RawSample(key, b""))
+        assert [x.key for x in q.drain()] == ["r/7", "r/0", "r/1", "r/9"]  # r/x pushed out by r/9: one FIFO
+
+    asyncio.run(main())
+
+
+def test_a_fair_queue_get_takes_the_keys_in_turn_and_a_cancelled_get_loses_nothing() -> None:
+    async def main() -> None:
+        q = FairSampleQueue(100)
+        for k in range(3):
+            q.put_threadsafe(RawSample("a", b"%d" % k))
+        q.put_threadsafe(RawSample("b", b"0"))
+        assert [(x.key, x.payload) for x in [await q.get(), await q.get()]] == [("a", b"0"), ("b", b"0")]
+        task = asyncio.create_task(q.get())
+        await asyncio.sleep(0)  # it took "a" 1 and yields (a backlog): cancelled there, "a" 1 goes back first
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        assert [(x.key, x.payload) for x in q.drain()] == [("a", b"1"), ("a", b"2")]
 
     asyncio.run(main())
 

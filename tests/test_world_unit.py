@@ -714,7 +714,9 @@ def test_a_realtime_flood_is_capped_per_robot_and_tick_and_its_rx_batches_fit() 
     for _ in range(313):
         node._on_tx(RawSample(node.keys.tx(2), batch))
     assert len(node.inbox.realtime_tx) == wn.RT_DATAGRAMS_PER_TICK
-    assert node.counters["dropped_flood"] == 313 * 16 - wn.RT_DATAGRAMS_PER_TICK
+    # the first INGRESS_MESSAGES_PER_TICK batches are decoded, the rest dropped undecoded
+    assert node.counters["dropped_undecoded"] == 313 - wn.INGRESS_MESSAGES_PER_TICK
+    assert node.counters["dropped_flood"] == wn.INGRESS_MESSAGES_PER_TICK * 16 - wn.RT_DATAGRAMS_PER_TICK
     for r in (0, 1):  # and two 1 MB batches at once
         node._on_tx(RawSample(node.keys.tx(r), encode(TxBatch(robot=r, datagrams=tuple(
             _big(r, k, 0, 64_000) for k in range(16))))))
@@ -1223,3 +1225,67 @@ def test_the_world_runs_its_heartbeat_with_the_episode(monkeypatch) -> None:
     with pytest.raises(wn.RunFailed):  # no robot comes up
         asyncio.run(node.run())
     assert beats and all(p == 0.25 for p in beats), beats
+
+
+def test_a_realtime_flood_past_a_robots_ingress_budget_is_dropped_undecoded_counted_and_said_once(
+        monkeypatch, caplog) -> None:
+    """A robot that sent radio batches as fast as it could cost a realtime world its clock:
+    each was decoded before the 64-datagram cap dropped it (1.1 ticks/s instead of 10), and
+    64 datagrams of 0.5 MB a tick went on to every robot (846 MB peak, bench/bench_flood.py).
+    Past INGRESS_MESSAGES_PER_TICK messages or INGRESS_BYTES_PER_TICK bytes a tick on one of
+    its keys, the rest is dropped before decoding; other robots' messages of that tick are
+    taken, the budget is new each tick, and the drops are said once."""
+    import logging
+
+    from swarm.messages import MAX_MESSAGE_BYTES
+
+    decoded: list[str] = []
+    real = wn.decode
+
+    def counting(payload, expected):
+        decoded.append("x")
+        return real(payload, expected)
+
+    monkeypatch.setattr(wn, "decode", counting)
+    node = _node()
+    node.opts = wn.WorldOptions(run="u", mode="realtime")
+    node._send_tick()
+    one = encode(TxBatch(robot=2, datagrams=(_dgram(2, 0),)))
+    with caplog.at_level(logging.DEBUG, logger="swarm.world_node"):
+        for _ in range(1000):
+            node._take(_sample(node, 2, one), node._on_tx)
+        node._take(_sample(node, 1, encode(TxBatch(robot=1, datagrams=(_dgram(1, 0),)))), node._on_tx)
+    assert len(decoded) == wn.INGRESS_MESSAGES_PER_TICK + 1
+    assert node.counters["dropped_undecoded"] == 1000 - wn.INGRESS_MESSAGES_PER_TICK
+    assert [d.src for d in node.inbox.realtime_tx].count(1) == 1  # robot 1's, in the same tick, is taken
+    said = [r for r in caplog.records if "undecoded" in r.getMessage()]
+    assert [r.levelname for r in said][:2] == ["WARNING", "DEBUG"] and len(said) == 1000 - wn.INGRESS_MESSAGES_PER_TICK
+    # the budget is new each tick
+    node.st = engine.step(node.st, node.world)
+    node._take(_sample(node, 2, one), node._on_tx)
+    assert node.counters["dropped_undecoded"] == 1000 - wn.INGRESS_MESSAGES_PER_TICK
+    # bytes: the first message of a tick always goes, the rest while they fit the budget
+    big = encode(Datagram(src=0, dst=-1, seq=1, tick=1, kind="state", body=b"b" * (MAX_MESSAGE_BYTES - 200)))
+    for _ in range(3):
+        node._take(_sample(node, 0, big), node._on_tx)
+    assert node.counters["dropped_undecoded"] == 1000 - wn.INGRESS_MESSAGES_PER_TICK + 3 - 2
+    # a key of a robot not in the team: dropped undecoded too (it was decoded, then dropped)
+    n_dec = len(decoded)
+    node._take(_sample(node, 7, one), node._on_tx)
+    node._take(RawSample(node.keys.cmd(9), b"\xc1garbage"), node._on_cmd)
+    assert len(decoded) == n_dec and node.counters["dropped_unexpected"] == 2
+
+
+def test_lockstep_has_no_ingress_budget_and_the_queues_fifo_is_the_robot_the_key_names() -> None:
+    """Lockstep ticks last as long as the robots take: a count per tick is no rate there, and
+    a budget would drop the very message the world waits for; every message of a robot of the
+    team is decoded. The tx and cmd queues keep one FIFO per robot of the team and one for
+    every other key (as Keys writes ids: radio/01/tx is no robot's)."""
+    node = _node(sent=1)
+    for k in range(3 * wn.INGRESS_MESSAGES_PER_TICK):
+        node._take(_sample(node, 2, encode(TxBatch(robot=2, datagrams=(_dgram(2, 0, seq=k + 1),)))), node._on_tx)
+    assert node.counters["dropped_undecoded"] == 0 and (0, 2) in node.inbox.states
+    keys = node.keys
+    assert [node._sender(k) for k in (keys.tx(0), keys.cmd(2), keys.tx(3), keys.tx(65535), f"{keys.prefix}/radio/01/tx",
+                                      f"{keys.prefix}/radio/abc/tx", f"{keys.prefix}/radio/-1/tx", "x")] == [
+        0, 2, -1, -1, -1, -1, -1, -1]
