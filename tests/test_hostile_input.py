@@ -96,7 +96,14 @@ def test_ten_thousand_bad_payloads_no_crash_no_hang(tmp_path):
         for i in range(n_robots):
             assert procs.wait(f"robot{i}", 15) == 0, procs.log(f"robot{i}")[-3000:]
     d = read_json(out)
-    assert d["counters"]["dropped_malformed"] + d["counters"]["dropped_unexpected"] > 1000
+    # In realtime the world decodes at most 16 messages a tick from each of a robot's keys and
+    # drops the rest undecoded, and its queues drop the oldest when full: how the ~5,800 payloads
+    # on its keys split between those and the decoded-then-rejected depends on the host's speed,
+    # so the test asks that they were all counted somewhere, and that some were decoded and rejected
+    c = d["counters"]
+    rejected = c.get("dropped_malformed", 0) + c.get("dropped_unexpected", 0)
+    hostile = rejected + sum(c.get(k, 0) for k in ("dropped_undecoded", "dropped_overflow", "dropped_oversize"))
+    assert hostile > 1000 and rejected > 100, c
     assert d["metrics"]["ticks"] > 0
     for i in range(n_robots):
         assert "Traceback" not in procs.log(f"robot{i}")
