@@ -1152,10 +1152,10 @@ def on_link_closed(session: zenoh.Session, callback: Callable[[], None]) -> zeno
 
 
 class StandStill:
-    """Whether this process stood still longer than its link's lease with no CPU (SIGSTOP, a
-    host that gave it none): its router then drops it, though the router is fine. ``run``
-    beats on the event loop every ``period_s``; a beat late by more than the lease, with the
-    process given under a quarter of that time on the CPU, is noted in ``away`` (a long
+    """Whether this process stood still long enough with no CPU (SIGSTOP, a host that gave it
+    none) for its router to drop it, though the router is fine. ``run`` beats on the event loop
+    every ``period_s``; a beat late by more than :meth:`enough_s`, with the process given under
+    a quarter of that time on the CPU, is noted in ``away`` (a long
     computation also holds the loop, but the process works meanwhile and Zenoh's own threads
     keep the link). Alone it proves nothing (a put blocked on a congested link also holds the
     loop without CPU): it is taken for the cause only of a link lost meanwhile. The clocks are
@@ -1171,6 +1171,18 @@ class StandStill:
         self.away: tuple[float, float] | None = None
         """(when, seconds): the last stand-still past the lease, and how long it was."""
         self._beat: tuple[float, float, float] | None = None  # (monotonic, process_time, period_s)
+
+    KEEP_ALIVES_PER_LEASE = 4
+    """Zenoh's ``transport/link/tx/keep_alive`` (its default, which this project keeps): a link
+    with nothing else to send sends a keep-alive every lease / 4."""
+
+    def enough_s(self, period_s: float) -> float:
+        """The shortest lateness of a beat that can have cost the link. The router drops a link
+        silent for a lease; a process that stops just before its next keep-alive was already
+        silent a quarter lease, and a beat's lateness misses up to ``period_s`` of a stop that
+        began inside its sleep. So a stop of 0.8 s could end a 1.0 s lease, and show as a beat
+        0.55 s late (the old rule, later than the whole lease, missed stops of about one lease)."""
+        return self.lease_s * (1 - 1 / self.KEEP_ALIVES_PER_LEASE) - period_s
 
     def beat(self, period_s: float) -> None:
         self._beat = (self._monotonic(), self._process_time(), period_s)
@@ -1193,7 +1205,7 @@ class StandStill:
         last, cpu_last, period_s = beat
         now = self._monotonic()
         gap = now - last - period_s
-        if gap > self.lease_s and self._process_time() - cpu_last < gap / 4:
+        if gap > max(self.enough_s(period_s), 0.0) and self._process_time() - cpu_last < gap / 4:
             self.away = (now, gap)
         return self.away is not None and now - self.away[0] < self.NOTED_S
 
@@ -1205,8 +1217,9 @@ class StandStill:
 
     def line(self) -> str:
         """What the stand-still in ``recent_s`` did, in words (where there was one)."""
-        return (f"this process stood still for {self.recent_s():.1f} s (stopped, or starved of CPU), longer than "
-                f"its link's lease of {self.lease_s:.1f} s, so the router dropped it")
+        return (f"this process stood still for {self.recent_s():.1f} s (stopped, or starved of CPU), with its link's "
+                f"keep-alives {self.lease_s / self.KEEP_ALIVES_PER_LEASE:.2f} s apart enough to outlast the lease of "
+                f"{self.lease_s:.1f} s, so the router dropped it")
 
 
 def declare_publisher(

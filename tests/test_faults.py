@@ -48,14 +48,17 @@ def test_robots_hold_and_exit_when_the_world_node_dies(tmp_path):
             assert "Traceback" not in log
 
 
-def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_gone(tmp_path):
+@pytest.mark.parametrize("stop_s", [2.5, 1.0])
+def test_a_robot_stopped_past_its_lease_says_it_was_away_not_that_the_world_is_gone(tmp_path, stop_s):
     """SIGSTOP a robot for longer than its link's lease, then SIGCONT: the router has dropped
-    it and it leaves (exit 3) at once, saying that it stood still, while the world goes on."""
+    it and it leaves (exit 3) at once, saying that it stood still, while the world goes on.
+    A stop of one lease (1 s) ends the link too, since the last keep-alive went up to a quarter
+    lease before it: the robot said the router had gone (3 of 3 runs before the fix)."""
     ep, run = endpoint(), "away"
     with Procs(tmp_path) as procs:
         _team_started(procs, run, ep, "--map", "random", "--size", "40", "--rate", "20")
         procs.kill("robot2", signal.SIGSTOP)
-        time.sleep(2.5)  # the lease is 1 s
+        time.sleep(stop_s)  # the lease is 1 s
         procs.kill("robot2", signal.SIGCONT)
         assert procs.wait("robot2", 15) == 3, procs.log("robot2")
         log = procs.log("robot2")

@@ -1184,6 +1184,25 @@ def test_a_world_the_router_dropped_while_it_stood_still_says_so_rather_than_bla
         assert "(it stopped, or the network to it went)" in said[0] and "stood still" not in said[0], said
 
 
+@pytest.mark.parametrize(("late_s", "noted"), [(0.55, True), (0.8, True), (0.45, False), (0.1, False)])
+def test_a_stand_still_short_of_the_lease_that_can_have_cost_the_link_is_noted(late_s, noted) -> None:
+    """The router drops a link silent for its lease (1 s), and keep-alives go every quarter
+    lease, so a stop of 0.8 s can end it; the beat after it, 0.25 s apart, can be late by
+    only 0.55 s. The rule asked for a beat later than the whole lease, and a robot stopped for
+    1.0 s blamed the router (3 of 3 real runs): it notes a beat later than 0.75 - 0.25 s."""
+    from swarm.transport import StandStill
+
+    now, cpu = [100.0], [10.0]
+    still = StandStill(1000, monotonic=lambda: now[0], process_time=lambda: cpu[0])
+    assert still.enough_s(0.25) == pytest.approx(0.5)
+    still.beat(0.25)
+    now[0] += 0.25 + late_s
+    assert still.stood_still() is noted
+    if noted:
+        assert still.recent_s() == pytest.approx(late_s)
+        assert f"stood still for {still.recent_s():.1f} s" in still.line() and "lease of 1.0 s" in still.line()
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 @pytest.mark.parametrize("stood_still", [True, False])
 def test_a_world_whose_router_link_closed_says_what_its_mode_does_next(mode, stood_still, caplog) -> None:
