@@ -132,12 +132,20 @@ def main(argv: list[str] | None = None) -> int:
     name = f"{args.command} {sub}" if sub else args.command
     if args.command in OWN_SIGTERM:
         return _run_command(args, name)
-    from worldsim.pools import restore_sigterm, sigterm_as_ctrl_c
+    import signal
+
+    from worldsim.pools import noting_ctrl_c, restore_sigterm, sigterm_as_ctrl_c
 
     previous = sigterm_as_ctrl_c()  # a scheduler's or timeout's stop keeps what Ctrl-C keeps (eval's rows, a round)
+    # Ctrl-C counted, so that an error a library raised in place of it is taken for it too
+    own_int = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if own_int:
+        signal.signal(signal.SIGINT, noting_ctrl_c)
     try:
         return _run_command(args, name)
     finally:
+        if own_int:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         restore_sigterm(previous)
 
 
@@ -157,7 +165,9 @@ def _owner_of(parser: argparse.ArgumentParser, argv: list[str], args: argparse.N
 def _run_command(args, name: str) -> int:
     """The command's ``run``, its errors and interrupts turned into one line and an exit code."""
     from worldsim.errors import InputError
+    from worldsim.pools import interrupt_count
 
+    since = interrupt_count()
     try:
         return int(args._module.run(args) or 0)
     except InputError as exc:
@@ -174,10 +184,10 @@ def _run_command(args, name: str) -> int:
         from worldsim.errors import disk_full, name_refused
 
         why = name_refused(exc) or disk_full(exc, _resume_hint(args))
-        if why is not None and not _interrupt_inside(exc):
+        if why is not None and not _interrupt_inside(exc, since):
             sys.stderr.write(f"swarm {name}: error: {why}\n")
             return 2
-        if not _interrupt_inside(exc):  # as the clause below: an OSError raised while Ctrl-C was handled
+        if not _interrupt_inside(exc, since):  # as the clause below: an OSError raised while Ctrl-C was handled
             raise
         sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
@@ -185,10 +195,10 @@ def _run_command(args, name: str) -> int:
         from worldsim.errors import disk_full
 
         why = disk_full(exc, _resume_hint(args))  # raised from a full disk's OSError
-        if why is not None and not _interrupt_inside(exc):
+        if why is not None and not _interrupt_inside(exc, since):
             sys.stderr.write(f"swarm {name}: error: {why}\n")
             return 2
-        if not _interrupt_inside(exc):
+        if not _interrupt_inside(exc, since):
             raise
         sys.stderr.write(f"swarm {name}: interrupted\n")
         return 130
@@ -221,17 +231,14 @@ def _stdout_gone() -> bool:
     return gone
 
 
-def _interrupt_inside(exc: BaseException) -> bool:
-    """Whether a Ctrl-C is what ``exc`` was raised from: a library that was importing or
-    loading when it came may turn it into its own error (onnxruntime: an ImportError)."""
-    seen: set[int] = set()
-    e: BaseException | None = exc
-    while e is not None and id(e) not in seen:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return False
+def _interrupt_inside(exc: BaseException, since: int | None = None) -> bool:
+    """Whether a Ctrl-C is what ``exc`` was raised from (:func:`worldsim.pools.raised_by_interrupt`):
+    a library that was importing or loading when it came may turn it into its own error
+    (onnxruntime: an ImportError), or raise its own with no trace of it (numpy), which a
+    Ctrl-C counted since the mark ``since`` tells."""
+    from worldsim.pools import raised_by_interrupt
+
+    return raised_by_interrupt(exc, since)
 
 
 if __name__ == "__main__":

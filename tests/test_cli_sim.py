@@ -341,6 +341,70 @@ def test_a_ctrl_c_a_library_turned_into_its_own_error_is_still_an_interrupt(monk
         cli.main(["maps"])
 
 
+def _numpy_like_interrupt(sig: int) -> None:
+    """What numpy's row-wise ``unique`` did with a Ctrl-C that came inside it: the handler's
+    KeyboardInterrupt replaced by numpy's own TypeError, with no trace of it (raised in C)."""
+    import os
+    import time
+
+    try:
+        os.kill(os.getpid(), sig)
+        time.sleep(5)  # the handler raises here
+    except KeyboardInterrupt:
+        pass
+    raise TypeError("Cannot compare structured arrays unless they have a common dtype.")
+
+
+@pytest.mark.parametrize("sig_name", ["SIGINT", "SIGTERM"])
+def test_an_error_raised_in_place_of_a_ctrl_c_with_no_trace_of_it_is_an_interrupt(monkeypatch, capsys, sig_name):
+    """numpy, interrupted inside ``np.unique(axis=0)``, raised its own TypeError and dropped the
+    KeyboardInterrupt (1 stop in 150 of ``swarm eval``, and once in CI): a traceback, exit 1.
+    The CLI counts Ctrl-Cs (and SIGTERMs taken as one), so such an error is the interrupt;
+    the same error with no Ctrl-C before it is not hidden."""
+    import signal
+
+    from swarm import cli
+    from swarm.commands import maps
+
+    monkeypatch.setattr(maps, "run", lambda args: _numpy_like_interrupt(getattr(signal, sig_name)))
+    assert cli.main(["maps"]) == 130
+    assert capsys.readouterr().err == "swarm maps: interrupted\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+
+    def broken(args):
+        raise TypeError("a real one")
+
+    monkeypatch.setattr(maps, "run", broken)
+    with pytest.raises(TypeError, match="a real one"):
+        cli.main(["maps"])
+
+
+@pytest.mark.timeout(120)
+def test_eval_keeps_its_episodes_when_a_library_raised_its_own_error_for_the_ctrl_c(monkeypatch, tmp_path, capsys):
+    """The same in ``swarm eval``'s loop: the episodes finished before it are kept (--json,
+    partial) rather than lost with a traceback."""
+    import signal
+
+    import worldsim.runner
+    from swarm import cli
+
+    real, calls = worldsim.runner.run_episode, []
+
+    def episode(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            _numpy_like_interrupt(signal.SIGINT)
+        return real(*a, **k)
+
+    monkeypatch.setattr(worldsim.runner, "run_episode", episode)
+    out = tmp_path / "e.json"
+    assert cli.main(["eval", "--policy", "greedy-conn", "--envs", "random", "--size", "20", "--robots", "2",
+                     "--episodes", "5", "--json", str(out)]) == 130
+    assert capsys.readouterr().err.endswith("swarm eval: interrupted\n")
+    d = json.loads(out.read_text())
+    assert d["partial"] is True and len(d["episodes"]) == 2
+
+
 @pytest.mark.timeout(60)
 def test_a_reader_that_goes_away_ends_a_command_quietly() -> None:
     """``swarm maps | head -1``: the pipe's reader is gone before the listing is written; the

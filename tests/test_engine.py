@@ -677,3 +677,29 @@ def test_what_is_no_decider_is_named_before_the_episode_runs() -> None:
         run_episode(grid, cfg, "greedy-conn", seed=0)
     with pytest.raises(ValueError, match="robot 2 is a follower and needs a Decider"):
         run_episode(grid, cfg, {1: make_decider("nearest")}, seed=0)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_team_gain_against_a_cell_by_cell_count(seed: int) -> None:
+    """``team_gain`` (unique int64 keys, ``np.add.at``) against the obvious loop: each cell
+    unknown before and known after goes to the robots that saw it, 1/m each for m of them;
+    a robot that saw a cell twice counts once, and cells not fresh give nothing."""
+    from worldsim.metrics import team_gain
+
+    rng = np.random.default_rng(seed)
+    n, h, w = int(rng.integers(1, 6)), int(rng.integers(2, 12)), int(rng.integers(2, 12))
+    prev = rng.integers(0, 3, (h, w)).astype(np.uint8)
+    team = np.where(rng.random((h, w)) < 0.7, np.maximum(prev, 1), prev).astype(np.uint8)
+    m = int(rng.integers(0, 40))
+    new_cells = np.stack([rng.integers(0, n, m), rng.integers(0, h, m), rng.integers(0, w, m),
+                          rng.integers(1, 3, m)], 1).astype(np.int32).reshape(-1, 4)
+    seen: dict[tuple[int, int], set[int]] = {}
+    for r, y, x, _ in new_cells.tolist():
+        if prev[y, x] == 0 and team[y, x] != 0:
+            seen.setdefault((y, x), set()).add(r)
+    want = np.zeros(n)
+    for robots in seen.values():
+        for r in robots:
+            want[r] += 1.0 / len(robots)
+    got = team_gain(prev, team, new_cells, n)
+    assert got.shape == (n,) and np.allclose(got, want, rtol=0, atol=1e-12), (got, want)

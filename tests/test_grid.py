@@ -13,7 +13,15 @@ from collections import deque
 import numpy as np
 import pytest
 
-from worldsim.grid import FREE, OCCUPIED, UNKNOWN, distance_field, extract_path, step_lengths
+from worldsim.grid import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    distance_field,
+    extract_path,
+    step_lengths,
+    unique_cells,
+)
 
 pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
@@ -303,3 +311,16 @@ def test_step_lengths(path, length: float) -> None:
 def test_cell_codes_grow_with_knowledge() -> None:
     # the union of two beliefs is their element-wise maximum: the codes must be ordered
     assert (int(UNKNOWN), int(FREE), int(OCCUPIED)) == (0, 1, 2)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_unique_cells_is_numpys_unique_of_rows(seed: int) -> None:
+    """``unique_cells`` (one int64 key per cell) against its slow twin ``np.unique(axis=0)``:
+    the same rows, in the same order and dtype, repeats, one cell and none included."""
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+    n = int(rng.integers(0, 60)) if seed else 0
+    cells = np.stack([rng.integers(0, h, n), rng.integers(0, w, n)], 1).astype(np.int32 if seed % 2 else np.int64)
+    got, want = unique_cells(cells, w), np.unique(cells.reshape(-1, 2), axis=0)
+    assert got.dtype == cells.dtype and got.shape == want.shape and np.array_equal(got, want)
+    assert got.tobytes() == want.astype(cells.dtype).tobytes()  # the decision code keys a cache on these bytes

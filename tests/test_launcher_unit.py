@@ -276,9 +276,12 @@ def test_robots_start_as_commands_when_the_zygote_is_off_or_fails(tmp_path: Path
         def fail(self, *a, **k):
             raise zygote.ZygoteError("fork refused")
         monkeypatch.setattr(launcher_mod.Zygote, "spawn", fail)
-    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), connects=0, env=env)
+    # robot 2 a fake that connects: the world's timer starts once it has, so all three are
+    # started before the world ends (with none connecting, its 0.8 s ran from its start, and a
+    # loaded host had it end before robots 1-2, which were then rightly not started)
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes, {2}), connects=1, env=env)
     assert set(kinds.values()) == {"Popen"}
-    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 2}
+    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 0}
     assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -1"
 
 
@@ -449,7 +452,8 @@ def test_robots_are_not_started_into_a_world_that_has_already_failed(tmp_path: P
     the rest of the team started into it: each waited for a router that was gone, and all 16
     were SIGTERMed 5 s later ("robots 0-15 still running 5 s after the world exited: SIGTERM",
     exits "robots 0-15=143"), where 2 or 3 had been started when it gave up."""
-    world_cmd, robot_cmd = make_cmds(fakes, "fail:1", {0: "lost"}, connects=0)
+    # the world's 1 s runs from robot 0's connecting, so robot 0 is started on a loaded host too
+    world_cmd, robot_cmd = make_cmds(fakes, "fail:1", {0: "lost"}, connects=1)
     notes: list[str] = []
     plan = LaunchPlan(run="t1", n_robots=4, ready_timeout_s=10.0)
     launcher = _SlowStarts(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd,

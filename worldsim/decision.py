@@ -17,7 +17,7 @@ import numpy as np
 from worldsim.comm import adjacency, reachability, reaches_all
 from worldsim.config import EpisodeConfig
 from worldsim.goals import Candidates, Frontiers, candidates
-from worldsim.grid import FREE, OCCUPIED, distance_field, extract_path
+from worldsim.grid import FREE, OCCUPIED, distance_field, extract_path, unique_cells
 from worldsim.prediction import (
     TeamView,
     gain_map,
@@ -258,7 +258,7 @@ class DecisionContext:
         straight = np.maximum(np.linalg.norm(f - f[:, self.robot][:, None, :], axis=-1) - rho, 0.0)
         fields: dict[bytes, np.ndarray] = {}  # one walk field per set of robot cells
         for k in rows:
-            src = np.unique(cells[k, in_leader[k]], axis=0)
+            src = unique_cells(cells[k, in_leader[k]], w)
             key = src.tobytes()
             if key not in fields:
                 free = passable.copy()

@@ -25,6 +25,16 @@ MOVES = np.array(
 )
 
 
+def unique_cells(cells: np.ndarray, width: int) -> np.ndarray:
+    """The distinct ``(row, col)`` rows of ``cells`` (columns in ``[0, width)``), in row-major
+    order and ``cells``' dtype: ``np.unique(cells, axis=0)`` (its twin in the tests), on one
+    int64 key per cell. ``axis=0`` compares rows as structured arrays, and a Ctrl-C that came
+    inside became numpy's TypeError (a traceback, not "interrupted")."""
+    cells = np.asarray(cells)
+    key = np.unique(cells[:, 0].astype(np.int64) * width + cells[:, 1])
+    return np.stack(np.divmod(key, width), axis=1).astype(cells.dtype, copy=False)
+
+
 def distance_field(passable: np.ndarray, sources: np.ndarray, max_dist: int = -1) -> np.ndarray:
     """Ticks from the nearest source to every cell through ``passable`` cells; -1 = unreachable.
 

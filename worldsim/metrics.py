@@ -77,10 +77,13 @@ def team_gain(prev_team: np.ndarray, team: np.ndarray, new_cells: np.ndarray, n:
         rows = nc[fresh]
         if len(rows):
             flat = rows[:, 1].astype(np.int64) * team.shape[1] + rows[:, 2]
-            # one row per (robot, cell); a cell seen by m robots gives each 1/m
-            pairs = np.unique(np.stack([rows[:, 0].astype(np.int64), flat], 1), axis=0)
-            _, inv, cnt = np.unique(pairs[:, 1], return_inverse=True, return_counts=True)
-            np.add.at(gain, pairs[:, 0], 1.0 / cnt[inv])
+            # one (robot, cell) pair each, in (robot, cell) order; a cell seen by m robots gives
+            # each 1/m. Unique on one int64 key rather than rows (``axis=0``): that compares rows
+            # as structured arrays, and a Ctrl-C inside turned into numpy's TypeError (a traceback)
+            pairs = np.unique(rows[:, 0].astype(np.int64) * team.size + flat)
+            robot, cell = np.divmod(pairs, team.size)
+            _, inv, cnt = np.unique(cell, return_inverse=True, return_counts=True)
+            np.add.at(gain, robot, 1.0 / cnt[inv])
     return gain
 
 

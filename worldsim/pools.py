@@ -185,6 +185,38 @@ def _act_as(handler: Any, signum: int, frame: Any) -> None:
         signal.raise_signal(signum)
 
 
+_INTERRUPTS = [0]
+"""How many Ctrl-Cs (and SIGTERMs taken as one) :func:`noting_ctrl_c` and the SIGTERM handler
+have raised in this process."""
+
+
+def interrupt_count() -> int:
+    """A mark for :func:`raised_by_interrupt`."""
+    return _INTERRUPTS[0]
+
+
+def raised_by_interrupt(exc: BaseException, since: int | None = None) -> bool:
+    """Whether ``exc`` is a Ctrl-C (or SIGTERM taken as one) or came from one: raised from it,
+    or (given the mark ``since`` of :func:`interrupt_count`) raised after one came since. A library
+    may replace the KeyboardInterrupt raised inside it with its own error and no trace of it:
+    numpy's row-wise ``unique`` gave "TypeError: Cannot compare structured arrays" (1 stop in
+    150 in ``swarm eval``), onnxruntime's import an ImportError."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return since is not None and _INTERRUPTS[0] > since
+
+
+def noting_ctrl_c(signum: int, frame: Any) -> None:
+    """Python's own Ctrl-C handler (KeyboardInterrupt), counted for :func:`raised_by_interrupt`."""
+    _INTERRUPTS[0] += 1
+    signal.default_int_handler(signum, frame)
+
+
 def sigterm_as_ctrl_c() -> Any:
     """From now on SIGTERM raises KeyboardInterrupt (the first; later ones are let go), so a
     run that has a pool ends as on Ctrl-C: the pool first, one line, exit 130. Returns the handler it replaced, for
@@ -208,6 +240,7 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     :func:`end_pool` holds it, inside the handler that is ending the pool."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _stop_under_way)
+    _INTERRUPTS[0] += 1
     raise KeyboardInterrupt
 
 

@@ -197,8 +197,11 @@ def run(args: argparse.Namespace) -> int:
                          f"{str(exc).split('; use one of ', 1)[-1]})") from None
     for grid, _ in episodes:
         grid.start_cells(cfg.n_robots)  # one-line InputError if the team does not fit, before any episode
+    from worldsim.pools import interrupt_count, raised_by_interrupt
+
     rows = []
     interrupted = False
+    since = interrupt_count()
     try:
         with _progress(not getattr(args, "no_progress", False)) as bar:  # shown on a terminal only
             task = bar.add_task(f"{args.envs} episodes", total=len(episodes))
@@ -216,10 +219,12 @@ def run(args: argparse.Namespace) -> int:
                 m["return"] = tracker.episode_return()
                 rows.append(m)
                 bar.advance(task)
-    except KeyboardInterrupt:  # the episodes done so far are kept (table and --json), then 130
+    except BaseException as exc:  # a Ctrl-C: the episodes done so far are kept (table and --json), then 130
+        if not raised_by_interrupt(exc, since):
+            raise
         interrupted = True
         if not rows:
-            raise
+            raise KeyboardInterrupt from exc
     summary = summarise(rows)
     title = (f"{decider.name} on {args.envs} ({len(rows)} episode{'s' if len(rows) != 1 else ''}, "
              f"{cfg.n_robots} robot{'s' if cfg.n_robots != 1 else ''})"
