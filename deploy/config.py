@@ -22,7 +22,6 @@ policy = "a.onnx"
 from __future__ import annotations
 
 import os
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -119,6 +118,8 @@ class RunConfig:
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
+    import tomllib  # here: every node imports this module, and only a --config reads TOML
+
     if str(path) == "":
         raise InputError("--config '' is an empty path; pass a TOML file, or leave --config out")
     p = Path(path)
