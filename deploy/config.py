@@ -274,11 +274,17 @@ def parse_policy_overrides(items: list[str] | None, n_robots: int | None = None)
     return out
 
 
-def check_robot_ids(cfg: RunConfig) -> None:
+def check_robot_ids(cfg: RunConfig, named_by: dict[int, str] | None = None) -> None:
+    """Every robot a policy is given to is a follower of the team. ``named_by``: where each
+    robot's policy was given (``--policy 4=...``, ``[robots.4] in config 'run.toml'``), for the
+    error, which then says what to change."""
     n = cfg.episode.n_robots
     for rid in cfg.robot_policies:
         if not 0 <= rid < n:
-            raise InputError(f"policy override for robot {rid}, but the team has robots 0..{n - 1}")
+            where = f" ({named_by[rid]})" if named_by and rid in named_by else ""
+            fix = f"give it to a follower 1..{n - 1}, or " if n > 1 else ""
+            raise InputError(f"policy override for robot {rid}{where}, but the team has robots 0..{n - 1}; "
+                             f"{fix}make the team larger (--robots {rid + 1} or more)")
         if rid == 0:
             raise InputError("a policy for robot 0, but robot 0 is the leader: it explores greedily and runs no "
                              f"policy; give it to a follower 1..{n - 1}")

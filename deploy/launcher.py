@@ -163,8 +163,11 @@ def validate_policy_specs(specs: dict[int, str], load: bool = True) -> None:
         seen.add(spec)
         _, bare = split_spec(spec.strip())  # InputError for 'shield:' twice or around nothing
         if is_policy_path(bare) and not Path(bare).is_file():
-            what = "is a folder, not a policy file" if Path(bare).is_dir() else "not found"
-            raise InputError(f"policy file '{bare}' for robot {rid} {what}; check the path")
+            if Path(bare).is_dir():
+                raise InputError(f"policy file '{bare}' for robot {rid} is a folder, not a policy file; check the path")
+            from policy.inference import shipped_hint
+
+            raise InputError(f"policy file '{bare}' for robot {rid} not found{shipped_hint(bare)}")
         try:
             resolve_decider(spec) if load else decider_label(spec)
         except InputError as exc:

@@ -183,9 +183,11 @@ def load_checkpoint(
     if p.is_dir():
         raise InputError(f"checkpoint '{name}' is a folder; pass the .pt file in it")
     if not p.is_file():
-        raise InputError(
-            f"checkpoint '{name}' not found; check the path (train one with `swarm train`)"
-        )
+        from policy.inference import shipped_hint
+
+        hint = shipped_hint(path)
+        raise InputError(f"checkpoint '{name}' not found"
+                         f"{hint if hint != '; check the path' else hint + ' (train one with `swarm train`)'}")
     if p.suffix.lower() == ".onnx":
         raise InputError(f"checkpoint '{name}' is an ONNX export, which holds no trainable weights; "
                          "pass the .pt checkpoint it was exported from")

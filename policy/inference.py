@@ -272,6 +272,24 @@ class TorchPolicy:
         return out.numpy()
 
 
+SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
+"""The shipped checkpoints (``policy/checkpoints/`` of the checkout or the install)."""
+
+
+def shipped_hint(path: str | os.PathLike[str]) -> str:
+    """For a policy or checkpoint file that is not there: when ``path`` names a shipped one
+    (``policy/checkpoints/default.onnx`` given from another folder than the checkout's root, or
+    ``default.onnx`` alone), the rest of the error, which says so and names that file from
+    anywhere (it begins with '; '); else '; check the path'."""
+    p = Path(os.fspath(path))
+    shipped = SHIPPED_DIR / p.name
+    if not p.parts or not (len(p.parts) == 1 or p.parts[-2] == "checkpoints") or not shipped.is_file():
+        return "; check the path"
+    alias = " (or `default`, the shipped policy behind the shield)" if p.name == "default.onnx" else ""
+    here = "" if p.is_absolute() else "a path is read from the folder you run in, and "
+    return f"; {here}the shipped one is {shipped}{alias}"
+
+
 def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBackend:
     """Load a policy file; the suffix picks the backend (``.onnx`` or ``.pt``/``.pth``).
 
@@ -287,7 +305,7 @@ def load_policy(path: str | os.PathLike[str], *, threads: int = 1) -> PolicyBack
     if p.is_dir():
         raise InputError(f"policy '{path}' is a folder; pass the .onnx or .pt file in it")
     if not p.is_file():
-        raise InputError(f"policy '{path}' not found; check the path")
+        raise InputError(f"policy '{path}' not found{shipped_hint(path)}")
     backend: PolicyBackend = OnnxPolicy(p, threads=threads) if suffix in ONNX_SUFFIXES else TorchPolicy(p)
     probe(backend)
     return backend

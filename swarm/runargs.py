@@ -160,6 +160,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         kw["decider"] = args.decider
     cfg = replace(cfg, **kw)
     overrides = parse_policy_overrides(getattr(args, "policy", None), cfg.episode.n_robots)
+    named_by = {rid: f"[robots.{rid}] in config '{args.config}'" for rid in cfg.robot_policies}
     if overrides:
         pol = dict(cfg.robot_policies)
         if -1 in overrides and args.decider is not None:  # both set every follower: which one was meant?
@@ -170,7 +171,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
             pol = {}
         pol.update(overrides)
         cfg = replace(cfg, robot_policies=pol)
-    check_robot_ids(cfg)
+        named_by.update({rid: f"--policy {rid}={path}" for rid, path in overrides.items()})
+    check_robot_ids(cfg, named_by)
     if cfg.episode.n_robots == 1 and cfg.decider:
         # a team of one has no follower to run it, but a bad decider is bad input all the same
         from swarm.deciders import resolve_decider

@@ -10,6 +10,7 @@ import json
 import re
 import shlex
 import types
+from pathlib import Path
 
 import pytest
 
@@ -251,3 +252,51 @@ def test_the_bench_command_line_it_records_quotes_its_paths(tmp_path) -> None:
                                              "--benchmarks", str(tmp_path / "B M.md")])
     assert shlex.split(_command(args)) == ["swarm", "bench", "paper", "--quick", "--out", str(tmp_path / "my out"),
                                            "--benchmarks", str(tmp_path / "B M.md")]
+
+
+def test_a_policy_for_a_robot_outside_the_team_names_where_it_was_given_and_the_fix(capsys, tmp_path,
+                                                                                    monkeypatch) -> None:
+    """``--robots 3`` with a config of five robots whose ``[robots.4]`` names a policy said only
+    "policy override for robot 4, but the team has robots 0..2": not which flag or file gave it,
+    nor what to change."""
+    monkeypatch.chdir(tmp_path)
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[episode]\nn_robots = 5\n[robots.4]\npolicy = "nearest"\n')
+    for argv, source in ((["--robots", "3", "--config", str(cfg)], f"[robots.4] in config '{cfg}'"),
+                         (["--robots", "3", "--policy", "4=nearest"], "--policy 4=nearest"),
+                         (["--config", str(cfg), "--robots", "3", "--policy", "4=greedy"], "--policy 4=greedy")):
+        for full in (["launch", *argv, "--out", str(tmp_path / "runs")], ["sim", *argv, "--max-ticks", "1"]):
+            err = _one_line(capsys, lambda full=full: cli_main(full))
+            assert f"policy override for robot 4 ({source}), but the team has robots 0..2" in err, err
+            assert "give it to a follower 1..2, or make the team larger (--robots 5 or more)" in err, err
+    err = _one_line(capsys, lambda: cli_main(["launch", "--robots", "1", "--policy", "1=nearest",
+                                              "--out", str(tmp_path / "runs")]))
+    assert "the team has robots 0..0; make the team larger (--robots 2 or more)" in err, err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", "--decider", "shield:policy/checkpoints/default.onnx", "--max-ticks", "1"],
+    ["eval", "--policy", "policy/checkpoints/default.onnx", "--episodes", "1"],
+    ["launch", "--robots", "3", "--policy", "2=policy/checkpoints/default.onnx", "--no-record"],
+    ["world", "--robots", "3", "--policy", "2=policy/checkpoints/default.onnx"],
+    ["robot", "--id", "1", "--policy", "policy/checkpoints/default.onnx"],
+    ["policy", "set", "--robot", "2", "shield:policy/checkpoints/default.onnx"],
+    ["export", "policy/checkpoints/default.pt", "-o", "x.onnx"],
+    ["train", "mcts", "--init", "policy/checkpoints/imitation.pt", "--out", "mc"],
+])
+def test_a_shipped_policy_named_from_another_folder_says_where_it_is(argv, capsys, tmp_path, monkeypatch) -> None:
+    """The README's `shield:policy/checkpoints/default.onnx`, typed outside the checkout's root,
+    said only "not found; check the path": the error names the shipped file (and `default`)."""
+    import policy
+
+    shipped = Path(policy.__file__).resolve().parent / "checkpoints"
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("SWARM_RUNS_DIR", raising=False)
+    err = _one_line(capsys, lambda: cli_main(argv))
+    name = Path(argv[argv.index("--init") + 1] if "--init" in argv else next(a for a in argv if "checkpoints/" in a)).name
+    # train mcts names the file by its absolute path: that one is not "read from the folder you run in"
+    here = "" if "--init" in argv else "a path is read from the folder you run in, and "
+    assert f"not found; {here}the shipped one is {shipped / name}" in err, err
+    assert ("or `default`" in err) == (name == "default.onnx"), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written, nothing started

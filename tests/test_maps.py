@@ -405,6 +405,11 @@ def test_make_map_specs() -> None:
         pytest.param(lambda: maps.make_map("test:10000"), r"\[0, 9999\]", id="test-index-range"),
         pytest.param(lambda: maps.make_map("std", size=50), "standard 100x100", id="std-size"),
         pytest.param(lambda: maps.make_map("floorplan", size=50), "drop the size", id="file-size"),
+        pytest.param(  # 'floorplan' is a name the user gave, not a file: it was called "map file 'floorplan'"
+            lambda: maps.make_map("floorplan", size=50),
+            "^a size applies to generated maps, not to the shipped floor plan 'floorplan'; drop the size$",
+            id="floorplan-size",
+        ),
         pytest.param(lambda: maps.make_map(3), "must be a string", id="spec-int"),  # type: ignore[arg-type]
         pytest.param(lambda: maps.random_obstacles(4), "8..4096", id="too-small"),
         pytest.param(lambda: maps.maze(5000), "8..4096", id="too-large"),

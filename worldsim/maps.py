@@ -664,9 +664,8 @@ def make_map(spec: str, seed: int = 0, size: int | tuple[int, int] | None = None
         if text != "floorplan" and not Path(text).exists():
             raise InputError(f"map file {text!r} not found; {_FILE_HINT}")
         if size is not None:
-            raise InputError(
-                f"a size applies to generated maps, not to map file {text!r}; drop the size"
-            )
+            what = "the shipped floor plan 'floorplan'" if text == "floorplan" else f"map file {text!r}"
+            raise InputError(f"a size applies to generated maps, not to {what}; drop the size")
         return load_map(EXAMPLE_FLOORPLAN if text == "floorplan" else text)
     raise InputError(f"unknown map {text!r}; use one of {_spec_names()}")
 

@@ -171,9 +171,11 @@ def run(args: argparse.Namespace) -> int:
 
         check_json_output(args.json)
     if is_policy_path(bare) and not Path(bare).exists():  # a folder of that name: resolve_decider says so
-        raise InputError(
-            f"policy '{bare}' not found; check the path (train one with `swarm train imitate`)"
-        )
+        from policy.inference import shipped_hint
+
+        hint = shipped_hint(bare)
+        raise InputError(f"policy '{bare}' not found"
+                         f"{hint if hint != '; check the path' else hint + ' (train one with `swarm train imitate`)'}")
     if args.robots < 2:  # the leader alone: no follower ever asks the decider
         raise InputError(f"--robots {args.robots}: a team needs a follower for --policy to decide; pass --robots 2 or more")
     if args.robots > 64:  # the episode config's bound, said with eval's lower one (it said [1, 64])

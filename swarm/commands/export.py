@@ -47,7 +47,9 @@ def run(args: argparse.Namespace) -> int:
     if ckpt.is_dir():
         raise InputError(f"checkpoint '{ckpt}' is a folder; pass the .pt file in it")
     if not ckpt.is_file():
-        raise InputError(f"checkpoint '{ckpt}' not found; check the path")
+        from policy.inference import shipped_hint
+
+        raise InputError(f"checkpoint '{ckpt}' not found{shipped_hint(ckpt)}")
     if ckpt.suffix.lower() == ".onnx":
         raise InputError(f"'{ckpt}' is an ONNX file already; swarm export takes a torch checkpoint (.pt)")
     if ckpt.suffix.lower() not in (".pt", ".pth"):  # the parity check loads it by its suffix

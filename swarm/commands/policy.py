@@ -62,7 +62,9 @@ def policy_spec(path: str) -> str:
         if p.exists() and not p.is_file():
             raise InputError(f"policy file '{bare}' is not a regular file (a device or a pipe); pass a .onnx or .pt file")
         if not p.is_file():
-            raise InputError(f"policy file '{bare}' not found; check the path")
+            from policy.inference import shipped_hint
+
+            raise InputError(f"policy file '{bare}' not found{shipped_hint(bare)}")
         if not is_policy_path(bare):
             raise InputError(f"policy file '{bare}' is not a .onnx, .pt or .pth file")
         spec = prefix + str(p.resolve())
