@@ -66,6 +66,11 @@ def validate_run(run: str) -> str:
     return run
 
 
+def is_run_id(text: str) -> bool:
+    """Whether ``text`` is a valid run id (a key's run part: no wildcard)."""
+    return isinstance(text, str) and _RUN_RE.fullmatch(text) is not None
+
+
 def validate_robot_id(robot: int) -> int:
     """Return ``robot`` if it is an int in ``[0, MAX_ROBOT_ID]``, else raise InputError."""
     if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot <= MAX_ROBOT_ID:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarm.deciders import expand_spec, resolve_decider
-from swarm.keys import Keys
+from swarm.keys import ROOT, Keys, is_run_id
 from swarm.messages import (
     Ack,
     Clock,
@@ -171,10 +171,17 @@ class RobotNode:
 
     # --- setup ------------------------------------------------------------------------
 
+    JOIN_QUIET_S = 5.0
+    """How long a robot waits for its world without a word: then it says so, once, with the
+    runs whose world nodes do answer on its router (a mistyped --run waited its whole
+    --join-timeout, 30 s, in silence)."""
+
     async def _join(self, session) -> WorldInfo:
         key = f"{self.keys.prefix}/world/info"
-        deadline = time.monotonic() + self.opts.join_timeout
+        started = time.monotonic()
+        deadline = started + self.opts.join_timeout
         bad = ""
+        said = False
         while True:
             replies = await asyncio.to_thread(query, session, key, None, timeout_s=1.0)
             for r in replies:
@@ -190,8 +197,24 @@ class RobotNode:
                 if bad:
                     raise InputError(f"run {self.opts.run!r}'s world info was unusable for {self.opts.join_timeout:.0f} s "
                                      f"({bad}); is that world node of another swarm version?")
-                raise InputError(f"no world node answered on run {self.opts.run!r} within {self.opts.join_timeout:.0f} s; start `swarm world` or check --run/--connect")
+                raise InputError(f"no world node answered on run {self.opts.run!r} within {self.opts.join_timeout:.0f} s; "
+                                 f"{await self._other_runs(session)}")
+            if not said and not bad and time.monotonic() - started > self.JOIN_QUIET_S:
+                said = True
+                log.warning("robot %d: no world node has answered on run %r for %.0f s; still waiting (up to %g s, "
+                            "--join-timeout): %s", self.id, self.opts.run, time.monotonic() - started,
+                            self.opts.join_timeout, await self._other_runs(session))
             await asyncio.sleep(0.1)
+
+    async def _other_runs(self, session) -> str:
+        """What to check, with the runs whose world nodes answer on this router now."""
+        replies = await asyncio.to_thread(query, session, f"{ROOT}/*/world/info", None, timeout_s=1.0)
+        named = {r.key.split("/")[1] for r in replies if not r.error and r.key.count("/") >= 3}
+        runs = sorted(r for r in named if is_run_id(r) and r != self.opts.run)  # a reply on the wildcard names none
+        if runs:
+            return (f"this router has world nodes of run{'s' if len(runs) > 1 else ''} "
+                    f"{', '.join(repr(r) for r in runs[:8])}{' ...' if len(runs) > 8 else ''}: check --run")
+        return "no world node answers on this router yet: start `swarm world`, or check --run/--connect"
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to start while another process holds this robot's liveliness token: the

@@ -351,3 +351,21 @@ def test_a_recording_that_fails_midway_is_said_once_and_loses_no_metrics(tmp_pat
     assert code == 2 and f"cannot write --tape '{tape}'" in log, log
     assert "Traceback" not in log and log.count("recording: the") == 1, log
     assert read_json(out)["metrics"]["ticks"] > 0
+
+
+def test_a_robot_of_a_run_no_world_answers_says_so_after_a_while_and_names_the_runs_that_do(tmp_path):
+    """``swarm robot --run typo`` printed nothing for its whole --join-timeout (30 s), then
+    "start `swarm world` or check --run/--connect". It now says once, after 5 s, that it is
+    still waiting, and both lines name the runs whose world nodes do answer on its router."""
+    ep = endpoint()
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--map", "random", "--size", "30", "--robots", "2", "--run", "real",
+                    "--listen", ep, "--ready-timeout", "60")
+        procs.start("typo", "robot", "--id", "1", "--run", "typo", "--connect", ep, "--join-timeout", "6.5")
+        assert procs.wait("typo", 40) == 2, procs.log("typo")
+        lines = procs.log("typo").strip().splitlines()
+    assert len(lines) == 2, lines
+    assert "robot 1: no world node has answered on run 'typo' for 5 s; still waiting (up to 6.5 s" in lines[0], lines
+    assert lines[0].endswith("this router has world nodes of run 'real': check --run"), lines
+    assert lines[1] == ("swarm robot: error: no world node answered on run 'typo' within 6 s; this router has world "
+                        "nodes of run 'real': check --run"), lines
