@@ -58,17 +58,6 @@ def _feed(rec: BackgroundRecorder, n: int, belief: np.ndarray, done: list[int]) 
     return th
 
 
-def _settled(done: list[int], th: threading.Thread, quiet_s: float = 0.3, limit_s: float = 20.0) -> None:
-    """Until the producer has finished or stopped handing over calls for ``quiet_s``."""
-    deadline, last, since = time.monotonic() + limit_s, -1, time.monotonic()
-    while th.is_alive() and time.monotonic() < deadline:
-        if len(done) != last:
-            last, since = len(done), time.monotonic()
-        elif time.monotonic() - since > quiet_s:
-            return
-        time.sleep(0.02)
-
-
 def test_a_recorder_that_falls_behind_holds_the_node_back_at_its_byte_bound_not_after_4096_beliefs(caplog) -> None:
     """Behind a stuck recorder, 1 MB beliefs queued on up to 4096 items (4 GB); with the default
     32 MB bound the node waits once 32 of them are queued (one line at WARNING says so), and
@@ -78,9 +67,11 @@ def test_a_recorder_that_falls_behind_holds_the_node_back_at_its_byte_bound_not_
     belief, done = np.zeros((1024, 1024), np.uint8), []
     with caplog.at_level(logging.WARNING, logger="deploy.background"):
         th = _feed(rec, 100, belief, done)
-        _settled(done, th)
+        # until the node waits for room (not until it has been quiet a while: a loaded host can
+        # give the producer no CPU for longer than any quiet time, and it had not waited yet)
+        waited = _wait_until(lambda: rec.waits == 1 or not th.is_alive())
         held = len(done)
-        assert th.is_alive(), f"the node handed over all {held} MB without waiting for its recorder"
+        assert waited and th.is_alive(), f"the node handed over all {held} MB without waiting for its recorder"
         assert 30 <= held <= 33, held  # 32 MB queued (the one in the hook's hands counted), the next one waits
         inner.gate.set()
         th.join(20)

@@ -9,6 +9,7 @@ is left, and every process a test starts itself is ended by its PID.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -238,13 +239,23 @@ def _bad_swarm_robot(fakes, fake_for: set[int] = frozenset()):
 
 
 def _run_with(tmp_path: Path, fakes, robot_cmd, connects: int, env=None) -> tuple[dict[str, str], object]:
-    world_cmd, _ = make_cmds(fakes, "run:0.8", connects=connects)
+    """``connects``: the fake robots that connect to the world; 0: none does, and this test
+    says "r" itself once the launcher has started every robot. The world's 0.8 s then count
+    from there: counted from its start, they had run out on a loaded host while the launcher
+    was still starting the robots (its zygote's imports, then the commands), and it started
+    no more of them into a world that had ended ("robots 1-2 not started")."""
+    import socket
+
+    world_cmd, _ = make_cmds(fakes, "run:0.8", connects=max(connects, 1))
     plan = LaunchPlan(run="z1", n_robots=3, ready_timeout_s=10.0)
     launcher = Launcher(plan, root=tmp_path / "runs", world_cmd=world_cmd, robot_cmd=robot_cmd, env=env,
                         handle_signals=False)
-    with launcher:
+    with launcher, contextlib.ExitStack() as stack:
         launcher.start()
         kinds = {c.name: type(c.proc).__name__ for c in launcher.robots}
+        if connects == 0:
+            started = stack.enter_context(socket.create_connection((plan.host, launcher.port), timeout=5))
+            started.sendall(b"r")
         result = launcher.supervise()
     for c in launcher.children:
         assert_gone(c.pid)
@@ -276,12 +287,9 @@ def test_robots_start_as_commands_when_the_zygote_is_off_or_fails(tmp_path: Path
         def fail(self, *a, **k):
             raise zygote.ZygoteError("fork refused")
         monkeypatch.setattr(launcher_mod.Zygote, "spawn", fail)
-    # robot 2 a fake that connects: the world's timer starts once it has, so all three are
-    # started before the world ends (with none connecting, its 0.8 s ran from its start, and a
-    # loaded host had it end before robots 1-2, which were then rightly not started)
-    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes, {2}), connects=1, env=env)
+    kinds, result = _run_with(tmp_path, fakes, _bad_swarm_robot(fakes), connects=0, env=env)
     assert set(kinds.values()) == {"Popen"}
-    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 0}
+    assert result.codes == {"world": 0, "robot-0": 2, "robot-1": 2, "robot-2": 2}
     assert (tmp_path / "runs" / "z1" / "robot-1.log").read_text().strip() == "swarm robot: error: --id must be a robot id in [0, 65535], got -1"
 
 

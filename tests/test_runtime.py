@@ -398,21 +398,28 @@ def _tiny_policies(tmp_path):
     return pt, onnx
 
 
-def _status(procs_tmp, run, ep):
-    import json
-    import subprocess
-    import sys
+def _swarm(capsys, *argv: str) -> tuple[int, str, str]:
+    """A ``swarm`` client command run in this process: a process per command took seconds of
+    start-up on a loaded host, and the realtime episode (at its rate, whatever the host's
+    speed) ran on to its end meanwhile."""
+    from swarm import cli
 
-    r = subprocess.run([sys.executable, "-m", "swarm", "status", "--run", run, "--connect", ep, "--json", "--timeout", "3"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 0, r.stderr
-    return {s["robot"]: s for s in json.loads(r.stdout)["robots"]}
+    capsys.readouterr()
+    rc = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _status(capsys, run, ep):
+    import json
+
+    rc, out, err = _swarm(capsys, "status", "--run", run, "--connect", ep, "--json", "--timeout", "3")
+    assert rc == 0, err
+    return {s["robot"]: s for s in json.loads(out)["robots"]}
 
 
 @pytest.mark.timeout(180)
-def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
-    import subprocess
-    import sys
+def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path, capsys):
     import time
 
     pt, onnx = _tiny_policies(tmp_path)
@@ -431,7 +438,7 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
         st = {}
         while time.monotonic() < deadline:
             try:
-                st = _status(tmp_path, run, ep)
+                st = _status(capsys, run, ep)
             except AssertionError:
                 st = {}
             if len(st) == 3 and min(s["tick"] for s in st.values()) >= 5:
@@ -448,14 +455,13 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
             assert s["pose"] is not None and not occupied[tuple(s["pose"])] and s["path_left"] >= 0, s
         assert st[1]["goal"] is not None and st[2]["goal"] is not None
         # swap robot 1 to the ONNX file without restarting it
-        r = subprocess.run([sys.executable, "-m", "swarm", "policy", "set", "--robot", "1", str(onnx), "--run", run,
-                            "--connect", ep], capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0, r.stdout + r.stderr
+        rc, said, err = _swarm(capsys, "policy", "set", "--robot", "1", str(onnx), "--run", run, "--connect", ep)
+        assert rc == 0, said + err
         pid_before = procs.procs["robot1"].pid
         before = st[1]["counters"]["decisions"]
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            st = _status(tmp_path, run, ep)
+            st = _status(capsys, run, ep)
             if st[1]["policy_kind"] == "onnx" and st[1]["counters"]["decisions"] > before:
                 break
             time.sleep(0.5)
@@ -474,9 +480,7 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_leader_goto_steers_the_leader(tmp_path):
-    import subprocess
-    import sys
+def test_leader_goto_steers_the_leader(tmp_path, capsys):
     import time
 
     ep, run = endpoint(), "goto1"
@@ -504,10 +508,12 @@ def test_leader_goto_steers_the_leader(tmp_path):
         wall_y, wall_x = (int(v) for v in np.argwhere(grid.occupied)[0])
 
         def goto(x: int, y: int) -> str:
-            r = subprocess.run([sys.executable, "-m", "swarm", "leader", "goto", str(x), str(y), "--run", run,
-                                "--connect", ep], capture_output=True, text=True, timeout=30)
-            assert r.returncode == 0, r.stdout + r.stderr
-            return r.stdout
+            # `swarm leader goto` in this process: a process per command took 3 s on a loaded
+            # host (60 ticks at 20 Hz), time enough for the leader to walk to the goal on its
+            # own before the goto was taken, and its polls below never saw it take the goal
+            rc, said, err = _swarm(capsys, "leader", "goto", str(x), str(y), "--run", run, "--connect", ep)
+            assert rc == 0, said + err
+            return said
 
         from swarm.commands.status import client_session, fetch_statuses
 
@@ -517,13 +523,11 @@ def test_leader_goto_steers_the_leader(tmp_path):
             st = next((s for s in statuses if s.robot == 0), None)
             return ((st.row, st.col), (st.goal_row, st.goal_col)) if st is not None and st.tick >= 0 else None
 
-        # the operator is told when the leader cannot get there; then the real goals
-        said = goto(wall_x, wall_y)
-        assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
         # two goals, A then B, each the cell farthest by path from where the leader is when it
         # is given: the trip takes seconds, however far the leader has explored on its own
-        # (a process per command, a second or two on a loaded host), so the status polls below
-        # see it take the goal, and each goal is far off when given (checked below)
+        # (the goto is taken a tick or a few after the poll: no process is started for it), so
+        # the status polls below see it take the goal, and each goal is far off when given
+        # (checked below)
         goals = []
         with client_session(ep) as session:
             for _ in range(2):
@@ -552,6 +556,11 @@ def test_leader_goto_steers_the_leader(tmp_path):
                     time.sleep(0.2)
                 else:
                     raise AssertionError(f"the leader was not done with goal {(gy, gx)} in 45 s: {seen}, taken {taken}")
+        # and the operator is told when the leader cannot get there. Last: the leader heads for
+        # the wall cell's corner ((0, 0) here), and a goal given after it was where the leader
+        # went anyway (goal A (1, 1), 4 cells off when a loaded host's goto was taken)
+        said = goto(wall_x, wall_y)
+        assert f"goto x={wall_x} y={wall_y} taken at tick" in said and "it is an obstacle cell" in said, said
         procs.kill("world", 2)
         assert procs.wait("world", 20) in (0, 130)  # done by itself, or interrupted
     d = read_json(out)

@@ -104,7 +104,12 @@ def test_lockstep_stays_exact_while_robots_are_stopped_at_random_moments(tmp_pat
     with Procs(tmp_path) as procs:
         procs.start("world", "world", *CASE, "--run", run, "--listen", ep, "--ready-timeout", "60",
                     "--log-level", "INFO", "--json", str(out), "--trajectory", str(traj))
-        robots = [procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep) for i in range(N)]
+        # each decision takes 30 ms at least (65 ticks have one: 2 s), so the episode outlasts 20 of
+        # the schedule's stops (one in 28 ms) however fast the host: without it the episode took
+        # 2.3 s here, and with the schedule 10 times slower (as on a host 10 times faster) only
+        # 22 stops came in while it ran
+        robots = [procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep,
+                              env={"SWARM_INJECT_DECISION_DELAY": "0.03"}) for i in range(N)]
         stalls = _Stalls([p.pid for p in robots], seed=20261224)
         try:
             procs.wait_for_log("world", "the episode starts", 60)

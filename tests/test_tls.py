@@ -268,12 +268,21 @@ def test_a_secured_run_over_mutual_tls_through_a_separate_router(tmp_path: Path)
                              "--join-timeout", "2")
         assert nocert.wait(timeout=30) == 2
         assert "TLS handshake" in procs.log("nocert")
-        for k in range(2):
+
+        def robot(k: int) -> None:
             procs.start(f"robot-{k}", "robot", "--id", str(k), "--run", "tls1", "--connect", dial,
-                        *mine(f"robot-{k}"), "--credentials", str(sec / f"robot-{k}.json"))
+                        *mine(f"robot-{k}"), "--credentials", str(sec / f"robot-{k}.json"), "--log-level", "INFO")
+
+        # the status while robot 1 is not started yet: the world waits for its team, so the run is
+        # there to answer however fast or slow this host is. Asked beside both robots' start, it
+        # came after the lockstep episode (0.9 s) had ended on a loaded host ("no robot of run
+        # tls1 answered")
+        robot(0)
+        procs.wait_for_log("robot-0", "robot 0 ready at", 60)
         status = subprocess.run([*_swarm(), "status", "--run", "tls1", "--connect", dial, *mine("operator"),
                                  "--credentials", str(sec / "operator.json"), "--json", "--timeout", "10"],
                                 capture_output=True, text=True, timeout=60)
+        robot(1)
         assert procs.wait("world", 90) == 0, procs.log("world")[-2000:]
         for k in range(2):
             assert procs.wait(f"robot-{k}", 15) == 0, procs.log(f"robot-{k}")[-2000:]
@@ -282,9 +291,10 @@ def test_a_secured_run_over_mutual_tls_through_a_separate_router(tmp_path: Path)
     assert m["counters"]["dropped_malformed"] == 0 and m["counters"]["digest_mismatch"] == 0
     for k in range(2):  # no robot was refused anything it needed
         assert "refused" not in procs.log(f"robot-{k}")
-    # the status ran while the robots joined or explored: it reached the world (the team size) over TLS
+    # the status reached the world (the team size) and robot 0 over TLS; robot 1 was not started yet
     assert status.returncode == 0, status.stderr
-    assert json.loads(status.stdout)["team"] == 2
+    said = json.loads(status.stdout)
+    assert said["team"] == 2 and [r["robot"] for r in said["robots"]] == [0] and said["missing"] == [1], said
 
 
 def test_deploy_security_tls_refuses_a_bad_host_and_keeps_what_exists(tmp_path: Path) -> None:
