@@ -71,6 +71,16 @@ def is_run_id(text: str) -> bool:
     return isinstance(text, str) and _RUN_RE.fullmatch(text) is not None
 
 
+def other_runs_hint(run: str, runs: list[str]) -> str:
+    """For a run no world node answers: the runs whose world nodes do (``runs``, from
+    :func:`swarm.transport.world_runs`), as the rest of the error ('' when none does)."""
+    runs = sorted(r for r in set(runs) if r != run)
+    if not runs:
+        return ""
+    listed = ", ".join(repr(r) for r in runs[:8]) + (" ..." if len(runs) > 8 else "")
+    return f"; this router has world nodes of run{'s' if len(runs) > 1 else ''} {listed}: check --run"
+
+
 def validate_robot_id(robot: int) -> int:
     """Return ``robot`` if it is an int in ``[0, MAX_ROBOT_ID]``, else raise InputError."""
     if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot <= MAX_ROBOT_ID:

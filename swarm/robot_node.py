@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarm.deciders import expand_spec, resolve_decider
-from swarm.keys import ROOT, Keys, is_run_id
+from swarm.keys import Keys, other_runs_hint
 from swarm.messages import (
     Ack,
     Clock,
@@ -63,6 +63,7 @@ from swarm.transport import (
     queue_drops,
     subscribe,
     subscribe_liveliness,
+    world_runs,
 )
 from worldsim.config import EpisodeConfig, config_from_dict
 from worldsim.decision import decide
@@ -208,13 +209,8 @@ class RobotNode:
 
     async def _other_runs(self, session) -> str:
         """What to check, with the runs whose world nodes answer on this router now."""
-        replies = await asyncio.to_thread(query, session, f"{ROOT}/*/world/info", None, timeout_s=1.0)
-        named = {r.key.split("/")[1] for r in replies if not r.error and r.key.count("/") >= 3}
-        runs = sorted(r for r in named if is_run_id(r) and r != self.opts.run)  # a reply on the wildcard names none
-        if runs:
-            return (f"this router has world nodes of run{'s' if len(runs) > 1 else ''} "
-                    f"{', '.join(repr(r) for r in runs[:8])}{' ...' if len(runs) > 8 else ''}: check --run")
-        return "no world node answers on this router yet: start `swarm world`, or check --run/--connect"
+        hint = other_runs_hint(self.opts.run, await asyncio.to_thread(world_runs, session))
+        return hint[2:] if hint else "no world node answers on this router yet: start `swarm world`, or check --run/--connect"
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to start while another process holds this robot's liveliness token: the

@@ -1403,6 +1403,15 @@ def query(
     return out
 
 
+def world_runs(session: zenoh.Session, *, timeout_s: float = 1.0) -> list[str]:
+    """The runs whose world nodes answer on this router now (their info queryables; blocking)."""
+    from swarm.keys import ROOT, is_run_id
+
+    named = {r.key.split("/")[1] for r in query(session, f"{ROOT}/*/world/info", timeout_s=timeout_s)
+             if not r.error and r.key.count("/") >= 3}
+    return sorted(r for r in named if is_run_id(r))  # a reply on the query's wildcard names none
+
+
 def alive_tokens(session: zenoh.Session, key_expr: str, *, timeout_s: float = 1.0) -> list[str]:
     """The keys of the liveliness tokens alive now on ``key_expr`` (blocking)."""
     return sorted({str(r.ok.key_expr) for r in session.liveliness().get(key_expr, timeout=timeout_s) if r.ok is not None})

@@ -102,7 +102,7 @@ class FakeRun:
 
         info = WorldInfo(run=RUN, mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=30, width=40,
                          starts=np.zeros((3, 2), np.int32), deciders="{}")
-        query.reply(query.key_expr, encode(self.info_override or info))
+        query.reply(f"{self.keys.prefix}/world/info", encode(self.info_override or info))  # its own key, as the world
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -396,6 +396,24 @@ def test_a_world_info_that_cannot_be_used_is_refused_by_the_clients_and_a_joinin
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("swarm robot: error: run 'fake-run''s world info was unusable for 3 s (its episode"), last
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("argv", [["status"], ["leader", "goto", "3", "3"], ["policy", "set", "--robot", "1", "greedy"]])
+def test_a_client_of_a_run_nothing_answers_names_the_runs_that_do(fake: FakeRun, capsys, argv) -> None:
+    """A mistyped --run said only that nothing of it answered: the error names the runs whose
+    world nodes answer on that router (and a run that does answer is not named as another)."""
+    rc, _, err = main(capsys, *argv, "--run", "typo", "--connect", fake.endpoint, "--timeout", "1")
+    assert rc == 1, err
+    assert len(err.strip().splitlines()) == 1 and "of run typo answered" in err, err
+    assert err.rstrip().endswith("; this router has world nodes of run 'fake-run': check --run"), err
+
+
+def test_other_runs_hint() -> None:
+    from swarm.keys import other_runs_hint
+
+    assert other_runs_hint("a", []) == other_runs_hint("a", ["a"]) == ""
+    assert other_runs_hint("a", ["b", "a"]) == "; this router has world nodes of run 'b': check --run"
+    assert other_runs_hint("a", [f"r{k}" for k in range(10)] + ["a"]).endswith("of runs 'r0', 'r1', 'r2', 'r3', 'r4', 'r5', 'r6', 'r7' ...: check --run")
 
 
 def test_policy_set_baseline_name(fake: FakeRun, capsys) -> None:

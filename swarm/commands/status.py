@@ -145,8 +145,12 @@ def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
                 return info
     if bad:
         raise ClientFailure(f"the world node of run {run_id} answered on {key} with unusable info ({bad})")
+    from swarm.keys import other_runs_hint
+    from swarm.transport import world_runs
+
     raise ClientFailure(f"no world node of run {run_id} answered on {key} within {timeout_s:g} s "
-                        "(is the run still going? see `swarm status`)")
+                        "(is the run still going? see `swarm status`)"
+                        + other_runs_hint(run_id, world_runs(session, timeout_s=min(timeout_s, 1.0))))
 
 
 def fail(command: str, exc: ClientFailure) -> int:
@@ -259,6 +263,8 @@ def status_table(run: str, statuses: list[Any], missing: list[int] = (), bad: li
 
 def run(args: argparse.Namespace) -> int:
     from swarm.commands import console
+    from swarm.keys import other_runs_hint
+    from swarm.transport import world_runs
 
     timeout_s = timeout_of(args, 2.0)
     try:
@@ -268,11 +274,14 @@ def run(args: argparse.Namespace) -> int:
             # the world's team size names the robots that answer nothing; with none answering,
             # a world that answers still makes a table (a run starting up, or all its robots gone)
             n = team_size(session, run_id, min(timeout_s, 2.0))
+            # nothing of this run answers: is another run going on here (a mistyped --run)?
+            others = world_runs(session, timeout_s=min(timeout_s, 1.0)) if not statuses and not bad and n is None else []
         if not statuses and not bad:
             # a login that may not ask the robots hears from the world only: its robots are not dead
             hint = not_operator_hint(args, run_id)
             if n is None or hint:
-                raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}")
+                raise ClientFailure(f"no robot of run {run_id} answered at {connect} within {timeout_s:g} s{hint}"
+                                    + other_runs_hint(run_id, others))
     except ClientFailure as exc:
         return fail(NAME, exc)
     # a robot that died (or has not joined) answers nothing: the world's team size names it
