@@ -5,7 +5,7 @@
 
 ``paper`` is the paper's evaluation on our environments (Tables I and II, generalisation,
 coverage and training plots, pass/fail targets; see ``bench/paper.py``). ``--quick`` runs a
-reduced protocol in a few minutes on two cores; the full one prints its estimate first.
+reduced protocol in under a quarter hour on two cores; ``--dry-run`` estimates either.
 Relative paths are taken from the repository root. The implementation lives in the source
 checkout's ``bench/`` folder, so this command needs a checkout (an editable install).
 """
@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="8 test maps x 1 seed, small generalisation set (a few minutes on 2 cores); its outputs go to "
+        help="8 test maps x 1 seed, small generalisation set (under a quarter hour on 2 cores; --dry-run estimates it); its outputs go to "
         "reports/quick/ unless --out/--benchmarks say otherwise, so the full run's stay",
     )
     p.add_argument(
