@@ -133,12 +133,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in OWN_SIGTERM:
         return _run_command(args, name)
     import signal
+    import threading
 
     from worldsim.pools import noting_ctrl_c, restore_sigterm, sigterm_as_ctrl_c
 
     previous = sigterm_as_ctrl_c()  # a scheduler's or timeout's stop keeps what Ctrl-C keeps (eval's rows, a round)
-    # Ctrl-C counted, so that an error a library raised in place of it is taken for it too
-    own_int = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Ctrl-C counted, so that an error a library raised in place of it is taken for it too (on
+    # the main thread only, as sigterm_as_ctrl_c: elsewhere a handler cannot be set)
+    own_int = (threading.current_thread() is threading.main_thread()
+               and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
     if own_int:
         signal.signal(signal.SIGINT, noting_ctrl_c)
     try:

@@ -208,9 +208,16 @@ class RobotNode:
             await asyncio.sleep(0.1)
 
     async def _other_runs(self, session) -> str:
-        """What to check, with the runs whose world nodes answer on this router now."""
+        """What to check, with the runs whose world nodes answer on this router now. A login
+        (or a certificate) may be under an ACL, which refuses the query across runs without a
+        word: nothing heard then says nothing of what the router has."""
         hint = other_runs_hint(self.opts.run, await asyncio.to_thread(world_runs, session))
-        return hint[2:] if hint else "no world node answers on this router yet: start `swarm world`, or check --run/--connect"
+        if hint:
+            return hint[2:]
+        if self.opts.user is not None or self.opts.tls is not None:
+            return ("no other run's world node answers this login either (a run's ACL shows it its own run only): "
+                    "start `swarm world`, or check --run/--connect")
+        return "no world node answers on this router yet: start `swarm world`, or check --run/--connect"
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to start while another process holds this robot's liveliness token: the
@@ -604,10 +611,12 @@ class RobotNode:
             elif seen and self._told_done():  # the run ended: the world left after saying so
                 self.done.set()
                 return
-            elif seen and self.still.stood_still():
+            elif seen and self.link_closed and self.still.stood_still():
                 # the router dropped us while we stood still: leave at once, and take our token
                 # back before Zenoh's reconnection declares it again (the world would take this
-                # process, and what it knew before, into the run again for a while)
+                # process, and what it knew before, into the run again for a while). Only where
+                # the link did close: a stand-still is noted from half a lease, which ends no link
+                # alone, and the world's token that goes with the link still open is the world's
                 self._take_token_back()
                 self.world_lost = True
                 self.done.set()
@@ -751,7 +760,7 @@ class RobotNode:
     def _lost_line(self) -> str:
         """Why this robot lost its world, in one line (it then exits with EXIT_WORLD_LOST)."""
         at = ", ".join(self.opts.connect)
-        if self.still.recent_s() is not None:
+        if self.link_closed and self.still.recent_s() is not None:  # else the router dropped nothing
             return (f"robot {self.id}: {self.still.line()}; exiting (the run, unless it ended meanwhile, goes on "
                     "without it: start it again to rejoin)")
         if self.router_lost:

@@ -408,6 +408,25 @@ def test_a_client_of_a_run_nothing_answers_names_the_runs_that_do(fake: FakeRun,
     assert err.rstrip().endswith("; this router has world nodes of run 'fake-run': check --run"), err
 
 
+def test_status_of_a_run_nothing_answers_asks_the_router_for_other_runs_once(fake: FakeRun, capsys,
+                                                                              monkeypatch) -> None:
+    """`swarm status --run typo` asked the router for every run's world info twice (the team
+    size's failed world_info threw its answer away, up to 1 s more on a router where another
+    run's world is slow to answer), and a status whose world had gone asked once for nothing."""
+    import swarm.transport
+
+    real, asked = swarm.transport.world_runs, []
+
+    def world_runs(*a, **k):
+        asked.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(swarm.transport, "world_runs", world_runs)
+    rc, _, err = main(capsys, "status", "--run", "typo", "--connect", fake.endpoint, "--timeout", "1")
+    assert rc == 1 and err.rstrip().endswith("of run 'fake-run': check --run"), err
+    assert len(asked) == 1, asked
+
+
 def test_other_runs_hint() -> None:
     from swarm.keys import other_runs_hint
 

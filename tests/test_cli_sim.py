@@ -379,6 +379,29 @@ def test_an_error_raised_in_place_of_a_ctrl_c_with_no_trace_of_it_is_an_interrup
         cli.main(["maps"])
 
 
+def test_a_command_run_off_the_main_thread_sets_no_handler(capsys):
+    """``cli.main`` on another thread (an embedding program's worker) ran its command before
+    Ctrl-Cs were counted; counting them set a SIGINT handler there, and that raised
+    "ValueError: signal only works in main thread" before the command ran."""
+    import threading
+
+    from swarm import cli
+
+    got: list = []
+
+    def run() -> None:
+        try:
+            got.append(cli.main(["maps"]))
+        except BaseException as exc:  # what the thread would have died of
+            got.append(exc)
+
+    th = threading.Thread(target=run)
+    th.start()
+    th.join(60)
+    assert got == [0], got
+    assert capsys.readouterr().out.startswith("map generators")
+
+
 @pytest.mark.timeout(120)
 def test_eval_keeps_its_episodes_when_a_library_raised_its_own_error_for_the_ctrl_c(monkeypatch, tmp_path, capsys):
     """The same in ``swarm eval``'s loop: the episodes finished before it are kept (--json,
@@ -403,6 +426,41 @@ def test_eval_keeps_its_episodes_when_a_library_raised_its_own_error_for_the_ctr
     assert capsys.readouterr().err.endswith("swarm eval: interrupted\n")
     d = json.loads(out.read_text())
     assert d["partial"] is True and len(d["episodes"]) == 2
+
+
+@pytest.mark.timeout(120)
+def test_an_error_after_the_ctrl_c_eval_took_is_not_hidden_as_it(monkeypatch, tmp_path, capsys):
+    """eval takes the Ctrl-C, then prints its partial table: a full disk there (stdout to a
+    file) is its own error, exit 2 and the disk named, not "interrupted" (the table the user
+    waited for was lost, and the counted Ctrl-C took the blame for the error after it)."""
+    import errno
+    import signal
+
+    import worldsim.runner
+    from swarm import cli
+    from swarm.commands import eval as eval_cmd
+
+    real, calls = worldsim.runner.run_episode, []
+
+    def episode(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)  # the handler raises here
+        return real(*a, **k)
+
+    class FullDisk:
+        def print(self, *a, **k):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(worldsim.runner, "run_episode", episode)
+    monkeypatch.setattr(eval_cmd, "table", lambda *a, **k: "")
+    monkeypatch.setattr("swarm.commands.console", lambda **k: FullDisk())
+    assert cli.main(["eval", "--policy", "greedy-conn", "--envs", "random", "--size", "20", "--robots", "2",
+                     "--episodes", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.endswith("swarm eval: error: no space left on the device (No space left on device); free some space "
+                        "and run it again\n"), err
 
 
 @pytest.mark.timeout(60)

@@ -404,6 +404,7 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
 
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=200))
     node._token = _Token()
+    node.link_closed = stood_still  # the router dropped it: its link closed (swarm.robot_node._link_closed)
     cpu = time.process_time()
     node.still._beat = (time.monotonic() - (1.0 if stood_still else 0.0), cpu, 0.05)
     waits, real = [], asyncio.timeout
@@ -417,6 +418,43 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     assert node.world_lost and node.done.is_set()
     assert node._token.undeclared is stood_still and (node.still.away is not None) is stood_still
     assert waits == ([] if stood_still else [0.5])
+
+
+def test_a_stand_still_that_closed_no_link_does_not_take_the_blame_for_the_worlds_token(monkeypatch) -> None:
+    """A stand-still is noted from half a lease late (keep-alives go every quarter lease), and a
+    stop that short ends no link. The world's token then going with the link still open is the
+    world's doing: its run ending (the clock's "done" may come just after the token goes), or
+    the world or its router gone. The robot took any token loss within 10 s of such a stall
+    for the router dropping it: it left at once, exit 3, "stood still ... so the router dropped
+    it", from a run that had ended."""
+    import asyncio
+    import time
+
+    from swarm.transport import RawSample
+
+    class _Sub:
+        def __init__(self):
+            self.items = [RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")]
+
+        async def get(self):
+            return self.items.pop(0)
+
+    node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=1000))
+    node.still._beat = (time.monotonic() - 0.25 - 0.6, time.process_time(), 0.25)  # 0.6 s late, no CPU
+    assert node.still.stood_still() and not node.link_closed
+
+    def the_end() -> None:  # the clock's word, just after the token's
+        node.ended = True
+        node.done.set()
+
+    async def main() -> None:
+        asyncio.get_running_loop().call_later(0.1, the_end)
+        await asyncio.wait_for(node._watch_world(_Sub()), 5)
+
+    asyncio.run(main())
+    assert node.done.is_set() and not node.world_lost
+    node.world_lost = True  # had the world gone: the line says so, not that the router dropped this robot
+    assert "stood still" not in node._lost_line() and "the world node is gone" in node._lost_line()
 
 
 def test_a_robot_whose_router_link_closed_is_not_declared_again_on_reconnection() -> None:

@@ -418,6 +418,29 @@ def test_a_robot_sees_its_own_token_held_by_a_twin_and_no_other(sec: Secured) ->
         t.undeclare()
 
 
+def test_a_robot_login_that_hears_no_other_run_does_not_say_the_router_has_none(sec: Secured) -> None:
+    """A robot no world answers names the runs whose world nodes answer on its router, by a
+    query across runs; the run's ACL refuses that query without a word, so hearing nothing
+    there said "no world node answers on this router yet" while this run's world answered."""
+    import asyncio
+
+    from swarm.robot_node import RobotNode, RobotOptions
+    from swarm.transport import world_runs
+
+    info_q = sec.world.declare_queryable(K.info, lambda q: q.reply(K.info, b"info"))
+    other_q = sec.world.declare_queryable("swarm/other/world/info", lambda q: q.reply("swarm/other/world/info", b"x"))
+    user, password = load_credentials(sec.creds.file("robot-1"))
+    r1 = sec.login("robot-1")
+    time.sleep(0.3)
+    assert [r.ok is not None for r in r1.get(K.info, timeout=1.0)] == [True]
+    assert world_runs(sec.world) == sorted(["other", RUN]) and world_runs(r1) == []  # refused
+    node = RobotNode(RobotOptions(robot=1, run=RUN, connect=(sec.endpoint,), user=user, password=password))
+    said = asyncio.run(node._other_runs(r1))
+    assert "no world node answers on this router" not in said and "ACL" in said and "check --run" in said, said
+    other_q.undeclare()
+    info_q.undeclare()
+
+
 def test_robot_can_do_its_part_of_the_protocol(sec: Secured) -> None:
     """The ACL lets a robot's own traffic through (each message its flow, see the module
     docstring of deploy.security); the full protocol runs in the launch test below."""

@@ -185,9 +185,10 @@ def _act_as(handler: Any, signum: int, frame: Any) -> None:
         signal.raise_signal(signum)
 
 
-_INTERRUPTS = [0]
+_INTERRUPTS = [0, 0]
 """How many Ctrl-Cs (and SIGTERMs taken as one) :func:`noting_ctrl_c` and the SIGTERM handler
-have raised in this process."""
+have raised in this process, and how many of them :func:`raised_by_interrupt` has taken for
+an error already."""
 
 
 def interrupt_count() -> int:
@@ -200,15 +201,23 @@ def raised_by_interrupt(exc: BaseException, since: int | None = None) -> bool:
     or (given the mark ``since`` of :func:`interrupt_count`) raised after one came since. A library
     may replace the KeyboardInterrupt raised inside it with its own error and no trace of it:
     numpy's row-wise ``unique`` gave "TypeError: Cannot compare structured arrays" (1 stop in
-    150 in ``swarm eval``), onnxruntime's import an ImportError."""
+    150 in ``swarm eval``), onnxruntime's import an ImportError.
+
+    An interrupt explains one error: once taken for one (``swarm eval``'s loop, which keeps
+    its episodes and goes on to print them), it no longer covers an error raised after it (a
+    full disk under that table was "interrupted", the table lost with no word of why)."""
     seen: set[int] = set()
     e: BaseException | None = exc
     while e is not None and id(e) not in seen:
         if isinstance(e, KeyboardInterrupt):
+            _INTERRUPTS[1] = _INTERRUPTS[0]
             return True
         seen.add(id(e))
         e = e.__cause__ or e.__context__
-    return since is not None and _INTERRUPTS[0] > since
+    if since is not None and _INTERRUPTS[0] > max(since, _INTERRUPTS[1]):
+        _INTERRUPTS[1] = _INTERRUPTS[0]
+        return True
+    return False
 
 
 def noting_ctrl_c(signum: int, frame: Any) -> None:

@@ -129,9 +129,9 @@ def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any 
         yield session
 
 
-def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
+def world_info(session: Any, run_id: str, timeout_s: float, name_others: bool = True) -> Any:
     """The run's :class:`swarm.protocol.WorldInfo` (team size, map size) from its world node;
-    ClientFailure when none answers."""
+    ClientFailure when none answers, naming (``name_others``) the runs whose world nodes do."""
     from swarm.keys import Keys
     from swarm.protocol import read_world_info
     from swarm.transport import query
@@ -148,9 +148,9 @@ def world_info(session: Any, run_id: str, timeout_s: float) -> Any:
     from swarm.keys import other_runs_hint
     from swarm.transport import world_runs
 
+    others = world_runs(session, timeout_s=min(timeout_s, 1.0)) if name_others else []
     raise ClientFailure(f"no world node of run {run_id} answered on {key} within {timeout_s:g} s "
-                        "(is the run still going? see `swarm status`)"
-                        + other_runs_hint(run_id, world_runs(session, timeout_s=min(timeout_s, 1.0))))
+                        "(is the run still going? see `swarm status`)" + other_runs_hint(run_id, others))
 
 
 def fail(command: str, exc: ClientFailure) -> int:
@@ -215,9 +215,10 @@ def _cell_text(row: int, col: int) -> str:
 
 
 def team_size(session: Any, run_id: str, timeout_s: float) -> int | None:
-    """The run's team size from its world node, or None when the world does not answer."""
+    """The run's team size from its world node, or None when the world does not answer (its
+    error, and the wildcard query that names other runs in it, go unused)."""
     try:
-        return int(json.loads(world_info(session, run_id, timeout_s).episode)["n_robots"])
+        return int(json.loads(world_info(session, run_id, timeout_s, name_others=False).episode)["n_robots"])
     except (ClientFailure, KeyError, TypeError, ValueError):
         return None
 
