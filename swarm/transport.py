@@ -1217,7 +1217,7 @@ class StandStill:
 
     def line(self) -> str:
         """What the stand-still in ``recent_s`` did, in words (where there was one)."""
-        return (f"this process stood still for {self.recent_s():.1f} s (stopped, or starved of CPU), with its link's "
+        return (f"this process stood still for at least {self.recent_s():.1f} s (stopped, or starved of CPU), with its link's "
                 f"keep-alives {self.lease_s / self.KEEP_ALIVES_PER_LEASE:.2f} s apart enough to outlast the lease of "
                 f"{self.lease_s:.1f} s, so the router dropped it")
 

@@ -1178,7 +1178,7 @@ def test_a_world_the_router_dropped_while_it_stood_still_says_so_rather_than_bla
     said = [r.getMessage() for r in caplog.records]
     assert len(said) == 1 and "the link to the router at tcp/127.0.0.1:7447 closed" in said[0], said
     if stood_still:
-        assert f"this process stood still for {held_s:.1f} s (stopped, or starved of CPU)" in said[0], said
+        assert f"this process stood still for at least {held_s:.1f} s (stopped, or starved of CPU)" in said[0], said
         assert "lease of 1.0 s, so the router dropped it" in said[0] and "it stopped" not in said[0], said
     else:
         assert "(it stopped, or the network to it went)" in said[0] and "stood still" not in said[0], said
@@ -1200,7 +1200,7 @@ def test_a_stand_still_short_of_the_lease_that_can_have_cost_the_link_is_noted(l
     assert still.stood_still() is noted
     if noted:
         assert still.recent_s() == pytest.approx(late_s)
-        assert f"stood still for {still.recent_s():.1f} s" in still.line() and "lease of 1.0 s" in still.line()
+        assert f"stood still for at least {still.recent_s():.1f} s" in still.line() and "lease of 1.0 s" in still.line()
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
