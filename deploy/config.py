@@ -63,6 +63,9 @@ class RuntimeConfig:
     """Ticks per second in realtime mode, in [1 / MAX_WAIT_S, MAX_RATE_HZ]."""
     ready_timeout: float = 60.0
     """Seconds the world waits for every robot's liveliness token, in (0, MAX_WAIT_S]."""
+    lost_timeout: float = 60.0
+    """Realtime: seconds a world with every robot lost waits for one to rejoin before the run
+    fails, in [0, MAX_WAIT_S]; 0 waits to the tick cap. (Lockstep fails at once.)"""
     loss: float = 0.0
     """Radio: per-hop datagram loss probability in [0, 1)."""
     latency_ticks: int = 0
@@ -87,6 +90,9 @@ class RuntimeConfig:
         if self.ready_timeout > MAX_WAIT_S:  # as --start-timeout and --join-timeout: a typo waited for days
             raise InputError(f"{where}.ready_timeout must be a number of seconds in (0, {MAX_WAIT_S:g}], "
                              f"got {self.ready_timeout!r}")
+        if not (math.isfinite(self.lost_timeout) and 0.0 <= self.lost_timeout <= MAX_WAIT_S):
+            raise InputError(f"{where}.lost_timeout must be a number of seconds in [0, {MAX_WAIT_S:g}] (0: wait to "
+                             f"the tick cap), got {self.lost_timeout!r}")
         if not 0.0 <= self.loss < 1.0:
             raise InputError(f"{where}.loss must be a probability in [0, 1), got {self.loss!r}")
         for name in ("latency_ticks", "bitrate"):

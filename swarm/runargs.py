@@ -186,6 +186,9 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (deterministic, default) or realtime ticks")
     p.add_argument("--rate", type=real, metavar="HZ", help="ticks per second in realtime mode (default 10)")
     p.add_argument("--ready-timeout", type=real, help=f"seconds to wait for the robots, at most {MAX_WAIT_S:g} (default 60)")
+    p.add_argument("--lost-timeout", type=real, metavar="S",
+                   help="realtime: seconds a world whose every robot is lost waits for one to rejoin, then the run "
+                        "fails (default 60; 0 waits to the tick cap)")
     p.add_argument("--loss", type=real, help="radio: per-hop datagram loss probability in [0, 1)")
     p.add_argument("--latency-ticks", type=integer, help="radio: ticks of delay per hop")
     p.add_argument("--latency-ms", type=real, help="radio: milliseconds of delay per hop (realtime)")
@@ -194,7 +197,8 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
 
 def runtime_from_args(args: argparse.Namespace, cfg: RunConfig) -> RunConfig:
     """``cfg`` with the runtime flags that were given on top of its ``[runtime]`` table."""
-    given = {k: getattr(args, k) for k in ("mode", "rate", "ready_timeout", "loss", "latency_ticks", "latency_ms", "bitrate")
+    given = {k: getattr(args, k) for k in ("mode", "rate", "ready_timeout", "lost_timeout", "loss", "latency_ticks", "latency_ms",
+                                         "bitrate")
              if getattr(args, k, None) is not None}
     rt = replace(cfg.runtime, **given)
     try:  # a bad value first: the mode rules below take the values as valid

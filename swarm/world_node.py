@@ -119,6 +119,9 @@ class WorldOptions:
     """Join an external router instead (multi-host)."""
     ready_timeout: float = 30.0
     """Seconds to wait for every robot's liveliness token."""
+    lost_timeout: float = 60.0
+    """Realtime: seconds the run goes on with every robot lost, for one to rejoin, before it
+    fails ("every robot is lost"); 0: to the tick cap. Lockstep fails at once."""
     reply_timeout: float = 30.0
     """Seconds to wait for a robot's answer in lockstep before giving up on it."""
     lease_ms: int = 1000
@@ -575,14 +578,16 @@ class WorldNode:
             return
         at = ", ".join(self.opts.connect)
         realtime = self.opts.mode == "realtime"  # lockstep cannot step without them: "every robot is lost"
+        wait = (f"it goes on for {self.opts.lost_timeout:g} s (--lost-timeout), then fails" if self.opts.lost_timeout
+                else "it goes on to its tick cap")
         if self.still.stood_still():
             log.warning("the link to the router at %s closed: %s; the robots lose this world and leave; %s", at,
-                        self.still.line(), "it goes on to its tick cap, and robots started again rejoin" if realtime
+                        self.still.line(), f"{wait}, and robots started again meanwhile rejoin" if realtime
                         else "this lockstep run ends with them (start it again)")
         else:
             log.warning("the link to the router at %s closed (it stopped, or the network to it went): the robots "
                         "lose this world and leave; %s (Zenoh reconnects when it can)", at,
-                        "it goes on to its tick cap, and robots started again once the router is back rejoin"
+                        f"{wait}, and robots started again meanwhile, once the router is back, rejoin"
                         if realtime else "this lockstep run ends with them (start it again once the router is back)")
 
     async def _refuse_a_twin(self, session) -> None:
@@ -1051,10 +1056,20 @@ class WorldNode:
         self._seen0 = int(np.count_nonzero((self.st.team == 1) & self.world.reachable))
         asked: dict[int, int] = {}  # robot -> seq asked
         next_t = time.monotonic()
+        all_lost_since: float | None = None
         while True:
             goal_before = self.st.external_goal
             for i in self._apply_liveliness():
                 asked.pop(i, None)  # a lost or new process holds no request of ours
+            if self.st.alive.any() or not self.opts.lost_timeout:
+                all_lost_since = None
+            elif all_lost_since is None:  # the clock goes on for them to rejoin, for --lost-timeout
+                all_lost_since = time.monotonic()
+                log.warning("every robot is lost at tick %d; waiting %g s for one to rejoin (--lost-timeout), then the "
+                            "run fails", self.st.tick, self.opts.lost_timeout)
+            elif time.monotonic() - all_lost_since >= self.opts.lost_timeout:
+                # it had run on empty to its tick cap (3000 ticks: 5 min at 10 Hz) and exited 0
+                raise RunFailed(f"every robot is lost (none rejoined within {self.opts.lost_timeout:g} s, --lost-timeout)")
             if self.st.external_goal != goal_before:
                 asked.pop(self.world.leader, None)  # ask the leader again, with the new goal
             st = self.st

@@ -369,3 +369,36 @@ def test_a_robot_of_a_run_no_world_answers_says_so_after_a_while_and_names_the_r
     assert lines[0].endswith("this router has world nodes of run 'real': check --run"), lines
     assert lines[1] == ("swarm robot: error: no world node answered on run 'typo' within 6 s; this router has world "
                         "nodes of run 'real': check --run"), lines
+
+
+@pytest.mark.parametrize("rejoin", [False, True])
+def test_a_realtime_world_whose_every_robot_is_lost_fails_after_lost_timeout_unless_one_rejoins(tmp_path, rejoin):
+    """A realtime world whose every robot was killed ran on empty to its tick cap (3000 ticks,
+    5 min at 10 Hz) and exited 0, "tick cap", as if the team had explored to the end. With
+    --lost-timeout it fails once none has rejoined for that long (exit 1, partial metrics);
+    a robot that rejoins in time keeps the run going."""
+    ep, run = endpoint(), "alllost"
+    out = tmp_path / "m.json"
+    with Procs(tmp_path) as procs:
+        # std at 10 Hz: about 470 ticks (47 s) to explore, far longer than the test
+        _team_started(procs, run, ep, "--map", "std", "--rate", "10", "--lost-timeout", "3", "--json", str(out))
+        for i in range(3):
+            procs.kill(f"robot{i}", signal.SIGKILL)
+        procs.wait_for_log("world", "every robot is lost at tick", 30)
+        t0 = time.monotonic()
+        if rejoin:
+            procs.start("robot0b", "robot", "--id", "0", "--run", run, "--connect", ep)
+            procs.wait_for_log("world", "robot 0 rejoined", 30)
+            time.sleep(4.0)  # past the 3 s: the run goes on with its leader back
+            assert procs.procs["world"].poll() is None, procs.log("world")[-2000:]
+            procs.kill("world", signal.SIGINT)
+            assert procs.wait("world", 30) == 130, procs.log("world")[-2000:]
+        else:
+            assert procs.wait("world", 30) == 1, procs.log("world")[-2000:]
+            took = time.monotonic() - t0
+            assert took < 15, took  # the 3 s, not the tick cap
+            assert ("swarm world: failed: every robot is lost (none rejoined within 3 s, --lost-timeout)"
+                    in procs.log("world")), procs.log("world")[-2000:]
+    d = read_json(out)
+    assert d["partial"] is True and d["metrics"]["ticks"] < 3000, d
+    assert d["metrics"]["done_reason"] == ("interrupted" if rejoin else "failed"), d["metrics"]

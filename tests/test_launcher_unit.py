@@ -985,8 +985,12 @@ def test_the_config_runtime_table_sets_mode_rate_and_radio_and_flags_override_it
      ("foo = 1", "unknown key 'foo' in config 'c.toml'.runtime"),
      ("ready_timeout = 1e9", "runtime.ready_timeout must be a number of seconds in (0, 3600], got 1000000000.0"),
      ("rate = 1e-300", "runtime.rate must be in [0.000277778, 1e+06] ticks per second"),
-     ("rate = 2e6", "runtime.rate must be in [0.000277778, 1e+06] ticks per second")],
-    ids=["mode", "rate", "loss", "latency", "type", "unknown", "ready-timeout", "rate-tiny", "rate-huge"],
+     ("rate = 2e6", "runtime.rate must be in [0.000277778, 1e+06] ticks per second"),
+     ("lost_timeout = -1", "runtime.lost_timeout must be a number of seconds in [0, 3600] (0: wait to the tick cap), "
+                           "got -1"),
+     ("lost_timeout = nan", "runtime.lost_timeout must be a number of seconds in [0, 3600]")],
+    ids=["mode", "rate", "loss", "latency", "type", "unknown", "ready-timeout", "rate-tiny", "rate-huge", "lost-negative",
+         "lost-nan"],
 )
 def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, table: str, needle: str) -> None:
     from deploy.config import load_toml, run_config_from_dict
@@ -1082,6 +1086,12 @@ def test_a_bad_runtime_flag_names_the_flag(tmp_path: Path) -> None:
     cfg, _ = build_plan(_launch_args(["--robots", "2", "--ready-timeout", "3600", "--out", str(tmp_path / "r"),
                                       "--no-record"]))
     assert cfg.runtime.ready_timeout == 3600.0
+    with pytest.raises(InputError, match=r"^--lost-timeout must be a number of seconds in \[0, 3600\] .*got -2.0$"):
+        build_plan(_launch_args(["--robots", "2", "--lost-timeout", "-2", "--out", str(tmp_path / "r")]))
+    cfg, plan = build_plan(_launch_args(["--robots", "2", "--mode", "realtime", "--lost-timeout", "0",
+                                         "--out", str(tmp_path / "r"), "--no-record"]))
+    assert cfg.runtime.lost_timeout == 0.0  # 0: the world waits to its tick cap
+    assert float(plan.world_args[plan.world_args.index("--lost-timeout") + 1]) == 0.0  # and the world is told
 
     with pytest.raises(InputError, match=r"^--latency-ms must be a finite number >= 0"):
         build_plan(_launch_args(["--robots", "2", "--latency-ms", "-1", "--out", str(tmp_path / "r")]))

@@ -1223,8 +1223,14 @@ def test_a_world_whose_router_link_closed_says_what_its_mode_does_next(mode, sto
         node._router_link_closed()
     said = [r.getMessage() for r in caplog.records]
     assert len(said) == 1, said
-    if mode == "realtime":
-        assert "it goes on to its tick cap" in said[0] and "lockstep" not in said[0], said
+    if mode == "realtime":  # it waits --lost-timeout (60 s) for them to rejoin, then fails; 0 waits to the cap
+        assert "it goes on for 60 s (--lost-timeout), then fails, and robots started again meanwhile" in said[0], said
+        assert "lockstep" not in said[0], said
+        node.opts = replace(node.opts, lost_timeout=0.0)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="swarm.world_node"):
+            node._router_link_closed()
+        assert "it goes on to its tick cap, and robots started again" in caplog.records[0].getMessage()
     else:
         assert "this lockstep run ends with them" in said[0] and "tick cap" not in said[0], said
 

@@ -41,7 +41,7 @@ HELP = "start a world node and N robot processes"
 _FORWARD = [("config", "--config"), ("size", "--size"), ("rho", "--rho"),
             ("comm_model", "--comm-model"), ("sensor_range", "--sensor-range"),
             ("pacing", "--pacing"), ("reconnect", "--reconnect"), ("max_ticks", "--max-ticks"),
-            ("ready_timeout", "--ready-timeout"),
+            ("ready_timeout", "--ready-timeout"), ("lost_timeout", "--lost-timeout"),
             ("loss", "--loss"), ("latency_ticks", "--latency-ticks"), ("latency_ms", "--latency-ms"),
             ("bitrate", "--bitrate")]
 

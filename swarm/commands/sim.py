@@ -88,7 +88,7 @@ def _say_runtime_unused(cfg) -> None:
 
     base = RuntimeConfig()
     set_ = [f"{f.name} = {getattr(cfg.runtime, f.name)!r}" for f in fields(RuntimeConfig)
-            if f.name != "ready_timeout" and getattr(cfg.runtime, f.name) != getattr(base, f.name)]
+            if f.name not in ("ready_timeout", "lost_timeout") and getattr(cfg.runtime, f.name) != getattr(base, f.name)]
     if set_:
         sys.stderr.write(f"swarm sim: note: the config's [runtime] ({', '.join(set_)}) is for swarm launch and swarm "
                          "world; an in-process episode has an ideal radio and runs as fast as it can\n")

@@ -173,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
     opts = WorldOptions(
         run=args.run, mode=rt.mode, rate=rt.rate,
         listen=tuple(args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])),
-        connect=tuple(args.connect or ()), ready_timeout=rt.ready_timeout, deciders=deciders,
+        connect=tuple(args.connect or ()), ready_timeout=rt.ready_timeout, lost_timeout=rt.lost_timeout,
+        deciders=deciders,
         tls=tls_from_args(args), trajectory=npz is not None, **auth,
     )
     node_config_check(opts)
