@@ -201,6 +201,18 @@ class _Done(Exception):
     pass
 
 
+class _WorldTokenSeenThenGone:
+    """What the world-token watch reads: the world's token seen, then gone."""
+
+    def __init__(self) -> None:
+        from swarm.transport import RawSample
+
+        self.items = [RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")]
+
+    async def get(self):
+        return self.items.pop(0)
+
+
 class _Sub:
     """What the body task reads: the payloads given, then the end of the test."""
 
@@ -387,14 +399,6 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
     import asyncio
     import time
 
-    from swarm.transport import RawSample
-
-    class _Sub:
-        def __init__(self):
-            self.items = [RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")]
-
-        async def get(self):
-            return self.items.pop(0)
 
     class _Token:
         undeclared = False
@@ -414,7 +418,7 @@ def test_the_worlds_token_gone_after_a_stand_still_ends_the_run_at_once(stood_st
         return real(delay)
 
     monkeypatch.setattr(asyncio, "timeout", timeout)
-    asyncio.run(asyncio.wait_for(node._watch_world(_Sub()), 5))
+    asyncio.run(asyncio.wait_for(node._watch_world(_WorldTokenSeenThenGone()), 5))
     assert node.world_lost and node.done.is_set()
     assert node._token.undeclared is stood_still and (node.still.away is not None) is stood_still
     assert waits == ([] if stood_still else [0.5])
@@ -430,14 +434,6 @@ def test_a_stand_still_that_closed_no_link_does_not_take_the_blame_for_the_world
     import asyncio
     import time
 
-    from swarm.transport import RawSample
-
-    class _Sub:
-        def __init__(self):
-            self.items = [RawSample("w", b"", kind="put"), RawSample("w", b"", kind="delete")]
-
-        async def get(self):
-            return self.items.pop(0)
 
     node = RobotNode(RobotOptions(robot=1, run="hb", connect=(loopback_endpoint(),), lease_ms=1000))
     node.still._beat = (time.monotonic() - 0.25 - 0.6, time.process_time(), 0.25)  # 0.6 s late, no CPU
@@ -449,7 +445,7 @@ def test_a_stand_still_that_closed_no_link_does_not_take_the_blame_for_the_world
 
     async def main() -> None:
         asyncio.get_running_loop().call_later(0.1, the_end)
-        await asyncio.wait_for(node._watch_world(_Sub()), 5)
+        await asyncio.wait_for(node._watch_world(_WorldTokenSeenThenGone()), 5)
 
     asyncio.run(main())
     assert node.done.is_set() and not node.world_lost
