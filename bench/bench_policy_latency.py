@@ -130,7 +130,7 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
     import torch
 
     from policy.checkpoint import default_feature_spec, save_checkpoint
-    from policy.inference import load_policy, random_batch
+    from policy.inference import OnnxPolicy, load_policy, random_batch
     from policy.network import FollowerNet, NetConfig
     from policy.onnx_export import export_onnx
 
@@ -144,6 +144,11 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
             save_checkpoint(ckpt, FollowerNet(cfg).eval(), cfg, default_feature_spec(), {})
         onnx_path = export_onnx(ckpt, Path(tmp) / "policy.onnx")
         backends = {"torch": load_policy(ckpt), "onnx": load_policy(onnx_path, threads=1)}
+        # part 1 only: onnxruntime's other graph optimisation level, side by side with the default
+        levels = {"onnx": lambda: OnnxPolicy(onnx_path, threads=1),
+                  "onnx (all)": lambda: OnnxPolicy(onnx_path, threads=1, optimization="all")}
+        load_ms = {name: float(np.median(_time(make, 9, 1))) for name, make in levels.items()}
+        every = {**backends, "onnx (all)": levels["onnx (all)"]()}
         rng = np.random.default_rng(seed)
         rows = []
         for k in CANDIDATES:
@@ -151,7 +156,7 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
                 batch = random_batch(rng, batch=1, candidates=k, robots=n, min_team=n)
                 batch["cand_mask"][:] = 1.0  # all K candidates real: the worst case
                 ref = None
-                for name, policy in backends.items():
+                for name, policy in every.items():
                     ms = _time(lambda p=policy, b=batch: p.logits(**b), runs, warmup)
                     out = policy.logits(**batch)
                     ref = out if ref is None else ref
@@ -180,6 +185,7 @@ def run(ckpt: Path | None, runs: int, warmup: int, seed: int) -> dict:
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
         "rows": rows,
+        "onnx_session_ms": load_ms,
         "pipeline_what": "real DecisionContexts (std map, expert episode), fresh copy per run, B=1",
         "pipeline": pipeline,
     }
@@ -192,17 +198,28 @@ def to_markdown(result: dict) -> str:
         f"{result['what']}; {result['threads']} thread; torch {result['torch']}, "
         f"onnxruntime {result['onnxruntime']}; checkpoint: {result['checkpoint']}.",
         "",
-        "| K | N | torch p50 ms | torch p95 ms | ONNX p50 ms | ONNX p95 ms | max abs diff |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "ONNX: onnxruntime at the graph optimisation level the runtime uses (`basic`); *ONNX (all)*: the same "
+        "file at level `all`, side by side (its ratio to the default: above 1 means slower).",
+        "",
+        "| K | N | torch p50 ms | torch p95 ms | ONNX p50 ms | ONNX p95 ms | max abs diff | ONNX (all) p50 ms "
+        "| (all) / ONNX | (all): max abs diff |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     by = {(r["backend"], r["K"], r["N"]): r for r in result["rows"]}
     for k in CANDIDATES:
         for n in ROBOTS:
             t, o = by[("torch", k, n)], by[("onnx", k, n)]
+            a = by.get(("onnx (all)", k, n))
+            more = (f" {a['p50_ms']:.3f} | {a['p50_ms'] / o['p50_ms']:.2f} | {a['max_abs_diff_vs_torch']:.1e} |"
+                    if a else " | | |")
             lines.append(
                 f"| {k} | {n} | {t['p50_ms']:.3f} | {t['p95_ms']:.3f} | "
-                f"{o['p50_ms']:.3f} | {o['p95_ms']:.3f} | {o['max_abs_diff_vs_torch']:.1e} |"
+                f"{o['p50_ms']:.3f} | {o['p95_ms']:.3f} | {o['max_abs_diff_vs_torch']:.1e} |" + more
             )
+    load = result.get("onnx_session_ms")
+    if load:
+        lines += ["", "Building the ONNX session (the file read, checked and probed; median of 9): "
+                  + ", ".join(f"{name} {ms:.1f} ms" for name, ms in load.items()) + "."]
     pipe = result.get("pipeline") or []
     if pipe:
         lines += [

@@ -143,14 +143,24 @@ class OnnxPolicy:
 
     kind: Literal["torch", "onnx"] = "onnx"
 
-    def __init__(self, path: str | os.PathLike[str], *, threads: int = 1) -> None:
+    OPTIMIZATION = ("basic", "all")
+    """onnxruntime's graph optimisation levels this backend takes. ``basic`` (the default) runs
+    this network 15-20 % faster than ``all`` at B = 1 and K = 15-64 candidates (``all``'s
+    fusions and layouts cost more than they save on such small matrices) and builds the session
+    faster; the logits differ by a few 1e-6 (``python bench/bench_policy_latency.py``)."""
+
+    def __init__(self, path: str | os.PathLike[str], *, threads: int = 1, optimization: str = "basic") -> None:
         import onnxruntime as ort
 
+        if optimization not in self.OPTIMIZATION:
+            raise ValueError(f"optimization must be one of {self.OPTIMIZATION}, got {optimization!r}")
         self.path = str(path)
         check_readable(path, "policy")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_BASIC if optimization == "basic"
+                                         else ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
         opts.log_severity_level = 3
         try:
             data = Path(self.path).read_bytes()  # the bytes checked are the bytes loaded

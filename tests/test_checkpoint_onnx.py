@@ -16,7 +16,7 @@ import torch
 from onnx import TensorProto, helper
 
 from policy.checkpoint import default_feature_spec, load_checkpoint, save_checkpoint
-from policy.inference import load_policy, probabilities, random_batch
+from policy.inference import OnnxPolicy, load_policy, probabilities, random_batch
 from policy.network import FollowerNet, NetConfig
 from policy.onnx_export import META_FEATURE_SPEC, META_NET_CONFIG, export_onnx, parity
 from worldsim.errors import InputError
@@ -234,6 +234,23 @@ def test_onnx_matches_torch(ckpt: Path, onnx_path: Path, b: int, k: int, n: int)
     np.testing.assert_allclose(probabilities(o), probabilities(a), atol=1e-5)
     assert np.all(o[batch["cand_mask"] == 0] == np.float32(-1e9))
 
+
+def test_the_onnx_session_runs_at_the_basic_optimisation_level_and_both_levels_match_torch(ckpt: Path,
+                                                                                           onnx_path: Path) -> None:
+    """The runtime's sessions run onnxruntime's ``basic`` graph optimisations (faster on this
+    network than ``all``: bench/bench_policy_latency.py); ``all`` stays selectable, and each
+    level's logits are torch's within the parity tolerance."""
+    import onnxruntime as ort
+
+    basic, every = load_policy(onnx_path), OnnxPolicy(onnx_path, optimization="all")
+    levels = [p.session.get_session_options().graph_optimization_level for p in (basic, every)]
+    assert levels == [ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, ort.GraphOptimizationLevel.ORT_ENABLE_ALL]
+    batch = random_batch(np.random.default_rng(7), batch=2, candidates=40, robots=8)
+    want = load_policy(ckpt).logits(**batch)
+    for p in (basic, every):
+        np.testing.assert_allclose(p.logits(**batch), want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="optimization must be one of"):
+        OnnxPolicy(onnx_path, optimization="extended")
 
 @pytest.mark.parametrize(("b", "k"), [(0, 3), (2, 0), (0, 0)])
 def test_an_empty_batch_gives_empty_logits_in_both_backends(ckpt: Path, onnx_path: Path, b: int, k: int) -> None:
