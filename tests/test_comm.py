@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 
@@ -361,6 +362,40 @@ def test_line_of_sight_matches_twin() -> None:
         assert line_of_sight(occ, pos).tolist() == ref
         answers |= {v for i, row in enumerate(ref) for j, v in enumerate(row) if i != j}
     assert answers == {True, False}
+
+
+def test_line_of_sight_edge_cases_match_the_twin() -> None:
+    """No robot, one robot, robots on one cell (a segment of length 0: no sample), robots
+    next to each other and on the map's corners, a one-cell map and a long diagonal through
+    a maze: the kernel's answer is the pair-by-pair rule's."""
+    rng = np.random.default_rng(21)
+    assert line_of_sight(np.zeros((4, 4), bool), np.zeros((0, 2))).shape == (0, 0)
+    assert line_of_sight(np.ones((4, 4), bool), np.array([[1, 1]])).tolist() == [[True]]
+    for occ in (np.ones((1, 1), bool), np.ones((3, 3), bool), rng.random((40, 40)) < 0.4, rng.random((7, 60)) < 0.1):
+        h, w = occ.shape
+        corners = [[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]]
+        pos = np.array(corners + corners[:2] + [[h // 2, w // 2], [h // 2, min(w - 1, w // 2 + 1)]])
+        assert line_of_sight(occ, pos).tolist() == los_ref(occ.tolist(), pos.tolist()), occ.shape
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_batched_los_adjacency_is_each_formations_own(seed: int) -> None:
+    """The 'los' model on a batch (one kernel call per formation, stacked back) gives each
+    formation what it gets alone, dead robots masked, fractional cells rounded alike."""
+    rng = np.random.default_rng(700 + seed)
+    occ = rng.random((30, 30)) < 0.2
+    n, k = int(rng.integers(1, 8)), int(rng.integers(1, 6))
+    forms = rng.uniform(-1, 31, size=(2, k, n, 2))
+    alive = rng.random(n) < 0.8
+    cfg = CommConfig(rho=float(rng.uniform(4, 20)), model="los")
+    got = adjacency(forms, cfg, occ, alive)
+    assert got.shape == (2, k, n, n)
+    for a, b in itertools.product(range(2), range(k)):
+        ref = np.array(adj_ref(forms[a, b].tolist(), cfg.rho), bool).reshape(n, n)
+        ref &= np.array(los_ref(occ.tolist(), np.rint(forms[a, b]).astype(int).tolist()), bool).reshape(n, n)
+        ref &= alive[:, None] & alive[None, :]
+        np.testing.assert_array_equal(got[a, b], ref)
+        np.testing.assert_array_equal(got[a, b], adjacency(forms[a, b], cfg, occ, alive))
 
 
 def test_los_model_needs_a_map_and_works_batched() -> None:

@@ -703,3 +703,103 @@ def test_team_gain_against_a_cell_by_cell_count(seed: int) -> None:
             want[r] += 1.0 / len(robots)
     got = team_gain(prev, team, new_cells, n)
     assert got.shape == (n,) and np.allclose(got, want, rtol=0, atol=1e-12), (got, want)
+
+
+# --- incremental state against a from-scratch computation -----------------------------
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_team_map_and_shared_beliefs_kept_tick_by_tick_are_the_from_scratch_ones(seed: int) -> None:
+    """The team map is written cell by cell by the scan kernel as robots see new cells, the
+    beliefs merged in the share phase, and coverage counted from the team map: on every tick
+    of an episode (a robot killed on the way and revived with an empty memory), the team map
+    is the union of everything every belief has held so far, every known cell is the truth,
+    robots of one component hold one belief, and the coverage curve is the plain count."""
+    grid = make_map("random", size=30, seed=seed)
+    cfg = replace(SMALL, n_robots=4, max_ticks=90)
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, grid.start_cells(cfg.n_robots))
+    deciders = {i: make_decider("greedy-conn") for i in range(1, cfg.n_robots)}
+    rngs = robot_rngs(seed, cfg.n_robots)
+    truth = np.where(world.occupied, OCCUPIED, FREE).astype(np.uint8)
+    ever = np.zeros_like(st.team)
+    grew = 0
+    for t in range(cfg.max_ticks):
+        if t == 20:
+            st = engine.kill(st, world, 2)
+        if t == 50:
+            st = engine.revive(st, world, 2, grid.start_cells(cfg.n_robots))
+            assert st.beliefs[2].any() or not st.connected  # refilled by the share, unless it is cut off
+        before = st.team.copy()
+        np.maximum(ever, np.maximum.reduce(st.beliefs, axis=0), out=ever)
+        np.testing.assert_array_equal(st.team, ever, err_msg=f"tick {st.tick}")
+        known = st.beliefs != UNKNOWN
+        assert (st.beliefs[known] == np.broadcast_to(truth, st.beliefs.shape)[known]).all()
+        for label in set(st.comp.tolist()) - {-1}:
+            members = np.flatnonzero(st.comp == label)
+            assert (st.beliefs[members] == st.beliefs[members[0]]).all(), f"tick {st.tick}: component {members}"
+        want = np.count_nonzero((st.team == FREE) & world.reachable) / world.n_reachable
+        assert st.coverage[st.tick] == np.float32(want)
+        if st.done:
+            break
+        st = engine.step(decide_due(st, world, deciders, rngs), world)
+        grew += int((st.team != before).any())
+    assert grew > 5 and st.tick > 50, "the episode explored: the checks saw the team map grow"
+    np.maximum(ever, np.maximum.reduce(st.beliefs, axis=0), out=ever)
+    np.testing.assert_array_equal(st.team, ever)
+
+
+def _no_reachable_frontier_ref(team: np.ndarray, pos: np.ndarray) -> bool:
+    """The obvious cell-by-cell test: no frontier cell has a 4-neighbour that one of the
+    robots at ``pos`` reaches through known-free cells (king moves, no corner cutting)."""
+    from collections import deque
+
+    from worldsim.goals import frontier_mask
+
+    h, w = team.shape
+    seen = [[False] * w for _ in range(h)]
+    queue = deque()
+    for r, c in pos.tolist():
+        if team[r, c] == FREE and not seen[r][c]:
+            seen[r][c] = True
+            queue.append((r, c))
+    while queue:
+        r, c = queue.popleft()
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                y, x = r + dr, c + dc
+                if not (0 <= y < h and 0 <= x < w) or seen[y][x] or team[y, x] != FREE:
+                    continue
+                if dr and dc and not (team[r + dr, c] == FREE and team[r, c + dc] == FREE):
+                    continue
+                seen[y][x] = True
+                queue.append((y, x))
+    fm = frontier_mask(team)
+    return not any(fm[r, c] and any(0 <= r + dr < h and 0 <= c + dc < w and seen[r + dr][c + dc]
+                                    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)))
+                   for r in range(h) for c in range(w))
+
+
+def test_no_reachable_frontier_is_the_plain_search() -> None:
+    """``no_reachable_frontier`` (the frontier next to the reachable space by four shifted
+    ORs) against the plain search, on random team maps from 3 x 3 cells (frontiers on the
+    map's edges), with blobs of unknown or a few unknown cells (a frontier reached from one
+    side only: dropping any one of the four shifts fails here), a dead robot or none; both
+    answers occur."""
+    answers = []
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        h, w = (int(v) for v in rng.integers(3, 16, size=2))
+        world = engine.make_world(GridMap(np.zeros((h, w), bool), (0, 0), name="blank"), replace(SMALL, n_robots=2))
+        st = engine.reset(world, np.array([[0, 0], [h - 1, w - 1]]))
+        st.team[:] = rng.choice([FREE, OCCUPIED], size=(h, w), p=[0.6, 0.4])
+        if seed % 2:  # unknown blobs
+            st.team[rng.random((h, w)) < 0.15] = UNKNOWN
+        else:  # a few unknown cells: a frontier reached from one side only, often
+            st.team[rng.integers(0, h, 3), rng.integers(0, w, 3)] = UNKNOWN
+        st.pos[:] = np.stack([rng.integers(0, h, 2), rng.integers(0, w, 2)], axis=1)
+        st.alive[:] = [True, bool(seed % 3)]
+        got = engine.no_reachable_frontier(st, world)
+        assert got is _no_reachable_frontier_ref(st.team, st.pos[st.alive]), f"seed {seed}"
+        answers.append(got)
+    assert set(answers) == {True, False}

@@ -133,6 +133,101 @@ def test_extract_path_is_a_legal_shortest_path(seed: int) -> None:
             extract_path(dist, passable, blocked[0])
 
 
+# the documented tie-break: walking back from the goal, the first of the 8 moves (in
+# worldsim.grid.MOVES' order, orthogonal first) whose cell is one tick nearer and whose
+# forward step is legal
+_MOVES_IN_ORDER = [(-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1)]
+
+
+def extract_ref(dist: np.ndarray, passable: np.ndarray, goal) -> list[tuple[int, int]]:
+    """The slow twin of extract_path: the exact path, tie-breaks included."""
+    h, w = dist.shape
+    r, c = int(goal[0]), int(goal[1])
+    out = [(r, c)]
+    for k in range(int(dist[r, c]) - 1, -1, -1):
+        for dr, dc in _MOVES_IN_ORDER:
+            pr, pc = r - dr, c - dc
+            if not (0 <= pr < h and 0 <= pc < w) or dist[pr, pc] != k:
+                continue
+            if dr and dc and not (passable[pr + dr, pc] and passable[pr, pc + dc]):
+                continue
+            r, c = pr, pc
+            break
+        else:
+            raise AssertionError(f"no cell {k} ticks out next to {(r, c)}")
+        out.append((r, c))
+    return out[::-1]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_extract_path_is_the_twins_path_tie_breaks_and_all(seed: int) -> None:
+    """Not only a legal shortest path (above): the one the move order picks, on open maps
+    (many equal ways) and cluttered ones, from one source or several."""
+    rng = np.random.default_rng(2000 + seed)
+    h, w = (int(v) for v in rng.integers(8, 31, size=2))
+    passable = rng.random((h, w)) >= [0.0, 0.1, 0.3][seed % 3]
+    free = np.argwhere(passable)
+    srcs = free[rng.choice(len(free), size=1 + seed % 3, replace=False)]
+    dist = distance_field(passable, srcs)
+    reach = np.argwhere(dist >= 0)
+    for goal in reach[rng.choice(len(reach), size=min(25, len(reach)), replace=False)]:
+        got = [tuple(map(int, p)) for p in extract_path(dist, passable, goal)]
+        assert got == extract_ref(dist, passable, goal), f"goal {tuple(goal)}"
+
+
+@pytest.mark.parametrize(
+    "shape", [(1, 1), (1, 9), (9, 1), (2, 2), (3, 40), (40, 3)], ids=lambda s: f"{s[0]}x{s[1]}"
+)
+def test_distance_field_and_paths_on_maps_of_one_row_one_column_or_one_cell(shape) -> None:
+    """The kernels' cell arithmetic (r * w + c, cell // w) on the thinnest maps: the twin's
+    field for every source cell and max_dist, open and cluttered, and the twin's paths."""
+    rng = np.random.default_rng(shape[0] * 100 + shape[1])
+    h, w = shape
+    for density in (0.0, 0.3, 1.0):  # open, cluttered, all walls
+        passable = rng.random((h, w)) >= density
+        for r, c in itertools.product(range(h), range(w)):
+            for max_dist in (-1, 0, 2):
+                fast = distance_field(passable, np.array([[r, c]]), max_dist)
+                np.testing.assert_array_equal(fast, bfs_ref(passable, [(r, c)], max_dist))
+            dist = distance_field(passable, np.array([[r, c]]))
+            for goal in np.argwhere(dist >= 0):
+                assert [tuple(map(int, p)) for p in extract_path(dist, passable, goal)] == extract_ref(dist, passable, goal)
+    # every cell a source (repeats too): every passable cell is 0
+    passable = rng.random((h, w)) >= 0.3
+    every = np.argwhere(np.ones((h, w), bool))
+    np.testing.assert_array_equal(distance_field(passable, np.concatenate([every, every])),
+                                  np.where(passable, 0, -1).astype(np.int32))
+
+
+@pytest.mark.parametrize("goal", [(-1, 2), (2, -1), (-1, -1), (5, 2), (2, 6), (5, 6)])
+def test_a_goal_off_the_map_is_refused_on_either_backend(goal) -> None:
+    """The C kernel refused a goal off the map; numba's checks no index, and on it a row of
+    -1 (numpy reads the far edge's distance) gave a made-up path of off-map cells, and a row
+    past the end read beyond the field. extract_path refuses it before either runs."""
+    passable = np.ones((5, 6), bool)
+    dist = distance_field(passable, np.array([[2, 2]]))
+    with pytest.raises(ValueError, match=r"outside the 5x6 map"):
+        extract_path(dist, passable, goal)
+
+
+def test_both_extract_kernels_refuse_a_goal_off_the_map_or_unreachable(each_backend: str) -> None:
+    """The kernels' own wrapper (worldsim.kernels.extract) holds numba's twin to what C
+    refuses: an unreachable goal made numba write its path's cell at index -1 of an empty
+    array, before the array."""
+    from worldsim import kernels
+
+    which = each_backend
+    passable = np.ones((5, 6), bool)
+    passable[:, 3] = False
+    dist = kernels.bfs(passable, np.array([[2, 1]], np.int32), -1, which=which)
+    for goal in ((-1, 1), (2, -1), (5, 1), (2, 6)):
+        with pytest.raises(ValueError, match="goal outside the map"):
+            kernels.extract(dist, passable, *goal, which=which)
+    with pytest.raises(ValueError, match="goal is unreachable"):
+        kernels.extract(dist, passable, 2, 5, which=which)
+    np.testing.assert_array_equal(kernels.extract(dist, passable, 0, 0, which=which), [[2, 1], [1, 0], [0, 0]])
+
+
 # --- hand-drawn maps ------------------------------------------------------------------
 
 WALL_GAP = """

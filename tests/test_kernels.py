@@ -82,6 +82,10 @@ def test_nearest_cells_is_numpys_argmin_ties_and_all(which: str, seed: int) -> N
     assert ((d2 == d2.min(1, keepdims=True)).sum(1) > 1).any(), "no tie: the test would not test them"
     np.testing.assert_array_equal(kernels.nearest_cells(cells, pts, which=which), want)
     assert (kernels.nearest_cells(np.zeros((0, 2)), pts[:3], which=which) == -1).all()
+    # no point, one cell, every cell the same: the argmin's first
+    assert kernels.nearest_cells(cells, np.zeros((0, 2)), which=which).shape == (0,)
+    np.testing.assert_array_equal(kernels.nearest_cells(cells[:1], pts, which=which), np.zeros(len(pts), np.int64))
+    np.testing.assert_array_equal(kernels.nearest_cells(np.repeat(cells[:1], 5, axis=0), pts, which=which), np.zeros(len(pts)))
 
 
 def test_backend_choice(monkeypatch) -> None:

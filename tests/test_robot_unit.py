@@ -143,6 +143,32 @@ def test_merging_cells_that_come_twice_keeps_the_larger_code() -> None:
     np.testing.assert_array_equal(mem.belief, expect)
 
 
+@pytest.mark.parametrize("seed", range(10))
+def test_merging_cells_is_the_cell_by_cell_maximum(seed: int) -> None:
+    """``merge_cells`` (one ``np.maximum.at``) against the plain loop over the cells, on a
+    belief that already knows some: repeats with either code first, the map's corners, no
+    cell at all; and ``merge_full`` against the loop over the whole raster."""
+    rng = np.random.default_rng(seed)
+    h, w = (int(v) for v in rng.integers(1, 12, size=2))
+    mem = RobotMemory(0, 1, 0, (h, w), np.zeros((1, 2), np.int32))
+    mem.belief[:] = rng.integers(0, 3, (h, w))
+    m = int(rng.integers(0, 60)) if seed else 0
+    corners = np.array([[0, 0], [h - 1, w - 1]] * (seed % 2)).reshape(-1, 2)
+    cells = np.concatenate([np.stack([rng.integers(0, h, m), rng.integers(0, w, m)], 1), corners]).astype(np.int32)
+    codes = rng.integers(0, 3, len(cells)).astype(np.uint8)
+    want = mem.belief.copy()
+    for (r, c), code in zip(cells.tolist(), codes.tolist(), strict=True):
+        want[r, c] = max(want[r, c], code)
+    mem.merge_cells(cells, codes)
+    np.testing.assert_array_equal(mem.belief, want)
+    other = rng.integers(0, 3, (h, w)).astype(np.uint8)
+    for r in range(h):
+        for c in range(w):
+            want[r, c] = max(want[r, c], other[r, c])
+    mem.merge_full(pack_belief(other))
+    np.testing.assert_array_equal(mem.belief, want)
+
+
 def test_an_index_past_the_end_of_a_new_path_holds_the_robot_at_its_end() -> None:
     """In realtime the world may still count along the old, longer path when it reports a
     tick: the robot then stands at the end of its new path, which stays its remaining path."""

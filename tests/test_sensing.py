@@ -136,6 +136,28 @@ def test_scan_only_the_robots_named_in_who(seed: int) -> None:
     np.testing.assert_array_equal(team, np.maximum(beliefs[1], beliefs[3]))
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 12), (12, 1), (3, 3), (25, 9)], ids=lambda s: f"{s[0]}x{s[1]}")
+def test_scans_from_every_corner_of_small_maps_match_the_per_ray_walk(shape) -> None:
+    """Robots on the four corners of maps of one cell, one row, one column and a few more
+    (rays leave the map at once), with a range below one cell (no ray has a cell), a short
+    one and one past the map: what each sees, and the team map, are the walk's."""
+    rng = np.random.default_rng(shape[0] * 31 + shape[1])
+    h, w = shape
+    for sensor in (SensorConfig(0.5, 8), SensorConfig(1.5, 16), SensorConfig(3.0, 45), SensorConfig(30.0, 360)):
+        occ = rng.random((h, w)) < 0.25
+        pos = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]])
+        occ[pos[:, 0], pos[:, 1]] = False
+        beliefs, team, new = scan(occ, pos, sensor)
+        for i, (r, c) in enumerate(pos.tolist()):
+            seen = walk_ref(occ, r, c, sensor)
+            expect = np.zeros((h, w), np.uint8)
+            for (y, x), code in seen.items():
+                expect[y, x] = code
+            np.testing.assert_array_equal(beliefs[i], expect, err_msg=f"{sensor} robot at {(r, c)}")
+            assert sorted((int(y), int(x)) for y, x in new[new[:, 0] == i, 1:3].tolist()) == sorted(seen)
+        np.testing.assert_array_equal(team, np.maximum.reduce(beliefs, axis=0))
+
+
 def test_rescan_reports_nothing_new() -> None:
     occ = np.zeros((15, 15), bool)
     occ[7, 3:12] = True

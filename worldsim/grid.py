@@ -50,9 +50,12 @@ def extract_path(
 ) -> np.ndarray:
     """Shortest path from the field's source to ``goal``: (L+1, 2) int32, source first.
 
-    Raises ValueError if ``goal`` is unreachable in ``dist``.
+    Raises ValueError if ``goal`` is off the map or unreachable in ``dist``.
     """
     gr, gc = int(goal[0]), int(goal[1])
+    h, w = dist.shape
+    if not (0 <= gr < h and 0 <= gc < w):  # -1 would read the far edge's distance
+        raise ValueError(f"goal {(gr, gc)} is outside the {h}x{w} map")
     if dist[gr, gc] < 0:
         raise ValueError(f"goal {(gr, gc)} is unreachable")
     return kernels.extract(dist, np.ascontiguousarray(passable, dtype=np.bool_), gr, gc)

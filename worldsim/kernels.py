@@ -88,9 +88,16 @@ def bfs(passable: np.ndarray, sources: np.ndarray, max_dist: int, which: str | N
 
 def extract(dist: np.ndarray, passable: np.ndarray, gr: int, gc: int, which: str | None = None) -> np.ndarray:
     """(L+1, 2) int32 path from the field's source to ``(gr, gc)``, which must be reachable."""
+    h, w = dist.shape
+    # what the C kernel refuses, refused here for numba's twin too: it checks no index, and a
+    # goal off the map (a row of -1 read from the far edge) or unreachable (a path of -1 + 1
+    # cells, written at [-1]) gave a made-up path or wrote before the array
+    if not (0 <= gr < h and 0 <= gc < w):
+        raise ValueError("goal outside the map")
+    if dist[gr, gc] < 0:
+        raise ValueError("goal is unreachable")
     if (which or backend()) == "numba":
         return _nb()._extract(dist, passable, gr, gc)
-    h, w = dist.shape
     path = np.empty((int(dist[gr, gc]) + 1, 2), np.int32)
     _c().extract(_as(dist, np.int32), _as(passable, np.bool_), h, w, gr, gc, path)
     return path
