@@ -6,7 +6,9 @@
 
 Each ``--row`` names a label and two glob patterns (or files): the episodes of A's files and of
 B's (``.json``, or ``.json.gz``), which must be the same episodes (map, seed and team size, in any order): run ``swarm eval``
-with the same ``--envs``, ``--episodes``, ``--robots`` and ``--seed`` for both. Per row: the
+with the same ``--envs``, ``--episodes``, ``--robots``, ``--seed``, ``--size`` and episode rules for both
+(where the files record a map's size and the episode settings, as ``swarm eval`` writes them, two that differ
+are refused). Per row: the
 episodes, mean makespan (ticks) of each, the mean paired difference B - A with its standard
 error, how many episodes B finished sooner / later, the mean comm ratio, the episodes in which
 the team split at least once, the mean return and the episodes that did not finish
@@ -41,14 +43,45 @@ def episodes(pattern: str) -> list[dict]:
     for f in files:
         try:
             raw = Path(f).read_bytes()
-            eps = json.loads(gzip.decompress(raw) if f.endswith(".gz") else raw)["episodes"]
+            d = json.loads(gzip.decompress(raw) if f.endswith(".gz") else raw)
+            eps = d["episodes"]
             for e in eps:
                 _ = (e["map"], e["seed"], e["n_robots"], *(e[k] for k in KEYS))
+            rules = d.get("episode")  # the file's episode settings, where it records them
+            eps = [{**e, "_rules": _flat(rules) if isinstance(rules, dict) else None, "_file": f} for e in eps]
         except (OSError, EOFError, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{f}: not a `swarm eval --json` output ({type(exc).__name__}: {exc}); "
                              "write one with `swarm eval ... --json FILE`") from None
         out += eps
     return out
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """``{"comm": {"rho": 25}}`` as ``{"comm.rho": 25}``: a nested setting named as a config file names it."""
+    out: dict = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def _same_episode(x: dict, y: dict, label: str) -> None:
+    """InputError unless ``x`` and ``y``, paired by name, are the same episode: a map set's K-th
+    map has the same name at every ``--size``, and the tick cap, pacing or comm range change
+    every episode, so what the files record of each must agree (files without it are taken on trust)."""
+    from worldsim.errors import InputError
+
+    sa, sb = x.get("map_shape"), y.get("map_shape")
+    if sa is not None and sb is not None and list(sa) != list(sb):
+        raise InputError(f"row {label!r}: {x['map']} (seed {x['seed']}) is {'x'.join(map(str, sa))} cells in "
+                         f"{x.get('_file', 'A')} and {'x'.join(map(str, sb))} in {y.get('_file', 'B')}; run `swarm eval` with the "
+                         "same --size for both")
+    ra, rb = x.get("_rules"), y.get("_rules")
+    if ra is not None and rb is not None and ra != rb:
+        diff = ", ".join(f"{k} {ra.get(k)!r} / {rb.get(k)!r}" for k in sorted(ra.keys() | rb.keys())
+                         if ra.get(k) != rb.get(k))
+        raise InputError(f"row {label!r}: {x.get('_file', 'A')} and {y.get('_file', 'B')} ran under other episode settings ({diff}); "
+                         "run `swarm eval` with the same --max-ticks, --pacing and --reconnect for both (bench/bench_ab.py "
+                         "--option NAME compares one setting's values)")
 
 
 def _key(e: dict) -> tuple:
@@ -69,6 +102,8 @@ def compare(a: list[dict], b: list[dict], label: str) -> dict:
                          "with the same --envs, --episodes, --robots and --seed for both")
     keys = sorted(ka)
     pa, pb = [ka[k] for k in keys], [kb[k] for k in keys]
+    for x, y in zip(pa, pb, strict=True):
+        _same_episode(x, y, label)
     d = [y["ticks"] - x["ticks"] for x, y in zip(pa, pb, strict=True)]
     n = len(d)
 

@@ -114,7 +114,9 @@ def evals_table(loaded: dict[str, tuple[str, dict]], baseline: str) -> list[str]
         evs[name] = {(e["map"], e["seed"]): e for e in d["episodes"]}
         shield = " --shield" if str(d.get("decider", "")).endswith(":shield") else ""
         cmd = (f"swarm eval --policy {shlex.quote(str(d.get('policy')))}{shield} --envs {shlex.quote(str(d.get('envs')))} "
-               f"--episodes {len(d['episodes'])} --robots {d.get('robots')} --json {shlex.quote(str(path))}")
+               f"--episodes {len(d['episodes'])} --robots {d.get('robots')}"
+               + (f" --size {d['size']}" if d.get("size") is not None else "")  # recorded since 2026-12-25
+               + (f" --seed {d['seed']}" if d.get("seed") else "") + f" --json {shlex.quote(str(path))}")
         evs[name]["_meta"] = (d.get("decider"), d.get("envs"), d.get("robots"), path, cmd)
     keys = sorted(k for k in evs[baseline] if k != "_meta")
     md = ["", f"The same maps and seeds for every row ({len(keys)} episodes, {evs[baseline]['_meta'][2]} robots, "

@@ -97,6 +97,9 @@ def main() -> None:
 
     ckpt = Path(a.checkpoint)
     state_path = Path(a.state) if a.state else ckpt.with_name(f"{ckpt.stem}_mcts_state.json")
+    if a.state and not state_path.is_file():  # it was taken as "no state": the defaults, said to be the run's
+        raise InputError(f"--state {a.state!r} not found; pass the state.json that swarm train mcts wrote, "
+                         "or leave --state out")
     try:
         train = json.loads(state_path.read_text())["config"] if state_path.is_file() else {}
         if not isinstance(train, dict):
@@ -143,15 +146,18 @@ def main() -> None:
             "s_per_search": statistics.mean(by[m][k]["s_per_search"] for k in by[m]) if m.startswith("search") else None,
         }
     res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "checkpoint": shown(ckpt),
-           "search_config": {k: getattr(base, k) for k in keys}, "maps": a.maps, "robots": a.robots,
+           "search_config": {k: getattr(base, k) for k in keys},
+           "state": shown(state_path) if state_path.is_file() else None, "maps": a.maps, "robots": a.robots,
            "wall_s": wall, "cpus": os.cpu_count(), "rows": rows, "summary": summary}
     out.with_name(out.name + ".json").write_text(json.dumps(res, indent=2) + "\n")
     cmd = shlex.join(["python", "bench/mcts_teacher.py", *sys.argv[1:]])
+    source = (f"from `{shown(state_path)}`" if state_path.is_file() else
+              f"`MCTSConfig`'s defaults: no `{state_path.name}` next to the checkpoint, and `--state` names none")
     md = [f"# The MCTS teacher against the policy it trains (`{cmd.strip()}`)", "",
           f"> {res['date']} · {platform.machine()}, {res['cpus']} cores, {a.workers} workers · wall time {wall:.0f} s · "
           f"checkpoint `{shown(ckpt)}` · {a.robots} robots on `val` maps 0-{a.maps - 1}, one seed each, unshielded, pacing "
           f"`{ep.pacing}`, tick cap {ep.max_ticks}", "",
-          "Search configuration (from the checkpoint's training state; rollout limit and simulations as the rows say): "
+          f"Search configuration ({source}; rollout limit and simulations as the rows say): "
           + ", ".join(f"`{k}`={getattr(base, k)}" for k in keys if k not in ("rollout_limit", "mcts_iteration_num")), "",
           "| decider | makespan ticks (mean ± std) | median ratio to greedy-conn (same map) | median ratio to policy | comm ratio % | return | s per search |",
           "|---|---:|---:|---:|---:|---:|---:|"]

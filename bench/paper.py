@@ -1325,6 +1325,9 @@ def rewrite_section(path: Path, section: str, name: str = "swarm bench paper") -
     )
     text = new if new.endswith("\n") else new + "\n"
     replace_atomically(path, lambda f: f.write(text.encode()))
+    if name != "swarm bench paper":  # which names its --benchmarks file in its plan; a script's --out elsewhere does
+        # not move this section, so a scratch run's rewrite of the checkout's BENCHMARKS.md is said, not silent
+        print(f"section '{name}' of {path} rewritten (--benchmarks FILE puts it in another file)", file=sys.stderr)
 
 
 def publish(md: list[str], out: Path, benchmarks: Path, name: str) -> None:

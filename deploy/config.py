@@ -227,8 +227,9 @@ def run_config_from_dict(data: dict[str, Any], where: str = "config", base: Path
         for key, table in robots.items():
             if not (str(key).isascii() and str(key).isdigit()):
                 raise InputError(f"{where}.robots.{key}: robot ids are integers, e.g. [robots.2]")
-            if not isinstance(table, dict) or set(table) - {"policy"}:
-                raise InputError(f"{where}.robots.{key} takes only 'policy = \"file.onnx\"'")
+            if not isinstance(table, dict) or set(table) - {"policy"}:  # a typo named, as the other tables do
+                other = f": unknown key {sorted(set(table) - {'policy'})[0]!r}" if isinstance(table, dict) else ""
+                raise InputError(f"{where}.robots.{key} takes only 'policy = \"file.onnx\"'{other}")
             if int(key) in seen:
                 raise InputError(f"{where}.robots: [robots.{seen[int(key)]}] and [robots.{key}] both name robot "
                                  f"{int(key)}; keep one")

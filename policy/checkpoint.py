@@ -197,6 +197,11 @@ def load_checkpoint(
     # torch saves a zip archive (or, before 1.6, a pickle stream); anything else is not one,
     # and the weights-only unpickler's own complaint about it would suggest re-saving
     if not (head.startswith(b"PK\x03\x04") or head.startswith(b"\x80")):
+        from policy.inference import sealed_digest
+
+        if head and sealed_digest(p.read_bytes()) is not None:  # the checksum `swarm export` seals its files with
+            raise InputError(f"checkpoint '{name}' is an ONNX export (`swarm export` wrote it) under a torch name; "
+                             "name it .onnx to run it, or pass the .pt checkpoint it was exported from")
         raise InputError(
             f"checkpoint '{name}' is not a torch file (it is {'empty' if not head else 'neither a zip nor a pickle'}); "
             "pass a .pt checkpoint from `swarm train`"

@@ -1002,13 +1002,24 @@ def read_training_state(out: Path, now: dict[str, Any], counter: str, resume_fre
     diff = sorted(k for k in now if k not in resume_free and not (k in RECORDED_SINCE and k not in saved)
                   and not _same_setting(k, saved.get(k), now[k]))
     if diff:
-        named = [flagged(k, flags or {}) + (f": it had {saved.get(k)!r}" if k in PATH_SETTINGS else "") for k in diff]
+        named = [flagged(k, flags or {}) + _had(k, saved.get(k)) for k in diff]
         raise InputError(
             f"cannot resume '{out}': the run was started with other settings "
             f"({', '.join(named)}); "
             "pass the same options as the first run, or another --out"
         )
     return state
+
+
+def _had(name: str, saved: Any) -> str:
+    """``: it had 2`` for a setting the resume refuses: with ``--quick`` or a default behind it, the
+    value to pass again is not on the first run's command line. A table (the reward's) is left
+    out: the flag named is the one of its entries that differs."""
+    if name in PATH_SETTINGS or (type(saved) in (int, float, str, bool)):
+        return f": it had {saved!r}"
+    if type(saved) is list and all(type(v) in (int, float, str) for v in saved):
+        return f": it had {','.join(map(str, saved))}"  # as --robots 3,4 takes it
+    return ""
 
 
 RUN_FILES = ("policy.pt", "best.pt", "dataset.npz", "train_log.csv")

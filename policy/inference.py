@@ -174,6 +174,10 @@ class OnnxPolicy:
         try:
             self.session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf types
+            if data.startswith(b"PK\x03\x04"):  # torch's zip: a checkpoint saved or copied under an ONNX name
+                raise InputError(f"ONNX policy '{self.path}' is a zip archive, as a torch checkpoint is, not an ONNX "
+                                 "export; name it .pt to run it as it is, or export it from its .pt with "
+                                 "`swarm export`") from None
             first = (
                 str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
             )

@@ -170,6 +170,22 @@ def test_mcts_teacher_refuses_a_malformed_state_in_one_line(tmp_path: Path) -> N
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]  # nothing written
 
 
+@pytest.mark.timeout(120)
+def test_mcts_teacher_refuses_a_state_that_is_not_there(tmp_path: Path) -> None:
+    """`--state typo.json` was taken as no state at all: the search ran with MCTSConfig's defaults,
+    and the report said its configuration came "from the checkpoint's training state". (A bad
+    --configs is checked after the state: reaching it would mean the state was taken.)"""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    r = subprocess.run([sys.executable, str(bench / "mcts_teacher.py"), "--state", str(tmp_path / "typo.json"),
+                        "--configs", "x", "--out", str(tmp_path / "t"), "--benchmarks", str(tmp_path / "B.md")],
+                       capture_output=True, text=True, timeout=100, cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert f"--state '{tmp_path / 'typo.json'}' not found" in r.stderr, r.stderr
+    assert not list(tmp_path.iterdir())
+
+
 def test_mcts_teacher_names_the_checkpoint_policy_whatever_its_suffix() -> None:
     """The policy's rows were named "policy" only for a file ending in .pt: a .pth checkpoint's
     rows were named by its path, and the summary's by["policy"] was a KeyError."""
@@ -274,16 +290,22 @@ def test_medium_latency_refuses_bad_numbers_before_measuring(tmp_path: Path, mon
     assert not list(tmp_path.iterdir())
 
 
+def _budget_run(tmp_path: Path) -> tuple[Path, Path]:
+    """A two-iteration MCTS run's train_log.csv and state.json, as mcts_budget reads them."""
+    log, state = tmp_path / "train_log.csv", tmp_path / "state.json"
+    log.write_text("iteration,eval_makespan,eval_return,searches\n0,300,1.0,0\n1,280,1.5,10\n")
+    state.write_text(json.dumps({"config": {"iterations": 1, "episodes": 1, "searches_per_episode": 10,
+                                            "search_every": 4, "max_ticks": 900}}))
+    return log, state
+
+
 def test_mcts_budget_checks_its_evals_before_writing(tmp_path: Path, monkeypatch, capsys) -> None:
     """--evals g=/nope.json was a FileNotFoundError traceback (and a file not JSON, a
     JSONDecodeError); --baseline zz one line but exit code 1."""
     import mcts_budget
     from paper import script_main
 
-    log, state = tmp_path / "train_log.csv", tmp_path / "state.json"
-    log.write_text("iteration,eval_makespan,eval_return,searches\n0,300,1.0,0\n1,280,1.5,10\n")
-    state.write_text(json.dumps({"config": {"iterations": 1, "episodes": 1, "searches_per_episode": 10,
-                                            "search_every": 4, "max_ticks": 900}}))
+    log, state = _budget_run(tmp_path)
     good = tmp_path / "g.json"
     good.write_text(json.dumps({"decider": "greedy-conn", "envs": "val", "robots": 5, "policy": "greedy-conn",
                                 "episodes": [{"map": 0, "seed": 0, "ticks": 300, "comm_ratio": 1.0, "return": 1.0}]}))
@@ -299,6 +321,27 @@ def test_mcts_budget_checks_its_evals_before_writing(tmp_path: Path, monkeypatch
                                           "--out", str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")])
         assert says in _refused(lambda: script_main(mcts_budget.main, "mcts_budget"), capsys)
         assert sorted(tmp_path.iterdir()) == before  # no report, no section written
+
+
+def test_mcts_budget_gives_an_evals_size_and_seed_in_its_command(tmp_path: Path, monkeypatch, capsys) -> None:
+    """An eval of --size 50 --seed 4 was listed as `swarm eval ... --robots 3 --json F`: the
+    command "as the file records it" ran other maps (100 cells, seeds 0..)."""
+    import mcts_budget
+    from paper import script_main
+
+    log, state = _budget_run(tmp_path)
+    ev = tmp_path / "e.json"
+    ev.write_text(json.dumps({"decider": "greedy-conn", "envs": "test", "robots": 3, "policy": "greedy-conn",
+                              "size": 50, "seed": 4,
+                              "episodes": [{"map": "test-000", "seed": 4, "ticks": 300, "comm_ratio": 1.0}]}))
+    monkeypatch.setattr(sys, "argv", ["mcts_budget.py", f"a={log}:{state}", "--evals", f"g={ev}", "--baseline", "g",
+                                      "--out", str(tmp_path / "r"), "--benchmarks", str(tmp_path / "B.md")])
+    with pytest.raises(SystemExit) as done:
+        script_main(mcts_budget.main, "mcts_budget")
+    assert done.value.code == 0
+    assert f"--robots 3 --size 50 --seed 4 --json {ev}`" in (tmp_path / "r.md").read_text()
+    # the section it keeps went where --benchmarks said, and it says so (the checkout's file, by default)
+    assert f"section 'bench mcts_budget' of {tmp_path / 'B.md'} rewritten" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("log", "config", "says"), [

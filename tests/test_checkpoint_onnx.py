@@ -307,6 +307,19 @@ def test_onnx_corrupt_and_unknown_files(onnx_path: Path, tmp_path: Path) -> None
     assert "not found" in _one_line_error(load_policy, tmp_path / "missing.onnx")
 
 
+def test_a_policy_under_the_other_kinds_name_is_said_as_such(ckpt: Path, onnx_path: Path, tmp_path: Path) -> None:
+    """A .pt copied as x.onnx was "not a loadable ONNX model (INVALID_PROTOBUF ...); re-export it",
+    an export copied as y.pt "neither a zip nor a pickle": both name the file's kind and the fix."""
+    as_onnx, as_pt = tmp_path / "x.onnx", tmp_path / "y.pt"
+    as_onnx.write_bytes(ckpt.read_bytes())
+    as_pt.write_bytes(onnx_path.read_bytes())
+    assert "is a zip archive, as a torch checkpoint is, not an ONNX export; name it .pt" in _one_line_error(
+        load_policy, as_onnx)
+    for load in (load_policy, load_checkpoint):  # running it, and training or exporting from it
+        assert "is an ONNX export (`swarm export` wrote it) under a torch name; name it .onnx" in _one_line_error(
+            load, as_pt)
+
+
 def test_policy_input_shape_errors(onnx_path: Path) -> None:
     policy = load_policy(onnx_path)
     batch = random_batch(np.random.default_rng(0), batch=1, candidates=4, robots=5)

@@ -71,3 +71,28 @@ def test_the_report_is_written_and_bad_files_are_one_line_and_exit_2(tmp_path: P
         assert err.startswith("compare_evals: ") and "\n" not in err and "Traceback" not in err, err
     assert compare_evals.main(["--names", "x", "--row", "t", fa, fb, "--out", str(out)]) == 2
     assert "give two names" in capsys.readouterr().err
+
+
+def test_evals_of_other_map_sizes_or_episode_settings_are_refused_not_paired(tmp_path: Path, capsys) -> None:
+    """A map set's map K is named ``test-00K`` at every ``--size``, so two ``swarm eval`` runs at
+    --size 20 and 24 (or at another --pacing) were paired as "the same episodes" and their
+    makespans differenced as if one policy had beaten the other."""
+    from swarm import cli
+
+    def ev(name: str, *extra: str) -> str:
+        out = tmp_path / f"{name}.json"
+        assert cli.main(["eval", "--policy", "greedy", "--envs", "test", "--robots", "2", "--episodes", "2",
+                         "--max-ticks", "150", *extra, "--json", str(out)]) == 0
+        return str(out)
+
+    a, same, other_size, other_rules = (ev("a", "--size", "20"), ev("same", "--size", "20"),
+                                        ev("size", "--size", "24"), ev("rules", "--size", "20", "--pacing", "off"))
+    d = json.loads(Path(a).read_text())
+    assert d["size"] == 20 and [e["map_shape"] for e in d["episodes"]] == [[20, 20], [20, 20]]
+    out = str(tmp_path / "rep")
+    assert compare_evals.main(["--row", "t", a, same, "--out", out]) == 0
+    capsys.readouterr()
+    for b, says in ((other_size, "is 20x20 cells in"), (other_rules, "pacing 'all' / 'off'")):
+        assert compare_evals.main(["--row", "t", a, b, "--out", out]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("compare_evals: row 't': ") and says in err and "\n" not in err, err

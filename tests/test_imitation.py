@@ -439,6 +439,21 @@ def test_a_resume_compares_the_init_file_not_its_spelling(tmp_path: Path, monkey
             read_training_state(out, {"init": "runs/il/policy.pt", "seed": 0}, "iteration", frozenset())
 
 
+def test_a_refused_resume_says_what_the_run_had(tmp_path: Path) -> None:
+    """`--resume` of a `--quick --episodes 2` run without them said only "episodes (--episodes)":
+    the value to pass again, --quick's or a default, was on no command line the user could see."""
+    from policy.imitation import read_training_state
+    from policy.mcts import MCTS_FLAGS
+    from worldsim.errors import InputError
+
+    (tmp_path / "state.json").write_text(json.dumps({"config": {"episodes": 2, "n_robots": [3, 4], "lr": 3e-4},
+                                                     "iteration": 1, "history": []}))
+    with pytest.raises(InputError, match=r"other settings \(episodes \(--episodes\): it had 2, lr \(--lr\): it had "
+                                         r"0.0003, n_robots \(--robots\): it had 3,4\)"):
+        read_training_state(tmp_path, {"episodes": 10, "n_robots": [3, 4, 5], "lr": 1e-3}, "iteration", frozenset(),
+                            MCTS_FLAGS)
+
+
 def test_a_run_that_recorded_no_split_penalty_resumes_as_each_and_no_other(tmp_path: Path) -> None:
     """MCTS runs before `--split-penalty` recorded a reward table without it: they had "each",
     so they resume with it, and refuse "latest" naming the flag."""

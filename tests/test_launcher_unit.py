@@ -1007,8 +1007,9 @@ def test_a_bad_runtime_table_is_one_line_naming_the_key(tmp_path: Path, monkeypa
      ("seed = -1", "config 'c.toml'.seed must be an integer in 0.."),
      ('mapp = "std"', "unknown key 'mapp' in config 'c.toml'"),
      ('[robots.2]\npolicy = "nearest"\nweight = 2', "config 'c.toml'.robots.2 takes only 'policy"),
+     ('[robots.2]\npolcy = "a.onnx"', "robots.2 takes only 'policy = \"file.onnx\"': unknown key 'polcy'"),
      ('[robots.2]\npolicy = 3', "config 'c.toml'.robots.2.policy must be a string")],
-    ids=["empty-map", "negative-seed", "unknown-key", "robot-table-key", "robot-policy-type"],
+    ids=["empty-map", "negative-seed", "unknown-key", "robot-table-key", "robot-table-typo", "robot-policy-type"],
 )
 def test_a_bad_config_value_is_one_line_naming_the_key(tmp_path: Path, monkeypatch, text: str, needle: str) -> None:
     from deploy.config import load_toml, run_config_from_dict

@@ -219,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 m = res.metrics.summary()
                 m["return"] = tracker.episode_return()
+                # a map set's K-th map at another --size has the same name: its shape tells them apart
+                m["map_shape"] = list(grid.shape)
                 rows.append(m)
                 bar.advance(task)
     except BaseException as exc:  # a Ctrl-C: the episodes done so far are kept (table and --json), then 130
@@ -238,6 +240,8 @@ def run(args: argparse.Namespace) -> int:
             "decider": decider.name,
             "envs": args.envs,
             "robots": cfg.n_robots,
+            "size": args.size,
+            "seed": args.seed,
             "episode": asdict(cfg),
             "episodes": rows,
             "summary": summary,
