@@ -311,17 +311,6 @@ def _idle(kn: Knowledge, cfg: EpisodeConfig, cands: Candidates, reason: str) -> 
     return Decision(kn.robot, pos, path, cands, np.zeros(0), -1, idle=True, reason=reason)
 
 
-def plan_to(belief: np.ndarray, start: np.ndarray, goal: tuple[int, int], optimistic: bool) -> np.ndarray | None:
-    """Shortest path on a belief: through known-free cells, or also unknown ones (optimistic)."""
-    passable = belief != OCCUPIED if optimistic else belief == FREE
-    passable = passable.copy()
-    passable[start[0], start[1]] = True
-    dist = distance_field(passable, start[None], -1)
-    if dist[goal[0], goal[1]] < 0:
-        return None
-    return extract_path(dist, passable, goal)
-
-
 def nearest_reachable(dist: np.ndarray, goal: tuple[int, int]) -> tuple[int, int]:
     """The cell with a distance (``dist >= 0``) nearest to ``goal`` in a straight line; of
     those, the nearest by the path, then the first in row-major order."""
