@@ -418,6 +418,7 @@ class Launcher:
         self._previous_handlers: dict[int, Any] = {}
         self._result: LaunchResult | None = None
         self._failed_noted: set[str] = set()
+        self._others_noted = False
         self._world_noted = False
         """Whether the world's end was noted: robots that failed after it are noted after it."""
         self._zygote: Zygote | None = None
@@ -632,14 +633,18 @@ class Launcher:
             self.note(f"{_names(group)} {how} after the world ended ({logs})")
         return world_running
 
-    def supervise(self, on_poll: Callable[[], None] | None = None) -> LaunchResult:
-        """Run until the world exits or a stop signal arrives; end every child; the result."""
+    def supervise(self, on_poll: Callable[[], None] | None = None,
+                  robots_alive: Callable[[], int | None] | None = None) -> LaunchResult:
+        """Run until the world exits or a stop signal arrives; end every child; the result.
+
+        ``robots_alive``: how many robots the world counts alive now, from its live metrics (None
+        when it has said nothing lately); see :meth:`_every_robot_gone`."""
         if self.world is None:
             raise RuntimeError("call Launcher.start() before supervise()")
         while self.stop_signal is None and self.poll():
             if on_poll is not None:
                 on_poll()
-            if self._every_robot_gone():
+            if self._every_robot_gone(robots_alive):
                 self._end_world("every robot process has exited, so nothing is left to explore: stopping the world")
                 break
             time.sleep(self.poll_s)
@@ -650,17 +655,31 @@ class Launcher:
         self.poll()
         return self.result()
 
-    def _every_robot_gone(self) -> bool:
+    def _every_robot_gone(self, robots_alive: Callable[[], int | None] | None = None) -> bool:
         """Every robot process this launcher started has failed (exited non-zero) and the
         world has run on for ``robots_gone_s`` since: it would wait for robots to rejoin, and
         this launcher starts none again. (Robots that exit 0 saw the run end: the world is
-        finishing, its recording perhaps, and is left to it.)"""
+        finishing, its recording perhaps, and is left to it.) A robot started again by hand
+        (the README's way to bring one back) is no process of this launcher's: while the
+        world's live metrics (``robots_alive``) count one alive, the run has a team and goes
+        on; it was stopped 3 s after the last of the launcher's own robots died."""
         if not self.robots or any(r.running or r.returncode == 0 for r in self.robots):
             self._robots_gone_at = None
             return False
         if self._robots_gone_at is None:
             self._robots_gone_at = time.monotonic()
-        return time.monotonic() - self._robots_gone_at >= self.robots_gone_s
+        if time.monotonic() - self._robots_gone_at < self.robots_gone_s:
+            return False
+        # asked only now: the world has had robots_gone_s to count this launcher's robots lost
+        alive = robots_alive() if robots_alive is not None else None
+        if alive:
+            if not self._others_noted:
+                self._others_noted = True
+                self.note(f"every robot process this launcher started has exited, but the world counts {alive} "
+                          f"robot{'s' if alive != 1 else ''} alive (started by hand): the run goes on")
+            self._robots_gone_at = time.monotonic()  # and is looked at again robots_gone_s on
+            return False
+        return True
 
     def _end_world(self, why: str) -> None:
         """SIGINT to the world (it writes its partial metrics), ``interrupt_s``, then SIGKILL."""

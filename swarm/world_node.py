@@ -577,6 +577,15 @@ class WorldNode:
         if self._t_done is not None:  # the teardown's
             return
         at = ", ".join(self.opts.connect)
+        if self.st is None:
+            # still waiting for the team: nothing ends, and robots that join once the router is
+            # back start the episode (it said a lockstep run ended here, and one went on to finish)
+            why = self.still.line() if self.still.stood_still() else "it stopped, or the network to it went"
+            log.warning("the link to the router at %s closed (%s) before the episode started: any robot that had "
+                        "joined loses this world and leaves (start it again); the world waits for its robots as "
+                        "before (--ready-timeout %g s from its start), and robots started once the router is back "
+                        "join (Zenoh reconnects when it can)", at, why, self.opts.ready_timeout)
+            return
         realtime = self.opts.mode == "realtime"  # lockstep cannot step without them: "every robot is lost"
         wait = (f"it goes on for {self.opts.lost_timeout:g} s (--lost-timeout), then fails" if self.opts.lost_timeout
                 else "it goes on to its tick cap")

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from runtime_helpers import Procs, children_of, end_by_pid, endpoint, read_json, running
+from runtime_helpers import Procs, children_of, end_by_pid, endpoint, owned, read_json, running
 
 from deploy.runs import read_latest
 
@@ -402,3 +402,75 @@ def test_a_realtime_world_whose_every_robot_is_lost_fails_after_lost_timeout_unl
     d = read_json(out)
     assert d["partial"] is True and d["metrics"]["ticks"] < 3000, d
     assert d["metrics"]["done_reason"] == ("interrupted" if rejoin else "failed"), d["metrics"]
+
+
+def test_a_launched_run_goes_on_while_a_robot_restarted_by_hand_is_in_it(tmp_path):
+    """A robot that died can be started again into a launched run (README). Once the last of
+    the launcher's own robot processes had died, the launcher stopped the world 3 s later
+    ("every robot process has exited, so nothing is left to explore") with the robot started
+    by hand alive in the run; the world's live metrics, which count it, now keep the run
+    going (also with --no-progress), and it stops once that robot is gone too."""
+    runs, run = tmp_path / "runs", "byhand"
+    err = tmp_path / "launch.err"
+    with open(err, "w") as err_f, Procs(tmp_path) as procs:
+        launcher = subprocess.Popen(
+            [sys.executable, "-m", "swarm", "launch", "--robots", "2", "--map", "std", "--mode", "realtime", "--rate",
+             "5", "--decider", "greedy-conn", "--run", run, "--no-record", "--no-auth", "--no-progress",
+             "--log-level", "INFO", "--out", str(runs)],
+            stdout=subprocess.DEVNULL, stderr=err_f, stdin=subprocess.DEVNULL, start_new_session=True)
+        with owned(launcher):
+            deadline = time.monotonic() + 60
+            latest = None
+            while time.monotonic() < deadline:
+                latest = read_latest(runs)
+                world_log = runs / run / "world.log"
+                if latest is not None and world_log.exists() and "the episode starts" in world_log.read_text():
+                    break
+                time.sleep(0.2)
+            assert latest is not None and {"world", "robot-0", "robot-1"} <= set(latest.pids), latest
+            os.kill(latest.pids["robot-1"], signal.SIGKILL)
+            procs.start("robot1", "robot", "--id", "1", "--run", run, "--connect", latest.connect)
+            deadline = time.monotonic() + 30
+            while "robot 1 rejoined" not in (runs / run / "world.log").read_text() and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert "robot 1 rejoined" in (runs / run / "world.log").read_text(), err.read_text()
+            os.kill(latest.pids["robot-0"], signal.SIGKILL)  # the last of the launcher's own robots
+            # the launcher looks 3 s after it, and stopped the world then: well past that, it runs on
+            deadline = time.monotonic() + 10
+            while "alive (started by hand)" not in err.read_text() and time.monotonic() < deadline:
+                time.sleep(0.2)
+            time.sleep(2.0)
+            notes = err.read_text()
+            assert launcher.poll() is None and running(latest.pids["world"]), notes
+            assert "nothing is left to explore" not in notes and "counts 1 robot alive" in notes, notes
+            procs.kill("robot1", signal.SIGKILL)  # now no robot is left: the launcher stops the world
+            assert launcher.wait(timeout=40) == 1, err.read_text()
+            notes = err.read_text()
+            assert "every robot process has exited, so nothing is left to explore" in notes, notes
+            assert "Traceback" not in notes
+
+
+def test_a_world_whose_router_restarts_before_its_robots_join_says_it_still_waits_for_them(tmp_path):
+    """A lockstep world waiting for its team on a separate router that restarts: it said "the
+    robots lose this world and leave; this lockstep run ends with them (start it again ...)",
+    and then it did not end: the robots started once the router was back ran the episode to
+    its end. It now says that it waits for them, and does."""
+    ep, run = endpoint(), "rwait"
+    out = tmp_path / "m.json"
+    with Procs(tmp_path) as procs:
+        procs.start("router", "router", "--listen", ep)
+        procs.start("world", "world", "--map", "random", "--size", "24", "--robots", "2", "--decider", "greedy-conn",
+                    "--run", run, "--connect", ep, "--ready-timeout", "60", "--json", str(out), "--log-level", "INFO")
+        procs.wait_for_log("world", "joined the router", 60)
+        procs.kill("router", signal.SIGKILL)
+        procs.wait("router", 10)
+        procs.wait_for_log("world", f"the link to the router at {ep} closed", 20)
+        log = procs.log("world")
+        assert "before the episode started" in log and "the world waits for its robots" in log, log
+        assert "this lockstep run ends with them" not in log and "lose this world and leave; it goes on" not in log, log
+        procs.start("router2", "router", "--listen", ep)
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        assert procs.wait("world", 90) == 0, procs.log("world")
+        assert [procs.wait(f"robot{i}", 20) for i in range(2)] == [0, 0]
+    assert read_json(out)["metrics"]["done_reason"] in ("explored", "no reachable frontier")

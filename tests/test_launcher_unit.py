@@ -325,6 +325,28 @@ def test_a_world_left_with_no_robot_process_is_stopped(tmp_path: Path, fakes) ->
         assert_gone(c.pid)
 
 
+@pytest.mark.parametrize("alive", [None, 0, 1])
+def test_a_world_with_a_robot_started_by_hand_is_not_stopped_when_the_launchers_own_are_gone(tmp_path: Path, fakes,
+                                                                                            alive) -> None:
+    """Every robot process of the launcher's failed, but the world's live metrics count a
+    robot alive (one started again by hand, as the README says a dead one can be): the world
+    runs on (the fake one to its end, 0). Counting none, or saying nothing lately (None), it
+    is stopped as before."""
+    notes: list[str] = []
+    launcher = launch(tmp_path, fakes, "run:3", {0: "fail", 1: "fail", 2: "fail"}, robots_gone_s=0.3,
+                      on_note=notes.append)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise(robots_alive=lambda: alive)
+    if alive:
+        assert result.codes["world"] == 0 and not any("nothing is left" in n for n in notes), notes
+        assert sum("counts 1 robot alive (started by hand): the run goes on" in n for n in notes) == 1, notes
+    else:
+        assert result.codes["world"] == 130 and any("every robot process has exited" in n for n in notes), notes
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
 @pytest.mark.parametrize(("reason", "says"), [("explored", "episode metrics"), ("interrupted", "partial metrics (stopped)"),
                                              ("failed", "partial metrics (failed)")])
 def test_the_summary_of_a_run_the_world_wrote_partial_metrics_for_says_so(tmp_path: Path, capsys, reason, says) -> None:

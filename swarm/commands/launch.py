@@ -177,14 +177,17 @@ class Progress:
     thread (no Python callback on Zenoh's threads at all)."""
 
     def __init__(self, connect: str, run: str, n_robots: int, tty: bool,
-                 login: tuple[str, str] | None = None) -> None:
+                 login: tuple[str, str] | None = None, show: bool = True) -> None:
         import zenoh
 
         from swarm.keys import Keys
 
         self.n_robots = n_robots
         self.tty = tty
+        self.show = show
+        """False (--no-progress): the metrics are read, for :meth:`alive`, and nothing is printed."""
         self.last: Any = None
+        self.last_at = 0.0  # time.monotonic() when self.last came
         self.last_print = 0.0
         self.started = time.monotonic()
         self._shown = False
@@ -218,9 +221,12 @@ class Progress:
         if sample is not None:
             try:
                 self.last = decode(sample.payload.to_bytes(), Metrics)
+                self.last_at = time.monotonic()
                 fresh = True
             except MessageError:
                 pass
+        if not self.show:
+            return
         self._dirty = self._dirty or fresh
         now = time.monotonic()
         if self.tty:  # redraw the \r line on news, and each second (the wait counter)
@@ -233,6 +239,15 @@ class Progress:
         elif self.last is None and now - self.last_print >= 10.0:
             print(self.line(), flush=True)
             self.last_print = now
+
+    def alive(self, stale_s: float) -> int | None:
+        """The robots the world counts alive in its last metrics, if they came within ``stale_s``
+        (it sends them every tick); None when it has said nothing as recent, or not the count.
+        It counts the robots started by hand into the run too, which the launcher does not know."""
+        m = self.last
+        if m is None or time.monotonic() - self.last_at > stale_s or "alive" not in m.extra:
+            return None
+        return int(m.extra["alive"])
 
     def _draw(self, text: str) -> None:
         pad = max(0, self._width - len(text))
@@ -444,16 +459,23 @@ def run(args: argparse.Namespace) -> int:
             return 1
         print(f"run {plan.run}: world on {launcher.connect}, {plan.n_robots} robot{'s' if plan.n_robots != 1 else ''} "
               f"(logs in {launcher.run_dir.path}/)", flush=True)
-        if not args.no_progress and launcher.stop_signal is None:
+        # with --no-progress too: the world's metrics count the robots alive, those started by
+        # hand into the run among them, which keep the run going once the launcher's own are gone
+        if launcher.stop_signal is None:
             try:
                 creds = launcher.credentials
                 login = creds.login(OPERATOR_USER) if creds is not None else None
-                progress = Progress(launcher.connect, plan.run, plan.n_robots, sys.stdout.isatty(), login)
+                progress = Progress(launcher.connect, plan.run, plan.n_robots, sys.stdout.isatty(), login,
+                                    show=not args.no_progress)
             except Exception as exc:  # zenoh.ZError and friends: run on without progress
-                on_note(f"no live progress ({str(exc).splitlines()[0][:120]})")
+                if not args.no_progress:
+                    on_note(f"no live progress ({str(exc).splitlines()[0][:120]})")
                 progress = None
+        # metrics go out every tick: older than 3 ticks (2 s at least), the world has stalled
+        stale_s = max(2.0, 3.0 / (plan.rate or 10.0)) if plan.mode == "realtime" else 2.0  # 10: the world's default
         try:
-            result = launcher.supervise(on_poll=progress.update if progress else None)
+            result = launcher.supervise(on_poll=progress.update if progress else None,
+                                        robots_alive=(lambda: progress.alive(stale_s)) if progress else None)
         finally:
             if progress is not None:
                 progress.close()
