@@ -1139,16 +1139,20 @@ def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
-def on_link_closed(session: zenoh.Session, callback: Callable[[], None]) -> zenoh.TransportEventsListener:
+def on_link_closed(session: zenoh.Session, callback: Callable[[], None],
+                   opened: Callable[[], None] | None = None) -> zenoh.TransportEventsListener:
     """Call ``callback()`` when a transport of ``session`` (a client's: the one to its router)
     closes, on Zenoh's thread and before it reconnects (which declares the session's tokens
-    again, a few milliseconds on); undeclare what it returns to stop."""
+    again, a few milliseconds on), and ``opened()`` when one opens after that (the first, at the
+    session's open, is not told); undeclare what it returns to stop."""
 
-    def closed(event: zenoh.TransportEvent) -> None:
-        if event.kind == zenoh.SampleKind.DELETE:
+    def event(e: zenoh.TransportEvent) -> None:
+        if e.kind == zenoh.SampleKind.DELETE:
             callback()
+        elif e.kind == zenoh.SampleKind.PUT and opened is not None:
+            opened()
 
-    return session.info.declare_transport_events_listener(closed, history=False)
+    return session.info.declare_transport_events_listener(event, history=False)
 
 
 class StandStill:

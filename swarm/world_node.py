@@ -243,6 +243,8 @@ class WorldNode:
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
         self._t_done: float | None = None
+        self._link_closed_at: float | None = None
+        """time.monotonic() when the link to an external router closed, until it opens again."""
         self.cpu_s: float | None = None
         """CPU seconds of this process (all its threads) during the episode."""
         self.loop_cpu_s: float | None = None
@@ -508,7 +510,8 @@ class WorldNode:
             token = declare_token(session, f"{self.keys.prefix}/world/alive")
             # on an external router: say when the link to it closes (every robot is then out of reach,
             # each lost after its lease; the run ends at its tick cap), which the robots' losses alone do not
-            links = on_link_closed(session, self._router_link_closed) if self.opts.connect else None
+            links = (on_link_closed(session, self._router_link_closed, self._router_link_opened) if self.opts.connect
+                     else None)
             pubs = {
                 # not express: a put only queues (2 us, against 15 us express), at the same latency
                 "obs": [declare_publisher(session, self.keys.obs(i)) for i in range(self.n)],
@@ -576,6 +579,7 @@ class WorldNode:
         it (woken from a SIGSTOP, it had blamed the router, which never stopped)."""
         if self._t_done is not None:  # the teardown's
             return
+        self._link_closed_at = time.monotonic()
         at = ", ".join(self.opts.connect)
         if self.st is None:
             # still waiting for the team: nothing ends, and robots that join once the router is
@@ -598,6 +602,17 @@ class WorldNode:
                         "lose this world and leave; %s (Zenoh reconnects when it can)", at,
                         f"{wait}, and robots started again meanwhile, once the router is back, rejoin"
                         if realtime else "this lockstep run ends with them (start it again once the router is back)")
+
+    def _router_link_opened(self) -> None:
+        """(On Zenoh's thread.) A link to the external router opened after one closed: Zenoh
+        reconnected. Said, with how long it was down (an operator who read "closed" heard
+        nothing more, though the world went on and robots could join again)."""
+        closed, self._link_closed_at = self._link_closed_at, None
+        if closed is None or self._t_done is not None:
+            return
+        joins = self.st is None or self.opts.mode == "realtime"  # a lockstep episode ended with its robots
+        log.warning("the link to the router at %s is back after %.1f s%s", ", ".join(self.opts.connect),
+                    time.monotonic() - closed, ": robots started again join" if joins else "")
 
     async def _refuse_a_twin(self, session) -> None:
         """Refuse to join a router where this run's world node is alive already: two worlds

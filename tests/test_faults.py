@@ -257,8 +257,12 @@ def test_robots_that_lose_a_separate_router_say_it_may_be_the_router(tmp_path):
             assert procs.wait(f"robot{i}", 20) == 3, procs.log(f"robot{i}")
             log = procs.log(f"robot{i}")
             assert f"no router answers at {ep} now" in log and "Traceback" not in log, log
-        # and the world, which runs on to its tick cap with every robot lost, says why
+        # and the world, which runs on with every robot lost, says why, and when the router is back
         procs.wait_for_log("world", f"the link to the router at {ep} closed", 10)
+        assert "is back after" not in procs.log("world")
+        procs.start("router2", "router", "--listen", ep)
+        procs.wait_for_log("world", f"the link to the router at {ep} is back after", 30)
+        assert "robots started again join" in procs.log("world")
 
 
 def test_robots_leave_within_seconds_when_a_separate_router_hangs(tmp_path):
@@ -469,6 +473,8 @@ def test_a_world_whose_router_restarts_before_its_robots_join_says_it_still_wait
         assert "before the episode started" in log and "the world waits for its robots" in log, log
         assert "this lockstep run ends with them" not in log and "lose this world and leave; it goes on" not in log, log
         procs.start("router2", "router", "--listen", ep)
+        procs.wait_for_log("world", f"the link to the router at {ep} is back after", 30)  # it said nothing more
+        assert "robots started again join" in procs.log("world")
         for i in range(2):
             procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
         assert procs.wait("world", 90) == 0, procs.log("world")
