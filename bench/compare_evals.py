@@ -99,7 +99,7 @@ def compare(a: list[dict], b: list[dict], label: str) -> dict:
     if ka.keys() != kb.keys():
         only = sorted(ka.keys() ^ kb.keys())[:3]
         raise InputError(f"row {label!r}: the two sides ran different episodes (e.g. {only}); run `swarm eval` "
-                         "with the same --envs, --episodes, --robots and --seed for both")
+                         "with the same --envs, --episodes, --robots, --seed and --size for both")
     keys = sorted(ka)
     pa, pb = [ka[k] for k in keys], [kb[k] for k in keys]
     for x, y in zip(pa, pb, strict=True):

@@ -145,7 +145,7 @@ class OnnxPolicy:
 
     OPTIMIZATION = ("basic", "all")
     """onnxruntime's graph optimisation levels this backend takes. ``basic`` (the default) runs
-    this network 15-20 % faster than ``all`` at B = 1 and K = 15-64 candidates (``all``'s
+    this network 14-26 % faster than ``all`` at B = 1 and K = 16-64 candidates (``all``'s
     fusions and layouts cost more than they save on such small matrices) and builds the session
     faster; the logits differ by a few 1e-6 (``python bench/bench_policy_latency.py``)."""
 

@@ -73,6 +73,18 @@ def test_the_report_is_written_and_bad_files_are_one_line_and_exit_2(tmp_path: P
     assert "give two names" in capsys.readouterr().err
 
 
+def test_generated_maps_of_another_size_are_refused_naming_size() -> None:
+    """A generated map's name has its size in it (random-20x20-s0), so evals at --size 20 and 24
+    are other episodes: the refusal said to pass the same --envs, --episodes, --robots and
+    --seed, the four that were the same, and not the --size that was not."""
+    def gen(side: int) -> list[dict]:
+        return [{**_ep(0, k, 500), "map": f"random-{side}x{side}-s{k}"} for k in range(2)]
+
+    with pytest.raises(InputError, match="the two sides ran different episodes") as exc:
+        compare_evals.compare(gen(20), gen(24), "r")
+    assert "--size" in str(exc.value), exc.value
+
+
 def test_evals_of_other_map_sizes_or_episode_settings_are_refused_not_paired(tmp_path: Path, capsys) -> None:
     """A map set's map K is named ``test-00K`` at every ``--size``, so two ``swarm eval`` runs at
     --size 20 and 24 (or at another --pacing) were paired as "the same episodes" and their

@@ -408,6 +408,20 @@ def test_a_realtime_world_whose_every_robot_is_lost_fails_after_lost_timeout_unl
     assert d["metrics"]["done_reason"] == ("interrupted" if rejoin else "failed"), d["metrics"]
 
 
+def _launched_episode_started(runs: Path, run: str):
+    """The launched run's record (its processes' pids) once its world says the episode starts."""
+    deadline = time.monotonic() + 60
+    latest = None
+    while time.monotonic() < deadline:
+        latest = read_latest(runs)
+        world_log = runs / run / "world.log"
+        if latest is not None and world_log.exists() and "the episode starts" in world_log.read_text():
+            break
+        time.sleep(0.2)
+    assert latest is not None and {"world", "robot-0", "robot-1"} <= set(latest.pids), latest
+    return latest
+
+
 def test_a_launched_run_goes_on_while_a_robot_restarted_by_hand_is_in_it(tmp_path):
     """A robot that died can be started again into a launched run (README). Once the last of
     the launcher's own robot processes had died, the launcher stopped the world 3 s later
@@ -423,15 +437,7 @@ def test_a_launched_run_goes_on_while_a_robot_restarted_by_hand_is_in_it(tmp_pat
              "--log-level", "INFO", "--out", str(runs)],
             stdout=subprocess.DEVNULL, stderr=err_f, stdin=subprocess.DEVNULL, start_new_session=True)
         with owned(launcher):
-            deadline = time.monotonic() + 60
-            latest = None
-            while time.monotonic() < deadline:
-                latest = read_latest(runs)
-                world_log = runs / run / "world.log"
-                if latest is not None and world_log.exists() and "the episode starts" in world_log.read_text():
-                    break
-                time.sleep(0.2)
-            assert latest is not None and {"world", "robot-0", "robot-1"} <= set(latest.pids), latest
+            latest = _launched_episode_started(runs, run)
             os.kill(latest.pids["robot-1"], signal.SIGKILL)
             procs.start("robot1", "robot", "--id", "1", "--run", run, "--connect", latest.connect)
             deadline = time.monotonic() + 30
@@ -480,3 +486,26 @@ def test_a_world_whose_router_restarts_before_its_robots_join_says_it_still_wait
         assert procs.wait("world", 90) == 0, procs.log("world")
         assert [procs.wait(f"robot{i}", 20) for i in range(2)] == [0, 0]
     assert read_json(out)["metrics"]["done_reason"] in ("explored", "no reachable frontier")
+
+
+def test_a_slow_realtime_run_whose_every_robot_died_is_not_said_to_have_one_started_by_hand(tmp_path):
+    """The launcher asks the world's metrics how many robots are alive 3 s after the last of its
+    own died; the world counts a loss at its next tick, and at --rate 0.1 (10 s a tick) it had
+    not ticked since: its robots, dead, were "2 robots alive (started by hand): the run goes on".
+    It now asks two ticks on, and stops the world with no word of robots started by hand."""
+    runs, run = tmp_path / "runs", "slowrate"
+    err = tmp_path / "launch.err"
+    with open(err, "w") as err_f:
+        launcher = subprocess.Popen(
+            [sys.executable, "-m", "swarm", "launch", "--robots", "2", "--map", "random", "--size", "24", "--mode",
+             "realtime", "--rate", "0.1", "--decider", "greedy-conn", "--run", run, "--no-record", "--no-auth",
+             "--no-progress", "--log-level", "INFO", "--out", str(runs)],
+            stdout=subprocess.DEVNULL, stderr=err_f, stdin=subprocess.DEVNULL, start_new_session=True)
+        with owned(launcher):
+            latest = _launched_episode_started(runs, run)
+            for name in ("robot-0", "robot-1"):  # within the first 10 s tick: the world counts both alive
+                os.kill(latest.pids[name], signal.SIGKILL)
+            assert launcher.wait(timeout=60) == 1, err.read_text()
+            notes = err.read_text()
+            assert "every robot process has exited, so nothing is left to explore" in notes, notes
+            assert "started by hand" not in notes and "Traceback" not in notes, notes

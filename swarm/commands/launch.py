@@ -448,7 +448,10 @@ def run(args: argparse.Namespace) -> int:
     from worldsim.grid import warm_up
 
     warm_up()
-    launcher = Launcher(plan, root=args.out, on_note=on_note)
+    # the world counts a dead robot lost at its next tick: asked 3 s after the launcher's own had
+    # died, a world ticking slower still counted them alive ("started by hand"); two ticks on, it has not
+    gone_s = max(3.0, 2.0 / plan.rate) if plan.mode == "realtime" and plan.rate else 3.0
+    launcher = Launcher(plan, root=args.out, on_note=on_note, robots_gone_s=gone_s)
     with launcher:
         try:
             launcher.start()
