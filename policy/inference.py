@@ -144,10 +144,10 @@ class OnnxPolicy:
     kind: Literal["torch", "onnx"] = "onnx"
 
     OPTIMIZATION = ("basic", "all")
-    """onnxruntime's graph optimisation levels this backend takes. ``basic`` (the default) runs
-    this network 14-26 % faster than ``all`` at B = 1 and K = 16-64 candidates (``all``'s
-    fusions and layouts cost more than they save on such small matrices) and builds the session
-    faster; the logits differ by a few 1e-6 (``python bench/bench_policy_latency.py``)."""
+    """onnxruntime's graph optimisation levels this backend takes. ``basic`` is the default: on
+    this network ``all`` takes 14-26 % longer at B = 1 and K = 16-64 candidates (its fusions and
+    layouts cost more than they save on such small matrices) and builds the session slower; the
+    logits differ by a few 1e-6 (``python bench/bench_policy_latency.py``)."""
 
     def __init__(self, path: str | os.PathLike[str], *, threads: int = 1, optimization: str = "basic") -> None:
         import onnxruntime as ort
