@@ -501,6 +501,54 @@ def test_blocked_leader_replans_round_an_unseen_wall() -> None:
     assert st.travelled[0] > 8, "the detour is longer than the straight plan"
 
 
+# a diagonal wall, 8-connected: no robot gets through it (a diagonal step needs both of its
+# orthogonal neighbours free), and the far side is another room
+DIAGONAL_WALL = """
+##############
+#S........#..#
+#........#...#
+#.......#....#
+#......#.....#
+#.....#......#
+#....#.......#
+#...#........#
+#..#.........#
+#.#......G...#
+##...........#
+##############
+"""
+
+
+def test_no_step_cuts_the_corner_of_a_wall_it_planned_through_unseen() -> None:
+    """The leader's way to a human's goal goes through unknown cells, and ran diagonally
+    between the two wall cells of an unseen diagonal wall: the engine checked only the cell
+    stepped on, so the leader walked into a room it cannot reach. A diagonal step with a
+    wall beside it is blocked, as a step onto a wall is, and the leader replans."""
+    grid, marks = grid_map(DIAGONAL_WALL)
+    goal = marks["G"]
+    assert not grid.reachable()[goal], "the goal is beyond the wall"
+    cfg = EpisodeConfig(n_robots=1, max_ticks=100, coverage_done=1.0, sensor=SensorConfig(range=2.0, n_rays=180))
+    world = engine.make_world(grid, cfg)
+    st = engine.reset(world, np.array([marks["S"]]))
+    st = engine.set_external_goal(st, world, goal)
+    rngs = robot_rngs(0, 1)
+    plans: list[Decision] = []
+    blocked = 0
+    while not st.done and st.external_goal is not None:
+        before = st.pos[0].copy()
+        st = decide_due(st, world, {}, rngs, lambda _s, d: plans.append(d))
+        st = engine.step(st, world)
+        r, c = st.pos[0]
+        assert not grid.occupied[before[0], c] and not grid.occupied[r, before[1]], (
+            f"tick {st.tick}: the step {tuple(before)} -> {(int(r), int(c))} cut a wall's corner")
+        assert grid.reachable()[r, c]
+        blocked += int(st.blocked[0])
+    first = plans[0].path
+    assert len(first) == 9 and not grid.occupied[first[:, 0], first[:, 1]].any(), "straight down the diagonal"
+    assert blocked >= 1, "blocked at the wall"
+    assert st.done_reason == "explored", st.done_reason
+
+
 def test_unreachable_external_goal_idles_the_leader() -> None:
     grid, _ = grid_map(THREE_ROOMS)
     cfg = EpisodeConfig(n_robots=1, sensor=SensorConfig(range=3.0, n_rays=120))

@@ -3,7 +3,8 @@
 One tick, in named phases (:func:`step`):
 
 1. ``_move``   each living robot advances one cell along its path; the leader may wait
-               (pacing); a robot whose next cell turns out to be a wall stays (blocked).
+               (pacing); a robot whose next cell turns out to be a wall, or a diagonal
+               step past a wall's corner, stays (blocked).
 2. ``_sense``  robots that moved scan; their beliefs and the team map are updated.
 3. ``_comm``   the comm graph of the new tick (disk or line of sight), its components.
 4. ``_share``  robots in one component merge beliefs and learn each other's pose and path.
@@ -202,7 +203,14 @@ def _move(st: WorldState, world: World) -> np.ndarray:
     # a robot still due to decide (realtime: its answer is late) stands still; in lockstep
     # every due robot has decided before the tick, so this never holds anyone there
     nxt[st.due] = st.pos[st.due]
-    wall = world.occupied[nxt[:, 0], nxt[:, 1]]
+    # a diagonal step needs both of its orthogonal neighbours free (grid's motion rule). Paths
+    # planned through unknown cells (the leader's way to a human's goal; a robot process's
+    # plan) can run between the two wall cells of a diagonal wall, which checking only the
+    # cell stepped on let the robot pass: such a step is blocked as one onto a wall is
+    occ = world.occupied
+    diag = (nxt[:, 0] != st.pos[:, 0]) & (nxt[:, 1] != st.pos[:, 1])
+    corner = diag & (occ[st.pos[:, 0], nxt[:, 1]] | occ[nxt[:, 0], st.pos[:, 1]])
+    wall = occ[nxt[:, 0], nxt[:, 1]] | corner
     st.blocked = wall & st.alive
     nxt[wall] = st.pos[wall]
     st.forced, st.forced_rule, st.forced_stood = (), "", False
