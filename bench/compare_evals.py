@@ -48,7 +48,10 @@ def episodes(pattern: str) -> list[dict]:
             for e in eps:
                 _ = (e["map"], e["seed"], e["n_robots"], *(e[k] for k in KEYS))
             rules = d.get("episode")  # the file's episode settings, where it records them
-            eps = [{**e, "_rules": _flat(rules) if isinstance(rules, dict) else None, "_file": f} for e in eps]
+            flat = _flat(rules) if isinstance(rules, dict) else None
+            if flat is not None:  # files from before --lidar: every lidar was the sampled one
+                flat.setdefault("sensor.rays", "sampled")
+            eps = [{**e, "_rules": flat, "_file": f} for e in eps]
         except (OSError, EOFError, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{f}: not a `swarm eval --json` output ({type(exc).__name__}: {exc}); "
                              "write one with `swarm eval ... --json FILE`") from None
@@ -80,7 +83,7 @@ def _same_episode(x: dict, y: dict, label: str) -> None:
         diff = ", ".join(f"{k} {ra.get(k)!r} / {rb.get(k)!r}" for k in sorted(ra.keys() | rb.keys())
                          if ra.get(k) != rb.get(k))
         raise InputError(f"row {label!r}: {x.get('_file', 'A')} and {y.get('_file', 'B')} ran under other episode settings ({diff}); "
-                         "run `swarm eval` with the same --max-ticks, --pacing and --reconnect for both (bench/bench_ab.py "
+                         "run `swarm eval` with the same --max-ticks, --pacing, --reconnect and --lidar for both (bench/bench_ab.py "
                          "--option NAME compares one setting's values)")
 
 

@@ -62,10 +62,12 @@ def seconds(text: str) -> float:
 
 
 def add_episode_rule_arguments(p: argparse.ArgumentParser) -> None:
-    """The motion guard and reconnect rule flags (``swarm eval`` takes them too)."""
+    """The motion guard, reconnect rule and lidar flags (``swarm eval`` takes them too)."""
     p.add_argument("--pacing", choices=["off", "leader", "all"], help="motion guard (default all)")
     p.add_argument("--reconnect", choices=["straight", "walk"],
                    help="how the expert measures the way back to the team (default walk; straight is the paper's rule)")
+    p.add_argument("--lidar", choices=["sampled", "exact"], help="how a lidar ray finds its cells: sampled every "
+                   "0.25 cells (the default, what the stored benchmarks ran; sees past some wall corners) or exact")
 
 
 def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> EpisodeConfig:
@@ -74,6 +76,8 @@ def episode_rules_from_args(args: argparse.Namespace, ep: EpisodeConfig) -> Epis
         ep = replace(ep, pacing=args.pacing)
     if args.reconnect is not None:
         ep = replace(ep, reconnect=args.reconnect)
+    if args.lidar is not None:
+        ep = replace(ep, sensor=replace(ep.sensor, rays=args.lidar))
     return ep
 
 

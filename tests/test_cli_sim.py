@@ -734,3 +734,26 @@ def test_sim_refuses_a_runtime_that_launch_refuses_under_any_flags(tmp_path, run
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and says in lines[0], (command, r.stderr)
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_exact_lidar_is_a_flag_or_a_config_key_and_a_bad_name_is_one_line(tmp_path):
+    """``--lidar exact`` and ``[episode.sensor] rays = "exact"`` run the same episode, saved
+    in the JSON's settings; the default (sampled) runs another on this maze; a model that is
+    neither is refused in one line."""
+    (tmp_path / "exact.toml").write_text('[episode.sensor]\nrays = "exact"\n')
+    base = ["sim", "--robots", "3", "--map", "maze", "--size", "30", "--seed", "1", "--decider", "greedy-conn"]
+    got = {}
+    for name, extra in {"flag": ["--lidar", "exact"], "config": ["--config", "exact.toml"], "default": []}.items():
+        r = swarm(*base, *extra, "--json", f"{name}.json", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    assert got["flag"]["config"]["episode"]["sensor"]["rays"] == "exact"
+    assert got["default"]["config"]["episode"]["sensor"]["rays"] == "sampled"
+    assert got["flag"]["metrics"]["coverage_curve"] == got["config"]["metrics"]["coverage_curve"]
+    assert got["flag"]["metrics"]["coverage_curve"] != got["default"]["metrics"]["coverage_curve"]
+    (tmp_path / "bad.toml").write_text('[episode.sensor]\nrays = "perfect"\n')
+    for extra in (["--config", "bad.toml"], ["--lidar", "perfect"]):
+        r = swarm("sim", *extra, cwd=tmp_path)
+        lines = [x for x in r.stderr.splitlines() if x.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert "exact" in lines[0], lines[0]

@@ -108,3 +108,12 @@ def test_evals_of_other_map_sizes_or_episode_settings_are_refused_not_paired(tmp
         assert compare_evals.main(["--row", "t", a, b, "--out", out]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("compare_evals: row 't': ") and says in err and "\n" not in err, err
+    other_lidar = ev("lidar", "--size", "20", "--lidar", "exact")
+    assert compare_evals.main(["--row", "t", a, other_lidar, "--out", out]) == 2
+    assert "sensor.rays 'sampled' / 'exact'" in capsys.readouterr().err
+    # a file from before --lidar records no rays model: its lidar was the sampled one
+    old = json.loads(Path(a).read_text())
+    del old["episode"]["sensor"]["rays"]
+    Path(tmp_path / "old.json").write_text(json.dumps(old))
+    assert compare_evals.main(["--row", "t", str(tmp_path / "old.json"), same, "--out", out]) == 0
+    assert compare_evals.main(["--row", "t", str(tmp_path / "old.json"), other_lidar, "--out", out]) == 2

@@ -15,19 +15,46 @@ from worldsim.sensing import RAY_STEP, ray_cells, ray_table, scan_into
 pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("each_backend")]
 
 
+def crossed_ref(angle: float, max_range: float) -> list[tuple[int, int]]:
+    """The slow twin of an exact ray: every cell near the origin, tested on its own. The ray
+    t -> t (sin a, cos a), 0 <= t <= max_range, is clipped to the cell's open square, one axis
+    at a time; a cell whose inside it crosses over some length is the ray's, in the order it
+    enters them. (A ray through a corner point touches the two cells beside it in a point
+    only: the angles used here pass through none, 45 degrees apart from the hand-checked case.)"""
+    d = (math.sin(angle), math.cos(angle))
+    reach = math.ceil(max_range) + 1
+    cells = []
+    for dr in range(-reach, reach + 1):
+        for dc in range(-reach, reach + 1):
+            if (dr, dc) == (0, 0):
+                continue
+            lo, hi = 0.0, max_range
+            for centre, v in ((dr, d[0]), (dc, d[1])):
+                if abs(v) < 1e-12:
+                    if abs(centre) >= 0.5:
+                        lo, hi = 1.0, 0.0  # parallel to this axis and outside the square's band
+                    continue
+                a, b = sorted(((centre - 0.5) / v, (centre + 0.5) / v))
+                lo, hi = max(lo, a), min(hi, b)
+            if hi - lo > 1e-9:
+                cells.append((lo, (dr, dc)))
+    return [cell for _, cell in sorted(cells)]
+
+
 def walk_ref(occupied: np.ndarray, r0: int, c0: int, sensor: SensorConfig) -> dict:
     """The slow twin: {cell: code} a robot at (r0, c0) sees. Each ray steps t = 0.25, 0.5, ...
-    up to the range; it stops at the map edge or after its first occupied cell."""
+    up to the range ('exact': it goes through :func:`crossed_ref`'s cells); it stops at the map
+    edge or after its first occupied cell."""
     h, w = occupied.shape
     seen = {(r0, c0): int(FREE)}
     for k in range(sensor.n_rays):
         a = 2.0 * math.pi * k / sensor.n_rays
-        s = 1
-        while s * 0.25 <= sensor.range + 1e-9:
-            t = s * 0.25
-            r = r0 + math.floor(0.5 + t * math.sin(a))
-            c = c0 + math.floor(0.5 + t * math.cos(a))
-            s += 1
+        if sensor.rays == "exact":
+            steps = [(r0 + dr, c0 + dc) for dr, dc in crossed_ref(a, sensor.range)]
+        else:
+            steps = [(r0 + math.floor(0.5 + s * 0.25 * math.sin(a)), c0 + math.floor(0.5 + s * 0.25 * math.cos(a)))
+                     for s in range(1, int(sensor.range / 0.25 + 1e-9) + 1)]
+        for r, c in steps:
             if not (0 <= r < h and 0 <= c < w):
                 break
             if occupied[r, c]:
@@ -78,6 +105,8 @@ def codes(text: str) -> np.ndarray:
                 SensorConfig(12.0, 720),
                 SensorConfig(3.0, 33),
                 SensorConfig(15.0, 500),
+                SensorConfig(10.0, 359, rays="exact"),
+                SensorConfig(4.5, 97, rays="exact"),
             ]
         )
     ],
@@ -185,6 +214,62 @@ def test_ray_cells_are_distinct_consecutive_and_within_range() -> None:
     assert ray_cells(0.0, 3.0) == [(0, 1), (0, 2), (0, 3)]
     assert ray_cells(math.pi / 2, 2.0) == [(1, 0), (2, 0)]
     assert RAY_STEP == 0.25
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_an_exact_ray_is_every_cell_it_crosses_in_order(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for a in rng.uniform(0, 2 * math.pi, 50):
+        r = float(rng.uniform(0.3, 14.0))
+        assert ray_cells(a, r, exact=True) == crossed_ref(a, r), (a, r)
+
+
+def test_an_exact_ray_through_corners_takes_both_cells_beside_each_before_it_goes_on() -> None:
+    assert ray_cells(math.pi / 4, 1.5, exact=True) == [(1, 0), (0, 1), (1, 1)]  # the next corner is at 2.12
+    assert ray_cells(math.pi / 4, 2.2, exact=True) == [(1, 0), (0, 1), (1, 1), (2, 1), (1, 2), (2, 2)]
+    assert ray_cells(math.pi, 2.0, exact=True) == [(0, -1), (0, -2)]
+    assert ray_cells(0.0, 0.4, exact=True) == []
+
+
+DIAMOND = """
+.............
+......#......
+.....#.#.....
+....#...#....
+...#.....#...
+..#.......#..
+.#....R....#.
+..#.......#..
+...#.....#...
+....#...#....
+.....#.#.....
+......#......
+.............
+"""
+
+
+@pytest.mark.parametrize("rays", ["sampled", "exact"])
+def test_a_ring_of_diagonal_walls_hides_what_is_outside_it_from_the_exact_lidar_only(rays: str) -> None:
+    """No robot can step out of the ring (a diagonal step needs both cells beside it free). The
+    exact lidar sees nothing outside it either; the sampled one (the default) sees through its
+    corners, which is why 'exact' exists (SensorConfig.rays)."""
+    occ, marks = art(DIAMOND)
+    beliefs, _, _ = scan(occ, [marks["R"]], SensorConfig(8.0, 360, rays=rays))
+    rows, cols = np.indices(occ.shape)
+    outside = np.abs(rows - 6) + np.abs(cols - 6) > 5
+    seen_outside = int((beliefs[0][outside] != UNKNOWN).sum())
+    if rays == "exact":
+        assert seen_outside == 0
+        assert (beliefs[0][~outside] != UNKNOWN).all(), "the whole ring and what it holds"
+    else:
+        assert seen_outside > 0
+
+
+def test_a_sensor_rays_model_that_is_neither_is_refused() -> None:
+    from worldsim.errors import InputError
+
+    with pytest.raises(InputError, match="use 'sampled' or 'exact'"):
+        SensorConfig(rays="perfect").validate()
 
 
 def test_ray_table_is_read_only_and_cached() -> None:

@@ -22,8 +22,15 @@ class SensorConfig:
     """Lidar range in cells (a cell is seen if its ray reaches it within this distance)."""
     n_rays: int = 360
     """Number of evenly spaced rays over 360 degrees."""
+    rays: Literal["sampled", "exact"] = "sampled"
+    """How a ray's cells are found (:mod:`worldsim.sensing`): 'sampled' every 0.25 cells
+    along it (what every stored benchmark ran; it sees about 1 % of its cells past a wall's
+    corner), or 'exact': every cell whose inside the ray crosses, so no wall corner lets it
+    through."""
 
     def validate(self) -> None:
+        if self.rays not in ("sampled", "exact"):
+            raise InputError(f"sensor rays model {self.rays!r}: use 'sampled' or 'exact' (e.g. --lidar exact)")
         if not 0 < self.range <= MAX_SENSOR_RANGE:
             raise InputError(
                 f"sensor range must be in (0, {MAX_SENSOR_RANGE}] cells, got {self.range}; pass e.g. --sensor-range 10"
