@@ -376,7 +376,9 @@ def fit(
     weight_decay: float = 0.0,
     on_epoch: Callable[[int, float], None] | None = None,
 ) -> list[float]:
-    """Train ``net`` in place for ``epochs`` over ``samples`` (fresh Adam); mean loss per epoch."""
+    """Train ``net`` in place for ``epochs`` over ``samples`` (fresh Adam); mean loss per epoch,
+    NaN for an epoch that trained on nothing (one state alone is left out, below): 0 there read
+    as a perfect imitation of states the net never saw."""
     import torch
 
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
@@ -396,7 +398,7 @@ def fit(
             opt.step()
             total += float(loss.detach()) * len(logits)
             count += len(logits)
-        out.append(total / max(1, count))
+        out.append(total / count if count else float("nan"))
         if on_epoch is not None:
             on_epoch(ep, out[-1])
     net.eval()
@@ -1173,9 +1175,10 @@ def _train_imitation(cfg: TrainConfig, log: Callable[[str], None] | None) -> Tra
             dataset.extend(got.samples)
             train = [s for s in dataset if not s.held_out]
             val = [s for s in dataset if s.held_out]
-            if not train:
+            if len(train) < 2:  # fit leaves a lone state out: nothing would be trained
                 raise InputError(
-                    f"round {r} collected no training states (episodes too short?); raise --episodes or max ticks"
+                    f"round {r} collected {'no training states' if not train else 'only 1 training state'} "
+                    "(episodes too short?); raise --episodes or max ticks"
                 )
             init = evaluate_samples(net, train, cfg.temperature) if r == 0 else None
             task = progress.add_task(f"round {r}: training", total=cfg.epochs)

@@ -153,6 +153,11 @@ DEPTH_MAX = 1000
 """The deepest search tree (``expand_max_depth``, decisions): each level is a decision of
 every due robot, so far past what a search's iterations could fill."""
 
+TEMPERATURE_MIN = 1e-6
+"""The smallest target temperature: ``Q / temperature`` must stay finite. At 1e-308 it overflowed
+to +inf, which the targets' softmax counts as not finite, so the target went wholly to the WORST
+child; at 1e-6 a Q gap of 1e-4 already gives the better child all but e^-100 of the mass."""
+
 MCTS_FLAGS = {"expand_max_depth": "--depth", "rollout_limit": "--rollout", "mcts_iteration_num": "--iters-per-search",
               "c_puct": "--c-puct", "gamma": "--gamma", "temperature": "--temperature", "target": "--target",
               "seed": "--seed", "init": "--init", "n_robots": "--robots", "map_size": "--size",
@@ -241,7 +246,8 @@ class MCTSConfig:
         inf = float("inf")
         for name, ok, need in (("c_puct", 0 <= self.c_puct < inf, "finite and >= 0"),
                                ("gamma", 0 <= self.gamma <= 1, "in [0, 1]"),
-                               ("temperature", 0 < self.temperature < inf, "finite and > 0")):
+                               ("temperature", TEMPERATURE_MIN <= self.temperature < inf,
+                                f"finite and >= {TEMPERATURE_MIN:g}")):
             if not ok:
                 raise InputError(f"mcts config {flagged(name, MCTS_FLAGS)} must be {need}, got {getattr(self, name)}")
         if self.target not in ("prior_q", "q_visited", "visits"):

@@ -835,6 +835,32 @@ def test_eval_interrupted_keeps_the_episodes_it_finished(tmp_path: Path, capsys,
     assert d["partial"] is True and len(d["episodes"]) == 2
 
 
+def test_a_round_of_one_training_state_is_refused_not_logged_as_a_perfect_fit(tmp_path: Path, capsys) -> None:
+    """fit leaves a lone state out of its batches, so a round of one state trained nothing
+    and logged loss 0 for every epoch (the untrained net's loss was 2e-4 there): a perfect
+    imitation it never made. Now fit says NaN for such an epoch and the round is refused."""
+    from policy.imitation import Sample, fit
+    from policy.network import FollowerNet, NetConfig
+
+    one = Sample(np.zeros((2, 2, 5), np.float32), np.zeros((2, 2, 2), np.uint8), np.ones(2, np.uint8),
+                 np.array([0.0, -3.0], np.float32))
+    torch.manual_seed(0)
+    net = FollowerNet(NetConfig(hidden=8))
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    losses = fit(net, [one], epochs=2, batch_size=32, lr=1e-3, rng=np.random.default_rng(0))
+    assert len(losses) == 2 and all(math.isnan(v) for v in losses)
+    assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())  # nothing was trained
+    # one episode of one tick with a team of 2 gives a single labelled state
+    out = tmp_path / "one"
+    argv = ["train", "imitate", "--robots", "2", "--size", "30", "--episodes", "1", "--max-ticks", "1",
+            "--rounds", "0", "--eval-episodes", "0", "--hidden", "16", "--out", str(out)]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["swarm train imitate: error: round 0 collected only 1 training state (episodes too short?); "
+                   "raise --episodes or max ticks"], err
+    assert not (out / "state.json").exists()
+
+
 def test_the_last_line_says_when_best_pt_is_the_last_round_for_want_of_an_evaluation(tmp_path: Path) -> None:
     """--eval-episodes 0: the trainers make best.pt the last round's policy; the summary said
     "best: .../best.pt" as if one had been picked."""

@@ -259,6 +259,24 @@ def test_targets_by_hand() -> None:
     np.testing.assert_allclose(mcts_targets(prior, visits, q, "prior_q", 0.2), w / w.sum())
 
 
+def test_a_temperature_whose_q_over_it_overflows_is_refused_and_the_floor_targets_the_best_child(
+        tmp_path: Path, capsys) -> None:
+    """At --temperature 1e-308 Q / T overflowed to +inf, which the targets' softmax took for
+    'not finite', so the whole target went to the worst child; such a temperature is refused."""
+    from policy.mcts import TEMPERATURE_MIN
+
+    init = _init_ckpt(tmp_path / "init.pt")
+    argv = ["train", "mcts", "--init", str(init), "--iterations", "0", "--eval-episodes", "0",
+            "--temperature", "1e-308", "--out", str(tmp_path / "o")]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "swarm train mcts: error: mcts config temperature (--temperature) must be finite and >= 1e-06, got 1e-308", err
+    assert not (tmp_path / "o").exists()
+    prior, visits, q = np.array([0.5, 0.5]), np.array([3, 2]), np.array([2.0, 1.0])
+    for kind in ("prior_q", "q_visited"):  # at the floor the better child takes all the mass
+        np.testing.assert_array_equal(mcts_targets(prior, visits, q, kind, TEMPERATURE_MIN), [1.0, 0.0])
+
+
 # --- the search touches nothing; the asynchronous team -------------------------------------
 
 
