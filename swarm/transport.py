@@ -868,7 +868,7 @@ class FairSampleQueue(SampleQueue):
 
     * Each key holds at most ``key_maxsize`` items and ``key_max_bytes`` payload bytes; past
       that, that key's oldest item goes (``drop_oldest``) or the arriving one
-      (``drop_newest``).
+      (``drop_newest``); an item bigger than ``key_max_bytes`` is dropped as it arrives.
     * The whole queue still holds at most ``maxsize`` items and ``max_bytes`` bytes; past
       that, the oldest item of the key holding the most bytes (then items) goes: a longest
       queue drop, so a key that stays within its share of the bound loses nothing.
@@ -919,8 +919,11 @@ class FairSampleQueue(SampleQueue):
         size, key = _size(item), self._bucket(getattr(item, "key", ""))
         with self._lock:
             self._counts["received"] += 1
+            if self.key_max_bytes is not None and size > self.key_max_bytes:  # no key may hold it, an empty one neither
+                self._counts["dropped_overflow"] += 1
+                return
             if self._key_full(key, size):
-                if self.overflow == "drop_newest" or (self.key_max_bytes is not None and size > self.key_max_bytes):
+                if self.overflow == "drop_newest":
                     self._counts["dropped_overflow"] += 1
                     return
                 while self._key_full(key, size):  # this key's own oldest make room

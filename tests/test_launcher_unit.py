@@ -122,7 +122,7 @@ if how == "brief":  # hang up at once (a raw TCP link would stall a Zenoh router
     s.close()
     time.sleep(0.5)
     sys.exit(0)
-if how == "hang":
+if how in ("hang", "linger"):  # linger: outlives its world, but ends on SIGTERM
     while True:
         time.sleep(1)
 s.settimeout(None)
@@ -410,6 +410,19 @@ def test_robot_that_outlives_the_world_gets_sigterm_then_sigkill(tmp_path: Path,
     assert result.exit_code == 1
     assert result.codes["robot-2"] == -signal.SIGKILL
     assert any("SIGTERM" in n for n in result.notes) and any("SIGKILL" in n for n in result.notes)
+    for c in launcher.children:
+        assert_gone(c.pid)
+
+
+def test_a_robot_that_outlives_the_world_and_ends_on_sigterm_is_not_killed(tmp_path: Path, fakes) -> None:
+    """The test above's robot ignores SIGTERM, so it is killed whether SIGTERM was sent or
+    not; this one ends on it, and must be given it before SIGKILL."""
+    launcher = launch(tmp_path, fakes, "run:0.5", {2: "linger"}, robot_grace_s=0.5, term_s=10.0)
+    with launcher:
+        launcher.start()
+        result = launcher.supervise()
+    assert result.codes["robot-2"] == -signal.SIGTERM, result.notes
+    assert any("SIGTERM" in n for n in result.notes) and not any("SIGKILL" in n for n in result.notes), result.notes
     for c in launcher.children:
         assert_gone(c.pid)
 

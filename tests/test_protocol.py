@@ -65,6 +65,9 @@ def test_field_checks():
         codes_array(b"\x01", 2, "x")
     with pytest.raises(MessageError):
         codes_array(b"\x03\x01", 2, "x")
+    with pytest.raises(MessageError):  # 0 is "unknown": no cell is seen or said to be that
+        codes_array(b"\x01\x00", 2, "x")
+    assert codes_array(b"\x01\x02", 2, "x").tolist() == [1, 2]
     with pytest.raises(MessageError):
         alive_array(b"\x01\x02", 2, "x")
     assert alive_array(b"\x01\x00", 2, "x").tolist() == [True, False]

@@ -983,3 +983,98 @@ def test_a_peers_earlier_word_heard_after_a_later_one_does_not_take_the_peer_bac
         np.testing.assert_array_equal(fast.mem.heard_path[2], body.path)
     cells = decode(three.body, RadioState).cells
     assert (fast.mem.belief[cells[:, 0], cells[:, 1]] > 0).all()  # the late state's cells are kept all the same
+
+
+# --- found by mutating the robot node (what the tests above let through) -------------------
+
+
+def test_lockstep_takes_observations_in_turn_from_the_first_tick_and_drops_one_of_a_tick_taken_already() -> None:
+    """The robot's first tick is any, then each the one after the last: one of a tick to come
+    right after tick 0, or of a tick taken already (a duplicate), is dropped and counted."""
+    import asyncio
+
+    node, pub = _node(), _Pub()
+    node.lockstep = True
+
+    async def main() -> None:
+        with pytest.raises(_Done):
+            await node._body(_Sub([encode(_obs(t)) for t in (0, 3, 1, 1, 0, 2)]), pub)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    assert node.tick == 2 and node.counters["dropped_unexpected"] == 3
+    assert [int(node.mem.belief[t, 0]) for t in range(4)] == [1, 1, 1, 0]
+
+
+def test_a_batch_holding_a_datagram_in_the_robots_own_name_drops_it_as_one_by_one_does() -> None:
+    """The batch path checks the sender too: a datagram from the robot itself whose body
+    names the robot (nothing else wrong with it) is dropped, not merged."""
+    node = _node()
+    node._hear_all([_state(np.random.default_rng(2), ME, 7, full=True)])
+    assert node.counters["dropped_malformed"] == 1
+    assert not node.mem.belief.any() and not node.mem.heard_tick.any()
+
+
+def test_a_batch_whose_states_have_codes_for_each_others_cells_is_dropped_as_one_by_one_does() -> None:
+    """Two states whose code counts are each wrong but add up to the batch's cells: each is
+    refused one by one, and the batch must not merge the codes shifted onto the cells."""
+    def state(src: int, cells: list, codes: bytes) -> Datagram:
+        body = RadioState(tick=3, robot=src, path=np.array([[1, 1]], np.int32), cells=np.array(cells, np.int32),
+                          codes=codes, full=b"")
+        return Datagram(src=src, dst=-1, seq=1, tick=3, kind="state", body=encode(body), hops=1, rx_tick=3)
+
+    batch = [state(2, [[2, 2], [2, 3]], b"\x01"), state(3, [[4, 4]], b"\x02\x02")]
+    fast, slow = _node(), _node()
+    fast._hear_all(batch)
+    for d in batch:
+        slow._hear(d)
+    _same(fast, slow)
+    assert fast.counters["dropped_malformed"] == 2 and not fast.mem.belief.any()
+
+
+def test_a_radio_batch_for_another_robot_is_dropped() -> None:
+    from swarm.messages import RxBatch
+    from swarm.transport import RawSample
+
+    node = _node()
+    node._take_rx(RawSample("r", encode(RxBatch(tick=3, robot=2, datagrams=(_state(np.random.default_rng(1), 3, 3),),
+                                                through=3))))
+    assert node.counters["dropped_malformed"] == 1 and node.rx_count == 0 and node.heard_through == -1
+    assert not node.mem.belief.any()
+
+
+def test_a_decision_waits_for_the_last_radio_batch_sent_before_its_request() -> None:
+    """rx_seq counts the batches sent before the request: with one still to come, the
+    decision waits for it (and goes on once it is heard)."""
+    import asyncio
+
+    from swarm.messages import RxBatch
+    from swarm.protocol import DecideReq
+    from swarm.transport import RawSample
+
+    node = _node()
+    node.rx_count = 2
+    req = DecideReq(tick=1, robot=ME, seq=1, rx_seq=3, goal_row=-1, goal_col=-1)
+
+    async def main() -> None:
+        wait = asyncio.create_task(node._wait_rx(req))
+        for _ in range(20):
+            await asyncio.sleep(0)
+        assert not wait.done()
+        node._take_rx(RawSample("r", encode(RxBatch(tick=1, robot=ME, datagrams=()))))
+        await asyncio.wait_for(wait, 5)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    assert node.rx_count == 3 and node.counters["dropped_unexpected"] == 0
+
+
+def test_the_robot_sends_its_states_once_it_holds_tx_batch_max_of_them() -> None:
+    from swarm.protocol import TX_BATCH_MAX, TxBatch
+
+    node, pub = _node(), _Pub()
+    for t in range(TX_BATCH_MAX - 1):
+        node._take_obs(_obs(t), pub)
+    assert pub.sent == []
+    node._take_obs(_obs(TX_BATCH_MAX - 1), pub)
+    (payload,) = pub.sent
+    assert [d.tick for d in decode(payload, TxBatch).datagrams] == list(range(TX_BATCH_MAX))
+    assert node.tx_held == []

@@ -278,6 +278,19 @@ def test_acl_is_valid_zenoh_config_with_default_deny() -> None:
         acl_rules("bad/run", 2)
 
 
+def test_the_world_and_the_operator_are_allowed_keys_of_their_run_only() -> None:
+    """The check above looks at the robots' rules: the world's all-rights rule could cover
+    every run on the router, and the operator's rules any key of the run (its robots'
+    radio and bodies among them), and nothing the sessions below do would tell."""
+    acl = acl_rules(RUN, 2)
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["world-all"]["key_exprs"] == [f"swarm/{RUN}/**"]
+    (operator,) = [p for p in acl["policies"] if p["id"] == OPERATOR_USER]
+    keys = {k for rid in operator["rules"] for k in rules[rid]["key_exprs"]}
+    assert keys == {f"swarm/{RUN}/{leaf}" for leaf in ("robot/*/status", "robot/*/policy", "world/info",
+                                                       "world/control", "world/metrics")}
+
+
 def test_robot_login_must_match_its_id() -> None:
     check_robot_login("robot-2", 2)
     for user in ("robot-1", WORLD_USER, OPERATOR_USER):

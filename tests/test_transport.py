@@ -273,6 +273,23 @@ def test_a_fair_queue_drops_a_flooders_items_not_another_keys_and_takes_the_keys
     asyncio.run(main())
 
 
+def test_a_fair_queue_drops_an_item_bigger_than_a_keys_byte_budget_even_into_an_empty_key() -> None:
+    """An item over key_max_bytes went into its key's FIFO when that FIFO was empty (the key
+    then held more than its budget), and one that came after others pushed them all out under
+    drop_oldest had the check after them been missing; the test above saw it dropped only
+    because the whole queue's max_bytes pushed it out later."""
+    async def main() -> None:
+        for overflow in ("drop_oldest", "drop_newest"):
+            q = FairSampleQueue(100, key_max_bytes=1000, overflow=overflow)
+            q.put_threadsafe(RawSample("a", b"x" * 1001))
+            assert q.qsize() == 0 and q.counters["dropped_overflow"] == 1, overflow
+            q.put_threadsafe(RawSample("a", b"y" * 600))
+            q.put_threadsafe(RawSample("a", b"z" * 1001))
+            assert [x.payload[:1] for x in q.drain()] == [b"y"] and q.counters["dropped_overflow"] == 2, overflow
+
+    asyncio.run(main())
+
+
 def test_a_fair_queue_get_takes_the_keys_in_turn_and_a_cancelled_get_loses_nothing() -> None:
     async def main() -> None:
         q = FairSampleQueue(100)

@@ -1314,3 +1314,103 @@ def test_lockstep_has_no_ingress_budget_and_the_queues_fifo_is_the_robot_the_key
     assert [node._sender(k) for k in (keys.tx(0), keys.cmd(2), keys.tx(3), keys.tx(65535), f"{keys.prefix}/radio/01/tx",
                                       f"{keys.prefix}/radio/abc/tx", f"{keys.prefix}/radio/-1/tx", "x")] == [
         0, 2, -1, -1, -1, -1, -1, -1]
+
+
+# --- found by mutating the world node (what the tests above let through) -------------------
+
+
+def test_the_ideal_radio_routes_along_the_comm_graph_with_hop_counts_and_a_unicast_to_its_robot_only() -> None:
+    """Without a medium (the ideal radio) a datagram reaches every robot of its sender's
+    component and no other, with the graph distance as its hops, and a unicast only the
+    robot it names. The tests above route on a start where everyone is one hop from
+    everyone, so a copy for a robot out of reach, every copy counted one hop, or a unicast
+    handed to the whole component went through them (only the multi-process runs of
+    tests/test_runtime.py, broadcasts only, looked at it)."""
+    node = _node(4)
+    assert node.medium is None
+    node.hops_at[0] = np.array([[0, 1, 2, -1], [1, 0, 1, -1], [2, 1, 0, -1], [-1, -1, -1, 0]])  # 0-1-2, 3 alone
+    unicast = Datagram(src=2, dst=1, seq=2, tick=0, kind="state", body=b"u")
+    node._route([_dgram(0, 0), unicast, _dgram(3, 0)], 0)
+    got = {j: sorted((d.src, d.dst, d.hops, d.rx_tick) for d in node.pending[j]) for j in range(4)}
+    assert got == {0: [], 1: [(0, -1, 1, 0), (2, 1, 1, 0)], 2: [(0, -1, 2, 0)], 3: []}
+
+
+def test_a_tick_is_routed_once_every_robot_of_it_that_is_still_running_has_sent_its_state() -> None:
+    """The lockstep barrier: a tick's states go out only once each robot alive at that tick
+    has sent its own, the first robot's too; a robot whose process is gone is not waited for."""
+    node = _node(sent=2)
+    node.live = {0, 1, 2}
+    node.hops_at = {t: np.array([[0, 1, 1], [1, 0, 1], [1, 1, 0]]) for t in range(2)}
+
+    def state(r: int, t: int) -> None:
+        node._on_tx(_sample(node, r, encode(TxBatch(robot=r, datagrams=(_dgram(r, t, t + 1),)))))
+
+    for r in (2, 1):  # robot 0 last
+        state(r, 0)
+        assert node._route_arrived() is True and node.routed_through == -1 and not any(node.pending.values())
+    state(0, 0)
+    assert node._route_arrived() is True and node.routed_through == 0  # tick 1 is still owed
+    assert {j: sorted(d.src for d in node.pending[j]) for j in range(3)} == {0: [1, 2], 1: [0, 2], 2: [0, 1]}
+    node.live.discard(0)  # its token went before it sent tick 1's state
+    state(1, 1)
+    assert node._route_arrived() is True and node.routed_through == 0
+    state(2, 1)
+    assert node._route_arrived() is False and node.routed_through == 1
+
+
+def test_a_rejoined_process_counts_its_radio_batches_from_zero() -> None:
+    """A DecideReq tells its robot how many radio batches came before it (rx_seq); a new
+    process has heard none of its predecessor's, and would wait RX_WAIT_MAX_S for each
+    decision for batches that never come were the count not started again."""
+    node = _node()
+    for i in range(3):
+        node._on_alive(_token(node, i, "put"))
+    node._apply_liveliness()
+    node._send_tick()
+    node._route([_dgram(0, 0)], 0)
+    node._flush_pending(0, every=True)
+    assert int(node.rx_seq[2]) == 1
+    node._on_alive(_token(node, 2, "delete"))
+    node._apply_liveliness()
+    node._on_alive(_token(node, 2, "put"))
+    node._apply_liveliness()
+    assert node.st.alive[2] and int(node.rx_seq[2]) == 0 and int(node.rx_seq[1]) == 1
+
+
+@pytest.mark.parametrize("kind", ["tx", "cmd"])
+def test_a_payload_that_does_not_decode_is_counted_malformed(kind: str) -> None:
+    node = _node(sent=1)
+    handler, key = (node._on_tx, node.keys.tx(1)) if kind == "tx" else (node._on_cmd, node.keys.cmd(1))
+    node._take(RawSample(key, b"\x93\x01\x02"), handler)
+    assert node.counters["received"] == 1 and node.counters["dropped_malformed"] == 1
+    assert node.counters["dropped_unexpected"] == 0 and not node.inbox.states and not node.inbox.plans
+
+
+def test_a_tx_batch_naming_another_robot_is_dropped_with_its_want() -> None:
+    """A batch on robot 2's key in robot 1's name is not taken, not even the want it carries
+    (an empty batch has no datagram whose sender would give it away)."""
+    node = _node(sent=3)
+    node._on_tx(_sample(node, 2, encode(TxBatch(robot=1, datagrams=(), want_through=0))))
+    assert node.counters["dropped_unexpected"] == 1 and node.rx_wanted == {}
+
+
+def test_the_radio_copy_of_a_dropped_plan_goes_to_no_peer() -> None:
+    """A plan whose path is unusable is dropped and its robot stays; its peers must not hear
+    the path it did not take."""
+    import asyncio
+
+    from swarm.protocol import Plan
+
+    node = _node()
+    node.live = {0, 1, 2}
+    node._send_tick()
+    node.st = _with_due(node.st, [1])
+    pos = node.st.pos[1].tolist()
+    path = np.asarray([pos, [pos[0] + 5, pos[1] + 5]], np.int32)  # jumps over cells
+    d = Datagram(src=1, dst=-1, seq=9, tick=0, kind="plan", body=b"p")
+    node.inbox.plans[(1, 1)] = Plan(tick=0, robot=1, seq=1, path=path, goal=tuple(path[-1]), index=0, idle=False,
+                                    digest="", radio=(d,))
+    node.inbox.radio_plans[(0, 1)] = d
+    asyncio.run(node._decisions(0))
+    assert node.counters["dropped_unexpected"] == 1
+    assert not any(node.pending.values())
