@@ -125,6 +125,8 @@ def add_run_arguments(p: argparse.ArgumentParser, with_policy_overrides: bool = 
                         "or default (the shipped policy; what it is when left out)")
     p.add_argument("--rho", type=real, help="comm range in cells (default 25)")
     p.add_argument("--comm-model", choices=["disk", "los"], help="comm model: disk or line of sight")
+    p.add_argument("--los", choices=["sampled", "exact"], help="how --comm-model los finds a wall between two robots: "
+                   "the segment sampled every 0.25 cells (the default; can slip past a wall's corner) or exact")
     p.add_argument("--sensor-range", type=real, help="lidar range in cells (default 10)")
     add_episode_rule_arguments(p)
     p.add_argument("--max-ticks", type=integer, help="tick cap (default 3000)")
@@ -142,6 +144,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         ep = replace(ep, comm=replace(ep.comm, rho=args.rho))
     if args.comm_model is not None:
         ep = replace(ep, comm=replace(ep.comm, model=args.comm_model))
+    if args.los is not None:
+        ep = replace(ep, comm=replace(ep.comm, los=args.los))
     if args.sensor_range is not None:
         ep = replace(ep, sensor=replace(ep.sensor, range=args.sensor_range))
     ep = episode_rules_from_args(args, ep)

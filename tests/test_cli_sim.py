@@ -739,7 +739,7 @@ def test_sim_refuses_a_runtime_that_launch_refuses_under_any_flags(tmp_path, run
 def test_the_exact_lidar_is_a_flag_or_a_config_key_and_a_bad_name_is_one_line(tmp_path):
     """``--lidar exact`` and ``[episode.sensor] rays = "exact"`` run the same episode, saved
     in the JSON's settings; the default (sampled) runs another on this maze; a model that is
-    neither is refused in one line."""
+    neither is refused in one line (and so is --los's, the line of sight's)."""
     (tmp_path / "exact.toml").write_text('[episode.sensor]\nrays = "exact"\n')
     base = ["sim", "--robots", "3", "--map", "maze", "--size", "30", "--seed", "1", "--decider", "greedy-conn"]
     got = {}
@@ -752,8 +752,24 @@ def test_the_exact_lidar_is_a_flag_or_a_config_key_and_a_bad_name_is_one_line(tm
     assert got["flag"]["metrics"]["coverage_curve"] == got["config"]["metrics"]["coverage_curve"]
     assert got["flag"]["metrics"]["coverage_curve"] != got["default"]["metrics"]["coverage_curve"]
     (tmp_path / "bad.toml").write_text('[episode.sensor]\nrays = "perfect"\n')
-    for extra in (["--config", "bad.toml"], ["--lidar", "perfect"]):
+    (tmp_path / "badlos.toml").write_text('[episode.comm]\nlos = "perfect"\n')
+    for extra in (["--config", "bad.toml"], ["--lidar", "perfect"], ["--config", "badlos.toml"], ["--los", "perfect"]):
         r = swarm("sim", *extra, cwd=tmp_path)
         lines = [x for x in r.stderr.splitlines() if x.strip()]
         assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
         assert "exact" in lines[0], lines[0]
+
+
+def test_the_exact_line_of_sight_is_a_flag_or_a_config_key(tmp_path):
+    """``--comm-model los --los exact`` and ``[episode.comm] los = "exact"``: the same episode,
+    saved in the JSON's settings."""
+    (tmp_path / "los.toml").write_text('[episode.comm]\nmodel = "los"\nlos = "exact"\n')
+    base = ["sim", "--robots", "4", "--map", "office", "--size", "40", "--seed", "3", "--decider", "greedy-conn",
+            "--max-ticks", "300"]
+    got = {}
+    for name, extra in {"flag": ["--comm-model", "los", "--los", "exact"], "config": ["--config", "los.toml"]}.items():
+        r = swarm(*base, *extra, "--json", f"{name}.json", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    assert got["flag"]["config"]["episode"]["comm"] == {"rho": 25.0, "model": "los", "los": "exact"}
+    assert got["flag"]["metrics"]["coverage_curve"] == got["config"]["metrics"]["coverage_curve"]

@@ -94,6 +94,35 @@ def los_ref(occupied, pos) -> list[list[bool]]:
     return out
 
 
+def los_exact_ref(occupied, pos) -> list[list[bool]]:
+    """The exact rule, cell by cell in exact fractions: the closed segment between the two cell
+    centres touches no occupied cell but the two robots' own (touching a cell's corner counts,
+    as a diagonal step needs both cells beside it free); cells off the map block nothing."""
+    from fractions import Fraction
+
+    h, w = len(occupied), len(occupied[0])
+    n = len(pos)
+    out = [[True] * n for _ in range(n)]
+    for i, j in itertools.permutations(range(n), 2):
+        (r0, c0), (r1, c1) = pos[i], pos[j]
+        for r in range(max(0, min(r0, r1)), min(h, max(r0, r1) + 1)):
+            for c in range(max(0, min(c0, c1)), min(w, max(c0, c1) + 1)):
+                if not occupied[r][c] or (r, c) in ((r0, c0), (r1, c1)):
+                    continue
+                lo, hi = Fraction(0), Fraction(1)  # t along the segment, clipped to the cell's closed square
+                for a0, a1, cell in ((r0, r1, r), (c0, c1, c)):
+                    if a0 == a1:
+                        continue  # the segment runs along this axis's centre line: inside the band
+                    ta, tb = sorted((Fraction(2 * (cell - a0) - 1, 2 * (a1 - a0)), Fraction(2 * (cell - a0) + 1, 2 * (a1 - a0))))
+                    lo, hi = max(lo, ta), min(hi, tb)
+                if lo <= hi:
+                    out[i][j] = False
+                    break
+            if not out[i][j]:
+                break
+    return out
+
+
 def random_formation(rng: np.random.Generator, n: int) -> np.ndarray:
     """Robots clumped in a few groups so that both connected and split graphs occur."""
     centres = rng.uniform(0, 60, size=(int(rng.integers(1, 4)), 2))
@@ -376,6 +405,42 @@ def test_line_of_sight_edge_cases_match_the_twin() -> None:
         corners = [[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]]
         pos = np.array(corners + corners[:2] + [[h // 2, w // 2], [h // 2, min(w - 1, w // 2 + 1)]])
         assert line_of_sight(occ, pos).tolist() == los_ref(occ.tolist(), pos.tolist()), occ.shape
+
+
+def test_exact_line_of_sight_matches_its_twin() -> None:
+    """Random clutter, robots anywhere (on walls and off the map's edge included), and robots
+    on a lattice of diagonal walls, where segments pass exactly through corners: the exact
+    kernel equals the cell-by-cell rule, and both answers occur."""
+    rng = np.random.default_rng(81)
+    answers = set()
+    for k in range(14):
+        occ = rng.random((int(rng.integers(6, 40)), int(rng.integers(6, 40)))) < rng.uniform(0.02, 0.3)
+        if k % 3 == 0:  # diagonal walls: corner crossings everywhere
+            rows, cols = np.indices(occ.shape)
+            occ = (rows + cols) % 7 == 0
+        pos = np.stack([rng.integers(-2, occ.shape[0] + 2, 9), rng.integers(-2, occ.shape[1] + 2, 9)], axis=1)
+        ref = los_exact_ref(occ.tolist(), pos.tolist())
+        assert line_of_sight(occ, pos, exact=True).tolist() == ref
+        answers |= {v for i, row in enumerate(ref) for j, v in enumerate(row) if i != j}
+    assert answers == {True, False}
+
+
+def test_no_exact_line_of_sight_crosses_a_diagonal_wall_where_the_sampled_one_slips_through() -> None:
+    """A one-cell diagonal wall (r = c) splits a 20x20 map in two halves no robot can cross:
+    the exact model links no pair across it; the sampled one (the default) links some, which is
+    why 'exact' exists (CommConfig.los)."""
+    occ = np.eye(20, dtype=bool)
+    cells = [(r, c) for r in range(20) for c in range(20) if r != c]
+    pos = np.array(cells)
+    across = (pos[:, None, 0] > pos[:, None, 1]) != (pos[None, :, 0] > pos[None, :, 1])
+    assert not line_of_sight(occ, pos, exact=True)[across].any()
+    assert line_of_sight(occ, pos)[across].any()
+    # a segment through a corner with one wall beside it: blocked exactly, as a diagonal step would be
+    pair = np.array([[0, 0], [2, 2]])
+    for wall, sight in (((1, 0), False), ((0, 1), False), ((1, 1), False), ((0, 2), True), ((2, 0), True)):
+        one = np.zeros((3, 3), bool)
+        one[wall] = True
+        assert bool(line_of_sight(one, pair, exact=True)[0, 1]) is sight, wall
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -239,3 +239,16 @@ def test_numba_caches_its_kernels_outside_the_package_folder(tmp_path) -> None:
         assert any(path.glob("_numba_kernels._bfs-*.nbi")), (var, sorted(path.iterdir()))
         # numba's setting is put back: the process's own jitted functions cache where they did
         assert out[1] == (repr(str(where)) if var == "NUMBA_CACHE_DIR" else "''"), out
+
+
+def test_c_kernels_built_from_an_older_source_say_to_rebuild_for_the_exact_line_of_sight(monkeypatch) -> None:
+    """An editable install whose C extension predates the exact line of sight (pulled, not
+    rebuilt): one line that says how to rebuild, not an AttributeError."""
+    import types
+
+    from worldsim.errors import InputError
+
+    old = types.SimpleNamespace(los_pairs=lambda *a: None)  # what such a build has
+    monkeypatch.setattr(kernels, "_c", lambda: old)
+    with pytest.raises(InputError, match="rebuild them"):
+        kernels.los_pairs(np.zeros((4, 4), bool), np.array([[0, 0], [3, 3]]), which="c", exact=True)

@@ -1273,8 +1273,8 @@ def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
     from swarm.runargs import add_run_arguments, run_config_from_args, runtime_from_args
 
     given = {"--robots": "4", "--map": "maze", "--size": "40", "--seed": "3", "--decider": "nearest",
-             "--rho": "9.5", "--comm-model": "los", "--sensor-range": "7", "--lidar": "exact", "--pacing": "leader",
-             "--reconnect": "walk", "--max-ticks": "500", "--ready-timeout": "30", "--loss": "0.1",
+             "--rho": "9.5", "--comm-model": "los", "--los": "exact", "--sensor-range": "7", "--lidar": "exact",
+             "--pacing": "leader", "--reconnect": "walk", "--max-ticks": "500", "--ready-timeout": "30", "--loss": "0.1",
              "--latency-ticks": "2", "--bitrate": "4000"}
     probe = argparse.ArgumentParser()
     add_run_arguments(probe)
@@ -1289,6 +1289,7 @@ def test_launch_hands_the_world_every_run_setting_it_was_given() -> None:
     w = wp.parse_args([*launch.world_args(a, cfg), "--run", "r"])
     got = runtime_from_args(w, run_config_from_args(w))
     assert got.episode == cfg.episode and got.episode.reconnect == "walk" and got.episode.sensor.rays == "exact"
+    assert got.episode.comm.los == "exact"
     assert (got.map, got.seed, got.decider) == (cfg.map, cfg.seed, cfg.decider)
     assert (got.runtime.loss, got.runtime.latency_ticks, got.runtime.bitrate, got.runtime.ready_timeout) == \
         (cfg.runtime.loss, cfg.runtime.latency_ticks, cfg.runtime.bitrate, cfg.runtime.ready_timeout)

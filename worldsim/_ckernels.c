@@ -119,8 +119,54 @@ done:
     return ret;
 }
 
-/* los_pairs(occupied u8[h*w], h, w, pos i64[n*2], n, out u8[n*n]) */
-static PyObject *los_pairs(PyObject *self, PyObject *args) {
+/* Whether the segment between the centres of cells (r0, c0) and (r1, c1), sampled every quarter
+   cell of its length (ends excluded), meets no occupied cell on the map. */
+static int los_sampled_pair(const uint8_t *occ, Py_ssize_t h, Py_ssize_t w, int64_t r0, int64_t c0, int64_t r1,
+                            int64_t c1) {
+    double fr = (double)r0 + 0.5, fc = (double)c0 + 0.5;
+    double dr = (double)(r1 - r0), dc = (double)(c1 - c0);
+    long steps = (long)ceil(sqrt(dr * dr + dc * dc) / 0.25);
+    for (long s = 1; s < steps; s++) {
+        double t = (double)s / (double)steps;
+        long r = (long)floor(fr + t * dr), c = (long)floor(fc + t * dc);
+        if (0 <= r && r < h && 0 <= c && c < w && occ[r * w + c]) return 0;
+    }
+    return 1;
+}
+
+/* Whether the segment between the centres of cells (r0, c0) and (r1, c1) crosses no occupied
+   cell: it walks the cells whose inside the segment crosses, in order, in integers (the row
+   edge k is crossed at t = (2k - 1) / (2 |dr|), the column edge m at (2m - 1) / (2 |dc|)); where
+   it passes exactly through a corner, both cells beside the corner count, as for motion. The two
+   robots' own cells, and cells off the map (a prediction's extrapolated robot may stand there),
+   block nothing. */
+#define WALL(r, c) ((r) >= 0 && (r) < h && (c) >= 0 && (c) < w && occ[(r) * w + (c)])
+static int los_exact_pair(const uint8_t *occ, Py_ssize_t h, Py_ssize_t w, int64_t r0, int64_t c0, int64_t r1,
+                          int64_t c1) {
+    int64_t ar = r1 > r0 ? r1 - r0 : r0 - r1, ac = c1 > c0 ? c1 - c0 : c0 - c1;
+    int64_t sr = r1 > r0 ? 1 : -1, sc = c1 > c0 ? 1 : -1;
+    int64_t r = r0, c = c0, kr = 1, kc = 1;
+    while (kr <= ar || kc <= ac) {
+        int64_t row_t = kr <= ar ? (2 * kr - 1) * ac : INT64_MAX;  /* both scaled by 2 |dr| |dc| */
+        int64_t col_t = kc <= ac ? (2 * kc - 1) * ar : INT64_MAX;
+        if (row_t == col_t) {
+            if (WALL(r + sr, c) || WALL(r, c + sc)) return 0;
+            r += sr, c += sc, kr++, kc++;
+        } else if (row_t < col_t) {
+            r += sr, kr++;
+        } else {
+            c += sc, kc++;
+        }
+        if (WALL(r, c) && !(r == r1 && c == c1)) return 0;
+    }
+    return 1;
+}
+#undef WALL
+
+typedef int (*pair_fn)(const uint8_t *, Py_ssize_t, Py_ssize_t, int64_t, int64_t, int64_t, int64_t);
+
+/* (occupied u8[h*w], h, w, pos i64[n*2], n, out u8[n*n]): ``pair`` for every pair of robots */
+static PyObject *los_all_pairs(PyObject *args, pair_fn pair) {
     Py_buffer ob, pb, rb;
     Py_ssize_t h, w, n;
     if (!PyArg_ParseTuple(args, "y*nny*nw*", &ob, &h, &w, &pb, &n, &rb)) return NULL;
@@ -134,18 +180,9 @@ static PyObject *los_pairs(PyObject *self, PyObject *args) {
         for (Py_ssize_t i = 0; i < n; i++) out[i * n + i] = 1;
         for (Py_ssize_t i = 0; i < n; i++) {
             for (Py_ssize_t j = i + 1; j < n; j++) {
-                double r0 = (double)pos[2 * i] + 0.5, c0 = (double)pos[2 * i + 1] + 0.5;
-                double dr = (double)(pos[2 * j] - pos[2 * i]), dc = (double)(pos[2 * j + 1] - pos[2 * i + 1]);
-                double length = sqrt(dr * dr + dc * dc);
-                long steps = (long)ceil(length / 0.25);
-                int ok = 1;
-                for (long s = 1; s < steps; s++) {
-                    double t = (double)s / (double)steps;
-                    long r = (long)floor(r0 + t * dr), c = (long)floor(c0 + t * dc);
-                    if (0 <= r && r < h && 0 <= c && c < w && occ[r * w + c]) { ok = 0; break; }
-                }
-                out[i * n + j] = (uint8_t)ok;
-                out[j * n + i] = (uint8_t)ok;
+                uint8_t ok = (uint8_t)pair(occ, h, w, pos[2 * i], pos[2 * i + 1], pos[2 * j], pos[2 * j + 1]);
+                out[i * n + j] = ok;
+                out[j * n + i] = ok;
             }
         }
         Py_END_ALLOW_THREADS
@@ -158,6 +195,12 @@ done:
     PyBuffer_Release(&rb);
     return ret;
 }
+
+static PyObject *los_pairs(PyObject *self, PyObject *args) { return los_all_pairs(args, los_sampled_pair); }
+
+/* a function of its own, not a flag of los_pairs: a build from before it keeps working for the
+   sampled check (worldsim.kernels says to rebuild when the exact one is asked of it) */
+static PyObject *los_pairs_exact(PyObject *self, PyObject *args) { return los_all_pairs(args, los_exact_pair); }
 
 /* nearest_cells(cells f64[m*2], m, points f64[k*2], k, out i64[k]) */
 static PyObject *nearest_cells(PyObject *self, PyObject *args) {
@@ -260,6 +303,7 @@ static PyMethodDef METHODS[] = {
     {"bfs", bfs, METH_VARARGS, "8-connected BFS distance field without corner cutting."},
     {"extract", extract, METH_VARARGS, "Shortest path from a distance field's source to a goal."},
     {"los_pairs", los_pairs, METH_VARARGS, "Pairwise line of sight between robots' cell centres."},
+    {"los_pairs_exact", los_pairs_exact, METH_VARARGS, "Pairwise line of sight, every cell the segment crosses."},
     {"nearest_cells", nearest_cells, METH_VARARGS, "Index of the nearest cell to each point."},
     {"scan_into", scan_into, METH_VARARGS, "Lidar scan of the robots, written into their beliefs."},
     {NULL, NULL, 0, NULL},

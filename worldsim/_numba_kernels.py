@@ -109,6 +109,46 @@ def _extract(
 
 
 @_cached
+def _wall(occupied: np.ndarray, r: int, c: int) -> bool:  # pragma: no cover
+    return 0 <= r < occupied.shape[0] and 0 <= c < occupied.shape[1] and occupied[r, c]
+
+
+@_cached
+def _los_exact_pair(occupied: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:  # pragma: no cover
+    ar, ac = abs(r1 - r0), abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    r, c, kr, kc = r0, c0, 1, 1
+    big = np.iinfo(np.int64).max
+    while kr <= ar or kc <= ac:
+        row_t = (2 * kr - 1) * ac if kr <= ar else big
+        col_t = (2 * kc - 1) * ar if kc <= ac else big
+        if row_t == col_t:
+            if _wall(occupied, r + sr, c) or _wall(occupied, r, c + sc):
+                return False
+            r, c, kr, kc = r + sr, c + sc, kr + 1, kc + 1
+        elif row_t < col_t:
+            r, kr = r + sr, kr + 1
+        else:
+            c, kc = c + sc, kc + 1
+        if _wall(occupied, r, c) and not (r == r1 and c == c1):
+            return False
+    return True
+
+
+@_cached
+def _los_pairs_exact(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
+    n = pos.shape[0]
+    out = np.ones((n, n), dtype=np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            ok = _los_exact_pair(occupied, pos[i, 0], pos[i, 1], pos[j, 0], pos[j, 1])
+            out[i, j] = ok
+            out[j, i] = ok
+    return out
+
+
+@_cached
 def _los_pairs(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:  # pragma: no cover
     n = pos.shape[0]
     h, w = occupied.shape

@@ -24,11 +24,13 @@ def disk_adjacency(pos: np.ndarray, rho: float) -> np.ndarray:
     return adj
 
 
-def line_of_sight(occupied: np.ndarray, pos: np.ndarray) -> np.ndarray:
+def line_of_sight(occupied: np.ndarray, pos: np.ndarray, exact: bool = False) -> np.ndarray:
     """(n, n) bool: True where the straight segment between two robots' cell centres crosses
-    no occupied cell (sampled every 1/4 of its length in cells)."""
+    no occupied cell: sampled every 1/4 cell of its length, so that it may slip past a wall
+    cell's corner, or (``exact``, ``CommConfig.los``) every cell whose inside it crosses, and
+    both cells beside a corner it passes exactly through."""
     p = np.ascontiguousarray(np.rint(np.asarray(pos, np.float64)).astype(np.int64).reshape(-1, 2))
-    return kernels.los_pairs(np.ascontiguousarray(occupied, dtype=np.bool_), p)
+    return kernels.los_pairs(np.ascontiguousarray(occupied, dtype=np.bool_), p, exact=exact)
 
 
 def adjacency(
@@ -48,10 +50,10 @@ def adjacency(
             raise ValueError("the 'los' comm model needs an obstacle map")
         p = np.asarray(pos)
         if p.ndim == 2:
-            adj &= line_of_sight(occupied, p)
+            adj &= line_of_sight(occupied, p, cfg.los == "exact")
         else:
             flat = p.reshape(-1, *p.shape[-2:])
-            los = np.stack([line_of_sight(occupied, f) for f in flat]).reshape(adj.shape)
+            los = np.stack([line_of_sight(occupied, f, cfg.los == "exact") for f in flat]).reshape(adj.shape)
             adj &= los
     if alive is not None:
         dead = ~np.asarray(alive, dtype=bool)

@@ -52,12 +52,18 @@ class CommConfig:
     """Communication range in cells: an edge exists iff two robots are within rho."""
     model: Literal["disk", "los"] = "disk"
     """'disk': distance only; 'los': also needs line of sight (walls block)."""
+    los: Literal["sampled", "exact"] = "sampled"
+    """How 'los' tells a wall between two robots (:func:`worldsim.comm.line_of_sight`): the segment
+    sampled every 0.25 cells (what the stored runs used; it can slip past a wall cell's corner), or
+    'exact': every cell it crosses."""
 
     def validate(self) -> None:
         if not 0 < self.rho < float("inf"):
             raise InputError(f"comm range rho must be finite and > 0, got {self.rho}; pass e.g. --rho 25")
         if self.model not in ("disk", "los"):
             raise InputError(f"comm model must be 'disk' or 'los', got {self.model!r}")
+        if self.los not in ("sampled", "exact"):
+            raise InputError(f"line of sight {self.los!r}: use 'sampled' or 'exact' (e.g. --los exact)")
 
 
 @dataclass(frozen=True)

@@ -103,14 +103,20 @@ def extract(dist: np.ndarray, passable: np.ndarray, gr: int, gc: int, which: str
     return path
 
 
-def los_pairs(occupied: np.ndarray, pos: np.ndarray, which: str | None = None) -> np.ndarray:
-    """(n, n) bool line of sight; ``occupied`` (H, W) bool C-order, ``pos`` (n, 2) int64."""
+def los_pairs(occupied: np.ndarray, pos: np.ndarray, which: str | None = None, exact: bool = False) -> np.ndarray:
+    """(n, n) bool line of sight; ``occupied`` (H, W) bool C-order, ``pos`` (n, 2) int64 (cells
+    off the map block nothing; ``exact``: see :func:`worldsim.comm.line_of_sight`)."""
+    pos = _as(pos, np.int64).reshape(-1, 2)
     if (which or backend()) == "numba":
-        return _nb()._los_pairs(occupied, pos)
+        return (_nb()._los_pairs_exact if exact else _nb()._los_pairs)(occupied, pos)
     h, w = occupied.shape
     n = len(pos)
     out = np.empty((n, n), np.bool_)
-    _c().los_pairs(_as(occupied, np.bool_), h, w, _as(pos, np.int64).reshape(-1, 2), n, out)
+    c = _c()
+    if exact and not hasattr(c, "los_pairs_exact"):
+        raise InputError("the C kernels were built from an older source (no exact line of sight); rebuild them: "
+                         "`python3 -m pip install -e .` (or `python3 setup.py build_ext --inplace`)")
+    (c.los_pairs_exact if exact else c.los_pairs)(_as(occupied, np.bool_), h, w, pos, n, out)
     return out
 
 

@@ -39,7 +39,7 @@ HELP = "start a world node and N robot processes"
 
 # run flags forwarded to `swarm world` as given (dest, flag)
 _FORWARD = [("config", "--config"), ("size", "--size"), ("rho", "--rho"),
-            ("comm_model", "--comm-model"), ("sensor_range", "--sensor-range"), ("lidar", "--lidar"),
+            ("comm_model", "--comm-model"), ("los", "--los"), ("sensor_range", "--sensor-range"), ("lidar", "--lidar"),
             ("pacing", "--pacing"), ("reconnect", "--reconnect"), ("max_ticks", "--max-ticks"),
             ("ready_timeout", "--ready-timeout"), ("lost_timeout", "--lost-timeout"),
             ("loss", "--loss"), ("latency_ticks", "--latency-ticks"), ("latency_ms", "--latency-ms"),
