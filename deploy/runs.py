@@ -239,6 +239,17 @@ def no_record_here(root: Path) -> str:
             "from the folder it was started in (or pass --runs-dir), or pass --connect/--run")
 
 
+def _runs_by_age(root: Path) -> list[str]:
+    """The runs under ``root`` (folders with a ``run.json``), the latest first."""
+    if not root.is_dir():
+        return []
+    found = []
+    for p in root.iterdir():
+        with contextlib.suppress(OSError):
+            found.append(((p / "run.json").stat().st_mtime, p.name))
+    return [name for _, name in sorted(found, reverse=True)]
+
+
 def _not_live(run: str, root: Path, live: str | None) -> Exception:
     """Why ``--run run`` (without ``--connect``) names no run to talk to: a run this root never
     had is the user's to fix (InputError, exit 2); one that ended, or another run being the
@@ -248,8 +259,11 @@ def _not_live(run: str, root: Path, live: str | None) -> Exception:
     with contextlib.suppress(OSError, ValueError):
         info = json.loads((folder / "run.json").read_text())
     if not folder.is_dir():
-        known = sorted(p.name for p in root.iterdir() if (p / "run.json").is_file())[-5:] if root.is_dir() else []
-        there = f" (the live run is {live})" if live else f" (runs there: {', '.join(known)})" if known else ""
+        # the latest runs first (by their record's time: a run id is any name), and how many
+        # there are: the last five ids in name order read as the whole list, the newest left out
+        known = _runs_by_age(root)
+        listed = ", ".join(known[:5]) + (f"; the latest 5 of {len(known)}" if len(known) > 5 else "")
+        there = f" (the live run is {live})" if live else f" (runs there: {listed})" if known else ""
         return InputError(f"no run {run!r} in {root}{there}: check --run, or pass --connect for a run launched "
                           "from another folder")
     if isinstance(info, dict) and info.get("ended"):

@@ -518,17 +518,21 @@ class RobotNode:
             kn = self.mem.knowledge(max(req.tick, self.mem.tick), goal, req.held)
             digest = knowledge_digest(kn)
             t0 = time.perf_counter()
-            if self.decider is not None and getattr(self.decider, "slow", False):
-                d = await asyncio.to_thread(decide, kn, self.cfg, self.decider, self.rng)
+            # the decider of this decision, held to its end: `swarm policy set` loads the next
+            # one on a thread of its own and swaps it in whenever it is ready, mid-decision too,
+            # and the plan named (and the recorder scored) the new one for what the old one chose
+            decider = self.decider
+            if decider is not None and getattr(decider, "slow", False):
+                d = await asyncio.to_thread(decide, kn, self.cfg, decider, self.rng)
             else:
-                d = decide(kn, self.cfg, self.decider, self.rng)
+                d = decide(kn, self.cfg, decider, self.rng)
             self.decide_s += time.perf_counter() - t0
             if self.inject_delay > 0:  # fault injection for tests: a robot slow to decide
                 await asyncio.sleep(self.inject_delay)
             self.last_decision = d
             self.mem.set_path(req.tick, d.path)
             if self.opts.recorder is not None:
-                probs = getattr(self.decider, "last_probs", None)
+                probs = getattr(decider, "last_probs", None)
                 self.opts.recorder.decision(req.tick, d, probs)
             path = d.path.astype(np.int32)
             self.tx_seq += 1
@@ -536,7 +540,7 @@ class RobotNode:
                              body=encode(RadioPlan(tick=req.tick, robot=self.id, path=path)))
             plan = Plan(tick=req.tick, robot=self.id, seq=req.seq, path=path, goal=(int(d.goal[0]), int(d.goal[1])),
                         index=int(d.index), idle=bool(d.idle), digest=digest, radio=(radio,),
-                        decider=wire_label(str(getattr(self.decider, "name", "") or "")))
+                        decider=wire_label(str(getattr(decider, "name", "") or "")))
             pub_cmd.put(encode(plan))
             self.counters.inc("sent")
             self.counters.inc("decisions")
@@ -665,6 +669,9 @@ class RobotNode:
         try:
             new = resolve_decider(req.path)
         except InputError as exc:
+            # said here too: on another host than the operator's, this log is where it shows
+            log.warning("robot %d refused the policy %s (%s); it keeps deciding with %s", self.id, req.path, exc,
+                        self.policy_spec or "the run's")
             return encode(Ack(ok=False, detail=str(exc)[:1000]))
         self.decider = new
         self.policy_spec = req.path

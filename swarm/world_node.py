@@ -239,6 +239,8 @@ class WorldNode:
         self.held_obs: dict[int, list[TickObs]] = {i: [] for i in range(self.n)}
         """Lockstep: each robot's observations of the ticks since its last ObsBatch."""
         self.pending_goto: tuple[int, int] | None = None
+        self._goto_active: tuple[int, int] | None = None
+        """The human's goal (row, col) the leader was last given, until it is done with it."""
         self.events: list[dict] = []
         self.st: engine.WorldState | None = None
         self.ready_s = 0.0
@@ -466,6 +468,11 @@ class WorldNode:
             log.warning("leader goto (%d, %d)%s", g.x, g.y, note)
             self._event(tick, f"leader goto {where}{note}", "WARN")
             self._goto_noted, self._goto_noted_at = (g.y, g.x), now
+        # a goal not reached yet (queued, or the one the leader heads for) is dropped for this
+        # one: the operator who sent it is told, not left waiting for an arrival that never comes
+        before = self.pending_goto or (self.st.external_goal if self.st is not None else None)
+        if before is not None and before != (g.y, g.x):
+            note += f"; it replaces the goto x={before[1]} y={before[0]}, which the leader had not reached"
         self.pending_goto = (g.y, g.x)
         if self.st is None:  # taken up when the episode starts (reset)
             return Ack(ok=True, detail=f"goto {where} queued: the episode has not started (the world waits for its "
@@ -709,11 +716,27 @@ class WorldNode:
                 st = self._lose(i, "lost")
                 self.held_obs[i] = []
                 changed.add(i)
+        self._goto_done()
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)
             self._event(st.tick, f"leader goto row {self.pending_goto[0]} col {self.pending_goto[1]}")
-            self.pending_goto = None
+            self._goto_active, self.pending_goto = self.pending_goto, None
         return changed
+
+    def _goto_done(self) -> None:
+        """Say when the leader is done with the human's goal (the engine drops it once the leader
+        stands on it, or as near to it as its map lets it get): the goto's answer came when it was
+        taken, and otherwise only the leader's next goal in ``swarm status`` told the operator."""
+        goal, st = self._goto_active, self.st
+        if goal is None or st.external_goal is not None:
+            return
+        self._goto_active = None
+        row, col = (int(v) for v in st.pos[self.world.leader])
+        where = f"goto x={goal[1]} y={goal[0]}"
+        text = (f"leader reached {where}" if (row, col) == goal
+                else f"leader stopped at x={col} y={row}, as near to {where} as it can get")
+        log.info("%s at tick %d", text, st.tick)
+        self._event(st.tick, text)
 
     def _send_tick(self, decide_mask: np.ndarray | None = None, flush: bool = True) -> None:
         st = self.st

@@ -934,6 +934,25 @@ def test_run_ids_and_atomic_json(tmp_path: Path) -> None:
         rd.create()
 
 
+def test_a_run_id_not_in_the_runs_folder_names_the_latest_runs_there(tmp_path: Path) -> None:
+    """`--run` with a mistyped id lists the runs of the folder: the latest first, and says how
+    many there are. It listed the last five ids in name order as if they were all, so with run
+    ids of one's own the run just launched could be missing from it."""
+    root = tmp_path / "runs"
+    names = ["zulu", "yankee", "xray", "whisky", "victor", "uniform", "alpha"]  # in launch order
+    for k, name in enumerate(names):
+        write_json_atomic(root / name / "run.json", {"run": name, "ended": "2026-12-24T06:00:00", "exit_code": 0})
+        os.utime(root / name / "run.json", (1_800_000_000 + k, 1_800_000_000 + k))
+    (root / "notes").mkdir()  # a folder with no run record is no run
+    with pytest.raises(InputError) as exc:
+        resolve_target("alpah", None, root)
+    assert "(runs there: alpha, uniform, victor, whisky, xray; the latest 5 of 7)" in str(exc.value), exc.value
+    for name in names[1:6]:
+        (root / name / "run.json").unlink()
+    with pytest.raises(InputError, match=r"\(runs there: alpha, zulu\): check --run"):
+        resolve_target("alpah", None, root)
+
+
 def test_resolve_target_from_latest(tmp_path: Path) -> None:
     root = tmp_path / "runs"
     with pytest.raises(InputError, match="does not exist: nothing was launched there"):

@@ -325,6 +325,80 @@ def test_status_names_the_spec_each_robot_runs():
     assert got[3][1] == default_decider_spec()  # 'default' spelt out too
 
 
+def test_a_policy_swapped_in_mid_decision_does_not_take_the_old_deciders_plan_as_its_own():
+    """`swarm policy set` loads the new decider on a thread and swaps it in whenever it is
+    ready, which may be while a decision is under way: that decision's plan is the old
+    decider's, and so is its label (the world's metrics name the deciders from it)."""
+    import asyncio
+    import json
+
+    from swarm.messages import PolicySwap
+    from swarm.protocol import DecideReq, Plan, WorldInfo
+
+    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
+    node, pub = RobotNode(RobotOptions(robot=2, run="r", connect=(loopback_endpoint(),))), _Pub()
+    node._setup(info)
+    rows, cols = np.mgrid[2:9, 3:11]
+    cells = np.stack([rows.ravel(), cols.ravel()], axis=1).astype(np.int32)
+    node._take_obs(TickObs(tick=0, robot=2, pose=(5, 7), path_idx=0, cells=cells, codes=b"\x01" * len(cells),
+                           peers=((0, 1), (1, 1)), alive=b"\x01" * 3, arrived=True, blocked=False, decide=True,
+                           rx_seq=0, flush=True), pub)
+    old = node.decider
+
+    class SwappedWhileItScores:
+        """``nearest``, with the swap thread landing while it scores the candidates."""
+
+        name = old.name
+
+        def scores(self, ctx):
+            assert node.swap_policy(encode(PolicySwap(path="greedy")))  # the thread's work, done now
+            return old.scores(ctx)
+
+    node.decider = SwappedWhileItScores()
+
+    cmd = _Pub()
+
+    async def main() -> None:
+        planned = asyncio.Event()
+        cmd.put = lambda payload: (cmd.sent.append(payload), planned.set())
+        task = asyncio.create_task(node._decisions(cmd))
+        node.decide_q.put_nowait(DecideReq(tick=0, robot=2, seq=1, rx_seq=0, goal_row=-1, goal_col=-1))
+        await planned.wait()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    (plan,) = [decode(p, Plan) for p in cmd.sent]
+    assert plan.decider == "nearest", plan.decider
+    assert node.decider.name == "greedy" and node.policy_spec == "greedy"  # the next decision is the new one's
+
+
+def test_a_policy_the_robot_cannot_load_is_refused_and_logged_and_the_old_one_kept(tmp_path, caplog):
+    """A policy that loads where `swarm policy set` runs may not where the robot runs (another
+    host, another file there): the robot refuses it, keeps its decider, and says so in its own
+    log too, which had only the swaps that worked."""
+    import json
+    import logging
+
+    from swarm.messages import Ack, PolicySwap
+    from swarm.protocol import WorldInfo
+
+    info = WorldInfo(run="r", mode="lockstep", episode=json.dumps({"n_robots": 3}), seed=0, height=20, width=20,
+                     starts=np.array([[5, 5], [5, 6], [5, 7]], np.int32), deciders=json.dumps({"2": "nearest"}))
+    node = RobotNode(RobotOptions(robot=2, run="r", connect=(loopback_endpoint(),)))
+    node._setup(info)
+    old = node.decider
+    (tmp_path / "bad.onnx").write_bytes(b"not an onnx model")
+    with caplog.at_level(logging.WARNING, logger="swarm.robot_node"):
+        ack = decode(node.swap_policy(encode(PolicySwap(path=str(tmp_path / "bad.onnx")))), Ack)
+    assert not ack.ok and "is not a loadable ONNX model" in ack.detail
+    assert node.decider is old and node.policy_spec == "nearest" and node.status().policy_path == "nearest"
+    said = [r.getMessage() for r in caplog.records]
+    assert any(f"robot 2 refused the policy {tmp_path / 'bad.onnx'} (" in m and "it keeps deciding with nearest" in m
+               for m in said), said
+
+
 def test_status_says_where_the_robot_is_and_where_it_goes():
     """The status carries the robot's cell, the goal of its last decision and the moves left
     on its path: none of them before it has observed or decided, then what it was told and

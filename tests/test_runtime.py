@@ -480,6 +480,50 @@ def test_two_robots_with_different_checkpoints_status_and_live_swap(tmp_path, ca
 
 
 @pytest.mark.timeout(120)
+def test_a_goto_that_replaces_another_says_so_and_the_world_says_when_the_leader_is_done(tmp_path, capsys):
+    """An operator who sends a second goto before the leader got to the first is told that the
+    first is dropped (it was answered "taken" as the first one was, and the leader never went
+    there), and the world says when the leader is done with a goal: there, or as near to it as
+    it can get (only the leader's next goal in `swarm status` told, at a DEBUG event's level)."""
+    ep, run = endpoint(), "goto-done"
+    grid = np.zeros((30, 50), np.uint8)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = 1
+    grid[4:12, 34:46] = 1
+    grid[5:11, 35:45] = 0  # a closed room: rows 5-10, columns 35-44, no way in
+    np.save(tmp_path / "room.npy", grid)
+    reach = make_map(str(tmp_path / "room.npy")).reachable()
+    assert not reach[7, 40] and reach[25, 3] and reach[12, 40]
+    # a short lidar: the map is not explored before the leader has been to both goals
+    (tmp_path / "short_lidar.toml").write_text("[episode.sensor]\nrange = 3.0\n")
+    with Procs(tmp_path) as procs:
+        procs.start("world", "world", "--config", str(tmp_path / "short_lidar.toml"), "--map", str(tmp_path / "room.npy"),
+                    "--robots", "2", "--pacing", "off", "--mode", "realtime", "--rate", "10", "--max-ticks", "3000",
+                    "--decider", "greedy-conn", "--run", run, "--listen", ep, "--log-level", "INFO")
+        for i in range(2):
+            procs.start(f"robot{i}", "robot", "--id", str(i), "--run", run, "--connect", ep)
+        procs.wait_for_log("world", "the episode starts", 60)
+
+        def goto(x: int, y: int) -> str:
+            rc, said, err = _swarm(capsys, "leader", "goto", str(x), str(y), "--run", run, "--connect", ep)
+            assert rc == 0, said + err
+            return said
+
+        said = goto(40, 7)  # inside the closed room
+        assert "no free path leads there" in said and "replaces" not in said, said
+        said = goto(3, 25)  # at once: the leader is 19 moves (about 2 s) from the room's side at best
+        assert "it replaces the goto x=40 y=7, which the leader had not reached" in said, said
+        procs.wait_for_log("world", "leader reached goto x=3 y=25 at tick", 60)
+        said = goto(40, 7)
+        assert "replaces" not in said, said  # the last one was reached: nothing is dropped
+        # the room's walls keep it outside: on a free cell by them (row 3, above, is the nearest)
+        procs.wait_for_log("world", "as near to goto x=40 y=7 as it can get at tick", 60)
+        line = next(ln for ln in procs.log("world").splitlines() if "as near to goto x=40 y=7" in ln)
+        stop = re.search(r"leader stopped at x=(\d+) y=(\d+),", line)
+        assert stop is not None, line
+        x, y = int(stop[1]), int(stop[2])
+        assert reach[y, x] and max(abs(y - 7), abs(x - 40)) <= 6, line
+
+
 def test_leader_goto_steers_the_leader(tmp_path, capsys):
     import time
 

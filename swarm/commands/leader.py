@@ -1,9 +1,10 @@
 """``swarm leader goto X Y``: send the leader to cell (row Y, column X).
 
 Sends a :class:`swarm.messages.LeaderGoto` to ``swarm/<run>/world/control`` as a query, and
-prints the world's answer (an :class:`~swarm.messages.Ack`): when the goal is taken, and whether
+prints the world's answer (an :class:`~swarm.messages.Ack`): when the goal is taken, whether
 the leader can reach it (an obstacle cell or one no free path leads to: it stops as near as it
-can). The world's ``world/info`` gives the map's size first, so a cell outside the map is refused
+can), and the goal it replaces, one the leader had not reached. The world logs when the leader is
+done with it. The world's ``world/info`` gives the map's size first, so a cell outside the map is refused
 here. Exit 0 when the world took it, 1 when no world answers, 2 for bad coordinates.
 """
 
