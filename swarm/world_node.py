@@ -719,7 +719,7 @@ class WorldNode:
         self._goto_done()
         if self.pending_goto is not None and st.alive[self.world.leader]:
             self.st = engine.set_external_goal(st, self.world, self.pending_goto)
-            self._event(st.tick, f"leader goto row {self.pending_goto[0]} col {self.pending_goto[1]}")
+            self._event(st.tick, f"leader goto x={self.pending_goto[1]} y={self.pending_goto[0]} applied")
             self._goto_active, self.pending_goto = self.pending_goto, None
         return changed
 

@@ -613,7 +613,7 @@ def test_leader_goto_steers_the_leader(tmp_path, capsys):
     pos = np.load(traj)["pos"][:, 0]  # the leader's cells over time
     given = []
     for gy, gx in goals:
-        ev = [e for e in d["events"] if e["text"] == f"leader goto row {gy} col {gx}"]
+        ev = [e for e in d["events"] if e["text"] == f"leader goto x={gx} y={gy} applied"]
         assert ev, (gy, gx)
         given.append(ev[0]["tick"])
     for k, ((gy, gx), t0) in enumerate(zip(goals, given, strict=True)):
