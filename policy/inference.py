@@ -375,8 +375,9 @@ def random_batch(
     cand_mask = (np.arange(k)[None, :] < n_cand).astype(np.float32)
     x = np.zeros((b, k, n, in_dim), dtype=np.float32)
     c = min(3, in_dim)
-    scale = np.array([1.0, 2 * np.pi, 1.0], dtype=np.float32)[:c]
-    x[..., :c] = rng.random((b, k, n, c), dtype=np.float32) * scale
+    # r / r_max, the angle in turns and the new area, each in [0, 1) as policy.features makes them
+    # (the angle was drawn in radians, [0, 2 pi): parity checked partly off the trained range)
+    x[..., :c] = rng.random((b, k, n, c), dtype=np.float32)
     if in_dim >= 5 and n >= 2:
         selfs = rng.integers(1, np.maximum(team[..., 0], 2), size=(b, 1))  # the deciding follower
         x[np.arange(b)[:, None], :, selfs, 3] = 1.0

@@ -304,3 +304,13 @@ def test_gin_layer_is_its_formula() -> None:
         want.append(torch.relu(bn(layer.bn2, layer.lin2(z))))
     with torch.no_grad():
         torch.testing.assert_close(layer(h, adj, mask)[0, 0], torch.stack(want).detach())
+
+
+def test_random_batches_draw_the_polar_features_in_their_range() -> None:
+    """The parity checks' inputs are what policy.features makes: r / r_max, the angle in turns
+    and the new area in [0, 1) (the angle was drawn in radians), the one-hots 0 or 1."""
+    arrs = random_batch(np.random.default_rng(3), batch=64, candidates=8, robots=6)
+    x = arrs["x"][arrs["node_mask"] > 0]
+    assert (x[:, :3] >= 0).all() and (x[:, :3] < 1).all()
+    assert x[:, 1].max() > 0.9, "the whole range is drawn"
+    assert set(np.unique(x[:, 3:]).tolist()) <= {0.0, 1.0}
