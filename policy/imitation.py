@@ -961,14 +961,28 @@ RECORDED_SINCE = {"threads": "torch's choice"}
 a resume compares them only where the run recorded them."""
 
 
-NESTED_SINCE = {"reward": {"split_penalty": "each"}}
+NESTED_SINCE = {"reward": {"split_penalty": "each"},
+                "episode": {"sensor": {"rays": "sampled"}, "comm": {"los": "sampled"}}}
 """Fields of a table setting that runs began to record later, and what a run that does not
-record one had (a resume fills them in before it compares)."""
+record one had (a resume fills them in before it compares), at any depth: the lidar and the
+line of sight had one way each before ``--lidar`` and ``--los`` (e1ce683, ca19623), so a run
+begun before them, which recorded neither, resumed nowhere."""
+
+
+def _filled(saved: dict, since: dict) -> dict:
+    out = dict(saved)
+    for k, v in since.items():
+        if isinstance(v, dict):
+            if isinstance(out.get(k), dict):
+                out[k] = _filled(out[k], v)
+        else:
+            out.setdefault(k, v)
+    return out
 
 
 def _same_setting(key: str, saved: Any, now: Any) -> bool:
     if key in NESTED_SINCE and isinstance(saved, dict):
-        saved = {**NESTED_SINCE[key], **saved}
+        saved = _filled(saved, NESTED_SINCE[key])
     if key in PATH_SETTINGS and isinstance(saved, str) and isinstance(now, str) and saved and now:
         return Path(saved).absolute().resolve() == Path(now).absolute().resolve()  # a relative one: from here
     return saved == now

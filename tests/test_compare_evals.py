@@ -111,9 +111,10 @@ def test_evals_of_other_map_sizes_or_episode_settings_are_refused_not_paired(tmp
     other_lidar = ev("lidar", "--size", "20", "--lidar", "exact")
     assert compare_evals.main(["--row", "t", a, other_lidar, "--out", out]) == 2
     assert "sensor.rays 'sampled' / 'exact'" in capsys.readouterr().err
-    # a file from before --lidar records no rays model: its lidar was the sampled one
+    # a file from before --lidar and --los records neither: its lidar and line of sight were the
+    # sampled ones (one without comm.los was refused against every newer file)
     old = json.loads(Path(a).read_text())
-    del old["episode"]["sensor"]["rays"]
+    del old["episode"]["sensor"]["rays"], old["episode"]["comm"]["los"]
     Path(tmp_path / "old.json").write_text(json.dumps(old))
     assert compare_evals.main(["--row", "t", str(tmp_path / "old.json"), same, "--out", out]) == 0
     assert compare_evals.main(["--row", "t", str(tmp_path / "old.json"), other_lidar, "--out", out]) == 2

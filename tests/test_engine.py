@@ -549,6 +549,25 @@ def test_no_step_cuts_the_corner_of_a_wall_it_planned_through_unseen() -> None:
     assert st.done_reason == "explored", st.done_reason
 
 
+@pytest.mark.parametrize("wall", [(2, 3), (3, 2), None])
+def test_a_diagonal_step_with_one_wall_cell_beside_it_is_blocked_and_a_free_one_is_not(wall) -> None:
+    """The motion rule needs BOTH cells beside a diagonal step free: one wall cell beside it
+    blocks it as two do (the diagonal wall above has two, so checking that both were walls,
+    not either, let every test pass)."""
+    occ = np.ones((6, 6), bool)
+    occ[1:-1, 1:-1] = False
+    if wall is not None:
+        occ[wall] = True
+    grid = GridMap(occ, (2, 2), name="room")
+    world = engine.make_world(grid, EpisodeConfig(n_robots=1, coverage_done=1.0, sensor=SensorConfig(range=1.0, n_rays=8)))
+    st = engine.reset(world, np.array([[2, 2]]))
+    empty = Candidates(np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, bool), np.zeros(0, np.int32))
+    path = np.array([[2, 2], [3, 3]], np.int32)  # as a plan through unknown cells may run
+    st = engine.step(engine.commit(st, Decision(0, path[-1], path, empty, np.zeros(0), -1)), world)
+    assert st.pos[0].tolist() == ([2, 2] if wall is not None else [3, 3])
+    assert bool(st.blocked[0]) is (wall is not None)
+
+
 def test_unreachable_external_goal_idles_the_leader() -> None:
     grid, _ = grid_map(THREE_ROOMS)
     cfg = EpisodeConfig(n_robots=1, sensor=SensorConfig(range=3.0, n_rays=120))
@@ -594,6 +613,30 @@ def test_a_wall_goal_unseen_at_first_takes_the_leader_up_to_the_wall() -> None:
     st = _goto(engine.reset(world, grid.start_cells(1)), world, (0, 10), robot_rngs(0, 1), got)
     assert tuple(int(v) for v in st.pos[0]) == (1, 10)  # the free cell next to it
     assert got[-1].idle and got[-1].reason == "external goal unreachable"
+
+
+def test_a_goal_given_while_the_leaders_answer_is_late_waits_for_its_plan() -> None:
+    """Realtime: a leader whose answer is late stands still, due, with its last plan's path and
+    idle flag. A goto that came as the idle wait of an unreachable goal ended was dropped at the
+    next tick, as if the leader had tried it and got no nearer (the world said so), before the
+    leader had planned for it at all; it now stays until the leader has, and is reached."""
+    grid, _ = grid_map(THREE_ROOMS)
+    cfg = EpisodeConfig(n_robots=1, max_ticks=300, coverage_done=1.0, sensor=SensorConfig(range=3.0, n_rays=120))
+    world = engine.make_world(grid, cfg)
+    rngs = robot_rngs(0, 1)
+    st = engine.set_external_goal(engine.reset(world, grid.start_cells(1)), world, (0, 0))  # a wall it has seen
+    st = decide_due(st, world, {}, rngs)
+    assert st.idle[0]
+    while st.external_goal is not None:  # no answer comes during the idle wait
+        st = engine.step(st, world)
+    assert st.due[0] and st.idle[0]
+    goal = (7, 18)  # in the far room, free and reachable
+    st = engine.set_external_goal(st, world, goal)
+    st = engine.step(st, world)  # a tick before the leader's answer
+    assert st.external_goal == goal
+    got: list[Decision] = []
+    st = _goto(st, world, goal, rngs, got)
+    assert tuple(int(v) for v in st.pos[0]) == goal and not got[0].idle
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -469,6 +469,27 @@ def test_a_run_that_recorded_no_split_penalty_resumes_as_each_and_no_other(tmp_p
         read_training_state(tmp_path, {"reward": {**old, "split_penalty": "latest"}}, "iteration", frozenset(), MCTS_FLAGS)
 
 
+def test_a_run_from_before_the_lidar_and_los_settings_resumes_with_the_sampled_ones_and_no_other(
+        tmp_path: Path) -> None:
+    """Runs begun before --lidar and --los recorded an episode table without sensor.rays and
+    comm.los: their lidar and line of sight were the sampled ones, so they resume with those
+    (they were refused as run "with other settings (episode)"), and not with the exact ones."""
+    import copy
+
+    from policy.imitation import IMITATE_FLAGS, RESUME_FREE, TrainConfig, read_training_state
+    from worldsim.config import EpisodeConfig, SensorConfig
+    from worldsim.errors import InputError
+
+    now = TrainConfig().as_dict()
+    old = copy.deepcopy(now)
+    del old["episode"]["sensor"]["rays"], old["episode"]["comm"]["los"]
+    (tmp_path / "state.json").write_text(json.dumps({"config": old, "round": 0, "history": []}))
+    assert read_training_state(tmp_path, now, "round", RESUME_FREE, IMITATE_FLAGS) is not None
+    exact = TrainConfig(episode=EpisodeConfig(sensor=SensorConfig(rays="exact"))).as_dict()
+    with pytest.raises(InputError, match=r"other settings \(episode\)"):
+        read_training_state(tmp_path, exact, "round", RESUME_FREE, IMITATE_FLAGS)
+
+
 def test_resume_continues_and_matches_a_straight_run(tmp_path: Path, capsys) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     assert cli_main(["train", "imitate", *TINY, "--rounds", "0", "--out", str(a)]) == 0

@@ -422,8 +422,11 @@ def _share(st: WorldState) -> None:
 def _events(st: WorldState, world: World) -> None:
     arrived = np.array([st.path_idx[i] >= len(st.paths[i]) - 1 for i in range(len(st.pos))])
     lead = world.leader
-    # done with the human's goal once there (or once it proved unreachable)
-    if st.external_goal is not None and arrived[lead] and (
+    # done with the human's goal once there (or once it proved unreachable). Not while the
+    # leader is still due (realtime: its answer is late): its path and idle flag are then those
+    # of its last plan, made before the goal came, and a goal given as that plan's idle wait
+    # ended was dropped before the leader had planned for it (the world said it stopped there)
+    if st.external_goal is not None and arrived[lead] and not st.due[lead] and (
         tuple(int(v) for v in st.pos[lead]) == st.external_goal or st.idle[lead]
     ):
         st.external_goal = None
