@@ -778,6 +778,23 @@ def _replay_robot(header: dict, records, out: Path, close_timeout_s: float) -> P
 
 _VERIFIED = re.compile(r"(\d+) files? verified without error")
 
+RERUN_S_PER_MB = 4.0
+"""Seconds ``rerun rrd merge`` and ``rerun rrd verify`` are given per MB of their input, on top
+of their base timeout: both take time in proportion to the recording, which grows with the
+run by 2.3-3.7 MB a minute (floorplan, 5-7 robots at 6-10 Hz; the world's part about 40 % of
+it). On the 2-core host ``verify`` took 1.8-8.1 s for the 23-25 MB of such a run of 6-11
+minutes, and 6.8 s for one world part of 9.8 MB; ``merge`` 1.4 s for 25 MB. With the base
+alone (60 s to verify) a run of one to a few hours at 10 Hz lost its merged recording ("rerun rrd
+verify took longer than 60 s"), and ``swarm view`` could not merge its parts either, under
+the same limits. 4 s a MB is several times the slowest rate seen: a busy host, not a hung
+CLI, is what it allows for."""
+
+
+def _timeout_for(paths, base: float) -> float:
+    """``base`` seconds, plus :data:`RERUN_S_PER_MB` for every MB in ``paths`` (those that exist)."""
+    size = sum(p.stat().st_size for p in map(Path, paths) if p.is_file())
+    return base + RERUN_S_PER_MB * size / 1e6
+
 
 def rerun_cli() -> str:
     """The ``rerun`` binary: the wheel's own (``rerun_cli/rerun``, skipping the Python
@@ -815,11 +832,12 @@ def verify_recording(path: Path | str, *, check_footers: bool = True, timeout: f
 
     ``rerun rrd verify`` exits 0 on a file with no data at all ("0 files verified"), so the
     count is checked too. ``check_footers=False`` accepts a file cut short (a SIGKILLed
-    process's file has no footer)."""
+    process's file has no footer). ``timeout`` grows with the file (:func:`_timeout_for`)."""
     p = Path(path)
     if not p.is_file() or p.stat().st_size == 0:
         return False
-    r = _rerun(["rrd", "verify", f"--check-footers={str(check_footers).lower()}", str(p.absolute())], timeout)
+    r = _rerun(["rrd", "verify", f"--check-footers={str(check_footers).lower()}", str(p.absolute())],
+               _timeout_for([p], timeout))
     m = _VERIFIED.search(r.stdout + r.stderr)
     return r.returncode == 0 and m is not None and int(m.group(1)) == 1
 
@@ -889,7 +907,8 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     ``rerun rrd merge`` as they are; a message cut off at the end is dropped. Should the
     merge still fail on a corrupt part, it is retried with ``--continue-on-error`` (the
     undecodable messages are skipped, with a warning). Raises RuntimeError when nothing
-    verifiable comes out."""
+    verifiable comes out. ``timeout`` (for each of the merge and the verify) grows with the
+    parts' size (:func:`_timeout_for`)."""
     out = Path(out)
     usable = _usable(parts)
     for part in sorted(set(map(Path, parts)) - set(usable)):
@@ -901,11 +920,12 @@ def merge_recordings(parts: list[Path], out: Path, *, timeout: float = 120.0) ->
     # launcher) or one that fails leaves no file that looks like the run's recording
     tmp = out.with_name(f".{out.stem}.merging.rrd")
     names = [str(p.absolute()) for p in usable]  # absolute: a path that starts with '-' is no flag to rerun
+    merge_s = _timeout_for(usable, timeout)
     try:
-        r = _rerun(["rrd", "merge", *names, "-o", str(tmp.absolute())], timeout)
+        r = _rerun(["rrd", "merge", *names, "-o", str(tmp.absolute())], merge_s)
         if r.returncode != 0:
             log.warning("rerun merge failed (%s); retrying with --continue-on-error", _plain(r.stderr)[-300:])
-            r = _rerun(["rrd", "merge", "--continue-on-error", *names, "-o", str(tmp.absolute())], timeout)
+            r = _rerun(["rrd", "merge", "--continue-on-error", *names, "-o", str(tmp.absolute())], merge_s)
             if r.returncode != 0:
                 raise RuntimeError(f"rerun rrd merge failed: {_plain(r.stderr)[-500:]}")
         if not verify_recording(tmp, timeout=timeout):

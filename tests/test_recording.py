@@ -488,6 +488,45 @@ def test_merge_skips_missing_and_empty_parts(tmp_path, caplog):
 
 
 @pytest.mark.timeout(60)
+def test_merge_and_verify_get_time_in_proportion_to_the_recording(tmp_path, monkeypatch):
+    """A long run's recording takes the rerun CLI time in proportion to its size (the world's
+    part of a 3904-tick, 6-robot floorplan run, 9.8 MB, took 6.8 s to verify here): with fixed
+    limits (120 s to merge, 60 s to verify) a run of one to a few hours at 10 Hz lost its merged
+    recording, and `swarm view` failed on its parts the same way. The CLI is faked here: what
+    is checked is the time each call is given, for a 500 MB part (a sparse file)."""
+    import deploy.recording as recording
+    from deploy.tape import RRD_MAGIC
+
+    size = 500_000_000
+    big = tmp_path / "world.rrd"
+    with open(big, "wb") as f:
+        f.write(RRD_MAGIC)
+        f.truncate(size)
+    given: list[tuple[str, float]] = []
+
+    def fake_rerun(args, timeout):
+        given.append((args[1], timeout))
+        if args[1] == "merge":
+            with open(args[-1], "wb") as f:  # the merged file: as big as its part
+                f.write(RRD_MAGIC)
+                f.truncate(size)
+            return subprocess.CompletedProcess(args, 0, "", "")
+        return subprocess.CompletedProcess(args, 0, "", "1 file verified without error")
+
+    monkeypatch.setattr(recording, "_rerun", fake_rerun)
+    out = merge_recordings([big], tmp_path / "run.rrd")
+    assert out.stat().st_size == size
+    assert verify_recording(out)
+    assert [c for c, _ in given] == ["merge", "verify", "verify"]
+    for call, timeout in given:  # at least the measured 0.7 s per MB (6.8 s for 9.8 MB)
+        assert timeout >= 0.7 * size / 1e6, (call, timeout)
+    small = _other_part(tmp_path)
+    given.clear()
+    assert verify_recording(small)
+    assert given[0][1] < 61  # a small file keeps about the base limit
+
+
+@pytest.mark.timeout(60)
 def test_merge_of_garbage_fails_and_verify_says_no(tmp_path):
     bad = tmp_path / "bad.rrd"
     bad.write_bytes(b"not a recording at all")
