@@ -139,8 +139,8 @@ def test_valid_integers_still_parse_and_range_errors_still_name_the_range(capsys
 
 # --- ~ in path flags --------------------------------------------------------------------
 
-NOT_PATHS = {"comm_model", "pacing", "reconnect", "run", "mode", "rerun_url", "log_level", "listen", "connect",
-             "x", "y", "target", "bind", "split_penalty",
+NOT_PATHS = {"comm_model", "los", "lidar", "pacing", "reconnect", "run", "mode", "rerun_url", "log_level", "listen",
+             "connect", "x", "y", "target", "bind", "split_penalty",
              "policy"}  # sim/launch/world's --policy is [K=]PATH, read by parse_policy_overrides (below)
 """Options that name no file (choices, ids, endpoints, URLs, cells)."""
 
