@@ -423,7 +423,7 @@ def main() -> int | None:
                       ("in_process_s", "episode_s", "total_s", "ratio_episode", "ratio_total", "rss_mb_max", "ready_s_median",
                        "ready_world_first_s_median", "in_process_decide_s", "robots_decide_s", "waited_states_s",
                        "waited_decisions_s", "robots_cpu_s", "world_cpu_s", "one_core_episode_s", "one_core_cpu_s",
-                       "one_core_decide_s", "messages", "decision_ticks", "chain_round_trips", "rtt_s", "rtt_one_core_s",
+                       "one_core_decide_s", "messages", "decision_ticks", "decisions", "chain_round_trips", "rtt_s", "rtt_one_core_s",
                        "rtt_raw_s", "rt_cpu_raw_s",
                        "rt_cpu_s", "rt_cpu_one_core_s", "floor_s", "floor_ratio", "message_cpu_s", "startup_cpu_s_median",
                        "own_s", "ready_launch_s_median", "startup_cpu_launch_s_median", "rss_mb_launch",
@@ -471,10 +471,11 @@ def main() -> int | None:
                   f"{s['startup_cpu_launch_s_median']:.3f} | {s['ready_launch_s_max']:.2f} | {s['rss_mb_launch']:.0f} / {s['pss_mb_launch']:.0f} |")
     cores = f"{res['cpus']} cores"
     md += ["", "What moving the messages costs on this host (medians; round trips measured in the same run, see below):", "",
-           f"| robots | decision ticks + decisions = round trips along the chain | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | without the event loop: round trip / CPU µs | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
+           f"| robots | decision ticks / decisions / round trips along the chain (in a seed, the first two added) | round trip µs, {cores} / 1 core | CPU per round trip (both sides) µs, {cores} / 1 core | without the event loop: round trip / CPU µs | floor: in-process + chain round trips × round trip, s | floor ratio | messages through the world | their CPU at the measured cost, s |",
            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, s in summary.items():
-        md.append(f"| {n} | {s['decision_ticks']:.0f} + {s['chain_round_trips'] - s['decision_ticks']:.0f} = {s['chain_round_trips']:.0f} | "
+        # three medians over seeds: the chain's need not be the sum of the other two's
+        md.append(f"| {n} | {s['decision_ticks']:.0f} / {s['decisions']:.0f} / {s['chain_round_trips']:.0f} | "
                   f"{s['rtt_s'] * 1e6:.0f} / {s['rtt_one_core_s'] * 1e6:.0f} | {s['rt_cpu_s'] * 1e6:.0f} / {s['rt_cpu_one_core_s'] * 1e6:.0f} | "
                   f"{s['rtt_raw_s'] * 1e6:.0f} / {s['rt_cpu_raw_s'] * 1e6:.0f} | "
                   f"{s['floor_s']:.2f} | {s['floor_ratio']:.2f} | {s['messages']:.0f} | {s['message_cpu_s']:.2f} |")

@@ -411,3 +411,33 @@ def test_runtime_reports_only_runs_that_ended_well_and_played_the_same_episode(t
         assert not list(tmp_path.glob("r*")) and not (tmp_path / "B.md").exists()  # no report of it
     if says is None:
         assert (tmp_path / "r.md").is_file() and (tmp_path / "r_recording.md").is_file()
+
+
+def test_runtime_chain_column_gives_each_median_not_a_difference_of_medians(tmp_path: Path, monkeypatch) -> None:
+    """The chain's round trips are decision ticks + decisions in each seed, but the median of
+    those sums is not the sum of the two medians: the report gave median chain - median decision
+    ticks as the decisions (189 where the median was 190, in reports/bench_runtime.md)."""
+    from paper import script_main
+
+    per_seed = {0: (161, 189), 1: (172, 213), 2: (155, 190)}  # reports/bench_runtime.json's 5-robot seeds
+
+    def ip(seed, *a):
+        ticks, decisions = per_seed[seed]
+        return {"wall_s": 1.0, "ticks": 400, "decisions": decisions, "decide_s": 0.5, "decision_ticks": ticks}
+
+    monkeypatch.setattr(bench_runtime, "compile_sources", lambda: None)
+    monkeypatch.setattr(bench_runtime, "in_process", ip)
+    monkeypatch.setattr(bench_runtime, "distributed",
+                        lambda seed, *a, **k: _distributed_result(decisions=per_seed[seed][1]))
+    monkeypatch.setattr(bench_runtime, "round_trip",
+                        lambda **k: {"rtt_s": 1e-4, "cpu_per_msg_world_s": 1e-5, "cpu_per_msg_robot_s": 1e-5})
+    monkeypatch.setattr(sys, "argv", ["bench_runtime.py", "--seeds", "3", "--out", str(tmp_path / "r"),
+                                      "--benchmarks", str(tmp_path / "B.md")])
+    with pytest.raises(SystemExit) as e:
+        script_main(bench_runtime.main, "bench_runtime")
+    assert e.value.code == 0
+    md = (tmp_path / "r.md").read_text()
+    table = md[md.index("round trips along the chain"):]
+    row = next(ln for ln in table.splitlines() if ln.startswith("| 5 |"))
+    assert [int(x) for x in re.findall(r"\d+", row.split("|")[2])] == [161, 190, 350]  # each a median over seeds
+    assert json.loads((tmp_path / "r.json").read_text())["summary"]["5"]["decisions"] == 190
