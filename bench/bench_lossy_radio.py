@@ -53,6 +53,9 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
     t0 = time.monotonic()
     try:
         world.wait(timeout=900)
+        # a robot that had ended by then with a code other than 0 failed during the run (those
+        # still running are ended below, as the episode is over)
+        failed = [i for i, r in enumerate(robots) if r.poll() not in (None, 0)]
     finally:
         for p in [world, *robots]:
             if p.poll() is None:
@@ -72,26 +75,28 @@ def one(seed: int, rate: float, tmp: Path, loss: float, latency_ms: float, n: in
             "coverage": m["coverage"], "wall_s": time.monotonic() - t0, "medium": d["medium"],
             "splits": m["disconnections"], "deadlock_moves": d["deadlock_moves"],
             "decisions": m["decisions"], "late_answers": d["counters"].get("late_answers", 0),
-            "exit_codes": [world.returncode] + [r.returncode for r in robots]}
+            "exit_codes": [world.returncode] + [r.returncode for r in robots], "robots_failed": failed}
 
 
 def render(rows: list[dict], a: argparse.Namespace, header: str) -> list[str]:
     """The report's lines: the table of seeds and the target's verdict."""
     md = [f"# Lossy radio ({time.strftime('%Y-%m-%d %H:%M:%S')}): {a.loss:.0%} loss and {a.latency_ms:g} ms per hop, "
           f"realtime {a.rate:g} Hz, {a.robots} robots, std map, greedy-conn (shield built in)", "", header, "",
-          "| seed | ticks | end | comm ratio | splits | of them, the deadlock rule's | coverage | datagrams lost | delivered | decisions | robot-ticks stood waiting for a late answer |",
-          "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.3f} | {r['splits']} | "
+          "| seed | ticks | end | comm ratio | splits | of them, the deadlock rule's | coverage | datagrams lost | delivered | decisions | robot-ticks stood waiting for a late answer | robots that failed |",
+          "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    md += [f"| {r['seed']} | {r['ticks']} | {r['done_reason']} | {r['comm_ratio']:.4f} | {r['splits']} | "
            f"{r['deadlock_moves']} | {r['coverage']:.3f} | {r['medium']['dropped_loss']} | {r['medium']['delivered']} | "
-           f"{r['decisions']} | {r['late_answers']} |"
+           f"{r['decisions']} | {r['late_answers']} | {', '.join(map(str, r.get('robots_failed', []))) or 'none'} |"
            for r in rows]
     md += ["", "*Splits*: the times the comm graph split. *The deadlock rule's*: the splits where a robot went on "
            f"after {DEADLOCK_RULE} (the world's events name the robot; `--keep` keeps them). A split that is not the "
            "rule's, with no robot lost, would be a bug. *Stood waiting*: robot-ticks in which a robot that had been "
-           "asked to decide stood still because its plan had not come by the tick."]
-    ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 for r in rows)
+           "asked to decide stood still because its plan had not come by the tick. *Robots that failed*: those that "
+           "had exited with a code other than 0 before the world ended the episode (the comm ratio has 4 decimals, so "
+           "that one under 0.99 never shows as 0.990)."]
+    ok = all(r["done_reason"] == "explored" and r["comm_ratio"] >= 0.99 and not r.get("robots_failed") for r in rows)
     verdict = "met in every seed." if ok else "NOT MET in some seed (see the table)."
-    return [*md, "", f"Target: the episode completes and the comm ratio is >= 99 % with the shield: {verdict}"]
+    return [*md, "", f"Target: the episode completes, no robot fails and the comm ratio is >= 99 % with the shield: {verdict}"]
 
 
 def main() -> int:

@@ -26,8 +26,10 @@ def _row(seed: int, done: str = "explored", comm: float = 1.0) -> dict:
 def test_lossy_radio_verdict() -> None:
     a = argparse.Namespace(loss=0.2, latency_ms=50.0, rate=20.0, robots=5)
     assert bench_lossy_radio.render([_row(0), _row(1, comm=0.99)], a, "> h")[-1].endswith("met in every seed.")
-    for bad in (_row(1, comm=0.989), _row(1, done="tick cap")):
+    for bad in (_row(1, comm=0.989), _row(1, done="tick cap"), {**_row(1), "robots_failed": [3]}):
         assert "NOT MET" in bench_lossy_radio.render([_row(0), bad], a, "> h")[-1]
+    # a ratio just under the target does not print as the target
+    assert "| 0.9895 |" in "\n".join(bench_lossy_radio.render([_row(0, comm=0.9895)], a, "> h"))
 
 
 def test_runtime_targets() -> None:
