@@ -280,6 +280,37 @@ def probe_tls(endpoint: str, tls: Tls | None, timeout_s: float = 5.0) -> str | N
                          "A tcp/ router's endpoint is tcp/HOST:PORT") from None
 
 
+def tls_instead_of_tcp(endpoint: str, timeout_s: float = 1.0) -> str | None:
+    """For a ``tcp/`` endpoint that took no session: the error's advice when its port serves
+    TLS (a ``tls/`` router dialled as ``tcp/``), else None. zenoh only says it could not
+    connect, which reads as a refused login. Asked only after the open failed: a ``tcp/``
+    router sent a ClientHello waits for the rest of a frame until ``timeout_s``."""
+    import socket
+    import ssl
+
+    m = _ENDPOINT_RE.fullmatch(endpoint)
+    if m is None or m.group("proto") != "tcp":
+        return None
+    host, port = m.group("host").strip("[]"), int(m.group("port"))
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE  # only whether it speaks TLS at all
+    try:
+        raw = socket.create_connection((host, port), timeout=timeout_s)
+    except OSError:
+        return None
+    try:
+        with ctx.wrap_socket(raw, server_hostname=host):
+            pass
+    except ssl.SSLError as exc:  # a TLS server's alert (mutual TLS and no certificate) still says it is one
+        if "ALERT" not in str(exc.reason or "").upper():
+            return None
+    except OSError:  # closed, or said nothing in time: not TLS
+        return None
+    tls_ep = "tls/" + endpoint[len("tcp/"):]
+    return (f"{endpoint} serves TLS, not a plain tcp/ link: dial {tls_ep} with --tls-ca (and --tls-cert, "
+            "--tls-key if the router wants mutual TLS)")
+
+
 def check_tls_client(connect: Sequence[str], tls: Tls | None) -> None:
     """Before a client starts: its ``--tls-*`` files fit its endpoints (:func:`client_config`'s
     checks), and each ``tls/`` router that answers takes its handshake (:func:`probe_tls`);
@@ -502,6 +533,9 @@ def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
         if "Unable to connect" in text:
             tls = "tls/" in text
             listening = _listening(_connect_endpoints(cfg))
+            served_tls = None if tls or not listening else tls_instead_of_tcp(listening[0])
+            if served_tls:
+                raise InputError(f"cannot open {what}: {served_tls}") from None
             if listening:  # a port that takes TCP now but took no session: most likely a refusal
                 user = _config_value(cfg, "transport/auth/usrpwd/user")
                 login = (f"this login {user!r}: check its password, or drop the credentials if that router runs "

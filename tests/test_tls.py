@@ -153,6 +153,30 @@ def test_a_robot_without_tls_flags_names_the_handshake_at_once(pki: Path, tmp_pa
     assert "TLS handshake with" in err and "no --tls-ca given" in err, err
 
 
+@pytest.mark.parametrize("mutual", [False, True])
+def test_a_tls_router_dialled_as_tcp_is_named_not_blamed_on_the_login(pki: Path, tmp_path: Path,
+                                                                       mutual: bool) -> None:
+    """An operator who wrote tcp/ for a tls/ router was told "no zenoh router there, or it
+    refused the login" (exit 1 from `swarm status`), and a robot that the router most likely
+    refused its login: the port is a TLS router's, and the fix is to dial tls/."""
+    from swarm.transport import tls_instead_of_tcp
+
+    port, tcp_port = free_port(), free_port()
+    tcp_ep = f"tcp/127.0.0.1:{port}"
+    with Router([f"tls/127.0.0.1:{port}"], tls=_server(pki, mutual=mutual)), \
+            Router([f"tcp/127.0.0.1:{tcp_port}"]), Procs(tmp_path) as procs:
+        assert tls_instead_of_tcp(f"tcp/127.0.0.1:{tcp_port}") is None  # a zenoh tcp/ router
+        assert tls_instead_of_tcp(f"tcp/127.0.0.1:{free_port()}") is None  # nothing listens
+        assert tls_instead_of_tcp(f"tls/127.0.0.1:{port}") is None  # not tcp/: not this question
+        procs.start("status", "status", "--run", "x", "--connect", tcp_ep, "--timeout", "3")
+        procs.start("robot", "robot", "--id", "1", "--run", "x", "--connect", tcp_ep, "--join-timeout", "3")
+        for name in ("status", "robot"):
+            code = procs.wait(name, 60)
+            err = procs.log(name).strip()
+            assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (name, code, err)
+            assert f"{tcp_ep} serves TLS" in err and f"dial tls/127.0.0.1:{port}" in err, (name, err)
+
+
 # --- links -------------------------------------------------------------------------------------
 
 

@@ -105,7 +105,13 @@ def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any 
     for a tls/ router); ClientFailure when no router answers or it refuses the login.
     ``timeout_s`` bounds the handshake too (zenoh waits 10 s for a listener that never
     answers it, such as a port that is not a router's)."""
-    from swarm.transport import client_config, open_session, probe_tls, set_open_timeout
+    from swarm.transport import (
+        client_config,
+        open_session,
+        probe_tls,
+        set_open_timeout,
+        tls_instead_of_tcp,
+    )
     from worldsim.errors import InputError
 
     user, password = login if login is not None else (None, None)
@@ -117,6 +123,9 @@ def client_session(connect: str, login: tuple[str, str] | None = None, tls: Any 
         try:
             session = stack.enter_context(open_session(cfg))
         except InputError:
+            served_tls = tls_instead_of_tcp(connect)
+            if served_tls:  # a wrong flag, not a run that is not there
+                raise InputError(served_tls) from None
             why = (f"no zenoh router there, or it refused the login {user!r}" if login
                    else "no zenoh router there (nothing listens, or what does is not one), or its router wants a "
                         "login: pass --credentials (swarm launch "
