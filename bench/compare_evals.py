@@ -30,9 +30,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper import OUT_HELP, ArgumentParser, checkout, git_commit, header_line, out_stem
 
 KEYS = ("ticks", "comm_ratio", "disconnections", "return", "done_reason")
-RECORDED_SINCE = {"sensor.rays": "sampled", "comm.los": "sampled"}
-"""Episode settings that eval files began to record later (--lidar, --los), and what every
-run before them had: an older file pairs with a newer one of those settings, not with another."""
 
 
 def episodes(pattern: str) -> list[dict]:
@@ -53,7 +50,9 @@ def episodes(pattern: str) -> list[dict]:
             rules = d.get("episode")  # the file's episode settings, where it records them
             flat = _flat(rules) if isinstance(rules, dict) else None
             if flat is not None:  # a file from before a setting existed ran what every run then ran
-                flat = {**RECORDED_SINCE, **flat}
+                from worldsim.config import EPISODE_ADDED
+
+                flat = {**_flat(EPISODE_ADDED), **flat}
             eps = [{**e, "_rules": flat, "_file": f} for e in eps]
         except (OSError, EOFError, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{f}: not a `swarm eval --json` output ({type(exc).__name__}: {exc}); "

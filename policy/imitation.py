@@ -71,7 +71,7 @@ import numpy as np
 from policy.decider import NetBackend, PolicyDecider
 from policy.features import build_features, feature_spec
 from worldsim.baselines import Expert, expert_logits
-from worldsim.config import MAX_TICKS, EpisodeConfig
+from worldsim.config import EPISODE_ADDED, MAX_TICKS, EpisodeConfig
 from worldsim.decision import Decider, Decision, DecisionContext
 from worldsim.engine import WorldState
 from worldsim.errors import InputError, replace_atomically
@@ -961,8 +961,7 @@ RECORDED_SINCE = {"threads": "torch's choice"}
 a resume compares them only where the run recorded them."""
 
 
-NESTED_SINCE = {"reward": {"split_penalty": "each"},
-                "episode": {"sensor": {"rays": "sampled"}, "comm": {"los": "sampled"}}}
+NESTED_SINCE = {"reward": {"split_penalty": "each"}, "episode": EPISODE_ADDED}
 """Fields of a table setting that runs began to record later, and what a run that does not
 record one had (a resume fills them in before it compares), at any depth: the lidar and the
 line of sight had one way each before ``--lidar`` and ``--los`` (e1ce683, ca19623), so a run

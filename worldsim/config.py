@@ -199,6 +199,11 @@ class EpisodeConfig:
         self.goals.validate()
 
 
+EPISODE_ADDED = {"sensor": {"rays": "sampled"}, "comm": {"los": "sampled"}}
+"""EpisodeConfig fields added after runs and eval files were first recorded, with the value every
+run had before them (the sampled lidar and line of sight): a record without one ran that value."""
+
+
 def config_from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
     """Build a (nested) config dataclass from a dict, rejecting unknown keys with one line."""
     if not isinstance(data, dict):
